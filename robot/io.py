@@ -1,0 +1,236 @@
+"""Read and write ``stewart-robot/1`` JSON (DESIGN section 6).
+
+Required keys are those of DESIGN section 6; the product adds optional ones, with the defaults
+of :class:`robot.model.Limits` and :class:`robot.model.GuideTube` when absent::
+
+    "limits": {"orientation_deg": 20, "base_cone_deg": 40, "platform_cone_deg": 40,
+               "condition_number_max": 25},
+    "guide_tube": {"tip_mm": [0, 0, 80], "axis": [0, 0, 1], "diameter_mm": 6.5},
+    "calibration": {...}   # provenance written by `spine-nav calibrate`, kept as is
+
+Readers ignore keys they do not know. Every error names the file, the field and the expected
+shape.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robot.errors import ForwardKinematicsError, InputError
+from robot.files import read_json, write_json
+from robot.model import GuideTube, KinematicParameters, Limits, StewartRobot
+
+FORMAT = "stewart-robot/1"
+DEFAULT_GUIDE_TIP_MM = (0.0, 0.0, 80.0)
+METADATA_KEYS = ("calibration", "uncertainty", "marker_array")
+
+
+def _get(data: dict, key: str, source: str, prefix: str = "") -> Any:
+    if not isinstance(data, dict) or key not in data:
+        raise InputError(source, f"{prefix}{key}", "a value (the key is missing)")
+    return data[key]
+
+
+def _numbers(value: Any, shape: tuple[int, ...], source: str, field: str) -> np.ndarray:
+    """A finite float array of the given shape, or an InputError naming the field."""
+    expected = "a number" if shape == () else f"an array of shape {list(shape)} of numbers"
+    try:
+        array = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(source, field, expected, _short(value)) from None
+    if array.shape != shape:
+        raise InputError(source, field, expected, f"shape {list(array.shape)}")
+    if not np.all(np.isfinite(array)):
+        raise InputError(source, field, expected + " (finite)", "NaN or inf")
+    return array
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def robot_from_dict(data: dict[str, Any], source: str = "robot") -> StewartRobot:
+    """Build a robot from the parsed JSON object of a ``stewart-robot/1`` file.
+
+    Raises
+    ------
+    InputError
+        A missing or malformed field, or a geometry with no home pose (singular).
+    """
+    if data.get("format") != FORMAT:
+        raise InputError(source, "format", repr(FORMAT), _short(data.get("format")))
+    name = data.get("name", "")
+    if not isinstance(name, str):
+        raise InputError(source, "name", "a string", _short(name))
+    base = _numbers(_get(data, "base_joints_mm", source), (6, 3), source, "base_joints_mm")
+    platform = _numbers(
+        _get(data, "platform_joints_mm", source), (6, 3), source, "platform_joints_mm"
+    )
+    l0 = _numbers(
+        _get(data, "leg_length_at_zero_mm", source), (6,), source, "leg_length_at_zero_mm"
+    )
+    if np.any(l0 <= 0):
+        raise InputError(source, "leg_length_at_zero_mm", "positive lengths", str(l0.tolist()))
+    stroke = _numbers(_get(data, "stroke_mm", source), (2,), source, "stroke_mm")
+    if not stroke[0] < 0.0 < stroke[1]:
+        raise InputError(source, "stroke_mm", "[min, max] with min < 0 < max", str(stroke))
+    fixture = _get(data, "fixture", source)
+    mount = _get(fixture, "platform_in_fixture", source, "fixture.")
+    prefix = "fixture.platform_in_fixture."
+    euler_deg = _numbers(
+        _get(mount, "euler_zyx_deg", source, prefix), (3,), source, prefix + "euler_zyx_deg"
+    )
+    offset = _numbers(_get(mount, "offset_mm", source, prefix), (3,), source, prefix + "offset_mm")
+    balls = _numbers(
+        _get(fixture, "balls_mm", source, "fixture."), (3, 3), source, "fixture.balls_mm"
+    )
+    _check_balls(balls, source)
+    limits = _limits(data.get("limits", {}), stroke, source)
+    guide = _guide(data.get("guide_tube", {}), source)
+    params = KinematicParameters(base, platform, l0, np.deg2rad(euler_deg), offset)
+    robot = StewartRobot(
+        name=name,
+        params=params,
+        fixture_balls=balls,
+        limits=limits,
+        guide=guide,
+        metadata={k: data[k] for k in METADATA_KEYS if k in data},
+    )
+    _check_geometry(robot, source)
+    return robot
+
+
+def _check_balls(balls: np.ndarray, source: str) -> None:
+    d = [np.linalg.norm(balls[i] - balls[j]) for i, j in ((0, 1), (0, 2), (1, 2))]
+    area = np.linalg.norm(np.cross(balls[1] - balls[0], balls[2] - balls[0])) / 2.0
+    if min(d) < 1.0 or area < 0.05 * max(d) ** 2:
+        raise InputError(
+            source,
+            "fixture.balls_mm",
+            "three distinct, non-collinear ball centres",
+            f"distances {np.round(d, 3).tolist()} mm",
+        )
+
+
+def _limits(block: Any, stroke: np.ndarray, source: str) -> Limits:
+    if not isinstance(block, dict):
+        raise InputError(source, "limits", "an object", _short(block))
+    defaults = Limits(stroke_mm=stroke)
+    values = {}
+    for key, attr, default in (
+        ("orientation_deg", "orientation_max", np.rad2deg(defaults.orientation_max)),
+        ("base_cone_deg", "base_cone", np.rad2deg(defaults.base_cone)),
+        ("platform_cone_deg", "platform_cone", np.rad2deg(defaults.platform_cone)),
+    ):
+        deg = float(_numbers(block.get(key, default), (), source, f"limits.{key}"))
+        if not 0.0 < deg < 90.0:
+            raise InputError(source, f"limits.{key}", "an angle in (0, 90) deg", str(deg))
+        values[attr] = float(np.deg2rad(deg))
+    cond = float(
+        _numbers(
+            block.get("condition_number_max", defaults.condition_max),
+            (),
+            source,
+            "limits.condition_number_max",
+        )
+    )
+    if not cond > 1.0:
+        raise InputError(source, "limits.condition_number_max", "a number > 1", str(cond))
+    return Limits(stroke_mm=stroke, condition_max=cond, **values)
+
+
+def _guide(block: Any, source: str) -> GuideTube:
+    if not isinstance(block, dict):
+        raise InputError(source, "guide_tube", "an object", _short(block))
+    tip = _numbers(block.get("tip_mm", DEFAULT_GUIDE_TIP_MM), (3,), source, "guide_tube.tip_mm")
+    axis = _numbers(block.get("axis", (0.0, 0.0, 1.0)), (3,), source, "guide_tube.axis")
+    if np.linalg.norm(axis) < 1e-9:
+        raise InputError(source, "guide_tube.axis", "a non-zero direction", str(axis.tolist()))
+    diameter = float(_numbers(block.get("diameter_mm", 6.5), (), source, "guide_tube.diameter_mm"))
+    if diameter <= 0:
+        raise InputError(source, "guide_tube.diameter_mm", "a positive diameter", str(diameter))
+    return GuideTube(tip_platform=tip, axis_platform=axis, diameter_mm=diameter)
+
+
+def _check_geometry(robot: StewartRobot, source: str) -> None:
+    """Refuse a geometry with no home pose or a singular one at home."""
+    from robot.kinematics import home_pose
+    from robot.limits import limit_state
+
+    for field, joints in (("platform_joints_mm", robot.params.platform_joints),
+                          ("base_joints_mm", robot.params.base_joints)):
+        spread = np.linalg.norm(joints - joints.mean(axis=0), axis=1).max()
+        if spread < 1.0:
+            raise InputError(source, field, "six joints spread around their frame",
+                             f"all within {spread:.3g} mm of one point (singular)")
+    try:
+        home_pose(robot.params)
+    except ForwardKinematicsError as exc:
+        raise InputError(
+            source,
+            "geometry",
+            "a robot with a home pose at zero displacement",
+            str(exc).split(": ", 1)[-1],
+        ) from None
+    condition = limit_state(robot, np.eye(4)[None]).condition[0]
+    if not condition < 1e6:
+        raise InputError(
+            source,
+            "geometry",
+            "a non-singular robot at home",
+            f"IK Jacobian condition number {condition:.3g}",
+        )
+
+
+def robot_to_dict(robot: StewartRobot) -> dict[str, Any]:
+    """The JSON object of a ``stewart-robot/1`` file for a robot (degrees at the boundary)."""
+    p, lim, guide = robot.params, robot.limits, robot.guide
+    data: dict[str, Any] = {
+        "format": FORMAT,
+        "name": robot.name,
+        "base_joints_mm": p.base_joints.tolist(),
+        "platform_joints_mm": p.platform_joints.tolist(),
+        "leg_length_at_zero_mm": p.leg_length_at_zero.tolist(),
+        "stroke_mm": lim.stroke_mm.tolist(),
+        "fixture": {
+            "platform_in_fixture": {
+                "euler_zyx_deg": np.rad2deg(p.fixture_euler_zyx).tolist(),
+                "offset_mm": p.fixture_offset.tolist(),
+            },
+            "balls_mm": robot.fixture_balls.tolist(),
+        },
+        "limits": {
+            "orientation_deg": float(np.rad2deg(lim.orientation_max)),
+            "base_cone_deg": float(np.rad2deg(lim.base_cone)),
+            "platform_cone_deg": float(np.rad2deg(lim.platform_cone)),
+            "condition_number_max": float(lim.condition_max),
+        },
+        "guide_tube": {
+            "tip_mm": guide.tip_platform.tolist(),
+            "axis": guide.axis_platform.tolist(),
+            "diameter_mm": float(guide.diameter_mm),
+        },
+    }
+    data.update(robot.metadata)
+    return data
+
+
+def load_robot(path: str | Path) -> StewartRobot:
+    """Load a ``stewart-robot/1`` file (nominal or calibrated).
+
+    Raises
+    ------
+    InputError
+        Unreadable file, malformed JSON, unknown format, or a malformed field.
+    """
+    data = read_json(path, (FORMAT,))
+    return robot_from_dict(data, str(path))
+
+
+def save_robot(robot: StewartRobot, path: str | Path) -> Path:
+    """Write a ``stewart-robot/1`` file atomically."""
+    return write_json(path, robot_to_dict(robot))

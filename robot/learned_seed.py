@@ -1,0 +1,194 @@
+"""The paper's learned FK initial guess: a small neural network from displacements to pose.
+
+Paper sec. III-A: "BP neural network could be used firstly to obtain the non-exact forward
+kinematic solution [...] then exact solution would be obtained with Newton-Raphson". The
+network is a 6-32-32-6 tanh multilayer perceptron trained with scikit-learn on poses sampled
+uniformly over the reachable workspace (within every limit), inputs the six displacements
+scaled by the stroke, outputs the pose vector relative to home scaled to about unit range.
+
+Trained weights are cached on disk per robot geometry (``$SPINE_NAV_CACHE``, default
+``~/.cache/spine-nav``), so a robot is trained once (a few seconds) and then loads in
+milliseconds. Inference is a hand-written numpy forward pass over the stored weights: it is
+two matrix products, and scikit-learn's ``predict`` spends ~100 us per call on input
+validation, twice the single-pose FK budget.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import tempfile
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from robot.model import StewartRobot
+from robot.transforms import pose_to_matrix
+
+HIDDEN_LAYERS = (32, 32)
+TRAINING_SAMPLES = 4000
+TRAINING_SEED = 20261214
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True, eq=False)
+class FKSeedNetwork:
+    """Trained weights of the learned FK seed.
+
+    Attributes
+    ----------
+    weights : tuple of ndarray
+        Layer weight matrices (in, out).
+    biases : tuple of ndarray
+        Layer biases.
+    q_scale : float
+        Input scaling: displacements (mm) are divided by it.
+    pose_scale : (6,) ndarray
+        Output scaling: network outputs are multiplied by it (mm, rad).
+    """
+
+    weights: tuple[np.ndarray, ...]
+    biases: tuple[np.ndarray, ...]
+    q_scale: float
+    pose_scale: np.ndarray
+
+    def predict_pose(self, q: np.ndarray) -> np.ndarray:
+        """Approximate poses relative to home, (N, 6) mm and rad, from displacements (N, 6) mm."""
+        h = np.asarray(q, dtype=float) / self.q_scale
+        for W, b in zip(self.weights[:-1], self.biases[:-1], strict=True):
+            h = np.tanh(h @ W + b)
+        return (h @ self.weights[-1] + self.biases[-1]) * self.pose_scale
+
+    def predict(self, q: np.ndarray) -> np.ndarray:
+        """Approximate ``T_home_platform``, (N, 4, 4), from displacements (N, 6) mm."""
+        return pose_to_matrix(self.predict_pose(q))
+
+
+def workspace_samples(
+    robot: StewartRobot, n: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Poses sampled uniformly over the reachable workspace and their displacements.
+
+    Translations are drawn in a cube of half-side the largest stroke and orientations in the
+    orientation limit; only poses within every limit are kept.
+
+    Returns
+    -------
+    pose : (n, 6) ndarray
+        Poses relative to home, mm and rad.
+    q : (n, 6) ndarray
+        Displacements, mm.
+    """
+    from robot.kinematics import inverse_kinematics
+    from robot.limits import limit_state
+
+    reach = float(np.max(np.abs(robot.limits.stroke_mm)))
+    angle = robot.limits.orientation_max
+    poses, qs = [], []
+    count = 0
+    while count < n:
+        m = 4 * (n - count) + 64
+        pose = np.column_stack(
+            [rng.uniform(-reach, reach, (m, 3)), rng.uniform(-angle, angle, (m, 3))]
+        )
+        T = pose_to_matrix(pose)
+        ok = limit_state(robot, T).ok
+        poses.append(pose[ok])
+        qs.append(inverse_kinematics(robot, T[ok]))
+        count += int(ok.sum())
+    return np.concatenate(poses)[:n], np.concatenate(qs)[:n]
+
+
+def train_seed_network(
+    robot: StewartRobot, samples: int = TRAINING_SAMPLES, seed: int = TRAINING_SEED
+) -> FKSeedNetwork:
+    """Train the learned FK seed for a robot (scikit-learn MLP, L-BFGS), deterministic."""
+    from sklearn.neural_network import MLPRegressor
+
+    rng = np.random.default_rng(seed)
+    pose, q = workspace_samples(robot, samples, rng)
+    q_scale = float(np.max(np.abs(robot.limits.stroke_mm)))
+    pose_scale = np.abs(pose).max(axis=0)
+    mlp = MLPRegressor(
+        hidden_layer_sizes=HIDDEN_LAYERS,
+        activation="tanh",
+        solver="lbfgs",
+        max_iter=300,
+        tol=1e-10,
+        random_state=seed % (2**31),
+    )
+    import warnings
+
+    from sklearn.exceptions import ConvergenceWarning
+
+    with warnings.catch_warnings():
+        # L-BFGS stops at max_iter by design here: the seed only needs ~0.1 mm accuracy.
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        mlp.fit(q / q_scale, pose / pose_scale)
+    return FKSeedNetwork(
+        weights=tuple(np.array(w) for w in mlp.coefs_),
+        biases=tuple(np.array(b) for b in mlp.intercepts_),
+        q_scale=q_scale,
+        pose_scale=pose_scale,
+    )
+
+
+def robot_key(robot: StewartRobot) -> str:
+    """A hash of everything the network depends on: parameters, stroke, orientation limit."""
+    lim = robot.limits
+    data = robot.params.key() + lim.stroke_mm.tobytes()
+    data += np.array([lim.orientation_max, lim.base_cone, lim.platform_cone]).tobytes()
+    data += f"v{FORMAT_VERSION}{HIDDEN_LAYERS}{TRAINING_SAMPLES}".encode()
+    return hashlib.sha256(data).hexdigest()[:24]
+
+
+def cache_dir() -> Path:
+    """Where trained networks are kept: ``$SPINE_NAV_CACHE`` or ``~/.cache/spine-nav``."""
+    return Path(os.environ.get("SPINE_NAV_CACHE", Path.home() / ".cache" / "spine-nav"))
+
+
+def _save(network: FKSeedNetwork, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {f"w{k}": w for k, w in enumerate(network.weights)}
+    arrays |= {f"b{k}": b for k, b in enumerate(network.biases)}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, q_scale=network.q_scale, pose_scale=network.pose_scale, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _load(path: Path) -> FKSeedNetwork | None:
+    try:
+        with np.load(path) as data:
+            n = len([k for k in data.files if k.startswith("w")])
+            return FKSeedNetwork(
+                weights=tuple(data[f"w{k}"] for k in range(n)),
+                biases=tuple(data[f"b{k}"] for k in range(n)),
+                q_scale=float(data["q_scale"]),
+                pose_scale=np.array(data["pose_scale"]),
+            )
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+@lru_cache(maxsize=32)
+def _network_for_key(key: str, robot: StewartRobot) -> FKSeedNetwork:
+    path = cache_dir() / f"fk-seed-{key}.npz"
+    network = _load(path) if path.exists() else None
+    if network is None:
+        network = train_seed_network(robot)
+        with contextlib.suppress(OSError):  # an unwritable cache only costs retraining
+            _save(network, path)
+    return network
+
+
+def seed_network(robot: StewartRobot) -> FKSeedNetwork:
+    """The learned FK seed of a robot: from memory, from the disk cache, or trained now."""
+    return _network_for_key(robot_key(robot), robot)

@@ -1,0 +1,246 @@
+"""The Stewart robot model: the 48 kinematic parameters and the robot around them.
+
+The 48-parameter order is the one of DESIGN section 4 and is defined here only: every other
+module reaches the vector through :meth:`KinematicParameters.to_vector`,
+:meth:`KinematicParameters.from_vector` and :func:`parameter_names`.
+
+====================  ==========================================================
+index                 meaning
+====================  ==========================================================
+``7(i-1) + 0..2``     ``b_i`` x, y, z (mm), base joint of leg i in the base frame
+``7(i-1) + 3..5``     ``p_i`` x, y, z (mm), platform joint of leg i, platform frame
+``7(i-1) + 6``        ``l0_i`` (mm), leg length at zero actuator displacement
+``42..44``            fixture Euler angles alpha, beta, gamma (rad), frame B in A
+``45..47``            fixture offset n1, n2, n3 (mm): origin of B in A
+====================  ==========================================================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from robot.transforms import euler_to_matrix, make_transform
+
+N_LEGS = 6
+N_PARAMETERS = 48
+
+
+def _frozen_array(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
+    array = np.array(value, dtype=float)
+    if array.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name}: expected finite numbers, got NaN or inf")
+    array.setflags(write=False)
+    return array
+
+
+def parameter_names() -> list[str]:
+    """Names of the 48 parameters in vector order, with units, e.g. ``"b3_y_mm"``."""
+    names = []
+    for i in range(1, N_LEGS + 1):
+        names += [f"b{i}_{axis}_mm" for axis in "xyz"]
+        names += [f"p{i}_{axis}_mm" for axis in "xyz"]
+        names.append(f"l0_{i}_mm")
+    names += ["fixture_alpha_rad", "fixture_beta_rad", "fixture_gamma_rad"]
+    names += ["fixture_n1_mm", "fixture_n2_mm", "fixture_n3_mm"]
+    return names
+
+
+@dataclass(frozen=True, eq=False)
+class KinematicParameters:
+    """The 48 parameters of the paper's error model (DESIGN section 4).
+
+    Attributes
+    ----------
+    base_joints : (6, 3) ndarray
+        Base joint centres ``b_i``, base frame, mm.
+    platform_joints : (6, 3) ndarray
+        Platform joint centres ``p_i``, platform frame, mm.
+    leg_length_at_zero : (6,) ndarray
+        Leg lengths ``l0_i`` at zero actuator displacement, mm.
+    fixture_euler_zyx : (3,) ndarray
+        Platform frame B in fixture frame A, ZYX Euler angles (alpha, beta, gamma), rad
+        (paper eq. 11).
+    fixture_offset : (3,) ndarray
+        Origin of B in A, ``[n1, n2, n3]``, mm (paper eq. 12).
+    """
+
+    base_joints: np.ndarray
+    platform_joints: np.ndarray
+    leg_length_at_zero: np.ndarray
+    fixture_euler_zyx: np.ndarray
+    fixture_offset: np.ndarray
+
+    SIZE: ClassVar[int] = N_PARAMETERS
+
+    def __post_init__(self) -> None:
+        shapes = {
+            "base_joints": (N_LEGS, 3),
+            "platform_joints": (N_LEGS, 3),
+            "leg_length_at_zero": (N_LEGS,),
+            "fixture_euler_zyx": (3,),
+            "fixture_offset": (3,),
+        }
+        for name, shape in shapes.items():
+            object.__setattr__(self, name, _frozen_array(getattr(self, name), shape, name))
+
+    def to_vector(self) -> np.ndarray:
+        """The 48-vector in the documented order (module docstring), mm and rad."""
+        legs = np.concatenate(
+            [self.base_joints, self.platform_joints, self.leg_length_at_zero[:, None]], axis=1
+        )
+        return np.concatenate([legs.ravel(), self.fixture_euler_zyx, self.fixture_offset])
+
+    @classmethod
+    def from_vector(cls, vector: np.ndarray) -> KinematicParameters:
+        """Inverse of :meth:`to_vector`: a (48,) vector, mm and rad."""
+        vector = np.asarray(vector, dtype=float)
+        if vector.shape != (N_PARAMETERS,):
+            raise ValueError(f"parameter vector: expected shape (48,), got {vector.shape}")
+        legs = vector[:42].reshape(N_LEGS, 7)
+        return cls(
+            base_joints=legs[:, 0:3],
+            platform_joints=legs[:, 3:6],
+            leg_length_at_zero=legs[:, 6],
+            fixture_euler_zyx=vector[42:45],
+            fixture_offset=vector[45:48],
+        )
+
+    def T_fixture_platform(self) -> np.ndarray:
+        """Platform frame B in fixture frame A, (4, 4) (paper eqs. 11-12)."""
+        return make_transform(euler_to_matrix(self.fixture_euler_zyx), self.fixture_offset)
+
+    def key(self) -> bytes:
+        """Bytes that identify the parameter values (for caches)."""
+        return self.to_vector().tobytes()
+
+
+@dataclass(frozen=True, eq=False)
+class Limits:
+    """Every limit a commanded pose must respect (DESIGN section 4).
+
+    Attributes
+    ----------
+    stroke_mm : (2,) ndarray
+        Actuator displacement range ``[min, max]``, mm.
+    orientation_max : float
+        Bound on each ZYX angle of the pose relative to home, rad (paper: 20 deg).
+    base_cone : float
+        Largest angle between a leg and its base joint's neutral axis, rad.
+    platform_cone : float
+        Largest angle between a leg and its platform joint's neutral axis, rad.
+    condition_max : float
+        Bound on the condition number of the scaled IK Jacobian (distance to singularity).
+    """
+
+    stroke_mm: np.ndarray
+    orientation_max: float = float(np.deg2rad(20.0))
+    base_cone: float = float(np.deg2rad(40.0))
+    platform_cone: float = float(np.deg2rad(40.0))
+    condition_max: float = 25.0
+
+    def __post_init__(self) -> None:
+        stroke = _frozen_array(self.stroke_mm, (2,), "stroke_mm")
+        if not stroke[0] < 0.0 < stroke[1]:
+            raise ValueError(f"stroke_mm: expected [min < 0 < max], got {stroke.tolist()}")
+        object.__setattr__(self, "stroke_mm", stroke)
+        for name in ("orientation_max", "base_cone", "platform_cone"):
+            value = float(getattr(self, name))
+            if not 0.0 < value < np.pi / 2:
+                raise ValueError(f"{name}: expected an angle in (0, 90) deg, got {value} rad")
+            object.__setattr__(self, name, value)
+        if not float(self.condition_max) > 1.0:
+            raise ValueError(f"condition_max: expected > 1, got {self.condition_max}")
+
+
+@dataclass(frozen=True, eq=False)
+class GuideTube:
+    """The guide tube on the platform.
+
+    Attributes
+    ----------
+    tip_platform : (3,) ndarray
+        Tube tip (the ``guide`` frame origin), platform frame, mm.
+    axis_platform : (3,) ndarray
+        Unit insertion direction (the ``guide`` frame z axis), platform frame.
+    diameter_mm : float
+        Inner diameter of the tube, mm.
+    """
+
+    tip_platform: np.ndarray
+    axis_platform: np.ndarray
+    diameter_mm: float = 6.5
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "tip_platform", _frozen_array(self.tip_platform, (3,), "tip_mm"))
+        axis = np.array(self.axis_platform, dtype=float)
+        norm = np.linalg.norm(axis) if axis.shape == (3,) else 0.0
+        if not np.isfinite(norm) or norm < 1e-9:
+            raise ValueError("axis: expected a non-zero 3-vector")
+        object.__setattr__(self, "axis_platform", _frozen_array(axis / norm, (3,), "axis"))
+
+    def T_platform_guide(self) -> np.ndarray:
+        """The guide frame in the platform frame, (4, 4): origin at the tip, z along the axis.
+
+        x is the platform x axis made perpendicular to z (platform y if x is nearly parallel).
+        """
+        z = self.axis_platform
+        ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        x = ref - z * (ref @ z)
+        x /= np.linalg.norm(x)
+        R = np.column_stack([x, np.cross(z, x), z])
+        return make_transform(R, self.tip_platform)
+
+
+@dataclass(frozen=True, eq=False)
+class StewartRobot:
+    """A Stewart robot: the 48 parameters plus what is not identified.
+
+    Attributes
+    ----------
+    name : str
+        Free text.
+    params : KinematicParameters
+        The 48 kinematic and fixture parameters.
+    fixture_balls : (3, 3) ndarray
+        The three laser-tracker target balls in the fixture frame A, mm: ball 1 at the origin,
+        ball 2 on +x, ball 3 in the xy plane (paper sec. II-B).
+    limits : Limits
+        Stroke, orientation, joint cones and singularity bound.
+    guide : GuideTube
+        The guide tube on the platform.
+    metadata : dict
+        Further blocks of the file kept as they are (calibration provenance, uncertainty).
+    """
+
+    name: str
+    params: KinematicParameters
+    fixture_balls: np.ndarray
+    limits: Limits
+    guide: GuideTube
+    metadata: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        balls = _frozen_array(self.fixture_balls, (3, 3), "balls_mm")
+        object.__setattr__(self, "fixture_balls", balls)
+
+    def with_params(self, params: KinematicParameters) -> StewartRobot:
+        """The same robot with other kinematic parameters."""
+        return dataclasses.replace(self, params=params)
+
+    def with_vector(self, vector: np.ndarray) -> StewartRobot:
+        """The same robot with the parameters of a 48-vector (see module docstring)."""
+        return self.with_params(KinematicParameters.from_vector(vector))
+
+    def platform_radius(self) -> float:
+        """RMS distance of the platform joints from the platform origin, mm.
+
+        The length that makes the IK Jacobian's rotational columns commensurate with its
+        translational ones (condition-number limit).
+        """
+        return float(np.sqrt(np.mean(np.sum(self.params.platform_joints**2, axis=1))))

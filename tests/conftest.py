@@ -1,0 +1,41 @@
+"""Shared fixtures: a hermetic cache for learned FK seeds, the default and a perturbed robot."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from robot.default import default_robot
+from robot.model import KinematicParameters, StewartRobot
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _hermetic_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
+    os.environ["SPINE_NAV_CACHE"] = str(tmp_path_factory.mktemp("spine-nav-cache"))
+
+
+@pytest.fixture(scope="session")
+def robot() -> StewartRobot:
+    return default_robot()
+
+
+def perturb(robot: StewartRobot, seed: int, joint_mm: float = 0.5) -> StewartRobot:
+    """A robot with seeded joint, leg-offset and fixture errors (about ``joint_mm``)."""
+    rng = np.random.default_rng(seed)
+    p = robot.params
+    return robot.with_params(
+        KinematicParameters(
+            base_joints=p.base_joints + rng.normal(0, joint_mm, (6, 3)),
+            platform_joints=p.platform_joints + rng.normal(0, joint_mm, (6, 3)),
+            leg_length_at_zero=p.leg_length_at_zero + rng.normal(0, joint_mm, 6),
+            fixture_euler_zyx=p.fixture_euler_zyx + rng.normal(0, np.deg2rad(0.3), 3),
+            fixture_offset=p.fixture_offset + rng.normal(0, joint_mm, 3),
+        )
+    )
+
+
+@pytest.fixture(scope="session")
+def perturbed_robot(robot: StewartRobot) -> StewartRobot:
+    return perturb(robot, seed=7)
