@@ -50,18 +50,21 @@ def forward_kinematics(
     if not np.all(np.isfinite(q)):
         raise InputError("legs", "q_mm", "finite numbers", "NaN or inf")
     n = len(q)
-    home = np.broadcast_to(np.eye(4), (n, 4, 4))
     if isinstance(seed, str):
         if seed not in SEEDS:
             raise InputError("seed", "seed", f"one of {SEEDS} or poses", repr(seed))
-        T_seed = seed_network(robot).predict(q) if seed == "learned" else home
+        T_seed = seed_network(robot).predict(q) if seed == "learned" else _identity(n)
     else:
         T_seed, _ = as_transforms(seed)
         T_seed = np.broadcast_to(T_seed, (n, 4, 4))
     result = forward_kinematics_from(robot, q, T_seed)
     failed = np.flatnonzero(~result.converged)
     if fallback and failed.size:
-        retry_seed = home[failed] if seed != "home" else seed_network(robot).predict(q[failed])
+        retry_seed = (
+            _identity(failed.size)
+            if not isinstance(seed, str) or seed != "home"
+            else seed_network(robot).predict(q[failed])
+        )
         retry = forward_kinematics_from(robot, q[failed], retry_seed)
         T = result.T_home_platform.copy()
         converged, iterations = result.converged.copy(), result.iterations.copy()
@@ -72,3 +75,10 @@ def forward_kinematics(
         residual[failed] = retry.residual_mm
         result = FKResult(T, converged, iterations, residual)
     return result
+
+
+def _identity(n: int) -> np.ndarray:
+    """n identity transforms, (n, 4, 4)."""
+    T = np.zeros((n, 4, 4))
+    T[:, [0, 1, 2, 3], [0, 1, 2, 3]] = 1.0
+    return T

@@ -161,12 +161,18 @@ def _check_geometry(robot: StewartRobot, source: str) -> None:
     from robot.kinematics import home_pose
     from robot.limits import limit_state
 
-    for field, joints in (("platform_joints_mm", robot.params.platform_joints),
-                          ("base_joints_mm", robot.params.base_joints)):
+    for field, joints in (
+        ("platform_joints_mm", robot.params.platform_joints),
+        ("base_joints_mm", robot.params.base_joints),
+    ):
         spread = np.linalg.norm(joints - joints.mean(axis=0), axis=1).max()
         if spread < 1.0:
-            raise InputError(source, field, "six joints spread around their frame",
-                             f"all within {spread:.3g} mm of one point (singular)")
+            raise InputError(
+                source,
+                field,
+                "six joints spread around their frame",
+                f"all within {spread:.3g} mm of one point (singular)",
+            )
     try:
         home_pose(robot.params)
     except ForwardKinematicsError as exc:

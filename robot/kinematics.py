@@ -6,14 +6,15 @@ length is ``l_i = |R p_i + t - b_i|`` and the actuator displacement ``q_i = l_i 
 the platform pose at ``q = 0``; ``T_base_platform = T_base_home @ T_home_platform``.
 
 FK is Newton-Raphson on the six leg equations with the analytic Jacobian (rows
-``[u_i, (R p_i) x u_i]`` against the platform twist ``[v, omega]`` in the base frame). It is
-written here, not with ``scipy.optimize.root``, because it is batched over thousands of leg
-vectors in one set of array operations (scipy's root solves one system per call, ~100x slower;
-see ``benchmarks/``).
+``[u_i, (R p_i) x u_i]`` against the platform twist ``[v, omega]`` in the base frame), in the
+compiled kernel of :mod:`robot.newton_kernel`. It is written here, not with
+``scipy.optimize.root``, because it runs over thousands of leg vectors in one call (scipy's
+root solves one system per Python call, ~100x slower; see ``benchmarks/``).
 """
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -21,7 +22,8 @@ import numpy as np
 
 from robot.errors import ForwardKinematicsError
 from robot.model import KinematicParameters, StewartRobot
-from robot.transforms import invert_transform, make_transform, matrix_to_pose, rotvec_to_matrix
+from robot.newton_kernel import newton_legs
+from robot.transforms import invert_transform, make_transform, matrix_to_pose
 
 FK_TOLERANCE_MM = 1e-10
 FK_MAX_ITERATIONS = 30
@@ -111,54 +113,26 @@ def solve_leg_equations(
     NewtonResult
         Poses that did not converge carry the last iterate and ``converged == False``.
     """
-    lengths = np.asarray(lengths, dtype=float)
+    lengths = np.ascontiguousarray(lengths, dtype=float)
     n = lengths.shape[0]
-    R = np.array(T_seed_base[:, :3, :3], dtype=float)
-    t = np.array(T_seed_base[:, :3, 3], dtype=float)
-    converged = np.zeros(n, dtype=bool)
-    iterations = np.zeros(n, dtype=int)
+    R = np.ascontiguousarray(T_seed_base[:, :3, :3], dtype=float)
+    t = np.ascontiguousarray(T_seed_base[:, :3, 3], dtype=float)
+    converged = np.zeros(n, dtype=np.bool_)
+    iterations = np.zeros(n, dtype=np.int64)
     residual = np.full(n, np.inf)
-    active = np.arange(n)
-    b, p = params.base_joints, params.platform_joints
-    for it in range(max_iter + 1):
-        Rp = np.einsum("nij,kj->nki", R[active], p)
-        legs = Rp + t[active, None, :] - b
-        length = np.sqrt(np.einsum("nki,nki->nk", legs, legs))
-        r = length - lengths[active]
-        res = np.max(np.abs(r), axis=1)
-        residual[active] = res
-        done = res < tol
-        converged[active[done]] = True
-        going = ~done & np.isfinite(res) & (res < 1e6)
-        if it == max_iter or not going.any():
-            break
-        active, Rp, legs, length, r = active[going], Rp[going], legs[going], length[going], r[going]
-        u = legs / length[:, :, None]
-        J = np.concatenate([u, np.cross(Rp, u)], axis=2)
-        step, ok = _batched_solve(J, -r)
-        active, step = active[ok], step[ok]
-        if active.size == 0:
-            break
-        t[active] += step[:, :3]
-        R[active] = rotvec_to_matrix(step[:, 3:]) @ R[active]
-        iterations[active] += 1
+    newton_legs(
+        params.base_joints,
+        params.platform_joints,
+        lengths,
+        R,
+        t,
+        float(tol),
+        int(max_iter),
+        converged,
+        iterations,
+        residual,
+    )
     return NewtonResult(make_transform(R, t), converged, iterations, residual)
-
-
-def _batched_solve(J: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Solve ``J x = rhs`` per item; singular items get ``ok == False``."""
-    try:
-        return np.linalg.solve(J, rhs[:, :, None])[:, :, 0], np.ones(len(J), dtype=bool)
-    except np.linalg.LinAlgError:
-        x = np.zeros_like(rhs)
-        ok = np.zeros(len(J), dtype=bool)
-        for k in range(len(J)):
-            try:
-                x[k] = np.linalg.solve(J[k], rhs[k])
-                ok[k] = True
-            except np.linalg.LinAlgError:
-                pass
-        return x, ok
 
 
 def _design_seed(params: KinematicParameters) -> np.ndarray:
@@ -185,9 +159,24 @@ def _home_cached(key: bytes) -> np.ndarray:
     return T
 
 
+# Per-object cache in front of the value cache: hashing the 48 parameters costs more than the
+# single-pose FK budget allows.
+_HOME_BY_OBJECT: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _home_pair(params: KinematicParameters) -> tuple[np.ndarray, np.ndarray]:
+    pair = _HOME_BY_OBJECT.get(params)
+    if pair is None:
+        T = _home_cached(params.key())
+        T_inv = invert_transform(T)
+        T_inv.setflags(write=False)
+        pair = _HOME_BY_OBJECT[params] = (T, T_inv)
+    return pair
+
+
 def home_pose(params: KinematicParameters) -> np.ndarray:
     """``T_base_home``: the platform pose at zero displacement, (4, 4), cached per parameters."""
-    return _home_cached(params.key())
+    return _home_pair(params)[0]
 
 
 def inverse_kinematics(robot: StewartRobot, T_home_platform: np.ndarray) -> np.ndarray:
@@ -278,15 +267,18 @@ def forward_kinematics_from(
     lengths = q + params.leg_length_at_zero
     T_base_home = home_pose(params)
     result = solve_leg_equations(params, lengths, T_base_home @ T_seed_home, tol, max_iter)
-    T_home_platform = invert_transform(T_base_home) @ result.T_base_platform
-    converged = result.converged & _same_assembly_mode(T_home_platform, T_base_home)
-    converged &= np.all(lengths > 0.0, axis=1)
+    T_home_platform = _home_pair(params)[1] @ result.T_base_platform
+    converged = result.converged & _same_assembly_mode(T_home_platform, result.T_base_platform)
+    converged &= lengths.min(axis=1) > 0.0
     return FKResult(T_home_platform, converged, result.iterations, result.residual_mm)
 
 
-def _same_assembly_mode(T_home_platform: np.ndarray, T_base_home: np.ndarray) -> np.ndarray:
-    """True where the pose is in the robot's working assembly mode."""
-    cos_angle = (np.trace(T_home_platform[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0
-    near = cos_angle > np.cos(ASSEMBLY_MODE_MAX_ANGLE)
-    height = (T_base_home @ T_home_platform)[:, 2, 3]
-    return near & (np.sign(height) == np.sign(T_base_home[2, 3]))
+def _same_assembly_mode(T_home_platform: np.ndarray, T_base_platform: np.ndarray) -> np.ndarray:
+    """True where the pose is in the robot's working assembly mode.
+
+    That is: within 75 deg of home, and the platform on the positive-z side of the base (base z
+    points from the base toward the platform, DESIGN section 3).
+    """
+    R = T_home_platform
+    cos_angle = (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0) / 2.0
+    return (cos_angle > np.cos(ASSEMBLY_MODE_MAX_ANGLE)) & (T_base_platform[:, 2, 3] > 0.0)

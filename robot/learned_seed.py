@@ -19,6 +19,7 @@ import contextlib
 import hashlib
 import os
 import tempfile
+import weakref
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -189,6 +190,12 @@ def _network_for_key(key: str, robot: StewartRobot) -> FKSeedNetwork:
     return network
 
 
+_NETWORK_BY_OBJECT: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def seed_network(robot: StewartRobot) -> FKSeedNetwork:
     """The learned FK seed of a robot: from memory, from the disk cache, or trained now."""
-    return _network_for_key(robot_key(robot), robot)
+    network = _NETWORK_BY_OBJECT.get(robot)
+    if network is None:
+        network = _NETWORK_BY_OBJECT[robot] = _network_for_key(robot_key(robot), robot)
+    return network

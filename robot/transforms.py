@@ -29,7 +29,9 @@ def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """
     R = np.asarray(R, dtype=float)
     t = np.asarray(t, dtype=float)
-    shape = np.broadcast_shapes(R.shape[:-2], t.shape[:-1])
+    shape = R.shape[:-2]
+    if shape != t.shape[:-1]:
+        shape = np.broadcast_shapes(shape, t.shape[:-1])
     T = np.zeros((*shape, 4, 4))
     T[..., :3, :3] = R
     T[..., :3, 3] = t
@@ -50,12 +52,31 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.asarray(points, dtype=float) @ T[:3, :3].T + T[:3, 3]
 
 
+def _euler_into(euler_zyx: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Write ZYX rotation matrices (paper eq. 11) into ``out[..., :3, :3]``."""
+    ca, cb, cg = np.cos(euler_zyx).T
+    sa, sb, sg = np.sin(euler_zyx).T
+    out[..., 0, 0] = ca * cb
+    out[..., 0, 1] = ca * sb * sg - cg * sa
+    out[..., 0, 2] = sa * sg + ca * cg * sb
+    out[..., 1, 0] = cb * sa
+    out[..., 1, 1] = ca * cg + sa * sb * sg
+    out[..., 1, 2] = cg * sa * sb - ca * sg
+    out[..., 2, 0] = -sb
+    out[..., 2, 1] = cb * sg
+    out[..., 2, 2] = cb * cg
+    return out
+
+
 def euler_to_matrix(euler_zyx: np.ndarray) -> np.ndarray:
-    """Rotation matrices from ZYX Euler angles (paper eq. 11), (..., 3) rad -> (..., 3, 3)."""
+    """Rotation matrices from ZYX Euler angles, (..., 3) rad -> (..., 3, 3) (paper eq. 11).
+
+    Written out from the paper's eq. 11 rather than through scipy's ``Rotation.from_euler``,
+    which costs ~20 us per call and sits on the single-pose FK path (the learned seed); the
+    test suite checks it against scipy.
+    """
     euler_zyx = np.asarray(euler_zyx, dtype=float)
-    flat = euler_zyx.reshape(-1, 3)
-    R = Rotation.from_euler(EULER_SEQUENCE, flat).as_matrix()
-    return R.reshape(*euler_zyx.shape[:-1], 3, 3)
+    return _euler_into(euler_zyx, np.empty((*euler_zyx.shape[:-1], 3, 3)))
 
 
 def matrix_to_euler(R: np.ndarray) -> np.ndarray:
@@ -72,7 +93,11 @@ def matrix_to_euler(R: np.ndarray) -> np.ndarray:
 def pose_to_matrix(pose: np.ndarray) -> np.ndarray:
     """Pose vectors ``[x, y, z, alpha, beta, gamma]`` (mm, rad) to transforms (..., 4, 4)."""
     pose = np.asarray(pose, dtype=float)
-    return make_transform(euler_to_matrix(pose[..., 3:]), pose[..., :3])
+    T = np.zeros((*pose.shape[:-1], 4, 4))
+    _euler_into(pose[..., 3:], T)
+    T[..., :3, 3] = pose[..., :3]
+    T[..., 3, 3] = 1.0
+    return T
 
 
 def matrix_to_pose(T: np.ndarray) -> np.ndarray:

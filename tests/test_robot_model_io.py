@@ -24,8 +24,9 @@ def test_vector_round_trip_and_order(robot):
     # DESIGN section 4: 7(i-1)+0..2 = b_i, +3..5 = p_i, +6 = l0_i; 42..44 euler; 45..47 offset.
     i = 4
     np.testing.assert_array_equal(v[7 * (i - 1) : 7 * (i - 1) + 3], robot.params.base_joints[3])
-    np.testing.assert_array_equal(v[7 * (i - 1) + 3 : 7 * (i - 1) + 6],
-                                  robot.params.platform_joints[3])
+    np.testing.assert_array_equal(
+        v[7 * (i - 1) + 3 : 7 * (i - 1) + 6], robot.params.platform_joints[3]
+    )
     assert v[7 * (i - 1) + 6] == robot.params.leg_length_at_zero[3]
     assert names[7 * (i - 1) + 6] == "l0_4_mm"
     np.testing.assert_array_equal(v[45:48], robot.params.fixture_offset)
@@ -40,8 +41,9 @@ def test_parameters_are_immutable(robot):
 def test_json_round_trip(tmp_path, perturbed_robot):
     path = save_robot(perturbed_robot, tmp_path / "r.json")
     back = load_robot(path)
-    np.testing.assert_allclose(back.params.to_vector(), perturbed_robot.params.to_vector(),
-                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        back.params.to_vector(), perturbed_robot.params.to_vector(), rtol=0, atol=1e-12
+    )
     np.testing.assert_array_equal(back.limits.stroke_mm, perturbed_robot.limits.stroke_mm)
     assert back.limits.orientation_max == pytest.approx(perturbed_robot.limits.orientation_max)
     np.testing.assert_array_equal(back.guide.tip_platform, perturbed_robot.guide.tip_platform)
@@ -50,8 +52,18 @@ def test_json_round_trip(tmp_path, perturbed_robot):
 
 def minimal_dict(robot) -> dict:
     data = robot_to_dict(robot)
-    return {k: data[k] for k in ("format", "name", "base_joints_mm", "platform_joints_mm",
-                                 "leg_length_at_zero_mm", "stroke_mm", "fixture")}
+    return {
+        k: data[k]
+        for k in (
+            "format",
+            "name",
+            "base_joints_mm",
+            "platform_joints_mm",
+            "leg_length_at_zero_mm",
+            "stroke_mm",
+            "fixture",
+        )
+    }
 
 
 def test_minimal_file_uses_documented_defaults_and_ignores_unknown_keys(tmp_path, robot):
@@ -90,10 +102,14 @@ def _write(tmp_path: Path, data, name="bad.json") -> Path:
         (lambda d: d.update(leg_length_at_zero_mm=[-1] * 6), "leg_length_at_zero_mm"),
         (lambda d: d.update(stroke_mm=[10, 20]), "stroke_mm"),
         (lambda d: d["fixture"].pop("balls_mm"), "fixture.balls_mm"),
-        (lambda d: d["fixture"].update(balls_mm=[[0, 0, 0], [1, 0, 0], [2, 0, 0]]),
-         "fixture.balls_mm"),
-        (lambda d: d["fixture"]["platform_in_fixture"].update(euler_zyx_deg=[0, 0]),
-         "fixture.platform_in_fixture.euler_zyx_deg"),
+        (
+            lambda d: d["fixture"].update(balls_mm=[[0, 0, 0], [1, 0, 0], [2, 0, 0]]),
+            "fixture.balls_mm",
+        ),
+        (
+            lambda d: d["fixture"]["platform_in_fixture"].update(euler_zyx_deg=[0, 0]),
+            "fixture.platform_in_fixture.euler_zyx_deg",
+        ),
         (lambda d: d.update(limits={"orientation_deg": 120}), "limits.orientation_deg"),
         (lambda d: d.update(guide_tube={"axis": [0, 0, 0]}), "guide_tube.axis"),
     ],
@@ -110,9 +126,7 @@ def test_bad_fields_name_file_and_field(tmp_path, robot, mutate, field):
 
 
 def test_nan_is_refused(tmp_path, robot):
-    text = json.dumps(robot_to_dict(robot)).replace(
-        str(robot.params.base_joints[0, 0]), "NaN", 1
-    )
+    text = json.dumps(robot_to_dict(robot)).replace(str(robot.params.base_joints[0, 0]), "NaN", 1)
     with pytest.raises(InputError, match="base_joints_mm"):
         load_robot(_write(tmp_path, text))
 

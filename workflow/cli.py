@@ -61,8 +61,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"spine-nav {name}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"spine-nav {name}: interrupted; no output was left half-written",
-              file=sys.stderr)
+        print(f"spine-nav {name}: interrupted; no output was left half-written", file=sys.stderr)
         return 130
 
 

@@ -27,8 +27,9 @@ def parse_numbers(text: str, count: int, option: str) -> np.ndarray:
     except ValueError:
         raise InputError(option, "value", f"{count} comma-separated numbers", repr(text)) from None
     if values.shape != (count,):
-        raise InputError(option, "value", f"{count} comma-separated numbers",
-                         f"{values.size} numbers")
+        raise InputError(
+            option, "value", f"{count} comma-separated numbers", f"{values.size} numbers"
+        )
     if not np.all(np.isfinite(values)):
         raise InputError(option, "value", "finite numbers", repr(text))
     return values
@@ -39,8 +40,9 @@ def robot_from_option(path: str | None) -> StewartRobot:
     return default_robot() if path is None else load_robot(path)
 
 
-def pose_report(robot: StewartRobot, T_home_platform: np.ndarray, q: np.ndarray,
-                iterations: int) -> dict:
+def pose_report(
+    robot: StewartRobot, T_home_platform: np.ndarray, q: np.ndarray, iterations: int
+) -> dict:
     """The JSON answer of ``robot ik`` and ``robot fk`` (issue contract)."""
     pose = matrix_to_pose(T_home_platform)
     found = check_pose(robot, T_home_platform)
@@ -73,8 +75,12 @@ def cmd_fk(args: argparse.Namespace) -> int:
     robot = robot_from_option(args.robot)
     q = parse_numbers(args.legs, 6, "--legs")
     if np.any(q + robot.params.leg_length_at_zero <= 0):
-        raise InputError("--legs", "value", "displacements that leave every leg a positive length",
-                         str(q.tolist()))
+        raise InputError(
+            "--legs",
+            "value",
+            "displacements that leave every leg a positive length",
+            str(q.tolist()),
+        )
     result = forward_kinematics(robot, q, seed=args.seed)
     if not result.converged[0]:
         raise ForwardKinematicsError(
@@ -108,8 +114,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     fk = rsub.add_parser("fk", help="pose relative to home for leg displacements")
     fk.add_argument("--robot", help="stewart-robot/1 JSON (default: the shipped robot)")
     fk.add_argument("--legs", required=True, help="q1,...,q6 displacements in mm")
-    fk.add_argument("--seed", choices=("learned", "home"), default="learned",
-                    help="Newton seed (default: the learned guess)")
+    fk.add_argument(
+        "--seed",
+        choices=("learned", "home"),
+        default="learned",
+        help="Newton seed (default: the learned guess)",
+    )
     fk.set_defaults(handler=cmd_fk)
     default = rsub.add_parser("default", help="write the shipped default robot as JSON")
     default.add_argument("--out", required=True, help="output stewart-robot/1 JSON")

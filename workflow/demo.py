@@ -44,22 +44,33 @@ def robot_section(out: Path, seed: int) -> dict:
     tip = home_pose(robot.params)[:3, 3] + robot.guide.tip_platform
     trajectories = {
         "straight down": (tip + [0.0, 0.0, 25.0], [0.0, 0.0, 1.0]),
-        "10 deg medial": (tip + [8.0, 0.0, 25.0], [np.sin(np.deg2rad(10)), 0.0,
-                                                   np.cos(np.deg2rad(10))]),
-        "15 deg caudal": (tip + [0.0, -5.0, 25.0], [0.0, -np.sin(np.deg2rad(15)),
-                                                    np.cos(np.deg2rad(15))]),
-        "35 deg (beyond the 20 deg limit)": (tip + [0.0, 0.0, 25.0],
-                                             [np.sin(np.deg2rad(35)), 0.0,
-                                              np.cos(np.deg2rad(35))]),
+        "10 deg medial": (
+            tip + [8.0, 0.0, 25.0],
+            [np.sin(np.deg2rad(10)), 0.0, np.cos(np.deg2rad(10))],
+        ),
+        "15 deg caudal": (
+            tip + [0.0, -5.0, 25.0],
+            [0.0, -np.sin(np.deg2rad(15)), np.cos(np.deg2rad(15))],
+        ),
+        "35 deg (beyond the 20 deg limit)": (
+            tip + [0.0, 0.0, 25.0],
+            [np.sin(np.deg2rad(35)), 0.0, np.cos(np.deg2rad(35))],
+        ),
     }
     guides = []
     for name, (entry, direction) in trajectories.items():
         try:
             s = solve_guide_pose(robot, entry, np.array(direction), standoff_mm=20.0)
-            guides.append({"trajectory": name, "reachable": True,
-                           "roll_deg": float(np.rad2deg(s.roll)),
-                           "legs_mm": s.q_mm.round(3).tolist(),
-                           "min_margin": round(s.min_margin, 3), "limiting": s.limiting})
+            guides.append(
+                {
+                    "trajectory": name,
+                    "reachable": True,
+                    "roll_deg": float(np.rad2deg(s.roll)),
+                    "legs_mm": s.q_mm.round(3).tolist(),
+                    "min_margin": round(s.min_margin, 3),
+                    "limiting": s.limiting,
+                }
+            )
         except UnreachableError as exc:
             guides.append({"trajectory": name, "reachable": False, "reason": str(exc)})
     return {
@@ -84,15 +95,19 @@ def run_demo(args: argparse.Namespace) -> int:
     write_json(out / "demo.json", summary)
     r = summary["robot"]
     print(f"robot: {r['robot']}")
-    print(f"  IK+FK round trip on {r['poses']} workspace poses: {r['fk_converged']} converged, "
-          f"max error {r['round_trip_max_mm']:.2e} mm / {r['round_trip_max_rad']:.2e} rad, "
-          f"median {r['fk_median_iterations']:.0f} Newton iterations from the learned seed")
+    print(
+        f"  IK+FK round trip on {r['poses']} workspace poses: {r['fk_converged']} converged, "
+        f"max error {r['round_trip_max_mm']:.2e} mm / {r['round_trip_max_rad']:.2e} rad, "
+        f"median {r['fk_median_iterations']:.0f} Newton iterations from the learned seed"
+    )
     print(f"  IK {r['ik_poses_per_s']:.3g} poses/s, batched FK {r['fk_poses_per_s']:.3g} poses/s")
     print("  guide-tube solves (standoff 20 mm):")
     for g in r["guide"]:
         if g["reachable"]:
-            print(f"    {g['trajectory']:<34} roll {g['roll_deg']:7.2f} deg, "
-                  f"min margin {g['min_margin']:.3f} ({g['limiting']})")
+            print(
+                f"    {g['trajectory']:<34} roll {g['roll_deg']:7.2f} deg, "
+                f"min margin {g['min_margin']:.3f} ({g['limiting']})"
+            )
         else:
             print(f"    {g['trajectory']:<34} refused: {g['reason']}")
     print(f"wrote {out / 'robot.json'} and {out / 'demo.json'}")

@@ -1,0 +1,21 @@
+"""``python -m benchmarks``: run every benchmark and print its table."""
+
+from __future__ import annotations
+
+import platform
+import time
+
+from benchmarks import bench_robot
+
+
+def main() -> None:
+    print(
+        f"# spine-nav benchmarks, {time.strftime('%Y-%m-%d')}, {platform.node()}, "
+        f"{platform.processor() or platform.machine()}, Python {platform.python_version()}"
+    )
+    print("Medians of repeated runs; ratios against the peer measured in the same run.")
+    bench_robot.run()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,124 @@
+"""Robot kinematics benchmarks (issue 2): IK, FK, seeds, guide-tube solve, against peers."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy.optimize import root
+from scipy.spatial.transform import Rotation
+
+from benchmarks.common import median_seconds, print_table
+from robot.default import default_robot
+from robot.fk import forward_kinematics
+from robot.guide import solve_guide_pose
+from robot.kinematics import home_pose, inverse_kinematics
+from robot.learned_seed import seed_network, workspace_samples
+from robot.transforms import pose_to_matrix
+
+
+def scipy_root_fk(robot, q: np.ndarray) -> tuple[np.ndarray, int]:
+    """The generic peer: scipy.optimize.root (hybr) on the six leg equations, one pose."""
+    p = robot.params
+    T_base_home = home_pose(p)
+    lengths = q + p.leg_length_at_zero
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        R = Rotation.from_euler("ZYX", x[3:]).as_matrix()
+        R_base = T_base_home[:3, :3] @ R
+        t_base = T_base_home[:3, :3] @ x[:3] + T_base_home[:3, 3]
+        return (
+            np.linalg.norm(p.platform_joints @ R_base.T + t_base - p.base_joints, axis=1) - lengths
+        )
+
+    sol = root(residual, np.zeros(6), method="hybr", tol=1e-12)
+    return sol.x, int(sol.nfev)
+
+
+def run() -> dict[str, float]:
+    robot = default_robot()
+    seed_network(robot)  # train or load once, outside the timings
+    rng = np.random.default_rng(2026)
+    pose, q = workspace_samples(robot, 20000, rng)
+    T = pose_to_matrix(pose)
+    results: dict[str, float] = {}
+
+    ik_batch = median_seconds(lambda: inverse_kinematics(robot, T))
+    loop_n = 2000
+    ik_loop = median_seconds(lambda: [inverse_kinematics(robot, T[k]) for k in range(loop_n)], 3)
+    results["ik_poses_per_s"] = len(T) / ik_batch
+    results["ik_loop_poses_per_s"] = loop_n / ik_loop
+
+    fk_batch = median_seconds(lambda: forward_kinematics(robot, q, seed="learned"))
+    peer_n = 200
+    peer = median_seconds(lambda: [scipy_root_fk(robot, q[k]) for k in range(peer_n)], 3)
+    results["fk_poses_per_s"] = len(q) / fk_batch
+    results["fk_peer_poses_per_s"] = peer_n / peer
+    x, _ = scipy_root_fk(robot, q[0])
+    assert np.allclose(x, pose[0], atol=1e-6), "the peer must solve the same problem"
+
+    iters = {}
+    nearby = pose_to_matrix(pose - np.array([0.5, -0.5, 0.5, 0.005, -0.005, 0.005]))
+    for name, seed in (("home", "home"), ("previous", nearby), ("learned", "learned")):
+        iters[name] = float(
+            np.median(forward_kinematics(robot, q, seed=seed, fallback=False).iterations)
+        )
+        results[f"fk_median_iterations_{name}"] = iters[name]
+
+    single = []
+    for k in range(300):
+        t0 = time.perf_counter()
+        forward_kinematics(robot, q[k], seed="learned")
+        single.append(time.perf_counter() - t0)
+    results["fk_single_us"] = float(np.median(single) * 1e6)
+
+    tip = home_pose(robot.params)[:3, 3] + robot.guide.tip_platform
+    solve_times = []
+    for _ in range(40):
+        d = np.array([*rng.uniform(-0.2, 0.2, 2), 1.0])
+        entry = tip + np.array([*rng.uniform(-8, 8, 2), rng.uniform(10, 25)])
+        t0 = time.perf_counter()
+        try:
+            solve_guide_pose(robot, entry, d, 15.0)
+        except Exception:  # noqa: BLE001 - unreachable draws are timed too
+            pass
+        solve_times.append(time.perf_counter() - t0)
+    results["guide_solve_ms"] = float(np.median(solve_times) * 1e3)
+
+    print_table(
+        "Robot kinematics (issue 2)",
+        [
+            (
+                "IK throughput, vectorised (poses/s)",
+                f"{results['ik_poses_per_s']:.3g}",
+                f"loop {results['ik_loop_poses_per_s']:.3g} "
+                f"(x{results['ik_poses_per_s'] / results['ik_loop_poses_per_s']:.0f})",
+                ">= 1e6",
+            ),
+            (
+                "FK throughput, batched (poses/s)",
+                f"{results['fk_poses_per_s']:.3g}",
+                f"scipy root {results['fk_peer_poses_per_s']:.3g} "
+                f"(x{results['fk_poses_per_s'] / results['fk_peer_poses_per_s']:.0f})",
+                ">= 2e5, >= 100x",
+            ),
+            (
+                "FK median iterations: home / previous / learned",
+                f"{iters['home']:.0f} / {iters['previous']:.0f} / {iters['learned']:.0f}",
+                "",
+                "learned <= 4",
+            ),
+            ("FK single-pose latency (us, median)", f"{results['fk_single_us']:.0f}", "", "<= 50"),
+            (
+                "Guide-tube solve latency (ms, median)",
+                f"{results['guide_solve_ms']:.1f}",
+                "",
+                "<= 20",
+            ),
+        ],
+    )
+    return results
+
+
+if __name__ == "__main__":
+    run()

@@ -1,0 +1,30 @@
+"""Timing helpers for the benchmarks: medians of repeats, a plain table."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+
+def median_seconds(fn: Callable[[], object], repeats: int = 5) -> float:
+    """Median wall time of ``fn()`` over ``repeats`` runs (after one warm-up), seconds."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def print_table(title: str, rows: list[tuple[str, str, str, str]]) -> None:
+    """Print rows of (measure, ours, peer or ratio, target) as a fixed-width table."""
+    header = ("measure", "spine-nav", "peer / ratio", "target")
+    widths = [max(len(str(r[k])) for r in [header, *rows]) for k in range(4)]
+    print(f"\n## {title}\n")
+    for k, row in enumerate([header, *rows]):
+        print("| " + " | ".join(str(c).ljust(w) for c, w in zip(row, widths, strict=True)) + " |")
+        if k == 0:
+            print("|" + "|".join("-" * (w + 2) for w in widths) + "|")

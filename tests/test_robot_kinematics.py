@@ -1,0 +1,137 @@
+"""IK, FK and the analytic Jacobian: round trips, derivatives, seeds, non-convergence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from robot.errors import ForwardKinematicsError, InputError
+from robot.fk import forward_kinematics
+from robot.kinematics import (
+    forward_kinematics_from,
+    home_pose,
+    ik_jacobian,
+    inverse_kinematics,
+    leg_lengths,
+)
+from robot.learned_seed import seed_network, workspace_samples
+from robot.transforms import make_transform, pose_error, pose_to_matrix, rotvec_to_matrix
+
+
+def test_home_is_zero_displacement(robot, perturbed_robot):
+    for r in (robot, perturbed_robot):
+        np.testing.assert_allclose(inverse_kinematics(r, np.eye(4)), 0.0, atol=1e-10)
+    # The default design puts home 170 mm below the base, unrotated.
+    np.testing.assert_allclose(
+        home_pose(robot.params), make_transform(np.eye(3), [0, 0, 170]), atol=1e-9
+    )
+
+
+@pytest.mark.parametrize("which", ["robot", "perturbed_robot"])
+def test_fk_of_ik_is_identity_over_thousands_of_poses(request, which):
+    r = request.getfixturevalue(which)
+    pose, _ = workspace_samples(r, 3000, np.random.default_rng(11))
+    T = pose_to_matrix(pose)
+    q = inverse_kinematics(r, T)
+    for seed in ("learned", "home"):
+        result = forward_kinematics(r, q, seed=seed)
+        assert result.converged.all()
+        dt, dr = pose_error(result.T_home_platform, T)
+        assert dt.max() < 1e-9  # mm
+        assert dr.max() < 1e-9  # rad
+        assert result.residual_mm.max() < 1e-10
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(st.floats(-25.0, 25.0), min_size=3, max_size=3),
+    st.lists(st.floats(-np.deg2rad(18), np.deg2rad(18)), min_size=3, max_size=3),
+)
+def test_round_trip_property(translation, euler):
+    from robot.default import default_robot
+
+    r = default_robot()
+    T = pose_to_matrix(np.array(translation + euler))
+    q = inverse_kinematics(r, T)
+    if np.any(q < r.limits.stroke_mm[0]) or np.any(q > r.limits.stroke_mm[1]):
+        return
+    result = forward_kinematics(r, q, seed="home")
+    assert result.converged[0]
+    dt, dr = pose_error(result.T_home_platform[0], T)
+    assert dt < 1e-9 and dr < 1e-9
+
+
+def test_analytic_jacobian_matches_central_differences(perturbed_robot):
+    rng = np.random.default_rng(3)
+    pose, _ = workspace_samples(perturbed_robot, 20, rng)
+    T = home_pose(perturbed_robot.params) @ pose_to_matrix(pose)
+    J = ik_jacobian(perturbed_robot.params, T)
+    h = 1e-6
+    for k in range(6):
+        twist = np.zeros(6)
+        twist[k] = h
+        plus, minus = T.copy(), T.copy()
+        plus[:, :3, 3] += twist[:3]
+        minus[:, :3, 3] -= twist[:3]
+        # Rotations are applied in the base frame about the platform origin.
+        plus[:, :3, :3] = rotvec_to_matrix(twist[3:]) @ T[:, :3, :3]
+        minus[:, :3, :3] = rotvec_to_matrix(-twist[3:]) @ T[:, :3, :3]
+        numeric = (
+            leg_lengths(perturbed_robot.params, plus) - leg_lengths(perturbed_robot.params, minus)
+        ) / (2 * h)
+        np.testing.assert_allclose(J[:, :, k], numeric, rtol=0, atol=1e-6)
+
+
+def test_learned_seed_beats_home_on_iterations(robot):
+    pose, q = workspace_samples(robot, 2000, np.random.default_rng(5))
+    learned = forward_kinematics(robot, q, seed="learned", fallback=False)
+    home = forward_kinematics(robot, q, seed="home", fallback=False)
+    assert learned.converged.all() and home.converged.all()
+    assert np.median(learned.iterations) <= 4
+    assert learned.iterations.mean() < home.iterations.mean()
+    # The network's guess is close: well under a millimetre at the median.
+    guess = seed_network(robot).predict_pose(q)
+    assert np.median(np.linalg.norm(guess[:, :3] - pose[:, :3], axis=1)) < 1.0
+
+
+def test_previous_pose_seed_converges_in_few_iterations(robot):
+    pose, _ = workspace_samples(robot, 500, np.random.default_rng(9))
+    T = pose_to_matrix(pose)
+    nearby = pose + np.array([0.2, -0.2, 0.1, 1e-3, -1e-3, 1e-3])
+    q = inverse_kinematics(robot, pose_to_matrix(nearby))
+    result = forward_kinematics(robot, q, seed=T)
+    assert result.converged.all()
+    assert result.iterations.max() <= 3
+
+
+def test_unreachable_lengths_are_reported_not_returned(robot):
+    q = np.array([[100.0, 100.0, 100.0, 100.0, 100.0, -100.0], [0, 0, 0, 0, 0, 0]])
+    result = forward_kinematics(robot, q)
+    assert not result.converged[0] and result.converged[1]
+    assert result.residual_mm[0] > 1e-3
+    with pytest.raises(ForwardKinematicsError, match="1 of 2"):
+        result.raise_if_failed()
+
+
+def test_other_assembly_mode_is_not_accepted(robot):
+    # Seed Newton with the platform mirrored through the base plane: the leg equations have a
+    # solution there too, but it is not the robot's pose.
+    q = np.zeros((1, 6))
+    mirror = np.diag([1.0, 1.0, -1.0, 1.0])
+    T_seed = np.linalg.inv(home_pose(robot.params)) @ mirror @ home_pose(robot.params)
+    T_seed[:3, :3] = np.eye(3)  # keep it a rotation
+    result = forward_kinematics_from(robot, q, T_seed[None])
+    assert result.residual_mm[0] < 1e-9  # Newton solved the leg equations...
+    assert result.T_home_platform[0, 2, 3] == pytest.approx(-340.0)  # ...through the base
+    assert not result.converged[0]  # and the result is refused
+
+
+def test_fk_bad_input(robot):
+    with pytest.raises(InputError, match="finite"):
+        forward_kinematics(robot, np.array([np.nan, 0, 0, 0, 0, 0]))
+    with pytest.raises(InputError, match="6 displacements"):
+        forward_kinematics(robot, np.zeros(5))
+    with pytest.raises(InputError, match="seed"):
+        forward_kinematics(robot, np.zeros(6), seed="magic")
