@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import numpy as np
@@ -10,6 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from benchmarks.common import median_seconds, print_table
 from robot.default import default_robot
+from robot.errors import UnreachableError
 from robot.fk import forward_kinematics
 from robot.guide import solve_guide_pose
 from robot.kinematics import home_pose, inverse_kinematics
@@ -78,10 +80,8 @@ def run() -> dict[str, float]:
         d = np.array([*rng.uniform(-0.2, 0.2, 2), 1.0])
         entry = tip + np.array([*rng.uniform(-8, 8, 2), rng.uniform(10, 25)])
         t0 = time.perf_counter()
-        try:
+        with contextlib.suppress(UnreachableError):  # unreachable draws are timed too
             solve_guide_pose(robot, entry, d, 15.0)
-        except Exception:  # noqa: BLE001 - unreachable draws are timed too
-            pass
         solve_times.append(time.perf_counter() - t0)
     results["guide_solve_ms"] = float(np.median(solve_times) * 1e3)
 

@@ -75,7 +75,7 @@ def robot_section(out: Path, seed: int) -> dict:
             guides.append({"trajectory": name, "reachable": False, "reason": str(exc)})
     return {
         "robot": robot.name,
-        "poses": int(len(q)),
+        "poses": len(q),
         "ik_poses_per_s": float(len(q) / ik_seconds),
         "fk_poses_per_s": float(len(q) / fk_seconds),
         "fk_converged": int(fk.converged.sum()),
