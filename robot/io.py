@@ -6,6 +6,7 @@ of :class:`robot.model.Limits` and :class:`robot.model.GuideTube` when absent::
     "limits": {"orientation_deg": 20, "base_cone_deg": 40, "platform_cone_deg": 40,
                "condition_number_max": 25},
     "guide_tube": {"tip_mm": [0, 0, 80], "axis": [0, 0, 1], "diameter_mm": 6.5},
+    "actuator_scale": [0, 0, 0, 0, 0, 0],   # per-leg scale error (extended model)
     "calibration": {...}   # provenance written by `spine-nav calibrate`, kept as is
 
 Readers ignore keys they do not know. Every error names the file, the field and the expected
@@ -91,6 +92,11 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot") -> StewartRobot
     _check_balls(balls, source)
     limits = _limits(data.get("limits", {}), stroke, source)
     guide = _guide(data.get("guide_tube", {}), source)
+    scale = _numbers(data.get("actuator_scale", [0.0] * 6), (6,), source, "actuator_scale")
+    if np.any(np.abs(scale) >= 0.5):
+        raise InputError(
+            source, "actuator_scale", "6 scale errors with |s| < 0.5", str(scale.tolist())
+        )
     params = KinematicParameters(base, platform, l0, np.deg2rad(euler_deg), offset)
     robot = StewartRobot(
         name=name,
@@ -98,6 +104,7 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot") -> StewartRobot
         fixture_balls=balls,
         limits=limits,
         guide=guide,
+        actuator_scale=scale,
         metadata={k: data[k] for k in METADATA_KEYS if k in data},
     )
     _check_geometry(robot, source)
@@ -221,6 +228,8 @@ def robot_to_dict(robot: StewartRobot) -> dict[str, Any]:
             "diameter_mm": float(guide.diameter_mm),
         },
     }
+    if np.any(robot.actuator_scale != 0.0):
+        data["actuator_scale"] = robot.actuator_scale.tolist()
     data.update(robot.metadata)
     return data
 

@@ -195,7 +195,7 @@ def inverse_kinematics(robot: StewartRobot, T_home_platform: np.ndarray) -> np.n
     """
     T, single = as_transforms(T_home_platform)
     T_base_platform = home_pose(robot.params) @ T
-    q = leg_lengths(robot.params, T_base_platform) - robot.params.leg_length_at_zero
+    q = robot.displacements_for(leg_lengths(robot.params, T_base_platform))
     return q[0] if single else q
 
 
@@ -263,8 +263,7 @@ def forward_kinematics_from(
         75 deg from home, or the platform through the base), is marked not converged.
     """
     params = robot.params
-    q = np.asarray(q, dtype=float)
-    lengths = q + params.leg_length_at_zero
+    lengths = robot.leg_lengths_for(q)
     T_base_home = home_pose(params)
     result = solve_leg_equations(params, lengths, T_base_home @ T_seed_home, tol, max_iter)
     T_home_platform = _home_pair(params)[1] @ result.T_base_platform

@@ -140,7 +140,7 @@ def train_seed_network(
 def robot_key(robot: StewartRobot) -> str:
     """A hash of everything the network depends on: parameters, stroke, orientation limit."""
     lim = robot.limits
-    data = robot.params.key() + lim.stroke_mm.tobytes()
+    data = robot.params.key() + lim.stroke_mm.tobytes() + robot.actuator_scale.tobytes()
     data += np.array([lim.orientation_max, lim.base_cone, lim.platform_cone]).tobytes()
     data += f"v{FORMAT_VERSION}{HIDDEN_LAYERS}{TRAINING_SAMPLES}".encode()
     return hashlib.sha256(data).hexdigest()[:24]

@@ -101,7 +101,7 @@ def limit_state(robot: StewartRobot, T_home_platform: np.ndarray) -> LimitState:
     legs = leg_vectors(robot.params, T_base_platform)
     length = np.linalg.norm(legs, axis=2)
     u = legs / length[:, :, None]
-    q = length - robot.params.leg_length_at_zero
+    q = robot.displacements_for(length)
     euler = matrix_to_euler(T[:, :3, :3])
     base_axes, platform_axes = _neutral_axes(robot)
     base_cone = np.arccos(np.clip(np.einsum("nki,ki->nk", u, base_axes), -1.0, 1.0))

@@ -214,6 +214,9 @@ class StewartRobot:
         Stroke, orientation, joint cones and singularity bound.
     guide : GuideTube
         The guide tube on the platform.
+    actuator_scale : (6,) ndarray
+        Per-leg actuator scale error ``s_i`` (extended calibration model): a commanded
+        displacement ``q_i`` lengthens leg i by ``q_i (1 + s_i)``. Zero for a nominal robot.
     metadata : dict
         Further blocks of the file kept as they are (calibration provenance, uncertainty).
     """
@@ -223,11 +226,28 @@ class StewartRobot:
     fixture_balls: np.ndarray
     limits: Limits
     guide: GuideTube
+    actuator_scale: np.ndarray = field(default_factory=lambda: np.zeros(N_LEGS))
     metadata: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         balls = _frozen_array(self.fixture_balls, (3, 3), "balls_mm")
         object.__setattr__(self, "fixture_balls", balls)
+        scale = _frozen_array(self.actuator_scale, (N_LEGS,), "actuator_scale")
+        if np.any(np.abs(scale) >= 0.5):
+            raise ValueError(f"actuator_scale: expected |s| < 0.5, got {scale.tolist()}")
+        object.__setattr__(self, "actuator_scale", scale)
+
+    def leg_lengths_for(self, q: np.ndarray) -> np.ndarray:
+        """Leg lengths (mm) that displacements ``q`` (..., 6) mm produce: ``l0 + q (1 + s)``."""
+        return self.params.leg_length_at_zero + np.asarray(q, dtype=float) * (
+            1.0 + self.actuator_scale
+        )
+
+    def displacements_for(self, lengths: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`leg_lengths_for`: displacements (mm) for leg lengths (..., 6) mm."""
+        return (np.asarray(lengths, dtype=float) - self.params.leg_length_at_zero) / (
+            1.0 + self.actuator_scale
+        )
 
     def with_params(self, params: KinematicParameters) -> StewartRobot:
         """The same robot with other kinematic parameters."""

@@ -34,7 +34,7 @@ def join_negative_values(argv: Sequence[str]) -> list[str]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand registered."""
-    from workflow import commands_robot
+    from workflow import commands_calibration, commands_robot
 
     parser = argparse.ArgumentParser(
         prog="spine-nav",
@@ -42,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     commands_robot.register(sub)
+    commands_calibration.register(sub)
     return parser
 
 

@@ -74,7 +74,7 @@ def cmd_ik(args: argparse.Namespace) -> int:
 def cmd_fk(args: argparse.Namespace) -> int:
     robot = robot_from_option(args.robot)
     q = parse_numbers(args.legs, 6, "--legs")
-    if np.any(q + robot.params.leg_length_at_zero <= 0):
+    if np.any(robot.leg_lengths_for(q) <= 0):
         raise InputError(
             "--legs",
             "value",

@@ -1,0 +1,222 @@
+"""The calibration CSV files (DESIGN section 6): commanded poses and laser-tracker shots.
+
+``poses.csv``: ``pose_id,x_mm,y_mm,z_mm,alpha_deg,beta_deg,gamma_deg`` (+ optional
+``q1_mm..q6_mm``), the commanded ``T_home_platform``; pose_id 0 is home.
+``measurements.csv``: ``pose_id,ball,x_mm,y_mm,z_mm`` in the laser frame, ball 1..3; several
+rows for one (pose_id, ball) are repeated shots and are averaged.
+
+Every error names the file, the line and the column, and what was expected.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from robot.errors import InputError
+from robot.files import atomic_write
+
+POSE_COLUMNS = ("pose_id", "x_mm", "y_mm", "z_mm", "alpha_deg", "beta_deg", "gamma_deg")
+Q_COLUMNS = tuple(f"q{i}_mm" for i in range(1, 7))
+MEASUREMENT_COLUMNS = ("pose_id", "ball", "x_mm", "y_mm", "z_mm")
+
+
+@dataclass(frozen=True)
+class PoseTable:
+    """Commanded poses.
+
+    Attributes
+    ----------
+    pose_id : (K,) ndarray of int
+    pose : (K, 6) ndarray
+        ``T_home_platform`` as ``[x, y, z, alpha, beta, gamma]``, mm and rad.
+    q_mm : (K, 6) ndarray or None
+        Displacements the controller applied, when the file gives them.
+    source : str
+    """
+
+    pose_id: np.ndarray
+    pose: np.ndarray
+    q_mm: np.ndarray | None
+    source: str = "poses"
+
+    def index_of(self, pose_id: int) -> int:
+        """Row of a pose id."""
+        return int(np.flatnonzero(self.pose_id == pose_id)[0])
+
+
+@dataclass(frozen=True)
+class BallTable:
+    """Laser-tracker shots averaged per (pose, ball).
+
+    Attributes
+    ----------
+    pose_id : (M,) ndarray of int
+        Measured pose ids, ascending.
+    balls : (M, 3, 3) ndarray
+        Mean ball centres in the laser frame, mm; NaN where a ball was not measured.
+    shots : (M, 3) ndarray of int
+        Number of shots per ball.
+    spread_mm : (M, 3) ndarray
+        RMS distance of the shots from their mean, mm (NaN with one shot).
+    source : str
+    """
+
+    pose_id: np.ndarray
+    balls: np.ndarray
+    shots: np.ndarray
+    spread_mm: np.ndarray
+    source: str = "measurements"
+
+
+def _read_rows(path: str | Path, required: tuple[str, ...]) -> tuple[list[str], list[list[str]]]:
+    path = Path(path)
+    try:
+        with path.open(newline="") as f:
+            rows = [row for row in csv.reader(f) if row and any(c.strip() for c in row)]
+    except OSError as exc:
+        raise InputError(str(path), "file", "a readable CSV file", exc.strerror) from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(str(path), "file", "a text CSV file", str(exc)) from None
+    if not rows:
+        raise InputError(str(path), "header", f"columns {','.join(required)}", "an empty file")
+    header = [c.strip() for c in rows[0]]
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise InputError(
+            str(path),
+            "header",
+            f"columns {','.join(required)}",
+            f"no column {missing[0]!r} in {','.join(header)}",
+        )
+    return header, rows[1:]
+
+
+def _number(text: str, path: str | Path, line: int, column: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise InputError(f"{path}:{line}", column, "a number", repr(text)) from None
+    if not np.isfinite(value):
+        raise InputError(f"{path}:{line}", column, "a finite number", repr(text))
+    return value
+
+
+def _integer(text: str, path: str | Path, line: int, column: str) -> int:
+    value = _number(text, path, line, column)
+    if value != int(value):
+        raise InputError(f"{path}:{line}", column, "an integer", repr(text))
+    return int(value)
+
+
+def read_poses(path: str | Path) -> PoseTable:
+    """Read ``poses.csv``.
+
+    Raises
+    ------
+    InputError
+        Missing columns, text or NaN in a number column, duplicate pose ids, no home pose.
+    """
+    header, rows = _read_rows(path, POSE_COLUMNS)
+    has_q = all(c in header for c in Q_COLUMNS)
+    col = {c: header.index(c) for c in header}
+    ids, poses, qs = [], [], []
+    seen: dict[int, int] = {}
+    for n, row in enumerate(rows, start=2):
+        if len(row) < len(header):
+            raise InputError(f"{path}:{n}", "row", f"{len(header)} values", f"{len(row)}")
+        pid = _integer(row[col["pose_id"]], path, n, "pose_id")
+        if pid in seen:
+            raise InputError(
+                f"{path}:{n}",
+                "pose_id",
+                "unique pose ids",
+                f"{pid} again (first on line {seen[pid]})",
+            )
+        seen[pid] = n
+        values = [_number(row[col[c]], path, n, c) for c in POSE_COLUMNS[1:]]
+        ids.append(pid)
+        poses.append(values)
+        if has_q:
+            qs.append([_number(row[col[c]], path, n, c) for c in Q_COLUMNS])
+    if 0 not in seen:
+        raise InputError(str(path), "pose_id", "a home pose with pose_id 0", "none")
+    pose = np.array(poses, dtype=float)
+    pose[:, 3:] = np.deg2rad(pose[:, 3:])
+    order = np.argsort(ids)
+    return PoseTable(
+        pose_id=np.array(ids)[order],
+        pose=pose[order],
+        q_mm=np.array(qs)[order] if has_q else None,
+        source=str(path),
+    )
+
+
+def read_measurements(path: str | Path) -> BallTable:
+    """Read ``measurements.csv``, averaging repeated shots of the same (pose_id, ball).
+
+    Raises
+    ------
+    InputError
+        Missing columns, text or NaN in a number column, a ball outside 1..3, no rows.
+    """
+    header, rows = _read_rows(path, MEASUREMENT_COLUMNS)
+    col = {c: header.index(c) for c in header}
+    shots: dict[tuple[int, int], list[list[float]]] = {}
+    for n, row in enumerate(rows, start=2):
+        if len(row) < len(header):
+            raise InputError(f"{path}:{n}", "row", f"{len(header)} values", f"{len(row)}")
+        pid = _integer(row[col["pose_id"]], path, n, "pose_id")
+        ball = _integer(row[col["ball"]], path, n, "ball")
+        if ball not in (1, 2, 3):
+            raise InputError(f"{path}:{n}", "ball", "1, 2 or 3", str(ball))
+        xyz = [_number(row[col[c]], path, n, c) for c in ("x_mm", "y_mm", "z_mm")]
+        shots.setdefault((pid, ball), []).append(xyz)
+    if not shots:
+        raise InputError(str(path), "rows", "at least one measurement", "none")
+    pose_ids = np.array(sorted({pid for pid, _ in shots}))
+    balls = np.full((len(pose_ids), 3, 3), np.nan)
+    count = np.zeros((len(pose_ids), 3), dtype=int)
+    spread = np.full((len(pose_ids), 3), np.nan)
+    row_of = {pid: k for k, pid in enumerate(pose_ids)}
+    for (pid, ball), xyz in shots.items():
+        pts = np.array(xyz)
+        k = row_of[pid]
+        balls[k, ball - 1] = pts.mean(axis=0)
+        count[k, ball - 1] = len(pts)
+        if len(pts) > 1:
+            spread[k, ball - 1] = np.sqrt(np.mean(np.sum((pts - pts.mean(axis=0)) ** 2, axis=1)))
+    return BallTable(pose_ids, balls, count, spread, str(path))
+
+
+def write_poses(
+    path: str | Path, pose_id: np.ndarray, pose: np.ndarray, q_mm: np.ndarray | None = None
+) -> Path:
+    """Write ``poses.csv`` (degrees at the boundary) atomically."""
+    header = list(POSE_COLUMNS) + (list(Q_COLUMNS) if q_mm is not None else [])
+
+    def write(f) -> None:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(header)
+        for k, pid in enumerate(pose_id):
+            values = [*pose[k, :3], *np.rad2deg(pose[k, 3:])]
+            if q_mm is not None:
+                values += list(q_mm[k])
+            w.writerow([int(pid), *(f"{v:.9f}" for v in values)])
+
+    return atomic_write(path, write)
+
+
+def write_measurements(path: str | Path, rows: np.ndarray) -> Path:
+    """Write ``measurements.csv`` from rows ``(pose_id, ball, x_mm, y_mm, z_mm)`` atomically."""
+
+    def write(f) -> None:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(MEASUREMENT_COLUMNS)
+        for pid, ball, x, y, z in rows:
+            w.writerow([int(pid), int(ball), f"{x:.6f}", f"{y:.6f}", f"{z:.6f}"])
+
+    return atomic_write(path, write)

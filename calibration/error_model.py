@@ -1,0 +1,226 @@
+"""The error model: predicted relative motions and their Jacobian (paper eq. 1, section III).
+
+What the laser tracker measures is the motion of the fixture frame A from home (DESIGN
+section 5). For parameters ``theta`` and commanded displacements ``q_k`` the model predicts it
+as::
+
+    M_k = F @ inv(T_0) @ T_k @ inv(F)        T_k = FK(theta, q_k), T_0 = FK(theta, q_home)
+
+with ``F = T_fixture_platform(theta)``. The paper expresses it in the platform frame with the
+*design* fixture transform ``N`` (eqs. 5, 10): ``Y_k = inv(N) @ M_k @ N``. A pose error is the
+6-vector ``[t_a - t_b, rotvec(R_a @ R_b.T)]`` (mm, rad).
+
+Two Jacobians ``J = dY/dtheta`` (K, 6, P), P = 48 (or 54 with per-leg actuator scales):
+
+- :func:`numerical_jacobian`, the paper's procedure (section III-A/B): nominal IK gives ``q``;
+  perturb parameter j; FK with the perturbed parameters at the same ``q``, for every pose and for
+  home; the change of the relative motion is column j (central differences). The fixture
+  columns follow eqs. 13-18: the perturbed fixture conjugates the motion.
+- :func:`analytic_jacobian`, the independent check and what Levenberg-Marquardt uses: the
+  implicit-function theorem on the leg equations gives the platform twist per parameter
+  (``xi = -J_x^-1 df/dtheta``), and the fixture enters as ``dM = Phi M - M Phi``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from robot.errors import ForwardKinematicsError
+from robot.kinematics import forward_kinematics_from, home_pose, inverse_kinematics
+from robot.model import N_PARAMETERS, StewartRobot
+from robot.transforms import invert_transform, pose_to_matrix
+
+N_SCALE = 6
+FD_STEP = 1e-6  # mm or rad: central differences, error ~ h^2, roundoff ~ eps / h
+
+
+def pose_delta(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+    """6-vector pose errors ``[t_a - t_b, rotvec(R_a R_b^T)]`` (mm, rad), (..., 4, 4) -> (..., 6)."""
+    dR = T_a[..., :3, :3] @ np.swapaxes(T_b[..., :3, :3], -1, -2)
+    shape = dR.shape[:-2]
+    rotvec = Rotation.from_matrix(dR.reshape(-1, 3, 3)).as_rotvec().reshape(*shape, 3)
+    return np.concatenate([T_a[..., :3, 3] - T_b[..., :3, 3], rotvec], axis=-1)
+
+
+def robot_with(robot: StewartRobot, theta: np.ndarray) -> StewartRobot:
+    """The robot with a parameter vector of 48 (kinematic + fixture) or 54 (+ actuator scales)."""
+    import dataclasses
+
+    theta = np.asarray(theta, dtype=float)
+    out = robot.with_vector(theta[:N_PARAMETERS])
+    if theta.size == N_PARAMETERS + N_SCALE:
+        out = dataclasses.replace(out, actuator_scale=theta[N_PARAMETERS:])
+    return out
+
+
+def full_vector(robot: StewartRobot, extended: bool) -> np.ndarray:
+    """The robot's parameter vector: 48, or 54 with the actuator scales appended."""
+    v = robot.params.to_vector()
+    return np.concatenate([v, robot.actuator_scale]) if extended else v
+
+
+@dataclass(frozen=True)
+class MotionModel:
+    """Commanded data the model needs: displacements of every pose and of home.
+
+    Attributes
+    ----------
+    q_mm : (K, 6) ndarray
+        Displacements the controller applied at each measured pose, mm.
+    q_home_mm : (6,) ndarray
+        Displacements at the home measurement (zero for a true home).
+    seed_home_platform : (K, 4, 4) ndarray
+        FK seeds: the commanded poses relative to home.
+    N : (4, 4) ndarray
+        The design fixture transform ``T_fixture_platform`` used by the measurement scheme.
+    """
+
+    q_mm: np.ndarray
+    q_home_mm: np.ndarray
+    seed_home_platform: np.ndarray
+    N: np.ndarray
+
+
+def motion_model(
+    nominal: StewartRobot,
+    pose: np.ndarray,
+    q_mm: np.ndarray | None = None,
+    q_home_mm: np.ndarray | None = None,
+) -> MotionModel:
+    """Build the model inputs from commanded poses (K, 6) relative to home (mm, rad).
+
+    Without ``q_mm`` the controller used the nominal IK (DESIGN section 6).
+    """
+    T_cmd = pose_to_matrix(np.asarray(pose, dtype=float))
+    q = inverse_kinematics(nominal, T_cmd) if q_mm is None else np.asarray(q_mm, dtype=float)
+    q_home = np.zeros(6) if q_home_mm is None else np.asarray(q_home_mm, dtype=float)
+    return MotionModel(q, q_home, T_cmd, nominal.params.T_fixture_platform())
+
+
+def _fk_base(robot: StewartRobot, q: np.ndarray, seed_home: np.ndarray) -> np.ndarray:
+    result = forward_kinematics_from(robot, q, seed_home)
+    if not result.converged.all():
+        raise ForwardKinematicsError(
+            f"error model: FK failed for {np.sum(~result.converged)} poses with these parameters"
+        )
+    return home_pose(robot.params) @ result.T_home_platform
+
+
+def predicted_fixture_motion(robot: StewartRobot, model: MotionModel) -> np.ndarray:
+    """``M_k``: fixture-frame motions from home predicted by a robot, (K, 4, 4)."""
+    T_k = _fk_base(robot, model.q_mm, model.seed_home_platform)
+    T_0 = _fk_base(robot, model.q_home_mm[None], np.eye(4)[None])[0]
+    F = robot.params.T_fixture_platform()
+    return F @ invert_transform(T_0) @ T_k @ invert_transform(F)
+
+
+def predicted_motion(robot: StewartRobot, model: MotionModel) -> np.ndarray:
+    """``Y_k = inv(N) M_k N``: platform motions as the measurement scheme reports them."""
+    M = predicted_fixture_motion(robot, model)
+    return invert_transform(model.N) @ M @ model.N
+
+
+def numerical_jacobian(
+    robot: StewartRobot, model: MotionModel, extended: bool = False, step: float = FD_STEP
+) -> np.ndarray:
+    """The paper's numerical Jacobian ``dY/dtheta``, (K, 6, P), by central differences.
+
+    Column j: perturb parameter j by +/- step, FK at the same commanded displacements for every
+    pose and for home, and take the change of the predicted relative motion ``Y``.
+    """
+    theta = full_vector(robot, extended)
+    Y = predicted_motion(robot, model)
+    J = np.empty((len(Y), 6, theta.size))
+    for j in range(theta.size):
+        plus, minus = theta.copy(), theta.copy()
+        plus[j] += step
+        minus[j] -= step
+        Y_plus = predicted_motion(robot_with(robot, plus), model)
+        Y_minus = predicted_motion(robot_with(robot, minus), model)
+        J[:, :, j] = pose_delta(Y_plus, Y_minus) / (2.0 * step)
+    return J
+
+
+def _skew(w: np.ndarray) -> np.ndarray:
+    """Skew matrices of (..., 3) vectors, (..., 3, 3)."""
+    S = np.zeros((*w.shape[:-1], 3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -w[..., 2], w[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = w[..., 2], -w[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -w[..., 1], w[..., 0]
+    return S
+
+
+def _twists(robot: StewartRobot, T_base: np.ndarray, q: np.ndarray, extended: bool) -> np.ndarray:
+    """Spatial twist matrices ``Xi`` (dT = Xi T) of FK poses per kinematic parameter.
+
+    Returns
+    -------
+    (K, P_kin, 4, 4) ndarray
+        P_kin = 42, or 48 with the actuator scales.
+    """
+    p = robot.params
+    R, t = T_base[:, :3, :3], T_base[:, :3, 3]
+    Rp = np.einsum("nij,kj->nki", R, p.platform_joints)
+    legs = Rp + t[:, None, :] - p.base_joints
+    u = legs / np.linalg.norm(legs, axis=2, keepdims=True)
+    Jx = np.concatenate([u, np.cross(Rp, u)], axis=2)  # (K, 6, 6)
+    n_kin = 42 + (N_SCALE if extended else 0)
+    dfdtheta = np.zeros((len(T_base), 6, n_kin))
+    for i in range(6):
+        dfdtheta[:, i, 7 * i : 7 * i + 3] = -u[:, i, :]
+        dfdtheta[:, i, 7 * i + 3 : 7 * i + 6] = np.einsum("nji,nj->ni", R, u[:, i, :])
+        dfdtheta[:, i, 7 * i + 6] = -1.0
+        if extended:
+            dfdtheta[:, i, 42 + i] = -q[:, i]
+    xi = -np.linalg.solve(Jx, dfdtheta)  # (K, 6, n_kin): [v; omega] per parameter
+    v = np.swapaxes(xi[:, :3, :], 1, 2)
+    w = np.swapaxes(xi[:, 3:, :], 1, 2)
+    Xi = np.zeros((len(T_base), n_kin, 4, 4))
+    Xi[..., :3, :3] = _skew(w)
+    Xi[..., :3, 3] = v - np.cross(w, t[:, None, :])
+    return Xi
+
+
+def _fixture_twists(F: np.ndarray, euler_zyx: np.ndarray) -> np.ndarray:
+    """``Phi_j`` with ``dF = Phi_j F`` for the 6 fixture parameters (alpha, beta, gamma, n)."""
+    a, b, _ = euler_zyx
+    Rz = Rotation.from_euler("z", a).as_matrix()
+    Ry = Rotation.from_euler("y", b).as_matrix()
+    axes = np.array([[0.0, 0.0, 1.0], Rz @ [0.0, 1.0, 0.0], Rz @ Ry @ [1.0, 0.0, 0.0]])
+    Phi = np.zeros((6, 4, 4))
+    S = _skew(axes)
+    Phi[:3, :3, :3] = S
+    Phi[:3, :3, 3] = -S @ F[:3, 3]
+    Phi[3:, :3, 3] = np.eye(3)
+    return Phi
+
+
+def analytic_jacobian(
+    robot: StewartRobot, model: MotionModel, extended: bool = False
+) -> np.ndarray:
+    """Analytic ``dY/dtheta``, (K, 6, P): implicit function theorem + fixture conjugation."""
+    T_k = _fk_base(robot, model.q_mm, model.seed_home_platform)
+    T_0 = _fk_base(robot, model.q_home_mm[None], np.eye(4)[None])
+    Xi_k = _twists(robot, T_k, model.q_mm, extended)
+    Xi_0 = _twists(robot, T_0, model.q_home_mm[None], extended)
+    F = robot.params.T_fixture_platform()
+    F_inv = invert_transform(F)
+    T0_inv = invert_transform(T_0[0])
+    M = F @ T0_inv @ T_k @ F_inv  # (K, 4, 4)
+    # Kinematic columns: dM = F inv(T_0) (Xi_k - Xi_0) T_k inv(F).
+    dM_kin = F @ T0_inv @ (Xi_k - Xi_0) @ (T_k @ F_inv)[:, None]
+    Phi = _fixture_twists(F, robot.params.fixture_euler_zyx)
+    dM_fix = Phi[None] @ M[:, None] - M[:, None] @ Phi[None]
+    n_kin = dM_kin.shape[1]
+    dM = np.concatenate([dM_kin[:, :42], dM_fix, dM_kin[:, 42:]], axis=1)
+    N, N_inv = model.N, invert_transform(model.N)
+    dY = N_inv @ dM @ N
+    Y = N_inv @ M @ N
+    dphi_skew = dY[..., :3, :3] @ np.swapaxes(Y[:, None, :3, :3], -1, -2)
+    dphi = np.stack([dphi_skew[..., 2, 1], dphi_skew[..., 0, 2], dphi_skew[..., 1, 0]], axis=-1)
+    J = np.concatenate([dY[..., :3, 3], dphi], axis=-1)  # (K, P, 6)
+    assert J.shape[1] == n_kin + 6
+    return np.swapaxes(J, 1, 2)

@@ -1,0 +1,205 @@
+"""The calibration pipeline (paper Fig. 8 and beyond): files in, calibrated robot out.
+
+1. Read the commanded poses and the laser-tracker shots; turn shots into measured motions,
+   excluding bad poses with their reasons (measurement scheme, eqs. 2-10).
+2. Identifiability of the pose set (rank 36, O1, condition number, gauge).
+3. k-fold validation: identify on k-1 folds, measure the error of the held-out poses before
+   (nominal model) and after; for LM, also the extended model with per-leg actuator scales,
+   kept only when its held-out error is lower.
+4. Identify on all poses; the calibrated robot keeps its guide tube fixed to the tool interface
+   (the gauge-invariant definition).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from calibration.data import BallTable, PoseTable
+from calibration.error_model import analytic_jacobian, motion_model
+from calibration.identifiability import Identifiability, analyse, gauge_report
+from calibration.identify import CalibrationData, Identification, identify_lm, identify_pso
+from calibration.measurement import MeasuredMotions, measured_motions
+from calibration.validation import kfold_indices, model_errors, noise_floor, tool_tip_fixture
+from robot.model import GuideTube, StewartRobot
+from robot.transforms import invert_transform, transform_points
+
+EXTENDED_GAIN_REQUIRED = 0.05  # the extended model must cut held-out tip RMS by 5 %
+
+
+@dataclass
+class CalibrationOutcome:
+    """Everything the calibration found, for the file, the report and the benchmarks."""
+
+    robot: StewartRobot
+    identification: Identification
+    measured: MeasuredMotions
+    identifiability: Identifiability
+    gauge: list[tuple[str, float]]
+    noise_tip_mm: float
+    noise_rotation_deg: float
+    heldout_before_mm: np.ndarray
+    heldout_after_mm: np.ndarray
+    heldout_before_deg: np.ndarray
+    heldout_after_deg: np.ndarray
+    heldout_pose_id: np.ndarray
+    extended_tried: dict = field(default_factory=dict)
+    data_sha256: str = ""
+
+
+def build_data(
+    nominal: StewartRobot,
+    poses: PoseTable,
+    shots: BallTable,
+    seat_tolerance_mm: float | None = None,
+) -> tuple[CalibrationData, MeasuredMotions, float, float]:
+    """Measured motions and the commanded model for every usable pose."""
+    kwargs = {} if seat_tolerance_mm is None else {"seat_tolerance_mm": seat_tolerance_mm}
+    measured = measured_motions(nominal, poses, shots, **kwargs)
+    q = None if poses.q_mm is None else poses.q_mm[measured.pose_index]
+    q_home = None if poses.q_mm is None else poses.q_mm[poses.index_of(0)]
+    model = motion_model(nominal, poses.pose[measured.pose_index], q, q_home)
+    floor = noise_floor(nominal, measured.ball_sigma_mm)
+    data = CalibrationData(measured.pose_id, model, measured.Y, floor.pose_sigma)
+    return data, measured, floor.tip_mm, floor.rotation_deg
+
+
+def _fit(
+    method: str,
+    nominal: StewartRobot,
+    data: CalibrationData,
+    extended: bool,
+    seed: int,
+    pso_options: dict,
+) -> Identification:
+    if method == "lm":
+        return identify_lm(nominal, data, extended=extended)
+    return identify_pso(
+        nominal, data, np.random.default_rng(seed), extended=extended, **pso_options
+    )
+
+
+def cross_validate(
+    method: str,
+    nominal: StewartRobot,
+    data: CalibrationData,
+    folds: int,
+    extended: bool,
+    seed: int,
+    pso_options: dict,
+    on_fold: Callable[[int], None] | None = None,
+) -> tuple[np.ndarray, ...]:
+    """Held-out tool-tip (mm) and rotation (deg) errors before and after, per pose."""
+    tip = tool_tip_fixture(nominal)
+    n = len(data.pose_id)
+    before_mm, after_mm = np.empty(n), np.empty(n)
+    before_deg, after_deg = np.empty(n), np.empty(n)
+    for k, held in enumerate(kfold_indices(n, folds, seed)):
+        train = np.setdiff1d(np.arange(n), held)
+        fit = _fit(method, nominal, data.subset(train), extended, seed + k, pso_options)
+        test = data.subset(held)
+        before_mm[held], before_deg[held] = model_errors(nominal, test, tip)
+        after_mm[held], after_deg[held] = model_errors(fit.robot, test, tip)
+        if on_fold is not None:
+            on_fold(k + 1)
+    return before_mm, after_mm, before_deg, after_deg
+
+
+def calibrated_guide(nominal: StewartRobot, calibrated: StewartRobot) -> GuideTube:
+    """The guide tube fixed to the tool interface: its platform-frame pose under the new fixture."""
+    N = nominal.params.T_fixture_platform()
+    F = calibrated.params.T_fixture_platform()
+    platform_from_nominal = invert_transform(F) @ N
+    tip = transform_points(platform_from_nominal, nominal.guide.tip_platform[None])[0]
+    axis = platform_from_nominal[:3, :3] @ nominal.guide.axis_platform
+    return GuideTube(tip, axis, nominal.guide.diameter_mm)
+
+
+def sha256_files(*paths: str | Path) -> str:
+    """sha256 over the bytes of the input files, in order."""
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(Path(p).read_bytes())
+    return h.hexdigest()
+
+
+def calibrate(
+    nominal: StewartRobot,
+    poses: PoseTable,
+    shots: BallTable,
+    method: str = "lm",
+    folds: int = 5,
+    seed: int = 0,
+    try_extended: bool = True,
+    pso_options: dict | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> CalibrationOutcome:
+    """Run the whole pipeline; see the module docstring."""
+    say = progress or (lambda _msg: None)
+    pso_options = pso_options or {}
+    data, measured, floor_mm, floor_deg = build_data(nominal, poses, shots)
+    say(f"measurement scheme: {len(data.pose_id)} poses usable, {len(measured.excluded)} excluded")
+    ident = analyse(analytic_jacobian(nominal, data.model))
+    gauge = gauge_report(ident, nominal.params.to_vector())
+    folds = min(folds, len(data.pose_id))
+    extended = False
+    tried: dict = {}
+    cv = cross_validate(
+        method,
+        nominal,
+        data,
+        folds,
+        False,
+        seed,
+        pso_options,
+        lambda k: say(f"validation fold {k}/{folds}"),
+    )
+    if method == "lm" and try_extended:
+        cv_ext = cross_validate(
+            method,
+            nominal,
+            data,
+            folds,
+            True,
+            seed,
+            pso_options,
+            lambda k: say(f"extended model, fold {k}/{folds}"),
+        )
+        rms48 = float(np.sqrt(np.mean(cv[1] ** 2)))
+        rms54 = float(np.sqrt(np.mean(cv_ext[1] ** 2)))
+        extended = rms54 < (1.0 - EXTENDED_GAIN_REQUIRED) * rms48
+        tried = {
+            "heldout_tip_rms_mm_48": rms48,
+            "heldout_tip_rms_mm_54": rms54,
+            "kept": "54 (actuator scales)" if extended else "48",
+        }
+        if extended:
+            cv = cv_ext
+    say("identifying on all poses")
+    fit = _fit(method, nominal, data, extended, seed, pso_options)
+    robot = dataclasses.replace(
+        fit.robot,
+        guide=calibrated_guide(nominal, fit.robot),
+        name=f"{nominal.name} (calibrated, {method})",
+        metadata={},
+    )
+    return CalibrationOutcome(
+        robot=robot,
+        identification=fit,
+        measured=measured,
+        identifiability=ident,
+        gauge=gauge,
+        noise_tip_mm=floor_mm,
+        noise_rotation_deg=floor_deg,
+        heldout_before_mm=cv[0],
+        heldout_after_mm=cv[1],
+        heldout_before_deg=cv[2],
+        heldout_after_deg=cv[3],
+        heldout_pose_id=data.pose_id,
+        extended_tried=tried,
+    )

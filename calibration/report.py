@@ -1,0 +1,194 @@
+"""Calibration outputs: the ``calibration`` block of the robot file and the Markdown report."""
+
+from __future__ import annotations
+
+import datetime as dt
+from pathlib import Path
+
+import numpy as np
+
+from calibration.identifiability import all_parameter_names, identifiable_fraction
+from calibration.pipeline import CalibrationOutcome
+from robot.files import atomic_write, write_text
+
+
+def _rms(a: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.asarray(a) ** 2)))
+
+
+def _stats(a: np.ndarray) -> dict[str, float]:
+    return {"rms": _rms(a), "mean": float(np.mean(a)), "max": float(np.max(a))}
+
+
+def calibration_block(outcome: CalibrationOutcome, sha256: str, inputs: dict[str, str]) -> dict:
+    """The ``calibration`` block of a calibrated ``stewart-robot/1`` file."""
+    fit = outcome.identification
+    names = all_parameter_names(fit.extended)
+    sd = (
+        {}
+        if fit.parameter_sd is None
+        else {n: float(s) for n, s in zip(names, fit.parameter_sd, strict=True)}
+    )
+    return {
+        "method": {
+            "lm": "levenberg-marquardt (robust soft-L1, gauge fixed minimum-norm)",
+            "pso": "particle swarm (paper eq. 21-22, loop of Fig. 8)",
+        }[fit.method],
+        "model": "54 (48 + per-leg actuator scale)" if fit.extended else "48",
+        "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "data_sha256": sha256,
+        "inputs": inputs,
+        "poses_used": [int(p) for p in outcome.measured.pose_id],
+        "poses_excluded": [
+            {"pose_id": e.pose_id, "reason": e.reason} for e in outcome.measured.excluded
+        ],
+        "warnings": list(outcome.measured.warnings),
+        "rank": int(fit.rank),
+        "parameters": 54 if fit.extended else 48,
+        "gauge": "minimum-norm: no change along the 12 gauge directions"
+        if fit.method == "lm"
+        else "none (bounded search, as the paper)",
+        "observability_o1": outcome.identifiability.observability_o1,
+        "condition_number": outcome.identifiability.condition_number,
+        "residual_rms_sigma": fit.residual_rms,
+        "heldout_tip_error_mm": {
+            "before": _stats(outcome.heldout_before_mm),
+            "after": _stats(outcome.heldout_after_mm),
+        },
+        "heldout_orientation_error_deg": {
+            "before": _stats(outcome.heldout_before_deg),
+            "after": _stats(outcome.heldout_after_deg),
+        },
+        "noise_floor": {
+            "tip_mm": outcome.noise_tip_mm,
+            "orientation_deg": outcome.noise_rotation_deg,
+            "ball_sigma_mm": outcome.measured.ball_sigma_mm,
+        },
+        "extended_model": outcome.extended_tried,
+        "parameter_sd": sd,
+        "parameter_sd_note": "1-sigma, in the minimum-norm gauge (mm, rad); gauge-dependent",
+        "seconds": fit.seconds,
+    }
+
+
+def _plot(
+    path: Path,
+    before: np.ndarray,
+    after: np.ndarray,
+    floor: float,
+    ylabel: str,
+    title: str,
+    pose_id: np.ndarray,
+) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 3.6), dpi=110)
+    x = np.arange(len(before))
+    ax.plot(x, before, "o-", ms=3, lw=1, color="tab:red", label="before (nominal model)")
+    ax.plot(x, after, "o-", ms=3, lw=1, color="tab:blue", label="after calibration")
+    ax.axhline(floor, color="gray", ls="--", lw=1, label="measurement-noise floor (RMS)")
+    ax.set_xlabel("held-out pose (pose_id)")
+    ticks = x[:: max(1, len(x) // 20)]
+    ax.set_xticks(ticks, [str(pose_id[k]) for k in ticks])
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.set_yscale("log")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    atomic_write(path, lambda f: fig.savefig(f, format="png"), binary=True)
+    plt.close(fig)
+
+
+def write_report(outcome: CalibrationOutcome, folder: str | Path, block: dict) -> Path:
+    """Markdown report with the paper's Fig. 10-11 style plots, in ``folder``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    o = outcome
+    _plot(
+        folder / "translation_error.png",
+        o.heldout_before_mm,
+        o.heldout_after_mm,
+        o.noise_tip_mm,
+        "tool-tip error (mm)",
+        "Held-out translation error (cf. paper Fig. 10)",
+        o.heldout_pose_id,
+    )
+    _plot(
+        folder / "orientation_error.png",
+        o.heldout_before_deg,
+        o.heldout_after_deg,
+        o.noise_rotation_deg,
+        "orientation error (deg)",
+        "Held-out orientation error (cf. paper Fig. 11)",
+        o.heldout_pose_id,
+    )
+    t = block["heldout_tip_error_mm"]
+    r = block["heldout_orientation_error_deg"]
+    reduction = 1.0 - t["after"]["rms"] / t["before"]["rms"]
+    lines = [
+        "# Calibration report",
+        "",
+        f"- method: {block['method']}; model: {block['model']}; date: {block['date']}",
+        f"- data sha256: `{block['data_sha256']}`",
+        f"- poses used: {len(block['poses_used'])}; excluded: {len(block['poses_excluded'])}",
+        f"- identifiable rank: {block['rank']} of {block['parameters']} parameters; "
+        f"O1 = {block['observability_o1']:.4g}, condition number "
+        f"{block['condition_number']:.4g}; gauge: {block['gauge']}",
+        f"- residual RMS: {block['residual_rms_sigma']:.2f} noise standard deviations",
+        "",
+        "## Held-out error (k-fold: poses not used for identification)",
+        "",
+        "| quantity | before RMS | after RMS | after max | noise floor RMS |",
+        "|---|---|---|---|---|",
+        f"| tool-tip translation (mm) | {t['before']['rms']:.4f} | {t['after']['rms']:.4f} | "
+        f"{t['after']['max']:.4f} | {block['noise_floor']['tip_mm']:.4f} |",
+        f"| orientation (deg) | {r['before']['rms']:.4f} | {r['after']['rms']:.4f} | "
+        f"{r['after']['max']:.4f} | {block['noise_floor']['orientation_deg']:.4f} |",
+        "",
+        f"Tool-tip error reduced by {100 * reduction:.1f} %.",
+        "",
+        "![translation](translation_error.png)",
+        "",
+        "![orientation](orientation_error.png)",
+        "",
+    ]
+    if block["extended_model"]:
+        e = block["extended_model"]
+        lines += [
+            "## Extended model (per-leg actuator scale)",
+            "",
+            f"Held-out tip RMS: 48 parameters {e['heldout_tip_rms_mm_48']:.4f} mm, "
+            f"54 parameters {e['heldout_tip_rms_mm_54']:.4f} mm; kept: {e['kept']}.",
+            "",
+        ]
+    lines += ["## Excluded poses", ""]
+    lines += [f"- pose {e['pose_id']}: {e['reason']}" for e in block["poses_excluded"]] or ["none"]
+    lines += ["", "## Warnings", ""]
+    lines += [f"- {w}" for w in block["warnings"]] or ["none"]
+    lines += [
+        "",
+        "## Gauge (unobservable with relative measurements)",
+        "",
+        "| symmetry | fraction in the null space |",
+        "|---|---|",
+    ]
+    lines += [f"| {name} | {frac:.6f} |" for name, frac in o.gauge]
+    fractions = identifiable_fraction(o.identifiability, False)
+    lines += [
+        "",
+        "## Identifiable parts of each parameter",
+        "",
+        "Fraction of each parameter (scaled) inside the identifiable subspace: 1 means the",
+        "parameter alone is identifiable; below 1 only combinations are.",
+        "",
+        "| parameter | identifiable fraction | parameter | identifiable fraction |",
+        "|---|---|---|---|",
+    ]
+    items = list(fractions.items())
+    half = (len(items) + 1) // 2
+    for (n1, f1), (n2, f2) in zip(items[:half], items[half:] + [("", float("nan"))], strict=False):
+        lines.append(f"| {n1} | {f1:.3f} | {n2} | {'' if not n2 else f'{f2:.3f}'} |")
+    return write_text(folder / "report.md", "\n".join(lines) + "\n")

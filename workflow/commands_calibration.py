@@ -1,0 +1,185 @@
+"""``spine-nav simulate-calibration`` and ``spine-nav calibrate``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from calibration.data import read_poses, read_measurements, write_measurements, write_poses
+from calibration.pipeline import calibrate, sha256_files
+from calibration.poses import optimal_poses, paper_poses, pose_set_quality
+from calibration.report import calibration_block, write_report
+from robot.errors import InputError
+from robot.files import write_json
+from robot.io import robot_to_dict
+from workflow.commands_robot import robot_from_option
+
+UNMODELED_LEVELS = ("none", "typical", "paper-like")
+
+
+def unmodeled_errors(level: str):
+    """The unmodeled-error preset of ``--unmodeled``."""
+    from phantoms.as_built import UnmodeledErrors
+
+    if level == "none":
+        return UnmodeledErrors()
+    if level == "typical":
+        return UnmodeledErrors.typical()
+    return UnmodeledErrors.paper_like()
+
+
+def choose_poses(robot, spec: str, count: int, seed: int) -> np.ndarray:
+    """Poses of ``--poses paper|optimal|FILE`` (home first)."""
+    if spec == "paper":
+        return paper_poses(robot)
+    if spec == "optimal":
+        return optimal_poses(robot, count, seed=seed)
+    table = read_poses(spec)
+    return table.pose
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from phantoms.as_built import ManufacturingErrors, make_as_built
+    from phantoms.calibration_bench import run_bench
+    from phantoms.laser_tracker import random_placement
+
+    robot = robot_from_option(args.robot)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(str(out), "--out", "a folder", "an existing file")
+    poses = choose_poses(robot, args.poses, args.count, args.seed)
+    rank, o1, cond = pose_set_quality(robot, poses)
+    errors = ManufacturingErrors(
+        joint_mm=args.joint_error_mm,
+        leg_offset_mm=args.joint_error_mm,
+        fixture_offset_mm=args.joint_error_mm,
+        fixture_deg=args.fixture_error_deg,
+    )
+    as_built = make_as_built(robot, args.seed, errors, unmodeled_errors(args.unmodeled))
+    rng = np.random.default_rng(args.seed + 1)
+    tracker = random_placement(rng)
+    bench = run_bench(robot, as_built, tracker, poses, rng, shots=args.shots)
+    out.mkdir(parents=True, exist_ok=True)
+    write_poses(out / "poses.csv", bench.pose_id, bench.pose)
+    write_measurements(out / "measurements.csv", bench.rows)
+    truth = robot_to_dict(as_built.truth)
+    truth["simulation"] = {
+        "seed": args.seed,
+        "unmodeled": args.unmodeled,
+        "poses": args.poses,
+        "shots": args.shots,
+        "tracker_distance_mm": float(np.linalg.norm(tracker.T_laser_base[:3, 3])),
+    }
+    write_json(out / "truth.json", truth)
+    print(
+        f"wrote {len(bench.pose_id)} poses ({args.poses}; rank {rank}, O1 {o1:.4g}, "
+        f"condition {cond:.4g}) and {len(bench.rows)} shots to {out}/poses.csv, "
+        f"{out}/measurements.csv; hidden truth in {out}/truth.json"
+    )
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    robot = robot_from_option(args.robot)
+    poses = read_poses(args.poses)
+    shots = read_measurements(args.measurements)
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        raise InputError(str(out), "--out", "a file in an existing folder", "no such folder")
+    steps = args.folds * (2 if args.method == "lm" else 1) + 2
+    bar = tqdm(
+        total=steps, desc=f"calibrate ({args.method})", file=sys.stderr, disable=None, leave=False
+    )
+
+    def progress(message: str) -> None:
+        bar.set_postfix_str(message[:40])
+        bar.update(1)
+
+    pso_options = {"particles": args.pso_particles, "iterations": args.pso_iterations}
+    try:
+        outcome = calibrate(
+            robot,
+            poses,
+            shots,
+            method=args.method,
+            folds=args.folds,
+            seed=args.seed,
+            pso_options=pso_options,
+            progress=progress,
+        )
+    finally:
+        bar.close()
+    for w in outcome.measured.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    for e in outcome.measured.excluded:
+        print(f"excluded pose {e.pose_id}: {e.reason}", file=sys.stderr)
+    block = calibration_block(
+        outcome,
+        sha256_files(args.poses, args.measurements),
+        {
+            "poses": str(args.poses),
+            "measurements": str(args.measurements),
+            "robot": str(args.robot or "default"),
+        },
+    )
+    calibrated = outcome.robot
+    data = robot_to_dict(calibrated)
+    data["calibration"] = block
+    if args.report:
+        path = write_report(outcome, args.report, block)
+        print(f"report: {path}")
+    write_json(out, data)
+    t = block["heldout_tip_error_mm"]
+    r = block["heldout_orientation_error_deg"]
+    print(
+        f"calibrated with {args.method}: {len(block['poses_used'])} poses "
+        f"({len(block['poses_excluded'])} excluded), rank {block['rank']}/"
+        f"{block['parameters']}, model {block['model']}"
+    )
+    print(
+        f"held-out tool-tip error RMS {t['before']['rms']:.4f} -> {t['after']['rms']:.4f} mm "
+        f"({100 * (1 - t['after']['rms'] / t['before']['rms']):.1f} % lower; noise floor "
+        f"{block['noise_floor']['tip_mm']:.4f} mm), orientation {r['before']['rms']:.4f} -> "
+        f"{r['after']['rms']:.4f} deg"
+    )
+    print(f"wrote {out}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``simulate-calibration`` and ``calibrate``."""
+    sim = sub.add_parser(
+        "simulate-calibration", help="poses and laser-tracker shots of a simulated as-built robot"
+    )
+    sim.add_argument("--robot", help="nominal stewart-robot/1 JSON (default: the shipped robot)")
+    sim.add_argument("--out", required=True, help="output folder")
+    sim.add_argument("--seed", type=int, default=1)
+    sim.add_argument("--poses", default="paper", help="paper | optimal | a poses.csv file")
+    sim.add_argument("--count", type=int, default=60, help="number of optimal poses")
+    sim.add_argument("--shots", type=int, default=3, help="repeated shots per ball")
+    sim.add_argument(
+        "--unmodeled",
+        choices=UNMODELED_LEVELS,
+        default="none",
+        help="errors outside the 48-parameter model",
+    )
+    sim.add_argument("--joint-error-mm", type=float, default=0.5)
+    sim.add_argument("--fixture-error-deg", type=float, default=0.3)
+    sim.set_defaults(handler=cmd_simulate)
+    cal = sub.add_parser("calibrate", help="identify a calibrated robot from measurements")
+    cal.add_argument("--robot", help="nominal stewart-robot/1 JSON (default: the shipped robot)")
+    cal.add_argument("--poses", required=True, help="poses.csv")
+    cal.add_argument("--measurements", required=True, help="measurements.csv")
+    cal.add_argument("--out", required=True, help="calibrated stewart-robot/1 JSON")
+    cal.add_argument("--method", choices=("lm", "pso"), default="lm")
+    cal.add_argument("--report", help="folder for the Markdown report and plots")
+    cal.add_argument("--folds", type=int, default=5, help="k-fold validation folds")
+    cal.add_argument("--seed", type=int, default=0)
+    cal.add_argument("--pso-particles", type=int, default=150)
+    cal.add_argument("--pso-iterations", type=int, default=3000)
+    cal.set_defaults(handler=cmd_calibrate)
