@@ -38,7 +38,7 @@ FD_STEP = 1e-6  # mm or rad: central differences, error ~ h^2, roundoff ~ eps / 
 
 
 def pose_delta(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
-    """6-vector pose errors ``[t_a - t_b, rotvec(R_a R_b^T)]`` (mm, rad), (..., 4, 4) -> (..., 6)."""
+    """Pose errors ``[t_a - t_b, rotvec(R_a R_b^T)]`` (mm, rad): (..., 4, 4) -> (..., 6)."""
     dR = T_a[..., :3, :3] @ np.swapaxes(T_b[..., :3, :3], -1, -2)
     shape = dR.shape[:-2]
     rotvec = Rotation.from_matrix(dR.reshape(-1, 3, 3)).as_rotvec().reshape(*shape, 3)

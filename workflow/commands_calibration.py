@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.data import read_poses, read_measurements, write_measurements, write_poses
+from calibration.data import read_measurements, read_poses, write_measurements, write_poses
 from calibration.pipeline import calibrate, sha256_files
 from calibration.poses import optimal_poses, paper_poses, pose_set_quality
 from calibration.report import calibration_block, write_report
