@@ -210,13 +210,16 @@ def write_poses(
     return atomic_write(path, write)
 
 
-def write_measurements(path: str | Path, rows: np.ndarray) -> Path:
-    """Write ``measurements.csv`` from rows ``(pose_id, ball, x_mm, y_mm, z_mm)`` atomically."""
+def write_measurements(path: str | Path, rows: np.ndarray, decimals: int = 6) -> Path:
+    """Write ``measurements.csv`` from rows ``(pose_id, ball, x_mm, y_mm, z_mm)`` atomically.
+
+    ``decimals`` of a millimetre: 6 (1 nm) is far below any tracker's noise.
+    """
 
     def write(f) -> None:
         w = csv.writer(f, lineterminator="\n")
         w.writerow(MEASUREMENT_COLUMNS)
         for pid, ball, x, y, z in rows:
-            w.writerow([int(pid), int(ball), f"{x:.6f}", f"{y:.6f}", f"{z:.6f}"])
+            w.writerow([int(pid), int(ball), *(f"{v:.{decimals}f}" for v in (x, y, z))])
 
     return atomic_write(path, write)

@@ -153,12 +153,29 @@ def _skew(w: np.ndarray) -> np.ndarray:
     return S
 
 
+def _adjoint(T: np.ndarray) -> np.ndarray:
+    """Adjoints of transforms (..., 4, 4) acting on spatial twists ``(v, omega)``, (..., 6, 6).
+
+    ``T Xi inv(T)`` has ``omega' = R omega`` and ``v' = R v + p x (R omega)``.
+    """
+    R, p = T[..., :3, :3], T[..., :3, 3]
+    Ad = np.zeros((*T.shape[:-2], 6, 6))
+    Ad[..., :3, :3] = R
+    Ad[..., 3:, 3:] = R
+    Ad[..., :3, 3:] = _skew(p) @ R
+    return Ad
+
+
 def _twists(robot: StewartRobot, T_base: np.ndarray, q: np.ndarray, extended: bool) -> np.ndarray:
-    """Spatial twist matrices ``Xi`` (dT = Xi T) of FK poses per kinematic parameter.
+    """Spatial twists ``(v, omega)`` (dT = Xi T) of FK poses per kinematic parameter.
+
+    Implicit function theorem on the leg equations ``f_i = |R p_i + t - b_i| - l_i = 0``:
+    the platform moves by ``[dt; omega] = -J_x^-1 df/dtheta`` (``t += dt``, ``R <- exp(omega) R``),
+    whose spatial twist is ``(dt - omega x t, omega)``.
 
     Returns
     -------
-    (K, P_kin, 4, 4) ndarray
+    (K, 6, P_kin) ndarray
         P_kin = 42, or 48 with the actuator scales.
     """
     p = robot.params
@@ -175,52 +192,53 @@ def _twists(robot: StewartRobot, T_base: np.ndarray, q: np.ndarray, extended: bo
         dfdtheta[:, i, 7 * i + 6] = -1.0
         if extended:
             dfdtheta[:, i, 42 + i] = -q[:, i]
-    xi = -np.linalg.solve(Jx, dfdtheta)  # (K, 6, n_kin): [v; omega] per parameter
-    v = np.swapaxes(xi[:, :3, :], 1, 2)
-    w = np.swapaxes(xi[:, 3:, :], 1, 2)
-    Xi = np.zeros((len(T_base), n_kin, 4, 4))
-    Xi[..., :3, :3] = _skew(w)
-    Xi[..., :3, 3] = v - np.cross(w, t[:, None, :])
-    return Xi
+    xi = -np.linalg.solve(Jx, dfdtheta)  # (K, 6, n_kin): [dt; omega] per parameter
+    omega = xi[:, 3:, :]
+    xi[:, :3, :] -= np.cross(omega, t[:, :, None], axis=1)
+    return xi
 
 
 def _fixture_twists(F: np.ndarray, euler_zyx: np.ndarray) -> np.ndarray:
-    """``Phi_j`` with ``dF = Phi_j F`` for the 6 fixture parameters (alpha, beta, gamma, n)."""
+    """Spatial twists ``phi_j`` (dF = Phi_j F) of the 6 fixture parameters, (6, 6) columns.
+
+    Angles rotate about the ZYX axes as they stand in frame A (``dR/dalpha = [z] R``,
+    ``dR/dbeta = [Rz y] R``, ``dR/dgamma = [Rz Ry x] R``) with the origin held: twist
+    ``(-w x n, w)``; offsets translate: ``(e_j, 0)``.
+    """
     a, b, _ = euler_zyx
     Rz = Rotation.from_euler("z", a).as_matrix()
     Ry = Rotation.from_euler("y", b).as_matrix()
     axes = np.array([[0.0, 0.0, 1.0], Rz @ [0.0, 1.0, 0.0], Rz @ Ry @ [1.0, 0.0, 0.0]])
-    Phi = np.zeros((6, 4, 4))
-    S = _skew(axes)
-    Phi[:3, :3, :3] = S
-    Phi[:3, :3, 3] = -S @ F[:3, 3]
-    Phi[3:, :3, 3] = np.eye(3)
-    return Phi
+    phi = np.zeros((6, 6))
+    phi[:3, :3] = -np.cross(axes, F[:3, 3]).T
+    phi[3:, :3] = axes.T
+    phi[:3, 3:] = np.eye(3)
+    return phi
 
 
 def analytic_jacobian(
     robot: StewartRobot, model: MotionModel, extended: bool = False
 ) -> np.ndarray:
-    """Analytic ``dY/dtheta``, (K, 6, P): implicit function theorem + fixture conjugation."""
+    """Analytic ``dY/dtheta``, (K, 6, P): implicit function theorem + fixture conjugation.
+
+    With spatial twists: kinematic columns move ``Y`` by ``Ad(inv(N) F inv(T_0)) (xi_k - xi_0)``;
+    fixture columns by ``Ad(inv(N)) (phi - Ad(M) phi)`` (from ``dM = Phi M - M Phi``). A twist
+    ``(v, omega)`` of ``Y`` changes its translation by ``v + omega x t_Y`` and its rotation by
+    ``omega``.
+    """
     T_k = _fk_base(robot, model.q_mm, model.seed_home_platform)
     T_0 = _fk_base(robot, model.q_home_mm[None], np.eye(4)[None])
-    Xi_k = _twists(robot, T_k, model.q_mm, extended)
-    Xi_0 = _twists(robot, T_0, model.q_home_mm[None], extended)
+    xi_k = _twists(robot, T_k, model.q_mm, extended)
+    xi_0 = _twists(robot, T_0, model.q_home_mm[None], extended)
     F = robot.params.T_fixture_platform()
-    F_inv = invert_transform(F)
+    N_inv = invert_transform(model.N)
     T0_inv = invert_transform(T_0[0])
-    M = F @ T0_inv @ T_k @ F_inv  # (K, 4, 4)
-    # Kinematic columns: dM = F inv(T_0) (Xi_k - Xi_0) T_k inv(F).
-    dM_kin = F @ T0_inv @ (Xi_k - Xi_0) @ (T_k @ F_inv)[:, None]
-    Phi = _fixture_twists(F, robot.params.fixture_euler_zyx)
-    dM_fix = Phi[None] @ M[:, None] - M[:, None] @ Phi[None]
-    n_kin = dM_kin.shape[1]
-    dM = np.concatenate([dM_kin[:, :42], dM_fix, dM_kin[:, 42:]], axis=1)
-    N, N_inv = model.N, invert_transform(model.N)
-    dY = N_inv @ dM @ N
-    Y = N_inv @ M @ N
-    dphi_skew = dY[..., :3, :3] @ np.swapaxes(Y[:, None, :3, :3], -1, -2)
-    dphi = np.stack([dphi_skew[..., 2, 1], dphi_skew[..., 0, 2], dphi_skew[..., 1, 0]], axis=-1)
-    J = np.concatenate([dY[..., :3, 3], dphi], axis=-1)  # (K, P, 6)
-    assert J.shape[1] == n_kin + 6
-    return np.swapaxes(J, 1, 2)
+    M = F @ T0_inv @ T_k @ invert_transform(F)  # (K, 4, 4)
+    Y = N_inv @ M @ model.N
+    kin = _adjoint(N_inv @ F @ T0_inv) @ (xi_k - xi_0)  # (K, 6, n_kin)
+    phi = _fixture_twists(F, robot.params.fixture_euler_zyx)
+    fix = _adjoint(N_inv) @ (phi[None] - _adjoint(M) @ phi[None])  # (K, 6, 6)
+    twist = np.concatenate([kin[:, :, :42], fix, kin[:, :, 42:]], axis=2)
+    v, omega = twist[:, :3, :], twist[:, 3:, :]
+    dt = v + np.cross(omega, Y[:, :3, 3][:, :, None], axis=1)
+    return np.concatenate([dt, omega], axis=1)

@@ -18,12 +18,14 @@ so a residual of 1 is one standard deviation of measurement noise.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
+from threadpoolctl import threadpool_limits
 
 from calibration.error_model import (
     MotionModel,
@@ -39,6 +41,7 @@ from calibration.pso import particle_swarm
 from robot.errors import InputError
 from robot.model import StewartRobot
 
+LM_TOLERANCE = 1e-8  # relative step and cost change: far below the noise
 PSO_BOUND_SCALED = 3.0  # +/- 3 mm, +/- 0.03 rad, +/- 0.3 % per parameter
 
 
@@ -103,6 +106,19 @@ def _require_rank(rank: int, expected: int, k: int) -> None:
         )
 
 
+def single_threaded_blas(fn: Callable) -> Callable:
+    """Run ``fn`` with one BLAS thread: the matrices here are small (hundreds x tens), and
+    OpenBLAS's thread start-up costs more than it saves (measured: LM 5x faster on 2 cores)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with threadpool_limits(limits=1, user_api="blas"):
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+@single_threaded_blas
 def identify_lm(
     nominal: StewartRobot,
     data: CalibrationData,
@@ -143,9 +159,9 @@ def identify_lm(
         method="trf",
         loss="soft_l1" if robust else "linear",
         f_scale=3.0,
-        xtol=1e-12,
-        ftol=1e-12,
-        gtol=1e-12,
+        xtol=LM_TOLERANCE,
+        ftol=LM_TOLERANCE,
+        gtol=LM_TOLERANCE,
         max_nfev=max_nfev,
     )
     theta = theta0 + B @ sol.x
@@ -169,6 +185,7 @@ def identify_lm(
     )
 
 
+@single_threaded_blas
 def identify_pso(
     nominal: StewartRobot,
     data: CalibrationData,

@@ -57,8 +57,8 @@ class UnmodeledErrors:
     @classmethod
     def paper_like(cls) -> UnmodeledErrors:
         """Errors large enough for the paper's regime (about 1 mm -> 0.5 mm after calibration):
-        0.5 % lead error, 0.2 mm joint play, 10 um/N legs."""
-        return cls(actuator_scale_sd=5e-3, clearance_mm=0.2, compliance_mm_per_n=1e-2)
+        0.8 % lead error, 0.12 mm joint play, 10 um/N legs."""
+        return cls(actuator_scale_sd=8e-3, clearance_mm=0.12, compliance_mm_per_n=1e-2)
 
 
 @dataclass(frozen=True, eq=False)

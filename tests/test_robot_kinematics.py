@@ -135,3 +135,21 @@ def test_fk_bad_input(robot):
         forward_kinematics(robot, np.zeros(5))
     with pytest.raises(InputError, match="seed"):
         forward_kinematics(robot, np.zeros(6), seed="magic")
+
+
+def test_actuator_scale_round_trip_and_file(tmp_path, robot):
+    import dataclasses
+
+    from robot.io import load_robot, save_robot
+
+    scaled = dataclasses.replace(robot, actuator_scale=np.array([2e-3, -1e-3, 0, 5e-3, 0, -4e-3]))
+    pose, _ = workspace_samples(robot, 200, np.random.default_rng(2))
+    T = pose_to_matrix(pose)
+    q = inverse_kinematics(scaled, T)
+    q_plain = inverse_kinematics(robot, T)
+    # The same leg length needs a smaller displacement on a leg that overshoots.
+    np.testing.assert_allclose(q * (1 + scaled.actuator_scale), q_plain, atol=1e-9)
+    result = forward_kinematics(scaled, q, seed="home")
+    assert pose_error(result.T_home_platform, T)[0].max() < 1e-9
+    back = load_robot(save_robot(scaled, tmp_path / "s.json"))
+    np.testing.assert_array_equal(back.actuator_scale, scaled.actuator_scale)

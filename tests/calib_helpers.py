@@ -1,0 +1,32 @@
+"""Helpers for calibration tests: simulated benches written as the real CSV files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from calibration.data import read_measurements, read_poses, write_measurements, write_poses
+from phantoms.as_built import make_as_built
+from phantoms.calibration_bench import run_bench
+from phantoms.laser_tracker import LaserTracker, random_placement
+
+
+def simulate(
+    robot, poses, folder: Path, seed: int = 5, noise: bool = True, shots: int = 3, unmodeled=None
+):
+    """Write poses.csv and measurements.csv of a simulated as-built robot; return (truth, paths)."""
+    as_built = make_as_built(robot, seed, unmodeled=unmodeled)
+    rng = np.random.default_rng(seed + 100)
+    tracker = random_placement(rng)
+    if not noise:
+        tracker = LaserTracker(tracker.T_laser_base, mpe_constant_mm=0.0, mpe_per_m_mm=0.0)
+    bench = run_bench(robot, as_built, tracker, poses, rng, shots=shots)
+    folder.mkdir(parents=True, exist_ok=True)
+    p = write_poses(folder / "poses.csv", bench.pose_id, bench.pose)
+    m = write_measurements(folder / "measurements.csv", bench.rows, decimals=6 if noise else 10)
+    return as_built, p, m
+
+
+def load(p, m):
+    return read_poses(p), read_measurements(m)

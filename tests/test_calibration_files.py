@@ -1,0 +1,219 @@
+"""The calibration CSVs and commands: every bad input the issue names, and the end-to-end run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from calib_helpers import load, simulate
+from calibration.data import read_measurements, read_poses
+from calibration.identify import identify_lm
+from calibration.pipeline import build_data
+from calibration.poses import paper_poses
+from robot.errors import InputError
+from robot.io import load_robot
+from workflow.cli import main
+
+
+@pytest.fixture(scope="module")
+def bench(robot, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("bench")
+    truth, p, m = simulate(robot, paper_poses(robot), folder, seed=21)
+    return truth, p, m
+
+
+def lines(path):
+    return path.read_text().splitlines()
+
+
+def write(tmp_path, name, text_lines):
+    path = tmp_path / name
+    path.write_text("\n".join(text_lines) + "\n")
+    return path
+
+
+def test_missing_home_pose(tmp_path, bench):
+    _, p, _ = bench
+    rows = [line for line in lines(p) if not line.startswith("0,")]
+    with pytest.raises(InputError, match="home pose with pose_id 0"):
+        read_poses(write(tmp_path, "p.csv", rows))
+
+
+def test_missing_balls_exclude_the_pose(robot, tmp_path, bench):
+    _, p, m = bench
+    rows = [
+        ln
+        for ln in lines(m)
+        if not (ln.startswith("5,2,") or ln.startswith("7,1,") or ln.startswith("7,3,"))
+    ]
+    _, measured, _, _ = build_data(
+        robot, read_poses(p), read_measurements(write(tmp_path, "m.csv", rows))
+    )
+    reasons = {e.pose_id: e.reason for e in measured.excluded}
+    assert reasons[5] == "ball 2 missing" and reasons[7] == "ball 1 and 3 missing"
+    assert 5 not in measured.pose_id and 6 in measured.pose_id
+
+
+@pytest.mark.parametrize(
+    ("bad", "needle"),
+    [("abc", "x_mm: expected a number, got 'abc'"), ("nan", "x_mm: expected a finite number")],
+)
+def test_text_or_nan_in_a_number_column(tmp_path, bench, bad, needle):
+    _, _, m = bench
+    rows = lines(m)
+    parts = rows[4].split(",")
+    parts[2] = bad
+    rows[4] = ",".join(parts)
+    path = write(tmp_path, "m.csv", rows)
+    with pytest.raises(InputError) as err:
+        read_measurements(path)
+    assert f"{path}:5" in str(err.value) and needle in str(err.value)
+
+
+def test_text_in_a_pose_column(tmp_path, bench):
+    _, p, _ = bench
+    rows = lines(p)
+    parts = rows[3].split(",")
+    parts[4] = "ten"
+    rows[3] = ",".join(parts)
+    with pytest.raises(InputError, match=r"p.csv:4: alpha_deg: expected a number"):
+        read_poses(write(tmp_path, "p.csv", rows))
+
+
+def test_duplicates_are_repeated_shots_only_for_the_same_pose_and_ball(tmp_path, bench):
+    _, p, m = bench
+    shots = read_measurements(m)
+    assert np.all(shots.shots == 3)  # three shots per (pose, ball) averaged
+    rows = lines(m)
+    doubled = read_measurements(write(tmp_path, "m.csv", rows + rows[1:2]))  # (0, ball 1) again
+    assert doubled.shots[0, 0] == 4 and doubled.shots[0, 1] == 3 and doubled.shots[1, 0] == 3
+    prow = lines(p)
+    with pytest.raises(InputError, match="unique pose ids"):
+        read_poses(write(tmp_path, "p.csv", [*prow, prow[2]]))
+
+
+def test_metres_given_as_mm(robot, tmp_path, bench):
+    _, p, m = bench
+    rows = lines(m)
+    scaled = [rows[0]] + [
+        ",".join(r.split(",")[:2] + [f"{float(v) / 1000:.9f}" for v in r.split(",")[2:]])
+        for r in rows[1:]
+    ]
+    with pytest.raises(InputError, match=r"metres given as mm"):
+        build_data(robot, read_poses(p), read_measurements(write(tmp_path, "m.csv", scaled)))
+
+
+def test_mis_seated_ball_is_flagged_and_excluded(robot, tmp_path, bench):
+    _, p, m = bench
+    shots = read_measurements(m)
+    balls = shots.balls.copy()
+    balls[12, 2] += np.array([1.0, 0.0, 0.0])  # ball 3 of pose 12 sits 1 mm off
+    import dataclasses
+
+    shots = dataclasses.replace(shots, balls=balls)
+    _, measured, _, _ = build_data(robot, read_poses(p), shots)
+    reason = {e.pose_id: e.reason for e in measured.excluded}[12]
+    assert "mis-seated" in reason and 12 not in measured.pose_id
+
+
+def test_swapped_balls_are_named(robot, tmp_path, bench):
+    import dataclasses
+
+    _, p, m = bench
+    shots = read_measurements(m)
+    balls = shots.balls.copy()
+    balls[9, [1, 2]] = balls[9, [2, 1]]
+    _, measured, _, _ = build_data(robot, read_poses(p), dataclasses.replace(shots, balls=balls))
+    assert "balls 2 and 3 look swapped" in {e.pose_id: e.reason for e in measured.excluded}[9]
+
+
+def test_too_few_poses_is_refused_with_the_number_needed(robot, tmp_path, bench):
+    _, p, m = bench
+    data, _, _, _ = build_data(robot, *load(p, m))
+    with pytest.raises(InputError, match=r"identifiable rank 36 \(at least 7"):
+        identify_lm(robot, data.subset(np.arange(4)))
+
+
+def test_measured_pose_outside_limits_is_kept_with_a_warning(robot, tmp_path, bench):
+    _, p, m = bench
+    rows = lines(p)
+    parts = rows[5].split(",")
+    commanded = float(parts[4])
+    parts[4] = "25.0"  # the file claims alpha 25 deg was commanded
+    rows[5] = ",".join(parts)
+    _, measured, _, _ = build_data(
+        robot, read_poses(write(tmp_path, "p.csv", rows)), read_measurements(m)
+    )
+    assert 4 in measured.pose_id
+    assert any("pose_id 4 is outside the robot's limits" in w for w in measured.warnings)
+    del commanded
+
+
+def test_unknown_robot_format_is_refused(tmp_path, bench, capsys):
+    _, p, m = bench
+    bad = tmp_path / "r.json"
+    bad.write_text(json.dumps({"format": "stewart-robot/2"}))
+    code = main(
+        [
+            "calibrate",
+            "--robot",
+            str(bad),
+            "--poses",
+            str(p),
+            "--measurements",
+            str(m),
+            "--out",
+            str(tmp_path / "c.json"),
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and "format: expected 'stewart-robot/1'" in err
+    assert not (tmp_path / "c.json").exists()
+
+
+def test_simulate_and_calibrate_commands_end_to_end(tmp_path, capsys):
+    out = tmp_path / "sim"
+    assert main(["simulate-calibration", "--out", str(out), "--seed", "4"]) == 0
+    for name in ("poses.csv", "measurements.csv", "truth.json"):
+        assert (out / name).exists()
+    assert len(lines(out / "poses.csv")) == 62  # header + home + 24 + 36
+    truth = load_robot(out / "truth.json")
+    code = main(
+        [
+            "calibrate",
+            "--poses",
+            str(out / "poses.csv"),
+            "--measurements",
+            str(out / "measurements.csv"),
+            "--out",
+            str(tmp_path / "C.json"),
+            "--report",
+            str(tmp_path / "report"),
+            "--folds",
+            "3",
+        ]
+    )
+    stdout = capsys.readouterr().out
+    assert code == 0 and "held-out tool-tip error" in stdout
+    calibrated = load_robot(tmp_path / "C.json")
+    block = json.loads((tmp_path / "C.json").read_text())["calibration"]
+    assert block["rank"] == 36 and len(block["poses_used"]) == 60
+    assert len(block["data_sha256"]) == 64
+    after, before = (block["heldout_tip_error_mm"][k]["rms"] for k in ("after", "before"))
+    assert after < 0.1 * before
+    assert set(block["parameter_sd"]) >= {"l0_1_mm", "fixture_n3_mm"}
+    assert (tmp_path / "report" / "report.md").exists()
+    assert (tmp_path / "report" / "translation_error.png").stat().st_size > 10_000
+    # The calibrated guide tube stays on the tool interface (the gauge-invariant definition):
+    # in the calibrated fixture frame it sits where the design put it.
+    from calibration.validation import tool_tip_fixture
+    from robot.default import default_robot
+    from robot.transforms import transform_points
+
+    tip_cal = transform_points(
+        calibrated.params.T_fixture_platform(), calibrated.guide.tip_platform[None]
+    )[0]
+    np.testing.assert_allclose(tip_cal, tool_tip_fixture(default_robot()), atol=1e-9)
+    assert np.abs(calibrated.params.to_vector() - truth.params.to_vector()).max() > 0

@@ -1,0 +1,204 @@
+"""Measurement scheme, error model, identifiability and identification on simulated data."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from calib_helpers import load, simulate
+from calibration.error_model import (
+    analytic_jacobian,
+    motion_model,
+    numerical_jacobian,
+    predicted_fixture_motion,
+)
+from calibration.identifiability import analyse, gauge_report, identifiable_fraction
+from calibration.identify import identify_lm, identify_pso
+from calibration.measurement import fixture_frame
+from calibration.pipeline import build_data, calibrate
+from calibration.poses import cones, optimal_poses, paper_poses, pose_set_quality, union_jack
+from calibration.pso import particle_swarm
+from robot.learned_seed import workspace_samples
+from robot.limits import limit_state
+from robot.transforms import invert_transform, pose_error, pose_to_matrix, transform_points
+
+
+@pytest.fixture(scope="module")
+def paper(robot):
+    return paper_poses(robot)
+
+
+def test_paper_pattern_is_24_translations_and_36_cone_orientations(robot, paper):
+    uj, cn = union_jack(robot), cones(robot)
+    assert uj.shape == (24, 6) and cn.shape == (36, 6)
+    np.testing.assert_allclose(uj[:, 2:], 0.0)  # in the platform plane
+    assert len(set(np.round(np.arctan2(uj[:, 1], uj[:, 0]), 6))) == 8
+    assert len(set(np.round(np.linalg.norm(uj[:, :2], axis=1), 6))) == 3
+    np.testing.assert_allclose(cn[:, :3], 0.0)
+    tilt = np.rad2deg(np.arccos(pose_to_matrix(cn)[:, 2, 2]))
+    np.testing.assert_allclose(np.unique(np.round(tilt, 6)), [6.0, 12.0, 18.0])
+    assert limit_state(robot, pose_to_matrix(paper)).ok.all()
+
+
+def test_fixture_frame_definition():
+    balls = np.array([[10.0, 5.0, 1.0], [90.0, 5.0, 1.0], [40.0, 65.0, 1.0]])
+    T = fixture_frame(balls)
+    np.testing.assert_allclose(T[:3, 3], balls[0])
+    np.testing.assert_allclose(T[:3, 0], [1, 0, 0], atol=1e-15)
+    np.testing.assert_allclose(T[:3, 2], [0, 0, 1], atol=1e-15)
+    np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-15)
+
+
+def test_measured_motion_equals_commanded_for_a_perfect_robot(robot, paper, tmp_path):
+    """A robot built exactly to its design, noise-free tracker: eqs. 2-10 return the commands."""
+    from calibration.data import write_measurements, write_poses
+    from phantoms.as_built import AsBuiltRobot, UnmodeledErrors
+    from phantoms.calibration_bench import run_bench
+    from phantoms.laser_tracker import LaserTracker, random_placement
+
+    rng = np.random.default_rng(0)
+    tracker = LaserTracker(random_placement(rng).T_laser_base, 0.0, 0.0)
+    bench = run_bench(robot, AsBuiltRobot(robot, UnmodeledErrors()), tracker, paper, rng)
+    write_poses(tmp_path / "p.csv", bench.pose_id, bench.pose)
+    write_measurements(tmp_path / "m.csv", bench.rows, decimals=10)
+    data, measured, _, _ = build_data(robot, *load(tmp_path / "p.csv", tmp_path / "m.csv"))
+    dt, dr = pose_error(measured.Y, pose_to_matrix(paper[1:]))
+    assert dt.max() < 1e-8 and dr.max() < 1e-10  # mm, rad (CSV rounding to 1e-10 mm)
+
+
+def test_scheme_equals_direct_composition(robot):
+    """Paper eq. 5 and 10 written out against the 4x4 chain inv(N) inv(A) A' N."""
+    rng = np.random.default_rng(4)
+    T_laser_fixture = pose_to_matrix(
+        np.column_stack([rng.uniform(-500, 500, (2, 3)), rng.uniform(-1, 1, (2, 3))])
+    )
+    balls = np.stack([transform_points(T, robot.fixture_balls) for T in T_laser_fixture])
+    A, A2 = fixture_frame(balls)
+    N = robot.params.T_fixture_platform()
+    R_AB, P_AB = N[:3, :3], N[:3, 3]
+    # eq. 5: R_BB' = R_AB^-1 R_OA^-1 R_OA' R_A'B'
+    R = R_AB.T @ A[:3, :3].T @ A2[:3, :3] @ R_AB
+    # eq. 10: P_BB' = R_OB^-1 (P_OA' + R_OA' P_A'B' - P_OA - R_OA P_AB)
+    R_OB = A[:3, :3] @ R_AB
+    P = R_OB.T @ (A2[:3, 3] + A2[:3, :3] @ P_AB - A[:3, 3] - A[:3, :3] @ P_AB)
+    Y = invert_transform(N) @ invert_transform(A) @ A2 @ N
+    np.testing.assert_allclose(Y[:3, :3], R, atol=1e-12)
+    np.testing.assert_allclose(Y[:3, 3], P, atol=1e-9)
+    np.testing.assert_allclose(T_laser_fixture[0], A, atol=1e-9)
+
+
+def test_numerical_jacobian_matches_analytic(perturbed_robot, paper, robot):
+    model = motion_model(robot, paper[1:])
+    for extended in (False, True):
+        Jn = numerical_jacobian(perturbed_robot, model, extended)
+        Ja = analytic_jacobian(perturbed_robot, model, extended)
+        assert Ja.shape == (60, 6, 54 if extended else 48)
+        np.testing.assert_allclose(Jn, Ja, rtol=0, atol=1e-6)  # mm/mm, rad/mm, ... per unit
+
+
+def test_rank_is_36_and_the_12_gauge_directions_are_named(perturbed_robot, paper, robot):
+    J = analytic_jacobian(perturbed_robot, motion_model(robot, paper[1:]))
+    ident = analyse(J)
+    assert ident.rank == 36 and ident.gauge.shape == (48, 12)
+    assert ident.singular_values[36] < 1e-9 * ident.singular_values[0]
+    report = gauge_report(ident, perturbed_robot.params.to_vector())
+    assert len(report) == 12
+    assert all(frac > 1 - 1e-6 for _, frac in report)
+    assert "base joints" in report[0][0] and "fixture" in report[-1][0]
+    fractions = identifiable_fraction(ident, False)
+    assert all(fractions[f"l0_{i}_mm"] > 1 - 1e-9 for i in range(1, 7))  # leg offsets alone
+    assert fractions["b1_x_mm"] < 0.99  # a base joint trades against the base frame
+    ext = analyse(analytic_jacobian(perturbed_robot, motion_model(robot, paper[1:]), True))
+    assert ext.rank == 42
+
+
+def test_optimal_poses_beat_the_paper_pattern_on_o1(robot, paper):
+    opt = optimal_poses(robot, 60, candidates=600, seed=1)
+    assert opt.shape == (61, 6) and np.allclose(opt[0], 0)
+    assert limit_state(robot, pose_to_matrix(opt)).ok.all()
+    rank_p, o1_p, cond_p = pose_set_quality(robot, paper)
+    rank_o, o1_o, cond_o = pose_set_quality(robot, opt)
+    assert rank_p == rank_o == 36
+    assert o1_o > 1.5 * o1_p and cond_o < cond_p
+
+
+def fresh_motions(truth, identified, nominal, n=40):
+    pose, _ = workspace_samples(nominal, n, np.random.default_rng(77))
+    model = motion_model(nominal, pose)
+    return predicted_fixture_motion(truth, model), predicted_fixture_motion(identified, model)
+
+
+def test_noise_free_recovery_of_gauge_invariant_motions(robot, paper, tmp_path):
+    truth, p, m = simulate(robot, paper, tmp_path, seed=12, noise=False)
+    data, _, _, _ = build_data(robot, *load(p, m))
+    data = dataclasses.replace(data, pose_sigma=np.full(6, 1e-3))
+    fit = identify_lm(robot, data, robust=False)
+    M_true, M_fit = fresh_motions(truth.truth, fit.robot, robot)
+    dt, dr = pose_error(M_true, M_fit)
+    assert dt.max() < 1e-6 and dr.max() < 1e-6  # mm, rad on poses never measured
+    # The parameters themselves differ from the truth by a gauge motion only.
+    diff = fit.robot.params.to_vector() - truth.truth.params.to_vector()
+    assert np.abs(diff).max() > 1e-3
+
+
+def test_noisy_lm_reaches_the_noise_floor(robot, paper, tmp_path):
+    _, p, m = simulate(robot, paper, tmp_path, seed=3)
+    out = calibrate(robot, *load(p, m), method="lm", folds=4, try_extended=False)
+    rms = lambda a: float(np.sqrt(np.mean(a**2)))  # noqa: E731
+    assert rms(out.heldout_after_mm) < 0.1 * rms(out.heldout_before_mm)
+    assert rms(out.heldout_after_mm) < 3.0 * out.noise_tip_mm
+    assert out.identification.seconds < 30  # sanity, not a benchmark
+
+
+def test_lm_is_robust_to_an_outlier_pose(robot, paper, tmp_path):
+    from calibration.data import read_measurements
+
+    truth, p, m = simulate(robot, paper, tmp_path, seed=8)
+    shots = read_measurements(m)
+    balls = shots.balls.copy()
+    balls[10] += np.array([0.8, -0.5, 0.3])  # the whole fixture bumped: distances unchanged
+    shots = dataclasses.replace(shots, balls=balls)
+    from calibration.data import read_poses
+
+    data, _, _, _ = build_data(robot, read_poses(p), shots)
+    robust = identify_lm(robot, data, robust=True)
+    plain = identify_lm(robot, data, robust=False)
+    M_true, M_r = fresh_motions(truth.truth, robust.robot, robot)
+    _, M_p = fresh_motions(truth.truth, plain.robot, robot)
+    err_r = pose_error(M_true, M_r)[0].max()
+    err_p = pose_error(M_true, M_p)[0].max()
+    assert err_r < 0.5 * err_p
+
+
+def test_pso_solves_a_small_convex_problem():
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(20, 4))
+    x_true = np.array([0.5, -1.0, 0.25, 2.0])
+    b = A @ x_true
+    result = particle_swarm(
+        lambda X: np.linalg.norm(b - X @ A.T, axis=1),
+        -np.full(4, 3.0),
+        np.full(4, 3.0),
+        rng,
+        particles=40,
+        iterations=400,
+    )
+    np.testing.assert_allclose(result.x, x_true, atol=1e-4)
+    assert np.all(np.diff(result.history) <= 0)
+
+
+def test_pso_loop_reduces_the_error(robot, paper, tmp_path):
+    from calibration.validation import model_errors, tool_tip_fixture
+
+    _, p, m = simulate(robot, paper, tmp_path, seed=4)
+    data, _, _, _ = build_data(robot, *load(p, m))
+    fit = identify_pso(
+        robot, data, np.random.default_rng(1), particles=40, iterations=300, max_loops=3
+    )
+    tip = tool_tip_fixture(robot)
+    before = model_errors(robot, data, tip)[0]
+    after = model_errors(fit.robot, data, tip)[0]
+    assert np.sqrt(np.mean(after**2)) < 0.5 * np.sqrt(np.mean(before**2))
+    assert fit.cost_history[-1] < fit.cost_history[0]
