@@ -63,7 +63,7 @@ def test_measured_motion_equals_commanded_for_a_perfect_robot(robot, paper, tmp_
     bench = run_bench(robot, AsBuiltRobot(robot, UnmodeledErrors()), tracker, paper, rng)
     write_poses(tmp_path / "p.csv", bench.pose_id, bench.pose)
     write_measurements(tmp_path / "m.csv", bench.rows, decimals=10)
-    data, measured, _, _ = build_data(robot, *load(tmp_path / "p.csv", tmp_path / "m.csv"))
+    _, measured, _, _ = build_data(robot, *load(tmp_path / "p.csv", tmp_path / "m.csv"))
     dt, dr = pose_error(measured.Y, pose_to_matrix(paper[1:]))
     assert dt.max() < 1e-8 and dr.max() < 1e-10  # mm, rad (CSV rounding to 1e-10 mm)
 
