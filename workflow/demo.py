@@ -87,11 +87,58 @@ def robot_section(out: Path, seed: int) -> dict:
     }
 
 
+def calibration_section(out: Path, seed: int) -> dict:
+    """Simulate the laser-tracker calibration of an as-built robot and calibrate it (LM)."""
+    from calibration.data import read_measurements, read_poses, write_measurements, write_poses
+    from calibration.pipeline import calibrate, sha256_files
+    from calibration.poses import optimal_poses
+    from calibration.report import calibration_block, write_report
+    from phantoms.as_built import make_as_built
+    from phantoms.calibration_bench import run_bench
+    from phantoms.laser_tracker import random_placement
+    from robot.io import robot_to_dict
+
+    nominal = default_robot()
+    folder = out / "calibration"
+    folder.mkdir(exist_ok=True)
+    progress("calibration: choosing 60 observability-optimal poses")
+    poses = optimal_poses(nominal, 60, seed=seed)
+    as_built = make_as_built(nominal, seed)
+    rng = np.random.default_rng(seed)
+    bench = run_bench(nominal, as_built, random_placement(rng), poses, rng)
+    p = write_poses(folder / "poses.csv", bench.pose_id, bench.pose)
+    m = write_measurements(folder / "measurements.csv", bench.rows)
+    write_json(folder / "truth.json", robot_to_dict(as_built.truth))
+    progress("calibration: identifying (LM, 5-fold validation, extended model tried)")
+    outcome = calibrate(nominal, read_poses(p), read_measurements(m), method="lm", seed=seed)
+    block = calibration_block(
+        outcome, sha256_files(p, m), {"poses": str(p), "measurements": str(m)}
+    )
+    data = robot_to_dict(outcome.robot)
+    data["calibration"] = block
+    write_json(out / "calibrated_robot.json", data)
+    write_report(outcome, folder, block)
+    return {
+        "poses": len(block["poses_used"]),
+        "rank": block["rank"],
+        "model": block["model"],
+        "tip_before_mm": block["heldout_tip_error_mm"]["before"]["rms"],
+        "tip_after_mm": block["heldout_tip_error_mm"]["after"]["rms"],
+        "deg_before": block["heldout_orientation_error_deg"]["before"]["rms"],
+        "deg_after": block["heldout_orientation_error_deg"]["after"]["rms"],
+        "noise_floor_mm": block["noise_floor"]["tip_mm"],
+        "seconds": block["seconds"],
+    }
+
+
 def run_demo(args: argparse.Namespace) -> int:
     """Run the demo; writes ``--out`` and prints a summary."""
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    summary = {"robot": robot_section(out, args.seed)}
+    summary = {
+        "robot": robot_section(out, args.seed),
+        "calibration": calibration_section(out, args.seed),
+    }
     write_json(out / "demo.json", summary)
     r = summary["robot"]
     print(f"robot: {r['robot']}")
@@ -110,7 +157,20 @@ def run_demo(args: argparse.Namespace) -> int:
             )
         else:
             print(f"    {g['trajectory']:<34} refused: {g['reason']}")
-    print(f"wrote {out / 'robot.json'} and {out / 'demo.json'}")
+    c = summary["calibration"]
+    print(
+        f"calibration: {c['poses']} laser-tracker poses of a simulated as-built robot, rank "
+        f"{c['rank']}/48, model {c['model']}, identified in {c['seconds']:.2f} s"
+    )
+    print(
+        f"  held-out tool-tip error RMS {c['tip_before_mm']:.3f} -> {c['tip_after_mm']:.4f} mm "
+        f"(noise floor {c['noise_floor_mm']:.4f} mm), orientation {c['deg_before']:.3f} -> "
+        f"{c['deg_after']:.4f} deg"
+    )
+    print(
+        f"wrote {out / 'robot.json'}, {out / 'calibrated_robot.json'}, "
+        f"{out / 'calibration' / 'report.md'} and {out / 'demo.json'}"
+    )
     return 0
 
 
