@@ -34,7 +34,7 @@ def join_negative_values(argv: Sequence[str]) -> list[str]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand registered."""
-    from workflow import commands_calibration, commands_robot
+    from workflow import commands_calibration, commands_phantom, commands_robot
 
     parser = argparse.ArgumentParser(
         prog="spine-nav",
@@ -43,6 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     commands_robot.register(sub)
     commands_calibration.register(sub)
+    commands_phantom.register(sub)
     return parser
 
 

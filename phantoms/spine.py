@@ -1,0 +1,313 @@
+"""The synthetic pig spine: levels L1-L6 posed along a gently curved spine, on a base plate
+with fiducial spheres, a patient reference array clamped to a spinous process, and the robot's
+marker array geometry. Writes meshes (STL and PLY), ground truth JSON and marker files.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import itertools
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from phantoms import markers
+from phantoms.vertebra import (
+    LEVELS,
+    VertebraDims,
+    canal_center,
+    grid_size,
+    mesh_vertebra,
+    pedicle_truth,
+    varied_dims,
+)
+from robot.errors import InputError
+from robot.files import write_json, write_text
+from robot.transforms import make_transform, transform_points
+
+DISC_MM = 4.0
+MAX_RESOLUTION_MM = 0.5
+MEMORY_LIMIT_BYTES = 8 * 1024**3
+BYTES_PER_SAMPLE = 40  # volume, block repeats, marching cubes and SDF temporaries (measured)
+TRUTH_FORMAT = "phantom-truth/1"
+
+
+def parse_levels(text: str, source: str = "--levels") -> list[str]:
+    """``"L1-L6"``, ``"L2-L4"`` or ``"L3"`` into a list of level names."""
+    parts = [p.strip().upper() for p in text.split("-")]
+    if len(parts) not in (1, 2) or any(p not in LEVELS for p in parts):
+        raise InputError(
+            source,
+            "levels",
+            f"a level or a range of {LEVELS[0]}..{LEVELS[-1]} such as L2-L4",
+            repr(text),
+        )
+    first, last = LEVELS.index(parts[0]), LEVELS.index(parts[-1])
+    if last < first:
+        raise InputError(
+            source, "levels", "a cranial-to-caudal range such as L2-L4", f"{text!r} runs backwards"
+        )
+    return list(LEVELS[first : last + 1])
+
+
+def memory_estimate(dims: list[VertebraDims], resolution_mm: float) -> int:
+    """Peak bytes to mesh the largest vertebra at a resolution."""
+    return max(grid_size(d, resolution_mm) for d in dims) * BYTES_PER_SAMPLE
+
+
+def check_resolution(dims: list[VertebraDims], resolution_mm: float) -> None:
+    """Refuse a resolution coarser than 0.5 mm or one that would exhaust memory."""
+    if not (np.isfinite(resolution_mm) and 0.0 < resolution_mm <= MAX_RESOLUTION_MM):
+        raise InputError(
+            "--resolution",
+            "resolution_mm",
+            f"a grid spacing in (0, {MAX_RESOLUTION_MM}] mm",
+            str(resolution_mm),
+        )
+    need = memory_estimate(dims, resolution_mm)
+    if need > MEMORY_LIMIT_BYTES:
+        raise InputError(
+            "--resolution",
+            "resolution_mm",
+            f"a grid that fits in {MEMORY_LIMIT_BYTES / 1024**3:.0f} GiB",
+            f"{resolution_mm} mm needs about {need / 1024**3:.0f} GiB per vertebra",
+        )
+
+
+def level_poses(dims: list[VertebraDims], rng: np.random.Generator) -> list[np.ndarray]:
+    """``T_ct_level`` of each level: stacked caudally (-z) with discs, a gentle curve, jitter."""
+    heights = [2 * d.body_half_height for d in dims]
+    centres = -np.cumsum([0.0] + [0.5 * (a + b) + DISC_MM for a, b in itertools.pairwise(heights)])
+    centres -= centres.mean()
+    poses = []
+    for k, z in enumerate(centres):
+        s = (k - (len(dims) - 1) / 2.0) / max(len(dims), 1)
+        angle = np.deg2rad(6.0 * s + rng.normal(0.0, 1.0))  # slight kyphosis and variation
+        yaw = np.deg2rad(rng.normal(0.0, 1.0))
+        c, sn = np.cos(angle), np.sin(angle)
+        Rx = np.array([[1, 0, 0], [0, c, -sn], [0, sn, c]])
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        Ry = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+        t = np.array([rng.normal(0.0, 0.5), 4.0 * s**2 + rng.normal(0.0, 0.5), z])
+        poses.append(make_transform(Ry @ Rx, t))
+    return poses
+
+
+@dataclass(frozen=True)
+class LevelResult:
+    """One meshed level, in the ct frame."""
+
+    name: str
+    dims: VertebraDims
+    T_ct_level: np.ndarray
+    outer: trimesh.Trimesh
+    inner: trimesh.Trimesh
+    truth: dict
+
+
+def _build_level(args: tuple[str, VertebraDims, np.ndarray, float]) -> LevelResult:
+    name, dims, T, res = args
+    meshes = mesh_vertebra(dims, res)
+    outer = meshes.outer.copy()
+    inner = meshes.inner.copy()
+    outer.apply_transform(T)
+    inner.apply_transform(T)
+    R = T[:3, :3]
+    peds = []
+    for p in pedicle_truth(dims):
+        peds.append(
+            {
+                "side": p.side,
+                "isthmus_center_mm": transform_points(T, p.isthmus_center[None])[0].tolist(),
+                "axis": (R @ p.axis).tolist(),
+                "isthmus_width_mm": p.isthmus_width,
+                "isthmus_height_mm": p.isthmus_height,
+                "entry_mm": transform_points(T, p.entry[None])[0].tolist(),
+                "anterior_cortex_mm": transform_points(T, p.anterior_cortex[None])[0].tolist(),
+                "cortex_to_cortex_mm": p.cortex_to_cortex,
+                "corridor_start_mm": transform_points(T, p.corridor_start[None])[0].tolist(),
+                "corridor_end_mm": transform_points(T, p.corridor_end[None])[0].tolist(),
+                "corridor_length_mm": p.corridor_length,
+            }
+        )
+    truth = {
+        "level": name,
+        "T_ct_level": T.tolist(),
+        "pedicles": peds,
+        "canal": {
+            "center_mm": transform_points(T, canal_center(dims)[None])[0].tolist(),
+            "axis": (R @ np.array([0.0, 0.0, 1.0])).tolist(),
+            "width_mm": 2 * dims.canal_half_width,
+            "depth_mm": 2 * dims.canal_half_depth,
+        },
+        "dimensions_mm_deg": asdict(dims),
+        "outer_volume_mm3": float(outer.volume),
+        "inner_volume_mm3": float(inner.volume),
+        "triangles": {"outer": len(outer.faces), "inner": len(inner.faces)},
+    }
+    return LevelResult(name, dims, T, outer, inner, truth)
+
+
+@dataclass(frozen=True)
+class Phantom:
+    """A built phantom: levels, fiducials, reference array pose, ground truth."""
+
+    levels: list[LevelResult]
+    fiducials: dict[str, np.ndarray]
+    T_ct_ref: np.ndarray
+    truth: dict
+
+
+def build_phantom(
+    levels: list[str],
+    seed: int,
+    resolution_mm: float = 0.5,
+    workers: int | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> Phantom:
+    """Build the phantom in memory (seeded: the same seed gives the same meshes)."""
+    rng = np.random.default_rng(seed)
+    dims = [varied_dims(name, rng) for name in levels]
+    check_resolution(dims, resolution_mm)
+    poses = level_poses(dims, rng)
+    jobs = [(name, d, T, resolution_mm) for name, d, T in zip(levels, dims, poses, strict=True)]
+    workers = workers or min(2, os.cpu_count() or 1, len(jobs))
+    results: list[LevelResult] = []
+    if workers > 1:
+        with cf.ProcessPoolExecutor(max_workers=workers) as pool:
+            for r in pool.map(_build_level, jobs):
+                results.append(r)
+                if progress:
+                    progress(f"meshed {r.name}")
+    else:
+        for job in jobs:
+            results.append(_build_level(job))
+            if progress:
+                progress(f"meshed {job[0]}")
+    z = np.array([T[2, 3] for T in poses])
+    half_length = 0.5 * (z.max() - z.min()) + max(d.body_half_height for d in dims)
+    plate_y = -max(d.body_half_depth for d in dims) - 18.0
+    fiducials = markers.fiducial_positions(half_length, plate_y)
+    # The reference array: clamped to the tip of the most cranial spinous process, its marker
+    # plane facing the tracker above (posterior, +y), cranial of the clamp.
+    first = results[0]
+    d0 = first.dims
+    tip_local = np.array(
+        [
+            0.0,
+            canal_center(d0)[1] + d0.canal_half_depth + d0.lamina_thickness + d0.spinous_length,
+            0.0,
+        ]
+    )
+    clamp = transform_points(first.T_ct_level, tip_local[None])[0]
+    R_ct_ref = np.column_stack([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    T_ct_ref = make_transform(R_ct_ref, clamp + np.array([0.0, 30.0, 110.0]))
+    truth = {
+        "format": TRUTH_FORMAT,
+        "seed": seed,
+        "resolution_mm": resolution_mm,
+        "cortex_mm": d0.cortex,
+        "frame": "ct: LPS (+x left, +y posterior, +z cranial), mm",
+        "levels": [r.truth for r in results],
+        "fiducials": [{"name": n, "center_mm": p.tolist()} for n, p in fiducials.items()],
+        "base_plate": {"top_y_mm": plate_y, "note": "fiducial spheres on posts above the plate"},
+        "ref": {
+            "T_ct_ref": T_ct_ref.tolist(),
+            "geometry": "ref_geometry.json",
+            "clamped_to": f"{first.name} spinous process",
+        },
+        "robot_marker": {"geometry": "robot_marker_geometry.json"},
+    }
+    return Phantom(results, fiducials, T_ct_ref, truth)
+
+
+def _base_plate(phantom: Phantom) -> trimesh.Trimesh:
+    """The base plate, fiducial posts and fiducial spheres (4 mm), ct frame."""
+    y = phantom.truth["base_plate"]["top_y_mm"]
+    zs = [p[2] for p in phantom.fiducials.values()]
+    plate = trimesh.creation.box([150.0, 8.0, max(zs) - min(zs) + 40.0])
+    plate.apply_translation([0.0, y - 4.0, 0.5 * (max(zs) + min(zs))])
+    parts = [plate]
+    for p in phantom.fiducials.values():
+        height = p[1] - y
+        post = trimesh.creation.cylinder(radius=2.5, height=height, sections=24)
+        post.apply_transform(
+            make_transform(
+                np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]]), [p[0], y + height / 2 - 2.0, p[2]]
+            )
+        )
+        sphere = trimesh.creation.icosphere(subdivisions=3, radius=2.0)
+        sphere.apply_translation(p)
+        parts += [post, sphere]
+    return trimesh.util.concatenate(parts)
+
+
+def write_phantom(phantom: Phantom, out: str | Path) -> list[Path]:
+    """Write every file into a temporary folder, then move them into ``out`` together.
+
+    Raises
+    ------
+    InputError
+        ``out`` exists as a file, or cannot be created or written.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(str(out), "--out", "a folder", "an existing file")
+    parent = out.parent if str(out.parent) else Path(".")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=parent))
+    except OSError as exc:
+        raise InputError(str(out), "--out", "a writable folder", exc.strerror) from None
+    try:
+        files: list[Path] = []
+        for r in phantom.levels:
+            for kind, mesh in (("outer", r.outer), ("inner", r.inner)):
+                for ext in ("stl", "ply"):
+                    path = tmp / f"{r.name}_{kind}.{ext}"
+                    mesh.export(path)
+                    files.append(path)
+        for kind in ("outer", "inner"):
+            spine = trimesh.util.concatenate([getattr(r, kind) for r in phantom.levels])
+            path = tmp / f"spine_{kind}.stl"
+            spine.export(path)
+            files.append(path)
+        path = tmp / "base_plate.stl"
+        _base_plate(phantom).export(path)
+        files.append(path)
+        files.append(write_json(tmp / "truth.json", phantom.truth))
+        files.append(
+            write_json(
+                tmp / "ref_geometry.json",
+                markers.geometry_dict(
+                    "patient reference (NDI 8700339 geometry)", markers.REF_MARKERS_MM
+                ),
+            )
+        )
+        files.append(
+            write_json(
+                tmp / "robot_marker_geometry.json",
+                markers.geometry_dict("robot tool-interface array", markers.ROBOT_MARKERS_MM),
+            )
+        )
+        rows = ["name,x_mm,y_mm,z_mm"] + [
+            f"{n},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}" for n, p in phantom.fiducials.items()
+        ]
+        files.append(write_text(tmp / "fiducials_ct.csv", "\n".join(rows) + "\n"))
+        out.mkdir(exist_ok=True)
+        final = []
+        for f in files:
+            target = out / f.name
+            os.replace(f, target)
+            final.append(target)
+        return final
+    except OSError as exc:
+        raise InputError(str(out), "--out", "a writable folder", exc.strerror) from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
