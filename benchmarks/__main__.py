@@ -5,7 +5,7 @@ from __future__ import annotations
 import platform
 import time
 
-from benchmarks import bench_calibration, bench_robot
+from benchmarks import bench_calibration, bench_phantom, bench_robot
 
 
 def main() -> None:
@@ -16,6 +16,7 @@ def main() -> None:
     print("Medians of repeated runs; ratios against the peer measured in the same run.")
     bench_robot.run()
     bench_calibration.run()
+    bench_phantom.run()
 
 
 if __name__ == "__main__":
