@@ -31,15 +31,29 @@ def run() -> dict[str, float]:
         outer, _ = dense_mesh(d)
         peer.append(time.perf_counter() - t0)
     same = abs(meshes.outer.volume - outer.volume) / outer.volume
-    m = {"vertebra_s": float(np.median(ours)), "dense_s": float(np.median(peer)),
-         "volume_difference": float(same)}
-    print_table("Phantom (issue 4): one vertebra (L4) at 0.5 mm, outer + inner surfaces", [
-        ("mesh one vertebra (s, median of 3)", f"{m['vertebra_s']:.2f}",
-         f"dense grid {m['dense_s']:.2f} (x{m['dense_s'] / m['vertebra_s']:.1f})", "<= 2 s"),
-        ("outer volume, narrow band vs dense", f"{100 * same:.4f} % apart", "", "same mesh"),
-        ("triangles outer / inner", f"{len(meshes.outer.faces)} / {len(meshes.inner.faces)}",
-         "", ""),
-    ])
+    m = {
+        "vertebra_s": float(np.median(ours)),
+        "dense_s": float(np.median(peer)),
+        "volume_difference": float(same),
+    }
+    print_table(
+        "Phantom (issue 4): one vertebra (L4) at 0.5 mm, outer + inner surfaces",
+        [
+            (
+                "mesh one vertebra (s, median of 3)",
+                f"{m['vertebra_s']:.2f}",
+                f"dense grid {m['dense_s']:.2f} (x{m['dense_s'] / m['vertebra_s']:.1f})",
+                "<= 2 s",
+            ),
+            ("outer volume, narrow band vs dense", f"{100 * same:.4f} % apart", "", "same mesh"),
+            (
+                "triangles outer / inner",
+                f"{len(meshes.outer.faces)} / {len(meshes.inner.faces)}",
+                "",
+                "",
+            ),
+        ],
+    )
     return m
 
 
