@@ -27,7 +27,7 @@ from calibration.identify import CalibrationData, Identification, identify_lm, i
 from calibration.measurement import MeasuredMotions, measured_motions
 from calibration.validation import kfold_indices, model_errors, noise_floor, tool_tip_fixture
 from robot.model import GuideTube, StewartRobot
-from robot.transforms import invert_transform, transform_points
+from robot.transforms import invert_transform
 
 EXTENDED_GAIN_REQUIRED = 0.05  # the extended model must cut held-out tip RMS by 5 %
 
@@ -114,10 +114,8 @@ def calibrated_guide(nominal: StewartRobot, calibrated: StewartRobot) -> GuideTu
     """The guide tube fixed to the tool interface: its platform-frame pose under the new fixture."""
     N = nominal.params.T_fixture_platform()
     F = calibrated.params.T_fixture_platform()
-    platform_from_nominal = invert_transform(F) @ N
-    tip = transform_points(platform_from_nominal, nominal.guide.tip_platform[None])[0]
-    axis = platform_from_nominal[:3, :3] @ nominal.guide.axis_platform
-    return GuideTube(tip, axis, nominal.guide.diameter_mm)
+    T = invert_transform(F) @ N @ nominal.guide.T_platform_guide()
+    return GuideTube(T[:3, 3], T[:3, 2], nominal.guide.diameter_mm, x_platform=T[:3, 0])
 
 
 def sha256_files(*paths: str | Path) -> str:

@@ -148,15 +148,15 @@ def load_plan(path: str | Path) -> list[Trajectory]:
                     dict(item.get("info", {})),
                 )
             )
+        except InputError as exc:
+            raise InputError(
+                str(path), f"trajectories[{k}].{exc.field}", exc.expected, exc.got
+            ) from None
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(
                 str(path),
                 f"trajectories[{k}]",
                 "entry_mm, target_mm and screw {diameter_mm, length_mm}",
                 type(exc).__name__,
-            ) from None
-        except InputError as exc:
-            raise InputError(
-                str(path), f"trajectories[{k}].{exc.field}", exc.expected, exc.got
             ) from None
     return out

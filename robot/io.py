@@ -5,7 +5,8 @@ of :class:`robot.model.Limits` and :class:`robot.model.GuideTube` when absent::
 
     "limits": {"orientation_deg": 20, "base_cone_deg": 40, "platform_cone_deg": 40,
                "condition_number_max": 25},
-    "guide_tube": {"tip_mm": [0, 0, 80], "axis": [0, 0, 1], "diameter_mm": 6.5},
+    "guide_tube": {"tip_mm": [0, 0, 80], "axis": [0, 0, 1], "diameter_mm": 6.5,
+                   "x_axis": [1, 0, 0]},   # x_axis optional: the guide frame's roll
     "actuator_scale": [0, 0, 0, 0, 0, 0],   # per-leg scale error (extended model)
     "calibration": {...}   # provenance written by `spine-nav calibrate`, kept as is
 
@@ -160,7 +161,17 @@ def _guide(block: Any, source: str) -> GuideTube:
     diameter = float(_numbers(block.get("diameter_mm", 6.5), (), source, "guide_tube.diameter_mm"))
     if diameter <= 0:
         raise InputError(source, "guide_tube.diameter_mm", "a positive diameter", str(diameter))
-    return GuideTube(tip_platform=tip, axis_platform=axis, diameter_mm=diameter)
+    x_axis = None
+    if "x_axis" in block:
+        x_axis = _numbers(block["x_axis"], (3,), source, "guide_tube.x_axis")
+        if np.linalg.norm(np.cross(x_axis, axis)) < 1e-6 * np.linalg.norm(axis):
+            raise InputError(
+                source,
+                "guide_tube.x_axis",
+                "a direction not along the tube axis",
+                str(x_axis.tolist()),
+            )
+    return GuideTube(tip_platform=tip, axis_platform=axis, diameter_mm=diameter, x_platform=x_axis)
 
 
 def _check_geometry(robot: StewartRobot, source: str) -> None:
@@ -228,6 +239,8 @@ def robot_to_dict(robot: StewartRobot) -> dict[str, Any]:
             "diameter_mm": float(guide.diameter_mm),
         },
     }
+    if guide.x_platform is not None:
+        data["guide_tube"]["x_axis"] = guide.x_platform.tolist()
     if np.any(robot.actuator_scale != 0.0):
         data["actuator_scale"] = robot.actuator_scale.tolist()
     data.update(robot.metadata)

@@ -170,11 +170,16 @@ class GuideTube:
         Unit insertion direction (the ``guide`` frame z axis), platform frame.
     diameter_mm : float
         Inner diameter of the tube, mm.
+    x_platform : (3,) ndarray or None
+        The guide frame's x axis (its roll about the tube), platform frame; None: the platform
+        x axis made perpendicular to the tube. A calibrated robot states it, so that the guide
+        frame stays the one fixed to the tool interface.
     """
 
     tip_platform: np.ndarray
     axis_platform: np.ndarray
     diameter_mm: float = 6.5
+    x_platform: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tip_platform", _frozen_array(self.tip_platform, (3,), "tip_mm"))
@@ -183,14 +188,23 @@ class GuideTube:
         if not np.isfinite(norm) or norm < 1e-9:
             raise ValueError("axis: expected a non-zero 3-vector")
         object.__setattr__(self, "axis_platform", _frozen_array(axis / norm, (3,), "axis"))
+        if self.x_platform is not None:
+            x = _frozen_array(self.x_platform, (3,), "x_axis")
+            if np.linalg.norm(np.cross(x, axis / norm)) < 1e-6:
+                raise ValueError("x_axis: expected a direction not parallel to the tube axis")
+            object.__setattr__(self, "x_platform", x)
 
     def T_platform_guide(self) -> np.ndarray:
         """The guide frame in the platform frame, (4, 4): origin at the tip, z along the axis.
 
-        x is the platform x axis made perpendicular to z (platform y if x is nearly parallel).
+        x is ``x_platform`` (or the platform x axis; platform y if that is nearly parallel)
+        made perpendicular to z.
         """
         z = self.axis_platform
-        ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        if self.x_platform is not None:
+            ref = self.x_platform
+        else:
+            ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
         x = ref - z * (ref @ z)
         x /= np.linalg.norm(x)
         R = np.column_stack([x, np.cross(z, x), z])

@@ -39,3 +39,15 @@ def perturb(robot: StewartRobot, seed: int, joint_mm: float = 0.5) -> StewartRob
 @pytest.fixture(scope="session")
 def perturbed_robot(robot: StewartRobot) -> StewartRobot:
     return perturb(robot, seed=7)
+
+
+@pytest.fixture(scope="session")
+def phantom_dir(tmp_path_factory):
+    """A six-level phantom written by ``spine-nav phantom`` (seed 7), with its ground truth."""
+    import json
+
+    from workflow.cli import main
+
+    out = tmp_path_factory.mktemp("phantom")
+    assert main(["phantom", "--out", str(out), "--seed", "7"]) == 0
+    return out, json.loads((out / "truth.json").read_text())

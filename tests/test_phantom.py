@@ -18,10 +18,8 @@ from workflow.cli import main
 
 
 @pytest.fixture(scope="module")
-def written(tmp_path_factory):
-    out = tmp_path_factory.mktemp("phantom")
-    assert main(["phantom", "--out", str(out), "--seed", "7"]) == 0
-    return out, json.loads((out / "truth.json").read_text())
+def written(phantom_dir):
+    return phantom_dir
 
 
 def test_every_mesh_is_watertight_with_outward_normals(written):

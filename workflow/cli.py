@@ -34,7 +34,12 @@ def join_negative_values(argv: Sequence[str]) -> list[str]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand registered."""
-    from workflow import commands_calibration, commands_phantom, commands_robot
+    from workflow import (
+        commands_calibration,
+        commands_navigation,
+        commands_phantom,
+        commands_robot,
+    )
 
     parser = argparse.ArgumentParser(
         prog="spine-nav",
@@ -44,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands_robot.register(sub)
     commands_calibration.register(sub)
     commands_phantom.register(sub)
+    commands_navigation.register_commands(sub)
     return parser
 
 

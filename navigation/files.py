@@ -1,0 +1,125 @@
+"""Navigation file formats: named points CSV, tracked poses and tool calibration JSON.
+
+- points: ``name,x_mm,y_mm,z_mm`` (fiducials in ct or in ref, targets);
+- ``tracked-poses/1``: ``{"T_tracker_ref": 4x4, "T_tracker_robot_marker": 4x4}`` rows;
+- ``tool-calibration/1``: ``{"T_robot_marker_guide": 4x4}``, the guide tube in the robot
+  marker array's frame.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from robot.errors import InputError
+from robot.files import read_json, write_json
+
+TRACKED_FORMAT = "tracked-poses/1"
+TOOL_FORMAT = "tool-calibration/1"
+
+
+def read_points(path: str | Path) -> dict[str, np.ndarray]:
+    """Named points from ``name,x_mm,y_mm,z_mm``.
+
+    Raises
+    ------
+    InputError
+        Missing columns, a non-number (line and column named), a duplicate name.
+    """
+    path = Path(path)
+    try:
+        with path.open(newline="") as f:
+            rows = [r for r in csv.reader(f) if r and any(c.strip() for c in r)]
+    except OSError as exc:
+        raise InputError(str(path), "file", "a readable CSV file", exc.strerror) from None
+    header = [c.strip() for c in rows[0]] if rows else []
+    need = ("name", "x_mm", "y_mm", "z_mm")
+    if any(c not in header for c in need):
+        raise InputError(str(path), "header", "columns name,x_mm,y_mm,z_mm", ",".join(header))
+    col = {c: header.index(c) for c in need}
+    out: dict[str, np.ndarray] = {}
+    for n, row in enumerate(rows[1:], start=2):
+        name = row[col["name"]].strip()
+        if name in out:
+            raise InputError(f"{path}:{n}", "name", "unique point names", repr(name))
+        values = []
+        for c in need[1:]:
+            try:
+                v = float(row[col[c]])
+            except (ValueError, IndexError):
+                raise InputError(
+                    f"{path}:{n}", c, "a number", repr(row[col[c]] if col[c] < len(row) else "")
+                ) from None
+            if not np.isfinite(v):
+                raise InputError(f"{path}:{n}", c, "a finite number", repr(row[col[c]]))
+            values.append(v)
+        out[name] = np.array(values)
+    return out
+
+
+def write_points(path: str | Path, points: dict[str, np.ndarray]) -> Path:
+    from robot.files import write_text
+
+    rows = ["name,x_mm,y_mm,z_mm"] + [
+        f"{n},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}" for n, p in points.items()
+    ]
+    return write_text(path, "\n".join(rows) + "\n")
+
+
+def _matrix(data: dict, key: str, source: str) -> np.ndarray:
+    try:
+        T = np.array(data[key], dtype=float)
+    except (KeyError, TypeError, ValueError):
+        raise InputError(source, key, "a 4x4 matrix (rows)", "missing or malformed") from None
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise InputError(source, key, "a 4x4 matrix of finite numbers", f"shape {T.shape}")
+    R = T[:3, :3]
+    if not (
+        np.allclose(R @ R.T, np.eye(3), atol=1e-6)
+        and np.linalg.det(R) > 0
+        and np.allclose(T[3], [0, 0, 0, 1])
+    ):
+        raise InputError(
+            source, key, "a rigid transform (orthonormal rotation, det +1)", "not rigid"
+        )
+    return T
+
+
+def read_tracked(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(T_tracker_ref, T_tracker_robot_marker)`` from a ``tracked-poses/1`` file."""
+    data = read_json(path, (TRACKED_FORMAT,))
+    return (
+        _matrix(data, "T_tracker_ref", str(path)),
+        _matrix(data, "T_tracker_robot_marker", str(path)),
+    )
+
+
+def write_tracked(
+    path: str | Path, T_tracker_ref: np.ndarray, T_tracker_robot_marker: np.ndarray
+) -> Path:
+    return write_json(
+        path,
+        {
+            "format": TRACKED_FORMAT,
+            "T_tracker_ref": T_tracker_ref.tolist(),
+            "T_tracker_robot_marker": T_tracker_robot_marker.tolist(),
+        },
+    )
+
+
+def read_tool(path: str | Path) -> np.ndarray:
+    """``T_robot_marker_guide`` from a ``tool-calibration/1`` file."""
+    return _matrix(read_json(path, (TOOL_FORMAT,)), "T_robot_marker_guide", str(path))
+
+
+def write_tool(path: str | Path, T_robot_marker_guide: np.ndarray) -> Path:
+    return write_json(
+        path, {"format": TOOL_FORMAT, "T_robot_marker_guide": T_robot_marker_guide.tolist()}
+    )
+
+
+def read_registration(path: str | Path) -> np.ndarray:
+    """``T_ref_ct`` (the ``T_moving_fixed`` of a ``registration/1`` file with fixed = ct)."""
+    return _matrix(read_json(path, ("registration/1",)), "T_moving_fixed", str(path))

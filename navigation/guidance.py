@@ -1,0 +1,148 @@
+"""Guidance: from the plan, the registration and what the tracker sees to a robot command.
+
+The chain of DESIGN section 5a: the goal tube pose ``T_ct_guide`` puts the tube tip at the
+standoff before the entry with z along the trajectory (roll free). The motion the robot must
+make, relative to where the tracker sees the tool now::
+
+    T_tool_now_goal = inv(T_tracker_robot_marker) @ T_tracker_ref @ T_ref_ct @ T_ct_guide
+                      @ inv(T_robot_marker_guide)
+
+expressed on the tube itself (``T_robot_marker_guide`` is the tool calibration). The
+calibrated model turns it into leg displacements: FK of the current legs gives the tube's pose
+in the base frame, the goal line follows by composition, and the guide-tube solver picks the
+roll with the most margin to every limit (or refuses, naming the limit). After the move the
+tracker measures the achieved tube axis in ``ct``: entry and angular errors are reported
+before any drilling, and one tracked correction step may follow.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from navigation.screws import Trajectory
+from robot.fk import forward_kinematics
+from robot.guide import GuideSolution, line_frame, solve_guide_pose
+from robot.kinematics import home_pose
+from robot.model import StewartRobot
+from robot.transforms import invert_transform
+
+DEFAULT_STANDOFF_MM = 20.0
+
+
+@dataclass(frozen=True)
+class TrackedScene:
+    """What the optical tracker reports in one frame (tracker frame, mm)."""
+
+    T_tracker_ref: np.ndarray
+    T_tracker_robot_marker: np.ndarray
+
+
+def goal_guide_ct(trajectory: Trajectory, standoff_mm: float) -> np.ndarray:
+    """``T_ct_guide`` on the trajectory: tip at the standoff before the entry, z along it."""
+    d = trajectory.direction
+    return line_frame(trajectory.entry_ct - standoff_mm * d, d, np.zeros(1))[0]
+
+
+@dataclass(frozen=True)
+class GuidanceCommand:
+    """A checked robot command.
+
+    Attributes
+    ----------
+    q_mm : (6,) ndarray
+        Leg displacements to command, mm.
+    solution : GuideSolution
+        Pose, roll and margins from the guide-tube solver.
+    T_tool_now_goal : (4, 4) ndarray
+        The tube's motion, in its own current frame.
+    entry_base, direction_base : (3,) ndarray
+        The trajectory line in the robot base frame.
+    """
+
+    q_mm: np.ndarray
+    solution: GuideSolution
+    T_tool_now_goal: np.ndarray
+    entry_base: np.ndarray
+    direction_base: np.ndarray
+
+
+def command_for(
+    robot: StewartRobot,
+    q_now: np.ndarray,
+    scene: TrackedScene,
+    T_ref_ct: np.ndarray,
+    T_robot_marker_guide: np.ndarray,
+    trajectory: Trajectory,
+    standoff_mm: float = DEFAULT_STANDOFF_MM,
+) -> GuidanceCommand:
+    """The command that puts the tube on the trajectory (DESIGN section 5a).
+
+    Raises
+    ------
+    ForwardKinematicsError
+        The current legs have no pose on this model.
+    UnreachableError
+        No roll puts the tube on the trajectory within every limit.
+    """
+    fk = forward_kinematics(robot, np.asarray(q_now, float))
+    fk.raise_if_failed("current legs")
+    T_base_guide_now = (
+        home_pose(robot.params) @ fk.T_home_platform[0] @ robot.guide.T_platform_guide()
+    )
+    T_tracker_guide_now = scene.T_tracker_robot_marker @ T_robot_marker_guide
+    T_tool_now_goal = (
+        invert_transform(T_tracker_guide_now)
+        @ scene.T_tracker_ref
+        @ T_ref_ct
+        @ goal_guide_ct(trajectory, standoff_mm)
+    )
+    T_base_guide_goal = T_base_guide_now @ T_tool_now_goal
+    direction = T_base_guide_goal[:3, 2]
+    entry = T_base_guide_goal[:3, 3] + standoff_mm * direction
+    solution = solve_guide_pose(robot, entry, direction, standoff_mm)
+    return GuidanceCommand(solution.q_mm, solution, T_tool_now_goal, entry, direction)
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """The achieved tube axis against the plan, in ``ct`` (before drilling)."""
+
+    entry_error_mm: float
+    angle_error_deg: float
+    tip_error_mm: float
+    axis_ct: np.ndarray
+    tip_ct: np.ndarray
+
+    def to_dict(self) -> dict:
+        return {
+            "entry_error_mm": self.entry_error_mm,
+            "angle_error_deg": self.angle_error_deg,
+            "tube_tip_error_mm": self.tip_error_mm,
+            "axis_ct": self.axis_ct.tolist(),
+            "tube_tip_ct_mm": self.tip_ct.tolist(),
+        }
+
+
+def measure_alignment(
+    scene: TrackedScene,
+    T_ref_ct: np.ndarray,
+    T_robot_marker_guide: np.ndarray,
+    trajectory: Trajectory,
+    standoff_mm: float = DEFAULT_STANDOFF_MM,
+) -> Alignment:
+    """Errors of the tracked tube against the plan: the planned entry's distance from the tube
+    axis (mm), the angle between tube and trajectory (deg), and the tube tip's distance from
+    its planned position (mm)."""
+    T_ct_guide = (
+        invert_transform(scene.T_tracker_ref @ T_ref_ct)
+        @ scene.T_tracker_robot_marker
+        @ T_robot_marker_guide
+    )
+    tip, axis = T_ct_guide[:3, 3], T_ct_guide[:3, 2]
+    d = trajectory.direction
+    entry_error = float(np.linalg.norm(np.cross(trajectory.entry_ct - tip, axis)))
+    angle = float(np.rad2deg(np.arccos(np.clip(axis @ d, -1.0, 1.0))))
+    planned_tip = trajectory.entry_ct - standoff_mm * d
+    return Alignment(entry_error, angle, float(np.linalg.norm(tip - planned_tip)), axis, tip)

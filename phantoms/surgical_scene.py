@@ -1,0 +1,102 @@
+"""The simulated operating room: the as-built robot over the phantom, seen by the tracker.
+
+The guide tube and the robot's marker array are both fixed to the tool interface (where the
+calibration fixture sat), so their true poses on the platform follow the true fixture mounting:
+``T_platform_x = inv(F_true) @ T_fixture_x``. The tool calibration ``T_robot_marker_guide`` is
+a property of the tool alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from navigation.guidance import TrackedScene
+from phantoms.as_built import AsBuiltRobot
+from robot.kinematics import home_pose
+from robot.model import StewartRobot
+from robot.transforms import invert_transform, make_transform, pose_to_matrix
+
+# The marker array on the tool interface, in the fixture frame A: beside the tube, its marker
+# plane facing up toward the tracker.
+T_FIXTURE_ROBOT_MARKER = make_transform(
+    np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), [40.0, 120.0, -60.0]
+)
+
+
+@dataclass(frozen=True, eq=False)
+class SurgicalScene:
+    """Ground truth of the room (tracker frame, mm)."""
+
+    nominal: StewartRobot
+    as_built: AsBuiltRobot
+    T_tracker_base: np.ndarray
+    T_tracker_ref: np.ndarray
+    T_ref_ct: np.ndarray
+
+    @property
+    def T_fixture_guide(self) -> np.ndarray:
+        """The tube on the tool interface (design): fixed to the fixture frame."""
+        return self.nominal.params.T_fixture_platform() @ self.nominal.guide.T_platform_guide()
+
+    @property
+    def T_robot_marker_guide(self) -> np.ndarray:
+        """The tool calibration: the tube in the marker array's frame."""
+        return invert_transform(T_FIXTURE_ROBOT_MARKER) @ self.T_fixture_guide
+
+    def T_base_platform(self, q_mm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Where the real platform is for commanded legs."""
+        return self.as_built.achieved(np.asarray(q_mm, float)[None], rng)[0]
+
+    def true_guide_ct(self, q_mm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """``T_ct_guide`` of the real tube for commanded legs."""
+        F_true = self.as_built.truth.params.T_fixture_platform()
+        T_tracker_guide = (
+            self.T_tracker_base
+            @ self.T_base_platform(q_mm, rng)
+            @ invert_transform(F_true)
+            @ self.T_fixture_guide
+        )
+        return invert_transform(self.T_tracker_ref @ self.T_ref_ct) @ T_tracker_guide
+
+    def tracked(
+        self,
+        q_mm: np.ndarray,
+        rng: np.random.Generator,
+        noise_mm: float = 0.0,
+        noise_deg: float = 0.0,
+    ) -> TrackedScene:
+        """What a tracker reports with the robot at these legs (optional pose noise)."""
+        F_true = self.as_built.truth.params.T_fixture_platform()
+        T_marker = (
+            self.T_tracker_base
+            @ self.T_base_platform(q_mm, rng)
+            @ invert_transform(F_true)
+            @ T_FIXTURE_ROBOT_MARKER
+        )
+
+        def jitter(T: np.ndarray) -> np.ndarray:
+            if noise_mm == 0 and noise_deg == 0:
+                return T
+            e = np.concatenate(
+                [rng.normal(0, noise_mm, 3), np.deg2rad(rng.normal(0, noise_deg, 3))]
+            )
+            return T @ pose_to_matrix(e)
+
+        return TrackedScene(jitter(self.T_tracker_ref), jitter(T_marker))
+
+
+def place_robot_over(
+    nominal: StewartRobot,
+    as_built: AsBuiltRobot,
+    T_ct_target_guide: np.ndarray,
+    T_tracker_ref: np.ndarray,
+    T_ref_ct: np.ndarray,
+) -> SurgicalScene:
+    """Put the robot base where its tube, at home, lies on a given ct pose (the passive
+    holding arm's job before guidance)."""
+    T_tracker_guide = T_tracker_ref @ T_ref_ct @ T_ct_target_guide
+    T_base_guide_home = home_pose(nominal.params) @ nominal.guide.T_platform_guide()
+    T_tracker_base = T_tracker_guide @ invert_transform(T_base_guide_home)
+    return SurgicalScene(nominal, as_built, T_tracker_base, T_tracker_ref, T_ref_ct)

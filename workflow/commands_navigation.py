@@ -1,0 +1,201 @@
+"""``spine-nav plan``, ``spine-nav register`` and ``spine-nav guide``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from navigation.autoplan import evaluate_trajectory, plan_vertebra
+from navigation.files import read_points, read_registration, read_tool, read_tracked
+from navigation.guidance import TrackedScene, command_for, measure_alignment
+from navigation.mesh_io import load_mesh
+from navigation.registration import register, save_registration
+from navigation.screws import Screw, Trajectory, load_plan, save_plan
+from navigation.slicer import save_markups
+from robot.errors import InputError
+from robot.files import write_json
+from robot.io import load_robot
+from workflow.commands_robot import parse_numbers
+
+DEFAULT_FLE_MM = 0.25  # NDI Polaris Vicra class (DESIGN section 8)
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    mesh = load_mesh(args.mesh)
+    inner = load_mesh(args.inner) if args.inner else None
+    name = args.name or Path(args.mesh).stem.replace("_outer", "")
+    if args.auto:
+        if args.entry or args.target:
+            raise InputError("--auto", "options", "either --auto or --entry/--target", "both")
+        trajectories = plan_vertebra(mesh, name, inner)
+    else:
+        if not (args.entry and args.target):
+            raise InputError(
+                "--entry/--target",
+                "options",
+                "both an entry and a target, or --auto",
+                "one missing",
+            )
+        traj = Trajectory(
+            name,
+            parse_numbers(args.entry, 3, "--entry"),
+            parse_numbers(args.target, 3, "--target"),
+            Screw(args.diameter, args.length),
+        )
+        traj = Trajectory(
+            traj.name,
+            traj.entry_ct,
+            traj.target_ct,
+            traj.screw,
+            evaluate_trajectory(mesh, traj, inner),
+        )
+        trajectories = [traj]
+    if args.slicer:
+        save_markups(trajectories, args.slicer, args.coordinate_system)
+    save_plan(trajectories, args.out, str(args.mesh))
+    for t in trajectories:
+        m = t.info["margins"]
+        print(
+            f"{t.name}: screw {t.screw.name}, entry {np.round(t.entry_ct, 2).tolist()}, "
+            f"target {np.round(t.target_ct, 2).tolist()}, margin {m['margin_mm']:.2f} mm, "
+            f"breach {m['breach_mm']:.2f} mm, grade {m['grade']}"
+        )
+        for w in t.info.get("warnings", []):
+            print(f"  warning: {w}")
+    print(f"wrote {args.out}" + (f" and {args.slicer}" if args.slicer else ""))
+    return 0
+
+
+def cmd_register(args: argparse.Namespace) -> int:
+    fixed = read_points(args.fixed)
+    moving = read_points(args.moving)
+    targets: dict[str, np.ndarray] = {}
+    if args.targets:
+        if str(args.targets).endswith(".json"):
+            for t in load_plan(args.targets):
+                targets[f"{t.name} entry"] = t.entry_ct
+                targets[f"{t.name} target"] = t.target_ct
+        else:
+            targets = read_points(args.targets)
+    reg = register(
+        fixed, moving, args.fle_mm, targets, args.max_tre_mm, (str(args.fixed), str(args.moving))
+    )
+    save_registration(reg, args.out)
+    print(f"FRE {reg.fre_mm:.3f} mm over {len(reg.names)} fiducials (FLE {reg.fle_mm} mm)")
+    for n, r, e in zip(reg.names, reg.residuals_mm, reg.loo_errors_mm, strict=True):
+        flag = "  OUTLIER" if n in reg.outliers else ""
+        print(f"  {n}: residual {r:.3f} mm, leave-one-out {e:.3f} mm{flag}")
+    for n, t in reg.targets.items():
+        print(f"  predicted TRE at {n}: {t:.3f} mm")
+    for w in reg.warnings:
+        print(f"warning: {w}")
+    print("T_moving_fixed =")
+    for row in reg.T_moving_fixed:
+        print("  " + "  ".join(f"{v:10.4f}" for v in row))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_guide(args: argparse.Namespace) -> int:
+    robot = load_robot(args.robot)
+    plan = load_plan(args.plan)
+    names = [t.name for t in plan]
+    if args.trajectory:
+        if args.trajectory not in names:
+            raise InputError(str(args.plan), "trajectory", f"one of {names}", repr(args.trajectory))
+        traj = plan[names.index(args.trajectory)]
+    else:
+        traj = plan[0]
+    T_ref_ct = read_registration(args.registration)
+    T_tracker_ref, T_tracker_robot_marker = read_tracked(args.tracking)
+    T_robot_marker_guide = read_tool(args.tool)
+    q_now = parse_numbers(args.legs, 6, "--legs")
+    scene = TrackedScene(T_tracker_ref, T_tracker_robot_marker)
+    cmd = command_for(robot, q_now, scene, T_ref_ct, T_robot_marker_guide, traj, args.standoff)
+    pose = cmd.solution.pose
+    out = {
+        "format": "robot-command/1",
+        "trajectory": traj.name,
+        "legs_mm": cmd.q_mm.tolist(),
+        "pose": {
+            "x_mm": pose[0],
+            "y_mm": pose[1],
+            "z_mm": pose[2],
+            "alpha_deg": float(np.rad2deg(pose[3])),
+            "beta_deg": float(np.rad2deg(pose[4])),
+            "gamma_deg": float(np.rad2deg(pose[5])),
+        },
+        "roll_deg": float(np.rad2deg(cmd.solution.roll)),
+        "min_margin": cmd.solution.min_margin,
+        "limiting": cmd.solution.limiting,
+        "standoff_mm": args.standoff,
+        "T_tool_now_goal": cmd.T_tool_now_goal.tolist(),
+    }
+    if args.after:
+        T_ref_after, T_marker_after = read_tracked(args.after)
+        after = TrackedScene(T_ref_after, T_marker_after)
+        alignment = measure_alignment(after, T_ref_ct, T_robot_marker_guide, traj, args.standoff)
+        correction = command_for(
+            robot, cmd.q_mm, after, T_ref_ct, T_robot_marker_guide, traj, args.standoff
+        )
+        out["alignment_after_move"] = alignment.to_dict()
+        out["correction_legs_mm"] = correction.q_mm.tolist()
+    write_json(args.out, out)
+    print(
+        f"{traj.name}: legs {np.round(cmd.q_mm, 3).tolist()} mm, roll "
+        f"{out['roll_deg']:.1f} deg, smallest limit margin {cmd.solution.min_margin:.2f} "
+        f"({cmd.solution.limiting})"
+    )
+    if args.after:
+        a = out["alignment_after_move"]
+        print(
+            f"after the move: entry error {a['entry_error_mm']:.3f} mm, angle "
+            f"{a['angle_error_deg']:.3f} deg; correction legs "
+            f"{np.round(out['correction_legs_mm'], 3).tolist()} mm"
+        )
+    print(f"wrote {args.out}")
+    return 0
+
+
+def register_commands(sub: argparse._SubParsersAction) -> None:
+    """Add ``plan``, ``register`` and ``guide``."""
+    plan = sub.add_parser("plan", help="plan pedicle screws on a vertebra mesh")
+    plan.add_argument("--mesh", required=True, help="vertebra surface (STL/PLY/OBJ, mm, ct)")
+    plan.add_argument("--inner", help="cancellous surface, for the cancellous margin")
+    plan.add_argument("--auto", action="store_true", help="one trajectory per pedicle")
+    plan.add_argument("--entry", help="x_mm,y_mm,z_mm (ct)")
+    plan.add_argument("--target", help="x_mm,y_mm,z_mm (ct)")
+    plan.add_argument("--diameter", type=float, default=5.0, help="screw diameter, mm")
+    plan.add_argument("--length", type=float, default=30.0, help="screw length, mm")
+    plan.add_argument("--name", help="trajectory name prefix (default: the mesh name)")
+    plan.add_argument("--out", required=True, help="plan JSON (screw-plan/1)")
+    plan.add_argument("--slicer", help="also write 3D Slicer Line markups (.mrk.json)")
+    plan.add_argument("--coordinate-system", choices=("LPS", "RAS"), default="LPS")
+    plan.set_defaults(handler=cmd_plan)
+    reg = sub.add_parser("register", help="paired-point registration with predicted TRE")
+    reg.add_argument("--fixed", required=True, help="fiducials in ct: name,x_mm,y_mm,z_mm")
+    reg.add_argument("--moving", required=True, help="the same fiducials in ref")
+    reg.add_argument("--targets", help="targets CSV or a plan JSON (entries and targets)")
+    reg.add_argument(
+        "--fle-mm",
+        type=float,
+        default=DEFAULT_FLE_MM,
+        help=f"fiducial localisation error, RMS (default {DEFAULT_FLE_MM})",
+    )
+    reg.add_argument("--max-tre-mm", type=float, default=2.0, help="refuse above this TRE")
+    reg.add_argument("--out", required=True, help="registration JSON (registration/1)")
+    reg.set_defaults(handler=cmd_register)
+    guide = sub.add_parser("guide", help="the robot command for a planned trajectory")
+    guide.add_argument("--robot", required=True, help="calibrated stewart-robot/1 JSON")
+    guide.add_argument("--plan", required=True, help="plan JSON")
+    guide.add_argument("--trajectory", help="trajectory name (default: the first)")
+    guide.add_argument("--registration", required=True, help="registration/1 JSON (ct -> ref)")
+    guide.add_argument("--tracking", required=True, help="tracked-poses/1 JSON, now")
+    guide.add_argument("--tool", required=True, help="tool-calibration/1 JSON")
+    guide.add_argument("--legs", required=True, help="current q1..q6, mm")
+    guide.add_argument("--standoff", type=float, default=20.0, help="tube tip before entry, mm")
+    guide.add_argument("--after", help="tracked-poses/1 after the move: alignment + correction")
+    guide.add_argument("--out", required=True, help="command JSON")
+    guide.set_defaults(handler=cmd_guide)
