@@ -18,8 +18,9 @@ from navigation.slicer import load_markups, save_markups
 from robot.errors import InputError
 from workflow.cli import main
 
-SCHEMA = Path(__file__).resolve().parents[2] / "shared" / "schemas" / \
-    "slicer-markups-schema-v1.0.3.json"
+SCHEMA = (
+    Path(__file__).resolve().parents[2] / "shared" / "schemas" / "slicer-markups-schema-v1.0.3.json"
+)
 
 
 def test_every_level_is_planned_in_bone_and_on_the_true_axis(phantom_dir):
@@ -31,8 +32,9 @@ def test_every_level_is_planned_in_bone_and_on_the_true_axis(phantom_dir):
         for p in plans:
             gt = next(g for g in lvl["pedicles"] if g["side"] == p.info["side"])
             axis = np.array(gt["axis"])
-            offset = np.linalg.norm(np.cross(np.array(gt["isthmus_center_mm"]) - p.entry_ct,
-                                             p.direction))
+            offset = np.linalg.norm(
+                np.cross(np.array(gt["isthmus_center_mm"]) - p.entry_ct, p.direction)
+            )
             angle = np.rad2deg(np.arccos(np.clip(p.direction @ axis, -1, 1)))
             assert offset < 2.0  # mm from the true isthmus centre
             assert angle < 5.0  # deg from the true pedicle axis
@@ -45,8 +47,18 @@ def test_every_level_is_planned_in_bone_and_on_the_true_axis(phantom_dir):
 
 
 def test_grades():
-    assert [grade(x) for x in (-1.0, 0.0, 0.5, 1.99, 2.0, 3.9, 4.0, 5.99, 6.0, 9.0)] == \
-        ["A", "A", "B", "B", "C", "C", "D", "D", "E", "E"]
+    assert [grade(x) for x in (-1.0, 0.0, 0.5, 1.99, 2.0, 3.9, 4.0, 5.99, 6.0, 9.0)] == [
+        "A",
+        "A",
+        "B",
+        "B",
+        "C",
+        "C",
+        "D",
+        "D",
+        "E",
+        "E",
+    ]
 
 
 def test_open3d_distance_matches_trimesh(phantom_dir):
@@ -73,8 +85,9 @@ def test_a_trajectory_that_leaves_the_bone_is_flagged(phantom_dir):
     mesh = load_mesh(out / "L3_outer.stl")
     gt = truth["levels"][2]["pedicles"][0]
     entry = np.array(gt["entry_mm"])
-    wrong = Trajectory("L3 lateral", entry, entry + 30 * np.array([1.0, -1.0, 0.0]) / np.sqrt(2),
-                       Screw(5.0, 30.0))
+    wrong = Trajectory(
+        "L3 lateral", entry, entry + 30 * np.array([1.0, -1.0, 0.0]) / np.sqrt(2), Screw(5.0, 30.0)
+    )
     info = evaluate_trajectory(mesh, wrong)
     assert info["margins"]["grade"] in "BCDE" and info["margins"]["breach_mm"] > 0
     assert "leaves the bone" in info["warnings"][0]
@@ -100,8 +113,13 @@ def test_bad_meshes_are_refused(tmp_path):
 
 
 def test_plan_file_round_trip(tmp_path):
-    t = Trajectory("L2 left", np.array([1.0, 2.0, 3.0]), np.array([1.0, -20.0, 3.0]),
-                   Screw(5.5, 30.0), {"side": "left"})
+    t = Trajectory(
+        "L2 left",
+        np.array([1.0, 2.0, 3.0]),
+        np.array([1.0, -20.0, 3.0]),
+        Screw(5.5, 30.0),
+        {"side": "left"},
+    )
     back = load_plan(save_plan([t], tmp_path / "p.json"))[0]
     np.testing.assert_array_equal(back.entry_ct, t.entry_ct)
     assert back.screw == t.screw and back.info["side"] == "left"
@@ -114,8 +132,9 @@ def test_plan_file_round_trip(tmp_path):
 
 @pytest.mark.parametrize("system", ["LPS", "RAS"])
 def test_slicer_markups_are_valid_and_read_back_in_lps(tmp_path, system):
-    t = Trajectory("L4 right", np.array([-12.0, 22.0, -30.0]), np.array([-8.0, -2.0, -29.0]),
-                   Screw(6.0, 25.0))
+    t = Trajectory(
+        "L4 right", np.array([-12.0, 22.0, -30.0]), np.array([-8.0, -2.0, -29.0]), Screw(6.0, 25.0)
+    )
     path = save_markups([t], tmp_path / "plan.mrk.json", system)
     doc = json.loads(path.read_text())
     jsonschema.validate(doc, json.loads(SCHEMA.read_text()))  # the shared schema
@@ -138,12 +157,50 @@ def test_slicer_file_that_breaks_the_schema(tmp_path):
 
 def test_plan_command_auto_and_manual(phantom_dir, tmp_path, capsys):
     out, _ = phantom_dir
-    assert main(["plan", "--mesh", str(out / "L2_outer.stl"), "--auto", "--out",
-                 str(tmp_path / "a.json"), "--slicer", str(tmp_path / "a.mrk.json")]) == 0
+    assert (
+        main(
+            [
+                "plan",
+                "--mesh",
+                str(out / "L2_outer.stl"),
+                "--auto",
+                "--out",
+                str(tmp_path / "a.json"),
+                "--slicer",
+                str(tmp_path / "a.mrk.json"),
+            ]
+        )
+        == 0
+    )
     assert "grade A" in capsys.readouterr().out
     assert len(load_plan(tmp_path / "a.json")) == 2
-    assert main(["plan", "--mesh", str(out / "L2_outer.stl"), "--entry=10,20,30", "--target",
-                 "10,-5,30", "--out", str(tmp_path / "m.json")]) == 0
-    assert main(["plan", "--mesh", str(out / "L2_outer.stl"), "--entry", "1,2,3", "--out",
-                 str(tmp_path / "x.json")]) == 2
+    assert (
+        main(
+            [
+                "plan",
+                "--mesh",
+                str(out / "L2_outer.stl"),
+                "--entry=10,20,30",
+                "--target",
+                "10,-5,30",
+                "--out",
+                str(tmp_path / "m.json"),
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "plan",
+                "--mesh",
+                str(out / "L2_outer.stl"),
+                "--entry",
+                "1,2,3",
+                "--out",
+                str(tmp_path / "x.json"),
+            ]
+        )
+        == 2
+    )
     assert not (tmp_path / "x.json").exists()
