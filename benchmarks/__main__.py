@@ -5,7 +5,7 @@ from __future__ import annotations
 import platform
 import time
 
-from benchmarks import bench_calibration, bench_phantom, bench_robot
+from benchmarks import bench_calibration, bench_navigation, bench_phantom, bench_robot
 
 
 def main() -> None:
@@ -17,6 +17,7 @@ def main() -> None:
     bench_robot.run()
     bench_calibration.run()
     bench_phantom.run()
+    bench_navigation.run()
 
 
 if __name__ == "__main__":

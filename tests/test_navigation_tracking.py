@@ -101,9 +101,12 @@ def test_bad_images():
 def test_triangulation_error_grows_with_distance():
     rng = np.random.default_rng(3)
     rms = []
-    gx, gy = np.meshgrid(np.linspace(-150, 150, 8), np.linspace(-100, 100, 5))
+    # A staggered layout: no two markers share an epipolar line (rows along the baseline
+    # would be ambiguous for any stereo matcher).
+    gx = np.tile(np.linspace(-150, 150, 8), 5) + np.repeat(np.linspace(0, 30, 5), 8)
+    gy = np.linspace(-110, 110, 40)
     for z in (1000.0, 2000.0):
-        pts = np.column_stack([gx.ravel(), gy.ravel(), np.full(40, z)])
+        pts = np.column_stack([gx, gy, np.full(40, z)])
         pts[:, :2] += rng.normal(0, 3.0, (40, 2))
         left, right = render_stereo(RIG, pts, SPHERE_DIAMETER_MM / 2, rng)
         from navigation.tracking import match_stereo

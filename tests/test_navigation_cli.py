@@ -1,0 +1,147 @@
+"""``spine-nav register`` and ``spine-nav guide`` on files."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from navigation.files import read_points, write_points, write_tool, write_tracked
+from navigation.guidance import goal_guide_ct
+from navigation.screws import load_plan
+from phantoms.as_built import make_as_built
+from phantoms.surgical_scene import place_robot_over
+from robot.io import save_robot
+from robot.transforms import invert_transform, pose_to_matrix, transform_points
+from workflow.cli import main
+
+
+def test_register_command_with_plan_targets(phantom_dir, tmp_path, capsys):
+    out, truth = phantom_dir
+    assert (
+        main(
+            [
+                "plan",
+                "--mesh",
+                str(out / "L3_outer.stl"),
+                "--auto",
+                "--out",
+                str(tmp_path / "plan.json"),
+            ]
+        )
+        == 0
+    )
+    fixed = read_points(out / "fiducials_ct.csv")
+    T_ref_ct = invert_transform(np.array(truth["ref"]["T_ct_ref"]))
+    rng = np.random.default_rng(1)
+    moving = {
+        n: transform_points(T_ref_ct, p[None])[0] + rng.normal(0, 0.15, 3) for n, p in fixed.items()
+    }
+    write_points(tmp_path / "ref.csv", moving)
+    capsys.readouterr()
+    code = main(
+        [
+            "register",
+            "--fixed",
+            str(out / "fiducials_ct.csv"),
+            "--moving",
+            str(tmp_path / "ref.csv"),
+            "--targets",
+            str(tmp_path / "plan.json"),
+            "--fle-mm",
+            "0.25",
+            "--out",
+            str(tmp_path / "reg.json"),
+        ]
+    )
+    text = capsys.readouterr().out
+    assert code == 0 and "FRE" in text and "predicted TRE at L3 left entry" in text
+    reg = json.loads((tmp_path / "reg.json").read_text())
+    assert reg["format"] == "registration/1"
+    assert set(reg) >= {"T_moving_fixed", "fre_mm", "fiducials", "targets"}
+    assert len(reg["targets"]) == 4 and all(t["predicted_tre_mm"] < 0.5 for t in reg["targets"])
+    T = np.array(reg["T_moving_fixed"])
+    assert np.linalg.norm(T[:3, 3] - T_ref_ct[:3, 3]) < 1.0
+    # Unmatched names: one line, non-zero, nothing written.
+    write_points(tmp_path / "short.csv", dict(list(moving.items())[:-1]))
+    code = main(
+        [
+            "register",
+            "--fixed",
+            str(out / "fiducials_ct.csv"),
+            "--moving",
+            str(tmp_path / "short.csv"),
+            "--out",
+            str(tmp_path / "reg2.json"),
+        ]
+    )
+    assert code == 2 and "unmatched" in capsys.readouterr().err
+    assert not (tmp_path / "reg2.json").exists()
+
+
+def test_guide_command_commands_measures_and_corrects(phantom_dir, robot, tmp_path, capsys):
+    out, _ = phantom_dir
+    assert (
+        main(
+            [
+                "plan",
+                "--mesh",
+                str(out / "L4_outer.stl"),
+                "--auto",
+                "--out",
+                str(tmp_path / "plan.json"),
+            ]
+        )
+        == 0
+    )
+    traj = load_plan(tmp_path / "plan.json")[0]
+    as_built = make_as_built(robot, 9)
+    T_tracker_ref = pose_to_matrix(np.array([20, 40, 1500, 0.1, 0.2, 2.9]))
+    T_ref_ct = pose_to_matrix(np.array([0, -30, -120, 0.05, -0.1, 0.2]))
+    start = goal_guide_ct(traj, 20.0) @ pose_to_matrix(np.array([4, -3, -6, 0.04, 0.05, 0.2]))
+    scene = place_robot_over(robot, as_built, start, T_tracker_ref, T_ref_ct)
+    rng = np.random.default_rng(0)
+    now = scene.tracked(np.zeros(6), rng)
+    write_tracked(tmp_path / "now.json", now.T_tracker_ref, now.T_tracker_robot_marker)
+    write_tool(tmp_path / "tool.json", scene.T_robot_marker_guide)
+    (tmp_path / "reg.json").write_text(
+        json.dumps({"format": "registration/1", "T_moving_fixed": T_ref_ct.tolist()})
+    )
+    save_robot(robot, tmp_path / "robot.json")
+    base = [
+        "guide",
+        "--robot",
+        str(tmp_path / "robot.json"),
+        "--plan",
+        str(tmp_path / "plan.json"),
+        "--registration",
+        str(tmp_path / "reg.json"),
+        "--tracking",
+        str(tmp_path / "now.json"),
+        "--tool",
+        str(tmp_path / "tool.json"),
+        "--legs",
+        "0,0,0,0,0,0",
+    ]
+    capsys.readouterr()
+    assert main([*base, "--out", str(tmp_path / "cmd.json")]) == 0
+    cmd = json.loads((tmp_path / "cmd.json").read_text())
+    assert len(cmd["legs_mm"]) == 6 and cmd["min_margin"] > 0
+    after = scene.tracked(np.array(cmd["legs_mm"]), rng)
+    write_tracked(tmp_path / "after.json", after.T_tracker_ref, after.T_tracker_robot_marker)
+    assert (
+        main([*base, "--after", str(tmp_path / "after.json"), "--out", str(tmp_path / "cmd2.json")])
+        == 0
+    )
+    cmd2 = json.loads((tmp_path / "cmd2.json").read_text())
+    a = cmd2["alignment_after_move"]
+    assert 0.0 < a["entry_error_mm"] < 3.0 and a["angle_error_deg"] < 2.0  # nominal model
+    assert len(cmd2["correction_legs_mm"]) == 6
+    assert "after the move: entry error" in capsys.readouterr().out
+    # A tracked pose that is not rigid is refused with the field named.
+    bad = json.loads((tmp_path / "now.json").read_text())
+    bad["T_tracker_ref"][0][0] = 2.0
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    base[base.index(str(tmp_path / "now.json"))] = str(tmp_path / "bad.json")
+    assert main([*base, "--out", str(tmp_path / "cmd3.json")]) == 2
+    assert "T_tracker_ref: expected a rigid transform" in capsys.readouterr().err
