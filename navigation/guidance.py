@@ -86,7 +86,9 @@ def command_for(
     UnreachableError
         No roll puts the tube on the trajectory within every limit.
     """
-    fk = forward_kinematics(robot, np.asarray(q_now, float))
+    # Seeded from home: a calibrated robot has no trained learned seed of its own, and home
+    # converges in ~4 Newton steps anywhere in the workspace.
+    fk = forward_kinematics(robot, np.asarray(q_now, float), seed="home")
     fk.raise_if_failed("current legs")
     T_base_guide_now = (
         home_pose(robot.params) @ fk.T_home_platform[0] @ robot.guide.T_platform_guide()

@@ -39,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
         commands_navigation,
         commands_phantom,
         commands_robot,
+        commands_study,
     )
 
     parser = argparse.ArgumentParser(
@@ -50,6 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands_calibration.register(sub)
     commands_phantom.register(sub)
     commands_navigation.register_commands(sub)
+    commands_study.register(sub)
     return parser
 
 

@@ -1,0 +1,290 @@
+"""The phantom accuracy study: many trials, three arms, every screw graded against the truth.
+
+A trial is one as-built robot (calibrated from its own simulated laser-tracker session), one
+fiducial registration (tracked-pointer localisation error), one phantom from a pool, and the
+robot placed over each trajectory by the passive holding arm (a few mm and degrees off). Each
+planned screw is placed three ways:
+
+- ``nominal``: guided with the uncalibrated (nominal) model;
+- ``calibrated``: guided with the calibrated model;
+- ``corrected``: the calibrated move plus one tracked correction step.
+
+The tracker measures each marker with Gaussian noise (``tracker_noise_mm`` per coordinate:
+0.07 mm, i.e. 0.12 mm RMS in 3D, Polaris Vega class), averaged over ``frames`` frames (10 at
+60 Hz: a sixth of a second), and the poses are re-fitted, as the image pipeline does (the demo
+runs the full image pipeline; the study uses this equivalent model for speed). The drill follows the
+tube the as-built robot really reaches; the achieved screw is compared with the plan (entry,
+tip and angular error) and graded on the phantom's true cortex (breach, Gertzbein-Robbins).
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from navigation.guidance import TrackedScene, command_for, goal_guide_ct
+from navigation.margins import screw_margins
+from navigation.registration import register
+from navigation.rigid import rigid_fit
+from navigation.screws import Trajectory
+from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM
+from phantoms.surgical_scene import SurgicalScene, place_robot_over
+from robot.errors import LimitError
+from robot.files import atomic_write
+from robot.model import StewartRobot
+from robot.transforms import invert_transform, pose_to_matrix, rotation_angle, transform_points
+from workflow.world import PhantomCase, RobotCase
+
+ARMS = ("nominal", "calibrated", "corrected")
+STANDOFF_MM = 20.0
+CSV_COLUMNS = (
+    "arm",
+    "trial",
+    "level",
+    "side",
+    "entry_error_mm",
+    "tip_error_mm",
+    "angle_error_deg",
+    "breach_mm",
+    "grade",
+    "margin_mm",
+    "tilt_deg",
+    "predicted_tre_mm",
+    "status",
+)
+
+
+@dataclass(frozen=True)
+class ScrewResult:
+    """One placed (or refused) screw."""
+
+    arm: str
+    trial: int
+    level: str
+    side: str
+    entry_error_mm: float
+    tip_error_mm: float
+    angle_error_deg: float
+    breach_mm: float
+    grade: str
+    margin_mm: float
+    tilt_deg: float
+    predicted_tre_mm: float
+    status: str
+
+
+def noisy_pose(
+    T: np.ndarray, geometry: np.ndarray, sigma_mm: float, rng: np.random.Generator
+) -> np.ndarray:
+    """A tracked pose: the body's markers seen with noise, the pose re-fitted."""
+    seen = transform_points(T, geometry) + rng.normal(0.0, sigma_mm, geometry.shape)
+    return rigid_fit(geometry, seen).T
+
+
+def tracked(
+    scene: SurgicalScene, q: np.ndarray, sigma: float, rng: np.random.Generator
+) -> TrackedScene:
+    true = scene.tracked(q, rng)
+    return TrackedScene(
+        noisy_pose(true.T_tracker_ref, np.array(REF_MARKERS_MM), sigma, rng),
+        noisy_pose(true.T_tracker_robot_marker, np.array(ROBOT_MARKERS_MM), sigma, rng),
+    )
+
+
+def register_trial(
+    case: PhantomCase, T_ref_ct: np.ndarray, fle_mm: float, rng: np.random.Generator, targets: dict
+) -> tuple[np.ndarray, dict]:
+    """Fiducials localised in ref with the pointer's error; returns T_ref_ct and TREs."""
+    fixed = {f["name"]: np.array(f["center_mm"]) for f in case.truth["fiducials"]}
+    moving = {
+        n: transform_points(T_ref_ct, p[None])[0] + rng.normal(0, fle_mm / np.sqrt(3), 3)
+        for n, p in fixed.items()
+    }
+    reg = register(fixed, moving, fle_mm, targets, max_tre_mm=5.0)
+    return reg.T_moving_fixed, reg.targets
+
+
+def achieved_screw(
+    scene: SurgicalScene, q: np.ndarray, traj: Trajectory, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Entry and axis (ct) of the screw drilled through the tube the real robot holds."""
+    T = scene.true_guide_ct(q, rng)
+    axis = T[:3, 2]
+    return T[:3, 3] + STANDOFF_MM * axis, axis
+
+
+def place(
+    case: PhantomCase,
+    scene: SurgicalScene,
+    model: StewartRobot,
+    traj: Trajectory,
+    T_ref_ct_est: np.ndarray,
+    sigma: float,
+    rng: np.random.Generator,
+    correct: bool,
+):
+    """Guide, move and drill one screw; returns (entry, axis, q) or the refusal reason."""
+    q0 = np.zeros(6)
+    T_rmg = scene.T_robot_marker_guide
+    cmd = command_for(
+        model, q0, tracked(scene, q0, sigma, rng), T_ref_ct_est, T_rmg, traj, STANDOFF_MM
+    )
+    q = cmd.q_mm
+    if correct:
+        q = command_for(
+            model, q, tracked(scene, q, sigma, rng), T_ref_ct_est, T_rmg, traj, STANDOFF_MM
+        ).q_mm
+    entry, axis = achieved_screw(scene, q, traj, rng)
+    return entry, axis, q, cmd.solution.T_home_platform
+
+
+def grade_screw(
+    case: PhantomCase, level: str, traj: Trajectory, entry: np.ndarray, axis: np.ndarray
+) -> tuple[float, float, float, object]:
+    tip = entry + traj.screw.length_mm * axis
+    m = screw_margins(case.scenes[level], entry, axis, traj.screw.length_mm, traj.screw.diameter_mm)
+    angle = float(np.rad2deg(np.arccos(np.clip(axis @ traj.direction, -1.0, 1.0))))
+    return (
+        float(np.linalg.norm(entry - traj.entry_ct)),
+        float(np.linalg.norm(tip - traj.tip_ct)),
+        angle,
+        m,
+    )
+
+
+def run_trial(
+    trial: int,
+    nominal: StewartRobot,
+    case: PhantomCase,
+    robot: RobotCase,
+    seed: int,
+    tracker_noise_mm: float = 0.07,
+    frames: int = 10,
+    fle_mm: float = 0.25,
+    placement_mm: float = 8.0,
+    placement_deg: float = 6.0,
+) -> list[ScrewResult]:
+    """All screws of one trial, in the three arms."""
+    rng = np.random.default_rng(seed)
+    T_tracker_ref = pose_to_matrix(
+        np.array(
+            [
+                rng.uniform(-100, 100),
+                rng.uniform(-100, 100),
+                rng.uniform(1300, 1700),
+                rng.uniform(-0.3, 0.3),
+                rng.uniform(-0.3, 0.3),
+                np.pi + rng.uniform(-0.3, 0.3),
+            ]
+        )
+    )
+    T_ct_ref = np.array(case.truth["ref"]["T_ct_ref"])
+    T_ref_ct = invert_transform(T_ct_ref)
+    targets = {
+        f"{t.name} {k}": p
+        for t in case.plans
+        for k, p in (("entry", t.entry_ct), ("tip", t.tip_ct))
+    }
+    T_ref_ct_est, tre = register_trial(case, T_ref_ct, fle_mm, rng, targets)
+    out = []
+    for traj in case.plans:
+        level, side = traj.name.split()
+        offset = np.concatenate(
+            [rng.normal(0, placement_mm, 3), np.deg2rad(rng.normal(0, placement_deg, 3))]
+        )
+        offset[3] = rng.uniform(-np.pi, np.pi)  # the arm leaves the roll about the tube anywhere
+        start = goal_guide_ct(traj, STANDOFF_MM) @ pose_to_matrix(offset)
+        scene = place_robot_over(nominal, robot.as_built, start, T_tracker_ref, T_ref_ct)
+        for arm in ARMS:
+            model = nominal if arm == "nominal" else robot.calibrated
+            try:
+                entry, axis, _, T_cmd = place(
+                    case,
+                    scene,
+                    model,
+                    traj,
+                    T_ref_ct_est,
+                    tracker_noise_mm / np.sqrt(frames),
+                    rng,
+                    arm == "corrected",
+                )
+            except LimitError as exc:
+                out.append(
+                    ScrewResult(
+                        arm,
+                        trial,
+                        level,
+                        side,
+                        *[float("nan")] * 4,
+                        "",
+                        np.nan,
+                        np.nan,
+                        tre[f"{traj.name} tip"],
+                        f"refused: {str(exc)[:120]}",
+                    )
+                )
+                continue
+            e, t, a, m = grade_screw(case, level, traj, entry, axis)
+            tilt = float(np.rad2deg(rotation_angle(T_cmd[:3, :3])))
+            out.append(
+                ScrewResult(
+                    arm,
+                    trial,
+                    level,
+                    side,
+                    e,
+                    t,
+                    a,
+                    m.breach_mm,
+                    m.grade,
+                    m.margin_mm,
+                    tilt,
+                    tre[f"{traj.name} tip"],
+                    "placed",
+                )
+            )
+    return out
+
+
+def write_screws_csv(path: str | Path, results: list[ScrewResult]) -> Path:
+    """``screws.csv``: one row per screw (columns of :data:`CSV_COLUMNS`), atomically."""
+
+    def write(f) -> None:
+        w = csv.DictWriter(f, fieldnames=CSV_COLUMNS, lineterminator="\n")
+        w.writeheader()
+        for r in results:
+            row = asdict(r)
+            w.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in row.items()})
+
+    return atomic_write(path, write)
+
+
+def summarise(results: list[ScrewResult]) -> dict[str, dict]:
+    """Per arm: mean, SD, 95th percentile and max of each error; grade rates; refusals."""
+    out = {}
+    for arm in ARMS:
+        rows = [r for r in results if r.arm == arm and r.status == "placed"]
+        refused = sum(1 for r in results if r.arm == arm and r.status != "placed")
+        stats = {"screws": len(rows), "refused": refused}
+        for key in ("entry_error_mm", "tip_error_mm", "angle_error_deg", "breach_mm"):
+            v = np.array([getattr(r, key) for r in rows])
+            stats[key] = (
+                {
+                    "mean": float(v.mean()),
+                    "sd": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
+                    "p95": float(np.percentile(v, 95)),
+                    "max": float(v.max()),
+                }
+                if len(v)
+                else {}
+            )
+        grades = [r.grade for r in rows]
+        stats["grade_a"] = float(np.mean([g == "A" for g in grades])) if grades else float("nan")
+        stats["grade_ab"] = (
+            float(np.mean([g in ("A", "B") for g in grades])) if grades else float("nan")
+        )
+        out[arm] = stats
+    return out

@@ -1,0 +1,154 @@
+"""The accuracy study's report: Markdown and HTML tables beside the clinical figures, plots."""
+
+from __future__ import annotations
+
+import html
+from pathlib import Path
+
+import numpy as np
+
+from robot.files import atomic_write, write_text
+from workflow.evaluation import ARMS, ScrewResult
+
+CLINICAL = (
+    "Clinical reference (DESIGN section 8): robot-assisted placement 94-98 % grade A+B "
+    "(meta-analysis of 25,054 screws); TiRobot RCT 95.3 % grade A, deviation "
+    "1.5 +/- 0.8 mm."
+)
+
+
+def _savefig(fig, path: Path) -> None:
+    atomic_write(path, lambda f: fig.savefig(f, format="png"), binary=True)
+
+
+def plots(results: list[ScrewResult], folder: Path) -> list[str]:
+    """Error distributions per arm; tip error against level and against tilt."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    placed = [r for r in results if r.status == "placed"]
+    names = []
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), dpi=100)
+    for ax, (key, label) in zip(
+        axes,
+        (
+            ("entry_error_mm", "entry error (mm)"),
+            ("tip_error_mm", "tip error (mm)"),
+            ("angle_error_deg", "angular error (deg)"),
+        ),
+        strict=True,
+    ):
+        data = [[getattr(r, key) for r in placed if r.arm == arm] for arm in ARMS]
+        ax.boxplot(data, tick_labels=list(ARMS), showfliers=True)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    fig.suptitle("Error distributions per arm")
+    fig.tight_layout()
+    _savefig(fig, folder / "errors_by_arm.png")
+    plt.close(fig)
+    names.append("errors_by_arm.png")
+    levels = sorted({r.level for r in placed})
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.6), dpi=100)
+    for arm, color in zip(ARMS, ("tab:red", "tab:blue", "tab:green"), strict=True):
+        rows = [r for r in placed if r.arm == arm]
+        means = [
+            np.mean([r.tip_error_mm for r in rows if r.level == lv] or [np.nan]) for lv in levels
+        ]
+        axes[0].plot(levels, means, "o-", color=color, label=arm)
+        axes[1].scatter(
+            [r.tilt_deg for r in rows],
+            [r.tip_error_mm for r in rows],
+            s=8,
+            color=color,
+            alpha=0.5,
+            label=arm,
+        )
+    axes[0].set_ylabel("mean tip error (mm)")
+    axes[0].set_xlabel("level")
+    axes[1].set_xlabel("robot tilt from home (deg)")
+    axes[1].set_ylabel("tip error (mm)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    _savefig(fig, folder / "errors_by_level_and_tilt.png")
+    plt.close(fig)
+    names.append("errors_by_level_and_tilt.png")
+    return names
+
+
+def table_rows(summary: dict) -> list[list[str]]:
+    rows = []
+    for arm in ARMS:
+        s = summary[arm]
+        cells = [arm, str(s["screws"]), str(s["refused"])]
+        for key in ("entry_error_mm", "tip_error_mm", "angle_error_deg"):
+            v = s[key]
+            cells.append(
+                f"{v['mean']:.2f} +/- {v['sd']:.2f} (p95 {v['p95']:.2f}, max {v['max']:.2f})"
+                if v
+                else "-"
+            )
+        cells += [f"{100 * s['grade_a']:.1f} %", f"{100 * s['grade_ab']:.1f} %"]
+        rows.append(cells)
+    return rows
+
+
+HEADER = [
+    "arm",
+    "screws",
+    "refused",
+    "entry error mm: mean +/- SD (p95, max)",
+    "tip error mm",
+    "angle error deg",
+    "grade A",
+    "grade A+B",
+]
+
+
+def write_report(
+    folder: str | Path, results: list[ScrewResult], summary: dict, meta: dict
+) -> tuple[Path, Path]:
+    """``report.md`` and ``report.html`` with the table, the clinical figures and the plots."""
+    folder = Path(folder)
+    images = plots(results, folder)
+    rows = table_rows(summary)
+    md = [
+        "# Phantom accuracy study",
+        "",
+        f"{meta['trials']} trials, {meta['placements']} screw placements "
+        f"({meta['seconds']:.1f} s on this machine, {meta['date']}); seed {meta['seed']}; "
+        f"phantoms {meta['phantoms']}; tracker noise {meta['tracker_noise_mm']} mm per "
+        f"coordinate over {meta['frames']} frames; pointer FLE {meta['fle_mm']} mm.",
+        "",
+        "| " + " | ".join(HEADER) + " |",
+        "|" + "---|" * len(HEADER),
+    ]
+    md += ["| " + " | ".join(r) + " |" for r in rows]
+    md += [
+        "",
+        CLINICAL,
+        "",
+        "Arms: `nominal` guided with the uncalibrated model, `calibrated` "
+        "with the calibrated model, `corrected` with one tracked correction step. Errors "
+        "are against the plan; breach and grade against the phantom's true cortex.",
+        "",
+    ]
+    md += [f"![{name}]({name})" for name in images]
+    md_path = write_text(folder / "report.md", "\n".join(md) + "\n")
+    cells = "".join("<th>" + html.escape(h) + "</th>" for h in HEADER)
+    body = "".join(
+        "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows
+    )
+    page = (
+        f"<!doctype html><html><head><meta charset='utf-8'><title>spine-nav accuracy study"
+        f"</title><style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}"
+        f"td,th{{border:1px solid #ccc;padding:4px 8px}}table{{border-collapse:collapse}}"
+        f"</style></head><body><h1>Phantom accuracy study</h1><p>{html.escape(md[2])}</p>"
+        f"<table><tr>{cells}</tr>{body}</table><p>{html.escape(CLINICAL)}</p>"
+        + "".join(f"<p><img src='{n}' width='100%'></p>" for n in images)
+        + "</body></html>"
+    )
+    return md_path, write_text(folder / "report.html", page)
