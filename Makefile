@@ -15,8 +15,8 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e ".[dev]"
 	@touch $(STAMP)
 
-# Debian packages the Python wheels need at run time (open3d needs libusb).
-SYSTEM_PACKAGES := libusb-1.0-0
+# Debian packages: open3d needs libusb at run time; the review test renders in Chromium.
+SYSTEM_PACKAGES := libusb-1.0-0 chromium
 system-deps:
 	@missing=""; for p in $(SYSTEM_PACKAGES); do \
 	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "ok installed" || missing="$$missing $$p"; \

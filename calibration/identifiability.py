@@ -82,7 +82,10 @@ class Identifiability:
 def analyse(J: np.ndarray) -> Identifiability:
     """Rank, singular values, O1, condition number and gauge of a Jacobian (K, 6, P)."""
     A = scaled_jacobian(J)
-    _, s, Vt = np.linalg.svd(A, full_matrices=True)
+    # Only V is needed; a full U would be (6K x 6K).
+    _, s, Vt = np.linalg.svd(A, full_matrices=A.shape[0] < A.shape[1])
+    if len(s) < A.shape[1]:
+        s = np.concatenate([s, np.zeros(A.shape[1] - len(s))])
     rank = int(np.sum(s > RANK_TOLERANCE * s[0]))
     ident = s[:rank]
     o1 = float(np.exp(np.mean(np.log(ident))) / np.sqrt(A.shape[0]))

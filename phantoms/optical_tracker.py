@@ -52,7 +52,6 @@ def render_camera(
     px = cam.project(centers_tracker)
     depth = cam.depth(centers_tracker)
     f = cam.K[0, 0]
-    yy, xx = np.mgrid[0:h, 0:w]
     for k, (p, z) in enumerate(zip(px, depth, strict=True)):
         if z <= 0 or (cam_index, k) in faults.hidden:
             continue
@@ -61,8 +60,9 @@ def render_camera(
         y0, y1 = int(max(p[1] - r - 3, 0)), int(min(p[1] + r + 4, h))
         if x0 >= x1 or y0 >= y1:
             continue
-        dx = xx[y0:y1, x0:x1] - p[0]
-        dy = yy[y0:y1, x0:x1] - p[1]
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        dx = xx - p[0]
+        dy = yy - p[1]
         disc = np.clip(r + 0.5 - np.sqrt(dx**2 + dy**2), 0.0, 1.0)
         if (cam_index, k) in faults.half_hidden:
             disc *= dx > 0.3 * r

@@ -18,11 +18,19 @@ from robot.kinematics import home_pose
 from robot.model import StewartRobot
 from robot.transforms import invert_transform, make_transform, pose_to_matrix
 
-# The marker array on the tool interface, in the fixture frame A: beside the tube, its marker
-# plane facing up toward the tracker.
+# The marker array on the tool interface, in the fixture frame A: beside the tube, raised
+# toward the base, its marker plane (the array's y-z plane) facing back up the tube, i.e.
+# toward a tracker that looks down at the patient.
 T_FIXTURE_ROBOT_MARKER = make_transform(
-    np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), [40.0, 120.0, -60.0]
+    np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]]), [40.0, 140.0, -60.0]
 )
+
+
+def tracker_over_patient(distance_mm: float = 1400.0) -> np.ndarray:
+    """``T_tracker_ct`` of a camera above the prone patient: ct +y (posterior) toward the
+    camera, ct +z (cranial) along the image's +y."""
+    R = np.column_stack([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    return make_transform(R, [0.0, 0.0, distance_mm])
 
 
 @dataclass(frozen=True, eq=False)

@@ -6,11 +6,12 @@ network is a 6-32-32-6 tanh multilayer perceptron trained with scikit-learn on p
 uniformly over the reachable workspace (within every limit), inputs the six displacements
 scaled by the stroke, outputs the pose vector relative to home scaled to about unit range.
 
-Trained weights are cached on disk per robot geometry (``$SPINE_NAV_CACHE``, default
-``~/.cache/spine-nav``), so a robot is trained once (a few seconds) and then loads in
-milliseconds. Inference is a hand-written numpy forward pass over the stored weights: it is
-two matrix products, and scikit-learn's ``predict`` spends ~100 us per call on input
-validation, twice the single-pose FK budget.
+Trained weights ship with the package for the default robot (``robot/data``) and are cached
+on disk for any other geometry (``$SPINE_NAV_CACHE``, default ``~/.cache/spine-nav``), so a
+robot is trained once (a few seconds) and then loads in milliseconds. Inference is a
+hand-written numpy forward pass over the stored weights: it is two matrix products, and
+scikit-learn's ``predict`` spends ~100 us per call on input validation, twice the single-pose
+FK budget.
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
-import tempfile
 import weakref
 from dataclasses import dataclass
 from functools import lru_cache
@@ -152,17 +152,16 @@ def cache_dir() -> Path:
 
 
 def _save(network: FKSeedNetwork, path: Path) -> None:
+    from robot.files import atomic_write
+
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {f"w{k}": w for k, w in enumerate(network.weights)}
     arrays |= {f"b{k}": b for k, b in enumerate(network.biases)}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, q_scale=network.q_scale, pose_scale=network.pose_scale, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(
+        path,
+        lambda f: np.savez(f, q_scale=network.q_scale, pose_scale=network.pose_scale, **arrays),
+        binary=True,
+    )
 
 
 def _load(path: Path) -> FKSeedNetwork | None:
@@ -179,8 +178,17 @@ def _load(path: Path) -> FKSeedNetwork | None:
         return None
 
 
+PACKAGED = Path(__file__).parent / "data"
+
+
 @lru_cache(maxsize=32)
 def _network_for_key(key: str, robot: StewartRobot) -> FKSeedNetwork:
+    # Stored with the model for the shipped robot; cached per machine for any other.
+    shipped = PACKAGED / f"fk-seed-{key}.npz"
+    if shipped.exists():
+        network = _load(shipped)
+        if network is not None:
+            return network
     path = cache_dir() / f"fk-seed-{key}.npz"
     network = _load(path) if path.exists() else None
     if network is None:

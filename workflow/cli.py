@@ -38,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
         commands_calibration,
         commands_navigation,
         commands_phantom,
+        commands_review,
         commands_robot,
         commands_study,
     )
@@ -52,6 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands_phantom.register(sub)
     commands_navigation.register_commands(sub)
     commands_study.register(sub)
+    commands_review.register(sub)
     return parser
 
 

@@ -1,108 +1,91 @@
-"""``spine-nav demo``: the workflow on the built-in robot and phantom, saying what it did."""
+"""``spine-nav demo``: the whole workflow on the built-in phantom and simulated hardware.
+
+Calibrate (simulated laser-tracker session of an as-built robot, the full pipeline), plan both
+pedicles of every lumbar level, track (rendered stereo images through the real tracking
+pipeline) and register, guide the calibrated robot to each trajectory within its limits,
+measure the tube before drilling, correct once, "drill" along the tube the as-built robot
+really holds, grade every screw on the phantom's true cortex, and write the report, plan
+files, ``screws.csv`` and the 3D review.
+"""
 
 from __future__ import annotations
 
 import argparse
+import csv
 import time
 from pathlib import Path
 
 import numpy as np
 
+from navigation.guidance import TrackedScene, command_for, goal_guide_ct, measure_alignment
+from navigation.margins import screw_margins
+from navigation.registration import register, save_registration
+from navigation.screws import save_plan
+from navigation.slicer import save_markups
+from navigation.stereo import default_rig
+from navigation.tracking import track_frame
+from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM, SPHERE_DIAMETER_MM
+from phantoms.optical_tracker import render_stereo
+from phantoms.surgical_scene import place_robot_over, tracker_over_patient
 from robot.default import default_robot
-from robot.errors import UnreachableError
-from robot.files import write_json
+from robot.errors import LimitError, UnreachableError
+from robot.files import atomic_write, write_json, write_text
 from robot.fk import forward_kinematics
 from robot.guide import solve_guide_pose
 from robot.io import save_robot
 from robot.kinematics import home_pose, inverse_kinematics
 from robot.learned_seed import seed_network, workspace_samples
-from robot.transforms import pose_error
+from robot.transforms import invert_transform, pose_error, pose_to_matrix, transform_points
 from workflow.commands_robot import progress
+
+GEOMETRIES = {"ref": np.array(REF_MARKERS_MM), "robot_marker": np.array(ROBOT_MARKERS_MM)}
+STANDOFF_MM = 20.0
 
 
 def robot_section(out: Path, seed: int) -> dict:
     """Kinematics round trip and guide-tube solves on the default robot."""
     robot = default_robot()
     save_robot(robot, out / "robot.json")
-    progress("robot: preparing the learned FK seed (trained once per robot, then cached)")
-    t0 = time.perf_counter()
     seed_network(robot)
-    seed_seconds = time.perf_counter() - t0
-    rng = np.random.default_rng(seed)
-    pose, q = workspace_samples(robot, 5000, rng)
-    from robot.transforms import pose_to_matrix
-
+    pose, _ = workspace_samples(robot, 5000, np.random.default_rng(seed))
     T = pose_to_matrix(pose)
     t0 = time.perf_counter()
-    q_ik = inverse_kinematics(robot, T)
-    ik_seconds = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    fk = forward_kinematics(robot, q_ik, seed="learned")
-    fk_seconds = time.perf_counter() - t0
+    fk = forward_kinematics(robot, inverse_kinematics(robot, T))
+    fk_s = time.perf_counter() - t0
     dt, dr = pose_error(fk.T_home_platform, T)
-    progress(f"robot: IK+FK round trip on {len(q)} workspace poses")
     tip = home_pose(robot.params)[:3, 3] + robot.guide.tip_platform
-    trajectories = {
-        "straight down": (tip + [0.0, 0.0, 25.0], [0.0, 0.0, 1.0]),
-        "10 deg medial": (
-            tip + [8.0, 0.0, 25.0],
-            [np.sin(np.deg2rad(10)), 0.0, np.cos(np.deg2rad(10))],
-        ),
-        "15 deg caudal": (
-            tip + [0.0, -5.0, 25.0],
-            [0.0, -np.sin(np.deg2rad(15)), np.cos(np.deg2rad(15))],
-        ),
-        "35 deg (beyond the 20 deg limit)": (
-            tip + [0.0, 0.0, 25.0],
-            [np.sin(np.deg2rad(35)), 0.0, np.cos(np.deg2rad(35))],
-        ),
-    }
-    guides = []
-    for name, (entry, direction) in trajectories.items():
-        try:
-            s = solve_guide_pose(robot, entry, np.array(direction), standoff_mm=20.0)
-            guides.append(
-                {
-                    "trajectory": name,
-                    "reachable": True,
-                    "roll_deg": float(np.rad2deg(s.roll)),
-                    "legs_mm": s.q_mm.round(3).tolist(),
-                    "min_margin": round(s.min_margin, 3),
-                    "limiting": s.limiting,
-                }
-            )
-        except UnreachableError as exc:
-            guides.append({"trajectory": name, "reachable": False, "reason": str(exc)})
+    refused = ""
+    try:
+        solve_guide_pose(
+            robot, tip + [0, 0, 25.0], np.array([np.sin(0.61), 0, np.cos(0.61)]), STANDOFF_MM
+        )
+    except UnreachableError as exc:
+        refused = str(exc).split(": ", 1)[1][:90]
     return {
-        "robot": robot.name,
-        "poses": len(q),
-        "ik_poses_per_s": float(len(q) / ik_seconds),
-        "fk_poses_per_s": float(len(q) / fk_seconds),
+        "poses": len(T),
         "fk_converged": int(fk.converged.sum()),
-        "fk_median_iterations": float(np.median(fk.iterations)),
         "round_trip_max_mm": float(dt.max()),
         "round_trip_max_rad": float(dr.max()),
-        "learned_seed_seconds": seed_seconds,
-        "guide": guides,
+        "fk_poses_per_s": len(T) / fk_s,
+        "refused_35deg": refused,
     }
 
 
-def calibration_section(out: Path, seed: int) -> dict:
+def calibration_section(out: Path, seed: int) -> tuple[dict, object, object]:
     """Simulate the laser-tracker calibration of an as-built robot and calibrate it (LM)."""
     from calibration.data import read_measurements, read_poses, write_measurements, write_poses
     from calibration.pipeline import calibrate, sha256_files
-    from calibration.poses import optimal_poses
     from calibration.report import calibration_block, write_report
     from phantoms.as_built import make_as_built
     from phantoms.calibration_bench import run_bench
     from phantoms.laser_tracker import random_placement
     from robot.io import robot_to_dict
+    from workflow.world import calibration_poses
 
     nominal = default_robot()
     folder = out / "calibration"
     folder.mkdir(exist_ok=True)
-    progress("calibration: choosing 60 observability-optimal poses")
-    poses = optimal_poses(nominal, 60, seed=seed)
+    poses = calibration_poses(nominal)
     as_built = make_as_built(nominal, seed)
     rng = np.random.default_rng(seed)
     bench = run_bench(nominal, as_built, random_placement(rng), poses, rng)
@@ -118,7 +101,7 @@ def calibration_section(out: Path, seed: int) -> dict:
     data["calibration"] = block
     write_json(out / "calibrated_robot.json", data)
     write_report(outcome, folder, block)
-    return {
+    summary = {
         "poses": len(block["poses_used"]),
         "rank": block["rank"],
         "model": block["model"],
@@ -129,49 +112,299 @@ def calibration_section(out: Path, seed: int) -> dict:
         "noise_floor_mm": block["noise_floor"]["tip_mm"],
         "seconds": block["seconds"],
     }
+    return summary, outcome.robot, as_built
+
+
+def track(rig, scene, q: np.ndarray, rng) -> TrackedScene:
+    """Render both cameras' images of the two arrays and run the tracking pipeline."""
+    true = scene.tracked(q, rng)
+    pts = np.vstack(
+        [
+            transform_points(true.T_tracker_ref, GEOMETRIES["ref"]),
+            transform_points(true.T_tracker_robot_marker, GEOMETRIES["robot_marker"]),
+        ]
+    )
+    left, right = render_stereo(rig, pts, SPHERE_DIAMETER_MM / 2, rng)
+    result = track_frame(rig, left, right, GEOMETRIES)
+    for name in GEOMETRIES:
+        if name not in result.bodies:
+            raise LimitError(f"{name} not tracked: {result.not_tracked.get(name)}", [])
+    return TrackedScene(
+        result.bodies["ref"].T_tracker_body, result.bodies["robot_marker"].T_tracker_body
+    )
 
 
 def run_demo(args: argparse.Namespace) -> int:
     """Run the demo; writes ``--out`` and prints a summary."""
+    from workflow.world import phantom_case
+
+    t_start = time.perf_counter()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    summary = {
-        "robot": robot_section(out, args.seed),
-        "calibration": calibration_section(out, args.seed),
+    seed = args.seed
+    progress("robot: kinematics round trip and guide-tube solves")
+    robot_info = robot_section(out, seed)
+    progress("calibration: simulated laser-tracker session of an as-built robot")
+    cal_info, calibrated, as_built = calibration_section(out, seed)
+    progress("phantom: pig spine L1-L6 and automatic plans (built once, then cached)")
+    case = phantom_case(seed, progress=progress)
+    save_plan(case.plans, out / "plan.json", str(case.folder))
+    save_markups(case.plans, out / "plan.mrk.json", "LPS")
+    nominal = default_robot()
+    rng = np.random.default_rng(seed)
+    T_ref_ct = invert_transform(np.array(case.truth["ref"]["T_ct_ref"]))
+    progress("registration: fiducials localised with the tracked pointer")
+    fixed = {f["name"]: np.array(f["center_mm"]) for f in case.truth["fiducials"]}
+    moving = {
+        n: transform_points(T_ref_ct, p[None])[0] + rng.normal(0, 0.25 / np.sqrt(3), 3)
+        for n, p in fixed.items()
     }
-    write_json(out / "demo.json", summary)
-    r = summary["robot"]
-    print(f"robot: {r['robot']}")
-    print(
-        f"  IK+FK round trip on {r['poses']} workspace poses: {r['fk_converged']} converged, "
-        f"max error {r['round_trip_max_mm']:.2e} mm / {r['round_trip_max_rad']:.2e} rad, "
-        f"median {r['fk_median_iterations']:.0f} Newton iterations from the learned seed"
+    targets = {
+        f"{t.name} {k}": p
+        for t in case.plans
+        for k, p in (("entry", t.entry_ct), ("tip", t.tip_ct))
+    }
+    reg = register(fixed, moving, 0.25, targets)
+    save_registration(reg, out / "registration.json")
+    rig = default_rig()
+    T_tracker_ref = (
+        tracker_over_patient()
+        @ pose_to_matrix(np.array([20, 0, -30, 0.1, 0.1, 0.1]))
+        @ invert_transform(T_ref_ct)
     )
-    print(f"  IK {r['ik_poses_per_s']:.3g} poses/s, batched FK {r['fk_poses_per_s']:.3g} poses/s")
-    print("  guide-tube solves (standoff 20 mm):")
-    for g in r["guide"]:
-        if g["reachable"]:
-            print(
-                f"    {g['trajectory']:<34} roll {g['roll_deg']:7.2f} deg, "
-                f"min margin {g['min_margin']:.3f} ({g['limiting']})"
+    progress(f"guidance: {len(case.plans)} trajectories, tracked from rendered stereo images")
+    rows, review = [], []
+    for traj in case.plans:
+        level, side = traj.name.split()
+        offset = np.concatenate([rng.normal(0, 8.0, 3), np.deg2rad(rng.normal(0, 6.0, 3))])
+        offset[3] = np.deg2rad(rng.uniform(-30.0, 30.0))  # the arm keeps the array in view
+        start = goal_guide_ct(traj, STANDOFF_MM) @ pose_to_matrix(offset)
+        scene = place_robot_over(nominal, as_built, start, T_tracker_ref, T_ref_ct)
+        T_rmg = scene.T_robot_marker_guide
+        row = {"trajectory": traj.name, "level": level, "side": side}
+        try:
+            q0 = np.zeros(6)
+            cmd = command_for(
+                calibrated,
+                q0,
+                track(rig, scene, q0, rng),
+                reg.T_moving_fixed,
+                T_rmg,
+                traj,
+                STANDOFF_MM,
             )
-        else:
-            print(f"    {g['trajectory']:<34} refused: {g['reason']}")
-    c = summary["calibration"]
-    print(
-        f"calibration: {c['poses']} laser-tracker poses of a simulated as-built robot, rank "
-        f"{c['rank']}/48, model {c['model']}, identified in {c['seconds']:.2f} s"
-    )
-    print(
-        f"  held-out tool-tip error RMS {c['tip_before_mm']:.3f} -> {c['tip_after_mm']:.4f} mm "
-        f"(noise floor {c['noise_floor_mm']:.4f} mm), orientation {c['deg_before']:.3f} -> "
-        f"{c['deg_after']:.4f} deg"
-    )
-    print(
-        f"wrote {out / 'robot.json'}, {out / 'calibrated_robot.json'}, "
-        f"{out / 'calibration' / 'report.md'} and {out / 'demo.json'}"
-    )
+            seen = track(rig, scene, cmd.q_mm, rng)
+            first = measure_alignment(seen, reg.T_moving_fixed, T_rmg, traj, STANDOFF_MM)
+            fix = command_for(
+                calibrated, cmd.q_mm, seen, reg.T_moving_fixed, T_rmg, traj, STANDOFF_MM
+            )
+            final = measure_alignment(
+                track(rig, scene, fix.q_mm, rng), reg.T_moving_fixed, T_rmg, traj, STANDOFF_MM
+            )
+        except LimitError as exc:
+            row["status"] = f"skipped: {exc}"
+            rows.append(row)
+            continue
+        T_true = scene.true_guide_ct(fix.q_mm, rng)
+        axis = T_true[:3, 2]
+        entry = T_true[:3, 3] + STANDOFF_MM * axis
+        tip = entry + traj.screw.length_mm * axis
+        m = screw_margins(
+            case.scenes[level], entry, axis, traj.screw.length_mm, traj.screw.diameter_mm
+        )
+        row.update(
+            status="placed",
+            screw=traj.screw.name,
+            tracked_entry_error_before_mm=first.entry_error_mm,
+            tracked_angle_error_before_deg=first.angle_error_deg,
+            tracked_entry_error_after_mm=final.entry_error_mm,
+            entry_error_mm=float(np.linalg.norm(entry - traj.entry_ct)),
+            tip_error_mm=float(np.linalg.norm(tip - traj.tip_ct)),
+            angle_error_deg=float(np.rad2deg(np.arccos(np.clip(axis @ traj.direction, -1, 1)))),
+            breach_mm=m.breach_mm,
+            grade=m.grade,
+            margin_mm=m.margin_mm,
+            legs_mm=np.round(fix.q_mm, 4).tolist(),
+            predicted_tre_mm=reg.targets[f"{traj.name} tip"],
+        )
+        rows.append(row)
+        review.append(
+            {
+                "name": traj.name,
+                "planned_entry_mm": traj.entry_ct.tolist(),
+                "planned_tip_mm": traj.tip_ct.tolist(),
+                "entry_mm": entry.tolist(),
+                "axis": axis.tolist(),
+                "length_mm": traj.screw.length_mm,
+                "diameter_mm": traj.screw.diameter_mm,
+                "grade": m.grade,
+                "legs_mm": fix.q_mm.tolist(),
+                "T_ct_base": (
+                    invert_transform(T_tracker_ref @ T_ref_ct) @ scene.T_tracker_base
+                ).tolist(),
+            }
+        )
+    _write_screws(out / "screws.csv", rows)
+    save_robot(_display_robot(nominal, as_built), out / "as_built_display.json")
+    review_data = {
+        "format": "review-data/1",
+        "phantom_folder": str(case.folder),
+        "levels": sorted({t.name.split()[0] for t in case.plans}),
+        "robot": str(out / "as_built_display.json"),
+        "screws": review,
+    }
+    write_json(out / "review_data.json", review_data)
+    progress("review: meshcat scenes (static HTML)")
+    from workflow.review import write_html
+
+    write_html(review_data, out / "review.html")
+    if review:
+        write_html(
+            review_data,
+            out / f"review_{review[0]['name'].replace(' ', '_')}.html",
+            review[0]["name"],
+        )
+    seconds = time.perf_counter() - t_start
+    _write_report(out, robot_info, cal_info, reg, rows, seconds)
+    _print_summary(robot_info, cal_info, reg, rows, out, seconds)
     return 0
 
 
-__all__ = ["run_demo"]
+def _display_robot(nominal, as_built):
+    """The as-built robot with its tube where it physically is (for drawing the review)."""
+    import dataclasses
+
+    from calibration.pipeline import calibrated_guide
+
+    return dataclasses.replace(as_built.truth, guide=calibrated_guide(nominal, as_built.truth))
+
+
+def _write_screws(path: Path, rows: list[dict]) -> None:
+    cols = [
+        "arm",
+        "trial",
+        "level",
+        "side",
+        "entry_error_mm",
+        "tip_error_mm",
+        "angle_error_deg",
+        "breach_mm",
+        "grade",
+        "margin_mm",
+        "predicted_tre_mm",
+        "tracked_entry_error_before_mm",
+        "tracked_angle_error_before_deg",
+        "tracked_entry_error_after_mm",
+        "screw",
+        "status",
+    ]
+
+    def write(f) -> None:
+        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
+        w.writeheader()
+        for r in rows:
+            w.writerow(
+                {
+                    "arm": "corrected",
+                    "trial": 0,
+                    **{k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in r.items()},
+                }
+            )
+
+    atomic_write(path, write)
+
+
+def _table(rows: list[dict]) -> list[str]:
+    lines = [
+        "| screw | size | entry mm | tip mm | angle deg | tracked before / after mm | "
+        "margin mm | grade |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if r["status"] != "placed":
+            lines.append(f"| {r['trajectory']} | - | - | - | - | - | - | {r['status']} |")
+            continue
+        lines.append(
+            f"| {r['trajectory']} | {r['screw']} | {r['entry_error_mm']:.2f} | "
+            f"{r['tip_error_mm']:.2f} | {r['angle_error_deg']:.2f} | "
+            f"{r['tracked_entry_error_before_mm']:.2f} / "
+            f"{r['tracked_entry_error_after_mm']:.2f} | {r['margin_mm']:.2f} | "
+            f"{r['grade']} |"
+        )
+    return lines
+
+
+def _write_report(out: Path, robot_info, cal, reg, rows, seconds) -> None:
+    placed = [r for r in rows if r["status"] == "placed"]
+    lines = [
+        "# spine-nav demo",
+        "",
+        f"Run time {seconds:.1f} s.",
+        "",
+        "## Robot",
+        "",
+        f"FK(IK) round trip on {robot_info['poses']} workspace poses: max error "
+        f"{robot_info['round_trip_max_mm']:.2e} mm. A 35 deg trajectory is refused: "
+        f"{robot_info['refused_35deg']}.",
+        "",
+        "## Calibration",
+        "",
+        f"{cal['poses']} observability-optimal poses, rank {cal['rank']}/48, model "
+        f"{cal['model']}. Held-out tool-tip error RMS {cal['tip_before_mm']:.3f} -> "
+        f"{cal['tip_after_mm']:.4f} mm (noise floor {cal['noise_floor_mm']:.4f} mm), "
+        f"orientation {cal['deg_before']:.3f} -> {cal['deg_after']:.4f} deg. Details: "
+        "[calibration/report.md](calibration/report.md).",
+        "",
+        "## Registration",
+        "",
+        f"FRE {reg.fre_mm:.3f} mm over {len(reg.names)} fiducials; predicted TRE at the "
+        f"screw tips up to {max(reg.targets.values()):.3f} mm.",
+        "",
+        "## Screws (calibrated robot, one tracked correction)",
+        "",
+    ]
+    lines += _table(rows)
+    if placed:
+        lines += [
+            "",
+            f"Grade A: {sum(r['grade'] == 'A' for r in placed)}/{len(placed)}; "
+            f"mean tip error {np.mean([r['tip_error_mm'] for r in placed]):.3f} mm.",
+            "",
+        ]
+    lines += ["3D review: [review.html](review.html) (open offline in a browser).", ""]
+    write_text(out / "report.md", "\n".join(lines) + "\n")
+
+
+def _print_summary(robot_info, cal, reg, rows, out: Path, seconds: float) -> None:
+    placed = [r for r in rows if r["status"] == "placed"]
+    print(
+        f"robot: FK(IK) round trip max {robot_info['round_trip_max_mm']:.1e} mm over "
+        f"{robot_info['poses']} poses; 35 deg trajectory refused "
+        f"({robot_info['refused_35deg'][:50]}...)"
+    )
+    print(
+        f"calibration: held-out tool-tip error {cal['tip_before_mm']:.3f} -> "
+        f"{cal['tip_after_mm']:.4f} mm (noise floor {cal['noise_floor_mm']:.4f}), rank "
+        f"{cal['rank']}/48"
+    )
+    print(
+        f"registration: FRE {reg.fre_mm:.3f} mm, predicted TRE <= "
+        f"{max(reg.targets.values()):.3f} mm"
+    )
+    print(
+        f"{'screw':<10} {'size':<14} {'entry mm':>8} {'tip mm':>7} {'angle':>6} {'margin':>7} grade"
+    )
+    for r in rows:
+        if r["status"] != "placed":
+            print(f"{r['trajectory']:<10} {r['status']}")
+            continue
+        print(
+            f"{r['trajectory']:<10} {r['screw']:<14} {r['entry_error_mm']:>8.3f} "
+            f"{r['tip_error_mm']:>7.3f} {r['angle_error_deg']:>6.2f} {r['margin_mm']:>7.2f} "
+            f"{r['grade']}"
+        )
+    print(
+        f"{len(placed)}/{len(rows)} screws placed, grade A "
+        f"{sum(r['grade'] == 'A' for r in placed)}/{len(placed)}; wrote {out}/report.md, "
+        f"screws.csv, plan.json, plan.mrk.json, review.html in {seconds:.1f} s"
+    )

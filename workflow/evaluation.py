@@ -31,7 +31,7 @@ from navigation.registration import register
 from navigation.rigid import rigid_fit
 from navigation.screws import Trajectory
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM
-from phantoms.surgical_scene import SurgicalScene, place_robot_over
+from phantoms.surgical_scene import SurgicalScene, place_robot_over, tracker_over_patient
 from robot.errors import LimitError
 from robot.files import atomic_write
 from robot.model import StewartRobot
@@ -169,20 +169,13 @@ def run_trial(
 ) -> list[ScrewResult]:
     """All screws of one trial, in the three arms."""
     rng = np.random.default_rng(seed)
-    T_tracker_ref = pose_to_matrix(
-        np.array(
-            [
-                rng.uniform(-100, 100),
-                rng.uniform(-100, 100),
-                rng.uniform(1300, 1700),
-                rng.uniform(-0.3, 0.3),
-                rng.uniform(-0.3, 0.3),
-                np.pi + rng.uniform(-0.3, 0.3),
-            ]
-        )
-    )
     T_ct_ref = np.array(case.truth["ref"]["T_ct_ref"])
     T_ref_ct = invert_transform(T_ct_ref)
+    # The tracker above the patient, 1.2-1.7 m away, a little off-axis.
+    T_tracker_ct = tracker_over_patient(rng.uniform(1200, 1700)) @ pose_to_matrix(
+        np.array([*rng.uniform(-100, 100, 3), *rng.uniform(-0.3, 0.3, 3)])
+    )
+    T_tracker_ref = T_tracker_ct @ T_ct_ref
     targets = {
         f"{t.name} {k}": p
         for t in case.plans

@@ -1,0 +1,186 @@
+"""The workflow end to end: demo, evaluation, meshcat review (rendered in real Chromium)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from PIL import Image
+
+from workflow.cli import main
+
+SCHEMA = (
+    Path(__file__).resolve().parents[2] / "shared" / "schemas" / "slicer-markups-schema-v1.0.3.json"
+)
+CHROMIUM = shutil.which("chromium")
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    assert main(["demo", "--out", str(out)]) == 0
+    return out
+
+
+def test_demo_writes_the_whole_workflow(demo):
+    for name in (
+        "report.md",
+        "screws.csv",
+        "plan.json",
+        "plan.mrk.json",
+        "review.html",
+        "registration.json",
+        "calibrated_robot.json",
+        "calibration/report.md",
+        "calibration/translation_error.png",
+        "review_data.json",
+    ):
+        assert (demo / name).exists(), name
+    rows = list(csv.DictReader((demo / "screws.csv").read_text().splitlines()))
+    assert len(rows) == 12 and {r["level"] for r in rows} == {f"L{i}" for i in range(1, 7)}
+    placed = [r for r in rows if r["status"] == "placed"]
+    assert len(placed) >= 10
+    assert all(r["grade"] in "AB" for r in placed)
+    assert np.mean([float(r["tip_error_mm"]) for r in placed]) < 0.5  # mm
+    jsonschema.validate(
+        json.loads((demo / "plan.mrk.json").read_text()), json.loads(SCHEMA.read_text())
+    )
+    report = (demo / "report.md").read_text()
+    assert "## Calibration" in report and "Grade A" in report
+    html = (demo / "review.html").read_text()
+    assert html.startswith("<!DOCTYPE html>") or "<html" in html[:200]
+
+
+def test_evaluate_three_arms(tmp_path, capsys):
+    out = tmp_path / "ev"
+    assert main(["evaluate", "--trials", "2", "--phantoms", "1", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "nominal" in text and "corrected" in text
+    rows = list(csv.DictReader((out / "screws.csv").read_text().splitlines()))
+    assert len(rows) == 2 * 12 * 3
+    need = {
+        "arm",
+        "trial",
+        "level",
+        "side",
+        "entry_error_mm",
+        "tip_error_mm",
+        "angle_error_deg",
+        "breach_mm",
+        "grade",
+    }
+    assert need <= set(rows[0])
+    assert {r["arm"] for r in rows} == {"nominal", "calibrated", "corrected"}
+    summary = json.loads((out / "summary.json").read_text())["arms"]
+    assert (
+        summary["calibrated"]["tip_error_mm"]["mean"] < summary["nominal"]["tip_error_mm"]["mean"]
+    )
+    for name in ("report.md", "report.html", "errors_by_arm.png", "errors_by_level_and_tilt.png"):
+        assert (out / name).exists()
+    assert "94-98 %" in (out / "report.md").read_text()
+
+
+def test_bad_inputs_of_the_workflow_commands(tmp_path, capsys):
+    assert main(["evaluate", "--trials", "0", "--out", str(tmp_path / "e")]) == 2
+    assert "--trials" in capsys.readouterr().err
+    assert main(["review", "--data", str(tmp_path / "missing.json"), "--html", "x.html"]) == 2
+    (tmp_path / "bad.json").write_text(json.dumps({"format": "review-data/1"}))
+    assert main(["review", "--data", str(tmp_path / "bad.json"), "--html", "x.html"]) == 2
+    assert "phantom_folder" in capsys.readouterr().err
+
+
+def screenshot(html: Path, png: Path) -> np.ndarray:
+    profile = tempfile.mkdtemp()
+    subprocess.run(
+        [
+            CHROMIUM,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--enable-unsafe-swiftshader",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            f"--user-data-dir={profile}",
+            "--window-size=1200,900",
+            "--virtual-time-budget=10000",
+            f"--screenshot={png}",
+            html.as_uri(),
+        ],
+        capture_output=True,
+        timeout=120,
+        check=False,
+    )
+    shutil.rmtree(profile, ignore_errors=True)
+    return np.asarray(Image.open(png).convert("RGB")).astype(int)
+
+
+@pytest.mark.skipif(
+    CHROMIUM is None and not os.environ.get("CI"),
+    reason="Debian's chromium is not installed (make venv installs it as root)",
+)
+def test_static_html_renders_the_vertebra_in_chromium(demo, tmp_path):
+    from workflow.review import load_review_data, write_html
+
+    assert CHROMIUM is not None, "CI must have chromium (Makefile system-deps)"
+    data = load_review_data(demo / "review_data.json")
+    name = data["screws"][0]["name"]
+    with_bone = write_html(data, tmp_path / "with.html", name)
+    without = write_html(data, tmp_path / "without.html", name, show_bone=False)
+    a = screenshot(with_bone, tmp_path / "with.png")
+    b = screenshot(without, tmp_path / "without.png")
+    assert a.shape == b.shape == (900, 1200, 3)
+    assert a.std() > 10  # not a blank page
+    changed = np.abs(a - b).sum(axis=2) > 40
+    assert changed.mean() > 0.01  # the vertebra's pixels: over 1 % of the view
+
+
+def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(demo):
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "workflow.cli",
+            "review",
+            "--data",
+            str(demo / "review_data.json"),
+            "--serve",
+            "--screw",
+            "L1 left",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = ""
+        deadline = time.monotonic() + 60
+        while "meshcat review at" not in line and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+        assert "127.0.0.1" in line
+        port = int(line.split("127.0.0.1:")[1].split("/")[0])
+        with socket.create_connection(("127.0.0.1", port), timeout=5):
+            pass
+        listeners = subprocess.run(["ss", "-ltn"], capture_output=True, text=True).stdout
+        ours = [ln for ln in listeners.splitlines() if f":{port} " in ln]
+        assert ours and all("127.0.0.1" in ln for ln in ours)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=30)  # waits and closes the pipes
+    assert proc.returncode == 0
+    time.sleep(0.5)
+    with pytest.raises(OSError):
+        socket.create_connection(("127.0.0.1", port), timeout=2).close()

@@ -1,0 +1,39 @@
+"""``spine-nav review``: the meshcat 3D review of a demo run."""
+
+from __future__ import annotations
+
+import argparse
+
+from robot.errors import InputError
+from workflow.review import load_review_data, serve, write_html
+
+
+def cmd_review(args: argparse.Namespace) -> int:
+    data = load_review_data(args.data)
+    if bool(args.html) == bool(args.serve):
+        raise InputError(
+            "--html/--serve",
+            "options",
+            "exactly one of --html FILE or --serve",
+            "both" if args.html else "neither",
+        )
+    if args.html:
+        path = write_html(data, args.html, args.screw)
+        print(
+            f"wrote {path} ({'screw ' + args.screw if args.screw else 'whole spine'}); "
+            "open it in a browser, no server needed"
+        )
+    else:
+        serve(data, args.screw, args.seconds)
+        print("meshcat server stopped")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    rv = sub.add_parser("review", help="meshcat 3D review (static HTML or live viewer)")
+    rv.add_argument("--data", required=True, help="review-data/1 JSON written by the demo")
+    rv.add_argument("--html", help="write meshcat's self-contained static HTML here")
+    rv.add_argument("--serve", action="store_true", help="run the live viewer on 127.0.0.1")
+    rv.add_argument("--screw", help="one screw's scene, e.g. 'L3 left' (default: whole spine)")
+    rv.add_argument("--seconds", type=float, help="with --serve: stop after this long")
+    rv.set_defaults(handler=cmd_review)

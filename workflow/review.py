@@ -1,0 +1,246 @@
+"""The meshcat 3D review: vertebrae, planned and achieved screws, pedicles, markers, robot.
+
+Scenes are built from a ``review-data/1`` file (written by the demo): the phantom folder, the
+planned trajectories, each achieved screw with its grade, and the robot's commanded legs and
+base placement per screw. ``--html`` writes meshcat's self-contained static HTML (no server
+needed to open it); ``--serve`` keeps the live viewer running on 127.0.0.1 until Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from robot.errors import InputError
+from robot.files import read_json, write_text
+from robot.transforms import make_transform, transform_points
+
+FORMAT = "review-data/1"
+GRADE_COLORS = {"A": 0x2CA02C, "B": 0xE6C229, "C": 0xF08A24, "D": 0xD62728, "E": 0x7F0000}
+BONE = 0xE8DCC0
+DISPLAY_TRIANGLES = 12000
+
+
+def _decimated(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    if len(mesh.triangles) > DISPLAY_TRIANGLES:
+        mesh = mesh.simplify_quadric_decimation(DISPLAY_TRIANGLES)
+    return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.triangles, dtype=np.uint32)
+
+
+def _cylinder_pose(start: np.ndarray, end: np.ndarray) -> tuple[np.ndarray, float]:
+    """meshcat cylinders run along their local y axis, centred: the transform and the height."""
+    axis = end - start
+    height = float(np.linalg.norm(axis))
+    y = axis / height
+    ref = np.array([1.0, 0.0, 0.0]) if abs(y[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
+    x = np.cross(y, ref)
+    x /= np.linalg.norm(x)
+    z = np.cross(x, y)
+    return make_transform(np.column_stack([x, y, z]), 0.5 * (start + end)), height
+
+
+def draw_cylinder(vis, path: str, start, end, radius: float, color: int, opacity: float = 1.0):
+    import meshcat.geometry as g
+
+    T, h = _cylinder_pose(np.asarray(start, float), np.asarray(end, float))
+    vis[path].set_object(
+        g.Cylinder(h, radius),
+        g.MeshLambertMaterial(color=color, opacity=opacity, transparent=opacity < 1.0),
+    )
+    vis[path].set_transform(T)
+
+
+def draw_robot(vis, path: str, robot, legs: np.ndarray, T_ct_base: np.ndarray) -> None:
+    """Base plate, six legs, platform and guide tube at commanded legs, in ct."""
+    import meshcat.geometry as g
+
+    from robot.fk import forward_kinematics
+    from robot.kinematics import home_pose
+
+    fk = forward_kinematics(robot, np.asarray(legs, float), seed="home")
+    T_base_platform = home_pose(robot.params) @ fk.T_home_platform[0]
+    T_ct_platform = T_ct_base @ T_base_platform
+    b = transform_points(T_ct_base, robot.params.base_joints)
+    p = transform_points(T_ct_platform, robot.params.platform_joints)
+    normal = T_ct_base[:3, 2]
+    draw_cylinder(vis, f"{path}/base", b.mean(0) - 4 * normal, b.mean(0), 112.0, 0x555555)
+    for i in range(6):
+        draw_cylinder(vis, f"{path}/leg{i + 1}", b[i], p[i], 4.0, 0x1F77B4)
+        vis[f"{path}/joint_b{i + 1}"].set_object(
+            g.Sphere(6.0), g.MeshLambertMaterial(color=0x333333)
+        )
+        vis[f"{path}/joint_b{i + 1}"].set_transform(make_transform(np.eye(3), b[i]))
+    pn = T_ct_platform[:3, 2]
+    draw_cylinder(vis, f"{path}/platform", p.mean(0) - 3 * pn, p.mean(0) + 3 * pn, 68.0, 0x888888)
+    T_ct_guide = T_ct_platform @ robot.guide.T_platform_guide()
+    tip, axis = T_ct_guide[:3, 3], T_ct_guide[:3, 2]
+    draw_cylinder(
+        vis,
+        f"{path}/guide_tube",
+        tip - 80.0 * axis,
+        tip,
+        0.5 * robot.guide.diameter_mm + 2.0,
+        0x9467BD,
+    )
+
+
+# meshcat works in metres with z up: show ct (mm, LPS) scaled to metres, posterior up.
+R_VIEW_CT = np.column_stack([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+
+def _frame_view(vis, centre_ct: np.ndarray, distance_m: float) -> None:
+    """Scale the scene to metres, centre it, and place the camera above and beside it."""
+    T = np.eye(4)
+    T[:3, :3] = 0.001 * R_VIEW_CT
+    T[:3, 3] = -0.001 * (R_VIEW_CT @ centre_ct)
+    vis["review"].set_transform(T)
+    vis["/Grid"].set_property("visible", False)
+    vis["/Axes"].set_property("visible", False)
+    # The camera's "rotated" frame is three.js's y-up: (x, z_up, -y).
+    vis["/Cameras/default/rotated/<object>"].set_property(
+        "position", [0.55 * distance_m, 0.75 * distance_m, 0.9 * distance_m]
+    )
+
+
+def build_scene(vis, data: dict, screw: str | None = None, show_bone: bool = True) -> None:
+    """Fill a meshcat visualizer: the whole spine, or one screw's level when ``screw`` is set
+    (``show_bone=False`` leaves the vertebrae out, for comparison)."""
+    import meshcat.geometry as g
+
+    from robot.io import load_robot
+
+    folder = Path(data["phantom_folder"])
+    truth = json.loads((folder / "truth.json").read_text())
+    screws = data["screws"]
+    if screw is not None:
+        names = [s["name"] for s in screws]
+        if screw not in names:
+            raise InputError("--screw", "screw", f"one of {names}", repr(screw))
+        screws = [s for s in screws if s["name"] == screw]
+    levels = sorted({s["name"].split()[0] for s in screws}) if screw else data["levels"]
+    vis.delete()
+    lvls = [x for x in truth["levels"] if x["level"] in levels]
+    centre = np.mean([np.array(x["T_ct_level"])[:3, 3] for x in lvls], axis=0)
+    _frame_view(vis, centre, 0.15 if screw else 0.45)
+    vis = vis["review"]
+    for level in levels:
+        if show_bone:
+            v, f = _decimated(folder / f"{level}_outer.stl")
+            vis[f"spine/{level}"].set_object(
+                g.TriangularMeshGeometry(v, f),
+                g.MeshLambertMaterial(color=BONE, opacity=0.6, transparent=True),
+            )
+        lvl = next(x for x in truth["levels"] if x["level"] == level)
+        for ped in lvl["pedicles"]:
+            c = np.array(ped["isthmus_center_mm"])
+            vis[f"pedicles/{level}_{ped['side']}"].set_object(
+                g.Sphere(0.5 * ped["isthmus_width_mm"]),
+                g.MeshLambertMaterial(color=0x4A90D9, opacity=0.35, transparent=True),
+            )
+            vis[f"pedicles/{level}_{ped['side']}"].set_transform(make_transform(np.eye(3), c))
+    for s in screws:
+        key = s["name"].replace(" ", "_")
+        planned = np.array([s["planned_entry_mm"], s["planned_tip_mm"]], dtype=np.float32)
+        vis[f"planned/{key}"].set_object(
+            g.Line(g.PointsGeometry(planned.T), g.LineBasicMaterial(color=0x000000, linewidth=3))
+        )
+        entry = np.array(s["entry_mm"])
+        tip = entry + s["length_mm"] * np.array(s["axis"])
+        draw_cylinder(
+            vis,
+            f"screws/{key}",
+            entry,
+            tip,
+            0.5 * s["diameter_mm"],
+            GRADE_COLORS.get(s["grade"], 0x999999),
+        )
+    for fid in truth["fiducials"]:
+        vis[f"markers/fiducials/{fid['name']}"].set_object(
+            g.Sphere(2.0), g.MeshLambertMaterial(color=0xDDDDDD)
+        )
+        vis[f"markers/fiducials/{fid['name']}"].set_transform(
+            make_transform(np.eye(3), fid["center_mm"])
+        )
+    ref = json.loads((folder / "ref_geometry.json").read_text())
+    T_ct_ref = np.array(truth["ref"]["T_ct_ref"])
+    for k, m in enumerate(transform_points(T_ct_ref, np.array(ref["markers_mm"]))):
+        vis[f"markers/ref/{k}"].set_object(
+            g.Sphere(0.5 * ref["sphere_diameter_mm"]), g.MeshLambertMaterial(color=0xCCCCCC)
+        )
+        vis[f"markers/ref/{k}"].set_transform(make_transform(np.eye(3), m))
+    shown = screws[0] if screws else None
+    if shown is not None and "legs_mm" in shown:
+        robot = load_robot(data["robot"])
+        draw_robot(vis, "robot", robot, np.array(shown["legs_mm"]), np.array(shown["T_ct_base"]))
+
+
+def load_review_data(path: str | Path) -> dict:
+    data = read_json(path, (FORMAT,))
+    for key in ("phantom_folder", "levels", "screws", "robot"):
+        if key not in data:
+            raise InputError(str(path), key, "a value (the key is missing)")
+    return data
+
+
+@contextlib.contextmanager
+def _visualizer(server):
+    """A meshcat client of our loopback server that closes its sockets.
+
+    meshcat 0.3.2's window connects twice to an external server and drops the first socket
+    unclosed; this window closes it.
+    """
+    import meshcat
+    from meshcat.visualizer import ViewerWindow
+
+    class Window(ViewerWindow):
+        def connect_zmq(self):
+            old = getattr(self, "zmq_socket", None)
+            if old is not None:
+                old.close(linger=0)
+            super().connect_zmq()
+
+    with contextlib.redirect_stdout(io.StringIO()):  # meshcat prints its URL
+        window = Window(zmq_url=server.zmq_url, start_server=False, server_args=[])
+    try:
+        yield meshcat.Visualizer(window=window)
+    finally:
+        window.zmq_socket.close(linger=0)
+
+
+def write_html(
+    data: dict, path: str | Path, screw: str | None = None, show_bone: bool = True
+) -> Path:
+    """Build the scene on a loopback server and write meshcat's static HTML."""
+    from workflow.meshcat_server import start_server
+
+    with start_server() as server, _visualizer(server) as vis:
+        build_scene(vis, data, screw, show_bone)
+        html = vis.static_html()
+    return write_text(path, html)
+
+
+def serve(data: dict, screw: str | None = None, seconds: float | None = None) -> None:
+    """Run the live viewer on 127.0.0.1 until Ctrl-C (or ``seconds``), then stop the server."""
+    from workflow.meshcat_server import start_server
+
+    with start_server() as server, _visualizer(server) as vis:
+        build_scene(vis, data, screw)
+        print(f"meshcat review at {server.web_url} (127.0.0.1 only); Ctrl-C to stop", flush=True)
+        stop = {"now": False}
+        previous = signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+        start = time.monotonic()
+        try:
+            while not stop["now"] and (seconds is None or time.monotonic() - start < seconds):
+                time.sleep(0.2)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            signal.signal(signal.SIGTERM, previous)
