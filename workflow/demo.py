@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 
 from navigation.guidance import TrackedScene, command_for, goal_guide_ct, measure_alignment
-from navigation.margins import screw_margins
 from navigation.registration import register, save_registration
 from navigation.screws import save_plan
 from navigation.slicer import save_markups
@@ -37,6 +36,7 @@ from robot.kinematics import home_pose, inverse_kinematics
 from robot.learned_seed import seed_network, workspace_samples
 from robot.transforms import invert_transform, pose_error, pose_to_matrix, transform_points
 from workflow.commands_robot import progress
+from workflow.evaluation import CSV_COLUMNS, achieved_screw, grade_screw
 
 GEOMETRIES = {"ref": np.array(REF_MARKERS_MM), "robot_marker": np.array(ROBOT_MARKERS_MM)}
 STANDOFF_MM = 20.0
@@ -205,22 +205,17 @@ def run_demo(args: argparse.Namespace) -> int:
             row["status"] = f"skipped: {exc}"
             rows.append(row)
             continue
-        T_true = scene.true_guide_ct(fix.q_mm, rng)
-        axis = T_true[:3, 2]
-        entry = T_true[:3, 3] + STANDOFF_MM * axis
-        tip = entry + traj.screw.length_mm * axis
-        m = screw_margins(
-            case.scenes[level], entry, axis, traj.screw.length_mm, traj.screw.diameter_mm
-        )
+        entry, axis = achieved_screw(scene, fix.q_mm, traj, rng)
+        entry_error, tip_error, angle_error, m = grade_screw(case, level, traj, entry, axis)
         row.update(
             status="placed",
             screw=traj.screw.name,
             tracked_entry_error_before_mm=first.entry_error_mm,
             tracked_angle_error_before_deg=first.angle_error_deg,
             tracked_entry_error_after_mm=final.entry_error_mm,
-            entry_error_mm=float(np.linalg.norm(entry - traj.entry_ct)),
-            tip_error_mm=float(np.linalg.norm(tip - traj.tip_ct)),
-            angle_error_deg=float(np.rad2deg(np.arccos(np.clip(axis @ traj.direction, -1, 1)))),
+            entry_error_mm=entry_error,
+            tip_error_mm=tip_error,
+            angle_error_deg=angle_error,
             breach_mm=m.breach_mm,
             grade=m.grade,
             margin_mm=m.margin_mm,
@@ -280,23 +275,13 @@ def _display_robot(nominal, as_built):
 
 
 def _write_screws(path: Path, rows: list[dict]) -> None:
+    """``screws.csv`` in the study's columns, plus what the tracker saw before drilling."""
     cols = [
-        "arm",
-        "trial",
-        "level",
-        "side",
-        "entry_error_mm",
-        "tip_error_mm",
-        "angle_error_deg",
-        "breach_mm",
-        "grade",
-        "margin_mm",
-        "predicted_tre_mm",
+        *CSV_COLUMNS,
         "tracked_entry_error_before_mm",
         "tracked_angle_error_before_deg",
         "tracked_entry_error_after_mm",
         "screw",
-        "status",
     ]
 
     def write(f) -> None:

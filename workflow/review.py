@@ -106,7 +106,7 @@ def _frame_view(vis, centre_ct: np.ndarray, distance_m: float) -> None:
     vis["/Axes"].set_property("visible", False)
     # The camera's "rotated" frame is three.js's y-up: (x, z_up, -y).
     vis["/Cameras/default/rotated/<object>"].set_property(
-        "position", [0.55 * distance_m, 0.75 * distance_m, 0.9 * distance_m]
+        "position", [0.9 * distance_m, 0.45 * distance_m, 0.6 * distance_m]
     )
 
 
@@ -129,7 +129,7 @@ def build_scene(vis, data: dict, screw: str | None = None, show_bone: bool = Tru
     vis.delete()
     lvls = [x for x in truth["levels"] if x["level"] in levels]
     centre = np.mean([np.array(x["T_ct_level"])[:3, 3] for x in lvls], axis=0)
-    _frame_view(vis, centre, 0.15 if screw else 0.45)
+    _frame_view(vis, centre, 0.15 if screw else 0.3)
     vis = vis["review"]
     for level in levels:
         if show_bone:
