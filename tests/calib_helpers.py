@@ -30,3 +30,23 @@ def simulate(
 
 def load(p, m):
     return read_poses(p), read_measurements(m)
+
+
+def slicer_schema_path() -> Path:
+    """The shared Slicer markups schema (``../shared/schemas``), else the packaged copy."""
+    shared = (
+        Path(__file__).resolve().parents[2]
+        / "shared"
+        / "schemas"
+        / "slicer-markups-schema-v1.0.3.json"
+    )
+    packaged = (
+        Path(__file__).resolve().parents[1]
+        / "navigation"
+        / "data"
+        / "slicer-markups-schema-v1.0.3.json"
+    )
+    if shared.exists():
+        assert shared.read_bytes() == packaged.read_bytes(), "the packaged schema is stale"
+        return shared
+    return packaged

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import jsonschema
 import numpy as np
 import pytest
 import trimesh
 
+from calib_helpers import slicer_schema_path
 from navigation.autoplan import evaluate_trajectory, plan_vertebra
 from navigation.margins import grade, screw_margins
 from navigation.mesh_io import load_mesh, raycasting_scene, signed_distance
@@ -18,9 +18,7 @@ from navigation.slicer import load_markups, save_markups
 from robot.errors import InputError
 from workflow.cli import main
 
-SCHEMA = (
-    Path(__file__).resolve().parents[2] / "shared" / "schemas" / "slicer-markups-schema-v1.0.3.json"
-)
+SCHEMA = slicer_schema_path()
 
 
 def test_every_level_is_planned_in_bone_and_on_the_true_axis(phantom_dir):

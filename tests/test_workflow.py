@@ -19,11 +19,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from calib_helpers import slicer_schema_path
 from workflow.cli import main
 
-SCHEMA = (
-    Path(__file__).resolve().parents[2] / "shared" / "schemas" / "slicer-markups-schema-v1.0.3.json"
-)
+SCHEMA = slicer_schema_path()
 CHROMIUM = shutil.which("chromium")
 
 
