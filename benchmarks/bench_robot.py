@@ -68,7 +68,9 @@ def run() -> dict[str, float]:
         results[f"fk_median_iterations_{name}"] = iters[name]
 
     single = []
-    for k in range(300):
+    for k in range(300):  # warm-up
+        forward_kinematics(robot, q[k], seed="learned")
+    for k in range(2000):
         t0 = time.perf_counter()
         forward_kinematics(robot, q[k], seed="learned")
         single.append(time.perf_counter() - t0)
