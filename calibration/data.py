@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from robot.errors import InputError
-from robot.files import atomic_write
+from robot.files import atomic_write, parse_number, read_csv
 
 POSE_COLUMNS = ("pose_id", "x_mm", "y_mm", "z_mm", "alpha_deg", "beta_deg", "gamma_deg")
 Q_COLUMNS = tuple(f"q{i}_mm" for i in range(1, 7))
@@ -72,41 +72,8 @@ class BallTable:
     source: str = "measurements"
 
 
-def _read_rows(path: str | Path, required: tuple[str, ...]) -> tuple[list[str], list[list[str]]]:
-    path = Path(path)
-    try:
-        with path.open(newline="") as f:
-            rows = [row for row in csv.reader(f) if row and any(c.strip() for c in row)]
-    except OSError as exc:
-        raise InputError(str(path), "file", "a readable CSV file", exc.strerror) from None
-    except (UnicodeDecodeError, csv.Error) as exc:
-        raise InputError(str(path), "file", "a text CSV file", str(exc)) from None
-    if not rows:
-        raise InputError(str(path), "header", f"columns {','.join(required)}", "an empty file")
-    header = [c.strip() for c in rows[0]]
-    missing = [c for c in required if c not in header]
-    if missing:
-        raise InputError(
-            str(path),
-            "header",
-            f"columns {','.join(required)}",
-            f"no column {missing[0]!r} in {','.join(header)}",
-        )
-    return header, rows[1:]
-
-
-def _number(text: str, path: str | Path, line: int, column: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise InputError(f"{path}:{line}", column, "a number", repr(text)) from None
-    if not np.isfinite(value):
-        raise InputError(f"{path}:{line}", column, "a finite number", repr(text))
-    return value
-
-
 def _integer(text: str, path: str | Path, line: int, column: str) -> int:
-    value = _number(text, path, line, column)
+    value = parse_number(text, path, line, column)
     if value != int(value):
         raise InputError(f"{path}:{line}", column, "an integer", repr(text))
     return int(value)
@@ -120,7 +87,7 @@ def read_poses(path: str | Path) -> PoseTable:
     InputError
         Missing columns, text or NaN in a number column, duplicate pose ids, no home pose.
     """
-    header, rows = _read_rows(path, POSE_COLUMNS)
+    header, rows = read_csv(path, POSE_COLUMNS)
     has_q = all(c in header for c in Q_COLUMNS)
     col = {c: header.index(c) for c in header}
     ids, poses, qs = [], [], []
@@ -137,11 +104,11 @@ def read_poses(path: str | Path) -> PoseTable:
                 f"{pid} again (first on line {seen[pid]})",
             )
         seen[pid] = n
-        values = [_number(row[col[c]], path, n, c) for c in POSE_COLUMNS[1:]]
+        values = [parse_number(row[col[c]], path, n, c) for c in POSE_COLUMNS[1:]]
         ids.append(pid)
         poses.append(values)
         if has_q:
-            qs.append([_number(row[col[c]], path, n, c) for c in Q_COLUMNS])
+            qs.append([parse_number(row[col[c]], path, n, c) for c in Q_COLUMNS])
     if 0 not in seen:
         raise InputError(str(path), "pose_id", "a home pose with pose_id 0", "none")
     pose = np.array(poses, dtype=float)
@@ -163,7 +130,7 @@ def read_measurements(path: str | Path) -> BallTable:
     InputError
         Missing columns, text or NaN in a number column, a ball outside 1..3, no rows.
     """
-    header, rows = _read_rows(path, MEASUREMENT_COLUMNS)
+    header, rows = read_csv(path, MEASUREMENT_COLUMNS)
     col = {c: header.index(c) for c in header}
     shots: dict[tuple[int, int], list[list[float]]] = {}
     for n, row in enumerate(rows, start=2):
@@ -173,7 +140,7 @@ def read_measurements(path: str | Path) -> BallTable:
         ball = _integer(row[col["ball"]], path, n, "ball")
         if ball not in (1, 2, 3):
             raise InputError(f"{path}:{n}", "ball", "1, 2 or 3", str(ball))
-        xyz = [_number(row[col[c]], path, n, c) for c in ("x_mm", "y_mm", "z_mm")]
+        xyz = [parse_number(row[col[c]], path, n, c) for c in ("x_mm", "y_mm", "z_mm")]
         shots.setdefault((pid, ball), []).append(xyz)
     if not shots:
         raise InputError(str(path), "rows", "at least one measurement", "none")

@@ -8,13 +8,12 @@
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import numpy as np
 
 from robot.errors import InputError
-from robot.files import read_json, write_json
+from robot.files import parse_number, read_csv, read_json, write_json
 
 TRACKED_FORMAT = "tracked-poses/1"
 TOOL_FORMAT = "tool-calibration/1"
@@ -28,34 +27,17 @@ def read_points(path: str | Path) -> dict[str, np.ndarray]:
     InputError
         Missing columns, a non-number (line and column named), a duplicate name.
     """
-    path = Path(path)
-    try:
-        with path.open(newline="") as f:
-            rows = [r for r in csv.reader(f) if r and any(c.strip() for c in r)]
-    except OSError as exc:
-        raise InputError(str(path), "file", "a readable CSV file", exc.strerror) from None
-    header = [c.strip() for c in rows[0]] if rows else []
     need = ("name", "x_mm", "y_mm", "z_mm")
-    if any(c not in header for c in need):
-        raise InputError(str(path), "header", "columns name,x_mm,y_mm,z_mm", ",".join(header))
+    header, rows = read_csv(path, need)
     col = {c: header.index(c) for c in need}
     out: dict[str, np.ndarray] = {}
-    for n, row in enumerate(rows[1:], start=2):
+    for n, row in enumerate(rows, start=2):
+        if len(row) < len(header):
+            raise InputError(f"{path}:{n}", "row", f"{len(header)} values", str(len(row)))
         name = row[col["name"]].strip()
         if name in out:
             raise InputError(f"{path}:{n}", "name", "unique point names", repr(name))
-        values = []
-        for c in need[1:]:
-            try:
-                v = float(row[col[c]])
-            except (ValueError, IndexError):
-                raise InputError(
-                    f"{path}:{n}", c, "a number", repr(row[col[c]] if col[c] < len(row) else "")
-                ) from None
-            if not np.isfinite(v):
-                raise InputError(f"{path}:{n}", c, "a finite number", repr(row[col[c]]))
-            values.append(v)
-        out[name] = np.array(values)
+        out[name] = np.array([parse_number(row[col[c]], path, n, c) for c in need[1:]])
     return out
 
 

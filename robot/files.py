@@ -6,12 +6,15 @@ renamed into place only when complete (``os.replace`` is atomic on one file syst
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from robot.errors import InputError
 
@@ -90,3 +93,44 @@ def read_json(path: str | Path, formats: tuple[str, ...]) -> dict[str, Any]:
     if fmt not in formats:
         raise InputError(str(path), "format", " or ".join(repr(f) for f in formats), repr(fmt))
     return data
+
+
+def read_csv(path: str | Path, required: tuple[str, ...]) -> tuple[list[str], list[list[str]]]:
+    """Header and data rows of a CSV file (blank rows skipped) with the required columns.
+
+    Raises
+    ------
+    InputError
+        Unreadable or binary file, empty file, a required column missing.
+    """
+    path = Path(path)
+    try:
+        with path.open(newline="") as f:
+            rows = [row for row in csv.reader(f) if row and any(c.strip() for c in row)]
+    except OSError as exc:
+        raise InputError(str(path), "file", "a readable CSV file", exc.strerror) from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(str(path), "file", "a text CSV file", str(exc)) from None
+    if not rows:
+        raise InputError(str(path), "header", f"columns {','.join(required)}", "an empty file")
+    header = [c.strip() for c in rows[0]]
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise InputError(
+            str(path),
+            "header",
+            f"columns {','.join(required)}",
+            f"no column {missing[0]!r} in {','.join(header)}",
+        )
+    return header, rows[1:]
+
+
+def parse_number(text: str, path: str | Path, line: int, column: str) -> float:
+    """A finite float from a CSV cell, or an InputError naming ``path:line`` and the column."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise InputError(f"{path}:{line}", column, "a number", repr(text)) from None
+    if not np.isfinite(value):
+        raise InputError(f"{path}:{line}", column, "a finite number", repr(text))
+    return value

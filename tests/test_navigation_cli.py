@@ -145,3 +145,19 @@ def test_guide_command_commands_measures_and_corrects(phantom_dir, robot, tmp_pa
     base[base.index(str(tmp_path / "now.json"))] = str(tmp_path / "bad.json")
     assert main([*base, "--out", str(tmp_path / "cmd3.json")]) == 2
     assert "T_tracker_ref: expected a rigid transform" in capsys.readouterr().err
+
+
+def test_point_files_with_bad_cells_or_duplicates(tmp_path):
+    import pytest
+
+    from robot.errors import InputError
+
+    (tmp_path / "a.csv").write_text("name,x_mm,y_mm,z_mm\nF1,1,2,3\nF2,abc,2,3\n")
+    with pytest.raises(InputError, match=r"a.csv:3: x_mm: expected a number, got 'abc'"):
+        read_points(tmp_path / "a.csv")
+    (tmp_path / "b.csv").write_text("name,x_mm,y_mm,z_mm\nF1,1,2,3\nF1,4,5,6\n")
+    with pytest.raises(InputError, match="unique point names"):
+        read_points(tmp_path / "b.csv")
+    (tmp_path / "c.csv").write_text("label,x,y,z\n")
+    with pytest.raises(InputError, match="no column 'name'"):
+        read_points(tmp_path / "c.csv")
