@@ -161,3 +161,70 @@ def test_point_files_with_bad_cells_or_duplicates(tmp_path):
     (tmp_path / "c.csv").write_text("label,x,y,z\n")
     with pytest.raises(InputError, match="no column 'name'"):
         read_points(tmp_path / "c.csv")
+
+
+def test_register_with_surface_refinement(phantom_dir, tmp_path, capsys):
+    import trimesh
+
+    out, truth = phantom_dir
+    fixed = read_points(out / "fiducials_ct.csv")
+    T_ref_ct = invert_transform(np.array(truth["ref"]["T_ct_ref"]))
+    rng = np.random.default_rng(2)
+    moving = {
+        n: transform_points(T_ref_ct, p[None])[0] + rng.normal(0, 0.3, 3) for n, p in fixed.items()
+    }
+    write_points(tmp_path / "ref.csv", moving)
+    mesh = trimesh.load(out / "L3_outer.stl")
+    surface = mesh.sample(300, seed=3)
+    surface = surface[surface[:, 1] > np.percentile(surface[:, 1], 50)]
+    write_points(
+        tmp_path / "surface.csv",
+        {
+            f"S{k}": p
+            for k, p in enumerate(
+                transform_points(T_ref_ct, surface) + rng.normal(0, 0.1, surface.shape)
+            )
+        },
+    )
+    capsys.readouterr()
+    code = main(
+        [
+            "register",
+            "--fixed",
+            str(out / "fiducials_ct.csv"),
+            "--moving",
+            str(tmp_path / "ref.csv"),
+            "--surface",
+            str(tmp_path / "surface.csv"),
+            "--mesh",
+            str(out / "L3_outer.stl"),
+            "--out",
+            str(tmp_path / "reg.json"),
+        ]
+    )
+    assert code == 0 and "surface refinement" in capsys.readouterr().out
+    reg = json.loads((tmp_path / "reg.json").read_text())
+    ref = reg["surface_refinement"]
+    assert ref["applied"] and ref["icp_rmse_mm"] < 0.5
+    centre = mesh.centroid[None]
+    err = np.linalg.norm(
+        transform_points(np.array(reg["T_moving_fixed"]), centre)
+        - transform_points(T_ref_ct, centre)
+    )
+    assert err < 0.2  # mm at the vertebra, after refinement
+    assert (
+        main(
+            [
+                "register",
+                "--fixed",
+                str(out / "fiducials_ct.csv"),
+                "--moving",
+                str(tmp_path / "ref.csv"),
+                "--surface",
+                str(tmp_path / "surface.csv"),
+                "--out",
+                str(tmp_path / "x.json"),
+            ]
+        )
+        == 2
+    )

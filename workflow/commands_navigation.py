@@ -11,7 +11,7 @@ from navigation.autoplan import evaluate_trajectory, plan_vertebra
 from navigation.files import read_points, read_registration, read_tool, read_tracked
 from navigation.guidance import TrackedScene, command_for, measure_alignment
 from navigation.mesh_io import load_mesh
-from navigation.registration import register, save_registration
+from navigation.registration import register
 from navigation.screws import Screw, Trajectory, load_plan, save_plan
 from navigation.slicer import save_markups
 from robot.errors import InputError
@@ -82,7 +82,22 @@ def cmd_register(args: argparse.Namespace) -> int:
     reg = register(
         fixed, moving, args.fle_mm, targets, args.max_tre_mm, (str(args.fixed), str(args.moving))
     )
-    save_registration(reg, args.out)
+    refinement = None
+    if args.surface or args.mesh:
+        if not (args.surface and args.mesh):
+            raise InputError(
+                "--surface/--mesh",
+                "options",
+                "both tracked surface points and the mesh they lie on",
+                "one missing",
+            )
+        refinement = _refine(reg, args)
+    data = reg.to_dict()
+    if refinement is not None:
+        data["surface_refinement"] = refinement
+        if refinement["applied"]:
+            data["T_moving_fixed"] = refinement["T_moving_fixed"]
+    write_json(args.out, data)
     print(f"FRE {reg.fre_mm:.3f} mm over {len(reg.names)} fiducials (FLE {reg.fle_mm} mm)")
     for n, r, e in zip(reg.names, reg.residuals_mm, reg.loo_errors_mm, strict=True):
         flag = "  OUTLIER" if n in reg.outliers else ""
@@ -96,6 +111,40 @@ def cmd_register(args: argparse.Namespace) -> int:
         print("  " + "  ".join(f"{v:10.4f}" for v in row))
     print(f"wrote {args.out}")
     return 0
+
+
+MAX_ICP_CHANGE_MM = 2.0
+
+
+def _refine(reg, args: argparse.Namespace) -> dict:
+    """Surface refinement (open3d ICP) of the paired-point registration, applied only when it
+    fits well and moves the targets by less than 2 mm (else reported, not applied)."""
+    from navigation.registration import refine_with_surface
+    from robot.transforms import transform_points
+
+    mesh = load_mesh(args.mesh)
+    pts = np.array(list(read_points(args.surface).values()))
+    if len(pts) < 20:
+        raise InputError(str(args.surface), "points", "at least 20 surface points", str(len(pts)))
+    refined, rmse = refine_with_surface(reg.T_moving_fixed, pts, mesh.vertices, mesh.faces)
+    centre = mesh.centroid[None]
+    moved = float(
+        np.linalg.norm(
+            transform_points(refined, centre) - transform_points(reg.T_moving_fixed, centre)
+        )
+    )
+    applied = rmse < 3.0 * reg.fle_mm + 0.5 and moved < MAX_ICP_CHANGE_MM
+    print(
+        f"surface refinement: ICP RMSE {rmse:.3f} mm, moves the vertebra {moved:.3f} mm: "
+        + ("applied" if applied else "NOT applied (poor fit or too large a change)")
+    )
+    return {
+        "icp_rmse_mm": rmse,
+        "change_at_mesh_centre_mm": moved,
+        "applied": applied,
+        "points": len(pts),
+        "T_moving_fixed": refined.tolist(),
+    }
 
 
 def cmd_guide(args: argparse.Namespace) -> int:
@@ -185,6 +234,8 @@ def register_commands(sub: argparse._SubParsersAction) -> None:
         help=f"fiducial localisation error, RMS (default {DEFAULT_FLE_MM})",
     )
     reg.add_argument("--max-tre-mm", type=float, default=2.0, help="refuse above this TRE")
+    reg.add_argument("--surface", help="tracked surface points (ref frame), for ICP refinement")
+    reg.add_argument("--mesh", help="the vertebra mesh (ct) the surface points lie on")
     reg.add_argument("--out", required=True, help="registration JSON (registration/1)")
     reg.set_defaults(handler=cmd_register)
     guide = sub.add_parser("guide", help="the robot command for a planned trajectory")
