@@ -147,6 +147,25 @@ def test_static_html_renders_the_vertebra_in_chromium(demo, tmp_path):
     assert changed.mean() > 0.01  # the vertebra's pixels: over 1 % of the view
 
 
+def listening_addresses(port: int) -> set[str]:
+    """IPv4/IPv6 addresses with a listening TCP socket on a port (from /proc/net/tcp*)."""
+    out = set()
+    for name in ("tcp", "tcp6"):
+        path = Path("/proc/net") / name
+        if not path.exists():
+            continue
+        for line in path.read_text().splitlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            addr, p = local.split(":")
+            if state != "0A" or int(p, 16) != port:
+                continue
+            if len(addr) == 8:
+                out.add(socket.inet_ntoa(bytes.fromhex(addr)[::-1]))
+            else:
+                out.add("::" if int(addr, 16) == 0 else addr)
+    return out
+
+
 def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(demo):
     proc = subprocess.Popen(
         [
@@ -173,9 +192,8 @@ def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(demo):
         port = int(line.split("127.0.0.1:")[1].split("/")[0])
         with socket.create_connection(("127.0.0.1", port), timeout=5):
             pass
-        listeners = subprocess.run(["ss", "-ltn"], capture_output=True, text=True).stdout
-        ours = [ln for ln in listeners.splitlines() if f":{port} " in ln]
-        assert ours and all("127.0.0.1" in ln for ln in ours)
+        addresses = listening_addresses(port)
+        assert addresses and addresses <= {"127.0.0.1"}, addresses
     finally:
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=30)  # waits and closes the pipes
