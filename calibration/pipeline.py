@@ -110,12 +110,14 @@ def cross_validate(
     return before_mm, after_mm, before_deg, after_deg
 
 
-def calibrated_guide(nominal: StewartRobot, calibrated: StewartRobot) -> GuideTube:
-    """The guide tube fixed to the tool interface: its platform-frame pose under the new fixture."""
+def tool_fixed(nominal: StewartRobot, robot: StewartRobot) -> StewartRobot:
+    """``robot`` with the nominal guide tube kept fixed to the tool interface (fixture frame):
+    its platform-frame pose re-expressed under ``robot``'s fixture transform (gauge invariant)."""
     N = nominal.params.T_fixture_platform()
-    F = calibrated.params.T_fixture_platform()
+    F = robot.params.T_fixture_platform()
     T = invert_transform(F) @ N @ nominal.guide.T_platform_guide()
-    return GuideTube(T[:3, 3], T[:3, 2], nominal.guide.diameter_mm, x_platform=T[:3, 0])
+    guide = GuideTube(T[:3, 3], T[:3, 2], nominal.guide.diameter_mm, x_platform=T[:3, 0])
+    return dataclasses.replace(robot, guide=guide)
 
 
 def sha256_files(*paths: str | Path) -> str:
@@ -181,10 +183,7 @@ def calibrate(
     say("identifying on all poses")
     fit = _fit(method, nominal, data, extended, seed, pso_options)
     robot = dataclasses.replace(
-        fit.robot,
-        guide=calibrated_guide(nominal, fit.robot),
-        name=f"{nominal.name} (calibrated, {method})",
-        metadata={},
+        tool_fixed(nominal, fit.robot), name=f"{nominal.name} (calibrated, {method})", metadata={}
     )
     return CalibrationOutcome(
         robot=robot,

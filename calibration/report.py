@@ -71,6 +71,27 @@ def calibration_block(outcome: CalibrationOutcome, sha256: str, inputs: dict[str
     }
 
 
+def write_calibrated_robot(
+    outcome: CalibrationOutcome,
+    path: str | Path,
+    sha256: str,
+    inputs: dict[str, str],
+    report_dir: str | Path | None = None,
+) -> dict:
+    """Write the calibrated ``stewart-robot/1`` file with its ``calibration`` block (and the
+    Markdown report when ``report_dir`` is given); returns the block."""
+    from robot.files import write_json
+    from robot.io import robot_to_dict
+
+    block = calibration_block(outcome, sha256, inputs)
+    data = robot_to_dict(outcome.robot)
+    data["calibration"] = block
+    if report_dir is not None:
+        write_report(outcome, report_dir, block)
+    write_json(path, data)
+    return block
+
+
 def _plot(
     path: Path,
     before: np.ndarray,

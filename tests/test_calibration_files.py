@@ -140,7 +140,6 @@ def test_measured_pose_outside_limits_is_kept_with_a_warning(robot, tmp_path, be
     _, p, m = bench
     rows = lines(p)
     parts = rows[5].split(",")
-    commanded = float(parts[4])
     parts[4] = "25.0"  # the file claims alpha 25 deg was commanded
     rows[5] = ",".join(parts)
     _, measured, _, _ = build_data(
@@ -148,7 +147,6 @@ def test_measured_pose_outside_limits_is_kept_with_a_warning(robot, tmp_path, be
     )
     assert 4 in measured.pose_id
     assert any("pose_id 4 is outside the robot's limits" in w for w in measured.warnings)
-    del commanded
 
 
 def test_unknown_robot_format_is_refused(tmp_path, bench, capsys):

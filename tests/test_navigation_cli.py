@@ -16,6 +16,14 @@ from robot.transforms import invert_transform, pose_to_matrix, transform_points
 from workflow.cli import main
 
 
+def localised(fixed: dict, T_ref_ct: np.ndarray, sigma: float, rng) -> dict:
+    """The fiducials as a tracked pointer finds them in ref: mapped, with noise (mm)."""
+    return {
+        n: transform_points(T_ref_ct, p[None])[0] + rng.normal(0, sigma, 3)
+        for n, p in fixed.items()
+    }
+
+
 def test_register_command_with_plan_targets(phantom_dir, tmp_path, capsys):
     out, truth = phantom_dir
     assert (
@@ -33,10 +41,7 @@ def test_register_command_with_plan_targets(phantom_dir, tmp_path, capsys):
     )
     fixed = read_points(out / "fiducials_ct.csv")
     T_ref_ct = invert_transform(np.array(truth["ref"]["T_ct_ref"]))
-    rng = np.random.default_rng(1)
-    moving = {
-        n: transform_points(T_ref_ct, p[None])[0] + rng.normal(0, 0.15, 3) for n, p in fixed.items()
-    }
+    moving = localised(fixed, T_ref_ct, 0.15, np.random.default_rng(1))
     write_points(tmp_path / "ref.csv", moving)
     capsys.readouterr()
     code = main(
@@ -170,9 +175,7 @@ def test_register_with_surface_refinement(phantom_dir, tmp_path, capsys):
     fixed = read_points(out / "fiducials_ct.csv")
     T_ref_ct = invert_transform(np.array(truth["ref"]["T_ct_ref"]))
     rng = np.random.default_rng(2)
-    moving = {
-        n: transform_points(T_ref_ct, p[None])[0] + rng.normal(0, 0.3, 3) for n, p in fixed.items()
-    }
+    moving = localised(fixed, T_ref_ct, 0.3, rng)
     write_points(tmp_path / "ref.csv", moving)
     mesh = trimesh.load(out / "L3_outer.stl")
     surface = mesh.sample(300, seed=3)

@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
-from calibration.pipeline import calibrated_guide
+from calibration.pipeline import tool_fixed
 from navigation.guidance import command_for, goal_guide_ct, measure_alignment
 from navigation.registration import RegistrationError, predicted_tre, refine_with_surface, register
 from navigation.rigid import rigid_fit
@@ -230,7 +228,7 @@ def scene_and_plan(robot):
 def test_guidance_with_an_exact_model_is_exact(scene_and_plan):
     scene, traj = scene_and_plan
     truth = scene.as_built.truth
-    model = dataclasses.replace(truth, guide=calibrated_guide(scene.nominal, truth))
+    model = tool_fixed(scene.nominal, truth)
     rng = np.random.default_rng(0)
     q0 = np.zeros(6)
     cmd = command_for(

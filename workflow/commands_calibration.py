@@ -11,7 +11,7 @@ import numpy as np
 from calibration.data import read_measurements, read_poses, write_measurements, write_poses
 from calibration.pipeline import calibrate, sha256_files
 from calibration.poses import optimal_poses, paper_poses, pose_set_quality
-from calibration.report import calibration_block, write_report
+from calibration.report import write_calibrated_robot
 from robot.errors import InputError
 from robot.files import write_json
 from robot.io import robot_to_dict
@@ -118,22 +118,16 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print(f"warning: {w}", file=sys.stderr)
     for e in outcome.measured.excluded:
         print(f"excluded pose {e.pose_id}: {e.reason}", file=sys.stderr)
-    block = calibration_block(
-        outcome,
-        sha256_files(args.poses, args.measurements),
-        {
-            "poses": str(args.poses),
-            "measurements": str(args.measurements),
-            "robot": str(args.robot or "default"),
-        },
+    inputs = {
+        "poses": str(args.poses),
+        "measurements": str(args.measurements),
+        "robot": str(args.robot or "default"),
+    }
+    block = write_calibrated_robot(
+        outcome, out, sha256_files(args.poses, args.measurements), inputs, args.report
     )
-    calibrated = outcome.robot
-    data = robot_to_dict(calibrated)
-    data["calibration"] = block
     if args.report:
-        path = write_report(outcome, args.report, block)
-        print(f"report: {path}")
-    write_json(out, data)
+        print(f"report: {Path(args.report) / 'report.md'}")
     t = block["heldout_tip_error_mm"]
     r = block["heldout_orientation_error_deg"]
     print(

@@ -17,8 +17,14 @@ from pathlib import Path
 
 import numpy as np
 
-from navigation.guidance import TrackedScene, command_for, goal_guide_ct, measure_alignment
-from navigation.registration import register, save_registration
+from navigation.guidance import (
+    DEFAULT_STANDOFF_MM,
+    TrackedScene,
+    command_for,
+    goal_guide_ct,
+    measure_alignment,
+)
+from navigation.registration import save_registration
 from navigation.screws import save_plan
 from navigation.slicer import save_markups
 from navigation.stereo import default_rig
@@ -36,10 +42,9 @@ from robot.kinematics import home_pose, inverse_kinematics
 from robot.learned_seed import seed_network, workspace_samples
 from robot.transforms import invert_transform, pose_error, pose_to_matrix, transform_points
 from workflow.commands_robot import progress
-from workflow.evaluation import CSV_COLUMNS, achieved_screw, grade_screw
+from workflow.evaluation import CSV_COLUMNS, achieved_screw, grade_screw, register_trial
 
 GEOMETRIES = {"ref": np.array(REF_MARKERS_MM), "robot_marker": np.array(ROBOT_MARKERS_MM)}
-STANDOFF_MM = 20.0
 
 
 def robot_section(out: Path, seed: int) -> dict:
@@ -57,7 +62,10 @@ def robot_section(out: Path, seed: int) -> dict:
     refused = ""
     try:
         solve_guide_pose(
-            robot, tip + [0, 0, 25.0], np.array([np.sin(0.61), 0, np.cos(0.61)]), STANDOFF_MM
+            robot,
+            tip + [0, 0, 25.0],
+            np.array([np.sin(0.61), 0, np.cos(0.61)]),
+            DEFAULT_STANDOFF_MM,
         )
     except UnreachableError as exc:
         refused = str(exc).split(": ", 1)[1][:90]
@@ -73,34 +81,23 @@ def robot_section(out: Path, seed: int) -> dict:
 
 def calibration_section(out: Path, seed: int) -> tuple[dict, object, object]:
     """Simulate the laser-tracker calibration of an as-built robot and calibrate it (LM)."""
-    from calibration.data import read_measurements, read_poses, write_measurements, write_poses
+    from calibration.data import read_measurements, read_poses
     from calibration.pipeline import calibrate, sha256_files
-    from calibration.report import calibration_block, write_report
-    from phantoms.as_built import make_as_built
-    from phantoms.calibration_bench import run_bench
-    from phantoms.laser_tracker import random_placement
-    from robot.io import robot_to_dict
-    from workflow.world import calibration_poses
+    from calibration.report import write_calibrated_robot
+    from workflow.world import calibration_poses, simulate_session
 
     nominal = default_robot()
     folder = out / "calibration"
-    folder.mkdir(exist_ok=True)
-    poses = calibration_poses(nominal)
-    as_built = make_as_built(nominal, seed)
-    rng = np.random.default_rng(seed)
-    bench = run_bench(nominal, as_built, random_placement(rng), poses, rng)
-    p = write_poses(folder / "poses.csv", bench.pose_id, bench.pose)
-    m = write_measurements(folder / "measurements.csv", bench.rows)
-    write_json(folder / "truth.json", robot_to_dict(as_built.truth))
+    as_built, p, m = simulate_session(nominal, seed, calibration_poses(nominal), folder)
     progress("calibration: identifying (LM, 5-fold validation, extended model tried)")
     outcome = calibrate(nominal, read_poses(p), read_measurements(m), method="lm", seed=seed)
-    block = calibration_block(
-        outcome, sha256_files(p, m), {"poses": str(p), "measurements": str(m)}
+    block = write_calibrated_robot(
+        outcome,
+        out / "calibrated_robot.json",
+        sha256_files(p, m),
+        {"poses": str(p), "measurements": str(m)},
+        folder,
     )
-    data = robot_to_dict(outcome.robot)
-    data["calibration"] = block
-    write_json(out / "calibrated_robot.json", data)
-    write_report(outcome, folder, block)
     summary = {
         "poses": len(block["poses_used"]),
         "rank": block["rank"],
@@ -154,17 +151,7 @@ def run_demo(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(seed)
     T_ref_ct = invert_transform(np.array(case.truth["ref"]["T_ct_ref"]))
     progress("registration: fiducials localised with the tracked pointer")
-    fixed = {f["name"]: np.array(f["center_mm"]) for f in case.truth["fiducials"]}
-    moving = {
-        n: transform_points(T_ref_ct, p[None])[0] + rng.normal(0, 0.25 / np.sqrt(3), 3)
-        for n, p in fixed.items()
-    }
-    targets = {
-        f"{t.name} {k}": p
-        for t in case.plans
-        for k, p in (("entry", t.entry_ct), ("tip", t.tip_ct))
-    }
-    reg = register(fixed, moving, 0.25, targets)
+    reg = register_trial(case, T_ref_ct, 0.25, rng, max_tre_mm=2.0)
     save_registration(reg, out / "registration.json")
     rig = default_rig()
     T_tracker_ref = (
@@ -178,7 +165,7 @@ def run_demo(args: argparse.Namespace) -> int:
         level, side = traj.name.split()
         offset = np.concatenate([rng.normal(0, 8.0, 3), np.deg2rad(rng.normal(0, 6.0, 3))])
         offset[3] = np.deg2rad(rng.uniform(-30.0, 30.0))  # the arm keeps the array in view
-        start = goal_guide_ct(traj, STANDOFF_MM) @ pose_to_matrix(offset)
+        start = goal_guide_ct(traj, DEFAULT_STANDOFF_MM) @ pose_to_matrix(offset)
         scene = place_robot_over(nominal, as_built, start, T_tracker_ref, T_ref_ct)
         T_rmg = scene.T_robot_marker_guide
         row = {"trajectory": traj.name, "level": level, "side": side}
@@ -191,21 +178,25 @@ def run_demo(args: argparse.Namespace) -> int:
                 reg.T_moving_fixed,
                 T_rmg,
                 traj,
-                STANDOFF_MM,
+                DEFAULT_STANDOFF_MM,
             )
             seen = track(rig, scene, cmd.q_mm, rng)
-            first = measure_alignment(seen, reg.T_moving_fixed, T_rmg, traj, STANDOFF_MM)
+            first = measure_alignment(seen, reg.T_moving_fixed, T_rmg, traj, DEFAULT_STANDOFF_MM)
             fix = command_for(
-                calibrated, cmd.q_mm, seen, reg.T_moving_fixed, T_rmg, traj, STANDOFF_MM
+                calibrated, cmd.q_mm, seen, reg.T_moving_fixed, T_rmg, traj, DEFAULT_STANDOFF_MM
             )
             final = measure_alignment(
-                track(rig, scene, fix.q_mm, rng), reg.T_moving_fixed, T_rmg, traj, STANDOFF_MM
+                track(rig, scene, fix.q_mm, rng),
+                reg.T_moving_fixed,
+                T_rmg,
+                traj,
+                DEFAULT_STANDOFF_MM,
             )
         except LimitError as exc:
             row["status"] = f"skipped: {exc}"
             rows.append(row)
             continue
-        entry, axis = achieved_screw(scene, fix.q_mm, traj, rng)
+        entry, axis = achieved_screw(scene, fix.q_mm, rng)
         entry_error, tip_error, angle_error, m = grade_screw(case, level, traj, entry, axis)
         row.update(
             status="placed",
@@ -267,11 +258,9 @@ def run_demo(args: argparse.Namespace) -> int:
 
 def _display_robot(nominal, as_built):
     """The as-built robot with its tube where it physically is (for drawing the review)."""
-    import dataclasses
+    from calibration.pipeline import tool_fixed
 
-    from calibration.pipeline import calibrated_guide
-
-    return dataclasses.replace(as_built.truth, guide=calibrated_guide(nominal, as_built.truth))
+    return tool_fixed(nominal, as_built.truth)
 
 
 def _write_screws(path: Path, rows: list[dict]) -> None:

@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from navigation.guidance import TrackedScene, command_for, goal_guide_ct
+from navigation.guidance import DEFAULT_STANDOFF_MM, TrackedScene, command_for, goal_guide_ct
 from navigation.margins import screw_margins
-from navigation.registration import register
+from navigation.registration import Registration, register
 from navigation.rigid import rigid_fit
 from navigation.screws import Trajectory
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM
@@ -39,7 +39,6 @@ from robot.transforms import invert_transform, pose_to_matrix, rotation_angle, t
 from workflow.world import PhantomCase, RobotCase
 
 ARMS = ("nominal", "calibrated", "corrected")
-STANDOFF_MM = 20.0
 CSV_COLUMNS = (
     "arm",
     "trial",
@@ -94,30 +93,40 @@ def tracked(
     )
 
 
+def plan_targets(plans: list[Trajectory]) -> dict[str, np.ndarray]:
+    """Every planned entry and screw tip, named ``"<trajectory> entry|tip"`` (ct, mm)."""
+    return {
+        f"{t.name} {k}": p for t in plans for k, p in (("entry", t.entry_ct), ("tip", t.tip_ct))
+    }
+
+
 def register_trial(
-    case: PhantomCase, T_ref_ct: np.ndarray, fle_mm: float, rng: np.random.Generator, targets: dict
-) -> tuple[np.ndarray, dict]:
-    """Fiducials localised in ref with the pointer's error; returns T_ref_ct and TREs."""
+    case: PhantomCase,
+    T_ref_ct: np.ndarray,
+    fle_mm: float,
+    rng: np.random.Generator,
+    max_tre_mm: float = 5.0,
+) -> Registration:
+    """The phantom's fiducials localised in ref with the pointer's error, registered, with the
+    predicted TRE at every planned entry and tip."""
     fixed = {f["name"]: np.array(f["center_mm"]) for f in case.truth["fiducials"]}
     moving = {
         n: transform_points(T_ref_ct, p[None])[0] + rng.normal(0, fle_mm / np.sqrt(3), 3)
         for n, p in fixed.items()
     }
-    reg = register(fixed, moving, fle_mm, targets, max_tre_mm=5.0)
-    return reg.T_moving_fixed, reg.targets
+    return register(fixed, moving, fle_mm, plan_targets(case.plans), max_tre_mm=max_tre_mm)
 
 
 def achieved_screw(
-    scene: SurgicalScene, q: np.ndarray, traj: Trajectory, rng: np.random.Generator
+    scene: SurgicalScene, q: np.ndarray, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
     """Entry and axis (ct) of the screw drilled through the tube the real robot holds."""
     T = scene.true_guide_ct(q, rng)
     axis = T[:3, 2]
-    return T[:3, 3] + STANDOFF_MM * axis, axis
+    return T[:3, 3] + DEFAULT_STANDOFF_MM * axis, axis
 
 
 def place(
-    case: PhantomCase,
     scene: SurgicalScene,
     model: StewartRobot,
     traj: Trajectory,
@@ -126,19 +135,20 @@ def place(
     rng: np.random.Generator,
     correct: bool,
 ):
-    """Guide, move and drill one screw; returns (entry, axis, q) or the refusal reason."""
+    """Guide, move and drill one screw: the achieved entry and axis (ct) and the first command's
+    platform pose. Raises LimitError when the robot refuses the trajectory."""
     q0 = np.zeros(6)
     T_rmg = scene.T_robot_marker_guide
     cmd = command_for(
-        model, q0, tracked(scene, q0, sigma, rng), T_ref_ct_est, T_rmg, traj, STANDOFF_MM
+        model, q0, tracked(scene, q0, sigma, rng), T_ref_ct_est, T_rmg, traj, DEFAULT_STANDOFF_MM
     )
     q = cmd.q_mm
     if correct:
         q = command_for(
-            model, q, tracked(scene, q, sigma, rng), T_ref_ct_est, T_rmg, traj, STANDOFF_MM
+            model, q, tracked(scene, q, sigma, rng), T_ref_ct_est, T_rmg, traj, DEFAULT_STANDOFF_MM
         ).q_mm
-    entry, axis = achieved_screw(scene, q, traj, rng)
-    return entry, axis, q, cmd.solution.T_home_platform
+    entry, axis = achieved_screw(scene, q, rng)
+    return entry, axis, cmd.solution.T_home_platform
 
 
 def grade_screw(
@@ -176,12 +186,8 @@ def run_trial(
         np.array([*rng.uniform(-100, 100, 3), *rng.uniform(-0.3, 0.3, 3)])
     )
     T_tracker_ref = T_tracker_ct @ T_ct_ref
-    targets = {
-        f"{t.name} {k}": p
-        for t in case.plans
-        for k, p in (("entry", t.entry_ct), ("tip", t.tip_ct))
-    }
-    T_ref_ct_est, tre = register_trial(case, T_ref_ct, fle_mm, rng, targets)
+    reg = register_trial(case, T_ref_ct, fle_mm, rng)
+    T_ref_ct_est, tre = reg.T_moving_fixed, reg.targets
     out = []
     for traj in case.plans:
         level, side = traj.name.split()
@@ -189,13 +195,12 @@ def run_trial(
             [rng.normal(0, placement_mm, 3), np.deg2rad(rng.normal(0, placement_deg, 3))]
         )
         offset[3] = rng.uniform(-np.pi, np.pi)  # the arm leaves the roll about the tube anywhere
-        start = goal_guide_ct(traj, STANDOFF_MM) @ pose_to_matrix(offset)
+        start = goal_guide_ct(traj, DEFAULT_STANDOFF_MM) @ pose_to_matrix(offset)
         scene = place_robot_over(nominal, robot.as_built, start, T_tracker_ref, T_ref_ct)
         for arm in ARMS:
             model = nominal if arm == "nominal" else robot.calibrated
             try:
-                entry, axis, _, T_cmd = place(
-                    case,
+                entry, axis, T_cmd = place(
                     scene,
                     model,
                     traj,

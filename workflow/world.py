@@ -8,7 +8,6 @@ likewise.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +17,7 @@ import trimesh
 
 from calibration.data import read_measurements, read_poses, write_measurements, write_poses
 from calibration.identify import identify_lm
-from calibration.pipeline import build_data, calibrated_guide
+from calibration.pipeline import build_data, tool_fixed
 from calibration.poses import optimal_poses
 from navigation.autoplan import plan_vertebra
 from navigation.mesh_io import load_mesh, raycasting_scene
@@ -89,10 +88,11 @@ class RobotCase:
     calibration_seconds: float
 
 
-def robot_case(
+def simulate_session(
     nominal: StewartRobot, seed: int, poses: np.ndarray, folder: Path, unmodeled=None
-) -> RobotCase:
-    """Simulate the laser-tracker session of an as-built robot and calibrate it (LM)."""
+) -> tuple[object, Path, Path]:
+    """A seeded as-built robot and its laser-tracker session written as the real CSV files
+    (``poses.csv``, ``measurements.csv``, hidden ``truth.json``) in ``folder``."""
     from robot.io import robot_to_dict
 
     as_built = make_as_built(nominal, seed, unmodeled=unmodeled)
@@ -102,7 +102,14 @@ def robot_case(
     p = write_poses(folder / "poses.csv", bench.pose_id, bench.pose)
     m = write_measurements(folder / "measurements.csv", bench.rows)
     write_json(folder / "truth.json", robot_to_dict(as_built.truth))
+    return as_built, p, m
+
+
+def robot_case(
+    nominal: StewartRobot, seed: int, poses: np.ndarray, folder: Path, unmodeled=None
+) -> RobotCase:
+    """Simulate the laser-tracker session of an as-built robot and calibrate it (LM)."""
+    as_built, p, m = simulate_session(nominal, seed, poses, folder, unmodeled)
     data, _, _, _ = build_data(nominal, read_poses(p), read_measurements(m))
     fit = identify_lm(nominal, data)
-    calibrated = dataclasses.replace(fit.robot, guide=calibrated_guide(nominal, fit.robot))
-    return RobotCase(as_built, calibrated, fit.seconds)
+    return RobotCase(as_built, tool_fixed(nominal, fit.robot), fit.seconds)
