@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 
@@ -75,8 +75,6 @@ class KinematicParameters:
     leg_length_at_zero: np.ndarray
     fixture_euler_zyx: np.ndarray
     fixture_offset: np.ndarray
-
-    SIZE: ClassVar[int] = N_PARAMETERS
 
     def __post_init__(self) -> None:
         shapes = {

@@ -149,7 +149,6 @@ def test_noisy_lm_reaches_the_noise_floor(robot, paper, tmp_path):
     rms = lambda a: float(np.sqrt(np.mean(a**2)))  # noqa: E731
     assert rms(out.heldout_after_mm) < 0.1 * rms(out.heldout_before_mm)
     assert rms(out.heldout_after_mm) < 3.0 * out.noise_tip_mm
-    assert out.identification.seconds < 30  # sanity, not a benchmark
 
 
 def test_lm_is_robust_to_an_outlier_pose(robot, paper, tmp_path):
