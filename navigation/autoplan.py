@@ -1,67 +1,91 @@
-"""Automatic pedicle-screw planning from a vertebra mesh alone.
+"""Automatic pedicle-screw planning that follows each pedicle in 3D, in the vertebra's frame.
 
-The mesh is in patient coordinates (LPS, as a CT is: +x left, +y posterior, +z cranial); the
-vertebra may be tilted by a few degrees. Steps:
+Human and pig vertebrae alike, tilted, rotated or lordotic: everything is done in the
+vertebra's own frame (:mod:`navigation.vertebra_frame`), so a rotated or moved copy of a mesh
+gets the same screws. Per side:
 
-1. Occupancy of the mesh on a 1 mm grid (open3d RaycastingScene).
-2. The spinal canal: in axial slices, the largest enclosed hole near the midline
-   (scipy.ndimage labelling of the background); its centre and extent.
-3. For each side, the bone lateral to the canal between the body and the lamina; the isthmus
-   is the coronal slice of smallest bone area there (the narrowest cross-section between the
-   posterior elements and the body), its centroid the first centre estimate, and the line
-   through the centroids of the neighbouring slices the first axis estimate.
-4. Refinement: the line (centre in the isthmus plane and direction, 4 parameters) that keeps
-   the largest clearance to the cortex over the pedicle (Nelder-Mead on the open3d signed
-   distance): the pedicle's axis.
-5. Entry where the axis leaves the posterior cortex, the anterior cortex ahead; the screw:
-   the largest catalogue diameter within 80 % of the isthmus width, the longest catalogue
-   length that stops 3 mm short of the anterior cortex.
+1. **Signed distance grid** of the bone in the vertebra frame (open3d, 1 mm, majority of
+   rays for the sign), interpolated trilinearly (scipy) for the searches below.
+2. **Pedicle**: the pedicle is the bone bridge that forms the canal's lateral wall between
+   the body and the posterior arch. Between the canal's anterior and posterior walls, the
+   bone on the side that spans front to back (3D connected components) is the pedicle; its
+   thinnest coronal section is the isthmus (first centre), the line through the centres of
+   the sections near it the first axis.
+3. **Corridor**: the straight line through the pedicle with the largest margin to the cortex
+   along a whole screw (entry to 80 % of the way to the anterior cortex), searched on a grid
+   of medial angles, sagittal angles and offsets around the first estimate, then refined by
+   Nelder-Mead (scipy). The margin is judged past the full-entry station, as the grade is.
+4. **Screw**: the largest catalogue diameter that keeps the required margin (default 1.0 mm);
+   then, for that diameter, the line is moved toward the superior endplate's angle (sagittal
+   angle 0 in the vertebra frame) as far as the margin allows; length: the longest catalogue
+   length within 80 % of the path from the entry to the anterior cortex. The result is
+   checked with the exact margins (:func:`navigation.margins.screw_margins`) and stepped down
+   if it fails.
+
+The entry is where the axis leaves the posterior cortex. Medial angle: in the axial plane of
+the vertebra, toward the midline positive; sagittal angle: from the superior endplate, cranial
+positive.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import open3d as o3d
 import trimesh
 from scipy import ndimage
-from scipy.optimize import minimize
+from skimage.graph import MCP_Geometric
 
-from navigation.margins import screw_margins
-from navigation.mesh_io import raycasting_scene, signed_distance
-from navigation.screws import (
-    DIAMETERS_MM,
-    LENGTHS_MM,
-    Screw,
-    Trajectory,
-    largest_diameter,
-    longest_length,
-)
+from navigation.margins import ENTRY_SETTLE_MM, BreachContext, screw_margins
+from navigation.mesh_io import raycasting_scene
+from navigation.screws import Catalogue, Screw, Trajectory, load_catalogue
+from navigation.vertebra_frame import OrientationError, VertebraFrame, find_frame
 from robot.errors import SpineNavError
 
 GRID_MM = 1.0
-DIAMETER_FRACTION = 0.8
-ANTERIOR_SAFETY_MM = 3.0
-PEDICLE_HALF_SPAN_MM = 4.0
+PROBE_RADIUS_MM = 2.0  # the fan's screw radius; a wall's margin shrinks 1:1 with the radius
+STATION_MM = 0.5
+RING = 8
+MAX_ENTRY_ZONE_MM = 10.0  # a screw must be fully inside the bone within this depth
+TIP_CLEARANCE_MM = 3.0  # a screw longer than the length fraction stops this short of the cortex
+MEDIAL_FAN_DEG = (-10.0, 50.0, 2.0)  # medial angles tried: from, to, step
+SAGITTAL_FAN_DEG = (-14.0, 14.0, 2.0)  # sagittal angles tried (from the superior endplate)
+FAN_BUFFER_MM = 0.2  # the fan's lines must beat the margin by this (grid interpolation)
+PIVOT_MM = 1.5  # pivots around the isthmus centre, across and up-down
+SAGITTAL_TOLERANCE_DEG = 4.0  # first choice: the largest screw within this of the endplate
+CRANIAL_PEDICLE_MIN = -0.15  # isthmus height / body half-height below which z is caudal
 
 
 class PlanningError(SpineNavError):
-    """The mesh does not show what planning needs (a canal, a pedicle)."""
+    """The mesh does not show what planning needs (a canal, a pedicle, room for a screw)."""
 
 
 @dataclass(frozen=True)
-class Canal:
-    """The spinal canal in an axial slice: centre (x, y, z) and half extents (mm)."""
+class PlanSettings:
+    """What the planner aims for.
 
-    center: np.ndarray
-    half_width: float
-    half_depth: float
+    Attributes
+    ----------
+    margin_mm : float
+        Required distance from the screw surface to the cortex past the full-entry station.
+    length_fraction : float
+        Screw length as a fraction of the path from the entry to the anterior cortex.
+    catalogue : Catalogue or None
+        Screws to choose from (None: the shipped catalogue).
+    """
+
+    margin_mm: float = 1.0
+    length_fraction: float = 0.8
+    catalogue: Catalogue | None = None
+
+    def screws(self) -> Catalogue:
+        return self.catalogue or load_catalogue()
 
 
 @dataclass(frozen=True)
 class PedicleEstimate:
-    """A pedicle found on the mesh (ct, mm)."""
+    """A pedicle found on the mesh (ct, mm; angles in the vertebra frame, rad)."""
 
     side: str
     isthmus_center: np.ndarray
@@ -70,293 +94,466 @@ class PedicleEstimate:
     height_mm: float
     entry: np.ndarray
     anterior: np.ndarray
-    min_clearance_mm: float
+    medial_angle: float
+    sagittal_angle: float
 
 
-def _occupancy(
-    scene: o3d.t.geometry.RaycastingScene, lo: np.ndarray, shape: tuple, step: float
-) -> np.ndarray:
-    """Inside/outside of the mesh on a grid from ``lo`` with spacing ``step`` (mm)."""
-    axes = [lo[i] + step * np.arange(shape[i]) for i in range(3)]
-    X, Y, Z = np.meshgrid(*axes, indexing="ij")
-    pts = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()]).astype(np.float32)
-    occ = scene.compute_occupancy(o3d.core.Tensor(pts)).numpy()
-    return occ.reshape(shape).astype(bool)
+@dataclass(frozen=True)
+class VertebraPlan:
+    """Both screws of a vertebra and the frame they were planned in."""
+
+    frame: VertebraFrame
+    trajectories: list[Trajectory] = field(default_factory=list)
+    pedicles: list[PedicleEstimate] = field(default_factory=list)
 
 
-def _enclosed_hole(mask_2d: np.ndarray, x_mid: int) -> np.ndarray | None:
-    """Indices of the largest background region not touching the border and near the midline."""
-    labels, n = ndimage.label(~mask_2d)
-    if n < 2:
-        return None
-    border = set(np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])))
-    best = None
-    for lab in range(1, n + 1):
-        if lab in border:
-            continue
-        ij = np.argwhere(labels == lab)
-        if abs(ij[:, 0].mean() - x_mid) > 0.25 * mask_2d.shape[0]:
-            continue
-        if best is None or len(ij) > len(best):
-            best = ij
-    return best
+class _Sdf:
+    """Signed distance of the bone on a grid in the vertebra frame, trilinear lookups."""
+
+    def __init__(self, scene: o3d.t.geometry.RaycastingScene, lo: np.ndarray, hi: np.ndarray):
+        self.lo = lo
+        shape = tuple(int(n) for n in np.ceil((hi - lo) / GRID_MM) + 1)
+        axes = [lo[i] + GRID_MM * np.arange(shape[i]) for i in range(3)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).astype(np.float32)
+        # Three rays vote on the sign of a search grid; exact checks use SIGN_RAYS.
+        self.values = scene.compute_signed_distance(o3d.core.Tensor(grid), nsamples=3).numpy()
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        idx = ((points.reshape(-1, 3) - self.lo) / GRID_MM).T
+        out = ndimage.map_coordinates(self.values, idx, order=1, mode="nearest")
+        return out.reshape(points.shape[:-1])
 
 
-def find_canal(occ: np.ndarray, lo: np.ndarray) -> Canal:
-    """The spinal canal: enclosed by the arch over a run of axial slices; measured in the
-    middle slice of the longest such run (the canal is open above and below the arch)."""
-    x_mid = occ.shape[0] // 2
-    holes = [_enclosed_hole(occ[:, :, k], x_mid) for k in range(occ.shape[2])]
-    present = np.array([h is not None and len(h) >= 20 for h in holes])
-    if not present.any():
-        raise PlanningError("no spinal canal found: the mesh shows no enclosed canal")
-    runs, start = [], None
-    for k, flag in enumerate([*present, False]):
-        if flag and start is None:
-            start = k
-        elif not flag and start is not None:
-            runs.append((k - start, start, k - 1))
-            start = None
-    _, first, last = max(runs)
-    k = (first + last) // 2
-    ij = holes[k]
-    xy = lo[:2] + GRID_MM * ij
-    center = np.array([*xy.mean(axis=0), lo[2] + GRID_MM * k])
-    half = 0.5 * (np.ptp(xy, axis=0) + GRID_MM)
-    return Canal(center, float(half[0]), float(half[1]))
+def _direction(side_sign: float, medial: np.ndarray, sagittal: np.ndarray) -> np.ndarray:
+    """Unit screw directions (..., 3) in the vertebra frame from the medial and sagittal
+    angles (rad): anterior, toward the midline for a positive medial angle."""
+    medial, sagittal = np.broadcast_arrays(np.asarray(medial, float), np.asarray(sagittal, float))
+    return np.stack(
+        [
+            -side_sign * np.sin(medial) * np.cos(sagittal),
+            -np.cos(medial) * np.cos(sagittal),
+            np.sin(sagittal),
+        ],
+        axis=-1,
+    )
 
 
-FINE_MM = 0.25
+def _angles(side_sign: float, d: np.ndarray) -> tuple[float, float]:
+    """Medial and sagittal angles (rad) of a direction in the vertebra frame."""
+    return float(np.arctan2(-side_sign * d[0], -d[1])), float(np.arcsin(np.clip(d[2], -1, 1)))
 
 
-def _pedicle_centerline(
-    scene, canal: Canal, sign: float, side: str
-) -> tuple[np.ndarray, np.ndarray]:
-    """Isthmus centre and axis from coronal slices of the bone lateral to the canal.
+@dataclass(frozen=True)
+class _Lines:
+    """Screw lines evaluated on the grid (vertebra frame, mm), one row per line.
 
-    The bone region that continues slice to slice from the isthmus is followed (connected
-    components in each slice), so a transverse or articular process beside it does not count.
+    ``ok`` is False where the pivot is outside the bone or the line never leaves it.
+    ``margin_mm`` is a wall's margin past the full-entry station (negative: breach).
     """
-    x_lo = canal.center[0] + sign * (canal.half_width - 2.0)
-    x_hi = canal.center[0] + sign * (canal.half_width + 12.0)
-    lo = np.array(
-        [min(x_lo, x_hi), canal.center[1] - canal.half_depth - 2.0, canal.center[2] - 10.0]
+
+    ok: np.ndarray
+    entry: np.ndarray
+    direction: np.ndarray
+    path_mm: np.ndarray
+    margin_mm: np.ndarray
+    full_entry_mm: np.ndarray
+
+
+def _evaluate(
+    sdf: _Sdf,
+    p: np.ndarray,
+    d: np.ndarray,
+    radius: float,
+    fraction: float,
+    arch_y: float,
+    min_length: float = 0.0,
+) -> _Lines:
+    """Entry, path to the anterior cortex and margin of screws along lines through the
+    pivots ``p`` (N, 3) with directions ``d`` (N, 3), a screw being ``fraction`` of the path
+    long (at least ``min_length`` if the path leaves ``TIP_CLEARANCE_MM`` beyond it) and
+    ``radius`` thick. The margin is judged as the grade is: a breach past the
+    full-entry station, a wall's margin from ``ENTRY_SETTLE_MM`` past it in front of the
+    arch (``arch_y``) (vectorised over the lines, on the interpolated grid)."""
+    n = len(d)
+    rows = np.arange(n)
+    s = np.arange(-45.0, 75.0, STATION_MM)
+    i0 = int(np.searchsorted(s, 0.0))
+    vals = sdf(p[:, None, :] + s[None, :, None] * d[:, None, :])  # (N, K)
+    out = vals >= 0.0
+    before, after = out[:, :i0], out[:, i0:]
+    ok = ~out[:, i0] & before.any(axis=1) & after.any(axis=1)
+    ib = i0 - 1 - np.argmax(before[:, ::-1], axis=1)
+    ia = np.minimum(i0 + np.argmax(after, axis=1), len(s) - 1)
+    ib = np.clip(ib, 0, len(s) - 2)
+    vb, vb1 = vals[rows, ib], vals[rows, ib + 1]
+    va1, va = vals[rows, np.maximum(ia - 1, 0)], vals[rows, ia]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_in = s[ib] + STATION_MM * np.nan_to_num(vb / (vb - vb1))
+        s_out = s[ia - 1] + STATION_MM * np.nan_to_num(-va1 / (va - va1))
+    path = np.where(ok, s_out - s_in, 0.0)
+    entry = p + s_in[:, None] * d
+    length = np.maximum(fraction * path, np.minimum(min_length, path - TIP_CLEARANCE_MM))
+    step = 2.0 * STATION_MM  # along the screw: the grid is 1 mm, finer buys nothing
+    t = step * np.arange(int(np.ceil(max(length.max(), step) / step)) + 1)
+    valid = t[None, :] <= length[:, None] + 1e-9  # (N, S)
+    u = np.cross(d, [0.0, 0.0, 1.0])
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(d, u)
+    a = np.linspace(0.0, 2 * np.pi, RING, endpoint=False)
+    ring = radius * (np.cos(a)[None, :, None] * u[:, None] + np.sin(a)[None, :, None] * v[:, None])
+    pts = (
+        entry[:, None, None, :] + t[None, :, None, None] * d[:, None, None, :] + ring[:, None, :, :]
     )
-    hi = np.array(
-        [max(x_lo, x_hi), canal.center[1] + canal.half_depth + 2.0, canal.center[2] + 10.0]
-    )
-    shape = tuple(int(n) for n in np.ceil((hi - lo) / FINE_MM) + 1)
-    occ = _occupancy(scene, lo, shape, FINE_MM)
-    ys = lo[1] + FINE_MM * np.arange(shape[1])
-    inner = np.flatnonzero(
-        (ys > canal.center[1] - canal.half_depth + 1.0)
-        & (ys < canal.center[1] + canal.half_depth - 1.0)
-    )
-    if inner.size == 0:
-        raise PlanningError(f"no {side} pedicle: the canal is too shallow to bound it")
-    areas = occ[:, inner, :].sum(axis=(0, 2))
-    if not np.any(areas > 0):
-        raise PlanningError(f"no {side} pedicle: no bone lateral to the canal")
-    k0 = int(inner[np.argmin(np.where(areas > 0, areas, np.iinfo(int).max))])
-    # Follow the connected bone region from the isthmus slice both ways.
-    labels, _ = ndimage.label(occ[:, k0, :])
-    counts = np.bincount(labels.ravel())
-    counts[0] = 0
-    current = labels == int(np.argmax(counts))
-    comp = {k0: current}
-    for step in (1, -1):
-        prev = current
-        k = k0 + step
-        span = round(3.0 / FINE_MM)
-        while 0 <= k < shape[1] and abs(k - k0) <= span:
-            labels, _ = ndimage.label(occ[:, k, :])
-            overlap = np.bincount(labels[prev].ravel(), minlength=labels.max() + 1)
-            overlap[0] = 0
-            if overlap.max() == 0:
-                break
-            prev = labels == int(np.argmax(overlap))
-            comp[k] = prev
-            k += step
-    # Only the tubular part: slices no more than 25 % larger than the isthmus (where the
-    # pedicle flares into the body or the lamina its centroid leaves the axis).
-    smallest = comp[k0].sum()
-    cents = []
-    for k, mask in sorted(comp.items()):
-        if mask.sum() > 1.25 * smallest:
+    side = sdf(pts)  # (N, S, RING)
+    worst = np.where(valid, side.max(axis=2), -np.inf)
+    all_in = np.all(side < 0.0, axis=2) & valid
+    entered = all_in.any(axis=1)
+    k = np.argmax(all_in, axis=1)
+    t_full = np.where(entered, t[k], length)
+    past = t[None, :] >= t_full[:, None]
+    settled = t[None, :] >= t_full[:, None] + ENTRY_SETTLE_MM
+    settled &= (entry[:, 1:2] + t[None, :] * d[:, 1:2]) <= arch_y
+    judged = np.where(past & (settled | (worst > 0.0)), worst, -np.inf)
+    top = judged.max(axis=1)
+    margin = np.where(np.isfinite(top), -top, -worst.max(axis=1))
+    margin = np.where(entered, margin, -worst.max(axis=1))
+    return _Lines(ok, entry, d, path, np.where(ok, margin, -np.inf), t_full)
+
+
+def _pedicle_path(
+    sdf: _Sdf, frame: VertebraFrame, sign: float, side: str, body_y: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The pedicle's centre line and its isthmus, from the bone's medial axis.
+
+    On one side of the midline the body joins the posterior arch only through that side's
+    pedicle. The cheapest path from the deepest point of the half-body into the arch, where
+    a step costs more the nearer it runs to the cortex (skimage's minimum-cost path, cost
+    1/depth^2), keeps to the middle of the bone and threads the pedicle through its centre;
+    it ends where it first reaches the arch behind the canal. The isthmus is the path's
+    shallowest point between the canal's walls; the pedicle's axis the line fitted to the
+    path within 6 mm of it.
+
+    Returns the isthmus centre and the axis (anterior, unit), in the vertebra frame.
+    """
+    c = frame.canal_center_vertebra
+    y_back = c[1] + frame.canal_half_depth_mm
+    xs = sdf.lo[0] + GRID_MM * np.arange(sdf.values.shape[0])
+    ys = sdf.lo[1] + GRID_MM * np.arange(sdf.values.shape[1])
+    ix = np.flatnonzero(sign * xs > 0.5)  # this side only
+    depth = -sdf.values[ix]
+    shape = depth.shape
+    inside = depth > 0.0
+    body = inside & (ys < body_y - 2.0)[None, :, None]
+    arch = inside & (ys > y_back + 2.0)[None, :, None]
+    if not body.any() or not arch.any():
+        raise PlanningError(f"no {side} pedicle: the bone shows no body or arch on this side")
+    start = np.unravel_index(np.argmax(np.where(body, depth, -1.0)), shape)
+    mcp = MCP_Geometric(np.where(inside, 1.0 / np.maximum(depth, 0.25) ** 2, 1e6))
+    cumulative, _ = mcp.find_costs([start])
+    end = np.unravel_index(np.argmin(np.where(arch, cumulative, np.inf)), shape)
+    idx = np.array(mcp.traceback(end))
+    if not np.isfinite(cumulative[end]) or np.any(depth[tuple(idx.T)] <= 0.0):
+        raise PlanningError(f"no {side} pedicle: the body and the arch are not joined")
+    pts = np.column_stack([xs[ix][idx[:, 0]], ys[idx[:, 1]], sdf.lo[2] + GRID_MM * idx[:, 2]])
+    d_path = depth[tuple(idx.T)]
+    zone = (pts[:, 1] >= body_y) & (pts[:, 1] <= y_back - 3.0)
+    if zone.sum() < 2:
+        zone[:] = True
+    k = np.flatnonzero(zone)[np.argmin(d_path[zone])]
+    q = pts[np.linalg.norm(pts - pts[k], axis=1) <= 6.0]
+    _, _, Vt = np.linalg.svd(q - q.mean(axis=0))
+    axis = Vt[0] if Vt[0][1] < 0 else -Vt[0]
+    centre = q.mean(axis=0) + ((pts[k] - q.mean(axis=0)) @ axis) * axis
+    if sdf(centre[None])[0] >= 0.0:
+        centre = pts[k]
+    return centre, axis
+
+
+def _reach(sdf: _Sdf, p: np.ndarray, direction: np.ndarray) -> float:
+    """Distance from an inside point to the surface along a direction (mm)."""
+    t = np.arange(0.0, 40.0, 0.1)
+    out = np.flatnonzero(sdf(p + t[:, None] * direction) >= 0.0)
+    return float(t[out[0]]) if out.size else 40.0
+
+
+def _isthmus(sdf: _Sdf, centre: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Centre the isthmus point in its section (across and up-down); width and height."""
+    u = np.cross(axis, [0.0, 0.0, 1.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    for _ in range(2):
+        reach = [_reach(sdf, centre, w) for w in (u, -u, v, -v)]
+        centre = centre + 0.5 * (reach[0] - reach[1]) * u + 0.5 * (reach[2] - reach[3]) * v
+    return centre, reach[0] + reach[1], reach[2] + reach[3]
+
+
+def _choose(sagittal: np.ndarray, surplus: np.ndarray) -> tuple[float, int, float] | None:
+    """The sagittal angle nearest the endplate's (0) with a safe medial angle, and at it the
+    medial angle in the middle of the best safe run (the corridor's bisector: the most
+    angular room either way).
+
+    ``surplus`` (medial, sagittal) is each line's margin beyond the required one (safe where
+    >= 0). A run's weight is its surplus capped at 1 mm, summed; the medial angle is the
+    weighted centre of the run, a continuous function of the bone, so a slightly moved copy
+    of a vertebra gets a slightly moved screw, not the neighbouring run's. Returns the medial
+    index (fractional), the sagittal index and the run's weight.
+    """
+    for j in np.argsort(np.abs(sagittal), kind="stable"):
+        ok = surplus[:, j] >= 0.0
+        if not ok.any():
             continue
-        ij = np.argwhere(mask)
-        cents.append([lo[0] + FINE_MM * ij[:, 0].mean(), ys[k], lo[2] + FINE_MM * ij[:, 1].mean()])
-        if k == k0:
-            center = np.array(cents[-1])
-    cents = np.array(cents)
-    if len(cents) < 4:
-        raise PlanningError(f"no {side} pedicle: no tubular bone segment lateral to the canal")
-    _, _, Vt = np.linalg.svd(cents - cents.mean(axis=0))
-    axis = Vt[0] if Vt[0][1] < 0 else -Vt[0]  # into the body: anterior
-    return center, axis
+        best = None
+        labels, n = ndimage.label(ok)
+        for lab in range(1, n + 1):
+            i = np.flatnonzero(labels == lab)
+            w = np.clip(surplus[i, j], 0.0, 1.0) + 1e-3
+            weight = float(w.sum())
+            if best is None or weight > best[2]:
+                best = (float((w * i).sum() / w.sum()), int(j), weight)
+        return best
+    return None
 
 
-def _crossing(
-    scene, origin: np.ndarray, direction: np.ndarray, reach: float = 60.0, step: float = 0.05
-) -> float:
-    """Distance along ``direction`` from an inside point to the surface (linear interpolation)."""
-    t = np.arange(0.0, reach, step)
-    sd = signed_distance(scene, origin + t[:, None] * direction)
-    out = np.flatnonzero(sd > 0.0)
-    if out.size == 0:
-        return float(reach)
-    k = out[0]
-    if k == 0:
-        return 0.0
-    return float(t[k - 1] + step * (-sd[k - 1]) / (sd[k] - sd[k - 1]))
+@dataclass(frozen=True)
+class _Choice:
+    screw: Screw
+    entry: np.ndarray
+    direction: np.ndarray
+    path_mm: float
+    isthmus: tuple[np.ndarray, float, float]
+    notes: list[str]
 
 
-def _perpendicular(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mediolateral-ish and craniocaudal-ish unit vectors perpendicular to d."""
-    m = np.cross([0.0, 0.0, 1.0], d)
-    m /= np.linalg.norm(m)
-    return m, np.cross(d, m)
-
-
-def _refine_line(
-    scene, center: np.ndarray, axis: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """Line of largest clearance over the pedicle, from a first estimate."""
-    u, v = _perpendicular(axis)
-    t = np.linspace(-PEDICLE_HALF_SPAN_MM, PEDICLE_HALF_SPAN_MM, 17)
-
-    def line(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        c = center + x[0] * u + x[1] * v
-        d = axis + x[2] * u + x[3] * v
-        return c, d / np.linalg.norm(d)
-
-    def cost(x: np.ndarray) -> float:
-        c, d = line(x)
-        return float(np.max(signed_distance(scene, c + t[:, None] * d)))
-
-    res = minimize(
-        cost,
-        np.zeros(4),
-        method="Nelder-Mead",
-        options={
-            "xatol": 1e-3,
-            "fatol": 1e-4,
-            "initial_simplex": np.vstack([np.zeros(4), np.diag([1.0, 1.0, 0.1, 0.1])]),
-            "maxiter": 400,
-        },
+def _screw_for(
+    scene_v: o3d.t.geometry.RaycastingScene,
+    sdf: _Sdf,
+    sign: float,
+    frame: VertebraFrame,
+    side: str,
+    settings: PlanSettings,
+    context_v: BreachContext,
+) -> _Choice:
+    """The screw and its line for one pedicle (vertebra frame), checked with the exact
+    margins and stepped down (diameter, then length) until it keeps the margin."""
+    catalogue = settings.screws()
+    centre, axis = _pedicle_path(sdf, frame, sign, side, context_v.body_back_y_mm)
+    centre, width, height = _isthmus(sdf, centre, axis)
+    medial = np.deg2rad(
+        np.arange(*MEDIAL_FAN_DEG)
+        if False
+        else np.arange(MEDIAL_FAN_DEG[0], MEDIAL_FAN_DEG[1] + 1e-9, MEDIAL_FAN_DEG[2])
     )
-    c, d = line(res.x)
-    return c, d, -float(res.fun)
+    sagittal = np.deg2rad(
+        np.arange(SAGITTAL_FAN_DEG[0], SAGITTAL_FAN_DEG[1] + 1e-9, SAGITTAL_FAN_DEG[2])
+    )
+    M, G = np.meshgrid(medial, sagittal, indexing="ij")
+    d = _direction(sign, M.ravel(), G.ravel())
+    # Pivots: the isthmus centre and four points around it in its section.
+    u = np.cross(axis, [0.0, 0.0, 1.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    offsets = [(0.0, 0.0), (-PIVOT_MM, 0.0), (PIVOT_MM, 0.0), (0.0, -PIVOT_MM), (0.0, PIVOT_MM)]
+    pivots = np.array([centre + a * u + b * v for a, b in offsets])
+    P, D = len(pivots), len(d)
+    fan = _evaluate(
+        sdf,
+        np.repeat(pivots, D, axis=0),
+        np.tile(d, (P, 1)),
+        PROBE_RADIUS_MM,
+        settings.length_fraction,
+        context_v.arch_front_y_mm,
+        catalogue.lengths_mm[0],
+    )
+    usable = (
+        fan.ok
+        & (fan.full_entry_mm <= MAX_ENTRY_ZONE_MM)
+        & (fan.path_mm >= catalogue.lengths_mm[0] + TIP_CLEARANCE_MM)
+    )
+    room = np.where(usable, fan.margin_mm + PROBE_RADIUS_MM, -np.inf).reshape(P, *M.shape)
+    isthmus = (centre, width, height)
+
+    def exact(
+        entry: np.ndarray, direction: np.ndarray, path: float, diameter: float
+    ) -> tuple[_Choice, object] | None:
+        """The longest catalogue screw on a line that keeps the margin (exact check)."""
+        length = catalogue.longest_length(settings.length_fraction * path)
+        lengths = [n for n in catalogue.lengths_mm if length is not None and n <= length][::-1]
+        # A short path: the shortest screw, if it stops TIP_CLEARANCE_MM short of the cortex.
+        short = [n for n in catalogue.lengths_mm if n <= path - TIP_CLEARANCE_MM][:1]
+        lengths = lengths or short
+        for n in lengths:
+            m = screw_margins(scene_v, fan.entry[k], fan.direction[k], n, diameter, None, context_v)
+            if m.grade == "A" and m.margin_mm >= settings.margin_mm - 1e-6:
+                screw = Screw(diameter, n)
+                return _Choice(screw, fan.entry[k], fan.direction[k], path, isthmus, []), m
+        return None
+
+    first = catalogue.largest_diameter(min(width, height) - 2.0 * settings.margin_mm)
+    diameters = [x for x in catalogue.diameters_mm if x <= (first or catalogue.diameters_mm[0])]
+    near_endplate = np.abs(np.degrees(sagittal)) <= SAGITTAL_TOLERANCE_DEG
+    for allowed in (near_endplate, np.ones_like(near_endplate)):
+        for diameter in diameters[::-1]:
+            # A wall's margin for this screw: the probe's less the extra radius. Of the
+            # pivots, the one with the most angular room.
+            surplus = room - 0.5 * diameter - settings.margin_mm - FAN_BUFFER_MM
+            surplus = np.where(allowed[None, None, :], surplus, -np.inf)
+            picks = [(_choose(sagittal, surplus[q]), q) for q in range(P)]
+            picks = [(c, q) for c, q in picks if c is not None]
+            if not picks:
+                continue
+            (i, j, _), q = max(picks, key=lambda x: (x[0][2], -x[1]))
+            m_angle = np.interp(i, np.arange(len(medial)), medial)
+            direction = _direction(sign, m_angle, sagittal[j])
+            line = _evaluate(
+                sdf,
+                pivots[q][None],
+                direction[None],
+                PROBE_RADIUS_MM,
+                settings.length_fraction,
+                context_v.arch_front_y_mm,
+                catalogue.lengths_mm[0],
+            )
+            candidates = [(line.entry[0], line.direction[0], float(line.path_mm[0]))]
+            k = int(np.ravel_multi_index((q, round(i), j), room.shape))
+            candidates.append((fan.entry[k], fan.direction[k], float(fan.path_mm[k])))
+            for entry, d_line, path in candidates if line.ok[0] else candidates[1:]:
+                found = exact(entry, d_line, path, diameter)
+                if found is not None:
+                    return found[0]
+    # No screw keeps the margin: the smallest on the line with the most room, said so.
+    if not np.isfinite(room).any():
+        raise PlanningError(
+            f"no room for the shortest catalogue screw ({catalogue.diameters_mm[0]:.1f} x "
+            f"{catalogue.lengths_mm[0]:.0f} mm): isthmus {width:.1f} x {height:.1f} mm"
+        )
+    k = int(np.argmax(room))
+    path = float(fan.path_mm[k])
+    n = catalogue.longest_length(settings.length_fraction * path) or catalogue.lengths_mm[0]
+    diameter = catalogue.diameters_mm[0]
+    m = screw_margins(scene_v, fan.entry[k], fan.direction[k], n, diameter, None, context_v)
+    note = (
+        f"no screw keeps the required {settings.margin_mm:.1f} mm margin; the best, with the "
+        f"most room, is {Screw(diameter, n).name}: {m.describe()}"
+    )
+    return _Choice(Screw(diameter, n), fan.entry[k], fan.direction[k], path, isthmus, [note])
 
 
-def find_pedicles(
-    mesh: trimesh.Trimesh, scene: o3d.t.geometry.RaycastingScene | None = None
-) -> list[PedicleEstimate]:
-    """Both pedicles of a vertebra mesh (see the module docstring).
+def plan_vertebra_full(
+    mesh: trimesh.Trimesh,
+    name: str,
+    inner: trimesh.Trimesh | None = None,
+    settings: PlanSettings | None = None,
+    frame: VertebraFrame | None = None,
+) -> VertebraPlan:
+    """Find the vertebra's frame (unless given) and both pedicles, and plan one screw in each.
 
     Raises
     ------
+    OrientationError
+        The anatomy contradicts the frame the mesh claims (LPS).
     PlanningError
-        No canal, or no bone where a pedicle should be.
+        No canal, no pedicle, or no room for a catalogue screw.
     """
-    scene = scene or raycasting_scene(mesh)
-    lo = mesh.bounds[0] - 2.0
-    shape = tuple(int(n) for n in np.ceil((mesh.bounds[1] + 2.0 - lo) / GRID_MM) + 1)
-    canal = find_canal(_occupancy(scene, lo, shape, GRID_MM), lo)
-    out = []
+    settings = settings or PlanSettings()
+    scene = raycasting_scene(mesh)
+    frame = frame or find_frame(mesh, scene)
+    mesh_v = mesh.copy()
+    mesh_v.apply_transform(frame.T_vertebra_ct)
+    scene_v = raycasting_scene(mesh_v)
+    inner_scene = raycasting_scene(inner) if inner is not None else None
+    w = frame.canal_half_width_mm + 27.0
+    c = frame.canal_center_vertebra
+    lo = np.array([-w, frame.body_front_y_mm - 2.0, -frame.body_half_height_mm - 9.0])
+    hi = np.array([w, c[1] + frame.canal_half_depth_mm + 22.0, frame.body_half_height_mm + 9.0])
+    sdf = _Sdf(scene_v, lo, hi)
+    body_back = c[1] - frame.canal_half_depth_mm
+    arch_front = c[1] + frame.canal_half_depth_mm
+    context_v = BreachContext(np.eye(3), np.zeros(3), body_back, arch_front)
+    context_ct = BreachContext(frame.axes_ct(), frame.T_ct_vertebra[:3, 3], body_back, arch_front)
+    plan = VertebraPlan(frame)
+    heights = []
     for side, sign in (("left", 1.0), ("right", -1.0)):
-        center0, axis0 = _pedicle_centerline(scene, canal, sign, side)
-        center, axis, clearance = _refine_line(scene, center0, axis0)
-        back = _crossing(scene, center, -axis)
-        ahead = _crossing(scene, center, axis)
-        m, h = _perpendicular(axis)
-        width = _crossing(scene, center, m) + _crossing(scene, center, -m)
-        height = _crossing(scene, center, h) + _crossing(scene, center, -h)
-        out.append(
+        try:
+            choice = _screw_for(scene_v, sdf, sign, frame, side, settings, context_v)
+        except PlanningError as exc:
+            raise PlanningError(f"{name} {side}: {exc}") from None
+        screw, notes = choice.screw, choice.notes
+        centre, width, height = choice.isthmus
+        heights.append(centre[2] / max(frame.body_half_height_mm, 1.0))
+        entry_ct = frame.to_ct(choice.entry[None])[0]
+        d_ct = frame.axes_ct().T @ choice.direction
+        anterior_ct = entry_ct + choice.path_mm * d_ct
+        medial, sagittal = _angles(sign, choice.direction)
+        margins = screw_margins(
+            scene, entry_ct, d_ct, screw.length_mm, screw.diameter_mm, inner_scene, context_ct
+        )
+        info = {
+            "planned_by": "auto",
+            "side": side,
+            "isthmus_center_mm": frame.to_ct(centre[None])[0].tolist(),
+            "isthmus_width_mm": width,
+            "isthmus_height_mm": height,
+            "path_to_anterior_cortex_mm": choice.path_mm,
+            "medial_angle_deg": float(np.degrees(medial)),
+            "sagittal_angle_deg": float(np.degrees(sagittal)),
+            "margins": margins.to_dict(),
+            "warnings": notes,
+        }
+        target = entry_ct + screw.length_mm * d_ct
+        plan.trajectories.append(Trajectory(f"{name} {side}", entry_ct, target, screw, info))
+        plan.pedicles.append(
             PedicleEstimate(
                 side,
-                center,
-                axis,
+                frame.to_ct(centre[None])[0],
+                d_ct,
                 width,
                 height,
-                center - back * axis,
-                center + ahead * axis,
-                clearance,
+                entry_ct,
+                anterior_ct,
+                medial,
+                sagittal,
             )
         )
-    return out
-
-
-def size_screw(scene, ped: PedicleEstimate, inner_scene=None) -> tuple[Screw, object] | None:
-    """The screw for a pedicle: the largest catalogue diameter within 80 % of the isthmus
-    width and the longest catalogue length short of the anterior cortex, both stepped down
-    until the whole screw surface stays in bone (the anterior wall is oblique, so the tip's
-    rim can reach it before the axis does)."""
-    diameter = largest_diameter(DIAMETER_FRACTION * ped.width_mm)
-    available = float(np.linalg.norm(ped.anterior - ped.entry)) - ANTERIOR_SAFETY_MM
-    length = longest_length(available)
-    if diameter is None or length is None:
-        return None
-    best = None
-    for d in [x for x in DIAMETERS_MM if x <= diameter][::-1]:
-        for n in [x for x in LENGTHS_MM if x <= length][::-1]:
-            m = screw_margins(scene, ped.entry, ped.axis, n, d, inner_scene)
-            if best is None:
-                best = (Screw(d, n), m)
-            if m.grade == "A":
-                return Screw(d, n), m
-    return best
+    if np.mean(heights) < CRANIAL_PEDICLE_MIN:
+        raise OrientationError(
+            "orientation: the pedicles sit in the caudal half of the body, so +z points "
+            "inferior (a mirrored or upside-down mesh?)"
+        )
+    return plan
 
 
 def plan_vertebra(
-    mesh: trimesh.Trimesh, name: str, inner: trimesh.Trimesh | None = None
+    mesh: trimesh.Trimesh,
+    name: str,
+    inner: trimesh.Trimesh | None = None,
+    settings: PlanSettings | None = None,
 ) -> list[Trajectory]:
-    """Propose one trajectory per pedicle, sized, with margins and grade in ``info``.
+    """One trajectory per pedicle, sized, with margins, angles and grade in ``info``."""
+    return plan_vertebra_full(mesh, name, inner, settings).trajectories
 
-    Raises
-    ------
-    PlanningError
-        No canal or pedicle found on the mesh.
-    """
-    scene = raycasting_scene(mesh)
-    inner_scene = raycasting_scene(inner) if inner is not None else None
-    out = []
-    for ped in find_pedicles(mesh, scene):
-        sized = size_screw(scene, ped, inner_scene)
-        path = float(np.linalg.norm(ped.anterior - ped.entry))
-        if sized is None:
-            raise PlanningError(
-                f"{name} {ped.side}: pedicle too small for the catalogue "
-                f"(width {ped.width_mm:.1f} mm, path {path:.1f} mm)"
-            )
-        screw, margins = sized
-        warnings = []
-        if margins.grade != "A":
-            warnings.append(
-                f"the screw path leaves the bone: breach {margins.breach_mm:.2f} mm "
-                f"(grade {margins.grade}) even with the smallest screw"
-            )
-        info = {
-            "planned_by": "auto",
-            "side": ped.side,
-            "isthmus_center_mm": ped.isthmus_center.tolist(),
-            "isthmus_width_mm": ped.width_mm,
-            "isthmus_height_mm": ped.height_mm,
-            "path_to_anterior_cortex_mm": path,
-            "margins": margins.to_dict(),
-            "warnings": warnings,
-        }
-        target = ped.entry + screw.length_mm * ped.axis
-        out.append(Trajectory(f"{name} {ped.side}", ped.entry, target, screw, info))
-    return out
+
+def breach_context(frame: VertebraFrame) -> BreachContext:
+    """Where a breach is (direction, pedicle or body) in a vertebra's frame, in ct."""
+    c = frame.canal_center_vertebra
+    return BreachContext(
+        frame.axes_ct(),
+        frame.T_ct_vertebra[:3, 3],
+        c[1] - frame.canal_half_depth_mm,
+        c[1] + frame.canal_half_depth_mm,
+    )
 
 
 def evaluate_trajectory(
-    mesh: trimesh.Trimesh, trajectory: Trajectory, inner: trimesh.Trimesh | None = None
+    mesh: trimesh.Trimesh,
+    trajectory: Trajectory,
+    inner: trimesh.Trimesh | None = None,
+    frame: VertebraFrame | None = None,
 ) -> dict:
-    """Margins and grade of a given trajectory (user-entered), as ``info`` entries."""
+    """Margins and grade of a given trajectory (user-entered), as ``info`` entries; the breach
+    is located in the vertebra's frame when one is given."""
     scene = raycasting_scene(mesh)
     inner_scene = raycasting_scene(inner) if inner is not None else None
+    context = breach_context(frame) if frame is not None else None
     m = screw_margins(
         scene,
         trajectory.entry_ct,
@@ -364,10 +561,21 @@ def evaluate_trajectory(
         trajectory.screw.length_mm,
         trajectory.screw.diameter_mm,
         inner_scene,
+        context,
     )
     warnings = []
     if m.grade != "A":
-        warnings.append(
-            f"the screw path leaves the bone: breach {m.breach_mm:.2f} mm (grade {m.grade})"
-        )
+        warnings.append(f"the screw path leaves the bone: {m.describe()}")
     return {"planned_by": "user", "margins": m.to_dict(), "warnings": warnings}
+
+
+__all__ = [
+    "OrientationError",
+    "PedicleEstimate",
+    "PlanSettings",
+    "PlanningError",
+    "VertebraPlan",
+    "evaluate_trajectory",
+    "plan_vertebra",
+    "plan_vertebra_full",
+]

@@ -1,12 +1,24 @@
 """Cortical margin, breach depth and the Gertzbein-Robbins grade of a screw path.
 
 The screw is a cylinder of its diameter from the entry along the trajectory for its length.
-Its surface is sampled densely (every 0.5 mm along the axis, 32 points around) and the signed
-distance of every sample to the cortical (outer) surface is computed with open3d's
-RaycastingScene (negative inside; trimesh's equivalent is about 400x slower). The margin is the
-smallest distance from the screw surface to the cortex while inside; the breach depth is how far
-the screw surface reaches beyond the cortex. Grade (Gertzbein & Robbins 1990, DESIGN section
-8): A no breach, B < 2 mm, C < 4 mm, D < 6 mm, E >= 6 mm.
+Its surface is sampled densely (every 0.5 mm along the axis, 32 points around, and the tip
+disc); the signed distance of every sample to the cortical (outer) surface comes from open3d's
+RaycastingScene (negative inside; five rays vote on the sign, so a ray grazing an edge cannot
+flip it; trimesh's equivalent is about 400x slower).
+
+Grading follows what surgeons mean (DESIGN section 6): breach is measured on the part of the
+screw past the **full-entry station**, the first station along the axis where the screw's whole
+circumference is inside the bone. Before it the screw is still entering, and any screw meeting
+sloped cortex has part of its rim outside there: the entry is not a breach. The breach depth is
+the deepest reach of the screw surface beyond the cortex past that station; the margin the
+smallest distance from the screw surface to the cortex from 2 mm past that station (the entry
+cortex the screw has just passed is not a wall) and, with the vertebra's frame, in the pedicle
+and the body (in front of the canal's posterior wall). Grade (Gertzbein & Robbins 1990):
+A no breach, B < 2 mm, C < 4 mm, D < 6 mm, E >= 6 mm.
+
+With the vertebra's frame (:mod:`navigation.vertebra_frame`) the breach is also located: its
+direction (medial, lateral, superior, inferior, or anterior at the tip) and its segment
+(pedicle, behind the body's posterior wall, or body).
 """
 
 from __future__ import annotations
@@ -17,10 +29,15 @@ import numpy as np
 import open3d as o3d
 
 from navigation.mesh_io import signed_distance
+from navigation.vertebra_frame import perpendicular_basis
 
 AXIAL_STEP_MM = 0.5
 AROUND = 32
 GRADE_BOUNDS_MM = ((0.0, "A"), (2.0, "B"), (4.0, "C"), (6.0, "D"))
+# The margin is a wall's: it is judged from this far past the full-entry station, where the
+# screw has left the entry cortex behind (a screw surface point at depth x past an entry
+# cortex sloped up to 60 deg is at least x/2 from it).
+ENTRY_SETTLE_MM = 2.0
 
 
 def grade(breach_mm: float) -> str:
@@ -33,21 +50,62 @@ def grade(breach_mm: float) -> str:
     return "E"
 
 
-def cylinder_surface(
+def cylinder_stations(
     entry: np.ndarray, direction: np.ndarray, length: float, radius: float
-) -> np.ndarray:
-    """Sample points (M, 3) on a cylinder's side and its tip disc, mm."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Samples on a screw's side, station by station, and on its tip disc (mm).
+
+    Returns
+    -------
+    side : (S, A, 3) ndarray
+        Ring points at stations ``t`` along the axis.
+    t : (S,) ndarray
+        Station distances from the entry, mm.
+    tip : (2A + 1, 3) ndarray
+        The tip disc (centre, half-radius ring, and the rim is the last station).
+    """
     d = direction / np.linalg.norm(direction)
-    ref = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u = np.cross(d, ref)
-    u /= np.linalg.norm(u)
-    v = np.cross(d, u)
+    u, v = perpendicular_basis(d)
     t = np.linspace(0.0, length, max(int(np.ceil(length / AXIAL_STEP_MM)) + 1, 2))
     a = np.linspace(0.0, 2 * np.pi, AROUND, endpoint=False)
     ring = radius * (np.cos(a)[:, None] * u + np.sin(a)[:, None] * v)  # (A, 3)
     side = entry + t[:, None, None] * d + ring[None]
-    tip_disc = entry + length * d + np.concatenate([ring * s for s in (0.0, 0.5)])
-    return np.concatenate([side.reshape(-1, 3), tip_disc])
+    end = entry + length * d
+    tip = np.concatenate([end[None], end + 0.5 * ring, end + 0.25 * ring])
+    return side, t, tip
+
+
+def cylinder_surface(
+    entry: np.ndarray, direction: np.ndarray, length: float, radius: float
+) -> np.ndarray:
+    """Sample points (M, 3) on a cylinder's side and its tip disc, mm."""
+    side, _, tip = cylinder_stations(entry, direction, length, radius)
+    return np.concatenate([side.reshape(-1, 3), tip])
+
+
+@dataclass(frozen=True)
+class BreachContext:
+    """What locates a breach: the vertebra's axes and where its body begins.
+
+    Attributes
+    ----------
+    axes_ct : (3, 3) ndarray
+        Rows: the vertebra's left, posterior and superior unit axes in ct.
+    origin_ct : (3,) ndarray
+        The vertebra frame's origin in ct, mm.
+    body_back_y_mm : float
+        The body's posterior wall along the posterior axis (vertebra frame), mm: a breach
+        behind it is in the pedicle, in front of it in the body.
+    arch_front_y_mm : float
+        The posterior arch's front (the canal's posterior wall), mm: the margin is a wall's
+        in the pedicle and the body, in front of it (behind it the screw is still in the
+        posterior elements it enters through).
+    """
+
+    axes_ct: np.ndarray
+    origin_ct: np.ndarray
+    body_back_y_mm: float
+    arch_front_y_mm: float = np.inf
 
 
 @dataclass(frozen=True)
@@ -57,15 +115,23 @@ class ScrewMargins:
     Attributes
     ----------
     margin_mm : float
-        Smallest distance from the screw surface to the cortex (0 if it breaches).
+        Smallest distance from the screw surface to the cortex from ``ENTRY_SETTLE_MM`` past
+        the full-entry station (0 if it breaches).
     breach_mm : float
-        Deepest reach of the screw surface beyond the cortex (0 if none).
+        Deepest reach of the screw surface beyond the cortex past that station (0 if none).
     grade : str
         Gertzbein-Robbins grade.
     breach_fraction : float
-        Fraction of the sampled screw surface outside the bone.
+        Fraction of the sampled screw surface past the full-entry station outside the bone.
     worst_point_ct : (3,) ndarray
         Where the margin is smallest (or the breach deepest).
+    full_entry_mm : float
+        Distance from the entry to the full-entry station (the length of the entry zone).
+    direction : str or None
+        ``medial``, ``lateral``, ``superior``, ``inferior`` or ``anterior``: where the worst
+        point lies from the axis (with a :class:`BreachContext`).
+    segment : str or None
+        ``pedicle`` or ``body`` (with a :class:`BreachContext`).
     cancellous_margin_mm : float or None
         Smallest distance from the screw surface to the cancellous boundary (inner surface),
         negative where the screw enters the cortex; None without an inner surface.
@@ -76,6 +142,9 @@ class ScrewMargins:
     grade: str
     breach_fraction: float
     worst_point_ct: np.ndarray
+    full_entry_mm: float = 0.0
+    direction: str | None = None
+    segment: str | None = None
     cancellous_margin_mm: float | None = None
 
     def to_dict(self) -> dict:
@@ -85,8 +154,52 @@ class ScrewMargins:
             "grade": self.grade,
             "breach_fraction": self.breach_fraction,
             "worst_point_mm": self.worst_point_ct.tolist(),
+            "full_entry_mm": self.full_entry_mm,
+            "direction": self.direction,
+            "segment": self.segment,
             "cancellous_margin_mm": self.cancellous_margin_mm,
         }
+
+    def describe(self) -> str:
+        """One phrase: ``breach 1.20 mm medial in the pedicle (grade B)``."""
+        if self.grade == "A":
+            return f"margin {self.margin_mm:.2f} mm (grade A)"
+        parts = [f"breach {self.breach_mm:.2f} mm"]
+        if self.direction:
+            parts.append(self.direction)
+        if self.segment:
+            parts.append(f"in the {self.segment}")
+        return " ".join(parts) + f" (grade {self.grade})"
+
+
+def full_entry_station(side_sd: np.ndarray, t: np.ndarray) -> float | None:
+    """The first station whose whole ring is inside (``side_sd`` (S, A), negative inside)."""
+    inside = np.all(side_sd < 0.0, axis=1)
+    k = np.flatnonzero(inside)
+    return float(t[k[0]]) if k.size else None
+
+
+def _locate(
+    point: np.ndarray,
+    entry: np.ndarray,
+    d: np.ndarray,
+    length: float,
+    radius: float,
+    context: BreachContext,
+) -> tuple[str, str]:
+    """Direction and segment of a surface point of the screw."""
+    along = float((point - entry) @ d)
+    local = context.axes_ct @ (point - context.origin_ct)
+    segment = "pedicle" if local[1] > context.body_back_y_mm else "body"
+    offset = point - (entry + along * d)
+    if along >= length - 1e-6 and np.linalg.norm(offset) < 0.99 * radius:
+        return "anterior", segment
+    o = context.axes_ct @ offset
+    axis_v = context.axes_ct @ (entry + along * d - context.origin_ct)
+    if abs(o[0]) >= abs(o[2]):
+        lateral = np.sign(o[0]) == np.sign(axis_v[0])  # away from the midline
+        return ("lateral" if lateral else "medial"), segment
+    return ("superior" if o[2] > 0 else "inferior"), segment
 
 
 def screw_margins(
@@ -96,25 +209,49 @@ def screw_margins(
     length_mm: float,
     diameter_mm: float,
     inner: o3d.t.geometry.RaycastingScene | None = None,
+    context: BreachContext | None = None,
 ) -> ScrewMargins:
-    """Margins, breach and grade of a screw from ``entry`` along ``direction`` (ct, mm)."""
-    pts = cylinder_surface(
-        np.asarray(entry, float), np.asarray(direction, float), length_mm, 0.5 * diameter_mm
-    )
-    # The entry ring sits on the cortex by definition; judge the screw from 1 mm inside.
-    along = (pts - entry) @ (direction / np.linalg.norm(direction))
-    pts = pts[along >= 1.0]
+    """Margins, breach and grade of a screw from ``entry`` along ``direction`` (ct, mm).
+
+    A screw whose circumference never gets fully inside is judged on all of it past 1 mm.
+    """
+    entry = np.asarray(entry, float)
+    d = np.asarray(direction, float)
+    d = d / np.linalg.norm(d)
+    radius = 0.5 * diameter_mm
+    side, t, tip = cylinder_stations(entry, d, length_mm, radius)
+    S, A = side.shape[:2]
+    pts = np.concatenate([side.reshape(-1, 3), tip])
     sd = signed_distance(outer, pts)
-    k = int(np.argmax(sd))
-    worst = float(sd[k])
+    t_full = full_entry_station(sd[: S * A].reshape(S, A), t)
+    start = 1.0 if t_full is None else t_full
+    along = np.concatenate([np.repeat(t, A), np.full(len(tip), length_mm)])
+    judged = along >= start - 1e-9
+    pts_j, sd_j = pts[judged], sd[judged]
+    k = int(np.argmax(sd_j))
+    worst = float(sd_j[k])
+    if worst <= 0.0:  # no breach: the margin is the walls', past the entry cortex
+        walls = along[judged] >= min(start + ENTRY_SETTLE_MM, length_mm)
+        if context is not None:
+            y = (pts_j - context.origin_ct) @ context.axes_ct[1]
+            in_front = y <= context.arch_front_y_mm
+            walls &= in_front if (walls & in_front).any() else True
+        kw = int(np.argmax(np.where(walls, sd_j, -np.inf)))
+        k, worst = kw, float(sd_j[kw])
     cancellous = None
     if inner is not None:
-        cancellous = float(-np.max(signed_distance(inner, pts)))
+        cancellous = float(-np.max(signed_distance(inner, pts_j)))
+    direction_name = segment = None
+    if context is not None:
+        direction_name, segment = _locate(pts_j[k], entry, d, length_mm, radius, context)
     return ScrewMargins(
         margin_mm=max(-worst, 0.0),
         breach_mm=max(worst, 0.0),
         grade=grade(worst),
-        breach_fraction=float(np.mean(sd > 0.0)),
-        worst_point_ct=pts[k],
+        breach_fraction=float(np.mean(sd_j > 0.0)),
+        worst_point_ct=pts_j[k],
+        full_entry_mm=float(length_mm if t_full is None else t_full),
+        direction=direction_name,
+        segment=segment,
         cancellous_margin_mm=cancellous,
     )

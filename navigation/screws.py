@@ -1,13 +1,18 @@
-"""Screws, trajectories and the product's plan file (``screw-plan/1``).
+"""Screws, the screw catalogue and the product's plan file (``screw-plan/1``).
 
-A trajectory is an entry point and a target point in ``ct`` (mm) plus a screw from the
-catalogue: diameters 4.0-6.5 mm in 0.5 mm steps, lengths 25-55 mm in 5 mm steps (porcine
-lumbar screws are 4.0-5.0 mm x 30 mm, DESIGN section 8).
+A trajectory is an entry point and a target point in ``ct`` (mm) plus a screw. The catalogue
+the planner chooses from is data, ``screw-catalogue/1`` JSON (``diameters_mm``,
+``lengths_mm``): the shipped one (``navigation/data/screw-catalogue.json``) holds 4.0-8.5 mm
+diameters in 0.5 mm steps and 25-60 mm lengths in 5 mm steps, like common thoracolumbar
+pedicle-screw sets (porcine lumbar screws are 4.0-5.0 mm x 30 mm, human lumbar 6.0-7.5 mm x
+40-55 mm); ``spine-nav plan --catalogue FILE`` replaces it. A screw in a plan file needs only a
+plausible size (2-12 mm x 10-120 mm): a plan made with another catalogue still reads.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -15,41 +20,76 @@ import numpy as np
 from robot.errors import InputError
 from robot.files import read_json, write_json
 
-DIAMETERS_MM = (4.0, 4.5, 5.0, 5.5, 6.0, 6.5)
-LENGTHS_MM = (25.0, 30.0, 35.0, 40.0, 45.0, 50.0, 55.0)
 PLAN_FORMAT = "screw-plan/1"
+CATALOGUE_FORMAT = "screw-catalogue/1"
+DIAMETER_RANGE_MM = (2.0, 12.0)
+LENGTH_RANGE_MM = (10.0, 120.0)
 
 
 @dataclass(frozen=True)
 class Screw:
-    """A catalogue screw, mm."""
+    """A screw, mm."""
 
     diameter_mm: float
     length_mm: float
 
     def __post_init__(self) -> None:
-        if self.diameter_mm not in DIAMETERS_MM:
-            raise InputError(
-                "screw", "diameter_mm", f"one of {DIAMETERS_MM}", str(self.diameter_mm)
-            )
-        if self.length_mm not in LENGTHS_MM:
-            raise InputError("screw", "length_mm", f"one of {LENGTHS_MM}", str(self.length_mm))
+        for key, (lo, hi) in (("diameter_mm", DIAMETER_RANGE_MM), ("length_mm", LENGTH_RANGE_MM)):
+            value = getattr(self, key)
+            if not (isinstance(value, int | float) and lo <= value <= hi):
+                raise InputError("screw", key, f"a size from {lo:g} to {hi:g} mm", str(value))
 
     @property
     def name(self) -> str:
         return f"{self.diameter_mm:.1f} x {self.length_mm:.0f} mm"
 
 
-def largest_diameter(limit_mm: float) -> float | None:
-    """The largest catalogue diameter not above ``limit_mm``, or None."""
-    fitting = [d for d in DIAMETERS_MM if d <= limit_mm + 1e-9]
-    return max(fitting) if fitting else None
+@dataclass(frozen=True)
+class Catalogue:
+    """The screws the planner may choose: every diameter with every length (mm, ascending)."""
+
+    diameters_mm: tuple[float, ...]
+    lengths_mm: tuple[float, ...]
+    name: str = ""
+
+    def largest_diameter(self, limit_mm: float) -> float | None:
+        """The largest diameter not above ``limit_mm``, or None."""
+        fitting = [d for d in self.diameters_mm if d <= limit_mm + 1e-9]
+        return max(fitting) if fitting else None
+
+    def longest_length(self, limit_mm: float) -> float | None:
+        """The longest length not above ``limit_mm``, or None."""
+        fitting = [n for n in self.lengths_mm if n <= limit_mm + 1e-9]
+        return max(fitting) if fitting else None
+
+    def nearest_length(self, length_mm: float) -> float:
+        return min(self.lengths_mm, key=lambda n: abs(n - length_mm))
 
 
-def longest_length(limit_mm: float) -> float | None:
-    """The longest catalogue length not above ``limit_mm``, or None."""
-    fitting = [n for n in LENGTHS_MM if n <= limit_mm + 1e-9]
-    return max(fitting) if fitting else None
+def load_catalogue(path: str | Path | None = None) -> Catalogue:
+    """Read a ``screw-catalogue/1`` file (the shipped catalogue without a path).
+
+    Raises
+    ------
+    InputError
+        Unknown format, or sizes that are not ascending, positive and plausible.
+    """
+    if path is None:
+        path = resources.files("navigation") / "data" / "screw-catalogue.json"
+    data = read_json(path, (CATALOGUE_FORMAT,))
+    out = {}
+    for key, (lo, hi) in (("diameters_mm", DIAMETER_RANGE_MM), ("lengths_mm", LENGTH_RANGE_MM)):
+        values = data.get(key)
+        ok = isinstance(values, list) and values and all(isinstance(v, int | float) for v in values)
+        if not ok or not all(lo <= v <= hi for v in values) or sorted(set(values)) != values:
+            raise InputError(
+                str(path),
+                key,
+                f"an ascending list of sizes from {lo:g} to {hi:g} mm",
+                repr(values)[:60],
+            )
+        out[key] = tuple(float(v) for v in values)
+    return Catalogue(out["diameters_mm"], out["lengths_mm"], str(data.get("name", "")))
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 
-from navigation.screws import Screw, Trajectory, largest_diameter
+from navigation.screws import Screw, Trajectory, load_catalogue
 from robot.errors import InputError
 from robot.files import write_json
 
@@ -147,11 +147,10 @@ def load_markups(path: str | Path, default_diameter_mm: float = 5.0) -> list[Tra
 
 
 def _screw_from(description: str, length: float, default_diameter: float) -> Screw:
-    from navigation.screws import LENGTHS_MM
-
     parts = description.replace("screw", "").replace("mm", "").split("x")
     try:
         return Screw(float(parts[0]), float(parts[1]))
     except (ValueError, IndexError, InputError):
-        nearest = min(LENGTHS_MM, key=lambda n: abs(n - length))
-        return Screw(largest_diameter(default_diameter) or 4.0, nearest)
+        catalogue = load_catalogue()
+        diameter = catalogue.largest_diameter(default_diameter) or catalogue.diameters_mm[0]
+        return Screw(diameter, catalogue.nearest_length(length))

@@ -7,13 +7,17 @@ from pathlib import Path
 
 import numpy as np
 
-from navigation.autoplan import evaluate_trajectory, plan_vertebra
+from navigation.autoplan import PlanningError, PlanSettings, evaluate_trajectory, plan_vertebra_full
 from navigation.files import read_points, read_registration, read_tool, read_tracked
 from navigation.guidance import TrackedScene, command_for, measure_alignment
-from navigation.mesh_io import load_mesh
+from navigation.labelmap import LABEL_SCHEMES, label_surface, wall_hu
+from navigation.margins import cylinder_surface
+from navigation.mesh_io import FRAMES, load_mesh
+from navigation.plan_figures import write_section_figures
 from navigation.registration import register
-from navigation.screws import Screw, Trajectory, load_plan, save_plan
+from navigation.screws import Screw, Trajectory, load_catalogue, load_plan, save_plan
 from navigation.slicer import save_markups
+from navigation.vertebra_frame import find_frame
 from robot.errors import InputError
 from robot.files import write_json
 from robot.io import load_robot
@@ -22,14 +26,42 @@ from workflow.commands_robot import parse_numbers
 DEFAULT_FLE_MM = 0.25  # NDI Polaris Vicra class (DESIGN section 8)
 
 
+def _plan_mesh(args: argparse.Namespace) -> tuple[object, str, str]:
+    """The vertebra surface of ``plan`` (a mesh file or a label map), its name and source."""
+    if bool(args.mesh) == bool(args.seg):
+        raise InputError(
+            "--mesh/--seg", "options", "a mesh or a label map (one of them)", "both or neither"
+        )
+    if args.seg:
+        if not args.label:
+            raise InputError("--seg", "options", "--label with the vertebra's label", "none")
+        if args.frame != "lps":
+            raise InputError(
+                "--frame", "value", "lps with --seg (a NIfTI states its own frame)", args.frame
+            )
+        surface = label_surface(args.seg, args.label, args.label_scheme)
+        return surface.mesh, args.name or surface.name, f"{args.seg} label {surface.label}"
+    mesh = load_mesh(args.mesh, args.frame)
+    return mesh, args.name or Path(args.mesh).stem.replace("_outer", ""), str(args.mesh)
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
-    mesh = load_mesh(args.mesh)
-    inner = load_mesh(args.inner) if args.inner else None
-    name = args.name or Path(args.mesh).stem.replace("_outer", "")
+    mesh, name, source = _plan_mesh(args)
+    inner = load_mesh(args.inner, args.frame) if args.inner else None
+    if args.margin_mm < 0 or not np.isfinite(args.margin_mm):
+        raise InputError("--margin-mm", "value", "a margin >= 0 mm", str(args.margin_mm))
+    settings = PlanSettings(margin_mm=args.margin_mm, catalogue=load_catalogue(args.catalogue))
+    # The anatomy must agree with the frame the file claims, for automatic and manual plans.
+    frame = find_frame(mesh)
     if args.auto:
         if args.entry or args.target:
             raise InputError("--auto", "options", "either --auto or --entry/--target", "both")
-        trajectories = plan_vertebra(mesh, name, inner)
+        plan = plan_vertebra_full(mesh, name, inner, settings, frame)
+        trajectories = plan.trajectories
+        unsafe = [t for t in trajectories if t.info["warnings"]]
+        if unsafe:
+            t = unsafe[0]
+            raise PlanningError(f"{t.name}: no safe corridor: {t.info['warnings'][-1]}")
     else:
         if not (args.entry and args.target):
             raise InputError(
@@ -42,29 +74,52 @@ def cmd_plan(args: argparse.Namespace) -> int:
             name,
             parse_numbers(args.entry, 3, "--entry"),
             parse_numbers(args.target, 3, "--target"),
-            Screw(args.diameter, args.length),
+            Screw(args.diameter_mm, args.length_mm),
         )
-        traj = Trajectory(
-            traj.name,
-            traj.entry_ct,
-            traj.target_ct,
-            traj.screw,
-            evaluate_trajectory(mesh, traj, inner),
-        )
-        trajectories = [traj]
+        info = evaluate_trajectory(mesh, traj, inner, frame)
+        trajectories = [Trajectory(traj.name, traj.entry_ct, traj.target_ct, traj.screw, info)]
+    if args.ct:
+        for t in trajectories:
+            wall = cylinder_surface(
+                t.entry_ct, t.direction, t.screw.length_mm, 0.5 * t.screw.diameter_mm
+            )
+            mean_hu, min_hu = wall_hu(args.ct, wall)
+            t.info["wall_hu_mean"], t.info["wall_hu_min"] = mean_hu, min_hu
+    figures = Path(args.figures) if args.figures else None
+    if figures is not None and figures.exists() and not figures.is_dir():
+        raise InputError(str(figures), "--figures", "a folder", "a file")
+    # Everything is known: write.
     if args.slicer:
         save_markups(trajectories, args.slicer, args.coordinate_system)
-    save_plan(trajectories, args.out, str(args.mesh))
+    save_plan(trajectories, args.out, source)
+    if figures is not None:
+        figures.mkdir(parents=True, exist_ok=True)
+        for t in trajectories:
+            write_section_figures(mesh, t, frame.axes_ct(), figures, settings.margin_mm)
     for t in trajectories:
         m = t.info["margins"]
+        angles = (
+            f", medial {t.info['medial_angle_deg']:.1f} deg, sagittal "
+            f"{t.info['sagittal_angle_deg']:.1f} deg"
+            if "medial_angle_deg" in t.info
+            else ""
+        )
+        hu = (
+            f", wall HU mean {t.info['wall_hu_mean']:.0f} min {t.info['wall_hu_min']:.0f}"
+            if "wall_hu_mean" in t.info
+            else ""
+        )
         print(
             f"{t.name}: screw {t.screw.name}, entry {np.round(t.entry_ct, 2).tolist()}, "
-            f"target {np.round(t.target_ct, 2).tolist()}, margin {m['margin_mm']:.2f} mm, "
-            f"breach {m['breach_mm']:.2f} mm, grade {m['grade']}"
+            f"target {np.round(t.target_ct, 2).tolist()}{angles}, margin {m['margin_mm']:.2f} mm, "
+            f"breach {m['breach_mm']:.2f} mm, grade {m['grade']}{hu}"
         )
         for w in t.info.get("warnings", []):
             print(f"  warning: {w}")
-    print(f"wrote {args.out}" + (f" and {args.slicer}" if args.slicer else ""))
+    written = [str(args.out)] + ([str(args.slicer)] if args.slicer else [])
+    if figures is not None:
+        written.append(f"section figures in {figures}")
+    print("wrote " + ", ".join(written))
     return 0
 
 
@@ -210,14 +265,39 @@ def cmd_guide(args: argparse.Namespace) -> int:
 
 def register_commands(sub: argparse._SubParsersAction) -> None:
     """Add ``plan``, ``register`` and ``guide``."""
-    plan = sub.add_parser("plan", help="plan pedicle screws on a vertebra mesh")
-    plan.add_argument("--mesh", required=True, help="vertebra surface (STL/PLY/OBJ, mm, ct)")
+    plan = sub.add_parser("plan", help="plan pedicle screws on a vertebra mesh or label map")
+    plan.add_argument("--mesh", help="vertebra surface (STL/PLY/OBJ, mm, ct in LPS)")
+    plan.add_argument("--seg", help="CT label map (NIfTI) holding the vertebra")
+    plan.add_argument("--label", help="the vertebra's label: a number or a name such as L3")
+    plan.add_argument(
+        "--label-scheme",
+        choices=sorted(LABEL_SCHEMES),
+        default="verse",
+        help="label numbers of --label names (default verse; totalsegmentator: its total task)",
+    )
+    plan.add_argument("--ct", help="the CT (NIfTI, HU): wall HU along each screw in the plan")
+    plan.add_argument(
+        "--frame",
+        choices=FRAMES,
+        default="lps",
+        help="the mesh's frame (default lps; ras meshes are planned and written in LPS)",
+    )
     plan.add_argument("--inner", help="cancellous surface, for the cancellous margin")
     plan.add_argument("--auto", action="store_true", help="one trajectory per pedicle")
+    plan.add_argument(
+        "--margin-mm",
+        type=float,
+        default=PlanSettings.margin_mm,
+        help="required screw-to-cortex margin (default 1.0 mm)",
+    )
+    plan.add_argument("--catalogue", help="screw-catalogue/1 JSON replacing the shipped one")
+    plan.add_argument("--figures", help="folder for per-screw axial and sagittal section PNGs")
     plan.add_argument("--entry", help="x_mm,y_mm,z_mm (ct)")
     plan.add_argument("--target", help="x_mm,y_mm,z_mm (ct)")
-    plan.add_argument("--diameter", type=float, default=5.0, help="screw diameter, mm")
-    plan.add_argument("--length", type=float, default=30.0, help="screw length, mm")
+    plan.add_argument(
+        "--diameter-mm", "--diameter", type=float, default=5.0, help="screw diameter, mm"
+    )
+    plan.add_argument("--length-mm", "--length", type=float, default=30.0, help="screw length, mm")
     plan.add_argument("--name", help="trajectory name prefix (default: the mesh name)")
     plan.add_argument("--out", required=True, help="plan JSON (screw-plan/1)")
     plan.add_argument("--slicer", help="also write 3D Slicer Line markups (.mrk.json)")

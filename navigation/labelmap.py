@@ -1,0 +1,202 @@
+"""CT label maps (NIfTI, nibabel) in: a vertebra's surface, and the CT's HU along a screw.
+
+A label map is a NIfTI volume of integer labels with an affine from voxel indices to world
+coordinates in RAS (NIfTI's convention, whatever the voxel axes' order). A vertebra's surface
+is marching cubes (scikit-image) of its label's largest connected component, smoothed by a
+Gaussian of half a voxel so the surface does not step with the voxels, taken to world
+coordinates by the affine and then to the product's LPS (x and y negated).
+
+Label numbers: VerSe (C1-C7 1-7, T1-T12 8-19, L1-L6 20-25, T13 28) and TotalSegmentator's
+``total`` task (v2: L5 27, L4 28, L3 29, L2 30, L1 31, T12 32 ... T1 43, C7 44 ... C1 50,
+S1 26) are known by name: ``--label L3`` with ``--label-scheme verse|totalsegmentator``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy import ndimage
+
+from navigation.mesh_io import check_mesh
+from robot.errors import InputError
+
+LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
+
+
+def _names(first: int, prefix: str, count: int, step: int = 1) -> dict[str, int]:
+    return {f"{prefix}{k + 1}": first + step * k for k in range(count)}
+
+
+LABEL_SCHEMES: dict[str, dict[str, int]] = {
+    "verse": {
+        **_names(1, "C", 7),
+        **_names(8, "T", 12),
+        **_names(20, "L", 6),
+        "T13": 28,
+    },
+    "totalsegmentator": {
+        **_names(31, "L", 5, -1),
+        **_names(43, "T", 12, -1),
+        **_names(50, "C", 7, -1),
+        "S1": 26,
+    },
+}
+
+
+@dataclass(frozen=True)
+class LabelSurface:
+    """A vertebra's surface from a label map.
+
+    Attributes
+    ----------
+    mesh : trimesh.Trimesh
+        Closed surface, outward normals, LPS mm.
+    label : int
+    name : str
+        The level's name when the scheme knows it, else ``label <n>``.
+    voxel_mm : (3,) ndarray
+        Voxel size along the map's axes, mm.
+    voxels : int
+        Voxels of the label's largest component.
+    """
+
+    mesh: trimesh.Trimesh
+    label: int
+    name: str
+    voxel_mm: np.ndarray
+    voxels: int
+
+
+def _load_nifti(path: str | Path):
+    import nibabel as nib
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(
+            str(path), "file", "a readable NIfTI file (.nii or .nii.gz)", "no such file"
+        )
+    try:
+        img = nib.load(str(path))
+        data = np.asanyarray(img.dataobj)
+    except Exception as exc:  # nibabel raises many types on corrupt or foreign files
+        raise InputError(
+            str(path), "file", "a readable NIfTI file (.nii or .nii.gz)", type(exc).__name__
+        ) from None
+    data = np.squeeze(data)
+    if data.ndim != 3:
+        raise InputError(str(path), "dimensions", "a 3D volume", f"shape {data.shape}")
+    header = img.header
+    codes = (int(header["sform_code"]), int(header["qform_code"]))
+    if codes == (0, 0):
+        raise InputError(
+            str(path),
+            "affine",
+            "a NIfTI with its world coordinates (sform_code or qform_code > 0)",
+            "no affine (both codes 0): the voxels' position in the patient is unknown",
+        )
+    affine = np.asarray(img.affine, float)
+    if not np.all(np.isfinite(affine)) or abs(np.linalg.det(affine[:3, :3])) < 1e-9:
+        raise InputError(str(path), "affine", "an invertible affine", "a singular one")
+    return data, affine
+
+
+def resolve_label(text: str, scheme: str, source: str = "--label") -> tuple[int, str]:
+    """A label number from ``"22"`` or a level name (``"L3"``) in the given scheme."""
+    table = LABEL_SCHEMES.get(scheme)
+    if table is None:
+        raise InputError("--label-scheme", "value", f"one of {sorted(LABEL_SCHEMES)}", scheme)
+    names = {v: k for k, v in table.items()}
+    key = text.strip().upper()
+    if key in table:
+        return table[key], key
+    try:
+        value = int(text)
+    except ValueError:
+        raise InputError(
+            source, "value", f"a label number or a level name of {scheme} (e.g. L3)", repr(text)
+        ) from None
+    return value, names.get(value, f"label {value}")
+
+
+def label_surface(path: str | Path, label: str, scheme: str = "verse") -> LabelSurface:
+    """The surface of one label of a NIfTI label map, in LPS mm.
+
+    Raises
+    ------
+    InputError
+        Unreadable file, not 3D, no affine, a label not in the map or empty.
+    """
+    from skimage.measure import marching_cubes
+
+    data, affine = _load_nifti(path)
+    value, name = resolve_label(label, scheme)
+    if not np.issubdtype(data.dtype, np.integer):
+        rounded = np.rint(data)
+        if not np.allclose(data, rounded):
+            raise InputError(str(path), "voxels", "integer labels", f"{data.dtype} values")
+        data = rounded.astype(np.int64)
+    mask = data == value
+    if not mask.any():
+        present = [int(v) for v in np.unique(data) if v != 0]
+        shown = ", ".join(str(v) for v in present[:12]) + (" ..." if len(present) > 12 else "")
+        raise InputError(
+            str(path),
+            "label",
+            f"a label present in the map (present: {shown or 'none'})",
+            f"{value} ({name}) has no voxels",
+        )
+    labels, n = ndimage.label(mask, structure=np.ones((3, 3, 3)))
+    if n > 1:
+        sizes = np.bincount(labels.ravel())
+        sizes[0] = 0
+        mask = labels == int(np.argmax(sizes))
+    voxels = int(mask.sum())
+    if voxels < 50:
+        raise InputError(str(path), "label", "a vertebra of at least 50 voxels", f"{voxels}")
+    # Crop, pad (a closed surface) and smooth by half a voxel before marching cubes.
+    idx = np.argwhere(mask)
+    lo, hi = idx.min(axis=0) - 3, idx.max(axis=0) + 4
+    lo_c = np.maximum(lo, 0)
+    sub = np.zeros(hi - lo, float)
+    crop = mask[lo_c[0] : hi[0], lo_c[1] : hi[1], lo_c[2] : hi[2]]
+    off = lo_c - lo
+    sub[
+        off[0] : off[0] + crop.shape[0],
+        off[1] : off[1] + crop.shape[1],
+        off[2] : off[2] + crop.shape[2],
+    ] = crop
+    sub = ndimage.gaussian_filter(sub, 0.5)
+    verts, faces, _, _ = marching_cubes(sub, 0.5)
+    ijk = verts + lo
+    world_ras = ijk @ affine[:3, :3].T + affine[:3, 3]
+    points_lps = world_ras * np.array([-1.0, -1.0, 1.0])
+    mesh = trimesh.Trimesh(points_lps, faces, process=True)
+    if mesh.volume < 0:  # an affine with a negative determinant turns the faces inside out
+        mesh.invert()
+    check_mesh(mesh, f"{path} label {value}")
+    voxel_mm = np.linalg.norm(affine[:3, :3], axis=0)
+    return LabelSurface(mesh, value, name, voxel_mm, voxels)
+
+
+def wall_hu(ct_path: str | Path, points_lps: np.ndarray) -> tuple[float, float]:
+    """Mean and minimum CT value (HU) at points (N, 3) in LPS mm, trilinear.
+
+    Raises
+    ------
+    InputError
+        Unreadable CT, or points outside its volume.
+    """
+    data, affine = _load_nifti(ct_path)
+    ras = np.asarray(points_lps, float) * np.array([-1.0, -1.0, 1.0])
+    ijk = (ras - affine[:3, 3]) @ np.linalg.inv(affine[:3, :3]).T
+    values = ndimage.map_coordinates(
+        np.asarray(data, float), ijk.T, order=1, mode="constant", cval=np.nan
+    )
+    if np.isnan(values).any():
+        raise InputError(
+            str(ct_path), "volume", "a CT that contains the screw", "the screw lies outside it"
+        )
+    return float(values.mean()), float(values.min())

@@ -1,0 +1,98 @@
+"""Section pictures of a planned screw: the views a surgeon checks a plan in.
+
+Per screw, two sections through the screw axis (matplotlib, PNG):
+
+- **axial**: the plane holding the axis and the vertebra's left-right direction (the
+  transverse view: medial angle, pedicle walls left and right of the screw);
+- **sagittal**: the plane holding the axis and the vertebra's superior direction (the
+  lateral view: sagittal angle, the pedicle's cranial and caudal walls, the endplate).
+
+Each shows the bone outline (the mesh cut by the plane, trimesh), the screw as drawn to scale,
+the required margin around it (dashed), the entry, and the grade, margin and angles.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from navigation.screws import Trajectory
+from robot.files import atomic_write
+
+
+def section_planes(
+    trajectory: Trajectory, axes_ct: np.ndarray
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The in-plane basis (along the screw, across it) of the axial and sagittal sections.
+
+    Parameters
+    ----------
+    axes_ct : (3, 3) ndarray
+        Rows: the vertebra's left, posterior and superior axes in ct.
+    """
+    d = trajectory.direction
+    out = {}
+    for name, k in (("axial", 0), ("sagittal", 2)):
+        across = axes_ct[k] - (axes_ct[k] @ d) * d
+        out[name] = (d, across / np.linalg.norm(across))
+    return out
+
+
+def write_section_figures(
+    mesh: trimesh.Trimesh,
+    trajectory: Trajectory,
+    axes_ct: np.ndarray,
+    folder: str | Path,
+    margin_mm: float,
+) -> list[Path]:
+    """Write ``<name>_axial.png`` and ``<name>_sagittal.png`` for one screw into ``folder``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder = Path(folder)
+    stem = trajectory.name.replace(" ", "_")
+    e = trajectory.entry_ct
+    L, r = trajectory.screw.length_mm, 0.5 * trajectory.screw.diameter_mm
+    info = trajectory.info
+    m = info.get("margins", {})
+    written = []
+    for view, (along, across) in section_planes(trajectory, axes_ct).items():
+        normal = np.cross(along, across)
+        section = mesh.section(plane_origin=e, plane_normal=normal)
+        fig, ax = plt.subplots(figsize=(5.0, 4.2), dpi=110)
+        if section is not None:
+            for line in section.discrete:
+                rel = line - e
+                ax.plot(rel @ along, rel @ across, color="0.2", lw=1.2)
+        ax.add_patch(
+            plt.Rectangle((0.0, -r), L, 2 * r, color="tab:blue", alpha=0.55, label="screw")
+        )
+        for s in (-1.0, 1.0):
+            ax.plot([0.0, L], [s * (r + margin_mm)] * 2, ls="--", color="tab:orange", lw=0.9)
+        ax.plot([0.0], [0.0], "o", color="tab:red", ms=4, label="entry")
+        angle = info.get("medial_angle_deg" if view == "axial" else "sagittal_angle_deg")
+        angle_text = (
+            ""
+            if angle is None
+            else (f", {'medial' if view == 'axial' else 'sagittal'} {angle:.1f} deg")
+        )
+        ax.set_title(
+            f"{trajectory.name}: {view}\n{trajectory.screw.name}, grade {m.get('grade', '?')}, "
+            f"margin {m.get('margin_mm', float('nan')):.2f} mm{angle_text}",
+            fontsize=9,
+        )
+        ax.set_xlabel("along the screw from the entry (mm)")
+        ax.set_ylabel(("left-right" if view == "axial" else "cranial-caudal") + " (mm)")
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right", fontsize=7)
+        fig.tight_layout()
+        path = folder / f"{stem}_{view}.png"
+        atomic_write(path, lambda f, fig=fig: fig.savefig(f, format="png"), binary=True)
+        plt.close(fig)
+        written.append(path)
+    return written

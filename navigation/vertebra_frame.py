@@ -1,0 +1,404 @@
+"""The vertebra's own anatomical frame, found from its surface mesh alone.
+
+A plan must belong to the vertebra, not to the CT's axes: patients lie tilted, the lumbar
+spine is lordotic (L5's endplates are tilted 20-30 deg from the scanner's axial plane) and
+scoliotic vertebrae rotate. The frame is built from the anatomy:
+
+1. **Left-right symmetry plane**: the plane whose mirror image of the surface lies closest to
+   the surface itself (robust mean of the mirrored points' distances, open3d unsigned
+   distance), started from the principal axes of the bone and the file's x axis, refined by
+   Nelder-Mead (scipy). Its normal is the left-right axis.
+2. **Canal axis**: the spinal canal is the one through-hole of a vertebra. Looking along a
+   direction in the symmetry plane, the bone's silhouette (every triangle filled, OpenCV)
+   shows the canal as an enclosed hole on the midline; the direction with the largest hole is
+   the canal's axis.
+3. **Anterior**: the vertebral body is the thickest part of the bone; the direction from the
+   canal to the deepest inside point (Euclidean distance transform, scipy) is anterior.
+4. **Superior endplate**: a plane fitted (robust SVD) to the body's cranial face; its normal,
+   kept in the symmetry plane, is the frame's z. Planning keeps screws parallel to it.
+
+The sign of the canal axis (cranial or caudal) cannot be read from a symmetric shape alone;
+it is taken from the file's claim (z superior) and checked afterwards by the planner against
+the pedicles' height on the body (they arise from its cranial half).
+
+Frame ``vertebra``: x to the vertebra's left, y posterior, z superior (superior endplate
+normal), origin at the centre of the vertebral body; the same axes as LPS for a vertebra
+lying straight in a CT. ``T_ct_vertebra`` maps vertebra points into the file's frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import open3d as o3d
+import trimesh
+from scipy import ndimage
+from scipy.optimize import minimize
+
+from navigation.mesh_io import occupancy_grid, raycasting_scene
+from robot.errors import SpineNavError
+from robot.transforms import make_transform, transform_points
+
+SILHOUETTE_MM = 0.5  # pixel size of the canal silhouettes
+GRID_MM = 1.0  # voxel size of the inside grid (body depth, body points)
+OUTLINE_VOXEL_MM = 0.75
+SYMMETRY_SAMPLES = 1500
+SYMMETRY_CAP_MM = 4.0  # robust cap on a mirrored point's distance (real bone is asymmetric)
+MAX_POSTERIOR_OFFSET_DEG = 75.0  # the anatomy's posterior axis vs the file's +y
+
+
+class OrientationError(SpineNavError):
+    """The anatomy contradicts the frame the mesh file claims (LPS or RAS)."""
+
+
+class AnatomyError(SpineNavError):
+    """The mesh does not show what a vertebra's frame needs (a canal, a body)."""
+
+
+@dataclass(frozen=True)
+class VertebraFrame:
+    """A vertebra's anatomical frame and the landmarks that define it.
+
+    Attributes
+    ----------
+    T_ct_vertebra : (4, 4) ndarray
+        The vertebra frame (x left, y posterior, z superior, origin at the body centre) in the
+        mesh's frame ``ct``, mm.
+    canal_center_vertebra : (3,) ndarray
+        Centre of the canal's narrowest outline (vertebra frame, mm).
+    canal_half_width_mm, canal_half_depth_mm : float
+        Half extents of that outline across (x) and front to back (y).
+    body_front_y_mm : float
+        The body's anterior extent along y (vertebra frame, mm; negative).
+    body_half_height_mm : float
+        Half the body's height between its endplates at the centre, mm.
+    symmetry_rms_mm : float
+        Robust RMS distance of the mirrored surface to the surface (bilateral asymmetry).
+    endplate_tilt_deg : float
+        Angle between the canal axis and the superior endplate normal, deg.
+    posterior_offset_deg : float
+        Angle between the anatomy's posterior axis and the file's +y, deg.
+    """
+
+    T_ct_vertebra: np.ndarray
+    canal_center_vertebra: np.ndarray
+    canal_half_width_mm: float
+    canal_half_depth_mm: float
+    body_front_y_mm: float
+    body_half_height_mm: float
+    symmetry_rms_mm: float
+    endplate_tilt_deg: float
+    posterior_offset_deg: float
+
+    @property
+    def T_vertebra_ct(self) -> np.ndarray:
+        R = self.T_ct_vertebra[:3, :3]
+        return make_transform(R.T, -R.T @ self.T_ct_vertebra[:3, 3])
+
+    def to_vertebra(self, points_ct: np.ndarray) -> np.ndarray:
+        """Points (N, 3) from ``ct`` into the vertebra frame."""
+        return transform_points(self.T_vertebra_ct, points_ct)
+
+    def to_ct(self, points_vertebra: np.ndarray) -> np.ndarray:
+        """Points (N, 3) from the vertebra frame into ``ct``."""
+        return transform_points(self.T_ct_vertebra, points_vertebra)
+
+    def axes_ct(self) -> np.ndarray:
+        """The frame's x (left), y (posterior), z (superior) axes in ct, rows of (3, 3)."""
+        return self.T_ct_vertebra[:3, :3].T.copy()
+
+    def to_dict(self) -> dict:
+        return {
+            "T_ct_vertebra": self.T_ct_vertebra.tolist(),
+            "canal_center_mm": self.to_ct(self.canal_center_vertebra[None])[0].tolist(),
+            "canal_half_width_mm": self.canal_half_width_mm,
+            "canal_half_depth_mm": self.canal_half_depth_mm,
+            "body_half_height_mm": self.body_half_height_mm,
+            "symmetry_rms_mm": self.symmetry_rms_mm,
+            "endplate_tilt_deg": self.endplate_tilt_deg,
+            "posterior_offset_deg": self.posterior_offset_deg,
+        }
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def perpendicular_basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors completing ``axis`` to a right-handed orthonormal basis (u, v, axis)."""
+    a = _unit(np.asarray(axis, float))
+    ref = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = _unit(np.cross(ref, a))
+    return u, np.cross(a, u)
+
+
+def _sphere_direction(base: np.ndarray, x: np.ndarray) -> np.ndarray:
+    u, v = perpendicular_basis(base)
+    return _unit(base + x[0] * u + x[1] * v)
+
+
+def symmetry_plane(
+    mesh: trimesh.Trimesh, scene: o3d.t.geometry.RaycastingScene, inside: np.ndarray
+) -> tuple[np.ndarray, float, float]:
+    """The left-right symmetry plane: unit normal n and offset c (plane n.x = c), robust RMS.
+
+    Started from the principal axes of the inside points and the file's x axis; the start
+    with the smallest mirrored distance after refinement wins.
+    """
+    pts, _ = trimesh.sample.sample_surface(mesh, SYMMETRY_SAMPLES, seed=0)
+    pts = np.asarray(pts)
+    centre = inside.mean(axis=0)
+    _, _, Vt = np.linalg.svd(inside - centre, full_matrices=False)
+    starts = [np.array([1.0, 0.0, 0.0]), *Vt]
+
+    def cost(n: np.ndarray, c: float) -> float:
+        mirrored = pts - 2.0 * ((pts @ n) - c)[:, None] * n
+        q = o3d.core.Tensor(mirrored.astype(np.float32))
+        d = scene.compute_distance(q).numpy().astype(float)
+        return float(np.mean(np.minimum(d, SYMMETRY_CAP_MM) ** 2))
+
+    # Refine the two most promising starts only (each refinement costs ~100 distance queries).
+    starts = [_unit(s) for s in starts]
+    first = [cost(n0, float(centre @ n0)) for n0 in starts]
+    best = None
+    for k in np.argsort(first)[:2]:
+        n0 = starts[k]
+        c0 = float(centre @ n0)
+
+        def f(x: np.ndarray, n0: np.ndarray = n0, c0: float = c0) -> float:
+            return cost(_sphere_direction(n0, x[:2]), c0 + x[2])
+
+        res = minimize(
+            f,
+            np.zeros(3),
+            method="Nelder-Mead",
+            options={
+                "initial_simplex": np.vstack([np.zeros(3), np.diag([0.1, 0.1, 2.0])]),
+                "xatol": 1e-3,
+                "fatol": 1e-4,
+                "maxiter": 200,
+            },
+        )
+        if best is None or res.fun < best[0]:
+            best = (res.fun, _sphere_direction(n0, res.x[:2]), c0 + res.x[2])
+    _, n, c = best
+    if n[0] < 0:  # the file's +x side, as a start: the sign is fixed later by handedness
+        n, c = -n, -c
+    return n, float(c), float(np.sqrt(best[0]))
+
+
+def _silhouette(
+    vertices: np.ndarray, faces: np.ndarray, u: np.ndarray, v: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Filled projection of the mesh on the (u, v) plane (every triangle filled, OpenCV);
+    image indexed [u, v] and its origin (mm)."""
+    uv = np.column_stack([vertices @ u, vertices @ v])
+    lo = uv.min(axis=0) - 3.0
+    px = np.round((uv - lo) / SILHOUETTE_MM * 4.0).astype(np.int32)  # 2 bits of sub-pixel
+    shape = tuple((np.ceil((uv.max(axis=0) - lo + 3.0) / SILHOUETTE_MM)).astype(int))
+    img = np.zeros((shape[1], shape[0]), np.uint8)
+    cv2.fillPoly(img, list(px[faces]), 1, lineType=cv2.LINE_8, shift=2)
+    return img.T.astype(bool), lo
+
+
+def _voxel_silhouette(
+    inside: np.ndarray, u: np.ndarray, v: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Projection of the inside voxels on the (u, v) plane at the voxel size, the gaps of the
+    grid's aliasing closed: a fast silhouette for searching directions."""
+    uv = np.column_stack([inside @ u, inside @ v])
+    lo = uv.min(axis=0) - 3.0 * GRID_MM
+    ij = np.floor((uv - lo) / GRID_MM).astype(int)
+    img = np.zeros(ij.max(axis=0) + 4, bool)
+    img[ij[:, 0], ij[:, 1]] = True
+    return ndimage.binary_closing(img, iterations=1), lo
+
+
+def _canal_hole(
+    sil: np.ndarray, lo: np.ndarray, u_mid: float, pixel: float = SILHOUETTE_MM
+) -> np.ndarray | None:
+    """Pixels (K, 2) of the enclosed hole nearest the midline u = u_mid, or None."""
+    holes = ndimage.binary_fill_holes(sil) & ~sil
+    labels, n = ndimage.label(holes)
+    if n == 0:
+        return None
+    best, best_area = None, 0
+    for lab, sl in enumerate(ndimage.find_objects(labels), start=1):
+        ij = np.argwhere(labels[sl] == lab) + [sl[0].start, sl[1].start]
+        u = lo[0] + pixel * ij[:, 0]
+        if u.min() > u_mid or u.max() < u_mid:  # the canal straddles the midline
+            continue
+        if len(ij) > best_area:
+            best, best_area = ij, len(ij)
+    return best
+
+
+def canal_axis(inside: np.ndarray, n: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Direction in the symmetry plane along which the canal is seen as the largest hole.
+
+    Returns the unit axis (signed toward the file's +z), the canal's pixels' centre in the
+    plane across the axis (as a point in ct) and the hole's area (mm^2).
+    """
+    a, b = perpendicular_basis(n)
+
+    def hole(psi: float) -> tuple[float, np.ndarray | None]:
+        d = np.cos(psi) * a + np.sin(psi) * b
+        w = np.cross(n, d)
+        sil, lo = _voxel_silhouette(inside, n, w)
+        ij = _canal_hole(sil, lo, c, GRID_MM)
+        if ij is None:
+            return 0.0, None
+        uv = lo + GRID_MM * (ij.mean(axis=0) + 0.5)
+        return GRID_MM**2 * len(ij), uv[0] * n + uv[1] * w
+
+    coarse = np.deg2rad(np.arange(0.0, 180.0, 6.0))
+    areas = [hole(p)[0] for p in coarse]
+    k = int(np.argmax(areas))
+    if areas[k] <= 0.0:
+        raise AnatomyError("no spinal canal: the bone shows no enclosed hole on its midline")
+    fine = coarse[k] + np.deg2rad(np.arange(-6.0, 6.01, 1.0))
+    results = [hole(p) for p in fine]
+    j = int(np.argmax([r[0] for r in results]))
+    psi = fine[j]
+    d = np.cos(psi) * a + np.sin(psi) * b
+    area, centre = results[j]
+    if d[2] < 0:
+        d = -d
+    return d, centre, area
+
+
+def _outline_mesh(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
+    """A copy simplified by vertex clustering on a grid of 0.75 mm (open3d) for silhouettes:
+    the outline moves by less than a pixel and filling is several times faster."""
+    legacy = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(mesh.vertices, float)),
+        o3d.utility.Vector3iVector(np.asarray(mesh.faces, np.int32)),
+    )
+    small = legacy.simplify_vertex_clustering(OUTLINE_VOXEL_MM)
+    return np.asarray(small.vertices), np.asarray(small.triangles)
+
+
+def _fit_plane(points: np.ndarray, rounds: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Robust least-squares plane (centroid, unit normal): points beyond 2.5 RMS dropped."""
+    keep = np.ones(len(points), bool)
+    for _ in range(rounds):
+        p = points[keep]
+        c = p.mean(axis=0)
+        _, _, Vt = np.linalg.svd(p - c, full_matrices=False)
+        normal = Vt[2]
+        r = np.abs((points - c) @ normal)
+        rms = np.sqrt(np.mean(r[keep] ** 2))
+        keep = r < max(2.5 * rms, 0.5)
+    return c, normal
+
+
+def find_frame(
+    mesh: trimesh.Trimesh, scene: o3d.t.geometry.RaycastingScene | None = None
+) -> VertebraFrame:
+    """The vertebra's anatomical frame (see the module docstring).
+
+    Raises
+    ------
+    AnatomyError
+        No canal, or no body in front of it.
+    OrientationError
+        The anatomy's posterior axis points away from the file's +y (e.g. a RAS mesh read as
+        LPS), or more than 75 deg off it.
+    """
+    scene = scene or raycasting_scene(mesh)
+    inside, lo, occ = occupancy_grid(scene, mesh.bounds, GRID_MM)
+    n, c, sym_rms = symmetry_plane(mesh, scene, inside)
+    d, canal_ct, _ = canal_axis(inside, n, c)
+    # Anterior: toward the deepest inside point (the body), across the canal axis.
+    depth = ndimage.distance_transform_edt(occ) * GRID_MM
+    deep = lo + GRID_MM * np.array(np.unravel_index(np.argmax(depth), depth.shape))
+    ap = np.cross(n, d)
+    if (deep - canal_ct) @ ap > 0:  # ap points to the body: make it posterior
+        ap = -ap
+    # Right-handed: x = y x z. The symmetry normal's sign follows from posterior and superior.
+    x_axis = np.cross(ap, d)
+    posterior_offset = float(np.degrees(np.arccos(np.clip(ap[1], -1.0, 1.0))))
+    if posterior_offset > MAX_POSTERIOR_OFFSET_DEG:
+        hint = (
+            "; is it a RAS mesh? (read it with --frame ras)"
+            if ap[1] < 0
+            else "; the mesh is turned far from the stated frame"
+        )
+        raise OrientationError(
+            f"orientation: the spinous process points {posterior_offset:.0f} deg away from +y "
+            f"(posterior in LPS){hint}"
+        )
+    # Body points: inside voxels in front of the canal.
+    R0 = np.column_stack([x_axis, ap, d])
+    local = (inside - canal_ct) @ R0
+    front = local[:, 1] < -0.0
+    body_local = local[front]
+    if len(body_local) < 50:
+        raise AnatomyError("no vertebral body in front of the canal")
+    outline = _outline_mesh(mesh)
+    canal_back_y = _canal_outline(outline, x_axis, ap, canal_ct)
+    # Superior endplate: upward-facing surface of the body, in its cranial part.
+    verts = (np.asarray(mesh.vertices) - canal_ct) @ R0
+    normals = np.asarray(mesh.vertex_normals) @ R0
+    body_y_max = canal_back_y[1] - canal_back_y[3]  # the canal's front, relative to canal_ct
+    body_mask = (verts[:, 1] < body_y_max - 2.0) & (
+        np.abs(verts[:, 0]) < 0.7 * np.max(np.abs(body_local[:, 0]))
+    )
+    body_z = verts[body_mask, 2]
+    zc = 0.5 * (body_z.min() + body_z.max())
+    up = body_mask & (normals[:, 2] > np.cos(np.deg2rad(35.0))) & (verts[:, 2] > zc)
+    down = body_mask & (normals[:, 2] < -np.cos(np.deg2rad(35.0))) & (verts[:, 2] < zc)
+    if up.sum() < 20 or down.sum() < 20:
+        raise AnatomyError("no endplates: the body shows no cranial or caudal face")
+    sup_c, sup_n = _fit_plane(verts[up])
+    inf_c, inf_n = _fit_plane(verts[down])
+    if sup_n[2] < 0:
+        sup_n = -sup_n
+    if inf_n[2] < 0:
+        inf_n = -inf_n
+    z_local = _unit(np.array([0.0, sup_n[1], sup_n[2]]))  # kept in the symmetry plane
+    tilt = float(np.degrees(np.arccos(np.clip(z_local[2], -1.0, 1.0))))
+    y_local = np.cross(z_local, [1.0, 0.0, 0.0])
+    R_local = np.column_stack([[1.0, 0.0, 0.0], y_local, z_local])
+    R = R0 @ R_local  # vertebra axes in ct
+    # Origin: the body's centre (between the endplates, at the body's mid-depth).
+    body_centre_local = np.array(
+        [0.0, 0.5 * (body_local[:, 1].min() + body_y_max), 0.5 * (sup_c[2] + inf_c[2])]
+    )
+    origin = canal_ct + R0 @ body_centre_local
+    T = make_transform(R, origin)
+    # The canal's outline seen along the frame's z, relative to the origin.
+    cx, cy, half_w, half_d = _canal_outline(outline, R[:, 0], R[:, 1], origin)
+    canal_v = np.array([cx, cy, 0.0])
+    body_v = (inside[front] - origin) @ R
+    half_height = 0.5 * float(sup_c[2] - inf_c[2])
+    return VertebraFrame(
+        T_ct_vertebra=T,
+        canal_center_vertebra=canal_v,
+        canal_half_width_mm=half_w,
+        canal_half_depth_mm=half_d,
+        body_front_y_mm=float(body_v[:, 1].min()),
+        body_half_height_mm=half_height,
+        symmetry_rms_mm=sym_rms,
+        endplate_tilt_deg=tilt,
+        posterior_offset_deg=posterior_offset,
+    )
+
+
+def _canal_outline(
+    outline: tuple[np.ndarray, np.ndarray], x: np.ndarray, y: np.ndarray, origin: np.ndarray
+) -> tuple[float, float, float, float]:
+    """The canal's narrowest outline seen along x cross y: its centre (x, y relative to
+    ``origin``), half width and half depth, mm."""
+    sil, lo = _silhouette(*outline, x, y)
+    ij = _canal_hole(sil, lo, float(origin @ x))
+    if ij is None:
+        raise AnatomyError("no spinal canal along the canal axis")
+    uv = lo + SILHOUETTE_MM * (ij + 0.5)
+    cx = 0.5 * (uv[:, 0].min() + uv[:, 0].max()) - origin @ x
+    cy = 0.5 * (uv[:, 1].min() + uv[:, 1].max()) - origin @ y
+    half_w = 0.5 * (float(np.ptp(uv[:, 0])) + SILHOUETTE_MM)
+    half_d = 0.5 * (float(np.ptp(uv[:, 1])) + SILHOUETTE_MM)
+    return float(cx), float(cy), half_w, half_d
