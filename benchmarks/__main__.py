@@ -5,7 +5,13 @@ from __future__ import annotations
 import platform
 import time
 
-from benchmarks import bench_calibration, bench_navigation, bench_phantom, bench_robot
+from benchmarks import (
+    bench_calibration,
+    bench_navigation,
+    bench_phantom,
+    bench_planning,
+    bench_robot,
+)
 
 
 def main() -> None:
@@ -18,6 +24,7 @@ def main() -> None:
     bench_calibration.run()
     bench_phantom.run()
     bench_navigation.run()
+    bench_planning.run()
 
 
 if __name__ == "__main__":

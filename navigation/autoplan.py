@@ -287,7 +287,9 @@ def _isthmus(sdf: _Sdf, centre: np.ndarray, axis: np.ndarray) -> tuple[np.ndarra
     return centre, reach[0] + reach[1], reach[2] + reach[3]
 
 
-def _choose(sagittal: np.ndarray, surplus: np.ndarray) -> tuple[float, int, float] | None:
+def _choose(
+    sagittal: np.ndarray, surplus: np.ndarray, prefer: float
+) -> tuple[float, int, float] | None:
     """The sagittal angle nearest the endplate's (0) with a safe medial angle, and at it the
     medial angle in the middle of the best safe run (the corridor's bisector: the most
     angular room either way).
@@ -295,8 +297,10 @@ def _choose(sagittal: np.ndarray, surplus: np.ndarray) -> tuple[float, int, floa
     ``surplus`` (medial, sagittal) is each line's margin beyond the required one (safe where
     >= 0). A run's weight is its surplus capped at 1 mm, summed; the medial angle is the
     weighted centre of the run, a continuous function of the bone, so a slightly moved copy
-    of a vertebra gets a slightly moved screw, not the neighbouring run's. Returns the medial
-    index (fractional), the sagittal index and the run's weight.
+    of a vertebra gets a slightly moved screw, not the neighbouring run's. Of several runs,
+    the one holding the pedicle's own medial angle (fractional index ``prefer``) wins, else
+    the heaviest. Returns the medial index (fractional), the sagittal index and the run's
+    weight.
     """
     for j in np.argsort(np.abs(sagittal), kind="stable"):
         ok = surplus[:, j] >= 0.0
@@ -308,9 +312,11 @@ def _choose(sagittal: np.ndarray, surplus: np.ndarray) -> tuple[float, int, floa
             i = np.flatnonzero(labels == lab)
             w = np.clip(surplus[i, j], 0.0, 1.0) + 1e-3
             weight = float(w.sum())
-            if best is None or weight > best[2]:
-                best = (float((w * i).sum() / w.sum()), int(j), weight)
-        return best
+            holds = i[0] - 0.5 <= prefer <= i[-1] + 0.5
+            key = (holds, weight)
+            if best is None or key > best[0]:
+                best = (key, (float((w * i).sum() / w.sum()), int(j), weight))
+        return best[1]
     return None
 
 
@@ -338,6 +344,7 @@ def _screw_for(
     catalogue = settings.screws()
     centre, axis = _pedicle_path(sdf, frame, sign, side, context_v.body_back_y_mm)
     centre, width, height = _isthmus(sdf, centre, axis)
+    medial_axis, _ = _angles(sign, axis)
     medial = np.deg2rad(
         np.arange(*MEDIAL_FAN_DEG)
         if False
@@ -346,6 +353,7 @@ def _screw_for(
     sagittal = np.deg2rad(
         np.arange(SAGITTAL_FAN_DEG[0], SAGITTAL_FAN_DEG[1] + 1e-9, SAGITTAL_FAN_DEG[2])
     )
+    prefer = (medial_axis - medial[0]) / (medial[1] - medial[0])
     M, G = np.meshgrid(medial, sagittal, indexing="ij")
     d = _direction(sign, M.ravel(), G.ravel())
     # Pivots: the isthmus centre and four points around it in its section.
@@ -397,7 +405,7 @@ def _screw_for(
             # pivots, the one with the most angular room.
             surplus = room - 0.5 * diameter - settings.margin_mm - FAN_BUFFER_MM
             surplus = np.where(allowed[None, None, :], surplus, -np.inf)
-            picks = [(_choose(sagittal, surplus[q]), q) for q in range(P)]
+            picks = [(_choose(sagittal, surplus[q], prefer), q) for q in range(P)]
             picks = [(c, q) for c, q in picks if c is not None]
             if not picks:
                 continue

@@ -180,20 +180,13 @@ def full_entry_station(side_sd: np.ndarray, t: np.ndarray) -> float | None:
 
 
 def _locate(
-    point: np.ndarray,
-    entry: np.ndarray,
-    d: np.ndarray,
-    length: float,
-    radius: float,
-    context: BreachContext,
+    point: np.ndarray, entry: np.ndarray, d: np.ndarray, context: BreachContext
 ) -> tuple[str, str]:
     """Direction and segment of a surface point of the screw."""
     along = float((point - entry) @ d)
     local = context.axes_ct @ (point - context.origin_ct)
     segment = "pedicle" if local[1] > context.body_back_y_mm else "body"
     offset = point - (entry + along * d)
-    if along >= length - 1e-6 and np.linalg.norm(offset) < 0.99 * radius:
-        return "anterior", segment
     o = context.axes_ct @ offset
     axis_v = context.axes_ct @ (entry + along * d - context.origin_ct)
     if abs(o[0]) >= abs(o[2]):
@@ -243,7 +236,10 @@ def screw_margins(
         cancellous = float(-np.max(signed_distance(inner, pts_j)))
     direction_name = segment = None
     if context is not None:
-        direction_name, segment = _locate(pts_j[k], entry, d, length_mm, radius, context)
+        direction_name, segment = _locate(pts_j[k], entry, d, context)
+        tip_centre_sd = sd[S * A]  # the tip disc's centre
+        if worst > 0.0 and tip_centre_sd >= worst - 0.25:  # the tip itself is through
+            direction_name = "anterior"
     return ScrewMargins(
         margin_mm=max(-worst, 0.0),
         breach_mm=max(worst, 0.0),

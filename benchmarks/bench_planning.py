@@ -1,0 +1,144 @@
+"""Planning benchmarks (issue 9): real human vertebrae and the phantom, invariance, time.
+
+- Per screw on the four shared human vertebrae (``../shared/anatomy``) and the phantom's L1-L6
+  for three seeds: size, medial and sagittal angle, grade, margin; beside the published lumbar
+  transverse pedicle angles (Zindrick et al., Spine 1987;12:160-166: L1 ~11, L2 ~12, L3 ~14,
+  L4 ~18, L5 ~30 deg).
+- Invariance: copies turned 10, 20, 30 deg about each axis and moved 500 mm: entry within 2 mm,
+  axis within 3 deg, the same screw.
+- Time to plan one vertebra (both pedicles, frame included) against loading it (the peer: the
+  least any planner must do).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from benchmarks.common import median_seconds, print_table
+from navigation.autoplan import plan_vertebra
+from navigation.mesh_io import load_mesh
+from phantoms.spine import build_phantom, write_phantom
+
+ANATOMY = Path(__file__).resolve().parents[2] / "shared" / "anatomy"
+PUBLISHED_MEDIAL_DEG = {"L1": 11, "L2": 12, "L3": 14, "L4": 18, "L5": 30}
+SEEDS = (1, 2, 3)
+
+
+def _vertebrae(tmp: Path) -> list[tuple[str, Path]]:
+    out = [(f"human {lvl}", ANATOMY / f"human_mean_{lvl}.stl") for lvl in ("L2", "L3", "L4", "L5")]
+    out = [(n, p) for n, p in out if p.exists()]
+    for seed in SEEDS:
+        folder = tmp / f"seed{seed}"
+        write_phantom(build_phantom(["L1", "L2", "L3", "L4", "L5", "L6"], seed=seed), folder)
+        out += [
+            (f"pig s{seed} {lvl}", folder / f"{lvl}_outer.stl")
+            for lvl in ("L1", "L2", "L3", "L4", "L5", "L6")
+        ]
+    return out
+
+
+def _moved(mesh, axis: str, deg: float) -> tuple[object, np.ndarray]:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler(axis, deg, degrees=True).as_matrix()
+    T[:3, 3] = [500.0, -300.0, 200.0]
+    moved = mesh.copy()
+    moved.apply_transform(T)
+    return moved, T
+
+
+def run() -> dict[str, float]:
+    rows, res, times, loads = [], {}, [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        vertebrae = _vertebrae(Path(tmp))
+        plans = {}
+        for name, path in vertebrae:
+            mesh = load_mesh(path)
+            t0 = time.perf_counter()
+            plans[name] = (mesh, plan_vertebra(mesh, name.split()[-1]))
+            times.append(time.perf_counter() - t0)
+            loads.append(median_seconds(lambda path=path: load_mesh(path), 1))
+        grades, margins, human_medial = [], [], {}
+        for name, (_, trajectories) in plans.items():
+            for t in trajectories:
+                i, m = t.info, t.info["margins"]
+                grades.append(m["grade"])
+                margins.append(m["margin_mm"])
+                if name.startswith("human"):
+                    human_medial.setdefault(name.split()[-1], []).append(i["medial_angle_deg"])
+                if name.startswith("human") or name.startswith("pig s1"):
+                    rows.append(
+                        (
+                            f"{name} {i['side']}",
+                            f"{t.screw.name}, medial {i['medial_angle_deg']:.0f}, sagittal "
+                            f"{i['sagittal_angle_deg']:.0f} deg",
+                            f"grade {m['grade']}, margin {m['margin_mm']:.2f} mm",
+                            f"published medial {PUBLISHED_MEDIAL_DEG.get(name.split()[-1], '?')}",
+                        )
+                    )
+        # Invariance on the human vertebrae and one pig level.
+        checks = []
+        subjects = [n for n in plans if n.startswith("human")] + ["pig s1 L3"]
+        for name in subjects:
+            mesh, base = plans[name]
+            for axis in "xyz":
+                for deg in (10.0, 20.0, 30.0):
+                    moved, T = _moved(mesh, axis, deg)
+                    for a, b in zip(base, plan_vertebra(moved, name.split()[-1]), strict=True):
+                        de = np.linalg.norm(T[:3, :3] @ a.entry_ct + T[:3, 3] - b.entry_ct)
+                        cos = np.clip((T[:3, :3] @ a.direction) @ b.direction, -1.0, 1.0)
+                        checks.append((de, np.degrees(np.arccos(cos)), a.screw == b.screw))
+    checks = np.array(checks, dtype=float)
+    ok = (checks[:, 0] < 2.0) & (checks[:, 1] < 3.0) & (checks[:, 2] > 0)
+    res.update(
+        plan_s=float(np.median(times)),
+        plan_max_s=float(np.max(times)),
+        load_s=float(np.median(loads)),
+        grade_a=float(np.mean([g == "A" for g in grades])),
+        margin_min=float(np.min(margins)),
+        invariant=float(np.mean(ok)),
+        entry_median=float(np.median(checks[:, 0])),
+        entry_p90=float(np.percentile(checks[:, 0], 90)),
+        angle_median=float(np.median(checks[:, 1])),
+        angle_p90=float(np.percentile(checks[:, 1], 90)),
+        same_screw=float(np.mean(checks[:, 2])),
+    )
+    medial = {k: float(np.mean(v)) for k, v in human_medial.items()}
+    summary = [
+        (
+            f"all {len(grades)} screws ({len(plans)} vertebrae): grade A",
+            f"{100 * res['grade_a']:.0f} %",
+            f"smallest margin {res['margin_min']:.2f} mm",
+            "100 %, >= 1.0 mm",
+        ),
+        (
+            "human mean medial angle L2 / L3 / L4 / L5 (deg)",
+            " / ".join(f"{medial.get(k, float('nan')):.0f}" for k in ("L2", "L3", "L4", "L5")),
+            "published 12 / 14 / 18 / 30",
+            "grows L1 -> L5",
+        ),
+        (
+            f"invariance: {len(checks)} screws, copies turned 10-30 deg and moved 500 mm",
+            f"{100 * res['invariant']:.0f} % within all three",
+            f"entry median {res['entry_median']:.2f} / p90 {res['entry_p90']:.2f} mm; axis "
+            f"median {res['angle_median']:.1f} / p90 {res['angle_p90']:.1f} deg; same screw "
+            f"{100 * res['same_screw']:.0f} %",
+            "2 mm, 3 deg, same screw",
+        ),
+        (
+            "plan one vertebra, both pedicles, frame included (s)",
+            f"median {res['plan_s']:.2f}, max {res['plan_max_s']:.2f}",
+            f"loading the mesh {res['load_s']:.2f} (x{res['plan_s'] / res['load_s']:.0f})",
+            "<= 2 s",
+        ),
+    ]
+    print_table("Planning on real and phantom vertebrae (issue 9)", rows + summary)
+    return res
+
+
+if __name__ == "__main__":
+    run()
