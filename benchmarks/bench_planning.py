@@ -70,14 +70,16 @@ def run() -> dict[str, float]:
                 margins.append(m["margin_mm"])
                 if name.startswith("human"):
                     human_medial.setdefault(name.split()[-1], []).append(i["medial_angle_deg"])
-                if name.startswith("human") or name.startswith("pig s1"):
+                if name.startswith("human") or name.startswith("pig s1") or m["grade"] != "A":
                     rows.append(
                         (
                             f"{name} {i['side']}",
                             f"{t.screw.name}, medial {i['medial_angle_deg']:.0f}, sagittal "
                             f"{i['sagittal_angle_deg']:.0f} deg",
                             f"grade {m['grade']}, margin {m['margin_mm']:.2f} mm",
-                            f"published medial {PUBLISHED_MEDIAL_DEG.get(name.split()[-1], '?')}",
+                            f"published human {PUBLISHED_MEDIAL_DEG[name.split()[-1]]}"
+                            if name.startswith("human")
+                            else "phantom axis 8-12 (Dath 2007)",
                         )
                     )
         # Invariance on the human vertebrae and one pig level.

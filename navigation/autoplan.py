@@ -390,10 +390,9 @@ def _screw_for(
         short = [n for n in catalogue.lengths_mm if n <= path - TIP_CLEARANCE_MM][:1]
         lengths = lengths or short
         for n in lengths:
-            m = screw_margins(scene_v, fan.entry[k], fan.direction[k], n, diameter, None, context_v)
+            m = screw_margins(scene_v, entry, direction, n, diameter, None, context_v)
             if m.grade == "A" and m.margin_mm >= settings.margin_mm - 1e-6:
-                screw = Screw(diameter, n)
-                return _Choice(screw, fan.entry[k], fan.direction[k], path, isthmus, []), m
+                return _Choice(Screw(diameter, n), entry, direction, path, isthmus, []), m
         return None
 
     first = catalogue.largest_diameter(min(width, height) - 2.0 * settings.margin_mm)
@@ -421,13 +420,11 @@ def _screw_for(
                 context_v.arch_front_y_mm,
                 catalogue.lengths_mm[0],
             )
-            candidates = [(line.entry[0], line.direction[0], float(line.path_mm[0]))]
-            k = int(np.ravel_multi_index((q, round(i), j), room.shape))
-            candidates.append((fan.entry[k], fan.direction[k], float(fan.path_mm[k])))
-            for entry, d_line, path in candidates if line.ok[0] else candidates[1:]:
-                found = exact(entry, d_line, path, diameter)
-                if found is not None:
-                    return found[0]
+            if not line.ok[0]:
+                continue
+            found = exact(line.entry[0], line.direction[0], float(line.path_mm[0]), diameter)
+            if found is not None:
+                return found[0]
     # No screw keeps the margin: the smallest on the line with the most room, said so.
     if not np.isfinite(room).any():
         raise PlanningError(
@@ -505,6 +502,7 @@ def plan_vertebra_full(
             "medial_angle_deg": float(np.degrees(medial)),
             "sagittal_angle_deg": float(np.degrees(sagittal)),
             "margins": margins.to_dict(),
+            "vertebra_frame": frame.to_dict(),
             "warnings": notes,
         }
         target = entry_ct + screw.length_mm * d_ct

@@ -2,8 +2,15 @@
 
 - points: ``name,x_mm,y_mm,z_mm`` (fiducials in ct or in ref, targets);
 - ``tracked-poses/1``: ``{"T_tracker_ref": 4x4, "T_tracker_robot_marker": 4x4}`` rows;
-- ``tool-calibration/1``: ``{"T_robot_marker_guide": 4x4}``, the guide tube in the robot
-  marker array's frame.
+- ``tool-calibration/1``: a guide tube (``"tool": "guide-tube"``, ``T_robot_marker_guide``
+  4x4: the tube in the robot marker array's frame, origin at its tip, z along it; optional
+  ``axis``, a unit vector equal to its z) or a pointer (``"tool": "pointer"``, ``tip_mm`` in
+  its marker frame, ``pivot_mm`` in the tracker frame, ``rms_mm``). Files without ``"tool"``
+  are guide tubes.
+- NDI tracked-pose CSV: ``frame,q0,qx,qy,qz,tx_mm,ty_mm,tz_mm`` (scalar-first quaternion,
+  ``T_tracker_marker``), optional ``tool`` column naming the tracked tool of each row.
+- Every JSON file here may carry ``"checks": [{"name", "passed", ...}]``; guidance refuses
+  to use a file with a failed check.
 """
 
 from __future__ import annotations
@@ -11,6 +18,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from robot.errors import InputError
 from robot.files import parse_number, read_csv, read_json, write_json
@@ -91,15 +99,145 @@ def write_tracked(
     )
 
 
+NDI_COLUMNS = ("frame", "q0", "qx", "qy", "qz", "tx_mm", "ty_mm", "tz_mm")
+QUATERNION_TOLERANCE = 1e-3
+
+
+def read_ndi_poses(path: str | Path) -> tuple[list[str], list[str], np.ndarray]:
+    """Tracked poses ``T_tracker_marker`` from an NDI-style CSV.
+
+    Returns the frame labels, the tool of each row (``""`` without a ``tool`` column) and the
+    poses (N, 4, 4).
+
+    Raises
+    ------
+    InputError
+        Missing columns, a non-number or NaN (line and column named), a quaternion that is not
+        a unit one (NDI writes unit quaternions; another order or units give other norms).
+    """
+    header, rows = read_csv(path, NDI_COLUMNS)
+    col = {c: header.index(c) for c in header}
+    frames, tools, poses = [], [], []
+    for n, row in enumerate(rows, start=2):
+        if len(row) < len(header):
+            raise InputError(f"{path}:{n}", "row", f"{len(header)} values", str(len(row)))
+        v = {c: parse_number(row[col[c]], path, n, c) for c in NDI_COLUMNS[1:]}
+        q = np.array([v["q0"], v["qx"], v["qy"], v["qz"]])
+        if abs(np.linalg.norm(q) - 1.0) > QUATERNION_TOLERANCE:
+            raise InputError(
+                f"{path}:{n}",
+                "q0,qx,qy,qz",
+                "a unit quaternion (scalar first, NDI order)",
+                f"norm {np.linalg.norm(q):.4f}",
+            )
+        R = Rotation.from_quat(q / np.linalg.norm(q), scalar_first=True).as_matrix()
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, [v["tx_mm"], v["ty_mm"], v["tz_mm"]]
+        frames.append(row[col["frame"]].strip())
+        tools.append(row[col["tool"]].strip() if "tool" in col else "")
+        poses.append(T)
+    return frames, tools, np.array(poses).reshape(-1, 4, 4)
+
+
+def write_ndi_poses(
+    path: str | Path,
+    T_tracker_marker: np.ndarray,
+    tools: list[str] | None = None,
+    frames: list[int] | None = None,
+) -> Path:
+    """Write poses (N, 4, 4) as an NDI-style CSV (frames numbered from 1 unless given)."""
+    from robot.files import write_text
+
+    q = Rotation.from_matrix(T_tracker_marker[:, :3, :3]).as_quat(scalar_first=True)
+    head = "frame," + ("tool," if tools else "") + ",".join(NDI_COLUMNS[1:])
+    lines = [head]
+    for k, (qq, T) in enumerate(zip(q, T_tracker_marker, strict=True)):
+        tool = f"{tools[k]}," if tools else ""
+        frame = frames[k] if frames else k + 1
+        values = ",".join(f"{x:.8f}" for x in qq) + "," + ",".join(f"{x:.6f}" for x in T[:3, 3])
+        lines.append(f"{frame},{tool}{values}")
+    return write_text(path, "\n".join(lines) + "\n")
+
+
+def failed_checks(data: dict, source: str) -> list[str]:
+    """Names of the checks a file records as failed (``"checks": [{"name", "passed"}]``)."""
+    checks = data.get("checks", [])
+    if not isinstance(checks, list):
+        raise InputError(source, "checks", "a list of {name, passed}", type(checks).__name__)
+    return [f"{source}: {c.get('name', '?')}" for c in checks if not c.get("passed", False)]
+
+
+def read_tool_file(path: str | Path) -> tuple[np.ndarray, list[str]]:
+    """``T_robot_marker_guide`` and the failed checks of a guide-tube ``tool-calibration/1``.
+
+    Raises
+    ------
+    InputError
+        Not a guide tube, a malformed transform, an ``axis`` that is not a unit vector or not
+        the transform's z.
+    """
+    data = read_json(path, (TOOL_FORMAT,))
+    kind = data.get("tool", "guide-tube")
+    if kind != "guide-tube":
+        raise InputError(str(path), "tool", "a guide-tube calibration", repr(kind))
+    T = _matrix(data, "T_robot_marker_guide", str(path))
+    if "axis" in data:
+        try:
+            axis = np.array(data["axis"], dtype=float)
+        except (TypeError, ValueError):
+            axis = np.zeros(0)
+        if axis.shape != (3,) or abs(np.linalg.norm(axis) - 1.0) > 1e-6:
+            raise InputError(
+                str(path), "axis", "a unit vector (3 numbers)", repr(data["axis"])[:40]
+            )
+        if np.linalg.norm(axis - T[:3, 2]) > 1e-6:
+            raise InputError(
+                str(path), "axis", "the z axis of T_robot_marker_guide", str(axis.tolist())
+            )
+    return T, failed_checks(data, str(path))
+
+
 def read_tool(path: str | Path) -> np.ndarray:
-    """``T_robot_marker_guide`` from a ``tool-calibration/1`` file."""
-    return _matrix(read_json(path, (TOOL_FORMAT,)), "T_robot_marker_guide", str(path))
+    """``T_robot_marker_guide`` from a guide-tube ``tool-calibration/1`` file."""
+    return read_tool_file(path)[0]
 
 
-def write_tool(path: str | Path, T_robot_marker_guide: np.ndarray) -> Path:
+def write_tool(
+    path: str | Path, T_robot_marker_guide: np.ndarray, extra: dict | None = None
+) -> Path:
+    """A guide-tube ``tool-calibration/1`` file (``extra``: provenance, rms, checks)."""
     return write_json(
-        path, {"format": TOOL_FORMAT, "T_robot_marker_guide": T_robot_marker_guide.tolist()}
+        path,
+        {
+            "format": TOOL_FORMAT,
+            "tool": "guide-tube",
+            "T_robot_marker_guide": T_robot_marker_guide.tolist(),
+            "tip_mm": T_robot_marker_guide[:3, 3].tolist(),
+            "axis": T_robot_marker_guide[:3, 2].tolist(),
+            **(extra or {}),
+        },
     )
+
+
+def write_pointer(path: str | Path, data: dict) -> Path:
+    """A pointer ``tool-calibration/1`` file (``tip_mm``, ``pivot_mm``, ``rms_mm``, ...)."""
+    return write_json(path, {"format": TOOL_FORMAT, "tool": "pointer", **data})
+
+
+def read_pointer(path: str | Path) -> np.ndarray:
+    """A pointer's ``tip_mm`` (marker frame) from its ``tool-calibration/1`` file."""
+    data = read_json(path, (TOOL_FORMAT,))
+    if data.get("tool") != "pointer":
+        raise InputError(str(path), "tool", "a pointer calibration", repr(data.get("tool")))
+    try:
+        tip = np.array(data["tip_mm"], dtype=float)
+    except (KeyError, TypeError, ValueError):
+        tip = np.zeros(0)
+    if tip.shape != (3,) or not np.all(np.isfinite(tip)):
+        raise InputError(
+            str(path), "tip_mm", "3 finite numbers (mm)", repr(data.get("tip_mm"))[:40]
+        )
+    return tip
 
 
 def read_registration(path: str | Path) -> np.ndarray:

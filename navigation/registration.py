@@ -8,8 +8,23 @@ accuracy a surgeon needs to see before trusting it.
 - Predicted TRE at every target (Fitzpatrick, West & Maurer 1998, DESIGN section 8):
   ``<TRE^2(r)> = <FLE^2>/N (1 + 1/3 sum_k d_k^2 / f_k^2)``, with ``d_k`` the target's distance
   from principal axis k of the fiducials and ``f_k`` the RMS distance of the fiducials from it.
-- Refusal: fewer than 3 fiducials, duplicate or nearly collinear fiducials, unmatched names, a
-  mirrored point set, or a predicted TRE beyond the threshold.
+- Refusal (nothing is written; the message says what to re-do), in this order:
+  1. fewer than 3 fiducials, duplicates, nearly collinear fiducials, unmatched names;
+  2. **swapped names**: the inter-point distances of the two sets (which no rigid motion
+     changes) disagree beyond 5 FLE + 0.2 mm and exchanging two names makes them agree: the
+     pair is named;
+  3. a mirrored point set (a reflection fits better than any rotation);
+  4. **outliers**: a fiducial whose leave-one-out error exceeds its chi-square bound
+     (p < 0.001, 3 degrees of freedom, scale from its predicted TRE and the FLE) while the
+     others agree is excluded and the fit redone, one at a time; refused when fewer than 4
+     would remain;
+  5. **FRE beyond the stated FLE**: with isotropic FLE, ``N FRE^2 / (FLE^2 / 3)`` follows a
+     chi-square of ``3N - 6`` degrees of freedom; an FRE above its p < 0.001 quantile is
+     refused (the FLE is larger than stated, or a fiducial moved);
+  6. **near-coplanar fiducials**: a set whose RMS distance from its best-fit plane is below
+     twice the FRE bound cannot show a mirror (a mirrored set through that plane would still
+     pass step 5), so it is refused: add fiducials off the plane;
+  7. a predicted TRE beyond the threshold.
 - Optional surface refinement with open3d's point-to-plane ICP from tracked surface points.
 """
 
@@ -27,16 +42,52 @@ from robot.files import write_json
 FORMAT = "registration/1"
 COLLINEARITY_RATIO = 0.05
 DUPLICATE_MM = 0.5
-OUTLIER_FACTOR = 3.0
+P_REFUSE = 0.001  # false-refusal probability of each statistical check on good data
+MIN_FIDUCIALS = 4  # fewest fiducials left after excluding outliers
+SWAP_FLE_FACTOR = 5.0  # inter-point distance disagreement (x FLE, + 0.2 mm) that is not noise
+COPLANAR_FACTOR = 2.0  # RMS distance from the plane needed, in FRE bounds
 
 
 class RegistrationError(SpineNavError):
     """A registration that must not be used."""
 
 
-def fle_to_fre_expected(fle_mm: float, n: int) -> float:
-    """Expected RMS FRE for a localisation error (``<FRE^2> = (1 - 2/N) <FLE^2>``)."""
-    return float(fle_mm * np.sqrt(max(1.0 - 2.0 / n, 0.0)))
+def fre_bound(fle_mm: float, n: int, p: float = P_REFUSE) -> float:
+    """The FRE that an isotropic FLE exceeds with probability ``p`` (N fiducials, mm):
+    ``N FRE^2 / (FLE^2 / 3) ~ chi2(3N - 6)``."""
+    from scipy.stats import chi2
+
+    dof = max(3 * n - 6, 1)
+    return float(np.sqrt(fle_mm**2 / 3.0 * chi2.ppf(1.0 - p, dof) / n))
+
+
+def planarity_mm(points: np.ndarray) -> float:
+    """RMS distance of points (N, 3) from their best-fit plane, mm."""
+    s = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+    return float(s[2] / np.sqrt(len(points))) if len(s) > 2 else 0.0
+
+
+def find_swap(
+    a: np.ndarray, b: np.ndarray, names: list[str], fle_mm: float
+) -> tuple[str, str] | None:
+    """Two names exchanged between the sets, from inter-point distances (no rigid motion
+    changes them): the pair whose exchange makes the distances agree, or None."""
+    tol = SWAP_FLE_FACTOR * fle_mm + 0.2
+    da = np.linalg.norm(a[:, None] - a[None], axis=2)
+
+    def bad(bb: np.ndarray) -> int:
+        return int(np.sum(np.abs(da - np.linalg.norm(bb[:, None] - bb[None], axis=2)) > tol))
+
+    if bad(b) == 0:
+        return None
+    best = None
+    for i in range(len(b)):
+        for j in range(i + 1, len(b)):
+            swapped = b.copy()
+            swapped[[i, j]] = swapped[[j, i]]
+            if bad(swapped) == 0:
+                best = (names[i], names[j])
+    return best
 
 
 def predicted_tre(fiducials: np.ndarray, targets: np.ndarray, fle_mm: float) -> np.ndarray:
@@ -70,10 +121,15 @@ class Registration:
     loo_errors_mm : (N,) ndarray
         Leave-one-out error of each fiducial.
     outliers : list of str
+        Fiducials excluded from the fit (leave-one-out beyond their bound).
     targets : dict of str to float
         Predicted TRE (mm) per target name.
     fle_mm : float
     warnings : list of str
+    fre_bound_mm : float
+        The FRE the stated FLE allows (p < 0.001).
+    planarity_mm : float
+        RMS distance of the fiducials used from their best-fit plane.
     """
 
     T_moving_fixed: np.ndarray
@@ -85,6 +141,8 @@ class Registration:
     targets: dict[str, float]
     fle_mm: float
     warnings: list[str] = field(default_factory=list)
+    fre_bound_mm: float = float("nan")
+    planarity_mm: float = float("nan")
 
     def to_dict(self) -> dict:
         return {
@@ -92,12 +150,15 @@ class Registration:
             "T_moving_fixed": self.T_moving_fixed.tolist(),
             "fre_mm": self.fre_mm,
             "fle_mm": self.fle_mm,
+            "fre_bound_mm": self.fre_bound_mm,
+            "planarity_mm": self.planarity_mm,
+            "excluded": list(self.outliers),
             "fiducials": [
                 {
                     "name": n,
                     "residual_mm": float(r),
                     "leave_one_out_mm": float(e),
-                    "outlier": n in self.outliers,
+                    "excluded": n in self.outliers,
                 }
                 for n, r, e in zip(self.names, self.residuals_mm, self.loo_errors_mm, strict=True)
             ],
@@ -163,41 +224,109 @@ def register(
     b = np.array([moving[n] for n in names], dtype=float)
     _check_points(a, source[0])
     _check_points(b, source[1])
+    swap = find_swap(a, b, names, fle_mm)
+    if swap is not None:
+        raise RegistrationError(
+            f"fiducials {swap[0]} and {swap[1]} look swapped (their distances to the others "
+            f"match when exchanged): check their names in {source[1]} and register again"
+        )
     fit = rigid_fit(a, b)
     if fit.reflection_better:
         raise RegistrationError(
             f"the point sets are mirror images of each other (FRE {fit.rms_mm:.2f} mm without "
             "reflection): check left/right or the coordinate system (LPS vs RAS)"
         )
-    n = len(names)
-    loo = np.zeros(n)
-    if n >= 4:
-        for k in range(n):
-            keep = np.arange(n) != k
-            T = rigid_fit(a[keep], b[keep]).T
-            loo[k] = np.linalg.norm(T[:3, :3] @ a[k] + T[:3, 3] - b[k])
-    expected = predicted_tre(a, a, fle_mm) + fle_mm  # leave-one-out error of a good fiducial
-    outliers = [names[k] for k in range(n) if n >= 4 and loo[k] > OUTLIER_FACTOR * expected[k]]
-    warnings = []
-    if outliers:
-        warnings.append(
-            f"fiducial(s) {', '.join(outliers)} disagree with the others "
-            "(leave-one-out error beyond 3x the expected): re-localise them"
+    active = list(range(len(names)))
+    excluded: list[str] = []
+    loo = np.zeros(len(names))
+    while True:
+        fit, loo_active, bound = _leave_one_out(a[active], b[active], fle_mm)
+        loo[active] = loo_active
+        if len(active) < MIN_FIDUCIALS:
+            break
+        ratio = loo_active / bound
+        worst = int(np.argmax(ratio))
+        others = np.delete(ratio, worst)
+        # One fiducial out while the others agree: exclude it. All out: the FLE is not as
+        # stated, which the FRE bound below refuses.
+        if ratio[worst] <= 1.0 or np.median(others) > 1.0:
+            break
+        name = names[active[worst]]
+        if len(active) - 1 < MIN_FIDUCIALS:
+            raise RegistrationError(
+                f"fiducial {name} is an outlier (leave-one-out {loo_active[worst]:.2f} mm, "
+                f"bound {bound[worst]:.2f} mm) and excluding it leaves {len(active) - 1} < "
+                f"{MIN_FIDUCIALS}: re-localise it and register again"
+            )
+        excluded.append(name)
+        del active[worst]
+    n = len(active)
+    limit = fre_bound(fle_mm, n)
+    if n >= 4 and fit.rms_mm > limit:
+        raise RegistrationError(
+            f"FRE {fit.rms_mm:.2f} mm exceeds {limit:.2f} mm, the bound for FLE {fle_mm} mm over "
+            f"{n} fiducials (chi-square, p < {P_REFUSE}): the localisation error is larger "
+            "than stated or fiducials moved; re-localise them"
         )
-    if fit.rms_mm > 3.0 * fle_to_fre_expected(fle_mm, n) + 0.5:
-        warnings.append(f"FRE {fit.rms_mm:.2f} mm is large for a localisation error of {fle_mm} mm")
+    flat = planarity_mm(a[active])
+    if flat < COPLANAR_FACTOR * limit:
+        raise RegistrationError(
+            f"the fiducials are nearly coplanar ({flat:.2f} mm RMS from their plane, need "
+            f">= {COPLANAR_FACTOR * limit:.2f} mm for FLE {fle_mm} mm): a mirrored set could "
+            "not be told apart; add fiducials off the plane"
+        )
+    warnings = []
+    if excluded:
+        warnings.append(
+            f"fiducial(s) {', '.join(excluded)} disagree with the others (leave-one-out beyond "
+            f"the p < {P_REFUSE} bound) and were excluded: re-localise them"
+        )
+    fixed_active = a[active]
     tre = {}
     for name, p in (targets or {}).items():
-        tre[name] = float(predicted_tre(a, np.asarray(p, float)[None], fle_mm)[0])
-    worst = max(tre.items(), key=lambda kv: kv[1], default=None)
-    if worst is not None and worst[1] > max_tre_mm:
+        tre[name] = float(predicted_tre(fixed_active, np.asarray(p, float)[None], fle_mm)[0])
+    worst_t = max(tre.items(), key=lambda kv: kv[1], default=None)
+    if worst_t is not None and worst_t[1] > max_tre_mm:
         raise RegistrationError(
-            f"predicted TRE {worst[1]:.2f} mm at {worst[0]} exceeds {max_tre_mm} mm: add or "
+            f"predicted TRE {worst_t[1]:.2f} mm at {worst_t[0]} exceeds {max_tre_mm} mm: add or "
             "spread fiducials around the targets"
         )
+    T = fit.T
+    residuals = np.linalg.norm(a @ T[:3, :3].T + T[:3, 3] - b, axis=1)
     return Registration(
-        fit.T, fit.rms_mm, names, fit.residuals_mm, loo, outliers, tre, fle_mm, warnings
+        T,
+        fit.rms_mm,
+        names,
+        residuals,
+        loo,
+        excluded,
+        tre,
+        fle_mm,
+        warnings,
+        fre_bound_mm=limit,
+        planarity_mm=flat,
     )
+
+
+def _leave_one_out(a: np.ndarray, b: np.ndarray, fle_mm: float):
+    """The fit of all points, each point's leave-one-out error and its p < P_REFUSE bound."""
+    from scipy.stats import chi2
+
+    fit = rigid_fit(a, b)
+    n = len(a)
+    loo = np.zeros(n)
+    bound = np.full(n, np.inf)
+    if n < 4:
+        return fit, loo, bound
+    q = chi2.ppf(1.0 - P_REFUSE, 3)
+    for k in range(n):
+        keep = np.arange(n) != k
+        T = rigid_fit(a[keep], b[keep]).T
+        loo[k] = np.linalg.norm(T[:3, :3] @ a[k] + T[:3, 3] - b[k])
+        # Its expected square: the others' TRE there plus the point's own FLE; per axis a third.
+        expected2 = predicted_tre(a[keep], a[k][None], fle_mm)[0] ** 2 + fle_mm**2
+        bound[k] = np.sqrt(expected2 / 3.0 * q)
+    return fit, loo, bound
 
 
 def save_registration(reg: Registration, path: str | Path) -> Path:

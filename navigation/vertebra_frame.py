@@ -363,9 +363,12 @@ def find_frame(
     y_local = np.cross(z_local, [1.0, 0.0, 0.0])
     R_local = np.column_stack([[1.0, 0.0, 0.0], y_local, z_local])
     R = R0 @ R_local  # vertebra axes in ct
-    # Origin: the body's centre (between the endplates, at the body's mid-depth).
+    # Origin: the body's centre, from continuous landmarks only (so that a moved copy gets
+    # the same frame, not one shifted by the voxels): on the symmetry plane, midway between
+    # the endplates' centroids (fitted to surface vertices).
+    on_plane = float((c - canal_ct @ n) * np.sign(x_axis @ n))
     body_centre_local = np.array(
-        [0.0, 0.5 * (body_local[:, 1].min() + body_y_max), 0.5 * (sup_c[2] + inf_c[2])]
+        [on_plane, 0.5 * (sup_c[1] + inf_c[1]), 0.5 * (sup_c[2] + inf_c[2])]
     )
     origin = canal_ct + R0 @ body_centre_local
     T = make_transform(R, origin)

@@ -167,6 +167,7 @@ def listening_addresses(port: int) -> set[str]:
 
 
 def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(demo):
+    first = json.loads((demo / "review_data.json").read_text())["screws"][0]["name"]
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -177,7 +178,7 @@ def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(demo):
             str(demo / "review_data.json"),
             "--serve",
             "--screw",
-            "L1 left",
+            first,
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

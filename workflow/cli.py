@@ -41,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
         commands_review,
         commands_robot,
         commands_study,
+        commands_tools,
     )
 
     parser = argparse.ArgumentParser(
@@ -53,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands_phantom.register(sub)
     commands_navigation.register_commands(sub)
     commands_study.register(sub)
+    commands_tools.register(sub)
     commands_review.register(sub)
     return parser
 

@@ -9,6 +9,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from phantoms.error_sources import ErrorSources
 from robot.default import default_robot
 from robot.errors import InputError
 from robot.files import write_json
@@ -85,9 +86,7 @@ def run_study(
         "seed": seed,
         "date": dt.date.today().isoformat(),
         "phantoms": phantoms,
-        "tracker_noise_mm": 0.07,
-        "frames": 10,
-        "fle_mm": 0.25,
+        "error_sources": ErrorSources().to_dict(),
     }
     write_screws_csv(out / "screws.csv", results)
     write_json(out / "summary.json", {"meta": meta, "arms": summary})

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from navigation.files import write_tool
 from navigation.guidance import (
     DEFAULT_STANDOFF_MM,
     TrackedScene,
@@ -29,6 +30,7 @@ from navigation.screws import save_plan
 from navigation.slicer import save_markups
 from navigation.stereo import default_rig
 from navigation.tracking import track_frame
+from phantoms.error_sources import ErrorSources, TrackerErrorModel
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM, SPHERE_DIAMETER_MM
 from phantoms.optical_tracker import render_stereo
 from phantoms.surgical_scene import place_robot_over, tracker_over_patient
@@ -42,7 +44,13 @@ from robot.kinematics import home_pose, inverse_kinematics
 from robot.learned_seed import seed_network, workspace_samples
 from robot.transforms import invert_transform, pose_error, pose_to_matrix, transform_points
 from workflow.commands_robot import progress
-from workflow.evaluation import CSV_COLUMNS, achieved_screw, grade_screw, register_trial
+from workflow.evaluation import (
+    CSV_COLUMNS,
+    achieved_screw,
+    calibrate_tube,
+    grade_screw,
+    register_trial,
+)
 
 GEOMETRIES = {"ref": np.array(REF_MARKERS_MM), "robot_marker": np.array(ROBOT_MARKERS_MM)}
 
@@ -112,8 +120,10 @@ def calibration_section(out: Path, seed: int) -> tuple[dict, object, object]:
     return summary, outcome.robot, as_built
 
 
-def track(rig, scene, q: np.ndarray, rng) -> TrackedScene:
-    """Render both cameras' images of the two arrays and run the tracking pipeline."""
+def track(rig, scene, q: np.ndarray, rng, tracker: TrackerErrorModel) -> TrackedScene:
+    """Render both cameras' images of the two arrays and run the tracking pipeline; the
+    spheres appear where the tracker's systematic error field puts them (the images' noise
+    is the jitter)."""
     true = scene.tracked(q, rng)
     pts = np.vstack(
         [
@@ -121,6 +131,7 @@ def track(rig, scene, q: np.ndarray, rng) -> TrackedScene:
             transform_points(true.T_tracker_robot_marker, GEOMETRIES["robot_marker"]),
         ]
     )
+    pts = pts + tracker.systematic(pts)
     left, right = render_stereo(rig, pts, SPHERE_DIAMETER_MM / 2, rng)
     result = track_frame(rig, left, right, GEOMETRIES)
     for name in GEOMETRIES:
@@ -150,8 +161,10 @@ def run_demo(args: argparse.Namespace) -> int:
     nominal = default_robot()
     rng = np.random.default_rng(seed)
     T_ref_ct = invert_transform(np.array(case.truth["ref"]["T_ct_ref"]))
-    progress("registration: fiducials localised with the tracked pointer")
-    reg = register_trial(case, T_ref_ct, 0.25, rng, max_tre_mm=2.0)
+    sources = ErrorSources()
+    tracker = TrackerErrorModel.sample(rng, sources)
+    progress("registration: fiducials localised in the CT and with the tracked pointer")
+    reg = register_trial(case, T_ref_ct, sources, rng, max_tre_mm=2.0)
     save_registration(reg, out / "registration.json")
     rig = default_rig()
     T_tracker_ref = (
@@ -161,32 +174,35 @@ def run_demo(args: argparse.Namespace) -> int:
     )
     progress(f"guidance: {len(case.plans)} trajectories, tracked from rendered stereo images")
     rows, review = [], []
+    T_rmg = None
     for traj in case.plans:
         level, side = traj.name.split()
         offset = np.concatenate([rng.normal(0, 8.0, 3), np.deg2rad(rng.normal(0, 6.0, 3))])
         offset[3] = np.deg2rad(rng.uniform(-30.0, 30.0))  # the arm keeps the array in view
         start = goal_guide_ct(traj, DEFAULT_STANDOFF_MM) @ pose_to_matrix(offset)
         scene = place_robot_over(nominal, as_built, start, T_tracker_ref, T_ref_ct)
-        T_rmg = scene.T_robot_marker_guide
+        if T_rmg is None:  # pointer pivot and guide-tube calibration, once, through the tracker
+            T_rmg = calibrate_tube(scene, tracker, sources, rng)
+            write_tool(out / "tool.json", T_rmg, {"source": "simulated tube calibration"})
         row = {"trajectory": traj.name, "level": level, "side": side}
         try:
             q0 = np.zeros(6)
             cmd = command_for(
                 calibrated,
                 q0,
-                track(rig, scene, q0, rng),
+                track(rig, scene, q0, rng, tracker),
                 reg.T_moving_fixed,
                 T_rmg,
                 traj,
                 DEFAULT_STANDOFF_MM,
             )
-            seen = track(rig, scene, cmd.q_mm, rng)
+            seen = track(rig, scene, cmd.q_mm, rng, tracker)
             first = measure_alignment(seen, reg.T_moving_fixed, T_rmg, traj, DEFAULT_STANDOFF_MM)
             fix = command_for(
                 calibrated, cmd.q_mm, seen, reg.T_moving_fixed, T_rmg, traj, DEFAULT_STANDOFF_MM
             )
             final = measure_alignment(
-                track(rig, scene, fix.q_mm, rng),
+                track(rig, scene, fix.q_mm, rng, tracker),
                 reg.T_moving_fixed,
                 T_rmg,
                 traj,

@@ -9,10 +9,14 @@ planned screw is placed three ways:
 - ``calibrated``: guided with the calibrated model;
 - ``corrected``: the calibrated move plus one tracked correction step.
 
-The tracker measures each marker with Gaussian noise (``tracker_noise_mm`` per coordinate:
-0.07 mm, i.e. 0.12 mm RMS in 3D, Polaris Vega class), averaged over ``frames`` frames (10 at
-60 Hz: a sixth of a second), and the poses are re-fitted, as the image pipeline does (the demo
-runs the full image pipeline; the study uses this equivalent model for speed). The drill follows the
+Every error source comes from one :class:`phantoms.error_sources.ErrorSources`. The tracker of
+each trial is a :class:`~phantoms.error_sources.TrackerErrorModel` (a systematic,
+position-dependent field plus jitter, sized to the Polaris Vega data sheet); markers are seen
+through it, averaged over ``frames`` frames, and the poses re-fitted, as the image pipeline
+does (the demo runs the full image pipeline through the same model). Each trial calibrates its
+tools as a user does (pointer pivot, then the pointer slid down the guide tube) through that
+tracker, and guides with the calibrated tube, error included; the world's true tube is used
+only to drill. Fiducials carry the pointer's and the CT's localisation errors. The drill follows the
 tube the as-built robot really reaches; the achieved screw is compared with the plan (entry,
 tip and angular error) and graded on the phantom's true cortex (breach, Gertzbein-Robbins).
 """
@@ -28,10 +32,11 @@ import numpy as np
 from navigation.guidance import DEFAULT_STANDOFF_MM, TrackedScene, command_for, goal_guide_ct
 from navigation.margins import screw_margins
 from navigation.registration import Registration, register
-from navigation.rigid import rigid_fit
 from navigation.screws import Trajectory
+from phantoms.error_sources import ErrorSources, TrackerErrorModel
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM
 from phantoms.surgical_scene import SurgicalScene, place_robot_over, tracker_over_patient
+from phantoms.tool_sim import calibrate_tools
 from robot.errors import LimitError
 from robot.files import atomic_write
 from robot.model import StewartRobot
@@ -75,22 +80,31 @@ class ScrewResult:
     status: str
 
 
-def noisy_pose(
-    T: np.ndarray, geometry: np.ndarray, sigma_mm: float, rng: np.random.Generator
-) -> np.ndarray:
-    """A tracked pose: the body's markers seen with noise, the pose re-fitted."""
-    seen = transform_points(T, geometry) + rng.normal(0.0, sigma_mm, geometry.shape)
-    return rigid_fit(geometry, seen).T
-
-
 def tracked(
-    scene: SurgicalScene, q: np.ndarray, sigma: float, rng: np.random.Generator
+    scene: SurgicalScene,
+    q: np.ndarray,
+    tracker: TrackerErrorModel,
+    frames: int,
+    rng: np.random.Generator,
 ) -> TrackedScene:
+    """What the tracker reports of both arrays with the robot at legs ``q``."""
     true = scene.tracked(q, rng)
     return TrackedScene(
-        noisy_pose(true.T_tracker_ref, np.array(REF_MARKERS_MM), sigma, rng),
-        noisy_pose(true.T_tracker_robot_marker, np.array(ROBOT_MARKERS_MM), sigma, rng),
+        tracker.pose(true.T_tracker_ref, np.array(REF_MARKERS_MM), rng, frames),
+        tracker.pose(true.T_tracker_robot_marker, np.array(ROBOT_MARKERS_MM), rng, frames),
     )
+
+
+def calibrate_tube(
+    scene: SurgicalScene,
+    tracker: TrackerErrorModel,
+    sources: ErrorSources,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """``T_robot_marker_guide`` as the user's tool calibration gives it (robot at home)."""
+    T_tracker_rm = scene.tracked(np.zeros(6), rng).T_tracker_robot_marker
+    _, tube = calibrate_tools(tracker, rng, T_tracker_rm, scene.T_robot_marker_guide, sources)
+    return tube.T_robot_marker_guide
 
 
 def plan_targets(plans: list[Trajectory]) -> dict[str, np.ndarray]:
@@ -103,18 +117,24 @@ def plan_targets(plans: list[Trajectory]) -> dict[str, np.ndarray]:
 def register_trial(
     case: PhantomCase,
     T_ref_ct: np.ndarray,
-    fle_mm: float,
+    sources: ErrorSources,
     rng: np.random.Generator,
     max_tre_mm: float = 5.0,
 ) -> Registration:
-    """The phantom's fiducials localised in ref with the pointer's error, registered, with the
-    predicted TRE at every planned entry and tip."""
-    fixed = {f["name"]: np.array(f["center_mm"]) for f in case.truth["fiducials"]}
+    """The phantom's fiducials localised in the CT (voxel error) and in ref (pointer error),
+    registered with the combined FLE stated, with the predicted TRE at every planned entry and
+    tip."""
+    true = {f["name"]: np.array(f["center_mm"]) for f in case.truth["fiducials"]}
+    ct_sigma = sources.ct_fle_mm / np.sqrt(3)
+    fixed = {n: p + rng.normal(0, ct_sigma, 3) for n, p in true.items()}
     moving = {
-        n: transform_points(T_ref_ct, p[None])[0] + rng.normal(0, fle_mm / np.sqrt(3), 3)
-        for n, p in fixed.items()
+        n: transform_points(T_ref_ct, p[None])[0]
+        + rng.normal(0, sources.pointer_fle_mm / np.sqrt(3), 3)
+        for n, p in true.items()
     }
-    return register(fixed, moving, fle_mm, plan_targets(case.plans), max_tre_mm=max_tre_mm)
+    return register(
+        fixed, moving, sources.registration_fle_mm, plan_targets(case.plans), max_tre_mm=max_tre_mm
+    )
 
 
 def achieved_screw(
@@ -131,22 +151,22 @@ def place(
     model: StewartRobot,
     traj: Trajectory,
     T_ref_ct_est: np.ndarray,
-    sigma: float,
+    T_rmg: np.ndarray,
+    tracker: TrackerErrorModel,
+    frames: int,
     rng: np.random.Generator,
     correct: bool,
 ):
-    """Guide, move and drill one screw: the achieved entry and axis (ct) and the first command's
-    platform pose. Raises LimitError when the robot refuses the trajectory."""
+    """Guide (with the calibrated tube ``T_rmg``), move and drill one screw: the achieved entry
+    and axis (ct) and the first command's platform pose. Raises LimitError when the robot
+    refuses the trajectory."""
     q0 = np.zeros(6)
-    T_rmg = scene.T_robot_marker_guide
-    cmd = command_for(
-        model, q0, tracked(scene, q0, sigma, rng), T_ref_ct_est, T_rmg, traj, DEFAULT_STANDOFF_MM
-    )
+    seen = tracked(scene, q0, tracker, frames, rng)
+    cmd = command_for(model, q0, seen, T_ref_ct_est, T_rmg, traj, DEFAULT_STANDOFF_MM)
     q = cmd.q_mm
     if correct:
-        q = command_for(
-            model, q, tracked(scene, q, sigma, rng), T_ref_ct_est, T_rmg, traj, DEFAULT_STANDOFF_MM
-        ).q_mm
+        seen = tracked(scene, q, tracker, frames, rng)
+        q = command_for(model, q, seen, T_ref_ct_est, T_rmg, traj, DEFAULT_STANDOFF_MM).q_mm
     entry, axis = achieved_screw(scene, q, rng)
     return entry, axis, cmd.solution.T_home_platform
 
@@ -171,14 +191,14 @@ def run_trial(
     case: PhantomCase,
     robot: RobotCase,
     seed: int,
-    tracker_noise_mm: float = 0.07,
-    frames: int = 10,
-    fle_mm: float = 0.25,
+    sources: ErrorSources | None = None,
     placement_mm: float = 8.0,
     placement_deg: float = 6.0,
 ) -> list[ScrewResult]:
     """All screws of one trial, in the three arms."""
+    sources = sources or ErrorSources()
     rng = np.random.default_rng(seed)
+    tracker = TrackerErrorModel.sample(rng, sources)
     T_ct_ref = np.array(case.truth["ref"]["T_ct_ref"])
     T_ref_ct = invert_transform(T_ct_ref)
     # The tracker above the patient, 1.2-1.7 m away, a little off-axis.
@@ -186,8 +206,9 @@ def run_trial(
         np.array([*rng.uniform(-100, 100, 3), *rng.uniform(-0.3, 0.3, 3)])
     )
     T_tracker_ref = T_tracker_ct @ T_ct_ref
-    reg = register_trial(case, T_ref_ct, fle_mm, rng)
+    reg = register_trial(case, T_ref_ct, sources, rng)
     T_ref_ct_est, tre = reg.T_moving_fixed, reg.targets
+    T_rmg = None
     out = []
     for traj in case.plans:
         level, side = traj.name.split()
@@ -197,6 +218,8 @@ def run_trial(
         offset[3] = rng.uniform(-np.pi, np.pi)  # the arm leaves the roll about the tube anywhere
         start = goal_guide_ct(traj, DEFAULT_STANDOFF_MM) @ pose_to_matrix(offset)
         scene = place_robot_over(nominal, robot.as_built, start, T_tracker_ref, T_ref_ct)
+        if T_rmg is None:  # the tools are calibrated once, on the first set-up
+            T_rmg = calibrate_tube(scene, tracker, sources, rng)
         for arm in ARMS:
             model = nominal if arm == "nominal" else robot.calibrated
             try:
@@ -205,7 +228,9 @@ def run_trial(
                     model,
                     traj,
                     T_ref_ct_est,
-                    tracker_noise_mm / np.sqrt(frames),
+                    T_rmg,
+                    tracker,
+                    sources.frames,
                     rng,
                     arm == "corrected",
                 )

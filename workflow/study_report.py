@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from phantoms.error_sources import ErrorSources
 from robot.files import atomic_write, write_text
 from workflow.evaluation import ARMS, ScrewResult
 
@@ -120,8 +121,13 @@ def write_report(
         "",
         f"{meta['trials']} trials, {meta['placements']} screw placements "
         f"({meta['seconds']:.1f} s on this machine, {meta['date']}); seed {meta['seed']}; "
-        f"phantoms {meta['phantoms']}; tracker noise {meta['tracker_noise_mm']} mm per "
-        f"coordinate over {meta['frames']} frames; pointer FLE {meta['fle_mm']} mm.",
+        f"phantoms {meta['phantoms']}.",
+        "",
+        "Error sources (one `ErrorSources`, `phantoms/error_sources.py`):",
+        "",
+        "| source | value | from |",
+        "|---|---|---|",
+        *[f"| `{n}` | {v} | {src} |" for n, v, src in ErrorSources().table()],
         "",
         "| " + " | ".join(HEADER) + " |",
         "|" + "---|" * len(HEADER),

@@ -1,0 +1,150 @@
+"""Every simulated error source of the operating room, each with its value and its source.
+
+The study and the demo read one :class:`ErrorSources`; the report prints it
+(:meth:`ErrorSources.table`). The optical tracker's error is a :class:`TrackerErrorModel`:
+a real tracker's error is mostly systematic (a smooth, position-dependent field fixed for a
+set-up: the camera calibration's residual over the measurement volume) plus random jitter, so
+averaging frames removes only the jitter.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+
+from navigation.rigid import rigid_fit
+from robot.transforms import transform_points
+
+# Field spatial scale: the systematic error changes over about half a metre of the volume.
+FIELD_WAVELENGTH_MM = 600.0
+FIELD_TERMS = 6
+
+
+@dataclass(frozen=True)
+class ErrorSources:
+    """The simulated world's error sources (mm, deg), each documented with its source.
+
+    Attributes
+    ----------
+    tracker_systematic_mm : float
+        RMS (3D) of the tracker's position-dependent systematic error field. With the jitter it
+        gives the NDI Polaris Vega data sheet's volumetric accuracy: 0.12 mm RMS and 0.20 mm at
+        95 % (Polaris Vega ST/XT, NDI 2020): sqrt(0.10^2 + 0.066^2) = 0.12 mm.
+    tracker_jitter_mm : float
+        RMS (3D) random error of one frame (Polaris Vega: ~0.07 mm RMS single-frame
+        repeatability); averaged over ``frames``.
+    frames : int
+        Frames averaged per tracked pose (10 at 60 Hz).
+    pointer_fle_mm : float
+        RMS localisation error of a fiducial touched with the tracked pointer (Polaris Vicra
+        class, DESIGN section 8).
+    ct_voxel_mm : float
+        CT voxel size; the fiducial's CT localisation error is voxel/sqrt(12) per axis
+        (uniform quantisation), 0.25 mm RMS in 3D at 0.5 mm voxels.
+    segmentation_mm : float
+        RMS error of the segmented bone surface (CT at 0.5 mm voxels; half a voxel).
+    skiving_mm_per_10deg : float
+        Lateral slip of the drill tip at entry per 10 deg of cortex slope (drill skiving on
+        sloped cortex; about 1 mm on 40 deg slopes, as reported for robot-guided drilling).
+    tool_pivot_frames, tool_tube_frames : int
+        Frames of the simulated pointer pivot and guide-tube calibrations (their error is what
+        the tracker model gives them, not a set number).
+    robot_unmodeled : str
+        The as-built robot's unmodeled errors (``none``, ``typical``, ``paper-like``:
+        :mod:`phantoms.as_built`).
+    """
+
+    tracker_systematic_mm: float = 0.10
+    tracker_jitter_mm: float = 0.066
+    frames: int = 10
+    pointer_fle_mm: float = 0.25
+    ct_voxel_mm: float = 0.5
+    segmentation_mm: float = 0.25
+    skiving_mm_per_10deg: float = 0.25
+    tool_pivot_frames: int = 60
+    tool_tube_frames: int = 12
+    robot_unmodeled: str = "typical"
+
+    @property
+    def ct_fle_mm(self) -> float:
+        """RMS (3D) CT localisation error of a fiducial: voxel/sqrt(12) per axis."""
+        return float(self.ct_voxel_mm / np.sqrt(12.0) * np.sqrt(3.0))
+
+    @property
+    def registration_fle_mm(self) -> float:
+        """The FLE a registration should state: pointer and CT localisation combined."""
+        return float(np.hypot(self.pointer_fle_mm, self.ct_fle_mm))
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "ct_fle_mm": self.ct_fle_mm}
+
+    def table(self) -> list[tuple[str, str, str]]:
+        """(name, value, source) rows for the report."""
+        return [(f.name, str(getattr(self, f.name)), SOURCES[f.name]) for f in fields(self)]
+
+
+SOURCES = {
+    "tracker_systematic_mm": "NDI Polaris Vega data sheet: 0.12 mm RMS, 0.20 mm 95 % over the "
+    "volume, with the jitter; systematic part of it",
+    "tracker_jitter_mm": "Polaris Vega single-frame repeatability, ~0.07 mm RMS",
+    "frames": "frames averaged per tracked pose (10 at 60 Hz)",
+    "pointer_fle_mm": "tracked-pointer fiducial localisation, Polaris Vicra class (DESIGN 8)",
+    "ct_voxel_mm": "CT voxel; fiducial CT localisation voxel/sqrt(12) per axis",
+    "segmentation_mm": "segmented bone surface error, half a 0.5 mm voxel",
+    "skiving_mm_per_10deg": "drill skiving on sloped cortex, ~1 mm at 40 deg",
+    "tool_pivot_frames": "frames of the pointer's pivot calibration",
+    "tool_tube_frames": "frames of the guide-tube calibration (pointer slid down the tube)",
+    "robot_unmodeled": "as-built robot's unmodeled errors (phantoms.as_built)",
+}
+
+
+@dataclass(frozen=True)
+class TrackerErrorModel:
+    """One tracker set-up's error: a smooth systematic field plus random jitter.
+
+    The field is a sum of ``FIELD_TERMS`` plane waves of about ``FIELD_WAVELENGTH_MM`` in random
+    directions with random phases and vector amplitudes, scaled to the stated RMS over the
+    volume; it depends on where in the tracker's volume a marker is, not on time.
+    """
+
+    wave_vectors: np.ndarray  # (K, 3) rad/mm
+    phases: np.ndarray  # (K,)
+    amplitudes: np.ndarray  # (K, 3) mm
+    jitter_mm: float
+
+    @classmethod
+    def sample(
+        cls, rng: np.random.Generator, sources: ErrorSources | None = None
+    ) -> TrackerErrorModel:
+        s = sources or ErrorSources()
+        k = rng.normal(size=(FIELD_TERMS, 3))
+        k *= (2 * np.pi / FIELD_WAVELENGTH_MM) / np.linalg.norm(k, axis=1, keepdims=True)
+        amp = rng.normal(size=(FIELD_TERMS, 3))
+        # RMS of sum_k a_k sin(.) over random positions: sqrt(sum |a_k|^2 / 2).
+        amp *= s.tracker_systematic_mm / np.sqrt(np.sum(amp**2) / 2.0)
+        return cls(k, rng.uniform(0, 2 * np.pi, FIELD_TERMS), amp, s.tracker_jitter_mm)
+
+    def systematic(self, points_tracker: np.ndarray) -> np.ndarray:
+        """The systematic displacement (N, 3) at points in the tracker frame, mm."""
+        phase = np.asarray(points_tracker, float) @ self.wave_vectors.T + self.phases
+        return np.sin(phase) @ self.amplitudes
+
+    def seen(
+        self, points_tracker: np.ndarray, rng: np.random.Generator, frames: int = 1
+    ) -> np.ndarray:
+        """Marker positions as the tracker reports them, averaged over ``frames`` frames."""
+        p = np.asarray(points_tracker, float)
+        jitter = rng.normal(0.0, self.jitter_mm / np.sqrt(3.0 * frames), p.shape)
+        return p + self.systematic(p) + jitter
+
+    def pose(
+        self,
+        T_tracker_body: np.ndarray,
+        geometry: np.ndarray,
+        rng: np.random.Generator,
+        frames: int,
+    ) -> np.ndarray:
+        """A tracked pose: the body's markers as seen, the pose re-fitted (mm)."""
+        seen = self.seen(transform_points(T_tracker_body, geometry), rng, frames)
+        return rigid_fit(geometry, seen).T

@@ -1,0 +1,102 @@
+"""Simulated tool calibrations, done the way a user does them and through the tracker's error
+model: the pointer pivoted in a divot, then slid down the guide tube.
+
+The world's true tool transforms are used here only to simulate what the tracker sees; the
+demo and the study then guide with the calibrated ``T_robot_marker_guide``, error included.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from navigation.tool_calibration import (
+    PivotCalibration,
+    TubeCalibration,
+    pivot_calibration,
+    tube_calibration,
+)
+from navigation.vertebra_frame import perpendicular_basis
+from phantoms.error_sources import ErrorSources, TrackerErrorModel
+from phantoms.markers import ROBOT_MARKERS_MM
+from robot.transforms import make_transform
+
+# A passive pointer: four spheres in its marker frame, the tip 160 mm down the shaft (-y).
+POINTER_MARKERS_MM = np.array(
+    [[0.0, 0.0, 0.0], [-25.0, 35.0, 0.0], [20.0, 65.0, 0.0], [0.0, 100.0, 0.0]]
+)
+POINTER_TIP_MM = np.array([0.0, -160.0, 0.0])
+
+
+def _pointer_pose(R: np.ndarray, tip_tracker: np.ndarray) -> np.ndarray:
+    return make_transform(R, tip_tracker - R @ POINTER_TIP_MM)
+
+
+def simulate_pivot(
+    tracker: TrackerErrorModel,
+    rng: np.random.Generator,
+    pivot_tracker: np.ndarray,
+    sources: ErrorSources | None = None,
+) -> PivotCalibration:
+    """The pointer pivoted about a divot at ``pivot_tracker`` (within 30 deg of pointing its
+    shaft away from the camera), each pose tracked, then pivot-calibrated."""
+    s = sources or ErrorSources()
+    shaft_down = Rotation.from_rotvec([np.pi / 2, 0.0, 0.0])  # marker -y toward the camera's +z
+    poses = []
+    for _ in range(s.tool_pivot_frames):
+        tilt = Rotation.from_rotvec(np.append(rng.uniform(-0.5, 0.5, 2), rng.uniform(-0.4, 0.4)))
+        R = (tilt * shaft_down).as_matrix()
+        poses.append(tracker.pose(_pointer_pose(R, pivot_tracker), POINTER_MARKERS_MM, rng, 1))
+    return pivot_calibration(np.array(poses), "simulated pivot")
+
+
+def simulate_tube(
+    tracker: TrackerErrorModel,
+    rng: np.random.Generator,
+    T_tracker_robot_marker: np.ndarray,
+    T_robot_marker_guide_true: np.ndarray,
+    tip_estimate_mm: np.ndarray,
+    sources: ErrorSources | None = None,
+) -> TubeCalibration:
+    """The pointer slid down the real tube to its tip, tracked with the robot marker array,
+    then calibrated with the pointer's estimated tip."""
+    s = sources or ErrorSources()
+    T_tracker_guide = T_tracker_robot_marker @ T_robot_marker_guide_true
+    axis = T_tracker_guide[:3, 2]
+    shaft = -POINTER_TIP_MM / np.linalg.norm(POINTER_TIP_MM)  # marker frame, tip -> marker
+    robot_markers = np.array(ROBOT_MARKERS_MM)
+    pointers, robots = [], []
+    for depth in np.linspace(-40.0, 0.0, s.tool_tube_frames):
+        roll = rng.uniform(0, 2 * np.pi)
+        u, v = perpendicular_basis(axis)
+        # The pointer's tip -> marker direction runs back up the tube: -axis.
+        R_align, _ = Rotation.align_vectors(
+            [-axis, np.cos(roll) * u + np.sin(roll) * v], [shaft, [1.0, 0.0, 0.0]]
+        )
+        tip = T_tracker_guide[:3, 3] + depth * axis
+        T_pointer = _pointer_pose(R_align.as_matrix(), tip)
+        pointers.append(tracker.pose(T_pointer, POINTER_MARKERS_MM, rng, s.frames))
+        robots.append(tracker.pose(T_tracker_robot_marker, robot_markers, rng, s.frames))
+    return tube_calibration(
+        tip_estimate_mm,
+        np.array(pointers),
+        np.array(robots),
+        "simulated tube",
+        x_reference=T_robot_marker_guide_true[:3, 0],  # the design's roll (CAD)
+    )
+
+
+def calibrate_tools(
+    tracker: TrackerErrorModel,
+    rng: np.random.Generator,
+    T_tracker_robot_marker: np.ndarray,
+    T_robot_marker_guide_true: np.ndarray,
+    sources: ErrorSources | None = None,
+) -> tuple[PivotCalibration, TubeCalibration]:
+    """Pivot-calibrate the pointer in a divot beside the robot, then calibrate the tube."""
+    divot = T_tracker_robot_marker[:3, 3] + rng.uniform(-60.0, 60.0, 3)
+    pivot = simulate_pivot(tracker, rng, divot, sources)
+    tube = simulate_tube(
+        tracker, rng, T_tracker_robot_marker, T_robot_marker_guide_true, pivot.tip_mm, sources
+    )
+    return pivot, tube
