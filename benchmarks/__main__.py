@@ -11,6 +11,7 @@ from benchmarks import (
     bench_phantom,
     bench_planning,
     bench_robot,
+    bench_safety,
 )
 
 
@@ -25,6 +26,7 @@ def main() -> None:
     bench_phantom.run()
     bench_navigation.run()
     bench_planning.run()
+    bench_safety.run()
 
 
 if __name__ == "__main__":

@@ -79,11 +79,7 @@ def _matrix(data: dict, key: str, source: str) -> np.ndarray:
 
 def read_tracked(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """``(T_tracker_ref, T_tracker_robot_marker)`` from a ``tracked-poses/1`` file."""
-    data = read_json(path, (TRACKED_FORMAT,))
-    return (
-        _matrix(data, "T_tracker_ref", str(path)),
-        _matrix(data, "T_tracker_robot_marker", str(path)),
-    )
+    return read_tracked_file(path)[:2]
 
 
 def write_tracked(
@@ -242,4 +238,36 @@ def read_pointer(path: str | Path) -> np.ndarray:
 
 def read_registration(path: str | Path) -> np.ndarray:
     """``T_ref_ct`` (the ``T_moving_fixed`` of a ``registration/1`` file with fixed = ct)."""
-    return _matrix(read_json(path, ("registration/1",)), "T_moving_fixed", str(path))
+    return read_registration_file(path)[0]
+
+
+def read_registration_file(
+    path: str | Path,
+) -> tuple[np.ndarray, dict[str, np.ndarray], list[str]]:
+    """``T_ref_ct``, the bone-fixed check points' positions in ref at registration
+    (``check_points``: ``[{"name", "ref_mm"}]``), and the failed checks."""
+    data = read_json(path, ("registration/1",))
+    T = _matrix(data, "T_moving_fixed", str(path))
+    points = {}
+    for k, cp in enumerate(data.get("check_points", [])):
+        try:
+            p = np.array(cp["ref_mm"], dtype=float)
+            name = str(cp["name"])
+        except (KeyError, TypeError, ValueError):
+            p, name = np.zeros(0), ""
+        if p.shape != (3,) or not np.all(np.isfinite(p)) or not name:
+            raise InputError(
+                str(path), f"check_points[{k}]", "{name, ref_mm: 3 numbers}", "malformed"
+            )
+        points[name] = p
+    return T, points, failed_checks(data, str(path))
+
+
+def read_tracked_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """``(T_tracker_ref, T_tracker_robot_marker)`` and the failed checks of a tracked file."""
+    data = read_json(path, (TRACKED_FORMAT,))
+    return (
+        _matrix(data, "T_tracker_ref", str(path)),
+        _matrix(data, "T_tracker_robot_marker", str(path)),
+        failed_checks(data, str(path)),
+    )

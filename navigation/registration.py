@@ -46,6 +46,7 @@ P_REFUSE = 0.001  # false-refusal probability of each statistical check on good 
 MIN_FIDUCIALS = 4  # fewest fiducials left after excluding outliers
 SWAP_FLE_FACTOR = 5.0  # inter-point distance disagreement (x FLE, + 0.2 mm) that is not noise
 COPLANAR_FACTOR = 2.0  # RMS distance from the plane needed, in FRE bounds
+OUTLIER_CONTRAST = 2.5  # an outlier's leave-one-out ratio over the others' median
 
 
 class RegistrationError(SpineNavError):
@@ -246,10 +247,15 @@ def register(
             break
         ratio = loo_active / bound
         worst = int(np.argmax(ratio))
-        others = np.delete(ratio, worst)
-        # One fiducial out while the others agree: exclude it. All out: the FLE is not as
-        # stated, which the FRE bound below refuses.
-        if ratio[worst] <= 1.0 or np.median(others) > 1.0:
+        if ratio[worst] <= 1.0:
+            break
+        # One fiducial out while the others agree (without it they fit within their FRE bound,
+        # or it stands far above them): exclude it. All out alike: the FLE is not as stated,
+        # which the FRE bound below refuses.
+        rest = [i for k, i in enumerate(active) if k != worst]
+        rest_fit = rigid_fit(a[rest], b[rest])
+        alone = ratio[worst] > OUTLIER_CONTRAST * np.median(np.delete(ratio, worst))
+        if rest_fit.rms_mm > fre_bound(fle_mm, len(rest)) and not alone:
             break
         name = names[active[worst]]
         if len(active) - 1 < MIN_FIDUCIALS:

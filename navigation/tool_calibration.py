@@ -181,3 +181,23 @@ def tube_calibration(
         y = np.cross(axis, x)
     T = make_transform(np.column_stack([x, y, axis]), tip)
     return TubeCalibration(T, rms, span, n)
+
+
+def tube_check_error(
+    tip_marker_mm: np.ndarray,
+    T_tracker_pointer: np.ndarray,
+    T_tracker_robot_marker: np.ndarray,
+    T_robot_marker_guide: np.ndarray,
+) -> float:
+    """How far a quick re-check disagrees with the tube calibration (mm): the pointer slid
+    down the tube again, each sample's distance from the calibrated axis, and the deepest
+    sample's distance from the calibrated tip along it; the worst of them."""
+    Tp = np.asarray(T_tracker_pointer, float)
+    T_rm_tracker = invert_transform(np.asarray(T_tracker_robot_marker, float))
+    tip_tracker = np.einsum("nij,j->ni", Tp[:, :3, :3], tip_marker_mm) + Tp[:, :3, 3]
+    pts = np.einsum("nij,nj->ni", T_rm_tracker[:, :3, :3], tip_tracker) + T_rm_tracker[:, :3, 3]
+    rel = pts - T_robot_marker_guide[:3, 3]
+    axis = T_robot_marker_guide[:3, 2]
+    along = rel @ axis
+    off = np.linalg.norm(rel - along[:, None] * axis, axis=1)
+    return float(max(off.max(), abs(along.max())))

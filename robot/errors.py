@@ -94,3 +94,8 @@ class LimitError(SpineNavError):
 
 class UnreachableError(LimitError):
     """No roll about the tube axis puts the guide tube on the trajectory within every limit."""
+
+
+class SafetyCheckError(SpineNavError):
+    """A safety check refuses the motion (exit 3): the reference array moved since
+    registration, or an input records a failed check."""

@@ -10,7 +10,7 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
-from robot.errors import LimitError, SpineNavError
+from robot.errors import LimitError, SafetyCheckError, SpineNavError
 
 # Options whose values are comma-separated numbers that may start with "-".
 NUMERIC_LIST_OPTIONS = ("--pose", "--legs", "--entry", "--target", "--direction", "--seed-pose")
@@ -68,7 +68,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     name = " ".join(filter(None, (args.command, getattr(args, "robot_command", None))))
     try:
         return handler(args)
-    except LimitError as exc:
+    except (LimitError, SafetyCheckError) as exc:
         print(f"spine-nav {name}: refused: {exc}", file=sys.stderr)
         return 3
     except SpineNavError as exc:

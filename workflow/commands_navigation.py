@@ -8,7 +8,14 @@ from pathlib import Path
 import numpy as np
 
 from navigation.autoplan import PlanningError, PlanSettings, evaluate_trajectory, plan_vertebra_full
-from navigation.files import read_points, read_registration, read_tool, read_tracked
+from navigation.files import (
+    read_pointer,
+    read_points,
+    read_registration_file,
+    read_tool_file,
+    read_tracked,
+    read_tracked_file,
+)
 from navigation.guidance import TrackedScene, command_for, measure_alignment
 from navigation.labelmap import LABEL_SCHEMES, label_surface, wall_hu
 from navigation.margins import cylinder_surface
@@ -17,10 +24,12 @@ from navigation.plan_figures import write_section_figures
 from navigation.registration import register
 from navigation.screws import Screw, Trajectory, load_catalogue, load_plan, save_plan
 from navigation.slicer import save_markups
+from navigation.tool_calibration import tube_check_error
 from navigation.vertebra_frame import find_frame
-from robot.errors import InputError
+from robot.errors import InputError, SafetyCheckError
 from robot.files import write_json
 from robot.io import load_robot
+from robot.transforms import transform_points
 from workflow.commands_robot import parse_numbers
 
 DEFAULT_FLE_MM = 0.25  # NDI Polaris Vicra class (DESIGN section 8)
@@ -134,6 +143,13 @@ def cmd_register(args: argparse.Namespace) -> int:
                 targets[f"{t.name} target"] = t.target_ct
         else:
             targets = read_points(args.targets)
+    checks = {}
+    for name in args.check_point or []:
+        if name not in fixed or name not in moving:
+            raise InputError(
+                "--check-point", "name", "a point in both the fixed and moving files", repr(name)
+            )
+        checks[name] = (fixed.pop(name), moving.pop(name))
     reg = register(
         fixed, moving, args.fle_mm, targets, args.max_tre_mm, (str(args.fixed), str(args.moving))
     )
@@ -148,6 +164,17 @@ def cmd_register(args: argparse.Namespace) -> int:
             )
         refinement = _refine(reg, args)
     data = reg.to_dict()
+    data["check_points"] = []
+    for name, (p_ct, p_ref) in checks.items():
+        predicted = transform_points(reg.T_moving_fixed, p_ct[None])[0]
+        data["check_points"].append(
+            {
+                "name": name,
+                "ct_mm": p_ct.tolist(),
+                "ref_mm": p_ref.tolist(),
+                "registration_error_mm": float(np.linalg.norm(predicted - p_ref)),
+            }
+        )
     if refinement is not None:
         data["surface_refinement"] = refinement
         if refinement["applied"]:
@@ -155,7 +182,7 @@ def cmd_register(args: argparse.Namespace) -> int:
     write_json(args.out, data)
     print(f"FRE {reg.fre_mm:.3f} mm over {len(reg.names)} fiducials (FLE {reg.fle_mm} mm)")
     for n, r, e in zip(reg.names, reg.residuals_mm, reg.loo_errors_mm, strict=True):
-        flag = "  OUTLIER" if n in reg.outliers else ""
+        flag = "  EXCLUDED" if n in reg.outliers else ""
         print(f"  {n}: residual {r:.3f} mm, leave-one-out {e:.3f} mm{flag}")
     for n, t in reg.targets.items():
         print(f"  predicted TRE at {n}: {t:.3f} mm")
@@ -212,10 +239,15 @@ def cmd_guide(args: argparse.Namespace) -> int:
         traj = plan[names.index(args.trajectory)]
     else:
         traj = plan[0]
-    T_ref_ct = read_registration(args.registration)
-    T_tracker_ref, T_tracker_robot_marker = read_tracked(args.tracking)
-    T_robot_marker_guide = read_tool(args.tool)
+    T_ref_ct, check_points, failed = read_registration_file(args.registration)
+    T_tracker_ref, T_tracker_robot_marker, failed_tracking = read_tracked_file(args.tracking)
+    T_robot_marker_guide, failed_tool = read_tool_file(args.tool)
     q_now = parse_numbers(args.legs, 6, "--legs")
+    failed = failed + failed_tracking + failed_tool
+    if failed:
+        raise SafetyCheckError(f"an upstream check failed ({'; '.join(failed)}): redo that step")
+    surveillance = check_reference(check_points, args)
+    tool_check = check_tool(T_robot_marker_guide, args)
     scene = TrackedScene(T_tracker_ref, T_tracker_robot_marker)
     cmd = command_for(robot, q_now, scene, T_ref_ct, T_robot_marker_guide, traj, args.standoff)
     pose = cmd.solution.pose
@@ -236,6 +268,8 @@ def cmd_guide(args: argparse.Namespace) -> int:
         "limiting": cmd.solution.limiting,
         "standoff_mm": args.standoff,
         "T_tool_now_goal": cmd.T_tool_now_goal.tolist(),
+        "reference_check": surveillance,
+        "tool_check": tool_check,
     }
     if args.after:
         T_ref_after, T_marker_after = read_tracked(args.after)
@@ -261,6 +295,54 @@ def cmd_guide(args: argparse.Namespace) -> int:
         )
     print(f"wrote {args.out}")
     return 0
+
+
+def check_reference(check_points: dict[str, np.ndarray], args: argparse.Namespace) -> dict:
+    """Reference-array surveillance: the bone-fixed check points, re-measured now in ref, must
+    lie where they were at registration, within ``--max-reference-shift-mm``."""
+    if not check_points:
+        return {"checked": False}
+    if not args.check_measured:
+        raise SafetyCheckError(
+            f"the registration has check point(s) {', '.join(check_points)}: re-measure them "
+            "(--check-measured) before guiding"
+        )
+    now = read_points(args.check_measured)
+    missing = [n for n in check_points if n not in now]
+    if missing:
+        raise InputError(
+            str(args.check_measured), "name", f"the check point(s) {missing}", "absent"
+        )
+    shifts = {n: float(np.linalg.norm(now[n] - p)) for n, p in check_points.items()}
+    worst = max(shifts, key=shifts.get)
+    if shifts[worst] > args.max_reference_shift_mm:
+        raise SafetyCheckError(
+            f"the reference array moved {shifts[worst]:.2f} mm since registration (check point "
+            f"{worst}, limit {args.max_reference_shift_mm} mm): re-register"
+        )
+    return {"checked": True, "shift_mm": shifts, "limit_mm": args.max_reference_shift_mm}
+
+
+def check_tool(T_robot_marker_guide: np.ndarray, args: argparse.Namespace) -> dict:
+    """The guide tube's calibration re-checked with the pointer slid down the tube
+    (``--tube-check``): refused beyond ``--max-tool-error-mm``."""
+    if not args.tube_check:
+        return {"checked": False}
+    if not args.pointer:
+        raise InputError(
+            "--tube-check", "options", "--pointer with the pointer's calibration", "none"
+        )
+    from workflow.commands_tools import tube_poses
+
+    tip = read_pointer(args.pointer)
+    T_pointer, T_robot = tube_poses(args.tube_check)
+    error = tube_check_error(tip, T_pointer, T_robot, T_robot_marker_guide)
+    if error > args.max_tool_error_mm:
+        raise SafetyCheckError(
+            f"the tube calibration is off by {error:.2f} mm against the pointer (limit "
+            f"{args.max_tool_error_mm} mm): calibrate the tube again"
+        )
+    return {"checked": True, "error_mm": error, "limit_mm": args.max_tool_error_mm}
 
 
 def register_commands(sub: argparse._SubParsersAction) -> None:
@@ -314,6 +396,11 @@ def register_commands(sub: argparse._SubParsersAction) -> None:
         help=f"fiducial localisation error, RMS (default {DEFAULT_FLE_MM})",
     )
     reg.add_argument("--max-tre-mm", type=float, default=2.0, help="refuse above this TRE")
+    reg.add_argument(
+        "--check-point",
+        action="append",
+        help="a bone-fixed point (in both files, not fitted) re-measured before each drilling",
+    )
     reg.add_argument("--surface", help="tracked surface points (ref frame), for ICP refinement")
     reg.add_argument("--mesh", help="the vertebra mesh (ct) the surface points lie on")
     reg.add_argument("--out", required=True, help="registration JSON (registration/1)")
@@ -328,5 +415,22 @@ def register_commands(sub: argparse._SubParsersAction) -> None:
     guide.add_argument("--legs", required=True, help="current q1..q6, mm")
     guide.add_argument("--standoff", type=float, default=20.0, help="tube tip before entry, mm")
     guide.add_argument("--after", help="tracked-poses/1 after the move: alignment + correction")
+    guide.add_argument(
+        "--check-measured", help="the registration's check points re-measured now (ref frame)"
+    )
+    guide.add_argument("--tube-check", help="pointer slid down the tube now (NDI CSV, tool column)")
+    guide.add_argument("--pointer", help="the pointer's tool-calibration/1 (with --tube-check)")
+    guide.add_argument(
+        "--max-tool-error-mm",
+        type=float,
+        default=0.75,
+        help="refuse (exit 3) if the tube check disagrees with the calibration by more",
+    )
+    guide.add_argument(
+        "--max-reference-shift-mm",
+        type=float,
+        default=1.0,
+        help="refuse (exit 3) if a check point moved more than this since registration",
+    )
     guide.add_argument("--out", required=True, help="command JSON")
     guide.set_defaults(handler=cmd_guide)

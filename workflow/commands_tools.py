@@ -15,7 +15,7 @@ POINTER_TOOL = "pointer"
 ROBOT_TOOL = "robot_marker"
 
 
-def _tube_poses(path: str) -> tuple[np.ndarray, np.ndarray]:
+def tube_poses(path: str) -> tuple[np.ndarray, np.ndarray]:
     """Pointer and robot-marker poses of the frames that saw both."""
     frames, tools, poses = read_ndi_poses(path)
     if not any(tools):
@@ -62,7 +62,7 @@ def cmd_calibrate_tool(args: argparse.Namespace) -> int:
                 "--tube", "options", "--pointer with the pointer's calibration", "none"
             )
         tip = read_pointer(args.pointer)
-        T_pointer, T_robot = _tube_poses(args.tube)
+        T_pointer, T_robot = tube_poses(args.tube)
         x_ref = read_tool(args.design)[:3, 0] if args.design else None
         cal = tube_calibration(tip, T_pointer, T_robot, args.tube, x_ref)
         write_tool(

@@ -1,0 +1,169 @@
+"""Safety benchmarks (issue 10): the fault table and the pivot calibration's accuracy.
+
+Every fault is simulated 200 times (seeded) the way it happens in theatres; the detection rate
+is the fraction refused (or, for an outlier, the right fiducial excluded), the false-alarm rate
+the fraction of good data refused. The tracker is :class:`TrackerErrorModel` (Polaris Vega
+data sheet), the pointer's FLE 0.25 mm.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from benchmarks.common import print_table
+from navigation.registration import RegistrationError, register
+from navigation.tool_calibration import tube_check_error
+from phantoms.error_sources import TrackerErrorModel
+from phantoms.markers import ROBOT_MARKERS_MM
+from phantoms.tool_sim import POINTER_MARKERS_MM, POINTER_TIP_MM, simulate_pivot, simulate_tube
+from robot.transforms import pose_to_matrix, transform_points
+
+TRIALS = 200
+FLE_MM = 0.25
+PLATE = np.array(
+    [
+        [62, -30, -80],
+        [-62, -4, -74],
+        [62, -4, -27],
+        [-62, 20, -21],
+        [62, -18, 27],
+        [-62, -30, 33],
+        [62, 20, 80],
+        [-62, -18, 86.0],
+    ]
+)
+
+
+def _sets(rng, points=PLATE, fle=FLE_MM):
+    T = pose_to_matrix(np.concatenate([rng.uniform(-100, 100, 3), rng.uniform(-np.pi, np.pi, 3)]))
+    s = fle / np.sqrt(6.0)  # half the variance in each set
+    fixed = {f"F{k}": p + rng.normal(0, s, 3) for k, p in enumerate(points)}
+    moving = {
+        f"F{k}": transform_points(T, p[None])[0] + rng.normal(0, s, 3) for k, p in enumerate(points)
+    }
+    return fixed, moving
+
+
+def _outcome(fixed, moving, fle=FLE_MM):
+    try:
+        return register(fixed, moving, fle).outliers
+    except RegistrationError:
+        return None
+
+
+def registration_faults(rng) -> dict[str, float]:
+    res = {}
+    good = [_outcome(*_sets(rng)) for _ in range(TRIALS)]
+    res["good: refused"] = float(np.mean([g is None for g in good]))
+    res["good: a fiducial excluded"] = float(np.mean([bool(g) for g in good if g is not None]))
+    hits = []
+    for _ in range(TRIALS):
+        fixed, moving = _sets(rng)
+        i, j = rng.choice(len(PLATE), 2, replace=False)
+        moving[f"F{i}"], moving[f"F{j}"] = moving[f"F{j}"], moving[f"F{i}"]
+        hits.append(_outcome(fixed, moving) is None)
+    res["swapped names"] = float(np.mean(hits))
+    hits = []
+    for _ in range(TRIALS):
+        plate = np.column_stack([rng.uniform(-60, 60, 8), rng.uniform(-40, 40, 8), np.zeros(8)])
+        fixed, moving = _sets(rng, plate)
+        mirrored = {n: p * np.array([1.0, 1.0, -1.0]) for n, p in fixed.items()}
+        hits.append(_outcome(mirrored, moving) is None)
+    res["mirrored coplanar set"] = float(np.mean(hits))
+    for mm in (2.0, 4.0):
+        hits = []
+        for _ in range(TRIALS):
+            fixed, moving = _sets(rng)
+            k = int(rng.integers(len(PLATE)))
+            d = rng.normal(size=3)
+            moving[f"F{k}"] = moving[f"F{k}"] + mm * d / np.linalg.norm(d)
+            out = _outcome(fixed, moving)
+            hits.append(out is None or out == [f"F{k}"])
+        res[f"{mm:.0f} mm outlier (excluded by name, or refused)"] = float(np.mean(hits))
+    hits = [_outcome(*_sets(rng, fle=8 * FLE_MM)) is None for _ in range(TRIALS)]
+    res["FLE 8x the stated"] = float(np.mean(hits))
+    return res
+
+
+def surveillance(rng, limit_mm: float = 1.0) -> dict[str, float]:
+    """The check point re-measured with the pointer (FLE) after a bump of the reference."""
+    res = {}
+    for bump in (0.0, 0.5, 1.0, 2.0):
+        alarms = []
+        for _ in range(TRIALS):
+            d = rng.normal(size=3)
+            at_reg = rng.normal(0, FLE_MM / np.sqrt(3), 3)
+            now = bump * d / np.linalg.norm(d) + rng.normal(0, FLE_MM / np.sqrt(3), 3)
+            alarms.append(np.linalg.norm(now - at_reg) > limit_mm)
+        res[f"bumped reference {bump:.1f} mm"] = float(np.mean(alarms))
+    return res
+
+
+def tool_errors(rng, limit_mm: float = 0.75) -> tuple[dict[str, float], np.ndarray]:
+    """Pivot accuracy over 200 pointers, and the tube check against a wrong calibration."""
+    tip_errors, alarms = [], {"good": [], "1 mm": [], "1 deg": []}
+    robot_geometry = np.array(ROBOT_MARKERS_MM)
+    for _ in range(TRIALS):
+        tracker = TrackerErrorModel.sample(rng)
+        where = [*rng.uniform(-150, 150, 2), rng.uniform(1200, 1700)]
+        T_rm = pose_to_matrix(np.array([*where, *rng.uniform(-0.5, 0.5, 2), rng.uniform(-3, 3)]))
+        T_rmg = pose_to_matrix(np.array([-40.0, 10.0, 120.0, 0.1, -0.2, 0.3]))
+        pivot = simulate_pivot(tracker, rng, T_rm[:3, 3] + rng.uniform(-60, 60, 3))
+        tip_errors.append(np.linalg.norm(pivot.tip_mm - POINTER_TIP_MM))
+        tube = simulate_tube(tracker, rng, T_rm, T_rmg, pivot.tip_mm)
+        wrong = {
+            "good": tube.T_robot_marker_guide,
+            "1 mm": tube.T_robot_marker_guide @ pose_to_matrix(np.array([1.0, 0, 0, 0, 0, 0])),
+            # 1 deg about a point 40 mm up the tube: the tip moves 0.7 mm sideways
+            "1 deg": tube.T_robot_marker_guide
+            @ pose_to_matrix(np.array([0, 0.7, 0, 0, 0, np.deg2rad(1.0)])),
+        }
+        # The check: the pointer slid down the real tube again, through the same tracker.
+        pts, rms = [], []
+        for depth in np.linspace(-40.0, 0.0, 6):
+            T_tg = T_rm @ T_rmg
+            R = T_tg[:3, :3] @ pose_to_matrix(np.array([0, 0, 0, -np.pi / 2, 0, 0]))[:3, :3]
+            Tp = np.eye(4)
+            Tp[:3, :3] = R
+            Tp[:3, 3] = T_tg[:3, 3] + depth * T_tg[:3, 2] - R @ POINTER_TIP_MM
+            pts.append(tracker.pose(Tp, POINTER_MARKERS_MM, rng, 10))
+            rms.append(tracker.pose(T_rm, robot_geometry, rng, 10))
+        for name, T in wrong.items():
+            err = tube_check_error(pivot.tip_mm, np.array(pts), np.array(rms), T)
+            alarms[name].append(err > limit_mm)
+    res = {
+        "tool calibration correct: tube check alarms": float(np.mean(alarms["good"])),
+        "tool calibration 1 mm off": float(np.mean(alarms["1 mm"])),
+        "tool calibration 1 deg off": float(np.mean(alarms["1 deg"])),
+    }
+    return res, np.array(tip_errors)
+
+
+def run() -> dict[str, float]:
+    rng = np.random.default_rng(2026)
+    res = registration_faults(rng)
+    res |= surveillance(rng)
+    tools, tips = tool_errors(rng)
+    res |= tools
+    res["pivot_tip_median_mm"] = float(np.median(tips))
+    res["pivot_tip_p95_mm"] = float(np.percentile(tips, 95))
+    rows = []
+    for name, v in res.items():
+        if name.startswith("pivot"):
+            continue
+        good = name.startswith("good") or "correct" in name or "0.0 mm" in name
+        rows.append((name, f"{100 * v:.1f} %", "false alarms" if good else "detected", ""))
+    rows.append(
+        (
+            "pivot calibration tip error, 200 simulated pointers",
+            f"median {res['pivot_tip_median_mm']:.3f} mm, p95 {res['pivot_tip_p95_mm']:.3f} mm",
+            "60 poses, Vega-class tracker",
+            "",
+        )
+    )
+    print_table(f"Safety: fault detection over {TRIALS} trials each (issue 10)", rows)
+    return res
+
+
+if __name__ == "__main__":
+    run()

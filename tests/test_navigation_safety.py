@@ -1,0 +1,376 @@
+"""Registration, tool calibration and guidance that cannot go wrong silently (issue 10)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from navigation.files import (
+    read_ndi_poses,
+    read_tool_file,
+    write_ndi_poses,
+    write_pointer,
+    write_points,
+    write_tool,
+    write_tracked,
+)
+from navigation.guidance import goal_guide_ct
+from navigation.registration import RegistrationError, fre_bound, register
+from navigation.screws import load_plan
+from navigation.tool_calibration import pivot_calibration, tube_calibration
+from phantoms.as_built import make_as_built
+from phantoms.error_sources import ErrorSources, TrackerErrorModel
+from phantoms.markers import ROBOT_MARKERS_MM
+from phantoms.surgical_scene import place_robot_over
+from phantoms.tool_sim import POINTER_MARKERS_MM, POINTER_TIP_MM, simulate_pivot
+from robot.errors import InputError
+from robot.io import save_robot
+from robot.transforms import pose_to_matrix, transform_points
+from workflow.cli import main
+
+FID = np.array(
+    [
+        [62, -30, -80],
+        [-62, -4, -74],
+        [62, -4, -27],
+        [-62, 20, -21],
+        [62, -18, 27],
+        [-62, -30, 33],
+        [62, 20, 80],
+        [-62, -18, 86.0],
+    ]
+)
+T_REF_CT = pose_to_matrix(np.array([10.0, -20.0, 30.0, 0.3, -0.2, 0.4]))
+
+
+def sets(rng, fle=0.25, points=FID):
+    """Named fiducials in ct and as localised in ref, both with half the FLE's variance."""
+    s = fle / np.sqrt(3) / np.sqrt(2)
+    fixed = {f"F{k}": p + rng.normal(0, s, 3) for k, p in enumerate(points)}
+    moving = {
+        f"F{k}": transform_points(T_REF_CT, p[None])[0] + rng.normal(0, s, 3)
+        for k, p in enumerate(points)
+    }
+    return fixed, moving
+
+
+def test_swapped_names_are_found_and_named(tmp_path, capsys):
+    fixed, moving = sets(np.random.default_rng(0))
+    moving["F2"], moving["F5"] = moving["F5"], moving["F2"]
+    with pytest.raises(RegistrationError, match="F2 and F5 look swapped"):
+        register(fixed, moving, 0.25)
+    write_points(tmp_path / "ct.csv", fixed)
+    write_points(tmp_path / "ref.csv", moving)
+    out = tmp_path / "reg.json"
+    args = ["register", "--fixed", str(tmp_path / "ct.csv"), "--moving", str(tmp_path / "ref.csv")]
+    assert main([*args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "F2 and F5" in err and len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_a_coplanar_mirrored_set_is_refused():
+    rng = np.random.default_rng(1)
+    plate = np.column_stack([rng.uniform(-60, 60, 8), rng.uniform(-40, 40, 8), np.zeros(8)])
+    fixed, moving = sets(rng, points=plate)
+    # A reversed slice order mirrors the CT; on a plate the mirror fits as well as the truth.
+    mirrored = {n: p * np.array([1.0, 1.0, -1.0]) for n, p in fixed.items()}
+    for f in (fixed, mirrored):
+        with pytest.raises(RegistrationError, match="nearly coplanar"):
+            register(f, moving, 0.25)
+    # Spread off the plane by 5 mm, the same set registers.
+    raised = plate + np.column_stack([np.zeros((8, 2)), rng.choice([-5.0, 5.0], 8)])
+    fixed, moving = sets(rng, points=raised)
+    assert register(fixed, moving, 0.25).planarity_mm > 4.0
+
+
+@pytest.mark.parametrize("offset_mm", [2.0, 4.0])
+def test_an_outlier_is_excluded_and_named(offset_mm):
+    fixed, moving = sets(np.random.default_rng(2))
+    moving["F3"] = moving["F3"] + np.array([offset_mm, 0.0, 0.0])
+    reg = register(fixed, moving, 0.25, {"t": np.array([0.0, 0.0, 0.0])})
+    assert reg.outliers == ["F3"] and "F3" in reg.warnings[0]
+    assert reg.fre_mm < fre_bound(0.25, 7)
+    data = reg.to_dict()
+    assert data["excluded"] == ["F3"]
+    # Without F3 the transform is the truth to the FLE's level at the target.
+    assert np.linalg.norm(reg.T_moving_fixed[:3, 3] - T_REF_CT[:3, 3]) < 0.5
+    # With only four fiducials, excluding one would leave three: refused.
+    four = {k: fixed[k] for k in ("F0", "F3", "F6", "F7")}
+    with pytest.raises(RegistrationError, match="leaves 3 < 4"):
+        register(four, {k: moving[k] for k in four}, 0.25)
+
+
+def test_fre_beyond_the_stated_fle_is_refused():
+    fixed, moving = sets(np.random.default_rng(3), fle=2.0)  # 8x the stated FLE
+    with pytest.raises(RegistrationError, match=r"exceeds .* the bound for FLE 0.25"):
+        register(fixed, moving, 0.25)
+
+
+def test_good_sets_are_not_refused():
+    rng = np.random.default_rng(4)
+    refused = 0
+    for _ in range(300):
+        fixed, moving = sets(rng)
+        try:
+            register(fixed, moving, 0.25)
+        except RegistrationError:
+            refused += 1
+    # Each statistical check refuses good data with p < 0.001; a handful of checks in all.
+    assert refused <= 3
+
+
+def test_fre_bound_is_the_chi_square_quantile():
+    rng = np.random.default_rng(5)
+    from navigation.rigid import rigid_fit
+
+    fres = []
+    for _ in range(4000):
+        noisy = FID + rng.normal(0, 0.25 / np.sqrt(3), FID.shape)
+        fres.append(rigid_fit(FID, noisy).rms_mm)
+    # The 99th percentile of simulated FREs matches chi2 at p = 0.01 (to 3 %).
+    assert np.percentile(fres, 99) == pytest.approx(fre_bound(0.25, 8, p=0.01), rel=0.03)
+
+
+def _pivot_file(tmp_path, poses, name="pivot.csv"):
+    return write_ndi_poses(tmp_path / name, poses)
+
+
+def test_pivot_calibration_finds_the_tip(tmp_path, capsys):
+    rng = np.random.default_rng(6)
+    tracker = TrackerErrorModel.sample(rng)
+    pivot = simulate_pivot(tracker, rng, np.array([30.0, -20.0, 1300.0]))
+    assert np.linalg.norm(pivot.tip_mm - POINTER_TIP_MM) < 0.5  # mm
+    assert pivot.rms_mm < 0.3 and pivot.spread_deg[1] > 10.0
+    # The same poses through the file and the command.
+    poses = []
+    for _ in range(40):
+        R = pose_to_matrix(np.array([0, 0, 0, *rng.uniform(-0.5, 0.5, 3)]))[:3, :3]
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = np.array([5.0, 6.0, 900.0]) - R @ POINTER_TIP_MM
+        poses.append(T)
+    path = _pivot_file(tmp_path, np.array(poses))
+    out = tmp_path / "pointer.json"
+    assert main(["calibrate-tool", "--pivot", str(path), "--out", str(out)]) == 0
+    data = json.loads(out.read_text())
+    np.testing.assert_allclose(data["tip_mm"], POINTER_TIP_MM, atol=1e-4)
+    np.testing.assert_allclose(data["pivot_mm"], [5.0, 6.0, 900.0], atol=1e-4)
+    assert data["rms_mm"] < 1e-4 and data["tool"] == "pointer"
+
+
+def test_pivot_bad_inputs(tmp_path, capsys):
+    rng = np.random.default_rng(7)
+    poses = np.array(
+        [pose_to_matrix(np.array([0, 0, 900, *rng.uniform(-0.5, 0.5, 3)])) for _ in range(20)]
+    )
+    good = _pivot_file(tmp_path, poses).read_text().splitlines()
+    cases = {
+        "nan": [good[0], good[1].rsplit(",", 1)[0] + ",nan", *good[2:]],
+        "few": good[:5],
+        "quaternion": [good[0], "1,0.9,0.1,0.0,0.0,1,2,3", *good[2:]],
+    }
+    words = {"nan": "finite number", "few": "at least 10", "quaternion": "unit quaternion"}
+    for name, lines in cases.items():
+        path = tmp_path / f"{name}.csv"
+        path.write_text("\n".join(lines) + "\n")
+        out = tmp_path / f"{name}.json"
+        assert main(["calibrate-tool", "--pivot", str(path), "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert words[name] in err and len(err.strip().splitlines()) == 1 and not out.exists()
+    still = np.array([pose_to_matrix(np.array([0, 0, 900, 0.01 * k, 0, 0])) for k in range(20)])
+    with pytest.raises(InputError, match="pivot it further"):
+        pivot_calibration(still)
+    assert read_ndi_poses(_pivot_file(tmp_path, poses, "ok.csv"))[2].shape == (20, 4, 4)
+
+
+def test_tube_calibration_command_and_tool_axis_check(tmp_path, capsys):
+    rng = np.random.default_rng(8)
+    T_tracker_rm = pose_to_matrix(np.array([20.0, -40.0, 1250.0, 0.2, -0.3, 2.5]))
+    T_rm_guide = pose_to_matrix(np.array([-30.0, 15.0, 110.0, 0.1, 0.2, -0.1]))
+    tracker = TrackerErrorModel.sample(rng, ErrorSources())
+    from phantoms.tool_sim import simulate_tube
+
+    tube = simulate_tube(tracker, rng, T_tracker_rm, T_rm_guide, POINTER_TIP_MM)
+    T = tube.T_robot_marker_guide
+    assert np.linalg.norm(T[:3, 3] - T_rm_guide[:3, 3]) < 0.5
+    assert np.degrees(np.arccos(T[:3, 2] @ T_rm_guide[:3, 2])) < 0.5
+    np.testing.assert_allclose(T[:3, 0], T_rm_guide[:3, 0], atol=0.02)  # the design's roll
+    # Through files: the pointer slid down the tube, both tools per frame.
+    rows, tools, frames = [], [], []
+    for k, depth in enumerate(np.linspace(-40.0, 0.0, 8)):
+        tip = (T_tracker_rm @ T_rm_guide)[:3, 3] + depth * (T_tracker_rm @ T_rm_guide)[:3, 2]
+        R = (T_tracker_rm @ T_rm_guide)[:3, :3] @ pose_to_matrix(
+            np.array([0, 0, 0, -np.pi / 2, 0, 0])
+        )[:3, :3]
+        Tp = np.eye(4)
+        Tp[:3, :3] = R
+        Tp[:3, 3] = tip - R @ POINTER_TIP_MM
+        rows += [Tp, T_tracker_rm]
+        tools += ["pointer", "robot_marker"]
+        frames += [k + 1, k + 1]
+    poses = write_ndi_poses(tmp_path / "tube.csv", np.array(rows), tools, frames)
+    write_pointer(tmp_path / "pointer.json", {"tip_mm": POINTER_TIP_MM.tolist()})
+    write_tool(tmp_path / "design.json", T_rm_guide)
+    out = tmp_path / "tool.json"
+    args = ["calibrate-tool", "--tube", str(poses), "--pointer", str(tmp_path / "pointer.json")]
+    assert main([*args, "--design", str(tmp_path / "design.json"), "--out", str(out)]) == 0
+    T_read, failed = read_tool_file(out)
+    np.testing.assert_allclose(T_read, T_rm_guide, atol=1e-4)
+    assert not failed
+    bad = json.loads(out.read_text())
+    bad["axis"] = [0.0, 0.0, 2.0]
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    with pytest.raises(InputError, match="axis: expected a unit vector"):
+        read_tool_file(tmp_path / "bad.json")
+    # Too short a slide along the tube is refused: the same poses squeezed into 3 mm.
+    pointers = np.array(rows[0::2])
+    squeezed = pointers.copy()
+    axis = (T_tracker_rm @ T_rm_guide)[:3, 2]
+    depths = np.linspace(-40.0, 0.0, 8)
+    squeezed[:, :3, 3] -= (depths - depths / 13.0)[:, None] * axis
+    with pytest.raises(InputError, match="slide the pointer further"):
+        tube_calibration(POINTER_TIP_MM, squeezed, np.array(rows[1::2]), "t")
+
+
+@pytest.fixture()
+def guide_files(phantom_dir, robot, tmp_path):
+    out, _ = phantom_dir
+    assert (
+        main(
+            [
+                "plan",
+                "--mesh",
+                str(out / "L4_outer.stl"),
+                "--auto",
+                "--out",
+                str(tmp_path / "plan.json"),
+            ]
+        )
+        == 0
+    )
+    traj = load_plan(tmp_path / "plan.json")[0]
+    T_tracker_ref = pose_to_matrix(np.array([20, 40, 1500, 0.1, 0.2, 2.9]))
+    start = goal_guide_ct(traj, 20.0) @ pose_to_matrix(np.array([4, -3, -6, 0.04, 0.05, 0.2]))
+    scene = place_robot_over(robot, make_as_built(robot, 9), start, T_tracker_ref, T_REF_CT)
+    now = scene.tracked(np.zeros(6), np.random.default_rng(0))
+    write_tracked(tmp_path / "now.json", now.T_tracker_ref, now.T_tracker_robot_marker)
+    write_tool(tmp_path / "tool.json", scene.T_robot_marker_guide)
+    save_robot(robot, tmp_path / "robot.json")
+    # Registration with a bone-fixed check point CP.
+    fixed, moving = sets(np.random.default_rng(9))
+    cp_ct = np.array([5.0, 10.0, -20.0])
+    fixed["CP"], moving["CP"] = cp_ct, transform_points(T_REF_CT, cp_ct[None])[0]
+    write_points(tmp_path / "ct.csv", fixed)
+    write_points(tmp_path / "ref.csv", moving)
+    reg = ["register", "--fixed", str(tmp_path / "ct.csv"), "--moving", str(tmp_path / "ref.csv")]
+    assert main([*reg, "--check-point", "CP", "--out", str(tmp_path / "reg.json")]) == 0
+    base = [
+        "guide",
+        "--robot",
+        str(tmp_path / "robot.json"),
+        "--plan",
+        str(tmp_path / "plan.json"),
+        "--registration",
+        str(tmp_path / "reg.json"),
+        "--tracking",
+        str(tmp_path / "now.json"),
+        "--tool",
+        str(tmp_path / "tool.json"),
+        "--legs",
+        "0,0,0,0,0,0",
+    ]
+    return tmp_path, base, moving["CP"]
+
+
+def test_a_bumped_reference_stops_guidance(guide_files, capsys):
+    tmp_path, base, cp_ref = guide_files
+    out = tmp_path / "cmd.json"
+    assert main([*base, "--out", str(out)]) == 3  # the check point must be re-measured
+    assert "re-measure" in capsys.readouterr().err and not out.exists()
+    for shift, code in ((0.4, 0), (2.0, 3)):
+        write_points(tmp_path / "cp.csv", {"CP": cp_ref + np.array([shift, 0.0, 0.0])})
+        rc = main([*base, "--check-measured", str(tmp_path / "cp.csv"), "--out", str(out)])
+        assert rc == code
+        if code == 3:
+            err = capsys.readouterr().err
+            assert "moved 2.00 mm" in err and "re-register" in err and not out.exists()
+        else:
+            assert json.loads(out.read_text())["reference_check"]["shift_mm"][
+                "CP"
+            ] == pytest.approx(0.4)
+            out.unlink()
+
+
+def test_guide_refuses_an_input_with_a_failed_check(guide_files, capsys):
+    tmp_path, base, cp_ref = guide_files
+    tool = json.loads((tmp_path / "tool.json").read_text())
+    tool["checks"] = [{"name": "tube axis fit", "passed": False}]
+    (tmp_path / "tool.json").write_text(json.dumps(tool))
+    write_points(tmp_path / "cp.csv", {"CP": cp_ref})
+    out = tmp_path / "cmd.json"
+    assert main([*base, "--check-measured", str(tmp_path / "cp.csv"), "--out", str(out)]) == 3
+    err = capsys.readouterr().err
+    assert "tube axis fit" in err and not out.exists()
+
+
+def test_tracker_model_matches_the_data_sheet():
+    rng = np.random.default_rng(10)
+    pts = rng.uniform([-400, -300, 900], [400, 300, 2000], (20000, 3))
+    errors = []
+    for _ in range(5):
+        tracker = TrackerErrorModel.sample(rng)
+        errors.append(np.linalg.norm(tracker.seen(pts, rng, 1) - pts, axis=1))
+    e = np.concatenate(errors)
+    assert np.sqrt(np.mean(e**2)) == pytest.approx(0.12, abs=0.015)  # Polaris Vega: 0.12 RMS
+    assert np.percentile(e, 95) == pytest.approx(0.20, abs=0.03)  # 0.20 mm at 95 %
+    # Averaging removes only the jitter: the systematic part stays.
+    tracker = TrackerErrorModel.sample(rng)
+    many = np.linalg.norm(tracker.seen(pts, rng, 1000) - pts, axis=1)
+    assert np.sqrt(np.mean(many**2)) == pytest.approx(0.10, abs=0.02)
+    # A rigid body's pose error is mostly the field's local translation.
+    T = pose_to_matrix(np.array([0, 0, 1400, 0.1, 0.2, 0.3]))
+    geometry = np.array(ROBOT_MARKERS_MM)
+    shifts = [tracker.pose(T, geometry, rng, 10)[:3, 3] - T[:3, 3] for _ in range(20)]
+    assert np.std(shifts, axis=0).max() < np.abs(np.mean(shifts, axis=0)).max() + 0.05
+    assert POINTER_MARKERS_MM.shape == (4, 3)
+
+
+def test_guide_rechecks_the_tube_calibration(guide_files, capsys):
+    tmp_path, base, cp_ref = guide_files
+    T_rmg = read_tool_file(tmp_path / "tool.json")[0]
+    T_tracker_rm = np.array(
+        json.loads((tmp_path / "now.json").read_text())["T_tracker_robot_marker"]
+    )
+    T_tg = T_tracker_rm @ T_rmg
+    rows, tools, frames = [], [], []
+    R = T_tg[:3, :3] @ pose_to_matrix(np.array([0, 0, 0, -np.pi / 2, 0, 0]))[:3, :3]
+    for k, depth in enumerate(np.linspace(-30.0, 0.0, 6)):
+        Tp = np.eye(4)
+        Tp[:3, :3] = R
+        Tp[:3, 3] = T_tg[:3, 3] + depth * T_tg[:3, 2] - R @ POINTER_TIP_MM
+        rows += [Tp, T_tracker_rm]
+        tools += ["pointer", "robot_marker"]
+        frames += [k + 1, k + 1]
+    write_ndi_poses(tmp_path / "check.csv", np.array(rows), tools, frames)
+    write_pointer(tmp_path / "pointer.json", {"tip_mm": POINTER_TIP_MM.tolist()})
+    write_points(tmp_path / "cp.csv", {"CP": cp_ref})
+    args = [
+        *base,
+        "--check-measured",
+        str(tmp_path / "cp.csv"),
+        "--tube-check",
+        str(tmp_path / "check.csv"),
+        "--pointer",
+        str(tmp_path / "pointer.json"),
+    ]
+    out = tmp_path / "cmd.json"
+    assert main([*args, "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["tool_check"]["error_mm"] < 1e-6
+    out.unlink()
+    # A tube calibration 1 mm off is caught before any motion.
+    write_tool(tmp_path / "tool.json", T_rmg @ pose_to_matrix(np.array([1.0, 0, 0, 0, 0, 0])))
+    assert main([*args, "--out", str(out)]) == 3
+    err = capsys.readouterr().err
+    assert "off by 1.00 mm" in err and "calibrate the tube" in err and not out.exists()
