@@ -43,6 +43,7 @@ from navigation.screws import Catalogue, Screw, Trajectory, load_catalogue
 from navigation.vertebra_frame import OrientationError, VertebraFrame, find_frame
 from robot.errors import SpineNavError
 
+PLANNER_VERSION = 2  # bump when plans change: cached plans are keyed by it
 GRID_MM = 1.0
 PROBE_RADIUS_MM = 2.0  # the fan's screw radius; a wall's margin shrinks 1:1 with the radius
 STATION_MM = 0.5

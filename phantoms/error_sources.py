@@ -1,8 +1,9 @@
 """Every simulated error source of the operating room, each with its value and its source.
 
 The study and the demo read one :class:`ErrorSources`; the report prints it
-(:meth:`ErrorSources.table`). The optical tracker's error is a :class:`TrackerErrorModel`:
-a real tracker's error is mostly systematic (a smooth, position-dependent field fixed for a
+(:meth:`ErrorSources.table`). Not modelled yet: the segmentation error of the planned
+bone surface (plans are made on the true cortex). The optical tracker's error is a
+:class:`TrackerErrorModel`: a real tracker's error is mostly systematic (a smooth, position-dependent field fixed for a
 set-up: the camera calibration's residual over the measurement volume) plus random jitter, so
 averaging frames removes only the jitter.
 """
@@ -42,8 +43,6 @@ class ErrorSources:
     ct_voxel_mm : float
         CT voxel size; the fiducial's CT localisation error is voxel/sqrt(12) per axis
         (uniform quantisation), 0.25 mm RMS in 3D at 0.5 mm voxels.
-    segmentation_mm : float
-        RMS error of the segmented bone surface (CT at 0.5 mm voxels; half a voxel).
     skiving_mm_per_10deg : float
         Lateral slip of the drill tip at entry per 10 deg of cortex slope (drill skiving on
         sloped cortex; about 1 mm on 40 deg slopes, as reported for robot-guided drilling).
@@ -60,7 +59,6 @@ class ErrorSources:
     frames: int = 10
     pointer_fle_mm: float = 0.25
     ct_voxel_mm: float = 0.5
-    segmentation_mm: float = 0.25
     skiving_mm_per_10deg: float = 0.25
     tool_pivot_frames: int = 60
     tool_tube_frames: int = 12
@@ -91,7 +89,6 @@ SOURCES = {
     "frames": "frames averaged per tracked pose (10 at 60 Hz)",
     "pointer_fle_mm": "tracked-pointer fiducial localisation, Polaris Vicra class (DESIGN 8)",
     "ct_voxel_mm": "CT voxel; fiducial CT localisation voxel/sqrt(12) per axis",
-    "segmentation_mm": "segmented bone surface error, half a 0.5 mm voxel",
     "skiving_mm_per_10deg": "drill skiving on sloped cortex, ~1 mm at 40 deg",
     "tool_pivot_frames": "frames of the pointer's pivot calibration",
     "tool_tube_frames": "frames of the guide-tube calibration (pointer slid down the tube)",
@@ -148,3 +145,22 @@ class TrackerErrorModel:
         """A tracked pose: the body's markers as seen, the pose re-fitted (mm)."""
         seen = self.seen(transform_points(T_tracker_body, geometry), rng, frames)
         return rigid_fit(geometry, seen).T
+
+
+def skived_entry(
+    scene, entry_ct: np.ndarray, axis_ct: np.ndarray, sources: ErrorSources
+) -> np.ndarray:
+    """Where the drill really enters: on cortex sloped against the drill, the tip slides
+    downhill before it bites, ``skiving_mm_per_10deg`` per 10 deg of slope (open3d's closest
+    point and its triangle's normal give the slope at the entry)."""
+    import open3d as o3d
+
+    hit = scene.compute_closest_points(o3d.core.Tensor(np.asarray(entry_ct, np.float32)[None]))
+    normal = hit["primitive_normals"].numpy()[0].astype(float)
+    d = np.asarray(axis_ct, float)
+    slope = float(np.degrees(np.arccos(np.clip(abs(normal @ d), -1.0, 1.0))))
+    downhill = normal - (normal @ d) * d  # across the drill, along the surface's tilt
+    n = np.linalg.norm(downhill)
+    if n < 1e-9:
+        return np.asarray(entry_ct, float)
+    return entry_ct + sources.skiving_mm_per_10deg * slope / 10.0 * downhill / n

@@ -30,7 +30,7 @@ from navigation.screws import save_plan
 from navigation.slicer import save_markups
 from navigation.stereo import default_rig
 from navigation.tracking import track_frame
-from phantoms.error_sources import ErrorSources, TrackerErrorModel
+from phantoms.error_sources import ErrorSources, TrackerErrorModel, skived_entry
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM, SPHERE_DIAMETER_MM
 from phantoms.optical_tracker import render_stereo
 from phantoms.surgical_scene import place_robot_over, tracker_over_patient
@@ -213,6 +213,7 @@ def run_demo(args: argparse.Namespace) -> int:
             rows.append(row)
             continue
         entry, axis = achieved_screw(scene, fix.q_mm, rng)
+        entry = skived_entry(case.scenes[level], entry, axis, sources)
         entry_error, tip_error, angle_error, m = grade_screw(case, level, traj, entry, axis)
         row.update(
             status="placed",

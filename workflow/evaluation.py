@@ -33,7 +33,7 @@ from navigation.guidance import DEFAULT_STANDOFF_MM, TrackedScene, command_for, 
 from navigation.margins import screw_margins
 from navigation.registration import Registration, register
 from navigation.screws import Trajectory
-from phantoms.error_sources import ErrorSources, TrackerErrorModel
+from phantoms.error_sources import ErrorSources, TrackerErrorModel, skived_entry
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM
 from phantoms.surgical_scene import SurgicalScene, place_robot_over, tracker_over_patient
 from phantoms.tool_sim import calibrate_tools
@@ -168,7 +168,7 @@ def place(
         seen = tracked(scene, q, tracker, frames, rng)
         q = command_for(model, q, seen, T_ref_ct_est, T_rmg, traj, DEFAULT_STANDOFF_MM).q_mm
     entry, axis = achieved_screw(scene, q, rng)
-    return entry, axis, cmd.solution.T_home_platform
+    return entry, axis, cmd.solution.T_home_platform, q
 
 
 def grade_screw(
@@ -223,7 +223,7 @@ def run_trial(
         for arm in ARMS:
             model = nominal if arm == "nominal" else robot.calibrated
             try:
-                entry, axis, T_cmd = place(
+                entry, axis, T_cmd, _ = place(
                     scene,
                     model,
                     traj,
@@ -250,6 +250,7 @@ def run_trial(
                     )
                 )
                 continue
+            entry = skived_entry(case.scenes[level], entry, axis, sources)
             e, t, a, m = grade_screw(case, level, traj, entry, axis)
             tilt = float(np.rad2deg(rotation_angle(T_cmd[:3, :3])))
             out.append(

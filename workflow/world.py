@@ -19,7 +19,7 @@ from calibration.data import read_measurements, read_poses, write_measurements, 
 from calibration.identify import identify_lm
 from calibration.pipeline import build_data, tool_fixed
 from calibration.poses import optimal_poses
-from navigation.autoplan import plan_vertebra
+from navigation.autoplan import PLANNER_VERSION, plan_vertebra
 from navigation.mesh_io import load_mesh, raycasting_scene
 from navigation.screws import Trajectory, load_plan, save_plan
 from phantoms.as_built import make_as_built
@@ -47,7 +47,9 @@ def phantom_case(
     seed: int, levels: tuple[str, ...] = LEVELS, folder: Path | None = None, progress=None
 ) -> PhantomCase:
     """A phantom and its automatic plans, built once per seed and cached."""
-    folder = folder or cache_dir() / f"phantom-{seed}-{levels[0]}-{levels[-1]}"
+    folder = folder or cache_dir() / (
+        f"phantom-{seed}-{levels[0]}-{levels[-1]}-planner{PLANNER_VERSION}"
+    )
     if not (folder / "truth.json").exists() or not (folder / "plan.json").exists():
         if progress:
             progress(f"building phantom (seed {seed}, {len(levels)} levels)")
