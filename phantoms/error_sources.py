@@ -1,11 +1,11 @@
 """Every simulated error source of the operating room, each with its value and its source.
 
 The study and the demo read one :class:`ErrorSources`; the report prints it
-(:meth:`ErrorSources.table`). Not modelled yet: the segmentation error of the planned
-bone surface (plans are made on the true cortex). The optical tracker's error is a
-:class:`TrackerErrorModel`: a real tracker's error is mostly systematic (a smooth, position-dependent field fixed for a
-set-up: the camera calibration's residual over the measurement volume) plus random jitter, so
-averaging frames removes only the jitter.
+(:meth:`ErrorSources.table`). Not modelled yet: the segmentation error of the planned bone
+surface (plans are made on the true cortex). The optical tracker's error is a
+:class:`TrackerErrorModel`: a real tracker's error is mostly systematic (a smooth,
+position-dependent field fixed for a set-up: the camera calibration's residual over the
+measurement volume) plus random jitter, so averaging frames removes only the jitter.
 """
 
 from __future__ import annotations
