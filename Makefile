@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv system-deps test lint format demo bench clean
+.PHONY: venv system-deps test-deps apt-packages test lint format demo bench clean
 
 venv: $(STAMP)
 
@@ -12,13 +12,21 @@ $(STAMP): pyproject.toml
 	@$(MAKE) --no-print-directory system-deps
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e ".[dev]"
+	@# setuptools' editable build says "Editable installation." every time: informational only.
+	PYTHONWARNINGS="ignore:Editable installation" $(BIN)/pip install --quiet -e ".[dev]"
 	@touch $(STAMP)
 
-# Debian packages: open3d needs libusb at run time; the review test renders in Chromium.
-SYSTEM_PACKAGES := libusb-1.0-0 chromium
+# Debian packages: running needs libusb (open3d); the tests also render in Chromium.
+RUN_PACKAGES := libusb-1.0-0
+TEST_PACKAGES := chromium
 system-deps:
-	@missing=""; for p in $(SYSTEM_PACKAGES); do \
+	@$(MAKE) --no-print-directory apt-packages PACKAGES="$(RUN_PACKAGES)"
+
+test-deps:
+	@$(MAKE) --no-print-directory apt-packages PACKAGES="$(TEST_PACKAGES)"
+
+apt-packages:
+	@missing=""; for p in $(PACKAGES); do \
 	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "ok installed" || missing="$$missing $$p"; \
 	done; \
 	if [ -n "$$missing" ]; then \
@@ -38,7 +46,7 @@ format: venv
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
-test: venv lint
+test: venv test-deps lint
 	$(BIN)/python -m pytest -q
 
 demo: venv

@@ -202,3 +202,21 @@ def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(demo):
     time.sleep(0.5)
     with pytest.raises(OSError):
         socket.create_connection(("127.0.0.1", port), timeout=2).close()
+
+
+def test_a_moved_demo_output_reviews_from_another_folder(demo, tmp_path, monkeypatch):
+    import shutil
+
+    moved = tmp_path / "copied" / "elsewhere"
+    shutil.copytree(demo, moved)
+    data = json.loads((moved / "review_data.json").read_text())
+    assert not Path(data["phantom_folder"]).is_absolute() and not Path(data["robot"]).is_absolute()
+    third = tmp_path / "third"
+    third.mkdir()
+    monkeypatch.chdir(third)
+    out = third / "review.html"
+    assert main(["review", "--data", str(moved / "review_data.json"), "--html", str(out)]) == 0
+    assert out.stat().st_size > 100_000
+    # The phantom part is small: decimated display meshes, not the full surfaces.
+    size = sum(p.stat().st_size for p in (moved / "phantom").iterdir())
+    assert size < 8_000_000

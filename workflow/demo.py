@@ -249,21 +249,26 @@ def run_demo(args: argparse.Namespace) -> int:
         )
     _write_screws(out / "screws.csv", rows)
     save_robot(_display_robot(nominal, as_built), out / "as_built_display.json")
+    from workflow.review import copy_for_review
+
+    copy_for_review(case.folder, out / "phantom", sorted({t.name.split()[0] for t in case.plans}))
+    # Paths relative to the review file itself: the output folder can be moved or shared.
     review_data = {
         "format": "review-data/1",
-        "phantom_folder": str(case.folder),
+        "phantom_folder": "phantom",
         "levels": sorted({t.name.split()[0] for t in case.plans}),
-        "robot": str(out / "as_built_display.json"),
+        "robot": "as_built_display.json",
         "screws": review,
     }
     write_json(out / "review_data.json", review_data)
     progress("review: meshcat scenes (static HTML)")
-    from workflow.review import write_html
+    from workflow.review import load_review_data, write_html
 
-    write_html(review_data, out / "review.html")
+    resolved = load_review_data(out / "review_data.json")
+    write_html(resolved, out / "review.html")
     if review:
         write_html(
-            review_data,
+            resolved,
             out / f"review_{review[0]['name'].replace(' ', '_')}.html",
             review[0]["name"],
         )

@@ -133,7 +133,7 @@ def build_scene(vis, data: dict, screw: str | None = None, show_bone: bool = Tru
     vis = vis["review"]
     for level in levels:
         if show_bone:
-            v, f = _decimated(folder / f"{level}_outer.stl")
+            v, f = _decimated(_surface(folder, level))
             vis[f"spine/{level}"].set_object(
                 g.TriangularMeshGeometry(v, f),
                 g.MeshLambertMaterial(color=BONE, opacity=0.6, transparent=True),
@@ -183,11 +183,44 @@ def build_scene(vis, data: dict, screw: str | None = None, show_bone: bool = Tru
 
 
 def load_review_data(path: str | Path) -> dict:
+    """A ``review-data/1`` file, its ``phantom_folder`` and ``robot`` resolved against the
+    file's own folder when relative (so a moved or copied output still reviews)."""
+    path = Path(path)
     data = read_json(path, (FORMAT,))
     for key in ("phantom_folder", "levels", "screws", "robot"):
         if key not in data:
             raise InputError(str(path), key, "a value (the key is missing)")
+    for key in ("phantom_folder", "robot"):
+        p = Path(data[key])
+        data[key] = str(p if p.is_absolute() else path.resolve().parent / p)
+    folder = Path(data["phantom_folder"])
+    if not (folder / "truth.json").is_file():
+        raise InputError(str(path), "phantom_folder", "a folder with truth.json", str(folder))
     return data
+
+
+def copy_for_review(phantom: Path, folder: Path, levels: list[str]) -> None:
+    """What a review needs of a phantom, into ``folder``: its truth, the reference array and
+    each level's surface decimated for display (binary PLY, small)."""
+    import shutil
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in ("truth.json", "ref_geometry.json"):
+        shutil.copyfile(phantom / name, folder / name)
+    for level in levels:
+        v, f = _decimated(_surface(phantom, level))
+        mesh = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(v.astype(float)),
+            o3d.utility.Vector3iVector(f.astype(np.int32)),
+        )
+        tmp = folder / f".{level}_outer.ply.tmp.ply"
+        o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False)
+        tmp.replace(folder / f"{level}_outer.ply")
+
+
+def _surface(folder: Path, level: str) -> Path:
+    ply = folder / f"{level}_outer.ply"
+    return ply if ply.exists() else folder / f"{level}_outer.stl"
 
 
 @contextlib.contextmanager
