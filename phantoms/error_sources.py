@@ -1,8 +1,9 @@
 """Every simulated error source of the operating room, each with its value and its source.
 
 The study and the demo read one :class:`ErrorSources`; the report prints it
-(:meth:`ErrorSources.table`). Not modelled yet: the segmentation error of the planned bone
-surface (plans are made on the true cortex). The optical tracker's error is a
+(:meth:`ErrorSources.table`). Plans are made on a segmented surface (the true cortex moved
+along its normals by a smooth random field, :func:`segmented`) and graded on the true cortex.
+The optical tracker's error is a
 :class:`TrackerErrorModel`: a real tracker's error is mostly systematic (a smooth,
 position-dependent field fixed for a set-up: the camera calibration's residual over the
 measurement volume) plus random jitter, so averaging frames removes only the jitter.
@@ -20,6 +21,7 @@ from robot.transforms import transform_points
 # Field spatial scale: the systematic error changes over about half a metre of the volume.
 FIELD_WAVELENGTH_MM = 600.0
 FIELD_TERMS = 6
+SEGMENTATION_WAVELENGTH_MM = 20.0
 
 
 @dataclass(frozen=True)
@@ -37,12 +39,21 @@ class ErrorSources:
         repeatability); averaged over ``frames``.
     frames : int
         Frames averaged per tracked pose (10 at 60 Hz).
+    camera_rotation_deg, camera_focal_rel : float
+        The image pipeline's camera-calibration error: the real right camera turned by this
+        much from its calibrated pose, and both focal lengths off by this fraction, against
+        the model the tracking pipeline triangulates with (a factory calibration's residual
+        is of this order; together with the field it keeps the image pipeline near the data
+        sheet's 0.12 mm).
     pointer_fle_mm : float
         RMS localisation error of a fiducial touched with the tracked pointer (Polaris Vicra
         class, DESIGN section 8).
     ct_voxel_mm : float
         CT voxel size; the fiducial's CT localisation error is voxel/sqrt(12) per axis
         (uniform quantisation), 0.25 mm RMS in 3D at 0.5 mm voxels.
+    segmentation_mm : float
+        RMS error of the segmented bone surface the plan is made on (CT at 0.5 mm voxels: half
+        a voxel), varying over ``SEGMENTATION_WAVELENGTH_MM``.
     skiving_mm_per_10deg : float
         Lateral slip of the drill tip at entry per 10 deg of cortex slope (drill skiving on
         sloped cortex; about 1 mm on 40 deg slopes, as reported for robot-guided drilling).
@@ -57,8 +68,11 @@ class ErrorSources:
     tracker_systematic_mm: float = 0.10
     tracker_jitter_mm: float = 0.066
     frames: int = 10
+    camera_rotation_deg: float = 0.002
+    camera_focal_rel: float = 5e-5
     pointer_fle_mm: float = 0.25
     ct_voxel_mm: float = 0.5
+    segmentation_mm: float = 0.25
     skiving_mm_per_10deg: float = 0.25
     tool_pivot_frames: int = 60
     tool_tube_frames: int = 12
@@ -87,8 +101,11 @@ SOURCES = {
     "volume, with the jitter; systematic part of it",
     "tracker_jitter_mm": "Polaris Vega single-frame repeatability, ~0.07 mm RMS",
     "frames": "frames averaged per tracked pose (10 at 60 Hz)",
+    "camera_rotation_deg": "image pipeline: right camera's pose against its calibration",
+    "camera_focal_rel": "image pipeline: focal lengths against their calibration",
     "pointer_fle_mm": "tracked-pointer fiducial localisation, Polaris Vicra class (DESIGN 8)",
     "ct_voxel_mm": "CT voxel; fiducial CT localisation voxel/sqrt(12) per axis",
+    "segmentation_mm": "segmented bone surface error, half a 0.5 mm voxel",
     "skiving_mm_per_10deg": "drill skiving on sloped cortex, ~1 mm at 40 deg",
     "tool_pivot_frames": "frames of the pointer's pivot calibration",
     "tool_tube_frames": "frames of the guide-tube calibration (pointer slid down the tube)",
@@ -164,3 +181,45 @@ def skived_entry(
     if n < 1e-9:
         return np.asarray(entry_ct, float)
     return entry_ct + sources.skiving_mm_per_10deg * slope / 10.0 * downhill / n
+
+
+def segmented(mesh, rng: np.random.Generator, rms_mm: float):
+    """A segmentation of a bone surface: each vertex moved along its normal by a smooth random
+    field (plane waves of about ``SEGMENTATION_WAVELENGTH_MM``) of RMS ``rms_mm``; the
+    topology, so the closed surface, is kept."""
+    out = mesh.copy()
+    if rms_mm <= 0:
+        return out
+    k = rng.normal(size=(FIELD_TERMS, 3))
+    k *= (2 * np.pi / SEGMENTATION_WAVELENGTH_MM) / np.linalg.norm(k, axis=1, keepdims=True)
+    a = rng.normal(size=FIELD_TERMS)
+    a *= rms_mm / np.sqrt(np.sum(a**2) / 2.0)
+    v = np.asarray(mesh.vertices, float)
+    f = np.sin(v @ k.T + rng.uniform(0, 2 * np.pi, FIELD_TERMS)) @ a
+    out.vertices = v + f[:, None] * np.asarray(mesh.vertex_normals, float)
+    return out
+
+
+def miscalibrated(rig, rng: np.random.Generator, sources: ErrorSources):
+    """The real cameras of a rig whose model is ``rig``: the right camera turned by
+    ``camera_rotation_deg`` about a random axis, both focal lengths off by
+    ``camera_focal_rel`` (random signs). Render with this, triangulate with ``rig``."""
+    from dataclasses import replace
+
+    from robot.transforms import make_transform
+
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_rotvec(np.deg2rad(sources.camera_rotation_deg) * axis).as_matrix()
+
+    def focal(cam):
+        K = cam.K.copy()
+        K[0, 0] *= 1.0 + sources.camera_focal_rel * rng.choice([-1.0, 1.0])
+        K[1, 1] *= 1.0 + sources.camera_focal_rel * rng.choice([-1.0, 1.0])
+        return replace(cam, K=K)
+
+    right = focal(rig.right)
+    right = replace(right, T_camera_tracker=make_transform(R, np.zeros(3)) @ right.T_camera_tracker)
+    return replace(rig, left=focal(rig.left), right=right)

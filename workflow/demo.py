@@ -30,7 +30,7 @@ from navigation.screws import save_plan
 from navigation.slicer import save_markups
 from navigation.stereo import default_rig
 from navigation.tracking import track_frame
-from phantoms.error_sources import ErrorSources, TrackerErrorModel, skived_entry
+from phantoms.error_sources import ErrorSources, TrackerErrorModel, miscalibrated, skived_entry
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM, SPHERE_DIAMETER_MM
 from phantoms.optical_tracker import render_stereo
 from phantoms.surgical_scene import place_robot_over, tracker_over_patient
@@ -120,8 +120,11 @@ def calibration_section(out: Path, seed: int) -> tuple[dict, object, object]:
     return summary, outcome.robot, as_built
 
 
-def track(rig, scene, q: np.ndarray, rng, tracker: TrackerErrorModel) -> TrackedScene:
-    """Render both cameras' images of the two arrays and run the tracking pipeline; the
+def track(
+    rig, scene, q: np.ndarray, rng, tracker: TrackerErrorModel, real_rig=None
+) -> TrackedScene:
+    """Render both cameras' images of the two arrays (with the real, miscalibrated cameras
+    ``real_rig``) and run the tracking pipeline (with the calibrated model ``rig``); the
     spheres appear where the tracker's systematic error field puts them (the images' noise
     is the jitter)."""
     true = scene.tracked(q, rng)
@@ -132,7 +135,7 @@ def track(rig, scene, q: np.ndarray, rng, tracker: TrackerErrorModel) -> Tracked
         ]
     )
     pts = pts + tracker.systematic(pts)
-    left, right = render_stereo(rig, pts, SPHERE_DIAMETER_MM / 2, rng)
+    left, right = render_stereo(real_rig or rig, pts, SPHERE_DIAMETER_MM / 2, rng)
     result = track_frame(rig, left, right, GEOMETRIES)
     for name in GEOMETRIES:
         if name not in result.bodies:
@@ -167,6 +170,7 @@ def run_demo(args: argparse.Namespace) -> int:
     reg = register_trial(case, T_ref_ct, sources, rng, max_tre_mm=2.0)
     save_registration(reg, out / "registration.json")
     rig = default_rig()
+    real_rig = miscalibrated(rig, rng, sources)
     T_tracker_ref = (
         tracker_over_patient()
         @ pose_to_matrix(np.array([20, 0, -30, 0.1, 0.1, 0.1]))
@@ -190,19 +194,19 @@ def run_demo(args: argparse.Namespace) -> int:
             cmd = command_for(
                 calibrated,
                 q0,
-                track(rig, scene, q0, rng, tracker),
+                track(rig, scene, q0, rng, tracker, real_rig),
                 reg.T_moving_fixed,
                 T_rmg,
                 traj,
                 DEFAULT_STANDOFF_MM,
             )
-            seen = track(rig, scene, cmd.q_mm, rng, tracker)
+            seen = track(rig, scene, cmd.q_mm, rng, tracker, real_rig)
             first = measure_alignment(seen, reg.T_moving_fixed, T_rmg, traj, DEFAULT_STANDOFF_MM)
             fix = command_for(
                 calibrated, cmd.q_mm, seen, reg.T_moving_fixed, T_rmg, traj, DEFAULT_STANDOFF_MM
             )
             final = measure_alignment(
-                track(rig, scene, fix.q_mm, rng, tracker),
+                track(rig, scene, fix.q_mm, rng, tracker, real_rig),
                 reg.T_moving_fixed,
                 T_rmg,
                 traj,

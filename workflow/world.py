@@ -24,6 +24,7 @@ from navigation.mesh_io import load_mesh, raycasting_scene
 from navigation.screws import Trajectory, load_plan, save_plan
 from phantoms.as_built import make_as_built
 from phantoms.calibration_bench import run_bench
+from phantoms.error_sources import ErrorSources, segmented
 from phantoms.laser_tracker import random_placement
 from phantoms.spine import build_phantom, write_phantom
 from phantoms.vertebra import LEVELS
@@ -47,8 +48,9 @@ def phantom_case(
     seed: int, levels: tuple[str, ...] = LEVELS, folder: Path | None = None, progress=None
 ) -> PhantomCase:
     """A phantom and its automatic plans, built once per seed and cached."""
+    segmentation = ErrorSources().segmentation_mm
     folder = folder or cache_dir() / (
-        f"phantom-{seed}-{levels[0]}-{levels[-1]}-planner{PLANNER_VERSION}"
+        f"phantom-{seed}-{levels[0]}-{levels[-1]}-planner{PLANNER_VERSION}-seg{segmentation}"
     )
     if not (folder / "truth.json").exists() or not (folder / "plan.json").exists():
         if progress:
@@ -56,8 +58,11 @@ def phantom_case(
         folder.mkdir(parents=True, exist_ok=True)
         write_phantom(build_phantom(list(levels), seed), folder)
         plans = []
+        rng = np.random.default_rng(seed + 7919)
         for level in levels:
-            plans += plan_vertebra(load_mesh(folder / f"{level}_outer.stl"), level)
+            # Planned on the segmentation (with its error), graded later on the true cortex.
+            surface = segmented(load_mesh(folder / f"{level}_outer.stl"), rng, segmentation)
+            plans += plan_vertebra(surface, level)
         save_plan(plans, folder / "plan.json")
     truth = json.loads((folder / "truth.json").read_text())
     outer = {lvl: load_mesh(folder / f"{lvl}_outer.stl") for lvl in levels}
