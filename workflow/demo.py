@@ -360,6 +360,15 @@ def _write_report(out: Path, robot_info, cal, reg, rows, seconds) -> None:
         f"FRE {reg.fre_mm:.3f} mm over {len(reg.names)} fiducials; predicted TRE at the "
         f"screw tips up to {max(reg.targets.values()):.3f} mm.",
         "",
+        "## Simulated error sources",
+        "",
+        "| source | value | from |",
+        "|---|---|---|",
+        *[f"| `{n}` | {v} | {src} |" for n, v, src in ErrorSources().table()],
+        "",
+        "The tools were calibrated through the simulated tracker (pointer pivot, then the "
+        "pointer slid down the tube): `tool.json`.",
+        "",
         "## Screws (calibrated robot, one tracked correction)",
         "",
     ]
