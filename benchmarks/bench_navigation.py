@@ -18,24 +18,18 @@ from navigation.registration import predicted_tre
 from navigation.rigid import rigid_fit
 from navigation.stereo import default_rig
 from navigation.tracking import detect_blobs, match_stereo, track_frame, triangulate
-from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM, SPHERE_DIAMETER_MM
+from phantoms.markers import (
+    PLATE_FIDUCIALS_MM,
+    REF_MARKERS_MM,
+    ROBOT_MARKERS_MM,
+    SPHERE_DIAMETER_MM,
+)
 from phantoms.optical_tracker import render_stereo
 from phantoms.spine import build_phantom, write_phantom
 from robot.transforms import pose_to_matrix, transform_points
 
 LAYOUTS = {
-    "phantom plate (8)": np.array(
-        [
-            [62, -30, -80],
-            [-62, -4, -74],
-            [62, -4, -27],
-            [-62, 20, -21],
-            [62, -18, 27],
-            [-62, -30, 33],
-            [62, 20, 80],
-            [-62, -18, 86.0],
-        ]
-    ),
+    "phantom plate (8)": np.array(PLATE_FIDUCIALS_MM),
     "planar square (4)": np.array([[50, 0, 50], [-50, 0, 50], [-50, 0, -50], [50, 0, -50.0]]),
     "one-sided cluster (6)": np.array(
         [[60, 0, 0], [80, 10, 20], [70, -10, 40], [90, 5, -20], [65, 20, 10], [85, -15, -10.0]]

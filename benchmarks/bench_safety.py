@@ -14,24 +14,13 @@ from benchmarks.common import print_table
 from navigation.registration import RegistrationError, register
 from navigation.tool_calibration import tube_check_error
 from phantoms.error_sources import TrackerErrorModel
-from phantoms.markers import ROBOT_MARKERS_MM
+from phantoms.markers import PLATE_FIDUCIALS_MM, ROBOT_MARKERS_MM
 from phantoms.tool_sim import POINTER_MARKERS_MM, POINTER_TIP_MM, simulate_pivot, simulate_tube
 from robot.transforms import pose_to_matrix, transform_points
 
 TRIALS = 200
 FLE_MM = 0.25
-PLATE = np.array(
-    [
-        [62, -30, -80],
-        [-62, -4, -74],
-        [62, -4, -27],
-        [-62, 20, -21],
-        [62, -18, 27],
-        [-62, -30, 33],
-        [62, 20, 80],
-        [-62, -18, 86.0],
-    ]
-)
+PLATE = np.array(PLATE_FIDUCIALS_MM)
 
 
 def _sets(rng, points=PLATE, fle=FLE_MM):

@@ -17,6 +17,18 @@ REF_MARKERS_MM = ((0.0, 0.0, 0.0), (0.0, 28.59, 41.02), (0.0, 0.0, 88.0), (0.0, 
 # at least 4.4 mm away from the others and from every distance of the reference array.
 ROBOT_MARKERS_MM = ((0.0, 0.0, 0.0), (0.0, 0.0, 45.0), (0.0, -49.0, 129.0), (0.0, 28.0, 122.0))
 SPHERE_DIAMETER_MM = 11.5
+# Eight fiducials at four heights on two sides of a plate, like the phantom's plate: the layout
+# registration tests and benchmarks use (mm, ct).
+PLATE_FIDUCIALS_MM = (
+    (62.0, -30.0, -80.0),
+    (-62.0, -4.0, -74.0),
+    (62.0, -4.0, -27.0),
+    (-62.0, 20.0, -21.0),
+    (62.0, -18.0, 27.0),
+    (-62.0, -30.0, 33.0),
+    (62.0, 20.0, 80.0),
+    (-62.0, -18.0, 86.0),
+)
 GEOMETRY_FORMAT = "marker-geometry/1"
 
 

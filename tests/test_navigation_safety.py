@@ -22,7 +22,7 @@ from navigation.screws import load_plan
 from navigation.tool_calibration import pivot_calibration, tube_calibration
 from phantoms.as_built import make_as_built
 from phantoms.error_sources import ErrorSources, TrackerErrorModel
-from phantoms.markers import ROBOT_MARKERS_MM
+from phantoms.markers import PLATE_FIDUCIALS_MM, ROBOT_MARKERS_MM
 from phantoms.surgical_scene import place_robot_over
 from phantoms.tool_sim import POINTER_MARKERS_MM, POINTER_TIP_MM, simulate_pivot
 from robot.errors import InputError
@@ -30,18 +30,7 @@ from robot.io import save_robot
 from robot.transforms import pose_to_matrix, transform_points
 from workflow.cli import main
 
-FID = np.array(
-    [
-        [62, -30, -80],
-        [-62, -4, -74],
-        [62, -4, -27],
-        [-62, 20, -21],
-        [62, -18, 27],
-        [-62, -30, 33],
-        [62, 20, 80],
-        [-62, -18, 86.0],
-    ]
-)
+FID = np.array(PLATE_FIDUCIALS_MM)
 T_REF_CT = pose_to_matrix(np.array([10.0, -20.0, 30.0, 0.3, -0.2, 0.4]))
 
 

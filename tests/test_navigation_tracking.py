@@ -13,7 +13,12 @@ from navigation.screws import Screw, Trajectory
 from navigation.stereo import default_rig, load_rig, save_rig
 from navigation.tracking import check_geometries, detect_blobs, identify, track_frame, triangulate
 from phantoms.as_built import make_as_built
-from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM, SPHERE_DIAMETER_MM
+from phantoms.markers import (
+    PLATE_FIDUCIALS_MM,
+    REF_MARKERS_MM,
+    ROBOT_MARKERS_MM,
+    SPHERE_DIAMETER_MM,
+)
 from phantoms.optical_tracker import ImageFaults, render_stereo
 from phantoms.surgical_scene import place_robot_over
 from robot.errors import InputError, UnreachableError
@@ -139,18 +144,7 @@ def test_mirrored_points_never_give_a_reflection():
         )
 
 
-FID = np.array(
-    [
-        [62, -30, -80],
-        [-62, -4, -74],
-        [62, -4, -27],
-        [-62, 20, -21],
-        [62, -18, 27],
-        [-62, -30, 33],
-        [62, 20, 80],
-        [-62, -18, 86.0],
-    ]
-)
+FID = np.array(PLATE_FIDUCIALS_MM)
 
 
 def test_registration_residuals_tre_and_monte_carlo():
