@@ -1,8 +1,12 @@
 """The measurement scheme (paper eqs. 2-10): three balls -> fixture frame -> platform motion.
 
-Frame A (DESIGN section 5): origin at ball 1, x toward ball 2, z along
-``(ball2 - ball1) x (ball3 - ball1)``, y = z x x. The laser tracker gives ``T_laser_fixture`` at
-home (A) and at each pose (A'); the fixture's motion is ``M_k = inv(T_laser_fixture_0) @
+Frame A is the frame the fixture's ``balls_mm`` are written in (a CMM report's frame, or the
+paper's ball-ordered one: origin at ball 1, x toward ball 2, z along
+``(ball2 - ball1) x (ball3 - ball1)``, y = z x x, :func:`fixture_frame`, which is one special
+case). Each measured pose is fitted to ``balls_mm``: the best-fit rigid transform of the balls
+(:func:`fit_fixture_pose`) is ``T_laser_fixture`` at home (A) and at each pose (A'). Building
+the frame from the ball order instead would silently put any other frame into the fixture
+transform, and the tube in the wrong place. The fixture's motion is ``M_k = inv(T_laser_fixture_0) @
 T_laser_fixture_k`` and the platform's, through the design fixture transform ``N``
 (``T_fixture_platform``), ``Y_k = inv(N) @ M_k @ N`` (paper eq. 5 for the rotation, eq. 10 for the
 translation). The tracker's placement cancels: only relative motion is measured.
@@ -38,6 +42,28 @@ def fixture_frame(balls: np.ndarray) -> np.ndarray:
     z = z / np.linalg.norm(z, axis=-1, keepdims=True)
     y = np.cross(z, x)
     return make_transform(np.stack([x, y, z], axis=-1), b1)
+
+
+def fit_fixture_pose(design_balls: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """``T_laser_fixture`` (..., 4, 4): the rigid transform that best maps the fixture's balls
+    as designed (B, 3, in frame A) onto the measured ones (..., B, 3, laser frame).
+
+    Least squares (Kabsch, proper rotations only), vectorised over the poses: scipy's
+    ``Rotation.align_vectors`` fits one set at a time.
+    """
+    a = np.asarray(design_balls, float)
+    b = np.asarray(measured, float)
+    ca, cb = a.mean(axis=-2), b.mean(axis=-2)
+    H = np.einsum("bi,...bj->...ij", a - ca, b - cb[..., None, :])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
+    D = np.zeros(H.shape)
+    D[..., 0, 0] = 1.0
+    D[..., 1, 1] = 1.0
+    D[..., 2, 2] = d
+    R = np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
+    t = cb - np.einsum("...ij,j->...i", R, ca)
+    return make_transform(R, t)
 
 
 def ball_distances(balls: np.ndarray) -> np.ndarray:
@@ -150,9 +176,10 @@ def measured_motions(
     if 0 not in usable:
         reason = next((e.reason for e in excluded if e.pose_id == 0), "not measured")
         raise InputError(shots.source, "pose_id 0", "a usable home measurement", reason)
-    T_laser_fixture_0 = fixture_frame(shots.balls[usable[0]])
+    balls = robot.fixture_balls
+    T_laser_fixture_0 = fit_fixture_pose(balls, shots.balls[usable[0]])
     ids = np.array([p for p in poses.pose_id if int(p) in usable and int(p) != 0], dtype=int)
-    T = fixture_frame(shots.balls[[usable[int(p)] for p in ids]])
+    T = fit_fixture_pose(balls, shots.balls[[usable[int(p)] for p in ids]])
     M = invert_transform(T_laser_fixture_0) @ T
     N = robot.params.T_fixture_platform()
     Y = invert_transform(N) @ M @ N

@@ -15,7 +15,7 @@ import numpy as np
 
 from calibration.error_model import pose_delta, predicted_motion
 from calibration.identifiability import row_weights
-from calibration.measurement import fixture_frame
+from calibration.measurement import fit_fixture_pose
 from robot.model import StewartRobot
 from robot.transforms import invert_transform, transform_points
 
@@ -66,7 +66,7 @@ def noise_floor(
     balls = nominal.fixture_balls
     noisy0 = balls + rng.normal(0.0, ball_sigma_mm, (samples, 3, 3))
     noisy1 = balls + rng.normal(0.0, ball_sigma_mm, (samples, 3, 3))
-    M = invert_transform(fixture_frame(noisy0)) @ fixture_frame(noisy1)
+    M = invert_transform(fit_fixture_pose(balls, noisy0)) @ fit_fixture_pose(balls, noisy1)
     N = nominal.params.T_fixture_platform()
     Y = invert_transform(N) @ M @ N
     e = pose_delta(Y, np.broadcast_to(np.eye(4), Y.shape)) * row_weights()

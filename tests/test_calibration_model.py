@@ -201,3 +201,35 @@ def test_pso_loop_reduces_the_error(robot, paper, tmp_path):
     after = model_errors(fit.robot, data, tip)[0]
     assert np.sqrt(np.mean(after**2)) < 0.5 * np.sqrt(np.mean(before**2))
     assert fit.cost_history[-1] < fit.cost_history[0]
+
+
+def in_fixture_frame(robot, T_A_A2):
+    """The same physical robot and fixture, its balls and fixture transform written in another
+    frame A2 (given in the ball-ordered frame A), as a CMM report would write them."""
+    from robot.transforms import matrix_to_pose
+
+    inv = invert_transform(T_A_A2)
+    N2 = inv @ robot.params.T_fixture_platform()
+    pose = matrix_to_pose(N2)
+    params = dataclasses.replace(robot.params, fixture_euler_zyx=pose[3:], fixture_offset=pose[:3])
+    moved = robot.with_params(params)
+    return dataclasses.replace(moved, fixture_balls=transform_points(inv, robot.fixture_balls))
+
+
+@pytest.mark.parametrize("frame", ["ball-ordered", "centroid", "turned 90 deg"])
+def test_balls_in_any_frame_give_the_same_accuracy(robot, paper, tmp_path, frame):
+    centroid = robot.fixture_balls.mean(axis=0)
+    G = {
+        "ball-ordered": np.eye(4),
+        "centroid": pose_to_matrix(np.array([*centroid, 0.4, -0.2, 0.3])),
+        "turned 90 deg": pose_to_matrix(np.array([*centroid, np.pi / 2, 0.0, 0.0])),
+    }[frame]
+    nominal = in_fixture_frame(robot, G)
+    truth, p, m = simulate(nominal, paper, tmp_path, seed=21)
+    data, _, _, _ = build_data(nominal, *load(p, m))
+    fit = identify_lm(nominal, data)
+    M_true, M_fit = fresh_motions(truth.truth, fit.robot, nominal)
+    dt, dr = pose_error(M_true, M_fit)
+    # Workspace poses never measured: the calibrated accuracy of the ball-ordered frame
+    # (about 0.03 mm), whatever frame the balls are written in.
+    assert np.sqrt(np.mean(dt**2)) < 0.06 and np.degrees(dr).max() < 0.1
