@@ -6,7 +6,9 @@
 3. k-fold validation: identify on k-1 folds, measure the error of the held-out poses before
    (nominal model) and after; for LM, also the extended model with per-leg actuator scales,
    kept only when its held-out error is lower.
-4. Identify on all poses; the calibrated robot keeps its guide tube fixed to the tool interface
+4. The model must fit: the held-out errors against the noise floor
+   (:mod:`calibration.fit_check`); refused with the likely cause otherwise.
+5. Identify on all poses; the calibrated robot keeps its guide tube fixed to the tool interface
    (the gauge-invariant definition).
 """
 
@@ -22,12 +24,13 @@ import numpy as np
 
 from calibration.data import BallTable, PoseTable
 from calibration.error_model import analytic_jacobian, motion_model
+from calibration.fit_check import check_fit
 from calibration.identifiability import Identifiability, analyse, gauge_report
 from calibration.identify import CalibrationData, Identification, identify_lm, identify_pso
 from calibration.measurement import MeasuredMotions, measured_motions
 from calibration.validation import kfold_indices, model_errors, noise_floor, tool_tip_fixture
 from robot.model import GuideTube, StewartRobot
-from robot.transforms import invert_transform
+from robot.transforms import invert_transform, pose_to_matrix
 
 EXTENDED_GAIN_REQUIRED = 0.05  # the extended model must cut held-out tip RMS by 5 %
 
@@ -49,6 +52,7 @@ class CalibrationOutcome:
     heldout_after_deg: np.ndarray
     heldout_pose_id: np.ndarray
     extended_tried: dict = field(default_factory=dict)
+    fit_check: dict = field(default_factory=dict)
     data_sha256: str = ""
 
 
@@ -160,26 +164,39 @@ def calibrate(
         lambda k: say(f"validation fold {k}/{folds}"),
     )
     if method == "lm" and try_extended:
-        cv_ext = cross_validate(
-            method,
-            nominal,
-            data,
-            folds,
-            True,
-            seed,
-            pso_options,
-            lambda k: say(f"extended model, fold {k}/{folds}"),
-        )
-        rms48 = float(np.sqrt(np.mean(cv[1] ** 2)))
-        rms54 = float(np.sqrt(np.mean(cv_ext[1] ** 2)))
-        extended = rms54 < (1.0 - EXTENDED_GAIN_REQUIRED) * rms48
-        tried = {
-            "heldout_tip_rms_mm_48": rms48,
-            "heldout_tip_rms_mm_54": rms54,
-            "kept": "54 (actuator scales)" if extended else "48",
-        }
-        if extended:
-            cv = cv_ext
+        try:
+            cv_ext = cross_validate(
+                method,
+                nominal,
+                data,
+                folds,
+                True,
+                seed,
+                pso_options,
+                lambda k: say(f"extended model, fold {k}/{folds}"),
+            )
+        except ValueError as exc:  # a parameter beyond its bound: the model is rejected
+            cv_ext = None
+            tried = {"kept": "48", "extended_rejected": str(exc)}
+        if cv_ext is not None:
+            rms48 = float(np.sqrt(np.mean(cv[1] ** 2)))
+            rms54 = float(np.sqrt(np.mean(cv_ext[1] ** 2)))
+            extended = rms54 < (1.0 - EXTENDED_GAIN_REQUIRED) * rms48
+            tried = {
+                "heldout_tip_rms_mm_48": rms48,
+                "heldout_tip_rms_mm_54": rms54,
+                "kept": "54 (actuator scales)" if extended else "48",
+            }
+            if extended:
+                cv = cv_ext
+    # The model must fit (held-out errors against the noise floor), or nothing is written.
+    fit_report = check_fit(
+        cv[1],
+        floor_mm,
+        data.Y_measured,
+        pose_to_matrix(poses.pose[measured.pose_index]),
+        data.pose_id,
+    )
     say("identifying on all poses")
     fit = _fit(method, nominal, data, extended, seed, pso_options)
     robot = dataclasses.replace(
@@ -199,4 +216,5 @@ def calibrate(
         heldout_after_deg=cv[3],
         heldout_pose_id=data.pose_id,
         extended_tried=tried,
+        fit_check=fit_report,
     )

@@ -112,10 +112,20 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot") -> StewartRobot
     return robot
 
 
+MIN_BALL_SPACING_MM = 10.0  # closer balls give a fixture frame the tracker's noise tilts
+
+
 def _check_balls(balls: np.ndarray, source: str) -> None:
     d = [np.linalg.norm(balls[i] - balls[j]) for i, j in ((0, 1), (0, 2), (1, 2))]
     area = np.linalg.norm(np.cross(balls[1] - balls[0], balls[2] - balls[0])) / 2.0
-    if min(d) < 1.0 or area < 0.05 * max(d) ** 2:
+    if min(d) < MIN_BALL_SPACING_MM:
+        raise InputError(
+            source,
+            "fixture.balls_mm",
+            f"ball centres at least {MIN_BALL_SPACING_MM:.0f} mm apart",
+            f"distances {np.round(d, 3).tolist()} mm",
+        )
+    if area < 0.05 * max(d) ** 2:
         raise InputError(
             source,
             "fixture.balls_mm",

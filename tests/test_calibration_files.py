@@ -215,3 +215,62 @@ def test_simulate_and_calibrate_commands_end_to_end(tmp_path, capsys):
     )[0]
     np.testing.assert_allclose(tip_cal, tool_tip_fixture(default_robot()), atol=1e-9)
     assert np.abs(calibrated.params.to_vector() - truth.params.to_vector()).max() > 0
+
+
+def _edit_poses(path, out, column_fn):
+    """A copy of poses.csv with some columns rewritten (the ways files get wrong)."""
+    rows = lines(path)
+    header = rows[0].split(",")
+    fixed = [rows[0]]
+    for row in rows[1:]:
+        cells = row.split(",")
+        for c, fn in column_fn.items():
+            k = header.index(c)
+            cells[k] = repr(float(fn(float(cells[k]))))
+        fixed.append(",".join(cells))
+    out.write_text("\n".join(fixed) + "\n")
+    return out
+
+
+@pytest.mark.parametrize(
+    ("case", "words"),
+    [
+        ("radians", "angles in radians"),
+        ("metres", "poses in metres"),
+        ("mislabelled", "mislabelled"),
+    ],
+)
+def test_a_model_that_does_not_fit_is_refused_with_its_cause(tmp_path, bench, capsys, case, words):
+    _, p, m = bench
+    if case == "radians":
+        poses = _edit_poses(
+            p, tmp_path / "p.csv", dict.fromkeys(("alpha_deg", "beta_deg", "gamma_deg"), np.deg2rad)
+        )
+    elif case == "metres":
+        poses = _edit_poses(
+            p, tmp_path / "p.csv", dict.fromkeys(("x_mm", "y_mm", "z_mm"), lambda v: v / 1000.0)
+        )
+    else:  # two poses' commands exchanged
+        rows = lines(p)
+        a, b = rows[6].split(",", 1), rows[12].split(",", 1)
+        rows[6], rows[12] = f"{a[0]},{b[1]}", f"{b[0]},{a[1]}"
+        poses = write(tmp_path, "p.csv", rows)
+    out = tmp_path / "C.json"
+    args = ["calibrate", "--poses", str(poses), "--measurements", str(m), "--out", str(out)]
+    assert main([*args, "--folds", "3"]) == 2
+    err = capsys.readouterr().err
+    assert "does not fit" in err and words in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_balls_closer_than_10_mm_are_refused(tmp_path, capsys):
+    from robot.default import default_robot
+    from robot.io import save_robot
+
+    save_robot(default_robot(), tmp_path / "r.json")
+    data = json.loads((tmp_path / "r.json").read_text())
+    balls = data["fixture"]["balls_mm"]
+    balls[1] = [balls[0][0] + 6.0, balls[0][1], balls[0][2]]
+    (tmp_path / "bad.json").write_text(json.dumps(data))
+    with pytest.raises(InputError, match="at least 10 mm apart"):
+        load_robot(tmp_path / "bad.json")
