@@ -24,11 +24,12 @@ import numpy as np
 
 from calibration.data import BallTable, PoseTable
 from calibration.error_model import analytic_jacobian, motion_model
-from calibration.fit_check import check_fit
+from calibration.fit_check import CalibrationFitError, check_fit, likely_cause
 from calibration.identifiability import Identifiability, analyse, gauge_report
 from calibration.identify import CalibrationData, Identification, identify_lm, identify_pso
 from calibration.measurement import MeasuredMotions, measured_motions
 from calibration.validation import kfold_indices, model_errors, noise_floor, tool_tip_fixture
+from robot.errors import ForwardKinematicsError
 from robot.model import GuideTube, StewartRobot
 from robot.transforms import invert_transform, pose_to_matrix
 
@@ -153,16 +154,25 @@ def calibrate(
     folds = min(folds, len(data.pose_id))
     extended = False
     tried: dict = {}
-    cv = cross_validate(
-        method,
-        nominal,
-        data,
-        folds,
-        False,
-        seed,
-        pso_options,
-        lambda k: say(f"validation fold {k}/{folds}"),
-    )
+    T_commanded = pose_to_matrix(poses.pose[measured.pose_index])
+    try:
+        cv = cross_validate(
+            method,
+            nominal,
+            data,
+            folds,
+            False,
+            seed,
+            pso_options,
+            lambda k: say(f"validation fold {k}/{folds}"),
+        )
+    except (ForwardKinematicsError, ValueError) as exc:
+        # Identification ran away from any consistent robot: the data cannot be fitted.
+        nominal_tip = model_errors(nominal, data, tool_tip_fixture(nominal))[0]
+        raise CalibrationFitError(
+            f"the calibrated model does not fit: identification failed ({str(exc)[:80]}); "
+            f"likely cause: {likely_cause(data.Y_measured, T_commanded, nominal_tip, data.pose_id)}"
+        ) from None
     if method == "lm" and try_extended:
         try:
             cv_ext = cross_validate(
@@ -190,13 +200,7 @@ def calibrate(
             if extended:
                 cv = cv_ext
     # The model must fit (held-out errors against the noise floor), or nothing is written.
-    fit_report = check_fit(
-        cv[1],
-        floor_mm,
-        data.Y_measured,
-        pose_to_matrix(poses.pose[measured.pose_index]),
-        data.pose_id,
-    )
+    fit_report = check_fit(cv[1], floor_mm, data.Y_measured, T_commanded, data.pose_id)
     say("identifying on all poses")
     fit = _fit(method, nominal, data, extended, seed, pso_options)
     robot = dataclasses.replace(
