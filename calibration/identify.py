@@ -86,6 +86,8 @@ class Identification:
     seconds: float
     parameter_sd: np.ndarray | None
     iterations: int
+    converged: bool = True
+    termination: str = ""
 
 
 def weighted_residuals(robot: StewartRobot, data: CalibrationData) -> np.ndarray:
@@ -182,6 +184,8 @@ def identify_lm(
         time.perf_counter() - t0,
         sd,
         int(sol.nfev),
+        bool(sol.status > 0),
+        str(sol.message),
     )
 
 
@@ -247,4 +251,6 @@ def identify_pso(
         time.perf_counter() - t0,
         None,
         evaluations,
+        True,
+        f"the error stopped falling after {len(history)} loops",
     )

@@ -51,6 +51,12 @@ def calibration_block(outcome: CalibrationOutcome, sha256: str, inputs: dict[str
         "observability_o1": outcome.identifiability.observability_o1,
         "condition_number": outcome.identifiability.condition_number,
         "residual_rms_sigma": fit.residual_rms,
+        "convergence": {
+            "converged": fit.converged,
+            "evaluations": fit.iterations,
+            "termination": fit.termination,
+        },
+        "fit_check": outcome.fit_check,
         "heldout_tip_error_mm": {
             "before": _stats(outcome.heldout_before_mm),
             "after": _stats(outcome.heldout_after_mm),

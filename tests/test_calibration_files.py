@@ -198,6 +198,8 @@ def test_simulate_and_calibrate_commands_end_to_end(tmp_path, capsys):
     calibrated = load_robot(tmp_path / "C.json")
     block = json.loads((tmp_path / "C.json").read_text())["calibration"]
     assert block["rank"] == 36 and len(block["poses_used"]) == 60
+    assert block["convergence"]["converged"] and block["convergence"]["evaluations"] > 1
+    assert block["fit_check"]["passed"] and block["fit_check"]["noise_ratio"] < 100
     assert len(block["data_sha256"]) == 64
     after, before = (block["heldout_tip_error_mm"][k]["rms"] for k in ("after", "before"))
     assert after < 0.1 * before

@@ -141,6 +141,17 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         f"{block['noise_floor']['tip_mm']:.4f} mm), orientation {r['before']['rms']:.4f} -> "
         f"{r['after']['rms']:.4f} deg"
     )
+    conv = block["convergence"]
+    if conv["converged"]:
+        print(
+            f"{args.method} converged in {conv['evaluations']} evaluations: {conv['termination']}"
+        )
+    else:
+        print(
+            f"warning: {args.method} stopped before converging ({conv['termination']}); the "
+            "held-out check passed",
+            file=sys.stderr,
+        )
     print(f"wrote {out}")
     return 0
 
