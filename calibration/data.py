@@ -11,7 +11,7 @@ Every error names the file, the line and the column, and what was expected.
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -61,8 +61,13 @@ class BallTable:
     shots : (M, 3) ndarray of int
         Number of shots per ball.
     spread_mm : (M, 3) ndarray
-        RMS distance of the shots from their mean, mm (NaN with one shot).
+        RMS distance of the kept shots from their mean, mm (NaN with one shot).
     source : str
+    dropped : list of str
+        Outlying shots left out before averaging, each with its reason.
+    disagree : dict of int to str
+        Poses whose shots of a ball disagree beyond the tracker's repeatability (shots of
+        another pose under this id?): excluded by the measurement scheme, with the reason.
     """
 
     pose_id: np.ndarray
@@ -70,6 +75,8 @@ class BallTable:
     shots: np.ndarray
     spread_mm: np.ndarray
     source: str = "measurements"
+    dropped: list = field(default_factory=list)
+    disagree: dict = field(default_factory=dict)
 
 
 def _integer(text: str, path: str | Path, line: int, column: str) -> int:
@@ -149,14 +156,61 @@ def read_measurements(path: str | Path) -> BallTable:
     count = np.zeros((len(pose_ids), 3), dtype=int)
     spread = np.full((len(pose_ids), 3), np.nan)
     row_of = {pid: k for k, pid in enumerate(pose_ids)}
-    for (pid, ball), xyz in shots.items():
+    sigma = repeatability(shots)
+    dropped, disagree = [], {}
+    for (pid, ball), xyz in sorted(shots.items()):
         pts = np.array(xyz)
         k = row_of[pid]
+        if len(pts) >= 3 and np.isfinite(sigma):
+            # Shots checked before they are averaged: one far from the others' median is
+            # dropped; shots that disagree among themselves exclude the pose.
+            d = np.linalg.norm(pts - np.median(pts, axis=0), axis=1)
+            far = d > SHOT_OUTLIER_SIGMAS * sigma * np.sqrt(3.0)
+            if far.sum() == 1:
+                dropped.append(
+                    f"pose_id {pid} ball {ball}: a shot {d[far][0]:.3f} mm from the others "
+                    f"(repeatability {sigma:.4f} mm per axis) dropped"
+                )
+                pts = pts[~far]
+            elif far.sum() > 1:
+                disagree[pid] = (
+                    f"the shots of ball {ball} disagree (up to {d.max():.3f} mm apart, the "
+                    f"tracker repeats to {sigma:.4f} mm per axis): shots of another pose under "
+                    "this pose_id?"
+                )
+        elif len(pts) == 2 and np.isfinite(sigma):
+            gap = float(np.linalg.norm(pts[0] - pts[1]))
+            if gap > SHOT_OUTLIER_SIGMAS * sigma * np.sqrt(6.0):
+                disagree[pid] = (
+                    f"the two shots of ball {ball} are {gap:.3f} mm apart (the tracker repeats "
+                    f"to {sigma:.4f} mm per axis)"
+                )
         balls[k, ball - 1] = pts.mean(axis=0)
         count[k, ball - 1] = len(pts)
         if len(pts) > 1:
             spread[k, ball - 1] = np.sqrt(np.mean(np.sum((pts - pts.mean(axis=0)) ** 2, axis=1)))
-    return BallTable(pose_ids, balls, count, spread, str(path))
+    return BallTable(pose_ids, balls, count, spread, str(path), dropped, disagree)
+
+
+SHOT_OUTLIER_SIGMAS = 6.0  # a shot this many repeatability sigmas (3D) from its ball's median
+
+
+def repeatability(shots: dict[tuple[int, int], list[list[float]]]) -> float:
+    """The tracker's per-axis repeatability from the data itself, robustly: the median over
+    balls of each ball's unbiased per-axis shot variance, scaled by the median of its
+    chi-square distribution (``dof = 3 (n - 1)``), so the outliers it is used to find do not
+    inflate it (mm; NaN without repeated shots)."""
+    from scipy.stats import chi2
+
+    groups = [np.array(xyz) for xyz in shots.values() if len(xyz) >= 2]
+    if not groups:
+        return float("nan")
+    ratios = []
+    for pts in groups:
+        dof = 3 * (len(pts) - 1)
+        var = np.sum((pts - pts.mean(axis=0)) ** 2) / dof
+        ratios.append(var / (chi2.median(dof) / dof))
+    return float(np.sqrt(np.median(ratios)))
 
 
 def write_poses(

@@ -154,6 +154,9 @@ def measured_motions(
         if k is None:
             excluded.append(Exclusion(pid, "not measured"))
             continue
+        if pid in shots.disagree:
+            excluded.append(Exclusion(pid, shots.disagree[pid]))
+            continue
         missing = [b + 1 for b in range(3) if shots.shots[k, b] == 0]
         if missing:
             excluded.append(Exclusion(pid, f"ball {' and '.join(map(str, missing))} missing"))
@@ -173,6 +176,7 @@ def measured_motions(
         usable[pid] = k
     unknown = sorted(set(measured_ids) - {int(p) for p in poses.pose_id})
     warnings = [f"measurements of pose_id {p} have no commanded pose; ignored" for p in unknown]
+    warnings += list(shots.dropped)
     if 0 not in usable:
         reason = next((e.reason for e in excluded if e.pose_id == 0), "not measured")
         raise InputError(shots.source, "pose_id 0", "a usable home measurement", reason)
@@ -202,10 +206,9 @@ def _ball_sigma(shots: BallTable, rows: list[int], design: np.ndarray) -> float:
     count = shots.shots[rows]
     if np.isfinite(spread).any():
         ok = np.isfinite(spread)
-        # spread is the RMS 3D distance from the mean: per-coordinate sigma of one shot.
-        per_shot = np.sqrt(
-            np.sum(spread[ok] ** 2 * count[ok] / (count[ok] - 1)) / np.sum(count[ok]) / 3.0
-        )
-        return float(per_shot / np.sqrt(np.mean(count[ok])))
+        # spread is the RMS 3D distance of n shots from their mean: n/(n-1) spread^2 / 3 is
+        # an unbiased per-coordinate variance of one shot; the average of n shots has 1/n of it.
+        per_shot_var = np.mean(spread[ok] ** 2 * count[ok] / (count[ok] - 1) / 3.0)
+        return float(np.sqrt(per_shot_var / np.mean(count[ok])))
     d = ball_distances(shots.balls[rows]) - design
     return float(np.std(d) / np.sqrt(2.0))

@@ -276,3 +276,58 @@ def test_balls_closer_than_10_mm_are_refused(tmp_path, capsys):
     (tmp_path / "bad.json").write_text(json.dumps(data))
     with pytest.raises(InputError, match="at least 10 mm apart"):
         load_robot(tmp_path / "bad.json")
+
+
+def test_shots_are_checked_before_they_are_averaged(robot, tmp_path, bench):
+    _, p, m = bench
+    rows = lines(m)
+    header = rows[0].split(",")
+    col = {c: header.index(c) for c in header}
+    # One shot of pose 7, ball 2 is 0.5 mm off: dropped, the pose kept.
+    off = []
+    for r in rows[1:]:
+        c = r.split(",")
+        if c[col["pose_id"]] == "7" and c[col["ball"]] == "2" and not off:
+            c[col["x_mm"]] = repr(float(c[col["x_mm"]]) + 0.5)
+            off.append(True)
+        off_row = ",".join(c)
+        rows[rows.index(r)] = off_row
+    one_off = write(tmp_path, "m1.csv", rows)
+    table = read_measurements(one_off)
+    assert any("pose_id 7 ball 2" in d and "dropped" in d for d in table.dropped)
+    assert table.shots[list(table.pose_id).index(7), 1] == 2
+    _, measured, _, _ = build_data(robot, read_poses(p), table)
+    assert 7 in measured.pose_id  # kept, from its two good shots
+    assert any("dropped" in w for w in measured.warnings)
+    # The shots of pose 9 come from pose 10: filed under one id, they disagree.
+    rows = lines(m)
+    moved = [r.replace("10,", "9,", 1) for r in rows[1:] if r.split(",")[col["pose_id"]] == "10"]
+    mixed = write(tmp_path, "m2.csv", [*rows, *moved[:2]])
+    table = read_measurements(mixed)
+    assert 9 in table.disagree and "another pose" in table.disagree[9]
+    _, measured, _, _ = build_data(robot, read_poses(p), table)
+    assert 9 not in measured.pose_id
+    assert any(e.pose_id == 9 and "disagree" in e.reason for e in measured.excluded)
+
+
+def test_noise_floor_sigma_matches_the_tracker(robot, tmp_path):
+    """The averaged ball's per-axis sigma from the shots' spread against the simulated
+    tracker's own noise (repeated shots of fixed balls), within 15 %."""
+    from phantoms.laser_tracker import random_placement
+
+    rng = np.random.default_rng(3)
+    tracker = random_placement(rng)
+    balls = np.array([[0.0, 0.0, 1500.0], [80.0, 0.0, 1500.0], [0.0, 70.0, 1500.0]])
+    shots = np.stack([tracker.shoot(balls, 3, rng) for _ in range(400)])  # (400, 3, 3, 3)
+    true_sigma = np.std(shots.mean(axis=2) - shots.mean(axis=(0, 2)), axis=0).mean()
+    lines_out = ["pose_id,ball,x_mm,y_mm,z_mm"]
+    for k in range(400):
+        for b in range(3):
+            for s in range(3):
+                lines_out.append(f"{k},{b + 1}," + ",".join(f"{v:.6f}" for v in shots[k, b, s]))
+    table = read_measurements(write(tmp_path, "m.csv", lines_out))
+    from calibration.measurement import _ball_sigma
+
+    design = np.array([80.0, 70.0, np.hypot(80.0, 70.0)])
+    estimate = _ball_sigma(table, list(range(400)), design)
+    assert estimate == pytest.approx(true_sigma, rel=0.15)
