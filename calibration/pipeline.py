@@ -54,6 +54,7 @@ class CalibrationOutcome:
     heldout_pose_id: np.ndarray
     extended_tried: dict = field(default_factory=dict)
     fit_check: dict = field(default_factory=dict)
+    independent: dict = field(default_factory=dict)
     data_sha256: str = ""
 
 
@@ -222,3 +223,22 @@ def calibrate(
         extended_tried=tried,
         fit_check=fit_report,
     )
+
+
+def independent_validation(
+    nominal: StewartRobot, calibrated: StewartRobot, poses: PoseTable, shots: BallTable
+) -> dict:
+    """Tool-tip and orientation errors (per pose) of the nominal and the calibrated model on an
+    independent validation session (poses no identification saw, measured apart)."""
+    data, measured, _, _ = build_data(nominal, poses, shots)
+    tip = tool_tip_fixture(nominal)
+    before_mm, before_deg = model_errors(nominal, data, tip)
+    after_mm, after_deg = model_errors(calibrated, data, tip)
+    return {
+        "pose_id": data.pose_id.tolist(),
+        "excluded": [{"pose_id": e.pose_id, "reason": e.reason} for e in measured.excluded],
+        "before_mm": before_mm,
+        "after_mm": after_mm,
+        "before_deg": before_deg,
+        "after_deg": after_deg,
+    }

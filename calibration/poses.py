@@ -140,3 +140,30 @@ def pose_set_quality(robot: StewartRobot, pose: np.ndarray) -> tuple[int, float,
     body = pose[~np.all(pose == 0.0, axis=1)]
     ident = analyse(analytic_jacobian(robot, motion_model(robot, body)))
     return ident.rank, ident.observability_o1, ident.condition_number
+
+
+def validation_poses(robot: StewartRobot, count: int = 60, seed: int = 1000) -> np.ndarray:
+    """An independent validation set (home first): two thirds random poses over the reachable
+    workspace (every limit, the +/-20 deg orientations included), one third guide-style moves
+    (the tube put on random trajectories near its home line, tilted up to 15 deg, as guidance
+    commands them)."""
+    from robot.errors import UnreachableError
+    from robot.guide import solve_guide_pose
+    from robot.kinematics import home_pose
+
+    rng = np.random.default_rng(seed)
+    n_random = count - count // 3
+    random_poses, _ = workspace_samples(robot, n_random, rng)
+    T_tube = home_pose(robot.params) @ robot.guide.T_platform_guide()
+    guide = []
+    while len(guide) < count // 3:
+        tilt = np.deg2rad(rng.uniform(0.0, 15.0))
+        turn = rng.uniform(0.0, 2.0 * np.pi)
+        local = np.array([np.sin(tilt) * np.cos(turn), np.sin(tilt) * np.sin(turn), np.cos(tilt)])
+        direction = T_tube[:3, :3] @ local
+        entry = T_tube[:3, 3] + 20.0 * T_tube[:3, 2] + rng.uniform(-8.0, 8.0, 3)
+        try:
+            guide.append(solve_guide_pose(robot, entry, direction, 20.0).pose)
+        except UnreachableError:
+            continue
+    return np.vstack([np.zeros(6), random_poses, np.array(guide)])

@@ -20,6 +20,27 @@ def _stats(a: np.ndarray) -> dict[str, float]:
     return {"rms": _rms(a), "mean": float(np.mean(a)), "max": float(np.max(a))}
 
 
+def _validation(outcome: CalibrationOutcome) -> dict:
+    """k-fold and independent validation side by side; the headline is the independent one
+    when there is one (k-fold on the calibration's own pattern understates the workspace)."""
+    out = {
+        "kfold_tip_mm": {
+            "before": _stats(outcome.heldout_before_mm),
+            "after": _stats(outcome.heldout_after_mm),
+        },
+        "headline": "independent" if outcome.independent else "k-fold",
+    }
+    if outcome.independent:
+        v = outcome.independent
+        out["independent"] = {
+            "poses": len(v["pose_id"]),
+            "excluded": v["excluded"],
+            "tip_mm": {"before": _stats(v["before_mm"]), "after": _stats(v["after_mm"])},
+            "orientation_deg": {"before": _stats(v["before_deg"]), "after": _stats(v["after_deg"])},
+        }
+    return out
+
+
 def calibration_block(outcome: CalibrationOutcome, sha256: str, inputs: dict[str, str]) -> dict:
     """The ``calibration`` block of a calibrated ``stewart-robot/1`` file."""
     fit = outcome.identification
@@ -57,6 +78,7 @@ def calibration_block(outcome: CalibrationOutcome, sha256: str, inputs: dict[str
             "termination": fit.termination,
         },
         "fit_check": outcome.fit_check,
+        "validation": _validation(outcome),
         "heldout_tip_error_mm": {
             "before": _stats(outcome.heldout_before_mm),
             "after": _stats(outcome.heldout_after_mm),

@@ -331,3 +331,40 @@ def test_noise_floor_sigma_matches_the_tracker(robot, tmp_path):
     design = np.array([80.0, 70.0, np.hypot(80.0, 70.0)])
     estimate = _ball_sigma(table, list(range(400)), design)
     assert estimate == pytest.approx(true_sigma, rel=0.15)
+
+
+def test_independent_validation_beside_the_kfold(tmp_path, capsys):
+    out = tmp_path / "sim"
+    assert main(["simulate-calibration", "--out", str(out), "--seed", "6"]) == 0
+    for name in ("validation_poses.csv", "validation_measurements.csv"):
+        assert (out / name).exists()
+    val = read_poses(out / "validation_poses.csv")
+    assert len(val.pose_id) == 61 and np.abs(np.rad2deg(val.pose[:, 3:])).max() > 8.0
+    args = [
+        "calibrate",
+        "--poses",
+        str(out / "poses.csv"),
+        "--measurements",
+        str(out / "measurements.csv"),
+        "--folds",
+        "3",
+        "--out",
+        str(tmp_path / "C.json"),
+    ]
+    assert main([*args, "--validate", str(out / "validation_poses.csv")]) == 2
+    assert "one missing" in capsys.readouterr().err
+    code = main(
+        [
+            *args,
+            "--validate",
+            str(out / "validation_poses.csv"),
+            "--validate-measurements",
+            str(out / "validation_measurements.csv"),
+        ]
+    )
+    assert code == 0 and "independent validation" in capsys.readouterr().out
+    v = json.loads((tmp_path / "C.json").read_text())["calibration"]["validation"]
+    assert v["headline"] == "independent" and v["independent"]["poses"] == 60
+    tip = v["independent"]["tip_mm"]
+    assert tip["after"]["rms"] < 0.1 * tip["before"]["rms"]
+    assert "kfold_tip_mm" in v

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from calibration.data import read_measurements, read_poses, write_measurements, write_poses
-from calibration.pipeline import calibrate, sha256_files
-from calibration.poses import optimal_poses, paper_poses, pose_set_quality
+from calibration.pipeline import calibrate, independent_validation, sha256_files
+from calibration.poses import optimal_poses, paper_poses, pose_set_quality, validation_poses
 from calibration.report import write_calibrated_robot
 from robot.errors import InputError
 from robot.files import write_json
@@ -73,11 +73,18 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         "shots": args.shots,
         "tracker_distance_mm": float(np.linalg.norm(tracker.T_laser_base[:3, 3])),
     }
+    # An independent validation session: other poses (workspace and guide-style), same bench.
+    check = validation_poses(robot, args.count, args.seed + 1000)
+    val = run_bench(robot, as_built, tracker, check, rng, shots=args.shots)
+    write_poses(out / "validation_poses.csv", val.pose_id, val.pose)
+    write_measurements(out / "validation_measurements.csv", val.rows)
     write_json(out / "truth.json", truth)
     print(
         f"wrote {len(bench.pose_id)} poses ({args.poses}; rank {rank}, O1 {o1:.4g}, "
         f"condition {cond:.4g}) and {len(bench.rows)} shots to {out}/poses.csv, "
-        f"{out}/measurements.csv; hidden truth in {out}/truth.json"
+        f"{out}/measurements.csv; an independent validation set of {len(val.pose_id)} poses "
+        f"in {out}/validation_poses.csv, {out}/validation_measurements.csv; hidden truth in "
+        f"{out}/truth.json"
     )
     return 0
 
@@ -114,6 +121,20 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         )
     finally:
         bar.close()
+    if args.validate or args.validate_measurements:
+        if not (args.validate and args.validate_measurements):
+            raise InputError(
+                "--validate/--validate-measurements",
+                "options",
+                "both the validation poses and their measurements",
+                "one missing",
+            )
+        outcome.independent = independent_validation(
+            robot,
+            outcome.robot,
+            read_poses(args.validate),
+            read_measurements(args.validate_measurements),
+        )
     for w in outcome.measured.warnings:
         print(f"warning: {w}", file=sys.stderr)
     for e in outcome.measured.excluded:
@@ -141,6 +162,14 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         f"{block['noise_floor']['tip_mm']:.4f} mm), orientation {r['before']['rms']:.4f} -> "
         f"{r['after']['rms']:.4f} deg"
     )
+    v = block["validation"]
+    if "independent" in v:
+        iv = v["independent"]["tip_mm"]
+        print(
+            f"independent validation ({v['independent']['poses']} poses; the headline): tool-tip "
+            f"error RMS {iv['before']['rms']:.4f} -> {iv['after']['rms']:.4f} mm, max "
+            f"{iv['after']['max']:.4f} mm"
+        )
     conv = block["convergence"]
     if conv["converged"]:
         print(
@@ -187,4 +216,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     cal.add_argument("--seed", type=int, default=0)
     cal.add_argument("--pso-particles", type=int, default=150)
     cal.add_argument("--pso-iterations", type=int, default=3000)
+    cal.add_argument("--validate", help="independent validation poses CSV (not identified on)")
+    cal.add_argument("--validate-measurements", help="their laser-tracker measurements CSV")
     cal.set_defaults(handler=cmd_calibrate)
