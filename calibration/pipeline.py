@@ -28,12 +28,15 @@ from calibration.fit_check import CalibrationFitError, check_fit, likely_cause
 from calibration.identifiability import Identifiability, analyse, gauge_report
 from calibration.identify import CalibrationData, Identification, identify_lm, identify_pso
 from calibration.measurement import MeasuredMotions, measured_motions
+from calibration.uncertainty import propagate
 from calibration.validation import kfold_indices, model_errors, noise_floor, tool_tip_fixture
 from robot.errors import ForwardKinematicsError
+from robot.learned_seed import workspace_samples
 from robot.model import GuideTube, StewartRobot
 from robot.transforms import invert_transform, pose_to_matrix
 
 EXTENDED_GAIN_REQUIRED = 0.05  # the extended model must cut held-out tip RMS by 5 %
+UNCERTAINTY_WORKSPACE_POSES = 100  # workspace poses of the tool-point uncertainty map
 
 
 @dataclass
@@ -55,6 +58,8 @@ class CalibrationOutcome:
     extended_tried: dict = field(default_factory=dict)
     fit_check: dict = field(default_factory=dict)
     independent: dict = field(default_factory=dict)
+    uncertainty: object = None
+    workspace_pose: np.ndarray | None = None
     data_sha256: str = ""
 
 
@@ -207,6 +212,19 @@ def calibrate(
     robot = dataclasses.replace(
         tool_fixed(nominal, fit.robot), name=f"{nominal.name} (calibrated, {method})", metadata={}
     )
+    # Honest uncertainty: the session's ball noise (shared home included) propagated.
+    rows = {int(p): i for i, p in enumerate(shots.pose_id)}
+    workspace, _ = workspace_samples(nominal, UNCERTAINTY_WORKSPACE_POSES, np.random.default_rng(3))
+    uncertainty = propagate(
+        nominal,
+        fit.robot,
+        data,
+        shots.balls[rows[0]],
+        shots.balls[[rows[int(p)] for p in data.pose_id]],
+        measured.ball_sigma_mm,
+        motion_model(nominal, workspace),
+        extended,
+    )
     return CalibrationOutcome(
         robot=robot,
         identification=fit,
@@ -222,6 +240,8 @@ def calibrate(
         heldout_pose_id=data.pose_id,
         extended_tried=tried,
         fit_check=fit_report,
+        uncertainty=uncertainty,
+        workspace_pose=workspace,
     )
 
 

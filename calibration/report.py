@@ -45,11 +45,9 @@ def calibration_block(outcome: CalibrationOutcome, sha256: str, inputs: dict[str
     """The ``calibration`` block of a calibrated ``stewart-robot/1`` file."""
     fit = outcome.identification
     names = all_parameter_names(fit.extended)
-    sd = (
-        {}
-        if fit.parameter_sd is None
-        else {n: float(s) for n, s in zip(names, fit.parameter_sd, strict=True)}
-    )
+    unc = outcome.uncertainty
+    sd_source = fit.parameter_sd if unc is None else unc.parameter_sd
+    sd = {} if sd_source is None else {n: float(s) for n, s in zip(names, sd_source, strict=True)}
     return {
         "method": {
             "lm": "levenberg-marquardt (robust soft-L1, gauge fixed minimum-norm)",
@@ -78,6 +76,15 @@ def calibration_block(outcome: CalibrationOutcome, sha256: str, inputs: dict[str
             "termination": fit.termination,
         },
         "fit_check": outcome.fit_check,
+        "uncertainty": {}
+        if unc is None
+        else {
+            "method": f"ball noise propagated through the measurement scheme (the shared home "
+            f"included), {unc.draws} draws; validated against a Monte Carlo of the simulator",
+            "tool_point_sd_mm": _stats(unc.tip_sd_mm)
+            | {"p95": float(np.percentile(unc.tip_sd_mm, 95))},
+            "combination_correlation": np.round(unc.combination_correlation, 4).tolist(),
+        },
         "validation": _validation(outcome),
         "heldout_tip_error_mm": {
             "before": _stats(outcome.heldout_before_mm),
@@ -151,6 +158,32 @@ def _plot(
     plt.close(fig)
 
 
+def _uncertainty_map(path: Path, o: CalibrationOutcome) -> None:
+    """The tool point's standard deviation over the workspace: translation (x, y) coloured by
+    the SD, and the SD against the tilt."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pose = o.workspace_pose
+    sd = o.uncertainty.tip_sd_mm
+    tilt = np.degrees(np.linalg.norm(pose[:, 3:], axis=1))
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.6), dpi=100)
+    sc = a.scatter(pose[:, 0], pose[:, 1], c=sd * 1e3, cmap="viridis", s=18)
+    fig.colorbar(sc, ax=a, label="tool-point SD (um)")
+    a.set_xlabel("x (mm)")
+    a.set_ylabel("y (mm)")
+    a.set_title("over the workspace", fontsize=9)
+    b.scatter(tilt, sd * 1e3, s=12)
+    b.set_xlabel("tilt from home (deg)")
+    b.set_ylabel("tool-point SD (um)")
+    b.set_title("against the tilt", fontsize=9)
+    fig.tight_layout()
+    atomic_write(path, lambda f: fig.savefig(f, format="png"), binary=True)
+    plt.close(fig)
+
+
 def write_report(outcome: CalibrationOutcome, folder: str | Path, block: dict) -> Path:
     """Markdown report with the paper's Fig. 10-11 style plots, in ``folder``."""
     folder = Path(folder)
@@ -174,6 +207,8 @@ def write_report(outcome: CalibrationOutcome, folder: str | Path, block: dict) -
         "Held-out orientation error (cf. paper Fig. 11)",
         o.heldout_pose_id,
     )
+    if o.uncertainty is not None:
+        _uncertainty_map(folder / "tool_point_uncertainty.png", o)
     t = block["heldout_tip_error_mm"]
     r = block["heldout_orientation_error_deg"]
     reduction = 1.0 - t["after"]["rms"] / t["before"]["rms"]
@@ -204,6 +239,19 @@ def write_report(outcome: CalibrationOutcome, folder: str | Path, block: dict) -
         "![orientation](orientation_error.png)",
         "",
     ]
+    if o.uncertainty is not None:
+        u = block["uncertainty"]["tool_point_sd_mm"]
+        lines += [
+            "## Uncertainty",
+            "",
+            f"Tool-point standard deviation over {len(o.uncertainty.tip_sd_mm)} workspace poses: "
+            f"mean {u['mean']:.4f} mm, 95th percentile {u['p95']:.4f} mm, max "
+            f"{u['max']:.4f} mm ({block['uncertainty']['method']}). Parameter SDs and the "
+            "correlation matrix of the identifiable combinations are in the robot file.",
+            "",
+            "![tool-point uncertainty](tool_point_uncertainty.png)",
+            "",
+        ]
     if block["extended_model"]:
         e = block["extended_model"]
         lines += [

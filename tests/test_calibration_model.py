@@ -233,3 +233,47 @@ def test_balls_in_any_frame_give_the_same_accuracy(robot, paper, tmp_path, frame
     # Workspace poses never measured: the calibrated accuracy of the ball-ordered frame
     # (about 0.03 mm), whatever frame the balls are written in.
     assert np.sqrt(np.mean(dt**2)) < 0.06 and np.degrees(dr).max() < 0.1
+
+
+def test_uncertainty_matches_a_monte_carlo_of_the_simulator(robot, paper, tmp_path):
+    """Parameter SDs and tool-point SDs from one session's noise propagation against the
+    spread of 40 calibrations of the same robot with fresh tracker noise: within 20 %; the
+    residual-only covariance (which ignores the shared home) is several times too small."""
+    from calibration.data import read_measurements, read_poses, write_measurements, write_poses
+    from calibration.error_model import full_vector
+    from calibration.uncertainty import propagate
+    from phantoms.as_built import make_as_built
+    from phantoms.calibration_bench import run_bench
+    from phantoms.laser_tracker import random_placement
+
+    as_built = make_as_built(robot, 5)
+    tracker = random_placement(np.random.default_rng(105))
+    ws, _ = workspace_samples(robot, 40, np.random.default_rng(7))
+    wsm = motion_model(robot, ws)
+    tip_f = transform_points(robot.params.T_fixture_platform(), robot.guide.tip_platform[None])[0]
+    thetas, tips = [], []
+    for k in range(40):
+        bench = run_bench(robot, as_built, tracker, paper, np.random.default_rng(1000 + k))
+        p = write_poses(tmp_path / "p.csv", bench.pose_id, bench.pose)
+        m = write_measurements(tmp_path / "m.csv", bench.rows)
+        shots = read_measurements(m)
+        data, measured, _, _ = build_data(robot, read_poses(p), shots)
+        fit = identify_lm(robot, data)
+        thetas.append(full_vector(fit.robot, False))
+        M = predicted_fixture_motion(fit.robot, wsm)
+        tips.append(np.einsum("kij,j->ki", M[:, :3, :3], tip_f) + M[:, :3, 3])
+        if k == 0:
+            rows = {int(q): i for i, q in enumerate(shots.pose_id)}
+            balls = shots.balls[[rows[int(q)] for q in data.pose_id]]
+            u = propagate(
+                robot, fit.robot, data, shots.balls[rows[0]], balls, measured.ball_sigma_mm, wsm
+            )
+            old = fit.parameter_sd
+    mc = np.array(thetas).std(axis=0)
+    used = mc > 1e-6
+    assert np.median(u.parameter_sd[used] / mc[used]) == pytest.approx(1.0, abs=0.2)
+    mc_tip = np.sqrt(np.sum(np.array(tips).var(axis=0), axis=1))
+    assert np.median(u.tip_sd_mm / mc_tip) == pytest.approx(1.0, abs=0.2)
+    assert np.median(old[used] / mc[used]) < 0.6  # the residual-only covariance
+    assert u.combination_correlation.shape == (36, 36)
+    np.testing.assert_allclose(np.diag(u.combination_correlation), 1.0)
