@@ -50,6 +50,14 @@ class UnmodeledErrors:
     payload_n: float = 30.0
 
     @classmethod
+    def preset(cls, level: str) -> UnmodeledErrors:
+        """``none``, ``typical`` or ``paper-like``."""
+        presets = {"none": cls, "typical": cls.typical, "paper-like": cls.paper_like}
+        if level not in presets:
+            raise ValueError(f"unmodeled errors: expected one of {sorted(presets)}, got {level!r}")
+        return presets[level]()
+
+    @classmethod
     def typical(cls) -> UnmodeledErrors:
         """A realistic set: 0.3 % lead error, 15 um play, 2 um/N legs, 3 kg payload."""
         return cls(actuator_scale_sd=3e-3, clearance_mm=0.015, compliance_mm_per_n=2e-3)

@@ -277,3 +277,19 @@ def test_uncertainty_matches_a_monte_carlo_of_the_simulator(robot, paper, tmp_pa
     assert np.median(old[used] / mc[used]) < 0.6  # the residual-only covariance
     assert u.combination_correlation.shape == (36, 36)
     np.testing.assert_allclose(np.diag(u.combination_correlation), 1.0)
+
+
+def test_iso9283_accuracy_and_repeatability_formulas():
+    from calibration.iso9283 import accuracy_repeatability, cube_points
+
+    pts = cube_points(10.0)
+    assert pts.shape == (5, 3) and np.allclose(pts[0], 0)
+    np.testing.assert_allclose(np.abs(pts[1:]), 8.0)  # 80 % toward the diagonal plane's corners
+    rng = np.random.default_rng(0)
+    bias = np.array([0.3, 0.0, -0.4])
+    attained = pts[:, None, :] + bias + rng.normal(0, 0.01, (5, 30000, 3))
+    ap, rp = accuracy_repeatability(pts, attained)
+    np.testing.assert_allclose(ap, 0.5, atol=1e-3)  # |bias|
+    # l = |N(0, 0.01^2 I3)|: Maxwell mean 0.01 sqrt(8/pi), SD 0.01 sqrt(3 - 8/pi).
+    expected = 0.01 * (np.sqrt(8 / np.pi) + 3 * np.sqrt(3 - 8 / np.pi))
+    np.testing.assert_allclose(rp, expected, rtol=0.02)

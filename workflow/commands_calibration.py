@@ -24,11 +24,7 @@ def unmodeled_errors(level: str):
     """The unmodeled-error preset of ``--unmodeled``."""
     from phantoms.as_built import UnmodeledErrors
 
-    if level == "none":
-        return UnmodeledErrors()
-    if level == "typical":
-        return UnmodeledErrors.typical()
-    return UnmodeledErrors.paper_like()
+    return UnmodeledErrors.preset(level)
 
 
 def choose_poses(robot, spec: str, count: int, seed: int) -> np.ndarray:

@@ -92,7 +92,7 @@ def calibration_section(out: Path, seed: int) -> tuple[dict, object, object]:
     from calibration.data import read_measurements, read_poses
     from calibration.pipeline import calibrate, sha256_files
     from calibration.report import write_calibrated_robot
-    from workflow.world import calibration_poses, simulate_session
+    from workflow.world import calibration_poses, iso9283_session, simulate_session
 
     nominal = default_robot()
     folder = out / "calibration"
@@ -106,7 +106,14 @@ def calibration_section(out: Path, seed: int) -> tuple[dict, object, object]:
         {"poses": str(p), "measurements": str(m)},
         folder,
     )
+    iso = iso9283_session(
+        nominal,
+        {"nominal": nominal, "calibrated": outcome.robot},
+        as_built,
+        np.random.default_rng(seed + 9283),
+    )
     summary = {
+        "iso9283": iso,
         "poses": len(block["poses_used"]),
         "rank": block["rank"],
         "model": block["model"],
@@ -354,6 +361,17 @@ def _write_report(out: Path, robot_info, cal, reg, rows, seconds) -> None:
         f"{cal['tip_after_mm']:.4f} mm (noise floor {cal['noise_floor_mm']:.4f} mm), "
         f"orientation {cal['deg_before']:.3f} -> {cal['deg_after']:.4f} deg. Details: "
         "[calibration/report.md](calibration/report.md).",
+        "",
+        "ISO 9283 on the simulated bench (5 poses on a 20 mm cube, 30 cycles; tool point; "
+        "AP pose accuracy, RP pose repeatability, mm):",
+        "",
+        "| model | AP P1..P5 | RP P1..P5 |",
+        "|---|---|---|",
+        *[
+            f"| {name} | {' / '.join(f'{v:.4f}' for v in r['AP_mm'])} | "
+            f"{' / '.join(f'{v:.4f}' for v in r['RP_mm'])} |"
+            for name, r in cal["iso9283"].items()
+        ],
         "",
         "## Registration",
         "",

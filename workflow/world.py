@@ -17,6 +17,7 @@ import trimesh
 
 from calibration.data import read_measurements, read_poses, write_measurements, write_poses
 from calibration.identify import identify_lm
+from calibration.iso9283 import ISO_CYCLES, accuracy_repeatability, cube_points
 from calibration.pipeline import build_data, tool_fixed
 from calibration.poses import optimal_poses
 from navigation.autoplan import PLANNER_VERSION, plan_vertebra
@@ -29,8 +30,10 @@ from phantoms.laser_tracker import random_placement
 from phantoms.spine import build_phantom, write_phantom
 from phantoms.vertebra import LEVELS
 from robot.files import write_json
+from robot.kinematics import inverse_kinematics
 from robot.learned_seed import cache_dir, robot_key
 from robot.model import StewartRobot
+from robot.transforms import invert_transform, transform_points
 
 
 @dataclass
@@ -100,8 +103,11 @@ def simulate_session(
 ) -> tuple[object, Path, Path]:
     """A seeded as-built robot and its laser-tracker session written as the real CSV files
     (``poses.csv``, ``measurements.csv``, hidden ``truth.json``) in ``folder``."""
+    from phantoms.as_built import UnmodeledErrors
     from robot.io import robot_to_dict
 
+    if unmodeled is None:  # the simulated world's setting
+        unmodeled = UnmodeledErrors.preset(ErrorSources().robot_unmodeled)
     as_built = make_as_built(nominal, seed, unmodeled=unmodeled)
     rng = np.random.default_rng(seed)
     bench = run_bench(nominal, as_built, random_placement(rng), poses, rng)
@@ -120,3 +126,38 @@ def robot_case(
     data, _, _, _ = build_data(nominal, read_poses(p), read_measurements(m))
     fit = identify_lm(nominal, data)
     return RobotCase(as_built, tool_fixed(nominal, fit.robot), fit.seconds)
+
+
+def iso9283_session(
+    nominal: StewartRobot,
+    models: dict[str, StewartRobot],
+    as_built,
+    rng: np.random.Generator,
+    half_side_mm: float = 10.0,
+    cycles: int = ISO_CYCLES,
+) -> dict[str, dict]:
+    """ISO 9283 AP and RP of the tool point on the simulated bench, per guiding model.
+
+    The targets are tool motions in the fixture frame (physical, gauge-free): each model turns
+    them into legs through its own fixture transform and IK; the as-built robot moves, its
+    tool point is where the true fixture carries the design tip.
+    """
+    tip = transform_points(nominal.params.T_fixture_platform(), nominal.guide.tip_platform[None])[0]
+    F_true = as_built.truth.params.T_fixture_platform()
+    points = cube_points(half_side_mm)
+    out = {}
+    for name, model in models.items():
+        F = model.params.T_fixture_platform()
+        M_target = np.tile(np.eye(4), (len(points), 1, 1))
+        M_target[:, :3, 3] = points
+        Y = invert_transform(F) @ M_target @ F
+        q = inverse_kinematics(model, Y)
+        attained = []
+        for _ in range(cycles):
+            T0 = as_built.achieved(np.zeros((1, 6)), rng)[0]
+            Tq = as_built.achieved(q, rng)
+            M = F_true @ invert_transform(T0) @ Tq @ invert_transform(F_true)
+            attained.append(np.einsum("kij,j->ki", M[:, :3, :3], tip) + M[:, :3, 3])
+        ap, rp = accuracy_repeatability(tip + points, np.stack(attained, axis=1))
+        out[name] = {"AP_mm": ap.tolist(), "RP_mm": rp.tolist()}
+    return out
