@@ -8,9 +8,9 @@ import json
 import numpy as np
 import pytest
 import trimesh
-from anatomy_helpers import HUMAN_LEVELS, human, human_path, write_label_map
 from scipy.spatial.transform import Rotation
 
+from anatomy_helpers import HUMAN_LEVELS, human, human_path, write_label_map
 from navigation.autoplan import PlanSettings, plan_vertebra, plan_vertebra_full
 from navigation.labelmap import LABEL_SCHEMES, label_surface, resolve_label
 from navigation.margins import BreachContext, screw_margins

@@ -6,11 +6,8 @@ import json
 
 import numpy as np
 
+from guide_helpers import planned_scene
 from navigation.files import read_points, write_points, write_tool, write_tracked
-from navigation.guidance import goal_guide_ct
-from navigation.screws import load_plan
-from phantoms.as_built import make_as_built
-from phantoms.surgical_scene import place_robot_over
 from robot.io import save_robot
 from robot.transforms import invert_transform, pose_to_matrix, transform_points
 from workflow.cli import main
@@ -86,25 +83,8 @@ def test_register_command_with_plan_targets(phantom_dir, tmp_path, capsys):
 
 def test_guide_command_commands_measures_and_corrects(phantom_dir, robot, tmp_path, capsys):
     out, _ = phantom_dir
-    assert (
-        main(
-            [
-                "plan",
-                "--mesh",
-                str(out / "L4_outer.stl"),
-                "--auto",
-                "--out",
-                str(tmp_path / "plan.json"),
-            ]
-        )
-        == 0
-    )
-    traj = load_plan(tmp_path / "plan.json")[0]
-    as_built = make_as_built(robot, 9)
-    T_tracker_ref = pose_to_matrix(np.array([20, 40, 1500, 0.1, 0.2, 2.9]))
     T_ref_ct = pose_to_matrix(np.array([0, -30, -120, 0.05, -0.1, 0.2]))
-    start = goal_guide_ct(traj, 20.0) @ pose_to_matrix(np.array([4, -3, -6, 0.04, 0.05, 0.2]))
-    scene = place_robot_over(robot, as_built, start, T_tracker_ref, T_ref_ct)
+    scene = planned_scene(out, robot, tmp_path, T_ref_ct)
     rng = np.random.default_rng(0)
     now = scene.tracked(np.zeros(6), rng)
     write_tracked(tmp_path / "now.json", now.T_tracker_ref, now.T_tracker_robot_marker)

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from guide_helpers import planned_scene
 from navigation.files import (
     read_ndi_poses,
     read_tool_file,
@@ -16,14 +17,10 @@ from navigation.files import (
     write_tool,
     write_tracked,
 )
-from navigation.guidance import goal_guide_ct
 from navigation.registration import RegistrationError, fre_bound, register
-from navigation.screws import load_plan
 from navigation.tool_calibration import pivot_calibration, tube_calibration
-from phantoms.as_built import make_as_built
 from phantoms.error_sources import ErrorSources, TrackerErrorModel
 from phantoms.markers import PLATE_FIDUCIALS_MM, ROBOT_MARKERS_MM
-from phantoms.surgical_scene import place_robot_over
 from phantoms.tool_sim import POINTER_MARKERS_MM, POINTER_TIP_MM, simulate_pivot
 from robot.errors import InputError
 from robot.io import save_robot
@@ -226,23 +223,7 @@ def test_tube_calibration_command_and_tool_axis_check(tmp_path, capsys):
 @pytest.fixture()
 def guide_files(phantom_dir, robot, tmp_path):
     out, _ = phantom_dir
-    assert (
-        main(
-            [
-                "plan",
-                "--mesh",
-                str(out / "L4_outer.stl"),
-                "--auto",
-                "--out",
-                str(tmp_path / "plan.json"),
-            ]
-        )
-        == 0
-    )
-    traj = load_plan(tmp_path / "plan.json")[0]
-    T_tracker_ref = pose_to_matrix(np.array([20, 40, 1500, 0.1, 0.2, 2.9]))
-    start = goal_guide_ct(traj, 20.0) @ pose_to_matrix(np.array([4, -3, -6, 0.04, 0.05, 0.2]))
-    scene = place_robot_over(robot, make_as_built(robot, 9), start, T_tracker_ref, T_REF_CT)
+    scene = planned_scene(out, robot, tmp_path, T_REF_CT)
     now = scene.tracked(np.zeros(6), np.random.default_rng(0))
     write_tracked(tmp_path / "now.json", now.T_tracker_ref, now.T_tracker_robot_marker)
     write_tool(tmp_path / "tool.json", scene.T_robot_marker_guide)

@@ -1,0 +1,27 @@
+"""A guidance scenario shared by the guide tests: an L4 plan and the robot placed over it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from navigation.guidance import goal_guide_ct
+from navigation.screws import load_plan
+from phantoms.as_built import make_as_built
+from phantoms.surgical_scene import place_robot_over
+from robot.transforms import pose_to_matrix
+from workflow.cli import main
+
+T_TRACKER_REF = pose_to_matrix(np.array([20, 40, 1500, 0.1, 0.2, 2.9]))
+
+
+def planned_scene(phantom_out, robot, folder, T_ref_ct):
+    """``spine-nav plan`` on the phantom's L4 into ``folder/plan.json``; the as-built robot
+    (seed 9) placed a few mm and degrees off the first trajectory. Returns the scene."""
+    plan = folder / "plan.json"
+    assert (
+        main(["plan", "--mesh", str(phantom_out / "L4_outer.stl"), "--auto", "--out", str(plan)])
+        == 0
+    )
+    traj = load_plan(plan)[0]
+    start = goal_guide_ct(traj, 20.0) @ pose_to_matrix(np.array([4, -3, -6, 0.04, 0.05, 0.2]))
+    return place_robot_over(robot, make_as_built(robot, 9), start, T_TRACKER_REF, T_ref_ct)
