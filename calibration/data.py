@@ -56,7 +56,7 @@ class BallTable:
     ----------
     pose_id : (M,) ndarray of int
         Measured pose ids, ascending.
-    balls : (M, 3, 3) ndarray
+    balls : (M, B, 3) ndarray
         Mean ball centres in the laser frame, mm; NaN where a ball was not measured.
     shots : (M, 3) ndarray of int
         Number of shots per ball.
@@ -145,16 +145,17 @@ def read_measurements(path: str | Path) -> BallTable:
             raise InputError(f"{path}:{n}", "row", f"{len(header)} values", f"{len(row)}")
         pid = _integer(row[col["pose_id"]], path, n, "pose_id")
         ball = _integer(row[col["ball"]], path, n, "ball")
-        if ball not in (1, 2, 3):
-            raise InputError(f"{path}:{n}", "ball", "1, 2 or 3", str(ball))
+        if ball < 1:
+            raise InputError(f"{path}:{n}", "ball", "a ball number 1, 2, 3, ...", str(ball))
         xyz = [parse_number(row[col[c]], path, n, c) for c in ("x_mm", "y_mm", "z_mm")]
         shots.setdefault((pid, ball), []).append(xyz)
     if not shots:
         raise InputError(str(path), "rows", "at least one measurement", "none")
     pose_ids = np.array(sorted({pid for pid, _ in shots}))
-    balls = np.full((len(pose_ids), 3, 3), np.nan)
-    count = np.zeros((len(pose_ids), 3), dtype=int)
-    spread = np.full((len(pose_ids), 3), np.nan)
+    n_balls = max(3, max(ball for _, ball in shots))
+    balls = np.full((len(pose_ids), n_balls, 3), np.nan)
+    count = np.zeros((len(pose_ids), n_balls), dtype=int)
+    spread = np.full((len(pose_ids), n_balls), np.nan)
     row_of = {pid: k for k, pid in enumerate(pose_ids)}
     sigma = repeatability(shots)
     dropped, disagree = [], {}

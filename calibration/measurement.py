@@ -30,7 +30,6 @@ from robot.model import StewartRobot
 from robot.transforms import invert_transform, make_transform, pose_to_matrix
 
 SEAT_TOLERANCE_MM = 0.25
-PAIRS = ((0, 1), (0, 2), (1, 2))
 
 
 def fixture_frame(balls: np.ndarray) -> np.ndarray:
@@ -67,9 +66,12 @@ def fit_fixture_pose(design_balls: np.ndarray, measured: np.ndarray) -> np.ndarr
 
 
 def ball_distances(balls: np.ndarray) -> np.ndarray:
-    """Distances ``|b1b2|, |b1b3|, |b2b3|`` (..., 3), mm."""
+    """Distances of every pair of balls ``|b1b2|, |b1b3|, ..., |b2b3|, ...`` (..., B(B-1)/2),
+    mm."""
+    n = balls.shape[-2]
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
     return np.stack(
-        [np.linalg.norm(balls[..., i, :] - balls[..., j, :], axis=-1) for i, j in PAIRS], axis=-1
+        [np.linalg.norm(balls[..., i, :] - balls[..., j, :], axis=-1) for i, j in pairs], axis=-1
     )
 
 
@@ -109,12 +111,29 @@ class MeasuredMotions:
     ball_sigma_mm: float = float("nan")
 
 
+def _trim(shots: BallTable, n_balls: int) -> BallTable:
+    """The table with exactly the fixture's number of balls (missing ones NaN, no shots)."""
+    import dataclasses
+
+    m, b = shots.balls.shape[:2]
+    if b == n_balls:
+        return shots
+    balls = np.full((m, n_balls, 3), np.nan)
+    count = np.zeros((m, n_balls), dtype=int)
+    spread = np.full((m, n_balls), np.nan)
+    keep = min(b, n_balls)
+    balls[:, :keep], count[:, :keep] = shots.balls[:, :keep], shots.shots[:, :keep]
+    spread[:, :keep] = shots.spread_mm[:, :keep]
+    return dataclasses.replace(shots, balls=balls, shots=count, spread_mm=spread)
+
+
 def _swap_hint(balls: np.ndarray, design: np.ndarray, tol: float) -> str:
-    for perm in itertools.permutations(range(3)):
-        if perm == (0, 1, 2):
+    n = len(balls)
+    for perm in itertools.permutations(range(n)) if n <= 5 else ():
+        if perm == tuple(range(n)):
             continue
         if np.abs(ball_distances(balls[list(perm)]) - design).max() <= tol:
-            moved = [k + 1 for k in range(3) if perm[k] != k]
+            moved = [k + 1 for k in range(n) if perm[k] != k]
             return f"; balls {' and '.join(map(str, moved))} look swapped"
     return ""
 
@@ -133,6 +152,15 @@ def measured_motions(
         Home not measured (or not usable), or ball distances in the wrong unit.
     """
     design = ball_distances(robot.fixture_balls)
+    n_balls = len(robot.fixture_balls)
+    if shots.balls.shape[1] > n_balls and np.isfinite(shots.balls[:, n_balls:]).any():
+        raise InputError(
+            shots.source,
+            "ball",
+            f"ball numbers 1 to {n_balls} (the fixture's balls_mm)",
+            f"ball {shots.balls.shape[1]}",
+        )
+    shots = _trim(shots, n_balls)
     complete = ~np.isnan(shots.balls).any(axis=(1, 2))
     if complete.any():
         ratio = np.median(ball_distances(shots.balls[complete]) / design)
@@ -157,7 +185,7 @@ def measured_motions(
         if pid in shots.disagree:
             excluded.append(Exclusion(pid, shots.disagree[pid]))
             continue
-        missing = [b + 1 for b in range(3) if shots.shots[k, b] == 0]
+        missing = [b + 1 for b in range(n_balls) if shots.shots[k, b] == 0]
         if missing:
             excluded.append(Exclusion(pid, f"ball {' and '.join(map(str, missing))} missing"))
             continue

@@ -70,9 +70,9 @@ def propagate(
 
     Parameters
     ----------
-    balls_home : (3, 3) ndarray
+    balls_home : (B, 3) ndarray
         The averaged home balls (laser frame), mm.
-    balls_poses : (K, 3, 3) ndarray
+    balls_poses : (K, B, 3) ndarray
         The averaged balls of the K identified poses, in ``data``'s order.
     workspace_model : MotionModel
         Workspace poses at which to predict the tool tip.

@@ -64,8 +64,8 @@ def noise_floor(
     """Monte Carlo of the measurement scheme with noisy balls at home and at a pose."""
     rng = np.random.default_rng(seed)
     balls = nominal.fixture_balls
-    noisy0 = balls + rng.normal(0.0, ball_sigma_mm, (samples, 3, 3))
-    noisy1 = balls + rng.normal(0.0, ball_sigma_mm, (samples, 3, 3))
+    noisy0 = balls + rng.normal(0.0, ball_sigma_mm, (samples, *balls.shape))
+    noisy1 = balls + rng.normal(0.0, ball_sigma_mm, (samples, *balls.shape))
     M = invert_transform(fit_fixture_pose(balls, noisy0)) @ fit_fixture_pose(balls, noisy1)
     N = nominal.params.T_fixture_platform()
     Y = invert_transform(N) @ M @ N

@@ -59,7 +59,7 @@ def run_bench(
     for k in range(len(pose)):
         balls = transform_points(T_laser_fixture[k], as_built.truth.fixture_balls)
         shot = tracker.shoot(balls, shots, rng)
-        for b in range(3):
+        for b in range(len(balls)):
             for s in range(shots):
                 rows.append([k, b + 1, *shot[b, s]])
     return BenchData(np.arange(len(pose)), pose, np.array(rows))

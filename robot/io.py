@@ -87,9 +87,9 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot") -> StewartRobot
         _get(mount, "euler_zyx_deg", source, prefix), (3,), source, prefix + "euler_zyx_deg"
     )
     offset = _numbers(_get(mount, "offset_mm", source, prefix), (3,), source, prefix + "offset_mm")
-    balls = _numbers(
-        _get(fixture, "balls_mm", source, "fixture."), (3, 3), source, "fixture.balls_mm"
-    )
+    raw_balls = _get(fixture, "balls_mm", source, "fixture.")
+    count = len(raw_balls) if isinstance(raw_balls, list) and len(raw_balls) >= 3 else 3
+    balls = _numbers(raw_balls, (count, 3), source, "fixture.balls_mm")
     _check_balls(balls, source)
     limits = _limits(data.get("limits", {}), stroke, source)
     guide = _guide(data.get("guide_tube", {}), source)
@@ -116,8 +116,9 @@ MIN_BALL_SPACING_MM = 10.0  # closer balls give a fixture frame the tracker's no
 
 
 def _check_balls(balls: np.ndarray, source: str) -> None:
-    d = [np.linalg.norm(balls[i] - balls[j]) for i, j in ((0, 1), (0, 2), (1, 2))]
-    area = np.linalg.norm(np.cross(balls[1] - balls[0], balls[2] - balls[0])) / 2.0
+    pairs = [(i, j) for i in range(len(balls)) for j in range(i + 1, len(balls))]
+    d = [np.linalg.norm(balls[i] - balls[j]) for i, j in pairs]
+    spread = np.linalg.svd(balls - balls.mean(axis=0), compute_uv=False)
     if min(d) < MIN_BALL_SPACING_MM:
         raise InputError(
             source,
@@ -125,7 +126,7 @@ def _check_balls(balls: np.ndarray, source: str) -> None:
             f"ball centres at least {MIN_BALL_SPACING_MM:.0f} mm apart",
             f"distances {np.round(d, 3).tolist()} mm",
         )
-    if area < 0.05 * max(d) ** 2:
+    if spread[1] < 0.1 * spread[0]:  # nearly on one line: the roll about it is not defined
         raise InputError(
             source,
             "fixture.balls_mm",

@@ -219,7 +219,7 @@ class StewartRobot:
         Free text.
     params : KinematicParameters
         The 48 kinematic and fixture parameters.
-    fixture_balls : (3, 3) ndarray
+    fixture_balls : (B, 3) ndarray
         The three laser-tracker target balls in the fixture frame A, mm: ball 1 at the origin,
         ball 2 on +x, ball 3 in the xy plane (paper sec. II-B).
     limits : Limits
@@ -242,7 +242,9 @@ class StewartRobot:
     metadata: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        balls = _frozen_array(self.fixture_balls, (3, 3), "balls_mm")
+        raw = np.asarray(self.fixture_balls, dtype=float)
+        rows = raw.shape[0] if raw.ndim == 2 and raw.shape[0] >= 3 else 3
+        balls = _frozen_array(raw, (rows, 3), "balls_mm")  # three balls or more
         object.__setattr__(self, "fixture_balls", balls)
         scale = _frozen_array(self.actuator_scale, (N_LEGS,), "actuator_scale")
         if np.any(np.abs(scale) >= 0.5):

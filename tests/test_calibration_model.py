@@ -293,3 +293,27 @@ def test_iso9283_accuracy_and_repeatability_formulas():
     # l = |N(0, 0.01^2 I3)|: Maxwell mean 0.01 sqrt(8/pi), SD 0.01 sqrt(3 - 8/pi).
     expected = 0.01 * (np.sqrt(8 / np.pi) + 3 * np.sqrt(3 - 8 / np.pi))
     np.testing.assert_allclose(rp, expected, rtol=0.02)
+
+
+def test_a_four_ball_fixture_calibrates_like_three(robot, paper, tmp_path):
+    """A fixture with a fourth ball (CMM frame): every ball fitted, ball 4 read from the file."""
+    fourth = robot.fixture_balls.mean(axis=0) + np.array([5.0, -12.0, 30.0])
+    four = dataclasses.replace(robot, fixture_balls=np.vstack([robot.fixture_balls, fourth]))
+    truth, p, m = simulate(four, paper, tmp_path, seed=21)
+    assert "4," in (tmp_path / "measurements.csv").read_text()
+    data, measured, _, _ = build_data(four, *load(p, m))
+    assert not measured.excluded
+    fit = identify_lm(four, data)
+    M_true, M_fit = fresh_motions(truth.truth, fit.robot, four)
+    dt, _ = pose_error(M_true, M_fit)
+    assert np.sqrt(np.mean(dt**2)) < 0.06  # mm, as with three balls
+    # Measurements of a fourth ball against a three-ball fixture are refused.
+    from calibration.pipeline import build_data as bd
+    from robot.errors import InputError
+
+    with pytest.raises(InputError, match="ball numbers 1 to 3"):
+        bd(robot, *load(p, m))
+    from robot.io import load_robot, save_robot
+
+    back = load_robot(save_robot(four, tmp_path / "four.json"))
+    np.testing.assert_array_equal(back.fixture_balls, four.fixture_balls)
