@@ -266,11 +266,14 @@ def serve(data: dict, screw: str | None = None, seconds: float | None = None) ->
 
     with start_server() as server, _visualizer(server) as vis:
         build_scene(vis, data, screw)
-        print(f"meshcat review at {server.web_url} (127.0.0.1 only); Ctrl-C to stop", flush=True)
         stop = {"now": False}
         previous = signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
         start = time.monotonic()
         try:
+            # Announced inside the try: a Ctrl-C right after the line still stops cleanly.
+            print(
+                f"meshcat review at {server.web_url} (127.0.0.1 only); Ctrl-C to stop", flush=True
+            )
             while not stop["now"] and (seconds is None or time.monotonic() - start < seconds):
                 time.sleep(0.2)
         except KeyboardInterrupt:
