@@ -1,0 +1,241 @@
+"""The corridor search of the planner: a signed-distance grid of the bone in the vertebra
+frame, screw lines evaluated on it in batches, the pedicle's centre line from the bone's medial
+axis, and the choice of the corridor's bisector (used by :mod:`navigation.autoplan`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from scipy import ndimage
+from skimage.graph import MCP_Geometric
+
+from navigation.margins import ENTRY_SETTLE_MM
+from navigation.vertebra_frame import VertebraFrame
+from robot.errors import SpineNavError
+
+GRID_MM = 1.0
+PROBE_RADIUS_MM = 2.0  # the fan's screw radius; a wall's margin shrinks 1:1 with the radius
+STATION_MM = 0.5
+RING = 8
+TIP_CLEARANCE_MM = 3.0  # a screw longer than the length fraction stops this short of the cortex
+
+
+class PlanningError(SpineNavError):
+    """The mesh does not show what planning needs (a canal, a pedicle, room for a screw)."""
+
+
+class SdfGrid:
+    """Signed distance of the bone on a grid in the vertebra frame, trilinear lookups."""
+
+    def __init__(self, scene: o3d.t.geometry.RaycastingScene, lo: np.ndarray, hi: np.ndarray):
+        self.lo = lo
+        shape = tuple(int(n) for n in np.ceil((hi - lo) / GRID_MM) + 1)
+        axes = [lo[i] + GRID_MM * np.arange(shape[i]) for i in range(3)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).astype(np.float32)
+        # Three rays vote on the sign of a search grid; exact checks use SIGN_RAYS.
+        self.values = scene.compute_signed_distance(o3d.core.Tensor(grid), nsamples=3).numpy()
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        idx = ((points.reshape(-1, 3) - self.lo) / GRID_MM).T
+        out = ndimage.map_coordinates(self.values, idx, order=1, mode="nearest")
+        return out.reshape(points.shape[:-1])
+
+
+def direction_from_angles(side_sign: float, medial: np.ndarray, sagittal: np.ndarray) -> np.ndarray:
+    """Unit screw directions (..., 3) in the vertebra frame from the medial and sagittal
+    angles (rad): anterior, toward the midline for a positive medial angle."""
+    medial, sagittal = np.broadcast_arrays(np.asarray(medial, float), np.asarray(sagittal, float))
+    return np.stack(
+        [
+            -side_sign * np.sin(medial) * np.cos(sagittal),
+            -np.cos(medial) * np.cos(sagittal),
+            np.sin(sagittal),
+        ],
+        axis=-1,
+    )
+
+
+def angles_of(side_sign: float, d: np.ndarray) -> tuple[float, float]:
+    """Medial and sagittal angles (rad) of a direction in the vertebra frame."""
+    return float(np.arctan2(-side_sign * d[0], -d[1])), float(np.arcsin(np.clip(d[2], -1, 1)))
+
+
+@dataclass(frozen=True)
+class Lines:
+    """Screw lines evaluated on the grid (vertebra frame, mm), one row per line.
+
+    ``ok`` is False where the pivot is outside the bone or the line never leaves it.
+    ``margin_mm`` is a wall's margin past the full-entry station (negative: breach).
+    """
+
+    ok: np.ndarray
+    entry: np.ndarray
+    direction: np.ndarray
+    path_mm: np.ndarray
+    margin_mm: np.ndarray
+    full_entry_mm: np.ndarray
+
+
+def evaluate_lines(
+    sdf: SdfGrid,
+    p: np.ndarray,
+    d: np.ndarray,
+    radius: float,
+    fraction: float,
+    arch_y: float,
+    min_length: float = 0.0,
+) -> Lines:
+    """Entry, path to the anterior cortex and margin of screws along lines through the
+    pivots ``p`` (N, 3) with directions ``d`` (N, 3), a screw being ``fraction`` of the path
+    long (at least ``min_length`` if the path leaves ``TIP_CLEARANCE_MM`` beyond it) and
+    ``radius`` thick. The margin is judged as the grade is: a breach past the
+    full-entry station, a wall's margin from ``ENTRY_SETTLE_MM`` past it in front of the
+    arch (``arch_y``) (vectorised over the lines, on the interpolated grid)."""
+    n = len(d)
+    rows = np.arange(n)
+    s = np.arange(-45.0, 75.0, STATION_MM)
+    i0 = int(np.searchsorted(s, 0.0))
+    vals = sdf(p[:, None, :] + s[None, :, None] * d[:, None, :])  # (N, K)
+    out = vals >= 0.0
+    before, after = out[:, :i0], out[:, i0:]
+    ok = ~out[:, i0] & before.any(axis=1) & after.any(axis=1)
+    ib = i0 - 1 - np.argmax(before[:, ::-1], axis=1)
+    ia = np.minimum(i0 + np.argmax(after, axis=1), len(s) - 1)
+    ib = np.clip(ib, 0, len(s) - 2)
+    vb, vb1 = vals[rows, ib], vals[rows, ib + 1]
+    va1, va = vals[rows, np.maximum(ia - 1, 0)], vals[rows, ia]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_in = s[ib] + STATION_MM * np.nan_to_num(vb / (vb - vb1))
+        s_out = s[ia - 1] + STATION_MM * np.nan_to_num(-va1 / (va - va1))
+    path = np.where(ok, s_out - s_in, 0.0)
+    entry = p + s_in[:, None] * d
+    length = np.maximum(fraction * path, np.minimum(min_length, path - TIP_CLEARANCE_MM))
+    step = 2.0 * STATION_MM  # along the screw: the grid is 1 mm, finer buys nothing
+    t = step * np.arange(int(np.ceil(max(length.max(), step) / step)) + 1)
+    valid = t[None, :] <= length[:, None] + 1e-9  # (N, S)
+    u = np.cross(d, [0.0, 0.0, 1.0])
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(d, u)
+    a = np.linspace(0.0, 2 * np.pi, RING, endpoint=False)
+    ring = radius * (np.cos(a)[None, :, None] * u[:, None] + np.sin(a)[None, :, None] * v[:, None])
+    pts = (
+        entry[:, None, None, :] + t[None, :, None, None] * d[:, None, None, :] + ring[:, None, :, :]
+    )
+    side = sdf(pts)  # (N, S, RING)
+    worst = np.where(valid, side.max(axis=2), -np.inf)
+    all_in = np.all(side < 0.0, axis=2) & valid
+    entered = all_in.any(axis=1)
+    k = np.argmax(all_in, axis=1)
+    t_full = np.where(entered, t[k], length)
+    past = t[None, :] >= t_full[:, None]
+    settled = t[None, :] >= t_full[:, None] + ENTRY_SETTLE_MM
+    settled &= (entry[:, 1:2] + t[None, :] * d[:, 1:2]) <= arch_y
+    judged = np.where(past & (settled | (worst > 0.0)), worst, -np.inf)
+    top = judged.max(axis=1)
+    margin = np.where(np.isfinite(top), -top, -worst.max(axis=1))
+    margin = np.where(entered, margin, -worst.max(axis=1))
+    return Lines(ok, entry, d, path, np.where(ok, margin, -np.inf), t_full)
+
+
+def pedicle_path(
+    sdf: SdfGrid, frame: VertebraFrame, sign: float, side: str, body_y: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The pedicle's centre line and its isthmus, from the bone's medial axis.
+
+    On one side of the midline the body joins the posterior arch only through that side's
+    pedicle. The cheapest path from the deepest point of the half-body into the arch, where
+    a step costs more the nearer it runs to the cortex (skimage's minimum-cost path, cost
+    1/depth^2), keeps to the middle of the bone and threads the pedicle through its centre;
+    it ends where it first reaches the arch behind the canal. The isthmus is the path's
+    shallowest point between the canal's walls; the pedicle's axis the line fitted to the
+    path within 6 mm of it.
+
+    Returns the isthmus centre and the axis (anterior, unit), in the vertebra frame.
+    """
+    c = frame.canal_center_vertebra
+    y_back = c[1] + frame.canal_half_depth_mm
+    xs = sdf.lo[0] + GRID_MM * np.arange(sdf.values.shape[0])
+    ys = sdf.lo[1] + GRID_MM * np.arange(sdf.values.shape[1])
+    ix = np.flatnonzero(sign * xs > 0.5)  # this side only
+    depth = -sdf.values[ix]
+    shape = depth.shape
+    inside = depth > 0.0
+    body = inside & (ys < body_y - 2.0)[None, :, None]
+    arch = inside & (ys > y_back + 2.0)[None, :, None]
+    if not body.any() or not arch.any():
+        raise PlanningError(f"no {side} pedicle: the bone shows no body or arch on this side")
+    start = np.unravel_index(np.argmax(np.where(body, depth, -1.0)), shape)
+    mcp = MCP_Geometric(np.where(inside, 1.0 / np.maximum(depth, 0.25) ** 2, 1e6))
+    cumulative, _ = mcp.find_costs([start])
+    end = np.unravel_index(np.argmin(np.where(arch, cumulative, np.inf)), shape)
+    idx = np.array(mcp.traceback(end))
+    if not np.isfinite(cumulative[end]) or np.any(depth[tuple(idx.T)] <= 0.0):
+        raise PlanningError(f"no {side} pedicle: the body and the arch are not joined")
+    pts = np.column_stack([xs[ix][idx[:, 0]], ys[idx[:, 1]], sdf.lo[2] + GRID_MM * idx[:, 2]])
+    d_path = depth[tuple(idx.T)]
+    zone = (pts[:, 1] >= body_y) & (pts[:, 1] <= y_back - 3.0)
+    if zone.sum() < 2:
+        zone[:] = True
+    k = np.flatnonzero(zone)[np.argmin(d_path[zone])]
+    q = pts[np.linalg.norm(pts - pts[k], axis=1) <= 6.0]
+    _, _, Vt = np.linalg.svd(q - q.mean(axis=0))
+    axis = Vt[0] if Vt[0][1] < 0 else -Vt[0]
+    centre = q.mean(axis=0) + ((pts[k] - q.mean(axis=0)) @ axis) * axis
+    if sdf(centre[None])[0] >= 0.0:
+        centre = pts[k]
+    return centre, axis
+
+
+def reach_along(sdf: SdfGrid, p: np.ndarray, direction: np.ndarray) -> float:
+    """Distance from an inside point to the surface along a direction (mm)."""
+    t = np.arange(0.0, 40.0, 0.1)
+    out = np.flatnonzero(sdf(p + t[:, None] * direction) >= 0.0)
+    return float(t[out[0]]) if out.size else 40.0
+
+
+def centre_isthmus(
+    sdf: SdfGrid, centre: np.ndarray, axis: np.ndarray
+) -> tuple[np.ndarray, float, float]:
+    """Centre the isthmus point in its section (across and up-down); width and height."""
+    u = np.cross(axis, [0.0, 0.0, 1.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    for _ in range(2):
+        reach = [reach_along(sdf, centre, w) for w in (u, -u, v, -v)]
+        centre = centre + 0.5 * (reach[0] - reach[1]) * u + 0.5 * (reach[2] - reach[3]) * v
+    return centre, reach[0] + reach[1], reach[2] + reach[3]
+
+
+def choose_run(
+    sagittal: np.ndarray, surplus: np.ndarray, prefer: float
+) -> tuple[float, int, float] | None:
+    """The sagittal angle nearest the endplate's (0) with a safe medial angle, and at it the
+    medial angle in the middle of the best safe run (the corridor's bisector: the most
+    angular room either way).
+
+    ``surplus`` (medial, sagittal) is each line's margin beyond the required one (safe where
+    >= 0). A run's weight is its surplus capped at 1 mm, summed; the medial angle is the
+    weighted centre of the run, a continuous function of the bone, so a slightly moved copy
+    of a vertebra gets a slightly moved screw, not the neighbouring run's. Of several runs,
+    the one holding the pedicle's own medial angle (fractional index ``prefer``) wins, else
+    the heaviest. Returns the medial index (fractional), the sagittal index and the run's
+    weight.
+    """
+    for j in np.argsort(np.abs(sagittal), kind="stable"):
+        ok = surplus[:, j] >= 0.0
+        if not ok.any():
+            continue
+        best = None
+        labels, n = ndimage.label(ok)
+        for lab in range(1, n + 1):
+            i = np.flatnonzero(labels == lab)
+            w = np.clip(surplus[i, j], 0.0, 1.0) + 1e-3
+            weight = float(w.sum())
+            holds = i[0] - 0.5 <= prefer <= i[-1] + 0.5
+            key = (holds, weight)
+            if best is None or key > best[0]:
+                best = (key, (float((w * i).sum() / w.sum()), int(j), weight))
+        return best[1]
+    return None
