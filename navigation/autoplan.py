@@ -41,10 +41,12 @@ from navigation.corridor import (
     PlanningError,
     SdfGrid,
     angles_of,
+    axial_basis,
     centre_isthmus,
     choose_run,
     direction_from_angles,
     evaluate_lines,
+    fan_angles,
     pedicle_path,
 )
 from navigation.margins import BreachContext, screw_margins
@@ -133,21 +135,12 @@ def _screw_for(
     centre, axis = pedicle_path(sdf, frame, sign, side, context_v.body_back_y_mm)
     centre, width, height = centre_isthmus(sdf, centre, axis)
     medial_axis, _ = angles_of(sign, axis)
-    medial = np.deg2rad(
-        np.arange(*MEDIAL_FAN_DEG)
-        if False
-        else np.arange(MEDIAL_FAN_DEG[0], MEDIAL_FAN_DEG[1] + 1e-9, MEDIAL_FAN_DEG[2])
-    )
-    sagittal = np.deg2rad(
-        np.arange(SAGITTAL_FAN_DEG[0], SAGITTAL_FAN_DEG[1] + 1e-9, SAGITTAL_FAN_DEG[2])
-    )
+    medial, sagittal = fan_angles(MEDIAL_FAN_DEG), fan_angles(SAGITTAL_FAN_DEG)
     prefer = (medial_axis - medial[0]) / (medial[1] - medial[0])
     M, G = np.meshgrid(medial, sagittal, indexing="ij")
     d = direction_from_angles(sign, M.ravel(), G.ravel())
     # Pivots: the isthmus centre and four points around it in its section.
-    u = np.cross(axis, [0.0, 0.0, 1.0])
-    u /= np.linalg.norm(u)
-    v = np.cross(axis, u)
+    u, v = axial_basis(axis)
     offsets = [(0.0, 0.0), (-PIVOT_MM, 0.0), (PIVOT_MM, 0.0), (0.0, -PIVOT_MM), (0.0, PIVOT_MM)]
     pivots = np.array([centre + a * u + b * v for a, b in offsets])
     P, D = len(pivots), len(d)
@@ -170,7 +163,7 @@ def _screw_for(
 
     def exact(
         entry: np.ndarray, direction: np.ndarray, path: float, diameter: float
-    ) -> tuple[_Choice, object] | None:
+    ) -> _Choice | None:
         """The longest catalogue screw on a line that keeps the margin (exact check)."""
         length = catalogue.longest_length(settings.length_fraction * path)
         lengths = [n for n in catalogue.lengths_mm if length is not None and n <= length][::-1]
@@ -180,7 +173,7 @@ def _screw_for(
         for n in lengths:
             m = screw_margins(scene_v, entry, direction, n, diameter, None, context_v)
             if m.grade == "A" and m.margin_mm >= settings.margin_mm - 1e-6:
-                return _Choice(Screw(diameter, n), entry, direction, path, isthmus, []), m
+                return _Choice(Screw(diameter, n), entry, direction, path, isthmus, [])
         return None
 
     first = catalogue.largest_diameter(min(width, height) - 2.0 * settings.margin_mm)
@@ -212,7 +205,7 @@ def _screw_for(
                 continue
             found = exact(line.entry[0], line.direction[0], float(line.path_mm[0]), diameter)
             if found is not None:
-                return found[0]
+                return found
     # No screw keeps the margin: the smallest on the line with the most room, said so.
     if not np.isfinite(room).any():
         raise PlanningError(

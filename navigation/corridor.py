@@ -57,6 +57,19 @@ def direction_from_angles(side_sign: float, medial: np.ndarray, sagittal: np.nda
     )
 
 
+def axial_basis(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit vectors across screw directions ``d`` (..., 3): ``u`` in the vertebra's axial
+    plane (left-right for a screw along y), ``v = d x u`` (cranial-caudal)."""
+    u = np.cross(d, [0.0, 0.0, 1.0])
+    u = u / np.linalg.norm(u, axis=-1, keepdims=True)
+    return u, np.cross(d, u)
+
+
+def fan_angles(spec: tuple[float, float, float]) -> np.ndarray:
+    """Angles (rad) from ``(from_deg, to_deg, step_deg)``, both ends included."""
+    return np.deg2rad(np.arange(spec[0], spec[1] + 1e-9, spec[2]))
+
+
 def angles_of(side_sign: float, d: np.ndarray) -> tuple[float, float]:
     """Medial and sagittal angles (rad) of a direction in the vertebra frame."""
     return float(np.arctan2(-side_sign * d[0], -d[1])), float(np.arcsin(np.clip(d[2], -1, 1)))
@@ -115,9 +128,7 @@ def evaluate_lines(
     step = 2.0 * STATION_MM  # along the screw: the grid is 1 mm, finer buys nothing
     t = step * np.arange(int(np.ceil(max(length.max(), step) / step)) + 1)
     valid = t[None, :] <= length[:, None] + 1e-9  # (N, S)
-    u = np.cross(d, [0.0, 0.0, 1.0])
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    v = np.cross(d, u)
+    u, v = axial_basis(d)
     a = np.linspace(0.0, 2 * np.pi, RING, endpoint=False)
     ring = radius * (np.cos(a)[None, :, None] * u[:, None] + np.sin(a)[None, :, None] * v[:, None])
     pts = (
@@ -199,9 +210,7 @@ def centre_isthmus(
     sdf: SdfGrid, centre: np.ndarray, axis: np.ndarray
 ) -> tuple[np.ndarray, float, float]:
     """Centre the isthmus point in its section (across and up-down); width and height."""
-    u = np.cross(axis, [0.0, 0.0, 1.0])
-    u /= np.linalg.norm(u)
-    v = np.cross(axis, u)
+    u, v = axial_basis(axis)
     for _ in range(2):
         reach = [reach_along(sdf, centre, w) for w in (u, -u, v, -v)]
         centre = centre + 0.5 * (reach[0] - reach[1]) * u + 0.5 * (reach[2] - reach[3]) * v

@@ -333,16 +333,16 @@ def find_frame(
     # Body points: inside voxels in front of the canal.
     R0 = np.column_stack([x_axis, ap, d])
     local = (inside - canal_ct) @ R0
-    front = local[:, 1] < -0.0
+    front = local[:, 1] < 0.0
     body_local = local[front]
     if len(body_local) < 50:
         raise AnatomyError("no vertebral body in front of the canal")
     outline = _outline_mesh(mesh)
-    canal_back_y = _canal_outline(outline, x_axis, ap, canal_ct)
+    _, canal_y, _, canal_half_depth = _canal_outline(outline, x_axis, ap, canal_ct)
     # Superior endplate: upward-facing surface of the body, in its cranial part.
     verts = (np.asarray(mesh.vertices) - canal_ct) @ R0
     normals = np.asarray(mesh.vertex_normals) @ R0
-    body_y_max = canal_back_y[1] - canal_back_y[3]  # the canal's front, relative to canal_ct
+    body_y_max = canal_y - canal_half_depth  # the canal's front, relative to canal_ct
     body_mask = (verts[:, 1] < body_y_max - 2.0) & (
         np.abs(verts[:, 0]) < 0.7 * np.max(np.abs(body_local[:, 0]))
     )
@@ -353,11 +353,9 @@ def find_frame(
     if up.sum() < 20 or down.sum() < 20:
         raise AnatomyError("no endplates: the body shows no cranial or caudal face")
     sup_c, sup_n = _fit_plane(verts[up])
-    inf_c, inf_n = _fit_plane(verts[down])
+    inf_c, _ = _fit_plane(verts[down])  # its centroid sets the body's mid-height
     if sup_n[2] < 0:
         sup_n = -sup_n
-    if inf_n[2] < 0:
-        inf_n = -inf_n
     z_local = _unit(np.array([0.0, sup_n[1], sup_n[2]]))  # kept in the symmetry plane
     tilt = float(np.degrees(np.arccos(np.clip(z_local[2], -1.0, 1.0))))
     y_local = np.cross(z_local, [1.0, 0.0, 0.0])

@@ -25,3 +25,21 @@ def planned_scene(phantom_out, robot, folder, T_ref_ct):
     traj = load_plan(plan)[0]
     start = goal_guide_ct(traj, 20.0) @ pose_to_matrix(np.array([4, -3, -6, 0.04, 0.05, 0.2]))
     return place_robot_over(robot, make_as_built(robot, 9), start, T_TRACKER_REF, T_ref_ct)
+
+
+def guide_inputs(scene, robot, folder, rng) -> list[str]:
+    """The tracked poses now, the tube calibration and the robot written into ``folder``;
+    the ``spine-nav guide`` arguments using them with ``folder/reg.json`` (to be written)."""
+    from navigation.files import write_tool, write_tracked
+    from robot.io import save_robot
+
+    now = scene.tracked(np.zeros(6), rng)
+    write_tracked(folder / "now.json", now.T_tracker_ref, now.T_tracker_robot_marker)
+    write_tool(folder / "tool.json", scene.T_robot_marker_guide)
+    save_robot(robot, folder / "robot.json")
+    files = {"robot": "robot.json", "plan": "plan.json", "registration": "reg.json"}
+    files |= {"tracking": "now.json", "tool": "tool.json"}
+    args = ["guide"]
+    for option, name in files.items():
+        args += [f"--{option}", str(folder / name)]
+    return [*args, "--legs", "0,0,0,0,0,0"]

@@ -6,9 +6,8 @@ import json
 
 import numpy as np
 
-from guide_helpers import planned_scene
-from navigation.files import read_points, write_points, write_tool, write_tracked
-from robot.io import save_robot
+from guide_helpers import guide_inputs, planned_scene
+from navigation.files import read_points, write_points, write_tracked
 from robot.transforms import invert_transform, pose_to_matrix, transform_points
 from workflow.cli import main
 
@@ -86,28 +85,10 @@ def test_guide_command_commands_measures_and_corrects(phantom_dir, robot, tmp_pa
     T_ref_ct = pose_to_matrix(np.array([0, -30, -120, 0.05, -0.1, 0.2]))
     scene = planned_scene(out, robot, tmp_path, T_ref_ct)
     rng = np.random.default_rng(0)
-    now = scene.tracked(np.zeros(6), rng)
-    write_tracked(tmp_path / "now.json", now.T_tracker_ref, now.T_tracker_robot_marker)
-    write_tool(tmp_path / "tool.json", scene.T_robot_marker_guide)
+    base = guide_inputs(scene, robot, tmp_path, rng)
     (tmp_path / "reg.json").write_text(
         json.dumps({"format": "registration/1", "T_moving_fixed": T_ref_ct.tolist()})
     )
-    save_robot(robot, tmp_path / "robot.json")
-    base = [
-        "guide",
-        "--robot",
-        str(tmp_path / "robot.json"),
-        "--plan",
-        str(tmp_path / "plan.json"),
-        "--registration",
-        str(tmp_path / "reg.json"),
-        "--tracking",
-        str(tmp_path / "now.json"),
-        "--tool",
-        str(tmp_path / "tool.json"),
-        "--legs",
-        "0,0,0,0,0,0",
-    ]
     capsys.readouterr()
     assert main([*base, "--out", str(tmp_path / "cmd.json")]) == 0
     cmd = json.loads((tmp_path / "cmd.json").read_text())

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from guide_helpers import planned_scene
+from guide_helpers import guide_inputs, planned_scene
 from navigation.files import (
     read_ndi_poses,
     read_tool_file,
@@ -15,7 +15,6 @@ from navigation.files import (
     write_pointer,
     write_points,
     write_tool,
-    write_tracked,
 )
 from navigation.registration import RegistrationError, fre_bound, register
 from navigation.tool_calibration import pivot_calibration, tube_calibration
@@ -23,7 +22,6 @@ from phantoms.error_sources import ErrorSources, TrackerErrorModel
 from phantoms.markers import PLATE_FIDUCIALS_MM, ROBOT_MARKERS_MM
 from phantoms.tool_sim import POINTER_MARKERS_MM, POINTER_TIP_MM, simulate_pivot
 from robot.errors import InputError
-from robot.io import save_robot
 from robot.transforms import pose_to_matrix, transform_points
 from workflow.cli import main
 
@@ -224,10 +222,7 @@ def test_tube_calibration_command_and_tool_axis_check(tmp_path, capsys):
 def guide_files(phantom_dir, robot, tmp_path):
     out, _ = phantom_dir
     scene = planned_scene(out, robot, tmp_path, T_REF_CT)
-    now = scene.tracked(np.zeros(6), np.random.default_rng(0))
-    write_tracked(tmp_path / "now.json", now.T_tracker_ref, now.T_tracker_robot_marker)
-    write_tool(tmp_path / "tool.json", scene.T_robot_marker_guide)
-    save_robot(robot, tmp_path / "robot.json")
+    base = guide_inputs(scene, robot, tmp_path, np.random.default_rng(0))
     # Registration with a bone-fixed check point CP.
     fixed, moving = sets(np.random.default_rng(9))
     cp_ct = np.array([5.0, 10.0, -20.0])
@@ -236,21 +231,6 @@ def guide_files(phantom_dir, robot, tmp_path):
     write_points(tmp_path / "ref.csv", moving)
     reg = ["register", "--fixed", str(tmp_path / "ct.csv"), "--moving", str(tmp_path / "ref.csv")]
     assert main([*reg, "--check-point", "CP", "--out", str(tmp_path / "reg.json")]) == 0
-    base = [
-        "guide",
-        "--robot",
-        str(tmp_path / "robot.json"),
-        "--plan",
-        str(tmp_path / "plan.json"),
-        "--registration",
-        str(tmp_path / "reg.json"),
-        "--tracking",
-        str(tmp_path / "now.json"),
-        "--tool",
-        str(tmp_path / "tool.json"),
-        "--legs",
-        "0,0,0,0,0,0",
-    ]
     return tmp_path, base, moving["CP"]
 
 

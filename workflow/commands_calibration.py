@@ -15,6 +15,7 @@ from calibration.report import write_calibrated_robot
 from robot.errors import InputError
 from robot.files import write_json
 from robot.io import robot_to_dict
+from workflow.cli_options import both_or_neither
 from workflow.commands_robot import robot_from_option
 
 UNMODELED_LEVELS = ("none", "typical", "paper-like")
@@ -117,14 +118,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         )
     finally:
         bar.close()
-    if args.validate or args.validate_measurements:
-        if not (args.validate and args.validate_measurements):
-            raise InputError(
-                "--validate/--validate-measurements",
-                "options",
-                "both the validation poses and their measurements",
-                "one missing",
-            )
+    if both_or_neither(
+        args.validate,
+        args.validate_measurements,
+        "--validate/--validate-measurements",
+        "both the validation poses and their measurements",
+    ):
         outcome.independent = independent_validation(
             robot,
             outcome.robot,

@@ -30,6 +30,7 @@ from robot.errors import InputError, SafetyCheckError
 from robot.files import write_json
 from robot.io import load_robot
 from robot.transforms import transform_points
+from workflow.cli_options import both_or_neither
 from workflow.commands_robot import parse_numbers
 
 DEFAULT_FLE_MM = 0.25  # NDI Polaris Vicra class (DESIGN section 8)
@@ -154,14 +155,12 @@ def cmd_register(args: argparse.Namespace) -> int:
         fixed, moving, args.fle_mm, targets, args.max_tre_mm, (str(args.fixed), str(args.moving))
     )
     refinement = None
-    if args.surface or args.mesh:
-        if not (args.surface and args.mesh):
-            raise InputError(
-                "--surface/--mesh",
-                "options",
-                "both tracked surface points and the mesh they lie on",
-                "one missing",
-            )
+    if both_or_neither(
+        args.surface,
+        args.mesh,
+        "--surface/--mesh",
+        "both tracked surface points and the mesh they lie on",
+    ):
         refinement = _refine(reg, args)
     data = reg.to_dict()
     data["check_points"] = []
