@@ -22,6 +22,7 @@ from scipy.spatial.transform import Rotation
 from benchmarks.common import median_seconds, print_table
 from navigation.autoplan import plan_vertebra
 from navigation.mesh_io import load_mesh
+from navigation.screws import load_catalogue
 from phantoms.spine import build_phantom, write_phantom
 
 ANATOMY = Path(__file__).resolve().parents[2] / "shared" / "anatomy"
@@ -49,6 +50,14 @@ def _moved(mesh, axis: str, deg: float) -> tuple[object, np.ndarray]:
     moved = mesh.copy()
     moved.apply_transform(T)
     return moved, T
+
+
+def _steps(a, b) -> int:
+    """Catalogue steps between two planned screws (diameter steps + length steps)."""
+    c = load_catalogue()
+    return abs(
+        c.diameters_mm.index(a.screw.diameter_mm) - c.diameters_mm.index(b.screw.diameter_mm)
+    ) + abs(c.lengths_mm.index(a.screw.length_mm) - c.lengths_mm.index(b.screw.length_mm))
 
 
 def run() -> dict[str, float]:
@@ -93,7 +102,9 @@ def run() -> dict[str, float]:
                     for a, b in zip(base, plan_vertebra(moved, name.split()[-1]), strict=True):
                         de = np.linalg.norm(T[:3, :3] @ a.entry_ct + T[:3, 3] - b.entry_ct)
                         cos = np.clip((T[:3, :3] @ a.direction) @ b.direction, -1.0, 1.0)
-                        checks.append((de, np.degrees(np.arccos(cos)), a.screw == b.screw))
+                        checks.append(
+                            (de, np.degrees(np.arccos(cos)), a.screw == b.screw, _steps(a, b))
+                        )
     checks = np.array(checks, dtype=float)
     ok = (checks[:, 0] < 2.0) & (checks[:, 1] < 3.0) & (checks[:, 2] > 0)
     res.update(
@@ -108,6 +119,8 @@ def run() -> dict[str, float]:
         angle_median=float(np.median(checks[:, 1])),
         angle_p90=float(np.percentile(checks[:, 1], 90)),
         same_screw=float(np.mean(checks[:, 2])),
+        pose_invariant=float(np.mean((checks[:, 0] < 2.0) & (checks[:, 1] < 3.0))),
+        one_step=float(np.mean(checks[:, 3] <= 1)),
     )
     medial = {k: float(np.mean(v)) for k, v in human_medial.items()}
     summary = [
@@ -130,6 +143,12 @@ def run() -> dict[str, float]:
             f"median {res['angle_median']:.1f} / p90 {res['angle_p90']:.1f} deg; same screw "
             f"{100 * res['same_screw']:.0f} %",
             "2 mm, 3 deg, same screw",
+        ),
+        (
+            "  of which: entry and axis within 2 mm and 3 deg",
+            f"{100 * res['pose_invariant']:.0f} %",
+            f"screw the same or one catalogue step apart: {100 * res['one_step']:.0f} %",
+            "a size step: a margin within a hair of the rule",
         ),
         (
             "plan one vertebra, both pedicles, frame included (s)",

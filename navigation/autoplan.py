@@ -11,16 +11,18 @@ gets the same screws. Per side:
    bone on the side that spans front to back (3D connected components) is the pedicle; its
    thinnest coronal section is the isthmus (first centre), the line through the centres of
    the sections near it the first axis.
-3. **Corridor**: the straight line through the pedicle with the largest margin to the cortex
-   along a whole screw (entry to 80 % of the way to the anterior cortex), searched on a grid
-   of medial angles, sagittal angles and offsets around the first estimate, then refined by
-   Nelder-Mead (scipy). The margin is judged past the full-entry station, as the grade is.
-4. **Screw**: the largest catalogue diameter that keeps the required margin (default 1.0 mm);
-   then, for that diameter, the line is moved toward the superior endplate's angle (sagittal
-   angle 0 in the vertebra frame) as far as the margin allows; length: the longest catalogue
-   length within 80 % of the path from the entry to the anterior cortex. The result is
-   checked with the exact margins (:func:`navigation.margins.screw_margins`) and stepped down
-   if it fails.
+3. **Corridor**: a fan of lines (medial angles, sagittal angles, five pivots about the
+   isthmus centre) evaluated on the grid; each line's room is the largest screw radius that
+   touches no wall past the full-entry station, along a whole screw (80 % of the way to the
+   anterior cortex). The corridor is the weighted centre of the lines whose room, less a cost
+   for leaving the superior endplate's angle, is within 0.5 mm of the best
+   (:func:`navigation.corridor.choose_corridor`): a continuous function of the bone, chosen
+   before and independently of the screw size, so a moved copy gets the same line.
+4. **Screw**: on that line, the largest catalogue diameter that keeps the required margin
+   (default 1.0 mm) and the longest catalogue length within 80 % of the path from the entry
+   to the anterior cortex, checked with the exact margins
+   (:func:`navigation.margins.screw_margins`) and stepped down if it fails; the fan's single
+   best line is the fall-back.
 
 The entry is where the axis leaves the posterior cortex. Medial angle: in the axial plane of
 the vertebra, toward the midline positive; sagittal angle: from the superior endplate, cranial
@@ -43,7 +45,7 @@ from navigation.corridor import (
     angles_of,
     axial_basis,
     centre_isthmus,
-    choose_run,
+    choose_corridor,
     direction_from_angles,
     evaluate_lines,
     fan_angles,
@@ -54,13 +56,12 @@ from navigation.mesh_io import raycasting_scene
 from navigation.screws import Catalogue, Screw, Trajectory, load_catalogue
 from navigation.vertebra_frame import OrientationError, VertebraFrame, find_frame
 
-PLANNER_VERSION = 2  # bump when plans change: cached plans are keyed by it
+PLANNER_VERSION = 3  # bump when plans change: cached plans are keyed by it
 MAX_ENTRY_ZONE_MM = 10.0  # a screw must be fully inside the bone within this depth
 MEDIAL_FAN_DEG = (-10.0, 50.0, 2.0)  # medial angles tried: from, to, step
 SAGITTAL_FAN_DEG = (-14.0, 14.0, 2.0)  # sagittal angles tried (from the superior endplate)
-FAN_BUFFER_MM = 0.2  # the fan's lines must beat the margin by this (grid interpolation)
+SIZE_SLACK_MM = 0.25  # the exact check may allow a screw this much thicker than the grid
 PIVOT_MM = 1.5  # pivots around the isthmus centre, across and up-down
-SAGITTAL_TOLERANCE_DEG = 4.0  # first choice: the largest screw within this of the endplate
 CRANIAL_PEDICLE_MIN = -0.15  # isthmus height / body half-height below which z is caudal
 
 
@@ -134,9 +135,7 @@ def _screw_for(
     catalogue = settings.screws()
     centre, axis = pedicle_path(sdf, frame, sign, side, context_v.body_back_y_mm)
     centre, width, height = centre_isthmus(sdf, centre, axis)
-    medial_axis, _ = angles_of(sign, axis)
     medial, sagittal = fan_angles(MEDIAL_FAN_DEG), fan_angles(SAGITTAL_FAN_DEG)
-    prefer = (medial_axis - medial[0]) / (medial[1] - medial[0])
     M, G = np.meshgrid(medial, sagittal, indexing="ij")
     d = direction_from_angles(sign, M.ravel(), G.ravel())
     # Pivots: the isthmus centre and four points around it in its section.
@@ -144,15 +143,19 @@ def _screw_for(
     offsets = [(0.0, 0.0), (-PIVOT_MM, 0.0), (PIVOT_MM, 0.0), (0.0, -PIVOT_MM), (0.0, PIVOT_MM)]
     pivots = np.array([centre + a * u + b * v for a, b in offsets])
     P, D = len(pivots), len(d)
-    fan = evaluate_lines(
-        sdf,
-        np.repeat(pivots, D, axis=0),
-        np.tile(d, (P, 1)),
-        PROBE_RADIUS_MM,
-        settings.length_fraction,
-        context_v.arch_front_y_mm,
-        catalogue.lengths_mm[0],
-    )
+
+    def lines(p: np.ndarray, d: np.ndarray):
+        return evaluate_lines(
+            sdf,
+            p,
+            d,
+            PROBE_RADIUS_MM,
+            settings.length_fraction,
+            context_v.arch_front_y_mm,
+            catalogue.lengths_mm[0],
+        )
+
+    fan = lines(np.repeat(pivots, D, axis=0), np.tile(d, (P, 1)))
     usable = (
         fan.ok
         & (fan.full_entry_mm <= MAX_ENTRY_ZONE_MM)
@@ -176,33 +179,18 @@ def _screw_for(
                 return _Choice(Screw(diameter, n), entry, direction, path, isthmus, [])
         return None
 
+    corridor = choose_corridor(room, pivots, medial, sagittal)
+    candidates = [] if corridor is None else [corridor.as_line(), corridor.best]
     first = catalogue.largest_diameter(min(width, height) - 2.0 * settings.margin_mm)
-    diameters = [x for x in catalogue.diameters_mm if x <= (first or catalogue.diameters_mm[0])]
-    near_endplate = np.abs(np.degrees(sagittal)) <= SAGITTAL_TOLERANCE_DEG
-    for allowed in (near_endplate, np.ones_like(near_endplate)):
-        for diameter in diameters[::-1]:
-            # A wall's margin for this screw: the probe's less the extra radius. Of the
-            # pivots, the one with the most angular room.
-            surplus = room - 0.5 * diameter - settings.margin_mm - FAN_BUFFER_MM
-            surplus = np.where(allowed[None, None, :], surplus, -np.inf)
-            picks = [(choose_run(sagittal, surplus[q], prefer), q) for q in range(P)]
-            picks = [(c, q) for c, q in picks if c is not None]
-            if not picks:
-                continue
-            (i, j, _), q = max(picks, key=lambda x: (x[0][2], -x[1]))
-            m_angle = np.interp(i, np.arange(len(medial)), medial)
-            direction = direction_from_angles(sign, m_angle, sagittal[j])
-            line = evaluate_lines(
-                sdf,
-                pivots[q][None],
-                direction[None],
-                PROBE_RADIUS_MM,
-                settings.length_fraction,
-                context_v.arch_front_y_mm,
-                catalogue.lengths_mm[0],
-            )
-            if not line.ok[0]:
-                continue
+    for pivot, m_angle, s_angle in candidates:
+        # The corridor first, then sized: the largest diameter its room allows, stepped down
+        # on the exact check.
+        line = lines(pivot[None], direction_from_angles(sign, m_angle, s_angle)[None])
+        if not line.ok[0]:
+            continue
+        fits = 2.0 * (float(line.margin_mm[0]) + PROBE_RADIUS_MM - settings.margin_mm)
+        top = min(fits + 2.0 * SIZE_SLACK_MM, first or catalogue.diameters_mm[0])
+        for diameter in [x for x in catalogue.diameters_mm if x <= top][::-1]:
             found = exact(line.entry[0], line.direction[0], float(line.path_mm[0]), diameter)
             if found is not None:
                 return found

@@ -16,6 +16,7 @@ from navigation.vertebra_frame import VertebraFrame
 from robot.errors import SpineNavError
 
 GRID_MM = 1.0
+BAND_MM = 7.0  # exact distances within this of the surface (margins of the widest screws)
 PROBE_RADIUS_MM = 2.0  # the fan's screw radius; a wall's margin shrinks 1:1 with the radius
 STATION_MM = 0.5
 RING = 8
@@ -27,15 +28,33 @@ class PlanningError(SpineNavError):
 
 
 class SdfGrid:
-    """Signed distance of the bone on a grid in the vertebra frame, trilinear lookups."""
+    """Signed distance of the bone on a grid in the vertebra frame, trilinear lookups.
+
+    Exact distances (open3d's closest-point queries, the costly part) are computed only in a
+    band of ``BAND_MM`` about the surface, where screw margins are decided; deeper or farther
+    grid points take the Euclidean distance transform of the occupancy (scipy), which is
+    within a voxel of the truth and only ever says "far from the wall". The sign is the
+    majority of three rays, as open3d's signed distance gives it.
+    """
 
     def __init__(self, scene: o3d.t.geometry.RaycastingScene, lo: np.ndarray, hi: np.ndarray):
         self.lo = lo
         shape = tuple(int(n) for n in np.ceil((hi - lo) / GRID_MM) + 1)
         axes = [lo[i] + GRID_MM * np.arange(shape[i]) for i in range(3)]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).astype(np.float32)
-        # Three rays vote on the sign of a search grid; exact checks use SIGN_RAYS.
-        self.values = scene.compute_signed_distance(o3d.core.Tensor(grid), nsamples=3).numpy()
+        inside = scene.compute_occupancy(o3d.core.Tensor(grid), nsamples=3).numpy() > 0.5
+        # Distance to the other class's voxel centres, less half a voxel: the surface lies
+        # between them.
+        approx = GRID_MM * np.where(
+            inside,
+            -ndimage.distance_transform_edt(inside),
+            ndimage.distance_transform_edt(~inside),
+        )
+        approx -= np.sign(approx) * 0.5 * GRID_MM
+        band = np.abs(approx) <= BAND_MM
+        exact = scene.compute_distance(o3d.core.Tensor(grid[band])).numpy()
+        approx[band] = np.where(inside[band], -exact, exact)
+        self.values = approx.astype(np.float32)
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         idx = ((points.reshape(-1, 3) - self.lo) / GRID_MM).T
@@ -217,34 +236,56 @@ def centre_isthmus(
     return centre, reach[0] + reach[1], reach[2] + reach[3]
 
 
-def choose_run(
-    sagittal: np.ndarray, surplus: np.ndarray, prefer: float
-) -> tuple[float, int, float] | None:
-    """The sagittal angle nearest the endplate's (0) with a safe medial angle, and at it the
-    medial angle in the middle of the best safe run (the corridor's bisector: the most
-    angular room either way).
+CORRIDOR_BAND_MM = 0.5  # lines within this of the best score share in the choice
+SAGITTAL_COST_MM = 0.6  # a line's score loses this much room at 10 deg from the endplate
 
-    ``surplus`` (medial, sagittal) is each line's margin beyond the required one (safe where
-    >= 0). A run's weight is its surplus capped at 1 mm, summed; the medial angle is the
-    weighted centre of the run, a continuous function of the bone, so a slightly moved copy
-    of a vertebra gets a slightly moved screw, not the neighbouring run's. Of several runs,
-    the one holding the pedicle's own medial angle (fractional index ``prefer``) wins, else
-    the heaviest. Returns the medial index (fractional), the sagittal index and the run's
-    weight.
+
+@dataclass(frozen=True)
+class Corridor:
+    """The chosen line through a pedicle (vertebra frame) and the best line of the fan.
+
+    ``pivot`` (3,), mm; ``medial`` and ``sagittal`` angles, rad; ``best`` is the fan's single
+    best line as ``(pivot, medial, sagittal)``, the fall-back when the centre is unsafe.
     """
-    for j in np.argsort(np.abs(sagittal), kind="stable"):
-        ok = surplus[:, j] >= 0.0
-        if not ok.any():
-            continue
-        best = None
-        labels, n = ndimage.label(ok)
-        for lab in range(1, n + 1):
-            i = np.flatnonzero(labels == lab)
-            w = np.clip(surplus[i, j], 0.0, 1.0) + 1e-3
-            weight = float(w.sum())
-            holds = i[0] - 0.5 <= prefer <= i[-1] + 0.5
-            key = (holds, weight)
-            if best is None or key > best[0]:
-                best = (key, (float((w * i).sum() / w.sum()), int(j), weight))
-        return best[1]
-    return None
+
+    pivot: np.ndarray
+    medial: float
+    sagittal: float
+    best: tuple[np.ndarray, float, float]
+
+    def as_line(self) -> tuple[np.ndarray, float, float]:
+        return self.pivot, self.medial, self.sagittal
+
+
+def choose_corridor(
+    room: np.ndarray, pivots: np.ndarray, medial: np.ndarray, sagittal: np.ndarray
+) -> Corridor | None:
+    """The centre of the pedicle's best corridor, a continuous function of the bone.
+
+    ``room`` (P, M, S) is each fan line's room: the largest screw radius that touches no
+    wall past the full-entry station (-inf: unusable), for pivots ``pivots`` (P, 3), medial
+    angles ``medial`` (M,) and sagittal angles ``sagittal`` (S,) (rad). A line's score is
+    its room less a cost growing with the square of its sagittal angle (the screw follows the
+    superior endplate as far as the corridor allows). Every line within
+    ``CORRIDOR_BAND_MM`` of the best score weighs in, linearly, in the connected set of
+    angles holding the best line; the choice is the weighted mean pivot and angles. Chosen
+    this way, not as the best line or a thresholded run, the corridor does not jump when a
+    moved copy of the bone shifts a score by a hair, and it does not depend on the screw
+    diameter (the screw is sized on it afterwards). None when no line is usable.
+    """
+    cost = SAGITTAL_COST_MM * (np.degrees(sagittal) / 10.0) ** 2
+    score = room - cost[None, None, :]
+    top = float(score.max())
+    if not np.isfinite(top):
+        return None
+    q, i, j = np.unravel_index(int(np.argmax(score)), score.shape)
+    w = np.clip((score - (top - CORRIDOR_BAND_MM)) / CORRIDOR_BAND_MM, 0.0, 1.0)
+    labels, _ = ndimage.label(w.max(axis=0) > 0.0)
+    w = w * (labels == labels[i, j])[None]
+    total = float(w.sum())
+    return Corridor(
+        w.sum(axis=(1, 2)) @ pivots / total,
+        float(w.sum(axis=(0, 2)) @ medial / total),
+        float(w.sum(axis=(0, 1)) @ sagittal / total),
+        (pivots[q], float(medial[i]), float(sagittal[j])),
+    )

@@ -81,6 +81,31 @@ def test_frame_moves_with_the_vertebra(axis, deg):
     np.testing.assert_allclose(f1.canal_center_vertebra, f0.canal_center_vertebra, atol=1.0)
 
 
+@pytest.mark.parametrize(("level", "axis", "deg"), [("L2", "x", 20.0), ("L4", "z", 30.0)])
+def test_a_moved_human_vertebra_keeps_entry_and_axis(human_plans, level, axis, deg):
+    """Human pedicles: the corridor does not depend on the (borderline) size, so a moved copy
+    keeps the entry and the axis; a size may differ by one catalogue step at most."""
+    catalogue = load_catalogue()
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler(axis, deg, degrees=True).as_matrix()
+    T[:3, 3] = [500.0, -300.0, 200.0]
+    moved = human(level).copy()
+    moved.apply_transform(T)
+    base = human_plans[level].trajectories
+    for a, b in zip(base, plan_vertebra(moved, level), strict=True):
+        assert np.linalg.norm(T[:3, :3] @ a.entry_ct + T[:3, 3] - b.entry_ct) < 2.0  # mm
+        cos = np.clip((T[:3, :3] @ a.direction) @ b.direction, -1.0, 1.0)
+        assert np.degrees(np.arccos(cos)) < 3.0
+        steps = abs(
+            catalogue.diameters_mm.index(a.screw.diameter_mm)
+            - catalogue.diameters_mm.index(b.screw.diameter_mm)
+        ) + abs(
+            catalogue.lengths_mm.index(a.screw.length_mm)
+            - catalogue.lengths_mm.index(b.screw.length_mm)
+        )
+        assert steps <= 1
+
+
 @pytest.mark.parametrize(("axis", "deg"), [("x", 30.0), ("y", 20.0), ("z", 30.0)])
 def test_a_moved_copy_gets_the_same_screws(phantom_dir, axis, deg):
     out, _ = phantom_dir
