@@ -109,6 +109,7 @@ class VertebraPlan:
     frame: VertebraFrame
     trajectories: list[Trajectory] = field(default_factory=list)
     pedicles: list[PedicleEstimate] = field(default_factory=list)
+    unplannable: dict[str, str] = field(default_factory=dict)  # trajectory name -> reason
 
 
 @dataclass(frozen=True)
@@ -218,8 +219,13 @@ def plan_vertebra_full(
     inner: trimesh.Trimesh | None = None,
     settings: PlanSettings | None = None,
     frame: VertebraFrame | None = None,
+    keep_going: bool = False,
 ) -> VertebraPlan:
     """Find the vertebra's frame (unless given) and both pedicles, and plan one screw in each.
+
+    With ``keep_going``, a pedicle that cannot be planned is recorded in the plan's
+    ``unplannable`` (name and reason) and the other is still planned (a study reports every
+    screw); otherwise the first such pedicle raises.
 
     Raises
     ------
@@ -250,7 +256,10 @@ def plan_vertebra_full(
         try:
             choice = _screw_for(scene_v, sdf, sign, frame, side, settings, context_v)
         except PlanningError as exc:
-            raise PlanningError(f"{name} {side}: {exc}") from None
+            if not keep_going:
+                raise PlanningError(f"{name} {side}: {exc}") from None
+            plan.unplannable[f"{name} {side}"] = str(exc)
+            continue
         screw, notes = choice.screw, choice.notes
         centre, width, height = choice.isthmus
         heights.append(centre[2] / max(frame.body_half_height_mm, 1.0))
@@ -289,7 +298,7 @@ def plan_vertebra_full(
                 sagittal,
             )
         )
-    if np.mean(heights) < CRANIAL_PEDICLE_MIN:
+    if heights and np.mean(heights) < CRANIAL_PEDICLE_MIN:
         raise OrientationError(
             "orientation: the pedicles sit in the caudal half of the body, so +z points "
             "inferior (a mirrored or upside-down mesh?)"

@@ -4,79 +4,69 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import shutil
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 from phantoms.error_sources import ErrorSources
-from robot.default import default_robot
 from robot.errors import InputError
 from robot.files import write_json
-from workflow.evaluation import ARMS, run_trial, summarise, write_screws_csv
+from workflow.evaluation import ARMS, STATUSES, summarise, write_screws_csv
+from workflow.study import check_address, prepare_world, progress_bar, study_engine
 from workflow.study_report import write_report
-from workflow.world import calibration_poses, phantom_case, robot_case
-
-_WORKER: dict = {}
 
 
-def _init_worker(seed: int, phantoms: int) -> None:
-    """Load the phantoms, plans and poses once per worker process (from the disk cache)."""
-    nominal = default_robot()
-    _WORKER.update(
-        nominal=nominal,
-        cases=[phantom_case(seed * 100 + k) for k in range(phantoms)],
-        poses=calibration_poses(nominal),
-        seed=seed,
-    )
-
-
-def _run_one(trial: int) -> list:
-    w = _WORKER
-    with tempfile.TemporaryDirectory() as tmp:
-        robot = robot_case(w["nominal"], w["seed"] * 10_000 + trial, w["poses"], Path(tmp))
-    case = w["cases"][trial % len(w["cases"])]
-    return run_trial(trial, w["nominal"], case, robot, seed=w["seed"] * 10_000 + trial)
+def _check_out(out: Path, overwrite: bool) -> None:
+    if out.exists() and not overwrite:
+        raise InputError(
+            str(out), "--out", "a folder that does not exist yet (or --overwrite)", "it exists"
+        )
+    if out.exists() and not out.is_dir():
+        raise InputError(str(out), "--out", "a folder", "a file")
 
 
 def run_study(
-    out: Path, trials: int, seed: int, phantoms: int = 2, workers: int | None = None, progress=None
+    out: Path,
+    trials: int,
+    seed: int,
+    phantoms: int = 2,
+    workers: int | None = None,
+    progress=None,
+    scheduler: str | None = None,
+    overwrite: bool = False,
+    on_trial=None,
 ) -> dict:
-    """Run the study (trials spread over the cores) and write every output into ``out``."""
-    import concurrent.futures as cf
-    import os
-
-    from tqdm import tqdm
-
+    """Run the study and write every output into ``out`` (written in a temporary folder beside
+    it and renamed into place: a study stopped half-way leaves nothing)."""
     if trials < 1:
         raise InputError("--trials", "trials", "at least 1", str(trials))
     if phantoms < 1:
         raise InputError("--phantoms", "phantoms", "at least 1", str(phantoms))
-    out.mkdir(parents=True, exist_ok=True)
+    if workers is not None and workers < 1:
+        raise InputError("--workers", "workers", "at least 1", str(workers))
+    _check_out(out, overwrite)
+    if scheduler is not None:
+        check_address(scheduler)
+    if not out.parent.is_dir():
+        raise InputError(str(out), "--out", "a folder whose parent exists", str(out.parent))
     say = progress or (lambda m: print(m, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
-    nominal = default_robot()
-    say("preparing phantoms and plans (cached after the first run)")
-    for k in range(phantoms):
-        phantom_case(seed * 100 + k, progress=say)
-    say("preparing observability-optimal calibration poses (cached)")
-    calibration_poses(nominal)
-    workers = workers or min(os.cpu_count() or 1, 2, trials)
-    results = []
-    bar = tqdm(total=trials, desc="trials", file=sys.stderr, disable=None)
-    if workers > 1:
-        with cf.ProcessPoolExecutor(
-            workers, initializer=_init_worker, initargs=(seed, phantoms)
-        ) as pool:
-            for rows in pool.map(_run_one, range(trials)):
-                results += rows
-                bar.update(1)
-    else:
-        _init_worker(seed, phantoms)
-        for trial in range(trials):
-            results += _run_one(trial)
-            bar.update(1)
-    bar.close()
+    with study_engine(scheduler, workers, trials) as engine:
+        prepare_world(seed, phantoms, say)
+        update, close = progress_bar(trials)
+
+        def tick(done: int, total: int) -> None:
+            update(done, total)
+            if on_trial is not None:
+                on_trial(done, total)
+
+        try:
+            results = engine.run(seed, phantoms, trials, tick)
+        finally:
+            close()
+        used, name = engine.workers, engine.name
     seconds = time.perf_counter() - t0
     summary = summarise(results)
     meta = {
@@ -86,17 +76,31 @@ def run_study(
         "seed": seed,
         "date": dt.date.today().isoformat(),
         "phantoms": phantoms,
+        "workers": used,
+        "engine": name,
         "error_sources": ErrorSources().to_dict(),
     }
-    write_screws_csv(out / "screws.csv", results)
-    write_json(out / "summary.json", {"meta": meta, "arms": summary})
-    write_report(out, results, summary, meta)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        write_screws_csv(tmp / "screws.csv", results)
+        write_json(tmp / "summary.json", {"meta": meta, "arms": summary})
+        write_report(tmp, results, summary, meta)
+        if out.exists():  # --overwrite: the old study goes only once the new one is complete
+            shutil.rmtree(out)
+        tmp.rename(out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return {"meta": meta, "arms": summary}
 
 
 def print_summary(study: dict) -> None:
     m = study["meta"]
-    print(f"{m['trials']} trials, {m['placements']} screw placements in {m['seconds']:.1f} s")
+    print(
+        f"{m['trials']} trials, {m['placements']} screw rows in {m['seconds']:.1f} s "
+        f"({m['engine']}, {m['workers']} worker{'s' if m['workers'] != 1 else ''})"
+    )
+    counts = {k: sum(study["arms"][a]["status"][k] for a in ARMS) for k in STATUSES}
+    print("status: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     print(
         f"{'arm':<11} {'screws':>6} {'entry mm':>9} {'tip mm':>8} {'angle deg':>10} "
         f"{'tip p95':>8} {'grade A':>8} {'A+B':>7}"
@@ -115,7 +119,15 @@ def print_summary(study: dict) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    study = run_study(Path(args.out), args.trials, args.seed, args.phantoms)
+    study = run_study(
+        Path(args.out),
+        args.trials,
+        args.seed,
+        args.phantoms,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        overwrite=args.overwrite,
+    )
     print_summary(study)
     print(f"wrote {args.out}/report.md, report.html, screws.csv and the plots")
     return 0
@@ -126,5 +138,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--trials", type=int, default=28, help="trials (12 screws x 3 arms each)")
     ev.add_argument("--seed", type=int, default=1)
     ev.add_argument("--phantoms", type=int, default=2, help="phantoms in the pool")
-    ev.add_argument("--out", default="out/evaluation", help="output folder")
+    ev.add_argument("--out", default="out/evaluation", help="output folder (must not exist)")
+    ev.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
+    ev.add_argument("--scheduler", help="run the trials on this Dask scheduler (tcp://host:8786)")
+    ev.add_argument(
+        "--workers",
+        type=int,
+        help="local cluster size (default: the cores, at most one per trial; 1: in-process)",
+    )
     ev.set_defaults(handler=cmd_evaluate)

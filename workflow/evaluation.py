@@ -37,10 +37,11 @@ from phantoms.error_sources import ErrorSources, TrackerErrorModel, skived_entry
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM
 from phantoms.surgical_scene import SurgicalScene, place_robot_over, tracker_over_patient
 from phantoms.tool_sim import calibrate_tools
-from robot.errors import LimitError
+from robot.errors import LimitError, SpineNavError
 from robot.files import atomic_write
 from robot.model import StewartRobot
 from robot.transforms import invert_transform, pose_to_matrix, rotation_angle, transform_points
+from workflow.study_stats import breach_figures
 from workflow.world import PhantomCase, RobotCase
 
 ARMS = ("nominal", "calibrated", "corrected")
@@ -58,7 +59,10 @@ CSV_COLUMNS = (
     "tilt_deg",
     "predicted_tre_mm",
     "status",
+    "reason",
 )
+# Every screw of every trial gives a row with one of these (``reason`` says why if not placed).
+STATUSES = ("placed", "unplannable", "refused-by-limits", "refused-by-check")
 
 
 @dataclass(frozen=True)
@@ -78,6 +82,36 @@ class ScrewResult:
     tilt_deg: float
     predicted_tre_mm: float
     status: str
+    reason: str = ""
+
+    @classmethod
+    def not_placed(
+        cls, arm: str, trial: int, name: str, status: str, reason: str, tre: float = np.nan
+    ) -> ScrewResult:
+        """A screw that was not placed (``status`` one of :data:`STATUSES`), with the reason."""
+        level, side = name.split()
+        nan = float("nan")
+        return cls(arm, trial, level, side, nan, nan, nan, nan, "", nan, nan, tre, status, reason)
+
+
+def _one_line(exc: Exception) -> str:
+    return " ".join(str(exc).split())[:160]
+
+
+def refused_trial(trial: int, case: PhantomCase, reason: str) -> list[ScrewResult]:
+    """Every screw of a trial refused by a check upstream of guidance (calibration,
+    registration), or unplannable."""
+    return [
+        ScrewResult.not_placed(
+            arm,
+            trial,
+            name,
+            "unplannable" if name in case.unplannable else "refused-by-check",
+            case.unplannable.get(name, reason),
+        )
+        for name in case.screw_names
+        for arm in ARMS
+    ]
 
 
 def tracked(
@@ -206,11 +240,22 @@ def run_trial(
         np.array([*rng.uniform(-100, 100, 3), *rng.uniform(-0.3, 0.3, 3)])
     )
     T_tracker_ref = T_tracker_ct @ T_ct_ref
-    reg = register_trial(case, T_ref_ct, sources, rng)
+    if not case.plans:
+        return refused_trial(trial, case, "no planned screw")
+    try:
+        reg = register_trial(case, T_ref_ct, sources, rng)
+    except SpineNavError as exc:
+        return refused_trial(trial, case, f"registration: {_one_line(exc)}")
     T_ref_ct_est, tre = reg.T_moving_fixed, reg.targets
     T_rmg = None
     out = []
-    for traj in case.plans:
+    planned = {t.name: t for t in case.plans}
+    for name in case.screw_names:
+        if name not in planned:
+            reason = case.unplannable.get(name, "not planned")
+            out += [ScrewResult.not_placed(a, trial, name, "unplannable", reason) for a in ARMS]
+            continue
+        traj = planned[name]
         level, side = traj.name.split()
         offset = np.concatenate(
             [rng.normal(0, placement_mm, 3), np.deg2rad(rng.normal(0, placement_deg, 3))]
@@ -234,19 +279,11 @@ def run_trial(
                     rng,
                     arm == "corrected",
                 )
-            except LimitError as exc:
+            except SpineNavError as exc:
+                status = "refused-by-limits" if isinstance(exc, LimitError) else "refused-by-check"
                 out.append(
-                    ScrewResult(
-                        arm,
-                        trial,
-                        level,
-                        side,
-                        *[float("nan")] * 4,
-                        "",
-                        np.nan,
-                        np.nan,
-                        tre[f"{traj.name} tip"],
-                        f"refused: {str(exc)[:120]}",
+                    ScrewResult.not_placed(
+                        arm, trial, name, status, _one_line(exc), tre[f"{traj.name} tip"]
                     )
                 )
                 continue
@@ -292,7 +329,8 @@ def summarise(results: list[ScrewResult]) -> dict[str, dict]:
     for arm in ARMS:
         rows = [r for r in results if r.arm == arm and r.status == "placed"]
         refused = sum(1 for r in results if r.arm == arm and r.status != "placed")
-        stats = {"screws": len(rows), "refused": refused}
+        counts = {k: sum(1 for r in results if r.arm == arm and r.status == k) for k in STATUSES}
+        stats = {"screws": len(rows), "refused": refused, "status": counts}
         for key in ("entry_error_mm", "tip_error_mm", "angle_error_deg", "breach_mm"):
             v = np.array([getattr(r, key) for r in rows])
             stats[key] = (
@@ -310,5 +348,6 @@ def summarise(results: list[ScrewResult]) -> dict[str, dict]:
         stats["grade_ab"] = (
             float(np.mean([g in ("A", "B") for g in grades])) if grades else float("nan")
         )
+        stats["breach"] = breach_figures(sum(r.grade != "A" for r in rows), len(rows))
         out[arm] = stats
     return out

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import html
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
 from phantoms.error_sources import ErrorSources
 from robot.files import atomic_write, write_text
-from workflow.evaluation import ARMS, ScrewResult
+from workflow.evaluation import ARMS, STATUSES, ScrewResult
 
 CLINICAL = (
     "Clinical reference (DESIGN section 8): robot-assisted placement 94-98 % grade A+B "
@@ -97,6 +98,61 @@ def table_rows(summary: dict) -> list[list[str]]:
     return rows
 
 
+STATUS_HEADER = ["arm", *STATUSES]
+RARE_HEADER = [
+    "arm",
+    "breaches / placed",
+    "breach rate",
+    "Wilson 95 % interval",
+    "placements for the stated precision",
+]
+
+
+def status_rows(summary: dict) -> list[list[str]]:
+    return [[arm, *(str(summary[arm]["status"][k]) for k in STATUSES)] for arm in ARMS]
+
+
+def reason_rows(results: list[ScrewResult]) -> list[list[str]]:
+    """Why screws were not placed: each reason once, with its count (most frequent first)."""
+    counts = Counter((r.status, r.reason) for r in results if r.status != "placed")
+    return [[st, reason, str(n)] for (st, reason), n in counts.most_common(12)]
+
+
+def rare_rows(summary: dict) -> list[list[str]]:
+    rows = []
+    for arm in ARMS:
+        b = summary[arm]["breach"]
+        if not b["placed"]:
+            rows.append([arm, "0 / 0", "-", "-", "-"])
+            continue
+        rows.append(
+            [
+                arm,
+                f"{b['breaches']} / {b['placed']}",
+                f"{100 * b['rate']:.2f} %",
+                f"{100 * b['wilson_low']:.2f} - {100 * b['wilson_high']:.2f} %",
+                f"{b['placements_needed']:,} ({b['precision']})",
+            ]
+        )
+    return rows
+
+
+def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return [
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+        *["| " + " | ".join(c.replace("|", "/") for c in r) + " |" for r in rows],
+    ]
+
+
+def _html_table(header: list[str], rows: list[list[str]]) -> str:
+    cells = "".join("<th>" + html.escape(h) + "</th>" for h in header)
+    body = "".join(
+        "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows
+    )
+    return f"<table><tr>{cells}</tr>{body}</table>"
+
+
 HEADER = [
     "arm",
     "screws",
@@ -129,11 +185,7 @@ def write_report(
         "|---|---|---|",
         *[f"| `{n}` | {v} | {src} |" for n, v, src in ErrorSources().table()],
         "",
-        "| " + " | ".join(HEADER) + " |",
-        "|" + "---|" * len(HEADER),
-    ]
-    md += ["| " + " | ".join(r) + " |" for r in rows]
-    md += [
+        *_md_table(HEADER, rows),
         "",
         CLINICAL,
         "",
@@ -141,19 +193,35 @@ def write_report(
         "with the calibrated model, `corrected` with one tracked correction step. Errors "
         "are against the plan; breach and grade against the phantom's true cortex.",
         "",
+        "## Every screw, placed or not",
+        "",
+        *_md_table(STATUS_HEADER, status_rows(summary)),
+        "",
+    ]
+    reasons = reason_rows(results)
+    if reasons:
+        md += [*_md_table(["status", "reason", "screws"], reasons), ""]
+    md += [
+        "## Rare events: breach probability",
+        "",
+        "A breach is any grade past A (the screw's surface beyond the cortex past its "
+        "full-entry station). Wilson score intervals; the last column is the placements "
+        "(screws per arm) a study needs for the stated precision at the observed rate.",
+        "",
+        *_md_table(RARE_HEADER, rare_rows(summary)),
+        "",
     ]
     md += [f"![{name}]({name})" for name in images]
     md_path = write_text(folder / "report.md", "\n".join(md) + "\n")
-    cells = "".join("<th>" + html.escape(h) + "</th>" for h in HEADER)
-    body = "".join(
-        "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows
-    )
     page = (
         f"<!doctype html><html><head><meta charset='utf-8'><title>spine-nav accuracy study"
         f"</title><style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}"
         f"td,th{{border:1px solid #ccc;padding:4px 8px}}table{{border-collapse:collapse}}"
         f"</style></head><body><h1>Phantom accuracy study</h1><p>{html.escape(md[2])}</p>"
-        f"<table><tr>{cells}</tr>{body}</table><p>{html.escape(CLINICAL)}</p>"
+        f"{_html_table(HEADER, rows)}<p>{html.escape(CLINICAL)}</p>"
+        f"<h2>Every screw, placed or not</h2>{_html_table(STATUS_HEADER, status_rows(summary))}"
+        + (_html_table(["status", "reason", "screws"], reasons) if reasons else "")
+        + f"<h2>Rare events: breach probability</h2>{_html_table(RARE_HEADER, rare_rows(summary))}"
         + "".join(f"<p><img src='{n}' width='100%'></p>" for n in images)
         + "</body></html>"
     )

@@ -8,7 +8,10 @@ likewise.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,7 +23,7 @@ from calibration.identify import identify_lm
 from calibration.iso9283 import ISO_CYCLES, accuracy_repeatability, cube_points
 from calibration.pipeline import build_data, tool_fixed
 from calibration.poses import optimal_poses
-from navigation.autoplan import PLANNER_VERSION, plan_vertebra
+from navigation.autoplan import PLANNER_VERSION, plan_vertebra_full
 from navigation.mesh_io import load_mesh, raycasting_scene
 from navigation.screws import Trajectory, load_plan, save_plan
 from phantoms.as_built import make_as_built
@@ -29,6 +32,7 @@ from phantoms.error_sources import ErrorSources, segmented
 from phantoms.laser_tracker import random_placement
 from phantoms.spine import build_phantom, write_phantom
 from phantoms.vertebra import LEVELS
+from robot.errors import SpineNavError
 from robot.files import write_json
 from robot.kinematics import inverse_kinematics
 from robot.learned_seed import cache_dir, robot_key
@@ -38,43 +42,83 @@ from robot.transforms import invert_transform, transform_points
 
 @dataclass
 class PhantomCase:
-    """One phantom with its plans and signed-distance scenes (ct frame)."""
+    """One phantom with its plans and signed-distance scenes (ct frame).
+
+    ``unplannable`` names each pedicle the planner found no safe screw for, with the reason;
+    ``screw_names`` lists every pedicle, planned or not, in level order.
+    """
 
     folder: Path
     truth: dict
     outer: dict[str, trimesh.Trimesh]
     scenes: dict
     plans: list[Trajectory]
+    unplannable: dict[str, str]
+    screw_names: list[str]
+
+
+def _plan_phantom(folder: Path, levels: tuple[str, ...], seed: int, segmentation: float) -> None:
+    """Plan every pedicle of a written phantom on its segmented surface: ``plan.json`` and
+    ``unplannable.json`` (the pedicles without a safe screw, and why)."""
+    plans, unplannable = [], {}
+    rng = np.random.default_rng(seed + 7919)
+    for level in levels:
+        # Planned on the segmentation (with its error), graded later on the true cortex.
+        surface = segmented(load_mesh(folder / f"{level}_outer.stl"), rng, segmentation)
+        try:
+            plan = plan_vertebra_full(surface, level, keep_going=True)
+        except SpineNavError as exc:  # no frame: the whole vertebra
+            unplannable.update({f"{level} {side}": str(exc) for side in ("left", "right")})
+            continue
+        unplannable.update(plan.unplannable)
+        for t in plan.trajectories:
+            if t.info["warnings"]:  # no screw keeps the margin: a surgeon would not place it
+                unplannable[t.name] = t.info["warnings"][0]
+            else:
+                plans.append(t)
+    if plans:
+        save_plan(plans, folder / "plan.json")
+    write_json(folder / "unplannable.json", {"format": "unplannable/1", "screws": unplannable})
 
 
 def phantom_case(
     seed: int, levels: tuple[str, ...] = LEVELS, folder: Path | None = None, progress=None
 ) -> PhantomCase:
-    """A phantom and its automatic plans, built once per seed and cached."""
+    """A phantom and its automatic plans, built once per seed and cached.
+
+    The cache entry is built in a temporary folder and renamed into place, so processes (study
+    workers) building the same phantom at once never see half of one.
+    """
     segmentation = ErrorSources().segmentation_mm
     folder = folder or cache_dir() / (
         f"phantom-{seed}-{levels[0]}-{levels[-1]}-planner{PLANNER_VERSION}-seg{segmentation}"
     )
-    if not (folder / "truth.json").exists() or not (folder / "plan.json").exists():
+    if not (folder / "unplannable.json").exists():
         if progress:
             progress(f"building phantom (seed {seed}, {len(levels)} levels)")
-        folder.mkdir(parents=True, exist_ok=True)
-        write_phantom(build_phantom(list(levels), seed), folder)
-        plans = []
-        rng = np.random.default_rng(seed + 7919)
-        for level in levels:
-            # Planned on the segmentation (with its error), graded later on the true cortex.
-            surface = segmented(load_mesh(folder / f"{level}_outer.stl"), rng, segmentation)
-            plans += plan_vertebra(surface, level)
-        save_plan(plans, folder / "plan.json")
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+        try:
+            write_phantom(build_phantom(list(levels), seed), tmp)
+            _plan_phantom(tmp, levels, seed, segmentation)
+            if folder.exists():  # an older, incomplete entry
+                shutil.rmtree(folder, ignore_errors=True)
+            with contextlib.suppress(OSError):  # another process may have won the race
+                tmp.rename(folder)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
     truth = json.loads((folder / "truth.json").read_text())
     outer = {lvl: load_mesh(folder / f"{lvl}_outer.stl") for lvl in levels}
+    unplannable = json.loads((folder / "unplannable.json").read_text())["screws"]
+    plans = load_plan(folder / "plan.json") if (folder / "plan.json").exists() else []
     return PhantomCase(
         folder,
         truth,
         outer,
         {k: raycasting_scene(m) for k, m in outer.items()},
-        load_plan(folder / "plan.json"),
+        plans,
+        unplannable,
+        [f"{lvl} {side}" for lvl in levels for side in ("left", "right")],
     )
 
 

@@ -1,0 +1,225 @@
+"""The accuracy study at scale: every screw a row with its status, the same rows whatever runs
+the trials (this process, a local cluster, a real Dask scheduler with two workers, one of
+which dies mid-study), rare-event figures, and the study's bad inputs."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from navigation.registration import RegistrationError
+from workflow import evaluation
+from workflow.cli import main
+from workflow.commands_study import run_study
+from workflow.evaluation import ARMS, STATUSES
+from workflow.study import run_one_trial, world_for
+from workflow.study_stats import placements_needed, wilson_half_width, wilson_interval
+
+DASK = Path(sys.executable).parent / "dask"
+
+
+def _rows(path: Path) -> list[dict]:
+    return list(csv.DictReader(path.read_text().splitlines()))
+
+
+def test_wilson_interval_reference_values():
+    # Zero events in 12: the upper bound is z^2 / (n + z^2) (z = 1.95996).
+    z2 = 1.959964**2
+    low, high = wilson_interval(0, 12)
+    assert low == 0.0 and high == pytest.approx(z2 / (12 + z2), rel=1e-5)
+    # 4 of 12: Wilson's interval (13.81 %, 60.94 %), by hand from the score formula.
+    low, high = wilson_interval(4, 12)
+    assert (low, high) == (pytest.approx(0.13812, abs=1e-4), pytest.approx(0.60935, abs=1e-4))
+    assert wilson_half_width(4 / 12, 12) == pytest.approx((high - low) / 2, rel=1e-9)
+
+
+@pytest.mark.parametrize("p", [0.002, 0.03, 0.3])
+def test_placements_needed_is_the_smallest_that_reaches_the_precision(p):
+    n = placements_needed(p)
+    assert wilson_half_width(p, n) <= 0.25 * p < wilson_half_width(p, n - 1)
+    # With no event: the Wilson upper bound after n placements is just below 1 %.
+    n0 = placements_needed(0.0)
+    assert wilson_interval(0, n0)[1] <= 0.01 < wilson_interval(0, n0 - 1)[1]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """Three trials of seed 1 with one phantom, in this process: the rows to match."""
+    out = tmp_path_factory.mktemp("study") / "in-process"
+    run_study(out, 3, 1, phantoms=1, workers=1, progress=lambda m: None)
+    return (out / "screws.csv").read_text()
+
+
+def test_every_screw_is_a_row_with_a_status(reference, tmp_path):
+    rows = list(csv.DictReader(reference.splitlines()))
+    assert len(rows) == 3 * 12 * len(ARMS)
+    assert {r["status"] for r in rows} <= set(STATUSES)
+    keys = [(r["arm"], r["trial"], r["level"], r["side"]) for r in rows]
+    assert len(set(keys)) == len(keys)
+    for r in rows:
+        assert (r["status"] == "placed") == (r["reason"] == "")
+
+
+def test_unplannable_and_refused_screws_are_rows_not_the_end(monkeypatch):
+    case = world_for(1, 1)["cases"][0]  # the case the trials of seed 1 use
+    # A pedicle the planner found no screw for: every arm reports it, with the reason.
+    dropped = case.plans[3].name
+    monkeypatch.setattr(case, "plans", [t for t in case.plans if t.name != dropped])
+    monkeypatch.setattr(case, "unplannable", {dropped: "no room for the shortest screw"})
+    rows = run_one_trial(1, 1, 0)
+    mine = [r for r in rows if f"{r.level} {r.side}" == dropped]
+    assert [r.status for r in mine] == ["unplannable"] * 3
+    assert mine[0].reason == "no room for the shortest screw"
+    assert len(rows) == 12 * 3 and sum(r.status == "placed" for r in rows) >= 30
+
+    # A registration the checks refuse: the trial's screws are refused-by-check, not lost.
+    def refuse(*_args, **_kwargs):
+        raise RegistrationError("FRE 2.10 mm beyond the bound 0.93 mm")
+
+    monkeypatch.setattr(evaluation, "register_trial", refuse)
+    rows = run_one_trial(1, 1, 1)
+    assert {r.status for r in rows if f"{r.level} {r.side}" != dropped} == {"refused-by-check"}
+    assert "FRE 2.10 mm" in rows[0].reason
+
+
+def test_placement_beyond_the_limits_is_refused_by_limits(tmp_path):
+    from workflow.study import trial_seed
+    from workflow.world import robot_case
+
+    w = world_for(1, 1)
+    robot = robot_case(w["nominal"], trial_seed(1, 0), w["poses"], tmp_path)
+    # The holding arm left 60 mm and 40 deg off: the robot cannot reach most trajectories.
+    rows = evaluation.run_trial(
+        0, w["nominal"], w["cases"][0], robot, seed=5, placement_mm=60.0, placement_deg=40.0
+    )
+    assert "refused-by-limits" in {r.status for r in rows}
+    assert all(np.isnan(r.tip_error_mm) for r in rows if r.status != "placed")
+
+
+def test_output_folder_that_exists_is_refused_unless_overwrite(reference, tmp_path, capsys):
+    out = tmp_path / "ev"
+    out.mkdir()
+    (out / "keep.txt").write_text("a previous study")
+    args = ["evaluate", "--trials", "1", "--phantoms", "1", "--workers", "1", "--out", str(out)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "--overwrite" in err and len(err.strip().splitlines()) == 1
+    assert (out / "keep.txt").exists() and not (out / "screws.csv").exists()
+    assert main([*args, "--overwrite"]) == 0
+    assert not (out / "keep.txt").exists() and (out / "screws.csv").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["ev"]  # no temporary folder left behind
+
+
+def test_unreachable_scheduler_is_one_line_within_ten_seconds(tmp_path, capsys):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # nothing listens there once closed
+    t0 = time.monotonic()
+    out = tmp_path / "ev"
+    code = main(
+        ["evaluate", "--trials", "1", "--scheduler", f"tcp://127.0.0.1:{port}", "--out", str(out)]
+    )
+    assert code == 2 and time.monotonic() - t0 < 10.0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "scheduler" in err[0] and not out.exists()
+    assert main(["evaluate", "--scheduler", "no such address", "--out", str(out)]) == 2
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def cluster():
+    """A real ``dask scheduler`` and two ``dask worker`` processes on 127.0.0.1."""
+    from distributed import Client
+
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    procs = [
+        subprocess.Popen(
+            [str(DASK), "scheduler", "--host", "127.0.0.1", "--port", str(port)]
+            + ["--no-dashboard"],
+            start_new_session=True,
+            **quiet,
+        )
+    ]
+    workers = []
+    try:
+        for _ in range(2):
+            workers.append(
+                subprocess.Popen(
+                    [str(DASK), "worker", address, "--nthreads", "1", "--no-nanny"]
+                    + ["--host", "127.0.0.1", "--no-dashboard"],
+                    start_new_session=True,
+                    **quiet,
+                )
+            )
+        procs += workers
+        with Client(address, timeout=20) as client:
+            client.wait_for_workers(2, timeout=60)
+        yield address, workers
+    finally:
+        for p in procs[::-1]:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+
+
+@pytest.mark.slow
+def test_a_real_cluster_gives_the_same_rows_even_when_a_worker_dies(reference, cluster, tmp_path):
+    address, workers = cluster
+    out = tmp_path / "cluster"
+    study = run_study(out, 3, 1, phantoms=1, scheduler=address, progress=lambda m: None)
+    assert study["meta"]["engine"] == "dask scheduler" and study["meta"]["workers"] == 2
+    assert (out / "screws.csv").read_text() == reference
+
+    # Again, killing one worker as soon as the first trial is in: its trial is re-run.
+    killed = []
+
+    def kill_one(done: int, total: int) -> None:
+        if not killed:
+            os.killpg(workers[0].pid, signal.SIGKILL)
+            killed.append(done)
+
+    out = tmp_path / "cluster-killed"
+    run_study(out, 3, 1, phantoms=1, scheduler=address, progress=lambda m: None, on_trial=kill_one)
+    assert killed and workers[0].wait(timeout=10) != 0
+    assert (out / "screws.csv").read_text() == reference
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [4, 9])
+def test_studies_of_other_seeds_complete(seed, tmp_path):
+    out = tmp_path / "ev"
+    study = run_study(out, 1, seed, phantoms=1, workers=1, progress=lambda m: None)
+    rows = _rows(out / "screws.csv")
+    assert len(rows) == 12 * 3
+    counts = {k: sum(study["arms"][a]["status"][k] for a in ARMS) for k in STATUSES}
+    assert sum(counts.values()) == len(rows) and counts["placed"] > 0
+
+
+@pytest.mark.slow
+def test_local_cluster_of_two_workers_gives_the_same_rows(reference, tmp_path):
+    out = tmp_path / "local"
+    study = run_study(out, 3, 1, phantoms=1, workers=2, progress=lambda m: None)
+    assert study["meta"]["engine"] == "dask local cluster" and study["meta"]["workers"] == 2
+    assert (out / "screws.csv").read_text() == reference
+    assert len(_rows(out / "screws.csv")) == 3 * 12 * 3

@@ -1,0 +1,210 @@
+"""The accuracy study's engine: trials as Dask tasks, on a local cluster or an existing one.
+
+A trial is a pure function of ``(seed, phantoms, trial)`` (its random stream is seeded from
+them), so the study's rows are the same whatever runs them: this process (``workers=1``), a
+local cluster of worker processes (dask.distributed's ``LocalCluster``, the default) or a
+cluster the user points at (``scheduler="tcp://host:8786"``). Rows are gathered per trial and
+put in trial order; a task whose worker dies is re-run by the scheduler on another worker and
+its rows still arrive once.
+
+Each worker process loads the world it needs once (phantoms with their plans, calibration
+poses) from the disk cache of :mod:`workflow.world`, building what is missing (a remote
+worker builds the same phantoms from the same seeds).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import sys
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+from robot.errors import InputError, SpineNavError
+from workflow.evaluation import ScrewResult, refused_trial, run_trial
+
+CONNECT_TIMEOUT_S = 5.0  # an unreachable scheduler is reported within this (and a margin)
+_WORLD: dict = {}
+
+
+class SchedulerError(SpineNavError):
+    """The Dask scheduler cannot be reached or lost every worker."""
+
+
+def trial_seed(seed: int, trial: int) -> int:
+    """The random seed of one trial (its as-built robot, tracker, registration and placement)."""
+    return seed * 10_000 + trial
+
+
+def world_for(seed: int, phantoms: int) -> dict:
+    """The nominal robot, phantom cases and calibration poses, loaded once per process."""
+    from robot.default import default_robot
+    from workflow.world import calibration_poses, phantom_case
+
+    key = (seed, phantoms)
+    if key not in _WORLD:
+        nominal = default_robot()
+        _WORLD.clear()
+        _WORLD[key] = {
+            "nominal": nominal,
+            "cases": [phantom_case(seed * 100 + k) for k in range(phantoms)],
+            "poses": calibration_poses(nominal),
+        }
+    return _WORLD[key]
+
+
+def run_one_trial(seed: int, phantoms: int, trial: int) -> list[ScrewResult]:
+    """Every screw of one trial, in the three arms (a Dask task; also run in-process).
+
+    A calibration the fit check refuses refuses the whole trial (every screw
+    ``refused-by-check``); nothing a trial meets ends the study.
+    """
+    from workflow.world import robot_case
+
+    w = world_for(seed, phantoms)
+    case = w["cases"][trial % len(w["cases"])]
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            robot = robot_case(w["nominal"], trial_seed(seed, trial), w["poses"], Path(tmp))
+        except SpineNavError as exc:
+            return refused_trial(trial, case, f"calibration: {' '.join(str(exc).split())[:150]}")
+    return run_trial(trial, w["nominal"], case, robot, seed=trial_seed(seed, trial))
+
+
+def prepare_world(seed: int, phantoms: int, say: Callable[[str], None]) -> None:
+    """Build (or find in the cache) what the workers load, before they start."""
+    from robot.default import default_robot
+    from workflow.world import calibration_poses, phantom_case
+
+    say("preparing phantoms and plans (cached after the first run)")
+    for k in range(phantoms):
+        phantom_case(seed * 100 + k, progress=say)
+    say("preparing observability-optimal calibration poses (cached)")
+    calibration_poses(default_robot())
+
+
+def check_address(address: str) -> str:
+    """A scheduler address as Dask takes it: ``tcp://host:port`` (``host:port`` accepted)."""
+    from distributed.comm import parse_address
+
+    text = address if "://" in address else f"tcp://{address}"
+    try:
+        scheme, loc = parse_address(text)
+        host, _, port = loc.rpartition(":")
+        if scheme not in ("tcp", "tls", "ws", "wss", "inproc") or not host or not port.isdigit():
+            raise ValueError
+    except ValueError:
+        raise InputError(
+            "--scheduler", "scheduler", "an address like tcp://host:8786", repr(address)
+        ) from None
+    return text
+
+
+@contextlib.contextmanager
+def _client(scheduler: str | None, workers: int) -> Iterator[object]:
+    """A Dask client of the given scheduler, or of a local cluster of ``workers`` processes
+    (one thread each, loopback only, no dashboard)."""
+    from distributed import Client, LocalCluster
+
+    logging.getLogger("distributed").setLevel(logging.ERROR)
+    if scheduler is not None:
+        address = check_address(scheduler)
+        try:
+            client = Client(address, timeout=CONNECT_TIMEOUT_S)
+        except (OSError, TimeoutError) as exc:
+            first = " ".join(str(exc).split())[:120]
+            raise SchedulerError(f"cannot reach the Dask scheduler at {address}: {first}") from None
+        with client:
+            yield client
+        return
+    with (
+        LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        ) as cluster,
+        Client(cluster) as client,
+    ):
+        yield client
+
+
+class Engine:
+    """Runs trials: in this process (``client is None``) or through a Dask client."""
+
+    def __init__(self, client: object | None, name: str):
+        self.client = client
+        self.name = name
+
+    @property
+    def workers(self) -> int:
+        if self.client is None:
+            return 1
+        return len(self.client.scheduler_info(n_workers=-1)["workers"])
+
+    def run(
+        self,
+        seed: int,
+        phantoms: int,
+        trials: int,
+        on_trial: Callable[[int, int], None] | None = None,
+    ) -> list[ScrewResult]:
+        """All rows of ``trials`` trials, in trial order; ``on_trial(done, total)`` as trials
+        finish."""
+        done: dict[int, list[ScrewResult]] = {}
+        tick = on_trial or (lambda done, total: None)
+        if self.client is None:
+            for trial in range(trials):
+                done[trial] = run_one_trial(seed, phantoms, trial)
+                tick(len(done), trials)
+            return [r for t in range(trials) for r in done[t]]
+        from distributed import CancelledError, KilledWorker, as_completed
+
+        if self.workers == 0:
+            raise SchedulerError(f"the Dask scheduler ({self.name}) has no workers")
+        futures = [
+            self.client.submit(
+                run_one_trial, seed, phantoms, t, key=f"spine-nav-trial-{seed}-{phantoms}-{t}"
+            )
+            for t in range(trials)
+        ]
+        index = {f.key: t for t, f in enumerate(futures)}
+        try:
+            for future, rows in as_completed(futures, with_results=True):
+                done[index[future.key]] = rows
+                tick(len(done), trials)
+        except (KilledWorker, CancelledError, OSError) as exc:
+            # KilledWorker: the task took down every worker it was tried on (allowed-failures).
+            name = type(exc).__name__
+            raise SchedulerError(f"the cluster lost the study ({name}: {exc})") from None
+        return [r for t in range(trials) for r in done[t]]
+
+
+@contextlib.contextmanager
+def study_engine(scheduler: str | None, workers: int | None, trials: int) -> Iterator[Engine]:
+    """The engine of a study: an existing Dask scheduler (connected at once: an unreachable
+    one fails within ``CONNECT_TIMEOUT_S``), else a local cluster of ``workers`` processes
+    (default: this machine's cores, at most one per trial), or this process (``workers=1``)."""
+    if scheduler is None:
+        workers = workers or max(1, min(os.cpu_count() or 1, trials))
+        if workers == 1:
+            yield Engine(None, "in-process")
+            return
+    with _client(scheduler, workers or 1) as client:
+        yield Engine(client, "dask scheduler" if scheduler else "dask local cluster")
+
+
+def progress_bar(total: int) -> tuple[Callable[[int, int], None], Callable[[], None]]:
+    """A tqdm bar on stderr (hidden when stderr is not a terminal): update and close."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc="trials", file=sys.stderr, disable=None)
+
+    def update(done: int, _total: int) -> None:
+        bar.update(done - bar.n)
+
+    return update, bar.close
