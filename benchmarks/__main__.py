@@ -7,11 +7,13 @@ import time
 
 from benchmarks import (
     bench_calibration,
+    bench_cli,
     bench_navigation,
     bench_phantom,
     bench_planning,
     bench_robot,
     bench_safety,
+    bench_study,
 )
 
 
@@ -27,6 +29,8 @@ def main() -> None:
     bench_navigation.run()
     bench_planning.run()
     bench_safety.run()
+    bench_study.run()
+    bench_cli.run()
 
 
 if __name__ == "__main__":

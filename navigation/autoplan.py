@@ -56,7 +56,7 @@ from navigation.mesh_io import raycasting_scene
 from navigation.screws import Catalogue, Screw, Trajectory, load_catalogue
 from navigation.vertebra_frame import OrientationError, VertebraFrame, find_frame
 
-PLANNER_VERSION = 3  # bump when plans change: cached plans are keyed by it
+PLANNER_VERSION = 4  # bump when plans change: cached plans are keyed by it
 MAX_ENTRY_ZONE_MM = 10.0  # a screw must be fully inside the bone within this depth
 MEDIAL_FAN_DEG = (-10.0, 50.0, 2.0)  # medial angles tried: from, to, step
 SAGITTAL_FAN_DEG = (-14.0, 14.0, 2.0)  # sagittal angles tried (from the superior endplate)
@@ -181,7 +181,7 @@ def _screw_for(
         return None
 
     corridor = choose_corridor(room, pivots, medial, sagittal)
-    candidates = [] if corridor is None else [corridor.as_line(), corridor.best]
+    candidates = [] if corridor is None else [corridor.as_line(), corridor.best, corridor.widest]
     first = catalogue.largest_diameter(min(width, height) - 2.0 * settings.margin_mm)
     for pivot, m_angle, s_angle in candidates:
         # The corridor first, then sized: the largest diameter its room allows, stepped down

@@ -245,13 +245,15 @@ class Corridor:
     """The chosen line through a pedicle (vertebra frame) and the best line of the fan.
 
     ``pivot`` (3,), mm; ``medial`` and ``sagittal`` angles, rad; ``best`` is the fan's single
-    best line as ``(pivot, medial, sagittal)``, the fall-back when the centre is unsafe.
+    best-scoring line and ``widest`` its line with the most room, as ``(pivot, medial,
+    sagittal)``: the fall-backs, in this order, when the centre cannot take a screw.
     """
 
     pivot: np.ndarray
     medial: float
     sagittal: float
     best: tuple[np.ndarray, float, float]
+    widest: tuple[np.ndarray, float, float]
 
     def as_line(self) -> tuple[np.ndarray, float, float]:
         return self.pivot, self.medial, self.sagittal
@@ -287,5 +289,11 @@ def choose_corridor(
         w.sum(axis=(1, 2)) @ pivots / total,
         float(w.sum(axis=(0, 2)) @ medial / total),
         float(w.sum(axis=(0, 1)) @ sagittal / total),
-        (pivots[q], float(medial[i]), float(sagittal[j])),
+        _line_at((q, i, j), pivots, medial, sagittal),
+        _line_at(np.unravel_index(int(np.argmax(room)), room.shape), pivots, medial, sagittal),
     )
+
+
+def _line_at(index: tuple, pivots: np.ndarray, medial: np.ndarray, sagittal: np.ndarray):
+    q, i, j = index
+    return pivots[q], float(medial[i]), float(sagittal[j])

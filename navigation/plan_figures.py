@@ -46,8 +46,14 @@ def write_section_figures(
     axes_ct: np.ndarray,
     folder: str | Path,
     margin_mm: float,
+    achieved: tuple[np.ndarray, np.ndarray] | None = None,
+    achieved_text: str = "",
 ) -> list[Path]:
-    """Write ``<name>_axial.png`` and ``<name>_sagittal.png`` for one screw into ``folder``."""
+    """Write ``<name>_axial.png`` and ``<name>_sagittal.png`` for one screw into ``folder``.
+
+    ``achieved``: the screw as placed, ``(entry, axis)`` in ct, drawn over the plan (its
+    outline projected into each section), ``achieved_text`` (e.g. its grade) in the title.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -73,6 +79,14 @@ def write_section_figures(
         )
         for s in (-1.0, 1.0):
             ax.plot([0.0, L], [s * (r + margin_mm)] * 2, ls="--", color="tab:orange", lw=0.9)
+        if achieved is not None:
+            a_entry, a_axis = (np.asarray(x, float) for x in achieved)
+            ends = np.array([a_entry - e, a_entry + L * a_axis - e])
+            uv = np.column_stack([ends @ along, ends @ across])
+            d2 = (uv[1] - uv[0]) / max(np.linalg.norm(uv[1] - uv[0]), 1e-9)
+            n2 = np.array([-d2[1], d2[0]]) * r
+            outline = np.array([uv[0] + n2, uv[1] + n2, uv[1] - n2, uv[0] - n2, uv[0] + n2])
+            ax.plot(outline[:, 0], outline[:, 1], color="tab:green", lw=1.4, label="placed")
         ax.plot([0.0], [0.0], "o", color="tab:red", ms=4, label="entry")
         angle = info.get("medial_angle_deg" if view == "axial" else "sagittal_angle_deg")
         angle_text = (
@@ -82,7 +96,8 @@ def write_section_figures(
         )
         ax.set_title(
             f"{trajectory.name}: {view}\n{trajectory.screw.name}, grade {m.get('grade', '?')}, "
-            f"margin {m.get('margin_mm', float('nan')):.2f} mm{angle_text}",
+            f"margin {m.get('margin_mm', float('nan')):.2f} mm{angle_text}"
+            + (f"\n{achieved_text}" if achieved_text else ""),
             fontsize=9,
         )
         ax.set_xlabel("along the screw from the entry (mm)")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import itertools
+import multiprocessing as mp
 import os
 import shutil
 import tempfile
@@ -178,6 +179,8 @@ def build_phantom(
     poses = level_poses(dims, rng)
     jobs = [(name, d, T, resolution_mm) for name, d, T in zip(levels, dims, poses, strict=True)]
     workers = workers or min(2, os.cpu_count() or 1, len(jobs))
+    if mp.current_process().daemon:  # e.g. a Dask worker: it may not start processes
+        workers = 1
     results: list[LevelResult] = []
     if workers > 1:
         with cf.ProcessPoolExecutor(max_workers=workers) as pool:

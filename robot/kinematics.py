@@ -22,7 +22,6 @@ import numpy as np
 
 from robot.errors import ForwardKinematicsError
 from robot.model import KinematicParameters, StewartRobot
-from robot.newton_kernel import newton_legs
 from robot.transforms import invert_transform, make_transform, matrix_to_pose
 
 FK_TOLERANCE_MM = 1e-10
@@ -120,6 +119,9 @@ def solve_leg_equations(
     converged = np.zeros(n, dtype=np.bool_)
     iterations = np.zeros(n, dtype=np.int64)
     residual = np.full(n, np.inf)
+    # Imported on first use (numba costs ~0.15 s): commands that never solve FK skip it.
+    from robot.newton_kernel import newton_legs
+
     newton_legs(
         params.base_joints,
         params.platform_joints,

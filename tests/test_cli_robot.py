@@ -97,3 +97,24 @@ def test_console_entry_point_runs():
         check=True,
     )
     assert json.loads(out.stdout)["pose"]["x_mm"] == pytest.approx(-1.0)
+
+
+@pytest.mark.parametrize(
+    ("argv", "absent"),
+    [
+        (["--help"], ("numpy", "workflow.commands_navigation", "open3d")),
+        (["robot", "ik", "--pose", "1,0,0,0,0,0"], ("open3d", "matplotlib", "trimesh", "sklearn")),
+        (["robot", "fk", "--legs", "1,0,0,0,0,0"], ("open3d", "matplotlib", "trimesh", "sklearn")),
+    ],
+)
+def test_commands_import_only_what_they_need(argv, absent):
+    """Lazy sub-command loading: what a command never needs is never imported."""
+    code = (
+        "import sys, contextlib, io\n"
+        "from workflow.cli import main\n"
+        "with contextlib.suppress(SystemExit), contextlib.redirect_stdout(io.StringIO()):\n"
+        f"    main({argv!r})\n"
+        f"print([m for m in {absent!r} if m in sys.modules])\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "[]"

@@ -317,7 +317,9 @@ def test_guide_rechecks_the_tube_calibration(guide_files, capsys):
     ]
     out = tmp_path / "cmd.json"
     assert main([*args, "--out", str(out)]) == 0
-    assert json.loads(out.read_text())["tool_check"]["error_mm"] < 1e-6
+    assert (
+        json.loads(out.read_text())["tool_check"]["error_mm"] < 1e-4
+    )  # mm: the NDI CSV keeps 6 decimals
     out.unlink()
     # A tube calibration 1 mm off is caught before any motion.
     write_tool(tmp_path / "tool.json", T_rmg @ pose_to_matrix(np.array([1.0, 0, 0, 0, 0, 0])))

@@ -151,3 +151,20 @@ def test_unwritable_output_folder_leaves_nothing(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"] + (
         [] if os.geteuid() == 0 else ["locked"]
     )
+
+
+def _build_two_levels() -> None:
+    from phantoms.spine import build_phantom
+
+    build_phantom(["L2", "L3"], seed=3)
+
+
+def test_phantom_builds_inside_a_daemon_process():
+    """A Dask worker (a daemonic process) may not start processes: the phantom is then meshed
+    in the worker itself, not refused."""
+    import multiprocessing as mp
+
+    proc = mp.get_context("spawn").Process(target=_build_two_levels, daemon=True)
+    proc.start()
+    proc.join(timeout=300)
+    assert proc.exitcode == 0

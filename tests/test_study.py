@@ -8,8 +8,6 @@ import csv
 import os
 import signal
 import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -21,10 +19,8 @@ from workflow import evaluation
 from workflow.cli import main
 from workflow.commands_study import run_study
 from workflow.evaluation import ARMS, STATUSES
-from workflow.study import run_one_trial, world_for
+from workflow.study import dask_processes, run_one_trial, world_for
 from workflow.study_stats import placements_needed, wilson_half_width, wilson_interval
-
-DASK = Path(sys.executable).parent / "dask"
 
 
 def _rows(path: Path) -> list[dict]:
@@ -134,53 +130,11 @@ def test_unreachable_scheduler_is_one_line_within_ten_seconds(tmp_path, capsys):
     assert main(["evaluate", "--scheduler", "no such address", "--out", str(out)]) == 2
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def cluster():
     """A real ``dask scheduler`` and two ``dask worker`` processes on 127.0.0.1."""
-    from distributed import Client
-
-    port = _free_port()
-    address = f"tcp://127.0.0.1:{port}"
-    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
-    procs = [
-        subprocess.Popen(
-            [str(DASK), "scheduler", "--host", "127.0.0.1", "--port", str(port)]
-            + ["--no-dashboard"],
-            start_new_session=True,
-            **quiet,
-        )
-    ]
-    workers = []
-    try:
-        for _ in range(2):
-            workers.append(
-                subprocess.Popen(
-                    [str(DASK), "worker", address, "--nthreads", "1", "--no-nanny"]
-                    + ["--host", "127.0.0.1", "--no-dashboard"],
-                    start_new_session=True,
-                    **quiet,
-                )
-            )
-        procs += workers
-        with Client(address, timeout=20) as client:
-            client.wait_for_workers(2, timeout=60)
+    with dask_processes(2) as (address, workers):
         yield address, workers
-    finally:
-        for p in procs[::-1]:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
 
 
 @pytest.mark.slow

@@ -127,24 +127,58 @@ def screenshot(html: Path, png: Path) -> np.ndarray:
     return np.asarray(Image.open(png).convert("RGB")).astype(int)
 
 
+def seen(png: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What a person sees: screw pixels (the grade-A green, any shade) and bone pixels (the
+    bone's beige, lit or shaded; not the blue background, not the white label)."""
+    r, g, b = png[..., 0], png[..., 1], png[..., 2]
+    screw = (g > r + 40) & (g > b + 20)
+    bone = (r > 120) & (g > 110) & (r > b + 15) & (r >= g - 5)
+    return screw, bone
+
+
 @pytest.mark.skipif(
     CHROMIUM is None and not os.environ.get("CI"),
     reason="Debian's chromium is not installed (make venv installs it as root)",
 )
-def test_static_html_renders_the_vertebra_in_chromium(demo, tmp_path):
+def test_review_shows_bone_and_screws_in_chromium(demo, tmp_path):
     from workflow.review import load_review_data, write_html
 
     assert CHROMIUM is not None, "CI must have chromium (Makefile system-deps)"
     data = load_review_data(demo / "review_data.json")
-    name = data["screws"][0]["name"]
-    with_bone = write_html(data, tmp_path / "with.html", name)
-    without = write_html(data, tmp_path / "without.html", name, show_bone=False)
-    a = screenshot(with_bone, tmp_path / "with.png")
-    b = screenshot(without, tmp_path / "without.png")
-    assert a.shape == b.shape == (900, 1200, 3)
-    assert a.std() > 10  # not a blank page
-    changed = np.abs(a - b).sum(axis=2) > 40
-    assert changed.mean() > 0.01  # the vertebra's pixels: over 1 % of the view
+    first = next(s for s in data["screws"] if s["grade"] == "A")
+    name = first["name"]
+    shots = {}
+    for key, kwargs in {
+        "overview": {},
+        "axis": {"screw": name, "view": "axis"},
+        "side": {"screw": name, "view": "side"},
+        "axis-no-bone": {"screw": name, "view": "axis", "show_bone": False},
+    }.items():
+        html = write_html(data, tmp_path / f"{key}.html", **kwargs)
+        shots[key] = screenshot(html, tmp_path / f"{key}.png")
+        assert shots[key].shape == (900, 1200, 3)
+    h, w = 900, 1200
+    for key in ("overview", "axis", "side"):
+        screw, bone = seen(shots[key])
+        assert bone.mean() > 0.03, key  # the vertebrae fill the view, not a corner of it
+        assert screw.mean() > 0.001, key  # the screws are visible against them
+    for key in ("axis", "side"):  # a screw's view is centred on the screw
+        ys, xs = np.nonzero(seen(shots[key])[0])
+        assert abs(xs.mean() / w - 0.5) < 0.15 and abs(ys.mean() / h - 0.5) < 0.15, key
+        assert seen(shots[key])[0].mean() > 0.003, key
+    # Down the axis, the pedicle's cut ring of bone surrounds the screw (a grade-A screw):
+    # bone pixels just outside the screw's disk on all four sides.
+    screw, bone = seen(shots["axis"])
+    ys, xs = np.nonzero(screw)
+    cy, cx, radius = int(ys.mean()), int(xs.mean()), np.sqrt(screw.sum() / np.pi)
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        steps = np.arange(int(1.05 * radius), int(1.35 * radius) + 1)
+        assert bone[cy + dy * steps, cx + dx * steps].any(), (dy, dx)
+    # Without the bone, the bone pixels go: they were the vertebra's, not the background's.
+    assert seen(shots["axis-no-bone"])[1].mean() < 0.2 * seen(shots["axis"])[1].mean()
+    # The grade and margin are in the view: the label panel (near-white) in the upper left.
+    panel = (shots["axis"][:150, :600] > 235).all(axis=2)
+    assert panel.mean() > 0.2
 
 
 def listening_addresses(port: int) -> set[str]:
@@ -220,3 +254,15 @@ def test_a_moved_demo_output_reviews_from_another_folder(demo, tmp_path, monkeyp
     # The phantom part is small: decimated display meshes, not the full surfaces.
     size = sum(p.stat().st_size for p in (moved / "phantom").iterdir())
     assert size < 8_000_000
+
+
+def test_review_views_need_the_right_options(demo, tmp_path, capsys):
+    data = str(demo / "review_data.json")
+    out = str(tmp_path / "r.html")
+    assert main(["review", "--data", data, "--html", out, "--view", "axis"]) == 2
+    assert "--screw" in capsys.readouterr().err
+    name = json.loads((demo / "review_data.json").read_text())["screws"][0]["name"]
+    args = ["review", "--data", data, "--html", out, "--screw", name]
+    assert main([*args, "--view", "overview"]) == 2
+    assert main([*args, "--view", "side"]) == 0 and (tmp_path / "r.html").exists()
+    assert main(["review", "--data", data, "--html", out, "--no-robot"]) == 0

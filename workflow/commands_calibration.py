@@ -15,8 +15,8 @@ from calibration.report import write_calibrated_robot
 from robot.errors import InputError
 from robot.files import write_json
 from robot.io import robot_to_dict
-from workflow.cli_options import both_or_neither
-from workflow.commands_robot import robot_from_option
+from workflow.cli.options import both_or_neither, robot_from_option
+from workflow.cli.registry import add_command
 
 UNMODELED_LEVELS = ("none", "typical", "paper-like")
 
@@ -182,9 +182,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``simulate-calibration`` and ``calibrate``."""
-    sim = sub.add_parser(
-        "simulate-calibration", help="poses and laser-tracker shots of a simulated as-built robot"
-    )
+    sim = add_command(sub, "simulate-calibration")
     sim.add_argument("--robot", help="nominal stewart-robot/1 JSON (default: the shipped robot)")
     sim.add_argument("--out", required=True, help="output folder")
     sim.add_argument("--seed", type=int, default=1)
@@ -200,7 +198,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--joint-error-mm", type=float, default=0.5)
     sim.add_argument("--fixture-error-deg", type=float, default=0.3)
     sim.set_defaults(handler=cmd_simulate)
-    cal = sub.add_parser("calibrate", help="identify a calibrated robot from measurements")
+    cal = add_command(sub, "calibrate")
     cal.add_argument("--robot", help="nominal stewart-robot/1 JSON (default: the shipped robot)")
     cal.add_argument("--poses", required=True, help="poses.csv")
     cal.add_argument("--measurements", required=True, help="measurements.csv")

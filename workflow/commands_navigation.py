@@ -21,7 +21,7 @@ from navigation.labelmap import LABEL_SCHEMES, label_surface, wall_hu
 from navigation.margins import cylinder_surface
 from navigation.mesh_io import FRAMES, load_mesh
 from navigation.plan_figures import write_section_figures
-from navigation.registration import register
+from navigation.registration import register as register_points
 from navigation.screws import Screw, Trajectory, load_catalogue, load_plan, save_plan
 from navigation.slicer import save_markups
 from navigation.tool_calibration import tube_check_error
@@ -30,8 +30,8 @@ from robot.errors import InputError, SafetyCheckError
 from robot.files import write_json
 from robot.io import load_robot
 from robot.transforms import transform_points
-from workflow.cli_options import both_or_neither
-from workflow.commands_robot import parse_numbers
+from workflow.cli.options import both_or_neither, parse_numbers
+from workflow.cli.registry import add_command
 
 DEFAULT_FLE_MM = 0.25  # NDI Polaris Vicra class (DESIGN section 8)
 
@@ -151,7 +151,7 @@ def cmd_register(args: argparse.Namespace) -> int:
                 "--check-point", "name", "a point in both the fixed and moving files", repr(name)
             )
         checks[name] = (fixed.pop(name), moving.pop(name))
-    reg = register(
+    reg = register_points(
         fixed, moving, args.fle_mm, targets, args.max_tre_mm, (str(args.fixed), str(args.moving))
     )
     refinement = None
@@ -344,9 +344,9 @@ def check_tool(T_robot_marker_guide: np.ndarray, args: argparse.Namespace) -> di
     return {"checked": True, "error_mm": error, "limit_mm": args.max_tool_error_mm}
 
 
-def register_commands(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction) -> None:
     """Add ``plan``, ``register`` and ``guide``."""
-    plan = sub.add_parser("plan", help="plan pedicle screws on a vertebra mesh or label map")
+    plan = add_command(sub, "plan")
     plan.add_argument("--mesh", help="vertebra surface (STL/PLY/OBJ, mm, ct in LPS)")
     plan.add_argument("--seg", help="CT label map (NIfTI) holding the vertebra")
     plan.add_argument("--label", help="the vertebra's label: a number or a name such as L3")
@@ -384,7 +384,7 @@ def register_commands(sub: argparse._SubParsersAction) -> None:
     plan.add_argument("--slicer", help="also write 3D Slicer Line markups (.mrk.json)")
     plan.add_argument("--coordinate-system", choices=("LPS", "RAS"), default="LPS")
     plan.set_defaults(handler=cmd_plan)
-    reg = sub.add_parser("register", help="paired-point registration with predicted TRE")
+    reg = add_command(sub, "register")
     reg.add_argument("--fixed", required=True, help="fiducials in ct: name,x_mm,y_mm,z_mm")
     reg.add_argument("--moving", required=True, help="the same fiducials in ref")
     reg.add_argument("--targets", help="targets CSV or a plan JSON (entries and targets)")
@@ -404,7 +404,7 @@ def register_commands(sub: argparse._SubParsersAction) -> None:
     reg.add_argument("--mesh", help="the vertebra mesh (ct) the surface points lie on")
     reg.add_argument("--out", required=True, help="registration JSON (registration/1)")
     reg.set_defaults(handler=cmd_register)
-    guide = sub.add_parser("guide", help="the robot command for a planned trajectory")
+    guide = add_command(sub, "guide")
     guide.add_argument("--robot", required=True, help="calibrated stewart-robot/1 JSON")
     guide.add_argument("--plan", required=True, help="plan JSON")
     guide.add_argument("--trajectory", help="trajectory name (default: the first)")

@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from phantoms.spine import build_phantom, parse_levels, write_phantom
+from workflow.cli.registry import add_command
 
 
 def cmd_phantom(args: argparse.Namespace) -> int:
@@ -46,7 +47,7 @@ def cmd_phantom(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``phantom``."""
-    ph = sub.add_parser("phantom", help="write the synthetic pig-spine phantom")
+    ph = add_command(sub, "phantom")
     ph.add_argument("--out", required=True, help="output folder")
     ph.add_argument("--levels", default="L1-L6", help="a level (L3) or a range (L2-L4)")
     ph.add_argument("--seed", type=int, default=1, help="anatomical variation seed")

@@ -1,43 +1,24 @@
-"""``spine-nav robot ik|fk|default`` and ``spine-nav demo`` (robot part)."""
+"""``spine-nav robot ik|fk|default``.
+
+Imports only the kinematics: ``robot ik`` answers without loading the FK solver's compiled
+kernel (``robot.fk``, imported by ``robot fk`` alone)."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
-import time
 
 import numpy as np
 
 from robot.default import default_robot
 from robot.errors import ForwardKinematicsError, InputError
-from robot.fk import forward_kinematics
-from robot.io import load_robot, save_robot
+from robot.io import save_robot
 from robot.kinematics import inverse_kinematics
 from robot.limits import check_pose
 from robot.model import StewartRobot
 from robot.transforms import matrix_to_pose, pose_to_matrix
-
-
-def parse_numbers(text: str, count: int, option: str) -> np.ndarray:
-    """Parse ``"a,b,c"`` into ``count`` finite floats, or raise an InputError naming the option."""
-    parts = [p.strip() for p in text.split(",")]
-    try:
-        values = np.array([float(p) for p in parts])
-    except ValueError:
-        raise InputError(option, "value", f"{count} comma-separated numbers", repr(text)) from None
-    if values.shape != (count,):
-        raise InputError(
-            option, "value", f"{count} comma-separated numbers", f"{values.size} numbers"
-        )
-    if not np.all(np.isfinite(values)):
-        raise InputError(option, "value", "finite numbers", repr(text))
-    return values
-
-
-def robot_from_option(path: str | None) -> StewartRobot:
-    """The robot of ``--robot FILE``, or the shipped default robot."""
-    return default_robot() if path is None else load_robot(path)
+from workflow.cli.options import parse_numbers, robot_from_option
+from workflow.cli.registry import add_command
 
 
 def pose_report(
@@ -81,6 +62,8 @@ def cmd_fk(args: argparse.Namespace) -> int:
             "displacements that leave every leg a positive length",
             str(q.tolist()),
         )
+    from robot.fk import forward_kinematics
+
     result = forward_kinematics(robot, q, seed=args.seed)
     if not result.converged[0]:
         raise ForwardKinematicsError(
@@ -97,15 +80,9 @@ def cmd_default(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    from workflow.demo import run_demo
-
-    return run_demo(args)
-
-
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``robot`` and ``demo`` to the top-level subcommands."""
-    robot = sub.add_parser("robot", help="robot kinematics: ik, fk, default")
+    """Add ``robot``."""
+    robot = add_command(sub, "robot")
     rsub = robot.add_subparsers(dest="robot_command", required=True, metavar="ACTION")
     ik = rsub.add_parser("ik", help="leg displacements for a pose relative to home")
     ik.add_argument("--robot", help="stewart-robot/1 JSON (default: the shipped robot)")
@@ -124,12 +101,3 @@ def register(sub: argparse._SubParsersAction) -> None:
     default = rsub.add_parser("default", help="write the shipped default robot as JSON")
     default.add_argument("--out", required=True, help="output stewart-robot/1 JSON")
     default.set_defaults(handler=cmd_default)
-    demo = sub.add_parser("demo", help="the whole workflow on the built-in phantom")
-    demo.add_argument("--out", default="out", help="output folder (default: out/)")
-    demo.add_argument("--seed", type=int, default=1, help="random seed")
-    demo.set_defaults(handler=cmd_demo)
-
-
-def progress(message: str) -> None:
-    """One progress line on stderr, flushed."""
-    print(f"[{time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)

@@ -13,6 +13,7 @@ from pathlib import Path
 from phantoms.error_sources import ErrorSources
 from robot.errors import InputError
 from robot.files import write_json
+from workflow.cli.registry import add_command
 from workflow.evaluation import ARMS, STATUSES, summarise, write_screws_csv
 from workflow.study import check_address, prepare_world, progress_bar, study_engine
 from workflow.study_report import write_report
@@ -134,7 +135,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    ev = sub.add_parser("evaluate", help="the phantom accuracy study (three arms)")
+    ev = add_command(sub, "evaluate")
     ev.add_argument("--trials", type=int, default=28, help="trials (12 screws x 3 arms each)")
     ev.add_argument("--seed", type=int, default=1)
     ev.add_argument("--phantoms", type=int, default=2, help="phantoms in the pool")

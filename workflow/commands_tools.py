@@ -10,6 +10,7 @@ import numpy as np
 from navigation.files import read_ndi_poses, read_pointer, read_tool, write_pointer, write_tool
 from navigation.tool_calibration import pivot_calibration, tube_calibration
 from robot.errors import InputError
+from workflow.cli.registry import add_command
 
 POINTER_TOOL = "pointer"
 ROBOT_TOOL = "robot_marker"
@@ -89,7 +90,7 @@ def cmd_calibrate_tool(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``calibrate-tool``."""
-    p = sub.add_parser("calibrate-tool", help="pivot-calibrate a pointer, or calibrate the tube")
+    p = add_command(sub, "calibrate-tool")
     p.add_argument("--pivot", help="tracked poses of the pivoting pointer (NDI CSV)")
     p.add_argument(
         "--tube", help="tracked poses (NDI CSV, tool column) of the pointer slid down the tube"

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from navigation.autoplan import PlanSettings
 from navigation.files import write_tool
 from navigation.guidance import (
     DEFAULT_STANDOFF_MM,
@@ -43,7 +44,7 @@ from robot.io import save_robot
 from robot.kinematics import home_pose, inverse_kinematics
 from robot.learned_seed import seed_network, workspace_samples
 from robot.transforms import invert_transform, pose_error, pose_to_matrix, transform_points
-from workflow.commands_robot import progress
+from workflow.cli.options import progress
 from workflow.evaluation import (
     CSV_COLUMNS,
     achieved_screw,
@@ -184,7 +185,7 @@ def run_demo(args: argparse.Namespace) -> int:
         @ invert_transform(T_ref_ct)
     )
     progress(f"guidance: {len(case.plans)} trajectories, tracked from rendered stereo images")
-    rows, review = [], []
+    rows, review, sections = [], [], []
     T_rmg = None
     for traj in case.plans:
         level, side = traj.name.split()
@@ -242,6 +243,7 @@ def run_demo(args: argparse.Namespace) -> int:
             predicted_tre_mm=reg.targets[f"{traj.name} tip"],
         )
         rows.append(row)
+        sections += _sections(case, level, traj, entry, axis, m, tip_error, out / "sections")
         review.append(
             {
                 "name": traj.name,
@@ -252,6 +254,9 @@ def run_demo(args: argparse.Namespace) -> int:
                 "length_mm": traj.screw.length_mm,
                 "diameter_mm": traj.screw.diameter_mm,
                 "grade": m.grade,
+                "margin_mm": m.margin_mm,
+                "breach_mm": m.breach_mm,
+                "tip_error_mm": tip_error,
                 "legs_mm": fix.q_mm.tolist(),
                 "T_ct_base": (
                     invert_transform(T_tracker_ref @ T_ref_ct) @ scene.T_tracker_base
@@ -277,14 +282,14 @@ def run_demo(args: argparse.Namespace) -> int:
 
     resolved = load_review_data(out / "review_data.json")
     write_html(resolved, out / "review.html")
-    if review:
-        write_html(
-            resolved,
-            out / f"review_{review[0]['name'].replace(' ', '_')}.html",
-            review[0]["name"],
-        )
+    if review:  # the first screw's two views; `spine-nav review --screw` writes any other
+        for view in ("axis", "side"):
+            name = review[0]["name"]
+            write_html(
+                resolved, out / f"review_{name.replace(' ', '_')}_{view}.html", name, view=view
+            )
     seconds = time.perf_counter() - t_start
-    _write_report(out, robot_info, cal_info, reg, rows, seconds)
+    _write_report(out, robot_info, cal_info, reg, rows, seconds, sections)
     _print_summary(robot_info, cal_info, reg, rows, out, seconds)
     return 0
 
@@ -341,7 +346,19 @@ def _table(rows: list[dict]) -> list[str]:
     return lines
 
 
-def _write_report(out: Path, robot_info, cal, reg, rows, seconds) -> None:
+def _sections(case, level, traj, entry, axis, m, tip_error, folder: Path) -> list[Path]:
+    """The placed screw's axial and sagittal sections over the plan, on the true cortex."""
+    from navigation.plan_figures import write_section_figures
+
+    folder.mkdir(exist_ok=True)
+    T = np.array(traj.info["vertebra_frame"]["T_ct_vertebra"])
+    text = f"placed: grade {m.grade}, margin {m.margin_mm:.2f} mm, tip {tip_error:.2f} mm off"
+    return write_section_figures(
+        case.outer[level], traj, T[:3, :3].T, folder, PlanSettings().margin_mm, (entry, axis), text
+    )
+
+
+def _write_report(out: Path, robot_info, cal, reg, rows, seconds, sections=()) -> None:
     placed = [r for r in rows if r["status"] == "placed"]
     lines = [
         "# spine-nav demo",
@@ -399,6 +416,17 @@ def _write_report(out: Path, robot_info, cal, reg, rows, seconds) -> None:
             "",
         ]
     lines += ["3D review: [review.html](review.html) (open offline in a browser).", ""]
+    if sections:
+        lines += [
+            "## Sections through each screw",
+            "",
+            "Axial and sagittal sections through the planned axis on the true cortex: the plan "
+            "(blue, the required margin dashed) and the screw as placed (green outline).",
+            "",
+        ]
+        for a, b in zip(sections[::2], sections[1::2], strict=True):
+            lines.append(f"![{a.stem}](sections/{a.name}) ![{b.stem}](sections/{b.name})")
+        lines.append("")
     write_text(out / "report.md", "\n".join(lines) + "\n")
 
 

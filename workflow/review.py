@@ -21,6 +21,7 @@ import open3d as o3d
 from robot.errors import InputError
 from robot.files import read_json, write_text
 from robot.transforms import make_transform, transform_points
+from workflow.review_views import VIEWS, cut_open, draw_label, fit_distance_m, screw_view, set_view
 
 FORMAT = "review-data/1"
 GRADE_COLORS = {"A": 0x2CA02C, "B": 0xE6C229, "C": 0xF08A24, "D": 0xD62728, "E": 0x7F0000}
@@ -92,27 +93,46 @@ def draw_robot(vis, path: str, robot, legs: np.ndarray, T_ct_base: np.ndarray) -
     )
 
 
-# meshcat works in metres with z up: show ct (mm, LPS) scaled to metres, posterior up.
-R_VIEW_CT = np.column_stack([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+OVERVIEW_LOOK_CT = np.array([-0.45, -0.85, -0.3])  # from posterior, left and a little cranial
+MARGIN_SHELL_OPACITY = 0.25
 
 
-def _frame_view(vis, centre_ct: np.ndarray, distance_m: float) -> None:
-    """Scale the scene to metres, centre it, and place the camera above and beside it."""
-    T = np.eye(4)
-    T[:3, :3] = 0.001 * R_VIEW_CT
-    T[:3, 3] = -0.001 * (R_VIEW_CT @ centre_ct)
-    vis["review"].set_transform(T)
-    vis["/Grid"].set_property("visible", False)
-    vis["/Axes"].set_property("visible", False)
-    # The camera's "rotated" frame is three.js's y-up: (x, z_up, -y).
-    vis["/Cameras/default/rotated/<object>"].set_property(
-        "position", [0.9 * distance_m, 0.45 * distance_m, 0.6 * distance_m]
-    )
+def _level_axes(truth: dict, level: str) -> np.ndarray:
+    """Rows: the level's left, posterior and superior axes in ct."""
+    lvl = next(x for x in truth["levels"] if x["level"] == level)
+    return np.array(lvl["T_ct_level"], float)[:3, :3].T
 
 
-def build_scene(vis, data: dict, screw: str | None = None, show_bone: bool = True) -> None:
-    """Fill a meshcat visualizer: the whole spine, or one screw's level when ``screw`` is set
-    (``show_bone=False`` leaves the vertebrae out, for comparison)."""
+def _label_lines(s: dict, view: str) -> list[str]:
+    margin = s.get("margin_mm")
+    tip = s.get("tip_error_mm")
+    return [
+        f"{s['name']}: grade {s['grade']}"
+        + (f", margin {margin:.2f} mm" if margin is not None else ""),
+        f"{s['diameter_mm']:.1f} x {s['length_mm']:.0f} mm"
+        + (f", tip {tip:.2f} mm from the plan" if tip is not None else ""),
+        "down the screw axis, bone cut across it"
+        if view == "axis"
+        else "axial section through the screw, from above",
+    ]
+
+
+def build_scene(
+    vis,
+    data: dict,
+    screw: str | None = None,
+    show_bone: bool = True,
+    view: str | None = None,
+    show_robot: bool = True,
+) -> None:
+    """Fill a meshcat visualizer.
+
+    Without ``screw``: the whole spine (``view`` "overview"), the camera framing the
+    vertebrae from posterior-left, the robot at the first screw as context (``show_robot``).
+    With ``screw``: that screw's vertebra cut open through the screw, ``view`` "axis" (looking
+    down the screw, the default) or "side" (the axial section from above), the grade and
+    margin in the view. ``show_bone=False`` leaves the vertebrae out (for comparison).
+    """
     import meshcat.geometry as g
 
     from robot.io import load_robot
@@ -120,6 +140,11 @@ def build_scene(vis, data: dict, screw: str | None = None, show_bone: bool = Tru
     folder = Path(data["phantom_folder"])
     truth = json.loads((folder / "truth.json").read_text())
     screws = data["screws"]
+    view = view or ("axis" if screw else "overview")
+    if view not in VIEWS:
+        raise InputError("--view", "view", f"one of {', '.join(VIEWS)}", repr(view))
+    if (view == "overview") != (screw is None):
+        raise InputError("--view", "view", "axis or side with --screw, overview without", view)
     if screw is not None:
         names = [s["name"] for s in screws]
         if screw not in names:
@@ -128,16 +153,49 @@ def build_scene(vis, data: dict, screw: str | None = None, show_bone: bool = Tru
     levels = sorted({s["name"].split()[0] for s in screws}) if screw else data["levels"]
     vis.delete()
     lvls = [x for x in truth["levels"] if x["level"] in levels]
-    centre = np.mean([np.array(x["T_ct_level"])[:3, 3] for x in lvls], axis=0)
-    _frame_view(vis, centre, 0.15 if screw else 0.3)
+    centres = np.array([np.array(x["T_ct_level"])[:3, 3] for x in lvls])
+    cut = None
+    if screw is None:
+        extent = max(float(np.ptp(centres, axis=0).max()) / 1.33, 0.0) + 70.0
+        distance = fit_distance_m(extent)
+        set_view(vis, centres.mean(axis=0), OVERVIEW_LOOK_CT, [0.0, 1.0, 0.0], distance)
+        grades = [s["grade"] for s in screws]
+        draw_label(
+            vis,
+            "label",
+            [
+                f"{len(screws)} screws: grade A {grades.count('A')} of {len(grades)}",
+                "green A, yellow B, orange C, red D-E; black: the plan",
+            ],
+            distance,
+        )
+    else:
+        s = screws[0]
+        entry, axis = np.array(s["entry_mm"]), np.array(s["axis"])
+        look, up, centre, origin, normal = screw_view(
+            view, entry, axis, s["length_mm"], _level_axes(truth, levels[0])
+        )
+        distance = fit_distance_m(45.0 if view == "axis" else 70.0)
+        set_view(vis, centre, look, up, distance)
+        draw_label(vis, "label", _label_lines(s, view), distance)
+        cut = (origin, normal)
     vis = vis["review"]
     for level in levels:
         if show_bone:
             v, f = _decimated(_surface(folder, level))
+            if cut is not None:
+                v, f, outline = cut_open(v, f, *cut)
+                vis[f"spine/{level}_cut"].set_object(
+                    g.LineSegments(g.PointsGeometry(outline.T), g.LineBasicMaterial(color=0x000000))
+                )
             vis[f"spine/{level}"].set_object(
                 g.TriangularMeshGeometry(v, f),
-                g.MeshLambertMaterial(color=BONE, opacity=0.6, transparent=True),
+                g.MeshLambertMaterial(
+                    color=BONE, opacity=1.0 if cut is not None else 0.6, transparent=cut is None
+                ),
             )
+        if cut is not None:
+            continue
         lvl = next(x for x in truth["levels"] if x["level"] == level)
         for ped in lvl["pedicles"]:
             c = np.array(ped["isthmus_center_mm"])
@@ -162,6 +220,8 @@ def build_scene(vis, data: dict, screw: str | None = None, show_bone: bool = Tru
             0.5 * s["diameter_mm"],
             GRADE_COLORS.get(s["grade"], 0x999999),
         )
+    if cut is not None:
+        return
     for fid in truth["fiducials"]:
         vis[f"markers/fiducials/{fid['name']}"].set_object(
             g.Sphere(2.0), g.MeshLambertMaterial(color=0xDDDDDD)
@@ -177,7 +237,7 @@ def build_scene(vis, data: dict, screw: str | None = None, show_bone: bool = Tru
         )
         vis[f"markers/ref/{k}"].set_transform(make_transform(np.eye(3), m))
     shown = screws[0] if screws else None
-    if shown is not None and "legs_mm" in shown:
+    if show_robot and shown is not None and "legs_mm" in shown:
         robot = load_robot(data["robot"])
         draw_robot(vis, "robot", robot, np.array(shown["legs_mm"]), np.array(shown["T_ct_base"]))
 
@@ -249,23 +309,34 @@ def _visualizer(server):
 
 
 def write_html(
-    data: dict, path: str | Path, screw: str | None = None, show_bone: bool = True
+    data: dict,
+    path: str | Path,
+    screw: str | None = None,
+    show_bone: bool = True,
+    view: str | None = None,
+    show_robot: bool = True,
 ) -> Path:
     """Build the scene on a loopback server and write meshcat's static HTML."""
     from workflow.meshcat_server import start_server
 
     with start_server() as server, _visualizer(server) as vis:
-        build_scene(vis, data, screw, show_bone)
+        build_scene(vis, data, screw, show_bone, view, show_robot)
         html = vis.static_html()
     return write_text(path, html)
 
 
-def serve(data: dict, screw: str | None = None, seconds: float | None = None) -> None:
+def serve(
+    data: dict,
+    screw: str | None = None,
+    seconds: float | None = None,
+    view: str | None = None,
+    show_robot: bool = True,
+) -> None:
     """Run the live viewer on 127.0.0.1 until Ctrl-C (or ``seconds``), then stop the server."""
     from workflow.meshcat_server import start_server
 
     with start_server() as server, _visualizer(server) as vis:
-        build_scene(vis, data, screw)
+        build_scene(vis, data, screw, view=view, show_robot=show_robot)
         stop = {"now": False}
         previous = signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
         start = time.monotonic()

@@ -208,3 +208,50 @@ def progress_bar(total: int) -> tuple[Callable[[int, int], None], Callable[[], N
         bar.update(done - bar.n)
 
     return update, bar.close
+
+
+@contextlib.contextmanager
+def dask_processes(workers: int = 2) -> Iterator[tuple[str, list]]:
+    """A ``dask scheduler`` and ``workers`` ``dask worker`` processes on 127.0.0.1, as a
+    cluster is run by hand (each its own process group, no nanny: a killed worker stays dead).
+    Yields the scheduler's address and the worker processes; stops them all on exit."""
+    import signal
+    import socket
+    import subprocess
+
+    from distributed import Client
+
+    dask = str(Path(sys.executable).parent / "dask")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "start_new_session": True}
+    procs = [
+        subprocess.Popen(
+            [dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+            **quiet,
+        )
+    ]
+    try:
+        procs += [
+            subprocess.Popen(
+                [dask, "worker", address, "--nthreads", "1", "--no-nanny", "--host", "127.0.0.1"]
+                + ["--no-dashboard"],
+                **quiet,
+            )
+            for _ in range(workers)
+        ]
+        with Client(address, timeout=20) as client:
+            client.wait_for_workers(workers, timeout=60)
+        yield address, procs[1:]
+    finally:
+        for p in procs[::-1]:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()

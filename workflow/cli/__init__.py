@@ -7,10 +7,12 @@ cannot do what is asked (exit 3); none leaves a half-written output file behind.
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from collections.abc import Callable, Sequence
 
 from robot.errors import LimitError, SafetyCheckError, SpineNavError
+from workflow.cli.registry import COMMANDS, MODULE
 
 # Options whose values are comma-separated numbers that may start with "-".
 NUMERIC_LIST_OPTIONS = ("--pose", "--legs", "--entry", "--target", "--direction", "--seed-pose")
@@ -32,37 +34,40 @@ def join_negative_values(argv: Sequence[str]) -> list[str]:
     return out
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser with every subcommand registered."""
-    from workflow import (
-        commands_calibration,
-        commands_navigation,
-        commands_phantom,
-        commands_review,
-        commands_robot,
-        commands_study,
-        commands_tools,
-    )
+def _command_of(argv: Sequence[str]) -> str | None:
+    """The command word of a command line (the first argument that is not an option)."""
+    return next((a for a in argv if not a.startswith("-")), None)
 
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser: every command listed, and the options of ``command``'s module
+    registered (every module's when ``command`` is None, none for ``""``); the others stay
+    unloaded."""
     parser = argparse.ArgumentParser(
         prog="spine-nav",
         description="Pedicle-screw navigation with a calibrated Stewart-platform robot.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    commands_robot.register(sub)
-    commands_calibration.register(sub)
-    commands_phantom.register(sub)
-    commands_navigation.register_commands(sub)
-    commands_study.register(sub)
-    commands_tools.register(sub)
-    commands_review.register(sub)
+    if command is None:
+        wanted = set(MODULE.values())
+    else:  # "" (no command word, e.g. --help) or an unknown word: no module at all
+        wanted = {MODULE[command]} if command in MODULE else set()
+    # In the table's order (a module's commands are adjacent there); the commands of modules
+    # not loaded are listed in --help and never parsed.
+    for name, module, text in COMMANDS:
+        if name in sub.choices:
+            continue
+        if module in wanted:
+            importlib.import_module(module).register(sub)
+        else:
+            sub.add_parser(name, help=text, add_help=False)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``spine-nav``; returns the exit code (0 ok, 2 bad input, 3 refused by a limit)."""
     args_in = join_negative_values(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
+    parser = build_parser(_command_of(args_in) or "")
     args = parser.parse_args(args_in)
     handler: Callable[[argparse.Namespace], int] = args.handler
     name = " ".join(filter(None, (args.command, getattr(args, "robot_command", None))))
@@ -77,7 +82,3 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"spine-nav {name}: interrupted; no output was left half-written", file=sys.stderr)
         return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,43 @@
+"""Every ``spine-nav`` command: its name, the module that defines it, its one-line help.
+
+The top-level parser is built from this table alone, so ``spine-nav --help`` and any command
+import only what that command needs (lazy sub-command loading): the module of the chosen
+command adds its options (``register(sub)``) and holds its handler.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+# Module: its commands and their help, in the order ``--help`` lists them.
+_BY_MODULE: dict[str, dict[str, str]] = {
+    "workflow.commands_robot": {"robot": "robot kinematics: ik, fk, default"},
+    "workflow.commands_demo": {"demo": "the whole workflow on the built-in phantom"},
+    "workflow.commands_calibration": {
+        "simulate-calibration": "poses and laser-tracker shots of a simulated as-built robot",
+        "calibrate": "identify a calibrated robot from measurements",
+    },
+    "workflow.commands_phantom": {"phantom": "write the synthetic pig-spine phantom"},
+    "workflow.commands_navigation": {
+        "plan": "plan pedicle screws on a vertebra mesh or label map",
+        "register": "paired-point registration with predicted TRE",
+        "guide": "the robot command for a planned trajectory",
+    },
+    "workflow.commands_study": {"evaluate": "the phantom accuracy study (three arms)"},
+    "workflow.commands_tools": {
+        "calibrate-tool": "pivot-calibrate a pointer, or calibrate the tube",
+    },
+    "workflow.commands_review": {
+        "review": "meshcat 3D review (static HTML or live viewer)",
+    },
+}
+COMMANDS: tuple[tuple[str, str, str], ...] = tuple(
+    (name, module, text) for module, cmds in _BY_MODULE.items() for name, text in cmds.items()
+)
+HELP = {name: text for name, _, text in COMMANDS}
+MODULE = {name: module for name, module, _ in COMMANDS}
+
+
+def add_command(sub: argparse._SubParsersAction, name: str, **kwargs) -> argparse.ArgumentParser:
+    """The sub-parser of command ``name``, with its help from :data:`COMMANDS`."""
+    return sub.add_parser(name, help=HELP[name], **kwargs)

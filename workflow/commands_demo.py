@@ -1,0 +1,21 @@
+"""``spine-nav demo``: the whole workflow on the built-in phantom (:mod:`workflow.demo`)."""
+
+from __future__ import annotations
+
+import argparse
+
+from workflow.cli.registry import add_command
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from workflow.demo import run_demo
+
+    return run_demo(args)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``demo``."""
+    demo = add_command(sub, "demo")
+    demo.add_argument("--out", default="out", help="output folder (default: out/)")
+    demo.add_argument("--seed", type=int, default=1, help="random seed")
+    demo.set_defaults(handler=cmd_demo)
