@@ -29,11 +29,22 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from robot.errors import ForwardKinematicsError
-from robot.kinematics import forward_kinematics_from, home_pose, inverse_kinematics
-from robot.model import N_PARAMETERS, StewartRobot
+from robot.fk import forward_kinematics
+from robot.kinematics import home_pose, inverse_kinematics
+from robot.model import (
+    N_ACTUATOR_SCALES,
+    N_LEG_PARAMETERS,
+    N_LEGS,
+    N_PARAMETERS,
+    StewartRobot,
+    actuator_scale,
+    leg_base,
+    leg_length,
+    leg_platform,
+)
 from robot.transforms import invert_transform, pose_to_matrix
 
-N_SCALE = 6
+N_SCALE = N_ACTUATOR_SCALES
 FD_STEP = 1e-6  # mm or rad: central differences, error ~ h^2, roundoff ~ eps / h
 
 
@@ -101,7 +112,7 @@ def motion_model(
 
 
 def _fk_base(robot: StewartRobot, q: np.ndarray, seed_home: np.ndarray) -> np.ndarray:
-    result = forward_kinematics_from(robot, q, seed_home)
+    result = forward_kinematics(robot, q, seed_home, fallback=False)
     if not result.converged.all():
         raise ForwardKinematicsError(
             f"error model: FK failed for {np.sum(~result.converged)} poses with these parameters"
@@ -176,7 +187,7 @@ def _twists(robot: StewartRobot, T_base: np.ndarray, q: np.ndarray, extended: bo
     Returns
     -------
     (K, 6, P_kin) ndarray
-        P_kin = 42, or 48 with the actuator scales.
+        P_kin = N_LEG_PARAMETERS (42), or 48 with the actuator scales.
     """
     p = robot.params
     R, t = T_base[:, :3, :3], T_base[:, :3, 3]
@@ -184,14 +195,14 @@ def _twists(robot: StewartRobot, T_base: np.ndarray, q: np.ndarray, extended: bo
     legs = Rp + t[:, None, :] - p.base_joints
     u = legs / np.linalg.norm(legs, axis=2, keepdims=True)
     Jx = np.concatenate([u, np.cross(Rp, u)], axis=2)  # (K, 6, 6)
-    n_kin = 42 + (N_SCALE if extended else 0)
+    n_kin = N_LEG_PARAMETERS + (N_SCALE if extended else 0)
     dfdtheta = np.zeros((len(T_base), 6, n_kin))
-    for i in range(6):
-        dfdtheta[:, i, 7 * i : 7 * i + 3] = -u[:, i, :]
-        dfdtheta[:, i, 7 * i + 3 : 7 * i + 6] = np.einsum("nji,nj->ni", R, u[:, i, :])
-        dfdtheta[:, i, 7 * i + 6] = -1.0
+    for i in range(N_LEGS):
+        dfdtheta[:, i, leg_base(i)] = -u[:, i, :]
+        dfdtheta[:, i, leg_platform(i)] = np.einsum("nji,nj->ni", R, u[:, i, :])
+        dfdtheta[:, i, leg_length(i)] = -1.0
         if extended:
-            dfdtheta[:, i, 42 + i] = -q[:, i]
+            dfdtheta[:, i, actuator_scale(i, N_LEG_PARAMETERS)] = -q[:, i]
     xi = -np.linalg.solve(Jx, dfdtheta)  # (K, 6, n_kin): [dt; omega] per parameter
     omega = xi[:, 3:, :]
     xi[:, :3, :] -= np.cross(omega, t[:, :, None], axis=1)
@@ -238,7 +249,9 @@ def analytic_jacobian(
     kin = _adjoint(N_inv @ F @ T0_inv) @ (xi_k - xi_0)  # (K, 6, n_kin)
     phi = _fixture_twists(F, robot.params.fixture_euler_zyx)
     fix = _adjoint(N_inv) @ (phi[None] - _adjoint(M) @ phi[None])  # (K, 6, 6)
-    twist = np.concatenate([kin[:, :, :42], fix, kin[:, :, 42:]], axis=2)
+    # The fixture's six columns sit between the leg blocks and the actuator scales.
+    L = N_LEG_PARAMETERS
+    twist = np.concatenate([kin[:, :, :L], fix, kin[:, :, L:]], axis=2)
     v, omega = twist[:, :3, :], twist[:, 3:, :]
     dt = v + np.cross(omega, Y[:, :3, 3][:, :, None], axis=1)
     return np.concatenate([dt, omega], axis=1)

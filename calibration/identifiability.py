@@ -20,24 +20,33 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robot.model import N_PARAMETERS, parameter_names
+from robot.model import N_ACTUATOR_SCALES, N_PARAMETERS, parameter_names
 
 ROTATION_LENGTH_MM = 50.0
 ANGLE_SCALE_RAD = 0.01
 ACTUATOR_SCALE = 1e-3
 RANK_TOLERANCE = 1e-8
-EXPECTED_RANK_48 = 36
+EXPECTED_RANK_48 = 36  # relative measurements (DESIGN section 5)
+EXPECTED_RANK_EXTENDED = EXPECTED_RANK_48 + 6  # the actuator scales are all identifiable
+
+
+def expected_rank(extended: bool) -> int:
+    """The identifiable rank of the 48-parameter model, or of the 54 with actuator scales."""
+    return EXPECTED_RANK_EXTENDED if extended else EXPECTED_RANK_48
 
 
 def all_parameter_names(extended: bool) -> list[str]:
     """Names of the 48 (or 54, with ``s1..s6`` actuator scales) parameters."""
-    return parameter_names() + ([f"s{i}_scale" for i in range(1, 7)] if extended else [])
+    scales = [f"s{i}_scale" for i in range(1, N_ACTUATOR_SCALES + 1)]
+    return parameter_names() + (scales if extended else [])
 
 
 def parameter_scales(extended: bool = False) -> np.ndarray:
     """Typical size of each parameter (mm, rad, or dimensionless), (48,) or (54,)."""
     scales = np.array([ANGLE_SCALE_RAD if n.endswith("_rad") else 1.0 for n in parameter_names()])
-    return np.concatenate([scales, np.full(6, ACTUATOR_SCALE)]) if extended else scales
+    return (
+        np.concatenate([scales, np.full(N_ACTUATOR_SCALES, ACTUATOR_SCALE)]) if extended else scales
+    )
 
 
 def row_weights() -> np.ndarray:

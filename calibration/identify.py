@@ -36,7 +36,7 @@ from calibration.error_model import (
     predicted_motion,
     robot_with,
 )
-from calibration.identifiability import analyse, parameter_scales, row_weights
+from calibration.identifiability import analyse, expected_rank, parameter_scales, row_weights
 from calibration.pso import particle_swarm
 from robot.errors import InputError
 from robot.model import StewartRobot
@@ -139,8 +139,7 @@ def identify_lm(
     theta0 = full_vector(nominal, extended)
     J0 = analytic_jacobian(nominal, data.model, extended)
     ident = analyse(J0)
-    expected = 36 + (6 if extended else 0)
-    _require_rank(ident.rank, expected, len(data.pose_id))
+    _require_rank(ident.rank, expected_rank(extended), len(data.pose_id))
     B = parameter_scales(extended)[:, None] * ident.identifiable  # theta = theta0 + B z
     w = row_weights() / data.pose_sigma
     costs: list[float] = []
@@ -207,7 +206,7 @@ def identify_pso(
     w = row_weights() / data.pose_sigma
     P = theta.size
     rank = analyse(analytic_jacobian(nominal, data.model, extended)).rank
-    _require_rank(rank, 36 + (6 if extended else 0), len(data.pose_id))
+    _require_rank(rank, expected_rank(extended), len(data.pose_id))
     cost = float(np.sqrt(np.mean(weighted_residuals(robot_with(nominal, theta), data) ** 2)))
     history = [cost]
     evaluations = 0

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robot.kinematics import forward_kinematics_from, home_pose, ik_jacobian
+from robot.fk import forward_kinematics
+from robot.kinematics import home_pose, ik_jacobian
 from robot.model import KinematicParameters, StewartRobot
 
 
@@ -106,7 +107,7 @@ class AsBuiltRobot:
         # FK works on displacements: express the extra length as extra displacement.
         q_eff = q + extra_mm / (1.0 + self.truth.actuator_scale)
         seed = np.broadcast_to(np.eye(4), (len(q), 4, 4))
-        result = forward_kinematics_from(self.truth, q_eff, seed)
+        result = forward_kinematics(self.truth, q_eff, seed, fallback=False)
         result.raise_if_failed("as-built robot")
         return home_pose(self.truth.params) @ result.T_home_platform
 

@@ -1,15 +1,71 @@
-"""Forward kinematics with the three seeds of the paper and the product: learned, home, previous."""
+"""Forward kinematics: the one FK module (entry point :func:`forward_kinematics`, result
+:class:`FKResult`), and the home pose it defines.
+
+FK is Newton-Raphson on the six leg equations ``|R p_i + t - b_i| = l_i`` with the analytic
+Jacobian (rows ``[u_i, (R p_i) x u_i]`` against the platform twist ``[v, omega]`` in the base
+frame), in the compiled kernel of :mod:`robot.newton_kernel`, seeded by the learned guess
+(paper sec. III-A), home, or previous poses. It is written here, not with
+``scipy.optimize.root``, because it runs over thousands of leg vectors in one call (scipy's
+root solves one system per Python call, ~100x slower; see ``benchmarks/``). Home, the platform
+pose at ``q = 0``, is itself an FK solve (from a geometric guess), cached per parameters.
+"""
 
 from __future__ import annotations
 
+import weakref
+from dataclasses import dataclass
+from functools import lru_cache
+
 import numpy as np
 
-from robot.errors import InputError
-from robot.kinematics import FKResult, as_transforms, forward_kinematics_from
+from robot.errors import ForwardKinematicsError, InputError
 from robot.learned_seed import seed_network
-from robot.model import StewartRobot
+from robot.model import KinematicParameters, StewartRobot
+from robot.transforms import as_transforms, invert_transform, make_transform, matrix_to_pose
 
 SEEDS = ("learned", "home")
+FK_TOLERANCE_MM = 1e-10
+FK_MAX_ITERATIONS = 30
+# A Newton result further than this from home is another assembly mode, not our robot's pose.
+ASSEMBLY_MODE_MAX_ANGLE = np.deg2rad(75.0)
+
+
+@dataclass(frozen=True)
+class FKResult:
+    """Forward kinematics of a batch of displacement vectors.
+
+    Attributes
+    ----------
+    T_home_platform : (N, 4, 4) ndarray
+        Platform poses relative to home.
+    converged : (N,) ndarray of bool
+        Newton converged to ``tol`` in our assembly mode.
+    iterations : (N,) ndarray of int
+        Newton updates made.
+    residual_mm : (N,) ndarray
+        Largest leg-length residual at the returned pose, mm.
+    """
+
+    T_home_platform: np.ndarray
+    converged: np.ndarray
+    iterations: np.ndarray
+    residual_mm: np.ndarray
+
+    @property
+    def pose(self) -> np.ndarray:
+        """Pose vectors relative to home, (N, 6): mm and rad (ZYX)."""
+        return matrix_to_pose(self.T_home_platform)
+
+    def raise_if_failed(self, what: str = "forward kinematics") -> None:
+        """Raise :class:`ForwardKinematicsError` naming the first failed item, if any."""
+        failed = np.flatnonzero(~self.converged)
+        if failed.size:
+            k = failed[0]
+            raise ForwardKinematicsError(
+                f"{what}: {failed.size} of {self.converged.size} leg vectors have no pose "
+                f"(first: item {k}, residual {self.residual_mm[k]:.3g} mm after "
+                f"{self.iterations[k]} iterations)"
+            )
 
 
 def forward_kinematics(
@@ -17,6 +73,8 @@ def forward_kinematics(
     q: np.ndarray,
     seed: str | np.ndarray = "learned",
     fallback: bool = True,
+    tol: float = FK_TOLERANCE_MM,
+    max_iter: int = FK_MAX_ITERATIONS,
 ) -> FKResult:
     """Platform poses relative to home from actuator displacements.
 
@@ -31,6 +89,11 @@ def forward_kinematics(
     fallback : bool
         Retry items that fail from their seed once from home (and from the learned guess when
         the seed was home), so a poor seed never turns a reachable pose into a failure.
+        ``False``: exactly one Newton solve from the given seeds.
+    tol : float
+        Convergence bound on the largest leg-length residual, mm.
+    max_iter : int
+        Largest number of Newton updates.
 
     Returns
     -------
@@ -57,7 +120,7 @@ def forward_kinematics(
     else:
         T_seed, _ = as_transforms(seed)
         T_seed = np.broadcast_to(T_seed, (n, 4, 4))
-    result = forward_kinematics_from(robot, q, T_seed)
+    result = _solve_from(robot, q, T_seed, tol, max_iter)
     failed = np.flatnonzero(~result.converged)
     if fallback and failed.size:
         retry_seed = (
@@ -65,7 +128,7 @@ def forward_kinematics(
             if not isinstance(seed, str) or seed != "home"
             else seed_network(robot).predict(q[failed])
         )
-        retry = forward_kinematics_from(robot, q[failed], retry_seed)
+        retry = _solve_from(robot, q[failed], retry_seed, tol, max_iter)
         T = result.T_home_platform.copy()
         converged, iterations = result.converged.copy(), result.iterations.copy()
         residual = result.residual_mm.copy()
@@ -82,3 +145,133 @@ def _identity(n: int) -> np.ndarray:
     T = np.zeros((n, 4, 4))
     T[:, [0, 1, 2, 3], [0, 1, 2, 3]] = 1.0
     return T
+
+
+def _newton(
+    params: KinematicParameters,
+    lengths: np.ndarray,
+    T_seed_base: np.ndarray,
+    tol: float = FK_TOLERANCE_MM,
+    max_iter: int = FK_MAX_ITERATIONS,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Newton-Raphson on ``|R p_i + t - b_i| = l_i`` for a batch of leg-length vectors.
+
+    Parameters
+    ----------
+    params : KinematicParameters
+    lengths : (N, 6) ndarray
+        Target leg lengths, mm.
+    T_seed_base : (N, 4, 4) ndarray
+        Initial platform poses in the base frame.
+    tol : float
+        Convergence bound on the largest leg-length residual, mm.
+    max_iter : int
+        Largest number of Newton updates.
+
+    Returns
+    -------
+    T_base_platform, converged, iterations, residual_mm
+        (N, 4, 4), (N,) bool, (N,) int (Newton updates made), (N,) max leg residual (mm);
+        poses that did not converge carry the last iterate.
+    """
+    lengths = np.ascontiguousarray(lengths, dtype=float)
+    n = lengths.shape[0]
+    R = np.ascontiguousarray(T_seed_base[:, :3, :3], dtype=float)
+    t = np.ascontiguousarray(T_seed_base[:, :3, 3], dtype=float)
+    converged = np.zeros(n, dtype=np.bool_)
+    iterations = np.zeros(n, dtype=np.int64)
+    residual = np.full(n, np.inf)
+    # Imported on first use (numba costs ~0.15 s): commands that never solve FK skip it.
+    from robot.newton_kernel import newton_legs
+
+    newton_legs(
+        params.base_joints,
+        params.platform_joints,
+        lengths,
+        R,
+        t,
+        float(tol),
+        int(max_iter),
+        converged,
+        iterations,
+        residual,
+    )
+    return make_transform(R, t), converged, iterations, residual
+
+
+def _solve_from(
+    robot: StewartRobot,
+    q: np.ndarray,
+    T_seed_home: np.ndarray,
+    tol: float = FK_TOLERANCE_MM,
+    max_iter: int = FK_MAX_ITERATIONS,
+) -> FKResult:
+    """FK from explicit seeds (relative to home), (N, 6) ``q``: a pose that is not a solution,
+    or a solution in another assembly mode (more than 75 deg from home, or the platform
+    through the base), is marked not converged."""
+    params = robot.params
+    lengths = robot.leg_lengths_for(q)
+    T_base_home = home_pose(params)
+    T_base, ok, iterations, residual = _newton(
+        params, lengths, T_base_home @ T_seed_home, tol, max_iter
+    )
+    T_home_platform = _home_pair(params)[1] @ T_base
+    converged = ok & _same_assembly_mode(T_home_platform, T_base) & (lengths.min(axis=1) > 0.0)
+    return FKResult(T_home_platform, converged, iterations, residual)
+
+
+def _same_assembly_mode(T_home_platform: np.ndarray, T_base_platform: np.ndarray) -> np.ndarray:
+    """True where the pose is in the robot's working assembly mode.
+
+    That is: within 75 deg of home, and the platform on the positive-z side of the base (base z
+    points from the base toward the platform, DESIGN section 3).
+    """
+    R = T_home_platform
+    cos_angle = (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0) / 2.0
+    return (cos_angle > np.cos(ASSEMBLY_MODE_MAX_ANGLE)) & (T_base_platform[:, 2, 3] > 0.0)
+
+
+def _design_seed(params: KinematicParameters) -> np.ndarray:
+    """A geometric first guess of home: no rotation, centroids aligned, height from l0."""
+    offset = params.base_joints.mean(axis=0) - params.platform_joints.mean(axis=0)
+    radial = params.platform_joints + offset - params.base_joints
+    horizontal = np.sum(radial[:, :2] ** 2, axis=1)
+    height = np.sqrt(np.maximum(params.leg_length_at_zero**2 - horizontal, 1.0)).mean()
+    t = offset + np.array([0.0, 0.0, height - radial[:, 2].mean()])
+    return make_transform(np.eye(3), t)[None]
+
+
+@lru_cache(maxsize=256)
+def _home_cached(key: bytes) -> np.ndarray:
+    params = KinematicParameters.from_vector(np.frombuffer(key, dtype=float))
+    T_all, converged, _, residual = _newton(
+        params, params.leg_length_at_zero[None], _design_seed(params)
+    )
+    if not converged[0]:
+        raise ForwardKinematicsError(
+            "home pose: forward kinematics at zero displacement did not converge "
+            f"(residual {residual[0]:.3g} mm); the geometry is singular or inconsistent"
+        )
+    T = T_all[0]
+    T.setflags(write=False)
+    return T
+
+
+# Per-object cache in front of the value cache: hashing the 48 parameters costs more than the
+# single-pose FK budget allows.
+_HOME_BY_OBJECT: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _home_pair(params: KinematicParameters) -> tuple[np.ndarray, np.ndarray]:
+    pair = _HOME_BY_OBJECT.get(params)
+    if pair is None:
+        T = _home_cached(params.key())
+        T_inv = invert_transform(T)
+        T_inv.setflags(write=False)
+        pair = _HOME_BY_OBJECT[params] = (T, T_inv)
+    return pair
+
+
+def home_pose(params: KinematicParameters) -> np.ndarray:
+    """``T_base_home``: the platform pose at zero displacement, (4, 4), cached per parameters."""
+    return _home_pair(params)[0]

@@ -2,7 +2,10 @@
 
 The 48-parameter order is the one of DESIGN section 4 and is defined here only: every other
 module reaches the vector through :meth:`KinematicParameters.to_vector`,
-:meth:`KinematicParameters.from_vector` and :func:`parameter_names`.
+:meth:`KinematicParameters.from_vector`, :func:`parameter_names` and the layout below
+(:data:`LEG_BLOCK`, :func:`leg_base`, :func:`leg_platform`, :func:`leg_length`,
+:data:`FIXTURE_ANGLES`, :data:`FIXTURE_OFFSET`, :data:`N_LEG_PARAMETERS`; the extended
+model's six actuator scales follow at :func:`actuator_scale`).
 
 ====================  ==========================================================
 index                 meaning
@@ -26,7 +29,33 @@ import numpy as np
 from robot.transforms import euler_to_matrix, make_transform
 
 N_LEGS = 6
-N_PARAMETERS = 48
+LEG_BLOCK = 7  # per leg: b_i (3), p_i (3), l0_i (1)
+N_LEG_PARAMETERS = N_LEGS * LEG_BLOCK  # 42: the leg blocks come first
+FIXTURE_ANGLES = slice(N_LEG_PARAMETERS, N_LEG_PARAMETERS + 3)  # alpha, beta, gamma (rad)
+FIXTURE_OFFSET = slice(N_LEG_PARAMETERS + 3, N_LEG_PARAMETERS + 6)  # n1, n2, n3 (mm)
+N_PARAMETERS = N_LEG_PARAMETERS + 6  # 48
+N_ACTUATOR_SCALES = N_LEGS  # the extended model appends one scale per leg (54 in all)
+
+
+def leg_base(i: int) -> slice:
+    """Indices of ``b_i`` (x, y, z) of leg ``i`` (0-based) in the parameter vector."""
+    return slice(LEG_BLOCK * i, LEG_BLOCK * i + 3)
+
+
+def leg_platform(i: int) -> slice:
+    """Indices of ``p_i`` (x, y, z) of leg ``i`` (0-based)."""
+    return slice(LEG_BLOCK * i + 3, LEG_BLOCK * i + 6)
+
+
+def leg_length(i: int) -> int:
+    """Index of ``l0_i`` of leg ``i`` (0-based)."""
+    return LEG_BLOCK * i + 6
+
+
+def actuator_scale(i: int, start: int = N_PARAMETERS) -> int:
+    """Index of leg ``i``'s actuator scale: appended after ``start`` parameters (the 48, or
+    the 42 leg parameters in a block without the fixture)."""
+    return start + i
 
 
 def _frozen_array(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
@@ -99,14 +128,15 @@ class KinematicParameters:
         """Inverse of :meth:`to_vector`: a (48,) vector, mm and rad."""
         vector = np.asarray(vector, dtype=float)
         if vector.shape != (N_PARAMETERS,):
-            raise ValueError(f"parameter vector: expected shape (48,), got {vector.shape}")
-        legs = vector[:42].reshape(N_LEGS, 7)
+            raise ValueError(
+                f"parameter vector: expected shape ({N_PARAMETERS},), got {vector.shape}"
+            )
         return cls(
-            base_joints=legs[:, 0:3],
-            platform_joints=legs[:, 3:6],
-            leg_length_at_zero=legs[:, 6],
-            fixture_euler_zyx=vector[42:45],
-            fixture_offset=vector[45:48],
+            base_joints=np.array([vector[leg_base(i)] for i in range(N_LEGS)]),
+            platform_joints=np.array([vector[leg_platform(i)] for i in range(N_LEGS)]),
+            leg_length_at_zero=np.array([vector[leg_length(i)] for i in range(N_LEGS)]),
+            fixture_euler_zyx=vector[FIXTURE_ANGLES],
+            fixture_offset=vector[FIXTURE_OFFSET],
         )
 
     def T_fixture_platform(self) -> np.ndarray:

@@ -125,3 +125,13 @@ def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray
     dt = np.linalg.norm(T_a[..., :3, 3] - T_b[..., :3, 3], axis=-1)
     dR = np.swapaxes(T_a[..., :3, :3], -1, -2) @ T_b[..., :3, :3]
     return dt, rotation_angle(dR)
+
+
+def as_transforms(T: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Return transforms as a (N, 4, 4) batch and whether the input was a single (4, 4)."""
+    T = np.asarray(T, dtype=float)
+    if T.shape == (4, 4):
+        return T[None], True
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise ValueError(f"transforms: expected shape (4, 4) or (N, 4, 4), got {T.shape}")
+    return T, False

@@ -10,7 +10,6 @@ from hypothesis import strategies as st
 from robot.errors import ForwardKinematicsError, InputError
 from robot.fk import forward_kinematics
 from robot.kinematics import (
-    forward_kinematics_from,
     home_pose,
     ik_jacobian,
     inverse_kinematics,
@@ -122,7 +121,7 @@ def test_other_assembly_mode_is_not_accepted(robot):
     mirror = np.diag([1.0, 1.0, -1.0, 1.0])
     T_seed = np.linalg.inv(home_pose(robot.params)) @ mirror @ home_pose(robot.params)
     T_seed[:3, :3] = np.eye(3)  # keep it a rotation
-    result = forward_kinematics_from(robot, q, T_seed[None])
+    result = forward_kinematics(robot, q, T_seed[None], fallback=False)
     assert result.residual_mm[0] < 1e-9  # Newton solved the leg equations...
     assert result.T_home_platform[0, 2, 3] == pytest.approx(-340.0)  # ...through the base
     assert not result.converged[0]  # and the result is refused
