@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv system-deps test-deps apt-packages test lint format demo bench clean
+.PHONY: venv system-deps test-deps apt-packages test test-fast lint format demo bench clean
 
 venv: $(STAMP)
 
@@ -48,6 +48,10 @@ format: venv
 
 test: venv test-deps lint
 	$(BIN)/python -m pytest -q
+
+# The tests without the end-to-end ones (demo, studies, the browser, the Dask cluster).
+test-fast: venv lint
+	$(BIN)/python -m pytest -q -m "not slow"
 
 demo: venv
 	$(BIN)/spine-nav demo

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from robot.errors import InputError
-from robot.files import atomic_write, parse_number, read_csv
+from common.errors import InputError
+from common.files import atomic_write, parse_number, read_csv
 
 POSE_COLUMNS = ("pose_id", "x_mm", "y_mm", "z_mm", "alpha_deg", "beta_deg", "gamma_deg")
 Q_COLUMNS = tuple(f"q{i}_mm" for i in range(1, 7))

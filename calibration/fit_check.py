@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from robot.errors import SpineNavError
+from common.errors import SpineNavError
 from robot.transforms import rotation_angle
 
 MAX_RESIDUAL_MM = 1.0

@@ -38,7 +38,7 @@ from calibration.error_model import (
 )
 from calibration.identifiability import analyse, expected_rank, parameter_scales, row_weights
 from calibration.pso import particle_swarm
-from robot.errors import InputError
+from common.errors import InputError
 from robot.model import StewartRobot
 
 LM_TOLERANCE = 1e-8  # relative step and cost change: far below the noise

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calibration.data import BallTable, PoseTable
-from robot.errors import InputError
+from common.errors import InputError
 from robot.limits import limit_state
 from robot.model import StewartRobot
 from robot.transforms import invert_transform, make_transform, pose_to_matrix

@@ -9,7 +9,7 @@ import numpy as np
 
 from calibration.identifiability import all_parameter_names, identifiable_fraction
 from calibration.pipeline import CalibrationOutcome
-from robot.files import atomic_write, write_text
+from common.files import atomic_write, write_text
 
 
 def _rms(a: np.ndarray) -> float:
@@ -115,7 +115,7 @@ def write_calibrated_robot(
 ) -> dict:
     """Write the calibrated ``stewart-robot/1`` file with its ``calibration`` block (and the
     Markdown report when ``report_dir`` is given); returns the block."""
-    from robot.files import write_json
+    from common.files import write_json
     from robot.io import robot_to_dict
 
     block = calibration_block(outcome, sha256, inputs)

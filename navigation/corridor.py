@@ -11,9 +11,9 @@ import open3d as o3d
 from scipy import ndimage
 from skimage.graph import MCP_Geometric
 
+from common.errors import SpineNavError
 from navigation.margins import ENTRY_SETTLE_MM
 from navigation.vertebra_frame import VertebraFrame
-from robot.errors import SpineNavError
 
 GRID_MM = 1.0
 BAND_MM = 7.0  # exact distances within this of the surface (margins of the widest screws)

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from robot.errors import InputError
-from robot.files import parse_number, read_csv, read_json, write_json
+from common.errors import InputError
+from common.files import parse_number, read_csv, read_json, write_json
 
 TRACKED_FORMAT = "tracked-poses/1"
 TOOL_FORMAT = "tool-calibration/1"
@@ -50,7 +50,7 @@ def read_points(path: str | Path) -> dict[str, np.ndarray]:
 
 
 def write_points(path: str | Path, points: dict[str, np.ndarray]) -> Path:
-    from robot.files import write_text
+    from common.files import write_text
 
     rows = ["name,x_mm,y_mm,z_mm"] + [
         f"{n},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}" for n, p in points.items()
@@ -142,7 +142,7 @@ def write_ndi_poses(
     frames: list[int] | None = None,
 ) -> Path:
     """Write poses (N, 4, 4) as an NDI-style CSV (frames numbered from 1 unless given)."""
-    from robot.files import write_text
+    from common.files import write_text
 
     q = Rotation.from_matrix(T_tracker_marker[:, :3, :3]).as_quat(scalar_first=True)
     head = "frame," + ("tool," if tools else "") + ",".join(NDI_COLUMNS[1:])

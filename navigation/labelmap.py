@@ -20,8 +20,8 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
+from common.errors import InputError
 from navigation.mesh_io import check_mesh
-from robot.errors import InputError
 
 LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 

@@ -28,8 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
+from common.geometry import perpendicular_basis
 from navigation.mesh_io import signed_distance
-from navigation.vertebra_frame import perpendicular_basis
 
 AXIAL_STEP_MM = 0.5
 AROUND = 32

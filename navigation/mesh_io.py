@@ -8,7 +8,7 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
-from robot.errors import InputError
+from common.errors import InputError
 
 MIN_EXTENT_MM = 15.0
 MAX_EXTENT_MM = 400.0

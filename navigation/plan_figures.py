@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from common.files import atomic_write
 from navigation.screws import Trajectory
-from robot.files import atomic_write
 
 
 def section_planes(

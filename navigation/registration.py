@@ -35,9 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
+from common.errors import InputError, SpineNavError
+from common.files import write_json
 from navigation.rigid import rigid_fit
-from robot.errors import InputError, SpineNavError
-from robot.files import write_json
 
 FORMAT = "registration/1"
 COLLINEARITY_RATIO = 0.05

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from robot.errors import InputError
-from robot.files import read_json, write_json
+from common.errors import InputError
+from common.files import read_json, write_json
 
 PLAN_FORMAT = "screw-plan/1"
 CATALOGUE_FORMAT = "screw-catalogue/1"

@@ -14,9 +14,9 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 
+from common.errors import InputError
+from common.files import write_json
 from navigation.screws import Screw, Trajectory, load_catalogue
-from robot.errors import InputError
-from robot.files import write_json
 
 SCHEMA_URL = (
     "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/"

@@ -14,8 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from robot.errors import InputError
-from robot.files import read_json, write_json
+from common.errors import InputError
+from common.files import read_json, write_json
 from robot.transforms import invert_transform, make_transform
 
 FORMAT = "stereo-camera/1"

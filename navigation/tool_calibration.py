@@ -31,8 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from navigation.vertebra_frame import perpendicular_basis
-from robot.errors import InputError
+from common.errors import InputError
+from common.geometry import perpendicular_basis
 from robot.transforms import invert_transform, make_transform
 
 MIN_PIVOT_FRAMES = 10

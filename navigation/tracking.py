@@ -22,9 +22,9 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from common.errors import InputError
 from navigation.rigid import rigid_fit
 from navigation.stereo import StereoRig
-from robot.errors import InputError
 
 MIN_AREA_PX = 6
 MAX_AREA_PX = 20000

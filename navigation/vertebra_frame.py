@@ -37,8 +37,9 @@ import trimesh
 from scipy import ndimage
 from scipy.optimize import minimize
 
+from common.errors import SpineNavError
+from common.geometry import perpendicular_basis
 from navigation.mesh_io import occupancy_grid, raycasting_scene
-from robot.errors import SpineNavError
 from robot.transforms import make_transform, transform_points
 
 SILHOUETTE_MM = 0.5  # pixel size of the canal silhouettes
@@ -124,14 +125,6 @@ class VertebraFrame:
 
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
-
-
-def perpendicular_basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors completing ``axis`` to a right-handed orthonormal basis (u, v, axis)."""
-    a = _unit(np.asarray(axis, float))
-    ref = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u = _unit(np.cross(ref, a))
-    return u, np.cross(a, u)
 
 
 def _sphere_direction(base: np.ndarray, x: np.ndarray) -> np.ndarray:

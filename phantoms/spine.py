@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from common.errors import InputError
+from common.files import write_json, write_text
 from phantoms import markers
 from phantoms.vertebra import (
     LEVELS,
@@ -28,8 +30,6 @@ from phantoms.vertebra import (
     pedicle_truth,
     varied_dims,
 )
-from robot.errors import InputError
-from robot.files import write_json, write_text
 from robot.transforms import make_transform, transform_points
 
 DISC_MM = 4.0

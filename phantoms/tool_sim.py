@@ -10,13 +10,13 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from common.geometry import perpendicular_basis
 from navigation.tool_calibration import (
     PivotCalibration,
     TubeCalibration,
     pivot_calibration,
     tube_calibration,
 )
-from navigation.vertebra_frame import perpendicular_basis
 from phantoms.error_sources import ErrorSources, TrackerErrorModel
 from phantoms.markers import ROBOT_MARKERS_MM
 from robot.transforms import make_transform

@@ -1,43 +1,13 @@
-"""Errors the product raises on purpose, each with a one-line message.
+"""The robot's errors: limits refused, FK without a solution (one-line messages).
 
-Every error a user can cause (a bad file, an unreachable trajectory, a pose outside a limit)
-is a :class:`SpineNavError`; the command line prints its message and exits non-zero, so a
-traceback from deep inside numpy never reaches the user.
+They are :class:`common.errors.SpineNavError` like every deliberate error of the product.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-
-class SpineNavError(Exception):
-    """Base class of every error the product raises deliberately."""
-
-
-class InputError(SpineNavError, ValueError):
-    """Bad input: names the source (file or argument), the field and what was expected.
-
-    Parameters
-    ----------
-    source : str
-        The file path or the command-line option the value came from.
-    field : str
-        The field (JSON key path, CSV column, argument) that is wrong.
-    expected : str
-        What the field should hold.
-    got : str, optional
-        A short rendering of what was found.
-    """
-
-    def __init__(self, source: str, field: str, expected: str, got: str | None = None) -> None:
-        self.source = str(source)
-        self.field = field
-        self.expected = expected
-        self.got = got
-        message = f"{self.source}: {field}: expected {expected}"
-        if got is not None:
-            message += f", got {got}"
-        super().__init__(message)
+from common.errors import SpineNavError
 
 
 class ForwardKinematicsError(SpineNavError):
@@ -94,8 +64,3 @@ class LimitError(SpineNavError):
 
 class UnreachableError(LimitError):
     """No roll about the tube axis puts the guide tube on the trajectory within every limit."""
-
-
-class SafetyCheckError(SpineNavError):
-    """A safety check refuses the motion (exit 3): the reference array moved since
-    registration, or an input records a failed check."""

@@ -18,7 +18,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from robot.errors import ForwardKinematicsError, InputError
+from common.errors import InputError
+from robot.errors import ForwardKinematicsError
 from robot.learned_seed import seed_network
 from robot.model import KinematicParameters, StewartRobot
 from robot.transforms import as_transforms, invert_transform, make_transform, matrix_to_pose

@@ -16,7 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from robot.errors import InputError, UnreachableError
+from common.errors import InputError
+from common.geometry import perpendicular_basis
+from robot.errors import UnreachableError
 from robot.kinematics import home_pose, inverse_kinematics
 from robot.limits import limit_state, margin_names, violations
 from robot.model import StewartRobot
@@ -91,10 +93,8 @@ def line_frame(tip_base: np.ndarray, direction_base: np.ndarray, roll: np.ndarra
         ``T_base_guide`` for each roll.
     """
     z = direction_base
-    ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x0 = ref - z * (ref @ z)
-    x0 /= np.linalg.norm(x0)
-    y0 = np.cross(z, x0)
+    u, v = perpendicular_basis(z)
+    x0, y0 = v, -u  # x0: the first coordinate axis made perpendicular to z
     roll = np.atleast_1d(np.asarray(roll, dtype=float))
     c, s = np.cos(roll)[:, None], np.sin(roll)[:, None]
     x = c * x0 + s * y0

@@ -21,8 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from robot.errors import ForwardKinematicsError, InputError
-from robot.files import read_json, write_json
+from common.errors import InputError
+from common.files import read_json, write_json
+from robot.errors import ForwardKinematicsError
 from robot.model import GuideTube, KinematicParameters, Limits, StewartRobot
 
 FORMAT = "stewart-robot/1"

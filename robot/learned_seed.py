@@ -152,7 +152,7 @@ def cache_dir() -> Path:
 
 
 def _save(network: FKSeedNetwork, path: Path) -> None:
-    from robot.files import atomic_write
+    from common.files import atomic_write
 
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {f"w{k}": w for k, w in enumerate(network.weights)}

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from common.geometry import perpendicular_basis
 from robot.transforms import euler_to_matrix, make_transform
 
 N_LEGS = 6
@@ -229,13 +230,8 @@ class GuideTube:
         made perpendicular to z.
         """
         z = self.axis_platform
-        if self.x_platform is not None:
-            ref = self.x_platform
-        else:
-            ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        x = ref - z * (ref @ z)
-        x /= np.linalg.norm(x)
-        R = np.column_stack([x, np.cross(z, x), z])
+        u, v = perpendicular_basis(z, self.x_platform)
+        R = np.column_stack([v, -u, z])  # x: the reference made perpendicular to z
         return make_transform(R, self.tip_platform)
 
 

@@ -12,7 +12,7 @@ from calibration.data import read_measurements, read_poses
 from calibration.identify import identify_lm
 from calibration.pipeline import build_data
 from calibration.poses import paper_poses
-from robot.errors import InputError
+from common.errors import InputError
 from robot.io import load_robot
 from workflow.cli import main
 

@@ -309,7 +309,7 @@ def test_a_four_ball_fixture_calibrates_like_three(robot, paper, tmp_path):
     assert np.sqrt(np.mean(dt**2)) < 0.06  # mm, as with three balls
     # Measurements of a fourth ball against a three-ball fixture are refused.
     from calibration.pipeline import build_data as bd
-    from robot.errors import InputError
+    from common.errors import InputError
 
     with pytest.raises(InputError, match="ball numbers 1 to 3"):
         bd(robot, *load(p, m))

@@ -11,13 +11,13 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from anatomy_helpers import HUMAN_LEVELS, human, human_path, write_label_map
+from common.errors import InputError
 from navigation.autoplan import PlanSettings, plan_vertebra, plan_vertebra_full
 from navigation.labelmap import LABEL_SCHEMES, label_surface, resolve_label
 from navigation.margins import BreachContext, screw_margins
 from navigation.mesh_io import load_mesh, raycasting_scene
 from navigation.screws import Catalogue, load_catalogue
 from navigation.vertebra_frame import OrientationError, find_frame
-from robot.errors import InputError
 from workflow.cli import main
 
 

@@ -116,7 +116,7 @@ def test_guide_command_commands_measures_and_corrects(phantom_dir, robot, tmp_pa
 def test_point_files_with_bad_cells_or_duplicates(tmp_path):
     import pytest
 
-    from robot.errors import InputError
+    from common.errors import InputError
 
     (tmp_path / "a.csv").write_text("name,x_mm,y_mm,z_mm\nF1,1,2,3\nF2,abc,2,3\n")
     with pytest.raises(InputError, match=r"a.csv:3: x_mm: expected a number, got 'abc'"):

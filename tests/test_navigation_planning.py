@@ -10,12 +10,12 @@ import pytest
 import trimesh
 
 from calib_helpers import slicer_schema_path
+from common.errors import InputError
 from navigation.autoplan import evaluate_trajectory, plan_vertebra
 from navigation.margins import grade, screw_margins
 from navigation.mesh_io import load_mesh, raycasting_scene, signed_distance
 from navigation.screws import Screw, Trajectory, load_plan, save_plan
 from navigation.slicer import load_markups, save_markups
-from robot.errors import InputError
 from workflow.cli import main
 
 SCHEMA = slicer_schema_path()
@@ -121,6 +121,8 @@ def test_plan_file_round_trip(tmp_path):
     )
     back = load_plan(save_plan([t], tmp_path / "p.json"))[0]
     np.testing.assert_array_equal(back.entry_ct, t.entry_ct)
+    np.testing.assert_array_equal(back.target_ct, t.target_ct)
+    np.testing.assert_allclose(back.direction, [0.0, -1.0, 0.0])
     assert back.screw == t.screw and back.info["side"] == "left"
     bad = json.loads((tmp_path / "p.json").read_text())
     bad["trajectories"][0]["screw"]["diameter_mm"] = 20.0  # no pedicle screw is 20 mm

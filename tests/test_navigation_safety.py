@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from common.errors import InputError
 from guide_helpers import guide_inputs, planned_scene
 from navigation.files import (
     read_ndi_poses,
@@ -21,7 +22,6 @@ from navigation.tool_calibration import pivot_calibration, tube_calibration
 from phantoms.error_sources import ErrorSources, TrackerErrorModel
 from phantoms.markers import PLATE_FIDUCIALS_MM, ROBOT_MARKERS_MM
 from phantoms.tool_sim import POINTER_MARKERS_MM, POINTER_TIP_MM, simulate_pivot
-from robot.errors import InputError
 from robot.transforms import pose_to_matrix, transform_points
 from workflow.cli import main
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from calibration.pipeline import tool_fixed
+from common.errors import InputError
 from navigation.guidance import command_for, goal_guide_ct, measure_alignment
 from navigation.registration import RegistrationError, predicted_tre, refine_with_surface, register
 from navigation.rigid import rigid_fit
@@ -21,7 +22,7 @@ from phantoms.markers import (
 )
 from phantoms.optical_tracker import ImageFaults, render_stereo
 from phantoms.surgical_scene import place_robot_over
-from robot.errors import InputError, UnreachableError
+from robot.errors import UnreachableError
 from robot.transforms import pose_error, pose_to_matrix, transform_points
 
 RIG = default_rig()
@@ -279,3 +280,21 @@ def test_identify_uses_each_point_once():
     )
     bodies, missing = identify(pts, {"ref": GEOMS["ref"], "robot": GEOMS["robot"]})
     assert not missing and len(set(bodies["ref"].markers)) == 4
+
+
+def test_roundness_filter_keeps_discs_and_drops_streaks():
+    """A marker seen whole is a disc; an elongated blob (a smeared or partly covered sphere,
+    a reflection off an instrument) is dropped, not given a biased centre."""
+    import cv2
+
+    from navigation.tracking import MIN_ROUNDNESS, detect_blobs
+
+    img = np.full((200, 300), 10, np.uint8)
+    cv2.circle(img, (60, 100), 12, 230, -1)
+    cv2.ellipse(img, (200, 100), (20, 8), 30.0, 0, 360, 230, -1)  # axis ratio 0.4
+    cv2.ellipse(img, (250, 40), (12, 11), 0.0, 0, 360, 230, -1)  # ratio 0.92: round enough
+    found = detect_blobs(img)
+    assert len(found) == 2
+    np.testing.assert_allclose(found[np.argmin(found[:, 0])], [60, 100], atol=0.05)  # px
+    assert not np.any(np.linalg.norm(found - [200, 100], axis=1) < 5.0)
+    assert 0.4 < MIN_ROUNDNESS < 0.92

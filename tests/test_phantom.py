@@ -10,10 +10,10 @@ import open3d as o3d
 import pytest
 import trimesh
 
+from common.errors import InputError
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM, pair_distances
 from phantoms.spine import build_phantom, parse_levels
 from phantoms.vertebra import LEVELS
-from robot.errors import InputError
 from workflow.cli import main
 
 

@@ -7,7 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from robot.errors import ForwardKinematicsError, InputError
+from common.errors import InputError
+from robot.errors import ForwardKinematicsError
 from robot.fk import forward_kinematics
 from robot.kinematics import (
     home_pose,

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from robot.errors import InputError, UnreachableError
+from common.errors import InputError
+from robot.errors import UnreachableError
 from robot.guide import line_frame, platform_poses_for_guide, solve_guide_pose
 from robot.kinematics import home_pose
 from robot.limits import check_pose, limit_state

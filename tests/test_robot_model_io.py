@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from robot.errors import InputError
-from robot.files import write_json
+from common.errors import InputError
+from common.files import write_json
 from robot.io import load_robot, robot_to_dict, save_robot
 from robot.model import KinematicParameters, parameter_names
 
@@ -162,7 +162,7 @@ def test_save_into_missing_folder_leaves_nothing(tmp_path, robot):
 
 
 def test_interrupted_write_leaves_no_file(tmp_path):
-    from robot.files import atomic_write
+    from common.files import atomic_write
 
     def boom(f):
         f.write("partial")

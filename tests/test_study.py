@@ -55,6 +55,7 @@ def reference(tmp_path_factory):
     return (out / "screws.csv").read_text()
 
 
+@pytest.mark.slow
 def test_every_screw_is_a_row_with_a_status(reference, tmp_path):
     rows = list(csv.DictReader(reference.splitlines()))
     assert len(rows) == 3 * 12 * len(ARMS)
@@ -65,6 +66,7 @@ def test_every_screw_is_a_row_with_a_status(reference, tmp_path):
         assert (r["status"] == "placed") == (r["reason"] == "")
 
 
+@pytest.mark.slow
 def test_unplannable_and_refused_screws_are_rows_not_the_end(monkeypatch):
     case = world_for(1, 1)["cases"][0]  # the case the trials of seed 1 use
     # A pedicle the planner found no screw for: every arm reports it, with the reason.
@@ -87,6 +89,7 @@ def test_unplannable_and_refused_screws_are_rows_not_the_end(monkeypatch):
     assert "FRE 2.10 mm" in rows[0].reason
 
 
+@pytest.mark.slow
 def test_placement_beyond_the_limits_is_refused_by_limits(tmp_path):
     from workflow.study import trial_seed
     from workflow.world import robot_case
@@ -101,6 +104,7 @@ def test_placement_beyond_the_limits_is_refused_by_limits(tmp_path):
     assert all(np.isnan(r.tip_error_mm) for r in rows if r.status != "placed")
 
 
+@pytest.mark.slow
 def test_output_folder_that_exists_is_refused_unless_overwrite(reference, tmp_path, capsys):
     out = tmp_path / "ev"
     out.mkdir()

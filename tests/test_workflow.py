@@ -22,6 +22,7 @@ from PIL import Image
 from calib_helpers import slicer_schema_path
 from workflow.cli import main
 
+pytestmark = pytest.mark.slow  # end to end: the demo, a study, the browser, the live server
 SCHEMA = slicer_schema_path()
 CHROMIUM = shutil.which("chromium")
 

@@ -12,8 +12,8 @@ from calibration.data import read_measurements, read_poses, write_measurements, 
 from calibration.pipeline import calibrate, independent_validation, sha256_files
 from calibration.poses import optimal_poses, paper_poses, pose_set_quality, validation_poses
 from calibration.report import write_calibrated_robot
-from robot.errors import InputError
-from robot.files import write_json
+from common.errors import InputError
+from common.files import write_json
 from robot.io import robot_to_dict
 from workflow.cli.options import both_or_neither, robot_from_option
 from workflow.cli.registry import add_command

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.errors import InputError, SafetyCheckError
+from common.files import write_json
 from navigation.autoplan import PlanningError, PlanSettings, evaluate_trajectory, plan_vertebra_full
 from navigation.files import (
     read_pointer,
@@ -16,7 +18,12 @@ from navigation.files import (
     read_tracked,
     read_tracked_file,
 )
-from navigation.guidance import TrackedScene, command_for, measure_alignment
+from navigation.guidance import (
+    DEFAULT_STANDOFF_MM,
+    TrackedScene,
+    command_for,
+    measure_alignment,
+)
 from navigation.labelmap import LABEL_SCHEMES, label_surface, wall_hu
 from navigation.margins import cylinder_surface
 from navigation.mesh_io import FRAMES, load_mesh
@@ -26,8 +33,6 @@ from navigation.screws import Screw, Trajectory, load_catalogue, load_plan, save
 from navigation.slicer import save_markups
 from navigation.tool_calibration import tube_check_error
 from navigation.vertebra_frame import find_frame
-from robot.errors import InputError, SafetyCheckError
-from robot.files import write_json
 from robot.io import load_robot
 from robot.transforms import transform_points
 from workflow.cli.options import both_or_neither, parse_numbers
@@ -248,7 +253,7 @@ def cmd_guide(args: argparse.Namespace) -> int:
     surveillance = check_reference(check_points, args)
     tool_check = check_tool(T_robot_marker_guide, args)
     scene = TrackedScene(T_tracker_ref, T_tracker_robot_marker)
-    cmd = command_for(robot, q_now, scene, T_ref_ct, T_robot_marker_guide, traj, args.standoff)
+    cmd = command_for(robot, q_now, scene, T_ref_ct, T_robot_marker_guide, traj, args.standoff_mm)
     pose = cmd.solution.pose
     out = {
         "format": "robot-command/1",
@@ -265,7 +270,7 @@ def cmd_guide(args: argparse.Namespace) -> int:
         "roll_deg": float(np.rad2deg(cmd.solution.roll)),
         "min_margin": cmd.solution.min_margin,
         "limiting": cmd.solution.limiting,
-        "standoff_mm": args.standoff,
+        "standoff_mm": args.standoff_mm,
         "T_tool_now_goal": cmd.T_tool_now_goal.tolist(),
         "reference_check": surveillance,
         "tool_check": tool_check,
@@ -273,9 +278,9 @@ def cmd_guide(args: argparse.Namespace) -> int:
     if args.after:
         T_ref_after, T_marker_after = read_tracked(args.after)
         after = TrackedScene(T_ref_after, T_marker_after)
-        alignment = measure_alignment(after, T_ref_ct, T_robot_marker_guide, traj, args.standoff)
+        alignment = measure_alignment(after, T_ref_ct, T_robot_marker_guide, traj, args.standoff_mm)
         correction = command_for(
-            robot, cmd.q_mm, after, T_ref_ct, T_robot_marker_guide, traj, args.standoff
+            robot, cmd.q_mm, after, T_ref_ct, T_robot_marker_guide, traj, args.standoff_mm
         )
         out["alignment_after_move"] = alignment.to_dict()
         out["correction_legs_mm"] = correction.q_mm.tolist()
@@ -412,7 +417,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     guide.add_argument("--tracking", required=True, help="tracked-poses/1 JSON, now")
     guide.add_argument("--tool", required=True, help="tool-calibration/1 JSON")
     guide.add_argument("--legs", required=True, help="current q1..q6, mm")
-    guide.add_argument("--standoff", type=float, default=20.0, help="tube tip before entry, mm")
+    guide.add_argument(
+        "--standoff-mm",
+        "--standoff",
+        dest="standoff_mm",
+        type=float,
+        default=DEFAULT_STANDOFF_MM,
+        help=f"tube tip before the entry, mm (default {DEFAULT_STANDOFF_MM:g})",
+    )
     guide.add_argument("--after", help="tracked-poses/1 after the move: alignment + correction")
     guide.add_argument(
         "--check-measured", help="the registration's check points re-measured now (ref frame)"

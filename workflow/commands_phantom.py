@@ -16,13 +16,13 @@ def cmd_phantom(args: argparse.Namespace) -> int:
     bar = tqdm(total=len(levels), desc="phantom", file=sys.stderr, disable=None, leave=False)
     try:
         phantom = build_phantom(
-            levels, args.seed, args.resolution, progress=lambda _m: bar.update(1)
+            levels, args.seed, args.resolution_mm, progress=lambda _m: bar.update(1)
         )
     finally:
         bar.close()
     files = write_phantom(phantom, args.out)
     print(
-        f"pig-spine phantom, seed {args.seed}, {args.resolution} mm grid, "
+        f"pig-spine phantom, seed {args.seed}, {args.resolution_mm} mm grid, "
         f"cortex {phantom.truth['cortex_mm']} mm, written to {args.out} ({len(files)} files)"
     )
     print(
@@ -51,5 +51,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     ph.add_argument("--out", required=True, help="output folder")
     ph.add_argument("--levels", default="L1-L6", help="a level (L3) or a range (L2-L4)")
     ph.add_argument("--seed", type=int, default=1, help="anatomical variation seed")
-    ph.add_argument("--resolution", type=float, default=0.5, help="grid spacing, mm (<= 0.5)")
+    ph.add_argument(
+        "--resolution-mm",
+        "--resolution",
+        dest="resolution_mm",
+        type=float,
+        default=0.5,
+        help="grid spacing, mm (<= 0.5)",
+    )
     ph.set_defaults(handler=cmd_phantom)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from robot.errors import InputError
+from common.errors import InputError
 from workflow.cli.registry import add_command
 from workflow.review import load_review_data, serve, write_html
 from workflow.review_views import VIEWS

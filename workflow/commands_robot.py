@@ -1,7 +1,6 @@
 """``spine-nav robot ik|fk|default``.
 
-Imports only the kinematics: ``robot ik`` answers without loading the FK solver's compiled
-kernel (``robot.fk``, imported by ``robot fk`` alone)."""
+Imports only the robot package: no navigation, calibration, meshes or plotting."""
 
 from __future__ import annotations
 
@@ -10,8 +9,10 @@ import json
 
 import numpy as np
 
+from common.errors import InputError
 from robot.default import default_robot
-from robot.errors import ForwardKinematicsError, InputError
+from robot.errors import ForwardKinematicsError
+from robot.fk import SEEDS, forward_kinematics
 from robot.io import save_robot
 from robot.kinematics import inverse_kinematics
 from robot.limits import check_pose
@@ -62,9 +63,7 @@ def cmd_fk(args: argparse.Namespace) -> int:
             "displacements that leave every leg a positive length",
             str(q.tolist()),
         )
-    from robot.fk import forward_kinematics
-
-    result = forward_kinematics(robot, q, seed=args.seed)
+    result = forward_kinematics(robot, q, seed=args.start)
     if not result.converged[0]:
         raise ForwardKinematicsError(
             f"no platform pose has these leg lengths (Newton residual "
@@ -92,10 +91,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     fk.add_argument("--robot", help="stewart-robot/1 JSON (default: the shipped robot)")
     fk.add_argument("--legs", required=True, help="q1,...,q6 displacements in mm")
     fk.add_argument(
-        "--seed",
-        choices=("learned", "home"),
+        "--start",
+        "--seed",  # the old name; --seed is a random seed everywhere else
+        dest="start",
+        choices=SEEDS,
         default="learned",
-        help="Newton seed (default: the learned guess)",
+        help="Newton's starting pose: the learned guess (default) or home",
     )
     fk.set_defaults(handler=cmd_fk)
     default = rsub.add_parser("default", help="write the shipped default robot as JSON")

@@ -10,9 +10,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from common.errors import InputError
+from common.files import write_json
 from phantoms.error_sources import ErrorSources
-from robot.errors import InputError
-from robot.files import write_json
 from workflow.cli.registry import add_command
 from workflow.evaluation import ARMS, STATUSES, summarise, write_screws_csv
 from workflow.study import check_address, prepare_world, progress_bar, study_engine

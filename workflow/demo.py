@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.files import atomic_write, write_json, write_text
 from navigation.autoplan import PlanSettings
 from navigation.files import write_tool
 from navigation.guidance import (
@@ -37,7 +38,6 @@ from phantoms.optical_tracker import render_stereo
 from phantoms.surgical_scene import place_robot_over, tracker_over_patient
 from robot.default import default_robot
 from robot.errors import LimitError, UnreachableError
-from robot.files import atomic_write, write_json, write_text
 from robot.fk import forward_kinematics
 from robot.guide import solve_guide_pose
 from robot.io import save_robot

@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.errors import SpineNavError
+from common.files import atomic_write
 from navigation.guidance import DEFAULT_STANDOFF_MM, TrackedScene, command_for, goal_guide_ct
 from navigation.margins import screw_margins
 from navigation.registration import Registration, register
@@ -37,8 +39,7 @@ from phantoms.error_sources import ErrorSources, TrackerErrorModel, skived_entry
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM
 from phantoms.surgical_scene import SurgicalScene, place_robot_over, tracker_over_patient
 from phantoms.tool_sim import calibrate_tools
-from robot.errors import LimitError, SpineNavError
-from robot.files import atomic_write
+from robot.errors import LimitError
 from robot.model import StewartRobot
 from robot.transforms import invert_transform, pose_to_matrix, rotation_angle, transform_points
 from workflow.study_stats import breach_figures

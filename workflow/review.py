@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from robot.errors import InputError
-from robot.files import read_json, write_text
+from common.errors import InputError
+from common.files import read_json, write_text
+from common.geometry import perpendicular_basis
 from robot.transforms import make_transform, transform_points
 from workflow.review_views import VIEWS, cut_open, draw_label, fit_distance_m, screw_view, set_view
 
@@ -41,11 +42,8 @@ def _cylinder_pose(start: np.ndarray, end: np.ndarray) -> tuple[np.ndarray, floa
     axis = end - start
     height = float(np.linalg.norm(axis))
     y = axis / height
-    ref = np.array([1.0, 0.0, 0.0]) if abs(y[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
-    x = np.cross(y, ref)
-    x /= np.linalg.norm(x)
-    z = np.cross(x, y)
-    return make_transform(np.column_stack([x, y, z]), 0.5 * (start + end)), height
+    u, v = perpendicular_basis(y)  # (u, v, y) right-handed, so (v, y, u) is too
+    return make_transform(np.column_stack([v, y, u]), 0.5 * (start + end)), height
 
 
 def draw_cylinder(vis, path: str, start, end, radius: float, color: int, opacity: float = 1.0):

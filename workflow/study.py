@@ -22,7 +22,7 @@ import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from robot.errors import InputError, SpineNavError
+from common.errors import InputError, SpineNavError
 from workflow.evaluation import ScrewResult, refused_trial, run_trial
 
 CONNECT_TIMEOUT_S = 5.0  # an unreachable scheduler is reported within this (and a margin)

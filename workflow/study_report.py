@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.files import atomic_write, write_text
 from phantoms.error_sources import ErrorSources
-from robot.files import atomic_write, write_text
 from workflow.evaluation import ARMS, STATUSES, ScrewResult
 
 CLINICAL = (

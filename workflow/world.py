@@ -23,6 +23,8 @@ from calibration.identify import identify_lm
 from calibration.iso9283 import ISO_CYCLES, accuracy_repeatability, cube_points
 from calibration.pipeline import build_data, tool_fixed
 from calibration.poses import optimal_poses
+from common.errors import SpineNavError
+from common.files import write_json
 from navigation.autoplan import PLANNER_VERSION, plan_vertebra_full
 from navigation.mesh_io import load_mesh, raycasting_scene
 from navigation.screws import Trajectory, load_plan, save_plan
@@ -32,8 +34,6 @@ from phantoms.error_sources import ErrorSources, segmented
 from phantoms.laser_tracker import random_placement
 from phantoms.spine import build_phantom, write_phantom
 from phantoms.vertebra import LEVELS
-from robot.errors import SpineNavError
-from robot.files import write_json
 from robot.kinematics import inverse_kinematics
 from robot.learned_seed import cache_dir, robot_key
 from robot.model import StewartRobot

@@ -11,7 +11,8 @@ import importlib
 import sys
 from collections.abc import Callable, Sequence
 
-from robot.errors import LimitError, SafetyCheckError, SpineNavError
+from common.errors import SafetyCheckError, SpineNavError
+from robot.errors import LimitError
 from workflow.cli.registry import COMMANDS, MODULE
 
 # Options whose values are comma-separated numbers that may start with "-".

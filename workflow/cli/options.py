@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from robot.errors import InputError
+from common.errors import InputError
 
 
 def both_or_neither(first: object, second: object, options: str, expected: str) -> bool:

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from robot.errors import InputError
+from common.errors import InputError
 
 
 def atomic_write(path: str | Path, write: Callable[[Any], None], binary: bool = False) -> Path:

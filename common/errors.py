@@ -1,0 +1,44 @@
+"""Errors the product raises on purpose, each with a one-line message (shared by every room).
+
+Every error a user can cause (a bad file, an unreachable trajectory, a pose outside a limit,
+a failed safety check) is a :class:`SpineNavError`; the command line prints its message and
+exits non-zero, so a traceback from deep inside numpy never reaches the user. The robot's own
+errors (limits, FK) are in :mod:`robot.errors`.
+"""
+
+from __future__ import annotations
+
+
+class SpineNavError(Exception):
+    """Base class of every error the product raises deliberately."""
+
+
+class InputError(SpineNavError, ValueError):
+    """Bad input: names the source (file or argument), the field and what was expected.
+
+    Parameters
+    ----------
+    source : str
+        The file path or the command-line option the value came from.
+    field : str
+        The field (JSON key path, CSV column, argument) that is wrong.
+    expected : str
+        What the field should hold.
+    got : str, optional
+        A short rendering of what was found.
+    """
+
+    def __init__(self, source: str, field: str, expected: str, got: str | None = None) -> None:
+        self.source = str(source)
+        self.field = field
+        self.expected = expected
+        self.got = got
+        message = f"{self.source}: {field}: expected {expected}"
+        if got is not None:
+            message += f", got {got}"
+        super().__init__(message)
+
+
+class SafetyCheckError(SpineNavError):
+    """A safety check refuses the motion (exit 3): the reference array moved since
+    registration, or an input records a failed check."""
