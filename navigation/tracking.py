@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from common.errors import InputError
+from common.errors import InputError, SpineNavError
 from navigation.rigid import rigid_fit
 from navigation.stereo import StereoRig
 
@@ -31,6 +31,11 @@ MAX_AREA_PX = 20000
 MIN_ROUNDNESS = 0.8
 EPIPOLAR_TOLERANCE_PX = 2.0
 DISTANCE_TOLERANCE_MM = 1.0
+
+
+class TrackingError(SpineNavError):
+    """A body the next step needs is not tracked in this frame (occluded, ambiguous): nothing
+    may be commanded from it."""
 
 
 def detect_blobs(image: np.ndarray, source: str = "image") -> np.ndarray:

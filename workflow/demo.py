@@ -11,19 +11,18 @@ files, ``screws.csv`` and the 3D review.
 from __future__ import annotations
 
 import argparse
-import csv
 import time
 from pathlib import Path
 
 import numpy as np
 
-from common.files import atomic_write, write_json, write_text
+from common.errors import SpineNavError
+from common.files import write_json, write_text
 from navigation.autoplan import PlanSettings
 from navigation.files import write_tool
 from navigation.guidance import (
     DEFAULT_STANDOFF_MM,
     TrackedScene,
-    command_for,
     goal_guide_ct,
     measure_alignment,
 )
@@ -31,13 +30,13 @@ from navigation.registration import save_registration
 from navigation.screws import save_plan
 from navigation.slicer import save_markups
 from navigation.stereo import default_rig
-from navigation.tracking import track_frame
-from phantoms.error_sources import ErrorSources, TrackerErrorModel, miscalibrated, skived_entry
+from navigation.tracking import TrackingError, track_frame
+from phantoms.error_sources import ErrorSources, TrackerErrorModel, miscalibrated
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM, SPHERE_DIAMETER_MM
 from phantoms.optical_tracker import render_stereo
 from phantoms.surgical_scene import place_robot_over, tracker_over_patient
 from robot.default import default_robot
-from robot.errors import LimitError, UnreachableError
+from robot.errors import UnreachableError
 from robot.fk import forward_kinematics
 from robot.guide import solve_guide_pose
 from robot.io import save_robot
@@ -46,13 +45,22 @@ from robot.learned_seed import seed_network, workspace_samples
 from robot.transforms import invert_transform, pose_error, pose_to_matrix, transform_points
 from workflow.cli.options import progress
 from workflow.evaluation import (
-    CSV_COLUMNS,
-    achieved_screw,
+    ScrewResult,
     calibrate_tube,
-    grade_screw,
+    place_screw,
+    placed_row,
+    refused_row,
     register_trial,
+    write_screws_csv,
 )
 
+# The demo's screws.csv: the study's columns, then what the tracker saw before drilling.
+TRACKED_COLUMNS = (
+    "tracked_entry_error_before_mm",
+    "tracked_angle_error_before_deg",
+    "tracked_entry_error_after_mm",
+    "screw",
+)
 GEOMETRIES = {"ref": np.array(REF_MARKERS_MM), "robot_marker": np.array(ROBOT_MARKERS_MM)}
 
 
@@ -147,7 +155,7 @@ def track(
     result = track_frame(rig, left, right, GEOMETRIES)
     for name in GEOMETRIES:
         if name not in result.bodies:
-            raise LimitError(f"{name} not tracked: {result.not_tracked.get(name)}", [])
+            raise TrackingError(f"{name} not tracked: {result.not_tracked.get(name)}")
     return TrackedScene(
         result.bodies["ref"].T_tracker_body, result.bodies["robot_marker"].T_tracker_body
     )
@@ -185,10 +193,22 @@ def run_demo(args: argparse.Namespace) -> int:
         @ invert_transform(T_ref_ct)
     )
     progress(f"guidance: {len(case.plans)} trajectories, tracked from rendered stereo images")
-    rows, review, sections = [], [], []
+    rows, review, sections, results, extras = [], [], [], [], []
     T_rmg = None
-    for traj in case.plans:
-        level, side = traj.name.split()
+    planned = {t.name: t for t in case.plans}
+    for name in case.screw_names:
+        level, side = name.split()
+        if name not in planned:  # no safe screw in this pedicle: a row, not a gap
+            results.append(
+                ScrewResult.not_placed("corrected", 0, name, "unplannable", case.unplannable[name])
+            )
+            extras.append({})
+            rows.append(
+                {"trajectory": name, "level": level, "side": side}
+                | {"status": "unplannable", "reason": case.unplannable[name]}
+            )
+            continue
+        traj = planned[name]
         offset = np.concatenate([rng.normal(0, 8.0, 3), np.deg2rad(rng.normal(0, 6.0, 3))])
         offset[3] = np.deg2rad(rng.uniform(-30.0, 30.0))  # the arm keeps the array in view
         start = goal_guide_ct(traj, DEFAULT_STANDOFF_MM) @ pose_to_matrix(offset)
@@ -197,50 +217,65 @@ def run_demo(args: argparse.Namespace) -> int:
             T_rmg = calibrate_tube(scene, tracker, sources, rng)
             write_tool(out / "tool.json", T_rmg, {"source": "simulated tube calibration"})
         row = {"trajectory": traj.name, "level": level, "side": side}
+        alignment = {}
+
+        def measure(q, seen, scene=scene, alignment=alignment, traj=traj, T_rmg=T_rmg) -> None:
+            """The tracked alignment after the move and after the correction."""
+            alignment["first"] = measure_alignment(
+                seen, reg.T_moving_fixed, T_rmg, traj, DEFAULT_STANDOFF_MM
+            )
+            alignment["final"] = measure_alignment(
+                track(rig, scene, q, rng, tracker, real_rig),
+                reg.T_moving_fixed,
+                T_rmg,
+                traj,
+                DEFAULT_STANDOFF_MM,
+            )
+
+        tre_tip = reg.targets[f"{traj.name} tip"]
         try:
-            q0 = np.zeros(6)
-            cmd = command_for(
+            placement = place_screw(
+                case,
+                scene,
                 calibrated,
-                q0,
-                track(rig, scene, q0, rng, tracker, real_rig),
+                traj,
                 reg.T_moving_fixed,
                 T_rmg,
-                traj,
-                DEFAULT_STANDOFF_MM,
+                lambda q, scene=scene: track(rig, scene, q, rng, tracker, real_rig),
+                rng,
+                sources,
+                True,
+                measure,
             )
-            seen = track(rig, scene, cmd.q_mm, rng, tracker, real_rig)
-            first = measure_alignment(seen, reg.T_moving_fixed, T_rmg, traj, DEFAULT_STANDOFF_MM)
-            fix = command_for(
-                calibrated, cmd.q_mm, seen, reg.T_moving_fixed, T_rmg, traj, DEFAULT_STANDOFF_MM
-            )
-            final = measure_alignment(
-                track(rig, scene, fix.q_mm, rng, tracker, real_rig),
-                reg.T_moving_fixed,
-                T_rmg,
-                traj,
-                DEFAULT_STANDOFF_MM,
-            )
-        except LimitError as exc:
-            row["status"] = f"skipped: {exc}"
+        except SpineNavError as exc:
+            results.append(refused_row("corrected", 0, traj.name, exc, tre_tip))
+            extras.append({})
+            row.update(status=results[-1].status, reason=results[-1].reason)
             rows.append(row)
             continue
-        entry, axis = achieved_screw(scene, fix.q_mm, rng)
-        entry = skived_entry(case.scenes[level], entry, axis, sources)
-        entry_error, tip_error, angle_error, m = grade_screw(case, level, traj, entry, axis)
+        results.append(placed_row("corrected", 0, traj, placement, tre_tip))
+        first, final, m = alignment["first"], alignment["final"], placement.margins
+        extras.append(
+            {
+                "tracked_entry_error_before_mm": first.entry_error_mm,
+                "tracked_angle_error_before_deg": first.angle_error_deg,
+                "tracked_entry_error_after_mm": final.entry_error_mm,
+                "screw": traj.screw.name,
+            }
+        )
+        entry, axis, tip_error = placement.entry_ct, placement.axis_ct, placement.tip_error_mm
         row.update(
             status="placed",
             screw=traj.screw.name,
             tracked_entry_error_before_mm=first.entry_error_mm,
             tracked_angle_error_before_deg=first.angle_error_deg,
             tracked_entry_error_after_mm=final.entry_error_mm,
-            entry_error_mm=entry_error,
+            entry_error_mm=placement.entry_error_mm,
             tip_error_mm=tip_error,
-            angle_error_deg=angle_error,
+            angle_error_deg=placement.angle_error_deg,
             breach_mm=m.breach_mm,
             grade=m.grade,
             margin_mm=m.margin_mm,
-            legs_mm=np.round(fix.q_mm, 4).tolist(),
-            predicted_tre_mm=reg.targets[f"{traj.name} tip"],
         )
         rows.append(row)
         sections += _sections(case, level, traj, entry, axis, m, tip_error, out / "sections")
@@ -257,13 +292,13 @@ def run_demo(args: argparse.Namespace) -> int:
                 "margin_mm": m.margin_mm,
                 "breach_mm": m.breach_mm,
                 "tip_error_mm": tip_error,
-                "legs_mm": fix.q_mm.tolist(),
+                "legs_mm": placement.q_mm.tolist(),
                 "T_ct_base": (
                     invert_transform(T_tracker_ref @ T_ref_ct) @ scene.T_tracker_base
                 ).tolist(),
             }
         )
-    _write_screws(out / "screws.csv", rows)
+    write_screws_csv(out / "screws.csv", results, extras, TRACKED_COLUMNS)
     save_robot(_display_robot(nominal, as_built), out / "as_built_display.json")
     from workflow.review import copy_for_review
 
@@ -301,31 +336,6 @@ def _display_robot(nominal, as_built):
     return tool_fixed(nominal, as_built.truth)
 
 
-def _write_screws(path: Path, rows: list[dict]) -> None:
-    """``screws.csv`` in the study's columns, plus what the tracker saw before drilling."""
-    cols = [
-        *CSV_COLUMNS,
-        "tracked_entry_error_before_mm",
-        "tracked_angle_error_before_deg",
-        "tracked_entry_error_after_mm",
-        "screw",
-    ]
-
-    def write(f) -> None:
-        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
-        w.writeheader()
-        for r in rows:
-            w.writerow(
-                {
-                    "arm": "corrected",
-                    "trial": 0,
-                    **{k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in r.items()},
-                }
-            )
-
-    atomic_write(path, write)
-
-
 def _table(rows: list[dict]) -> list[str]:
     lines = [
         "| screw | size | entry mm | tip mm | angle deg | tracked before / after mm | "
@@ -334,7 +344,9 @@ def _table(rows: list[dict]) -> list[str]:
     ]
     for r in rows:
         if r["status"] != "placed":
-            lines.append(f"| {r['trajectory']} | - | - | - | - | - | - | {r['status']} |")
+            lines.append(
+                f"| {r['trajectory']} | - | - | - | - | - | - | {r['status']}: {r['reason']} |"
+            )
             continue
         lines.append(
             f"| {r['trajectory']} | {r['screw']} | {r['entry_error_mm']:.2f} | "
@@ -451,7 +463,7 @@ def _print_summary(robot_info, cal, reg, rows, out: Path, seconds: float) -> Non
     )
     for r in rows:
         if r["status"] != "placed":
-            print(f"{r['trajectory']:<10} {r['status']}")
+            print(f"{r['trajectory']:<10} {r['status']}: {r['reason']}")
             continue
         print(
             f"{r['trajectory']:<10} {r['screw']:<14} {r['entry_error_mm']:>8.3f} "

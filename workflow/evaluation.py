@@ -24,6 +24,7 @@ tip and angular error) and graded on the phantom's true cortex (breach, Gertzbei
 from __future__ import annotations
 
 import csv
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -181,29 +182,98 @@ def achieved_screw(
     return T[:3, 3] + DEFAULT_STANDOFF_MM * axis, axis
 
 
-def place(
+@dataclass(frozen=True)
+class Placement:
+    """One screw guided, drilled and graded: the achieved entry and axis (ct, mm), the final
+    legs, the first command's platform pose, the margins on the true cortex and the errors
+    against the plan."""
+
+    entry_ct: np.ndarray
+    axis_ct: np.ndarray
+    q_mm: np.ndarray
+    T_home_platform: np.ndarray
+    margins: object
+    entry_error_mm: float
+    tip_error_mm: float
+    angle_error_deg: float
+
+    @property
+    def tilt_deg(self) -> float:
+        """The first command's platform tilt from home, deg."""
+        return float(np.rad2deg(rotation_angle(self.T_home_platform[:3, :3])))
+
+
+def place_screw(
+    case: PhantomCase,
     scene: SurgicalScene,
     model: StewartRobot,
     traj: Trajectory,
     T_ref_ct_est: np.ndarray,
     T_rmg: np.ndarray,
-    tracker: TrackerErrorModel,
-    frames: int,
+    observe: Callable[[np.ndarray], TrackedScene],
     rng: np.random.Generator,
+    sources: ErrorSources,
     correct: bool,
-):
-    """Guide (with the calibrated tube ``T_rmg``), move and drill one screw: the achieved entry
-    and axis (ct) and the first command's platform pose. Raises LimitError when the robot
-    refuses the trajectory."""
+    before_drill: Callable[[np.ndarray, TrackedScene | None], None] | None = None,
+) -> Placement:
+    """Guide (with the calibrated tube ``T_rmg``), move, optionally correct once from what
+    ``observe(q)`` tracks, drill (the tube the real robot holds, skiving included) and grade
+    one screw on the true cortex. The study and the demo place every screw with this; they
+    differ in ``observe`` (the tracker's error model, or rendered images through the image
+    pipeline). ``before_drill(q, seen)`` is called with the final legs and the tracking the
+    correction used (the demo measures the alignment there).
+
+    Raises
+    ------
+    LimitError
+        The robot refuses the trajectory.
+    SpineNavError
+        Another refusal (e.g. an array not tracked).
+    """
     q0 = np.zeros(6)
-    seen = tracked(scene, q0, tracker, frames, rng)
-    cmd = command_for(model, q0, seen, T_ref_ct_est, T_rmg, traj, DEFAULT_STANDOFF_MM)
-    q = cmd.q_mm
+    cmd = command_for(model, q0, observe(q0), T_ref_ct_est, T_rmg, traj, DEFAULT_STANDOFF_MM)
+    q, seen = cmd.q_mm, None
     if correct:
-        seen = tracked(scene, q, tracker, frames, rng)
+        seen = observe(q)
         q = command_for(model, q, seen, T_ref_ct_est, T_rmg, traj, DEFAULT_STANDOFF_MM).q_mm
+    if before_drill is not None:
+        before_drill(q, seen)
     entry, axis = achieved_screw(scene, q, rng)
-    return entry, axis, cmd.solution.T_home_platform, q
+    level = traj.name.split()[0]
+    entry = skived_entry(case.scenes[level], entry, axis, sources)
+    e, t, a, m = grade_screw(case, level, traj, entry, axis)
+    return Placement(entry, axis, q, cmd.solution.T_home_platform, m, e, t, a)
+
+
+def placed_row(
+    arm: str, trial: int, traj: Trajectory, placement: Placement, tre_mm: float
+) -> ScrewResult:
+    """The ``screws.csv`` row of a placed screw."""
+    level, side = traj.name.split()
+    m = placement.margins
+    return ScrewResult(
+        arm,
+        trial,
+        level,
+        side,
+        placement.entry_error_mm,
+        placement.tip_error_mm,
+        placement.angle_error_deg,
+        m.breach_mm,
+        m.grade,
+        m.margin_mm,
+        placement.tilt_deg,
+        tre_mm,
+        "placed",
+    )
+
+
+def refused_row(
+    arm: str, trial: int, name: str, exc: Exception, tre_mm: float = np.nan
+) -> ScrewResult:
+    """The row of a screw a limit (``refused-by-limits``) or a check refused."""
+    status = "refused-by-limits" if isinstance(exc, LimitError) else "refused-by-check"
+    return ScrewResult.not_placed(arm, trial, name, status, _one_line(exc), tre_mm)
 
 
 def grade_screw(
@@ -257,7 +327,6 @@ def run_trial(
             out += [ScrewResult.not_placed(a, trial, name, "unplannable", reason) for a in ARMS]
             continue
         traj = planned[name]
-        level, side = traj.name.split()
         offset = np.concatenate(
             [rng.normal(0, placement_mm, 3), np.deg2rad(rng.normal(0, placement_deg, 3))]
         )
@@ -268,57 +337,43 @@ def run_trial(
             T_rmg = calibrate_tube(scene, tracker, sources, rng)
         for arm in ARMS:
             model = nominal if arm == "nominal" else robot.calibrated
+            tre_tip = tre[f"{traj.name} tip"]
             try:
-                entry, axis, T_cmd, _ = place(
+                placement = place_screw(
+                    case,
                     scene,
                     model,
                     traj,
                     T_ref_ct_est,
                     T_rmg,
-                    tracker,
-                    sources.frames,
+                    lambda q, scene=scene: tracked(scene, q, tracker, sources.frames, rng),
                     rng,
+                    sources,
                     arm == "corrected",
                 )
             except SpineNavError as exc:
-                status = "refused-by-limits" if isinstance(exc, LimitError) else "refused-by-check"
-                out.append(
-                    ScrewResult.not_placed(
-                        arm, trial, name, status, _one_line(exc), tre[f"{traj.name} tip"]
-                    )
-                )
+                out.append(refused_row(arm, trial, name, exc, tre_tip))
                 continue
-            entry = skived_entry(case.scenes[level], entry, axis, sources)
-            e, t, a, m = grade_screw(case, level, traj, entry, axis)
-            tilt = float(np.rad2deg(rotation_angle(T_cmd[:3, :3])))
-            out.append(
-                ScrewResult(
-                    arm,
-                    trial,
-                    level,
-                    side,
-                    e,
-                    t,
-                    a,
-                    m.breach_mm,
-                    m.grade,
-                    m.margin_mm,
-                    tilt,
-                    tre[f"{traj.name} tip"],
-                    "placed",
-                )
-            )
+            out.append(placed_row(arm, trial, traj, placement, tre_tip))
     return out
 
 
-def write_screws_csv(path: str | Path, results: list[ScrewResult]) -> Path:
-    """``screws.csv``: one row per screw (columns of :data:`CSV_COLUMNS`), atomically."""
+def write_screws_csv(
+    path: str | Path,
+    results: list[ScrewResult],
+    extras: list[dict] | None = None,
+    extra_columns: tuple[str, ...] = (),
+) -> Path:
+    """``screws.csv``: one row per screw (columns of :data:`CSV_COLUMNS`, then
+    ``extra_columns`` from ``extras``, one dict per row), floats to 4 decimals, atomically.
+    The study's and the demo's file both."""
+    extras = extras or [{} for _ in results]
 
     def write(f) -> None:
-        w = csv.DictWriter(f, fieldnames=CSV_COLUMNS, lineterminator="\n")
+        w = csv.DictWriter(f, fieldnames=[*CSV_COLUMNS, *extra_columns], lineterminator="\n")
         w.writeheader()
-        for r in results:
-            row = asdict(r)
+        for r, extra in zip(results, extras, strict=True):
+            row = {**asdict(r), **{k: extra.get(k, "") for k in extra_columns}}
             w.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in row.items()})
 
     return atomic_write(path, write)
