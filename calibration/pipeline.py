@@ -60,7 +60,6 @@ class CalibrationOutcome:
     independent: dict = field(default_factory=dict)
     uncertainty: object = None
     workspace_pose: np.ndarray | None = None
-    data_sha256: str = ""
 
 
 def build_data(

@@ -22,9 +22,10 @@ from scipy.spatial.transform import Rotation
 
 from common.errors import InputError
 from common.files import parse_number, read_csv, read_json, write_json
+from navigation.formats import REGISTRATION, TOOL_CALIBRATION, TRACKED_POSES
 
-TRACKED_FORMAT = "tracked-poses/1"
-TOOL_FORMAT = "tool-calibration/1"
+TRACKED_FORMAT = TRACKED_POSES
+TOOL_FORMAT = TOOL_CALIBRATION
 
 
 def read_points(path: str | Path) -> dict[str, np.ndarray]:
@@ -246,7 +247,7 @@ def read_registration_file(
 ) -> tuple[np.ndarray, dict[str, np.ndarray], list[str]]:
     """``T_ref_ct``, the bone-fixed check points' positions in ref at registration
     (``check_points``: ``[{"name", "ref_mm"}]``), and the failed checks."""
-    data = read_json(path, ("registration/1",))
+    data = read_json(path, (REGISTRATION,))
     T = _matrix(data, "T_moving_fixed", str(path))
     points = {}
     for k, cp in enumerate(data.get("check_points", [])):

@@ -37,9 +37,10 @@ import numpy as np
 
 from common.errors import InputError, SpineNavError
 from common.files import write_json
+from navigation.formats import REGISTRATION
 from navigation.rigid import rigid_fit
 
-FORMAT = "registration/1"
+FORMAT = REGISTRATION
 COLLINEARITY_RATIO = 0.05
 DUPLICATE_MM = 0.5
 P_REFUSE = 0.001  # false-refusal probability of each statistical check on good data

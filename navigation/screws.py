@@ -19,9 +19,10 @@ import numpy as np
 
 from common.errors import InputError
 from common.files import read_json, write_json
+from navigation.formats import SCREW_CATALOGUE, SCREW_PLAN
 
-PLAN_FORMAT = "screw-plan/1"
-CATALOGUE_FORMAT = "screw-catalogue/1"
+PLAN_FORMAT = SCREW_PLAN
+CATALOGUE_FORMAT = SCREW_CATALOGUE
 DIAMETER_RANGE_MM = (2.0, 12.0)
 LENGTH_RANGE_MM = (10.0, 120.0)
 

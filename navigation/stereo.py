@@ -16,9 +16,10 @@ import numpy as np
 
 from common.errors import InputError
 from common.files import read_json, write_json
+from navigation.formats import STEREO_CAMERA
 from robot.transforms import invert_transform, make_transform
 
-FORMAT = "stereo-camera/1"
+FORMAT = STEREO_CAMERA
 
 
 @dataclass(frozen=True, eq=False)

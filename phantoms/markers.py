@@ -11,6 +11,8 @@ import itertools
 
 import numpy as np
 
+from phantoms.formats import MARKER_GEOMETRY
+
 # NDI 8700339 passive rigid body (DESIGN section 8): distances 50-88 mm, all different.
 REF_MARKERS_MM = ((0.0, 0.0, 0.0), (0.0, 28.59, 41.02), (0.0, 0.0, 88.0), (0.0, -44.32, 40.45))
 # The robot's tool-interface array: another geometry (found by a seeded search), every distance
@@ -29,7 +31,7 @@ PLATE_FIDUCIALS_MM = (
     (62.0, 20.0, 80.0),
     (-62.0, -18.0, 86.0),
 )
-GEOMETRY_FORMAT = "marker-geometry/1"
+GEOMETRY_FORMAT = MARKER_GEOMETRY
 
 
 def pair_distances(markers: np.ndarray) -> np.ndarray:

@@ -66,11 +66,3 @@ def elliptic_cylinder(
     d_z = np.abs(p[:, 2]) - half_length
     q = np.stack([d_section + radius, d_z + radius], axis=1)
     return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(np.max(q, axis=1), 0.0) - radius
-
-
-def capsule(p: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float) -> np.ndarray:
-    """Capsule of radius ``radius`` around the segment a-b (mm)."""
-    a = np.asarray(a, dtype=p.dtype)
-    ab = np.asarray(b, dtype=p.dtype) - a
-    t = np.clip((p - a) @ ab / (ab @ ab), 0.0, 1.0)
-    return np.linalg.norm(p - a - t[:, None] * ab, axis=1) - radius

@@ -21,6 +21,7 @@ import trimesh
 from common.errors import InputError
 from common.files import write_json, write_text
 from phantoms import markers
+from phantoms.formats import PHANTOM_TRUTH
 from phantoms.vertebra import (
     LEVELS,
     VertebraDims,
@@ -36,7 +37,7 @@ DISC_MM = 4.0
 MAX_RESOLUTION_MM = 0.5
 MEMORY_LIMIT_BYTES = 8 * 1024**3
 BYTES_PER_SAMPLE = 40  # volume, block repeats, marching cubes and SDF temporaries (measured)
-TRUTH_FORMAT = "phantom-truth/1"
+TRUTH_FORMAT = PHANTOM_TRUTH
 
 
 def parse_levels(text: str, source: str = "--levels") -> list[str]:

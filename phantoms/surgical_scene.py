@@ -16,7 +16,7 @@ from navigation.guidance import TrackedScene
 from phantoms.as_built import AsBuiltRobot
 from robot.kinematics import home_pose
 from robot.model import StewartRobot
-from robot.transforms import invert_transform, make_transform, pose_to_matrix
+from robot.transforms import invert_transform, make_transform
 
 # The marker array on the tool interface, in the fixture frame A: beside the tube, raised
 # toward the base, its marker plane (the array's y-z plane) facing back up the tube, i.e.
@@ -68,14 +68,9 @@ class SurgicalScene:
         )
         return invert_transform(self.T_tracker_ref @ self.T_ref_ct) @ T_tracker_guide
 
-    def tracked(
-        self,
-        q_mm: np.ndarray,
-        rng: np.random.Generator,
-        noise_mm: float = 0.0,
-        noise_deg: float = 0.0,
-    ) -> TrackedScene:
-        """What a tracker reports with the robot at these legs (optional pose noise)."""
+    def tracked(self, q_mm: np.ndarray, rng: np.random.Generator) -> TrackedScene:
+        """The true poses of both arrays with the robot at these legs (tracker frame); what a
+        tracker reports of them is :class:`phantoms.error_sources.TrackerErrorModel`'s."""
         F_true = self.as_built.truth.params.T_fixture_platform()
         T_marker = (
             self.T_tracker_base
@@ -83,16 +78,7 @@ class SurgicalScene:
             @ invert_transform(F_true)
             @ T_FIXTURE_ROBOT_MARKER
         )
-
-        def jitter(T: np.ndarray) -> np.ndarray:
-            if noise_mm == 0 and noise_deg == 0:
-                return T
-            e = np.concatenate(
-                [rng.normal(0, noise_mm, 3), np.deg2rad(rng.normal(0, noise_deg, 3))]
-            )
-            return T @ pose_to_matrix(e)
-
-        return TrackedScene(jitter(self.T_tracker_ref), jitter(T_marker))
+        return TrackedScene(self.T_tracker_ref, T_marker)
 
 
 def place_robot_over(

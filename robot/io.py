@@ -24,9 +24,10 @@ import numpy as np
 from common.errors import InputError
 from common.files import read_json, write_json
 from robot.errors import ForwardKinematicsError
+from robot.formats import STEWART_ROBOT
 from robot.model import GuideTube, KinematicParameters, Limits, StewartRobot
 
-FORMAT = "stewart-robot/1"
+FORMAT = STEWART_ROBOT
 DEFAULT_GUIDE_TIP_MM = (0.0, 0.0, 80.0)
 METADATA_KEYS = ("calibration", "uncertainty", "marker_array")
 

@@ -37,6 +37,7 @@ from robot.io import load_robot
 from robot.transforms import transform_points
 from workflow.cli.options import both_or_neither, parse_numbers
 from workflow.cli.registry import add_command
+from workflow.formats import ROBOT_COMMAND
 
 DEFAULT_FLE_MM = 0.25  # NDI Polaris Vicra class (DESIGN section 8)
 
@@ -256,7 +257,7 @@ def cmd_guide(args: argparse.Namespace) -> int:
     cmd = command_for(robot, q_now, scene, T_ref_ct, T_robot_marker_guide, traj, args.standoff_mm)
     pose = cmd.solution.pose
     out = {
-        "format": "robot-command/1",
+        "format": ROBOT_COMMAND,
         "trajectory": traj.name,
         "legs_mm": cmd.q_mm.tolist(),
         "pose": {

@@ -53,6 +53,7 @@ from workflow.evaluation import (
     register_trial,
     write_screws_csv,
 )
+from workflow.formats import REVIEW_DATA
 
 # The demo's screws.csv: the study's columns, then what the tracker saw before drilling.
 TRACKED_COLUMNS = (
@@ -305,7 +306,7 @@ def run_demo(args: argparse.Namespace) -> int:
     copy_for_review(case.folder, out / "phantom", sorted({t.name.split()[0] for t in case.plans}))
     # Paths relative to the review file itself: the output folder can be moved or shared.
     review_data = {
-        "format": "review-data/1",
+        "format": REVIEW_DATA,
         "phantom_folder": "phantom",
         "levels": sorted({t.name.split()[0] for t in case.plans}),
         "robot": "as_built_display.json",

@@ -22,9 +22,10 @@ from common.errors import InputError
 from common.files import read_json, write_text
 from common.geometry import perpendicular_basis
 from robot.transforms import make_transform, transform_points
+from workflow.formats import REVIEW_DATA
 from workflow.review_views import VIEWS, cut_open, draw_label, fit_distance_m, screw_view, set_view
 
-FORMAT = "review-data/1"
+FORMAT = REVIEW_DATA
 GRADE_COLORS = {"A": 0x2CA02C, "B": 0xE6C229, "C": 0xF08A24, "D": 0xD62728, "E": 0x7F0000}
 BONE = 0xE8DCC0
 DISPLAY_TRIANGLES = 12000
@@ -92,7 +93,6 @@ def draw_robot(vis, path: str, robot, legs: np.ndarray, T_ct_base: np.ndarray) -
 
 
 OVERVIEW_LOOK_CT = np.array([-0.45, -0.85, -0.3])  # from posterior, left and a little cranial
-MARGIN_SHELL_OPACITY = 0.25
 
 
 def _level_axes(truth: dict, level: str) -> np.ndarray:

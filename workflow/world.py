@@ -38,6 +38,7 @@ from robot.kinematics import inverse_kinematics
 from robot.learned_seed import cache_dir, robot_key
 from robot.model import StewartRobot
 from robot.transforms import invert_transform, transform_points
+from workflow.formats import UNPLANNABLE
 
 
 @dataclass
@@ -78,7 +79,7 @@ def _plan_phantom(folder: Path, levels: tuple[str, ...], seed: int, segmentation
                 plans.append(t)
     if plans:
         save_plan(plans, folder / "plan.json")
-    write_json(folder / "unplannable.json", {"format": "unplannable/1", "screws": unplannable})
+    write_json(folder / "unplannable.json", {"format": UNPLANNABLE, "screws": unplannable})
 
 
 def phantom_case(
@@ -139,7 +140,6 @@ class RobotCase:
 
     as_built: object
     calibrated: StewartRobot
-    calibration_seconds: float
 
 
 def simulate_session(
@@ -169,7 +169,7 @@ def robot_case(
     as_built, p, m = simulate_session(nominal, seed, poses, folder, unmodeled)
     data, _, _, _ = build_data(nominal, read_poses(p), read_measurements(m))
     fit = identify_lm(nominal, data)
-    return RobotCase(as_built, tool_fixed(nominal, fit.robot), fit.seconds)
+    return RobotCase(as_built, tool_fixed(nominal, fit.robot))
 
 
 def iso9283_session(
