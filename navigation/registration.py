@@ -41,6 +41,7 @@ from navigation.formats import REGISTRATION
 from navigation.rigid import rigid_fit
 
 FORMAT = REGISTRATION
+DEFAULT_FLE_MM = 0.25  # a tracked pointer on a fiducial, RMS (NDI Polaris class, DESIGN section 8)
 COLLINEARITY_RATIO = 0.05
 DUPLICATE_MM = 0.5
 P_REFUSE = 0.001  # false-refusal probability of each statistical check on good data

@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
+from navigation.registration import DEFAULT_FLE_MM
 from navigation.rigid import rigid_fit
 from robot.transforms import transform_points
 
@@ -70,7 +71,7 @@ class ErrorSources:
     frames: int = 10
     camera_rotation_deg: float = 0.002
     camera_focal_rel: float = 5e-5
-    pointer_fle_mm: float = 0.25
+    pointer_fle_mm: float = DEFAULT_FLE_MM
     ct_voxel_mm: float = 0.5
     segmentation_mm: float = 0.25
     skiving_mm_per_10deg: float = 0.25

@@ -28,6 +28,7 @@ from navigation.labelmap import LABEL_SCHEMES, label_surface, wall_hu
 from navigation.margins import cylinder_surface
 from navigation.mesh_io import FRAMES, load_mesh
 from navigation.plan_figures import write_section_figures
+from navigation.registration import DEFAULT_FLE_MM
 from navigation.registration import register as register_points
 from navigation.screws import Screw, Trajectory, load_catalogue, load_plan, save_plan
 from navigation.slicer import save_markups
@@ -38,8 +39,6 @@ from robot.transforms import transform_points
 from workflow.cli.options import both_or_neither, parse_numbers
 from workflow.cli.registry import add_command
 from workflow.formats import ROBOT_COMMAND
-
-DEFAULT_FLE_MM = 0.25  # NDI Polaris Vicra class (DESIGN section 8)
 
 
 def _plan_mesh(args: argparse.Namespace) -> tuple[object, str, str]:
