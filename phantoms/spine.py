@@ -113,6 +113,25 @@ class LevelResult:
     truth: dict
 
 
+def _float32_exact(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The mesh as an STL file (float32 vertices) will hold it, still closed.
+
+    Two vertices a hair apart can round to the same float32 point, and the STL read back then
+    has edges shared by four triangles (not watertight). Only then: the vertices are rounded
+    to float32 and merged, the collapsed triangles dropped (an edge collapse keeps the surface
+    closed). Meshes without such a pair are returned unchanged, bit for bit.
+    """
+    v32 = mesh.vertices.astype(np.float32)
+    if len(np.unique(v32, axis=0)) == len(v32):
+        return mesh
+    out = trimesh.Trimesh(v32.astype(float), mesh.faces, process=False)
+    out.merge_vertices()
+    out.update_faces(out.nondegenerate_faces())
+    out.update_faces(out.unique_faces())
+    out.remove_unreferenced_vertices()
+    return out
+
+
 def _build_level(args: tuple[str, VertebraDims, np.ndarray, float]) -> LevelResult:
     name, dims, T, res = args
     meshes = mesh_vertebra(dims, res)
@@ -120,6 +139,7 @@ def _build_level(args: tuple[str, VertebraDims, np.ndarray, float]) -> LevelResu
     inner = meshes.inner.copy()
     outer.apply_transform(T)
     inner.apply_transform(T)
+    outer, inner = _float32_exact(outer), _float32_exact(inner)
     R = T[:3, :3]
     peds = []
     for p in pedicle_truth(dims):

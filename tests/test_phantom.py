@@ -168,3 +168,18 @@ def test_phantom_builds_inside_a_daemon_process():
     proc.start()
     proc.join(timeout=300)
     assert proc.exitcode == 0
+
+
+def test_stl_files_stay_closed_when_vertices_round_to_the_same_float32():
+    """Seed 901's L1 had two vertices a hair apart that an STL (float32) merges: read back,
+    the file was not watertight and a study aborted. Written meshes are float32-exact now."""
+    import io
+
+    import trimesh
+
+    from phantoms.spine import build_phantom
+
+    level = build_phantom(["L1", "L2", "L3", "L4", "L5", "L6"], 901).levels[0]
+    for mesh in (level.outer, level.inner):
+        back = trimesh.load(io.BytesIO(mesh.export(file_type="stl")), file_type="stl")
+        assert back.is_watertight and back.volume > 0
