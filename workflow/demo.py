@@ -11,6 +11,8 @@ files, ``screws.csv`` and the 3D review.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as cf
+import functools
 import time
 from pathlib import Path
 
@@ -54,6 +56,7 @@ from workflow.evaluation import (
     write_screws_csv,
 )
 from workflow.formats import REVIEW_DATA
+from workflow.review import copy_for_review
 
 # The demo's screws.csv: the study's columns, then what the tracker saw before drilling.
 TRACKED_COLUMNS = (
@@ -197,6 +200,11 @@ def run_demo(args: argparse.Namespace) -> int:
     rows, review, sections, results, extras = [], [], [], [], []
     T_rmg = None
     planned = {t.name: t for t in case.plans}
+    # The review's display meshes and the section pictures are made in a second process
+    # while the guidance runs.
+    drawing = cf.ProcessPoolExecutor(1)
+    levels = sorted({t.name.split()[0] for t in case.plans})
+    display = drawing.submit(copy_for_review, case.folder, out / "phantom", levels)
     for name in case.screw_names:
         level, side = name.split()
         if name not in planned:  # no safe screw in this pedicle: a row, not a gap
@@ -279,7 +287,12 @@ def run_demo(args: argparse.Namespace) -> int:
             margin_mm=m.margin_mm,
         )
         rows.append(row)
-        sections += _sections(case, level, traj, entry, axis, m, tip_error, out / "sections")
+        text = f"placed: grade {m.grade}, margin {m.margin_mm:.2f} mm, tip {tip_error:.2f} mm off"
+        sections.append(
+            drawing.submit(
+                _sections, case.folder / f"{level}_outer.stl", traj, entry, axis, text, out
+            )
+        )
         review.append(
             {
                 "name": traj.name,
@@ -300,10 +313,10 @@ def run_demo(args: argparse.Namespace) -> int:
             }
         )
     write_screws_csv(out / "screws.csv", results, extras, TRACKED_COLUMNS)
+    sections = [path for job in sections for path in job.result()]
+    display.result()
+    drawing.shutdown()
     save_robot(_display_robot(nominal, as_built), out / "as_built_display.json")
-    from workflow.review import copy_for_review
-
-    copy_for_review(case.folder, out / "phantom", sorted({t.name.split()[0] for t in case.plans}))
     # Paths relative to the review file itself: the output folder can be moved or shared.
     review_data = {
         "format": REVIEW_DATA,
@@ -314,16 +327,18 @@ def run_demo(args: argparse.Namespace) -> int:
     }
     write_json(out / "review_data.json", review_data)
     progress("review: meshcat scenes (static HTML)")
-    from workflow.review import load_review_data, write_html
+    from workflow.review import load_review_data, write_html_views
 
     resolved = load_review_data(out / "review_data.json")
-    write_html(resolved, out / "review.html")
-    if review:  # the first screw's two views; `spine-nav review --screw` writes any other
-        for view in ("axis", "side"):
-            name = review[0]["name"]
-            write_html(
-                resolved, out / f"review_{name.replace(' ', '_')}_{view}.html", name, view=view
-            )
+    # The overview and the first screw's two views; `spine-nav review --screw` writes any other.
+    views = [(out / "review.html", None, None)]
+    if review:
+        name = review[0]["name"]
+        views += [
+            (out / f"review_{name.replace(' ', '_')}_{view}.html", name, view)
+            for view in ("axis", "side")
+        ]
+    write_html_views(resolved, views)
     seconds = time.perf_counter() - t_start
     _write_report(out, robot_info, cal_info, reg, rows, seconds, sections)
     _print_summary(robot_info, cal_info, reg, rows, out, seconds)
@@ -359,15 +374,29 @@ def _table(rows: list[dict]) -> list[str]:
     return lines
 
 
-def _sections(case, level, traj, entry, axis, m, tip_error, folder: Path) -> list[Path]:
-    """The placed screw's axial and sagittal sections over the plan, on the true cortex."""
+@functools.lru_cache(maxsize=8)
+def _true_cortex(path: Path):
+    from navigation.mesh_io import load_mesh
+
+    return load_mesh(path)
+
+
+def _sections(surface: Path, traj, entry, axis, text: str, out: Path) -> list[Path]:
+    """The placed screw's axial and sagittal sections over the plan, on the true cortex
+    (``surface``), into ``out/sections`` (run in a drawing process beside the guidance)."""
     from navigation.plan_figures import write_section_figures
 
+    folder = out / "sections"
     folder.mkdir(exist_ok=True)
     T = np.array(traj.info["vertebra_frame"]["T_ct_vertebra"])
-    text = f"placed: grade {m.grade}, margin {m.margin_mm:.2f} mm, tip {tip_error:.2f} mm off"
     return write_section_figures(
-        case.outer[level], traj, T[:3, :3].T, folder, PlanSettings().margin_mm, (entry, axis), text
+        _true_cortex(surface),
+        traj,
+        T[:3, :3].T,
+        folder,
+        PlanSettings().margin_mm,
+        (entry, axis),
+        text,
     )
 
 

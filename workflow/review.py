@@ -315,12 +315,25 @@ def write_html(
     show_robot: bool = True,
 ) -> Path:
     """Build the scene on a loopback server and write meshcat's static HTML."""
+    return write_html_views(data, [(path, screw, view)], show_bone, show_robot)[0]
+
+
+def write_html_views(
+    data: dict,
+    views: list[tuple[str | Path, str | None, str | None]],
+    show_bone: bool = True,
+    show_robot: bool = True,
+) -> list[Path]:
+    """Several static HTML files ``(path, screw, view)`` from one loopback server (starting
+    the server costs about a second)."""
     from workflow.meshcat_server import start_server
 
+    written = []
     with start_server() as server, _visualizer(server) as vis:
-        build_scene(vis, data, screw, show_bone, view, show_robot)
-        html = vis.static_html()
-    return write_text(path, html)
+        for path, screw, view in views:
+            build_scene(vis, data, screw, show_bone, view, show_robot)
+            written.append(write_text(path, vis.static_html()))
+    return written
 
 
 def serve(

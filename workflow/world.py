@@ -58,25 +58,47 @@ class PhantomCase:
     screw_names: list[str]
 
 
+def _plan_level(job: tuple[trimesh.Trimesh, str]) -> tuple[list[Trajectory], dict[str, str]]:
+    """Plans and unplannable pedicles of one level's segmented surface."""
+    surface, level = job
+    try:
+        plan = plan_vertebra_full(surface, level, keep_going=True)
+    except SpineNavError as exc:  # no frame: the whole vertebra
+        return [], {f"{level} {side}": str(exc) for side in ("left", "right")}
+    plans, unplannable = [], dict(plan.unplannable)
+    for t in plan.trajectories:
+        if t.info["warnings"]:  # no screw keeps the margin: a surgeon would not place it
+            unplannable[t.name] = t.info["warnings"][0]
+        else:
+            plans.append(t)
+    return plans, unplannable
+
+
 def _plan_phantom(folder: Path, levels: tuple[str, ...], seed: int, segmentation: float) -> None:
     """Plan every pedicle of a written phantom on its segmented surface: ``plan.json`` and
-    ``unplannable.json`` (the pedicles without a safe screw, and why)."""
-    plans, unplannable = [], {}
+    ``unplannable.json`` (the pedicles without a safe screw, and why). The segmentations are
+    drawn in level order from one seeded stream, then the levels are planned in two processes
+    (the same plans as one by one: planning is deterministic)."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+    import os
+
     rng = np.random.default_rng(seed + 7919)
-    for level in levels:
-        # Planned on the segmentation (with its error), graded later on the true cortex.
-        surface = segmented(load_mesh(folder / f"{level}_outer.stl"), rng, segmentation)
-        try:
-            plan = plan_vertebra_full(surface, level, keep_going=True)
-        except SpineNavError as exc:  # no frame: the whole vertebra
-            unplannable.update({f"{level} {side}": str(exc) for side in ("left", "right")})
-            continue
-        unplannable.update(plan.unplannable)
-        for t in plan.trajectories:
-            if t.info["warnings"]:  # no screw keeps the margin: a surgeon would not place it
-                unplannable[t.name] = t.info["warnings"][0]
-            else:
-                plans.append(t)
+    # Planned on the segmentation (with its error), graded later on the true cortex.
+    jobs = [
+        (segmented(load_mesh(folder / f"{level}_outer.stl"), rng, segmentation), level)
+        for level in levels
+    ]
+    workers = min(os.cpu_count() or 1, len(jobs), 2)
+    if workers > 1 and not mp.current_process().daemon:  # a Dask worker may not fork
+        with cf.ProcessPoolExecutor(workers) as pool:
+            results = list(pool.map(_plan_level, jobs))
+    else:
+        results = [_plan_level(job) for job in jobs]
+    plans, unplannable = [], {}
+    for level_plans, level_unplannable in results:
+        plans += level_plans
+        unplannable.update(level_unplannable)
     if plans:
         save_plan(plans, folder / "plan.json")
     write_json(folder / "unplannable.json", {"format": UNPLANNABLE, "screws": unplannable})
