@@ -164,10 +164,8 @@ def _newton(
         Target leg lengths, mm.
     T_seed_base : (N, 4, 4) ndarray
         Initial platform poses in the base frame.
-    tol : float
-        Convergence bound on the largest leg-length residual, mm.
-    max_iter : int
-        Largest number of Newton updates.
+    tol, max_iter
+        As in :func:`forward_kinematics`.
 
     Returns
     -------
