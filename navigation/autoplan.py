@@ -54,6 +54,7 @@ from navigation.corridor import (
 from navigation.margins import BreachContext, screw_margins
 from navigation.mesh_io import raycasting_scene
 from navigation.screws import Catalogue, Screw, Trajectory, load_catalogue
+from navigation.tolerances import TOL
 from navigation.vertebra_frame import OrientationError, VertebraFrame, find_frame
 
 PLANNER_VERSION = 4  # bump when plans change: cached plans are keyed by it
@@ -79,7 +80,7 @@ class PlanSettings:
         Screws to choose from (None: the shipped catalogue).
     """
 
-    margin_mm: float = 1.0
+    margin_mm: float = TOL.margin_mm
     length_fraction: float = 0.8
     catalogue: Catalogue | None = None
 

@@ -22,13 +22,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from navigation.screws import Trajectory
+from navigation.tolerances import TOL
 from robot.fk import forward_kinematics
 from robot.guide import GuideSolution, line_frame, solve_guide_pose
 from robot.kinematics import home_pose
 from robot.model import StewartRobot
 from robot.transforms import invert_transform
 
-DEFAULT_STANDOFF_MM = 20.0
+DEFAULT_STANDOFF_MM = TOL.standoff_mm
 
 
 @dataclass(frozen=True)

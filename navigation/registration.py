@@ -39,9 +39,10 @@ from common.errors import InputError, SpineNavError
 from common.files import write_json
 from navigation.formats import REGISTRATION
 from navigation.rigid import rigid_fit
+from navigation.tolerances import TOL
 
 FORMAT = REGISTRATION
-DEFAULT_FLE_MM = 0.25  # a tracked pointer on a fiducial, RMS (NDI Polaris class, DESIGN section 8)
+DEFAULT_FLE_MM = TOL.fle_mm
 COLLINEARITY_RATIO = 0.05
 DUPLICATE_MM = 0.5
 P_REFUSE = 0.001  # false-refusal probability of each statistical check on good data
@@ -199,7 +200,7 @@ def register(
     moving: dict[str, np.ndarray],
     fle_mm: float,
     targets: dict[str, np.ndarray] | None = None,
-    max_tre_mm: float = 2.0,
+    max_tre_mm: float = TOL.max_tre_mm,
     source: tuple[str, str] = ("fixed", "moving"),
 ) -> Registration:
     """Register named fiducials: fixed (ct) to moving (ref).

@@ -32,6 +32,7 @@ from navigation.registration import DEFAULT_FLE_MM
 from navigation.registration import register as register_points
 from navigation.screws import Screw, Trajectory, load_catalogue, load_plan, save_plan
 from navigation.slicer import save_markups
+from navigation.tolerances import TOL
 from navigation.tool_calibration import tube_check_error
 from navigation.vertebra_frame import find_frame
 from robot.io import load_robot
@@ -399,7 +400,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=DEFAULT_FLE_MM,
         help=f"fiducial localisation error, RMS (default {DEFAULT_FLE_MM})",
     )
-    reg.add_argument("--max-tre-mm", type=float, default=2.0, help="refuse above this TRE")
+    reg.add_argument(
+        "--max-tre-mm",
+        type=float,
+        default=TOL.max_tre_mm,
+        help=f"refuse above this predicted TRE (default {TOL.max_tre_mm:g})",
+    )
     reg.add_argument(
         "--check-point",
         action="append",
@@ -434,13 +440,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     guide.add_argument(
         "--max-tool-error-mm",
         type=float,
-        default=0.75,
+        default=TOL.max_tool_error_mm,
         help="refuse (exit 3) if the tube check disagrees with the calibration by more",
     )
     guide.add_argument(
         "--max-reference-shift-mm",
         type=float,
-        default=1.0,
+        default=TOL.max_reference_shift_mm,
         help="refuse (exit 3) if a check point moved more than this since registration",
     )
     guide.add_argument("--out", required=True, help="command JSON")

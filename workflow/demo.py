@@ -32,6 +32,7 @@ from navigation.registration import save_registration
 from navigation.screws import save_plan
 from navigation.slicer import save_markups
 from navigation.stereo import default_rig
+from navigation.tolerances import TOL
 from navigation.tracking import TrackingError, track_frame
 from phantoms.error_sources import ErrorSources, TrackerErrorModel, miscalibrated
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM, SPHERE_DIAMETER_MM
@@ -187,7 +188,7 @@ def run_demo(args: argparse.Namespace) -> int:
     sources = ErrorSources()
     tracker = TrackerErrorModel.sample(rng, sources)
     progress("registration: fiducials localised in the CT and with the tracked pointer")
-    reg = register_trial(case, T_ref_ct, sources, rng, max_tre_mm=2.0)
+    reg = register_trial(case, T_ref_ct, sources, rng, max_tre_mm=TOL.max_tre_mm)
     save_registration(reg, out / "registration.json")
     rig = default_rig()
     real_rig = miscalibrated(rig, rng, sources)
