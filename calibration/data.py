@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from calibration.tolerances import TOL
 from common.errors import InputError
 from common.files import atomic_write, parse_number, read_csv
 
@@ -193,7 +194,9 @@ def read_measurements(path: str | Path) -> BallTable:
     return BallTable(pose_ids, balls, count, spread, str(path), dropped, disagree)
 
 
-SHOT_OUTLIER_SIGMAS = 6.0  # a shot this many repeatability sigmas (3D) from its ball's median
+SHOT_OUTLIER_SIGMAS = (
+    TOL.shot_outlier_sigmas
+)  # a shot this many repeatability sigmas (3D) from its ball's median
 
 
 def repeatability(shots: dict[tuple[int, int], list[list[float]]]) -> float:

@@ -19,11 +19,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from calibration.tolerances import TOL
 from common.errors import SpineNavError
 from robot.transforms import rotation_angle
 
-MAX_RESIDUAL_MM = 1.0
-MAX_NOISE_RATIO = 100.0
+MAX_RESIDUAL_MM = TOL.max_residual_mm
+MAX_NOISE_RATIO = TOL.max_noise_ratio
 
 
 class CalibrationFitError(SpineNavError):

@@ -20,12 +20,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calibration.tolerances import TOL
 from robot.model import N_ACTUATOR_SCALES, N_PARAMETERS, parameter_names
 
 ROTATION_LENGTH_MM = 50.0
 ANGLE_SCALE_RAD = 0.01
 ACTUATOR_SCALE = 1e-3
-RANK_TOLERANCE = 1e-8
+RANK_TOLERANCE = TOL.rank
 EXPECTED_RANK_48 = 36  # relative measurements (DESIGN section 5)
 EXPECTED_RANK_EXTENDED = EXPECTED_RANK_48 + 6  # the actuator scales are all identifiable
 

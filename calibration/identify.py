@@ -38,10 +38,11 @@ from calibration.error_model import (
 )
 from calibration.identifiability import analyse, expected_rank, parameter_scales, row_weights
 from calibration.pso import particle_swarm
+from calibration.tolerances import TOL
 from common.errors import InputError
 from robot.model import StewartRobot
 
-LM_TOLERANCE = 1e-8  # relative step and cost change: far below the noise
+LM_TOLERANCE = TOL.lm  # relative step and cost change: far below the noise
 PSO_BOUND_SCALED = 3.0  # +/- 3 mm, +/- 0.03 rad, +/- 0.3 % per parameter
 
 

@@ -24,12 +24,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calibration.data import BallTable, PoseTable
+from calibration.tolerances import TOL
 from common.errors import InputError
 from robot.limits import limit_state
 from robot.model import StewartRobot
 from robot.transforms import invert_transform, make_transform, pose_to_matrix
 
-SEAT_TOLERANCE_MM = 0.25
+SEAT_TOLERANCE_MM = TOL.seat_mm
 
 
 def fixture_frame(balls: np.ndarray) -> np.ndarray:

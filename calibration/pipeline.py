@@ -28,6 +28,7 @@ from calibration.fit_check import CalibrationFitError, check_fit, likely_cause
 from calibration.identifiability import Identifiability, analyse, gauge_report
 from calibration.identify import CalibrationData, Identification, identify_lm, identify_pso
 from calibration.measurement import MeasuredMotions, measured_motions
+from calibration.tolerances import TOL
 from calibration.uncertainty import propagate
 from calibration.validation import kfold_indices, model_errors, noise_floor, tool_tip_fixture
 from robot.errors import ForwardKinematicsError
@@ -35,7 +36,7 @@ from robot.learned_seed import workspace_samples
 from robot.model import GuideTube, StewartRobot
 from robot.transforms import invert_transform, pose_to_matrix
 
-EXTENDED_GAIN_REQUIRED = 0.05  # the extended model must cut held-out tip RMS by 5 %
+EXTENDED_GAIN_REQUIRED = TOL.extended_gain  # the extended model must cut held-out tip RMS by 5 %
 UNCERTAINTY_WORKSPACE_POSES = 100  # workspace poses of the tool-point uncertainty map
 
 

@@ -22,13 +22,14 @@ from common.errors import InputError
 from robot.errors import ForwardKinematicsError
 from robot.learned_seed import seed_network
 from robot.model import KinematicParameters, StewartRobot
+from robot.tolerances import TOL
 from robot.transforms import as_transforms, invert_transform, make_transform, matrix_to_pose
 
 SEEDS = ("learned", "home")
-FK_TOLERANCE_MM = 1e-10
-FK_MAX_ITERATIONS = 30
+FK_TOLERANCE_MM = TOL.fk_mm
+FK_MAX_ITERATIONS = TOL.fk_iterations
 # A Newton result further than this from home is another assembly mode, not our robot's pose.
-ASSEMBLY_MODE_MAX_ANGLE = np.deg2rad(75.0)
+ASSEMBLY_MODE_MAX_ANGLE = np.deg2rad(TOL.assembly_mode_deg)
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,7 @@ from common.files import read_json, write_json
 from robot.errors import ForwardKinematicsError
 from robot.formats import STEWART_ROBOT
 from robot.model import GuideTube, KinematicParameters, Limits, StewartRobot
+from robot.tolerances import TOL
 
 FORMAT = STEWART_ROBOT
 DEFAULT_GUIDE_TIP_MM = (0.0, 0.0, 80.0)
@@ -114,7 +115,9 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot") -> StewartRobot
     return robot
 
 
-MIN_BALL_SPACING_MM = 10.0  # closer balls give a fixture frame the tracker's noise tilts
+MIN_BALL_SPACING_MM = (
+    TOL.ball_spacing_mm
+)  # closer balls give a fixture frame the tracker's noise tilts
 
 
 def _check_balls(balls: np.ndarray, source: str) -> None:

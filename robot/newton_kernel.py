@@ -15,7 +15,9 @@ import math
 import numba
 import numpy as np
 
-SINGULAR_PIVOT = 1e-12
+from robot.tolerances import TOL
+
+SINGULAR_PIVOT = TOL.singular_pivot
 
 
 @numba.njit(cache=True)
