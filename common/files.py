@@ -134,3 +134,21 @@ def parse_number(text: str, path: str | Path, line: int, column: str) -> float:
     if not np.isfinite(value):
         raise InputError(f"{path}:{line}", column, "a finite number", repr(text))
     return value
+
+
+def numbers(value: Any, shape: tuple[int, ...], source: str, field: str) -> np.ndarray:
+    """A finite float array of the given shape, or an InputError naming the source and field
+    (the one check of numeric fields, for files and for the model's own dataclasses)."""
+    expected = "a number" if shape == () else f"an array of shape {list(shape)} of numbers"
+    try:
+        array = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        text = repr(value)
+        raise InputError(
+            source, field, expected, text if len(text) <= 40 else text[:37] + "..."
+        ) from None
+    if array.shape != shape:
+        raise InputError(source, field, expected, f"shape {list(array.shape)}")
+    if not np.all(np.isfinite(array)):
+        raise InputError(source, field, expected + " (finite)", "NaN or inf")
+    return array

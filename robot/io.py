@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from common.errors import InputError
-from common.files import read_json, write_json
+from common.files import numbers, read_json, write_json
 from robot.errors import ForwardKinematicsError
 from robot.formats import STEWART_ROBOT
 from robot.model import GuideTube, KinematicParameters, Limits, StewartRobot
@@ -37,20 +37,6 @@ def _get(data: dict, key: str, source: str, prefix: str = "") -> Any:
     if not isinstance(data, dict) or key not in data:
         raise InputError(source, f"{prefix}{key}", "a value (the key is missing)")
     return data[key]
-
-
-def _numbers(value: Any, shape: tuple[int, ...], source: str, field: str) -> np.ndarray:
-    """A finite float array of the given shape, or an InputError naming the field."""
-    expected = "a number" if shape == () else f"an array of shape {list(shape)} of numbers"
-    try:
-        array = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(source, field, expected, _short(value)) from None
-    if array.shape != shape:
-        raise InputError(source, field, expected, f"shape {list(array.shape)}")
-    if not np.all(np.isfinite(array)):
-        raise InputError(source, field, expected + " (finite)", "NaN or inf")
-    return array
 
 
 def _short(value: Any) -> str:
@@ -71,32 +57,30 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot") -> StewartRobot
     name = data.get("name", "")
     if not isinstance(name, str):
         raise InputError(source, "name", "a string", _short(name))
-    base = _numbers(_get(data, "base_joints_mm", source), (6, 3), source, "base_joints_mm")
-    platform = _numbers(
+    base = numbers(_get(data, "base_joints_mm", source), (6, 3), source, "base_joints_mm")
+    platform = numbers(
         _get(data, "platform_joints_mm", source), (6, 3), source, "platform_joints_mm"
     )
-    l0 = _numbers(
-        _get(data, "leg_length_at_zero_mm", source), (6,), source, "leg_length_at_zero_mm"
-    )
+    l0 = numbers(_get(data, "leg_length_at_zero_mm", source), (6,), source, "leg_length_at_zero_mm")
     if np.any(l0 <= 0):
         raise InputError(source, "leg_length_at_zero_mm", "positive lengths", str(l0.tolist()))
-    stroke = _numbers(_get(data, "stroke_mm", source), (2,), source, "stroke_mm")
+    stroke = numbers(_get(data, "stroke_mm", source), (2,), source, "stroke_mm")
     if not stroke[0] < 0.0 < stroke[1]:
         raise InputError(source, "stroke_mm", "[min, max] with min < 0 < max", str(stroke))
     fixture = _get(data, "fixture", source)
     mount = _get(fixture, "platform_in_fixture", source, "fixture.")
     prefix = "fixture.platform_in_fixture."
-    euler_deg = _numbers(
+    euler_deg = numbers(
         _get(mount, "euler_zyx_deg", source, prefix), (3,), source, prefix + "euler_zyx_deg"
     )
-    offset = _numbers(_get(mount, "offset_mm", source, prefix), (3,), source, prefix + "offset_mm")
+    offset = numbers(_get(mount, "offset_mm", source, prefix), (3,), source, prefix + "offset_mm")
     raw_balls = _get(fixture, "balls_mm", source, "fixture.")
     count = len(raw_balls) if isinstance(raw_balls, list) and len(raw_balls) >= 3 else 3
-    balls = _numbers(raw_balls, (count, 3), source, "fixture.balls_mm")
+    balls = numbers(raw_balls, (count, 3), source, "fixture.balls_mm")
     _check_balls(balls, source)
     limits = _limits(data.get("limits", {}), stroke, source)
     guide = _guide(data.get("guide_tube", {}), source)
-    scale = _numbers(data.get("actuator_scale", [0.0] * 6), (6,), source, "actuator_scale")
+    scale = numbers(data.get("actuator_scale", [0.0] * 6), (6,), source, "actuator_scale")
     if np.any(np.abs(scale) >= 0.5):
         raise InputError(
             source, "actuator_scale", "6 scale errors with |s| < 0.5", str(scale.tolist())
@@ -150,12 +134,12 @@ def _limits(block: Any, stroke: np.ndarray, source: str) -> Limits:
         ("base_cone_deg", "base_cone", np.rad2deg(defaults.base_cone)),
         ("platform_cone_deg", "platform_cone", np.rad2deg(defaults.platform_cone)),
     ):
-        deg = float(_numbers(block.get(key, default), (), source, f"limits.{key}"))
+        deg = float(numbers(block.get(key, default), (), source, f"limits.{key}"))
         if not 0.0 < deg < 90.0:
             raise InputError(source, f"limits.{key}", "an angle in (0, 90) deg", str(deg))
         values[attr] = float(np.deg2rad(deg))
     cond = float(
-        _numbers(
+        numbers(
             block.get("condition_number_max", defaults.condition_max),
             (),
             source,
@@ -170,16 +154,16 @@ def _limits(block: Any, stroke: np.ndarray, source: str) -> Limits:
 def _guide(block: Any, source: str) -> GuideTube:
     if not isinstance(block, dict):
         raise InputError(source, "guide_tube", "an object", _short(block))
-    tip = _numbers(block.get("tip_mm", DEFAULT_GUIDE_TIP_MM), (3,), source, "guide_tube.tip_mm")
-    axis = _numbers(block.get("axis", (0.0, 0.0, 1.0)), (3,), source, "guide_tube.axis")
+    tip = numbers(block.get("tip_mm", DEFAULT_GUIDE_TIP_MM), (3,), source, "guide_tube.tip_mm")
+    axis = numbers(block.get("axis", (0.0, 0.0, 1.0)), (3,), source, "guide_tube.axis")
     if np.linalg.norm(axis) < 1e-9:
         raise InputError(source, "guide_tube.axis", "a non-zero direction", str(axis.tolist()))
-    diameter = float(_numbers(block.get("diameter_mm", 6.5), (), source, "guide_tube.diameter_mm"))
+    diameter = float(numbers(block.get("diameter_mm", 6.5), (), source, "guide_tube.diameter_mm"))
     if diameter <= 0:
         raise InputError(source, "guide_tube.diameter_mm", "a positive diameter", str(diameter))
     x_axis = None
     if "x_axis" in block:
-        x_axis = _numbers(block["x_axis"], (3,), source, "guide_tube.x_axis")
+        x_axis = numbers(block["x_axis"], (3,), source, "guide_tube.x_axis")
         if np.linalg.norm(np.cross(x_axis, axis)) < 1e-6 * np.linalg.norm(axis):
             raise InputError(
                 source,

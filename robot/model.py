@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from common.files import numbers
 from common.geometry import perpendicular_basis
 from robot.transforms import euler_to_matrix, make_transform
 
@@ -60,11 +61,8 @@ def actuator_scale(i: int, start: int = N_PARAMETERS) -> int:
 
 
 def _frozen_array(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
-    array = np.array(value, dtype=float)
-    if array.shape != shape:
-        raise ValueError(f"{name}: expected shape {shape}, got {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"{name}: expected finite numbers, got NaN or inf")
+    """A read-only finite array of ``shape``; an InputError (a ValueError) naming ``name``."""
+    array = numbers(value, shape, "robot model", name)
     array.setflags(write=False)
     return array
 
