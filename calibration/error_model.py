@@ -30,7 +30,7 @@ from scipy.spatial.transform import Rotation
 
 from robot.errors import ForwardKinematicsError
 from robot.fk import forward_kinematics
-from robot.kinematics import home_pose, inverse_kinematics
+from robot.kinematics import home_pose, inverse_kinematics, leg_units
 from robot.model import (
     N_ACTUATOR_SCALES,
     N_LEG_PARAMETERS,
@@ -189,12 +189,8 @@ def _twists(robot: StewartRobot, T_base: np.ndarray, q: np.ndarray, extended: bo
     (K, 6, P_kin) ndarray
         P_kin = N_LEG_PARAMETERS (42), or 48 with the actuator scales.
     """
-    p = robot.params
     R, t = T_base[:, :3, :3], T_base[:, :3, 3]
-    Rp = np.einsum("nij,kj->nki", R, p.platform_joints)
-    legs = Rp + t[:, None, :] - p.base_joints
-    u = legs / np.linalg.norm(legs, axis=2, keepdims=True)
-    Jx = np.concatenate([u, np.cross(Rp, u)], axis=2)  # (K, 6, 6)
+    u, Jx = leg_units(robot.params, T_base)  # (K, 6, 3), (K, 6, 6)
     n_kin = N_LEG_PARAMETERS + (N_SCALE if extended else 0)
     dfdtheta = np.zeros((len(T_base), 6, n_kin))
     for i in range(N_LEGS):

@@ -22,6 +22,7 @@ __all__ = [
     "ik_jacobian",
     "inverse_kinematics",
     "leg_lengths",
+    "leg_units",
     "leg_vectors",
 ]
 
@@ -48,6 +49,18 @@ def leg_lengths(params: KinematicParameters, T_base_platform: np.ndarray) -> np.
     return np.linalg.norm(leg_vectors(params, T_base_platform), axis=2)
 
 
+def leg_units(
+    params: KinematicParameters, T_base_platform: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Unit leg vectors ``u_i`` (N, 6, 3) and the leg-length Jacobian (N, 6, 6) of
+    :func:`ik_jacobian` (the calibration's error model needs both)."""
+    R = T_base_platform[:, :3, :3]
+    Rp = np.einsum("nij,kj->nki", R, params.platform_joints)
+    legs = Rp + T_base_platform[:, None, :3, 3] - params.base_joints
+    u = legs / np.linalg.norm(legs, axis=2, keepdims=True)
+    return u, np.concatenate([u, np.cross(Rp, u)], axis=2)
+
+
 def ik_jacobian(params: KinematicParameters, T_base_platform: np.ndarray) -> np.ndarray:
     """Analytic Jacobian of the leg lengths against the platform twist, (N, 6, 6).
 
@@ -55,11 +68,7 @@ def ik_jacobian(params: KinematicParameters, T_base_platform: np.ndarray) -> np.
     the angular velocity (rad), both in the base frame: row i is ``[u_i, (R p_i) x u_i]``,
     ``u_i`` the unit leg vector.
     """
-    R = T_base_platform[:, :3, :3]
-    Rp = np.einsum("nij,kj->nki", R, params.platform_joints)
-    legs = Rp + T_base_platform[:, None, :3, 3] - params.base_joints
-    u = legs / np.linalg.norm(legs, axis=2, keepdims=True)
-    return np.concatenate([u, np.cross(Rp, u)], axis=2)
+    return leg_units(params, T_base_platform)[1]
 
 
 def inverse_kinematics(robot: StewartRobot, T_home_platform: np.ndarray) -> np.ndarray:
