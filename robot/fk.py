@@ -200,11 +200,7 @@ def _newton(
 
 
 def _solve_from(
-    robot: StewartRobot,
-    q: np.ndarray,
-    T_seed_home: np.ndarray,
-    tol: float = FK_TOLERANCE_MM,
-    max_iter: int = FK_MAX_ITERATIONS,
+    robot: StewartRobot, q: np.ndarray, T_seed_home: np.ndarray, tol: float, max_iter: int
 ) -> FKResult:
     """FK from explicit seeds (relative to home), (N, 6) ``q``: a pose that is not a solution,
     or a solution in another assembly mode (more than 75 deg from home, or the platform

@@ -15,7 +15,7 @@ from common.files import write_json
 from phantoms.error_sources import ErrorSources
 from workflow.cli.registry import add_command
 from workflow.evaluation import ARMS, STATUSES, summarise, write_screws_csv
-from workflow.study import check_address, prepare_world, progress_bar, study_engine
+from workflow.study import progress_bar, study_engine, world_for
 from workflow.study_report import write_report
 
 
@@ -48,14 +48,12 @@ def run_study(
     if workers is not None and workers < 1:
         raise InputError("--workers", "workers", "at least 1", str(workers))
     _check_out(out, overwrite)
-    if scheduler is not None:
-        check_address(scheduler)
     if not out.parent.is_dir():
         raise InputError(str(out), "--out", "a folder whose parent exists", str(out.parent))
     say = progress or (lambda m: print(m, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
     with study_engine(scheduler, workers, trials) as engine:
-        prepare_world(seed, phantoms, say)
+        world_for(seed, phantoms, say)  # built here once, before the workers load it
         update, close = progress_bar(trials)
 
         def tick(done: int, total: int) -> None:

@@ -14,6 +14,7 @@ import argparse
 import concurrent.futures as cf
 import functools
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -198,7 +199,7 @@ def run_demo(args: argparse.Namespace) -> int:
         @ invert_transform(T_ref_ct)
     )
     progress(f"guidance: {len(case.plans)} trajectories, tracked from rendered stereo images")
-    rows, review, sections, results, extras = [], [], [], [], []
+    review, sections, results, extras = [], [], [], []
     T_rmg = None
     planned = {t.name: t for t in case.plans}
     # The review's display meshes and the section pictures are made in a second process
@@ -207,16 +208,12 @@ def run_demo(args: argparse.Namespace) -> int:
     levels = sorted({t.name.split()[0] for t in case.plans})
     display = drawing.submit(copy_for_review, case.folder, out / "phantom", levels)
     for name in case.screw_names:
-        level, side = name.split()
+        level = name.split()[0]
         if name not in planned:  # no safe screw in this pedicle: a row, not a gap
             results.append(
                 ScrewResult.not_placed("corrected", 0, name, "unplannable", case.unplannable[name])
             )
             extras.append({})
-            rows.append(
-                {"trajectory": name, "level": level, "side": side}
-                | {"status": "unplannable", "reason": case.unplannable[name]}
-            )
             continue
         traj = planned[name]
         offset = np.concatenate([rng.normal(0, 8.0, 3), np.deg2rad(rng.normal(0, 6.0, 3))])
@@ -226,7 +223,6 @@ def run_demo(args: argparse.Namespace) -> int:
         if T_rmg is None:  # pointer pivot and guide-tube calibration, once, through the tracker
             T_rmg = calibrate_tube(scene, tracker, sources, rng)
             write_tool(out / "tool.json", T_rmg, {"source": "simulated tube calibration"})
-        row = {"trajectory": traj.name, "level": level, "side": side}
         alignment = {}
 
         def measure(q, seen, scene=scene, alignment=alignment, traj=traj, T_rmg=T_rmg) -> None:
@@ -260,8 +256,6 @@ def run_demo(args: argparse.Namespace) -> int:
         except SpineNavError as exc:
             results.append(refused_row("corrected", 0, traj.name, exc, tre_tip))
             extras.append({})
-            row.update(status=results[-1].status, reason=results[-1].reason)
-            rows.append(row)
             continue
         results.append(placed_row("corrected", 0, traj, placement, tre_tip))
         first, final, m = alignment["first"], alignment["final"], placement.margins
@@ -274,20 +268,6 @@ def run_demo(args: argparse.Namespace) -> int:
             }
         )
         entry, axis, tip_error = placement.entry_ct, placement.axis_ct, placement.tip_error_mm
-        row.update(
-            status="placed",
-            screw=traj.screw.name,
-            tracked_entry_error_before_mm=first.entry_error_mm,
-            tracked_angle_error_before_deg=first.angle_error_deg,
-            tracked_entry_error_after_mm=final.entry_error_mm,
-            entry_error_mm=placement.entry_error_mm,
-            tip_error_mm=tip_error,
-            angle_error_deg=placement.angle_error_deg,
-            breach_mm=m.breach_mm,
-            grade=m.grade,
-            margin_mm=m.margin_mm,
-        )
-        rows.append(row)
         text = f"placed: grade {m.grade}, margin {m.margin_mm:.2f} mm, tip {tip_error:.2f} mm off"
         sections.append(
             drawing.submit(
@@ -314,6 +294,11 @@ def run_demo(args: argparse.Namespace) -> int:
             }
         )
     write_screws_csv(out / "screws.csv", results, extras, TRACKED_COLUMNS)
+    # The report's and the summary's rows: the screws.csv rows as dicts.
+    rows = [
+        {"trajectory": f"{r.level} {r.side}", **asdict(r), **x}
+        for r, x in zip(results, extras, strict=True)
+    ]
     sections = [path for job in sections for path in job.result()]
     display.result()
     drawing.shutdown()

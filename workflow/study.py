@@ -38,20 +38,21 @@ def trial_seed(seed: int, trial: int) -> int:
     return seed * 10_000 + trial
 
 
-def world_for(seed: int, phantoms: int) -> dict:
-    """The nominal robot, phantom cases and calibration poses, loaded once per process."""
+def world_for(seed: int, phantoms: int, say: Callable[[str], None] | None = None) -> dict:
+    """The nominal robot, phantom cases and calibration poses, built (or read from the disk
+    cache) once per process; ``say`` reports the steps."""
     from robot.default import default_robot
     from workflow.world import calibration_poses, phantom_case
 
     key = (seed, phantoms)
     if key not in _WORLD:
+        say = say or (lambda m: None)
         nominal = default_robot()
+        say("preparing phantoms and plans (cached after the first run)")
+        cases = [phantom_case(seed * 100 + k, progress=say) for k in range(phantoms)]
+        say("preparing observability-optimal calibration poses (cached)")
         _WORLD.clear()
-        _WORLD[key] = {
-            "nominal": nominal,
-            "cases": [phantom_case(seed * 100 + k) for k in range(phantoms)],
-            "poses": calibration_poses(nominal),
-        }
+        _WORLD[key] = {"nominal": nominal, "cases": cases, "poses": calibration_poses(nominal)}
     return _WORLD[key]
 
 
@@ -71,18 +72,6 @@ def run_one_trial(seed: int, phantoms: int, trial: int) -> list[ScrewResult]:
         except SpineNavError as exc:
             return refused_trial(trial, case, f"calibration: {' '.join(str(exc).split())[:150]}")
     return run_trial(trial, w["nominal"], case, robot, seed=trial_seed(seed, trial))
-
-
-def prepare_world(seed: int, phantoms: int, say: Callable[[str], None]) -> None:
-    """Build (or find in the cache) what the workers load, before they start."""
-    from robot.default import default_robot
-    from workflow.world import calibration_poses, phantom_case
-
-    say("preparing phantoms and plans (cached after the first run)")
-    for k in range(phantoms):
-        phantom_case(seed * 100 + k, progress=say)
-    say("preparing observability-optimal calibration poses (cached)")
-    calibration_poses(default_robot())
 
 
 def check_address(address: str) -> str:
