@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import print_table
-from calibration.data import read_measurements, read_poses, write_measurements, write_poses
 from calibration.error_model import motion_model, predicted_fixture_motion
+from calibration.formats import read_measurements, read_poses, write_measurements, write_poses
 from calibration.identify import identify_lm, identify_pso
 from calibration.pipeline import build_data
 from calibration.poses import optimal_poses, paper_poses

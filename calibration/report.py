@@ -116,7 +116,7 @@ def write_calibrated_robot(
     """Write the calibrated ``stewart-robot/1`` file with its ``calibration`` block (and the
     Markdown report when ``report_dir`` is given); returns the block."""
     from common.files import write_json
-    from robot.io import robot_to_dict
+    from robot.formats import robot_to_dict
 
     block = calibration_block(outcome, sha256, inputs)
     data = robot_to_dict(outcome.robot)

@@ -8,6 +8,9 @@ errors (limits, FK) are in :mod:`robot.errors`.
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+
 
 class SpineNavError(Exception):
     """Base class of every error the product raises deliberately."""
@@ -42,3 +45,24 @@ class InputError(SpineNavError, ValueError):
 class SafetyCheckError(SpineNavError):
     """A safety check refuses the motion (exit 3): the reference array moved since
     registration, or an input records a failed check."""
+
+
+@contextmanager
+def reported_as(
+    source: str, names: Mapping[str, str] | None = None, prefix: str = ""
+) -> Iterator[None]:
+    """Report an in-memory object's own checks in the terms of the file it is read from.
+
+    The model's dataclasses check their values once (``robot.model``, ``navigation.screws``)
+    and raise an :class:`InputError` naming their own field; a reader builds them inside this
+    block, which raises the error again naming the file (``source``) and the file's field
+    (``prefix`` + ``names[field]``, or the field as it is). Errors that already name
+    ``source`` pass through unchanged.
+    """
+    try:
+        yield
+    except InputError as exc:
+        if exc.source == str(source):
+            raise
+        field = prefix + (names or {}).get(exc.field, exc.field)
+        raise InputError(source, field, exc.expected, exc.got) from None

@@ -65,3 +65,7 @@ def markdown_table() -> list[str]:
             f"{f'`{f.writer}`' if f.writer else '-'} | {f.holds} |"
         )
     return rows
+
+
+if __name__ == "__main__":  # python -m common.formats: the table for the README
+    print("\n".join(markdown_table()))

@@ -51,9 +51,10 @@ from navigation.corridor import (
     fan_angles,
     pedicle_path,
 )
+from navigation.formats.catalogue import load_catalogue
 from navigation.margins import BreachContext, screw_margins
 from navigation.mesh_io import raycasting_scene
-from navigation.screws import Catalogue, Screw, Trajectory, load_catalogue
+from navigation.screws import Catalogue, Screw, Trajectory
 from navigation.tolerances import TOL
 from navigation.vertebra_frame import OrientationError, VertebraFrame, find_frame
 

@@ -31,17 +31,13 @@ accuracy a surgeon needs to see before trusting it.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from common.errors import InputError, SpineNavError
-from common.files import write_json
-from navigation.formats import REGISTRATION
 from navigation.rigid import rigid_fit
 from navigation.tolerances import TOL
 
-FORMAT = REGISTRATION
 DEFAULT_FLE_MM = TOL.fle_mm
 COLLINEARITY_RATIO = 0.05
 DUPLICATE_MM = 0.5
@@ -147,28 +143,6 @@ class Registration:
     warnings: list[str] = field(default_factory=list)
     fre_bound_mm: float = float("nan")
     planarity_mm: float = float("nan")
-
-    def to_dict(self) -> dict:
-        return {
-            "format": FORMAT,
-            "T_moving_fixed": self.T_moving_fixed.tolist(),
-            "fre_mm": self.fre_mm,
-            "fle_mm": self.fle_mm,
-            "fre_bound_mm": self.fre_bound_mm,
-            "planarity_mm": self.planarity_mm,
-            "excluded": list(self.outliers),
-            "fiducials": [
-                {
-                    "name": n,
-                    "residual_mm": float(r),
-                    "leave_one_out_mm": float(e),
-                    "excluded": n in self.outliers,
-                }
-                for n, r, e in zip(self.names, self.residuals_mm, self.loo_errors_mm, strict=True)
-            ],
-            "targets": [{"name": n, "predicted_tre_mm": t} for n, t in self.targets.items()],
-            "warnings": self.warnings,
-        }
 
 
 def _check_points(points: np.ndarray, source: str) -> None:
@@ -336,10 +310,6 @@ def _leave_one_out(a: np.ndarray, b: np.ndarray, fle_mm: float):
         expected2 = predicted_tre(a[keep], a[k][None], fle_mm)[0] ** 2 + fle_mm**2
         bound[k] = np.sqrt(expected2 / 3.0 * q)
     return fit, loo, bound
-
-
-def save_registration(reg: Registration, path: str | Path) -> Path:
-    return write_json(path, reg.to_dict())
 
 
 def refine_with_surface(

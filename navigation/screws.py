@@ -1,4 +1,4 @@
-"""Screws, the screw catalogue and the product's plan file (``screw-plan/1``).
+"""Screws, the screw catalogue and planned trajectories.
 
 A trajectory is an entry point and a target point in ``ct`` (mm) plus a screw. The catalogue
 the planner chooses from is data, ``screw-catalogue/1`` JSON (``diameters_mm``,
@@ -6,23 +6,19 @@ the planner chooses from is data, ``screw-catalogue/1`` JSON (``diameters_mm``,
 diameters in 0.5 mm steps and 25-60 mm lengths in 5 mm steps, like common thoracolumbar
 pedicle-screw sets (porcine lumbar screws are 4.0-5.0 mm x 30 mm, human lumbar 6.0-7.5 mm x
 40-55 mm); ``spine-nav plan --catalogue FILE`` replaces it. A screw in a plan file needs only a
-plausible size (2-12 mm x 10-120 mm): a plan made with another catalogue still reads.
+plausible size (2-12 mm x 10-120 mm): a plan made with another catalogue still reads. The
+files are read and written in :mod:`navigation.formats.plan` and
+:mod:`navigation.formats.catalogue`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from importlib import resources
-from pathlib import Path
 
 import numpy as np
 
 from common.errors import InputError
-from common.files import read_json, write_json
-from navigation.formats import SCREW_CATALOGUE, SCREW_PLAN
 
-PLAN_FORMAT = SCREW_PLAN
-CATALOGUE_FORMAT = SCREW_CATALOGUE
 DIAMETER_RANGE_MM = (2.0, 12.0)
 LENGTH_RANGE_MM = (10.0, 120.0)
 
@@ -53,6 +49,24 @@ class Catalogue:
     lengths_mm: tuple[float, ...]
     name: str = ""
 
+    def __post_init__(self) -> None:
+        for key, (lo, hi) in (("diameters_mm", DIAMETER_RANGE_MM), ("lengths_mm", LENGTH_RANGE_MM)):
+            values = getattr(self, key)
+            ok = isinstance(values, list | tuple) and len(values) > 0
+            ok = ok and all(isinstance(v, int | float) and not isinstance(v, bool) for v in values)
+            if (
+                not ok
+                or not all(lo <= v <= hi for v in values)
+                or sorted(set(values)) != list(values)
+            ):
+                raise InputError(
+                    "screw catalogue",
+                    key,
+                    f"an ascending list of sizes from {lo:g} to {hi:g} mm",
+                    repr(values)[:60],
+                )
+            object.__setattr__(self, key, tuple(float(v) for v in values))
+
     def largest_diameter(self, limit_mm: float) -> float | None:
         """The largest diameter not above ``limit_mm``, or None."""
         fitting = [d for d in self.diameters_mm if d <= limit_mm + 1e-9]
@@ -65,32 +79,6 @@ class Catalogue:
 
     def nearest_length(self, length_mm: float) -> float:
         return min(self.lengths_mm, key=lambda n: abs(n - length_mm))
-
-
-def load_catalogue(path: str | Path | None = None) -> Catalogue:
-    """Read a ``screw-catalogue/1`` file (the shipped catalogue without a path).
-
-    Raises
-    ------
-    InputError
-        Unknown format, or sizes that are not ascending, positive and plausible.
-    """
-    if path is None:
-        path = resources.files("navigation") / "data" / "screw-catalogue.json"
-    data = read_json(path, (CATALOGUE_FORMAT,))
-    out = {}
-    for key, (lo, hi) in (("diameters_mm", DIAMETER_RANGE_MM), ("lengths_mm", LENGTH_RANGE_MM)):
-        values = data.get(key)
-        ok = isinstance(values, list) and values and all(isinstance(v, int | float) for v in values)
-        if not ok or not all(lo <= v <= hi for v in values) or sorted(set(values)) != values:
-            raise InputError(
-                str(path),
-                key,
-                f"an ascending list of sizes from {lo:g} to {hi:g} mm",
-                repr(values)[:60],
-            )
-        out[key] = tuple(float(v) for v in values)
-    return Catalogue(out["diameters_mm"], out["lengths_mm"], str(data.get("name", "")))
 
 
 @dataclass(frozen=True)
@@ -138,66 +126,3 @@ class Trajectory:
     def tip_ct(self) -> np.ndarray:
         """Where the screw tip ends: the entry plus the screw length along the direction."""
         return self.entry_ct + self.screw.length_mm * self.direction
-
-
-def plan_to_dict(trajectories: list[Trajectory], mesh: str = "") -> dict:
-    """The ``screw-plan/1`` JSON object."""
-    return {
-        "format": PLAN_FORMAT,
-        "frame": "ct (LPS, mm)",
-        "mesh": mesh,
-        "trajectories": [
-            {
-                "name": t.name,
-                "entry_mm": t.entry_ct.tolist(),
-                "target_mm": t.target_ct.tolist(),
-                "screw": {"diameter_mm": t.screw.diameter_mm, "length_mm": t.screw.length_mm},
-                "info": t.info,
-            }
-            for t in trajectories
-        ],
-    }
-
-
-def save_plan(trajectories: list[Trajectory], path: str | Path, mesh: str = "") -> Path:
-    """Write a ``screw-plan/1`` file atomically."""
-    return write_json(path, plan_to_dict(trajectories, mesh))
-
-
-def load_plan(path: str | Path) -> list[Trajectory]:
-    """Read a ``screw-plan/1`` file.
-
-    Raises
-    ------
-    InputError
-        Unknown format or a malformed trajectory (named by its index).
-    """
-    data = read_json(path, (PLAN_FORMAT,))
-    items = data.get("trajectories")
-    if not isinstance(items, list) or not items:
-        raise InputError(str(path), "trajectories", "a non-empty list", repr(items)[:40])
-    out = []
-    for k, item in enumerate(items):
-        try:
-            screw = item["screw"]
-            out.append(
-                Trajectory(
-                    str(item.get("name", f"screw {k + 1}")),
-                    item["entry_mm"],
-                    item["target_mm"],
-                    Screw(float(screw["diameter_mm"]), float(screw["length_mm"])),
-                    dict(item.get("info", {})),
-                )
-            )
-        except InputError as exc:
-            raise InputError(
-                str(path), f"trajectories[{k}].{exc.field}", exc.expected, exc.got
-            ) from None
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(
-                str(path),
-                f"trajectories[{k}]",
-                "entry_mm, target_mm and screw {diameter_mm, length_mm}",
-                type(exc).__name__,
-            ) from None
-    return out

@@ -9,17 +9,11 @@ pose ``T_camera_tracker``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import cv2
 import numpy as np
 
-from common.errors import InputError
-from common.files import read_json, write_json
-from navigation.formats import STEREO_CAMERA
 from robot.transforms import invert_transform, make_transform
-
-FORMAT = STEREO_CAMERA
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,42 +91,3 @@ def default_rig(
         T_tracker_camera = make_transform(R_tracker_camera, [sign * 0.5 * baseline_mm, 0, 0])
         cams.append(Camera(K, dist, (1280, 1024), invert_transform(T_tracker_camera)))
     return StereoRig(cams[0], cams[1])
-
-
-def rig_to_dict(rig: StereoRig) -> dict:
-    """The ``stereo-camera/1`` JSON object."""
-
-    def cam(c: Camera) -> dict:
-        return {
-            "K": c.K.tolist(),
-            "distortion": c.dist.tolist(),
-            "size_px": list(c.size),
-            "T_camera_tracker": c.T_camera_tracker.tolist(),
-        }
-
-    return {"format": FORMAT, "left": cam(rig.left), "right": cam(rig.right)}
-
-
-def save_rig(rig: StereoRig, path: str | Path) -> Path:
-    return write_json(path, rig_to_dict(rig))
-
-
-def load_rig(path: str | Path) -> StereoRig:
-    """Read a ``stereo-camera/1`` file."""
-    data = read_json(path, (FORMAT,))
-
-    def cam(block: dict, name: str) -> Camera:
-        try:
-            K = np.array(block["K"], dtype=float)
-            dist = np.array(block["distortion"], dtype=float)
-            size = tuple(int(v) for v in block["size_px"])
-            T = np.array(block["T_camera_tracker"], dtype=float)
-        except (KeyError, TypeError, ValueError):
-            raise InputError(
-                str(path), name, "K, distortion, size_px, T_camera_tracker", "missing or malformed"
-            ) from None
-        if K.shape != (3, 3) or dist.shape != (5,) or T.shape != (4, 4) or len(size) != 2:
-            raise InputError(str(path), name, "K 3x3, distortion 5, size 2, T 4x4", "wrong shape")
-        return Camera(K, dist, size, T)
-
-    return StereoRig(cam(data.get("left", {}), "left"), cam(data.get("right", {}), "right"))

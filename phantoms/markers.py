@@ -1,7 +1,7 @@
 """Marker geometries (like NDI ``.rom`` definitions) and the phantom's fiducials.
 
-Files are ``marker-geometry/1`` JSON: ``{"format", "name", "markers_mm": [[x, y, z], ...],
-"sphere_diameter_mm"}``, marker positions in the array's own frame. Identification of a rigid
+They are written as ``marker-geometry/1`` files (:mod:`phantoms.formats`): marker positions in
+the array's own frame. Identification of a rigid
 body relies on all its inter-marker distances differing (DESIGN section 8).
 """
 
@@ -10,8 +10,6 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
-
-from phantoms.formats import MARKER_GEOMETRY
 
 # NDI 8700339 passive rigid body (DESIGN section 8): distances 50-88 mm, all different.
 REF_MARKERS_MM = ((0.0, 0.0, 0.0), (0.0, 28.59, 41.02), (0.0, 0.0, 88.0), (0.0, -44.32, 40.45))
@@ -31,7 +29,6 @@ PLATE_FIDUCIALS_MM = (
     (62.0, 20.0, 80.0),
     (-62.0, -18.0, 86.0),
 )
-GEOMETRY_FORMAT = MARKER_GEOMETRY
 
 
 def pair_distances(markers: np.ndarray) -> np.ndarray:
@@ -40,16 +37,6 @@ def pair_distances(markers: np.ndarray) -> np.ndarray:
     return np.sort(
         [np.linalg.norm(m[i] - m[j]) for i, j in itertools.combinations(range(len(m)), 2)]
     )
-
-
-def geometry_dict(name: str, markers: tuple) -> dict:
-    """A ``marker-geometry/1`` JSON object."""
-    return {
-        "format": GEOMETRY_FORMAT,
-        "name": name,
-        "markers_mm": [list(m) for m in markers],
-        "sphere_diameter_mm": SPHERE_DIAMETER_MM,
-    }
 
 
 def fiducial_positions(spine_half_length: float, plate_y: float) -> dict[str, np.ndarray]:

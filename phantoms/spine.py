@@ -19,9 +19,9 @@ import numpy as np
 import trimesh
 
 from common.errors import InputError
-from common.files import write_json, write_text
+from navigation.formats.points import write_points
 from phantoms import markers
-from phantoms.formats import PHANTOM_TRUTH
+from phantoms.formats import PHANTOM_TRUTH, write_marker_geometry, write_truth
 from phantoms.vertebra import (
     LEVELS,
     VertebraDims,
@@ -305,25 +305,17 @@ def write_phantom(phantom: Phantom, out: str | Path) -> list[Path]:
         path = tmp / "base_plate.stl"
         _base_plate(phantom).export(path)
         files.append(path)
-        files.append(write_json(tmp / "truth.json", phantom.truth))
-        files.append(
-            write_json(
-                tmp / "ref_geometry.json",
-                markers.geometry_dict(
-                    "patient reference (NDI 8700339 geometry)", markers.REF_MARKERS_MM
-                ),
+        files.append(write_truth(tmp / "truth.json", phantom.truth))
+        for name, label, geometry in (
+            ("ref", "patient reference (NDI 8700339 geometry)", markers.REF_MARKERS_MM),
+            ("robot_marker", "robot tool-interface array", markers.ROBOT_MARKERS_MM),
+        ):
+            files.append(
+                write_marker_geometry(
+                    tmp / f"{name}_geometry.json", label, geometry, markers.SPHERE_DIAMETER_MM
+                )
             )
-        )
-        files.append(
-            write_json(
-                tmp / "robot_marker_geometry.json",
-                markers.geometry_dict("robot tool-interface array", markers.ROBOT_MARKERS_MM),
-            )
-        )
-        rows = ["name,x_mm,y_mm,z_mm"] + [
-            f"{n},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}" for n, p in phantom.fiducials.items()
-        ]
-        files.append(write_text(tmp / "fiducials_ct.csv", "\n".join(rows) + "\n"))
+        files.append(write_points(tmp / "fiducials_ct.csv", phantom.fiducials))
         out.mkdir(exist_ok=True)
         final = []
         for f in files:

@@ -1,17 +1,242 @@
-"""The robot room's file formats (see :mod:`common.formats`)."""
+"""The robot room's file formats (see :mod:`common.formats`): ``stewart-robot/1`` JSON.
+
+Required keys are those of DESIGN section 6; the product adds optional ones, with the defaults
+of :class:`robot.model.Limits` and :class:`robot.model.GuideTube` when absent::
+
+    "limits": {"orientation_deg": 20, "base_cone_deg": 40, "platform_cone_deg": 40,
+               "condition_number_max": 25},
+    "guide_tube": {"tip_mm": [0, 0, 80], "axis": [0, 0, 1], "diameter_mm": 6.5,
+                   "x_axis": [1, 0, 0]},   # x_axis optional: the guide frame's roll
+    "actuator_scale": [0, 0, 0, 0, 0, 0],   # per-leg scale error (extended model)
+    "calibration": {...}   # provenance written by `spine-nav calibrate`, kept as is
+
+Readers ignore keys they do not know. Every error names the file, the field and the expected
+shape. The values' meaning (stroke about zero, limit angles, actuator scales, fixture balls) is
+checked once, by the model's dataclasses (:mod:`robot.model`); the reader restates their
+errors in the file's terms (:func:`common.errors.reported_as`) and adds what only a whole
+robot can show: a home pose, away from singularity.
+"""
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.errors import InputError, reported_as
+from common.files import numbers, read_json, write_json
 from common.formats import Format
+from robot.errors import ForwardKinematicsError
+from robot.model import GuideTube, KinematicParameters, Limits, StewartRobot
 
 STEWART_ROBOT = "stewart-robot/1"
+DEFAULT_GUIDE_TIP_MM = (0.0, 0.0, 80.0)
+METADATA_KEYS = ("calibration", "uncertainty", "marker_array")
 
 FORMATS = [
     Format(
         STEWART_ROBOT,
         "json",
-        "robot.io:load_robot",
-        "robot.io:save_robot",
+        "robot.formats:load_robot",
+        "robot.formats:save_robot",
         "a robot: joints, leg lengths, stroke, fixture, limits, guide tube; a calibration block",
     ),
 ]
+
+# The model's field names (robot.model) -> the file's.
+FILE_FIELDS = {
+    "base_joints": "base_joints_mm",
+    "platform_joints": "platform_joints_mm",
+    "leg_length_at_zero": "leg_length_at_zero_mm",
+    "fixture_offset": "fixture.platform_in_fixture.offset_mm",
+    "balls_mm": "fixture.balls_mm",
+    "orientation_max": "limits.orientation_deg",
+    "base_cone": "limits.base_cone_deg",
+    "platform_cone": "limits.platform_cone_deg",
+    "condition_max": "limits.condition_number_max",
+    "tip_mm": "guide_tube.tip_mm",
+    "axis": "guide_tube.axis",
+    "x_axis": "guide_tube.x_axis",
+    "diameter_mm": "guide_tube.diameter_mm",
+}
+LIMIT_ANGLES = (
+    ("orientation_deg", "orientation_max"),
+    ("base_cone_deg", "base_cone"),
+    ("platform_cone_deg", "platform_cone"),
+)
+
+
+def _get(data: Any, key: str, source: str, prefix: str = "") -> Any:
+    if not isinstance(data, dict) or key not in data:
+        raise InputError(source, f"{prefix}{key}", "a value (the key is missing)")
+    return data[key]
+
+
+def _block(data: dict, key: str, source: str) -> dict:
+    block = data.get(key, {})
+    if not isinstance(block, dict):
+        raise InputError(source, key, "an object", _short(block))
+    return block
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def robot_from_dict(data: dict[str, Any], source: str = "robot") -> StewartRobot:
+    """Build a robot from the parsed JSON object of a ``stewart-robot/1`` file.
+
+    Raises
+    ------
+    InputError
+        A missing or malformed field, or a geometry with no home pose (singular).
+    """
+    if data.get("format") != STEWART_ROBOT:
+        raise InputError(source, "format", repr(STEWART_ROBOT), _short(data.get("format")))
+    name = data.get("name", "")
+    if not isinstance(name, str):
+        raise InputError(source, "name", "a string", _short(name))
+    fixture = _get(data, "fixture", source)
+    mount = _get(fixture, "platform_in_fixture", source, "fixture.")
+    prefix = "fixture.platform_in_fixture."
+    # Degrees become radians at the boundary: these fields are read as numbers here.
+    euler_deg = numbers(
+        _get(mount, "euler_zyx_deg", source, prefix), (3,), source, prefix + "euler_zyx_deg"
+    )
+    limits, guide = _block(data, "limits", source), _block(data, "guide_tube", source)
+    angles = {
+        attr: float(np.deg2rad(numbers(limits[key], (), source, f"limits.{key}")))
+        for key, attr in LIMIT_ANGLES
+        if key in limits
+    }
+    with reported_as(source, FILE_FIELDS):
+        stroke = _get(data, "stroke_mm", source)
+        params = KinematicParameters(
+            _get(data, "base_joints_mm", source),
+            _get(data, "platform_joints_mm", source),
+            _get(data, "leg_length_at_zero_mm", source),
+            np.deg2rad(euler_deg),
+            _get(mount, "offset_mm", source, prefix),
+        )
+        defaults = Limits(stroke_mm=stroke)
+        robot = StewartRobot(
+            name=name,
+            params=params,
+            fixture_balls=_get(fixture, "balls_mm", source, "fixture."),
+            limits=Limits(
+                stroke_mm=stroke,
+                orientation_max=angles.get(
+                    "orientation_max", _round_trip(defaults.orientation_max)
+                ),
+                base_cone=angles.get("base_cone", _round_trip(defaults.base_cone)),
+                platform_cone=angles.get("platform_cone", _round_trip(defaults.platform_cone)),
+                condition_max=limits.get("condition_number_max", defaults.condition_max),
+            ),
+            guide=GuideTube(
+                tip_platform=guide.get("tip_mm", DEFAULT_GUIDE_TIP_MM),
+                axis_platform=guide.get("axis", (0.0, 0.0, 1.0)),
+                diameter_mm=guide.get("diameter_mm", 6.5),
+                x_platform=guide.get("x_axis"),
+            ),
+            actuator_scale=data.get("actuator_scale", [0.0] * 6),
+            metadata={k: data[k] for k in METADATA_KEYS if k in data},
+        )
+    _check_geometry(robot, source)
+    return robot
+
+
+def _round_trip(angle: float) -> float:
+    """A default angle as a file without the key reads it (through degrees)."""
+    return float(np.deg2rad(np.rad2deg(angle)))
+
+
+def _check_geometry(robot: StewartRobot, source: str) -> None:
+    """Refuse a geometry with no home pose or a singular one at home."""
+    from robot.kinematics import home_pose
+    from robot.limits import limit_state
+
+    for field, joints in (
+        ("platform_joints_mm", robot.params.platform_joints),
+        ("base_joints_mm", robot.params.base_joints),
+    ):
+        spread = np.linalg.norm(joints - joints.mean(axis=0), axis=1).max()
+        if spread < 1.0:
+            raise InputError(
+                source,
+                field,
+                "six joints spread around their frame",
+                f"all within {spread:.3g} mm of one point (singular)",
+            )
+    try:
+        home_pose(robot.params)
+    except ForwardKinematicsError as exc:
+        raise InputError(
+            source,
+            "geometry",
+            "a robot with a home pose at zero displacement",
+            str(exc).split(": ", 1)[-1],
+        ) from None
+    condition = limit_state(robot, np.eye(4)[None]).condition[0]
+    if not condition < 1e6:
+        raise InputError(
+            source,
+            "geometry",
+            "a non-singular robot at home",
+            f"IK Jacobian condition number {condition:.3g}",
+        )
+
+
+def robot_to_dict(robot: StewartRobot) -> dict[str, Any]:
+    """The JSON object of a ``stewart-robot/1`` file for a robot (degrees at the boundary)."""
+    p, lim, guide = robot.params, robot.limits, robot.guide
+    data: dict[str, Any] = {
+        "format": STEWART_ROBOT,
+        "name": robot.name,
+        "base_joints_mm": p.base_joints.tolist(),
+        "platform_joints_mm": p.platform_joints.tolist(),
+        "leg_length_at_zero_mm": p.leg_length_at_zero.tolist(),
+        "stroke_mm": lim.stroke_mm.tolist(),
+        "fixture": {
+            "platform_in_fixture": {
+                "euler_zyx_deg": np.rad2deg(p.fixture_euler_zyx).tolist(),
+                "offset_mm": p.fixture_offset.tolist(),
+            },
+            "balls_mm": robot.fixture_balls.tolist(),
+        },
+        "limits": {
+            "orientation_deg": float(np.rad2deg(lim.orientation_max)),
+            "base_cone_deg": float(np.rad2deg(lim.base_cone)),
+            "platform_cone_deg": float(np.rad2deg(lim.platform_cone)),
+            "condition_number_max": float(lim.condition_max),
+        },
+        "guide_tube": {
+            "tip_mm": guide.tip_platform.tolist(),
+            "axis": guide.axis_platform.tolist(),
+            "diameter_mm": float(guide.diameter_mm),
+        },
+    }
+    if guide.x_platform is not None:
+        data["guide_tube"]["x_axis"] = guide.x_platform.tolist()
+    if np.any(robot.actuator_scale != 0.0):
+        data["actuator_scale"] = robot.actuator_scale.tolist()
+    data.update(robot.metadata)
+    return data
+
+
+def load_robot(path: str | Path) -> StewartRobot:
+    """Load a ``stewart-robot/1`` file (nominal or calibrated).
+
+    Raises
+    ------
+    InputError
+        Unreadable file, malformed JSON, unknown format, or a malformed field.
+    """
+    data = read_json(path, (STEWART_ROBOT,))
+    return robot_from_dict(data, str(path))
+
+
+def save_robot(robot: StewartRobot, path: str | Path) -> Path:
+    """Write a ``stewart-robot/1`` file atomically."""
+    return write_json(path, robot_to_dict(robot))

@@ -26,8 +26,10 @@ from typing import Any
 
 import numpy as np
 
+from common.errors import InputError
 from common.files import numbers
 from common.geometry import perpendicular_basis
+from robot.tolerances import TOL
 from robot.transforms import euler_to_matrix, make_transform
 
 N_LEGS = 6
@@ -37,6 +39,8 @@ FIXTURE_ANGLES = slice(N_LEG_PARAMETERS, N_LEG_PARAMETERS + 3)  # alpha, beta, g
 FIXTURE_OFFSET = slice(N_LEG_PARAMETERS + 3, N_LEG_PARAMETERS + 6)  # n1, n2, n3 (mm)
 N_PARAMETERS = N_LEG_PARAMETERS + 6  # 48
 N_ACTUATOR_SCALES = N_LEGS  # the extended model appends one scale per leg (54 in all)
+MODEL = "robot model"  # the source the model's own checks name (readers restate it: robot.formats)
+MAX_ACTUATOR_SCALE = 0.5  # |s_i| beyond this is not a scale error but a wrong actuator
 
 
 def leg_base(i: int) -> slice:
@@ -62,9 +66,30 @@ def actuator_scale(i: int, start: int = N_PARAMETERS) -> int:
 
 def _frozen_array(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
     """A read-only finite array of ``shape``; an InputError (a ValueError) naming ``name``."""
-    array = numbers(value, shape, "robot model", name)
+    array = numbers(value, shape, MODEL, name)
     array.setflags(write=False)
     return array
+
+
+def _check_balls(balls: np.ndarray) -> None:
+    """Refuse fixture balls too close together or on one line (no fixture frame)."""
+    pairs = [(i, j) for i in range(len(balls)) for j in range(i + 1, len(balls))]
+    d = [np.linalg.norm(balls[i] - balls[j]) for i, j in pairs]
+    spread = np.linalg.svd(balls - balls.mean(axis=0), compute_uv=False)
+    if min(d) < TOL.ball_spacing_mm:
+        raise InputError(
+            MODEL,
+            "balls_mm",
+            f"ball centres at least {TOL.ball_spacing_mm:.0f} mm apart",
+            f"distances {np.round(d, 3).tolist()} mm",
+        )
+    if spread[1] < 0.1 * spread[0]:  # nearly on one line: the roll about it is not defined
+        raise InputError(
+            MODEL,
+            "balls_mm",
+            "three distinct, non-collinear ball centres",
+            f"distances {np.round(d, 3).tolist()} mm",
+        )
 
 
 def parameter_names() -> list[str]:
@@ -114,6 +139,13 @@ class KinematicParameters:
         }
         for name, shape in shapes.items():
             object.__setattr__(self, name, _frozen_array(getattr(self, name), shape, name))
+        if np.any(self.leg_length_at_zero <= 0):
+            raise InputError(
+                MODEL,
+                "leg_length_at_zero",
+                "positive lengths",
+                str(self.leg_length_at_zero.tolist()),
+            )
 
     def to_vector(self) -> np.ndarray:
         """The 48-vector in the documented order (module docstring), mm and rad."""
@@ -127,8 +159,8 @@ class KinematicParameters:
         """Inverse of :meth:`to_vector`: a (48,) vector, mm and rad."""
         vector = np.asarray(vector, dtype=float)
         if vector.shape != (N_PARAMETERS,):
-            raise ValueError(
-                f"parameter vector: expected shape ({N_PARAMETERS},), got {vector.shape}"
+            raise InputError(
+                MODEL, "parameter vector", f"shape ({N_PARAMETERS},)", str(list(vector.shape))
             )
         return cls(
             base_joints=np.array([vector[leg_base(i)] for i in range(N_LEGS)]),
@@ -174,15 +206,21 @@ class Limits:
     def __post_init__(self) -> None:
         stroke = _frozen_array(self.stroke_mm, (2,), "stroke_mm")
         if not stroke[0] < 0.0 < stroke[1]:
-            raise ValueError(f"stroke_mm: expected [min < 0 < max], got {stroke.tolist()}")
+            raise InputError(
+                MODEL, "stroke_mm", "[min, max] with min < 0 < max", str(stroke.tolist())
+            )
         object.__setattr__(self, "stroke_mm", stroke)
         for name in ("orientation_max", "base_cone", "platform_cone"):
-            value = float(getattr(self, name))
+            value = float(numbers(getattr(self, name), (), MODEL, name))
             if not 0.0 < value < np.pi / 2:
-                raise ValueError(f"{name}: expected an angle in (0, 90) deg, got {value} rad")
+                raise InputError(
+                    MODEL, name, "an angle in (0, 90) deg", f"{np.rad2deg(value):.6g} deg"
+                )
             object.__setattr__(self, name, value)
-        if not float(self.condition_max) > 1.0:
-            raise ValueError(f"condition_max: expected > 1, got {self.condition_max}")
+        condition = float(numbers(self.condition_max, (), MODEL, "condition_max"))
+        if not condition > 1.0:
+            raise InputError(MODEL, "condition_max", "a number > 1", f"{condition:.6g}")
+        object.__setattr__(self, "condition_max", condition)
 
 
 @dataclass(frozen=True, eq=False)
@@ -210,15 +248,22 @@ class GuideTube:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tip_platform", _frozen_array(self.tip_platform, (3,), "tip_mm"))
-        axis = np.array(self.axis_platform, dtype=float)
-        norm = np.linalg.norm(axis) if axis.shape == (3,) else 0.0
-        if not np.isfinite(norm) or norm < 1e-9:
-            raise ValueError("axis: expected a non-zero 3-vector")
+        axis = numbers(self.axis_platform, (3,), MODEL, "axis")
+        norm = np.linalg.norm(axis)
+        if norm < 1e-9:
+            raise InputError(MODEL, "axis", "a non-zero direction", str(axis.tolist()))
         object.__setattr__(self, "axis_platform", _frozen_array(axis / norm, (3,), "axis"))
+        diameter = float(numbers(self.diameter_mm, (), MODEL, "diameter_mm"))
+        if not diameter > 0.0:
+            raise InputError(MODEL, "diameter_mm", "a positive diameter", f"{diameter:.6g}")
+        object.__setattr__(self, "diameter_mm", diameter)
         if self.x_platform is not None:
             x = _frozen_array(self.x_platform, (3,), "x_axis")
-            if np.linalg.norm(np.cross(x, axis / norm)) < 1e-6:
-                raise ValueError("x_axis: expected a direction not parallel to the tube axis")
+            x_norm = np.linalg.norm(x)
+            if x_norm < 1e-9 or np.linalg.norm(np.cross(x, axis / norm)) < 1e-6 * x_norm:
+                raise InputError(
+                    MODEL, "x_axis", "a direction not along the tube axis", str(x.tolist())
+                )
             object.__setattr__(self, "x_platform", x)
 
     def T_platform_guide(self) -> np.ndarray:
@@ -266,13 +311,19 @@ class StewartRobot:
     metadata: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        raw = np.asarray(self.fixture_balls, dtype=float)
-        rows = raw.shape[0] if raw.ndim == 2 and raw.shape[0] >= 3 else 3
+        raw = self.fixture_balls
+        rows = len(raw) if isinstance(raw, list | tuple | np.ndarray) and len(raw) >= 3 else 3
         balls = _frozen_array(raw, (rows, 3), "balls_mm")  # three balls or more
+        _check_balls(balls)
         object.__setattr__(self, "fixture_balls", balls)
         scale = _frozen_array(self.actuator_scale, (N_LEGS,), "actuator_scale")
-        if np.any(np.abs(scale) >= 0.5):
-            raise ValueError(f"actuator_scale: expected |s| < 0.5, got {scale.tolist()}")
+        if np.any(np.abs(scale) >= MAX_ACTUATOR_SCALE):
+            raise InputError(
+                MODEL,
+                "actuator_scale",
+                f"6 scale errors with |s| < {MAX_ACTUATOR_SCALE:g}",
+                str(scale.tolist()),
+            )
         object.__setattr__(self, "actuator_scale", scale)
 
     def leg_lengths_for(self, q: np.ndarray) -> np.ndarray:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.data import read_measurements, read_poses, write_measurements, write_poses
+from calibration.formats import read_measurements, read_poses, write_measurements, write_poses
 from phantoms.as_built import make_as_built
 from phantoms.calibration_bench import run_bench
 from phantoms.laser_tracker import LaserTracker, random_placement

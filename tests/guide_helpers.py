@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from navigation.formats.plan import load_plan
 from navigation.guidance import goal_guide_ct
-from navigation.screws import load_plan
 from phantoms.as_built import make_as_built
 from phantoms.surgical_scene import place_robot_over
 from robot.transforms import pose_to_matrix
@@ -30,8 +30,9 @@ def planned_scene(phantom_out, robot, folder, T_ref_ct):
 def guide_inputs(scene, robot, folder, rng) -> list[str]:
     """The tracked poses now, the tube calibration and the robot written into ``folder``;
     the ``spine-nav guide`` arguments using them with ``folder/reg.json`` (to be written)."""
-    from navigation.files import write_tool, write_tracked
-    from robot.io import save_robot
+    from navigation.formats.tool import write_tool
+    from navigation.formats.tracked import write_tracked
+    from robot.formats import save_robot
 
     now = scene.tracked(np.zeros(6), rng)
     write_tracked(folder / "now.json", now.T_tracker_ref, now.T_tracker_robot_marker)

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from calib_helpers import load, simulate
-from calibration.data import read_measurements, read_poses
+from calibration.formats import read_measurements, read_poses
 from calibration.identify import identify_lm
 from calibration.pipeline import build_data
 from calibration.poses import paper_poses
 from common.errors import InputError
-from robot.io import load_robot
+from robot.formats import load_robot
 from workflow.cli import main
 
 
@@ -267,7 +267,7 @@ def test_a_model_that_does_not_fit_is_refused_with_its_cause(tmp_path, bench, ca
 
 def test_balls_closer_than_10_mm_are_refused(tmp_path, capsys):
     from robot.default import default_robot
-    from robot.io import save_robot
+    from robot.formats import save_robot
 
     save_robot(default_robot(), tmp_path / "r.json")
     data = json.loads((tmp_path / "r.json").read_text())

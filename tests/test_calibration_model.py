@@ -53,7 +53,7 @@ def test_fixture_frame_definition():
 
 def test_measured_motion_equals_commanded_for_a_perfect_robot(robot, paper, tmp_path):
     """A robot built exactly to its design, noise-free tracker: eqs. 2-10 return the commands."""
-    from calibration.data import write_measurements, write_poses
+    from calibration.formats import write_measurements, write_poses
     from phantoms.as_built import AsBuiltRobot, UnmodeledErrors
     from phantoms.calibration_bench import run_bench
     from phantoms.laser_tracker import LaserTracker, random_placement
@@ -152,14 +152,14 @@ def test_noisy_lm_reaches_the_noise_floor(robot, paper, tmp_path):
 
 
 def test_lm_is_robust_to_an_outlier_pose(robot, paper, tmp_path):
-    from calibration.data import read_measurements
+    from calibration.formats import read_measurements
 
     truth, p, m = simulate(robot, paper, tmp_path, seed=8)
     shots = read_measurements(m)
     balls = shots.balls.copy()
     balls[10] += np.array([0.8, -0.5, 0.3])  # the whole fixture bumped: distances unchanged
     shots = dataclasses.replace(shots, balls=balls)
-    from calibration.data import read_poses
+    from calibration.formats import read_poses
 
     data, _, _, _ = build_data(robot, read_poses(p), shots)
     robust = identify_lm(robot, data, robust=True)
@@ -239,8 +239,8 @@ def test_uncertainty_matches_a_monte_carlo_of_the_simulator(robot, paper, tmp_pa
     """Parameter SDs and tool-point SDs from one session's noise propagation against the
     spread of 40 calibrations of the same robot with fresh tracker noise: within 20 %; the
     residual-only covariance (which ignores the shared home) is several times too small."""
-    from calibration.data import read_measurements, read_poses, write_measurements, write_poses
     from calibration.error_model import full_vector
+    from calibration.formats import read_measurements, read_poses, write_measurements, write_poses
     from calibration.uncertainty import propagate
     from phantoms.as_built import make_as_built
     from phantoms.calibration_bench import run_bench
@@ -313,7 +313,7 @@ def test_a_four_ball_fixture_calibrates_like_three(robot, paper, tmp_path):
 
     with pytest.raises(InputError, match="ball numbers 1 to 3"):
         bd(robot, *load(p, m))
-    from robot.io import load_robot, save_robot
+    from robot.formats import load_robot, save_robot
 
     back = load_robot(save_robot(four, tmp_path / "four.json"))
     np.testing.assert_array_equal(back.fixture_balls, four.fixture_balls)

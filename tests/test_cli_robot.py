@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from robot.io import load_robot
+from robot.formats import load_robot
 from workflow.cli import join_negative_values, main
 
 

@@ -48,3 +48,22 @@ def test_the_check_sees_imports_inside_functions(tmp_path):
     module = tmp_path / "m.py"
     module.write_text("def f():\n    from workflow.cli import main\n    import phantoms.spine\n")
     assert imported_rooms(module) == {"workflow", "phantoms"}
+
+
+@pytest.mark.parametrize("room", sorted(ALLOWED))
+def test_the_readme_layout_names_every_module(room):
+    """The README's layout row of a room names each of its modules (and subpackages), so the
+    map a newcomer reads is the tree."""
+    import fnmatch
+    import re
+
+    readme = (ROOT / "README.md").read_text()
+    row = next(line for line in readme.splitlines() if line.startswith(f"| `{room}/` |"))
+    named = set(re.findall(r"`([^`]+)`", row))
+    modules = {p.stem for p in (ROOT / room).glob("*.py") if p.stem != "__init__"} | {
+        f"{p.name}/" for p in (ROOT / room).iterdir() if (p / "__init__.py").is_file()
+    }
+    for sub in (p for p in (ROOT / room).iterdir() if (p / "__init__.py").is_file()):
+        modules |= {p.stem for p in sub.glob("*.py") if p.stem not in ("__init__", "__main__")}
+    missing = {m for m in modules if not any(fnmatch.fnmatch(m, n) for n in named)}
+    assert missing == set()

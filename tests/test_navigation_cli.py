@@ -5,9 +5,12 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
+from common.errors import InputError
 from guide_helpers import guide_inputs, planned_scene
-from navigation.files import read_points, write_points, write_tracked
+from navigation.formats.points import read_points, write_points
+from navigation.formats.tracked import write_tracked
 from robot.transforms import invert_transform, pose_to_matrix, transform_points
 from workflow.cli import main
 
@@ -100,6 +103,16 @@ def test_guide_command_commands_measures_and_corrects(phantom_dir, robot, tmp_pa
         == 0
     )
     cmd2 = json.loads((tmp_path / "cmd2.json").read_text())
+    # What the controller reads: the file through its reader, the legs as numbers.
+    from workflow.formats import read_robot_command
+
+    read = read_robot_command(tmp_path / "cmd2.json")
+    np.testing.assert_array_equal(read["legs_mm"], cmd2["legs_mm"])
+    assert read["correction_legs_mm"].shape == (6,)
+    broken = dict(cmd2, legs_mm=cmd2["legs_mm"][:5])
+    (tmp_path / "broken.json").write_text(json.dumps(broken))
+    with pytest.raises(InputError, match="legs_mm: expected an array of shape \\[6\\]"):
+        read_robot_command(tmp_path / "broken.json")
     a = cmd2["alignment_after_move"]
     assert 0.0 < a["entry_error_mm"] < 3.0 and a["angle_error_deg"] < 2.0  # nominal model
     assert len(cmd2["correction_legs_mm"]) == 6

@@ -9,14 +9,10 @@ import pytest
 
 from common.errors import InputError
 from guide_helpers import guide_inputs, planned_scene
-from navigation.files import (
-    read_ndi_poses,
-    read_tool_file,
-    write_ndi_poses,
-    write_pointer,
-    write_points,
-    write_tool,
-)
+from navigation.formats.ndi import read_ndi_poses, write_ndi_poses
+from navigation.formats.points import write_points
+from navigation.formats.registration import registration_to_dict
+from navigation.formats.tool import read_tool_file, write_pointer, write_tool
 from navigation.registration import RegistrationError, fre_bound, register
 from navigation.tool_calibration import pivot_calibration, tube_calibration
 from phantoms.error_sources import ErrorSources, TrackerErrorModel
@@ -76,7 +72,7 @@ def test_an_outlier_is_excluded_and_named(offset_mm):
     reg = register(fixed, moving, 0.25, {"t": np.array([0.0, 0.0, 0.0])})
     assert reg.outliers == ["F3"] and "F3" in reg.warnings[0]
     assert reg.fre_mm < fre_bound(0.25, 7)
-    data = reg.to_dict()
+    data = registration_to_dict(reg)
     assert data["excluded"] == ["F3"]
     # Without F3 the transform is the truth to the FLE's level at the target.
     assert np.linalg.norm(reg.T_moving_fixed[:3, 3] - T_REF_CT[:3, 3]) < 0.5

@@ -7,11 +7,12 @@ import pytest
 
 from calibration.pipeline import tool_fixed
 from common.errors import InputError
+from navigation.formats.stereo import load_rig, save_rig
 from navigation.guidance import command_for, goal_guide_ct, measure_alignment
 from navigation.registration import RegistrationError, predicted_tre, refine_with_surface, register
 from navigation.rigid import rigid_fit
 from navigation.screws import Screw, Trajectory
-from navigation.stereo import default_rig, load_rig, save_rig
+from navigation.stereo import default_rig
 from navigation.tracking import check_geometries, detect_blobs, identify, track_frame, triangulate
 from phantoms.as_built import make_as_built
 from phantoms.markers import (

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import numpy as np
 import open3d as o3d
@@ -183,3 +184,32 @@ def test_stl_files_stay_closed_when_vertices_round_to_the_same_float32():
     for mesh in (level.outer, level.inner):
         back = trimesh.load(io.BytesIO(mesh.export(file_type="stl")), file_type="stl")
         assert back.is_watertight and back.volume > 0
+
+
+def test_truth_and_marker_files_read_back_and_bad_ones_are_refused(written, tmp_path):
+    from phantoms.formats import read_marker_geometry, read_truth
+
+    out, truth = written
+    assert read_truth(out / "truth.json") == truth
+    markers, diameter = read_marker_geometry(out / "ref_geometry.json")
+    np.testing.assert_allclose(markers, REF_MARKERS_MM)
+    assert diameter > 0
+    for mutate, field in (
+        (lambda t: t.pop("levels"), "levels"),
+        (lambda t: t["levels"][1].update(T_ct_level=[[1, 0, 0]]), "levels[1].T_ct_level"),
+        (lambda t: t["fiducials"][0].pop("center_mm"), "fiducials[0].center_mm"),
+        (lambda t: t["ref"].pop("T_ct_ref"), "ref.T_ct_ref"),
+    ):
+        bad = json.loads(json.dumps(truth))
+        mutate(bad)
+        (tmp_path / "truth.json").write_text(json.dumps(bad))
+        with pytest.raises(InputError, match=rf"truth.json: {re.escape(field)}: expected"):
+            read_truth(tmp_path / "truth.json")
+    geometry = json.loads((out / "ref_geometry.json").read_text())
+    for key, value, field in (
+        ("markers_mm", [[0, 0, 0], [0, 0, 50]], "markers_mm"),
+        ("sphere_diameter_mm", -11.5, "sphere_diameter_mm"),
+    ):
+        (tmp_path / "g.json").write_text(json.dumps(dict(geometry, **{key: value})))
+        with pytest.raises(InputError, match=rf"g.json: {field}: expected"):
+            read_marker_geometry(tmp_path / "g.json")

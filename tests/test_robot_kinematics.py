@@ -140,7 +140,7 @@ def test_fk_bad_input(robot):
 def test_actuator_scale_round_trip_and_file(tmp_path, robot):
     import dataclasses
 
-    from robot.io import load_robot, save_robot
+    from robot.formats import load_robot, save_robot
 
     scaled = dataclasses.replace(robot, actuator_scale=np.array([2e-3, -1e-3, 0, 5e-3, 0, -4e-3]))
     pose, _ = workspace_samples(robot, 200, np.random.default_rng(2))

@@ -10,8 +10,8 @@ import pytest
 
 from common.errors import InputError
 from common.files import write_json
-from robot.io import load_robot, robot_to_dict, save_robot
-from robot.model import KinematicParameters, parameter_names
+from robot.formats import load_robot, robot_to_dict, save_robot
+from robot.model import GuideTube, KinematicParameters, Limits, parameter_names
 
 
 def test_vector_round_trip_and_order(robot):
@@ -112,6 +112,22 @@ def _write(tmp_path: Path, data, name="bad.json") -> Path:
         ),
         (lambda d: d.update(limits={"orientation_deg": 120}), "limits.orientation_deg"),
         (lambda d: d.update(guide_tube={"axis": [0, 0, 0]}), "guide_tube.axis"),
+        (lambda d: d.update(guide_tube={"diameter_mm": -6.5}), "guide_tube.diameter_mm"),
+        (lambda d: d.update(guide_tube={"x_axis": [0, 0, 2]}), "guide_tube.x_axis"),
+        (lambda d: d.update(guide_tube=[0, 0, 1]), "guide_tube"),
+        (lambda d: d.update(actuator_scale=[0.6] * 6), "actuator_scale"),
+        (lambda d: d.update(actuator_scale=[0.0] * 5), "actuator_scale"),
+        (lambda d: d.update(limits={"condition_number_max": 0.5}), "limits.condition_number_max"),
+        (lambda d: d.update(limits={"base_cone_deg": "wide"}), "limits.base_cone_deg"),
+        (lambda d: d.update(limits={"platform_cone_deg": -5}), "limits.platform_cone_deg"),
+        (lambda d: d.update(limits="20 deg"), "limits"),
+        (lambda d: d.update(stroke_mm="-40..40"), "stroke_mm"),
+        (lambda d: d["fixture"]["platform_in_fixture"].pop("offset_mm"), "offset_mm"),
+        (
+            lambda d: d["fixture"].update(balls_mm=[[0, 0, 0], [5, 0, 0], [0, 80, 0]]),
+            "fixture.balls_mm",
+        ),
+        (lambda d: d["fixture"].update(balls_mm="three balls"), "fixture.balls_mm"),
     ],
 )
 def test_bad_fields_name_file_and_field(tmp_path, robot, mutate, field):
@@ -178,3 +194,38 @@ def test_collinear_platform_joints_are_refused(tmp_path, robot):
     data["platform_joints_mm"] = [[x, 0.0, 0.0] for x in (-50, -30, -10, 10, 30, 50)]
     with pytest.raises(InputError, match=r": geometry: expected"):
         load_robot(_write(tmp_path, data))
+
+
+@pytest.mark.parametrize(
+    ("build", "mutate", "file_field"),
+    [
+        (
+            lambda: Limits(stroke_mm=[10.0, 20.0]),
+            lambda d: d.update(stroke_mm=[10, 20]),
+            "stroke_mm",
+        ),
+        (
+            lambda: Limits(stroke_mm=[-40.0, 40.0], orientation_max=np.deg2rad(120.0)),
+            lambda d: d["limits"].update(orientation_deg=120),
+            "limits.orientation_deg",
+        ),
+        (
+            lambda: GuideTube([0, 0, 80], [0, 0, 1], diameter_mm=0.0),
+            lambda d: d["guide_tube"].update(diameter_mm=0),
+            "guide_tube.diameter_mm",
+        ),
+    ],
+)
+def test_the_model_and_the_file_state_one_check(tmp_path, robot, build, mutate, file_field):
+    """The value's meaning is checked once (the model); the file restates it in its terms."""
+    with pytest.raises(InputError) as model_error:
+        build()
+    data = robot_to_dict(robot)
+    mutate(data)
+    path = _write(tmp_path, data)
+    with pytest.raises(InputError) as file_error:
+        load_robot(path)
+    assert model_error.value.source == "robot model"
+    assert file_error.value.source == str(path) and file_error.value.field == file_field
+    assert file_error.value.expected == model_error.value.expected
+    assert file_error.value.got == model_error.value.got

@@ -142,7 +142,8 @@ def seen(png: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     reason="Debian's chromium is not installed (make venv installs it as root)",
 )
 def test_review_shows_bone_and_screws_in_chromium(demo, tmp_path):
-    from workflow.review import load_review_data, write_html
+    from workflow.formats import load_review_data
+    from workflow.review import write_html
 
     assert CHROMIUM is not None, "CI must have chromium (Makefile system-deps)"
     data = load_review_data(demo / "review_data.json")

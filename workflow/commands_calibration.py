@@ -8,13 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.data import read_measurements, read_poses, write_measurements, write_poses
+from calibration.formats import read_measurements, read_poses, write_measurements, write_poses
 from calibration.pipeline import calibrate, independent_validation, sha256_files
 from calibration.poses import optimal_poses, paper_poses, pose_set_quality, validation_poses
 from calibration.report import write_calibrated_robot
 from common.errors import InputError
 from common.files import write_json
-from robot.io import robot_to_dict
+from robot.formats import robot_to_dict
 from workflow.cli.options import both_or_neither, robot_from_option
 from workflow.cli.registry import add_command
 

@@ -10,14 +10,13 @@ import numpy as np
 from common.errors import InputError, SafetyCheckError
 from common.files import write_json
 from navigation.autoplan import PlanningError, PlanSettings, evaluate_trajectory, plan_vertebra_full
-from navigation.files import (
-    read_pointer,
-    read_points,
-    read_registration_file,
-    read_tool_file,
-    read_tracked,
-    read_tracked_file,
-)
+from navigation.formats.catalogue import load_catalogue
+from navigation.formats.plan import load_plan, save_plan
+from navigation.formats.points import read_points
+from navigation.formats.registration import read_registration_file, registration_to_dict
+from navigation.formats.slicer import save_markups
+from navigation.formats.tool import read_pointer, read_tool_file
+from navigation.formats.tracked import read_tracked, read_tracked_file
 from navigation.guidance import (
     DEFAULT_STANDOFF_MM,
     TrackedScene,
@@ -30,16 +29,15 @@ from navigation.mesh_io import FRAMES, load_mesh
 from navigation.plan_figures import write_section_figures
 from navigation.registration import DEFAULT_FLE_MM
 from navigation.registration import register as register_points
-from navigation.screws import Screw, Trajectory, load_catalogue, load_plan, save_plan
-from navigation.slicer import save_markups
+from navigation.screws import Screw, Trajectory
 from navigation.tolerances import TOL
 from navigation.tool_calibration import tube_check_error
 from navigation.vertebra_frame import find_frame
-from robot.io import load_robot
+from robot.formats import load_robot
 from robot.transforms import transform_points
 from workflow.cli.options import both_or_neither, parse_numbers
 from workflow.cli.registry import add_command
-from workflow.formats import ROBOT_COMMAND
+from workflow.formats import robot_command_dict, write_robot_command
 
 
 def _plan_mesh(args: argparse.Namespace) -> tuple[object, str, str]:
@@ -168,7 +166,7 @@ def cmd_register(args: argparse.Namespace) -> int:
         "both tracked surface points and the mesh they lie on",
     ):
         refinement = _refine(reg, args)
-    data = reg.to_dict()
+    data = registration_to_dict(reg)
     data["check_points"] = []
     for name, (p_ct, p_ref) in checks.items():
         predicted = transform_points(reg.T_moving_fixed, p_ct[None])[0]
@@ -255,27 +253,7 @@ def cmd_guide(args: argparse.Namespace) -> int:
     tool_check = check_tool(T_robot_marker_guide, args)
     scene = TrackedScene(T_tracker_ref, T_tracker_robot_marker)
     cmd = command_for(robot, q_now, scene, T_ref_ct, T_robot_marker_guide, traj, args.standoff_mm)
-    pose = cmd.solution.pose
-    out = {
-        "format": ROBOT_COMMAND,
-        "trajectory": traj.name,
-        "legs_mm": cmd.q_mm.tolist(),
-        "pose": {
-            "x_mm": pose[0],
-            "y_mm": pose[1],
-            "z_mm": pose[2],
-            "alpha_deg": float(np.rad2deg(pose[3])),
-            "beta_deg": float(np.rad2deg(pose[4])),
-            "gamma_deg": float(np.rad2deg(pose[5])),
-        },
-        "roll_deg": float(np.rad2deg(cmd.solution.roll)),
-        "min_margin": cmd.solution.min_margin,
-        "limiting": cmd.solution.limiting,
-        "standoff_mm": args.standoff_mm,
-        "T_tool_now_goal": cmd.T_tool_now_goal.tolist(),
-        "reference_check": surveillance,
-        "tool_check": tool_check,
-    }
+    alignment = correction = None
     if args.after:
         T_ref_after, T_marker_after = read_tracked(args.after)
         after = TrackedScene(T_ref_after, T_marker_after)
@@ -283,9 +261,16 @@ def cmd_guide(args: argparse.Namespace) -> int:
         correction = command_for(
             robot, cmd.q_mm, after, T_ref_ct, T_robot_marker_guide, traj, args.standoff_mm
         )
-        out["alignment_after_move"] = alignment.to_dict()
-        out["correction_legs_mm"] = correction.q_mm.tolist()
-    write_json(args.out, out)
+    out = robot_command_dict(
+        traj.name,
+        cmd,
+        args.standoff_mm,
+        surveillance,
+        tool_check,
+        alignment.to_dict() if alignment is not None else None,
+        correction.q_mm if correction is not None else None,
+    )
+    write_robot_command(args.out, out)
     print(
         f"{traj.name}: legs {np.round(cmd.q_mm, 3).tolist()} mm, roll "
         f"{out['roll_deg']:.1f} deg, smallest limit margin {cmd.solution.min_margin:.2f} "

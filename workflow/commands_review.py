@@ -6,7 +6,8 @@ import argparse
 
 from common.errors import InputError
 from workflow.cli.registry import add_command
-from workflow.review import load_review_data, serve, write_html
+from workflow.formats import load_review_data
+from workflow.review import serve, write_html
 from workflow.review_views import VIEWS
 
 

@@ -13,7 +13,7 @@ from common.errors import InputError
 from robot.default import default_robot
 from robot.errors import ForwardKinematicsError
 from robot.fk import SEEDS, forward_kinematics
-from robot.io import save_robot
+from robot.formats import save_robot
 from robot.kinematics import inverse_kinematics
 from robot.limits import check_pose
 from robot.model import StewartRobot

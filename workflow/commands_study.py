@@ -14,7 +14,8 @@ from common.errors import InputError
 from common.files import write_json
 from phantoms.error_sources import ErrorSources
 from workflow.cli.registry import add_command
-from workflow.evaluation import ARMS, STATUSES, summarise, write_screws_csv
+from workflow.evaluation import ARMS, STATUSES, summarise
+from workflow.formats import write_screws_csv
 from workflow.study import progress_bar, study_engine, world_for
 from workflow.study_report import write_report
 

@@ -8,7 +8,8 @@ import argparse
 import numpy as np
 
 from common.errors import InputError
-from navigation.files import read_ndi_poses, read_pointer, read_tool, write_pointer, write_tool
+from navigation.formats.ndi import read_ndi_poses
+from navigation.formats.tool import read_pointer, read_tool, write_pointer, write_tool
 from navigation.tool_calibration import pivot_calibration, tube_calibration
 from workflow.cli.registry import add_command
 

@@ -20,18 +20,18 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import SpineNavError
-from common.files import write_json, write_text
+from common.files import write_text
 from navigation.autoplan import PlanSettings
-from navigation.files import write_tool
+from navigation.formats.plan import save_plan
+from navigation.formats.registration import save_registration
+from navigation.formats.slicer import save_markups
+from navigation.formats.tool import write_tool
 from navigation.guidance import (
     DEFAULT_STANDOFF_MM,
     TrackedScene,
     goal_guide_ct,
     measure_alignment,
 )
-from navigation.registration import save_registration
-from navigation.screws import save_plan
-from navigation.slicer import save_markups
 from navigation.stereo import default_rig
 from navigation.tolerances import TOL
 from navigation.tracking import TrackingError, track_frame
@@ -42,8 +42,8 @@ from phantoms.surgical_scene import place_robot_over, tracker_over_patient
 from robot.default import default_robot
 from robot.errors import UnreachableError
 from robot.fk import forward_kinematics
+from robot.formats import save_robot
 from robot.guide import solve_guide_pose
-from robot.io import save_robot
 from robot.kinematics import home_pose, inverse_kinematics
 from robot.learned_seed import seed_network, workspace_samples
 from robot.transforms import invert_transform, pose_error, pose_to_matrix, transform_points
@@ -55,9 +55,8 @@ from workflow.evaluation import (
     placed_row,
     refused_row,
     register_trial,
-    write_screws_csv,
 )
-from workflow.formats import REVIEW_DATA
+from workflow.formats import load_review_data, write_review_data, write_screws_csv
 from workflow.review import copy_for_review
 
 # The demo's screws.csv: the study's columns, then what the tracker saw before drilling.
@@ -104,7 +103,7 @@ def robot_section(out: Path, seed: int) -> dict:
 
 def calibration_section(out: Path, seed: int) -> tuple[dict, object, object]:
     """Simulate the laser-tracker calibration of an as-built robot and calibrate it (LM)."""
-    from calibration.data import read_measurements, read_poses
+    from calibration.formats import read_measurements, read_poses
     from calibration.pipeline import calibrate, sha256_files
     from calibration.report import write_calibrated_robot
     from workflow.world import calibration_poses, iso9283_session, simulate_session
@@ -304,16 +303,10 @@ def run_demo(args: argparse.Namespace) -> int:
     drawing.shutdown()
     save_robot(_display_robot(nominal, as_built), out / "as_built_display.json")
     # Paths relative to the review file itself: the output folder can be moved or shared.
-    review_data = {
-        "format": REVIEW_DATA,
-        "phantom_folder": "phantom",
-        "levels": sorted({t.name.split()[0] for t in case.plans}),
-        "robot": "as_built_display.json",
-        "screws": review,
-    }
-    write_json(out / "review_data.json", review_data)
+    levels = sorted({t.name.split()[0] for t in case.plans})
+    write_review_data(out / "review_data.json", levels, review, "phantom", "as_built_display.json")
     progress("review: meshcat scenes (static HTML)")
-    from workflow.review import load_review_data, write_html_views
+    from workflow.review import write_html_views
 
     resolved = load_review_data(out / "review_data.json")
     # The overview and the first screw's two views; `spine-nav review --screw` writes any other.

@@ -23,15 +23,12 @@ tip and angular error) and graded on the phantom's true cortex (breach, Gertzbei
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
-from pathlib import Path
+from dataclasses import dataclass
 
 import numpy as np
 
 from common.errors import SpineNavError
-from common.files import atomic_write
 from navigation.guidance import DEFAULT_STANDOFF_MM, TrackedScene, command_for, goal_guide_ct
 from navigation.margins import screw_margins
 from navigation.registration import Registration, register
@@ -47,22 +44,6 @@ from workflow.study_stats import breach_figures
 from workflow.world import PhantomCase, RobotCase
 
 ARMS = ("nominal", "calibrated", "corrected")
-CSV_COLUMNS = (
-    "arm",
-    "trial",
-    "level",
-    "side",
-    "entry_error_mm",
-    "tip_error_mm",
-    "angle_error_deg",
-    "breach_mm",
-    "grade",
-    "margin_mm",
-    "tilt_deg",
-    "predicted_tre_mm",
-    "status",
-    "reason",
-)
 # Every screw of every trial gives a row with one of these (``reason`` says why if not placed).
 STATUSES = ("placed", "unplannable", "refused-by-limits", "refused-by-check")
 
@@ -356,27 +337,6 @@ def run_trial(
                 continue
             out.append(placed_row(arm, trial, traj, placement, tre_tip))
     return out
-
-
-def write_screws_csv(
-    path: str | Path,
-    results: list[ScrewResult],
-    extras: list[dict] | None = None,
-    extra_columns: tuple[str, ...] = (),
-) -> Path:
-    """``screws.csv``: one row per screw (columns of :data:`CSV_COLUMNS`, then
-    ``extra_columns`` from ``extras``, one dict per row), floats to 4 decimals, atomically.
-    The study's and the demo's file both."""
-    extras = extras or [{} for _ in results]
-
-    def write(f) -> None:
-        w = csv.DictWriter(f, fieldnames=[*CSV_COLUMNS, *extra_columns], lineterminator="\n")
-        w.writeheader()
-        for r, extra in zip(results, extras, strict=True):
-            row = {**asdict(r), **{k: extra.get(k, "") for k in extra_columns}}
-            w.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in row.items()})
-
-    return atomic_write(path, write)
 
 
 def summarise(results: list[ScrewResult]) -> dict[str, dict]:

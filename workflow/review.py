@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import json
 import signal
 import time
 from pathlib import Path
@@ -19,13 +18,12 @@ import numpy as np
 import open3d as o3d
 
 from common.errors import InputError
-from common.files import read_json, write_text
+from common.files import write_text
 from common.geometry import perpendicular_basis
+from phantoms.formats import read_marker_geometry, read_truth
 from robot.transforms import make_transform, transform_points
-from workflow.formats import REVIEW_DATA
 from workflow.review_views import VIEWS, cut_open, draw_label, fit_distance_m, screw_view, set_view
 
-FORMAT = REVIEW_DATA
 GRADE_COLORS = {"A": 0x2CA02C, "B": 0xE6C229, "C": 0xF08A24, "D": 0xD62728, "E": 0x7F0000}
 BONE = 0xE8DCC0
 DISPLAY_TRIANGLES = 12000
@@ -133,10 +131,10 @@ def build_scene(
     """
     import meshcat.geometry as g
 
-    from robot.io import load_robot
+    from robot.formats import load_robot
 
     folder = Path(data["phantom_folder"])
-    truth = json.loads((folder / "truth.json").read_text())
+    truth = read_truth(folder / "truth.json")
     screws = data["screws"]
     view = view or ("axis" if screw else "overview")
     if view not in VIEWS:
@@ -227,34 +225,17 @@ def build_scene(
         vis[f"markers/fiducials/{fid['name']}"].set_transform(
             make_transform(np.eye(3), fid["center_mm"])
         )
-    ref = json.loads((folder / "ref_geometry.json").read_text())
+    ref_mm, diameter_mm = read_marker_geometry(folder / "ref_geometry.json")
     T_ct_ref = np.array(truth["ref"]["T_ct_ref"])
-    for k, m in enumerate(transform_points(T_ct_ref, np.array(ref["markers_mm"]))):
+    for k, m in enumerate(transform_points(T_ct_ref, ref_mm)):
         vis[f"markers/ref/{k}"].set_object(
-            g.Sphere(0.5 * ref["sphere_diameter_mm"]), g.MeshLambertMaterial(color=0xCCCCCC)
+            g.Sphere(0.5 * diameter_mm), g.MeshLambertMaterial(color=0xCCCCCC)
         )
         vis[f"markers/ref/{k}"].set_transform(make_transform(np.eye(3), m))
     shown = screws[0] if screws else None
     if show_robot and shown is not None and "legs_mm" in shown:
         robot = load_robot(data["robot"])
         draw_robot(vis, "robot", robot, np.array(shown["legs_mm"]), np.array(shown["T_ct_base"]))
-
-
-def load_review_data(path: str | Path) -> dict:
-    """A ``review-data/1`` file, its ``phantom_folder`` and ``robot`` resolved against the
-    file's own folder when relative (so a moved or copied output still reviews)."""
-    path = Path(path)
-    data = read_json(path, (FORMAT,))
-    for key in ("phantom_folder", "levels", "screws", "robot"):
-        if key not in data:
-            raise InputError(str(path), key, "a value (the key is missing)")
-    for key in ("phantom_folder", "robot"):
-        p = Path(data[key])
-        data[key] = str(p if p.is_absolute() else path.resolve().parent / p)
-    folder = Path(data["phantom_folder"])
-    if not (folder / "truth.json").is_file():
-        raise InputError(str(path), "phantom_folder", "a folder with truth.json", str(folder))
-    return data
 
 
 def copy_for_review(phantom: Path, folder: Path, levels: list[str]) -> None:

@@ -9,7 +9,6 @@ likewise.
 from __future__ import annotations
 
 import contextlib
-import json
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -18,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from calibration.data import read_measurements, read_poses, write_measurements, write_poses
+from calibration.formats import read_measurements, read_poses, write_measurements, write_poses
 from calibration.identify import identify_lm
 from calibration.iso9283 import ISO_CYCLES, accuracy_repeatability, cube_points
 from calibration.pipeline import build_data, tool_fixed
@@ -26,11 +25,13 @@ from calibration.poses import optimal_poses
 from common.errors import SpineNavError
 from common.files import write_json
 from navigation.autoplan import PLANNER_VERSION, plan_vertebra_full
+from navigation.formats.plan import load_plan, save_plan
 from navigation.mesh_io import load_mesh, raycasting_scene
-from navigation.screws import Trajectory, load_plan, save_plan
+from navigation.screws import Trajectory
 from phantoms.as_built import make_as_built
 from phantoms.calibration_bench import run_bench
 from phantoms.error_sources import ErrorSources, segmented
+from phantoms.formats import read_truth
 from phantoms.laser_tracker import random_placement
 from phantoms.spine import build_phantom, write_phantom
 from phantoms.vertebra import LEVELS
@@ -38,7 +39,7 @@ from robot.kinematics import inverse_kinematics
 from robot.learned_seed import cache_dir, robot_key
 from robot.model import StewartRobot
 from robot.transforms import invert_transform, transform_points
-from workflow.formats import UNPLANNABLE
+from workflow.formats import read_unplannable, write_unplannable
 
 
 @dataclass
@@ -101,7 +102,7 @@ def _plan_phantom(folder: Path, levels: tuple[str, ...], seed: int, segmentation
         unplannable.update(level_unplannable)
     if plans:
         save_plan(plans, folder / "plan.json")
-    write_json(folder / "unplannable.json", {"format": UNPLANNABLE, "screws": unplannable})
+    write_unplannable(folder / "unplannable.json", unplannable)
 
 
 def phantom_case(
@@ -130,9 +131,9 @@ def phantom_case(
                 tmp.rename(folder)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
-    truth = json.loads((folder / "truth.json").read_text())
+    truth = read_truth(folder / "truth.json")
     outer = {lvl: load_mesh(folder / f"{lvl}_outer.stl") for lvl in levels}
-    unplannable = json.loads((folder / "unplannable.json").read_text())["screws"]
+    unplannable = read_unplannable(folder / "unplannable.json")
     plans = load_plan(folder / "plan.json") if (folder / "plan.json").exists() else []
     return PhantomCase(
         folder,
@@ -170,7 +171,7 @@ def simulate_session(
     """A seeded as-built robot and its laser-tracker session written as the real CSV files
     (``poses.csv``, ``measurements.csv``, hidden ``truth.json``) in ``folder``."""
     from phantoms.as_built import UnmodeledErrors
-    from robot.io import robot_to_dict
+    from robot.formats import robot_to_dict
 
     if unmodeled is None:  # the simulated world's setting
         unmodeled = UnmodeledErrors.preset(ErrorSources().robot_unmodeled)

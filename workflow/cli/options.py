@@ -37,7 +37,7 @@ def parse_numbers(text: str, count: int, option: str) -> np.ndarray:
 def robot_from_option(path: str | None):
     """The robot of ``--robot FILE``, or the shipped default robot."""
     from robot.default import default_robot
-    from robot.io import load_robot
+    from robot.formats import load_robot
 
     return default_robot() if path is None else load_robot(path)
 

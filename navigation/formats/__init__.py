@@ -1,4 +1,13 @@
-"""The navigation room's file formats (see :mod:`common.formats`)."""
+"""The navigation room's file formats (see :mod:`common.formats`), side by side.
+
+One module per format family, each with its reader and writer (trimesh's ``exchange`` is the
+model): :mod:`.points` (named points CSV), :mod:`.ndi` (NDI tracked-pose CSV), :mod:`.tracked`
+(``tracked-poses/1``), :mod:`.tool` (``tool-calibration/1``), :mod:`.registration`
+(``registration/1``), :mod:`.plan` (``screw-plan/1``), :mod:`.catalogue`
+(``screw-catalogue/1``), :mod:`.stereo` (``stereo-camera/1``), :mod:`.slicer` (3D Slicer
+markups); :mod:`.fields` holds what their JSON files share (rigid transforms, recorded checks).
+This module is the table; importing it imports none of them.
+"""
 
 from __future__ import annotations
 
@@ -15,64 +24,64 @@ FORMATS = [
     Format(
         SCREW_PLAN,
         "json",
-        "navigation.screws:load_plan",
-        "navigation.screws:save_plan",
+        "navigation.formats.plan:load_plan",
+        "navigation.formats.plan:save_plan",
         "planned trajectories (entry, target, screw) with margins, angles and grade",
     ),
     Format(
         SCREW_CATALOGUE,
         "json",
-        "navigation.screws:load_catalogue",
+        "navigation.formats.catalogue:load_catalogue",
         "",
         "the screw sizes the planner chooses from",
     ),
     Format(
         REGISTRATION,
         "json",
-        "navigation.files:read_registration_file",
-        "navigation.registration:save_registration",
+        "navigation.formats.registration:read_registration_file",
+        "navigation.formats.registration:save_registration",
         "T_moving_fixed, FRE, predicted TRE, excluded fiducials, check points",
     ),
     Format(
         TRACKED_POSES,
         "json",
-        "navigation.files:read_tracked_file",
-        "navigation.files:write_tracked",
+        "navigation.formats.tracked:read_tracked_file",
+        "navigation.formats.tracked:write_tracked",
         "the tracker's poses of the reference and robot arrays, now",
     ),
     Format(
         TOOL_CALIBRATION,
         "json",
-        "navigation.files:read_tool_file",
-        "navigation.files:write_tool",
+        "navigation.formats.tool:read_tool_file",
+        "navigation.formats.tool:write_tool",
         "a tool's calibration: the guide tube in the robot marker, or a pointer's tip",
     ),
     Format(
         STEREO_CAMERA,
         "json",
-        "navigation.stereo:load_rig",
-        "navigation.stereo:save_rig",
+        "navigation.formats.stereo:load_rig",
+        "navigation.formats.stereo:save_rig",
         "the optical tracker's two calibrated cameras",
     ),
     Format(
         "points CSV: name,x_mm,y_mm,z_mm",
         "csv",
-        "navigation.files:read_points",
-        "navigation.files:write_points",
+        "navigation.formats.points:read_points",
+        "navigation.formats.points:write_points",
         "named points: fiducials (ct or ref), targets, check points",
     ),
     Format(
         "NDI tracked poses CSV: frame,[tool,]q0,qx,qy,qz,tx_mm,ty_mm,tz_mm",
         "csv",
-        "navigation.files:read_ndi_poses",
-        "navigation.files:write_ndi_poses",
+        "navigation.formats.ndi:read_ndi_poses",
+        "navigation.formats.ndi:write_ndi_poses",
         "a tool's tracked poses, NDI order (pivot and tube calibration)",
     ),
     Format(
         "3D Slicer Markups (.mrk.json)",
         "json",
-        "navigation.slicer:load_markups",
-        "navigation.slicer:save_markups",
+        "navigation.formats.slicer:load_markups",
+        "navigation.formats.slicer:save_markups",
         "planned trajectories as Slicer Line markups (LPS or RAS)",
     ),
 ]

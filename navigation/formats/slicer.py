@@ -16,7 +16,8 @@ import numpy as np
 
 from common.errors import InputError
 from common.files import write_json
-from navigation.screws import Screw, Trajectory, load_catalogue
+from navigation.formats.catalogue import load_catalogue
+from navigation.screws import Screw, Trajectory
 
 SCHEMA_URL = (
     "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/"
@@ -29,7 +30,7 @@ LPS_TO_RAS = np.array([-1.0, -1.0, 1.0])
 def schema() -> dict:
     """Slicer's markups schema v1.0.3."""
     return json.loads(
-        (Path(__file__).parent / "data" / "slicer-markups-schema-v1.0.3.json").read_text()
+        (Path(__file__).parents[1] / "data" / "slicer-markups-schema-v1.0.3.json").read_text()
     )
 
 

@@ -1,0 +1,30 @@
+"""``screw-catalogue/1``: the screw sizes the planner chooses from (``diameters_mm``,
+``lengths_mm``, ascending; ``name``). The shipped one is ``navigation/data/screw-catalogue.json``.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+from common.errors import reported_as
+from common.files import read_json
+from navigation.formats import SCREW_CATALOGUE
+from navigation.screws import Catalogue
+
+
+def load_catalogue(path: str | Path | None = None) -> Catalogue:
+    """Read a ``screw-catalogue/1`` file (the shipped catalogue without a path).
+
+    Raises
+    ------
+    InputError
+        Unknown format, or sizes that are not ascending, positive and plausible.
+    """
+    if path is None:
+        path = resources.files("navigation") / "data" / "screw-catalogue.json"
+    data = read_json(path, (SCREW_CATALOGUE,))
+    with reported_as(str(path)):
+        return Catalogue(
+            data.get("diameters_mm"), data.get("lengths_mm"), str(data.get("name", ""))
+        )

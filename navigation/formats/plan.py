@@ -1,0 +1,75 @@
+"""``screw-plan/1``: planned trajectories (entry, target, screw) in ct (LPS, mm) with what
+planning measured (margins, angles, grade). A screw needs only a plausible size
+(:class:`navigation.screws.Screw`): a plan made with another catalogue still reads.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from common.errors import InputError, reported_as
+from common.files import read_json, write_json
+from navigation.formats import SCREW_PLAN
+from navigation.screws import Screw, Trajectory
+
+
+def plan_to_dict(trajectories: list[Trajectory], mesh: str = "") -> dict:
+    """The ``screw-plan/1`` JSON object."""
+    return {
+        "format": SCREW_PLAN,
+        "frame": "ct (LPS, mm)",
+        "mesh": mesh,
+        "trajectories": [
+            {
+                "name": t.name,
+                "entry_mm": t.entry_ct.tolist(),
+                "target_mm": t.target_ct.tolist(),
+                "screw": {"diameter_mm": t.screw.diameter_mm, "length_mm": t.screw.length_mm},
+                "info": t.info,
+            }
+            for t in trajectories
+        ],
+    }
+
+
+def save_plan(trajectories: list[Trajectory], path: str | Path, mesh: str = "") -> Path:
+    """Write a ``screw-plan/1`` file atomically."""
+    return write_json(path, plan_to_dict(trajectories, mesh))
+
+
+def load_plan(path: str | Path) -> list[Trajectory]:
+    """Read a ``screw-plan/1`` file.
+
+    Raises
+    ------
+    InputError
+        Unknown format or a malformed trajectory (named by its index).
+    """
+    data = read_json(path, (SCREW_PLAN,))
+    items = data.get("trajectories")
+    if not isinstance(items, list) or not items:
+        raise InputError(str(path), "trajectories", "a non-empty list", repr(items)[:40])
+    out = []
+    for k, item in enumerate(items):
+        try:
+            with reported_as(str(path), prefix=f"trajectories[{k}]."):
+                screw = item["screw"]
+                out.append(
+                    Trajectory(
+                        str(item.get("name", f"screw {k + 1}")),
+                        item["entry_mm"],
+                        item["target_mm"],
+                        Screw(float(screw["diameter_mm"]), float(screw["length_mm"])),
+                        dict(item.get("info", {})),
+                    )
+                )
+        except (KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, InputError):
+                raise
+            raise InputError(
+                str(path),
+                f"trajectories[{k}]",
+                "entry_mm, target_mm and screw {diameter_mm, length_mm}",
+                type(exc).__name__,
+            ) from None
+    return out

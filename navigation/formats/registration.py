@@ -1,0 +1,73 @@
+"""``registration/1``: ``T_moving_fixed`` (ct into ref), FRE and its bound, predicted TRE, the
+fiducials' residuals and leave-one-out errors, excluded fiducials, and the bone-fixed check
+points (``check_points``: ``[{"name", "ct_mm", "ref_mm", ...}]``) guidance re-measures.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import InputError
+from common.files import read_json, write_json
+from navigation.formats import REGISTRATION
+from navigation.formats.fields import failed_checks, rigid_matrix
+from navigation.registration import Registration
+
+
+def registration_to_dict(reg: Registration) -> dict:
+    """The ``registration/1`` JSON object of a checked registration (without check points:
+    the caller that measured them adds ``check_points``)."""
+    return {
+        "format": REGISTRATION,
+        "T_moving_fixed": reg.T_moving_fixed.tolist(),
+        "fre_mm": reg.fre_mm,
+        "fle_mm": reg.fle_mm,
+        "fre_bound_mm": reg.fre_bound_mm,
+        "planarity_mm": reg.planarity_mm,
+        "excluded": list(reg.outliers),
+        "fiducials": [
+            {
+                "name": n,
+                "residual_mm": float(r),
+                "leave_one_out_mm": float(e),
+                "excluded": n in reg.outliers,
+            }
+            for n, r, e in zip(reg.names, reg.residuals_mm, reg.loo_errors_mm, strict=True)
+        ],
+        "targets": [{"name": n, "predicted_tre_mm": t} for n, t in reg.targets.items()],
+        "warnings": reg.warnings,
+    }
+
+
+def save_registration(reg: Registration, path: str | Path) -> Path:
+    """Write a ``registration/1`` file atomically."""
+    return write_json(path, registration_to_dict(reg))
+
+
+def read_registration_file(
+    path: str | Path,
+) -> tuple[np.ndarray, dict[str, np.ndarray], list[str]]:
+    """``T_ref_ct``, the bone-fixed check points' positions in ref at registration
+    (``check_points``: ``[{"name", "ref_mm"}]``), and the failed checks."""
+    data = read_json(path, (REGISTRATION,))
+    T = rigid_matrix(data, "T_moving_fixed", str(path))
+    points = {}
+    for k, cp in enumerate(data.get("check_points", [])):
+        try:
+            p = np.array(cp["ref_mm"], dtype=float)
+            name = str(cp["name"])
+        except (KeyError, TypeError, ValueError):
+            p, name = np.zeros(0), ""
+        if p.shape != (3,) or not np.all(np.isfinite(p)) or not name:
+            raise InputError(
+                str(path), f"check_points[{k}]", "{name, ref_mm: 3 numbers}", "malformed"
+            )
+        points[name] = p
+    return T, points, failed_checks(data, str(path))
+
+
+def read_registration(path: str | Path) -> np.ndarray:
+    """``T_ref_ct`` (the ``T_moving_fixed`` of a ``registration/1`` file with fixed = ct)."""
+    return read_registration_file(path)[0]

@@ -1,0 +1,90 @@
+"""``tool-calibration/1``: a guide tube (``"tool": "guide-tube"``, ``T_robot_marker_guide``
+4x4: the tube in the robot marker array's frame, origin at its tip, z along it; optional
+``axis``, a unit vector equal to its z) or a pointer (``"tool": "pointer"``, ``tip_mm`` in
+its marker frame, ``pivot_mm`` in the tracker frame, ``rms_mm``). Files without ``"tool"``
+are guide tubes.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import InputError
+from common.files import read_json, write_json
+from navigation.formats import TOOL_CALIBRATION
+from navigation.formats.fields import failed_checks, rigid_matrix
+
+
+def read_tool_file(path: str | Path) -> tuple[np.ndarray, list[str]]:
+    """``T_robot_marker_guide`` and the failed checks of a guide-tube ``tool-calibration/1``.
+
+    Raises
+    ------
+    InputError
+        Not a guide tube, a malformed transform, an ``axis`` that is not a unit vector or not
+        the transform's z.
+    """
+    data = read_json(path, (TOOL_CALIBRATION,))
+    kind = data.get("tool", "guide-tube")
+    if kind != "guide-tube":
+        raise InputError(str(path), "tool", "a guide-tube calibration", repr(kind))
+    T = rigid_matrix(data, "T_robot_marker_guide", str(path))
+    if "axis" in data:
+        try:
+            axis = np.array(data["axis"], dtype=float)
+        except (TypeError, ValueError):
+            axis = np.zeros(0)
+        if axis.shape != (3,) or abs(np.linalg.norm(axis) - 1.0) > 1e-6:
+            raise InputError(
+                str(path), "axis", "a unit vector (3 numbers)", repr(data["axis"])[:40]
+            )
+        if np.linalg.norm(axis - T[:3, 2]) > 1e-6:
+            raise InputError(
+                str(path), "axis", "the z axis of T_robot_marker_guide", str(axis.tolist())
+            )
+    return T, failed_checks(data, str(path))
+
+
+def read_tool(path: str | Path) -> np.ndarray:
+    """``T_robot_marker_guide`` from a guide-tube ``tool-calibration/1`` file."""
+    return read_tool_file(path)[0]
+
+
+def write_tool(
+    path: str | Path, T_robot_marker_guide: np.ndarray, extra: dict | None = None
+) -> Path:
+    """A guide-tube ``tool-calibration/1`` file (``extra``: provenance, rms, checks)."""
+    return write_json(
+        path,
+        {
+            "format": TOOL_CALIBRATION,
+            "tool": "guide-tube",
+            "T_robot_marker_guide": T_robot_marker_guide.tolist(),
+            "tip_mm": T_robot_marker_guide[:3, 3].tolist(),
+            "axis": T_robot_marker_guide[:3, 2].tolist(),
+            **(extra or {}),
+        },
+    )
+
+
+def write_pointer(path: str | Path, data: dict) -> Path:
+    """A pointer ``tool-calibration/1`` file (``tip_mm``, ``pivot_mm``, ``rms_mm``, ...)."""
+    return write_json(path, {"format": TOOL_CALIBRATION, "tool": "pointer", **data})
+
+
+def read_pointer(path: str | Path) -> np.ndarray:
+    """A pointer's ``tip_mm`` (marker frame) from its ``tool-calibration/1`` file."""
+    data = read_json(path, (TOOL_CALIBRATION,))
+    if data.get("tool") != "pointer":
+        raise InputError(str(path), "tool", "a pointer calibration", repr(data.get("tool")))
+    try:
+        tip = np.array(data["tip_mm"], dtype=float)
+    except (KeyError, TypeError, ValueError):
+        tip = np.zeros(0)
+    if tip.shape != (3,) or not np.all(np.isfinite(tip)):
+        raise InputError(
+            str(path), "tip_mm", "3 finite numbers (mm)", repr(data.get("tip_mm"))[:40]
+        )
+    return tip

@@ -1,0 +1,42 @@
+"""``tracked-poses/1``: the tracker's poses of the reference and robot arrays, now
+(``{"T_tracker_ref": 4x4, "T_tracker_robot_marker": 4x4}``, rows).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from common.files import read_json, write_json
+from navigation.formats import TRACKED_POSES
+from navigation.formats.fields import failed_checks, rigid_matrix
+
+
+def read_tracked_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """``(T_tracker_ref, T_tracker_robot_marker)`` and the failed checks of a tracked file."""
+    data = read_json(path, (TRACKED_POSES,))
+    return (
+        rigid_matrix(data, "T_tracker_ref", str(path)),
+        rigid_matrix(data, "T_tracker_robot_marker", str(path)),
+        failed_checks(data, str(path)),
+    )
+
+
+def read_tracked(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(T_tracker_ref, T_tracker_robot_marker)`` from a ``tracked-poses/1`` file."""
+    return read_tracked_file(path)[:2]
+
+
+def write_tracked(
+    path: str | Path, T_tracker_ref: np.ndarray, T_tracker_robot_marker: np.ndarray
+) -> Path:
+    """Write a ``tracked-poses/1`` file atomically."""
+    return write_json(
+        path,
+        {
+            "format": TRACKED_POSES,
+            "T_tracker_ref": T_tracker_ref.tolist(),
+            "T_tracker_robot_marker": T_tracker_robot_marker.tolist(),
+        },
+    )
