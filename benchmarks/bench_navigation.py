@@ -12,8 +12,9 @@ import trimesh
 
 from benchmarks.common import median_seconds, print_table
 from navigation.autoplan import plan_vertebra
+from navigation.formats.mesh import load_mesh
 from navigation.margins import cylinder_surface, screw_margins
-from navigation.mesh_io import load_mesh, raycasting_scene
+from navigation.raycast import raycasting_scene
 from navigation.registration import predicted_tre
 from navigation.rigid import rigid_fit
 from navigation.stereo import default_rig

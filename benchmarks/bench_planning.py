@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation
 from benchmarks.common import median_seconds, print_table
 from navigation.autoplan import plan_vertebra
 from navigation.formats.catalogue import load_catalogue
-from navigation.mesh_io import load_mesh
+from navigation.formats.mesh import load_mesh
 from phantoms.spine import build_phantom, write_phantom
 
 ANATOMY = Path(__file__).resolve().parents[2] / "shared" / "anatomy"

@@ -32,6 +32,7 @@ FORMATS = [
         "calibration.formats:read_poses",
         "calibration.formats:write_poses",
         "the commanded poses of a laser-tracker session (pose 0: home)",
+        columns=POSE_COLUMNS,
     ),
     Format(
         "measurements.csv: pose_id,ball,x_mm,y_mm,z_mm",
@@ -39,6 +40,7 @@ FORMATS = [
         "calibration.formats:read_measurements",
         "calibration.formats:write_measurements",
         "the fixture balls measured by the laser tracker, repeated shots as rows",
+        columns=MEASUREMENT_COLUMNS,
     ),
 ]
 

@@ -9,9 +9,15 @@ against it by a test.
 
 from __future__ import annotations
 
+import csv
 import importlib
+import io
+import json
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+
+from common.errors import InputError
 
 ROOMS = ("robot", "calibration", "navigation", "phantoms", "workflow")
 
@@ -24,13 +30,18 @@ class Format:
     ----------
     name : str
         ``"<name>/<version>"`` for JSON files (the ``"format"`` field readers check), or the
-        CSV's file name and header for CSV files.
+        CSV's file name and header for CSV files, or what the file is.
     kind : str
-        ``"json"`` or ``"csv"``.
+        ``"json"``, ``"csv"``, ``"mesh"`` or ``"nifti"``.
     reader, writer : str
         ``"module:function"`` (empty: the product does not read, or write, it).
     holds : str
         What the file holds, one line.
+    columns : tuple of str
+        How a file is recognised without a ``"format"`` field: the CSV header's required
+        columns (readers check these same columns), or a JSON object's required keys.
+    suffixes : tuple of str
+        How a binary file is recognised: its name's endings (lower case).
     """
 
     name: str
@@ -38,6 +49,13 @@ class Format:
     reader: str
     writer: str
     holds: str
+    columns: tuple[str, ...] = ()
+    suffixes: tuple[str, ...] = ()
+
+    @property
+    def label(self) -> str:
+        """The name without the CSV's header: ``"poses.csv"``, ``"stewart-robot/1"``."""
+        return self.name.split(": ")[0]
 
     def resolve(self, which: str) -> Callable | None:
         """The reader or the writer (``which``: "reader" or "writer") as a function."""
@@ -54,6 +72,51 @@ def all_formats() -> list[Format]:
     for room in ROOMS:
         out += importlib.import_module(f"{room}.formats").FORMATS
     return out
+
+
+def identify(path: str | Path) -> Format:
+    """The format of a file: by its name's ending (meshes, volumes), its ``"format"`` field
+    (versioned JSON), its keys (other JSON) or its CSV header (the format whose required
+    columns it holds, the most specific first).
+
+    Raises
+    ------
+    InputError
+        Unreadable file, malformed JSON, an unknown ``"format"``, or no format fits.
+    """
+    path = Path(path)
+    formats = all_formats()
+    for f in formats:
+        if any(path.name.lower().endswith(s) for s in f.suffixes):
+            return f
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise InputError(str(path), "file", "a readable file", exc.strerror) from None
+    except UnicodeDecodeError:
+        raise InputError(str(path), "file", "a text file (JSON or CSV)", "binary") from None
+    if text.lstrip().startswith(("{", "[")):
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise InputError(
+                str(path), "JSON", "valid JSON", f"{exc.msg} at line {exc.lineno}"
+            ) from None
+        if isinstance(data, dict) and "format" in data:
+            known = [f for f in formats if f.kind == "json" and f.name == data["format"]]
+            if known:
+                return known[0]
+            names = ", ".join(f.name for f in formats if f.kind == "json" and "/" in f.name)
+            raise InputError(str(path), "format", f"one of {names}", repr(data["format"])[:40])
+        keys = set(data) if isinstance(data, dict) else set()
+        fits = [f for f in formats if f.kind == "json" and f.columns and set(f.columns) <= keys]
+    else:
+        rows = [r for r in csv.reader(io.StringIO(text)) if any(c.strip() for c in r)]
+        header = {c.strip() for c in rows[0]} if rows else set()
+        fits = [f for f in formats if f.kind == "csv" and f.columns and set(f.columns) <= header]
+    if not fits:
+        raise InputError(str(path), "file", "a file of a known format (spine-nav check --list)")
+    return max(fits, key=lambda f: len(f.columns))
 
 
 def markdown_table() -> list[str]:

@@ -53,7 +53,7 @@ from navigation.corridor import (
 )
 from navigation.formats.catalogue import load_catalogue
 from navigation.margins import BreachContext, screw_margins
-from navigation.mesh_io import raycasting_scene
+from navigation.raycast import raycasting_scene
 from navigation.screws import Catalogue, Screw, Trajectory
 from navigation.tolerances import TOL
 from navigation.vertebra_frame import OrientationError, VertebraFrame, find_frame

@@ -21,7 +21,8 @@ import trimesh
 from scipy import ndimage
 
 from common.errors import InputError
-from navigation.mesh_io import check_mesh
+from navigation.formats.mesh import check_mesh
+from navigation.formats.nifti import read_nifti
 
 LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 
@@ -70,39 +71,6 @@ class LabelSurface:
     voxels: int
 
 
-def _load_nifti(path: str | Path):
-    import nibabel as nib
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(
-            str(path), "file", "a readable NIfTI file (.nii or .nii.gz)", "no such file"
-        )
-    try:
-        img = nib.load(str(path))
-        data = np.asanyarray(img.dataobj)
-    except Exception as exc:  # nibabel raises many types on corrupt or foreign files
-        raise InputError(
-            str(path), "file", "a readable NIfTI file (.nii or .nii.gz)", type(exc).__name__
-        ) from None
-    data = np.squeeze(data)
-    if data.ndim != 3:
-        raise InputError(str(path), "dimensions", "a 3D volume", f"shape {data.shape}")
-    header = img.header
-    codes = (int(header["sform_code"]), int(header["qform_code"]))
-    if codes == (0, 0):
-        raise InputError(
-            str(path),
-            "affine",
-            "a NIfTI with its world coordinates (sform_code or qform_code > 0)",
-            "no affine (both codes 0): the voxels' position in the patient is unknown",
-        )
-    affine = np.asarray(img.affine, float)
-    if not np.all(np.isfinite(affine)) or abs(np.linalg.det(affine[:3, :3])) < 1e-9:
-        raise InputError(str(path), "affine", "an invertible affine", "a singular one")
-    return data, affine
-
-
 def resolve_label(text: str, scheme: str, source: str = "--label") -> tuple[int, str]:
     """A label number from ``"22"`` or a level name (``"L3"``) in the given scheme."""
     table = LABEL_SCHEMES.get(scheme)
@@ -131,7 +99,7 @@ def label_surface(path: str | Path, label: str, scheme: str = "verse") -> LabelS
     """
     from skimage.measure import marching_cubes
 
-    data, affine = _load_nifti(path)
+    data, affine = read_nifti(path)
     value, name = resolve_label(label, scheme)
     if not np.issubdtype(data.dtype, np.integer):
         rounded = np.rint(data)
@@ -189,7 +157,7 @@ def wall_hu(ct_path: str | Path, points_lps: np.ndarray) -> tuple[float, float]:
     InputError
         Unreadable CT, or points outside its volume.
     """
-    data, affine = _load_nifti(ct_path)
+    data, affine = read_nifti(ct_path)
     ras = np.asarray(points_lps, float) * np.array([-1.0, -1.0, 1.0])
     ijk = (ras - affine[:3, 3]) @ np.linalg.inv(affine[:3, :3]).T
     values = ndimage.map_coordinates(

@@ -29,7 +29,7 @@ import numpy as np
 import open3d as o3d
 
 from common.geometry import perpendicular_basis
-from navigation.mesh_io import signed_distance
+from navigation.raycast import signed_distance
 
 AXIAL_STEP_MM = 0.5
 AROUND = 32

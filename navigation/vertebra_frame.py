@@ -39,7 +39,7 @@ from scipy.optimize import minimize
 
 from common.errors import SpineNavError
 from common.geometry import perpendicular_basis
-from navigation.mesh_io import occupancy_grid, raycasting_scene
+from navigation.raycast import occupancy_grid, raycasting_scene
 from robot.transforms import make_transform, transform_points
 
 SILHOUETTE_MM = 0.5  # pixel size of the canal silhouettes

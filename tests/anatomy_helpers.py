@@ -8,7 +8,8 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from navigation.mesh_io import load_mesh, raycasting_scene
+from navigation.formats.mesh import load_mesh
+from navigation.raycast import raycasting_scene
 
 ANATOMY = Path(__file__).resolve().parents[2] / "shared" / "anatomy"
 HUMAN_LEVELS = ("L2", "L3", "L4", "L5")

@@ -18,7 +18,9 @@ VERSIONED = re.compile(r"^[a-z][a-z-]+/\d+$")
 
 @pytest.mark.parametrize("fmt", all_formats(), ids=lambda f: f.name.split(":")[0])
 def test_reader_and_writer_exist(fmt):
-    assert fmt.kind in ("json", "csv")
+    assert fmt.kind in ("json", "csv", "mesh", "nifti")
+    assert (fmt.kind in ("mesh", "nifti")) == bool(fmt.suffixes)
+    assert fmt.kind != "csv" or fmt.columns  # every CSV is recognised by its header
     assert fmt.reader or fmt.writer
     for which in ("reader", "writer"):
         if getattr(fmt, which):
@@ -100,3 +102,85 @@ def test_the_screw_rows_fields_are_the_csv_contracts_columns():
     from workflow.formats import CSV_COLUMNS
 
     assert tuple(f.name for f in fields(ScrewResult)) == CSV_COLUMNS
+
+
+def _sample_files(folder: Path, phantom: Path) -> dict[str, Path]:
+    """Files of several formats, written by the product's writers (and one by hand, as a
+    person or another program lays it out: columns reordered, an extra one, CRLF)."""
+    import numpy as np
+
+    from calibration.formats import write_measurements, write_poses
+    from navigation.formats.ndi import write_ndi_poses
+    from robot.default import default_robot
+    from robot.formats import save_robot
+    from robot.transforms import pose_to_matrix
+
+    poses = np.array([[0, 0, 0, 0, 0, 0], [1.0, 2.0, 3.0, 0.01, 0.02, 0.03]])
+    T = pose_to_matrix(np.array([[0, 0, 1000, 0.1, 0.2, 0.3], [5, 0, 1000, 0.1, 0.2, 0.4]]))
+    rows = np.array([[p, b, 10.0 * b, 20.0 * b + p, 30.0] for p in (0, 1) for b in (1, 2, 3)])
+    files = {
+        "stewart-robot/1": save_robot(default_robot(), folder / "robot.json"),
+        "poses.csv": write_poses(folder / "poses.csv", np.array([0, 1]), poses),
+        "measurements.csv": write_measurements(folder / "measurements.csv", rows),
+        "NDI tracked poses CSV": write_ndi_poses(folder / "pivot.csv", T, ["pointer"] * 2),
+        "phantom-truth/1": phantom / "truth.json",
+        "marker-geometry/1": phantom / "ref_geometry.json",
+        "points CSV": phantom / "fiducials_ct.csv",
+        "vertebra mesh (STL, PLY, OBJ; mm)": phantom / "L3_outer.ply",
+    }
+    by_hand = folder / "fiducials_by_hand.csv"
+    by_hand.write_bytes(b"z_mm,name,y_mm,x_mm,comment\r\n1,F1,2,3,top\r\n4,F2,5,6,\r\n")
+    files["points CSV (by hand)"] = by_hand
+    return files
+
+
+def test_check_recognises_and_reads_every_file(phantom_dir, tmp_path, capsys):
+    from common.formats import identify
+    from workflow.cli import main
+
+    files = _sample_files(tmp_path, phantom_dir[0])
+    for label, path in files.items():
+        assert identify(path).label == label.replace(" (by hand)", "")
+    assert main(["check", *map(str, files.values())]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == len(files) and all(line.endswith(": ok") for line in out)
+
+
+def test_check_refuses_each_bad_file_with_one_line_and_keeps_checking(
+    phantom_dir, tmp_path, capsys
+):
+    import json
+
+    from workflow.cli import main
+
+    good = _sample_files(tmp_path, phantom_dir[0])
+    robot = json.loads(good["stewart-robot/1"].read_text())
+    robot["stroke_mm"] = [10, 20]  # a stroke that does not straddle zero
+    bad = {
+        "stroke_mm": tmp_path / "bad_robot.json",
+        "y_mm": tmp_path / "bad_points.csv",
+        "format": tmp_path / "future.json",
+        "known format": tmp_path / "unknown.csv",
+        "text file": tmp_path / "image.png",
+    }
+    bad["stroke_mm"].write_text(json.dumps(robot))
+    bad["y_mm"].write_text("name,x_mm,y_mm,z_mm\nF1,1,two,3\n")
+    bad["format"].write_text('{"format": "stewart-robot/2"}')
+    bad["known format"].write_text("when,what\n1,2\n")
+    bad["text file"].write_bytes(bytes(range(256)))
+    paths = [good["poses.csv"], *bad.values(), good["points CSV"]]
+    assert main(["check", *map(str, paths)]) == 2
+    captured = capsys.readouterr()
+    assert len(captured.out.splitlines()) == 2  # the two good files, before and after
+    errors = captured.err.splitlines()
+    assert len(errors) == len(bad) + 1 and errors[-1].endswith("5 of 7 files refused")
+    for (field, path), line in zip(bad.items(), errors, strict=False):
+        assert line.startswith(str(path)) and field in line
+
+
+def test_check_lists_every_format(capsys):
+    from workflow.cli import main
+
+    assert main(["check", "--list"]) == 0
+    assert len(capsys.readouterr().out.splitlines()) == len(all_formats())
+    assert main(["check"]) == 2

@@ -14,9 +14,10 @@ from anatomy_helpers import HUMAN_LEVELS, human, human_path, write_label_map
 from common.errors import InputError
 from navigation.autoplan import PlanSettings, plan_vertebra, plan_vertebra_full
 from navigation.formats.catalogue import load_catalogue
+from navigation.formats.mesh import load_mesh
 from navigation.labelmap import LABEL_SCHEMES, label_surface, resolve_label
 from navigation.margins import BreachContext, screw_margins
-from navigation.mesh_io import load_mesh, raycasting_scene
+from navigation.raycast import raycasting_scene
 from navigation.screws import Catalogue
 from navigation.vertebra_frame import OrientationError, find_frame
 from workflow.cli import main

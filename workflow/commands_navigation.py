@@ -11,6 +11,7 @@ from common.errors import InputError, SafetyCheckError
 from common.files import write_json
 from navigation.autoplan import PlanningError, PlanSettings, evaluate_trajectory, plan_vertebra_full
 from navigation.formats.catalogue import load_catalogue
+from navigation.formats.mesh import FRAMES, load_mesh
 from navigation.formats.plan import load_plan, save_plan
 from navigation.formats.points import read_points
 from navigation.formats.registration import read_registration_file, registration_to_dict
@@ -25,7 +26,6 @@ from navigation.guidance import (
 )
 from navigation.labelmap import LABEL_SCHEMES, label_surface, wall_hu
 from navigation.margins import cylinder_surface
-from navigation.mesh_io import FRAMES, load_mesh
 from navigation.plan_figures import write_section_figures
 from navigation.registration import DEFAULT_FLE_MM
 from navigation.registration import register as register_points

@@ -355,7 +355,7 @@ def _table(rows: list[dict]) -> list[str]:
 
 @functools.lru_cache(maxsize=8)
 def _true_cortex(path: Path):
-    from navigation.mesh_io import load_mesh
+    from navigation.formats.mesh import load_mesh
 
     return load_mesh(path)
 

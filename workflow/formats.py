@@ -73,6 +73,7 @@ FORMATS = [
         "",
         "workflow.formats:write_screws_csv",
         "one row per screw of a study or the demo, placed or not (status, reason)",
+        columns=CSV_COLUMNS,
     ),
 ]
 

@@ -25,8 +25,9 @@ from calibration.poses import optimal_poses
 from common.errors import SpineNavError
 from common.files import write_json
 from navigation.autoplan import PLANNER_VERSION, plan_vertebra_full
+from navigation.formats.mesh import load_mesh
 from navigation.formats.plan import load_plan, save_plan
-from navigation.mesh_io import load_mesh, raycasting_scene
+from navigation.raycast import raycasting_scene
 from navigation.screws import Trajectory
 from phantoms.as_built import make_as_built
 from phantoms.calibration_bench import run_bench

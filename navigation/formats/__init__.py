@@ -5,7 +5,8 @@ model): :mod:`.points` (named points CSV), :mod:`.ndi` (NDI tracked-pose CSV), :
 (``tracked-poses/1``), :mod:`.tool` (``tool-calibration/1``), :mod:`.registration`
 (``registration/1``), :mod:`.plan` (``screw-plan/1``), :mod:`.catalogue`
 (``screw-catalogue/1``), :mod:`.stereo` (``stereo-camera/1``), :mod:`.slicer` (3D Slicer
-markups); :mod:`.fields` holds what their JSON files share (rigid transforms, recorded checks).
+markups), :mod:`.mesh` (vertebra meshes), :mod:`.nifti` (CT volumes, label maps);
+:mod:`.fields` holds what their JSON files share (rigid transforms, recorded checks).
 This module is the table; importing it imports none of them.
 """
 
@@ -19,6 +20,8 @@ SCREW_CATALOGUE = "screw-catalogue/1"
 TRACKED_POSES = "tracked-poses/1"
 TOOL_CALIBRATION = "tool-calibration/1"
 STEREO_CAMERA = "stereo-camera/1"
+POINT_COLUMNS = ("name", "x_mm", "y_mm", "z_mm")
+NDI_COLUMNS = ("frame", "q0", "qx", "qy", "qz", "tx_mm", "ty_mm", "tz_mm")
 
 FORMATS = [
     Format(
@@ -69,6 +72,7 @@ FORMATS = [
         "navigation.formats.points:read_points",
         "navigation.formats.points:write_points",
         "named points: fiducials (ct or ref), targets, check points",
+        columns=POINT_COLUMNS,
     ),
     Format(
         "NDI tracked poses CSV: frame,[tool,]q0,qx,qy,qz,tx_mm,ty_mm,tz_mm",
@@ -76,6 +80,7 @@ FORMATS = [
         "navigation.formats.ndi:read_ndi_poses",
         "navigation.formats.ndi:write_ndi_poses",
         "a tool's tracked poses, NDI order (pivot and tube calibration)",
+        columns=NDI_COLUMNS,
     ),
     Format(
         "3D Slicer Markups (.mrk.json)",
@@ -83,5 +88,22 @@ FORMATS = [
         "navigation.formats.slicer:load_markups",
         "navigation.formats.slicer:save_markups",
         "planned trajectories as Slicer Line markups (LPS or RAS)",
+        columns=("markups",),
+    ),
+    Format(
+        "vertebra mesh (STL, PLY, OBJ; mm)",
+        "mesh",
+        "navigation.formats.mesh:load_mesh",
+        "",
+        "a vertebra's closed surface in ct (LPS; RAS with --frame ras): what planning reads",
+        suffixes=(".stl", ".ply", ".obj"),
+    ),
+    Format(
+        "NIfTI volume (.nii, .nii.gz)",
+        "nifti",
+        "navigation.formats.nifti:read_nifti",
+        "",
+        "a CT or its label map, with the affine from voxels to RAS mm",
+        suffixes=(".nii", ".nii.gz"),
     ),
 ]

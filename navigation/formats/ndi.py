@@ -11,8 +11,8 @@ from scipy.spatial.transform import Rotation
 
 from common.errors import InputError
 from common.files import parse_number, read_csv, write_text
+from navigation.formats import NDI_COLUMNS
 
-NDI_COLUMNS = ("frame", "q0", "qx", "qy", "qz", "tx_mm", "ty_mm", "tz_mm")
 QUATERNION_TOLERANCE = 1e-3
 
 

@@ -8,6 +8,7 @@ import numpy as np
 
 from common.errors import InputError
 from common.files import parse_number, read_csv, write_text
+from navigation.formats import POINT_COLUMNS
 
 
 def read_points(path: str | Path) -> dict[str, np.ndarray]:
@@ -18,7 +19,7 @@ def read_points(path: str | Path) -> dict[str, np.ndarray]:
     InputError
         Missing columns, a non-number (line and column named), a duplicate name.
     """
-    need = ("name", "x_mm", "y_mm", "z_mm")
+    need = POINT_COLUMNS
     header, rows = read_csv(path, need)
     col = {c: header.index(c) for c in need}
     out: dict[str, np.ndarray] = {}
@@ -34,7 +35,7 @@ def read_points(path: str | Path) -> dict[str, np.ndarray]:
 
 def write_points(path: str | Path, points: dict[str, np.ndarray]) -> Path:
     """Write named points (mm, 6 decimals) atomically."""
-    rows = ["name,x_mm,y_mm,z_mm"] + [
+    rows = [",".join(POINT_COLUMNS)] + [
         f"{n},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}" for n, p in points.items()
     ]
     return write_text(path, "\n".join(rows) + "\n")

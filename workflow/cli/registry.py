@@ -27,6 +27,7 @@ _BY_MODULE: dict[str, dict[str, str]] = {
     "workflow.commands_tools": {
         "calibrate-tool": "pivot-calibrate a pointer, or calibrate the tube",
     },
+    "workflow.commands_files": {"check": "check files against their formats, one line each"},
     "workflow.commands_review": {
         "review": "meshcat 3D review (static HTML or live viewer)",
     },

@@ -1,0 +1,52 @@
+"""NIfTI volumes (``.nii``, ``.nii.gz``, nibabel): CT images and label maps, with the affine
+from voxel indices to world coordinates in RAS (NIfTI's convention, whatever the voxel axes'
+order); :mod:`navigation.labelmap` takes them to the product's LPS."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import InputError
+
+
+def read_nifti(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """The voxels (I, J, K) and the affine (4, 4) from voxel indices to RAS world mm.
+
+    Raises
+    ------
+    InputError
+        Not a readable NIfTI file, not a 3D volume, no world coordinates (sform and qform codes
+        both 0), a singular affine.
+    """
+    import nibabel as nib
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(
+            str(path), "file", "a readable NIfTI file (.nii or .nii.gz)", "no such file"
+        )
+    try:
+        img = nib.load(str(path))
+        data = np.asanyarray(img.dataobj)
+    except Exception as exc:  # nibabel raises many types on corrupt or foreign files
+        raise InputError(
+            str(path), "file", "a readable NIfTI file (.nii or .nii.gz)", type(exc).__name__
+        ) from None
+    data = np.squeeze(data)
+    if data.ndim != 3:
+        raise InputError(str(path), "dimensions", "a 3D volume", f"shape {data.shape}")
+    header = img.header
+    codes = (int(header["sform_code"]), int(header["qform_code"]))
+    if codes == (0, 0):
+        raise InputError(
+            str(path),
+            "affine",
+            "a NIfTI with its world coordinates (sform_code or qform_code > 0)",
+            "no affine (both codes 0): the voxels' position in the patient is unknown",
+        )
+    affine = np.asarray(img.affine, float)
+    if not np.all(np.isfinite(affine)) or abs(np.linalg.det(affine[:3, :3])) < 1e-9:
+        raise InputError(str(path), "affine", "an invertible affine", "a singular one")
+    return data, affine

@@ -1,0 +1,52 @@
+"""``spine-nav check``: files checked against their formats before they are used.
+
+Each file's format is recognised from the table of all formats (:func:`common.formats.identify`:
+its ``"format"`` field, its keys, its CSV header or its name's ending) and read by that format's
+reader, which checks every field: a lab checks what the tracker, the laser tracker, the CT
+pipeline or a colleague wrote before a session, one line per file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from common.errors import SpineNavError
+from common.formats import all_formats, identify
+from workflow.cli.registry import add_command
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    if args.list:
+        for f in all_formats():
+            print(f"{f.label} ({f.kind}): {f.holds}")
+        return 0
+    if not args.files:
+        print("spine-nav check: give files to check, or --list", file=sys.stderr)
+        return 2
+    failed = 0
+    for path in args.files:
+        try:
+            fmt = identify(path)
+            read = fmt.resolve("reader")
+            if read is None:  # written by the product only: its header identified it
+                print(f"{path}: {fmt.label}: ok (its columns; the product writes it, never reads it)")
+                continue
+            read(path)
+        except SpineNavError as exc:
+            failed += 1
+            print(" ".join(str(exc).split()), file=sys.stderr)
+            continue
+        print(f"{path}: {fmt.label}: ok")
+    if failed:
+        print(f"spine-nav check: {failed} of {len(args.files)} files refused", file=sys.stderr)
+        return 2
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``check``."""
+    p = add_command(sub, "check")
+    p.add_argument("files", nargs="*", help="files of any format the product reads")
+    p.add_argument("--list", action="store_true", help="list the formats and exit")
+    p.set_defaults(handler=cmd_check)
