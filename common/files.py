@@ -62,6 +62,26 @@ def write_json(path: str | Path, data: Any) -> Path:
     return write_text(path, json.dumps(data, indent=2) + "\n")
 
 
+def read_text(path: str | Path) -> str:
+    """A text file's contents, or an InputError: unreadable, or binary."""
+    try:
+        return Path(path).read_text()
+    except OSError as exc:
+        raise InputError(str(path), "file", "a readable file", exc.strerror) from None
+    except UnicodeDecodeError:
+        raise InputError(str(path), "file", "a text file (JSON or CSV)", "binary") from None
+
+
+def parse_json(text: str, path: str | Path) -> Any:
+    """Parsed JSON, or an InputError naming ``path`` and the line of the syntax error."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(
+            str(path), "JSON", "valid JSON", f"{exc.msg} at line {exc.lineno}"
+        ) from None
+
+
 def read_json(path: str | Path, formats: tuple[str, ...]) -> dict[str, Any]:
     """Read a JSON object and check its ``"format"`` field.
 
@@ -77,16 +97,7 @@ def read_json(path: str | Path, formats: tuple[str, ...]) -> dict[str, Any]:
         Missing or unreadable file, malformed JSON, not an object, unknown format.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise InputError(str(path), "file", "a readable file", exc.strerror) from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(
-            str(path), "JSON", "valid JSON", f"{exc.msg} at line {exc.lineno}"
-        ) from None
+    data = parse_json(read_text(path), path)
     if not isinstance(data, dict):
         raise InputError(str(path), "top level", "a JSON object", type(data).__name__)
     fmt = data.get("format")

@@ -12,12 +12,12 @@ from __future__ import annotations
 import csv
 import importlib
 import io
-import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from common.errors import InputError
+from common.files import parse_json, read_text
 
 ROOMS = ("robot", "calibration", "navigation", "phantoms", "workflow")
 
@@ -89,19 +89,9 @@ def identify(path: str | Path) -> Format:
     for f in formats:
         if any(path.name.lower().endswith(s) for s in f.suffixes):
             return f
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise InputError(str(path), "file", "a readable file", exc.strerror) from None
-    except UnicodeDecodeError:
-        raise InputError(str(path), "file", "a text file (JSON or CSV)", "binary") from None
+    text = read_text(path)
     if text.lstrip().startswith(("{", "[")):
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise InputError(
-                str(path), "JSON", "valid JSON", f"{exc.msg} at line {exc.lineno}"
-            ) from None
+        data = parse_json(text, path)
         if isinstance(data, dict) and "format" in data:
             known = [f for f in formats if f.kind == "json" and f.name == data["format"]]
             if known:

@@ -30,7 +30,7 @@ def cmd_check(args: argparse.Namespace) -> int:
             fmt = identify(path)
             read = fmt.resolve("reader")
             if read is None:  # written by the product only: its header identified it
-                print(f"{path}: {fmt.label}: ok (its columns; the product writes it, never reads it)")
+                print(f"{path}: {fmt.label}: ok (its columns: the product writes it, not reads it)")
                 continue
             read(path)
         except SpineNavError as exc:

@@ -15,7 +15,7 @@ import jsonschema
 import numpy as np
 
 from common.errors import InputError
-from common.files import write_json
+from common.files import parse_json, read_text, write_json
 from navigation.formats.catalogue import load_catalogue
 from navigation.screws import Screw, Trajectory
 
@@ -101,10 +101,7 @@ def load_markups(path: str | Path, default_diameter_mm: float = 5.0) -> list[Tra
         coordinate system.
     """
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise InputError(str(path), "file", "a markups JSON file", type(exc).__name__) from None
+    doc = parse_json(read_text(path), path)
     try:
         jsonschema.validate(doc, schema())
     except jsonschema.ValidationError as exc:
