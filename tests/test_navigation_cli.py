@@ -140,6 +140,9 @@ def test_point_files_with_bad_cells_or_duplicates(tmp_path):
     (tmp_path / "c.csv").write_text("label,x,y,z\n")
     with pytest.raises(InputError, match="no column 'name'"):
         read_points(tmp_path / "c.csv")
+    (tmp_path / "d.csv").write_text("name,x_mm,y_mm,z_mm\nF1,1,2,3\n ,4,5,6\n")
+    with pytest.raises(InputError, match=r"d.csv:3: name: expected a point name"):
+        read_points(tmp_path / "d.csv")
 
 
 def test_register_with_surface_refinement(phantom_dir, tmp_path, capsys):

@@ -17,7 +17,7 @@ def read_points(path: str | Path) -> dict[str, np.ndarray]:
     Raises
     ------
     InputError
-        Missing columns, a non-number (line and column named), a duplicate name.
+        Missing columns, a non-number (line and column named), an empty or duplicate name.
     """
     need = POINT_COLUMNS
     header, rows = read_csv(path, need)
@@ -27,6 +27,8 @@ def read_points(path: str | Path) -> dict[str, np.ndarray]:
         if len(row) < len(header):
             raise InputError(f"{path}:{n}", "row", f"{len(header)} values", str(len(row)))
         name = row[col["name"]].strip()
+        if not name:
+            raise InputError(f"{path}:{n}", "name", "a point name", "an empty cell")
         if name in out:
             raise InputError(f"{path}:{n}", "name", "unique point names", repr(name))
         out[name] = np.array([parse_number(row[col[c]], path, n, c) for c in need[1:]])
