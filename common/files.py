@@ -63,9 +63,10 @@ def write_json(path: str | Path, data: Any) -> Path:
 
 
 def read_text(path: str | Path) -> str:
-    """A text file's contents, or an InputError: unreadable, or binary."""
+    """A text file's contents (UTF-8, a leading byte-order mark dropped: Excel's "CSV UTF-8"
+    and Windows editors write one), or an InputError: unreadable, or binary."""
     try:
-        return Path(path).read_text()
+        return Path(path).read_text(encoding="utf-8-sig")
     except OSError as exc:
         raise InputError(str(path), "file", "a readable file", exc.strerror) from None
     except UnicodeDecodeError:
@@ -116,7 +117,7 @@ def read_csv(path: str | Path, required: tuple[str, ...]) -> tuple[list[str], li
     """
     path = Path(path)
     try:
-        with path.open(newline="") as f:
+        with path.open(newline="", encoding="utf-8-sig") as f:
             rows = [row for row in csv.reader(f) if row and any(c.strip() for c in row)]
     except OSError as exc:
         raise InputError(str(path), "file", "a readable CSV file", exc.strerror) from None
@@ -124,7 +125,7 @@ def read_csv(path: str | Path, required: tuple[str, ...]) -> tuple[list[str], li
         raise InputError(str(path), "file", "a text CSV file", str(exc)) from None
     if not rows:
         raise InputError(str(path), "header", f"columns {','.join(required)}", "an empty file")
-    header = [c.strip() for c in rows[0]]
+    header = csv_header(rows[0], path)
     missing = [c for c in required if c not in header]
     if missing:
         raise InputError(
@@ -134,6 +135,21 @@ def read_csv(path: str | Path, required: tuple[str, ...]) -> tuple[list[str], li
             f"no column {missing[0]!r} in {','.join(header)}",
         )
     return header, rows[1:]
+
+
+def csv_header(cells: list[str], path: str | Path) -> list[str]:
+    """A CSV header's column names, stripped; an InputError if the columns are not separated
+    by commas (a spreadsheet's regional export uses ';' and decimal commas, or tabs)."""
+    if len(cells) == 1:
+        for sep, name in ((";", "semicolons"), ("\t", "tabs")):
+            if sep in cells[0]:
+                raise InputError(
+                    str(path),
+                    "header",
+                    "columns separated by commas, decimal points (save as plain CSV)",
+                    f"columns separated by {name}",
+                )
+    return [c.strip() for c in cells]
 
 
 def parse_number(text: str, path: str | Path, line: int, column: str) -> float:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.errors import InputError
-from common.files import parse_json, read_text
+from common.files import csv_header, parse_json, read_text
 
 ROOMS = ("robot", "calibration", "navigation", "phantoms", "workflow")
 
@@ -102,7 +102,7 @@ def identify(path: str | Path) -> Format:
         fits = [f for f in formats if f.kind == "json" and f.columns and set(f.columns) <= keys]
     else:
         rows = [r for r in csv.reader(io.StringIO(text)) if any(c.strip() for c in r)]
-        header = {c.strip() for c in rows[0]} if rows else set()
+        header = set(csv_header(rows[0], path)) if rows else set()
         fits = [f for f in formats if f.kind == "csv" and f.columns and set(f.columns) <= header]
     if not fits:
         raise InputError(str(path), "file", "a file of a known format (spine-nav check --list)")

@@ -368,3 +368,22 @@ def test_independent_validation_beside_the_kfold(tmp_path, capsys):
     tip = v["independent"]["tip_mm"]
     assert tip["after"]["rms"] < 0.1 * tip["before"]["rms"]
     assert "kfold_tip_mm" in v
+
+
+def test_a_spreadsheets_export_reads_the_same_and_a_regional_one_is_named(tmp_path, bench):
+    """Excel's "CSV UTF-8" (a byte-order mark, CRLF) reads as the plain file; a regional
+    export (';' with decimal commas, or tabs) is refused naming the separator."""
+    _, p, m = bench
+    for path, read in ((p, read_poses), (m, read_measurements)):
+        excel = tmp_path / f"excel_{path.name}"
+        excel.write_bytes(b"\xef\xbb\xbf" + "\r\n".join(lines(path)).encode() + b"\r\n")
+        a, b = read(path), read(excel)
+        for field in ("pose_id", "pose", "balls"):
+            if hasattr(a, field):
+                np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+        for sep, name in ((";", "semicolons"), ("\t", "tabs")):
+            regional = tmp_path / f"regional_{path.name}"
+            rows = [r.replace(",", sep) for r in lines(path)]
+            regional.write_text("\n".join(r.replace(".", ",") if sep == ";" else r for r in rows))
+            with pytest.raises(InputError, match=f"header: .* got columns separated by {name}"):
+                read(regional)

@@ -229,3 +229,13 @@ def test_the_model_and_the_file_state_one_check(tmp_path, robot, build, mutate, 
     assert file_error.value.source == str(path) and file_error.value.field == file_field
     assert file_error.value.expected == model_error.value.expected
     assert file_error.value.got == model_error.value.got
+
+
+def test_a_file_saved_with_a_byte_order_mark_reads_and_a_binary_one_is_named(tmp_path, robot):
+    path = tmp_path / "notepad.json"
+    path.write_bytes(b"\xef\xbb\xbf" + json.dumps(robot_to_dict(robot)).encode())
+    np.testing.assert_array_equal(load_robot(path).params.to_vector(), robot.params.to_vector())
+    binary = tmp_path / "robot.json"
+    binary.write_bytes(bytes(range(256)))
+    with pytest.raises(InputError, match=r"robot.json: file: expected a text file"):
+        load_robot(binary)
