@@ -75,7 +75,6 @@ def _check_balls(balls: np.ndarray) -> None:
     """Refuse fixture balls too close together or on one line (no fixture frame)."""
     pairs = [(i, j) for i in range(len(balls)) for j in range(i + 1, len(balls))]
     d = [np.linalg.norm(balls[i] - balls[j]) for i, j in pairs]
-    spread = np.linalg.svd(balls - balls.mean(axis=0), compute_uv=False)
     if min(d) < TOL.ball_spacing_mm:
         raise InputError(
             MODEL,
@@ -83,6 +82,7 @@ def _check_balls(balls: np.ndarray) -> None:
             f"ball centres at least {TOL.ball_spacing_mm:.0f} mm apart",
             f"distances {np.round(d, 3).tolist()} mm",
         )
+    spread = np.linalg.svd(balls - balls.mean(axis=0), compute_uv=False)
     if spread[1] < 0.1 * spread[0]:  # nearly on one line: the roll about it is not defined
         raise InputError(
             MODEL,
