@@ -132,9 +132,23 @@ def read_csv(path: str | Path, required: tuple[str, ...]) -> tuple[list[str], li
             str(path),
             "header",
             f"columns {','.join(required)}",
-            f"no column {missing[0]!r} in {','.join(header)}",
+            f"no column {missing[0]!r}{_near_miss(missing[0], header)} in {','.join(header)}",
         )
     return header, rows[1:]
+
+
+def _near_miss(column: str, header: list[str]) -> str:
+    """Why a header may lack ``column``: the same name in other letters' case, or the same
+    quantity in another unit (``x_m`` for ``x_mm``); "" when neither."""
+    for name in header:
+        if name.lower() == column.lower():
+            return f" (there is {name!r}: names are lower case)"
+    stem, _, unit = column.rpartition("_")
+    if unit in ("mm", "deg"):
+        for name in header:
+            if name.lower().startswith(stem.lower() + "_"):
+                return f" (there is {name!r}: another unit? the file must give {unit})"
+    return ""
 
 
 def csv_header(cells: list[str], path: str | Path) -> list[str]:
