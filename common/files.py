@@ -128,27 +128,36 @@ def read_csv(path: str | Path, required: tuple[str, ...]) -> tuple[list[str], li
     header = csv_header(rows[0], path)
     missing = [c for c in required if c not in header]
     if missing:
+        near = look_alike(missing[0], header) or ""
         raise InputError(
             str(path),
             "header",
             f"columns {','.join(required)}",
-            f"no column {missing[0]!r}{_near_miss(missing[0], header)} in {','.join(header)}",
+            f"no column {missing[0]!r} in {','.join(header)}{near and f'; there is {near}'}",
         )
     return header, rows[1:]
 
 
-def _near_miss(column: str, header: list[str]) -> str:
-    """Why a header may lack ``column``: the same name in other letters' case, or the same
-    quantity in another unit (``x_m`` for ``x_mm``); "" when neither."""
-    for name in header:
-        if name.lower() == column.lower():
-            return f" (there is {name!r}: names are lower case)"
-    stem, _, unit = column.rpartition("_")
-    if unit in ("mm", "deg"):
-        for name in header:
-            if name.lower().startswith(stem.lower() + "_"):
-                return f" (there is {name!r}: another unit? the file must give {unit})"
-    return ""
+def required(data: Any, key: str, source: str, prefix: str = "") -> Any:
+    """``data[key]``, or an InputError naming ``prefix + key`` and a key that looks like it."""
+    if isinstance(data, dict) and key in data:
+        return data[key]
+    hint = look_alike(key, list(map(str, data))) if isinstance(data, dict) else None
+    raise InputError(source, prefix + key, "a value (the key is missing)", hint and f"only {hint}")
+
+
+def look_alike(name: str, names: list[str]) -> str | None:
+    """A name in ``names`` that looks like ``name``, and how: in other letters' case, without
+    its unit, or in another unit (``x_m`` for ``x_mm``); None when none does."""
+    stem, _, unit = name.rpartition("_")
+    for other in names:
+        if other.lower() == name.lower():
+            return f"{other!r} (names are lower case)"
+        if unit in ("mm", "deg") and other.lower() == stem.lower():
+            return f"{other!r} (the name must give the unit, {unit})"
+        if unit in ("mm", "deg") and other.lower().startswith(stem.lower() + "_"):
+            return f"{other!r} (another unit? the file must give {unit})"
+    return None
 
 
 def csv_header(cells: list[str], path: str | Path) -> list[str]:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.errors import InputError
-from common.files import csv_header, parse_json, read_text
+from common.files import csv_header, look_alike, parse_json, read_text
 
 ROOMS = ("robot", "calibration", "navigation", "phantoms", "workflow")
 
@@ -102,11 +102,21 @@ def identify(path: str | Path) -> Format:
         fits = [f for f in formats if f.kind == "json" and f.columns and set(f.columns) <= keys]
     else:
         rows = [r for r in csv.reader(io.StringIO(text)) if any(c.strip() for c in r)]
-        header = set(csv_header(rows[0], path)) if rows else set()
-        fits = [f for f in formats if f.kind == "csv" and f.columns and set(f.columns) <= header]
+        header = csv_header(rows[0], path) if rows else []
+        fits = [
+            f for f in formats if f.kind == "csv" and f.columns and set(f.columns) <= set(header)
+        ]
+        if not fits:  # the format whose columns it nearly has: its reader says what is wrong
+            fits = [f for f in formats if f.kind == "csv" and _resembles(f.columns, header)]
     if not fits:
         raise InputError(str(path), "file", "a file of a known format (spine-nav check --list)")
     return max(fits, key=lambda f: len(f.columns))
+
+
+def _resembles(columns: tuple[str, ...], header: list[str]) -> bool:
+    """Most of ``columns`` are in ``header``, as they are or looking alike (other case, unit)."""
+    near = sum(c in header or look_alike(c, header) is not None for c in columns)
+    return bool(columns) and near >= 0.75 * len(columns)
 
 
 def markdown_table() -> list[str]:

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from common.errors import InputError, reported_as
-from common.files import numbers, read_json, write_json
+from common.files import numbers, read_json, required, write_json
 from common.formats import Format
 from robot.errors import ForwardKinematicsError
 from robot.model import GuideTube, KinematicParameters, Limits, StewartRobot
@@ -67,12 +67,6 @@ LIMIT_ANGLES = (
 )
 
 
-def _get(data: Any, key: str, source: str, prefix: str = "") -> Any:
-    if not isinstance(data, dict) or key not in data:
-        raise InputError(source, f"{prefix}{key}", "a value (the key is missing)")
-    return data[key]
-
-
 def _block(data: dict, key: str, source: str) -> dict:
     block = data.get(key, {})
     if not isinstance(block, dict):
@@ -98,12 +92,12 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot") -> StewartRobot
     name = data.get("name", "")
     if not isinstance(name, str):
         raise InputError(source, "name", "a string", _short(name))
-    fixture = _get(data, "fixture", source)
-    mount = _get(fixture, "platform_in_fixture", source, "fixture.")
+    fixture = required(data, "fixture", source)
+    mount = required(fixture, "platform_in_fixture", source, "fixture.")
     prefix = "fixture.platform_in_fixture."
     # Degrees become radians at the boundary: these fields are read as numbers here.
     euler_deg = numbers(
-        _get(mount, "euler_zyx_deg", source, prefix), (3,), source, prefix + "euler_zyx_deg"
+        required(mount, "euler_zyx_deg", source, prefix), (3,), source, prefix + "euler_zyx_deg"
     )
     limits, guide = _block(data, "limits", source), _block(data, "guide_tube", source)
     angles = {
@@ -112,19 +106,19 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot") -> StewartRobot
         if key in limits
     }
     with reported_as(source, FILE_FIELDS):
-        stroke = _get(data, "stroke_mm", source)
+        stroke = required(data, "stroke_mm", source)
         params = KinematicParameters(
-            _get(data, "base_joints_mm", source),
-            _get(data, "platform_joints_mm", source),
-            _get(data, "leg_length_at_zero_mm", source),
+            required(data, "base_joints_mm", source),
+            required(data, "platform_joints_mm", source),
+            required(data, "leg_length_at_zero_mm", source),
             np.deg2rad(euler_deg),
-            _get(mount, "offset_mm", source, prefix),
+            required(mount, "offset_mm", source, prefix),
         )
         defaults = Limits(stroke_mm=stroke)
         robot = StewartRobot(
             name=name,
             params=params,
-            fixture_balls=_get(fixture, "balls_mm", source, "fixture."),
+            fixture_balls=required(fixture, "balls_mm", source, "fixture."),
             limits=Limits(
                 stroke_mm=stroke,
                 orientation_max=angles.get(

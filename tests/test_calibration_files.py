@@ -392,9 +392,9 @@ def test_a_spreadsheets_export_reads_the_same_and_a_regional_one_is_named(tmp_pa
 @pytest.mark.parametrize(
     ("header", "hint"),
     [
-        ("Pose_ID,Ball,X_mm,Y_mm,Z_mm", "there is 'Pose_ID': names are lower case"),
-        ("pose_id,ball,x_m,y_m,z_m", "there is 'x_m': another unit? the file must give mm"),
-        ("pose_id,ball,x_in,y_in,z_in", "there is 'x_in': another unit?"),
+        ("Pose_ID,Ball,X_mm,Y_mm,Z_mm", "there is 'Pose_ID' (names are lower case)"),
+        ("pose_id,ball,x_m,y_m,z_m", "there is 'x_m' (another unit? the file must give mm)"),
+        ("pose_id,ball,x_in,y_in,z_in", "there is 'x_in' (another unit?"),
     ],
 )
 def test_a_header_in_other_letters_or_units_says_so(tmp_path, header, hint):

@@ -184,3 +184,18 @@ def test_check_lists_every_format(capsys):
     assert main(["check", "--list"]) == 0
     assert len(capsys.readouterr().out.splitlines()) == len(all_formats())
     assert main(["check"]) == 2
+
+
+def test_check_names_what_is_wrong_with_a_header_that_nearly_fits(tmp_path, capsys):
+    """A tracker's own export (capitalised names, no units) or metres: recognised as the format
+    it nearly is, and that reader's error names the column and how it differs."""
+    from workflow.cli import main
+
+    ndi = tmp_path / "ndi_track.csv"
+    ndi.write_text("Frame,Q0,Qx,Qy,Qz,Tx,Ty,Tz\n1,1,0,0,0,1,2,3\n")
+    metres = tmp_path / "shots.csv"
+    metres.write_text("pose_id,ball,x_m,y_m,z_m\n0,1,1.0,2.0,3.0\n")
+    assert main(["check", str(ndi), str(metres)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert "no column 'frame'" in err[0] and "there is 'Frame' (names are lower case)" in err[0]
+    assert "no column 'x_mm'" in err[1] and "there is 'x_m' (another unit?" in err[1]

@@ -239,3 +239,19 @@ def test_a_file_saved_with_a_byte_order_mark_reads_and_a_binary_one_is_named(tmp
     binary.write_bytes(bytes(range(256)))
     with pytest.raises(InputError, match=r"robot.json: file: expected a text file"):
         load_robot(binary)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "hint"),
+    [
+        ("base_joints_mm", "base_joints", "only 'base_joints' (the name must give the unit, mm)"),
+        ("stroke_mm", "Stroke_mm", "only 'Stroke_mm' (names are lower case)"),
+        ("leg_length_at_zero_mm", "leg_length_at_zero_m", "'leg_length_at_zero_m' (another unit?"),
+    ],
+)
+def test_a_key_in_other_letters_or_without_its_unit_is_named(tmp_path, robot, old, new, hint):
+    data = robot_to_dict(robot)
+    data[new] = data.pop(old)
+    with pytest.raises(InputError, match=f"{old}: expected a value") as err:
+        load_robot(_write(tmp_path, data))
+    assert hint in str(err.value)

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from common.errors import InputError
-from common.files import atomic_write, numbers, read_json, write_json
+from common.files import atomic_write, numbers, read_json, required, write_json
 from common.formats import Format
 
 REVIEW_DATA = "review-data/1"
@@ -200,8 +200,7 @@ def load_review_data(path: str | Path) -> dict:
     path = Path(path)
     data = read_json(path, (REVIEW_DATA,))
     for key in ("phantom_folder", "levels", "screws", "robot"):
-        if key not in data:
-            raise InputError(str(path), key, "a value (the key is missing)")
+        required(data, key, str(path))
     if not isinstance(data["screws"], list) or not all(isinstance(s, dict) for s in data["screws"]):
         raise InputError(str(path), "screws", "a list of screws", repr(data["screws"])[:40])
     for key in ("phantom_folder", "robot"):
