@@ -183,6 +183,30 @@ def test_mirrored_metres_and_open_meshes_are_refused(tmp_path, capsys):
         assert not out.exists()
 
 
+def test_two_vertebrae_in_one_mesh_are_refused_and_noise_islands_left_out(tmp_path, capsys):
+    """A mesh of L3 and L4 (a segmentation exported whole) is refused, not planned on one of
+    them; a speck of segmentation noise beside L3 is left out and the plan is L3's own."""
+    two = trimesh.util.concatenate([human("L3"), human("L4")])
+    two.export(tmp_path / "L3L4.stl")
+    speck = trimesh.creation.icosphere(subdivisions=2, radius=2.0)
+    speck.apply_translation(human("L3").centroid + [0.0, 0.0, 40.0])
+    trimesh.util.concatenate([human("L3"), speck]).export(tmp_path / "L3_speck.stl")
+    out = tmp_path / "two.json"
+    assert main(["plan", "--mesh", str(tmp_path / "L3L4.stl"), "--auto", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "bodies: expected one vertebra" in err and "2 separate bodies" in err
+    assert not out.exists()
+    plans = {}
+    for name, path in (("clean", human_path("L3")), ("speck", tmp_path / "L3_speck.stl")):
+        out = tmp_path / f"{name}.json"
+        assert main(["plan", "--mesh", str(path), "--auto", "--out", str(out)]) == 0
+        plans[name] = json.loads(out.read_text())["trajectories"]
+    assert "note: 1 island under 1 %" in capsys.readouterr().out
+    for a, b in zip(plans["clean"], plans["speck"], strict=True):
+        assert a["entry_mm"] == b["entry_mm"] and a["target_mm"] == b["target_mm"]
+        assert a["screw"] == b["screw"]
+
+
 def test_entry_zone_is_not_a_breach_and_breaches_are_located():
     # Bone: a cylinder r 15 mm along y from -30 to 30; the screw enters the end cap at 60 deg.
     bone = trimesh.creation.cylinder(radius=15.0, height=60.0, sections=128)

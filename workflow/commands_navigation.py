@@ -130,6 +130,10 @@ def cmd_plan(args: argparse.Namespace) -> int:
         )
         for w in t.info.get("warnings", []):
             print(f"  warning: {w}")
+    islands = mesh.metadata.get("islands_dropped", 0)
+    if islands:
+        noun = "island" if islands == 1 else "islands"
+        print(f"note: {islands} {noun} under 1 % of the vertebra's volume left out (noise)")
     written = [str(args.out)] + ([str(args.slicer)] if args.slicer else [])
     if figures is not None:
         written.append(f"section figures in {figures}")

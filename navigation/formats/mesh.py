@@ -14,6 +14,7 @@ MIN_EXTENT_MM = 15.0
 MAX_EXTENT_MM = 400.0
 SUFFIXES = (".stl", ".ply", ".obj")
 FRAMES = ("lps", "ras")
+ISLAND_FRACTION = 0.01  # a body under 1 % of the vertebra's volume is segmentation noise
 
 
 def load_mesh(path: str | Path, frame: str = "lps") -> trimesh.Trimesh:
@@ -23,8 +24,8 @@ def load_mesh(path: str | Path, frame: str = "lps") -> trimesh.Trimesh:
     ------
     InputError
         Unknown suffix, unreadable file, no triangles, not watertight (with the number of open
-        edges), faces wound inside out (a mirrored export), or an extent that is not a
-        vertebra's in mm (metres or micrometres).
+        edges), faces wound inside out (a mirrored export), an extent that is not a
+        vertebra's in mm (metres or micrometres), or more than one body (two vertebrae).
     """
     path = Path(path)
     if frame not in FRAMES:
@@ -39,14 +40,20 @@ def load_mesh(path: str | Path, frame: str = "lps") -> trimesh.Trimesh:
         raise InputError(str(path), "file", "a readable mesh", type(exc).__name__) from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise InputError(str(path), "triangles", "a triangle mesh", "no triangles")
-    check_mesh(mesh, str(path))
+    mesh = check_mesh(mesh, str(path))
     if frame == "ras":  # x and y negated: a proper rotation, the faces keep their winding
         mesh.apply_transform(np.diag([-1.0, -1.0, 1.0, 1.0]))
     return mesh
 
 
 def check_mesh(mesh: trimesh.Trimesh, source: str) -> trimesh.Trimesh:
-    """The checks planning relies on: a vertebra's size in mm, closed, wound outward."""
+    """The checks planning relies on: a vertebra's size in mm, closed, wound outward, one body.
+
+    Returns the vertebra: the mesh itself, or its one body without the islands of
+    segmentation noise (each under :data:`ISLAND_FRACTION` of its volume; their number in
+    ``metadata["islands_dropped"]``). A second body larger than that (two vertebrae, a
+    detached process) is refused: which one to plan is not the product's guess.
+    """
     extent = float(np.max(mesh.extents))
     if not MIN_EXTENT_MM <= extent <= MAX_EXTENT_MM:
         hint = " (metres?)" if extent < 1.0 else " (micrometres?)" if extent > 1e4 else ""
@@ -68,4 +75,25 @@ def check_mesh(mesh: trimesh.Trimesh, source: str) -> trimesh.Trimesh:
             "triangles wound outward (positive volume)",
             "inside out: a mirrored export (one axis negated)? fix the normals or re-export",
         )
-    return mesh
+    return _one_body(mesh, source)
+
+
+def _one_body(mesh: trimesh.Trimesh, source: str) -> trimesh.Trimesh:
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, len(mesh.faces))
+    if labels.max(initial=0) == 0:
+        return mesh
+    bodies = sorted(mesh.split(only_watertight=False), key=lambda b: -abs(b.volume))
+    volumes = np.array([abs(b.volume) for b in bodies])
+    large = volumes >= ISLAND_FRACTION * volumes[0]
+    if large.sum() > 1:
+        raise InputError(
+            source,
+            "bodies",
+            "one vertebra (one closed body; islands under 1 % of its volume are left out)",
+            f"{int(large.sum())} separate bodies of "
+            f"{', '.join(f'{v / 1000:.3g}' for v in volumes[large][:4])} cm3: "
+            "one vertebra per file (Slicer: Islands, keep the largest)",
+        )
+    body = bodies[0]
+    body.metadata["islands_dropped"] = len(bodies) - 1
+    return body
