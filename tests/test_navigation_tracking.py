@@ -185,6 +185,9 @@ def test_registration_refusals_and_outliers():
         register(dup, dup, 0.25)
     with pytest.raises(InputError, match="at least 3"):
         register({"a": FID[0], "b": FID[1]}, {"a": FID[0], "b": FID[1]}, 0.25)
+    metres = {k: v / 1000.0 for k, v in fixed.items()}  # the pointer's software wrote metres
+    with pytest.raises(InputError, match=r"moving: points: expected fiducials in mm.*metres\?"):
+        register(fixed, metres, 0.25)
     with pytest.raises(RegistrationError, match="predicted TRE"):
         register(fixed, fixed, 0.25, {"far": np.array([0.0, 0.0, 900.0])}, max_tre_mm=0.5)
     bumped = dict(fixed)
