@@ -22,6 +22,9 @@ class NavigationTolerances:
     max_tool_error_mm : guidance refuses (exit 3) when the tube check disagrees with the tube's
         calibration by more than this.
     standoff_mm : the tube tip stands this far before the entry point.
+    tracker_range_mm : a tracked marker's distance from the optical tracker (NDI Polaris
+        measures from 0.56 to 3 m, wider systems to 6 m): a pose outside it is in other units
+        (metres) or not the tracker's.
     """
 
     fle_mm: float = 0.25
@@ -30,6 +33,7 @@ class NavigationTolerances:
     max_reference_shift_mm: float = 1.0
     max_tool_error_mm: float = 0.75
     standoff_mm: float = 20.0
+    tracker_range_mm: tuple[float, float] = (200.0, 6000.0)
 
 
 TOL = NavigationTolerances()

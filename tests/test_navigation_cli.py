@@ -124,6 +124,16 @@ def test_guide_command_commands_measures_and_corrects(phantom_dir, robot, tmp_pa
     base[base.index(str(tmp_path / "now.json"))] = str(tmp_path / "bad.json")
     assert main([*base, "--out", str(tmp_path / "cmd3.json")]) == 2
     assert "T_tracker_ref: expected a rigid transform" in capsys.readouterr().err
+    # Metres: the pose is rigid, but no marker sits 1.3 mm from the tracker.
+    bad = json.loads((tmp_path / "now.json").read_text())
+    T = np.array(bad["T_tracker_robot_marker"])
+    T[:3, 3] /= 1000.0
+    bad["T_tracker_robot_marker"] = T.tolist()
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    assert main([*base, "--out", str(tmp_path / "cmd3.json")]) == 2
+    err = capsys.readouterr().err
+    assert "T_tracker_robot_marker: expected a marker 200-6000 mm from the tracker" in err
+    assert "(metres?)" in err and not (tmp_path / "cmd3.json").exists()
 
 
 def test_point_files_with_bad_cells_or_duplicates(tmp_path):

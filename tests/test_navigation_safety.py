@@ -159,6 +159,14 @@ def test_pivot_bad_inputs(tmp_path, capsys):
         assert main(["calibrate-tool", "--pivot", str(path), "--out", str(out)]) == 2
         err = capsys.readouterr().err
         assert words[name] in err and len(err.strip().splitlines()) == 1 and not out.exists()
+    metres = poses.copy()
+    metres[:, :3, 3] /= 1000.0  # the tracker's software set to metres
+    out = tmp_path / "metres.json"
+    path = _pivot_file(tmp_path, metres, "metres.csv")
+    assert main(["calibrate-tool", "--pivot", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "metres.csv:2: tx_mm,ty_mm,tz_mm: expected a marker 200-6000 mm from" in err
+    assert "(metres?)" in err and not out.exists()
     still = np.array([pose_to_matrix(np.array([0, 0, 900, 0.01 * k, 0, 0])) for k in range(20)])
     with pytest.raises(InputError, match="pivot it further"):
         pivot_calibration(still)

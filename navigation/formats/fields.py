@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.errors import InputError
+from navigation.tolerances import TOL
 
 
 def rigid_matrix(data: dict, key: str, source: str) -> np.ndarray:
@@ -37,3 +38,19 @@ def failed_checks(data: dict, source: str) -> list[str]:
     if not isinstance(checks, list):
         raise InputError(source, "checks", "a list of {name, passed}", type(checks).__name__)
     return [f"{source}: {c.get('name', '?')}" for c in checks if not c.get("passed", False)]
+
+
+def check_tracked(T_tracker_marker: np.ndarray, source: str, field: str) -> None:
+    """Refuse a tracked pose (4, 4) whose marker is not where an optical tracker sees one
+    (:attr:`navigation.tolerances.NavigationTolerances.tracker_range_mm`): metres or another
+    frame's pose written as the tracker's."""
+    lo, hi = TOL.tracker_range_mm
+    distance = float(np.linalg.norm(T_tracker_marker[:3, 3]))
+    if not lo <= distance <= hi:
+        hint = " (metres?)" if distance < 10.0 else ""
+        raise InputError(
+            source,
+            field,
+            f"a marker {lo:.0f}-{hi:.0f} mm from the tracker (its measurement volume)",
+            f"{distance:.4g} mm{hint}",
+        )

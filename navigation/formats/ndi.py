@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 from common.errors import InputError
 from common.files import parse_number, read_csv, write_text
 from navigation.formats import NDI_COLUMNS
+from navigation.formats.fields import check_tracked
 
 QUATERNION_TOLERANCE = 1e-3
 
@@ -26,7 +27,8 @@ def read_ndi_poses(path: str | Path) -> tuple[list[str], list[str], np.ndarray]:
     ------
     InputError
         Missing columns, a non-number or NaN (line and column named), a quaternion that is not
-        a unit one (NDI writes unit quaternions; another order or units give other norms).
+        a unit one (NDI writes unit quaternions; another order or units give other norms), a
+        marker outside the tracker's measurement volume (metres?).
     """
     header, rows = read_csv(path, NDI_COLUMNS)
     col = {c: header.index(c) for c in header}
@@ -46,6 +48,7 @@ def read_ndi_poses(path: str | Path) -> tuple[list[str], list[str], np.ndarray]:
         R = Rotation.from_quat(q / np.linalg.norm(q), scalar_first=True).as_matrix()
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R, [v["tx_mm"], v["ty_mm"], v["tz_mm"]]
+        check_tracked(T, f"{path}:{n}", "tx_mm,ty_mm,tz_mm")
         frames.append(row[col["frame"]].strip())
         tools.append(row[col["tool"]].strip() if "tool" in col else "")
         poses.append(T)

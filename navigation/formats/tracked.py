@@ -10,17 +10,17 @@ import numpy as np
 
 from common.files import read_json, write_json
 from navigation.formats import TRACKED_POSES
-from navigation.formats.fields import failed_checks, rigid_matrix
+from navigation.formats.fields import check_tracked, failed_checks, rigid_matrix
 
 
 def read_tracked_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """``(T_tracker_ref, T_tracker_robot_marker)`` and the failed checks of a tracked file."""
     data = read_json(path, (TRACKED_POSES,))
-    return (
-        rigid_matrix(data, "T_tracker_ref", str(path)),
-        rigid_matrix(data, "T_tracker_robot_marker", str(path)),
-        failed_checks(data, str(path)),
-    )
+    poses = []
+    for key in ("T_tracker_ref", "T_tracker_robot_marker"):
+        poses.append(rigid_matrix(data, key, str(path)))
+        check_tracked(poses[-1], str(path), key)
+    return poses[0], poses[1], failed_checks(data, str(path))
 
 
 def read_tracked(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
