@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import importlib
-import io
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -101,8 +100,11 @@ def identify(path: str | Path) -> Format:
         keys = set(data) if isinstance(data, dict) else set()
         fits = [f for f in formats if f.kind == "json" and f.columns and set(f.columns) <= keys]
     else:
-        rows = [r for r in csv.reader(io.StringIO(text)) if any(c.strip() for c in r)]
-        header = csv_header(rows[0], path) if rows else []
+        first = next((line for line in text.splitlines() if line.strip()), "")
+        try:  # the header line only: the rest is the reader's to check
+            header = csv_header(next(csv.reader([first])), path) if first else []
+        except csv.Error:
+            header = []
         fits = [
             f for f in formats if f.kind == "csv" and f.columns and set(f.columns) <= set(header)
         ]

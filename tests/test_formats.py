@@ -199,3 +199,26 @@ def test_check_names_what_is_wrong_with_a_header_that_nearly_fits(tmp_path, caps
     err = capsys.readouterr().err.splitlines()
     assert "no column 'frame'" in err[0] and "there is 'Frame' (names are lower case)" in err[0]
     assert "no column 'x_mm'" in err[1] and "there is 'x_m' (another unit?" in err[1]
+
+
+def test_check_a_folder_skips_what_is_not_ours_and_refuses_what_is_wrong(
+    phantom_dir, tmp_path, capsys
+):
+    from workflow.cli import main
+
+    folder = tmp_path / "session"
+    (folder / "sub").mkdir(parents=True)
+    files = _sample_files(folder / "sub", phantom_dir[0])
+    (folder / "report.md").write_text("# report\n")
+    (folder / "plot.png").write_bytes(bytes(range(256)))
+    (folder / "review.html").write_text("<html>" + "x" * 200_000 + "</html>\n")  # one long line
+    assert main(["check", str(folder)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    in_folder = [f for f in files.values() if folder in f.parents]
+    assert sum(line.endswith(": ok") for line in out) == len(in_folder)
+    assert out[-1].startswith("(3 files in the folders are of no format")
+    (folder / "sub" / "robot.json").write_text('{"format": "stewart-robot/1"}')
+    assert main(["check", str(folder)]) == 2
+    assert "robot.json: fixture: expected a value" in capsys.readouterr().err
+    assert main(["check", str(folder / "report.md")]) == 2  # named, not in a folder: refused
+    assert "report.md: file: expected a file of a known format" in capsys.readouterr().err

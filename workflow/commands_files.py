@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
-from common.errors import SpineNavError
+from common.errors import InputError, SpineNavError
 from common.formats import all_formats, identify
 from workflow.cli.registry import add_command
 
@@ -22,12 +23,21 @@ def cmd_check(args: argparse.Namespace) -> int:
             print(f"{f.label} ({f.kind}): {f.holds}")
         return 0
     if not args.files:
-        print("spine-nav check: give files to check, or --list", file=sys.stderr)
+        print("spine-nav check: give files or folders to check, or --list", file=sys.stderr)
         return 2
-    failed = 0
-    for path in args.files:
+    failed = checked = skipped = 0
+    for path, in_folder in _paths(args.files):
         try:
             fmt = identify(path)
+        except InputError as exc:
+            if in_folder and exc.field == "file":  # not one of ours: a picture, a report
+                skipped += 1
+                continue
+            failed += 1
+            print(" ".join(str(exc).split()), file=sys.stderr)
+            continue
+        checked += 1
+        try:
             read = fmt.resolve("reader")
             if read is None:  # written by the product only: its header identified it
                 print(f"{path}: {fmt.label}: ok (its columns: the product writes it, not reads it)")
@@ -38,15 +48,32 @@ def cmd_check(args: argparse.Namespace) -> int:
             print(" ".join(str(exc).split()), file=sys.stderr)
             continue
         print(f"{path}: {fmt.label}: ok")
+    if skipped:
+        print(f"({skipped} files in the folders are of no format the product reads: skipped)")
     if failed:
-        print(f"spine-nav check: {failed} of {len(args.files)} files refused", file=sys.stderr)
+        print(f"spine-nav check: {failed} of {checked + failed} files refused", file=sys.stderr)
         return 2
     return 0
+
+
+def _paths(arguments: list[str]) -> list[tuple[Path, bool]]:
+    """Each file given, and each file under each folder given (sorted), with whether it was
+    found in a folder (a folder's unknown files are skipped, a named one is refused)."""
+    out = []
+    for arg in arguments:
+        path = Path(arg)
+        if path.is_dir():
+            out += [(p, True) for p in sorted(path.rglob("*")) if p.is_file()]
+        else:
+            out.append((path, False))
+    return out
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``check``."""
     p = add_command(sub, "check")
-    p.add_argument("files", nargs="*", help="files of any format the product reads")
+    p.add_argument(
+        "files", nargs="*", help="files of any format the product reads, or folders of them"
+    )
     p.add_argument("--list", action="store_true", help="list the formats and exit")
     p.set_defaults(handler=cmd_check)
