@@ -18,6 +18,10 @@ import numpy as np
 
 from common.errors import InputError
 
+# No field of any file the product reads is this large (mm, deg, pixels): beyond it the value
+# is a corrupt or foreign file's, and would overflow the arithmetic downstream.
+MAX_MAGNITUDE = 1e9
+
 
 def atomic_write(path: str | Path, write: Callable[[Any], None], binary: bool = False) -> Path:
     """Write a file through ``write(fileobj)`` into a temporary file, then rename it.
@@ -181,7 +185,7 @@ def parse_number(text: str, path: str | Path, line: int, column: str) -> float:
         value = float(text)
     except ValueError:
         raise InputError(f"{path}:{line}", column, "a number", repr(text)) from None
-    if not np.isfinite(value):
+    if not np.isfinite(value) or abs(value) > MAX_MAGNITUDE:
         raise InputError(f"{path}:{line}", column, "a finite number", repr(text))
     return value
 
@@ -201,4 +205,8 @@ def numbers(value: Any, shape: tuple[int, ...], source: str, field: str) -> np.n
         raise InputError(source, field, expected, f"shape {list(array.shape)}")
     if not np.all(np.isfinite(array)):
         raise InputError(source, field, expected + " (finite)", "NaN or inf")
+    if np.any(np.abs(array) > MAX_MAGNITUDE):
+        raise InputError(
+            source, field, expected + f" (within +/-{MAX_MAGNITUDE:.0e})", "a value beyond it"
+        )
     return array

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.errors import InputError
+from common.files import numbers
 
 DIAMETER_RANGE_MM = (2.0, 12.0)
 LENGTH_RANGE_MM = (10.0, 120.0)
@@ -104,10 +105,7 @@ class Trajectory:
 
     def __post_init__(self) -> None:
         for key in ("entry_ct", "target_ct"):
-            v = np.array(getattr(self, key), dtype=float)
-            if v.shape != (3,) or not np.all(np.isfinite(v)):
-                raise InputError("trajectory", key, "3 finite numbers (mm)", str(v.tolist()))
-            object.__setattr__(self, key, v)
+            object.__setattr__(self, key, numbers(getattr(self, key), (3,), "trajectory", key))
         if np.linalg.norm(self.target_ct - self.entry_ct) < 1.0:
             raise InputError(
                 "trajectory",

@@ -222,3 +222,102 @@ def test_check_a_folder_skips_what_is_not_ours_and_refuses_what_is_wrong(
     assert "robot.json: fixture: expected a value" in capsys.readouterr().err
     assert main(["check", str(folder / "report.md")]) == 2  # named, not in a folder: refused
     assert "report.md: file: expected a file of a known format" in capsys.readouterr().err
+
+
+MUTANTS = (None, True, 0, -1.0, 1e308, "x", "", [], [1, 2], [[1, 2, 3]] * 3, {}, {"a": 1})
+
+
+def _json_samples(folder: Path, phantom: Path) -> dict[str, Path]:
+    """One file of each JSON format the product reads, written by its writer."""
+    import numpy as np
+
+    from navigation.formats.plan import save_plan
+    from navigation.formats.points import read_points
+    from navigation.formats.registration import save_registration
+    from navigation.formats.slicer import save_markups
+    from navigation.formats.stereo import save_rig
+    from navigation.formats.tool import write_tool
+    from navigation.formats.tracked import write_tracked
+    from navigation.registration import register
+    from navigation.screws import Screw, Trajectory
+    from navigation.stereo import default_rig
+    from robot.default import default_robot
+    from robot.formats import save_robot
+    from workflow.formats import write_review_data, write_unplannable
+
+    T = np.eye(4)
+    T[:3, 3] = [10.0, -20.0, 1400.0]
+    plan = [Trajectory("L3 left", [20, 39, 10], [11, -5, 7], Screw(6.5, 45.0), {"grade": "A"})]
+    fiducials = read_points(phantom / "fiducials_ct.csv")
+    catalogue = folder / "catalogue.json"
+    catalogue.write_text(
+        '{"format": "screw-catalogue/1", "diameters_mm": [5.0, 6.5], "lengths_mm": [40, 45]}'
+    )
+    return {
+        "stewart-robot/1": save_robot(default_robot(), folder / "robot.json"),
+        "screw-plan/1": save_plan(plan, folder / "plan.json"),
+        "screw-catalogue/1": catalogue,
+        "registration/1": save_registration(
+            register(fiducials, fiducials, 0.25), folder / "reg.json"
+        ),
+        "tracked-poses/1": write_tracked(folder / "tracked.json", T, T),
+        "tool-calibration/1": write_tool(folder / "tool.json", np.eye(4)),
+        "stereo-camera/1": save_rig(default_rig(), folder / "rig.json"),
+        "3D Slicer Markups (.mrk.json)": save_markups(plan, folder / "plan.mrk.json"),
+        "phantom-truth/1": phantom / "truth.json",
+        "marker-geometry/1": phantom / "ref_geometry.json",
+        "review-data/1": write_review_data(
+            folder / "review.json", ["L3"], [{"name": "L3 left"}], str(phantom), "robot.json"
+        ),
+        "unplannable/1": write_unplannable(folder / "unplannable.json", {"L1 left": "narrow"}),
+    }
+
+
+def _leaves(obj, path=()):
+    if path:
+        yield path
+    if isinstance(obj, dict):
+        items = list(obj.items())
+    elif isinstance(obj, list):
+        items = list(enumerate(obj[:3]))
+    else:
+        items = []
+    for key, value in items:
+        yield from _leaves(value, (*path, key))
+
+
+@pytest.mark.filterwarnings("error")
+def test_readers_answer_every_corrupted_field_with_an_input_error(phantom_dir, tmp_path):
+    """Each field of each JSON format replaced by a wrong type or value, or deleted (seeded):
+    the reader reads it or refuses it in one line, never another exception or a warning."""
+    import copy
+    import json
+    import random
+
+    from common.errors import InputError
+
+    rng = random.Random(13)
+    readers = {f.name: f.resolve("reader") for f in all_formats() if f.reader}
+    samples = _json_samples(tmp_path, phantom_dir[0])
+    assert set(samples) == {f.name for f in all_formats() if f.kind == "json" and f.reader} - {
+        "robot-command/1"  # written by guide only: its reader is tested on guide's output
+    }
+    for name, source in samples.items():
+        data = json.loads(source.read_text())
+        paths = [p for p in _leaves(data) if p != ("format",)]
+        for _ in range(60):
+            bad = copy.deepcopy(data)
+            path = rng.choice(paths)
+            parent = bad
+            for key in path[:-1]:
+                parent = parent[key]
+            if isinstance(parent, dict) and rng.random() < 0.3:
+                del parent[path[-1]]
+            else:
+                parent[path[-1]] = rng.choice(MUTANTS)
+            corrupt = tmp_path / ("corrupt" + "".join(source.suffixes))
+            corrupt.write_text(json.dumps(bad))
+            try:
+                readers[name](corrupt)
+            except InputError as exc:
+                assert str(corrupt) in str(exc) and "\n" not in str(exc), (name, path)

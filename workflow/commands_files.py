@@ -25,7 +25,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     if not args.files:
         print("spine-nav check: give files or folders to check, or --list", file=sys.stderr)
         return 2
-    failed = checked = skipped = 0
+    failed = skipped = 0
     for path, in_folder in _paths(args.files):
         try:
             fmt = identify(path)
@@ -36,7 +36,6 @@ def cmd_check(args: argparse.Namespace) -> int:
             failed += 1
             print(" ".join(str(exc).split()), file=sys.stderr)
             continue
-        checked += 1
         try:
             read = fmt.resolve("reader")
             if read is None:  # written by the product only: its header identified it
@@ -51,7 +50,8 @@ def cmd_check(args: argparse.Namespace) -> int:
     if skipped:
         print(f"({skipped} files in the folders are of no format the product reads: skipped)")
     if failed:
-        print(f"spine-nav check: {failed} of {checked + failed} files refused", file=sys.stderr)
+        total = sum(1 for _ in _paths(args.files)) - skipped
+        print(f"spine-nav check: {failed} of {total} files refused", file=sys.stderr)
         return 2
     return 0
 

@@ -204,6 +204,8 @@ def load_review_data(path: str | Path) -> dict:
     if not isinstance(data["screws"], list) or not all(isinstance(s, dict) for s in data["screws"]):
         raise InputError(str(path), "screws", "a list of screws", repr(data["screws"])[:40])
     for key in ("phantom_folder", "robot"):
+        if not isinstance(data[key], str) or not data[key]:
+            raise InputError(str(path), key, "a path (text)", repr(data[key])[:40])
         p = Path(data[key])
         data[key] = str(p if p.is_absolute() else path.resolve().parent / p)
     folder = Path(data["phantom_folder"])

@@ -12,6 +12,9 @@ from common.files import read_json, write_json
 from navigation.formats import SCREW_PLAN
 from navigation.screws import Screw, Trajectory
 
+# The trajectory's field names (navigation.screws) -> the file's.
+PLAN_FIELDS = {"entry_ct": "entry_mm", "target_ct": "target_mm", "target": "target_mm"}
+
 
 def plan_to_dict(trajectories: list[Trajectory], mesh: str = "") -> dict:
     """The ``screw-plan/1`` JSON object."""
@@ -52,7 +55,7 @@ def load_plan(path: str | Path) -> list[Trajectory]:
     out = []
     for k, item in enumerate(items):
         try:
-            with reported_as(str(path), prefix=f"trajectories[{k}]."):
+            with reported_as(str(path), PLAN_FIELDS, prefix=f"trajectories[{k}]."):
                 screw = item["screw"]
                 out.append(
                     Trajectory(

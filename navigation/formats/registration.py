@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import InputError
-from common.files import read_json, write_json
+from common.files import numbers, read_json, write_json
 from navigation.formats import REGISTRATION
 from navigation.formats.fields import failed_checks, rigid_matrix
 from navigation.registration import Registration
@@ -54,17 +54,16 @@ def read_registration_file(
     data = read_json(path, (REGISTRATION,))
     T = rigid_matrix(data, "T_moving_fixed", str(path))
     points = {}
-    for k, cp in enumerate(data.get("check_points", [])):
-        try:
-            p = np.array(cp["ref_mm"], dtype=float)
-            name = str(cp["name"])
-        except (KeyError, TypeError, ValueError):
-            p, name = np.zeros(0), ""
-        if p.shape != (3,) or not np.all(np.isfinite(p)) or not name:
-            raise InputError(
-                str(path), f"check_points[{k}]", "{name, ref_mm: 3 numbers}", "malformed"
-            )
-        points[name] = p
+    check_points = data.get("check_points", [])
+    if not isinstance(check_points, list):
+        raise InputError(
+            str(path), "check_points", "a list of {name, ref_mm}", repr(check_points)[:40]
+        )
+    for k, cp in enumerate(check_points):
+        name = cp.get("name") if isinstance(cp, dict) else None
+        if not isinstance(name, str) or not name:
+            raise InputError(str(path), f"check_points[{k}].name", "a point name", repr(name)[:40])
+        points[name] = numbers(cp.get("ref_mm"), (3,), str(path), f"check_points[{k}].ref_mm")
     return T, points, failed_checks(data, str(path))
 
 

@@ -15,7 +15,7 @@ import jsonschema
 import numpy as np
 
 from common.errors import InputError
-from common.files import parse_json, read_text, write_json
+from common.files import numbers, parse_json, read_text, write_json
 from navigation.formats.catalogue import load_catalogue
 from navigation.screws import Screw, Trajectory
 
@@ -125,8 +125,16 @@ def load_markups(path: str | Path, default_diameter_mm: float = 5.0) -> list[Tra
                 str(len(points)),
             )
         flip = LPS_TO_RAS if system == "RAS" else np.ones(3)
-        entry = np.array(points[0]["position"], dtype=float) * flip
-        target = np.array(points[1]["position"], dtype=float) * flip
+        entry, target = (
+            numbers(
+                points[i].get("position"),
+                (3,),
+                str(path),
+                f"markups[{k}].controlPoints[{i}].position",
+            )
+            * flip
+            for i in (0, 1)
+        )
         screw = _screw_from(
             points[0].get("description", ""), np.linalg.norm(target - entry), default_diameter_mm
         )

@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import InputError
-from common.files import read_json, write_json
+from common.files import numbers, read_json, required, write_json
 from navigation.formats import STEREO_CAMERA
+from navigation.formats.fields import rigid_matrix
 from navigation.stereo import Camera, StereoRig
 
 
@@ -37,18 +38,23 @@ def load_rig(path: str | Path) -> StereoRig:
     """Read a ``stereo-camera/1`` file."""
     data = read_json(path, (STEREO_CAMERA,))
 
-    def cam(block: dict, name: str) -> Camera:
-        try:
-            K = np.array(block["K"], dtype=float)
-            dist = np.array(block["distortion"], dtype=float)
-            size = tuple(int(v) for v in block["size_px"])
-            T = np.array(block["T_camera_tracker"], dtype=float)
-        except (KeyError, TypeError, ValueError):
+    def cam(name: str) -> Camera:
+        block = required(data, name, source)
+        K = numbers(required(block, "K", source, f"{name}."), (3, 3), source, f"{name}.K")
+        size = numbers(
+            required(block, "size_px", source, f"{name}."), (2,), source, f"{name}.size_px"
+        )
+        if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1]) and K[1, 0] == 0):
             raise InputError(
-                str(path), name, "K, distortion, size_px, T_camera_tracker", "missing or malformed"
-            ) from None
-        if K.shape != (3, 3) or dist.shape != (5,) or T.shape != (4, 4) or len(size) != 2:
-            raise InputError(str(path), name, "K 3x3, distortion 5, size 2, T 4x4", "wrong shape")
-        return Camera(K, dist, size, T)
+                source, f"{name}.K", "intrinsics [[fx, s, cx], [0, fy, cy], [0, 0, 1]], fx, fy > 0"
+            )
+        if not (np.all(size >= 1) and np.all(size == np.round(size))):
+            raise InputError(source, f"{name}.size_px", "a width and height in pixels", str(size))
+        dist = numbers(
+            required(block, "distortion", source, f"{name}."), (5,), source, f"{name}.distortion"
+        )
+        T = rigid_matrix(block, "T_camera_tracker", source, f"{name}.")
+        return Camera(K, dist, (int(size[0]), int(size[1])), T)
 
-    return StereoRig(cam(data.get("left", {}), "left"), cam(data.get("right", {}), "right"))
+    source = str(path)
+    return StereoRig(cam("left"), cam("right"))

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import InputError
-from common.files import read_json, write_json
+from common.files import numbers, read_json, required, write_json
 from navigation.formats import TOOL_CALIBRATION
 from navigation.formats.fields import failed_checks, rigid_matrix
 
@@ -32,11 +32,8 @@ def read_tool_file(path: str | Path) -> tuple[np.ndarray, list[str]]:
         raise InputError(str(path), "tool", "a guide-tube calibration", repr(kind))
     T = rigid_matrix(data, "T_robot_marker_guide", str(path))
     if "axis" in data:
-        try:
-            axis = np.array(data["axis"], dtype=float)
-        except (TypeError, ValueError):
-            axis = np.zeros(0)
-        if axis.shape != (3,) or abs(np.linalg.norm(axis) - 1.0) > 1e-6:
+        axis = numbers(data["axis"], (3,), str(path), "axis")
+        if abs(np.linalg.norm(axis) - 1.0) > 1e-6:
             raise InputError(
                 str(path), "axis", "a unit vector (3 numbers)", repr(data["axis"])[:40]
             )
@@ -79,12 +76,4 @@ def read_pointer(path: str | Path) -> np.ndarray:
     data = read_json(path, (TOOL_CALIBRATION,))
     if data.get("tool") != "pointer":
         raise InputError(str(path), "tool", "a pointer calibration", repr(data.get("tool")))
-    try:
-        tip = np.array(data["tip_mm"], dtype=float)
-    except (KeyError, TypeError, ValueError):
-        tip = np.zeros(0)
-    if tip.shape != (3,) or not np.all(np.isfinite(tip)):
-        raise InputError(
-            str(path), "tip_mm", "3 finite numbers (mm)", repr(data.get("tip_mm"))[:40]
-        )
-    return tip
+    return numbers(required(data, "tip_mm", str(path)), (3,), str(path), "tip_mm")
