@@ -19,6 +19,7 @@ from navigation.registration import predicted_tre
 from navigation.rigid import rigid_fit
 from navigation.stereo import default_rig
 from navigation.tracking import detect_blobs, match_stereo, track_frame, triangulate
+from phantoms.formats import read_truth
 from phantoms.markers import (
     PLATE_FIDUCIALS_MM,
     REF_MARKERS_MM,
@@ -109,9 +110,8 @@ def run() -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         write_phantom(build_phantom(["L1", "L2", "L3", "L4", "L5", "L6"], seed=11), tmp)
         offsets, angles, grades, margins = [], [], [], []
-        import json
 
-        truth = json.loads((Path(tmp) / "truth.json").read_text())
+        truth = read_truth(Path(tmp) / "truth.json")
         plan_times = []
         for lvl in truth["levels"]:
             mesh = load_mesh(Path(tmp) / f"{lvl['level']}_outer.stl")

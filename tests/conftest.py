@@ -44,10 +44,9 @@ def perturbed_robot(robot: StewartRobot) -> StewartRobot:
 @pytest.fixture(scope="session")
 def phantom_dir(tmp_path_factory):
     """A six-level phantom written by ``spine-nav phantom`` (seed 7), with its ground truth."""
-    import json
-
+    from phantoms.formats import read_truth
     from workflow.cli import main
 
     out = tmp_path_factory.mktemp("phantom")
     assert main(["phantom", "--out", str(out), "--seed", "7"]) == 0
-    return out, json.loads((out / "truth.json").read_text())
+    return out, read_truth(out / "truth.json")
