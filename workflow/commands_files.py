@@ -25,8 +25,9 @@ def cmd_check(args: argparse.Namespace) -> int:
     if not args.files:
         print("spine-nav check: give files or folders to check, or --list", file=sys.stderr)
         return 2
+    paths = _paths(args.files)
     failed = skipped = 0
-    for path, in_folder in _paths(args.files):
+    for path, in_folder in paths:
         try:
             fmt = identify(path)
         except InputError as exc:
@@ -50,8 +51,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     if skipped:
         print(f"({skipped} files in the folders are of no format the product reads: skipped)")
     if failed:
-        total = sum(1 for _ in _paths(args.files)) - skipped
-        print(f"spine-nav check: {failed} of {total} files refused", file=sys.stderr)
+        print(f"spine-nav check: {failed} of {len(paths) - skipped} files refused", file=sys.stderr)
         return 2
     return 0
 
