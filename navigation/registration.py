@@ -41,7 +41,7 @@ from navigation.tolerances import TOL
 DEFAULT_FLE_MM = TOL.fle_mm
 COLLINEARITY_RATIO = 0.05
 DUPLICATE_MM = 0.5
-MIN_SPAN_MM = 20.0  # fiducials on a spine span 50-300 mm: a smaller set is in other units
+MIN_SPAN_MM = 2.0  # fiducials on a spine span 50-500 mm: a set within 2 mm is in metres
 P_REFUSE = 0.001  # false-refusal probability of each statistical check on good data
 MIN_FIDUCIALS = 4  # fewest fiducials left after excluding outliers
 SWAP_FLE_FACTOR = 5.0  # inter-point distance disagreement (x FLE, + 0.2 mm) that is not noise
@@ -157,7 +157,7 @@ def _check_points(points: np.ndarray, source: str) -> None:
             source,
             "points",
             f"fiducials in mm, spread over {MIN_SPAN_MM:.0f} mm at least",
-            f"all within {d.max():.3g} ({'metres?' if d.max() < 1.0 else 'cm?'})",
+            f"all within {d.max():.3g} (metres?)",
         )
     d += np.eye(len(points)) * 1e9
     i, j = np.unravel_index(np.argmin(d), d.shape)

@@ -22,9 +22,10 @@ class NavigationTolerances:
     max_tool_error_mm : guidance refuses (exit 3) when the tube check disagrees with the tube's
         calibration by more than this.
     standoff_mm : the tube tip stands this far before the entry point.
-    tracker_range_mm : a tracked marker's distance from the optical tracker (NDI Polaris
-        measures from 0.56 to 3 m, wider systems to 6 m): a pose outside it is in other units
-        (metres) or not the tracker's.
+    tracker_range_mm : a tracked marker's possible distance from the optical tracker's origin
+        (NDI Polaris measures from 0.56 to 3 m; the bounds are wider, so that only what cannot
+        be a tracker's pose is refused): closer than 20 mm is metres written as mm (a marker
+        inside the camera), beyond 10 m another unit or another frame's pose.
     """
 
     fle_mm: float = 0.25
@@ -33,7 +34,7 @@ class NavigationTolerances:
     max_reference_shift_mm: float = 1.0
     max_tool_error_mm: float = 0.75
     standoff_mm: float = 20.0
-    tracker_range_mm: tuple[float, float] = (200.0, 6000.0)
+    tracker_range_mm: tuple[float, float] = (20.0, 10000.0)
 
 
 TOL = NavigationTolerances()

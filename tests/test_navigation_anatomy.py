@@ -201,7 +201,7 @@ def test_two_vertebrae_in_one_mesh_are_refused_and_noise_islands_left_out(tmp_pa
         out = tmp_path / f"{name}.json"
         assert main(["plan", "--mesh", str(path), "--auto", "--out", str(out)]) == 0
         plans[name] = json.loads(out.read_text())["trajectories"]
-    assert "note: 1 island under 1 %" in capsys.readouterr().out
+    assert "note: 1 island under 5%" in capsys.readouterr().out
     for a, b in zip(plans["clean"], plans["speck"], strict=True):
         assert a["entry_mm"] == b["entry_mm"] and a["target_mm"] == b["target_mm"]
         assert a["screw"] == b["screw"]

@@ -132,7 +132,7 @@ def test_guide_command_commands_measures_and_corrects(phantom_dir, robot, tmp_pa
     (tmp_path / "bad.json").write_text(json.dumps(bad))
     assert main([*base, "--out", str(tmp_path / "cmd3.json")]) == 2
     err = capsys.readouterr().err
-    assert "T_tracker_robot_marker: expected a marker 200-6000 mm from the tracker" in err
+    assert "T_tracker_robot_marker: expected a marker 20-10000 mm from the tracker" in err
     assert "(metres?)" in err and not (tmp_path / "cmd3.json").exists()
 
 

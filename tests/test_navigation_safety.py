@@ -165,7 +165,7 @@ def test_pivot_bad_inputs(tmp_path, capsys):
     path = _pivot_file(tmp_path, metres, "metres.csv")
     assert main(["calibrate-tool", "--pivot", str(path), "--out", str(out)]) == 2
     err = capsys.readouterr().err
-    assert "metres.csv:2: tx_mm,ty_mm,tz_mm: expected a marker 200-6000 mm from" in err
+    assert "metres.csv:2: tx_mm,ty_mm,tz_mm: expected a marker 20-10000 mm from" in err
     assert "(metres?)" in err and not out.exists()
     still = np.array([pose_to_matrix(np.array([0, 0, 900, 0.01 * k, 0, 0])) for k in range(20)])
     with pytest.raises(InputError, match="pivot it further"):

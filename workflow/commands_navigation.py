@@ -11,7 +11,7 @@ from common.errors import InputError, SafetyCheckError
 from common.files import write_json
 from navigation.autoplan import PlanningError, PlanSettings, evaluate_trajectory, plan_vertebra_full
 from navigation.formats.catalogue import load_catalogue
-from navigation.formats.mesh import FRAMES, load_mesh
+from navigation.formats.mesh import FRAMES, ISLAND_FRACTION, load_mesh
 from navigation.formats.plan import load_plan, save_plan
 from navigation.formats.points import read_points
 from navigation.formats.registration import read_registration_file, registration_to_dict
@@ -133,7 +133,10 @@ def cmd_plan(args: argparse.Namespace) -> int:
     islands = mesh.metadata.get("islands_dropped", 0)
     if islands:
         noun = "island" if islands == 1 else "islands"
-        print(f"note: {islands} {noun} under 1 % of the vertebra's volume left out (noise)")
+        print(
+            f"note: {islands} {noun} under {ISLAND_FRACTION:.0%} of the vertebra's volume "
+            "left out (segmentation noise)"
+        )
     written = [str(args.out)] + ([str(args.slicer)] if args.slicer else [])
     if figures is not None:
         written.append(f"section figures in {figures}")

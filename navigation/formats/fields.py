@@ -49,6 +49,6 @@ def check_tracked(T_tracker_marker: np.ndarray, source: str, field: str) -> None
         raise InputError(
             source,
             field,
-            f"a marker {lo:.0f}-{hi:.0f} mm from the tracker (its measurement volume)",
+            f"a marker {lo:.0f}-{hi:.0f} mm from the tracker",
             f"{distance:.4g} mm{hint}",
         )

@@ -14,7 +14,7 @@ MIN_EXTENT_MM = 15.0
 MAX_EXTENT_MM = 400.0
 SUFFIXES = (".stl", ".ply", ".obj")
 FRAMES = ("lps", "ras")
-ISLAND_FRACTION = 0.01  # a body under 1 % of the vertebra's volume is segmentation noise
+ISLAND_FRACTION = 0.05  # a body under 5 % of the vertebra's volume: noise or a chip, left out
 
 
 def load_mesh(path: str | Path, frame: str = "lps") -> trimesh.Trimesh:
@@ -89,7 +89,8 @@ def _one_body(mesh: trimesh.Trimesh, source: str) -> trimesh.Trimesh:
         raise InputError(
             source,
             "bodies",
-            "one vertebra (one closed body; islands under 1 % of its volume are left out)",
+            f"one vertebra (one closed body; islands under {ISLAND_FRACTION:.0%} of its volume "
+            "are left out)",
             f"{int(large.sum())} separate bodies of "
             f"{', '.join(f'{v / 1000:.3g}' for v in volumes[large][:4])} cm3: "
             "one vertebra per file (Slicer: Islands, keep the largest)",

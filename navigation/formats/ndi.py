@@ -28,7 +28,7 @@ def read_ndi_poses(path: str | Path) -> tuple[list[str], list[str], np.ndarray]:
     InputError
         Missing columns, a non-number or NaN (line and column named), a quaternion that is not
         a unit one (NDI writes unit quaternions; another order or units give other norms), a
-        marker outside the tracker's measurement volume (metres?).
+        marker where no tracker sees one (metres?).
     """
     header, rows = read_csv(path, NDI_COLUMNS)
     col = {c: header.index(c) for c in header}
