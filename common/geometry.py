@@ -19,3 +19,19 @@ def perpendicular_basis(
     u = np.cross(ref, a)
     u = u / np.linalg.norm(u)
     return u, np.cross(a, u)
+
+
+def closest_pair(points: np.ndarray) -> tuple[int, int, float]:
+    """The two closest of ``points`` (N >= 2, 3): their indices (i < j) and distance."""
+    p = np.asarray(points, float)
+    d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.diag(np.full(len(p), np.inf))
+    i, j = np.unravel_index(np.argmin(d), d.shape)
+    return int(min(i, j)), int(max(i, j)), float(d[i, j])
+
+
+def line_likeness(points: np.ndarray) -> float:
+    """How far ``points`` (N, 3) spread off their best-fit line: the ratio of their second to
+    their first principal spread (0: on a line; small: a frame about the line is noise)."""
+    p = np.asarray(points, float)
+    s = np.linalg.svd(p - p.mean(axis=0), compute_uv=False)
+    return float(s[1] / s[0]) if s[0] > 0 else 0.0

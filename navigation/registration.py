@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.errors import InputError, SpineNavError
+from common.geometry import closest_pair, line_likeness
 from navigation.rigid import rigid_fit
 from navigation.tolerances import TOL
 
@@ -159,22 +160,21 @@ def _check_points(points: np.ndarray, source: str) -> None:
             f"fiducials in mm, spread over {MIN_SPAN_MM:.0f} mm at least",
             f"all within {d.max():.3g} (metres?)",
         )
-    d += np.eye(len(points)) * 1e9
-    i, j = np.unravel_index(np.argmin(d), d.shape)
-    if d[i, j] < DUPLICATE_MM:
+    i, j, closest = closest_pair(points)
+    if closest < DUPLICATE_MM:
         raise InputError(
             source,
             "points",
             f"distinct fiducials (> {DUPLICATE_MM} mm apart)",
-            f"points {min(i, j) + 1} and {max(i, j) + 1} {d[i, j]:.3g} mm apart",
+            f"points {i + 1} and {j + 1} {closest:.3g} mm apart",
         )
-    s = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
-    if s[1] < COLLINEARITY_RATIO * s[0]:
+    ratio = line_likeness(points)
+    if ratio < COLLINEARITY_RATIO:
         raise InputError(
             source,
             "points",
             "fiducials spread in two directions at least",
-            f"nearly collinear (spread ratio {s[1] / s[0]:.3f})",
+            f"nearly collinear (spread ratio {ratio:.3f})",
         )
 
 

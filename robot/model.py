@@ -28,7 +28,7 @@ import numpy as np
 
 from common.errors import InputError
 from common.files import numbers
-from common.geometry import perpendicular_basis
+from common.geometry import closest_pair, line_likeness, perpendicular_basis
 from robot.tolerances import TOL
 from robot.transforms import euler_to_matrix, make_transform
 
@@ -73,22 +73,20 @@ def _frozen_array(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
 
 def _check_balls(balls: np.ndarray) -> None:
     """Refuse fixture balls too close together or on one line (no fixture frame)."""
-    pairs = [(i, j) for i in range(len(balls)) for j in range(i + 1, len(balls))]
-    d = [np.linalg.norm(balls[i] - balls[j]) for i, j in pairs]
-    if min(d) < TOL.ball_spacing_mm:
+    i, j, closest = closest_pair(balls)
+    if closest < TOL.ball_spacing_mm:
         raise InputError(
             MODEL,
             "balls_mm",
             f"ball centres at least {TOL.ball_spacing_mm:.0f} mm apart",
-            f"distances {np.round(d, 3).tolist()} mm",
+            f"balls {i + 1} and {j + 1} {closest:.3f} mm apart",
         )
-    spread = np.linalg.svd(balls - balls.mean(axis=0), compute_uv=False)
-    if spread[1] < 0.1 * spread[0]:  # nearly on one line: the roll about it is not defined
+    if line_likeness(balls) < 0.1:  # nearly on one line: the roll about it is not defined
         raise InputError(
             MODEL,
             "balls_mm",
             "three distinct, non-collinear ball centres",
-            f"distances {np.round(d, 3).tolist()} mm",
+            f"a spread ratio of {line_likeness(balls):.3f} off their line",
         )
 
 

@@ -41,3 +41,23 @@ def test_pose_round_trip_and_inverse():
     np.testing.assert_allclose(back, pts, atol=1e-12)
     dt, dr = pose_error(T, T)
     assert dt.max() == 0.0 and dr.max() < 1e-7
+
+
+def test_closest_pair_and_line_likeness_against_scipy_and_by_invariance():
+    from scipy.spatial.distance import pdist, squareform
+
+    from common.geometry import closest_pair, line_likeness
+
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        p = rng.normal(0.0, 50.0, (int(rng.integers(2, 12)), 3))
+        d = squareform(pdist(p)) + np.diag(np.full(len(p), np.inf))
+        i, j, dist = closest_pair(p)
+        assert i < j and dist == d.min() and d[i, j] == d.min()
+    line = np.outer(np.arange(5.0), [1.0, 2.0, 3.0])
+    assert line_likeness(line) < 1e-12
+    assert abs(line_likeness(np.eye(3)) - 1.0) < 1e-12  # an equilateral triangle
+    p = rng.normal(0.0, 10.0, (6, 3)) * [5.0, 1.0, 0.2]
+    R = Rotation.random(random_state=5).as_matrix()
+    moved = 2.5 * p @ R.T + [100.0, -3.0, 40.0]  # turned, scaled, moved: the same shape
+    assert abs(line_likeness(moved) - line_likeness(p)) < 1e-12
