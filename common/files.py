@@ -1,4 +1,5 @@
-"""File helpers shared by every package: atomic writes and versioned JSON reading.
+"""File helpers shared by every package: atomic writes, text, JSON and CSV reading, and the
+checks of single fields (numbers, required keys, look-alike names).
 
 Nothing half-written: every output goes to a temporary file in the target folder and is
 renamed into place only when complete (``os.replace`` is atomic on one file system).
@@ -111,8 +112,8 @@ def read_json(path: str | Path, formats: tuple[str, ...]) -> dict[str, Any]:
     return data
 
 
-def read_csv(path: str | Path, required: tuple[str, ...]) -> tuple[list[str], list[list[str]]]:
-    """Header and data rows of a CSV file (blank rows skipped) with the required columns.
+def read_csv(path: str | Path, columns: tuple[str, ...]) -> tuple[list[str], list[list[str]]]:
+    """Header and data rows of a CSV file (blank rows skipped) holding ``columns``.
 
     Raises
     ------
@@ -128,15 +129,15 @@ def read_csv(path: str | Path, required: tuple[str, ...]) -> tuple[list[str], li
     except (UnicodeDecodeError, csv.Error) as exc:
         raise InputError(str(path), "file", "a text CSV file", str(exc)) from None
     if not rows:
-        raise InputError(str(path), "header", f"columns {','.join(required)}", "an empty file")
+        raise InputError(str(path), "header", f"columns {','.join(columns)}", "an empty file")
     header = csv_header(rows[0], path)
-    missing = [c for c in required if c not in header]
+    missing = [c for c in columns if c not in header]
     if missing:
         near = look_alike(missing[0], header) or ""
         raise InputError(
             str(path),
             "header",
-            f"columns {','.join(required)}",
+            f"columns {','.join(columns)}",
             f"no column {missing[0]!r} in {','.join(header)}{near and f'; there is {near}'}",
         )
     return header, rows[1:]
