@@ -33,7 +33,6 @@ PLATFORM_PAIR_SPREAD_DEG = 30.0
 HOME_HEIGHT_MM = 170.0
 STROKE_MM = (-30.0, 30.0)
 JOINT_CONE_DEG = 40.0
-GUIDE_TIP_PLATFORM_MM = (0.0, 0.0, 80.0)
 FIXTURE_BALLS_MM = ((0.0, 0.0, 0.0), (80.0, 0.0, 0.0), (30.0, 60.0, 0.0))
 FIXTURE_OFFSET_MM = (40.0, 30.0, -20.0)
 
@@ -81,7 +80,5 @@ def default_robot() -> StewartRobot:
             base_cone=float(np.deg2rad(JOINT_CONE_DEG)),
             platform_cone=float(np.deg2rad(JOINT_CONE_DEG)),
         ),
-        guide=GuideTube(
-            tip_platform=np.array(GUIDE_TIP_PLATFORM_MM), axis_platform=np.array([0.0, 0.0, 1.0])
-        ),
+        guide=GuideTube(),
     )

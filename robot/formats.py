@@ -31,7 +31,6 @@ from robot.errors import ForwardKinematicsError
 from robot.model import GuideTube, KinematicParameters, Limits, StewartRobot
 
 STEWART_ROBOT = "stewart-robot/1"
-DEFAULT_GUIDE_TIP_MM = (0.0, 0.0, 80.0)
 METADATA_KEYS = ("calibration", "uncertainty", "marker_array")
 
 FORMATS = [
@@ -60,6 +59,12 @@ FILE_FIELDS = {
     "x_axis": "guide_tube.x_axis",
     "diameter_mm": "guide_tube.diameter_mm",
 }
+GUIDE_KEYS = (
+    ("tip_mm", "tip_platform"),
+    ("axis", "axis_platform"),
+    ("diameter_mm", "diameter_mm"),
+    ("x_axis", "x_platform"),
+)
 LIMIT_ANGLES = (
     ("orientation_deg", "orientation_max"),
     ("base_cone_deg", "base_cone"),
@@ -128,11 +133,8 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot") -> StewartRobot
                 platform_cone=angles.get("platform_cone", _round_trip(defaults.platform_cone)),
                 condition_max=limits.get("condition_number_max", defaults.condition_max),
             ),
-            guide=GuideTube(
-                tip_platform=guide.get("tip_mm", DEFAULT_GUIDE_TIP_MM),
-                axis_platform=guide.get("axis", (0.0, 0.0, 1.0)),
-                diameter_mm=guide.get("diameter_mm", 6.5),
-                x_platform=guide.get("x_axis"),
+            guide=GuideTube(  # the model's defaults for what the file leaves out
+                **{attr: guide[key] for key, attr in GUIDE_KEYS if key in guide}
             ),
             actuator_scale=data.get("actuator_scale", [0.0] * 6),
             metadata={k: data[k] for k in METADATA_KEYS if k in data},

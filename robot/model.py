@@ -228,9 +228,10 @@ class GuideTube:
     Attributes
     ----------
     tip_platform : (3,) ndarray
-        Tube tip (the ``guide`` frame origin), platform frame, mm.
+        Tube tip (the ``guide`` frame origin), platform frame, mm (default 80 mm along the
+        platform's z axis: the shipped robot's, and a file's without ``tip_mm``).
     axis_platform : (3,) ndarray
-        Unit insertion direction (the ``guide`` frame z axis), platform frame.
+        Unit insertion direction (the ``guide`` frame z axis), platform frame (default +z).
     diameter_mm : float
         Inner diameter of the tube, mm.
     x_platform : (3,) ndarray or None
@@ -239,8 +240,8 @@ class GuideTube:
         frame stays the one fixed to the tool interface.
     """
 
-    tip_platform: np.ndarray
-    axis_platform: np.ndarray
+    tip_platform: np.ndarray = (0.0, 0.0, 80.0)
+    axis_platform: np.ndarray = (0.0, 0.0, 1.0)
     diameter_mm: float = 6.5
     x_platform: np.ndarray | None = None
 

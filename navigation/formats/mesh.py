@@ -82,7 +82,8 @@ def _one_body(mesh: trimesh.Trimesh, source: str) -> trimesh.Trimesh:
     labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, len(mesh.faces))
     if labels.max(initial=0) == 0:
         return mesh
-    bodies = sorted(mesh.split(only_watertight=False), key=lambda b: -abs(b.volume))
+    faces = [np.flatnonzero(labels == k) for k in range(labels.max() + 1)]
+    bodies = sorted(mesh.submesh(faces, append=False), key=lambda b: -abs(b.volume))
     volumes = np.array([abs(b.volume) for b in bodies])
     large = volumes >= ISLAND_FRACTION * volumes[0]
     if large.sum() > 1:

@@ -36,6 +36,7 @@ def save_rig(rig: StereoRig, path: str | Path) -> Path:
 
 def load_rig(path: str | Path) -> StereoRig:
     """Read a ``stereo-camera/1`` file."""
+    source = str(path)
     data = read_json(path, (STEREO_CAMERA,))
 
     def cam(name: str) -> Camera:
@@ -56,5 +57,4 @@ def load_rig(path: str | Path) -> StereoRig:
         T = rigid_matrix(block, "T_camera_tracker", source, f"{name}.")
         return Camera(K, dist, (int(size[0]), int(size[1])), T)
 
-    source = str(path)
     return StereoRig(cam("left"), cam("right"))
