@@ -53,8 +53,9 @@ test: venv test-deps lint
 test-fast: venv lint
 	$(BIN)/python -m pytest -q -m "not slow"
 
+# --overwrite: a previous demo's out/ is replaced (never a folder of anything else).
 demo: venv
-	$(BIN)/spine-nav demo
+	$(BIN)/spine-nav demo --overwrite
 
 bench: venv
 	$(BIN)/python -m benchmarks

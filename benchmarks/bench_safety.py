@@ -16,6 +16,7 @@ from navigation.tool_calibration import tube_check_error
 from phantoms.error_sources import TrackerErrorModel
 from phantoms.markers import PLATE_FIDUCIALS_MM, ROBOT_MARKERS_MM
 from phantoms.tool_sim import POINTER_MARKERS_MM, POINTER_TIP_MM, simulate_pivot, simulate_tube
+from robot.errors import LimitError
 from robot.transforms import pose_to_matrix, transform_points
 
 TRIALS = 200
@@ -128,6 +129,70 @@ def tool_errors(rng, limit_mm: float = 0.75) -> tuple[dict[str, float], np.ndarr
     return res, np.array(tip_errors)
 
 
+ROLL_TRIALS = 50
+
+
+def tube_roll(rng, trials: int = ROLL_TRIALS) -> dict[str, tuple[float, float]]:
+    """Guidance with a tube calibration whose roll about the tube nobody measured (a random
+    roll, as ``calibrate-tool --tube`` without ``--design`` leaves it): the tube's entry offset
+    and angle from the plan after the move and after one tracked correction, p95 over
+    ``trials`` seeded placements, with the roll taken as the tool file says (before issue 19:
+    ``robot.marker`` unknown) and from the robot's marker array (now). Noise-free tracking, so
+    only the roll differs."""
+    import dataclasses
+
+    from navigation.guidance import command_for, goal_guide_ct
+    from navigation.screws import Screw, Trajectory
+    from phantoms.as_built import make_as_built
+    from phantoms.surgical_scene import place_robot_over
+    from robot.default import default_robot
+
+    robot = default_robot()
+    as_built = make_as_built(robot, 3)
+    info = {"margins": {"grade": "A", "margin_mm": 1.2}}
+    errors: dict[str, list] = {k: [] for k in ("file", "robot")}
+    for _ in range(trials):
+        entry = rng.uniform(-20, 20, 3)
+        d = np.array([*rng.uniform(-0.3, 0.3, 2), -1.0])
+        traj = Trajectory(
+            "L3 left", entry, entry + 40.0 * d / np.linalg.norm(d), Screw(5, 40), info
+        )
+        T_ref_ct = pose_to_matrix(np.array([*rng.uniform(-50, 50, 3), *rng.uniform(-0.3, 0.3, 3)]))
+        T_tracker_ref = pose_to_matrix(np.array([0, 0, 1400, *rng.uniform(-0.2, 0.2, 3)]))
+        offset = np.concatenate([rng.normal(0, 5.0, 3), np.deg2rad(rng.normal(0, 4.0, 3))])
+        start = goal_guide_ct(traj, 20.0) @ pose_to_matrix(offset)
+        scene = place_robot_over(robot, as_built, start, T_tracker_ref, T_ref_ct)
+        roll = rng.uniform(-np.pi, np.pi)
+        c, s_ = np.cos(roll), np.sin(roll)
+        T_rmg = scene.T_robot_marker_guide.copy()
+        T_rmg[:3, :3] = T_rmg[:3, :3] @ np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1.0]])
+        for source, model in (("file", dataclasses.replace(robot, marker=None)), ("robot", robot)):
+            q, stages = np.zeros(6), []
+            for _step in range(2):  # the move, then one tracked correction
+                seen = scene.tracked(q, rng)
+                try:
+                    q = command_for(model, q, seen, T_ref_ct, T_rmg, traj).q_mm
+                except LimitError:  # the goal it computed lies beyond the robot's reach
+                    stages += [(np.nan, np.nan)] * (2 - len(stages))
+                    break
+                T_ct_guide = scene.true_guide_ct(q, rng)
+                tip, axis = T_ct_guide[:3, 3], T_ct_guide[:3, 2]
+                offset_mm = float(np.linalg.norm(np.cross(traj.entry_ct - tip, axis)))
+                angle = float(np.degrees(np.arccos(np.clip(axis @ traj.direction, -1, 1))))
+                stages.append((offset_mm, angle))
+            errors[source].append(stages)
+    out = {}
+    for source, values in errors.items():
+        v = np.array(values)  # (trials, stage, [mm, deg]); NaN: refused by the limits
+        for k, stage in enumerate(("after the move", "after the correction")):
+            out[f"{source}: {stage}"] = (
+                float(np.nanpercentile(v[:, k, 0], 95)),
+                float(np.nanpercentile(v[:, k, 1], 95)),
+                int(np.isnan(v[:, k, 0]).sum()),
+            )
+    return out
+
+
 def run() -> dict[str, float]:
     rng = np.random.default_rng(2026)
     res = registration_faults(rng)
@@ -151,6 +216,22 @@ def run() -> dict[str, float]:
         )
     )
     print_table(f"Safety: fault detection over {TRIALS} trials each (issue 10)", rows)
+    roll = tube_roll(rng)
+    print_table(
+        f"Safety: a tube calibrated without its roll (random roll), p95 of {ROLL_TRIALS} "
+        "placements (issue 19)",
+        [
+            (
+                f"roll from the {'tool file (before)' if k.startswith('file') else 'robot (now)'}"
+                f", {k.split(': ')[1]}",
+                f"{mm:.2f} mm / {deg:.2f} deg",
+                "entry offset / angle",
+                f"{refused} refused by the limits",
+            )
+            for k, (mm, deg, refused) in roll.items()
+        ],
+    )
+    res |= {f"roll {k}": v for k, v in roll.items()}
     return res
 
 

@@ -25,6 +25,8 @@ from robot.transforms import rotation_angle
 
 MAX_RESIDUAL_MM = TOL.max_residual_mm
 MAX_NOISE_RATIO = TOL.max_noise_ratio
+MIN_PROGRESS = TOL.min_progress
+PROGRESS_NOISE_RATIO = TOL.progress_noise_ratio
 
 
 class CalibrationFitError(SpineNavError):
@@ -95,3 +97,26 @@ def check_fit(
         "max_noise_ratio": MAX_NOISE_RATIO,
         "passed": True,
     }
+
+
+def check_progress(heldout_before_mm: np.ndarray, heldout_after_mm: np.ndarray, noise_mm: float):
+    """Refuse an identification that made no progress on the nominal model.
+
+    A calibration whose held-out tool-tip error is not at least ``MIN_PROGRESS`` (10 %) below
+    the nominal model's, while it is still more than ``PROGRESS_NOISE_RATIO`` (3) times the
+    noise floor, returned the robot it started from (a swarm too small or too short, an
+    optimiser that stopped at once): written, it would be a nominal robot labelled calibrated.
+
+    Raises
+    ------
+    CalibrationFitError
+    """
+    before = float(np.sqrt(np.mean(np.asarray(heldout_before_mm) ** 2)))
+    after = float(np.sqrt(np.mean(np.asarray(heldout_after_mm) ** 2)))
+    if after > (1.0 - MIN_PROGRESS) * before and after > PROGRESS_NOISE_RATIO * noise_mm:
+        raise CalibrationFitError(
+            f"identification made no progress: held-out tool-tip error {before:.4f} -> "
+            f"{after:.4f} mm RMS (less than {MIN_PROGRESS:.0%} lower, {after / noise_mm:.0f}x the "
+            f"noise floor {noise_mm:.4f} mm); for --method pso, more --pso-particles or "
+            "--pso-iterations"
+        )

@@ -12,6 +12,7 @@ Every error names the file, the line and the column, and what was expected.
 from __future__ import annotations
 
 import csv
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +34,7 @@ FORMATS = [
         "calibration.formats:write_poses",
         "the commanded poses of a laser-tracker session (pose 0: home)",
         columns=POSE_COLUMNS,
+        names=("poses.csv", "validation_poses.csv"),
     ),
     Format(
         "measurements.csv: pose_id,ball,x_mm,y_mm,z_mm",
@@ -41,6 +43,7 @@ FORMATS = [
         "calibration.formats:write_measurements",
         "the fixture balls measured by the laser tracker, repeated shots as rows",
         columns=MEASUREMENT_COLUMNS,
+        names=("measurements.csv", "validation_measurements.csv"),
     ),
 ]
 
@@ -106,6 +109,8 @@ def read_measurements(path: str | Path) -> BallTable:
     header, rows = read_csv(path, MEASUREMENT_COLUMNS)
     col = {c: header.index(c) for c in header}
     shots: dict[tuple[int, int], list[list[float]]] = {}
+    seen: dict[tuple[int, int, float, float, float], int] = {}
+    repeated: list[str] = []
     for n, row in enumerate(rows, start=2):
         if len(row) < len(header):
             raise InputError(f"{path}:{n}", "row", f"{len(header)} values", f"{len(row)}")
@@ -114,10 +119,29 @@ def read_measurements(path: str | Path) -> BallTable:
         if ball < 1:
             raise InputError(f"{path}:{n}", "ball", "a ball number 1, 2, 3, ...", str(ball))
         xyz = [parse_number(row[col[c]], path, n, c) for c in ("x_mm", "y_mm", "z_mm")]
+        # Two real shots never agree to the last digit: a row pasted twice would count as
+        # two shots and make the tracker look more repeatable than it is.
+        key = (pid, ball, *xyz)
+        if key in seen:
+            repeated.append(
+                f"pose_id {pid} ball {ball}: line {n} repeats line {seen[key]} exactly (a row "
+                "pasted twice?): counted once"
+            )
+            continue
+        seen[key] = n
         shots.setdefault((pid, ball), []).append(xyz)
     if not shots:
         raise InputError(str(path), "rows", "at least one measurement", "none")
-    return ball_table(shots, str(path))
+    table = ball_table(shots, str(path))
+    return dataclasses.replace(table, dropped=_summarised(repeated) + table.dropped)
+
+
+def _summarised(notes: list[str], shown: int = 3) -> list[str]:
+    """The first few notes, and how many more there were (a whole file pasted twice is one
+    mistake, not hundreds of warnings)."""
+    if len(notes) <= shown:
+        return notes
+    return [*notes[:shown], f"... and {len(notes) - shown} more repeated rows, counted once"]
 
 
 def write_poses(

@@ -251,6 +251,10 @@ def identify_pso(
         time.perf_counter() - t0,
         None,
         evaluations,
-        True,
-        f"the error stopped falling after {len(history)} loops",
+        len(history) > 1,  # a loop that improved on the start, then one that did not
+        (
+            f"the error stopped falling after {len(history)} loops"
+            if len(history) > 1
+            else "no loop improved on the starting (nominal) model"
+        ),
     )

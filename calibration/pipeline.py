@@ -24,7 +24,7 @@ import numpy as np
 
 from calibration.data import BallTable, PoseTable
 from calibration.error_model import analytic_jacobian, motion_model
-from calibration.fit_check import CalibrationFitError, check_fit, likely_cause
+from calibration.fit_check import CalibrationFitError, check_fit, check_progress, likely_cause
 from calibration.identifiability import Identifiability, analyse, gauge_report
 from calibration.identify import CalibrationData, Identification, identify_lm, identify_pso
 from calibration.measurement import MeasuredMotions, measured_motions
@@ -207,6 +207,7 @@ def calibrate(
                 cv = cv_ext
     # The model must fit (held-out errors against the noise floor), or nothing is written.
     fit_report = check_fit(cv[1], floor_mm, data.Y_measured, T_commanded, data.pose_id)
+    check_progress(cv[0], cv[1], floor_mm)
     say("identifying on all poses")
     fit = _fit(method, nominal, data, extended, seed, pso_options)
     robot = dataclasses.replace(

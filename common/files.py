@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -22,6 +23,8 @@ from common.errors import InputError
 # No field of any file the product reads is this large (mm, deg, pixels): beyond it the value
 # is a corrupt or foreign file's, and would overflow the arithmetic downstream.
 MAX_MAGNITUDE = 1e9
+# No file of the product nests deeper than a few levels; a deeper one is hostile or foreign.
+MAX_JSON_DEPTH = 64
 
 
 def atomic_write(path: str | Path, write: Callable[[Any], None], binary: bool = False) -> Path:
@@ -43,7 +46,7 @@ def atomic_write(path: str | Path, write: Callable[[Any], None], binary: bool = 
     try:
         with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"newline": ""})) as f:
             write(f)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual permissions
+        os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -51,7 +54,8 @@ def atomic_write(path: str | Path, write: Callable[[Any], None], binary: bool = 
     return path
 
 
-def _umask() -> int:
+def current_umask() -> int:
+    """The process's file-creation mask (read by setting and restoring it)."""
     mask = os.umask(0)
     os.umask(mask)
     return mask
@@ -63,13 +67,43 @@ def write_text(path: str | Path, text: str) -> Path:
 
 
 def write_json(path: str | Path, data: Any) -> Path:
-    """Write JSON (indented, trailing newline) atomically."""
-    return write_text(path, json.dumps(data, indent=2) + "\n")
+    """Write JSON (indented, trailing newline) atomically.
+
+    Raises
+    ------
+    InputError
+        A NaN or an infinity in ``data``: not JSON, and no reader would take it (nothing is
+        written).
+    """
+    try:
+        text = json.dumps(data, indent=2, allow_nan=False)
+    except ValueError:
+        raise InputError(
+            str(path), "output", "finite numbers (JSON has no NaN)", "a NaN or an infinity"
+        ) from None
+    return write_text(path, text + "\n")
+
+
+def regular_file(path: str | Path, expected: str = "a readable file") -> Path:
+    """``path`` if it is a regular file; else an InputError naming what it is (missing, a
+    folder, a FIFO or a device: reading one would block or never end)."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    if not path.exists():
+        what = "no such file"
+    elif path.is_dir():
+        what = "a folder"
+    else:
+        what = "a special file (FIFO, device or socket)"
+    raise InputError(str(path), "file", expected, what)
 
 
 def read_text(path: str | Path) -> str:
     """A text file's contents (UTF-8, a leading byte-order mark dropped: Excel's "CSV UTF-8"
-    and Windows editors write one), or an InputError: unreadable, or binary."""
+    and Windows editors write one), or an InputError: missing, not a regular file,
+    unreadable, or binary."""
+    regular_file(path)
     try:
         return Path(path).read_text(encoding="utf-8-sig")
     except OSError as exc:
@@ -79,13 +113,63 @@ def read_text(path: str | Path) -> str:
 
 
 def parse_json(text: str, path: str | Path) -> Any:
-    """Parsed JSON, or an InputError naming ``path`` and the line of the syntax error."""
+    """Parsed JSON, or an InputError naming ``path`` and what is wrong: a syntax error (with
+    its line), nesting deeper than :data:`MAX_JSON_DEPTH`, an integer too long to convert, or
+    ``NaN``/``Infinity`` (not JSON: Python's own extension, which no product writes)."""
+
+    def constant(name: str) -> Any:
+        key, line = _locate(text, name)
+        raise InputError(
+            str(path), key or "JSON", "a number (JSON has no NaN or Infinity)", f"{name}{line}"
+        )
+
+    def finite(text: str) -> float:
+        value = float(text)
+        if not np.isfinite(value):  # 1e999: beyond a float
+            raise InputError(str(path), "JSON", "numbers a float holds", text[:20])
+        return value
+
+    if _nesting_depth(text) > MAX_JSON_DEPTH:
+        raise InputError(str(path), "JSON", f"at most {MAX_JSON_DEPTH} levels of nesting", "deeper")
     try:
-        return json.loads(text)
+        return json.loads(text, parse_constant=constant, parse_float=finite)
     except json.JSONDecodeError as exc:
         raise InputError(
             str(path), "JSON", "valid JSON", f"{exc.msg} at line {exc.lineno}"
         ) from None
+    except InputError:
+        raise
+    except ValueError:  # an integer of more digits than Python converts (4300)
+        raise InputError(
+            str(path), "JSON", "numbers of a sensible size", "an integer of thousands of digits"
+        ) from None
+
+
+def _locate(text: str, token: str) -> tuple[str | None, str]:
+    """The key before the first ``token`` outside strings, and `` at line N``."""
+    blanked = _STRING.sub(lambda m: '"' + " " * (len(m.group()) - 2) + '"', text)
+    at = re.search(rf"(?<![\w.]){re.escape(token)}(?!\w)", blanked)
+    if at is None:
+        return None, ""
+    keys = list(_KEY.finditer(text, 0, at.start()))
+    return (
+        keys[-1].group(1) if keys else None
+    ), f" at line {text.count(chr(10), 0, at.start()) + 1}"
+
+
+def _nesting_depth(text: str) -> int:
+    """How deep brackets nest in a JSON text (outside strings): checked before parsing, so a
+    hostile file cannot exhaust the parser's recursion."""
+    brackets = _STRING.sub("", text)
+    steps = np.frombuffer(brackets.encode("ascii", "replace"), dtype=np.uint8)
+    steps = np.isin(steps, _OPEN).astype(np.int64) - np.isin(steps, _CLOSE)
+    return int(np.cumsum(steps).max(initial=0))
+
+
+_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
+_KEY = re.compile(r'"((?:[^"\\]|\\.)*)"\s*:')
+_OPEN = np.frombuffer(b"[{", dtype=np.uint8)
+_CLOSE = np.frombuffer(b"]}", dtype=np.uint8)
 
 
 def read_json(path: str | Path, formats: tuple[str, ...]) -> dict[str, Any]:
@@ -120,7 +204,7 @@ def read_csv(path: str | Path, columns: tuple[str, ...]) -> tuple[list[str], lis
     InputError
         Unreadable or binary file, empty file, a required column missing.
     """
-    path = Path(path)
+    path = regular_file(path, "a readable CSV file")
     try:
         with path.open(newline="", encoding="utf-8-sig") as f:
             rows = [row for row in csv.reader(f) if row and any(c.strip() for c in row)]

@@ -13,6 +13,7 @@ import csv
 import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
+from fnmatch import fnmatch
 from pathlib import Path
 
 from common.errors import InputError
@@ -41,6 +42,10 @@ class Format:
         columns (readers check these same columns), or a JSON object's required keys.
     suffixes : tuple of str
         How a binary file is recognised: its name's endings (lower case).
+    names : tuple of str
+        The names the product gives such files (``fnmatch`` patterns, lower case): a file so
+        named whose content fits no format (a corrupt or truncated one) is handed to this
+        format's reader, which says what is wrong, rather than passed over as unknown.
     """
 
     name: str
@@ -50,6 +55,7 @@ class Format:
     holds: str
     columns: tuple[str, ...] = ()
     suffixes: tuple[str, ...] = ()
+    names: tuple[str, ...] = ()
 
     @property
     def label(self) -> str:
@@ -76,7 +82,9 @@ def all_formats() -> list[Format]:
 def identify(path: str | Path) -> Format:
     """The format of a file: by its name's ending (meshes, volumes), its ``"format"`` field
     (versioned JSON), its keys (other JSON) or its CSV header (the format whose required
-    columns it holds, the most specific first).
+    columns it holds, the most specific first); a file whose content fits none (binary, a
+    mangled header) but that bears a name the product gives one format's files
+    (``measurements.csv``) is that format's, for its reader to refuse.
 
     Raises
     ------
@@ -85,6 +93,18 @@ def identify(path: str | Path) -> Format:
     """
     path = Path(path)
     formats = all_formats()
+    try:
+        return _identify(path, formats)
+    except InputError as exc:
+        if exc.field != "file":
+            raise
+        named = [f for f in formats if any(fnmatch(path.name.lower(), n) for n in f.names)]
+        if not named:
+            raise
+        return named[0]
+
+
+def _identify(path: Path, formats: list[Format]) -> Format:
     for f in formats:
         if any(path.name.lower().endswith(s) for s in f.suffixes):
             return f

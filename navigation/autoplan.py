@@ -58,7 +58,7 @@ from navigation.screws import Catalogue, Screw, Trajectory
 from navigation.tolerances import TOL
 from navigation.vertebra_frame import OrientationError, VertebraFrame, find_frame
 
-PLANNER_VERSION = 4  # bump when plans change: cached plans are keyed by it
+PLANNER_VERSION = 5  # bump when plans change: cached plans are keyed by it
 MAX_ENTRY_ZONE_MM = 10.0  # a screw must be fully inside the bone within this depth
 MEDIAL_FAN_DEG = (-10.0, 50.0, 2.0)  # medial angles tried: from, to, step
 SAGITTAL_FAN_DEG = (-14.0, 14.0, 2.0)  # sagittal angles tried (from the superior endplate)
@@ -282,6 +282,7 @@ def plan_vertebra_full(
             "medial_angle_deg": float(np.degrees(medial)),
             "sagittal_angle_deg": float(np.degrees(sagittal)),
             "margins": margins.to_dict(),
+            "margin_required_mm": settings.margin_mm,
             "vertebra_frame": frame.to_dict(),
             "warnings": notes,
         }
@@ -334,8 +335,10 @@ def evaluate_trajectory(
     trajectory: Trajectory,
     inner: trimesh.Trimesh | None = None,
     frame: VertebraFrame | None = None,
+    margin_mm: float = TOL.margin_mm,
 ) -> dict:
-    """Margins and grade of a given trajectory (user-entered), as ``info`` entries; the breach
+    """Margins and grade of a given trajectory (user-entered), as ``info`` entries, with a
+    warning when it leaves the bone or keeps less than ``margin_mm`` to the cortex; the breach
     is located in the vertebra's frame when one is given."""
     scene = raycasting_scene(mesh)
     inner_scene = raycasting_scene(inner) if inner is not None else None
@@ -352,7 +355,17 @@ def evaluate_trajectory(
     warnings = []
     if m.grade != "A":
         warnings.append(f"the screw path leaves the bone: {m.describe()}")
-    return {"planned_by": "user", "margins": m.to_dict(), "warnings": warnings}
+    elif m.margin_mm < margin_mm:
+        warnings.append(
+            f"the screw keeps {m.margin_mm:.2f} mm to the cortex, less than the required "
+            f"{margin_mm:g} mm (guide refuses it)"
+        )
+    return {
+        "planned_by": "user",
+        "margins": m.to_dict(),
+        "margin_required_mm": margin_mm,
+        "warnings": warnings,
+    }
 
 
 __all__ = [

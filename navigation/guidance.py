@@ -7,8 +7,12 @@ make, relative to where the tracker sees the tool now::
     T_tool_now_goal = inv(T_tracker_robot_marker) @ T_tracker_ref @ T_ref_ct @ T_ct_guide
                       @ inv(T_robot_marker_guide)
 
-expressed on the tube itself (``T_robot_marker_guide`` is the tool calibration). The
-calibrated model turns it into leg displacements: FK of the current legs gives the tube's pose
+expressed on the tube itself (``T_robot_marker_guide`` is the tool calibration). A round tube
+is a line: its calibration measures the tip and the axis, never the roll about it, so the
+tube frame guidance uses (:func:`tube_in_marker`) takes the calibration's tip and axis and the
+roll from the robot's marker-array mounting (its design), and the legs do not depend on
+whatever roll a tool file carries. The calibrated model turns the motion into leg
+displacements: FK of the current legs gives the tube's pose
 in the base frame, the goal line follows by composition, and the guide-tube solver picks the
 roll with the most margin to every limit (or refuses, naming the limit). After the move the
 tracker measures the achieved tube axis in ``ct``: entry and angular errors are reported
@@ -21,13 +25,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from navigation.interlocks import check_tube_design
 from navigation.screws import Trajectory
 from navigation.tolerances import TOL
 from robot.fk import forward_kinematics
 from robot.guide import GuideSolution, line_frame, solve_guide_pose
 from robot.kinematics import home_pose
 from robot.model import StewartRobot
-from robot.transforms import invert_transform
+from robot.transforms import invert_transform, make_transform
 
 DEFAULT_STANDOFF_MM = TOL.standoff_mm
 
@@ -38,6 +43,30 @@ class TrackedScene:
 
     T_tracker_ref: np.ndarray
     T_tracker_robot_marker: np.ndarray
+
+
+def tube_in_marker(robot: StewartRobot, T_robot_marker_guide: np.ndarray) -> np.ndarray:
+    """The tube frame guidance composes with the model, in the robot marker frame, (4, 4).
+
+    Origin and z are the calibration's tube tip and axis (what sliding a pointer down the
+    tube measures); x, the roll about the axis, is the robot model's guide x axis seen through
+    the robot's marker-array mounting (``robot.marker``: design), made perpendicular to the
+    measured axis. Without a marker array in the robot, the calibration's own frame (the
+    caller has checked that its roll came from a design: :func:`navigation.interlocks.tube_roll`).
+    """
+    T = np.asarray(T_robot_marker_guide, float)
+    if robot.marker is None:
+        return T
+    T_marker_guide_design = (
+        invert_transform(robot.marker.T_fixture_marker())
+        @ robot.params.T_fixture_platform()
+        @ robot.guide.T_platform_guide()
+    )
+    check_tube_design(T, T_marker_guide_design)
+    axis = T[:3, 2]
+    x = T_marker_guide_design[:3, 0] - (T_marker_guide_design[:3, 0] @ axis) * axis
+    x /= np.linalg.norm(x)  # the axis is within the design's few degrees: x is across it
+    return make_transform(np.column_stack([x, np.cross(axis, x), axis]), T[:3, 3])
 
 
 def goal_guide_ct(trajectory: Trajectory, standoff_mm: float) -> np.ndarray:
@@ -94,7 +123,7 @@ def command_for(
     T_base_guide_now = (
         home_pose(robot.params) @ fk.T_home_platform[0] @ robot.guide.T_platform_guide()
     )
-    T_tracker_guide_now = scene.T_tracker_robot_marker @ T_robot_marker_guide
+    T_tracker_guide_now = scene.T_tracker_robot_marker @ tube_in_marker(robot, T_robot_marker_guide)
     T_tool_now_goal = (
         invert_transform(T_tracker_guide_now)
         @ scene.T_tracker_ref

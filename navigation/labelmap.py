@@ -23,6 +23,7 @@ from scipy import ndimage
 from common.errors import InputError
 from navigation.formats.mesh import check_mesh
 from navigation.formats.nifti import read_nifti
+from navigation.tolerances import TOL
 
 LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 
@@ -149,22 +150,51 @@ def label_surface(path: str | Path, label: str, scheme: str = "verse") -> LabelS
     return LabelSurface(mesh, value, name, voxel_mm, voxels)
 
 
-def wall_hu(ct_path: str | Path, points_lps: np.ndarray) -> tuple[float, float]:
+def wall_hu(
+    ct_path: str | Path, points_lps: np.ndarray, vertebra_lps: np.ndarray | None = None
+) -> tuple[float, float]:
     """Mean and minimum CT value (HU) at points (N, 3) in LPS mm, trilinear.
+
+    Plausibility: the CT must contain the points (and the vertebra's surface points
+    ``vertebra_lps``, when given: the CT covers the label map) and show bone along the screw
+    (a mean above :attr:`navigation.tolerances.NavigationTolerances.min_wall_hu`): air or
+    soft tissue there means a CT of another patient, region or frame than the plan's.
 
     Raises
     ------
     InputError
-        Unreadable CT, or points outside its volume.
+        Unreadable CT, points outside its volume, or no bone along the screw.
     """
     data, affine = read_nifti(ct_path)
-    ras = np.asarray(points_lps, float) * np.array([-1.0, -1.0, 1.0])
-    ijk = (ras - affine[:3, 3]) @ np.linalg.inv(affine[:3, :3]).T
-    values = ndimage.map_coordinates(
-        np.asarray(data, float), ijk.T, order=1, mode="constant", cval=np.nan
-    )
+    inverse = np.linalg.inv(affine[:3, :3])
+
+    def sample(points: np.ndarray) -> np.ndarray:
+        ras = np.asarray(points, float) * np.array([-1.0, -1.0, 1.0])
+        ijk = (ras - affine[:3, 3]) @ inverse.T
+        return ndimage.map_coordinates(
+            np.asarray(data, float), ijk.T, order=1, mode="constant", cval=np.nan
+        )
+
+    if vertebra_lps is not None:
+        outside = float(np.mean(np.isnan(sample(vertebra_lps))))
+        if outside > 0.0:
+            raise InputError(
+                str(ct_path),
+                "volume",
+                "a CT that covers the vertebra of the label map",
+                f"{100 * outside:.0f} % of its surface outside the CT",
+            )
+    values = sample(points_lps)
     if np.isnan(values).any():
         raise InputError(
             str(ct_path), "volume", "a CT that contains the screw", "the screw lies outside it"
         )
-    return float(values.mean()), float(values.min())
+    mean = float(values.mean())
+    if mean < TOL.min_wall_hu:
+        raise InputError(
+            str(ct_path),
+            "HU",
+            f"bone along the screw (mean above {TOL.min_wall_hu:g} HU)",
+            f"mean {mean:.0f} HU (air or soft tissue: a CT of another patient, region or frame)",
+        )
+    return mean, float(values.min())

@@ -211,6 +211,13 @@ def register(
     b = np.array([moving[n] for n in names], dtype=float)
     _check_points(a, source[0])
     _check_points(b, source[1])
+    if np.allclose(a, b, rtol=0.0, atol=1e-9):  # no tracked pointer reproduces the CT exactly
+        raise InputError(
+            source[1],
+            "points",
+            f"the fiducials measured in ref (not the {source[0]} coordinates again)",
+            "the same coordinates as the fixed points: the same file given twice?",
+        )
     swap = find_swap(a, b, names, fle_mm)
     if swap is not None:
         raise RegistrationError(
@@ -352,3 +359,16 @@ def refine_with_surface(
         o3d.pipelines.registration.TransformationEstimationPointToPlane(),
     )
     return np.linalg.inv(result.transformation), float(result.inlier_rmse)
+
+
+def icp_acceptance(
+    rmse_mm: float,
+    change_mm: float,
+    fle_mm: float,
+    max_change_mm: float = TOL.max_icp_change_mm,
+) -> bool:
+    """Whether a surface refinement may replace the paired-point registration: its fit must be
+    as good as a pointer on bone can be (ICP inlier RMSE within 3 FLE + 0.5 mm) and it may move
+    the vertebra by less than ``max_change_mm`` (a larger move means ICP slid to another
+    surface, not that the fiducials were that wrong: their predicted TRE is far smaller)."""
+    return bool(rmse_mm < 3.0 * fle_mm + 0.5 and change_mm < max_change_mm)

@@ -31,6 +31,7 @@ FORMATS = [
         "phantoms.formats:read_truth",
         "phantoms.formats:write_truth",
         "the phantom's ground truth: levels, pedicles, fiducials, the reference array",
+        names=("truth.json",),
     ),
     Format(
         MARKER_GEOMETRY,
@@ -38,6 +39,7 @@ FORMATS = [
         "phantoms.formats:read_marker_geometry",
         "phantoms.formats:write_marker_geometry",
         "a marker array's sphere centres and diameter",
+        names=("*_geometry.json",),
     ),
 ]
 
@@ -67,8 +69,17 @@ def read_truth(path: str | Path) -> dict[str, Any]:
         if not isinstance(level, dict) or not isinstance(level.get("level"), str):
             raise InputError(source, f"levels[{k}].level", "a level name", repr(level)[:40])
         numbers(level.get("T_ct_level"), (4, 4), source, f"levels[{k}].T_ct_level")
-        if not isinstance(level.get("pedicles"), list):
+        pedicles = level.get("pedicles")
+        if not isinstance(pedicles, list):
             raise InputError(source, f"levels[{k}].pedicles", "a list of pedicles")
+        for j, ped in enumerate(pedicles):
+            field = f"levels[{k}].pedicles[{j}]"
+            if not isinstance(ped, dict) or ped.get("side") not in ("left", "right"):
+                raise InputError(source, f"{field}.side", "left or right", repr(ped)[:40])
+            numbers(ped.get("isthmus_center_mm"), (3,), source, f"{field}.isthmus_center_mm")
+            width = numbers(ped.get("isthmus_width_mm"), (), source, f"{field}.isthmus_width_mm")
+            if not width > 0:
+                raise InputError(source, f"{field}.isthmus_width_mm", "a width > 0 mm", str(width))
     fiducials = truth.get("fiducials")
     if not isinstance(fiducials, list):
         raise InputError(source, "fiducials", "a list of {name, center_mm}", repr(fiducials)[:40])

@@ -9,8 +9,6 @@ import concurrent.futures as cf
 import itertools
 import multiprocessing as mp
 import os
-import shutil
-import tempfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -19,6 +17,7 @@ import numpy as np
 import trimesh
 
 from common.errors import InputError
+from common.processes import die_with_parent
 from navigation.formats.points import write_points
 from phantoms import markers
 from phantoms.formats import PHANTOM_TRUTH, write_marker_geometry, write_truth
@@ -204,7 +203,9 @@ def build_phantom(
         workers = 1
     results: list[LevelResult] = []
     if workers > 1:
-        with cf.ProcessPoolExecutor(max_workers=workers) as pool:
+        with cf.ProcessPoolExecutor(
+            max_workers=workers, initializer=die_with_parent, initargs=(os.getpid(),)
+        ) as pool:
             for r in pool.map(_build_level, jobs):
                 results.append(r)
                 if progress:
@@ -272,23 +273,17 @@ def _base_plate(phantom: Phantom) -> trimesh.Trimesh:
     return trimesh.util.concatenate(parts)
 
 
-def write_phantom(phantom: Phantom, out: str | Path) -> list[Path]:
-    """Write every file into a temporary folder, then move them into ``out`` together.
+def write_phantom(phantom: Phantom, folder: str | Path) -> list[Path]:
+    """Write every file of the phantom into ``folder`` (an existing, empty folder: the callers
+    build it as a temporary folder and put it in place when complete, so nothing is ever
+    mixed with an older phantom).
 
     Raises
     ------
     InputError
-        ``out`` exists as a file, or cannot be created or written.
+        ``folder`` cannot be written.
     """
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError(str(out), "--out", "a folder", "an existing file")
-    parent = out.parent if str(out.parent) else Path(".")
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=parent))
-    except OSError as exc:
-        raise InputError(str(out), "--out", "a writable folder", exc.strerror) from None
+    tmp = Path(folder)
     try:
         files: list[Path] = []
         for r in phantom.levels:
@@ -316,14 +311,6 @@ def write_phantom(phantom: Phantom, out: str | Path) -> list[Path]:
                 )
             )
         files.append(write_points(tmp / "fiducials_ct.csv", phantom.fiducials))
-        out.mkdir(exist_ok=True)
-        final = []
-        for f in files:
-            target = out / f.name
-            os.replace(f, target)
-            final.append(target)
-        return final
+        return files
     except OSError as exc:
-        raise InputError(str(out), "--out", "a writable folder", exc.strerror) from None
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        raise InputError(str(tmp), "--out", "a writable folder", exc.strerror) from None

@@ -14,16 +14,16 @@ import numpy as np
 
 from navigation.guidance import TrackedScene
 from phantoms.as_built import AsBuiltRobot
+from robot.default import MARKER_EULER_ZYX_DEG, MARKER_OFFSET_MM
 from robot.kinematics import home_pose
-from robot.model import StewartRobot
+from robot.model import MarkerArray, StewartRobot
 from robot.transforms import invert_transform, make_transform
 
-# The marker array on the tool interface, in the fixture frame A: beside the tube, raised
-# toward the base, its marker plane (the array's y-z plane) facing back up the tube, i.e.
-# toward a tracker that looks down at the patient.
-T_FIXTURE_ROBOT_MARKER = make_transform(
-    np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]]), [40.0, 140.0, -60.0]
-)
+# The marker array on the tool interface, in the fixture frame A: where the shipped robot's
+# design puts it (robot.default), beside the tube, its marker plane facing the tracker.
+T_FIXTURE_ROBOT_MARKER = MarkerArray(
+    np.deg2rad(MARKER_EULER_ZYX_DEG), np.array(MARKER_OFFSET_MM)
+).T_fixture_marker()
 
 
 def tracker_over_patient(distance_mm: float = 1400.0) -> np.ndarray:

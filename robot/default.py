@@ -18,13 +18,17 @@ Design (all in mm unless stated):
   (-40, -30, 20), ball 2 on the fixture x axis 80 away, ball 3 at (30, 60, 0) in A, so the three
   ball distances (80, 67.1, 72.1) all differ and a swapped ball is detectable. With A parallel
   to B the platform origin lies at (40, 30, -20) in A.
+- The tracked marker array on the tool interface, in frame A: its origin at (40, 140, -60),
+  beside the tube and raised toward the base, its marker plane (the array's y-z plane) facing
+  back up the tube, toward a tracker that looks down at the patient (array x = -z of A,
+  y = +x of A, z = -y of A). It fixes the tube's roll as the tracker sees it.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from robot.model import GuideTube, KinematicParameters, Limits, StewartRobot
+from robot.model import GuideTube, KinematicParameters, Limits, MarkerArray, StewartRobot
 
 BASE_RADIUS_MM = 100.0
 PLATFORM_RADIUS_MM = 60.0
@@ -35,6 +39,9 @@ STROKE_MM = (-30.0, 30.0)
 JOINT_CONE_DEG = 40.0
 FIXTURE_BALLS_MM = ((0.0, 0.0, 0.0), (80.0, 0.0, 0.0), (30.0, 60.0, 0.0))
 FIXTURE_OFFSET_MM = (40.0, 30.0, -20.0)
+# The marker array in frame A: ZYX Euler angles (deg) of R = [[0, 1, 0], [0, 0, -1], [-1, 0, 0]]
+MARKER_EULER_ZYX_DEG = (-90.0, 90.0, 0.0)
+MARKER_OFFSET_MM = (40.0, 140.0, -60.0)
 
 
 def _joint_angles(spread_deg: float, centre_offset_deg: float) -> np.ndarray:
@@ -81,4 +88,5 @@ def default_robot() -> StewartRobot:
             platform_cone=float(np.deg2rad(JOINT_CONE_DEG)),
         ),
         guide=GuideTube(),
+        marker=MarkerArray(np.deg2rad(MARKER_EULER_ZYX_DEG), np.array(MARKER_OFFSET_MM)),
     )

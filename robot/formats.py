@@ -8,6 +8,8 @@ of :class:`robot.model.Limits` and :class:`robot.model.GuideTube` when absent::
     "guide_tube": {"tip_mm": [0, 0, 80], "axis": [0, 0, 1], "diameter_mm": 6.5,
                    "x_axis": [1, 0, 0]},   # x_axis optional: the guide frame's roll
     "actuator_scale": [0, 0, 0, 0, 0, 0],   # per-leg scale error (extended model)
+    "marker_array": {"in_fixture": {"euler_zyx_deg": [a, b, g], "offset_mm": [x, y, z]}},
+                          # the tracked array on the tool interface (design): the tube's roll
     "calibration": {...}   # provenance written by `spine-nav calibrate`, kept as is
 
 Readers ignore keys they do not know. Every error names the file, the field and the expected
@@ -28,10 +30,10 @@ from common.errors import InputError, reported_as
 from common.files import numbers, read_json, required, write_json
 from common.formats import Format
 from robot.errors import ForwardKinematicsError
-from robot.model import GuideTube, KinematicParameters, Limits, StewartRobot
+from robot.model import GuideTube, KinematicParameters, Limits, MarkerArray, StewartRobot
 
 STEWART_ROBOT = "stewart-robot/1"
-METADATA_KEYS = ("calibration", "uncertainty", "marker_array")
+METADATA_KEYS = ("calibration", "uncertainty")
 
 FORMATS = [
     Format(
@@ -40,6 +42,7 @@ FORMATS = [
         "robot.formats:load_robot",
         "robot.formats:save_robot",
         "a robot: joints, leg lengths, stroke, fixture, limits, guide tube; a calibration block",
+        names=("robot.json", "calibrated_robot.json", "*robot*.json"),
     ),
 ]
 
@@ -58,6 +61,8 @@ FILE_FIELDS = {
     "axis": "guide_tube.axis",
     "x_axis": "guide_tube.x_axis",
     "diameter_mm": "guide_tube.diameter_mm",
+    "euler_zyx": "marker_array.in_fixture.euler_zyx_deg",
+    "offset_mm": "marker_array.in_fixture.offset_mm",
 }
 GUIDE_KEYS = (
     ("tip_mm", "tip_platform"),
@@ -110,6 +115,7 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot") -> StewartRobot
         for key, attr in LIMIT_ANGLES
         if key in limits
     }
+    marker = _marker_array(data, source)
     with reported_as(source, FILE_FIELDS):
         stroke = required(data, "stroke_mm", source)
         params = KinematicParameters(
@@ -138,9 +144,28 @@ def robot_from_dict(data: dict[str, Any], source: str = "robot") -> StewartRobot
             ),
             actuator_scale=data.get("actuator_scale", [0.0] * 6),
             metadata={k: data[k] for k in METADATA_KEYS if k in data},
+            marker=marker,
         )
     _check_geometry(robot, source)
     return robot
+
+
+def _marker_array(data: dict[str, Any], source: str) -> MarkerArray | None:
+    """The optional ``marker_array`` block (degrees at the file, radians in the model)."""
+    if "marker_array" not in data:
+        return None
+    block = _block(data, "marker_array", source)
+    mount = required(block, "in_fixture", source, "marker_array.")
+    if not isinstance(mount, dict):
+        raise InputError(source, "marker_array.in_fixture", "an object", _short(mount))
+    prefix = "marker_array.in_fixture."
+    euler_deg = numbers(
+        required(mount, "euler_zyx_deg", source, prefix), (3,), source, prefix + "euler_zyx_deg"
+    )
+    offset = numbers(
+        required(mount, "offset_mm", source, prefix), (3,), source, prefix + "offset_mm"
+    )
+    return MarkerArray(np.deg2rad(euler_deg), offset)
 
 
 def _round_trip(angle: float) -> float:
@@ -217,6 +242,13 @@ def robot_to_dict(robot: StewartRobot) -> dict[str, Any]:
         data["guide_tube"]["x_axis"] = guide.x_platform.tolist()
     if np.any(robot.actuator_scale != 0.0):
         data["actuator_scale"] = robot.actuator_scale.tolist()
+    if robot.marker is not None:
+        data["marker_array"] = {
+            "in_fixture": {
+                "euler_zyx_deg": np.rad2deg(robot.marker.euler_zyx).tolist(),
+                "offset_mm": robot.marker.offset.tolist(),
+            }
+        }
     data.update(robot.metadata)
     return data
 

@@ -16,7 +16,6 @@ FK budget.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import os
 import weakref
@@ -164,18 +163,19 @@ def _save(network: FKSeedNetwork, path: Path) -> None:
     )
 
 
-def _load(path: Path) -> FKSeedNetwork | None:
-    try:
-        with np.load(path) as data:
-            n = len([k for k in data.files if k.startswith("w")])
-            return FKSeedNetwork(
-                weights=tuple(data[f"w{k}"] for k in range(n)),
-                biases=tuple(data[f"b{k}"] for k in range(n)),
-                q_scale=float(data["q_scale"]),
-                pose_scale=np.array(data["pose_scale"]),
-            )
-    except (OSError, KeyError, ValueError):
-        return None
+def _load(path: Path) -> FKSeedNetwork:
+    # The file opened here so that it is closed even when numpy cannot read it.
+    with open(path, "rb") as f, np.load(f, allow_pickle=False) as data:
+        n = len([k for k in data.files if k.startswith("w")])
+        network = FKSeedNetwork(
+            weights=tuple(data[f"w{k}"] for k in range(n)),
+            biases=tuple(data[f"b{k}"] for k in range(n)),
+            q_scale=float(data["q_scale"]),
+            pose_scale=np.array(data["pose_scale"]),
+        )
+    if n == 0 or not all(np.all(np.isfinite(w)) for w in network.weights):
+        raise ValueError("no finite weights")
+    return network
 
 
 PACKAGED = Path(__file__).parent / "data"
@@ -184,18 +184,17 @@ PACKAGED = Path(__file__).parent / "data"
 @lru_cache(maxsize=32)
 def _network_for_key(key: str, robot: StewartRobot) -> FKSeedNetwork:
     # Stored with the model for the shipped robot; cached per machine for any other.
+    from common.cache import load_or_build
+
     shipped = PACKAGED / f"fk-seed-{key}.npz"
     if shipped.exists():
-        network = _load(shipped)
-        if network is not None:
-            return network
-    path = cache_dir() / f"fk-seed-{key}.npz"
-    network = _load(path) if path.exists() else None
-    if network is None:
-        network = train_seed_network(robot)
-        with contextlib.suppress(OSError):  # an unwritable cache only costs retraining
-            _save(network, path)
-    return network
+        return _load(shipped)  # part of the package: a broken one is a broken install
+    return load_or_build(
+        cache_dir() / f"fk-seed-{key}.npz",
+        _load,
+        lambda: train_seed_network(robot),
+        lambda path, network: _save(network, path),
+    )
 
 
 _NETWORK_BY_OBJECT: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()

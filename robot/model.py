@@ -277,6 +277,35 @@ class GuideTube:
         return make_transform(R, self.tip_platform)
 
 
+@dataclass(frozen=True)
+class MarkerArray:
+    """The robot's tracked marker array on the tool interface, as designed.
+
+    The tool interface carries the calibration fixture while the robot is calibrated, then the
+    guide tube and this array; the optical tracker sees the array, never the tube. The tube's
+    roll about its axis cannot be measured by sliding a pointer down it, so guidance takes it
+    from here (:func:`navigation.guidance.tube_in_marker`).
+
+    Attributes
+    ----------
+    euler_zyx : (3,) ndarray
+        The array's frame in the fixture frame A: ZYX Euler angles, rad.
+    offset : (3,) ndarray
+        The array's origin in frame A, mm.
+    """
+
+    euler_zyx: np.ndarray
+    offset: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "euler_zyx", _frozen_array(self.euler_zyx, (3,), "euler_zyx"))
+        object.__setattr__(self, "offset", _frozen_array(self.offset, (3,), "offset_mm"))
+
+    def T_fixture_marker(self) -> np.ndarray:
+        """The array's frame in the fixture frame A, (4, 4)."""
+        return make_transform(euler_to_matrix(self.euler_zyx), self.offset)
+
+
 @dataclass(frozen=True, eq=False)
 class StewartRobot:
     """A Stewart robot: the 48 parameters plus what is not identified.
@@ -299,6 +328,9 @@ class StewartRobot:
         displacement ``q_i`` lengthens leg i by ``q_i (1 + s_i)``. Zero for a nominal robot.
     metadata : dict
         Further blocks of the file kept as they are (calibration provenance, uncertainty).
+    marker : MarkerArray or None
+        The tracked marker array's mounting on the tool interface (design); None when the file
+        does not state it.
     """
 
     name: str
@@ -308,6 +340,7 @@ class StewartRobot:
     guide: GuideTube
     actuator_scale: np.ndarray = field(default_factory=lambda: np.zeros(N_LEGS))
     metadata: dict = field(default_factory=dict)
+    marker: MarkerArray | None = None
 
     def __post_init__(self) -> None:
         raw = self.fixture_balls

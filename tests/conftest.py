@@ -14,6 +14,8 @@ from robot.model import KinematicParameters, StewartRobot
 @pytest.fixture(scope="session", autouse=True)
 def _hermetic_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
     os.environ["SPINE_NAV_CACHE"] = str(tmp_path_factory.mktemp("spine-nav-cache"))
+    # A bug inside a command is shown as a traceback in the tests (users see one line).
+    os.environ["SPINE_NAV_DEBUG"] = "1"
 
 
 @pytest.fixture(scope="session")

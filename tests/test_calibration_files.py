@@ -87,11 +87,39 @@ def test_duplicates_are_repeated_shots_only_for_the_same_pose_and_ball(tmp_path,
     shots = read_measurements(m)
     assert np.all(shots.shots == 3)  # three shots per (pose, ball) averaged
     rows = lines(m)
-    doubled = read_measurements(write(tmp_path, "m.csv", rows + rows[1:2]))  # (0, ball 1) again
-    assert doubled.shots[0, 0] == 4 and doubled.shots[0, 1] == 3 and doubled.shots[1, 0] == 3
+    pid, ball, *xyz = rows[1].split(",")
+    another = ",".join([pid, ball, *(f"{float(v) + 0.002:.6f}" for v in xyz)])  # a fourth shot
+    more = read_measurements(write(tmp_path, "m.csv", [*rows, another]))
+    assert more.shots[0, 0] == 4 and more.shots[0, 1] == 3 and more.shots[1, 0] == 3
     prow = lines(p)
     with pytest.raises(InputError, match="unique pose ids"):
         read_poses(write(tmp_path, "p.csv", [*prow, prow[2]]))
+
+
+def test_a_row_pasted_twice_counts_once_and_does_not_lower_the_noise_floor(tmp_path, bench):
+    _, _, m = bench
+    shots = read_measurements(m)
+    rows = lines(m)
+    once = read_measurements(write(tmp_path, "m1.csv", [*rows, rows[1]]))
+    assert (
+        once.shots[0, 0] == 3 and "line 2" in once.dropped[0] and "pasted twice" in once.dropped[0]
+    )
+    # The whole file pasted twice: the same table as the file (and one note, not hundreds).
+    twice = read_measurements(write(tmp_path, "m2.csv", rows + rows[1:]))
+    assert np.array_equal(twice.balls, shots.balls, equal_nan=True)
+    assert np.array_equal(twice.shots, shots.shots)
+    assert len(twice.dropped) == 4 and "more repeated rows" in twice.dropped[-1]
+    from calibration.data import repeatability
+
+    def grouped(table_rows):
+        out = {}
+        for r in table_rows[1:]:
+            pid, ball, *xyz = r.split(",")
+            out.setdefault((int(pid), int(ball)), []).append([float(v) for v in xyz])
+        return out
+
+    # Counted twice, identical shots would make the tracker look more repeatable than it is.
+    assert repeatability(grouped(rows + rows[1:])) < 0.9 * repeatability(grouped(rows))
 
 
 def test_metres_given_as_mm(robot, tmp_path, bench):
@@ -263,6 +291,22 @@ def test_a_model_that_does_not_fit_is_refused_with_its_cause(tmp_path, bench, ca
     err = capsys.readouterr().err
     assert "does not fit" in err and words in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_a_swarm_that_makes_no_progress_is_not_written_as_calibrated(tmp_path, bench, capsys):
+    """Issue 19: ``--pso-iterations 0`` "converged" on the nominal robot and wrote it as the
+    calibrated one. Now 0 is refused at the parser, and a swarm that leaves the held-out
+    error where the nominal model had it (far above the noise) is refused, not written."""
+    _, p, m = bench
+    out = tmp_path / "c.json"
+    args = ["calibrate", "--poses", str(p), "--measurements", str(m), "--out", str(out)]
+    capsys.readouterr()
+    assert main([*args, "--method", "pso", "--pso-iterations", "0"]) == 2
+    assert "--pso-iterations" in capsys.readouterr().err
+    tiny = ["--method", "pso", "--pso-particles", "2", "--pso-iterations", "1", "--folds", "2"]
+    assert main([*args, *tiny]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "made no progress" in err[0] and not out.exists()
 
 
 def test_balls_closer_than_10_mm_are_refused(tmp_path, capsys):

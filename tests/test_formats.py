@@ -228,7 +228,10 @@ MUTANTS = (None, True, 0, -1.0, 1e308, "x", "", [], [1, 2], [[1, 2, 3]] * 3, {},
 
 
 def _json_samples(folder: Path, phantom: Path) -> dict[str, Path]:
-    """One file of each JSON format the product reads, written by its writer."""
+    """One file of each JSON format the product reads, written by its writer (or, for the
+    robot command, laid out as guide writes it)."""
+    import json
+
     import numpy as np
 
     from navigation.formats.plan import save_plan
@@ -236,41 +239,83 @@ def _json_samples(folder: Path, phantom: Path) -> dict[str, Path]:
     from navigation.formats.registration import save_registration
     from navigation.formats.slicer import save_markups
     from navigation.formats.stereo import save_rig
-    from navigation.formats.tool import write_tool
+    from navigation.formats.tool import write_pointer, write_tool
     from navigation.formats.tracked import write_tracked
     from navigation.registration import register
     from navigation.screws import Screw, Trajectory
     from navigation.stereo import default_rig
     from robot.default import default_robot
     from robot.formats import save_robot
-    from workflow.formats import write_review_data, write_unplannable
+    from workflow.formats import write_output_marker, write_review_data, write_unplannable
 
     T = np.eye(4)
     T[:3, 3] = [10.0, -20.0, 1400.0]
-    plan = [Trajectory("L3 left", [20, 39, 10], [11, -5, 7], Screw(6.5, 45.0), {"grade": "A"})]
+    info = {"margins": {"grade": "A", "margin_mm": 1.2}, "margin_required_mm": 1.0}
+    plan = [Trajectory("L3 left", [20, 39, 10], [11, -5, 7], Screw(6.5, 45.0), info)]
     fiducials = read_points(phantom / "fiducials_ct.csv")
     catalogue = folder / "catalogue.json"
     catalogue.write_text(
         '{"format": "screw-catalogue/1", "diameters_mm": [5.0, 6.5], "lengths_mm": [40, 45]}'
     )
+    screw = {
+        "name": "L3 left",
+        "planned_entry_mm": [20.0, 39.0, 10.0],
+        "planned_tip_mm": [13.0, -5.0, 7.0],
+        "entry_mm": [20.1, 39.0, 10.0],
+        "axis": [0.0, -1.0, 0.0],
+        "length_mm": 45.0,
+        "diameter_mm": 6.5,
+        "grade": "A",
+        "margin_mm": 1.1,
+        "breach_mm": 0.0,
+        "tip_error_mm": 0.3,
+        "legs_mm": [0.0] * 6,
+        "T_ct_base": np.eye(4).tolist(),
+    }
+    command = folder / "command.json"
+    command.write_text(
+        json.dumps(
+            {
+                "format": "robot-command/1",
+                "trajectory": "L3 left",
+                "legs_mm": [1.0, 2.0, 3.0, -1.0, -2.0, -3.0],
+                "pose": dict.fromkeys(("x_mm", "y_mm", "z_mm"), 1.0)
+                | dict.fromkeys(("alpha_deg", "beta_deg", "gamma_deg"), 0.5),
+                "correction_legs_mm": [0.1] * 6,
+            }
+        )
+    )
+    save_robot(default_robot(), folder / "robot.json")
     return {
-        "stewart-robot/1": save_robot(default_robot(), folder / "robot.json"),
+        "stewart-robot/1": folder / "robot.json",
         "screw-plan/1": save_plan(plan, folder / "plan.json"),
         "screw-catalogue/1": catalogue,
         "registration/1": save_registration(
-            register(fiducials, fiducials, 0.25), folder / "reg.json"
+            register(fiducials, {k: v + 10.0 for k, v in fiducials.items()}, 0.25),
+            folder / "reg.json",
         ),
         "tracked-poses/1": write_tracked(folder / "tracked.json", T, T),
         "tool-calibration/1": write_tool(folder / "tool.json", np.eye(4)),
+        "tool-calibration/1 [pointer]": write_pointer(
+            folder / "pointer.json", {"tip_mm": [0.0, -160.0, 0.0], "rms_mm": 0.2}
+        ),
         "stereo-camera/1": save_rig(default_rig(), folder / "rig.json"),
         "3D Slicer Markups (.mrk.json)": save_markups(plan, folder / "plan.mrk.json"),
         "phantom-truth/1": phantom / "truth.json",
         "marker-geometry/1": phantom / "ref_geometry.json",
         "review-data/1": write_review_data(
-            folder / "review.json", ["L3"], [{"name": "L3 left"}], str(phantom), "robot.json"
+            folder / "review.json", ["L3"], [screw], str(phantom), "robot.json"
         ),
+        "robot-command/1": command,
         "unplannable/1": write_unplannable(folder / "unplannable.json", {"L1 left": "narrow"}),
+        "spine-nav-output/1": write_output_marker(folder / "marker.json", "demo", ["a"], True),
     }
+
+
+def _csv_samples(folder: Path, phantom: Path) -> dict[str, Path]:
+    """One file of each CSV format the product reads, written by its writer."""
+    samples = _sample_files(folder, phantom)
+    return {k: v for k, v in samples.items() if v.suffix == ".csv" and "by hand" not in k}
 
 
 def _leaves(obj, path=()):
@@ -286,6 +331,23 @@ def _leaves(obj, path=()):
         yield from _leaves(value, (*path, key))
 
 
+def _reader(label: str):
+    name = label.split(" [")[0]
+    fmt = next(f for f in all_formats() if f.label == name or f.name == name)
+    return fmt.resolve("reader")
+
+
+def _read_or_refuse(read, path: Path, what) -> None:
+    """The reader reads the file or raises one InputError line naming it; anything else (or
+    a warning: the tests turn them into errors) fails."""
+    from common.errors import InputError
+
+    try:
+        read(path)
+    except InputError as exc:
+        assert str(path) in str(exc) and "\n" not in str(exc), what
+
+
 @pytest.mark.filterwarnings("error")
 def test_readers_answer_every_corrupted_field_with_an_input_error(phantom_dir, tmp_path):
     """Each field of each JSON format replaced by a wrong type or value, or deleted (seeded):
@@ -294,13 +356,10 @@ def test_readers_answer_every_corrupted_field_with_an_input_error(phantom_dir, t
     import json
     import random
 
-    from common.errors import InputError
-
     rng = random.Random(13)
-    readers = {f.name: f.resolve("reader") for f in all_formats() if f.reader}
     samples = _json_samples(tmp_path, phantom_dir[0])
-    assert set(samples) == {f.name for f in all_formats() if f.kind == "json" and f.reader} - {
-        "robot-command/1"  # written by guide only: its reader is tested on guide's output
+    assert {k.split(" [")[0] for k in samples} == {
+        f.name for f in all_formats() if f.kind == "json" and f.reader
     }
     for name, source in samples.items():
         data = json.loads(source.read_text())
@@ -317,7 +376,136 @@ def test_readers_answer_every_corrupted_field_with_an_input_error(phantom_dir, t
                 parent[path[-1]] = rng.choice(MUTANTS)
             corrupt = tmp_path / ("corrupt" + "".join(source.suffixes))
             corrupt.write_text(json.dumps(bad))
-            try:
-                readers[name](corrupt)
-            except InputError as exc:
-                assert str(corrupt) in str(exc) and "\n" not in str(exc), (name, path)
+            _read_or_refuse(_reader(name), corrupt, (name, path))
+
+
+CELL_MUTANTS = ("", "nan", "inf", "-inf", "1e999", "abc", "1,5", "0x10", "1" * 5000, "\x00", "-")
+
+
+@pytest.mark.filterwarnings("error")
+def test_csv_readers_answer_every_corrupted_cell_and_row_with_an_input_error(phantom_dir, tmp_path):
+    """Each CSV format: a cell replaced (NaN, inf, text, a decimal comma, 5000 digits), a
+    cell or a header column deleted, a row cut short or lengthened, a row doubled, a line of
+    garbage: read or refused in one line, never another exception or a warning."""
+    import random
+
+    rng = random.Random(29)
+    samples = _csv_samples(tmp_path, phantom_dir[0])
+    assert set(samples) == {f.label for f in all_formats() if f.kind == "csv" and f.reader}
+    for name, source in samples.items():
+        read = _reader(name)
+        lines = source.read_text().splitlines()
+        for trial in range(80):
+            rows = [line.split(",") for line in lines]
+            k = rng.randrange(len(rows))
+            j = rng.randrange(len(rows[k]))
+            kind = trial % 6
+            if kind == 0:
+                rows[k][j] = rng.choice(CELL_MUTANTS)
+            elif kind == 1:
+                del rows[k][j]
+            elif kind == 2:
+                rows[k].append(rng.choice(CELL_MUTANTS))
+            elif kind == 3:
+                rows.insert(k, list(rows[k]))
+            elif kind == 4:
+                rows.insert(k, [rng.choice(CELL_MUTANTS)] * rng.randint(1, 8))
+            else:
+                rows[0][j] = rows[0][j].upper() if rng.random() < 0.5 else rows[0][j] + "_m"
+            corrupt = tmp_path / ("corrupt_" + source.name)
+            corrupt.write_text("\n".join(",".join(r) for r in rows) + "\n")
+            _read_or_refuse(read, corrupt, (name, trial))
+
+
+@pytest.mark.filterwarnings("error")
+def test_every_reader_answers_hostile_bytes_with_an_input_error(phantom_dir, tmp_path):
+    """Every format (JSON, CSV, mesh, NIfTI): truncated at random bytes, bytes flipped,
+    non-UTF-8 bytes, deep nesting, a 5000-digit number, 1e999, empty, a folder, a FIFO: read
+    or refused in one line, never another exception, a hang or a warning."""
+    import os
+    import random
+
+    import nibabel as nib
+    import numpy as np
+
+    rng = random.Random(31)
+    samples = {**_json_samples(tmp_path, phantom_dir[0]), **_csv_samples(tmp_path, phantom_dir[0])}
+    samples["vertebra mesh (STL, PLY, OBJ; mm)"] = phantom_dir[0] / "L3_outer.stl"
+    volume = tmp_path / "ct.nii.gz"
+    nib.save(nib.Nifti1Image(np.zeros((8, 8, 8), np.float32), np.eye(4)), str(volume))
+    samples["NIfTI volume (.nii, .nii.gz)"] = volume
+    folder, fifo = tmp_path / "a_folder", tmp_path / "a_fifo"
+    folder.mkdir()
+    os.mkfifo(fifo)
+    probes = 0
+    for name, source in samples.items():
+        read = _reader(name)
+        good = source.read_bytes()
+        suffix = "".join(source.suffixes) if source.suffix != ".gz" else ".nii.gz"
+        variants = [b"", b"\xff\xfe\x00garbage\x80\x81", good[: len(good) // 2]]
+        variants += [good[: rng.randrange(1, len(good))] for _ in range(4)]
+        for _ in range(4):
+            flipped = bytearray(good)
+            for _ in range(8):
+                flipped[rng.randrange(len(flipped))] = rng.randrange(256)
+            variants.append(bytes(flipped))
+        if suffix.endswith((".json", ".csv")):
+            text = good.decode()
+            variants += [
+                ("[" * 100_000 + "]" * 100_000).encode(),
+                text.replace("1", "1" * 5000, 1).encode(),
+                text.replace("0.", "1e999", 1).encode(),
+                text.encode("utf-16"),
+                text.encode().replace(b"a", b"\xe9", 3),
+            ]
+        for k, data in enumerate(variants):
+            corrupt = tmp_path / f"hostile{k}{suffix}"
+            corrupt.write_bytes(data)
+            _read_or_refuse(read, corrupt, (name, k))
+            probes += 1
+        for special in (folder, fifo):  # a FIFO must be refused, not read (it would block)
+            _read_or_refuse(read, special, (name, special.name))
+            probes += 1
+    assert probes > 300
+
+
+def test_check_refuses_a_corrupt_file_of_a_known_name_in_a_folder(tmp_path, capsys):
+    """Issue 19: ``check FOLDER`` exited 0 with a corrupt measurements.csv inside (a file whose
+    content fits no format was passed over as unknown)."""
+    from workflow.cli import main
+
+    (tmp_path / "measurements.csv").write_bytes(b"\x00\xffnot a laser tracker's file")
+    (tmp_path / "poses.csv").write_text("pose id;x mm\n0;0\n")
+    (tmp_path / "screws.csv").write_text("what,ever\n1,2\n")
+    (tmp_path / "notes.txt").write_text("a picture's caption")
+    capsys.readouterr()
+    assert main(["check", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert any("measurements.csv" in line for line in err)
+    assert any("poses.csv" in line for line in err)
+    assert any("screws.csv" in line for line in err)
+    assert "3 of 3 files refused" in err[-1]
+
+
+def test_review_data_with_mismatched_levels_or_missing_keys_is_refused(phantom_dir, tmp_path):
+    import json
+
+    from common.errors import InputError
+    from workflow.formats import load_review_data
+
+    source = _json_samples(tmp_path, phantom_dir[0])["review-data/1"]
+    good = json.loads(source.read_text())
+    assert load_review_data(source)["screws"][0]["name"] == "L3 left"
+    cases = [
+        (dict(good, levels=["L9"]), "levels of the phantom"),
+        (dict(good, levels=["L4"]), "a screw of a listed level"),
+        (dict(good, screws=[{k: v for k, v in good["screws"][0].items() if k != "axis"}]), "axis"),
+        (dict(good, screws=[dict(good["screws"][0], grade="Z")]), "grade"),
+        (dict(good, screws=[dict(good["screws"][0], axis=[0, 0, 2])]), "unit vector"),
+        (dict(good, screws=[dict(good["screws"][0], name="L3")]), "<level> <side>"),
+    ]
+    for bad, words in cases:
+        path = tmp_path / "bad_review.json"
+        path.write_text(json.dumps(bad))
+        with pytest.raises(InputError, match=re.escape(words)):
+            load_review_data(path)

@@ -313,6 +313,31 @@ def test_label_maps_plan_like_the_mesh(phantom_dir, tmp_path, capsys, style):
         assert item["info"]["wall_hu_mean"] > 300.0  # the screw's wall is in bone (700 HU)
 
 
+def test_a_ct_that_is_not_the_label_maps_is_refused(phantom_dir, tmp_path, capsys):
+    """Issue 19: a CT that does not cover the label map (or shows air where the plan puts
+    bone) was reported as -1000 HU wall values with exit 0."""
+    import nibabel as nib
+
+    out, _ = phantom_dir
+    mesh = load_mesh(out / "L3_outer.stl")
+    seg, ct = tmp_path / "seg.nii.gz", tmp_path / "ct.nii.gz"
+    A = write_label_map([(mesh, 22)], seg, voxel=1.0, ct_path=ct)
+    hu = np.asanyarray(nib.load(str(ct)).dataobj)
+    plan = tmp_path / "p.json"
+    base = ["plan", "--seg", str(seg), "--label", "L3", "--auto", "--out", str(plan)]
+    cases = {
+        "air.nii.gz": (np.full_like(hu, -1000.0), A, "air or soft tissue"),
+        "half.nii.gz": (hu[: hu.shape[0] // 2], A, "outside the CT"),
+    }
+    for name, (values, affine, words) in cases.items():
+        nib.save(nib.Nifti1Image(values, affine), str(tmp_path / name))
+        capsys.readouterr()
+        assert main([*base, "--ct", str(tmp_path / name)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and words in err[0] and not plan.exists()
+    assert main([*base, "--ct", str(ct)]) == 0  # the matching CT
+
+
 def test_label_map_bad_inputs(phantom_dir, tmp_path, capsys):
     out, _ = phantom_dir
     mesh = load_mesh(out / "L3_outer.stl")
@@ -359,9 +384,10 @@ def test_section_figures_are_written(tmp_path):
         )
         == 0
     )
-    names = sorted(p.name for p in figs.iterdir())
+    names = sorted(p.name for p in figs.iterdir() if p.name != ".spine-nav-output.json")
+    assert (figs / ".spine-nav-output.json").is_file()  # the marker: plan wrote this folder
     assert names == [
         f"human_mean_L4_{s}_{v}.png" for s in ("left", "right") for v in ("axial", "sagittal")
     ]
-    for p in figs.iterdir():
+    for p in figs.glob("*.png"):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000

@@ -177,21 +177,22 @@ def test_plan_command_auto_and_manual(phantom_dir, tmp_path, capsys):
     )
     assert "grade A" in capsys.readouterr().out
     assert len(load_plan(tmp_path / "a.json")) == 2
-    assert (
-        main(
-            [
-                "plan",
-                "--mesh",
-                str(out / "L2_outer.stl"),
-                "--entry=10,20,30",
-                "--target",
-                "10,-5,30",
-                "--out",
-                str(tmp_path / "m.json"),
-            ]
-        )
-        == 0
-    )
+    manual = [
+        "plan",
+        "--mesh",
+        str(out / "L2_outer.stl"),
+        "--entry=10,20,30",
+        "--target",
+        "10,-5,30",
+        "--out",
+        str(tmp_path / "m.json"),
+    ]
+    capsys.readouterr()
+    # A manual trajectory that leaves the bone is not written, unless asked for.
+    assert main(manual) == 2 and not (tmp_path / "m.json").exists()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "leaves the bone" in err[0] and "--allow-breach" in err[0]
+    assert main([*manual, "--allow-breach"]) == 0
     assert (
         main(
             [

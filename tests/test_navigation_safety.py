@@ -204,9 +204,9 @@ def test_tube_calibration_command_and_tool_axis_check(tmp_path, capsys):
     out = tmp_path / "tool.json"
     args = ["calibrate-tool", "--tube", str(poses), "--pointer", str(tmp_path / "pointer.json")]
     assert main([*args, "--design", str(tmp_path / "design.json"), "--out", str(out)]) == 0
-    T_read, failed = read_tool_file(out)
+    T_read, checks, roll_from_design = read_tool_file(out)
     np.testing.assert_allclose(T_read, T_rm_guide, atol=1e-4)
-    assert not failed
+    assert all(c.passed for c in checks) and roll_from_design
     bad = json.loads(out.read_text())
     bad["axis"] = [0.0, 0.0, 2.0]
     (tmp_path / "bad.json").write_text(json.dumps(bad))

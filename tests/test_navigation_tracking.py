@@ -188,8 +188,11 @@ def test_registration_refusals_and_outliers():
     metres = {k: v / 1000.0 for k, v in fixed.items()}  # the pointer's software wrote metres
     with pytest.raises(InputError, match=r"moving: points: expected fiducials in mm.*metres\?"):
         register(fixed, metres, 0.25)
+    moved = {k: v + np.array([10.0, -20.0, 30.0]) for k, v in fixed.items()}
     with pytest.raises(RegistrationError, match="predicted TRE"):
-        register(fixed, fixed, 0.25, {"far": np.array([0.0, 0.0, 900.0])}, max_tre_mm=0.5)
+        register(fixed, moved, 0.25, {"far": np.array([0.0, 0.0, 900.0])}, max_tre_mm=0.5)
+    with pytest.raises(InputError, match="the same file given twice"):
+        register(fixed, fixed, 0.25)
     bumped = dict(fixed)
     bumped["F3"] = FID[3] + np.array([3.0, 0.0, 0.0])
     reg = register(fixed, bumped, 0.25)

@@ -112,10 +112,15 @@ def test_output_folder_that_exists_is_refused_unless_overwrite(reference, tmp_pa
     args = ["evaluate", "--trials", "1", "--phantoms", "1", "--workers", "1", "--out", str(out)]
     assert main(args) == 2
     err = capsys.readouterr().err
-    assert "--overwrite" in err and len(err.strip().splitlines()) == 1
+    assert "no marker" in err and len(err.strip().splitlines()) == 1
+    # Issue 19: --overwrite never deletes what the study did not write (a user's file).
+    assert main([*args, "--overwrite"]) == 2
     assert (out / "keep.txt").exists() and not (out / "screws.csv").exists()
-    assert main([*args, "--overwrite"]) == 0
-    assert not (out / "keep.txt").exists() and (out / "screws.csv").exists()
+    (out / "keep.txt").unlink()
+    assert main(args) == 0  # an empty folder is used
+    assert main(args) == 2 and "--overwrite" in capsys.readouterr().err
+    assert main([*args, "--overwrite"]) == 0  # a previous study of its own: replaced
+    assert (out / "screws.csv").exists()
     assert [p.name for p in tmp_path.iterdir()] == ["ev"]  # no temporary folder left behind
 
 
@@ -132,6 +137,37 @@ def test_unreachable_scheduler_is_one_line_within_ten_seconds(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "scheduler" in err[0] and not out.exists()
     assert main(["evaluate", "--scheduler", "no such address", "--out", str(out)]) == 2
+
+
+def test_a_scheduler_address_that_answers_http_is_refused_within_ten_seconds(tmp_path, capsys):
+    """Issue 19: Dask's own connect waited minutes on a server that is not a scheduler."""
+    import http.server
+    import threading
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.SimpleHTTPRequestHandler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        port = server.server_address[1]
+        out = tmp_path / "ev"
+        t0 = time.monotonic()
+        code = main(
+            [
+                "evaluate",
+                "--trials",
+                "1",
+                "--scheduler",
+                f"tcp://127.0.0.1:{port}",
+                "--out",
+                str(out),
+            ]
+        )
+        assert code == 2 and time.monotonic() - t0 < 10.0
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "not a Dask scheduler" in err[0] and not out.exists()
+    finally:
+        server.shutdown()
+        server.server_close()
 
 
 @pytest.fixture

@@ -34,6 +34,41 @@ def demo(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
+def test_a_killed_demo_leaves_the_previous_complete_output(demo, tmp_path):
+    """Issue 19: the demo wrote straight into --out; killed half way, it left seed 2's robot
+    beside seed 1's plan. It builds in a temporary sibling now, swapped in when complete."""
+    out = tmp_path / "demo"
+    shutil.copytree(demo, out)
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "workflow.cli",
+            "demo",
+            "--out",
+            str(out),
+            "--seed",
+            "2",
+            "--overwrite",
+        ],
+        cwd=Path(__file__).resolve().parents[1],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # until it has written part of its new output
+        if any(p.name == "robot.json" for p in tmp_path.glob(".demo.spine-nav-*/*")):
+            break
+        time.sleep(0.05)
+    proc.kill()
+    proc.wait()
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before  # the previous complete output, nothing of seed 2 mixed in
+    assert main(["check", str(out)]) == 0
+
+
 def test_demo_writes_the_whole_workflow(demo):
     for name in (
         "report.md",

@@ -12,13 +12,25 @@ from calibration.formats import read_measurements, read_poses, write_measurement
 from calibration.pipeline import calibrate, independent_validation, sha256_files
 from calibration.poses import optimal_poses, paper_poses, pose_set_quality, validation_poses
 from calibration.report import write_calibrated_robot
+from calibration.tolerances import TOL
 from common.errors import InputError
 from common.files import write_json
-from robot.formats import robot_to_dict
-from workflow.cli.options import both_or_neither, robot_from_option
+from robot.formats import STEWART_ROBOT, robot_to_dict
+from workflow.cli.options import (
+    both_or_neither,
+    integer,
+    number,
+    only_with,
+    robot_from_option,
+    seed_option,
+)
 from workflow.cli.registry import add_command
+from workflow.outputs import check_file_output, check_output_folder, output_folder
 
 UNMODELED_LEVELS = ("none", "typical", "paper-like")
+POSE_SETS = ("paper", "optimal")
+PSO_PARTICLES = 150
+PSO_ITERATIONS = 3000
 
 
 def unmodeled_errors(level: str):
@@ -30,9 +42,9 @@ def unmodeled_errors(level: str):
 
 def choose_poses(robot, spec: str, count: int, seed: int) -> np.ndarray:
     """Poses of ``--poses paper|optimal|FILE`` (home first)."""
-    if spec == "paper":
+    if spec == POSE_SETS[0]:
         return paper_poses(robot)
-    if spec == "optimal":
+    if spec == POSE_SETS[1]:
         return optimal_poses(robot, count, seed=seed)
     table = read_poses(spec)
     return table.pose
@@ -44,9 +56,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from phantoms.laser_tracker import random_placement
 
     robot = robot_from_option(args.robot)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError(str(out), "--out", "a folder", "an existing file")
+    inputs = {"--robot": args.robot, "--poses": _poses_file(args.poses)}
+    check_output_folder(args.out, "simulate-calibration", inputs, args.overwrite)
     poses = choose_poses(robot, args.poses, args.count, args.seed)
     rank, o1, cond = pose_set_quality(robot, poses)
     errors = ManufacturingErrors(
@@ -59,9 +70,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed + 1)
     tracker = random_placement(rng)
     bench = run_bench(robot, as_built, tracker, poses, rng, shots=args.shots)
-    out.mkdir(parents=True, exist_ok=True)
-    write_poses(out / "poses.csv", bench.pose_id, bench.pose)
-    write_measurements(out / "measurements.csv", bench.rows)
     truth = robot_to_dict(as_built.truth)
     truth["simulation"] = {
         "seed": args.seed,
@@ -73,9 +81,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     # An independent validation session: other poses (workspace and guide-style), same bench.
     check = validation_poses(robot, args.count, args.seed + 1000)
     val = run_bench(robot, as_built, tracker, check, rng, shots=args.shots)
-    write_poses(out / "validation_poses.csv", val.pose_id, val.pose)
-    write_measurements(out / "validation_measurements.csv", val.rows)
-    write_json(out / "truth.json", truth)
+    with output_folder(args.out, "simulate-calibration", inputs, args.overwrite) as work:
+        write_poses(work / "poses.csv", bench.pose_id, bench.pose)
+        write_measurements(work / "measurements.csv", bench.rows)
+        write_poses(work / "validation_poses.csv", val.pose_id, val.pose)
+        write_measurements(work / "validation_measurements.csv", val.rows)
+        write_json(work / "truth.json", truth)
+    out = args.out
     print(
         f"wrote {len(bench.pose_id)} poses ({args.poses}; rank {rank}, O1 {o1:.4g}, "
         f"condition {cond:.4g}) and {len(bench.rows)} shots to {out}/poses.csv, "
@@ -86,15 +98,33 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _poses_file(spec: str) -> str | None:
+    """The file of ``--poses paper|optimal|FILE`` (None for the built-in pose sets)."""
+    return None if spec in POSE_SETS else spec
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    pso = args.method == "pso"
+    only_with(args.pso_particles, "--pso-particles", "--method pso", pso)
+    only_with(args.pso_iterations, "--pso-iterations", "--method pso", pso)
+    only_with(args.overwrite or None, "--overwrite", "--report", args.report is not None)
+    inputs = {
+        "--robot": args.robot,
+        "--poses": args.poses,
+        "--measurements": args.measurements,
+        "--validate": args.validate,
+        "--validate-measurements": args.validate_measurements,
+    }
+    out = check_file_output(args.out, "--out", STEWART_ROBOT, inputs)
+    if not out.parent.is_dir():
+        raise InputError(str(out), "--out", "a file in an existing folder", "no such folder")
+    if args.report:
+        check_output_folder(args.report, "calibrate", inputs, args.overwrite, "--report")
     robot = robot_from_option(args.robot)
     poses = read_poses(args.poses)
     shots = read_measurements(args.measurements)
-    out = Path(args.out)
-    if not out.parent.is_dir():
-        raise InputError(str(out), "--out", "a file in an existing folder", "no such folder")
     steps = args.folds * (2 if args.method == "lm" else 1) + 2
     bar = tqdm(
         total=steps, desc=f"calibrate ({args.method})", file=sys.stderr, disable=None, leave=False
@@ -104,7 +134,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         bar.set_postfix_str(message[:40])
         bar.update(1)
 
-    pso_options = {"particles": args.pso_particles, "iterations": args.pso_iterations}
+    pso_options = {
+        "particles": args.pso_particles or PSO_PARTICLES,
+        "iterations": args.pso_iterations or PSO_ITERATIONS,
+    }
     try:
         outcome = calibrate(
             robot,
@@ -134,14 +167,17 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print(f"warning: {w}", file=sys.stderr)
     for e in outcome.measured.excluded:
         print(f"excluded pose {e.pose_id}: {e.reason}", file=sys.stderr)
-    inputs = {
+    recorded = {
         "poses": str(args.poses),
         "measurements": str(args.measurements),
         "robot": str(args.robot or "default"),
     }
-    block = write_calibrated_robot(
-        outcome, out, sha256_files(args.poses, args.measurements), inputs, args.report
-    )
+    sha = sha256_files(args.poses, args.measurements)
+    if args.report:
+        with output_folder(args.report, "calibrate", inputs, args.overwrite, "--report") as work:
+            block = write_calibrated_robot(outcome, out, sha, recorded, work)
+    else:
+        block = write_calibrated_robot(outcome, out, sha, recorded)
     if args.report:
         print(f"report: {Path(args.report) / 'report.md'}")
     t = block["heldout_tip_error_mm"]
@@ -184,19 +220,42 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add ``simulate-calibration`` and ``calibrate``."""
     sim = add_command(sub, "simulate-calibration")
     sim.add_argument("--robot", help="nominal stewart-robot/1 JSON (default: the shipped robot)")
-    sim.add_argument("--out", required=True, help="output folder")
-    sim.add_argument("--seed", type=int, default=1)
+    sim.add_argument("--out", required=True, help="output folder (new, or empty)")
+    sim.add_argument(
+        "--overwrite", action="store_true", help="replace a previous simulated session in --out"
+    )
+    seed_option(sim, 1)
     sim.add_argument("--poses", default="paper", help="paper | optimal | a poses.csv file")
-    sim.add_argument("--count", type=int, default=60, help="number of optimal poses")
-    sim.add_argument("--shots", type=int, default=3, help="repeated shots per ball")
+    sim.add_argument(
+        "--count",
+        type=integer(*TOL.pose_count_range),
+        default=60,
+        help="optimal poses, and validation poses (default 60)",
+    )
+    sim.add_argument(
+        "--shots",
+        type=integer(*TOL.shots_range),
+        default=3,
+        help="repeated shots per ball (default 3)",
+    )
     sim.add_argument(
         "--unmodeled",
         choices=UNMODELED_LEVELS,
         default="none",
         help="errors outside the 48-parameter model",
     )
-    sim.add_argument("--joint-error-mm", type=float, default=0.5)
-    sim.add_argument("--fixture-error-deg", type=float, default=0.3)
+    sim.add_argument(
+        "--joint-error-mm",
+        type=number(0.0, 10.0, unit="mm"),
+        default=0.5,
+        help="as-built joint, leg-offset and fixture errors, mm (default 0.5)",
+    )
+    sim.add_argument(
+        "--fixture-error-deg",
+        type=number(0.0, 10.0, unit="deg"),
+        default=0.3,
+        help="as-built fixture angle errors, deg (default 0.3)",
+    )
     sim.set_defaults(handler=cmd_simulate)
     cal = add_command(sub, "calibrate")
     cal.add_argument("--robot", help="nominal stewart-robot/1 JSON (default: the shipped robot)")
@@ -204,11 +263,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     cal.add_argument("--measurements", required=True, help="measurements.csv")
     cal.add_argument("--out", required=True, help="calibrated stewart-robot/1 JSON")
     cal.add_argument("--method", choices=("lm", "pso"), default="lm")
-    cal.add_argument("--report", help="folder for the Markdown report and plots")
-    cal.add_argument("--folds", type=int, default=5, help="k-fold validation folds")
-    cal.add_argument("--seed", type=int, default=0)
-    cal.add_argument("--pso-particles", type=int, default=150)
-    cal.add_argument("--pso-iterations", type=int, default=3000)
+    cal.add_argument("--report", help="folder for the Markdown report and plots (new, or empty)")
+    cal.add_argument(
+        "--overwrite", action="store_true", help="replace a previous calibration report"
+    )
+    cal.add_argument(
+        "--folds",
+        type=integer(*TOL.folds_range),
+        default=5,
+        help="k-fold validation folds (default 5)",
+    )
+    seed_option(cal, 0)
+    cal.add_argument(
+        "--pso-particles",
+        type=integer(*TOL.pso_particles_range),
+        help=f"with --method pso: particles (default {PSO_PARTICLES})",
+    )
+    cal.add_argument(
+        "--pso-iterations",
+        type=integer(*TOL.pso_iterations_range),
+        help=f"with --method pso: iterations per loop (default {PSO_ITERATIONS})",
+    )
     cal.add_argument("--validate", help="independent validation poses CSV (not identified on)")
     cal.add_argument("--validate-measurements", help="their laser-tracker measurements CSV")
     cal.set_defaults(handler=cmd_calibrate)

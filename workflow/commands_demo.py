@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from workflow.cli.options import seed_option
 from workflow.cli.registry import add_command
 
 
@@ -17,5 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add ``demo``."""
     demo = add_command(sub, "demo")
     demo.add_argument("--out", default="out", help="output folder (default: out/)")
-    demo.add_argument("--seed", type=int, default=1, help="random seed")
+    demo.add_argument(
+        "--overwrite", action="store_true", help="replace a previous demo in the --out folder"
+    )
+    seed_option(demo, 1)
     demo.set_defaults(handler=cmd_demo)

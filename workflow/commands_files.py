@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from common.errors import InputError, SpineNavError
+from common.files import read_csv
 from common.formats import all_formats, identify
 from workflow.cli.registry import add_command
 
@@ -39,7 +40,8 @@ def cmd_check(args: argparse.Namespace) -> int:
             continue
         try:
             read = fmt.resolve("reader")
-            if read is None:  # written by the product only: its header identified it
+            if read is None:  # written by the product only: its header must hold its columns
+                read_csv(path, fmt.columns)
                 print(f"{path}: {fmt.label}: ok (its columns: the product writes it, not reads it)")
                 continue
             read(path)
@@ -50,8 +52,16 @@ def cmd_check(args: argparse.Namespace) -> int:
         print(f"{path}: {fmt.label}: ok")
     if skipped:
         print(f"({skipped} files in the folders are of no format the product reads: skipped)")
+    if len(paths) == skipped:  # nothing was checked: not a pass
+        print(
+            f"spine-nav check: {', '.join(args.files)}: no file of a format the product reads",
+            file=sys.stderr,
+        )
+        return 2
     if failed:
-        print(f"spine-nav check: {failed} of {len(paths) - skipped} files refused", file=sys.stderr)
+        checked = len(paths) - skipped
+        if checked > 1:  # one file: its own line says it all
+            print(f"spine-nav check: {failed} of {checked} files refused", file=sys.stderr)
         return 2
     return 0
 

@@ -3,41 +3,60 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 from pathlib import Path
 
 import numpy as np
 
-from common.errors import InputError, SafetyCheckError
+from common.errors import InputError
 from common.files import write_json
 from navigation.autoplan import PlanningError, PlanSettings, evaluate_trajectory, plan_vertebra_full
+from navigation.formats import REGISTRATION, SCREW_PLAN
 from navigation.formats.catalogue import load_catalogue
 from navigation.formats.mesh import FRAMES, ISLAND_FRACTION, load_mesh
 from navigation.formats.plan import load_plan, save_plan
 from navigation.formats.points import read_points
 from navigation.formats.registration import read_registration_file, registration_to_dict
 from navigation.formats.slicer import save_markups
-from navigation.formats.tool import read_pointer, read_tool_file
-from navigation.formats.tracked import read_tracked, read_tracked_file
+from navigation.formats.tool import read_pointer_file, read_tool_file
+from navigation.formats.tracked import read_tracked_file
 from navigation.guidance import (
     DEFAULT_STANDOFF_MM,
     TrackedScene,
     command_for,
     measure_alignment,
 )
+from navigation.interlocks import check_plan, check_recorded, check_reference, check_tube, tube_roll
 from navigation.labelmap import LABEL_SCHEMES, label_surface, wall_hu
 from navigation.margins import cylinder_surface
 from navigation.plan_figures import write_section_figures
 from navigation.registration import DEFAULT_FLE_MM
 from navigation.registration import register as register_points
-from navigation.screws import Screw, Trajectory
+from navigation.screws import DIAMETER_RANGE_MM, LENGTH_RANGE_MM, Screw, Trajectory
 from navigation.tolerances import TOL
 from navigation.tool_calibration import tube_check_error
 from navigation.vertebra_frame import find_frame
 from robot.formats import load_robot
 from robot.transforms import transform_points
-from workflow.cli.options import both_or_neither, parse_numbers
+from workflow.cli.options import both_or_neither, number, only_with, parse_numbers
 from workflow.cli.registry import add_command
-from workflow.formats import robot_command_dict, write_robot_command
+from workflow.commands_tools import tube_poses
+from workflow.formats import ROBOT_COMMAND, robot_command_dict, write_robot_command
+from workflow.outputs import SLICER_MARKUPS, check_file_output, check_output_folder, output_folder
+
+MANUAL_DIAMETER_MM = 5.0
+MANUAL_LENGTH_MM = 30.0
+
+
+def check_manual_plan(name: str, margins: dict, allow_breach: bool) -> None:
+    """Refuse to write a manual trajectory that leaves the bone, unless ``--allow-breach``."""
+    if margins["grade"] != "A" and not allow_breach:
+        raise PlanningError(
+            f"{name}: the screw path leaves the bone (breach {margins['breach_mm']:.2f} mm, "
+            f"grade {margins['grade']}): not written (--allow-breach writes it for review; "
+            "guide refuses it)"
+        )
 
 
 def _plan_mesh(args: argparse.Namespace) -> tuple[object, str, str]:
@@ -53,17 +72,38 @@ def _plan_mesh(args: argparse.Namespace) -> tuple[object, str, str]:
             raise InputError(
                 "--frame", "value", "lps with --seg (a NIfTI states its own frame)", args.frame
             )
-        surface = label_surface(args.seg, args.label, args.label_scheme)
+        surface = label_surface(args.seg, args.label, args.label_scheme or "verse")
         return surface.mesh, args.name or surface.name, f"{args.seg} label {surface.label}"
     mesh = load_mesh(args.mesh, args.frame)
     return mesh, args.name or Path(args.mesh).stem.replace("_outer", ""), str(args.mesh)
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
+    inputs = {
+        "--mesh": args.mesh,
+        "--seg": args.seg,
+        "--ct": args.ct,
+        "--inner": args.inner,
+        "--catalogue": args.catalogue,
+    }
+    outputs = {"--out": args.out, "--slicer": args.slicer}
+    check_file_output(args.out, "--out", SCREW_PLAN, inputs, {"--slicer": args.slicer})
+    if args.slicer:
+        check_file_output(args.slicer, "--slicer", SLICER_MARKUPS, inputs, {"--out": args.out})
+    only_with(args.label, "--label", "--seg", bool(args.seg))
+    only_with(args.label_scheme, "--label-scheme", "--seg", bool(args.seg))
+    only_with(args.catalogue, "--catalogue", "--auto (a manual plan uses its own screw)", args.auto)
+    only_with(
+        args.allow_breach, "--allow-breach", "--entry/--target (a manual plan)", not args.auto
+    )
+    for option, value in (("--diameter-mm", args.diameter_mm), ("--length-mm", args.length_mm)):
+        only_with(value, option, "--entry/--target (--auto sizes the screw)", not args.auto)
+    only_with(args.coordinate_system, "--coordinate-system", "--slicer", bool(args.slicer))
+    only_with(args.overwrite, "--overwrite", "--figures", bool(args.figures))
+    if args.figures:
+        check_output_folder(args.figures, "plan", inputs | outputs, args.overwrite, "--figures")
     mesh, name, source = _plan_mesh(args)
     inner = load_mesh(args.inner, args.frame) if args.inner else None
-    if args.margin_mm < 0 or not np.isfinite(args.margin_mm):
-        raise InputError("--margin-mm", "value", "a margin >= 0 mm", str(args.margin_mm))
     settings = PlanSettings(margin_mm=args.margin_mm, catalogue=load_catalogue(args.catalogue))
     # The anatomy must agree with the frame the file claims, for automatic and manual plans.
     frame = find_frame(mesh)
@@ -88,28 +128,32 @@ def cmd_plan(args: argparse.Namespace) -> int:
             name,
             parse_numbers(args.entry, 3, "--entry"),
             parse_numbers(args.target, 3, "--target"),
-            Screw(args.diameter_mm, args.length_mm),
+            Screw(_or(args.diameter_mm, MANUAL_DIAMETER_MM), _or(args.length_mm, MANUAL_LENGTH_MM)),
         )
-        info = evaluate_trajectory(mesh, traj, inner, frame)
+        info = evaluate_trajectory(mesh, traj, inner, frame, settings.margin_mm)
+        # A plan is a promise that the screw stays in bone: one that breaches is not written
+        # unless asked for (and guide refuses it anyway).
+        check_manual_plan(traj.name, info["margins"], args.allow_breach)
         trajectories = [Trajectory(traj.name, traj.entry_ct, traj.target_ct, traj.screw, info)]
     if args.ct:
         for t in trajectories:
             wall = cylinder_surface(
                 t.entry_ct, t.direction, t.screw.length_mm, 0.5 * t.screw.diameter_mm
             )
-            mean_hu, min_hu = wall_hu(args.ct, wall)
+            mean_hu, min_hu = wall_hu(args.ct, wall, mesh.vertices if args.seg else None)
             t.info["wall_hu_mean"], t.info["wall_hu_min"] = mean_hu, min_hu
+    # Everything is known: write (the figures folder swapped into place last).
     figures = Path(args.figures) if args.figures else None
-    if figures is not None and figures.exists() and not figures.is_dir():
-        raise InputError(str(figures), "--figures", "a folder", "a file")
-    # Everything is known: write.
-    if args.slicer:
-        save_markups(trajectories, args.slicer, args.coordinate_system)
-    save_plan(trajectories, args.out, source)
-    if figures is not None:
-        figures.mkdir(parents=True, exist_ok=True)
-        for t in trajectories:
-            write_section_figures(mesh, t, frame.axes_ct(), figures, settings.margin_mm)
+    with contextlib.ExitStack() as stack:
+        if figures is not None:
+            work = stack.enter_context(
+                output_folder(figures, "plan", inputs | outputs, args.overwrite, "--figures")
+            )
+            for t in trajectories:
+                write_section_figures(mesh, t, frame.axes_ct(), work, settings.margin_mm)
+        if args.slicer:
+            save_markups(trajectories, args.slicer, args.coordinate_system or "LPS")
+        save_plan(trajectories, args.out, source)
     for t in trajectories:
         m = t.info["margins"]
         angles = (
@@ -145,6 +189,25 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def cmd_register(args: argparse.Namespace) -> int:
+    inputs = {
+        "--fixed": args.fixed,
+        "--moving": args.moving,
+        "--targets": args.targets,
+        "--surface": args.surface,
+        "--mesh": args.mesh,
+    }
+    check_file_output(args.out, "--out", REGISTRATION, inputs)
+    only_with(
+        args.max_tre_mm,
+        "--max-tre-mm",
+        "--targets (the TRE is predicted there)",
+        bool(args.targets),
+    )
+    fixed_file, moving_file = Path(args.fixed), Path(args.moving)
+    if fixed_file.exists() and moving_file.exists() and os.path.samefile(fixed_file, moving_file):
+        raise InputError(
+            str(args.moving), "--moving", "the fiducials in ref, not the --fixed file", "the same"
+        )
     fixed = read_points(args.fixed)
     moving = read_points(args.moving)
     targets: dict[str, np.ndarray] = {}
@@ -163,7 +226,12 @@ def cmd_register(args: argparse.Namespace) -> int:
             )
         checks[name] = (fixed.pop(name), moving.pop(name))
     reg = register_points(
-        fixed, moving, args.fle_mm, targets, args.max_tre_mm, (str(args.fixed), str(args.moving))
+        fixed,
+        moving,
+        args.fle_mm,
+        targets,
+        _or(args.max_tre_mm, TOL.max_tre_mm),
+        (str(args.fixed), str(args.moving)),
     )
     refinement = None
     if both_or_neither(
@@ -198,21 +266,18 @@ def cmd_register(args: argparse.Namespace) -> int:
         print(f"  predicted TRE at {n}: {t:.3f} mm")
     for w in reg.warnings:
         print(f"warning: {w}")
-    print("T_moving_fixed =")
-    for row in reg.T_moving_fixed:
+    applied = refinement is not None and refinement["applied"]
+    print("T_moving_fixed" + (" (after the surface refinement) =" if applied else " ="))
+    for row in np.asarray(data["T_moving_fixed"]):
         print("  " + "  ".join(f"{v:10.4f}" for v in row))
     print(f"wrote {args.out}")
     return 0
 
 
-MAX_ICP_CHANGE_MM = 2.0
-
-
 def _refine(reg, args: argparse.Namespace) -> dict:
-    """Surface refinement (open3d ICP) of the paired-point registration, applied only when it
-    fits well and moves the targets by less than 2 mm (else reported, not applied)."""
-    from navigation.registration import refine_with_surface
-    from robot.transforms import transform_points
+    """Surface refinement (open3d ICP) of the paired-point registration, applied only when
+    :func:`navigation.registration.icp_acceptance` accepts it (else reported, not applied)."""
+    from navigation.registration import icp_acceptance, refine_with_surface
 
     mesh = load_mesh(args.mesh)
     pts = np.array(list(read_points(args.surface).values()))
@@ -225,7 +290,7 @@ def _refine(reg, args: argparse.Namespace) -> dict:
             transform_points(refined, centre) - transform_points(reg.T_moving_fixed, centre)
         )
     )
-    applied = rmse < 3.0 * reg.fle_mm + 0.5 and moved < MAX_ICP_CHANGE_MM
+    applied = icp_acceptance(rmse, moved, reg.fle_mm)
     print(
         f"surface refinement: ICP RMSE {rmse:.3f} mm, moves the vertebra {moved:.3f} mm: "
         + ("applied" if applied else "NOT applied (poor fit or too large a change)")
@@ -240,6 +305,22 @@ def _refine(reg, args: argparse.Namespace) -> dict:
 
 
 def cmd_guide(args: argparse.Namespace) -> int:
+    inputs = {
+        "--robot": args.robot,
+        "--plan": args.plan,
+        "--registration": args.registration,
+        "--tracking": args.tracking,
+        "--tool": args.tool,
+        "--after": args.after,
+        "--check-measured": args.check_measured,
+        "--tube-check": args.tube_check,
+        "--pointer": args.pointer,
+    }
+    check_file_output(args.out, "--out", ROBOT_COMMAND, inputs)
+    both_or_neither(
+        args.tube_check, args.pointer, "--tube-check/--pointer", "the tube re-check and the pointer"
+    )
+    only_with(args.max_tool_error_mm, "--max-tool-error-mm", "--tube-check", bool(args.tube_check))
     robot = load_robot(args.robot)
     plan = load_plan(args.plan)
     names = [t.name for t in plan]
@@ -249,21 +330,48 @@ def cmd_guide(args: argparse.Namespace) -> int:
         traj = plan[names.index(args.trajectory)]
     else:
         traj = plan[0]
-    T_ref_ct, check_points, failed = read_registration_file(args.registration)
-    T_tracker_ref, T_tracker_robot_marker, failed_tracking = read_tracked_file(args.tracking)
-    T_robot_marker_guide, failed_tool = read_tool_file(args.tool)
+    T_ref_ct, check_points, checks = read_registration_file(args.registration)
+    T_tracker_ref, T_tracker_robot_marker, tracking_checks = read_tracked_file(args.tracking)
+    T_robot_marker_guide, tool_checks, roll_from_design = read_tool_file(args.tool)
+    checks += tracking_checks + tool_checks
+    after = None
+    if args.after:
+        T_ref_after, T_marker_after, after_checks = read_tracked_file(args.after)
+        after = TrackedScene(T_ref_after, T_marker_after)
+        checks += after_checks
     q_now = parse_numbers(args.legs, 6, "--legs")
-    failed = failed + failed_tracking + failed_tool
-    if failed:
-        raise SafetyCheckError(f"an upstream check failed ({'; '.join(failed)}): redo that step")
-    surveillance = check_reference(check_points, args)
-    tool_check = check_tool(T_robot_marker_guide, args)
+    only_with(
+        args.max_reference_shift_mm,
+        "--max-reference-shift-mm",
+        "a registration with check points",
+        bool(check_points),
+    )
+    measured = read_points(args.check_measured) if args.check_measured else None
+    tube = None
+    if args.tube_check:
+        tip, pointer_checks = read_pointer_file(args.pointer)
+        checks += pointer_checks
+        tube = tube_check_error(tip, *tube_poses(args.tube_check), T_robot_marker_guide)
+    # The interlocks, each a pure function with its threshold from the tolerances.
+    interlocks = [
+        check_recorded(checks),
+        check_plan(plan, _or(args.margin_mm, TOL.margin_mm)),
+    ]
+    surveillance = check_reference(
+        check_points,
+        measured,
+        _or(args.max_reference_shift_mm, TOL.max_reference_shift_mm),
+    )
+    tool_check = (
+        check_tube(tube, _or(args.max_tool_error_mm, TOL.max_tool_error_mm))
+        if tube is not None
+        else {"checked": False}
+    )
+    roll = tube_roll(robot.marker is not None, roll_from_design, str(args.tool))
     scene = TrackedScene(T_tracker_ref, T_tracker_robot_marker)
     cmd = command_for(robot, q_now, scene, T_ref_ct, T_robot_marker_guide, traj, args.standoff_mm)
     alignment = correction = None
-    if args.after:
-        T_ref_after, T_marker_after = read_tracked(args.after)
-        after = TrackedScene(T_ref_after, T_marker_after)
+    if after is not None:
         alignment = measure_alignment(after, T_ref_ct, T_robot_marker_guide, traj, args.standoff_mm)
         correction = command_for(
             robot, cmd.q_mm, after, T_ref_ct, T_robot_marker_guide, traj, args.standoff_mm
@@ -277,13 +385,15 @@ def cmd_guide(args: argparse.Namespace) -> int:
         alignment.to_dict() if alignment is not None else None,
         correction.q_mm if correction is not None else None,
     )
+    out["interlocks"] = interlocks
+    out["tube_roll_from"] = roll
     write_robot_command(args.out, out)
     print(
         f"{traj.name}: legs {np.round(cmd.q_mm, 3).tolist()} mm, roll "
         f"{out['roll_deg']:.1f} deg, smallest limit margin {cmd.solution.min_margin:.2f} "
         f"({cmd.solution.limiting})"
     )
-    if args.after:
+    if after is not None:
         a = out["alignment_after_move"]
         print(
             f"after the move: entry error {a['entry_error_mm']:.3f} mm, angle "
@@ -294,52 +404,10 @@ def cmd_guide(args: argparse.Namespace) -> int:
     return 0
 
 
-def check_reference(check_points: dict[str, np.ndarray], args: argparse.Namespace) -> dict:
-    """Reference-array surveillance: the bone-fixed check points, re-measured now in ref, must
-    lie where they were at registration, within ``--max-reference-shift-mm``."""
-    if not check_points:
-        return {"checked": False}
-    if not args.check_measured:
-        raise SafetyCheckError(
-            f"the registration has check point(s) {', '.join(check_points)}: re-measure them "
-            "(--check-measured) before guiding"
-        )
-    now = read_points(args.check_measured)
-    missing = [n for n in check_points if n not in now]
-    if missing:
-        raise InputError(
-            str(args.check_measured), "name", f"the check point(s) {missing}", "absent"
-        )
-    shifts = {n: float(np.linalg.norm(now[n] - p)) for n, p in check_points.items()}
-    worst = max(shifts, key=shifts.get)
-    if shifts[worst] > args.max_reference_shift_mm:
-        raise SafetyCheckError(
-            f"the reference array moved {shifts[worst]:.2f} mm since registration (check point "
-            f"{worst}, limit {args.max_reference_shift_mm} mm): re-register"
-        )
-    return {"checked": True, "shift_mm": shifts, "limit_mm": args.max_reference_shift_mm}
-
-
-def check_tool(T_robot_marker_guide: np.ndarray, args: argparse.Namespace) -> dict:
-    """The guide tube's calibration re-checked with the pointer slid down the tube
-    (``--tube-check``): refused beyond ``--max-tool-error-mm``."""
-    if not args.tube_check:
-        return {"checked": False}
-    if not args.pointer:
-        raise InputError(
-            "--tube-check", "options", "--pointer with the pointer's calibration", "none"
-        )
-    from workflow.commands_tools import tube_poses
-
-    tip = read_pointer(args.pointer)
-    T_pointer, T_robot = tube_poses(args.tube_check)
-    error = tube_check_error(tip, T_pointer, T_robot, T_robot_marker_guide)
-    if error > args.max_tool_error_mm:
-        raise SafetyCheckError(
-            f"the tube calibration is off by {error:.2f} mm against the pointer (limit "
-            f"{args.max_tool_error_mm} mm): calibrate the tube again"
-        )
-    return {"checked": True, "error_mm": error, "limit_mm": args.max_tool_error_mm}
+def _or(value: float | None, default: float) -> float:
+    """An option's value, or its default when not given (options that may not be given where
+    they cannot apply have no parser default)."""
+    return default if value is None else value
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -351,8 +419,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     plan.add_argument(
         "--label-scheme",
         choices=sorted(LABEL_SCHEMES),
-        default="verse",
-        help="label numbers of --label names (default verse; totalsegmentator: its total task)",
+        help="with --seg: label numbers of --label names (default verse; totalsegmentator: its "
+        "total task)",
     )
     plan.add_argument("--ct", help="the CT (NIfTI, HU): wall HU along each screw in the plan")
     plan.add_argument(
@@ -365,22 +433,43 @@ def register(sub: argparse._SubParsersAction) -> None:
     plan.add_argument("--auto", action="store_true", help="one trajectory per pedicle")
     plan.add_argument(
         "--margin-mm",
-        type=float,
+        type=number(*TOL.margin_range_mm, lo_open=True, unit="mm"),
         default=PlanSettings.margin_mm,
-        help="required screw-to-cortex margin (default 1.0 mm)",
+        help=f"required screw-to-cortex margin (default {PlanSettings.margin_mm:g} mm)",
     )
-    plan.add_argument("--catalogue", help="screw-catalogue/1 JSON replacing the shipped one")
+    plan.add_argument(
+        "--catalogue", help="with --auto: screw-catalogue/1 JSON replacing the shipped one"
+    )
     plan.add_argument("--figures", help="folder for per-screw axial and sagittal section PNGs")
+    plan.add_argument(
+        "--overwrite", action="store_true", help="replace a previous --figures folder of plan"
+    )
     plan.add_argument("--entry", help="x_mm,y_mm,z_mm (ct)")
     plan.add_argument("--target", help="x_mm,y_mm,z_mm (ct)")
     plan.add_argument(
-        "--diameter-mm", "--diameter", type=float, default=5.0, help="screw diameter, mm"
+        "--diameter-mm",
+        "--diameter",
+        type=number(*DIAMETER_RANGE_MM, unit="mm"),
+        help=f"with --entry/--target: screw diameter, mm (default {MANUAL_DIAMETER_MM:g})",
     )
-    plan.add_argument("--length-mm", "--length", type=float, default=30.0, help="screw length, mm")
+    plan.add_argument(
+        "--length-mm",
+        "--length",
+        type=number(*LENGTH_RANGE_MM, unit="mm"),
+        help=f"with --entry/--target: screw length, mm (default {MANUAL_LENGTH_MM:g})",
+    )
+    plan.add_argument(
+        "--allow-breach",
+        action="store_true",
+        help="with --entry/--target: write a trajectory that leaves the bone (for review; "
+        "guide refuses it)",
+    )
     plan.add_argument("--name", help="trajectory name prefix (default: the mesh name)")
     plan.add_argument("--out", required=True, help="plan JSON (screw-plan/1)")
     plan.add_argument("--slicer", help="also write 3D Slicer Line markups (.mrk.json)")
-    plan.add_argument("--coordinate-system", choices=("LPS", "RAS"), default="LPS")
+    plan.add_argument(
+        "--coordinate-system", choices=("LPS", "RAS"), help="with --slicer (default LPS)"
+    )
     plan.set_defaults(handler=cmd_plan)
     reg = add_command(sub, "register")
     reg.add_argument("--fixed", required=True, help="fiducials in ct: name,x_mm,y_mm,z_mm")
@@ -388,15 +477,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     reg.add_argument("--targets", help="targets CSV or a plan JSON (entries and targets)")
     reg.add_argument(
         "--fle-mm",
-        type=float,
+        type=number(*TOL.fle_range_mm, lo_open=True, unit="mm"),
         default=DEFAULT_FLE_MM,
         help=f"fiducial localisation error, RMS (default {DEFAULT_FLE_MM})",
     )
     reg.add_argument(
         "--max-tre-mm",
-        type=float,
-        default=TOL.max_tre_mm,
-        help=f"refuse above this predicted TRE (default {TOL.max_tre_mm:g})",
+        type=number(*TOL.tre_range_mm, lo_open=True, unit="mm"),
+        help=f"with --targets: refuse above this predicted TRE (default {TOL.max_tre_mm:g})",
     )
     reg.add_argument(
         "--check-point",
@@ -419,9 +507,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--standoff-mm",
         "--standoff",
         dest="standoff_mm",
-        type=float,
+        type=number(*TOL.standoff_range_mm, unit="mm"),
         default=DEFAULT_STANDOFF_MM,
         help=f"tube tip before the entry, mm (default {DEFAULT_STANDOFF_MM:g})",
+    )
+    guide.add_argument(
+        "--margin-mm",
+        type=number(*TOL.margin_range_mm, lo_open=True, unit="mm"),
+        help="refuse (exit 3) a plan whose trajectories keep less than this to the cortex, or "
+        f"are not grade A (default {TOL.margin_mm:g}; never less than the plan's own)",
     )
     guide.add_argument("--after", help="tracked-poses/1 after the move: alignment + correction")
     guide.add_argument(
@@ -431,15 +525,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     guide.add_argument("--pointer", help="the pointer's tool-calibration/1 (with --tube-check)")
     guide.add_argument(
         "--max-tool-error-mm",
-        type=float,
-        default=TOL.max_tool_error_mm,
-        help="refuse (exit 3) if the tube check disagrees with the calibration by more",
+        type=number(*TOL.tool_error_range_mm, lo_open=True, unit="mm"),
+        help="with --tube-check: refuse (exit 3) if it disagrees with the calibration by more "
+        f"(default {TOL.max_tool_error_mm:g})",
     )
     guide.add_argument(
         "--max-reference-shift-mm",
-        type=float,
-        default=TOL.max_reference_shift_mm,
-        help="refuse (exit 3) if a check point moved more than this since registration",
+        type=number(*TOL.reference_shift_range_mm, lo_open=True, unit="mm"),
+        help="with check points: refuse (exit 3) if one moved more than this since "
+        f"registration (default {TOL.max_reference_shift_mm:g})",
     )
     guide.add_argument("--out", required=True, help="command JSON")
     guide.set_defaults(handler=cmd_guide)

@@ -5,14 +5,17 @@ from __future__ import annotations
 import argparse
 import sys
 
-from phantoms.spine import build_phantom, parse_levels, write_phantom
+from phantoms.spine import MAX_RESOLUTION_MM, build_phantom, parse_levels, write_phantom
+from workflow.cli.options import number, seed_option
 from workflow.cli.registry import add_command
+from workflow.outputs import check_output_folder, output_folder
 
 
 def cmd_phantom(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     levels = parse_levels(args.levels)
+    check_output_folder(args.out, "phantom", overwrite=args.overwrite)  # before the work
     bar = tqdm(total=len(levels), desc="phantom", file=sys.stderr, disable=None, leave=False)
     try:
         phantom = build_phantom(
@@ -20,7 +23,8 @@ def cmd_phantom(args: argparse.Namespace) -> int:
         )
     finally:
         bar.close()
-    files = write_phantom(phantom, args.out)
+    with output_folder(args.out, "phantom", overwrite=args.overwrite) as work:
+        files = write_phantom(phantom, work)
     print(
         f"pig-spine phantom, seed {args.seed}, {args.resolution_mm} mm grid, "
         f"cortex {phantom.truth['cortex_mm']} mm, written to {args.out} ({len(files)} files)"
@@ -48,15 +52,16 @@ def cmd_phantom(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``phantom``."""
     ph = add_command(sub, "phantom")
-    ph.add_argument("--out", required=True, help="output folder")
+    ph.add_argument("--out", required=True, help="output folder (new, or empty)")
+    ph.add_argument("--overwrite", action="store_true", help="replace a previous phantom in --out")
     ph.add_argument("--levels", default="L1-L6", help="a level (L3) or a range (L2-L4)")
-    ph.add_argument("--seed", type=int, default=1, help="anatomical variation seed")
+    seed_option(ph, 1, "anatomical variation seed")
     ph.add_argument(
         "--resolution-mm",
         "--resolution",
         dest="resolution_mm",
-        type=float,
+        type=number(0.0, MAX_RESOLUTION_MM, lo_open=True, unit="mm"),
         default=0.5,
-        help="grid spacing, mm (<= 0.5)",
+        help=f"grid spacing, mm (<= {MAX_RESOLUTION_MM})",
     )
     ph.set_defaults(handler=cmd_phantom)

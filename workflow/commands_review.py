@@ -5,13 +5,18 @@ from __future__ import annotations
 import argparse
 
 from common.errors import InputError
+from workflow.cli.options import number, only_with
 from workflow.cli.registry import add_command
 from workflow.formats import load_review_data
+from workflow.outputs import HTML_PAGE, check_file_output
 from workflow.review import serve, write_html
 from workflow.review_views import VIEWS
 
 
 def cmd_review(args: argparse.Namespace) -> int:
+    if args.html:
+        check_file_output(args.html, "--html", HTML_PAGE, {"--data": args.data})
+    only_with(args.seconds, "--seconds", "--serve", args.serve)
     data = load_review_data(args.data)
     if bool(args.html) == bool(args.serve):
         raise InputError(
@@ -45,5 +50,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "side (the axial section from above), the bone cut open through the screw",
     )
     rv.add_argument("--no-robot", action="store_true", help="leave the robot out of the overview")
-    rv.add_argument("--seconds", type=float, help="with --serve: stop after this long")
+    rv.add_argument(
+        "--seconds",
+        type=number(0.0, 1e6, lo_open=True, unit="s"),
+        help="with --serve: stop after this long",
+    )
     rv.set_defaults(handler=cmd_review)

@@ -13,7 +13,7 @@ from common.errors import InputError
 from robot.default import default_robot
 from robot.errors import ForwardKinematicsError
 from robot.fk import SEEDS, forward_kinematics
-from robot.formats import save_robot
+from robot.formats import STEWART_ROBOT, save_robot
 from robot.kinematics import inverse_kinematics
 from robot.limits import check_pose
 from robot.model import StewartRobot
@@ -74,6 +74,9 @@ def cmd_fk(args: argparse.Namespace) -> int:
 
 
 def cmd_default(args: argparse.Namespace) -> int:
+    from workflow.outputs import check_file_output
+
+    check_file_output(args.out, "--out", STEWART_ROBOT)
     path = save_robot(default_robot(), args.out)
     print(f"wrote the default robot to {path}")
     return 0

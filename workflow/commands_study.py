@@ -4,29 +4,20 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 from common.errors import InputError
 from common.files import write_json
 from phantoms.error_sources import ErrorSources
+from workflow.cli.options import integer, only_with, seed_option
 from workflow.cli.registry import add_command
 from workflow.evaluation import ARMS, STATUSES, summarise
 from workflow.formats import write_screws_csv
+from workflow.outputs import check_output_folder, output_folder
 from workflow.study import progress_bar, study_engine, world_for
 from workflow.study_report import write_report
-
-
-def _check_out(out: Path, overwrite: bool) -> None:
-    if out.exists() and not overwrite:
-        raise InputError(
-            str(out), "--out", "a folder that does not exist yet (or --overwrite)", "it exists"
-        )
-    if out.exists() and not out.is_dir():
-        raise InputError(str(out), "--out", "a folder", "a file")
 
 
 def run_study(
@@ -40,15 +31,17 @@ def run_study(
     overwrite: bool = False,
     on_trial=None,
 ) -> dict:
-    """Run the study and write every output into ``out`` (written in a temporary folder beside
-    it and renamed into place: a study stopped half-way leaves nothing)."""
+    """Run the study and write every output into ``out`` (:func:`workflow.outputs.output_folder`:
+    written in a temporary folder beside it and swapped into place, so a study stopped
+    half-way leaves the previous one or nothing; ``overwrite`` replaces only a previous
+    study's folder holding nothing else)."""
     if trials < 1:
         raise InputError("--trials", "trials", "at least 1", str(trials))
     if phantoms < 1:
         raise InputError("--phantoms", "phantoms", "at least 1", str(phantoms))
     if workers is not None and workers < 1:
         raise InputError("--workers", "workers", "at least 1", str(workers))
-    _check_out(out, overwrite)
+    check_output_folder(out, "evaluate", overwrite=overwrite)
     if not out.parent.is_dir():
         raise InputError(str(out), "--out", "a folder whose parent exists", str(out.parent))
     say = progress or (lambda m: print(m, file=sys.stderr, flush=True))
@@ -80,16 +73,10 @@ def run_study(
         "engine": name,
         "error_sources": ErrorSources().to_dict(),
     }
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        write_screws_csv(tmp / "screws.csv", results)
-        write_json(tmp / "summary.json", {"meta": meta, "arms": summary})
-        write_report(tmp, results, summary, meta)
-        if out.exists():  # --overwrite: the old study goes only once the new one is complete
-            shutil.rmtree(out)
-        tmp.rename(out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    with output_folder(out, "evaluate", overwrite=overwrite) as work:
+        write_screws_csv(work / "screws.csv", results)
+        write_json(work / "summary.json", {"meta": meta, "arms": summary})
+        write_report(work, results, summary, meta)
     return {"meta": meta, "arms": summary}
 
 
@@ -119,6 +106,9 @@ def print_summary(study: dict) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    only_with(
+        args.workers, "--workers", "a local cluster (not with --scheduler)", not args.scheduler
+    )
     study = run_study(
         Path(args.out),
         args.trials,
@@ -135,15 +125,24 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     ev = add_command(sub, "evaluate")
-    ev.add_argument("--trials", type=int, default=28, help="trials (12 screws x 3 arms each)")
-    ev.add_argument("--seed", type=int, default=1)
-    ev.add_argument("--phantoms", type=int, default=2, help="phantoms in the pool")
+    ev.add_argument(
+        "--trials",
+        type=integer(1, 10_000_000),
+        default=28,
+        help="trials (12 screws x 3 arms each; default 28)",
+    )
+    seed_option(ev, 1)
+    ev.add_argument(
+        "--phantoms", type=integer(1, 100), default=2, help="phantoms in the pool (default 2)"
+    )
     ev.add_argument("--out", default="out/evaluation", help="output folder (must not exist)")
-    ev.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
+    ev.add_argument(
+        "--overwrite", action="store_true", help="replace a previous study in the --out folder"
+    )
     ev.add_argument("--scheduler", help="run the trials on this Dask scheduler (tcp://host:8786)")
     ev.add_argument(
         "--workers",
-        type=int,
+        type=integer(1, 1024),
         help="local cluster size (default: the cores, at most one per trial; 1: in-process)",
     )
     ev.set_defaults(handler=cmd_evaluate)

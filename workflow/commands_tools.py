@@ -8,10 +8,14 @@ import argparse
 import numpy as np
 
 from common.errors import InputError
+from navigation.formats import TOOL_CALIBRATION
 from navigation.formats.ndi import read_ndi_poses
-from navigation.formats.tool import read_pointer, read_tool, write_pointer, write_tool
+from navigation.formats.tool import read_pointer_file, read_tool, write_pointer, write_tool
+from navigation.interlocks import check_recorded
 from navigation.tool_calibration import pivot_calibration, tube_calibration
+from workflow.cli.options import only_with
 from workflow.cli.registry import add_command
+from workflow.outputs import check_file_output
 
 POINTER_TOOL = "pointer"
 ROBOT_TOOL = "robot_marker"
@@ -37,6 +41,15 @@ def tube_poses(path: str) -> tuple[np.ndarray, np.ndarray]:
 def cmd_calibrate_tool(args: argparse.Namespace) -> int:
     if bool(args.pivot) == bool(args.tube):
         raise InputError("--pivot/--tube", "options", "one of --pivot or --tube", "both or neither")
+    inputs = {
+        "--pivot": args.pivot,
+        "--tube": args.tube,
+        "--pointer": args.pointer,
+        "--design": args.design,
+    }
+    check_file_output(args.out, "--out", TOOL_CALIBRATION, inputs)
+    only_with(args.pointer, "--pointer", "--tube", bool(args.tube))
+    only_with(args.design, "--design", "--tube", bool(args.tube))
     if args.pivot:
         _, _, poses = read_ndi_poses(args.pivot)
         cal = pivot_calibration(poses, args.pivot)
@@ -63,7 +76,8 @@ def cmd_calibrate_tool(args: argparse.Namespace) -> int:
             raise InputError(
                 "--tube", "options", "--pointer with the pointer's calibration", "none"
             )
-        tip = read_pointer(args.pointer)
+        tip, pointer_checks = read_pointer_file(args.pointer)
+        check_recorded(pointer_checks)  # a pointer whose own calibration failed measures nothing
         T_pointer, T_robot = tube_poses(args.tube)
         x_ref = read_tool(args.design)[:3, 0] if args.design else None
         cal = tube_calibration(tip, T_pointer, T_robot, args.tube, x_ref)
@@ -78,6 +92,7 @@ def cmd_calibrate_tool(args: argparse.Namespace) -> int:
                 "pointer": str(args.pointer),
                 "checks": [{"name": "tube axis fit", "passed": True}],
             },
+            roll="design" if args.design else "arbitrary",
         )
         T = cal.T_robot_marker_guide
         print(
@@ -85,6 +100,11 @@ def cmd_calibrate_tool(args: argparse.Namespace) -> int:
             f"{np.round(T[:3, 2], 4).tolist()} (robot marker), {cal.rms_mm:.3f} mm RMS off the "
             f"axis over {cal.span_mm:.0f} mm"
         )
+        if not args.design:
+            print(
+                "note: a round tube shows no roll about its axis; guide takes it from the "
+                "robot's marker_array (or refuses without one); --design sets it from CAD"
+            )
     print(f"wrote {args.out}")
     return 0
 

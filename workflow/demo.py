@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as cf
 import functools
+import os
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -21,6 +22,7 @@ import numpy as np
 
 from common.errors import SpineNavError
 from common.files import write_text
+from common.processes import die_with_parent
 from navigation.autoplan import PlanSettings
 from navigation.formats.plan import save_plan
 from navigation.formats.registration import save_registration
@@ -57,6 +59,7 @@ from workflow.evaluation import (
     register_trial,
 )
 from workflow.formats import load_review_data, write_review_data, write_screws_csv
+from workflow.outputs import check_output_folder, output_folder
 from workflow.review import copy_for_review
 
 # The demo's screws.csv: the study's columns, then what the tracker saw before drilling.
@@ -101,8 +104,12 @@ def robot_section(out: Path, seed: int) -> dict:
     }
 
 
-def calibration_section(out: Path, seed: int) -> tuple[dict, object, object]:
-    """Simulate the laser-tracker calibration of an as-built robot and calibrate it (LM)."""
+def calibration_section(
+    out: Path, seed: int, final: Path | None = None
+) -> tuple[dict, object, object]:
+    """Simulate the laser-tracker calibration of an as-built robot and calibrate it (LM),
+    writing into ``out`` (the paths recorded in the robot file are under ``final``, where the
+    output folder ends up)."""
     from calibration.formats import read_measurements, read_poses
     from calibration.pipeline import calibrate, sha256_files
     from calibration.report import write_calibrated_robot
@@ -117,7 +124,10 @@ def calibration_section(out: Path, seed: int) -> tuple[dict, object, object]:
         outcome,
         out / "calibrated_robot.json",
         sha256_files(p, m),
-        {"poses": str(p), "measurements": str(m)},
+        {
+            "poses": str((final or out) / p.relative_to(out)),
+            "measurements": str((final or out) / m.relative_to(out)),
+        },
         folder,
     )
     iso = iso9283_session(
@@ -167,17 +177,27 @@ def track(
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    """Run the demo; writes ``--out`` and prints a summary."""
+    """Run the demo; writes ``--out`` (built in a temporary sibling and swapped into place
+    when complete: a failed or killed demo leaves the previous output or nothing) and prints
+    a summary."""
+    final = Path(args.out)
+    check_output_folder(final, "demo", overwrite=args.overwrite)
+    with output_folder(final, "demo", overwrite=args.overwrite) as work:
+        summary = _demo(work, final, args.seed)
+    print(summary)
+    return 0
+
+
+def _demo(out: Path, destination: Path, seed: int) -> str:
+    """The demo's steps, written into ``out``; returns the summary to print once ``out`` is in
+    place at ``destination``."""
     from workflow.world import phantom_case
 
     t_start = time.perf_counter()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    seed = args.seed
     progress("robot: kinematics round trip and guide-tube solves")
     robot_info = robot_section(out, seed)
     progress("calibration: simulated laser-tracker session of an as-built robot")
-    cal_info, calibrated, as_built = calibration_section(out, seed)
+    cal_info, calibrated, as_built = calibration_section(out, seed, destination)
     progress("phantom: pig spine L1-L6 and automatic plans (built once, then cached)")
     case = phantom_case(seed, progress=progress)
     save_plan(case.plans, out / "plan.json", str(case.folder))
@@ -203,7 +223,7 @@ def run_demo(args: argparse.Namespace) -> int:
     planned = {t.name: t for t in case.plans}
     # The review's display meshes and the section pictures are made in a second process
     # while the guidance runs.
-    drawing = cf.ProcessPoolExecutor(1)
+    drawing = cf.ProcessPoolExecutor(1, initializer=die_with_parent, initargs=(os.getpid(),))
     levels = sorted({t.name.split()[0] for t in case.plans})
     display = drawing.submit(copy_for_review, case.folder, out / "phantom", levels)
     for name in case.screw_names:
@@ -320,8 +340,7 @@ def run_demo(args: argparse.Namespace) -> int:
     write_html_views(resolved, views)
     seconds = time.perf_counter() - t_start
     _write_report(out, robot_info, cal_info, reg, rows, seconds, sections)
-    _print_summary(robot_info, cal_info, reg, rows, out, seconds)
-    return 0
+    return _summary(robot_info, cal_info, reg, rows, destination, seconds)
 
 
 def _display_robot(nominal, as_built):
@@ -451,36 +470,32 @@ def _write_report(out: Path, robot_info, cal, reg, rows, seconds, sections=()) -
     write_text(out / "report.md", "\n".join(lines) + "\n")
 
 
-def _print_summary(robot_info, cal, reg, rows, out: Path, seconds: float) -> None:
+def _summary(robot_info, cal, reg, rows, out: Path, seconds: float) -> str:
     placed = [r for r in rows if r["status"] == "placed"]
-    print(
+    lines = [
         f"robot: FK(IK) round trip max {robot_info['round_trip_max_mm']:.1e} mm over "
         f"{robot_info['poses']} poses; 35 deg trajectory refused "
-        f"({robot_info['refused_35deg'][:50]}...)"
-    )
-    print(
+        f"({robot_info['refused_35deg'][:50]}...)",
         f"calibration: held-out tool-tip error {cal['tip_before_mm']:.3f} -> "
         f"{cal['tip_after_mm']:.4f} mm (noise floor {cal['noise_floor_mm']:.4f}), rank "
-        f"{cal['rank']}/48"
-    )
-    print(
+        f"{cal['rank']}/48",
         f"registration: FRE {reg.fre_mm:.3f} mm, predicted TRE <= "
-        f"{max(reg.targets.values()):.3f} mm"
-    )
-    print(
-        f"{'screw':<10} {'size':<14} {'entry mm':>8} {'tip mm':>7} {'angle':>6} {'margin':>7} grade"
-    )
+        f"{max(reg.targets.values()):.3f} mm",
+        f"{'screw':<10} {'size':<14} {'entry mm':>8} {'tip mm':>7} {'angle':>6} "
+        f"{'margin':>7} grade",
+    ]
     for r in rows:
         if r["status"] != "placed":
-            print(f"{r['trajectory']:<10} {r['status']}: {r['reason']}")
+            lines.append(f"{r['trajectory']:<10} {r['status']}: {r['reason']}")
             continue
-        print(
+        lines.append(
             f"{r['trajectory']:<10} {r['screw']:<14} {r['entry_error_mm']:>8.3f} "
             f"{r['tip_error_mm']:>7.3f} {r['angle_error_deg']:>6.2f} {r['margin_mm']:>7.2f} "
             f"{r['grade']}"
         )
-    print(
+    lines.append(
         f"{len(placed)}/{len(rows)} screws placed, grade A "
         f"{sum(r['grade'] == 'A' for r in placed)}/{len(placed)}; wrote {out}/report.md, "
         f"screws.csv, plan.json, plan.mrk.json, review.html in {seconds:.1f} s"
     )
+    return "\n".join(lines)

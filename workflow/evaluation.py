@@ -30,9 +30,11 @@ import numpy as np
 
 from common.errors import SpineNavError
 from navigation.guidance import DEFAULT_STANDOFF_MM, TrackedScene, command_for, goal_guide_ct
+from navigation.interlocks import check_plan
 from navigation.margins import screw_margins
 from navigation.registration import Registration, register
 from navigation.screws import Trajectory
+from navigation.tolerances import TOL
 from phantoms.error_sources import ErrorSources, TrackerErrorModel, skived_entry
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM
 from phantoms.surgical_scene import SurgicalScene, place_robot_over, tracker_over_patient
@@ -211,6 +213,7 @@ def place_screw(
     SpineNavError
         Another refusal (e.g. an array not tracked).
     """
+    check_plan([traj], TOL.margin_mm)  # the interlock guide applies: grade A with the margin
     q0 = np.zeros(6)
     cmd = command_for(model, q0, observe(q0), T_ref_ct_est, T_rmg, traj, DEFAULT_STANDOFF_MM)
     q, seen = cmd.q_mm, None

@@ -4,7 +4,10 @@ meshcat 0.3.2's ``ZMQWebSocketBridge`` calls ``app.listen(port)`` without an add
 binds every interface (0.0.0.0:7000) although it prints 127.0.0.1: a surgical workstation must
 not expose its viewer to the hospital network. This module wraps the bridge's tornado app so
 that ``listen`` binds the loopback address, and prints the same ``zmq_url=`` / ``web_url=``
-lines as meshcat's own server so the standard client can connect to it.
+lines as meshcat's own server so the standard client can connect to it. It runs in its own
+session (a Ctrl-C in the terminal reaches the command, which stops it cleanly) and watches
+its parent (:func:`common.processes.die_with_parent`): killed with the command, by any
+signal, it stops too instead of listening on.
 """
 
 from __future__ import annotations
@@ -18,10 +21,14 @@ import sys
 import warnings
 from dataclasses import dataclass
 
+from common.processes import die_with_parent
+
 LOOPBACK = "127.0.0.1"
 
 
 def main() -> None:
+    if len(sys.argv) > 1:  # the parent's pid: this server ends with it, by any signal
+        die_with_parent(int(sys.argv[1]))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # zmq.eventloop.ioloop
         from meshcat.servers.zmqserver import ZMQWebSocketBridge
@@ -74,7 +81,7 @@ def start_server(timeout_s: float = 20.0) -> LocalServer:
     import time
 
     proc = subprocess.Popen(
-        [sys.executable, "-u", "-m", "workflow.meshcat_server"],
+        [sys.executable, "-u", "-m", "workflow.meshcat_server", str(os.getpid())],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         start_new_session=True,

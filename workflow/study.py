@@ -19,6 +19,7 @@ import logging
 import os
 import sys
 import tempfile
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -91,6 +92,53 @@ def check_address(address: str) -> str:
     return text
 
 
+def probe_scheduler(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    """Refuse, within ``timeout_s``, a ``tcp://`` address where no Dask scheduler answers.
+
+    A Dask listener greets every connection with its handshake (a message framed as
+    ``uint64 total bytes, uint64 frame count, frame sizes...``) before the client says
+    anything; an HTTP server, or anything else, sends nothing or something else, and Dask's
+    own connect would wait on it for minutes. Other schemes (tls, ws) are left to Dask.
+
+    Raises
+    ------
+    SchedulerError
+        Nothing listens, nothing answers, or the answer is not a Dask handshake.
+    """
+    import socket
+    import struct
+
+    scheme, _, location = address.partition("://")
+    if scheme != "tcp":
+        return
+    host, _, port = location.rpartition(":")
+    deadline = time.monotonic() + timeout_s
+    try:
+        sock = socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s)
+    except OSError as exc:  # refused, unreachable, or no answer to the connection itself
+        raise SchedulerError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    greeting = b""
+    with sock:
+        while len(greeting) < 16 and time.monotonic() < deadline:
+            sock.settimeout(max(deadline - time.monotonic(), 0.01))
+            try:
+                chunk = sock.recv(16 - len(greeting))
+            except OSError:  # the time is up (or the peer reset): judge what came
+                break
+            if not chunk:
+                break
+            greeting += chunk
+    if not greeting:
+        raise SchedulerError(
+            f"{address} accepts connections but sends no Dask handshake within "
+            f"{timeout_s:g} s: not a Dask scheduler (an HTTP server? another service?)"
+        )
+    total, frames = struct.unpack("<QQ", greeting.ljust(16, b"\0"))
+    if len(greeting) < 16 or not (0 < frames < 64 and 8 * (frames + 1) <= total < 2**24):
+        shown = greeting[:12].decode("ascii", "replace")
+        raise SchedulerError(f"{address} answers, but not as a Dask scheduler (it sent {shown!r})")
+
+
 @contextlib.contextmanager
 def _client(scheduler: str | None, workers: int) -> Iterator[object]:
     """A Dask client of the given scheduler, or of a local cluster of ``workers`` processes
@@ -100,6 +148,7 @@ def _client(scheduler: str | None, workers: int) -> Iterator[object]:
     logging.getLogger("distributed").setLevel(logging.ERROR)
     if scheduler is not None:
         address = check_address(scheduler)
+        probe_scheduler(address)
         try:
             client = Client(address, timeout=CONNECT_TIMEOUT_S)
         except (OSError, TimeoutError) as exc:

@@ -22,8 +22,10 @@ from calibration.identify import identify_lm
 from calibration.iso9283 import ISO_CYCLES, accuracy_repeatability, cube_points
 from calibration.pipeline import build_data, tool_fixed
 from calibration.poses import optimal_poses
+from common.cache import discard, load_or_build, note_corrupt
 from common.errors import SpineNavError
-from common.files import write_json
+from common.files import atomic_write, write_json
+from common.processes import die_with_parent
 from navigation.autoplan import PLANNER_VERSION, plan_vertebra_full
 from navigation.formats.mesh import load_mesh
 from navigation.formats.plan import load_plan, save_plan
@@ -93,7 +95,9 @@ def _plan_phantom(folder: Path, levels: tuple[str, ...], seed: int, segmentation
     ]
     workers = min(os.cpu_count() or 1, len(jobs), 2)
     if workers > 1 and not mp.current_process().daemon:  # a Dask worker may not fork
-        with cf.ProcessPoolExecutor(workers) as pool:
+        with cf.ProcessPoolExecutor(
+            workers, initializer=die_with_parent, initargs=(os.getpid(),)
+        ) as pool:
             results = list(pool.map(_plan_level, jobs))
     else:
         results = [_plan_level(job) for job in jobs]
@@ -118,20 +122,30 @@ def phantom_case(
     folder = folder or cache_dir() / (
         f"phantom-{seed}-{levels[0]}-{levels[-1]}-planner{PLANNER_VERSION}-seg{segmentation}"
     )
-    if not (folder / "unplannable.json").exists():
-        if progress:
-            progress(f"building phantom (seed {seed}, {len(levels)} levels)")
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    if (folder / "unplannable.json").exists():
         try:
-            write_phantom(build_phantom(list(levels), seed), tmp)
-            _plan_phantom(tmp, levels, seed, segmentation)
-            if folder.exists():  # an older, incomplete entry
-                shutil.rmtree(folder, ignore_errors=True)
-            with contextlib.suppress(OSError):  # another process may have won the race
-                tmp.rename(folder)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+            return _load_case(folder, levels)
+        except Exception as exc:
+            note_corrupt(folder, exc)
+            discard(folder)
+    if progress:
+        progress(f"building phantom (seed {seed}, {len(levels)} levels)")
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    try:
+        write_phantom(build_phantom(list(levels), seed), tmp)
+        _plan_phantom(tmp, levels, seed, segmentation)
+        if folder.exists():  # an older, incomplete entry
+            shutil.rmtree(folder, ignore_errors=True)
+        with contextlib.suppress(OSError):  # another process may have won the race
+            tmp.rename(folder)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return _load_case(folder, levels)
+
+
+def _load_case(folder: Path, levels: tuple[str, ...]) -> PhantomCase:
+    """A cached phantom entry read back (every file checked by its reader)."""
     truth = read_truth(folder / "truth.json")
     outer = {lvl: load_mesh(folder / f"{lvl}_outer.stl") for lvl in levels}
     unplannable = read_unplannable(folder / "unplannable.json")
@@ -148,14 +162,23 @@ def phantom_case(
 
 
 def calibration_poses(nominal: StewartRobot, count: int = 60) -> np.ndarray:
-    """Observability-optimal poses for a nominal robot, cached."""
+    """Observability-optimal poses for a nominal robot, cached (atomically; a corrupt entry
+    is rebuilt)."""
     path = cache_dir() / f"optimal-poses-{robot_key(nominal)}-{count}.npy"
-    if path.exists():
-        return np.load(path)
-    poses = optimal_poses(nominal, count, seed=0)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.save(path, poses)
-    return poses
+
+    def load(p: Path) -> np.ndarray:
+        with open(p, "rb") as f:
+            poses = np.load(f, allow_pickle=False)
+        if poses.shape != (count + 1, 6) or not np.all(np.isfinite(poses)):
+            raise ValueError(f"shape {poses.shape}, expected {(count + 1, 6)} finite")
+        return poses
+
+    return load_or_build(
+        path,
+        load,
+        lambda: optimal_poses(nominal, count, seed=0),
+        lambda p, poses: atomic_write(p, lambda f: np.save(f, poses), binary=True),
+    )
 
 
 @dataclass

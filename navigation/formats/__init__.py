@@ -30,6 +30,7 @@ FORMATS = [
         "navigation.formats.plan:load_plan",
         "navigation.formats.plan:save_plan",
         "planned trajectories (entry, target, screw) with margins, angles and grade",
+        names=("plan.json",),
     ),
     Format(
         SCREW_CATALOGUE,
@@ -44,6 +45,7 @@ FORMATS = [
         "navigation.formats.registration:read_registration_file",
         "navigation.formats.registration:save_registration",
         "T_moving_fixed, FRE, predicted TRE, excluded fiducials, check points",
+        names=("registration.json", "reg.json"),
     ),
     Format(
         TRACKED_POSES,
@@ -51,13 +53,15 @@ FORMATS = [
         "navigation.formats.tracked:read_tracked_file",
         "navigation.formats.tracked:write_tracked",
         "the tracker's poses of the reference and robot arrays, now",
+        names=("tracked*.json", "tracking*.json"),
     ),
     Format(
         TOOL_CALIBRATION,
         "json",
-        "navigation.formats.tool:read_tool_file",
+        "navigation.formats.tool:read_tool_calibration",
         "navigation.formats.tool:write_tool",
         "a tool's calibration: the guide tube in the robot marker, or a pointer's tip",
+        names=("tool.json", "pointer.json"),
     ),
     Format(
         STEREO_CAMERA,
@@ -73,6 +77,7 @@ FORMATS = [
         "navigation.formats.points:write_points",
         "named points: fiducials (ct or ref), targets, check points",
         columns=POINT_COLUMNS,
+        names=("fiducials_*.csv",),
     ),
     Format(
         "NDI tracked poses CSV: frame,[tool,]q0,qx,qy,qz,tx_mm,ty_mm,tz_mm",
@@ -81,6 +86,7 @@ FORMATS = [
         "navigation.formats.ndi:write_ndi_poses",
         "a tool's tracked poses, NDI order (pivot and tube calibration)",
         columns=NDI_COLUMNS,
+        names=("pivot*.csv", "tube*.csv"),
     ),
     Format(
         "3D Slicer Markups (.mrk.json)",
@@ -89,6 +95,7 @@ FORMATS = [
         "navigation.formats.slicer:save_markups",
         "planned trajectories as Slicer Line markups (LPS or RAS)",
         columns=("markups",),
+        names=("*.mrk.json",),
     ),
     Format(
         "vertebra mesh (STL, PLY, OBJ; mm)",

@@ -1,7 +1,8 @@
 """What the navigation room's JSON files share: rigid transforms and recorded checks.
 
-Every JSON file of the room may carry ``"checks": [{"name", "passed", ...}]``; guidance
-refuses to use a file with a failed check.
+Every JSON file of the room may carry ``"checks": [{"name", "passed", ...}]``, read here
+strictly (``passed`` a JSON boolean: ``"false"``, a string, is refused, not taken as passed);
+guidance refuses to use a file with a failed check (:func:`navigation.interlocks.check_recorded`).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import numpy as np
 
 from common.errors import InputError
 from common.files import numbers, required
+from navigation.interlocks import RecordedCheck
 from navigation.tolerances import TOL
 
 
@@ -30,12 +32,29 @@ def rigid_matrix(data: dict, key: str, source: str, prefix: str = "") -> np.ndar
     return T
 
 
-def failed_checks(data: dict, source: str) -> list[str]:
-    """Names of the checks a file records as failed (``"checks": [{"name", "passed"}]``)."""
+def recorded_checks(data: dict, source: str) -> list[RecordedCheck]:
+    """The checks a file records (``"checks": [{"name": str, "passed": bool}, ...]``; none
+    when the key is absent).
+
+    Raises
+    ------
+    InputError
+        Not a list of objects, a check without a name, or ``passed`` not true or false.
+    """
     checks = data.get("checks", [])
-    if not isinstance(checks, list) or not all(isinstance(c, dict) for c in checks):
+    if not isinstance(checks, list):
         raise InputError(source, "checks", "a list of {name, passed}", type(checks).__name__)
-    return [f"{source}: {c.get('name', '?')}" for c in checks if not c.get("passed", False)]
+    out = []
+    for k, check in enumerate(checks):
+        if not isinstance(check, dict):
+            raise InputError(source, f"checks[{k}]", "an object {name, passed}", repr(check)[:40])
+        name, passed = check.get("name"), check.get("passed")
+        if not isinstance(name, str) or not name.strip():
+            raise InputError(source, f"checks[{k}].name", "the check's name", repr(name)[:40])
+        if not isinstance(passed, bool):
+            raise InputError(source, f"checks[{k}].passed", "true or false", repr(passed)[:40])
+        out.append(RecordedCheck(name, passed, source))
+    return out
 
 
 def check_tracked(T_tracker_marker: np.ndarray, source: str, field: str) -> None:

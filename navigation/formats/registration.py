@@ -12,7 +12,8 @@ import numpy as np
 from common.errors import InputError
 from common.files import numbers, read_json, write_json
 from navigation.formats import REGISTRATION
-from navigation.formats.fields import failed_checks, rigid_matrix
+from navigation.formats.fields import recorded_checks, rigid_matrix
+from navigation.interlocks import RecordedCheck
 from navigation.registration import Registration
 
 
@@ -48,9 +49,9 @@ def save_registration(reg: Registration, path: str | Path) -> Path:
 
 def read_registration_file(
     path: str | Path,
-) -> tuple[np.ndarray, dict[str, np.ndarray], list[str]]:
+) -> tuple[np.ndarray, dict[str, np.ndarray], list[RecordedCheck]]:
     """``T_ref_ct``, the bone-fixed check points' positions in ref at registration
-    (``check_points``: ``[{"name", "ref_mm"}]``), and the failed checks."""
+    (``check_points``: ``[{"name", "ref_mm"}]``), and the checks the file records."""
     data = read_json(path, (REGISTRATION,))
     T = rigid_matrix(data, "T_moving_fixed", str(path))
     points = {}
@@ -64,7 +65,7 @@ def read_registration_file(
         if not isinstance(name, str) or not name:
             raise InputError(str(path), f"check_points[{k}].name", "a point name", repr(name)[:40])
         points[name] = numbers(cp.get("ref_mm"), (3,), str(path), f"check_points[{k}].ref_mm")
-    return T, points, failed_checks(data, str(path))
+    return T, points, recorded_checks(data, str(path))
 
 
 def read_registration(path: str | Path) -> np.ndarray:

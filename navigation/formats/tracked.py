@@ -10,22 +10,21 @@ import numpy as np
 
 from common.files import read_json, write_json
 from navigation.formats import TRACKED_POSES
-from navigation.formats.fields import check_tracked, failed_checks, rigid_matrix
+from navigation.formats.fields import check_tracked, recorded_checks, rigid_matrix
+from navigation.interlocks import RecordedCheck
 
 
-def read_tracked_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """``(T_tracker_ref, T_tracker_robot_marker)`` and the failed checks of a tracked file."""
+def read_tracked_file(
+    path: str | Path,
+) -> tuple[np.ndarray, np.ndarray, list[RecordedCheck]]:
+    """``(T_tracker_ref, T_tracker_robot_marker)`` and the checks a tracked file records (the
+    one reader: the tracking now and after the move alike)."""
     data = read_json(path, (TRACKED_POSES,))
     poses = []
     for key in ("T_tracker_ref", "T_tracker_robot_marker"):
         poses.append(rigid_matrix(data, key, str(path)))
         check_tracked(poses[-1], str(path), key)
-    return poses[0], poses[1], failed_checks(data, str(path))
-
-
-def read_tracked(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """``(T_tracker_ref, T_tracker_robot_marker)`` from a ``tracked-poses/1`` file."""
-    return read_tracked_file(path)[:2]
+    return poses[0], poses[1], recorded_checks(data, str(path))
 
 
 def write_tracked(

@@ -8,11 +8,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Callable, Sequence
 
 from common.errors import SafetyCheckError, SpineNavError
+from common.processes import Terminated, terminate_as_interrupt
 from robot.errors import LimitError
+from workflow.cli.options import OneLineParser
 from workflow.cli.registry import COMMANDS, MODULE
 
 # Options whose values are comma-separated numbers that may start with "-".
@@ -44,7 +47,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The argument parser: every command listed, and the options of ``command``'s module
     registered (every module's when ``command`` is None, none for ``""``); the others stay
     unloaded."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="spine-nav",
         description="Pedicle-screw navigation with a calibrated Stewart-platform robot.",
     )
@@ -65,21 +68,40 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(exc: BaseException) -> str:
+    """An error's message on one line (a message never spans lines on the terminal)."""
+    return " ".join(str(exc).split())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``spine-nav``; returns the exit code (0 ok, 2 bad input, 3 refused by a limit)."""
     args_in = join_negative_values(sys.argv[1:] if argv is None else argv)
     parser = build_parser(_command_of(args_in) or "")
-    args = parser.parse_args(args_in)
+    try:
+        args = parser.parse_args(args_in)
+    except SystemExit as exc:  # --help (0) or an option refused by the parser (2, one line)
+        return int(exc.code or 0)
     handler: Callable[[argparse.Namespace], int] = args.handler
     name = " ".join(filter(None, (args.command, getattr(args, "robot_command", None))))
     try:
-        return handler(args)
+        with terminate_as_interrupt():
+            return handler(args)
     except (LimitError, SafetyCheckError) as exc:
-        print(f"spine-nav {name}: refused: {exc}", file=sys.stderr)
+        print(f"spine-nav {name}: refused: {_one_line(exc)}", file=sys.stderr)
         return 3
     except SpineNavError as exc:
-        print(f"spine-nav {name}: error: {exc}", file=sys.stderr)
+        print(f"spine-nav {name}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         print(f"spine-nav {name}: interrupted; no output was left half-written", file=sys.stderr)
-        return 130
+        return 128 + exc.signum if isinstance(exc, Terminated) else 130
+    except Exception as exc:  # a bug: one line, never a traceback (SPINE_NAV_DEBUG=1 shows it)
+        if os.environ.get("SPINE_NAV_DEBUG"):
+            raise
+        print(
+            f"spine-nav {name}: internal error ({type(exc).__name__}: {_one_line(exc)}); nothing "
+            "was left "
+            "half-written; please report it (SPINE_NAV_DEBUG=1 shows where)",
+            file=sys.stderr,
+        )
+        return 70
