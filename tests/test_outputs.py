@@ -269,11 +269,31 @@ time.sleep(120)
 """
 
 
+PARENT_OF_CLUSTER = """
+import os, time
+import psutil
+from workflow.study import _client
+with _client(None, 2) as client:
+    workers = client.run(os.getpid).values()
+    nannies = [psutil.Process(p).ppid() for p in workers]
+    print(" ".join(str(p) for p in [*workers, *nannies]), flush=True)
+    time.sleep(120)
+"""
+
+
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGHUP])
-@pytest.mark.parametrize("script", [PARENT_OF_SERVER, PARENT_OF_POOL], ids=["meshcat", "pool"])
+@pytest.mark.parametrize(
+    "script",
+    [PARENT_OF_SERVER, PARENT_OF_POOL, PARENT_OF_CLUSTER],
+    ids=["meshcat", "pool", "dask-cluster"],
+)
 def test_children_die_with_their_parent(sig, script):
-    parent = subprocess.Popen(
-        [sys.executable, "-c", script], cwd=ROOT, stdout=subprocess.PIPE, text=True
+    parent = subprocess.Popen(  # its stderr: a killed pool's resource tracker complains there
+        [sys.executable, "-c", script],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
     )
     try:
         children = [int(p) for p in parent.stdout.readline().split()]
