@@ -8,6 +8,7 @@ import time
 from benchmarks import (
     bench_calibration,
     bench_cli,
+    bench_live,
     bench_navigation,
     bench_phantom,
     bench_planning,
@@ -30,6 +31,7 @@ def main() -> None:
     bench_planning.run()
     bench_safety.run()
     bench_study.run()
+    bench_live.run()
     bench_cli.run()
 
 

@@ -33,6 +33,19 @@ class NavigationTolerances:
         where a larger value would no longer protect a pedicle screw, whose margin is ~1 mm).
     min_wall_hu : the mean CT value along a planned screw's wall is bone's (cancellous 150-400,
         cortex beyond 1000 HU); below this (fat is about -100) the CT is not the plan's.
+    live_stale_s : a tool not updated for this long is STALE (SlicerIGT Watchdog's convention).
+    live_no_data_s : no message at all for this long: the tracker is treated as gone (NO_TRACKER)
+        even when its connection has not closed.
+    off_plan_mm, off_plan_deg : the guide tube is OFF_PLAN when the planned entry lies further
+        from its axis, or its axis is further from the trajectory.
+    check_capture_mm, check_dwell_s, check_still_mm : a pointer tip within this distance of a
+        registration check point, held still (within ``check_still_mm``) for ``check_dwell_s``,
+        is a touch of that point: the shift from where registration saw it is measured.
+    settle_s, settle_mm : the tube counts as settled (a correction may be computed) when the
+        mean of its tip over the later half of the last ``settle_s`` is within ``settle_mm`` of
+        the earlier half's.
+    correction_retry_s : a correction is computed again after this long if the tube did not
+        move after the last one.
     tracker_range_mm : a tracked marker's possible distance from the optical tracker's origin
         (NDI Polaris measures from 0.56 to 3 m; the bounds are wider, so that only what cannot
         be a tracker's pose is refused): closer than 20 mm is metres written as mm (a marker
@@ -55,6 +68,16 @@ class NavigationTolerances:
     tool_error_range_mm: tuple[float, float] = (0.0, 3.0)
     standoff_range_mm: tuple[float, float] = (0.0, 100.0)
     min_wall_hu: float = -100.0
+    live_stale_s: float = 0.5
+    live_no_data_s: float = 2.0
+    off_plan_mm: float = 1.0
+    off_plan_deg: float = 1.5
+    check_capture_mm: float = 5.0
+    check_dwell_s: float = 0.3
+    check_still_mm: float = 0.5
+    settle_s: float = 0.5
+    settle_mm: float = 0.2
+    correction_retry_s: float = 2.0
     tracker_range_mm: tuple[float, float] = (20.0, 10000.0)
 
 

@@ -18,8 +18,8 @@ VERSIONED = re.compile(r"^[a-z][a-z-]+/\d+$")
 
 @pytest.mark.parametrize("fmt", all_formats(), ids=lambda f: f.name.split(":")[0])
 def test_reader_and_writer_exist(fmt):
-    assert fmt.kind in ("json", "csv", "mesh", "nifti")
-    assert (fmt.kind in ("mesh", "nifti")) == bool(fmt.suffixes)
+    assert fmt.kind in ("json", "csv", "mesh", "nifti", "jsonl", "plus")
+    assert (fmt.kind in ("mesh", "nifti", "jsonl", "plus")) == bool(fmt.suffixes)
     assert fmt.kind != "csv" or fmt.columns  # every CSV is recognised by its header
     assert fmt.reader or fmt.writer
     for which in ("reader", "writer"):
@@ -434,6 +434,18 @@ def test_every_reader_answers_hostile_bytes_with_an_input_error(phantom_dir, tmp
     volume = tmp_path / "ct.nii.gz"
     nib.save(nib.Nifti1Image(np.zeros((8, 8, 8), np.float32), np.eye(4)), str(volume))
     samples["NIfTI volume (.nii, .nii.gz)"] = volume
+    plus = Path(__file__).resolve().parent / "data" / "plus" / "ReferenceToRASCalibration.igs.mha"
+    samples["PLUS tracked sequence (.igs.mha)"] = plus
+    log = tmp_path / "status.jsonl"
+    log.write_text(
+        '{"event": "state", "from": "NO_TRACKER", "to": "OK", "time_s": 0.1}\n'
+        '{"format": "navigation-status/1", "time_s": 0.1, "frame": 1, "state": "OK", '
+        '"trajectory": "L3 left", "entry_offset_mm": 0.2, "angle_deg": 0.1, "depth_mm": -20.0, '
+        '"pointer_to_entry_mm": null, "tools": {"Reference": {"age_s": 0.0, "state": "OK"}, '
+        '"Stylus": {"age_s": null, "state": "MISSING"}, "RobotMarker": {"age_s": 0.0, '
+        '"state": "OK"}}}\n'
+    )
+    samples["navigation-status/1"] = log
     folder, fifo = tmp_path / "a_folder", tmp_path / "a_fifo"
     folder.mkdir()
     os.mkfifo(fifo)
@@ -441,7 +453,11 @@ def test_every_reader_answers_hostile_bytes_with_an_input_error(phantom_dir, tmp
     for name, source in samples.items():
         read = _reader(name)
         good = source.read_bytes()
-        suffix = "".join(source.suffixes) if source.suffix != ".gz" else ".nii.gz"
+        suffix = (
+            "".join(source.suffixes[-2:]) if source.suffix in (".gz", ".mha") else source.suffix
+        )
+        if source.suffix == ".json" or source.suffix == ".csv":
+            suffix = "".join(source.suffixes)
         variants = [b"", b"\xff\xfe\x00garbage\x80\x81", good[: len(good) // 2]]
         variants += [good[: rng.randrange(1, len(good))] for _ in range(4)]
         for _ in range(4):
@@ -449,7 +465,7 @@ def test_every_reader_answers_hostile_bytes_with_an_input_error(phantom_dir, tmp
             for _ in range(8):
                 flipped[rng.randrange(len(flipped))] = rng.randrange(256)
             variants.append(bytes(flipped))
-        if suffix.endswith((".json", ".csv")):
+        if suffix.endswith((".json", ".csv", ".jsonl", ".mha")):
             text = good.decode()
             variants += [
                 ("[" * 100_000 + "]" * 100_000).encode(),

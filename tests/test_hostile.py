@@ -65,6 +65,12 @@ def session(phantom_dir, robot, tmp_path_factory):
         )
     write_ndi_poses(inputs / "pivot.csv", np.array(poses))
     write_review_data(inputs / "review_data.json", ["L3"], [], str(phantom))
+    from live_helpers import world_folder
+
+    world = world_folder(phantom, inputs / "world")
+    plus = Path(__file__).resolve().parent / "data" / "plus" / "ReferenceToRASCalibration.igs.mha"
+    session = [f"--{k}" for k in ("plan", "registration", "tool", "pointer")]
+    session = [x for k in session for x in (k, str(world / f"{k[2:]}.json"))]
     R = str(inputs / "robot.json")
     sim = inputs / "sim"
     valid = {
@@ -94,6 +100,10 @@ def session(phantom_dir, robot, tmp_path_factory):
             "review", "--data", str(inputs / "review_data.json"), "--html", str(out / "r.html"),
         ],
         "demo": ["demo", "--out", str(out / "demo")],
+        "navigate": ["navigate", *session, "--replay", str(plus), "--out", str(out / "nav")],
+        "tracker-sim": [
+            "tracker-sim", "--world", str(world), "--port", "0", "--seconds", "0.1",
+        ],
     }  # fmt: skip
     return folder, inputs, out, valid
 
@@ -241,6 +251,7 @@ FILE_OPTIONS = {
     "guide": ("--robot", "--plan", "--registration", "--tracking", "--tool"),
     "calibrate-tool": ("--pivot",),
     "review": ("--data",),
+    "navigate": ("--plan", "--registration", "--tool", "--pointer", "--replay"),
 }
 
 
@@ -276,7 +287,7 @@ FILE_OUTPUTS = {
     "calibrate-tool": "--out",
     "review": "--html",
 }
-FOLDER_OUTPUTS = ("phantom", "simulate-calibration", "evaluate", "demo")
+FOLDER_OUTPUTS = ("phantom", "simulate-calibration", "evaluate", "demo", "navigate")
 
 
 def test_no_output_destroys_replaces_or_mixes_what_the_command_did_not_write(
@@ -351,6 +362,17 @@ def test_an_option_that_cannot_apply_is_an_error_never_ignored(session, capsys):
         ("review", ["--serve"], "--html/--serve"),
         ("review", ["--view", "axis"], "--view"),
         ("review", ["--screw", "L9 left"], "--screw"),
+        ("navigate", ["--record", "x.igs.mha"], "--record"),
+        ("navigate", ["--tracker", "127.0.0.1:1"], "--tracker"),
+        ("navigate", ["--serve", "127.0.0.1:0"], "--serve"),
+        ("navigate", ["--seconds", "3"], "--seconds"),
+        ("navigate", ["--legs", "0,0,0,0,0,0"], "--legs"),
+        ("navigate", ["--command-out", "c.json"], "--command-out"),
+        ("navigate", ["--trajectory", "L9 left"], "trajectory"),
+        ("tracker-sim", ["--fault", "hide:Nobody:1:2"], "--fault"),
+        ("tracker-sim", ["--fault", "bump:100:1"], "--fault"),
+        ("tracker-sim", ["--host", "0.0.0.0"], "--allow-remote"),
+        ("tracker-sim", ["--trajectory", "L9 left"], "trajectory"),
     ]
     for command, extra, needle in cases:
         probe(session, capsys, "options that cannot apply", [*valid[command], *extra], needle)

@@ -81,6 +81,10 @@ def test_demo_writes_the_whole_workflow(demo):
         "calibration/report.md",
         "calibration/translation_error.png",
         "review_data.json",
+        "pointer.json",
+        "live/status.jsonl",
+        "live/events.jsonl",
+        "live/trace.png",
     ):
         assert (demo / name).exists(), name
     rows = list(csv.DictReader((demo / "screws.csv").read_text().splitlines()))
@@ -94,6 +98,11 @@ def test_demo_writes_the_whole_workflow(demo):
     )
     report = (demo / "report.md").read_text()
     assert "## Calibration" in report and "Grade A" in report
+    # The live session (tracker-sim and navigate over OpenIGTLink) ran and is in the report.
+    assert "## Live navigation (OpenIGTLink)" in report and "live/trace.png" in report
+    live = json.loads((demo / "live" / "summary.json").read_text())
+    assert live["frames"] > 200 and live["statuses_by_state"].get("OK", 0) > 0
+    assert live["corrections"] >= 1  # the scripted tube stopped off the plan first
     html = (demo / "review.html").read_text()
     assert html.startswith("<!DOCTYPE html>") or "<html" in html[:200]
 

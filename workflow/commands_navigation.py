@@ -17,7 +17,11 @@ from navigation.formats.catalogue import load_catalogue
 from navigation.formats.mesh import FRAMES, ISLAND_FRACTION, load_mesh
 from navigation.formats.plan import load_plan, save_plan
 from navigation.formats.points import read_points
-from navigation.formats.registration import read_registration_file, registration_to_dict
+from navigation.formats.registration import (
+    check_point_records,
+    read_registration_file,
+    registration_to_dict,
+)
 from navigation.formats.slicer import save_markups
 from navigation.formats.tool import read_pointer_file, read_tool_file
 from navigation.formats.tracked import read_tracked_file
@@ -242,17 +246,7 @@ def cmd_register(args: argparse.Namespace) -> int:
     ):
         refinement = _refine(reg, args)
     data = registration_to_dict(reg)
-    data["check_points"] = []
-    for name, (p_ct, p_ref) in checks.items():
-        predicted = transform_points(reg.T_moving_fixed, p_ct[None])[0]
-        data["check_points"].append(
-            {
-                "name": name,
-                "ct_mm": p_ct.tolist(),
-                "ref_mm": p_ref.tolist(),
-                "registration_error_mm": float(np.linalg.norm(predicted - p_ref)),
-            }
-        )
+    data["check_points"] = check_point_records(reg.T_moving_fixed, checks)
     if refinement is not None:
         data["surface_refinement"] = refinement
         if refinement["applied"]:

@@ -14,6 +14,7 @@ import argparse
 import concurrent.futures as cf
 import functools
 import os
+import threading
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -21,13 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import SpineNavError
-from common.files import write_text
 from common.processes import die_with_parent
 from navigation.autoplan import PlanSettings
 from navigation.formats.plan import save_plan
 from navigation.formats.registration import save_registration
 from navigation.formats.slicer import save_markups
-from navigation.formats.tool import write_tool
+from navigation.formats.tool import write_pointer, write_tool
 from navigation.guidance import (
     DEFAULT_STANDOFF_MM,
     TrackedScene,
@@ -50,6 +50,7 @@ from robot.kinematics import home_pose, inverse_kinematics
 from robot.learned_seed import seed_network, workspace_samples
 from robot.transforms import invert_transform, pose_error, pose_to_matrix, transform_points
 from workflow.cli.options import progress
+from workflow.demo_report import summary_text, write_report
 from workflow.evaluation import (
     ScrewResult,
     calibrate_tube,
@@ -151,6 +152,21 @@ def calibration_section(
     return summary, outcome.robot, as_built
 
 
+def check_point(case, T_ref_ct: np.ndarray, sources, seed: int) -> dict:
+    """A bone-fixed check point kept out of the registration (the middle level's spinous
+    process tip), as the user picks it in the CT and touches it with the pointer: its
+    ``(ct, ref)`` positions (a stream of its own, so the demo's other draws are unchanged)."""
+    rng = np.random.default_rng(seed + 3000)
+    levels = sorted({t.name.split()[0] for t in case.plans})
+    vertices = np.asarray(case.outer[levels[len(levels) // 2]].vertices)
+    tip_ct = vertices[np.argmax(vertices[:, 1])]  # the most posterior point: LPS +y
+    ct = tip_ct + rng.normal(0, sources.ct_fle_mm / np.sqrt(3), 3)
+    ref = transform_points(T_ref_ct, tip_ct[None])[0] + rng.normal(
+        0, sources.pointer_fle_mm / np.sqrt(3), 3
+    )
+    return {"CP": (ct, ref)}
+
+
 def track(
     rig, scene, q: np.ndarray, rng, tracker: TrackerErrorModel, real_rig=None
 ) -> TrackedScene:
@@ -209,7 +225,7 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
     tracker = TrackerErrorModel.sample(rng, sources)
     progress("registration: fiducials localised in the CT and with the tracked pointer")
     reg = register_trial(case, T_ref_ct, sources, rng, max_tre_mm=TOL.max_tre_mm)
-    save_registration(reg, out / "registration.json")
+    save_registration(reg, out / "registration.json", check_point(case, T_ref_ct, sources, seed))
     rig = default_rig()
     real_rig = miscalibrated(rig, rng, sources)
     T_tracker_ref = (
@@ -240,8 +256,12 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
         start = goal_guide_ct(traj, DEFAULT_STANDOFF_MM) @ pose_to_matrix(offset)
         scene = place_robot_over(nominal, as_built, start, T_tracker_ref, T_ref_ct)
         if T_rmg is None:  # pointer pivot and guide-tube calibration, once, through the tracker
-            T_rmg = calibrate_tube(scene, tracker, sources, rng)
+            T_rmg, tip = calibrate_tube(scene, tracker, sources, rng)
             write_tool(out / "tool.json", T_rmg, {"source": "simulated tube calibration"})
+            write_pointer(
+                out / "pointer.json",
+                {"tip_mm": tip.tolist(), "source": "simulated pivot calibration"},
+            )
         alignment = {}
 
         def measure(q, seen, scene=scene, alignment=alignment, traj=traj, T_rmg=T_rmg) -> None:
@@ -325,8 +345,21 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
     # Paths relative to the review file itself: the output folder can be moved or shared.
     levels = sorted({t.name.split()[0] for t in case.plans})
     write_review_data(out / "review_data.json", levels, review, "phantom", "as_built_display.json")
-    progress("review: meshcat scenes (static HTML)")
+    progress("review: meshcat scenes (static HTML), and a live session over OpenIGTLink")
+    from workflow.demo_live import live_session
     from workflow.review import write_html_views
+
+    live: dict = {}
+
+    def live_run() -> None:
+        try:
+            live.update(live_session(out, review[0]["name"]))
+        except BaseException as exc:  # re-raised in the demo's thread below
+            live["error"] = exc
+
+    if review:  # tracker-sim and navigate on the first placed screw, beside the review
+        session = threading.Thread(target=live_run, daemon=True)
+        session.start()
 
     resolved = load_review_data(out / "review_data.json")
     # The overview and the first screw's two views; `spine-nav review --screw` writes any other.
@@ -338,9 +371,13 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
             for view in ("axis", "side")
         ]
     write_html_views(resolved, views)
+    if review:
+        session.join(60)
+        if "error" in live:
+            raise live["error"]
     seconds = time.perf_counter() - t_start
-    _write_report(out, robot_info, cal_info, reg, rows, seconds, sections)
-    return _summary(robot_info, cal_info, reg, rows, destination, seconds)
+    write_report(out, robot_info, cal_info, reg, rows, seconds, sections, live)
+    return summary_text(robot_info, cal_info, reg, rows, destination, seconds)
 
 
 def _display_robot(nominal, as_built):
@@ -348,28 +385,6 @@ def _display_robot(nominal, as_built):
     from calibration.pipeline import tool_fixed
 
     return tool_fixed(nominal, as_built.truth)
-
-
-def _table(rows: list[dict]) -> list[str]:
-    lines = [
-        "| screw | size | entry mm | tip mm | angle deg | tracked before / after mm | "
-        "margin mm | grade |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        if r["status"] != "placed":
-            lines.append(
-                f"| {r['trajectory']} | - | - | - | - | - | - | {r['status']}: {r['reason']} |"
-            )
-            continue
-        lines.append(
-            f"| {r['trajectory']} | {r['screw']} | {r['entry_error_mm']:.2f} | "
-            f"{r['tip_error_mm']:.2f} | {r['angle_error_deg']:.2f} | "
-            f"{r['tracked_entry_error_before_mm']:.2f} / "
-            f"{r['tracked_entry_error_after_mm']:.2f} | {r['margin_mm']:.2f} | "
-            f"{r['grade']} |"
-        )
-    return lines
 
 
 @functools.lru_cache(maxsize=8)
@@ -396,106 +411,3 @@ def _sections(surface: Path, traj, entry, axis, text: str, out: Path) -> list[Pa
         (entry, axis),
         text,
     )
-
-
-def _write_report(out: Path, robot_info, cal, reg, rows, seconds, sections=()) -> None:
-    placed = [r for r in rows if r["status"] == "placed"]
-    lines = [
-        "# spine-nav demo",
-        "",
-        f"Run time {seconds:.1f} s.",
-        "",
-        "## Robot",
-        "",
-        f"FK(IK) round trip on {robot_info['poses']} workspace poses: max error "
-        f"{robot_info['round_trip_max_mm']:.2e} mm. A 35 deg trajectory is refused: "
-        f"{robot_info['refused_35deg']}.",
-        "",
-        "## Calibration",
-        "",
-        f"{cal['poses']} observability-optimal poses, rank {cal['rank']}/48, model "
-        f"{cal['model']}. Held-out tool-tip error RMS {cal['tip_before_mm']:.3f} -> "
-        f"{cal['tip_after_mm']:.4f} mm (noise floor {cal['noise_floor_mm']:.4f} mm), "
-        f"orientation {cal['deg_before']:.3f} -> {cal['deg_after']:.4f} deg. Details: "
-        "[calibration/report.md](calibration/report.md).",
-        "",
-        "ISO 9283 on the simulated bench (5 poses on a 20 mm cube, 30 cycles; tool point; "
-        "AP pose accuracy, RP pose repeatability, mm):",
-        "",
-        "| model | AP P1..P5 | RP P1..P5 |",
-        "|---|---|---|",
-        *[
-            f"| {name} | {' / '.join(f'{v:.4f}' for v in r['AP_mm'])} | "
-            f"{' / '.join(f'{v:.4f}' for v in r['RP_mm'])} |"
-            for name, r in cal["iso9283"].items()
-        ],
-        "",
-        "## Registration",
-        "",
-        f"FRE {reg.fre_mm:.3f} mm over {len(reg.names)} fiducials; predicted TRE at the "
-        f"screw tips up to {max(reg.targets.values()):.3f} mm.",
-        "",
-        "## Simulated error sources",
-        "",
-        "| source | value | from |",
-        "|---|---|---|",
-        *[f"| `{n}` | {v} | {src} |" for n, v, src in ErrorSources().table()],
-        "",
-        "The tools were calibrated through the simulated tracker (pointer pivot, then the "
-        "pointer slid down the tube): `tool.json`.",
-        "",
-        "## Screws (calibrated robot, one tracked correction)",
-        "",
-    ]
-    lines += _table(rows)
-    if placed:
-        lines += [
-            "",
-            f"Grade A: {sum(r['grade'] == 'A' for r in placed)}/{len(placed)}; "
-            f"mean tip error {np.mean([r['tip_error_mm'] for r in placed]):.3f} mm.",
-            "",
-        ]
-    lines += ["3D review: [review.html](review.html) (open offline in a browser).", ""]
-    if sections:
-        lines += [
-            "## Sections through each screw",
-            "",
-            "Axial and sagittal sections through the planned axis on the true cortex: the plan "
-            "(blue, the required margin dashed) and the screw as placed (green outline).",
-            "",
-        ]
-        for a, b in zip(sections[::2], sections[1::2], strict=True):
-            lines.append(f"![{a.stem}](sections/{a.name}) ![{b.stem}](sections/{b.name})")
-        lines.append("")
-    write_text(out / "report.md", "\n".join(lines) + "\n")
-
-
-def _summary(robot_info, cal, reg, rows, out: Path, seconds: float) -> str:
-    placed = [r for r in rows if r["status"] == "placed"]
-    lines = [
-        f"robot: FK(IK) round trip max {robot_info['round_trip_max_mm']:.1e} mm over "
-        f"{robot_info['poses']} poses; 35 deg trajectory refused "
-        f"({robot_info['refused_35deg'][:50]}...)",
-        f"calibration: held-out tool-tip error {cal['tip_before_mm']:.3f} -> "
-        f"{cal['tip_after_mm']:.4f} mm (noise floor {cal['noise_floor_mm']:.4f}), rank "
-        f"{cal['rank']}/48",
-        f"registration: FRE {reg.fre_mm:.3f} mm, predicted TRE <= "
-        f"{max(reg.targets.values()):.3f} mm",
-        f"{'screw':<10} {'size':<14} {'entry mm':>8} {'tip mm':>7} {'angle':>6} "
-        f"{'margin':>7} grade",
-    ]
-    for r in rows:
-        if r["status"] != "placed":
-            lines.append(f"{r['trajectory']:<10} {r['status']}: {r['reason']}")
-            continue
-        lines.append(
-            f"{r['trajectory']:<10} {r['screw']:<14} {r['entry_error_mm']:>8.3f} "
-            f"{r['tip_error_mm']:>7.3f} {r['angle_error_deg']:>6.2f} {r['margin_mm']:>7.2f} "
-            f"{r['grade']}"
-        )
-    lines.append(
-        f"{len(placed)}/{len(rows)} screws placed, grade A "
-        f"{sum(r['grade'] == 'A' for r in placed)}/{len(placed)}; wrote {out}/report.md, "
-        f"screws.csv, plan.json, plan.mrk.json, review.html in {seconds:.1f} s"
-    )
-    return "\n".join(lines)

@@ -119,11 +119,12 @@ def calibrate_tube(
     tracker: TrackerErrorModel,
     sources: ErrorSources,
     rng: np.random.Generator,
-) -> np.ndarray:
-    """``T_robot_marker_guide`` as the user's tool calibration gives it (robot at home)."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """``T_robot_marker_guide`` as the user's tool calibration gives it (robot at home), and
+    the pointer's tip (its marker frame, mm) from the pivot calibration before it."""
     T_tracker_rm = scene.tracked(np.zeros(6), rng).T_tracker_robot_marker
-    _, tube = calibrate_tools(tracker, rng, T_tracker_rm, scene.T_robot_marker_guide, sources)
-    return tube.T_robot_marker_guide
+    pivot, tube = calibrate_tools(tracker, rng, T_tracker_rm, scene.T_robot_marker_guide, sources)
+    return tube.T_robot_marker_guide, pivot.tip_mm
 
 
 def plan_targets(plans: list[Trajectory]) -> dict[str, np.ndarray]:
@@ -318,7 +319,7 @@ def run_trial(
         start = goal_guide_ct(traj, DEFAULT_STANDOFF_MM) @ pose_to_matrix(offset)
         scene = place_robot_over(nominal, robot.as_built, start, T_tracker_ref, T_ref_ct)
         if T_rmg is None:  # the tools are calibrated once, on the first set-up
-            T_rmg = calibrate_tube(scene, tracker, sources, rng)
+            T_rmg, _ = calibrate_tube(scene, tracker, sources, rng)
         for arm in ARMS:
             model = nominal if arm == "nominal" else robot.calibrated
             tre_tip = tre[f"{traj.name} tip"]

@@ -42,6 +42,8 @@ MAX_RECOGNISED_BYTES = 256 * 2**20
 # Kinds of file outputs that are not versioned JSON: how a previous one is recognised.
 HTML_PAGE = "meshcat page"
 SLICER_MARKUPS = "Slicer markups"
+PLUS_SEQUENCE = "PLUS tracked sequence"
+JSON_LINES = "JSON lines"
 
 AT_FDCWD = -100
 RENAME_EXCHANGE = 2  # linux/fs.h
@@ -126,11 +128,19 @@ def _is_kind(path: Path, kind: str) -> bool:
         return False
     try:
         text = read_text(path)
-    except InputError:
+    except InputError:  # binary (a PLUS file with images) is not one of ours
         return False
     if kind == HTML_PAGE:
         head = text.lstrip()[:200].lower()
         return head.startswith(("<!doctype html", "<html")) and "meshcat" in text
+    if kind == PLUS_SEQUENCE:
+        return text.startswith("ObjectType") and "Seq_Frame" in text
+    if kind == JSON_LINES:
+        lines = [line for line in text.splitlines() if line.strip()]
+        try:
+            return all(isinstance(parse_json(line, path), dict) for line in lines)
+        except InputError:
+            return False
     try:
         data = parse_json(text, path)
     except InputError:

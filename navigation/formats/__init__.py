@@ -5,7 +5,9 @@ model): :mod:`.points` (named points CSV), :mod:`.ndi` (NDI tracked-pose CSV), :
 (``tracked-poses/1``), :mod:`.tool` (``tool-calibration/1``), :mod:`.registration`
 (``registration/1``), :mod:`.plan` (``screw-plan/1``), :mod:`.catalogue`
 (``screw-catalogue/1``), :mod:`.stereo` (``stereo-camera/1``), :mod:`.slicer` (3D Slicer
-markups), :mod:`.mesh` (vertebra meshes), :mod:`.nifti` (CT volumes, label maps);
+markups), :mod:`.mesh` (vertebra meshes), :mod:`.nifti` (CT volumes, label maps),
+:mod:`.plus` (PLUS tracked sequences), :mod:`.status` (a live session's status log), and the
+OpenIGTLink wire format (:mod:`.igtl`, not a file);
 :mod:`.fields` holds what their JSON files share (rigid transforms, recorded checks).
 This module is the table; importing it imports none of them.
 """
@@ -20,6 +22,7 @@ SCREW_CATALOGUE = "screw-catalogue/1"
 TRACKED_POSES = "tracked-poses/1"
 TOOL_CALIBRATION = "tool-calibration/1"
 STEREO_CAMERA = "stereo-camera/1"
+NAVIGATION_STATUS = "navigation-status/1"
 POINT_COLUMNS = ("name", "x_mm", "y_mm", "z_mm")
 NDI_COLUMNS = ("frame", "q0", "qx", "qy", "qz", "tx_mm", "ty_mm", "tz_mm")
 
@@ -112,5 +115,22 @@ FORMATS = [
         "",
         "a CT or its label map, with the affine from voxels to RAS mm",
         suffixes=(".nii", ".nii.gz"),
+    ),
+    Format(
+        NAVIGATION_STATUS,
+        "jsonl",
+        "navigation.formats.status:read_status_log",
+        "navigation.formats.status:status_line",
+        "a live session's statuses (one per tracker frame) and state changes, a JSON object a line",
+        suffixes=(".jsonl",),
+        names=("status.jsonl", "events.jsonl"),
+    ),
+    Format(
+        "PLUS tracked sequence (.igs.mha)",
+        "plus",
+        "navigation.formats.plus:read_sequence",
+        "navigation.formats.plus:write_sequence",
+        "tool poses frame by frame, as PLUS Server records them and 3D Slicer's Sequences reads",
+        suffixes=(".igs.mha", ".seq.mha"),
     ),
 ]

@@ -42,9 +42,34 @@ def registration_to_dict(reg: Registration) -> dict:
     }
 
 
-def save_registration(reg: Registration, path: str | Path) -> Path:
-    """Write a ``registration/1`` file atomically."""
-    return write_json(path, registration_to_dict(reg))
+def check_point_records(
+    T_moving_fixed: np.ndarray, checks: dict[str, tuple[np.ndarray, np.ndarray]]
+) -> list[dict]:
+    """The ``check_points`` entries of bone-fixed points kept out of the fit: each point's
+    ``(ct, ref)`` positions and how far the registration maps the one from the other (mm)."""
+    out = []
+    for name, (p_ct, p_ref) in checks.items():
+        predicted = T_moving_fixed[:3, :3] @ p_ct + T_moving_fixed[:3, 3]
+        out.append(
+            {
+                "name": name,
+                "ct_mm": np.asarray(p_ct, float).tolist(),
+                "ref_mm": np.asarray(p_ref, float).tolist(),
+                "registration_error_mm": float(np.linalg.norm(predicted - p_ref)),
+            }
+        )
+    return out
+
+
+def save_registration(
+    reg: Registration,
+    path: str | Path,
+    checks: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> Path:
+    """Write a ``registration/1`` file atomically (with the check points, when given)."""
+    data = registration_to_dict(reg)
+    data["check_points"] = check_point_records(reg.T_moving_fixed, checks or {})
+    return write_json(path, data)
 
 
 def read_registration_file(

@@ -28,6 +28,10 @@ _BY_MODULE: dict[str, dict[str, str]] = {
         "calibrate-tool": "pivot-calibrate a pointer, or calibrate the tube",
     },
     "workflow.commands_files": {"check": "check files against their formats, one line each"},
+    "workflow.commands_live": {
+        "navigate": "a live navigation session over OpenIGTLink (or a recorded one replayed)",
+        "tracker-sim": "stream the simulated world as an OpenIGTLink tracker server",
+    },
     "workflow.commands_review": {
         "review": "meshcat 3D review (static HTML or live viewer)",
     },

@@ -1,0 +1,239 @@
+"""PLUS tracked sequence files (``.igs.mha``, ``.seq.mha``; MetaIO with PLUS's per-frame fields),
+the files PLUS Server records and 3D Slicer's Sequences module reads.
+
+A text header of ``Key = Value`` lines ends with ``ElementDataFile = LOCAL`` (image data, if
+any, follows in binary and is not read here). Per frame N: ``Seq_FrameNNNN_Timestamp`` (s),
+and per tool ``Seq_FrameNNNN_<Tool>To<Frame>Transform`` (16 numbers, row-major) with its
+``...TransformStatus`` (``OK``, or ``MISSING``/``INVALID``/``OUT_OF_VIEW``: not seen). A frame
+that lacks a tool's fields did not update it (what ``spine-nav navigate --record`` writes for a
+tool absent from a tracker frame). Frames are in time order.
+
+Written by :class:`SequenceRecorder` incrementally (a live session of any length in flat
+memory): frames go to a temporary file, and :meth:`SequenceRecorder.close` writes the header
+(with the frame count) and renames the whole into place; a session that dies leaves no
+half-written file.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import InputError
+from common.files import regular_file
+
+FIELD = re.compile(r"^Seq_Frame(\d+)_(.+)$")
+TRANSFORM = re.compile(r"^(.+)Transform$")
+STATUS = re.compile(r"^(.+)TransformStatus$")
+MAX_HEADER_LINE = 100_000  # a frame line is ~300 bytes; longer is not a sequence file
+
+
+@dataclass(frozen=True)
+class TrackedFrame:
+    """One frame: its timestamp (s) and each tool's ``(T (4, 4), status)``, the transform's
+    name without ``Transform`` (``"ReferenceToTracker"``)."""
+
+    timestamp_s: float
+    transforms: Mapping[str, tuple[np.ndarray, str]] = field(default_factory=dict)
+
+
+def read_sequence(path: str | Path) -> list[TrackedFrame]:
+    """The tracked frames of a PLUS sequence file, in order.
+
+    Raises
+    ------
+    InputError
+        Not a MetaIO sequence file, a frame without a timestamp, timestamps that run
+        backwards, a transform that is not 16 finite numbers, or no frames.
+    """
+    path = regular_file(path, "a PLUS sequence file (.igs.mha)")
+    source = str(path)
+    frames: dict[int, dict] = {}
+    header: dict[str, str] = {}
+    with path.open("rb") as f:
+        for number, raw in enumerate(f, start=1):
+            if len(raw) > MAX_HEADER_LINE:
+                raise InputError(f"{source}:{number}", "header", "text lines", "binary data")
+            try:
+                line = raw.decode("ascii").strip()
+            except UnicodeDecodeError:
+                raise InputError(f"{source}:{number}", "header", "ASCII text", "binary") from None
+            if not line:
+                continue
+            key, sep, value = (part.strip() for part in line.partition("="))
+            if not sep:
+                raise InputError(f"{source}:{number}", "header", "Key = Value", repr(line[:40]))
+            if number == 1 and key != "ObjectType":
+                raise InputError(source, "ObjectType", "a MetaIO header", repr(line[:40]))
+            match = FIELD.match(key)
+            if match is None:
+                header[key] = value
+                if key == "ElementDataFile":
+                    break  # the binary image data (if any) follows
+                continue
+            frame = frames.setdefault(int(match.group(1)), {})
+            frame[match.group(2)] = (value, number)
+    if "ElementDataFile" not in header:
+        raise InputError(source, "ElementDataFile", "the header's last line", "none")
+    if not frames:
+        raise InputError(source, "frames", "at least one Seq_Frame", "none")
+    out, previous = [], -np.inf
+    for index in sorted(frames):
+        frame = _frame(frames[index], index, source)
+        if frame.timestamp_s < previous:
+            raise InputError(
+                source, f"Seq_Frame{index:04d}_Timestamp", "timestamps in order", "earlier"
+            )
+        previous = frame.timestamp_s
+        out.append(frame)
+    return out
+
+
+def _frame(fields: dict, index: int, source: str) -> TrackedFrame:
+    name = f"Seq_Frame{index:04d}_Timestamp"
+    if "Timestamp" not in fields:
+        raise InputError(source, name, "a timestamp", "none")
+    stamp, line = fields["Timestamp"]
+    t = _numbers(stamp, 1, f"{source}:{line}", name)[0]
+    transforms = {}
+    for key, (value, line) in fields.items():
+        if STATUS.match(key):
+            continue
+        match = TRANSFORM.match(key)
+        if match is None:
+            continue
+        tool = match.group(1)
+        status = fields.get(f"{tool}TransformStatus", ("OK", line))[0].strip().upper() or "OK"
+        T = _numbers(value, 16, f"{source}:{line}", f"Seq_Frame{index:04d}_{key}").reshape(4, 4)
+        if status == "OK" and not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
+            raise InputError(
+                f"{source}:{line}", f"Seq_Frame{index:04d}_{key}", "a homogeneous transform", "not"
+            )
+        transforms[tool] = (T, status)
+    return TrackedFrame(float(t), transforms)
+
+
+def _numbers(text: str, count: int, where: str, name: str) -> np.ndarray:
+    try:
+        values = np.array([float(v) for v in text.split()])
+    except ValueError:
+        raise InputError(where, name, f"{count} numbers", repr(text[:40])) from None
+    if values.shape != (count,) or not np.all(np.isfinite(values)):
+        raise InputError(where, name, f"{count} finite numbers", f"{values.size} values")
+    return values
+
+
+PLUS_HEADER = (
+    ("ObjectType", "Image"),
+    ("NDims", "3"),
+    ("AnatomicalOrientation", "RAI"),
+    ("BinaryData", "True"),
+    ("BinaryDataByteOrderMSB", "False"),
+    ("CenterOfRotation", "0 0 0"),
+    ("CompressedData", "False"),
+)
+PLUS_HEADER_TAIL = (
+    ("Kinds", "domain domain list"),
+    ("ElementNumberOfChannels", "1"),
+    ("ElementSpacing", "1 1 1"),
+    ("ElementType", "MET_UCHAR"),
+    ("Offset", "0 0 0"),
+    ("TransformMatrix", "1 0 0 0 1 0 0 0 1"),
+    ("UltrasoundImageOrientation", "XX"),
+    ("UltrasoundImageType", "XX"),
+)
+
+
+def frame_lines(index: int, frame: TrackedFrame) -> list[str]:
+    """The header lines of one frame, as PLUS writes them (numbers exact: repr)."""
+    prefix = f"Seq_Frame{index:04d}_"
+    lines = []
+    for tool, (T, status) in frame.transforms.items():
+        numbers = " ".join(repr(float(v)) for v in np.asarray(T, float).ravel())
+        lines.append(f"{prefix}{tool}Transform = {numbers}")
+        lines.append(f"{prefix}{tool}TransformStatus = {status}")
+    lines.append(f"{prefix}Timestamp = {frame.timestamp_s!r}")
+    lines.append(f"{prefix}ImageStatus = INVALID")
+    return lines
+
+
+class SequenceRecorder:
+    """Write a PLUS sequence file frame by frame (see the module docstring)."""
+
+    def __init__(self, path: str | Path, custom: Mapping[str, str] | None = None) -> None:
+        self.path = Path(path)
+        folder = self.path.parent if str(self.path.parent) else Path(".")
+        if not folder.is_dir():
+            raise InputError(str(self.path), "output", "an existing folder", f"no {folder}")
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{self.path.name}.", suffix=".frames")
+        self._frames_path = Path(tmp)
+        self._frames = os.fdopen(fd, "w", newline="\n")
+        self.custom = dict(custom or {})
+        self.count = 0
+
+    def add(self, frame: TrackedFrame) -> None:
+        self._frames.write("\n".join(frame_lines(self.count, frame)) + "\n")
+        self.count += 1
+
+    def close(self) -> Path:
+        """Put the complete file in place (header, frames, ``ElementDataFile``)."""
+        from common.files import atomic_write
+
+        self._frames.close()
+
+        def write(f) -> None:
+            for key, value in PLUS_HEADER:
+                f.write(f"{key} = {value}\n")
+            f.write(f"DimSize = 0 0 {self.count}\n")
+            for key, value in PLUS_HEADER_TAIL:
+                f.write(f"{key} = {value}\n")
+            for key, value in self.custom.items():
+                f.write(f"{key} = {value}\n")
+            with self._frames_path.open() as frames:
+                for line in frames:
+                    f.write(line)
+            f.write("ElementDataFile = LOCAL\n")
+
+        try:
+            return atomic_write(self.path, write)
+        finally:
+            self._frames_path.unlink(missing_ok=True)
+
+    def discard(self) -> None:
+        """Leave nothing behind (the session failed before it completed)."""
+        self._frames.close()
+        self._frames_path.unlink(missing_ok=True)
+
+
+def write_sequence(
+    path: str | Path, frames: Iterable[TrackedFrame], custom: Mapping[str, str] | None = None
+) -> Path:
+    """Write a whole PLUS sequence file atomically."""
+    recorder = SequenceRecorder(path, custom)
+    try:
+        for frame in frames:
+            recorder.add(frame)
+    except BaseException:
+        recorder.discard()
+        raise
+    return recorder.close()
+
+
+def read_header(path: str | Path) -> dict[str, str]:
+    """The non-frame header fields (``DimSize``, custom fields such as a session's end)."""
+    out = {}
+    with regular_file(path).open("rb") as f:
+        for raw in f:
+            key, _, value = raw.decode("ascii", "replace").partition("=")
+            key = key.strip()
+            if not FIELD.match(key):
+                out[key] = value.strip()
+            if key == "ElementDataFile":
+                break
+    return out

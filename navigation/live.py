@@ -1,0 +1,379 @@
+"""Live navigation, frame by frame: what the tracker's stream means for the plan (pure).
+
+:func:`step` takes the session's state (:class:`Watch`), the static scene (:class:`LiveScene`:
+registration, plan, tool calibrations, check points) and one event (a tracker :class:`Frame`,
+a watchdog :class:`Tick`, a :class:`Connection` change, a :class:`Reregistration`) and returns
+the new state, the ``navigation-status/1`` status, the state changes and checks to log, and the
+transforms to send to viewers. No clock, no socket, no file: a recorded session replayed through
+it gives the same statuses, frame by frame.
+
+The watchdog (SlicerIGT's conventions, thresholds from :data:`navigation.tolerances.TOL`): a
+tool whose last valid pose is older than 0.5 s is STALE; one the tracker reports not seen is
+MISSING. The session's state, most severe first:
+
+- ``NO_TRACKER``: no connection, or no message for ``live_no_data_s``;
+- ``REFERENCE_MOVED`` (latched until re-registration): the pointer, held still on a
+  registration check point, finds it more than ``max_reference_shift_mm`` from where
+  registration saw it (in the reference array's frame): the array moved on the bone;
+- ``NO_REFERENCE``: the reference array never seen, or reported not seen;
+- ``STALE``: a tool seen in this session not updated for ``live_stale_s``;
+- ``OFF_PLAN``: the guide tube's axis misses the planned entry by more than ``off_plan_mm`` or
+  is more than ``off_plan_deg`` from the trajectory;
+- ``OK``.
+
+Per frame: the pointer tip in ct and its distance to every planned entry; the tube's entry
+offset (the planned entry's distance from the tube axis), angle and depth (the tube tip along
+the trajectory from the entry, positive past it). ``correction_due`` says when a robot
+correction may be computed: OFF_PLAN and nothing worse, the tube settled, and not already
+corrected for this position.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from navigation.formats import NAVIGATION_STATUS
+from navigation.screws import Trajectory
+from navigation.tolerances import TOL
+from robot.transforms import invert_transform, make_transform
+
+TOOLS = ("Reference", "Stylus", "RobotMarker")
+STATES = ("OK", "NO_TRACKER", "NO_REFERENCE", "STALE", "REFERENCE_MOVED", "OFF_PLAN")
+# Slicer's world is RAS; the product's ct is LPS: x and y negated (DESIGN section 5b).
+F_RAS_LPS = np.diag([-1.0, -1.0, 1.0, 1.0])
+DECIMALS = 4  # numbers in the status: 0.1 um, 1e-4 deg
+
+
+@dataclass(frozen=True)
+class LiveScene:
+    """What the session navigates with (ct frame, mm).
+
+    Attributes
+    ----------
+    T_ref_ct : (4, 4) ndarray
+        The registration (ct into the reference array's frame).
+    trajectories : tuple of Trajectory
+        The plan; ``selected`` indexes the one the tube is guided to.
+    tip_stylus : (3,) ndarray or None
+        The pointer's calibrated tip in its marker frame.
+    T_robot_marker_guide : (4, 4) ndarray or None
+        The guide tube in the robot marker array's frame (its roll fixed by the robot).
+    check_points_ref : mapping of str to (3,) ndarray
+        Bone-fixed points where registration saw them, ref frame.
+    """
+
+    T_ref_ct: np.ndarray
+    trajectories: tuple[Trajectory, ...]
+    selected: int = 0
+    tip_stylus: np.ndarray | None = None
+    T_robot_marker_guide: np.ndarray | None = None
+    check_points_ref: Mapping[str, np.ndarray] = field(default_factory=dict)
+    standoff_mm: float = TOL.standoff_mm
+
+    @property
+    def trajectory(self) -> Trajectory:
+        return self.trajectories[self.selected]
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A tracker frame at ``time_s``: ``T_tracker_tool`` per tool it updated (None: the
+    tracker reports the tool not seen)."""
+
+    time_s: float
+    readings: Mapping[str, np.ndarray | None]
+
+
+@dataclass(frozen=True)
+class Tick:
+    """The watchdog's clock: no frame, time passes."""
+
+    time_s: float
+
+
+@dataclass(frozen=True)
+class Connection:
+    """The tracker connection opened or closed."""
+
+    time_s: float
+    connected: bool
+
+
+@dataclass(frozen=True)
+class Reregistration:
+    """A new registration was loaded (the scene changes): the REFERENCE_MOVED latch clears."""
+
+    time_s: float
+
+
+@dataclass(frozen=True)
+class Touch:
+    """The pointer near a check point since ``start_s``: its recent samples (time, tip in
+    ref), and whether the touch was measured already."""
+
+    point: str
+    start_s: float
+    samples: tuple[tuple[float, np.ndarray], ...] = ()
+    reported: bool = False
+
+
+@dataclass(frozen=True)
+class Watch:
+    """The session's state between events (immutable; :func:`step` returns the next)."""
+
+    connected: bool = False
+    frames: int = 0
+    last_data_s: float | None = None
+    poses: Mapping[str, np.ndarray] = field(default_factory=dict)
+    seen_s: Mapping[str, float] = field(default_factory=dict)
+    not_seen: frozenset = frozenset()
+    moved: Mapping | None = None
+    touch: Touch | None = None
+    state: str = "NO_TRACKER"
+    tools: Mapping[str, str] = field(default_factory=dict)
+    tube: tuple[tuple[float, np.ndarray], ...] = ()
+    corrected_s: float | None = None
+    corrected_tip: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Step:
+    """What one event gives: the next state, the status, the log entries, the transforms for
+    viewers (``StylusTipToReference``, ``GuideToReference``: None when unknown), and whether a
+    robot correction is due."""
+
+    watch: Watch
+    status: dict
+    events: list[dict]
+    outputs: dict[str, np.ndarray | None]
+    correction_due: bool
+
+
+def _round(value: float | None) -> float | None:
+    return None if value is None else round(float(value), DECIMALS)
+
+
+def _tool_states(watch: Watch, t: float) -> dict[str, dict]:
+    out = {}
+    for tool in TOOLS:
+        seen = watch.seen_s.get(tool)
+        age = None if seen is None else t - seen
+        if tool in watch.not_seen or seen is None:
+            state = "MISSING"
+        elif age > TOL.live_stale_s:
+            state = "STALE"
+        else:
+            state = "OK"
+        out[tool] = {"age_s": _round(age), "state": state}
+    return out
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of two 3-vectors (written out: ``np.cross`` costs ~20 us a call, per frame)."""
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
+def guide_deviation(T_ct_guide: np.ndarray, trajectory: Trajectory) -> tuple[float, float, float]:
+    """The tube (``T_ct_guide``: tip origin, z along the axis) against a trajectory: the
+    planned entry's distance from the tube axis (mm), the angle between them (deg), and the
+    tube tip's depth along the trajectory from the entry (mm, positive past it)."""
+    tip, axis = T_ct_guide[:3, 3], T_ct_guide[:3, 2]
+    d = trajectory.direction
+    offset = float(np.linalg.norm(_cross(trajectory.entry_ct - tip, axis)))
+    angle = float(np.degrees(np.arctan2(np.linalg.norm(_cross(axis, d)), axis @ d)))
+    depth = float((tip - trajectory.entry_ct) @ d)
+    return offset, angle, depth
+
+
+def _touch(touch: Touch | None, scene: LiveScene, t: float, tip_ref: np.ndarray):
+    """The touch after this sample, and the shift it measured when it is first confirmed
+    (the tip still for ``check_dwell_s`` within the capture radius of one check point)."""
+    if not scene.check_points_ref:
+        return None, None
+    name, distance = min(
+        ((n, float(np.linalg.norm(tip_ref - p))) for n, p in scene.check_points_ref.items()),
+        key=lambda item: item[1],
+    )
+    if distance > TOL.check_capture_mm:
+        return None, None
+    if touch is None or touch.point != name:
+        touch = Touch(name, t)
+    window = tuple(s for s in (*touch.samples, (t, tip_ref)) if s[0] >= t - TOL.check_dwell_s)
+    touch = replace(touch, samples=window)
+    if touch.reported or t - touch.start_s < TOL.check_dwell_s:
+        return touch, None
+    points = np.array([p for _, p in window])
+    centre = points.mean(axis=0)
+    if np.max(np.linalg.norm(points - centre, axis=1)) > TOL.check_still_mm:
+        return replace(touch, start_s=t, samples=((t, tip_ref),)), None  # moving: start again
+    shift = float(np.linalg.norm(centre - scene.check_points_ref[name]))
+    return replace(touch, reported=True), shift
+
+
+def _settled(tube: tuple[tuple[float, np.ndarray], ...], t: float) -> bool:
+    """Whether the tube tip stayed put over the last ``settle_s``: the mean of the window's
+    later half within ``settle_mm`` of its earlier half's (means: the tracker's jitter on a tip
+    far from its array is a few tenths of a mm per frame; a moving robot moves the mean)."""
+    if not tube or t - tube[0][0] < TOL.settle_s:
+        return False
+    window = [(s, p) for s, p in tube if s >= t - TOL.settle_s]
+    middle = t - TOL.settle_s / 2
+    early = [p for s, p in window if s < middle]
+    late = [p for s, p in window if s >= middle]
+    if not early or not late:
+        return False
+    return bool(np.linalg.norm(np.mean(late, axis=0) - np.mean(early, axis=0)) <= TOL.settle_mm)
+
+
+def step(watch: Watch, scene: LiveScene, event: Frame | Tick | Connection | Reregistration) -> Step:
+    """The session after one event (see the module docstring)."""
+    t = float(event.time_s)
+    events: list[dict] = []
+    if isinstance(event, Connection):
+        watch = replace(watch, connected=event.connected)
+        events.append({"event": "connection", "connected": event.connected, "time_s": _round(t)})
+    elif isinstance(event, Reregistration):
+        if watch.moved is not None:
+            events.append({"event": "latch cleared", "reason": "re-registration"})
+        watch = replace(watch, moved=None, touch=None)
+    elif isinstance(event, Frame):
+        poses, seen, not_seen = dict(watch.poses), dict(watch.seen_s), set(watch.not_seen)
+        for tool, T in event.readings.items():
+            if T is None:
+                not_seen.add(tool)
+            else:
+                poses[tool], seen[tool] = np.asarray(T, float), t
+                not_seen.discard(tool)
+        watch = replace(
+            watch,
+            connected=True,
+            frames=watch.frames + 1,
+            last_data_s=t,
+            poses=poses,
+            seen_s=seen,
+            not_seen=frozenset(not_seen),
+        )
+    tools = _tool_states(watch, t)
+    fresh = {tool for tool, s in tools.items() if s["state"] == "OK"}
+    traj = scene.trajectory
+    numbers: dict[str, float | None] = dict.fromkeys(
+        ("entry_offset_mm", "angle_deg", "depth_mm", "pointer_to_entry_mm")
+    )
+    distances: dict[str, float] = {}
+    outputs: dict[str, np.ndarray | None] = dict.fromkeys(
+        ("StylusTipToReference", "GuideToReference")
+    )
+    if "Reference" in fresh:
+        T_ref_tracker = invert_transform(watch.poses["Reference"])
+        T_ct_ref = invert_transform(scene.T_ref_ct)
+        if "Stylus" in fresh and scene.tip_stylus is not None:
+            tip = make_transform(np.eye(3), scene.tip_stylus)
+            T_ref_tip = T_ref_tracker @ watch.poses["Stylus"] @ tip
+            outputs["StylusTipToReference"] = T_ref_tip
+            tip_ct = (T_ct_ref @ T_ref_tip)[:3, 3]
+            distances = {
+                tr.name: _round(np.linalg.norm(tip_ct - tr.entry_ct)) for tr in scene.trajectories
+            }
+            numbers["pointer_to_entry_mm"] = distances[traj.name]
+            if isinstance(event, Frame) and "Stylus" in event.readings:
+                touch, shift = _touch(watch.touch, scene, t, T_ref_tip[:3, 3])
+                watch = replace(watch, touch=touch)
+                if shift is not None:
+                    check = {"point": touch.point, "shift_mm": _round(shift)}
+                    events.append({"event": "reference check", **check})
+                    if shift > TOL.max_reference_shift_mm and watch.moved is None:
+                        watch = replace(watch, moved={**check, "time_s": _round(t)})
+        if "RobotMarker" in fresh and scene.T_robot_marker_guide is not None:
+            T_ref_guide = T_ref_tracker @ watch.poses["RobotMarker"] @ scene.T_robot_marker_guide
+            outputs["GuideToReference"] = T_ref_guide
+            offset, angle, depth = guide_deviation(T_ct_ref @ T_ref_guide, traj)
+            numbers |= {"entry_offset_mm": offset, "angle_deg": angle, "depth_mm": depth}
+            if isinstance(event, Frame) and "RobotMarker" in event.readings:
+                tip = (T_ct_ref @ T_ref_guide)[:3, 3]
+                window = tuple(s for s in watch.tube if s[0] >= t - 2 * TOL.settle_s)
+                watch = replace(watch, tube=(*window, (t, tip)))
+    state, reason = _state(watch, t, tools, numbers)
+    due = state == "OFF_PLAN" and _settled(watch.tube, t) and _not_corrected_here(watch, t)
+    for tool, s in tools.items():
+        if watch.tools.get(tool, "MISSING") != s["state"]:
+            was = watch.tools.get(tool, "MISSING")
+            events.append({"event": "tool", "tool": tool, "from": was, "to": s["state"]})
+    if state != watch.state:
+        events.append({"event": "state", "from": watch.state, "to": state, "reason": reason})
+    watch = replace(watch, state=state, tools={k: v["state"] for k, v in tools.items()})
+    for e in events:
+        e.setdefault("time_s", _round(t))
+        e.setdefault("frame", watch.frames)
+    status = {
+        "format": NAVIGATION_STATUS,
+        "time_s": _round(t),
+        "frame": watch.frames,
+        "state": state,
+        "trajectory": traj.name,
+        **{k: _round(v) for k, v in numbers.items()},
+        "pointer_to_entries_mm": distances or None,
+        "tools": tools,
+        "reason": reason,
+        "reference_moved": dict(watch.moved) if watch.moved is not None else None,
+    }
+    return Step(watch, status, events, outputs, due)
+
+
+def _state(watch: Watch, t: float, tools: dict, numbers: dict) -> tuple[str, str]:
+    if not watch.connected or watch.last_data_s is None:
+        return "NO_TRACKER", "no tracker connection"
+    if t - watch.last_data_s > TOL.live_no_data_s:
+        return "NO_TRACKER", f"no message for {t - watch.last_data_s:.1f} s"
+    if watch.moved is not None:
+        m = watch.moved
+        return "REFERENCE_MOVED", (
+            f"check point {m['point']} {m['shift_mm']:.2f} mm from registration (limit "
+            f"{TOL.max_reference_shift_mm:g} mm): re-register"
+        )
+    if tools["Reference"]["state"] == "MISSING":
+        return "NO_REFERENCE", "the reference array is not seen"
+    stale = [tool for tool, s in tools.items() if s["state"] == "STALE"]
+    if stale:
+        return "STALE", f"not updated for {TOL.live_stale_s:g} s: {', '.join(stale)}"
+    offset, angle = numbers["entry_offset_mm"], numbers["angle_deg"]
+    if offset is not None and (offset > TOL.off_plan_mm or angle > TOL.off_plan_deg):
+        return "OFF_PLAN", f"guide {offset:.2f} mm / {angle:.2f} deg off the plan"
+    return "OK", ""
+
+
+def _not_corrected_here(watch: Watch, t: float) -> bool:
+    """No correction yet for where the tube is now: none made, the tube moved since, or the
+    last one is old (the robot did not move)."""
+    if watch.corrected_s is None:
+        return True
+    if t - watch.corrected_s > TOL.correction_retry_s:
+        return True
+    recent = [p for s, p in watch.tube if s >= t - TOL.settle_s / 2]
+    return bool(np.linalg.norm(np.mean(recent, axis=0) - watch.corrected_tip) > TOL.settle_mm)
+
+
+def corrected(watch: Watch, t: float) -> Watch:
+    """The state after a correction was computed at ``t`` (for where the tube is now: the
+    mean tip over the last half settle time)."""
+    recent = [p for s, p in watch.tube if s >= t - TOL.settle_s / 2]
+    tip = np.mean(recent, axis=0) if recent else None
+    return replace(watch, corrected_s=t, corrected_tip=tip)
+
+
+def slicer_transforms(scene: LiveScene) -> dict[str, np.ndarray]:
+    """What 3D Slicer needs once: ``ReferenceToRAS`` = F @ T_ct_ref (ref into Slicer's RAS)."""
+    return {"ReferenceToRAS": F_RAS_LPS @ invert_transform(scene.T_ref_ct)}
+
+
+def plan_points_ras(scene: LiveScene) -> dict[str, np.ndarray]:
+    """The plan's entry and target points in Slicer's RAS world (mm), named."""
+    out = {}
+    for t in scene.trajectories:
+        out[f"{t.name} entry"] = F_RAS_LPS[:3, :3] @ t.entry_ct
+        out[f"{t.name} target"] = F_RAS_LPS[:3, :3] @ t.target_ct
+    return out

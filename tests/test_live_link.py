@@ -1,0 +1,527 @@
+"""Issue 20: OpenIGTLink in and out, PLUS recordings, and ``spine-nav navigate`` /
+``tracker-sim`` on real sockets against real pyigtl peers."""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import struct
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from live_helpers import SimulatedTracker, navigate_args, run_navigate, world_folder
+
+from navigation.formats.igtl import (
+    HEADER,
+    Deframer,
+    parse_header,
+    point_message,
+    string_message,
+    transform_message,
+)
+from navigation.formats.plus import read_sequence, write_sequence
+from robot.transforms import pose_to_matrix
+
+DATA = Path(__file__).resolve().parent / "data" / "plus"
+PLUS_FILE = DATA / "ReferenceToRASCalibration.igs.mha"
+T = pose_to_matrix(np.array([10.0, -20.0, 1400.0, 0.3, -0.2, 0.1]))
+
+
+@pytest.fixture(scope="module")
+def world(phantom_dir, tmp_path_factory):
+    return world_folder(phantom_dir[0], tmp_path_factory.mktemp("live-world"))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ---- the wire format --------------------------------------------------------------------------
+
+
+def test_our_messages_and_pyigtls_read_each_other():
+    import pyigtl
+
+    ours = transform_message("ReferenceToTracker", T, 1234.5)
+    fields = pyigtl.MessageBase.parse_header(ours[:58])
+    theirs = pyigtl.MessageBase.create_message(fields["message_type"])
+    theirs.unpack(fields, ours[58:])
+    np.testing.assert_allclose(theirs.matrix, T, atol=1e-3)  # float32 on the wire
+    assert theirs.device_name == "ReferenceToTracker"
+    v3 = pyigtl.TransformMessage(T, timestamp=5.0, device_name="StylusToTracker")
+    v3.header_version = 2
+    v3.metadata = {"TransformStatus": "MISSING"}
+    text = pyigtl.StringMessage("hello", device_name="Note").pack()
+    got = Deframer().feed(v3.pack() + text + point_message("Plan", {"e": np.ones(3)}, 1.0))
+    assert [m.message_type for m in got] == ["TRANSFORM", "STRING", "POINT"]
+    assert got[0].status == "MISSING" and got[1].text == "hello"
+    np.testing.assert_allclose(got[2].points["e"], np.ones(3))
+    with pytest.raises(Exception, match="20 ASCII bytes"):
+        transform_message("AVeryLongDeviceNameOver20", T, 1.0)
+
+
+def _with_header(kind: str, name: str, body: bytes, crc: int | None = None, size=None) -> bytes:
+    from pyigtl.messages import CRC64
+
+    header = HEADER.pack(
+        1,
+        kind.encode(),
+        name.encode(),
+        1,
+        0,
+        len(body) if size is None else size,
+        CRC64(body) if crc is None else crc,
+    )
+    return header + body
+
+
+def test_malformed_messages_are_dropped_counted_and_the_stream_goes_on():
+    good = transform_message("ReferenceToTracker", T, 1.0)
+    nan = np.array(T)
+    nan[0, 0] = np.nan
+    skew = np.array(T)
+    skew[:3, :3] *= 1.5
+    matrix_body = good[58:]
+    cases = {
+        "garbage": b"\x00\x13not a message at all\xff" * 4,
+        "bad crc": _with_header("TRANSFORM", "ReferenceToTracker", matrix_body, crc=12345),
+        "unknown type": _with_header("FOO", "Thing", b"\x00" * 16),
+        "image": _with_header("IMAGE", "Video", b"\x00" * 100),
+        "nan": _nan_message(nan),
+        "not rigid": _nan_message(skew),
+        "short body": _with_header("TRANSFORM", "ReferenceToTracker", matrix_body[:40]),
+        "1 GB body": HEADER.pack(1, b"TRANSFORM", b"ReferenceToTracker", 1, 0, 2**30, 0),
+    }  # fmt: skip
+    stream = b"".join(good + bad for bad in cases.values()) + good
+    d = Deframer()
+    messages = d.feed(stream)
+    assert len(messages) == len(cases) + 1  # every good message, nothing else
+    assert all(m.device_name == "ReferenceToTracker" for m in messages)
+    assert d.dropped["crc"] >= 1 and d.dropped["type"] == 2 and d.dropped["content"] == 3
+    assert d.dropped["garbage_bytes"] > 0 and len(d.buffer) == 0
+    # Byte by byte, the same messages (bodies split across reads).
+    d2 = Deframer()
+    one = [m for k in range(len(stream)) for m in d2.feed(stream[k : k + 1])]
+    assert len(one) == len(messages) and d2.dropped == d.dropped
+    assert parse_header(cases["1 GB body"]) is None  # never believed, never allocated
+
+
+def _nan_message(matrix: np.ndarray) -> bytes:
+    R, t = matrix[:3, :3], matrix[:3, 3]
+    values = [*R[:, 0], *R[:, 1], *R[:, 2], *t]
+    return _with_header("TRANSFORM", "ReferenceToTracker", struct.pack(">12f", *values))
+
+
+# ---- PLUS sequence files ---------------------------------------------------------------------
+
+
+def test_a_file_plus_wrote_reads_and_round_trips_exactly(tmp_path):
+    frames = read_sequence(PLUS_FILE)
+    assert len(frames) == 93
+    assert set(frames[0].transforms) == {"ReferenceToTracker", "StylusToTracker"}
+    assert frames[0].timestamp_s == pytest.approx(196.7208142857271)
+    assert frames[-1].timestamp_s == pytest.approx(202.8664000000073)
+    T_ref, status = frames[0].transforms["ReferenceToTracker"]
+    assert status == "OK" and T_ref[0, 3] == 60.6 and T_ref[2, 3] == -296.49
+    out = write_sequence(tmp_path / "copy.igs.mha", frames, {"SpineNav_SessionEnd_s": "3.5"})
+    back = read_sequence(out)
+    for a, b in zip(frames, back, strict=True):
+        assert a.timestamp_s == b.timestamp_s
+        for k in a.transforms:
+            assert np.array_equal(a.transforms[k][0], b.transforms[k][0])
+
+
+def test_broken_plus_files_are_refused(tmp_path):
+    from common.errors import InputError
+
+    text = PLUS_FILE.read_text()
+    cases = {
+        "no end": text.replace("ElementDataFile = LOCAL", ""),
+        "backwards": text.replace(
+            "Seq_Frame0001_Timestamp = 196.7953571428686", "Seq_Frame0001_Timestamp = 1.0"
+        ),
+        "bad number": text.replace("60.6", "sixty", 1),
+        "not metaio": "hello\n" + text,
+        "no frames": "ObjectType = Image\nElementDataFile = LOCAL\n",
+    }
+    for name, content in cases.items():
+        path = tmp_path / f"{name.replace(' ', '_')}.igs.mha"
+        path.write_text(content)
+        with pytest.raises(InputError):
+            read_sequence(path)
+
+
+# ---- the links ---------------------------------------------------------------------------------
+
+
+def test_viewers_come_and_go_and_one_that_stops_reading_is_dropped():
+    import pyigtl
+
+    from workflow.igtl_link import BroadcastServer
+
+    server = BroadcastServer("127.0.0.1", 0, max_unsent=256 * 1024)
+    try:
+        viewers = [pyigtl.OpenIGTLinkClient("127.0.0.1", server.port) for _ in range(3)]
+        deadline = time.monotonic() + 5
+        while len(server.peers) < 3 and time.monotonic() < deadline:
+            server.accept()
+            time.sleep(0.01)
+        assert len(server.peers) == 3
+        server.send(string_message("NavigationStatus", '{"state": "OK"}', 1.0))
+        got = [v.wait_for_message("NavigationStatus", timeout=5) for v in viewers]
+        assert all(m is not None and json.loads(m.string)["state"] == "OK" for m in got)
+        viewers[0].stop()  # one leaves
+        deadline = time.monotonic() + 5
+        while len(server.peers) > 2 and time.monotonic() < deadline:
+            server.discard_incoming()
+            time.sleep(0.01)
+        assert len(server.peers) == 2 and server.counts["peers gone"] == 1
+        stuck = socket.create_connection(("127.0.0.1", server.port))  # connects, never reads
+        stuck.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        server.accept()
+        blob = string_message("NavigationStatus", json.dumps({"pad": "x" * 60000}), 2.0)
+        for _ in range(200):
+            server.send(blob)
+            for v in viewers[1:]:
+                v.get_latest_messages()
+            if server.counts["peers dropped (not reading)"]:
+                break
+            time.sleep(0.005)
+        assert server.counts["peers dropped (not reading)"] == 1
+        for v in viewers[1:]:
+            v.stop()
+        stuck.close()
+    finally:
+        server.close()
+
+
+def test_the_tracker_client_backs_off_and_reconnects():
+    from workflow.igtl_link import BACKOFF_S, TrackerClient
+
+    port = free_port()
+    client = TrackerClient("127.0.0.1", port)
+    now = time.monotonic()
+    assert not client.try_connect(now)  # nothing listens: refused, retried later
+    waits = []
+    for _ in range(6):
+        waits.append(client.next_attempt - now)
+        now = client.next_attempt
+        assert not client.try_connect(now)
+    assert waits[0] == pytest.approx(BACKOFF_S[0], abs=0.05)
+    assert waits[-1] == pytest.approx(BACKOFF_S[1], abs=0.05)  # doubling, capped
+    listener = socket.socket()
+    listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    listener.bind(("127.0.0.1", port))
+    listener.listen(1)
+    assert client.try_connect(client.next_attempt)
+    conn, _ = listener.accept()
+    conn.sendall(transform_message("ReferenceToTracker", T, 3.0))
+    deadline = time.monotonic() + 5
+    got = []
+    while not got and time.monotonic() < deadline:
+        got, up = client.read()
+    assert got and got[0].device_name == "ReferenceToTracker" and up
+    conn.close()
+    deadline = time.monotonic() + 5
+    while client.connected and time.monotonic() < deadline:
+        client.read()
+    assert not client.connected and client.counts["disconnections"] == 1
+    listener.close()
+
+
+# ---- live sessions on real sockets ------------------------------------------------------------
+
+
+def test_a_live_session_against_pyigtls_server_and_client(world, tmp_path):
+    """The tracker is pyigtl's own server; a viewer is pyigtl's own client."""
+    import pyigtl
+
+    from phantoms.tracker_stream import TrackerStream, World
+
+    port, view = free_port(), free_port()
+    previous = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    server = pyigtl.OpenIGTLinkServer(port=port)
+    for s, handler in previous.items():  # pyigtl's server installs its own handlers
+        signal.signal(s, handler)
+    stream = TrackerStream(World.from_folder(world), seed=3)
+    stop = threading.Event()
+
+    def feed() -> None:
+        t0 = time.monotonic()
+        while not stop.is_set():
+            t = time.monotonic() - t0
+            stamp = time.time()
+            for tool, pose in stream.frame(6.0 + t).items():  # the tube settled on the plan
+                server.send_message(
+                    pyigtl.TransformMessage(pose, timestamp=stamp, device_name=f"{tool}ToTracker"),
+                    wait=False,
+                )
+            time.sleep(1 / 30)
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    out = tmp_path / "log"
+    args = navigate_args(
+        world,
+        "--tracker", f"127.0.0.1:{port}",
+        "--serve", f"127.0.0.1:{view}",
+        "--seconds", "4",
+        "--out", str(out),
+    )  # fmt: skip
+    result: dict = {}
+    nav = threading.Thread(target=lambda: result.update(p=run_navigate(args)), daemon=True)
+    nav.start()
+    time.sleep(1.5)
+    viewer = pyigtl.OpenIGTLinkClient("127.0.0.1", view)
+    status = viewer.wait_for_message("NavigationStatus", timeout=5)
+    ras = viewer.wait_for_message("ReferenceToRAS", timeout=5)
+    guide = viewer.wait_for_message("GuideToReference", timeout=5)
+    viewer.stop()
+    nav.join(30)
+    stop.set()
+    server.stop()
+    p = result["p"]
+    assert p.returncode == 0, p.stderr
+    data = json.loads(status.string)
+    assert data["format"] == "navigation-status/1" and data["state"] in ("OK", "OFF_PLAN")
+    assert data["tools"]["Reference"]["state"] == "OK"
+    reg = json.loads((world / "registration.json").read_text())
+    F = np.diag([-1.0, -1.0, 1.0, 1.0])
+    np.testing.assert_allclose(ras.matrix, F @ np.linalg.inv(reg["T_moving_fixed"]), atol=1e-3)
+    assert guide is not None
+    statuses = [json.loads(line) for line in (out / "status.jsonl").read_text().splitlines()]
+    assert statuses and all(s["format"] == "navigation-status/1" for s in statuses)
+    ok = [s for s in statuses if s["state"] == "OK"]
+    assert ok and max(s["entry_offset_mm"] for s in ok) < 1.0  # the tube on the plan
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] > 30 and summary["viewers"]["peers connected"] >= 1
+
+
+class RawTracker:
+    """A tracker server of the test's own that sends what it is given (good or broken)."""
+
+    def __init__(self) -> None:
+        self.listener = socket.socket()
+        self.listener.bind(("127.0.0.1", 0))
+        self.listener.listen(1)
+        self.port = self.listener.getsockname()[1]
+
+    def serve(self, chunks: list[bytes], period: float) -> None:
+        conn, _ = self.listener.accept()
+        with conn:
+            for chunk in chunks:
+                conn.sendall(chunk)
+                time.sleep(period)
+        self.listener.close()
+
+
+def test_malformed_messages_never_crash_a_session(world, tmp_path):
+    from phantoms.tracker_stream import TrackerStream, World
+
+    stream = TrackerStream(World.from_folder(world), seed=5)
+    frames = []
+    for k in range(90):
+        frames.append(
+            b"".join(
+                transform_message(f"{tool}ToTracker", pose, 100.0 + k / 30)
+                for tool, pose in stream.frame(6.0 + k / 30).items()
+            )
+        )
+    bad = {
+        10: b"\xde\xad\xbe\xef" * 50,
+        20: _with_header("TRANSFORM", "ReferenceToTracker", frames[0][58:106], crc=7),
+        30: _with_header("IMAGE", "Video", b"\x01" * 500),
+        40: _nan_message(np.full((4, 4), np.nan)),
+        50: HEADER.pack(1, b"TRANSFORM", b"StylusToTracker", 1, 0, 2**30, 0),
+        60: _with_header("TRANSFORM", "ReferenceToTracker", frames[0][58:100]),
+    }
+    chunks = [bad.get(k, b"") + f for k, f in enumerate(frames)]
+    tracker = RawTracker()
+    thread = threading.Thread(target=tracker.serve, args=(chunks, 1 / 30), daemon=True)
+    thread.start()
+    out = tmp_path / "log"
+    args = navigate_args(
+        world,
+        "--tracker", f"127.0.0.1:{tracker.port}",
+        "--serve", "127.0.0.1:0",
+        "--seconds", "4.5",
+        "--out", str(out),
+    )  # fmt: skip
+    p = run_navigate(args)
+    thread.join(10)
+    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    dropped = summary["dropped"]
+    assert dropped["crc"] >= 1 and dropped["type"] == 1 and dropped["content"] >= 2
+    assert dropped["garbage_bytes"] > 0
+    assert summary["frames"] >= 85  # every good frame arrived (one may join a broken burst)
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    states = [e["to"] for e in events if e["event"] == "state"]
+    assert states[-1] == "NO_TRACKER"  # the test's tracker closed at the end
+
+
+def test_a_tracker_that_dies_gives_no_tracker_and_is_reconnected(world, tmp_path):
+    out = tmp_path / "log"
+    port = free_port()
+    result: dict = {}
+    args = navigate_args(
+        world,
+        "--tracker", f"127.0.0.1:{port}",
+        "--serve", "127.0.0.1:0",
+        "--seconds", "6",
+        "--out", str(out),
+    )  # fmt: skip
+    nav = threading.Thread(target=lambda: result.update(p=run_navigate(args)), daemon=True)
+    nav.start()
+    time.sleep(1.0)
+    with SimulatedTracker(world, 1.5, port=port):
+        pass  # streams 1.5 s, then the server closes: the tracker is gone
+    time.sleep(1.0)
+    with SimulatedTracker(world, 1.5, port=port):
+        pass
+    nav.join(30)
+    p = result["p"]
+    assert p.returncode == 0, p.stderr
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    links = [(e["connected"], e["time_s"]) for e in events if e["event"] == "connection"]
+    assert [c for c, _ in links] == [True, False, True, False]
+    states = [e["to"] for e in events if e["event"] == "state"]
+    assert states.count("NO_TRACKER") >= 2 and states[0] != "NO_TRACKER"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["tracker"]["connections"] == 2 and summary["tracker"]["connect failures"] >= 1
+
+
+def test_record_and_replay_give_the_same_log_and_plus_files_replay(world, tmp_path):
+    out, rec = tmp_path / "live", tmp_path / "session.igs.mha"
+    with SimulatedTracker(world, 5.0, faults=("hide:Stylus:1.0:1.8",)) as sim:
+        args = navigate_args(
+            world,
+            "--robot", str(world / "calibrated_robot.json"),
+            "--tracker", f"127.0.0.1:{sim.port}",
+            "--serve", "127.0.0.1:0",
+            "--seconds", "4",
+            "--out", str(out),
+            "--record", str(rec),
+            "--command-out", str(tmp_path / "command.json"),
+        )  # fmt: skip
+        p = run_navigate(args)
+    assert p.returncode == 0, p.stderr
+    again = tmp_path / "replay"
+    replay = navigate_args(
+        world, "--robot", str(world / "calibrated_robot.json"), "--replay", str(rec), "--out",
+        str(again),
+    )  # fmt: skip
+    q = run_navigate(replay)
+    assert q.returncode == 0, q.stderr
+    for name in ("status.jsonl", "events.jsonl"):
+        assert (out / name).read_bytes() == (again / name).read_bytes(), name
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    assert any(e["event"] == "state" and e["to"] == "STALE" for e in events)
+    assert any(e["event"] == "correction" and e["result"] == "commanded" for e in events)
+    command = json.loads((tmp_path / "command.json").read_text())
+    assert command["format"] == "robot-command/1" and len(command["legs_mm"]) == 6
+    # A file PLUS itself wrote replays too.
+    plus = tmp_path / "plus"
+    r = run_navigate(navigate_args(world, "--replay", str(PLUS_FILE), "--out", str(plus)))
+    assert r.returncode == 0, r.stderr
+    statuses = [json.loads(line) for line in (plus / "status.jsonl").read_text().splitlines()]
+    assert sum(s["frame"] > 0 for s in statuses) >= 93
+    assert statuses[-1]["tools"]["Stylus"]["state"] == "OK"
+    assert statuses[-1]["tools"]["RobotMarker"]["state"] == "MISSING"
+
+
+def test_bad_starts_are_one_line_exit_2_and_write_nothing(world, tmp_path):
+    out = tmp_path / "log"
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen(1)
+    busy = taken.getsockname()[1]
+    bad_plan = tmp_path / "plan.json"
+    plan = json.loads((world / "plan.json").read_text())
+    plan["trajectories"][0]["info"]["margins"]["grade"] = "D"
+    bad_plan.write_text(json.dumps(plan))
+    bad_reg = tmp_path / "reg.json"
+    reg = json.loads((world / "registration.json").read_text())
+    reg["checks"] = [{"name": "FRE within bound", "passed": False}]
+    bad_reg.write_text(json.dumps(reg))
+    log = ["--out", str(out)]
+    cases = [
+        (["--serve", f"127.0.0.1:{busy}", *log], "in use"),
+        (["--serve", "0.0.0.0:0", *log], "--allow-remote"),
+        (["--replay", str(PLUS_FILE)], "--out"),
+        (["--replay", str(PLUS_FILE), *log, "--record", "x.igs.mha"], "--record"),
+        (["--command-out", str(tmp_path / "c.json"), *log], "--robot"),
+        (["--tracker", "host:port", *log], "HOST:PORT"),
+        (["--seconds", "nan", *log], "--seconds"),
+    ]
+    for extra, words in cases:
+        p = run_navigate([*navigate_args(world), *extra])
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1 and words in lines[0], (extra, p.stderr)
+    argv = navigate_args(world, "--serve", "127.0.0.1:0", "--seconds", "1", "--out", str(out))
+    for flag, path in (("--plan", bad_plan), ("--registration", bad_reg)):
+        args = list(argv)
+        args[args.index(flag) + 1] = str(path)
+        p = run_navigate(args)
+        assert p.returncode == 2 and "refused at start" in p.stderr, p.stderr
+    assert not out.exists()
+    taken.close()
+
+
+def test_tracker_sim_command_streams_and_refuses_bad_faults(world, tmp_path):
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, "-m", "workflow.cli", "tracker-sim", "--world", str(world)]
+    p = subprocess.run(
+        [*cmd, "--port", "0", "--seconds", "0.5", "--events-out", str(tmp_path / "f.jsonl"),
+         "--fault", "garbage:0.1"],
+        cwd=root, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert p.returncode == 0 and "streaming" in p.stdout, p.stderr
+    faults = [json.loads(line) for line in (tmp_path / "f.jsonl").read_text().splitlines()]
+    assert faults[0]["fault"] == "garbage" and faults[0]["epoch_s"] > 1e9
+    for fault in ("hide:Nobody:1:2", "bump:x:3", "kill", "hide:Stylus:5:2"):
+        p = subprocess.run([*cmd, "--fault", fault], cwd=root, capture_output=True, text=True)
+        assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, (fault, p.stderr)
+    p = subprocess.run([*cmd, "--host", "0.0.0.0"], cwd=root, capture_output=True, text=True)
+    assert p.returncode == 2 and "--allow-remote" in p.stderr
+
+
+def test_a_correction_beyond_the_limits_is_refused_never_commanded(world, tmp_path):
+    """The tube 30 deg off the trajectory: the correction would tilt the platform beyond
+    +/-20 deg. The solver refuses, the session logs it, nothing is commanded or written."""
+    import io
+
+    from navigation.guidance import goal_guide_ct
+    from navigation.live import Frame
+    from phantoms.tracker_stream import TrackerStream, World
+    from workflow.commands_live import load_scene
+    from workflow.navigate import Session
+
+    files = ("plan", "registration", "tool", "pointer", "calibrated_robot")
+    scene, robot = load_scene(*(world / f"{name}.json" for name in files))
+    w = World.from_folder(world)
+    truth = TrackerStream(w, 0).truth(0.0)
+    tilted = goal_guide_ct(scene.trajectory, 20.0) @ pose_to_matrix(
+        np.array([0.0, 0.0, 0.0, 0.0, np.deg2rad(30.0), 0.0])
+    )
+    marker = w.T_tracker_ct @ tilted @ np.linalg.inv(w.T_robot_marker_guide)
+    events = io.StringIO()
+    out = tmp_path / "command.json"
+    session = Session(scene, robot, np.zeros(6), io.StringIO(), events, command_out=out)
+    for k in range(60):
+        session.handle(Frame(k / 60, {"Reference": truth["Reference"], "RobotMarker": marker}))
+    logged = [json.loads(line) for line in events.getvalue().splitlines()]
+    corrections = [e for e in logged if e["event"] == "correction"]
+    assert corrections and all(e["result"].startswith("refused") for e in corrections)
+    assert "beyond" in corrections[0]["result"] or "limit" in corrections[0]["result"]
+    assert session.corrections == 0 and not out.exists()
+    assert (session.q_mm == 0).all()  # the legs assumed unchanged

@@ -1,0 +1,271 @@
+"""Issue 20: the live state machine (navigation.live.step) as a pure function of its inputs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from navigation.guidance import goal_guide_ct
+from navigation.live import (
+    STATES,
+    Connection,
+    Frame,
+    LiveScene,
+    Reregistration,
+    Tick,
+    Watch,
+    corrected,
+    guide_deviation,
+    step,
+)
+from navigation.screws import Screw, Trajectory
+from navigation.tolerances import TOL
+from robot.transforms import invert_transform, make_transform, pose_to_matrix
+
+T_TRACKER_CT = pose_to_matrix(np.array([10, -20, 1400, 0.2, 0.1, 2.8]))
+T_CT_REF = pose_to_matrix(np.array([0, 80, -60, 0.1, 0, 0]))
+TRAJ = Trajectory(
+    "L3 left", [20.0, 39.0, 10.0], [11.0, -5.0, 7.0], Screw(6.5, 45.0), {"margins": {}}
+)
+OTHER = Trajectory("L3 right", [-20.0, 39.0, 10.0], [-11.0, -5.0, 7.0], Screw(6.5, 45.0))
+TIP = np.array([0.0, -160.0, 0.0])
+T_RMG = pose_to_matrix(np.array([-40.0, 10.0, 120.0, 0.1, -0.2, 0.3]))
+CP_CT = np.array([0.0, 55.0, -15.0])
+SCENE = LiveScene(
+    invert_transform(T_CT_REF),
+    (TRAJ, OTHER),
+    0,
+    TIP,
+    T_RMG,
+    {"CP": (invert_transform(T_CT_REF) @ np.append(CP_CT, 1.0))[:3]},
+)
+
+
+def reference() -> np.ndarray:
+    return T_TRACKER_CT @ T_CT_REF
+
+
+def stylus_at(p_ct: np.ndarray, bump: np.ndarray | None = None) -> np.ndarray:
+    """The pointer's pose with its tip at ``p_ct`` (the reference bumped by ``bump``: the
+    bone point seen from an array that moved)."""
+    R = pose_to_matrix(np.array([0, 0, 0, 0.2, 0.1, 0.0]))[:3, :3]
+    return T_TRACKER_CT @ make_transform(R, p_ct - R @ TIP)
+
+
+def robot_marker(offset_mm: float = 0.0, angle_deg: float = 0.0) -> np.ndarray:
+    """The robot array with the tube ``offset_mm`` beside and ``angle_deg`` off the plan."""
+    T_ct_guide = goal_guide_ct(TRAJ, TOL.standoff_mm) @ pose_to_matrix(
+        np.array([offset_mm, 0, 0, 0, np.deg2rad(angle_deg), 0])
+    )
+    return T_TRACKER_CT @ T_ct_guide @ invert_transform(T_RMG)
+
+
+def run(events, watch=None, scene=SCENE):
+    watch = watch or Watch()
+    out = []
+    for e in events:
+        s = step(watch, scene, e)
+        watch = s.watch
+        out.append(s)
+    return out
+
+
+def frame(t, **tools):
+    return Frame(t, tools)
+
+
+def full(t, offset=0.3, angle=0.1, tip=None):
+    return frame(
+        t,
+        Reference=reference(),
+        Stylus=stylus_at(TRAJ.entry_ct if tip is None else tip),
+        RobotMarker=robot_marker(offset, angle),
+    )
+
+
+def test_states_from_no_tracker_to_ok_and_off_plan():
+    steps = run([Tick(0.1), Connection(0.15, True), full(0.2), full(0.25, offset=2.0, angle=0.0)])
+    assert [s.status["state"] for s in steps] == ["NO_TRACKER", "NO_TRACKER", "OK", "OFF_PLAN"]
+    assert steps[2].status["pointer_to_entry_mm"] == pytest.approx(0.0, abs=1e-6)
+    assert steps[2].status["pointer_to_entries_mm"]["L3 right"] == pytest.approx(40.0)
+    assert steps[3].status["entry_offset_mm"] == pytest.approx(2.0, abs=1e-6)
+    assert "2.00 mm" in steps[3].status["reason"]
+    angled = run([full(0.2, offset=0.0, angle=2.0)])[0].status
+    assert angled["state"] == "OFF_PLAN" and angled["angle_deg"] == pytest.approx(2.0, abs=1e-4)
+    events = [e for s in steps for e in s.events if e["event"] == "state"]
+    assert [(e["from"], e["to"], e["time_s"]) for e in events] == [
+        ("NO_TRACKER", "OK", 0.2),
+        ("OK", "OFF_PLAN", 0.25),
+    ]
+
+
+def test_deviation_against_hand_geometry():
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        T = goal_guide_ct(TRAJ, 20.0) @ pose_to_matrix(
+            np.concatenate([rng.normal(0, 3, 3), rng.normal(0, 0.05, 3)])
+        )
+        offset, angle, depth = guide_deviation(T, TRAJ)
+        tip, axis = T[:3, 3], T[:3, 2]
+        # The planned entry's distance from the tube's line, by projection.
+        foot = tip + ((TRAJ.entry_ct - tip) @ axis) * axis
+        assert offset == pytest.approx(np.linalg.norm(TRAJ.entry_ct - foot), abs=1e-9)
+        cos = axis @ TRAJ.direction
+        assert angle == pytest.approx(np.degrees(np.arccos(np.clip(cos, -1, 1))), abs=1e-9)
+        assert depth == pytest.approx((tip - TRAJ.entry_ct) @ TRAJ.direction, abs=1e-9)
+    at_goal = guide_deviation(goal_guide_ct(TRAJ, 20.0), TRAJ)
+    assert at_goal == pytest.approx((0.0, 0.0, -20.0), abs=1e-9)  # standing off the entry
+
+
+def test_a_tool_not_updated_for_half_a_second_is_stale():
+    base = [full(0.0)]
+    just = run([*base, frame(0.49, Reference=reference(), RobotMarker=robot_marker())])[-1]
+    assert just.status["tools"]["Stylus"] == {"age_s": 0.49, "state": "OK"}
+    late = run([*base, frame(0.51, Reference=reference(), RobotMarker=robot_marker())])[-1]
+    assert late.status["state"] == "STALE" and late.status["tools"]["Stylus"]["state"] == "STALE"
+    assert late.status["pointer_to_entry_mm"] is None  # a stale pointer shows nothing
+    ticked = run([*base, Tick(0.6)])[-1].status
+    assert ticked["state"] == "STALE" and ticked["tools"]["Reference"]["age_s"] == 0.6
+    gone = run([*base, Tick(TOL.live_no_data_s + 0.1)])[-1].status
+    assert gone["state"] == "NO_TRACKER" and "no message" in gone["reason"]
+
+
+def test_no_reference_and_a_tool_reported_not_seen():
+    no_ref = run([frame(0.1, Stylus=stylus_at(TRAJ.entry_ct))])[-1].status
+    assert no_ref["state"] == "NO_REFERENCE"
+    hidden = run([full(0.1), frame(0.2, Reference=None, Stylus=stylus_at(TRAJ.entry_ct))])[-1]
+    assert hidden.status["state"] == "NO_REFERENCE"
+    assert hidden.status["tools"]["Reference"]["state"] == "MISSING"
+    missing_pointer = run([full(0.1), frame(0.2, Reference=reference(), Stylus=None)])[-1]
+    assert missing_pointer.status["tools"]["Stylus"]["state"] == "MISSING"
+    assert missing_pointer.status["state"] == "OK"  # known absent is not stale data
+    assert run([full(0.1), Connection(0.2, False)])[-1].status["state"] == "NO_TRACKER"
+
+
+def _touch(t0: float, shift_ct: np.ndarray, seconds: float = 0.5, rate: float = 60.0):
+    """The pointer held on the check point's bone point, the array bumped by ``shift_ct``."""
+    bumped = make_transform(np.eye(3), shift_ct) @ T_CT_REF
+    return [
+        frame(
+            t0 + k / rate,
+            Reference=T_TRACKER_CT @ bumped,
+            Stylus=stylus_at(CP_CT),
+            RobotMarker=robot_marker(),
+        )
+        for k in range(int(seconds * rate))
+    ]
+
+
+def test_a_bumped_reference_is_found_at_the_check_point_and_latched():
+    steps = run([full(0.0), *_touch(0.1, np.array([2.0, 0.0, 0.0]))])
+    states = [s.status["state"] for s in steps]
+    first = states.index("REFERENCE_MOVED")
+    # Confirmed once the tip was held still for the dwell time, not before.
+    assert steps[first].status["time_s"] == pytest.approx(0.1 + TOL.check_dwell_s, abs=0.02)
+    moved = steps[first].status["reference_moved"]
+    assert moved["point"] == "CP" and moved["shift_mm"] == pytest.approx(2.0, abs=1e-6)
+    checks = [e for s in steps for e in s.events if e["event"] == "reference check"]
+    assert len(checks) == 1  # one touch, one measurement
+    # Latched: the pointer leaves, everything looks fine, the state stays.
+    later = run([full(2.0), Tick(2.1), full(3.0)], watch=steps[-1].watch)
+    assert {s.status["state"] for s in later} == {"REFERENCE_MOVED"}
+    cleared = run([Reregistration(3.1), full(3.2)], watch=later[-1].watch)
+    assert cleared[-1].status["state"] == "OK" and cleared[-1].status["reference_moved"] is None
+    assert any(e["event"] == "latch cleared" for e in cleared[0].events)
+
+
+def test_a_good_touch_is_measured_without_an_alarm_and_passing_by_is_no_touch():
+    steps = run([full(0.0), *_touch(0.1, np.array([0.3, 0.0, 0.0]))])
+    checks = [e for s in steps for e in s.events if e["event"] == "reference check"]
+    assert len(checks) == 1 and checks[0]["shift_mm"] == pytest.approx(0.3, abs=1e-6)
+    assert steps[-1].status["state"] == "OK"
+    # The tip sweeping through the capture radius (never still): no measurement.
+    sweep = [
+        frame(
+            0.1 + k / 60,
+            Reference=reference(),
+            Stylus=stylus_at(CP_CT + np.array([4.0 - 0.3 * k, 0.0, 0.0])),
+            RobotMarker=robot_marker(),
+        )
+        for k in range(27)
+    ]
+    assert not [e for s in run(sweep) for e in s.events if e["event"] == "reference check"]
+
+
+def test_a_correction_is_due_once_the_tube_settles_off_plan():
+    still = [full(k / 60, offset=1.5) for k in range(60)]
+    steps = run(still)
+    due = [s.status["time_s"] for s in steps if s.correction_due]
+    assert due and due[0] >= TOL.settle_s
+    after = corrected(steps[-1].watch, steps[-1].status["time_s"])
+    more = run([full(1.0 + k / 60, offset=1.5) for k in range(30)], watch=after)
+    assert not any(s.correction_due for s in more)  # the robot did not move yet
+    moved = run([full(1.6 + k / 60, offset=1.2) for k in range(45)], watch=more[-1].watch)
+    assert any(s.correction_due for s in moved)  # it moved, settled, still off
+    moving = run([full(k / 60, offset=1.5 + k / 20) for k in range(60)])
+    assert not any(s.correction_due for s in moving)
+
+
+def test_no_correction_when_a_worse_state_holds():
+    steps = run([full(0.0), *_touch(0.1, np.array([2.0, 0.0, 0.0]), seconds=1.0)])
+    assert steps[-1].status["state"] == "REFERENCE_MOVED"
+    off = run([full(2.0 + k / 60, offset=3.0) for k in range(60)], watch=steps[-1].watch)
+    assert not any(s.correction_due for s in off)
+
+
+def test_outputs_for_viewers():
+    s = run([full(0.1)])[0]
+    T_ref_tip = s.outputs["StylusTipToReference"]
+    tip_ct = (T_CT_REF @ T_ref_tip)[:3, 3]
+    np.testing.assert_allclose(tip_ct, TRAJ.entry_ct, atol=1e-9)
+    T_ref_guide = s.outputs["GuideToReference"]
+    np.testing.assert_allclose(
+        T_CT_REF @ T_ref_guide, goal_guide_ct(TRAJ, TOL.standoff_mm) @ pose_to_matrix(
+            np.array([0.3, 0, 0, 0, np.deg2rad(0.1), 0])
+        ), atol=1e-9
+    )  # fmt: skip
+    none = run([frame(0.1, Reference=reference())])[0].outputs
+    assert none == {"StylusTipToReference": None, "GuideToReference": None}
+
+
+TOOL_EVENTS = st.lists(
+    st.tuples(
+        st.floats(0.0, 0.8),
+        st.sampled_from(["frame", "tick", "up", "down", "rereg"]),
+        st.sets(st.sampled_from(["Reference", "Stylus", "RobotMarker", "Reference?"])),
+        st.floats(0.0, 6.0),
+    ),
+    max_size=40,
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(TOOL_EVENTS)
+def test_any_sequence_of_events_gives_a_known_state_and_valid_json(items):
+    t, watch = 0.0, Watch()
+    for dt, kind, tools, offset in items:
+        t += dt
+        if kind == "frame":
+            readings = {}
+            for name in tools:
+                tool = name.rstrip("?")
+                poses = {"Reference": reference(), "Stylus": stylus_at(CP_CT)}
+                poses["RobotMarker"] = robot_marker(offset)
+                readings[tool] = None if name.endswith("?") else poses[tool]
+            event = Frame(t, readings)
+        elif kind == "tick":
+            event = Tick(t)
+        elif kind == "rereg":
+            event = Reregistration(t)
+        else:
+            event = Connection(t, kind == "up")
+        s = step(watch, SCENE, event)
+        watch = s.watch
+        assert s.status["state"] in STATES
+        json.dumps(s.status, allow_nan=False)  # unknown numbers are null, never NaN
+        for e in s.events:
+            json.dumps(e, allow_nan=False)

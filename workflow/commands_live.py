@@ -1,0 +1,351 @@
+"""``spine-nav navigate`` (a live session over OpenIGTLink, or the replay of a recorded one)
+and ``spine-nav tracker-sim`` (the simulated world streamed as a tracker server)."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import InputError, SafetyCheckError, SpineNavError
+from workflow.cli.options import integer, number, only_with, parse_numbers, seed_option
+from workflow.cli.registry import add_command
+
+TRACKER_PORT, VIEWER_PORT = 18944, 18945
+
+
+class StartRefusedError(SpineNavError):
+    """An input of the session fails its checks: refused at start (exit 2)."""
+
+
+def load_scene(
+    plan: str | Path,
+    registration: str | Path,
+    tool: str | Path,
+    pointer: str | Path,
+    robot: str | Path | None = None,
+    trajectory: str | None = None,
+):
+    """The session's scene and robot from the files the other commands write (``navigate``'s
+    options), every check applied; a failed one refuses the session at its start."""
+    from navigation.formats.plan import load_plan
+    from navigation.formats.registration import read_registration_file
+    from navigation.formats.tool import read_pointer_file, read_tool_file
+    from navigation.guidance import tube_in_marker
+    from navigation.interlocks import check_plan, check_recorded, tube_roll
+    from navigation.live import LiveScene
+    from navigation.tolerances import TOL
+    from robot.formats import load_robot
+
+    trajectories = load_plan(plan)
+    names = [t.name for t in trajectories]
+    if trajectory is not None and trajectory not in names:
+        raise InputError(str(plan), "trajectory", f"one of {names}", repr(trajectory))
+    selected = names.index(trajectory) if trajectory else 0
+    T_ref_ct, check_points, checks = read_registration_file(registration)
+    T_rmg, tool_checks, roll_from_design = read_tool_file(tool)
+    tip, pointer_checks = read_pointer_file(pointer)
+    model = load_robot(robot) if robot else None
+    try:
+        check_recorded(checks + tool_checks + pointer_checks)
+        check_plan(trajectories, TOL.margin_mm)
+        if model is not None:
+            tube_roll(model.marker is not None, roll_from_design, str(tool))
+            T_rmg = tube_in_marker(model, T_rmg)
+    except SafetyCheckError as exc:
+        raise StartRefusedError(f"refused at start: {exc}") from None
+    scene = LiveScene(
+        T_ref_ct, tuple(trajectories), selected, tip, T_rmg, check_points, TOL.standoff_mm
+    )
+    return scene, model
+
+
+def _registration_watch(args: argparse.Namespace, scene):
+    """A function of session time: a new, checked registration when the file changed."""
+    from navigation.formats.registration import read_registration_file
+    from navigation.interlocks import check_recorded
+
+    path = Path(args.registration)
+    state = {"stamp": _stamp(path), "next": 0.0}
+
+    def watch(now: float):
+        if now < state["next"]:
+            return None
+        state["next"] = now + 0.5
+        stamp = _stamp(path)
+        if stamp == state["stamp"]:
+            return None
+        state["stamp"] = stamp
+        try:
+            T_ref_ct, points, checks = read_registration_file(path)
+            check_recorded(checks)
+        except SpineNavError as exc:
+            print(f"re-registration not used: {' '.join(str(exc).split())}", file=sys.stderr)
+            return None
+        new = dataclasses.replace(scene, T_ref_ct=T_ref_ct, check_points_ref=points)
+        record = {
+            "time_s": now,
+            "T_ref_ct": T_ref_ct.tolist(),
+            "check_points_ref": {k: v.tolist() for k, v in points.items()},
+        }
+        return {"scene": new, "record": record}
+
+    return watch
+
+
+def _stamp(path: Path):
+    with contextlib.suppress(OSError):
+        st = path.stat()
+        return (st.st_mtime_ns, st.st_size)
+    return None
+
+
+def cmd_navigate(args: argparse.Namespace) -> int:
+    from navigation.formats.plus import read_sequence
+    from workflow.formats import ROBOT_COMMAND
+    from workflow.igtl_link import BroadcastServer, TrackerClient, is_loopback, parse_address
+    from workflow.navigate import LiveLinks, Session, run_replay, summary
+    from workflow.outputs import (
+        PLUS_SEQUENCE,
+        check_file_output,
+        check_output_folder,
+        output_folder,
+    )
+
+    replay = args.replay is not None
+    for option, value in (
+        ("--record", args.record),
+        ("--tracker", args.tracker),
+        ("--serve", args.serve),
+        ("--allow-remote", args.allow_remote or None),
+        ("--seconds", args.seconds),
+    ):
+        only_with(value, option, "a live session (not --replay)", not replay)
+    only_with(args.command_out, "--command-out", "--robot", args.robot is not None)
+    only_with(args.legs, "--legs", "--robot", args.robot is not None)
+    only_with(args.overwrite or None, "--overwrite", "--out", args.out is not None)
+    if replay and args.out is None:
+        raise InputError("--out", "options", "the folder for the replay's log", "none")
+    inputs = {
+        "--plan": args.plan,
+        "--registration": args.registration,
+        "--tool": args.tool,
+        "--pointer": args.pointer,
+        "--robot": args.robot,
+        "--replay": args.replay,
+    }
+    if args.out is not None:
+        check_output_folder(args.out, "navigate", inputs, args.overwrite)
+    if args.record is not None:
+        check_file_output(args.record, "--record", PLUS_SEQUENCE, inputs)
+    if args.command_out is not None:
+        check_file_output(args.command_out, "--command-out", ROBOT_COMMAND, inputs)
+    scene, robot = load_scene(
+        args.plan, args.registration, args.tool, args.pointer, args.robot, args.trajectory
+    )
+    q_mm = parse_numbers(args.legs, 6, "--legs") if args.legs else np.zeros(6)
+    frames = read_sequence(args.replay) if replay else None
+    server = links = None
+    if not replay:
+        tracker_host, tracker_port = parse_address(args.tracker or "", TRACKER_PORT, "--tracker")
+        serve_host, serve_port = parse_address(
+            args.serve or f"127.0.0.1:{VIEWER_PORT}", VIEWER_PORT, "--serve", any_port=True
+        )
+        if not is_loopback(serve_host) and not args.allow_remote:
+            raise InputError(
+                "--serve", "address", "a loopback address (or --allow-remote)", serve_host
+            )
+        server = BroadcastServer(serve_host, serve_port)
+        links = LiveLinks(TrackerClient(tracker_host, tracker_port), server)
+    try:
+        with contextlib.ExitStack() as stack:
+            work = (
+                stack.enter_context(output_folder(args.out, "navigate", inputs, args.overwrite))
+                if args.out is not None
+                else None
+            )
+            session = Session(scene, robot, q_mm if robot is not None else None, server=server)
+            session.command_out = Path(args.command_out) if args.command_out else None
+            if work is not None:
+                session.status_file = stack.enter_context((work / "status.jsonl").open("w"))
+                session.events_file = stack.enter_context((work / "events.jsonl").open("w"))
+            if replay:
+                run_replay(session, frames, Path(args.replay))
+                end = frames[-1].timestamp_s
+            else:
+                end = _live(args, session, links, scene)
+            if work is not None:
+                from workflow.navigate import write_summary
+
+                write_summary(work / "summary.json", summary(session, links, end, _memory()))
+    finally:
+        if server is not None:
+            server.close()
+    _report(session, links, args)
+    return 0
+
+
+def _live(args, session, links, scene) -> float:
+    """The live loop with its recording; returns the session's end time."""
+    from navigation.formats.plus import SequenceRecorder
+    from workflow.navigate import run_live
+
+    recorder = SequenceRecorder(args.record) if args.record else None
+    session.recorder = recorder
+    host, port = links.server.host, links.server.port
+
+    def started() -> None:
+        print(
+            f"navigate: tracker {links.tracker.host}:{links.tracker.port}, viewers on "
+            f"{host}:{port} (OpenIGTLink); Ctrl-C stops",
+            flush=True,
+        )
+
+    end = 0.0
+    try:
+        end = run_live(session, links, args.seconds, _registration_watch(args, scene), started)
+    except KeyboardInterrupt:  # Ctrl-C, SIGTERM, SIGHUP: the session ends cleanly
+        end = session.watch.last_data_s or end
+    except BaseException:
+        if recorder is not None:
+            recorder.discard()
+        raise
+    if recorder is not None:
+        recorder.custom = {
+            "SpineNav_SessionStart_s": "0.0",
+            "SpineNav_SessionEnd_s": repr(end),
+            "SpineNav_Connections": " ".join(links.connections),
+            **{f"SpineNav_Reregistration_{k:03d}": r for k, r in enumerate(links.reregistrations)},
+        }
+        recorder.close()
+    return end
+
+
+def _memory() -> dict:
+    import psutil
+
+    info = psutil.Process().memory_info()
+    return {"rss": round(info.rss / 2**20, 1)}
+
+
+def _report(session, links, args) -> None:
+    states = ", ".join(f"{k} {v}" for k, v in sorted(session.states.items()))
+    print(f"{session.watch.frames} tracker frames; statuses: {states}")
+    if links is not None:
+        lat = session.latency
+        dropped = dict(links.tracker.deframer.dropped)
+        print(
+            f"latency arrival -> status sent: p50 {lat.percentile_ms(50)} ms, p99 "
+            f"{lat.percentile_ms(99)} ms; dropped {dropped or 'nothing'}"
+        )
+    if session.corrections:
+        print(f"{session.corrections} robot corrections computed")
+    written = [p for p in (args.out, args.record, args.command_out) if p]
+    if written:
+        print("wrote " + ", ".join(map(str, written)))
+
+
+def cmd_tracker_sim(args: argparse.Namespace) -> int:
+    from phantoms.tracker_stream import Fault, TrackerStream, World
+    from workflow.igtl_link import BroadcastServer, is_loopback
+    from workflow.outputs import JSON_LINES, check_file_output
+    from workflow.tracker_sim import serve_stream
+
+    if not is_loopback(args.host) and not args.allow_remote:
+        raise InputError("--host", "address", "a loopback address (or --allow-remote)", args.host)
+    if args.events_out:
+        check_file_output(args.events_out, "--events-out", JSON_LINES, {"--world": args.world})
+    faults = tuple(Fault.parse(f) for f in args.fault or ())
+    world = World.from_folder(args.world, args.trajectory)
+    stream = TrackerStream(world, args.seed, faults, args.dropout)
+    server = BroadcastServer(args.host, args.port, "--port")
+
+    def started() -> None:
+        print(
+            f"tracker-sim: streaming {Path(args.world)} at {args.rate:g} Hz on "
+            f"{server.host}:{server.port} (OpenIGTLink); Ctrl-C stops",
+            flush=True,
+        )
+
+    try:
+        counts = serve_stream(
+            stream,
+            server,
+            args.rate,
+            args.seconds,
+            faults,
+            Path(args.events_out) if args.events_out else None,
+            started,
+        )
+    except KeyboardInterrupt:
+        counts = {"frames": "until interrupted"}
+    print(f"tracker-sim: {counts['frames']} frames sent")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``navigate`` and ``tracker-sim``."""
+    nav = add_command(sub, "navigate")
+    nav.add_argument("--plan", required=True, help="screw-plan/1 JSON")
+    nav.add_argument("--registration", required=True, help="registration/1 JSON (ct -> ref)")
+    nav.add_argument("--tool", required=True, help="the guide tube's tool-calibration/1")
+    nav.add_argument("--pointer", required=True, help="the pointer's tool-calibration/1")
+    nav.add_argument("--robot", help="calibrated stewart-robot/1: corrections are computed")
+    nav.add_argument("--legs", help="with --robot: the legs now, q1..q6 mm (default 0)")
+    nav.add_argument("--trajectory", help="the trajectory the tube is guided to (default: first)")
+    nav.add_argument(
+        "--tracker", help=f"the tracker server HOST:PORT (PLUS; default 127.0.0.1:{TRACKER_PORT})"
+    )
+    nav.add_argument(
+        "--serve", help=f"serve viewers on HOST:PORT (default 127.0.0.1:{VIEWER_PORT})"
+    )
+    nav.add_argument(
+        "--allow-remote", action="store_true", help="allow --serve on a non-loopback address"
+    )
+    nav.add_argument("--out", help="folder for the session's log (status, events, summary)")
+    nav.add_argument("--overwrite", action="store_true", help="replace a previous --out log")
+    nav.add_argument("--record", help="record the tracker's frames (PLUS .igs.mha)")
+    nav.add_argument("--replay", help="run a recorded session (PLUS .igs.mha) instead")
+    nav.add_argument("--command-out", help="with --robot: the latest correction (robot-command/1)")
+    nav.add_argument(
+        "--seconds",
+        type=number(0.0, 1e7, lo_open=True, unit="s"),
+        help="stop the live session after this long (default: until Ctrl-C)",
+    )
+    nav.set_defaults(handler=cmd_navigate)
+    sim = add_command(sub, "tracker-sim")
+    sim.add_argument("--world", required=True, help="a demo output folder (spine-nav demo)")
+    sim.add_argument("--host", default="127.0.0.1", help="address to listen on (loopback)")
+    sim.add_argument("--allow-remote", action="store_true", help="allow a non-loopback --host")
+    sim.add_argument(
+        "--port",
+        type=integer(0, 65535),
+        default=TRACKER_PORT,
+        help=f"port (default {TRACKER_PORT}; 0: any free one, printed)",
+    )
+    sim.add_argument(
+        "--rate", type=number(0.0, 1000.0, lo_open=True, unit="Hz"), default=60.0,
+        help="frames per second (default 60)",
+    )  # fmt: skip
+    sim.add_argument(
+        "--seconds", type=number(0.0, 1e7, lo_open=True, unit="s"), help="stop after this long"
+    )
+    seed_option(sim, 0, "the tracker's error model and dropouts")
+    sim.add_argument(
+        "--fault",
+        action="append",
+        help="hide:TOOL:START:END, bump:MM:AT, kill:AT, garbage:AT (seconds; repeatable)",
+    )
+    sim.add_argument(
+        "--dropout",
+        type=number(0.0, 0.99, unit=""),
+        default=0.0,
+        help="probability a tool is missing from a frame (default 0)",
+    )
+    sim.add_argument("--trajectory", help="the trajectory the scripted tube goes to")
+    sim.add_argument("--events-out", help="JSON lines: each fault with its wall-clock time")
+    sim.set_defaults(handler=cmd_tracker_sim)

@@ -1,0 +1,155 @@
+"""The demo's report (``report.md``) and its printed summary."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from common.files import write_text
+from phantoms.error_sources import ErrorSources
+
+
+def _table(rows: list[dict]) -> list[str]:
+    lines = [
+        "| screw | size | entry mm | tip mm | angle deg | tracked before / after mm | "
+        "margin mm | grade |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if r["status"] != "placed":
+            lines.append(
+                f"| {r['trajectory']} | - | - | - | - | - | - | {r['status']}: {r['reason']} |"
+            )
+            continue
+        lines.append(
+            f"| {r['trajectory']} | {r['screw']} | {r['entry_error_mm']:.2f} | "
+            f"{r['tip_error_mm']:.2f} | {r['angle_error_deg']:.2f} | "
+            f"{r['tracked_entry_error_before_mm']:.2f} / "
+            f"{r['tracked_entry_error_after_mm']:.2f} | {r['margin_mm']:.2f} | "
+            f"{r['grade']} |"
+        )
+    return lines
+
+
+def write_report(out: Path, robot_info, cal, reg, rows, seconds, sections=(), live=None) -> None:
+    placed = [r for r in rows if r["status"] == "placed"]
+    lines = [
+        "# spine-nav demo",
+        "",
+        f"Run time {seconds:.1f} s.",
+        "",
+        "## Robot",
+        "",
+        f"FK(IK) round trip on {robot_info['poses']} workspace poses: max error "
+        f"{robot_info['round_trip_max_mm']:.2e} mm. A 35 deg trajectory is refused: "
+        f"{robot_info['refused_35deg']}.",
+        "",
+        "## Calibration",
+        "",
+        f"{cal['poses']} observability-optimal poses, rank {cal['rank']}/48, model "
+        f"{cal['model']}. Held-out tool-tip error RMS {cal['tip_before_mm']:.3f} -> "
+        f"{cal['tip_after_mm']:.4f} mm (noise floor {cal['noise_floor_mm']:.4f} mm), "
+        f"orientation {cal['deg_before']:.3f} -> {cal['deg_after']:.4f} deg. Details: "
+        "[calibration/report.md](calibration/report.md).",
+        "",
+        "ISO 9283 on the simulated bench (5 poses on a 20 mm cube, 30 cycles; tool point; "
+        "AP pose accuracy, RP pose repeatability, mm):",
+        "",
+        "| model | AP P1..P5 | RP P1..P5 |",
+        "|---|---|---|",
+        *[
+            f"| {name} | {' / '.join(f'{v:.4f}' for v in r['AP_mm'])} | "
+            f"{' / '.join(f'{v:.4f}' for v in r['RP_mm'])} |"
+            for name, r in cal["iso9283"].items()
+        ],
+        "",
+        "## Registration",
+        "",
+        f"FRE {reg.fre_mm:.3f} mm over {len(reg.names)} fiducials; predicted TRE at the "
+        f"screw tips up to {max(reg.targets.values()):.3f} mm.",
+        "",
+        "## Simulated error sources",
+        "",
+        "| source | value | from |",
+        "|---|---|---|",
+        *[f"| `{n}` | {v} | {src} |" for n, v, src in ErrorSources().table()],
+        "",
+        "The tools were calibrated through the simulated tracker (pointer pivot, then the "
+        "pointer slid down the tube): `tool.json`.",
+        "",
+        "## Screws (calibrated robot, one tracked correction)",
+        "",
+    ]
+    lines += _table(rows)
+    if placed:
+        lines += [
+            "",
+            f"Grade A: {sum(r['grade'] == 'A' for r in placed)}/{len(placed)}; "
+            f"mean tip error {np.mean([r['tip_error_mm'] for r in placed]):.3f} mm.",
+            "",
+        ]
+    lines += ["3D review: [review.html](review.html) (open offline in a browser).", ""]
+    if live:
+        lines += _live_lines(live)
+    if sections:
+        lines += [
+            "## Sections through each screw",
+            "",
+            "Axial and sagittal sections through the planned axis on the true cortex: the plan "
+            "(blue, the required margin dashed) and the screw as placed (green outline).",
+            "",
+        ]
+        for a, b in zip(sections[::2], sections[1::2], strict=True):
+            lines.append(f"![{a.stem}](sections/{a.name}) ![{b.stem}](sections/{b.name})")
+        lines.append("")
+    write_text(out / "report.md", "\n".join(lines) + "\n")
+
+
+def _live_lines(live: dict) -> list[str]:
+    """The report's live-session section (``live/``: status and events logs, summary)."""
+    states = ", ".join(f"{k} {v}" for k, v in sorted(live["statuses_by_state"].items()))
+    lat = live["latency_ms"]
+    return [
+        "## Live navigation (OpenIGTLink)",
+        "",
+        f"`spine-nav tracker-sim` streamed this world at 60 Hz and `spine-nav navigate` followed "
+        f"it for {live['end_s']:.1f} s: {live['frames']} tracker frames, statuses {states}; "
+        f"{live['corrections']} robot correction(s) computed within the limits; latency from a "
+        f"frame's arrival to its status sent p50 {lat['p50']} ms, p99 {lat['p99']} ms. Logs: "
+        "[live/status.jsonl](live/status.jsonl), [live/events.jsonl](live/events.jsonl).",
+        "",
+        "![the tube's deviation from the plan, live](live/trace.png)",
+        "",
+    ]
+
+
+def summary_text(robot_info, cal, reg, rows, out: Path, seconds: float) -> str:
+    placed = [r for r in rows if r["status"] == "placed"]
+    lines = [
+        f"robot: FK(IK) round trip max {robot_info['round_trip_max_mm']:.1e} mm over "
+        f"{robot_info['poses']} poses; 35 deg trajectory refused "
+        f"({robot_info['refused_35deg'][:50]}...)",
+        f"calibration: held-out tool-tip error {cal['tip_before_mm']:.3f} -> "
+        f"{cal['tip_after_mm']:.4f} mm (noise floor {cal['noise_floor_mm']:.4f}), rank "
+        f"{cal['rank']}/48",
+        f"registration: FRE {reg.fre_mm:.3f} mm, predicted TRE <= "
+        f"{max(reg.targets.values()):.3f} mm",
+        f"{'screw':<10} {'size':<14} {'entry mm':>8} {'tip mm':>7} {'angle':>6} "
+        f"{'margin':>7} grade",
+    ]
+    for r in rows:
+        if r["status"] != "placed":
+            lines.append(f"{r['trajectory']:<10} {r['status']}: {r['reason']}")
+            continue
+        lines.append(
+            f"{r['trajectory']:<10} {r['screw']:<14} {r['entry_error_mm']:>8.3f} "
+            f"{r['tip_error_mm']:>7.3f} {r['angle_error_deg']:>6.2f} {r['margin_mm']:>7.2f} "
+            f"{r['grade']}"
+        )
+    lines.append(
+        f"{len(placed)}/{len(rows)} screws placed, grade A "
+        f"{sum(r['grade'] == 'A' for r in placed)}/{len(placed)}; wrote {out}/report.md, "
+        f"screws.csv, plan.json, plan.mrk.json, review.html in {seconds:.1f} s"
+    )
+    return "\n".join(lines)

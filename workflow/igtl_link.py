@@ -1,0 +1,212 @@
+"""OpenIGTLink connections (the edge: sockets and their state): a client of a tracker server
+that reconnects, and a server that broadcasts to any number of peers.
+
+Both are non-blocking and driven by the caller's loop (``selectors``), one thread: a slow or
+dead peer never stalls the session. Messages are parsed by
+:class:`navigation.formats.igtl.Deframer` (why not ``pyigtl.comm``: see that module).
+
+- :class:`TrackerClient`: connects to PLUS Server's role (``host:port``), reconnects with a
+  backoff doubling from 0.1 to 2 s, and reports what it reads and when the link went up or down.
+- :class:`BroadcastServer`: listens (loopback unless told), accepts viewers (3D Slicer's
+  OpenIGTLinkIF) or tracker clients as they come, sends each the same bytes; a peer whose
+  unsent bytes exceed a bound (it stopped reading) is dropped, as is one that closes. What
+  peers send is read and discarded (a viewer may send its own messages).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import ipaddress
+import socket
+import time
+from collections import Counter
+
+from common.errors import InputError
+from navigation.formats.igtl import Deframer, Message
+
+BACKOFF_S = (0.1, 2.0)
+MAX_UNSENT_BYTES = 4 * 2**20  # a viewer this far behind is not reading: dropped
+RECV_BYTES = 256 * 1024
+
+
+def parse_address(
+    text: str, default_port: int, option: str, any_port: bool = False
+) -> tuple[str, int]:
+    """``host:port`` (or ``host``, or ``:port``) into a host and a port (``any_port``: port
+    0, any free one, is allowed: a server's)."""
+    host, sep, port = text.rpartition(":") if ":" in text else (text, "", "")
+    host = host.strip("[]") or "127.0.0.1"
+    try:
+        number = int(port) if sep else default_port
+    except ValueError:
+        number = -1
+    if not (0 if any_port else 1) <= number < 65536:
+        ports = "0-65535 (0: any free port)" if any_port else "1-65535"
+        raise InputError(option, "address", f"HOST:PORT with a port {ports}", repr(text))
+    return host, number
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` is this machine only (127.0.0.0/8, ::1, localhost)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class TrackerClient:
+    """A reconnecting OpenIGTLink client of a tracker server."""
+
+    def __init__(self, host: str, port: int) -> None:
+        self.host, self.port = host, port
+        self.sock: socket.socket | None = None
+        self.deframer = Deframer()
+        self.backoff = BACKOFF_S[0]
+        self.next_attempt = 0.0
+        self.counts: Counter = Counter()
+
+    @property
+    def connected(self) -> bool:
+        return self.sock is not None
+
+    def try_connect(self, now: float) -> bool:
+        """Connect if it is time to try; True when a new connection was made."""
+        if self.sock is not None or now < self.next_attempt:
+            return False
+        sock = socket.socket(socket.AF_INET6 if ":" in self.host else socket.AF_INET)
+        sock.settimeout(0.2)
+        try:
+            sock.connect((self.host, self.port))
+        except OSError:
+            sock.close()
+            self.next_attempt = now + self.backoff
+            self.backoff = min(2 * self.backoff, BACKOFF_S[1])
+            self.counts["connect failures"] += 1
+            return False
+        sock.setblocking(False)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.sock, self.backoff = sock, BACKOFF_S[0]
+        # A new stream: nothing of the old one's bytes carries over (its counts do).
+        self.deframer = Deframer(self.deframer.max_body, self.deframer.dropped)
+        self.counts["connections"] += 1
+        return True
+
+    def read(self) -> tuple[list[Message], bool]:
+        """The messages that have arrived, and whether the connection is still up."""
+        if self.sock is None:
+            return [], False
+        messages: list[Message] = []
+        while True:
+            try:
+                data = self.sock.recv(RECV_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return messages, True
+            except OSError:
+                data = b""
+            if not data:
+                self.close(reconnect_in=BACKOFF_S[0])
+                return messages, False
+            self.counts["bytes"] += len(data)
+            messages += self.deframer.feed(data)
+
+    def close(self, reconnect_in: float = BACKOFF_S[0]) -> None:
+        if self.sock is not None:
+            with contextlib.suppress(OSError):
+                self.sock.close()
+            self.sock = None
+            self.counts["disconnections"] += 1
+            self.deframer = Deframer(self.deframer.max_body, self.deframer.dropped)
+            self.next_attempt = time.monotonic() + reconnect_in
+
+
+class BroadcastServer:
+    """An OpenIGTLink server that sends the same bytes to every connected peer.
+
+    Raises
+    ------
+    InputError
+        The port is in use, or the address is not this machine's.
+    """
+
+    def __init__(
+        self, host: str, port: int, option: str = "--serve", max_unsent: int = MAX_UNSENT_BYTES
+    ) -> None:
+        self.max_unsent = max_unsent
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self.listener = socket.socket(family, socket.SOCK_STREAM)
+        self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self.listener.bind((host, port))
+        except OSError as exc:
+            self.listener.close()
+            what = "in use" if exc.errno == errno.EADDRINUSE else exc.strerror
+            raise InputError(
+                option, "address", f"a free port on {host}", f"{port}: {what}"
+            ) from None
+        self.listener.listen(16)
+        self.listener.setblocking(False)
+        self.host, self.port = host, self.listener.getsockname()[1]
+        self.peers: dict[socket.socket, bytearray] = {}
+        self.counts: Counter = Counter()
+
+    def accept(self) -> list[socket.socket]:
+        """Accept the peers waiting; returns the new ones (to greet them)."""
+        new = []
+        while True:
+            try:
+                sock, _ = self.listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return new
+            sock.setblocking(False)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self.peers[sock] = bytearray()
+            self.counts["peers connected"] += 1
+            new.append(sock)
+
+    def send(self, data: bytes, to: list[socket.socket] | None = None) -> None:
+        """Queue ``data`` for every peer (or those in ``to``) and send what can be sent now."""
+        for sock in list(to if to is not None else self.peers):
+            if sock in self.peers:
+                self.peers[sock] += data
+        self.flush()
+
+    def flush(self) -> None:
+        for sock, pending in list(self.peers.items()):
+            try:
+                while pending:
+                    sent = sock.send(pending)
+                    del pending[:sent]
+            except (BlockingIOError, InterruptedError):
+                pass
+            except OSError:
+                self._drop(sock, "peers gone")
+                continue
+            if len(pending) > self.max_unsent:
+                self._drop(sock, "peers dropped (not reading)")
+
+    def discard_incoming(self) -> None:
+        """Read and drop what peers sent; close the ones that closed."""
+        for sock in list(self.peers):
+            try:
+                while sock.recv(RECV_BYTES):
+                    pass
+                self._drop(sock, "peers gone")  # recv returned b"": the peer closed
+            except (BlockingIOError, InterruptedError):
+                continue
+            except OSError:
+                self._drop(sock, "peers gone")
+
+    def _drop(self, sock: socket.socket, why: str) -> None:
+        self.peers.pop(sock, None)
+        with contextlib.suppress(OSError):
+            sock.close()
+        self.counts[why] += 1
+
+    def close(self) -> None:
+        for sock in list(self.peers):
+            self._drop(sock, "peers closed")
+        with contextlib.suppress(OSError):
+            self.listener.close()
