@@ -525,3 +525,32 @@ def test_a_correction_beyond_the_limits_is_refused_never_commanded(world, tmp_pa
     assert "beyond" in corrections[0]["result"] or "limit" in corrections[0]["result"]
     assert session.corrections == 0 and not out.exists()
     assert (session.q_mm == 0).all()  # the legs assumed unchanged
+
+
+def test_messages_group_into_tracker_frames():
+    from collections import Counter
+
+    from navigation.formats.igtl import Message
+    from workflow.navigate import group_frames
+
+    def m(device, stamp, status="OK", kind="TRANSFORM"):
+        return Message(kind, device, stamp, matrix=T, status=status)
+
+    counts = Counter()
+    messages = [
+        m("ReferenceToTracker", 10.0),
+        m("StylusToTracker", 10.000003),  # stamped as packed: the same acquisition
+        m("RobotMarkerToTracker", 10.0, status="MISSING"),
+        m("ProbeToTracker", 10.0),
+        m("NavigationStatus", 10.0, kind="STRING"),
+        m("ReferenceToTracker", 10.0),  # the same tool again: the next frame
+        m("StylusToTracker", 10.0167),  # a later acquisition
+    ]
+    frames = group_frames(messages, 2.5, counts)
+    assert [sorted(f.readings) for f in frames] == [
+        ["Reference", "RobotMarker", "Stylus"],
+        ["Reference"],
+        ["Stylus"],
+    ]
+    assert frames[0].readings["RobotMarker"] is None and all(f.time_s == 2.5 for f in frames)
+    assert counts == Counter({"other devices": 1, "ignored STRING": 1})

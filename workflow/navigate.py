@@ -5,8 +5,9 @@ One thread, one loop. Each turn, at session time ``now`` (monotonic, microsecond
 order: the watchdog ticks due (every 0.1 s of session time without a frame), a connection made,
 the frames read (stamped ``now``), a connection lost. A replay (:func:`replay_events`) orders a
 recording's events the same way, so it gives the same statuses, byte for byte. Messages are
-grouped into frames: the TRANSFORMs of the session's tools with one header timestamp (PLUS
-stamps one acquisition's tools alike); a tool repeated starts the next frame.
+grouped into frames: the TRANSFORMs of the session's tools with one header timestamp (within
+5 ms: PLUS stamps one acquisition's tools alike, other servers as they pack them); a tool
+repeated starts the next frame.
 """
 
 from __future__ import annotations
@@ -45,6 +46,9 @@ from navigation.live import (
 from navigation.tolerances import TOL
 
 TICK_S = 0.1
+# Messages of one tracker acquisition: PLUS stamps them alike; a server that stamps each
+# message as it packs it (pyigtl's, unless told) stamps them microseconds apart.
+SAME_FRAME_S = 0.005
 DEVICE = {tool: f"{tool}ToTracker" for tool in TOOLS}
 TOOL_OF = {device: tool for tool, device in DEVICE.items()}
 LATENCY_BIN_S = 1e-5
@@ -226,7 +230,7 @@ def group_frames(
         if tool is None:
             counts["other devices"] += 1
             continue
-        if not frames or m.timestamp != stamp or tool in frames[-1]:
+        if not frames or abs(m.timestamp - stamp) > SAME_FRAME_S or tool in frames[-1]:
             frames.append({})
             stamp = m.timestamp
             if stamps is not None:
