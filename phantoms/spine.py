@@ -274,9 +274,9 @@ def _base_plate(phantom: Phantom) -> trimesh.Trimesh:
 
 
 def write_phantom(phantom: Phantom, folder: str | Path) -> list[Path]:
-    """Write every file of the phantom into ``folder`` (an existing, empty folder: the callers
-    build it as a temporary folder and put it in place when complete, so nothing is ever
-    mixed with an older phantom).
+    """Write every file of the phantom into ``folder`` (a new or empty folder, created if
+    missing: the commands build it as a temporary folder and put it in place when complete,
+    so nothing is ever mixed with an older phantom).
 
     Raises
     ------
@@ -285,6 +285,7 @@ def write_phantom(phantom: Phantom, folder: str | Path) -> list[Path]:
     """
     tmp = Path(folder)
     try:
+        tmp.mkdir(parents=True, exist_ok=True)
         files: list[Path] = []
         for r in phantom.levels:
             for kind, mesh in (("outer", r.outer), ("inner", r.inner)):
