@@ -434,7 +434,7 @@ def test_every_reader_answers_hostile_bytes_with_an_input_error(phantom_dir, tmp
     volume = tmp_path / "ct.nii.gz"
     nib.save(nib.Nifti1Image(np.zeros((8, 8, 8), np.float32), np.eye(4)), str(volume))
     samples["NIfTI volume (.nii, .nii.gz)"] = volume
-    plus = Path(__file__).resolve().parent / "data" / "plus" / "ReferenceToRASCalibration.igs.mha"
+    plus = Path(__file__).resolve().parent / "data" / "plus" / "StylusPivot.igs.mha"
     samples["PLUS tracked sequence (.igs.mha)"] = plus
     log = tmp_path / "status.jsonl"
     log.write_text(

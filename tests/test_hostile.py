@@ -68,7 +68,7 @@ def session(phantom_dir, robot, tmp_path_factory):
     from live_helpers import world_folder
 
     world = world_folder(phantom, inputs / "world")
-    plus = Path(__file__).resolve().parent / "data" / "plus" / "ReferenceToRASCalibration.igs.mha"
+    plus = Path(__file__).resolve().parent / "data" / "plus" / "StylusPivot.igs.mha"
     session = [f"--{k}" for k in ("plan", "registration", "tool", "pointer")]
     session = [x for k in session for x in (k, str(world / f"{k[2:]}.json"))]
     R = str(inputs / "robot.json")

@@ -27,7 +27,7 @@ from navigation.formats.plus import read_sequence, write_sequence
 from robot.transforms import pose_to_matrix
 
 DATA = Path(__file__).resolve().parent / "data" / "plus"
-PLUS_FILE = DATA / "ReferenceToRASCalibration.igs.mha"
+PLUS_FILE = DATA / "StylusPivot.igs.mha"
 T = pose_to_matrix(np.array([10.0, -20.0, 1400.0, 0.3, -0.2, 0.1]))
 
 
@@ -121,14 +121,17 @@ def _nan_message(matrix: np.ndarray) -> bytes:
 # ---- PLUS sequence files ---------------------------------------------------------------------
 
 
-def test_a_file_plus_wrote_reads_and_round_trips_exactly(tmp_path):
+def test_a_file_in_plus_layout_reads_and_round_trips_exactly(tmp_path):
     frames = read_sequence(PLUS_FILE)
-    assert len(frames) == 93
+    assert len(frames) == 75
     assert set(frames[0].transforms) == {"ReferenceToTracker", "StylusToTracker"}
-    assert frames[0].timestamp_s == pytest.approx(196.7208142857271)
-    assert frames[-1].timestamp_s == pytest.approx(202.8664000000073)
+    assert frames[0].timestamp_s == pytest.approx(412.3816663212673)
+    assert frames[-1].timestamp_s == pytest.approx(417.27304680960833)
     T_ref, status = frames[0].transforms["ReferenceToTracker"]
-    assert status == "OK" and T_ref[0, 3] == 60.6 and T_ref[2, 3] == -296.49
+    assert status == "OK" and T_ref[0, 3] == -42.15 and T_ref[1, 3] == 88.24
+    hidden = [k for k, f in enumerate(frames) if f.transforms["StylusToTracker"][1] != "OK"]
+    assert hidden == list(range(30, 36))
+    assert frames[30].transforms["StylusToTracker"][1] == "INVALID"
     out = write_sequence(tmp_path / "copy.igs.mha", frames, {"SpineNav_SessionEnd_s": "3.5"})
     back = read_sequence(out)
     for a, b in zip(frames, back, strict=True):
@@ -144,9 +147,9 @@ def test_broken_plus_files_are_refused(tmp_path):
     cases = {
         "no end": text.replace("ElementDataFile = LOCAL", ""),
         "backwards": text.replace(
-            "Seq_Frame0001_Timestamp = 196.7953571428686", "Seq_Frame0001_Timestamp = 1.0"
+            "Seq_Frame0001_Timestamp = 412.45151231993106", "Seq_Frame0001_Timestamp = 1.0"
         ),
-        "bad number": text.replace("60.6", "sixty", 1),
+        "bad number": text.replace("-42.15", "sixty", 1),
         "not metaio": "hello\n" + text,
         "no frames": "ObjectType = Image\nElementDataFile = LOCAL\n",
     }
@@ -426,12 +429,13 @@ def test_record_and_replay_give_the_same_log_and_plus_files_replay(world, tmp_pa
     assert any(e["event"] == "correction" and e["result"] == "commanded" for e in events)
     command = json.loads((tmp_path / "command.json").read_text())
     assert command["format"] == "robot-command/1" and len(command["legs_mm"]) == 6
-    # A file PLUS itself wrote replays too.
+    # A file in PLUS's own layout replays too; the stylus out of view there is seen as such.
     plus = tmp_path / "plus"
     r = run_navigate(navigate_args(world, "--replay", str(PLUS_FILE), "--out", str(plus)))
     assert r.returncode == 0, r.stderr
     statuses = [json.loads(line) for line in (plus / "status.jsonl").read_text().splitlines()]
-    assert sum(s["frame"] > 0 for s in statuses) >= 93
+    assert sum(s["frame"] > 0 for s in statuses) >= 75
+    assert any(s["tools"]["Stylus"]["state"] != "OK" for s in statuses)
     assert statuses[-1]["tools"]["Stylus"]["state"] == "OK"
     assert statuses[-1]["tools"]["RobotMarker"]["state"] == "MISSING"
 
