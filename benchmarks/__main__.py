@@ -14,6 +14,7 @@ from benchmarks import (
     bench_planning,
     bench_robot,
     bench_safety,
+    bench_sizing,
     bench_study,
 )
 
@@ -29,6 +30,7 @@ def main() -> None:
     bench_phantom.run()
     bench_navigation.run()
     bench_planning.run()
+    bench_sizing.run()
     bench_safety.run()
     bench_study.run()
     bench_live.run()

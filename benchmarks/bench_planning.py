@@ -27,6 +27,15 @@ from phantoms.spine import build_phantom, write_phantom
 
 ANATOMY = Path(__file__).resolve().parents[2] / "shared" / "anatomy"
 PUBLISHED_MEDIAL_DEG = {"L1": 11, "L2": 12, "L3": 14, "L4": 18, "L5": 30}
+# Zindrick et al., Spine 1987;12:160-166: transverse pedicle width (mm) at the isthmus.
+PUBLISHED_WIDTH_MM = {"L1": 8.7, "L2": 8.9, "L3": 10.3, "L4": 12.9, "L5": 18.0}
+# Why the planner's medial angle differs from the published one by more than 8 deg: the bone.
+ANGLE_REASONS = {
+    "L4": "the mean-shape L4's pedicles open less than the cadaver means: its widest corridor "
+    "runs at 6-12 deg (the exhaustive search's line too)",
+    "L5": "L5's pedicle is wide (9.5 mm screws fit, reference search): the centre of the lines "
+    "that take 8.5 mm lies at 11-25 deg, not on the published axis",
+}
 SEEDS = (1, 2, 3)
 
 
@@ -158,7 +167,115 @@ def run() -> dict[str, float]:
         ),
     ]
     print_table("Planning on real and phantom vertebrae (issue 9)", rows + summary)
+    print_table("Plans beside published morphometry (issue 21)", _published(plans))
+    res.update(run_spine())
     return res
+
+
+def _published(plans: dict) -> list[tuple[str, str, str, str]]:
+    """Per level: the width the planner measured, the screw it chose and its medial angle,
+    beside Zindrick 1987 (human) or the phantom's porcine sources (Dath 2007)."""
+    rows = []
+    for name, (_, trajectories) in plans.items():
+        if not (name.startswith("human") or name.startswith("pig s1")):
+            continue
+        level = name.split()[-1]
+        width = np.mean([t.info["isthmus_width_mm"] for t in trajectories])
+        medial = np.mean([t.info["medial_angle_deg"] for t in trajectories])
+        screws = " / ".join(t.screw.name for t in trajectories)
+        if name.startswith("human"):
+            ref_angle = PUBLISHED_MEDIAL_DEG[level]
+            published = f"Zindrick: width {PUBLISHED_WIDTH_MM[level]:.1f} mm, medial {ref_angle}"
+            why = ANGLE_REASONS.get(level, "") if abs(medial - ref_angle) > 8.0 else ""
+        else:
+            published, why = "Dath 2007 (phantom): width 7.2-8.8 mm, medial 8-12", ""
+            if not 0.0 <= medial <= 20.0:
+                why = "outside the porcine range"
+        rows.append(
+            (
+                name,
+                f"width {width:.1f} mm; {screws}; medial {medial:.0f} deg",
+                published,
+                why or "within 8 deg" if name.startswith("human") else why or "in range",
+            )
+        )
+    return rows
+
+
+def _spine_map(folder: Path) -> Path:
+    """An eight-level label map (TotalSegmentator numbering) for timing: the four shared human
+    vertebrae as L2-L5 where they lie in the mean spine, and the same four moved one spine
+    section up as T10-L1 (lumbar shapes under thoracic names: a timing case, not anatomy)."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from anatomy_helpers import write_label_map
+    from navigation.labelmap import LABEL_SCHEMES
+
+    ts = LABEL_SCHEMES["totalsegmentator"]
+    real = [load_mesh(ANATOMY / f"human_mean_{lvl}.stl") for lvl in ("L2", "L3", "L4", "L5")]
+    span = real[0].centroid[2] - real[-1].centroid[2]
+    meshes = []
+    for names, shift in (
+        (("T10", "T11", "T12", "L1"), span * 4 / 3),
+        (("L2", "L3", "L4", "L5"), 0),
+    ):
+        for mesh, level in zip(real, names, strict=True):
+            moved = mesh.copy()
+            moved.apply_translation([0.0, 0.0, shift])
+            meshes.append((moved, ts[level]))
+    path = folder / "spine_T10_L5.nii.gz"
+    write_label_map(meshes, path, voxel=0.8)
+    return path
+
+
+def run_spine() -> dict[str, float]:
+    """``plan --seg MAP --levels T10-L5``: the whole command's wall time (two processes)
+    against the same levels planned one after another in one process."""
+    import subprocess
+    import sys
+
+    from navigation.autoplan import plan_vertebra_full
+    from navigation.labelmap import LABEL_SCHEMES, read_label_map, surface_of
+
+    if not (ANATOMY / "human_mean_L2.stl").exists():
+        return {}
+    with tempfile.TemporaryDirectory() as tmp:
+        seg = _spine_map(Path(tmp))
+        exe = str(Path(sys.executable).parent / "spine-nav")
+        cmd = [exe, "plan", "--seg", str(seg), "--levels"]
+        cmd += ["T10-L5", "--label-scheme", "totalsegmentator", "--auto"]
+        walls = []
+        for k in range(2):
+            t0 = time.perf_counter()
+            r = subprocess.run([*cmd, "--out", f"{tmp}/p{k}.json"], capture_output=True, text=True)
+            walls.append(time.perf_counter() - t0)
+            assert r.returncode == 0, r.stderr
+        planned = r.stdout.strip().splitlines()[-2]
+
+        def serial() -> None:
+            data, affine = read_label_map(seg)
+            for name in ("T10", "T11", "T12", "L1", "L2", "L3", "L4", "L5"):
+                value = LABEL_SCHEMES["totalsegmentator"][name]
+                plan_vertebra_full(surface_of(data, affine, value, name, "x").mesh, name)
+
+        t0 = time.perf_counter()
+        serial()
+        peer = time.perf_counter() - t0
+    wall = float(np.median(walls))
+    print_table(
+        "A whole spine from one label map (issue 21)",
+        [
+            (
+                "plan --seg --levels T10-L5 (8 levels), the command's wall time (s)",
+                f"{wall:.1f}",
+                f"one process, level by level, no start-up: {peer:.1f} (x{peer / wall:.2f})",
+                "<= 12 s",
+            ),
+            ("  what it printed", planned, "", ""),
+        ],
+    )
+    return {"spine_s": wall, "spine_serial_s": peer}
 
 
 if __name__ == "__main__":

@@ -24,7 +24,8 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 POLL_S = 0.25
@@ -56,6 +57,21 @@ def die_with_parent(parent_pid: int) -> None:
         os._exit(1)  # the parent is gone: no one reads what this process would produce
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def parallel_map(fn: Callable[[Any], Any], jobs: list, workers: int = 2) -> list:
+    """``[fn(job) for job in jobs]`` in up to ``workers`` processes (no more than the cores or
+    the jobs), each ending with this one; in this process where one would not pay or cannot
+    be had (one job, one core, or inside a daemon process such as a Dask worker, which may not
+    start children). ``fn`` and the jobs must pickle; the results come back in order."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    n = min(os.cpu_count() or 1, len(jobs), workers)
+    if n <= 1 or mp.current_process().daemon:
+        return [fn(job) for job in jobs]
+    with cf.ProcessPoolExecutor(n, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
+        return list(pool.map(fn, jobs))
 
 
 @contextlib.contextmanager

@@ -16,13 +16,13 @@ gets the same screws. Per side:
    touches no wall past the full-entry station, along a whole screw (80 % of the way to the
    anterior cortex). The corridor is the weighted centre of the lines whose room, less a cost
    for leaving the superior endplate's angle, is within 0.5 mm of the best
-   (:func:`navigation.corridor.choose_corridor`): a continuous function of the bone, chosen
-   before and independently of the screw size, so a moved copy gets the same line.
-4. **Screw**: on that line, the largest catalogue diameter that keeps the required margin
-   (default 1.0 mm) and the longest catalogue length within 80 % of the path from the entry
-   to the anterior cortex, checked with the exact margins
-   (:func:`navigation.margins.screw_margins`) and stepped down if it fails; the fan's single
-   best line is the fall-back.
+   (:func:`navigation.corridor.choose_corridor`): a continuous function of the bone. Its chord
+   to the anterior cortex sets the lengths the screw may have.
+4. **Screw**: the largest that keeps the required margin (default 1.0 mm), diameter first,
+   then length, anywhere in the pedicle, centred among the lines that take it
+   (:func:`navigation.sizing.largest_screw`, the length rule in :mod:`navigation.sizing`),
+   checked with the exact margins (:func:`navigation.margins.screw_margins`). With none, the
+   smallest screw on the line with the most room, said so.
 
 The entry is where the axis leaves the posterior cortex. Medial angle: in the axial plane of
 the vertebra, toward the midline positive; sagittal angle: from the superior endplate, cranial
@@ -47,22 +47,23 @@ from navigation.corridor import (
     centre_isthmus,
     choose_corridor,
     direction_from_angles,
-    evaluate_lines,
     fan_angles,
+    line_paths,
     pedicle_path,
+    screw_rooms,
 )
 from navigation.formats.catalogue import load_catalogue
+from navigation.levels import region_of
 from navigation.margins import BreachContext, screw_margins
 from navigation.raycast import raycasting_scene
 from navigation.screws import Catalogue, Screw, Trajectory
+from navigation.sizing import Line, entry_ok, largest_screw, length_window
 from navigation.tolerances import TOL
 from navigation.vertebra_frame import OrientationError, VertebraFrame, find_frame
 
-PLANNER_VERSION = 5  # bump when plans change: cached plans are keyed by it
-MAX_ENTRY_ZONE_MM = 10.0  # a screw must be fully inside the bone within this depth
+PLANNER_VERSION = 6  # bump when plans change: cached plans are keyed by it
 MEDIAL_FAN_DEG = (-10.0, 50.0, 2.0)  # medial angles tried: from, to, step
 SAGITTAL_FAN_DEG = (-14.0, 14.0, 2.0)  # sagittal angles tried (from the superior endplate)
-SIZE_SLACK_MM = 0.25  # the exact check may allow a screw this much thicker than the grid
 PIVOT_MM = 1.5  # pivots around the isthmus centre, across and up-down
 CRANIAL_PEDICLE_MIN = -0.15  # isthmus height / body half-height below which z is caudal
 
@@ -122,6 +123,7 @@ class _Choice:
     path_mm: float
     isthmus: tuple[np.ndarray, float, float]
     notes: list[str]
+    sizing: dict = field(default_factory=dict)
 
 
 def _screw_for(
@@ -130,11 +132,13 @@ def _screw_for(
     sign: float,
     frame: VertebraFrame,
     side: str,
+    region: str | None,
     settings: PlanSettings,
     context_v: BreachContext,
 ) -> _Choice:
-    """The screw and its line for one pedicle (vertebra frame), checked with the exact
-    margins and stepped down (diameter, then length) until it keeps the margin."""
+    """The screw and its line for one pedicle (vertebra frame): the corridor, the length
+    window from its chord, and the largest screw that keeps the margin
+    (:func:`navigation.sizing.largest_screw`)."""
     catalogue = settings.screws()
     centre, axis = pedicle_path(sdf, frame, sign, side, context_v.body_back_y_mm)
     centre, width, height = centre_isthmus(sdf, centre, axis)
@@ -146,73 +150,83 @@ def _screw_for(
     offsets = [(0.0, 0.0), (-PIVOT_MM, 0.0), (PIVOT_MM, 0.0), (0.0, -PIVOT_MM), (0.0, PIVOT_MM)]
     pivots = np.array([centre + a * u + b * v for a, b in offsets])
     P, D = len(pivots), len(d)
-
-    def lines(p: np.ndarray, d: np.ndarray):
-        return evaluate_lines(
-            sdf,
-            p,
-            d,
-            PROBE_RADIUS_MM,
-            settings.length_fraction,
-            context_v.arch_front_y_mm,
-            catalogue.lengths_mm[0],
-        )
-
-    fan = lines(np.repeat(pivots, D, axis=0), np.tile(d, (P, 1)))
-    usable = (
-        fan.ok
-        & (fan.full_entry_mm <= MAX_ENTRY_ZONE_MM)
-        & (fan.path_mm >= catalogue.lengths_mm[0] + TIP_CLEARANCE_MM)
+    p_all, d_all = np.repeat(pivots, D, axis=0), np.tile(d, (P, 1))
+    paths = line_paths(sdf, p_all, d_all)
+    path = paths[2]
+    shortest = catalogue.lengths_mm[0]
+    length = np.maximum(
+        settings.length_fraction * path, np.minimum(shortest, path - TIP_CLEARANCE_MM)
     )
-    room = np.where(usable, fan.margin_mm + PROBE_RADIUS_MM, -np.inf).reshape(P, *M.shape)
+    rooms = screw_rooms(
+        sdf, p_all, d_all, PROBE_RADIUS_MM, float(length.max()), context_v.arch_front_y_mm, paths
+    )
+    usable = (
+        rooms.ok
+        & entry_ok(rooms.full_entry_mm, rooms.entry, context_v.arch_front_y_mm)
+        & (path >= shortest + TIP_CLEARANCE_MM)
+    )
+    room = np.where(usable, rooms.margin(length) + PROBE_RADIUS_MM, -np.inf)
     isthmus = (centre, width, height)
-
-    def exact(
-        entry: np.ndarray, direction: np.ndarray, path: float, diameter: float
-    ) -> _Choice | None:
-        """The longest catalogue screw on a line that keeps the margin (exact check)."""
-        length = catalogue.longest_length(settings.length_fraction * path)
-        lengths = [n for n in catalogue.lengths_mm if length is not None and n <= length][::-1]
-        # A short path: the shortest screw, if it stops TIP_CLEARANCE_MM short of the cortex.
-        short = [n for n in catalogue.lengths_mm if n <= path - TIP_CLEARANCE_MM][:1]
-        lengths = lengths or short
-        for n in lengths:
-            m = screw_margins(scene_v, entry, direction, n, diameter, None, context_v)
-            if m.grade == "A" and m.margin_mm >= settings.margin_mm - 1e-6:
-                return _Choice(Screw(diameter, n), entry, direction, path, isthmus, [])
-        return None
-
-    corridor = choose_corridor(room, pivots, medial, sagittal)
-    candidates = [] if corridor is None else [corridor.as_line(), corridor.best, corridor.widest]
-    first = catalogue.largest_diameter(min(width, height) - 2.0 * settings.margin_mm)
-    for pivot, m_angle, s_angle in candidates:
-        # The corridor first, then sized: the largest diameter its room allows, stepped down
-        # on the exact check.
-        line = lines(pivot[None], direction_from_angles(sign, m_angle, s_angle)[None])
-        if not line.ok[0]:
-            continue
-        fits = 2.0 * (float(line.margin_mm[0]) + PROBE_RADIUS_MM - settings.margin_mm)
-        top = min(fits + 2.0 * SIZE_SLACK_MM, first or catalogue.diameters_mm[0])
-        for diameter in [x for x in catalogue.diameters_mm if x <= top][::-1]:
-            found = exact(line.entry[0], line.direction[0], float(line.path_mm[0]), diameter)
-            if found is not None:
-                return found
-    # No screw keeps the margin: the smallest on the line with the most room, said so.
     if not np.isfinite(room).any():
         raise PlanningError(
             f"no room for the shortest catalogue screw ({catalogue.diameters_mm[0]:.1f} x "
-            f"{catalogue.lengths_mm[0]:.0f} mm): isthmus {width:.1f} x {height:.1f} mm"
+            f"{shortest:.0f} mm): isthmus {width:.1f} x {height:.1f} mm"
         )
-    k = int(np.argmax(room))
-    path = float(fan.path_mm[k])
-    n = catalogue.longest_length(settings.length_fraction * path) or catalogue.lengths_mm[0]
+    corridor = choose_corridor(room.reshape(P, *M.shape), pivots, medial, sagittal)
+    c_pivot, c_medial, c_sagittal = corridor.as_line()
+    c_dir = direction_from_angles(sign, c_medial, c_sagittal)
+    c_ok, _, c_path = line_paths(sdf, c_pivot[None], c_dir[None])
+    k_room = int(np.argmax(room))
+    chord = float(c_path[0]) if c_ok[0] else float(path[k_room])
+    window = length_window(chord, region, catalogue, settings.length_fraction)
+    if window is None:
+        raise PlanningError(
+            f"no room for the shortest catalogue screw ({shortest:.0f} mm): the pedicle's chord "
+            f"to the anterior cortex is {chord:.1f} mm"
+        )
+    # Seeds for the size search: the fan's lines with the most room for the shortest and
+    # for the longest acceptable screw.
+    seeds = []
+    for n in dict.fromkeys((window.lengths_mm[-1], window.lengths_mm[0])):
+        seed_room = np.where(usable, rooms.margin(n) + PROBE_RADIUS_MM, -np.inf)
+        k = int(np.argmax(seed_room))
+        k = k if np.isfinite(seed_room[k]) else k_room
+        line = Line(p_all[k], *(float(x) for x in angles_of(sign, d_all[k])))
+        seeds.append((line, n, float(seed_room[k]) - settings.margin_mm))
+    sized = largest_screw(
+        sdf,
+        scene_v,
+        context_v,
+        sign,
+        seeds,
+        Line(c_pivot, c_medial, c_sagittal),
+        window,
+        catalogue,
+        settings.margin_mm,
+    )
+    sizing = {
+        "pedicle_chord_mm": chord,
+        "lengths_considered_mm": list(window.lengths_mm),
+        "length_floor_mm": window.floor_mm,
+        "region": region,
+    }
+    if sized is not None:
+        sizing.update(grid_diameter_mm=sized.grid_diameter_mm, exact_checks=sized.exact_checks)
+        return _Choice(
+            sized.screw, sized.entry, sized.direction, sized.path_mm, isthmus, [], sizing
+        )
+    # No screw keeps the margin: the smallest on the line with the most room, said so.
+    n = window.lengths_mm[-1]
     diameter = catalogue.diameters_mm[0]
-    m = screw_margins(scene_v, fan.entry[k], fan.direction[k], n, diameter, None, context_v)
+    entry, direction = rooms.entry[k_room], rooms.direction[k_room]
+    m = screw_margins(scene_v, entry, direction, n, diameter, None, context_v)
     note = (
         f"no screw keeps the required {settings.margin_mm:.1f} mm margin; the best, with the "
         f"most room, is {Screw(diameter, n).name}: {m.describe()}"
     )
-    return _Choice(Screw(diameter, n), fan.entry[k], fan.direction[k], path, isthmus, [note])
+    return _Choice(
+        Screw(diameter, n), entry, direction, float(path[k_room]), isthmus, [note], sizing
+    )
 
 
 def plan_vertebra_full(
@@ -253,10 +267,11 @@ def plan_vertebra_full(
         np.eye(3), np.zeros(3), context_ct.body_back_y_mm, context_ct.arch_front_y_mm
     )
     plan = VertebraPlan(frame)
+    region = region_of(name)
     heights = []
     for side, sign in (("left", 1.0), ("right", -1.0)):
         try:
-            choice = _screw_for(scene_v, sdf, sign, frame, side, settings, context_v)
+            choice = _screw_for(scene_v, sdf, sign, frame, side, region, settings, context_v)
         except PlanningError as exc:
             if not keep_going:
                 raise PlanningError(f"{name} {side}: {exc}") from None
@@ -284,6 +299,7 @@ def plan_vertebra_full(
             "margins": margins.to_dict(),
             "margin_required_mm": settings.margin_mm,
             "vertebra_frame": frame.to_dict(),
+            "sizing": choice.sizing,
             "warnings": notes,
         }
         target = entry_ct + screw.length_mm * d_ct
@@ -307,6 +323,33 @@ def plan_vertebra_full(
             "inferior (a mirrored or upside-down mesh?)"
         )
     return plan
+
+
+def plan_safe_screws(
+    mesh: trimesh.Trimesh,
+    name: str,
+    settings: PlanSettings | None = None,
+    inner: trimesh.Trimesh | None = None,
+) -> tuple[VertebraPlan | None, list[Trajectory], dict[str, str]]:
+    """The screws a surgeon would place in one vertebra, and the pedicles refused.
+
+    A pedicle without a safe screw (none keeps the margin, or no pedicle) is refused with the
+    reason, which names the best screw found; a vertebra without a frame refuses both. Returns
+    the plan (None without a frame), the safe trajectories, and ``{"L3 left": reason}``.
+    """
+    from common.errors import SpineNavError
+
+    try:
+        plan = plan_vertebra_full(mesh, name, inner, settings, keep_going=True)
+    except SpineNavError as exc:  # no frame, or the wrong way up: the whole vertebra
+        return None, [], {f"{name} {side}": str(exc) for side in ("left", "right")}
+    safe, refused = [], dict(plan.unplannable)
+    for t in plan.trajectories:
+        if t.info["warnings"]:  # no screw keeps the margin: a surgeon would not place it
+            refused[t.name] = t.info["warnings"][0]
+        else:
+            safe.append(t)
+    return plan, safe, refused
 
 
 def plan_vertebra(
@@ -375,6 +418,7 @@ __all__ = [
     "PlanningError",
     "VertebraPlan",
     "evaluate_trajectory",
+    "plan_safe_screws",
     "plan_vertebra",
     "plan_vertebra_full",
 ]

@@ -16,10 +16,13 @@ from navigation.margins import ENTRY_SETTLE_MM
 from navigation.vertebra_frame import VertebraFrame
 
 GRID_MM = 1.0
-BAND_MM = 7.0  # exact distances within this of the surface (margins of the widest screws)
+BAND_MM = 6.0  # exact distances within this of the surface (where margins are decided)
 PROBE_RADIUS_MM = 2.0  # the fan's screw radius; a wall's margin shrinks 1:1 with the radius
 STATION_MM = 0.5
 RING = 8
+FINE_RING = 12
+FINE_ENTRY_MM = 14.0  # the entry zone (10 mm) and the settling past it (2 mm), and some
+ISTHMUS_SHIFT_MM = 2.5  # the isthmus centre stays this close to the pedicle's path
 TIP_CLEARANCE_MM = 3.0  # a screw longer than the length fraction stops this short of the cortex
 
 
@@ -110,23 +113,56 @@ class Lines:
     full_entry_mm: np.ndarray
 
 
-def evaluate_lines(
-    sdf: SdfGrid,
-    p: np.ndarray,
-    d: np.ndarray,
-    radius: float,
-    fraction: float,
-    arch_y: float,
-    min_length: float = 0.0,
-) -> Lines:
-    """Entry, path to the anterior cortex and margin of screws along lines through the
-    pivots ``p`` (N, 3) with directions ``d`` (N, 3), a screw being ``fraction`` of the path
-    long (at least ``min_length`` if the path leaves ``TIP_CLEARANCE_MM`` beyond it) and
-    ``radius`` thick. The margin is judged as the grade is: a breach past the
-    full-entry station, a wall's margin from ``ENTRY_SETTLE_MM`` past it in front of the
-    arch (``arch_y``) (vectorised over the lines, on the interpolated grid)."""
-    n = len(d)
-    rows = np.arange(n)
+@dataclass(frozen=True)
+class LineRooms:
+    """Screws of one radius along lines, station by station (vertebra frame, mm): what
+    :func:`screw_rooms` measured, from which the margin of a screw of any length up to the
+    longest measured follows without sampling again.
+
+    Attributes
+    ----------
+    ok, entry, direction, path_mm : as in :class:`Lines`.
+    t : (S,) ndarray
+        Stations along the screw from the entry, mm.
+    judged : (N, S) ndarray
+        The station's worst ring value (signed distance, positive outside) where it counts
+        for the margin or as a breach, -inf elsewhere.
+    worst : (N, S) ndarray
+        The station's worst ring value (-inf beyond the longest screw).
+    full_entry_mm : (N,) ndarray
+    """
+
+    ok: np.ndarray
+    entry: np.ndarray
+    direction: np.ndarray
+    path_mm: np.ndarray
+    t: np.ndarray
+    judged: np.ndarray
+    worst: np.ndarray
+    full_entry_mm: np.ndarray
+
+    def margin(self, length: np.ndarray | float) -> np.ndarray:
+        """The margin (N,) of screws ``length`` long (scalar or per line), mm: a wall's past
+        the full-entry station, the tip's distance to the anterior cortex along the axis
+        included; -inf where the line is not usable."""
+        length = np.broadcast_to(np.asarray(length, float), self.ok.shape)
+        within = self.t[None, :] <= length[:, None] + 1e-9
+        top = np.where(within, self.judged, -np.inf).max(axis=1)
+        fallback = -np.where(within, self.worst, -np.inf).max(axis=1)
+        m = np.where(np.isfinite(top), -top, fallback)
+        m = np.where(self.full_entry_mm <= length, m, fallback)
+        m = np.minimum(m, self.path_mm - length)  # the tip stays short of the anterior cortex
+        return np.where(self.ok, m, -np.inf)
+
+
+def line_paths(sdf: SdfGrid, p: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Where lines through the pivots ``p`` (N, 3) along ``d`` (N, 3) enter the bone behind
+    the pivot and leave it in front (vertebra frame, mm, interpolated on the grid).
+
+    Returns ``ok`` (N,) (False where the pivot is outside the bone or the line never leaves
+    it), ``entry`` (N, 3) and ``path`` (N,), the chord from the entry to the far cortex.
+    """
+    rows = np.arange(len(d))
     s = np.arange(-45.0, 75.0, STATION_MM)
     i0 = int(np.searchsorted(s, 0.0))
     vals = sdf(p[:, None, :] + s[None, :, None] * d[:, None, :])  # (N, K)
@@ -141,32 +177,71 @@ def evaluate_lines(
     with np.errstate(divide="ignore", invalid="ignore"):
         s_in = s[ib] + STATION_MM * np.nan_to_num(vb / (vb - vb1))
         s_out = s[ia - 1] + STATION_MM * np.nan_to_num(-va1 / (va - va1))
-    path = np.where(ok, s_out - s_in, 0.0)
-    entry = p + s_in[:, None] * d
-    length = np.maximum(fraction * path, np.minimum(min_length, path - TIP_CLEARANCE_MM))
-    step = 2.0 * STATION_MM  # along the screw: the grid is 1 mm, finer buys nothing
-    t = step * np.arange(int(np.ceil(max(length.max(), step) / step)) + 1)
-    valid = t[None, :] <= length[:, None] + 1e-9  # (N, S)
+    return ok, p + s_in[:, None] * d, np.where(ok, s_out - s_in, 0.0)
+
+
+def screw_rooms(
+    sdf: SdfGrid,
+    p: np.ndarray,
+    d: np.ndarray,
+    radius: float,
+    longest: float,
+    arch_y: float,
+    paths: tuple[np.ndarray, ...] | None = None,
+    fine: bool = False,
+) -> LineRooms:
+    """Screws ``radius`` thick along lines through the pivots ``p`` (N, 3) with directions
+    ``d`` (N, 3), measured station by station up to ``longest`` mm from the entry (vectorised
+    over the lines, on the interpolated grid; ``paths`` from :func:`line_paths` when already
+    known). The margin is judged as the grade is: a breach past the full-entry station, a
+    wall's margin from ``ENTRY_SETTLE_MM`` past it in front of the arch (``arch_y``)."""
+    ok, entry, path = paths if paths is not None else line_paths(sdf, p, d)
+    # Along the screw every 1 mm and 8 points around (the grid is 1 mm); ``fine``: every
+    # 0.5 mm through the entry zone, where the full-entry station decides where the margin is
+    # judged, and 12 points around.
+    step = 2.0 * STATION_MM
+    t = step * np.arange(int(np.ceil(max(longest, step) / step)) + 1)
+    if fine:
+        t = np.union1d(np.arange(0.0, FINE_ENTRY_MM, STATION_MM), t)
     u, v = axial_basis(d)
-    a = np.linspace(0.0, 2 * np.pi, RING, endpoint=False)
+    a = np.linspace(0.0, 2 * np.pi, FINE_RING if fine else RING, endpoint=False)
     ring = radius * (np.cos(a)[None, :, None] * u[:, None] + np.sin(a)[None, :, None] * v[:, None])
     pts = (
         entry[:, None, None, :] + t[None, :, None, None] * d[:, None, None, :] + ring[:, None, :, :]
     )
     side = sdf(pts)  # (N, S, RING)
-    worst = np.where(valid, side.max(axis=2), -np.inf)
-    all_in = np.all(side < 0.0, axis=2) & valid
+    worst = side.max(axis=2)
+    all_in = np.all(side < 0.0, axis=2)
     entered = all_in.any(axis=1)
     k = np.argmax(all_in, axis=1)
-    t_full = np.where(entered, t[k], length)
+    t_full = np.where(entered, t[k], np.inf)
     past = t[None, :] >= t_full[:, None]
     settled = t[None, :] >= t_full[:, None] + ENTRY_SETTLE_MM
     settled &= (entry[:, 1:2] + t[None, :] * d[:, 1:2]) <= arch_y
     judged = np.where(past & (settled | (worst > 0.0)), worst, -np.inf)
-    top = judged.max(axis=1)
-    margin = np.where(np.isfinite(top), -top, -worst.max(axis=1))
-    margin = np.where(entered, margin, -worst.max(axis=1))
-    return Lines(ok, entry, d, path, np.where(ok, margin, -np.inf), t_full)
+    return LineRooms(ok, entry, d, path, t, judged, worst, t_full)
+
+
+def evaluate_lines(
+    sdf: SdfGrid,
+    p: np.ndarray,
+    d: np.ndarray,
+    radius: float,
+    fraction: float,
+    arch_y: float,
+    min_length: float = 0.0,
+) -> Lines:
+    """Entry, path to the anterior cortex and margin of screws along lines through the
+    pivots ``p`` (N, 3) with directions ``d`` (N, 3), a screw being ``fraction`` of the path
+    long (at least ``min_length`` if the path leaves ``TIP_CLEARANCE_MM`` beyond it) and
+    ``radius`` thick (:func:`screw_rooms`)."""
+    paths = line_paths(sdf, p, d)
+    path = paths[2]
+    length = np.maximum(fraction * path, np.minimum(min_length, path - TIP_CLEARANCE_MM))
+    rooms = screw_rooms(sdf, p, d, radius, float(length.max(initial=0.0)), arch_y, paths)
+    margin = rooms.margin(length)
+    t_full = np.where(np.isfinite(rooms.full_entry_mm), rooms.full_entry_mm, length)
+    return Lines(rooms.ok, rooms.entry, d, rooms.path_mm, margin, t_full)
 
 
 def pedicle_path(
@@ -230,9 +305,19 @@ def centre_isthmus(
 ) -> tuple[np.ndarray, float, float]:
     """Centre the isthmus point in its section (across and up-down); width and height."""
     u, v = axial_basis(axis)
+    start = centre
     for _ in range(2):
         reach = [reach_along(sdf, centre, w) for w in (u, -u, v, -v)]
         centre = centre + 0.5 * (reach[0] - reach[1]) * u + 0.5 * (reach[2] - reach[3]) * v
+        # The path already runs through the middle of the bone: a long reach one way is not
+        # the pedicle's wall but bone beyond it (a transverse process at L5, a rib head), so
+        # the centre moves at most ISTHMUS_SHIFT_MM from the path across and up-down.
+        offset = centre - start
+        centre = (
+            start
+            + np.clip(offset @ u, -ISTHMUS_SHIFT_MM, ISTHMUS_SHIFT_MM) * u
+            + np.clip(offset @ v, -ISTHMUS_SHIFT_MM, ISTHMUS_SHIFT_MM) * v
+        )
     return centre, reach[0] + reach[1], reach[2] + reach[3]
 
 

@@ -90,6 +90,23 @@ def resolve_label(text: str, scheme: str, source: str = "--label") -> tuple[int,
     return value, names.get(value, f"label {value}")
 
 
+def read_label_map(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """A NIfTI label map's integer labels and its affine (voxel -> RAS mm).
+
+    Raises
+    ------
+    InputError
+        Unreadable file, not 3D, no affine, or values that are not integers.
+    """
+    data, affine = read_nifti(path)
+    if not np.issubdtype(data.dtype, np.integer):
+        rounded = np.rint(data)
+        if not np.allclose(data, rounded):
+            raise InputError(str(path), "voxels", "integer labels", f"{data.dtype} values")
+        data = rounded.astype(np.int64)
+    return np.asarray(data), affine
+
+
 def label_surface(path: str | Path, label: str, scheme: str = "verse") -> LabelSurface:
     """The surface of one label of a NIfTI label map, in LPS mm.
 
@@ -98,21 +115,30 @@ def label_surface(path: str | Path, label: str, scheme: str = "verse") -> LabelS
     InputError
         Unreadable file, not 3D, no affine, a label not in the map or empty.
     """
+    data, affine = read_label_map(path)
+    value, name = resolve_label(label, scheme)
+    return surface_of(data, affine, value, name, str(path))
+
+
+def surface_of(
+    data: np.ndarray, affine: np.ndarray, value: int, name: str, source: str
+) -> LabelSurface:
+    """The surface of label ``value`` of a label map (``data``, ``affine`` voxel -> RAS), in
+    LPS mm: its largest connected component, smoothed by half a voxel, marching cubes.
+
+    Raises
+    ------
+    InputError
+        The label is not in the map, or too small for a vertebra.
+    """
     from skimage.measure import marching_cubes
 
-    data, affine = read_nifti(path)
-    value, name = resolve_label(label, scheme)
-    if not np.issubdtype(data.dtype, np.integer):
-        rounded = np.rint(data)
-        if not np.allclose(data, rounded):
-            raise InputError(str(path), "voxels", "integer labels", f"{data.dtype} values")
-        data = rounded.astype(np.int64)
     mask = data == value
     if not mask.any():
         present = [int(v) for v in np.unique(data) if v != 0]
         shown = ", ".join(str(v) for v in present[:12]) + (" ..." if len(present) > 12 else "")
         raise InputError(
-            str(path),
+            source,
             "label",
             f"a label present in the map (present: {shown or 'none'})",
             f"{value} ({name}) has no voxels",
@@ -124,7 +150,7 @@ def label_surface(path: str | Path, label: str, scheme: str = "verse") -> LabelS
         mask = labels == int(np.argmax(sizes))
     voxels = int(mask.sum())
     if voxels < 50:
-        raise InputError(str(path), "label", "a vertebra of at least 50 voxels", f"{voxels}")
+        raise InputError(source, "label", "a vertebra of at least 50 voxels", f"{voxels}")
     # Crop, pad (a closed surface) and smooth by half a voxel before marching cubes.
     idx = np.argwhere(mask)
     lo, hi = idx.min(axis=0) - 3, idx.max(axis=0) + 4
@@ -145,7 +171,7 @@ def label_surface(path: str | Path, label: str, scheme: str = "verse") -> LabelS
     mesh = trimesh.Trimesh(points_lps, faces, process=True)
     if mesh.volume < 0:  # an affine with a negative determinant turns the faces inside out
         mesh.invert()
-    check_mesh(mesh, f"{path} label {value}")
+    check_mesh(mesh, f"{source} label {value}")
     voxel_mm = np.linalg.norm(affine[:3, :3], axis=0)
     return LabelSurface(mesh, value, name, voxel_mm, voxels)
 

@@ -111,3 +111,47 @@ def write_section_figures(
         plt.close(fig)
         written.append(path)
     return written
+
+
+def write_spine_overview(
+    meshes: dict[str, trimesh.Trimesh], trajectories: list[Trajectory], path: str | Path
+) -> Path:
+    """One picture of a whole plan: every vertebra and every screw, projected coronally
+    (radiological: as seen from the front, the patient's left on the image's right) and
+    sagittally (anterior on the left), in ct (LPS) mm; each level named on its body."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(8.0, 8.5), dpi=110, sharey=True)
+    views = (
+        ("coronal (patient's left on the right)", 0, "right <-  x (mm)  -> patient's left"),
+        ("sagittal (anterior on the left)", 1, "anterior <-  y (mm)  -> posterior"),
+    )
+    for ax, (title, k, label) in zip(axes, views, strict=True):
+        for name, mesh in meshes.items():
+            v = np.asarray(mesh.vertices)[:: max(1, len(mesh.vertices) // 3000)]
+            ax.scatter(v[:, k], v[:, 2], s=0.3, color="0.6")
+            c = np.asarray(mesh.vertices).mean(axis=0)
+            ax.text(float(c[k]), float(c[2]), name, fontsize=8, ha="center", va="center")
+        for t in trajectories:
+            ends = np.array([t.entry_ct, t.tip_ct])
+            ax.plot(
+                ends[:, k],
+                ends[:, 2],
+                lw=max(1.0, t.screw.diameter_mm * 0.6),
+                color="tab:blue",
+                solid_capstyle="butt",
+            )
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel(label)
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("inferior <-  z (mm)  -> superior")
+    fig.suptitle(f"{len(trajectories)} screws on {len(meshes)} levels", fontsize=11)
+    fig.tight_layout()
+    path = Path(path)
+    atomic_write(path, lambda f: fig.savefig(f, format="png"), binary=True)
+    plt.close(fig)
+    return path

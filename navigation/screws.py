@@ -2,8 +2,8 @@
 
 A trajectory is an entry point and a target point in ``ct`` (mm) plus a screw. The catalogue
 the planner chooses from is data, ``screw-catalogue/1`` JSON (``diameters_mm``,
-``lengths_mm``): the shipped one (``navigation/data/screw-catalogue.json``) holds 4.0-8.5 mm
-diameters in 0.5 mm steps and 25-60 mm lengths in 5 mm steps, like common thoracolumbar
+``lengths_mm``): the shipped one (``navigation/data/screw-catalogue.json``) holds 3.5-8.5 mm
+diameters in 0.5 mm steps and 20-60 mm lengths in 5 mm steps, like common thoracolumbar
 pedicle-screw sets (porcine lumbar screws are 4.0-5.0 mm x 30 mm, human lumbar 6.0-7.5 mm x
 40-55 mm); ``spine-nav plan --catalogue FILE`` replaces it. A screw in a plan file needs only a
 plausible size (2-12 mm x 10-120 mm): a plan made with another catalogue still reads. The

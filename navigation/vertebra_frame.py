@@ -45,7 +45,7 @@ from robot.transforms import make_transform, transform_points
 SILHOUETTE_MM = 0.5  # pixel size of the canal silhouettes
 GRID_MM = 1.0  # voxel size of the inside grid (body depth, body points)
 OUTLINE_VOXEL_MM = 0.75
-SYMMETRY_SAMPLES = 1500
+SYMMETRY_SAMPLES = 1000
 SYMMETRY_CAP_MM = 4.0  # robust cap on a mirrored point's distance (real bone is asymmetric)
 MAX_POSTERIOR_OFFSET_DEG = 75.0  # the anatomy's posterior axis vs the file's +y
 

@@ -85,8 +85,9 @@ def test_frame_moves_with_the_vertebra(axis, deg):
 
 @pytest.mark.parametrize(("level", "axis", "deg"), [("L2", "x", 20.0), ("L4", "z", 30.0)])
 def test_a_moved_human_vertebra_keeps_entry_and_axis(human_plans, level, axis, deg):
-    """Human pedicles: the corridor does not depend on the (borderline) size, so a moved copy
-    keeps the entry and the axis; a size may differ by one catalogue step at most."""
+    """Human pedicles: the line is the centre of the lines that take the size, so a moved copy
+    keeps the entry and the axis; a borderline size may differ by one catalogue step in
+    diameter and one in length (diameter first: a thinner screw may be longer)."""
     catalogue = load_catalogue()
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler(axis, deg, degrees=True).as_matrix()
@@ -98,14 +99,15 @@ def test_a_moved_human_vertebra_keeps_entry_and_axis(human_plans, level, axis, d
         assert np.linalg.norm(T[:3, :3] @ a.entry_ct + T[:3, 3] - b.entry_ct) < 2.0  # mm
         cos = np.clip((T[:3, :3] @ a.direction) @ b.direction, -1.0, 1.0)
         assert np.degrees(np.arccos(cos)) < 3.0
-        steps = abs(
+        diameter_steps = abs(
             catalogue.diameters_mm.index(a.screw.diameter_mm)
             - catalogue.diameters_mm.index(b.screw.diameter_mm)
-        ) + abs(
+        )
+        length_steps = abs(
             catalogue.lengths_mm.index(a.screw.length_mm)
             - catalogue.lengths_mm.index(b.screw.length_mm)
         )
-        assert steps <= 1
+        assert diameter_steps <= 1 and length_steps <= 1
 
 
 @pytest.mark.parametrize(("axis", "deg"), [("x", 30.0), ("y", 20.0), ("z", 30.0)])
@@ -233,8 +235,8 @@ def test_entry_zone_is_not_a_breach_and_breaches_are_located():
 
 def test_catalogue_is_data_and_can_be_replaced(phantom_dir, tmp_path, capsys):
     shipped = load_catalogue()
-    assert shipped.diameters_mm[0] == 4.0 and shipped.diameters_mm[-1] == 8.5
-    assert shipped.lengths_mm[0] == 25.0 and shipped.lengths_mm[-1] == 60.0
+    assert shipped.diameters_mm[0] == 3.5 and shipped.diameters_mm[-1] == 8.5
+    assert shipped.lengths_mm[0] == 20.0 and shipped.lengths_mm[-1] == 60.0
     out, _ = phantom_dir
     only = tmp_path / "cat.json"
     only.write_text(
@@ -273,7 +275,7 @@ def test_no_safe_corridor_is_refused_naming_the_best_screw(phantom_dir, tmp_path
     ]
     assert main(args) == 2
     err = capsys.readouterr().err
-    assert "no safe corridor" in err and "4.0 x" in err and "grade" in err
+    assert "no safe corridor" in err and "3.5 x" in err and "grade" in err  # the smallest
     assert not plan.exists()
 
 

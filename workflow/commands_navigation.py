@@ -1,9 +1,8 @@
-"""``spine-nav plan``, ``spine-nav register`` and ``spine-nav guide``."""
+"""``spine-nav register`` and ``spine-nav guide``."""
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 from pathlib import Path
 
@@ -11,18 +10,15 @@ import numpy as np
 
 from common.errors import InputError
 from common.files import write_json
-from navigation.autoplan import PlanningError, PlanSettings, evaluate_trajectory, plan_vertebra_full
-from navigation.formats import REGISTRATION, SCREW_PLAN
-from navigation.formats.catalogue import load_catalogue
-from navigation.formats.mesh import FRAMES, ISLAND_FRACTION, load_mesh
-from navigation.formats.plan import load_plan, save_plan
+from navigation.formats import REGISTRATION
+from navigation.formats.mesh import load_mesh
+from navigation.formats.plan import load_plan
 from navigation.formats.points import read_points
 from navigation.formats.registration import (
     check_point_records,
     read_registration_file,
     registration_to_dict,
 )
-from navigation.formats.slicer import save_markups
 from navigation.formats.tool import read_pointer_file, read_tool_file
 from navigation.formats.tracked import read_tracked_file
 from navigation.guidance import (
@@ -32,164 +28,17 @@ from navigation.guidance import (
     measure_alignment,
 )
 from navigation.interlocks import check_plan, check_recorded, check_reference, check_tube, tube_roll
-from navigation.labelmap import LABEL_SCHEMES, label_surface, wall_hu
-from navigation.margins import cylinder_surface
-from navigation.plan_figures import write_section_figures
 from navigation.registration import DEFAULT_FLE_MM
 from navigation.registration import register as register_points
-from navigation.screws import DIAMETER_RANGE_MM, LENGTH_RANGE_MM, Screw, Trajectory
 from navigation.tolerances import TOL
 from navigation.tool_calibration import tube_check_error
-from navigation.vertebra_frame import find_frame
 from robot.formats import load_robot
 from robot.transforms import transform_points
-from workflow.cli.options import both_or_neither, number, only_with, parse_numbers
+from workflow.cli.options import both_or_neither, number, only_with, or_default, parse_numbers
 from workflow.cli.registry import add_command
 from workflow.commands_tools import tube_poses
 from workflow.formats import ROBOT_COMMAND, robot_command_dict, write_robot_command
-from workflow.outputs import SLICER_MARKUPS, check_file_output, check_output_folder, output_folder
-
-MANUAL_DIAMETER_MM = 5.0
-MANUAL_LENGTH_MM = 30.0
-
-
-def check_manual_plan(name: str, margins: dict, allow_breach: bool) -> None:
-    """Refuse to write a manual trajectory that leaves the bone, unless ``--allow-breach``."""
-    if margins["grade"] != "A" and not allow_breach:
-        raise PlanningError(
-            f"{name}: the screw path leaves the bone (breach {margins['breach_mm']:.2f} mm, "
-            f"grade {margins['grade']}): not written (--allow-breach writes it for review; "
-            "guide refuses it)"
-        )
-
-
-def _plan_mesh(args: argparse.Namespace) -> tuple[object, str, str]:
-    """The vertebra surface of ``plan`` (a mesh file or a label map), its name and source."""
-    if bool(args.mesh) == bool(args.seg):
-        raise InputError(
-            "--mesh/--seg", "options", "a mesh or a label map (one of them)", "both or neither"
-        )
-    if args.seg:
-        if not args.label:
-            raise InputError("--seg", "options", "--label with the vertebra's label", "none")
-        if args.frame != "lps":
-            raise InputError(
-                "--frame", "value", "lps with --seg (a NIfTI states its own frame)", args.frame
-            )
-        surface = label_surface(args.seg, args.label, args.label_scheme or "verse")
-        return surface.mesh, args.name or surface.name, f"{args.seg} label {surface.label}"
-    mesh = load_mesh(args.mesh, args.frame)
-    return mesh, args.name or Path(args.mesh).stem.replace("_outer", ""), str(args.mesh)
-
-
-def cmd_plan(args: argparse.Namespace) -> int:
-    inputs = {
-        "--mesh": args.mesh,
-        "--seg": args.seg,
-        "--ct": args.ct,
-        "--inner": args.inner,
-        "--catalogue": args.catalogue,
-    }
-    outputs = {"--out": args.out, "--slicer": args.slicer}
-    check_file_output(args.out, "--out", SCREW_PLAN, inputs, {"--slicer": args.slicer})
-    if args.slicer:
-        check_file_output(args.slicer, "--slicer", SLICER_MARKUPS, inputs, {"--out": args.out})
-    only_with(args.label, "--label", "--seg", bool(args.seg))
-    only_with(args.label_scheme, "--label-scheme", "--seg", bool(args.seg))
-    only_with(args.catalogue, "--catalogue", "--auto (a manual plan uses its own screw)", args.auto)
-    only_with(
-        args.allow_breach, "--allow-breach", "--entry/--target (a manual plan)", not args.auto
-    )
-    for option, value in (("--diameter-mm", args.diameter_mm), ("--length-mm", args.length_mm)):
-        only_with(value, option, "--entry/--target (--auto sizes the screw)", not args.auto)
-    only_with(args.coordinate_system, "--coordinate-system", "--slicer", bool(args.slicer))
-    only_with(args.overwrite, "--overwrite", "--figures", bool(args.figures))
-    if args.figures:
-        check_output_folder(args.figures, "plan", inputs | outputs, args.overwrite, "--figures")
-    mesh, name, source = _plan_mesh(args)
-    inner = load_mesh(args.inner, args.frame) if args.inner else None
-    settings = PlanSettings(margin_mm=args.margin_mm, catalogue=load_catalogue(args.catalogue))
-    # The anatomy must agree with the frame the file claims, for automatic and manual plans.
-    frame = find_frame(mesh)
-    if args.auto:
-        if args.entry or args.target:
-            raise InputError("--auto", "options", "either --auto or --entry/--target", "both")
-        plan = plan_vertebra_full(mesh, name, inner, settings, frame)
-        trajectories = plan.trajectories
-        unsafe = [t for t in trajectories if t.info["warnings"]]
-        if unsafe:
-            t = unsafe[0]
-            raise PlanningError(f"{t.name}: no safe corridor: {t.info['warnings'][-1]}")
-    else:
-        if not (args.entry and args.target):
-            raise InputError(
-                "--entry/--target",
-                "options",
-                "both an entry and a target, or --auto",
-                "one missing",
-            )
-        traj = Trajectory(
-            name,
-            parse_numbers(args.entry, 3, "--entry"),
-            parse_numbers(args.target, 3, "--target"),
-            Screw(_or(args.diameter_mm, MANUAL_DIAMETER_MM), _or(args.length_mm, MANUAL_LENGTH_MM)),
-        )
-        info = evaluate_trajectory(mesh, traj, inner, frame, settings.margin_mm)
-        # A plan is a promise that the screw stays in bone: one that breaches is not written
-        # unless asked for (and guide refuses it anyway).
-        check_manual_plan(traj.name, info["margins"], args.allow_breach)
-        trajectories = [Trajectory(traj.name, traj.entry_ct, traj.target_ct, traj.screw, info)]
-    if args.ct:
-        for t in trajectories:
-            wall = cylinder_surface(
-                t.entry_ct, t.direction, t.screw.length_mm, 0.5 * t.screw.diameter_mm
-            )
-            mean_hu, min_hu = wall_hu(args.ct, wall, mesh.vertices if args.seg else None)
-            t.info["wall_hu_mean"], t.info["wall_hu_min"] = mean_hu, min_hu
-    # Everything is known: write (the figures folder swapped into place last).
-    figures = Path(args.figures) if args.figures else None
-    with contextlib.ExitStack() as stack:
-        if figures is not None:
-            work = stack.enter_context(
-                output_folder(figures, "plan", inputs | outputs, args.overwrite, "--figures")
-            )
-            for t in trajectories:
-                write_section_figures(mesh, t, frame.axes_ct(), work, settings.margin_mm)
-        if args.slicer:
-            save_markups(trajectories, args.slicer, args.coordinate_system or "LPS")
-        save_plan(trajectories, args.out, source)
-    for t in trajectories:
-        m = t.info["margins"]
-        angles = (
-            f", medial {t.info['medial_angle_deg']:.1f} deg, sagittal "
-            f"{t.info['sagittal_angle_deg']:.1f} deg"
-            if "medial_angle_deg" in t.info
-            else ""
-        )
-        hu = (
-            f", wall HU mean {t.info['wall_hu_mean']:.0f} min {t.info['wall_hu_min']:.0f}"
-            if "wall_hu_mean" in t.info
-            else ""
-        )
-        print(
-            f"{t.name}: screw {t.screw.name}, entry {np.round(t.entry_ct, 2).tolist()}, "
-            f"target {np.round(t.target_ct, 2).tolist()}{angles}, margin {m['margin_mm']:.2f} mm, "
-            f"breach {m['breach_mm']:.2f} mm, grade {m['grade']}{hu}"
-        )
-        for w in t.info.get("warnings", []):
-            print(f"  warning: {w}")
-    islands = mesh.metadata.get("islands_dropped", 0)
-    if islands:
-        noun = "island" if islands == 1 else "islands"
-        print(
-            f"note: {islands} {noun} under {ISLAND_FRACTION:.0%} of the vertebra's volume "
-            "left out (segmentation noise)"
-        )
-    written = [str(args.out)] + ([str(args.slicer)] if args.slicer else [])
-    if figures is not None:
-        written.append(f"section figures in {figures}")
-    print("wrote " + ", ".join(written))
-    return 0
+from workflow.outputs import check_file_output
 
 
 def cmd_register(args: argparse.Namespace) -> int:
@@ -234,7 +83,7 @@ def cmd_register(args: argparse.Namespace) -> int:
         moving,
         args.fle_mm,
         targets,
-        _or(args.max_tre_mm, TOL.max_tre_mm),
+        or_default(args.max_tre_mm, TOL.max_tre_mm),
         (str(args.fixed), str(args.moving)),
     )
     refinement = None
@@ -349,15 +198,15 @@ def cmd_guide(args: argparse.Namespace) -> int:
     # The interlocks, each a pure function with its threshold from the tolerances.
     interlocks = [
         check_recorded(checks),
-        check_plan(plan, _or(args.margin_mm, TOL.margin_mm)),
+        check_plan(plan, or_default(args.margin_mm, TOL.margin_mm)),
     ]
     surveillance = check_reference(
         check_points,
         measured,
-        _or(args.max_reference_shift_mm, TOL.max_reference_shift_mm),
+        or_default(args.max_reference_shift_mm, TOL.max_reference_shift_mm),
     )
     tool_check = (
-        check_tube(tube, _or(args.max_tool_error_mm, TOL.max_tool_error_mm))
+        check_tube(tube, or_default(args.max_tool_error_mm, TOL.max_tool_error_mm))
         if tube is not None
         else {"checked": False}
     )
@@ -398,73 +247,8 @@ def cmd_guide(args: argparse.Namespace) -> int:
     return 0
 
 
-def _or(value: float | None, default: float) -> float:
-    """An option's value, or its default when not given (options that may not be given where
-    they cannot apply have no parser default)."""
-    return default if value is None else value
-
-
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``plan``, ``register`` and ``guide``."""
-    plan = add_command(sub, "plan")
-    plan.add_argument("--mesh", help="vertebra surface (STL/PLY/OBJ, mm, ct in LPS)")
-    plan.add_argument("--seg", help="CT label map (NIfTI) holding the vertebra")
-    plan.add_argument("--label", help="the vertebra's label: a number or a name such as L3")
-    plan.add_argument(
-        "--label-scheme",
-        choices=sorted(LABEL_SCHEMES),
-        help="with --seg: label numbers of --label names (default verse; totalsegmentator: its "
-        "total task)",
-    )
-    plan.add_argument("--ct", help="the CT (NIfTI, HU): wall HU along each screw in the plan")
-    plan.add_argument(
-        "--frame",
-        choices=FRAMES,
-        default="lps",
-        help="the mesh's frame (default lps; ras meshes are planned and written in LPS)",
-    )
-    plan.add_argument("--inner", help="cancellous surface, for the cancellous margin")
-    plan.add_argument("--auto", action="store_true", help="one trajectory per pedicle")
-    plan.add_argument(
-        "--margin-mm",
-        type=number(*TOL.margin_range_mm, lo_open=True, unit="mm"),
-        default=PlanSettings.margin_mm,
-        help=f"required screw-to-cortex margin (default {PlanSettings.margin_mm:g} mm)",
-    )
-    plan.add_argument(
-        "--catalogue", help="with --auto: screw-catalogue/1 JSON replacing the shipped one"
-    )
-    plan.add_argument("--figures", help="folder for per-screw axial and sagittal section PNGs")
-    plan.add_argument(
-        "--overwrite", action="store_true", help="replace a previous --figures folder of plan"
-    )
-    plan.add_argument("--entry", help="x_mm,y_mm,z_mm (ct)")
-    plan.add_argument("--target", help="x_mm,y_mm,z_mm (ct)")
-    plan.add_argument(
-        "--diameter-mm",
-        "--diameter",
-        type=number(*DIAMETER_RANGE_MM, unit="mm"),
-        help=f"with --entry/--target: screw diameter, mm (default {MANUAL_DIAMETER_MM:g})",
-    )
-    plan.add_argument(
-        "--length-mm",
-        "--length",
-        type=number(*LENGTH_RANGE_MM, unit="mm"),
-        help=f"with --entry/--target: screw length, mm (default {MANUAL_LENGTH_MM:g})",
-    )
-    plan.add_argument(
-        "--allow-breach",
-        action="store_true",
-        help="with --entry/--target: write a trajectory that leaves the bone (for review; "
-        "guide refuses it)",
-    )
-    plan.add_argument("--name", help="trajectory name prefix (default: the mesh name)")
-    plan.add_argument("--out", required=True, help="plan JSON (screw-plan/1)")
-    plan.add_argument("--slicer", help="also write 3D Slicer Line markups (.mrk.json)")
-    plan.add_argument(
-        "--coordinate-system", choices=("LPS", "RAS"), help="with --slicer (default LPS)"
-    )
-    plan.set_defaults(handler=cmd_plan)
+    """Add ``register`` and ``guide``."""
     reg = add_command(sub, "register")
     reg.add_argument("--fixed", required=True, help="fiducials in ct: name,x_mm,y_mm,z_mm")
     reg.add_argument("--moving", required=True, help="the same fiducials in ref")

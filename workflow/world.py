@@ -23,10 +23,9 @@ from calibration.iso9283 import ISO_CYCLES, accuracy_repeatability, cube_points
 from calibration.pipeline import build_data, tool_fixed
 from calibration.poses import optimal_poses
 from common.cache import discard, load_or_build, note_corrupt
-from common.errors import SpineNavError
 from common.files import atomic_write, write_json
-from common.processes import die_with_parent
-from navigation.autoplan import PLANNER_VERSION, plan_vertebra_full
+from common.processes import parallel_map
+from navigation.autoplan import PLANNER_VERSION, plan_safe_screws
 from navigation.formats.mesh import load_mesh
 from navigation.formats.plan import load_plan, save_plan
 from navigation.raycast import raycasting_scene
@@ -65,16 +64,7 @@ class PhantomCase:
 def _plan_level(job: tuple[trimesh.Trimesh, str]) -> tuple[list[Trajectory], dict[str, str]]:
     """Plans and unplannable pedicles of one level's segmented surface."""
     surface, level = job
-    try:
-        plan = plan_vertebra_full(surface, level, keep_going=True)
-    except SpineNavError as exc:  # no frame: the whole vertebra
-        return [], {f"{level} {side}": str(exc) for side in ("left", "right")}
-    plans, unplannable = [], dict(plan.unplannable)
-    for t in plan.trajectories:
-        if t.info["warnings"]:  # no screw keeps the margin: a surgeon would not place it
-            unplannable[t.name] = t.info["warnings"][0]
-        else:
-            plans.append(t)
+    _, plans, unplannable = plan_safe_screws(surface, level)
     return plans, unplannable
 
 
@@ -83,9 +73,6 @@ def _plan_phantom(folder: Path, levels: tuple[str, ...], seed: int, segmentation
     ``unplannable.json`` (the pedicles without a safe screw, and why). The segmentations are
     drawn in level order from one seeded stream, then the levels are planned in two processes
     (the same plans as one by one: planning is deterministic)."""
-    import concurrent.futures as cf
-    import multiprocessing as mp
-    import os
 
     rng = np.random.default_rng(seed + 7919)
     # Planned on the segmentation (with its error), graded later on the true cortex.
@@ -93,14 +80,7 @@ def _plan_phantom(folder: Path, levels: tuple[str, ...], seed: int, segmentation
         (segmented(load_mesh(folder / f"{level}_outer.stl"), rng, segmentation), level)
         for level in levels
     ]
-    workers = min(os.cpu_count() or 1, len(jobs), 2)
-    if workers > 1 and not mp.current_process().daemon:  # a Dask worker may not fork
-        with cf.ProcessPoolExecutor(
-            workers, initializer=die_with_parent, initargs=(os.getpid(),)
-        ) as pool:
-            results = list(pool.map(_plan_level, jobs))
-    else:
-        results = [_plan_level(job) for job in jobs]
+    results = parallel_map(_plan_level, jobs)
     plans, unplannable = [], {}
     for level_plans, level_unplannable in results:
         plans += level_plans

@@ -16,8 +16,15 @@ from navigation.screws import Screw, Trajectory
 PLAN_FIELDS = {"entry_ct": "entry_mm", "target_ct": "target_mm", "target": "target_mm"}
 
 
-def plan_to_dict(trajectories: list[Trajectory], mesh: str = "") -> dict:
-    """The ``screw-plan/1`` JSON object."""
+def plan_to_dict(
+    trajectories: list[Trajectory],
+    mesh: str = "",
+    notes: list[str] | None = None,
+    refused: dict[str, str] | None = None,
+) -> dict:
+    """The ``screw-plan/1`` JSON object; a plan of several levels adds ``notes`` (what the
+    label map's review and the planner found) and ``refused`` (level or pedicle -> why)."""
+    extra = {"notes": list(notes or []), "refused": dict(refused or {})}
     return {
         "format": SCREW_PLAN,
         "frame": "ct (LPS, mm)",
@@ -32,12 +39,19 @@ def plan_to_dict(trajectories: list[Trajectory], mesh: str = "") -> dict:
             }
             for t in trajectories
         ],
+        **(extra if notes is not None or refused is not None else {}),
     }
 
 
-def save_plan(trajectories: list[Trajectory], path: str | Path, mesh: str = "") -> Path:
+def save_plan(
+    trajectories: list[Trajectory],
+    path: str | Path,
+    mesh: str = "",
+    notes: list[str] | None = None,
+    refused: dict[str, str] | None = None,
+) -> Path:
     """Write a ``screw-plan/1`` file atomically."""
-    return write_json(path, plan_to_dict(trajectories, mesh))
+    return write_json(path, plan_to_dict(trajectories, mesh, notes, refused))
 
 
 def load_plan(path: str | Path) -> list[Trajectory]:

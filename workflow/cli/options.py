@@ -136,3 +136,9 @@ def robot_from_option(path: str | None):
 def progress(message: str) -> None:
     """One progress line on stderr, flushed."""
     print(f"[{time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)
+
+
+def or_default(value: float | None, default: float) -> float:
+    """An option's value, or its default when not given (options that may not be given where
+    they cannot apply have no parser default)."""
+    return default if value is None else value

@@ -18,8 +18,10 @@ _BY_MODULE: dict[str, dict[str, str]] = {
         "calibrate": "identify a calibrated robot from measurements",
     },
     "workflow.commands_phantom": {"phantom": "write the synthetic pig-spine phantom"},
+    "workflow.commands_plan": {
+        "plan": "plan pedicle screws on a vertebra mesh, a label map's vertebra or a whole spine",
+    },
     "workflow.commands_navigation": {
-        "plan": "plan pedicle screws on a vertebra mesh or label map",
         "register": "paired-point registration with predicted TRE",
         "guide": "the robot command for a planned trajectory",
     },

@@ -1,0 +1,326 @@
+"""The largest safe screw in a pedicle, and the length rule (used by :mod:`navigation.autoplan`).
+
+**Length rule.** The pedicle-axis chord C runs from the entry to the anterior cortex along the
+corridor's centre line. The longest screw is the longest catalogue length within
+``length_fraction`` (80 %) of C; the shortest acceptable is the longest catalogue length not
+above the lesser of 80 % of C and the region's floor (35 mm lumbar and sacral, 30 mm thoracic,
+cervical or unnamed). Between the two, **diameter comes first**: pull-out strength grows with the
+diameter, so a shorter screw of a larger diameter wins over a longer thin one; among the lengths
+that take the largest diameter, the longest.
+
+**Largest diameter.** The bone decides it, not the isthmus width or a per-level prior:
+
+1. seeds: the corridor's fan (every line the corridor search evaluated) at the shortest
+   acceptable length, its best line and the corridor's centre;
+2. a hill climb about each seed on the grid: fans of the pivot moved across the line and the
+   angles turned one step each way (steps from 1.5 mm and 3 deg down to 0.2 mm and
+   0.4 deg), each measured with a screw of the size the previous fan found (the grid's
+   margins are exact for the radius they are measured with);
+3. from the largest catalogue diameter the measured room allows (plus the grid's
+   ``SIZE_SLACK_MM``) down: for each length, longest first, the centre of the lines that take
+   it, then the best, checked with the exact margins
+   (:func:`navigation.margins.screw_margins`: grade A, the required margin, the whole
+   circumference inside within ``MAX_ENTRY_ZONE_MM`` of the entry). The first that passes is the
+   plan. Among the lines that take a size, the centre of the finest fan is chosen (the screw
+   centred in the pedicle, stable for a moved copy of the bone).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from scipy import ndimage
+
+from navigation.corridor import (
+    TIP_CLEARANCE_MM,
+    LineRooms,
+    SdfGrid,
+    axial_basis,
+    direction_from_angles,
+    line_paths,
+    screw_rooms,
+)
+from navigation.margins import BreachContext, screw_margins
+from navigation.screws import Catalogue, Screw
+
+MAX_ENTRY_ZONE_MM = 10.0  # a screw must be fully inside the bone within this depth
+SIZE_SLACK_MM = 0.25  # the exact check may allow a screw this much thicker than the grid
+MIN_LENGTH_MM = {"lumbar": 35.0, "sacral": 35.0, "thoracic": 30.0}
+DEFAULT_MIN_LENGTH_MM = 30.0  # cervical or a vertebra without a level name
+MEDIAL_LIMIT_DEG = (-10.0, 50.0)  # the medial angles a screw may take
+SAGITTAL_LIMIT_DEG = (-20.0, 20.0)  # and the sagittal angles, from the superior endplate
+LOCAL_STEPS = ((1.5, 3.0), (0.75, 1.5), (0.35, 0.7), (0.2, 0.4))  # (pivot mm, angle deg)
+CLIMBS = 3  # local fans at one step while the best line is not the centre
+CENTRING_FAN = (1.0, 8.0, 2.0)  # about the corridor's centre: pivot mm, +/- deg, step deg
+CENTRE_BAND_MM = 1.0  # the lines whose diameter room is within this of the best are the centre
+
+
+@dataclass(frozen=True)
+class LengthWindow:
+    """The lengths a pedicle's screw may have (catalogue, mm), from its chord."""
+
+    lengths_mm: tuple[float, ...]  # descending
+    chord_mm: float
+    floor_mm: float
+    fraction: float
+    shortest_mm: float  # the catalogue's shortest screw
+
+    def allows(self, length_mm: float, path_mm: float) -> bool:
+        """Whether a screw of ``length_mm`` keeps the length rule on a line whose path to the
+        anterior cortex is ``path_mm``: within ``fraction`` of it, or the catalogue's
+        shortest stopping ``TIP_CLEARANCE_MM`` short of the cortex."""
+        if length_mm <= self.fraction * path_mm + 1e-9:
+            return True
+        return length_mm == self.shortest_mm and length_mm <= path_mm - TIP_CLEARANCE_MM
+
+
+def length_window(
+    chord_mm: float, region: str | None, catalogue: Catalogue, fraction: float
+) -> LengthWindow | None:
+    """The catalogue lengths between the region's floor and ``fraction`` of the chord
+    (longest first); a short chord takes the shortest screw if it stops
+    ``TIP_CLEARANCE_MM`` short of the cortex; None when not even that fits."""
+    top = catalogue.longest_length(fraction * chord_mm)
+    if top is None:
+        if catalogue.lengths_mm[0] > chord_mm - TIP_CLEARANCE_MM:
+            return None
+        top = catalogue.lengths_mm[0]
+    floor = MIN_LENGTH_MM.get(region or "", DEFAULT_MIN_LENGTH_MM)
+    low = min(catalogue.longest_length(min(fraction * chord_mm, floor)) or top, top)
+    lengths = tuple(n for n in catalogue.lengths_mm[::-1] if low <= n <= top)
+    return LengthWindow(lengths, chord_mm, floor, fraction, catalogue.lengths_mm[0])
+
+
+@dataclass(frozen=True)
+class Line:
+    """A line through a pedicle: a pivot (vertebra frame, mm) and its angles (rad)."""
+
+    pivot: np.ndarray
+    medial: float
+    sagittal: float
+
+
+@dataclass(frozen=True)
+class Sized:
+    """The chosen screw on its line (vertebra frame), with what the search measured."""
+
+    screw: Screw
+    entry: np.ndarray
+    direction: np.ndarray
+    path_mm: float
+    grid_diameter_mm: float  # the largest diameter the grid allowed at the chosen length
+    exact_checks: int
+
+
+def _clamp(medial: np.ndarray, sagittal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    m = np.clip(medial, *np.deg2rad(MEDIAL_LIMIT_DEG))
+    return m, np.clip(sagittal, *np.deg2rad(SAGITTAL_LIMIT_DEG))
+
+
+def local_fan(sign: float, line: Line, pivot_mm: float, angle_deg: float) -> list[Line]:
+    """Lines about ``line``: the pivot moved across the line and the angles turned by one step
+    of ``pivot_mm`` and ``angle_deg`` each way (3^4 lines, the first is ``line`` itself;
+    angles kept within the limits)."""
+    d = direction_from_angles(sign, line.medial, line.sagittal)
+    u, v = axial_basis(d)
+    k = np.array([0, -1, 1])
+    a, b, m, g = (x.ravel() for x in np.meshgrid(k, k, k, k, indexing="ij"))
+    pivots = line.pivot + pivot_mm * (a[:, None] * u + b[:, None] * v)
+    step = np.deg2rad(angle_deg)
+    medial, sagittal = _clamp(line.medial + step * m, line.sagittal + step * g)
+    return [Line(p, float(x), float(y)) for p, x, y in zip(pivots, medial, sagittal, strict=True)]
+
+
+def _measure(
+    sdf: SdfGrid, sign: float, lines: list[Line], radius: float, longest: float, arch_y: float
+) -> LineRooms:
+    p = np.array([x.pivot for x in lines])
+    d = direction_from_angles(
+        sign, np.array([x.medial for x in lines]), np.array([x.sagittal for x in lines])
+    )
+    return screw_rooms(sdf, p, d, radius, longest, arch_y, fine=True)
+
+
+def _fit(
+    rooms: LineRooms, probe: float, length: float, margin_mm: float, arch_y: float
+) -> np.ndarray:
+    """The diameter (mm) each line takes on the grid at ``length``: its room for the probe
+    radius it was measured with, less the margin; -inf where the screw is not wholly inside
+    within the entry zone or does not enter through the posterior elements."""
+    fit = 2.0 * (rooms.margin(length) + probe - margin_mm)
+    usable = entry_ok(rooms.full_entry_mm, rooms.entry, arch_y)
+    return np.where(usable, fit, -np.inf)
+
+
+def entry_ok(full_entry_mm: np.ndarray, entry: np.ndarray, arch_y: float) -> np.ndarray:
+    """The planner's entry rule: the screw's whole circumference inside the bone within
+    ``MAX_ENTRY_ZONE_MM`` of the entry, and the entry through the posterior elements, behind
+    the canal's posterior wall (``arch_y`` along the vertebra's posterior axis): a line that
+    enters the side of the body is not a pedicle screw (vertebra frame, mm)."""
+    return (np.asarray(full_entry_mm) <= MAX_ENTRY_ZONE_MM) & (np.asarray(entry)[..., 1] >= arch_y)
+
+
+def _centre(lines: list[Line], weights: np.ndarray) -> Line:
+    w = weights / weights.sum()
+    pivot = w @ np.array([x.pivot for x in lines])
+    return Line(pivot, float(w @ [x.medial for x in lines]), float(w @ [x.sagittal for x in lines]))
+
+
+def largest_screw(
+    sdf: SdfGrid,
+    scene_v: o3d.t.geometry.RaycastingScene,
+    context_v: BreachContext,
+    sign: float,
+    seeds: list[tuple[Line, float, float]],
+    corridor: Line,
+    window: LengthWindow,
+    catalogue: Catalogue,
+    margin_mm: float,
+) -> Sized | None:
+    """The largest catalogue screw (diameter first, then length) that keeps ``margin_mm`` on
+    a line near the seeds (vertebra frame); None when none passes the exact check.
+
+    ``seeds`` are ``(line, length, radius)``: a line of the corridor's fan with the most room
+    for a screw of that length, and the screw radius that room suggests. About each, local
+    fans, coarse to fine, follow the room for that length, each measured with the size the
+    previous one found (the grid's margins are exact for the radius they are measured with).
+    """
+    arch_y = context_v.arch_front_y_mm
+    longest = window.lengths_mm[0]
+    r_lo, r_hi = catalogue.diameters_mm[0] / 2.0, catalogue.diameters_mm[-1] / 2.0 + 0.5
+    finest: list[tuple[list[Line], LineRooms, float, Line]] = []
+    unique = {(*np.round(x.pivot, 6), x.medial, x.sagittal): (x, n, r) for x, n, r in seeds[::-1]}
+    for line, objective, radius in list(unique.values())[::-1]:
+        radius = float(np.clip(radius, r_lo, r_hi))
+        for pivot_mm, angle_deg in LOCAL_STEPS:
+            for _ in range(CLIMBS):
+                fan = local_fan(sign, line, pivot_mm, angle_deg)
+                rooms = _measure(sdf, sign, fan, radius, longest, arch_y)
+                fit = _fit(rooms, radius, objective, margin_mm, arch_y)
+                k = int(np.argmax(fit))
+                line, probe = fan[k], radius
+                if np.isfinite(fit[k]):  # measure the next fan with the size this one found
+                    radius = float(np.clip(fit[k] / 2.0 + margin_mm, r_lo, r_hi))
+                if k == 0:
+                    break
+        finest.append((fan, rooms, probe, line))
+
+    def fits(length: float) -> list[np.ndarray]:
+        return [_fit(rooms, probe, length, margin_mm, arch_y) for _, rooms, probe, _ in finest]
+
+    top_grid = max(float(f.max()) for length in window.lengths_mm for f in fits(length))
+    checks = 0
+
+    def exact(line: Line, length: float, diameter: float) -> Sized | None:
+        nonlocal checks
+        d = direction_from_angles(sign, line.medial, line.sagittal)
+        ok, entry, path = line_paths(sdf, line.pivot[None], d[None])
+        if not ok[0] or not window.allows(length, float(path[0])):
+            return None  # the line's own chord: a moved line may be shorter than the corridor's
+        checks += 1
+        m = screw_margins(scene_v, entry[0], d, length, diameter, None, context_v)
+        if m.grade != "A" or m.margin_mm < margin_mm - 1e-6:
+            return None
+        if not entry_ok(m.full_entry_mm, entry[0], arch_y):
+            return None
+        grid = max(float(f.max()) for f in fits(length))
+        return Sized(Screw(diameter, length), entry[0], d, float(path[0]), grid, checks)
+
+    found, found_line = None, None
+    for diameter in [x for x in catalogue.diameters_mm if x <= top_grid + 2 * SIZE_SLACK_MM][::-1]:
+        for length in window.lengths_mm:
+            for (fan, *_), fit in zip(finest, fits(length), strict=True):
+                if found is None and fit.max() >= diameter - 2 * SIZE_SLACK_MM:
+                    found_line = fan[int(np.argmax(fit))]
+                    found = exact(found_line, length, diameter)
+            if found:
+                break
+        if found:
+            break
+    if found is None:
+        return None
+    # The diameter is settled; the line is the centre of the lines about the corridor's
+    # centre that take it (the screw centred in the pedicle, not wherever the climb stopped:
+    # a moved copy gets the same), at the longest length they take it, else the climbed line.
+    d0, n0 = found.screw.diameter_mm, found.screw.length_mm
+    cf = Fan.about(sign, corridor)
+    for length in [n for n in window.lengths_mm if n >= n0]:
+        rooms = screw_rooms(sdf, cf.p, cf.d, d0 / 2.0, length, arch_y)
+        excess = _fit(rooms, d0 / 2.0, length, margin_mm, arch_y) - (d0 - 2 * SIZE_SLACK_MM)
+        centre = cf.centre(excess)
+        if centre is None:
+            continue
+        for line in [centre, *cf.nearest(excess, centre, 3)]:
+            centred = exact(line, length, d0)
+            if centred is not None:
+                return centred
+    return found
+
+
+@dataclass(frozen=True)
+class Fan:
+    """A fan of lines (vertebra frame): pivots (P, 3) times medial (M,) and sagittal (S,)
+    angles (rad), as lines ``p``, ``d`` (P * M * S, 3) in that order."""
+
+    pivots: np.ndarray
+    medial: np.ndarray
+    sagittal: np.ndarray
+    p: np.ndarray
+    d: np.ndarray
+
+    @classmethod
+    def about(cls, sign: float, line: Line) -> Fan:
+        """The centring fan about a line: its pivot moved across it on a 3 x 3 grid of
+        ``CENTRING_FAN[0]`` mm, the angles ``CENTRING_FAN[1]`` deg each way in
+        ``CENTRING_FAN[2]`` deg steps (within the limits)."""
+        pivot_mm, half_deg, step_deg = CENTRING_FAN
+        u, v = axial_basis(direction_from_angles(sign, line.medial, line.sagittal))
+        k = np.arange(-1, 2)
+        a, b = (x.ravel() for x in np.meshgrid(k, k, indexing="ij"))
+        pivots = line.pivot + pivot_mm * (a[:, None] * u + b[:, None] * v)
+        turns = np.deg2rad(np.arange(-half_deg, half_deg + 1e-9, step_deg))
+        medial = np.unique(np.clip(line.medial + turns, *np.deg2rad(MEDIAL_LIMIT_DEG)))
+        sagittal = np.unique(np.clip(line.sagittal + turns, *np.deg2rad(SAGITTAL_LIMIT_DEG)))
+        M, G = np.meshgrid(medial, sagittal, indexing="ij")
+        d = direction_from_angles(sign, M.ravel(), G.ravel())
+        p = np.repeat(pivots, len(d), axis=0)
+        return cls(pivots, medial, sagittal, p, np.tile(d, (len(pivots), 1)))
+
+    def centre(self, excess: np.ndarray) -> Line | None:
+        """The weighted centre of the lines with ``excess`` >= 0 (mm), weighted as the
+        corridor is (:func:`navigation.corridor.choose_corridor`): from 0 at
+        ``CENTRE_BAND_MM`` below the largest excess to 1 at it, in the connected set of
+        angles that holds the largest; None if none. Relative to the largest, the weights are
+        continuous in the bone (a line near the size's threshold does not flip the centre)."""
+        e = excess.reshape(len(self.pivots), len(self.medial), len(self.sagittal))
+        if not (e >= 0).any():
+            return None
+        top = float(e.max())
+        w = np.where(e >= 0, np.clip((e - (top - CENTRE_BAND_MM)) / CENTRE_BAND_MM, 0.0, 1.0), 0.0)
+        _, i, j = np.unravel_index(int(np.argmax(e)), e.shape)
+        labels, _ = ndimage.label((e >= 0).any(axis=0))
+        w = w * (labels == labels[i, j])[None]
+        total = float(w.sum())
+        return Line(  # the weighted mean of the pivots and of the angles
+            w.sum(axis=(1, 2)) @ self.pivots / total,
+            float(w.sum(axis=(0, 2)) @ self.medial / total),
+            float(w.sum(axis=(0, 1)) @ self.sagittal / total),
+        )
+
+    def nearest(self, excess: np.ndarray, centre: Line, count: int) -> list[Line]:
+        """The ``count`` lines with ``excess`` >= 0 nearest to ``centre`` (1 mm of pivot
+        counting as 1 deg)."""
+        P, M, S = len(self.pivots), len(self.medial), len(self.sagittal)
+        q, i, j = np.unravel_index(np.flatnonzero(excess >= 0), (P, M, S))
+        far = (
+            np.linalg.norm(self.pivots[q] - centre.pivot, axis=1)
+            + np.degrees(np.abs(self.medial[i] - centre.medial))
+            + np.degrees(np.abs(self.sagittal[j] - centre.sagittal))
+        )
+        order = np.argsort(far, kind="stable")[:count]
+        return [
+            Line(self.pivots[q[k]], float(self.medial[i[k]]), float(self.sagittal[j[k]]))
+            for k in order
+        ]

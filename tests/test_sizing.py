@@ -1,0 +1,165 @@
+"""The largest safe screw and the length rule (navigation.sizing), and level names
+(navigation.levels)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from anatomy_helpers import human
+from common.errors import InputError
+from navigation.autoplan import breach_context, plan_vertebra_full
+from navigation.formats.catalogue import load_catalogue
+from navigation.formats.mesh import load_mesh
+from navigation.levels import level_index, parse_range, region_of
+from navigation.margins import screw_margins
+from navigation.raycast import raycasting_scene
+from navigation.screws import Catalogue
+from navigation.sizing import MAX_ENTRY_ZONE_MM, length_window
+
+
+def test_length_rule_floor_is_the_lesser_of_80_percent_and_the_regions():
+    c = load_catalogue()  # 20-60 mm in 5 mm steps
+    # Lumbar, a 60 mm chord: up to 45 (48 mm is 80 %), down to 35 (the lumbar floor).
+    assert length_window(60.0, "lumbar", c, 0.8).lengths_mm == (45.0, 40.0, 35.0)
+    # Thoracic, the same chord: down to 30.
+    assert length_window(60.0, "thoracic", c, 0.8).lengths_mm == (45.0, 40.0, 35.0, 30.0)
+    # A short lumbar chord (the pig): 80 % of 30 mm is below the floor, so it is the floor.
+    assert length_window(30.0, "lumbar", c, 0.8).lengths_mm == (20.0,)
+    assert length_window(45.0, "lumbar", c, 0.8).lengths_mm == (35.0,)
+    # No name: the thoracic (lower) floor.
+    assert length_window(60.0, None, c, 0.8).floor_mm == 30.0
+    # Too short for the shortest screw with 3 mm to spare: nothing.
+    assert length_window(22.0, "thoracic", c, 0.8) is None
+    # Shorter than 80 % allows, the shortest screw if it stops 3 mm short of the cortex.
+    assert length_window(23.5, "thoracic", c, 0.8).lengths_mm == (20.0,)
+    coarse = Catalogue((4.0, 5.0), (30.0, 45.0))
+    assert length_window(60.0, "lumbar", coarse, 0.8).lengths_mm == (45.0, 30.0)
+
+
+@pytest.mark.parametrize(
+    ("name", "region"),
+    [
+        ("T11", "thoracic"),
+        ("L3 left", "lumbar"),
+        ("pig s2 T16", "thoracic"),
+        ("L6", "lumbar"),
+        ("S1", "sacral"),
+        ("C7", "cervical"),
+        ("label 22", None),
+        ("T18", None),
+        ("vertebra", None),
+    ],
+)
+def test_region_of_a_level_name(name, region):
+    assert region_of(name) == region
+
+
+def test_level_ranges_in_anatomical_order():
+    present = ["L5", "T12", "L1", "T11", "L2", "L4", "L3", "T10"]
+    assert parse_range("T11-L2", present) == ["T11", "T12", "L1", "L2"]
+    assert parse_range("all", present) == ["T10", "T11", "T12", "L1", "L2", "L3", "L4", "L5"]
+    assert parse_range("L3", present) == ["L3"]
+    assert parse_range("T12,L4-L5", present) == ["T12", "L4", "L5"]
+    assert level_index("T16") < level_index("L1") < level_index("L6") < level_index("S1")
+    for bad, words in (
+        ("L5-T10", "cranial-to-caudal"),
+        ("T10-X5", "all, a level"),
+        ("T19", "level names"),
+        ("T9-L5", "not present"),
+        ("", "at least one"),
+    ):
+        with pytest.raises(InputError, match=words):
+            parse_range(bad, present)
+
+
+@pytest.fixture(scope="module")
+def plans():
+    return {lvl: (human(lvl), plan_vertebra_full(human(lvl), lvl)) for lvl in ("L3", "L5")}
+
+
+def test_the_planned_screw_is_the_largest_on_its_line_and_keeps_the_rule(plans):
+    """A screw one catalogue step thicker does not keep the margin on the planned line at the
+    planned length (else diameter was left in the pedicle); the length is in the window."""
+    catalogue = load_catalogue()
+    for mesh, plan in plans.values():
+        scene = raycasting_scene(mesh)
+        context = breach_context(plan.frame)
+        for t in plan.trajectories:
+            sizing = t.info["sizing"]
+            chord = sizing["pedicle_chord_mm"]
+            assert t.screw.length_mm <= 0.8 * chord + 1e-9
+            floor = catalogue.longest_length(min(0.8 * chord, 35.0))
+            assert t.screw.length_mm >= floor  # lumbar: 35 mm or 80 % of the chord
+            assert t.info["margins"]["full_entry_mm"] <= MAX_ENTRY_ZONE_MM
+            bigger = [d for d in catalogue.diameters_mm if d > t.screw.diameter_mm]
+            if bigger:
+                m = screw_margins(
+                    scene,
+                    t.entry_ct,
+                    t.direction,
+                    t.screw.length_mm,
+                    bigger[0],
+                    None,
+                    context,
+                )
+                assert m.grade != "A" or m.margin_mm < 1.0, (t.name, m)
+            # The entry is through the posterior elements, behind the canal's posterior wall.
+            entry_v = plan.frame.to_vertebra(t.entry_ct[None])[0]
+            arch_front = plan.frame.canal_center_vertebra[1] + plan.frame.canal_half_depth_mm
+            assert entry_v[1] >= arch_front
+
+
+def test_human_lumbar_screws_fill_the_pedicle(plans):
+    """The mean human L3 and L5 (shared anatomy) take the catalogue's largest lumbar screws
+    where the bone allows: measured against the exhaustive search (benchmarks.bench_sizing),
+    L3 8.0-8.5 mm and L5 8.5 mm fit with the 1.0 mm margin; the planner's earlier sizing on the
+    corridor's centre gave L5 5.0-5.5 mm."""
+    l3 = [t.screw.diameter_mm for t in plans["L3"][1].trajectories]
+    l5 = [t.screw.diameter_mm for t in plans["L5"][1].trajectories]
+    assert min(l3) >= 7.5 and min(l5) >= 8.0
+    for _, plan in plans.values():
+        for t in plan.trajectories:
+            assert not t.info["warnings"] and t.info["margins"]["grade"] == "A"
+            assert t.info["margins"]["margin_mm"] >= 1.0 - 1e-6
+            assert 0.0 < t.info["medial_angle_deg"] < 35.0
+            assert np.isfinite(t.info["sizing"]["grid_diameter_mm"])
+
+
+def _thoracic_like(pedicle_width: float, path):
+    """A vertebra with thoracic pedicles from the phantom's model: narrow and tall, converging
+    little (human mid-thoracic pedicles are 4-7 mm wide and 10-14 mm tall, 5-10 deg medial:
+    Zindrick et al. 1987)."""
+    from dataclasses import replace
+
+    from phantoms.vertebra import mesh_vertebra, nominal_dims
+
+    d = replace(
+        nominal_dims("L1"),
+        pedicle_width=pedicle_width,
+        pedicle_height=12.0,
+        pedicle_medial_deg=6.0,
+    )
+    mesh_vertebra(d, 0.5).outer.export(path)
+    return load_mesh(path)  # as a user's file is read
+
+
+def test_a_thoracic_vertebra_gets_thoracic_screws_and_a_hopeless_one_is_refused(tmp_path):
+    """Nothing assumes lumbar proportions: a thoracic-sized vertebra named T11 gets a thin
+    screw that keeps the margin, 30 mm allowed; one with 3.5 mm pedicles has no screw that
+    keeps 1.0 mm, and the command refuses that vertebra naming the best it found instead of
+    planning a 3.5 mm screw outside the margin."""
+    from workflow.cli import main
+
+    plan = plan_vertebra_full(_thoracic_like(6.0, tmp_path / "T11.stl"), "T11")
+    for t in plan.trajectories:
+        assert not t.info["warnings"], t.info["warnings"]
+        assert t.info["margins"]["grade"] == "A" and t.info["margins"]["margin_mm"] >= 1.0
+        assert 3.5 <= t.screw.diameter_mm <= 4.5  # a 6 mm pedicle less 2 x 1 mm
+        assert t.info["sizing"]["region"] == "thoracic"
+        assert t.info["sizing"]["length_floor_mm"] == 30.0
+    mesh = tmp_path / "T8.stl"
+    _thoracic_like(3.5, mesh)
+    out = tmp_path / "plan.json"
+    assert main(["plan", "--mesh", str(mesh), "--auto", "--name", "T8", "--out", str(out)]) == 2
+    assert not out.exists()

@@ -1,0 +1,119 @@
+"""``plan --seg labels.nii.gz --levels T10-L5``: every labelled vertebra in one call, one plan.
+
+The map is read once; its levels are measured and checked against each other
+(:mod:`navigation.spine_labels`: order, doubled, merged, small, missing) before anything is
+planned; each plausible level's box is cut out of the map and planned in its own process (two
+on this machine: :func:`common.processes.parallel_map`), its surface and both screws. A pedicle
+without a safe screw is refused with the best screw found; the plan names every refusal and
+note.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from common.errors import InputError, SpineNavError
+from common.processes import parallel_map
+from navigation.autoplan import PlanSettings, VertebraPlan, plan_safe_screws
+from navigation.labelmap import LABEL_SCHEMES, read_label_map, surface_of
+from navigation.levels import level_index, parse_range
+from navigation.screws import Trajectory
+from navigation.spine_labels import LevelLabel, measure_levels, review_levels
+
+CROP_PAD_VOXELS = 4
+
+
+@dataclass
+class SpinePlan:
+    """Every level's screws, surfaces and frames, and what was refused or noted."""
+
+    trajectories: list[Trajectory] = field(default_factory=list)
+    refused: dict[str, str] = field(default_factory=dict)  # "T11" or "T11 left" -> reason
+    notes: list[str] = field(default_factory=list)
+    meshes: dict[str, trimesh.Trimesh] = field(default_factory=dict)
+    plans: dict[str, VertebraPlan] = field(default_factory=dict)
+    levels: list[LevelLabel] = field(default_factory=list)
+
+
+def _crop(data: np.ndarray, affine: np.ndarray, value: int) -> tuple[np.ndarray, np.ndarray]:
+    """The box of one label (padded) and its affine, so a worker gets only its vertebra."""
+    idx = np.argwhere(data == value)
+    lo = np.maximum(idx.min(axis=0) - CROP_PAD_VOXELS, 0)
+    hi = np.minimum(idx.max(axis=0) + CROP_PAD_VOXELS + 1, data.shape)
+    crop = np.where(data[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] == value, value, 0)
+    shifted = affine.copy()
+    shifted[:3, 3] = affine[:3, :3] @ lo + affine[:3, 3]
+    return crop.astype(np.int32), shifted
+
+
+def _plan_level(job: tuple) -> tuple:
+    crop, affine, value, name, source, settings = job
+    try:
+        surface = surface_of(crop, affine, value, name, source)
+    except SpineNavError as exc:
+        return name, None, None, [], {name: str(exc)}
+    plan, safe, refused = plan_safe_screws(surface.mesh, name, settings)
+    return name, surface.mesh, plan, safe, refused
+
+
+def plan_spine(
+    seg: str, levels_text: str, scheme: str, settings: PlanSettings, workers: int = 2
+) -> SpinePlan:
+    """Plan the levels ``levels_text`` selects (``all``, ``T10-L5``, ``L3``) of a label map.
+
+    Raises
+    ------
+    InputError
+        An unreadable map; levels out of order or a label on two vertebrae; a level the
+        scheme does not have or the map does not hold.
+    PlanningError
+        Not one screw could be planned.
+    """
+    table = LABEL_SCHEMES[scheme]
+    _check_scheme_names(levels_text, table, scheme)
+    data, affine = read_label_map(seg)
+    present = measure_levels(data, affine, table)
+    names = parse_range(levels_text, [x.name for x in present])
+    review = review_levels(present, str(seg))
+    out = SpinePlan(levels=present, notes=list(review.notes))
+    out.refused.update({n: why for n, why in review.refused.items() if n in names})
+    jobs = [
+        (*_crop(data, affine, table[n]), table[n], n, f"{seg} label {table[n]}", settings)
+        for n in names
+        if n in review.planned
+    ]
+    for name, mesh, plan, safe, refused in parallel_map(_plan_level, jobs, workers):
+        if mesh is not None:
+            out.meshes[name] = mesh
+        if plan is not None:
+            out.plans[name] = plan
+        out.trajectories += safe
+        out.refused.update(refused)
+    out.notes += [
+        f"{n} refused: {why}" for n, why in out.refused.items() if n not in review.refused
+    ]
+    out.trajectories.sort(key=lambda t: (level_index(t.name.split()[0]), t.name))
+    return out
+
+
+def _check_scheme_names(text: str, table: dict[str, int], scheme: str) -> None:
+    """A level named in ``--levels`` that the scheme has no label for is refused by name."""
+    import re
+
+    for name in re.findall(r"[A-Za-z]+\d+", text):
+        key = name.upper()
+        try:
+            level_index(key)
+        except InputError:
+            continue  # parse_range says what a level name is
+        if key not in table:
+            levels = sorted(table, key=level_index)
+            raise InputError(
+                "--levels",
+                "levels",
+                f"levels of the {scheme} scheme ({levels[0]}-{levels[-1]})",
+                f"{key} is not one",
+            )
