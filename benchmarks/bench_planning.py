@@ -33,8 +33,9 @@ PUBLISHED_WIDTH_MM = {"L1": 8.7, "L2": 8.9, "L3": 10.3, "L4": 12.9, "L5": 18.0}
 ANGLE_REASONS = {
     "L4": "the mean-shape L4's pedicles open less than the cadaver means: its widest corridor "
     "runs at 6-12 deg (the exhaustive search's line too)",
-    "L5": "L5's pedicle is wide (9.5 mm screws fit, reference search): the centre of the lines "
-    "that take 8.5 mm lies at 11-25 deg, not on the published axis",
+    "L5": "the lines that take 8.5 mm (the catalogue's largest; 9.5 mm fits, reference search) "
+    "span about 11-25 deg, the most room at 21-24 deg; the screw is centred among them at "
+    "11-17 deg, not on the published axis; the mean-shape L5 is 9.5 mm wide, Zindrick's 18",
 }
 SEEDS = (1, 2, 3)
 

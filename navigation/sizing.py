@@ -53,7 +53,13 @@ MEDIAL_LIMIT_DEG = (-10.0, 50.0)  # the medial angles a screw may take
 SAGITTAL_LIMIT_DEG = (-20.0, 20.0)  # and the sagittal angles, from the superior endplate
 LOCAL_STEPS = ((1.5, 3.0), (0.75, 1.5), (0.35, 0.7), (0.2, 0.4))  # (pivot mm, angle deg)
 CLIMBS = 3  # local fans at one step while the best line is not the centre
-CENTRING_FAN = (1.0, 8.0, 2.0)  # about the corridor's centre: pivot mm, +/- deg, step deg
+CENTRING_FAN = (
+    1.0,
+    12.0,
+    8.0,
+    2.0,
+)  # about the corridor: pivot mm, +/- medial, +/- sagittal, step (deg)
+CENTRE_ALTERNATIVES = 3  # lines nearest the centre tried when the centre itself fails
 CENTRE_BAND_MM = 1.0  # the lines whose diameter room is within this of the best are the centre
 
 
@@ -241,21 +247,27 @@ def largest_screw(
             break
     if found is None:
         return None
-    # The diameter is settled; the line is the centre of the lines about the corridor's
-    # centre that take it (the screw centred in the pedicle, not wherever the climb stopped:
-    # a moved copy gets the same), at the longest length they take it, else the climbed line.
-    d0, n0 = found.screw.diameter_mm, found.screw.length_mm
+    # The line: the centre of the lines about the corridor's centre that take the size at the
+    # longest length any of them takes it (the screw centred in the pedicle, not wherever the
+    # climb stopped: a moved copy gets the same line), checked exactly with its nearest lines.
+    # A size that fits only off the corridor (a sliver the climb found) gives way to the next
+    # smaller one, centred: the size at most one step below the largest found. Only if
+    # neither centres, the climbed line.
     cf = Fan.about(sign, corridor)
-    for length in [n for n in window.lengths_mm if n >= n0]:
-        rooms = screw_rooms(sdf, cf.p, cf.d, d0 / 2.0, length, arch_y)
-        excess = _fit(rooms, d0 / 2.0, length, margin_mm, arch_y) - (d0 - 2 * SIZE_SLACK_MM)
-        centre = cf.centre(excess)
-        if centre is None:
-            continue
-        for line in [centre, *cf.nearest(excess, centre, 3)]:
-            centred = exact(line, length, d0)
-            if centred is not None:
-                return centred
+    smaller = [x for x in catalogue.diameters_mm if x < found.screw.diameter_mm][-1:]
+    for diameter in [found.screw.diameter_mm, *smaller]:
+        for length in window.lengths_mm:
+            rooms = screw_rooms(sdf, cf.p, cf.d, diameter / 2.0, length, arch_y)
+            excess = _fit(rooms, diameter / 2.0, length, margin_mm, arch_y) - (
+                diameter - 2 * SIZE_SLACK_MM
+            )
+            centre = cf.centre(excess)
+            if centre is None:
+                continue
+            for line in [centre, *cf.nearest(excess, centre, CENTRE_ALTERNATIVES)]:
+                centred = exact(line, length, diameter)
+                if centred is not None:
+                    return centred
     return found
 
 
@@ -273,16 +285,22 @@ class Fan:
     @classmethod
     def about(cls, sign: float, line: Line) -> Fan:
         """The centring fan about a line: its pivot moved across it on a 3 x 3 grid of
-        ``CENTRING_FAN[0]`` mm, the angles ``CENTRING_FAN[1]`` deg each way in
-        ``CENTRING_FAN[2]`` deg steps (within the limits)."""
-        pivot_mm, half_deg, step_deg = CENTRING_FAN
+        ``CENTRING_FAN[0]`` mm, the medial angle ``CENTRING_FAN[1]`` deg and the sagittal
+        ``CENTRING_FAN[2]`` deg each way in ``CENTRING_FAN[3]`` deg steps (within the limits):
+        wider medially, where a wide pedicle's screws spread (L5), than along the endplate."""
+        pivot_mm, medial_deg, sagittal_deg, step_deg = CENTRING_FAN
         u, v = axial_basis(direction_from_angles(sign, line.medial, line.sagittal))
         k = np.arange(-1, 2)
         a, b = (x.ravel() for x in np.meshgrid(k, k, indexing="ij"))
         pivots = line.pivot + pivot_mm * (a[:, None] * u + b[:, None] * v)
-        turns = np.deg2rad(np.arange(-half_deg, half_deg + 1e-9, step_deg))
-        medial = np.unique(np.clip(line.medial + turns, *np.deg2rad(MEDIAL_LIMIT_DEG)))
-        sagittal = np.unique(np.clip(line.sagittal + turns, *np.deg2rad(SAGITTAL_LIMIT_DEG)))
+
+        def turns(half_deg: float) -> np.ndarray:
+            return np.deg2rad(np.arange(-half_deg, half_deg + 1e-9, step_deg))
+
+        medial = np.unique(np.clip(line.medial + turns(medial_deg), *np.deg2rad(MEDIAL_LIMIT_DEG)))
+        sagittal = np.unique(
+            np.clip(line.sagittal + turns(sagittal_deg), *np.deg2rad(SAGITTAL_LIMIT_DEG))
+        )
         M, G = np.meshgrid(medial, sagittal, indexing="ij")
         d = direction_from_angles(sign, M.ravel(), G.ravel())
         p = np.repeat(pivots, len(d), axis=0)
