@@ -256,8 +256,8 @@ def largest_screw(
     cf = Fan.about(sign, corridor)
     smaller = [x for x in catalogue.diameters_mm if x < found.screw.diameter_mm][-1:]
     for diameter in [found.screw.diameter_mm, *smaller]:
-        for length in window.lengths_mm:
-            rooms = screw_rooms(sdf, cf.p, cf.d, diameter / 2.0, length, arch_y)
+        rooms = screw_rooms(sdf, cf.p, cf.d, diameter / 2.0, longest, arch_y)
+        for length in window.lengths_mm:  # each length's margin from the same stations
             excess = _fit(rooms, diameter / 2.0, length, margin_mm, arch_y) - (
                 diameter - 2 * SIZE_SLACK_MM
             )
