@@ -402,13 +402,15 @@ def test_a_tracker_that_dies_gives_no_tracker_and_is_reconnected(world, tmp_path
 
 def test_record_and_replay_give_the_same_log_and_plus_files_replay(world, tmp_path):
     out, rec = tmp_path / "live", tmp_path / "session.igs.mha"
-    with SimulatedTracker(world, 5.0, faults=("hide:Stylus:1.0:1.8",)) as sim:
+    # The script's clock starts with the tracker; navigate connects once it has started
+    # (about 2 s, more on a busy machine): the stylus hides well after that.
+    with SimulatedTracker(world, 8.0, faults=("hide:Stylus:4.0:5.0",)) as sim:
         args = navigate_args(
             world,
             "--robot", str(world / "calibrated_robot.json"),
             "--tracker", f"127.0.0.1:{sim.port}",
             "--serve", "127.0.0.1:0",
-            "--seconds", "4",
+            "--seconds", "6.5",
             "--out", str(out),
             "--record", str(rec),
             "--command-out", str(tmp_path / "command.json"),
