@@ -1,6 +1,6 @@
 """Planning benchmarks (issue 9): real human vertebrae and the phantom, invariance, time.
 
-- Per screw on the four shared human vertebrae (``../shared/anatomy``) and the phantom's L1-L6
+- Per screw on the four shared human vertebrae (``tests/data/anatomy``) and the phantom's L1-L6
   for three seeds: size, medial and sagittal angle, grade, margin; beside the published lumbar
   transverse pedicle angles (Zindrick et al., Spine 1987;12:160-166: L1 ~11, L2 ~12, L3 ~14,
   L4 ~18, L5 ~30 deg).
@@ -19,13 +19,12 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from benchmarks.common import median_seconds, print_table
+from benchmarks.common import ANATOMY, median_seconds, print_table
 from navigation.autoplan import plan_vertebra
 from navigation.formats.catalogue import load_catalogue
 from navigation.formats.mesh import load_mesh
 from phantoms.spine import build_phantom, write_phantom
 
-ANATOMY = Path(__file__).resolve().parents[2] / "shared" / "anatomy"
 PUBLISHED_MEDIAL_DEG = {"L1": 11, "L2": 12, "L3": 14, "L4": 18, "L5": 30}
 # Zindrick et al., Spine 1987;12:160-166: transverse pedicle width (mm) at the isthmus.
 PUBLISHED_WIDTH_MM = {"L1": 8.7, "L2": 8.9, "L3": 10.3, "L4": 12.9, "L5": 18.0}
@@ -42,7 +41,6 @@ SEEDS = (1, 2, 3)
 
 def _vertebrae(tmp: Path) -> list[tuple[str, Path]]:
     out = [(f"human {lvl}", ANATOMY / f"human_mean_{lvl}.stl") for lvl in ("L2", "L3", "L4", "L5")]
-    out = [(n, p) for n, p in out if p.exists()]
     for seed in SEEDS:
         folder = tmp / f"seed{seed}"
         write_phantom(build_phantom(["L1", "L2", "L3", "L4", "L5", "L6"], seed=seed), folder)
@@ -239,8 +237,6 @@ def run_spine() -> dict[str, float]:
     from navigation.autoplan import plan_vertebra_full
     from navigation.labelmap import LABEL_SCHEMES, read_label_map, surface_of
 
-    if not (ANATOMY / "human_mean_L2.stl").exists():
-        return {}
     with tempfile.TemporaryDirectory() as tmp:
         seg = _spine_map(Path(tmp))
         exe = str(Path(sys.executable).parent / "spine-nav")

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import print_table
+from benchmarks.common import ANATOMY, print_table
 from benchmarks.reference_search import reference_size
 from navigation.autoplan import plan_vertebra_full
 from navigation.formats.catalogue import load_catalogue
@@ -25,7 +25,6 @@ from navigation.sizing import MAX_ENTRY_ZONE_MM, MEDIAL_LIMIT_DEG, SAGITTAL_LIMI
 from navigation.tolerances import TOL
 from phantoms.spine import build_phantom, write_phantom
 
-ANATOMY = Path(__file__).resolve().parents[2] / "shared" / "anatomy"
 PIG_LEVELS = ("L1", "L2", "L3", "L4", "L5", "L6")
 
 
@@ -64,7 +63,6 @@ def run() -> dict[str, float]:
         jobs = [
             (f"human {lvl}", str(ANATOMY / f"human_mean_{lvl}.stl"), lvl)
             for lvl in ("L2", "L3", "L4", "L5")
-            if (ANATOMY / f"human_mean_{lvl}.stl").exists()
         ]
         folder = Path(tmp) / "pig"
         write_phantom(build_phantom(list(PIG_LEVELS), seed=1), folder)

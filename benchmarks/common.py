@@ -1,11 +1,15 @@
-"""Timing helpers for the benchmarks: medians of repeats, a plain table."""
+"""Timing helpers for the benchmarks (medians of repeats, a plain table) and the anatomy."""
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
+
+# The real vertebrae the tests use (in the repository: a clone needs nothing beside it).
+ANATOMY = Path(__file__).resolve().parents[1] / "tests" / "data" / "anatomy"
 
 
 def median_seconds(fn: Callable[[], object], repeats: int = 5) -> float:

@@ -1,6 +1,6 @@
 """The error model: predicted relative motions and their Jacobian (paper eq. 1, section III).
 
-What the laser tracker measures is the motion of the fixture frame A from home (DESIGN
+What the laser tracker measures is the motion of the fixture frame A from home (docs/design.md
 section 5). For parameters ``theta`` and commanded displacements ``q_k`` the model predicts it
 as::
 
@@ -103,7 +103,7 @@ def motion_model(
 ) -> MotionModel:
     """Build the model inputs from commanded poses (K, 6) relative to home (mm, rad).
 
-    Without ``q_mm`` the controller used the nominal IK (DESIGN section 6).
+    Without ``q_mm`` the controller used the nominal IK (docs/design.md section 6).
     """
     T_cmd = pose_to_matrix(np.asarray(pose, dtype=float))
     q = inverse_kinematics(nominal, T_cmd) if q_mm is None else np.asarray(q_mm, dtype=float)

@@ -1,5 +1,5 @@
 """The calibration room's file formats (see :mod:`common.formats`): the CSV files of
-DESIGN section 6.
+docs/design.md section 6.
 
 ``poses.csv``: ``pose_id,x_mm,y_mm,z_mm,alpha_deg,beta_deg,gamma_deg`` (+ optional
 ``q1_mm..q6_mm``), the commanded ``T_home_platform``; pose_id 0 is home.

@@ -1,6 +1,6 @@
 """Identifiability of the 48 parameters from relative measurements (beyond the paper).
 
-With relative measurements the Jacobian has rank 36, not 48 (DESIGN section 5):
+With relative measurements the Jacobian has rank 36, not 48 (docs/design.md section 5):
 
 - moving all six base joints by one rigid motion changes no relative motion (6 directions:
   the base frame's placement is unobservable);
@@ -27,7 +27,7 @@ ROTATION_LENGTH_MM = 50.0
 ANGLE_SCALE_RAD = 0.01
 ACTUATOR_SCALE = 1e-3
 RANK_TOLERANCE = TOL.rank
-EXPECTED_RANK_48 = 36  # relative measurements (DESIGN section 5)
+EXPECTED_RANK_48 = 36  # relative measurements (docs/design.md section 5)
 EXPECTED_RANK_EXTENDED = EXPECTED_RANK_48 + 6  # the actuator scales are all identifiable
 
 

@@ -1,6 +1,6 @@
 """Guidance: from the plan, the registration and what the tracker sees to a robot command.
 
-The chain of DESIGN section 5a: the goal tube pose ``T_ct_guide`` puts the tube tip at the
+The chain of docs/design.md section 5a: the goal tube pose ``T_ct_guide`` puts the tube tip at the
 standoff before the entry with z along the trajectory (roll free). The motion the robot must
 make, relative to where the tracker sees the tool now::
 
@@ -107,7 +107,7 @@ def command_for(
     trajectory: Trajectory,
     standoff_mm: float = DEFAULT_STANDOFF_MM,
 ) -> GuidanceCommand:
-    """The command that puts the tube on the trajectory (DESIGN section 5a).
+    """The command that puts the tube on the trajectory (docs/design.md section 5a).
 
     Raises
     ------

@@ -42,7 +42,7 @@ from robot.transforms import invert_transform, make_transform
 
 TOOLS = ("Reference", "Stylus", "RobotMarker")
 STATES = ("OK", "NO_TRACKER", "NO_REFERENCE", "STALE", "REFERENCE_MOVED", "OFF_PLAN")
-# Slicer's world is RAS; the product's ct is LPS: x and y negated (DESIGN section 5b).
+# Slicer's world is RAS; the product's ct is LPS: x and y negated (docs/design.md section 5b).
 F_RAS_LPS = np.diag([-1.0, -1.0, 1.0, 1.0])
 DECIMALS = 4  # numbers in the status: 0.1 um, 1e-4 deg
 

@@ -6,7 +6,7 @@ disc); the signed distance of every sample to the cortical (outer) surface comes
 RaycastingScene (negative inside; five rays vote on the sign, so a ray grazing an edge cannot
 flip it; trimesh's equivalent is about 400x slower).
 
-Grading follows what surgeons mean (DESIGN section 6): breach is measured on the part of the
+Grading follows what surgeons mean (docs/design.md section 6): breach is measured on the part of the
 screw past the **full-entry station**, the first station along the axis where the screw's whole
 circumference is inside the bone. Before it the screw is still entering, and any screw meeting
 sloped cortex has part of its rim outside there: the entry is not a breach. The breach depth is

@@ -5,7 +5,7 @@ accuracy a surgeon needs to see before trusting it.
   residuals. FRE does not measure accuracy (Fitzpatrick, West & Maurer 1998).
 - Leave-one-out: each fiducial's error when the others alone register; a fiducial whose
   leave-one-out error is far beyond what the localisation error explains is flagged.
-- Predicted TRE at every target (Fitzpatrick, West & Maurer 1998, DESIGN section 8):
+- Predicted TRE at every target (Fitzpatrick, West & Maurer 1998, docs/design.md section 8):
   ``<TRE^2(r)> = <FLE^2>/N (1 + 1/3 sum_k d_k^2 / f_k^2)``, with ``d_k`` the target's distance
   from principal axis k of the fiducials and ``f_k`` the RMS distance of the fiducials from it.
 - Refusal (nothing is written; the message says what to re-do), in this order:

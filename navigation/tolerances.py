@@ -14,7 +14,7 @@ class NavigationTolerances:
     """Attributes (mm)
 
     fle_mm : the fiducial localisation error a tracked pointer is stated with, RMS (NDI Polaris
-        class, DESIGN section 8); also the simulated pointer's.
+        class, docs/design.md section 8); also the simulated pointer's.
     margin_mm : the planner's required screw-to-cortex margin past the full-entry station.
     max_tre_mm : registration refuses a predicted TRE beyond this at any target.
     max_reference_shift_mm : guidance refuses (exit 3) when a bone-fixed check point moved more

@@ -48,7 +48,7 @@ class ErrorSources:
         sheet's 0.12 mm).
     pointer_fle_mm : float
         RMS localisation error of a fiducial touched with the tracked pointer (Polaris Vicra
-        class, DESIGN section 8).
+        class, docs/design.md section 8).
     ct_voxel_mm : float
         CT voxel size; the fiducial's CT localisation error is voxel/sqrt(12) per axis
         (uniform quantisation), 0.25 mm RMS in 3D at 0.5 mm voxels.
@@ -104,7 +104,8 @@ SOURCES = {
     "frames": "frames averaged per tracked pose (10 at 60 Hz)",
     "camera_rotation_deg": "image pipeline: right camera's pose against its calibration",
     "camera_focal_rel": "image pipeline: focal lengths against their calibration",
-    "pointer_fle_mm": "tracked-pointer fiducial localisation, Polaris Vicra class (DESIGN 8)",
+    "pointer_fle_mm": "tracked-pointer fiducial localisation, Polaris Vicra class "
+    "(docs/design.md section 8)",
     "ct_voxel_mm": "CT voxel; fiducial CT localisation voxel/sqrt(12) per axis",
     "segmentation_mm": "segmented bone surface error, half a 0.5 mm voxel",
     "skiving_mm_per_10deg": "drill skiving on sloped cortex, ~1 mm at 40 deg",

@@ -1,6 +1,6 @@
 """A simulated laser tracker (Leica AT960 class) measuring the fixture's three target balls.
 
-Noise follows the ISO 10360-10 style specification of DESIGN section 8: maximum permissible
+Noise follows the ISO 10360-10 style specification of docs/design.md section 8: maximum permissible
 error ``MPE(d) = 15 um + 6 um/m * d``; the typical error is half the MPE, and the per-coordinate
 standard deviation is set so that the typical error is two standard deviations:
 ``sigma(d) = 0.5 * MPE(d) / 2``. Every shot is independent; repeated shots average down.

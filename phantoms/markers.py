@@ -2,7 +2,7 @@
 
 They are written as ``marker-geometry/1`` files (:mod:`phantoms.formats`): marker positions in
 the array's own frame. Identification of a rigid
-body relies on all its inter-marker distances differing (DESIGN section 8).
+body relies on all its inter-marker distances differing (docs/design.md section 8).
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import itertools
 
 import numpy as np
 
-# NDI 8700339 passive rigid body (DESIGN section 8): distances 50-88 mm, all different.
+# NDI 8700339 passive rigid body (docs/design.md section 8): distances 50-88 mm, all different.
 REF_MARKERS_MM = ((0.0, 0.0, 0.0), (0.0, 28.59, 41.02), (0.0, 0.0, 88.0), (0.0, -44.32, 40.45))
 # The robot's tool-interface array: another geometry (found by a seeded search), every distance
 # at least 4.4 mm away from the others and from every distance of the reference array.

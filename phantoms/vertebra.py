@@ -9,9 +9,9 @@ Dimensions follow the porcine lumbar literature, interpolated smoothly from L1 t
   width 30-34 mm, depth 20-21 mm (Busscher et al., "In vitro biomechanical characteristics of
   the spine: a comparison of eight mammalian species", Eur Spine J 2010; Dath et al.,
   "Anatomical parameters of the pig spine", Eur Spine J 2007);
-- pedicles: width 7.2-8.8 mm at the isthmus (DESIGN section 8: ~7-9 mm), height 11-12.5 mm,
+- pedicles: width 7.2-8.8 mm at the isthmus (docs/design.md section 8: ~7-9 mm), height 11-12.5 mm,
   converging about 8-12 deg medially (Dath et al. 2007);
-- screw path from the pedicle entry to the anterior cortex 25-33 mm (DESIGN section 8);
+- screw path from the pedicle entry to the anterior cortex 25-33 mm (docs/design.md section 8);
 - spinal canal 15-16 mm wide and 9-10 mm deep; tall spinous process (28-32 mm) and long,
   flat transverse processes (36-44 mm), typical of the pig;
 - cortical shell 1.25 mm over cancellous bone (the inner surface is the outer SDF offset

@@ -220,7 +220,7 @@ def _same_assembly_mode(T_home_platform: np.ndarray, T_base_platform: np.ndarray
     """True where the pose is in the robot's working assembly mode.
 
     That is: within 75 deg of home, and the platform on the positive-z side of the base (base z
-    points from the base toward the platform, DESIGN section 3).
+    points from the base toward the platform, docs/design.md section 3).
     """
     R = T_home_platform
     cos_angle = (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0) / 2.0

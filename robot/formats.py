@@ -1,7 +1,7 @@
 """The robot room's file formats (see :mod:`common.formats`): ``stewart-robot/1`` JSON.
 
-Required keys are those of DESIGN section 6; the product adds optional ones, with the defaults
-of :class:`robot.model.Limits` and :class:`robot.model.GuideTube` when absent::
+Required keys are those of docs/design.md section 6; the product adds optional ones, with the
+defaults of :class:`robot.model.Limits` and :class:`robot.model.GuideTube` when absent::
 
     "limits": {"orientation_deg": 20, "base_cone_deg": 40, "platform_cone_deg": 40,
                "condition_number_max": 25},

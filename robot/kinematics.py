@@ -2,8 +2,8 @@
 
 Leg i joins base joint ``b_i`` to platform joint ``p_i``; for ``T_base_platform = (R, t)`` its
 length is ``l_i = |R p_i + t - b_i|`` and the actuator displacement ``q_i = l_i - l0_i``
-(DESIGN section 4). Poses the user sees are relative to home, ``T_home_platform``, where home is
-the platform pose at ``q = 0``; ``T_base_platform = T_base_home @ T_home_platform``.
+(docs/design.md section 4). Poses the user sees are relative to home, ``T_home_platform``,
+where home is the platform pose at ``q = 0``; ``T_base_platform = T_base_home @ T_home_platform``.
 
 Forward kinematics (and the home pose it defines) is :mod:`robot.fk`, the one FK module.
 """

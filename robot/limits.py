@@ -1,6 +1,6 @@
 """Every limit a commanded pose must respect, evaluated in one vectorised call.
 
-Limits (DESIGN section 4):
+Limits (docs/design.md section 4):
 
 - orientation: each ZYX angle of ``T_home_platform`` within +/- ``orientation_max`` (paper
   sec. II: 20 deg, the anatomical constraint that also makes the Euler angles unique);

@@ -1,6 +1,6 @@
 """The Stewart robot model: the 48 kinematic parameters and the robot around them.
 
-The 48-parameter order is the one of DESIGN section 4 and is defined here only: every other
+The 48-parameter order is the one of docs/design.md section 4 and is defined here only: every other
 module reaches the vector through :meth:`KinematicParameters.to_vector`,
 :meth:`KinematicParameters.from_vector`, :func:`parameter_names` and the layout below
 (:data:`LEG_BLOCK`, :func:`leg_base`, :func:`leg_platform`, :func:`leg_length`,
@@ -104,7 +104,7 @@ def parameter_names() -> list[str]:
 
 @dataclass(frozen=True, eq=False)
 class KinematicParameters:
-    """The 48 parameters of the paper's error model (DESIGN section 4).
+    """The 48 parameters of the paper's error model (docs/design.md section 4).
 
     Attributes
     ----------
@@ -179,7 +179,7 @@ class KinematicParameters:
 
 @dataclass(frozen=True, eq=False)
 class Limits:
-    """Every limit a commanded pose must respect (DESIGN section 4).
+    """Every limit a commanded pose must respect (docs/design.md section 4).
 
     Attributes
     ----------

@@ -1,4 +1,5 @@
-"""Helpers for anatomy tests: the shared real vertebrae, and label maps written from meshes."""
+"""Helpers for anatomy tests: the real vertebrae in ``tests/data/anatomy``, and label maps written
+from meshes."""
 
 from __future__ import annotations
 
@@ -6,21 +7,19 @@ from pathlib import Path
 
 import numpy as np
 import open3d as o3d
-import pytest
 
 from navigation.formats.mesh import load_mesh
 from navigation.raycast import raycasting_scene
 
-ANATOMY = Path(__file__).resolve().parents[2] / "shared" / "anatomy"
+ANATOMY = (
+    Path(__file__).resolve().parent / "data" / "anatomy"
+)  # in the repository, with its licence
 HUMAN_LEVELS = ("L2", "L3", "L4", "L5")
 
 
 def human_path(level: str) -> Path:
-    """A shared human vertebra (``../shared/anatomy/human_mean_<level>.stl``)."""
-    path = ANATOMY / f"human_mean_{level}.stl"
-    if not path.exists():
-        pytest.skip(f"the shared anatomy is not beside the checkout ({path})")
-    return path
+    """A real human vertebra (``tests/data/anatomy/human_mean_<level>.stl``)."""
+    return ANATOMY / f"human_mean_{level}.stl"
 
 
 def human(level: str):

@@ -39,7 +39,7 @@ def test_human_vertebrae_get_grade_a_screws_that_converge(human_plans):
             assert not t.info["warnings"]
             assert t.screw.diameter_mm in catalogue.diameters_mm
             assert t.screw.length_mm in catalogue.lengths_mm
-            # Human lumbar screws: 4.5-8.5 mm x 40-55 mm (DESIGN section 8, anatomy README).
+            # Human lumbar screws: 4.5-8.5 mm x 40-55 mm (docs/design.md section 8, anatomy README).
             assert 4.5 <= t.screw.diameter_mm <= 8.5 and 40.0 <= t.screw.length_mm <= 55.0
             assert 0.0 < t.info["medial_angle_deg"] < 35.0, t.name  # converging, not lateral
             assert abs(t.info["sagittal_angle_deg"]) <= 4.0  # along the superior endplate

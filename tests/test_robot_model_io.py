@@ -21,7 +21,8 @@ def test_vector_round_trip_and_order(robot):
     np.testing.assert_array_equal(back.to_vector(), v)
     names = parameter_names()
     assert len(names) == 48 and len(set(names)) == 48
-    # DESIGN section 4: 7(i-1)+0..2 = b_i, +3..5 = p_i, +6 = l0_i; 42..44 euler; 45..47 offset.
+    # docs/design.md section 4: 7(i-1)+0..2 = b_i, +3..5 = p_i, +6 = l0_i; 42..44 euler;
+    # 45..47 offset.
     i = 4
     np.testing.assert_array_equal(v[7 * (i - 1) : 7 * (i - 1) + 3], robot.params.base_joints[3])
     np.testing.assert_array_equal(

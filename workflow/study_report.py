@@ -13,7 +13,7 @@ from phantoms.error_sources import ErrorSources
 from workflow.evaluation import ARMS, STATUSES, ScrewResult
 
 CLINICAL = (
-    "Clinical reference (DESIGN section 8): robot-assisted placement 94-98 % grade A+B "
+    "Clinical reference (docs/design.md section 8): robot-assisted placement 94-98 % grade A+B "
     "(meta-analysis of 25,054 screws); TiRobot RCT 95.3 % grade A, deviation "
     "1.5 +/- 0.8 mm."
 )

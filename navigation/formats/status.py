@@ -2,10 +2,10 @@
 status per tracker frame and watchdog tick; ``events.jsonl``: state changes, tool changes,
 reference checks, corrections, transport counts), as :func:`navigation.live.step` makes them.
 
-Status fields (DESIGN section 5b): ``format``, ``time_s``, ``frame``, ``state``, ``trajectory``,
-``entry_offset_mm``, ``angle_deg``, ``depth_mm``, ``pointer_to_entry_mm``, ``tools`` (per tool
-``age_s`` and ``state``); unknown numbers are ``null``, never NaN. A line is written whole
-(``status_line``): a session killed mid-line leaves every earlier line readable.
+Status fields (docs/design.md section 5b): ``format``, ``time_s``, ``frame``, ``state``,
+``trajectory``, ``entry_offset_mm``, ``angle_deg``, ``depth_mm``, ``pointer_to_entry_mm``,
+``tools`` (per tool ``age_s`` and ``state``); unknown numbers are ``null``, never NaN. A line is
+written whole (``status_line``): a session killed mid-line leaves every earlier line readable.
 """
 
 from __future__ import annotations

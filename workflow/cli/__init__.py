@@ -1,4 +1,4 @@
-"""The ``spine-nav`` command: one entry point, one subcommand per step (DESIGN section 7).
+"""The ``spine-nav`` command: one entry point, one subcommand per step (docs/design.md section 7).
 
 Every command exits non-zero with a one-line reason on bad input (exit 2) or when the robot
 cannot do what is asked (exit 3); none leaves a half-written output file behind.
