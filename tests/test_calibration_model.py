@@ -317,3 +317,29 @@ def test_a_four_ball_fixture_calibrates_like_three(robot, paper, tmp_path):
 
     back = load_robot(save_robot(four, tmp_path / "four.json"))
     np.testing.assert_array_equal(back.fixture_balls, four.fixture_balls)
+
+
+def test_cross_validation_never_trains_on_the_poses_it_holds_out(
+    robot, paper, tmp_path, monkeypatch
+):
+    """Each fold is identified on the other folds only and every pose is held out exactly once:
+    a fold that trained on all poses would report in-sample errors as held-out ones (and the
+    accuracy figures would still look plausible)."""
+    import calibration.pipeline as pipeline
+
+    _, p, m = simulate(robot, paper, tmp_path, seed=4)
+    data, _, _, _ = build_data(robot, *load(p, m))
+    trained: list[set[int]] = []
+    real_fit = pipeline._fit
+
+    def spy(method, nominal, train, *args):
+        trained.append(set(train.pose_id.tolist()))
+        return real_fit(method, nominal, train, *args)
+
+    monkeypatch.setattr(pipeline, "_fit", spy)
+    before, after, _, _ = pipeline.cross_validate("lm", robot, data, 4, False, 0, {})
+    poses = set(data.pose_id.tolist())
+    held = [poses - t for t in trained]
+    assert len(trained) == 4 and all(held)
+    assert set().union(*held) == poses and sum(len(h) for h in held) == len(poses)
+    assert np.isfinite(after).all() and np.median(after) < 0.2 * np.median(before)

@@ -140,6 +140,33 @@ def test_pivot_calibration_finds_the_tip(tmp_path, capsys):
     assert data["rms_mm"] < 1e-4 and data["tool"] == "pointer"
 
 
+def test_a_pivot_recording_whose_tip_slipped_is_refused(tmp_path, capsys):
+    """The tip slid 3 mm in the divot half way: no single pivot fits (RMS ~1.5 mm, beyond
+    1.0 mm), and the calibration is refused (exit 2, nothing written) instead of a tip 1.5 mm
+    off; a 0.2 mm wobble is kept."""
+    rng = np.random.default_rng(8)
+    poses = []
+    for k in range(40):
+        R = pose_to_matrix(np.array([0, 0, 0, *rng.uniform(-0.5, 0.5, 3)]))[:3, :3]
+        divot = np.array([5.0, 6.0, 900.0]) + (np.array([3.0, 0.0, 0.0]) if k >= 20 else 0.0)
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = divot - R @ POINTER_TIP_MM
+        poses.append(T)
+    poses = np.array(poses)
+    path = _pivot_file(tmp_path, poses, "slipped.csv")
+    out = tmp_path / "pointer.json"
+    assert main(["calibrate-tool", "--pivot", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "the tip slipped" in err and len(err.strip().splitlines()) == 1 and not out.exists()
+    with pytest.raises(InputError, match="slipped"):
+        pivot_calibration(poses)
+    wobble = poses.copy()
+    wobble[20:, 0, 3] -= 3.0  # the same recording without the slip
+    wobble[:, :3, 3] += rng.normal(0.0, 0.1, (len(poses), 3))  # 0.2 mm tip noise, kept
+    assert pivot_calibration(wobble).rms_mm < 0.5
+
+
 def test_pivot_bad_inputs(tmp_path, capsys):
     rng = np.random.default_rng(7)
     poses = np.array(

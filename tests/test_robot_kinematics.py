@@ -106,6 +106,27 @@ def test_previous_pose_seed_converges_in_few_iterations(robot):
     assert result.iterations.max() <= 3
 
 
+def test_a_solve_reported_converged_has_solved_the_leg_equations(robot):
+    """FK never calls an unfinished solve converged: after one or two Newton steps from home,
+    every pose it reports converged reproduces its legs within the tolerance, and the poses far
+    from home are reported not converged (the full solve converges them all)."""
+    from robot.fk import FK_TOLERANCE_MM
+
+    pose, _ = workspace_samples(robot, 300, np.random.default_rng(21))
+    q = inverse_kinematics(robot, pose_to_matrix(pose))
+    for max_iter in (1, 2):
+        r = forward_kinematics(robot, q, seed="home", fallback=False, max_iter=max_iter)
+        assert 0 < r.converged.sum() < len(q) or not r.converged.any()
+        assert not r.converged.all()
+        k = r.converged
+        if k.any():
+            q_back = inverse_kinematics(robot, r.T_home_platform[k])
+            assert np.abs(q_back - q[k]).max() <= FK_TOLERANCE_MM + 1e-9  # mm
+        assert (r.residual_mm[k] <= FK_TOLERANCE_MM + 1e-12).all()
+        assert (r.residual_mm[~k] > FK_TOLERANCE_MM).all() or not (~k).any()
+    assert forward_kinematics(robot, q, seed="home", fallback=False).converged.all()
+
+
 def test_unreachable_lengths_are_reported_not_returned(robot):
     q = np.array([[100.0, 100.0, 100.0, 100.0, 100.0, -100.0], [0, 0, 0, 0, 0, 0]])
     result = forward_kinematics(robot, q)
