@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -98,6 +99,10 @@ def test_demo_writes_the_whole_workflow(demo):
     )
     report = (demo / "report.md").read_text()
     assert "## Calibration" in report and "Grade A" in report
+    # The rank against the model's own parameter count, as the calibration report states it.
+    calibration = (demo / "calibration" / "report.md").read_text()
+    rank, of = re.search(r"identifiable rank: (\d+) of (\d+) parameters", calibration).groups()
+    assert f"rank {rank} of {of}," in report and "/48" not in report
     # The live session (tracker-sim and navigate over OpenIGTLink) ran and is in the report.
     assert "## Live navigation (OpenIGTLink)" in report and "live/trace.png" in report
     live = json.loads((demo / "live" / "summary.json").read_text())

@@ -141,6 +141,7 @@ def calibration_section(
         "iso9283": iso,
         "poses": len(block["poses_used"]),
         "rank": block["rank"],
+        "parameters": block["parameters"],
         "model": block["model"],
         "tip_before_mm": block["heldout_tip_error_mm"]["before"]["rms"],
         "tip_after_mm": block["heldout_tip_error_mm"]["after"]["rms"],

@@ -47,8 +47,9 @@ def write_report(out: Path, robot_info, cal, reg, rows, seconds, sections=(), li
         "",
         "## Calibration",
         "",
-        f"{cal['poses']} observability-optimal poses, rank {cal['rank']}/48, model "
-        f"{cal['model']}. Held-out tool-tip error RMS {cal['tip_before_mm']:.3f} -> "
+        f"{cal['poses']} observability-optimal poses, rank {cal['rank']} of "
+        f"{cal['parameters']}, model {cal['model']}. Held-out tool-tip error RMS "
+        f"{cal['tip_before_mm']:.3f} -> "
         f"{cal['tip_after_mm']:.4f} mm (noise floor {cal['noise_floor_mm']:.4f} mm), "
         f"orientation {cal['deg_before']:.3f} -> {cal['deg_after']:.4f} deg. Details: "
         "[calibration/report.md](calibration/report.md).",
@@ -129,10 +130,10 @@ def summary_text(robot_info, cal, reg, rows, out: Path, seconds: float) -> str:
     lines = [
         f"robot: FK(IK) round trip max {robot_info['round_trip_max_mm']:.1e} mm over "
         f"{robot_info['poses']} poses; 35 deg trajectory refused "
-        f"({robot_info['refused_35deg'][:50]}...)",
+        f"({robot_info['refused_35deg']})",
         f"calibration: held-out tool-tip error {cal['tip_before_mm']:.3f} -> "
         f"{cal['tip_after_mm']:.4f} mm (noise floor {cal['noise_floor_mm']:.4f}), rank "
-        f"{cal['rank']}/48",
+        f"{cal['rank']} of {cal['parameters']}",
         f"registration: FRE {reg.fre_mm:.3f} mm, predicted TRE <= "
         f"{max(reg.targets.values()):.3f} mm",
         f"{'screw':<10} {'size':<14} {'entry mm':>8} {'tip mm':>7} {'angle':>6} "
