@@ -217,3 +217,14 @@ def test_local_cluster_of_two_workers_gives_the_same_rows(reference, tmp_path):
     assert study["meta"]["engine"] == "dask local cluster" and study["meta"]["workers"] == 2
     assert (out / "screws.csv").read_text() == reference
     assert len(_rows(out / "screws.csv")) == 3 * 12 * 3
+
+
+def test_a_refusal_reason_is_kept_whole_on_one_line():
+    """A long reason (a limit's numbers at its end) reaches screws.csv whole: cut at a fixed
+    width it lost the figures ("reasons cut mid-number")."""
+    from robot.errors import LimitError
+
+    reason = "tube orientation " + "beyond the limit, " * 12 + "\n  beta 23.417 deg > 20.000 deg"
+    row = evaluation.refused_row("calibrated", 0, "L3 left", LimitError(reason, []))
+    assert row.status == "refused-by-limits" and "\n" not in row.reason
+    assert row.reason.endswith("beta 23.417 deg > 20.000 deg") and len(row.reason) > 200

@@ -94,7 +94,7 @@ def robot_section(out: Path, seed: int) -> dict:
             DEFAULT_STANDOFF_MM,
         )
     except UnreachableError as exc:
-        refused = str(exc).split(": ", 1)[1][:90]
+        refused = str(exc).split(": ", 1)[1]
     return {
         "poses": len(T),
         "fk_converged": int(fk.converged.sum()),

@@ -80,7 +80,7 @@ class ScrewResult:
 
 
 def _one_line(exc: Exception) -> str:
-    return " ".join(str(exc).split())[:160]
+    return " ".join(str(exc).split())  # one line, whole: a reason cut mid-number is data lost
 
 
 def refused_trial(trial: int, case: PhantomCase, reason: str) -> list[ScrewResult]:

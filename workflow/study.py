@@ -71,7 +71,7 @@ def run_one_trial(seed: int, phantoms: int, trial: int) -> list[ScrewResult]:
         try:
             robot = robot_case(w["nominal"], trial_seed(seed, trial), w["poses"], Path(tmp))
         except SpineNavError as exc:
-            return refused_trial(trial, case, f"calibration: {' '.join(str(exc).split())[:150]}")
+            return refused_trial(trial, case, f"calibration: {' '.join(str(exc).split())}")
     return run_trial(trial, w["nominal"], case, robot, seed=trial_seed(seed, trial))
 
 
@@ -152,7 +152,7 @@ def _client(scheduler: str | None, workers: int) -> Iterator[object]:
         try:
             client = Client(address, timeout=CONNECT_TIMEOUT_S)
         except (OSError, TimeoutError) as exc:
-            first = " ".join(str(exc).split())[:120]
+            first = " ".join(str(exc).split())
             raise SchedulerError(f"cannot reach the Dask scheduler at {address}: {first}") from None
         with client:
             yield client
