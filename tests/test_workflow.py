@@ -103,6 +103,9 @@ def test_demo_writes_the_whole_workflow(demo):
     calibration = (demo / "calibration" / "report.md").read_text()
     rank, of = re.search(r"identifiable rank: (\d+) of (\d+) parameters", calibration).groups()
     assert f"rank {rank} of {of}," in report and "/48" not in report
+    # Planned and achieved margins side by side, in the report and in screws.csv.
+    assert "margin mm, planned / achieved" in report
+    assert all(float(r["planned_margin_mm"]) >= float(r["required_margin_mm"]) for r in placed)
     # The live session (tracker-sim and navigate over OpenIGTLink) ran and is in the report.
     assert "## Live navigation (OpenIGTLink)" in report and "live/trace.png" in report
     live = json.loads((demo / "live" / "summary.json").read_text())
@@ -317,3 +320,16 @@ def test_review_views_need_the_right_options(demo, tmp_path, capsys):
     assert main([*args, "--view", "overview"]) == 2
     assert main([*args, "--view", "side"]) == 0 and (tmp_path / "r.html").exists()
     assert main(["review", "--data", data, "--html", out, "--no-robot"]) == 0
+
+
+def test_a_grade_a_screw_under_the_required_margin_says_why():
+    """Grade A counts breaches; a screw that keeps less than the required margin is still A,
+    and the report says so and why (the placement's error), not a bare A."""
+    from workflow.demo_report import _grade
+
+    row = {"grade": "A", "margin_mm": 0.62, "required_margin_mm": 1.0, "planned_margin_mm": 1.21}
+    text = _grade(row)
+    assert text.startswith("A (no breach; 0.62 mm") and "required 1.0 mm" in text
+    assert "planned 1.21" in text
+    assert _grade({**row, "margin_mm": 1.3}) == "A"
+    assert _grade({**row, "grade": "B", "margin_mm": -0.5}) == "B"

@@ -69,6 +69,8 @@ TRACKED_COLUMNS = (
     "tracked_angle_error_before_deg",
     "tracked_entry_error_after_mm",
     "screw",
+    "planned_margin_mm",
+    "required_margin_mm",
 )
 GEOMETRIES = {"ref": np.array(REF_MARKERS_MM), "robot_marker": np.array(ROBOT_MARKERS_MM)}
 
@@ -305,6 +307,9 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
                 "tracked_angle_error_before_deg": first.angle_error_deg,
                 "tracked_entry_error_after_mm": final.entry_error_mm,
                 "screw": traj.screw.name,
+                # Planned beside achieved: the plan's margin and the one it was required to keep.
+                "planned_margin_mm": float(traj.info["margins"]["margin_mm"]),
+                "required_margin_mm": float(traj.info["margin_required_mm"]),
             }
         )
         entry, axis, tip_error = placement.entry_ct, placement.axis_ct, placement.tip_error_mm

@@ -13,7 +13,7 @@ from phantoms.error_sources import ErrorSources
 def _table(rows: list[dict]) -> list[str]:
     lines = [
         "| screw | size | entry mm | tip mm | angle deg | tracked before / after mm | "
-        "margin mm | grade |",
+        "margin mm, planned / achieved | grade |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -26,10 +26,23 @@ def _table(rows: list[dict]) -> list[str]:
             f"| {r['trajectory']} | {r['screw']} | {r['entry_error_mm']:.2f} | "
             f"{r['tip_error_mm']:.2f} | {r['angle_error_deg']:.2f} | "
             f"{r['tracked_entry_error_before_mm']:.2f} / "
-            f"{r['tracked_entry_error_after_mm']:.2f} | {r['margin_mm']:.2f} | "
-            f"{r['grade']} |"
+            f"{r['tracked_entry_error_after_mm']:.2f} | {r['planned_margin_mm']:.2f} / "
+            f"{r['margin_mm']:.2f} | {_grade(r)} |"
         )
     return lines
+
+
+def _grade(row: dict) -> str:
+    """The grade, saying why when a grade-A screw keeps less than the required margin: the grade
+    counts breaches (none), the margin is the plan's requirement, and the difference is the
+    placement's error."""
+    required = row["required_margin_mm"]
+    if row["grade"] == "A" and row["margin_mm"] < required:
+        return (
+            f"A (no breach; {row['margin_mm']:.2f} mm from the cortex, under the required "
+            f"{required:.1f} mm: the placement's error, planned {row['planned_margin_mm']:.2f})"
+        )
+    return row["grade"]
 
 
 def write_report(out: Path, robot_info, cal, reg, rows, seconds, sections=(), live=None) -> None:
