@@ -8,7 +8,9 @@ Per screw, two sections through the screw axis (matplotlib, PNG):
   lateral view: sagittal angle, the pedicle's cranial and caudal walls, the endplate).
 
 Each shows the bone outline (the mesh cut by the plane, trimesh), the screw as drawn to scale,
-the required margin around it (dashed), the entry, and the grade, margin and angles.
+the required margin around it (dashed), the entry, and the grade, margin and angles, in the
+orientation a radiologist reads (stated on the picture): axial with the patient's left on the
+image's right and anterior up; sagittal seen from the patient's left, anterior on the left.
 """
 
 from __future__ import annotations
@@ -40,6 +42,30 @@ def section_planes(
     return out
 
 
+def _display_axes(
+    view: str, normal: np.ndarray, axes_ct: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, str]:
+    """The image's right and up directions (ct, unit, in the section plane) and the orientation
+    as the picture states it. Axial, radiological: the patient's left on the image's right,
+    anterior up (seen from the feet). Sagittal: superior up, anterior on the image's left (seen
+    from the patient's left)."""
+    left, posterior, superior = axes_ct
+
+    def in_plane(u: np.ndarray) -> np.ndarray:
+        u = u - (u @ normal) * normal
+        return u / np.linalg.norm(u)
+
+    if view == "axial":
+        h = in_plane(left)
+        v = np.cross(normal, h)
+        v = v if v @ posterior < 0 else -v  # anterior up
+        return h, v, "radiological: patient's left on the right, anterior up"
+    v = in_plane(superior)
+    h = np.cross(v, normal)
+    h = h if h @ posterior > 0 else -h  # anterior on the left
+    return h, v, "seen from the patient's left: anterior on the left, superior up"
+
+
 def write_section_figures(
     mesh: trimesh.Trimesh,
     trajectory: Trajectory,
@@ -69,23 +95,31 @@ def write_section_figures(
     for view, (along, across) in section_planes(trajectory, axes_ct).items():
         normal = np.cross(along, across)
         section = mesh.section(plane_origin=e, plane_normal=normal)
-        fig, ax = plt.subplots(figsize=(5.0, 4.2), dpi=110)
+        h, v, orientation = _display_axes(view, normal, axes_ct)
+
+        def uv(points: np.ndarray, h: np.ndarray = h, v: np.ndarray = v) -> np.ndarray:
+            rel = np.atleast_2d(points) - e
+            return np.column_stack([rel @ h, rel @ v])
+
+        fig, ax = plt.subplots(figsize=(5.0, 4.6), dpi=110)
         if section is not None:
             for line in section.discrete:
-                rel = line - e
-                ax.plot(rel @ along, rel @ across, color="0.2", lw=1.2)
-        ax.add_patch(
-            plt.Rectangle((0.0, -r), L, 2 * r, color="tab:blue", alpha=0.55, label="screw")
-        )
+                xy = uv(line)
+                ax.plot(xy[:, 0], xy[:, 1], color="0.2", lw=1.2)
+        tip = e + L * along
+        body = uv(np.array([e + r * across, tip + r * across, tip - r * across, e - r * across]))
+        ax.add_patch(plt.Polygon(body, color="tab:blue", alpha=0.55, label="screw"))
         for s in (-1.0, 1.0):
-            ax.plot([0.0, L], [s * (r + margin_mm)] * 2, ls="--", color="tab:orange", lw=0.9)
+            wall = uv(np.array([e, tip]) + s * (r + margin_mm) * across)
+            ax.plot(wall[:, 0], wall[:, 1], ls="--", color="tab:orange", lw=0.9)
         if achieved is not None:
             a_entry, a_axis = (np.asarray(x, float) for x in achieved)
-            ends = np.array([a_entry - e, a_entry + L * a_axis - e])
-            uv = np.column_stack([ends @ along, ends @ across])
-            d2 = (uv[1] - uv[0]) / max(np.linalg.norm(uv[1] - uv[0]), 1e-9)
+            ends = uv(np.array([a_entry, a_entry + L * a_axis]))
+            d2 = (ends[1] - ends[0]) / max(np.linalg.norm(ends[1] - ends[0]), 1e-9)
             n2 = np.array([-d2[1], d2[0]]) * r
-            outline = np.array([uv[0] + n2, uv[1] + n2, uv[1] - n2, uv[0] - n2, uv[0] + n2])
+            outline = np.array(
+                [ends[0] + n2, ends[1] + n2, ends[1] - n2, ends[0] - n2, ends[0] + n2]
+            )
             ax.plot(outline[:, 0], outline[:, 1], color="tab:green", lw=1.4, label="placed")
         ax.plot([0.0], [0.0], "o", color="tab:red", ms=4, label="entry")
         angle = info.get("medial_angle_deg" if view == "axial" else "sagittal_angle_deg")
@@ -100,8 +134,7 @@ def write_section_figures(
             + (f"\n{achieved_text}" if achieved_text else ""),
             fontsize=9,
         )
-        ax.set_xlabel("along the screw from the entry (mm)")
-        ax.set_ylabel(("left-right" if view == "axial" else "cranial-caudal") + " (mm)")
+        ax.set_xlabel(f"mm from the entry; {orientation}", fontsize=8)
         ax.set_aspect("equal")
         ax.grid(alpha=0.3)
         ax.legend(loc="lower right", fontsize=7)

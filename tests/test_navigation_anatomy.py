@@ -396,3 +396,27 @@ def test_section_figures_are_written(tmp_path):
     ]
     for p in figs.glob("*.png"):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000
+
+
+def test_section_pictures_are_in_radiological_orientation():
+    """Axial: the patient's left on the image's right, anterior up; sagittal: anterior on the
+    image's left, superior up; both in the section's plane, for a vertebra turned in the CT."""
+    from scipy.spatial.transform import Rotation
+
+    from navigation.plan_figures import _display_axes, section_planes
+    from navigation.screws import Screw, Trajectory
+
+    axes_ct = Rotation.from_euler("xyz", [12.0, -8.0, 25.0], degrees=True).as_matrix().T
+    left, posterior, superior = axes_ct
+    direction = -posterior + 0.25 * -left  # a left screw converging, anterior
+    entry = np.array([20.0, 40.0, 5.0])
+    tip = entry + 45.0 * direction / np.linalg.norm(direction)
+    t = Trajectory("L4 left", entry, tip, Screw(6.5, 45.0))
+    for view, (along, across) in section_planes(t, axes_ct).items():
+        normal = np.cross(along, across)
+        h, v, text = _display_axes(view, normal, axes_ct)
+        assert abs(h @ normal) < 1e-9 and abs(v @ normal) < 1e-9 and abs(h @ v) < 1e-9
+        if view == "axial":
+            assert h @ left > 0.9 and v @ posterior < -0.9 and "left on the right" in text
+        else:
+            assert h @ posterior > 0.9 and v @ superior > 0.9 and "anterior on the left" in text
