@@ -188,6 +188,8 @@ def test_register_with_surface_refinement(phantom_dir, tmp_path, capsys):
             str(tmp_path / "surface.csv"),
             "--mesh",
             str(out / "L3_outer.stl"),
+            "--check-point",
+            sorted(fixed)[0],
             "--out",
             str(tmp_path / "reg.json"),
         ]
@@ -196,6 +198,13 @@ def test_register_with_surface_refinement(phantom_dir, tmp_path, capsys):
     reg = json.loads((tmp_path / "reg.json").read_text())
     ref = reg["surface_refinement"]
     assert ref["applied"] and ref["icp_rmse_mm"] < 0.5
+    # The check point's error is the one under the transform the file holds (the refined one).
+    (cp,) = reg["check_points"]
+    T = np.array(reg["T_moving_fixed"])
+    mapped = transform_points(T, np.array(cp["ct_mm"])[None])[0]
+    assert cp["registration_error_mm"] == pytest.approx(
+        np.linalg.norm(mapped - np.array(cp["ref_mm"])), abs=1e-9
+    )
     centre = mesh.centroid[None]
     err = np.linalg.norm(
         transform_points(np.array(reg["T_moving_fixed"]), centre)

@@ -95,11 +95,12 @@ def cmd_register(args: argparse.Namespace) -> int:
     ):
         refinement = _refine(reg, args)
     data = registration_to_dict(reg)
-    data["check_points"] = check_point_records(reg.T_moving_fixed, checks)
     if refinement is not None:
         data["surface_refinement"] = refinement
         if refinement["applied"]:
             data["T_moving_fixed"] = refinement["T_moving_fixed"]
+    # The check points' errors under the transform the file holds (the refined one if applied).
+    data["check_points"] = check_point_records(np.asarray(data["T_moving_fixed"], float), checks)
     write_json(args.out, data)
     print(f"FRE {reg.fre_mm:.3f} mm over {len(reg.names)} fiducials (FLE {reg.fle_mm} mm)")
     for n, r, e in zip(reg.names, reg.residuals_mm, reg.loo_errors_mm, strict=True):
