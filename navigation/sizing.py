@@ -168,12 +168,6 @@ def entry_ok(full_entry_mm: np.ndarray, entry: np.ndarray, arch_y: float) -> np.
     return (np.asarray(full_entry_mm) <= MAX_ENTRY_ZONE_MM) & (np.asarray(entry)[..., 1] >= arch_y)
 
 
-def _centre(lines: list[Line], weights: np.ndarray) -> Line:
-    w = weights / weights.sum()
-    pivot = w @ np.array([x.pivot for x in lines])
-    return Line(pivot, float(w @ [x.medial for x in lines]), float(w @ [x.sagittal for x in lines]))
-
-
 def largest_screw(
     sdf: SdfGrid,
     scene_v: o3d.t.geometry.RaycastingScene,
@@ -213,10 +207,12 @@ def largest_screw(
                     break
         finest.append((fan, rooms, probe, line))
 
-    def fits(length: float) -> list[np.ndarray]:
-        return [_fit(rooms, probe, length, margin_mm, arch_y) for _, rooms, probe, _ in finest]
-
-    top_grid = max(float(f.max()) for length in window.lengths_mm for f in fits(length))
+    # Each length's grid fit on every finest fan, once (the exact checks and the search read it).
+    fit_at = {
+        n: [_fit(rooms, probe, n, margin_mm, arch_y) for _, rooms, probe, _ in finest]
+        for n in window.lengths_mm
+    }
+    top_grid = max(float(f.max()) for fits in fit_at.values() for f in fits)
     checks = 0
 
     def exact(line: Line, length: float, diameter: float) -> Sized | None:
@@ -231,20 +227,24 @@ def largest_screw(
             return None
         if not entry_ok(m.full_entry_mm, entry[0], arch_y):
             return None
-        grid = max(float(f.max()) for f in fits(length))
+        grid = max(float(f.max()) for f in fit_at[length])
         return Sized(Screw(diameter, length), entry[0], d, float(path[0]), grid, checks)
 
-    found, found_line = None, None
-    for diameter in [x for x in catalogue.diameters_mm if x <= top_grid + 2 * SIZE_SLACK_MM][::-1]:
-        for length in window.lengths_mm:
-            for (fan, *_), fit in zip(finest, fits(length), strict=True):
-                if found is None and fit.max() >= diameter - 2 * SIZE_SLACK_MM:
-                    found_line = fan[int(np.argmax(fit))]
-                    found = exact(found_line, length, diameter)
-            if found:
-                break
-        if found:
-            break
+    def climbed() -> Sized | None:
+        """From the largest diameter the grid allows down, the first climbed line (longest
+        length first) that passes the exact check."""
+        for diameter in [x for x in catalogue.diameters_mm if x <= top_grid + 2 * SIZE_SLACK_MM][
+            ::-1
+        ]:
+            for length in window.lengths_mm:
+                for (fan, *_), fit in zip(finest, fit_at[length], strict=True):
+                    if fit.max() >= diameter - 2 * SIZE_SLACK_MM:
+                        sized = exact(fan[int(np.argmax(fit))], length, diameter)
+                        if sized is not None:
+                            return sized
+        return None
+
+    found = climbed()
     if found is None:
         return None
     # The line: the centre of the lines about the corridor's centre that take the size at the

@@ -10,6 +10,7 @@ note.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -101,8 +102,6 @@ def plan_spine(
 
 def _check_scheme_names(text: str, table: dict[str, int], scheme: str) -> None:
     """A level named in ``--levels`` that the scheme has no label for is refused by name."""
-    import re
-
     for name in re.findall(r"[A-Za-z]+\d+", text):
         key = name.upper()
         try:
