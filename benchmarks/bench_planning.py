@@ -205,11 +205,8 @@ def _spine_map(folder: Path) -> Path:
     """An eight-level label map (TotalSegmentator numbering) for timing: the four shared human
     vertebrae as L2-L5 where they lie in the mean spine, and the same four moved one spine
     section up as T10-L1 (lumbar shapes under thoracic names: a timing case, not anatomy)."""
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from anatomy_helpers import write_label_map
     from navigation.labelmap import LABEL_SCHEMES
+    from phantoms.volumes import write_label_map
 
     ts = LABEL_SCHEMES["totalsegmentator"]
     real = [load_mesh(ANATOMY / f"human_mean_{lvl}.stl") for lvl in ("L2", "L3", "L4", "L5")]

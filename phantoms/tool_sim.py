@@ -32,14 +32,14 @@ def _pointer_pose(R: np.ndarray, tip_tracker: np.ndarray) -> np.ndarray:
     return make_transform(R, tip_tracker - R @ POINTER_TIP_MM)
 
 
-def simulate_pivot(
+def pivot_poses(
     tracker: TrackerErrorModel,
     rng: np.random.Generator,
     pivot_tracker: np.ndarray,
     sources: ErrorSources | None = None,
-) -> PivotCalibration:
-    """The pointer pivoted about a divot at ``pivot_tracker`` (within 30 deg of pointing its
-    shaft away from the camera), each pose tracked, then pivot-calibrated."""
+) -> np.ndarray:
+    """The pointer's tracked poses ``T_tracker_pointer`` (N, 4, 4) as it is pivoted about a
+    divot at ``pivot_tracker`` (within 30 deg of pointing its shaft away from the camera)."""
     s = sources or ErrorSources()
     shaft_down = Rotation.from_rotvec([np.pi / 2, 0.0, 0.0])  # marker -y toward the camera's +z
     poses = []
@@ -47,19 +47,28 @@ def simulate_pivot(
         tilt = Rotation.from_rotvec(np.append(rng.uniform(-0.5, 0.5, 2), rng.uniform(-0.4, 0.4)))
         R = (tilt * shaft_down).as_matrix()
         poses.append(tracker.pose(_pointer_pose(R, pivot_tracker), POINTER_MARKERS_MM, rng, 1))
-    return pivot_calibration(np.array(poses), "simulated pivot")
+    return np.array(poses)
 
 
-def simulate_tube(
+def simulate_pivot(
+    tracker: TrackerErrorModel,
+    rng: np.random.Generator,
+    pivot_tracker: np.ndarray,
+    sources: ErrorSources | None = None,
+) -> PivotCalibration:
+    """The pointer pivoted about a divot (:func:`pivot_poses`), then pivot-calibrated."""
+    return pivot_calibration(pivot_poses(tracker, rng, pivot_tracker, sources), "simulated pivot")
+
+
+def tube_poses(
     tracker: TrackerErrorModel,
     rng: np.random.Generator,
     T_tracker_robot_marker: np.ndarray,
     T_robot_marker_guide_true: np.ndarray,
-    tip_estimate_mm: np.ndarray,
     sources: ErrorSources | None = None,
-) -> TubeCalibration:
-    """The pointer slid down the real tube to its tip, tracked with the robot marker array,
-    then calibrated with the pointer's estimated tip."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """The tracked poses of the pointer and of the robot marker array (each (N, 4, 4)) as the
+    pointer is slid down the real tube to its tip, turned about its shaft."""
     s = sources or ErrorSources()
     T_tracker_guide = T_tracker_robot_marker @ T_robot_marker_guide_true
     axis = T_tracker_guide[:3, 2]
@@ -77,10 +86,26 @@ def simulate_tube(
         T_pointer = _pointer_pose(R_align.as_matrix(), tip)
         pointers.append(tracker.pose(T_pointer, POINTER_MARKERS_MM, rng, s.frames))
         robots.append(tracker.pose(T_tracker_robot_marker, robot_markers, rng, s.frames))
+    return np.array(pointers), np.array(robots)
+
+
+def simulate_tube(
+    tracker: TrackerErrorModel,
+    rng: np.random.Generator,
+    T_tracker_robot_marker: np.ndarray,
+    T_robot_marker_guide_true: np.ndarray,
+    tip_estimate_mm: np.ndarray,
+    sources: ErrorSources | None = None,
+) -> TubeCalibration:
+    """The pointer slid down the real tube (:func:`tube_poses`), then the tube calibrated with
+    the pointer's estimated tip."""
+    pointers, robots = tube_poses(
+        tracker, rng, T_tracker_robot_marker, T_robot_marker_guide_true, sources
+    )
     return tube_calibration(
         tip_estimate_mm,
-        np.array(pointers),
-        np.array(robots),
+        pointers,
+        robots,
         "simulated tube",
         x_reference=T_robot_marker_guide_true[:3, 0],  # the design's roll (CAD)
     )

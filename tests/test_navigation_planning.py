@@ -208,3 +208,44 @@ def test_plan_command_auto_and_manual(phantom_dir, tmp_path, capsys):
         == 2
     )
     assert not (tmp_path / "x.json").exists()
+
+
+@pytest.mark.parametrize("system", ["LPS", "RAS"])
+def test_slicer_point_list_round_trip_to_lps(tmp_path, system):
+    from navigation.formats.points import read_points
+    from navigation.formats.slicer import save_point_markups
+
+    points = {"F1": np.array([10.0, -20.0, 30.0]), "F2": np.array([-1.5, 2.5, -3.5])}
+    path = save_point_markups(points, tmp_path / "f.mrk.json", system)
+    doc = json.loads(path.read_text())
+    jsonschema.validate(doc, json.loads(SCHEMA.read_text()))
+    stored = np.array(doc["markups"][0]["controlPoints"][0]["position"])
+    np.testing.assert_allclose(
+        stored, points["F1"] * (np.array([-1, -1, 1]) if system == "RAS" else 1)
+    )
+    back = read_points(path)  # register's --fixed reads it through the points reader
+    assert list(back) == ["F1", "F2"]
+    for name, p in points.items():
+        np.testing.assert_allclose(back[name], p)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda m: m["controlPoints"][1].update(positionStatus="undefined"), "positionStatus"),
+        (lambda m: m["controlPoints"][1].update(label="F1"), "unique point names"),
+        (lambda m: m["controlPoints"][0].update(label=" "), "label"),
+        (lambda m: m.update(coordinateUnits="um"), "coordinateUnits"),
+        (lambda m: m.update(type="Line"), "point list"),
+    ],
+)
+def test_slicer_point_list_bad_inputs(tmp_path, change, message):
+    from navigation.formats.points import read_points
+    from navigation.formats.slicer import save_point_markups
+
+    path = save_point_markups({"F1": np.zeros(3), "F2": np.ones(3)}, tmp_path / "f.mrk.json")
+    doc = json.loads(path.read_text())
+    change(doc["markups"][0])
+    path.write_text(json.dumps(doc))
+    with pytest.raises(InputError, match=message):
+        read_points(path)

@@ -251,7 +251,11 @@ def cmd_guide(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``register`` and ``guide``."""
     reg = add_command(sub, "register")
-    reg.add_argument("--fixed", required=True, help="fiducials in ct: name,x_mm,y_mm,z_mm")
+    reg.add_argument(
+        "--fixed",
+        required=True,
+        help="fiducials in ct: name,x_mm,y_mm,z_mm, or a 3D Slicer point list (.mrk.json)",
+    )
     reg.add_argument("--moving", required=True, help="the same fiducials in ref")
     reg.add_argument("--targets", help="targets CSV or a plan JSON (entries and targets)")
     reg.add_argument(

@@ -94,9 +94,9 @@ FORMATS = [
     Format(
         "3D Slicer Markups (.mrk.json)",
         "json",
-        "navigation.formats.slicer:load_markups",
+        "navigation.formats.slicer:read_markups_file",
         "navigation.formats.slicer:save_markups",
-        "planned trajectories as Slicer Line markups (LPS or RAS)",
+        "planned trajectories as Slicer Line markups, or fiducials as a point list (LPS or RAS)",
         columns=("markups",),
         names=("*.mrk.json",),
     ),

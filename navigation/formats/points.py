@@ -12,13 +12,18 @@ from navigation.formats import POINT_COLUMNS
 
 
 def read_points(path: str | Path) -> dict[str, np.ndarray]:
-    """Named points from ``name,x_mm,y_mm,z_mm``.
+    """Named points from ``name,x_mm,y_mm,z_mm``, or from a 3D Slicer point list
+    (``.mrk.json``: the fiducials as placed on the CT in Slicer, converted to LPS).
 
     Raises
     ------
     InputError
         Missing columns, a non-number (line and column named), an empty or duplicate name.
     """
+    if str(path).lower().endswith(".mrk.json"):
+        from navigation.formats.slicer import load_point_markups
+
+        return load_point_markups(path)
     need = POINT_COLUMNS
     header, rows = read_csv(path, need)
     col = {c: header.index(c) for c in need}

@@ -1,4 +1,5 @@
-"""3D Slicer markups (``.mrk.json``, schema v1.0.3): one Line markup per screw.
+"""3D Slicer markups (``.mrk.json``, schema v1.0.3): one Line markup per screw, and point
+lists (``Fiducial``) as Slicer saves the fiducials placed on a CT.
 
 Export writes entry and target control points in LPS (the ct frame) or RAS (x and y negated),
 stating the ``coordinateSystem``; import reads both. Files are validated against the schema
@@ -88,6 +89,69 @@ def save_markups(
     return write_json(path, to_markups(trajectories, coordinate_system))
 
 
+def _document(path: Path) -> dict:
+    """A markups file's JSON, validated against Slicer's schema."""
+    doc = parse_json(read_text(path), path)
+    try:
+        jsonschema.validate(doc, schema())
+    except jsonschema.ValidationError as exc:
+        where = "/".join(str(p) for p in exc.absolute_path) or "top level"
+        raise InputError(
+            str(path), where, "a Slicer markups v1.0.3 document", exc.message[:80]
+        ) from None
+    return doc
+
+
+def _to_lps(path: Path, k: int, markup: dict) -> np.ndarray:
+    """The factor (3,) that takes this markup's positions to LPS (ct)."""
+    system = markup.get("coordinateSystem", "LPS")
+    if system not in ("LPS", "RAS"):
+        raise InputError(str(path), f"markups[{k}].coordinateSystem", "LPS or RAS", system)
+    if markup.get("coordinateUnits", "mm") != "mm":
+        raise InputError(
+            str(path), f"markups[{k}].coordinateUnits", "mm", markup.get("coordinateUnits")
+        )
+    return LPS_TO_RAS if system == "RAS" else np.ones(3)
+
+
+def save_point_markups(
+    points: dict[str, np.ndarray], path: str | Path, coordinate_system: str = "LPS"
+) -> Path:
+    """Write named points (LPS, mm) as a Slicer point list (``.mrk.json``) atomically."""
+    if coordinate_system not in ("LPS", "RAS"):
+        raise InputError("slicer export", "coordinateSystem", "LPS or RAS", coordinate_system)
+    flip = LPS_TO_RAS if coordinate_system == "RAS" else np.ones(3)
+    control = [
+        {
+            "id": str(k + 1),
+            "label": name,
+            "description": "",
+            "associatedNodeID": "",
+            "position": (np.asarray(p, float) * flip).tolist(),
+            "orientation": [-1.0, -0.0, -0.0, -0.0, -1.0, -0.0, 0.0, 0.0, 1.0],
+            "selected": True,
+            "locked": False,
+            "visibility": True,
+            "positionStatus": "defined",
+        }
+        for k, (name, p) in enumerate(points.items())
+    ]
+    markup = {
+        "type": "Fiducial",
+        "coordinateSystem": coordinate_system,
+        "coordinateUnits": "mm",
+        "locked": False,
+        "fixedNumberOfControlPoints": False,
+        "labelFormat": "%N-%d",
+        "lastUsedControlPointNumber": len(control),
+        "controlPoints": control,
+        "measurements": [],
+    }
+    doc = {"@schema": SCHEMA_URL, "markups": [markup]}
+    jsonschema.validate(doc, schema())
+    return write_json(path, doc)
+
+
 def load_markups(path: str | Path, default_diameter_mm: float = 5.0) -> list[Trajectory]:
     """Read Line markups as trajectories in LPS (ct), converting from RAS where stated.
 
@@ -101,21 +165,12 @@ def load_markups(path: str | Path, default_diameter_mm: float = 5.0) -> list[Tra
         coordinate system.
     """
     path = Path(path)
-    doc = parse_json(read_text(path), path)
-    try:
-        jsonschema.validate(doc, schema())
-    except jsonschema.ValidationError as exc:
-        where = "/".join(str(p) for p in exc.absolute_path) or "top level"
-        raise InputError(
-            str(path), where, "a Slicer markups v1.0.3 document", exc.message[:80]
-        ) from None
+    doc = _document(path)
     out = []
     for k, m in enumerate(doc["markups"]):
         if m.get("type") != "Line":
             continue
-        system = m.get("coordinateSystem", "LPS")
-        if system not in ("LPS", "RAS"):
-            raise InputError(str(path), f"markups[{k}].coordinateSystem", "LPS or RAS", system)
+        flip = _to_lps(path, k, m)
         points = m.get("controlPoints", [])
         if len(points) != 2:
             raise InputError(
@@ -124,7 +179,6 @@ def load_markups(path: str | Path, default_diameter_mm: float = 5.0) -> list[Tra
                 "2 points (entry, target)",
                 str(len(points)),
             )
-        flip = LPS_TO_RAS if system == "RAS" else np.ones(3)
         entry, target = (
             numbers(
                 points[i].get("position"),
@@ -144,12 +198,56 @@ def load_markups(path: str | Path, default_diameter_mm: float = 5.0) -> list[Tra
                 entry,
                 target,
                 screw,
-                {"planned_by": "slicer", "coordinateSystem": system},
+                {"planned_by": "slicer", "coordinateSystem": m.get("coordinateSystem", "LPS")},
             )
         )
     if not out:
         raise InputError(str(path), "markups", "at least one Line markup", "none")
     return out
+
+
+def load_point_markups(path: str | Path) -> dict[str, np.ndarray]:
+    """Named points (mm, LPS: the ct frame) from Slicer point-list markups (``Fiducial``),
+    as Slicer saves the fiducials a user placed on a CT; RAS converted where stated.
+
+    A control point is named by its ``label``; points not placed (``positionStatus`` other
+    than ``defined``) are refused, not dropped, since a fiducial the user meant to place is
+    missing.
+
+    Raises
+    ------
+    InputError
+        A schema violation, no point list, an unplaced or unnamed point, a name twice.
+    """
+    path = Path(path)
+    doc = _document(path)
+    out: dict[str, np.ndarray] = {}
+    lists = [(k, m) for k, m in enumerate(doc["markups"]) if m.get("type") == "Fiducial"]
+    if not lists:
+        raise InputError(str(path), "markups", "a point list (type Fiducial)", "none")
+    for k, m in lists:
+        flip = _to_lps(path, k, m)
+        for i, cp in enumerate(m.get("controlPoints", [])):
+            where = f"markups[{k}].controlPoints[{i}]"
+            name = str(cp.get("label", "")).strip()
+            if not name:
+                raise InputError(str(path), f"{where}.label", "a point name", "an empty label")
+            if name in out:
+                raise InputError(str(path), f"{where}.label", "unique point names", repr(name))
+            status = cp.get("positionStatus", "defined")
+            if status != "defined":
+                raise InputError(str(path), f"{where}.positionStatus", "defined", status)
+            out[name] = numbers(cp.get("position"), (3,), str(path), f"{where}.position") * flip
+    if not out:
+        raise InputError(str(path), "markups", "at least one placed point", "none")
+    return out
+
+
+def read_markups_file(path: str | Path) -> list[Trajectory] | dict[str, np.ndarray]:
+    """A markups file of either kind the product reads: Lines (a plan) or a point list."""
+    doc = _document(Path(path))
+    kinds = {m.get("type") for m in doc["markups"]}
+    return load_markups(path) if "Line" in kinds else load_point_markups(path)
 
 
 def _screw_from(description: str, length: float, default_diameter: float) -> Screw:
