@@ -49,9 +49,11 @@ format: venv
 test: venv test-deps lint
 	$(BIN)/python -m pytest -q
 
-# The tests without the end-to-end ones (demo, studies, the browser, the Dask cluster).
+# The edit-test loop: the tests without the end-to-end ones (demo, studies, the browser, the
+# Dask cluster, live sessions on real sockets, killed processes), on both cores (pytest-xdist).
+# `make test` runs everything in one process, as CI does (the live tests keep their timing).
 test-fast: venv lint
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -m "not slow" -n 2
 
 # --overwrite: a previous demo's out/ is replaced (never a folder of anything else).
 demo: venv

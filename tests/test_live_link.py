@@ -241,6 +241,7 @@ def test_the_tracker_client_backs_off_and_reconnects():
 # ---- live sessions on real sockets ------------------------------------------------------------
 
 
+@pytest.mark.slow  # end to end: real sockets or processes, seconds of wall clock
 def test_a_live_session_against_pyigtls_server_and_client(world, tmp_path):
     """The tracker is pyigtl's own server; a viewer is pyigtl's own client."""
     import pyigtl
@@ -369,6 +370,7 @@ def test_malformed_messages_never_crash_a_session(world, tmp_path):
     assert states[-1] == "NO_TRACKER"  # the test's tracker closed at the end
 
 
+@pytest.mark.slow  # end to end: real sockets or processes, seconds of wall clock
 def test_a_tracker_that_dies_gives_no_tracker_and_is_reconnected(world, tmp_path):
     out = tmp_path / "log"
     port = free_port()
@@ -400,6 +402,7 @@ def test_a_tracker_that_dies_gives_no_tracker_and_is_reconnected(world, tmp_path
     assert summary["tracker"]["connections"] == 2 and summary["tracker"]["connect failures"] >= 1
 
 
+@pytest.mark.slow  # end to end: real sockets or processes, seconds of wall clock
 def test_record_and_replay_give_the_same_log_and_plus_files_replay(world, tmp_path):
     out, rec = tmp_path / "live", tmp_path / "session.igs.mha"
     # The script's clock starts with the tracker; navigate connects once it has started

@@ -150,6 +150,7 @@ def test_a_failed_run_leaves_the_previous_output(tmp_path):
     assert not (tmp_path / "new").exists()
 
 
+@pytest.mark.slow  # end to end: real sockets or processes, seconds of wall clock
 def test_a_killed_phantom_leaves_the_previous_one_and_its_temporary_is_cleaned(tmp_path):
     out = tmp_path / "ph"
     assert main(["phantom", "--out", str(out), "--levels", "L3", "--seed", "2"]) == 0
