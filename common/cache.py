@@ -55,3 +55,55 @@ def load_or_build(
         path.parent.mkdir(parents=True, exist_ok=True)
         save(path, value)
     return value
+
+
+FIRST_PARTY = ("common", "robot", "calibration", "navigation", "phantoms", "workflow")
+
+
+def _module_file(name: str) -> Path | None:
+    """The source file of a first-party module (``navigation.sizing``), without importing it."""
+    root = Path(__file__).resolve().parents[1]
+    base = root.joinpath(*name.split("."))
+    for path in (base.with_suffix(".py"), base / "__init__.py"):
+        if path.is_file():
+            return path
+    return None
+
+
+def code_modules(roots: tuple[str, ...]) -> dict[str, Path]:
+    """The first-party modules ``roots`` reach: themselves and every first-party module they
+    import, transitively (imports inside functions too), each with its source file."""
+    import ast
+
+    seen: dict[str, Path] = {}
+    todo = list(roots)
+    while todo:
+        name = todo.pop()
+        path = _module_file(name)
+        if name in seen or path is None:
+            continue
+        seen[name] = path
+        for node in ast.walk(ast.parse(path.read_bytes(), str(path))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            else:
+                continue
+            todo += [n for n in names if n.split(".")[0] in FIRST_PARTY]
+    return seen
+
+
+def code_fingerprint(roots: tuple[str, ...], data_files: tuple[Path, ...] = ()) -> str:
+    """A hash (24 hex) of the code that computes a cached result: the source of
+    :func:`code_modules` of ``roots``, and the bytes of ``data_files`` (a catalogue, say). A
+    cache keyed by it is rebuilt whenever that code or data changes, with no version number to
+    remember to bump."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for name, path in sorted(code_modules(roots).items()):
+        digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+    for path in data_files:
+        digest.update(Path(path).read_bytes())
+    return digest.hexdigest()[:24]

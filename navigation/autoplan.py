@@ -61,7 +61,6 @@ from navigation.sizing import Line, entry_ok, largest_screw, length_window
 from navigation.tolerances import TOL
 from navigation.vertebra_frame import OrientationError, VertebraFrame, find_frame
 
-PLANNER_VERSION = 6  # bump when plans change: cached plans are keyed by it
 MEDIAL_FAN_DEG = (-10.0, 50.0, 2.0)  # medial angles tried: from, to, step
 SAGITTAL_FAN_DEG = (-14.0, 14.0, 2.0)  # sagittal angles tried (from the superior endplate)
 PIVOT_MM = 1.5  # pivots around the isthmus centre, across and up-down

@@ -1,35 +1,39 @@
 """Forward kinematics: the one FK module (entry point :func:`forward_kinematics`, result
-:class:`FKResult`), and the home pose it defines.
+:class:`FKResult`); the Newton solve and the home pose it is relative to are
+:mod:`robot.home`'s.
 
 FK is Newton-Raphson on the six leg equations ``|R p_i + t - b_i| = l_i`` with the analytic
 Jacobian (rows ``[u_i, (R p_i) x u_i]`` against the platform twist ``[v, omega]`` in the base
 frame), in the compiled kernel of :mod:`robot.newton_kernel`, seeded by the learned guess
 (paper sec. III-A), home, or previous poses. It is written here, not with
 ``scipy.optimize.root``, because it runs over thousands of leg vectors in one call (scipy's
-root solves one system per Python call, ~100x slower; see ``benchmarks/``). Home, the platform
-pose at ``q = 0``, is itself an FK solve (from a geometric guess), cached per parameters.
+root solves one system per Python call, ~100x slower; see ``benchmarks/``).
+
+The robot room's imports run one way: ``transforms``, ``model`` <- ``home`` <- ``kinematics``
+<- ``limits`` <- ``workspace`` <- ``learned_seed`` <- ``fk`` (``tests/test_layering.py``).
 """
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 
 from common.errors import InputError
 from robot.errors import ForwardKinematicsError
+from robot.home import (
+    ASSEMBLY_MODE_MAX_ANGLE,
+    FK_MAX_ITERATIONS,
+    FK_TOLERANCE_MM,
+    home_pair,
+    home_pose,
+    newton,
+)
 from robot.learned_seed import seed_network
-from robot.model import KinematicParameters, StewartRobot
-from robot.tolerances import TOL
-from robot.transforms import as_transforms, invert_transform, make_transform, matrix_to_pose
+from robot.model import StewartRobot
+from robot.transforms import as_transforms, matrix_to_pose
 
 SEEDS = ("learned", "home")
-FK_TOLERANCE_MM = TOL.fk_mm
-FK_MAX_ITERATIONS = TOL.fk_iterations
-# A Newton result further than this from home is another assembly mode, not our robot's pose.
-ASSEMBLY_MODE_MAX_ANGLE = np.deg2rad(TOL.assembly_mode_deg)
 
 
 @dataclass(frozen=True)
@@ -149,56 +153,6 @@ def _identity(n: int) -> np.ndarray:
     return T
 
 
-def _newton(
-    params: KinematicParameters,
-    lengths: np.ndarray,
-    T_seed_base: np.ndarray,
-    tol: float = FK_TOLERANCE_MM,
-    max_iter: int = FK_MAX_ITERATIONS,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Newton-Raphson on ``|R p_i + t - b_i| = l_i`` for a batch of leg-length vectors.
-
-    Parameters
-    ----------
-    params : KinematicParameters
-    lengths : (N, 6) ndarray
-        Target leg lengths, mm.
-    T_seed_base : (N, 4, 4) ndarray
-        Initial platform poses in the base frame.
-    tol, max_iter
-        As in :func:`forward_kinematics`.
-
-    Returns
-    -------
-    T_base_platform, converged, iterations, residual_mm
-        (N, 4, 4), (N,) bool, (N,) int (Newton updates made), (N,) max leg residual (mm);
-        poses that did not converge carry the last iterate.
-    """
-    lengths = np.ascontiguousarray(lengths, dtype=float)
-    n = lengths.shape[0]
-    R = np.ascontiguousarray(T_seed_base[:, :3, :3], dtype=float)
-    t = np.ascontiguousarray(T_seed_base[:, :3, 3], dtype=float)
-    converged = np.zeros(n, dtype=np.bool_)
-    iterations = np.zeros(n, dtype=np.int64)
-    residual = np.full(n, np.inf)
-    # Imported on first use (numba costs ~0.15 s): commands that never solve FK skip it.
-    from robot.newton_kernel import newton_legs
-
-    newton_legs(
-        params.base_joints,
-        params.platform_joints,
-        lengths,
-        R,
-        t,
-        float(tol),
-        int(max_iter),
-        converged,
-        iterations,
-        residual,
-    )
-    return make_transform(R, t), converged, iterations, residual
-
-
 def _solve_from(
     robot: StewartRobot, q: np.ndarray, T_seed_home: np.ndarray, tol: float, max_iter: int
 ) -> FKResult:
@@ -208,10 +162,10 @@ def _solve_from(
     params = robot.params
     lengths = robot.leg_lengths_for(q)
     T_base_home = home_pose(params)
-    T_base, ok, iterations, residual = _newton(
+    T_base, ok, iterations, residual = newton(
         params, lengths, T_base_home @ T_seed_home, tol, max_iter
     )
-    T_home_platform = _home_pair(params)[1] @ T_base
+    T_home_platform = home_pair(params)[1] @ T_base
     converged = ok & _same_assembly_mode(T_home_platform, T_base) & (lengths.min(axis=1) > 0.0)
     return FKResult(T_home_platform, converged, iterations, residual)
 
@@ -225,49 +179,3 @@ def _same_assembly_mode(T_home_platform: np.ndarray, T_base_platform: np.ndarray
     R = T_home_platform
     cos_angle = (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0) / 2.0
     return (cos_angle > np.cos(ASSEMBLY_MODE_MAX_ANGLE)) & (T_base_platform[:, 2, 3] > 0.0)
-
-
-def _design_seed(params: KinematicParameters) -> np.ndarray:
-    """A geometric first guess of home: no rotation, centroids aligned, height from l0."""
-    offset = params.base_joints.mean(axis=0) - params.platform_joints.mean(axis=0)
-    radial = params.platform_joints + offset - params.base_joints
-    horizontal = np.sum(radial[:, :2] ** 2, axis=1)
-    height = np.sqrt(np.maximum(params.leg_length_at_zero**2 - horizontal, 1.0)).mean()
-    t = offset + np.array([0.0, 0.0, height - radial[:, 2].mean()])
-    return make_transform(np.eye(3), t)[None]
-
-
-@lru_cache(maxsize=256)
-def _home_cached(key: bytes) -> np.ndarray:
-    params = KinematicParameters.from_vector(np.frombuffer(key, dtype=float))
-    T_all, converged, _, residual = _newton(
-        params, params.leg_length_at_zero[None], _design_seed(params)
-    )
-    if not converged[0]:
-        raise ForwardKinematicsError(
-            "home pose: forward kinematics at zero displacement did not converge "
-            f"(residual {residual[0]:.3g} mm); the geometry is singular or inconsistent"
-        )
-    T = T_all[0]
-    T.setflags(write=False)
-    return T
-
-
-# Per-object cache in front of the value cache: hashing the 48 parameters costs more than the
-# single-pose FK budget allows.
-_HOME_BY_OBJECT: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
-def _home_pair(params: KinematicParameters) -> tuple[np.ndarray, np.ndarray]:
-    pair = _HOME_BY_OBJECT.get(params)
-    if pair is None:
-        T = _home_cached(params.key())
-        T_inv = invert_transform(T)
-        T_inv.setflags(write=False)
-        pair = _HOME_BY_OBJECT[params] = (T, T_inv)
-    return pair
-
-
-def home_pose(params: KinematicParameters) -> np.ndarray:
-    """``T_base_home``: the platform pose at zero displacement, (4, 4), cached per parameters."""
-    return _home_pair(params)[0]

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from robot.fk import home_pose
+from robot.home import home_pose
 from robot.model import KinematicParameters, StewartRobot
 from robot.transforms import as_transforms
 

@@ -20,13 +20,13 @@ import hashlib
 import os
 import weakref
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
 from robot.model import StewartRobot
 from robot.transforms import pose_to_matrix
+from robot.workspace import workspace_samples
 
 HIDDEN_LAYERS = (32, 32)
 TRAINING_SAMPLES = 4000
@@ -65,41 +65,6 @@ class FKSeedNetwork:
     def predict(self, q: np.ndarray) -> np.ndarray:
         """Approximate ``T_home_platform``, (N, 4, 4), from displacements (N, 6) mm."""
         return pose_to_matrix(self.predict_pose(q))
-
-
-def workspace_samples(
-    robot: StewartRobot, n: int, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray]:
-    """Poses sampled uniformly over the reachable workspace and their displacements.
-
-    Translations are drawn in a cube of half-side the largest stroke and orientations in the
-    orientation limit; only poses within every limit are kept.
-
-    Returns
-    -------
-    pose : (n, 6) ndarray
-        Poses relative to home, mm and rad.
-    q : (n, 6) ndarray
-        Displacements, mm.
-    """
-    from robot.kinematics import inverse_kinematics
-    from robot.limits import limit_state
-
-    reach = float(np.max(np.abs(robot.limits.stroke_mm)))
-    angle = robot.limits.orientation_max
-    poses, qs = [], []
-    count = 0
-    while count < n:
-        m = 4 * (n - count) + 64
-        pose = np.column_stack(
-            [rng.uniform(-reach, reach, (m, 3)), rng.uniform(-angle, angle, (m, 3))]
-        )
-        T = pose_to_matrix(pose)
-        ok = limit_state(robot, T).ok
-        poses.append(pose[ok])
-        qs.append(inverse_kinematics(robot, T[ok]))
-        count += int(ok.sum())
-    return np.concatenate(poses)[:n], np.concatenate(qs)[:n]
 
 
 def train_seed_network(
@@ -181,22 +146,37 @@ def _load(path: Path) -> FKSeedNetwork:
 PACKAGED = Path(__file__).parent / "data"
 
 
-@lru_cache(maxsize=32)
-def _network_for_key(key: str, robot: StewartRobot) -> FKSeedNetwork:
+# Networks by content (``robot_key``): two equal robots share one, and no robot is kept alive.
+_NETWORK_BY_KEY: dict[str, FKSeedNetwork] = {}
+_NETWORKS_KEPT = 32
+
+
+def _network_for(robot: StewartRobot) -> FKSeedNetwork:
     # Stored with the model for the shipped robot; cached per machine for any other.
     from common.cache import load_or_build
 
+    key = robot_key(robot)
+    network = _NETWORK_BY_KEY.get(key)
+    if network is not None:
+        return network
     shipped = PACKAGED / f"fk-seed-{key}.npz"
     if shipped.exists():
-        return _load(shipped)  # part of the package: a broken one is a broken install
-    return load_or_build(
-        cache_dir() / f"fk-seed-{key}.npz",
-        _load,
-        lambda: train_seed_network(robot),
-        lambda path, network: _save(network, path),
-    )
+        network = _load(shipped)  # part of the package: a broken one is a broken install
+    else:
+        network = load_or_build(
+            cache_dir() / f"fk-seed-{key}.npz",
+            _load,
+            lambda: train_seed_network(robot),
+            lambda path, built: _save(built, path),
+        )
+    while len(_NETWORK_BY_KEY) >= _NETWORKS_KEPT:
+        _NETWORK_BY_KEY.pop(next(iter(_NETWORK_BY_KEY)))
+    _NETWORK_BY_KEY[key] = network
+    return network
 
 
+# Per-object cache in front of the content cache: hashing the parameters costs more than the
+# single-pose FK budget allows.
 _NETWORK_BY_OBJECT: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
@@ -204,5 +184,5 @@ def seed_network(robot: StewartRobot) -> FKSeedNetwork:
     """The learned FK seed of a robot: from memory, from the disk cache, or trained now."""
     network = _NETWORK_BY_OBJECT.get(robot)
     if network is None:
-        network = _NETWORK_BY_OBJECT[robot] = _network_for_key(robot_key(robot), robot)
+        network = _NETWORK_BY_OBJECT[robot] = _network_for(robot)
     return network

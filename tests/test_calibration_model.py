@@ -20,9 +20,9 @@ from calibration.measurement import fixture_frame
 from calibration.pipeline import build_data, calibrate
 from calibration.poses import cones, optimal_poses, paper_poses, pose_set_quality, union_jack
 from calibration.pso import particle_swarm
-from robot.learned_seed import workspace_samples
 from robot.limits import limit_state
 from robot.transforms import invert_transform, pose_error, pose_to_matrix, transform_points
+from robot.workspace import workspace_samples
 
 
 @pytest.fixture(scope="module")

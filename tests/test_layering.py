@@ -21,18 +21,20 @@ ALLOWED = {
 }
 
 
-def imported_rooms(path: Path) -> set[str]:
-    """First-party packages a module imports (absolute imports, at any depth)."""
-    rooms = set()
+def imported_names(path: Path) -> list[str]:
+    """Every absolute module name a module imports (at any depth, inside functions too)."""
+    names = []
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
-            names = [a.name for a in node.names]
+            names += [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            names = [node.module]
-        else:
-            continue
-        rooms |= {n.split(".")[0] for n in names if n.split(".")[0] in ALLOWED}
-    return rooms
+            names.append(node.module)
+    return names
+
+
+def imported_rooms(path: Path) -> set[str]:
+    """First-party packages a module imports (absolute imports, at any depth)."""
+    return {n.split(".")[0] for n in imported_names(path) if n.split(".")[0] in ALLOWED}
 
 
 @pytest.mark.parametrize("room", sorted(ALLOWED))
@@ -67,3 +69,30 @@ def test_the_readme_layout_names_every_module(room):
         modules |= {p.stem for p in sub.glob("*.py") if p.stem not in ("__init__", "__main__")}
     missing = {m for m in modules if not any(fnmatch.fnmatch(m, n) for n in named)}
     assert missing == set()
+
+
+def imported_modules(path: Path, package: str) -> set[str]:
+    """The modules of ``package`` a module imports (``package.x``), at any depth."""
+    return {".".join(n.split(".")[:2]) for n in imported_names(path) if n.startswith(package + ".")}
+
+
+@pytest.mark.parametrize("room", ["robot", "calibration", "navigation", "common"])
+def test_a_rooms_modules_import_each_other_without_a_cycle(room):
+    """Issue 24: within a room the imports (those inside functions too) form a DAG, so each
+    concept has a place below what uses it (robot: home <- kinematics <- limits <- workspace
+    <- learned_seed <- fk)."""
+    import graphlib
+
+    graph = {
+        f"{room}.{p.stem}": imported_modules(p, room) - {f"{room}.{p.stem}"}
+        for p in sorted((ROOT / room).glob("*.py"))
+        if p.stem != "__init__"
+    }
+    try:
+        order = list(graphlib.TopologicalSorter(graph).static_order())
+    except graphlib.CycleError as exc:
+        pytest.fail(f"import cycle in {room}: {' -> '.join(exc.args[1])}")
+    if room == "robot":
+        place = {m: k for k, m in enumerate(order)}
+        chain = ["home", "kinematics", "limits", "workspace", "learned_seed", "fk"]
+        assert [place[f"robot.{m}"] for m in chain] == sorted(place[f"robot.{m}"] for m in chain)

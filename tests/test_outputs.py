@@ -333,3 +333,34 @@ def test_review_serve_stops_its_server_on_sighup(phantom_dir, tmp_path):
         proc.kill()
         proc.stdout.close()
         proc.stderr.close()
+
+
+def test_plan_caches_are_keyed_by_the_planners_code(tmp_path, monkeypatch):
+    """Issue 24: the planned-phantom cache's key is a hash of the code the plans come from
+    (reached transitively: sizing, margins, the tolerances) and the catalogue, so an edit to
+    any of them rebuilds the cache; an edit elsewhere (calibration) does not."""
+    import common.cache as cache
+    from workflow.world import planned_phantom_code
+
+    reached = cache.code_modules(("phantoms.spine", "navigation.autoplan"))
+    assert {"navigation.sizing", "navigation.margins", "navigation.tolerances"} <= set(reached)
+    assert {"phantoms.vertebra", "navigation.formats.catalogue"} <= set(reached)
+    assert not any(m.startswith(("calibration.", "workflow.")) for m in reached)
+    before = planned_phantom_code()
+    real = cache._module_file
+
+    def edited(target: str):
+        def module_file(name: str):
+            path = real(name)
+            if name != target:
+                return path
+            copy = tmp_path / f"{name}.py"
+            copy.write_bytes(path.read_bytes() + b"\n# an edit\n")
+            return copy
+
+        return module_file
+
+    monkeypatch.setattr(cache, "_module_file", edited("navigation.tolerances"))
+    assert planned_phantom_code() != before
+    monkeypatch.setattr(cache, "_module_file", edited("calibration.identify"))
+    assert planned_phantom_code() == before

@@ -16,8 +16,9 @@ from robot.kinematics import (
     inverse_kinematics,
     leg_lengths,
 )
-from robot.learned_seed import seed_network, workspace_samples
+from robot.learned_seed import seed_network
 from robot.transforms import make_transform, pose_error, pose_to_matrix, rotvec_to_matrix
+from robot.workspace import workspace_samples
 
 
 def test_home_is_zero_displacement(robot, perturbed_robot):
@@ -174,3 +175,20 @@ def test_actuator_scale_round_trip_and_file(tmp_path, robot):
     assert pose_error(result.T_home_platform, T)[0].max() < 1e-9
     back = load_robot(save_robot(scaled, tmp_path / "s.json"))
     np.testing.assert_array_equal(back.actuator_scale, scaled.actuator_scale)
+
+
+def test_the_learned_seed_is_cached_by_content_and_keeps_no_robot_alive(robot):
+    """Issue 24: two equal robots (distinct objects) share one trained network, and the
+    cache holds no reference to a robot."""
+    import gc
+    import weakref
+
+    from robot.formats import robot_from_dict, robot_to_dict
+
+    twin = robot_from_dict(robot_to_dict(robot))
+    assert twin is not robot
+    assert seed_network(twin) is seed_network(robot)
+    alive = weakref.ref(twin)
+    del twin
+    gc.collect()
+    assert alive() is None

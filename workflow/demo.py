@@ -47,8 +47,9 @@ from robot.fk import forward_kinematics
 from robot.formats import save_robot
 from robot.guide import solve_guide_pose
 from robot.kinematics import home_pose, inverse_kinematics
-from robot.learned_seed import seed_network, workspace_samples
+from robot.learned_seed import seed_network
 from robot.transforms import invert_transform, pose_error, pose_to_matrix, transform_points
+from robot.workspace import workspace_samples
 from workflow.cli.options import progress
 from workflow.demo_report import summary_text, write_report
 from workflow.evaluation import (

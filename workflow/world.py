@@ -25,7 +25,7 @@ from calibration.poses import optimal_poses
 from common.cache import discard, load_or_build, note_corrupt
 from common.files import atomic_write, write_json
 from common.processes import parallel_map
-from navigation.autoplan import PLANNER_VERSION, plan_safe_screws
+from navigation.autoplan import plan_safe_screws
 from navigation.formats.mesh import load_mesh
 from navigation.formats.plan import load_plan, save_plan
 from navigation.raycast import raycasting_scene
@@ -90,6 +90,19 @@ def _plan_phantom(folder: Path, levels: tuple[str, ...], seed: int, segmentation
     write_unplannable(folder / "unplannable.json", unplannable)
 
 
+def planned_phantom_code() -> str:
+    """The fingerprint of the code and data a planned phantom comes from: the phantom's
+    builder and the planner (with what they import: tolerances, sizing, margins), the shipped
+    catalogue, and this module's own text (how the case is built and stored)."""
+    from common.cache import code_fingerprint
+    from navigation.formats.catalogue import DEFAULT_CATALOGUE
+
+    return code_fingerprint(
+        ("phantoms.spine", "navigation.autoplan", "navigation.formats.plan"),
+        (DEFAULT_CATALOGUE, Path(__file__)),
+    )
+
+
 def phantom_case(
     seed: int, levels: tuple[str, ...] = LEVELS, folder: Path | None = None, progress=None
 ) -> PhantomCase:
@@ -100,7 +113,7 @@ def phantom_case(
     """
     segmentation = ErrorSources().segmentation_mm
     folder = folder or cache_dir() / (
-        f"phantom-{seed}-{levels[0]}-{levels[-1]}-planner{PLANNER_VERSION}-seg{segmentation}"
+        f"phantom-{seed}-{levels[0]}-{levels[-1]}-seg{segmentation}-{planned_phantom_code()}"
     )
     if (folder / "unplannable.json").exists():
         try:

@@ -4,13 +4,14 @@
 
 from __future__ import annotations
 
-from importlib import resources
 from pathlib import Path
 
 from common.errors import reported_as
 from common.files import read_json
 from navigation.formats import SCREW_CATALOGUE
 from navigation.screws import Catalogue
+
+DEFAULT_CATALOGUE = Path(__file__).resolve().parents[1] / "data" / "screw-catalogue.json"
 
 
 def load_catalogue(path: str | Path | None = None) -> Catalogue:
@@ -22,7 +23,7 @@ def load_catalogue(path: str | Path | None = None) -> Catalogue:
         Unknown format, or sizes that are not ascending, positive and plausible.
     """
     if path is None:
-        path = resources.files("navigation") / "data" / "screw-catalogue.json"
+        path = DEFAULT_CATALOGUE
     data = read_json(path, (SCREW_CATALOGUE,))
     with reported_as(str(path)):
         return Catalogue(
