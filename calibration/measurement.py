@@ -26,6 +26,7 @@ import numpy as np
 from calibration.data import BallTable, PoseTable
 from calibration.tolerances import TOL
 from common.errors import InputError
+from common.geometry import kabsch
 from robot.limits import limit_state
 from robot.model import StewartRobot
 from robot.transforms import invert_transform, make_transform, pose_to_matrix
@@ -48,21 +49,12 @@ def fit_fixture_pose(design_balls: np.ndarray, measured: np.ndarray) -> np.ndarr
     """``T_laser_fixture`` (..., 4, 4): the rigid transform that best maps the fixture's balls
     as designed (B, 3, in frame A) onto the measured ones (..., B, 3, laser frame).
 
-    Least squares (Kabsch, proper rotations only), vectorised over the poses: scipy's
-    ``Rotation.align_vectors`` fits one set at a time.
+    Least squares, proper rotations only, vectorised over the poses: the product's one rigid
+    fit, :func:`common.geometry.kabsch`.
     """
-    a = np.asarray(design_balls, float)
     b = np.asarray(measured, float)
-    ca, cb = a.mean(axis=-2), b.mean(axis=-2)
-    H = np.einsum("bi,...bj->...ij", a - ca, b - cb[..., None, :])
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
-    D = np.zeros(H.shape)
-    D[..., 0, 0] = 1.0
-    D[..., 1, 1] = 1.0
-    D[..., 2, 2] = d
-    R = np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
-    t = cb - np.einsum("...ij,j->...i", R, ca)
+    a = np.broadcast_to(np.asarray(design_balls, float), b.shape)
+    R, t, _, _ = kabsch(a, b)
     return make_transform(R, t)
 
 

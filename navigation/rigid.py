@@ -1,10 +1,6 @@
-"""Reflection-safe least-squares rigid fit (Arun, Huang & Blostein 1987; Umeyama 1991).
-
-Hand-written because the formula is six lines and the library versions either allow
-reflections (scipy's ``orthogonal_procrustes``) or return only a rotation without the
-reflection check (``Rotation.align_vectors`` handles it but not the translation and residual
-report together); the determinant guard is what makes it safe.
-"""
+"""Reflection-safe least-squares rigid fit of paired points, with its residuals and the
+mirror-image test: :func:`common.geometry.kabsch` (Arun, Huang & Blostein 1987; Umeyama 1991)
+is the fit, this module what registration and tracking need around it."""
 
 from __future__ import annotations
 
@@ -12,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.geometry import kabsch
 from robot.transforms import make_transform
 
 
@@ -47,12 +44,7 @@ def rigid_fit(points_from: np.ndarray, points_to: np.ndarray) -> RigidFit:
     a = np.asarray(points_from, dtype=float)
     b = np.asarray(points_to, dtype=float)
     ca, cb = a.mean(axis=0), b.mean(axis=0)
-    H = (a - ca).T @ (b - cb)
-    U, S, Vt = np.linalg.svd(H)
-    sign = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
-    D = np.diag([1.0, 1.0, sign])
-    R = Vt.T @ D @ U.T
-    t = cb - R @ ca
+    R, t, S, sign = kabsch(a, b)
     residuals = np.linalg.norm(a @ R.T + t - b, axis=1)
     rms = float(np.sqrt(np.mean(residuals**2)))
     reflection_better = False

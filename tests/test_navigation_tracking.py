@@ -305,3 +305,32 @@ def test_roundness_filter_keeps_discs_and_drops_streaks():
     np.testing.assert_allclose(found[np.argmin(found[:, 0])], [60, 100], atol=0.05)  # px
     assert not np.any(np.linalg.norm(found - [200, 100], axis=1) < 5.0)
     assert 0.4 < MIN_ROUNDNESS < 0.92
+
+
+def test_the_one_rigid_fit_batched_is_each_sets_fit_and_never_a_reflection():
+    """Issue 24: calibration's fixture fit and navigation's paired-point fit are one function
+    (common.geometry.kabsch); a batch gives each set's own fit, a mirror set a proper
+    rotation with sign -1."""
+    from scipy.spatial.transform import Rotation
+
+    from calibration.measurement import fit_fixture_pose
+    from common.geometry import kabsch
+
+    rng = np.random.default_rng(4)
+    design = rng.normal(size=(4, 3)) * 40.0
+    R_true = Rotation.random(6, random_state=5).as_matrix()
+    t_true = rng.normal(size=(6, 3)) * 100.0
+    measured = np.einsum("nij,bj->nbi", R_true, design) + t_true[:, None]
+    measured += rng.normal(size=measured.shape) * 0.01
+    R, t, _, sign = kabsch(np.broadcast_to(design, measured.shape), measured)
+    np.testing.assert_allclose(R, R_true, atol=1e-3)
+    np.testing.assert_allclose(t, t_true, atol=0.05)
+    assert np.all(sign == 1.0)
+    for k in range(6):
+        one = rigid_fit(design, measured[k])
+        np.testing.assert_allclose(one.T[:3, :3], R[k], atol=1e-12)
+        np.testing.assert_allclose(fit_fixture_pose(design, measured)[k], one.T, atol=1e-9)
+    mirror = design * np.array([1.0, 1.0, -1.0])
+    R_m, _, _, sign_m = kabsch(mirror, measured[0])
+    assert sign_m == -1.0 and np.isclose(np.linalg.det(R_m), 1.0)
+    assert rigid_fit(mirror, measured[0]).reflection_better
