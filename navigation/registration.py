@@ -40,21 +40,13 @@ from navigation.rigid import rigid_fit
 from navigation.tolerances import TOL
 
 DEFAULT_FLE_MM = TOL.fle_mm
-COLLINEARITY_RATIO = 0.05
-DUPLICATE_MM = 0.5
-MIN_SPAN_MM = 2.0  # fiducials on a spine span 50-500 mm: a set within 2 mm is in metres
-P_REFUSE = 0.001  # false-refusal probability of each statistical check on good data
-MIN_FIDUCIALS = 4  # fewest fiducials left after excluding outliers
-SWAP_FLE_FACTOR = 5.0  # inter-point distance disagreement (x FLE, + 0.2 mm) that is not noise
-COPLANAR_FACTOR = 2.0  # RMS distance from the plane needed, in FRE bounds
-OUTLIER_CONTRAST = 2.5  # an outlier's leave-one-out ratio over the others' median
 
 
 class RegistrationError(SpineNavError):
     """A registration that must not be used."""
 
 
-def fre_bound(fle_mm: float, n: int, p: float = P_REFUSE) -> float:
+def fre_bound(fle_mm: float, n: int, p: float = TOL.p_refuse) -> float:
     """The FRE that an isotropic FLE exceeds with probability ``p`` (N fiducials, mm):
     ``N FRE^2 / (FLE^2 / 3) ~ chi2(3N - 6)``."""
     from scipy.stats import chi2
@@ -74,7 +66,7 @@ def find_swap(
 ) -> tuple[str, str] | None:
     """Two names exchanged between the sets, from inter-point distances (no rigid motion
     changes them): the pair whose exchange makes the distances agree, or None."""
-    tol = SWAP_FLE_FACTOR * fle_mm + 0.2
+    tol = TOL.swap_fle_factor * fle_mm + 0.2
     da = np.linalg.norm(a[:, None] - a[None], axis=2)
 
     def bad(bb: np.ndarray) -> int:
@@ -153,23 +145,25 @@ def _check_points(points: np.ndarray, source: str) -> None:
     if not np.all(np.isfinite(points)):
         raise InputError(source, "points", "finite coordinates", "NaN or inf")
     d = np.linalg.norm(points[:, None] - points[None], axis=2)
-    if d.max() < MIN_SPAN_MM:  # no set of fiducials on a spine is this small: not in mm
+    if (
+        d.max() < TOL.min_fiducial_span_mm
+    ):  # no set of fiducials on a spine is this small: not in mm
         raise InputError(
             source,
             "points",
-            f"fiducials in mm, spread over {MIN_SPAN_MM:.0f} mm at least",
+            f"fiducials in mm, spread over {TOL.min_fiducial_span_mm:.0f} mm at least",
             f"all within {d.max():.3g} (metres?)",
         )
     i, j, closest = closest_pair(points)
-    if closest < DUPLICATE_MM:
+    if closest < TOL.duplicate_fiducial_mm:
         raise InputError(
             source,
             "points",
-            f"distinct fiducials (> {DUPLICATE_MM} mm apart)",
+            f"distinct fiducials (> {TOL.duplicate_fiducial_mm} mm apart)",
             f"points {i + 1} and {j + 1} {closest:.3g} mm apart",
         )
     ratio = line_likeness(points)
-    if ratio < COLLINEARITY_RATIO:
+    if ratio < TOL.collinearity_ratio:
         raise InputError(
             source,
             "points",
@@ -236,7 +230,7 @@ def register(
     while True:
         fit, loo_active, bound = _leave_one_out(a[active], b[active], fle_mm)
         loo[active] = loo_active
-        if len(active) < MIN_FIDUCIALS:
+        if len(active) < TOL.min_fiducials:
             break
         ratio = loo_active / bound
         worst = int(np.argmax(ratio))
@@ -247,15 +241,15 @@ def register(
         # which the FRE bound below refuses.
         rest = [i for k, i in enumerate(active) if k != worst]
         rest_fit = rigid_fit(a[rest], b[rest])
-        alone = ratio[worst] > OUTLIER_CONTRAST * np.median(np.delete(ratio, worst))
+        alone = ratio[worst] > TOL.outlier_contrast * np.median(np.delete(ratio, worst))
         if rest_fit.rms_mm > fre_bound(fle_mm, len(rest)) and not alone:
             break
         name = names[active[worst]]
-        if len(active) - 1 < MIN_FIDUCIALS:
+        if len(active) - 1 < TOL.min_fiducials:
             raise RegistrationError(
                 f"fiducial {name} is an outlier (leave-one-out {loo_active[worst]:.2f} mm, "
                 f"bound {bound[worst]:.2f} mm) and excluding it leaves {len(active) - 1} < "
-                f"{MIN_FIDUCIALS}: re-localise it and register again"
+                f"{TOL.min_fiducials}: re-localise it and register again"
             )
         excluded.append(name)
         del active[worst]
@@ -264,21 +258,21 @@ def register(
     if n >= 4 and fit.rms_mm > limit:
         raise RegistrationError(
             f"FRE {fit.rms_mm:.2f} mm exceeds {limit:.2f} mm, the bound for FLE {fle_mm} mm over "
-            f"{n} fiducials (chi-square, p < {P_REFUSE}): the localisation error is larger "
+            f"{n} fiducials (chi-square, p < {TOL.p_refuse}): the localisation error is larger "
             "than stated or fiducials moved; re-localise them"
         )
     flat = planarity_mm(a[active])
-    if flat < COPLANAR_FACTOR * limit:
+    if flat < TOL.coplanar_factor * limit:
         raise RegistrationError(
             f"the fiducials are nearly coplanar ({flat:.2f} mm RMS from their plane, need "
-            f">= {COPLANAR_FACTOR * limit:.2f} mm for FLE {fle_mm} mm): a mirrored set could "
+            f">= {TOL.coplanar_factor * limit:.2f} mm for FLE {fle_mm} mm): a mirrored set could "
             "not be told apart; add fiducials off the plane"
         )
     warnings = []
     if excluded:
         warnings.append(
             f"fiducial(s) {', '.join(excluded)} disagree with the others (leave-one-out beyond "
-            f"the p < {P_REFUSE} bound) and were excluded: re-localise them"
+            f"the p < {TOL.p_refuse} bound) and were excluded: re-localise them"
         )
     fixed_active = a[active]
     tre = {}
@@ -308,7 +302,7 @@ def register(
 
 
 def _leave_one_out(a: np.ndarray, b: np.ndarray, fle_mm: float):
-    """The fit of all points, each point's leave-one-out error and its p < P_REFUSE bound."""
+    """The fit of all points, each point's leave-one-out error and its p < TOL.p_refuse bound."""
     from scipy.stats import chi2
 
     fit = rigid_fit(a, b)
@@ -317,7 +311,7 @@ def _leave_one_out(a: np.ndarray, b: np.ndarray, fle_mm: float):
     bound = np.full(n, np.inf)
     if n < 4:
         return fit, loo, bound
-    q = chi2.ppf(1.0 - P_REFUSE, 3)
+    q = chi2.ppf(1.0 - TOL.p_refuse, 3)
     for k in range(n):
         keep = np.arange(n) != k
         T = rigid_fit(a[keep], b[keep]).T
@@ -368,7 +362,9 @@ def icp_acceptance(
     max_change_mm: float = TOL.max_icp_change_mm,
 ) -> bool:
     """Whether a surface refinement may replace the paired-point registration: its fit must be
-    as good as a pointer on bone can be (ICP inlier RMSE within 3 FLE + 0.5 mm) and it may move
-    the vertebra by less than ``max_change_mm`` (a larger move means ICP slid to another
-    surface, not that the fiducials were that wrong: their predicted TRE is far smaller)."""
-    return bool(rmse_mm < 3.0 * fle_mm + 0.5 and change_mm < max_change_mm)
+    as good as a pointer on bone can be (ICP inlier RMSE within ``TOL.icp_rmse_fle_factor`` FLE
+    + ``TOL.icp_rmse_floor_mm``) and it may move the vertebra by less than ``max_change_mm`` (a
+    larger move means ICP slid to another surface, not that the fiducials were that wrong:
+    their predicted TRE is far smaller)."""
+    rmse_limit = TOL.icp_rmse_fle_factor * fle_mm + TOL.icp_rmse_floor_mm
+    return bool(rmse_mm < rmse_limit and change_mm < max_change_mm)

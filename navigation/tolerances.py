@@ -46,6 +46,30 @@ class NavigationTolerances:
         the earlier half's.
     correction_retry_s : a correction is computed again after this long if the tube did not
         move after the last one.
+    min_pivot_frames, min_pivot_spread_deg, max_pivot_rms_mm : a pivot calibration needs this
+        many frames spread over this rotation about the divot, and refuses a fit whose tip
+        moves more than this RMS (the tip slipped, or the divot is not a point).
+    min_tube_frames, min_tube_span_mm, max_tube_rms_mm : a tube calibration needs this many
+        frames over this length of the tube, and refuses points further than this RMS off one
+        line (the pointer left the tube, or the robot moved during the slide).
+    collinearity_ratio : fiducials whose second principal spread is under this fraction of the
+        first are a line: registration refuses them (the rotation about it is undetermined).
+    duplicate_fiducial_mm : two fiducials closer than this are one touched twice.
+    min_fiducial_span_mm : fiducials on a spine span 50-500 mm; a set within this is in metres.
+    p_refuse : the false-refusal probability of each statistical check of a registration on
+        good data (FRE against the stated FLE, an outlier's leave-one-out, coplanarity).
+    min_fiducials : the fewest fiducials left after excluding outliers.
+    swap_fle_factor : an inter-point distance disagreement over this times the FLE (+ 0.2 mm)
+        is not noise: two fiducials' names swapped.
+    coplanar_factor : a set's RMS distance from its plane must reach this many FRE bounds for a
+        mirror image to be told from the set.
+    outlier_contrast : a fiducial is an outlier when its leave-one-out error is this many times
+        the others' median.
+    icp_rmse_fle_factor, icp_rmse_floor_mm : a surface refinement is applied only when its ICP
+        inlier RMSE is under ``icp_rmse_fle_factor`` x FLE + ``icp_rmse_floor_mm`` (as good as
+        a pointer on bone can be).
+    max_posterior_offset_deg : the anatomy's posterior axis may lie this far from the mesh
+        file's +y (LPS); beyond, the file is in another frame and planning refuses it.
     tracker_range_mm : a tracked marker's possible distance from the optical tracker's origin
         (NDI Polaris measures from 0.56 to 3 m; the bounds are wider, so that only what cannot
         be a tracker's pose is refused): closer than 20 mm is metres written as mm (a marker
@@ -79,6 +103,23 @@ class NavigationTolerances:
     settle_mm: float = 0.2
     correction_retry_s: float = 2.0
     tracker_range_mm: tuple[float, float] = (20.0, 10000.0)
+    min_pivot_frames: int = 10
+    min_pivot_spread_deg: float = 10.0
+    max_pivot_rms_mm: float = 1.0
+    min_tube_frames: int = 6
+    min_tube_span_mm: float = 20.0
+    max_tube_rms_mm: float = 0.5
+    collinearity_ratio: float = 0.05
+    duplicate_fiducial_mm: float = 0.5
+    min_fiducial_span_mm: float = 2.0
+    p_refuse: float = 0.001
+    min_fiducials: int = 4
+    swap_fle_factor: float = 5.0
+    coplanar_factor: float = 2.0
+    outlier_contrast: float = 2.5
+    max_posterior_offset_deg: float = 75.0
+    icp_rmse_fle_factor: float = 3.0
+    icp_rmse_floor_mm: float = 0.5
 
 
 TOL = NavigationTolerances()

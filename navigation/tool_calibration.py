@@ -33,14 +33,8 @@ from scipy.spatial.transform import Rotation
 
 from common.errors import InputError
 from common.geometry import perpendicular_basis
+from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform
-
-MIN_PIVOT_FRAMES = 10
-MIN_PIVOT_SPREAD_DEG = 10.0
-MAX_PIVOT_RMS_MM = 1.0
-MIN_TUBE_FRAMES = 6
-MIN_TUBE_SPAN_MM = 20.0
-MAX_TUBE_RMS_MM = 0.5
 
 
 @dataclass(frozen=True)
@@ -85,14 +79,14 @@ def pivot_calibration(T_tracker_marker: np.ndarray, source: str = "poses") -> Pi
     """
     T = np.asarray(T_tracker_marker, float)
     n = len(T)
-    if n < MIN_PIVOT_FRAMES:
-        raise InputError(source, "rows", f"at least {MIN_PIVOT_FRAMES} tracked poses", str(n))
+    if n < TOL.min_pivot_frames:
+        raise InputError(source, "rows", f"at least {TOL.min_pivot_frames} tracked poses", str(n))
     spread = rotation_spread_deg(T[:, :3, :3])
-    if spread[1] < MIN_PIVOT_SPREAD_DEG:
+    if spread[1] < TOL.min_pivot_spread_deg:
         raise InputError(
             source,
             "rotation",
-            f"a pointer turned about its tip by >= {MIN_PIVOT_SPREAD_DEG:.0f} deg RMS in two "
+            f"a pointer turned about its tip by >= {TOL.min_pivot_spread_deg:.0f} deg RMS in two "
             "directions",
             f"{spread[0]:.1f} and {spread[1]:.1f} deg: pivot it further",
         )
@@ -103,11 +97,11 @@ def pivot_calibration(T_tracker_marker: np.ndarray, source: str = "poses") -> Pi
     tip, pivot = x[:3], x[3:]
     points = np.einsum("nij,j->ni", T[:, :3, :3], tip) + T[:, :3, 3]
     rms = float(np.sqrt(np.mean(np.sum((points - pivot) ** 2, axis=1))))
-    if rms > MAX_PIVOT_RMS_MM:
+    if rms > TOL.max_pivot_rms_mm:
         raise InputError(
             source,
             "residual",
-            f"tip positions within {MAX_PIVOT_RMS_MM} mm RMS of one pivot",
+            f"tip positions within {TOL.max_pivot_rms_mm} mm RMS of one pivot",
             f"{rms:.2f} mm: the tip slipped in the divot; record again",
         )
     return PivotCalibration(tip, pivot, rms, (float(spread[0]), float(spread[1])), n)
@@ -139,9 +133,9 @@ def tube_calibration(
     Tp = np.asarray(T_tracker_pointer, float)
     Tr = np.asarray(T_tracker_robot_marker, float)
     n = len(Tp)
-    if n < MIN_TUBE_FRAMES or len(Tr) != n:
+    if n < TOL.min_tube_frames or len(Tr) != n:
         raise InputError(
-            source, "frames", f"at least {MIN_TUBE_FRAMES} frames seeing both tools", str(n)
+            source, "frames", f"at least {TOL.min_tube_frames} frames seeing both tools", str(n)
         )
     T_rm_tracker = invert_transform(Tr)
     tip_tracker = np.einsum("nij,j->ni", Tp[:, :3, :3], tip_marker_mm) + Tp[:, :3, 3]
@@ -157,18 +151,18 @@ def tube_calibration(
     span = float(np.ptp(along))
     off = (pts - centre) - along[:, None] * axis
     rms = float(np.sqrt(np.mean(np.sum(off**2, axis=1))))
-    if span < MIN_TUBE_SPAN_MM:
+    if span < TOL.min_tube_span_mm:
         raise InputError(
             source,
             "span",
-            f"samples spanning >= {MIN_TUBE_SPAN_MM:.0f} mm along the tube",
+            f"samples spanning >= {TOL.min_tube_span_mm:.0f} mm along the tube",
             f"{span:.1f} mm: slide the pointer further",
         )
-    if rms > MAX_TUBE_RMS_MM:
+    if rms > TOL.max_tube_rms_mm:
         raise InputError(
             source,
             "residual",
-            f"samples within {MAX_TUBE_RMS_MM} mm RMS of a line",
+            f"samples within {TOL.max_tube_rms_mm} mm RMS of a line",
             f"{rms:.2f} mm: the pointer was not in the tube, or the tube moved",
         )
     tip = centre + along.max() * axis

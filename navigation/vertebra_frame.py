@@ -40,6 +40,7 @@ from scipy.optimize import minimize
 from common.errors import SpineNavError
 from common.geometry import perpendicular_basis
 from navigation.raycast import occupancy_grid, raycasting_scene
+from navigation.tolerances import TOL
 from robot.transforms import make_transform, transform_points
 
 SILHOUETTE_MM = 0.5  # pixel size of the canal silhouettes
@@ -47,7 +48,6 @@ GRID_MM = 1.0  # voxel size of the inside grid (body depth, body points)
 OUTLINE_VOXEL_MM = 0.75
 SYMMETRY_SAMPLES = 1000
 SYMMETRY_CAP_MM = 4.0  # robust cap on a mirrored point's distance (real bone is asymmetric)
-MAX_POSTERIOR_OFFSET_DEG = 75.0  # the anatomy's posterior axis vs the file's +y
 
 
 class OrientationError(SpineNavError):
@@ -313,7 +313,7 @@ def find_frame(
     # Right-handed: x = y x z. The symmetry normal's sign follows from posterior and superior.
     x_axis = np.cross(ap, d)
     posterior_offset = float(np.degrees(np.arccos(np.clip(ap[1], -1.0, 1.0))))
-    if posterior_offset > MAX_POSTERIOR_OFFSET_DEG:
+    if posterior_offset > TOL.max_posterior_offset_deg:
         hint = (
             "; is it a RAS mesh? (read it with --frame ras)"
             if ap[1] < 0

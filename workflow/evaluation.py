@@ -139,7 +139,7 @@ def register_trial(
     T_ref_ct: np.ndarray,
     sources: ErrorSources,
     rng: np.random.Generator,
-    max_tre_mm: float = 5.0,
+    max_tre_mm: float = TOL.max_tre_mm,
 ) -> Registration:
     """The phantom's fiducials localised in the CT (voxel error) and in ref (pointer error),
     registered with the combined FLE stated, with the predicted TRE at every planned entry and
