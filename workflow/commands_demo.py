@@ -11,7 +11,7 @@ from workflow.cli.registry import add_command
 def cmd_demo(args: argparse.Namespace) -> int:
     from workflow.demo import run_demo
 
-    return run_demo(args)
+    return run_demo(args.out, args.seed, args.overwrite)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

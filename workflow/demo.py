@@ -10,7 +10,6 @@ files, ``screws.csv`` and the 3D review.
 
 from __future__ import annotations
 
-import argparse
 import concurrent.futures as cf
 import functools
 import os
@@ -21,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 
-from common.errors import SpineNavError
 from common.processes import die_with_parent
 from navigation.autoplan import PlanSettings
 from navigation.formats.plan import save_plan
@@ -31,7 +29,6 @@ from navigation.formats.tool import write_pointer, write_tool
 from navigation.guidance import (
     DEFAULT_STANDOFF_MM,
     TrackedScene,
-    goal_guide_ct,
     measure_alignment,
 )
 from navigation.stereo import default_rig
@@ -40,7 +37,7 @@ from navigation.tracking import TrackingError, track_frame
 from phantoms.error_sources import ErrorSources, TrackerErrorModel, miscalibrated
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM, SPHERE_DIAMETER_MM
 from phantoms.optical_tracker import render_stereo
-from phantoms.surgical_scene import place_robot_over, tracker_over_patient
+from phantoms.surgical_scene import tracker_over_patient
 from robot.default import default_robot
 from robot.errors import UnreachableError
 from robot.fk import forward_kinematics
@@ -52,14 +49,7 @@ from robot.transforms import invert_transform, pose_error, pose_to_matrix, trans
 from robot.workspace import workspace_samples
 from workflow.cli.options import progress
 from workflow.demo_report import summary_text, write_report
-from workflow.evaluation import (
-    ScrewResult,
-    calibrate_tube,
-    place_screw,
-    placed_row,
-    refused_row,
-    register_trial,
-)
+from workflow.evaluation import HoldingArm, ScrewPlacement, place_screws, register_trial
 from workflow.formats import load_review_data, write_review_data, write_screws_csv
 from workflow.outputs import check_output_folder, output_folder
 from workflow.review import copy_for_review
@@ -196,14 +186,14 @@ def track(
     )
 
 
-def run_demo(args: argparse.Namespace) -> int:
-    """Run the demo; writes ``--out`` (built in a temporary sibling and swapped into place
-    when complete: a failed or killed demo leaves the previous output or nothing) and prints
-    a summary."""
-    final = Path(args.out)
-    check_output_folder(final, "demo", overwrite=args.overwrite)
-    with output_folder(final, "demo", overwrite=args.overwrite) as work:
-        summary = _demo(work, final, args.seed)
+def run_demo(out: str | Path, seed: int = 1, overwrite: bool = False) -> int:
+    """Run the demo; writes ``out`` (built in a temporary sibling and swapped into place when
+    complete: a failed or killed demo leaves the previous output or nothing; ``overwrite``
+    replaces a previous demo's folder only) and prints a summary."""
+    final = Path(out)
+    check_output_folder(final, "demo", overwrite=overwrite)
+    with output_folder(final, "demo", overwrite=overwrite) as work:
+        summary = _demo(work, final, seed)
     print(summary)
     return 0
 
@@ -239,69 +229,42 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
     )
     progress(f"guidance: {len(case.plans)} trajectories, tracked from rendered stereo images")
     review, sections, results, extras = [], [], [], []
-    T_rmg = None
-    planned = {t.name: t for t in case.plans}
     # The review's display meshes and the section pictures are made in a second process
     # while the guidance runs.
     drawing = cf.ProcessPoolExecutor(1, initializer=die_with_parent, initargs=(os.getpid(),))
     levels = sorted({t.name.split()[0] for t in case.plans})
     display = drawing.submit(copy_for_review, case.folder, out / "phantom", levels)
-    for name in case.screw_names:
-        level = name.split()[0]
-        if name not in planned:  # no safe screw in this pedicle: a row, not a gap
-            results.append(
-                ScrewResult.not_placed("corrected", 0, name, "unplannable", case.unplannable[name])
-            )
-            extras.append({})
-            continue
-        traj = planned[name]
-        offset = np.concatenate([rng.normal(0, 8.0, 3), np.deg2rad(rng.normal(0, 6.0, 3))])
-        offset[3] = np.deg2rad(rng.uniform(-30.0, 30.0))  # the arm keeps the array in view
-        start = goal_guide_ct(traj, DEFAULT_STANDOFF_MM) @ pose_to_matrix(offset)
-        scene = place_robot_over(nominal, as_built, start, T_tracker_ref, T_ref_ct)
-        if T_rmg is None:  # pointer pivot and guide-tube calibration, once, through the tracker
-            T_rmg, tip = calibrate_tube(scene, tracker, sources, rng)
-            write_tool(out / "tool.json", T_rmg, {"source": "simulated tube calibration"})
-            write_pointer(
-                out / "pointer.json",
-                {"tip_mm": tip.tolist(), "source": "simulated pivot calibration"},
-            )
-        alignment = {}
+    alignments: dict[str, dict] = {}
 
-        def measure(q, seen, scene=scene, alignment=alignment, traj=traj, T_rmg=T_rmg) -> None:
-            """The tracked alignment after the move and after the correction."""
-            alignment["first"] = measure_alignment(
-                seen, reg.T_moving_fixed, T_rmg, traj, DEFAULT_STANDOFF_MM
-            )
-            alignment["final"] = measure_alignment(
+    def tools(T_rmg: np.ndarray, tip: np.ndarray) -> None:
+        """The tools as calibrated through the tracker (pointer pivot, then the tube)."""
+        write_tool(out / "tool.json", T_rmg, {"source": "simulated tube calibration"})
+        write_pointer(
+            out / "pointer.json", {"tip_mm": tip.tolist(), "source": "simulated pivot calibration"}
+        )
+
+    def measure(scene, traj, T_rmg, q, seen) -> None:
+        """The tracked alignment after the move and after the correction."""
+        alignments[traj.name] = {
+            "first": measure_alignment(seen, reg.T_moving_fixed, T_rmg, traj, DEFAULT_STANDOFF_MM),
+            "final": measure_alignment(
                 track(rig, scene, q, rng, tracker, real_rig),
                 reg.T_moving_fixed,
                 T_rmg,
                 traj,
                 DEFAULT_STANDOFF_MM,
-            )
+            ),
+        }
 
-        tre_tip = reg.targets[f"{traj.name} tip"]
-        try:
-            placement = place_screw(
-                case,
-                scene,
-                calibrated,
-                traj,
-                reg.T_moving_fixed,
-                T_rmg,
-                lambda q, scene=scene: track(rig, scene, q, rng, tracker, real_rig),
-                rng,
-                sources,
-                True,
-                measure,
-            )
-        except SpineNavError as exc:
-            results.append(refused_row("corrected", 0, traj.name, exc, tre_tip))
+    def placed(result: ScrewPlacement) -> None:
+        """A screw's row, and (placed) its extras, its section pictures and its review entry."""
+        results.append(result.row)
+        if result.placement is None:
             extras.append({})
-            continue
-        results.append(placed_row("corrected", 0, traj, placement, tre_tip))
-        first, final, m = alignment["first"], alignment["final"], placement.margins
+            return
+        traj, placement, scene = result.traj, result.placement, result.scene
+        first, final = alignments[traj.name]["first"], alignments[traj.name]["final"]
+        m = placement.margins
         extras.append(
             {
                 "tracked_entry_error_before_mm": first.entry_error_mm,
@@ -315,11 +278,8 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
         )
         entry, axis, tip_error = placement.entry_ct, placement.axis_ct, placement.tip_error_mm
         text = f"placed: grade {m.grade}, margin {m.margin_mm:.2f} mm, tip {tip_error:.2f} mm off"
-        sections.append(
-            drawing.submit(
-                _sections, case.folder / f"{level}_outer.stl", traj, entry, axis, text, out
-            )
-        )
+        surface = case.folder / f"{traj.name.split()[0]}_outer.stl"
+        sections.append(drawing.submit(_sections, surface, traj, entry, axis, text, out))
         review.append(
             {
                 "name": traj.name,
@@ -339,6 +299,23 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
                 ).tolist(),
             }
         )
+
+    place_screws(
+        case,
+        nominal,
+        as_built,
+        {"corrected": calibrated},
+        (T_tracker_ref, T_ref_ct),
+        reg,
+        lambda scene, q: track(rig, scene, q, rng, tracker, real_rig),
+        tracker,
+        rng,
+        sources,
+        arm=HoldingArm(8.0, 6.0, 30.0),
+        on_tools=tools,
+        before_drill=measure,
+        on_placed=placed,
+    )
     write_screws_csv(out / "screws.csv", results, extras, TRACKED_COLUMNS)
     # The report's and the summary's rows: the screws.csv rows as dicts.
     rows = [

@@ -275,6 +275,128 @@ def grade_screw(
     )
 
 
+@dataclass(frozen=True)
+class HoldingArm:
+    """Where the passive holding arm leaves the robot over a trajectory before guidance: off
+    the goal by ``normal(0, mm)`` along each axis and ``normal(0, deg)`` about each, the roll
+    about the tube uniform within +/- ``roll_deg`` (the demo: 30 deg, where its rendered
+    tracker keeps both arrays in view), or anywhere on the circle (``None``: the study)."""
+
+    mm: float = 8.0
+    deg: float = 6.0
+    roll_deg: float | None = None
+
+    def set_up(
+        self,
+        traj: Trajectory,
+        nominal: StewartRobot,
+        as_built: object,
+        T_tracker_ref: np.ndarray,
+        T_ref_ct: np.ndarray,
+        rng: np.random.Generator,
+    ) -> SurgicalScene:
+        """The room with the robot placed by the arm over ``traj`` (tracker frame, mm)."""
+        offset = np.concatenate([rng.normal(0, self.mm, 3), np.deg2rad(rng.normal(0, self.deg, 3))])
+        if self.roll_deg is None:
+            offset[3] = rng.uniform(-np.pi, np.pi)
+        else:
+            offset[3] = np.deg2rad(rng.uniform(-self.roll_deg, self.roll_deg))
+        start = goal_guide_ct(traj, DEFAULT_STANDOFF_MM) @ pose_to_matrix(offset)
+        return place_robot_over(nominal, as_built, start, T_tracker_ref, T_ref_ct)
+
+
+@dataclass(frozen=True)
+class ScrewPlacement:
+    """One screw in one arm: its row, and (when placed) the trajectory, the room and the
+    placement."""
+
+    row: ScrewResult
+    traj: Trajectory | None = None
+    scene: SurgicalScene | None = None
+    placement: Placement | None = None
+
+
+def place_screws(
+    case: PhantomCase,
+    nominal: StewartRobot,
+    as_built: object,
+    models: dict[str, StewartRobot],
+    room: tuple[np.ndarray, np.ndarray],
+    reg: Registration,
+    observe: Callable[[SurgicalScene, np.ndarray], TrackedScene],
+    tracker: TrackerErrorModel,
+    rng: np.random.Generator,
+    sources: ErrorSources,
+    trial: int = 0,
+    arm: HoldingArm | None = None,
+    on_tools: Callable[[np.ndarray, np.ndarray], None] | None = None,
+    before_drill: Callable[..., None] | None = None,
+    on_placed: Callable[[ScrewPlacement], None] | None = None,
+) -> list[ScrewPlacement]:
+    """Every screw of the case in every arm of ``models`` (``{"corrected": calibrated}`` in
+    the demo; nominal, calibrated and corrected in the study): the one placement engine.
+
+    For each pedicle in order: a row ``unplannable`` where the planner found no safe screw;
+    else the holding arm sets the robot up (``arm``), the tools are calibrated through the
+    tracker on the first set-up (``on_tools(T_robot_marker_guide, pointer_tip)``), and each arm
+    places the screw with :func:`place_screw` (``observe(scene, q)``: what the tracker
+    reports; ``before_drill(scene, traj, T_rmg, q, seen)``, the demo's alignment
+    measurement), a refusal becoming its row. ``room`` is ``(T_tracker_ref, T_ref_ct)``
+    (true); ``on_placed`` sees each result as it comes.
+    """
+    arm = arm or HoldingArm()
+    T_tracker_ref, T_ref_ct = room
+    T_rmg = None
+    out: list[ScrewPlacement] = []
+
+    def emit(result: ScrewPlacement) -> None:
+        out.append(result)
+        if on_placed is not None:
+            on_placed(result)
+
+    planned = {t.name: t for t in case.plans}
+    for name in case.screw_names:
+        if name not in planned:
+            reason = case.unplannable.get(name, "not planned")
+            for a in models:
+                emit(ScrewPlacement(ScrewResult.not_placed(a, trial, name, "unplannable", reason)))
+            continue
+        traj = planned[name]
+        scene = arm.set_up(traj, nominal, as_built, T_tracker_ref, T_ref_ct, rng)
+        if T_rmg is None:  # the tools are calibrated once, on the first set-up
+            T_rmg, tip = calibrate_tube(scene, tracker, sources, rng)
+            if on_tools is not None:
+                on_tools(T_rmg, tip)
+        tre_tip = reg.targets[f"{traj.name} tip"]
+        hook = None
+        if before_drill is not None:
+
+            def hook(q, seen, scene=scene, traj=traj, T_rmg=T_rmg) -> None:
+                before_drill(scene, traj, T_rmg, q, seen)
+
+        for a, model in models.items():
+            try:
+                placement = place_screw(
+                    case,
+                    scene,
+                    model,
+                    traj,
+                    reg.T_moving_fixed,
+                    T_rmg,
+                    lambda q, scene=scene: observe(scene, q),
+                    rng,
+                    sources,
+                    a == "corrected",
+                    hook,
+                )
+            except SpineNavError as exc:
+                emit(ScrewPlacement(refused_row(a, trial, name, exc, tre_tip), traj, scene))
+                continue
+            row = placed_row(a, trial, traj, placement, tre_tip)
+            emit(ScrewPlacement(row, traj, scene, placement))
+    return out
+
+
 def run_trial(
     trial: int,
     nominal: StewartRobot,
@@ -302,45 +424,22 @@ def run_trial(
         reg = register_trial(case, T_ref_ct, sources, rng)
     except SpineNavError as exc:
         return refused_trial(trial, case, f"registration: {_one_line(exc)}")
-    T_ref_ct_est, tre = reg.T_moving_fixed, reg.targets
-    T_rmg = None
-    out = []
-    planned = {t.name: t for t in case.plans}
-    for name in case.screw_names:
-        if name not in planned:
-            reason = case.unplannable.get(name, "not planned")
-            out += [ScrewResult.not_placed(a, trial, name, "unplannable", reason) for a in ARMS]
-            continue
-        traj = planned[name]
-        offset = np.concatenate(
-            [rng.normal(0, placement_mm, 3), np.deg2rad(rng.normal(0, placement_deg, 3))]
-        )
-        offset[3] = rng.uniform(-np.pi, np.pi)  # the arm leaves the roll about the tube anywhere
-        start = goal_guide_ct(traj, DEFAULT_STANDOFF_MM) @ pose_to_matrix(offset)
-        scene = place_robot_over(nominal, robot.as_built, start, T_tracker_ref, T_ref_ct)
-        if T_rmg is None:  # the tools are calibrated once, on the first set-up
-            T_rmg, _ = calibrate_tube(scene, tracker, sources, rng)
-        for arm in ARMS:
-            model = nominal if arm == "nominal" else robot.calibrated
-            tre_tip = tre[f"{traj.name} tip"]
-            try:
-                placement = place_screw(
-                    case,
-                    scene,
-                    model,
-                    traj,
-                    T_ref_ct_est,
-                    T_rmg,
-                    lambda q, scene=scene: tracked(scene, q, tracker, sources.frames, rng),
-                    rng,
-                    sources,
-                    arm == "corrected",
-                )
-            except SpineNavError as exc:
-                out.append(refused_row(arm, trial, name, exc, tre_tip))
-                continue
-            out.append(placed_row(arm, trial, traj, placement, tre_tip))
-    return out
+    models = {"nominal": nominal, "calibrated": robot.calibrated, "corrected": robot.calibrated}
+    placed = place_screws(
+        case,
+        nominal,
+        robot.as_built,
+        models,
+        (T_tracker_ref, T_ref_ct),
+        reg,
+        lambda scene, q: tracked(scene, q, tracker, sources.frames, rng),
+        tracker,
+        rng,
+        sources,
+        trial,
+        HoldingArm(placement_mm, placement_deg),
+    )
+    return [p.row for p in placed]
 
 
 def summarise(results: list[ScrewResult]) -> dict[str, dict]:
