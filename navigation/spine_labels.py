@@ -75,6 +75,7 @@ class LevelLabel:
     centroid_lps: np.ndarray
     points_lps: np.ndarray = field(repr=False)  # a sample of its voxel centres (K, 3)
     pieces: tuple[tuple[int, np.ndarray], ...] = field(repr=False)  # (voxels, centroid)
+    box: tuple[slice, ...] = field(default=(), repr=False)  # where it lies in the map (voxels)
 
 
 @dataclass(frozen=True)
@@ -126,6 +127,7 @@ def measure_levels(
                 lps(idx.mean(axis=0)[None])[0],
                 lps(idx[::step].astype(float)),
                 pieces,
+                box,
             )
         )
     return sorted(out, key=lambda x: level_index(x.name))

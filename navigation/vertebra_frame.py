@@ -47,6 +47,7 @@ SILHOUETTE_MM = 0.5  # pixel size of the canal silhouettes
 GRID_MM = 1.0  # voxel size of the inside grid (body depth, body points)
 OUTLINE_VOXEL_MM = 0.75
 SYMMETRY_SAMPLES = 1000
+SAME_START_DEG = 10.0  # symmetry starts closer than this are one start
 SYMMETRY_CAP_MM = 4.0  # robust cap on a mirrored point's distance (real bone is asymmetric)
 
 
@@ -152,11 +153,17 @@ def symmetry_plane(
         d = scene.compute_distance(q).numpy().astype(float)
         return float(np.mean(np.minimum(d, SYMMETRY_CAP_MM) ** 2))
 
-    # Refine the two most promising starts only (each refinement costs ~100 distance queries).
+    # Refine the two most promising starts only (each refinement costs ~100 distance queries),
+    # and the second only when it is another plane: within SAME_START_DEG of the first it
+    # converges to the same optimum (on real vertebrae the file's x axis and the principal
+    # axis are 0.5-1.2 deg apart).
     starts = [_unit(s) for s in starts]
     first = [cost(n0, float(centre @ n0)) for n0 in starts]
+    order = list(np.argsort(first)[:2])
+    if abs(starts[order[0]] @ starts[order[1]]) > np.cos(np.radians(SAME_START_DEG)):
+        order = order[:1]
     best = None
-    for k in np.argsort(first)[:2]:
+    for k in order:
         n0 = starts[k]
         c0 = float(centre @ n0)
 

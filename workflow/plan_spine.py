@@ -39,12 +39,13 @@ class SpinePlan:
     levels: list[LevelLabel] = field(default_factory=list)
 
 
-def _crop(data: np.ndarray, affine: np.ndarray, value: int) -> tuple[np.ndarray, np.ndarray]:
-    """The box of one label (padded) and its affine, so a worker gets only its vertebra."""
-    idx = np.argwhere(data == value)
-    lo = np.maximum(idx.min(axis=0) - CROP_PAD_VOXELS, 0)
-    hi = np.minimum(idx.max(axis=0) + CROP_PAD_VOXELS + 1, data.shape)
-    crop = np.where(data[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] == value, value, 0)
+def _crop(data: np.ndarray, affine: np.ndarray, level: LevelLabel) -> tuple[np.ndarray, np.ndarray]:
+    """The box of one label (padded) and its affine, so a worker gets only its vertebra (the
+    box from :func:`navigation.spine_labels.measure_levels`: the map is scanned once)."""
+    lo = np.maximum([s.start - CROP_PAD_VOXELS for s in level.box], 0)
+    hi = np.minimum([s.stop + CROP_PAD_VOXELS for s in level.box], data.shape)
+    box = data[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+    crop = np.where(box == level.label, level.label, 0)
     shifted = affine.copy()
     shifted[:3, 3] = affine[:3, :3] @ lo + affine[:3, 3]
     return crop.astype(np.int32), shifted
@@ -81,8 +82,9 @@ def plan_spine(
     review = review_levels(present, str(seg))
     out = SpinePlan(levels=present, notes=list(review.notes))
     out.refused.update({n: why for n, why in review.refused.items() if n in names})
+    by_name = {x.name: x for x in present}
     jobs = [
-        (*_crop(data, affine, table[n]), table[n], n, f"{seg} label {table[n]}", settings)
+        (*_crop(data, affine, by_name[n]), table[n], n, f"{seg} label {table[n]}", settings)
         for n in names
         if n in review.planned
     ]
