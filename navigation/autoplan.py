@@ -57,7 +57,7 @@ from navigation.levels import region_of
 from navigation.margins import BreachContext, screw_margins
 from navigation.raycast import raycasting_scene
 from navigation.screws import Catalogue, Screw, Trajectory
-from navigation.sizing import Line, entry_ok, largest_screw, length_window
+from navigation.sizing import Line, entry_ok, largest_screw, length_window, sized_on_line
 from navigation.tolerances import TOL
 from navigation.vertebra_frame import OrientationError, VertebraFrame, find_frame
 
@@ -214,18 +214,39 @@ def _screw_for(
         return _Choice(
             sized.screw, sized.entry, sized.direction, sized.path_mm, isthmus, [], sizing
         )
-    # No screw keeps the margin: the smallest on the line with the most room, said so.
-    n = window.lengths_mm[-1]
-    diameter = catalogue.diameters_mm[0]
-    entry, direction = rooms.entry[k_room], rooms.direction[k_room]
-    m = screw_margins(scene_v, entry, direction, n, diameter, None, context_v)
+    # The search found no screw: the line with the most room, sized on its own (the largest
+    # diameter, then the longest length, that meets the rule there); else its smallest screw,
+    # refused with what it breaks of the rule.
+    k_line = Line(p_all[k_room], *(float(x) for x in angles_of(sign, d_all[k_room])))
+    best = None
+    for diameter in catalogue.diameters_mm:
+        fits = [
+            found
+            for n in window.lengths_mm
+            if (
+                found := sized_on_line(
+                    sdf, scene_v, context_v, sign, k_line, n, diameter, window, settings.margin_mm
+                )
+            )[1]
+            == []
+        ]
+        if not fits:
+            break
+        best = fits[0]
+    if best is not None:
+        (screw, entry, direction, path_mm, _), _ = best
+        sizing.update(fallback="the search's seeds missed: sized on the line with the most room")
+        return _Choice(screw, entry, direction, path_mm, isthmus, [], sizing)
+    n, diameter = window.lengths_mm[-1], catalogue.diameters_mm[0]
+    (screw, entry, direction, path_mm, m), broken = sized_on_line(
+        sdf, scene_v, context_v, sign, k_line, n, diameter, window, settings.margin_mm
+    )
     note = (
-        f"no screw keeps the required {settings.margin_mm:.1f} mm margin; the best, with the "
-        f"most room, is {Screw(diameter, n).name}: {m.describe()}"
+        f"no screw meets the planner's rule; the best, with the most room, is {screw.name}: "
+        f"{m.describe() if m is not None else 'no path through the pedicle'}; "
+        f"{'; '.join(broken)}"
     )
-    return _Choice(
-        Screw(diameter, n), entry, direction, float(path[k_room]), isthmus, [note], sizing
-    )
+    return _Choice(screw, entry, direction, path_mm, isthmus, [note], sizing)
 
 
 def plan_vertebra_full(

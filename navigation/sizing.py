@@ -168,6 +168,63 @@ def entry_ok(full_entry_mm: np.ndarray, entry: np.ndarray, arch_y: float) -> np.
     return (np.asarray(full_entry_mm) <= MAX_ENTRY_ZONE_MM) & (np.asarray(entry)[..., 1] >= arch_y)
 
 
+def rule_failures(
+    m: object,
+    entry: np.ndarray,
+    path_mm: float,
+    length_mm: float,
+    window: LengthWindow,
+    arch_y: float,
+    margin_mm: float,
+) -> list[str]:
+    """What a screw breaks of the planner's rule, each in words a surgeon reads (vertebra
+    frame): the margin (grade A, at least ``margin_mm`` past the full entry), the full entry
+    (the whole circumference in bone within ``MAX_ENTRY_ZONE_MM`` of the entry), the entry
+    behind the canal's posterior wall, and the length rule on the line's own path."""
+    out = []
+    if m.grade != "A" or m.margin_mm < margin_mm - 1e-6:
+        out.append(f"under the required {margin_mm:.1f} mm margin")
+    if m.full_entry_mm > MAX_ENTRY_ZONE_MM:
+        out.append(
+            f"not wholly in bone until {m.full_entry_mm:.1f} mm past the entry "
+            f"(the rule: within {MAX_ENTRY_ZONE_MM:.0f} mm)"
+        )
+    if entry[1] < arch_y:
+        out.append("its entry lies in front of the canal's posterior wall (the side of the body)")
+    if not window.allows(length_mm, path_mm):
+        out.append(
+            f"its line's path to the anterior cortex ({path_mm:.1f} mm) is too short for "
+            f"{length_mm:.0f} mm"
+        )
+    return out
+
+
+def sized_on_line(
+    sdf: SdfGrid,
+    scene_v: o3d.t.geometry.RaycastingScene,
+    context_v: BreachContext,
+    sign: float,
+    line: Line,
+    length_mm: float,
+    diameter_mm: float,
+    window: LengthWindow,
+    margin_mm: float,
+) -> tuple[tuple[Screw, np.ndarray, np.ndarray, float, object], list[str]]:
+    """A screw of this size on this line, measured exactly (vertebra frame): ``((screw,
+    entry, direction, path_mm, margins), broken)``, ``broken`` the parts of the rule it
+    breaks (:func:`rule_failures`; empty: it may be planned)."""
+    d = direction_from_angles(sign, line.medial, line.sagittal)
+    ok, entry, path = line_paths(sdf, line.pivot[None], d[None])
+    screw = Screw(diameter_mm, length_mm)
+    if not ok[0]:
+        return (screw, line.pivot, d, 0.0, None), ["no path through the pedicle on this line"]
+    m = screw_margins(scene_v, entry[0], d, length_mm, diameter_mm, None, context_v)
+    broken = rule_failures(
+        m, entry[0], float(path[0]), length_mm, window, context_v.arch_front_y_mm, margin_mm
+    )
+    return (screw, entry[0], d, float(path[0]), m), broken
+
+
 def largest_screw(
     sdf: SdfGrid,
     scene_v: o3d.t.geometry.RaycastingScene,
@@ -223,9 +280,7 @@ def largest_screw(
             return None  # the line's own chord: a moved line may be shorter than the corridor's
         checks += 1
         m = screw_margins(scene_v, entry[0], d, length, diameter, None, context_v)
-        if m.grade != "A" or m.margin_mm < margin_mm - 1e-6:
-            return None
-        if not entry_ok(m.full_entry_mm, entry[0], arch_y):
+        if rule_failures(m, entry[0], float(path[0]), length, window, arch_y, margin_mm):
             return None
         grid = max(float(f.max()) for f in fit_at[length])
         return Sized(Screw(diameter, length), entry[0], d, float(path[0]), grid, checks)

@@ -230,7 +230,11 @@ def _plan_levels(args: argparse.Namespace, paths: dict) -> int:
     if figures is not None:
         written.append(f"section figures and spine_overview.png in {figures}")
     levels = sorted({t.name.split()[0] for t in spine.trajectories}, key=level_index)
-    print(f"planned {len(spine.trajectories)} screws on {len(levels)} levels ({', '.join(levels)})")
+    screws, count = len(spine.trajectories), len(levels)
+    print(
+        f"planned {screws} screw{'s' * (screws != 1)} on {count} level{'s' * (count != 1)} "
+        f"({', '.join(levels)})"
+    )
     print("wrote " + ", ".join(written))
     return 0
 
