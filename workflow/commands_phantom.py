@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from phantoms.ct import Scanner
 from phantoms.spine import MAX_RESOLUTION_MM, build_phantom, parse_levels, write_phantom
-from workflow.cli.options import number, seed_option
+from workflow.cli.options import number, only_with, seed_option
 from workflow.cli.registry import add_command
 from workflow.outputs import check_output_folder, output_folder
 
@@ -23,8 +24,27 @@ def cmd_phantom(args: argparse.Namespace) -> int:
         )
     finally:
         bar.close()
+    only_with(args.ct_voxel_mm, "--ct-voxel-mm", "--ct", args.ct)
+    voxel = args.ct_voxel_mm or Scanner().voxel_mm
+    ct = None
+    if args.ct:
+        import numpy as np
+
+        from phantoms.ct import phantom_ct
+
+        ct = phantom_ct(
+            [(r.name, r.outer, r.inner) for r in phantom.levels],
+            phantom.fiducials,
+            phantom.truth["base_plate"]["top_y_mm"],
+            np.random.default_rng([args.seed, 22]),  # the scanner's noise, apart from anatomy
+            Scanner(voxel_mm=voxel),
+        )
     with output_folder(args.out, "phantom", overwrite=args.overwrite) as work:
         files = write_phantom(phantom, work)
+        if ct is not None:
+            from phantoms.ct import write_ct
+
+            files += write_ct(ct, work)
     print(
         f"pig-spine phantom, seed {args.seed}, {args.resolution_mm} mm grid, "
         f"cortex {phantom.truth['cortex_mm']} mm, written to {args.out} ({len(files)} files)"
@@ -45,6 +65,12 @@ def cmd_phantom(args: argparse.Namespace) -> int:
         f"fiducials: {len(phantom.fiducials)} spheres (fiducials_ct.csv); reference array on "
         f"{phantom.truth['ref']['clamped_to']} (ref_geometry.json); robot array "
         "(robot_marker_geometry.json); ground truth in truth.json"
+        + (
+            f"; CT {ct.hu.shape[0]}x{ct.hu.shape[1]}x{ct.hu.shape[2]} voxels of "
+            f"{voxel} mm (ct.nii.gz, labels.nii.gz)"
+            if ct is not None
+            else ""
+        )
     )
     return 0
 
@@ -63,5 +89,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=number(0.0, MAX_RESOLUTION_MM, lo_open=True, unit="mm"),
         default=0.5,
         help=f"grid spacing, mm (<= {MAX_RESOLUTION_MM})",
+    )
+    ph.add_argument(
+        "--ct",
+        action="store_true",
+        help="also write its CT (ct.nii.gz, HU) and label map (labels.nii.gz, VerSe numbering)",
+    )
+    ph.add_argument(
+        "--ct-voxel-mm",
+        type=number(0.5, 1.0, unit="mm"),
+        help="the CT's voxel, mm (0.5-1.0, default 0.8; with --ct)",
     )
     ph.set_defaults(handler=cmd_phantom)
