@@ -50,10 +50,11 @@ test: venv test-deps lint
 	$(BIN)/python -m pytest -q
 
 # The edit-test loop: the tests without the end-to-end ones (demo, studies, the browser, the
-# Dask cluster, live sessions on real sockets, killed processes), on both cores (pytest-xdist).
+# Dask cluster, live sessions on real sockets, killed processes), on both cores (pytest-xdist;
+# a file's tests stay in one worker, in order: test_hostile's report runs after its probes).
 # `make test` runs everything in one process, as CI does (the live tests keep their timing).
 test-fast: venv lint
-	$(BIN)/python -m pytest -q -m "not slow" -n 2
+	$(BIN)/python -m pytest -q -m "not slow" -n 2 --dist loadfile
 
 # --overwrite: a previous demo's out/ is replaced (never a folder of anything else).
 demo: venv

@@ -7,6 +7,7 @@ import time
 
 from benchmarks import (
     bench_calibration,
+    bench_carm,
     bench_cli,
     bench_live,
     bench_navigation,
@@ -28,6 +29,7 @@ def main() -> None:
     bench_robot.run()
     bench_calibration.run()
     bench_phantom.run()
+    bench_carm.run()
     bench_navigation.run()
     bench_planning.run()
     bench_sizing.run()

@@ -309,7 +309,20 @@ def _json_samples(folder: Path, phantom: Path) -> dict[str, Path]:
         "robot-command/1": command,
         "unplannable/1": write_unplannable(folder / "unplannable.json", {"L1 left": "narrow"}),
         "spine-nav-output/1": write_output_marker(folder / "marker.json", "demo", ["a"], True),
+        "carm-shot/1": _shot(folder),
     }
+
+
+def _shot(folder: Path) -> Path:
+    import numpy as np
+
+    from navigation.carm import CArm, shot_at
+    from navigation.formats.carm import write_shot
+
+    shot = shot_at(CArm(pixels=64), "ap", np.zeros(3))
+    L = np.linspace(0.0, 2.0, 64 * 64).reshape(64, 64)
+    write_shot(folder / "shot.png", L, shot.P, shot.source_ct, "ap", 1000.0, 4.69, (0.0, 2.0))
+    return folder / "shot.json"
 
 
 def _csv_samples(folder: Path, phantom: Path) -> dict[str, Path]:

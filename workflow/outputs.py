@@ -33,6 +33,7 @@ from pathlib import Path
 
 from common.errors import InputError, SpineNavError
 from common.files import current_umask, parse_json, read_text
+from navigation.formats import CARM_SHOT
 from workflow.formats import read_output_marker, write_output_marker
 
 MARKER_NAME = ".spine-nav-output.json"
@@ -42,6 +43,7 @@ MAX_RECOGNISED_BYTES = 256 * 2**20
 # Kinds of file outputs that are not versioned JSON: how a previous one is recognised.
 HTML_PAGE = "meshcat page"
 SLICER_MARKUPS = "Slicer markups"
+C_ARM_IMAGE = "C-arm shot image"  # a PNG whose carm-shot/1 JSON stands beside it
 PLUS_SEQUENCE = "PLUS tracked sequence"
 JSON_LINES = "JSON lines"
 
@@ -124,6 +126,11 @@ def _special(mode: int) -> str:
 
 def _is_kind(path: Path, kind: str) -> bool:
     """Whether the existing file ``path`` is a previous output of this kind."""
+    if kind == C_ARM_IMAGE:  # ours when it is a PNG and its JSON says it is a shot
+        with path.open("rb") as f:
+            png = f.read(8) == b"\x89PNG\r\n\x1a\n"
+        meta = path.with_suffix(".json")
+        return png and meta.is_file() and _is_kind(meta, CARM_SHOT)
     if path.stat().st_size > MAX_RECOGNISED_BYTES:
         return False
     try:

@@ -23,6 +23,7 @@ TRACKED_POSES = "tracked-poses/1"
 TOOL_CALIBRATION = "tool-calibration/1"
 STEREO_CAMERA = "stereo-camera/1"
 NAVIGATION_STATUS = "navigation-status/1"
+CARM_SHOT = "carm-shot/1"
 POINT_COLUMNS = ("name", "x_mm", "y_mm", "z_mm")
 NDI_COLUMNS = ("frame", "q0", "qx", "qy", "qz", "tx_mm", "ty_mm", "tz_mm")
 
@@ -124,6 +125,13 @@ FORMATS = [
         "a live session's statuses (one per tracker frame) and state changes, a JSON object a line",
         suffixes=(".jsonl",),
         names=("status.jsonl", "events.jsonl"),
+    ),
+    Format(
+        CARM_SHOT,
+        "json",
+        "navigation.formats.carm:read_shot_file",
+        "navigation.formats.carm:write_shot",
+        "a C-arm shot's geometry (P from ct or ref to pixels, the source) beside its PNG",
     ),
     Format(
         "PLUS tracked sequence (.igs.mha)",

@@ -34,6 +34,9 @@ _BY_MODULE: dict[str, dict[str, str]] = {
         "navigate": "a live navigation session over OpenIGTLink (or a recorded one replayed)",
         "tracker-sim": "stream the simulated world as an OpenIGTLink tracker server",
     },
+    "workflow.commands_carm": {
+        "carm": "a C-arm shot (DRR) of a CT, the plan's screws as metal",
+    },
     "workflow.commands_review": {
         "review": "meshcat 3D review (static HTML or live viewer)",
     },

@@ -1,0 +1,283 @@
+"""A cone-beam C-arm: its geometry (intrinsics and pose as a 3x4 projection) and the
+digitally reconstructed radiograph (DRR) it would take of a CT, screws as metal.
+
+Geometry (issue 22; docs/design.md section 6, ``carm-shot/1``): the source is ``sod_mm`` from
+the isocentre, the flat detector ``sid_mm`` from the source, square, ``detector_mm`` across
+in ``pixels`` x ``pixels``. The C-arm frame has its origin at the source, z along the central
+ray toward the detector, x along the image's u (right), y along v (down); a point X (ct, LPS)
+projects to ``(u, v) = (P @ [X, 1])[:2] / (P @ [X, 1])[2]``, origin at the top-left pixel's
+centre. Views, for a prone patient: ``ap`` (the beam anterior to posterior, the patient's left
+on the image's right, cranial up), ``lateral`` (the beam from the patient's left, posterior on
+the image's right, cranial up), ``oblique:DEG`` (the AP view turned DEG about the cranial axis:
+``oblique:90`` is the lateral).
+
+The DRR: attenuation ``mu = mu_water (1 + HU / 1000)`` (0 below air), line integrals through
+the CT by trilinear sampling at half a voxel along each ray (scipy's ``map_coordinates``),
+vectorised in blocks of rows; each screw (a titanium cylinder) adds its exact chord, found in
+closed form per ray. Written by hand: no maintained library renders cone-beam DRRs on a CPU
+without a deep-learning stack (DiffDRR needs PyTorch); see ``benchmarks/``.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from common.errors import InputError
+from robot.transforms import make_transform
+
+MU_WATER_PER_MM = 0.02  # ~70 keV effective energy
+MU_TITANIUM_PER_MM = 0.13
+VIEWS = ("ap", "lateral", "oblique:DEG")
+
+
+@dataclass(frozen=True)
+class CArm:
+    """A C-arm's fixed geometry (mm) and detector."""
+
+    sid_mm: float = 1000.0
+    sod_mm: float = 600.0
+    detector_mm: float = 300.0
+    pixels: int = 512
+
+    @property
+    def pixel_mm(self) -> float:
+        return self.detector_mm / self.pixels
+
+    def intrinsics(self) -> np.ndarray:
+        """K (3, 3): focal length in pixels, principal point at the detector's centre."""
+        f = self.sid_mm / self.pixel_mm
+        c = (self.pixels - 1) / 2.0
+        return np.array([[f, 0.0, c], [0.0, f, c], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class Shot:
+    """One C-arm pose: ``P`` (3, 4) from ct to pixels, the source in ct, the view's name."""
+
+    carm: CArm
+    P: np.ndarray
+    T_ct_carm: np.ndarray
+    view: str
+
+    @property
+    def source_ct(self) -> np.ndarray:
+        return self.T_ct_carm[:3, 3]
+
+
+def view_rotation(view: str) -> np.ndarray:
+    """``R_ct_carm`` (3, 3) of a named view (columns: the image's u, v and the beam, in ct)."""
+    if view == "ap":
+        deg = 0.0
+    elif view == "lateral":
+        deg = 90.0
+    elif view.startswith("oblique:"):
+        try:
+            deg = float(view.split(":", 1)[1])
+        except ValueError:
+            deg = float("nan")
+        if not np.isfinite(deg) or abs(deg) > 90.0:
+            raise InputError("--view", "value", "oblique:DEG with DEG in -90..90", repr(view))
+    else:
+        raise InputError("--view", "value", f"one of {', '.join(VIEWS)}", repr(view))
+    u_ap = np.array([1.0, 0.0, 0.0])  # the patient's left: the image's right
+    v_ap = np.array([0.0, 0.0, -1.0])  # caudal: the image's down
+    a = np.radians(deg)
+    Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    u, v = Rz @ u_ap, Rz @ v_ap
+    return np.column_stack([u, v, np.cross(u, v)])
+
+
+def shot_at(carm: CArm, view: str, isocentre_ct: np.ndarray) -> Shot:
+    """The C-arm posed for ``view`` about ``isocentre_ct`` (ct, mm)."""
+    R = view_rotation(view)
+    source = np.asarray(isocentre_ct, float) - carm.sod_mm * R[:, 2]
+    T_ct_carm = make_transform(R, source)
+    return Shot(carm, projection(carm, T_ct_carm), T_ct_carm, view)
+
+
+def projection(carm: CArm, T_ct_carm: np.ndarray) -> np.ndarray:
+    """``P = K [R | t]`` (3, 4) from ct to pixels for a C-arm at ``T_ct_carm``."""
+    R, s = T_ct_carm[:3, :3], T_ct_carm[:3, 3]
+    return carm.intrinsics() @ np.hstack([R.T, (-R.T @ s)[:, None]])
+
+
+def project(P: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) of points (N, 3) through ``P``."""
+    h = np.asarray(points, float) @ P[:, :3].T + P[:, 3]
+    return h[:, :2] / h[:, 2:3]
+
+
+def attenuation(hu: np.ndarray) -> np.ndarray:
+    """Linear attenuation (1/mm, float32) of a CT in HU."""
+    return (MU_WATER_PER_MM * np.clip(1.0 + hu.astype(np.float32) / 1000.0, 0.0, None)).astype(
+        np.float32
+    )
+
+
+def _ray_box(
+    source: np.ndarray, dirs: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Entry and exit distances (N,) of rays from ``source`` along unit ``dirs`` (N, 3)
+    through the box [lo, hi] (slab method); exit < entry where a ray misses."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / dirs
+        t1 = (lo - source) * inv
+        t2 = (hi - source) * inv
+    t_near = np.nanmax(np.minimum(t1, t2), axis=1)
+    t_far = np.nanmin(np.maximum(t1, t2), axis=1)
+    return np.maximum(t_near, 0.0), t_far
+
+
+def cylinder_chords(
+    source: np.ndarray, dirs: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float
+) -> np.ndarray:
+    """Length (N,) of each ray's path inside the capped cylinder from ``a`` to ``b`` (mm):
+    the infinite cylinder's quadratic, clipped to the slab between the caps."""
+    axis = b - a
+    length = float(np.linalg.norm(axis))
+    w = axis / length
+    o = source - a
+    d_perp = dirs - np.outer(dirs @ w, w)
+    o_perp = o - (o @ w) * w
+    A = np.einsum("ij,ij->i", d_perp, d_perp)
+    B = 2.0 * d_perp @ o_perp
+    C = o_perp @ o_perp - radius**2
+    disc = B**2 - 4.0 * A * C
+    hit = (disc > 0.0) & (A > 1e-12)
+    root = np.sqrt(np.where(hit, disc, 0.0))
+    safe_A = np.where(hit, A, 1.0)
+    t_in, t_out = (-B - root) / (2 * safe_A), (-B + root) / (2 * safe_A)
+    # The caps: the axial coordinate o.w + t d.w within [0, length].
+    dw = dirs @ w
+    ow = o @ w
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c1, c2 = (0.0 - ow) / dw, (length - ow) / dw
+    parallel = np.abs(dw) < 1e-12
+    c_lo = np.where(parallel, -np.inf, np.minimum(c1, c2))
+    c_hi = np.where(parallel, np.inf, np.maximum(c1, c2))
+    inside_axially = ~parallel | ((ow >= 0) & (ow <= length))
+    lo_t, hi_t = np.maximum(t_in, c_lo), np.minimum(t_out, c_hi)
+    return np.where(hit & inside_axially, np.clip(hi_t - lo_t, 0.0, None), 0.0)
+
+
+def _crop_to_matter(mu: np.ndarray, affine: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The CT cut to the box of what attenuates more than air (and its affine): the rays'
+    samples in air add nothing."""
+    box = ndimage.find_objects((mu > 0.1 * MU_WATER_PER_MM).astype(np.int8))
+    if not box or box[0] is None:
+        return mu, affine
+    sl = box[0]
+    shifted = affine.copy()
+    shifted[:3, 3] = affine[:3, :3] @ np.array([x.start for x in sl]) + affine[:3, 3]
+    return np.ascontiguousarray(mu[sl]), shifted
+
+
+def render_drr(
+    mu: np.ndarray,
+    affine: np.ndarray,
+    shot: Shot,
+    screws: list[tuple[np.ndarray, np.ndarray, float]] = (),
+    pixels: int | None = None,
+    step_vox: float = 0.5,
+    rows_per_block: int = 16,
+    threads: int = 2,
+    crop: bool = True,
+) -> np.ndarray:
+    """Line integrals (pixels, pixels) of attenuation through the CT along each ray of the
+    shot, with the screws' chords.
+
+    Parameters
+    ----------
+    mu : (I, J, K) float32 ndarray
+        Attenuation (1/mm) on the CT's voxels (:func:`attenuation`).
+    affine : (4, 4) ndarray
+        The CT's voxel -> RAS affine (NIfTI).
+    shot : Shot
+    screws : list of (entry (3,), tip (3,), diameter_mm)
+        Titanium screws, ct.
+    pixels : int, optional
+        Render at this size instead of the detector's (the same field of view: 128 for
+        registration).
+    threads, crop
+        Blocks rendered at once, and whether the CT is first cut to what attenuates more than
+        air (the benchmark's peer turns both off).
+    """
+    n = pixels or shot.carm.pixels
+    pix = shot.carm.detector_mm / n
+    if crop:
+        mu, affine = _crop_to_matter(mu, affine)
+    # Voxel coordinates from ct (LPS): ijk = inv(A) @ RAS, RAS = (-x, -y, z).
+    A_inv = np.linalg.inv(affine)
+    M = A_inv[:3, :3] @ np.diag([-1.0, -1.0, 1.0])
+    m0 = A_inv[:3, 3]
+    shape = np.array(mu.shape)
+    # The volume's box in ct: its corner voxels' centres, padded half a voxel.
+    corners = np.array(
+        [
+            [i, j, k]
+            for i in (0, shape[0] - 1)
+            for j in (0, shape[1] - 1)
+            for k in (0, shape[2] - 1)
+        ],
+        float,
+    )
+    ras = corners @ affine[:3, :3].T + affine[:3, 3]
+    ct_corners = ras * np.array([-1.0, -1.0, 1.0])
+    voxel = float(np.mean(np.linalg.norm(affine[:3, :3], axis=0)))
+    lo, hi = ct_corners.min(axis=0) - voxel / 2, ct_corners.max(axis=0) + voxel / 2
+    step = step_vox * voxel
+    R, s = shot.T_ct_carm[:3, :3], shot.T_ct_carm[:3, 3]
+    centre = (n - 1) / 2.0
+    out = np.zeros((n, n), np.float64)
+    u = (np.arange(n) - centre) * pix
+
+    def block(r0: int) -> None:
+        v = (np.arange(r0, min(r0 + rows_per_block, n)) - centre) * pix
+        uu, vv = np.meshgrid(u, v)  # (rows, n): image rows are v
+        det = np.stack([uu, vv, np.full_like(uu, shot.carm.sid_mm)], -1).reshape(-1, 3)
+        dirs = det @ R.T
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        t0, t1 = _ray_box(s, dirs, lo, hi)
+        total = np.zeros(len(dirs))
+        live = np.flatnonzero(t1 > t0)
+        if live.size:
+            k_max = int(np.ceil((t1[live] - t0[live]).max() / step))
+            ts = t0[live, None] + step * (np.arange(k_max) + 0.5)  # (L, K)
+            valid = ts < t1[live, None]
+            ijk = (s @ M.T + m0) + ts[..., None] * (dirs[live] @ M.T)[:, None, :]
+            vals = ndimage.map_coordinates(
+                mu, ijk.reshape(-1, 3).T, order=1, mode="constant", cval=0.0
+            )
+            total[live] = (vals.reshape(ts.shape) * valid).sum(axis=1) * step
+        for entry, tip, diameter in screws:
+            total += MU_TITANIUM_PER_MM * cylinder_chords(s, dirs, entry, tip, diameter / 2.0)
+        out[r0 : r0 + len(v)] = total.reshape(len(v), n)
+
+    # scipy's interpolation releases the GIL: two threads render two blocks at once.
+    with ThreadPoolExecutor(max_workers=max(1, min(threads, os.cpu_count() or 1))) as pool:
+        list(pool.map(block, range(0, n, rows_per_block)))
+    return out
+
+
+def fluoroscope(line_integrals: np.ndarray, photons: float, rng: np.random.Generator) -> np.ndarray:
+    """The line integrals a detector measures (quantum noise): ``photons`` per pixel unattenuated,
+    Poisson counts, ``-log(counts / photons)`` (0 photons: noiseless)."""
+    if photons <= 0:
+        return line_integrals
+    counts = rng.poisson(photons * np.exp(-line_integrals))
+    return -np.log(np.maximum(counts, 0.5) / photons)
+
+
+def display_window(line_integrals: np.ndarray) -> tuple[float, float]:
+    """The fluoroscope's automatic window: from the 1st to the 99.8th percentile of what lies
+    in matter (line integral above 0.05), so bone and metal show bright on grey tissue."""
+    inside = line_integrals[line_integrals > 0.05]
+    if inside.size < 16:
+        return 0.0, 1.0
+    lo, hi = np.percentile(inside, [1.0, 99.8])
+    return float(lo), float(max(hi, lo + 1e-3))

@@ -1,0 +1,138 @@
+"""``carm-shot/1``: a C-arm shot, ``NAME.png`` (16-bit grey, bone and metal bright, as a
+fluoroscope displays) beside ``NAME.json``: ``size_px`` [w, h], ``P`` (3x4, from the shot's
+``frame`` to pixels: u right, v down, origin at the top-left pixel's centre), ``source_mm``
+(the source in that frame), ``frame`` (``"ct"``, or ``"ref"`` for a tracked C-arm), ``view``,
+``sid_mm``, ``pixel_mm``, and ``window``: the line integrals (attenuation, dimensionless) that
+pixel values 0 and 65535 stand for, so ``L = lo + (value / 65535) (hi - lo)`` (docs/design.md
+section 6).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import InputError
+from common.files import atomic_write, numbers, read_json, required, write_json
+from navigation.formats import CARM_SHOT
+
+FRAMES = ("ct", "ref")
+SOURCE_TOLERANCE_MM = 1.0  # P's centre and source_mm: one C-arm pose, not two
+
+
+def sidecar(png: str | Path) -> Path:
+    """The JSON beside a shot's PNG (``shot.png`` -> ``shot.json``)."""
+    return Path(png).with_suffix(".json")
+
+
+def camera_centre(P: np.ndarray) -> np.ndarray:
+    """The projection's centre (3,): the null vector of ``P``."""
+    _, _, Vt = np.linalg.svd(P)
+    c = Vt[-1]
+    return c[:3] / c[3] if abs(c[3]) > 1e-12 else np.full(3, np.inf)
+
+
+def write_shot(
+    png: str | Path,
+    line_integrals: np.ndarray,
+    P: np.ndarray,
+    source: np.ndarray,
+    view: str,
+    sid_mm: float,
+    pixel_mm: float,
+    window: tuple[float, float],
+    frame: str = "ct",
+) -> tuple[Path, Path]:
+    """Write the PNG (the line integrals through ``window``, 16-bit) and its JSON, each
+    atomically; returns both paths."""
+    import cv2
+
+    lo, hi = window
+    scaled = np.clip((line_integrals - lo) / (hi - lo), 0.0, 1.0)
+    image = np.rint(scaled * 65535.0).astype(np.uint16)
+    ok, encoded = cv2.imencode(".png", image)
+    if not ok:
+        raise InputError(str(png), "image", "an image OpenCV can encode as PNG", "refused")
+    png = atomic_write(Path(png), lambda f: f.write(encoded.tobytes()), binary=True)
+    h, w = image.shape
+    meta = {
+        "format": CARM_SHOT,
+        "image": png.name,
+        "size_px": [int(w), int(h)],
+        "P": np.asarray(P, float).tolist(),
+        "source_mm": np.asarray(source, float).tolist(),
+        "frame": frame,
+        "view": view,
+        "sid_mm": float(sid_mm),
+        "pixel_mm": float(pixel_mm),
+        "window": [float(lo), float(hi)],
+    }
+    return png, write_json(sidecar(png), meta)
+
+
+def read_shot(path: str | Path) -> tuple[np.ndarray, dict]:
+    """A shot's line integrals (h, w) and its geometry (``P`` (3, 4), ``source_mm``, ``frame``,
+    ``view``, ``size_px``, ``window``), from its PNG or its JSON.
+
+    Raises
+    ------
+    InputError
+        A missing or unreadable image or JSON, an image of another size than stated, a ``P``
+        that is not a finite rank-3 3x4 or whose centre is not ``source_mm`` (within 1 mm: two
+        poses in one file), an empty window.
+    """
+    import cv2
+
+    path = Path(path)
+    meta_path = sidecar(path) if path.suffix.lower() == ".png" else path
+    data = read_json(meta_path, (CARM_SHOT,))
+    src = str(meta_path)
+    P = numbers(required(data, "P", src), (3, 4), src, "P")
+    if np.linalg.matrix_rank(P[:, :3]) < 3:
+        raise InputError(src, "P", "a projection (its left 3x3 of rank 3)", "a singular matrix")
+    source = numbers(required(data, "source_mm", src), (3,), src, "source_mm")
+    centre = camera_centre(P)
+    off = float(np.linalg.norm(centre - source))
+    if not off <= SOURCE_TOLERANCE_MM:
+        raise InputError(
+            src, "source_mm", "the projection P's centre (one C-arm pose)", f"{off:.1f} mm away"
+        )
+    size = numbers(required(data, "size_px", src), (2,), src, "size_px")
+    if np.any(size < 8) or np.any(size != np.round(size)):
+        raise InputError(src, "size_px", "two whole numbers of at least 8", str(size.tolist()))
+    window = numbers(required(data, "window", src), (2,), src, "window")
+    if not window[1] > window[0]:
+        raise InputError(src, "window", "[lo, hi] with hi > lo", str(window.tolist()))
+    frame = required(data, "frame", src)
+    if frame not in FRAMES:
+        raise InputError(src, "frame", f"one of {FRAMES}", repr(frame))
+    name = data.get("image", meta_path.with_suffix(".png").name)
+    if not isinstance(name, str) or not name or Path(name).name != name:
+        raise InputError(src, "image", "the PNG's file name, beside the JSON", repr(name))
+    png = meta_path.parent / name
+    if not png.is_file():
+        raise InputError(src, "image", f"the shot's PNG beside its JSON ({name})", "no such file")
+    image = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+    if image is None or image.ndim != 2:
+        raise InputError(src, "image", f"a grey PNG ({name})", "unreadable or in colour")
+    if [image.shape[1], image.shape[0]] != size.astype(int).tolist():
+        raise InputError(
+            src, "size_px", f"the PNG's size ({image.shape[1]} x {image.shape[0]})", str(size)
+        )
+    top = 65535.0 if image.dtype == np.uint16 else 255.0
+    L = window[0] + (image.astype(float) / top) * (window[1] - window[0])
+    geometry = {
+        "P": P,
+        "source_mm": source,
+        "frame": frame,
+        "view": str(data.get("view", "")),
+        "size_px": size.astype(int),
+        "window": window,
+    }
+    return L, geometry
+
+
+def read_shot_file(path: str | Path) -> dict:
+    """The checked geometry of a shot (``spine-nav check``)."""
+    return read_shot(path)[1]
