@@ -68,6 +68,10 @@ class NavigationTolerances:
     icp_rmse_fle_factor, icp_rmse_floor_mm : a surface refinement is applied only when its ICP
         inlier RMSE is under ``icp_rmse_fle_factor`` x FLE + ``icp_rmse_floor_mm`` (as good as
         a pointer on bone can be).
+    min_fluoro_similarity : a 2D/3D registration is accepted only when its gradient
+        correlation with the shots at the optimum reaches this (1: identical gradients).
+    max_fluoro_change_mm : and only when it moves the targets less than this from its start
+        (a start is within ~10 mm; the next vertebra, which looks alike, 25-35 mm away).
     max_posterior_offset_deg : the anatomy's posterior axis may lie this far from the mesh
         file's +y (LPS); beyond, the file is in another frame and planning refuses it.
     tracker_range_mm : a tracked marker's possible distance from the optical tracker's origin
@@ -118,6 +122,8 @@ class NavigationTolerances:
     coplanar_factor: float = 2.0
     outlier_contrast: float = 2.5
     max_posterior_offset_deg: float = 75.0
+    min_fluoro_similarity: float = 0.8
+    max_fluoro_change_mm: float = 18.0
     icp_rmse_fle_factor: float = 3.0
     icp_rmse_floor_mm: float = 0.5
 

@@ -42,6 +42,14 @@ from workflow.outputs import check_file_output
 
 
 def cmd_register(args: argparse.Namespace) -> int:
+    if args.fluoro or args.ct or args.init:
+        from workflow.commands_fluoro import cmd_register_fluoro
+
+        return cmd_register_fluoro(args)
+    if not (args.fixed and args.moving):
+        raise InputError(
+            "register", "options", "--fixed and --moving (or --ct, --fluoro and --init)", "none"
+        )
     inputs = {
         "--fixed": args.fixed,
         "--moving": args.moving,
@@ -253,10 +261,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     reg = add_command(sub, "register")
     reg.add_argument(
         "--fixed",
-        required=True,
         help="fiducials in ct: name,x_mm,y_mm,z_mm, or a 3D Slicer point list (.mrk.json)",
     )
-    reg.add_argument("--moving", required=True, help="the same fiducials in ref")
+    reg.add_argument("--moving", help="the same fiducials in ref")
+    reg.add_argument("--ct", help="2D/3D: the CT (NIfTI, HU) registered to the shots")
+    reg.add_argument(
+        "--fluoro",
+        nargs="+",
+        help="2D/3D: two or more C-arm shots (PNG with carm-shot/1, frame ref)",
+    )
+    reg.add_argument("--init", help="2D/3D: a registration/1 to start from (within ~10 mm, 5 deg)")
     reg.add_argument("--targets", help="targets CSV or a plan JSON (entries and targets)")
     reg.add_argument(
         "--fle-mm",

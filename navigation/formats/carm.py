@@ -73,7 +73,7 @@ def write_shot(
 
 def read_shot(path: str | Path) -> tuple[np.ndarray, dict]:
     """A shot's line integrals (h, w) and its geometry (``P`` (3, 4), ``source_mm``, ``frame``,
-    ``view``, ``size_px``, ``window``), from its PNG or its JSON.
+    ``view``, ``size_px``, ``window``, ``sid_mm``, ``pixel_mm``), from its PNG or its JSON.
 
     Raises
     ------
@@ -104,6 +104,12 @@ def read_shot(path: str | Path) -> tuple[np.ndarray, dict]:
     window = numbers(required(data, "window", src), (2,), src, "window")
     if not window[1] > window[0]:
         raise InputError(src, "window", "[lo, hi] with hi > lo", str(window.tolist()))
+    lengths = {}
+    for key in ("sid_mm", "pixel_mm"):
+        value = float(numbers(required(data, key, src), (), src, key))
+        if not value > 0:
+            raise InputError(src, key, "a positive length (mm)", str(value))
+        lengths[key] = value
     frame = required(data, "frame", src)
     if frame not in FRAMES:
         raise InputError(src, "frame", f"one of {FRAMES}", repr(frame))
@@ -129,6 +135,7 @@ def read_shot(path: str | Path) -> tuple[np.ndarray, dict]:
         "view": str(data.get("view", "")),
         "size_px": size.astype(int),
         "window": window,
+        **lengths,
     }
     return L, geometry
 

@@ -1,0 +1,131 @@
+"""2D/3D registration benchmark (issue 22): the phantom's CT registered to AP and lateral shots
+of known pose from starts 10 mm / 5 deg off, over seeded trials, beside paired-point fiducial
+registration on the same trials."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import numpy as np
+
+
+def run(trials: int = 50, out: str | None = None) -> dict[str, float]:
+    from scipy.spatial.transform import Rotation
+
+    from benchmarks.common import print_table
+    from common.errors import SpineNavError
+    from navigation.autoplan import plan_vertebra_full
+    from navigation.carm import CArm, attenuation, fluoroscope, render_drr, shot_at
+    from navigation.fluoro_registration import FluoroShot, register_fluoro
+    from navigation.registration import register
+    from navigation.tolerances import TOL
+    from phantoms.ct import phantom_ct
+    from phantoms.spine import build_phantom
+    from robot.transforms import invert_transform, make_transform, transform_points
+
+    phantom = build_phantom(["L2", "L3", "L4"], 1)
+    levels = [(r.name, r.outer, r.inner) for r in phantom.levels]
+    plate = phantom.truth["base_plate"]["top_y_mm"]
+    ct = phantom_ct(levels, phantom.fiducials, plate, np.random.default_rng(0))
+    mu = attenuation(ct.hu)
+    l3 = next(r for r in phantom.levels if r.name == "L3")
+    plan = plan_vertebra_full(l3.outer, "L3").trajectories
+    targets = np.array([p for t in plan for p in (t.entry_ct, t.tip_ct)])
+    T_ct_ref = phantom.T_ct_ref
+    T_ref_ct = invert_transform(T_ct_ref)
+    rows = []
+    for trial in range(trials):
+        rng = np.random.default_rng([22, trial])
+        shots = []
+        for view in ("ap", "lateral"):
+            s = shot_at(CArm(pixels=256), view, targets.mean(axis=0) + rng.normal(0, 5, 3))
+            L = fluoroscope(render_drr(mu, ct.affine, s, pixels=256), 20000, rng)
+            shots.append(FluoroShot(L, s.P @ T_ct_ref, CArm(pixels=256)))
+        d, r = rng.normal(size=3), rng.normal(size=3)
+        offset = make_transform(
+            Rotation.from_rotvec(np.radians(5.0) * r / np.linalg.norm(r)).as_matrix(),
+            10.0 * d / np.linalg.norm(d),
+        )
+        start = T_ref_ct @ offset
+        t0 = time.perf_counter()
+        try:
+            res = register_fluoro(ct.hu, ct.affine, shots, start, targets, min_similarity=-1.0)
+            T, sim = res.T_ref_ct, res.similarity
+        except SpineNavError:
+            T, sim = start, float("nan")
+        seconds = time.perf_counter() - t0
+        tre = np.linalg.norm(
+            transform_points(T, targets) - transform_points(T_ref_ct, targets), axis=1
+        )
+        # The same trial's paired-point registration: fiducials at FLE 0.25 mm in both.
+        fle = TOL.fle_mm / np.sqrt(3)
+        fixed = {n: p + rng.normal(0, fle, 3) for n, p in phantom.fiducials.items()}
+        moving = {
+            n: transform_points(T_ref_ct, p[None])[0] + rng.normal(0, fle, 3)
+            for n, p in phantom.fiducials.items()
+        }
+        paired = register(fixed, moving, TOL.fle_mm)
+        tre_pp = np.linalg.norm(
+            transform_points(paired.T_moving_fixed, targets) - transform_points(T_ref_ct, targets),
+            axis=1,
+        )
+        rows.append(
+            {
+                "trial": trial,
+                "tre_mm": float(tre.mean()),
+                "tre_max_mm": float(tre.max()),
+                "similarity": sim,
+                "seconds": seconds,
+                "paired_tre_mm": float(tre_pp.mean()),
+            }
+        )
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    tre = np.array([r["tre_mm"] for r in rows])
+    sim = np.array([r["similarity"] for r in rows])
+    ok = tre <= 1.0
+    accepted = sim >= TOL.min_fluoro_similarity
+    m = {
+        "trials": trials,
+        "success_rate": float(ok.mean()),
+        "tre_mean_success_mm": float(tre[ok].mean()) if ok.any() else float("nan"),
+        "tre_median_mm": float(np.median(tre)),
+        "failures_detected": int(np.sum(~ok & ~accepted)),
+        "failures": int(np.sum(~ok)),
+        "false_refusals": int(np.sum(ok & ~accepted)),
+        "seconds_median": float(np.median([r["seconds"] for r in rows])),
+        "paired_tre_mean_mm": float(np.mean([r["paired_tre_mm"] for r in rows])),
+    }
+    print_table(
+        f"2D/3D registration (issue 22): AP + lateral, {trials} trials from 10 mm / 5 deg off",
+        [
+            (
+                "success (mean TRE at the L3 screws <= 1.0 mm)",
+                f"{100 * m['success_rate']:.0f} %",
+                "",
+                ">= 95 %",
+            ),
+            (
+                "TRE at the screws, successes: mean; all: median (mm)",
+                f"{m['tre_mean_success_mm']:.3f}; {m['tre_median_mm']:.3f}",
+                f"paired-point fiducials, FLE 0.25 mm: {m['paired_tre_mean_mm']:.3f}",
+                "",
+            ),
+            (
+                "failures refused (similarity under the bound); good ones refused",
+                f"{m['failures_detected']} of {m['failures']}; {m['false_refusals']}",
+                "",
+                "all failures detected",
+            ),
+            ("time per registration, median (s)", f"{m['seconds_median']:.1f}", "", "<= 30 s"),
+        ],
+    )
+    if out:
+        with open(out, "w") as f:
+            json.dump({"summary": m, "trials": rows}, f, indent=1)
+    return m
+
+
+if __name__ == "__main__":
+    run(int(sys.argv[1]) if len(sys.argv) > 1 else 50, sys.argv[2] if len(sys.argv) > 2 else None)

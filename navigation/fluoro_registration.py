@@ -1,0 +1,196 @@
+"""2D/3D registration: the CT to the patient reference from C-arm shots of known pose (a tracked
+C-arm: each shot's ``P`` maps the reference frame to pixels), as Mazor's Renaissance registers
+(issue 22).
+
+Intensity-based: DRRs of the CT (:func:`navigation.carm.render_drr`) under a candidate
+``T_ref_ct`` are compared with the shots by gradient correlation (Penney et al. 1998: the mean
+of the normalised cross-correlations of the x and y image gradients, robust to the shots'
+window and to structures of constant intensity), within where the CT's region of interest
+projects. Multi-resolution (32, 64, then 128 pixels a side), Powell's local optimiser (scipy)
+over the six pose parameters from a coarse start (within ~10 mm and ~5 deg). Refused, never
+returned: a result whose similarity at the optimum is under ``TOL.min_fluoro_similarity``, and
+one that moves the targets further from the start than ``TOL.max_fluoro_change_mm`` (the
+optimum at a neighbouring vertebra, which looks alike and scores almost as well).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.optimize import minimize
+
+from common.errors import SpineNavError
+from navigation.carm import CArm, Shot, attenuation, render_drr
+from navigation.tolerances import TOL
+from robot.transforms import invert_transform, make_transform, pose_to_matrix, transform_points
+
+LEVELS_PX = (32, 64, 128, 128)  # the last level restarts Powell's directions at the finest
+# The CT cut around the targets, by level: the coarse levels see the whole vertebra and its
+# neighbours' edges (its outline fixes the left-right shift, which the pedicles' repeating
+# pattern alone does not), the finest the pedicles and the body around the screws.
+ROI_PAD_MM = {32: 45.0, 64: 45.0, 128: 25.0}
+
+
+class FluoroRegistrationError(SpineNavError):
+    """The registration failed its acceptance check (poor similarity)."""
+
+
+@dataclass(frozen=True)
+class FluoroShot:
+    """A shot as registration uses it: line integrals (h, w), ``P`` (3, 4) from ref to pixels,
+    and its C-arm (SID, detector, pixels)."""
+
+    line_integrals: np.ndarray
+    P_ref: np.ndarray
+    carm: CArm
+
+    def T_ref_carm(self) -> np.ndarray:
+        """The C-arm's pose in ref from ``P = K [R | t]``."""
+        M = np.linalg.inv(self.carm.intrinsics()) @ self.P_ref
+        scale = np.cbrt(np.linalg.det(M[:, :3]))
+        R, t = M[:, :3] / scale, M[:, 3] / scale
+        U, _, Vt = np.linalg.svd(R)
+        return invert_transform(make_transform(U @ Vt, t))
+
+
+@dataclass(frozen=True)
+class FluoroResult:
+    """``T_ref_ct``, the similarity at the optimum (1 = identical gradients), evaluations."""
+
+    T_ref_ct: np.ndarray
+    similarity: float
+    evaluations: int
+
+
+def _gradient_correlation(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    """Gradient correlation of two images within ``mask`` (Penney 1998)."""
+    out = 0.0
+    for axis in (0, 1):
+        ga = ndimage.sobel(a, axis=axis)[mask]
+        gb = ndimage.sobel(b, axis=axis)[mask]
+        ga, gb = ga - ga.mean(), gb - gb.mean()
+        den = np.sqrt((ga @ ga) * (gb @ gb))
+        out += float(ga @ gb / den) if den > 0 else 0.0
+    return out / 2.0
+
+
+def _downsampled(image: np.ndarray, n: int) -> np.ndarray:
+    """The shot at ``n`` pixels a side (mean of blocks: what a coarser detector would see)."""
+    import cv2
+
+    return cv2.resize(image.astype(np.float32), (n, n), interpolation=cv2.INTER_AREA)
+
+
+def _crop(hu: np.ndarray, affine: np.ndarray, targets_ct: np.ndarray, pad_mm: float) -> tuple:
+    """The CT cut to the targets' box padded by ``pad_mm`` (attenuation) and its affine."""
+    A_inv = np.linalg.inv(affine)
+    ras = np.asarray(targets_ct, float) * np.array([-1.0, -1.0, 1.0])
+    ijk = ras @ A_inv[:3, :3].T + A_inv[:3, 3]
+    voxel = float(np.mean(np.linalg.norm(affine[:3, :3], axis=0)))
+    pad = pad_mm / voxel
+    lo = np.clip(np.floor(ijk.min(axis=0) - pad), 0, None).astype(int)
+    hi = np.minimum(np.ceil(ijk.max(axis=0) + pad).astype(int) + 1, hu.shape)
+    sub = hu[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+    shifted = affine.copy()
+    shifted[:3, 3] = affine[:3, :3] @ lo + affine[:3, 3]
+    return attenuation(sub), shifted
+
+
+def register_fluoro(
+    hu: np.ndarray,
+    affine: np.ndarray,
+    shots: list[FluoroShot],
+    T_ref_ct_start: np.ndarray,
+    targets_ct: np.ndarray,
+    min_similarity: float | None = None,
+) -> FluoroResult:
+    """``T_ref_ct`` that makes the CT's DRRs match the shots, from a start within ~10 mm and
+    ~5 deg.
+
+    Parameters
+    ----------
+    hu, affine : the CT (HU) and its voxel -> RAS affine.
+    shots : two or more shots of known pose (ref frame).
+    T_ref_ct_start : (4, 4) the coarse start (e.g. from the table's position, or fiducials).
+    targets_ct : (N, 3) where registration matters (the planned entries and tips, ct mm).
+
+    Raises
+    ------
+    FluoroRegistrationError
+        The similarity at the optimum is under the acceptance bound.
+    """
+    bound = TOL.min_fluoro_similarity if min_similarity is None else min_similarity
+    crops = {pad: _crop(hu, affine, targets_ct, pad) for pad in set(ROI_PAD_MM.values())}
+    centre = np.asarray(targets_ct, float).mean(axis=0)
+    T_ref_carm = [s.T_ref_carm() for s in shots]
+    # Parameters: a pose about the targets' centre (mm, deg), applied in ct before T_start.
+    C, C_inv = make_transform(np.eye(3), centre), make_transform(np.eye(3), -centre)
+
+    def pose(x: np.ndarray) -> np.ndarray:
+        delta = pose_to_matrix(np.concatenate([x[:3], np.radians(x[3:])]))
+        return T_ref_ct_start @ C @ delta @ C_inv
+
+    evaluations = 0
+
+    def cost_at(n: int, x_mask: np.ndarray):
+        """The cost (minus the mean gradient correlation) at ``n`` pixels, within where the
+        region of interest projects at the pose ``x_mask``."""
+        observed = [_downsampled(s.line_integrals, n) for s in shots]
+        mu, A = crops[ROI_PAD_MM[n]]
+        masks = []
+        for s, T_rc in zip(shots, T_ref_carm, strict=True):
+            drr = _render(mu, A, s.carm, pose(x_mask), T_rc, n)
+            masks.append(ndimage.binary_erosion(drr > 0.05, iterations=max(2, n // 16)))
+
+        def cost(x: np.ndarray) -> float:
+            nonlocal evaluations
+            evaluations += 1
+            T = pose(x)
+            total = 0.0
+            for s, T_rc, obs, m in zip(shots, T_ref_carm, observed, masks, strict=True):
+                total += _gradient_correlation(_render(mu, A, s.carm, T, T_rc, n), obs, m)
+            return -total / len(shots)
+
+        return cost
+
+    x = np.zeros(6)
+    for n in LEVELS_PX:
+        res = minimize(
+            cost_at(n, x),
+            x,
+            method="Powell",
+            options={"xtol": 0.01, "ftol": 1e-6, "maxfev": 600},
+        )
+        x = res.x
+        similarity = -float(res.fun)
+    T = pose(x)
+    moved = float(
+        np.max(
+            np.linalg.norm(
+                transform_points(T, targets_ct) - transform_points(T_ref_ct_start, targets_ct),
+                axis=1,
+            )
+        )
+    )
+    if moved > TOL.max_fluoro_change_mm:
+        raise FluoroRegistrationError(
+            f"2D/3D registration: the optimum moves the targets {moved:.1f} mm from the start, "
+            f"more than a start can be off ({TOL.max_fluoro_change_mm:g} mm): another level "
+            "(neighbouring vertebrae look alike), or a start that is not this patient's"
+        )
+    if not similarity >= bound:
+        raise FluoroRegistrationError(
+            f"2D/3D registration: similarity {similarity:.2f} at the optimum, under the "
+            f"acceptance bound {bound:.2f} (another level, a failed start, or a moved patient)"
+        )
+    return FluoroResult(T, similarity, evaluations)
+
+
+def _render(mu, A, carm: CArm, T_ref_ct: np.ndarray, T_ref_carm: np.ndarray, n: int):
+    T_ct_carm = invert_transform(T_ref_ct) @ T_ref_carm
+    from navigation.carm import projection
+
+    shot = Shot(carm, projection(carm, T_ct_carm), T_ct_carm, "")
+    return render_drr(mu, A, shot, pixels=n, step_vox=1.0, crop=False, threads=2)

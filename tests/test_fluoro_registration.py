@@ -1,0 +1,124 @@
+"""Issue 22: 2D/3D registration of the phantom's CT to tracked C-arm shots, and
+``spine-nav register --ct --fluoro`` writing the same ``registration/1``."""
+
+from __future__ import annotations
+
+import json
+
+import nibabel as nib
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from common.files import write_json
+from navigation.carm import CArm, attenuation, fluoroscope, render_drr, shot_at
+from navigation.fluoro_registration import FluoroShot
+from navigation.formats import REGISTRATION
+from navigation.formats.carm import write_shot
+from navigation.formats.plan import load_plan
+from navigation.formats.registration import read_registration_file
+from robot.transforms import invert_transform, make_transform, transform_points
+from workflow.cli import main
+
+
+def test_the_carm_pose_is_recovered_from_its_projection():
+    carm = CArm(pixels=256)
+    shot = shot_at(carm, "oblique:25", np.array([3.0, -4.0, 10.0]))
+    T_ct_ref = make_transform(Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix(), [5, 6, 7])
+    P_ref = shot.P @ T_ct_ref
+    T_ref_carm = FluoroShot(np.zeros((256, 256)), P_ref, carm).T_ref_carm()
+    np.testing.assert_allclose(T_ct_ref @ T_ref_carm, shot.T_ct_carm, atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def patient(tmp_path_factory):
+    """The phantom's CT and plan, and tracked AP and lateral shots of it in ref."""
+    folder = tmp_path_factory.mktemp("fluoro")
+    ph = folder / "phantom"
+    assert main(["phantom", "--out", str(ph), "--levels", "L3-L4", "--ct", "--seed", "2"]) == 0
+    plan = folder / "plan.json"
+    args = ["plan", "--seg", str(ph / "labels.nii.gz"), "--levels", "L3", "--auto"]
+    assert main([*args, "--out", str(plan)]) == 0
+    truth = json.loads((ph / "truth.json").read_text())
+    T_ct_ref = np.array(truth["ref"]["T_ct_ref"])
+    img = nib.load(str(ph / "ct.nii.gz"))
+    mu = attenuation(np.asarray(img.dataobj))
+    targets = np.array([p for t in load_plan(plan) for p in (t.entry_ct, t.tip_ct)])
+    rng = np.random.default_rng(5)
+    shots = {}
+    for view in ("ap", "lateral"):
+        s = shot_at(CArm(pixels=256), view, targets.mean(axis=0))
+        L = fluoroscope(render_drr(mu, img.affine, s, pixels=256), 20000, rng)
+        png = folder / f"{view}.png"
+        P_ref = s.P @ T_ct_ref
+        source_ref = transform_points(invert_transform(T_ct_ref), s.source_ct[None])[0]
+        window = (float(L.min()), float(L.max()))
+        write_shot(png, L, P_ref, source_ref, view, 1000.0, 300.0 / 256, window, frame="ref")
+        shots[view] = png
+    return ph, plan, invert_transform(T_ct_ref), targets, shots
+
+
+def _start(folder, T_ref_ct, mm, deg, seed):
+    rng = np.random.default_rng(seed)
+    d, r = rng.normal(size=3), rng.normal(size=3)
+    R = Rotation.from_rotvec(np.radians(deg) * r / np.linalg.norm(r)).as_matrix()
+    T = T_ref_ct @ make_transform(R, mm * d / np.linalg.norm(d))
+    path = folder / f"init_{mm}.json"
+    write_json(path, {"format": REGISTRATION, "T_moving_fixed": T.tolist()})
+    return path
+
+
+@pytest.mark.slow
+def test_register_fluoro_from_10_mm_and_5_deg_off(patient, tmp_path, capsys):
+    ph, plan, T_ref_ct, targets, shots = patient
+    init = _start(tmp_path, T_ref_ct, 10.0, 5.0, 1)
+    out = tmp_path / "reg.json"
+    args = ["register", "--ct", str(ph / "ct.nii.gz"), "--fluoro", str(shots["ap"])]
+    args += [str(shots["lateral"]), "--init", str(init), "--targets", str(plan), "--out", str(out)]
+    assert main(args) == 0, capsys.readouterr().err
+    T, _, checks = read_registration_file(out)
+    tre = np.linalg.norm(transform_points(T, targets) - transform_points(T_ref_ct, targets), axis=1)
+    assert tre.max() < 1.0, tre
+    data = json.loads(out.read_text())
+    assert data["method"] == "2d3d" and data["similarity"] >= data["similarity_bound"]
+    assert checks and all(c.passed for c in checks)
+
+
+@pytest.mark.slow
+def test_a_registration_that_fails_is_refused_and_writes_nothing(patient, tmp_path, capsys):
+    ph, plan, T_ref_ct, _, shots = patient
+    init = _start(tmp_path, T_ref_ct, 35.0, 12.0, 2)  # far outside the capture range
+    out = tmp_path / "reg.json"
+    args = ["register", "--ct", str(ph / "ct.nii.gz"), "--fluoro", str(shots["ap"])]
+    args += [str(shots["lateral"]), "--init", str(init), "--targets", str(plan), "--out", str(out)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "2D/3D registration" in err and err.count("\n") == 1
+    assert "acceptance bound" in err or "more than a start can be off" in err
+    assert not out.exists()
+
+
+def test_register_fluoro_bad_inputs(patient, tmp_path, capsys):
+    ph, plan, T_ref_ct, _, shots = patient
+    init = _start(tmp_path, T_ref_ct, 5.0, 2.0, 3)
+    ct, out = str(ph / "ct.nii.gz"), str(tmp_path / "reg.json")
+    ap, lat = str(shots["ap"]), str(shots["lateral"])
+    ct_frame = tmp_path / "ctframe.png"
+    L = np.zeros((64, 64))
+    s = shot_at(CArm(pixels=64), "ap", np.zeros(3))
+    write_shot(ct_frame, L, s.P, s.source_ct, "ap", 1000.0, 300.0 / 64, (0.0, 1.0))
+    base = ["register", "--init", str(init), "--targets", str(plan), "--out", out]
+    cases = [
+        (["--ct", ct, "--fluoro", ap], "two or more shots"),
+        (["--ct", ct, "--fluoro", ap, ap], "30 deg apart"),
+        (["--ct", ct, "--fluoro", ap, str(ct_frame)], "tracked C-arm"),
+        (["--ct", str(ph / "labels.nii.gz"), "--fluoro", ap, lat], "a label map?"),
+        (["--ct", ct, "--fluoro", ap, lat, "--fixed", "x.csv"], "not both"),
+    ]
+    for extra, message in cases:
+        assert main([*base, *extra]) == 2, extra
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+    assert main(["register", "--ct", ct, "--fluoro", ap, lat, "--out", out]) == 2
+    assert "--init" in capsys.readouterr().err
+    assert not (tmp_path / "reg.json").exists()

@@ -1,0 +1,109 @@
+"""``spine-nav register --ct CT --fluoro A.png B.png --init reg0.json --targets plan.json``: the
+CT registered to tracked C-arm shots (:mod:`navigation.fluoro_registration`), written as the
+same ``registration/1`` the rest of the product reads."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from common.errors import InputError
+from common.files import write_json
+from navigation.formats import REGISTRATION
+from workflow.outputs import check_file_output
+
+FLUORO_ONLY = ("--fixed", "--moving", "--surface", "--mesh", "--check-point", "--max-tre-mm")
+
+
+def cmd_register_fluoro(args: argparse.Namespace) -> int:
+    from navigation.carm import CArm
+    from navigation.fluoro_registration import FluoroShot, register_fluoro
+    from navigation.formats.carm import read_shot
+    from navigation.formats.nifti import read_nifti
+    from navigation.formats.plan import load_plan
+    from navigation.formats.registration import read_registration_file
+    from workflow.commands_carm import check_ct_hu
+
+    given = {
+        "--fixed": args.fixed,
+        "--moving": args.moving,
+        "--surface": args.surface,
+        "--mesh": args.mesh,
+        "--check-point": args.check_point,
+        "--max-tre-mm": args.max_tre_mm,
+    }
+    for option in FLUORO_ONLY:
+        if given[option]:
+            raise InputError(option, "options", "paired points or 2D/3D, not both", "both")
+    for option, value in (("--ct", args.ct), ("--fluoro", args.fluoro), ("--init", args.init)):
+        if not value:
+            raise InputError(option, "options", "--ct, --fluoro and --init together", "missing")
+    if not args.targets or not str(args.targets).endswith(".json"):
+        raise InputError(
+            "--targets", "options", "the plan (screw-plan/1) whose screws are registered", "none"
+        )
+    if len(args.fluoro) < 2:
+        raise InputError("--fluoro", "shots", "two or more shots of different views", "one")
+    inputs = {"--ct": args.ct, "--init": args.init, "--targets": args.targets}
+    inputs |= {f"--fluoro {k + 1}": f for k, f in enumerate(args.fluoro)}
+    check_file_output(args.out, "--out", REGISTRATION, inputs)
+    hu, affine = read_nifti(args.ct)
+    check_ct_hu(hu, str(args.ct))
+    T_start, _, _ = read_registration_file(args.init)
+    plan = load_plan(args.targets)
+    targets = np.array([p for t in plan for p in (t.entry_ct, t.tip_ct)])
+    shots, beams = [], []
+    for path in args.fluoro:
+        L, g = read_shot(path)
+        if g["frame"] != "ref":
+            raise InputError(
+                str(path), "frame", "ref (a tracked C-arm's shot, P from ref)", g["frame"]
+            )
+        w, h = g["size_px"]
+        if w != h:
+            raise InputError(str(path), "size_px", "a square detector", f"{w} x {h}")
+        carm = CArm(sid_mm=g["sid_mm"], detector_mm=g["pixel_mm"] * w, pixels=int(w))
+        shot = FluoroShot(L, g["P"], carm)
+        shots.append(shot)
+        beams.append(shot.T_ref_carm()[:3, 2])
+    # Views must differ: two shots along one beam constrain nothing along it.
+    angles = [
+        np.degrees(np.arccos(np.clip(abs(a @ b), 0.0, 1.0)))
+        for i, a in enumerate(beams)
+        for b in beams[i + 1 :]
+    ]
+    if max(angles) < 30.0:
+        raise InputError(
+            "--fluoro",
+            "views",
+            "shots at least 30 deg apart (AP and lateral)",
+            f"{max(angles):.0f} deg",
+        )
+    result = register_fluoro(hu, affine, shots, T_start, targets)
+    write_json(
+        args.out,
+        {
+            "format": REGISTRATION,
+            "T_moving_fixed": result.T_ref_ct.tolist(),
+            "method": "2d3d",
+            "similarity": result.similarity,
+            "similarity_bound": _bound(),
+            "evaluations": result.evaluations,
+            "shots": [str(f) for f in args.fluoro],
+            "check_points": [],
+            "checks": [{"name": "2D/3D similarity", "passed": True}],
+        },
+    )
+    print(
+        f"2D/3D registration on {len(shots)} shots: gradient correlation {result.similarity:.3f} "
+        f"(bound {_bound():.2f}) after {result.evaluations} DRR comparisons"
+    )
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _bound() -> float:
+    from navigation.tolerances import TOL
+
+    return TOL.min_fluoro_similarity
