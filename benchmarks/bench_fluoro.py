@@ -11,7 +11,7 @@ import time
 import numpy as np
 
 
-def run(trials: int = 50, out: str | None = None) -> dict[str, float]:
+def run(trials: int = 50, out: str | None = None, first: int = 0) -> dict[str, float]:
     from scipy.spatial.transform import Rotation
 
     from benchmarks.common import print_table
@@ -36,7 +36,7 @@ def run(trials: int = 50, out: str | None = None) -> dict[str, float]:
     T_ct_ref = phantom.T_ct_ref
     T_ref_ct = invert_transform(T_ct_ref)
     rows = []
-    for trial in range(trials):
+    for trial in range(first, trials):
         rng = np.random.default_rng([22, trial])
         shots = []
         for view in ("ap", "lateral"):
@@ -59,18 +59,23 @@ def run(trials: int = 50, out: str | None = None) -> dict[str, float]:
         tre = np.linalg.norm(
             transform_points(T, targets) - transform_points(T_ref_ct, targets), axis=1
         )
-        # The same trial's paired-point registration: fiducials at FLE 0.25 mm in both.
+        # The same trial's paired-point registration: fiducials at FLE 0.25 mm (RMS) in the CT
+        # and with the pointer.
         fle = TOL.fle_mm / np.sqrt(3)
         fixed = {n: p + rng.normal(0, fle, 3) for n, p in phantom.fiducials.items()}
         moving = {
             n: transform_points(T_ref_ct, p[None])[0] + rng.normal(0, fle, 3)
             for n, p in phantom.fiducials.items()
         }
-        paired = register(fixed, moving, TOL.fle_mm)
-        tre_pp = np.linalg.norm(
-            transform_points(paired.T_moving_fixed, targets) - transform_points(T_ref_ct, targets),
-            axis=1,
-        )
+        try:  # stated as the two localisations' combined FLE
+            paired = register(fixed, moving, TOL.fle_mm * np.sqrt(2.0))
+            tre_pp = np.linalg.norm(
+                transform_points(paired.T_moving_fixed, targets)
+                - transform_points(T_ref_ct, targets),
+                axis=1,
+            )
+        except SpineNavError:  # refused: a row, not a crash
+            tre_pp = np.array([np.nan])
         rows.append(
             {
                 "trial": trial,
@@ -95,7 +100,7 @@ def run(trials: int = 50, out: str | None = None) -> dict[str, float]:
         "failures": int(np.sum(~ok)),
         "false_refusals": int(np.sum(ok & ~accepted)),
         "seconds_median": float(np.median([r["seconds"] for r in rows])),
-        "paired_tre_mean_mm": float(np.mean([r["paired_tre_mm"] for r in rows])),
+        "paired_tre_mean_mm": float(np.nanmean([r["paired_tre_mm"] for r in rows])),
     }
     print_table(
         f"2D/3D registration (issue 22): AP + lateral, {trials} trials from 10 mm / 5 deg off",
@@ -128,4 +133,8 @@ def run(trials: int = 50, out: str | None = None) -> dict[str, float]:
 
 
 if __name__ == "__main__":
-    run(int(sys.argv[1]) if len(sys.argv) > 1 else 50, sys.argv[2] if len(sys.argv) > 2 else None)
+    run(
+        int(sys.argv[1]) if len(sys.argv) > 1 else 50,
+        sys.argv[2] if len(sys.argv) > 2 else None,
+        int(sys.argv[3]) if len(sys.argv) > 3 else 0,
+    )

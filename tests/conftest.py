@@ -52,3 +52,13 @@ def phantom_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("phantom")
     assert main(["phantom", "--out", str(out), "--seed", "7"]) == 0
     return out, read_truth(out / "truth.json")
+
+
+@pytest.fixture(scope="session")
+def scanned_phantom(tmp_path_factory):
+    """A two-level phantom (L3-L4, seed 2) with its CT and label map (``phantom --ct``)."""
+    from workflow.cli import main
+
+    out = tmp_path_factory.mktemp("ct") / "phantom"
+    assert main(["phantom", "--out", str(out), "--levels", "L3-L4", "--ct", "--seed", "2"]) == 0
+    return out

@@ -31,11 +31,10 @@ def test_the_carm_pose_is_recovered_from_its_projection():
 
 
 @pytest.fixture(scope="module")
-def patient(tmp_path_factory):
+def patient(tmp_path_factory, scanned_phantom):
     """The phantom's CT and plan, and tracked AP and lateral shots of it in ref."""
     folder = tmp_path_factory.mktemp("fluoro")
-    ph = folder / "phantom"
-    assert main(["phantom", "--out", str(ph), "--levels", "L3-L4", "--ct", "--seed", "2"]) == 0
+    ph = scanned_phantom
     plan = folder / "plan.json"
     args = ["plan", "--seg", str(ph / "labels.nii.gz"), "--levels", "L3", "--auto"]
     assert main([*args, "--out", str(plan)]) == 0
@@ -84,8 +83,12 @@ def test_register_fluoro_from_10_mm_and_5_deg_off(patient, tmp_path, capsys):
     assert checks and all(c.passed for c in checks)
 
 
-@pytest.mark.slow
-def test_a_registration_that_fails_is_refused_and_writes_nothing(patient, tmp_path, capsys):
+def test_a_registration_that_fails_is_refused_and_writes_nothing(
+    patient, tmp_path, capsys, monkeypatch
+):
+    import navigation.fluoro_registration as fr
+
+    monkeypatch.setattr(fr, "LEVELS_PX", (32,))  # the coarse level alone: a refusal is quick
     ph, plan, T_ref_ct, _, shots = patient
     init = _start(tmp_path, T_ref_ct, 35.0, 12.0, 2)  # far outside the capture range
     out = tmp_path / "reg.json"

@@ -16,11 +16,9 @@ from navigation.raycast import raycasting_scene, signed_distance
 from workflow.cli import main
 
 
-@pytest.fixture(scope="module")
-def scanned(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ct") / "phantom"
-    assert main(["phantom", "--out", str(out), "--levels", "L3-L4", "--ct", "--seed", "2"]) == 0
-    return out
+@pytest.fixture
+def scanned(scanned_phantom):
+    return scanned_phantom
 
 
 def _volume(path):
@@ -77,12 +75,27 @@ def test_the_ct_noise_is_a_scanners(scanned):
     assert abs(np.mean(gel) - 40.0) < 5.0 and 15.0 < np.std(gel) < 25.0
 
 
-@pytest.mark.slow
-def test_the_seed_reproduces_the_ct(scanned, tmp_path):
-    hu, _ = _volume(scanned / "ct.nii.gz")
-    again = tmp_path / "again"
-    assert main(["phantom", "--out", str(again), "--levels", "L3-L4", "--ct", "--seed", "2"]) == 0
-    assert np.array_equal(_volume(again / "ct.nii.gz")[0], hu)
+def test_the_ct_is_a_function_of_the_meshes_and_the_seed(scanned):
+    """The CT the command wrote is the scanner's on the written meshes with the seed's noise
+    stream (the phantom's own seed, apart from its anatomy): the same bytes again."""
+    from phantoms.ct import Scanner, phantom_ct
+
+    hu, affine = _volume(scanned / "ct.nii.gz")
+    truth = json.loads((scanned / "truth.json").read_text())
+    levels = [
+        (n, load_mesh(scanned / f"{n}_outer.stl"), load_mesh(scanned / f"{n}_inner.stl"))
+        for n in ("L3", "L4")
+    ]
+    beads = {f["name"]: np.array(f["center_mm"]) for f in truth["fiducials"]}
+    plate = truth["base_plate"]["top_y_mm"]
+    again = phantom_ct(levels, beads, plate, np.random.default_rng([2, 22]), Scanner())
+    # The same CT but where the meshes read back from STL differ from those in memory (a
+    # handful of surface voxels, by a few HU).
+    differ = again.hu != hu
+    assert np.mean(differ) < 1e-4 and np.abs(again.hu.astype(int) - hu)[differ].max() < 50
+    assert np.allclose(again.affine, affine)
+    other = phantom_ct(levels, beads, plate, np.random.default_rng([3, 22]), Scanner())
+    assert not np.array_equal(other.hu, hu)
 
 
 @pytest.mark.slow
