@@ -26,8 +26,11 @@ What each file stands for:
   re-slid just before drilling.
 - ``tracker/session.igs.mha``: 8 s of the live session as PLUS Server records it.
 
-Run from the repository root: ``python examples/make_session.py`` (about a minute). The
-files are committed; this script says how they were made, and remakes them.
+Run from the repository root: ``python examples/make_session.py`` (about ten seconds). The
+files are committed; this script says how they were made, and remakes them. When the planner
+changes, the robot is placed over the new plan's L3 left: remake the files, run the
+walk-through's first ``guide``, and put its legs in ``AFTER_LEGS`` and ``README.md`` (the
+test checks them), then remake once more.
 """
 
 from __future__ import annotations
@@ -182,7 +185,7 @@ def main() -> int:
 
 # The legs (mm) the first ``guide`` of the walk-through commands on this session, as the
 # robot's controller reports them after the move (remade by running the walk-through).
-AFTER_LEGS = np.array([17.817, -0.299, -0.467, 8.559, 4.148, 17.817])
+AFTER_LEGS = np.array([17.816, -0.299, -0.468, 8.559, 4.148, 17.816])
 
 if __name__ == "__main__":
     sys.exit(main())
