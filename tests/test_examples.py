@@ -7,8 +7,6 @@ import json
 import re
 import shlex
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +39,9 @@ def test_the_walkthrough_parser_reads_continuations_and_exit_codes():
 
 
 @pytest.mark.slow
-def test_the_examples_walkthrough_runs_and_its_figures_hold(tmp_path):
+def test_the_examples_walkthrough_runs_and_its_figures_hold(tmp_path, monkeypatch, capsys):
+    from workflow.cli import main
+
     work = tmp_path / "examples"
     shutil.copytree(EXAMPLES / "session", work / "session")
     before = {p: p.read_bytes() for p in (work / "session").rglob("*") if p.is_file()}
@@ -51,16 +51,14 @@ def test_the_examples_walkthrough_runs_and_its_figures_hold(tmp_path):
     assert used >= {"check", "robot", "calibrate", "plan", "calibrate-tool", "register"}
     assert used >= {"guide", "navigate"}
     outputs = {}
+    # The commands run in one process, each through the command line's own entry (the
+    # process boundary adds only imports; tests/test_cli_robot.py runs spine-nav as a user does).
+    monkeypatch.chdir(work)
     for args, expected in commands:
-        p = subprocess.run(
-            [sys.executable, "-m", "workflow.cli", *args],
-            cwd=work,
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
-        assert p.returncode == expected, (args, p.stdout[-2000:], p.stderr[-2000:])
-        outputs.setdefault(args[0], []).append(p.stdout + p.stderr)
+        code = main(args)
+        p = capsys.readouterr()
+        assert code == expected, (args, p.out[-2000:], p.err[-2000:])
+        outputs.setdefault(args[0], []).append(p.out + p.err)
     # Nothing in the session changed; each output in place.
     after = {p: p.read_bytes() for p in (work / "session").rglob("*") if p.is_file()}
     assert after == before

@@ -68,7 +68,11 @@ def _start(folder, T_ref_ct, mm, deg, seed):
 
 
 @pytest.mark.slow
-def test_register_fluoro_from_10_mm_and_5_deg_off(patient, tmp_path, capsys):
+def test_register_fluoro_from_10_mm_and_5_deg_off(patient, tmp_path, capsys, monkeypatch):
+    import navigation.fluoro_registration as fr
+
+    # The levels without the final restart (the benchmark runs the full schedule).
+    monkeypatch.setattr(fr, "LEVELS_PX", (32, 64, 128))
     ph, plan, T_ref_ct, targets, shots = patient
     init = _start(tmp_path, T_ref_ct, 10.0, 5.0, 1)
     out = tmp_path / "reg.json"
