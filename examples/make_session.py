@@ -176,8 +176,14 @@ def main() -> int:
             )
         write_sequence(out / "tracker" / "session.igs.mha", frames)
 
-        if SESSION.exists():
-            shutil.rmtree(SESSION)  # this script's own output, remade whole
+        if SESSION.exists():  # this script's own output, remade whole; never anything else
+            ours = {p.relative_to(out) for p in out.rglob("*")}
+            there = {p.relative_to(SESSION) for p in SESSION.rglob("*")}
+            if there - ours:
+                raise SystemExit(
+                    f"{SESSION} holds files this script did not write: {sorted(there - ours)[:3]}"
+                )
+            shutil.rmtree(SESSION)
         shutil.copytree(out, SESSION)
     print(f"wrote {SESSION}")
     return 0

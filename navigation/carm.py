@@ -28,6 +28,7 @@ import numpy as np
 from scipy import ndimage
 
 from common.errors import InputError
+from navigation.tolerances import TOL
 from robot.transforms import make_transform
 
 MU_WATER_PER_MM = 0.02  # ~70 keV effective energy
@@ -110,6 +111,19 @@ def project(P: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Pixels (N, 2) of points (N, 3) through ``P``."""
     h = np.asarray(points, float) @ P[:, :3].T + P[:, 3]
     return h[:, :2] / h[:, 2:3]
+
+
+def check_ct_hu(hu: np.ndarray, source: str) -> None:
+    """Refuse a volume that is not a CT in HU (a label map, a CT stored without its slope):
+    it must hold air below ``TOL.ct_air_hu`` and bone above ``TOL.ct_bone_hu``."""
+    lo, hi = float(hu.min()), float(hu.max())
+    if hi < TOL.ct_bone_hu or lo > TOL.ct_air_hu:
+        raise InputError(
+            source,
+            "values",
+            f"a CT in HU (air below {TOL.ct_air_hu:g}, bone above {TOL.ct_bone_hu:g})",
+            f"values {lo:g}..{hi:g} (a label map?)",
+        )
 
 
 def attenuation(hu: np.ndarray) -> np.ndarray:

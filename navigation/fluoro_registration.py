@@ -22,7 +22,7 @@ from scipy import ndimage
 from scipy.optimize import minimize
 
 from common.errors import SpineNavError
-from navigation.carm import CArm, Shot, attenuation, render_drr
+from navigation.carm import CArm, Shot, attenuation, projection, render_drr
 from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform, pose_to_matrix, transform_points
 
@@ -62,6 +62,28 @@ class FluoroResult:
     T_ref_ct: np.ndarray
     similarity: float
     evaluations: int
+
+
+def check_views(shots: list[FluoroShot], source: str = "--fluoro") -> None:
+    """Refuse shots that cannot register: fewer than two, or no two beams at least
+    ``TOL.min_fluoro_view_deg`` apart."""
+    from common.errors import InputError
+
+    if len(shots) < 2:
+        raise InputError(source, "shots", "two or more shots of different views", "one")
+    beams = [s.T_ref_carm()[:3, 2] for s in shots]
+    widest = max(
+        float(np.degrees(np.arccos(np.clip(abs(a @ b), 0.0, 1.0))))
+        for i, a in enumerate(beams)
+        for b in beams[i + 1 :]
+    )
+    if widest < TOL.min_fluoro_view_deg:
+        raise InputError(
+            source,
+            "views",
+            f"shots at least {TOL.min_fluoro_view_deg:g} deg apart (AP and lateral)",
+            f"{widest:.0f} deg",
+        )
 
 
 def _gradient_correlation(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
@@ -190,7 +212,5 @@ def register_fluoro(
 
 def _render(mu, A, carm: CArm, T_ref_ct: np.ndarray, T_ref_carm: np.ndarray, n: int):
     T_ct_carm = invert_transform(T_ref_ct) @ T_ref_carm
-    from navigation.carm import projection
-
     shot = Shot(carm, projection(carm, T_ct_carm), T_ct_carm, "")
     return render_drr(mu, A, shot, pixels=n, step_vox=1.0, crop=False, threads=2)

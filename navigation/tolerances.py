@@ -70,6 +70,11 @@ class NavigationTolerances:
         a pointer on bone can be).
     min_fluoro_similarity : a 2D/3D registration is accepted only when its gradient
         correlation with the shots at the optimum reaches this (1: identical gradients).
+    min_fluoro_view_deg : 2D/3D registration needs shots whose beams lie at least this far
+        apart (two shots along one beam constrain nothing along it).
+    ct_bone_hu, ct_air_hu : a volume is a CT in HU only when it holds bone above
+        ``ct_bone_hu`` and air below ``ct_air_hu`` (a label map or a CT stored without its
+        rescale slope does not).
     max_fluoro_change_mm : and only when it moves the targets less than this from its start
         (a start is within ~10 mm; the next vertebra, which looks alike, 25-35 mm away).
     max_posterior_offset_deg : the anatomy's posterior axis may lie this far from the mesh
@@ -124,6 +129,9 @@ class NavigationTolerances:
     max_posterior_offset_deg: float = 75.0
     min_fluoro_similarity: float = 0.8
     max_fluoro_change_mm: float = 18.0
+    min_fluoro_view_deg: float = 30.0
+    ct_bone_hu: float = 200.0
+    ct_air_hu: float = -500.0
     icp_rmse_fle_factor: float = 3.0
     icp_rmse_floor_mm: float = 0.5
 

@@ -9,30 +9,17 @@ import numpy as np
 
 from common.errors import InputError
 from navigation.formats import CARM_SHOT
+from navigation.tolerances import TOL
 from workflow.cli.options import integer, number, parse_numbers, seed_option
 from workflow.cli.registry import add_command
 from workflow.outputs import C_ARM_IMAGE, check_file_output
-
-MIN_BONE_HU = 200.0  # a CT shows bone above this
-MAX_AIR_HU = -500.0  # and air (around the patient) below this
-
-
-def check_ct_hu(hu: np.ndarray, source: str) -> None:
-    """Refuse a volume that is not a CT in HU (a label map, a CT stored without its slope)."""
-    lo, hi = float(hu.min()), float(hu.max())
-    if hi < MIN_BONE_HU or lo > MAX_AIR_HU:
-        raise InputError(
-            source,
-            "values",
-            f"a CT in HU (air below {MAX_AIR_HU:g}, bone above {MIN_BONE_HU:g})",
-            f"values {lo:g}..{hi:g} (a label map?)",
-        )
 
 
 def cmd_carm(args: argparse.Namespace) -> int:
     from navigation.carm import (
         CArm,
         attenuation,
+        check_ct_hu,
         display_window,
         fluoroscope,
         render_drr,
@@ -69,7 +56,7 @@ def cmd_carm(args: argparse.Namespace) -> int:
         if np.any(iso < lo) or np.any(iso > hi):
             raise InputError("--isocentre", "value", "a point inside the CT (ct, mm)", str(iso))
     else:  # the centre of the bone
-        idx = np.argwhere(hu > MIN_BONE_HU)[:: max(1, int(np.sum(hu > MIN_BONE_HU)) // 20000)]
+        idx = np.argwhere(hu > TOL.ct_bone_hu)[:: max(1, int(np.sum(hu > TOL.ct_bone_hu)) // 20000)]
         iso = lps_of(idx.astype(float)).mean(axis=0)
     carm = CArm(pixels=args.pixels)
     shot = shot_at(carm, args.view, iso)

@@ -17,13 +17,12 @@ FLUORO_ONLY = ("--fixed", "--moving", "--surface", "--mesh", "--check-point", "-
 
 
 def cmd_register_fluoro(args: argparse.Namespace) -> int:
-    from navigation.carm import CArm
-    from navigation.fluoro_registration import FluoroShot, register_fluoro
+    from navigation.carm import CArm, check_ct_hu
+    from navigation.fluoro_registration import FluoroShot, check_views, register_fluoro
     from navigation.formats.carm import read_shot
     from navigation.formats.nifti import read_nifti
     from navigation.formats.plan import load_plan
     from navigation.formats.registration import read_registration_file
-    from workflow.commands_carm import check_ct_hu
 
     given = {
         "--fixed": args.fixed,
@@ -43,7 +42,7 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
         raise InputError(
             "--targets", "options", "the plan (screw-plan/1) whose screws are registered", "none"
         )
-    if len(args.fluoro) < 2:
+    if len(args.fluoro) < 2:  # before reading the CT
         raise InputError("--fluoro", "shots", "two or more shots of different views", "one")
     inputs = {"--ct": args.ct, "--init": args.init, "--targets": args.targets}
     inputs |= {f"--fluoro {k + 1}": f for k, f in enumerate(args.fluoro)}
@@ -53,7 +52,7 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
     T_start, _, _ = read_registration_file(args.init)
     plan = load_plan(args.targets)
     targets = np.array([p for t in plan for p in (t.entry_ct, t.tip_ct)])
-    shots, beams = [], []
+    shots = []
     for path in args.fluoro:
         L, g = read_shot(path)
         if g["frame"] != "ref":
@@ -66,20 +65,7 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
         carm = CArm(sid_mm=g["sid_mm"], detector_mm=g["pixel_mm"] * w, pixels=int(w))
         shot = FluoroShot(L, g["P"], carm)
         shots.append(shot)
-        beams.append(shot.T_ref_carm()[:3, 2])
-    # Views must differ: two shots along one beam constrain nothing along it.
-    angles = [
-        np.degrees(np.arccos(np.clip(abs(a @ b), 0.0, 1.0)))
-        for i, a in enumerate(beams)
-        for b in beams[i + 1 :]
-    ]
-    if max(angles) < 30.0:
-        raise InputError(
-            "--fluoro",
-            "views",
-            "shots at least 30 deg apart (AP and lateral)",
-            f"{max(angles):.0f} deg",
-        )
+    check_views(shots)
     result = register_fluoro(hu, affine, shots, T_start, targets)
     write_json(
         args.out,
