@@ -15,8 +15,10 @@ from benchmarks import (
     bench_planning,
     bench_robot,
     bench_safety,
+    bench_sensitivity,
     bench_sizing,
     bench_study,
+    bench_uncertainty,
 )
 
 
@@ -28,6 +30,7 @@ def main() -> None:
     print("Medians of repeated runs; ratios against the peer measured in the same run.")
     bench_robot.run()
     bench_calibration.run()
+    bench_uncertainty.run()
     bench_phantom.run()
     bench_carm.run()
     bench_navigation.run()
@@ -35,6 +38,7 @@ def main() -> None:
     bench_sizing.run()
     bench_safety.run()
     bench_study.run()
+    bench_sensitivity.run()
     bench_live.run()
     bench_cli.run()
 

@@ -8,10 +8,16 @@ data sheet), the pointer's FLE 0.25 mm.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from benchmarks.common import print_table
+from common.errors import SafetyCheckError
+from navigation.fle import PLAUSIBLE
+from navigation.interlocks import check_reference
 from navigation.registration import RegistrationError, register
+from navigation.tolerances import TOL
 from navigation.tool_calibration import tube_check_error
 from phantoms.error_sources import TrackerErrorModel
 from phantoms.markers import PLATE_FIDUCIALS_MM, ROBOT_MARKERS_MM
@@ -34,59 +40,145 @@ def _sets(rng, points=PLATE, fle=FLE_MM):
     return fixed, moving
 
 
-def _outcome(fixed, moving, fle=FLE_MM):
+def _register(fixed, moving, fle=FLE_MM):
+    """The product's registration: its outcome, or None when refused."""
     try:
-        return register(fixed, moving, fle).outliers
+        return register(fixed, moving, fle)
     except RegistrationError:
         return None
 
 
-def registration_faults(rng) -> dict[str, float]:
-    res = {}
-    good = [_outcome(*_sets(rng)) for _ in range(TRIALS)]
-    res["good: refused"] = float(np.mean([g is None for g in good]))
-    res["good: a fiducial excluded"] = float(np.mean([bool(g) for g in good if g is not None]))
+def _outcome(fixed, moving, fle=FLE_MM):
+    reg = _register(fixed, moving, fle)
+    return None if reg is None else reg.outliers
+
+
+def _row_good(rng, trials: int) -> float:
+    return float(np.mean([_outcome(*_sets(rng)) is None for _ in range(trials)]))
+
+
+def _row_good_excluded(rng, trials: int) -> float:
+    kept = [g for g in (_outcome(*_sets(rng)) for _ in range(trials)) if g is not None]
+    return float(np.mean([bool(g) for g in kept]))
+
+
+def _row_swapped(rng, trials: int) -> float:
     hits = []
-    for _ in range(TRIALS):
+    for _ in range(trials):
         fixed, moving = _sets(rng)
         i, j = rng.choice(len(PLATE), 2, replace=False)
         moving[f"F{i}"], moving[f"F{j}"] = moving[f"F{j}"], moving[f"F{i}"]
         hits.append(_outcome(fixed, moving) is None)
-    res["swapped names"] = float(np.mean(hits))
+    return float(np.mean(hits))
+
+
+def _row_mirrored(rng, trials: int) -> float:
+    """The CT's slice order reversed: the fixed points mirrored through their own mid-plane
+    (the plate's fiducials span 166 mm in z: a set a mirror can be told from)."""
     hits = []
-    for _ in range(TRIALS):
-        plate = np.column_stack([rng.uniform(-60, 60, 8), rng.uniform(-40, 40, 8), np.zeros(8)])
-        fixed, moving = _sets(rng, plate)
-        mirrored = {n: p * np.array([1.0, 1.0, -1.0]) for n, p in fixed.items()}
+    for _ in range(trials):
+        fixed, moving = _sets(rng)
+        mid = np.mean([p[2] for p in fixed.values()])
+        mirrored = {n: np.array([p[0], p[1], 2 * mid - p[2]]) for n, p in fixed.items()}
         hits.append(_outcome(mirrored, moving) is None)
-    res["mirrored coplanar set"] = float(np.mean(hits))
-    for mm in (2.0, 4.0):
+    return float(np.mean(hits))
+
+
+def _coplanar(rng, off_plane_mm: float):
+    plate = np.column_stack([rng.uniform(-60, 60, 8), rng.uniform(-40, 40, 8), np.zeros(8)])
+    plate[:, 2] = rng.choice([-off_plane_mm, off_plane_mm], 8)
+    return _sets(rng, plate)
+
+
+def _row_coplanar(off_plane_mm: float):
+    def row(rng, trials: int) -> float:
+        return float(
+            np.mean([_outcome(*_coplanar(rng, off_plane_mm)) is None for _ in range(trials)])
+        )
+
+    return row
+
+
+def _row_outlier(mm: float):
+    def row(rng, trials: int) -> float:
         hits = []
-        for _ in range(TRIALS):
+        for _ in range(trials):
             fixed, moving = _sets(rng)
             k = int(rng.integers(len(PLATE)))
             d = rng.normal(size=3)
             moving[f"F{k}"] = moving[f"F{k}"] + mm * d / np.linalg.norm(d)
             out = _outcome(fixed, moving)
             hits.append(out is None or out == [f"F{k}"])
-        res[f"{mm:.0f} mm outlier (excluded by name, or refused)"] = float(np.mean(hits))
-    hits = [_outcome(*_sets(rng, fle=8 * FLE_MM)) is None for _ in range(TRIALS)]
-    res["FLE 8x the stated"] = float(np.mean(hits))
-    return res
+        return float(np.mean(hits))
+
+    return row
 
 
-def surveillance(rng, limit_mm: float = 1.0) -> dict[str, float]:
-    """The check point re-measured with the pointer (FLE) after a bump of the reference."""
-    res = {}
-    for bump in (0.0, 0.5, 1.0, 2.0):
+def _row_misstated(factor: float, what: str):
+    """Good sets whose true FLE is ``factor`` times the stated 0.25 mm: refused, a fiducial
+    excluded, or the stated FLE named implausible (the product's FLE estimate)."""
+
+    def row(rng, trials: int) -> float:
+        regs = [_register(*_sets(rng, fle=factor * FLE_MM)) for _ in range(trials)]
+        if what == "refused":
+            return float(np.mean([r is None for r in regs]))
+        kept = [r for r in regs if r is not None]
+        if what == "excluded":
+            return float(np.mean([bool(r.outliers) for r in kept]))
+        return float(np.mean([r.fle_estimate.verdict != PLAUSIBLE for r in kept]))
+
+    return row
+
+
+def _row_bumped(bump: float, limit_mm: float = TOL.max_reference_shift_mm):
+    """The check point re-touched with the pointer (FLE) after a bump of the reference, through
+    the product's surveillance (:func:`navigation.interlocks.check_reference`)."""
+
+    def row(rng, trials: int) -> float:
         alarms = []
-        for _ in range(TRIALS):
+        for _ in range(trials):
             d = rng.normal(size=3)
-            at_reg = rng.normal(0, FLE_MM / np.sqrt(3), 3)
-            now = bump * d / np.linalg.norm(d) + rng.normal(0, FLE_MM / np.sqrt(3), 3)
-            alarms.append(np.linalg.norm(now - at_reg) > limit_mm)
-        res[f"bumped reference {bump:.1f} mm"] = float(np.mean(alarms))
-    return res
+            at_reg = {"C1": rng.normal(0, FLE_MM / np.sqrt(3), 3)}
+            now = {"C1": bump * d / np.linalg.norm(d) + rng.normal(0, FLE_MM / np.sqrt(3), 3)}
+            try:
+                check_reference(at_reg, now, limit_mm)
+                alarms.append(False)
+            except SafetyCheckError:
+                alarms.append(True)
+        return float(np.mean(alarms))
+
+    return row
+
+
+def fault_rows() -> dict[str, Callable]:
+    """Every registration and surveillance row: name -> ``row(rng, trials)`` (a rate), each
+    through the product's own function (a test checks that every row calls it)."""
+    rows = {
+        "good: refused": _row_good,
+        "good: a fiducial excluded": _row_good_excluded,
+        "swapped names": _row_swapped,
+        "mirrored set (reversed slice order)": _row_mirrored,
+        "good coplanar set (plate at z = 0): refused by design": _row_coplanar(0.0),
+        "good set 5 mm off its plane: refused": _row_coplanar(5.0),
+    }
+    for mm in (2.0, 4.0):
+        rows[f"{mm:.0f} mm outlier (excluded by name, or refused)"] = _row_outlier(mm)
+    for factor in (0.5, 1.25, 1.5, 2.0):
+        for what in ("refused", "excluded", "named"):
+            label = {
+                "refused": "good set refused",
+                "excluded": "a good fiducial excluded",
+                "named": "stated FLE named implausible",
+            }[what]
+            rows[f"true FLE {factor:g}x the stated: {label}"] = _row_misstated(factor, what)
+    rows["FLE 8x the stated"] = _row_misstated(8.0, "refused")
+    for bump in (0.0, 0.5, 1.0, 2.0):
+        rows[f"bumped reference {bump:.1f} mm"] = _row_bumped(bump)
+    return rows
+
+
+def registration_faults(rng, trials: int = TRIALS) -> dict[str, float]:
+    return {name: row(rng, trials) for name, row in fault_rows().items()}
 
 
 def tool_errors(rng, limit_mm: float = 0.75) -> tuple[dict[str, float], np.ndarray]:
@@ -196,7 +288,6 @@ def tube_roll(rng, trials: int = ROLL_TRIALS) -> dict[str, tuple[float, float]]:
 def run() -> dict[str, float]:
     rng = np.random.default_rng(2026)
     res = registration_faults(rng)
-    res |= surveillance(rng)
     tools, tips = tool_errors(rng)
     res |= tools
     res["pivot_tip_median_mm"] = float(np.median(tips))
@@ -205,7 +296,12 @@ def run() -> dict[str, float]:
     for name, v in res.items():
         if name.startswith("pivot"):
             continue
-        good = name.startswith("good") or "correct" in name or "0.0 mm" in name
+        good = (
+            name.startswith("good")
+            or "correct" in name
+            or "0.0 mm" in name
+            or ("true FLE" in name and "named" not in name)
+        )
         rows.append((name, f"{100 * v:.1f} %", "false alarms" if good else "detected", ""))
     rows.append(
         (

@@ -29,7 +29,13 @@ from calibration.identifiability import Identifiability, analyse, gauge_report
 from calibration.identify import CalibrationData, Identification, identify_lm, identify_pso
 from calibration.measurement import MeasuredMotions, measured_motions
 from calibration.tolerances import TOL
-from calibration.uncertainty import propagate
+from calibration.uncertainty import (
+    INDEPENDENT,
+    KFOLD,
+    ToolPointUncertainty,
+    propagate,
+    tool_point_uncertainty,
+)
 from calibration.validation import kfold_indices, model_errors, noise_floor, tool_tip_fixture
 from robot.errors import ForwardKinematicsError
 from robot.learned_seed import workspace_samples
@@ -61,6 +67,23 @@ class CalibrationOutcome:
     independent: dict = field(default_factory=dict)
     uncertainty: object = None
     workspace_pose: np.ndarray | None = None
+    folds: int = 0
+
+
+def tool_point(outcome: CalibrationOutcome) -> ToolPointUncertainty | None:
+    """The tool-point uncertainty a user sees: the propagated noise with the model inadequacy
+    of the independent validation session when there is one (its poses sample the workspace),
+    else of the k-fold held-out poses (:func:`calibration.uncertainty.tool_point_uncertainty`)."""
+    if outcome.uncertainty is None:
+        return None
+    if outcome.independent:
+        residual = np.asarray(outcome.independent["after_mm"])
+        return tool_point_uncertainty(
+            outcome.uncertainty, residual, outcome.noise_tip_mm, INDEPENDENT
+        )
+    return tool_point_uncertainty(
+        outcome.uncertainty, outcome.heldout_after_mm, outcome.noise_tip_mm, KFOLD, outcome.folds
+    )
 
 
 def build_data(
@@ -243,6 +266,7 @@ def calibrate(
         fit_check=fit_report,
         uncertainty=uncertainty,
         workspace_pose=workspace,
+        folds=folds,
     )
 
 

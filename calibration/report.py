@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from calibration.identifiability import all_parameter_names, identifiable_fraction
-from calibration.pipeline import CalibrationOutcome
+from calibration.pipeline import CalibrationOutcome, tool_point
 from common.files import atomic_write, write_text
 
 
@@ -39,6 +39,29 @@ def _validation(outcome: CalibrationOutcome) -> dict:
             "orientation_deg": {"before": _stats(v["before_deg"]), "after": _stats(v["after_deg"])},
         }
     return out
+
+
+def _uncertainty(outcome: CalibrationOutcome) -> dict:
+    """The ``uncertainty`` block: the tool point's combined uncertainty (the figure a user
+    sees), its two terms and which dominates, the parameters' correlation."""
+    unc = outcome.uncertainty
+    tp = tool_point(outcome)
+    return {
+        "method": f"ball noise propagated through the measurement scheme (the shared home "
+        f"included), {unc.draws} draws, combined with the model inadequacy the "
+        f"{tp.source} show; validated against a Monte Carlo of the simulator with none, "
+        "typical and paper-like unmodeled errors",
+        "tool_point_sd_mm": _stats(tp.total_mm) | {"p95": float(np.percentile(tp.total_mm, 95))},
+        "propagated_sd_mm": _stats(unc.tip_sd_mm)
+        | {"p95": float(np.percentile(unc.tip_sd_mm, 95))},
+        "model_inadequacy_mm": tp.inadequacy_mm,
+        "inadequacy_source": tp.source,
+        "inadequacy_residual_rms_mm": tp.residual_rms_mm,
+        "inadequacy_expected_rms_mm": tp.expected_rms_mm,
+        "inadequacy_extrapolation": tp.extrapolation,
+        "dominant": tp.dominant,
+        "combination_correlation": np.round(unc.combination_correlation, 4).tolist(),
+    }
 
 
 def calibration_block(outcome: CalibrationOutcome, sha256: str, inputs: dict[str, str]) -> dict:
@@ -76,15 +99,7 @@ def calibration_block(outcome: CalibrationOutcome, sha256: str, inputs: dict[str
             "termination": fit.termination,
         },
         "fit_check": outcome.fit_check,
-        "uncertainty": {}
-        if unc is None
-        else {
-            "method": f"ball noise propagated through the measurement scheme (the shared home "
-            f"included), {unc.draws} draws; validated against a Monte Carlo of the simulator",
-            "tool_point_sd_mm": _stats(unc.tip_sd_mm)
-            | {"p95": float(np.percentile(unc.tip_sd_mm, 95))},
-            "combination_correlation": np.round(unc.combination_correlation, 4).tolist(),
-        },
+        "uncertainty": {} if unc is None else _uncertainty(outcome),
         "validation": _validation(outcome),
         "heldout_tip_error_mm": {
             "before": _stats(outcome.heldout_before_mm),
@@ -159,15 +174,15 @@ def _plot(
 
 
 def _uncertainty_map(path: Path, o: CalibrationOutcome) -> None:
-    """The tool point's standard deviation over the workspace: translation (x, y) coloured by
-    the SD, and the SD against the tilt."""
+    """The tool point's combined uncertainty over the workspace: translation (x, y) coloured
+    by it, and it against the tilt."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     pose = o.workspace_pose
-    sd = o.uncertainty.tip_sd_mm
+    sd = tool_point(o).total_mm
     tilt = np.degrees(np.linalg.norm(pose[:, 3:], axis=1))
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.6), dpi=100)
     sc = a.scatter(pose[:, 0], pose[:, 1], c=sd * 1e3, cmap="viridis", s=18)
@@ -240,14 +255,38 @@ def write_report(outcome: CalibrationOutcome, folder: str | Path, block: dict) -
         "",
     ]
     if o.uncertainty is not None:
-        u = block["uncertainty"]["tool_point_sd_mm"]
+        b = block["uncertainty"]
+        u, p = b["tool_point_sd_mm"], b["propagated_sd_mm"]
         lines += [
             "## Uncertainty",
             "",
-            f"Tool-point standard deviation over {len(o.uncertainty.tip_sd_mm)} workspace poses: "
+            f"Tool-point uncertainty over {len(o.uncertainty.tip_sd_mm)} workspace poses: "
             f"mean {u['mean']:.4f} mm, 95th percentile {u['p95']:.4f} mm, max "
-            f"{u['max']:.4f} mm ({block['uncertainty']['method']}). Parameter SDs and the "
-            "correlation matrix of the identifiable combinations are in the robot file.",
+            f"{u['max']:.4f} mm ({b['method']}).",
+            "",
+            f"- propagated measurement noise: mean {p['mean']:.4f} mm, max {p['max']:.4f} mm",
+            f"- model inadequacy (what the model cannot explain): {b['model_inadequacy_mm']:.4f} "
+            f"mm, from the {b['inadequacy_source']} (residual RMS "
+            f"{b['inadequacy_residual_rms_mm']:.4f} mm where noise and parameter uncertainty "
+            f"alone give {b['inadequacy_expected_rms_mm']:.4f} mm"
+            + (
+                f"; scaled x{np.sqrt(b['inadequacy_extrapolation']):.2f} to the workspace, "
+                "beyond the calibration poses"
+                if b["inadequacy_extrapolation"] > 1.0
+                else ""
+            )
+            + ")",
+            f"- **{b['dominant']} dominates.**"
+            + (
+                " The robot's errors the model does not represent (joint play, lead error, "
+                "compliance) limit its accuracy more than the measurement did; more poses will "
+                "not lower it."
+                if b["dominant"] == "model inadequacy"
+                else " More poses or shots would lower it."
+            ),
+            "",
+            "Parameter SDs and the correlation matrix of the identifiable combinations are in "
+            "the robot file.",
             "",
             "![tool-point uncertainty](tool_point_uncertainty.png)",
             "",

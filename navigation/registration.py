@@ -15,12 +15,16 @@ accuracy a surgeon needs to see before trusting it.
      pair is named;
   3. a mirrored point set (a reflection fits better than any rotation);
   4. **outliers**: a fiducial whose leave-one-out error exceeds its chi-square bound
-     (p < 0.001, 3 degrees of freedom, scale from its predicted TRE and the FLE) while the
-     others agree is excluded and the fit redone, one at a time; refused when fewer than 4
-     would remain;
-  5. **FRE beyond the stated FLE**: with isotropic FLE, ``N FRE^2 / (FLE^2 / 3)`` follows a
-     chi-square of ``3N - 6`` degrees of freedom; an FRE above its p < 0.001 quantile is
-     refused (the FLE is larger than stated, or a fiducial moved);
+     (p < 0.001, 3 degrees of freedom, scale from its predicted TRE and the FLE) is excluded
+     and the fit redone, one at a time, when it also stands out from the others on their own
+     scale (an F test of its error against the FLE the others show, which a misstated FLE
+     does not change); refused when fewer than 4 would remain;
+  5. **the FLE the data show** (:mod:`navigation.fle`): the residuals' own FLE estimate and
+     its chi-square range. Beyond ``TOL.max_fle_mm`` no pointer localises that badly: refused
+     (fiducials moved or touched in the wrong places). A stated FLE below the range is named
+     in a warning and the larger estimate is used for every bound and predicted TRE from here
+     (a good set is not refused for a wrong number typed); a stated FLE above it is named and
+     kept (the predictions stay on the safe side);
   6. **near-coplanar fiducials**: a set whose RMS distance from its best-fit plane is below
      twice the FRE bound cannot show a mirror (a mirrored set through that plane would still
      pass step 5), so it is refused: add fiducials off the plane;
@@ -36,6 +40,7 @@ import numpy as np
 
 from common.errors import InputError, SpineNavError
 from common.geometry import closest_pair, line_likeness
+from navigation.fle import TOO_LARGE, TOO_SMALL, FleEstimate, estimate_fle
 from navigation.rigid import rigid_fit
 from navigation.tolerances import TOL
 
@@ -124,6 +129,11 @@ class Registration:
         The FRE the stated FLE allows (p < 0.001).
     planarity_mm : float
         RMS distance of the fiducials used from their best-fit plane.
+    fle_estimate : FleEstimate or None
+        The FLE the residuals of the fiducials used show, and the stated one's verdict.
+    fle_used_mm : float
+        The FLE the bounds and the predicted TREs use: the stated one, or the estimate when
+        the stated one is implausibly small.
     """
 
     T_moving_fixed: np.ndarray
@@ -137,6 +147,8 @@ class Registration:
     warnings: list[str] = field(default_factory=list)
     fre_bound_mm: float = float("nan")
     planarity_mm: float = float("nan")
+    fle_estimate: FleEstimate | None = None
+    fle_used_mm: float = float("nan")
 
 
 def _check_points(points: np.ndarray, source: str) -> None:
@@ -236,13 +248,12 @@ def register(
         worst = int(np.argmax(ratio))
         if ratio[worst] <= 1.0:
             break
-        # One fiducial out while the others agree (without it they fit within their FRE bound,
-        # or it stands far above them): exclude it. All out alike: the FLE is not as stated,
-        # which the FRE bound below refuses.
+        # One fiducial out while it also stands out on the others' own scale: exclude it.
+        # All out alike: the FLE is not as stated, which step 5 names.
         rest = [i for k, i in enumerate(active) if k != worst]
         rest_fit = rigid_fit(a[rest], b[rest])
-        alone = ratio[worst] > TOL.outlier_contrast * np.median(np.delete(ratio, worst))
-        if rest_fit.rms_mm > fre_bound(fle_mm, len(rest)) and not alone:
+        rest_fle = estimate_fle(rest_fit.residuals_mm, fle_mm)
+        if not _stands_out(a[rest], a[active[worst]], loo_active[worst], rest_fle):
             break
         name = names[active[worst]]
         if len(active) - 1 < TOL.min_fiducials:
@@ -254,30 +265,42 @@ def register(
         excluded.append(name)
         del active[worst]
     n = len(active)
-    limit = fre_bound(fle_mm, n)
-    if n >= 4 and fit.rms_mm > limit:
-        raise RegistrationError(
-            f"FRE {fit.rms_mm:.2f} mm exceeds {limit:.2f} mm, the bound for FLE {fle_mm} mm over "
-            f"{n} fiducials (chi-square, p < {TOL.p_refuse}): the localisation error is larger "
-            "than stated or fiducials moved; re-localise them"
-        )
-    flat = planarity_mm(a[active])
-    if flat < TOL.coplanar_factor * limit:
-        raise RegistrationError(
-            f"the fiducials are nearly coplanar ({flat:.2f} mm RMS from their plane, need "
-            f">= {TOL.coplanar_factor * limit:.2f} mm for FLE {fle_mm} mm): a mirrored set could "
-            "not be told apart; add fiducials off the plane"
-        )
     warnings = []
     if excluded:
         warnings.append(
             f"fiducial(s) {', '.join(excluded)} disagree with the others (leave-one-out beyond "
             f"the p < {TOL.p_refuse} bound) and were excluded: re-localise them"
         )
+    estimate = estimate_fle(fit.residuals_mm, fle_mm)
+    used = fle_mm
+    if n >= 4 and estimate.fle_mm > TOL.max_fle_mm:
+        raise RegistrationError(
+            f"FRE {fit.rms_mm:.2f} mm over {n} fiducials: {estimate.sentence()}, beyond the "
+            f"{TOL.max_fle_mm:g} mm any pointer on fiducials reaches: fiducials moved or were "
+            "touched in the wrong places; re-localise them"
+        )
+    if n >= 4 and estimate.verdict == TOO_SMALL:
+        used = estimate.fle_mm
+        warnings.append(
+            f"{estimate.sentence()}: every bound and predicted TRE uses {used:.2f} mm; state "
+            "the FLE your pointer and images have (--fle-mm)"
+        )
+    elif n >= 4 and estimate.verdict == TOO_LARGE:
+        warnings.append(
+            f"{estimate.sentence()}: the predicted TREs keep the stated FLE (on the safe side)"
+        )
+    limit = fre_bound(used, n)
+    flat = planarity_mm(a[active])
+    if flat < TOL.coplanar_factor * limit:
+        raise RegistrationError(
+            f"the fiducials are nearly coplanar ({flat:.2f} mm RMS from their plane, need "
+            f">= {TOL.coplanar_factor * limit:.2f} mm for FLE {used:.2f} mm): a mirrored set "
+            "could not be told apart; add fiducials off the plane"
+        )
     fixed_active = a[active]
     tre = {}
     for name, p in (targets or {}).items():
-        tre[name] = float(predicted_tre(fixed_active, np.asarray(p, float)[None], fle_mm)[0])
+        tre[name] = float(predicted_tre(fixed_active, np.asarray(p, float)[None], used)[0])
     worst_t = max(tre.items(), key=lambda kv: kv[1], default=None)
     if worst_t is not None and worst_t[1] > max_tre_mm:
         raise RegistrationError(
@@ -298,7 +321,28 @@ def register(
         warnings,
         fre_bound_mm=limit,
         planarity_mm=flat,
+        fle_estimate=estimate,
+        fle_used_mm=used,
     )
+
+
+def _stands_out(
+    rest_fixed: np.ndarray, point: np.ndarray, loo_mm: float, rest_fle: FleEstimate
+) -> bool:
+    """Whether a fiducial's leave-one-out error stands out from the others on their own scale.
+
+    Its squared error over ``(TRE_rest(point)^2 + FLE^2) / 3`` is chi-square with 3 freedoms,
+    the others' residual sum over ``FLE^2 / 3`` chi-square with ``3(N-1) - 6``, independent
+    (least squares: the fit and its residuals): their ratio is F-distributed whatever the FLE
+    (``F = loo^2 dof / (3 g SSR)``, ``g = 1 + TRE_rest(point)^2 / FLE^2``); p < TOL.p_refuse.
+    """
+    from scipy.stats import f as f_dist
+
+    g = 1.0 + predicted_tre(rest_fixed, point[None], 1.0)[0] ** 2
+    if rest_fle.ssr_mm2 <= 0:
+        return True
+    ratio = loo_mm**2 * rest_fle.dof / (3.0 * g * rest_fle.ssr_mm2)
+    return bool(ratio > f_dist.ppf(1.0 - TOL.p_refuse, 3, rest_fle.dof))
 
 
 def _leave_one_out(a: np.ndarray, b: np.ndarray, fle_mm: float):

@@ -63,8 +63,10 @@ class NavigationTolerances:
         is not noise: two fiducials' names swapped.
     coplanar_factor : a set's RMS distance from its plane must reach this many FRE bounds for a
         mirror image to be told from the set.
-    outlier_contrast : a fiducial is an outlier when its leave-one-out error is this many times
-        the others' median.
+    p_fle : the two-sided probability outside the FLE range a registration's residuals
+        give (chi-square): a stated FLE outside it is implausible and named.
+    max_fle_mm : residuals showing an FLE beyond this are not localisation error (no tracked
+        pointer on fiducials is this bad): fiducials moved or were touched in the wrong places.
     icp_rmse_fle_factor, icp_rmse_floor_mm : a surface refinement is applied only when its ICP
         inlier RMSE is under ``icp_rmse_fle_factor`` x FLE + ``icp_rmse_floor_mm`` (as good as
         a pointer on bone can be).
@@ -125,7 +127,8 @@ class NavigationTolerances:
     min_fiducials: int = 4
     swap_fle_factor: float = 5.0
     coplanar_factor: float = 2.0
-    outlier_contrast: float = 2.5
+    p_fle: float = 0.01
+    max_fle_mm: float = 1.0
     max_posterior_offset_deg: float = 75.0
     min_fluoro_similarity: float = 0.8
     max_fluoro_change_mm: float = 18.0

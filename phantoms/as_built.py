@@ -10,13 +10,14 @@ each leg's effective length at every move), and leg compliance under the payload
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from robot.fk import forward_kinematics
-from robot.kinematics import home_pose, ik_jacobian
+from robot.kinematics import home_pose, ik_jacobian, inverse_kinematics
 from robot.model import KinematicParameters, StewartRobot
+from robot.transforms import invert_transform, pose_to_matrix
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,16 @@ class UnmodeledErrors:
         return cls(actuator_scale_sd=8e-3, clearance_mm=0.12, compliance_mm_per_n=1e-2)
 
 
+def scaled_unmodeled(errors: UnmodeledErrors, factor: float) -> UnmodeledErrors:
+    """Every unmodeled error times ``factor`` (the payload kept)."""
+    return dataclasses.replace(
+        errors,
+        actuator_scale_sd=errors.actuator_scale_sd * factor,
+        clearance_mm=errors.clearance_mm * factor,
+        compliance_mm_per_n=errors.compliance_mm_per_n * factor,
+    )
+
+
 @dataclass(frozen=True, eq=False)
 class AsBuiltRobot:
     """The robot as it really is: the truth behind the simulated measurements.
@@ -79,10 +90,26 @@ class AsBuiltRobot:
     truth : StewartRobot
         True parameters (48 + the actuator scales, when switched on).
     unmodeled : UnmodeledErrors
+    T_design_tube : (4, 4) ndarray
+        The guide tube's mounting error: its real pose in its design pose's frame (the seat
+        in the tool holder; identity when mounted exactly). The calibration never sees it (it
+        measures the fixture's balls); the tube calibration through the tracker does.
     """
 
     truth: StewartRobot
     unmodeled: UnmodeledErrors
+    T_design_tube: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    def with_tube_mounting(
+        self, rng: np.random.Generator, rms_mm: float, rms_deg: float
+    ) -> AsBuiltRobot:
+        """This robot with its tube seated off its design pose: a translation of RMS (3D)
+        ``rms_mm`` and a rotation of RMS ``rms_deg`` about a random axis through the tip."""
+        shift = rng.normal(0.0, rms_mm / np.sqrt(3.0), 3)
+        turn = rng.normal(0.0, np.deg2rad(rms_deg) / np.sqrt(3.0), 3)
+        return dataclasses.replace(
+            self, T_design_tube=pose_to_matrix(np.concatenate([shift, turn]))
+        )
 
     def achieved(self, q_mm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """True platform poses in the base frame for commanded displacements (K, 6) mm.
@@ -102,6 +129,25 @@ class AsBuiltRobot:
             extra = extra + u.compliance_mm_per_n * self._leg_forces(T)
             T = self._solve(q, extra)
         return T
+
+    def fixture_motion(
+        self, nominal: StewartRobot, pose: np.ndarray, rng: np.random.Generator
+    ) -> np.ndarray:
+        """What the robot really does when commanded home, then each pose: the fixture-frame
+        motions from home (K, 4, 4), joint play and compliance included.
+
+        Parameters
+        ----------
+        pose : (K, 6) ndarray
+            Commanded poses relative to home (mm, rad), joint values from the nominal IK
+            as the controller computes them.
+        """
+        pose = np.asarray(pose, dtype=float)
+        q = inverse_kinematics(nominal, pose_to_matrix(np.vstack([np.zeros(6), pose])))
+        q[0] = 0.0
+        T = self.achieved(q, rng)
+        F = self.truth.params.T_fixture_platform()
+        return F @ invert_transform(T[0]) @ T[1:] @ invert_transform(F)
 
     def _solve(self, q: np.ndarray, extra_mm: np.ndarray) -> np.ndarray:
         # FK works on displacements: express the extra length as extra displacement.

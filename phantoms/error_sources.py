@@ -11,7 +11,7 @@ measurement volume) plus random jitter, so averaging frames removes only the jit
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
@@ -58,6 +58,19 @@ class ErrorSources:
     skiving_mm_per_10deg : float
         Lateral slip of the drill tip at entry per 10 deg of cortex slope (drill skiving on
         sloped cortex; about 1 mm on 40 deg slopes, as reported for robot-guided drilling).
+    skiving_deg_per_10deg : float
+        The drill's tilt about the entry, downhill, per 10 deg of cortex slope: the bit skids
+        within the tube's clearance and bends (a 0.1 mm radial clearance over an 80 mm tube
+        allows 0.14 deg; with bending about 0.2 deg on 40 deg slopes).
+    pointer_touch_mm : float
+        RMS (3D) of the pointer's tip seated in a fiducial's divot against its centre; the
+        study localises fiducials through the tracker model and the calibrated pointer with
+        it (``pointer_fle_mm`` is then what the user states, not what is simulated).
+    tube_mount_mm, tube_mount_deg : float
+        RMS (3D) of the guide tube's seat in the tool holder against its design: machining
+        and assembly tolerance (ISO 2768-m class parts: about 0.2 mm, 0.2 deg).
+    robot_unmodeled_scale : float
+        A factor on every unmodeled error of the preset (the sensitivity study's knob).
     tool_pivot_frames, tool_tube_frames : int
         Frames of the simulated pointer pivot and guide-tube calibrations (their error is what
         the tracker model gives them, not a set number).
@@ -75,9 +88,23 @@ class ErrorSources:
     ct_voxel_mm: float = 0.5
     segmentation_mm: float = 0.25
     skiving_mm_per_10deg: float = 0.25
+    skiving_deg_per_10deg: float = 0.05
+    pointer_touch_mm: float = 0.15
+    tube_mount_mm: float = 0.2
+    tube_mount_deg: float = 0.2
     tool_pivot_frames: int = 60
     tool_tube_frames: int = 12
     robot_unmodeled: str = "typical"
+    robot_unmodeled_scale: float = 1.0
+
+    def scaled(self, source: str, factor: float) -> ErrorSources:
+        """These sources with one group (a key of :data:`SOURCE_GROUPS`) scaled by
+        ``factor`` (the sensitivity study)."""
+        if source not in SOURCE_GROUPS:
+            raise ValueError(
+                f"error source: expected one of {sorted(SOURCE_GROUPS)}, got {source!r}"
+            )
+        return replace(self, **{k: getattr(self, k) * factor for k in SOURCE_GROUPS[source]})
 
     @property
     def ct_fle_mm(self) -> float:
@@ -109,9 +136,27 @@ SOURCES = {
     "ct_voxel_mm": "CT voxel; fiducial CT localisation voxel/sqrt(12) per axis",
     "segmentation_mm": "segmented bone surface error, half a 0.5 mm voxel",
     "skiving_mm_per_10deg": "drill skiving on sloped cortex, ~1 mm at 40 deg",
+    "skiving_deg_per_10deg": "the drill's tilt about the entry as it skids, within the tube's "
+    "clearance and the bit's bending, ~0.2 deg at 40 deg",
+    "pointer_touch_mm": "pointer tip seated in a fiducial's divot; fiducials are localised "
+    "through the tracker model and the calibrated pointer",
+    "tube_mount_mm": "guide tube's seat in the tool holder, ISO 2768-m class",
+    "tube_mount_deg": "guide tube's seat in the tool holder, ISO 2768-m class",
+    "robot_unmodeled_scale": "factor on the unmodeled errors' preset (sensitivity study)",
     "tool_pivot_frames": "frames of the pointer's pivot calibration",
     "tool_tube_frames": "frames of the guide-tube calibration (pointer slid down the tube)",
     "robot_unmodeled": "as-built robot's unmodeled errors (phantoms.as_built)",
+}
+
+
+# The sensitivity study's error sources: each a group of ErrorSources fields scaled together.
+SOURCE_GROUPS = {
+    "optical tracker": ("tracker_systematic_mm", "tracker_jitter_mm"),
+    "fiducial localisation": ("pointer_touch_mm", "ct_voxel_mm"),
+    "segmentation": ("segmentation_mm",),
+    "skiving": ("skiving_mm_per_10deg", "skiving_deg_per_10deg"),
+    "robot unmodeled": ("robot_unmodeled_scale",),
+    "tube mounting": ("tube_mount_mm", "tube_mount_deg"),
 }
 
 
@@ -166,12 +211,19 @@ class TrackerErrorModel:
         return rigid_fit(geometry, seen).T
 
 
-def skived_entry(
+def skived(
     scene, entry_ct: np.ndarray, axis_ct: np.ndarray, sources: ErrorSources
-) -> np.ndarray:
-    """Where the drill really enters: on cortex sloped against the drill, the tip slides
-    downhill before it bites, ``skiving_mm_per_10deg`` per 10 deg of slope (open3d's closest
-    point and its triangle's normal give the slope at the entry)."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where the drill really enters and goes: on cortex sloped against the drill, the tip
+    slides downhill before it bites, ``skiving_mm_per_10deg`` per 10 deg of slope, and the
+    drill tilts about the entry toward the same side, ``skiving_deg_per_10deg`` per 10 deg
+    (open3d's closest point and its triangle's normal give the slope at the entry).
+
+    Returns
+    -------
+    (3,) ndarray, (3,) ndarray
+        The entry and the unit axis (ct, mm).
+    """
     import open3d as o3d
 
     hit = scene.compute_closest_points(o3d.core.Tensor(np.asarray(entry_ct, np.float32)[None]))
@@ -181,8 +233,13 @@ def skived_entry(
     downhill = normal - (normal @ d) * d  # across the drill, along the surface's tilt
     n = np.linalg.norm(downhill)
     if n < 1e-9:
-        return np.asarray(entry_ct, float)
-    return entry_ct + sources.skiving_mm_per_10deg * slope / 10.0 * downhill / n
+        return np.asarray(entry_ct, float), d
+    side = downhill / n
+    tilt = np.deg2rad(sources.skiving_deg_per_10deg * slope / 10.0)
+    axis = np.cos(tilt) * d + np.sin(tilt) * side
+    return entry_ct + sources.skiving_mm_per_10deg * slope / 10.0 * side, axis / np.linalg.norm(
+        axis
+    )
 
 
 def segmented(mesh, rng: np.random.Generator, rms_mm: float):

@@ -45,8 +45,10 @@ class SurgicalScene:
 
     @property
     def T_fixture_guide(self) -> np.ndarray:
-        """The tube on the tool interface (design): fixed to the fixture frame."""
-        return self.nominal.params.T_fixture_platform() @ self.nominal.guide.T_platform_guide()
+        """The real tube on the tool interface: its design pose in the fixture frame, with the
+        as-built robot's mounting error (:attr:`AsBuiltRobot.T_design_tube`)."""
+        design = self.nominal.params.T_fixture_platform() @ self.nominal.guide.T_platform_guide()
+        return design @ self.as_built.T_design_tube
 
     @property
     def T_robot_marker_guide(self) -> np.ndarray:

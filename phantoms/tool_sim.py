@@ -18,8 +18,8 @@ from navigation.tool_calibration import (
     tube_calibration,
 )
 from phantoms.error_sources import ErrorSources, TrackerErrorModel
-from phantoms.markers import ROBOT_MARKERS_MM
-from robot.transforms import make_transform
+from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM
+from robot.transforms import invert_transform, make_transform
 
 # A passive pointer: four spheres in its marker frame, the tip 160 mm down the shaft (-y).
 POINTER_MARKERS_MM = np.array(
@@ -125,3 +125,43 @@ def calibrate_tools(
         tracker, rng, T_tracker_robot_marker, T_robot_marker_guide_true, pivot.tip_mm, sources
     )
     return pivot, tube
+
+
+def touched_points(
+    tracker: TrackerErrorModel,
+    rng: np.random.Generator,
+    T_tracker_ref: np.ndarray,
+    points_ref: np.ndarray,
+    pointer_tip_mm: np.ndarray,
+    sources: ErrorSources | None = None,
+) -> np.ndarray:
+    """Points (ref frame, mm) as a user localises them with the tracked pointer: its tip seated
+    in each (within ``pointer_touch_mm`` RMS of the centre), the shaft tilted by hand toward
+    the camera, the pointer and the reference array both seen through the tracker's error
+    model (``frames`` averaged), the tip where the pivot calibration put it
+    (``pointer_tip_mm``, its bias included).
+
+    Parameters
+    ----------
+    points_ref : (N, 3) ndarray
+        The true points (divot centres) in the reference array's frame.
+
+    Returns
+    -------
+    (N, 3) ndarray
+        The localised points in ref.
+    """
+    s = sources or ErrorSources()
+    shaft_down = Rotation.from_rotvec([np.pi / 2, 0.0, 0.0])
+    ref_markers = np.array(REF_MARKERS_MM)
+    out = []
+    for p in np.asarray(points_ref, float):
+        seat = rng.normal(0.0, s.pointer_touch_mm / np.sqrt(3.0), 3)
+        tip_tracker = T_tracker_ref[:3, :3] @ (p + seat) + T_tracker_ref[:3, 3]
+        tilt = Rotation.from_rotvec(np.append(rng.uniform(-0.4, 0.4, 2), rng.uniform(-0.4, 0.4)))
+        T_pointer = _pointer_pose((tilt * shaft_down).as_matrix(), tip_tracker)
+        seen_pointer = tracker.pose(T_pointer, POINTER_MARKERS_MM, rng, s.frames)
+        seen_ref = tracker.pose(T_tracker_ref, ref_markers, rng, s.frames)
+        T = invert_transform(seen_ref) @ seen_pointer
+        out.append(T[:3, :3] @ pointer_tip_mm + T[:3, 3])
+    return np.array(out)

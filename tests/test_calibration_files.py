@@ -234,6 +234,14 @@ def test_simulate_and_calibrate_commands_end_to_end(tmp_path, capsys):
     assert set(block["parameter_sd"]) >= {"l0_1_mm", "fixture_n3_mm"}
     assert (tmp_path / "report" / "report.md").exists()
     assert (tmp_path / "report" / "translation_error.png").stat().st_size > 10_000
+    # A robot with no unmodeled errors: the propagated noise is the uncertainty, and the
+    # report says so (the other case: test_independent_validation_beside_the_kfold).
+    u = block["uncertainty"]
+    assert u["dominant"] == "measurement noise" and u["inadequacy_source"].startswith("k-fold")
+    assert u["model_inadequacy_mm"] < u["propagated_sd_mm"]["mean"]
+    assert u["tool_point_sd_mm"]["mean"] >= u["propagated_sd_mm"]["mean"]
+    assert "**measurement noise dominates.**" in (tmp_path / "report" / "report.md").read_text()
+    assert "measurement noise dominates" in stdout
     # The calibrated guide tube stays on the tool interface (the gauge-invariant definition):
     # in the calibrated fixture frame it sits where the design put it.
     from calibration.validation import tool_tip_fixture
@@ -377,9 +385,12 @@ def test_noise_floor_sigma_matches_the_tracker(robot, tmp_path):
     assert estimate == pytest.approx(true_sigma, rel=0.15)
 
 
+TYPICAL = ["--unmodeled", "typical"]
+
+
 def test_independent_validation_beside_the_kfold(tmp_path, capsys):
     out = tmp_path / "sim"
-    assert main(["simulate-calibration", "--out", str(out), "--seed", "6"]) == 0
+    assert main(["simulate-calibration", "--out", str(out), "--seed", "6"] + TYPICAL) == 0
     for name in ("validation_poses.csv", "validation_measurements.csv"):
         assert (out / name).exists()
     val = read_poses(out / "validation_poses.csv")
@@ -412,6 +423,12 @@ def test_independent_validation_beside_the_kfold(tmp_path, capsys):
     tip = v["independent"]["tip_mm"]
     assert tip["after"]["rms"] < 0.1 * tip["before"]["rms"]
     assert "kfold_tip_mm" in v
+    # With the typical unmodeled errors the uncertainty a user sees is the model's
+    # inadequacy, estimated on the validation poses (they sample the workspace).
+    u = json.loads((tmp_path / "C.json").read_text())["calibration"]["uncertainty"]
+    assert u["inadequacy_source"] == "independent validation"
+    assert u["inadequacy_extrapolation"] == 1.0 and u["dominant"] == "model inadequacy"
+    assert u["model_inadequacy_mm"] > 3 * u["propagated_sd_mm"]["mean"]
 
 
 def test_a_spreadsheets_export_reads_the_same_and_a_regional_one_is_named(tmp_path, bench):

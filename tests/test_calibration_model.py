@@ -279,6 +279,66 @@ def test_uncertainty_matches_a_monte_carlo_of_the_simulator(robot, paper, tmp_pa
     np.testing.assert_allclose(np.diag(u.combination_correlation), 1.0)
 
 
+def _unc(ws_sd, cal_sd):
+    from calibration.uncertainty import Uncertainty
+
+    return Uncertainty(np.zeros(3), np.eye(2), np.asarray(ws_sd), np.asarray(cal_sd), 10)
+
+
+def test_model_inadequacy_is_the_residuals_excess_over_noise_and_parameters():
+    from calibration.uncertainty import (
+        INADEQUACY,
+        INDEPENDENT,
+        KFOLD,
+        NOISE,
+        tool_point_uncertainty,
+    )
+
+    # Residual RMS 0.05 mm, floor 0.03 mm, no parameter spread: inadequacy 0.04 mm exactly.
+    u = _unc([0.0, 0.0], [0.0, 0.0])
+    r = np.full(40, 0.05)
+    tp = tool_point_uncertainty(u, r, 0.03, INDEPENDENT)
+    assert tp.inadequacy_mm == pytest.approx(0.04, abs=1e-12)
+    assert tp.expected_rms_mm == pytest.approx(0.03) and tp.dominant == INADEQUACY
+    # The fitted model's own spread is part of the residual too.
+    u = _unc([0.02, 0.02], [0.01, 0.01])
+    tp = tool_point_uncertainty(u, r, 0.03, INDEPENDENT)
+    assert tp.inadequacy_mm == pytest.approx(np.sqrt(0.05**2 - 0.03**2 - 0.02**2), abs=1e-12)
+    np.testing.assert_allclose(tp.total_mm, np.sqrt(0.02**2 + tp.inadequacy_mm**2))
+    # k-fold: a fold's model carries k/(k-1) of the full fit's variance at the calibration
+    # poses, and the excess grows by the workspace-to-calibration variance ratio (here 4).
+    tp = tool_point_uncertainty(u, r, 0.03, KFOLD, folds=5)
+    excess = 0.05**2 - 0.03**2 - 0.01**2 * 5 / 4
+    assert tp.extrapolation == pytest.approx(4.0)
+    assert tp.inadequacy_mm == pytest.approx(np.sqrt(4.0 * excess), abs=1e-12)
+    # Residuals at the noise: no inadequacy (never a negative variance), noise dominates.
+    tp = tool_point_uncertainty(u, np.full(40, 0.02), 0.03, KFOLD, folds=5)
+    assert tp.inadequacy_mm == 0.0 and tp.dominant == NOISE
+    np.testing.assert_allclose(tp.total_mm, u.tip_sd_mm)
+    # A workspace inside the calibration poses is not scaled down.
+    tp = tool_point_uncertainty(_unc([0.01], [0.02]), r, 0.03, KFOLD, folds=5)
+    assert tp.extrapolation == 1.0
+    with pytest.raises(ValueError, match="folds"):
+        tool_point_uncertainty(u, r, 0.03, KFOLD)
+    with pytest.raises(ValueError, match="source"):
+        tool_point_uncertainty(u, r, 0.03, "guess")
+
+
+def test_reported_uncertainty_matches_the_true_error_with_unmodeled_errors():
+    """The typical unmodeled errors, 6 robots calibrated on 40 optimal poses: the reported
+    tool-point uncertainty is the RMS of the true error at the report's workspace poses within
+    30 % (the propagated noise alone is under a fifth of it); benchmarks.bench_uncertainty
+    runs all three regimes and both pose designs."""
+    from workflow.uncertainty_trial import uncertainty_trial
+
+    rows = [uncertainty_trial(("typical", "optimal", 700 + k)) for k in range(6)]
+    true = np.sqrt(np.mean([r["true"] for r in rows]))
+    assert 0.05 < true < 0.3  # mm: the regime is the one the issue names
+    assert np.sqrt(np.mean([r["kfold"] for r in rows])) / true == pytest.approx(1.0, abs=0.3)
+    assert np.sqrt(np.mean([r["validation"] for r in rows])) / true == pytest.approx(1.0, abs=0.3)
+    assert np.sqrt(np.mean([r["propagated"] for r in rows])) / true < 0.2
+
+
 def test_iso9283_accuracy_and_repeatability_formulas():
     from calibration.iso9283 import accuracy_repeatability, cube_points
 

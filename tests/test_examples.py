@@ -68,6 +68,12 @@ def test_the_examples_walkthrough_runs_and_its_figures_hold(tmp_path, monkeypatc
         r"held-out tool-tip error RMS ([\d.]+) -> ([\d.]+) mm", outputs["calibrate"][0]
     )
     assert held and float(held.group(1)) > 1.0 and float(held.group(2)) < 0.1
+    unc = re.search(
+        r"tool-point uncertainty over the workspace: mean ([\d.]+) mm.*; model inadequacy "
+        r"dominates\)",
+        outputs["calibrate"][0],
+    )
+    assert unc and 0.02 < float(unc.group(1)) < 0.2
     plan = json.loads((work / "plan.json").read_text())
     margins = [t["info"]["margins"] for t in plan["trajectories"]]
     assert len(margins) == 6 and {m["grade"] for m in margins} == {"A"}

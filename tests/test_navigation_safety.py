@@ -13,7 +13,7 @@ from navigation.formats.ndi import read_ndi_poses, write_ndi_poses
 from navigation.formats.points import write_points
 from navigation.formats.registration import registration_to_dict
 from navigation.formats.tool import read_tool_file, write_pointer, write_tool
-from navigation.registration import RegistrationError, fre_bound, register
+from navigation.registration import RegistrationError, fre_bound, predicted_tre, register
 from navigation.tool_calibration import pivot_calibration, tube_calibration
 from phantoms.error_sources import ErrorSources, TrackerErrorModel
 from phantoms.markers import PLATE_FIDUCIALS_MM, ROBOT_MARKERS_MM
@@ -78,14 +78,70 @@ def test_an_outlier_is_excluded_and_named(offset_mm):
     assert np.linalg.norm(reg.T_moving_fixed[:3, 3] - T_REF_CT[:3, 3]) < 0.5
     # With only four fiducials, excluding one would leave three: refused.
     four = {k: fixed[k] for k in ("F0", "F3", "F6", "F7")}
-    with pytest.raises(RegistrationError, match="leaves 3 < 4"):
+    # (Three others show their FLE with 3 freedoms only: the F test may not single it out,
+    # and then the four together show an FLE no pointer has.)
+    with pytest.raises(RegistrationError, match=r"leaves 3 < 4|beyond the 1 mm"):
         register(four, {k: moving[k] for k in four}, 0.25)
 
 
-def test_fre_beyond_the_stated_fle_is_refused():
+def test_residuals_beyond_any_pointers_fle_are_refused():
     fixed, moving = sets(np.random.default_rng(3), fle=2.0)  # 8x the stated FLE
-    with pytest.raises(RegistrationError, match=r"exceeds .* the bound for FLE 0.25"):
+    with pytest.raises(
+        RegistrationError, match=r"the stated 0.25 mm is too small, beyond the 1 mm"
+    ):
         register(fixed, moving, 0.25)
+
+
+def test_the_fle_estimate_is_unbiased_and_its_range_covers_the_truth():
+    """2000 fits of 8 fiducials with FLE 0.4 mm: the mean of FLE_hat^2 is FLE^2 (to 2 %), the
+    99 % range holds the truth 99 % of the time (to 1 point); pooled fits add freedoms."""
+    from navigation.fle import PLAUSIBLE, estimate_fle, pool
+    from navigation.rigid import rigid_fit
+
+    rng = np.random.default_rng(11)
+    est = []
+    for _ in range(2000):
+        noisy = FID + rng.normal(0, 0.4 / np.sqrt(3), FID.shape)
+        est.append(estimate_fle(rigid_fit(FID, noisy).residuals_mm, 0.4))
+    assert np.mean([e.fle_mm**2 for e in est]) == pytest.approx(0.16, rel=0.02)
+    assert np.mean([e.verdict == PLAUSIBLE for e in est]) == pytest.approx(0.99, abs=0.01)
+    assert est[0].dof == 18
+    both = pool(est[:2], 0.4)
+    assert both.dof == 36 and both.ssr_mm2 == pytest.approx(est[0].ssr_mm2 + est[1].ssr_mm2)
+    assert both.high_mm - both.low_mm < est[0].high_mm - est[0].low_mm
+
+
+@pytest.mark.parametrize(("true_factor", "refused_max", "excluded_max"), [(1.5, 0, 3), (2.0, 0, 3)])
+def test_a_misstated_fle_refuses_no_good_set_and_excludes_no_good_fiducial(
+    true_factor, refused_max, excluded_max
+):
+    """The true FLE 1.5x / 2x the stated 0.25 mm, 100 good sets of 8: none refused, at most 3
+    with a fiducial excluded (before: 16.5 / 60 % refused, 35 / 86 % excluded); the user is
+    told the FLE the data show, and the predicted TRE uses it."""
+    rng = np.random.default_rng(12)
+    refused = excluded = told = 0
+    for _ in range(100):
+        fixed, moving = sets(rng, fle=0.25 * true_factor)
+        try:
+            reg = register(fixed, moving, 0.25, {"t": np.zeros(3)})
+        except RegistrationError:
+            refused += 1
+            continue
+        excluded += bool(reg.outliers)
+        if reg.fle_estimate.verdict == "too small":
+            told += 1
+            assert reg.fle_used_mm == pytest.approx(reg.fle_estimate.fle_mm)
+            assert "is too small" in reg.warnings[-1] and "--fle-mm" in reg.warnings[-1]
+            assert reg.targets["t"] > float(predicted_tre(FID, np.zeros((1, 3)), 0.25)[0])
+    assert refused <= refused_max and excluded <= excluded_max
+    assert told >= (30 if true_factor == 1.5 else 80)
+
+
+def test_a_stated_fle_far_above_the_data_is_named_and_kept():
+    fixed, moving = sets(np.random.default_rng(13), fle=0.1)
+    reg = register(fixed, moving, 0.5, {"t": np.zeros(3)})
+    assert reg.fle_estimate.verdict == "too large" and reg.fle_used_mm == 0.5
+    assert "is too large" in reg.warnings[0] and "safe side" in reg.warnings[0]
 
 
 def test_good_sets_are_not_refused():
@@ -357,3 +413,40 @@ def test_guide_rechecks_the_tube_calibration(guide_files, capsys):
     assert main([*args, "--out", str(out)]) == 3
     err = capsys.readouterr().err
     assert "off by 1.00 mm" in err and "calibrate the tube" in err and not out.exists()
+
+
+def test_every_fault_table_row_runs_the_products_own_check(monkeypatch):
+    """Each registration and surveillance row of the fault table (benchmarks.bench_safety)
+    goes through the product's function for it: a row that stopped calling it (an inline
+    re-implementation) fails here. The mirror row is refused as a mirror, not as coplanar."""
+    from benchmarks import bench_safety
+
+    calls = {"register": 0, "check_reference": 0, "messages": []}
+
+    def counting(name, fn):
+        def wrapped(*args, **kwargs):
+            calls[name] += 1
+            try:
+                return fn(*args, **kwargs)
+            except Exception as exc:
+                calls["messages"].append(str(exc))
+                raise
+
+        return wrapped
+
+    monkeypatch.setattr(bench_safety, "register", counting("register", bench_safety.register))
+    monkeypatch.setattr(
+        bench_safety,
+        "check_reference",
+        counting("check_reference", bench_safety.check_reference),
+    )
+    rng = np.random.default_rng(0)
+    for name, row in bench_safety.fault_rows().items():
+        before = dict(calls)
+        calls["messages"] = []
+        rate = row(rng, 3)
+        used = "check_reference" if name.startswith("bumped") else "register"
+        assert calls[used] > before[used], f"row {name!r} did not call {used}"
+        assert 0.0 <= rate <= 1.0
+        if name.startswith("mirrored"):
+            assert rate == 1.0 and all("mirror images" in m for m in calls["messages"])

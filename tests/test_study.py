@@ -228,3 +228,38 @@ def test_a_refusal_reason_is_kept_whole_on_one_line():
     row = evaluation.refused_row("calibrated", 0, "L3 left", LimitError(reason, []))
     assert row.status == "refused-by-limits" and "\n" not in row.reason
     assert row.reason.endswith("beta 23.417 deg > 20.000 deg") and len(row.reason) > 200
+
+
+def test_each_error_source_has_its_own_stream():
+    """One named stream per error source (SeedSequence.spawn): the as-built robot's errors,
+    the laser session and the optical tracker's field of the same trial are uncorrelated over
+    300 trial seeds (they were the same draws: every one default_rng(trial seed)), and drawing
+    more from one source, or none, leaves the others' draws unchanged."""
+    from phantoms.as_built import make_as_built
+    from phantoms.error_sources import TrackerErrorModel
+    from phantoms.streams import ErrorStreams
+    from robot.default import default_robot
+
+    nominal = default_robot()
+    robot, laser, field = [], [], []
+    for s in range(300):
+        seed = 10_000 + s
+        as_built = make_as_built(nominal, ErrorStreams.seed_of(seed, "robot"))
+        robot.append(as_built.truth.params.base_joints[0, 0] - nominal.params.base_joints[0, 0])
+        laser.append(np.random.default_rng(ErrorStreams.seed_of(seed, "laser")).normal())
+        field.append(TrackerErrorModel.sample(ErrorStreams.from_seed(seed).tracker).phases[0])
+    corr = np.corrcoef([robot, laser, field])
+    assert np.abs(corr[np.triu_indices(3, 1)]).max() < 0.2  # |r| of 300 independent: < 0.2
+    a, b = ErrorStreams.from_seed(3), ErrorStreams.from_seed(3)
+    a.registration.normal(size=1000)  # one source draws more (or a source is added)...
+    assert a.tracking.normal() == b.tracking.normal()  # ...the others are unchanged
+    assert ErrorStreams.names()[-1] == "camera_rig"  # new sources go at the end
+    assert ErrorStreams.seed_of(3, "robot") != ErrorStreams.seed_of(3, "laser")
+
+
+@pytest.mark.parametrize("value", ["0", "-0.5", "6", "nan", "half"])
+def test_a_planning_margin_out_of_range_is_one_line(value, tmp_path, capsys):
+    code = main(["evaluate", "--margin-mm", value, "--out", str(tmp_path / "ev")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--margin-mm" in err[0]
+    assert not (tmp_path / "ev").exists()

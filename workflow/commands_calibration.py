@@ -201,6 +201,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             f"error RMS {iv['before']['rms']:.4f} -> {iv['after']['rms']:.4f} mm, max "
             f"{iv['after']['max']:.4f} mm"
         )
+    u = block["uncertainty"]
+    if u:
+        print(
+            f"tool-point uncertainty over the workspace: mean {u['tool_point_sd_mm']['mean']:.4f}"
+            f" mm, max {u['tool_point_sd_mm']['max']:.4f} mm (propagated noise "
+            f"{u['propagated_sd_mm']['mean']:.4f} mm, model inadequacy "
+            f"{u['model_inadequacy_mm']:.4f} mm from the {u['inadequacy_source']}; "
+            f"{u['dominant']} dominates)"
+        )
     conv = block["convergence"]
     if conv["converged"]:
         print(

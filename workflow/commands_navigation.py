@@ -111,6 +111,12 @@ def cmd_register(args: argparse.Namespace) -> int:
     data["check_points"] = check_point_records(np.asarray(data["T_moving_fixed"], float), checks)
     write_json(args.out, data)
     print(f"FRE {reg.fre_mm:.3f} mm over {len(reg.names)} fiducials (FLE {reg.fle_mm} mm)")
+    fle = reg.fle_estimate
+    if fle is not None:
+        print(
+            f"the FLE the residuals show: {fle.fle_mm:.2f} mm (plausible {fle.low_mm:.2f}-"
+            f"{fle.high_mm:.2f} mm): the stated FLE is {fle.verdict}"
+        )
     for n, r, e in zip(reg.names, reg.residuals_mm, reg.loo_errors_mm, strict=True):
         flag = "  EXCLUDED" if n in reg.outliers else ""
         print(f"  {n}: residual {r:.3f} mm, leave-one-out {e:.3f} mm{flag}")

@@ -10,8 +10,9 @@ from pathlib import Path
 
 from common.errors import InputError
 from common.files import write_json
+from navigation.tolerances import TOL
 from phantoms.error_sources import ErrorSources
-from workflow.cli.options import integer, only_with, seed_option
+from workflow.cli.options import integer, number, only_with, seed_option
 from workflow.cli.registry import add_command
 from workflow.evaluation import ARMS, STATUSES, summarise
 from workflow.formats import write_screws_csv
@@ -30,11 +31,13 @@ def run_study(
     scheduler: str | None = None,
     overwrite: bool = False,
     on_trial=None,
+    margin_mm: float = TOL.margin_mm,
 ) -> dict:
     """Run the study and write every output into ``out`` (:func:`workflow.outputs.output_folder`:
     written in a temporary folder beside it and swapped into place, so a study stopped
     half-way leaves the previous one or nothing; ``overwrite`` replaces only a previous
-    study's folder holding nothing else)."""
+    study's folder holding nothing else). The phantoms are planned with ``margin_mm`` and the
+    guide interlock requires it."""
     if trials < 1:
         raise InputError("--trials", "trials", "at least 1", str(trials))
     if phantoms < 1:
@@ -47,7 +50,7 @@ def run_study(
     say = progress or (lambda m: print(m, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
     with study_engine(scheduler, workers, trials) as engine:
-        world_for(seed, phantoms, say)  # built here once, before the workers load it
+        world_for(seed, phantoms, say, margin_mm=margin_mm)  # built once, before the workers
         update, close = progress_bar(trials)
 
         def tick(done: int, total: int) -> None:
@@ -56,7 +59,7 @@ def run_study(
                 on_trial(done, total)
 
         try:
-            results = engine.run(seed, phantoms, trials, tick)
+            results = engine.run(seed, phantoms, trials, tick, margin_mm)
         finally:
             close()
         used, name = engine.workers, engine.name
@@ -72,6 +75,7 @@ def run_study(
         "workers": used,
         "engine": name,
         "error_sources": ErrorSources().to_dict(),
+        "planning_margin_mm": margin_mm,
     }
     with output_folder(out, "evaluate", overwrite=overwrite) as work:
         write_screws_csv(work / "screws.csv", results)
@@ -117,6 +121,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         workers=args.workers,
         scheduler=args.scheduler,
         overwrite=args.overwrite,
+        margin_mm=args.margin_mm,
     )
     print_summary(study)
     print(f"wrote {args.out}/report.md, report.html, screws.csv and the plots")
@@ -138,6 +143,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--out", default="out/evaluation", help="output folder (must not exist)")
     ev.add_argument(
         "--overwrite", action="store_true", help="replace a previous study in the --out folder"
+    )
+    ev.add_argument(
+        "--margin-mm",
+        type=number(*TOL.margin_range_mm, lo_open=True, unit="mm"),
+        default=TOL.margin_mm,
+        help=f"the planning margin the phantoms are planned with and guide requires (default "
+        f"{TOL.margin_mm:g}; 0.5 shows where grade A can fail)",
     )
     ev.add_argument("--scheduler", help="run the trials on this Dask scheduler (tcp://host:8786)")
     ev.add_argument(

@@ -37,6 +37,7 @@ from navigation.tracking import TrackingError, track_frame
 from phantoms.error_sources import ErrorSources, TrackerErrorModel, miscalibrated
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM, SPHERE_DIAMETER_MM
 from phantoms.optical_tracker import render_stereo
+from phantoms.streams import ErrorStreams
 from phantoms.surgical_scene import tracker_over_patient
 from robot.default import default_robot
 from robot.errors import UnreachableError
@@ -213,15 +214,15 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
     save_plan(case.plans, out / "plan.json", str(case.folder))
     save_markups(case.plans, out / "plan.mrk.json", "LPS")
     nominal = default_robot()
-    rng = np.random.default_rng(seed)
+    streams = ErrorStreams.from_seed(seed)
     T_ref_ct = invert_transform(np.array(case.truth["ref"]["T_ct_ref"]))
     sources = ErrorSources()
-    tracker = TrackerErrorModel.sample(rng, sources)
+    tracker = TrackerErrorModel.sample(streams.tracker, sources)
     progress("registration: fiducials localised in the CT and with the tracked pointer")
-    reg = register_trial(case, T_ref_ct, sources, rng, max_tre_mm=TOL.max_tre_mm)
+    reg = register_trial(case, T_ref_ct, sources, streams.registration, max_tre_mm=TOL.max_tre_mm)
     save_registration(reg, out / "registration.json", check_point(case, T_ref_ct, sources, seed))
     rig = default_rig()
-    real_rig = miscalibrated(rig, rng, sources)
+    real_rig = miscalibrated(rig, streams.camera_rig, sources)
     T_tracker_ref = (
         tracker_over_patient()
         @ pose_to_matrix(np.array([20, 0, -30, 0.1, 0.1, 0.1]))
@@ -248,7 +249,7 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
         alignments[traj.name] = {
             "first": measure_alignment(seen, reg.T_moving_fixed, T_rmg, traj, DEFAULT_STANDOFF_MM),
             "final": measure_alignment(
-                track(rig, scene, q, rng, tracker, real_rig),
+                track(rig, scene, q, streams.tracking, tracker, real_rig),
                 reg.T_moving_fixed,
                 T_rmg,
                 traj,
@@ -307,9 +308,9 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
         {"corrected": calibrated},
         (T_tracker_ref, T_ref_ct),
         reg,
-        lambda scene, q: track(rig, scene, q, rng, tracker, real_rig),
+        lambda scene, q: track(rig, scene, q, streams.tracking, tracker, real_rig),
         tracker,
-        rng,
+        streams,
         sources,
         arm=HoldingArm(8.0, 6.0, 30.0),
         on_tools=tools,

@@ -35,10 +35,11 @@ from navigation.margins import screw_margins
 from navigation.registration import Registration, register
 from navigation.screws import Trajectory
 from navigation.tolerances import TOL
-from phantoms.error_sources import ErrorSources, TrackerErrorModel, skived_entry
+from phantoms.error_sources import ErrorSources, TrackerErrorModel, skived
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM
+from phantoms.streams import ErrorStreams
 from phantoms.surgical_scene import SurgicalScene, place_robot_over, tracker_over_patient
-from phantoms.tool_sim import calibrate_tools
+from phantoms.tool_sim import calibrate_tools, simulate_pivot, simulate_tube, touched_points
 from robot.errors import LimitError
 from robot.model import StewartRobot
 from robot.transforms import invert_transform, pose_to_matrix, rotation_angle, transform_points
@@ -119,12 +120,21 @@ def calibrate_tube(
     tracker: TrackerErrorModel,
     sources: ErrorSources,
     rng: np.random.Generator,
+    pointer_tip_mm: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``T_robot_marker_guide`` as the user's tool calibration gives it (robot at home), and
-    the pointer's tip (its marker frame, mm) from the pivot calibration before it."""
+    the pointer's tip (its marker frame, mm): from the pivot calibration before it, or the
+    one the pointer was calibrated with already (``pointer_tip_mm``)."""
     T_tracker_rm = scene.tracked(np.zeros(6), rng).T_tracker_robot_marker
-    pivot, tube = calibrate_tools(tracker, rng, T_tracker_rm, scene.T_robot_marker_guide, sources)
-    return tube.T_robot_marker_guide, pivot.tip_mm
+    if pointer_tip_mm is None:
+        pivot, tube = calibrate_tools(
+            tracker, rng, T_tracker_rm, scene.T_robot_marker_guide, sources
+        )
+        return tube.T_robot_marker_guide, pivot.tip_mm
+    tube = simulate_tube(
+        tracker, rng, T_tracker_rm, scene.T_robot_marker_guide, pointer_tip_mm, sources
+    )
+    return tube.T_robot_marker_guide, np.asarray(pointer_tip_mm, float)
 
 
 def plan_targets(plans: list[Trajectory]) -> dict[str, np.ndarray]:
@@ -140,18 +150,22 @@ def register_trial(
     sources: ErrorSources,
     rng: np.random.Generator,
     max_tre_mm: float = TOL.max_tre_mm,
+    touch: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> Registration:
-    """The phantom's fiducials localised in the CT (voxel error) and in ref (pointer error),
-    registered with the combined FLE stated, with the predicted TRE at every planned entry and
-    tip."""
+    """The phantom's fiducials localised in the CT (voxel error) and in ref, registered with
+    the combined FLE stated, with the predicted TRE at every planned entry and tip. In ref
+    ``touch(points_ref)`` localises them (the study: the pointer through the tracker,
+    :func:`phantoms.tool_sim.touched_points`); without it, an isotropic ``pointer_fle_mm``."""
     true = {f["name"]: np.array(f["center_mm"]) for f in case.truth["fiducials"]}
     ct_sigma = sources.ct_fle_mm / np.sqrt(3)
     fixed = {n: p + rng.normal(0, ct_sigma, 3) for n, p in true.items()}
-    moving = {
-        n: transform_points(T_ref_ct, p[None])[0]
-        + rng.normal(0, sources.pointer_fle_mm / np.sqrt(3), 3)
-        for n, p in true.items()
-    }
+    names = list(true)
+    in_ref = transform_points(T_ref_ct, np.array([true[n] for n in names]))
+    if touch is None:
+        in_ref = in_ref + rng.normal(0, sources.pointer_fle_mm / np.sqrt(3), in_ref.shape)
+    else:
+        in_ref = touch(in_ref)
+    moving = dict(zip(names, in_ref, strict=True))
     return register(
         fixed, moving, sources.registration_fle_mm, plan_targets(case.plans), max_tre_mm=max_tre_mm
     )
@@ -199,6 +213,7 @@ def place_screw(
     sources: ErrorSources,
     correct: bool,
     before_drill: Callable[[np.ndarray, TrackedScene | None], None] | None = None,
+    margin_mm: float = TOL.margin_mm,
 ) -> Placement:
     """Guide (with the calibrated tube ``T_rmg``), move, optionally correct once from what
     ``observe(q)`` tracks, drill (the tube the real robot holds, skiving included) and grade
@@ -214,7 +229,7 @@ def place_screw(
     SpineNavError
         Another refusal (e.g. an array not tracked).
     """
-    check_plan([traj], TOL.margin_mm)  # the interlock guide applies: grade A with the margin
+    check_plan([traj], margin_mm)  # the interlock guide applies: grade A with the margin
     q0 = np.zeros(6)
     cmd = command_for(model, q0, observe(q0), T_ref_ct_est, T_rmg, traj, DEFAULT_STANDOFF_MM)
     q, seen = cmd.q_mm, None
@@ -225,7 +240,7 @@ def place_screw(
         before_drill(q, seen)
     entry, axis = achieved_screw(scene, q, rng)
     level = traj.name.split()[0]
-    entry = skived_entry(case.scenes[level], entry, axis, sources)
+    entry, axis = skived(case.scenes[level], entry, axis, sources)
     e, t, a, m = grade_screw(case, level, traj, entry, axis)
     return Placement(entry, axis, q, cmd.solution.T_home_platform, m, e, t, a)
 
@@ -325,13 +340,15 @@ def place_screws(
     reg: Registration,
     observe: Callable[[SurgicalScene, np.ndarray], TrackedScene],
     tracker: TrackerErrorModel,
-    rng: np.random.Generator,
+    streams: ErrorStreams,
     sources: ErrorSources,
     trial: int = 0,
     arm: HoldingArm | None = None,
     on_tools: Callable[[np.ndarray, np.ndarray], None] | None = None,
     before_drill: Callable[..., None] | None = None,
     on_placed: Callable[[ScrewPlacement], None] | None = None,
+    pointer_tip_mm: np.ndarray | None = None,
+    margin_mm: float = TOL.margin_mm,
 ) -> list[ScrewPlacement]:
     """Every screw of the case in every arm of ``models`` (``{"corrected": calibrated}`` in
     the demo; nominal, calibrated and corrected in the study): the one placement engine.
@@ -342,7 +359,10 @@ def place_screws(
     places the screw with :func:`place_screw` (``observe(scene, q)``: what the tracker
     reports; ``before_drill(scene, traj, T_rmg, q, seen)``, the demo's alignment
     measurement), a refusal becoming its row. ``room`` is ``(T_tracker_ref, T_ref_ct)``
-    (true); ``on_placed`` sees each result as it comes.
+    (true); ``on_placed`` sees each result as it comes. The set-ups, the tool calibration and
+    the drilling draw from their own streams (``streams.setup``, ``.tools``, ``.drilling``).
+    A pointer already pivot-calibrated (``pointer_tip_mm``) calibrates the tube; ``margin_mm``
+    is the margin the guide interlock requires (at least the plan's own).
     """
     arm = arm or HoldingArm()
     T_tracker_ref, T_ref_ct = room
@@ -362,9 +382,9 @@ def place_screws(
                 emit(ScrewPlacement(ScrewResult.not_placed(a, trial, name, "unplannable", reason)))
             continue
         traj = planned[name]
-        scene = arm.set_up(traj, nominal, as_built, T_tracker_ref, T_ref_ct, rng)
+        scene = arm.set_up(traj, nominal, as_built, T_tracker_ref, T_ref_ct, streams.setup)
         if T_rmg is None:  # the tools are calibrated once, on the first set-up
-            T_rmg, tip = calibrate_tube(scene, tracker, sources, rng)
+            T_rmg, tip = calibrate_tube(scene, tracker, sources, streams.tools, pointer_tip_mm)
             if on_tools is not None:
                 on_tools(T_rmg, tip)
         tre_tip = reg.targets[f"{traj.name} tip"]
@@ -384,10 +404,11 @@ def place_screws(
                     reg.T_moving_fixed,
                     T_rmg,
                     lambda q, scene=scene: observe(scene, q),
-                    rng,
+                    streams.drilling,
                     sources,
                     a == "corrected",
                     hook,
+                    margin_mm,
                 )
             except SpineNavError as exc:
                 emit(ScrewPlacement(refused_row(a, trial, name, exc, tre_tip), traj, scene))
@@ -406,38 +427,59 @@ def run_trial(
     sources: ErrorSources | None = None,
     placement_mm: float = 8.0,
     placement_deg: float = 6.0,
+    margin_mm: float = TOL.margin_mm,
 ) -> list[ScrewResult]:
-    """All screws of one trial, in the three arms."""
+    """All screws of one trial, in the three arms.
+
+    The robot's tube sits off its design by the mounting error; the pointer is
+    pivot-calibrated beside the patient through the tracker, then localises the fiducials
+    through the tracker (:func:`phantoms.tool_sim.touched_points`) and calibrates the tube.
+    Every error source draws from its own stream (:class:`phantoms.streams.ErrorStreams`).
+    """
     sources = sources or ErrorSources()
-    rng = np.random.default_rng(seed)
-    tracker = TrackerErrorModel.sample(rng, sources)
+    streams = ErrorStreams.from_seed(seed)
+    tracker = TrackerErrorModel.sample(streams.tracker, sources)
     T_ct_ref = np.array(case.truth["ref"]["T_ct_ref"])
     T_ref_ct = invert_transform(T_ct_ref)
     # The tracker above the patient, 1.2-1.7 m away, a little off-axis.
-    T_tracker_ct = tracker_over_patient(rng.uniform(1200, 1700)) @ pose_to_matrix(
-        np.array([*rng.uniform(-100, 100, 3), *rng.uniform(-0.3, 0.3, 3)])
+    room = streams.room
+    T_tracker_ct = tracker_over_patient(room.uniform(1200, 1700)) @ pose_to_matrix(
+        np.array([*room.uniform(-100, 100, 3), *room.uniform(-0.3, 0.3, 3)])
     )
     T_tracker_ref = T_tracker_ct @ T_ct_ref
     if not case.plans:
         return refused_trial(trial, case, "no planned screw")
+    as_built = robot.as_built.with_tube_mounting(
+        streams.robot, sources.tube_mount_mm, sources.tube_mount_deg
+    )
+    divot = T_tracker_ref[:3, 3] + streams.tools.uniform(-60.0, 60.0, 3)
+    pointer = simulate_pivot(tracker, streams.tools, divot, sources)
+
+    def touch(points_ref: np.ndarray) -> np.ndarray:
+        return touched_points(
+            tracker, streams.registration, T_tracker_ref, points_ref, pointer.tip_mm, sources
+        )
+
     try:
-        reg = register_trial(case, T_ref_ct, sources, rng)
+        reg = register_trial(case, T_ref_ct, sources, streams.registration, touch=touch)
     except SpineNavError as exc:
         return refused_trial(trial, case, f"registration: {_one_line(exc)}")
     models = {"nominal": nominal, "calibrated": robot.calibrated, "corrected": robot.calibrated}
     placed = place_screws(
         case,
         nominal,
-        robot.as_built,
+        as_built,
         models,
         (T_tracker_ref, T_ref_ct),
         reg,
-        lambda scene, q: tracked(scene, q, tracker, sources.frames, rng),
+        lambda scene, q: tracked(scene, q, tracker, sources.frames, streams.tracking),
         tracker,
-        rng,
+        streams,
         sources,
         trial,
         HoldingArm(placement_mm, placement_deg),
+        pointer_tip_mm=pointer.tip_mm,
+        margin_mm=margin_mm,
     )
     return [p.row for p in placed]
 

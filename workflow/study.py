@@ -24,6 +24,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from common.errors import InputError, SpineNavError
+from navigation.tolerances import TOL
+from phantoms.error_sources import ErrorSources
 from workflow.evaluation import ScrewResult, refused_trial, run_trial
 
 CONNECT_TIMEOUT_S = 5.0  # an unreachable scheduler is reported within this (and a margin)
@@ -39,40 +41,77 @@ def trial_seed(seed: int, trial: int) -> int:
     return seed * 10_000 + trial
 
 
-def world_for(seed: int, phantoms: int, say: Callable[[str], None] | None = None) -> dict:
-    """The nominal robot, phantom cases and calibration poses, built (or read from the disk
-    cache) once per process; ``say`` reports the steps."""
+def world_for(
+    seed: int,
+    phantoms: int,
+    say: Callable[[str], None] | None = None,
+    segmentation_mm: float | None = None,
+    margin_mm: float = TOL.margin_mm,
+) -> dict:
+    """The nominal robot, phantom cases (planned on a segmentation of ``segmentation_mm`` RMS
+    with ``margin_mm``) and calibration poses, built (or read from the disk cache) once per
+    process; ``say`` reports the steps."""
     from robot.default import default_robot
     from workflow.world import calibration_poses, phantom_case
 
-    key = (seed, phantoms)
+    if segmentation_mm is None:
+        segmentation_mm = ErrorSources().segmentation_mm
+    key = (seed, phantoms, segmentation_mm, margin_mm)
     if key not in _WORLD:
         say = say or (lambda m: None)
         nominal = default_robot()
         say("preparing phantoms and plans (cached after the first run)")
-        cases = [phantom_case(seed * 100 + k, progress=say) for k in range(phantoms)]
+        cases = [
+            phantom_case(
+                seed * 100 + k, progress=say, segmentation_mm=segmentation_mm, margin_mm=margin_mm
+            )
+            for k in range(phantoms)
+        ]
         say("preparing observability-optimal calibration poses (cached)")
         _WORLD.clear()
         _WORLD[key] = {"nominal": nominal, "cases": cases, "poses": calibration_poses(nominal)}
     return _WORLD[key]
 
 
-def run_one_trial(seed: int, phantoms: int, trial: int) -> list[ScrewResult]:
-    """Every screw of one trial, in the three arms (a Dask task; also run in-process).
+def run_one_trial(
+    seed: int,
+    phantoms: int,
+    trial: int,
+    sources: ErrorSources | None = None,
+    margin_mm: float = TOL.margin_mm,
+) -> list[ScrewResult]:
+    """Every screw of one trial, in the three arms (a Dask task; also run in-process), in the
+    world of ``sources`` (the default :class:`ErrorSources` unless given), the phantoms
+    planned with ``margin_mm``.
 
     A calibration the fit check refuses refuses the whole trial (every screw
     ``refused-by-check``); nothing a trial meets ends the study.
     """
+    from phantoms.as_built import UnmodeledErrors, scaled_unmodeled
     from workflow.world import robot_case
 
-    w = world_for(seed, phantoms)
+    sources = sources or ErrorSources()
+    unmodeled = scaled_unmodeled(
+        UnmodeledErrors.preset(sources.robot_unmodeled), sources.robot_unmodeled_scale
+    )
+    w = world_for(seed, phantoms, None, sources.segmentation_mm, margin_mm)
     case = w["cases"][trial % len(w["cases"])]
     with tempfile.TemporaryDirectory() as tmp:
         try:
-            robot = robot_case(w["nominal"], trial_seed(seed, trial), w["poses"], Path(tmp))
+            robot = robot_case(
+                w["nominal"], trial_seed(seed, trial), w["poses"], Path(tmp), unmodeled
+            )
         except SpineNavError as exc:
             return refused_trial(trial, case, f"calibration: {' '.join(str(exc).split())}")
-    return run_trial(trial, w["nominal"], case, robot, seed=trial_seed(seed, trial))
+    return run_trial(
+        trial,
+        w["nominal"],
+        case,
+        robot,
+        seed=trial_seed(seed, trial),
+        sources=sources,
+        margin_mm=margin_mm,
+    )
 
 
 def check_address(address: str) -> str:
@@ -190,14 +229,15 @@ class Engine:
         phantoms: int,
         trials: int,
         on_trial: Callable[[int, int], None] | None = None,
+        margin_mm: float = TOL.margin_mm,
     ) -> list[ScrewResult]:
-        """All rows of ``trials`` trials, in trial order; ``on_trial(done, total)`` as trials
-        finish."""
+        """All rows of ``trials`` trials, in trial order (phantoms planned with ``margin_mm``);
+        ``on_trial(done, total)`` as trials finish."""
         done: dict[int, list[ScrewResult]] = {}
         tick = on_trial or (lambda done, total: None)
         if self.client is None:
             for trial in range(trials):
-                done[trial] = run_one_trial(seed, phantoms, trial)
+                done[trial] = run_one_trial(seed, phantoms, trial, None, margin_mm)
                 tick(len(done), trials)
             return [r for t in range(trials) for r in done[t]]
         from distributed import CancelledError, KilledWorker, as_completed
@@ -206,7 +246,13 @@ class Engine:
             raise SchedulerError(f"the Dask scheduler ({self.name}) has no workers")
         futures = [
             self.client.submit(
-                run_one_trial, seed, phantoms, t, key=f"spine-nav-trial-{seed}-{phantoms}-{t}"
+                run_one_trial,
+                seed,
+                phantoms,
+                t,
+                None,
+                margin_mm,
+                key=f"spine-nav-trial-{seed}-{phantoms}-{margin_mm:g}-{t}",
             )
             for t in range(trials)
         ]

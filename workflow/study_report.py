@@ -177,7 +177,8 @@ def write_report(
         "",
         f"{meta['trials']} trials, {meta['placements']} screw placements "
         f"({meta['seconds']:.1f} s on this machine, {meta['date']}); seed {meta['seed']}; "
-        f"phantoms {meta['phantoms']}.",
+        f"phantoms {meta['phantoms']}; planned with a {meta.get('planning_margin_mm', 1.0):g} "
+        "mm margin to the cortex (grade A is graded on the true cortex).",
         "",
         "Error sources (one `ErrorSources`, `phantoms/error_sources.py`):",
         "",

@@ -25,17 +25,19 @@ from calibration.poses import optimal_poses
 from common.cache import discard, load_or_build, note_corrupt
 from common.files import atomic_write, write_json
 from common.processes import parallel_map
-from navigation.autoplan import plan_safe_screws
+from navigation.autoplan import PlanSettings, plan_safe_screws
 from navigation.formats.mesh import load_mesh
 from navigation.formats.plan import load_plan, save_plan
 from navigation.raycast import raycasting_scene
 from navigation.screws import Trajectory
-from phantoms.as_built import make_as_built
+from navigation.tolerances import TOL
+from phantoms.as_built import make_as_built, scaled_unmodeled
 from phantoms.calibration_bench import run_bench
 from phantoms.error_sources import ErrorSources, segmented
 from phantoms.formats import read_truth
 from phantoms.laser_tracker import random_placement
 from phantoms.spine import build_phantom, write_phantom
+from phantoms.streams import ErrorStreams
 from phantoms.vertebra import LEVELS
 from robot.kinematics import inverse_kinematics
 from robot.learned_seed import cache_dir, robot_key
@@ -61,14 +63,22 @@ class PhantomCase:
     screw_names: list[str]
 
 
-def _plan_level(job: tuple[trimesh.Trimesh, str]) -> tuple[list[Trajectory], dict[str, str]]:
-    """Plans and unplannable pedicles of one level's segmented surface."""
-    surface, level = job
-    _, plans, unplannable = plan_safe_screws(surface, level)
+def _plan_level(
+    job: tuple[trimesh.Trimesh, str, float],
+) -> tuple[list[Trajectory], dict[str, str]]:
+    """Plans and unplannable pedicles of one level's segmented surface (with the margin)."""
+    surface, level, margin_mm = job
+    _, plans, unplannable = plan_safe_screws(surface, level, PlanSettings(margin_mm=margin_mm))
     return plans, unplannable
 
 
-def _plan_phantom(folder: Path, levels: tuple[str, ...], seed: int, segmentation: float) -> None:
+def _plan_phantom(
+    folder: Path,
+    levels: tuple[str, ...],
+    seed: int,
+    segmentation: float,
+    margin_mm: float = TOL.margin_mm,
+) -> None:
     """Plan every pedicle of a written phantom on its segmented surface: ``plan.json`` and
     ``unplannable.json`` (the pedicles without a safe screw, and why). The segmentations are
     drawn in level order from one seeded stream, then the levels are planned in two processes
@@ -77,7 +87,7 @@ def _plan_phantom(folder: Path, levels: tuple[str, ...], seed: int, segmentation
     rng = np.random.default_rng(seed + 7919)
     # Planned on the segmentation (with its error), graded later on the true cortex.
     jobs = [
-        (segmented(load_mesh(folder / f"{level}_outer.stl"), rng, segmentation), level)
+        (segmented(load_mesh(folder / f"{level}_outer.stl"), rng, segmentation), level, margin_mm)
         for level in levels
     ]
     results = parallel_map(_plan_level, jobs)
@@ -104,16 +114,25 @@ def planned_phantom_code() -> str:
 
 
 def phantom_case(
-    seed: int, levels: tuple[str, ...] = LEVELS, folder: Path | None = None, progress=None
+    seed: int,
+    levels: tuple[str, ...] = LEVELS,
+    folder: Path | None = None,
+    progress=None,
+    segmentation_mm: float | None = None,
+    margin_mm: float = TOL.margin_mm,
 ) -> PhantomCase:
-    """A phantom and its automatic plans, built once per seed and cached.
+    """A phantom and its automatic plans, built once per seed and cached: planned on a
+    segmentation of RMS error ``segmentation_mm`` (the world's :class:`ErrorSources` unless
+    given) with the planning margin ``margin_mm``.
 
     The cache entry is built in a temporary folder and renamed into place, so processes (study
     workers) building the same phantom at once never see half of one.
     """
-    segmentation = ErrorSources().segmentation_mm
+    segmentation = ErrorSources().segmentation_mm if segmentation_mm is None else segmentation_mm
+    margin = "" if margin_mm == TOL.margin_mm else f"-margin{margin_mm:g}"
     folder = folder or cache_dir() / (
-        f"phantom-{seed}-{levels[0]}-{levels[-1]}-seg{segmentation}-{planned_phantom_code()}"
+        f"phantom-{seed}-{levels[0]}-{levels[-1]}-seg{segmentation:g}{margin}-"
+        f"{planned_phantom_code()}"
     )
     if (folder / "unplannable.json").exists():
         try:
@@ -127,7 +146,7 @@ def phantom_case(
     tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
     try:
         write_phantom(build_phantom(list(levels), seed), tmp)
-        _plan_phantom(tmp, levels, seed, segmentation)
+        _plan_phantom(tmp, levels, seed, segmentation, margin_mm)
         if folder.exists():  # an older, incomplete entry
             shutil.rmtree(folder, ignore_errors=True)
         with contextlib.suppress(OSError):  # another process may have won the race
@@ -191,9 +210,13 @@ def simulate_session(
     from robot.formats import robot_to_dict
 
     if unmodeled is None:  # the simulated world's setting
-        unmodeled = UnmodeledErrors.preset(ErrorSources().robot_unmodeled)
-    as_built = make_as_built(nominal, seed, unmodeled=unmodeled)
-    rng = np.random.default_rng(seed)
+        sources = ErrorSources()
+        unmodeled = scaled_unmodeled(
+            UnmodeledErrors.preset(sources.robot_unmodeled), sources.robot_unmodeled_scale
+        )
+    # The robot and the laser session draw from streams of their own (they were one).
+    as_built = make_as_built(nominal, ErrorStreams.seed_of(seed, "robot"), unmodeled=unmodeled)
+    rng = np.random.default_rng(ErrorStreams.seed_of(seed, "laser"))
     bench = run_bench(nominal, as_built, random_placement(rng), poses, rng)
     folder.mkdir(parents=True, exist_ok=True)
     p = write_poses(folder / "poses.csv", bench.pose_id, bench.pose)

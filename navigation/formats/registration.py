@@ -39,6 +39,16 @@ def registration_to_dict(reg: Registration) -> dict:
         ],
         "targets": [{"name": n, "predicted_tre_mm": t} for n, t in reg.targets.items()],
         "warnings": reg.warnings,
+        "fle_used_mm": reg.fle_used_mm,
+        "fle_estimate": None
+        if reg.fle_estimate is None
+        else {
+            "fle_mm": reg.fle_estimate.fle_mm,
+            "plausible_range_mm": [reg.fle_estimate.low_mm, reg.fle_estimate.high_mm],
+            "degrees_of_freedom": reg.fle_estimate.dof,
+            "stated_mm": reg.fle_estimate.stated_mm,
+            "verdict": reg.fle_estimate.verdict,
+        },
     }
 
 
