@@ -16,7 +16,7 @@ registrations with one pointer and one CT), :func:`pool` adds the sums and the f
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -52,11 +52,13 @@ class FleEstimate:
     ssr_mm2: float
     stated_mm: float
     verdict: str
+    registrations: int = 1
 
     def sentence(self) -> str:
         """One line for the user when the stated FLE is implausible."""
+        over = f" over {self.registrations} registrations" if self.registrations > 1 else ""
         return (
-            f"the residuals show an FLE of {self.fle_mm:.2f} mm (plausible range "
+            f"the residuals{over} show an FLE of {self.fle_mm:.2f} mm (plausible range "
             f"{self.low_mm:.2f}-{self.high_mm:.2f} mm, {self.dof} degrees of freedom): the "
             f"stated {self.stated_mm:g} mm is {self.verdict}"
         )
@@ -95,6 +97,7 @@ def estimate_fle(residuals_mm: np.ndarray, stated_mm: float, p: float | None = N
 
 def pool(estimates: list[FleEstimate], stated_mm: float) -> FleEstimate:
     """One estimate from several fits with the same pointer and images (a session)."""
-    return estimate_from_sums(
+    pooled = estimate_from_sums(
         sum(e.ssr_mm2 for e in estimates), sum(e.dof for e in estimates), stated_mm
     )
+    return replace(pooled, registrations=sum(e.registrations for e in estimates))

@@ -40,7 +40,7 @@ import numpy as np
 
 from common.errors import InputError, SpineNavError
 from common.geometry import closest_pair, line_likeness
-from navigation.fle import TOO_LARGE, TOO_SMALL, FleEstimate, estimate_fle
+from navigation.fle import TOO_LARGE, TOO_SMALL, FleEstimate, estimate_fle, pool
 from navigation.rigid import rigid_fit
 from navigation.tolerances import TOL
 
@@ -130,10 +130,13 @@ class Registration:
     planarity_mm : float
         RMS distance of the fiducials used from their best-fit plane.
     fle_estimate : FleEstimate or None
-        The FLE the residuals of the fiducials used show, and the stated one's verdict.
+        The FLE the residuals of the fiducials used show (pooled with the session's earlier
+        registrations when given), and the stated one's verdict.
     fle_used_mm : float
         The FLE the bounds and the predicted TREs use: the stated one, or the estimate when
         the stated one is implausibly small.
+    fle_own : FleEstimate or None
+        This registration's residuals alone (what a later registration of the session pools).
     """
 
     T_moving_fixed: np.ndarray
@@ -149,6 +152,7 @@ class Registration:
     planarity_mm: float = float("nan")
     fle_estimate: FleEstimate | None = None
     fle_used_mm: float = float("nan")
+    fle_own: FleEstimate | None = None
 
 
 def _check_points(points: np.ndarray, source: str) -> None:
@@ -191,8 +195,14 @@ def register(
     targets: dict[str, np.ndarray] | None = None,
     max_tre_mm: float = TOL.max_tre_mm,
     source: tuple[str, str] = ("fixed", "moving"),
+    session: list[FleEstimate] | None = None,
 ) -> Registration:
     """Register named fiducials: fixed (ct) to moving (ref).
+
+    ``session``: the FLE estimates of earlier registrations of this session (the same pointer
+    and images, the same stated FLE), pooled with this one's residuals for the verdict on the
+    stated FLE and the FLE used (more freedoms: a smaller misstatement is seen); the refusal
+    beyond ``TOL.max_fle_mm`` stays on this registration's own residuals.
 
     Raises
     ------
@@ -271,14 +281,15 @@ def register(
             f"fiducial(s) {', '.join(excluded)} disagree with the others (leave-one-out beyond "
             f"the p < {TOL.p_refuse} bound) and were excluded: re-localise them"
         )
-    estimate = estimate_fle(fit.residuals_mm, fle_mm)
+    own = estimate_fle(fit.residuals_mm, fle_mm)
     used = fle_mm
-    if n >= 4 and estimate.fle_mm > TOL.max_fle_mm:
+    if n >= 4 and own.fle_mm > TOL.max_fle_mm:
         raise RegistrationError(
-            f"FRE {fit.rms_mm:.2f} mm over {n} fiducials: {estimate.sentence()}, beyond the "
+            f"FRE {fit.rms_mm:.2f} mm over {n} fiducials: {own.sentence()}, beyond the "
             f"{TOL.max_fle_mm:g} mm any pointer on fiducials reaches: fiducials moved or were "
             "touched in the wrong places; re-localise them"
         )
+    estimate = pool([own, *session], fle_mm) if session else own
     if n >= 4 and estimate.verdict == TOO_SMALL:
         used = estimate.fle_mm
         warnings.append(
@@ -323,6 +334,7 @@ def register(
         planarity_mm=flat,
         fle_estimate=estimate,
         fle_used_mm=used,
+        fle_own=own,
     )
 
 

@@ -450,3 +450,56 @@ def test_every_fault_table_row_runs_the_products_own_check(monkeypatch):
         assert 0.0 <= rate <= 1.0
         if name.startswith("mirrored"):
             assert rate == 1.0 and all("mirror images" in m for m in calls["messages"])
+
+
+def test_a_sessions_registrations_pooled_see_a_smaller_misstatement():
+    """The true FLE 1.25x the stated: one registration's 18 freedoms name it in about 13 % of
+    sets; pooled with five earlier registrations of the session (108 freedoms) far more often;
+    the refusal beyond 1 mm stays on this registration's own residuals."""
+    rng = np.random.default_rng(21)
+    alone = pooled = 0
+    for _ in range(60):
+        earlier = []
+        for _ in range(5):
+            f, m = sets(rng, fle=0.3125)
+            earlier.append(register(f, m, 0.25).fle_own)
+        f, m = sets(rng, fle=0.3125)
+        one = register(f, m, 0.25)
+        many = register(f, m, 0.25, session=earlier)
+        alone += one.fle_estimate.verdict == "too small"
+        pooled += many.fle_estimate.verdict == "too small"
+        assert many.fle_estimate.registrations == 6 and many.fle_estimate.dof == 6 * 18
+        assert many.fle_own == one.fle_own
+    assert pooled >= 2 * alone and pooled >= 25
+
+
+def test_register_session_files_pool_and_bad_ones_are_one_line(tmp_path, capsys):
+    rng = np.random.default_rng(22)
+    paths = []
+    for k in range(3):
+        fixed, moving = sets(rng)
+        f = write_points(tmp_path / f"f{k}.csv", fixed)
+        m = write_points(tmp_path / f"m{k}.csv", moving)
+        out = tmp_path / f"r{k}.json"
+        args = ["register", "--fixed", str(f), "--moving", str(m), "--out", str(out)]
+        assert main([*args, "--session", *map(str, paths)] if paths else args) == 0
+        paths.append(out)
+    data = json.loads(paths[-1].read_text())
+    assert (
+        data["fle_estimate"]["registrations"] == 3 and data["fle_own"]["degrees_of_freedom"] == 18
+    )
+    assert "(over 3 registrations of the session)" in capsys.readouterr().out
+    f, m = tmp_path / "f0.csv", tmp_path / "m0.csv"
+    base = ["register", "--fixed", str(f), "--moving", str(m), "--out", str(tmp_path / "x.json")]
+    # Another pointer's (stated FLE) registration is not this session's.
+    assert main([*base, "--fle-mm", "0.3", "--session", str(paths[0])]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "fle_own.stated_mm" in err[0] and "one pointer" in err[0]
+    # A registration without its own residuals recorded (older, or 2D/3D).
+    old = json.loads(paths[0].read_text())
+    del old["fle_own"]
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    assert main([*base, "--session", str(tmp_path / "old.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "fle_own" in err[0]
+    assert not (tmp_path / "x.json").exists()

@@ -274,7 +274,7 @@ def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(demo):
     )
     try:
         line = ""
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 180  # a liveness guard (a slow, busy machine: 60 s seen)
         while "meshcat review at" not in line and time.monotonic() < deadline:
             line = proc.stdout.readline()
         assert "127.0.0.1" in line
@@ -285,7 +285,7 @@ def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(demo):
         assert addresses and addresses <= {"127.0.0.1"}, addresses
     finally:
         proc.send_signal(signal.SIGINT)
-        proc.communicate(timeout=30)  # waits and closes the pipes
+        proc.communicate(timeout=90)  # waits and closes the pipes
     assert proc.returncode == 0
     time.sleep(0.5)
     with pytest.raises(OSError):

@@ -16,6 +16,7 @@ from navigation.formats.plan import load_plan
 from navigation.formats.points import read_points
 from navigation.formats.registration import (
     check_point_records,
+    read_fle_estimate,
     read_registration_file,
     registration_to_dict,
 )
@@ -86,6 +87,7 @@ def cmd_register(args: argparse.Namespace) -> int:
                 "--check-point", "name", "a point in both the fixed and moving files", repr(name)
             )
         checks[name] = (fixed.pop(name), moving.pop(name))
+    session = [read_fle_estimate(path, args.fle_mm) for path in args.session or []]
     reg = register_points(
         fixed,
         moving,
@@ -93,6 +95,7 @@ def cmd_register(args: argparse.Namespace) -> int:
         targets,
         or_default(args.max_tre_mm, TOL.max_tre_mm),
         (str(args.fixed), str(args.moving)),
+        session,
     )
     refinement = None
     if both_or_neither(
@@ -113,8 +116,13 @@ def cmd_register(args: argparse.Namespace) -> int:
     print(f"FRE {reg.fre_mm:.3f} mm over {len(reg.names)} fiducials (FLE {reg.fle_mm} mm)")
     fle = reg.fle_estimate
     if fle is not None:
+        over = (
+            f" (over {fle.registrations} registrations of the session)"
+            if fle.registrations > 1
+            else ""
+        )
         print(
-            f"the FLE the residuals show: {fle.fle_mm:.2f} mm (plausible {fle.low_mm:.2f}-"
+            f"the FLE the residuals show{over}: {fle.fle_mm:.2f} mm (plausible {fle.low_mm:.2f}-"
             f"{fle.high_mm:.2f} mm): the stated FLE is {fle.verdict}"
         )
     for n, r, e in zip(reg.names, reg.residuals_mm, reg.loo_errors_mm, strict=True):
@@ -293,6 +301,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--check-point",
         action="append",
         help="a bone-fixed point (in both files, not fitted) re-measured before each drilling",
+    )
+    reg.add_argument(
+        "--session",
+        nargs="+",
+        metavar="REGISTRATION",
+        help="earlier registrations of this session (same pointer and images): their residuals "
+        "pooled with these for the verdict on the stated FLE",
     )
     reg.add_argument("--surface", help="tracked surface points (ref frame), for ICP refinement")
     reg.add_argument("--mesh", help="the vertebra mesh (ct) the surface points lie on")

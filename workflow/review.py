@@ -56,8 +56,11 @@ def draw_cylinder(vis, path: str, start, end, radius: float, color: int, opacity
     vis[path].set_transform(T)
 
 
-def draw_robot(vis, path: str, robot, legs: np.ndarray, T_ct_base: np.ndarray) -> None:
-    """Base plate, six legs, platform and guide tube at commanded legs, in ct."""
+def draw_robot(
+    vis, path: str, robot, legs: np.ndarray, T_ct_base: np.ndarray, opacity: float = 1.0
+) -> None:
+    """Base plate, six legs, platform and guide tube at commanded legs, in ct (``opacity`` < 1:
+    seen through, as context that must not hide the spine)."""
     import meshcat.geometry as g
 
     from robot.fk import forward_kinematics
@@ -69,15 +72,19 @@ def draw_robot(vis, path: str, robot, legs: np.ndarray, T_ct_base: np.ndarray) -
     b = transform_points(T_ct_base, robot.params.base_joints)
     p = transform_points(T_ct_platform, robot.params.platform_joints)
     normal = T_ct_base[:3, 2]
-    draw_cylinder(vis, f"{path}/base", b.mean(0) - 4 * normal, b.mean(0), 112.0, 0x555555)
+    see = {"opacity": opacity}
+    draw_cylinder(vis, f"{path}/base", b.mean(0) - 4 * normal, b.mean(0), 112.0, 0x555555, **see)
     for i in range(6):
-        draw_cylinder(vis, f"{path}/leg{i + 1}", b[i], p[i], 4.0, 0x1F77B4)
+        draw_cylinder(vis, f"{path}/leg{i + 1}", b[i], p[i], 4.0, 0x1F77B4, **see)
         vis[f"{path}/joint_b{i + 1}"].set_object(
-            g.Sphere(6.0), g.MeshLambertMaterial(color=0x333333)
+            g.Sphere(6.0),
+            g.MeshLambertMaterial(color=0x333333, opacity=opacity, transparent=opacity < 1.0),
         )
         vis[f"{path}/joint_b{i + 1}"].set_transform(make_transform(np.eye(3), b[i]))
     pn = T_ct_platform[:3, 2]
-    draw_cylinder(vis, f"{path}/platform", p.mean(0) - 3 * pn, p.mean(0) + 3 * pn, 68.0, 0x888888)
+    draw_cylinder(
+        vis, f"{path}/platform", p.mean(0) - 3 * pn, p.mean(0) + 3 * pn, 68.0, 0x888888, **see
+    )
     T_ct_guide = T_ct_platform @ robot.guide.T_platform_guide()
     tip, axis = T_ct_guide[:3, 3], T_ct_guide[:3, 2]
     draw_cylinder(
@@ -87,10 +94,12 @@ def draw_robot(vis, path: str, robot, legs: np.ndarray, T_ct_base: np.ndarray) -
         tip,
         0.5 * robot.guide.diameter_mm + 2.0,
         0x9467BD,
+        opacity,
     )
 
 
 OVERVIEW_LOOK_CT = np.array([-0.45, -0.85, -0.3])  # from posterior, left and a little cranial
+ROBOT_OVERVIEW_OPACITY = 0.12
 
 
 def _level_axes(truth: dict, level: str) -> np.ndarray:
@@ -235,7 +244,16 @@ def build_scene(
     shown = screws[0] if screws else None
     if show_robot and shown is not None and "legs_mm" in shown:
         robot = load_robot(data["robot"])
-        draw_robot(vis, "robot", robot, np.array(shown["legs_mm"]), np.array(shown["T_ct_base"]))
+        # In the overview the robot is context seen through: wherever the holding arm put it,
+        # it stands between the posterior camera and the spine.
+        draw_robot(
+            vis,
+            "robot",
+            robot,
+            np.array(shown["legs_mm"]),
+            np.array(shown["T_ct_base"]),
+            ROBOT_OVERVIEW_OPACITY if screw is None else 1.0,
+        )
 
 
 def copy_for_review(phantom: Path, folder: Path, levels: list[str]) -> None:

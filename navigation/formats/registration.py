@@ -11,6 +11,7 @@ import numpy as np
 
 from common.errors import InputError
 from common.files import numbers, read_json, write_json
+from navigation.fle import FleEstimate, estimate_from_sums
 from navigation.formats import REGISTRATION
 from navigation.formats.fields import recorded_checks, rigid_matrix
 from navigation.interlocks import RecordedCheck
@@ -46,8 +47,16 @@ def registration_to_dict(reg: Registration) -> dict:
             "fle_mm": reg.fle_estimate.fle_mm,
             "plausible_range_mm": [reg.fle_estimate.low_mm, reg.fle_estimate.high_mm],
             "degrees_of_freedom": reg.fle_estimate.dof,
+            "registrations": reg.fle_estimate.registrations,
             "stated_mm": reg.fle_estimate.stated_mm,
             "verdict": reg.fle_estimate.verdict,
+        },
+        "fle_own": None
+        if reg.fle_own is None
+        else {
+            "ssr_mm2": reg.fle_own.ssr_mm2,
+            "degrees_of_freedom": reg.fle_own.dof,
+            "stated_mm": reg.fle_own.stated_mm,
         },
     }
 
@@ -106,3 +115,36 @@ def read_registration_file(
 def read_registration(path: str | Path) -> np.ndarray:
     """``T_ref_ct`` (the ``T_moving_fixed`` of a ``registration/1`` file with fixed = ct)."""
     return read_registration_file(path)[0]
+
+
+def read_fle_estimate(path: str | Path, stated_mm: float) -> FleEstimate:
+    """A registration's own residuals (``fle_own``) as an FLE estimate, to pool over a session.
+
+    Raises
+    ------
+    InputError
+        None recorded (a registration written before they were, or a 2D/3D one), or another
+        stated FLE (another pointer or other images: not one session).
+    """
+    data = read_json(path, (REGISTRATION,))
+    block = data.get("fle_own")
+    if not isinstance(block, dict):
+        raise InputError(
+            str(path), "fle_own", "a paired-point registration's own residuals", "none"
+        )
+    ssr = numbers(block.get("ssr_mm2"), (), str(path), "fle_own.ssr_mm2")
+    dof = block.get("degrees_of_freedom")
+    if not isinstance(dof, int) or isinstance(dof, bool) or dof < 1:
+        raise InputError(
+            str(path), "fle_own.degrees_of_freedom", "a positive integer", repr(dof)[:40]
+        )
+    stated = numbers(block.get("stated_mm"), (), str(path), "fle_own.stated_mm")
+    if not (float(ssr) >= 0 and abs(float(stated) - stated_mm) < 1e-9):
+        raise InputError(
+            str(path),
+            "fle_own.stated_mm",
+            f"the same stated FLE as this registration ({stated_mm:g} mm: one pointer, one "
+            "set of images)",
+            f"{float(stated):g} mm" if float(ssr) >= 0 else "a negative residual sum",
+        )
+    return estimate_from_sums(float(ssr), dof, stated_mm)
