@@ -254,8 +254,12 @@ def listening_addresses(port: int) -> set[str]:
     return out
 
 
-def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(demo):
+@pytest.mark.parametrize("inherited", ["default", "ignored"])
+def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(demo, inherited):
+    """Ctrl-C stops the viewer, also when the launcher left SIGINT ignored (nohup and some
+    process managers do; Python then raises no KeyboardInterrupt)."""
     first = json.loads((demo / "review_data.json").read_text())["screws"][0]["name"]
+    disposition = signal.SIG_IGN if inherited == "ignored" else signal.SIG_DFL
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -271,6 +275,7 @@ def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(demo):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, disposition),
     )
     try:
         line = ""

@@ -348,7 +348,12 @@ def serve(
     with start_server() as server, _visualizer(server) as vis:
         build_scene(vis, data, screw, view=view, show_robot=show_robot)
         stop = {"now": False}
-        previous = signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+        # Ctrl-C and SIGTERM stop it whatever this process inherited (a SIGINT ignored by the
+        # parent, as under nohup or some launchers, would otherwise never end the loop).
+        previous = {
+            s: signal.signal(s, lambda *_: stop.update(now=True))
+            for s in (signal.SIGTERM, signal.SIGINT)
+        }
         start = time.monotonic()
         try:
             # Announced inside the try: a Ctrl-C right after the line still stops cleanly.
@@ -360,4 +365,5 @@ def serve(
         except KeyboardInterrupt:
             pass
         finally:
-            signal.signal(signal.SIGTERM, previous)
+            for s, handler in previous.items():
+                signal.signal(s, handler)
