@@ -13,9 +13,10 @@ the image's right, cranial up), ``oblique:DEG`` (the AP view turned DEG about th
 
 The DRR: attenuation ``mu = mu_water (1 + HU / 1000)`` (0 below air), line integrals through
 the CT by trilinear sampling at half a voxel along each ray (scipy's ``map_coordinates``),
-vectorised in blocks of rows; each screw (a titanium cylinder) adds its exact chord, found in
-closed form per ray. Written by hand: no maintained library renders cone-beam DRRs on a CPU
-without a deep-learning stack (DiffDRR needs PyTorch); see ``benchmarks/``.
+vectorised in blocks of rows; each screw (a titanium cylinder, in place of the bone it was
+driven into) adds its exact chord, found in closed form per ray, times titanium's attenuation
+less the bone's along its axis. Written by hand: no maintained library renders cone-beam DRRs
+on a CPU without a deep-learning stack (DiffDRR needs PyTorch); see ``benchmarks/``.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from scipy import ndimage
 
 from common.errors import InputError
 from navigation.tolerances import TOL
-from robot.transforms import make_transform
+from robot.transforms import invert_transform, make_transform
 
 MU_WATER_PER_MM = 0.02  # ~70 keV effective energy
 MU_TITANIUM_PER_MM = 0.13
@@ -107,6 +108,16 @@ def projection(carm: CArm, T_ct_carm: np.ndarray) -> np.ndarray:
     return carm.intrinsics() @ np.hstack([R.T, (-R.T @ s)[:, None]])
 
 
+def pose_of_projection(carm: CArm, P: np.ndarray) -> np.ndarray:
+    """``T_frame_carm`` (4, 4) of the C-arm whose ``P = K [R | t]`` (3, 4) maps a frame to its
+    pixels (``P`` in any scale; R made the nearest rotation)."""
+    M = np.linalg.inv(carm.intrinsics()) @ np.asarray(P, float)
+    scale = np.cbrt(np.linalg.det(M[:, :3]))
+    R, t = M[:, :3] / scale, M[:, 3] / scale
+    U, _, Vt = np.linalg.svd(R)
+    return invert_transform(make_transform(U @ Vt, t))
+
+
 def project(P: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Pixels (N, 2) of points (N, 3) through ``P``."""
     h = np.asarray(points, float) @ P[:, :3].T + P[:, 3]
@@ -123,6 +134,44 @@ def check_ct_hu(hu: np.ndarray, source: str) -> None:
             "values",
             f"a CT in HU (air below {TOL.ct_air_hu:g}, bone above {TOL.ct_bone_hu:g})",
             f"values {lo:g}..{hi:g} (a label map?)",
+        )
+
+
+def check_views(beams: list[np.ndarray], source: str) -> None:
+    """Refuse shots that cannot locate anything in 3D: fewer than two, or no two beams (each
+    shot's central ray, (3,) unit) at least ``TOL.min_fluoro_view_deg`` apart."""
+    if len(beams) < 2:
+        raise InputError(source, "shots", "two or more shots of different views", "one")
+    widest = max(
+        float(np.degrees(np.arccos(np.clip(abs(a @ b), 0.0, 1.0))))
+        for i, a in enumerate(beams)
+        for b in beams[i + 1 :]
+    )
+    if widest < TOL.min_fluoro_view_deg:
+        raise InputError(
+            source,
+            "views",
+            f"shots at least {TOL.min_fluoro_view_deg:g} deg apart (AP and lateral)",
+            f"{widest:.0f} deg",
+        )
+
+
+def check_exposure(line_integrals: np.ndarray, saturated: np.ndarray, source: str) -> None:
+    """Refuse a shot that shows nothing: over-exposed or empty (no pixel reaches
+    ``TOL.min_shot_attenuation`` of line integral: the beam met no patient) or burnt out (more
+    than ``TOL.max_shot_saturated`` of its pixels at the top of its window)."""
+    seen = float(np.mean(line_integrals > TOL.min_shot_attenuation))
+    if seen < 0.01:
+        raise InputError(
+            source, "image", "a shot through the patient", "empty or over-exposed (no attenuation)"
+        )
+    burnt = float(np.mean(saturated))
+    if burnt > TOL.max_shot_saturated:
+        raise InputError(
+            source,
+            "image",
+            f"at most {100 * TOL.max_shot_saturated:g} % of pixels saturated",
+            f"{100 * burnt:.0f} % (under-exposed, or windowed to nothing)",
         )
 
 
@@ -246,6 +295,13 @@ def render_drr(
     lo, hi = ct_corners.min(axis=0) - voxel / 2, ct_corners.max(axis=0) + voxel / 2
     step = step_vox * voxel
     R, s = shot.T_ct_carm[:3, :3], shot.T_ct_carm[:3, 3]
+    # Each screw takes the place of the bone it was driven into: its titanium less the CT's
+    # attenuation along its axis (the mean of 16 samples).
+    contrast = []
+    for entry, tip, _ in screws:
+        axis_ijk = np.linspace(entry, tip, 16) @ M.T + m0
+        bone = ndimage.map_coordinates(mu, axis_ijk.T, order=1, mode="constant", cval=0.0)
+        contrast.append(MU_TITANIUM_PER_MM - float(bone.mean()))
     centre = (n - 1) / 2.0
     out = np.zeros((n, n), np.float64)
     u = (np.arange(n) - centre) * pix
@@ -268,8 +324,8 @@ def render_drr(
                 mu, ijk.reshape(-1, 3).T, order=1, mode="constant", cval=0.0
             )
             total[live] = (vals.reshape(ts.shape) * valid).sum(axis=1) * step
-        for entry, tip, diameter in screws:
-            total += MU_TITANIUM_PER_MM * cylinder_chords(s, dirs, entry, tip, diameter / 2.0)
+        for (entry, tip, diameter), c in zip(screws, contrast, strict=True):
+            total += c * cylinder_chords(s, dirs, entry, tip, diameter / 2.0)
         out[r0 : r0 + len(v)] = total.reshape(len(v), n)
 
     # scipy's interpolation releases the GIL: two threads render two blocks at once.

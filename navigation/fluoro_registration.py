@@ -22,7 +22,14 @@ from scipy import ndimage
 from scipy.optimize import minimize
 
 from common.errors import SpineNavError
-from navigation.carm import CArm, Shot, attenuation, projection, render_drr
+from navigation.carm import (
+    CArm,
+    Shot,
+    attenuation,
+    pose_of_projection,
+    projection,
+    render_drr,
+)
 from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform, pose_to_matrix, transform_points
 
@@ -48,11 +55,7 @@ class FluoroShot:
 
     def T_ref_carm(self) -> np.ndarray:
         """The C-arm's pose in ref from ``P = K [R | t]``."""
-        M = np.linalg.inv(self.carm.intrinsics()) @ self.P_ref
-        scale = np.cbrt(np.linalg.det(M[:, :3]))
-        R, t = M[:, :3] / scale, M[:, 3] / scale
-        U, _, Vt = np.linalg.svd(R)
-        return invert_transform(make_transform(U @ Vt, t))
+        return pose_of_projection(self.carm, self.P_ref)
 
 
 @dataclass(frozen=True)
@@ -64,29 +67,7 @@ class FluoroResult:
     evaluations: int
 
 
-def check_views(shots: list[FluoroShot], source: str = "--fluoro") -> None:
-    """Refuse shots that cannot register: fewer than two, or no two beams at least
-    ``TOL.min_fluoro_view_deg`` apart."""
-    from common.errors import InputError
-
-    if len(shots) < 2:
-        raise InputError(source, "shots", "two or more shots of different views", "one")
-    beams = [s.T_ref_carm()[:3, 2] for s in shots]
-    widest = max(
-        float(np.degrees(np.arccos(np.clip(abs(a @ b), 0.0, 1.0))))
-        for i, a in enumerate(beams)
-        for b in beams[i + 1 :]
-    )
-    if widest < TOL.min_fluoro_view_deg:
-        raise InputError(
-            source,
-            "views",
-            f"shots at least {TOL.min_fluoro_view_deg:g} deg apart (AP and lateral)",
-            f"{widest:.0f} deg",
-        )
-
-
-def _gradient_correlation(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+def gradient_correlation(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
     """Gradient correlation of two images within ``mask`` (Penney 1998)."""
     out = 0.0
     for axis in (0, 1):
@@ -172,7 +153,7 @@ def register_fluoro(
             T = pose(x)
             total = 0.0
             for s, T_rc, obs, m in zip(shots, T_ref_carm, observed, masks, strict=True):
-                total += _gradient_correlation(_render(mu, A, s.carm, T, T_rc, n), obs, m)
+                total += gradient_correlation(_render(mu, A, s.carm, T, T_rc, n), obs, m)
             return -total / len(shots)
 
         return cost

@@ -74,11 +74,30 @@ class NavigationTolerances:
         correlation with the shots at the optimum reaches this (1: identical gradients).
     min_fluoro_view_deg : 2D/3D registration needs shots whose beams lie at least this far
         apart (two shots along one beam constrain nothing along it).
+    min_shot_attenuation, max_shot_saturated : a C-arm shot shows the patient only when some
+        of its pixels see a line integral beyond this (fat and skin alone give ~0.1), and no
+        more than this fraction of them sit at the top of its window.
     ct_bone_hu, ct_air_hu : a volume is a CT in HU only when it holds bone above
         ``ct_bone_hu`` and air below ``ct_air_hu`` (a label map or a CT stored without its
         rescale slope does not).
     max_fluoro_change_mm : and only when it moves the targets less than this from its start
         (a start is within ~10 mm; the next vertebra, which looks alike, 25-35 mm away).
+    postop_search_mm : the post-operative check looks for a screw's metal within this of where
+        its plan projects (at the patient); further is another screw's.
+    postop_metal_fraction : a pixel is metal when its top-hat exceeds this fraction of the
+        titanium a ray across the screw's axis meets (``mu d``).
+    postop_max_misfit : the fitted screws must explain their shots' metal to this RMS fraction
+        (residual over metal, in the screws' region); beyond, the shots are of other C-arm poses
+        or other times, or the CT is not the plan's.
+    postop_min_similarity : a post-operative shot, once aligned to its CT, must match the CT's
+        DRR to this gradient correlation (metal replaced by anatomy, a quarter resolution; 0.998
+        in the benchmark's shots, 0.82-0.89 for its CT upside down or front to back).
+    postop_max_shift_mm : a shot's anatomy may lie this far (at the screws) from where its
+        pose and the registration put it, and is aligned; beyond, another pose or another
+        patient's registration (a registration is refused beyond a 2 mm predicted TRE).
+    postop_length_mm : a measured screw's length must be its catalogue length within this.
+    postop_entry_mm, postop_angle_deg : a measured screw is on plan when its head lies within
+        this of the planned entry and its axis within this of the planned one.
     max_posterior_offset_deg : the anatomy's posterior axis may lie this far from the mesh
         file's +y (LPS); beyond, the file is in another frame and planning refuses it.
     tracker_range_mm : a tracked marker's possible distance from the optical tracker's origin
@@ -133,8 +152,18 @@ class NavigationTolerances:
     min_fluoro_similarity: float = 0.8
     max_fluoro_change_mm: float = 18.0
     min_fluoro_view_deg: float = 30.0
+    min_shot_attenuation: float = 0.2
+    max_shot_saturated: float = 0.2
     ct_bone_hu: float = 200.0
     ct_air_hu: float = -500.0
+    postop_search_mm: float = 6.0
+    postop_metal_fraction: float = 0.5
+    postop_max_misfit: float = 0.3
+    postop_min_similarity: float = 0.95
+    postop_max_shift_mm: float = 5.0
+    postop_length_mm: float = 3.0
+    postop_entry_mm: float = 2.0
+    postop_angle_deg: float = 5.0
     icp_rmse_fle_factor: float = 3.0
     icp_rmse_floor_mm: float = 0.5
 

@@ -32,6 +32,8 @@ class ErrorStreams:
     tracking : each frame the optical tracker reports.
     drilling : the robot's joint play at the final pose (the tube the drill follows).
     camera_rig : the demo's stereo camera rig's calibration error.
+    imaging : the phantom's CT (scanner noise) and the C-arm shots (their isocentres, quantum
+        noise).
     """
 
     robot: np.random.Generator
@@ -44,6 +46,7 @@ class ErrorStreams:
     tracking: np.random.Generator
     drilling: np.random.Generator
     camera_rig: np.random.Generator
+    imaging: np.random.Generator
 
     @classmethod
     def names(cls) -> tuple[str, ...]:

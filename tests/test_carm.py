@@ -91,12 +91,14 @@ def test_the_drr_integrates_attenuation_and_shows_a_bead_where_it_projects():
     uv = project(shot.P, bead[None])[0]
     i, j = np.unravel_index(np.argmax(L), L.shape)
     assert abs(j - uv[0]) <= 1.5 and abs(i - uv[1]) <= 1.5
-    # A screw adds its chord of titanium, nothing elsewhere.
+    # A screw adds its chord of titanium in place of the bone it displaced (40 mm of its 60 in
+    # the cube's 1000 HU), nothing elsewhere.
     entry, tip = np.array([-10.0, -30.0, 10.0]), np.array([-10.0, 30.0, 10.0])
     with_screw = render_drr(attenuation(hu), affine, shot, [(entry, tip, 6.0)])
     u, v = project(shot.P, ((entry + tip) / 2)[None])[0]
     added = with_screw - L
-    assert added[round(v), round(u)] == pytest.approx(60.0 * MU_TITANIUM_PER_MM, rel=0.05)
+    expected = 60.0 * MU_TITANIUM_PER_MM - 40.0 * 0.04
+    assert added[round(v), round(u)] == pytest.approx(expected, rel=0.05)
     assert added[int(c), int(c)] == 0.0
 
 

@@ -310,7 +310,25 @@ def _json_samples(folder: Path, phantom: Path) -> dict[str, Path]:
         "unplannable/1": write_unplannable(folder / "unplannable.json", {"L1 left": "narrow"}),
         "spine-nav-output/1": write_output_marker(folder / "marker.json", "demo", ["a"], True),
         "carm-shot/1": _shot(folder),
+        "postop-check/1": _postop(folder),
     }
+
+
+def _postop(folder: Path) -> Path:
+    import numpy as np
+
+    from navigation.formats.postop import postop_to_dict, save_postop
+    from navigation.postop import MeasuredScrew, Shadow
+
+    head, tip = np.array([20.0, 39.0, 10.0]), np.array([11.0, -5.0, 7.0])
+    shadow = Shadow(np.zeros(2), np.array([1.0, 0.0]), (-5.0, 5.0), 3.0, 200, ("L3 right",))
+    measured = [
+        MeasuredScrew("L3 left", "measured", head, tip, 0.2, 0.3, 0.01, 45.0, 0.1, {"lat": shadow}),
+        MeasuredScrew("L3 right", "absent"),
+    ]
+    planned = [("L3 left", head, tip, 6.5, 45.0), ("L3 right", head, tip, 6.5, 45.0)]
+    sources = {"shots": ["ap.png", "lat.png"], "ct": "ct.nii.gz", "plan": "plan.json"}
+    return save_postop(folder / "postop.json", postop_to_dict(measured, planned, sources))
 
 
 def _shot(folder: Path) -> Path:

@@ -115,6 +115,39 @@ def test_demo_writes_the_whole_workflow(demo):
     assert html.startswith("<!DOCTYPE html>") or "<html" in html[:200]
 
 
+def test_demo_ends_with_the_post_operative_c_arm_check(demo, tmp_path, capsys):
+    # As the seed's experiment did: AP and lateral shots of the placed screws, each screw
+    # measured on them; every placed screw measured within 0.5 mm of where it truly went, every
+    # screw not placed absent.
+    report = (demo / "report.md").read_text()
+    assert "## Post-operative check (C-arm)" in report and "postop/ap_check.png" in report
+    lines = (demo / "screws.csv").read_text().splitlines()
+    rows = {r["level"] + " " + r["side"]: r for r in csv.DictReader(lines)}
+    check = json.loads((demo / "postop" / "postop.json").read_text())
+    review = {r["name"]: r for r in json.loads((demo / "review_data.json").read_text())["screws"]}
+    for screw in check["screws"]:
+        if rows[screw["name"]]["status"] != "placed":
+            assert screw["status"] == "absent", screw["name"]
+            continue
+        truth = review[screw["name"]]
+        head = np.array(truth["entry_mm"])
+        tip = head + truth["length_mm"] * np.array(truth["axis"])
+        assert np.linalg.norm(np.array(screw["head_mm"]) - head) < 0.5, screw["name"]
+        assert np.linalg.norm(np.array(screw["tip_mm"]) - tip) < 0.5, screw["name"]
+        assert screw["on_plan"]
+    assert main(["check", *(str(demo / "postop" / n) for n in ("postop.json", "ap.json"))]) == 0
+    # The user's own run of the check on the demo's files gives the same measurement.
+    out = tmp_path / "check.json"
+    args = ["postop", "--ct", str(demo / "postop" / "ct.nii.gz"), "--plan", str(demo / "plan.json")]
+    args += ["--shots", str(demo / "postop" / "ap.png"), str(demo / "postop" / "lateral.png")]
+    args += ["--registration", str(demo / "registration.json"), "--out", str(out)]
+    assert main(args) == 0
+    again = json.loads(out.read_text())["screws"]
+    for a, b in zip(check["screws"], again, strict=True):
+        assert a["status"] == b["status"] and a.get("head_mm") == b.get("head_mm")
+    capsys.readouterr()
+
+
 def test_evaluate_three_arms(tmp_path, capsys):
     out = tmp_path / "ev"
     assert main(["evaluate", "--trials", "2", "--phantoms", "1", "--out", str(out)]) == 0

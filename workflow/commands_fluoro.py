@@ -17,8 +17,8 @@ FLUORO_ONLY = ("--fixed", "--moving", "--surface", "--mesh", "--check-point", "-
 
 
 def cmd_register_fluoro(args: argparse.Namespace) -> int:
-    from navigation.carm import CArm, check_ct_hu
-    from navigation.fluoro_registration import FluoroShot, check_views, register_fluoro
+    from navigation.carm import CArm, check_ct_hu, check_exposure, check_views
+    from navigation.fluoro_registration import FluoroShot, register_fluoro
     from navigation.formats.carm import read_shot
     from navigation.formats.nifti import read_nifti
     from navigation.formats.plan import load_plan
@@ -59,13 +59,14 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
             raise InputError(
                 str(path), "frame", "ref (a tracked C-arm's shot, P from ref)", g["frame"]
             )
+        check_exposure(L, g["saturated"], str(path))
         w, h = g["size_px"]
         if w != h:
             raise InputError(str(path), "size_px", "a square detector", f"{w} x {h}")
         carm = CArm(sid_mm=g["sid_mm"], detector_mm=g["pixel_mm"] * w, pixels=int(w))
         shot = FluoroShot(L, g["P"], carm)
         shots.append(shot)
-    check_views(shots)
+    check_views([s.T_ref_carm()[:3, 2] for s in shots], "--fluoro")
     result = register_fluoro(hu, affine, shots, T_start, targets)
     write_json(
         args.out,

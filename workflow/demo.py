@@ -4,8 +4,9 @@ Calibrate (simulated laser-tracker session of an as-built robot, the full pipeli
 pedicles of every lumbar level, track (rendered stereo images through the real tracking
 pipeline) and register, guide the calibrated robot to each trajectory within its limits,
 measure the tube before drilling, correct once, "drill" along the tube the as-built robot
-really holds, grade every screw on the phantom's true cortex, and write the report, plan
-files, ``screws.csv`` and the 3D review.
+really holds, grade every screw on the phantom's true cortex, check every screw on AP and
+lateral C-arm shots as the seed's experiment did, and write the report, plan files,
+``screws.csv`` and the 3D review.
 """
 
 from __future__ import annotations
@@ -233,99 +234,112 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
     # The review's display meshes and the section pictures are made in a second process
     # while the guidance runs.
     drawing = cf.ProcessPoolExecutor(1, initializer=die_with_parent, initargs=(os.getpid(),))
-    levels = sorted({t.name.split()[0] for t in case.plans})
-    display = drawing.submit(copy_for_review, case.folder, out / "phantom", levels)
-    alignments: dict[str, dict] = {}
+    try:
+        levels = sorted({t.name.split()[0] for t in case.plans})
+        display = drawing.submit(copy_for_review, case.folder, out / "phantom", levels)
+        alignments: dict[str, dict] = {}
 
-    def tools(T_rmg: np.ndarray, tip: np.ndarray) -> None:
-        """The tools as calibrated through the tracker (pointer pivot, then the tube)."""
-        write_tool(out / "tool.json", T_rmg, {"source": "simulated tube calibration"})
-        write_pointer(
-            out / "pointer.json", {"tip_mm": tip.tolist(), "source": "simulated pivot calibration"}
-        )
+        def tools(T_rmg: np.ndarray, tip: np.ndarray) -> None:
+            """The tools as calibrated through the tracker (pointer pivot, then the tube)."""
+            write_tool(out / "tool.json", T_rmg, {"source": "simulated tube calibration"})
+            write_pointer(
+                out / "pointer.json",
+                {"tip_mm": tip.tolist(), "source": "simulated pivot calibration"},
+            )
 
-    def measure(scene, traj, T_rmg, q, seen) -> None:
-        """The tracked alignment after the move and after the correction."""
-        alignments[traj.name] = {
-            "first": measure_alignment(seen, reg.T_moving_fixed, T_rmg, traj, DEFAULT_STANDOFF_MM),
-            "final": measure_alignment(
-                track(rig, scene, q, streams.tracking, tracker, real_rig),
-                reg.T_moving_fixed,
-                T_rmg,
-                traj,
-                DEFAULT_STANDOFF_MM,
-            ),
-        }
-
-    def placed(result: ScrewPlacement) -> None:
-        """A screw's row, and (placed) its extras, its section pictures and its review entry."""
-        results.append(result.row)
-        if result.placement is None:
-            extras.append({})
-            return
-        traj, placement, scene = result.traj, result.placement, result.scene
-        first, final = alignments[traj.name]["first"], alignments[traj.name]["final"]
-        m = placement.margins
-        extras.append(
-            {
-                "tracked_entry_error_before_mm": first.entry_error_mm,
-                "tracked_angle_error_before_deg": first.angle_error_deg,
-                "tracked_entry_error_after_mm": final.entry_error_mm,
-                "screw": traj.screw.name,
-                # Planned beside achieved: the plan's margin and the one it was required to keep.
-                "planned_margin_mm": float(traj.info["margins"]["margin_mm"]),
-                "required_margin_mm": float(traj.info["margin_required_mm"]),
+        def measure(scene, traj, T_rmg, q, seen) -> None:
+            """The tracked alignment after the move and after the correction."""
+            alignments[traj.name] = {
+                "first": measure_alignment(
+                    seen, reg.T_moving_fixed, T_rmg, traj, DEFAULT_STANDOFF_MM
+                ),
+                "final": measure_alignment(
+                    track(rig, scene, q, streams.tracking, tracker, real_rig),
+                    reg.T_moving_fixed,
+                    T_rmg,
+                    traj,
+                    DEFAULT_STANDOFF_MM,
+                ),
             }
-        )
-        entry, axis, tip_error = placement.entry_ct, placement.axis_ct, placement.tip_error_mm
-        text = f"placed: grade {m.grade}, margin {m.margin_mm:.2f} mm, tip {tip_error:.2f} mm off"
-        surface = case.folder / f"{traj.name.split()[0]}_outer.stl"
-        sections.append(drawing.submit(_sections, surface, traj, entry, axis, text, out))
-        review.append(
-            {
-                "name": traj.name,
-                "planned_entry_mm": traj.entry_ct.tolist(),
-                "planned_tip_mm": traj.tip_ct.tolist(),
-                "entry_mm": entry.tolist(),
-                "axis": axis.tolist(),
-                "length_mm": traj.screw.length_mm,
-                "diameter_mm": traj.screw.diameter_mm,
-                "grade": m.grade,
-                "margin_mm": m.margin_mm,
-                "breach_mm": m.breach_mm,
-                "tip_error_mm": tip_error,
-                "legs_mm": placement.q_mm.tolist(),
-                "T_ct_base": (
-                    invert_transform(T_tracker_ref @ T_ref_ct) @ scene.T_tracker_base
-                ).tolist(),
-            }
-        )
 
-    place_screws(
-        case,
-        nominal,
-        as_built,
-        {"corrected": calibrated},
-        (T_tracker_ref, T_ref_ct),
-        reg,
-        lambda scene, q: track(rig, scene, q, streams.tracking, tracker, real_rig),
-        tracker,
-        streams,
-        sources,
-        arm=HoldingArm(8.0, 6.0, 30.0),
-        on_tools=tools,
-        before_drill=measure,
-        on_placed=placed,
-    )
-    write_screws_csv(out / "screws.csv", results, extras, TRACKED_COLUMNS)
-    # The report's and the summary's rows: the screws.csv rows as dicts.
-    rows = [
-        {"trajectory": f"{r.level} {r.side}", **asdict(r), **x}
-        for r, x in zip(results, extras, strict=True)
-    ]
-    sections = [path for job in sections for path in job.result()]
-    display.result()
-    drawing.shutdown()
+        def placed(result: ScrewPlacement) -> None:
+            """A screw's row, and (placed) its extras, its section pictures and its review entry."""
+            results.append(result.row)
+            if result.placement is None:
+                extras.append({})
+                return
+            traj, placement, scene = result.traj, result.placement, result.scene
+            first, final = alignments[traj.name]["first"], alignments[traj.name]["final"]
+            m = placement.margins
+            extras.append(
+                {
+                    "tracked_entry_error_before_mm": first.entry_error_mm,
+                    "tracked_angle_error_before_deg": first.angle_error_deg,
+                    "tracked_entry_error_after_mm": final.entry_error_mm,
+                    "screw": traj.screw.name,
+                    # Planned beside achieved: the plan's margin and the one it had to keep.
+                    "planned_margin_mm": float(traj.info["margins"]["margin_mm"]),
+                    "required_margin_mm": float(traj.info["margin_required_mm"]),
+                }
+            )
+            entry, axis, tip_error = placement.entry_ct, placement.axis_ct, placement.tip_error_mm
+            text = (
+                f"placed: grade {m.grade}, margin {m.margin_mm:.2f} mm, tip {tip_error:.2f} mm off"
+            )
+            surface = case.folder / f"{traj.name.split()[0]}_outer.stl"
+            sections.append(drawing.submit(_sections, surface, traj, entry, axis, text, out))
+            review.append(
+                {
+                    "name": traj.name,
+                    "planned_entry_mm": traj.entry_ct.tolist(),
+                    "planned_tip_mm": traj.tip_ct.tolist(),
+                    "entry_mm": entry.tolist(),
+                    "axis": axis.tolist(),
+                    "length_mm": traj.screw.length_mm,
+                    "diameter_mm": traj.screw.diameter_mm,
+                    "grade": m.grade,
+                    "margin_mm": m.margin_mm,
+                    "breach_mm": m.breach_mm,
+                    "tip_error_mm": tip_error,
+                    "legs_mm": placement.q_mm.tolist(),
+                    "T_ct_base": (
+                        invert_transform(T_tracker_ref @ T_ref_ct) @ scene.T_tracker_base
+                    ).tolist(),
+                }
+            )
+
+        place_screws(
+            case,
+            nominal,
+            as_built,
+            {"corrected": calibrated},
+            (T_tracker_ref, T_ref_ct),
+            reg,
+            lambda scene, q: track(rig, scene, q, streams.tracking, tracker, real_rig),
+            tracker,
+            streams,
+            sources,
+            arm=HoldingArm(8.0, 6.0, 30.0),
+            on_tools=tools,
+            before_drill=measure,
+            on_placed=placed,
+        )
+        write_screws_csv(out / "screws.csv", results, extras, TRACKED_COLUMNS)
+        progress(
+            "post-operative C-arm: the phantom's CT, AP and lateral shots, each screw measured"
+        )
+        from workflow.demo_postop import postop_section
+
+        postop = postop_section(out, case, review, T_ref_ct, reg, streams.imaging) if review else {}
+        # The report's and the summary's rows: the screws.csv rows as dicts.
+        rows = [
+            {"trajectory": f"{r.level} {r.side}", **asdict(r), **x}
+            for r, x in zip(results, extras, strict=True)
+        ]
+        sections = [path for job in sections for path in job.result()]
+        display.result()
+    finally:  # a failed step stops the drawing process too (no stray pool at exit)
+        drawing.shutdown(cancel_futures=True)
     save_robot(_display_robot(nominal, as_built), out / "as_built_display.json")
     # Paths relative to the review file itself: the output folder can be moved or shared.
     levels = sorted({t.name.split()[0] for t in case.plans})
@@ -361,8 +375,8 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
         if "error" in live:
             raise live["error"]
     seconds = time.perf_counter() - t_start
-    write_report(out, robot_info, cal_info, reg, rows, seconds, sections, live)
-    return summary_text(robot_info, cal_info, reg, rows, destination, seconds)
+    write_report(out, robot_info, cal_info, reg, rows, seconds, sections, live, postop)
+    return summary_text(robot_info, cal_info, reg, rows, destination, seconds, postop)
 
 
 def _display_robot(nominal, as_built):

@@ -45,7 +45,9 @@ def _grade(row: dict) -> str:
     return row["grade"]
 
 
-def write_report(out: Path, robot_info, cal, reg, rows, seconds, sections=(), live=None) -> None:
+def write_report(
+    out: Path, robot_info, cal, reg, rows, seconds, sections=(), live=None, postop=None
+) -> None:
     placed = [r for r in rows if r["status"] == "placed"]
     lines = [
         "# spine-nav demo",
@@ -104,6 +106,8 @@ def write_report(out: Path, robot_info, cal, reg, rows, seconds, sections=(), li
             "",
         ]
     lines += ["3D review: [review.html](review.html) (open offline in a browser).", ""]
+    if postop:
+        lines += _postop_lines(postop)
     if live:
         lines += _live_lines(live)
     if sections:
@@ -118,6 +122,50 @@ def write_report(out: Path, robot_info, cal, reg, rows, seconds, sections=(), li
             lines.append(f"![{a.stem}](sections/{a.name}) ![{b.stem}](sections/{b.name})")
         lines.append("")
     write_text(out / "report.md", "\n".join(lines) + "\n")
+
+
+def _postop_lines(postop: dict) -> list[str]:
+    """The report's post-operative section (``postop/``: the CT, the shots, the check)."""
+    from navigation.tolerances import TOL
+
+    measured = [r for r in postop["rows"] if r["status"] == "measured"]
+    lines = [
+        "## Post-operative check (C-arm)",
+        "",
+        "As the seed's pig experiment ended: AP and lateral shots of the placed screws from a "
+        "tracked C-arm (`postop/ap.png`, `postop/lateral.png`, carm-shot/1 in ref) of the "
+        "phantom's CT (`postop/ct.nii.gz`), each screw measured on them by `spine-nav postop` "
+        "(the shots less the CT's DRR, each screw's shadows fitted; brought into the CT by this "
+        "registration) and compared with its plan: `postop/postop.json`. On plan: entry within "
+        f"{TOL.postop_entry_mm:g} mm and axis within {TOL.postop_angle_deg:g} deg. The "
+        "measurement's own error is against where the demo knows each screw went.",
+        "",
+        "| screw | measured: entry / tip from plan (mm), axis (deg) | on plan | measurement error: "
+        "head / tip (mm), axis (deg) |",
+        "|---|---|---|---|",
+    ]
+    for r in postop["rows"]:
+        if r["status"] != "measured":
+            lines.append(f"| {r['name']} | {r['status']} | | |")
+            continue
+        lines.append(
+            f"| {r['name']} | {r['entry_deviation_mm']:.2f} / {r['tip_deviation_mm']:.2f}, "
+            f"{r['angle_deg']:.2f} | {'yes' if r['on_plan'] else '**no**'} | "
+            f"{r['head_error_mm']:.2f} / {r['tip_error_mm']:.2f}, {r['axis_error_deg']:.2f} |"
+        )
+    if measured:
+        worst = max(max(r["head_error_mm"], r["tip_error_mm"]) for r in measured)
+        lines += [
+            "",
+            f"{sum(r['on_plan'] for r in measured)}/{len(measured)} measured screws on plan; "
+            f"the measurement within {worst:.2f} mm of the truth at every end.",
+        ]
+    lines += [
+        "",
+        *(f"![{p.stem}](postop/{p.name})" for p in postop["previews"]),
+        "",
+    ]
+    return lines
 
 
 def _live_lines(live: dict) -> list[str]:
@@ -138,7 +186,7 @@ def _live_lines(live: dict) -> list[str]:
     ]
 
 
-def summary_text(robot_info, cal, reg, rows, out: Path, seconds: float) -> str:
+def summary_text(robot_info, cal, reg, rows, out: Path, seconds: float, postop=None) -> str:
     placed = [r for r in rows if r["status"] == "placed"]
     lines = [
         f"robot: FK(IK) round trip max {robot_info['round_trip_max_mm']:.1e} mm over "
@@ -160,6 +208,14 @@ def summary_text(robot_info, cal, reg, rows, out: Path, seconds: float) -> str:
             f"{r['trajectory']:<10} {r['screw']:<14} {r['entry_error_mm']:>8.3f} "
             f"{r['tip_error_mm']:>7.3f} {r['angle_error_deg']:>6.2f} {r['margin_mm']:>7.2f} "
             f"{r['grade']}"
+        )
+    if postop:
+        measured = [r for r in postop["rows"] if r["status"] == "measured"]
+        worst = max((max(r["head_error_mm"], r["tip_error_mm"]) for r in measured), default=0.0)
+        lines.append(
+            f"post-operative C-arm check: {len(measured)} screws measured on AP + lateral, "
+            f"{sum(r['on_plan'] for r in measured)} on plan; measured within {worst:.2f} mm of "
+            "the truth"
         )
     lines.append(
         f"{len(placed)}/{len(rows)} screws placed, grade A "

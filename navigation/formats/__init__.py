@@ -6,7 +6,8 @@ model): :mod:`.points` (named points CSV), :mod:`.ndi` (NDI tracked-pose CSV), :
 (``registration/1``), :mod:`.plan` (``screw-plan/1``), :mod:`.catalogue`
 (``screw-catalogue/1``), :mod:`.stereo` (``stereo-camera/1``), :mod:`.slicer` (3D Slicer
 markups), :mod:`.mesh` (vertebra meshes), :mod:`.nifti` (CT volumes, label maps),
-:mod:`.plus` (PLUS tracked sequences), :mod:`.status` (a live session's status log), and the
+:mod:`.plus` (PLUS tracked sequences), :mod:`.status` (a live session's status log),
+:mod:`.carm` (C-arm shots), :mod:`.postop` (the post-operative check), and the
 OpenIGTLink wire format (:mod:`.igtl`, not a file);
 :mod:`.fields` holds what their JSON files share (rigid transforms, recorded checks).
 This module is the table; importing it imports none of them.
@@ -24,6 +25,7 @@ TOOL_CALIBRATION = "tool-calibration/1"
 STEREO_CAMERA = "stereo-camera/1"
 NAVIGATION_STATUS = "navigation-status/1"
 CARM_SHOT = "carm-shot/1"
+POSTOP_CHECK = "postop-check/1"
 POINT_COLUMNS = ("name", "x_mm", "y_mm", "z_mm")
 NDI_COLUMNS = ("frame", "q0", "qx", "qy", "qz", "tx_mm", "ty_mm", "tz_mm")
 
@@ -132,6 +134,14 @@ FORMATS = [
         "navigation.formats.carm:read_shot_file",
         "navigation.formats.carm:write_shot",
         "a C-arm shot's geometry (P from ct or ref to pixels, the source) beside its PNG",
+    ),
+    Format(
+        POSTOP_CHECK,
+        "json",
+        "navigation.formats.postop:read_postop_file",
+        "navigation.formats.postop:save_postop",
+        "placed screws measured on post-operative C-arm shots, against their plan",
+        names=("postop*.json",),
     ),
     Format(
         "PLUS tracked sequence (.igs.mha)",

@@ -73,7 +73,8 @@ def write_shot(
 
 def read_shot(path: str | Path) -> tuple[np.ndarray, dict]:
     """A shot's line integrals (h, w) and its geometry (``P`` (3, 4), ``source_mm``, ``frame``,
-    ``view``, ``size_px``, ``window``, ``sid_mm``, ``pixel_mm``), from its PNG or its JSON.
+    ``view``, ``size_px``, ``window``, ``sid_mm``, ``pixel_mm``, and ``saturated``: the pixels
+    at the top of the window, (h, w) bool), from its PNG or its JSON.
 
     Raises
     ------
@@ -135,6 +136,7 @@ def read_shot(path: str | Path) -> tuple[np.ndarray, dict]:
         "view": str(data.get("view", "")),
         "size_px": size.astype(int),
         "window": window,
+        "saturated": image >= top,
         **lengths,
     }
     return L, geometry

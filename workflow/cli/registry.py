@@ -37,6 +37,9 @@ _BY_MODULE: dict[str, dict[str, str]] = {
     "workflow.commands_carm": {
         "carm": "a C-arm shot (DRR) of a CT, the plan's screws as metal",
     },
+    "workflow.commands_postop": {
+        "postop": "placed screws measured on post-operative C-arm shots, against the plan",
+    },
     "workflow.commands_review": {
         "review": "meshcat 3D review (static HTML or live viewer)",
     },

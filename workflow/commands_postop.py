@@ -1,0 +1,128 @@
+"""``spine-nav postop --ct CT --plan plan.json --shots AP.png LAT.png --out postop.json``: the
+placed screws measured on post-operative C-arm shots and compared with their plan
+(:mod:`navigation.postop`), written as ``postop-check/1``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import InputError
+from navigation.formats import POSTOP_CHECK
+from workflow.cli.registry import add_command
+from workflow.outputs import check_file_output
+
+
+def postop_check(
+    hu: np.ndarray,
+    affine: np.ndarray,
+    ct_source: str,
+    plan: list,
+    shot_paths: list[Path],
+    T_ref_ct: np.ndarray | None,
+) -> tuple[list, list[tuple], list]:
+    """Read and check the shots (exposure, views), align each to its CT (a registration's error
+    taken out; refused beyond it), then measure the plan's screws on them; returns the measured
+    screws, the plan's rows they answer and the aligned shots.
+    ``T_ref_ct`` brings shots of a tracked C-arm (frame ``ref``) into the CT."""
+    from navigation.carm import CArm, attenuation, check_ct_hu, check_exposure, check_views
+    from navigation.formats.carm import read_shot
+    from navigation.postop import check_screws, element_px
+    from navigation.postop_shots import aligned, postop_shot
+
+    read = [(Path(path), *read_shot(path)) for path in shot_paths]
+    if T_ref_ct is None and any(g["frame"] == "ref" for _, _, g in read):
+        raise InputError(
+            "--registration", "options", "the registration of shots taken in ref", "none"
+        )
+    check_ct_hu(hu, ct_source)
+    for path, L, g in read:
+        check_exposure(L, g["saturated"], str(path))
+        w, h = g["size_px"]
+        if w != h:
+            raise InputError(str(path), "size_px", "a square detector", f"{w} x {h}")
+    mu = attenuation(hu)
+    shots = []
+    for path, L, g in read:
+        w = int(g["size_px"][0])
+        P_ct = g["P"] if g["frame"] == "ct" else g["P"] @ T_ref_ct
+        carm = CArm(sid_mm=g["sid_mm"], detector_mm=g["pixel_mm"] * w, pixels=w)
+        shots.append(postop_shot(L, mu, affine, P_ct, carm, g["view"] or path.stem, g["saturated"]))
+    check_views([s.beam for s in shots], "--shots")
+    rows = [(t.name, t.entry_ct, t.tip_ct, t.screw.diameter_mm, t.screw.length_mm) for t in plan]
+    size = element_px(shots, rows)
+    shots = [
+        aligned(shot, size, rows, str(path)) for (path, _, _), shot in zip(read, shots, strict=True)
+    ]
+    return check_screws(shots, rows), rows, shots
+
+
+def cmd_postop(args: argparse.Namespace) -> int:
+    from navigation.formats.nifti import read_nifti
+    from navigation.formats.plan import load_plan
+    from navigation.formats.postop import postop_to_dict, save_postop
+    from navigation.formats.registration import read_registration_file
+
+    if len(args.shots) < 2:  # before reading anything
+        raise InputError("--shots", "shots", "two or more shots of different views", "one")
+    inputs = {"--ct": args.ct, "--plan": args.plan, "--registration": args.registration}
+    inputs |= {f"--shots {k + 1}": f for k, f in enumerate(args.shots)}
+    check_file_output(args.out, "--out", POSTOP_CHECK, inputs)
+    plan = load_plan(args.plan)
+    T_ref_ct = None
+    if args.registration:
+        T_ref_ct, _, _ = read_registration_file(args.registration)
+    hu, affine = read_nifti(args.ct)
+    measured, rows, shots = postop_check(hu, affine, str(args.ct), plan, args.shots, T_ref_ct)
+    sources = {"shots": [str(p) for p in args.shots], "ct": str(args.ct), "plan": str(args.plan)}
+    save_postop(args.out, postop_to_dict(measured, rows, sources))
+    print(summary(measured, shots))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def summary(measured: list, shots: list) -> str:
+    """The check, a line per shot's alignment and per screw."""
+    from navigation.tolerances import TOL
+
+    lines = [
+        f"post-operative check of {len(measured)} planned screws (on plan: entry within "
+        f"{TOL.postop_entry_mm:g} mm, axis within {TOL.postop_angle_deg:g} deg)"
+    ]
+    for s in shots:
+        lines.append(
+            f"  {s.name} shot aligned to the CT by {np.linalg.norm(s.shift_px):.1f} px "
+            "(the registration's error at the screws, taken out)"
+        )
+    for m in measured:
+        if m.status == "absent":
+            lines.append(f"  {m.name:<10} absent: no metal where it was planned in any shot")
+            continue
+        if m.status == "outside":
+            lines.append(f"  {m.name:<10} not measured: outside a shot's field")
+            continue
+        shared = sorted({o for s in m.shadows.values() for o in s.overlaps})
+        note = f"; shares shots with {', '.join(shared)}" if shared else ""
+        lines.append(
+            f"  {m.name:<10} {'on plan' if m.on_plan else 'OFF PLAN'}: entry "
+            f"{m.entry_deviation_mm:.2f} mm, tip {m.tip_deviation_mm:.2f} mm, axis "
+            f"{np.degrees(m.angle_rad):.2f} deg from the plan; length {m.length_mm:.1f} mm{note}"
+        )
+    return "\n".join(lines)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``postop``."""
+    p = add_command(sub, "postop")
+    p.add_argument("--ct", required=True, help="the pre-operative CT the plan was made on (HU)")
+    p.add_argument("--plan", required=True, help="the plan (screw-plan/1)")
+    p.add_argument(
+        "--shots", required=True, nargs="+", help="two or more post-operative shots (carm-shot/1)"
+    )
+    p.add_argument(
+        "--registration", help="registration/1 (T_ref_ct) for shots of a tracked C-arm (frame ref)"
+    )
+    p.add_argument("--out", required=True, help="the check (postop-check/1)")
+    p.set_defaults(handler=cmd_postop)
