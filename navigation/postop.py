@@ -46,6 +46,7 @@ from navigation.formats.carm import camera_centre
 from navigation.postop_shots import PostopShot, metal_image
 from navigation.tolerances import TOL
 
+FIT_TOLERANCES = {"ftol": 1e-5, "xtol": 1e-5, "gtol": 1e-5}  # 1e-5 of ~100 mm: 1 um
 DEPTH_START_MM = 1.5  # the overlapping screws' other starts, along their axes
 MU_CANCELLOUS_PER_MM = 0.026  # the bone a screw displaces (300 HU), the contrast's start
 SIGMA_PERP_PX = 0.5  # a shadow's line, across (pixels, RMS): quantisation of a fitted edge
@@ -285,7 +286,9 @@ def _refine(
         p0 = np.concatenate(
             [*(np.r_[h + dz * w, 0.0, 0.0] for (h, w), dz in zip(starts, depth, strict=True)), c0]
         )
-        fit = least_squares(lambda p: residuals(rigid(p), p[5 * n :]), p0, diff_step=1e-4)
+        fit = least_squares(
+            lambda p: residuals(rigid(p), p[5 * n :]), p0, diff_step=1e-4, **FIT_TOLERANCES
+        )
         if best is None or fit.cost < best.cost:
             best = fit
     fit = best
@@ -297,7 +300,9 @@ def _refine(
         def free(x: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
             return [(x[6 * k : 6 * k + 3], x[6 * k + 3 : 6 * k + 6]) for k in range(n)]
 
-        fit = least_squares(lambda x: residuals(free(x), x[6 * n :]), x, diff_step=1e-4)
+        fit = least_squares(
+            lambda x: residuals(free(x), x[6 * n :]), x, diff_step=1e-4, **FIT_TOLERANCES
+        )
         misfit = float(np.sqrt(np.mean(fit.fun**2))) / scale
         x = fit.x
     return [x[6 * k : 6 * k + 6] for k in range(n)], misfit

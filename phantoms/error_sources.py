@@ -17,6 +17,7 @@ import numpy as np
 
 from navigation.registration import DEFAULT_FLE_MM
 from navigation.rigid import rigid_fit
+from phantoms.as_built import UnmodeledErrors, scaled_unmodeled
 from robot.transforms import transform_points
 
 # Field spatial scale: the systematic error changes over about half a metre of the volume.
@@ -118,6 +119,13 @@ class ErrorSources:
 
     def to_dict(self) -> dict:
         return {**asdict(self), "ct_fle_mm": self.ct_fle_mm}
+
+    def unmodeled(self) -> UnmodeledErrors:
+        """The as-built robot's unmodeled errors these sources say: the preset
+        ``robot_unmodeled`` scaled by ``robot_unmodeled_scale``."""
+        return scaled_unmodeled(
+            UnmodeledErrors.preset(self.robot_unmodeled), self.robot_unmodeled_scale
+        )
 
     def table(self) -> list[tuple[str, str, str]]:
         """(name, value, source) rows for the report."""

@@ -114,8 +114,11 @@ def test_register_fluoro_bad_inputs(patient, tmp_path, capsys):
     L = np.zeros((64, 64))
     s = shot_at(CArm(pixels=64), "ap", np.zeros(3))
     write_shot(ct_frame, L, s.P, s.source_ct, "ap", 1000.0, 300.0 / 64, (0.0, 1.0))
+    empty = tmp_path / "empty.png"  # a shot of nothing (the beam missed the patient)
+    write_shot(empty, L, s.P, s.source_ct, "ap", 1000.0, 300.0 / 64, (0.0, 1.0), frame="ref")
     base = ["register", "--init", str(init), "--targets", str(plan), "--out", out]
     cases = [
+        (["--ct", ct, "--fluoro", ap, str(empty)], "empty or over-exposed"),
         (["--ct", ct, "--fluoro", ap], "two or more shots"),
         (["--ct", ct, "--fluoro", ap, ap], "30 deg apart"),
         (["--ct", ct, "--fluoro", ap, str(ct_frame)], "tracked C-arm"),

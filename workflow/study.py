@@ -87,13 +87,10 @@ def run_one_trial(
     A calibration the fit check refuses refuses the whole trial (every screw
     ``refused-by-check``); nothing a trial meets ends the study.
     """
-    from phantoms.as_built import UnmodeledErrors, scaled_unmodeled
     from workflow.world import robot_case
 
     sources = sources or ErrorSources()
-    unmodeled = scaled_unmodeled(
-        UnmodeledErrors.preset(sources.robot_unmodeled), sources.robot_unmodeled_scale
-    )
+    unmodeled = sources.unmodeled()
     w = world_for(seed, phantoms, None, sources.segmentation_mm, margin_mm)
     case = w["cases"][trial % len(w["cases"])]
     with tempfile.TemporaryDirectory() as tmp:

@@ -31,7 +31,7 @@ from navigation.formats.plan import load_plan, save_plan
 from navigation.raycast import raycasting_scene
 from navigation.screws import Trajectory
 from navigation.tolerances import TOL
-from phantoms.as_built import make_as_built, scaled_unmodeled
+from phantoms.as_built import make_as_built
 from phantoms.calibration_bench import run_bench
 from phantoms.error_sources import ErrorSources, segmented
 from phantoms.formats import read_truth
@@ -206,14 +206,10 @@ def simulate_session(
 ) -> tuple[object, Path, Path]:
     """A seeded as-built robot and its laser-tracker session written as the real CSV files
     (``poses.csv``, ``measurements.csv``, hidden ``truth.json``) in ``folder``."""
-    from phantoms.as_built import UnmodeledErrors
     from robot.formats import robot_to_dict
 
     if unmodeled is None:  # the simulated world's setting
-        sources = ErrorSources()
-        unmodeled = scaled_unmodeled(
-            UnmodeledErrors.preset(sources.robot_unmodeled), sources.robot_unmodeled_scale
-        )
+        unmodeled = ErrorSources().unmodeled()
     # The robot and the laser session draw from streams of their own (they were one).
     as_built = make_as_built(nominal, ErrorStreams.seed_of(seed, "robot"), unmodeled=unmodeled)
     rng = np.random.default_rng(ErrorStreams.seed_of(seed, "laser"))
