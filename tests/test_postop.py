@@ -86,6 +86,7 @@ def _run(ph, plan, shots, out, *extra):
     )
 
 
+@pytest.mark.slow  # end to end: two shots' DRRs, the alignment and the fits
 def test_postop_measures_each_placed_screw_against_the_truth(operated, tmp_path, capsys):
     ph, plan, trajectories, truth, shots, _, _ = operated
     out = tmp_path / "postop.json"
@@ -119,6 +120,7 @@ def test_postop_measures_each_placed_screw_against_the_truth(operated, tmp_path,
     assert main(["check", str(out)]) == 0
 
 
+@pytest.mark.slow  # end to end: two shots' DRRs, the alignment and the fits
 def test_shots_of_a_tracked_carm_are_brought_in_by_the_registration(operated, tmp_path, capsys):
     ph, plan, _, truth, _, tracked, reg = operated
     out = tmp_path / "postop.json"
@@ -154,6 +156,7 @@ def _moved(shot: Path, to: Path, offset_mm: list[float]) -> Path:
     return to
 
 
+@pytest.mark.slow  # end to end: two shots' DRRs, the alignment and the fits
 def test_a_shot_a_little_off_its_recorded_pose_is_aligned_to_its_ct(operated, tmp_path, capsys):
     # The registration's error, or a C-arm's tracking error, puts the lateral's anatomy 2 mm
     # beside where its recorded pose does: aligned to the CT, the screws are measured as well.

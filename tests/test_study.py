@@ -253,7 +253,13 @@ def test_each_error_source_has_its_own_stream():
     a, b = ErrorStreams.from_seed(3), ErrorStreams.from_seed(3)
     a.registration.normal(size=1000)  # one source draws more (or a source is added)...
     assert a.tracking.normal() == b.tracking.normal()  # ...the others are unchanged
-    assert ErrorStreams.names()[-1] == "camera_rig"  # new sources go at the end
+    # New sources go at the end (imaging was added after camera_rig), so the earlier sources
+    # keep the streams they had with ten: their spawn keys do not depend on the count.
+    earlier = ("robot", "laser", "tracker", "room", "registration", "setup", "tools")
+    earlier += ("tracking", "drilling", "camera_rig")
+    assert ErrorStreams.names()[: len(earlier)] == earlier
+    with_ten = np.random.SeedSequence(3).spawn(len(earlier))[1]
+    assert ErrorStreams.seed_of(3, "laser") == int(with_ten.generate_state(1, np.uint32)[0])
     assert ErrorStreams.seed_of(3, "robot") != ErrorStreams.seed_of(3, "laser")
 
 

@@ -144,7 +144,10 @@ def test_demo_ends_with_the_post_operative_c_arm_check(demo, tmp_path, capsys):
     assert main(args) == 0
     again = json.loads(out.read_text())["screws"]
     for a, b in zip(check["screws"], again, strict=True):
-        assert a["status"] == b["status"] and a.get("head_mm") == b.get("head_mm")
+        assert a["status"] == b["status"]
+        if a["status"] == "measured":  # its NIfTI affine is float32; the fit stops at ~1 um
+            assert np.allclose(a["head_mm"], b["head_mm"], atol=0.01)
+            assert np.allclose(a["tip_mm"], b["tip_mm"], atol=0.01)
     capsys.readouterr()
 
 
