@@ -13,10 +13,12 @@ from skimage.graph import MCP_Geometric
 
 from common.errors import SpineNavError
 from navigation.margins import ENTRY_SETTLE_MM
+from navigation.raycast import occupancy
 from navigation.vertebra_frame import VertebraFrame
 
 GRID_MM = 1.0
-BAND_MM = 6.0  # exact distances within this of the surface (where margins are decided)
+BAND_MM = 6.0  # exact distances within this inside the surface (where margins are decided)
+OUTSIDE_BAND_MM = 2.0  # and this outside (a line's crossings; beyond, only "a breach")
 PROBE_RADIUS_MM = 2.0  # the fan's screw radius; a wall's margin shrinks 1:1 with the radius
 STATION_MM = 0.5
 RING = 8
@@ -34,10 +36,12 @@ class SdfGrid:
     """Signed distance of the bone on a grid in the vertebra frame, trilinear lookups.
 
     Exact distances (open3d's closest-point queries, the costly part) are computed only in a
-    band of ``BAND_MM`` about the surface, where screw margins are decided; deeper or farther
-    grid points take the Euclidean distance transform of the occupancy (scipy), which is
-    within a voxel of the truth and only ever says "far from the wall". The sign is the
-    majority of three rays, as open3d's signed distance gives it.
+    band from ``BAND_MM`` inside the surface, where screw margins are decided, to
+    ``OUTSIDE_BAND_MM`` outside it, where a line's crossings of the cortex are interpolated;
+    deeper or farther grid points take the Euclidean distance transform of the occupancy
+    (scipy), which is within a voxel of the truth and only ever says "far from the wall" or
+    "a breach of more than 2 mm" (a breach's size decides no choice). The sign is the
+    occupancy's (:func:`navigation.raycast.occupancy`: ray parity along the grid's lines).
     """
 
     def __init__(self, scene: o3d.t.geometry.RaycastingScene, lo: np.ndarray, hi: np.ndarray):
@@ -45,7 +49,7 @@ class SdfGrid:
         shape = tuple(int(n) for n in np.ceil((hi - lo) / GRID_MM) + 1)
         axes = [lo[i] + GRID_MM * np.arange(shape[i]) for i in range(3)]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).astype(np.float32)
-        inside = scene.compute_occupancy(o3d.core.Tensor(grid), nsamples=3).numpy() > 0.5
+        inside = occupancy(scene, lo, shape, GRID_MM)
         # Distance to the other class's voxel centres, less half a voxel: the surface lies
         # between them.
         approx = GRID_MM * np.where(
@@ -54,7 +58,7 @@ class SdfGrid:
             ndimage.distance_transform_edt(~inside),
         )
         approx -= np.sign(approx) * 0.5 * GRID_MM
-        band = np.abs(approx) <= BAND_MM
+        band = (approx >= -BAND_MM) & (approx <= OUTSIDE_BAND_MM)
         exact = scene.compute_distance(o3d.core.Tensor(grid[band])).numpy()
         approx[band] = np.where(inside[band], -exact, exact)
         self.values = approx.astype(np.float32)
@@ -264,7 +268,12 @@ def pedicle_path(
     xs = sdf.lo[0] + GRID_MM * np.arange(sdf.values.shape[0])
     ys = sdf.lo[1] + GRID_MM * np.arange(sdf.values.shape[1])
     ix = np.flatnonzero(sign * xs > 0.5)  # this side only
-    depth = -sdf.values[ix]
+    # Up to the first row of the arch: a path's first arch voxel lies in it (a step moves one
+    # row), and costs are positive, so the cheapest arch voxel is there; rows behind it would
+    # only cost the search time.
+    first_arch_row = int(np.searchsorted(ys, y_back + 2.0, side="right"))
+    ys = ys[: first_arch_row + 1]
+    depth = -sdf.values[ix, : first_arch_row + 1]
     shape = depth.shape
     inside = depth > 0.0
     body = inside & (ys < body_y - 2.0)[None, :, None]

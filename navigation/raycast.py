@@ -31,10 +31,72 @@ def signed_distance(scene: o3d.t.geometry.RaycastingScene, points: np.ndarray) -
     return scene.compute_signed_distance(pts, nsamples=SIGN_RAYS).numpy().astype(float)
 
 
+# Scan-line rays start this far (mm) off the grid's lines, along no axis of the grid: a mesh
+# from a label map has faces in the planes and edges along the lines of a voxel grid, where a
+# ray run exactly along them would graze. The voxel centre a ray judges moves by as much.
+SCAN_OFFSET_MM = np.array([1.3e-3, 0.7e-3, 1.1e-3])
+
+
+def occupancy(
+    scene: o3d.t.geometry.RaycastingScene, lo: np.ndarray, shape: tuple[int, ...], step: float
+) -> np.ndarray:
+    """Inside/outside of a closed mesh at the centres ``lo + step * (i, j, k)`` of a grid.
+
+    Ray parity along the grid's lines: one ray along every line of the grid in each of the
+    three axis directions lists where it crosses the surface (open3d ``list_intersections``);
+    the crossings before a voxel centre, odd or even, say inside or out, for the whole line at
+    once. A voxel is decided where its three lines agree; where they do not (a ray grazing an
+    edge, or a point on the surface itself) or a line's crossings do not pair up (odd: it hit
+    an edge twice or a vertex once), by open3d's own test, the majority of ``SIGN_RAYS``
+    random rays. open3d's test alone casts those rays from every voxel, each through the whole
+    mesh: ~20x the time (0.30 s a vertebra at 1 mm against 0.015 s). open3d offers no filled
+    voxelisation (its ``VoxelGrid`` holds the surface's voxels only), trimesh's fill is slower
+    still: so the scan is written here.
+
+    Returns
+    -------
+    (I, J, K) bool ndarray
+        True inside, indexed like ``lo + step * (i, j, k)``.
+    """
+    lo = np.asarray(lo, float)
+    shape = tuple(int(n) for n in shape)
+    votes = np.zeros(shape, np.int8)
+    valid = np.zeros(shape, np.int8)
+    for a in range(3):
+        b, c = (k for k in range(3) if k != a)
+        jb, jc = np.meshgrid(np.arange(shape[b]), np.arange(shape[c]), indexing="ij")
+        origins = np.empty((jb.size, 3))
+        origins[:, b] = lo[b] + step * jb.ravel() + SCAN_OFFSET_MM[b]
+        origins[:, c] = lo[c] + step * jc.ravel() + SCAN_OFFSET_MM[c]
+        origins[:, a] = lo[a] - step
+        rays = np.zeros((jb.size, 6), np.float32)
+        rays[:, :3], rays[:, 3 + a] = origins, 1.0  # unit direction: t_hit in mm
+        hits = scene.list_intersections(o3d.core.Tensor(rays))
+        per_ray = np.diff(hits["ray_splits"].numpy())
+        ray = np.repeat(np.arange(jb.size), per_ray)
+        # A crossing at t lies before the voxel centres at t_j = step * (j + 1) > t.
+        first = np.clip(np.floor(hits["t_hit"].numpy() / step).astype(int), 0, shape[a])
+        crossings = np.zeros((jb.size, shape[a] + 1), np.int32)
+        np.add.at(crossings, (ray, first), 1)
+        inside = (np.cumsum(crossings, axis=1)[:, : shape[a]] & 1).astype(np.int8)
+        paired = np.broadcast_to((per_ray % 2 == 0)[:, None], inside.shape).astype(np.int8)
+        order = np.argsort([b, c, a])  # (line b, line c, along a) -> (i, j, k)
+        votes += np.transpose((inside * paired).reshape(shape[b], shape[c], shape[a]), order)
+        valid += np.transpose(paired.reshape(shape[b], shape[c], shape[a]), order)
+    occ = 2 * votes > valid
+    unsure = (valid < 3) | ((votes != 0) & (votes != valid))
+    if unsure.any():
+        points = lo + step * np.argwhere(unsure)
+        query = o3d.core.Tensor(points.astype(np.float32))
+        occ[unsure] = scene.compute_occupancy(query, nsamples=SIGN_RAYS).numpy() > 0.5
+    return occ
+
+
 def occupancy_grid(
     scene: o3d.t.geometry.RaycastingScene, bounds: np.ndarray, step: float, pad: float = 2.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Inside/outside of the scene on a regular grid over ``bounds`` (2, 3) padded by ``pad``.
+    """Inside/outside of the scene on a regular grid over ``bounds`` (2, 3) padded by ``pad``
+    (:func:`occupancy`).
 
     Returns
     -------
@@ -47,8 +109,6 @@ def occupancy_grid(
     """
     lo = np.asarray(bounds[0], float) - pad
     shape = tuple(int(n) for n in np.ceil((np.asarray(bounds[1]) + pad - lo) / step) + 1)
-    axes = [lo[i] + step * np.arange(shape[i]) for i in range(3)]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).astype(np.float32)
-    occ = scene.compute_occupancy(o3d.core.Tensor(grid), nsamples=SIGN_RAYS).numpy() > 0.5
+    occ = occupancy(scene, lo, shape, step)
     idx = np.argwhere(occ)
     return lo + step * idx, lo, occ

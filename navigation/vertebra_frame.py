@@ -7,7 +7,8 @@ scoliotic vertebrae rotate. The frame is built from the anatomy:
 1. **Left-right symmetry plane**: the plane whose mirror image of the surface lies closest to
    the surface itself (robust mean of the mirrored points' distances, open3d unsigned
    distance), started from the principal axes of the bone and the file's x axis, refined by
-   Nelder-Mead (scipy). Its normal is the left-right axis.
+   point-to-plane ICP of the mirrored surface (open3d closest points, scipy least squares).
+   Its normal is the left-right axis.
 2. **Canal axis**: the spinal canal is the one through-hole of a vertebra. Looking along a
    direction in the symmetry plane, the bone's silhouette (every triangle filled, OpenCV)
    shows the canal as an enclosed hole on the midline; the direction with the largest hole is
@@ -35,7 +36,7 @@ import numpy as np
 import open3d as o3d
 import trimesh
 from scipy import ndimage
-from scipy.optimize import minimize
+from scipy.optimize import least_squares
 
 from common.errors import SpineNavError
 from common.geometry import perpendicular_basis
@@ -49,6 +50,8 @@ OUTLINE_VOXEL_MM = 0.75
 SYMMETRY_SAMPLES = 1000
 SAME_START_DEG = 10.0  # symmetry starts closer than this are one start
 SYMMETRY_CAP_MM = 4.0  # robust cap on a mirrored point's distance (real bone is asymmetric)
+SYMMETRY_ROUNDS = 30  # mirror ICP rounds at most
+SYMMETRY_XTOL_RAD = 1e-5  # a round that turns the plane less than this ends the fit
 
 
 class OrientationError(SpineNavError):
@@ -128,8 +131,12 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def _sphere_direction(base: np.ndarray, x: np.ndarray) -> np.ndarray:
-    u, v = perpendicular_basis(base)
+def _sphere_direction(
+    base: np.ndarray, x: np.ndarray, basis: tuple[np.ndarray, np.ndarray] | None = None
+) -> np.ndarray:
+    """The unit direction ``base`` turned by ``x[0]``, ``x[1]`` (rad, small) across it
+    (``basis``: :func:`common.geometry.perpendicular_basis` of ``base``, when known)."""
+    u, v = basis if basis is not None else perpendicular_basis(base)
     return _unit(base + x[0] * u + x[1] * v)
 
 
@@ -148,45 +155,74 @@ def symmetry_plane(
     starts = [np.array([1.0, 0.0, 0.0]), *Vt]
 
     def cost(n: np.ndarray, c: float) -> float:
-        mirrored = pts - 2.0 * ((pts @ n) - c)[:, None] * n
-        q = o3d.core.Tensor(mirrored.astype(np.float32))
+        q = o3d.core.Tensor(_mirror(pts, n, c).astype(np.float32))
         d = scene.compute_distance(q).numpy().astype(float)
         return float(np.mean(np.minimum(d, SYMMETRY_CAP_MM) ** 2))
 
-    # Refine the two most promising starts only (each refinement costs ~100 distance queries),
-    # and the second only when it is another plane: within SAME_START_DEG of the first it
-    # converges to the same optimum (on real vertebrae the file's x axis and the principal
-    # axis are 0.5-1.2 deg apart).
+    # Refine the two most promising starts only, and the second only when it is another
+    # plane: within SAME_START_DEG of the first it converges to the same optimum (on real
+    # vertebrae the file's x axis and the principal axis are 0.5-1.2 deg apart).
     starts = [_unit(s) for s in starts]
     first = [cost(n0, float(centre @ n0)) for n0 in starts]
     order = list(np.argsort(first)[:2])
     if abs(starts[order[0]] @ starts[order[1]]) > np.cos(np.radians(SAME_START_DEG)):
         order = order[:1]
+    face_normals = np.asarray(mesh.face_normals)
     best = None
     for k in order:
-        n0 = starts[k]
-        c0 = float(centre @ n0)
-
-        def f(x: np.ndarray, n0: np.ndarray = n0, c0: float = c0) -> float:
-            return cost(_sphere_direction(n0, x[:2]), c0 + x[2])
-
-        res = minimize(
-            f,
-            np.zeros(3),
-            method="Nelder-Mead",
-            options={
-                "initial_simplex": np.vstack([np.zeros(3), np.diag([0.1, 0.1, 2.0])]),
-                "xatol": 1e-3,
-                "fatol": 1e-4,
-                "maxiter": 200,
-            },
-        )
-        if best is None or res.fun < best[0]:
-            best = (res.fun, _sphere_direction(n0, res.x[:2]), c0 + res.x[2])
+        n, c = _mirror_icp(scene, face_normals, pts, starts[k], float(centre @ starts[k]))
+        value = cost(n, c)
+        if best is None or value < best[0]:
+            best = (value, n, c)
     _, n, c = best
     if n[0] < 0:  # the file's +x side, as a start: the sign is fixed later by handedness
         n, c = -n, -c
     return n, float(c), float(np.sqrt(best[0]))
+
+
+def _mirror(points: np.ndarray, n: np.ndarray, c: float) -> np.ndarray:
+    """Points (N, 3) mirrored in the plane n.x = c."""
+    return points - 2.0 * ((points @ n) - c)[:, None] * n
+
+
+def _mirror_icp(
+    scene: o3d.t.geometry.RaycastingScene,
+    face_normals: np.ndarray,
+    pts: np.ndarray,
+    n0: np.ndarray,
+    c0: float,
+) -> tuple[np.ndarray, float]:
+    """The plane (n, c) near ``(n0, c0)`` whose mirror image of ``pts`` lies on the surface:
+    point-to-plane ICP (each round: the mirrored points' closest surface points, open3d; then
+    the plane that puts the mirrored points on those points' tangent planes, scipy's
+    Levenberg-Marquardt on the three plane parameters). Points farther than
+    ``SYMMETRY_CAP_MM`` from the surface (real bone is asymmetric) do not pull, as in the
+    robust cost. Some ten closest-point queries, where a simplex search on the cost takes a
+    hundred distance queries; scipy and open3d offer no symmetry-plane fit, so the rounds are
+    written here.
+    """
+    x = np.zeros(3)
+    basis = perpendicular_basis(n0)
+    for _ in range(SYMMETRY_ROUNDS):
+        mirrored = _mirror(pts, _sphere_direction(n0, x[:2], basis), c0 + x[2])
+        found = scene.compute_closest_points(o3d.core.Tensor(mirrored.astype(np.float32)))
+        q = found["points"].numpy().astype(float)
+        normals = face_normals[found["primitive_ids"].numpy()]
+        keep = np.linalg.norm(mirrored - q, axis=1) < SYMMETRY_CAP_MM
+        if keep.sum() < 10:
+            break
+        p_k, q_k, nq_k = pts[keep], q[keep], normals[keep]
+
+        def residual(y: np.ndarray, p_k=p_k, q_k=q_k, nq_k=nq_k) -> np.ndarray:
+            moved = _mirror(p_k, _sphere_direction(n0, y[:2], basis), c0 + y[2])
+            return np.einsum("ij,ij->i", moved - q_k, nq_k)
+
+        y = least_squares(residual, x, method="lm").x
+        done = np.abs(y[:2] - x[:2]).max() < SYMMETRY_XTOL_RAD and abs(y[2] - x[2]) < 1e-3
+        x = y
+        if done:
+            break
+    return _sphere_direction(n0, x[:2], basis), float(c0 + x[2])
 
 
 def _silhouette(
@@ -204,13 +240,13 @@ def _silhouette(
 
 
 def _voxel_silhouette(
-    inside: np.ndarray, u: np.ndarray, v: np.ndarray
+    inside: np.ndarray, u: np.ndarray, v: np.ndarray, pixel: float = GRID_MM
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Projection of the inside voxels on the (u, v) plane at the voxel size, the gaps of the
-    grid's aliasing closed: a fast silhouette for searching directions."""
+    """Projection of the inside voxels on the (u, v) plane at ``pixel`` (the voxels' spacing),
+    the gaps of the grid's aliasing closed: a fast silhouette for searching directions."""
     uv = np.column_stack([inside @ u, inside @ v])
-    lo = uv.min(axis=0) - 3.0 * GRID_MM
-    ij = np.floor((uv - lo) / GRID_MM).astype(int)
+    lo = uv.min(axis=0) - 3.0 * pixel
+    ij = np.floor((uv - lo) / pixel).astype(int)
     img = np.zeros(ij.max(axis=0) + 4, bool)
     img[ij[:, 0], ij[:, 1]] = True
     return ndimage.binary_closing(img, iterations=1), lo
@@ -242,19 +278,23 @@ def canal_axis(inside: np.ndarray, n: np.ndarray, c: float) -> tuple[np.ndarray,
     plane across the axis (as a point in ct) and the hole's area (mm^2).
     """
     a, b = perpendicular_basis(n)
+    # The coarse search looks at every other voxel along each axis at twice the pixel: the
+    # canal's hole (~15 x 18 mm) stays a hole, at an eighth of the points.
+    key = np.round((inside - inside.min(axis=0)) / GRID_MM).astype(int)
+    sparse = inside[np.all(key % 2 == 0, axis=1)]
 
-    def hole(psi: float) -> tuple[float, np.ndarray | None]:
+    def hole(psi: float, points: np.ndarray = inside, pixel: float = GRID_MM) -> tuple:
         d = np.cos(psi) * a + np.sin(psi) * b
         w = np.cross(n, d)
-        sil, lo = _voxel_silhouette(inside, n, w)
-        ij = _canal_hole(sil, lo, c, GRID_MM)
+        sil, lo = _voxel_silhouette(points, n, w, pixel)
+        ij = _canal_hole(sil, lo, c, pixel)
         if ij is None:
             return 0.0, None
-        uv = lo + GRID_MM * (ij.mean(axis=0) + 0.5)
-        return GRID_MM**2 * len(ij), uv[0] * n + uv[1] * w
+        uv = lo + pixel * (ij.mean(axis=0) + 0.5)
+        return pixel**2 * len(ij), uv[0] * n + uv[1] * w
 
     coarse = np.deg2rad(np.arange(0.0, 180.0, 6.0))
-    areas = [hole(p)[0] for p in coarse]
+    areas = [hole(p, sparse, 2.0 * GRID_MM)[0] for p in coarse]
     k = int(np.argmax(areas))
     if areas[k] <= 0.0:
         raise AnatomyError("no spinal canal: the bone shows no enclosed hole on its midline")

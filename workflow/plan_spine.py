@@ -88,7 +88,13 @@ def plan_spine(
         for n in names
         if n in review.planned
     ]
-    for name, mesh, plan, safe, refused in parallel_map(_plan_level, jobs, workers):
+    # The largest boxes first (the costliest levels: lumbar before thoracic), so that no
+    # worker starts a long level when the other has nothing left; results in the map's order.
+    order = sorted(range(len(jobs)), key=lambda k: -jobs[k][0].size)
+    done = dict(
+        zip(order, parallel_map(_plan_level, [jobs[k] for k in order], workers), strict=True)
+    )
+    for name, mesh, plan, safe, refused in (done[k] for k in range(len(jobs))):
         if mesh is not None:
             out.meshes[name] = mesh
         if plan is not None:
