@@ -205,7 +205,7 @@ def _screw_for(
     )
     sizing = {
         "pedicle_chord_mm": chord,
-        "lengths_considered_mm": list(window.lengths_mm),
+        "lengths_considered_mm": list(window.candidates_mm),
         "length_floor_mm": window.floor_mm,
         "region": region,
     }
@@ -222,7 +222,7 @@ def _screw_for(
     for diameter in catalogue.diameters_mm:
         fits = [
             found
-            for n in window.lengths_mm
+            for n in window.candidates_mm
             if (
                 found := sized_on_line(
                     sdf, scene_v, context_v, sign, k_line, n, diameter, window, settings.margin_mm

@@ -6,7 +6,11 @@ corridor's centre line. The longest screw is the longest catalogue length within
 above the lesser of 80 % of C and the region's floor (35 mm lumbar and sacral, 30 mm thoracic,
 cervical or unnamed). Between the two, **diameter comes first**: pull-out strength grows with the
 diameter, so a shorter screw of a larger diameter wins over a longer thin one; among the lengths
-that take the largest diameter, the longest.
+that take the largest diameter, the longest. The rule holds on each screw's own line too: no
+screw is longer than 80 % of its line's chord, and a line whose chord is too short for the
+window's shortest length may take the next shorter catalogue length when that is the longest
+within 80 % of its chord (a chord of 31.0 mm against the corridor's 31.4: 20 mm, not
+nothing, where 25 mm is 80.6 %).
 
 **Largest diameter.** The bone decides it, not the isthmus width or a per-level prior:
 
@@ -27,7 +31,7 @@ that take the largest diameter, the longest.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import open3d as o3d
@@ -72,14 +76,31 @@ class LengthWindow:
     floor_mm: float
     fraction: float
     shortest_mm: float  # the catalogue's shortest screw
+    # The catalogue length below the window, for a line whose own chord is too short for the
+    # window's shortest (the rule on that line's chord); None if the window ends the catalogue.
+    shorter_mm: float | None = None
+    next_longer_mm: dict[float, float] = field(default_factory=dict)  # catalogue steps
+
+    @property
+    def candidates_mm(self) -> tuple[float, ...]:
+        """The lengths a search tries, longest first: the window, then ``shorter_mm``."""
+        return self.lengths_mm + ((self.shorter_mm,) if self.shorter_mm is not None else ())
 
     def allows(self, length_mm: float, path_mm: float) -> bool:
         """Whether a screw of ``length_mm`` keeps the length rule on a line whose path to the
         anterior cortex is ``path_mm``: within ``fraction`` of it, or the catalogue's
-        shortest stopping ``TIP_CLEARANCE_MM`` short of the cortex."""
-        if length_mm <= self.fraction * path_mm + 1e-9:
+        shortest stopping ``TIP_CLEARANCE_MM`` short of the cortex. ``shorter_mm`` only where
+        it is the longest catalogue length within ``fraction`` of the line's own path (the
+        window's shortest is not)."""
+        within = length_mm <= self.fraction * path_mm + 1e-9
+        if not within and not (
+            length_mm == self.shortest_mm and length_mm <= path_mm - TIP_CLEARANCE_MM
+        ):
+            return False
+        if length_mm >= self.lengths_mm[-1] - 1e-9:
             return True
-        return length_mm == self.shortest_mm and length_mm <= path_mm - TIP_CLEARANCE_MM
+        longer = self.next_longer_mm.get(length_mm)
+        return longer is None or longer > self.fraction * path_mm + 1e-9
 
 
 def length_window(
@@ -96,7 +117,17 @@ def length_window(
     floor = MIN_LENGTH_MM.get(region or "", DEFAULT_MIN_LENGTH_MM)
     low = min(catalogue.longest_length(min(fraction * chord_mm, floor)) or top, top)
     lengths = tuple(n for n in catalogue.lengths_mm[::-1] if low <= n <= top)
-    return LengthWindow(lengths, chord_mm, floor, fraction, catalogue.lengths_mm[0])
+    below = [n for n in catalogue.lengths_mm if n < lengths[-1]]
+    steps = dict(zip(catalogue.lengths_mm[:-1], catalogue.lengths_mm[1:], strict=True))
+    return LengthWindow(
+        lengths,
+        chord_mm,
+        floor,
+        fraction,
+        catalogue.lengths_mm[0],
+        below[-1] if below else None,
+        steps,
+    )
 
 
 @dataclass(frozen=True)
@@ -267,7 +298,7 @@ def largest_screw(
     # Each length's grid fit on every finest fan, once (the exact checks and the search read it).
     fit_at = {
         n: [_fit(rooms, probe, n, margin_mm, arch_y) for _, rooms, probe, _ in finest]
-        for n in window.lengths_mm
+        for n in window.candidates_mm
     }
     top_grid = max(float(f.max()) for fits in fit_at.values() for f in fits)
     checks = 0
@@ -291,7 +322,7 @@ def largest_screw(
         for diameter in [x for x in catalogue.diameters_mm if x <= top_grid + 2 * SIZE_SLACK_MM][
             ::-1
         ]:
-            for length in window.lengths_mm:
+            for length in window.candidates_mm:
                 for (fan, *_), fit in zip(finest, fit_at[length], strict=True):
                     if fit.max() >= diameter - 2 * SIZE_SLACK_MM:
                         sized = exact(fan[int(np.argmax(fit))], length, diameter)
@@ -312,7 +343,7 @@ def largest_screw(
     smaller = [x for x in catalogue.diameters_mm if x < found.screw.diameter_mm][-1:]
     for diameter in [found.screw.diameter_mm, *smaller]:
         rooms = screw_rooms(sdf, cf.p, cf.d, diameter / 2.0, longest, arch_y)
-        for length in window.lengths_mm:  # each length's margin from the same stations
+        for length in window.candidates_mm:  # each length's margin from the same stations
             excess = _fit(rooms, diameter / 2.0, length, margin_mm, arch_y) - (
                 diameter - 2 * SIZE_SLACK_MM
             )

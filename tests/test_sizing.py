@@ -37,6 +37,25 @@ def test_length_rule_floor_is_the_lesser_of_80_percent_and_the_regions():
     assert length_window(60.0, "lumbar", coarse, 0.8).lengths_mm == (45.0, 30.0)
 
 
+def test_a_line_whose_chord_is_too_short_for_the_window_takes_the_next_shorter_length():
+    """The rule on each screw's own line: 80 % of a 31.35 mm corridor chord allows 25 mm (and
+    the lumbar floor nothing longer), but on a line whose own chord is 31.0 mm 25 mm is 80.6 %:
+    there the next shorter catalogue length, 20 mm, is the longest within 80 % and is allowed;
+    on a line that takes 25 mm, 20 mm is not."""
+    c = load_catalogue()
+    w = length_window(31.35, "lumbar", c, 0.8)
+    assert w.lengths_mm == (25.0,) and w.shorter_mm == 20.0
+    assert w.candidates_mm == (25.0, 20.0)
+    assert not w.allows(25.0, 31.0) and w.allows(20.0, 31.0)
+    assert w.allows(25.0, 31.35) and not w.allows(20.0, 31.35)
+    # Lengths in the window keep the rule as before on longer lines.
+    w = length_window(60.0, "lumbar", c, 0.8)
+    assert w.shorter_mm == 30.0 and w.allows(35.0, 70.0) and w.allows(45.0, 56.25)
+    assert not w.allows(45.0, 56.0) and not w.allows(30.0, 45.0) and w.allows(30.0, 43.0)
+    # The catalogue's shortest: no shorter length to give way to.
+    assert length_window(30.0, "lumbar", c, 0.8).shorter_mm is None
+
+
 @pytest.mark.parametrize(
     ("name", "region"),
     [
