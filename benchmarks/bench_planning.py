@@ -23,6 +23,7 @@ from benchmarks.common import ANATOMY, median_seconds, print_table
 from navigation.autoplan import plan_vertebra
 from navigation.formats.catalogue import load_catalogue
 from navigation.formats.mesh import load_mesh
+from phantoms.porcine_morphometry import PORCINE_LEVELS, morphometry
 from phantoms.spine import build_phantom, write_phantom
 
 PUBLISHED_MEDIAL_DEG = {"L1": 11, "L2": 12, "L3": 14, "L4": 18, "L5": 30}
@@ -30,10 +31,10 @@ PUBLISHED_MEDIAL_DEG = {"L1": 11, "L2": 12, "L3": 14, "L4": 18, "L5": 30}
 PUBLISHED_WIDTH_MM = {"L1": 8.7, "L2": 8.9, "L3": 10.3, "L4": 12.9, "L5": 18.0}
 # Why the planner's medial angle differs from the published one by more than 8 deg: the bone.
 ANGLE_REASONS = {
-    "L4": "the mean-shape L4's pedicles open less than the cadaver means: its widest corridor "
-    "runs at 6-12 deg (the exhaustive search's line too)",
-    "L5": "the lines that take 8.5 mm (the catalogue's largest; 9.5 mm fits, reference search) "
-    "span about 11-25 deg, the most room at 21-24 deg; the screw is centred among them at "
+    "human L4": "the mean-shape L4's pedicles open less than the cadaver means: its widest "
+    "corridor runs at 6-12 deg (the exhaustive search's line too)",
+    "human L5": "the lines that take 8.5 mm (the catalogue's largest; 9.5 mm fits, reference "
+    "search) span about 11-25 deg, the most room at 21-24 deg; the screw is centred among them at "
     "11-17 deg, not on the published axis; the mean-shape L5 is 9.5 mm wide, Zindrick's 18",
 }
 SEEDS = (1, 2, 3)
@@ -43,11 +44,8 @@ def _vertebrae(tmp: Path) -> list[tuple[str, Path]]:
     out = [(f"human {lvl}", ANATOMY / f"human_mean_{lvl}.stl") for lvl in ("L2", "L3", "L4", "L5")]
     for seed in SEEDS:
         folder = tmp / f"seed{seed}"
-        write_phantom(build_phantom(["L1", "L2", "L3", "L4", "L5", "L6"], seed=seed), folder)
-        out += [
-            (f"pig s{seed} {lvl}", folder / f"{lvl}_outer.stl")
-            for lvl in ("L1", "L2", "L3", "L4", "L5", "L6")
-        ]
+        write_phantom(build_phantom(list(PORCINE_LEVELS), seed=seed), folder)
+        out += [(f"pig s{seed} {lvl}", folder / f"{lvl}_outer.stl") for lvl in PORCINE_LEVELS]
     return out
 
 
@@ -79,10 +77,14 @@ def run() -> dict[str, float]:
             plans[name] = (mesh, plan_vertebra(mesh, name.split()[-1]))
             times.append(time.perf_counter() - t0)
             loads.append(median_seconds(lambda path=path: load_mesh(path), 1))
-        grades, margins, human_medial = [], [], {}
+        grades, margins, human_medial, refused = [], [], {}, []
         for name, (_, trajectories) in plans.items():
             for t in trajectories:
                 i, m = t.info, t.info["margins"]
+                if i["warnings"]:  # no screw meets the rule: refused, nothing placed
+                    refused.append(t.name)
+                    rows.append((f"{name} {i['side']}", "refused", i["warnings"][0], ""))
+                    continue
                 grades.append(m["grade"])
                 margins.append(m["margin_mm"])
                 if name.startswith("human"):
@@ -96,7 +98,7 @@ def run() -> dict[str, float]:
                             f"grade {m['grade']}, margin {m['margin_mm']:.2f} mm",
                             f"published human {PUBLISHED_MEDIAL_DEG[name.split()[-1]]}"
                             if name.startswith("human")
-                            else "phantom axis 8-12 (Dath 2007)",
+                            else _porcine_angle(name.split()[-1]),
                         )
                     )
         # Invariance on the human vertebrae and one pig level.
@@ -133,9 +135,10 @@ def run() -> dict[str, float]:
     medial = {k: float(np.mean(v)) for k, v in human_medial.items()}
     summary = [
         (
-            f"all {len(grades)} screws ({len(plans)} vertebrae): grade A",
+            f"all {len(grades)} screws placed ({len(plans)} vertebrae): grade A",
             f"{100 * res['grade_a']:.0f} %",
-            f"smallest margin {res['margin_min']:.2f} mm",
+            f"smallest margin {res['margin_min']:.2f} mm; refused {len(refused)} pedicles "
+            f"(no screw meets the rule): {', '.join(refused) or 'none'}",
             "100 %, >= 1.0 mm",
         ),
         (
@@ -181,24 +184,37 @@ def _published(plans: dict) -> list[tuple[str, str, str, str]]:
         level = name.split()[-1]
         width = np.mean([t.info["isthmus_width_mm"] for t in trajectories])
         medial = np.mean([t.info["medial_angle_deg"] for t in trajectories])
-        screws = " / ".join(t.screw.name for t in trajectories)
+        screws = " / ".join("refused" if t.info["warnings"] else t.screw.name for t in trajectories)
         if name.startswith("human"):
             ref_angle = PUBLISHED_MEDIAL_DEG[level]
             published = f"Zindrick: width {PUBLISHED_WIDTH_MM[level]:.1f} mm, medial {ref_angle}"
-            why = ANGLE_REASONS.get(level, "") if abs(medial - ref_angle) > 8.0 else ""
         else:
-            published, why = "Dath 2007 (phantom): width 7.2-8.8 mm, medial 8-12", ""
-            if not 0.0 <= medial <= 20.0:
-                why = "outside the porcine range"
+            ref = morphometry(level)
+            ref_angle = ref.mean["pedicle_angle_deg"]
+            published = (
+                f"{'Busscher 2010' if level.startswith('T') else 'Dath 2007'} (phantom): width "
+                f"{ref.mean['pedicle_width']:.1f} +/- {ref.sd['pedicle_width']:.1f} mm, "
+                f"{_porcine_angle(level)}"
+            )
+        why = ANGLE_REASONS.get(name, "") if abs(medial - ref_angle) > 8.0 else ""
+        if abs(medial - ref_angle) > 8.0 and not why:
+            why = "more than 8 deg from the published angle: not explained"
         rows.append(
             (
                 name,
                 f"width {width:.1f} mm; {screws}; medial {medial:.0f} deg",
                 published,
-                why or "within 8 deg" if name.startswith("human") else why or "in range",
+                why or "within 8 deg",
             )
         )
     return rows
+
+
+def _porcine_angle(level: str) -> str:
+    """The phantom's source for a porcine level's transverse pedicle angle (deg)."""
+    ref = morphometry(level)
+    lo, hi = ref.range("pedicle_angle_deg")
+    return f"medial {ref.mean['pedicle_angle_deg']:.0f} ({lo:.0f}-{hi:.0f})"
 
 
 def _spine_map(folder: Path) -> Path:

@@ -1,10 +1,12 @@
 """The planner's screw against an exhaustive search (issue 21): the largest screw that fits.
 
 For every pedicle of the vertebrae at hand (the four shared human vertebrae, the phantom's
-L1-L6 for one seed), :mod:`benchmarks.reference_search` looks for the largest diameter that
-fits anywhere in the pedicle under the planner's own safety rule at the length the planner
-chose. The deficit is the reference's largest catalogue diameter less the planner's (negative:
-the planner found a larger one than the search, which is not exhaustive in the continuum).
+T10-T15 and L1-L6 for one seed), :mod:`benchmarks.reference_search` looks for the largest
+diameter that fits anywhere in the pedicle under the planner's own safety rule at the length
+the planner chose. The deficit is the reference's largest catalogue diameter less the
+planner's (negative: the planner found a larger one than the search, which is not exhaustive in
+the continuum); a pedicle the planner refuses counts as 0 mm planned, so a refusal where the
+search finds a screw is a deficit of that screw's diameter.
 Two processes, one pedicle each; minutes.
 """
 
@@ -25,7 +27,7 @@ from navigation.sizing import MAX_ENTRY_ZONE_MM, MEDIAL_LIMIT_DEG, SAGITTAL_LIMI
 from navigation.tolerances import TOL
 from phantoms.spine import build_phantom, write_phantom
 
-PIG_LEVELS = ("L1", "L2", "L3", "L4", "L5", "L6")
+PIG_LEVELS = ("T10", "T11", "T12", "T13", "T14", "T15", "L1", "L2", "L3", "L4", "L5", "L6")
 
 
 def _one(job: tuple[str, str, str]) -> tuple[str, str, str, float, float, float | None]:
@@ -45,12 +47,13 @@ def _one(job: tuple[str, str, str]) -> tuple[str, str, str, float, float, float 
             MEDIAL_LIMIT_DEG,
             SAGITTAL_LIMIT_DEG,
         )
+        refused = bool(t.info["warnings"])  # no screw meets the rule: nothing is placed
         out.append(
             (
                 name,
                 t.info["side"],
-                t.screw.name,
-                t.screw.diameter_mm,
+                f"refused (best {t.screw.name})" if refused else t.screw.name,
+                0.0 if refused else t.screw.diameter_mm,
                 ref.diameter_mm,
                 ref.catalogue_mm,
             )

@@ -10,7 +10,8 @@ pedicle and one screw length:
 1. **Every line through the pedicle.** The bone's signed distance on a 0.5 mm grid (open3d's
    exact distance at every grid point, not the planner's 1 mm band), over the half of the
    vertebra the screw can reach. Pivots every 0.5 mm on the plane through the canal's centre
-   (the pedicle is the only bone beside the canal there) wherever the smallest screw fits,
+   (the pedicle is the only bone beside the canal there) wherever the smallest screw fits
+   (to within half the pivots' diagonal),
    times every direction in the planner's stated ranges at 1 deg (medial and sagittal, in the
    vertebra frame): some 10^5 to 10^6 lines. Each line's entry is where it leaves the bone
    going back from its pivot.
@@ -45,6 +46,7 @@ PIVOT_MM = 0.5
 ANGLE_DEG = 1.0
 EXACT_LINES = 60  # lines of the screen sized with the exact check
 REFINED_LINES = 5  # of those, refined by the pattern search
+SCREEN_SLACK_MM = PIVOT_MM / np.sqrt(2.0)  # a fitting line's distance to the nearest grid line
 
 
 @dataclass(frozen=True)
@@ -158,7 +160,10 @@ def reference_size(
     zs = np.arange(lo_v[2], hi_v[2], PIVOT_MM)
     X, Z = np.meshgrid(xs, zs, indexing="ij")
     pivots = np.column_stack([X.ravel(), np.full(X.size, c[1]), Z.ravel()])
-    pivots = pivots[field(pivots) >= radii[0] + margin_mm]
+    # A line that fits crosses the plane within half a diagonal of a grid pivot, whose depth
+    # is then at most that much under the line's (the field is 1-Lipschitz): screening at the
+    # full r + m would drop a thin pedicle's only lines (the pig's T10-T11, 5.3-5.8 mm wide).
+    pivots = pivots[field(pivots) >= radii[0] + margin_mm - SCREEN_SLACK_MM]
     medial = np.deg2rad(np.arange(medial_deg[0], medial_deg[1] + 1e-9, ANGLE_DEG))
     sagittal = np.deg2rad(np.arange(sagittal_deg[0], sagittal_deg[1] + 1e-9, ANGLE_DEG))
     M, G = np.meshgrid(medial, sagittal, indexing="ij")
@@ -179,18 +184,20 @@ def reference_size(
         y = entry[:, None, 1] + along[None, :] * dirs[:, None, 1]
         front = y <= context.arch_front_y_mm
         for i, r in enumerate(radii):
-            inside = f >= r
+            # The screen passes a grid line within the slack of the rule: the line that fits
+            # may lie between grid lines; the exact sizing below decides.
+            inside = f >= r - SCREEN_SLACK_MM
             first = np.argmax(inside, axis=1)
             ok = has & inside.any(axis=1) & (along[first] <= entry_zone_mm)
             past = judged_from[None, :] & (along[None, :] >= along[first][:, None])
             walls = (along[None, :] >= along[first][:, None] + 2.0) & front
             ok &= np.all(~past | inside, axis=1)
-            ok &= np.all(~walls | (f >= r + margin_mm), axis=1)
+            ok &= np.all(~walls | (f >= r + margin_mm - SCREEN_SLACK_MM), axis=1)
             best[k] = np.where(ok, i, best[k])
             if not ok.any():
                 break
     lines = best.size
-    if best.max() < 0:
+    if best.size == 0 or best.max() < 0:  # no pivot takes the smallest screw, or no line
         return ReferenceSize(0.0, None, np.full(3, np.nan), np.full(3, np.nan), lines)
     # The best lines, spread: at most two per pivot.
     order = np.argsort(-best, axis=None, kind="stable")
