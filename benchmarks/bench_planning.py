@@ -1,9 +1,10 @@
 """Planning benchmarks (issue 9): real human vertebrae and the phantom, invariance, time.
 
-- Per screw on the four shared human vertebrae (``tests/data/anatomy``) and the phantom's L1-L6
-  for three seeds: size, medial and sagittal angle, grade, margin; beside the published lumbar
-  transverse pedicle angles (Zindrick et al., Spine 1987;12:160-166: L1 ~11, L2 ~12, L3 ~14,
-  L4 ~18, L5 ~30 deg).
+- Per screw on the four shared human vertebrae (``tests/data/anatomy``) and the phantom's
+  T10-T15 and L1-L6 for three seeds: size, medial and sagittal angle, grade, margin (a pedicle
+  the planner refuses is listed apart); beside the published transverse pedicle angles: human
+  lumbar (Zindrick et al., Spine 1987;12:160-166: L1 ~11, L2 ~12, L3 ~14, L4 ~18, L5 ~30 deg),
+  porcine per level (the phantom's sources, ``phantoms.porcine_morphometry``).
 - Invariance: copies turned 10, 20, 30 deg about each axis and moved 500 mm: entry within 2 mm,
   axis within 3 deg, the same screw.
 - Time to plan one vertebra (both pedicles, frame included) against loading it (the peer: the
