@@ -76,8 +76,9 @@ def occupancy(
         ray = np.repeat(np.arange(jb.size), per_ray)
         # A crossing at t lies before the voxel centres at t_j = step * (j + 1) > t.
         first = np.clip(np.floor(hits["t_hit"].numpy() / step).astype(int), 0, shape[a])
-        crossings = np.zeros((jb.size, shape[a] + 1), np.int32)
-        np.add.at(crossings, (ray, first), 1)
+        crossings = np.bincount(
+            ray * (shape[a] + 1) + first, minlength=jb.size * (shape[a] + 1)
+        ).reshape(jb.size, shape[a] + 1)
         inside = (np.cumsum(crossings, axis=1)[:, : shape[a]] & 1).astype(np.int8)
         paired = np.broadcast_to((per_ray % 2 == 0)[:, None], inside.shape).astype(np.int8)
         order = np.argsort([b, c, a])  # (line b, line c, along a) -> (i, j, k)

@@ -31,7 +31,7 @@ nothing, where 25 mm is 80.6 %).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
@@ -75,11 +75,20 @@ class LengthWindow:
     chord_mm: float
     floor_mm: float
     fraction: float
-    shortest_mm: float  # the catalogue's shortest screw
-    # The catalogue length below the window, for a line whose own chord is too short for the
-    # window's shortest (the rule on that line's chord); None if the window ends the catalogue.
-    shorter_mm: float | None = None
-    next_longer_mm: dict[float, float] = field(default_factory=dict)  # catalogue steps
+    catalogue_mm: tuple[float, ...]  # the catalogue's lengths, ascending
+
+    @property
+    def shortest_mm(self) -> float:
+        """The catalogue's shortest screw."""
+        return self.catalogue_mm[0]
+
+    @property
+    def shorter_mm(self) -> float | None:
+        """The catalogue length below the window, for a line whose own chord is too short for
+        the window's shortest (the rule on that line's chord); None if the window ends the
+        catalogue."""
+        below = [n for n in self.catalogue_mm if n < self.lengths_mm[-1]]
+        return below[-1] if below else None
 
     @property
     def candidates_mm(self) -> tuple[float, ...]:
@@ -99,8 +108,8 @@ class LengthWindow:
             return False
         if length_mm >= self.lengths_mm[-1] - 1e-9:
             return True
-        longer = self.next_longer_mm.get(length_mm)
-        return longer is None or longer > self.fraction * path_mm + 1e-9
+        longer = [n for n in self.catalogue_mm if n > length_mm]
+        return not longer or longer[0] > self.fraction * path_mm + 1e-9
 
 
 def length_window(
@@ -117,17 +126,7 @@ def length_window(
     floor = MIN_LENGTH_MM.get(region or "", DEFAULT_MIN_LENGTH_MM)
     low = min(catalogue.longest_length(min(fraction * chord_mm, floor)) or top, top)
     lengths = tuple(n for n in catalogue.lengths_mm[::-1] if low <= n <= top)
-    below = [n for n in catalogue.lengths_mm if n < lengths[-1]]
-    steps = dict(zip(catalogue.lengths_mm[:-1], catalogue.lengths_mm[1:], strict=True))
-    return LengthWindow(
-        lengths,
-        chord_mm,
-        floor,
-        fraction,
-        catalogue.lengths_mm[0],
-        below[-1] if below else None,
-        steps,
-    )
+    return LengthWindow(lengths, chord_mm, floor, fraction, tuple(catalogue.lengths_mm))
 
 
 @dataclass(frozen=True)

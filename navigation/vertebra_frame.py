@@ -51,7 +51,8 @@ SYMMETRY_SAMPLES = 1000
 SAME_START_DEG = 10.0  # symmetry starts closer than this are one start
 SYMMETRY_CAP_MM = 4.0  # robust cap on a mirrored point's distance (real bone is asymmetric)
 SYMMETRY_ROUNDS = 30  # mirror ICP rounds at most
-SYMMETRY_XTOL_RAD = 1e-5  # a round that turns the plane less than this ends the fit
+SYMMETRY_XTOL_RAD = 1e-5  # a round that turns the plane less than this
+SYMMETRY_XTOL_MM = 1e-3  # and moves it less than this ends the fit
 
 
 class OrientationError(SpineNavError):
@@ -218,7 +219,9 @@ def _mirror_icp(
             return np.einsum("ij,ij->i", moved - q_k, nq_k)
 
         y = least_squares(residual, x, method="lm").x
-        done = np.abs(y[:2] - x[:2]).max() < SYMMETRY_XTOL_RAD and abs(y[2] - x[2]) < 1e-3
+        done = (
+            np.abs(y[:2] - x[:2]).max() < SYMMETRY_XTOL_RAD and abs(y[2] - x[2]) < SYMMETRY_XTOL_MM
+        )
         x = y
         if done:
             break
