@@ -36,7 +36,7 @@ ANGLE_REASONS = {
     "corridor runs at 6-12 deg (the exhaustive search's line too)",
     "human L5": "the lines that take 8.5 mm (the catalogue's largest; 9.5 mm fits, reference "
     "search) span about 11-25 deg, the most room at 21-24 deg; the screw is centred among them at "
-    "11-17 deg, not on the published axis; the mean-shape L5 is 9.5 mm wide, Zindrick's 18",
+    "10-16 deg, not on the published axis; the mean-shape L5 is 9.9 mm wide, Zindrick's 18",
 }
 SEEDS = (1, 2, 3)
 
@@ -50,7 +50,9 @@ def _vertebrae(tmp: Path) -> list[tuple[str, Path]]:
     return out
 
 
-def _moved(mesh, axis: str, deg: float) -> tuple[object, np.ndarray]:
+def moved_copy(mesh, axis: str, deg: float) -> tuple[object, np.ndarray]:
+    """A copy of a mesh turned ``deg`` about the axis ``axis`` of its file's frame and moved
+    500 mm, and that transform (4, 4): the invariance benchmark's and tests' moved copies."""
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler(axis, deg, degrees=True).as_matrix()
     T[:3, 3] = [500.0, -300.0, 200.0]
@@ -109,7 +111,7 @@ def run() -> dict[str, float]:
             mesh, base = plans[name]
             for axis in "xyz":
                 for deg in (10.0, 20.0, 30.0):
-                    moved, T = _moved(mesh, axis, deg)
+                    moved, T = moved_copy(mesh, axis, deg)
                     for a, b in zip(base, plan_vertebra(moved, name.split()[-1]), strict=True):
                         de = np.linalg.norm(T[:3, :3] @ a.entry_ct + T[:3, 3] - b.entry_ct)
                         cos = np.clip((T[:3, :3] @ a.direction) @ b.direction, -1.0, 1.0)

@@ -45,6 +45,10 @@ class SdfGrid:
     """
 
     def __init__(self, scene: o3d.t.geometry.RaycastingScene, lo: np.ndarray, hi: np.ndarray):
+        # The box widened to whole voxels of the frame's own lattice: a moved copy of the bone
+        # in the same frame is sampled at the same points, whatever box its landmarks gave.
+        lo = np.floor(np.asarray(lo, float) / GRID_MM) * GRID_MM
+        hi = np.ceil(np.asarray(hi, float) / GRID_MM) * GRID_MM
         self.lo = lo
         shape = tuple(int(n) for n in np.ceil((hi - lo) / GRID_MM) + 1)
         axes = [lo[i] + GRID_MM * np.arange(shape[i]) for i in range(3)]

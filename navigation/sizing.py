@@ -21,12 +21,16 @@ nothing, where 25 mm is 80.6 %).
    0.4 deg), each measured with a screw of the size the previous fan found (the grid's
    margins are exact for the radius they are measured with);
 3. from the largest catalogue diameter the measured room allows (plus the grid's
-   ``SIZE_SLACK_MM``) down: for each length, longest first, the centre of the lines that take
-   it, then the best, checked with the exact margins
+   ``SIZE_SLACK_MM``) down: for each length, longest first, each finest fan's best line
+   that takes it (and, when that one misses the margin by at most ``NEAR_MISS_MM``, the
+   next ones up to ``EXACT_TRIES``), checked with the exact margins
    (:func:`navigation.margins.screw_margins`: grade A, the required margin, the whole
    circumference inside within ``MAX_ENTRY_ZONE_MM`` of the entry). The first that passes is the
-   plan. Among the lines that take a size, the centre of the finest fan is chosen (the screw
-   centred in the pedicle, stable for a moved copy of the bone).
+   size. A smaller screw on the line that failed is no answer: the margin is judged from 2 mm
+   past the full entry, which a thinner screw reaches sooner, nearer the entry cortex, so on
+   one line a 4.5 mm screw can keep no more margin than an 8.5 mm one; the next lines can.
+   Among the lines that take the size, the centre of the lines about the corridor is chosen
+   (the screw centred in the pedicle, stable for a moved copy of the bone).
 """
 
 from __future__ import annotations
@@ -64,6 +68,8 @@ CENTRING_FAN = (
     2.0,
 )  # about the corridor: pivot mm, +/- medial, +/- sagittal, step (deg)
 CENTRE_ALTERNATIVES = 3  # lines nearest the centre tried when the centre itself fails
+EXACT_TRIES = 3  # a fan's best lines checked exactly for a size before the next size down
+NEAR_MISS_MM = 0.1  # ... when the best fell short of the margin by no more than this
 CENTRE_BAND_MM = 1.0  # the lines whose diameter room is within this of the best are the centre
 
 
@@ -301,16 +307,21 @@ def largest_screw(
     }
     top_grid = max(float(f.max()) for fits in fit_at.values() for f in fits)
     checks = 0
+    shortfall = 0.0  # how far the last exact check fell short of the margin
 
     def exact(line: Line, length: float, diameter: float) -> Sized | None:
-        nonlocal checks
+        nonlocal checks, shortfall
+        shortfall = 0.0
         d = direction_from_angles(sign, line.medial, line.sagittal)
         ok, entry, path = line_paths(sdf, line.pivot[None], d[None])
         if not ok[0] or not window.allows(length, float(path[0])):
             return None  # the line's own chord: a moved line may be shorter than the corridor's
         checks += 1
         m = screw_margins(scene_v, entry[0], d, length, diameter, None, context_v)
-        if rule_failures(m, entry[0], float(path[0]), length, window, arch_y, margin_mm):
+        broken = rule_failures(m, entry[0], float(path[0]), length, window, arch_y, margin_mm)
+        if broken:
+            if len(broken) == 1 and m.grade == "A" and m.margin_mm < margin_mm:
+                shortfall = margin_mm - m.margin_mm  # else another rule: a neighbour may keep it
             return None
         grid = max(float(f.max()) for f in fit_at[length])
         return Sized(Screw(diameter, length), entry[0], d, float(path[0]), grid, checks)
@@ -323,8 +334,11 @@ def largest_screw(
         ]:
             for length in window.candidates_mm:
                 for (fan, *_), fit in zip(finest, fit_at[length], strict=True):
-                    if fit.max() >= diameter - 2 * SIZE_SLACK_MM:
-                        sized = exact(fan[int(np.argmax(fit))], length, diameter)
+                    order = np.argsort(-fit, kind="stable")[:EXACT_TRIES]
+                    for rank, k in enumerate(order[fit[order] >= diameter - 2 * SIZE_SLACK_MM]):
+                        if rank > 0 and shortfall > NEAR_MISS_MM:
+                            break  # the best line missed by far: its neighbours will too
+                        sized = exact(fan[int(k)], length, diameter)
                         if sized is not None:
                             return sized
         return None

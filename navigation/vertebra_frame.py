@@ -15,8 +15,13 @@ scoliotic vertebrae rotate. The frame is built from the anatomy:
    the canal's axis.
 3. **Anterior**: the vertebral body is the thickest part of the bone; the direction from the
    canal to the deepest inside point (Euclidean distance transform, scipy) is anterior.
-4. **Superior endplate**: a plane fitted (robust SVD) to the body's cranial face; its normal,
-   kept in the symmetry plane, is the frame's z. Planning keeps screws parallel to it.
+4. **Superior endplate**: a plane fitted (robust weighted least squares) to the body's
+   cranial face, the body bounded by the canal's front wall (rays from the canal, open3d);
+   its normal, kept in the symmetry plane, is the frame's z. Planning keeps screws parallel
+   to it. The fit is made in the frame it defines (a fixed point, scipy's secant method) with
+   soft selection edges, so the frame is the bone's, not the search's: a copy of the bone
+   turned 10-30 deg gets the same frame within 0.003 deg and 0.001 mm, and the planner the
+   same plan.
 
 The sign of the canal axis (cranial or caudal) cannot be read from a symmetric shape alone;
 it is taken from the file's claim (z superior) and checked afterwards by the planner against
@@ -36,7 +41,7 @@ import numpy as np
 import open3d as o3d
 import trimesh
 from scipy import ndimage
-from scipy.optimize import least_squares
+from scipy.optimize import least_squares, root_scalar
 
 from common.errors import SpineNavError
 from common.geometry import perpendicular_basis
@@ -53,6 +58,12 @@ SYMMETRY_CAP_MM = 4.0  # robust cap on a mirrored point's distance (real bone is
 SYMMETRY_ROUNDS = 30  # mirror ICP rounds at most
 SYMMETRY_XTOL_RAD = 1e-5  # a round that turns the plane less than this
 SYMMETRY_XTOL_MM = 1e-3  # and moves it less than this ends the fit
+ENDPLATE_CONE_DEG = (30.0, 40.0)  # a face's normal this near the axis counts fully, to none
+RAMP_MM = 2.0  # the endplate selection's edges fade over this width (mm)
+ENDPLATE_ROUNDS = 12  # secant steps of the endplate's fixed point, at most
+ENDPLATE_XTOL_RAD = 1e-8  # the fixed point's tilt to this (rad)
+FRAME_PASSES = 8  # endplate fits and canal-wall measurements in turn, at most
+FRAME_XTOL_MM = 1e-3  # a pass that moves the canal's wall less than this ends them
 
 
 class OrientationError(SpineNavError):
@@ -278,7 +289,8 @@ def canal_axis(inside: np.ndarray, n: np.ndarray, c: float) -> tuple[np.ndarray,
     """Direction in the symmetry plane along which the canal is seen as the largest hole.
 
     Returns the unit axis (signed toward the file's +z), the canal's pixels' centre in the
-    plane across the axis (as a point in ct) and the hole's area (mm^2).
+    plane across the axis at the bone's mid-height along it (a point in ct) and the hole's
+    area (mm^2).
     """
     a, b = perpendicular_basis(n)
     # The coarse search looks at every other voxel along each axis at twice the pixel: the
@@ -294,7 +306,7 @@ def canal_axis(inside: np.ndarray, n: np.ndarray, c: float) -> tuple[np.ndarray,
         if ij is None:
             return 0.0, None
         uv = lo + pixel * (ij.mean(axis=0) + 0.5)
-        return pixel**2 * len(ij), uv[0] * n + uv[1] * w
+        return pixel**2 * len(ij), uv[0] * n + uv[1] * w + (points.mean(axis=0) @ d) * d
 
     coarse = np.deg2rad(np.arange(0.0, 180.0, 6.0))
     areas = [hole(p, sparse, 2.0 * GRID_MM)[0] for p in coarse]
@@ -312,29 +324,183 @@ def canal_axis(inside: np.ndarray, n: np.ndarray, c: float) -> tuple[np.ndarray,
     return d, centre, area
 
 
-def _outline_mesh(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
-    """A copy simplified by vertex clustering on a grid of 0.75 mm (open3d) for silhouettes:
-    the outline moves by less than a pixel and filling is several times faster."""
+def _outline_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A copy of a mesh (vertices (N, 3), faces (F, 3)) simplified by vertex clustering on a
+    grid of 0.75 mm (open3d; the grid starts at the vertices' lower bounds, so it moves with
+    the frame the vertices are given in) for silhouettes: the outline moves by less than a
+    pixel and filling is faster."""
     legacy = o3d.geometry.TriangleMesh(
-        o3d.utility.Vector3dVector(np.asarray(mesh.vertices, float)),
-        o3d.utility.Vector3iVector(np.asarray(mesh.faces, np.int32)),
+        o3d.utility.Vector3dVector(np.asarray(vertices, float)),
+        o3d.utility.Vector3iVector(np.asarray(faces, np.int32)),
     )
     small = legacy.simplify_vertex_clustering(OUTLINE_VOXEL_MM)
     return np.asarray(small.vertices), np.asarray(small.triangles)
 
 
-def _fit_plane(points: np.ndarray, rounds: int = 3) -> tuple[np.ndarray, np.ndarray]:
-    """Robust least-squares plane (centroid, unit normal): points beyond 2.5 RMS dropped."""
-    keep = np.ones(len(points), bool)
+def _ramp(x: np.ndarray, width: float) -> np.ndarray:
+    """0 below -width/2, 1 above width/2, linear between: a selection's soft edge."""
+    return np.clip(0.5 + np.asarray(x, float) / width, 0.0, 1.0)
+
+
+def _fit_plane(
+    points: np.ndarray, weights: np.ndarray, rounds: int = 3
+) -> tuple[np.ndarray, np.ndarray]:
+    """Robust weighted least-squares plane (centroid, unit normal) of points (N, 3): each
+    round the points beyond about 2.5 RMS (at least 0.5 mm) of the last plane fade out.
+    Every weight is continuous in the points, so a slightly moved selection gives a slightly
+    moved plane (a hard cut would jump)."""
+    w = np.asarray(weights, float)
     for _ in range(rounds):
-        p = points[keep]
-        c = p.mean(axis=0)
-        _, _, Vt = np.linalg.svd(p - c, full_matrices=False)
-        normal = Vt[2]
-        r = np.abs((points - c) @ normal)
-        rms = np.sqrt(np.mean(r[keep] ** 2))
-        keep = r < max(2.5 * rms, 0.5)
+        c = w @ points / w.sum()
+        q = points - c
+        _, vectors = np.linalg.eigh(q.T @ (q * w[:, None]))
+        normal = vectors[:, 0]
+        r = np.abs(q @ normal)
+        s = max(2.5 * np.sqrt(w @ r**2 / w.sum()), 0.5)
+        w = weights * _ramp(s - r, 0.4 * s)
     return c, normal
+
+
+@dataclass(frozen=True)
+class _Endplates:
+    """The body's endplates fitted in one frame (coordinates relative to the canal point)."""
+
+    superior_c: np.ndarray
+    superior_n: np.ndarray  # toward +z
+    inferior_c: np.ndarray
+
+
+def _endplates(verts: np.ndarray, normals: np.ndarray, body_back_y: float) -> _Endplates:
+    """The superior and inferior endplates: planes fitted to the body's faces that look up
+    (down) within ``ENDPLATE_CONE_DEG`` of z, above (below) the body's mid-height. The body is
+    the bone more than 2 mm in front of ``body_back_y`` (the canal's front) and within 70 % of
+    the body's half width of the midline. Every edge of the selection is soft (``RAMP_MM``,
+    the cone's two angles), so the fit is continuous in the frame it is made in.
+
+    Parameters
+    ----------
+    verts, normals : (N, 3) ndarray
+        The mesh's vertices and unit vertex normals in the frame (mm).
+    body_back_y : float
+        The canal's anterior wall along y (mm).
+    """
+    body = verts[:, 1] < body_back_y - 2.0
+    if body.sum() < 50:
+        raise AnatomyError("no vertebral body in front of the canal")
+    half_width = float(np.abs(verts[body, 0]).max())
+    weight = _ramp(body_back_y - 2.0 - verts[:, 1], RAMP_MM) * _ramp(
+        0.7 * half_width - np.abs(verts[:, 0]), RAMP_MM
+    )
+    keep = weight > 0.0
+    verts, normals, weight = verts[keep], normals[keep], weight[keep]
+    zc = 0.5 * (verts[:, 2].min() + verts[:, 2].max())
+    lo, hi = np.cos(np.deg2rad(ENDPLATE_CONE_DEG[::-1]))
+    up = weight * np.clip((normals[:, 2] - lo) / (hi - lo), 0, 1) * _ramp(verts[:, 2] - zc, RAMP_MM)
+    down = (
+        weight * np.clip((-normals[:, 2] - lo) / (hi - lo), 0, 1) * _ramp(zc - verts[:, 2], RAMP_MM)
+    )
+    if (up > 0.5).sum() < 20 or (down > 0.5).sum() < 20:
+        raise AnatomyError("no endplates: the body shows no cranial or caudal face")
+    sup_c, sup_n = _fit_plane(verts[up > 0.0], up[up > 0.0])
+    inf_c, _ = _fit_plane(verts[down > 0.0], down[down > 0.0])  # sets the body's mid-height
+    return _Endplates(sup_c, sup_n if sup_n[2] > 0 else -sup_n, inf_c)
+
+
+def _about_x(normal: np.ndarray) -> np.ndarray:
+    """The rotation (3, 3) about x that turns z to ``normal`` kept in the y-z plane."""
+    z = _unit(np.array([0.0, normal[1], normal[2]]))
+    return np.column_stack([[1.0, 0.0, 0.0], np.cross(z, [1.0, 0.0, 0.0]), z])
+
+
+def _endplate_frame(
+    vertices: np.ndarray,
+    normals: np.ndarray,
+    R0: np.ndarray,
+    pivot: np.ndarray,
+    front_ct: np.ndarray,
+    theta0: float,
+) -> tuple[np.ndarray, _Endplates, float]:
+    """The frame R0 turned about its x by the tilt whose endplate fit (:func:`_endplates`) is
+    level in it, the fit and the tilt (rad; searched from ``theta0``).
+
+    The canal axis R0's z only starts the search (its search is 1 deg coarse and its optimum
+    flat); the fixed point belongs to the bone, so a moved copy of the bone gets the same frame
+    to far below a voxel. A fit made in a frame turned by delta turns back by about 0.6
+    delta (the concave endplate's selection moves with the frame), so the plain iteration
+    oscillates: scipy's secant method finds the fixed point in a few fits.
+
+    Parameters
+    ----------
+    vertices, normals : (N, 3) ndarray
+        The mesh's vertices (ct, mm) and unit vertex normals.
+    R0 : (3, 3) ndarray
+        Axes (columns: left, posterior, along the canal) in ct.
+    pivot : (3,) ndarray
+        A point in the canal at the bone's mid-height (ct, mm): the frame turns about it.
+    front_ct : (3,) ndarray
+        A point on the canal's anterior wall (ct, mm): the body lies in front of it.
+    """
+
+    def fitted(theta: float) -> tuple[np.ndarray, _Endplates]:
+        R = R0 @ _about_x(np.array([0.0, -np.sin(theta), np.cos(theta)]))
+        back_y = float((front_ct - pivot) @ R[:, 1])
+        return R, _endplates((vertices - pivot) @ R, normals @ R, back_y)
+
+    turns: dict[float, float] = {}  # the secant method asks for its first point again
+
+    def turn(theta: float) -> float:
+        if theta not in turns:
+            n_fit = fitted(theta)[1].superior_n
+            turns[theta] = float(np.arctan2(-n_fit[1], n_fit[2]))
+        return turns[theta]
+
+    first = theta0 + turn(theta0)
+    found = root_scalar(
+        turn, x0=theta0, x1=first, method="secant", xtol=ENDPLATE_XTOL_RAD, maxiter=ENDPLATE_ROUNDS
+    )
+    theta = float(found.root) if found.converged else first
+    R, fit = fitted(theta)
+    return R, fit, theta
+
+
+def _canal_front(
+    scene: o3d.t.geometry.RaycastingScene, R: np.ndarray, pivot: np.ndarray, heights: np.ndarray
+) -> np.ndarray:
+    """A point on the canal's anterior wall (ct, mm): where rays from the canal, on and
+    beside the midline at ``heights`` (mm along R's z from ``pivot``), sent anterior (-y of R)
+    first meet the bone, the most posterior of them (the wall's narrowest place, as the
+    canal's outline shows it). Continuous in the frame, where a silhouette's edge moves by
+    whole pixels.
+
+    Parameters
+    ----------
+    R : (3, 3) ndarray
+        Axes (columns: left, posterior, superior) in ct.
+    pivot : (3,) ndarray
+        A point inside the canal (ct, mm), on or near the midline.
+    """
+    x, z = np.meshgrid([-2.0, 0.0, 2.0], heights, indexing="ij")
+    starts = pivot + x.reshape(-1, 1) * R[:, 0] + z.reshape(-1, 1) * R[:, 2]
+    rays = np.hstack([starts, np.tile(-R[:, 1], (len(starts), 1))]).astype(np.float32)
+    hits = scene.cast_rays(o3d.core.Tensor(rays))
+    t = hits["t_hit"].numpy().astype(float)
+    # A ray that meets a face turned away from it started inside bone (a lamina bridging the
+    # canal at that height): it says nothing about the wall.
+    entering = hits["primitive_normals"].numpy() @ R[:, 1] > 0.0
+    t = t[np.isfinite(t) & entering]
+    if len(t) == 0:
+        raise AnatomyError("no vertebral body in front of the canal")
+    return pivot - float(np.min(t)) * R[:, 1]
+
+
+def _frame_outline(
+    vertices: np.ndarray, faces: np.ndarray, R: np.ndarray, origin: np.ndarray
+) -> tuple[float, float, float, float]:
+    """:func:`_canal_outline` seen along R's z, relative to ``origin``, from the mesh
+    (vertices (N, 3) in ct) simplified in that frame: a moved copy of the bone in the same
+    frame gives the same outline."""
+    simple = _outline_mesh((vertices - origin) @ R, faces)
+    return _canal_outline(simple, np.eye(3)[0], np.eye(3)[1], np.zeros(3))
 
 
 def find_frame(
@@ -373,57 +539,39 @@ def find_frame(
             f"orientation: the spinous process points {posterior_offset:.0f} deg away from +y "
             f"(posterior in LPS){hint}"
         )
-    # Body points: inside voxels in front of the canal.
+    # The endplates, fitted in the frame they define (:func:`_endplate_frame`), and the
+    # canal's front wall that bounds the body, seen in that frame (:func:`_canal_front`), in
+    # turn until the wall stops moving: continuous landmarks only, so that a moved copy of the
+    # bone gets the same frame (a silhouette's pixels would move it by 0.2 deg).
     R0 = np.column_stack([x_axis, ap, d])
-    local = (inside - canal_ct) @ R0
-    front = local[:, 1] < 0.0
-    body_local = local[front]
-    if len(body_local) < 50:
-        raise AnatomyError("no vertebral body in front of the canal")
-    outline = _outline_mesh(mesh)
-    _, canal_y, _, canal_half_depth = _canal_outline(outline, x_axis, ap, canal_ct)
-    # Superior endplate: upward-facing surface of the body, in its cranial part.
-    verts = (np.asarray(mesh.vertices) - canal_ct) @ R0
-    normals = np.asarray(mesh.vertex_normals) @ R0
-    body_y_max = canal_y - canal_half_depth  # the canal's front, relative to canal_ct
-    body_mask = (verts[:, 1] < body_y_max - 2.0) & (
-        np.abs(verts[:, 0]) < 0.7 * np.max(np.abs(body_local[:, 0]))
-    )
-    body_z = verts[body_mask, 2]
-    zc = 0.5 * (body_z.min() + body_z.max())
-    up = body_mask & (normals[:, 2] > np.cos(np.deg2rad(35.0))) & (verts[:, 2] > zc)
-    down = body_mask & (normals[:, 2] < -np.cos(np.deg2rad(35.0))) & (verts[:, 2] < zc)
-    if up.sum() < 20 or down.sum() < 20:
-        raise AnatomyError("no endplates: the body shows no cranial or caudal face")
-    sup_c, sup_n = _fit_plane(verts[up])
-    inf_c, _ = _fit_plane(verts[down])  # its centroid sets the body's mid-height
-    if sup_n[2] < 0:
-        sup_n = -sup_n
-    z_local = _unit(np.array([0.0, sup_n[1], sup_n[2]]))  # kept in the symmetry plane
-    tilt = float(np.degrees(np.arccos(np.clip(z_local[2], -1.0, 1.0))))
-    y_local = np.cross(z_local, [1.0, 0.0, 0.0])
-    R_local = np.column_stack([[1.0, 0.0, 0.0], y_local, z_local])
-    R = R0 @ R_local  # vertebra axes in ct
-    # Origin: the body's centre, from continuous landmarks only (so that a moved copy gets
-    # the same frame, not one shifted by the voxels): on the symmetry plane, midway between
-    # the endplates' centroids (fitted to surface vertices).
-    on_plane = float((c - canal_ct @ n) * np.sign(x_axis @ n))
-    body_centre_local = np.array(
-        [on_plane, 0.5 * (sup_c[1] + inf_c[1]), 0.5 * (sup_c[2] + inf_c[2])]
-    )
-    origin = canal_ct + R0 @ body_centre_local
+    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    vertex_normals = np.asarray(mesh.vertex_normals)
+    pivot = canal_ct + (c - canal_ct @ n) * n  # the canal's point moved onto the plane
+    R, theta, heights, front_ct = R0, 0.0, np.arange(-5.0, 5.1, 1.0), None
+    for _ in range(FRAME_PASSES):
+        seen, front_ct = front_ct, _canal_front(scene, R, pivot, heights)
+        if seen is not None and abs((front_ct - seen) @ R[:, 1]) < FRAME_XTOL_MM:
+            break
+        R, fit, theta = _endplate_frame(vertices, vertex_normals, R0, pivot, front_ct, theta)
+        low, high = fit.inferior_c[2] + RAMP_MM, fit.superior_c[2] - RAMP_MM
+        heights = np.linspace(low, high, max(int((high - low) / GRID_MM), 2))
+    # Origin: the body's centre, from continuous landmarks only: on the symmetry plane,
+    # midway between the endplates' centroids (fitted to surface vertices).
+    mid = 0.5 * (fit.superior_c + fit.inferior_c)
+    origin = pivot + R @ np.array([0.0, mid[1], mid[2]])
+    outline = _frame_outline(vertices, faces, R, origin)
     T = make_transform(R, origin)
-    # The canal's outline seen along the frame's z, relative to the origin.
-    cx, cy, half_w, half_d = _canal_outline(outline, R[:, 0], R[:, 1], origin)
+    cx, cy, half_w, half_d = outline
     canal_v = np.array([cx, cy, 0.0])
-    body_v = (inside[front] - origin) @ R
-    half_height = 0.5 * float(sup_c[2] - inf_c[2])
+    tilt = float(np.degrees(np.arccos(np.clip(R[:, 2] @ d, -1.0, 1.0))))
+    half_height = 0.5 * float(fit.superior_c[2] - fit.inferior_c[2])
+    body_front_y = float(((vertices - origin) @ R[:, 1]).min())
     return VertebraFrame(
         T_ct_vertebra=T,
         canal_center_vertebra=canal_v,
         canal_half_width_mm=half_w,
         canal_half_depth_mm=half_d,
-        body_front_y_mm=float(body_v[:, 1].min()),
+        body_front_y_mm=body_front_y,
         body_half_height_mm=half_height,
         symmetry_rms_mm=sym_rms,
         endplate_tilt_deg=tilt,

@@ -11,6 +11,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from anatomy_helpers import HUMAN_LEVELS, human, human_path, write_label_map
+from benchmarks.bench_planning import moved_copy
 from common.errors import InputError
 from navigation.autoplan import PlanSettings, plan_vertebra, plan_vertebra_full
 from navigation.formats.catalogue import load_catalogue
@@ -19,7 +20,7 @@ from navigation.labelmap import LABEL_SCHEMES, label_surface, resolve_label
 from navigation.margins import BreachContext, screw_margins
 from navigation.raycast import raycasting_scene
 from navigation.screws import Catalogue
-from navigation.vertebra_frame import OrientationError, find_frame
+from navigation.vertebra_frame import OrientationError
 from workflow.cli import main
 
 
@@ -53,7 +54,7 @@ def test_human_vertebrae_get_grade_a_screws_that_converge(human_plans):
         for k, p in human_plans.items()
     }
     # Diameter first: L5's 8.5 mm screws (the catalogue's largest) are centred among the
-    # lines that take them, 11-17 deg here (the published 30 deg is a cadaver mean's pedicle
+    # lines that take them, 10-16 deg here (the published 30 deg is a cadaver mean's pedicle
     # axis; README, the published table): still more convergent than L2, by 3-4 deg.
     assert mean["L5"] > mean["L2"] + 2.0
 
@@ -69,48 +70,21 @@ def test_frame_of_a_lordotic_vertebra_follows_its_endplate(human_plans):
         assert p.frame.symmetry_rms_mm < 0.5
 
 
-@pytest.mark.parametrize(("axis", "deg"), [("x", 20.0), ("y", 30.0), ("z", 10.0), ("z", 30.0)])
-def test_frame_moves_with_the_vertebra(axis, deg):
-    mesh = human("L3")
-    f0 = find_frame(mesh)
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler(axis, deg, degrees=True).as_matrix()
-    T[:3, 3] = [500.0, -300.0, 200.0]
-    moved = mesh.copy()
-    moved.apply_transform(T)
-    f1 = find_frame(moved)
-    expected = T @ f0.T_ct_vertebra
-    turn = Rotation.from_matrix(expected[:3, :3].T @ f1.T_ct_vertebra[:3, :3]).magnitude()
-    assert np.degrees(turn) < 0.5
-    assert np.linalg.norm(expected[:3, 3] - f1.T_ct_vertebra[:3, 3]) < 1.0  # mm
-    np.testing.assert_allclose(f1.canal_center_vertebra, f0.canal_center_vertebra, atol=1.0)
-
-
-@pytest.mark.parametrize(("level", "axis", "deg"), [("L2", "x", 20.0), ("L4", "z", 30.0)])
-def test_a_moved_human_vertebra_keeps_entry_and_axis(human_plans, level, axis, deg):
-    """Human pedicles: the line is the centre of the lines that take the size, so a moved copy
-    keeps the entry and the axis; a borderline size may differ by one catalogue step in
-    diameter and one in length (diameter first: a thinner screw may be longer)."""
-    catalogue = load_catalogue()
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler(axis, deg, degrees=True).as_matrix()
-    T[:3, 3] = [500.0, -300.0, 200.0]
-    moved = human(level).copy()
-    moved.apply_transform(T)
+@pytest.mark.parametrize(
+    ("level", "axis", "deg"), [("L2", "x", 20.0), ("L4", "z", 30.0), ("L5", "y", 30.0)]
+)
+def test_a_moved_human_vertebra_gets_the_same_screws(human_plans, level, axis, deg):
+    """The frame is the bone's to 0.003 deg (tests/test_vertebra_frame.py) and the distance
+    grid keeps to its lattice, so a moved copy gets the same plan: the same screws, entries
+    and axes. With the frame fitted in the canal axis's frame (0.1-0.6 deg off between
+    copies) 15 of 90 screws changed size, one by two steps (L2 right 7.0 -> 6.5 x 40)."""
+    moved, T = moved_copy(human(level), axis, deg)
     base = human_plans[level].trajectories
     for a, b in zip(base, plan_vertebra(moved, level), strict=True):
-        assert np.linalg.norm(T[:3, :3] @ a.entry_ct + T[:3, 3] - b.entry_ct) < 2.0  # mm
+        assert a.screw == b.screw, (a.name, a.screw, b.screw)
+        assert np.linalg.norm(T[:3, :3] @ a.entry_ct + T[:3, 3] - b.entry_ct) < 0.1  # mm
         cos = np.clip((T[:3, :3] @ a.direction) @ b.direction, -1.0, 1.0)
-        assert np.degrees(np.arccos(cos)) < 3.0
-        diameter_steps = abs(
-            catalogue.diameters_mm.index(a.screw.diameter_mm)
-            - catalogue.diameters_mm.index(b.screw.diameter_mm)
-        )
-        length_steps = abs(
-            catalogue.lengths_mm.index(a.screw.length_mm)
-            - catalogue.lengths_mm.index(b.screw.length_mm)
-        )
-        assert diameter_steps <= 1 and length_steps <= 1
+        assert np.degrees(np.arccos(cos)) < 0.1
 
 
 @pytest.mark.parametrize(("axis", "deg"), [("x", 30.0), ("y", 20.0), ("z", 30.0)])
