@@ -51,8 +51,6 @@ class SdfGrid:
         hi = np.ceil(np.asarray(hi, float) / GRID_MM) * GRID_MM
         self.lo = lo
         shape = tuple(int(n) for n in np.ceil((hi - lo) / GRID_MM) + 1)
-        axes = [lo[i] + GRID_MM * np.arange(shape[i]) for i in range(3)]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).astype(np.float32)
         inside = occupancy(scene, lo, shape, GRID_MM)
         # Distance to the other class's voxel centres, less half a voxel: the surface lies
         # between them.
@@ -63,7 +61,8 @@ class SdfGrid:
         )
         approx -= np.sign(approx) * 0.5 * GRID_MM
         band = (approx >= -BAND_MM) & (approx <= OUTSIDE_BAND_MM)
-        exact = scene.compute_distance(o3d.core.Tensor(grid[band])).numpy()
+        points = (lo + GRID_MM * np.argwhere(band)).astype(np.float32)  # the band's centres
+        exact = scene.compute_distance(o3d.core.Tensor(points)).numpy()
         approx[band] = np.where(inside[band], -exact, exact)
         self.values = approx.astype(np.float32)
 

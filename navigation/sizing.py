@@ -337,7 +337,7 @@ def largest_screw(
                     order = np.argsort(-fit, kind="stable")[:EXACT_TRIES]
                     for rank, k in enumerate(order[fit[order] >= diameter - 2 * SIZE_SLACK_MM]):
                         if rank > 0 and shortfall > NEAR_MISS_MM:
-                            break  # the best line missed by far: its neighbours will too
+                            break  # the line before missed by far: its neighbours will too
                         sized = exact(fan[int(k)], length, diameter)
                         if sized is not None:
                             return sized

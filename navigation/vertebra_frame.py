@@ -446,20 +446,20 @@ def _endplate_frame(
         back_y = float((front_ct - pivot) @ R[:, 1])
         return R, _endplates((vertices - pivot) @ R, normals @ R, back_y)
 
-    turns: dict[float, float] = {}  # the secant method asks for its first point again
+    fits: dict[float, tuple[np.ndarray, _Endplates]] = {}  # the secant asks again for some
 
     def turn(theta: float) -> float:
-        if theta not in turns:
-            n_fit = fitted(theta)[1].superior_n
-            turns[theta] = float(np.arctan2(-n_fit[1], n_fit[2]))
-        return turns[theta]
+        if theta not in fits:
+            fits[theta] = fitted(theta)
+        n_fit = fits[theta][1].superior_n
+        return float(np.arctan2(-n_fit[1], n_fit[2]))
 
     first = theta0 + turn(theta0)
     found = root_scalar(
         turn, x0=theta0, x1=first, method="secant", xtol=ENDPLATE_XTOL_RAD, maxiter=ENDPLATE_ROUNDS
     )
     theta = float(found.root) if found.converged else first
-    R, fit = fitted(theta)
+    R, fit = fits[theta] if theta in fits else fitted(theta)
     return R, fit, theta
 
 
@@ -491,16 +491,6 @@ def _canal_front(
     if len(t) == 0:
         raise AnatomyError("no vertebral body in front of the canal")
     return pivot - float(np.min(t)) * R[:, 1]
-
-
-def _frame_outline(
-    vertices: np.ndarray, faces: np.ndarray, R: np.ndarray, origin: np.ndarray
-) -> tuple[float, float, float, float]:
-    """:func:`_canal_outline` seen along R's z, relative to ``origin``, from the mesh
-    (vertices (N, 3) in ct) simplified in that frame: a moved copy of the bone in the same
-    frame gives the same outline."""
-    simple = _outline_mesh((vertices - origin) @ R, faces)
-    return _canal_outline(simple, np.eye(3)[0], np.eye(3)[1], np.zeros(3))
 
 
 def find_frame(
@@ -559,19 +549,21 @@ def find_frame(
     # midway between the endplates' centroids (fitted to surface vertices).
     mid = 0.5 * (fit.superior_c + fit.inferior_c)
     origin = pivot + R @ np.array([0.0, mid[1], mid[2]])
-    outline = _frame_outline(vertices, faces, R, origin)
     T = make_transform(R, origin)
-    cx, cy, half_w, half_d = outline
+    # The canal's outline seen along z, from the mesh simplified in the frame (a moved copy of
+    # the bone in the same frame gives the same outline).
+    vertices_v = (vertices - origin) @ R
+    simple = _outline_mesh(vertices_v, faces)
+    cx, cy, half_w, half_d = _canal_outline(simple, np.eye(3)[0], np.eye(3)[1], np.zeros(3))
     canal_v = np.array([cx, cy, 0.0])
     tilt = float(np.degrees(np.arccos(np.clip(R[:, 2] @ d, -1.0, 1.0))))
     half_height = 0.5 * float(fit.superior_c[2] - fit.inferior_c[2])
-    body_front_y = float(((vertices - origin) @ R[:, 1]).min())
     return VertebraFrame(
         T_ct_vertebra=T,
         canal_center_vertebra=canal_v,
         canal_half_width_mm=half_w,
         canal_half_depth_mm=half_d,
-        body_front_y_mm=body_front_y,
+        body_front_y_mm=float(vertices_v[:, 1].min()),
         body_half_height_mm=half_height,
         symmetry_rms_mm=sym_rms,
         endplate_tilt_deg=tilt,
