@@ -1,49 +1,58 @@
-"""``python -m benchmarks``: run every benchmark and print its table."""
+"""``python -m benchmarks [NAME ...]``: run the benchmarks (all, or the named ones), print their
+tables, and write them into ``docs/results.md`` and ``docs/results.json``."""
 
 from __future__ import annotations
 
+import importlib
 import platform
+import sys
 import time
 
-from benchmarks import (
-    bench_calibration,
-    bench_carm,
-    bench_cli,
-    bench_live,
-    bench_navigation,
-    bench_phantom,
-    bench_planning,
-    bench_robot,
-    bench_safety,
-    bench_sensitivity,
-    bench_sizing,
-    bench_study,
-    bench_uncertainty,
-)
+from benchmarks.results import save, take_tables
+
+# Each name: the functions of its module that measure, in order. ``make bench`` runs them all.
+BENCHES: dict[str, tuple[str, ...]] = {
+    "robot": ("run",),
+    "calibration": ("run",),
+    "uncertainty": ("run",),
+    "phantom": ("run", "morphometry_table"),
+    "carm": ("run",),
+    "navigation": ("run",),
+    "planning": ("run",),
+    "sizing": ("run",),
+    "safety": ("run",),
+    "study": ("run", "registration_comparison"),
+    "sensitivity": ("run",),
+    "live": ("run",),
+    "cli": ("run",),
+}
 
 
-def main() -> None:
+def run_bench(name: str) -> None:
+    """Run one benchmark's functions and save its tables and figures."""
+    module = importlib.import_module(f"benchmarks.bench_{name}")
+    figures = {}
+    take_tables()
+    for fn in BENCHES[name]:
+        figures[fn] = getattr(module, fn)()
+    save(name, figures, take_tables())
+
+
+def main(argv: list[str] | None = None) -> int:
+    names = list(sys.argv[1:] if argv is None else argv) or list(BENCHES)
+    unknown = [n for n in names if n not in BENCHES]
+    if unknown:
+        print(f"benchmarks: unknown {', '.join(unknown)}; known: {', '.join(BENCHES)}")
+        return 2
     print(
         f"# spine-nav benchmarks, {time.strftime('%Y-%m-%d')}, {platform.node()}, "
         f"{platform.processor() or platform.machine()}, Python {platform.python_version()}"
     )
     print("Medians of repeated runs; ratios against the peer measured in the same run.")
-    bench_robot.run()
-    bench_calibration.run()
-    bench_uncertainty.run()
-    bench_phantom.run()
-    bench_phantom.morphometry_table()
-    bench_carm.run()
-    bench_navigation.run()
-    bench_planning.run()
-    bench_sizing.run()
-    bench_safety.run()
-    bench_study.run()
-    bench_study.registration_comparison()
-    bench_sensitivity.run()
-    bench_live.run()
-    bench_cli.run()
+    for name in names:
+        run_bench(name)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

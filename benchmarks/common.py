@@ -24,11 +24,19 @@ def median_seconds(fn: Callable[[], object], repeats: int = 5) -> float:
 
 
 def print_table(title: str, rows: list[tuple[str, str, str, str]]) -> None:
-    """Print rows of (measure, ours, peer or ratio, target) as a fixed-width table."""
+    """Print rows of (measure, ours, peer or ratio, target) as a fixed-width table, and keep
+    it for ``docs/results.md`` (:mod:`benchmarks.results`)."""
+    from benchmarks.results import record
+
     header = ("measure", "spine-nav", "peer / ratio", "target")
     widths = [max(len(str(r[k])) for r in [header, *rows]) for k in range(4)]
-    print(f"\n## {title}\n")
+    lines = []
     for k, row in enumerate([header, *rows]):
-        print("| " + " | ".join(str(c).ljust(w) for c, w in zip(row, widths, strict=True)) + " |")
+        lines.append(
+            "| " + " | ".join(str(c).ljust(w) for c, w in zip(row, widths, strict=True)) + " |"
+        )
         if k == 0:
-            print("|" + "|".join("-" * (w + 2) for w in widths) + "|")
+            lines.append("|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    print(f"\n## {title}\n")
+    print("\n".join(lines))
+    record(title, "\n".join(lines))

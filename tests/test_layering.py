@@ -53,13 +53,13 @@ def test_the_check_sees_imports_inside_functions(tmp_path):
 
 
 @pytest.mark.parametrize("room", sorted(ALLOWED))
-def test_the_readme_layout_names_every_module(room):
-    """The README's layout row of a room names each of its modules (and subpackages), so the
-    map a newcomer reads is the tree."""
+def test_the_layout_names_every_module(room):
+    """The layout's row of a room (``docs/layout.md``) names each of its modules (and
+    subpackages), so the map a newcomer reads is the tree."""
     import fnmatch
     import re
 
-    readme = (ROOT / "README.md").read_text()
+    readme = (ROOT / "docs" / "layout.md").read_text()
     row = next(line for line in readme.splitlines() if line.startswith(f"| `{room}/` |"))
     named = set(re.findall(r"`([^`]+)`", row))
     modules = {p.stem for p in (ROOT / room).glob("*.py") if p.stem != "__init__"} | {
