@@ -21,6 +21,8 @@ import trimesh
 from scipy import ndimage
 
 from common.errors import InputError
+from navigation.carm import check_ct_finite
+from navigation.formats.ct import read_ct
 from navigation.formats.mesh import check_mesh
 from navigation.formats.nifti import read_nifti
 from navigation.tolerances import TOL
@@ -195,9 +197,10 @@ def wall_hu(
     Raises
     ------
     InputError
-        Unreadable CT, points outside its volume, or no bone along the screw.
+        Unreadable CT, a voxel not a number, points outside its volume, or no bone along the screw.
     """
-    data, affine = read_nifti(ct_path)
+    data, affine = read_ct(ct_path)
+    check_ct_finite(data, str(ct_path))
     inverse = np.linalg.inv(affine[:3, :3])
 
     def sample(points: np.ndarray) -> np.ndarray:

@@ -85,6 +85,9 @@ class NavigationTolerances:
     ct_bone_hu, ct_air_hu : a volume is a CT in HU only when it holds bone above
         ``ct_bone_hu`` and air below ``ct_air_hu`` (a label map or a CT stored without its
         rescale slope does not).
+    dicom_position_mm : a DICOM series' slices must lie this close to an even stack along the
+        normal of their orientation (uneven spacing, two at one position, a gantry tilt's
+        in-plane drift are refused beyond it).
     max_fluoro_change_mm : and only when it moves the targets less than this from its start
         (a start is within ~10 mm; the next vertebra, which looks alike, 25-35 mm away).
     postop_search_mm : the post-operative check looks for a screw's metal within this of where
@@ -161,6 +164,7 @@ class NavigationTolerances:
     max_shot_saturated: float = 0.2
     ct_bone_hu: float = 200.0
     ct_air_hu: float = -500.0
+    dicom_position_mm: float = 0.05
     postop_search_mm: float = 6.0
     postop_metal_fraction: float = 0.5
     postop_max_misfit: float = 0.3

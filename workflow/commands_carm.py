@@ -27,14 +27,14 @@ def cmd_carm(args: argparse.Namespace) -> int:
         view_rotation,
     )
     from navigation.formats.carm import sidecar, write_shot
-    from navigation.formats.nifti import read_nifti
+    from navigation.formats.ct import read_ct
     from navigation.formats.plan import load_plan
 
     view_rotation(args.view)  # a bad view is refused before any work
     inputs = {"--ct": args.ct, "--screws": args.screws}
     check_file_output(args.out, "--out", C_ARM_IMAGE, inputs)
     check_file_output(sidecar(args.out), "--out (its JSON)", CARM_SHOT, inputs)
-    hu, affine = read_nifti(args.ct)
+    hu, affine = read_ct(args.ct)
     check_ct_hu(hu, str(args.ct))
     lps_of = _voxels_to_lps(affine)
     lo_hi = np.array([lps_of(np.zeros(3)), lps_of(np.array(hu.shape, float) - 1)])
@@ -86,7 +86,7 @@ def _voxels_to_lps(affine: np.ndarray):
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``carm``."""
     p = add_command(sub, "carm")
-    p.add_argument("--ct", required=True, help="the CT (NIfTI, HU)")
+    p.add_argument("--ct", required=True, help="the CT (NIfTI file or DICOM series folder, HU)")
     p.add_argument("--screws", help="screws to show as metal: a plan (screw-plan/1)")
     p.add_argument(
         "--view", required=True, help="ap, lateral or oblique:DEG (the AP view turned DEG)"

@@ -20,7 +20,7 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
     from navigation.carm import CArm, check_ct_hu, check_exposure, check_in_view, check_views
     from navigation.fluoro_registration import FluoroShot, register_fluoro
     from navigation.formats.carm import read_shot
-    from navigation.formats.nifti import read_nifti
+    from navigation.formats.ct import read_ct
     from navigation.formats.plan import load_plan
     from navigation.formats.registration import read_registration_file
     from robot.transforms import transform_points
@@ -48,7 +48,7 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
     inputs = {"--ct": args.ct, "--init": args.init, "--targets": args.targets}
     inputs |= {f"--fluoro {k + 1}": f for k, f in enumerate(args.fluoro)}
     check_file_output(args.out, "--out", REGISTRATION, inputs)
-    hu, affine = read_nifti(args.ct)
+    hu, affine = read_ct(args.ct)
     check_ct_hu(hu, str(args.ct))
     T_start, _, _ = read_registration_file(args.init)
     plan = load_plan(args.targets)

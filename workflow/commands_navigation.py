@@ -278,7 +278,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="fiducials in ct: name,x_mm,y_mm,z_mm, or a 3D Slicer point list (.mrk.json)",
     )
     reg.add_argument("--moving", help="the same fiducials in ref")
-    reg.add_argument("--ct", help="2D/3D: the CT (NIfTI, HU) registered to the shots")
+    reg.add_argument(
+        "--ct", help="2D/3D: the CT (NIfTI file or DICOM series folder, HU) registered to the shots"
+    )
     reg.add_argument(
         "--fluoro",
         nargs="+",

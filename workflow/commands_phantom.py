@@ -11,11 +11,15 @@ from workflow.cli.options import number, only_with, seed_option
 from workflow.cli.registry import add_command
 from workflow.outputs import check_output_folder, output_folder
 
+DICOM_FOLDER = "ct_dicom"  # the CT as a series, one CT Image Storage file a slice
+
 
 def cmd_phantom(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     levels = parse_levels(args.levels)
+    only_with(args.ct_voxel_mm, "--ct-voxel-mm", "--ct", args.ct)
+    only_with(args.dicom, "--dicom", "--ct", args.ct)
     check_output_folder(args.out, "phantom", overwrite=args.overwrite)  # before the work
     bar = tqdm(total=len(levels), desc="phantom", file=sys.stderr, disable=None, leave=False)
     try:
@@ -24,7 +28,6 @@ def cmd_phantom(args: argparse.Namespace) -> int:
         )
     finally:
         bar.close()
-    only_with(args.ct_voxel_mm, "--ct-voxel-mm", "--ct", args.ct)
     voxel = args.ct_voxel_mm or Scanner().voxel_mm
     ct = None
     if args.ct:
@@ -45,6 +48,10 @@ def cmd_phantom(args: argparse.Namespace) -> int:
             from phantoms.ct import write_ct
 
             files += write_ct(ct, work)
+            if args.dicom:
+                from navigation.formats.dicom import write_dicom_series
+
+                files += write_dicom_series(ct.hu, ct.affine, work / DICOM_FOLDER)
     print(
         f"pig-spine phantom, seed {args.seed}, {args.resolution_mm} mm grid, "
         f"cortex {phantom.truth['cortex_mm']} mm, written to {args.out} ({len(files)} files)"
@@ -67,7 +74,9 @@ def cmd_phantom(args: argparse.Namespace) -> int:
         "(robot_marker_geometry.json); ground truth in truth.json"
         + (
             f"; CT {ct.hu.shape[0]}x{ct.hu.shape[1]}x{ct.hu.shape[2]} voxels of "
-            f"{voxel} mm (ct.nii.gz, labels.nii.gz)"
+            f"{voxel} mm (ct.nii.gz, labels.nii.gz"
+            + (f"; as a DICOM series in {DICOM_FOLDER}/" if args.dicom else "")
+            + ")"
             if ct is not None
             else ""
         )
@@ -103,5 +112,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--ct-voxel-mm",
         type=number(0.5, 1.0, unit="mm"),
         help="the CT's voxel, mm (0.5-1.0, default 0.8; with --ct)",
+    )
+    ph.add_argument(
+        "--dicom",
+        action="store_true",
+        help=f"also write the CT as a DICOM series ({DICOM_FOLDER}/, a file a slice; with --ct)",
     )
     ph.set_defaults(handler=cmd_phantom)

@@ -256,7 +256,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="with --seg: label numbers of --label names (default verse; totalsegmentator: its "
         "total task)",
     )
-    plan.add_argument("--ct", help="the CT (NIfTI, HU): wall HU along each screw in the plan")
+    plan.add_argument(
+        "--ct", help="the CT (NIfTI file or DICOM folder, HU): wall HU along each screw"
+    )
     plan.add_argument(
         "--frame",
         choices=FRAMES,

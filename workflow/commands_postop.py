@@ -60,7 +60,7 @@ def postop_check(
 
 
 def cmd_postop(args: argparse.Namespace) -> int:
-    from navigation.formats.nifti import read_nifti
+    from navigation.formats.ct import read_ct
     from navigation.formats.plan import load_plan
     from navigation.formats.postop import postop_to_dict, save_postop
     from navigation.formats.registration import read_registration_file
@@ -74,7 +74,7 @@ def cmd_postop(args: argparse.Namespace) -> int:
     T_ref_ct = None
     if args.registration:
         T_ref_ct, _, _ = read_registration_file(args.registration)
-    hu, affine = read_nifti(args.ct)
+    hu, affine = read_ct(args.ct)
     measured, rows, shots = postop_check(hu, affine, str(args.ct), plan, args.shots, T_ref_ct)
     sources = {"shots": [str(p) for p in args.shots], "ct": str(args.ct), "plan": str(args.plan)}
     save_postop(args.out, postop_to_dict(measured, rows, sources))
@@ -116,7 +116,11 @@ def summary(measured: list, shots: list) -> str:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``postop``."""
     p = add_command(sub, "postop")
-    p.add_argument("--ct", required=True, help="the pre-operative CT the plan was made on (HU)")
+    p.add_argument(
+        "--ct",
+        required=True,
+        help="the pre-operative CT the plan was made on (NIfTI or DICOM folder, HU)",
+    )
     p.add_argument("--plan", required=True, help="the plan (screw-plan/1)")
     p.add_argument(
         "--shots", required=True, nargs="+", help="two or more post-operative shots (carm-shot/1)"

@@ -4,6 +4,8 @@ order); :mod:`navigation.labelmap` takes them to the product's LPS."""
 
 from __future__ import annotations
 
+import gzip
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -17,8 +19,9 @@ def read_nifti(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     Raises
     ------
     InputError
-        Not a readable NIfTI file, not a 3D volume, no world coordinates (sform and qform codes
-        both 0), a singular affine.
+        Not a readable NIfTI file, a header declaring more voxels than the file holds (refused
+        from the header, before any allocation), not a 3D volume, no world coordinates (sform
+        and qform codes both 0), a singular affine.
     """
     import nibabel as nib
 
@@ -29,8 +32,14 @@ def read_nifti(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         )
     try:
         img = nib.load(str(path))
-        data = np.asanyarray(img.dataobj)
     except Exception as exc:  # nibabel raises many types on corrupt or foreign files
+        raise InputError(
+            str(path), "file", "a readable NIfTI file (.nii or .nii.gz)", type(exc).__name__
+        ) from None
+    _check_size(path, img)  # before nibabel allocates what the header declares
+    try:
+        data = np.asanyarray(img.dataobj)
+    except Exception as exc:
         raise InputError(
             str(path), "file", "a readable NIfTI file (.nii or .nii.gz)", type(exc).__name__
         ) from None
@@ -50,3 +59,31 @@ def read_nifti(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     if not np.all(np.isfinite(affine)) or abs(np.linalg.det(affine[:3, :3])) < 1e-9:
         raise InputError(str(path), "affine", "an invertible affine", "a singular one")
     return data, affine
+
+
+def _check_size(path: Path, img) -> None:
+    """Refuse a header that declares more voxel bytes than its file holds (a truncated file, or
+    a corrupt or hostile header: nibabel would allocate the declared volume first). A gzipped
+    file's length is counted by decompressing it in chunks, keeping none."""
+    header = img.header
+    declared = int(np.prod(header.get_data_shape(), dtype=np.int64))
+    declared *= header.get_data_dtype().itemsize
+    need = int(header.get_data_offset()) + declared
+    image = Path(img.file_map["image"].filename)
+    if image.suffix == ".gz":
+        have = 0
+        try:
+            with gzip.open(image, "rb") as f:
+                while have < need and (chunk := f.read(1 << 20)):
+                    have += len(chunk)
+        except (OSError, EOFError, zlib.error):
+            pass  # a truncated stream: what was read is what it holds
+    else:
+        have = image.stat().st_size
+    if have < need:
+        raise InputError(
+            str(path),
+            "dim",
+            f"a file holding the voxels its header declares ({need:,} bytes)",
+            f"{have:,} bytes (truncated, or a corrupt header)",
+        )
