@@ -89,10 +89,14 @@ def _run(ph, plan, shots, out, *extra):
 @pytest.mark.slow  # end to end: two shots' DRRs, the alignment and the fits
 def test_postop_measures_each_placed_screw_against_the_truth(operated, tmp_path, capsys):
     ph, plan, trajectories, truth, shots, _, _ = operated
-    out = tmp_path / "postop.json"
-    assert _run(ph, plan, [shots["ap"], shots["lateral"]], out) == 0
+    out, figures = tmp_path / "postop.json", tmp_path / "figures"
+    assert _run(ph, plan, [shots["ap"], shots["lateral"]], out, "--figures", str(figures)) == 0
     text = capsys.readouterr().out
     data = json.loads(out.read_text())
+    # Untracked shots in the CT's frame: no registration, said; no registration's error claimed.
+    assert "no registration: the shots are in the CT's frame" in text
+    assert "the registration's error" not in text and "(the shot's pose error, taken out)" in text
+    _assert_figures(figures, [t.name for t in trajectories], truth)
     rows = {r["name"]: r for r in data["screws"]}
     planned = {t.name: t for t in trajectories}
     assert set(rows) == set(planned)
@@ -139,10 +143,33 @@ def test_shots_of_a_tracked_carm_are_brought_in_by_the_registration(operated, tm
     assert _run(ph, plan, shots, out, "--registration", str(reg)) == 0
     rows = {r["name"]: r for r in json.loads(out.read_text())["screws"]}
     assert rows["L1 left"]["status"] == "outside"
-    assert "L1 left    not measured: outside a shot's field" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "L1 left    not measured: outside a shot's field" in text
+    assert "(the registration's error at the screws, taken out)" in text
+    assert "no registration" not in text
     for name, (head, tip, _) in truth.items():
         assert np.linalg.norm(np.array(rows[name]["head_mm"]) - head) < 0.5, name
         assert np.linalg.norm(np.array(rows[name]["tip_mm"]) - tip) < 0.5, name
+
+
+def _assert_figures(folder: Path, names: list[str], truth: dict) -> None:
+    """A picture per shot and per screw; each placed screw's shows its plan (blue) and its
+    measured axis (green); the one never placed shows the plan alone and says so."""
+    import cv2
+
+    from navigation.postop_figures import MEASURED_BGR, PLAN_BGR, file_stem
+
+    assert {p.name for p in folder.iterdir()} >= {"ap_check.png", "lateral_check.png"}
+
+    def has(image, bgr):  # anti-aliased lines: the colour within 40 per channel somewhere
+        return bool(np.any(np.all(np.abs(image.astype(int) - bgr) < 40, axis=2)))
+
+    for name in names:
+        image = cv2.imread(str(folder / f"{file_stem(name)}.png"))
+        assert image is not None and image.shape == (28 + 256, 2 * 256, 3), name
+        assert has(image, PLAN_BGR), name
+        assert has(image, MEASURED_BGR) == (name in truth), name
+    assert main(["check", str(folder)]) == 0
 
 
 def _moved(shot: Path, to: Path, offset_mm: list[float]) -> Path:

@@ -11,8 +11,9 @@ import numpy as np
 
 from common.errors import InputError
 from navigation.formats import POSTOP_CHECK
+from workflow.cli.options import only_with
 from workflow.cli.registry import add_command
-from workflow.outputs import check_file_output
+from workflow.outputs import check_file_output, check_output_folder, output_folder
 
 
 def postop_check(
@@ -64,12 +65,17 @@ def cmd_postop(args: argparse.Namespace) -> int:
     from navigation.formats.plan import load_plan
     from navigation.formats.postop import postop_to_dict, save_postop
     from navigation.formats.registration import read_registration_file
+    from navigation.postop_figures import write_postop_figures
 
     if len(args.shots) < 2:  # before reading anything
         raise InputError("--shots", "shots", "two or more shots of different views", "one")
+    only_with(args.overwrite, "--overwrite", "--figures", bool(args.figures))
     inputs = {"--ct": args.ct, "--plan": args.plan, "--registration": args.registration}
     inputs |= {f"--shots {k + 1}": f for k, f in enumerate(args.shots)}
     check_file_output(args.out, "--out", POSTOP_CHECK, inputs)
+    paths = inputs | {"--out": args.out}
+    if args.figures:
+        check_output_folder(args.figures, "postop", paths, args.overwrite, "--figures")
     plan = load_plan(args.plan)
     T_ref_ct = None
     if args.registration:
@@ -77,24 +83,34 @@ def cmd_postop(args: argparse.Namespace) -> int:
     hu, affine = read_ct(args.ct)
     measured, rows, shots = postop_check(hu, affine, str(args.ct), plan, args.shots, T_ref_ct)
     sources = {"shots": [str(p) for p in args.shots], "ct": str(args.ct), "plan": str(args.plan)}
+    if args.figures:  # the pictures first: the check's file is written only with them
+        with output_folder(args.figures, "postop", paths, args.overwrite, "--figures") as work:
+            write_postop_figures(work, shots, plan, measured)
     save_postop(args.out, postop_to_dict(measured, rows, sources))
-    print(summary(measured, shots))
+    print(summary(measured, shots, registered=T_ref_ct is not None))
+    if args.figures:
+        print(f"wrote a picture per shot (*_check.png) and per screw in {args.figures}")
     print(f"wrote {args.out}")
     return 0
 
 
-def summary(measured: list, shots: list) -> str:
-    """The check, a line per shot's alignment and per screw."""
+def summary(measured: list, shots: list, registered: bool) -> str:
+    """The check, a line per shot's alignment and per screw. ``registered``: the shots came
+    into the CT by a registration (tracked C-arm, frame ref), whose error the alignment takes
+    out; else they were in the CT's frame already and the alignment takes out their pose's."""
     from navigation.tolerances import TOL
 
     lines = [
         f"post-operative check of {len(measured)} planned screws (on plan: entry within "
         f"{TOL.postop_entry_mm:g} mm, axis within {TOL.postop_angle_deg:g} deg)"
     ]
+    if not registered:
+        lines.append("  no registration: the shots are in the CT's frame (an untracked C-arm)")
+    what = "the registration's error at the screws" if registered else "the shot's pose error"
     for s in shots:
         lines.append(
             f"  {s.name} shot aligned to the CT by {np.linalg.norm(s.shift_px):.1f} px "
-            "(the registration's error at the screws, taken out)"
+            f"({what}, taken out)"
         )
     for m in measured:
         if m.status == "absent":
@@ -129,4 +145,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--registration", help="registration/1 (T_ref_ct) for shots of a tracked C-arm (frame ref)"
     )
     p.add_argument("--out", required=True, help="the check (postop-check/1)")
+    p.add_argument(
+        "--figures", help="folder for a picture per shot and per screw: planned and measured axes"
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace a previous --figures folder of postop"
+    )
     p.set_defaults(handler=cmd_postop)
