@@ -23,6 +23,7 @@ from navigation.carm import project
 PLAN_BGR, MEASURED_BGR, WHITE = (255, 160, 40), (60, 220, 60), (255, 255, 255)
 SIDES = {"ap": ("R", "L"), "lateral": ("A", "P")}
 SCREW_TILE_PX = 256
+FIELD_MM = 30.0
 
 
 def _grey(line_integrals: np.ndarray) -> np.ndarray:
@@ -64,21 +65,29 @@ def shot_overlay(shot, plans, measured) -> np.ndarray:
 
 def screw_overlay(shots, plan, measured) -> np.ndarray:
     """One planned screw (a ``Trajectory``) and its measurement (``MeasuredScrew``) in every
-    shot: a tile a shot, cropped about the planned axis (1.6 times its projected length),
+    shot: a tile a shot, cropped about the planned axis (1.6 times its projected length, at
+    least ``FIELD_MM`` across),
     enlarged to ``SCREW_TILE_PX``, the verdict above ((h, w, 3) BGR uint8)."""
     import cv2
 
     tiles = []
     for shot in shots:
         ends = project(shot.P, np.array([plan.entry_ct, plan.tip_ct]))
-        half = max(0.8 * float(np.linalg.norm(ends[1] - ends[0])), 12.0)
+        # At least 30 mm across at the screw: one seen end-on keeps its pedicle around it.
+        reach = FIELD_MM / 2 * shot.px_per_mm(0.5 * (plan.entry_ct + plan.tip_ct))
+        half = max(0.8 * float(np.linalg.norm(ends[1] - ends[0])), reach)
         offset = ends.mean(axis=0) - half
         scale = SCREW_TILE_PX / (2.0 * half)
         # The crop through an affine warp: a screw near the edge keeps its place in the tile.
         M = np.array([[scale, 0.0, -offset[0] * scale], [0.0, scale, -offset[1] * scale]])
-        tile = cv2.warpAffine(
-            _grey(shot.line_integrals), M, (SCREW_TILE_PX, SCREW_TILE_PX), flags=cv2.INTER_LINEAR
+        crop = cv2.warpAffine(
+            shot.line_integrals.astype(np.float32),
+            M,
+            (SCREW_TILE_PX, SCREW_TILE_PX),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
         )
+        tile = _grey(crop)  # windowed on the crop: the screw's metal and its bone both seen
         _axes(tile, shot.P, [plan], [measured], scale, offset, width=2)
         font = cv2.FONT_HERSHEY_SIMPLEX
         cv2.putText(tile, shot.name.upper(), (6, SCREW_TILE_PX - 8), font, 0.5, WHITE)

@@ -301,3 +301,66 @@ def test_a_ct_with_some_nan_voxels_is_refused(tmp_path, capsys):
     assert main(["carm", "--ct", str(ct), "--view", "ap", "--out", str(out)]) == 2
     assert "1 of 64000 NaN or inf" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_shots_of_another_patient_are_refused(tmp_path, capsys):
+    """A shot of the CT's patient (``carm`` writes the series' PatientID into it) checked
+    against a CT of another patient: register and postop refuse it, write nothing."""
+    import json
+
+    from navigation.formats.plan import save_plan
+    from navigation.screws import Screw, Trajectory
+
+    hu = np.full((60, 60, 60), -1000, np.int16)
+    hu[20:40, 20:40, 20:40] = 1200
+    A = voxel_affine(np.full(3, -30.0), np.full(3, 29.0), 1.0, "lps")
+    write_dicom_series(hu, A, tmp_path / "pig1", patient_id="PIG-1")
+    write_dicom_series(hu, A, tmp_path / "pig2", patient_id="PIG-2")
+    shots = []
+    for view in ("ap", "lateral"):
+        shot = tmp_path / f"{view}.png"
+        args = ["carm", "--ct", str(tmp_path / "pig1"), "--view", view, "--pixels", "64"]
+        assert main([*args, "--out", str(shot)]) == 0
+        assert json.loads(shot.with_suffix(".json").read_text())["patient"] == "PIG-1"
+        shots.append(str(shot))
+    capsys.readouterr()
+    plan = tmp_path / "plan.json"
+    save_plan(
+        [Trajectory("L3 left", np.zeros(3), np.array([0.0, 20.0, 0.0]), Screw(5.0, 20))], plan
+    )
+    init = tmp_path / "init.json"
+    init.write_text(json.dumps({"format": "registration/1", "T_moving_fixed": np.eye(4).tolist()}))
+    out = tmp_path / "out.json"
+    runs = [
+        ["postop", "--plan", str(plan), "--shots", *shots, "--out", str(out)],
+        ["register", "--fluoro", *shots, "--init", str(init), "--targets", str(plan)],
+    ]
+    for run in runs:
+        args = [*run, "--ct", str(tmp_path / "pig2")]
+        assert main([*args, "--out", str(out)] if run[0] == "register" else args) == 2
+        err = capsys.readouterr().err
+        assert "patient: expected a shot of the CT's patient (PIG-2), got PIG-1" in err, err
+        assert err.count("\n") == 1 and not out.exists()
+
+
+def test_a_shots_patient_must_be_a_text(tmp_path):
+    from navigation.formats.carm import read_shot, write_shot
+
+    png, meta = write_shot(
+        tmp_path / "s.png",
+        np.ones((16, 16)),
+        np.hstack([np.eye(3), [[0], [0], [1]]]),
+        np.array([0.0, 0.0, -1.0]),
+        "ap",
+        1000.0,
+        1.0,
+        (0.0, 2.0),
+        patient="PIG-1",
+    )
+    assert read_shot(png)[1]["patient"] == "PIG-1"
+    import json
+
+    data = json.loads(meta.read_text()) | {"patient": 7}
+    meta.write_text(json.dumps(data))
+    with pytest.raises(InputError, match="patient: expected the patient's ID"):
+        read_shot(png)

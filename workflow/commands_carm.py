@@ -27,7 +27,7 @@ def cmd_carm(args: argparse.Namespace) -> int:
         view_rotation,
     )
     from navigation.formats.carm import sidecar, write_shot
-    from navigation.formats.ct import read_ct
+    from navigation.formats.ct import ct_patient, read_ct
     from navigation.formats.plan import load_plan
 
     view_rotation(args.view)  # a bad view is refused before any work
@@ -64,7 +64,15 @@ def cmd_carm(args: argparse.Namespace) -> int:
     line = fluoroscope(render_drr(attenuation(hu), affine, shot, screws), args.photons, rng)
     window = display_window(line)
     png, meta = write_shot(
-        args.out, line, shot.P, shot.source_ct, args.view, carm.sid_mm, carm.pixel_mm, window
+        args.out,
+        line,
+        shot.P,
+        shot.source_ct,
+        args.view,
+        carm.sid_mm,
+        carm.pixel_mm,
+        window,
+        patient=ct_patient(args.ct),
     )
     print(
         f"{args.view} shot of {args.ct}: {carm.pixels} x {carm.pixels} px, source "

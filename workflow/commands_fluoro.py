@@ -20,9 +20,10 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
     from navigation.carm import CArm, check_ct_hu, check_exposure, check_in_view, check_views
     from navigation.fluoro_registration import FluoroShot, register_fluoro
     from navigation.formats.carm import read_shot
-    from navigation.formats.ct import read_ct
+    from navigation.formats.ct import ct_patient, read_ct
     from navigation.formats.plan import load_plan
     from navigation.formats.registration import read_registration_file
+    from navigation.patient import check_same_patient
     from robot.transforms import transform_points
 
     given = {
@@ -54,9 +55,10 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
     plan = load_plan(args.targets)
     targets = np.array([p for t in plan for p in (t.entry_ct, t.tip_ct)])
     targets_ref = transform_points(T_start, targets)  # where the start puts them
-    shots = []
+    shots, patient = [], ct_patient(args.ct)
     for path in args.fluoro:
         L, g = read_shot(path)
+        check_same_patient(patient, g["patient"], str(path))
         if g["frame"] != "ref":
             raise InputError(
                 str(path), "frame", "ref (a tracked C-arm's shot, P from ref)", g["frame"]

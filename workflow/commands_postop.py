@@ -23,13 +23,16 @@ def postop_check(
     plan: list,
     shot_paths: list[Path],
     T_ref_ct: np.ndarray | None,
+    ct_patient: str | None = None,
 ) -> tuple[list, list[tuple], list]:
     """Read and check the shots (exposure, views), align each to its CT (a registration's error
     taken out; refused beyond it), then measure the plan's screws on them; returns the measured
     screws, the plan's rows they answer and the aligned shots.
-    ``T_ref_ct`` brings shots of a tracked C-arm (frame ``ref``) into the CT."""
+    ``T_ref_ct`` brings shots of a tracked C-arm (frame ``ref``) into the CT; ``ct_patient``
+    (the CT's declared patient, or None) must be every shot's that declares one."""
     from navigation.carm import CArm, attenuation, check_ct_hu, check_exposure, check_views
     from navigation.formats.carm import read_shot
+    from navigation.patient import check_same_patient
     from navigation.postop import check_screws, element_px
     from navigation.postop_shots import aligned, postop_shot
 
@@ -40,6 +43,7 @@ def postop_check(
         )
     check_ct_hu(hu, ct_source)
     for path, L, g in read:
+        check_same_patient(ct_patient, g["patient"], str(path))
         check_exposure(L, g["saturated"], str(path))
         w, h = g["size_px"]
         if w != h:
@@ -61,7 +65,7 @@ def postop_check(
 
 
 def cmd_postop(args: argparse.Namespace) -> int:
-    from navigation.formats.ct import read_ct
+    from navigation.formats.ct import ct_patient, read_ct
     from navigation.formats.plan import load_plan
     from navigation.formats.postop import postop_to_dict, save_postop
     from navigation.formats.registration import read_registration_file
@@ -81,7 +85,9 @@ def cmd_postop(args: argparse.Namespace) -> int:
     if args.registration:
         T_ref_ct, _, _ = read_registration_file(args.registration)
     hu, affine = read_ct(args.ct)
-    measured, rows, shots = postop_check(hu, affine, str(args.ct), plan, args.shots, T_ref_ct)
+    measured, rows, shots = postop_check(
+        hu, affine, str(args.ct), plan, args.shots, T_ref_ct, ct_patient(args.ct)
+    )
     sources = {"shots": [str(p) for p in args.shots], "ct": str(args.ct), "plan": str(args.plan)}
     if args.figures:  # the pictures first: the check's file is written only with them
         with output_folder(args.figures, "postop", paths, args.overwrite, "--figures") as work:

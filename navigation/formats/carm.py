@@ -43,9 +43,11 @@ def write_shot(
     pixel_mm: float,
     window: tuple[float, float],
     frame: str = "ct",
+    patient: str | None = None,
 ) -> tuple[Path, Path]:
     """Write the PNG (the line integrals through ``window``, 16-bit) and its JSON, each
-    atomically; returns both paths."""
+    atomically; returns both paths. ``patient``: who the shot is of (a patient ID), when
+    known."""
     import cv2
 
     lo, hi = window
@@ -68,20 +70,23 @@ def write_shot(
         "pixel_mm": float(pixel_mm),
         "window": [float(lo), float(hi)],
     }
+    if patient is not None:
+        meta["patient"] = str(patient)
     return png, write_json(sidecar(png), meta)
 
 
 def read_shot(path: str | Path) -> tuple[np.ndarray, dict]:
     """A shot's line integrals (h, w) and its geometry (``P`` (3, 4), ``source_mm``, ``frame``,
-    ``view``, ``size_px``, ``window``, ``sid_mm``, ``pixel_mm``, and ``saturated``: the pixels
-    at the top of the window, (h, w) bool), from its PNG or its JSON.
+    ``view``, ``size_px``, ``window``, ``sid_mm``, ``pixel_mm``, ``patient``: who it is of, or
+    None, and ``saturated``: the pixels at the top of the window, (h, w) bool), from its PNG or
+    its JSON.
 
     Raises
     ------
     InputError
         A missing or unreadable image or JSON, an image of another size than stated, a ``P``
         that is not a finite rank-3 3x4 or whose centre is not ``source_mm`` (within 1 mm: two
-        poses in one file), an empty window.
+        poses in one file), an empty window, a ``patient`` that is not a text.
     """
     import cv2
 
@@ -127,6 +132,9 @@ def read_shot(path: str | Path) -> tuple[np.ndarray, dict]:
         raise InputError(
             src, "size_px", f"the PNG's size ({image.shape[1]} x {image.shape[0]})", str(size)
         )
+    patient = data.get("patient")
+    if patient is not None and (not isinstance(patient, str) or not patient.strip()):
+        raise InputError(src, "patient", "the patient's ID (a text)", repr(patient))
     top = 65535.0 if image.dtype == np.uint16 else 255.0
     L = window[0] + (image.astype(float) / top) * (window[1] - window[0])
     geometry = {
@@ -137,6 +145,7 @@ def read_shot(path: str | Path) -> tuple[np.ndarray, dict]:
         "size_px": size.astype(int),
         "window": window,
         "saturated": image >= top,
+        "patient": patient,
         **lengths,
     }
     return L, geometry

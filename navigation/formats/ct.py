@@ -22,3 +22,11 @@ def read_ct(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     from navigation.formats.nifti import read_nifti
 
     return read_dicom_series(path) if is_dicom_series(path) else read_nifti(path)
+
+
+def ct_patient(path: str | Path) -> str | None:
+    """The patient the CT declares it is of (a DICOM series' ``PatientID``), or None (a NIfTI
+    holds no patient; a series whose ID is empty)."""
+    from navigation.formats.dicom import is_dicom_series, series_patient
+
+    return series_patient(path) if is_dicom_series(path) else None

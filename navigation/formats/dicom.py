@@ -62,6 +62,22 @@ def read_dicom_series(folder: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return volume, A
 
 
+def series_patient(folder: str | Path) -> str | None:
+    """The ``PatientID`` of a series' first slice (its file name's order), or None if empty;
+    :func:`read_dicom_series` checks the series itself."""
+    import pydicom
+
+    for path in sorted(Path(folder).iterdir()):
+        if path.is_file() and not path.name.startswith(".") and path.name.upper() not in _SKIPPED:
+            try:
+                ds = pydicom.dcmread(path, stop_before_pixels=True)
+            except Exception:  # the reader names what is wrong with it
+                return None
+            patient = str(ds.get("PatientID", "")).strip()
+            return patient or None
+    return None
+
+
 def _read_headers(folder: Path) -> list[tuple[Path, object]]:
     """Every slice's header (pixels deferred), checked for one CT series."""
     import pydicom
