@@ -364,3 +364,18 @@ def test_a_shots_patient_must_be_a_text(tmp_path):
     meta.write_text(json.dumps(data))
     with pytest.raises(InputError, match="patient: expected the patient's ID"):
         read_shot(png)
+
+
+def test_dicom_needs_ct_and_outputs_stay_out_of_a_series(tmp_path, capsys):
+    """``phantom --dicom`` without ``--ct`` is refused before any work; an output inside the
+    series' folder given as ``--ct`` would mix into the series: refused, nothing written."""
+    out = tmp_path / "phantom"
+    assert main(["phantom", "--out", str(out), "--levels", "L3", "--dicom"]) == 2
+    assert "--dicom only with --ct" in capsys.readouterr().err and not out.exists()
+    folder = _series(tmp_path)
+    before = sorted(p.name for p in folder.iterdir())
+    shot = folder / "ap.png"
+    assert main(["carm", "--ct", str(folder), "--view", "ap", "--out", str(shot)]) == 2
+    err = capsys.readouterr().err
+    assert "a file outside the --ct folder" in err and err.count("\n") == 1, err
+    assert sorted(p.name for p in folder.iterdir()) == before

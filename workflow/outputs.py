@@ -88,6 +88,11 @@ def check_file_output(
             raise InputError(
                 str(path), option, f"a file other than {other_option}'s", "the same path"
             )
+    for input_option, given in inputs.items():  # a folder input (a DICOM series) stays as it is
+        if given is not None and Path(given).is_dir() and _inside(path, Path(given)):
+            raise InputError(
+                str(path), option, f"a file outside the {input_option} folder", "inside it"
+            )
     if not (path.exists() or path.is_symlink()):
         return path
     mode = path.stat().st_mode if path.exists() else 0
@@ -107,6 +112,10 @@ def check_file_output(
             "a file of something else: move it or choose another name",
         )
     return path
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    return path.resolve().parent.is_relative_to(folder.resolve())
 
 
 def _same_path(a: Path, b: Path) -> bool:

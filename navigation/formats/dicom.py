@@ -285,22 +285,33 @@ def write_dicom_series(
         ds.SOPClassUID = CT_IMAGE_STORAGE
         ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
         ds.InstanceNumber = k + 1
-        ds.ImagePositionPatient = [f"{v:.6f}" for v in position]
-        ds.ImageOrientationPatient = [f"{v:.8f}" for v in (*axes[:, 0], *axes[:, 1])]
-        ds.PixelSpacing = [f"{steps[1]:.6f}", f"{steps[0]:.6f}"]  # row spacing, column spacing
-        ds.SliceThickness = f"{steps[2]:.6f}"
-        ds.SliceLocation = f"{position @ np.cross(axes[:, 0], axes[:, 1]):.6f}"
-        ds.Rows, ds.Columns = int(hu.shape[1]), int(hu.shape[0])
-        ds.SamplesPerPixel = 1
-        ds.PhotometricInterpretation = "MONOCHROME2"
-        ds.BitsAllocated, ds.BitsStored, ds.HighBit = 16, bits, bits - 1
-        ds.PixelRepresentation = 0
-        ds.RescaleIntercept, ds.RescaleSlope, ds.RescaleType = str(intercept), "1", "HU"
-        ds.WindowCenter, ds.WindowWidth = "400", "2000"
+        _image_plane(ds, position, axes, steps, hu.shape)
+        _image_pixels(ds, bits, intercept)
         ds.PixelData = np.ascontiguousarray(stored[:, :, k].T).astype("<u2").tobytes()
         pydicom.dcmwrite(path, ds, enforce_file_format=True)
         written.append(path)
     return written
+
+
+def _image_plane(ds, position: np.ndarray, axes: np.ndarray, steps: np.ndarray, shape) -> None:
+    """The image plane module: the slice's place (LPS mm), its row and column directions
+    (``axes``' first two columns) and spacings (``steps``: i, j, k)."""
+    ds.ImagePositionPatient = [f"{v:.6f}" for v in position]
+    ds.ImageOrientationPatient = [f"{v:.8f}" for v in (*axes[:, 0], *axes[:, 1])]
+    ds.PixelSpacing = [f"{steps[1]:.6f}", f"{steps[0]:.6f}"]  # row spacing, column spacing
+    ds.SliceThickness = f"{steps[2]:.6f}"
+    ds.SliceLocation = f"{position @ np.cross(axes[:, 0], axes[:, 1]):.6f}"
+    ds.Rows, ds.Columns = int(shape[1]), int(shape[0])
+
+
+def _image_pixels(ds, bits: int, intercept: int) -> None:
+    """The image pixel module and the CT image's rescale: unsigned, ``bits`` stored."""
+    ds.SamplesPerPixel = 1
+    ds.PhotometricInterpretation = "MONOCHROME2"
+    ds.BitsAllocated, ds.BitsStored, ds.HighBit = 16, bits, bits - 1
+    ds.PixelRepresentation = 0
+    ds.RescaleIntercept, ds.RescaleSlope, ds.RescaleType = str(intercept), "1", "HU"
+    ds.WindowCenter, ds.WindowWidth = "400", "2000"
 
 
 def _patient_study_series(ds, patient: tuple, description: str, uids: tuple) -> None:
