@@ -11,8 +11,9 @@ import numpy as np
 
 from common.errors import InputError
 from navigation.formats import POSTOP_CHECK
+from workflow.cli.options import only_with
 from workflow.cli.registry import add_command
-from workflow.outputs import check_file_output
+from workflow.outputs import check_file_output, check_output_folder, output_folder
 
 
 def postop_check(
@@ -22,13 +23,16 @@ def postop_check(
     plan: list,
     shot_paths: list[Path],
     T_ref_ct: np.ndarray | None,
+    ct_patient: str | None = None,
 ) -> tuple[list, list[tuple], list]:
     """Read and check the shots (exposure, views), align each to its CT (a registration's error
     taken out; refused beyond it), then measure the plan's screws on them; returns the measured
     screws, the plan's rows they answer and the aligned shots.
-    ``T_ref_ct`` brings shots of a tracked C-arm (frame ``ref``) into the CT."""
+    ``T_ref_ct`` brings shots of a tracked C-arm (frame ``ref``) into the CT; ``ct_patient``
+    (the CT's declared patient, or None) must be every shot's that declares one."""
     from navigation.carm import CArm, attenuation, check_ct_hu, check_exposure, check_views
     from navigation.formats.carm import read_shot
+    from navigation.patient import check_same_patient
     from navigation.postop import check_screws, element_px
     from navigation.postop_shots import aligned, postop_shot
 
@@ -39,6 +43,7 @@ def postop_check(
         )
     check_ct_hu(hu, ct_source)
     for path, L, g in read:
+        check_same_patient(ct_patient, g["patient"], str(path))
         check_exposure(L, g["saturated"], str(path))
         w, h = g["size_px"]
         if w != h:
@@ -60,41 +65,58 @@ def postop_check(
 
 
 def cmd_postop(args: argparse.Namespace) -> int:
-    from navigation.formats.nifti import read_nifti
+    from navigation.formats.ct import ct_patient, read_ct
     from navigation.formats.plan import load_plan
     from navigation.formats.postop import postop_to_dict, save_postop
     from navigation.formats.registration import read_registration_file
+    from navigation.postop_figures import write_postop_figures
 
     if len(args.shots) < 2:  # before reading anything
         raise InputError("--shots", "shots", "two or more shots of different views", "one")
+    only_with(args.overwrite, "--overwrite", "--figures", bool(args.figures))
     inputs = {"--ct": args.ct, "--plan": args.plan, "--registration": args.registration}
     inputs |= {f"--shots {k + 1}": f for k, f in enumerate(args.shots)}
     check_file_output(args.out, "--out", POSTOP_CHECK, inputs)
+    paths = inputs | {"--out": args.out}
+    if args.figures:
+        check_output_folder(args.figures, "postop", paths, args.overwrite, "--figures")
     plan = load_plan(args.plan)
     T_ref_ct = None
     if args.registration:
         T_ref_ct, _, _ = read_registration_file(args.registration)
-    hu, affine = read_nifti(args.ct)
-    measured, rows, shots = postop_check(hu, affine, str(args.ct), plan, args.shots, T_ref_ct)
+    hu, affine = read_ct(args.ct)
+    measured, rows, shots = postop_check(
+        hu, affine, str(args.ct), plan, args.shots, T_ref_ct, ct_patient(args.ct)
+    )
     sources = {"shots": [str(p) for p in args.shots], "ct": str(args.ct), "plan": str(args.plan)}
+    if args.figures:  # the pictures first: the check's file is written only with them
+        with output_folder(args.figures, "postop", paths, args.overwrite, "--figures") as work:
+            write_postop_figures(work, shots, plan, measured)
     save_postop(args.out, postop_to_dict(measured, rows, sources))
-    print(summary(measured, shots))
+    print(summary(measured, shots, registered=T_ref_ct is not None))
+    if args.figures:
+        print(f"wrote a picture per shot (*_check.png) and per screw in {args.figures}")
     print(f"wrote {args.out}")
     return 0
 
 
-def summary(measured: list, shots: list) -> str:
-    """The check, a line per shot's alignment and per screw."""
+def summary(measured: list, shots: list, registered: bool) -> str:
+    """The check, a line per shot's alignment and per screw. ``registered``: the shots came
+    into the CT by a registration (tracked C-arm, frame ref), whose error the alignment takes
+    out; else they were in the CT's frame already and the alignment takes out their pose's."""
     from navigation.tolerances import TOL
 
     lines = [
         f"post-operative check of {len(measured)} planned screws (on plan: entry within "
         f"{TOL.postop_entry_mm:g} mm, axis within {TOL.postop_angle_deg:g} deg)"
     ]
+    if not registered:
+        lines.append("  no registration: the shots are in the CT's frame (an untracked C-arm)")
+    what = "the registration's error at the screws" if registered else "the shot's pose error"
     for s in shots:
         lines.append(
             f"  {s.name} shot aligned to the CT by {np.linalg.norm(s.shift_px):.1f} px "
-            "(the registration's error at the screws, taken out)"
+            f"({what}, taken out)"
         )
     for m in measured:
         if m.status == "absent":
@@ -116,7 +138,11 @@ def summary(measured: list, shots: list) -> str:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``postop``."""
     p = add_command(sub, "postop")
-    p.add_argument("--ct", required=True, help="the pre-operative CT the plan was made on (HU)")
+    p.add_argument(
+        "--ct",
+        required=True,
+        help="the pre-operative CT the plan was made on (NIfTI or DICOM folder, HU)",
+    )
     p.add_argument("--plan", required=True, help="the plan (screw-plan/1)")
     p.add_argument(
         "--shots", required=True, nargs="+", help="two or more post-operative shots (carm-shot/1)"
@@ -125,4 +151,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--registration", help="registration/1 (T_ref_ct) for shots of a tracked C-arm (frame ref)"
     )
     p.add_argument("--out", required=True, help="the check (postop-check/1)")
+    p.add_argument(
+        "--figures", help="folder for a picture per shot and per screw: planned and measured axes"
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace a previous --figures folder of postop"
+    )
     p.set_defaults(handler=cmd_postop)
