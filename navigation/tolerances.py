@@ -85,6 +85,10 @@ class NavigationTolerances:
     ct_bone_hu, ct_air_hu : a volume is a CT in HU only when it holds bone above
         ``ct_bone_hu`` and air below ``ct_air_hu`` (a label map or a CT stored without its
         rescale slope does not).
+    max_carm_rms_px, max_carm_sid_change : a C-arm calibration (``carm-calibrate``) is
+        accepted only when its beads reproject within this RMS (px; ~0.1 px from noise alone)
+        and its SID lies within this fraction of the C-arm's design (a larger change is another
+        C-arm's or another phantom's file).
     max_fluoro_change_mm : and only when it moves the targets less than this from its start
         (a start is within ~10 mm; the next vertebra, which looks alike, 25-35 mm away).
     postop_search_mm : the post-operative check looks for a screw's metal within this of where
@@ -156,6 +160,8 @@ class NavigationTolerances:
     max_posterior_offset_deg: float = 75.0
     min_fluoro_similarity: float = 0.93
     max_fluoro_change_mm: float = 18.0
+    max_carm_rms_px: float = 0.5
+    max_carm_sid_change: float = 0.05
     min_fluoro_view_deg: float = 30.0
     min_shot_attenuation: float = 0.2
     max_shot_saturated: float = 0.2
