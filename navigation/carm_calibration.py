@@ -219,7 +219,9 @@ def _find(shot: CalibrationShot, phantom: BeadPhantom) -> tuple[np.ndarray, np.n
         if len(beads) == len(seen[0]) and np.array_equal(beads, seen[0]):
             break
         seen = (beads, blobs)
-        predicted = project(dlt(phantom.centres_marker[beads], detected[blobs]), phantom.centres_marker)
+        predicted = project(
+            dlt(phantom.centres_marker[beads], detected[blobs]), phantom.centres_marker
+        )
     beads, blobs = seen
     if len(beads) < len(phantom.names):
         missing = sorted(set(range(len(phantom.names))) - set(beads.tolist()))
@@ -247,7 +249,7 @@ def calibrate_carm(shots: list[CalibrationShot], phantom: BeadPhantom) -> CArmCa
     sizes = {(s.line_integrals.shape, s.pixel_mm) for s in shots}
     if len(sizes) != 1:
         raise InputError("--shots", "size_px", "shots of one detector (one size, one pixel)")
-    (h, w), pixel_mm = sizes.pop()
+    (_, w), pixel_mm = sizes.pop()
     found = [_find(s, phantom)[0] for s in shots]
     X = phantom.centres_marker
     K, T = decompose(dlt(np.vstack([X] * len(shots)), np.vstack(found)))
@@ -261,8 +263,15 @@ def calibrate_carm(shots: list[CalibrationShot], phantom: BeadPhantom) -> CArmCa
     f, pp, T = _unpack(fit.x)
     r = np.linalg.norm(fit.fun.reshape(-1, 2), axis=1)
     cal = CArmCalibration(
-        float(f), pp, float(pixel_mm), int(w), T, float(np.sqrt(np.mean(r**2))), float(r.max()),
-        len(X), len(shots),
+        float(f),
+        pp,
+        float(pixel_mm),
+        int(w),
+        T,
+        float(np.sqrt(np.mean(r**2))),
+        float(r.max()),
+        len(X),
+        len(shots),
     )
     check_calibration(cal, shots[0].P_nominal, "--shots")
     return cal

@@ -77,18 +77,34 @@ def nominal_carm() -> AsBuiltCArm:
     return AsBuiltCArm(c.sid_mm / c.pixel_mm, np.array([centre, centre]), NOMINAL_T_CARM_MARKER)
 
 
+def ideal_unit(pixels: int) -> AsBuiltCArm:
+    """The C-arm as designed, its detector read out at ``pixels`` a side."""
+    c = CArm(pixels=pixels)
+    centre = (pixels - 1) / 2.0
+    return AsBuiltCArm(
+        c.sid_mm / c.pixel_mm, np.array([centre, centre]), NOMINAL_T_CARM_MARKER, c.pixel_mm, pixels
+    )
+
+
 def as_built_carm(
-    rng: np.random.Generator, mm: float = 1.0, deg: float = 0.3, sid_mm: float = 5.0, px: float = 4.0
+    rng: np.random.Generator,
+    mm: float = 1.0,
+    deg: float = 0.3,
+    sid_mm: float = 5.0,
+    px: float = 4.0,
 ) -> AsBuiltCArm:
-    """A C-arm as built: the source and detector ``mm`` / ``deg`` RMS (per axis, turned about the
-    detector's centre) off the design against the marker, the SID ``sid_mm`` RMS off, the principal point ``px`` RMS."""
+    """A C-arm as built: the source and detector ``mm`` / ``deg`` RMS (per axis, turned about
+    the detector's centre) off the design against the marker, the SID ``sid_mm`` RMS off, the
+    principal point ``px`` RMS."""
     nominal = nominal_carm()
     # Turned about the detector's centre (the phantom and the marker are on its housing).
     R = Rotation.from_rotvec(np.radians(rng.normal(0.0, deg, 3))).as_matrix()
     centre = np.array([0.0, 0.0, nominal.sid_mm])
     off = make_transform(R, centre - R @ centre + rng.normal(0.0, mm, 3))
     focal = (nominal.sid_mm + rng.normal(0.0, sid_mm)) / nominal.pixel_mm
-    return AsBuiltCArm(focal, nominal.principal_px + rng.normal(0.0, px, 2), off @ NOMINAL_T_CARM_MARKER)
+    return AsBuiltCArm(
+        focal, nominal.principal_px + rng.normal(0.0, px, 2), off @ NOMINAL_T_CARM_MARKER
+    )
 
 
 # The simulated C-arm the command line takes its shots with (one unit, as built).
@@ -136,7 +152,10 @@ def phantom_shot(
         u, v = f * c[:2] / c[2] + (u0, v0)
         half = int(np.ceil(f * r / c[2])) + 2
         i0, j0 = max(0, int(v) - half), max(0, int(u) - half)
-        rows, cols = np.arange(i0, min(n, int(v) + half + 1)), np.arange(j0, min(n, int(u) + half + 1))
+        rows, cols = (
+            np.arange(i0, min(n, int(v) + half + 1)),
+            np.arange(j0, min(n, int(u) + half + 1)),
+        )
         su = (cols[:, None] + sub).ravel() - u0
         sv = (rows[:, None] + sub).ravel() - v0
         gu, gv = np.meshgrid(su, sv)
@@ -178,15 +197,21 @@ def tracked_patient_shot(
     calibration and the tracked poses of its marker and the reference, each re-fitted from
     markers as the tracker sees them, ``frames`` averaged), and the true shot (ct)."""
     carm = room.carm
-    true_carm = CArm(sid_mm=carm.sid_mm, detector_mm=carm.pixel_mm * carm.pixels, pixels=carm.pixels)
+    true_carm = CArm(
+        sid_mm=carm.sid_mm, detector_mm=carm.pixel_mm * carm.pixels, pixels=carm.pixels
+    )
     T_ct_carm = shot_at(true_carm, view, isocentre_ct).T_ct_carm
     shot = Shot(true_carm, projection(true_carm, T_ct_carm), T_ct_carm, view)
     L = render_drr(attenuation(hu), affine, shot, list(screws))
     # The principal point off the detector's centre: the image shifted on the detector.
     centre = (carm.pixels - 1) / 2.0
-    L = ndimage.shift(L, (carm.principal_px[1] - centre, carm.principal_px[0] - centre), order=1, mode="nearest")
+    L = ndimage.shift(
+        L, (carm.principal_px[1] - centre, carm.principal_px[0] - centre), order=1, mode="nearest"
+    )
     L = fluoroscope(L, photons, rng)
-    T_tracker_marker = room.T_tracker_ref @ T_ref_ct @ T_ct_carm @ invert_transform(carm.T_carm_marker)
+    T_tracker_marker = (
+        room.T_tracker_ref @ T_ref_ct @ T_ct_carm @ invert_transform(carm.T_carm_marker)
+    )
     if room.calibration is None:
         P = carm.P_marker() @ invert_transform(T_tracker_marker) @ room.T_tracker_ref
     else:
@@ -194,6 +219,10 @@ def tracked_patient_shot(
         seen_marker = room.tracker.pose(T_tracker_marker, geometry, rng, room.frames)
         seen_ref = room.tracker.pose(room.T_tracker_ref, ref, rng, room.frames)
         P = tracked_projection(room.calibration, seen_marker, seen_ref)
-    true_shot = Shot(true_carm, carm.P_marker() @ invert_transform(T_tracker_marker) @ room.T_tracker_ref @ T_ref_ct, T_ct_carm, view)
+    true_shot = Shot(
+        true_carm,
+        carm.P_marker() @ invert_transform(T_tracker_marker) @ room.T_tracker_ref @ T_ref_ct,
+        T_ct_carm,
+        view,
+    )
     return L, P, true_shot
-

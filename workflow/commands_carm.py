@@ -1,5 +1,10 @@
 """``spine-nav carm``: the C-arm shot a surgeon reads, rendered from a CT (a DRR), the screws of
-a plan as metal (:mod:`navigation.carm`)."""
+a plan as metal (:mod:`navigation.carm`); in the CT's frame, or as a tracked C-arm takes it
+(``--frame ref``: ``P`` from the patient reference, where ``--registration`` says the patient
+is; with ``--calibration``, by the simulated C-arm as built, ``P`` from its calibration and the
+tracker's poses). ``carm --phantom`` takes that C-arm's shot of its calibration phantom,
+``carm-phantom`` writes the phantom's bead file and ``carm-calibrate`` calibrates the C-arm
+from such shots (:mod:`navigation.carm_calibration`, issue 35)."""
 
 from __future__ import annotations
 
@@ -8,7 +13,7 @@ import argparse
 import numpy as np
 
 from common.errors import InputError
-from navigation.formats import CARM_SHOT
+from navigation.formats import CARM_CALIBRATION, CARM_PHANTOM, CARM_SHOT
 from navigation.tolerances import TOL
 from workflow.cli.options import integer, number, parse_numbers, seed_option
 from workflow.cli.registry import add_command
@@ -16,6 +21,18 @@ from workflow.outputs import C_ARM_IMAGE, check_file_output
 
 
 def cmd_carm(args: argparse.Namespace) -> int:
+    if args.phantom:
+        return _phantom_shot(args)
+    if not args.ct or not args.view:
+        raise InputError("--ct", "options", "--ct and --view (or --phantom)", "missing")
+    if args.frame == "ref" and not args.registration:
+        raise InputError("--registration", "options", "where the patient is (--frame ref)", "none")
+    if args.calibration and args.frame != "ref":
+        raise InputError("--calibration", "options", "a tracked C-arm's shot (--frame ref)", "ct")
+    return _ct_shot(args)
+
+
+def _ct_shot(args: argparse.Namespace) -> int:
     from navigation.carm import (
         CArm,
         attenuation,
@@ -31,7 +48,8 @@ def cmd_carm(args: argparse.Namespace) -> int:
     from navigation.formats.plan import load_plan
 
     view_rotation(args.view)  # a bad view is refused before any work
-    inputs = {"--ct": args.ct, "--screws": args.screws}
+    inputs = {"--ct": args.ct, "--screws": args.screws, "--registration": args.registration}
+    inputs |= {"--calibration": args.calibration}
     check_file_output(args.out, "--out", C_ARM_IMAGE, inputs)
     check_file_output(sidecar(args.out), "--out (its JSON)", CARM_SHOT, inputs)
     hu, affine = read_nifti(args.ct)
@@ -59,19 +77,118 @@ def cmd_carm(args: argparse.Namespace) -> int:
         idx = np.argwhere(hu > TOL.ct_bone_hu)[:: max(1, int(np.sum(hu > TOL.ct_bone_hu)) // 20000)]
         iso = lps_of(idx.astype(float)).mean(axis=0)
     carm = CArm(pixels=args.pixels)
-    shot = shot_at(carm, args.view, iso)
     rng = np.random.default_rng(args.seed)
-    line = fluoroscope(render_drr(attenuation(hu), affine, shot, screws), args.photons, rng)
+    if args.frame == "ref":
+        line, P, carm, source = _tracked(args, hu, affine, iso, screws, rng)
+    else:
+        shot = shot_at(carm, args.view, iso)
+        line = fluoroscope(render_drr(attenuation(hu), affine, shot, screws), args.photons, rng)
+        P, source = shot.P, shot.source_ct
     window = display_window(line)
     png, meta = write_shot(
-        args.out, line, shot.P, shot.source_ct, args.view, carm.sid_mm, carm.pixel_mm, window
+        args.out, line, P, source, args.view, carm.sid_mm, carm.pixel_mm, window, args.frame
     )
     print(
         f"{args.view} shot of {args.ct}: {carm.pixels} x {carm.pixels} px, source "
         f"{carm.sod_mm:g} mm from the isocentre {np.round(iso, 1).tolist()} (ct), "
-        f"{len(screws)} screws as metal"
+        f"{len(screws)} screws as metal, P from {args.frame}"
     )
     print(f"wrote {png} and {meta}")
+    return 0
+
+
+def _tracked(args, hu, affine, iso, screws, rng) -> tuple:
+    """A tracked C-arm's shot of the patient where ``--registration`` puts it: the line
+    integrals, ``P`` from ref, the C-arm and its source in ref."""
+    from navigation.carm import CArm
+    from navigation.formats.carm import camera_centre, read_calibration
+    from navigation.formats.registration import read_registration_file
+    from phantoms.carm_phantom import TrackedCArm, ideal_unit, simulated_unit, tracked_patient_shot
+    from phantoms.error_sources import ErrorSources, TrackerErrorModel
+    from phantoms.surgical_scene import tracker_over_patient
+    from robot.transforms import invert_transform
+
+    T_ref_ct, _, _ = read_registration_file(args.registration)
+    if args.calibration:
+        cal, unit = read_calibration(args.calibration), simulated_unit()
+        if cal.size_px != unit.pixels or abs(cal.pixel_mm - unit.pixel_mm) > 1e-6:
+            raise InputError(str(args.calibration), "size_px", "this C-arm's detector", "another")
+        tracker = TrackerErrorModel.sample(np.random.default_rng(args.seed + 1), ErrorSources())
+    else:
+        cal, unit, tracker = None, ideal_unit(args.pixels), None
+    room = TrackedCArm(unit, cal, tracker, tracker_over_patient() @ invert_transform(T_ref_ct))
+    L, P, _ = tracked_patient_shot(
+        room, hu, affine, T_ref_ct, args.view, iso, rng, screws, args.photons
+    )
+    carm = CArm(sid_mm=unit.sid_mm, detector_mm=unit.pixel_mm * unit.pixels, pixels=unit.pixels)
+    return L, P, carm, camera_centre(P)
+
+
+def _phantom_shot(args: argparse.Namespace) -> int:
+    """``carm --phantom beads.json``: the simulated C-arm's shot of its calibration phantom
+    (frame ``marker``, ``P`` its design's)."""
+    from navigation.formats.carm import camera_centre, read_phantom, sidecar, write_shot
+    from phantoms.carm_phantom import nominal_carm, phantom_shot, simulated_unit
+
+    for option in ("ct", "screws", "registration", "calibration", "isocentre", "view"):
+        if getattr(args, option):
+            raise InputError(f"--{option}", "options", "--phantom alone (a calibration shot)")
+    inputs = {"--phantom": args.phantom}
+    check_file_output(args.out, "--out", C_ARM_IMAGE, inputs)
+    check_file_output(sidecar(args.out), "--out (its JSON)", CARM_SHOT, inputs)
+    phantom = read_phantom(args.phantom)
+    unit, design = simulated_unit(), nominal_carm()
+    L = phantom_shot(unit, phantom, np.random.default_rng(args.seed), args.photons)
+    P = design.P_marker()
+    png, meta = write_shot(
+        args.out,
+        L,
+        P,
+        camera_centre(P),
+        "phantom",
+        design.sid_mm,
+        unit.pixel_mm,
+        (0.0, float(L.max()) * 1.05),
+        "marker",
+    )
+    print(f"calibration shot of {args.phantom}: {len(phantom.names)} beads, {unit.pixels} px")
+    print(f"wrote {png} and {meta}")
+    return 0
+
+
+def cmd_carm_phantom(args: argparse.Namespace) -> int:
+    from navigation.formats.carm import write_phantom
+    from phantoms.carm_phantom import bead_phantom
+
+    check_file_output(args.out, "--out", CARM_PHANTOM)
+    phantom = bead_phantom()
+    write_phantom(args.out, phantom)
+    print(f"the C-arm calibration phantom: {len(phantom.names)} beads in two planes")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_carm_calibrate(args: argparse.Namespace) -> int:
+    from navigation.carm_calibration import CalibrationShot, calibrate_carm
+    from navigation.formats.carm import read_phantom, read_shot, write_calibration
+
+    inputs = {"--phantom": args.phantom} | {f"--shots {k + 1}": s for k, s in enumerate(args.shots)}
+    check_file_output(args.out, "--out", CARM_CALIBRATION, inputs)
+    phantom = read_phantom(args.phantom)
+    shots = []
+    for path in args.shots:
+        L, g = read_shot(path, ("marker",))
+        shots.append(CalibrationShot(L, g["P"], g["pixel_mm"], str(path)))
+    cal = calibrate_carm(shots, phantom)
+    sources = {"shot_files": [str(s) for s in args.shots], "phantom": str(args.phantom)}
+    write_calibration(args.out, cal, sources)
+    u0, v0 = cal.principal_px
+    print(
+        f"C-arm calibrated on {cal.shots} shots of {cal.beads} beads: reprojection RMS "
+        f"{cal.rms_px:.3f} px (largest {cal.max_px:.2f}, bound {TOL.max_carm_rms_px:g}); SID "
+        f"{cal.sid_mm:.1f} mm, principal point ({u0:.1f}, {v0:.1f}) px, pixel {cal.pixel_mm:.4f} mm"
+    )
+    print(f"wrote {args.out}")
     return 0
 
 
@@ -84,12 +201,26 @@ def _voxels_to_lps(affine: np.ndarray):
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``carm``."""
+    """Add ``carm``, ``carm-phantom`` and ``carm-calibrate``."""
     p = add_command(sub, "carm")
-    p.add_argument("--ct", required=True, help="the CT (NIfTI, HU)")
+    p.add_argument("--ct", help="the CT (NIfTI, HU)")
     p.add_argument("--screws", help="screws to show as metal: a plan (screw-plan/1)")
+    p.add_argument("--view", help="ap, lateral or oblique:DEG (the AP view turned DEG)")
     p.add_argument(
-        "--view", required=True, help="ap, lateral or oblique:DEG (the AP view turned DEG)"
+        "--frame",
+        choices=("ct", "ref"),
+        default="ct",
+        help="P from the CT's frame, or from the patient reference (a tracked C-arm's shot)",
+    )
+    p.add_argument(
+        "--registration", help="registration/1: where the patient is in ref (--frame ref)"
+    )
+    p.add_argument(
+        "--calibration",
+        help="carm-calibration/1: P from it and the tracked poses (the simulated C-arm as built)",
+    )
+    p.add_argument(
+        "--phantom", help="carm-phantom/1: take a calibration shot of this bead phantom instead"
     )
     p.add_argument(
         "--isocentre", help="x,y,z (ct, LPS mm) the C-arm turns about (default: the bone's centre)"
@@ -106,3 +237,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     seed_option(p, 0, "the detector noise's seed")
     p.add_argument("--out", required=True, help="the shot's PNG (its carm-shot/1 JSON beside it)")
     p.set_defaults(handler=cmd_carm)
+    p = add_command(sub, "carm-phantom")
+    p.add_argument("--out", required=True, help="the bead file (carm-phantom/1)")
+    p.set_defaults(handler=cmd_carm_phantom)
+    p = add_command(sub, "carm-calibrate")
+    p.add_argument(
+        "--shots", nargs="+", required=True, help="shots of the phantom (carm --phantom)"
+    )
+    p.add_argument("--phantom", required=True, help="the phantom's beads (carm-phantom/1)")
+    p.add_argument("--out", required=True, help="the calibration (carm-calibration/1)")
+    p.set_defaults(handler=cmd_carm_calibrate)

@@ -7,8 +7,8 @@ model): :mod:`.points` (named points CSV), :mod:`.ndi` (NDI tracked-pose CSV), :
 (``screw-catalogue/1``), :mod:`.stereo` (``stereo-camera/1``), :mod:`.slicer` (3D Slicer
 markups), :mod:`.mesh` (vertebra meshes), :mod:`.nifti` (CT volumes, label maps),
 :mod:`.plus` (PLUS tracked sequences), :mod:`.status` (a live session's status log),
-:mod:`.carm` (C-arm shots), :mod:`.postop` (the post-operative check), and the
-OpenIGTLink wire format (:mod:`.igtl`, not a file);
+:mod:`.carm` (C-arm shots, the bead phantom and the C-arm's calibration), :mod:`.postop`
+(the post-operative check), and the OpenIGTLink wire format (:mod:`.igtl`, not a file);
 :mod:`.fields` holds what their JSON files share (rigid transforms, recorded checks).
 This module is the table; importing it imports none of them.
 """
@@ -25,6 +25,8 @@ TOOL_CALIBRATION = "tool-calibration/1"
 STEREO_CAMERA = "stereo-camera/1"
 NAVIGATION_STATUS = "navigation-status/1"
 CARM_SHOT = "carm-shot/1"
+CARM_PHANTOM = "carm-phantom/1"
+CARM_CALIBRATION = "carm-calibration/1"
 POSTOP_CHECK = "postop-check/1"
 POINT_COLUMNS = ("name", "x_mm", "y_mm", "z_mm")
 NDI_COLUMNS = ("frame", "q0", "qx", "qy", "qz", "tx_mm", "ty_mm", "tz_mm")
@@ -134,6 +136,22 @@ FORMATS = [
         "navigation.formats.carm:read_shot_file",
         "navigation.formats.carm:write_shot",
         "a C-arm shot's geometry (P from ct or ref to pixels, the source) beside its PNG",
+    ),
+    Format(
+        CARM_PHANTOM,
+        "json",
+        "navigation.formats.carm:read_phantom",
+        "navigation.formats.carm:write_phantom",
+        "a C-arm calibration phantom: its beads (name, centre, diameter) in the C-arm marker",
+        names=("beads*.json",),
+    ),
+    Format(
+        CARM_CALIBRATION,
+        "json",
+        "navigation.formats.carm:read_calibration",
+        "navigation.formats.carm:write_calibration",
+        "a tracked C-arm's calibration: SID, principal point, pixel, source, detector (marker)",
+        names=("carm_calibration*.json",),
     ),
     Format(
         POSTOP_CHECK,

@@ -5,6 +5,11 @@ fluoroscope displays) beside ``NAME.json``: ``size_px`` [w, h], ``P`` (3x4, from
 ``sid_mm``, ``pixel_mm``, and ``window``: the line integrals (attenuation, dimensionless) that
 pixel values 0 and 65535 stand for, so ``L = lo + (value / 65535) (hi - lo)`` (docs/design.md
 section 6).
+
+``marker`` shots are a tracked C-arm's shots of its calibration phantom, ``P`` the C-arm's
+design (its nominal geometry in its marker's frame, which calibration refines):
+``carm-phantom/1`` holds the phantom's beads and ``carm-calibration/1`` the calibration
+(issue 35).
 """
 
 from __future__ import annotations
@@ -15,9 +20,11 @@ import numpy as np
 
 from common.errors import InputError
 from common.files import atomic_write, numbers, read_json, required, write_json
-from navigation.formats import CARM_SHOT
+from navigation.formats import CARM_CALIBRATION, CARM_PHANTOM, CARM_SHOT
+from navigation.formats.fields import rigid_matrix
 
-FRAMES = ("ct", "ref")
+FRAMES = ("ct", "ref", "marker")
+PATIENT_FRAMES = ("ct", "ref")  # what a shot of a patient is in
 SOURCE_TOLERANCE_MM = 1.0  # P's centre and source_mm: one C-arm pose, not two
 
 
@@ -71,7 +78,9 @@ def write_shot(
     return png, write_json(sidecar(png), meta)
 
 
-def read_shot(path: str | Path) -> tuple[np.ndarray, dict]:
+def read_shot(
+    path: str | Path, frames: tuple[str, ...] = PATIENT_FRAMES
+) -> tuple[np.ndarray, dict]:
     """A shot's line integrals (h, w) and its geometry (``P`` (3, 4), ``source_mm``, ``frame``,
     ``view``, ``size_px``, ``window``, ``sid_mm``, ``pixel_mm``, and ``saturated``: the pixels
     at the top of the window, (h, w) bool), from its PNG or its JSON.
@@ -112,8 +121,8 @@ def read_shot(path: str | Path) -> tuple[np.ndarray, dict]:
             raise InputError(src, key, "a positive length (mm)", str(value))
         lengths[key] = value
     frame = required(data, "frame", src)
-    if frame not in FRAMES:
-        raise InputError(src, "frame", f"one of {FRAMES}", repr(frame))
+    if frame not in frames:
+        raise InputError(src, "frame", f"one of {frames}", repr(frame))
     name = data.get("image", meta_path.with_suffix(".png").name)
     if not isinstance(name, str) or not name or Path(name).name != name:
         raise InputError(src, "image", "the PNG's file name, beside the JSON", repr(name))
@@ -144,4 +153,141 @@ def read_shot(path: str | Path) -> tuple[np.ndarray, dict]:
 
 def read_shot_file(path: str | Path) -> dict:
     """The checked geometry of a shot (``spine-nav check``)."""
-    return read_shot(path)[1]
+    return read_shot(path, FRAMES)[1]
+
+
+def write_phantom(path: str | Path, phantom) -> Path:
+    """Write a bead phantom (:class:`navigation.carm_calibration.BeadPhantom`) as
+    ``carm-phantom/1``: ``{"frame": "marker", "beads": [{"name", "center_mm", "diameter_mm"}]}``."""
+    beads = [
+        {"name": n, "center_mm": c.tolist(), "diameter_mm": float(d)}
+        for n, c, d in zip(phantom.names, phantom.centres_marker, phantom.diameters_mm, strict=True)
+    ]
+    return write_json(path, {"format": CARM_PHANTOM, "frame": "marker", "beads": beads})
+
+
+def read_phantom(path: str | Path):
+    """A ``carm-phantom/1`` file's :class:`~navigation.carm_calibration.BeadPhantom`.
+
+    Raises
+    ------
+    InputError
+        Fewer than 12 beads, beads in one plane (the DLT needs depth), a bead without a
+        name, a repeated name, a diameter that is not positive, a frame other than ``marker``.
+    """
+    from navigation.carm_calibration import BeadPhantom
+
+    src = str(path)
+    data = read_json(path, (CARM_PHANTOM,))
+    if required(data, "frame", src) != "marker":
+        raise InputError(
+            src, "frame", "marker (beads in the C-arm marker's frame)", repr(data["frame"])
+        )
+    beads = required(data, "beads", src)
+    if not isinstance(beads, list) or len(beads) < 12:
+        raise InputError(
+            src,
+            "beads",
+            "a list of at least 12 beads",
+            f"{len(beads) if isinstance(beads, list) else type(beads).__name__}",
+        )
+    names, centres, diameters = [], [], []
+    for k, b in enumerate(beads):
+        prefix = f"beads[{k}]."
+        if not isinstance(b, dict):
+            raise InputError(src, f"beads[{k}]", "an object", type(b).__name__)
+        name = required(b, "name", src, prefix)
+        if not isinstance(name, str) or not name or name in names:
+            raise InputError(src, prefix + "name", "a name of its own", repr(name))
+        names.append(name)
+        centres.append(
+            numbers(required(b, "center_mm", src, prefix), (3,), src, prefix + "center_mm")
+        )
+        d = float(numbers(required(b, "diameter_mm", src, prefix), (), src, prefix + "diameter_mm"))
+        if not 0 < d <= 20:
+            raise InputError(src, prefix + "diameter_mm", "a bead's diameter, 0-20 mm", str(d))
+        diameters.append(d)
+    X = np.array(centres)
+    spread = np.linalg.svd(X - X.mean(axis=0), compute_uv=False)
+    if spread[2] < 1.0:
+        raise InputError(
+            src, "beads", "beads in two planes or more (depth for the DLT)", "one plane"
+        )
+    return BeadPhantom(X, np.array(diameters), tuple(names))
+
+
+def write_calibration(path: str | Path, cal, sources: dict) -> Path:
+    """Write a C-arm calibration (:class:`navigation.carm_calibration.CArmCalibration`) as
+    ``carm-calibration/1``, with ``sources`` (the shots and the phantom it came from)."""
+    from navigation.tolerances import TOL
+
+    return write_json(
+        path,
+        {
+            "format": CARM_CALIBRATION,
+            "sid_mm": cal.sid_mm,
+            "pixel_mm": cal.pixel_mm,
+            "focal_px": cal.focal_px,
+            "principal_point_px": np.asarray(cal.principal_px, float).tolist(),
+            "size_px": [cal.size_px, cal.size_px],
+            "T_carm_marker": np.asarray(cal.T_carm_marker, float).tolist(),
+            "source_mm": cal.source_marker().tolist(),
+            "detector_centre_mm": cal.detector_marker().tolist(),
+            "rms_px": cal.rms_px,
+            "max_px": cal.max_px,
+            "rms_bound_px": TOL.max_carm_rms_px,
+            "beads": cal.beads,
+            "shots": cal.shots,
+            **sources,
+        },
+    )
+
+
+def read_calibration(path: str | Path):
+    """A ``carm-calibration/1`` file's :class:`~navigation.carm_calibration.CArmCalibration`.
+
+    Raises
+    ------
+    InputError
+        A ``T_carm_marker`` that is not rigid, lengths that are not positive, a principal point
+        off the detector, a ``sid_mm`` that is not the focal length times the pixel, or a
+        reprojection RMS over ``TOL.max_carm_rms_px`` (a fit the product would have refused).
+    """
+    from navigation.carm_calibration import CArmCalibration
+    from navigation.tolerances import TOL
+
+    src = str(path)
+    data = read_json(path, (CARM_CALIBRATION,))
+    T = rigid_matrix(data, "T_carm_marker", src)
+    value = {}
+    for key in ("focal_px", "pixel_mm", "sid_mm", "rms_px", "max_px"):
+        value[key] = float(numbers(required(data, key, src), (), src, key))
+    for key in ("focal_px", "pixel_mm", "sid_mm"):
+        if not value[key] > 0:
+            raise InputError(src, key, "a positive number", str(value[key]))
+    if abs(value["focal_px"] * value["pixel_mm"] - value["sid_mm"]) > 0.01:
+        raise InputError(src, "sid_mm", "focal_px times pixel_mm", str(value["sid_mm"]))
+    size = numbers(required(data, "size_px", src), (2,), src, "size_px")
+    if size[0] != size[1] or size[0] < 8 or size[0] != round(size[0]):
+        raise InputError(src, "size_px", "a square detector's [n, n], n >= 8", str(size.tolist()))
+    pp = numbers(required(data, "principal_point_px", src), (2,), src, "principal_point_px")
+    if np.any(pp < 0) or np.any(pp > size - 1):
+        raise InputError(src, "principal_point_px", "a point on the detector", str(pp.tolist()))
+    if not value["rms_px"] <= TOL.max_carm_rms_px:
+        raise InputError(
+            src,
+            "rms_px",
+            f"a reprojection RMS of at most {TOL.max_carm_rms_px:g} px",
+            str(value["rms_px"]),
+        )
+    return CArmCalibration(
+        value["focal_px"],
+        pp,
+        value["pixel_mm"],
+        int(size[0]),
+        T,
+        value["rms_px"],
+        value["max_px"],
+        int(data.get("beads", 0)),
+        int(data.get("shots", 0)),
+    )

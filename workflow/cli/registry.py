@@ -36,6 +36,8 @@ _BY_MODULE: dict[str, dict[str, str]] = {
     },
     "workflow.commands_carm": {
         "carm": "a C-arm shot (DRR) of a CT, the plan's screws as metal",
+        "carm-phantom": "write the C-arm calibration phantom's beads (carm-phantom/1)",
+        "carm-calibrate": "calibrate a tracked C-arm from shots of its bead phantom",
     },
     "workflow.commands_postop": {
         "postop": "placed screws measured on post-operative C-arm shots, against the plan",
