@@ -132,6 +132,17 @@ def bead_phantom(hidden: tuple[str, ...] = ()) -> BeadPhantom:
     return BeadPhantom(marker, np.array(diameters), tuple(names))
 
 
+MACHINING_MM = 0.05  # a bead's place in the phantom against its drawing, RMS per axis
+
+
+def as_machined(
+    phantom: BeadPhantom, rng: np.random.Generator, mm: float = MACHINING_MM
+) -> BeadPhantom:
+    """The phantom as made: each bead ``mm`` RMS per axis off where its file puts it."""
+    moved = phantom.centres_marker + rng.normal(0.0, mm, phantom.centres_marker.shape)
+    return BeadPhantom(moved, phantom.diameters_mm, phantom.names)
+
+
 def phantom_shot(
     carm: AsBuiltCArm, phantom: BeadPhantom, rng: np.random.Generator, photons: float = PHOTONS
 ) -> np.ndarray:
@@ -209,9 +220,7 @@ def tracked_patient_shot(
         L, (carm.principal_px[1] - centre, carm.principal_px[0] - centre), order=1, mode="nearest"
     )
     L = fluoroscope(L, photons, rng)
-    T_tracker_marker = (
-        room.T_tracker_ref @ T_ref_ct @ T_ct_carm @ invert_transform(carm.T_carm_marker)
-    )
+    T_tracker_marker = room.T_tracker_ref @ T_ref_ct @ T_ct_carm @ carm.T_carm_marker
     if room.calibration is None:
         P = carm.P_marker() @ invert_transform(T_tracker_marker) @ room.T_tracker_ref
     else:

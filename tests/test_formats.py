@@ -310,6 +310,8 @@ def _json_samples(folder: Path, phantom: Path) -> dict[str, Path]:
         "unplannable/1": write_unplannable(folder / "unplannable.json", {"L1 left": "narrow"}),
         "spine-nav-output/1": write_output_marker(folder / "marker.json", "demo", ["a"], True),
         "carm-shot/1": _shot(folder),
+        "carm-phantom/1": _beads(folder),
+        "carm-calibration/1": _carm_calibration(folder),
         "postop-check/1": _postop(folder),
     }
 
@@ -329,6 +331,26 @@ def _postop(folder: Path) -> Path:
     planned = [("L3 left", head, tip, 6.5, 45.0), ("L3 right", head, tip, 6.5, 45.0)]
     sources = {"shots": ["ap.png", "lat.png"], "ct": "ct.nii.gz", "plan": "plan.json"}
     return save_postop(folder / "postop.json", postop_to_dict(measured, planned, sources))
+
+
+def _beads(folder: Path) -> Path:
+    from navigation.formats.carm import write_phantom
+    from phantoms.carm_phantom import bead_phantom
+
+    return write_phantom(folder / "beads.json", bead_phantom())
+
+
+def _carm_calibration(folder: Path) -> Path:
+    import numpy as np
+
+    from navigation.carm_calibration import CArmCalibration
+    from navigation.formats.carm import write_calibration
+    from phantoms.carm_phantom import NOMINAL_T_CARM_MARKER
+
+    cal = CArmCalibration(
+        1706.7, np.array([255.5, 255.5]), 0.5859375, 512, NOMINAL_T_CARM_MARKER, 0.1, 0.3, 145, 2
+    )
+    return write_calibration(folder / "carm_calibration.json", cal, {"phantom": "beads.json"})
 
 
 def _shot(folder: Path) -> Path:

@@ -128,7 +128,13 @@ def _phantom_shot(args: argparse.Namespace) -> int:
     """``carm --phantom beads.json``: the simulated C-arm's shot of its calibration phantom
     (frame ``marker``, ``P`` its design's)."""
     from navigation.formats.carm import camera_centre, read_phantom, sidecar, write_shot
-    from phantoms.carm_phantom import nominal_carm, phantom_shot, simulated_unit
+    from phantoms.carm_phantom import (
+        SIMULATED_UNIT_SEED,
+        as_machined,
+        nominal_carm,
+        phantom_shot,
+        simulated_unit,
+    )
 
     for option in ("ct", "screws", "registration", "calibration", "isocentre", "view"):
         if getattr(args, option):
@@ -138,7 +144,8 @@ def _phantom_shot(args: argparse.Namespace) -> int:
     check_file_output(sidecar(args.out), "--out (its JSON)", CARM_SHOT, inputs)
     phantom = read_phantom(args.phantom)
     unit, design = simulated_unit(), nominal_carm()
-    L = phantom_shot(unit, phantom, np.random.default_rng(args.seed), args.photons)
+    made = as_machined(phantom, np.random.default_rng(SIMULATED_UNIT_SEED))
+    L = phantom_shot(unit, made, np.random.default_rng(args.seed), args.photons)
     P = design.P_marker()
     png, meta = write_shot(
         args.out,

@@ -288,6 +288,13 @@ def read_calibration(path: str | Path):
         T,
         value["rms_px"],
         value["max_px"],
-        int(data.get("beads", 0)),
-        int(data.get("shots", 0)),
+        *(_count(data, key, src) for key in ("beads", "shots")),
     )
+
+
+def _count(data: dict, key: str, source: str) -> int:
+    """``data[key]``, a whole number of at least 1."""
+    value = float(numbers(required(data, key, source), (), source, key))
+    if value < 1 or value != round(value):
+        raise InputError(source, key, "a whole number of at least 1", str(value))
+    return int(value)

@@ -1,0 +1,284 @@
+"""Issue 35: a tracked C-arm calibrated from shots of a bead phantom (``carm-phantom``,
+``carm --phantom``, ``carm-calibrate``), checked against OpenCV's own calibration on the same
+bead correspondences, and its shots' ``P`` from the calibration and the tracker."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from common.errors import InputError
+from navigation.carm import CArm, project
+from navigation.carm_calibration import (
+    CalibrationShot,
+    calibrate_carm,
+    decompose,
+    dlt,
+    tracked_projection,
+)
+from navigation.carm_calibration import _find as find_beads
+from navigation.formats.carm import read_calibration, read_phantom, read_shot
+from navigation.tolerances import TOL
+from phantoms.carm_phantom import (
+    as_built_carm,
+    as_machined,
+    bead_phantom,
+    nominal_carm,
+    phantom_shot,
+)
+from robot.transforms import invert_transform, make_transform
+from workflow.cli import main
+
+
+def _shots(unit, phantom, rng, n=2, made=None):
+    design = nominal_carm().P_marker()
+    return [
+        CalibrationShot(phantom_shot(unit, made or phantom, rng), design, unit.pixel_mm, f"s{k}")
+        for k in range(n)
+    ]
+
+
+@pytest.fixture(scope="module")
+def calibrated():
+    """An as-built C-arm (seed 7), its phantom as machined, two shots and the calibration."""
+    rng = np.random.default_rng(7)
+    unit, phantom = as_built_carm(rng), bead_phantom()
+    shots = _shots(unit, phantom, rng, made=as_machined(phantom, rng))
+    return unit, phantom, shots, calibrate_carm(shots, phantom)
+
+
+def test_the_calibration_finds_the_c_arm_as_built(calibrated):
+    unit, _, _, cal = calibrated
+    assert cal.rms_px < 0.15  # noise and the beads' machining alone
+    # The beads' 0.05 mm machining, extrapolated from planes 30-180 mm before the detector to
+    # the source 1 m away: over seeds 7 and 100-102, SID within 1.6 mm, the principal point
+    # 2.4 px, the source 1.6 mm, P at the patient 0.23 px (bench_carm_calibration).
+    assert cal.sid_mm == pytest.approx(unit.sid_mm, abs=2.5)  # mm
+    assert np.linalg.norm(cal.principal_px - unit.principal_px) < 3.0  # px
+    true_source = invert_transform(unit.T_carm_marker)[:3, 3]
+    assert np.linalg.norm(cal.source_marker() - true_source) < 2.5  # mm
+    # What matters: P at the patient (600 mm from the source, 80 mm about the principal ray).
+    T = invert_transform(unit.T_carm_marker)
+    grid = np.array([[x, y, 600.0] for x in (-40, 0, 40) for y in (-40, 0, 40)])
+    patient = grid @ T[:3, :3].T + T[:3, 3]
+    error = project(cal.P_marker(), patient) - project(unit.P_marker(), patient)
+    assert np.abs(error).max() < 0.4  # px
+    # The design's P is off there by far more: calibration is what makes P right.
+    design = project(nominal_carm().P_marker(), patient) - project(unit.P_marker(), patient)
+    assert np.abs(design).max() > 3.0  # px
+
+
+def test_opencv_calibrate_camera_agrees_on_the_same_beads(calibrated):
+    """The check that shares no code: OpenCV's calibrateCamera (its own DLT-free start from
+    the design's K, its own Levenberg-Marquardt) on the very bead centres calibration used."""
+    unit, phantom, shots, cal = calibrated
+    found = [find_beads(s, phantom)[0] for s in shots]
+    K0, _ = decompose(nominal_carm().P_marker())
+    flags = (
+        cv2.CALIB_USE_INTRINSIC_GUESS
+        | cv2.CALIB_FIX_ASPECT_RATIO
+        | cv2.CALIB_ZERO_TANGENT_DIST
+        | cv2.CALIB_FIX_K1
+        | cv2.CALIB_FIX_K2
+        | cv2.CALIB_FIX_K3
+    )
+    X = phantom.centres_marker.astype(np.float32)
+    rms, K, _, rvecs, tvecs = cv2.calibrateCamera(
+        [X] * len(found),
+        [f.astype(np.float32) for f in found],
+        (unit.pixels, unit.pixels),
+        K0.copy(),
+        np.zeros(5),
+        flags=flags,
+    )
+    assert rms == pytest.approx(cal.rms_px, abs=0.01)
+    assert K[0, 0] == pytest.approx(cal.focal_px, rel=1e-4)
+    np.testing.assert_allclose(K[:2, 2], cal.principal_px, atol=0.2)  # px
+    for rvec, tvec in zip(rvecs, tvecs, strict=True):
+        R = cv2.Rodrigues(rvec)[0]
+        source = -R.T @ tvec.ravel()
+        assert np.linalg.norm(source - cal.source_marker()) < 0.2  # mm
+        angle = Rotation.from_matrix(R @ cal.T_carm_marker[:3, :3].T).magnitude()
+        assert np.degrees(angle) < 0.02
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    st.floats(1500, 2500),
+    st.floats(200, 300),
+    st.floats(200, 300),
+    st.lists(st.floats(-0.3, 0.3), min_size=3, max_size=3),
+    st.lists(st.floats(-50, 50), min_size=3, max_size=3),
+)
+def test_dlt_and_decomposition_round_trip(f, u0, v0, rotvec, t):
+    K = np.array([[f, 0, u0], [0, f, v0], [0, 0, 1.0]])
+    T = make_transform(Rotation.from_rotvec(rotvec).as_matrix(), np.r_[t[:2], 900.0 + t[2]])
+    X = bead_phantom().centres_marker
+    # Points in front of the camera: the phantom in the design's C-arm frame, moved by T.
+    X = (X - X.mean(axis=0)) * 0.5
+    P = K @ T[:3]
+    P_hat = dlt(X, project(P, X))
+    K_hat, T_hat = decompose(P_hat)
+    np.testing.assert_allclose(K_hat, K, rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(T_hat, T, atol=1e-6)
+
+
+def test_a_tracked_shot_takes_p_from_the_calibration_and_the_tracked_poses(calibrated):
+    """Exact poses: the calibration's P of the ref frame is the C-arm's to within its
+    calibration error; a 1 mm error in the tracked marker moves P's image by about a 1 mm
+    shift at the marker."""
+    unit, _, _, cal = calibrated
+    T_tracker_ref = make_transform(np.eye(3), [0.0, 0.0, 1400.0])
+    T_ref_carm = make_transform(Rotation.from_rotvec([0.2, 0.1, -0.3]).as_matrix(), [10, 20, -600])
+    T_tracker_marker = T_tracker_ref @ T_ref_carm @ unit.T_carm_marker
+    P = tracked_projection(cal, T_tracker_marker, T_tracker_ref)
+    truth = unit.P_marker() @ invert_transform(T_tracker_marker) @ T_tracker_ref
+    pedicles = (T_ref_carm[:3, :3] @ np.array([[0, 0, 600.0], [30, -20, 620]]).T).T
+    pedicles += T_ref_carm[:3, 3]
+    assert np.abs(project(P, pedicles) - project(truth, pedicles)).max() < 0.4  # px
+    moved = T_tracker_marker @ make_transform(np.eye(3), [1.0, 0.0, 0.0])
+    shift = project(tracked_projection(cal, moved, T_tracker_ref), pedicles) - project(P, pedicles)
+    assert 0.5 < np.linalg.norm(shift, axis=1).max() * unit.pixel_mm < 3.0  # mm on the detector
+
+
+def test_shots_of_a_phantom_that_moved_are_refused_on_the_rms():
+    rng = np.random.default_rng(11)
+    unit, phantom = as_built_carm(rng), bead_phantom()
+    moved = bead_phantom()
+    moved = type(moved)(moved.centres_marker + [1.5, 0.0, 0.0], moved.diameters_mm, moved.names)
+    shots = _shots(unit, phantom, rng, n=1) + _shots(unit, phantom, rng, n=1, made=moved)
+    with pytest.raises(InputError, match=r"reprojection RMS of at most 0\.5 px"):
+        calibrate_carm(shots, phantom)
+
+
+def _calibration_files(folder, hidden=()):
+    beads = folder / "beads.json"
+    assert main(["carm-phantom", "--out", str(beads)]) == 0
+    shots = []
+    source = beads
+    if hidden:  # a phantom with beads covered: its shots lack them
+        from navigation.formats.carm import write_phantom
+
+        source = write_phantom(folder / "covered.json", bead_phantom(hidden))
+    for k in (1, 2):
+        png = folder / f"cal_{k}.png"
+        assert main(["carm", "--phantom", str(source), "--seed", str(k), "--out", str(png)]) == 0
+        shots.append(str(png))
+    return beads, shots
+
+
+def test_carm_calibrate_from_the_command_line(tmp_path, capsys):
+    from phantoms.carm_phantom import simulated_unit
+
+    beads, shots = _calibration_files(tmp_path)
+    out = tmp_path / "carm_calibration.json"
+    assert (
+        main(["carm-calibrate", "--shots", *shots, "--phantom", str(beads), "--out", str(out)]) == 0
+    )
+    text = capsys.readouterr().out
+    assert "reprojection RMS" in text and f"wrote {out}" in text
+    cal, unit = read_calibration(out), simulated_unit()
+    assert cal.sid_mm == pytest.approx(unit.sid_mm, abs=2.5)
+    assert cal.shots == 2 and cal.beads == len(read_phantom(beads).names)
+    data = json.loads(out.read_text())
+    assert data["rms_bound_px"] == TOL.max_carm_rms_px and data["phantom"] == str(beads)
+    _, g = read_shot(shots[0], ("marker",))
+    assert g["frame"] == "marker" and g["view"] == "phantom"
+    assert main(["check", str(out), str(beads), shots[0].replace(".png", ".json")]) == 0
+
+
+def test_a_calibration_shot_with_a_bead_hidden_is_refused(tmp_path, capsys):
+    beads, shots = _calibration_files(tmp_path, hidden=("A5-5",))
+    out = tmp_path / "carm_calibration.json"
+    capsys.readouterr()
+    assert (
+        main(["carm-calibrate", "--shots", *shots, "--phantom", str(beads), "--out", str(out)]) == 2
+    )
+    err = capsys.readouterr().err
+    assert "1 not found (A5-5)" in err and err.count("\n") == 1, err
+    assert not out.exists()
+
+
+def test_a_bead_painted_out_of_a_shot_is_refused(tmp_path, capsys):
+    """A shot from elsewhere with a bead covered (the PNG edited: the bead's pixels set to the
+    plate around it)."""
+    beads, shots = _calibration_files(tmp_path)
+    _, g = read_shot(shots[0], ("marker",))
+    uv = project(g["P"], read_phantom(beads).centres_marker[:1])[0]
+    image = cv2.imread(shots[0], cv2.IMREAD_UNCHANGED)
+    u, v = np.rint(uv).astype(int)
+    image[v - 9 : v + 10, u - 9 : u + 10] = np.median(image)
+    cv2.imwrite(shots[0], image)
+    out = tmp_path / "cal.json"
+    capsys.readouterr()
+    assert (
+        main(["carm-calibrate", "--shots", *shots, "--phantom", str(beads), "--out", str(out)]) == 2
+    )
+    err = capsys.readouterr().err
+    assert "not found (A1-1)" in err and err.count("\n") == 1, err
+    assert not out.exists()
+
+
+def test_calibration_bad_inputs(tmp_path, capsys):
+    beads, shots = _calibration_files(tmp_path)
+    flat = json.loads(beads.read_text())
+    for b in flat["beads"]:
+        b["center_mm"][2] = 0.0  # every bead in one plane, in the marker's frame
+    (tmp_path / "flat.json").write_text(json.dumps(flat))
+    ct_shot = tmp_path / "ct_shot.png"
+    from navigation.formats.carm import write_shot
+
+    s = CArm()
+    P = np.hstack([s.intrinsics(), np.zeros((3, 1))])
+    write_shot(ct_shot, np.ones((512, 512)), P, np.zeros(3), "ap", 1000.0, s.pixel_mm, (0, 2))
+    out = str(tmp_path / "cal.json")
+    cases = [
+        (["--shots", *shots, "--phantom", str(tmp_path / "flat.json")], "two planes"),
+        (["--shots", str(ct_shot), "--phantom", str(beads)], "frame"),
+        (["--shots", *shots, "--phantom", str(beads), "--out", str(beads)], "input"),
+    ]
+    capsys.readouterr()
+    for extra, message in cases:
+        argv = ["carm-calibrate", *extra] + ([] if "--out" in extra else ["--out", out])
+        assert main(argv) == 2, extra
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+        assert not (tmp_path / "cal.json").exists()
+    # A calibration shot is no patient's: register --fluoro and postop refuse its frame.
+    with pytest.raises(InputError, match="frame"):
+        read_shot(shots[0])
+    # A calibration file recording a fit over the bound is refused when read.
+    good = tmp_path / "good.json"
+    assert (
+        main(["carm-calibrate", "--shots", *shots, "--phantom", str(beads), "--out", str(good)])
+        == 0
+    )
+    data = json.loads(good.read_text())
+    data["rms_px"] = 0.8
+    (tmp_path / "bad.json").write_text(json.dumps(data))
+    with pytest.raises(InputError, match="rms_px"):
+        read_calibration(tmp_path / "bad.json")
+
+
+def test_carm_tracked_options_are_checked(tmp_path, capsys):
+    beads = tmp_path / "beads.json"
+    assert main(["carm-phantom", "--out", str(beads)]) == 0
+    out = str(tmp_path / "s.png")
+    cases = [
+        (["--ct", "ct.nii.gz", "--view", "ap", "--frame", "ref"], "--registration"),
+        (["--ct", "ct.nii.gz", "--view", "ap", "--calibration", "c.json"], "--frame ref"),
+        (["--phantom", str(beads), "--view", "ap"], "--phantom alone"),
+        (["--view", "ap"], "--ct and --view"),
+    ]
+    capsys.readouterr()
+    for extra, message in cases:
+        assert main(["carm", *extra, "--out", out]) == 2, extra
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+        assert not (tmp_path / "s.png").exists()
