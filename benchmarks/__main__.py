@@ -8,6 +8,7 @@ import time
 from benchmarks import (
     bench_calibration,
     bench_carm,
+    bench_carm_calibration,
     bench_cli,
     bench_live,
     bench_navigation,
@@ -34,6 +35,7 @@ def main() -> None:
     bench_phantom.run()
     bench_phantom.morphometry_table()
     bench_carm.run()
+    bench_carm_calibration.run()
     bench_navigation.run()
     bench_planning.run()
     bench_sizing.run()

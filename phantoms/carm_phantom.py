@@ -220,18 +220,22 @@ def tracked_patient_shot(
         L, (carm.principal_px[1] - centre, carm.principal_px[0] - centre), order=1, mode="nearest"
     )
     L = fluoroscope(L, photons, rng)
-    T_tracker_marker = room.T_tracker_ref @ T_ref_ct @ T_ct_carm @ carm.T_carm_marker
+    P, P_true = tracked_projections(room, T_ref_ct @ T_ct_carm, rng)
+    return L, P, Shot(true_carm, P_true @ T_ref_ct, T_ct_carm, view)
+
+
+def tracked_projections(
+    room: TrackedCArm, T_ref_carm: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``P`` (3, 4) from ref a tracked C-arm at ``T_ref_carm`` (4, 4, as built) records
+    (its calibration and the tracked poses of its marker and the reference; with no
+    calibration, the truth) and the true one."""
+    carm = room.carm
+    T_tracker_marker = room.T_tracker_ref @ T_ref_carm @ carm.T_carm_marker
+    P_true = carm.P_marker() @ invert_transform(T_tracker_marker) @ room.T_tracker_ref
     if room.calibration is None:
-        P = carm.P_marker() @ invert_transform(T_tracker_marker) @ room.T_tracker_ref
-    else:
-        geometry, ref = np.array(CARM_MARKERS_MM), np.array(REF_MARKERS_MM)
-        seen_marker = room.tracker.pose(T_tracker_marker, geometry, rng, room.frames)
-        seen_ref = room.tracker.pose(room.T_tracker_ref, ref, rng, room.frames)
-        P = tracked_projection(room.calibration, seen_marker, seen_ref)
-    true_shot = Shot(
-        true_carm,
-        carm.P_marker() @ invert_transform(T_tracker_marker) @ room.T_tracker_ref @ T_ref_ct,
-        T_ct_carm,
-        view,
-    )
-    return L, P, true_shot
+        return P_true, P_true
+    geometry, ref = np.array(CARM_MARKERS_MM), np.array(REF_MARKERS_MM)
+    seen_marker = room.tracker.pose(T_tracker_marker, geometry, rng, room.frames)
+    seen_ref = room.tracker.pose(room.T_tracker_ref, ref, rng, room.frames)
+    return tracked_projection(room.calibration, seen_marker, seen_ref), P_true
