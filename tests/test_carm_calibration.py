@@ -282,3 +282,55 @@ def test_carm_tracked_options_are_checked(tmp_path, capsys):
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1, err
         assert not (tmp_path / "s.png").exists()
+
+
+def _bead_ct(folder, bead):
+    """A CT of a 40 mm cube of soft tissue holding a dense 2 mm bead at ``bead`` (ct)."""
+    import nibabel as nib
+
+    from phantoms.volumes import voxel_affine
+
+    n, lo = 101, np.full(3, -50.0)
+    affine = voxel_affine(lo, lo + (n - 1.0), 1.0, "lps")
+    x, y, z = np.meshgrid(*[lo[k] + np.arange(n) for k in range(3)], indexing="ij")
+    hu = np.full((n, n, n), -1000.0, np.float32)
+    hu[(np.abs(x) <= 20) & (np.abs(y) <= 20) & (np.abs(z) <= 20)] = 300.0
+    hu[(x - bead[0]) ** 2 + (y - bead[1]) ** 2 + (z - bead[2]) ** 2 <= 4.0] = 3000.0
+    path = folder / "ct.nii.gz"
+    nib.save(nib.Nifti1Image(hu, affine), str(path))
+    return path
+
+
+def test_a_tracked_shot_shows_the_patient_where_its_p_says(tmp_path, capsys):
+    """``carm --frame ref --registration``: the bead's shadow lies where the recorded P (from
+    ref) puts the bead the registration places; exactly with the ideal C-arm, within the
+    calibration's and the tracker's error with the calibrated one (0.3 mm at the patient is
+    ~0.9 px)."""
+    from navigation.formats import REGISTRATION
+
+    bead = np.array([6.0, -4.0, 9.0])
+    ct = _bead_ct(tmp_path, bead)
+    T_ref_ct = make_transform(Rotation.from_rotvec([0.1, -0.2, 0.05]).as_matrix(), [30, -50, 20])
+    reg = tmp_path / "reg.json"
+    reg.write_text(json.dumps({"format": REGISTRATION, "T_moving_fixed": T_ref_ct.tolist()}))
+    beads, shots = _calibration_files(tmp_path)
+    cal = tmp_path / "carm_calibration.json"
+    assert (
+        main(["carm-calibrate", "--shots", *shots, "--phantom", str(beads), "--out", str(cal)]) == 0
+    )
+    bead_ref = T_ref_ct[:3, :3] @ bead + T_ref_ct[:3, 3]
+    base = ["carm", "--ct", str(ct), "--view", "lateral", "--frame", "ref"]
+    base += ["--registration", str(reg), "--photons", "0", "--isocentre", "0,0,0"]
+    for extra, within_px in ((["--pixels", "128"], 0.5), (["--calibration", str(cal)], 1.5)):
+        out = tmp_path / "shot.png"
+        assert main([*base, *extra, "--out", str(out)]) == 0
+        L, g = read_shot(out)
+        assert g["frame"] == "ref"
+        uv = project(g["P"], bead_ref[None])[0]
+        # The shadow's centre: the attenuation-weighted centroid above the cube's level.
+        u0, v0 = np.rint(uv).astype(int)
+        win = L[v0 - 8 : v0 + 9, u0 - 8 : u0 + 9]
+        w = np.clip(win - np.percentile(win, 60), 0, None)
+        vv, uu = np.mgrid[v0 - 8 : v0 + 9, u0 - 8 : u0 + 9]
+        seen = np.array([(w * uu).sum(), (w * vv).sum()]) / w.sum()
+        assert np.linalg.norm(seen - uv) < within_px, (extra, seen, uv)
