@@ -107,7 +107,9 @@ def tracked_projection(
     return cal.P_marker() @ invert_transform(T_tracker_marker) @ T_tracker_ref
 
 
-def detect_beads(line_integrals: np.ndarray, max_diameter_px: float) -> tuple:
+def detect_beads(
+    line_integrals: np.ndarray, max_diameter_px: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Bead centres (M, 2) (u, v px) and equivalent diameters (M,) px in a shot's line
     integrals (h, w): bright blobs narrower than ``max_diameter_px``.
 

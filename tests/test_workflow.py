@@ -156,6 +156,37 @@ def test_demo_ends_with_the_post_operative_c_arm_check(demo, tmp_path, capsys):
     capsys.readouterr()
 
 
+def test_demo_registers_pre_operative_tracked_shots(demo, capsys):
+    """Issue 35: before any screw, the demo calibrates its tracked C-arm on the bead phantom,
+    takes a tracked AP and lateral (P from the calibration and the tracker) and registers the
+    CT to them with register --fluoro, beside the fiducial registration: both within 1 mm of
+    the truth at the middle level's planned screws, through files the user can check."""
+    from navigation.formats.plan import load_plan
+    from navigation.formats.registration import read_registration_file
+    from robot.transforms import transform_points
+
+    preop = demo / "preop"
+    names = ("carm_calibration.json", "beads.json", "ap.json", "lateral.json", "registration.json")
+    assert main(["check", *(str(preop / n) for n in names)]) == 0
+    log = (preop / "log.txt").read_text()
+    assert (
+        "$ spine-nav carm-calibrate" in log and "$ spine-nav register --ct preop/ct.nii.gz" in log
+    )
+    data = json.loads((preop / "registration.json").read_text())
+    assert data["method"] == "2d3d" and data["shots"] == ["preop/ap.png", "preop/lateral.png"]
+    truth, _, _ = read_registration_file(preop / "patient_pose_truth.json")
+    targets = np.array(
+        [p for t in load_plan(preop / "targets.json") for p in (t.entry_ct, t.tip_ct)]
+    )
+    for path in (preop / "registration.json", demo / "registration.json"):
+        T, _, _ = read_registration_file(path)
+        error = transform_points(T, targets) - transform_points(truth, targets)
+        assert np.linalg.norm(error, axis=1).max() < 1.0, path  # mm
+    report = (demo / "report.md").read_text()
+    assert "## Pre-operative C-arm (2D/3D registration)" in report
+    capsys.readouterr()
+
+
 def test_evaluate_three_arms(tmp_path, capsys):
     out = tmp_path / "ev"
     assert main(["evaluate", "--trials", "2", "--phantoms", "1", "--out", str(out)]) == 0

@@ -4,9 +4,10 @@ Calibrate (simulated laser-tracker session of an as-built robot, the full pipeli
 pedicles of every lumbar level, track (rendered stereo images through the real tracking
 pipeline) and register, guide the calibrated robot to each trajectory within its limits,
 measure the tube before drilling, correct once, "drill" along the tube the as-built robot
-really holds, grade every screw on the phantom's true cortex, check every screw on AP and
-lateral C-arm shots as the seed's experiment did, and write the report, plan files,
-``screws.csv`` and the 3D review.
+really holds (beside it: the tracked C-arm calibrated, a pre-operative AP and lateral, and the
+CT registered to them, 2D/3D, beside the fiducial registration), grade every screw on the
+phantom's true cortex, check every screw on AP and lateral C-arm shots as the seed's
+experiment did, and write the report, plan files, ``screws.csv`` and the 3D review.
 """
 
 from __future__ import annotations
@@ -222,6 +223,13 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
     progress("registration: fiducials localised in the CT and with the tracked pointer")
     reg = register_trial(case, T_ref_ct, sources, streams.registration, max_tre_mm=TOL.max_tre_mm)
     save_registration(reg, out / "registration.json", check_point(case, T_ref_ct, sources, seed))
+    progress("pre-operative C-arm: calibrated on its phantom, AP + lateral, 2D/3D registration")
+    from workflow.demo_preop import preop_section
+
+    # Beside the guidance, in a process of its own (it reads the files written so far).
+    preop_pool = cf.ProcessPoolExecutor(1, initializer=die_with_parent, initargs=(os.getpid(),))
+    preop_job = preop_pool.submit(preop_section, out, case.folder, case.truth, T_ref_ct, seed)
+    preop_pool.shutdown(wait=False)
     rig = default_rig()
     real_rig = miscalibrated(rig, streams.camera_rig, sources)
     T_tracker_ref = (
@@ -338,8 +346,10 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
         ]
         sections = [path for job in sections for path in job.result()]
         display.result()
+        preop = preop_job.result()
     finally:  # a failed step stops the drawing process too (no stray pool at exit)
         drawing.shutdown(cancel_futures=True)
+        preop_job.cancel()
     save_robot(_display_robot(nominal, as_built), out / "as_built_display.json")
     # Paths relative to the review file itself: the output folder can be moved or shared.
     levels = sorted({t.name.split()[0] for t in case.plans})
@@ -375,8 +385,8 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
         if "error" in live:
             raise live["error"]
     seconds = time.perf_counter() - t_start
-    write_report(out, robot_info, cal_info, reg, rows, seconds, sections, live, postop)
-    return summary_text(robot_info, cal_info, reg, rows, destination, seconds, postop)
+    write_report(out, robot_info, cal_info, reg, rows, seconds, sections, live, postop, preop)
+    return summary_text(robot_info, cal_info, reg, rows, destination, seconds, postop, preop)
 
 
 def _display_robot(nominal, as_built):

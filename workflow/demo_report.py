@@ -46,7 +46,7 @@ def _grade(row: dict) -> str:
 
 
 def write_report(
-    out: Path, robot_info, cal, reg, rows, seconds, sections=(), live=None, postop=None
+    out: Path, robot_info, cal, reg, rows, seconds, sections=(), live=None, postop=None, preop=None
 ) -> None:
     placed = [r for r in rows if r["status"] == "placed"]
     lines = [
@@ -106,6 +106,8 @@ def write_report(
             "",
         ]
     lines += ["3D review: [review.html](review.html) (open offline in a browser).", ""]
+    if preop:
+        lines += _preop_lines(preop)
     if postop:
         lines += _postop_lines(postop)
     if live:
@@ -122,6 +124,32 @@ def write_report(
             lines.append(f"![{a.stem}](sections/{a.name}) ![{b.stem}](sections/{b.name})")
         lines.append("")
     write_text(out / "report.md", "\n".join(lines) + "\n")
+
+
+def _preop_lines(preop: dict) -> list[str]:
+    """The report's pre-operative C-arm section (``preop/``: calibration, shots, 2D/3D)."""
+    if preop["fluoro_status"] == "registered":
+        fluoro = (
+            f"2D/3D registration (`preop/registration.json`): gradient correlation "
+            f"{preop['similarity']:.3f}, error at {preop['level']}'s planned screws "
+            f"{preop['fluoro_tre_mm']:.2f} mm (largest; the truth is the simulator's)"
+        )
+    else:
+        fluoro = f"2D/3D registration refused: {preop['refusal']}"
+    return [
+        "## Pre-operative C-arm (2D/3D registration)",
+        "",
+        "The tracked C-arm calibrated on three shots of its bead phantom "
+        f"(`preop/carm_calibration.json`: reprojection RMS {preop['calibration_rms_px']:.3f} px, "
+        f"SID {preop['sid_mm']:.1f} mm); an AP and a lateral of the patient before any screw "
+        "(`preop/ap.png`, `preop/lateral.png`: P from the calibration and the tracked poses), "
+        "registered from the fiducial registration. The commands, as run: `preop/log.txt`.",
+        "",
+        f"- fiducial registration: error at {preop['level']}'s planned screws "
+        f"{preop['fiducial_tre_mm']:.2f} mm (largest)",
+        f"- {fluoro}",
+        "",
+    ]
 
 
 def _postop_lines(postop: dict) -> list[str]:
@@ -186,7 +214,9 @@ def _live_lines(live: dict) -> list[str]:
     ]
 
 
-def summary_text(robot_info, cal, reg, rows, out: Path, seconds: float, postop=None) -> str:
+def summary_text(
+    robot_info, cal, reg, rows, out: Path, seconds: float, postop=None, preop=None
+) -> str:
     placed = [r for r in rows if r["status"] == "placed"]
     lines = [
         f"robot: FK(IK) round trip max {robot_info['round_trip_max_mm']:.1e} mm over "
@@ -208,6 +238,17 @@ def summary_text(robot_info, cal, reg, rows, out: Path, seconds: float, postop=N
             f"{r['trajectory']:<10} {r['screw']:<14} {r['entry_error_mm']:>8.3f} "
             f"{r['tip_error_mm']:>7.3f} {r['angle_error_deg']:>6.2f} {r['margin_mm']:>7.2f} "
             f"{r['grade']}"
+        )
+    if preop:
+        fluoro = (
+            f"{preop['fluoro_tre_mm']:.2f} mm"
+            if preop["fluoro_status"] == "registered"
+            else "refused"
+        )
+        lines.append(
+            f"pre-operative C-arm: calibrated (RMS {preop['calibration_rms_px']:.3f} px); "
+            f"at {preop['level']}'s screws 2D/3D {fluoro}, fiducials "
+            f"{preop['fiducial_tre_mm']:.2f} mm"
         )
     if postop:
         measured = [r for r in postop["rows"] if r["status"] == "measured"]
