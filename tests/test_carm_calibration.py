@@ -334,3 +334,22 @@ def test_a_tracked_shot_shows_the_patient_where_its_p_says(tmp_path, capsys):
         vv, uu = np.mgrid[v0 - 8 : v0 + 9, u0 - 8 : u0 + 9]
         seen = np.array([(w * uu).sum(), (w * vv).sum()]) / w.sum()
         assert np.linalg.norm(seen - uv) < within_px, (extra, seen, uv)
+
+
+def test_the_acceptance_refuses_a_far_sid_and_a_principal_point_off_the_detector(calibrated):
+    """The acceptance alone: the fit's SID 6 % from the design's, its principal point off
+    the detector, its RMS over the bound; the calibration itself passes."""
+    from dataclasses import replace
+
+    from navigation.carm_calibration import check_calibration
+
+    _, _, shots, cal = calibrated
+    check_calibration(cal, shots[0].P_nominal, "s")  # accepted: returns
+    cases = [
+        (replace(cal, focal_px=cal.focal_px * 1.06), "design"),
+        (replace(cal, principal_px=np.array([-3.0, 250.0])), "on the detector"),
+        (replace(cal, rms_px=TOL.max_carm_rms_px + 0.01), "reprojection RMS"),
+    ]
+    for bad, message in cases:
+        with pytest.raises(InputError, match=message):
+            check_calibration(bad, shots[0].P_nominal, "s")
