@@ -17,6 +17,7 @@ BENCHES: dict[str, tuple[str, ...]] = {
     "uncertainty": ("run",),
     "phantom": ("run", "morphometry_table"),
     "carm": ("run",),
+    "carm_calibration": ("run",),
     "navigation": ("run",),
     "planning": ("run",),
     "sizing": ("run",),
