@@ -1,0 +1,253 @@
+"""2D/3D registration on shots it did not make (issue 35): the product's
+``navigation.fluoro_registration.register_fluoro`` (its settings as committed: nothing here is
+tuned) registers the pre-operative CT to a tracked C-arm's AP and lateral, from starts drawn
+uniformly within 0-20 mm and 0-10 deg about L3.
+
+Two kinds of shot, the same trials (pose, tracking error, start) for both:
+
+- **independent**: :mod:`phantoms.xray_sim` (exact chords through the meshes, not the CT:
+  polychromatic 90 kVp, 30 % scatter, detector blur, quantum noise), the torso beyond the CT's
+  field and L1, L5 beyond its ends in view;
+- **product DRR**: ``navigation.carm.render_drr`` of the very CT the registration renders, with
+  ``navigation.carm.fluoroscope``'s noise (as ``bench_fluoro``).
+
+Both record the C-arm's pose as its tracked marker reports it (``TRACKER_SIGMA_*``). The gap
+between the two rows is the figure that matters. Success: accepted and the larger of L3's two
+pedicle isthmus centres' errors (TRE) within 1 mm; a false accept: accepted and over 1 mm.
+
+    python -m benchmarks.bench_fluoro_independent TRIALS GROUP [OUT.json [PLOT.png]]
+
+``GROUP`` picks the seeds (``[35, GROUP, trial]``): 0 for tuning and looking, 1 for the reported
+trials (run once).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import sys
+import time
+
+import numpy as np
+
+DISTANCE_BINS_MM = (0.0, 5.0, 10.0, 15.0, 20.0)
+MAX_START_MM, MAX_START_DEG = 20.0, 10.0
+
+
+def _shots(scene, rng, kind_rngs):
+    """One trial's shots: {kind: [FluoroShot, FluoroShot]} over the same poses."""
+    from benchmarks.independent_scene import PIXELS, tracked_carm
+    from navigation.carm import Shot, attenuation, fluoroscope, projection, render_drr
+    from navigation.fluoro_registration import FluoroShot
+    from phantoms.fluoroscopy import PHOTONS
+    from phantoms.xray_sim import Detector, simulate_shot
+
+    mu = attenuation(scene.ct.hu)
+    centre = scene.targets_ct.mean(axis=0)
+    out = {"independent": [], "product DRR": []}
+    T_ref_ct = scene.T_ref_ct
+    for view in ("ap", "lateral"):
+        carm, true, recorded = tracked_carm(view, centre + rng.normal(0.0, 5.0, 3), rng, PIXELS)
+        P_ref = projection(carm, T_ref_ct @ recorded)
+        sim = simulate_shot(scene.world, true, kind_rngs[0], Detector(pixels=PIXELS))
+        out["independent"].append(FluoroShot(sim.line_integrals, P_ref, carm))
+        drr = render_drr(mu, scene.ct.affine, Shot(carm, projection(carm, true), true, view))
+        out["product DRR"].append(FluoroShot(fluoroscope(drr, PHOTONS, kind_rngs[1]), P_ref, carm))
+    return out
+
+
+def _trial(scene, shots, start):
+    """Register from ``start``: TRE at the pedicles (mm, the larger), accepted, similarity,
+    seconds."""
+    from navigation.fluoro_registration import FluoroRegistrationError, register_fluoro
+    from robot.transforms import transform_points
+
+    t0 = time.perf_counter()
+    accepted = True
+    try:
+        res = register_fluoro(scene.ct.hu, scene.ct.affine, shots, start, scene.targets_ct)
+    except FluoroRegistrationError as e:
+        res, accepted = e.result, False
+    seconds = time.perf_counter() - t0
+    T = start if res is None else res.T_ref_ct
+    err = np.linalg.norm(
+        transform_points(T, scene.pedicles_ct)
+        - transform_points(scene.T_ref_ct, scene.pedicles_ct),
+        axis=1,
+    )
+    sim = float("nan") if res is None else res.similarity
+    return float(err.max()), accepted, sim, seconds
+
+
+def run(trials: int = 12, group: int = 1, out: str | None = None, plot: str | None = None):
+    from benchmarks.independent_scene import build_scene, start_offset
+    from robot.transforms import make_transform, transform_points
+
+    scene = build_scene()
+    centre = scene.targets_ct.mean(axis=0)
+    C, C_inv = make_transform(np.eye(3), centre), make_transform(np.eye(3), -centre)
+    rows = []
+    for trial in range(trials):
+        rng = np.random.default_rng([35, group, trial])
+        kind_rngs = [np.random.default_rng([35, group, trial, k]) for k in (1, 2)]
+        shots = _shots(scene, rng, kind_rngs)
+        offset, mm, deg = start_offset(rng, MAX_START_MM, MAX_START_DEG)
+        start = scene.T_ref_ct @ C @ offset @ C_inv
+        start_err = np.linalg.norm(
+            transform_points(start, scene.pedicles_ct)
+            - transform_points(scene.T_ref_ct, scene.pedicles_ct),
+            axis=1,
+        ).max()
+        for kind, kind_shots in shots.items():
+            tre, accepted, sim, seconds = _trial(scene, kind_shots, start)
+            rows.append(
+                {
+                    "trial": trial,
+                    "kind": kind,
+                    "start_mm": mm,
+                    "start_deg": deg,
+                    "start_pedicle_mm": float(start_err),
+                    "tre_mm": tre,
+                    "accepted": accepted,
+                    "similarity": sim,
+                    "seconds": seconds,
+                }
+            )
+            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    summary = summarise(rows)
+    report(summary, trials, group)
+    if out:
+        with open(out, "w") as f:
+            json.dump({"group": group, "summary": summary, "trials": rows}, f, indent=1)
+    if plot:
+        plot_capture(rows, plot, f"{trials} trials, seeds [35, {group}, k]")
+    return summary
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Per kind: success rate, TRE (accepted: mean, p95, max), false accepts, refusals, time;
+    and the success rate by start distance."""
+    out = {}
+    for kind in dict.fromkeys(r["kind"] for r in rows):
+        rs = [r for r in rows if r["kind"] == kind]
+        tre = np.array([r["tre_mm"] for r in rs])
+        acc = np.array([r["accepted"] for r in rs])
+        ok = acc & (tre <= 1.0)
+        dist = np.array([r["start_mm"] for r in rs])
+        bins = {}
+        for a, b in itertools.pairwise(DISTANCE_BINS_MM):
+            sel = (dist >= a) & (dist < b)
+            bins[f"{a:g}-{b:g}"] = [int(ok[sel].sum()), int(sel.sum())]
+        t = tre[acc]
+        out[kind] = {
+            "trials": len(rs),
+            "success_rate": float(ok.mean()),
+            "tre_accepted_mean_mm": float(t.mean()) if t.size else None,
+            "tre_accepted_p95_mm": float(np.percentile(t, 95)) if t.size else None,
+            "tre_accepted_max_mm": float(t.max()) if t.size else None,
+            "false_accepts": int(np.sum(acc & (tre > 1.0))),
+            "refused": int(np.sum(~acc)),
+            "refused_but_within_1mm": int(np.sum(~acc & (tre <= 1.0))),
+            "seconds_median": float(np.median([r["seconds"] for r in rs])),
+            "success_by_start_mm": bins,
+        }
+    return out
+
+
+def report(summary: dict, trials: int, group: int) -> None:
+    from benchmarks.common import print_table
+
+    ind, own = summary["independent"], summary["product DRR"]
+
+    def fmt(s, key):
+        v = s[key]
+        return "-" if v is None else f"{v:.2f}"
+
+    rows = [
+        (
+            "success (accepted, TRE <= 1 mm)",
+            f"{100 * ind['success_rate']:.0f} %",
+            f"product DRR: {100 * own['success_rate']:.0f} %",
+            ">= 95 % to 15 mm",
+        ),
+        (
+            "TRE at L3's pedicles, accepted: mean; p95; max (mm)",
+            "; ".join(
+                fmt(ind, k)
+                for k in ("tre_accepted_mean_mm", "tre_accepted_p95_mm", "tre_accepted_max_mm")
+            ),
+            "product DRR: "
+            + "; ".join(
+                fmt(own, k)
+                for k in ("tre_accepted_mean_mm", "tre_accepted_p95_mm", "tre_accepted_max_mm")
+            ),
+            "",
+        ),
+        (
+            "false accepts (accepted, TRE > 1 mm); refused",
+            f"{ind['false_accepts']}; {ind['refused']}",
+            f"product DRR: {own['false_accepts']}; {own['refused']}",
+            "0 false accepts",
+        ),
+        (
+            "time per registration, median (s)",
+            f"{ind['seconds_median']:.1f}",
+            f"product DRR: {own['seconds_median']:.1f}",
+            "",
+        ),
+    ]
+    for band, (k, n) in ind["success_by_start_mm"].items():
+        k2, n2 = own["success_by_start_mm"][band]
+        rows.append(
+            (f"success, start {band} mm off", f"{k} of {n}", f"product DRR: {k2} of {n2}", "")
+        )
+    print_table(
+        f"2D/3D registration on independent shots (issue 35): {trials} trials, seeds "
+        f"[35, {group}, k], starts uniform in 0-{MAX_START_MM:g} mm / 0-{MAX_START_DEG:g} deg",
+        rows,
+    )
+
+
+def plot_capture(rows: list[dict], path: str, note: str) -> None:
+    """Success rate against start distance, both kinds (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.0, 4.0), dpi=120)
+    edges = np.array(DISTANCE_BINS_MM)
+    mids = 0.5 * (edges[1:] + edges[:-1])
+    for kind, marker in (("independent", "o-"), ("product DRR", "s--")):
+        rs = [r for r in rows if r["kind"] == kind]
+        dist = np.array([r["start_mm"] for r in rs])
+        ok = np.array([r["accepted"] and r["tre_mm"] <= 1.0 for r in rs])
+        rate, counts = [], []
+        for a, b in itertools.pairwise(edges):
+            sel = (dist >= a) & (dist < b)
+            rate.append(100.0 * ok[sel].mean() if sel.any() else np.nan)
+            counts.append(int(sel.sum()))
+        ax.plot(mids, rate, marker, label=kind)
+        for x, y, n in zip(mids, rate, counts, strict=True):
+            if np.isfinite(y):
+                ax.annotate(f"n={n}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.set_xlabel("start's translation off the truth (mm; rotation uniform 0-10 deg)")
+    ax.set_ylabel("success: accepted, TRE <= 1 mm (%)")
+    ax.set_ylim(-5, 105)
+    ax.set_xticks(edges)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    ax.set_title(f"2D/3D registration capture range ({note})", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    a = sys.argv[1:]
+    run(
+        int(a[0]) if a else 12,
+        int(a[1]) if len(a) > 1 else 1,
+        a[2] if len(a) > 2 else None,
+        a[3] if len(a) > 3 else None,
+    )
