@@ -18,7 +18,8 @@ pedicle isthmus centres' errors (TRE) within 1 mm; a false accept: accepted and 
     python -m benchmarks.bench_fluoro_independent TRIALS GROUP [OUT.json [PLOT.png]]
 
 ``GROUP`` picks the seeds (``[35, GROUP, trial]``): 0 for tuning and looking, 1 for the reported
-trials (run once).
+trials (run once). Each trial's row goes to stderr as it ends; a run cut short is summarised
+from them: ``python -m benchmarks.bench_fluoro_independent rows STDERR GROUP [OUT [PNG]]``.
 """
 
 from __future__ import annotations
@@ -243,8 +244,30 @@ def plot_capture(rows: list[dict], path: str, note: str) -> None:
     plt.close(fig)
 
 
+def from_rows(rows_path: str, group: int, out: str | None, plot: str | None) -> dict:
+    """The summary, table and picture of the trials a run printed (its stderr, one JSON row per
+    line): the trials completed when a run is cut short."""
+    with open(rows_path) as f:
+        rows = [json.loads(line) for line in f if line.startswith("{")]
+    done = {r["trial"] for r in rows if r["kind"] == "independent"} & {
+        r["trial"] for r in rows if r["kind"] == "product DRR"
+    }
+    rows = [r for r in rows if r["trial"] in done]  # both kinds of every trial kept
+    summary = summarise(rows)
+    report(summary, len(done), group)
+    if out:
+        with open(out, "w") as f:
+            json.dump({"group": group, "summary": summary, "trials": rows}, f, indent=1)
+    if plot:
+        plot_capture(rows, plot, f"{len(done)} trials, seeds [35, {group}, k]")
+    return summary
+
+
 if __name__ == "__main__":
     a = sys.argv[1:]
+    if a and a[0] == "rows":  # rows STDERR GROUP [OUT.json [PLOT.png]]
+        from_rows(a[1], int(a[2]), a[3] if len(a) > 3 else None, a[4] if len(a) > 4 else None)
+        sys.exit(0)
     run(
         int(a[0]) if a else 12,
         int(a[1]) if len(a) > 1 else 1,

@@ -6,6 +6,8 @@ polychromatic (beam hardening in the metal), scatter, blur, noise, the C-arm's t
 the recorded pose. Beside it the same plan's screws through the product's own shots
 (``phantoms.fluoroscopy.take_shots``: cylinders in the CT, monochromatic).
 
+The CT covers the shots' field (``CT_Z_MM``); the torso still runs beyond it across.
+
 Each trial places every screw 1 mm / 2 deg RMS off plan, and one of them (in turn) 4 mm off at
 the entry and 7 deg off in angle: misplaced beyond ``TOL.postop_entry_mm`` /
 ``TOL.postop_angle_deg``. Head: where the shank leaves the head (the screw's entry); tip: the
@@ -26,6 +28,11 @@ from pathlib import Path
 import numpy as np
 
 MISPLACED_MM, MISPLACED_DEG = 4.0, 7.0
+# The CT spans the shots' field cranio-caudally (+/-90 mm at the isocentre, L1-L5 in part): with
+# the registration benchmark's CT (L2-L4, 8 mm beyond) the check refused every independent shot
+# (its anatomy's similarity 0.02 AP, 0.10 lateral: the torso runs on past the CT's ends inside
+# the field), seeds [35, 10, 0].
+CT_Z_MM = (-100.0, 100.0)
 
 
 def _placed(plans, rng, misplaced: str):
@@ -132,7 +139,7 @@ def run(trials: int = 4, group: int = 1, out: str | None = None) -> dict:
     from navigation.autoplan import plan_vertebra_full
     from phantoms.fluoroscopy import take_shots
 
-    scene = build_scene()
+    scene = build_scene(ct_z_mm=CT_Z_MM)
     levels = {r.name: r for r in scene.phantom.levels}
     plans = [
         t for n in ("L2", "L3", "L4") for t in plan_vertebra_full(levels[n].outer, n).trajectories

@@ -30,8 +30,9 @@ class Scene:
     pedicles_ct: np.ndarray  # (2, 3) L3's isthmus centres
 
 
-def build_scene(seed: int = 1, ct_seed: int = 0) -> Scene:
-    """The phantom (``seed``), its world and CT (noise ``ct_seed``), L3's plan."""
+def build_scene(seed: int = 1, ct_seed: int = 0, ct_z_mm: tuple | None = None) -> Scene:
+    """The phantom (``seed``), its world and CT (noise ``ct_seed``), L3's plan. The CT spans
+    L2-L4 (8 mm beyond) cranio-caudally, or ``ct_z_mm`` (lo, hi) when given."""
     from navigation.autoplan import plan_vertebra_full
     from phantoms.patient_world import Torso, patient_ct, patient_world
     from phantoms.spine import build_phantom
@@ -45,6 +46,8 @@ def build_scene(seed: int = 1, ct_seed: int = 0) -> Scene:
     hi = np.maximum(levels["L2"].outer.bounds[1], levels["L4"].outer.bounds[1]) + CT_MARGIN_MM
     lo[0], hi[0] = -CT_MARGIN_MM[0], CT_MARGIN_MM[0]
     lo[1], hi[1] = CT_Y_MM
+    if ct_z_mm is not None:
+        lo[2], hi[2] = ct_z_mm
     ct = patient_ct(world, torso, lo, hi, np.random.default_rng(ct_seed))
     l3 = levels["L3"]
     plans = plan_vertebra_full(l3.outer, "L3").trajectories
