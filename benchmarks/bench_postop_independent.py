@@ -16,6 +16,7 @@ shank's end.
     python -m benchmarks.bench_postop_independent TRIALS GROUP [OUT.json]
 
 ``GROUP`` picks the seeds (``[35, 10 + GROUP, trial]``): 0 for looking, 1 for the reported run.
+A run cut short: ``python -m benchmarks.bench_postop_independent rows STDERR GROUP [OUT]``.
 """
 
 from __future__ import annotations
@@ -245,6 +246,24 @@ def report(summary: dict, trials: int, group: int) -> None:
     )
 
 
+def from_rows(rows_path: str, group: int, out: str | None) -> dict:
+    """The summary and table of the trials a run printed (its stderr, one JSON row per line):
+    the trials with both kinds done, when a run is cut short."""
+    with open(rows_path) as f:
+        records = [json.loads(line) for line in f if line.startswith("{")]
+    kinds = ("independent", "product DRR")
+    done = set.intersection(*({r["trial"] for r in records if r["kind"] == k} for k in kinds))
+    records = [r for r in records if r["trial"] in done]
+    summary = summarise(records)
+    report(summary, len(done), group)
+    if out:
+        Path(out).write_text(json.dumps({"group": group, "summary": summary, "trials": records}))
+    return summary
+
+
 if __name__ == "__main__":
     a = sys.argv[1:]
+    if a and a[0] == "rows":  # rows STDERR GROUP [OUT.json]
+        from_rows(a[1], int(a[2]), a[3] if len(a) > 3 else None)
+        sys.exit(0)
     run(int(a[0]) if a else 4, int(a[1]) if len(a) > 1 else 1, a[2] if len(a) > 2 else None)
