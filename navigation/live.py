@@ -8,17 +8,18 @@ transforms to send to viewers. No clock, no socket, no file: a recorded session 
 it gives the same statuses, frame by frame.
 
 The watchdog (SlicerIGT's conventions, thresholds from :data:`navigation.tolerances.TOL`): a
-tool whose last valid pose is older than 0.5 s is STALE; one the tracker reports not seen is
-MISSING. The session's state, most severe first:
+tool whose last valid pose is older than 0.5 s (from the arrival of its frame) is STALE, whether
+its frames stopped or the tracker reports it not seen (its word is named in the reason); a tool
+never seen is MISSING. The session's state, most severe first:
 
 - ``NO_TRACKER``: no connection, or no message for ``live_no_data_s``;
 - ``REFERENCE_MOVED`` (latched until re-registration): the pointer, held still on a
-  registration check point, finds it more than ``max_reference_shift_mm`` from where
+  registration check point, finds it more than ``reference_moved_mm`` from where
   registration saw it (in the reference array's frame): the array moved on the bone;
-- ``NO_REFERENCE``: the reference array never seen, or reported not seen;
+- ``NO_REFERENCE``: the reference array never seen, or not updated for ``live_stale_s``;
 - ``STALE``: a tool seen in this session not updated for ``live_stale_s``;
 - ``OFF_PLAN``: the guide tube's axis misses the planned entry by more than ``off_plan_mm`` or
-  is more than ``off_plan_deg`` from the trajectory;
+  is more than ``off_plan_deg`` from the trajectory (left below ``off_plan_exit`` times them);
 - ``OK``.
 
 Per frame: the pointer tip in ct and its distance to every planned entry; the tube's entry
@@ -80,18 +81,27 @@ class LiveScene:
 
 @dataclass(frozen=True)
 class Frame:
-    """A tracker frame at ``time_s``: ``T_tracker_tool`` per tool it updated (None: the
-    tracker reports the tool not seen)."""
+    """A tracker frame processed at ``time_s``: ``T_tracker_tool`` per tool it updated (None:
+    the tracker reports the tool not seen; ``said`` holds what it said, e.g. ``MISSING``).
+
+    ``arrival_s`` is when its bytes arrived (session clock; ``time_s`` when not given): a pose's
+    age counts from it, so a frame processed late is never shown as current. ``tracker_s`` is
+    the tracker's own time stamp of the frame (its clock, s)."""
 
     time_s: float
     readings: Mapping[str, np.ndarray | None]
+    arrival_s: float | None = None
+    said: Mapping[str, str] = field(default_factory=dict)
+    tracker_s: float | None = None
 
 
 @dataclass(frozen=True)
 class Tick:
-    """The watchdog's clock: no frame, time passes."""
+    """The watchdog's clock: no frame, time passes. ``data_s``: when the tracker connection
+    last carried a well-formed message of any type (IMAGE, STATUS...): the tracker is alive."""
 
     time_s: float
+    data_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -129,7 +139,9 @@ class Watch:
     last_data_s: float | None = None
     poses: Mapping[str, np.ndarray] = field(default_factory=dict)
     seen_s: Mapping[str, float] = field(default_factory=dict)
-    not_seen: frozenset = frozenset()
+    said: Mapping[str, str] = field(default_factory=dict)
+    arrival_s: float | None = None
+    tracker_s: float | None = None
     moved: Mapping | None = None
     touch: Touch | None = None
     state: str = "NO_TRACKER"
@@ -161,7 +173,7 @@ def _tool_states(watch: Watch, t: float) -> dict[str, dict]:
     for tool in TOOLS:
         seen = watch.seen_s.get(tool)
         age = None if seen is None else t - seen
-        if tool in watch.not_seen or seen is None:
+        if seen is None:
             state = "MISSING"
         elif age > TOL.live_stale_s:
             state = "STALE"
@@ -188,6 +200,30 @@ def guide_deviation(T_ct_guide: np.ndarray, trajectory: Trajectory) -> tuple[flo
     angle = float(np.degrees(np.arctan2(np.linalg.norm(_cross(axis, d)), axis @ d)))
     depth = float((tip - trajectory.entry_ct) @ d)
     return offset, angle, depth
+
+
+def _read_frame(watch: Watch, frame: Frame) -> Watch:
+    """The state after a frame: a tool the tracker reports not seen keeps its last pose and
+    ages as a hidden one does (STALE after ``live_stale_s``); what the tracker said is kept."""
+    arrival = frame.time_s if frame.arrival_s is None else frame.arrival_s
+    poses, seen, said = dict(watch.poses), dict(watch.seen_s), dict(watch.said)
+    for tool, T in frame.readings.items():
+        if T is None:
+            said[tool] = frame.said.get(tool, "not seen")
+        else:
+            poses[tool], seen[tool] = np.asarray(T, float), arrival
+            said.pop(tool, None)
+    return replace(
+        watch,
+        connected=True,
+        frames=watch.frames + 1,
+        last_data_s=max(watch.last_data_s or arrival, arrival),
+        poses=poses,
+        seen_s=seen,
+        said=said,
+        arrival_s=arrival,
+        tracker_s=frame.tracker_s,
+    )
 
 
 def _touch(touch: Touch | None, scene: LiveScene, t: float, tip_ref: np.ndarray):
@@ -242,22 +278,9 @@ def step(watch: Watch, scene: LiveScene, event: Frame | Tick | Connection | Rere
             events.append({"event": "latch cleared", "reason": "re-registration"})
         watch = replace(watch, moved=None, touch=None)
     elif isinstance(event, Frame):
-        poses, seen, not_seen = dict(watch.poses), dict(watch.seen_s), set(watch.not_seen)
-        for tool, T in event.readings.items():
-            if T is None:
-                not_seen.add(tool)
-            else:
-                poses[tool], seen[tool] = np.asarray(T, float), t
-                not_seen.discard(tool)
-        watch = replace(
-            watch,
-            connected=True,
-            frames=watch.frames + 1,
-            last_data_s=t,
-            poses=poses,
-            seen_s=seen,
-            not_seen=frozenset(not_seen),
-        )
+        watch = _read_frame(watch, event)
+    elif isinstance(event, Tick) and event.data_s is not None:
+        watch = replace(watch, last_data_s=max(watch.last_data_s or event.data_s, event.data_s))
     tools = _tool_states(watch, t)
     fresh = {tool for tool, s in tools.items() if s["state"] == "OK"}
     traj = scene.trajectory
@@ -286,7 +309,7 @@ def step(watch: Watch, scene: LiveScene, event: Frame | Tick | Connection | Rere
                 if shift is not None:
                     check = {"point": touch.point, "shift_mm": _round(shift)}
                     events.append({"event": "reference check", **check})
-                    if shift > TOL.max_reference_shift_mm and watch.moved is None:
+                    if shift > TOL.reference_moved_mm and watch.moved is None:
                         watch = replace(watch, moved={**check, "time_s": _round(t)})
         if "RobotMarker" in fresh and scene.T_robot_marker_guide is not None:
             T_ref_guide = T_ref_tracker @ watch.poses["RobotMarker"] @ scene.T_robot_marker_guide
@@ -318,32 +341,62 @@ def step(watch: Watch, scene: LiveScene, event: Frame | Tick | Connection | Rere
         **{k: _round(v) for k, v in numbers.items()},
         "pointer_to_entries_mm": distances or None,
         "tools": tools,
+        "frame_age_s": _round(None if watch.arrival_s is None else t - watch.arrival_s),
+        "tracker_time_s": None if watch.tracker_s is None else round(watch.tracker_s, 6),
         "reason": reason,
         "reference_moved": dict(watch.moved) if watch.moved is not None else None,
     }
     return Step(watch, status, events, outputs, due)
 
 
+def _named(watch: Watch, tools: list[str]) -> str:
+    """Tools with what the tracker said of them (``Stylus (tracker: MISSING)``)."""
+    return ", ".join(
+        f"{tool} (tracker: {watch.said[tool]})" if tool in watch.said else tool for tool in tools
+    )
+
+
 def _state(watch: Watch, t: float, tools: dict, numbers: dict) -> tuple[str, str]:
-    if not watch.connected or watch.last_data_s is None:
+    if not watch.connected:
         return "NO_TRACKER", "no tracker connection"
+    if watch.last_data_s is None:
+        return "NO_TRACKER", "connected: no message from the tracker yet"
     if t - watch.last_data_s > TOL.live_no_data_s:
         return "NO_TRACKER", f"no message for {t - watch.last_data_s:.1f} s"
     if watch.moved is not None:
         m = watch.moved
         return "REFERENCE_MOVED", (
             f"check point {m['point']} {m['shift_mm']:.2f} mm from registration (limit "
-            f"{TOL.max_reference_shift_mm:g} mm): re-register"
+            f"{TOL.reference_moved_mm:g} mm): re-register"
         )
     if tools["Reference"]["state"] == "MISSING":
-        return "NO_REFERENCE", "the reference array is not seen"
+        return "NO_REFERENCE", f"the reference array is not seen{_said(watch, 'Reference')}"
+    if tools["Reference"]["state"] == "STALE":
+        return "NO_REFERENCE", (
+            f"the reference array not updated for {TOL.live_stale_s:g} s: "
+            f"{_named(watch, ['Reference'])}"
+        )
     stale = [tool for tool, s in tools.items() if s["state"] == "STALE"]
     if stale:
-        return "STALE", f"not updated for {TOL.live_stale_s:g} s: {', '.join(stale)}"
-    offset, angle = numbers["entry_offset_mm"], numbers["angle_deg"]
-    if offset is not None and (offset > TOL.off_plan_mm or angle > TOL.off_plan_deg):
+        return "STALE", f"not updated for {TOL.live_stale_s:g} s: {_named(watch, stale)}"
+    if _off_plan(watch.state == "OFF_PLAN", numbers):
+        offset, angle = numbers["entry_offset_mm"], numbers["angle_deg"]
         return "OFF_PLAN", f"guide {offset:.2f} mm / {angle:.2f} deg off the plan"
     return "OK", ""
+
+
+def _said(watch: Watch, tool: str) -> str:
+    return f" (tracker: {watch.said[tool]})" if tool in watch.said else ""
+
+
+def _off_plan(was_off: bool, numbers: dict) -> bool:
+    """OFF_PLAN with hysteresis: entered past ``off_plan_mm`` or ``off_plan_deg``, left only
+    below ``off_plan_exit`` times both (a tube held at the boundary does not chatter)."""
+    offset, angle = numbers["entry_offset_mm"], numbers["angle_deg"]
+    if offset is None:
+        return False
+    k = TOL.off_plan_exit if was_off else 1.0
+    return bool(offset > k * TOL.off_plan_mm or angle > k * TOL.off_plan_deg)
 
 
 def _not_corrected_here(watch: Watch, t: float) -> bool:

@@ -38,6 +38,12 @@ class NavigationTolerances:
         even when its connection has not closed.
     off_plan_mm, off_plan_deg : the guide tube is OFF_PLAN when the planned entry lies further
         from its axis, or its axis is further from the trajectory.
+    off_plan_exit : and stays OFF_PLAN until both are below this fraction of them (hysteresis:
+        a tube held at the boundary does not chatter).
+    reference_moved_mm : a live session latches REFERENCE_MOVED when the pointer, held on a
+        registration check point, finds it further than this from where registration saw it.
+        The demo world with nothing wrong touches its check point 0.64-0.72 mm off (see
+        docs/incoming/h34-live.md): the limit is over twice that.
     check_capture_mm, check_dwell_s, check_still_mm : a pointer tip within this distance of a
         registration check point, held still (within ``check_still_mm``) for ``check_dwell_s``,
         is a touch of that point: the shift from where registration saw it is measured.
@@ -131,6 +137,8 @@ class NavigationTolerances:
     live_no_data_s: float = 2.0
     off_plan_mm: float = 1.0
     off_plan_deg: float = 1.5
+    off_plan_exit: float = 0.8
+    reference_moved_mm: float = 1.5
     check_capture_mm: float = 5.0
     check_dwell_s: float = 0.3
     check_still_mm: float = 0.5

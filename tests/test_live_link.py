@@ -20,6 +20,7 @@ from navigation.formats.igtl import (
     Deframer,
     parse_header,
     point_message,
+    rigid,
     string_message,
     transform_message,
 )
@@ -66,11 +67,13 @@ def test_our_messages_and_pyigtls_read_each_other():
         transform_message("AVeryLongDeviceNameOver20", T, 1.0)
 
 
-def _with_header(kind: str, name: str, body: bytes, crc: int | None = None, size=None) -> bytes:
+def _with_header(
+    kind: str, name: str, body: bytes, crc: int | None = None, size=None, version: int = 1
+) -> bytes:
     from pyigtl.messages import CRC64
 
     header = HEADER.pack(
-        1,
+        version,
         kind.encode(),
         name.encode(),
         1,
@@ -97,19 +100,56 @@ def test_malformed_messages_are_dropped_counted_and_the_stream_goes_on():
         "not rigid": _nan_message(skew),
         "short body": _with_header("TRANSFORM", "ReferenceToTracker", matrix_body[:40]),
         "1 GB body": HEADER.pack(1, b"TRANSFORM", b"ReferenceToTracker", 1, 0, 2**30, 0),
+        # Issue 34's bad input: 20 bytes with a 20-byte name (no NUL), v3 metadata sizes
+        # beyond the body, a body of 2**64 - 1.
+        "20 bytes, no NUL": _with_header("TRANSFORM", "A" * 20, matrix_body[:20]),
+        "metadata past the body": _with_header(
+            "TRANSFORM", "ReferenceToTracker",
+            struct.pack(">HHII", 12, 5000, 70000, 0) + matrix_body, version=2,
+        ),
+        "2**64-1 body": HEADER.pack(1, b"TRANSFORM", b"StylusToTracker", 1, 0, 2**64 - 1, 0),
+        "position": _with_header("POSITION", "ReferenceToTracker", struct.pack(">7f", *POSE7)),
+        "status": _with_header("STATUS", "Tracker", b"\x00" * 30),
     }  # fmt: skip
     stream = b"".join(good + bad for bad in cases.values()) + good
     d = Deframer()
     messages = d.feed(stream)
-    assert len(messages) == len(cases) + 1  # every good message, nothing else
+    assert len(messages) == len(cases) + 2  # every good message and the POSITION, nothing else
     assert all(m.device_name == "ReferenceToTracker" for m in messages)
-    assert d.dropped["crc"] >= 1 and d.dropped["type"] == 2 and d.dropped["content"] == 3
-    assert d.dropped["garbage_bytes"] > 0 and len(d.buffer) == 0
+    position = [m for m in messages if m.message_type == "POSITION"]
+    assert len(position) == 1 and rigid(position[0].matrix)
+    np.testing.assert_allclose(position[0].matrix[:3, 3], POSE7[:3], atol=1e-4)
+    assert d.dropped["crc"] >= 1 and d.dropped["type"] == 0 and d.dropped["content"] == 5
+    assert d.dropped["body_size"] == 2  # 1 GB and 2**64 - 1: never believed, never allocated
+    assert d.skipped == {"FOO": 1, "IMAGE": 1, "STATUS": 1}  # passed by, by their size
+    assert d.dropped["garbage_bytes"] > 0 and len(d.buffer) == 0 and d.fatal is None
     # Byte by byte, the same messages (bodies split across reads).
     d2 = Deframer()
     one = [m for k in range(len(stream)) for m in d2.feed(stream[k : k + 1])]
-    assert len(one) == len(messages) and d2.dropped == d.dropped
-    assert parse_header(cases["1 GB body"]) is None  # never believed, never allocated
+    assert len(one) == len(messages) and d2.dropped == d.dropped and d2.skipped == d.skipped
+
+
+POSE7 = (10.0, -20.0, 1300.0, 0.0, 0.0, np.sin(0.2), np.cos(0.2))
+
+
+def test_other_types_are_streamed_past_and_a_huge_body_ends_the_stream():
+    """A 2.4 MB IMAGE between two TRANSFORMs is skipped as it arrives (never held); a body
+    beyond 256 MiB cannot be skipped within reason: the stream is declared ended."""
+    good = transform_message("ReferenceToTracker", T, 1.0)
+    image = _with_header("IMAGE", "Video", bytes(1024 * 768 * 3 + 72))
+    stream = good + image + good
+    d = Deframer()
+    got = []
+    for k in range(0, len(stream), 65536):
+        got += d.feed(stream[k : k + 65536])
+        assert len(d.buffer) < 70_000  # the image is never held
+    assert len(got) == 2 and d.skipped == {"IMAGE": 1} and not d.dropped
+    huge = HEADER.pack(1, b"IMAGE", b"Video", 1, 0, 2**64 - 1, 0)
+    d = Deframer()
+    assert len(d.feed(good + huge + good)) == 1
+    assert d.fatal is not None and "18446744073709551615" in d.fatal
+    assert d.dropped["body_size"] == 1
+    assert parse_header(huge) is not None  # framing intact: the size is what is refused
 
 
 def _nan_message(matrix: np.ndarray) -> bytes:
@@ -229,7 +269,9 @@ def test_the_tracker_client_backs_off_and_reconnects():
     got = []
     while not got and time.monotonic() < deadline:
         got, up = client.read()
-    assert got and got[0].device_name == "ReferenceToTracker" and up
+    assert got and got[0][1][0].device_name == "ReferenceToTracker" and up
+    hello = conn.recv(4096)  # the client spoke header v2 first (PLUS then answers in v2)
+    assert struct.unpack(">H12s", hello[:14]) == (2, b"GET_STATUS\0\0")
     conn.close()
     deadline = time.monotonic() + 5
     while client.connected and time.monotonic() < deadline:
@@ -344,7 +386,16 @@ def test_malformed_messages_never_crash_a_session(world, tmp_path):
         40: _nan_message(np.full((4, 4), np.nan)),
         50: HEADER.pack(1, b"TRANSFORM", b"StylusToTracker", 1, 0, 2**30, 0),
         60: _with_header("TRANSFORM", "ReferenceToTracker", frames[0][58:100]),
-    }
+        # Issue 34: 20 bytes under a 20-byte name without a NUL, v3 metadata sizes past the
+        # body, a body of 2**64 - 1, a 2.4 MB IMAGE (skipped by its size, not scanned).
+        65: _with_header("TRANSFORM", "B" * 20, frames[0][58:78]),
+        70: _with_header(
+            "TRANSFORM", "StylusToTracker",
+            struct.pack(">HHII", 12, 9000, 9000, 0) + frames[0][58:106], version=2,
+        ),
+        75: HEADER.pack(1, b"TRANSFORM", b"StylusToTracker", 1, 0, 2**64 - 1, 0),
+        80: _with_header("IMAGE", "Video", bytes(1024 * 768 * 3 + 72)),
+    }  # fmt: skip
     chunks = [bad.get(k, b"") + f for k, f in enumerate(frames)]
     tracker = RawTracker()
     thread = threading.Thread(target=tracker.serve, args=(chunks, 1 / 30), daemon=True)
@@ -362,9 +413,11 @@ def test_malformed_messages_never_crash_a_session(world, tmp_path):
     assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
     summary = json.loads((out / "summary.json").read_text())
     dropped = summary["dropped"]
-    assert dropped["crc"] >= 1 and dropped["type"] == 1 and dropped["content"] >= 2
+    assert dropped["crc"] >= 1 and dropped["content"] >= 4 and dropped["body_size"] == 2
     assert dropped["garbage_bytes"] > 0
-    assert summary["frames"] >= 85  # every good frame arrived (one may join a broken burst)
+    assert summary["skipped_by_type"] == {"IMAGE": 2}
+    processed = summary["frames"] + summary["ignored"].get("frames superseded", 0)
+    assert processed >= 85  # every good frame arrived (one may join a broken burst)
     events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
     states = [e["to"] for e in events if e["event"] == "state"]
     assert states[-1] == "NO_TRACKER"  # the test's tracker closed at the end
@@ -556,10 +609,12 @@ def test_messages_group_into_tracker_frames():
         m("StylusToTracker", 10.0167),  # a later acquisition
     ]
     frames = group_frames(messages, 2.5, counts)
+    assert [f.tracker_s for f in frames] == [10.0, 10.0, 10.0167]
     assert [sorted(f.readings) for f in frames] == [
         ["Reference", "RobotMarker", "Stylus"],
         ["Reference"],
         ["Stylus"],
     ]
     assert frames[0].readings["RobotMarker"] is None and all(f.time_s == 2.5 for f in frames)
+    assert frames[0].said == {"RobotMarker": "MISSING"}
     assert counts == Counter({"other devices": 1, "ignored STRING": 1})

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import json
 
 import numpy as np
@@ -129,21 +131,63 @@ def test_a_tool_not_updated_for_half_a_second_is_stale():
     assert late.status["state"] == "STALE" and late.status["tools"]["Stylus"]["state"] == "STALE"
     assert late.status["pointer_to_entry_mm"] is None  # a stale pointer shows nothing
     ticked = run([*base, Tick(0.6)])[-1].status
-    assert ticked["state"] == "STALE" and ticked["tools"]["Reference"]["age_s"] == 0.6
+    assert ticked["state"] == "NO_REFERENCE" and ticked["tools"]["Reference"]["age_s"] == 0.6
+    assert ticked["reason"] == "the reference array not updated for 0.5 s: Reference"
     gone = run([*base, Tick(TOL.live_no_data_s + 0.1)])[-1].status
     assert gone["state"] == "NO_TRACKER" and "no message" in gone["reason"]
 
 
-def test_no_reference_and_a_tool_reported_not_seen():
+@pytest.mark.parametrize("said", ["MISSING", "OUT_OF_VIEW", "identity matrix, no status"])
+def test_a_tool_reported_not_seen_is_a_hidden_one_named(said):
     no_ref = run([frame(0.1, Stylus=stylus_at(TRAJ.entry_ct))])[-1].status
-    assert no_ref["state"] == "NO_REFERENCE"
-    hidden = run([full(0.1), frame(0.2, Reference=None, Stylus=stylus_at(TRAJ.entry_ct))])[-1]
-    assert hidden.status["state"] == "NO_REFERENCE"
-    assert hidden.status["tools"]["Reference"]["state"] == "MISSING"
-    missing_pointer = run([full(0.1), frame(0.2, Reference=reference(), Stylus=None)])[-1]
-    assert missing_pointer.status["tools"]["Stylus"]["state"] == "MISSING"
-    assert missing_pointer.status["state"] == "OK"  # known absent is not stale data
+    assert (
+        no_ref["state"] == "NO_REFERENCE" and no_ref["reason"] == "the reference array is not seen"
+    )
+    for tool, state in (("Stylus", "STALE"), ("Reference", "NO_REFERENCE")):
+        reported, hidden = [full(0.0)], [full(0.0)]
+        for k in range(1, 40):  # 60 Hz for 0.65 s: the tool not seen from 0.1 s
+            t = k / 60
+            readings = dict(full(t).readings)
+            if t >= 0.1:
+                readings[tool] = None
+            reported.append(Frame(t, readings, said={tool: said} if t >= 0.1 else {}))
+            hidden.append(Frame(t, {k: v for k, v in readings.items() if v is not None}))
+        steps, hidden = run(reported), run(hidden)
+        for a, b in zip(steps, hidden, strict=True):  # the same states as a hidden tool
+            assert a.status["state"] == b.status["state"]
+            assert a.status["tools"] == b.status["tools"]
+        # OK until the last pose is live_stale_s old (0.0 + 0.5: the frame at 0.5 s is the
+        # first past it), then STALE / NO_REFERENCE naming the tool and the tracker's word.
+        first = next(s for s in steps if s.status["state"] != "OK")
+        assert first.status["time_s"] > TOL.live_stale_s and first.status["state"] == state
+        assert f"{tool} (tracker: {said})" in first.status["reason"]
+        assert first.status["tools"][tool]["state"] == "STALE"
     assert run([full(0.1), Connection(0.2, False)])[-1].status["state"] == "NO_TRACKER"
+
+
+def test_off_plan_has_hysteresis_at_the_boundary():
+    """A tube held at 1.0 mm +- 0.05 mm chatters without hysteresis; with it, one change."""
+    rng = np.random.default_rng(3)
+    offsets = [0.5] + list(TOL.off_plan_mm + rng.uniform(-0.05, 0.05, 60))
+    events = [full(k / 60, offset=o) for k, o in enumerate(offsets)]
+    states = [s.status["state"] for s in run(events)]
+    changes = sum(a != b for a, b in itertools.pairwise(states))
+    assert changes == 1 and states[-1] == "OFF_PLAN"
+    back = run([*events, full(1.1, offset=0.85 * TOL.off_plan_mm)])[-1].status["state"]
+    assert back == "OFF_PLAN"  # above 80 %: still off
+    out = run([*events, full(1.1, offset=0.75 * TOL.off_plan_mm)])[-1].status["state"]
+    assert out == "OK"
+    angle = run([full(0.0, angle=1.2 * TOL.off_plan_deg), full(0.1, angle=0.9 * TOL.off_plan_deg)])
+    assert [s.status["state"] for s in angle] == ["OFF_PLAN", "OFF_PLAN"]
+
+
+def test_a_late_frame_is_aged_from_its_arrival():
+    """A frame processed 0.6 s after it arrived: its poses are STALE, its age shown."""
+    late = Frame(1.0, full(0.0).readings, arrival_s=0.4, tracker_s=1234.5)
+    status = run([full(0.0), late])[-1].status
+    assert status["frame_age_s"] == 0.6 and status["tracker_time_s"] == 1234.5
+    assert status["tools"]["Stylus"] == {"age_s": 0.6, "state": "STALE"}
+    assert status["state"] == "NO_REFERENCE"
 
 
 def _touch(t0: float, shift_ct: np.ndarray, seconds: float = 0.5, rate: float = 60.0):

@@ -16,6 +16,30 @@ from workflow.cli.options import integer, number, only_with, parse_numbers, seed
 from workflow.cli.registry import add_command
 
 TRACKER_PORT, VIEWER_PORT = 18944, 18945
+MAX_VIEWERS = 16
+
+
+def tool_names(items: list[str] | None) -> dict[str, str]:
+    """``--tool-name ROLE=DEVICE`` items: the session's device name to tool map (the roles
+    not named keep their ``<Tool>ToTracker`` device)."""
+    from workflow.navigate import DEVICE, ROLES
+
+    device_of = dict(DEVICE)
+    for item in items or ():
+        role, sep, device = (part.strip() for part in item.partition("="))
+        if not sep or role not in ROLES:
+            raise InputError(
+                "--tool-name", "ROLE=DEVICE", f"a role of {sorted(ROLES)} = a device", repr(item)
+            )
+        if not device or len(device.encode("ascii", "replace")) > 20 or not device.isprintable():
+            raise InputError(
+                "--tool-name", role, "an OpenIGTLink device name (1-20 ASCII)", repr(device)
+            )
+        device_of[ROLES[role]] = device
+    tool_of = {device: tool for tool, device in device_of.items()}
+    if len(tool_of) < len(device_of):
+        raise InputError("--tool-name", "devices", "one device per role", str(device_of))
+    return tool_of
 
 
 class StartRefusedError(SpineNavError):
@@ -128,6 +152,8 @@ def cmd_navigate(args: argparse.Namespace) -> int:
     only_with(args.command_out, "--command-out", "--robot", args.robot is not None)
     only_with(args.legs, "--legs", "--robot", args.robot is not None)
     only_with(args.overwrite or None, "--overwrite", "--out", args.out is not None)
+    only_with(args.max_viewers, "--max-viewers", "a live session (not --replay)", not replay)
+    tool_of = tool_names(args.tool_name)
     if replay and args.out is None:
         raise InputError("--out", "options", "the folder for the replay's log", "none")
     inputs = {
@@ -159,7 +185,7 @@ def cmd_navigate(args: argparse.Namespace) -> int:
             raise InputError(
                 "--serve", "address", "a loopback address (or --allow-remote)", serve_host
             )
-        server = BroadcastServer(serve_host, serve_port)
+        server = BroadcastServer(serve_host, serve_port, max_peers=args.max_viewers or MAX_VIEWERS)
         links = LiveLinks(TrackerClient(tracker_host, tracker_port), server)
     try:
         with contextlib.ExitStack() as stack:
@@ -169,13 +195,13 @@ def cmd_navigate(args: argparse.Namespace) -> int:
                 else None
             )
             session = Session(scene, robot, q_mm if robot is not None else None, server=server)
+            session.tool_of = tool_of
             session.command_out = Path(args.command_out) if args.command_out else None
             if work is not None:
                 session.status_file = stack.enter_context((work / "status.jsonl").open("w"))
                 session.events_file = stack.enter_context((work / "events.jsonl").open("w"))
             if replay:
-                run_replay(session, frames, Path(args.replay))
-                end = frames[-1].timestamp_s
+                end = run_replay(session, frames, Path(args.replay))
             else:
                 end = _live(args, session, links, scene)
             if work is not None:
@@ -309,6 +335,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     nav.add_argument("--out", help="folder for the session's log (status, events, summary)")
     nav.add_argument("--overwrite", action="store_true", help="replace a previous --out log")
     nav.add_argument("--record", help="record the tracker's frames (PLUS .igs.mha)")
+    nav.add_argument(
+        "--tool-name",
+        action="append",
+        metavar="ROLE=DEVICE",
+        help="the tracker's device for a role: reference, stylus, robot-marker (e.g. "
+        "stylus=PointerToTracker; default <Tool>ToTracker; repeatable)",
+    )
+    nav.add_argument(
+        "--max-viewers",
+        type=integer(1, 1000),
+        help=f"viewers served at once (default {MAX_VIEWERS}; more are refused)",
+    )
     nav.add_argument("--replay", help="run a recorded session (PLUS .igs.mha) instead")
     nav.add_argument("--command-out", help="with --robot: the latest correction (robot-command/1)")
     nav.add_argument(

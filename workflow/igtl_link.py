@@ -18,16 +18,20 @@ from __future__ import annotations
 import contextlib
 import errno
 import ipaddress
+import os
 import socket
 import time
 from collections import Counter
 
 from common.errors import InputError
-from navigation.formats.igtl import Deframer, Message
+from navigation.formats.igtl import Deframer, Message, hello_message
 
 BACKOFF_S = (0.1, 2.0)
 MAX_UNSENT_BYTES = 4 * 2**20  # a viewer this far behind is not reading: dropped
-RECV_BYTES = 256 * 1024
+RECV_BYTES = 64 * 1024
+# The most one read does per call of the loop: a flood (video, garbage) waits in the socket.
+READ_BUDGET_BYTES = 1 * 2**20
+READ_BUDGET_S = 0.01
 
 
 def parse_address(
@@ -58,15 +62,24 @@ def is_loopback(host: str) -> bool:
 
 
 class TrackerClient:
-    """A reconnecting OpenIGTLink client of a tracker server."""
+    """A reconnecting OpenIGTLink client of a tracker server.
 
-    def __init__(self, host: str, port: int) -> None:
+    On each connection it sends one header-v2 message (:func:`hello_message`), so that PLUS
+    streams header v2 with ``TransformStatus``. :meth:`read` does bounded work per call
+    (``READ_BUDGET_BYTES``, ``READ_BUDGET_S``): whatever the tracker sends, the caller's loop
+    runs its ticks and statuses on time; the rest waits in the socket.
+    """
+
+    def __init__(self, host: str, port: int, note=None) -> None:
         self.host, self.port = host, port
         self.sock: socket.socket | None = None
         self.deframer = Deframer()
         self.backoff = BACKOFF_S[0]
         self.next_attempt = 0.0
         self.counts: Counter = Counter()
+        self.note = note or (lambda text: None)  # one line for the log (a state, not a retry)
+        self._unreachable = False
+        self.last_message_s: float | None = None  # the read clock's time of the last message
 
     @property
     def connected(self) -> bool:
@@ -80,37 +93,65 @@ class TrackerClient:
         sock.settimeout(0.2)
         try:
             sock.connect((self.host, self.port))
-        except OSError:
+        except OSError as exc:
             sock.close()
             self.next_attempt = now + self.backoff
             self.backoff = min(2 * self.backoff, BACKOFF_S[1])
             self.counts["connect failures"] += 1
+            if not self._unreachable:  # once per outage, not once per retry
+                self._unreachable = True
+                why = exc.strerror or type(exc).__name__
+                self.note(f"cannot reach the tracker at {self.host}:{self.port} ({why}); retrying")
             return False
         sock.setblocking(False)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.sock, self.backoff = sock, BACKOFF_S[0]
+        if self._unreachable:
+            self.note(f"tracker at {self.host}:{self.port} reached")
+        self._unreachable = False
         # A new stream: nothing of the old one's bytes carries over (its counts do).
-        self.deframer = Deframer(self.deframer.max_body, self.deframer.dropped)
+        self._new_deframer()
         self.counts["connections"] += 1
+        with contextlib.suppress(OSError):  # a few bytes on a fresh socket: never blocks
+            sock.send(hello_message(time.time()))
         return True
 
-    def read(self) -> tuple[list[Message], bool]:
-        """The messages that have arrived, and whether the connection is still up."""
+    def _new_deframer(self) -> None:
+        self.deframer = Deframer(self.deframer.dropped, self.deframer.skipped)
+
+    def read(self, clock=time.monotonic) -> tuple[list[tuple[float, list[Message]]], bool]:
+        """What has arrived, as ``(arrival time, messages)`` per chunk read (``clock``'s time
+        when the bytes came off the socket), and whether the connection is still up."""
         if self.sock is None:
             return [], False
-        messages: list[Message] = []
-        while True:
+        chunks: list[tuple[float, list[Message]]] = []
+        start, total = time.monotonic(), 0
+        while total < READ_BUDGET_BYTES and time.monotonic() - start < READ_BUDGET_S:
             try:
                 data = self.sock.recv(RECV_BYTES)
             except (BlockingIOError, InterruptedError):
-                return messages, True
+                return chunks, True
             except OSError:
                 data = b""
             if not data:
                 self.close(reconnect_in=BACKOFF_S[0])
-                return messages, False
+                return chunks, False
+            arrival = clock()
+            total += len(data)
             self.counts["bytes"] += len(data)
-            messages += self.deframer.feed(data)
+            before = self.deframer.received + self.deframer.skipped.total()
+            messages = self.deframer.feed(data)
+            if self.deframer.received + self.deframer.skipped.total() > before:
+                self.last_message_s = arrival  # a well-framed message of any type
+            if messages:
+                chunks.append((arrival, messages))
+            if self.deframer.fatal is not None:
+                self.note(f"tracker stream ended: {self.deframer.fatal}")
+                self.counts["streams ended (body too large)"] += 1
+                self.close(reconnect_in=BACKOFF_S[0])
+                return chunks, False
+        self.counts["reads at budget"] += 1
+        return chunks, True
 
     def close(self, reconnect_in: float = BACKOFF_S[0]) -> None:
         if self.sock is not None:
@@ -118,7 +159,7 @@ class TrackerClient:
                 self.sock.close()
             self.sock = None
             self.counts["disconnections"] += 1
-            self.deframer = Deframer(self.deframer.max_body, self.deframer.dropped)
+            self._new_deframer()
             self.next_attempt = time.monotonic() + reconnect_in
 
 
@@ -132,9 +173,16 @@ class BroadcastServer:
     """
 
     def __init__(
-        self, host: str, port: int, option: str = "--serve", max_unsent: int = MAX_UNSENT_BYTES
+        self,
+        host: str,
+        port: int,
+        option: str = "--serve",
+        max_unsent: int = MAX_UNSENT_BYTES,
+        max_peers: int | None = None,
+        note=None,
     ) -> None:
-        self.max_unsent = max_unsent
+        self.max_unsent, self.max_peers = max_unsent, max_peers
+        self.note = note or (lambda text: None)
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self.listener = socket.socket(family, socket.SOCK_STREAM)
         self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -151,20 +199,54 @@ class BroadcastServer:
         self.host, self.port = host, self.listener.getsockname()[1]
         self.peers: dict[socket.socket, bytearray] = {}
         self.counts: Counter = Counter()
+        self._spare = _spare_descriptor()
 
     def accept(self) -> list[socket.socket]:
-        """Accept the peers waiting; returns the new ones (to greet them)."""
+        """Accept the peers waiting; returns the new ones (to greet them). Beyond
+        ``max_peers``, a peer is refused (closed, one log line); out of file descriptors
+        (EMFILE), the spare one kept for this is given up to accept and close it: the
+        listener never stays readable with nothing accepted."""
         new = []
         while True:
             try:
-                sock, _ = self.listener.accept()
+                sock, address = self.listener.accept()
             except (BlockingIOError, InterruptedError):
                 return new
+            except OSError as exc:
+                if not self._refuse_without_descriptors(exc):
+                    return new
+                continue
+            if self.max_peers is not None and len(self.peers) >= self.max_peers:
+                with contextlib.suppress(OSError):
+                    sock.close()
+                self.counts["peers refused (limit)"] += 1
+                self.note(f"viewer {address[0]}:{address[1]} refused: {self.max_peers} connected")
+                continue
             sock.setblocking(False)
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             self.peers[sock] = bytearray()
             self.counts["peers connected"] += 1
             new.append(sock)
+
+    def _refuse_without_descriptors(self, exc: OSError) -> bool:
+        """After an accept error: True when a waiting peer was accepted and closed (EMFILE
+        with the spare descriptor given up), False when there is nothing more to do now."""
+        self.counts[f"accept errors ({errno.errorcode.get(exc.errno, exc.errno)})"] += 1
+        if exc.errno not in (errno.EMFILE, errno.ENFILE) or self._spare is None:
+            self.note(f"viewer not accepted: {exc.strerror or exc}")
+            return False
+        os.close(self._spare)
+        try:
+            sock, _ = self.listener.accept()
+            sock.close()
+            self.counts["peers refused (no file descriptors)"] += 1
+            self.note("viewer refused: out of file descriptors")
+        except OSError:
+            return False
+        finally:
+            self._spare = _spare_descriptor()
+        return True
 
     def send(self, data: bytes, to: list[socket.socket] | None = None) -> None:
         """Queue ``data`` for every peer (or those in ``to``) and send what can be sent now."""
@@ -210,3 +292,14 @@ class BroadcastServer:
             self._drop(sock, "peers closed")
         with contextlib.suppress(OSError):
             self.listener.close()
+        if self._spare is not None:
+            os.close(self._spare)
+            self._spare = None
+
+
+def _spare_descriptor() -> int | None:
+    """A descriptor held in reserve, to be given up to refuse a peer when none are left."""
+    try:
+        return os.open(os.devnull, os.O_RDONLY)
+    except OSError:
+        return None

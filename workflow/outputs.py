@@ -131,6 +131,13 @@ def _is_kind(path: Path, kind: str) -> bool:
             png = f.read(8) == b"\x89PNG\r\n\x1a\n"
         meta = path.with_suffix(".json")
         return png and meta.is_file() and _is_kind(meta, CARM_SHOT)
+    if kind == PLUS_SEQUENCE:  # ours only with our mark, in the header's first lines
+        from navigation.formats.plus import RECORDER_MARK
+
+        with path.open("rb") as f:
+            head = f.read(4096)
+        mark = f"\n{RECORDER_MARK[0]} = {RECORDER_MARK[1]}\n".encode()
+        return head.startswith(b"ObjectType") and mark in head
     if path.stat().st_size > MAX_RECOGNISED_BYTES:
         return False
     try:
@@ -140,8 +147,6 @@ def _is_kind(path: Path, kind: str) -> bool:
     if kind == HTML_PAGE:
         head = text.lstrip()[:200].lower()
         return head.startswith(("<!doctype html", "<html")) and "meshcat" in text
-    if kind == PLUS_SEQUENCE:
-        return text.startswith("ObjectType") and "Seq_Frame" in text
     if kind == JSON_LINES:
         lines = [line for line in text.splitlines() if line.strip()]
         try:

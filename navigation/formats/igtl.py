@@ -1,14 +1,15 @@
 """OpenIGTLink on the wire: the 58-byte header (v1/v2; v3's extended header and metadata in
-the body), TRANSFORM, STRING and POINT bodies, and a deframer for a byte stream.
+the body), TRANSFORM, POSITION, STRING and POINT bodies, and a deframer for a byte stream.
 
 pyigtl's message classes (``pyigtl.messages``) pack and unpack the bodies and compute the
 CRC-64. Its socket layer (``pyigtl.comm``) is not used: it keeps only the latest message per
 device (a recording needs every frame), serves one client at a time, prints tracebacks, installs
 signal handlers and reads whatever body size a header announces (a 1 GB body is read into
 memory). So the stream is parsed here, below pyigtl: the body size is bounded before anything is
-allocated, the CRC is checked, unknown types are skipped, matrices must be finite and rigid, and
-after garbage bytes the stream resynchronises on the next plausible header. Every dropped message
-or skipped byte is counted (:class:`Deframer`), never raised.
+allocated, the CRC is checked, other types (IMAGE, VIDEO...) are streamed past by their declared
+size, matrices must be finite and rigid, and after garbage bytes the stream resynchronises on the
+next plausible header. Every dropped message or skipped byte is counted (:class:`Deframer`),
+never raised.
 """
 
 from __future__ import annotations
@@ -24,15 +25,21 @@ from common.errors import InputError
 
 HEADER = struct.Struct(">H12s20sIIQQ")
 HEADER_BYTES = HEADER.size  # 58
+EXTENDED = struct.Struct(">HHII")  # header v2 (protocol v3): its size, metadata sizes, id
 DEVICE_NAME_BYTES = 20  # the protocol's device-name field
-MAX_BODY_BYTES = 2**20  # no tracking message is larger; a bigger announced body is garbage
-# The largest body of each type this system reads (a TRANSFORM is 48 bytes, 12 more and its
-# metadata in v3): a header announcing more is not believed, so garbage cannot stall the stream.
-TYPE_MAX_BODY = {"TRANSFORM": 4096, "STRING": 65540, "POINT": 136 * 1000}
+# The largest body of each type this system reads (a TRANSFORM is 48 bytes, a POSITION 28, each
+# 12 more and their metadata in v3): a header announcing more is not believed (garbage).
+TYPE_MAX_BODY = {"TRANSFORM": 4096, "POSITION": 4096, "STRING": 65540, "POINT": 136 * 1000}
+# Any other type (IMAGE, VIDEO, STATUS...) is skipped by its declared size, streamed through
+# without being held: a 1024x768 RGB IMAGE is 2.4 MB. A bigger body than this ends the stream.
+MAX_SKIP_BODY = 256 * 2**20
 RIGID_TOLERANCE = 1e-3  # float32 rotations are orthonormal to ~1e-6; a tracker's to 1e-4
 VALID_STATUS = "OK"
 # Why a message was dropped (the counters of :class:`Deframer`).
-DROP_REASONS = ("garbage_bytes", "crc", "type", "content")
+DROP_REASONS = ("garbage_bytes", "crc", "type", "content", "body_size")
+# Where a header may start: version 1 or 2 (big-endian), then an upper-case type. Garbage is
+# scanned for this in C (``re``), not a byte at a time in Python.
+_CANDIDATE = re.compile(rb"\x00[\x01\x02][A-Z]")
 
 
 @dataclass(frozen=True)
@@ -50,15 +57,15 @@ class Header:
 
 @dataclass(frozen=True)
 class Message:
-    """A received message: its header fields, and the TRANSFORM matrix (4, 4) with its status
-    (``"OK"`` unless v3 metadata ``TransformStatus`` says otherwise), the STRING text, or the
-    POINT names and positions."""
+    """A received message: its header fields, and the TRANSFORM (or POSITION) matrix (4, 4)
+    with the status the tracker gave (v3 metadata ``TransformStatus``; None: it gave none),
+    the STRING text, or the POINT names and positions."""
 
     message_type: str
     device_name: str
     timestamp: float
     matrix: np.ndarray | None = None
-    status: str = VALID_STATUS
+    status: str | None = None
     text: str | None = None
     points: dict[str, np.ndarray] = field(default_factory=dict)
 
@@ -82,17 +89,48 @@ def _ascii(raw: bytes, upper: bool) -> str | None:
     return match.group(1).decode("ascii") if match else None
 
 
-def parse_header(raw: bytes, max_body: int = MAX_BODY_BYTES) -> Header | None:
+def parse_header(raw: bytes) -> Header | None:
     """The header in the first 58 bytes, or None when they are not a plausible one: version 1
-    or 2, an upper-case ASCII type, a printable device name, a body of at most ``max_body``."""
+    or 2, an upper-case ASCII type, a printable device name (the body size is not checked)."""
     version, kind, name, seconds, fraction, size, crc = HEADER.unpack(raw[:HEADER_BYTES])
     message_type = _ascii(kind, upper=True)
     device = _ascii(name, upper=False)
     if version not in (1, 2) or message_type is None or device is None:
         return None
-    if size > min(max_body, TYPE_MAX_BODY.get(message_type, max_body)):
-        return None
     return Header(version, message_type, device, seconds + fraction / 2**32, size, crc)
+
+
+def _check_extended(header: Header, body: bytes) -> None:
+    """A v2 header's extended header and metadata must fit in the body."""
+    if header.version < 2:
+        return
+    if len(body) < EXTENDED.size:
+        raise DroppedError("content", f"{header.device_name}: no extended header")
+    size, meta_header, meta_body, _ = EXTENDED.unpack(body[: EXTENDED.size])
+    if size < EXTENDED.size or size + meta_header + meta_body > len(body):
+        raise DroppedError("content", f"{header.device_name}: metadata sizes exceed the body")
+
+
+def _position(header: Header, body: bytes) -> np.ndarray:
+    """A POSITION's pose: position (mm) and quaternion (x, y, z, w), 7 float32 after the
+    extended header. By hand: pyigtl's ``PositionMessage`` packs another layout (names, colours)
+    than the protocol's POSITION."""
+    from scipy.spatial.transform import Rotation
+
+    content = body
+    if header.version >= 2:
+        size, meta_header, meta_body, _ = EXTENDED.unpack(body[: EXTENDED.size])
+        content = body[size : len(body) - meta_header - meta_body]
+    if len(content) != 28:
+        raise DroppedError("content", f"{header.device_name}: POSITION of {len(content)} bytes")
+    values = np.array(struct.unpack(">7f", content), float)
+    q = values[3:]
+    if not np.all(np.isfinite(values)) or abs(float(np.linalg.norm(q)) - 1.0) > RIGID_TOLERANCE:
+        raise DroppedError("content", f"{header.device_name}: not a finite unit quaternion")
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(q).as_matrix()
+    T[:3, 3] = values[:3]
+    return T
 
 
 def decode(header: Header, body: bytes) -> Message:
@@ -101,8 +139,9 @@ def decode(header: Header, body: bytes) -> Message:
     Raises
     ------
     DroppedError
-        A CRC that does not match, a type other than TRANSFORM, STRING or POINT, or content
-        that is not one (a short body, a NaN or non-rigid matrix, undecodable text).
+        A CRC that does not match, a type other than TRANSFORM, POSITION, STRING or POINT, or
+        content that is not one (a short body, v3 metadata sizes beyond the body, a NaN or
+        non-rigid matrix, undecodable text).
     """
     import pyigtl
     from pyigtl.messages import CRC64
@@ -114,8 +153,12 @@ def decode(header: Header, body: bytes) -> Message:
         "STRING": pyigtl.StringMessage,
         "POINT": pyigtl.PointMessage,
     }
-    if header.message_type not in classes:
+    if header.message_type not in (*classes, "POSITION"):
         raise DroppedError("type", f"{header.message_type} is not a message this system reads")
+    _check_extended(header, body)
+    base = {"device_name": header.device_name, "timestamp": header.timestamp}
+    if header.message_type == "POSITION":
+        return Message("POSITION", matrix=_position(header, body), **base)
     message = classes[header.message_type]()
     fields = {
         "header_version": header.version,
@@ -128,13 +171,11 @@ def decode(header: Header, body: bytes) -> Message:
         message.unpack(fields, body)
     except Exception as exc:  # pyigtl raises struct, unicode, index and type errors alike
         raise DroppedError("content", f"{header.device_name}: {type(exc).__name__}") from None
-    base = {"device_name": header.device_name, "timestamp": header.timestamp}
     if header.message_type == "TRANSFORM":
         matrix = np.asarray(message.matrix, float)
         if not rigid(matrix):
             raise DroppedError("content", f"{header.device_name}: not a finite rigid transform")
-        status = _status(message.metadata)
-        return Message("TRANSFORM", matrix=matrix, status=status, **base)
+        return Message("TRANSFORM", matrix=matrix, status=_status(message.metadata), **base)
     if header.message_type == "STRING":
         return Message("STRING", text=message.string, **base)
     points = {}
@@ -146,15 +187,23 @@ def decode(header: Header, body: bytes) -> Message:
     return Message("POINT", points=points, **base)
 
 
-def _status(metadata: dict) -> str:
-    """A TRANSFORM's status from v3 metadata (PLUS: ``TransformStatus``), ``OK`` without."""
+def _status(metadata: dict) -> str | None:
+    """A TRANSFORM's status from v3 metadata (PLUS: ``TransformStatus``); None without."""
     for key, value in metadata.items():
         if key.lower() in ("transformstatus", "status"):
             return str(value).strip().upper() or VALID_STATUS
-    return VALID_STATUS
+    return None
 
 
 EYE3 = np.eye(3)
+EYE4 = np.eye(4)
+IDENTITY_TOLERANCE = 1e-6  # PLUS's "not seen" identity (SendValidTransformsOnly="FALSE")
+
+
+def is_identity(T: np.ndarray) -> bool:
+    """Whether ``T`` (4, 4) is the identity to 1e-6 (what PLUS sends for a tool not seen when
+    it sends no status: no tracked tool sits exactly at the tracker's origin)."""
+    return bool(float(np.abs(np.asarray(T, float) - EYE4).max()) <= IDENTITY_TOLERANCE)
 
 
 def rigid(T: np.ndarray) -> bool:
@@ -179,29 +228,69 @@ def rigid(T: np.ndarray) -> bool:
 class Deframer:
     """Messages out of a TCP byte stream, whatever arrives.
 
-    :meth:`feed` returns the complete, valid messages; a message with a bad CRC, an unknown
-    type or unusable content is skipped whole (its size is known), and bytes that do not start
-    a plausible header (garbage, or a header announcing a body over ``max_body``) are skipped
-    one at a time until one does. :attr:`dropped` counts each by reason.
+    :meth:`feed` returns the complete, valid messages of the types this system reads. A message
+    of another type (IMAGE, VIDEO, STATUS...) is skipped by its declared size, its bytes
+    discarded as they arrive (never held), and counted by type in :attr:`skipped`. A message of
+    ours with a bad CRC or unusable content is dropped (:attr:`dropped`, by reason); bytes that
+    do not start a plausible header (garbage, or one of ours announcing a body larger than its
+    type's) are skipped up to the next candidate. A body over ``max_skip`` cannot be skipped
+    within reason: :attr:`fatal` names it, and the stream must be closed.
     """
 
-    def __init__(self, max_body: int = MAX_BODY_BYTES, dropped: Counter | None = None) -> None:
-        self.max_body = max_body
+    def __init__(
+        self,
+        dropped: Counter | None = None,
+        skipped: Counter | None = None,
+        max_skip: int = MAX_SKIP_BODY,
+    ) -> None:
         self.buffer = bytearray()
         self.dropped: Counter = dropped if dropped is not None else Counter()
+        self.skipped: Counter = skipped if skipped is not None else Counter()
+        self.max_skip = max_skip
         self.received = 0
+        self.skip = 0  # bytes still to discard of a skipped body
+        self.fatal: str | None = None
 
     def feed(self, data: bytes) -> list[Message]:
+        if self.fatal is not None:
+            return []
+        if self.skip:
+            n = min(self.skip, len(data))
+            self.skip -= n
+            data = memoryview(data)[n:]
         self.buffer += data
-        out = []
+        out: list[Message] = []
+        at = self._parse(out)
+        del self.buffer[:at]  # once per feed: the buffer is never shifted message by message
+        return out
+
+    def _parse(self, out: list[Message]) -> int:
+        """Parse the buffer into ``out``; returns how many of its bytes were used."""
         at, size = 0, len(self.buffer)
         view = memoryview(self.buffer)
         try:
             while size - at >= HEADER_BYTES:
-                header = parse_header(bytes(view[at : at + HEADER_BYTES]), self.max_body)
+                header = parse_header(bytes(view[at : at + HEADER_BYTES]))
+                if header is not None and header.message_type not in TYPE_MAX_BODY:
+                    if header.body_size > self.max_skip:
+                        self.dropped["body_size"] += 1
+                        self.fatal = (
+                            f"{header.message_type} {header.device_name!r}: a body of "
+                            f"{header.body_size} bytes (at most {self.max_skip} are skipped)"
+                        )
+                        return size
+                    self.skipped[header.message_type] += 1
+                    end = at + HEADER_BYTES + header.body_size
+                    if end > size:
+                        self.skip = end - size
+                        return size
+                    at = end
+                    continue
+                if header is not None and header.body_size > TYPE_MAX_BODY[header.message_type]:
+                    self.dropped["body_size"] += 1
+                    header = None
                 if header is None:
-                    at += 1
-                    self.dropped["garbage_bytes"] += 1
+                    at = self._resync(at, size)
                     continue
                 end = at + HEADER_BYTES + header.body_size
                 if size < end:
@@ -209,20 +298,36 @@ class Deframer:
                 try:
                     message = decode(header, bytes(view[at + HEADER_BYTES : end]))
                 except DroppedError as exc:
-                    if exc.reason == "crc":  # not a header after all: resynchronise past it
-                        at += 1
-                        self.dropped["garbage_bytes"] += 1
-                        self.dropped["crc"] += 1
-                        continue
                     self.dropped[exc.reason] += 1
+                    if exc.reason == "crc":  # not a header after all: resynchronise past it
+                        at = self._resync(at, size)
+                        continue
                 else:
                     out.append(message)
                     self.received += 1
                 at = end
         finally:
             view.release()
-        del self.buffer[:at]  # once per feed: the buffer is never shifted message by message
-        return out
+        return at
+
+    def _resync(self, at: int, size: int) -> int:
+        """The next place a header may start after ``at`` (garbage skipped and counted)."""
+        match = _CANDIDATE.search(self.buffer, at + 1)
+        nxt = match.start() if match else max(at + 1, size - 2)
+        self.dropped["garbage_bytes"] += nxt - at
+        return nxt
+
+
+def hello_message(timestamp: float) -> bytes:
+    """A header-v2 GET_STATUS (empty content, no metadata): the harmless message that makes PLUS
+    Server answer in header v2 with ``TransformStatus`` (it answers in the version its client
+    last used); PLUS takes it as a ping."""
+    from pyigtl.messages import MessageBase
+
+    message = MessageBase(timestamp=timestamp, device_name="SpineNav")
+    message._message_type = "GET_STATUS"
+    message.header_version = 2
+    return message.pack()
 
 
 def _device(name: str) -> str:

@@ -150,21 +150,45 @@ PLUS_HEADER_TAIL = (
 )
 
 
-def frame_lines(index: int, frame: TrackedFrame) -> list[str]:
-    """The header lines of one frame, as PLUS writes them (numbers exact: repr)."""
+# The header field that marks a file this system recorded: only such a file is replaced.
+RECORDER_MARK = ("SpineNav_Recording", "spine-nav navigate --record")
+MIN_STEP_S = 1e-6  # a Timestamp repeated by the tracker: the next frame 1 us later
+
+
+def frame_lines(
+    index: int,
+    frame: TrackedFrame,
+    fields: Mapping[str, str] | None = None,
+    timestamp_s: float | None = None,
+) -> list[str]:
+    """The header lines of one frame, as PLUS writes them (numbers exact: repr):
+    ``Timestamp`` (``timestamp_s``, else the frame's), ``UnfilteredTimestamp`` (the frame's,
+    as the tracker stamped it), ``FrameNumber``, each tool's transform and status, and
+    ``fields`` (more per-frame fields, e.g. a session's own)."""
     prefix = f"Seq_Frame{index:04d}_"
     lines = []
     for tool, (T, status) in frame.transforms.items():
         numbers = " ".join(repr(float(v)) for v in np.asarray(T, float).ravel())
         lines.append(f"{prefix}{tool}Transform = {numbers}")
         lines.append(f"{prefix}{tool}TransformStatus = {status}")
-    lines.append(f"{prefix}Timestamp = {frame.timestamp_s!r}")
+    stamp = frame.timestamp_s if timestamp_s is None else timestamp_s
+    lines.append(f"{prefix}FrameNumber = {index}")
+    lines.append(f"{prefix}Timestamp = {float(stamp)!r}")
+    lines.append(f"{prefix}UnfilteredTimestamp = {float(frame.timestamp_s)!r}")
     lines.append(f"{prefix}ImageStatus = INVALID")
+    for key, value in (fields or {}).items():
+        lines.append(f"{prefix}{key} = {value}")
     return lines
 
 
 class SequenceRecorder:
-    """Write a PLUS sequence file frame by frame (see the module docstring)."""
+    """Write a PLUS sequence file frame by frame (see the module docstring).
+
+    Each frame's ``Timestamp`` is its time stamp made strictly increasing (a tracker that
+    repeats a stamp would make 3D Slicer's Sequences merge frames); ``UnfilteredTimestamp``
+    keeps it as given. The header carries :data:`RECORDER_MARK`. With no frame, the file is a
+    valid empty sequence (``DimSize = 0 0 0``).
+    """
 
     def __init__(self, path: str | Path, custom: Mapping[str, str] | None = None) -> None:
         self.path = Path(path)
@@ -176,9 +200,14 @@ class SequenceRecorder:
         self._frames = os.fdopen(fd, "w", newline="\n")
         self.custom = dict(custom or {})
         self.count = 0
+        self._last_s: float | None = None
 
-    def add(self, frame: TrackedFrame) -> None:
-        self._frames.write("\n".join(frame_lines(self.count, frame)) + "\n")
+    def add(self, frame: TrackedFrame, fields: Mapping[str, str] | None = None) -> None:
+        stamp = float(frame.timestamp_s)
+        if self._last_s is not None and stamp < self._last_s + MIN_STEP_S:
+            stamp = self._last_s + MIN_STEP_S
+        self._last_s = stamp
+        self._frames.write("\n".join(frame_lines(self.count, frame, fields, stamp)) + "\n")
         self.count += 1
 
     def close(self) -> Path:
@@ -193,6 +222,7 @@ class SequenceRecorder:
             f.write(f"DimSize = 0 0 {self.count}\n")
             for key, value in PLUS_HEADER_TAIL:
                 f.write(f"{key} = {value}\n")
+            f.write(f"{RECORDER_MARK[0]} = {RECORDER_MARK[1]}\n")
             for key, value in self.custom.items():
                 f.write(f"{key} = {value}\n")
             with self._frames_path.open() as frames:
