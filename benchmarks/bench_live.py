@@ -252,6 +252,7 @@ def run(seconds: float | None = None) -> dict:
     with tempfile.TemporaryDirectory(prefix="spine-nav-live-") as tmp:
         folder = Path(tmp)
         w = world(folder)
+        plus = run_plus(w, folder)
         dog = watchdog(w, folder)
         print_table(
             "Live: the watchdog, faults injected by tracker-sim (wall clock, both logs)",
@@ -294,7 +295,7 @@ def run(seconds: float | None = None) -> dict:
                  f"{len(rss)} samples", "flat"),
             ],
         )  # fmt: skip
-        return {"watchdog": dog, "rates": rates, "long": long}
+        return {"plus": plus, "watchdog": dog, "rates": rates, "long": long}
 
 
 # ---- a tracker server that behaves as PLUS Server does (written from the protocol) -----------
@@ -724,9 +725,112 @@ def many_viewers(w: Path, folder: Path, viewers: int = 200, limit: int = 128) ->
     return result
 
 
+def check_drift(w: Path, seeds: int = 20, seconds: float = 24.0) -> dict:
+    """The check point's shift with nothing wrong (no fault): every touch of the scripted
+    pointer over ``seconds`` at 60 Hz, for ``seeds`` tracker set-ups, through the pure step
+    (no sockets); and the same with the tracker's error split: jitter only, the systematic
+    field only, neither (the touch and the check alone)."""
+    import dataclasses
+
+    from navigation.live import Frame, Watch, step
+    from phantoms.tracker_stream import TrackerStream, World
+    from workflow.commands_live import load_scene
+
+    scene, _ = load_scene(*(w / f"{n}.json" for n in ("plan", "registration", "tool", "pointer")))
+    world = World.from_folder(w)
+    out = {}
+    for label, keep_jitter, keep_field in (
+        ("tracker model (field + jitter)", True, True),
+        ("jitter only", True, False),
+        ("systematic field only", False, True),
+        ("neither (the touch, the check)", False, False),
+    ):
+        shifts = []
+        for seed in range(seeds):
+            stream = TrackerStream(world, seed)
+            model = stream.tracker
+            stream.tracker = dataclasses.replace(
+                model,
+                jitter_mm=model.jitter_mm if keep_jitter else 0.0,
+                amplitudes=model.amplitudes if keep_field else 0.0 * model.amplitudes,
+            )
+            watch = Watch(connected=True)
+            for k in range(int(seconds * 60)):
+                result = step(watch, scene, Frame(k / 60, stream.frame(k / 60)))
+                watch = result.watch
+                shifts += [e["shift_mm"] for e in result.events if e["event"] == "reference check"]
+        out[label] = {
+            "touches": len(shifts),
+            "median_mm": float(np.median(shifts)) if shifts else None,
+            "max_mm": float(np.max(shifts)) if shifts else None,
+        }
+    return out
+
+
+def _spread(values: list[float]) -> str:
+    if not values:
+        return "-"
+    return f"{np.median(values):.3f} / {np.max(values):.3f} s ({len(values)})"
+
+
+def run_plus(w: Path, folder: Path, repeats: int = 20) -> dict:
+    """Issue 34's figures: against the PLUS-like server, with and without its video."""
+    latency = {video: plus_latency(w, folder, video) for video in (False, True)}
+    rows = []
+    for video, r in latency.items():
+        rows.append(
+            (
+                "with 2 Hz 1024x768 RGB video" if video else "tools only",
+                f"{r['p50_ms']:.2f} / {r['p99_ms']:.2f} ms",
+                f"largest status gap {r['gap_ms']:.1f} ms; {r['superseded']} superseded; "
+                f"{r['frames']} frames; skipped {r['skipped'] or 'nothing'}",
+                "p99 <= 5 ms",
+            )
+        )
+    print_table(
+        "Live vs a PLUS-like server (60 Hz, 3 tools): tracker send -> viewer receipt, p50 / p99",
+        rows,
+    )
+    dog = plus_watchdog(w, folder, repeats)
+    print_table(
+        f"Live: the watchdog vs the PLUS-like server, {repeats} repeats (median / max)",
+        [(fault, state, _spread(t), note) for fault, state, t, note in dog],
+    )
+    flood = many_viewers(w, folder)
+    print_table(
+        "Live: 200 viewers against navigate under ulimit -n 128",
+        [
+            (
+                f"--max-viewers {k}",
+                f"exit {v['exit']}",
+                f"statuses/s before {v['rate_before']:.0f}, during {v['rate_after']:.0f}",
+                ", ".join(f"{a} {b}" for a, b in sorted(v["viewers"].items())),
+            )
+            for k, v in flood.items()
+        ],
+    )
+    drift = check_drift(w)
+    print_table(
+        "Live: the check point's shift with nothing wrong (20 tracker set-ups, every touch)",
+        [
+            (
+                k,
+                f"median {v['median_mm']:.3f} mm, max {v['max_mm']:.3f} mm",
+                f"{v['touches']} touches",
+                "",
+            )
+            for k, v in drift.items()
+        ],
+    )
+    return {"latency": latency, "watchdog": dog, "viewers": flood, "drift": drift}
+
+
 if __name__ == "__main__":
     arg = sys.argv[1:]
     if arg[:1] == ["plus-server"]:
         plus_server_main(arg[1:])
+    elif arg[:1] == ["--plus"]:  # only issue 34's figures
+        with tempfile.TemporaryDirectory(prefix="spine-nav-live-") as tmp:
+            run_plus(world(Path(tmp)), Path(tmp))
     else:
         run(float(arg[1]) if arg[:1] == ["--seconds"] else None)

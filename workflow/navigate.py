@@ -402,6 +402,14 @@ def session_times(path: Path) -> dict[int, dict[str, float]]:
 def run_replay(session: Session, frames: list[TrackedFrame], path: Path) -> float:
     """Run a recorded session through ``session`` (as fast as it goes); returns its end."""
     header = read_header(path)
+    for f in frames:  # a device not used: named once in the log, counted per frame
+        for name in f.transforms:
+            if name not in session.tool_of:
+                if name not in session.other_devices:
+                    session._log(
+                        {"event": "device not used", "time_s": f.timestamp_s, "device": name}
+                    )
+                session.other_devices[name] += 1
     end = 0.0
     for t, _, kind, payload in replay_events(frames, header, session_times(path), session.tool_of):
         end = t
