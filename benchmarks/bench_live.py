@@ -582,8 +582,11 @@ def plus_latency(w: Path, folder: Path, video: bool, seconds: float = 20.0) -> d
     nav.wait()
     viewer.done.set()
     viewer.join(10)
+    early = server.poll()  # the server must outlive the session
     server.kill()
-    server.wait()
+    _, err = server.communicate()
+    if early is not None:
+        raise RuntimeError(f"the PLUS-like server ended early ({early}): {err[-2000:]}")
     summary = json.loads((out / "summary.json").read_text())
     settled = [(r, s) for r, s in viewer.statuses if s["time_s"] >= 2.0]  # after start-up
     lat, gap = _frame_latencies(settled)
@@ -727,36 +730,50 @@ def many_viewers(w: Path, folder: Path, viewers: int = 200, limit: int = 128) ->
 
 def check_drift(w: Path, seeds: int = 20, seconds: float = 24.0) -> dict:
     """The check point's shift with nothing wrong (no fault): every touch of the scripted
-    pointer over ``seconds`` at 60 Hz, for ``seeds`` tracker set-ups, through the pure step
-    (no sockets); and the same with the tracker's error split: jitter only, the systematic
-    field only, neither (the touch and the check alone)."""
+    pointer over ``seconds`` at 60 Hz, for ``seeds`` tracker set-ups, through the pure step (no
+    sockets); then with one source removed at a time: the tracker's jitter, its systematic
+    field, the pointer's calibration (the true tip), the registration's check point (where the
+    bone point truly is in the reference array's frame)."""
     import dataclasses
 
     from navigation.live import Frame, Watch, step
+    from phantoms.tool_sim import POINTER_TIP_MM
     from phantoms.tracker_stream import TrackerStream, World
+    from robot.transforms import invert_transform, transform_points
     from workflow.commands_live import load_scene
 
     scene, _ = load_scene(*(w / f"{n}.json" for n in ("plan", "registration", "tool", "pointer")))
     world = World.from_folder(w)
+    cps = json.loads((w / "registration.json").read_text())["check_points"]
+    true_cp = {
+        c["name"]: transform_points(invert_transform(world.T_ct_ref), np.array([c["ct_mm"]]))[0]
+        for c in cps
+    }
+    variants = {
+        "everything (tracker field + jitter, calibrated tip, registered check point)": (1, 1, 0, 0),
+        "without the jitter": (0, 1, 0, 0),
+        "without the systematic field": (1, 0, 0, 0),
+        "with the pointer's true tip": (1, 1, 1, 0),
+        "with the check point's true position": (1, 1, 0, 1),
+        "with neither tracker error": (0, 0, 0, 0),
+    }
     out = {}
-    for label, keep_jitter, keep_field in (
-        ("tracker model (field + jitter)", True, True),
-        ("jitter only", True, False),
-        ("systematic field only", False, True),
-        ("neither (the touch, the check)", False, False),
-    ):
+    for label, (jitter, field, true_tip, exact_cp) in variants.items():
+        used = dataclasses.replace(
+            scene,
+            tip_stylus=np.asarray(POINTER_TIP_MM, float) if true_tip else scene.tip_stylus,
+            check_points_ref=true_cp if exact_cp else scene.check_points_ref,
+        )
         shifts = []
         for seed in range(seeds):
             stream = TrackerStream(world, seed)
-            model = stream.tracker
+            m = stream.tracker
             stream.tracker = dataclasses.replace(
-                model,
-                jitter_mm=model.jitter_mm if keep_jitter else 0.0,
-                amplitudes=model.amplitudes if keep_field else 0.0 * model.amplitudes,
+                m, jitter_mm=m.jitter_mm * jitter, amplitudes=m.amplitudes * field
             )
             watch = Watch(connected=True)
             for k in range(int(seconds * 60)):
-                result = step(watch, scene, Frame(k / 60, stream.frame(k / 60)))
+                result = step(watch, used, Frame(k / 60, stream.frame(k / 60)))
                 watch = result.watch
                 shifts += [e["shift_mm"] for e in result.events if e["event"] == "reference check"]
         out[label] = {

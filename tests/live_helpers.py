@@ -33,8 +33,18 @@ class SimulatedTracker:
     """``tracker-sim``'s stream on a free loopback port, in a thread."""
 
     def __init__(
-        self, world: Path, seconds: float, faults=(), rate: float = 60.0, seed=0, port: int = 0
+        self,
+        world: Path,
+        seconds: float,
+        faults=(),
+        rate: float = 60.0,
+        seed=0,
+        port: int = 0,
+        wait_for_client: float | None = None,
     ):
+        """``wait_for_client`` (s): the script starts when the first client connects (a
+        session's start-up time, seconds on a busy machine, does not eat into it)."""
+        self.wait_for_client = wait_for_client
         from phantoms.tracker_stream import Fault, TrackerStream, World
         from workflow.igtl_link import BroadcastServer
 
@@ -50,7 +60,13 @@ class SimulatedTracker:
         from workflow.tracker_sim import serve_stream
 
         self.result = serve_stream(
-            self.stream, self.server, rate, seconds, self.faults, started=self.ready.set
+            self.stream,
+            self.server,
+            rate,
+            seconds,
+            self.faults,
+            started=self.ready.set,
+            wait_for_client=self.wait_for_client,
         )
 
     def __enter__(self) -> SimulatedTracker:

@@ -7,13 +7,15 @@ import json
 import signal
 import socket
 import struct
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from live_helpers import SimulatedTracker, navigate_args, run_navigate, world_folder
+from live_helpers import ROOT, SimulatedTracker, navigate_args, run_navigate, world_folder
 
 from navigation.formats.igtl import (
     HEADER,
@@ -320,20 +322,20 @@ def test_a_live_session_against_pyigtls_server_and_client(world, tmp_path):
         "--seconds", "4",
         "--out", str(out),
     )  # fmt: skip
-    result: dict = {}
-    nav = threading.Thread(target=lambda: result.update(p=run_navigate(args)), daemon=True)
-    nav.start()
-    time.sleep(1.5)
+    nav = subprocess.Popen(
+        [sys.executable, "-m", "workflow.cli", *args], cwd=ROOT, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    assert "viewers on" in nav.stdout.readline()  # listening: the viewer may connect
     viewer = pyigtl.OpenIGTLinkClient("127.0.0.1", view)
     status = viewer.wait_for_message("NavigationStatus", timeout=5)
     ras = viewer.wait_for_message("ReferenceToRAS", timeout=5)
     guide = viewer.wait_for_message("GuideToReference", timeout=5)
     viewer.stop()
-    nav.join(30)
+    _, err = nav.communicate(timeout=60)
     stop.set()
     server.stop()
-    p = result["p"]
-    assert p.returncode == 0, p.stderr
+    assert nav.returncode == 0, err
     data = json.loads(status.string)
     assert data["format"] == "navigation-status/1" and data["state"] in ("OK", "OFF_PLAN")
     assert data["tools"]["Reference"]["state"] == "OK"
@@ -458,9 +460,9 @@ def test_a_tracker_that_dies_gives_no_tracker_and_is_reconnected(world, tmp_path
 @pytest.mark.slow  # end to end: real sockets or processes, seconds of wall clock
 def test_record_and_replay_give_the_same_log_and_plus_files_replay(world, tmp_path):
     out, rec = tmp_path / "live", tmp_path / "session.igs.mha"
-    # The script's clock starts with the tracker; navigate connects once it has started
-    # (about 2 s, more on a busy machine): the stylus hides well after that.
-    with SimulatedTracker(world, 8.0, faults=("hide:Stylus:4.0:5.0",)) as sim:
+    # The script's clock starts when navigate connects (its start-up takes seconds on a busy
+    # machine): the stylus hides 4 s into the session.
+    with SimulatedTracker(world, 8.0, ("hide:Stylus:4.0:5.0",), wait_for_client=120) as sim:
         args = navigate_args(
             world,
             "--robot", str(world / "calibrated_robot.json"),

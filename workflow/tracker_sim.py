@@ -23,13 +23,25 @@ def serve_stream(
     faults: tuple[Fault, ...] = (),
     log: Path | None = None,
     started=None,
+    wait_for_client: float | None = None,
 ) -> dict:
     """Stream frames until ``seconds`` (or a kill fault, or an interrupt); returns counts.
 
     ``log`` (JSON lines): each fault as it happens, with the wall-clock time (``epoch_s``), so
-    that a session's reaction can be timed against it.
+    that a session's reaction can be timed against it. ``wait_for_client`` (s): the script's
+    clock starts when the first client connects (waiting at most this long), not at once.
     """
     period = 1.0 / rate_hz
+    if started is not None:
+        started()
+        started = None
+    if wait_for_client is not None:
+        import select
+
+        deadline = time.monotonic() + wait_for_client
+        while not server.peers and time.monotonic() < deadline:
+            select.select([server.listener], [], [], 0.5)
+            server.accept()
     start = time.monotonic()
     epoch0 = time.time()
     done: set[int] = set()
