@@ -611,11 +611,15 @@ def _state_times(out: Path) -> tuple[list[tuple[float, str]], dict]:
     return changes, summary
 
 
-def _delays(changes, faults: list[float], state: str) -> list[float]:
-    """From each fault (epoch s) to the first change to ``state`` after it."""
+def _delays(changes, faults: list[float], state: str | tuple) -> list[float]:
+    """From each fault (epoch s) to the first change to ``state`` (or one of them) after it."""
+    states = (state,) if isinstance(state, str) else state
     out = []
     for f in faults:
-        later = [t - f for t, s in changes if s == state and t >= f - 0.05]
+        before = [s for t, s in changes if t < f - 0.05]
+        if not before or before[-1] not in ("OK", "OFF_PLAN"):
+            continue  # not recovered from the previous fault: not a measurement of this one
+        later = [t - f for t, s in changes if s in states and t >= f - 0.05]
         if later:
             out.append(min(later))
     return out
@@ -648,7 +652,8 @@ def plus_watchdog(w: Path, folder: Path, repeats: int = 20) -> list[tuple]:
     ]
     server, port = _plus_server(w, "--seconds", str(8 * repeats + 20))
     out = folder / "plus-dog-hang"
-    nav = _navigate(w, port, 6 * repeats + 3, out)
+    nav = _navigate(w, port, 6 * repeats + 10, out)
+    _port_of(nav)  # its loop runs
     stops, kills = [], []
     time.sleep(3.0)
     for _ in range(repeats):
@@ -662,22 +667,22 @@ def plus_watchdog(w: Path, folder: Path, repeats: int = 20) -> list[tuple]:
     server.wait()
     changes, _ = _state_times(out)
     hung = _delays(changes, stops, "NO_TRACKER")
+    first = _delays(changes, stops, ("NO_REFERENCE", "STALE", "NO_TRACKER"))
+    rows.append(("tracker hung, socket open (SIGSTOP)", "not OK", first, "tools stale: 0.5 s"))
     rows.append(("tracker hung, socket open (SIGSTOP)", "NO_TRACKER", hung, "live_no_data_s 2 s"))
     out = folder / "plus-dog-kill"
     server, port = _plus_server(w, "--seconds", "1000")
-    nav = _navigate(w, port, 3 * repeats + 3, out)
+    nav = _navigate(w, port, 1000, out)
+    _port_of(nav)
     time.sleep(3.0)
     for _ in range(repeats):
         kills.append(time.time())
         server.kill()
         server.wait()
         time.sleep(1.0)
-        server = subprocess.Popen(
-            [sys.executable, "-m", "benchmarks.bench_live", "plus-server", "--world", str(w),
-             "--seconds", "1000", "--port", str(port)],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
-        time.sleep(2.0)
+        server, _ = _plus_server(w, "--seconds", "1000", "--port", str(port))  # listening
+        time.sleep(3.0)  # navigate's back-off is at most 2 s
+    nav.send_signal(signal.SIGINT)  # the session ends cleanly (its log written)
     nav.wait()
     server.kill()
     server.wait()
@@ -703,7 +708,7 @@ def many_viewers(w: Path, folder: Path, viewers: int = 200, limit: int = 128) ->
         nav = _spine_nav(*_navigate_args(w, port, 12.0, out), *extra, preexec_fn=cap)
         first = Viewer(_port_of(nav))
         first.start()
-        time.sleep(4.0)
+        time.sleep(3.0)
         flood_at = time.time()
         socks = []
         for _ in range(viewers):
@@ -846,8 +851,8 @@ if __name__ == "__main__":
     arg = sys.argv[1:]
     if arg[:1] == ["plus-server"]:
         plus_server_main(arg[1:])
-    elif arg[:1] == ["--plus"]:  # only issue 34's figures
+    elif arg[:1] == ["--plus"]:  # only issue 34's figures (on a given world folder: faster)
         with tempfile.TemporaryDirectory(prefix="spine-nav-live-") as tmp:
-            run_plus(world(Path(tmp)), Path(tmp))
+            run_plus(Path(arg[1]) if arg[1:] else world(Path(tmp)), Path(tmp))
     else:
         run(float(arg[1]) if arg[:1] == ["--seconds"] else None)

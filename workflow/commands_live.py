@@ -240,6 +240,8 @@ def _live(args, session, links, scene) -> float:
         if recorder is not None:
             recorder.discard()
         raise
+    finally:  # the viewers' descriptors back before anything is written (a full table: EMFILE)
+        links.server.close()
     if recorder is not None:
         recorder.custom = {
             "SpineNav_SessionStart_s": "0.0",
