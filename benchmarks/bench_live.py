@@ -574,7 +574,7 @@ def _frame_latencies(statuses: list[tuple[float, dict]]) -> tuple[list[float], f
 
 
 def plus_latency(w: Path, folder: Path, video: bool, seconds: float = 20.0) -> dict:
-    server, port = _plus_server(w, "--seconds", str(seconds + 8), *(["--video"] if video else []))
+    server, port = _plus_server(w, "--seconds", "1000", *(["--video"] if video else []))
     out = folder / f"plus-latency-{int(video)}"
     nav = _navigate(w, port, seconds, out)
     viewer = Viewer(_port_of(nav))
@@ -635,7 +635,7 @@ def plus_watchdog(w: Path, folder: Path, repeats: int = 20) -> list[tuple]:
     missing = [f"Stylus:{4 + 4 * k}:{5 + 4 * k}" for k in range(repeats)]
     span = 4 * repeats + 3
     args = [x for h in hide for x in ("--hide", h)] + [x for m in missing for x in ("--missing", m)]
-    server, port = _plus_server(w, "--seconds", str(span + 8), *args)
+    server, port = _plus_server(w, "--seconds", "1000", *args)
     out = folder / "plus-dog-tools"
     nav = _navigate(w, port, span, out)
     nav.wait()
@@ -650,7 +650,7 @@ def plus_watchdog(w: Path, folder: Path, repeats: int = 20) -> list[tuple]:
         ("pointer hidden (not sent)", "STALE", hidden, "<= 0.6 s"),
         ("pointer reported MISSING", "STALE", reported, "<= 0.6 s"),
     ]
-    server, port = _plus_server(w, "--seconds", str(8 * repeats + 20))
+    server, port = _plus_server(w, "--seconds", "1000")
     out = folder / "plus-dog-hang"
     nav = _navigate(w, port, 6 * repeats + 10, out)
     _port_of(nav)  # its loop runs
@@ -700,7 +700,7 @@ def many_viewers(w: Path, folder: Path, viewers: int = 200, limit: int = 128) ->
     def cap() -> None:
         resource.setrlimit(resource.RLIMIT_NOFILE, (limit, limit))
 
-    server, port = _plus_server(w, "--seconds", "40")
+    server, port = _plus_server(w, "--seconds", "1000")
     result = {}
     for max_viewers in (None, 1000):  # the default (16) and one the descriptors run out first
         out = folder / f"viewers-{max_viewers}"
