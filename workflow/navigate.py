@@ -462,15 +462,23 @@ def run_live(
     tracker.note = lambda text: session.note(text, clock())
     next_tick = TICK_S
     registered, connected_at = None, 0.0
+
+    def ticks_until(t: float) -> None:
+        """The watchdog ticks due by ``t``, in time order with the frames (as a replay)."""
+        nonlocal next_tick
+        while next_tick <= t + 1e-9:
+            if tick_due(session, next_tick):
+                last = tracker.last_message_s  # only what had arrived by the tick counts
+                data = last if last is not None and last <= next_tick else None
+                session.handle(Tick(round(next_tick, 6), data))
+            next_tick = round(next_tick + TICK_S, 6)
+
     if started is not None:
         started()
     try:
         while True:
             now = clock()
-            while next_tick <= now + 1e-9:
-                if tick_due(session, next_tick):
-                    session.handle(Tick(round(next_tick, 6), tracker.last_message_s))
-                next_tick = round(next_tick + TICK_S, 6)
+            ticks_until(now)
             if seconds is not None and now >= seconds:
                 return now
             if tracker.try_connect(time.monotonic()):
@@ -482,7 +490,7 @@ def run_live(
             if tracker.connected and now - last > TOL.live_no_data_s:
                 session.note(f"no message for {now - last:.1f} s: reconnecting", now)
                 tracker.close()  # connected but silent (or garbage): a hung tracker
-            _read_tracker(session, tracker, clock)
+            _read_tracker(session, tracker, clock, ticks_until)
             if registered is not None and not tracker.connected:
                 selector.unregister(registered)
                 registered = None
@@ -504,9 +512,9 @@ def run_live(
         tracker.close()
 
 
-def _read_tracker(session: Session, tracker, clock) -> None:
-    """One bounded read of the tracker: its frames processed, each at its own time, those
-    superseded within the read recorded and counted only."""
+def _read_tracker(session: Session, tracker, clock, ticks_until) -> None:
+    """One bounded read of the tracker: its frames processed, each at its own time (the ticks
+    due before it first), those superseded within the read recorded and counted only."""
     frames = [
         f
         for arrival, messages in tracker.read(clock)[0]
@@ -518,6 +526,7 @@ def _read_tracker(session: Session, tracker, clock) -> None:
             session.record(frame, processed=False)
             continue
         frame = replace(frame, time_s=clock())
+        ticks_until(frame.time_s)
         session.record(frame)
         session.handle(frame)
         session.latency.add(clock() - frame.arrival_s)
