@@ -682,7 +682,7 @@ def plus_watchdog(w: Path, folder: Path, repeats: int = 20) -> list[tuple]:
         time.sleep(1.0)
         server, _ = _plus_server(w, "--seconds", "1000", "--port", str(port))  # listening
         time.sleep(3.0)  # navigate's back-off is at most 2 s
-    nav.send_signal(signal.SIGINT)  # the session ends cleanly (its log written)
+    nav.send_signal(signal.SIGTERM)  # the session ends cleanly (its log written)
     nav.wait()
     server.kill()
     server.wait()
