@@ -221,6 +221,12 @@ def test_a_bumped_reference_is_found_at_the_check_point_and_latched():
     assert any(e["event"] == "latch cleared" for e in cleared[0].events)
 
 
+@pytest.mark.parametrize("factor, alarm", [(0.97, False), (1.03, True)])
+def test_reference_moved_at_its_limit(factor, alarm):
+    steps = run([full(0.0), *_touch(0.1, np.array([0.0, 0.0, factor * TOL.reference_moved_mm]))])
+    assert ("REFERENCE_MOVED" in [s.status["state"] for s in steps]) is alarm
+
+
 def test_a_good_touch_is_measured_without_an_alarm_and_passing_by_is_no_touch():
     steps = run([full(0.0), *_touch(0.1, np.array([0.3, 0.0, 0.0]))])
     checks = [e for s in steps for e in s.events if e["event"] == "reference check"]
