@@ -429,25 +429,25 @@ def test_malformed_messages_never_crash_a_session(world, tmp_path):
 def test_a_tracker_that_dies_gives_no_tracker_and_is_reconnected(world, tmp_path):
     out = tmp_path / "log"
     port = free_port()
-    result: dict = {}
     args = navigate_args(
         world,
         "--tracker", f"127.0.0.1:{port}",
         "--serve", "127.0.0.1:0",
-        "--seconds", "6",
+        "--seconds", "12",
         "--out", str(out),
     )  # fmt: skip
-    nav = threading.Thread(target=lambda: result.update(p=run_navigate(args)), daemon=True)
-    nav.start()
-    time.sleep(1.0)
-    with SimulatedTracker(world, 1.5, port=port):
-        pass  # streams 1.5 s, then the server closes: the tracker is gone
-    time.sleep(1.0)
-    with SimulatedTracker(world, 1.5, port=port):
+    nav = subprocess.Popen(
+        [sys.executable, "-m", "workflow.cli", *args], cwd=ROOT, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    assert "viewers on" in nav.stdout.readline()  # its loop runs: no tracker yet
+    with SimulatedTracker(world, 1.5, port=port, wait_for_client=30):
+        pass  # streams 1.5 s from navigate's connection, then closes: the tracker is gone
+    time.sleep(1.0)  # the scenario: the tracker away for a while
+    with SimulatedTracker(world, 1.5, port=port, wait_for_client=30):
         pass
-    nav.join(30)
-    p = result["p"]
-    assert p.returncode == 0, p.stderr
+    _, err = nav.communicate(timeout=60)
+    assert nav.returncode == 0, err
     events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
     links = [(e["connected"], e["time_s"]) for e in events if e["event"] == "connection"]
     assert [c for c, _ in links] == [True, False, True, False]
