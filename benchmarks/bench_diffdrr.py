@@ -1,9 +1,10 @@
-"""DRR speed beside DiffDRR on this CPU (issue 22): the same CT, the same detector (512 and
-128 px over 300 mm at 1000 mm), an AP shot.
+"""DRR speed beside RTK's Joseph forward projector (issue 35, in one run: ``ours``) and
+DiffDRR (issue 22) on this CPU: the same CT, the same detector (512 and 128 px over 300 mm
+at 1000 mm), an AP and an oblique shot.
 
 DiffDRR needs PyTorch, which the product does not depend on; it runs in a venv of its own:
 
-    python -m benchmarks.bench_diffdrr ours DIR     # a new DIR: its ct.nii.gz, times ours
+    python -m benchmarks.bench_diffdrr ours DIR     # a new DIR: its ct.nii.gz; ours beside RTK
     PYTHONPATH=. /path/to/torch-venv/bin/python -m benchmarks.bench_diffdrr peer DIR
     python -m benchmarks.bench_diffdrr table DIR    # both, side by side
 
@@ -22,11 +23,38 @@ from benchmarks.common import median_seconds
 SIZES = ((512, 3), (128, 5))  # pixels a side, repeats (the median is taken)
 
 
+def _paired_seconds(fns: dict, repeats: int) -> dict:
+    """Median wall and CPU seconds of each of ``fns`` (name -> callable), run in turn within
+    each repeat (after one warm-up each): a busy machine slows them alike."""
+    import time
+
+    import numpy as np
+
+    for fn in fns.values():
+        fn()
+    wall = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    return {k: (float(np.median(wall[k])), float(np.median(cpu[k]))) for k in fns}
+
+
 def ours(folder: Path) -> dict:
+    """The product's DRR beside RTK's Joseph forward projector (``benchmarks.rtk_peer``) in
+    the same run, alternating, at 512 and 128 px: medians of wall and CPU time, the images'
+    difference, and RTK's import (it loads all of ITK)."""
+    import time
+
     import nibabel as nib
     import numpy as np
 
-    from navigation.carm import CArm, attenuation, render_drr, shot_at
+    from benchmarks.rtk_peer import rtk_project, rtk_volume
+    from navigation.carm import CArm, attenuation, drr_of_slabs, render_drr, shot_at
+    from navigation.drr_kernel import slab_volumes
     from phantoms.ct import phantom_ct
     from phantoms.spine import build_phantom
 
@@ -42,12 +70,78 @@ def ours(folder: Path) -> dict:
     mu = attenuation(ct.hu)
     centre = (ct.affine @ np.r_[(np.array(ct.hu.shape) - 1) / 2.0, 1.0])[:3] * [-1, -1, 1]
     out = {"shape": list(ct.hu.shape)}
-    for n, repeats in SIZES:
-        shot = shot_at(CArm(), "ap", centre)
-        out[f"ours_{n}_s"] = median_seconds(
-            lambda n=n, s=shot: render_drr(mu, ct.affine, s, pixels=n), repeats
-        )
+    t0, c0 = time.perf_counter(), time.process_time()
+    volume = rtk_volume(mu, ct.affine)  # the first itk call loads ITK and RTK
+    out["rtk_import_s"] = (time.perf_counter() - t0, time.process_time() - c0)
+    # The product's volume laid out once, as RTK's is and as registration renders it (the
+    # whole CT, uncropped, like RTK's).
+    A_inv = np.linalg.inv(ct.affine)
+    laid_out = (slab_volumes(mu), A_inv[:3, :3] @ np.diag([-1.0, -1.0, 1.0]), A_inv[:3, 3])
+    for view in ("ap", "oblique:30"):
+        for n, repeats in SIZES:
+            shot = shot_at(CArm(), view, centre)
+            R, src = shot.T_ct_carm[:3, :3], shot.source_ct
+
+            def product(s=shot, n=n):
+                return render_drr(mu, ct.affine, s, pixels=n)
+
+            def prepared(s=shot, n=n):
+                return drr_of_slabs(*laid_out, s, n)
+
+            def rtk(n=n, R=R, src=src):
+                return rtk_project(volume, src, R, 1000.0, 300.0, n)
+
+            fns = {"ours": product, "prepared": prepared, "rtk": rtk}
+            times = _paired_seconds(fns, repeats)
+            a, b = product(), rtk()
+            key = f"{view}_{n}"
+            out[key] = {
+                "ours_s": times["ours"],
+                "rtk_s": times["rtk"],
+                "prepared_s": times["prepared"],
+                "max_abs_diff": float(np.abs(a - b).max()),
+                "mean_abs_diff": float(np.abs(a - b).mean()),
+                "max_line_integral": float(b.max()),
+            }
+            if view == "ap":
+                out[f"ours_{n}_s"] = times["ours"][0]  # the DiffDRR table's column
     (folder / "ours.json").write_text(json.dumps(out))
+    rows = []
+    for key, r in out.items():
+        if not isinstance(r, dict):
+            continue
+        view, n = key.rsplit("_", 1)
+        (ow, oc), (pw, pc), (rw, rc) = r["ours_s"], r["prepared_s"], r["rtk_s"]
+        rows.append(
+            (
+                f"DRR {n} x {n}, {view}, the phantom L1-L6 ({'x'.join(map(str, out['shape']))}), "
+                "its volume laid out once as RTK's is (as registration renders): wall; CPU (s)",
+                f"{pw:.3f}; {pc:.3f}",
+                f"RTK Joseph: {rw:.3f}; {rc:.3f} (ours / RTK x{pw / rw:.2f}; x{pc / rc:.2f})",
+                "<= x1.5",
+            )
+        )
+        rows.append(
+            (
+                "  the same, render_drr from the CT array (cut to matter, laid out, per call)",
+                f"{ow:.3f}; {oc:.3f}",
+                f"x{ow / rw:.2f}; x{oc / rc:.2f}",
+                "",
+            )
+        )
+        rows.append(
+            (
+                f"  image against RTK's, {n} px: max; mean |difference| (line integral)",
+                f"{r['max_abs_diff']:.4f}; {r['mean_abs_diff']:.5f}",
+                f"of a largest {r['max_line_integral']:.2f}",
+                "",
+            )
+        )
+    w, c = out["rtk_import_s"]
+    rows.append(("RTK's import (all of ITK): wall; CPU (s)", "", f"{w:.1f}; {c:.1f}", ""))
+    from benchmarks.common import print_table
+
+    print_table("The product's DRR beside RTK's Joseph forward projector (issue 35)", rows)
     return out
 
 

@@ -12,17 +12,15 @@ the image's right, cranial up), ``oblique:DEG`` (the AP view turned DEG about th
 ``oblique:90`` is the lateral).
 
 The DRR: attenuation ``mu = mu_water (1 + HU / 1000)`` (0 below air), line integrals through
-the CT by trilinear sampling at half a voxel along each ray (scipy's ``map_coordinates``),
-vectorised in blocks of rows; each screw (a titanium cylinder, in place of the bone it was
-driven into) adds its exact chord, found in closed form per ray, times titanium's attenuation
-less the bone's along its axis. Written by hand: no maintained library renders cone-beam DRRs
-on a CPU without a deep-learning stack (DiffDRR needs PyTorch); see ``benchmarks/``.
+the CT by Joseph's method, as RTK's forward projector computes them
+(:mod:`navigation.drr_kernel`, which says why it is compiled here rather than RTK called);
+each screw (a titanium cylinder, in place of the bone it was driven into) adds its exact
+chord, found in closed form per ray, times titanium's attenuation less the bone's along its
+axis. ``benchmarks/bench_diffdrr.py`` times it beside RTK and DiffDRR and compares the images.
 """
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -199,20 +197,6 @@ def attenuation(hu: np.ndarray) -> np.ndarray:
     )
 
 
-def _ray_box(
-    source: np.ndarray, dirs: np.ndarray, lo: np.ndarray, hi: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Entry and exit distances (N,) of rays from ``source`` along unit ``dirs`` (N, 3)
-    through the box [lo, hi] (slab method); exit < entry where a ray misses."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / dirs
-        t1 = (lo - source) * inv
-        t2 = (hi - source) * inv
-    t_near = np.nanmax(np.minimum(t1, t2), axis=1)
-    t_far = np.nanmin(np.maximum(t1, t2), axis=1)
-    return np.maximum(t_near, 0.0), t_far
-
-
 def cylinder_chords(
     source: np.ndarray, dirs: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float
 ) -> np.ndarray:
@@ -251,10 +235,41 @@ def _crop_to_matter(mu: np.ndarray, affine: np.ndarray) -> tuple[np.ndarray, np.
     box = ndimage.find_objects((mu > 0.1 * MU_WATER_PER_MM).astype(np.int8))
     if not box or box[0] is None:
         return mu, affine
-    sl = box[0]
+    # One voxel of air kept around it: the projector's sum stops at the volume's last slice.
+    sl = tuple(
+        slice(max(0, x.start - 1), min(n, x.stop + 1))
+        for x, n in zip(box[0], mu.shape, strict=True)
+    )
     shifted = affine.copy()
     shifted[:3, 3] = affine[:3, :3] @ np.array([x.start for x in sl]) + affine[:3, 3]
     return np.ascontiguousarray(mu[sl]), shifted
+
+
+def ray_directions(shot: Shot, n: int) -> np.ndarray:
+    """Unit directions (n * n, 3), ct, of the rays from the source to each pixel's centre at
+    ``n`` pixels a side over the shot's detector (rows are v)."""
+    pix = shot.carm.detector_mm / n
+    axis = (np.arange(n) - (n - 1) / 2.0) * pix
+    uu, vv = np.meshgrid(axis, axis)
+    det = np.stack([uu, vv, np.full_like(uu, shot.carm.sid_mm)], -1).reshape(-1, 3)
+    dirs = det @ shot.T_ct_carm[:3, :3].T
+    return dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+
+
+def drr_of_slabs(
+    slabs: tuple, M: np.ndarray, m0: np.ndarray, shot: Shot, n: int, threads: int = 2
+) -> np.ndarray:
+    """Line integrals (n, n) through a volume laid out by
+    :func:`navigation.drr_kernel.slab_volumes` (``ijk = M x + m0`` from ct), along the rays
+    of ``shot`` (no screws)."""
+    import numba
+
+    from navigation.drr_kernel import AXES, joseph_project
+
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    source = M @ shot.source_ct + m0 + 1.0  # the slabs' zero border shifts the indices by one
+    RM, pix = M @ shot.T_ct_carm[:3, :3], shot.carm.detector_mm / n
+    return joseph_project(slabs, AXES, source, RM, float(shot.carm.sid_mm), pix, int(n))
 
 
 def render_drr(
@@ -263,13 +278,11 @@ def render_drr(
     shot: Shot,
     screws: list[tuple[np.ndarray, np.ndarray, float]] = (),
     pixels: int | None = None,
-    step_vox: float = 0.5,
-    rows_per_block: int = 16,
     threads: int = 2,
     crop: bool = True,
 ) -> np.ndarray:
     """Line integrals (pixels, pixels) of attenuation through the CT along each ray of the
-    shot, with the screws' chords.
+    shot (Joseph's projector, :mod:`navigation.drr_kernel`), with the screws' chords.
 
     Parameters
     ----------
@@ -284,70 +297,28 @@ def render_drr(
         Render at this size instead of the detector's (the same field of view: 128 for
         registration).
     threads, crop
-        Blocks rendered at once, and whether the CT is first cut to what attenuates more than
-        air (the benchmark's peer turns both off).
+        Threads, and whether the CT is first cut to what attenuates more than air (the
+        benchmark's peer turns both off).
     """
+    from navigation.drr_kernel import slab_volumes
+
     n = pixels or shot.carm.pixels
-    pix = shot.carm.detector_mm / n
     if crop:
         mu, affine = _crop_to_matter(mu, affine)
-    # Voxel coordinates from ct (LPS): ijk = inv(A) @ RAS, RAS = (-x, -y, z).
+    mu = np.asarray(mu, np.float32)
+    # Voxel indices from ct (LPS): ijk = inv(A) @ RAS, RAS = (-x, -y, z).
     A_inv = np.linalg.inv(affine)
-    M = A_inv[:3, :3] @ np.diag([-1.0, -1.0, 1.0])
-    m0 = A_inv[:3, 3]
-    shape = np.array(mu.shape)
-    # The volume's box in ct: its corner voxels' centres, padded half a voxel.
-    corners = np.array(
-        [
-            [i, j, k]
-            for i in (0, shape[0] - 1)
-            for j in (0, shape[1] - 1)
-            for k in (0, shape[2] - 1)
-        ],
-        float,
-    )
-    ras = corners @ affine[:3, :3].T + affine[:3, 3]
-    ct_corners = ras * np.array([-1.0, -1.0, 1.0])
-    voxel = float(np.mean(np.linalg.norm(affine[:3, :3], axis=0)))
-    lo, hi = ct_corners.min(axis=0) - voxel / 2, ct_corners.max(axis=0) + voxel / 2
-    step = step_vox * voxel
-    R, s = shot.T_ct_carm[:3, :3], shot.T_ct_carm[:3, 3]
-    # Each screw takes the place of the bone it was driven into: its titanium less the CT's
-    # attenuation along its axis (the mean of 16 samples).
-    contrast = []
-    for entry, tip, _ in screws:
-        axis_ijk = np.linspace(entry, tip, 16) @ M.T + m0
-        bone = ndimage.map_coordinates(mu, axis_ijk.T, order=1, mode="constant", cval=0.0)
-        contrast.append(MU_TITANIUM_PER_MM - float(bone.mean()))
-    centre = (n - 1) / 2.0
-    out = np.zeros((n, n), np.float64)
-    u = (np.arange(n) - centre) * pix
-
-    def block(r0: int) -> None:
-        v = (np.arange(r0, min(r0 + rows_per_block, n)) - centre) * pix
-        uu, vv = np.meshgrid(u, v)  # (rows, n): image rows are v
-        det = np.stack([uu, vv, np.full_like(uu, shot.carm.sid_mm)], -1).reshape(-1, 3)
-        dirs = det @ R.T
-        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-        t0, t1 = _ray_box(s, dirs, lo, hi)
-        total = np.zeros(len(dirs))
-        live = np.flatnonzero(t1 > t0)
-        if live.size:
-            k_max = int(np.ceil((t1[live] - t0[live]).max() / step))
-            ts = t0[live, None] + step * (np.arange(k_max) + 0.5)  # (L, K)
-            valid = ts < t1[live, None]
-            ijk = (s @ M.T + m0) + ts[..., None] * (dirs[live] @ M.T)[:, None, :]
-            vals = ndimage.map_coordinates(
-                mu, ijk.reshape(-1, 3).T, order=1, mode="constant", cval=0.0
-            )
-            total[live] = (vals.reshape(ts.shape) * valid).sum(axis=1) * step
-        for (entry, tip, diameter), c in zip(screws, contrast, strict=True):
-            total += c * cylinder_chords(s, dirs, entry, tip, diameter / 2.0)
-        out[r0 : r0 + len(v)] = total.reshape(len(v), n)
-
-    # scipy's interpolation releases the GIL: two threads render two blocks at once.
-    with ThreadPoolExecutor(max_workers=max(1, min(threads, os.cpu_count() or 1))) as pool:
-        list(pool.map(block, range(0, n, rows_per_block)))
+    M, m0 = A_inv[:3, :3] @ np.diag([-1.0, -1.0, 1.0]), A_inv[:3, 3]
+    out = drr_of_slabs(slab_volumes(mu), M, m0, shot, n, threads)
+    if len(screws):
+        # Each screw takes the place of the bone it was driven into: its titanium less the
+        # CT's attenuation along its axis (the mean of 16 samples).
+        source, dirs = shot.source_ct, ray_directions(shot, n)
+        for entry, tip, diameter in screws:
+            axis_ijk = np.linspace(entry, tip, 16) @ M.T + m0
+            bone = ndimage.map_coordinates(mu, axis_ijk.T, order=1, mode="constant", cval=0.0)
+            chords = cylinder_chords(source, dirs, entry, tip, diameter / 2.0)
+            out += (MU_TITANIUM_PER_MM - float(bone.mean())) * chords.reshape(n, n)
     return out
 
 

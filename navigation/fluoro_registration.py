@@ -29,9 +29,9 @@ from navigation.carm import (
     CArm,
     Shot,
     attenuation,
+    drr_of_slabs,
     pose_of_projection,
     projection,
-    render_drr,
 )
 from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform, pose_to_matrix, transform_points
@@ -167,10 +167,13 @@ def register_fluoro(
     """
     sizes = {n for n, _, _ in LEVELS}
     rois = {
-        n: _merged(*_crop(hu, affine, targets_ct, ROI_PAD_MM[n]), MERGE_BY_PX[n]) for n in sizes
+        n: _laid_out(*_merged(*_crop(hu, affine, targets_ct, ROI_PAD_MM[n]), MERGE_BY_PX[n]))
+        for n in sizes
     }
     crops = {
-        n: _merged(*_crop(hu, affine, targets_ct, ROI_PAD_MM[n] + GUARD_MM[n]), MERGE_BY_PX[n])
+        n: _laid_out(
+            *_merged(*_crop(hu, affine, targets_ct, ROI_PAD_MM[n] + GUARD_MM[n]), MERGE_BY_PX[n])
+        )
         if GUARD_MM[n] > 0
         else rois[n]
         for n in sizes
@@ -190,10 +193,10 @@ def register_fluoro(
         """Each shot's gradient correlation at ``n`` pixels, within where the region of
         interest projects at the pose ``x_mask``."""
         observed = [_downsampled(s.line_integrals, n) for s in shots]
-        mu, A = crops[n]
+        volume = crops[n]
         masks = []
         for s, T_rc in zip(shots, T_ref_carm, strict=True):
-            drr = _render(*rois[n], s.carm, pose(x_mask), T_rc, n)
+            drr = _render(rois[n], s.carm, pose(x_mask), T_rc, n)
             masks.append(ndimage.binary_erosion(drr > 0.05, iterations=max(2, n // 16)))
 
         def per_shot(x: np.ndarray) -> np.ndarray:
@@ -202,7 +205,7 @@ def register_fluoro(
             T = pose(x)
             return np.array(
                 [
-                    gradient_correlation(_render(mu, A, s.carm, T, T_rc, n), obs, m)
+                    gradient_correlation(_render(volume, s.carm, T, T_rc, n), obs, m)
                     for s, T_rc, obs, m in zip(shots, T_ref_carm, observed, masks, strict=True)
                 ]
             )
@@ -274,7 +277,15 @@ def check_fluoro_result(found: FluoroResult, moved_mm: float) -> None:
         )
 
 
-def _render(mu, A, carm: CArm, T_ref_ct: np.ndarray, T_ref_carm: np.ndarray, n: int):
+def _laid_out(mu: np.ndarray, affine: np.ndarray) -> tuple:
+    """A level's volume as the projector reads it: its slabs and ct -> voxel index map."""
+    from navigation.drr_kernel import slab_volumes
+
+    A_inv = np.linalg.inv(affine)
+    return slab_volumes(mu), A_inv[:3, :3] @ np.diag([-1.0, -1.0, 1.0]), A_inv[:3, 3]
+
+
+def _render(volume: tuple, carm: CArm, T_ref_ct: np.ndarray, T_ref_carm: np.ndarray, n: int):
     T_ct_carm = invert_transform(T_ref_ct) @ T_ref_carm
     shot = Shot(carm, projection(carm, T_ct_carm), T_ct_carm, "")
-    return render_drr(mu, A, shot, pixels=n, step_vox=1.0, crop=False, threads=2)
+    return drr_of_slabs(*volume, shot, n)

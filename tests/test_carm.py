@@ -15,6 +15,7 @@ from navigation.carm import (
     attenuation,
     cylinder_chords,
     project,
+    ray_directions,
     render_drr,
     shot_at,
 )
@@ -100,6 +101,41 @@ def test_the_drr_integrates_attenuation_and_shows_a_bead_where_it_projects():
     expected = 60.0 * MU_TITANIUM_PER_MM - 40.0 * 0.04
     assert added[round(v), round(u)] == pytest.approx(expected, rel=0.05)
     assert added[int(c), int(c)] == 0.0
+
+
+@pytest.mark.parametrize(
+    ("view", "style", "axes"),
+    [("ap", "lps", (0, 1, 2)), ("oblique:35", "ras", (0, 1, 2)), ("lateral", "lps", (2, 0, 1))],
+)
+def test_the_drr_of_a_ball_is_its_chords(view, style, axes):
+    """A geometric check that shares no code with the projector: a ball of known attenuation
+    seen from any view, whatever the volume's axis order and handedness, integrates to the
+    attenuation times each ray's chord through it (closed form), within the voxelised rim's
+    partial volume; rays that miss it read zero."""
+    n, r, mu_ball = 81, 22.0, 0.03
+    lo = np.full(3, -40.0)
+    affine = voxel_affine(lo, lo + VOXEL * (n - 1), VOXEL, style)
+    ijk = np.indices((n, n, n)).reshape(3, -1).T.astype(float)
+    ras = ijk @ affine[:3, :3].T + affine[:3, 3]
+    centre = np.array([3.0, -2.0, 4.0])  # ct (LPS)
+    inside = np.linalg.norm(ras * [-1, -1, 1] - centre, axis=1) <= r
+    mu = np.where(inside, mu_ball, 0.0).astype(np.float32).reshape(n, n, n)
+    # The same volume with its voxel axes reordered (the affine's columns with them).
+    mu = np.ascontiguousarray(mu.transpose(axes))
+    affine = affine.copy()
+    affine[:3, :3] = affine[:3, :3][:, list(axes)]
+    shot = shot_at(CArm(pixels=96), view, np.array([-6.0, 5.0, 0.0]))
+    L = render_drr(mu, affine, shot)
+    dirs = ray_directions(shot, 96)
+    to_c = centre - shot.source_ct
+    miss = np.linalg.norm(to_c - (dirs @ to_c)[:, None] * dirs, axis=1)  # ray to centre, mm
+    chord = 2.0 * np.sqrt(np.clip(r**2 - miss**2, 0.0, None))
+    core, outside = miss < r - 4.0, miss > r + 1.5
+    assert core.sum() > 200 and outside.sum() > 200
+    # The voxelised rim: each end of a chord within ~0.6 mm (a 1 mm voxel's staircase).
+    np.testing.assert_allclose(L.reshape(-1)[core], mu_ball * chord[core], atol=1.2 * mu_ball)
+    assert abs(np.mean(L.reshape(-1)[core] - mu_ball * chord[core])) < 0.2 * mu_ball  # no bias
+    assert np.all(L.reshape(-1)[outside] == 0.0)
 
 
 def _write_ct(folder, hu, affine):
