@@ -37,14 +37,14 @@ def run(trials: int = 50, out: str | None = None, first: int = 0) -> dict[str, f
         rng = np.random.default_rng([22, trial])
         shots = registration_shots(ct, targets, rng, T_ref_ct)
         start = coarse_start(T_ref_ct, rng)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         refused = False
         try:  # the product as a user runs it: a refusal carries what it refused
             res = register_fluoro(ct.hu, ct.affine, shots, start, targets)
         except FluoroRegistrationError as e:
             res, refused = e.result, True
         T, sim = (start, float("nan")) if res is None else (res.T_ref_ct, res.similarity)
-        seconds = time.perf_counter() - t0
+        seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - c0
         tre = np.linalg.norm(
             transform_points(T, targets) - transform_points(T_ref_ct, targets), axis=1
         )
@@ -73,6 +73,8 @@ def run(trials: int = 50, out: str | None = None, first: int = 0) -> dict[str, f
                 "similarity": sim,
                 "refused": refused,
                 "seconds": seconds,
+                "cpu_seconds": cpu_seconds,
+                "evaluations": None if res is None else res.evaluations,
                 "paired_tre_mm": float(tre_pp.mean()),
             }
         )
@@ -90,6 +92,7 @@ def run(trials: int = 50, out: str | None = None, first: int = 0) -> dict[str, f
         "failures": int(np.sum(~ok)),
         "false_refusals": int(np.sum(ok & ~accepted)),
         "seconds_median": float(np.median([r["seconds"] for r in rows])),
+        "cpu_seconds_median": float(np.median([r["cpu_seconds"] for r in rows])),
         "paired_tre_mean_mm": float(np.nanmean([r["paired_tre_mm"] for r in rows])),
     }
     print_table(
@@ -113,7 +116,12 @@ def run(trials: int = 50, out: str | None = None, first: int = 0) -> dict[str, f
                 "",
                 "all failures detected",
             ),
-            ("time per registration, median (s)", f"{m['seconds_median']:.1f}", "", "<= 30 s"),
+            (
+                "time per registration, median: wall; CPU (s)",
+                f"{m['seconds_median']:.1f}; {m['cpu_seconds_median']:.1f}",
+                "",
+                "<= 5 s",
+            ),
         ],
     )
     if out:

@@ -33,6 +33,7 @@ from navigation.carm import (
     pose_of_projection,
     projection,
 )
+from navigation.fluoro_start import mask_of
 from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform, pose_to_matrix, transform_points
 
@@ -92,6 +93,7 @@ class FluoroResult:
     similarity: float
     evaluations: int
     shot_similarity: tuple[float, ...]
+    T_ref_ct_start: np.ndarray | None = None  # the start it used (searched, when not given)
 
 
 def gradient_correlation(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
@@ -145,25 +147,31 @@ def register_fluoro(
     hu: np.ndarray,
     affine: np.ndarray,
     shots: list[FluoroShot],
-    T_ref_ct_start: np.ndarray,
+    T_ref_ct_start: np.ndarray | None,
     targets_ct: np.ndarray,
+    views: list[str] | None = None,
 ) -> FluoroResult:
     """``T_ref_ct`` that makes the CT's DRRs match the shots, from a start within ~10 mm and
-    ~5 deg.
+    ~5 deg, or (``T_ref_ct_start`` None) from one searched for about the pose the shots'
+    ``views`` imply (:mod:`navigation.fluoro_start`).
 
     Parameters
     ----------
     hu, affine : the CT (HU) and its voxel -> RAS affine.
     shots : two or more shots of known pose (ref frame).
-    T_ref_ct_start : (4, 4) the coarse start (e.g. from the table's position, or fiducials).
+    T_ref_ct_start : (4, 4) the coarse start (e.g. from the table's position, or fiducials),
+        or None: searched for.
     targets_ct : (N, 3) where registration matters (the planned entries and tips, ct mm).
+    views : each shot's view name (``ap``, ``lateral``, ``oblique:DEG``), for the search.
 
     Raises
     ------
     FluoroRegistrationError
         The similarity at the optimum is under the acceptance bound
         (``TOL.min_fluoro_similarity``), over the shots or in any one of them, or the optimum
-        moves the targets further from the start than ``TOL.max_fluoro_change_mm``.
+        moves the targets further from the start than ``TOL.max_fluoro_change_mm``; or, when
+        the start is searched for, no shot names its view, or two distinct optima score alike
+        (a neighbouring level: :func:`navigation.fluoro_start.check_unique_optimum`).
     """
     sizes = {n for n, _, _ in LEVELS}
     rois = {
@@ -183,9 +191,11 @@ def register_fluoro(
     # Parameters: a pose about the targets' centre (mm, deg), applied in ct before T_start.
     C, C_inv = make_transform(np.eye(3), centre), make_transform(np.eye(3), -centre)
 
+    start = [T_ref_ct_start]  # searched for below when not given
+
     def pose(x: np.ndarray) -> np.ndarray:
         delta = pose_to_matrix(np.concatenate([x[:3], np.radians(x[3:])]))
-        return T_ref_ct_start @ C @ delta @ C_inv
+        return start[0] @ C @ delta @ C_inv
 
     evaluations = 0
 
@@ -197,7 +207,7 @@ def register_fluoro(
         masks = []
         for s, T_rc in zip(shots, T_ref_carm, strict=True):
             drr = _render(rois[n], s.carm, pose(x_mask), T_rc, n)
-            masks.append(ndimage.binary_erosion(drr > 0.05, iterations=max(2, n // 16)))
+            masks.append(mask_of(drr, n))
 
         def per_shot(x: np.ndarray) -> np.ndarray:
             nonlocal evaluations
@@ -223,6 +233,10 @@ def register_fluoro(
             ).x
         return x, per_shot(x)
 
+    if start[0] is None:
+        start[0] = _nominal_start(shots, views, targets_ct)
+        start[0] = pose(_searched_x(per_shot_at, centre, start[0], targets_ct))
+    T_ref_ct_start = start[0]
     # From the start itself: with the cut's edge kept out of the comparison (GUARD_MM), the
     # coarse levels captured starts 16-20 mm off along each axis tried, beyond the far-optimum
     # bound below (a translation grid about the start, tried before, found nothing Powell did
@@ -230,7 +244,9 @@ def register_fluoro(
     x, shot_similarity = multiresolution(np.zeros(6))
     T = pose(x)
     similarity = float(shot_similarity.mean())
-    found = FluoroResult(T, similarity, evaluations, tuple(float(v) for v in shot_similarity))
+    found = FluoroResult(
+        T, similarity, evaluations, tuple(float(v) for v in shot_similarity), T_ref_ct_start
+    )
     moved = float(
         np.max(
             np.linalg.norm(
@@ -241,6 +257,34 @@ def register_fluoro(
     )
     check_fluoro_result(found, moved)
     return found
+
+
+def _nominal_start(shots, views, targets_ct) -> np.ndarray:
+    """The pose the shots' views imply, or a refusal naming what is missing."""
+    from navigation.fluoro_start import view_implied_start
+
+    try:
+        return view_implied_start(shots, views or [""] * len(shots), targets_ct)
+    except ValueError as e:
+        raise FluoroRegistrationError(f"2D/3D registration without --init: {e}") from None
+
+
+def _searched_x(per_shot_at, centre, nominal, targets_ct) -> np.ndarray:
+    """The coarsest level's global optimum about ``nominal`` (parameters, mm and deg), refused
+    when another distinct optimum scores alike (:mod:`navigation.fluoro_start`)."""
+    from navigation.fluoro_start import check_unique_optimum, global_search
+
+    n = LEVELS[0][0]
+
+    def score(x: np.ndarray) -> float:  # the region compared moves with the pose
+        return float(per_shot_at(n, x)(x).mean())
+
+    optima = global_search(score, centre, nominal, targets_ct)
+    try:
+        check_unique_optimum(optima)
+    except ValueError as e:
+        raise FluoroRegistrationError(f"2D/3D registration without --init: {e}") from None
+    return optima[0][1]
 
 
 def check_fluoro_result(found: FluoroResult, moved_mm: float) -> None:

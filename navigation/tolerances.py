@@ -87,6 +87,8 @@ class NavigationTolerances:
         rescale slope does not).
     max_fluoro_change_mm : and only when it moves the targets less than this from its start
         (a start is within ~10 mm; the next vertebra, which looks alike, 25-35 mm away).
+    fluoro_ambiguity_margin : a start searched for (no ``--init``) is refused when two distinct
+        optima's gradient correlations at the coarsest level lie within this of each other.
     postop_search_mm : the post-operative check looks for a screw's metal within this of where
         its plan projects (at the patient); further is another screw's.
     postop_metal_fraction : a pixel is metal when its top-hat exceeds this fraction of the
@@ -156,6 +158,7 @@ class NavigationTolerances:
     max_posterior_offset_deg: float = 75.0
     min_fluoro_similarity: float = 0.93
     max_fluoro_change_mm: float = 18.0
+    fluoro_ambiguity_margin: float = 0.03
     min_fluoro_view_deg: float = 30.0
     min_shot_attenuation: float = 0.2
     max_shot_saturated: float = 0.2

@@ -255,5 +255,51 @@ def test_register_fluoro_bad_inputs(patient, tmp_path, capsys):
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1, err
     assert main(["register", "--ct", ct, "--fluoro", ap, lat, "--out", out]) == 2
-    assert "--init" in capsys.readouterr().err
+    assert "--targets" in capsys.readouterr().err
     assert not (tmp_path / "reg.json").exists()
+
+
+def test_the_views_imply_the_start_and_optima_alike_are_refused():
+    """Without --init: the pose the views imply (the CT turned as the shot named AP says, the
+    targets' centre where the central rays meet) is the truth for a C-arm aimed at the
+    targets; a search whose two best distinct optima score within the margin is refused, one
+    with a clear best is not."""
+    from navigation.fluoro_start import check_unique_optimum, view_implied_start
+
+    T_ref_ct = make_transform(Rotation.from_rotvec([0.1, -0.05, 0.2]).as_matrix(), [4, -7, 30])
+    targets = np.array([[10.0, 20.0, 5.0], [-12.0, 25.0, 8.0], [3.0, -10.0, -4.0]])
+    aim = targets.mean(axis=0)
+    shots = []
+    for view in ("ap", "lateral"):
+        s = shot_at(CArm(pixels=64), view, aim)
+        shots.append(FluoroShot(np.zeros((64, 64)), s.P @ invert_transform(T_ref_ct), s.carm))
+    T = view_implied_start(shots, ["ap", "lateral"], targets)
+    np.testing.assert_allclose(T, T_ref_ct, atol=1e-6)
+    T_lat = view_implied_start(shots, ["", "lateral"], targets)  # the lateral names the pose
+    np.testing.assert_allclose(T_lat, T_ref_ct, atol=1e-6)
+    with pytest.raises(ValueError, match="no shot is named"):
+        view_implied_start(shots, ["", "custom"], targets)
+    x0, x1 = np.zeros(6), np.r_[0.0, 0.0, 32.0, 0.0, 0.0, 0.0]  # a level along the spine
+    margin = TOL.fluoro_ambiguity_margin
+    with pytest.raises(ValueError, match="a neighbouring level"):
+        check_unique_optimum([(0.90, x0), (0.90 - margin / 2, x1)])
+    check_unique_optimum([(0.90, x0), (0.90 - 2 * margin, x1)])
+    check_unique_optimum([(0.90, x0)])
+
+
+@pytest.mark.slow
+def test_register_fluoro_without_init_starts_itself(patient, tmp_path, capsys):
+    """No --init: the global search about the views' pose finds the start, the registration
+    lands within 1 mm at the screws, and the output names the start and the change from it."""
+    ph, plan, T_ref_ct, targets, shots = patient
+    out = tmp_path / "reg.json"
+    args = ["register", "--ct", str(ph / "ct.nii.gz"), "--fluoro", str(shots["ap"])]
+    args += [str(shots["lateral"]), "--targets", str(plan), "--out", str(out)]
+    assert main(args) == 0, capsys.readouterr().err
+    printed = capsys.readouterr().out
+    assert "start: searched (no --init)" in printed and "change from it" in printed
+    T, _, _ = read_registration_file(out)
+    tre = np.linalg.norm(transform_points(T, targets) - transform_points(T_ref_ct, targets), axis=1)
+    assert tre.max() < 1.0, tre
+    data = json.loads(out.read_text())
+    assert data["start"]["from"] == "searched" and len(data["start"]["T_moving_fixed"]) == 4

@@ -36,25 +36,26 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
     for option in FLUORO_ONLY:
         if given[option]:
             raise InputError(option, "options", "paired points or 2D/3D, not both", "both")
-    for option, value in (("--ct", args.ct), ("--fluoro", args.fluoro), ("--init", args.init)):
+    for option, value in (("--ct", args.ct), ("--fluoro", args.fluoro)):
         if not value:
-            raise InputError(option, "options", "--ct, --fluoro and --init together", "missing")
+            raise InputError(option, "options", "--ct and --fluoro together", "missing")
     if not args.targets or not str(args.targets).endswith(".json"):
         raise InputError(
             "--targets", "options", "the plan (screw-plan/1) whose screws are registered", "none"
         )
     if len(args.fluoro) < 2:  # before reading the CT
         raise InputError("--fluoro", "shots", "two or more shots of different views", "one")
-    inputs = {"--ct": args.ct, "--init": args.init, "--targets": args.targets}
+    inputs = {"--ct": args.ct, "--targets": args.targets} | (
+        {"--init": args.init} if args.init else {}
+    )
     inputs |= {f"--fluoro {k + 1}": f for k, f in enumerate(args.fluoro)}
     check_file_output(args.out, "--out", REGISTRATION, inputs)
     hu, affine = read_nifti(args.ct)
     check_ct_hu(hu, str(args.ct))
-    T_start, _, _ = read_registration_file(args.init)
+    T_start = read_registration_file(args.init)[0] if args.init else None  # None: searched
     plan = load_plan(args.targets)
     targets = np.array([p for t in plan for p in (t.entry_ct, t.tip_ct)])
-    targets_ref = transform_points(T_start, targets)  # where the start puts them
-    shots = []
+    shots, views = [], []
     for path in args.fluoro:
         L, g = read_shot(path)
         if g["frame"] != "ref":
@@ -66,11 +67,16 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
         if w != h:
             raise InputError(str(path), "size_px", "a square detector", f"{w} x {h}")
         carm = CArm(sid_mm=g["sid_mm"], detector_mm=g["pixel_mm"] * w, pixels=int(w))
-        check_in_view(g["P"], targets_ref, int(w), str(path))
-        shot = FluoroShot(L, g["P"], carm)
-        shots.append(shot)
+        if T_start is not None:  # where the start puts the screws; a searched start is checked
+            check_in_view(g["P"], transform_points(T_start, targets), int(w), str(path))
+        shots.append(FluoroShot(L, g["P"], carm))
+        views.append(str(g.get("view", "")))
     check_views([s.T_ref_carm()[:3, 2] for s in shots], "--fluoro")
-    result = register_fluoro(hu, affine, shots, T_start, targets)
+    result = register_fluoro(hu, affine, shots, T_start, targets, views)
+    if T_start is None:  # the searched start's optimum must show the screws in every shot
+        for path, s in zip(args.fluoro, shots, strict=True):
+            ends = transform_points(result.T_ref_ct, targets)
+            check_in_view(s.P_ref, ends, s.carm.pixels, str(path))
     write_json(
         args.out,
         {
@@ -82,6 +88,10 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
             "shot_similarity": list(result.shot_similarity),
             "evaluations": result.evaluations,
             "shots": [str(f) for f in args.fluoro],
+            "start": {
+                "from": str(args.init) if args.init else "searched",
+                "T_moving_fixed": result.T_ref_ct_start.tolist(),
+            },
             "check_points": [],
             "checks": [{"name": "2D/3D similarity", "passed": True}],
         },
@@ -90,6 +100,7 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
         f"2D/3D registration on {len(shots)} shots: gradient correlation {result.similarity:.3f} "
         f"(bound {_bound():.2f}) after {result.evaluations} DRR comparisons"
     )
+    print(_start_line(args.init, result, targets))  # the start it used, the change from it
     print(f"wrote {args.out}")
     return 0
 
@@ -98,3 +109,17 @@ def _bound() -> float:
     from navigation.tolerances import TOL
 
     return TOL.min_fluoro_similarity
+
+
+def _start_line(init, result, targets) -> str:
+    """The start the registration used and its change from it (at the targets, and turned)."""
+    from robot.transforms import invert_transform, transform_points
+
+    T0, T = result.T_ref_ct_start, result.T_ref_ct
+    moved = np.linalg.norm(transform_points(T, targets) - transform_points(T0, targets), axis=1)
+    R = (invert_transform(T0) @ T)[:3, :3]
+    deg = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+    where = (
+        f"--init {init}" if init else "searched (no --init): the views' pose, +/-40 mm, +/-15 deg"
+    )
+    return f"start: {where}; change from it: {moved.max():.1f} mm at the screws, {deg:.1f} deg"
