@@ -49,7 +49,7 @@ def cmd_register(args: argparse.Namespace) -> int:
         return cmd_register_fluoro(args)
     if not (args.fixed and args.moving):
         raise InputError(
-            "register", "options", "--fixed and --moving (or --ct, --fluoro and --init)", "none"
+            "register", "options", "--fixed and --moving (or --ct and --fluoro)", "none"
         )
     inputs = {
         "--fixed": args.fixed,
@@ -284,7 +284,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         nargs="+",
         help="2D/3D: two or more C-arm shots (PNG with carm-shot/1, frame ref)",
     )
-    reg.add_argument("--init", help="2D/3D: a registration/1 to start from (within ~10 mm, 5 deg)")
+    reg.add_argument(
+        "--init",
+        help="2D/3D: a registration/1 to start from (within ~10 mm, 5 deg); without it, searched",
+    )
     reg.add_argument("--targets", help="targets CSV or a plan JSON (entries and targets)")
     reg.add_argument(
         "--fle-mm",
