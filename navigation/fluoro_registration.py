@@ -29,10 +29,11 @@ from navigation.carm import (
     CArm,
     Shot,
     attenuation,
+    drr_of_slabs,
     pose_of_projection,
     projection,
-    render_drr,
 )
+from navigation.fluoro_start import mask_of
 from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform, pose_to_matrix, transform_points
 
@@ -92,6 +93,7 @@ class FluoroResult:
     similarity: float
     evaluations: int
     shot_similarity: tuple[float, ...]
+    T_ref_ct_start: np.ndarray | None = None  # the start it used (searched, when not given)
 
 
 def gradient_correlation(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
@@ -145,32 +147,41 @@ def register_fluoro(
     hu: np.ndarray,
     affine: np.ndarray,
     shots: list[FluoroShot],
-    T_ref_ct_start: np.ndarray,
+    T_ref_ct_start: np.ndarray | None,
     targets_ct: np.ndarray,
+    views: list[str] | None = None,
 ) -> FluoroResult:
     """``T_ref_ct`` that makes the CT's DRRs match the shots, from a start within ~10 mm and
-    ~5 deg.
+    ~5 deg, or (``T_ref_ct_start`` None) from one searched for about the pose the shots'
+    ``views`` imply (:mod:`navigation.fluoro_start`).
 
     Parameters
     ----------
     hu, affine : the CT (HU) and its voxel -> RAS affine.
     shots : two or more shots of known pose (ref frame).
-    T_ref_ct_start : (4, 4) the coarse start (e.g. from the table's position, or fiducials).
+    T_ref_ct_start : (4, 4) the coarse start (e.g. from the table's position, or fiducials),
+        or None: searched for.
     targets_ct : (N, 3) where registration matters (the planned entries and tips, ct mm).
+    views : each shot's view name (``ap``, ``lateral``, ``oblique:DEG``), for the search.
 
     Raises
     ------
     FluoroRegistrationError
         The similarity at the optimum is under the acceptance bound
         (``TOL.min_fluoro_similarity``), over the shots or in any one of them, or the optimum
-        moves the targets further from the start than ``TOL.max_fluoro_change_mm``.
+        moves the targets further from the start than ``TOL.max_fluoro_change_mm``; or, when
+        the start is searched for, no shot names its view, or two distinct optima score alike
+        (a neighbouring level: :func:`navigation.fluoro_start.check_unique_optimum`).
     """
     sizes = {n for n, _, _ in LEVELS}
     rois = {
-        n: _merged(*_crop(hu, affine, targets_ct, ROI_PAD_MM[n]), MERGE_BY_PX[n]) for n in sizes
+        n: _laid_out(*_merged(*_crop(hu, affine, targets_ct, ROI_PAD_MM[n]), MERGE_BY_PX[n]))
+        for n in sizes
     }
     crops = {
-        n: _merged(*_crop(hu, affine, targets_ct, ROI_PAD_MM[n] + GUARD_MM[n]), MERGE_BY_PX[n])
+        n: _laid_out(
+            *_merged(*_crop(hu, affine, targets_ct, ROI_PAD_MM[n] + GUARD_MM[n]), MERGE_BY_PX[n])
+        )
         if GUARD_MM[n] > 0
         else rois[n]
         for n in sizes
@@ -180,9 +191,11 @@ def register_fluoro(
     # Parameters: a pose about the targets' centre (mm, deg), applied in ct before T_start.
     C, C_inv = make_transform(np.eye(3), centre), make_transform(np.eye(3), -centre)
 
+    start = [T_ref_ct_start]  # searched for below when not given
+
     def pose(x: np.ndarray) -> np.ndarray:
         delta = pose_to_matrix(np.concatenate([x[:3], np.radians(x[3:])]))
-        return T_ref_ct_start @ C @ delta @ C_inv
+        return start[0] @ C @ delta @ C_inv
 
     evaluations = 0
 
@@ -190,11 +203,11 @@ def register_fluoro(
         """Each shot's gradient correlation at ``n`` pixels, within where the region of
         interest projects at the pose ``x_mask``."""
         observed = [_downsampled(s.line_integrals, n) for s in shots]
-        mu, A = crops[n]
+        volume = crops[n]
         masks = []
         for s, T_rc in zip(shots, T_ref_carm, strict=True):
-            drr = _render(*rois[n], s.carm, pose(x_mask), T_rc, n)
-            masks.append(ndimage.binary_erosion(drr > 0.05, iterations=max(2, n // 16)))
+            drr = _render(rois[n], s.carm, pose(x_mask), T_rc, n)
+            masks.append(mask_of(drr, n))
 
         def per_shot(x: np.ndarray) -> np.ndarray:
             nonlocal evaluations
@@ -202,7 +215,7 @@ def register_fluoro(
             T = pose(x)
             return np.array(
                 [
-                    gradient_correlation(_render(mu, A, s.carm, T, T_rc, n), obs, m)
+                    gradient_correlation(_render(volume, s.carm, T, T_rc, n), obs, m)
                     for s, T_rc, obs, m in zip(shots, T_ref_carm, observed, masks, strict=True)
                 ]
             )
@@ -220,6 +233,10 @@ def register_fluoro(
             ).x
         return x, per_shot(x)
 
+    if start[0] is None:
+        start[0] = _nominal_start(shots, views, targets_ct)
+        start[0] = pose(_searched_x(per_shot_at, centre, start[0], targets_ct))
+    T_ref_ct_start = start[0]
     # From the start itself: with the cut's edge kept out of the comparison (GUARD_MM), the
     # coarse levels captured starts 16-20 mm off along each axis tried, beyond the far-optimum
     # bound below (a translation grid about the start, tried before, found nothing Powell did
@@ -227,7 +244,9 @@ def register_fluoro(
     x, shot_similarity = multiresolution(np.zeros(6))
     T = pose(x)
     similarity = float(shot_similarity.mean())
-    found = FluoroResult(T, similarity, evaluations, tuple(float(v) for v in shot_similarity))
+    found = FluoroResult(
+        T, similarity, evaluations, tuple(float(v) for v in shot_similarity), T_ref_ct_start
+    )
     moved = float(
         np.max(
             np.linalg.norm(
@@ -238,6 +257,34 @@ def register_fluoro(
     )
     check_fluoro_result(found, moved)
     return found
+
+
+def _nominal_start(shots, views, targets_ct) -> np.ndarray:
+    """The pose the shots' views imply, or a refusal naming what is missing."""
+    from navigation.fluoro_start import view_implied_start
+
+    try:
+        return view_implied_start(shots, views or [""] * len(shots), targets_ct)
+    except ValueError as e:
+        raise FluoroRegistrationError(f"2D/3D registration without --init: {e}") from None
+
+
+def _searched_x(per_shot_at, centre, nominal, targets_ct) -> np.ndarray:
+    """The coarsest level's global optimum about ``nominal`` (parameters, mm and deg), refused
+    when another distinct optimum scores alike (:mod:`navigation.fluoro_start`)."""
+    from navigation.fluoro_start import check_unique_optimum, global_search
+
+    n = LEVELS[0][0]
+
+    def score(x: np.ndarray) -> float:  # the region compared moves with the pose
+        return float(per_shot_at(n, x)(x).mean())
+
+    optima = global_search(score, centre, nominal, targets_ct)
+    try:
+        check_unique_optimum(optima)
+    except ValueError as e:
+        raise FluoroRegistrationError(f"2D/3D registration without --init: {e}") from None
+    return optima[0][1]
 
 
 def check_fluoro_result(found: FluoroResult, moved_mm: float) -> None:
@@ -274,7 +321,15 @@ def check_fluoro_result(found: FluoroResult, moved_mm: float) -> None:
         )
 
 
-def _render(mu, A, carm: CArm, T_ref_ct: np.ndarray, T_ref_carm: np.ndarray, n: int):
+def _laid_out(mu: np.ndarray, affine: np.ndarray) -> tuple:
+    """A level's volume as the projector reads it: its slabs and ct -> voxel index map."""
+    from navigation.drr_kernel import slab_volumes
+
+    A_inv = np.linalg.inv(affine)
+    return slab_volumes(mu), A_inv[:3, :3] @ np.diag([-1.0, -1.0, 1.0]), A_inv[:3, 3]
+
+
+def _render(volume: tuple, carm: CArm, T_ref_ct: np.ndarray, T_ref_carm: np.ndarray, n: int):
     T_ct_carm = invert_transform(T_ref_ct) @ T_ref_carm
     shot = Shot(carm, projection(carm, T_ct_carm), T_ct_carm, "")
-    return render_drr(mu, A, shot, pixels=n, step_vox=1.0, crop=False, threads=2)
+    return drr_of_slabs(*volume, shot, n)
