@@ -101,6 +101,7 @@ FORMATS = [
         "navigation.formats.slicer:save_markups",
         "planned trajectories as Slicer Line markups, or fiducials as a point list (LPS or RAS)",
         columns=("markups",),
+        suffixes=(".fcsv",),
         names=("*.mrk.json",),
     ),
     Format(
@@ -149,6 +150,6 @@ FORMATS = [
         "navigation.formats.plus:read_sequence",
         "navigation.formats.plus:write_sequence",
         "tool poses frame by frame, as PLUS Server records them and 3D Slicer's Sequences reads",
-        suffixes=(".igs.mha", ".seq.mha"),
+        suffixes=(".igs.mha", ".seq.mha", ".igs.nrrd", ".seq.nrrd"),
     ),
 ]

@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 import re
 import tempfile
+import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,43 +45,20 @@ class TrackedFrame:
 
 
 def read_sequence(path: str | Path) -> list[TrackedFrame]:
-    """The tracked frames of a PLUS sequence file, in order.
+    """The tracked frames of a tracked sequence file, in order: PLUS's ``.igs.mha`` (MetaIO)
+    and ``.igs.nrrd`` (NRRD, the same per-frame fields as ``key:=value`` pairs), and the
+    linear transform sequences 3D Slicer's Sequences module saves (``.seq.mha``), told apart
+    by their content, not their name.
 
     Raises
     ------
     InputError
-        Not a MetaIO sequence file, a frame without a timestamp, timestamps that run
-        backwards, a transform that is not 16 finite numbers, or no frames.
+        Neither a MetaIO nor an NRRD header, a frame without a timestamp, timestamps that
+        run backwards, a transform that is not 16 finite numbers, or no frames.
     """
-    path = regular_file(path, "a PLUS sequence file (.igs.mha)")
+    path = regular_file(path, "a tracked sequence file (.igs.mha, .igs.nrrd, .seq.mha)")
     source = str(path)
-    frames: dict[int, dict] = {}
-    header: dict[str, str] = {}
-    with path.open("rb") as f:
-        for number, raw in enumerate(f, start=1):
-            if len(raw) > MAX_HEADER_LINE:
-                raise InputError(f"{source}:{number}", "header", "text lines", "binary data")
-            try:
-                line = raw.decode("ascii").strip()
-            except UnicodeDecodeError:
-                raise InputError(f"{source}:{number}", "header", "ASCII text", "binary") from None
-            if not line:
-                continue
-            key, sep, value = (part.strip() for part in line.partition("="))
-            if not sep:
-                raise InputError(f"{source}:{number}", "header", "Key = Value", repr(line[:40]))
-            if number == 1 and key != "ObjectType":
-                raise InputError(source, "ObjectType", "a MetaIO header", repr(line[:40]))
-            match = FIELD.match(key)
-            if match is None:
-                header[key] = value
-                if key == "ElementDataFile":
-                    break  # the binary image data (if any) follows
-                continue
-            frame = frames.setdefault(int(match.group(1)), {})
-            frame[match.group(2)] = (value, number)
-    if "ElementDataFile" not in header:
-        raise InputError(source, "ElementDataFile", "the header's last line", "none")
+    frames = _read_fields(path)[1]
     if not frames:
         raise InputError(source, "frames", "at least one Seq_Frame", "none")
     out, previous = [], -np.inf
@@ -93,6 +71,97 @@ def read_sequence(path: str | Path) -> list[TrackedFrame]:
         previous = frame.timestamp_s
         out.append(frame)
     return out
+
+
+def read_header(path: str | Path) -> dict[str, str]:
+    """The non-frame header fields (``DimSize``, custom fields such as a session's end; an
+    NRRD's fields and key/value pairs as text)."""
+    return _read_fields(regular_file(path, "a tracked sequence file"))[0]
+
+
+def _read_fields(path: Path) -> tuple[dict[str, str], dict[int, dict]]:
+    """``(header, frames)``: the header's other fields, and per frame number its fields
+    ``{name: (value, where)}`` (``where``: the file and line, as errors name it)."""
+    with path.open("rb") as f:
+        magic = f.read(4)
+        f.seek(0)
+        read = _nrrd_items if magic == b"NRRD" else _metaio_items
+        items = read(f, str(path))
+        header: dict[str, str] = {}
+        frames: dict[int, dict] = {}
+        for key, value, where in items:
+            match = FIELD.match(key)
+            if match is None:
+                header[key] = value
+            else:
+                frames.setdefault(int(match.group(1)), {})[match.group(2)] = (value, where)
+    return header, frames
+
+
+def _metaio_items(f, source: str):
+    """``(key, value, where)`` of a MetaIO header, to its last line, ``ElementDataFile``
+    (the binary image data, if any, follows and is not read)."""
+    for number, raw in enumerate(f, start=1):
+        if len(raw) > MAX_HEADER_LINE:
+            raise InputError(f"{source}:{number}", "header", "text lines", "binary data")
+        try:
+            line = raw.decode("ascii").strip()
+        except UnicodeDecodeError:
+            raise InputError(f"{source}:{number}", "header", "ASCII text", "binary") from None
+        if not line:
+            continue
+        key, sep, value = (part.strip() for part in line.partition("="))
+        if not sep:
+            raise InputError(f"{source}:{number}", "header", "Key = Value", repr(line[:40]))
+        if number == 1 and key != "ObjectType":
+            raise InputError(source, "ObjectType", "a MetaIO header (or NRRD)", repr(line[:40]))
+        yield key, value, f"{source}:{number}"
+        if key == "ElementDataFile":
+            return
+    raise InputError(source, "ElementDataFile", "the header's last line", "none")
+
+
+def _nrrd_items(f, source: str):
+    """``(key, value, where)`` of an NRRD header: its fields (``name: value``) as pynrrd
+    parses and checks them, and its key/value pairs (``key:=value``: PLUS's per-frame
+    fields); the data after the header (a gzipped image, often megabytes) is not read."""
+    import nrrd
+
+    with warnings.catch_warnings():
+        # pynrrd warns of fields outside the NRRD spec (PLUS writes none): not our concern.
+        warnings.simplefilter("ignore")
+        try:
+            header = nrrd.read_header(_HeaderLines(f, source))
+        except InputError:
+            raise
+        except UnicodeDecodeError:
+            raise InputError(source, "NRRD header", "ASCII text", "binary") from None
+        except (nrrd.NRRDError, ValueError) as exc:  # pynrrd's own checks, or a line it splits
+            what = " ".join(str(exc).split())[:80] or type(exc).__name__
+            raise InputError(source, "NRRD header", "an NRRD header", what) from None
+    for key, value in header.items():
+        text = value if isinstance(value, str) else " ".join(str(value).split())
+        yield key, text, source
+
+
+class _HeaderLines:
+    """A binary file's lines as text for pynrrd, each bounded (a header line longer than
+    :data:`MAX_HEADER_LINE` is binary data, not read whole into memory)."""
+
+    def __init__(self, f, source: str) -> None:
+        self.f, self.source, self.number = f, source, 0
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> str:
+        raw = self.f.readline(MAX_HEADER_LINE + 1)
+        self.number += 1
+        if not raw:
+            raise StopIteration
+        if len(raw) > MAX_HEADER_LINE:
+            raise InputError(f"{self.source}:{self.number}", "header", "text lines", "binary")
+        return raw.decode("ascii")
 
 
 def _frame(fields: dict, index: int, source: str) -> TrackedFrame:
@@ -223,17 +292,3 @@ def write_sequence(
         recorder.discard()
         raise
     return recorder.close()
-
-
-def read_header(path: str | Path) -> dict[str, str]:
-    """The non-frame header fields (``DimSize``, custom fields such as a session's end)."""
-    out = {}
-    with regular_file(path).open("rb") as f:
-        for raw in f:
-            key, _, value = raw.decode("ascii", "replace").partition("=")
-            key = key.strip()
-            if not FIELD.match(key):
-                out[key] = value.strip()
-            if key == "ElementDataFile":
-                break
-    return out

@@ -13,7 +13,7 @@ from navigation.formats import POINT_COLUMNS
 
 def read_points(path: str | Path) -> dict[str, np.ndarray]:
     """Named points from ``name,x_mm,y_mm,z_mm``, or from a 3D Slicer point list
-    (``.mrk.json``: the fiducials as placed on the CT in Slicer, converted to LPS).
+    (``.mrk.json`` or ``.fcsv``: the fiducials as placed on the CT in Slicer, in LPS).
 
     Raises
     ------
@@ -24,6 +24,10 @@ def read_points(path: str | Path) -> dict[str, np.ndarray]:
         from navigation.formats.slicer import load_point_markups
 
         return load_point_markups(path)
+    if str(path).lower().endswith(".fcsv"):
+        from navigation.formats.slicer import load_fcsv_points
+
+        return load_fcsv_points(path)
     need = POINT_COLUMNS
     header, rows = read_csv(path, need)
     col = {c: header.index(c) for c in need}

@@ -1,5 +1,6 @@
 """3D Slicer markups (``.mrk.json``, schema v1.0.3): one Line markup per screw, and point
-lists (``Fiducial``) as Slicer saves the fiducials placed on a CT.
+lists (``Fiducial``) as Slicer saves the fiducials placed on a CT, in ``.mrk.json`` or in
+Slicer's older point-list CSV (``.fcsv``).
 
 Export writes entry and target control points in LPS (the ct frame) or RAS (x and y negated),
 stating the ``coordinateSystem``; import reads both. Files are validated against the schema
@@ -8,6 +9,7 @@ shipped in ``navigation/data`` (a copy of Slicer's ``markups-v1.0.3-schema.json`
 
 from __future__ import annotations
 
+import csv
 import json
 from functools import lru_cache
 from pathlib import Path
@@ -16,7 +18,7 @@ import jsonschema
 import numpy as np
 
 from common.errors import InputError
-from common.files import numbers, parse_json, read_text, write_json
+from common.files import numbers, parse_json, parse_number, read_text, write_json
 from navigation.formats.catalogue import load_catalogue
 from navigation.screws import Screw, Trajectory
 
@@ -243,8 +245,66 @@ def load_point_markups(path: str | Path) -> dict[str, np.ndarray]:
     return out
 
 
+FCSV_COLUMNS = ("id", "x", "y", "z", "ow", "ox", "oy", "oz", "vis", "sel", "lock", "label")
+# What a ``# CoordinateSystem =`` line says: a name, or (Slicer before 4.11) its number.
+FCSV_SYSTEMS = {"RAS": "RAS", "0": "RAS", "LPS": "LPS", "1": "LPS"}
+
+
+def load_fcsv_points(path: str | Path) -> dict[str, np.ndarray]:
+    """Named points (mm, LPS: the ct frame) from a Slicer point list in ``.fcsv``.
+
+    The ``# CoordinateSystem =`` comment says LPS or RAS (``1``/``0`` before Slicer 4.11;
+    without one, RAS, as those versions wrote); ``# columns =`` names the columns (without
+    one, Slicer's own order). Each row's ``label`` names its point. Python's csv module reads
+    the rows: Slicer quotes a label holding a comma.
+
+    Raises
+    ------
+    InputError
+        An unknown coordinate system, a column missing, a non-number (line and column
+        named), an empty or duplicate label, no points.
+    """
+    path = Path(path)
+    lines = read_text(path).splitlines()
+    system, columns = "RAS", list(FCSV_COLUMNS)
+    rows = []
+    for number, line in enumerate(lines, start=1):
+        if line.startswith("#"):
+            key, _, value = (part.strip() for part in line[1:].partition("="))
+            if key == "CoordinateSystem":
+                if value not in FCSV_SYSTEMS:
+                    raise InputError(str(path), "CoordinateSystem", "LPS, RAS, 0 or 1", value)
+                system = FCSV_SYSTEMS[value]
+            elif key == "columns":
+                columns = [c.strip() for c in value.split(",")]
+        elif line.strip():
+            rows.append((number, line))
+    missing = [c for c in ("x", "y", "z", "label") if c not in columns]
+    if missing:
+        raise InputError(str(path), "columns", "x, y, z and label", f"no {', '.join(missing)}")
+    flip = LPS_TO_RAS if system == "RAS" else np.ones(3)
+    out: dict[str, np.ndarray] = {}
+    for (number, _), row in zip(rows, csv.reader(line for _, line in rows), strict=True):
+        where = f"{path}:{number}"
+        if len(row) < len(columns):
+            raise InputError(where, "row", f"{len(columns)} values", str(len(row)))
+        cell = dict(zip(columns, row, strict=False))
+        name = cell["label"].strip()
+        if not name:
+            raise InputError(where, "label", "a point name", "an empty cell")
+        if name in out:
+            raise InputError(where, "label", "unique point names", repr(name))
+        out[name] = np.array([parse_number(cell[c], path, number, c) for c in "xyz"]) * flip
+    if not out:
+        raise InputError(str(path), "points", "at least one point", "none")
+    return out
+
+
 def read_markups_file(path: str | Path) -> list[Trajectory] | dict[str, np.ndarray]:
-    """A markups file of either kind the product reads: Lines (a plan) or a point list."""
+    """A markups file of either kind the product reads: Lines (a plan) or a point list
+    (``.mrk.json``, or ``.fcsv``)."""
+    if str(path).lower().endswith(".fcsv"):
+        return load_fcsv_points(path)
     doc = _document(Path(path))
     kinds = {m.get("type") for m in doc["markups"]}
     return load_markups(path) if "Line" in kinds else load_point_markups(path)
