@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv system-deps test-deps apt-packages test test-fast lint format demo bench clean
+.PHONY: venv system-deps test-deps slicer-deps apt-packages test test-fast lint format demo bench clean
 
 venv: $(STAMP)
 
@@ -24,6 +24,12 @@ system-deps:
 
 test-deps:
 	@$(MAKE) --no-print-directory apt-packages PACKAGES="$(TEST_PACKAGES)"
+
+# 3D Slicer's own readers and writers (slicer-core, ~1 GB with its VTK) for the
+# interoperability tests, in a venv of their own cached under ~/.cache/spine-nav (created once;
+# when the index has no slicer-core this says so and those tests skip, naming the reason).
+slicer-deps: venv
+	$(BIN)/python tests/slicer_env.py
 
 apt-packages:
 	@missing=""; for p in $(PACKAGES); do \
@@ -46,7 +52,7 @@ format: venv
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
-test: venv test-deps lint
+test: venv test-deps slicer-deps lint
 	$(BIN)/python -m pytest -q
 
 # The edit-test loop: the tests without the end-to-end ones (demo, studies, the browser, the

@@ -101,8 +101,7 @@ FORMATS = [
         "navigation.formats.slicer:save_markups",
         "planned trajectories as Slicer Line markups, or fiducials as a point list (LPS or RAS)",
         columns=("markups",),
-        suffixes=(".fcsv",),
-        names=("*.mrk.json",),
+        names=("*.mrk.json", "*.fcsv"),  # .fcsv: Slicer's point-list CSV, a "#" header
     ),
     Format(
         "vertebra mesh (STL, PLY, OBJ; mm)",
