@@ -123,6 +123,7 @@ def cmd_navigate(args: argparse.Namespace) -> int:
         ("--serve", args.serve),
         ("--allow-remote", args.allow_remote or None),
         ("--seconds", args.seconds),
+        ("--view", args.view or None),
     ):
         only_with(value, option, "a live session (not --replay)", not replay)
     only_with(args.command_out, "--command-out", "--robot", args.robot is not None)
@@ -169,6 +170,8 @@ def cmd_navigate(args: argparse.Namespace) -> int:
                 else None
             )
             session = Session(scene, robot, q_mm if robot is not None else None, server=server)
+            view = _view(args, scene, stack) if args.view else None
+            session.observer = view.submit if view is not None else None
             session.command_out = Path(args.command_out) if args.command_out else None
             if work is not None:
                 session.status_file = stack.enter_context((work / "status.jsonl").open("w"))
@@ -181,12 +184,30 @@ def cmd_navigate(args: argparse.Namespace) -> int:
             if work is not None:
                 from workflow.navigate import write_summary
 
-                write_summary(work / "summary.json", summary(session, links, end, _memory()))
+                data = summary(session, links, end, _memory())
+                if view is not None:
+                    data["view"] = view.close()  # statuses drawn, and dropped as superseded
+                write_summary(work / "summary.json", data)
     finally:
         if server is not None:
             server.close()
     _report(session, links, args)
     return 0
+
+
+def _view(args, scene, stack):
+    """``--view``: the session in the browser (:mod:`workflow.live_view`), closed with it."""
+    from workflow.live_view import LiveView, plan_meshes
+
+    view = LiveView(scene, plan_meshes(args.plan))
+
+    def done() -> None:
+        counts = view.close()
+        print(f"live view: {counts['drawn']} statuses drawn, {counts['dropped']} superseded")
+
+    stack.callback(done)
+    print(f"navigate: live view at {view.url} (127.0.0.1 only)", flush=True)
+    return view
 
 
 def _live(args, session, links, scene) -> float:
@@ -309,7 +330,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     nav.add_argument("--out", help="folder for the session's log (status, events, summary)")
     nav.add_argument("--overwrite", action="store_true", help="replace a previous --out log")
     nav.add_argument("--record", help="record the tracker's frames (PLUS .igs.mha)")
-    nav.add_argument("--replay", help="run a recorded session (PLUS .igs.mha) instead")
+    nav.add_argument(
+        "--replay", help="run a recorded session instead (PLUS .igs.mha/.igs.nrrd, Slicer .seq.mha)"
+    )
+    nav.add_argument(
+        "--view", action="store_true", help="show the session in the browser (meshcat, 127.0.0.1)"
+    )
     nav.add_argument("--command-out", help="with --robot: the latest correction (robot-command/1)")
     nav.add_argument(
         "--seconds",

@@ -99,6 +99,8 @@ class Session:
     latency_from_stamp: Latency = field(default_factory=Latency)
     corrections: int = 0
     started_epoch_s: float = 0.0
+    # Called with each status and the step's transforms (``navigate --view``); must not block.
+    observer: object | None = None
     _slicer: tuple | None = None
 
     def handle(self, event) -> Step:
@@ -118,6 +120,8 @@ class Session:
             self._correct(event.time_s, result.status)
         if self.server is not None:
             self.server.send(self._outgoing(result, line.rstrip("\n")))
+        if self.observer is not None:
+            self.observer(result.status, result.outputs)
         return result
 
     def _log(self, entry: dict) -> None:
