@@ -20,32 +20,41 @@ from live_helpers import ROOT, SimulatedTracker, navigate_args, world_folder
 
 CHROMIUM = shutil.which("chromium")
 
-# Sampled in the page every 20 ms for 3 s: the moving nodes' matrices and visibility, the
-# tube's colour, the label's texture; the static nodes once.
-SAMPLE_JS = """
-new Promise(resolve => {
-  const find = p => viewer.scene_tree.find(["meshcat", "review", ...p]);
-  const out = {samples: [], spine: 0, plan: 0, label: false};
+LOADED_JS = "typeof viewer !== 'undefined'"
+# meshcat's page: a path's transform and visibility are its node's (a group), its geometry and
+# material its "<object>" child's.
+FIND_JS = """
+const find = p => viewer.scene_tree.find(["meshcat", ...p]);
+const meshes = p => Object.values(find(p).children).filter(
+  c => c.children["<object>"] && c.children["<object>"].object.geometry).length;
+"""
+SCENE_JS = f"""(() => {{ {FIND_JS}
+  return !!find(["review", "live", "tube", "<object>"]).object.material
+    && meshes(["review", "spine"]) > 0;
+}})()"""
+# Sampled every 20 ms for 3 s: the moving nodes' matrices and visibility, the tube's colour;
+# then what does not move: the vertebrae, the plan, the text panel.
+SAMPLE_JS = f"""new Promise(resolve => {{ {FIND_JS}
+  const out = {{samples: []}};
   const start = performance.now();
-  const tick = () => {
-    const tube = find(["live", "tube"]).object, pointer = find(["live", "pointer"]).object;
-    out.samples.push({
+  const tick = () => {{
+    const tube = find(["review", "live", "tube"]).object;
+    const pointer = find(["review", "live", "pointer"]).object;
+    out.samples.push({{
       t: performance.now() - start,
       tube: Array.from(tube.matrix.elements), tube_visible: tube.visible,
-      color: tube.material ? tube.material.color.getHex() : null,
+      color: find(["review", "live", "tube", "<object>"]).object.material.color.getHex(),
       pointer: Array.from(pointer.matrix.elements), pointer_visible: pointer.visible,
-    });
-    if (performance.now() - start < 3000) { setTimeout(tick, 20); return; }
-    const spine = find(["spine"]);
-    out.spine = Object.keys(spine.children).filter(k => spine.children[k].object.geometry).length;
-    out.plan = Object.keys(find(["plan"]).children).length;
-    const label = viewer.scene_tree.find(["meshcat", "label"]).object;
-    out.label = !!(label && label.material && label.material.map);
+    }});
+    if (performance.now() - start < 3000) {{ setTimeout(tick, 20); return; }}
+    out.spine = meshes(["review", "spine"]);
+    out.plan = meshes(["review", "plan"]);
+    const label = find(["label", "<object>"]).object;
+    out.label = !!(label.material && label.material.map);
     resolve(JSON.stringify(out));
-  };
+  }};
   tick();
-})
-"""
+}})"""
 
 
 @pytest.fixture(scope="module")
@@ -53,28 +62,31 @@ def world(phantom_dir, tmp_path_factory):
     return world_folder(phantom_dir[0], tmp_path_factory.mktemp("view-world"))
 
 
-def _evaluate(ws_url: str, expression: str, timeout_s: float = 60.0) -> dict:
-    """Evaluate ``expression`` (a promise) in the page over the DevTools protocol (tornado's
-    websocket client: tornado comes with meshcat)."""
+def _evaluate(ws_url: str, expressions: list[str], timeout_s: float = 180.0) -> dict:
+    """In the page, over the DevTools protocol (tornado's websocket client: tornado comes
+    with meshcat): each of ``expressions`` but the last is evaluated again until it is true
+    (the page loading, the scene arriving: a poll of what the page says); the last (a
+    promise) gives the result. One connection per evaluation: a connection made on
+    about:blank does not follow the page it loads."""
+    from tornado import gen
     from tornado.ioloop import IOLoop
     from tornado.websocket import websocket_connect
 
-    async def run():
+    async def evaluate(expression: str) -> dict:
         conn = await websocket_connect(ws_url)
-        conn.write_message(
-            json.dumps(
-                {
-                    "id": 1,
-                    "method": "Runtime.evaluate",
-                    "params": {"expression": expression, "awaitPromise": True},
-                }
-            )
-        )
+        params = {"expression": expression, "awaitPromise": True, "returnByValue": True}
+        conn.write_message(json.dumps({"id": 1, "method": "Runtime.evaluate", "params": params}))
         while True:
             reply = json.loads(await conn.read_message())
-            if reply.get("id") == 1:
+            if reply.get("id") == 1:  # an error (the page between two loads): not yet
                 conn.close()
-                return reply
+                return reply.get("result") or {"exceptionDetails": reply.get("error")}
+
+    async def run():
+        for condition in expressions[:-1]:
+            while not (await evaluate(condition)).get("result", {}).get("value"):
+                await gen.sleep(0.05)
+        return await evaluate(expressions[-1])
 
     return IOLoop.current().run_sync(run, timeout=timeout_s)
 
@@ -110,73 +122,99 @@ def _page(url: str, profile: str) -> tuple[subprocess.Popen, str]:
     raise AssertionError("chromium opened no page")
 
 
+def _feed(session, stop: threading.Event) -> None:
+    """A tracker at 60 Hz: the reference still, the pointer and the robot's marker moving."""
+    from navigation.live import Connection, Frame
+    from robot.transforms import pose_to_matrix
+
+    session.handle(Connection(0.0, True))
+    k = 0
+    while not stop.wait(1 / 60):  # the simulated tracker's own pace
+        k += 1
+        t = round(k / 60, 6)
+        wave = np.sin(k / 20)
+        readings = {
+            "Reference": pose_to_matrix(np.array([10.0, -20.0, 1400.0, 0.1, 0.2, 0.3])),
+            "Stylus": pose_to_matrix(np.array([40.0 + 20 * wave, 0.0, 1350.0, 0.0, 0.4, 0.0])),
+            "RobotMarker": pose_to_matrix(np.array([-80.0, 30.0 * wave, 1300.0, 0.2, 0, 0.1])),
+        }
+        session.handle(Frame(t, readings))
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(
     CHROMIUM is None and not os.environ.get("CI"),
     reason="Debian's chromium is not installed (make test-deps installs it as root)",
 )
-def test_navigate_view_shows_the_session_moving_in_chromium(world, tmp_path):
-    from workflow.live_view import STATE_COLORS
+def test_the_live_view_shows_the_session_moving_in_chromium(world):
+    """The session's statuses (its Session, fed tracker frames) drawn by the view's thread,
+    as the page in Chromium holds them."""
+    from workflow.commands_live import load_scene
+    from workflow.live_view import STATE_COLORS, LiveView, plan_meshes
+    from workflow.navigate import Session
 
     assert CHROMIUM is not None, "CI must have chromium (Makefile test-deps)"
+    files = [world / n for n in ("plan.json", "registration.json", "tool.json", "pointer.json")]
+    scene, _ = load_scene(*files)
+    view = LiveView(scene, plan_meshes(world / "plan.json"))
+    assert view.url.startswith("http://127.0.0.1:")
+    session = Session(scene)
+    session.observer = view.submit
+    stop = threading.Event()
+    feeder = threading.Thread(target=_feed, args=(session, stop), daemon=True)
+    profile = tempfile.mkdtemp()
+    browser = None
+    try:
+        feeder.start()
+        browser, page = _page(view.url, profile)
+        reply = _evaluate(page, [LOADED_JS, SCENE_JS, SAMPLE_JS])
+    finally:
+        stop.set()
+        feeder.join(30)
+        counts = view.close()
+        if browser is not None:
+            browser.terminate()
+            browser.wait(30)
+        shutil.rmtree(profile, ignore_errors=True)
+    assert "exceptionDetails" not in reply, reply
+    seen = json.loads(reply["result"]["value"])
+    samples = seen["samples"]
+    planned = json.loads((world / "plan.json").read_text())["trajectories"]
+    assert seen["spine"] >= 1 and seen["plan"] == len(planned) and seen["label"]
+    tubes = {tuple(np.round(s["tube"], 4)) for s in samples if s["tube_visible"]}
+    pointers = {tuple(np.round(s["pointer"], 4)) for s in samples if s["pointer_visible"]}
+    assert len(tubes) >= 3 and len(pointers) >= 3  # they move as the tracker sees them
+    # The tube's colour is the state's, one of the states the session was in.
+    assert {s["color"] for s in samples} <= {STATE_COLORS[s] for s in session.states}
+    assert counts["drawn"] >= 10  # a status not yet drawn at the end is neither
+    drawn_or_dropped = counts["drawn"] + counts["dropped"]
+    assert drawn_or_dropped <= counts["submitted"] <= drawn_or_dropped + 1
+    changes = sum(a["tube"] != b["tube"] for a, b in itertools.pairwise(samples))
+    print(f"view: {changes / 3.0:.1f} tube updates/s in the page; {counts}")
+
+
+@pytest.mark.slow
+def test_navigate_view_counts_what_it_drew(world, tmp_path):
+    """``navigate --view``: the view's URL printed, its statuses drawn and superseded in the
+    summary and on the last lines; the session's own statuses all there."""
     out = tmp_path / "log"
-    with SimulatedTracker(world, 30.0) as sim:
+    with SimulatedTracker(world, 12.0) as sim:
         args = navigate_args(
             world,
             "--tracker", f"127.0.0.1:{sim.port}",
             "--serve", "127.0.0.1:0",
-            "--seconds", "14",
+            "--seconds", "6",
             "--out", str(out),
             "--view",
         )  # fmt: skip
-        nav = subprocess.Popen(
+        p = subprocess.run(
             [sys.executable, "-m", "workflow.cli", *args],
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        url = None
-        for line in nav.stdout:
-            if "live view at" in line:
-                url = line.split("live view at ")[1].split()[0]
-                break
-        assert url is not None and url.startswith("http://127.0.0.1:"), nav.stderr.read()
-        profile = tempfile.mkdtemp()
-        browser, page = _page(url, profile)
-        try:
-            # The page connects its websocket once loaded: wait until the scene is there.
-            ready = "new Promise(r => { const f = () => viewer.scene_tree.find(['meshcat', "
-            ready += (
-                "'review', 'live', 'tube']).object.material ? r(1) : setTimeout(f, 20); f(); })"
-            )
-            _evaluate(page, ready)
-            reply = _evaluate(page, SAMPLE_JS)
-        finally:
-            browser.terminate()
-            browser.wait(30)
-            shutil.rmtree(profile, ignore_errors=True)
-        rest, err = nav.communicate(timeout=120)
-    assert nav.returncode == 0, err
-    seen = json.loads(reply["result"]["result"]["value"])
-    samples = seen["samples"]
-    planned = json.loads((world / "plan.json").read_text())["trajectories"]
-    assert seen["spine"] >= 1 and seen["plan"] == len(planned)
-    assert seen["label"]
-    tubes = {tuple(np.round(s["tube"], 4)) for s in samples if s["tube_visible"]}
-    pointers = {tuple(np.round(s["pointer"], 4)) for s in samples if s["pointer_visible"]}
-    assert len(tubes) >= 3 and len(pointers) >= 1  # the tube moves as the tracker sees it
-    # The tube's colour is the state's, one of the session's states in that time.
-    states = {json.loads(x)["state"] for x in (out / "status.jsonl").read_text().splitlines()}
-    colors = {s["color"] for s in samples}
-    assert colors <= {STATE_COLORS[s] for s in states}
+            cwd=ROOT, capture_output=True, text=True, timeout=600,
+        )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert "live view at http://127.0.0.1:" in p.stdout and "statuses drawn" in p.stdout
     summary = json.loads((out / "summary.json").read_text())
     view = summary["view"]
-    assert view["drawn"] >= 10  # a status not yet drawn at the end is neither
-    assert (
-        view["drawn"] + view["dropped"] <= view["submitted"] <= view["drawn"] + view["dropped"] + 1
-    )
-    assert "statuses drawn" in rest
-    # What the page received, for the record (not asserted: a rate on a shared machine):
-    changes = sum(a["tube"] != b["tube"] for a, b in itertools.pairwise(samples))
-    print(f"view: {changes / 3.0:.1f} tube updates/s in the page; {view}")
+    statuses = (out / "status.jsonl").read_text().splitlines()
+    assert view["submitted"] == len(statuses) and view["drawn"] >= 10
+    assert view["drawn"] + view["dropped"] <= view["submitted"]

@@ -194,7 +194,6 @@ class _Painter:
         self.state = None
         self.text_at = -np.inf
         self.lines: tuple[str, ...] = ()
-        self.visible: dict[str, bool] = {}
 
     def _static(self, scene, meshes: list[Path]) -> None:
         import meshcat.geometry as g
@@ -226,6 +225,9 @@ class _Painter:
             g.Sphere(2.5), g.MeshLambertMaterial(color=0xFFD700)
         )
         self._tube("NO_TRACKER")
+        self.visible: dict[str, bool] = {}
+        for path in ("live/pointer", "live/pointer_tip", "live/tube"):
+            self._show(path, None)  # hidden until the tracker sees them
 
     def _tube(self, state: str) -> None:
         import meshcat.geometry as g
