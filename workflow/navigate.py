@@ -14,8 +14,8 @@ tool repeated starts the next frame. A tool reported not OK (``TransformStatus``
 the identity by a stream without statuses (PLUS, ``SendValidTransformsOnly="FALSE"``), is not
 seen.
 
-A caller may watch the session: ``Session.on_status(status, scene)`` is called after each
-status (the status dict as logged, the scene in use); it must return quickly.
+A caller may watch the session: ``Session.observer(status, outputs)`` is called after each
+status (the status dict as logged, the step's transforms); it must return quickly.
 """
 
 from __future__ import annotations
@@ -131,7 +131,8 @@ class Session:
     started_epoch_s: float = 0.0
     tool_of: dict[str, str] = field(default_factory=lambda: dict(TOOL_OF))
     other_devices: Counter = field(default_factory=Counter)
-    on_status: object | None = None  # on_status(status: dict, scene: LiveScene) -> None
+    # Called with each status and the step's transforms (``navigate --view``); must not block.
+    observer: object | None = None
     _slicer: tuple | None = None
 
     def handle(self, event) -> Step:
@@ -151,8 +152,8 @@ class Session:
             self._correct(event.time_s, result.status)
         if self.server is not None:
             self.server.send(self._outgoing(result, line.rstrip("\n")))
-        if self.on_status is not None:
-            self.on_status(result.status, self.scene)
+        if self.observer is not None:
+            self.observer(result.status, result.outputs)
         return result
 
     def note(self, text: str, t: float | None = None) -> None:

@@ -103,7 +103,7 @@ FORMATS = [
         "navigation.formats.slicer:save_markups",
         "planned trajectories as Slicer Line markups, or fiducials as a point list (LPS or RAS)",
         columns=("markups",),
-        names=("*.mrk.json",),
+        names=("*.mrk.json", "*.fcsv"),  # .fcsv: Slicer's point-list CSV, a "#" header
     ),
     Format(
         "vertebra mesh (STL, PLY, OBJ; mm)",
@@ -167,6 +167,6 @@ FORMATS = [
         "navigation.formats.plus:read_sequence",
         "navigation.formats.plus:write_sequence",
         "tool poses frame by frame, as PLUS Server records them and 3D Slicer's Sequences reads",
-        suffixes=(".igs.mha", ".seq.mha"),
+        suffixes=(".igs.mha", ".seq.mha", ".igs.nrrd", ".seq.nrrd"),
     ),
 ]
