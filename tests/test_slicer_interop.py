@@ -117,7 +117,6 @@ def test_recordings_load_in_slicers_sequences_reader_as_written(slicer, recordin
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="recorder fixed on branch h34-live")
 def test_every_recorded_frame_is_one_slicer_frame(slicer, recording):
     """One Slicer frame per tracker frame: distinct time stamps, the tracker's (PLUS's
     Timestamp), so the Sequences reader merges none (the issue's 238 of 240)."""
