@@ -220,3 +220,9 @@ def test_record_refuses_a_plus_recording_it_did_not_write(world, tmp_path):
     text = ours.read_text()
     assert "DimSize = 0 0 0" in text and "Seq_Frame" not in text
     assert text.rstrip().endswith("ElementDataFile = LOCAL") and RECORDER_MARK[0] in text
+    # valid: check reads it, and a replay of it runs (no frames, no statuses)
+    check = subprocess.run(
+        [sys.executable, "-m", "workflow.cli", "check", str(ours)], capture_output=True, text=True
+    )
+    assert check.returncode == 0 and ": ok" in check.stdout, check.stdout + check.stderr
+    assert read_sequence(ours) == []

@@ -54,12 +54,15 @@ def read_sequence(path: str | Path) -> list[TrackedFrame]:
     ------
     InputError
         Neither a MetaIO nor an NRRD header, a frame without a timestamp, timestamps that
-        run backwards, a transform that is not 16 finite numbers, or no frames.
+        run backwards, a transform that is not 16 finite numbers, or no frames where the
+        header does not declare an empty sequence (``DimSize`` ending in 0).
     """
     path = regular_file(path, "a tracked sequence file (.igs.mha, .igs.nrrd, .seq.mha)")
     source = str(path)
-    frames = _read_fields(path)[1]
+    header, frames = _read_fields(path)
     if not frames:
+        if _declares_no_frames(header):  # an empty session's recording: valid, no frames
+            return []
         raise InputError(source, "frames", "at least one Seq_Frame", "none")
     out, previous = [], -np.inf
     for index in sorted(frames):
@@ -77,6 +80,13 @@ def read_header(path: str | Path) -> dict[str, str]:
     """The non-frame header fields (``DimSize``, custom fields such as a session's end; an
     NRRD's fields and key/value pairs as text)."""
     return _read_fields(regular_file(path, "a tracked sequence file"))[0]
+
+
+def _declares_no_frames(header: dict[str, str]) -> bool:
+    """Whether a header declares a sequence of no frames (MetaIO ``DimSize`` or NRRD
+    ``sizes`` ending in 0), as ``navigate --record`` writes for a session without a frame."""
+    size = header.get("DimSize", header.get("sizes", "")).split()
+    return bool(size) and size[-1] == "0"
 
 
 def _read_fields(path: Path) -> tuple[dict[str, str], dict[int, dict]]:
