@@ -53,18 +53,50 @@ from navigation.corridor import (
     screw_rooms,
 )
 from navigation.formats.catalogue import load_catalogue
-from navigation.levels import region_of
+from navigation.levels import published_medial_deg, region_of
 from navigation.margins import BreachContext, screw_margins
 from navigation.raycast import raycasting_scene
 from navigation.screws import Catalogue, Screw, Trajectory
-from navigation.sizing import Line, entry_ok, largest_screw, length_window, sized_on_line
+from navigation.sizing import (
+    MEDIAL_LIMIT_DEG,
+    SAGITTAL_LIMIT_DEG,
+    Line,
+    entry_ok,
+    largest_screw,
+    length_window,
+    sized_on_line,
+)
 from navigation.tolerances import TOL
 from navigation.vertebra_frame import OrientationError, VertebraFrame, find_frame
 
-MEDIAL_FAN_DEG = (-10.0, 50.0, 2.0)  # medial angles tried: from, to, step
+MEDIAL_FAN_DEG = (0.0, 50.0, 2.0)  # medial angles tried: from, to, step (convergent)
 SAGITTAL_FAN_DEG = (-14.0, 14.0, 2.0)  # sagittal angles tried (from the superior endplate)
 PIVOT_MM = 1.5  # pivots around the isthmus centre, across and up-down
 CRANIAL_PEDICLE_MIN = -0.15  # isthmus height / body half-height below which z is caudal
+# A porcine vertebra's body is taller than deep (height / depth 1.2-1.3 on the phantom's T10-L6,
+# after Busscher 2010 and Dath 2007); a human thoracolumbar body is deeper than tall (0.7-0.9):
+# the porcine level minimum applies only to a body both this tall for its depth and this shallow.
+PORCINE_HEIGHT_TO_DEPTH = 1.05
+PORCINE_BODY_DEPTH_MM = 25.0
+
+
+def porcine_body(frame: VertebraFrame) -> bool:
+    """Whether the vertebra's body has a pig's proportions (taller than deep, shallow)."""
+    depth = frame.canal_center_vertebra[1] - frame.canal_half_depth_mm - frame.body_front_y_mm
+    height = 2.0 * frame.body_half_height_mm
+    return bool(depth < PORCINE_BODY_DEPTH_MM and height >= PORCINE_HEIGHT_TO_DEPTH * depth)
+
+
+def axis_depth(sdf: SdfGrid, sign: float, centre: np.ndarray, axis: np.ndarray) -> float | None:
+    """The pedicle axis's depth (mm): from its entry to the anterior cortex along the line
+    through the isthmus centre along the pedicle, its angles turned into the screw limits
+    (convergent); None if that line finds no path (vertebra frame)."""
+    medial, sagittal = angles_of(sign, axis)
+    medial = float(np.clip(medial, *np.deg2rad(MEDIAL_LIMIT_DEG)))
+    sagittal = float(np.clip(sagittal, *np.deg2rad(SAGITTAL_LIMIT_DEG)))
+    d = direction_from_angles(sign, medial, sagittal)
+    ok, _, path = line_paths(sdf, centre[None], d[None])
+    return float(path[0]) if ok[0] else None
 
 
 @dataclass(frozen=True)
@@ -177,11 +209,15 @@ def _screw_for(
     c_ok, _, c_path = line_paths(sdf, c_pivot[None], c_dir[None])
     k_room = int(np.argmax(room))
     chord = float(c_path[0]) if c_ok[0] else float(path[k_room])
-    window = length_window(chord, region, catalogue, settings.length_fraction)
+    depth = axis_depth(sdf, sign, centre, axis)
+    depth = chord if depth is None else depth
+    porcine = porcine_body(frame)
+    window, why = length_window(depth, region, catalogue, settings.length_fraction, porcine)
     if window is None:
+        best_d = 2.0 * (float(room[k_room]) - settings.margin_mm)
         raise PlanningError(
-            f"no room for the shortest catalogue screw ({shortest:.0f} mm): the pedicle's chord "
-            f"to the anterior cortex is {chord:.1f} mm"
+            f"{why}; the best line found has room for a {max(best_d, 0.0):.1f} mm screw on a "
+            f"path of {float(path[k_room]):.1f} mm"
         )
     # Seeds for the size search: the fan's lines with the most room for the shortest and
     # for the longest acceptable screw.
@@ -205,9 +241,13 @@ def _screw_for(
     )
     sizing = {
         "pedicle_chord_mm": chord,
+        "pedicle_axis_depth_mm": depth,
+        "length_min_mm": window.minimum_mm,
         "lengths_considered_mm": list(window.candidates_mm),
-        "length_floor_mm": window.floor_mm,
+        "length_floor_mm": window.level_min_mm,
+        "length_rule": window.describe(),
         "region": region,
+        "porcine": porcine,
     }
     if sized is not None:
         sizing.update(grid_diameter_mm=sized.grid_diameter_mm, exact_checks=sized.exact_checks)
@@ -247,6 +287,24 @@ def _screw_for(
         f"{'; '.join(broken)}"
     )
     return _Choice(screw, entry, direction, path_mm, isthmus, [note], sizing)
+
+
+def published_notes(name: str, medial_deg: float, sizing: dict) -> list[str]:
+    """What a surgeon reviewing the plan is told beside the screw (not a refusal): the length
+    rule, and a medial angle outside the level's published human range with the reason (the
+    widest screw that keeps the margin is centred among the lines that take it, which the bone
+    puts there). A porcine vertebra is compared with no human table."""
+    notes = [f"length: {sizing['length_rule']}"] if "length_rule" in sizing else []
+    published = None if sizing.get("porcine") else published_medial_deg(name)
+    if published is not None:
+        _, (lo, hi), source = published
+        if not lo <= medial_deg <= hi:
+            notes.append(
+                f"medial {medial_deg:.0f} deg, outside the published range for the level "
+                f"({lo:.0f}-{hi:.0f} deg, {source}): the bone's lines that take the widest safe "
+                "screw run there (convergent, in the vertebra's own frame)"
+            )
+    return notes
 
 
 def plan_vertebra_full(
@@ -321,6 +379,7 @@ def plan_vertebra_full(
             "vertebra_frame": frame.to_dict(),
             "sizing": choice.sizing,
             "warnings": notes,
+            "notes": published_notes(name, float(np.degrees(medial)), choice.sizing),
         }
         target = entry_ct + screw.length_mm * d_ct
         plan.trajectories.append(Trajectory(f"{name} {side}", entry_ct, target, screw, info))

@@ -49,6 +49,9 @@ class Catalogue:
     diameters_mm: tuple[float, ...]
     lengths_mm: tuple[float, ...]
     name: str = ""
+    # The shortest screw per region (``lumbar``, ``thoracic``, ``sacral``, ``porcine``), mm;
+    # None: the planner's defaults (:data:`navigation.sizing.DEFAULT_LEVEL_MIN_MM`).
+    min_length_mm: dict | None = None
 
     def __post_init__(self) -> None:
         for key, (lo, hi) in (("diameters_mm", DIAMETER_RANGE_MM), ("lengths_mm", LENGTH_RANGE_MM)):
@@ -67,6 +70,23 @@ class Catalogue:
                     repr(values)[:60],
                 )
             object.__setattr__(self, key, tuple(float(v) for v in values))
+        minima = self.min_length_mm
+        if minima is not None:
+            ok = isinstance(minima, dict) and all(
+                isinstance(k, str)
+                and isinstance(v, int | float)
+                and not isinstance(v, bool)
+                and LENGTH_RANGE_MM[0] <= v <= LENGTH_RANGE_MM[1]
+                for k, v in minima.items()
+            )
+            if not ok:
+                raise InputError(
+                    "screw catalogue",
+                    "min_length_mm",
+                    'a map of region to a length in mm, e.g. {"lumbar": 35}',
+                    repr(minima)[:60],
+                )
+            object.__setattr__(self, "min_length_mm", {k: float(v) for k, v in minima.items()})
 
     def largest_diameter(self, limit_mm: float) -> float | None:
         """The largest diameter not above ``limit_mm``, or None."""

@@ -1,16 +1,19 @@
 """The largest safe screw in a pedicle, and the length rule (used by :mod:`navigation.autoplan`).
 
-**Length rule.** The pedicle-axis chord C runs from the entry to the anterior cortex along the
-corridor's centre line. The longest screw is the longest catalogue length within
-``length_fraction`` (80 %) of C; the shortest acceptable is the longest catalogue length not
-above the lesser of 80 % of C and the region's floor (35 mm lumbar and sacral, 30 mm thoracic,
-cervical or unnamed). Between the two, **diameter comes first**: pull-out strength grows with the
-diameter, so a shorter screw of a larger diameter wins over a longer thin one; among the lengths
-that take the largest diameter, the longest. The rule holds on each screw's own line too: no
-screw is longer than 80 % of its line's chord, and a line whose chord is too short for the
-window's shortest length may take the next shorter catalogue length when that is the longest
-within 80 % of its chord (a chord of 31.0 mm against the corridor's 31.4: 20 mm, not
-nothing, where 25 mm is 80.6 %).
+**Length rule** (issue 36: the screw a surgeon would choose). The vertebra bounds the length
+from below, not the line: the depth D is the path from the entry to the anterior cortex along the
+vertebra's own pedicle axis (the line through the isthmus centre along the pedicle, turned to
+converge: medial >= 0), measured before any screw line is chosen. The shortest acceptable screw
+is the catalogue length nearest ``DEPTH_FRACTION`` (70 %) of D (within half a catalogue step of
+it; rounding up would leave a window of one length), never below the
+catalogue's level minimum (lumbar and sacral 35 mm, thoracic 25 mm, a porcine vertebra 20 mm);
+the longest is the longest within ``length_fraction`` (80 %) of D. Where no catalogue length lies
+between 70 and 80 % of D, the longest within 80 %; where the level minimum is above 80 % of D,
+the minimum itself if it stops ``TIP_CLEARANCE_MM`` short of the cortex, else the side is
+refused with the depth and the minimum. Every screw keeps the rule on its own line too: a line
+whose path is too short for the minimum (a diverging line whose chord is 28 mm) is no candidate,
+so no screw is ever planned short. Between the lengths, **diameter comes first** (pull-out
+strength grows with the diameter); then the longest length that keeps the margin.
 
 **Largest diameter.** The bone decides it, not the isthmus width or a per-level prior:
 
@@ -55,9 +58,17 @@ from navigation.screws import Catalogue, Screw
 
 MAX_ENTRY_ZONE_MM = 10.0  # a screw must be fully inside the bone within this depth
 SIZE_SLACK_MM = 0.25  # the exact check may allow a screw this much thicker than the grid
-MIN_LENGTH_MM = {"lumbar": 35.0, "sacral": 35.0, "thoracic": 30.0}
-DEFAULT_MIN_LENGTH_MM = 30.0  # cervical or a vertebra without a level name
-MEDIAL_LIMIT_DEG = (-10.0, 50.0)  # the medial angles a screw may take
+# The shortest acceptable screw reaches this fraction of the pedicle axis's depth to the
+# anterior cortex: 70-80 % of the way is the common teaching (Krag et al., J Spinal Disord
+# 1988;1:287-294: pull-out grows with the depth of insertion; 80 % is the planner's longest).
+DEPTH_FRACTION = 0.7
+# The level minimum (mm) when the catalogue names none: a lumbar screw that does not reach the
+# body is a stub (lumbar screws are 40-55 mm, thoracic 30-45 mm). A porcine vertebra (body taller
+# than deep) takes the porcine entry: its pedicle axis is some 30 mm deep (Busscher et al., Eur
+# Spine J 2010; Dath et al., Clin Biomech 2007), 70 % of which is 21 mm.
+DEFAULT_LEVEL_MIN_MM = {"lumbar": 35.0, "sacral": 35.0, "thoracic": 25.0, "porcine": 20.0}
+UNNAMED_MIN_MM = 25.0  # cervical or a vertebra without a level name
+MEDIAL_LIMIT_DEG = (0.0, 50.0)  # the medial angles a screw may take: convergent, always
 SAGITTAL_LIMIT_DEG = (-20.0, 20.0)  # and the sagittal angles, from the superior endplate
 LOCAL_STEPS = ((1.5, 3.0), (0.75, 1.5), (0.35, 0.7), (0.2, 0.4))  # (pivot mm, angle deg)
 CLIMBS = 3  # local fans at one step while the best line is not the centre
@@ -75,64 +86,94 @@ CENTRE_BAND_MM = 1.0  # the lines whose diameter room is within this of the best
 
 @dataclass(frozen=True)
 class LengthWindow:
-    """The lengths a pedicle's screw may have (catalogue, mm), from its chord."""
+    """The lengths a pedicle's screw may have (catalogue, mm), from the pedicle axis's depth.
+
+    ``lengths_mm`` (descending) run from ``minimum_mm`` (never below it) to the longest within
+    ``fraction`` of the depth (or the minimum itself where the level's minimum is longer and
+    stops ``TIP_CLEARANCE_MM`` short of the cortex)."""
 
     lengths_mm: tuple[float, ...]  # descending
-    chord_mm: float
-    floor_mm: float
+    depth_mm: float
+    minimum_mm: float  # the shortest acceptable screw
+    level_min_mm: float  # the catalogue's minimum for the level
     fraction: float
-    catalogue_mm: tuple[float, ...]  # the catalogue's lengths, ascending
-
-    @property
-    def shortest_mm(self) -> float:
-        """The catalogue's shortest screw."""
-        return self.catalogue_mm[0]
-
-    @property
-    def shorter_mm(self) -> float | None:
-        """The catalogue length below the window, for a line whose own chord is too short for
-        the window's shortest (the rule on that line's chord); None if the window ends the
-        catalogue."""
-        below = [n for n in self.catalogue_mm if n < self.lengths_mm[-1]]
-        return below[-1] if below else None
 
     @property
     def candidates_mm(self) -> tuple[float, ...]:
-        """The lengths a search tries, longest first: the window, then ``shorter_mm``."""
-        return self.lengths_mm + ((self.shorter_mm,) if self.shorter_mm is not None else ())
+        """The lengths a search tries, longest first."""
+        return self.lengths_mm
 
     def allows(self, length_mm: float, path_mm: float) -> bool:
         """Whether a screw of ``length_mm`` keeps the length rule on a line whose path to the
-        anterior cortex is ``path_mm``: within ``fraction`` of it, or the catalogue's
-        shortest stopping ``TIP_CLEARANCE_MM`` short of the cortex. ``shorter_mm`` only where
-        it is the longest catalogue length within ``fraction`` of the line's own path (the
-        window's shortest is not)."""
-        within = length_mm <= self.fraction * path_mm + 1e-9
-        if not within and not (
-            length_mm == self.shortest_mm and length_mm <= path_mm - TIP_CLEARANCE_MM
-        ):
+        anterior cortex is ``path_mm``: not below the minimum, and within ``fraction`` of the
+        line's own path (where the level's minimum is above ``fraction`` of the depth, the
+        minimum may instead stop ``TIP_CLEARANCE_MM`` short of it)."""
+        if length_mm < self.minimum_mm - 1e-9:
             return False
-        if length_mm >= self.lengths_mm[-1] - 1e-9:
+        if length_mm <= self.fraction * path_mm + 1e-9:
             return True
-        longer = [n for n in self.catalogue_mm if n > length_mm]
-        return not longer or longer[0] > self.fraction * path_mm + 1e-9
+        forced = self.minimum_mm > self.fraction * self.depth_mm + 1e-9
+        return (
+            forced
+            and length_mm <= self.minimum_mm + 1e-9
+            and length_mm <= path_mm - TIP_CLEARANCE_MM
+        )
+
+    def describe(self) -> str:
+        """The rule in one phrase, for the plan's notes."""
+        return (
+            f"pedicle axis {self.depth_mm:.1f} mm deep to the anterior cortex: "
+            f"{self.minimum_mm:.0f}-{self.lengths_mm[0]:.0f} mm "
+            f"({DEPTH_FRACTION:.0%}-{self.fraction:.0%} of it, level minimum "
+            f"{self.level_min_mm:.0f} mm)"
+        )
+
+
+def level_minimum_mm(region: str | None, catalogue: Catalogue, porcine: bool = False) -> float:
+    """The catalogue's shortest screw for a level's region (mm): its ``min_length_mm``
+    entry, else :data:`DEFAULT_LEVEL_MIN_MM`; a porcine vertebra takes the porcine entry."""
+    table = {**DEFAULT_LEVEL_MIN_MM, **(catalogue.min_length_mm or {})}
+    key = "porcine" if porcine else (region or "")
+    return float(table.get(key, UNNAMED_MIN_MM))
 
 
 def length_window(
-    chord_mm: float, region: str | None, catalogue: Catalogue, fraction: float
-) -> LengthWindow | None:
-    """The catalogue lengths between the region's floor and ``fraction`` of the chord
-    (longest first); a short chord takes the shortest screw if it stops
-    ``TIP_CLEARANCE_MM`` short of the cortex; None when not even that fits."""
-    top = catalogue.longest_length(fraction * chord_mm)
-    if top is None:
-        if catalogue.lengths_mm[0] > chord_mm - TIP_CLEARANCE_MM:
-            return None
-        top = catalogue.lengths_mm[0]
-    floor = MIN_LENGTH_MM.get(region or "", DEFAULT_MIN_LENGTH_MM)
-    low = min(catalogue.longest_length(min(fraction * chord_mm, floor)) or top, top)
-    lengths = tuple(n for n in catalogue.lengths_mm[::-1] if low <= n <= top)
-    return LengthWindow(lengths, chord_mm, floor, fraction, tuple(catalogue.lengths_mm))
+    depth_mm: float,
+    region: str | None,
+    catalogue: Catalogue,
+    fraction: float,
+    porcine: bool = False,
+) -> tuple[LengthWindow | None, str]:
+    """The catalogue lengths a pedicle whose axis is ``depth_mm`` deep may take (longest
+    first), or None and why not.
+
+    The shortest acceptable is the catalogue length nearest ``DEPTH_FRACTION`` of the depth
+    (where that is above ``fraction`` of it, the longest within ``fraction``), never below the
+    level's minimum; the longest is the longest within
+    ``fraction``, or the minimum itself when it is longer and stops ``TIP_CLEARANCE_MM`` short
+    of the anterior cortex."""
+    lengths = catalogue.lengths_mm
+    level_min = level_minimum_mm(region, catalogue, porcine)
+    top = catalogue.longest_length(fraction * depth_mm)
+    # The catalogue length nearest 70 % of the depth (a tie: the longer): 5 mm steps put the
+    # shortest within 2.5 mm of it, where rounding up would leave a one-length window.
+    aim = DEPTH_FRACTION * depth_mm
+    low = min(lengths[::-1], key=lambda n: abs(n - aim))
+    if top is not None:
+        low = min(low, top)
+    floor = [n for n in lengths if n >= level_min - 1e-9]
+    if not floor:
+        return None, f"the catalogue has no screw of the level's {level_min:.0f} mm minimum"
+    low = max(low, floor[0])
+    if top is None or top < low:
+        if low > depth_mm - TIP_CLEARANCE_MM:
+            return None, (
+                f"the pedicle axis is {depth_mm:.1f} mm deep to the anterior cortex: the shortest "
+                f"acceptable screw ({low:.0f} mm, level minimum {level_min:.0f} mm) does not fit"
+            )
+        top = low
+    window = tuple(n for n in lengths[::-1] if low <= n <= top)
+    return LengthWindow(window, depth_mm, low, level_min, fraction), ""
 
 
 @dataclass(frozen=True)

@@ -18,42 +18,50 @@ from navigation.screws import Catalogue
 from navigation.sizing import MAX_ENTRY_ZONE_MM, length_window
 
 
-def test_length_rule_floor_is_the_lesser_of_80_percent_and_the_regions():
-    c = load_catalogue()  # 20-60 mm in 5 mm steps
-    # Lumbar, a 60 mm chord: up to 45 (48 mm is 80 %), down to 35 (the lumbar floor).
-    assert length_window(60.0, "lumbar", c, 0.8).lengths_mm == (45.0, 40.0, 35.0)
-    # Thoracic, the same chord: down to 30.
-    assert length_window(60.0, "thoracic", c, 0.8).lengths_mm == (45.0, 40.0, 35.0, 30.0)
-    # A short lumbar chord (the pig): 80 % of 30 mm is below the floor, so it is the floor.
-    assert length_window(30.0, "lumbar", c, 0.8).lengths_mm == (20.0,)
-    assert length_window(45.0, "lumbar", c, 0.8).lengths_mm == (35.0,)
-    # No name: the thoracic (lower) floor.
-    assert length_window(60.0, None, c, 0.8).floor_mm == 30.0
-    # Too short for the shortest screw with 3 mm to spare: nothing.
-    assert length_window(22.0, "thoracic", c, 0.8) is None
-    # Shorter than 80 % allows, the shortest screw if it stops 3 mm short of the cortex.
-    assert length_window(23.5, "thoracic", c, 0.8).lengths_mm == (20.0,)
-    coarse = Catalogue((4.0, 5.0), (30.0, 45.0))
-    assert length_window(60.0, "lumbar", coarse, 0.8).lengths_mm == (45.0, 30.0)
+def test_length_rule_is_bounded_below_by_the_pedicle_axis_depth_and_the_level():
+    """The shortest acceptable screw is the catalogue length nearest 70 % of the axis's
+    depth, never under the level's minimum; the longest is within 80 %."""
+    c = load_catalogue()  # 20-60 mm in 5 mm steps; lumbar 35, thoracic 25, porcine 20
+    w, _ = length_window(60.0, "lumbar", c, 0.8)  # 42 -> 40; 48 -> 45
+    assert w.lengths_mm == (45.0, 40.0) and w.minimum_mm == 40.0
+    w, _ = length_window(66.0, "lumbar", c, 0.8)  # 46.2 -> 45; 52.8 -> 50
+    assert w.lengths_mm == (50.0, 45.0)
+    w, _ = length_window(75.0, "thoracic", c, 0.8)  # 52.5 -> 55 (a tie: the longer); 60
+    assert w.lengths_mm == (60.0, 55.0)
+    w, _ = length_window(68.0, "lumbar", c, 0.8)  # 47.6 -> 50; 54.4 -> 50
+    assert w.lengths_mm == (50.0,)
+    # The nearest above 80 %: the longest within 80 %.
+    w, _ = length_window(51.0, "lumbar", c, 0.8)  # 35.7 -> 35; 40.8 -> 40
+    assert w.lengths_mm == (40.0, 35.0)
+    w, _ = length_window(48.0, "lumbar", c, 0.8)  # 33.6 -> 35; 38.4 -> 35
+    assert w.lengths_mm == (35.0,)
+    # The level minimum above 80 % of the depth: the minimum if it stops 3 mm short.
+    w, _ = length_window(40.0, "lumbar", c, 0.8)
+    assert w.lengths_mm == (35.0,) and w.level_min_mm == 35.0
+    assert not w.allows(30.0, 60.0)  # never under the minimum, on any line
+    # ... and refused, naming the depth and the minimum, where it does not.
+    w, why = length_window(37.0, "lumbar", c, 0.8)
+    assert w is None and "37.0 mm deep" in why and "35 mm" in why
+    # A porcine vertebra (body taller than deep): the porcine minimum, the fraction rule.
+    w, _ = length_window(30.0, "lumbar", c, 0.8, porcine=True)
+    assert w.lengths_mm == (20.0,)
+    w, _ = length_window(30.0, "lumbar", c, 0.8)  # the same depth, human: refused
+    assert w is None
+    # A catalogue's own minima replace the defaults.
+    own = Catalogue(c.diameters_mm, c.lengths_mm, "", {"lumbar": 40})
+    assert length_window(48.0, "lumbar", own, 0.8)[0].lengths_mm == (40.0,)
 
 
-def test_a_line_whose_chord_is_too_short_for_the_window_takes_the_next_shorter_length():
-    """The rule on each screw's own line: 80 % of a 31.35 mm corridor chord allows 25 mm (and
-    the lumbar floor nothing longer), but on a line whose own chord is 31.0 mm 25 mm is 80.6 %:
-    there the next shorter catalogue length, 20 mm, is the longest within 80 % and is allowed;
-    on a line that takes 25 mm, 20 mm is not."""
+def test_a_line_too_short_for_the_minimum_is_no_candidate():
+    """The rule on each screw's own line: a diverging line whose own chord is 28 mm takes no
+    lumbar screw (issue 36: a 7.0 x 20 mm screw in an L5), though the axis is 60 mm deep."""
     c = load_catalogue()
-    w = length_window(31.35, "lumbar", c, 0.8)
-    assert w.lengths_mm == (25.0,) and w.shorter_mm == 20.0
-    assert w.candidates_mm == (25.0, 20.0)
-    assert not w.allows(25.0, 31.0) and w.allows(20.0, 31.0)
-    assert w.allows(25.0, 31.35) and not w.allows(20.0, 31.35)
-    # Lengths in the window keep the rule as before on longer lines.
-    w = length_window(60.0, "lumbar", c, 0.8)
-    assert w.shorter_mm == 30.0 and w.allows(35.0, 70.0) and w.allows(45.0, 56.25)
-    assert not w.allows(45.0, 56.0) and not w.allows(30.0, 45.0) and w.allows(30.0, 43.0)
-    # The catalogue's shortest: no shorter length to give way to.
-    assert length_window(30.0, "lumbar", c, 0.8).shorter_mm is None
+    w, _ = length_window(60.0, "lumbar", c, 0.8)
+    assert not w.allows(40.0, 28.0) and not w.allows(20.0, 28.0)
+    assert w.allows(45.0, 56.25) and not w.allows(45.0, 56.0) and w.allows(40.0, 50.0)
+    assert not w.allows(35.0, 70.0) and w.candidates_mm == (45.0, 40.0)
+    w, _ = length_window(40.0, "lumbar", c, 0.8)  # the minimum, 3 mm short of the cortex
+    assert w.allows(35.0, 38.0) and not w.allows(35.0, 37.9)
 
 
 @pytest.mark.parametrize(
@@ -106,10 +114,13 @@ def test_the_planned_screw_is_the_largest_on_its_line_and_keeps_the_rule(plans):
         context = breach_context(plan.frame)
         for t in plan.trajectories:
             sizing = t.info["sizing"]
-            chord = sizing["pedicle_chord_mm"]
-            assert t.screw.length_mm <= 0.8 * chord + 1e-9
-            floor = catalogue.longest_length(min(0.8 * chord, 35.0))
-            assert t.screw.length_mm >= floor  # lumbar: 35 mm or 80 % of the chord
+            depth = sizing["pedicle_axis_depth_mm"]
+            path = t.info["path_to_anterior_cortex_mm"]
+            assert t.screw.length_mm <= max(0.8 * path, sizing["length_min_mm"]) + 1e-9
+            assert t.screw.length_mm >= max(35.0, sizing["length_min_mm"])  # lumbar
+            assert t.screw.length_mm >= 0.7 * depth - 5.0  # within a step of 70 % of it
+            assert t.info["medial_angle_deg"] >= 0.0
+            assert not sizing["porcine"] and sizing["length_floor_mm"] == 35.0
             assert t.info["margins"]["full_entry_mm"] <= MAX_ENTRY_ZONE_MM
             bigger = [d for d in catalogue.diameters_mm if d > t.screw.diameter_mm]
             if bigger:
@@ -165,8 +176,9 @@ def _thoracic_like(pedicle_width: float, path):
 
 def test_a_thoracic_vertebra_gets_thoracic_screws_and_a_hopeless_one_is_refused(tmp_path):
     """Nothing assumes lumbar proportions: a thoracic-sized vertebra named T11 gets a thin
-    screw that keeps the margin, 30 mm allowed; one with 3.5 mm pedicles has no screw that
-    keeps 1.0 mm, and the command refuses that vertebra naming the best it found instead of
+    screw that keeps the margin (the phantom model's body is a pig's: the porcine minimum);
+    one with 3.5 mm pedicles has no screw that keeps 1.0 mm, and the command refuses that
+    vertebra naming the best it found instead of
     planning a 3.5 mm screw outside the margin."""
     from workflow.cli import main
 
@@ -176,7 +188,10 @@ def test_a_thoracic_vertebra_gets_thoracic_screws_and_a_hopeless_one_is_refused(
         assert t.info["margins"]["grade"] == "A" and t.info["margins"]["margin_mm"] >= 1.0
         assert 3.5 <= t.screw.diameter_mm <= 4.5  # a 6 mm pedicle less 2 x 1 mm
         assert t.info["sizing"]["region"] == "thoracic"
-        assert t.info["sizing"]["length_floor_mm"] == 30.0
+        # The phantom's model has a pig's body (taller than deep): the porcine minimum.
+        assert t.info["sizing"]["porcine"]
+        assert t.info["sizing"]["length_floor_mm"] == 20.0
+        assert t.screw.length_mm >= t.info["sizing"]["length_min_mm"]
     mesh = tmp_path / "T8.stl"
     _thoracic_like(3.5, mesh)
     out = tmp_path / "plan.json"

@@ -1,5 +1,7 @@
 """``screw-catalogue/1``: the screw sizes the planner chooses from (``diameters_mm``,
-``lengths_mm``, ascending; ``name``). The shipped one is ``navigation/data/screw-catalogue.json``.
+``lengths_mm``, ascending; ``name``; optional ``min_length_mm``: the shortest screw per
+region, ``{"lumbar": 35, "thoracic": 25, "sacral": 35, "porcine": 20}``).
+The shipped one is ``navigation/data/screw-catalogue.json``.
 """
 
 from __future__ import annotations
@@ -27,5 +29,8 @@ def load_catalogue(path: str | Path | None = None) -> Catalogue:
     data = read_json(path, (SCREW_CATALOGUE,))
     with reported_as(str(path)):
         return Catalogue(
-            data.get("diameters_mm"), data.get("lengths_mm"), str(data.get("name", ""))
+            data.get("diameters_mm"),
+            data.get("lengths_mm"),
+            str(data.get("name", "")),
+            data.get("min_length_mm"),
         )
