@@ -1,13 +1,16 @@
-"""The planner's screw against an exhaustive search (issue 21): the largest screw that fits.
+"""The planner's screws graded by the independent judge and against a brute-force reference
+(issues 21, 36).
 
-For every pedicle of the vertebrae at hand (the four shared human vertebrae, the phantom's
-T10-T15 and L1-L6 for one seed), :mod:`benchmarks.reference_search` looks for the largest
-diameter that fits anywhere in the pedicle under the planner's own safety rule at the length
-the planner chose. The deficit is the reference's largest catalogue diameter less the
-planner's (negative: the planner found a larger one than the search, which is not exhaustive in
-the continuum); a pedicle the planner refuses counts as 0 mm planned, so a refusal where the
-search finds a screw is a deficit of that screw's diameter.
-Two processes, one pedicle each; minutes.
+For every pedicle of the development set (the four shared human vertebrae and the phantom's
+T10-T15 and L1-L6 for one seed): the planned screw is graded by :class:`benchmarks.judge.Judge`
+(winding number and closest-point distance on the raw mesh, 0.25 mm samples; no code shared with
+the planner's check), its length set against the minimum rule and its medial angle against 0;
+:mod:`benchmarks.reference_search` looks for the widest, then longest, catalogue screw the judge
+passes from entries over the whole posterior surface and every acceptable length. The deficit is
+the reference's diameter less the planner's (negative: the planner found a wider one than the
+search, which is not exhaustive in the continuum); a refused pedicle counts as 0 mm planned.
+Disagreements between the judge's margin and the planner's own over 0.1 mm are listed.
+Two processes, one vertebra each; tens of minutes.
 """
 
 from __future__ import annotations
@@ -19,82 +22,126 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import ANATOMY, print_table
-from benchmarks.reference_search import reference_size
+from benchmarks.judge import Judge
+from benchmarks.reference_search import reference_screw
 from navigation.autoplan import plan_vertebra_full
 from navigation.formats.catalogue import load_catalogue
 from navigation.formats.mesh import load_mesh
-from navigation.sizing import MAX_ENTRY_ZONE_MM, MEDIAL_LIMIT_DEG, SAGITTAL_LIMIT_DEG
 from navigation.tolerances import TOL
 from phantoms.spine import build_phantom, write_phantom
 
 PIG_LEVELS = ("T10", "T11", "T12", "T13", "T14", "T15", "L1", "L2", "L3", "L4", "L5", "L6")
+DISAGREE_MM = 0.1
 
 
-def _one(job: tuple[str, str, str]) -> tuple[str, str, str, float, float, float | None]:
+def _one(job: tuple[str, str, str]) -> list[dict]:
     name, path, level = job
     mesh = load_mesh(path)
-    plan = plan_vertebra_full(mesh, level)
+    plan = plan_vertebra_full(mesh, level, keep_going=True)
+    judge, c, f = Judge(mesh), load_catalogue(), plan.frame
+    arch = f.canal_center_vertebra[1] + f.canal_half_depth_mm
     out = []
     for t in plan.trajectories:
-        ref = reference_size(
+        v = judge.screw(t.entry_ct, t.direction, t.screw.length_mm, t.screw.diameter_mm)
+        ref = reference_screw(
             mesh,
-            plan.frame,
+            f.T_vertebra_ct,
+            arch,
             t.info["side"],
-            t.screw.length_mm,
-            load_catalogue().diameters_mm,
+            t.info["sizing"]["length_min_mm"],
+            (c.diameters_mm, c.lengths_mm),
             TOL.margin_mm,
-            MAX_ENTRY_ZONE_MM,
-            MEDIAL_LIMIT_DEG,
-            SAGITTAL_LIMIT_DEG,
         )
-        refused = bool(t.info["warnings"])  # no screw meets the rule: nothing is placed
         out.append(
-            (
-                name,
-                t.info["side"],
-                f"refused (best {t.screw.name})" if refused else t.screw.name,
-                0.0 if refused else t.screw.diameter_mm,
-                ref.diameter_mm,
-                ref.catalogue_mm,
-            )
+            {
+                "name": f"{name} {t.info['side']}",
+                "screw": t.screw.name,
+                "refused": bool(t.info["warnings"]),
+                "diameter": t.screw.diameter_mm,
+                "length": t.screw.length_mm,
+                "length_min": t.info["sizing"]["length_min_mm"],
+                "medial": t.info["medial_angle_deg"],
+                "planner_margin": t.info["margins"]["margin_mm"],
+                "judge": (v.grade, v.margin_mm, v.breach_mm),
+                "reference": (ref.diameter_mm, ref.length_mm, ref.margin_mm),
+            }
         )
+    for key, why in plan.unplannable.items():
+        out.append({"name": key, "refused": True, "why": why, "reference": None})
     return out
 
 
+def jobs(folder: Path) -> list[tuple[str, str, str]]:
+    """The development set: the shared human vertebrae and the phantom's levels (seed 1)."""
+    out = [
+        (f"human {lvl}", str(ANATOMY / f"human_mean_{lvl}.stl"), lvl)
+        for lvl in ("L2", "L3", "L4", "L5")
+    ]
+    write_phantom(build_phantom(list(PIG_LEVELS), seed=1), folder)
+    return out + [(f"pig s1 {lvl}", str(folder / f"{lvl}_outer.stl"), lvl) for lvl in PIG_LEVELS]
+
+
 def run() -> dict[str, float]:
-    with tempfile.TemporaryDirectory() as tmp:
-        jobs = [
-            (f"human {lvl}", str(ANATOMY / f"human_mean_{lvl}.stl"), lvl)
-            for lvl in ("L2", "L3", "L4", "L5")
-        ]
-        folder = Path(tmp) / "pig"
-        write_phantom(build_phantom(list(PIG_LEVELS), seed=1), folder)
-        jobs += [(f"pig s1 {lvl}", str(folder / f"{lvl}_outer.stl"), lvl) for lvl in PIG_LEVELS]
-        with ProcessPoolExecutor(2) as pool:
-            results = [r for rs in pool.map(_one, jobs) for r in rs]
-    rows, deficits = [], []
-    for name, side, screw, planned, continuous, catalogue in results:
-        deficit = (catalogue or 0.0) - planned
-        deficits.append(deficit)
+    with tempfile.TemporaryDirectory() as tmp, ProcessPoolExecutor(2) as pool:
+        results = [r for rs in pool.map(_one, jobs(Path(tmp) / "pig")) for r in rs]
+    rows, deficits, placed, disagree = [], [], [], []
+    for r in results:
+        if r.get("reference") is None:
+            rows.append((r["name"], "refused", r["why"], ""))
+            continue
+        planned = 0.0 if r["refused"] else r["diameter"]
+        ref_d, ref_n, _ref_m = r["reference"]
+        deficits.append(ref_d - planned)
+        grade, margin, _breach = r["judge"]
+        if not r["refused"]:
+            placed.append((grade == "A" and margin >= TOL.margin_mm - 1e-6, r))
+        if abs(margin - r["planner_margin"]) > DISAGREE_MM:
+            disagree.append(f"{r['name']} (planner {r['planner_margin']:.2f}, judge {margin:.2f})")
         rows.append(
             (
-                f"{name} {side}",
-                screw,
-                f"reference {catalogue or 0:.1f} mm (fits {continuous:.2f})",
-                f"deficit {deficit:+.1f} mm",
+                r["name"],
+                f"{'refused, best ' if r['refused'] else ''}{r['screw']} (min {r['length_min']:.0f}"
+                f" mm), medial {r['medial']:.0f} deg",
+                f"judge {grade} margin {margin:.2f} (planner {r['planner_margin']:.2f}); "
+                f"reference {ref_d:.1f} x {ref_n:.0f} mm",
+                f"deficit {ref_d - planned:+.1f} mm",
             )
         )
     d = np.array(deficits)
-    res = {"deficit_mean": float(d.mean()), "deficit_max": float(d.max()), "sides": len(d)}
-    rows.append(
+    ok = [x for x, _ in placed]
+    short = [r["name"] for _, r in placed if r["length"] < r["length_min"]]
+    diverging = [r["name"] for _, r in placed if r["medial"] < 0.0]
+    res = {
+        "deficit_mean": float(d.mean()),
+        "deficit_max": float(d.max()),
+        "sides": len(d),
+        "judge_grade_a": float(np.mean(ok)),
+        "short": len(short),
+        "diverging": len(diverging),
+        "disagreements": len(disagree),
+    }
+    rows += [
         (
-            f"diameter deficit, {len(d)} pedicles",
+            f"diameter deficit by the judge, {len(d)} pedicles",
             f"mean {res['deficit_mean']:+.2f} / max {res['deficit_max']:+.2f} mm",
             f"{int((d <= 0.5 + 1e-9).sum())} of {len(d)} within 0.5 mm",
             "every side <= 0.5 mm",
-        )
-    )
-    print_table("Largest safe screw: the planner vs an exhaustive search (issue 21)", rows)
+        ),
+        (
+            f"placed screws graded A with the {TOL.margin_mm:.1f} mm margin by the judge",
+            f"{100 * res['judge_grade_a']:.0f} % of {len(ok)}",
+            f"under the minimum length: {', '.join(short) or 'none'}; medial < 0: "
+            f"{', '.join(diverging) or 'none'}",
+            "100 %; none; none",
+        ),
+        (
+            f"judge and planner margins apart by > {DISAGREE_MM} mm",
+            str(len(disagree)),
+            "; ".join(disagree) or "none",
+            "listed",
+        ),
+    ]
+    print_table("The planner's screws by the independent judge (issue 36)", rows)
     return res
 
 

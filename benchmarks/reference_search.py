@@ -1,31 +1,31 @@
-"""An exhaustive reference for the planner's screw size: the largest screw that fits anywhere.
+"""A brute-force reference for the planner's screw, graded by the independent judge (issue 36).
 
-Slow and brute force on purpose, and written apart from the planner so that it shares none of
-its search: the planner's only contribution is the safety rule the answer must satisfy, the
-exact check :func:`navigation.margins.screw_margins` (grade A, the required margin past the
-full-entry station) and the entry rule (full entry within the entry zone, the entry behind the
-canal's posterior wall: through the posterior elements, not the side of the body). For one
-pedicle and one screw length:
+Slow on purpose, and sharing no code with the planner's search or its safety check: every
+screw it accepts is graded by :class:`benchmarks.judge.Judge` (winding number and closest-point
+distance on the raw mesh, sampled every 0.25 mm), never by :mod:`navigation.margins`. What it
+takes from the plan: the vertebra's frame (to say which way is medial and posterior) and the
+shortest acceptable length the plan's rule gives (``sizing.length_min_mm``: the rule under
+test is the planner's choice within it, not the rule's own bound). Its own surgeon's rules, stated
+here: medial 0-50 deg (convergent), sagittal -20 to 20 deg from the superior endplate, the
+entry through the posterior elements (behind the canal's posterior wall), the whole
+circumference in bone within 10 mm of the entry, grade A and the margin by the judge, and no
+screw longer than 80 % of its own line's path to the anterior cortex unless it is the shortest
+acceptable stopping 3 mm short.
 
-1. **Every line through the pedicle.** The bone's signed distance on a 0.5 mm grid (open3d's
-   exact distance at every grid point, not the planner's 1 mm band), over the half of the
-   vertebra the screw can reach. Pivots every 0.5 mm on the plane through the canal's centre
-   (the pedicle is the only bone beside the canal there) wherever the smallest screw fits
-   (to within half the pivots' diagonal),
-   times every direction in the planner's stated ranges at 1 deg (medial and sagittal, in the
-   vertebra frame): some 10^5 to 10^6 lines. Each line's entry is where it leaves the bone
-   going back from its pivot.
-2. **Axis screen.** A cylinder of radius r keeps a margin m wherever its axis is r + m from the
-   cortex (triangle inequality), so the axis depth along each line bounds the screw it takes
-   from below: per line the largest catalogue radius whose axis keeps r past the full-entry
-   station (within the entry zone) and r + m where the margin is judged.
-3. **Exact size.** The best 60 lines, spread over the pedicle, are sized by bisection with the
-   exact check (continuous diameter, 0.02 mm), and the best five are refined by a pattern
-   search over the line (pivot across it 0.5 -> 0.125 mm, angles 1 -> 0.25 deg) on the exact
-   size.
+1. **Entries over the whole posterior surface** of the side: the mesh's surface sampled every
+   ``ENTRY_MM`` behind the canal's posterior wall on this side of the midline, times every
+   direction at ``ANGLE_DEG``: some 10^5 to 10^6 lines, searched for **every length** from the
+   shortest acceptable up, not only the one the planner chose.
+2. **Screen** on a 0.5 mm grid of the judge's signed depth: a cylinder of radius r keeps a margin
+   m wherever its axis is r + m deep (triangle inequality), so the axis depth bounds the screw a
+   line takes; per line and length the largest catalogue radius that passes, within the grid's
+   slack.
+3. **Judge**: from the largest diameter and the longest length down, the screened lines (best
+   first, spread) are graded by the judge; the first that passes is the reference. Then one size
+   up is tried on the best lines and on a pattern search about them (entry 0.5 -> 0.25 mm,
+   angles 1 -> 0.5 deg), maximising the judge's margin.
 
-The result is the largest diameter (continuous and catalogue) that fits at that length, and its
-line. Used by ``bench_planning``; minutes per vertebra, never by the planner.
+Minutes per pedicle; used by ``bench_sizing``, never by the planner.
 """
 
 from __future__ import annotations
@@ -33,35 +33,39 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 import trimesh
+from scipy import ndimage
 
-from navigation.margins import BreachContext, screw_margins
-from navigation.raycast import raycasting_scene
-from navigation.vertebra_frame import VertebraFrame
+from benchmarks.judge import Judge
 
 GRID_MM = 0.5
 STEP_MM = 0.5
-PIVOT_MM = 0.5
-ANGLE_DEG = 1.0
-EXACT_LINES = 60  # lines of the screen sized with the exact check
-REFINED_LINES = 5  # of those, refined by the pattern search
-SCREEN_SLACK_MM = PIVOT_MM / np.sqrt(2.0)  # a fitting line's distance to the nearest grid line
+ENTRY_MM = 2.5
+ANGLE_DEG = 3.0
+MEDIAL_DEG = (0.0, 50.0)
+SAGITTAL_DEG = (-20.0, 20.0)
+ENTRY_ZONE_MM = 10.0
+FRACTION = 0.8
+TIP_CLEARANCE_MM = 3.0
+SLACK_MM = 0.35  # a fitting line's depth on the grid may read this much under the true one
+JUDGED_LINES = 24  # screened lines graded per size and length
+REFINED_LINES = 3
 
 
 @dataclass(frozen=True)
-class ReferenceSize:
-    """The largest screw found for one pedicle at one length (vertebra frame, mm)."""
+class ReferenceScrew:
+    """The reference's screw for one pedicle (vertebra frame, mm); 0 mm: none fits."""
 
-    diameter_mm: float  # continuous, exact check
-    catalogue_mm: float | None  # the largest catalogue diameter not above it
+    diameter_mm: float
+    length_mm: float
     entry: np.ndarray
     direction: np.ndarray
+    margin_mm: float  # the judge's
     lines: int  # lines screened
 
 
 def _direction(sign: float, medial: np.ndarray, sagittal: np.ndarray) -> np.ndarray:
-    # The planner's convention (vertebra frame: x left, y posterior, z superior), restated.
+    # Vertebra frame: x left, y posterior, z superior; medial positive toward the midline.
     return np.stack(
         [
             -sign * np.sin(medial) * np.cos(sagittal),
@@ -73,179 +77,210 @@ def _direction(sign: float, medial: np.ndarray, sagittal: np.ndarray) -> np.ndar
 
 
 class _Field:
-    """Signed depth (positive inside, mm) on a 0.5 mm grid, trilinear."""
+    """The judge's signed depth (positive inside, mm) on a 0.5 mm grid, trilinear."""
 
-    def __init__(self, scene: o3d.t.geometry.RaycastingScene, lo: np.ndarray, hi: np.ndarray):
-        from scipy import ndimage
-
-        self._ndimage = ndimage
+    def __init__(self, judge: Judge, lo: np.ndarray, hi: np.ndarray):
         self.lo = lo
         shape = tuple(int(n) for n in np.ceil((hi - lo) / GRID_MM) + 1)
         axes = [lo[i] + GRID_MM * np.arange(shape[i]) for i in range(3)]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).astype(np.float32)
-        sd = scene.compute_signed_distance(o3d.core.Tensor(grid), nsamples=5).numpy()
-        self.values = -sd.astype(np.float32)
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        self.values = judge.depth(grid).reshape(shape).astype(np.float32)
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         idx = ((points.reshape(-1, 3) - self.lo) / GRID_MM).T
-        out = self._ndimage.map_coordinates(self.values, idx, order=1, mode="constant", cval=-9)
+        out = ndimage.map_coordinates(self.values, idx, order=1, mode="constant", cval=-9.0)
         return out.reshape(points.shape[:-1])
 
 
-def _exact_diameter(
-    scene: o3d.t.geometry.RaycastingScene,
-    context: BreachContext,
-    pivot: np.ndarray,
-    d: np.ndarray,
-    length: float,
+def _screen(
+    field: _Field,
+    entries: np.ndarray,
+    dirs: np.ndarray,
+    lengths: tuple[float, ...],
+    radii: np.ndarray,
     margin: float,
-    entry_zone: float,
-    hi: float = 9.5,
-) -> tuple[float, np.ndarray | None]:
-    """The largest diameter (mm, 0.02 mm) a line takes under the exact check, and its entry."""
-    rays = o3d.core.Tensor(np.concatenate([pivot, -d])[None].astype(np.float32))
-    t = float(scene.cast_rays(rays)["t_hit"].numpy()[0])
-    entry = pivot - t * d
-    if not np.isfinite(t) or entry[1] < context.arch_front_y_mm:  # not through the arch
-        return 0.0, None
+    minimum: float,
+) -> np.ndarray:
+    """Per line (E * D) and length, the largest radius index that passes the screen (-1)."""
+    along = np.arange(0.0, max(lengths) / FRACTION + 8.0, STEP_MM)
+    idx = np.arange(len(along))[None, :]
+    settle = round(2.0 / STEP_MM)
+    n_arr = np.array(lengths)
+    best = np.full((len(entries) * len(dirs), len(lengths)), -1, np.int8)
+    for k, e in enumerate(entries):
+        f = field(e[None, None, :] + along[None, :, None] * dirs[:, None, :])  # (D, S)
+        inside = f > 0.0
+        exit_ = (np.cumsum(inside, axis=1) > 0) & ~inside
+        path = np.where(exit_.any(axis=1), along[np.argmax(exit_, axis=1)], along[-1])
+        length_ok = (n_arr[None] <= FRACTION * path[:, None] + 1e-9) | (
+            (n_arr[None] <= minimum + 1e-9) & (n_arr[None] <= path[:, None] - TIP_CLEARANCE_MM)
+        )
+        rows = slice(k * len(dirs), (k + 1) * len(dirs))
+        for i, r in enumerate(radii):
+            deep = f >= r - SLACK_MM
+            first = np.argmax(deep, axis=1)[:, None]
+            ok_entry = deep.any(axis=1) & (along[first[:, 0]] <= ENTRY_ZONE_MM)
+            # The first station past the full entry out of the bone, and the first past the
+            # settle short of the margin: a length passes if it ends before both.
+            gap = ~deep & (idx >= first)
+            thin = (f < r + margin - SLACK_MM) & (idx >= first + settle)
+            t_gap = np.where(gap.any(axis=1), along[np.argmax(gap, axis=1)], np.inf)
+            t_thin = np.where(thin.any(axis=1), along[np.argmax(thin, axis=1)], np.inf)
+            ok = ok_entry[:, None] & (np.minimum(t_gap, t_thin)[:, None] > n_arr[None] + 1e-9)
+            ok &= length_ok
+            if not ok.any():
+                break
+            best[rows] = np.where(ok, i, best[rows])
+    return best
 
-    def fits(diameter: float) -> bool:
-        m = screw_margins(scene, entry, d, length, diameter, None, context)
-        return m.grade == "A" and m.margin_mm >= margin - 1e-6 and m.full_entry_mm <= entry_zone
 
-    lo = 0.0
-    if not fits(2.0):
-        return 0.0, entry
-    lo = 2.0
-    while hi - lo > 0.02:
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if fits(mid) else (lo, mid)
-    return lo, entry
+def _posterior_entries(mesh_v: trimesh.Trimesh, sign: float, arch_y: float) -> np.ndarray:
+    """Surface points every ``ENTRY_MM`` behind the canal's posterior wall on one side."""
+    pts, _ = trimesh.sample.sample_surface(mesh_v, 60000, seed=0)
+    pts = pts[(pts[:, 1] >= arch_y) & (sign * pts[:, 0] > 1.0)]
+    key = np.floor(pts / ENTRY_MM).astype(np.int64)
+    _, first = np.unique(key, axis=0, return_index=True)
+    return pts[np.sort(first)]
 
 
-def reference_size(
+def reference_screw(
     mesh_ct: trimesh.Trimesh,
-    frame: VertebraFrame,
+    T_vertebra_ct: np.ndarray,
+    arch_front_y_mm: float,
     side: str,
-    length_mm: float,
-    diameters_mm: tuple[float, ...],
+    length_min_mm: float,
+    catalogue: tuple[tuple[float, ...], tuple[float, ...]],
     margin_mm: float,
-    entry_zone_mm: float,
-    medial_deg: tuple[float, float],
-    sagittal_deg: tuple[float, float],
-) -> ReferenceSize:
-    """The largest screw of ``length_mm`` that fits the pedicle on ``side`` anywhere.
+) -> ReferenceScrew:
+    """The widest, then longest, catalogue screw on ``side`` the judge passes, searched from
+    entries over the whole posterior surface and over every acceptable length.
 
-    ``diameters_mm`` is the catalogue (ascending); ``medial_deg`` and ``sagittal_deg`` the
-    planner's stated angle ranges (from, to).
+    ``catalogue`` is ``(diameters, lengths)`` ascending; ``arch_front_y_mm`` the canal's
+    posterior wall along the vertebra's posterior axis.
     """
     sign = 1.0 if side == "left" else -1.0
     mesh_v = mesh_ct.copy()
-    mesh_v.apply_transform(frame.T_vertebra_ct)
-    scene = raycasting_scene(mesh_v)
-    context = BreachContext(
-        np.eye(3),
-        np.zeros(3),
-        frame.canal_center_vertebra[1] - frame.canal_half_depth_mm,
-        frame.canal_center_vertebra[1] + frame.canal_half_depth_mm,
-    )
-    c = frame.canal_center_vertebra
-    lo_v, hi_v = np.asarray(mesh_v.bounds[0]), np.asarray(mesh_v.bounds[1])
-    lo, hi = lo_v - 1.0, hi_v + 1.0  # this side of the midline only
+    mesh_v.apply_transform(T_vertebra_ct)
+    judge = Judge(mesh_v)
+    diameters, all_lengths = catalogue
+    lengths = tuple(n for n in all_lengths if n >= length_min_mm - 1e-9)
+    lo, hi = np.asarray(mesh_v.bounds[0]) - 1.0, np.asarray(mesh_v.bounds[1]) + 1.0
     lo[0], hi[0] = (-2.0, hi[0]) if sign > 0 else (lo[0], 2.0)
-    field = _Field(scene, lo, hi)
-    radii = np.array(diameters_mm) / 2.0
-    # Pivots: the plane through the canal's centre, wherever the smallest screw fits.
-    xs = np.arange(0.0, hi_v[0] if sign > 0 else -lo_v[0], PIVOT_MM) * sign
-    zs = np.arange(lo_v[2], hi_v[2], PIVOT_MM)
-    X, Z = np.meshgrid(xs, zs, indexing="ij")
-    pivots = np.column_stack([X.ravel(), np.full(X.size, c[1]), Z.ravel()])
-    # A line that fits crosses the plane within half a diagonal of a grid pivot, whose depth
-    # is then at most that much under the line's (the field is 1-Lipschitz): screening at the
-    # full r + m would drop a thin pedicle's only lines (the pig's T10-T11, 5.3-5.8 mm wide).
-    pivots = pivots[field(pivots) >= radii[0] + margin_mm - SCREEN_SLACK_MM]
-    medial = np.deg2rad(np.arange(medial_deg[0], medial_deg[1] + 1e-9, ANGLE_DEG))
-    sagittal = np.deg2rad(np.arange(sagittal_deg[0], sagittal_deg[1] + 1e-9, ANGLE_DEG))
-    M, G = np.meshgrid(medial, sagittal, indexing="ij")
-    dirs = _direction(sign, M.ravel(), G.ravel())
-    back = np.arange(0.0, 45.0, STEP_MM)
-    along = np.arange(0.0, length_mm + 1e-9, STEP_MM)
-    judged_from = along >= 0.0
-    best = np.full((len(pivots), len(dirs)), -1, int)
-    for k, p in enumerate(pivots):
-        # Entry: the first station outside going back from the pivot.
-        f_back = field(p[None, None, :] - back[None, :, None] * dirs[:, None, :])
-        out = f_back < 0.0
-        has = out.any(axis=1)
-        t_in = back[np.argmax(out, axis=1)] - 0.5 * STEP_MM
-        entry = p[None, :] - t_in[:, None] * dirs
-        has &= entry[:, 1] >= context.arch_front_y_mm
-        f = field(entry[:, None, :] + along[None, :, None] * dirs[:, None, :])  # (D, S)
-        y = entry[:, None, 1] + along[None, :] * dirs[:, None, 1]
-        front = y <= context.arch_front_y_mm
-        for i, r in enumerate(radii):
-            # The screen passes a grid line within the slack of the rule: the line that fits
-            # may lie between grid lines; the exact sizing below decides.
-            inside = f >= r - SCREEN_SLACK_MM
-            first = np.argmax(inside, axis=1)
-            ok = has & inside.any(axis=1) & (along[first] <= entry_zone_mm)
-            past = judged_from[None, :] & (along[None, :] >= along[first][:, None])
-            walls = (along[None, :] >= along[first][:, None] + 2.0) & front
-            ok &= np.all(~past | inside, axis=1)
-            ok &= np.all(~walls | (f >= r + margin_mm - SCREEN_SLACK_MM), axis=1)
-            best[k] = np.where(ok, i, best[k])
-            if not ok.any():
+    field = _Field(judge, lo, hi)
+    entries = _posterior_entries(mesh_v, sign, arch_front_y_mm)
+    medial = np.deg2rad(np.arange(MEDIAL_DEG[0], MEDIAL_DEG[1] + 1e-9, ANGLE_DEG))
+    sagittal = np.deg2rad(np.arange(SAGITTAL_DEG[0], SAGITTAL_DEG[1] + 1e-9, ANGLE_DEG))
+    M, G = (x.ravel() for x in np.meshgrid(medial, sagittal, indexing="ij"))
+    dirs = _direction(sign, M, G)
+    radii = np.array(diameters) / 2.0
+    best = _screen(field, entries, dirs, lengths, radii, margin_mm, lengths[0] if lengths else 0)
+    lines = best.shape[0]
+    none = ReferenceScrew(0.0, 0.0, np.full(3, np.nan), np.full(3, np.nan), 0.0, lines)
+    if not lengths or best.max() < 0:
+        return none
+
+    def line(flat: int) -> tuple[np.ndarray, float, float]:
+        e, k = divmod(int(flat), len(dirs))
+        return entries[e], float(M[k]), float(G[k])
+
+    def passes(cands: list[tuple[np.ndarray, float, float]], n: float, d: float) -> list:
+        screws = [(e, _direction(sign, np.array(m), np.array(g)), n, d) for e, m, g in cands]
+        verdicts = judge.screws(screws)
+        return [
+            (v.margin_mm, c)
+            for v, c in zip(verdicts, cands, strict=True)
+            if v.grade == "A"
+            and v.margin_mm >= margin_mm - 1e-6
+            and v.full_entry_mm <= ENTRY_ZONE_MM
+        ]
+
+    found = None
+    for i in range(int(best.max()), -1, -1):
+        for j in range(len(lengths) - 1, -1, -1):
+            picked = _spread(np.flatnonzero(best[:, j] >= i), len(dirs))
+            ok = passes([line(f) for f in picked], lengths[j], diameters[i]) if picked.size else []
+            if ok:
+                found = (i, j, max(ok, key=lambda x: x[0]))
                 break
-    lines = best.size
-    if best.size == 0 or best.max() < 0:  # no pivot takes the smallest screw, or no line
-        return ReferenceSize(0.0, None, np.full(3, np.nan), np.full(3, np.nan), lines)
-    # The best lines, spread: at most two per pivot.
-    order = np.argsort(-best, axis=None, kind="stable")
-    picked, per_pivot = [], {}
-    for flat in order:
-        k, j = np.unravel_index(flat, best.shape)
-        if best[k, j] < best.max() - 2 or len(picked) >= EXACT_LINES:
+        if found:
             break
-        if per_pivot.get(k, 0) < 2:
-            per_pivot[k] = per_pivot.get(k, 0) + 1
-            picked.append((pivots[k], float(M.ravel()[j]), float(G.ravel()[j])))
+    # One size up: the best lines of the screen for it, then a pattern search about them.
+    i0 = found[0] if found else -1
+    for i in range(len(diameters) - 1, i0, -1):
+        for j in range(len(lengths) - 1, -1, -1):
+            picked = _spread(np.flatnonzero(best[:, j] >= i - 1), len(dirs))[:REFINED_LINES]
+            up = _refine(
+                judge, sign, [line(f) for f in picked], lengths[j], diameters[i], margin_mm
+            )
+            if up is not None:
+                found = (i, j, up)
+                break
+        if found and found[0] == i:
+            break
+    if found is None:
+        return none
+    i, j, (margin, (e, m, g)) = found
+    d = _direction(sign, np.array(m), np.array(g))
+    return ReferenceScrew(diameters[i], lengths[j], e, d, margin, lines)
 
-    def size(pivot: np.ndarray, m: float, g: float) -> tuple[float, np.ndarray | None]:
-        d = _direction(sign, np.array(m), np.array(g))
-        return _exact_diameter(scene, context, pivot, d, length_mm, margin_mm, entry_zone_mm)
 
-    scored = sorted(((size(*line)[0], i) for i, line in enumerate(picked)), reverse=True)
-    top = (0.0, None, None)
-    for value, i in scored[:REFINED_LINES]:
-        line = picked[i]
-        steps = (PIVOT_MM, np.deg2rad(ANGLE_DEG))
-        while steps[0] >= 0.125 - 1e-9:
+def _spread(flat: np.ndarray, per_entry: int) -> np.ndarray:
+    """Up to ``JUDGED_LINES`` of the lines, at most two per entry, spread over the entries."""
+    if flat.size == 0:
+        return flat
+    entry = flat // per_entry
+    keep, seen = [], {}
+    for k, e in zip(flat, entry, strict=True):
+        if seen.get(int(e), 0) < 2:
+            seen[int(e)] = seen.get(int(e), 0) + 1
+            keep.append(k)
+    keep = np.array(keep)
+    step = max(len(keep) // JUDGED_LINES, 1)
+    return keep[::step][:JUDGED_LINES]
+
+
+def _refine(
+    judge: Judge,
+    sign: float,
+    starts: list[tuple[np.ndarray, float, float]],
+    length: float,
+    diameter: float,
+    margin_mm: float,
+) -> tuple[float, tuple[np.ndarray, float, float]] | None:
+    """A pattern search about each start that maximises the judge's margin for this screw;
+    the first line that keeps ``margin_mm`` (with its margin), or None."""
+
+    for start in starts:
+        current, value = start, None
+        for entry_mm, angle_deg in ((0.5, 1.0), (0.25, 0.5)):
             moved = True
             while moved:
-                moved = False
-                p, m, g = line
-                # The pivot moves across the line (in its own plane), the angles turn.
-                u = np.cross(_direction(sign, np.array(m), np.array(g)), [0.0, 0.0, 1.0])
+                e, m, g = current
+                d = _direction(sign, np.array(m), np.array(g))
+                u = np.cross(d, [0.0, 0.0, 1.0])
                 u /= np.linalg.norm(u)
-                w = np.cross(_direction(sign, np.array(m), np.array(g)), u)
-                for cand in (
-                    (p + steps[0] * u, m, g),
-                    (p - steps[0] * u, m, g),
-                    (p + steps[0] * w, m, g),
-                    (p - steps[0] * w, m, g),
-                    (p, m + steps[1], g),
-                    (p, m - steps[1], g),
-                    (p, m, g + steps[1]),
-                    (p, m, g - steps[1]),
-                ):
-                    v = size(*cand)[0]
-                    if v > value + 0.01:
-                        line, value, moved = cand, v, True
-                        break
-            steps = (steps[0] / 2.0, steps[1] / 2.0)
-        if value > top[0]:
-            top = (value, line, size(*line)[1])
-    value, line, entry = top
-    fitting = [x for x in diameters_mm if x <= value + 1e-9]
-    d = _direction(sign, np.array(line[1]), np.array(line[2]))
-    return ReferenceSize(value, max(fitting) if fitting else None, entry, d, lines)
+                w = np.cross(d, u)
+                a = np.deg2rad(angle_deg)
+                cands = [current] + [
+                    (e + entry_mm * s * x, m, g) for x in (u, w) for s in (1.0, -1.0)
+                ]
+                cands += [(e, m + a * s, g) for s in (1.0, -1.0) if np.degrees(m + a * s) >= 0.0]
+                cands += [(e, m, g + a * s) for s in (1.0, -1.0)]
+                verdicts = judge.screws(
+                    [
+                        (c[0], _direction(sign, np.array(c[1]), np.array(c[2])), length, diameter)
+                        for c in cands
+                    ]
+                )
+                scores = [
+                    v.margin_mm
+                    if v.grade == "A" and v.full_entry_mm <= ENTRY_ZONE_MM
+                    else -v.breach_mm - 1.0
+                    for v in verdicts
+                ]
+                k = int(np.argmax(scores))
+                moved = k != 0 and scores[k] > scores[0] + 0.01
+                current, value = cands[k], scores[k]
+                if value >= margin_mm - 1e-6:
+                    return value, current
+    return None

@@ -209,8 +209,9 @@ def _screw_for(
     c_ok, _, c_path = line_paths(sdf, c_pivot[None], c_dir[None])
     k_room = int(np.argmax(room))
     chord = float(c_path[0]) if c_ok[0] else float(path[k_room])
-    depth = axis_depth(sdf, sign, centre, axis)
-    depth = chord if depth is None else depth
+    # The depth that bounds the length from below: the pedicle axis's, or the corridor's
+    # chord where that is longer (both convergent; the longer asks the longer screw).
+    depth = max(axis_depth(sdf, sign, centre, axis) or 0.0, chord)
     porcine = porcine_body(frame)
     window, why = length_window(depth, region, catalogue, settings.length_fraction, porcine)
     if window is None:

@@ -224,7 +224,10 @@ def screw_margins(
     k = int(np.argmax(sd_j))
     worst = float(sd_j[k])
     if worst <= 0.0:  # no breach: the margin is the walls', past the entry cortex
-        walls = along[judged] >= min(start + ENTRY_SETTLE_MM, length_mm)
+        # The true full entry may lie up to a station before the sampled one: the walls are
+        # judged from a station earlier (an independent judge sampling every 0.25 mm found
+        # 0.12 mm less margin on the human L5 where the margin falls fast past the entry).
+        walls = along[judged] >= min(start + ENTRY_SETTLE_MM - AXIAL_STEP_MM, length_mm)
         if context is not None:
             y = (pts_j - context.origin_ct) @ context.axes_ct[1]
             in_front = y <= context.arch_front_y_mm

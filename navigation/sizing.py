@@ -3,7 +3,8 @@
 **Length rule** (issue 36: the screw a surgeon would choose). The vertebra bounds the length
 from below, not the line: the depth D is the path from the entry to the anterior cortex along the
 vertebra's own pedicle axis (the line through the isthmus centre along the pedicle, turned to
-converge: medial >= 0), measured before any screw line is chosen. The shortest acceptable screw
+converge: medial >= 0), or the corridor's chord where that is longer, measured before any screw
+line is chosen. The shortest acceptable screw
 is the catalogue length nearest ``DEPTH_FRACTION`` (70 %) of D (within half a catalogue step of
 it; rounding up would leave a window of one length), never below the
 catalogue's level minimum (lumbar and sacral 35 mm, thoracic 25 mm, a porcine vertebra 20 mm);
