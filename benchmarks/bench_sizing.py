@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import ANATOMY, print_table
-from benchmarks.judge import Judge
+from benchmarks.judge import Judge, canal_front
 from benchmarks.reference_search import reference_screw
 from navigation.autoplan import plan_vertebra_full
 from navigation.formats.catalogue import load_catalogue
@@ -42,7 +42,9 @@ def _one(job: tuple[str, str, str]) -> list[dict]:
     arch = f.canal_center_vertebra[1] + f.canal_half_depth_mm
     out = []
     for t in plan.trajectories:
-        v = judge.screw(t.entry_ct, t.direction, t.screw.length_mm, t.screw.diameter_mm)
+        v = judge.screw(
+            t.entry_ct, t.direction, t.screw.length_mm, t.screw.diameter_mm, canal_front(f)
+        )
         ref = reference_screw(
             mesh,
             f.T_vertebra_ct,

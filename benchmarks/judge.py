@@ -15,9 +15,9 @@ The screw is judged as a surgeon reads a CT (Gertzbein & Robbins 1990): past the
 station (the first station whose whole ring is inside; before it the screw is still entering
 the sloped entry cortex), the **breach** is the deepest reach of a sample outside the bone; the
 **margin** is the smallest distance of a sample to the cortex from ``SETTLE_MM`` past that
-station to the tip, wherever it is (the judge knows no canal, so it counts the posterior
-elements the planner leaves out behind the canal's posterior wall where they lie within
-reach of the screw). Grade A is no breach.
+station to the tip; given the plane of the canal's posterior wall (``front``), only in front of
+it, in the pedicle and the body, as surgeons mean the margin (behind it the screw is still in
+the posterior elements it enters through; a breach there still counts). Grade A is no breach.
 
 Used by ``bench_sizing`` (:mod:`benchmarks.reference_search`), ``bench_planning`` and the
 planning tests; never by the planner.
@@ -53,6 +53,14 @@ class Verdict:
         return next((g for bound, g in GRADES if self.breach_mm < bound), "E")
 
 
+def canal_front(frame) -> tuple[np.ndarray, np.ndarray]:
+    """The plane of a vertebra's canal posterior wall in its mesh's frame: a point on it and
+    the posterior unit axis (from a :class:`navigation.vertebra_frame.VertebraFrame`)."""
+    c = frame.canal_center_vertebra
+    point = frame.to_ct(np.array([[0.0, c[1] + frame.canal_half_depth_mm, 0.0]]))[0]
+    return point, frame.axes_ct()[1]
+
+
 class Judge:
     """The judge for one mesh (``ct``, mm): :meth:`screw` grades a screw on it."""
 
@@ -73,19 +81,31 @@ class Judge:
         return np.where(wn > 0.5, dist, -dist).astype(float)
 
     def screw(
-        self, entry: np.ndarray, direction: np.ndarray, length_mm: float, diameter_mm: float
+        self,
+        entry: np.ndarray,
+        direction: np.ndarray,
+        length_mm: float,
+        diameter_mm: float,
+        front: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> Verdict:
-        """Breach, margin and full entry of a screw from ``entry`` along ``direction`` (mm)."""
-        return self.screws([(entry, direction, length_mm, diameter_mm)])[0]
+        """Breach, margin and full entry of a screw from ``entry`` along ``direction`` (mm).
+        ``front``: a point on the canal's posterior wall and the posterior unit axis (mesh
+        frame); the margin is judged in front of that plane (else everywhere)."""
+        return self.screws([(entry, direction, length_mm, diameter_mm)], front)[0]
 
-    def screws(self, screws: list[tuple[np.ndarray, np.ndarray, float, float]]) -> list[Verdict]:
+    def screws(
+        self,
+        screws: list[tuple[np.ndarray, np.ndarray, float, float]],
+        front: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> list[Verdict]:
         """:meth:`screw` for many ``(entry, direction, length_mm, diameter_mm)`` at once (one
         winding-number evaluation)."""
         sampled = [_samples(*x) for x in screws]
         depth = self.depth(np.vstack([pts for pts, *_ in sampled]))
         out, k = [], 0
         for (pts, along, stations, around), (*_, length_mm, _) in zip(sampled, screws, strict=True):
-            out.append(_verdict(depth[k : k + len(pts)], along, stations, around, length_mm))
+            ahead = None if front is None else (pts - front[0]) @ front[1] <= 0.0
+            out.append(_verdict(depth[k : k + len(pts)], along, stations, around, length_mm, ahead))
             k += len(pts)
         return out
 
@@ -118,7 +138,12 @@ def _samples(
 
 
 def _verdict(
-    depth: np.ndarray, along: np.ndarray, t: np.ndarray, n_around: int, length_mm: float
+    depth: np.ndarray,
+    along: np.ndarray,
+    t: np.ndarray,
+    n_around: int,
+    length_mm: float,
+    ahead: np.ndarray | None = None,
 ) -> Verdict:
     side_depth = depth[: len(t) * n_around].reshape(len(t), n_around)
     whole = np.flatnonzero(np.all(side_depth > 0.0, axis=1))
@@ -127,5 +152,7 @@ def _verdict(
     past = along >= (t_full if whole.size else min(1.0, length_mm)) - 1e-9
     breach = max(float(-depth[past].min()), 0.0)
     walls = along >= min(t_full + SETTLE_MM, length_mm) - 1e-9
+    if ahead is not None and (walls & ahead).any():
+        walls &= ahead
     margin = 0.0 if breach > 0.0 else float(depth[walls].min())
     return Verdict(breach, max(margin, 0.0), t_full, int(depth.size))

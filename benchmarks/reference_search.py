@@ -162,6 +162,7 @@ def reference_screw(
     mesh_v = mesh_ct.copy()
     mesh_v.apply_transform(T_vertebra_ct)
     judge = Judge(mesh_v)
+    front = (np.array([0.0, arch_front_y_mm, 0.0]), np.array([0.0, 1.0, 0.0]))
     diameters, all_lengths = catalogue
     lengths = tuple(n for n in all_lengths if n >= length_min_mm - 1e-9)
     lo, hi = np.asarray(mesh_v.bounds[0]) - 1.0, np.asarray(mesh_v.bounds[1]) + 1.0
@@ -185,7 +186,7 @@ def reference_screw(
 
     def passes(cands: list[tuple[np.ndarray, float, float]], n: float, d: float) -> list:
         screws = [(e, _direction(sign, np.array(m), np.array(g)), n, d) for e, m, g in cands]
-        verdicts = judge.screws(screws)
+        verdicts = judge.screws(screws, front)
         return [
             (v.margin_mm, c)
             for v, c in zip(verdicts, cands, strict=True)
@@ -206,17 +207,15 @@ def reference_screw(
             break
     # One size up: the best lines of the screen for it, then a pattern search about them.
     i0 = found[0] if found else -1
-    for i in range(len(diameters) - 1, i0, -1):
+    for i in [i0 + 1] if i0 + 1 < len(diameters) else []:
         for j in range(len(lengths) - 1, -1, -1):
             picked = _spread(np.flatnonzero(best[:, j] >= i - 1), len(dirs))[:REFINED_LINES]
             up = _refine(
-                judge, sign, [line(f) for f in picked], lengths[j], diameters[i], margin_mm
+                judge, front, sign, [line(f) for f in picked], lengths[j], diameters[i], margin_mm
             )
             if up is not None:
                 found = (i, j, up)
                 break
-        if found and found[0] == i:
-            break
     if found is None:
         return none
     i, j, (margin, (e, m, g)) = found
@@ -241,6 +240,7 @@ def _spread(flat: np.ndarray, per_entry: int) -> np.ndarray:
 
 def _refine(
     judge: Judge,
+    front: tuple[np.ndarray, np.ndarray],
     sign: float,
     starts: list[tuple[np.ndarray, float, float]],
     length: float,
@@ -267,10 +267,11 @@ def _refine(
                 cands += [(e, m + a * s, g) for s in (1.0, -1.0) if np.degrees(m + a * s) >= 0.0]
                 cands += [(e, m, g + a * s) for s in (1.0, -1.0)]
                 verdicts = judge.screws(
-                    [
+                    front=front,
+                    screws=[
                         (c[0], _direction(sign, np.array(c[1]), np.array(c[2])), length, diameter)
                         for c in cands
-                    ]
+                    ],
                 )
                 scores = [
                     v.margin_mm

@@ -53,8 +53,9 @@ from navigation.corridor import (
     screw_rooms,
 )
 from navigation.formats.catalogue import load_catalogue
-from navigation.levels import published_medial_deg, region_of
+from navigation.levels import region_of
 from navigation.margins import BreachContext, screw_margins
+from navigation.plan_checks import check_one_body, porcine_body, published_notes
 from navigation.raycast import raycasting_scene
 from navigation.screws import Catalogue, Screw, Trajectory
 from navigation.sizing import (
@@ -73,18 +74,6 @@ MEDIAL_FAN_DEG = (0.0, 50.0, 2.0)  # medial angles tried: from, to, step (conver
 SAGITTAL_FAN_DEG = (-14.0, 14.0, 2.0)  # sagittal angles tried (from the superior endplate)
 PIVOT_MM = 1.5  # pivots around the isthmus centre, across and up-down
 CRANIAL_PEDICLE_MIN = -0.15  # isthmus height / body half-height below which z is caudal
-# A porcine vertebra's body is taller than deep (height / depth 1.2-1.3 on the phantom's T10-L6,
-# after Busscher 2010 and Dath 2007); a human thoracolumbar body is deeper than tall (0.7-0.9):
-# the porcine level minimum applies only to a body both this tall for its depth and this shallow.
-PORCINE_HEIGHT_TO_DEPTH = 1.05
-PORCINE_BODY_DEPTH_MM = 25.0
-
-
-def porcine_body(frame: VertebraFrame) -> bool:
-    """Whether the vertebra's body has a pig's proportions (taller than deep, shallow)."""
-    depth = frame.canal_center_vertebra[1] - frame.canal_half_depth_mm - frame.body_front_y_mm
-    height = 2.0 * frame.body_half_height_mm
-    return bool(depth < PORCINE_BODY_DEPTH_MM and height >= PORCINE_HEIGHT_TO_DEPTH * depth)
 
 
 def axis_depth(sdf: SdfGrid, sign: float, centre: np.ndarray, axis: np.ndarray) -> float | None:
@@ -290,24 +279,6 @@ def _screw_for(
     return _Choice(screw, entry, direction, path_mm, isthmus, [note], sizing)
 
 
-def published_notes(name: str, medial_deg: float, sizing: dict) -> list[str]:
-    """What a surgeon reviewing the plan is told beside the screw (not a refusal): the length
-    rule, and a medial angle outside the level's published human range with the reason (the
-    widest screw that keeps the margin is centred among the lines that take it, which the bone
-    puts there). A porcine vertebra is compared with no human table."""
-    notes = [f"length: {sizing['length_rule']}"] if "length_rule" in sizing else []
-    published = None if sizing.get("porcine") else published_medial_deg(name)
-    if published is not None:
-        _, (lo, hi), source = published
-        if not lo <= medial_deg <= hi:
-            notes.append(
-                f"medial {medial_deg:.0f} deg, outside the published range for the level "
-                f"({lo:.0f}-{hi:.0f} deg, {source}): the bone's lines that take the widest safe "
-                "screw run there (convergent, in the vertebra's own frame)"
-            )
-    return notes
-
-
 def plan_vertebra_full(
     mesh: trimesh.Trimesh,
     name: str,
@@ -330,6 +301,7 @@ def plan_vertebra_full(
         No canal, no pedicle, or no room for a catalogue screw.
     """
     settings = settings or PlanSettings()
+    mesh_notes = check_one_body(mesh)
     scene = raycasting_scene(mesh)
     frame = frame or find_frame(mesh, scene)
     mesh_v = mesh.copy()
@@ -380,7 +352,7 @@ def plan_vertebra_full(
             "vertebra_frame": frame.to_dict(),
             "sizing": choice.sizing,
             "warnings": notes,
-            "notes": published_notes(name, float(np.degrees(medial)), choice.sizing),
+            "notes": mesh_notes + published_notes(name, float(np.degrees(medial)), choice.sizing),
         }
         target = entry_ct + screw.length_mm * d_ct
         plan.trajectories.append(Trajectory(f"{name} {side}", entry_ct, target, screw, info))
