@@ -24,20 +24,11 @@ from benchmarks.common import ANATOMY, median_seconds, print_table
 from navigation.autoplan import plan_vertebra
 from navigation.formats.catalogue import load_catalogue
 from navigation.formats.mesh import load_mesh
+from navigation.levels import PUBLISHED_HUMAN, PUBLISHED_SOURCE
 from phantoms.porcine_morphometry import PORCINE_LEVELS, morphometry
 from phantoms.spine import build_phantom, write_phantom
 
 PUBLISHED_MEDIAL_DEG = {"L1": 11, "L2": 12, "L3": 14, "L4": 18, "L5": 30}
-# Zindrick et al., Spine 1987;12:160-166: transverse pedicle width (mm) at the isthmus.
-PUBLISHED_WIDTH_MM = {"L1": 8.7, "L2": 8.9, "L3": 10.3, "L4": 12.9, "L5": 18.0}
-# Why the planner's medial angle differs from the published one by more than 8 deg: the bone.
-ANGLE_REASONS = {
-    "human L4": "the mean-shape L4's pedicles open less than the cadaver means: its widest "
-    "corridor runs at 6-12 deg (the exhaustive search's line too)",
-    "human L5": "the lines that take 8.5 mm (the catalogue's largest; 9.5 mm fits, reference "
-    "search) span about 11-25 deg, the most room at 21-24 deg; the screw is centred among them at "
-    "10-16 deg, not on the published axis; the mean-shape L5 is 9.9 mm wide, Zindrick's 18",
-}
 SEEDS = (1, 2, 3)
 
 
@@ -172,44 +163,55 @@ def run() -> dict[str, float]:
         ),
     ]
     print_table("Planning on real and phantom vertebrae (issue 9)", rows + summary)
-    print_table("Plans beside published morphometry (issue 21)", _published(plans))
+    print_table(
+        "The surgeon's table: plans beside the published range (issue 36)", _published(plans)
+    )
     res.update(run_spine())
     return res
 
 
 def _published(plans: dict) -> list[tuple[str, str, str, str]]:
-    """Per level: the width the planner measured, the screw it chose and its medial angle,
-    beside Zindrick 1987 (human) or the phantom's porcine sources (Dath 2007)."""
+    """The surgeon's table (issue 36), per level and side: the chosen screw, its medial and
+    sagittal angles, beside the published range for the level (human: Zindrick 1987 and
+    Ebraheim 1997, :data:`navigation.levels.PUBLISHED_HUMAN`; pig: Busscher 2010 / Dath 2007
+    as the phantom reads them), flagged where outside; the plan's own notes say why."""
     rows = []
     for name, (_, trajectories) in plans.items():
         if not (name.startswith("human") or name.startswith("pig s1")):
             continue
         level = name.split()[-1]
-        width = np.mean([t.info["isthmus_width_mm"] for t in trajectories])
-        medial = np.mean([t.info["medial_angle_deg"] for t in trajectories])
-        screws = " / ".join("refused" if t.info["warnings"] else t.screw.name for t in trajectories)
         if name.startswith("human"):
-            ref_angle = PUBLISHED_MEDIAL_DEG[level]
-            published = f"Zindrick: width {PUBLISHED_WIDTH_MM[level]:.1f} mm, medial {ref_angle}"
+            mean, (lo, hi), width, axis = PUBLISHED_HUMAN[level][0], *PUBLISHED_HUMAN[level][1:]
+            published = (
+                f"{PUBLISHED_SOURCE[level[0]]}: medial {mean:.0f} ({lo:.0f}-{hi:.0f}), width "
+                f"{width:.1f} mm, axis {axis:.0f} mm"
+            )
         else:
             ref = morphometry(level)
-            ref_angle = ref.mean["pedicle_angle_deg"]
+            lo, hi = ref.range("pedicle_angle_deg", 2.0)
+            source = "Busscher 2010" if level.startswith("T") else "Dath 2007"
             published = (
-                f"{'Busscher 2010' if level.startswith('T') else 'Dath 2007'} (phantom): width "
-                f"{ref.mean['pedicle_width']:.1f} +/- {ref.sd['pedicle_width']:.1f} mm, "
-                f"{_porcine_angle(level)}"
+                f"{source} (phantom): medial {ref.mean['pedicle_angle_deg']:.0f} "
+                f"({lo:.0f}-{hi:.0f}), width {ref.mean['pedicle_width']:.1f} mm"
             )
-        why = ANGLE_REASONS.get(name, "") if abs(medial - ref_angle) > 8.0 else ""
-        if abs(medial - ref_angle) > 8.0 and not why:
-            why = "more than 8 deg from the published angle: not explained"
-        rows.append(
-            (
-                name,
-                f"width {width:.1f} mm; {screws}; medial {medial:.0f} deg",
-                published,
-                why or "within 8 deg",
+        for t in trajectories:
+            i = t.info
+            medial, sagittal = i["medial_angle_deg"], i["sagittal_angle_deg"]
+            flags = [f"medial outside {lo:.0f}-{hi:.0f}"] if not lo <= medial <= hi else []
+            flags += ["diverging"] if medial < 0.0 else []
+            flags += (
+                ["under the minimum"] if t.screw.length_mm < i["sizing"]["length_min_mm"] else []
             )
-        )
+            screw = f"refused (best {t.screw.name})" if i["warnings"] else t.screw.name
+            rows.append(
+                (
+                    f"{name} {i['side']}",
+                    f"{screw}, medial {medial:.0f}, sagittal {sagittal:.0f} deg (min length "
+                    f"{i['sizing']['length_min_mm']:.0f} mm)",
+                    published,
+                    "FLAG: " + "; ".join(flags) if flags else "within",
+                )
+            )
     return rows
 
 

@@ -1,7 +1,7 @@
 """Cortical margin, breach depth and the Gertzbein-Robbins grade of a screw path.
 
 The screw is a cylinder of its diameter from the entry along the trajectory for its length.
-Its surface is sampled densely (every 0.5 mm along the axis, 32 points around, and the tip
+Its surface is sampled densely (every 0.25 mm along the axis, 32 points around, and the tip
 disc); the signed distance of every sample to the cortical (outer) surface comes from open3d's
 RaycastingScene (negative inside; five rays vote on the sign, so a ray grazing an edge cannot
 flip it; trimesh's equivalent is about 400x slower).
@@ -31,7 +31,7 @@ import open3d as o3d
 from common.geometry import perpendicular_basis
 from navigation.raycast import signed_distance
 
-AXIAL_STEP_MM = 0.5
+AXIAL_STEP_MM = 0.25  # 0.5 mm placed the full entry late: 0.12 mm more margin than the judge
 AROUND = 32
 GRADE_BOUNDS_MM = ((0.0, "A"), (2.0, "B"), (4.0, "C"), (6.0, "D"))
 # The margin is a wall's: it is judged from this far past the full-entry station, where the
@@ -224,10 +224,7 @@ def screw_margins(
     k = int(np.argmax(sd_j))
     worst = float(sd_j[k])
     if worst <= 0.0:  # no breach: the margin is the walls', past the entry cortex
-        # The true full entry may lie up to a station before the sampled one: the walls are
-        # judged from a station earlier (an independent judge sampling every 0.25 mm found
-        # 0.12 mm less margin on the human L5 where the margin falls fast past the entry).
-        walls = along[judged] >= min(start + ENTRY_SETTLE_MM - AXIAL_STEP_MM, length_mm)
+        walls = along[judged] >= min(start + ENTRY_SETTLE_MM, length_mm)
         if context is not None:
             y = (pts_j - context.origin_ct) @ context.axes_ct[1]
             in_front = y <= context.arch_front_y_mm
