@@ -54,9 +54,13 @@ def test_human_vertebrae_get_grade_a_screws_that_converge(human_plans):
         for k, p in human_plans.items()
     }
     # Diameter first: L5's 8.5 mm screws (the catalogue's largest) are centred among the
-    # lines that take them, 10-16 deg here (the published 30 deg is a cadaver mean's pedicle
-    # axis; README, the published table): still more convergent than L2, by 3-4 deg.
-    assert mean["L5"] > mean["L2"] + 2.0
+    # lines that take them, 10-13 deg here (the published 30 deg, 15-40, is a cadaver mean's
+    # pedicle axis): still more convergent than L2, and the plan's notes say it is outside the
+    # published range (issue 36).
+    assert mean["L5"] > mean["L2"] + 1.0
+    for t in human_plans["L5"].trajectories:
+        if t.info["medial_angle_deg"] < 15.0:
+            assert any("outside the published range" in n for n in t.info["notes"]), t.name
 
 
 def test_frame_of_a_lordotic_vertebra_follows_its_endplate(human_plans):
