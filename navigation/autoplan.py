@@ -55,16 +55,37 @@ from navigation.corridor import (
 from navigation.formats.catalogue import load_catalogue
 from navigation.levels import region_of
 from navigation.margins import BreachContext, screw_margins
+from navigation.plan_checks import check_one_body, porcine_body, published_notes
 from navigation.raycast import raycasting_scene
 from navigation.screws import Catalogue, Screw, Trajectory
-from navigation.sizing import Line, entry_ok, largest_screw, length_window, sized_on_line
+from navigation.sizing import (
+    MEDIAL_LIMIT_DEG,
+    SAGITTAL_LIMIT_DEG,
+    Line,
+    entry_ok,
+    largest_screw,
+    length_window,
+    sized_on_line,
+)
 from navigation.tolerances import TOL
 from navigation.vertebra_frame import OrientationError, VertebraFrame, find_frame
 
-MEDIAL_FAN_DEG = (-10.0, 50.0, 2.0)  # medial angles tried: from, to, step
+MEDIAL_FAN_DEG = (0.0, 50.0, 2.0)  # medial angles tried: from, to, step (convergent)
 SAGITTAL_FAN_DEG = (-14.0, 14.0, 2.0)  # sagittal angles tried (from the superior endplate)
 PIVOT_MM = 1.5  # pivots around the isthmus centre, across and up-down
 CRANIAL_PEDICLE_MIN = -0.15  # isthmus height / body half-height below which z is caudal
+
+
+def axis_depth(sdf: SdfGrid, sign: float, centre: np.ndarray, axis: np.ndarray) -> float | None:
+    """The pedicle axis's depth (mm): from its entry to the anterior cortex along the line
+    through the isthmus centre along the pedicle, its angles turned into the screw limits
+    (convergent); None if that line finds no path (vertebra frame)."""
+    medial, sagittal = angles_of(sign, axis)
+    medial = float(np.clip(medial, *np.deg2rad(MEDIAL_LIMIT_DEG)))
+    sagittal = float(np.clip(sagittal, *np.deg2rad(SAGITTAL_LIMIT_DEG)))
+    d = direction_from_angles(sign, medial, sagittal)
+    ok, _, path = line_paths(sdf, centre[None], d[None])
+    return float(path[0]) if ok[0] else None
 
 
 @dataclass(frozen=True)
@@ -177,11 +198,16 @@ def _screw_for(
     c_ok, _, c_path = line_paths(sdf, c_pivot[None], c_dir[None])
     k_room = int(np.argmax(room))
     chord = float(c_path[0]) if c_ok[0] else float(path[k_room])
-    window = length_window(chord, region, catalogue, settings.length_fraction)
+    # The depth that bounds the length from below: the pedicle axis's, or the corridor's
+    # chord where that is longer (both convergent; the longer asks the longer screw).
+    depth = max(axis_depth(sdf, sign, centre, axis) or 0.0, chord)
+    porcine = porcine_body(frame)
+    window, why = length_window(depth, region, catalogue, settings.length_fraction, porcine)
     if window is None:
+        best_d = 2.0 * (float(room[k_room]) - settings.margin_mm)
         raise PlanningError(
-            f"no room for the shortest catalogue screw ({shortest:.0f} mm): the pedicle's chord "
-            f"to the anterior cortex is {chord:.1f} mm"
+            f"{why}; the best line found has room for a {max(best_d, 0.0):.1f} mm screw on a "
+            f"path of {float(path[k_room]):.1f} mm"
         )
     # Seeds for the size search: the fan's lines with the most room for the shortest and
     # for the longest acceptable screw.
@@ -205,9 +231,13 @@ def _screw_for(
     )
     sizing = {
         "pedicle_chord_mm": chord,
+        "pedicle_axis_depth_mm": depth,
+        "length_min_mm": window.minimum_mm,
         "lengths_considered_mm": list(window.candidates_mm),
-        "length_floor_mm": window.floor_mm,
+        "length_floor_mm": window.level_min_mm,
+        "length_rule": window.describe(),
         "region": region,
+        "porcine": porcine,
     }
     if sized is not None:
         sizing.update(grid_diameter_mm=sized.grid_diameter_mm, exact_checks=sized.exact_checks)
@@ -271,6 +301,7 @@ def plan_vertebra_full(
         No canal, no pedicle, or no room for a catalogue screw.
     """
     settings = settings or PlanSettings()
+    mesh_notes = check_one_body(mesh)
     scene = raycasting_scene(mesh)
     frame = frame or find_frame(mesh, scene)
     mesh_v = mesh.copy()
@@ -321,6 +352,7 @@ def plan_vertebra_full(
             "vertebra_frame": frame.to_dict(),
             "sizing": choice.sizing,
             "warnings": notes,
+            "notes": mesh_notes + published_notes(name, float(np.degrees(medial)), choice.sizing),
         }
         target = entry_ct + screw.length_mm * d_ct
         plan.trajectories.append(Trajectory(f"{name} {side}", entry_ct, target, screw, info))
