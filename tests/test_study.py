@@ -171,7 +171,26 @@ def test_a_scheduler_address_that_answers_http_is_refused_within_ten_seconds(tmp
 
 
 @pytest.fixture
-def cluster():
+def users_dask():
+    """Dask's default ports (scheduler 8786, dashboard 8787) taken, as a user's own Dask takes
+    them; a port another program holds already is the same condition. The only fixed ports
+    the tests bind: to show that the product binds none."""
+    held = []
+    for port in (8786, 8787):
+        s = socket.socket()
+        try:
+            s.bind(("127.0.0.1", port))
+            s.listen(1)
+            held.append(s)
+        except OSError:
+            s.close()
+    yield
+    for s in held:
+        s.close()
+
+
+@pytest.fixture
+def cluster(users_dask):
     """A real ``dask scheduler`` and two ``dask worker`` processes on 127.0.0.1."""
     with dask_processes(2) as (address, workers):
         yield address, workers
@@ -211,7 +230,9 @@ def test_studies_of_other_seeds_complete(seed, tmp_path):
 
 
 @pytest.mark.slow
-def test_local_cluster_of_two_workers_gives_the_same_rows(reference, tmp_path):
+def test_local_cluster_of_two_workers_gives_the_same_rows(reference, users_dask, tmp_path):
+    """Beside a user's own Dask (ports 8786 and 8787 taken): Dask's warning that a port is in
+    use would fail the test (warnings are errors)."""
     out = tmp_path / "local"
     study = run_study(out, 3, 1, phantoms=1, workers=2, progress=lambda m: None)
     assert study["meta"]["engine"] == "dask local cluster" and study["meta"]["workers"] == 2

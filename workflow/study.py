@@ -29,6 +29,7 @@ from phantoms.error_sources import ErrorSources
 from workflow.evaluation import ScrewResult, refused_trial, run_trial
 
 CONNECT_TIMEOUT_S = 5.0  # an unreachable scheduler is reported within this (and a margin)
+HTTP_ANY_PORT = "127.0.0.1:0"  # our own cluster's Dask HTTP (health) server: loopback, any port
 _WORLD: dict = {}
 
 
@@ -181,7 +182,8 @@ def probe_scheduler(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
 @contextlib.contextmanager
 def _client(scheduler: str | None, workers: int) -> Iterator[object]:
     """A Dask client of the given scheduler, or of a local cluster of ``workers`` processes
-    (one thread each, loopback only, no dashboard)."""
+    (one thread each, loopback only, no dashboard, no fixed port: a user's own Dask on 8786 or
+    8787 is left alone)."""
     from distributed import Client, LocalCluster
 
     logging.getLogger("distributed").setLevel(logging.ERROR)
@@ -202,7 +204,11 @@ def _client(scheduler: str | None, workers: int) -> Iterator[object]:
             threads_per_worker=1,
             processes=True,
             host="127.0.0.1",
+            scheduler_port=0,
             dashboard_address=None,
+            # The scheduler serves its health routes over HTTP even with the dashboard off, on
+            # 8787 unless told otherwise (and then warns when that port is taken): port 0.
+            scheduler_kwargs={"dashboard_address": HTTP_ANY_PORT},
             silence_logs=logging.ERROR,
         ) as cluster,
         Client(cluster) as client,
@@ -315,7 +321,8 @@ def dask_processes(workers: int = 2) -> Iterator[tuple[str, list]]:
     quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "start_new_session": True}
     procs = [
         subprocess.Popen(
-            [dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+            [dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"]
+            + ["--dashboard-address", HTTP_ANY_PORT],
             **quiet,
         )
     ]
@@ -323,7 +330,7 @@ def dask_processes(workers: int = 2) -> Iterator[tuple[str, list]]:
         procs += [
             subprocess.Popen(
                 [dask, "worker", address, "--nthreads", "1", "--no-nanny", "--host", "127.0.0.1"]
-                + ["--no-dashboard"],
+                + ["--no-dashboard", "--dashboard-address", HTTP_ANY_PORT],
                 **quiet,
             )
             for _ in range(workers)
