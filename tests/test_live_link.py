@@ -13,7 +13,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from live_helpers import SimulatedTracker, navigate_args, run_navigate, world_folder
+from live_helpers import (
+    DEADLINE_S,
+    Navigate,
+    SimulatedTracker,
+    Viewer,
+    navigate_args,
+    run_navigate,
+    world_folder,
+)
 
 from navigation.formats.igtl import (
     HEADER,
@@ -248,11 +256,11 @@ def test_a_live_session_against_pyigtls_server_and_client(world, tmp_path):
 
     from phantoms.tracker_stream import TrackerStream, World
 
-    port, view = free_port(), free_port()
     previous = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
-    server = pyigtl.OpenIGTLinkServer(port=port)
+    server = pyigtl.OpenIGTLinkServer(port=0)
     for s, handler in previous.items():  # pyigtl's server installs its own handlers
         signal.signal(s, handler)
+    port = server.server_address[1]
     stream = TrackerStream(World.from_folder(world), seed=3)
     stop = threading.Event()
 
@@ -272,27 +280,24 @@ def test_a_live_session_against_pyigtls_server_and_client(world, tmp_path):
     feeder.start()
     out = tmp_path / "log"
     args = navigate_args(
-        world,
-        "--tracker", f"127.0.0.1:{port}",
-        "--serve", f"127.0.0.1:{view}",
-        "--seconds", "4",
-        "--out", str(out),
-    )  # fmt: skip
-    result: dict = {}
-    nav = threading.Thread(target=lambda: result.update(p=run_navigate(args)), daemon=True)
-    nav.start()
-    time.sleep(1.5)
-    viewer = pyigtl.OpenIGTLinkClient("127.0.0.1", view)
-    status = viewer.wait_for_message("NavigationStatus", timeout=5)
-    ras = viewer.wait_for_message("ReferenceToRAS", timeout=5)
-    guide = viewer.wait_for_message("GuideToReference", timeout=5)
-    viewer.stop()
-    nav.join(30)
-    stop.set()
-    server.stop()
-    p = result["p"]
+        world, "--tracker", f"127.0.0.1:{port}", "--serve", "127.0.0.1:0", "--out", str(out)
+    )
+    # Waited on by what it sends, not by the clock: the session runs until the viewer has
+    # seen the tube on the plan for 30 frames (a loaded machine takes seconds to get there).
+    try:
+        with Navigate(args) as nav, Viewer(nav.wait_started()) as viewer:
+            data = viewer.status_when(
+                lambda s: s["state"] in ("OK", "OFF_PLAN") and s["frame"] > 30,
+                "a status on the plan after 30 frames",
+            )
+            ras = viewer.message("ReferenceToRAS")
+            guide = viewer.message("GuideToReference")
+            p = nav.stop()
+    finally:
+        stop.set()
+        feeder.join(DEADLINE_S)
+        server.stop()
     assert p.returncode == 0, p.stderr
-    data = json.loads(status.string)
     assert data["format"] == "navigation-status/1" and data["state"] in ("OK", "OFF_PLAN")
     assert data["tools"]["Reference"]["state"] == "OK"
     reg = json.loads((world / "registration.json").read_text())
@@ -374,24 +379,24 @@ def test_malformed_messages_never_crash_a_session(world, tmp_path):
 def test_a_tracker_that_dies_gives_no_tracker_and_is_reconnected(world, tmp_path):
     out = tmp_path / "log"
     port = free_port()
-    result: dict = {}
     args = navigate_args(
-        world,
-        "--tracker", f"127.0.0.1:{port}",
-        "--serve", "127.0.0.1:0",
-        "--seconds", "6",
-        "--out", str(out),
-    )  # fmt: skip
-    nav = threading.Thread(target=lambda: result.update(p=run_navigate(args)), daemon=True)
-    nav.start()
-    time.sleep(1.0)
-    with SimulatedTracker(world, 1.5, port=port):
-        pass  # streams 1.5 s, then the server closes: the tracker is gone
-    time.sleep(1.0)
-    with SimulatedTracker(world, 1.5, port=port):
-        pass
-    nav.join(30)
-    p = result["p"]
+        world, "--tracker", f"127.0.0.1:{port}", "--serve", "127.0.0.1:0", "--out", str(out)
+    )
+    with Navigate(args) as nav, Viewer(nav.wait_started()) as viewer:
+        # A status proves the loop ran: its first attempt, with nothing listening, failed.
+        viewer.status_when(lambda s: s["state"] == "NO_TRACKER", "a status without a tracker")
+        with SimulatedTracker(world, 1.5, port=port):
+            pass  # streams 1.5 s from navigate's connection, then the tracker is gone
+        gone = viewer.status_when(
+            lambda s: s["state"] == "NO_TRACKER" and s["frame"] > 0, "the first tracker gone"
+        )
+        with SimulatedTracker(world, 1.5, port=port):
+            pass
+        viewer.status_when(
+            lambda s: s["state"] == "NO_TRACKER" and s["frame"] > gone["frame"],
+            "the second tracker gone",
+        )
+        p = nav.stop()
     assert p.returncode == 0, p.stderr
     events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
     links = [(e["connected"], e["time_s"]) for e in events if e["event"] == "connection"]
@@ -405,8 +410,8 @@ def test_a_tracker_that_dies_gives_no_tracker_and_is_reconnected(world, tmp_path
 @pytest.mark.slow  # end to end: real sockets or processes, seconds of wall clock
 def test_record_and_replay_give_the_same_log_and_plus_files_replay(world, tmp_path):
     out, rec = tmp_path / "live", tmp_path / "session.igs.mha"
-    # The script's clock starts with the tracker; navigate connects once it has started
-    # (about 2 s, more on a busy machine): the stylus hides well after that.
+    # The script's clock starts when navigate has connected (however long it took to start):
+    # the tube settles off the plan from 3 s (a correction), the stylus hides from 4 s.
     with SimulatedTracker(world, 8.0, faults=("hide:Stylus:4.0:5.0",)) as sim:
         args = navigate_args(
             world,
