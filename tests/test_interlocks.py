@@ -48,6 +48,9 @@ def test_check_plan_passes_grade_a_with_the_margin_and_refuses_the_rest():
     assert check_plan([trajectory()], 1.0)["passed"]
     with pytest.raises(SafetyCheckError, match="'L3 left' is grade E"):
         check_plan([trajectory(), trajectory("E", 0.0)], 1.0)
+    for grade in ("B", "C", "D", "a", " A", None):  # only A is commanded, whatever the margin
+        with pytest.raises(SafetyCheckError, match="only grade A"):
+            check_plan([trajectory(), trajectory(grade, 2.0)], 1.0)
     with pytest.raises(SafetyCheckError, match=r"keeps 0.60 mm .* required 1.00 mm"):
         check_plan([trajectory("A", 0.6)], 1.0)
     # The plan's own (stricter) required margin wins over a looser one asked of guide.
@@ -94,6 +97,14 @@ def test_check_reference_applies_or_says_why_not():
     with pytest.raises(SafetyCheckError, match=r"moved 1.50 mm .* limit 1 mm"):
         check_reference(recorded, moved, 1.0)
     assert check_reference(recorded, moved, 2.0)["passed"]
+    # Of several check points, the one that moved most decides (and is named).
+    two = {"CP": recorded["CP"], "CP2": np.array([-5.0, 0.0, 8.0])}
+    for still, bumped in (("CP", "CP2"), ("CP2", "CP")):
+        now = {still: two[still] + [0.0, 0.2, 0.0], bumped: two[bumped] + [0.0, 0.0, 1.5]}
+        with pytest.raises(SafetyCheckError, match=rf"moved 1.50 mm .*check point {bumped},"):
+            check_reference(two, now, 1.0)
+        shifts = check_reference(two, now, 2.0)["shift_mm"]
+        assert shifts == {still: pytest.approx(0.2), bumped: pytest.approx(1.5)}
     for limit in (float("nan"), 0.0, -1.0, float("inf")):
         with pytest.raises(InputError, match="limit"):
             check_reference(recorded, moved, limit)

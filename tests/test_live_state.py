@@ -269,3 +269,25 @@ def test_any_sequence_of_events_gives_a_known_state_and_valid_json(items):
         json.dumps(s.status, allow_nan=False)  # unknown numbers are null, never NaN
         for e in s.events:
             json.dumps(e, allow_nan=False)
+
+
+# ---- the thresholds as documented (a test reading the constant cannot catch it changed) --------
+
+
+def test_no_message_for_two_seconds_is_no_tracker_and_not_before():
+    """The watchdog's documented 2 s (module docstring, TOL): at 1.9 s without a message the
+    session is STALE (every tool older than 0.5 s), at 2.1 s NO_TRACKER."""
+    assert run([full(0.0), Tick(1.9)])[-1].status["state"] == "STALE"
+    gone = run([full(0.0), Tick(2.1)])[-1].status
+    assert gone["state"] == "NO_TRACKER" and gone["reason"] == "no message for 2.1 s"
+    assert run([full(0.0), Tick(0.45)])[-1].status["state"] == "OK"  # 0.5 s to STALE
+
+
+@pytest.mark.parametrize(("shift_mm", "state"), [(1.1, "REFERENCE_MOVED"), (0.9, "OK")])
+def test_a_check_point_just_past_its_1_mm_limit_is_reference_moved(shift_mm, state):
+    """The documented 1 mm limit on a check point's shift, tried on both sides of it (a test
+    at twice the limit passes a limit that has drifted to 1.8 mm)."""
+    steps = run([full(0.0), *_touch(0.1, np.array([0.0, 0.0, shift_mm]))])
+    checks = [e for s in steps for e in s.events if e["event"] == "reference check"]
+    assert len(checks) == 1 and checks[0]["shift_mm"] == pytest.approx(shift_mm, abs=1e-6)
+    assert steps[-1].status["state"] == state
