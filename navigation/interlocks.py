@@ -6,6 +6,8 @@ checked (for the command's record) or raises :class:`common.errors.SafetyCheckEr
 the motion is refused) naming what failed. An option that asks for a check which cannot be
 applied is an :class:`common.errors.InputError` (exit 2), never silently skipped.
 
+- :func:`check_calibrated`: the robot file is a calibrated one (``spine-nav calibrate`` wrote
+  its ``calibration`` block); the nominal model only for bench work, by explicit consent;
 - :func:`check_plan`: every trajectory of the plan is grade A with the required margin (a plan
   its own planner graded E, written with ``--allow-breach``, is never commanded);
 - :func:`check_recorded`: no input records a failed check (the registration, the tracking now
@@ -39,6 +41,34 @@ class RecordedCheck:
     name: str
     passed: bool
     source: str
+
+
+def check_calibrated(calibration: object, allow_uncalibrated: bool, source: str) -> dict:
+    """Refuse a robot model without a calibration unless the caller allows it (bench work).
+
+    Parameters
+    ----------
+    calibration : object
+        The robot file's ``calibration`` block (None when absent): written by
+        ``spine-nav calibrate``; a nominal model is millimetres off the robot as built.
+    allow_uncalibrated : bool
+        The command's ``--allow-uncalibrated``.
+    source : str
+        The robot file, for the message.
+
+    Raises
+    ------
+    SafetyCheckError
+        No calibration block and not allowed.
+    """
+    if isinstance(calibration, dict) and calibration:
+        return {"name": "robot calibrated", "passed": True}
+    if not allow_uncalibrated:
+        raise SafetyCheckError(
+            f"{source} is not a calibrated robot (no calibration block: run spine-nav "
+            "calibrate; for bench work with the nominal model, --allow-uncalibrated)"
+        )
+    return {"name": "robot calibrated", "checked": False, "reason": "--allow-uncalibrated"}
 
 
 def check_plan(trajectories: Sequence[Trajectory], required_margin_mm: float) -> dict:

@@ -43,4 +43,4 @@ def guide_inputs(scene, robot, folder, rng) -> list[str]:
     args = ["guide"]
     for option, name in files.items():
         args += [f"--{option}", str(folder / name)]
-    return [*args, "--legs", "0,0,0,0,0,0"]
+    return [*args, "--legs", "0,0,0,0,0,0", "--allow-uncalibrated"]  # the nominal robot: bench

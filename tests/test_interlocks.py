@@ -9,6 +9,7 @@ file given twice.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from navigation.formats.plan import load_plan
 from navigation.formats.points import write_points
 from navigation.interlocks import (
     RecordedCheck,
+    check_calibrated,
     check_plan,
     check_recorded,
     check_reference,
@@ -157,6 +159,31 @@ def _refused(capsys, code, argv, needle):
     assert main(argv) == code
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and needle in err[0] and "Traceback" not in err[0], err
+
+
+def test_check_calibrated_refuses_a_nominal_robot_unless_allowed():
+    assert check_calibrated({"poses": 40}, False, "r.json")["passed"]
+    for block in (None, {}, "yes", []):
+        with pytest.raises(SafetyCheckError, match=r"r\.json is not a calibrated.*--allow-uncal"):
+            check_calibrated(block, False, "r.json")
+    assert check_calibrated(None, True, "r.json") == {
+        "name": "robot calibrated", "checked": False, "reason": "--allow-uncalibrated"
+    }  # fmt: skip
+
+
+def test_guide_refuses_an_uncalibrated_robot_file_and_writes_nothing(guide_case, capsys):
+    _, base, folder = guide_case
+    strict = [a for a in base if a != "--allow-uncalibrated"]
+    out = folder / "cmd.json"
+    _refused(capsys, 3, [*strict, "--out", str(out)], "--allow-uncalibrated")
+    assert not out.exists()
+    robot_file = strict[strict.index("--robot") + 1]
+    data = json.loads(Path(robot_file).read_text())
+    data["calibration"] = {"poses": 40, "note": "a calibration block, as calibrate writes it"}
+    Path(robot_file).write_text(json.dumps(data))
+    assert main([*strict, "--out", str(out)]) == 0
+    record = json.loads(out.read_text())["interlocks"][0]
+    assert record == {"name": "robot calibrated", "passed": True}
 
 
 def test_guide_refuses_a_plan_its_planner_graded_e(guide_case, phantom_dir, capsys):

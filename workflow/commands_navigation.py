@@ -28,7 +28,14 @@ from navigation.guidance import (
     command_for,
     measure_alignment,
 )
-from navigation.interlocks import check_plan, check_recorded, check_reference, check_tube, tube_roll
+from navigation.interlocks import (
+    check_calibrated,
+    check_plan,
+    check_recorded,
+    check_reference,
+    check_tube,
+    tube_roll,
+)
 from navigation.registration import DEFAULT_FLE_MM
 from navigation.registration import register as register_points
 from navigation.tolerances import TOL
@@ -220,6 +227,9 @@ def cmd_guide(args: argparse.Namespace) -> int:
         tube = tube_check_error(tip, *tube_poses(args.tube_check), T_robot_marker_guide)
     # The interlocks, each a pure function with its threshold from the tolerances.
     interlocks = [
+        check_calibrated(
+            robot.metadata.get("calibration"), args.allow_uncalibrated, str(args.robot)
+        ),
         check_recorded(checks),
         check_plan(plan, or_default(args.margin_mm, TOL.margin_mm)),
     ]
@@ -315,6 +325,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     reg.set_defaults(handler=cmd_register)
     guide = add_command(sub, "guide")
     guide.add_argument("--robot", required=True, help="calibrated stewart-robot/1 JSON")
+    guide.add_argument(
+        "--allow-uncalibrated",
+        action="store_true",
+        help="bench work: accept a robot file without a calibration (the nominal model)",
+    )
     guide.add_argument("--plan", required=True, help="plan JSON")
     guide.add_argument("--trajectory", help="trajectory name (default: the first)")
     guide.add_argument("--registration", required=True, help="registration/1 JSON (ct -> ref)")
