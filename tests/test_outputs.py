@@ -64,6 +64,21 @@ def test_a_file_output_never_replaces_what_the_command_did_not_write(tmp_path):
     check_file_output(markups, "--slicer", SLICER_MARKUPS)
 
 
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc")
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["phantom", "--out", "/proc/x"],  # an output folder where nothing can be written
+        ["robot", "default", "--out", "/proc/x.json"],  # an output file there
+        ["demo", "--out", "/proc/x/y"],  # a folder whose parent cannot be made
+    ],
+)
+def test_an_unwritable_out_is_refused_in_one_line(argv, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "/proc/x" in err[0] and "internal error" not in err[0], err
+
+
 def test_special_files_are_never_outputs(tmp_path):
     fifo = tmp_path / "fifo.json"
     os.mkfifo(fifo)

@@ -252,7 +252,12 @@ def output_folder(
     created = _make_parents(folder.parent)
     try:
         _remove_stale_temporaries(folder)
-        work = Path(tempfile.mkdtemp(prefix=f".{folder.name}{TEMP_TAG}", dir=folder.parent))
+        try:
+            work = Path(tempfile.mkdtemp(prefix=f".{folder.name}{TEMP_TAG}", dir=folder.parent))
+        except OSError as exc:  # a read-only or virtual file system (/proc): refused at once
+            raise InputError(
+                str(folder), option, "a folder that can be written", exc.strerror
+            ) from None
         work.chmod(0o777 & ~current_umask())  # mkdtemp makes 0700: give the folder the usual mode
     except BaseException:
         _remove_empty(created)
