@@ -271,7 +271,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     cal.add_argument("--poses", required=True, help="poses.csv")
     cal.add_argument("--measurements", required=True, help="measurements.csv")
     cal.add_argument("--out", required=True, help="calibrated stewart-robot/1 JSON")
-    cal.add_argument("--method", choices=("lm", "pso"), default="lm")
+    cal.add_argument(
+        "--method",
+        choices=("lm", "pso"),
+        default="lm",
+        help="the identification: Levenberg-Marquardt least squares (lm, default) or particle "
+        "swarm (pso, the paper's; slower)",
+    )
     cal.add_argument("--report", help="folder for the Markdown report and plots (new, or empty)")
     cal.add_argument(
         "--overwrite", action="store_true", help="replace a previous calibration report"

@@ -86,11 +86,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add ``robot``."""
     robot = add_command(sub, "robot")
     rsub = robot.add_subparsers(dest="robot_command", required=True, metavar="ACTION")
-    ik = rsub.add_parser("ik", help="leg displacements for a pose relative to home")
+    ik = rsub.add_parser(
+        "ik",
+        help="leg displacements for a pose relative to home",
+        description="Leg displacements for a pose relative to home.",
+    )
     ik.add_argument("--robot", help="stewart-robot/1 JSON (default: the shipped robot)")
     ik.add_argument("--pose", required=True, help="x_mm,y_mm,z_mm,alpha_deg,beta_deg,gamma_deg")
     ik.set_defaults(handler=cmd_ik)
-    fk = rsub.add_parser("fk", help="pose relative to home for leg displacements")
+    fk = rsub.add_parser(
+        "fk",
+        help="pose relative to home for leg displacements",
+        description="Pose relative to home for leg displacements.",
+    )
     fk.add_argument("--robot", help="stewart-robot/1 JSON (default: the shipped robot)")
     fk.add_argument("--legs", required=True, help="q1,...,q6 displacements in mm")
     fk.add_argument(
@@ -102,6 +110,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="Newton's starting pose: the learned guess (default) or home",
     )
     fk.set_defaults(handler=cmd_fk)
-    default = rsub.add_parser("default", help="write the shipped default robot as JSON")
+    default = rsub.add_parser(
+        "default",
+        help="write the shipped default robot as JSON",
+        description="Write the shipped default robot as JSON.",
+    )
     default.add_argument("--out", required=True, help="output stewart-robot/1 JSON")
     default.set_defaults(handler=cmd_default)

@@ -53,4 +53,5 @@ MODULE = {name: module for name, module, _ in COMMANDS}
 
 def add_command(sub: argparse._SubParsersAction, name: str, **kwargs) -> argparse.ArgumentParser:
     """The sub-parser of command ``name``, with its help from :data:`COMMANDS`."""
+    kwargs.setdefault("description", HELP[name][0].upper() + HELP[name][1:] + ".")
     return sub.add_parser(name, help=HELP[name], **kwargs)
