@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import socket
 import struct
@@ -500,6 +501,7 @@ def test_tracker_sim_command_streams_and_refuses_bad_faults(world, tmp_path):
         cwd=root, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert p.returncode == 0 and "streaming" in p.stdout, p.stderr
+    assert re.search(r"tracker-sim: done: \d+ frames sent in 0\.\d s\n$", p.stdout), p.stdout
     faults = [json.loads(line) for line in (tmp_path / "f.jsonl").read_text().splitlines()]
     assert faults[0]["fault"] == "garbage" and faults[0]["epoch_s"] > 1e9
     for fault in ("hide:Nobody:1:2", "bump:x:3", "kill", "hide:Stylus:5:2"):
@@ -568,3 +570,19 @@ def test_messages_group_into_tracker_frames():
     ]
     assert frames[0].readings["RobotMarker"] is None and all(f.time_s == 2.5 for f in frames)
     assert counts == Counter({"other devices": 1, "ignored STRING": 1})
+
+
+def test_tracker_sim_stopped_by_ctrl_c_says_what_it_sent(world):
+    import subprocess
+    import sys
+
+    from live_helpers import ROOT
+
+    cmd = [sys.executable, "-m", "workflow.cli", "tracker-sim", "--world", str(world), "--port"]
+    proc = subprocess.Popen([*cmd, "0"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    with proc:
+        assert "Ctrl-C stops" in proc.stdout.readline()  # streaming: waited for, not slept
+        proc.send_signal(signal.SIGINT)
+        rest = proc.stdout.read()
+    assert proc.returncode == 0
+    assert re.fullmatch(r"tracker-sim: interrupted: \d+ frames sent in \d+\.\d s\n", rest), rest

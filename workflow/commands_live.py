@@ -271,19 +271,17 @@ def cmd_tracker_sim(args: argparse.Namespace) -> int:
             flush=True,
         )
 
-    try:
-        counts = serve_stream(
-            stream,
-            server,
-            args.rate,
-            args.seconds,
-            faults,
-            Path(args.events_out) if args.events_out else None,
-            started,
-        )
-    except KeyboardInterrupt:
-        counts = {"frames": "until interrupted"}
-    print(f"tracker-sim: {counts['frames']} frames sent")
+    counts = serve_stream(
+        stream,
+        server,
+        args.rate,
+        args.seconds,
+        faults,
+        Path(args.events_out) if args.events_out else None,
+        started,
+    )
+    ended = "interrupted" if counts["interrupted"] else "done"
+    print(f"tracker-sim: {ended}: {counts['frames']} frames sent in {counts['seconds']:.1f} s")
     return 0
 
 

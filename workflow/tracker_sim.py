@@ -24,7 +24,8 @@ def serve_stream(
     log: Path | None = None,
     started=None,
 ) -> dict:
-    """Stream frames until ``seconds`` (or a kill fault, or an interrupt); returns counts.
+    """Stream frames until ``seconds`` (or a kill fault, or an interrupt); returns counts
+    (``frames``; ``seconds``: how long it streamed; ``interrupted``: ended by Ctrl-C).
 
     ``log`` (JSON lines): each fault as it happens, with the wall-clock time (``epoch_s``), so
     that a session's reaction can be timed against it.
@@ -36,9 +37,10 @@ def serve_stream(
     frames = 0
     events = []
     garbage = np.random.default_rng(7)
-    if started is not None:
-        started()
+    interrupted = False
     try:
+        if started is not None:  # inside: a Ctrl-C right after the "streaming" line is counted
+            started()
         while True:
             t = time.monotonic() - start
             if seconds is not None and t >= seconds:
@@ -71,10 +73,18 @@ def serve_stream(
             server.send(data)
             frames += 1
             time.sleep(max(0.0, start + frames * period - time.monotonic()))
+    except KeyboardInterrupt:  # Ctrl-C, SIGTERM: the stream ends; what was sent is counted
+        interrupted = True
     finally:
         if log is not None:
             from common.files import write_text
 
             write_text(log, "".join(json.dumps(e) + "\n" for e in events))
         server.close()
-    return {"frames": frames, "faults": events, **dict(server.counts)}
+    return {
+        "frames": frames,
+        "seconds": round(time.monotonic() - start, 3),
+        "interrupted": interrupted,
+        "faults": events,
+        **dict(server.counts),
+    }
