@@ -151,6 +151,22 @@ _NETWORK_BY_KEY: dict[str, FKSeedNetwork] = {}
 _NETWORKS_KEPT = 32
 
 
+def _train_in_view(robot: StewartRobot) -> FKSeedNetwork:
+    """:func:`train_seed_network`, said on a terminal (tens of seconds, once per robot: the
+    first ``robot fk`` of a new robot would otherwise sit silent); nothing in a pipe."""
+    import sys
+
+    from tqdm import tqdm
+
+    desc = f"training the FK seed network for this robot (once; kept in {cache_dir()})"
+    with tqdm(
+        total=1, desc=desc, file=sys.stderr, disable=None, bar_format="{desc}: {elapsed}"
+    ) as bar:
+        network = train_seed_network(robot)
+        bar.update(1)
+    return network
+
+
 def _network_for(robot: StewartRobot) -> FKSeedNetwork:
     # Stored with the model for the shipped robot; cached per machine for any other.
     from common.cache import load_or_build
@@ -166,7 +182,7 @@ def _network_for(robot: StewartRobot) -> FKSeedNetwork:
         network = load_or_build(
             cache_dir() / f"fk-seed-{key}.npz",
             _load,
-            lambda: train_seed_network(robot),
+            lambda: _train_in_view(robot),
             lambda path, built: _save(built, path),
         )
     while len(_NETWORK_BY_KEY) >= _NETWORKS_KEPT:
