@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv system-deps test-deps apt-packages test test-fast lint format demo bench clean
+.PHONY: venv system-deps test-deps apt-packages test test-fast lint format demo bench mutate clean
 
 venv: $(STAMP)
 
@@ -63,5 +63,13 @@ demo: venv
 bench: venv
 	$(BIN)/python -m benchmarks
 
+# Mutation testing of the safety code (pyproject's [tool.mutmut]: the interlocks, the live
+# watchdog, registration's refusals, the output guards) against the fast tests covering it;
+# prints the score, then each surviving mutant (`mutmut show NAME` gives its diff).
+mutate: venv
+	rm -rf mutants
+	-$(BIN)/mutmut run --max-children 2
+	$(BIN)/mutmut results
+
 clean:
-	rm -rf $(VENV) out .pytest_cache
+	rm -rf $(VENV) out .pytest_cache mutants
