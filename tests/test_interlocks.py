@@ -113,12 +113,20 @@ def test_check_reference_applies_or_says_why_not():
 
 
 def test_check_tube_refuses_beyond_the_limit_and_not_a_number():
-    assert check_tube(0.3, 0.75)["passed"]
+    assert check_tube(0.3, 0.75) == {
+        "checked": True, "error_mm": 0.3, "limit_mm": 0.75, "passed": True
+    }  # fmt: skip
+    assert check_tube(0.75, 0.75)["passed"]  # the limit itself passes
     for error in (0.9, float("nan")):
         with pytest.raises(SafetyCheckError, match="calibrate the tube again"):
             check_tube(error, 0.75)
-    with pytest.raises(InputError):
+    with pytest.raises(InputError, match="max_tool_error_mm"):
         check_tube(0.3, float("nan"))
+
+
+def _about_x(deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
 def test_tube_design_and_roll_sources():
@@ -128,6 +136,20 @@ def test_tube_design_and_roll_sources():
     far = make_transform(np.eye(3), [60.0, 20.0, 30.0])
     with pytest.raises(SafetyCheckError, match="another tool's calibration"):
         check_tube_design(far, design)
+    # The axis: a tube turned 20 deg about x at the design's tip is refused, 10 deg is not.
+    for angle_deg, ok in ((10.0, True), (20.0, False), (170.0, False)):
+        turned = make_transform(_about_x(angle_deg), [10.0, 20.0, 30.0])
+        if ok:
+            got = check_tube_design(turned, design)
+            assert got["axis_from_design_deg"] == pytest.approx(angle_deg, abs=1e-9)
+            assert got == {"tip_from_design_mm": 0.0, "axis_from_design_deg": got[
+                "axis_from_design_deg"], "passed": True}  # fmt: skip
+        else:
+            with pytest.raises(SafetyCheckError, match=rf"{angle_deg:.1f} deg from where"):
+                check_tube_design(turned, design)
+    # The limits themselves pass (<=): 15 mm and 15 deg.
+    at_limit = make_transform(_about_x(15.0), [25.0, 20.0, 30.0])
+    assert check_tube_design(at_limit, design, 15.0, 15.0 + 1e-9)["passed"]
     assert tube_roll(True, False, "tool.json") == "robot"
     assert tube_roll(False, True, "tool.json") == "tool design"
     with pytest.raises(SafetyCheckError, match="roll about its axis is unknown"):
