@@ -99,6 +99,7 @@ def test_check_reference_applies_or_says_why_not():
     with pytest.raises(SafetyCheckError, match=r"moved 1.50 mm .* limit 1 mm"):
         check_reference(recorded, moved, 1.0)
     assert check_reference(recorded, moved, 2.0)["passed"]
+    assert check_reference(recorded, moved, 1.5)["passed"]  # the limit itself passes (<=)
     # Of several check points, the one that moved most decides (and is named).
     two = {"CP": recorded["CP"], "CP2": np.array([-5.0, 0.0, 8.0])}
     for still, bumped in (("CP", "CP2"), ("CP2", "CP")):
