@@ -9,6 +9,7 @@ file given twice.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from navigation.formats.plan import load_plan
 from navigation.formats.points import write_points
 from navigation.interlocks import (
     RecordedCheck,
+    check_calibrated,
     check_plan,
     check_recorded,
     check_reference,
@@ -48,6 +50,9 @@ def test_check_plan_passes_grade_a_with_the_margin_and_refuses_the_rest():
     assert check_plan([trajectory()], 1.0)["passed"]
     with pytest.raises(SafetyCheckError, match="'L3 left' is grade E"):
         check_plan([trajectory(), trajectory("E", 0.0)], 1.0)
+    for grade in ("B", "C", "D", "a", " A", None):  # only A is commanded, whatever the margin
+        with pytest.raises(SafetyCheckError, match="only grade A"):
+            check_plan([trajectory(), trajectory(grade, 2.0)], 1.0)
     with pytest.raises(SafetyCheckError, match=r"keeps 0.60 mm .* required 1.00 mm"):
         check_plan([trajectory("A", 0.6)], 1.0)
     # The plan's own (stricter) required margin wins over a looser one asked of guide.
@@ -94,18 +99,35 @@ def test_check_reference_applies_or_says_why_not():
     with pytest.raises(SafetyCheckError, match=r"moved 1.50 mm .* limit 1 mm"):
         check_reference(recorded, moved, 1.0)
     assert check_reference(recorded, moved, 2.0)["passed"]
+    assert check_reference(recorded, moved, 1.5)["passed"]  # the limit itself passes (<=)
+    # Of several check points, the one that moved most decides (and is named).
+    two = {"CP": recorded["CP"], "CP2": np.array([-5.0, 0.0, 8.0])}
+    for still, bumped in (("CP", "CP2"), ("CP2", "CP")):
+        now = {still: two[still] + [0.0, 0.2, 0.0], bumped: two[bumped] + [0.0, 0.0, 1.5]}
+        with pytest.raises(SafetyCheckError, match=rf"moved 1.50 mm .*check point {bumped},"):
+            check_reference(two, now, 1.0)
+        shifts = check_reference(two, now, 2.0)["shift_mm"]
+        assert shifts == {still: pytest.approx(0.2), bumped: pytest.approx(1.5)}
     for limit in (float("nan"), 0.0, -1.0, float("inf")):
         with pytest.raises(InputError, match="limit"):
             check_reference(recorded, moved, limit)
 
 
 def test_check_tube_refuses_beyond_the_limit_and_not_a_number():
-    assert check_tube(0.3, 0.75)["passed"]
+    assert check_tube(0.3, 0.75) == {
+        "checked": True, "error_mm": 0.3, "limit_mm": 0.75, "passed": True
+    }  # fmt: skip
+    assert check_tube(0.75, 0.75)["passed"]  # the limit itself passes
     for error in (0.9, float("nan")):
         with pytest.raises(SafetyCheckError, match="calibrate the tube again"):
             check_tube(error, 0.75)
-    with pytest.raises(InputError):
+    with pytest.raises(InputError, match="max_tool_error_mm"):
         check_tube(0.3, float("nan"))
+
+
+def _about_x(deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
 def test_tube_design_and_roll_sources():
@@ -115,6 +137,20 @@ def test_tube_design_and_roll_sources():
     far = make_transform(np.eye(3), [60.0, 20.0, 30.0])
     with pytest.raises(SafetyCheckError, match="another tool's calibration"):
         check_tube_design(far, design)
+    # The axis: a tube turned 20 deg about x at the design's tip is refused, 10 deg is not.
+    for angle_deg, ok in ((10.0, True), (20.0, False), (170.0, False)):
+        turned = make_transform(_about_x(angle_deg), [10.0, 20.0, 30.0])
+        if ok:
+            got = check_tube_design(turned, design)
+            assert got["axis_from_design_deg"] == pytest.approx(angle_deg, abs=1e-9)
+            assert got == {"tip_from_design_mm": 0.0, "axis_from_design_deg": got[
+                "axis_from_design_deg"], "passed": True}  # fmt: skip
+        else:
+            with pytest.raises(SafetyCheckError, match=rf"{angle_deg:.1f} deg from where"):
+                check_tube_design(turned, design)
+    # The limits themselves pass (<=): 15 mm and 15 deg.
+    at_limit = make_transform(_about_x(15.0), [25.0, 20.0, 30.0])
+    assert check_tube_design(at_limit, design, 15.0, 15.0 + 1e-9)["passed"]
     assert tube_roll(True, False, "tool.json") == "robot"
     assert tube_roll(False, True, "tool.json") == "tool design"
     with pytest.raises(SafetyCheckError, match="roll about its axis is unknown"):
@@ -146,6 +182,31 @@ def _refused(capsys, code, argv, needle):
     assert main(argv) == code
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and needle in err[0] and "Traceback" not in err[0], err
+
+
+def test_check_calibrated_refuses_a_nominal_robot_unless_allowed():
+    assert check_calibrated({"poses": 40}, False, "r.json")["passed"]
+    for block in (None, {}, "yes", []):
+        with pytest.raises(SafetyCheckError, match=r"r\.json is not a calibrated.*--allow-uncal"):
+            check_calibrated(block, False, "r.json")
+    assert check_calibrated(None, True, "r.json") == {
+        "name": "robot calibrated", "checked": False, "reason": "--allow-uncalibrated"
+    }  # fmt: skip
+
+
+def test_guide_refuses_an_uncalibrated_robot_file_and_writes_nothing(guide_case, capsys):
+    _, base, folder = guide_case
+    strict = [a for a in base if a != "--allow-uncalibrated"]
+    out = folder / "cmd.json"
+    _refused(capsys, 3, [*strict, "--out", str(out)], "--allow-uncalibrated")
+    assert not out.exists()
+    robot_file = strict[strict.index("--robot") + 1]
+    data = json.loads(Path(robot_file).read_text())
+    data["calibration"] = {"poses": 40, "note": "a calibration block, as calibrate writes it"}
+    Path(robot_file).write_text(json.dumps(data))
+    assert main([*strict, "--out", str(out)]) == 0
+    record = json.loads(out.read_text())["interlocks"][0]
+    assert record == {"name": "robot calibrated", "passed": True}
 
 
 def test_guide_refuses_a_plan_its_planner_graded_e(guide_case, phantom_dir, capsys):

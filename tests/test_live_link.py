@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import socket
 import struct
@@ -15,7 +16,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from live_helpers import ROOT, SimulatedTracker, navigate_args, run_navigate, world_folder
+from live_helpers import (
+    DEADLINE_S,
+    ROOT,
+    Navigate,
+    SimulatedTracker,
+    Viewer,
+    navigate_args,
+    run_navigate,
+    world_folder,
+)
 
 from navigation.formats.igtl import (
     HEADER,
@@ -292,11 +302,11 @@ def test_a_live_session_against_pyigtls_server_and_client(world, tmp_path):
 
     from phantoms.tracker_stream import TrackerStream, World
 
-    port, view = free_port(), free_port()
     previous = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
-    server = pyigtl.OpenIGTLinkServer(port=port)
+    server = pyigtl.OpenIGTLinkServer(port=0)
     for s, handler in previous.items():  # pyigtl's server installs its own handlers
         signal.signal(s, handler)
+    port = server.server_address[1]
     stream = TrackerStream(World.from_folder(world), seed=3)
     stop = threading.Event()
 
@@ -316,27 +326,24 @@ def test_a_live_session_against_pyigtls_server_and_client(world, tmp_path):
     feeder.start()
     out = tmp_path / "log"
     args = navigate_args(
-        world,
-        "--tracker", f"127.0.0.1:{port}",
-        "--serve", f"127.0.0.1:{view}",
-        "--seconds", "4",
-        "--out", str(out),
-    )  # fmt: skip
-    nav = subprocess.Popen(
-        [sys.executable, "-m", "workflow.cli", *args], cwd=ROOT, text=True,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-    )  # fmt: skip
-    assert "viewers on" in nav.stdout.readline()  # listening: the viewer may connect
-    viewer = pyigtl.OpenIGTLinkClient("127.0.0.1", view)
-    status = viewer.wait_for_message("NavigationStatus", timeout=5)
-    ras = viewer.wait_for_message("ReferenceToRAS", timeout=5)
-    guide = viewer.wait_for_message("GuideToReference", timeout=5)
-    viewer.stop()
-    _, err = nav.communicate(timeout=60)
-    stop.set()
-    server.stop()
-    assert nav.returncode == 0, err
-    data = json.loads(status.string)
+        world, "--tracker", f"127.0.0.1:{port}", "--serve", "127.0.0.1:0", "--out", str(out)
+    )
+    # Waited on by what it sends, not by the clock: the session runs until the viewer has
+    # seen the tube on the plan for 30 frames (a loaded machine takes seconds to get there).
+    try:
+        with Navigate(args) as nav, Viewer(nav.wait_started()) as viewer:
+            data = viewer.status_when(
+                lambda s: s["state"] in ("OK", "OFF_PLAN") and s["frame"] > 30,
+                "a status on the plan after 30 frames",
+            )
+            ras = viewer.message("ReferenceToRAS")
+            guide = viewer.message("GuideToReference")
+            p = nav.stop()
+    finally:
+        stop.set()
+        feeder.join(DEADLINE_S)
+        server.stop()
+    assert p.returncode == 0, p.stderr
     assert data["format"] == "navigation-status/1" and data["state"] in ("OK", "OFF_PLAN")
     assert data["tools"]["Reference"]["state"] == "OK"
     reg = json.loads((world / "registration.json").read_text())
@@ -430,24 +437,24 @@ def test_a_tracker_that_dies_gives_no_tracker_and_is_reconnected(world, tmp_path
     out = tmp_path / "log"
     port = free_port()
     args = navigate_args(
-        world,
-        "--tracker", f"127.0.0.1:{port}",
-        "--serve", "127.0.0.1:0",
-        "--seconds", "12",
-        "--out", str(out),
-    )  # fmt: skip
-    nav = subprocess.Popen(
-        [sys.executable, "-m", "workflow.cli", *args], cwd=ROOT, text=True,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-    )  # fmt: skip
-    assert "viewers on" in nav.stdout.readline()  # its loop runs: no tracker yet
-    with SimulatedTracker(world, 1.5, port=port, wait_for_client=30):
-        pass  # streams 1.5 s from navigate's connection, then closes: the tracker is gone
-    time.sleep(1.0)  # the scenario: the tracker away for a while
-    with SimulatedTracker(world, 1.5, port=port, wait_for_client=30):
-        pass
-    _, err = nav.communicate(timeout=60)
-    assert nav.returncode == 0, err
+        world, "--tracker", f"127.0.0.1:{port}", "--serve", "127.0.0.1:0", "--out", str(out)
+    )
+    with Navigate(args) as nav, Viewer(nav.wait_started()) as viewer:
+        # A status proves the loop ran: its first attempt, with nothing listening, failed.
+        viewer.status_when(lambda s: s["state"] == "NO_TRACKER", "a status without a tracker")
+        with SimulatedTracker(world, 1.5, port=port):
+            pass  # streams 1.5 s from navigate's connection, then the tracker is gone
+        gone = viewer.status_when(
+            lambda s: s["state"] == "NO_TRACKER" and s["frame"] > 0, "the first tracker gone"
+        )
+        with SimulatedTracker(world, 1.5, port=port):
+            pass
+        viewer.status_when(
+            lambda s: s["state"] == "NO_TRACKER" and s["frame"] > gone["frame"],
+            "the second tracker gone",
+        )
+        p = nav.stop()
+    assert p.returncode == 0, p.stderr
     events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
     links = [(e["connected"], e["time_s"]) for e in events if e["event"] == "connection"]
     assert [c for c, _ in links] == [True, False, True, False]
@@ -460,9 +467,9 @@ def test_a_tracker_that_dies_gives_no_tracker_and_is_reconnected(world, tmp_path
 @pytest.mark.slow  # end to end: real sockets or processes, seconds of wall clock
 def test_record_and_replay_give_the_same_log_and_plus_files_replay(world, tmp_path):
     out, rec = tmp_path / "live", tmp_path / "session.igs.mha"
-    # The script's clock starts when navigate connects (its start-up takes seconds on a busy
-    # machine): the stylus hides 4 s into the session.
-    with SimulatedTracker(world, 8.0, ("hide:Stylus:4.0:5.0",), wait_for_client=120) as sim:
+    # The script's clock starts when navigate has connected (however long it took to start):
+    # the tube settles off the plan from 3 s (a correction), the stylus hides from 4 s.
+    with SimulatedTracker(world, 8.0, faults=("hide:Stylus:4.0:5.0",)) as sim:
         args = navigate_args(
             world,
             "--robot", str(world / "calibrated_robot.json"),
@@ -539,8 +546,6 @@ def test_bad_starts_are_one_line_exit_2_and_write_nothing(world, tmp_path):
 
 
 def test_tracker_sim_command_streams_and_refuses_bad_faults(world, tmp_path):
-    import subprocess
-    import sys
 
     root = Path(__file__).resolve().parents[1]
     cmd = [sys.executable, "-m", "workflow.cli", "tracker-sim", "--world", str(world)]
@@ -550,6 +555,7 @@ def test_tracker_sim_command_streams_and_refuses_bad_faults(world, tmp_path):
         cwd=root, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert p.returncode == 0 and "streaming" in p.stdout, p.stderr
+    assert re.search(r"tracker-sim: done: \d+ frames sent in 0\.\d s\n$", p.stdout), p.stdout
     faults = [json.loads(line) for line in (tmp_path / "f.jsonl").read_text().splitlines()]
     assert faults[0]["fault"] == "garbage" and faults[0]["epoch_s"] > 1e9
     for fault in ("hide:Nobody:1:2", "bump:x:3", "kill", "hide:Stylus:5:2"):
@@ -620,3 +626,15 @@ def test_messages_group_into_tracker_frames():
     assert frames[0].readings["RobotMarker"] is None and all(f.time_s == 2.5 for f in frames)
     assert frames[0].said == {"RobotMarker": "MISSING"}
     assert counts == Counter({"other devices": 1, "ignored STRING": 1})
+
+
+def test_tracker_sim_stopped_by_ctrl_c_says_what_it_sent(world):
+
+    cmd = [sys.executable, "-m", "workflow.cli", "tracker-sim", "--world", str(world), "--port"]
+    proc = subprocess.Popen([*cmd, "0"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    with proc:
+        assert "Ctrl-C stops" in proc.stdout.readline()  # streaming: waited for, not slept
+        proc.send_signal(signal.SIGINT)
+        rest = proc.stdout.read()
+    assert proc.returncode == 0
+    assert re.fullmatch(r"tracker-sim: interrupted: \d+ frames sent in \d+\.\d s\n", rest), rest
