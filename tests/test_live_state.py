@@ -325,17 +325,20 @@ def test_any_sequence_of_events_gives_a_known_state_and_valid_json(items):
 
 def test_no_message_for_two_seconds_is_no_tracker_and_not_before():
     """The watchdog's documented 2 s (module docstring, TOL): at 1.9 s without a message the
-    session is STALE (every tool older than 0.5 s), at 2.1 s NO_TRACKER."""
-    assert run([full(0.0), Tick(1.9)])[-1].status["state"] == "STALE"
+    session is NO_REFERENCE (every tool older than 0.5 s, the reference among them), at 2.1 s
+    NO_TRACKER."""
+    assert run([full(0.0), Tick(1.9)])[-1].status["state"] == "NO_REFERENCE"
     gone = run([full(0.0), Tick(2.1)])[-1].status
     assert gone["state"] == "NO_TRACKER" and gone["reason"] == "no message for 2.1 s"
     assert run([full(0.0), Tick(0.45)])[-1].status["state"] == "OK"  # 0.5 s to STALE
 
 
-@pytest.mark.parametrize(("shift_mm", "state"), [(1.1, "REFERENCE_MOVED"), (0.9, "OK")])
-def test_a_check_point_just_past_its_1_mm_limit_is_reference_moved(shift_mm, state):
-    """The documented 1 mm limit on a check point's shift, tried on both sides of it (a test
-    at twice the limit passes a limit that has drifted to 1.8 mm)."""
+@pytest.mark.parametrize(("shift_mm", "state"), [(1.7, "REFERENCE_MOVED"), (1.5, "OFF_PLAN")])
+def test_a_check_point_just_past_its_1_6_mm_limit_is_reference_moved(shift_mm, state):
+    """The documented 1.6 mm limit on a check point's shift (over twice the 0.74 mm a check
+    point drifts with nothing wrong), tried on both sides of it with literal values (a test
+    reading the limit from TOL passes a limit that has drifted). Under the limit the bumped
+    array is not latched: the tube, seen through it, is merely 1.5 mm off the plan."""
     steps = run([full(0.0), *_touch(0.1, np.array([0.0, 0.0, shift_mm]))])
     checks = [e for s in steps for e in s.events if e["event"] == "reference check"]
     assert len(checks) == 1 and checks[0]["shift_mm"] == pytest.approx(shift_mm, abs=1e-6)
