@@ -21,7 +21,6 @@ import trimesh
 from scipy import ndimage
 
 from common.errors import InputError
-from navigation.carm import check_ct_finite
 from navigation.formats.ct import read_ct
 from navigation.formats.mesh import check_mesh
 from navigation.formats.nifti import read_nifti
@@ -199,6 +198,8 @@ def wall_hu(
     InputError
         Unreadable CT, a voxel not a number, points outside its volume, or no bone along the screw.
     """
+    from navigation.carm import check_ct_finite  # here: the label maps' readers need no DRR
+
     data, affine = read_ct(ct_path)
     check_ct_finite(data, str(ct_path))
     inverse = np.linalg.inv(affine[:3, :3])

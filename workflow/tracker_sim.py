@@ -33,16 +33,6 @@ def serve_stream(
     clock starts when the first client connects (waiting at most this long), not at once.
     """
     period = 1.0 / rate_hz
-    if started is not None:
-        started()
-        started = None
-    if wait_for_client is not None:
-        import select
-
-        deadline = time.monotonic() + wait_for_client
-        while not server.peers and time.monotonic() < deadline:
-            select.select([server.listener], [], [], 0.5)
-            server.accept()
     start = time.monotonic()
     epoch0 = time.time()
     done: set[int] = set()
@@ -53,6 +43,14 @@ def serve_stream(
     try:
         if started is not None:  # inside: a Ctrl-C right after the "streaming" line is counted
             started()
+        if wait_for_client is not None:  # the script's clock starts at the first client
+            import select
+
+            deadline = time.monotonic() + wait_for_client
+            while not server.peers and time.monotonic() < deadline:
+                select.select([server.listener], [], [], 0.5)
+                server.accept()
+            start, epoch0 = time.monotonic(), time.time()
         while True:
             t = time.monotonic() - start
             if seconds is not None and t >= seconds:
