@@ -59,18 +59,33 @@ def die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
+def child_pool(workers: int):
+    """A process pool whose workers end with this process (:func:`die_with_parent`), started
+    by ``spawn``, not ``fork``: a forked child inherits the parent's threads' state (numba's
+    parallel threading layer once a DRR has run, open3d's pools), and a fork of a process that
+    ran a numba parallel kernel interrupts the child's own kernels."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    return cf.ProcessPoolExecutor(
+        workers,
+        mp_context=mp.get_context("spawn"),
+        initializer=die_with_parent,
+        initargs=(os.getpid(),),
+    )
+
+
 def parallel_map(fn: Callable[[Any], Any], jobs: list, workers: int = 2) -> list:
     """``[fn(job) for job in jobs]`` in up to ``workers`` processes (no more than the cores or
     the jobs), each ending with this one; in this process where one would not pay or cannot
     be had (one job, one core, or inside a daemon process such as a Dask worker, which may not
     start children). ``fn`` and the jobs must pickle; the results come back in order."""
-    import concurrent.futures as cf
     import multiprocessing as mp
 
     n = min(os.cpu_count() or 1, len(jobs), workers)
     if n <= 1 or mp.current_process().daemon:
         return [fn(job) for job in jobs]
-    with cf.ProcessPoolExecutor(n, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
+    with child_pool(n) as pool:
         return list(pool.map(fn, jobs))
 
 

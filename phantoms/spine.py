@@ -6,7 +6,6 @@ geometry. Writes meshes (STL and PLY), ground truth JSON and marker files.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import itertools
 import multiprocessing as mp
 import os
@@ -18,7 +17,7 @@ import numpy as np
 import trimesh
 
 from common.errors import InputError
-from common.processes import die_with_parent
+from common.processes import child_pool
 from navigation.formats.points import write_points
 from phantoms import markers
 from phantoms.facets import inferior_facet_shifts, joint_gaps
@@ -235,9 +234,7 @@ def build_phantom(
         workers = 1
     results: list[LevelResult] = []
     if workers > 1:
-        with cf.ProcessPoolExecutor(
-            max_workers=workers, initializer=die_with_parent, initargs=(os.getpid(),)
-        ) as pool:
+        with child_pool(workers) as pool:
             for r in pool.map(_build_level, jobs):
                 results.append(r)
                 if progress:

@@ -12,9 +12,7 @@ experiment did, and write the report, plan files, ``screws.csv`` and the 3D revi
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import functools
-import os
 import threading
 import time
 from dataclasses import asdict
@@ -22,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.processes import die_with_parent
+from common.processes import child_pool
 from navigation.autoplan import PlanSettings
 from navigation.formats.plan import save_plan
 from navigation.formats.registration import save_registration
@@ -227,7 +225,7 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
     from workflow.demo_preop import preop_section
 
     # Beside the guidance, in a process of its own (it reads the files written so far).
-    preop_pool = cf.ProcessPoolExecutor(1, initializer=die_with_parent, initargs=(os.getpid(),))
+    preop_pool = child_pool(1)
     preop_job = preop_pool.submit(preop_section, out, case.folder, case.truth, T_ref_ct, seed)
     preop_pool.shutdown(wait=False)
     rig = default_rig()
@@ -241,7 +239,7 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
     review, sections, results, extras = [], [], [], []
     # The review's display meshes and the section pictures are made in a second process
     # while the guidance runs.
-    drawing = cf.ProcessPoolExecutor(1, initializer=die_with_parent, initargs=(os.getpid(),))
+    drawing = child_pool(1)
     try:
         levels = sorted({t.name.split()[0] for t in case.plans})
         display = drawing.submit(copy_for_review, case.folder, out / "phantom", levels)
