@@ -19,9 +19,11 @@ UNITS = 10  # C-arms, seeds 3500-3509 (nothing was tuned on them)
 SHOTS = 3
 
 
-def _opencv(found: list[np.ndarray], X: np.ndarray, K0: np.ndarray, n: int) -> tuple:
-    """OpenCV's calibration on the bead centres: (rms px, K, source (3,) in the marker,
-    seconds)."""
+def opencv_calibration(found: list[np.ndarray], X: np.ndarray, K0: np.ndarray, n: int) -> tuple:
+    """OpenCV's calibrateCamera on the bead centres ``found`` (per shot (B, 2) px) of the beads
+    ``X`` (B, 3) mm in the marker, from the design's ``K0``, an ``n`` x ``n`` detector, no
+    distortion: ``(rms px, K, rvecs, tvecs)``. The check that shares no code with
+    ``navigation.carm_calibration`` (the tests use it too)."""
     import cv2
 
     flags = (
@@ -32,7 +34,6 @@ def _opencv(found: list[np.ndarray], X: np.ndarray, K0: np.ndarray, n: int) -> t
         | cv2.CALIB_FIX_K2
         | cv2.CALIB_FIX_K3
     )
-    t0 = time.perf_counter()
     rms, K, _, rvecs, tvecs = cv2.calibrateCamera(
         [X.astype(np.float32)] * len(found),
         [f.astype(np.float32) for f in found],
@@ -41,6 +42,16 @@ def _opencv(found: list[np.ndarray], X: np.ndarray, K0: np.ndarray, n: int) -> t
         np.zeros(5),
         flags=flags,
     )
+    return rms, K, rvecs, tvecs
+
+
+def _opencv(found: list[np.ndarray], X: np.ndarray, K0: np.ndarray, n: int) -> tuple:
+    """OpenCV's calibration on the bead centres: (rms px, K, source (3,) in the marker,
+    seconds)."""
+    import cv2
+
+    t0 = time.perf_counter()
+    rms, K, rvecs, tvecs = opencv_calibration(found, X, K0, n)
     seconds = time.perf_counter() - t0
     R = cv2.Rodrigues(rvecs[0])[0]
     return rms, K, -R.T @ tvecs[0].ravel(), seconds

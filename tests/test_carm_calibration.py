@@ -13,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from benchmarks.bench_carm_calibration import opencv_calibration
 from common.errors import InputError
 from navigation.carm import CArm, project
 from navigation.carm_calibration import (
@@ -80,23 +81,7 @@ def test_opencv_calibrate_camera_agrees_on_the_same_beads(calibrated):
     unit, phantom, shots, cal = calibrated
     found = [find_beads(s, phantom)[0] for s in shots]
     K0, _ = decompose(nominal_carm().P_marker())
-    flags = (
-        cv2.CALIB_USE_INTRINSIC_GUESS
-        | cv2.CALIB_FIX_ASPECT_RATIO
-        | cv2.CALIB_ZERO_TANGENT_DIST
-        | cv2.CALIB_FIX_K1
-        | cv2.CALIB_FIX_K2
-        | cv2.CALIB_FIX_K3
-    )
-    X = phantom.centres_marker.astype(np.float32)
-    rms, K, _, rvecs, tvecs = cv2.calibrateCamera(
-        [X] * len(found),
-        [f.astype(np.float32) for f in found],
-        (unit.pixels, unit.pixels),
-        K0.copy(),
-        np.zeros(5),
-        flags=flags,
-    )
+    rms, K, rvecs, tvecs = opencv_calibration(found, phantom.centres_marker, K0, unit.pixels)
     assert rms == pytest.approx(cal.rms_px, abs=0.01)
     assert K[0, 0] == pytest.approx(cal.focal_px, rel=1e-4)
     np.testing.assert_allclose(K[:2, 2], cal.principal_px, atol=0.2)  # px
