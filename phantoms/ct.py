@@ -118,6 +118,28 @@ def _mesh_fraction(
     return box, frac
 
 
+def bone_fractions(
+    outer: trimesh.Trimesh,
+    inner: trimesh.Trimesh,
+    lo_lps: np.ndarray,
+    shape: tuple[int, ...],
+    voxel: float,
+) -> tuple[tuple[slice, ...], np.ndarray, np.ndarray]:
+    """A vertebra's volume fractions over the voxels of its outer surface's box: ``(box,
+    inside the outer surface, inside the inner (cancellous) one)``, the second never above the
+    first; the cortex is their difference. An empty box when the vertebra is outside the grid."""
+    box_o, f_o = _mesh_fraction(outer, lo_lps, shape, voxel)
+    if any(s.stop <= s.start for s in box_o):
+        return box_o, f_o, f_o
+    box_i, f_i = _mesh_fraction(inner, lo_lps, shape, voxel)
+    within = np.zeros_like(f_o)
+    sub = tuple(
+        slice(bi.start - bo.start, bi.stop - bo.start) for bi, bo in zip(box_i, box_o, strict=True)
+    )
+    within[sub] = f_i
+    return box_o, f_o, np.minimum(within, f_o)
+
+
 def phantom_ct(
     levels: list[tuple[str, trimesh.Trimesh, trimesh.Trimesh]],
     fiducials: dict[str, np.ndarray],
@@ -181,15 +203,7 @@ def phantom_ct(
         hu[box] = region
     scheme = LABEL_SCHEMES["verse"]
     for name, outer, inner in levels:
-        box_o, f_o = _mesh_fraction(outer, lo, shape, v)
-        box_i, f_i = _mesh_fraction(inner, lo, shape, v)
-        inner_in_outer = np.zeros_like(f_o)
-        sub = tuple(
-            slice(bi.start - bo.start, bi.stop - bo.start)
-            for bi, bo in zip(box_i, box_o, strict=True)
-        )
-        inner_in_outer[sub] = f_i
-        inner_in_outer = np.minimum(inner_in_outer, f_o)
+        box_o, f_o, inner_in_outer = bone_fractions(outer, inner, lo, shape, v)
         region = hu[box_o]
         bone = (f_o - inner_in_outer) * s.cortical_hu + inner_in_outer * s.cancellous_hu
         hu[box_o] = region * (1.0 - f_o) + bone

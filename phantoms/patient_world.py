@@ -21,7 +21,7 @@ import trimesh
 from scipy import ndimage
 
 from common.geometry import perpendicular_basis
-from phantoms.ct import PhantomCT, Scanner, _mesh_fraction
+from phantoms.ct import PhantomCT, Scanner, bone_fractions
 from phantoms.volumes import voxel_affine
 from phantoms.xray_materials import hounsfield
 from robot.transforms import make_transform
@@ -207,17 +207,9 @@ def patient_ct(
     labels = np.zeros(shape, np.int16)
     cortical, cancellous = hounsfield("cortical"), hounsfield("cancellous")
     for name, outer, inner in world.vertebrae:
-        box_o, f_o = _mesh_fraction(outer, lo, shape, v)
+        box_o, f_o, within = bone_fractions(outer, inner, lo, shape, v)
         if any(s.stop <= s.start for s in box_o):
             continue  # outside the field
-        box_i, f_i = _mesh_fraction(inner, lo, shape, v)
-        within = np.zeros_like(f_o)
-        sub = tuple(
-            slice(bi.start - bo.start, bi.stop - bo.start)
-            for bi, bo in zip(box_i, box_o, strict=True)
-        )
-        within[sub] = f_i
-        within = np.minimum(within, f_o)
         hu[box_o] = hu[box_o] * (1.0 - f_o) + (f_o - within) * cortical + within * cancellous
         labels[box_o][f_o >= 0.5] = LABEL_SCHEMES["verse"][name]
     hu = ndimage.gaussian_filter(hu, scanner.psf_mm / v)
