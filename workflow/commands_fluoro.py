@@ -121,7 +121,11 @@ def _start_line(init, result, targets) -> str:
     moved = np.linalg.norm(transform_points(T, targets) - transform_points(T0, targets), axis=1)
     R = (invert_transform(T0) @ T)[:3, :3]
     deg = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+    from navigation.fluoro_start import SEARCH_DEG, SEARCH_MM
+
     where = (
-        f"--init {init}" if init else "searched (no --init): the views' pose, +/-40 mm, +/-15 deg"
+        f"--init {init}"
+        if init
+        else f"searched (no --init): the views' pose, +/-{SEARCH_MM:g} mm, +/-{SEARCH_DEG:g} deg"
     )
     return f"start: {where}; change from it: {moved.max():.1f} mm at the screws, {deg:.1f} deg"
