@@ -303,7 +303,7 @@ def step(watch: Watch, scene: LiveScene, event: Frame | Tick | Connection | Rere
                 tr.name: _round(np.linalg.norm(tip_ct - tr.entry_ct)) for tr in scene.trajectories
             }
             numbers["pointer_to_entry_mm"] = distances[traj.name]
-            if isinstance(event, Frame) and "Stylus" in event.readings:
+            if isinstance(event, Frame) and event.readings.get("Stylus") is not None:
                 touch, shift = _touch(watch.touch, scene, t, T_ref_tip[:3, 3])
                 watch = replace(watch, touch=touch)
                 if shift is not None:
@@ -316,7 +316,7 @@ def step(watch: Watch, scene: LiveScene, event: Frame | Tick | Connection | Rere
             outputs["GuideToReference"] = T_ref_guide
             offset, angle, depth = guide_deviation(T_ct_ref @ T_ref_guide, traj)
             numbers |= {"entry_offset_mm": offset, "angle_deg": angle, "depth_mm": depth}
-            if isinstance(event, Frame) and "RobotMarker" in event.readings:
+            if isinstance(event, Frame) and event.readings.get("RobotMarker") is not None:
                 tip = (T_ct_ref @ T_ref_guide)[:3, 3]
                 window = tuple(s for s in watch.tube if s[0] >= t - 2 * TOL.settle_s)
                 watch = replace(watch, tube=(*window, (t, tip)))

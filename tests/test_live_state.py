@@ -343,3 +343,19 @@ def test_a_check_point_just_past_its_1_6_mm_limit_is_reference_moved(shift_mm, s
     checks = [e for s in steps for e in s.events if e["event"] == "reference check"]
     assert len(checks) == 1 and checks[0]["shift_mm"] == pytest.approx(shift_mm, abs=1e-6)
     assert steps[-1].status["state"] == state
+
+
+def test_a_tool_reported_missing_feeds_no_touch_with_its_frozen_pose():
+    """Frames that report the stylus MISSING keep its last pose for the state (STALE after
+    0.5 s, as hidden) but are not samples: held on the check point they confirm no touch."""
+    start = run([full(0.0), *_touch(0.1, np.zeros(3), seconds=0.05)])
+    missing = [
+        frame(
+            0.2 + k / 60, Reference=T_TRACKER_CT @ T_CT_REF, Stylus=None, RobotMarker=robot_marker()
+        )
+        for k in range(20)
+    ]
+    for f in missing:
+        f.said["Stylus"] = "MISSING"
+    steps = run(missing, watch=start[-1].watch)
+    assert not [e for s in steps for e in s.events if e["event"] == "reference check"]
