@@ -60,13 +60,17 @@ def check_one_body(mesh: trimesh.Trimesh) -> list[str]:
         if k == main:
             continue
         centre = np.round(piece.bounds.mean(axis=0), 1).tolist()
-        inside = signed_distance(main_scene, piece.vertices[:1])[0] < 0.0
-        if inside and abs(volumes[k]) >= CAVITY_MM3:
+        sample = piece.vertices[:: max(1, len(piece.vertices) // 64)]
+        inside = bool(np.all(signed_distance(main_scene, sample) < 0.0))
+        # A void's surface faces into it (volume of the main body's opposite sign); a second
+        # body overlapping the bone (a neighbour at the facets, a screw) faces out: refused.
+        void = inside and volumes[k] * volumes[main] < 0.0
+        if void and abs(volumes[k]) >= CAVITY_MM3:
             notes.append(
                 f"the mesh has an inner cavity ({abs(volumes[k]):.0f} mm3 at {centre}): "
                 "a void in the bone, planned around as outside it"
             )
-        elif not inside and abs(volumes[k]) >= SECOND_BODY_FRACTION * abs(volumes[main]):
+        elif not void and abs(volumes[k]) >= SECOND_BODY_FRACTION * abs(volumes[main]):
             raise PlanningError(
                 f"the mesh holds {len(pieces)} bodies: a second one ({abs(volumes[k]):.0f} mm3 "
                 f"at {centre}, the main {abs(volumes[main]):.0f} mm3); one vertebra per mesh "

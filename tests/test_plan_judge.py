@@ -82,3 +82,8 @@ def test_a_second_body_is_refused_and_a_cavity_named(tmp_path):
     notes = check_one_body(trimesh.util.concatenate([mesh, void]))
     assert len(notes) == 1 and "inner cavity" in notes[0]
     assert check_one_body(mesh) == []
+    # a body facing out inside the bone (an inclusion, a neighbour overlapping it) is no void
+    solid = trimesh.creation.icosphere(subdivisions=2, radius=6.0)
+    solid.apply_translation(find_frame(mesh).to_ct(np.array([[0.0, -8.0, 0.0]]))[0])
+    with pytest.raises(PlanningError, match="2 bodies"):
+        check_one_body(trimesh.util.concatenate([mesh, solid]))
