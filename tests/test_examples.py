@@ -62,41 +62,103 @@ def test_the_examples_walkthrough_runs_and_its_figures_hold(tmp_path, monkeypatc
     # Nothing in the session changed; each output in place.
     after = {p: p.read_bytes() for p in (work / "session").rglob("*") if p.is_file()}
     assert after == before
-    # The figures the page states.
-    assert "rank 42/54" in outputs["calibrate"][0]
-    held = re.search(
-        r"held-out tool-tip error RMS ([\d.]+) -> ([\d.]+) mm", outputs["calibrate"][0]
+    # Every figure the page states, read from the page and checked against this run to the
+    # digits written (a stale figure fails).
+    check_stated_figures((EXAMPLES / "README.md").read_text(), outputs, work)
+
+
+def _figure(page: str, pattern: str) -> list[str]:
+    """The groups of ``pattern`` in the page's "What you should see" list (found, or fail)."""
+    section = page[page.index("What you should see") : page.index("The simulator's commands")]
+    found = re.search(pattern, re.sub(r"\s+", " ", section))
+    assert found, f"the page no longer states {pattern!r}"
+    return list(found.groups())
+
+
+def _agrees(stated: str, measured: float) -> bool:
+    """``measured`` rounds to ``stated`` at the digits written (half a unit of the last)."""
+    digits = len(stated.split(".")[1]) if "." in stated else 0
+    return abs(float(stated) - measured) <= 0.5 * 10.0**-digits + 1e-9
+
+
+def _number(text: str, pattern: str) -> float:
+    found = re.search(pattern, text)
+    assert found, pattern
+    return float(found.group(1))
+
+
+def check_stated_figures(page: str, outputs: dict, work: Path) -> None:
+    """Each figure of the page's list against the outputs and files of the run."""
+    cal = outputs["calibrate"][0]
+    poses, rank, params, before, after, unc = _figure(
+        page,
+        r"(\d+) poses, rank (\d+) of (\d+), held-out tool-tip error RMS ([\d.]+) -> ([\d.]+) mm;"
+        r" a tool-point uncertainty of ([\d.]+) mm over the workspace, model inadequacy",
     )
-    assert held and float(held.group(1)) > 1.0 and float(held.group(2)) < 0.1
-    unc = re.search(
-        r"tool-point uncertainty over the workspace: mean ([\d.]+) mm.*; model inadequacy "
-        r"dominates\)",
-        outputs["calibrate"][0],
+    assert f"{poses} poses (0 excluded), rank {rank}/{params}" in cal
+    assert _agrees(before, _number(cal, r"held-out tool-tip error RMS ([\d.]+) ->"))
+    assert _agrees(after, _number(cal, r"held-out tool-tip error RMS [\d.]+ -> ([\d.]+) mm"))
+    assert _agrees(unc, _number(cal, r"over the workspace: mean ([\d.]+) mm"))
+    assert "model inadequacy dominates" in cal
+    screws, first, last, margin = _figure(
+        page, r"(\d+) screws on (L\d)-(L\d), all grade A with the ([\d.]+) mm margin"
     )
-    assert unc and 0.02 < float(unc.group(1)) < 0.2
     plan = json.loads((work / "plan.json").read_text())
     margins = [t["info"]["margins"] for t in plan["trajectories"]]
-    assert len(margins) == 6 and {m["grade"] for m in margins} == {"A"}
-    assert min(m["margin_mm"] for m in margins) >= 1.0 - 1e-6
-    pivot, tube = outputs["calibrate-tool"]
-    tip = json.loads((work / "pointer.json").read_text())["tip_mm"]
-    assert abs(np.linalg.norm(tip) - 160.0) < 1.0
-    assert float(re.search(r"RMS ([\d.]+) mm", pivot).group(1)) < 0.3
-    assert float(re.search(r"([\d.]+) mm RMS off the axis", tube).group(1)) < 0.3
-    reg = json.loads((work / "registration.json").read_text())
-    assert reg["fre_mm"] < 0.4 and len(reg["check_points"]) == 1
-    assert "check point(s) CP" in outputs["guide"][0]
-    command = json.loads((work / "command.json").read_text())
-    stated = re.search(r"robot fk --legs=([-\d.,]+)", (EXAMPLES / "README.md").read_text())
-    assert stated and np.allclose(
-        command["legs_mm"], np.array(stated.group(1).split(","), float), atol=0.001
+    levels = sorted({t["name"].split()[0] for t in plan["trajectories"]})
+    assert len(margins) == int(screws) and (levels[0], levels[-1]) == (first, last)
+    assert {m["grade"] for m in margins} == {"A"}
+    assert min(m["margin_mm"] for m in margins) >= float(margin) - 1e-6
+    tip, pivot_rms, tube_rms, over = _figure(
+        page,
+        r"tip ([\d.]+) mm down the shaft, pivot RMS ([\d.]+) mm; \*\*tube\*\*: ([\d.]+) mm RMS"
+        r" off its axis over (\d+) mm",
     )
-    fk = json.loads(outputs["robot"][1])
-    assert fk["limits"]["ok"]
+    pivot, tube = outputs["calibrate-tool"]
+    tip_mm = json.loads((work / "pointer.json").read_text())["tip_mm"]
+    assert _agrees(tip, float(np.linalg.norm(tip_mm)))
+    assert _agrees(pivot_rms, _number(pivot, r"RMS ([\d.]+) mm"))
+    assert _agrees(tube_rms, _number(tube, r"([\d.]+) mm RMS off the axis"))
+    assert f"over {over} mm" in tube
+    fre, n_fid, fle, tre = _figure(
+        page,
+        r"FRE ([\d.]+) mm over (\d+) fiducials \(FLE ([\d.]+) mm\), predicted TRE at the"
+        r" pedicles ([\d.]+) mm",
+    )
+    reg = json.loads((work / "registration.json").read_text())
+    assert _agrees(fre, reg["fre_mm"]) and len(reg["check_points"]) == 1
+    assert f"over {n_fid} fiducials (FLE {fle} mm)" in outputs["register"][0]
+    tres = [
+        float(x) for x in re.findall(r"predicted TRE at .*: ([\d.]+) mm", outputs["register"][0])
+    ]
+    assert tres and all(_agrees(tre, x) for x in tres)
+    assert "check point(s) CP" in outputs["guide"][0]
+    legs, entry, angle, per_leg = _figure(
+        page,
+        r"legs `([-\d.,]+)` mm; after the move the entry is ([\d.]+) mm and ([\d.]+) deg off, the"
+        r" tube check passes and the correction is under ([\d.]+) mm per leg",
+    )
+    command = json.loads((work / "command.json").read_text())
+    stated_legs = np.array(legs.split(","), float)
+    assert np.allclose(command["legs_mm"], stated_legs, atol=0.0005)
+    fk_legs = re.search(r"robot fk --legs=([-\d.,]+)", page)
+    assert fk_legs and np.allclose(np.array(fk_legs.group(1).split(","), float), stated_legs)
+    assert json.loads(outputs["robot"][1])["limits"]["ok"]
     correction = json.loads((work / "correction.json").read_text())
-    assert correction["alignment_after_move"]["entry_error_mm"] < 0.2
+    after_move = correction["alignment_after_move"]
+    assert _agrees(entry, after_move["entry_error_mm"])
+    assert _agrees(
+        angle, _number(outputs["guide"][2], r"entry error [\d.]+ mm, angle ([\d.]+) deg")
+    )
     assert correction["tool_check"]["checked"] and correction["tool_check"]["passed"]
-    assert np.abs(np.subtract(correction["correction_legs_mm"], command["legs_mm"])).max() < 0.2
+    moved = np.abs(np.subtract(correction["correction_legs_mm"], command["legs_mm"])).max()
+    assert moved < float(per_leg)
+    frames, corrections = _figure(
+        page,
+        r"\*\*Live\*\*: (\d+) frames; the tube comes onto the plan \(`OFF_PLAN` -> `OK`\), (\d+)",
+    )
     summary = json.loads((work / "live" / "summary.json").read_text())
-    assert summary["frames"] == 240 and summary["statuses_by_state"]["OK"] > 0
+    assert summary["frames"] == int(frames)
+    assert summary["statuses_by_state"]["OK"] > 0 and summary["statuses_by_state"]["OFF_PLAN"] > 0
+    assert f"{corrections} robot corrections computed" in outputs["navigate"][0]
     assert "refused" not in outputs["check"][-1]
