@@ -35,6 +35,7 @@ points, not cylinders with extents and overlaps).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -307,7 +308,10 @@ def element_px(shots: list[PostopShot], screws: list[tuple], margin: float = 1.5
 
 
 def check_screws(
-    shots: list[PostopShot], screws: list[tuple], refine: bool = True
+    shots: list[PostopShot],
+    screws: list[tuple],
+    refine: bool = True,
+    on_progress: Callable[[int, int], None] | None = None,
 ) -> list[MeasuredScrew]:
     """Measure every planned screw from the shots.
 
@@ -320,6 +324,8 @@ def check_screws(
     refine : bool
         Fit the screws to the metal (step 3); False: the shadows' lines alone (the benchmark's
         peer; no misfit check).
+    on_progress : callable (done, total), optional
+        Called as the fits go (screws fitted so far, screws to fit): a progress bar's.
 
     Returns
     -------
@@ -367,6 +373,8 @@ def check_screws(
         found[name] = {}
     fitted: dict[str, tuple] = {}
     for group in _groups(present, found) if refine else []:
+        if on_progress is not None:
+            on_progress(len(fitted), len(present))
         xs, misfit = _refine(
             shots,
             metals,
@@ -375,6 +383,8 @@ def check_screws(
             [by_name[n][4] for n in group],
         )
         fitted |= {n: (x, misfit) for n, x in zip(group, xs, strict=True)}
+    if on_progress is not None:
+        on_progress(len(present), len(present))
     if not refine:
         fitted = {n: (first[n], 0.0) for n in present}
     out = []

@@ -11,7 +11,7 @@ import numpy as np
 
 from common.errors import InputError
 from navigation.formats import POSTOP_CHECK
-from workflow.cli.options import only_with
+from workflow.cli.options import only_with, progress_bar
 from workflow.cli.registry import add_command
 from workflow.outputs import check_file_output, check_output_folder, output_folder
 
@@ -61,7 +61,11 @@ def postop_check(
     shots = [
         aligned(shot, size, rows, str(path)) for (path, _, _), shot in zip(read, shots, strict=True)
     ]
-    return check_screws(shots, rows), rows, shots
+    update, close = progress_bar(len(rows), "screws fitted")
+    try:
+        return check_screws(shots, rows, on_progress=update), rows, shots
+    finally:
+        close()
 
 
 def cmd_postop(args: argparse.Namespace) -> int:

@@ -13,12 +13,12 @@ from common.errors import InputError
 from common.files import write_json
 from navigation.tolerances import TOL
 from phantoms.error_sources import ErrorSources
-from workflow.cli.options import integer, number, only_with, seed_option
+from workflow.cli.options import integer, number, only_with, progress_bar, seed_option
 from workflow.cli.registry import add_command
 from workflow.evaluation import ARMS, REGISTRATIONS, STATUSES, summarise
 from workflow.formats import write_screws_csv
 from workflow.outputs import check_output_folder, output_folder
-from workflow.study import progress_bar, study_engine, world_for
+from workflow.study import study_engine, world_for
 from workflow.study_report import write_report
 
 
@@ -55,7 +55,7 @@ def run_study(
     t0 = time.perf_counter()
     with study_engine(scheduler, workers, trials) as engine:
         world_for(seed, phantoms, say, margin_mm=margin_mm)  # built once, before the workers
-        update, close = progress_bar(trials)
+        update, close = progress_bar(trials, "trials")
 
         def tick(done: int, total: int) -> None:
             update(done, total)

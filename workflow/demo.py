@@ -48,7 +48,7 @@ from robot.kinematics import home_pose, inverse_kinematics
 from robot.learned_seed import seed_network
 from robot.transforms import invert_transform, pose_error, pose_to_matrix, transform_points
 from robot.workspace import workspace_samples
-from workflow.cli.options import progress
+from workflow.cli.options import progress, progress_bar
 from workflow.demo_report import summary_text, write_report
 from workflow.evaluation import HoldingArm, ScrewPlacement, place_screws, register_trial
 from workflow.formats import load_review_data, write_review_data, write_screws_csv
@@ -271,6 +271,7 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
         def placed(result: ScrewPlacement) -> None:
             """A screw's row, and (placed) its extras, its section pictures and its review entry."""
             results.append(result.row)
+            advance(len(results), len(case.plans))
             if result.placement is None:
                 extras.append({})
                 return
@@ -314,6 +315,7 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
                 }
             )
 
+        advance, close_bar = progress_bar(len(case.plans), "screws")
         place_screws(
             case,
             nominal,
@@ -330,6 +332,7 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
             before_drill=measure,
             on_placed=placed,
         )
+        close_bar()
         write_screws_csv(out / "screws.csv", results, extras, TRACKED_COLUMNS)
         progress(
             "post-operative C-arm: the phantom's CT, AP and lateral shots, each screw measured"

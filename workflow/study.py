@@ -290,18 +290,6 @@ def study_engine(scheduler: str | None, workers: int | None, trials: int) -> Ite
         yield Engine(client, "dask scheduler" if scheduler else "dask local cluster")
 
 
-def progress_bar(total: int) -> tuple[Callable[[int, int], None], Callable[[], None]]:
-    """A tqdm bar on stderr (hidden when stderr is not a terminal): update and close."""
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, desc="trials", file=sys.stderr, disable=None)
-
-    def update(done: int, _total: int) -> None:
-        bar.update(done - bar.n)
-
-    return update, bar.close
-
-
 @contextlib.contextmanager
 def dask_processes(workers: int = 2) -> Iterator[tuple[str, list]]:
     """A ``dask scheduler`` and ``workers`` ``dask worker`` processes on 127.0.0.1, as a

@@ -138,6 +138,24 @@ def progress(message: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)
 
 
+def progress_bar(
+    total: int, desc: str, file=None
+) -> tuple[Callable[[int, int], None], Callable[[], None]]:
+    """A tqdm bar on ``file`` (stderr), shown on a terminal only (quiet in pipes and logs): its
+    update ``(done, total)`` and its close."""
+    from tqdm import tqdm
+
+    file = sys.stderr if file is None else file
+    bar = tqdm(total=total, desc=desc, file=file, disable=None, leave=False)
+
+    def update(done: int, new_total: int) -> None:
+        if new_total != bar.total:
+            bar.total = new_total
+        bar.update(done - bar.n)
+
+    return update, bar.close
+
+
 def or_default(value: float | None, default: float) -> float:
     """An option's value, or its default when not given (options that may not be given where
     they cannot apply have no parser default)."""
