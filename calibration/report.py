@@ -203,7 +203,29 @@ def write_report(outcome: CalibrationOutcome, folder: str | Path, block: dict) -
     """Markdown report with the paper's Fig. 10-11 style plots, in ``folder``."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    o = outcome
+    _figures(outcome, folder)
+    lines = _summary_lines(block)
+    if outcome.uncertainty is not None:
+        lines += _uncertainty_lines(block["uncertainty"], len(outcome.uncertainty.tip_sd_mm))
+    if block["extended_model"]:
+        e = block["extended_model"]
+        lines += [
+            "## Extended model (per-leg actuator scale)",
+            "",
+            f"Held-out tip RMS: 48 parameters {e['heldout_tip_rms_mm_48']:.4f} mm, "
+            f"54 parameters {e['heldout_tip_rms_mm_54']:.4f} mm; kept: {e['kept']}.",
+            "",
+        ]
+    lines += ["## Excluded poses", ""]
+    lines += [f"- pose {e['pose_id']}: {e['reason']}" for e in block["poses_excluded"]] or ["none"]
+    lines += ["", "## Warnings", ""]
+    lines += [f"- {w}" for w in block["warnings"]] or ["none"]
+    lines += _identifiability_lines(outcome)
+    return write_text(folder / "report.md", "\n".join(lines) + "\n")
+
+
+def _figures(o: CalibrationOutcome, folder: Path) -> None:
+    """The held-out error plots (the paper's Fig. 10 and 11) and the uncertainty map."""
     _plot(
         folder / "translation_error.png",
         o.heldout_before_mm,
@@ -224,10 +246,14 @@ def write_report(outcome: CalibrationOutcome, folder: str | Path, block: dict) -
     )
     if o.uncertainty is not None:
         _uncertainty_map(folder / "tool_point_uncertainty.png", o)
+
+
+def _summary_lines(block: dict) -> list[str]:
+    """The report's head: the session, the identifiability, the held-out error table."""
     t = block["heldout_tip_error_mm"]
     r = block["heldout_orientation_error_deg"]
     reduction = 1.0 - t["after"]["rms"] / t["before"]["rms"]
-    lines = [
+    return [
         "# Calibration report",
         "",
         f"- method: {block['method']}; model: {block['model']}; date: {block['date']}",
@@ -254,57 +280,49 @@ def write_report(outcome: CalibrationOutcome, folder: str | Path, block: dict) -
         "![orientation](orientation_error.png)",
         "",
     ]
-    if o.uncertainty is not None:
-        b = block["uncertainty"]
-        u, p = b["tool_point_sd_mm"], b["propagated_sd_mm"]
-        lines += [
-            "## Uncertainty",
-            "",
-            f"Tool-point uncertainty over {len(o.uncertainty.tip_sd_mm)} workspace poses: "
-            f"mean {u['mean']:.4f} mm, 95th percentile {u['p95']:.4f} mm, max "
-            f"{u['max']:.4f} mm ({b['method']}).",
-            "",
-            f"- propagated measurement noise: mean {p['mean']:.4f} mm, max {p['max']:.4f} mm",
-            f"- model inadequacy (what the model cannot explain): {b['model_inadequacy_mm']:.4f} "
-            f"mm, from the {b['inadequacy_source']} (residual RMS "
-            f"{b['inadequacy_residual_rms_mm']:.4f} mm where noise and parameter uncertainty "
-            f"alone give {b['inadequacy_expected_rms_mm']:.4f} mm"
-            + (
-                f"; scaled x{np.sqrt(b['inadequacy_extrapolation']):.2f} to the workspace, "
-                "beyond the calibration poses"
-                if b["inadequacy_extrapolation"] > 1.0
-                else ""
-            )
-            + ")",
-            f"- **{b['dominant']} dominates.**"
-            + (
-                " The robot's errors the model does not represent (joint play, lead error, "
-                "compliance) limit its accuracy more than the measurement did; more poses will "
-                "not lower it."
-                if b["dominant"] == "model inadequacy"
-                else " More poses or shots would lower it."
-            ),
-            "",
-            "Parameter SDs and the correlation matrix of the identifiable combinations are in "
-            "the robot file.",
-            "",
-            "![tool-point uncertainty](tool_point_uncertainty.png)",
-            "",
-        ]
-    if block["extended_model"]:
-        e = block["extended_model"]
-        lines += [
-            "## Extended model (per-leg actuator scale)",
-            "",
-            f"Held-out tip RMS: 48 parameters {e['heldout_tip_rms_mm_48']:.4f} mm, "
-            f"54 parameters {e['heldout_tip_rms_mm_54']:.4f} mm; kept: {e['kept']}.",
-            "",
-        ]
-    lines += ["## Excluded poses", ""]
-    lines += [f"- pose {e['pose_id']}: {e['reason']}" for e in block["poses_excluded"]] or ["none"]
-    lines += ["", "## Warnings", ""]
-    lines += [f"- {w}" for w in block["warnings"]] or ["none"]
-    lines += [
+
+
+def _uncertainty_lines(b: dict, poses: int) -> list[str]:
+    """The uncertainty section: the tool point's SD over ``poses`` workspace poses, its parts."""
+    u, p = b["tool_point_sd_mm"], b["propagated_sd_mm"]
+    scaled = (
+        f"; scaled x{np.sqrt(b['inadequacy_extrapolation']):.2f} to the workspace, "
+        "beyond the calibration poses"
+        if b["inadequacy_extrapolation"] > 1.0
+        else ""
+    )
+    why = (
+        " The robot's errors the model does not represent (joint play, lead error, "
+        "compliance) limit its accuracy more than the measurement did; more poses will "
+        "not lower it."
+        if b["dominant"] == "model inadequacy"
+        else " More poses or shots would lower it."
+    )
+    return [
+        "## Uncertainty",
+        "",
+        f"Tool-point uncertainty over {poses} workspace poses: "
+        f"mean {u['mean']:.4f} mm, 95th percentile {u['p95']:.4f} mm, max "
+        f"{u['max']:.4f} mm ({b['method']}).",
+        "",
+        f"- propagated measurement noise: mean {p['mean']:.4f} mm, max {p['max']:.4f} mm",
+        f"- model inadequacy (what the model cannot explain): {b['model_inadequacy_mm']:.4f} "
+        f"mm, from the {b['inadequacy_source']} (residual RMS "
+        f"{b['inadequacy_residual_rms_mm']:.4f} mm where noise and parameter uncertainty "
+        f"alone give {b['inadequacy_expected_rms_mm']:.4f} mm" + scaled + ")",
+        f"- **{b['dominant']} dominates.**" + why,
+        "",
+        "Parameter SDs and the correlation matrix of the identifiable combinations are in "
+        "the robot file.",
+        "",
+        "![tool-point uncertainty](tool_point_uncertainty.png)",
+        "",
+    ]
+
+
+def _identifiability_lines(o: CalibrationOutcome) -> list[str]:
+    """The gauge table and each parameter's identifiable fraction (two columns)."""
+    lines = [
         "",
         "## Gauge (unobservable with relative measurements)",
         "",
@@ -327,4 +345,4 @@ def write_report(outcome: CalibrationOutcome, folder: str | Path, block: dict) -
     half = (len(items) + 1) // 2
     for (n1, f1), (n2, f2) in zip(items[:half], items[half:] + [("", float("nan"))], strict=False):
         lines.append(f"| {n1} | {f1:.3f} | {n2} | {'' if not n2 else f'{f2:.3f}'} |")
-    return write_text(folder / "report.md", "\n".join(lines) + "\n")
+    return lines
