@@ -104,53 +104,9 @@ def _poses_file(spec: str) -> str | None:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    pso = args.method == "pso"
-    only_with(args.pso_particles, "--pso-particles", "--method pso", pso)
-    only_with(args.pso_iterations, "--pso-iterations", "--method pso", pso)
-    only_with(args.overwrite or None, "--overwrite", "--report", args.report is not None)
-    inputs = {
-        "--robot": args.robot,
-        "--poses": args.poses,
-        "--measurements": args.measurements,
-        "--validate": args.validate,
-        "--validate-measurements": args.validate_measurements,
-    }
-    out = check_file_output(args.out, "--out", STEWART_ROBOT, inputs)
-    if not out.parent.is_dir():
-        raise InputError(str(out), "--out", "a file in an existing folder", "no such folder")
-    if args.report:
-        check_output_folder(args.report, "calibrate", inputs, args.overwrite, "--report")
+    inputs, out = _calibrate_outputs(args)
     robot = robot_from_option(args.robot)
-    poses = read_poses(args.poses)
-    shots = read_measurements(args.measurements)
-    steps = args.folds * (2 if args.method == "lm" else 1) + 2
-    bar = tqdm(
-        total=steps, desc=f"calibrate ({args.method})", file=sys.stderr, disable=None, leave=False
-    )
-
-    def progress(message: str) -> None:
-        bar.set_postfix_str(message[:40])
-        bar.update(1)
-
-    pso_options = {
-        "particles": args.pso_particles or PSO_PARTICLES,
-        "iterations": args.pso_iterations or PSO_ITERATIONS,
-    }
-    try:
-        outcome = calibrate(
-            robot,
-            poses,
-            shots,
-            method=args.method,
-            folds=args.folds,
-            seed=args.seed,
-            pso_options=pso_options,
-            progress=progress,
-        )
-    finally:
-        bar.close()
+    outcome = _identify(args, robot, read_poses(args.poses), read_measurements(args.measurements))
     if both_or_neither(
         args.validate,
         args.validate_measurements,
@@ -176,14 +132,74 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.report:
         with output_folder(args.report, "calibrate", inputs, args.overwrite, "--report") as work:
             block = write_calibrated_robot(outcome, out, sha, recorded, work)
+        print(f"report: {Path(args.report) / 'report.md'}")
     else:
         block = write_calibrated_robot(outcome, out, sha, recorded)
+    _print_calibration(args.method, block)
+    print(f"wrote {out}")
+    return 0
+
+
+def _calibrate_outputs(args: argparse.Namespace) -> tuple[dict, Path]:
+    """The options checked and the outputs refused before anything is read: the inputs by
+    option, the robot file to write."""
+    pso = args.method == "pso"
+    only_with(args.pso_particles, "--pso-particles", "--method pso", pso)
+    only_with(args.pso_iterations, "--pso-iterations", "--method pso", pso)
+    only_with(args.overwrite or None, "--overwrite", "--report", args.report is not None)
+    inputs = {
+        "--robot": args.robot,
+        "--poses": args.poses,
+        "--measurements": args.measurements,
+        "--validate": args.validate,
+        "--validate-measurements": args.validate_measurements,
+    }
+    out = check_file_output(args.out, "--out", STEWART_ROBOT, inputs)
+    if not out.parent.is_dir():
+        raise InputError(str(out), "--out", "a file in an existing folder", "no such folder")
     if args.report:
-        print(f"report: {Path(args.report) / 'report.md'}")
+        check_output_folder(args.report, "calibrate", inputs, args.overwrite, "--report")
+    return inputs, out
+
+
+def _identify(args: argparse.Namespace, robot, poses, shots):
+    """The calibration (identification and its k-fold validation), with a progress bar."""
+    from tqdm import tqdm
+
+    steps = args.folds * (2 if args.method == "lm" else 1) + 2
+    bar = tqdm(
+        total=steps, desc=f"calibrate ({args.method})", file=sys.stderr, disable=None, leave=False
+    )
+
+    def progress(message: str) -> None:
+        bar.set_postfix_str(message[:40])
+        bar.update(1)
+
+    pso_options = {
+        "particles": args.pso_particles or PSO_PARTICLES,
+        "iterations": args.pso_iterations or PSO_ITERATIONS,
+    }
+    try:
+        return calibrate(
+            robot,
+            poses,
+            shots,
+            method=args.method,
+            folds=args.folds,
+            seed=args.seed,
+            pso_options=pso_options,
+            progress=progress,
+        )
+    finally:
+        bar.close()
+
+
+def _print_calibration(method: str, block: dict) -> None:
+    """The calibration's summary lines (the held-out errors, the uncertainty, convergence)."""
     t = block["heldout_tip_error_mm"]
     r = block["heldout_orientation_error_deg"]
     print(
-        f"calibrated with {args.method}: {len(block['poses_used'])} poses "
+        f"calibrated with {method}: {len(block['poses_used'])} poses "
         f"({len(block['poses_excluded'])} excluded), rank {block['rank']}/"
         f"{block['parameters']}, model {block['model']}"
     )
@@ -201,7 +217,20 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             f"error RMS {iv['before']['rms']:.4f} -> {iv['after']['rms']:.4f} mm, max "
             f"{iv['after']['max']:.4f} mm"
         )
-    u = block["uncertainty"]
+    _print_uncertainty(block["uncertainty"])
+    conv = block["convergence"]
+    if conv["converged"]:
+        print(f"{method} converged in {conv['evaluations']} evaluations: {conv['termination']}")
+    else:
+        print(
+            f"warning: {method} stopped before converging ({conv['termination']}); the "
+            "held-out check passed",
+            file=sys.stderr,
+        )
+
+
+def _print_uncertainty(u: dict) -> None:
+    """The tool-point uncertainty line (nothing when none was computed)."""
     if u:
         print(
             f"tool-point uncertainty over the workspace: mean {u['tool_point_sd_mm']['mean']:.4f}"
@@ -210,19 +239,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             f"{u['model_inadequacy_mm']:.4f} mm from the {u['inadequacy_source']}; "
             f"{u['dominant']} dominates)"
         )
-    conv = block["convergence"]
-    if conv["converged"]:
-        print(
-            f"{args.method} converged in {conv['evaluations']} evaluations: {conv['termination']}"
-        )
-    else:
-        print(
-            f"warning: {args.method} stopped before converging ({conv['termination']}); the "
-            "held-out check passed",
-            file=sys.stderr,
-        )
-    print(f"wrote {out}")
-    return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
