@@ -181,53 +181,12 @@ def calibrate(
     ident = analyse(analytic_jacobian(nominal, data.model))
     gauge = gauge_report(ident, nominal.params.to_vector())
     folds = min(folds, len(data.pose_id))
-    extended = False
-    tried: dict = {}
     T_commanded = pose_to_matrix(poses.pose[measured.pose_index])
-    try:
-        cv = cross_validate(
-            method,
-            nominal,
-            data,
-            folds,
-            False,
-            seed,
-            pso_options,
-            lambda k: say(f"validation fold {k}/{folds}"),
-        )
-    except (ForwardKinematicsError, ValueError) as exc:
-        # Identification ran away from any consistent robot: the data cannot be fitted.
-        nominal_tip = model_errors(nominal, data, tool_tip_fixture(nominal))[0]
-        raise CalibrationFitError(
-            f"the calibrated model does not fit: identification failed ({str(exc)[:80]}); "
-            f"likely cause: {likely_cause(data.Y_measured, T_commanded, nominal_tip, data.pose_id)}"
-        ) from None
+    run = _FoldRun(method, nominal, data, folds, seed, pso_options, say)
+    cv = _validated(run, T_commanded)
+    extended, tried = False, {}
     if method == "lm" and try_extended:
-        try:
-            cv_ext = cross_validate(
-                method,
-                nominal,
-                data,
-                folds,
-                True,
-                seed,
-                pso_options,
-                lambda k: say(f"extended model, fold {k}/{folds}"),
-            )
-        except ValueError as exc:  # a parameter beyond its bound: the model is rejected
-            cv_ext = None
-            tried = {"kept": "48", "extended_rejected": str(exc)}
-        if cv_ext is not None:
-            rms48 = float(np.sqrt(np.mean(cv[1] ** 2)))
-            rms54 = float(np.sqrt(np.mean(cv_ext[1] ** 2)))
-            extended = rms54 < (1.0 - EXTENDED_GAIN_REQUIRED) * rms48
-            tried = {
-                "heldout_tip_rms_mm_48": rms48,
-                "heldout_tip_rms_mm_54": rms54,
-                "kept": "54 (actuator scales)" if extended else "48",
-            }
-            if extended:
-                cv = cv_ext
+        cv, extended, tried = _extended_tried(run, cv)
     # The model must fit (held-out errors against the noise floor), or nothing is written.
     fit_report = check_fit(cv[1], floor_mm, data.Y_measured, T_commanded, data.pose_id)
     check_progress(cv[0], cv[1], floor_mm)
@@ -268,6 +227,65 @@ def calibrate(
         workspace_pose=workspace,
         folds=folds,
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class _FoldRun:
+    """What every k-fold validation of one session shares."""
+
+    method: str
+    nominal: StewartRobot
+    data: object
+    folds: int
+    seed: int
+    pso_options: dict
+    say: Callable[[str], None]
+
+    def validate(self, extended: bool, label: str) -> tuple:
+        """The held-out errors (see :func:`cross_validate`) of the 48- or 54-parameter model."""
+        return cross_validate(
+            self.method,
+            self.nominal,
+            self.data,
+            self.folds,
+            extended,
+            self.seed,
+            self.pso_options,
+            lambda k: self.say(f"{label} {k}/{self.folds}"),
+        )
+
+
+def _validated(run: _FoldRun, T_commanded: np.ndarray) -> tuple:
+    """The 48-parameter model's held-out errors; a fit that runs away is refused naming the
+    likely cause."""
+    try:
+        return run.validate(False, "validation fold")
+    except (ForwardKinematicsError, ValueError) as exc:
+        # Identification ran away from any consistent robot: the data cannot be fitted.
+        data = run.data
+        nominal_tip = model_errors(run.nominal, data, tool_tip_fixture(run.nominal))[0]
+        raise CalibrationFitError(
+            f"the calibrated model does not fit: identification failed ({str(exc)[:80]}); "
+            f"likely cause: {likely_cause(data.Y_measured, T_commanded, nominal_tip, data.pose_id)}"
+        ) from None
+
+
+def _extended_tried(run: _FoldRun, cv: tuple) -> tuple[tuple, bool, dict]:
+    """The extended model (per-leg actuator scale) kept when it lowers the held-out tip RMS by
+    ``EXTENDED_GAIN_REQUIRED``: the held-out errors kept, whether extended, what was tried."""
+    try:
+        cv_ext = run.validate(True, "extended model, fold")
+    except ValueError as exc:  # a parameter beyond its bound: the model is rejected
+        return cv, False, {"kept": "48", "extended_rejected": str(exc)}
+    rms48 = float(np.sqrt(np.mean(cv[1] ** 2)))
+    rms54 = float(np.sqrt(np.mean(cv_ext[1] ** 2)))
+    extended = rms54 < (1.0 - EXTENDED_GAIN_REQUIRED) * rms48
+    tried = {
+        "heldout_tip_rms_mm_48": rms48,
+        "heldout_tip_rms_mm_54": rms54,
+        "kept": "54 (actuator scales)" if extended else "48",
+    }
+    return (cv_ext if extended else cv), extended, tried
 
 
 def independent_validation(
