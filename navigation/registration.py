@@ -41,7 +41,7 @@ import numpy as np
 from common.errors import InputError, SpineNavError
 from common.geometry import closest_pair, line_likeness
 from navigation.fle import TOO_LARGE, TOO_SMALL, FleEstimate, estimate_fle, pool
-from navigation.rigid import rigid_fit
+from navigation.rigid import RigidFit, rigid_fit
 from navigation.tolerances import TOL
 
 DEFAULT_FLE_MM = TOL.fle_mm
@@ -211,6 +211,54 @@ def register(
     RegistrationError
         A mirrored point set or a predicted TRE beyond ``max_tre_mm``.
     """
+    names, a, b = _paired(fixed, moving, fle_mm, source)
+    fit, active, excluded, loo = _without_outliers(a, b, names, fle_mm)
+    n = len(active)
+    warnings = []
+    if excluded:
+        warnings.append(
+            f"fiducial(s) {', '.join(excluded)} disagree with the others (leave-one-out beyond "
+            f"the p < {TOL.p_refuse} bound) and were excluded: re-localise them"
+        )
+    own, estimate, used = _fle_verdict(fit, n, fle_mm, session, warnings)
+    limit = fre_bound(used, n)
+    flat = planarity_mm(a[active])
+    if flat < TOL.coplanar_factor * limit:
+        raise RegistrationError(
+            f"the fiducials are nearly coplanar ({flat:.2f} mm RMS from their plane, need "
+            f">= {TOL.coplanar_factor * limit:.2f} mm for FLE {used:.2f} mm): a mirrored set "
+            "could not be told apart; add fiducials off the plane"
+        )
+    tre = _target_tres(a[active], targets or {}, used, max_tre_mm)
+    T = fit.T
+    residuals = np.linalg.norm(a @ T[:3, :3].T + T[:3, 3] - b, axis=1)
+    return Registration(
+        T,
+        fit.rms_mm,
+        names,
+        residuals,
+        loo,
+        excluded,
+        tre,
+        fle_mm,
+        warnings,
+        fre_bound_mm=limit,
+        planarity_mm=flat,
+        fle_estimate=estimate,
+        fle_used_mm=used,
+        fle_own=own,
+    )
+
+
+def _paired(
+    fixed: dict[str, np.ndarray],
+    moving: dict[str, np.ndarray],
+    fle_mm: float,
+    source: tuple[str, str],
+) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """The fiducials paired by name: names (sorted), fixed and moving points (N, 3) mm; refused
+    when the FLE is not positive, names do not match, the points are degenerate or given twice,
+    two look swapped, or the sets are mirror images."""
     if not (np.isfinite(fle_mm) and fle_mm > 0):
         raise InputError("--fle-mm", "fle_mm", "a positive localisation error", str(fle_mm))
     only_fixed = sorted(set(fixed) - set(moving))
@@ -246,6 +294,15 @@ def register(
             f"the point sets are mirror images of each other (FRE {fit.rms_mm:.2f} mm without "
             "reflection): check left/right or the coordinate system (LPS vs RAS)"
         )
+    return names, a, b
+
+
+def _without_outliers(
+    a: np.ndarray, b: np.ndarray, names: list[str], fle_mm: float
+) -> tuple[RigidFit, list[int], list[str], np.ndarray]:
+    """The fit with outliers excluded one at a time (a fiducial whose leave-one-out error is
+    beyond its bound and stands out on the others' own scale): the fit, the indices kept, the
+    names excluded, every fiducial's leave-one-out error (N,) mm."""
     active = list(range(len(names)))
     excluded: list[str] = []
     loo = np.zeros(len(names))
@@ -259,7 +316,7 @@ def register(
         if ratio[worst] <= 1.0:
             break
         # One fiducial out while it also stands out on the others' own scale: exclude it.
-        # All out alike: the FLE is not as stated, which step 5 names.
+        # All out alike: the FLE is not as stated, which the FLE verdict names.
         rest = [i for k, i in enumerate(active) if k != worst]
         rest_fit = rigid_fit(a[rest], b[rest])
         rest_fle = estimate_fle(rest_fit.residuals_mm, fle_mm)
@@ -274,13 +331,14 @@ def register(
             )
         excluded.append(name)
         del active[worst]
-    n = len(active)
-    warnings = []
-    if excluded:
-        warnings.append(
-            f"fiducial(s) {', '.join(excluded)} disagree with the others (leave-one-out beyond "
-            f"the p < {TOL.p_refuse} bound) and were excluded: re-localise them"
-        )
+    return fit, active, excluded, loo
+
+
+def _fle_verdict(
+    fit: RigidFit, n: int, fle_mm: float, session: list[FleEstimate] | None, warnings: list[str]
+) -> tuple[FleEstimate, FleEstimate, float]:
+    """The FLE the residuals show (this registration's own, and pooled with the session's), and
+    the FLE every bound uses; refused beyond ``TOL.max_fle_mm``; warnings appended."""
     own = estimate_fle(fit.residuals_mm, fle_mm)
     used = fle_mm
     if n >= 4 and own.fle_mm > TOL.max_fle_mm:
@@ -300,42 +358,23 @@ def register(
         warnings.append(
             f"{estimate.sentence()}: the predicted TREs keep the stated FLE (on the safe side)"
         )
-    limit = fre_bound(used, n)
-    flat = planarity_mm(a[active])
-    if flat < TOL.coplanar_factor * limit:
-        raise RegistrationError(
-            f"the fiducials are nearly coplanar ({flat:.2f} mm RMS from their plane, need "
-            f">= {TOL.coplanar_factor * limit:.2f} mm for FLE {used:.2f} mm): a mirrored set "
-            "could not be told apart; add fiducials off the plane"
-        )
-    fixed_active = a[active]
+    return own, estimate, used
+
+
+def _target_tres(
+    fixed_active: np.ndarray, targets: dict[str, np.ndarray], fle_mm: float, max_tre_mm: float
+) -> dict[str, float]:
+    """The predicted TRE (mm) at each target (ct, mm); refused beyond ``max_tre_mm``."""
     tre = {}
-    for name, p in (targets or {}).items():
-        tre[name] = float(predicted_tre(fixed_active, np.asarray(p, float)[None], used)[0])
+    for name, p in targets.items():
+        tre[name] = float(predicted_tre(fixed_active, np.asarray(p, float)[None], fle_mm)[0])
     worst_t = max(tre.items(), key=lambda kv: kv[1], default=None)
     if worst_t is not None and worst_t[1] > max_tre_mm:
         raise RegistrationError(
             f"predicted TRE {worst_t[1]:.2f} mm at {worst_t[0]} exceeds {max_tre_mm} mm: add or "
             "spread fiducials around the targets"
         )
-    T = fit.T
-    residuals = np.linalg.norm(a @ T[:3, :3].T + T[:3, 3] - b, axis=1)
-    return Registration(
-        T,
-        fit.rms_mm,
-        names,
-        residuals,
-        loo,
-        excluded,
-        tre,
-        fle_mm,
-        warnings,
-        fre_bound_mm=limit,
-        planarity_mm=flat,
-        fle_estimate=estimate,
-        fle_used_mm=used,
-        fle_own=own,
-    )
+    return tre
 
 
 def _stands_out(
