@@ -138,12 +138,36 @@ def build_scene(
     down the screw, the default) or "side" (the axial section from above), the grade and
     margin in the view. ``show_bone=False`` leaves the vertebrae out (for comparison).
     """
-    import meshcat.geometry as g
-
-    from robot.formats import load_robot
-
     folder = Path(data["phantom_folder"])
     truth = read_truth(folder / "truth.json")
+    screws, levels, view = _selected(data, screw, view)
+    vis.delete()
+    cut = _frame_view(vis, truth, screws, levels, view)
+    vis = vis["review"]
+    _draw_bones(vis, folder, truth, levels, cut, show_bone)
+    _draw_screws(vis, screws)
+    if cut is not None:
+        return
+    _draw_markers(vis, folder, truth)
+    shown = screws[0] if screws else None
+    if show_robot and shown is not None and "legs_mm" in shown:
+        from robot.formats import load_robot
+
+        robot = load_robot(data["robot"])
+        # In the overview the robot is context seen through: wherever the holding arm put it,
+        # it stands between the posterior camera and the spine.
+        draw_robot(
+            vis,
+            "robot",
+            robot,
+            np.array(shown["legs_mm"]),
+            np.array(shown["T_ct_base"]),
+            ROBOT_OVERVIEW_OPACITY if screw is None else 1.0,
+        )
+
+
+def _selected(data: dict, screw: str | None, view: str | None) -> tuple[list, list, str]:
+    """The screws and levels a view shows, and the view (checked against ``screw``)."""
     screws = data["screws"]
     view = view or ("axis" if screw else "overview")
     if view not in VIEWS:
@@ -156,11 +180,15 @@ def build_scene(
             raise InputError("--screw", "screw", f"one of {names}", repr(screw))
         screws = [s for s in screws if s["name"] == screw]
     levels = sorted({s["name"].split()[0] for s in screws}) if screw else data["levels"]
-    vis.delete()
-    lvls = [x for x in truth["levels"] if x["level"] in levels]
-    centres = np.array([np.array(x["T_ct_level"])[:3, 3] for x in lvls])
-    cut = None
-    if screw is None:
+    return screws, levels, view
+
+
+def _frame_view(vis, truth: dict, screws: list, levels: list, view: str):
+    """The camera and the label: the overview framing the levels' centres, or one screw's
+    view; returns the cut plane (origin, normal) of a screw's view, None for the overview."""
+    if view == "overview":
+        lvls = [x for x in truth["levels"] if x["level"] in levels]
+        centres = np.array([np.array(x["T_ct_level"])[:3, 3] for x in lvls])
         extent = max(float(np.ptp(centres, axis=0).max()) / 1.33, 0.0) + 70.0
         distance = fit_distance_m(extent)
         set_view(vis, centres.mean(axis=0), OVERVIEW_LOOK_CT, [0.0, 1.0, 0.0], distance)
@@ -174,17 +202,23 @@ def build_scene(
             ],
             distance,
         )
-    else:
-        s = screws[0]
-        entry, axis = np.array(s["entry_mm"]), np.array(s["axis"])
-        look, up, centre, origin, normal = screw_view(
-            view, entry, axis, s["length_mm"], _level_axes(truth, levels[0])
-        )
-        distance = fit_distance_m(45.0 if view == "axis" else 70.0)
-        set_view(vis, centre, look, up, distance)
-        draw_label(vis, "label", _label_lines(s, view), distance)
-        cut = (origin, normal)
-    vis = vis["review"]
+        return None
+    s = screws[0]
+    entry, axis = np.array(s["entry_mm"]), np.array(s["axis"])
+    look, up, centre, origin, normal = screw_view(
+        view, entry, axis, s["length_mm"], _level_axes(truth, levels[0])
+    )
+    distance = fit_distance_m(45.0 if view == "axis" else 70.0)
+    set_view(vis, centre, look, up, distance)
+    draw_label(vis, "label", _label_lines(s, view), distance)
+    return origin, normal
+
+
+def _draw_bones(vis, folder: Path, truth: dict, levels: list, cut, show_bone: bool) -> None:
+    """Each level's surface (cut open along ``cut`` with its outline, or see-through), and in
+    the overview its pedicles' isthmus spheres."""
+    import meshcat.geometry as g
+
     for level in levels:
         if show_bone:
             v, f = _decimated(_surface(folder, level))
@@ -209,6 +243,12 @@ def build_scene(
                 g.MeshLambertMaterial(color=0x4A90D9, opacity=0.35, transparent=True),
             )
             vis[f"pedicles/{level}_{ped['side']}"].set_transform(make_transform(np.eye(3), c))
+
+
+def _draw_screws(vis, screws: list) -> None:
+    """Each screw as placed (coloured by grade) and its planned line (black)."""
+    import meshcat.geometry as g
+
     for s in screws:
         key = s["name"].replace(" ", "_")
         planned = np.array([s["planned_entry_mm"], s["planned_tip_mm"]], dtype=np.float32)
@@ -225,8 +265,12 @@ def build_scene(
             0.5 * s["diameter_mm"],
             GRADE_COLORS.get(s["grade"], 0x999999),
         )
-    if cut is not None:
-        return
+
+
+def _draw_markers(vis, folder: Path, truth: dict) -> None:
+    """The fiducials and the reference array's spheres, where the phantom's truth puts them."""
+    import meshcat.geometry as g
+
     for fid in truth["fiducials"]:
         vis[f"markers/fiducials/{fid['name']}"].set_object(
             g.Sphere(2.0), g.MeshLambertMaterial(color=0xDDDDDD)
@@ -241,19 +285,6 @@ def build_scene(
             g.Sphere(0.5 * diameter_mm), g.MeshLambertMaterial(color=0xCCCCCC)
         )
         vis[f"markers/ref/{k}"].set_transform(make_transform(np.eye(3), m))
-    shown = screws[0] if screws else None
-    if show_robot and shown is not None and "legs_mm" in shown:
-        robot = load_robot(data["robot"])
-        # In the overview the robot is context seen through: wherever the holding arm put it,
-        # it stands between the posterior camera and the spine.
-        draw_robot(
-            vis,
-            "robot",
-            robot,
-            np.array(shown["legs_mm"]),
-            np.array(shown["T_ct_base"]),
-            ROBOT_OVERVIEW_OPACITY if screw is None else 1.0,
-        )
 
 
 def copy_for_review(phantom: Path, folder: Path, levels: list[str]) -> None:
