@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -178,6 +179,41 @@ def _refine(reg, args: argparse.Namespace) -> dict:
 
 
 def cmd_guide(args: argparse.Namespace) -> int:
+    _check_guide_options(args)
+    robot = load_robot(args.robot)
+    plan = load_plan(args.plan)
+    traj = _trajectory(plan, args.trajectory, args.plan)
+    read = _guide_inputs(args)
+    # The interlocks, each a pure function with its threshold from the tolerances.
+    interlocks = [
+        check_calibrated(
+            robot.metadata.get("calibration"), args.allow_uncalibrated, str(args.robot)
+        ),
+        check_recorded(read.checks),
+        check_plan(plan, or_default(args.margin_mm, TOL.margin_mm)),
+    ]
+    surveillance = check_reference(
+        read.check_points,
+        read.measured,
+        or_default(args.max_reference_shift_mm, TOL.max_reference_shift_mm),
+    )
+    tool_check = (
+        check_tube(read.tube, or_default(args.max_tool_error_mm, TOL.max_tool_error_mm))
+        if read.tube is not None
+        else {"checked": False}
+    )
+    roll = tube_roll(robot.marker is not None, read.roll_from_design, str(args.tool))
+    out, cmd = _guide_command(robot, traj, read, args.standoff_mm, surveillance, tool_check)
+    out["interlocks"] = interlocks
+    out["tube_roll_from"] = roll
+    write_robot_command(args.out, out)
+    _print_guide(traj.name, out, cmd.solution)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _check_guide_options(args: argparse.Namespace) -> None:
+    """The output refused before anything is read, and options given without their partner."""
     inputs = {
         "--robot": args.robot,
         "--plan": args.plan,
@@ -194,15 +230,37 @@ def cmd_guide(args: argparse.Namespace) -> int:
         args.tube_check, args.pointer, "--tube-check/--pointer", "the tube re-check and the pointer"
     )
     only_with(args.max_tool_error_mm, "--max-tool-error-mm", "--tube-check", bool(args.tube_check))
-    robot = load_robot(args.robot)
-    plan = load_plan(args.plan)
+
+
+def _trajectory(plan: list, name: str | None, path) -> object:
+    """The plan's trajectory called ``name`` (its first without a name)."""
     names = [t.name for t in plan]
-    if args.trajectory:
-        if args.trajectory not in names:
-            raise InputError(str(args.plan), "trajectory", f"one of {names}", repr(args.trajectory))
-        traj = plan[names.index(args.trajectory)]
-    else:
-        traj = plan[0]
+    if not name:
+        return plan[0]
+    if name not in names:
+        raise InputError(str(path), "trajectory", f"one of {names}", repr(name))
+    return plan[names.index(name)]
+
+
+@dataclass(frozen=True)
+class _GuideInputs:
+    """What ``guide`` reads besides the robot and the plan (ct, ref, tracker frames; mm)."""
+
+    T_ref_ct: np.ndarray
+    check_points: list
+    checks: list
+    scene: TrackedScene
+    T_robot_marker_guide: np.ndarray
+    roll_from_design: bool
+    after: TrackedScene | None
+    q_now: np.ndarray
+    measured: dict | None
+    tube: object
+
+
+def _guide_inputs(args: argparse.Namespace) -> _GuideInputs:
+    """The registration, the tracked poses (now and after the move), the tool, the legs, the
+    re-measured check points and the tube re-check, read in that order."""
     T_ref_ct, check_points, checks = read_registration_file(args.registration)
     T_tracker_ref, T_tracker_robot_marker, tracking_checks = read_tracked_file(args.tracking)
     T_robot_marker_guide, tool_checks, roll_from_design = read_tool_file(args.tool)
@@ -225,59 +283,57 @@ def cmd_guide(args: argparse.Namespace) -> int:
         tip, pointer_checks = read_pointer_file(args.pointer)
         checks += pointer_checks
         tube = tube_check_error(tip, *tube_poses(args.tube_check), T_robot_marker_guide)
-    # The interlocks, each a pure function with its threshold from the tolerances.
-    interlocks = [
-        check_calibrated(
-            robot.metadata.get("calibration"), args.allow_uncalibrated, str(args.robot)
-        ),
-        check_recorded(checks),
-        check_plan(plan, or_default(args.margin_mm, TOL.margin_mm)),
-    ]
-    surveillance = check_reference(
+    return _GuideInputs(
+        T_ref_ct,
         check_points,
+        checks,
+        TrackedScene(T_tracker_ref, T_tracker_robot_marker),
+        T_robot_marker_guide,
+        roll_from_design,
+        after,
+        q_now,
         measured,
-        or_default(args.max_reference_shift_mm, TOL.max_reference_shift_mm),
+        tube,
     )
-    tool_check = (
-        check_tube(tube, or_default(args.max_tool_error_mm, TOL.max_tool_error_mm))
-        if tube is not None
-        else {"checked": False}
-    )
-    roll = tube_roll(robot.marker is not None, roll_from_design, str(args.tool))
-    scene = TrackedScene(T_tracker_ref, T_tracker_robot_marker)
-    cmd = command_for(robot, q_now, scene, T_ref_ct, T_robot_marker_guide, traj, args.standoff_mm)
+
+
+def _guide_command(
+    robot, traj, read: _GuideInputs, standoff_mm, surveillance, tool_check
+) -> tuple[dict, object]:
+    """The command file's content (legs, pose, limits; after a move the alignment and the
+    correction) and the command."""
+    T_ref_ct, T_rmg = read.T_ref_ct, read.T_robot_marker_guide
+    cmd = command_for(robot, read.q_now, read.scene, T_ref_ct, T_rmg, traj, standoff_mm)
     alignment = correction = None
-    if after is not None:
-        alignment = measure_alignment(after, T_ref_ct, T_robot_marker_guide, traj, args.standoff_mm)
-        correction = command_for(
-            robot, cmd.q_mm, after, T_ref_ct, T_robot_marker_guide, traj, args.standoff_mm
-        )
+    if read.after is not None:
+        alignment = measure_alignment(read.after, T_ref_ct, T_rmg, traj, standoff_mm)
+        correction = command_for(robot, cmd.q_mm, read.after, T_ref_ct, T_rmg, traj, standoff_mm)
     out = robot_command_dict(
         traj.name,
         cmd,
-        args.standoff_mm,
+        standoff_mm,
         surveillance,
         tool_check,
         alignment.to_dict() if alignment is not None else None,
         correction.q_mm if correction is not None else None,
     )
-    out["interlocks"] = interlocks
-    out["tube_roll_from"] = roll
-    write_robot_command(args.out, out)
+    return out, cmd
+
+
+def _print_guide(name: str, out: dict, solution) -> None:
+    """The command's line, and after a move the alignment's and the correction's."""
     print(
-        f"{traj.name}: legs {np.round(cmd.q_mm, 3).tolist()} mm, roll "
-        f"{out['roll_deg']:.1f} deg, smallest limit margin {cmd.solution.min_margin:.2f} "
-        f"({cmd.solution.limiting})"
+        f"{name}: legs {np.round(out['legs_mm'], 3).tolist()} mm, roll "
+        f"{out['roll_deg']:.1f} deg, smallest limit margin {solution.min_margin:.2f} "
+        f"({solution.limiting})"
     )
-    if after is not None:
+    if out.get("alignment_after_move") is not None:
         a = out["alignment_after_move"]
         print(
             f"after the move: entry error {a['entry_error_mm']:.3f} mm, angle "
             f"{a['angle_error_deg']:.3f} deg; correction legs "
             f"{np.round(out['correction_legs_mm'], 3).tolist()} mm"
         )
-    print(f"wrote {args.out}")
-    return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
