@@ -55,39 +55,9 @@ def cmd_register(args: argparse.Namespace) -> int:
         from workflow.commands_fluoro import cmd_register_fluoro
 
         return cmd_register_fluoro(args)
-    if not (args.fixed and args.moving):
-        raise InputError(
-            "register", "options", "--fixed and --moving (or --ct and --fluoro)", "none"
-        )
-    inputs = {
-        "--fixed": args.fixed,
-        "--moving": args.moving,
-        "--targets": args.targets,
-        "--surface": args.surface,
-        "--mesh": args.mesh,
-    }
-    check_file_output(args.out, "--out", REGISTRATION, inputs)
-    only_with(
-        args.max_tre_mm,
-        "--max-tre-mm",
-        "--targets (the TRE is predicted there)",
-        bool(args.targets),
-    )
-    fixed_file, moving_file = Path(args.fixed), Path(args.moving)
-    if fixed_file.exists() and moving_file.exists() and os.path.samefile(fixed_file, moving_file):
-        raise InputError(
-            str(args.moving), "--moving", "the fiducials in ref, not the --fixed file", "the same"
-        )
-    fixed = read_points(args.fixed)
-    moving = read_points(args.moving)
-    targets: dict[str, np.ndarray] = {}
-    if args.targets:
-        if str(args.targets).endswith(".json"):
-            for t in load_plan(args.targets):
-                targets[f"{t.name} entry"] = t.entry_ct
-                targets[f"{t.name} target"] = t.target_ct
-        else:
-            targets = read_points(args.targets)
+    _check_register_options(args)
+    fixed, moving = read_points(args.fixed), read_points(args.moving)
+    targets = _targets(args.targets)
     checks = {}
     for name in args.check_point or []:
         if name not in fixed or name not in moving:
@@ -121,6 +91,55 @@ def cmd_register(args: argparse.Namespace) -> int:
     # The check points' errors under the transform the file holds (the refined one if applied).
     data["check_points"] = check_point_records(np.asarray(data["T_moving_fixed"], float), checks)
     write_json(args.out, data)
+    _print_registration(reg, data, refinement is not None and refinement["applied"])
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _check_register_options(args: argparse.Namespace) -> None:
+    """Both point files given and not the same file, the output refused before reading."""
+    if not (args.fixed and args.moving):
+        raise InputError(
+            "register", "options", "--fixed and --moving (or --ct and --fluoro)", "none"
+        )
+    inputs = {
+        "--fixed": args.fixed,
+        "--moving": args.moving,
+        "--targets": args.targets,
+        "--surface": args.surface,
+        "--mesh": args.mesh,
+    }
+    check_file_output(args.out, "--out", REGISTRATION, inputs)
+    only_with(
+        args.max_tre_mm,
+        "--max-tre-mm",
+        "--targets (the TRE is predicted there)",
+        bool(args.targets),
+    )
+    fixed_file, moving_file = Path(args.fixed), Path(args.moving)
+    if fixed_file.exists() and moving_file.exists() and os.path.samefile(fixed_file, moving_file):
+        raise InputError(
+            str(args.moving), "--moving", "the fiducials in ref, not the --fixed file", "the same"
+        )
+
+
+def _targets(path) -> dict[str, np.ndarray]:
+    """The points where the TRE is predicted (ct, mm): a plan's entries and targets, or a
+    point list; none without ``--targets``."""
+    if not path:
+        return {}
+    if not str(path).endswith(".json"):
+        return read_points(path)
+    targets = {}
+    for t in load_plan(path):
+        targets[f"{t.name} entry"] = t.entry_ct
+        targets[f"{t.name} target"] = t.target_ct
+    return targets
+
+
+def _print_registration(reg, data: dict, refined: bool) -> None:
+    """The registration's lines: FRE, the FLE verdict, each fiducial, each target's predicted
+    TRE, the warnings and the transform the file holds."""
     print(f"FRE {reg.fre_mm:.3f} mm over {len(reg.names)} fiducials (FLE {reg.fle_mm} mm)")
     fle = reg.fle_estimate
     if fle is not None:
@@ -140,12 +159,9 @@ def cmd_register(args: argparse.Namespace) -> int:
         print(f"  predicted TRE at {n}: {t:.3f} mm")
     for w in reg.warnings:
         print(f"warning: {w}")
-    applied = refinement is not None and refinement["applied"]
-    print("T_moving_fixed" + (" (after the surface refinement) =" if applied else " ="))
+    print("T_moving_fixed" + (" (after the surface refinement) =" if refined else " ="))
     for row in np.asarray(data["T_moving_fixed"]):
         print("  " + "  ".join(f"{v:10.4f}" for v in row))
-    print(f"wrote {args.out}")
-    return 0
 
 
 def _refine(reg, args: argparse.Namespace) -> dict:
