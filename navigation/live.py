@@ -349,11 +349,14 @@ def step(watch: Watch, scene: LiveScene, event: Frame | Tick | Connection | Rere
     return Step(watch, status, events, outputs, due)
 
 
+def _said(watch: Watch, tool: str) -> str:
+    """What the tracker said of a tool not seen (`` (tracker: MISSING)``), or nothing."""
+    return f" (tracker: {watch.said[tool]})" if tool in watch.said else ""
+
+
 def _named(watch: Watch, tools: list[str]) -> str:
     """Tools with what the tracker said of them (``Stylus (tracker: MISSING)``)."""
-    return ", ".join(
-        f"{tool} (tracker: {watch.said[tool]})" if tool in watch.said else tool for tool in tools
-    )
+    return ", ".join(tool + _said(watch, tool) for tool in tools)
 
 
 def _state(watch: Watch, t: float, tools: dict, numbers: dict) -> tuple[str, str]:
@@ -383,10 +386,6 @@ def _state(watch: Watch, t: float, tools: dict, numbers: dict) -> tuple[str, str
         offset, angle = numbers["entry_offset_mm"], numbers["angle_deg"]
         return "OFF_PLAN", f"guide {offset:.2f} mm / {angle:.2f} deg off the plan"
     return "OK", ""
-
-
-def _said(watch: Watch, tool: str) -> str:
-    return f" (tracker: {watch.said[tool]})" if tool in watch.said else ""
 
 
 def _off_plan(was_off: bool, numbers: dict) -> bool:

@@ -129,18 +129,29 @@ def _stamp(path: Path):
 
 
 def cmd_navigate(args: argparse.Namespace) -> int:
-    from navigation.formats.plus import read_sequence
-    from workflow.formats import ROBOT_COMMAND
-    from workflow.igtl_link import BroadcastServer, TrackerClient, is_loopback, parse_address
-    from workflow.navigate import LiveLinks, Session, run_replay, summary
-    from workflow.outputs import (
-        PLUS_SEQUENCE,
-        check_file_output,
-        check_output_folder,
-        output_folder,
-    )
+    from navigation.formats.plus import read_recording
 
     replay = args.replay is not None
+    _check_options(args, replay)
+    tool_of = tool_names(args.tool_name)
+    inputs = _check_outputs(args)
+    scene, robot = load_scene(
+        args.plan, args.registration, args.tool, args.pointer, args.robot, args.trajectory
+    )
+    q_mm = parse_numbers(args.legs, 6, "--legs") if args.legs else np.zeros(6)
+    recording = read_recording(args.replay) if replay else None
+    links = None if replay else _links(args)
+    try:
+        session = _session(args, scene, robot, q_mm, tool_of, inputs, links, recording)
+    finally:
+        if links is not None:
+            links.server.close()
+    _report(session, links, args)
+    return 0
+
+
+def _check_options(args: argparse.Namespace, replay: bool) -> None:
+    """Options that need another (one line, exit 2, before anything is read)."""
     for option, value in (
         ("--record", args.record),
         ("--tracker", args.tracker),
@@ -148,15 +159,22 @@ def cmd_navigate(args: argparse.Namespace) -> int:
         ("--allow-remote", args.allow_remote or None),
         ("--seconds", args.seconds),
         ("--view", args.view or None),
+        ("--max-viewers", args.max_viewers),
     ):
         only_with(value, option, "a live session (not --replay)", not replay)
     only_with(args.command_out, "--command-out", "--robot", args.robot is not None)
     only_with(args.legs, "--legs", "--robot", args.robot is not None)
     only_with(args.overwrite or None, "--overwrite", "--out", args.out is not None)
-    only_with(args.max_viewers, "--max-viewers", "a live session (not --replay)", not replay)
-    tool_of = tool_names(args.tool_name)
     if replay and args.out is None:
         raise InputError("--out", "options", "the folder for the replay's log", "none")
+
+
+def _check_outputs(args: argparse.Namespace) -> dict:
+    """The outputs checked before the session starts (none replaces what it did not write);
+    returns the inputs, which no output may be."""
+    from workflow.formats import ROBOT_COMMAND
+    from workflow.outputs import PLUS_SEQUENCE, check_file_output, check_output_folder
+
     inputs = {
         "--plan": args.plan,
         "--registration": args.registration,
@@ -171,54 +189,53 @@ def cmd_navigate(args: argparse.Namespace) -> int:
         check_file_output(args.record, "--record", PLUS_SEQUENCE, inputs)
     if args.command_out is not None:
         check_file_output(args.command_out, "--command-out", ROBOT_COMMAND, inputs)
-    scene, robot = load_scene(
-        args.plan, args.registration, args.tool, args.pointer, args.robot, args.trajectory
-    )
-    q_mm = parse_numbers(args.legs, 6, "--legs") if args.legs else np.zeros(6)
-    frames = read_sequence(args.replay) if replay else None
-    server = links = None
-    if not replay:
-        tracker_host, tracker_port = parse_address(args.tracker or "", TRACKER_PORT, "--tracker")
-        serve_host, serve_port = parse_address(
-            args.serve or f"127.0.0.1:{VIEWER_PORT}", VIEWER_PORT, "--serve", any_port=True
-        )
-        if not is_loopback(serve_host) and not args.allow_remote:
-            raise InputError(
-                "--serve", "address", "a loopback address (or --allow-remote)", serve_host
-            )
-        server = BroadcastServer(serve_host, serve_port, max_peers=args.max_viewers or MAX_VIEWERS)
-        links = LiveLinks(TrackerClient(tracker_host, tracker_port), server)
-    try:
-        with contextlib.ExitStack() as stack:
-            work = (
-                stack.enter_context(output_folder(args.out, "navigate", inputs, args.overwrite))
-                if args.out is not None
-                else None
-            )
-            session = Session(scene, robot, q_mm if robot is not None else None, server=server)
-            session.tool_of = tool_of
-            view = _view(args, scene, stack) if args.view else None
-            session.observer = view.submit if view is not None else None
-            session.command_out = Path(args.command_out) if args.command_out else None
-            if work is not None:
-                session.status_file = stack.enter_context((work / "status.jsonl").open("w"))
-                session.events_file = stack.enter_context((work / "events.jsonl").open("w"))
-            if replay:
-                end = run_replay(session, frames, Path(args.replay))
-            else:
-                end = _live(args, session, links, scene)
-            if work is not None:
-                from workflow.navigate import write_summary
+    return inputs
 
-                data = summary(session, links, end, _memory())
-                if view is not None:
-                    data["view"] = view.close()  # statuses drawn, and dropped as superseded
-                write_summary(work / "summary.json", data)
-    finally:
-        if server is not None:
-            server.close()
-    _report(session, links, args)
-    return 0
+
+def _links(args: argparse.Namespace):
+    """A live session's tracker client and viewers' server (the addresses checked)."""
+    from workflow.igtl_link import BroadcastServer, TrackerClient, is_loopback, parse_address
+    from workflow.navigate_live import LiveLinks
+
+    tracker_host, tracker_port = parse_address(args.tracker or "", TRACKER_PORT, "--tracker")
+    serve_host, serve_port = parse_address(
+        args.serve or f"127.0.0.1:{VIEWER_PORT}", VIEWER_PORT, "--serve", any_port=True
+    )
+    if not is_loopback(serve_host) and not args.allow_remote:
+        raise InputError("--serve", "address", "a loopback address (or --allow-remote)", serve_host)
+    server = BroadcastServer(serve_host, serve_port, max_peers=args.max_viewers or MAX_VIEWERS)
+    return LiveLinks(TrackerClient(tracker_host, tracker_port), server)
+
+
+def _session(args, scene, robot, q_mm, tool_of, inputs, links, recording):
+    """The session, live or replayed, with its log, view and summary; returns it."""
+    from workflow.navigate import Session, summary, write_summary
+    from workflow.navigate_replay import run_replay
+    from workflow.outputs import output_folder
+
+    server = links.server if links is not None else None
+    with contextlib.ExitStack() as stack:
+        work = None
+        if args.out is not None:
+            work = stack.enter_context(output_folder(args.out, "navigate", inputs, args.overwrite))
+        session = Session(scene, robot, q_mm if robot is not None else None, server=server)
+        session.tool_of = tool_of
+        view = _view(args, scene, stack) if args.view else None
+        session.observer = view.submit if view is not None else None
+        session.command_out = Path(args.command_out) if args.command_out else None
+        if work is not None:
+            session.status_file = stack.enter_context((work / "status.jsonl").open("w"))
+            session.events_file = stack.enter_context((work / "events.jsonl").open("w"))
+        if recording is not None:
+            end = run_replay(session, *recording)
+        else:
+            end = _live(args, session, links, scene)
+        if work is not None:
+            data = summary(session, links, end, _memory())
+            if view is not None:
+                data["view"] = view.close()  # statuses drawn, and dropped as superseded
+            write_summary(work / "summary.json", data)
+    return session
 
 
 def _view(args, scene, stack):
@@ -239,7 +256,7 @@ def _view(args, scene, stack):
 def _live(args, session, links, scene) -> float:
     """The live loop with its recording; returns the session's end time."""
     from navigation.formats.plus import SequenceRecorder
-    from workflow.navigate import run_live
+    from workflow.navigate_live import recording_fields, run_live
 
     recorder = SequenceRecorder(args.record) if args.record else None
     session.recorder = recorder
@@ -264,12 +281,7 @@ def _live(args, session, links, scene) -> float:
     finally:  # the viewers' descriptors back before anything is written (a full table: EMFILE)
         links.server.close()
     if recorder is not None:
-        recorder.custom = {
-            "SpineNav_SessionStart_s": "0.0",
-            "SpineNav_SessionEnd_s": repr(end),
-            "SpineNav_Connections": " ".join(links.connections),
-            **{f"SpineNav_Reregistration_{k:03d}": r for k, r in enumerate(links.reregistrations)},
-        }
+        recorder.custom = recording_fields(session, links, end)
         recorder.close()
     return end
 

@@ -18,7 +18,8 @@ def live_session(out: Path, trajectory: str, seconds: float = LIVE_SECONDS) -> d
     from phantoms.tracker_stream import TrackerStream, World
     from workflow.commands_live import load_scene
     from workflow.igtl_link import BroadcastServer, TrackerClient
-    from workflow.navigate import LiveLinks, Session, run_live, summary, write_summary
+    from workflow.navigate import Session, summary, write_summary
+    from workflow.navigate_live import LiveLinks, run_live
     from workflow.tracker_sim import serve_stream
 
     files = ("plan", "registration", "tool", "pointer", "calibrated_robot")

@@ -59,10 +59,9 @@ class ViewFrame:
     tip_stylus: np.ndarray | None
 
 
-def view_frame(status: dict, outputs: dict, scene) -> ViewFrame:
+def view_frame(status: dict, outputs: dict, T_ct_ref: np.ndarray, tip_stylus) -> ViewFrame:
     """A status and the step's transforms (``StylusTipToReference``, ``GuideToReference``,
-    ref frame) as the view draws them, in ct."""
-    T_ct_ref = invert_transform(scene.T_ref_ct)
+    ref frame) as the view draws them, in ct (``T_ct_ref``: the registration's inverse)."""
     poses = {
         key: None if outputs.get(name) is None else T_ct_ref @ outputs[name]
         for key, name in (("tip", "StylusTipToReference"), ("guide", "GuideToReference"))
@@ -78,7 +77,7 @@ def view_frame(status: dict, outputs: dict, scene) -> ViewFrame:
         str(status.get("reason") or "")[:70],
         ", ".join(numbers),
     ]
-    return ViewFrame(status["state"], tuple(lines), poses["tip"], poses["guide"], scene.tip_stylus)
+    return ViewFrame(status["state"], tuple(lines), poses["tip"], poses["guide"], tip_stylus)
 
 
 def plan_meshes(plan: str | Path) -> list[Path]:
@@ -112,6 +111,7 @@ class LiveView:
         from workflow.meshcat_server import start_server
 
         self.scene = scene
+        self._T_ct_ref = (scene.T_ref_ct, invert_transform(scene.T_ref_ct))  # per registration
         self.counts = {"drawn": 0, "dropped": 0, "submitted": 0}
         self.error: str | None = None
         self._lock = threading.Lock()
@@ -129,9 +129,13 @@ class LiveView:
             self.close()
             raise InputError("--view", "view", "a meshcat scene", self.error or "timed out")
 
-    def submit(self, status: dict, outputs: dict) -> None:
-        """The loop's side: the latest status, never waited on."""
-        frame = view_frame(status, outputs, self.scene)
+    def submit(self, status: dict, outputs: dict, scene=None) -> None:
+        """The loop's side: the latest status, never waited on (``scene``: the session's now,
+        a re-registration followed; default the view's)."""
+        scene = self.scene if scene is None else scene
+        if self._T_ct_ref[0] is not scene.T_ref_ct:
+            self._T_ct_ref = (scene.T_ref_ct, invert_transform(scene.T_ref_ct))
+        frame = view_frame(status, outputs, self._T_ct_ref[1], scene.tip_stylus)
         with self._lock:
             if self._pending is not None:
                 self.counts["dropped"] += 1

@@ -1,34 +1,31 @@
-"""``spine-nav navigate``'s session: the tracker's stream in, statuses and transforms out, the
+"""``spine-nav navigate``'s session: the tracker's frames in, statuses and transforms out, the
 log, the recording, the robot corrections (the edge around :func:`navigation.live.step`).
 
-One thread, one loop. Each turn, at session time ``now`` (monotonic, microseconds), in this
-order: the watchdog ticks due (every 0.1 s of session time without a frame), a connection made,
-the frames read, a connection lost. Each frame keeps its arrival time (when its bytes came off
-the socket) and the tracker's time stamp, and is processed at its own session time; of the
-frames one read brings, one superseded by a later one of the same tools is not processed (it
-is recorded, and counted). A replay (:func:`replay_events`) orders a recording's events the same
-way, at the recorded times, so it gives the same statuses, byte for byte. Messages are grouped
-into frames: the TRANSFORMs (and POSITIONs) of the session's tools with one header timestamp
-(within 5 ms: PLUS stamps one acquisition's tools alike, other servers as they pack them); a
-tool repeated starts the next frame. A tool reported not OK (``TransformStatus``), or sent as
-the identity by a stream without statuses (PLUS, ``SendValidTransformsOnly="FALSE"``), is not
-seen.
+The session (:class:`Session`) is the same for a live session (:mod:`workflow.navigate_live`:
+the sockets, the loop) and a replayed one (:mod:`workflow.navigate_replay`): each tracker frame
+goes through :meth:`Session.process` (recorded; superseded: counted only; else the step), each
+watchdog tick and connection change through :meth:`Session.handle`. Messages are grouped into
+frames (:func:`group_frames`): the TRANSFORMs (and POSITIONs) of the session's tools with one
+header timestamp (within 5 ms: PLUS stamps one acquisition's tools alike, other servers as they
+pack them); a tool repeated starts the next frame. A tool reported not OK
+(``TransformStatus``), or sent as the identity by a stream without statuses (PLUS,
+``SendValidTransformsOnly="FALSE"``), is not seen. The tracker's clock running backwards (it
+restarted) is named in the log (``tracker clock reset``) and the recording's time base restarts
+(:class:`navigation.formats.plus.SequenceRecorder`).
 
-A caller may watch the session: ``Session.observer(status, outputs)`` is called after each
-status (the status dict as logged, the step's transforms); it must return quickly.
+A caller may watch the session: ``Session.observer(status, outputs, scene)`` is called after
+each status (the status dict as logged, the step's transforms, the scene they are in); it must
+return quickly.
 """
 
 from __future__ import annotations
 
-import contextlib
-import json
 import math
-import re
-import selectors
+import sys
 import time
 from collections import Counter
-from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field, replace
+from collections.abc import Iterable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -39,27 +36,24 @@ from navigation.formats.igtl import (
     Message,
     is_identity,
     point_message,
+    restamp,
     string_message,
     transform_message,
 )
-from navigation.formats.plus import SequenceRecorder, TrackedFrame, read_header
+from navigation.formats.plus import CLOCK_RESET_S, SequenceRecorder, TrackedFrame
 from navigation.formats.status import status_line
 from navigation.guidance import TrackedScene, command_for
 from navigation.live import (
     TOOLS,
-    Connection,
     Frame,
     LiveScene,
-    Reregistration,
     Step,
-    Tick,
     Watch,
     corrected,
     plan_points_ras,
     slicer_transforms,
     step,
 )
-from navigation.tolerances import TOL
 
 TICK_S = 0.1
 # Messages of one tracker acquisition: PLUS stamps them alike; a server that stamps each
@@ -75,8 +69,6 @@ LATENCY_BINS = LATENCY_FINE_BINS + int((LATENCY_MAX_S - 0.1) / LATENCY_COARSE_S)
 # Per-frame fields of a recording of ours: when the frame arrived and when it was processed
 # (session clock, s; no processed time: superseded), for a replay at the same times.
 ARRIVAL_FIELD, PROCESSED_FIELD = "SpineNavArrival_s", "SpineNavProcessed_s"
-# Order of events at one time: ticks, a connection made, frames, a connection lost.
-ORDER = {"tick": 0, "up": 1, "frame": 2, "down": 3, "registration": 4}
 
 
 @dataclass
@@ -131,9 +123,13 @@ class Session:
     started_epoch_s: float = 0.0
     tool_of: dict[str, str] = field(default_factory=lambda: dict(TOOL_OF))
     other_devices: Counter = field(default_factory=Counter)
-    # Called with each status and the step's transforms (``navigate --view``); must not block.
+    notes: list[dict] = field(default_factory=list)  # the transport notes (see note)
+    # Called with each status, the step's transforms and the scene (``navigate --view``);
+    # must not block.
     observer: object | None = None
-    _slicer: tuple | None = None
+    _slicer: tuple | None = None  # (scene, its static transforms packed once)
+    _device_of: tuple | None = None  # (tool_of, its inverse)
+    _last_frame: Frame | None = None  # the last frame processed or superseded
 
     def handle(self, event) -> Step:
         result = step(self.watch, self.scene, event)
@@ -153,15 +149,39 @@ class Session:
         if self.server is not None:
             self.server.send(self._outgoing(result, line.rstrip("\n")))
         if self.observer is not None:
-            self.observer(result.status, result.outputs)
+            self.observer(result.status, result.outputs, self.scene)
         return result
 
-    def note(self, text: str, t: float | None = None) -> None:
-        """A transport note (a viewer refused, the tracker unreachable): the log and stderr."""
-        import sys
+    def process(self, frame: Frame, superseded: bool = False) -> Step | None:
+        """One tracker frame, live and replayed alike: a tracker clock reset named, the frame
+        recorded; one superseded by a later frame of the same tools (its poses would be shown
+        as current when they are not) counted only, the others handled (:meth:`handle`)."""
+        last, self._last_frame = self._last_frame, frame
+        before = None if last is None else last.tracker_s
+        if None not in (before, frame.tracker_s) and frame.tracker_s < before - CLOCK_RESET_S:
+            self._log(
+                {
+                    "event": "tracker clock reset",
+                    "time_s": round(frame.time_s, 6),
+                    "from_s": before,
+                    "to_s": frame.tracker_s,
+                }
+            )
+        elapsed = None if last is None else frame.arrival_s - last.arrival_s
+        self.record(frame, not superseded, elapsed)
+        if superseded:
+            self.counts["frames superseded"] += 1
+            return None
+        return self.handle(frame)
 
-        print(f"navigate: {text}", file=sys.stderr, flush=True)
-        self._log({"event": "transport", "time_s": t, "note": text})
+    def note(self, text: str, t: float | None = None, echo: bool = True) -> None:
+        """A transport note (a viewer refused, the tracker unreachable): the log, stderr
+        (``echo``: not when replayed) and :attr:`notes` (a recording's, for its replay)."""
+        if echo:
+            print(f"navigate: {text}", file=sys.stderr, flush=True)
+        entry = {"event": "transport", "time_s": t, "note": text}
+        self.notes.append(entry)
+        self._log(entry)
 
     def frames_of(self, messages: Iterable[Message], t: float) -> list[Frame]:
         """The session's frames in a burst (:func:`group_frames`), a device not used named once
@@ -172,6 +192,12 @@ class Session:
             self._log({"event": "device not used", "time_s": t, "device": device})
         return frames
 
+    def not_used(self, device: str, t: float) -> None:
+        """A device of the tracker's not used by the session: named once in the log, counted."""
+        if device not in self.other_devices:
+            self._log({"event": "device not used", "time_s": t, "device": device})
+        self.other_devices[device] += 1
+
     def _log(self, entry: dict) -> None:
         self.counts[f"event: {entry['event']}"] += 1
         if self.events_file is not None:
@@ -180,8 +206,9 @@ class Session:
     def _outgoing(self, result: Step, status_json: str) -> bytes:
         stamp = time.time()  # every message carries its sending time
         if self._slicer is None or self._slicer[0] is not self.scene:  # once per registration
-            self._slicer = (self.scene, slicer_transforms(self.scene))
-        data = [transform_message(n, T, stamp) for n, T in self._slicer[1].items()]
+            static = slicer_transforms(self.scene).items()
+            self._slicer = (self.scene, [transform_message(n, T, 0.0) for n, T in static])
+        data = [restamp(m, stamp) for m in self._slicer[1]]
         for name, T in result.outputs.items():
             if T is not None:
                 data.append(transform_message(name, T, stamp))
@@ -249,12 +276,15 @@ class Session:
         }
         write_robot_command(self.command_out, out)
 
-    def record(self, frame: Frame, processed: bool = True) -> None:
+    def record(self, frame: Frame, processed: bool = True, elapsed_s: float | None = None) -> None:
         """Record a tracker frame: the tracker's time stamp and what it said of each tool (a
-        tool not seen: the matrix it sent, its status), the arrival and processing times."""
+        tool not seen: the matrix it sent, its status), the arrival and processing times
+        (``elapsed_s``: since the previous frame's arrival, for a restarted tracker clock)."""
         if self.recorder is None:
             return
-        device_of = {tool: device for device, tool in self.tool_of.items()}
+        if self._device_of is None or self._device_of[0] is not self.tool_of:
+            self._device_of = (self.tool_of, {t: d for d, t in self.tool_of.items()})
+        device_of = self._device_of[1]
         transforms = {}
         for tool, T in frame.readings.items():
             if T is None:
@@ -267,7 +297,7 @@ class Session:
         fields = {ARRIVAL_FIELD: repr(frame.arrival_s)}
         if processed:
             fields[PROCESSED_FIELD] = repr(frame.time_s)
-        self.recorder.add(TrackedFrame(stamp, transforms), fields)
+        self.recorder.add(TrackedFrame(stamp, transforms), fields, elapsed_s or 0.0)
 
 
 def reading(m: Message) -> tuple[np.ndarray | None, str | None]:
@@ -326,233 +356,10 @@ def tick_due(session: Session, g: float) -> bool:
     return session.last_frame_s is None or session.last_frame_s <= g - TICK_S + 1e-9
 
 
-def replay_events(
-    frames: list[TrackedFrame],
-    header: dict[str, str],
-    times: dict[int, dict[str, float]] | None = None,
-    tool_of: dict[str, str] | None = None,
-) -> Iterator[tuple]:
-    """A recording's events in the order the live loop met them: ``(time, kind, payload)``.
-
-    ``times``: per frame index, the session's arrival and processing times (a recording of
-    ours); without, a frame arrives and is processed at its time stamp (a file PLUS wrote).
-    """
-    tool_of = TOOL_OF if tool_of is None else tool_of
-    times = times or {}
-    events = []
-    for k, f in enumerate(frames):
-        readings, said = {}, {}
-        for name, (T, status) in f.transforms.items():
-            if name in tool_of:
-                ok = status == "OK"
-                readings[tool_of[name]] = T if ok else None
-                if not ok:
-                    said[tool_of[name]] = status
-        at = times.get(k, {})
-        if at and PROCESSED_FIELD not in at:
-            continue  # superseded live: never processed
-        t = at.get(PROCESSED_FIELD, f.timestamp_s)
-        frame = Frame(t, readings, at.get(ARRIVAL_FIELD, t), said, f.timestamp_s)
-        events.append((t, ORDER["frame"], "frame", frame))
-    first = min((e[0] for e in events), default=0.0)
-    last = max((e[0] for e in events), default=0.0)
-    connections = header.get("SpineNav_Connections")
-    if connections:
-        for item in connections.split():
-            t, _, up = item.partition(":")
-            kind = "up" if up == "1" else "down"
-            events.append((float(t), ORDER[kind], kind, None))
-    else:  # a file PLUS wrote: connected for the frames it holds
-        events.append((first, ORDER["up"], "up", None))
-    for key, value in sorted(header.items()):
-        if key.startswith("SpineNav_Reregistration_"):
-            data = json.loads(value)
-            events.append((data["time_s"], ORDER["registration"], "registration", data))
-    start = float(header.get("SpineNav_SessionStart_s", first))
-    end = float(header.get("SpineNav_SessionEnd_s", last))
-    k = math.floor(start / TICK_S + 1e-9) + 1
-    while k * TICK_S <= end + 1e-9:
-        events.append((round(k * TICK_S, 6), ORDER["tick"], "tick", None))
-        k += 1
-    events.sort(key=lambda e: (e[0], e[1]))
-    yield from events
-
-
-_SESSION_FIELD = re.compile(
-    rf"^Seq_Frame(\d+)_({ARRIVAL_FIELD}|{PROCESSED_FIELD})\s*=\s*(\S+)\s*$".encode()
-)
-
-
-def session_times(path: Path) -> dict[int, dict[str, float]]:
-    """A recording of ours: per frame index, its arrival and processing times (empty for a
-    file another program wrote)."""
-    out: dict[int, dict[str, float]] = {}
-    with Path(path).open("rb") as f:
-        for raw in f:
-            if raw.startswith(b"ElementDataFile"):
-                break
-            match = _SESSION_FIELD.match(raw)
-            if match:
-                with contextlib.suppress(ValueError):
-                    value = float(match.group(3))
-                    if math.isfinite(value):
-                        out.setdefault(int(match.group(1)), {})[match.group(2).decode()] = value
-    return out
-
-
-def run_replay(session: Session, frames: list[TrackedFrame], path: Path) -> float:
-    """Run a recorded session through ``session`` (as fast as it goes); returns its end."""
-    header = read_header(path)
-    for f in frames:  # a device not used: named once in the log, counted per frame
-        for name in f.transforms:
-            if name not in session.tool_of:
-                if name not in session.other_devices:
-                    session._log(
-                        {"event": "device not used", "time_s": f.timestamp_s, "device": name}
-                    )
-                session.other_devices[name] += 1
-    end = 0.0
-    for t, _, kind, payload in replay_events(frames, header, session_times(path), session.tool_of):
-        end = t
-        if kind == "tick":
-            if tick_due(session, t):
-                session.handle(Tick(t))
-        elif kind == "frame":
-            session.handle(payload)
-        elif kind == "registration":
-            session.scene = replace(
-                session.scene,
-                T_ref_ct=np.array(payload["T_ref_ct"]),
-                check_points_ref={k: np.array(v) for k, v in payload["check_points_ref"].items()},
-            )
-            session.handle(Reregistration(t))
-        else:
-            session.handle(Connection(t, kind == "up"))
-    return end
-
-
-@dataclass
-class LiveLinks:
-    """The sockets of a live session and what it needs to record about them."""
-
-    tracker: object
-    server: object | None
-    connections: list[str] = field(default_factory=list)
-    reregistrations: list[str] = field(default_factory=list)
-
-
-def run_live(
-    session: Session,
-    links: LiveLinks,
-    seconds: float | None,
-    registration_watch=None,
-    started=None,
-) -> float:
-    """The live loop until ``seconds`` (or an interrupt); returns the session's end time."""
-    start = time.monotonic()
-    session.started_epoch_s = time.time()
-
-    def clock() -> float:
-        return round(time.monotonic() - start, 6)
-
-    selector = selectors.DefaultSelector()
-    tracker, server = links.tracker, links.server
-    if server is not None:
-        selector.register(server.listener, selectors.EVENT_READ)
-        server.note = lambda text: session.note(text, clock())
-    tracker.note = lambda text: session.note(text, clock())
-    next_tick = TICK_S
-    registered, connected_at = None, 0.0
-
-    def ticks_until(t: float) -> None:
-        """The watchdog ticks due by ``t``, in time order with the frames (as a replay)."""
-        nonlocal next_tick
-        while next_tick <= t + 1e-9:
-            if tick_due(session, next_tick):
-                last = tracker.last_message_s  # only what had arrived by the tick counts
-                data = last if last is not None and last <= next_tick else None
-                session.handle(Tick(round(next_tick, 6), data))
-            next_tick = round(next_tick + TICK_S, 6)
-
-    if started is not None:
-        started()
-    try:
-        while True:
-            now = clock()
-            ticks_until(now)
-            if seconds is not None and now >= seconds:
-                return now
-            if tracker.try_connect(time.monotonic()):
-                selector.register(tracker.sock, selectors.EVENT_READ)
-                registered, connected_at = tracker.sock, now
-                links.connections.append(f"{now!r}:1")
-                session.handle(Connection(now, True))
-            last = max(tracker.last_message_s or 0.0, connected_at)
-            if tracker.connected and now - last > TOL.live_no_data_s:
-                session.note(f"no message for {now - last:.1f} s: reconnecting", now)
-                tracker.close()  # connected but silent (or garbage): a hung tracker
-            _read_tracker(session, tracker, clock, ticks_until)
-            if registered is not None and not tracker.connected:
-                selector.unregister(registered)
-                registered = None
-                now = clock()
-                links.connections.append(f"{now!r}:0")
-                session.handle(Connection(now, False))
-            if server is not None:
-                _serve(session, server)
-            if registration_watch is not None:
-                _reregister(session, links, registration_watch, clock())
-            wait = max(0.0, min(next_tick - clock(), 0.05))
-            if seconds is not None:
-                wait = min(wait, max(0.0, seconds - clock()))
-            if registered is None and not tracker.connected:
-                wait = min(wait, max(0.0, tracker.next_attempt - time.monotonic()))
-            selector.select(timeout=wait)
-    finally:
-        selector.close()
-        tracker.close()
-
-
-def _read_tracker(session: Session, tracker, clock, ticks_until) -> None:
-    """One bounded read of the tracker: its frames processed, each at its own time (the ticks
-    due before it first), those superseded within the read recorded and counted only."""
-    frames = [
-        f
-        for arrival, messages in tracker.read(clock)[0]
-        for f in session.frames_of(messages, arrival)
-    ]
-    for frame, old in zip(frames, superseded(frames), strict=True):
-        if old:
-            session.counts["frames superseded"] += 1
-            session.record(frame, processed=False)
-            continue
-        frame = replace(frame, time_s=clock())
-        ticks_until(frame.time_s)
-        session.record(frame)
-        session.handle(frame)
-        session.latency.add(clock() - frame.arrival_s)
-        behind = time.time() - (frame.tracker_s or 0.0)
-        if 0.0 <= behind < 60.0:  # a wall-clock stamp of this machine's
-            session.latency_from_stamp.add(behind)
-
-
-def _serve(session: Session, server) -> None:
-    for peer in server.accept():
-        server.send(session.greeting(), to=[peer])
-    server.discard_incoming()
-    server.flush()
-
-
-def _reregister(session: Session, links: LiveLinks, registration_watch, now: float) -> None:
-    change = registration_watch(now)
-    if change is not None:
-        session.scene = change["scene"]
-        links.reregistrations.append(json.dumps(change["record"]))
-        session.handle(Reregistration(now))
-
-
-def summary(session: Session, links: LiveLinks | None, end_s: float, memory: dict) -> dict:
-    """The session's summary (``summary.json``): counts, time in each state, latency."""
+def summary(session: Session, links, end_s: float, memory: dict) -> dict:
+    """The session's summary (``summary.json``): counts, time in each state, latency
+    (``links``: a live session's :class:`workflow.navigate_live.LiveLinks`, None for a
+    replay)."""
     tracker = links.tracker if links is not None else None
     return {
         "end_s": end_s,

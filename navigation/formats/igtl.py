@@ -36,7 +36,8 @@ MAX_SKIP_BODY = 256 * 2**20
 RIGID_TOLERANCE = 1e-3  # float32 rotations are orthonormal to ~1e-6; a tracker's to 1e-4
 VALID_STATUS = "OK"
 # Why a message was dropped (the counters of :class:`Deframer`).
-DROP_REASONS = ("garbage_bytes", "crc", "type", "content", "body_size")
+DROP_REASONS = ("garbage_bytes", "crc", "content", "body_size")
+CRC64_POLY = 0x142F0E1EBA9EA3693  # the protocol's CRC-64 (ECMA-182), as pyigtl computes it
 # Where a header may start: version 1 or 2 (big-endian), then an upper-case type. Garbage is
 # scanned for this in C (``re``), not a byte at a time in Python.
 _CANDIDATE = re.compile(rb"\x00[\x01\x02][A-Z]")
@@ -111,6 +112,19 @@ def _check_extended(header: Header, body: bytes) -> None:
         raise DroppedError("content", f"{header.device_name}: metadata sizes exceed the body")
 
 
+def _plausible_extended(header: Header, extended: bytes) -> bool:
+    """Whether a v2 header's extended header (the body's first 12 bytes) is one: its own size
+    at least 12, a metadata index of 2 + 8 bytes per entry (or none), and the extended header
+    and metadata within the body size. Checked before a body of another type is skipped by its
+    declared size: the header's CRC covers the body only, so this is what the protocol offers
+    to tell a header from garbage before its body has passed."""
+    size, meta_header, meta_body, _ = EXTENDED.unpack(extended)
+    index_ok = meta_header == 0 or (meta_header >= 2 and (meta_header - 2) % 8 == 0)
+    return bool(
+        size >= EXTENDED.size and index_ok and size + meta_header + meta_body <= header.body_size
+    )
+
+
 def _position(header: Header, body: bytes) -> np.ndarray:
     """A POSITION's pose: position (mm) and quaternion (x, y, z, w), 7 float32 after the
     extended header. By hand: pyigtl's ``PositionMessage`` packs another layout (names, colours)
@@ -139,9 +153,11 @@ def decode(header: Header, body: bytes) -> Message:
     Raises
     ------
     DroppedError
-        A CRC that does not match, a type other than TRANSFORM, POSITION, STRING or POINT, or
-        content that is not one (a short body, v3 metadata sizes beyond the body, a NaN or
-        non-rigid matrix, undecodable text).
+        A CRC that does not match, or content that is not one (a short body, v3 metadata
+        sizes beyond the body, a NaN or non-rigid matrix, undecodable text).
+    ValueError
+        A type other than TRANSFORM, POSITION, STRING or POINT (:class:`Deframer` skips
+        those before decoding).
     """
     import pyigtl
     from pyigtl.messages import CRC64
@@ -154,7 +170,7 @@ def decode(header: Header, body: bytes) -> Message:
         "POINT": pyigtl.PointMessage,
     }
     if header.message_type not in (*classes, "POSITION"):
-        raise DroppedError("type", f"{header.message_type} is not a message this system reads")
+        raise ValueError(f"{header.message_type} is not a message this system decodes")
     _check_extended(header, body)
     base = {"device_name": header.device_name, "timestamp": header.timestamp}
     if header.message_type == "POSITION":
@@ -230,7 +246,10 @@ class Deframer:
 
     :meth:`feed` returns the complete, valid messages of the types this system reads. A message
     of another type (IMAGE, VIDEO, STATUS...) is skipped by its declared size, its bytes
-    discarded as they arrive (never held), and counted by type in :attr:`skipped`. A message of
+    discarded as they arrive (never held) and their CRC-64 computed on the way: counted by type
+    in :attr:`skipped` when it matches the header's, as a ``crc`` drop when not (the header was
+    garbage; what it covered is gone). In header v2 its extended header must be plausible
+    before its size is believed (:func:`_plausible_extended`). A message of
     ours with a bad CRC or unusable content is dropped (:attr:`dropped`, by reason); bytes that
     do not start a plausible header (garbage, or one of ours announcing a body larger than its
     type's) are skipped up to the next candidate. A body over ``max_skip`` cannot be skipped
@@ -249,6 +268,7 @@ class Deframer:
         self.max_skip = max_skip
         self.received = 0
         self.skip = 0  # bytes still to discard of a skipped body
+        self._skipping: tuple[Header, object] | None = None  # its header, its CRC so far
         self.fatal: str | None = None
 
     def feed(self, data: bytes) -> list[Message]:
@@ -256,8 +276,11 @@ class Deframer:
             return []
         if self.skip:
             n = min(self.skip, len(data))
+            self._skipping[1].update(memoryview(data)[:n])
             self.skip -= n
             data = memoryview(data)[n:]
+            if not self.skip:
+                self._skipped(*self._skipping)
         self.buffer += data
         out: list[Message] = []
         at = self._parse(out)
@@ -279,11 +302,20 @@ class Deframer:
                             f"{header.body_size} bytes (at most {self.max_skip} are skipped)"
                         )
                         return size
-                    self.skipped[header.message_type] += 1
+                    if header.version >= 2 and header.body_size >= EXTENDED.size:
+                        if size - at < HEADER_BYTES + EXTENDED.size:
+                            break  # its extended header is still on its way
+                        extended = view[at + HEADER_BYTES : at + HEADER_BYTES + EXTENDED.size]
+                        if not _plausible_extended(header, bytes(extended)):
+                            at = self._resync(at, size)
+                            continue
                     end = at + HEADER_BYTES + header.body_size
+                    crc = _crc64()
+                    crc.update(view[at + HEADER_BYTES : min(end, size)])
                     if end > size:
-                        self.skip = end - size
+                        self.skip, self._skipping = end - size, (header, crc)
                         return size
+                    self._skipped(header, crc)
                     at = end
                     continue
                 if header is not None and header.body_size > TYPE_MAX_BODY[header.message_type]:
@@ -310,12 +342,32 @@ class Deframer:
             view.release()
         return at
 
+    def _skipped(self, header: Header, crc) -> None:
+        """A body of another type has passed: counted by type, or as a CRC drop."""
+        if crc.crcValue == header.crc:
+            self.skipped[header.message_type] += 1
+        else:
+            self.dropped["crc"] += 1
+        self._skipping = None
+
     def _resync(self, at: int, size: int) -> int:
         """The next place a header may start after ``at`` (garbage skipped and counted)."""
         match = _CANDIDATE.search(self.buffer, at + 1)
         nxt = match.start() if match else max(at + 1, size - 2)
         self.dropped["garbage_bytes"] += nxt - at
         return nxt
+
+
+_CRC64_TEMPLATE: list = []  # its table built once (crcmod builds it in Python)
+
+
+def _crc64():
+    """A running CRC-64 of the protocol (crcmod's, the C extension pyigtl's ``CRC64`` uses)."""
+    if not _CRC64_TEMPLATE:
+        import crcmod
+
+        _CRC64_TEMPLATE.append(crcmod.Crc(CRC64_POLY, initCrc=0, rev=False, xorOut=0))
+    return _CRC64_TEMPLATE[0].new()
 
 
 def hello_message(timestamp: float) -> bytes:
@@ -351,6 +403,17 @@ def transform_message(device: str, T: np.ndarray, timestamp: float, status: str 
         message.header_version = 2
         message.metadata = {"TransformStatus": status}
     return message.pack()
+
+
+_STAMP = struct.Struct(">II")  # the header's timestamp: seconds, fraction (bytes 34-42)
+
+
+def restamp(message: bytes, timestamp: float) -> bytes:
+    """A packed message with its header's timestamp changed (the CRC covers the body only):
+    a message sent again and again (a static transform) is packed once."""
+    seconds = int(timestamp)
+    fraction = min(int((timestamp - seconds) * 2**32), 2**32 - 1)
+    return message[:34] + _STAMP.pack(seconds, fraction) + message[42:]
 
 
 def string_message(device: str, text: str, timestamp: float) -> bytes:

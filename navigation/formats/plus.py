@@ -38,17 +38,31 @@ MAX_HEADER_LINE = 100_000  # a frame line is ~300 bytes; longer is not a sequenc
 @dataclass(frozen=True)
 class TrackedFrame:
     """One frame: its timestamp (s) and each tool's ``(T (4, 4), status)``, the transform's
-    name without ``Transform`` (``"ReferenceToTracker"``)."""
+    name without ``Transform`` (``"ReferenceToTracker"``). Read from a file: the tracker's own
+    stamp (``UnfilteredTimestamp``, None when the file has none) and the frame's other fields
+    as text (``extra``: e.g. a session's arrival time)."""
 
     timestamp_s: float
     transforms: Mapping[str, tuple[np.ndarray, str]] = field(default_factory=dict)
+    unfiltered_s: float | None = None
+    extra: Mapping[str, str] = field(default_factory=dict)
+
+
+# Per-frame fields that are the frame's own (the rest go to ``TrackedFrame.extra``).
+_FRAME_FIELDS = ("Timestamp", "UnfilteredTimestamp", "FrameNumber", "ImageStatus")
 
 
 def read_sequence(path: str | Path) -> list[TrackedFrame]:
-    """The tracked frames of a tracked sequence file, in order: PLUS's ``.igs.mha`` (MetaIO)
-    and ``.igs.nrrd`` (NRRD, the same per-frame fields as ``key:=value`` pairs), and the
-    linear transform sequences 3D Slicer's Sequences module saves (``.seq.mha``), told apart
-    by their content, not their name.
+    """The tracked frames of a tracked sequence file (:func:`read_recording` without its
+    header)."""
+    return read_recording(path)[1]
+
+
+def read_recording(path: str | Path) -> tuple[dict[str, str], list[TrackedFrame]]:
+    """The header fields and the tracked frames of a tracked sequence file, in order, in one
+    reading: PLUS's ``.igs.mha`` (MetaIO) and ``.igs.nrrd`` (NRRD, the same per-frame fields
+    as ``key:=value`` pairs), and the linear transform sequences 3D Slicer's Sequences module
+    saves (``.seq.mha``), told apart by their content, not their name.
 
     Raises
     ------
@@ -62,7 +76,7 @@ def read_sequence(path: str | Path) -> list[TrackedFrame]:
     header, frames = _read_fields(path)
     if not frames:
         if _declares_no_frames(header):  # an empty session's recording: valid, no frames
-            return []
+            return header, []
         raise InputError(source, "frames", "at least one Seq_Frame", "none")
     out, previous = [], -np.inf
     for index in sorted(frames):
@@ -73,7 +87,7 @@ def read_sequence(path: str | Path) -> list[TrackedFrame]:
             )
         previous = frame.timestamp_s
         out.append(frame)
-    return out
+    return header, out
 
 
 def read_header(path: str | Path) -> dict[str, str]:
@@ -195,7 +209,18 @@ def _frame(fields: dict, index: int, source: str) -> TrackedFrame:
                 f"{source}:{line}", f"Seq_Frame{index:04d}_{key}", "a homogeneous transform", "not"
             )
         transforms[tool] = (T, status)
-    return TrackedFrame(float(t), transforms)
+    unfiltered = None
+    if "UnfilteredTimestamp" in fields:
+        value, line = fields["UnfilteredTimestamp"]
+        unfiltered = float(
+            _numbers(value, 1, f"{source}:{line}", f"Seq_Frame{index:04d}_UnfilteredTimestamp")[0]
+        )
+    extra = {
+        key: value
+        for key, (value, _) in fields.items()
+        if key not in _FRAME_FIELDS and not TRANSFORM.match(key) and not STATUS.match(key)
+    }
+    return TrackedFrame(float(t), transforms, unfiltered, extra)
 
 
 def _numbers(text: str, count: int, where: str, name: str) -> np.ndarray:
@@ -232,6 +257,10 @@ PLUS_HEADER_TAIL = (
 # The header field that marks a file this system recorded: only such a file is replaced.
 RECORDER_MARK = ("SpineNav_Recording", "spine-nav navigate --record")
 MIN_STEP_S = 1e-6  # a Timestamp repeated by the tracker: the next frame 1 us later
+# A tracker stamp this far before the previous one is its clock restarting (a tracker or PLUS
+# restarted, a clock stepped), not frames out of order (one acquisition's tools share a stamp;
+# acquisitions are ordered): the recording's time base restarts (see SequenceRecorder).
+CLOCK_RESET_S = 0.005
 
 
 def frame_lines(
@@ -265,8 +294,12 @@ class SequenceRecorder:
 
     Each frame's ``Timestamp`` is its time stamp made strictly increasing (a tracker that
     repeats a stamp would make 3D Slicer's Sequences merge frames); ``UnfilteredTimestamp``
-    keeps it as given. The header carries :data:`RECORDER_MARK`. With no frame, the file is a
-    valid empty sequence (``DimSize = 0 0 0``).
+    keeps it as given. When the tracker's clock restarts (a stamp more than
+    :data:`CLOCK_RESET_S` before the previous one), the time base restarts: ``Timestamp``
+    goes on from the previous frame's by the time between the two frames (``elapsed_s``, the
+    caller's clock) and then follows the tracker's new clock, its intervals intact (never a run
+    of frames 1 us apart); :meth:`add` says so. The header carries :data:`RECORDER_MARK`. With
+    no frame, the file is a valid empty sequence (``DimSize = 0 0 0``).
     """
 
     def __init__(self, path: str | Path, custom: Mapping[str, str] | None = None) -> None:
@@ -280,14 +313,30 @@ class SequenceRecorder:
         self.custom = dict(custom or {})
         self.count = 0
         self._last_s: float | None = None
+        self._last_raw_s: float | None = None
+        self._offset_s = 0.0  # Timestamp minus the tracker's stamp (restarted time bases)
 
-    def add(self, frame: TrackedFrame, fields: Mapping[str, str] | None = None) -> None:
-        stamp = float(frame.timestamp_s)
+    def add(
+        self,
+        frame: TrackedFrame,
+        fields: Mapping[str, str] | None = None,
+        elapsed_s: float = MIN_STEP_S,
+    ) -> tuple[float, float] | None:
+        """Add a frame (``elapsed_s``: the time since the previous one, by the caller's clock,
+        used when the tracker's clock restarts). Returns ``(previous stamp, this stamp)`` when
+        the tracker's clock restarted at this frame, else None."""
+        raw = float(frame.timestamp_s)
+        reset = None
+        if self._last_raw_s is not None and raw < self._last_raw_s - CLOCK_RESET_S:
+            reset = (self._last_raw_s, raw)
+            self._offset_s = self._last_s + max(float(elapsed_s), MIN_STEP_S) - raw
+        stamp = raw + self._offset_s
         if self._last_s is not None and stamp < self._last_s + MIN_STEP_S:
             stamp = self._last_s + MIN_STEP_S
-        self._last_s = stamp
+        self._last_s, self._last_raw_s = stamp, raw
         self._frames.write("\n".join(frame_lines(self.count, frame, fields, stamp)) + "\n")
         self.count += 1
+        return reset
 
     def close(self) -> Path:
         """Put the complete file in place (header, frames, ``ElementDataFile``)."""
