@@ -25,6 +25,7 @@ BENCHES: dict[str, tuple[str, ...]] = {
     "study": ("run", "registration_comparison"),
     "sensitivity": ("run",),
     "live": ("run",),
+    "live_view": ("run",),
     "cli": ("run",),
 }
 

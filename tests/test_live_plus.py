@@ -118,14 +118,16 @@ def test_a_session_against_plus_with_video_and_a_tool_reported_missing(world, tm
 
 
 def test_viewers_beyond_the_limit_and_the_descriptors_cannot_end_the_session(world, tmp_path):
-    """60 viewers against a session limited to 40 open files: refused with a log line, the
-    session runs to its end and writes its log; with --max-viewers above what the descriptors
-    allow, EMFILE is met and survived."""
+    """100 viewers against a session limited to 64 open files (``ulimit -n 64``): refused with
+    a log line, the session runs to its end and writes its log, and a viewer connected before
+    the flood receives every status the session logged from its first on (none lost, none
+    out of order: the flood takes nothing from it); with --max-viewers above what the
+    descriptors allow, EMFILE is met and survived alike."""
 
     def cap() -> None:
-        resource.setrlimit(resource.RLIMIT_NOFILE, (40, 40))
+        resource.setrlimit(resource.RLIMIT_NOFILE, (64, 64))
 
-    for extra in ((), ("--max-viewers", "200")):
+    for extra in ((), ("--max-viewers", "500")):
         out = tmp_path / f"log{len(extra)}"
         with Serving(world) as server:
             args = navigate_args(
@@ -139,8 +141,8 @@ def test_viewers_beyond_the_limit_and_the_descriptors_cannot_end_the_session(wor
             port = int(nav.stdout.readline().split(" on ")[1].split(":")[1].split()[0])
             first = Viewer(port)
             first.start()
-            socks = [socket.create_connection(("127.0.0.1", port)) for _ in range(60)]
-            _, err = nav.communicate(timeout=60)
+            socks = [socket.create_connection(("127.0.0.1", port)) for _ in range(100)]
+            _, err = nav.communicate(timeout=120)
             first.done.set()
             first.join(5)
             for s in socks:
@@ -148,8 +150,11 @@ def test_viewers_beyond_the_limit_and_the_descriptors_cannot_end_the_session(wor
         assert nav.returncode == 0, err
         summary = json.loads((out / "summary.json").read_text())
         refused = sum(v for k, v in summary["viewers"].items() if "refused" in k)
-        assert refused >= 20 and "refused" in err
-        assert len(first.statuses) > 100  # the first viewer was served all along
+        assert refused >= 40 and "refused" in err
+        logged = [json.loads(x) for x in (out / "status.jsonl").read_text().splitlines()]
+        received = [s for _, s in first.statuses]
+        assert len(received) > 100  # the first viewer was served all along
+        assert received == logged[len(logged) - len(received) :]
 
 
 def test_tool_names_map_the_labs_devices_and_others_are_named_once(world, tmp_path):

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from live_helpers import ROOT, SimulatedTracker, navigate_args, world_folder
+from live_helpers import ROOT, SimulatedTracker, navigate_args, wait_until, world_folder
 
 CHROMIUM = shutil.which("chromium")
 
@@ -220,3 +220,46 @@ def test_navigate_view_counts_what_it_drew(world, tmp_path):
     statuses = (out / "status.jsonl").read_text().splitlines()
     assert view["submitted"] == len(statuses) and view["drawn"] >= 10
     assert view["drawn"] + view["dropped"] <= view["submitted"]
+
+
+@pytest.mark.slow
+def test_a_meshcat_client_receives_every_drawn_update_at_10_hz_or_more(world):
+    """A known number of statuses at 60 Hz (the world's scripted tracker frames) through the
+    session with its view: a meshcat client of our own receives one tube update per status
+    drawn (waited on: its notifications); the rest are counted as superseded, never queued;
+    every status reaches the session's log; and at least one status in six is drawn (>= 10 Hz
+    at the tracker's 60; the view draws at most 30 Hz)."""
+    from benchmarks.bench_live_view import RATE_HZ, SceneClient, feed
+    from navigation.live import Connection
+    from workflow.commands_live import load_scene
+    from workflow.live_view import DRAW_HZ, LiveView
+    from workflow.navigate import Session
+
+    files = [world / n for n in ("plan.json", "registration.json", "tool.json", "pointer.json")]
+    scene, _ = load_scene(*files)
+    view = LiveView(scene, [])
+    client = SceneClient(view.url)
+    client.start()
+    assert client.connected.wait(60) and client.error is None, client.error
+    session = Session(scene)
+    session.handle(Connection(0.0, True))  # before the view: every status it gets shows the tube
+    session.observer = view.submit
+    count = 360
+    try:
+        feed(session, world, count)
+        wait_until(
+            lambda: view.counts["drawn"] + view.counts["dropped"] == view.counts["submitted"],
+            "the view's last status drawn",
+        )
+        drawn = view.counts["drawn"]
+        assert client.wait_for(drawn, 120), (len(client.received), drawn, client.error)
+    finally:
+        counts = view.close()
+    client.join(30)
+    assert sum(session.states.values()) == count + 1  # every status (and the connection's)
+    assert counts["submitted"] == count
+    assert len(client.received) == counts["drawn"]  # each drawn status reached the client
+    assert counts["drawn"] + counts["dropped"] == counts["submitted"]
+    print(f"view: {counts}; {len(client.received)} tube updates received")
+    assert counts["drawn"] >= count * 10 / RATE_HZ  # >= 10 Hz of the tracker's 60
+    assert counts["drawn"] <= count * DRAW_HZ / RATE_HZ + 2  # and never beyond its own cap

@@ -33,6 +33,10 @@ TYPE_MAX_BODY = {"TRANSFORM": 4096, "POSITION": 4096, "STRING": 65540, "POINT": 
 # Any other type (IMAGE, VIDEO, STATUS...) is skipped by its declared size, streamed through
 # without being held: a 1024x768 RGB IMAGE is 2.4 MB. A bigger body than this ends the stream.
 MAX_SKIP_BODY = 256 * 2**20
+# A skipped body's CRC-64 is checked up to this size (a STATUS, a STRING of another device:
+# well under a millisecond). Not beyond: the CRC of a 2.4 MB IMAGE costs ~15 ms of CPU here,
+# more than the 5 ms a tracker frame may wait behind it, and what it covered is gone anyway.
+SKIP_CRC_BYTES = 64 * 1024
 RIGID_TOLERANCE = 1e-3  # float32 rotations are orthonormal to ~1e-6; a tracker's to 1e-4
 VALID_STATUS = "OK"
 # Why a message was dropped (the counters of :class:`Deframer`).
@@ -246,14 +250,15 @@ class Deframer:
 
     :meth:`feed` returns the complete, valid messages of the types this system reads. A message
     of another type (IMAGE, VIDEO, STATUS...) is skipped by its declared size, its bytes
-    discarded as they arrive (never held) and their CRC-64 computed on the way: counted by type
-    in :attr:`skipped` when it matches the header's, as a ``crc`` drop when not (the header was
-    garbage; what it covered is gone). In header v2 its extended header must be plausible
-    before its size is believed (:func:`_plausible_extended`). A message of
-    ours with a bad CRC or unusable content is dropped (:attr:`dropped`, by reason); bytes that
-    do not start a plausible header (garbage, or one of ours announcing a body larger than its
-    type's) are skipped up to the next candidate. A body over ``max_skip`` cannot be skipped
-    within reason: :attr:`fatal` names it, and the stream must be closed.
+    discarded as they arrive (never held) and, up to :data:`SKIP_CRC_BYTES`, their CRC-64
+    computed on the way: counted by type in :attr:`skipped` when it matches the header's, as a
+    ``crc`` drop when not (the header was garbage; what it covered is gone). In header v2 its
+    extended header must be plausible before its size is believed (:func:`_plausible_extended`).
+    A message of ours with a bad CRC or unusable content is dropped (:attr:`dropped`, by
+    reason); bytes that do not start a plausible header (garbage, or one of ours announcing a
+    body larger than its type's) are skipped up to the next candidate. A body over
+    ``max_skip`` cannot be skipped within reason: :attr:`fatal` names it, and the stream must be
+    closed.
     """
 
     def __init__(
@@ -276,7 +281,8 @@ class Deframer:
             return []
         if self.skip:
             n = min(self.skip, len(data))
-            self._skipping[1].update(memoryview(data)[:n])
+            if self._skipping[1] is not None:
+                self._skipping[1].update(memoryview(data)[:n])
             self.skip -= n
             data = memoryview(data)[n:]
             if not self.skip:
@@ -310,8 +316,9 @@ class Deframer:
                             at = self._resync(at, size)
                             continue
                     end = at + HEADER_BYTES + header.body_size
-                    crc = _crc64()
-                    crc.update(view[at + HEADER_BYTES : min(end, size)])
+                    crc = _crc64() if header.body_size <= SKIP_CRC_BYTES else None
+                    if crc is not None:
+                        crc.update(view[at + HEADER_BYTES : min(end, size)])
                     if end > size:
                         self.skip, self._skipping = end - size, (header, crc)
                         return size
@@ -343,8 +350,9 @@ class Deframer:
         return at
 
     def _skipped(self, header: Header, crc) -> None:
-        """A body of another type has passed: counted by type, or as a CRC drop."""
-        if crc.crcValue == header.crc:
+        """A body of another type has passed: counted by type, or as a CRC drop (``crc``:
+        its running CRC-64, None when not checked: see :data:`SKIP_CRC_BYTES`)."""
+        if crc is None or crc.crcValue == header.crc:
             self.skipped[header.message_type] += 1
         else:
             self.dropped["crc"] += 1
