@@ -54,8 +54,7 @@ def load_scene(
     robot: str | Path | None = None,
     trajectory: str | None = None,
 ):
-    """The session's scene and robot from the files the other commands write (``navigate``'s
-    options), every check applied; a failed one refuses the session at its start."""
+    """The session's scene and robot from ``navigate``'s files, every check applied."""
     from navigation.formats.plan import load_plan
     from navigation.formats.registration import read_registration_file
     from navigation.formats.tool import read_pointer_file, read_tool_file
@@ -349,6 +348,16 @@ def cmd_tracker_sim(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``navigate`` and ``tracker-sim``."""
     nav = add_command(sub, "navigate")
+    _navigate_inputs(nav)
+    _navigate_outputs(nav)
+    nav.set_defaults(handler=cmd_navigate)
+    sim = add_command(sub, "tracker-sim")
+    _tracker_sim_options(sim)
+    sim.set_defaults(handler=cmd_tracker_sim)
+
+
+def _navigate_inputs(nav: argparse.ArgumentParser) -> None:
+    """``navigate``'s files and the tracker."""
     nav.add_argument("--plan", required=True, help="screw-plan/1 JSON")
     nav.add_argument("--registration", required=True, help="registration/1 JSON (ct -> ref)")
     nav.add_argument("--tool", required=True, help="the guide tube's tool-calibration/1")
@@ -365,6 +374,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     nav.add_argument(
         "--allow-remote", action="store_true", help="allow --serve on a non-loopback address"
     )
+
+
+def _navigate_outputs(nav: argparse.ArgumentParser) -> None:
+    """``navigate``'s log, recording, viewers, view, replay and duration."""
     nav.add_argument("--out", help="folder for the session's log (status, events, summary)")
     nav.add_argument("--overwrite", action="store_true", help="replace a previous --out log")
     nav.add_argument("--record", help="record the tracker's frames (PLUS .igs.mha)")
@@ -392,8 +405,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=number(0.0, 1e7, lo_open=True, unit="s"),
         help="stop the live session after this long (default: until Ctrl-C)",
     )
-    nav.set_defaults(handler=cmd_navigate)
-    sim = add_command(sub, "tracker-sim")
+
+
+def _tracker_sim_options(sim: argparse.ArgumentParser) -> None:
+    """``tracker-sim``'s world, address, rate and faults."""
     sim.add_argument("--world", required=True, help="a demo output folder (spine-nav demo)")
     sim.add_argument("--host", default="127.0.0.1", help="address to listen on (loopback)")
     sim.add_argument("--allow-remote", action="store_true", help="allow a non-loopback --host")
@@ -424,4 +439,3 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     sim.add_argument("--trajectory", help="the trajectory the scripted tube goes to")
     sim.add_argument("--events-out", help="JSON lines: each fault with its wall-clock time")
-    sim.set_defaults(handler=cmd_tracker_sim)
