@@ -19,6 +19,7 @@ import contextlib
 import errno
 import ipaddress
 import os
+import select
 import socket
 import time
 from collections import Counter
@@ -200,6 +201,10 @@ class BroadcastServer:
         self.peers: dict[socket.socket, bytearray] = {}
         self.counts: Counter = Counter()
         self._spare = _spare_descriptor()
+        # One poll of every peer per flush or read, not a send or recv per peer: a hundred
+        # viewers that stopped reading cost one system call, not a hundred failing ones.
+        self._poll = select.poll()
+        self._fds: dict[int, socket.socket] = {}
 
     def accept(self) -> list[socket.socket]:
         """Accept the peers waiting; returns the new ones (to greet them). Beyond
@@ -226,6 +231,8 @@ class BroadcastServer:
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             self.peers[sock] = bytearray()
+            self._fds[sock.fileno()] = sock
+            self._poll.register(sock, select.POLLIN | select.POLLOUT)
             self.counts["peers connected"] += 1
             new.append(sock)
 
@@ -255,8 +262,22 @@ class BroadcastServer:
                 self.peers[sock] += data
         self.flush()
 
+    def _ready(self) -> dict[socket.socket, int]:
+        """The peers' poll events now (writable, readable, closed), in one call."""
+        return {self._fds[fd]: ev for fd, ev in self._poll.poll(0) if fd in self._fds}
+
     def flush(self) -> None:
-        for sock, pending in list(self.peers.items()):
+        waiting = [(sock, pending) for sock, pending in self.peers.items() if pending]
+        if not waiting:
+            return
+        ready = self._ready()
+        for sock, pending in waiting:
+            if sock not in self.peers:
+                continue
+            if not ready.get(sock, 0) & (select.POLLOUT | select.POLLERR | select.POLLHUP):
+                if len(pending) > self.max_unsent:
+                    self._drop(sock, "peers dropped (not reading)")
+                continue  # its socket is full: nothing to try now
             try:
                 while pending:
                     sent = sock.send(pending)
@@ -271,7 +292,12 @@ class BroadcastServer:
 
     def discard_incoming(self) -> None:
         """Read and drop what peers sent; close the ones that closed."""
+        if not self.peers:
+            return
+        ready = self._ready()
         for sock in list(self.peers):
+            if not ready.get(sock, 0) & (select.POLLIN | select.POLLERR | select.POLLHUP):
+                continue
             try:
                 while sock.recv(RECV_BYTES):
                     pass
@@ -283,6 +309,9 @@ class BroadcastServer:
 
     def _drop(self, sock: socket.socket, why: str) -> None:
         self.peers.pop(sock, None)
+        with contextlib.suppress(OSError, KeyError, ValueError):
+            self._fds.pop(sock.fileno(), None)
+            self._poll.unregister(sock)
         with contextlib.suppress(OSError):
             sock.close()
         self.counts[why] += 1
