@@ -265,3 +265,102 @@ def test_a_meshcat_client_receives_every_drawn_update_and_the_rest_are_counted(w
     print(f"view: {counts}; {len(client.received)} tube updates received, {rate:.1f} per s")
     assert counts["drawn"] >= 2  # the view follows the session (the first and later ones)
     assert counts["drawn"] <= count * DRAW_HZ / RATE_HZ + 2  # never beyond its own cap
+
+
+def _browser_updates(page_ws: str, url: str, ready, done, timeout_s: float = 300.0) -> int:
+    """In Chromium, over DevTools: the page sent to ``url`` with its network watched; calls
+    ``ready()`` once the page's meshcat websocket carries frames, then counts the tube's
+    ``set_transform`` frames the browser receives (``Network.webSocketFrameReceived``, the
+    payload decoded as meshcat's msgpack) until ``done(count)`` is true."""
+    import asyncio
+    import base64
+
+    import umsgpack
+    from tornado.ioloop import IOLoop
+    from tornado.websocket import websocket_connect
+
+    from benchmarks.bench_live_view import TUBE_PATH
+
+    async def run() -> int:
+        conn = await websocket_connect(page_ws, max_message_size=64 * 2**20)
+        conn.write_message(json.dumps({"id": 1, "method": "Network.enable", "params": {}}))
+        go = {"id": 2, "method": "Page.navigate", "params": {"url": url}}
+        conn.write_message(json.dumps(go))
+        count, started = 0, False
+        try:
+            while not (started and done(count)):
+                try:
+                    raw = await asyncio.wait_for(conn.read_message(), 0.2)
+                except TimeoutError:
+                    continue
+                assert raw is not None, "the browser closed its DevTools connection"
+                event = json.loads(raw)
+                if event.get("method") != "Network.webSocketFrameReceived":
+                    continue
+                if not started:
+                    started = True
+                    ready()  # the page's websocket is live: the statuses may come
+                response = event["params"]["response"]
+                if response.get("opcode") != 2:
+                    continue
+                command = umsgpack.unpackb(base64.b64decode(response["payloadData"]))
+                if command.get("path") == TUBE_PATH and command.get("type") == "set_transform":
+                    count += 1
+        finally:
+            conn.close()
+        return count
+
+    return IOLoop.current().run_sync(run, timeout=timeout_s)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    CHROMIUM is None and not os.environ.get("CI"),
+    reason="Debian's chromium is not installed (make test-deps installs it as root)",
+)
+def test_the_browser_receives_every_drawn_update(world):
+    """The same over a real browser: headless Chromium on the view's page receives, on its
+    meshcat websocket, one tube update per status the view drew of a known number fed at
+    60 Hz (counted from the browser's own network events, waited on, not sampled)."""
+    from benchmarks.bench_live_view import RATE_HZ, feed
+    from navigation.live import Connection
+    from workflow.commands_live import load_scene
+    from workflow.live_view import LiveView
+    from workflow.navigate import Session
+
+    assert CHROMIUM is not None, "CI must have chromium (Makefile test-deps)"
+    files = [world / n for n in ("plan.json", "registration.json", "tool.json", "pointer.json")]
+    scene, _ = load_scene(*files)
+    view = LiveView(scene, [])
+    session = Session(scene)
+    session.handle(Connection(0.0, True))
+    session.observer = view.submit
+    count = 240
+    fed = threading.Event()
+
+    def ready() -> None:
+        threading.Thread(
+            target=lambda: (feed(session, world, count), fed.set()), daemon=True
+        ).start()
+
+    def done(received: int) -> bool:
+        c = view.counts
+        return (
+            fed.is_set() and c["drawn"] + c["dropped"] == c["submitted"] and received >= c["drawn"]
+        )
+
+    profile = tempfile.mkdtemp()
+    browser = None
+    try:
+        browser, page = _page("about:blank", profile)
+        received = _browser_updates(page, view.url, ready, done)
+    finally:
+        counts = view.close()
+        if browser is not None:
+            browser.terminate()
+            browser.wait(30)
+        shutil.rmtree(profile, ignore_errors=True)
+    rate = counts["drawn"] * RATE_HZ / count
+    print(f"browser: {received} tube updates received; {counts}, {rate:.1f} drawn per s")
+    assert counts["submitted"] == count and counts["drawn"] + counts["dropped"] == count
+    assert received == counts["drawn"] >= 2
