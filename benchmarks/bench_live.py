@@ -733,12 +733,13 @@ def many_viewers(w: Path, folder: Path, viewers: int = 200, limit: int = 128) ->
     return result
 
 
-def check_drift(w: Path, seeds: int = 20, seconds: float = 24.0) -> dict:
+def check_drift(w: Path, seeds: int = 20, seconds: float = 24.0, only=None) -> dict:
     """The check point's shift with nothing wrong (no fault): every touch of the scripted
     pointer over ``seconds`` at 60 Hz, for ``seeds`` tracker set-ups, through the pure step (no
     sockets); then with one source removed at a time: the tracker's jitter, its systematic
     field, the pointer's calibration (the true tip), the registration's check point (where the
-    bone point truly is in the reference array's frame)."""
+    bone point truly is in the reference array's frame). ``only``: the variants to run (their
+    labels' first words, e.g. ``("everything", "with the check point's")``), default all."""
     import dataclasses
 
     from navigation.live import Frame, Watch, step
@@ -764,6 +765,8 @@ def check_drift(w: Path, seeds: int = 20, seconds: float = 24.0) -> dict:
     }
     out = {}
     for label, (jitter, field, true_tip, exact_cp) in variants.items():
+        if only is not None and not any(label.startswith(o) for o in only):
+            continue
         used = dataclasses.replace(
             scene,
             tip_stylus=np.asarray(POINTER_TIP_MM, float) if true_tip else scene.tip_stylus,
