@@ -167,7 +167,8 @@ class Session:
                     "to_s": frame.tracker_s,
                 }
             )
-        elapsed = None if last is None else frame.arrival_s - last.arrival_s
+        arrivals = (None, None) if last is None else (last.arrival_s, frame.arrival_s)
+        elapsed = None if None in arrivals else arrivals[1] - arrivals[0]
         self.record(frame, not superseded, elapsed)
         if superseded:
             self.counts["frames superseded"] += 1
