@@ -37,22 +37,32 @@ VIEWS = ("ap", "lateral", "oblique:DEG")
 
 @dataclass(frozen=True)
 class CArm:
-    """A C-arm's fixed geometry (mm) and detector."""
+    """A C-arm's fixed geometry (mm) and detector: ``principal_px`` (u, v) is where its
+    central ray meets the detector, in pixels at ``pixels`` a side (None: the centre)."""
 
     sid_mm: float = 1000.0
     sod_mm: float = 600.0
     detector_mm: float = 300.0
     pixels: int = 512
+    principal_px: tuple[float, float] | None = None
 
     @property
     def pixel_mm(self) -> float:
         return self.detector_mm / self.pixels
 
+    def principal_at(self, n: int) -> tuple[float, float]:
+        """The principal point (u, v) in pixels of the same detector read out at ``n`` a side
+        (pixel centres: ``(c + 0.5) n / pixels - 0.5``)."""
+        if self.principal_px is None:
+            return (n - 1) / 2.0, (n - 1) / 2.0
+        u, v = (np.asarray(self.principal_px, float) + 0.5) * (n / self.pixels) - 0.5
+        return float(u), float(v)
+
     def intrinsics(self) -> np.ndarray:
-        """K (3, 3): focal length in pixels, principal point at the detector's centre."""
+        """K (3, 3): focal length in pixels, the principal point."""
         f = self.sid_mm / self.pixel_mm
-        c = (self.pixels - 1) / 2.0
-        return np.array([[f, 0.0, c], [0.0, f, c], [0.0, 0.0, 1.0]])
+        u, v = self.principal_at(self.pixels)
+        return np.array([[f, 0.0, u], [0.0, f, v], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)
@@ -106,14 +116,77 @@ def projection(carm: CArm, T_ct_carm: np.ndarray) -> np.ndarray:
     return carm.intrinsics() @ np.hstack([R.T, (-R.T @ s)[:, None]])
 
 
-def pose_of_projection(carm: CArm, P: np.ndarray) -> np.ndarray:
-    """``T_frame_carm`` (4, 4) of the C-arm whose ``P = K [R | t]`` (3, 4) maps a frame to its
-    pixels (``P`` in any scale; R made the nearest rotation)."""
-    M = np.linalg.inv(carm.intrinsics()) @ np.asarray(P, float)
-    scale = np.cbrt(np.linalg.det(M[:, :3]))
-    R, t = M[:, :3] / scale, M[:, 3] / scale
-    U, _, Vt = np.linalg.svd(R)
-    return invert_transform(make_transform(U @ Vt, t))
+def decompose(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``K`` (3, 3, positive diagonal, ``K[2, 2] = 1``) and ``T_carm_frame`` (4, 4) with
+    ``P ~ K [R | t]`` (scipy's RQ decomposition; ``P``'s sign chosen so that ``det R = +1``
+    and the points ahead of the source have positive depth)."""
+    from scipy.linalg import rq
+
+    P = np.asarray(P, float)
+    if np.linalg.det(P[:, :3]) < 0:
+        P = -P
+    K, R = rq(P[:, :3])
+    S = np.diag(np.sign(np.diag(K)))  # S S = I: K S keeps P, its diagonal made positive
+    K, R = K @ S, S @ R
+    t = np.linalg.solve(K, P[:, 3])
+    return K / K[2, 2], make_transform(R, t)
+
+
+def carm_of_projection(
+    P: np.ndarray, pixels: int, pixel_mm: float, source: str
+) -> tuple[CArm, np.ndarray]:
+    """The C-arm a shot's ``P`` (3, 4) describes on its square detector (``pixels`` a side of
+    ``pixel_mm``): its intrinsics (SID = focal length x pixel, the principal point) and
+    ``T_frame_carm`` (4, 4). The shot's file needs no other geometry: ``P`` is the truth.
+
+    Raises
+    ------
+    InputError
+        ``K`` is not a C-arm's (:func:`check_intrinsics`).
+    """
+    K, T_carm_frame = decompose(P)
+    check_intrinsics(K, (pixels, pixels), source)
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    carm = CArm(
+        sid_mm=f * pixel_mm,
+        detector_mm=pixel_mm * pixels,
+        pixels=int(pixels),
+        principal_px=(float(K[0, 2]), float(K[1, 2])),
+    )
+    return carm, invert_transform(T_carm_frame)
+
+
+def check_intrinsics(K: np.ndarray, size_px: tuple[int, int], source: str) -> None:
+    """Refuse a projection whose intrinsics ``K`` (3, 3, from :func:`decompose`) are not a flat
+    detector's as the projector renders it: a focal length that is not positive, a skew over
+    ``TOL.max_projection_skew`` of it, pixels whose aspect is off 1 by more than
+    ``TOL.max_pixel_aspect`` (each misplaces the image's edge by up to ``size`` x that), or a
+    principal point off the detector (``size_px``: w, h)."""
+    fu, fv, skew = float(K[0, 0]), float(K[1, 1]), float(K[0, 1])
+    if not (fu > 0 and fv > 0 and np.isfinite(K).all()):
+        raise InputError(source, "P", "a projection with a positive focal length", "none")
+    if abs(skew) > TOL.max_projection_skew * fu:
+        raise InputError(
+            source,
+            "P",
+            f"no skew (at most {TOL.max_projection_skew:g} of the focal length)",
+            f"{skew / fu:.2g}",
+        )
+    if abs(fu / fv - 1.0) > TOL.max_pixel_aspect:
+        raise InputError(
+            source,
+            "P",
+            f"square pixels (focal lengths within {TOL.max_pixel_aspect:g})",
+            f"{fu:.1f} and {fv:.1f} px",
+        )
+    w, h = size_px
+    if not (0.0 <= K[0, 2] <= w - 1 and 0.0 <= K[1, 2] <= h - 1):
+        raise InputError(
+            source,
+            "P",
+            "a principal point on the detector",
+            f"({K[0, 2]:.1f}, {K[1, 2]:.1f}) px on {w} x {h}",
+        )
 
 
 def project(P: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -263,8 +336,8 @@ def ray_directions(shot: Shot, n: int) -> np.ndarray:
     """Unit directions (n * n, 3), ct, of the rays from the source to each pixel's centre at
     ``n`` pixels a side over the shot's detector (rows are v)."""
     pix = shot.carm.detector_mm / n
-    axis = (np.arange(n) - (n - 1) / 2.0) * pix
-    uu, vv = np.meshgrid(axis, axis)
+    cu, cv = shot.carm.principal_at(n)
+    uu, vv = np.meshgrid((np.arange(n) - cu) * pix, (np.arange(n) - cv) * pix)
     det = np.stack([uu, vv, np.full_like(uu, shot.carm.sid_mm)], -1).reshape(-1, 3)
     dirs = det @ shot.T_ct_carm[:3, :3].T
     return dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
@@ -283,7 +356,9 @@ def drr_of_slabs(
     numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
     source = M @ shot.source_ct + m0 + 1.0  # the slabs' zero border shifts the indices by one
     RM, pix = M @ shot.T_ct_carm[:3, :3], shot.carm.detector_mm / n
-    return joseph_project(slabs, AXES, source, RM, float(shot.carm.sid_mm), pix, int(n))
+    cu, cv = shot.carm.principal_at(n)
+    sid = float(shot.carm.sid_mm)
+    return joseph_project(slabs, AXES, source, RM, sid, pix, int(n), cu, cv)
 
 
 def render_drr(

@@ -27,12 +27,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import rq
 from scipy.optimize import least_squares, linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
 from common.errors import InputError
-from navigation.carm import project
+from navigation.carm import decompose, project
 from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform
 
@@ -169,19 +168,6 @@ def dlt(points: np.ndarray, uv: np.ndarray) -> np.ndarray:
         rows.append(np.r_[Xi, np.zeros(4), -u * Xi])
     P = np.linalg.svd(np.array(rows))[2][-1].reshape(3, 4)
     return np.linalg.inv(T2) @ P @ T3
-
-
-def decompose(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``K`` (3, 3, positive diagonal, ``K[2, 2] = 1``) and ``T_carm_frame`` (4, 4) with
-    ``P ~ K [R | t]`` (an RQ decomposition; the sign chosen so points lie in front)."""
-    P = np.asarray(P, float)
-    if np.linalg.det(P[:, :3]) < 0:
-        P = -P
-    K, R = rq(P[:, :3])
-    S = np.diag(np.sign(np.diag(K)))
-    K, R = K @ S, S @ R
-    t = np.linalg.solve(K, P[:, 3])
-    return K / K[2, 2], make_transform(R, t)
 
 
 def _params(f: float, pp: np.ndarray, T: np.ndarray) -> np.ndarray:

@@ -62,7 +62,7 @@ def _ray(vol, s, d):
 
 
 @numba.njit(cache=True, parallel=True)
-def joseph_project(vols, axes, source_ijk, RM, sid_mm, pix_mm, n):
+def joseph_project(vols, axes, source_ijk, RM, sid_mm, pix_mm, n, cu, cv):
     """Line integrals (n, n) of a volume along the rays of a flat detector.
 
     Parameters
@@ -78,14 +78,16 @@ def joseph_project(vols, axes, source_ijk, RM, sid_mm, pix_mm, n):
     sid_mm, pix_mm : float
         Source to detector, pixel size at the detector (mm).
     n : int
-        Pixels a side (rows are v), the principal point at the centre.
+        Pixels a side (rows are v).
+    cu, cv : float
+        The principal point (pixels at ``n`` a side: column, row), where the C-arm's z axis
+        meets the detector.
     """
     out = np.zeros((n, n))
-    centre = (n - 1) / 2.0
     for r in numba.prange(n):
         d, dd, ss = np.empty(3), np.empty(3), np.empty(3)
         for col in range(n):
-            u, v = (col - centre) * pix_mm, (r - centre) * pix_mm
+            u, v = (col - cu) * pix_mm, (r - cv) * pix_mm
             norm = np.sqrt(u * u + v * v + sid_mm * sid_mm)
             a = 0
             for k in range(3):

@@ -18,7 +18,7 @@ scores almost as well).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
@@ -29,8 +29,8 @@ from navigation.carm import (
     CArm,
     Shot,
     attenuation,
+    carm_of_projection,
     drr_of_slabs,
-    pose_of_projection,
     projection,
 )
 from navigation.fluoro_start import mask_of
@@ -73,15 +73,32 @@ class FluoroRegistrationError(SpineNavError):
 @dataclass(frozen=True)
 class FluoroShot:
     """A shot as registration uses it: line integrals (h, w), ``P`` (3, 4) from ref to pixels,
-    and its C-arm (SID, detector, pixels)."""
+    and its C-arm. Only the detector is taken from the ``carm`` given (pixels a side, pixel
+    size): its intrinsics (SID, principal point) and pose are ``P``'s
+    (:func:`navigation.carm.carm_of_projection`), so a calibrated C-arm's shot renders as its
+    ``P`` says, whatever SID its file or its caller states.
+
+    Raises
+    ------
+    InputError
+        ``P``'s intrinsics are not a flat detector's (skew, non-square pixels, the principal
+        point off the detector, no positive focal length).
+    """
 
     line_integrals: np.ndarray
     P_ref: np.ndarray
     carm: CArm
+    name: str = "shot"
+    _T_ref_carm: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        carm, T = carm_of_projection(self.P_ref, self.carm.pixels, self.carm.pixel_mm, self.name)
+        object.__setattr__(self, "carm", carm)  # frozen: set once, from P
+        object.__setattr__(self, "_T_ref_carm", T)
 
     def T_ref_carm(self) -> np.ndarray:
         """The C-arm's pose in ref from ``P = K [R | t]``."""
-        return pose_of_projection(self.carm, self.P_ref)
+        return self._T_ref_carm.copy()
 
 
 @dataclass(frozen=True)

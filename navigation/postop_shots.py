@@ -26,7 +26,7 @@ import numpy as np
 from scipy import ndimage
 
 from common.errors import InputError
-from navigation.carm import CArm, Shot, pose_of_projection, project, render_drr
+from navigation.carm import CArm, Shot, carm_of_projection, project, render_drr
 from navigation.fluoro_registration import gradient_correlation
 from navigation.formats.carm import camera_centre
 from navigation.tolerances import TOL
@@ -83,13 +83,17 @@ def postop_shot(
     name: str,
     saturated: np.ndarray | None = None,
 ) -> PostopShot:
-    """A shot (line integrals, ``P_ct`` (3, 4) from ct, its C-arm) with the pre-operative CT's
-    DRR at its pose (``mu``: :func:`navigation.carm.attenuation`, ``affine``: voxel -> RAS)."""
+    """A shot (line integrals, ``P_ct`` (3, 4) from ct, its C-arm's detector) with the
+    pre-operative CT's DRR at its pose (``mu``: :func:`navigation.carm.attenuation`,
+    ``affine``: voxel -> RAS). The intrinsics are ``P``'s
+    (:func:`navigation.carm.carm_of_projection`); ``carm`` gives only the detector (pixels
+    a side, pixel size)."""
     P = np.asarray(P_ct, float)
     P = P / np.linalg.norm(P[2, :3])
     if np.linalg.det(P[:, :3]) < 0:
         P = -P
-    anatomy = render_drr(mu, affine, Shot(carm, P, pose_of_projection(carm, P), name))
+    carm, T_ct_carm = carm_of_projection(P, carm.pixels, carm.pixel_mm, name)
+    anatomy = render_drr(mu, affine, Shot(carm, P, T_ct_carm, name))
     line = np.asarray(line_integrals, float)
     sat = np.zeros(line.shape, bool) if saturated is None else np.asarray(saturated, bool)
     return PostopShot(line, anatomy, P, carm.sid_mm / carm.pixel_mm, name, sat)

@@ -100,6 +100,10 @@ class NavigationTolerances:
         accepted only when its beads reproject within this RMS (px; ~0.1 px from noise alone)
         and its SID lies within this fraction of the C-arm's design (a larger change is another
         C-arm's or another phantom's file).
+    max_projection_skew, max_pixel_aspect : a shot's ``P`` is a flat detector's only when its
+        intrinsics' skew is within this fraction of the focal length and its two focal lengths
+        agree within this fraction (square pixels): the projector renders no other; at 1e-3
+        the image's edge moves under 0.3 px on a 512 px detector.
     max_fluoro_change_mm : and only when it moves the targets less than this from its start
         (a start is within ~10 mm; the next vertebra, which looks alike, 25-35 mm away).
     fluoro_ambiguity_margin : a start searched for (no ``--init``) is refused when two distinct
@@ -177,6 +181,8 @@ class NavigationTolerances:
     max_fluoro_change_mm: float = 18.0
     max_carm_rms_px: float = 0.5
     max_carm_sid_change: float = 0.05
+    max_projection_skew: float = 1e-3
+    max_pixel_aspect: float = 1e-3
     fluoro_ambiguity_margin: float = 0.03
     min_fluoro_view_deg: float = 30.0
     min_shot_attenuation: float = 0.2

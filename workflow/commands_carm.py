@@ -109,7 +109,7 @@ def _ct_shot(args: argparse.Namespace) -> int:
 def _tracked(args, hu, affine, iso, screws, rng) -> tuple:
     """A tracked C-arm's shot of the patient where ``--registration`` puts it: the line
     integrals, ``P`` from ref, the C-arm and its source in ref."""
-    from navigation.carm import CArm
+    from navigation.carm import carm_of_projection
     from navigation.formats.carm import camera_centre, read_calibration
     from navigation.formats.registration import read_registration_file
     from phantoms.carm_phantom import TrackedCArm, ideal_unit, simulated_unit, tracked_patient_shot
@@ -129,7 +129,8 @@ def _tracked(args, hu, affine, iso, screws, rng) -> tuple:
     L, P, _ = tracked_patient_shot(
         room, hu, affine, T_ref_ct, args.view, iso, rng, screws, args.photons
     )
-    carm = CArm(sid_mm=unit.sid_mm, detector_mm=unit.pixel_mm * unit.pixels, pixels=unit.pixels)
+    # The shot's file holds what P says (the calibration's SID), not the unit's truth.
+    carm, _ = carm_of_projection(P, unit.pixels, unit.pixel_mm, str(args.calibration or "P"))
     return L, P, carm, camera_centre(P)
 
 

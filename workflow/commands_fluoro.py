@@ -68,10 +68,10 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
         w, h = g["size_px"]
         if w != h:
             raise InputError(str(path), "size_px", "a square detector", f"{w} x {h}")
-        carm = CArm(sid_mm=g["sid_mm"], detector_mm=g["pixel_mm"] * w, pixels=int(w))
+        carm = CArm(detector_mm=g["pixel_mm"] * w, pixels=int(w))  # the detector: the rest is P's
         if T_start is not None:  # where the start puts the screws; a searched start is checked
             check_in_view(g["P"], transform_points(T_start, targets), int(w), str(path))
-        shots.append(FluoroShot(L, g["P"], carm))
+        shots.append(FluoroShot(L, g["P"], carm, str(path)))
         views.append(str(g.get("view", "")))
     check_views([s.T_ref_carm()[:3, 2] for s in shots], "--fluoro")
     result = register_fluoro(hu, affine, shots, T_start, targets, views)

@@ -53,7 +53,7 @@ def postop_check(
     for path, L, g in read:
         w = int(g["size_px"][0])
         P_ct = g["P"] if g["frame"] == "ct" else g["P"] @ T_ref_ct
-        carm = CArm(sid_mm=g["sid_mm"], detector_mm=g["pixel_mm"] * w, pixels=w)
+        carm = CArm(detector_mm=g["pixel_mm"] * w, pixels=w)  # the detector: the rest is P's
         shots.append(postop_shot(L, mu, affine, P_ct, carm, g["view"] or path.stem, g["saturated"]))
     check_views([s.beam for s in shots], "--shots")
     rows = [(t.name, t.entry_ct, t.tip_ct, t.screw.diameter_mm, t.screw.length_mm) for t in plan]

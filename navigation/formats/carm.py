@@ -2,9 +2,10 @@
 fluoroscope displays) beside ``NAME.json``: ``size_px`` [w, h], ``P`` (3x4, from the shot's
 ``frame`` to pixels: u right, v down, origin at the top-left pixel's centre), ``source_mm``
 (the source in that frame), ``frame`` (``"ct"``, or ``"ref"`` for a tracked C-arm), ``view``,
-``sid_mm``, ``pixel_mm``, and ``window``: the line integrals (attenuation, dimensionless) that
-pixel values 0 and 65535 stand for, so ``L = lo + (value / 65535) (hi - lo)`` (docs/design.md
-section 6).
+``sid_mm``, ``pixel_mm`` (the detector's pixel; ``sid_mm`` is ``P``'s focal length times it,
+for the reader's eye: readers take the intrinsics from ``P`` alone), and ``window``: the line
+integrals (attenuation, dimensionless) that pixel values 0 and 65535 stand for, so
+``L = lo + (value / 65535) (hi - lo)`` (docs/design.md section 6).
 
 ``marker`` shots are a tracked C-arm's shots of its calibration phantom, ``P`` the C-arm's
 design (its nominal geometry in its marker's frame, which calibration refines):
@@ -20,6 +21,7 @@ import numpy as np
 
 from common.errors import InputError
 from common.files import atomic_write, numbers, read_json, required, write_json
+from navigation.carm import check_intrinsics, decompose
 from navigation.formats import CARM_CALIBRATION, CARM_PHANTOM, CARM_SHOT
 from navigation.formats.fields import rigid_matrix
 
@@ -116,6 +118,7 @@ def read_shot(
     size = numbers(required(data, "size_px", src), (2,), src, "size_px")
     if np.any(size < 8) or np.any(size != np.round(size)):
         raise InputError(src, "size_px", "two whole numbers of at least 8", str(size.tolist()))
+    check_intrinsics(decompose(P)[0], tuple(size.astype(int)), src)  # P holds the intrinsics
     window = numbers(required(data, "window", src), (2,), src, "window")
     if not window[1] > window[0]:
         raise InputError(src, "window", "[lo, hi] with hi > lo", str(window.tolist()))
