@@ -234,6 +234,10 @@ def calibrate_carm(shots: list[CalibrationShot], phantom: BeadPhantom) -> CArmCa
         A shot in which not every bead is found (hidden, out of view, another phantom), shots
         of different detectors, or a fit that fails :func:`check_calibration`.
     """
+    for s in shots:
+        h, w = s.line_integrals.shape
+        if h != w:
+            raise InputError(s.name, "size_px", "a square detector's shot", f"{w} x {h}")
     sizes = {(s.line_integrals.shape, s.pixel_mm) for s in shots}
     if len(sizes) != 1:
         raise InputError("--shots", "size_px", "shots of one detector (one size, one pixel)")
@@ -262,7 +266,25 @@ def calibrate_carm(shots: list[CalibrationShot], phantom: BeadPhantom) -> CArmCa
         len(shots),
     )
     check_calibration(cal, shots[0].P_nominal, "--shots")
+    _check_each_bead(r, shots, phantom)
     return cal
+
+
+def _check_each_bead(residual_px: np.ndarray, shots: list, phantom: BeadPhantom) -> None:
+    """Refuse a fit in which one bead's shadow (``residual_px`` (shots x beads,), px) lies
+    further than ``TOL.max_carm_bead_px`` from where the fit puts it: the blob taken for it is
+    something else (the bead hidden, another blob in its place), which the RMS over every bead
+    would hide (one bead 4 px off among 290 moves the RMS by 0.2 px)."""
+    worst = int(np.argmax(residual_px))
+    k, j = divmod(worst, len(phantom.names))
+    if not residual_px[worst] <= TOL.max_carm_bead_px:
+        raise InputError(
+            shots[k].name,
+            f"bead {phantom.names[j]}",
+            f"its shadow within {TOL.max_carm_bead_px:g} px of where the fit puts it",
+            f"{residual_px[worst]:.1f} px (a blob that is not the bead: hidden, or another in "
+            "its place)",
+        )
 
 
 def check_calibration(cal: CArmCalibration, P_nominal: np.ndarray, source: str) -> None:

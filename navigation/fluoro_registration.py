@@ -215,11 +215,14 @@ def register_fluoro(
         return start[0] @ C @ delta @ C_inv
 
     evaluations = 0
+    # The shots at each level's size, once (the start's search asks for a level's score
+    # thousands of times).
+    observed_at = {n: [_downsampled(s.line_integrals, n) for s in shots] for n in sizes}
 
     def per_shot_at(n: int, x_mask: np.ndarray):
         """Each shot's gradient correlation at ``n`` pixels, within where the region of
         interest projects at the pose ``x_mask``."""
-        observed = [_downsampled(s.line_integrals, n) for s in shots]
+        observed = observed_at[n]
         volume = crops[n]
         masks = []
         for s, T_rc in zip(shots, T_ref_carm, strict=True):

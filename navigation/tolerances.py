@@ -100,6 +100,9 @@ class NavigationTolerances:
         accepted only when its beads reproject within this RMS (px; ~0.1 px from noise alone)
         and its SID lies within this fraction of the C-arm's design (a larger change is another
         C-arm's or another phantom's file).
+    max_carm_bead_px : and only when every bead's shadow lies within this of where the fit
+        puts it (the largest 0.26-0.42 px over six simulated units; beyond, the blob taken for
+        the bead is something else).
     max_projection_skew, max_pixel_aspect : a shot's ``P`` is a flat detector's only when its
         intrinsics' skew is within this fraction of the focal length and its two focal lengths
         agree within this fraction (square pixels): the projector renders no other; at 1e-3
@@ -181,6 +184,7 @@ class NavigationTolerances:
     max_fluoro_change_mm: float = 18.0
     max_carm_rms_px: float = 0.5
     max_carm_sid_change: float = 0.05
+    max_carm_bead_px: float = 1.0
     max_projection_skew: float = 1e-3
     max_pixel_aspect: float = 1e-3
     fluoro_ambiguity_margin: float = 0.03

@@ -259,6 +259,13 @@ def test_carm_tracked_options_are_checked(tmp_path, capsys):
         (["--ct", "ct.nii.gz", "--view", "ap", "--frame", "ref"], "--registration"),
         (["--ct", "ct.nii.gz", "--view", "ap", "--calibration", "c.json"], "--frame ref"),
         (["--phantom", str(beads), "--view", "ap"], "--phantom alone"),
+        (["--phantom", str(beads), "--frame", "ct"], "--frame: options: expected --phantom alone"),
+        (["--phantom", str(beads), "--pixels", "256"], "--pixels: options: expected --phantom"),
+        (
+            ["--ct", "c.nii.gz", "--view", "ap", "--frame", "ref", "--registration", "r.json"]
+            + ["--calibration", "c.json", "--pixels", "256"],
+            "no --pixels with --calibration",
+        ),
         (["--view", "ap"], "--ct and --view"),
     ]
     capsys.readouterr()
@@ -338,3 +345,45 @@ def test_the_acceptance_refuses_a_far_sid_and_a_principal_point_off_the_detector
     for bad, message in cases:
         with pytest.raises(InputError, match=message):
             check_calibration(bad, shots[0].P_nominal, "s")
+
+
+def _blob(image: np.ndarray, uv: np.ndarray, sigma_px: float, peak: float) -> np.ndarray:
+    """``image`` with a Gaussian blob (a bead's size) added at ``uv`` (px)."""
+    v, u = np.mgrid[: image.shape[0], : image.shape[1]]
+    r2 = (u - uv[0]) ** 2 + (v - uv[1]) ** 2
+    return image + peak * np.exp(-r2 / (2 * sigma_px**2))
+
+
+def test_a_blob_that_is_no_bead_is_ignored_and_one_in_a_hidden_beads_place_refused():
+    """Something bead-like in view (a clip, a marker) between the beads' shadows does not
+    change the calibration; the same blob 4 px from where a hidden bead would fall is taken
+    for it and refused by that bead's residual (the RMS over all beads stays under its bound:
+    it was accepted)."""
+    rng = np.random.default_rng(21)
+    unit, phantom = as_built_carm(rng), bead_phantom()
+    design = nominal_carm().P_marker()
+    images = [phantom_shot(unit, phantom, rng) for _ in range(2)]
+    shots = [CalibrationShot(im, design, unit.pixel_mm, f"s{k}") for k, im in enumerate(images)]
+    base = calibrate_carm(shots, phantom)
+    true_uv = project(unit.P_marker(), phantom.centres_marker)
+    between = 0.5 * (true_uv[0] + true_uv[1]) + [0.0, 9.0]  # off every bead's shadow
+    stray = [CalibrationShot(_blob(images[0], between, 1.5, 0.4), design, unit.pixel_mm, "s0")]
+    again = calibrate_carm(stray + shots[1:], phantom)
+    assert again.focal_px == pytest.approx(base.focal_px, rel=1e-4)
+    np.testing.assert_allclose(again.principal_px, base.principal_px, atol=0.05)
+    k = phantom.names.index("A5-5")
+    covered = bead_phantom(("A5-5",))
+    hidden = phantom_shot(unit, covered, np.random.default_rng(3))
+    fake = _blob(hidden, true_uv[k] + [4.0, 0.0], 1.5, 0.4)
+    mixed = [CalibrationShot(fake, design, unit.pixel_mm, "hidden.png"), shots[1]]
+    with pytest.raises(InputError, match=r"hidden\.png: bead A5-5: expected its shadow within"):
+        calibrate_carm(mixed, phantom)
+
+
+def test_a_calibration_shot_that_is_not_square_is_refused():
+    rng = np.random.default_rng(22)
+    unit, phantom = as_built_carm(rng), bead_phantom()
+    image = phantom_shot(unit, phantom, rng)[:, :500]
+    shot = CalibrationShot(image, nominal_carm().P_marker(), unit.pixel_mm, "cut.png")
+    with pytest.raises(InputError, match=r"cut\.png: size_px: expected a square detector's shot"):
+        calibrate_carm([shot, shot], phantom)

@@ -15,7 +15,6 @@ from common.errors import InputError
 from navigation.carm import (
     CArm,
     Shot,
-    attenuation,
     carm_of_projection,
     check_intrinsics,
     decompose,

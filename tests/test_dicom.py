@@ -179,6 +179,12 @@ def _two_series(folder):
     _edit(folder / "CT000003.dcm", SeriesInstanceUID="1.2.3.4")
 
 
+def _two_patients(folder):
+    """One slice of another patient's (the series otherwise sound): the ID was read from the
+    first slice alone."""
+    _edit(folder / "CT000005.dcm", PatientID="SOMEONE-ELSE")
+
+
 def _missing_slice(folder):
     (folder / "CT000004.dcm").unlink()
 
@@ -219,6 +225,7 @@ def _turned_slice(folder):
 BAD_SERIES = [
     (_two_series, "SeriesInstanceUID: expected the slices of one series, got 2 series"),
     (_missing_slice, "1 slice(s) missing"),
+    (_two_patients, "PatientID: expected the slices of one patient, got 2 IDs"),
     (_tilt, "gantry tilt"),
     (_uneven, "off even spacing"),
     (_duplicate, "one slice at each position"),
@@ -239,7 +246,7 @@ def test_a_bad_series_is_refused_by_the_reader(tmp_path, spoil, message):
     assert message in str(refused.value), str(refused.value)
 
 
-@pytest.mark.parametrize("spoil, message", BAD_SERIES[:3], ids=lambda v: getattr(v, "__name__", ""))
+@pytest.mark.parametrize("spoil, message", BAD_SERIES[:4], ids=lambda v: getattr(v, "__name__", ""))
 def test_carm_refuses_a_bad_series_and_writes_nothing(tmp_path, capsys, spoil, message):
     folder = _series(tmp_path)
     spoil(folder)
@@ -379,3 +386,30 @@ def test_dicom_needs_ct_and_outputs_stay_out_of_a_series(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "a file outside the --ct folder" in err and err.count("\n") == 1, err
     assert sorted(p.name for p in folder.iterdir()) == before
+
+
+def test_a_gzipped_nifti_is_decompressed_once(tmp_path, monkeypatch):
+    """The size check reads the stream once and the voxels come from those bytes: the bytes
+    decompressed are the file's once (they were twice: the check, then nibabel), and the voxels
+    and affine are nibabel's own."""
+    import gzip
+
+    hu = _phantom_like(shape=(40, 36, 30)).astype(np.int16)
+    A = voxel_affine(np.zeros(3), np.ones(3), 1.0, "lps")
+    path = tmp_path / "ct.nii.gz"
+    nib.save(nib.Nifti1Image(hu, A), str(path))
+    size = len(gzip.decompress(path.read_bytes()))
+    read = []
+    original = gzip.GzipFile.read
+
+    def counted(self, *args):
+        out = original(self, *args)
+        read.append(len(out))
+        return out
+
+    monkeypatch.setattr(gzip.GzipFile, "read", counted)
+    data, affine = read_ct(path)
+    monkeypatch.undo()
+    assert size <= sum(read) <= size + 4096  # the voxels once, the header's few kB again
+    np.testing.assert_array_equal(data, np.asanyarray(nib.load(str(path)).dataobj))
+    np.testing.assert_allclose(affine, nib.load(str(path)).affine)

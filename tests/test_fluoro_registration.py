@@ -303,3 +303,23 @@ def test_register_fluoro_without_init_starts_itself(patient, tmp_path, capsys):
     assert tre.max() < 1.0, tre
     data = json.loads(out.read_text())
     assert data["start"]["from"] == "searched" and len(data["start"]["T_moving_fixed"]) == 4
+
+
+def test_the_shots_are_downsampled_once_per_level(patient, monkeypatch):
+    """Every evaluation compares the DRR with the same downsampled shots: they are made once a
+    level, not once an evaluation (the start's search evaluates thousands of poses)."""
+    import navigation.fluoro_registration as fr
+
+    ph, _, T_ref_ct, targets, shots = patient
+    img = nib.load(str(ph / "ct.nii.gz"))
+    fluoro = []
+    for view in ("ap", "lateral"):
+        L, g = read_shot(shots[view])
+        fluoro.append(FluoroShot(L, g["P"], CArm(pixels=256)))
+    calls = []
+    original = fr._downsampled
+    monkeypatch.setattr(fr, "_downsampled", lambda im, n: calls.append(n) or original(im, n))
+    monkeypatch.setattr(fr, "LEVELS", ((32, 0.5, 1e-2),))
+    res = fr.register_fluoro(np.asarray(img.dataobj), img.affine, fluoro, T_ref_ct, targets)
+    assert res.evaluations > 20
+    assert calls == [32, 32]  # two shots, one level

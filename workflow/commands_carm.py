@@ -19,6 +19,9 @@ from workflow.cli.options import integer, number, parse_numbers, seed_option
 from workflow.cli.registry import add_command
 from workflow.outputs import C_ARM_IMAGE, check_file_output
 
+# What a patient's shot is of: none of it goes with --phantom.
+TARGET_OPTIONS = ("ct", "screws", "registration", "calibration", "isocentre", "view")
+
 
 def cmd_carm(args: argparse.Namespace) -> int:
     if args.phantom:
@@ -29,6 +32,10 @@ def cmd_carm(args: argparse.Namespace) -> int:
         raise InputError("--registration", "options", "where the patient is (--frame ref)", "none")
     if args.calibration and args.frame != "ref":
         raise InputError("--calibration", "options", "a tracked C-arm's shot (--frame ref)", "ct")
+    if args.calibration and args.pixels is not None:  # the calibrated detector's, not another
+        raise InputError(
+            "--pixels", "options", "no --pixels with --calibration (the calibrated detector's)"
+        )
     return _ct_shot(args)
 
 
@@ -76,9 +83,10 @@ def _ct_shot(args: argparse.Namespace) -> int:
     else:  # the centre of the bone
         idx = np.argwhere(hu > TOL.ct_bone_hu)[:: max(1, int(np.sum(hu > TOL.ct_bone_hu)) // 20000)]
         iso = lps_of(idx.astype(float)).mean(axis=0)
-    carm = CArm(pixels=args.pixels)
+    carm = CArm(pixels=args.pixels or CArm().pixels)
     rng = np.random.default_rng(args.seed)
-    if args.frame == "ref":
+    frame = args.frame or "ct"
+    if frame == "ref":
         line, P, carm, source = _tracked(args, hu, affine, iso, screws, rng)
     else:
         shot = shot_at(carm, args.view, iso)
@@ -94,13 +102,13 @@ def _ct_shot(args: argparse.Namespace) -> int:
         carm.sid_mm,
         carm.pixel_mm,
         window,
-        args.frame,
+        frame,
         patient=ct_patient(args.ct),
     )
     print(
         f"{args.view} shot of {args.ct}: {carm.pixels} x {carm.pixels} px, source "
         f"{carm.sod_mm:g} mm from the isocentre {np.round(iso, 1).tolist()} (ct), "
-        f"{len(screws)} screws as metal, P from {args.frame}"
+        f"{len(screws)} screws as metal, P from {frame}"
     )
     print(f"wrote {png} and {meta}")
     return 0
@@ -109,7 +117,7 @@ def _ct_shot(args: argparse.Namespace) -> int:
 def _tracked(args, hu, affine, iso, screws, rng) -> tuple:
     """A tracked C-arm's shot of the patient where ``--registration`` puts it: the line
     integrals, ``P`` from ref, the C-arm and its source in ref."""
-    from navigation.carm import carm_of_projection
+    from navigation.carm import CArm, carm_of_projection
     from navigation.formats.carm import camera_centre, read_calibration
     from navigation.formats.registration import read_registration_file
     from phantoms.carm_phantom import TrackedCArm, ideal_unit, simulated_unit, tracked_patient_shot
@@ -124,7 +132,7 @@ def _tracked(args, hu, affine, iso, screws, rng) -> tuple:
             raise InputError(str(args.calibration), "size_px", "this C-arm's detector", "another")
         tracker = TrackerErrorModel.sample(np.random.default_rng(args.seed + 1), ErrorSources())
     else:
-        cal, unit, tracker = None, ideal_unit(args.pixels), None
+        cal, unit, tracker = None, ideal_unit(args.pixels or CArm().pixels), None
     room = TrackedCArm(unit, cal, tracker, tracker_over_patient() @ invert_transform(T_ref_ct))
     L, P, _ = tracked_patient_shot(
         room, hu, affine, T_ref_ct, args.view, iso, rng, screws, args.photons
@@ -146,8 +154,8 @@ def _phantom_shot(args: argparse.Namespace) -> int:
         simulated_unit,
     )
 
-    for option in ("ct", "screws", "registration", "calibration", "isocentre", "view"):
-        if getattr(args, option):
+    for option in (*TARGET_OPTIONS, "frame", "pixels"):
+        if getattr(args, option) is not None:  # the simulated C-arm's detector, its frame
             raise InputError(f"--{option}", "options", "--phantom alone (a calibration shot)")
     inputs = {"--phantom": args.phantom}
     check_file_output(args.out, "--out", C_ARM_IMAGE, inputs)
@@ -226,8 +234,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--frame",
         choices=("ct", "ref"),
-        default="ct",
-        help="P from the CT's frame, or from the patient reference (a tracked C-arm's shot)",
+        help="P from the CT's frame (default), or from the patient reference (a tracked C-arm)",
     )
     p.add_argument(
         "--registration", help="registration/1: where the patient is in ref (--frame ref)"
@@ -243,7 +250,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--isocentre", help="x,y,z (ct, LPS mm) the C-arm turns about (default: the bone's centre)"
     )
     p.add_argument(
-        "--pixels", type=integer(64, 2048), default=512, help="detector pixels a side (default 512)"
+        "--pixels",
+        type=integer(64, 2048),
+        help="detector pixels a side (default 512; a calibrated C-arm's is its calibration's)",
     )
     p.add_argument(
         "--photons",

@@ -44,9 +44,9 @@ def read_dicom_series(folder: str | Path) -> tuple[np.ndarray, np.ndarray]:
     Raises
     ------
     InputError
-        A file that is not DICOM, not CT, or lacks its image plane; two series; a multi-frame
-        file; slices of different orientation or size; fewer than two slices; two at one
-        position; uneven spacing or a missing slice; a gantry tilt.
+        A file that is not DICOM, not CT, or lacks its image plane; two series or two
+        patients' IDs; a multi-frame file; slices of different orientation or size; fewer than
+        two slices; two at one position; uneven spacing or a missing slice; a gantry tilt.
     """
     slices = _read_headers(Path(folder))
     geometry = _check_plane(folder, slices)
@@ -63,19 +63,11 @@ def read_dicom_series(folder: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def series_patient(folder: str | Path) -> str | None:
-    """The ``PatientID`` of a series' first slice (its file name's order), or None if empty;
-    :func:`read_dicom_series` checks the series itself."""
-    import pydicom
-
-    for path in sorted(Path(folder).iterdir()):
-        if path.is_file() and not path.name.startswith(".") and path.name.upper() not in _SKIPPED:
-            try:
-                ds = pydicom.dcmread(path, stop_before_pixels=True)
-            except Exception:  # the reader names what is wrong with it
-                return None
-            patient = str(ds.get("PatientID", "")).strip()
-            return patient or None
-    return None
+    """The ``PatientID`` every slice of the series declares, or None if empty (refused by
+    :func:`_read_headers` when the slices disagree: two patients' slices in one folder)."""
+    slices = _read_headers(Path(folder))
+    patient = str(slices[0][1].get("PatientID", "")).strip()
+    return patient or None
 
 
 def _read_headers(folder: Path) -> list[tuple[Path, object]]:
@@ -114,6 +106,14 @@ def _read_headers(folder: Path) -> list[tuple[Path, object]]:
         )
     if len(slices) < 2:
         raise InputError(str(folder), "slices", "a series of two or more slices", "one")
+    patients = sorted({str(ds.get("PatientID", "")).strip() for _, ds in slices})
+    if len(patients) != 1:
+        raise InputError(
+            str(folder),
+            "PatientID",
+            "the slices of one patient",
+            f"{len(patients)} IDs ({', '.join(repr(p) for p in patients[:3])})",
+        )
     return slices
 
 

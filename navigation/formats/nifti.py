@@ -36,7 +36,7 @@ def read_nifti(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(
             str(path), "file", "a readable NIfTI file (.nii or .nii.gz)", type(exc).__name__
         ) from None
-    _check_size(path, img)  # before nibabel allocates what the header declares
+    img = _checked_size(path, img)  # before nibabel allocates what the header declares
     try:
         data = np.asanyarray(img.dataobj)
     except Exception as exc:
@@ -61,23 +61,31 @@ def read_nifti(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return data, affine
 
 
-def _check_size(path: Path, img) -> None:
-    """Refuse a header that declares more voxel bytes than its file holds (a truncated file, or
-    a corrupt or hostile header: nibabel would allocate the declared volume first). A gzipped
-    file's length is counted by decompressing it in chunks, keeping none."""
+def _checked_size(path: Path, img):
+    """The image, refused when its header declares more voxel bytes than its file holds (a
+    truncated file, or a corrupt or hostile header: nibabel would allocate the declared volume
+    first). A gzipped file is decompressed once, in chunks, only as far as the header needs
+    (what it holds, never more than declared), and the image returned is read from those bytes
+    (nibabel's own reader would decompress it a second time)."""
     header = img.header
     declared = int(np.prod(header.get_data_shape(), dtype=np.int64))
     declared *= header.get_data_dtype().itemsize
-    need = int(header.get_data_offset()) + declared
+    # The voxels' offset as nibabel reads them (a header may say 0 where a single file's
+    # voxels follow its 352-byte header and extensions).
+    offset = max(int(header.get_data_offset()), int(getattr(img.dataobj, "offset", 0)))
+    need = offset + declared
     image = Path(img.file_map["image"].filename)
+    raw = None
     if image.suffix == ".gz":
-        have = 0
+        chunks, have = [], 0
         try:
             with gzip.open(image, "rb") as f:
-                while have < need and (chunk := f.read(1 << 20)):
+                while have < need and (chunk := f.read(min(1 << 22, need - have))):
+                    chunks.append(chunk)
                     have += len(chunk)
         except (OSError, EOFError, zlib.error):
             pass  # a truncated stream: what was read is what it holds
+        raw = b"".join(chunks) if have >= need else None
     else:
         have = image.stat().st_size
     if have < need:
@@ -87,3 +95,4 @@ def _check_size(path: Path, img) -> None:
             f"a file holding the voxels its header declares ({need:,} bytes)",
             f"{have:,} bytes (truncated, or a corrupt header)",
         )
+    return img if raw is None else type(img).from_bytes(raw)
