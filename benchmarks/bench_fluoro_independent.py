@@ -63,13 +63,13 @@ def _trial(scene, shots, start):
     from navigation.fluoro_registration import FluoroRegistrationError, register_fluoro
     from robot.transforms import transform_points
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     accepted = True
     try:
         res = register_fluoro(scene.ct.hu, scene.ct.affine, shots, start, scene.targets_ct)
     except FluoroRegistrationError as e:
         res, accepted = e.result, False
-    seconds = time.perf_counter() - t0
+    seconds = (time.perf_counter() - t0, time.process_time() - c0)  # wall, CPU (both threads)
     T = start if res is None else res.T_ref_ct
     err = np.linalg.norm(
         transform_points(T, scene.pedicles_ct)
@@ -100,7 +100,7 @@ def run(trials: int = 12, group: int = 1, out: str | None = None, plot: str | No
             axis=1,
         ).max()
         for kind, kind_shots in shots.items():
-            tre, accepted, sim, seconds = _trial(scene, kind_shots, start)
+            tre, accepted, sim, (seconds, cpu) = _trial(scene, kind_shots, start)
             rows.append(
                 {
                     "trial": trial,
@@ -112,6 +112,7 @@ def run(trials: int = 12, group: int = 1, out: str | None = None, plot: str | No
                     "accepted": accepted,
                     "similarity": sim,
                     "seconds": seconds,
+                    "cpu_seconds": cpu,
                 }
             )
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
@@ -150,6 +151,7 @@ def summarise(rows: list[dict]) -> dict:
             "refused": int(np.sum(~acc)),
             "refused_but_within_1mm": int(np.sum(~acc & (tre <= 1.0))),
             "seconds_median": float(np.median([r["seconds"] for r in rs])),
+            "cpu_seconds_median": float(np.median([r.get("cpu_seconds", np.nan) for r in rs])),
             "success_by_start_mm": bins,
         }
     return out
@@ -191,10 +193,10 @@ def report(summary: dict, trials: int, group: int) -> None:
             "0 false accepts",
         ),
         (
-            "time per registration, median (s)",
-            f"{ind['seconds_median']:.1f}",
-            f"product DRR: {own['seconds_median']:.1f}",
-            "",
+            "time per registration, median (s): wall; CPU",
+            f"{ind['seconds_median']:.1f}; {ind['cpu_seconds_median']:.1f}",
+            f"product DRR: {own['seconds_median']:.1f}; {own['cpu_seconds_median']:.1f}",
+            "<= 5 s",
         ),
     ]
     for band, (k, n) in ind["success_by_start_mm"].items():
