@@ -6,10 +6,12 @@ the isocentre, the flat detector ``sid_mm`` from the source, square, ``detector_
 in ``pixels`` x ``pixels``. The C-arm frame has its origin at the source, z along the central
 ray toward the detector, x along the image's u (right), y along v (down); a point X (ct, LPS)
 projects to ``(u, v) = (P @ [X, 1])[:2] / (P @ [X, 1])[2]``, origin at the top-left pixel's
-centre. Views, for a prone patient: ``ap`` (the beam anterior to posterior, the patient's left
-on the image's right, cranial up), ``lateral`` (the beam from the patient's left, posterior on
-the image's right, cranial up), ``oblique:DEG`` (the AP view turned DEG about the cranial axis:
-``oblique:90`` is the lateral).
+centre. A shot read from a file is rendered with the intrinsics its ``P`` holds
+(:func:`carm_of_projection`: a calibrated C-arm's principal point and SID), never with a SID
+stated beside it. Views, for a prone patient: ``ap`` (the beam anterior to posterior, the
+patient's left on the image's right, cranial up), ``lateral`` (the beam from the patient's
+left, posterior on the image's right, cranial up), ``oblique:DEG`` (the AP view turned DEG
+about the cranial axis: ``oblique:90`` is the lateral).
 
 The DRR: attenuation ``mu = mu_water (1 + HU / 1000)`` (0 below air), line integrals through
 the CT by Joseph's method, as RTK's forward projector computes them
