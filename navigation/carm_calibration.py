@@ -27,12 +27,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import rq
 from scipy.optimize import least_squares, linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
 from common.errors import InputError
-from navigation.carm import project
+from navigation.carm import decompose, project
 from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform
 
@@ -171,19 +170,6 @@ def dlt(points: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return np.linalg.inv(T2) @ P @ T3
 
 
-def decompose(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``K`` (3, 3, positive diagonal, ``K[2, 2] = 1``) and ``T_carm_frame`` (4, 4) with
-    ``P ~ K [R | t]`` (an RQ decomposition; the sign chosen so points lie in front)."""
-    P = np.asarray(P, float)
-    if np.linalg.det(P[:, :3]) < 0:
-        P = -P
-    K, R = rq(P[:, :3])
-    S = np.diag(np.sign(np.diag(K)))
-    K, R = K @ S, S @ R
-    t = np.linalg.solve(K, P[:, 3])
-    return K / K[2, 2], make_transform(R, t)
-
-
 def _params(f: float, pp: np.ndarray, T: np.ndarray) -> np.ndarray:
     return np.r_[f, pp, Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]]
 
@@ -248,6 +234,10 @@ def calibrate_carm(shots: list[CalibrationShot], phantom: BeadPhantom) -> CArmCa
         A shot in which not every bead is found (hidden, out of view, another phantom), shots
         of different detectors, or a fit that fails :func:`check_calibration`.
     """
+    for s in shots:
+        h, w = s.line_integrals.shape
+        if h != w:
+            raise InputError(s.name, "size_px", "a square detector's shot", f"{w} x {h}")
     sizes = {(s.line_integrals.shape, s.pixel_mm) for s in shots}
     if len(sizes) != 1:
         raise InputError("--shots", "size_px", "shots of one detector (one size, one pixel)")
@@ -276,7 +266,25 @@ def calibrate_carm(shots: list[CalibrationShot], phantom: BeadPhantom) -> CArmCa
         len(shots),
     )
     check_calibration(cal, shots[0].P_nominal, "--shots")
+    _check_each_bead(r, shots, phantom)
     return cal
+
+
+def _check_each_bead(residual_px: np.ndarray, shots: list, phantom: BeadPhantom) -> None:
+    """Refuse a fit in which one bead's shadow (``residual_px`` (shots x beads,), px) lies
+    further than ``TOL.max_carm_bead_px`` from where the fit puts it: the blob taken for it is
+    something else (the bead hidden, another blob in its place), which the RMS over every bead
+    would hide (one bead 4 px off among 290 moves the RMS by 0.2 px)."""
+    worst = int(np.argmax(residual_px))
+    k, j = divmod(worst, len(phantom.names))
+    if not residual_px[worst] <= TOL.max_carm_bead_px:
+        raise InputError(
+            shots[k].name,
+            f"bead {phantom.names[j]}",
+            f"its shadow within {TOL.max_carm_bead_px:g} px of where the fit puts it",
+            f"{residual_px[worst]:.1f} px (a blob that is not the bead: hidden, or another in "
+            "its place)",
+        )
 
 
 def check_calibration(cal: CArmCalibration, P_nominal: np.ndarray, source: str) -> None:
