@@ -48,8 +48,42 @@ def _grade(row: dict) -> str:
 def write_report(
     out: Path, robot_info, cal, reg, rows, seconds, sections=(), live=None, postop=None, preop=None
 ) -> None:
+    """The demo's ``report.md``: the robot, the calibration, the registration, the error
+    sources, the screws, then the C-arm stages, the live session and the sections."""
     placed = [r for r in rows if r["status"] == "placed"]
-    lines = [
+    lines = _head_lines(robot_info, cal, reg, seconds)
+    lines += _table(rows)
+    if placed:
+        lines += [
+            "",
+            f"Grade A: {sum(r['grade'] == 'A' for r in placed)}/{len(placed)}; "
+            f"mean tip error {np.mean([r['tip_error_mm'] for r in placed]):.3f} mm.",
+            "",
+        ]
+    lines += ["3D review: [review.html](review.html) (open offline in a browser).", ""]
+    if preop:
+        lines += _preop_lines(preop)
+    if postop:
+        lines += _postop_lines(postop)
+    if live:
+        lines += _live_lines(live)
+    if sections:
+        lines += [
+            "## Sections through each screw",
+            "",
+            "Axial and sagittal sections through the planned axis on the true cortex: the plan "
+            "(blue, the required margin dashed) and the screw as placed (green outline).",
+            "",
+        ]
+        for a, b in zip(sections[::2], sections[1::2], strict=True):
+            lines.append(f"![{a.stem}](sections/{a.name}) ![{b.stem}](sections/{b.name})")
+        lines.append("")
+    write_text(out / "report.md", "\n".join(lines) + "\n")
+
+
+def _head_lines(robot_info: dict, cal: dict, reg, seconds: float) -> list[str]:
+    """The report's sections before the screws' table."""
+    return [
         "# spine-nav demo",
         "",
         f"Run time {seconds:.1f} s.",
@@ -97,33 +131,6 @@ def write_report(
         "## Screws (calibrated robot, one tracked correction)",
         "",
     ]
-    lines += _table(rows)
-    if placed:
-        lines += [
-            "",
-            f"Grade A: {sum(r['grade'] == 'A' for r in placed)}/{len(placed)}; "
-            f"mean tip error {np.mean([r['tip_error_mm'] for r in placed]):.3f} mm.",
-            "",
-        ]
-    lines += ["3D review: [review.html](review.html) (open offline in a browser).", ""]
-    if preop:
-        lines += _preop_lines(preop)
-    if postop:
-        lines += _postop_lines(postop)
-    if live:
-        lines += _live_lines(live)
-    if sections:
-        lines += [
-            "## Sections through each screw",
-            "",
-            "Axial and sagittal sections through the planned axis on the true cortex: the plan "
-            "(blue, the required margin dashed) and the screw as placed (green outline).",
-            "",
-        ]
-        for a, b in zip(sections[::2], sections[1::2], strict=True):
-            lines.append(f"![{a.stem}](sections/{a.name}) ![{b.stem}](sections/{b.name})")
-        lines.append("")
-    write_text(out / "report.md", "\n".join(lines) + "\n")
 
 
 def _preop_lines(preop: dict) -> list[str]:
