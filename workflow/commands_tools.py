@@ -51,62 +51,70 @@ def cmd_calibrate_tool(args: argparse.Namespace) -> int:
     only_with(args.pointer, "--pointer", "--tube", bool(args.tube))
     only_with(args.design, "--design", "--tube", bool(args.tube))
     if args.pivot:
-        _, _, poses = read_ndi_poses(args.pivot)
-        cal = pivot_calibration(poses, args.pivot)
-        write_pointer(
-            args.out,
-            {
-                "tip_mm": cal.tip_mm.tolist(),
-                "pivot_mm": cal.pivot_mm.tolist(),
-                "rms_mm": cal.rms_mm,
-                "frames": cal.frames,
-                "rotation_spread_deg": list(cal.spread_deg),
-                "source": str(args.pivot),
-                "checks": [{"name": "pivot residual and rotation", "passed": True}],
-            },
-        )
-        print(
-            f"pivot calibration over {cal.frames} poses: tip {np.round(cal.tip_mm, 3).tolist()} mm "
-            f"(marker), pivot {np.round(cal.pivot_mm, 3).tolist()} mm (tracker), RMS "
-            f"{cal.rms_mm:.3f} mm, rotation spread {cal.spread_deg[0]:.0f} / "
-            f"{cal.spread_deg[1]:.0f} deg"
-        )
+        _pivot(args.pivot, args.out)
     else:
-        if not args.pointer:
-            raise InputError(
-                "--tube", "options", "--pointer with the pointer's calibration", "none"
-            )
-        tip, pointer_checks = read_pointer_file(args.pointer)
-        check_recorded(pointer_checks)  # a pointer whose own calibration failed measures nothing
-        T_pointer, T_robot = tube_poses(args.tube)
-        x_ref = read_tool(args.design)[:3, 0] if args.design else None
-        cal = tube_calibration(tip, T_pointer, T_robot, args.tube, x_ref)
-        write_tool(
-            args.out,
-            cal.T_robot_marker_guide,
-            {
-                "rms_mm": cal.rms_mm,
-                "span_mm": cal.span_mm,
-                "frames": cal.frames,
-                "source": str(args.tube),
-                "pointer": str(args.pointer),
-                "checks": [{"name": "tube axis fit", "passed": True}],
-            },
-            roll="design" if args.design else "arbitrary",
-        )
-        T = cal.T_robot_marker_guide
-        print(
-            f"guide tube over {cal.frames} frames: tip {np.round(T[:3, 3], 3).tolist()} mm, axis "
-            f"{np.round(T[:3, 2], 4).tolist()} (robot marker), {cal.rms_mm:.3f} mm RMS off the "
-            f"axis over {cal.span_mm:.0f} mm"
-        )
-        if not args.design:
-            print(
-                "note: a round tube shows no roll about its axis; guide takes it from the "
-                "robot's marker_array (or refuses without one); --design sets it from CAD"
-            )
+        _tube(args)
     print(f"wrote {args.out}")
     return 0
+
+
+def _pivot(path, out) -> None:
+    """The pointer's tip from a pivot recording, written and printed."""
+    _, _, poses = read_ndi_poses(path)
+    cal = pivot_calibration(poses, path)
+    write_pointer(
+        out,
+        {
+            "tip_mm": cal.tip_mm.tolist(),
+            "pivot_mm": cal.pivot_mm.tolist(),
+            "rms_mm": cal.rms_mm,
+            "frames": cal.frames,
+            "rotation_spread_deg": list(cal.spread_deg),
+            "source": str(path),
+            "checks": [{"name": "pivot residual and rotation", "passed": True}],
+        },
+    )
+    print(
+        f"pivot calibration over {cal.frames} poses: tip {np.round(cal.tip_mm, 3).tolist()} mm "
+        f"(marker), pivot {np.round(cal.pivot_mm, 3).tolist()} mm (tracker), RMS "
+        f"{cal.rms_mm:.3f} mm, rotation spread {cal.spread_deg[0]:.0f} / "
+        f"{cal.spread_deg[1]:.0f} deg"
+    )
+
+
+def _tube(args: argparse.Namespace) -> None:
+    """The guide tube's axis and tip in the robot marker from the pointer slid down it."""
+    if not args.pointer:
+        raise InputError("--tube", "options", "--pointer with the pointer's calibration", "none")
+    tip, pointer_checks = read_pointer_file(args.pointer)
+    check_recorded(pointer_checks)  # a pointer whose own calibration failed measures nothing
+    T_pointer, T_robot = tube_poses(args.tube)
+    x_ref = read_tool(args.design)[:3, 0] if args.design else None
+    cal = tube_calibration(tip, T_pointer, T_robot, args.tube, x_ref)
+    write_tool(
+        args.out,
+        cal.T_robot_marker_guide,
+        {
+            "rms_mm": cal.rms_mm,
+            "span_mm": cal.span_mm,
+            "frames": cal.frames,
+            "source": str(args.tube),
+            "pointer": str(args.pointer),
+            "checks": [{"name": "tube axis fit", "passed": True}],
+        },
+        roll="design" if args.design else "arbitrary",
+    )
+    T = cal.T_robot_marker_guide
+    print(
+        f"guide tube over {cal.frames} frames: tip {np.round(T[:3, 3], 3).tolist()} mm, axis "
+        f"{np.round(T[:3, 2], 4).tolist()} (robot marker), {cal.rms_mm:.3f} mm RMS off the "
+        f"axis over {cal.span_mm:.0f} mm"
+    )
+    if not args.design:
+        print(
+            "note: a round tube shows no roll about its axis; guide takes it from the "
+            "robot's marker_array (or refuses without one); --design sets it from CAD"
+        )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
