@@ -146,6 +146,34 @@ def measured_motions(
     """
     design = ball_distances(robot.fixture_balls)
     n_balls = len(robot.fixture_balls)
+    shots = _checked_units(shots, n_balls, design)
+    usable, excluded = _usable_poses(poses, shots, n_balls, design, seat_tolerance_mm)
+    measured_ids = {int(p) for p in shots.pose_id}
+    unknown = sorted(measured_ids - {int(p) for p in poses.pose_id})
+    warnings = [f"measurements of pose_id {p} have no commanded pose; ignored" for p in unknown]
+    warnings += list(shots.dropped)
+    if 0 not in usable:
+        reason = next((e.reason for e in excluded if e.pose_id == 0), "not measured")
+        raise InputError(shots.source, "pose_id 0", "a usable home measurement", reason)
+    balls = robot.fixture_balls
+    T_laser_fixture_0 = fit_fixture_pose(balls, shots.balls[usable[0]])
+    ids = np.array([p for p in poses.pose_id if int(p) in usable and int(p) != 0], dtype=int)
+    T = fit_fixture_pose(balls, shots.balls[[usable[int(p)] for p in ids]])
+    M = invert_transform(T_laser_fixture_0) @ T
+    N = robot.params.T_fixture_platform()
+    Y = invert_transform(N) @ M @ N
+    index = np.array([poses.index_of(int(p)) for p in ids], dtype=int)
+    state = limit_state(robot, pose_to_matrix(poses.pose[index]))
+    for k in np.flatnonzero(~state.ok):
+        warnings.append(f"pose_id {ids[k]} is outside the robot's limits; kept (measured data)")
+    return MeasuredMotions(
+        ids, index, M, Y, excluded, warnings, _ball_sigma(shots, list(usable.values()), design)
+    )
+
+
+def _checked_units(shots: BallTable, n_balls: int, design: np.ndarray) -> BallTable:
+    """The shots of the fixture's ``n_balls`` balls, refused when they number more balls or
+    their distances are not the design's in mm (metres or micrometres given as mm)."""
     if shots.balls.shape[1] > n_balls and np.isfinite(shots.balls[:, n_balls:]).any():
         raise InputError(
             shots.source,
@@ -166,6 +194,14 @@ def measured_motions(
                 "ball positions in mm matching the fixture's balls_mm",
                 f"ball distances {ratio:.4g} times the design{hint}",
             )
+    return shots
+
+
+def _usable_poses(
+    poses: PoseTable, shots: BallTable, n_balls: int, design: np.ndarray, seat_tolerance_mm: float
+) -> tuple[dict[int, int], list[Exclusion]]:
+    """The commanded poses whose shots can be used (pose_id -> shot row) and those excluded,
+    each with its reason (not measured, shots that disagree, a ball missing, mis-seated)."""
     excluded: list[Exclusion] = []
     usable: dict[int, int] = {}
     measured_ids = {int(p): k for k, p in enumerate(shots.pose_id)}
@@ -182,8 +218,7 @@ def measured_motions(
         if missing:
             excluded.append(Exclusion(pid, f"ball {' and '.join(map(str, missing))} missing"))
             continue
-        d = ball_distances(shots.balls[k])
-        err = np.abs(d - design).max()
+        err = np.abs(ball_distances(shots.balls[k]) - design).max()
         if err > seat_tolerance_mm:
             excluded.append(
                 Exclusion(
@@ -195,26 +230,7 @@ def measured_motions(
             )
             continue
         usable[pid] = k
-    unknown = sorted(set(measured_ids) - {int(p) for p in poses.pose_id})
-    warnings = [f"measurements of pose_id {p} have no commanded pose; ignored" for p in unknown]
-    warnings += list(shots.dropped)
-    if 0 not in usable:
-        reason = next((e.reason for e in excluded if e.pose_id == 0), "not measured")
-        raise InputError(shots.source, "pose_id 0", "a usable home measurement", reason)
-    balls = robot.fixture_balls
-    T_laser_fixture_0 = fit_fixture_pose(balls, shots.balls[usable[0]])
-    ids = np.array([p for p in poses.pose_id if int(p) in usable and int(p) != 0], dtype=int)
-    T = fit_fixture_pose(balls, shots.balls[[usable[int(p)] for p in ids]])
-    M = invert_transform(T_laser_fixture_0) @ T
-    N = robot.params.T_fixture_platform()
-    Y = invert_transform(N) @ M @ N
-    index = np.array([poses.index_of(int(p)) for p in ids], dtype=int)
-    state = limit_state(robot, pose_to_matrix(poses.pose[index]))
-    for k in np.flatnonzero(~state.ok):
-        warnings.append(f"pose_id {ids[k]} is outside the robot's limits; kept (measured data)")
-    return MeasuredMotions(
-        ids, index, M, Y, excluded, warnings, _ball_sigma(shots, list(usable.values()), design)
-    )
+    return usable, excluded
 
 
 def _ball_sigma(shots: BallTable, rows: list[int], design: np.ndarray) -> float:
