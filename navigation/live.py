@@ -269,58 +269,11 @@ def _settled(tube: tuple[tuple[float, np.ndarray], ...], t: float) -> bool:
 def step(watch: Watch, scene: LiveScene, event: Frame | Tick | Connection | Reregistration) -> Step:
     """The session after one event (see the module docstring)."""
     t = float(event.time_s)
-    events: list[dict] = []
-    if isinstance(event, Connection):
-        watch = replace(watch, connected=event.connected)
-        events.append({"event": "connection", "connected": event.connected, "time_s": _round(t)})
-    elif isinstance(event, Reregistration):
-        if watch.moved is not None:
-            events.append({"event": "latch cleared", "reason": "re-registration"})
-        watch = replace(watch, moved=None, touch=None)
-    elif isinstance(event, Frame):
-        watch = _read_frame(watch, event)
-    elif isinstance(event, Tick) and event.data_s is not None:
-        watch = replace(watch, last_data_s=max(watch.last_data_s or event.data_s, event.data_s))
+    watch, events = _applied(watch, event, t)
     tools = _tool_states(watch, t)
     fresh = {tool for tool, s in tools.items() if s["state"] == "OK"}
-    traj = scene.trajectory
-    numbers: dict[str, float | None] = dict.fromkeys(
-        ("entry_offset_mm", "angle_deg", "depth_mm", "pointer_to_entry_mm")
-    )
-    distances: dict[str, float] = {}
-    outputs: dict[str, np.ndarray | None] = dict.fromkeys(
-        ("StylusTipToReference", "GuideToReference")
-    )
-    if "Reference" in fresh:
-        T_ref_tracker = invert_transform(watch.poses["Reference"])
-        T_ct_ref = invert_transform(scene.T_ref_ct)
-        if "Stylus" in fresh and scene.tip_stylus is not None:
-            tip = make_transform(np.eye(3), scene.tip_stylus)
-            T_ref_tip = T_ref_tracker @ watch.poses["Stylus"] @ tip
-            outputs["StylusTipToReference"] = T_ref_tip
-            tip_ct = (T_ct_ref @ T_ref_tip)[:3, 3]
-            distances = {
-                tr.name: _round(np.linalg.norm(tip_ct - tr.entry_ct)) for tr in scene.trajectories
-            }
-            numbers["pointer_to_entry_mm"] = distances[traj.name]
-            if isinstance(event, Frame) and event.readings.get("Stylus") is not None:
-                touch, shift = _touch(watch.touch, scene, t, T_ref_tip[:3, 3])
-                watch = replace(watch, touch=touch)
-                if shift is not None:
-                    check = {"point": touch.point, "shift_mm": _round(shift)}
-                    events.append({"event": "reference check", **check})
-                    if shift > TOL.reference_moved_mm and watch.moved is None:
-                        watch = replace(watch, moved={**check, "time_s": _round(t)})
-        if "RobotMarker" in fresh and scene.T_robot_marker_guide is not None:
-            T_ref_guide = T_ref_tracker @ watch.poses["RobotMarker"] @ scene.T_robot_marker_guide
-            outputs["GuideToReference"] = T_ref_guide
-            offset, angle, depth = guide_deviation(T_ct_ref @ T_ref_guide, traj)
-            numbers |= {"entry_offset_mm": offset, "angle_deg": angle, "depth_mm": depth}
-            if isinstance(event, Frame) and event.readings.get("RobotMarker") is not None:
-                tip = (T_ct_ref @ T_ref_guide)[:3, 3]
-                window = tuple(s for s in watch.tube if s[0] >= t - 2 * TOL.settle_s)
-                watch = replace(watch, tube=(*window, (t, tip)))
-    state, reason = _state(watch, t, tools, numbers)
+    watch, seen = _measured(watch, scene, event, t, fresh, events)
+    state, reason = _state(watch, t, tools, seen.numbers)
     due = state == "OFF_PLAN" and _settled(watch.tube, t) and _not_corrected_here(watch, t)
     for tool, s in tools.items():
         if watch.tools.get(tool, "MISSING") != s["state"]:
@@ -337,16 +290,91 @@ def step(watch: Watch, scene: LiveScene, event: Frame | Tick | Connection | Rere
         "time_s": _round(t),
         "frame": watch.frames,
         "state": state,
-        "trajectory": traj.name,
-        **{k: _round(v) for k, v in numbers.items()},
-        "pointer_to_entries_mm": distances or None,
+        "trajectory": scene.trajectory.name,
+        **{k: _round(v) for k, v in seen.numbers.items()},
+        "pointer_to_entries_mm": seen.distances or None,
         "tools": tools,
         "frame_age_s": _round(None if watch.arrival_s is None else t - watch.arrival_s),
         "tracker_time_s": None if watch.tracker_s is None else round(watch.tracker_s, 6),
         "reason": reason,
         "reference_moved": dict(watch.moved) if watch.moved is not None else None,
     }
-    return Step(watch, status, events, outputs, due)
+    return Step(watch, status, events, seen.outputs, due)
+
+
+def _applied(watch: Watch, event, t: float) -> tuple[Watch, list[dict]]:
+    """The watch after the event itself (a connection's change, a re-registration clearing
+    the latch, a frame's readings, a tick's data time), and the events it logs."""
+    events: list[dict] = []
+    if isinstance(event, Connection):
+        watch = replace(watch, connected=event.connected)
+        events.append({"event": "connection", "connected": event.connected, "time_s": _round(t)})
+    elif isinstance(event, Reregistration):
+        if watch.moved is not None:
+            events.append({"event": "latch cleared", "reason": "re-registration"})
+        watch = replace(watch, moved=None, touch=None)
+    elif isinstance(event, Frame):
+        watch = _read_frame(watch, event)
+    elif isinstance(event, Tick) and event.data_s is not None:
+        watch = replace(watch, last_data_s=max(watch.last_data_s or event.data_s, event.data_s))
+    return watch, events
+
+
+@dataclass(frozen=True)
+class _Seen:
+    """What the fresh tools show: the status's numbers (mm, deg), the pointer's distance to
+    each entry (mm), the outgoing transforms (ref, mm; None when not seen)."""
+
+    numbers: dict
+    distances: dict
+    outputs: dict
+
+
+def _measured(
+    watch: Watch, scene: LiveScene, event, t: float, fresh: set[str], events: list[dict]
+) -> tuple[Watch, _Seen]:
+    """The pointer and the tube measured against the plan when the reference is fresh; a new
+    stylus reading feeds the check-point touch (its shift logged, REFERENCE_MOVED latched
+    beyond ``TOL.reference_moved_mm``), a new robot-marker reading the tube's settling."""
+    traj = scene.trajectory
+    numbers: dict[str, float | None] = dict.fromkeys(
+        ("entry_offset_mm", "angle_deg", "depth_mm", "pointer_to_entry_mm")
+    )
+    distances: dict[str, float] = {}
+    outputs: dict[str, np.ndarray | None] = dict.fromkeys(
+        ("StylusTipToReference", "GuideToReference")
+    )
+    if "Reference" not in fresh:
+        return watch, _Seen(numbers, distances, outputs)
+    T_ref_tracker = invert_transform(watch.poses["Reference"])
+    T_ct_ref = invert_transform(scene.T_ref_ct)
+    if "Stylus" in fresh and scene.tip_stylus is not None:
+        tip = make_transform(np.eye(3), scene.tip_stylus)
+        T_ref_tip = T_ref_tracker @ watch.poses["Stylus"] @ tip
+        outputs["StylusTipToReference"] = T_ref_tip
+        tip_ct = (T_ct_ref @ T_ref_tip)[:3, 3]
+        distances = {
+            tr.name: _round(np.linalg.norm(tip_ct - tr.entry_ct)) for tr in scene.trajectories
+        }
+        numbers["pointer_to_entry_mm"] = distances[traj.name]
+        if isinstance(event, Frame) and event.readings.get("Stylus") is not None:
+            touch, shift = _touch(watch.touch, scene, t, T_ref_tip[:3, 3])
+            watch = replace(watch, touch=touch)
+            if shift is not None:
+                check = {"point": touch.point, "shift_mm": _round(shift)}
+                events.append({"event": "reference check", **check})
+                if shift > TOL.reference_moved_mm and watch.moved is None:
+                    watch = replace(watch, moved={**check, "time_s": _round(t)})
+    if "RobotMarker" in fresh and scene.T_robot_marker_guide is not None:
+        T_ref_guide = T_ref_tracker @ watch.poses["RobotMarker"] @ scene.T_robot_marker_guide
+        outputs["GuideToReference"] = T_ref_guide
+        offset, angle, depth = guide_deviation(T_ct_ref @ T_ref_guide, traj)
+        numbers |= {"entry_offset_mm": offset, "angle_deg": angle, "depth_mm": depth}
+        if isinstance(event, Frame) and event.readings.get("RobotMarker") is not None:
+            tip = (T_ct_ref @ T_ref_guide)[:3, 3]
+            window = tuple(s for s in watch.tube if s[0] >= t - 2 * TOL.settle_s)
+            watch = replace(watch, tube=(*window, (t, tip)))
+    return watch, _Seen(numbers, distances, outputs)
 
 
 def _said(watch: Watch, tool: str) -> str:
