@@ -15,12 +15,12 @@ DICOM_FOLDER = "ct_dicom"  # the CT as a series, one CT Image Storage file a sli
 
 
 def cmd_phantom(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     levels = parse_levels(args.levels)
     only_with(args.ct_voxel_mm, "--ct-voxel-mm", "--ct", args.ct)
     only_with(args.dicom, "--dicom", "--ct", args.ct)
     check_output_folder(args.out, "phantom", overwrite=args.overwrite)  # before the work
+    from tqdm import tqdm
+
     bar = tqdm(total=len(levels), desc="phantom", file=sys.stderr, disable=None, leave=False)
     try:
         phantom = build_phantom(
@@ -29,19 +29,7 @@ def cmd_phantom(args: argparse.Namespace) -> int:
     finally:
         bar.close()
     voxel = args.ct_voxel_mm or Scanner().voxel_mm
-    ct = None
-    if args.ct:
-        import numpy as np
-
-        from phantoms.ct import phantom_ct
-
-        ct = phantom_ct(
-            [(r.name, r.outer, r.inner) for r in phantom.levels],
-            phantom.fiducials,
-            phantom.truth["base_plate"]["top_y_mm"],
-            np.random.default_rng([args.seed, 22]),  # the scanner's noise, apart from anatomy
-            Scanner(voxel_mm=voxel),
-        )
+    ct = _scanned(phantom, args.seed, voxel) if args.ct else None
     with output_folder(args.out, "phantom", overwrite=args.overwrite) as work:
         files = write_phantom(phantom, work)
         if ct is not None:
@@ -56,11 +44,44 @@ def cmd_phantom(args: argparse.Namespace) -> int:
         f"pig-spine phantom, seed {args.seed}, {args.resolution_mm} mm grid, "
         f"cortex {phantom.truth['cortex_mm']} mm, written to {args.out} ({len(files)} files)"
     )
+    _print_levels(phantom.truth["levels"])
+    scanned = ""
+    if ct is not None:
+        dicom = f"; as a DICOM series in {DICOM_FOLDER}/" if args.dicom else ""
+        scanned = (
+            f"; CT {ct.hu.shape[0]}x{ct.hu.shape[1]}x{ct.hu.shape[2]} voxels of "
+            f"{voxel} mm (ct.nii.gz, labels.nii.gz{dicom})"
+        )
+    print(
+        f"fiducials: {len(phantom.fiducials)} spheres (fiducials_ct.csv); reference array on "
+        f"{phantom.truth['ref']['clamped_to']} (ref_geometry.json); robot array "
+        "(robot_marker_geometry.json); ground truth in truth.json" + scanned
+    )
+    return 0
+
+
+def _scanned(phantom, seed: int, voxel_mm: float):
+    """The phantom's CT (HU) and label map, the scanner's noise drawn apart from the anatomy."""
+    import numpy as np
+
+    from phantoms.ct import phantom_ct
+
+    return phantom_ct(
+        [(r.name, r.outer, r.inner) for r in phantom.levels],
+        phantom.fiducials,
+        phantom.truth["base_plate"]["top_y_mm"],
+        np.random.default_rng([seed, 22]),  # the scanner's noise, apart from anatomy
+        Scanner(voxel_mm=voxel_mm),
+    )
+
+
+def _print_levels(levels: list[dict]) -> None:
+    """A line per level: its pedicles' widths, corridors, cortex-to-cortex, triangles."""
     print(
         "level  pedicle width L/R (mm)  corridor L/R (mm)  cortex-to-cortex L/R (mm)  "
         "triangles outer/inner"
     )
-    for lvl in phantom.truth["levels"]:
+    for lvl in levels:
         left, right = lvl["pedicles"]
         print(
             f"{lvl['level']:<6} {left['isthmus_width_mm']:5.2f} / {right['isthmus_width_mm']:5.2f}"
@@ -68,20 +89,6 @@ def cmd_phantom(args: argparse.Namespace) -> int:
             f"      {left['cortex_to_cortex_mm']:5.1f} / {right['cortex_to_cortex_mm']:5.1f}"
             f"                  {lvl['triangles']['outer']} / {lvl['triangles']['inner']}"
         )
-    print(
-        f"fiducials: {len(phantom.fiducials)} spheres (fiducials_ct.csv); reference array on "
-        f"{phantom.truth['ref']['clamped_to']} (ref_geometry.json); robot array "
-        "(robot_marker_geometry.json); ground truth in truth.json"
-        + (
-            f"; CT {ct.hu.shape[0]}x{ct.hu.shape[1]}x{ct.hu.shape[2]} voxels of "
-            f"{voxel} mm (ct.nii.gz, labels.nii.gz"
-            + (f"; as a DICOM series in {DICOM_FOLDER}/" if args.dicom else "")
-            + ")"
-            if ct is not None
-            else ""
-        )
-    )
-    return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
