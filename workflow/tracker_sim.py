@@ -15,6 +15,39 @@ from phantoms.tracker_stream import Fault, TrackerStream
 from workflow.igtl_link import BroadcastServer
 
 
+def _wait_for_client(server: BroadcastServer, seconds: float) -> None:
+    """Accept until the first client connects, at most ``seconds``."""
+    import select
+
+    deadline = time.monotonic() + seconds
+    while not server.peers and time.monotonic() < deadline:
+        select.select([server.listener], [], [], 0.5)
+        server.accept()
+
+
+def _strike(faults, done: set[int], t: float, epoch0: float, server, garbage) -> list[dict]:
+    """The faults due at ``t`` (s of the script) not struck yet: marked done, garbage sent,
+    each logged with its wall-clock time."""
+    struck = []
+    for k, f in enumerate(faults):
+        if k not in done and t >= f.start_s:
+            done.add(k)
+            struck.append(
+                {
+                    "fault": f.kind,
+                    "tool": f.tool,
+                    "amount": f.amount,
+                    "time_s": round(t, 6),
+                    "epoch_s": epoch0 + t,
+                }
+            )
+            if f.kind == "garbage":
+                server.send(bytes(garbage.integers(0, 256, 4096, dtype=np.uint8)))
+            if f.kind == "hide":
+                struck[-1]["until_s"] = f.end_s
+    return struck
+
+
 def serve_stream(
     stream: TrackerStream,
     server: BroadcastServer,
@@ -44,33 +77,13 @@ def serve_stream(
         if started is not None:  # inside: a Ctrl-C right after the "streaming" line is counted
             started()
         if wait_for_client is not None:  # the script's clock starts at the first client
-            import select
-
-            deadline = time.monotonic() + wait_for_client
-            while not server.peers and time.monotonic() < deadline:
-                select.select([server.listener], [], [], 0.5)
-                server.accept()
+            _wait_for_client(server, wait_for_client)
             start, epoch0 = time.monotonic(), time.time()
         while True:
             t = time.monotonic() - start
             if seconds is not None and t >= seconds:
                 break
-            for k, f in enumerate(faults):
-                if k not in done and t >= f.start_s:
-                    done.add(k)
-                    events.append(
-                        {
-                            "fault": f.kind,
-                            "tool": f.tool,
-                            "amount": f.amount,
-                            "time_s": round(t, 6),
-                            "epoch_s": epoch0 + t,
-                        }
-                    )
-                    if f.kind == "garbage":
-                        server.send(bytes(garbage.integers(0, 256, 4096, dtype=np.uint8)))
-                    if f.kind == "hide":
-                        events[-1]["until_s"] = f.end_s
+            events += _strike(faults, done, t, epoch0, server, garbage)
             if any(f.kind == "kill" and t >= f.start_s for f in faults):
                 break
             server.accept()
