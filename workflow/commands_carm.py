@@ -52,7 +52,6 @@ def _ct_shot(args: argparse.Namespace) -> int:
     )
     from navigation.formats.carm import sidecar, write_shot
     from navigation.formats.ct import ct_patient, read_ct
-    from navigation.formats.plan import load_plan
 
     view_rotation(args.view)  # a bad view is refused before any work
     inputs = {"--ct": args.ct, "--screws": args.screws, "--registration": args.registration}
@@ -64,18 +63,7 @@ def _ct_shot(args: argparse.Namespace) -> int:
     lps_of = _voxels_to_lps(affine)
     lo_hi = np.array([lps_of(np.zeros(3)), lps_of(np.array(hu.shape, float) - 1)])
     lo, hi = lo_hi.min(axis=0), lo_hi.max(axis=0)
-    screws = []
-    if args.screws:
-        for t in load_plan(args.screws):
-            for name, p in (("entry", t.entry_ct), ("tip", t.tip_ct)):
-                if np.any(p < lo) or np.any(p > hi):
-                    raise InputError(
-                        str(args.screws),
-                        f"{t.name} {name}",
-                        "a screw inside the CT (is the plan of another CT?)",
-                        f"{np.round(p, 1).tolist()} outside the volume",
-                    )
-            screws.append((t.entry_ct, t.tip_ct, t.screw.diameter_mm))
+    screws = _screws_inside(args.screws, lo, hi) if args.screws else []
     if args.isocentre:
         iso = parse_numbers(args.isocentre, 3, "--isocentre")
         if np.any(iso < lo) or np.any(iso > hi):
@@ -112,6 +100,25 @@ def _ct_shot(args: argparse.Namespace) -> int:
     )
     print(f"wrote {png} and {meta}")
     return 0
+
+
+def _screws_inside(path, lo: np.ndarray, hi: np.ndarray) -> list[tuple]:
+    """The plan's screws (entry (3,), tip (3,), diameter; ct, mm), each end inside the CT's
+    box ``lo``-``hi`` (else refused: the plan of another CT)."""
+    from navigation.formats.plan import load_plan
+
+    screws = []
+    for t in load_plan(path):
+        for name, p in (("entry", t.entry_ct), ("tip", t.tip_ct)):
+            if np.any(p < lo) or np.any(p > hi):
+                raise InputError(
+                    str(path),
+                    f"{t.name} {name}",
+                    "a screw inside the CT (is the plan of another CT?)",
+                    f"{np.round(p, 1).tolist()} outside the volume",
+                )
+        screws.append((t.entry_ct, t.tip_ct, t.screw.diameter_mm))
+    return screws
 
 
 def _tracked(args, hu, affine, iso, screws, rng) -> tuple:
