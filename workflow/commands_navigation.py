@@ -354,7 +354,12 @@ def _print_guide(name: str, out: dict, solution) -> None:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``register`` and ``guide``."""
-    reg = add_command(sub, "register")
+    _register_parser(add_command(sub, "register"))
+    _guide_parser(add_command(sub, "guide"))
+
+
+def _register_parser(reg: argparse.ArgumentParser) -> None:
+    """``register``'s options: paired points (with surface refinement), or 2D/3D."""
     reg.add_argument(
         "--fixed",
         help="fiducials in ct: name,x_mm,y_mm,z_mm, or a 3D Slicer point list (.mrk.json)",
@@ -400,7 +405,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     reg.add_argument("--mesh", help="the vertebra mesh (ct) the surface points lie on")
     reg.add_argument("--out", required=True, help="registration JSON (registration/1)")
     reg.set_defaults(handler=cmd_register)
-    guide = add_command(sub, "guide")
+
+
+def _guide_parser(guide: argparse.ArgumentParser) -> None:
+    """``guide``'s options: the robot, the plan, the registration, the tracked poses, the
+    checks and their limits."""
     guide.add_argument("--robot", required=True, help="calibrated stewart-robot/1 JSON")
     guide.add_argument(
         "--allow-uncalibrated",
