@@ -243,7 +243,12 @@ def _print_uncertainty(u: dict) -> None:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``simulate-calibration`` and ``calibrate``."""
-    sim = add_command(sub, "simulate-calibration")
+    _simulate_parser(add_command(sub, "simulate-calibration"))
+    _calibrate_parser(add_command(sub, "calibrate"))
+
+
+def _simulate_parser(sim: argparse.ArgumentParser) -> None:
+    """``simulate-calibration``'s options: the robot, the poses, the errors, the session."""
     sim.add_argument("--robot", help="nominal stewart-robot/1 JSON (default: the shipped robot)")
     sim.add_argument("--out", required=True, help="output folder (new, or empty)")
     sim.add_argument(
@@ -282,7 +287,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="as-built fixture angle errors, deg (default 0.3)",
     )
     sim.set_defaults(handler=cmd_simulate)
-    cal = add_command(sub, "calibrate")
+
+
+def _calibrate_parser(cal: argparse.ArgumentParser) -> None:
+    """``calibrate``'s options: the session's files, the method, the validation, the outputs."""
     cal.add_argument("--robot", help="nominal stewart-robot/1 JSON (default: the shipped robot)")
     cal.add_argument("--poses", required=True, help="poses.csv")
     cal.add_argument("--measurements", required=True, help="measurements.csv")
