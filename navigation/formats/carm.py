@@ -99,8 +99,6 @@ def read_shot(
         that is not a finite rank-3 3x4 or whose centre is not ``source_mm`` (within 1 mm: two
         poses in one file), an empty window, a ``patient`` that is not a text.
     """
-    import cv2
-
     path = Path(path)
     meta_path = sidecar(path) if path.suffix.lower() == ".png" else path
     data = read_json(meta_path, (CARM_SHOT,))
@@ -131,19 +129,7 @@ def read_shot(
     frame = required(data, "frame", src)
     if frame not in frames:
         raise InputError(src, "frame", f"one of {frames}", repr(frame))
-    name = data.get("image", meta_path.with_suffix(".png").name)
-    if not isinstance(name, str) or not name or Path(name).name != name:
-        raise InputError(src, "image", "the PNG's file name, beside the JSON", repr(name))
-    png = meta_path.parent / name
-    if not png.is_file():
-        raise InputError(src, "image", f"the shot's PNG beside its JSON ({name})", "no such file")
-    image = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
-    if image is None or image.ndim != 2:
-        raise InputError(src, "image", f"a grey PNG ({name})", "unreadable or in colour")
-    if [image.shape[1], image.shape[0]] != size.astype(int).tolist():
-        raise InputError(
-            src, "size_px", f"the PNG's size ({image.shape[1]} x {image.shape[0]})", str(size)
-        )
+    image = _shot_image(data, meta_path, size, src)
     patient = data.get("patient")
     if patient is not None and (not isinstance(patient, str) or not patient.strip()):
         raise InputError(src, "patient", "the patient's ID (a text)", repr(patient))
@@ -161,6 +147,27 @@ def read_shot(
         **lengths,
     }
     return L, geometry
+
+
+def _shot_image(data: dict, meta_path: Path, size: np.ndarray, src: str) -> np.ndarray:
+    """The shot's grey PNG (h, w), named by the JSON's ``image`` and beside it, of the size
+    the JSON states."""
+    import cv2
+
+    name = data.get("image", meta_path.with_suffix(".png").name)
+    if not isinstance(name, str) or not name or Path(name).name != name:
+        raise InputError(src, "image", "the PNG's file name, beside the JSON", repr(name))
+    png = meta_path.parent / name
+    if not png.is_file():
+        raise InputError(src, "image", f"the shot's PNG beside its JSON ({name})", "no such file")
+    image = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+    if image is None or image.ndim != 2:
+        raise InputError(src, "image", f"a grey PNG ({name})", "unreadable or in colour")
+    if [image.shape[1], image.shape[0]] != size.astype(int).tolist():
+        raise InputError(
+            src, "size_px", f"the PNG's size ({image.shape[1]} x {image.shape[0]})", str(size)
+        )
+    return image
 
 
 def read_shot_file(path: str | Path) -> dict:
