@@ -305,56 +305,69 @@ def vertebra_sdf(points: np.ndarray, d: VertebraDims) -> np.ndarray:
     shape = body
     lamina_y = c[1] + d.canal_half_depth
     for ped in pedicles(d):
-        q = sdf.local(p, ped.center, pedicle_frame(ped))
-        # Reach well into the body anteriorly and into the lamina posteriorly.
-        q[:, 2] -= 3.0
-        pedicle = sdf.elliptic_cylinder(
-            q, 0.5 * ped.width, 0.5 * ped.height, d.pedicle_half_length + 5.0, radius=1.0
-        )
-        shape = sdf.smooth_union(shape, pedicle, k)
-        sign = np.sign(ped.center[0])
-        # Transverse process: a plate running laterally from the pedicle root, arising at the
-        # pedicle-lamina junction posterior to the isthmus (turned dorsally in the thorax).
-        b = np.deg2rad(d.tp_dorsal_deg)
-        along = np.array([sign * np.cos(b), np.sin(b), 0.0])
-        tp_frame = np.column_stack([along, np.cross([0.0, 0.0, 1.0], along), [0.0, 0.0, 1.0]])
-        tp_root = np.array([ped.center[0], lamina_y + 1.0, 1.5])
-        tp = sdf.box(
-            sdf.local(p, tp_root + 0.5 * d.tp_length * along, tp_frame),
-            np.array([0.5 * d.tp_length, 0.5 * d.tp_thickness, 0.5 * d.tp_width]),
-            radius=1.5,
-        )
-        shape = sdf.smooth_union(shape, tp, k)
+        shape = sdf.smooth_union(shape, _pedicle(p, ped, d), k)
+        shape = sdf.smooth_union(shape, _transverse_process(p, ped, d, lamina_y), k)
     # Articular processes: each a plate whose facet lies on its joint's plane.
     for joint in facet_joints(d):
         shape = sdf.smooth_union(shape, _articular_process(p, joint, d), k)
-    # Lamina: the roof of the canal between the pedicles.
+    shape = sdf.smooth_union(shape, _lamina(p, d, lamina_y), k)
+    shape = sdf.smooth_union(shape, _spinous_process(p, d, lamina_y), k)
+    # Spinal canal: removed through the whole height.
+    canal = sdf.elliptic_cylinder(
+        p - c.astype(np.float32), d.canal_half_width, d.canal_half_depth, 100.0
+    )
+    return sdf.smooth_subtract(shape, canal, 1.0)
+
+
+def _pedicle(p: np.ndarray, ped, d: VertebraDims) -> np.ndarray:
+    """A pedicle's signed distance (N,) mm: an elliptic cylinder reaching well into the body
+    anteriorly and into the lamina posteriorly."""
+    q = sdf.local(p, ped.center, pedicle_frame(ped))
+    q[:, 2] -= 3.0
+    return sdf.elliptic_cylinder(
+        q, 0.5 * ped.width, 0.5 * ped.height, d.pedicle_half_length + 5.0, radius=1.0
+    )
+
+
+def _transverse_process(p: np.ndarray, ped, d: VertebraDims, lamina_y: float) -> np.ndarray:
+    """The transverse process beside ``ped`` (N,) mm: a plate running laterally from the
+    pedicle root, arising at the pedicle-lamina junction posterior to the isthmus (turned
+    dorsally in the thorax)."""
+    sign = np.sign(ped.center[0])
+    b = np.deg2rad(d.tp_dorsal_deg)
+    along = np.array([sign * np.cos(b), np.sin(b), 0.0])
+    tp_frame = np.column_stack([along, np.cross([0.0, 0.0, 1.0], along), [0.0, 0.0, 1.0]])
+    tp_root = np.array([ped.center[0], lamina_y + 1.0, 1.5])
+    return sdf.box(
+        sdf.local(p, tp_root + 0.5 * d.tp_length * along, tp_frame),
+        np.array([0.5 * d.tp_length, 0.5 * d.tp_thickness, 0.5 * d.tp_width]),
+        radius=1.5,
+    )
+
+
+def _lamina(p: np.ndarray, d: VertebraDims, lamina_y: float) -> np.ndarray:
+    """The lamina (N,) mm: the roof of the canal between the pedicles."""
     half_x = d.canal_half_width + d.pedicle_width
-    lamina = sdf.box(
+    return sdf.box(
         p - np.array([0.0, lamina_y + 0.5 * d.lamina_thickness - 1.0, 0.5], dtype=np.float32),
         np.array([half_x, 0.5 * d.lamina_thickness + 1.0, 0.5 * d.pedicle_height + 1.0]),
         radius=1.5,
     )
-    shape = sdf.smooth_union(shape, lamina, k)
-    # Spinous process: tall, thin, tilted caudally.
+
+
+def _spinous_process(p: np.ndarray, d: VertebraDims, lamina_y: float) -> np.ndarray:
+    """The spinous process (N,) mm: tall, thin, tilted caudally, its root sunk into the lamina
+    (so that the cancellous cores join)."""
     sp_origin = np.array([0.0, lamina_y + d.lamina_thickness, 0.0])
-    R = _rot_x(-d.spinous_tilt_deg)
-    q = sdf.local(p, sp_origin, R)
-    # Its root sinks into the lamina, so that the cancellous cores join.
+    q = sdf.local(p, sp_origin, _rot_x(-d.spinous_tilt_deg))
     root = 2.0 * d.cortex
-    sp = sdf.box(
+    return sdf.box(
         q - np.array([0.0, 0.5 * (d.spinous_length - root), 0.0], dtype=np.float32),
         np.array(
             [0.5 * d.spinous_thickness, 0.5 * (d.spinous_length + root), 0.5 * d.spinous_height]
         ),
         radius=1.5,
     )
-    shape = sdf.smooth_union(shape, sp, k)
-    # Spinal canal: removed through the whole height.
-    canal = sdf.elliptic_cylinder(
-        p - c.astype(np.float32), d.canal_half_width, d.canal_half_depth, 100.0
-    )
-    return sdf.smooth_subtract(shape, canal, 1.0)
 
 
 def bounds(d: VertebraDims, margin: float = 3.0) -> tuple[np.ndarray, np.ndarray]:

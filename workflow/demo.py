@@ -12,24 +12,20 @@ experiment did, and write the report, plan files, ``screws.csv`` and the 3D revi
 
 from __future__ import annotations
 
-import functools
 import threading
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from common.processes import child_pool
-from navigation.autoplan import PlanSettings
 from navigation.formats.plan import save_plan
 from navigation.formats.registration import save_registration
 from navigation.formats.slicer import save_markups
-from navigation.formats.tool import write_pointer, write_tool
 from navigation.guidance import (
     DEFAULT_STANDOFF_MM,
     TrackedScene,
-    measure_alignment,
 )
 from navigation.stereo import default_rig
 from navigation.tolerances import TOL
@@ -49,8 +45,9 @@ from robot.learned_seed import seed_network
 from robot.transforms import invert_transform, pose_error, pose_to_matrix, transform_points
 from robot.workspace import workspace_samples
 from workflow.cli.options import progress, progress_bar
+from workflow.demo_guidance import GuidedScrews
 from workflow.demo_report import summary_text, write_report
-from workflow.evaluation import HoldingArm, ScrewPlacement, place_screws, register_trial
+from workflow.evaluation import HoldingArm, place_screws, register_trial
 from workflow.formats import load_review_data, write_review_data, write_screws_csv
 from workflow.outputs import check_output_folder, output_folder
 from workflow.review import copy_for_review
@@ -202,9 +199,55 @@ def run_demo(out: str | Path, seed: int = 1, overwrite: bool = False) -> int:
 def _demo(out: Path, destination: Path, seed: int) -> str:
     """The demo's steps, written into ``out``; returns the summary to print once ``out`` is in
     place at ``destination``."""
+    t_start = time.perf_counter()
+    w = _prepared(out, destination, seed)
+    progress("pre-operative C-arm: calibrated on its phantom, AP + lateral, 2D/3D registration")
+    from workflow.demo_preop import preop_section
+
+    # Beside the guidance, in a process of its own (it reads the files written so far).
+    preop_pool = child_pool(1)
+    preop_job = preop_pool.submit(preop_section, out, w.case.folder, w.case.truth, w.T_ref_ct, seed)
+    preop_pool.shutdown(wait=False)
+    try:
+        rows, review, sections, postop = _guided(out, w)
+        preop = preop_job.result()
+    finally:
+        preop_job.cancel()
+    save_robot(_display_robot(w.nominal, w.as_built), out / "as_built_display.json")
+    # Paths relative to the review file itself: the output folder can be moved or shared.
+    levels = sorted({t.name.split()[0] for t in w.case.plans})
+    write_review_data(out / "review_data.json", levels, review, "phantom", "as_built_display.json")
+    progress("review: meshcat scenes (static HTML), and a live session over OpenIGTLink")
+    live = _review_and_live(out, review)
+    seconds = time.perf_counter() - t_start
+    args = (w.robot_info, w.cal_info, w.reg, rows, seconds)
+    write_report(out, *args, sections, live, postop, preop)
+    return summary_text(*args[:4], destination, seconds, postop, preop)
+
+
+@dataclass(frozen=True)
+class _World:
+    """The demo's world once prepared: the robot and its calibration, the phantom and its
+    plans, the error streams and the registration (ct -> ref)."""
+
+    robot_info: dict
+    cal_info: dict
+    calibrated: object
+    as_built: object
+    nominal: object
+    case: object
+    streams: ErrorStreams
+    sources: ErrorSources
+    tracker: TrackerErrorModel
+    T_ref_ct: np.ndarray
+    reg: object
+
+
+def _prepared(out: Path, destination: Path, seed: int) -> _World:
+    """The robot's round trip, the calibration, the phantom's plans and the registration,
+    written into ``out``."""
     from workflow.world import phantom_case
 
-    t_start = time.perf_counter()
     progress("robot: kinematics round trip and guide-tube solves")
     robot_info = robot_section(out, seed)
     progress("calibration: simulated laser-tracker session of an as-built robot")
@@ -213,7 +256,6 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
     case = phantom_case(seed, progress=progress)
     save_plan(case.plans, out / "plan.json", str(case.folder))
     save_markups(case.plans, out / "plan.mrk.json", "LPS")
-    nominal = default_robot()
     streams = ErrorStreams.from_seed(seed)
     T_ref_ct = invert_transform(np.array(case.truth["ref"]["T_ct_ref"]))
     sources = ErrorSources()
@@ -221,141 +263,73 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
     progress("registration: fiducials localised in the CT and with the tracked pointer")
     reg = register_trial(case, T_ref_ct, sources, streams.registration, max_tre_mm=TOL.max_tre_mm)
     save_registration(reg, out / "registration.json", check_point(case, T_ref_ct, sources, seed))
-    progress("pre-operative C-arm: calibrated on its phantom, AP + lateral, 2D/3D registration")
-    from workflow.demo_preop import preop_section
+    return _World(
+        robot_info, cal_info, calibrated, as_built, default_robot(), case, streams, sources,
+        tracker, T_ref_ct, reg,
+    )  # fmt: skip
 
-    # Beside the guidance, in a process of its own (it reads the files written so far).
-    preop_pool = child_pool(1)
-    preop_job = preop_pool.submit(preop_section, out, case.folder, case.truth, T_ref_ct, seed)
-    preop_pool.shutdown(wait=False)
+
+def _guided(out: Path, w: _World) -> tuple[list[dict], list[dict], list[Path], dict]:
+    """Every screw guided and placed (tracked from rendered stereo images, one correction),
+    then checked on post-operative C-arm shots: the report's rows, the review's entries, the
+    section pictures, the post-operative check."""
     rig = default_rig()
-    real_rig = miscalibrated(rig, streams.camera_rig, sources)
+    real_rig = miscalibrated(rig, w.streams.camera_rig, w.sources)
     T_tracker_ref = (
         tracker_over_patient()
         @ pose_to_matrix(np.array([20, 0, -30, 0.1, 0.1, 0.1]))
-        @ invert_transform(T_ref_ct)
+        @ invert_transform(w.T_ref_ct)
     )
-    progress(f"guidance: {len(case.plans)} trajectories, tracked from rendered stereo images")
-    review, sections, results, extras = [], [], [], []
+    progress(f"guidance: {len(w.case.plans)} trajectories, tracked from rendered stereo images")
     # The review's display meshes and the section pictures are made in a second process
     # while the guidance runs.
     drawing = child_pool(1)
     try:
-        levels = sorted({t.name.split()[0] for t in case.plans})
-        display = drawing.submit(copy_for_review, case.folder, out / "phantom", levels)
-        alignments: dict[str, dict] = {}
+        levels = sorted({t.name.split()[0] for t in w.case.plans})
+        display = drawing.submit(copy_for_review, w.case.folder, out / "phantom", levels)
 
-        def tools(T_rmg: np.ndarray, tip: np.ndarray) -> None:
-            """The tools as calibrated through the tracker (pointer pivot, then the tube)."""
-            write_tool(out / "tool.json", T_rmg, {"source": "simulated tube calibration"})
-            write_pointer(
-                out / "pointer.json",
-                {"tip_mm": tip.tolist(), "source": "simulated pivot calibration"},
-            )
+        def retrack(scene, q):
+            return track(rig, scene, q, w.streams.tracking, w.tracker, real_rig)
 
-        def measure(scene, traj, T_rmg, q, seen) -> None:
-            """The tracked alignment after the move and after the correction."""
-            alignments[traj.name] = {
-                "first": measure_alignment(
-                    seen, reg.T_moving_fixed, T_rmg, traj, DEFAULT_STANDOFF_MM
-                ),
-                "final": measure_alignment(
-                    track(rig, scene, q, streams.tracking, tracker, real_rig),
-                    reg.T_moving_fixed,
-                    T_rmg,
-                    traj,
-                    DEFAULT_STANDOFF_MM,
-                ),
-            }
-
-        def placed(result: ScrewPlacement) -> None:
-            """A screw's row, and (placed) its extras, its section pictures and its review entry."""
-            results.append(result.row)
-            advance(len(results), len(case.plans))
-            if result.placement is None:
-                extras.append({})
-                return
-            traj, placement, scene = result.traj, result.placement, result.scene
-            first, final = alignments[traj.name]["first"], alignments[traj.name]["final"]
-            m = placement.margins
-            extras.append(
-                {
-                    "tracked_entry_error_before_mm": first.entry_error_mm,
-                    "tracked_angle_error_before_deg": first.angle_error_deg,
-                    "tracked_entry_error_after_mm": final.entry_error_mm,
-                    "screw": traj.screw.name,
-                    # Planned beside achieved: the plan's margin and the one it had to keep.
-                    "planned_margin_mm": float(traj.info["margins"]["margin_mm"]),
-                    "required_margin_mm": float(traj.info["margin_required_mm"]),
-                }
-            )
-            entry, axis, tip_error = placement.entry_ct, placement.axis_ct, placement.tip_error_mm
-            text = (
-                f"placed: grade {m.grade}, margin {m.margin_mm:.2f} mm, tip {tip_error:.2f} mm off"
-            )
-            surface = case.folder / f"{traj.name.split()[0]}_outer.stl"
-            sections.append(drawing.submit(_sections, surface, traj, entry, axis, text, out))
-            review.append(
-                {
-                    "name": traj.name,
-                    "planned_entry_mm": traj.entry_ct.tolist(),
-                    "planned_tip_mm": traj.tip_ct.tolist(),
-                    "entry_mm": entry.tolist(),
-                    "axis": axis.tolist(),
-                    "length_mm": traj.screw.length_mm,
-                    "diameter_mm": traj.screw.diameter_mm,
-                    "grade": m.grade,
-                    "margin_mm": m.margin_mm,
-                    "breach_mm": m.breach_mm,
-                    "tip_error_mm": tip_error,
-                    "legs_mm": placement.q_mm.tolist(),
-                    "T_ct_base": (
-                        invert_transform(T_tracker_ref @ T_ref_ct) @ scene.T_tracker_base
-                    ).tolist(),
-                }
-            )
-
-        advance, close_bar = progress_bar(len(case.plans), "screws")
-        place_screws(
-            case,
-            nominal,
-            as_built,
-            {"corrected": calibrated},
-            (T_tracker_ref, T_ref_ct),
-            reg,
-            lambda scene, q: track(rig, scene, q, streams.tracking, tracker, real_rig),
-            tracker,
-            streams,
-            sources,
-            arm=HoldingArm(8.0, 6.0, 30.0),
-            on_tools=tools,
-            before_drill=measure,
-            on_placed=placed,
+        advance, close_bar = progress_bar(len(w.case.plans), "screws")
+        T_tracker_ct = T_tracker_ref @ w.T_ref_ct
+        guided = GuidedScrews(
+            out, w.case, w.reg.T_moving_fixed, T_tracker_ct, retrack, drawing, advance
         )
+        place_screws(
+            w.case, w.nominal, w.as_built, {"corrected": w.calibrated},
+            (T_tracker_ref, w.T_ref_ct), w.reg, retrack, w.tracker, w.streams, w.sources,
+            arm=HoldingArm(8.0, 6.0, 30.0), on_tools=guided.tools,
+            before_drill=guided.measure, on_placed=guided.placed,
+        )  # fmt: skip
         close_bar()
+        results, extras, review = guided.results, guided.extras, guided.review
         write_screws_csv(out / "screws.csv", results, extras, TRACKED_COLUMNS)
         progress(
             "post-operative C-arm: the phantom's CT, AP and lateral shots, each screw measured"
         )
         from workflow.demo_postop import postop_section
 
-        postop = postop_section(out, case, review, T_ref_ct, reg, streams.imaging) if review else {}
+        postop = (
+            postop_section(out, w.case, review, w.T_ref_ct, w.reg, w.streams.imaging)
+            if review
+            else {}
+        )
         # The report's and the summary's rows: the screws.csv rows as dicts.
         rows = [
             {"trajectory": f"{r.level} {r.side}", **asdict(r), **x}
             for r, x in zip(results, extras, strict=True)
         ]
-        sections = [path for job in sections for path in job.result()]
+        sections = guided.sections()
         display.result()
-        preop = preop_job.result()
     finally:  # a failed step stops the drawing process too (no stray pool at exit)
         drawing.shutdown(cancel_futures=True)
-        preop_job.cancel()
-    save_robot(_display_robot(nominal, as_built), out / "as_built_display.json")
-    # Paths relative to the review file itself: the output folder can be moved or shared.
-    levels = sorted({t.name.split()[0] for t in case.plans})
-    write_review_data(out / "review_data.json", levels, review, "phantom", "as_built_display.json")
-    progress("review: meshcat scenes (static HTML), and a live session over OpenIGTLink")
+    return rows, review, sections, postop
+
+
+def _review_and_live(out: Path, review: list[dict]) -> dict:
+    """The static review pages (the overview, the first screw's two views) written while a
+    live session (tracker-sim and navigate) runs on the first placed screw; its summary."""
     from workflow.demo_live import live_session
     from workflow.review import write_html_views
 
@@ -385,9 +359,7 @@ def _demo(out: Path, destination: Path, seed: int) -> str:
         session.join(60)
         if "error" in live:
             raise live["error"]
-    seconds = time.perf_counter() - t_start
-    write_report(out, robot_info, cal_info, reg, rows, seconds, sections, live, postop, preop)
-    return summary_text(robot_info, cal_info, reg, rows, destination, seconds, postop, preop)
+    return live
 
 
 def _display_robot(nominal, as_built):
@@ -395,29 +367,3 @@ def _display_robot(nominal, as_built):
     from calibration.pipeline import tool_fixed
 
     return tool_fixed(nominal, as_built.truth)
-
-
-@functools.lru_cache(maxsize=8)
-def _true_cortex(path: Path):
-    from navigation.formats.mesh import load_mesh
-
-    return load_mesh(path)
-
-
-def _sections(surface: Path, traj, entry, axis, text: str, out: Path) -> list[Path]:
-    """The placed screw's axial and sagittal sections over the plan, on the true cortex
-    (``surface``), into ``out/sections`` (run in a drawing process beside the guidance)."""
-    from navigation.plan_figures import write_section_figures
-
-    folder = out / "sections"
-    folder.mkdir(exist_ok=True)
-    T = np.array(traj.info["vertebra_frame"]["T_ct_vertebra"])
-    return write_section_figures(
-        _true_cortex(surface),
-        traj,
-        T[:3, :3].T,
-        folder,
-        PlanSettings().margin_mm,
-        (entry, axis),
-        text,
-    )
