@@ -246,14 +246,8 @@ def _refine(
     # Screws over each other in a shot share one start (their union's extent); which of them
     # is deeper is then a near tie the fit can settle either way. Each is also started
     # DEPTH_START_MM deeper and shallower than the others (a pair: both ways), the best kept.
-    fits = []
-    for k in range(n if n > 1 else 0):
-        for sign in (1.0, -1.0):
-            depth = np.full(n, -sign * DEPTH_START_MM / max(n - 1, 1))
-            depth[k] = sign * DEPTH_START_MM
-            fits.append(depth)
     best = None
-    for depth in [np.zeros(n), *fits]:
+    for depth in _depth_starts(n):
         p0 = np.concatenate(
             [*(np.r_[h + dz * w, 0.0, 0.0] for (h, w), dz in zip(starts, depth, strict=True)), c0]
         )
@@ -277,6 +271,18 @@ def _refine(
         misfit = float(np.sqrt(np.mean(fit.fun**2))) / scale
         x = fit.x
     return [x[6 * k : 6 * k + 6] for k in range(n)], misfit
+
+
+def _depth_starts(n: int) -> list[np.ndarray]:
+    """The depths (n,) mm along their axes the fit of ``n`` overlapping screws starts from:
+    as found, then each screw ``DEPTH_START_MM`` deeper and shallower than the others."""
+    starts = [np.zeros(n)]
+    for k in range(n if n > 1 else 0):
+        for sign in (1.0, -1.0):
+            depth = np.full(n, -sign * DEPTH_START_MM / max(n - 1, 1))
+            depth[k] = sign * DEPTH_START_MM
+            starts.append(depth)
+    return starts
 
 
 def _groups(names: list[str], found: dict[str, dict[str, Shadow]]) -> list[list[str]]:
