@@ -23,7 +23,7 @@ import numpy as np
 
 from benchmarks.common import ANATOMY, print_table
 from benchmarks.judge import Judge, canal_front
-from benchmarks.reference_search import reference_screw
+from benchmarks.reference_search import measure_lines, reference_screw
 from navigation.autoplan import plan_vertebra_full
 from navigation.formats.catalogue import load_catalogue
 from navigation.formats.mesh import load_mesh
@@ -32,6 +32,18 @@ from phantoms.spine import build_phantom, write_phantom
 
 PIG_LEVELS = ("T10", "T11", "T12", "T13", "T14", "T15", "L1", "L2", "L3", "L4", "L5", "L6")
 DISAGREE_MM = 0.1
+
+
+def _judged_line(judge: Judge, t, f) -> dict:
+    """The planned screw read on the judge's own geometry, not the planner's numbers: its
+    line's path to the anterior cortex on the judge's inside test
+    (:func:`benchmarks.reference_search.measure_lines`) and its medial angle from its
+    direction in the vertebra frame."""
+    sign = 1.0 if t.info["side"] == "left" else -1.0
+    ok, _, path = measure_lines(judge, t.entry_ct[None], t.direction[None])
+    d_v = f.T_vertebra_ct[:3, :3] @ t.direction
+    medial = float(np.degrees(np.arctan2(-sign * d_v[0], -d_v[1])))
+    return {"path": float(path[0]) if ok[0] else 0.0, "medial_judge": medial}
 
 
 def _one(job: tuple[str, str, str]) -> list[dict]:
@@ -50,10 +62,12 @@ def _one(job: tuple[str, str, str]) -> list[dict]:
             f.T_vertebra_ct,
             arch,
             t.info["side"],
-            t.info["sizing"]["length_min_mm"],
+            t.info["sizing"]["length_floor_mm"],
             (c.diameters_mm, c.lengths_mm),
             TOL.margin_mm,
         )
+        own = _judged_line(judge, t, f)
+        rule = ref.rule
         out.append(
             {
                 "name": f"{name} {t.info['side']}",
@@ -63,9 +77,13 @@ def _one(job: tuple[str, str, str]) -> list[dict]:
                 "length": t.screw.length_mm,
                 "length_min": t.info["sizing"]["length_min_mm"],
                 "medial": t.info["medial_angle_deg"],
+                "sagittal": t.info["sagittal_angle_deg"],
                 "planner_margin": t.info["margins"]["margin_mm"],
                 "judge": (v.grade, v.margin_mm, v.breach_mm),
                 "reference": (ref.diameter_mm, ref.length_mm, ref.margin_mm),
+                "ref_min": rule.minimum_mm if rule else float("nan"),
+                "ref_depth": rule.depth_mm if rule else float("nan"),
+                **own,
             }
         )
     for key, why in plan.unplannable.items():
@@ -102,8 +120,10 @@ def run() -> dict[str, float]:
         rows.append(
             (
                 r["name"],
-                f"{'refused, best ' if r['refused'] else ''}{r['screw']} (min {r['length_min']:.0f}"
-                f" mm), medial {r['medial']:.0f} deg",
+                f"{'refused, best ' if r['refused'] else ''}{r['screw']} (planner's min "
+                f"{r['length_min']:.0f}, judge's {r['ref_min']:.0f} mm of a "
+                f"{r['ref_depth']:.0f} mm axis; line {r['path']:.0f} mm), medial "
+                f"{r['medial_judge']:.0f} deg",
                 f"judge {grade} margin {margin:.2f} (planner {r['planner_margin']:.2f}); "
                 f"reference {ref_d:.1f} x {ref_n:.0f} mm",
                 f"deficit {ref_d - planned:+.1f} mm",
@@ -111,14 +131,23 @@ def run() -> dict[str, float]:
         )
     d = np.array(deficits)
     ok = [x for x, _ in placed]
-    short = [r["name"] for _, r in placed if r["length"] < r["length_min"]]
-    diverging = [r["name"] for _, r in placed if r["medial"] < 0.0]
+    # By the judge's own geometry (not the planner's numbers): under the reference's minimum
+    # (70 % of its own pedicle axis), longer than 80 % of the line's own path (and not 3 mm
+    # short of the cortex), the direction diverging in the vertebra frame.
+    short = [r["name"] for _, r in placed if not r["length"] >= r["ref_min"] - 1e-9]
+    long_ = [
+        r["name"]
+        for _, r in placed
+        if r["length"] > 0.8 * r["path"] + 1e-9 and r["length"] > r["path"] - 3.0 + 1e-9
+    ]
+    diverging = [r["name"] for _, r in placed if r["medial_judge"] < -1e-6]
     res = {
         "deficit_mean": float(d.mean()),
         "deficit_max": float(d.max()),
         "sides": len(d),
         "judge_grade_a": float(np.mean(ok)),
         "short": len(short),
+        "long": len(long_),
         "diverging": len(diverging),
         "disagreements": len(disagree),
     }
@@ -132,13 +161,14 @@ def run() -> dict[str, float]:
         (
             f"placed screws graded A with the {TOL.margin_mm:.1f} mm margin by the judge",
             f"{100 * res['judge_grade_a']:.0f} % of {len(ok)}",
-            f"under the minimum length: {', '.join(short) or 'none'}; medial < 0: "
+            f"under the judge's minimum length: {', '.join(short) or 'none'}; past 80 % of the "
+            f"line's path: {', '.join(long_) or 'none'}; medial < 0: "
             f"{', '.join(diverging) or 'none'}",
-            "100 %; none; none",
+            "100 %; none; none; none",
         ),
         (
             f"judge and planner margins apart by > {DISAGREE_MM} mm",
-            str(len(disagree)),
+            f"{len(disagree)} of {len(deficits)}",
             "; ".join(disagree) or "none",
             "listed",
         ),

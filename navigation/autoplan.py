@@ -65,6 +65,7 @@ from navigation.sizing import (
     entry_ok,
     largest_screw,
     length_window,
+    level_minimum_mm,
     sized_on_line,
 )
 from navigation.tolerances import TOL
@@ -173,7 +174,10 @@ def _screw_for(
     p_all, d_all = np.repeat(pivots, D, axis=0), np.tile(d, (P, 1))
     paths = line_paths(sdf, p_all, d_all)
     path = paths[2]
-    shortest = catalogue.lengths_mm[0]
+    # The fan's lines are measured with the level's shortest acceptable screw (never the
+    # catalogue's 20 mm in a lumbar vertebra): a line too short for it is no corridor.
+    porcine = porcine_body(frame)
+    shortest = level_minimum_mm(region, catalogue, porcine)
     length = np.maximum(
         settings.length_fraction * path, np.minimum(shortest, path - TIP_CLEARANCE_MM)
     )
@@ -189,8 +193,8 @@ def _screw_for(
     isthmus = (centre, width, height)
     if not np.isfinite(room).any():
         raise PlanningError(
-            f"no room for the shortest catalogue screw ({catalogue.diameters_mm[0]:.1f} x "
-            f"{shortest:.0f} mm): isthmus {width:.1f} x {height:.1f} mm"
+            f"no room for the level's shortest screw ({catalogue.diameters_mm[0]:.1f} x "
+            f"{shortest:.0f} mm, its minimum length): isthmus {width:.1f} x {height:.1f} mm"
         )
     corridor = choose_corridor(room.reshape(P, *M.shape), pivots, medial, sagittal)
     c_pivot, c_medial, c_sagittal = corridor.as_line()
@@ -201,7 +205,6 @@ def _screw_for(
     # The depth that bounds the length from below: the pedicle axis's, or the corridor's
     # chord where that is longer (both convergent; the longer asks the longer screw).
     depth = max(axis_depth(sdf, sign, centre, axis) or 0.0, chord)
-    porcine = porcine_body(frame)
     window, why = length_window(depth, region, catalogue, settings.length_fraction, porcine)
     if window is None:
         best_d = 2.0 * (float(room[k_room]) - settings.margin_mm)
@@ -233,7 +236,7 @@ def _screw_for(
         "pedicle_chord_mm": chord,
         "pedicle_axis_depth_mm": depth,
         "length_min_mm": window.minimum_mm,
-        "lengths_considered_mm": list(window.candidates_mm),
+        "lengths_considered_mm": list(window.lengths_mm),
         "length_floor_mm": window.level_min_mm,
         "length_rule": window.describe(),
         "region": region,
@@ -252,7 +255,7 @@ def _screw_for(
     for diameter in catalogue.diameters_mm:
         fits = [
             found
-            for n in window.candidates_mm
+            for n in window.lengths_mm
             if (
                 found := sized_on_line(
                     sdf, scene_v, context_v, sign, k_line, n, diameter, window, settings.margin_mm

@@ -99,11 +99,6 @@ class LengthWindow:
     level_min_mm: float  # the catalogue's minimum for the level
     fraction: float
 
-    @property
-    def candidates_mm(self) -> tuple[float, ...]:
-        """The lengths a search tries, longest first."""
-        return self.lengths_mm
-
     def allows(self, length_mm: float, path_mm: float) -> bool:
         """Whether a screw of ``length_mm`` keeps the length rule on a line whose path to the
         anterior cortex is ``path_mm``: not below the minimum, and within ``fraction`` of the
@@ -345,7 +340,7 @@ def largest_screw(
     # Each length's grid fit on every finest fan, once (the exact checks and the search read it).
     fit_at = {
         n: [_fit(rooms, probe, n, margin_mm, arch_y) for _, rooms, probe, _ in finest]
-        for n in window.candidates_mm
+        for n in window.lengths_mm
     }
     top_grid = max(float(f.max()) for fits in fit_at.values() for f in fits)
     checks = 0
@@ -374,7 +369,7 @@ def largest_screw(
         for diameter in [x for x in catalogue.diameters_mm if x <= top_grid + 2 * SIZE_SLACK_MM][
             ::-1
         ]:
-            for length in window.candidates_mm:
+            for length in window.lengths_mm:
                 for (fan, *_), fit in zip(finest, fit_at[length], strict=True):
                     order = np.argsort(-fit, kind="stable")[:EXACT_TRIES]
                     for rank, k in enumerate(order[fit[order] >= diameter - 2 * SIZE_SLACK_MM]):
@@ -398,7 +393,7 @@ def largest_screw(
     smaller = [x for x in catalogue.diameters_mm if x < found.screw.diameter_mm][-1:]
     for diameter in [found.screw.diameter_mm, *smaller]:
         rooms = screw_rooms(sdf, cf.p, cf.d, diameter / 2.0, longest, arch_y)
-        for length in window.candidates_mm:  # each length's margin from the same stations
+        for length in window.lengths_mm:  # each length's margin from the same stations
             excess = _fit(rooms, diameter / 2.0, length, margin_mm, arch_y) - (
                 diameter - 2 * SIZE_SLACK_MM
             )

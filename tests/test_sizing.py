@@ -59,7 +59,7 @@ def test_a_line_too_short_for_the_minimum_is_no_candidate():
     w, _ = length_window(60.0, "lumbar", c, 0.8)
     assert not w.allows(40.0, 28.0) and not w.allows(20.0, 28.0)
     assert w.allows(45.0, 56.25) and not w.allows(45.0, 56.0) and w.allows(40.0, 50.0)
-    assert not w.allows(35.0, 70.0) and w.candidates_mm == (45.0, 40.0)
+    assert not w.allows(35.0, 70.0) and w.lengths_mm == (45.0, 40.0)
     w, _ = length_window(40.0, "lumbar", c, 0.8)  # the minimum, 3 mm short of the cortex
     assert w.allows(35.0, 38.0) and not w.allows(35.0, 37.9)
 
