@@ -398,13 +398,20 @@ def plan_safe_screws(
         plan = plan_vertebra_full(mesh, name, inner, settings, keep_going=True)
     except SpineNavError as exc:  # no frame, or the wrong way up: the whole vertebra
         return None, [], {f"{name} {side}": str(exc) for side in ("left", "right")}
+    return plan, *safe_and_refused(plan)
+
+
+def safe_and_refused(plan: VertebraPlan) -> tuple[list[Trajectory], dict[str, str]]:
+    """A plan's screws a surgeon would place, and its pedicles refused with the reason
+    (``{"L3 left": reason}``): one that could not be planned, or whose best screw keeps no
+    margin (its warning names that screw, its size and what it breaks)."""
     safe, refused = [], dict(plan.unplannable)
     for t in plan.trajectories:
         if t.info["warnings"]:  # no screw keeps the margin: a surgeon would not place it
             refused[t.name] = t.info["warnings"][0]
         else:
             safe.append(t)
-    return plan, safe, refused
+    return safe, refused
 
 
 def plan_vertebra(
@@ -476,4 +483,5 @@ __all__ = [
     "plan_safe_screws",
     "plan_vertebra",
     "plan_vertebra_full",
+    "safe_and_refused",
 ]

@@ -21,6 +21,9 @@ from common.errors import InputError
 from common.files import numbers
 
 DIAMETER_RANGE_MM = (2.0, 12.0)
+# The regions a catalogue's ``min_length_mm`` may name (navigation.levels's regions and the
+# porcine entry): a misspelt one would be ignored, the planner's default used unsaid.
+MIN_LENGTH_REGIONS = ("cervical", "thoracic", "lumbar", "sacral", "porcine")
 LENGTH_RANGE_MM = (10.0, 120.0)
 
 
@@ -85,6 +88,14 @@ class Catalogue:
                     "min_length_mm",
                     'a map of region to a length in mm, e.g. {"lumbar": 35}',
                     repr(minima)[:60],
+                )
+            unknown = [k for k in minima if k not in MIN_LENGTH_REGIONS]
+            if unknown:
+                raise InputError(
+                    "screw catalogue",
+                    f"min_length_mm.{unknown[0]}",
+                    f"a region: one of {', '.join(MIN_LENGTH_REGIONS)}",
+                    repr(unknown[0]),
                 )
             object.__setattr__(self, "min_length_mm", {k: float(v) for k, v in minima.items()})
 

@@ -15,7 +15,13 @@ its neighbours, the way a reviewer reads a label map:
 - **small**: one label much smaller than its neighbours (cut by the scan's edge, a partial
   label): that level is refused (neighbours: the median of up to two levels either side);
 - **missing**: a level absent between two present ones: noted; when the two are adjacent
-  vertebrae (one level's spacing apart) the numbering skips a level, and both are refused.
+  vertebrae (one level's spacing apart) the numbering skips a level, and both are refused;
+- **counted from the sacrum**: radiologists number the lumbar spine up from the sacrum, so
+  when the map holds the sacrum (``S1``) the vertebra directly above it (one disc apart) must
+  be L5 (or a transitional L6); any other name (L5 called L4: every level above it numbered
+  one too high) refuses the whole map. A single vertebra's shape cannot say this: the
+  pedicle widths and angles of adjacent levels overlap (Zindrick 1987), and on the shared
+  mean L4 and L5 the planner's isthmus widths run opposite to the published means.
 
 The thresholds are :data:`SPINE_LABEL_TOL`'s. Pure functions on the map's arrays.
 """
@@ -45,6 +51,9 @@ class SpineLabelTolerances:
         vertebrae (segmentation noise is a few per cent).
     adjacent_spacing : two present levels with a level missing between them whose centroids are
         less than this multiple of the median level spacing apart are adjacent vertebrae.
+    disc_spacing : a level whose lowest voxels lie less than this multiple of the level spacing
+        above the sacrum's highest is directly above it (a disc is a third of a level's
+        spacing; a vertebra between them would make it more than one).
     """
 
     small_fraction: float = 0.5
@@ -53,9 +62,11 @@ class SpineLabelTolerances:
     doubled_piece: float = 0.25
     doubled_spacing: float = 0.6
     adjacent_spacing: float = 1.5
+    disc_spacing: float = 0.5
 
 
 SPINE_LABEL_TOL = SpineLabelTolerances()
+SACRUM_NEIGHBOURS = ("L5", "L6")  # the vertebra directly above the sacrum
 # A human spine's levels; T13 and L6 are transitional (a few per cent of people).
 HUMAN_LEVELS = frozenset(
     [f"C{k}" for k in range(1, 8)]
@@ -194,6 +205,7 @@ def review_levels(
                     "one vertebra per level label",
                     f"{x.name} (label {x.label}) is on two vertebrae {apart:.0f} mm apart",
                 )
+    _check_sacral_count(levels, axis, spacing, source, tol)
     refused: dict[str, str] = {}
     notes: list[str] = []
     extents = [_extent(x, axis) for x in levels]
@@ -238,6 +250,40 @@ def review_levels(
             )
     notes += [f"{name} refused: {why}" for name, why in refused.items()]
     return LevelReview([x.name for x in levels if x.name not in refused], refused, notes)
+
+
+def _check_sacral_count(
+    levels: list[LevelLabel],
+    axis: np.ndarray,
+    spacing: float,
+    source: str,
+    tol: SpineLabelTolerances,
+) -> None:
+    """The vertebra one disc above the sacrum is L5 (or L6): else the map is refused.
+
+    Raises
+    ------
+    InputError
+        Another level lies directly above ``S1`` (the gap between its lowest voxels and the
+        sacrum's highest under ``tol.disc_spacing`` level spacings: no vertebra between)."""
+    names = [x.name for x in levels]
+    if "S1" not in names or names.index("S1") == 0:
+        return
+    above, sacrum = levels[names.index("S1") - 1], levels[names.index("S1")]
+    if above.name in SACRUM_NEIGHBOURS:
+        return
+    gap = float(
+        np.percentile(above.points_lps @ axis, 2) - np.percentile(sacrum.points_lps @ axis, 98)
+    )
+    if np.isfinite(spacing) and gap < tol.disc_spacing * spacing:
+        raise InputError(
+            source,
+            "labels",
+            "L5 (or a transitional L6) directly above the sacrum (S1): the lumbar levels are "
+            "counted up from it",
+            f"{above.name} lies one disc above S1 ({gap:.0f} mm): L5 labelled {above.name}? "
+            "every level above it would be numbered one too high",
+        )
 
 
 def _extent(level: LevelLabel, axis: np.ndarray) -> float:

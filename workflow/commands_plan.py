@@ -10,7 +10,13 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import InputError
-from navigation.autoplan import PlanningError, PlanSettings, evaluate_trajectory, plan_vertebra_full
+from navigation.autoplan import (
+    PlanningError,
+    PlanSettings,
+    evaluate_trajectory,
+    plan_vertebra_full,
+    safe_and_refused,
+)
 from navigation.formats import SCREW_PLAN
 from navigation.formats.catalogue import load_catalogue
 from navigation.formats.mesh import FRAMES, ISLAND_FRACTION, load_mesh
@@ -135,12 +141,14 @@ def cmd_plan(args: argparse.Namespace) -> int:
     if args.auto:
         if args.entry or args.target:
             raise InputError("--auto", "options", "either --auto or --entry/--target", "both")
-        plan = plan_vertebra_full(mesh, name, inner, settings, frame)
-        trajectories = plan.trajectories
-        unsafe = [t for t in trajectories if t.info["warnings"]]
-        if unsafe:
-            t = unsafe[0]
-            raise PlanningError(f"{t.name}: no safe corridor: {t.info['warnings'][-1]}")
+        # A pedicle with no safe screw is refused (named, with the best screw it found) and
+        # the other planned; with neither, nothing is written.
+        plan = plan_vertebra_full(mesh, name, inner, settings, frame, keep_going=True)
+        trajectories, refused = safe_and_refused(plan)
+        if not trajectories:
+            why = "; ".join(f"{k}: no safe corridor: {v}" for k, v in refused.items())
+            raise PlanningError(why)
+        notes = [f"{k} refused: {v}" for k, v in refused.items()]
     else:
         if not (args.entry and args.target):
             raise InputError(
@@ -163,6 +171,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         # unless asked for (and guide refuses it anyway).
         check_manual_plan(traj.name, info["margins"], args.allow_breach)
         trajectories = [Trajectory(traj.name, traj.entry_ct, traj.target_ct, traj.screw, info)]
+        notes, refused = [], {}
     if args.ct:
         _wall_hu(args.ct, trajectories, mesh.vertices if args.seg else None)
     # Everything is known: write (the figures folder swapped into place last).
@@ -176,8 +185,10 @@ def cmd_plan(args: argparse.Namespace) -> int:
                 write_section_figures(mesh, t, frame.axes_ct(), work, settings.margin_mm)
         if args.slicer:
             save_markups(trajectories, args.slicer, args.coordinate_system or "LPS")
-        save_plan(trajectories, args.out, source)
+        save_plan(trajectories, args.out, source, notes, refused)
     _print_trajectories(trajectories)
+    for note in notes:
+        print(f"note: {note}")
     islands = mesh.metadata.get("islands_dropped", 0)
     if islands:
         noun = "island" if islands == 1 else "islands"
