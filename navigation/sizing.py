@@ -83,6 +83,14 @@ CENTRE_ALTERNATIVES = 3  # lines nearest the centre tried when the centre itself
 EXACT_TRIES = 3  # a fan's best lines checked exactly for a size before the next size down
 NEAR_MISS_MM = 0.1  # ... when the best fell short of the margin by no more than this
 CENTRE_BAND_MM = 1.0  # the lines whose diameter room is within this of the best are the centre
+# A size whose best line missed the margin by no more than REFINE_MISS_MM: the line moved one
+# step at a time (pivot across the line, each angle), checked exactly, while the margin grows
+# (the grid's room can miss a wall the exact check sees near the entry cortex, on a terraced
+# surface from a label map: a neighbouring line keeps it). At most REFINED_SIZES sizes.
+REFINE_MISS_MM = 0.25
+EXACT_STEPS = ((0.5, 1.0), (0.25, 0.5))  # (pivot mm, angle deg)
+EXACT_CLIMBS = 3
+REFINED_SIZES = 3
 
 
 @dataclass(frozen=True)
@@ -104,16 +112,18 @@ class LengthWindow:
         anterior cortex is ``path_mm``: not below the minimum, and within ``fraction`` of the
         line's own path (where the level's minimum is above ``fraction`` of the depth, the
         minimum may instead stop ``TIP_CLEARANCE_MM`` short of it)."""
+        return bool(self.allows_paths(length_mm, np.asarray([path_mm], float))[0])
+
+    def allows_paths(self, length_mm: float, path_mm: np.ndarray) -> np.ndarray:
+        """:meth:`allows` for one length on lines with paths ``path_mm`` (N,), mm."""
+        path = np.asarray(path_mm, float)
         if length_mm < self.minimum_mm - 1e-9:
-            return False
-        if length_mm <= self.fraction * path_mm + 1e-9:
-            return True
+            return np.zeros(path.shape, bool)
         forced = self.minimum_mm > self.fraction * self.depth_mm + 1e-9
-        return (
-            forced
-            and length_mm <= self.minimum_mm + 1e-9
-            and length_mm <= path_mm - TIP_CLEARANCE_MM
-        )
+        short_enough = length_mm <= self.fraction * path + 1e-9
+        if forced and length_mm <= self.minimum_mm + 1e-9:
+            short_enough |= length_mm <= path - TIP_CLEARANCE_MM
+        return short_enough
 
     def describe(self) -> str:
         """The rule in one phrase, for the plan's notes."""
@@ -223,13 +233,21 @@ def _measure(
 
 
 def _fit(
-    rooms: LineRooms, probe: float, length: float, margin_mm: float, arch_y: float
+    rooms: LineRooms,
+    probe: float,
+    length: float,
+    margin_mm: float,
+    arch_y: float,
+    window: LengthWindow,
 ) -> np.ndarray:
     """The diameter (mm) each line takes on the grid at ``length``: its room for the probe
     radius it was measured with, less the margin; -inf where the screw is not wholly inside
-    within the entry zone or does not enter through the posterior elements."""
+    within the entry zone, does not enter through the posterior elements, or breaks the
+    length rule on the line's own path (the climb follows only lines the exact check can
+    accept: a line whose path is too short for the length is no candidate, however roomy)."""
     fit = 2.0 * (rooms.margin(length) + probe - margin_mm)
     usable = entry_ok(rooms.full_entry_mm, rooms.entry, arch_y)
+    usable &= window.allows_paths(length, rooms.path_mm)
     return np.where(usable, fit, -np.inf)
 
 
@@ -328,7 +346,7 @@ def largest_screw(
             for _ in range(CLIMBS):
                 fan = local_fan(sign, line, pivot_mm, angle_deg)
                 rooms = _measure(sdf, sign, fan, radius, longest, arch_y)
-                fit = _fit(rooms, radius, objective, margin_mm, arch_y)
+                fit = _fit(rooms, radius, objective, margin_mm, arch_y, window)
                 k = int(np.argmax(fit))
                 line, probe = fan[k], radius
                 if np.isfinite(fit[k]):  # measure the next fan with the size this one found
@@ -339,12 +357,12 @@ def largest_screw(
 
     # Each length's grid fit on every finest fan, once (the exact checks and the search read it).
     fit_at = {
-        n: [_fit(rooms, probe, n, margin_mm, arch_y) for _, rooms, probe, _ in finest]
+        n: [_fit(rooms, probe, n, margin_mm, arch_y, window) for _, rooms, probe, _ in finest]
         for n in window.lengths_mm
     }
     top_grid = max(float(f.max()) for fits in fit_at.values() for f in fits)
     checks = 0
-    shortfall = 0.0  # how far the last exact check fell short of the margin
+    shortfall = 0.0  # how far the last exact check fell short of the margin (0: other rules)
 
     def exact(line: Line, length: float, diameter: float) -> Sized | None:
         nonlocal checks, shortfall
@@ -363,12 +381,16 @@ def largest_screw(
         grid = max(float(f.max()) for f in fit_at[length])
         return Sized(Screw(diameter, length), entry[0], d, float(path[0]), grid, checks)
 
+    refined = [0]  # sizes refined by the exact climb
+
     def climbed() -> Sized | None:
         """From the largest diameter the grid allows down, the first climbed line (longest
-        length first) that passes the exact check."""
+        length first) that passes the exact check; when a size's lines all missed the margin
+        by no more than ``REFINE_MISS_MM``, the nearest miss moved by the exact climb."""
         for diameter in [x for x in catalogue.diameters_mm if x <= top_grid + 2 * SIZE_SLACK_MM][
             ::-1
         ]:
+            near: list[tuple[float, Line, float]] = []  # (shortfall, line, length)
             for length in window.lengths_mm:
                 for (fan, *_), fit in zip(finest, fit_at[length], strict=True):
                     order = np.argsort(-fit, kind="stable")[:EXACT_TRIES]
@@ -378,6 +400,14 @@ def largest_screw(
                         sized = exact(fan[int(k)], length, diameter)
                         if sized is not None:
                             return sized
+                        if 0.0 < shortfall <= REFINE_MISS_MM:
+                            near.append((shortfall, fan[int(k)], length))
+            if near and refined[0] < REFINED_SIZES:
+                refined[0] += 1
+                _, line, length = min(near, key=lambda x: x[0])
+                sized = _exact_climb(exact, lambda: shortfall, sign, line, length, diameter)
+                if sized is not None:
+                    return sized
         return None
 
     found = climbed()
@@ -394,7 +424,7 @@ def largest_screw(
     for diameter in [found.screw.diameter_mm, *smaller]:
         rooms = screw_rooms(sdf, cf.p, cf.d, diameter / 2.0, longest, arch_y)
         for length in window.lengths_mm:  # each length's margin from the same stations
-            excess = _fit(rooms, diameter / 2.0, length, margin_mm, arch_y) - (
+            excess = _fit(rooms, diameter / 2.0, length, margin_mm, arch_y, window) - (
                 diameter - 2 * SIZE_SLACK_MM
             )
             centre = cf.centre(excess)
@@ -405,6 +435,46 @@ def largest_screw(
                 if centred is not None:
                     return centred
     return found
+
+
+def _exact_climb(exact, shortfall, sign: float, line: Line, length: float, diameter: float):
+    """Move ``line`` one step at a time (the pivot across it, the medial and the sagittal
+    angle, each way; :data:`EXACT_STEPS` coarse to fine), each move checked exactly by
+    ``exact`` (``shortfall()``: how far the last check fell short of the margin), toward the
+    least shortfall while it shrinks; the first move that passes (a :class:`Sized`), or None."""
+    best = shortfall()
+    for pivot_mm, angle_deg in EXACT_STEPS:
+        for _ in range(EXACT_CLIMBS):
+            scored = []
+            for move in _moves(sign, line, pivot_mm, angle_deg):
+                sized = exact(move, length, diameter)
+                if sized is not None:
+                    return sized
+                if shortfall() > 0.0:  # only the margin missed
+                    scored.append((shortfall(), move))
+            if not scored or min(s for s, _ in scored) >= best - 0.01:
+                break
+            best, line = min(scored, key=lambda x: x[0])
+    return None
+
+
+def _moves(sign: float, line: Line, pivot_mm: float, angle_deg: float) -> list[Line]:
+    """The eight one-step moves of a line: its pivot across it (both axes, each way), its
+    medial and its sagittal angle each way (within the limits)."""
+    u, v = axial_basis(direction_from_angles(sign, line.medial, line.sagittal))
+    out = [
+        Line(line.pivot + s * pivot_mm * w, line.medial, line.sagittal)
+        for w in (u, v)
+        for s in (1, -1)
+    ]
+    a = np.deg2rad(angle_deg)
+    for s in (1.0, -1.0):
+        medial, sagittal = _clamp(np.array(line.medial + s * a), np.array(line.sagittal + s * a))
+        if abs(float(medial) - line.medial) > 1e-9:
+            out.append(Line(line.pivot, float(medial), line.sagittal))
+        if abs(float(sagittal) - line.sagittal) > 1e-9:
+            out.append(Line(line.pivot, line.medial, float(sagittal)))
+    return out
 
 
 @dataclass(frozen=True)

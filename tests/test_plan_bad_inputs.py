@@ -156,8 +156,8 @@ def test_the_command_refuses_a_map_whose_l5_is_labelled_l4(tmp_path, capsys):
 def test_a_small_human_body_is_not_a_pigs(tmp_path):
     """The porcine level minimum applies to a body taller than deep: the shared human L2-L5
     (height / depth 0.73-0.76) are human, so is a copy of L3 scaled to a child's 60 %
-    (a body 23 mm deep: small, but a human's proportions); the same L3 stretched 1.6x in
-    height has a pig's proportions."""
+    (a body 23 mm deep: small, but a human's proportions); that copy stretched 1.6x in
+    height (taller than deep, as a pig's) is classed porcine."""
     for level in ("L2", "L3", "L4", "L5"):
         assert not porcine_body(find_frame(human(level))), level
     mesh = human("L3")
@@ -165,8 +165,8 @@ def test_a_small_human_body_is_not_a_pigs(tmp_path):
     small.apply_scale(0.6)
     small.export(tmp_path / "small.stl")
     assert not porcine_body(find_frame(load_mesh(tmp_path / "small.stl")))
-    tall = mesh.copy()
-    centre = mesh.bounds.mean(axis=0)
+    tall = small.copy()
+    centre = small.bounds.mean(axis=0)
     T = np.diag([1.0, 1.0, 1.6, 1.0])
     T[:3, 3] = centre - T[:3, :3] @ centre
     tall.apply_transform(T)
