@@ -378,7 +378,10 @@ def largest_screw(
             if len(broken) == 1 and m.grade == "A" and m.margin_mm < margin_mm:
                 shortfall = margin_mm - m.margin_mm  # else another rule: a neighbour may keep it
             return None
+        # The grid's largest at this length (a line the exact climb reached may be the only
+        # one that keeps the length rule there: then the grid's largest at any length).
         grid = max(float(f.max()) for f in fit_at[length])
+        grid = grid if np.isfinite(grid) else (top_grid if np.isfinite(top_grid) else 0.0)
         return Sized(Screw(diameter, length), entry[0], d, float(path[0]), grid, checks)
 
     refined = [0]  # sizes refined by the exact climb
