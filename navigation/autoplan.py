@@ -174,10 +174,11 @@ def _screw_for(
     p_all, d_all = np.repeat(pivots, D, axis=0), np.tile(d, (P, 1))
     paths = line_paths(sdf, p_all, d_all)
     path = paths[2]
-    # The fan's lines are measured with the level's shortest acceptable screw (never the
-    # catalogue's 20 mm in a lumbar vertebra): a line too short for it is no corridor.
+    # The fan's lines are measured with the shortest catalogue screw the level accepts (never
+    # the catalogue's 20 mm in a lumbar vertebra): a line too short for it is no corridor.
     porcine = porcine_body(frame)
-    shortest = level_minimum_mm(region, catalogue, porcine)
+    level_min = level_minimum_mm(region, catalogue, porcine)
+    shortest = next((n for n in catalogue.lengths_mm if n >= level_min - 1e-9), level_min)
     length = np.maximum(
         settings.length_fraction * path, np.minimum(shortest, path - TIP_CLEARANCE_MM)
     )
