@@ -110,6 +110,39 @@ def cmd_plan(args: argparse.Namespace) -> int:
         "--catalogue": args.catalogue,
     }
     outputs = {"--out": args.out, "--slicer": args.slicer}
+    _check_plan_options(args, inputs, outputs)
+    if args.levels is not None:
+        return _plan_levels(args, inputs | outputs)
+    mesh, name, source = _plan_mesh(args)
+    inner = load_mesh(args.inner, args.frame) if args.inner else None
+    settings = PlanSettings(margin_mm=args.margin_mm, catalogue=load_catalogue(args.catalogue))
+    # The anatomy must agree with the frame the file claims, for automatic and manual plans.
+    frame = find_frame(mesh)
+    if args.auto:
+        trajectories, notes, refused = _auto_plan(args, mesh, name, inner, settings, frame)
+    else:
+        trajectories = [_manual_plan(args, mesh, name, inner, settings, frame)]
+        notes, refused = [], {}
+    if args.ct:
+        _wall_hu(args.ct, trajectories, mesh.vertices if args.seg else None)
+    # Everything is known: write (the figures folder swapped into place last).
+    figures = Path(args.figures) if args.figures else None
+    with contextlib.ExitStack() as stack:
+        if figures is not None:
+            work = stack.enter_context(
+                output_folder(figures, "plan", inputs | outputs, args.overwrite, "--figures")
+            )
+            for t in trajectories:
+                write_section_figures(mesh, t, frame.axes_ct(), work, settings.margin_mm)
+        if args.slicer:
+            save_markups(trajectories, args.slicer, args.coordinate_system or "LPS")
+        save_plan(trajectories, args.out, source, notes, refused)
+    _print_plan(args, trajectories, notes, mesh.metadata.get("islands_dropped", 0), figures)
+    return 0
+
+
+def _check_plan_options(args: argparse.Namespace, inputs: dict, outputs: dict) -> None:
+    """The outputs refused before anything is read, and options given where they cannot apply."""
     check_file_output(args.out, "--out", SCREW_PLAN, inputs, {"--slicer": args.slicer})
     if args.slicer:
         check_file_output(args.slicer, "--slicer", SLICER_MARKUPS, inputs, {"--out": args.out})
@@ -131,65 +164,53 @@ def cmd_plan(args: argparse.Namespace) -> int:
     only_with(args.overwrite, "--overwrite", "--figures", bool(args.figures))
     if args.figures:
         check_output_folder(args.figures, "plan", inputs | outputs, args.overwrite, "--figures")
-    if args.levels is not None:
-        return _plan_levels(args, inputs | outputs)
-    mesh, name, source = _plan_mesh(args)
-    inner = load_mesh(args.inner, args.frame) if args.inner else None
-    settings = PlanSettings(margin_mm=args.margin_mm, catalogue=load_catalogue(args.catalogue))
-    # The anatomy must agree with the frame the file claims, for automatic and manual plans.
-    frame = find_frame(mesh)
-    if args.auto:
-        if args.entry or args.target:
-            raise InputError("--auto", "options", "either --auto or --entry/--target", "both")
-        # A pedicle with no safe screw is refused (named, with the best screw it found) and
-        # the other planned; with neither, nothing is written.
-        plan = plan_vertebra_full(mesh, name, inner, settings, frame, keep_going=True)
-        trajectories, refused = safe_and_refused(plan)
-        if not trajectories:
-            why = "; ".join(f"{k}: no safe corridor: {v}" for k, v in refused.items())
-            raise PlanningError(why)
-        notes = [f"{k} refused: {v}" for k, v in refused.items()]
-    else:
-        if not (args.entry and args.target):
-            raise InputError(
-                "--entry/--target",
-                "options",
-                "both an entry and a target, or --auto",
-                "one missing",
-            )
-        traj = Trajectory(
-            name,
-            parse_numbers(args.entry, 3, "--entry"),
-            parse_numbers(args.target, 3, "--target"),
-            Screw(
-                or_default(args.diameter_mm, MANUAL_DIAMETER_MM),
-                or_default(args.length_mm, MANUAL_LENGTH_MM),
-            ),
+
+
+def _auto_plan(args, mesh, name, inner, settings, frame) -> tuple[list, list[str], dict]:
+    """Both pedicles planned: the safe trajectories, the notes, the sides refused. A pedicle
+    with no safe screw is refused (named, with the best screw it found) and the other
+    planned; with neither, nothing is written."""
+    if args.entry or args.target:
+        raise InputError("--auto", "options", "either --auto or --entry/--target", "both")
+    plan = plan_vertebra_full(mesh, name, inner, settings, frame, keep_going=True)
+    trajectories, refused = safe_and_refused(plan)
+    if not trajectories:
+        why = "; ".join(f"{k}: no safe corridor: {v}" for k, v in refused.items())
+        raise PlanningError(why)
+    return trajectories, [f"{k} refused: {v}" for k, v in refused.items()], refused
+
+
+def _manual_plan(args, mesh, name, inner, settings, frame) -> Trajectory:
+    """The trajectory given by ``--entry``/``--target``, evaluated on the mesh; one that
+    breaches is refused unless ``--allow-breach``."""
+    if not (args.entry and args.target):
+        raise InputError(
+            "--entry/--target",
+            "options",
+            "both an entry and a target, or --auto",
+            "one missing",
         )
-        info = evaluate_trajectory(mesh, traj, inner, frame, settings.margin_mm)
-        # A plan is a promise that the screw stays in bone: one that breaches is not written
-        # unless asked for (and guide refuses it anyway).
-        check_manual_plan(traj.name, info["margins"], args.allow_breach)
-        trajectories = [Trajectory(traj.name, traj.entry_ct, traj.target_ct, traj.screw, info)]
-        notes, refused = [], {}
-    if args.ct:
-        _wall_hu(args.ct, trajectories, mesh.vertices if args.seg else None)
-    # Everything is known: write (the figures folder swapped into place last).
-    figures = Path(args.figures) if args.figures else None
-    with contextlib.ExitStack() as stack:
-        if figures is not None:
-            work = stack.enter_context(
-                output_folder(figures, "plan", inputs | outputs, args.overwrite, "--figures")
-            )
-            for t in trajectories:
-                write_section_figures(mesh, t, frame.axes_ct(), work, settings.margin_mm)
-        if args.slicer:
-            save_markups(trajectories, args.slicer, args.coordinate_system or "LPS")
-        save_plan(trajectories, args.out, source, notes, refused)
+    traj = Trajectory(
+        name,
+        parse_numbers(args.entry, 3, "--entry"),
+        parse_numbers(args.target, 3, "--target"),
+        Screw(
+            or_default(args.diameter_mm, MANUAL_DIAMETER_MM),
+            or_default(args.length_mm, MANUAL_LENGTH_MM),
+        ),
+    )
+    info = evaluate_trajectory(mesh, traj, inner, frame, settings.margin_mm)
+    # A plan is a promise that the screw stays in bone: one that breaches is not written
+    # unless asked for (and guide refuses it anyway).
+    check_manual_plan(traj.name, info["margins"], args.allow_breach)
+    return Trajectory(traj.name, traj.entry_ct, traj.target_ct, traj.screw, info)
+
+
+def _print_plan(args, trajectories: list, notes: list[str], islands: int, figures) -> None:
+    """A line per screw, the notes, the islands left out, what was written."""
     _print_trajectories(trajectories)
     for note in notes:
         print(f"note: {note}")
-    islands = mesh.metadata.get("islands_dropped", 0)
     if islands:
         noun = "island" if islands == 1 else "islands"
         print(
@@ -200,7 +221,6 @@ def cmd_plan(args: argparse.Namespace) -> int:
     if figures is not None:
         written.append(f"section figures in {figures}")
     print("wrote " + ", ".join(written))
-    return 0
 
 
 def _plan_levels(args: argparse.Namespace, paths: dict) -> int:
