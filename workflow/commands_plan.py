@@ -311,6 +311,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     plan.add_argument(
         "--overwrite", action="store_true", help="replace a previous --figures folder of plan"
     )
+    _manual_options(plan)
+    plan.set_defaults(handler=cmd_plan)
+
+
+def _manual_options(plan: argparse.ArgumentParser) -> None:
+    """``plan``'s options for a manual trajectory and for the outputs."""
     plan.add_argument("--entry", help="x_mm,y_mm,z_mm (ct)")
     plan.add_argument("--target", help="x_mm,y_mm,z_mm (ct)")
     plan.add_argument(
@@ -337,4 +343,3 @@ def register(sub: argparse._SubParsersAction) -> None:
     plan.add_argument(
         "--coordinate-system", choices=("LPS", "RAS"), help="with --slicer (default LPS)"
     )
-    plan.set_defaults(handler=cmd_plan)
