@@ -42,10 +42,10 @@ class NavigationTolerances:
         a tube held at the boundary does not chatter).
     reference_moved_mm : a live session latches REFERENCE_MOVED when the pointer, held on a
         registration check point, finds it further than this from where registration saw it.
-        The demo world with nothing wrong touches its check point up to 0.74 mm off (median
-        0.69, 18 touches; 0.17/0.23 mm with the check point's true position: the drift is the
-        registration's error at the check point, then the pointer's calibration, the tracker
-        least; docs/incoming/h34-live.md): the limit is over twice its maximum.
+        The demo world with nothing wrong touches its check point up to 0.79 mm off (median
+        0.70, 20 tracker set-ups, 120 touches; 0.16/0.30 mm with the check point's true
+        position: the drift is the registration's error at the check point, then the pointer's
+        calibration, the tracker least; docs/results.md): the limit is twice its maximum.
     check_capture_mm, check_dwell_s, check_still_mm : a pointer tip within this distance of a
         registration check point, held still (within ``check_still_mm``) for ``check_dwell_s``,
         is a touch of that point: the shift from where registration saw it is measured.
