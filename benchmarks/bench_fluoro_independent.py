@@ -77,7 +77,27 @@ def _trial(scene, shots, start):
         axis=1,
     )
     sim = float("nan") if res is None else res.similarity
-    return float(err.max()), accepted, sim, seconds
+    return float(err.max()), accepted, sim, seconds, _record(res, start, scene.targets_ct)
+
+
+def _record(res, start, targets_ct) -> dict:
+    """What the acceptance saw: each shot's similarity, each view's own optimum's similarity
+    and disagreement (mm), the targets' move from the start (mm)."""
+    from robot.transforms import transform_points
+
+    if res is None:
+        return {}
+    moved = np.linalg.norm(
+        transform_points(res.T_ref_ct, targets_ct) - transform_points(start, targets_ct), axis=1
+    )
+    return {
+        "shot_similarity": list(res.shot_similarity),
+        "view_similarity": None if res.view_similarity is None else list(res.view_similarity),
+        "view_disagreement_mm": None
+        if res.view_disagreement_mm is None
+        else list(res.view_disagreement_mm),
+        "moved_mm": float(moved.max()),
+    }
 
 
 def run(trials: int = 12, group: int = 1, out: str | None = None, plot: str | None = None):
@@ -100,7 +120,7 @@ def run(trials: int = 12, group: int = 1, out: str | None = None, plot: str | No
             axis=1,
         ).max()
         for kind, kind_shots in shots.items():
-            tre, accepted, sim, (seconds, cpu) = _trial(scene, kind_shots, start)
+            tre, accepted, sim, (seconds, cpu), seen = _trial(scene, kind_shots, start)
             rows.append(
                 {
                     "trial": trial,
@@ -113,6 +133,7 @@ def run(trials: int = 12, group: int = 1, out: str | None = None, plot: str | No
                     "similarity": sim,
                     "seconds": seconds,
                     "cpu_seconds": cpu,
+                    **seen,
                 }
             )
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)

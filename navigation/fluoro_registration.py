@@ -18,11 +18,12 @@ scores almost as well).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import ndimage
 from scipy.optimize import minimize
+from scipy.spatial.transform import Rotation
 
 from common.errors import SpineNavError
 from navigation.carm import (
@@ -58,6 +59,9 @@ GUARD_MM = {32: 25.0, 64: 25.0, 128: 0.0}
 # the merged volume renders the same image (the detector averages it anyway) in a fraction of
 # the samples.
 MERGE_BY_PX = {32: 4, 64: 2, 128: 1}
+# Evaluations of one shot allowed to register it alone from the joint optimum (three
+# parameters; from a pose within its tracking error Powell settles in 40-80).
+VIEW_FIT = 120
 
 
 class FluoroRegistrationError(SpineNavError):
@@ -111,6 +115,11 @@ class FluoroResult:
     evaluations: int
     shot_similarity: tuple[float, ...]
     T_ref_ct_start: np.ndarray | None = None  # the start it used (searched, when not given)
+    # Each shot registered alone from the joint optimum (:func:`_view_agreement`): its own
+    # similarity there, and how far (mm, the targets' largest move, in its detector's plane)
+    # its own optimum lies from the joint one. None: not measured (refused before it).
+    view_similarity: tuple[float, ...] | None = None
+    view_disagreement_mm: tuple[float, ...] | None = None
 
 
 def gradient_correlation(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
@@ -229,14 +238,19 @@ def register_fluoro(
             drr = _render(rois[n], s.carm, pose(x_mask), T_rc, n)
             masks.append(mask_of(drr, n))
 
-        def per_shot(x: np.ndarray) -> np.ndarray:
+        def per_shot(x: np.ndarray, which: int | None = None, T: np.ndarray | None = None):
+            """Each shot's similarity at the parameters ``x`` (or the pose ``T``); ``which``:
+            that shot's alone (shape (1,))."""
             nonlocal evaluations
             evaluations += 1
-            T = pose(x)
+            T = pose(x) if T is None else T
+            ks = range(len(shots)) if which is None else [which]
             return np.array(
                 [
-                    gradient_correlation(_render(volume, s.carm, T, T_rc, n), obs, m)
-                    for s, T_rc, obs, m in zip(shots, T_ref_carm, observed, masks, strict=True)
+                    gradient_correlation(
+                        _render(volume, shots[k].carm, T, T_ref_carm[k], n), observed[k], masks[k]
+                    )
+                    for k in ks
                 ]
             )
 
@@ -275,8 +289,44 @@ def register_fluoro(
             )
         )
     )
+    if moved <= TOL.max_fluoro_change_mm and similarity >= TOL.min_fluoro_similarity_floor:
+        sims, apart = _view_agreement(per_shot_at(LEVELS[-1][0], x), T, T_ref_carm, targets_ct)
+        found = replace(
+            found, evaluations=evaluations, view_similarity=sims, view_disagreement_mm=apart
+        )
     check_fluoro_result(found, moved)
     return found
+
+
+def _view_agreement(per_shot, T: np.ndarray, T_ref_carm: list, targets_ct: np.ndarray):
+    """Each shot registered alone from the joint optimum ``T`` (ref <- ct), over the three
+    directions its view constrains: translation across its beam and rotation about it (about
+    the targets). Returns each shot's similarity at its own optimum and the targets' largest
+    move (mm) from ``T`` to it.
+
+    The tracked C-arm's pose error leaves no pose matching both shots exactly: the joint optimum
+    is a compromise, each view's own optimum lies its tracking error away in its detector's
+    plane and scores higher. Powell's method (scipy), ``VIEW_FIT`` evaluations at most."""
+    targets_ref = transform_points(T, targets_ct)
+    c = targets_ref.mean(axis=0)
+    sims, apart = [], []
+    for k, T_rc in enumerate(T_ref_carm):
+        u, v, d = T_rc[:3, 0], T_rc[:3, 1], T_rc[:3, 2]
+
+        def moved(y, u=u, v=v, d=d):
+            R = Rotation.from_rotvec(np.radians(y[2]) * d).as_matrix()
+            return make_transform(R, c + y[0] * u + y[1] * v - R @ c)
+
+        best = minimize(
+            lambda y, k=k, m=moved: -float(per_shot(None, k, m(y) @ T)[0]),
+            np.zeros(3),
+            method="Powell",
+            options={"xtol": 0.02, "ftol": 1e-5, "maxfev": VIEW_FIT},
+        )
+        sims.append(float(-best.fun))
+        shift = transform_points(moved(best.x), targets_ref) - targets_ref
+        apart.append(float(np.linalg.norm(shift, axis=1).max()))
+    return tuple(sims), tuple(apart)
 
 
 def _nominal_start(shots, views, targets_ct) -> np.ndarray:

@@ -181,6 +181,7 @@ class NavigationTolerances:
     max_fle_mm: float = 1.0
     max_posterior_offset_deg: float = 75.0
     min_fluoro_similarity: float = 0.93
+    min_fluoro_similarity_floor: float = 0.8
     max_fluoro_change_mm: float = 18.0
     max_carm_rms_px: float = 0.5
     max_carm_sid_change: float = 0.05

@@ -323,3 +323,26 @@ def test_the_shots_are_downsampled_once_per_level(patient, monkeypatch):
     res = fr.register_fluoro(np.asarray(img.dataobj), img.affine, fluoro, T_ref_ct, targets)
     assert res.evaluations > 20
     assert calls == [32, 32]  # two shots, one level
+
+
+@pytest.mark.slow
+def test_a_start_at_the_neighbouring_vertebra_is_refused(patient, tmp_path, capsys):
+    """The start puts the CT's L3 (the planned level) on the patient's L4, which looks alike
+    (the full schedule, as a user runs it): refused, one line, exit 2, nothing written — whether
+    the optimum stays at L4 (under the acceptance bound: on independent shots a start at the
+    neighbour scored 0.874 with both views' own optima agreeing with it to 0.2 mm,
+    docs/incoming/s3-35b.md) or comes back to L3 (a move no start can be off)."""
+    ph, plan, T_ref_ct, _, shots = patient
+    truth = json.loads((ph / "truth.json").read_text())
+    centre = {lvl["level"]: np.array(lvl["T_ct_level"])[:3, 3] for lvl in truth["levels"]}
+    T = T_ref_ct @ make_transform(np.eye(3), centre["L4"] - centre["L3"])
+    init = tmp_path / "init_neighbour.json"
+    write_json(init, {"format": REGISTRATION, "T_moving_fixed": T.tolist()})
+    out = tmp_path / "reg.json"
+    args = ["register", "--ct", str(ph / "ct.nii.gz"), "--fluoro", str(shots["ap"])]
+    args += [str(shots["lateral"]), "--init", str(init), "--targets", str(plan), "--out", str(out)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "2D/3D registration" in err and err.count("\n") == 1, err
+    assert "acceptance bound" in err or "more than a start can be off" in err, err
+    assert not out.exists()
