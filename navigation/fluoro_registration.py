@@ -289,7 +289,7 @@ def register_fluoro(
             )
         )
     )
-    if moved <= TOL.max_fluoro_change_mm and similarity >= TOL.min_fluoro_similarity_floor:
+    if moved <= TOL.max_fluoro_change_mm and similarity >= TOL.min_fluoro_similarity:
         sims, apart = _view_agreement(per_shot_at(LEVELS[-1][0], x), T, T_ref_carm, targets_ct)
         found = replace(
             found, evaluations=evaluations, view_similarity=sims, view_disagreement_mm=apart
@@ -360,10 +360,11 @@ def _searched_x(per_shot_at, centre, nominal, targets_ct) -> np.ndarray:
 def check_fluoro_result(found: FluoroResult, moved_mm: float) -> None:
     """Refuse a registration (:class:`FluoroRegistrationError`, carrying ``found``) whose
     optimum moved the targets ``moved_mm`` (their largest move from the start) more than a
-    start can be off, or whose similarity is under ``TOL.min_fluoro_similarity`` over the shots
-    or in any one shot."""
-    bound = TOL.min_fluoro_similarity
-    similarity, shot_similarity = found.similarity, np.asarray(found.shot_similarity)
+    start can be off (``TOL.max_fluoro_change_mm``); whose similarity at the joint optimum is
+    under the floor ``TOL.min_fluoro_similarity`` over the shots or in any one shot; whose
+    shots, each registered alone from it, explain their images less well than
+    ``TOL.min_fluoro_view_similarity`` (their mean); or whose shots' own optima lie further
+    from it than ``TOL.max_fluoro_view_disagreement_mm`` in their detectors' planes."""
     if moved_mm > TOL.max_fluoro_change_mm:
         raise FluoroRegistrationError(
             f"2D/3D registration: the optimum moves the targets {moved_mm:.1f} mm from the start, "
@@ -371,6 +372,14 @@ def check_fluoro_result(found: FluoroResult, moved_mm: float) -> None:
             "(neighbouring vertebrae look alike), or a start that is not this patient's",
             found,
         )
+    _check_joint(found)
+    _check_views(found)
+
+
+def _check_joint(found: FluoroResult) -> None:
+    """The floor on the joint optimum's similarity, over the shots and in each one."""
+    bound = TOL.min_fluoro_similarity
+    similarity, shot_similarity = found.similarity, np.asarray(found.shot_similarity)
     if not similarity >= bound:
         raise FluoroRegistrationError(
             f"2D/3D registration: similarity {similarity:.2f} at the optimum, under the "
@@ -379,7 +388,7 @@ def check_fluoro_result(found: FluoroResult, moved_mm: float) -> None:
         )
     # Each shot on its own: a pose that explains one shot and not the other is two poses (the
     # reference moved between the shots, a shot's pose from another session), or a CT that is
-    # the patient in one view only (front to back: 0.87 in the AP, 0.68 in the lateral).
+    # the patient in one view only (front to back: 0.73 in the lateral).
     worst = int(np.argmin(shot_similarity))
     if not shot_similarity[worst] >= bound:
         raise FluoroRegistrationError(
@@ -387,6 +396,33 @@ def check_fluoro_result(found: FluoroResult, moved_mm: float) -> None:
             f"{shot_similarity[worst]:.2f}, under the acceptance bound {bound:.2f}, where the "
             "others match: the shots' poses disagree (the reference moved between them?) or "
             "the CT is not this patient's in that view",
+            found,
+        )
+
+
+def _check_views(found: FluoroResult) -> None:
+    """Each shot registered alone from the joint optimum (:func:`_view_agreement`): its own
+    optimum must explain its image (the tracker's error absorbed) and lie near the joint one."""
+    if found.view_similarity is None or found.view_disagreement_mm is None:
+        raise FluoroRegistrationError(
+            "2D/3D registration: the shots were not each registered alone (nothing to accept)",
+            found,
+        )
+    own, bound = float(np.mean(found.view_similarity)), TOL.min_fluoro_view_similarity
+    if not own >= bound:
+        raise FluoroRegistrationError(
+            f"2D/3D registration: the shots, each registered alone, match at {own:.3f}, under "
+            f"the acceptance bound {bound:.2f}: the CT does not explain them there (a "
+            "neighbouring level, a failed start, another patient)",
+            found,
+        )
+    apart = np.asarray(found.view_disagreement_mm)
+    worst, limit = int(np.argmax(apart)), TOL.max_fluoro_view_disagreement_mm
+    if not apart[worst] <= limit:
+        raise FluoroRegistrationError(
+            f"2D/3D registration: shot {worst + 1} registered alone lies {apart[worst]:.1f} mm "
+            f"from the joint optimum, over the acceptance bound {limit:g} mm (the tracker's "
+            "error): the shots' poses disagree (the reference moved between them?)",
             found,
         )
 

@@ -78,13 +78,24 @@ class NavigationTolerances:
     icp_rmse_fle_factor, icp_rmse_floor_mm : a surface refinement is applied only when its ICP
         inlier RMSE is under ``icp_rmse_fle_factor`` x FLE + ``icp_rmse_floor_mm`` (as good as
         a pointer on bone can be).
-    min_fluoro_similarity : a 2D/3D registration is accepted only when its gradient
-        correlation with the shots at the optimum reaches this, over the shots and in each one
-        (1: identical gradients). Set between what the simulated C-arm's shots give: right
-        poses 0.95-0.99 (a lateral's pose turned 5 deg, TRE 0.7 mm: 0.95), wrong ones
-        <= 0.90 (the CT upside down 0.87, front to back 0.73-0.89 by shot, another vertebra
-        0.90, a start stuck 11 mm off 0.67). Real shots (scatter, other spectra) score lower: a
-        site re-measures it on its C-arm.
+    min_fluoro_similarity : a 2D/3D registration's floor: its gradient correlation with the
+        shots at the joint optimum must reach this, over the shots and in each one (1:
+        identical gradients). A sanity check, not the decision: the tracked C-arm's pose
+        error (0.2 mm / 0.05 deg at its marker) leaves no pose matching both shots, and right
+        poses score 0.86-0.98 there on independent shots, wrong ones up to 0.92 (a start at
+        the neighbouring vertebra: docs/incoming/s3-35b.md); front to back, one shot 0.73.
+    min_fluoro_view_similarity : the decision: each shot registered alone from the joint
+        optimum (translation across its beam, rotation about it: what one view constrains and
+        what the tracker's error moves) must explain its image to this, the shots' mean. On
+        group 0 of ``bench_fluoro_independent`` (the tuning seeds, both kinds of shot): right
+        poses 0.958-0.981 (the tracker's error absorbed: a joint 0.89 became 0.975), a start
+        at the neighbouring vertebra 0.880 and 0.928 (its shape is no pose error); set between,
+        nearer the right poses (a false accept is the worse error).
+    max_fluoro_view_disagreement_mm : and each shot's own optimum must lie within this of the
+        joint one (the targets' largest move, in its detector's plane): two shots' tracking
+        errors differ by 0.57 mm per axis at the isocentre (0.2 mm and 0.05 deg at 400 mm,
+        each shot), whose 2-D difference exceeds 2.0 mm with probability 0.002; 0.1-0.9 mm
+        measured. Beyond, the shots' poses disagree (the reference moved between them).
     min_fluoro_view_deg : 2D/3D registration needs shots whose beams lie at least this far
         apart (two shots along one beam constrain nothing along it).
     min_shot_attenuation, max_shot_saturated : a C-arm shot shows the patient only when some
@@ -180,8 +191,9 @@ class NavigationTolerances:
     p_fle: float = 0.01
     max_fle_mm: float = 1.0
     max_posterior_offset_deg: float = 75.0
-    min_fluoro_similarity: float = 0.93
-    min_fluoro_similarity_floor: float = 0.8
+    min_fluoro_similarity: float = 0.80
+    min_fluoro_view_similarity: float = 0.945
+    max_fluoro_view_disagreement_mm: float = 2.0
     max_fluoro_change_mm: float = 18.0
     max_carm_rms_px: float = 0.5
     max_carm_sid_change: float = 0.05

@@ -32,31 +32,44 @@ def test_the_carm_pose_is_recovered_from_its_projection():
 
 
 def test_the_acceptance_refuses_a_poor_mean_a_poor_shot_and_a_far_optimum():
-    """The acceptance alone (no rendering): a mean under the bound, one shot under it where the
-    mean passes (a lateral with extra noise gave 0.98 / 0.92), an optimum beyond the far bound;
-    each refusal carries what it refused."""
+    """The acceptance alone (no rendering): a joint optimum under the floor, one shot under it
+    where the mean passes, an optimum beyond the far bound, shots whose own optima explain them
+    poorly (the neighbouring vertebra on independent shots: joint 0.923, alone 0.918 / 0.938),
+    a shot whose own optimum lies far from the joint one, nothing measured alone; each refusal
+    carries what it refused. A right pose whose joint optimum carries the tracker's error (0.89
+    jointly, 0.975 alone: refused by the former absolute bound 0.93) is accepted."""
     from navigation.fluoro_registration import (
         FluoroRegistrationError,
         FluoroResult,
         check_fluoro_result,
     )
 
-    b = TOL.min_fluoro_similarity
+    b, v = TOL.min_fluoro_similarity, TOL.min_fluoro_view_similarity
+    near = TOL.max_fluoro_view_disagreement_mm / 4
 
-    def result(*shots: float) -> FluoroResult:
-        return FluoroResult(np.eye(4), float(np.mean(shots)), 10, shots)
+    def result(shots, alone=(0.98, 0.98), apart=(near, near)) -> FluoroResult:
+        return FluoroResult(np.eye(4), float(np.mean(shots)), 10, shots, None, alone, apart)
 
-    check_fluoro_result(result(0.98, b + 0.01), 3.0)  # accepted: returns
+    check_fluoro_result(result((0.98, b + 0.01), (0.98, 2 * v - 0.98 + 0.001)), 3.0)
+    check_fluoro_result(result((0.893, 0.887), (0.975, 0.975), (0.63, 0.86)), 14.1)
     cases = [
-        (result(b - 0.05, b - 0.05), 3.0, "similarity"),
-        (result(0.98, b - 0.01), 3.0, "shot 2 of 2 matches"),
-        (result(0.98, 0.98), TOL.max_fluoro_change_mm + 0.5, "moves the targets"),
+        (result((b - 0.05, b - 0.05)), 3.0, "similarity"),
+        (result((0.98, b - 0.01)), 3.0, "shot 2 of 2 matches"),
+        (result((0.98, 0.98)), TOL.max_fluoro_change_mm + 0.5, "moves the targets"),
+        (result((0.914, 0.933), (0.918, 0.938), (0.18, 0.16)), 1.1, "each registered alone"),
+        (result((0.98, 0.98), (0.98, 2 * v - 0.98 - 0.002)), 3.0, "each registered alone"),
+        (
+            result((0.98, 0.98), apart=(near, TOL.max_fluoro_view_disagreement_mm + 0.1)),
+            3.0,
+            "shot 2 registered alone lies",
+        ),
+        (FluoroResult(np.eye(4), 0.98, 10, (0.98, 0.98)), 3.0, "not each registered alone"),
     ]
     for found, moved, message in cases:
-        assert found.similarity >= b or message == "similarity"
         with pytest.raises(FluoroRegistrationError, match=message) as refused:
             check_fluoro_result(found, moved)
         assert refused.value.result is found
+        assert "acceptance bound" in str(refused.value) or message != "each registered alone"
 
 
 def test_a_merged_volume_keeps_its_place_and_its_attenuation():
@@ -162,7 +175,11 @@ def test_a_start_off_across_the_patient_is_found_with_the_cut_edge_kept_out(pati
     monkeypatch.setattr(fr, "GUARD_MM", dict.fromkeys(fr.GUARD_MM, 0.0))
     with pytest.raises(fr.FluoroRegistrationError, match="acceptance bound") as refused:
         fr.register_fluoro(hu, img.affine, fluoro, start, targets)
-    assert refused.value.result.similarity < TOL.min_fluoro_similarity
+    far = refused.value.result.T_ref_ct  # refused where it stayed, off the truth
+    off = np.linalg.norm(
+        transform_points(far, targets) - transform_points(T_ref_ct, targets), axis=1
+    )
+    assert off.mean() > 1.0, off
 
 
 def test_a_registration_that_fails_is_refused_and_writes_nothing(
