@@ -19,7 +19,9 @@ pedicle isthmus centres' errors (TRE) within 1 mm; a false accept: accepted and 
 
 ``GROUP`` picks the seeds (``[35, GROUP, trial]``): 0 for tuning and looking, 1 for the reported
 trials (run once). Each trial's row goes to stderr as it ends; a run cut short is summarised
-from them: ``python -m benchmarks.bench_fluoro_independent rows STDERR GROUP [OUT [PNG]]``.
+from them: ``python -m benchmarks.bench_fluoro_independent rows STDERR GROUP [OUT [PNG]]``;
+``decide`` instead of ``rows`` re-decides each row's acceptance by the committed check (rows
+recorded before the acceptance changed: it is a pure function of what they record).
 """
 
 from __future__ import annotations
@@ -267,11 +269,38 @@ def plot_capture(rows: list[dict], path: str, note: str) -> None:
     plt.close(fig)
 
 
-def from_rows(rows_path: str, group: int, out: str | None, plot: str | None) -> dict:
+def decided(row: dict) -> bool:
+    """The committed acceptance (:func:`navigation.fluoro_registration.check_fluoro_result`, a
+    pure function of what a row records) applied to a row recorded before it changed."""
+    from navigation.fluoro_registration import (
+        FluoroRegistrationError,
+        FluoroResult,
+        check_fluoro_result,
+    )
+
+    if "shot_similarity" not in row:
+        return False  # nothing found (refused before an optimum)
+    views = row.get("view_similarity"), row.get("view_disagreement_mm")
+    found = FluoroResult(
+        np.eye(4), row["similarity"], 0, tuple(row["shot_similarity"]), None, *views
+    )
+    try:
+        check_fluoro_result(found, row["moved_mm"])
+    except FluoroRegistrationError:
+        return False
+    return True
+
+
+def from_rows(
+    rows_path: str, group: int, out: str | None, plot: str | None, decide: bool = False
+) -> dict:
     """The summary, table and picture of the trials a run printed (its stderr, one JSON row per
-    line): the trials completed when a run is cut short."""
+    line): the trials completed when a run is cut short; ``decide``: each row's acceptance
+    re-decided by the committed check (:func:`decided`)."""
     with open(rows_path) as f:
         rows = [json.loads(line) for line in f if line.startswith("{")]
+    if decide:
+        rows = [{**r, "accepted": decided(r)} for r in rows]
     done = {r["trial"] for r in rows if r["kind"] == "independent"} & {
         r["trial"] for r in rows if r["kind"] == "product DRR"
     }
@@ -288,8 +317,9 @@ def from_rows(rows_path: str, group: int, out: str | None, plot: str | None) -> 
 
 if __name__ == "__main__":
     a = sys.argv[1:]
-    if a and a[0] == "rows":  # rows STDERR GROUP [OUT.json [PLOT.png]]
-        from_rows(a[1], int(a[2]), a[3] if len(a) > 3 else None, a[4] if len(a) > 4 else None)
+    if a and a[0] in ("rows", "decide"):  # rows|decide STDERR GROUP [OUT.json [PLOT.png]]
+        out, png = (a[3] if len(a) > 3 else None), (a[4] if len(a) > 4 else None)
+        from_rows(a[1], int(a[2]), out, png, decide=a[0] == "decide")
         sys.exit(0)
     run(
         int(a[0]) if a else 12,
