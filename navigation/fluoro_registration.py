@@ -412,7 +412,7 @@ def _check_views(found: FluoroResult) -> None:
     if not own >= bound:
         raise FluoroRegistrationError(
             f"2D/3D registration: the shots, each registered alone, match at {own:.3f}, under "
-            f"the acceptance bound {bound:.2f}: the CT does not explain them there (a "
+            f"the acceptance bound {bound:.3f}: the CT does not explain them there (a "
             "neighbouring level, a failed start, another patient)",
             found,
         )
