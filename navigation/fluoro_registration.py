@@ -9,11 +9,13 @@ window and to structures of constant intensity), within where the CT's region of
 projects. Multi-resolution (32, 64, then 128 pixels a side, the CT's voxels merged 4, 2 and 1
 a side to match; the coarse levels render a volume cut wider than the region compared),
 Powell's local optimiser (scipy) over the six pose parameters from a coarse start (within
-~10 mm and ~5 deg). Refused, never returned (:func:`check_fluoro_result`): a result whose
-similarity at the optimum is under ``TOL.min_fluoro_similarity``, over the shots or in any one
-shot, and one that moves the targets further from the start than
-``TOL.max_fluoro_change_mm`` (the optimum at a neighbouring vertebra, which looks alike and
-scores almost as well).
+~10 mm and ~5 deg). Refused, never returned (:func:`check_fluoro_result`): a result that
+moves the targets further from the start than ``TOL.max_fluoro_change_mm`` (the optimum at a
+neighbouring vertebra, which looks alike); whose similarity at the joint optimum is under the
+floor ``TOL.min_fluoro_similarity``, over the shots or in any one; and, each shot registered
+alone from it (:func:`_view_agreement`: the tracked C-arm's pose error absorbed), one whose
+shots' own optima explain them under ``TOL.min_fluoro_view_similarity`` or lie further than
+``TOL.max_fluoro_view_disagreement_mm`` from it.
 """
 
 from __future__ import annotations
@@ -193,9 +195,7 @@ def register_fluoro(
     Raises
     ------
     FluoroRegistrationError
-        The similarity at the optimum is under the acceptance bound
-        (``TOL.min_fluoro_similarity``), over the shots or in any one of them, or the optimum
-        moves the targets further from the start than ``TOL.max_fluoro_change_mm``; or, when
+        The acceptance (:func:`check_fluoro_result`) refuses the optimum; or, when
         the start is searched for, no shot names its view, or two distinct optima score alike
         (a neighbouring level: :func:`navigation.fluoro_start.check_unique_optimum`).
     """
