@@ -363,3 +363,30 @@ def test_a_start_at_the_neighbouring_vertebra_is_refused(patient, tmp_path, caps
     assert "2D/3D registration" in err and err.count("\n") == 1, err
     assert "acceptance bound" in err or "more than a start can be off" in err, err
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_a_neighbouring_vertebra_on_independent_shots_is_refused_by_the_shots_alone():
+    """On shots another projector made from the phantom's meshes (``phantoms.xray_sim``: L1-L5
+    and the torso in view, the tracked C-arm's pose error), a start putting the CT's L3 on the
+    patient's L2 stays there: joint similarity 0.923, over the floor, and each shot's own
+    optimum agrees with the joint one to 0.2 mm. Refused because the shots alone match under
+    ``TOL.min_fluoro_view_similarity`` (0.928: a neighbour's shape is no pose error)."""
+    from benchmarks.bench_fluoro_independent import _shots
+    from benchmarks.independent_scene import build_scene
+    from navigation.fluoro_registration import FluoroRegistrationError, register_fluoro
+
+    scene = build_scene()
+    level = {r.name: np.asarray(r.truth["T_ct_level"])[:3, 3] for r in scene.phantom.levels}
+    rng = np.random.default_rng([35, 0, 0])  # the tuning seeds' first trial
+    shots = _shots(scene, rng, [np.random.default_rng([35, 0, 0, k]) for k in (1, 2)])
+    start = scene.T_ref_ct @ make_transform(np.eye(3), level["L2"] - level["L3"])
+    with pytest.raises(FluoroRegistrationError, match="each registered alone") as refused:
+        register_fluoro(scene.ct.hu, scene.ct.affine, shots["independent"], start, scene.targets_ct)
+    found = refused.value.result
+    assert found.similarity >= TOL.min_fluoro_similarity  # the floor alone would accept it
+    assert max(found.view_disagreement_mm) <= TOL.max_fluoro_view_disagreement_mm
+    off = transform_points(found.T_ref_ct, scene.pedicles_ct) - transform_points(
+        scene.T_ref_ct, scene.pedicles_ct
+    )
+    assert np.linalg.norm(off, axis=1).min() > 20.0  # at the neighbour, not L3
