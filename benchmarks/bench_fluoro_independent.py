@@ -19,7 +19,9 @@ pedicle isthmus centres' errors (TRE) within 1 mm; a false accept: accepted and 
 
 ``GROUP`` picks the seeds (``[35, GROUP, trial]``): 0 for tuning and looking, 1 for the reported
 trials (run once). Each trial's row goes to stderr as it ends; a run cut short is summarised
-from them: ``python -m benchmarks.bench_fluoro_independent rows STDERR GROUP [OUT [PNG]]``.
+from them: ``python -m benchmarks.bench_fluoro_independent rows STDERR GROUP [OUT [PNG]]``;
+``decide`` instead of ``rows`` re-decides each row's acceptance by the committed check (rows
+recorded before the acceptance changed: it is a pure function of what they record).
 """
 
 from __future__ import annotations
@@ -77,7 +79,27 @@ def _trial(scene, shots, start):
         axis=1,
     )
     sim = float("nan") if res is None else res.similarity
-    return float(err.max()), accepted, sim, seconds
+    return float(err.max()), accepted, sim, seconds, _record(res, start, scene.targets_ct)
+
+
+def _record(res, start, targets_ct) -> dict:
+    """What the acceptance saw: each shot's similarity, each view's own optimum's similarity
+    and disagreement (mm), the targets' move from the start (mm)."""
+    from robot.transforms import transform_points
+
+    if res is None:
+        return {}
+    moved = np.linalg.norm(
+        transform_points(res.T_ref_ct, targets_ct) - transform_points(start, targets_ct), axis=1
+    )
+    return {
+        "shot_similarity": list(res.shot_similarity),
+        "view_similarity": None if res.view_similarity is None else list(res.view_similarity),
+        "view_disagreement_mm": None
+        if res.view_disagreement_mm is None
+        else list(res.view_disagreement_mm),
+        "moved_mm": float(moved.max()),
+    }
 
 
 def run(trials: int = 12, group: int = 1, out: str | None = None, plot: str | None = None):
@@ -100,7 +122,7 @@ def run(trials: int = 12, group: int = 1, out: str | None = None, plot: str | No
             axis=1,
         ).max()
         for kind, kind_shots in shots.items():
-            tre, accepted, sim, (seconds, cpu) = _trial(scene, kind_shots, start)
+            tre, accepted, sim, (seconds, cpu), seen = _trial(scene, kind_shots, start)
             rows.append(
                 {
                     "trial": trial,
@@ -113,6 +135,7 @@ def run(trials: int = 12, group: int = 1, out: str | None = None, plot: str | No
                     "similarity": sim,
                     "seconds": seconds,
                     "cpu_seconds": cpu,
+                    **seen,
                 }
             )
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
@@ -246,11 +269,38 @@ def plot_capture(rows: list[dict], path: str, note: str) -> None:
     plt.close(fig)
 
 
-def from_rows(rows_path: str, group: int, out: str | None, plot: str | None) -> dict:
+def decided(row: dict) -> bool:
+    """The committed acceptance (:func:`navigation.fluoro_registration.check_fluoro_result`, a
+    pure function of what a row records) applied to a row recorded before it changed."""
+    from navigation.fluoro_registration import (
+        FluoroRegistrationError,
+        FluoroResult,
+        check_fluoro_result,
+    )
+
+    if "shot_similarity" not in row:
+        return False  # nothing found (refused before an optimum)
+    views = row.get("view_similarity"), row.get("view_disagreement_mm")
+    found = FluoroResult(
+        np.eye(4), row["similarity"], 0, tuple(row["shot_similarity"]), None, *views
+    )
+    try:
+        check_fluoro_result(found, row["moved_mm"])
+    except FluoroRegistrationError:
+        return False
+    return True
+
+
+def from_rows(
+    rows_path: str, group: int, out: str | None, plot: str | None, decide: bool = False
+) -> dict:
     """The summary, table and picture of the trials a run printed (its stderr, one JSON row per
-    line): the trials completed when a run is cut short."""
+    line): the trials completed when a run is cut short; ``decide``: each row's acceptance
+    re-decided by the committed check (:func:`decided`)."""
     with open(rows_path) as f:
         rows = [json.loads(line) for line in f if line.startswith("{")]
+    if decide:
+        rows = [{**r, "accepted": decided(r)} for r in rows]
     done = {r["trial"] for r in rows if r["kind"] == "independent"} & {
         r["trial"] for r in rows if r["kind"] == "product DRR"
     }
@@ -267,8 +317,9 @@ def from_rows(rows_path: str, group: int, out: str | None, plot: str | None) -> 
 
 if __name__ == "__main__":
     a = sys.argv[1:]
-    if a and a[0] == "rows":  # rows STDERR GROUP [OUT.json [PLOT.png]]
-        from_rows(a[1], int(a[2]), a[3] if len(a) > 3 else None, a[4] if len(a) > 4 else None)
+    if a and a[0] in ("rows", "decide"):  # rows|decide STDERR GROUP [OUT.json [PLOT.png]]
+        out, png = (a[3] if len(a) > 3 else None), (a[4] if len(a) > 4 else None)
+        from_rows(a[1], int(a[2]), out, png, decide=a[0] == "decide")
         sys.exit(0)
     run(
         int(a[0]) if a else 12,

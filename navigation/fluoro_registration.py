@@ -9,20 +9,23 @@ window and to structures of constant intensity), within where the CT's region of
 projects. Multi-resolution (32, 64, then 128 pixels a side, the CT's voxels merged 4, 2 and 1
 a side to match; the coarse levels render a volume cut wider than the region compared),
 Powell's local optimiser (scipy) over the six pose parameters from a coarse start (within
-~10 mm and ~5 deg). Refused, never returned (:func:`check_fluoro_result`): a result whose
-similarity at the optimum is under ``TOL.min_fluoro_similarity``, over the shots or in any one
-shot, and one that moves the targets further from the start than
-``TOL.max_fluoro_change_mm`` (the optimum at a neighbouring vertebra, which looks alike and
-scores almost as well).
+~10 mm and ~5 deg). Refused, never returned (:func:`check_fluoro_result`): a result that
+moves the targets further from the start than ``TOL.max_fluoro_change_mm`` (the optimum at a
+neighbouring vertebra, which looks alike); whose similarity at the joint optimum is under the
+floor ``TOL.min_fluoro_similarity``, over the shots or in any one; and, each shot registered
+alone from it (:func:`_view_agreement`: the tracked C-arm's pose error absorbed), one whose
+shots' own optima explain them under ``TOL.min_fluoro_view_similarity`` or lie further than
+``TOL.max_fluoro_view_disagreement_mm`` from it.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import ndimage
 from scipy.optimize import minimize
+from scipy.spatial.transform import Rotation
 
 from common.errors import SpineNavError
 from navigation.carm import (
@@ -58,6 +61,9 @@ GUARD_MM = {32: 25.0, 64: 25.0, 128: 0.0}
 # the merged volume renders the same image (the detector averages it anyway) in a fraction of
 # the samples.
 MERGE_BY_PX = {32: 4, 64: 2, 128: 1}
+# Evaluations of one shot allowed to register it alone from the joint optimum (three
+# parameters; from a pose within its tracking error Powell settles in 40-80).
+VIEW_FIT = 120
 
 
 class FluoroRegistrationError(SpineNavError):
@@ -111,6 +117,11 @@ class FluoroResult:
     evaluations: int
     shot_similarity: tuple[float, ...]
     T_ref_ct_start: np.ndarray | None = None  # the start it used (searched, when not given)
+    # Each shot registered alone from the joint optimum (:func:`_view_agreement`): its own
+    # similarity there, and how far (mm, the targets' largest move, in its detector's plane)
+    # its own optimum lies from the joint one. None: not measured (refused before it).
+    view_similarity: tuple[float, ...] | None = None
+    view_disagreement_mm: tuple[float, ...] | None = None
 
 
 def gradient_correlation(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
@@ -184,9 +195,7 @@ def register_fluoro(
     Raises
     ------
     FluoroRegistrationError
-        The similarity at the optimum is under the acceptance bound
-        (``TOL.min_fluoro_similarity``), over the shots or in any one of them, or the optimum
-        moves the targets further from the start than ``TOL.max_fluoro_change_mm``; or, when
+        The acceptance (:func:`check_fluoro_result`) refuses the optimum; or, when
         the start is searched for, no shot names its view, or two distinct optima score alike
         (a neighbouring level: :func:`navigation.fluoro_start.check_unique_optimum`).
     """
@@ -229,14 +238,19 @@ def register_fluoro(
             drr = _render(rois[n], s.carm, pose(x_mask), T_rc, n)
             masks.append(mask_of(drr, n))
 
-        def per_shot(x: np.ndarray) -> np.ndarray:
+        def per_shot(x: np.ndarray, which: int | None = None, T: np.ndarray | None = None):
+            """Each shot's similarity at the parameters ``x`` (or the pose ``T``); ``which``:
+            that shot's alone (shape (1,))."""
             nonlocal evaluations
             evaluations += 1
-            T = pose(x)
+            T = pose(x) if T is None else T
+            ks = range(len(shots)) if which is None else [which]
             return np.array(
                 [
-                    gradient_correlation(_render(volume, s.carm, T, T_rc, n), obs, m)
-                    for s, T_rc, obs, m in zip(shots, T_ref_carm, observed, masks, strict=True)
+                    gradient_correlation(
+                        _render(volume, shots[k].carm, T, T_ref_carm[k], n), observed[k], masks[k]
+                    )
+                    for k in ks
                 ]
             )
 
@@ -275,8 +289,44 @@ def register_fluoro(
             )
         )
     )
+    if moved <= TOL.max_fluoro_change_mm and similarity >= TOL.min_fluoro_similarity:
+        sims, apart = _view_agreement(per_shot_at(LEVELS[-1][0], x), T, T_ref_carm, targets_ct)
+        found = replace(
+            found, evaluations=evaluations, view_similarity=sims, view_disagreement_mm=apart
+        )
     check_fluoro_result(found, moved)
     return found
+
+
+def _view_agreement(per_shot, T: np.ndarray, T_ref_carm: list, targets_ct: np.ndarray):
+    """Each shot registered alone from the joint optimum ``T`` (ref <- ct), over the three
+    directions its view constrains: translation across its beam and rotation about it (about
+    the targets). Returns each shot's similarity at its own optimum and the targets' largest
+    move (mm) from ``T`` to it.
+
+    The tracked C-arm's pose error leaves no pose matching both shots exactly: the joint optimum
+    is a compromise, each view's own optimum lies its tracking error away in its detector's
+    plane and scores higher. Powell's method (scipy), ``VIEW_FIT`` evaluations at most."""
+    targets_ref = transform_points(T, targets_ct)
+    c = targets_ref.mean(axis=0)
+    sims, apart = [], []
+    for k, T_rc in enumerate(T_ref_carm):
+        u, v, d = T_rc[:3, 0], T_rc[:3, 1], T_rc[:3, 2]
+
+        def moved(y, u=u, v=v, d=d):
+            R = Rotation.from_rotvec(np.radians(y[2]) * d).as_matrix()
+            return make_transform(R, c + y[0] * u + y[1] * v - R @ c)
+
+        best = minimize(
+            lambda y, k=k, m=moved: -float(per_shot(None, k, m(y) @ T)[0]),
+            np.zeros(3),
+            method="Powell",
+            options={"xtol": 0.02, "ftol": 1e-5, "maxfev": VIEW_FIT},
+        )
+        sims.append(float(-best.fun))
+        shift = transform_points(moved(best.x), targets_ref) - targets_ref
+        apart.append(float(np.linalg.norm(shift, axis=1).max()))
+    return tuple(sims), tuple(apart)
 
 
 def _nominal_start(shots, views, targets_ct) -> np.ndarray:
@@ -310,10 +360,11 @@ def _searched_x(per_shot_at, centre, nominal, targets_ct) -> np.ndarray:
 def check_fluoro_result(found: FluoroResult, moved_mm: float) -> None:
     """Refuse a registration (:class:`FluoroRegistrationError`, carrying ``found``) whose
     optimum moved the targets ``moved_mm`` (their largest move from the start) more than a
-    start can be off, or whose similarity is under ``TOL.min_fluoro_similarity`` over the shots
-    or in any one shot."""
-    bound = TOL.min_fluoro_similarity
-    similarity, shot_similarity = found.similarity, np.asarray(found.shot_similarity)
+    start can be off (``TOL.max_fluoro_change_mm``); whose similarity at the joint optimum is
+    under the floor ``TOL.min_fluoro_similarity`` over the shots or in any one shot; whose
+    shots, each registered alone from it, explain their images less well than
+    ``TOL.min_fluoro_view_similarity`` (their mean); or whose shots' own optima lie further
+    from it than ``TOL.max_fluoro_view_disagreement_mm`` in their detectors' planes."""
     if moved_mm > TOL.max_fluoro_change_mm:
         raise FluoroRegistrationError(
             f"2D/3D registration: the optimum moves the targets {moved_mm:.1f} mm from the start, "
@@ -321,6 +372,14 @@ def check_fluoro_result(found: FluoroResult, moved_mm: float) -> None:
             "(neighbouring vertebrae look alike), or a start that is not this patient's",
             found,
         )
+    _check_joint(found)
+    _check_views(found)
+
+
+def _check_joint(found: FluoroResult) -> None:
+    """The floor on the joint optimum's similarity, over the shots and in each one."""
+    bound = TOL.min_fluoro_similarity
+    similarity, shot_similarity = found.similarity, np.asarray(found.shot_similarity)
     if not similarity >= bound:
         raise FluoroRegistrationError(
             f"2D/3D registration: similarity {similarity:.2f} at the optimum, under the "
@@ -329,7 +388,7 @@ def check_fluoro_result(found: FluoroResult, moved_mm: float) -> None:
         )
     # Each shot on its own: a pose that explains one shot and not the other is two poses (the
     # reference moved between the shots, a shot's pose from another session), or a CT that is
-    # the patient in one view only (front to back: 0.87 in the AP, 0.68 in the lateral).
+    # the patient in one view only (front to back: 0.73 in the lateral).
     worst = int(np.argmin(shot_similarity))
     if not shot_similarity[worst] >= bound:
         raise FluoroRegistrationError(
@@ -337,6 +396,33 @@ def check_fluoro_result(found: FluoroResult, moved_mm: float) -> None:
             f"{shot_similarity[worst]:.2f}, under the acceptance bound {bound:.2f}, where the "
             "others match: the shots' poses disagree (the reference moved between them?) or "
             "the CT is not this patient's in that view",
+            found,
+        )
+
+
+def _check_views(found: FluoroResult) -> None:
+    """Each shot registered alone from the joint optimum (:func:`_view_agreement`): its own
+    optimum must explain its image (the tracker's error absorbed) and lie near the joint one."""
+    if found.view_similarity is None or found.view_disagreement_mm is None:
+        raise FluoroRegistrationError(
+            "2D/3D registration: the shots were not each registered alone (nothing to accept)",
+            found,
+        )
+    own, bound = float(np.mean(found.view_similarity)), TOL.min_fluoro_view_similarity
+    if not own >= bound:
+        raise FluoroRegistrationError(
+            f"2D/3D registration: the shots, each registered alone, match at {own:.3f}, under "
+            f"the acceptance bound {bound:.3f}: the CT does not explain them there (a "
+            "neighbouring level, a failed start, another patient)",
+            found,
+        )
+    apart = np.asarray(found.view_disagreement_mm)
+    worst, limit = int(np.argmax(apart)), TOL.max_fluoro_view_disagreement_mm
+    if not apart[worst] <= limit:
+        raise FluoroRegistrationError(
+            f"2D/3D registration: shot {worst + 1} registered alone lies {apart[worst]:.1f} mm "
+            f"from the joint optimum, over the acceptance bound {limit:g} mm (the tracker's "
+            "error): the shots' poses disagree (the reference moved between them?)",
             found,
         )
 

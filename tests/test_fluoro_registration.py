@@ -32,31 +32,44 @@ def test_the_carm_pose_is_recovered_from_its_projection():
 
 
 def test_the_acceptance_refuses_a_poor_mean_a_poor_shot_and_a_far_optimum():
-    """The acceptance alone (no rendering): a mean under the bound, one shot under it where the
-    mean passes (a lateral with extra noise gave 0.98 / 0.92), an optimum beyond the far bound;
-    each refusal carries what it refused."""
+    """The acceptance alone (no rendering): a joint optimum under the floor, one shot under it
+    where the mean passes, an optimum beyond the far bound, shots whose own optima explain them
+    poorly (the neighbouring vertebra on independent shots: joint 0.923, alone 0.918 / 0.938),
+    a shot whose own optimum lies far from the joint one, nothing measured alone; each refusal
+    carries what it refused. A right pose whose joint optimum carries the tracker's error (0.89
+    jointly, 0.975 alone: refused by the former absolute bound 0.93) is accepted."""
     from navigation.fluoro_registration import (
         FluoroRegistrationError,
         FluoroResult,
         check_fluoro_result,
     )
 
-    b = TOL.min_fluoro_similarity
+    b, v = TOL.min_fluoro_similarity, TOL.min_fluoro_view_similarity
+    near = TOL.max_fluoro_view_disagreement_mm / 4
 
-    def result(*shots: float) -> FluoroResult:
-        return FluoroResult(np.eye(4), float(np.mean(shots)), 10, shots)
+    def result(shots, alone=(0.98, 0.98), apart=(near, near)) -> FluoroResult:
+        return FluoroResult(np.eye(4), float(np.mean(shots)), 10, shots, None, alone, apart)
 
-    check_fluoro_result(result(0.98, b + 0.01), 3.0)  # accepted: returns
+    check_fluoro_result(result((0.98, b + 0.01), (0.98, 2 * v - 0.98 + 0.001)), 3.0)
+    check_fluoro_result(result((0.893, 0.887), (0.975, 0.975), (0.63, 0.86)), 14.1)
     cases = [
-        (result(b - 0.05, b - 0.05), 3.0, "similarity"),
-        (result(0.98, b - 0.01), 3.0, "shot 2 of 2 matches"),
-        (result(0.98, 0.98), TOL.max_fluoro_change_mm + 0.5, "moves the targets"),
+        (result((b - 0.05, b - 0.05)), 3.0, "similarity"),
+        (result((0.98, b - 0.01)), 3.0, "shot 2 of 2 matches"),
+        (result((0.98, 0.98)), TOL.max_fluoro_change_mm + 0.5, "moves the targets"),
+        (result((0.914, 0.933), (0.918, 0.938), (0.18, 0.16)), 1.1, "each registered alone"),
+        (result((0.98, 0.98), (0.98, 2 * v - 0.98 - 0.002)), 3.0, "each registered alone"),
+        (
+            result((0.98, 0.98), apart=(near, TOL.max_fluoro_view_disagreement_mm + 0.1)),
+            3.0,
+            "shot 2 registered alone lies",
+        ),
+        (FluoroResult(np.eye(4), 0.98, 10, (0.98, 0.98)), 3.0, "not each registered alone"),
     ]
     for found, moved, message in cases:
-        assert found.similarity >= b or message == "similarity"
         with pytest.raises(FluoroRegistrationError, match=message) as refused:
             check_fluoro_result(found, moved)
         assert refused.value.result is found
+        assert "acceptance bound" in str(refused.value) or message != "each registered alone"
 
 
 def test_a_merged_volume_keeps_its_place_and_its_attenuation():
@@ -162,7 +175,11 @@ def test_a_start_off_across_the_patient_is_found_with_the_cut_edge_kept_out(pati
     monkeypatch.setattr(fr, "GUARD_MM", dict.fromkeys(fr.GUARD_MM, 0.0))
     with pytest.raises(fr.FluoroRegistrationError, match="acceptance bound") as refused:
         fr.register_fluoro(hu, img.affine, fluoro, start, targets)
-    assert refused.value.result.similarity < TOL.min_fluoro_similarity
+    far = refused.value.result.T_ref_ct  # refused where it stayed, off the truth
+    off = np.linalg.norm(
+        transform_points(far, targets) - transform_points(T_ref_ct, targets), axis=1
+    )
+    assert off.mean() > 1.0, off
 
 
 def test_a_registration_that_fails_is_refused_and_writes_nothing(
@@ -323,3 +340,53 @@ def test_the_shots_are_downsampled_once_per_level(patient, monkeypatch):
     res = fr.register_fluoro(np.asarray(img.dataobj), img.affine, fluoro, T_ref_ct, targets)
     assert res.evaluations > 20
     assert calls == [32, 32]  # two shots, one level
+
+
+@pytest.mark.slow
+def test_a_start_at_the_neighbouring_vertebra_is_refused(patient, tmp_path, capsys):
+    """The start puts the CT's L3 (the planned level) on the patient's L4, which looks alike
+    (the full schedule, as a user runs it): refused, one line, exit 2, nothing written — whether
+    the optimum stays at L4 (under the acceptance bound: on independent shots a start at the
+    neighbour scored 0.874 with both views' own optima agreeing with it to 0.2 mm,
+    docs/incoming/s3-35b.md) or comes back to L3 (a move no start can be off)."""
+    ph, plan, T_ref_ct, _, shots = patient
+    truth = json.loads((ph / "truth.json").read_text())
+    centre = {lvl["level"]: np.array(lvl["T_ct_level"])[:3, 3] for lvl in truth["levels"]}
+    T = T_ref_ct @ make_transform(np.eye(3), centre["L4"] - centre["L3"])
+    init = tmp_path / "init_neighbour.json"
+    write_json(init, {"format": REGISTRATION, "T_moving_fixed": T.tolist()})
+    out = tmp_path / "reg.json"
+    args = ["register", "--ct", str(ph / "ct.nii.gz"), "--fluoro", str(shots["ap"])]
+    args += [str(shots["lateral"]), "--init", str(init), "--targets", str(plan), "--out", str(out)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "2D/3D registration" in err and err.count("\n") == 1, err
+    assert "acceptance bound" in err or "more than a start can be off" in err, err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_a_neighbouring_vertebra_on_independent_shots_is_refused_by_the_shots_alone():
+    """On shots another projector made from the phantom's meshes (``phantoms.xray_sim``: L1-L5
+    and the torso in view, the tracked C-arm's pose error), a start putting the CT's L3 on the
+    patient's L2 stays there: joint similarity 0.923, over the floor, and each shot's own
+    optimum agrees with the joint one to 0.2 mm. Refused because the shots alone match under
+    ``TOL.min_fluoro_view_similarity`` (0.928: a neighbour's shape is no pose error)."""
+    from benchmarks.bench_fluoro_independent import _shots
+    from benchmarks.independent_scene import build_scene
+    from navigation.fluoro_registration import FluoroRegistrationError, register_fluoro
+
+    scene = build_scene()
+    level = {r.name: np.asarray(r.truth["T_ct_level"])[:3, 3] for r in scene.phantom.levels}
+    rng = np.random.default_rng([35, 0, 0])  # the tuning seeds' first trial
+    shots = _shots(scene, rng, [np.random.default_rng([35, 0, 0, k]) for k in (1, 2)])
+    start = scene.T_ref_ct @ make_transform(np.eye(3), level["L2"] - level["L3"])
+    with pytest.raises(FluoroRegistrationError, match="each registered alone") as refused:
+        register_fluoro(scene.ct.hu, scene.ct.affine, shots["independent"], start, scene.targets_ct)
+    found = refused.value.result
+    assert found.similarity >= TOL.min_fluoro_similarity  # the floor alone would accept it
+    assert max(found.view_disagreement_mm) <= TOL.max_fluoro_view_disagreement_mm
+    off = transform_points(found.T_ref_ct, scene.pedicles_ct) - transform_points(
+        scene.T_ref_ct, scene.pedicles_ct
+    )
+    assert np.linalg.norm(off, axis=1).min() > 20.0  # at the neighbour, not L3
