@@ -147,6 +147,11 @@ def test_register_fluoro_from_10_mm_and_5_deg_off(patient, tmp_path, capsys, mon
     assert tre.max() < 1.0, tre
     data = json.loads(out.read_text())
     assert data["method"] == "2d3d" and data["similarity"] >= data["similarity_bound"]
+    # The decisive figures are in the file and printed: each shot registered alone.
+    assert len(data["view_similarity"]) == 2
+    assert np.mean(data["view_similarity"]) >= data["view_similarity_bound"]
+    assert max(data["view_disagreement_mm"]) <= data["view_disagreement_bound_mm"]
+    assert "each shot registered alone: gradient correlation" in capsys.readouterr().out
     assert checks and all(c.passed for c in checks)
 
 

@@ -11,6 +11,7 @@ import numpy as np
 from common.errors import InputError
 from common.files import write_json
 from navigation.formats import REGISTRATION
+from navigation.tolerances import TOL
 from workflow.outputs import check_file_output
 
 FLUORO_ONLY = ("--fixed", "--moving", "--surface", "--mesh", "--check-point", "--max-tre-mm")
@@ -88,6 +89,11 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
             "similarity": result.similarity,
             "similarity_bound": _bound(),
             "shot_similarity": list(result.shot_similarity),
+            # The decisive figures: each shot registered alone from the optimum.
+            "view_similarity": list(result.view_similarity),
+            "view_similarity_bound": TOL.min_fluoro_view_similarity,
+            "view_disagreement_mm": list(result.view_disagreement_mm),
+            "view_disagreement_bound_mm": TOL.max_fluoro_view_disagreement_mm,
             "evaluations": result.evaluations,
             "shots": [str(f) for f in args.fluoro],
             "start": {
@@ -102,14 +108,19 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
         f"2D/3D registration on {len(shots)} shots: gradient correlation {result.similarity:.3f} "
         f"(bound {_bound():.2f}) after {result.evaluations} DRR comparisons"
     )
+    own = ", ".join(f"{s:.3f}" for s in result.view_similarity)
+    apart = ", ".join(f"{d:.2f}" for d in result.view_disagreement_mm)
+    print(
+        f"each shot registered alone: gradient correlation {own} (mean bound "
+        f"{TOL.min_fluoro_view_similarity:g}), {apart} mm from the joint optimum (bound "
+        f"{TOL.max_fluoro_view_disagreement_mm:g} mm)"
+    )
     print(_start_line(args.init, result, targets))  # the start it used, the change from it
     print(f"wrote {args.out}")
     return 0
 
 
 def _bound() -> float:
-    from navigation.tolerances import TOL
-
     return TOL.min_fluoro_similarity
 
 
