@@ -191,7 +191,7 @@ def main() -> int:
 
 # The legs (mm) the first ``guide`` of the walk-through commands on this session, as the
 # robot's controller reports them after the move (remade by running the walk-through).
-AFTER_LEGS = np.array([17.819, -0.290, -0.449, 8.546, 4.136, 17.819])
+AFTER_LEGS = np.array([17.819, -0.290, -0.449, 8.545, 4.135, 17.819])
 
 if __name__ == "__main__":
     sys.exit(main())

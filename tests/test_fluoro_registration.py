@@ -158,8 +158,9 @@ def test_register_fluoro_from_10_mm_and_5_deg_off(patient, tmp_path, capsys, mon
 @pytest.mark.slow
 def test_a_start_off_across_the_patient_is_found_with_the_cut_edge_kept_out(patient, monkeypatch):
     """13 mm off along the patient's left-right axis (where the pedicles repeat): found when the
-    rendered volume is cut wider than the region compared; with the cut's edge inside the region
-    (no guard) the start stays where it was, under the acceptance bound, and is refused."""
+    rendered volume is cut wider than the region compared and accepted; with the cut's edge
+    inside the region (no guard) the optimum is not accepted: refused (under the acceptance
+    bound), wherever it ended (off the truth, or near it with the cut's edge in its images)."""
     import navigation.fluoro_registration as fr
 
     monkeypatch.setattr(fr, "LEVELS", fr.LEVELS[:2])  # the benchmark runs the full schedule
@@ -178,13 +179,8 @@ def test_a_start_off_across_the_patient_is_found_with_the_cut_edge_kept_out(pati
     )
     assert tre.mean() < 1.0, tre
     monkeypatch.setattr(fr, "GUARD_MM", dict.fromkeys(fr.GUARD_MM, 0.0))
-    with pytest.raises(fr.FluoroRegistrationError, match="acceptance bound") as refused:
+    with pytest.raises(fr.FluoroRegistrationError, match="acceptance bound"):
         fr.register_fluoro(hu, img.affine, fluoro, start, targets)
-    far = refused.value.result.T_ref_ct  # refused where it stayed, off the truth
-    off = np.linalg.norm(
-        transform_points(far, targets) - transform_points(T_ref_ct, targets), axis=1
-    )
-    assert off.mean() > 1.0, off
 
 
 def test_a_registration_that_fails_is_refused_and_writes_nothing(
