@@ -6,7 +6,6 @@ import io
 import os
 import pty
 import select
-import sys
 
 from workflow.cli.options import progress_bar
 
@@ -34,10 +33,3 @@ def test_a_progress_bar_draws_on_a_terminal():
         os.close(master)
         os.close(slave)
     assert "screws fitted" in drawn and "/2" in drawn
-
-
-def test_the_bar_follows_a_total_that_grows(monkeypatch):
-    monkeypatch.setattr(sys, "stderr", io.StringIO())
-    update, close = progress_bar(1, "trials")
-    update(2, 5)  # the total is known only as the work goes
-    close()

@@ -96,25 +96,23 @@ def _read_headers(folder: Path) -> list[tuple[Path, object]]:
                 str(path), "NumberOfFrames", "one slice a file", str(ds.NumberOfFrames)
             )
         slices.append((path, ds))
-    series = sorted({str(ds.get("SeriesInstanceUID", "")) for _, ds in slices})
-    if len(series) != 1:
-        raise InputError(
-            str(folder),
-            "SeriesInstanceUID",
-            "the slices of one series",
-            f"{len(series)} series ({', '.join(s[-12:] or 'none' for s in series[:3])})",
-        )
+    _one_value(
+        slices, "SeriesInstanceUID", folder, "the slices of one series", "series",
+        lambda s: s[-12:] or "none",
+    )  # fmt: skip
     if len(slices) < 2:
         raise InputError(str(folder), "slices", "a series of two or more slices", "one")
-    patients = sorted({str(ds.get("PatientID", "")).strip() for _, ds in slices})
-    if len(patients) != 1:
-        raise InputError(
-            str(folder),
-            "PatientID",
-            "the slices of one patient",
-            f"{len(patients)} IDs ({', '.join(repr(p) for p in patients[:3])})",
-        )
+    _one_value(slices, "PatientID", folder, "the slices of one patient", "IDs", repr)
     return slices
+
+
+def _one_value(slices: list, key: str, folder, expected: str, noun: str, show) -> None:
+    """Refuse slices that declare different values for ``key`` (missing: empty): the message
+    counts them (``noun``) and shows three (``show``: value -> text)."""
+    values = sorted({str(ds.get(key, "")).strip() for _, ds in slices})
+    if len(values) != 1:
+        shown = ", ".join(show(v) for v in values[:3])
+        raise InputError(str(folder), key, expected, f"{len(values)} {noun} ({shown})")
 
 
 def _check_plane(folder, slices) -> dict:
