@@ -12,12 +12,15 @@ tool whose last valid pose is older than 0.5 s (from the arrival of its frame) i
 its frames stopped or the tracker reports it not seen (its word is named in the reason); a tool
 never seen is MISSING. The session's state, most severe first:
 
-- ``NO_TRACKER``: no connection, or no message for ``live_no_data_s``;
+- ``NO_TRACKER``: no connection, or no message for ``live_no_data_s`` (a new connection
+  starts afresh: no pose of an earlier one is current);
 - ``REFERENCE_MOVED`` (latched until re-registration): the pointer, held still on a
   registration check point, finds it more than ``reference_moved_mm`` from where
   registration saw it (in the reference array's frame): the array moved on the bone;
 - ``NO_REFERENCE``: the reference array never seen, or not updated for ``live_stale_s``;
-- ``STALE``: a tool seen in this session not updated for ``live_stale_s``;
+- ``STALE``: a tool seen on this connection not updated for ``live_stale_s``, or a tool the
+  scene navigates with (the pointer, the robot marker, when calibrated) never seen
+  ``live_stale_s`` after the connection opened;
 - ``OFF_PLAN``: the guide tube's axis misses the planned entry by more than ``off_plan_mm`` or
   is more than ``off_plan_deg`` from the trajectory (left below ``off_plan_exit`` times them);
 - ``OK``.
@@ -37,6 +40,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from navigation.formats import NAVIGATION_STATUS
+from navigation.formats.igtl import is_identity
 from navigation.screws import Trajectory
 from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform
@@ -46,6 +50,7 @@ STATES = ("OK", "NO_TRACKER", "NO_REFERENCE", "STALE", "REFERENCE_MOVED", "OFF_P
 # Slicer's world is RAS; the product's ct is LPS: x and y negated (docs/design.md section 5b).
 F_RAS_LPS = np.diag([-1.0, -1.0, 1.0, 1.0])
 DECIMALS = 4  # numbers in the status: 0.1 um, 1e-4 deg
+IDENTITY_UNSTATED = "identity matrix, no status"  # what :func:`tool_reading` says of it
 
 
 @dataclass(frozen=True)
@@ -135,6 +140,7 @@ class Watch:
     """The session's state between events (immutable; :func:`step` returns the next)."""
 
     connected: bool = False
+    connected_s: float | None = None
     frames: int = 0
     last_data_s: float | None = None
     poses: Mapping[str, np.ndarray] = field(default_factory=dict)
@@ -162,6 +168,21 @@ class Step:
     events: list[dict]
     outputs: dict[str, np.ndarray | None]
     correction_due: bool
+
+
+def tool_reading(
+    T_tracker_tool: np.ndarray, status: str | None
+) -> tuple[np.ndarray | None, str | None]:
+    """A tool's pose as the tracker gave it, or None with what the tracker said: a status
+    other than ``OK`` (``MISSING``, ``OUT_OF_VIEW``...), or, where no status came with it
+    (``status`` None), the identity to 1e-6: what PLUS sends for a tool it does not see with
+    ``SendValidTransformsOnly="FALSE"`` (no tracked tool sits exactly at the tracker's origin).
+    The same rule for a live message and a recorded frame."""
+    if status is not None and status != "OK":
+        return None, status
+    if status is None and is_identity(T_tracker_tool):
+        return None, IDENTITY_UNSTATED
+    return T_tracker_tool, None
 
 
 def _round(value: float | None) -> float | None:
@@ -216,6 +237,7 @@ def _read_frame(watch: Watch, frame: Frame) -> Watch:
     return replace(
         watch,
         connected=True,
+        connected_s=watch.connected_s if watch.connected else arrival,
         frames=watch.frames + 1,
         last_data_s=max(watch.last_data_s or arrival, arrival),
         poses=poses,
@@ -273,7 +295,7 @@ def step(watch: Watch, scene: LiveScene, event: Frame | Tick | Connection | Rere
     tools = _tool_states(watch, t)
     fresh = {tool for tool, s in tools.items() if s["state"] == "OK"}
     watch, seen = _measured(watch, scene, event, t, fresh, events)
-    state, reason = _state(watch, t, tools, seen.numbers)
+    state, reason = _state(watch, t, tools, seen.numbers, _needed(scene))
     due = state == "OFF_PLAN" and _settled(watch.tube, t) and _not_corrected_here(watch, t)
     for tool, s in tools.items():
         if watch.tools.get(tool, "MISSING") != s["state"]:
@@ -307,6 +329,8 @@ def _applied(watch: Watch, event, t: float) -> tuple[Watch, list[dict]]:
     the latch, a frame's readings, a tick's data time), and the events it logs."""
     events: list[dict] = []
     if isinstance(event, Connection):
+        if event.connected:
+            watch = _reconnected(watch, t)
         watch = replace(watch, connected=event.connected)
         events.append({"event": "connection", "connected": event.connected, "time_s": _round(t)})
     elif isinstance(event, Reregistration):
@@ -318,6 +342,14 @@ def _applied(watch: Watch, event, t: float) -> tuple[Watch, list[dict]]:
     elif isinstance(event, Tick) and event.data_s is not None:
         watch = replace(watch, last_data_s=max(watch.last_data_s or event.data_s, event.data_s))
     return watch, events
+
+
+def _reconnected(watch: Watch, t: float) -> Watch:
+    """The state when a tracker connection opens: nothing of an earlier connection's is
+    current (its poses, ages, words, touch, tube are dropped: every tool MISSING until this
+    connection shows it); the REFERENCE_MOVED latch, the counts and the last states stay."""
+    kept = ("frames", "moved", "state", "tools", "corrected_s", "corrected_tip")
+    return replace(Watch(), connected_s=t, **{name: getattr(watch, name) for name in kept})
 
 
 @dataclass(frozen=True)
@@ -387,7 +419,35 @@ def _named(watch: Watch, tools: list[str]) -> str:
     return ", ".join(tool + _said(watch, tool) for tool in tools)
 
 
-def _state(watch: Watch, t: float, tools: dict, numbers: dict) -> tuple[str, str]:
+def _needed(scene: LiveScene) -> tuple[str, ...]:
+    """The tools the session navigates with: the pointer when its tip is calibrated, the
+    robot marker when the guide tube is (the reference always)."""
+    used = {"Stylus": scene.tip_stylus, "RobotMarker": scene.T_robot_marker_guide}
+    return tuple(tool for tool in TOOLS if tool == "Reference" or used.get(tool) is not None)
+
+
+def _not_updated(watch: Watch, t: float, tools: dict, needed: tuple[str, ...]) -> str:
+    """Why tools other than the reference are not current, or "": seen and not updated for
+    ``live_stale_s``, or needed and never seen ``live_stale_s`` after the connection opened
+    (a tool the tracker never shows is as unknown as a hidden one)."""
+    stale = [tool for tool, s in tools.items() if s["state"] == "STALE"]
+    since = None if watch.connected_s is None else t - watch.connected_s
+    never = [
+        tool
+        for tool in needed
+        if tools[tool]["state"] == "MISSING" and since is not None and since > TOL.live_stale_s
+    ]
+    parts = []
+    if stale:
+        parts.append(f"not updated for {TOL.live_stale_s:g} s: {_named(watch, stale)}")
+    if never:
+        parts.append(f"not seen since the tracker connected: {_named(watch, never)}")
+    return "; ".join(parts)
+
+
+def _state(
+    watch: Watch, t: float, tools: dict, numbers: dict, needed: tuple[str, ...] = TOOLS
+) -> tuple[str, str]:
     if not watch.connected:
         return "NO_TRACKER", "no tracker connection"
     if watch.last_data_s is None:
@@ -407,9 +467,9 @@ def _state(watch: Watch, t: float, tools: dict, numbers: dict) -> tuple[str, str
             f"the reference array not updated for {TOL.live_stale_s:g} s: "
             f"{_named(watch, ['Reference'])}"
         )
-    stale = [tool for tool, s in tools.items() if s["state"] == "STALE"]
+    stale = _not_updated(watch, t, tools, needed)
     if stale:
-        return "STALE", f"not updated for {TOL.live_stale_s:g} s: {_named(watch, stale)}"
+        return "STALE", stale
     if _off_plan(watch.state == "OFF_PLAN", numbers):
         offset, angle = numbers["entry_offset_mm"], numbers["angle_deg"]
         return "OFF_PLAN", f"guide {offset:.2f} mm / {angle:.2f} deg off the plan"

@@ -300,7 +300,7 @@ def _json_samples(folder: Path, phantom: Path) -> dict[str, Path]:
             folder / "pointer.json", {"tip_mm": [0.0, -160.0, 0.0], "rms_mm": 0.2}
         ),
         "stereo-camera/1": save_rig(default_rig(), folder / "rig.json"),
-        "3D Slicer Markups (.mrk.json)": save_markups(plan, folder / "plan.mrk.json"),
+        "3D Slicer Markups (.mrk.json, .fcsv)": save_markups(plan, folder / "plan.mrk.json"),
         "phantom-truth/1": phantom / "truth.json",
         "marker-geometry/1": phantom / "ref_geometry.json",
         "review-data/1": write_review_data(

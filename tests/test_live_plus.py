@@ -192,9 +192,22 @@ def test_tool_names_map_the_labs_devices_and_others_are_named_once(world, tmp_pa
         summary["statuses_by_state"].get("OK", 0) + summary["statuses_by_state"].get("OFF_PLAN", 0)
         >= 55
     )
-    bad = run_navigate(navigate_args(world, "--replay", str(rec), "--out", str(out),
-                                     "--overwrite", "--tool-name", "pointer=X"))  # fmt: skip
-    assert bad.returncode == 2 and "--tool-name" in bad.stderr and "Traceback" not in bad.stderr
+    for wrong in (["pointer=X"], ["stylus=A", "stylus=B"]):  # no such role; one role twice
+        named = [x for item in wrong for x in ("--tool-name", item)]
+        bad = run_navigate(navigate_args(world, "--replay", str(rec), "--out", str(out),
+                                         "--overwrite", *named))  # fmt: skip
+        lines = bad.stderr.strip().splitlines()
+        assert bad.returncode == 2 and len(lines) == 1 and "--tool-name" in lines[0], bad.stderr
+    # The robot marker named as a device the recording does not have: its tube never seen,
+    # never OK (STALE, named), whatever the tube's real place.
+    wrong = run_navigate(navigate_args(world, "--replay", str(rec), "--out", str(out),
+                                       "--overwrite", *mapped[:4], "--tool-name",
+                                       "robot-marker=NoSuchTool"))  # fmt: skip
+    assert wrong.returncode == 0, wrong.stderr
+    statuses = [json.loads(x) for x in (out / "status.jsonl").read_text().splitlines()]
+    late = [s for s in statuses if s["time_s"] > statuses[0]["time_s"] + 0.6]
+    assert late and {s["state"] for s in late} == {"STALE"}
+    assert "not seen since the tracker connected: RobotMarker" in late[-1]["reason"]
 
 
 def test_record_refuses_a_plus_recording_it_did_not_write(world, tmp_path):
@@ -212,13 +225,20 @@ def test_record_refuses_a_plus_recording_it_did_not_write(world, tmp_path):
         p = run_navigate(args)
         assert p.returncode == 2 and "--record" in p.stderr, p.stderr
         assert theirs.read_bytes() == plus.read_bytes()
-    ours = tmp_path / "empty.igs.mha"
-    for _ in range(2):  # the second replaces the first (ours)
+    ours = tmp_path / "empty.mha"  # PLUS's older name: check knows it by its content
+    for k, extra in enumerate(((), (), ("--overwrite",))):
+        # a recording cannot be made again: even one of ours is replaced only with --overwrite
         args = navigate_args(
             world, "--tracker", "127.0.0.1:1", "--serve", "127.0.0.1:0", "--seconds", "0.5",
-            "--record", str(ours), "--out", str(out), "--overwrite",
+            "--record", str(ours), *extra,
         )  # fmt: skip
+        before = ours.read_bytes() if ours.exists() else None
         p = run_navigate(args)
+        if k == 1:
+            lines = p.stderr.strip().splitlines()
+            assert p.returncode == 2 and len(lines) == 1 and "--overwrite" in lines[0], p.stderr
+            assert ours.read_bytes() == before
+            continue
         assert p.returncode == 0, p.stderr
         assert "cannot reach the tracker at 127.0.0.1:1" in p.stderr  # said once
         assert p.stderr.count("cannot reach") == 1

@@ -151,3 +151,144 @@ def test_a_foreign_header_is_believed_only_when_plausible_and_its_crc_checked():
     d2 = Deframer()
     one = [m for k in range(0, len(stream), 7) for m in d2.feed(stream[k : k + 7])]
     assert len(one) == len(got) and d2.skipped == d.skipped and d2.dropped == d.dropped
+
+
+# ---- recordings written elsewhere: what a replay takes as a pose -------------------------------
+
+
+def _plus_text(frames: list[dict[str, str]], dim: int | None = None, status: bool = True) -> str:
+    """A tracked sequence laid out as PLUS writes one (by hand, not by our writer): per frame
+    ``{device: "16 numbers"}``, stamped 0.02 s apart from 100 s; ``status``: with each
+    ``...TransformStatus = OK``."""
+    lines = [
+        "ObjectType = Image", "NDims = 3", "AnatomicalOrientation = RAI", "BinaryData = True",
+        "CompressedData = False", f"DimSize = 0 0 {len(frames) if dim is None else dim}",
+        "ElementType = MET_UCHAR",
+    ]  # fmt: skip
+    for k, tools in enumerate(frames):
+        for device, numbers in tools.items():
+            lines.append(f"Seq_Frame{k:04d}_{device}Transform = {numbers}")
+            if status:
+                lines.append(f"Seq_Frame{k:04d}_{device}TransformStatus = OK")
+        lines.append(f"Seq_Frame{k:04d}_Timestamp = {100 + 0.02 * k:.6f}")
+    return "\n".join([*lines, "ElementDataFile = LOCAL", ""])
+
+
+def _numbers(T: np.ndarray) -> str:
+    return " ".join(f"{v:.6f}" for v in np.asarray(T).ravel())
+
+
+def _replayed(path) -> list[dict]:
+    import json
+
+    out = io.StringIO()
+    session = Session(SCENE, status_file=out)
+    run_replay(session, *read_recording(path))
+    return [json.loads(line) for line in out.getvalue().splitlines()]
+
+
+def test_a_replayed_identity_without_a_status_is_a_tool_not_seen(tmp_path):
+    """PLUS with ``SendValidTransformsOnly="FALSE"`` and no status: the pointer sent as the
+    identity is not seen (as live), never a pointer at the tracker's origin; with a status
+    ``OK`` the same identity is a pose, as the file says."""
+    frames = [
+        {
+            "ReferenceToTracker": _numbers(reference()),
+            "StylusToTracker": _numbers(np.eye(4)),
+            "RobotMarkerToTracker": _numbers(robot_marker(0.3, 0.1)),
+        }
+        for _ in range(40)
+    ]
+    path = tmp_path / "plus.igs.mha"
+    path.write_text(_plus_text(frames, status=False))
+    statuses = _replayed(path)
+    assert all(s["pointer_to_entry_mm"] is None for s in statuses)
+    last = statuses[-1]
+    assert last["state"] == "STALE" and last["tools"]["Stylus"]["state"] == "MISSING"
+    assert "Stylus (tracker: identity matrix, no status)" in last["reason"]
+    path.write_text(_plus_text(frames, status=True))
+    stated = [s for s in _replayed(path) if s["frame"] > 0]
+    assert stated and all(s["pointer_to_entry_mm"] is not None for s in stated)
+
+
+def test_an_identity_sent_without_a_status_is_recorded_so_and_replays_alike(tmp_path):
+    """Live, the stylus as the identity without a status: recorded as sent (no status field),
+    so that the replay names it as live did, byte for byte."""
+    global _messages
+    plain = _messages
+
+    def with_identity(stamp: float) -> list[Message]:
+        out = plain(stamp)
+        if stamp >= 1000.2:
+            out[1] = Message("TRANSFORM", "StylusToTracker", stamp, matrix=np.eye(4))
+        return out
+
+    _messages = with_identity
+    try:
+        script = [(round(0.05 + k / 50, 6), [1000.0 + k / 50]) for k in range(60)]
+        rec = tmp_path / "live.igs.mha"
+        _, status, events = _live(script, 1.4, rec)
+    finally:
+        _messages = plain
+    assert "identity matrix, no status" in status
+    text = rec.read_text()
+    assert "Seq_Frame0030_StylusToTrackerTransformStatus" not in text
+    assert "Seq_Frame0030_ReferenceToTrackerTransformStatus = OK" in text
+    header, frames = read_recording(rec)
+    replayed_status, replayed_events = io.StringIO(), io.StringIO()
+    run_replay(
+        Session(SCENE, status_file=replayed_status, events_file=replayed_events), header, frames
+    )
+    assert replayed_status.getvalue() == status and replayed_events.getvalue() == events
+
+
+def _refusal(tmp_path, text: str):
+    from common.errors import InputError
+
+    path = tmp_path / "bad.igs.mha"
+    path.write_text(text)
+    with pytest.raises(InputError) as caught:
+        read_recording(path)
+    message = str(caught.value)
+    assert message.count(str(path)) == 1, message  # the file named once
+    return message
+
+
+def test_a_recorded_pose_that_is_not_rigid_is_refused(tmp_path):
+    """A transform the file says is OK must be a rotation and a translation: a scaled one
+    (1 %), a reflection, a shear are refused naming the frame's field; not OK, it is no pose
+    and may be anything."""
+    good = {"ReferenceToTracker": _numbers(reference())}
+    for T in (np.diag([1.01, 1.01, 1.01, 1.0]), np.diag([1.0, 1.0, -1.0, 1.0])):
+        bad = reference() @ T
+        text = _plus_text([good, {"ReferenceToTracker": _numbers(bad)}, good])
+        message = _refusal(tmp_path, text)
+        assert "Seq_Frame0001_ReferenceToTrackerTransform" in message and "rigid" in message
+    sheared = np.eye(4)
+    sheared[0, 1] = 0.05
+    text = _plus_text([good, {"ReferenceToTracker": _numbers(reference() @ sheared)}])
+    assert "Seq_Frame0001_ReferenceToTrackerTransform" in _refusal(tmp_path, text)
+    missing = _plus_text([good, {"ReferenceToTracker": _numbers(np.zeros((4, 4)))}]).replace(
+        "Seq_Frame0001_ReferenceToTrackerTransformStatus = OK",
+        "Seq_Frame0001_ReferenceToTrackerTransformStatus = MISSING",
+    )
+    path = tmp_path / "missing.igs.mha"
+    path.write_text(missing)
+    assert read_recording(path)[1][1].transforms["ReferenceToTracker"][1] == "MISSING"
+
+
+def test_a_frame_count_or_a_frame_given_twice_is_refused(tmp_path):
+    good = {"ReferenceToTracker": _numbers(reference())}
+    three = [good, good, good]
+    message = _refusal(tmp_path, _plus_text(three, dim=5))
+    assert "DimSize" in message and "3 frames" in message
+    text = _plus_text(three)
+    block = "\n".join(line for line in text.splitlines() if line.startswith("Seq_Frame0001_"))
+    doubled = text.replace("ElementDataFile", block + "\nElementDataFile")
+    message = _refusal(tmp_path, doubled.replace("DimSize = 0 0 3", "DimSize = 0 0 4"))
+    assert "Seq_Frame0001_ReferenceToTrackerTransform" in message and "once per frame" in message
+    bad_stamp = text.replace(
+        "Seq_Frame0001_Timestamp = 100.020000", "Seq_Frame0001_Timestamp = soon"
+    )
+    message = _refusal(tmp_path, bad_stamp)
+    assert "a finite number" in message and "Seq_Frame0001_Timestamp" in message

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -359,3 +360,97 @@ def test_a_tool_reported_missing_feeds_no_touch_with_its_frozen_pose():
         f.said["Stylus"] = "MISSING"
     steps = run(missing, watch=start[-1].watch)
     assert not [e for s in steps for e in s.events if e["event"] == "reference check"]
+
+
+# ---- tools never seen, and a new connection ------------------------------------------------
+
+
+def _without(t: float, *tools: str) -> Frame:
+    """A full frame at ``t`` without ``tools`` (never sent: a device the tracker does not
+    have, or named otherwise)."""
+    return Frame(t, {k: v for k, v in full(t).readings.items() if k not in tools})
+
+
+@pytest.mark.parametrize("tool", ["RobotMarker", "Stylus"])
+def test_a_tool_the_scene_needs_never_seen_is_stale_half_a_second_after_connecting(tool):
+    """A robot marker (or pointer) the tracker never sends is as unknown as a hidden one: the
+    tube 2 mm off the plan, seen through a marker of another name, must not read OK. OK for
+    the first 0.5 s of the connection (the tools of a first frame may come apart), STALE
+    after, naming the tool; a scene that does not navigate with the tool needs none."""
+    events = [Connection(0.0, True), *[_without(k / 60, tool) for k in range(1, 40)]]
+    steps = run(events)
+    at = {round(s.status["time_s"], 4): s.status for s in steps}
+    assert at[round(29 / 60, 4)]["state"] == "OK"  # 0.483 s after connecting
+    late = at[round(31 / 60, 4)]  # 0.517 s
+    assert late["state"] == "STALE" and late["tools"][tool] == {"age_s": None, "state": "MISSING"}
+    assert late["reason"] == f"not seen since the tracker connected: {tool}"
+    unused = {"RobotMarker": {"T_robot_marker_guide": None}, "Stylus": {"tip_stylus": None}}
+    scene = replace(SCENE, **unused[tool])
+    assert run(events, scene=scene)[-1].status["state"] == "OK"
+    # Off the plan, the marker seen under the wrong name: never OK.
+    off = [Connection(0.0, True)] + [
+        Frame(k / 60, {"Reference": reference(), "Stylus": stylus_at(TRAJ.entry_ct)})
+        for k in range(1, 60)
+    ]
+    assert {s.status["state"] for s in run(off)[31:]} == {"STALE"}
+
+
+def test_a_hidden_and_a_never_seen_tool_are_both_named():
+    steps = run(
+        [
+            Connection(0.0, True),
+            full(0.01),
+            *[_without(k / 60, "RobotMarker") for k in range(1, 40)],
+        ]
+    )
+    assert (
+        run(
+            [
+                Connection(0.0, True),
+                *[_without(k / 60, "Stylus", "RobotMarker") for k in range(1, 40)],
+            ]
+        )[-1].status["reason"]
+        == "not seen since the tracker connected: Stylus, RobotMarker"
+    )
+    assert steps[-1].status["reason"] == "not updated for 0.5 s: RobotMarker"
+    both = run(
+        [Connection(0.0, True), full(0.01)]
+        + [_without(k / 60, "RobotMarker") for k in range(1, 20)]
+        + [Connection(0.4, False), Connection(0.45, True)]
+        + [_without(0.45 + k / 60, "Stylus") for k in range(1, 40)]
+    )[-1].status
+    assert both["reason"] == "not seen since the tracker connected: Stylus"
+
+
+def test_a_new_connection_uses_nothing_of_the_last_ones():
+    """Reconnected 0.1 s after a good frame, before any message: NO_TRACKER, every tool
+    MISSING (the old poses are not current); the REFERENCE_MOVED latch survives it."""
+    steps = run([full(0.0), Connection(0.05, False), Connection(0.1, True), Tick(0.2)])
+    status = steps[-1].status
+    assert status["state"] == "NO_TRACKER"
+    assert status["reason"] == "connected: no message from the tracker yet"
+    assert {s["state"] for s in status["tools"].values()} == {"MISSING"}
+    assert status["pointer_to_entry_mm"] is None and status["entry_offset_mm"] is None
+    assert (
+        run([full(0.0), Connection(0.05, False), Connection(0.1, True), full(0.15)])[-1].status[
+            "state"
+        ]
+        == "OK"
+    )
+    latched = run([full(0.0), *_touch(0.1, np.array([0.0, 0.0, 3.0]))])[-1].watch
+    after = run([Connection(1.0, False), Connection(1.1, True), full(1.2)], watch=latched)
+    assert after[-1].status["state"] == "REFERENCE_MOVED"
+
+
+@pytest.mark.parametrize(
+    ("status", "seen"), [(None, False), ("OK", True), ("MISSING", False), ("OUT_OF_VIEW", False)]
+)
+def test_the_identity_is_not_seen_only_without_a_status(status, seen):
+    from navigation.live import tool_reading
+
+    pose, word = tool_reading(np.eye(4), status)
+    assert (pose is not None) == seen
+    assert word == (None if seen else status or "identity matrix, no status")
+    near = np.eye(4)
+    near[0, 3] = 2e-6  # a tool 2 um from the tracker's origin is a pose
+    assert tool_reading(near, None)[0] is not None

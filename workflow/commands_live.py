@@ -24,7 +24,7 @@ def tool_names(items: list[str] | None) -> dict[str, str]:
     not named keep their ``<Tool>ToTracker`` device)."""
     from workflow.navigate import DEVICE, ROLES
 
-    device_of = dict(DEVICE)
+    device_of, named = dict(DEVICE), {}
     for item in items or ():
         role, sep, device = (part.strip() for part in item.partition("="))
         if not sep or role not in ROLES:
@@ -35,7 +35,11 @@ def tool_names(items: list[str] | None) -> dict[str, str]:
             raise InputError(
                 "--tool-name", role, "an OpenIGTLink device name (1-20 ASCII)", repr(device)
             )
-        device_of[ROLES[role]] = device
+        if ROLES[role] in named:
+            raise InputError(
+                "--tool-name", role, "one device per role", f"{named[ROLES[role]]}, {device}"
+            )
+        named[ROLES[role]] = device_of[ROLES[role]] = device
     tool_of = {device: tool for tool, device in device_of.items()}
     if len(tool_of) < len(device_of):
         raise InputError("--tool-name", "devices", "one device per role", str(device_of))
@@ -163,7 +167,12 @@ def _check_options(args: argparse.Namespace, replay: bool) -> None:
         only_with(value, option, "a live session (not --replay)", not replay)
     only_with(args.command_out, "--command-out", "--robot", args.robot is not None)
     only_with(args.legs, "--legs", "--robot", args.robot is not None)
-    only_with(args.overwrite or None, "--overwrite", "--out", args.out is not None)
+    only_with(
+        args.overwrite or None,
+        "--overwrite",
+        "--out or --record",
+        args.out is not None or args.record is not None,
+    )
     if replay and args.out is None:
         raise InputError("--out", "options", "the folder for the replay's log", "none")
 
@@ -185,7 +194,8 @@ def _check_outputs(args: argparse.Namespace) -> dict:
     if args.out is not None:
         check_output_folder(args.out, "navigate", inputs, args.overwrite)
     if args.record is not None:
-        check_file_output(args.record, "--record", PLUS_SEQUENCE, inputs)
+        # a recording cannot be made again: an earlier one of ours only with --overwrite
+        check_file_output(args.record, "--record", PLUS_SEQUENCE, inputs, replace=args.overwrite)
     if args.command_out is not None:
         check_file_output(args.command_out, "--command-out", ROBOT_COMMAND, inputs)
     return inputs
@@ -379,7 +389,9 @@ def _navigate_inputs(nav: argparse.ArgumentParser) -> None:
 def _navigate_outputs(nav: argparse.ArgumentParser) -> None:
     """``navigate``'s log, recording, viewers, view, replay and duration."""
     nav.add_argument("--out", help="folder for the session's log (status, events, summary)")
-    nav.add_argument("--overwrite", action="store_true", help="replace a previous --out log")
+    nav.add_argument(
+        "--overwrite", action="store_true", help="replace a previous --out log or --record file"
+    )
     nav.add_argument("--record", help="record the tracker's frames (PLUS .igs.mha)")
     nav.add_argument(
         "--tool-name",

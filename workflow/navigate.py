@@ -34,7 +34,6 @@ from common.errors import SpineNavError
 from common.files import write_json
 from navigation.formats.igtl import (
     Message,
-    is_identity,
     point_message,
     restamp,
     string_message,
@@ -44,6 +43,7 @@ from navigation.formats.plus import CLOCK_RESET_S, SequenceRecorder, TrackedFram
 from navigation.formats.status import status_line
 from navigation.guidance import TrackedScene, command_for
 from navigation.live import (
+    IDENTITY_UNSTATED,
     TOOLS,
     Frame,
     LiveScene,
@@ -53,6 +53,7 @@ from navigation.live import (
     plan_points_ras,
     slicer_transforms,
     step,
+    tool_reading,
 )
 
 TICK_S = 0.1
@@ -286,29 +287,29 @@ class Session:
         if self._device_of is None or self._device_of[0] is not self.tool_of:
             self._device_of = (self.tool_of, {t: d for d, t in self.tool_of.items()})
         device_of = self._device_of[1]
-        transforms = {}
+        transforms, unstated = {}, set()
         for tool, T in frame.readings.items():
-            if T is None:
-                status = frame.said.get(tool, "MISSING")
-                status = status if status.isupper() and " " not in status else "INVALID"
-                transforms[device_of[tool]] = (np.eye(4), status)
-            else:
-                transforms[device_of[tool]] = (T, "OK")
+            status = "OK" if T is not None else frame.said.get(tool, "MISSING")
+            if status == IDENTITY_UNSTATED:  # recorded as sent: the identity, no status
+                status = "OK"
+                unstated.add(device_of[tool])
+            elif not (status.isupper() and " " not in status):
+                status = "INVALID"
+            transforms[device_of[tool]] = (T if T is not None else np.eye(4), status)
         stamp = frame.tracker_s if frame.tracker_s is not None else frame.time_s
         fields = {ARRIVAL_FIELD: repr(frame.arrival_s)}
         if processed:
             fields[PROCESSED_FIELD] = repr(frame.time_s)
-        self.recorder.add(TrackedFrame(stamp, transforms), fields, elapsed_s or 0.0)
+        recorded = TrackedFrame(stamp, transforms, unstated=frozenset(unstated))
+        self.recorder.add(recorded, fields, elapsed_s or 0.0)
 
 
 def reading(m: Message) -> tuple[np.ndarray | None, str | None]:
     """A tool's pose in a message, or None with what the tracker said: a status not ``OK``,
     or the identity in a message without a status (PLUS sends that for a tool not seen)."""
-    if m.status is not None and m.status != "OK":
-        return None, m.status
-    if m.status is None and m.message_type == "TRANSFORM" and is_identity(m.matrix):
-        return None, "identity matrix, no status"
-    return m.matrix, None
+    if m.message_type != "TRANSFORM":  # a POSITION: no status, its quaternion a pose
+        return m.matrix, None
+    return tool_reading(m.matrix, m.status)
 
 
 def group_frames(

@@ -20,7 +20,7 @@ from dataclasses import replace
 import numpy as np
 
 from navigation.formats.plus import TrackedFrame
-from navigation.live import Connection, Frame, Reregistration, Tick
+from navigation.live import Connection, Frame, Reregistration, Tick, tool_reading
 from workflow.navigate import (
     ARRIVAL_FIELD,
     PROCESSED_FIELD,
@@ -56,10 +56,10 @@ def _replayed_frame(f: TrackedFrame, tool_of: dict[str, str]) -> tuple[str, Fram
     readings, said = {}, {}
     for name, (T, status) in f.transforms.items():
         if name in tool_of:
-            ok = status == "OK"
-            readings[tool_of[name]] = T if ok else None
-            if not ok:
-                said[tool_of[name]] = status
+            pose, word = tool_reading(T, None if name in f.unstated else status)
+            readings[tool_of[name]] = pose
+            if word is not None:
+                said[tool_of[name]] = word
     arrival = _time(f.extra.get(ARRIVAL_FIELD))
     processed = _time(f.extra.get(PROCESSED_FIELD))
     stamp = f.unfiltered_s if f.unfiltered_s is not None else f.timestamp_s

@@ -57,6 +57,7 @@ def check_file_output(
     kind: str,
     inputs: Mapping[str, str | Path | None] | None = None,
     others: Mapping[str, str | Path | None] | None = None,
+    replace: bool = True,
 ) -> Path:
     """Refuse an output file that would destroy what the command did not write.
 
@@ -74,6 +75,9 @@ def check_file_output(
         The command's input files (None: not given).
     others : mapping of option to path
         The command's other outputs (two outputs at one path are refused).
+    replace : bool
+        Whether a previous output of this kind may be replaced (False for what cannot be
+        made again, a live session's recording, unless the user says ``--overwrite``).
 
     Raises
     ------
@@ -110,6 +114,10 @@ def check_file_output(
             option,
             f"a new file, or a previous {kind} output to replace",
             "a file of something else: move it or choose another name",
+        )
+    if not replace and path.stat().st_size > 0:
+        raise InputError(
+            str(path), option, "a new file (or --overwrite to replace it)", "an earlier one"
         )
     return path
 

@@ -97,7 +97,7 @@ FORMATS = [
         names=("pivot*.csv", "tube*.csv"),
     ),
     Format(
-        "3D Slicer Markups (.mrk.json)",
+        "3D Slicer Markups (.mrk.json, .fcsv)",
         "json",
         "navigation.formats.slicer:read_markups_file",
         "navigation.formats.slicer:save_markups",
@@ -167,6 +167,8 @@ FORMATS = [
         "navigation.formats.plus:read_sequence",
         "navigation.formats.plus:write_sequence",
         "tool poses frame by frame, as PLUS Server records them and 3D Slicer's Sequences reads",
-        suffixes=(".igs.mha", ".seq.mha", ".igs.nrrd", ".seq.nrrd"),
+        # .mha: what older PLUS versions and ``navigate --record F.mha`` write (a sequence
+        # by its content; the product reads no MetaIO volume).
+        suffixes=(".igs.mha", ".seq.mha", ".igs.nrrd", ".seq.nrrd", ".mha"),
     ),
 ]

@@ -28,6 +28,7 @@ import numpy as np
 
 from common.errors import InputError
 from common.files import regular_file
+from navigation.formats.igtl import rigid
 
 FIELD = re.compile(r"^Seq_Frame(\d+)_(.+)$")
 TRANSFORM = re.compile(r"^(.+)Transform$")
@@ -46,6 +47,9 @@ class TrackedFrame:
     transforms: Mapping[str, tuple[np.ndarray, str]] = field(default_factory=dict)
     unfiltered_s: float | None = None
     extra: Mapping[str, str] = field(default_factory=dict)
+    # Transforms the file gives no ``...TransformStatus`` for (their status reads ``OK``):
+    # the identity among them is PLUS's "not seen" (SendValidTransformsOnly="FALSE").
+    unstated: frozenset[str] = frozenset()
 
 
 # Per-frame fields that are the frame's own (the rest go to ``TrackedFrame.extra``).
@@ -68,8 +72,11 @@ def read_recording(path: str | Path) -> tuple[dict[str, str], list[TrackedFrame]
     ------
     InputError
         Neither a MetaIO nor an NRRD header, a frame without a timestamp, timestamps that
-        run backwards, a transform that is not 16 finite numbers, or no frames where the
-        header does not declare an empty sequence (``DimSize`` ending in 0).
+        run backwards, a transform that is not 16 finite numbers, a transform the file says
+        is ``OK`` that is not rigid (a rotation, det +1, to 1e-3, and the row 0 0 0 1), a
+        frame's field given twice, a frame count (``DimSize``, ``sizes``) other than the
+        frames held, or no frames where the header does not declare an empty sequence
+        (``DimSize`` ending in 0).
     """
     path = regular_file(path, "a tracked sequence file (.igs.mha, .igs.nrrd, .seq.mha)")
     source = str(path)
@@ -87,6 +94,7 @@ def read_recording(path: str | Path) -> tuple[dict[str, str], list[TrackedFrame]
             )
         previous = frame.timestamp_s
         out.append(frame)
+    _check_frame_count(header, len(out), source)
     return header, out
 
 
@@ -103,6 +111,17 @@ def _declares_no_frames(header: dict[str, str]) -> bool:
     return bool(size) and size[-1] == "0"
 
 
+def _check_frame_count(header: dict[str, str], count: int, source: str) -> None:
+    """A header's frame count (MetaIO ``DimSize``'s or NRRD ``sizes``' third value) must be
+    the number of frames the file holds (a truncated or spliced file is refused)."""
+    key = "DimSize" if "DimSize" in header else "sizes"
+    size = header.get(key, "").strip("[]").split()  # pynrrd's sizes read as "[a b n]"
+    if len(size) < 3:
+        return
+    if not size[-1].isdigit() or int(size[-1]) != count:
+        raise InputError(source, key, f"{count} frames as the file holds", repr(size[-1]))
+
+
 def _read_fields(path: Path) -> tuple[dict[str, str], dict[int, dict]]:
     """``(header, frames)``: the header's other fields, and per frame number its fields
     ``{name: (value, where)}`` (``where``: the file and line, as errors name it)."""
@@ -117,8 +136,14 @@ def _read_fields(path: Path) -> tuple[dict[str, str], dict[int, dict]]:
             match = FIELD.match(key)
             if match is None:
                 header[key] = value
-            else:
-                frames.setdefault(int(match.group(1)), {})[match.group(2)] = (value, where)
+                continue
+            fields = frames.setdefault(int(match.group(1)), {})
+            name = match.group(2)
+            if name in fields:  # a frame number given twice: never merged
+                index, first = int(match.group(1)), fields[name][1].rpartition(":")[2]
+                again = f"again (first on line {first})" if first.isdigit() else "again"
+                raise InputError(where, f"Seq_Frame{index:04d}_{name}", "once per frame", again)
+            fields[name] = (value, where)
     return header, frames
 
 
@@ -189,47 +214,58 @@ class _HeaderLines:
 
 
 def _frame(fields: dict, index: int, source: str) -> TrackedFrame:
-    name = f"Seq_Frame{index:04d}_Timestamp"
+    """One frame's fields (``{name: (value, where)}``, ``where`` the file and line) read."""
+    prefix = f"Seq_Frame{index:04d}_"
     if "Timestamp" not in fields:
-        raise InputError(source, name, "a timestamp", "none")
-    stamp, line = fields["Timestamp"]
-    t = _numbers(stamp, 1, f"{source}:{line}", name)[0]
-    transforms = {}
-    for key, (value, line) in fields.items():
-        if STATUS.match(key):
-            continue
+        raise InputError(source, f"{prefix}Timestamp", "a timestamp", "none")
+    t = _numbers(*fields["Timestamp"], f"{prefix}Timestamp", 1)[0]
+    transforms, unstated = {}, set()
+    for key, (value, where) in fields.items():
         match = TRANSFORM.match(key)
-        if match is None:
+        if match is None or STATUS.match(key):
             continue
         tool = match.group(1)
-        status = fields.get(f"{tool}TransformStatus", ("OK", line))[0].strip().upper() or "OK"
-        T = _numbers(value, 16, f"{source}:{line}", f"Seq_Frame{index:04d}_{key}").reshape(4, 4)
-        if status == "OK" and not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
-            raise InputError(
-                f"{source}:{line}", f"Seq_Frame{index:04d}_{key}", "a homogeneous transform", "not"
-            )
+        stated = fields.get(f"{tool}TransformStatus")
+        status = (stated[0].strip().upper() if stated else "") or "OK"
+        if stated is None:
+            unstated.add(tool)
+        T = _numbers(value, where, f"{prefix}{key}", 16).reshape(4, 4)
+        if status == "OK" and not rigid(T):  # a pose: a rotation and a translation
+            raise InputError(where, f"{prefix}{key}", "a rigid transform", _not_rigid(T))
         transforms[tool] = (T, status)
     unfiltered = None
     if "UnfilteredTimestamp" in fields:
-        value, line = fields["UnfilteredTimestamp"]
-        unfiltered = float(
-            _numbers(value, 1, f"{source}:{line}", f"Seq_Frame{index:04d}_UnfilteredTimestamp")[0]
-        )
+        name = f"{prefix}UnfilteredTimestamp"
+        unfiltered = float(_numbers(*fields["UnfilteredTimestamp"], name, 1)[0])
     extra = {
         key: value
         for key, (value, _) in fields.items()
         if key not in _FRAME_FIELDS and not TRANSFORM.match(key) and not STATUS.match(key)
     }
-    return TrackedFrame(float(t), transforms, unfiltered, extra)
+    return TrackedFrame(float(t), transforms, unfiltered, extra, frozenset(unstated))
 
 
-def _numbers(text: str, count: int, where: str, name: str) -> np.ndarray:
+def _not_rigid(T: np.ndarray) -> str:
+    """What makes a transform the file calls ``OK`` no pose (its last row, its rotation's
+    determinant or orthonormality)."""
+    if not np.array_equal(T[3], [0.0, 0.0, 0.0, 1.0]):
+        return f"last row {' '.join(f'{v:g}' for v in T[3])} (not 0 0 0 1)"
+    R = T[:3, :3]
+    error = float(np.abs(R @ R.T - np.eye(3)).max())
+    return f"a 3x3 of determinant {np.linalg.det(R):.4g}, R R^T off the identity by {error:.2g}"
+
+
+def _numbers(text: str, where: str, name: str, count: int) -> np.ndarray:
+    """``count`` finite numbers in a field's text (``where``: its file and line)."""
+    expected = "a finite number" if count == 1 else f"{count} finite numbers"
     try:
         values = np.array([float(v) for v in text.split()])
     except ValueError:
-        raise InputError(where, name, f"{count} numbers", repr(text[:40])) from None
-    if values.shape != (count,) or not np.all(np.isfinite(values)):
-        raise InputError(where, name, f"{count} finite numbers", f"{values.size} values")
+        raise InputError(where, name, expected, repr(text[:40])) from None
+    if values.shape != (count,):
+        raise InputError(where, name, expected, f"{values.size} values ({text[:40]!r})")
+    if not np.all(np.isfinite(values)):
+        raise InputError(where, name, expected, repr(text[:40]))
     return values
 
 
@@ -271,14 +307,16 @@ def frame_lines(
 ) -> list[str]:
     """The header lines of one frame, as PLUS writes them (numbers exact: repr):
     ``Timestamp`` (``timestamp_s``, else the frame's), ``UnfilteredTimestamp`` (the frame's,
-    as the tracker stamped it), ``FrameNumber``, each tool's transform and status, and
-    ``fields`` (more per-frame fields, e.g. a session's own)."""
+    as the tracker stamped it), ``FrameNumber``, each tool's transform and status (no
+    status for a tool in ``frame.unstated``: sent without one), and ``fields`` (more
+    per-frame fields, e.g. a session's own)."""
     prefix = f"Seq_Frame{index:04d}_"
     lines = []
     for tool, (T, status) in frame.transforms.items():
         numbers = " ".join(repr(float(v)) for v in np.asarray(T, float).ravel())
         lines.append(f"{prefix}{tool}Transform = {numbers}")
-        lines.append(f"{prefix}{tool}TransformStatus = {status}")
+        if tool not in frame.unstated:  # a transform the tracker sent without a status
+            lines.append(f"{prefix}{tool}TransformStatus = {status}")
     stamp = frame.timestamp_s if timestamp_s is None else timestamp_s
     lines.append(f"{prefix}FrameNumber = {index}")
     lines.append(f"{prefix}Timestamp = {float(stamp)!r}")
