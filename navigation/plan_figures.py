@@ -89,8 +89,6 @@ def write_section_figures(
     stem = trajectory.name.replace(" ", "_")
     e = trajectory.entry_ct
     L, r = trajectory.screw.length_mm, 0.5 * trajectory.screw.diameter_mm
-    info = trajectory.info
-    m = info.get("margins", {})
     written = []
     for view, (along, across) in section_planes(trajectory, axes_ct).items():
         normal = np.cross(along, across)
@@ -113,27 +111,9 @@ def write_section_figures(
             wall = uv(np.array([e, tip]) + s * (r + margin_mm) * across)
             ax.plot(wall[:, 0], wall[:, 1], ls="--", color="tab:orange", lw=0.9)
         if achieved is not None:
-            a_entry, a_axis = (np.asarray(x, float) for x in achieved)
-            ends = uv(np.array([a_entry, a_entry + L * a_axis]))
-            d2 = (ends[1] - ends[0]) / max(np.linalg.norm(ends[1] - ends[0]), 1e-9)
-            n2 = np.array([-d2[1], d2[0]]) * r
-            outline = np.array(
-                [ends[0] + n2, ends[1] + n2, ends[1] - n2, ends[0] - n2, ends[0] + n2]
-            )
-            ax.plot(outline[:, 0], outline[:, 1], color="tab:green", lw=1.4, label="placed")
+            _draw_placed(ax, uv, achieved, L, r)
         ax.plot([0.0], [0.0], "o", color="tab:red", ms=4, label="entry")
-        angle = info.get("medial_angle_deg" if view == "axial" else "sagittal_angle_deg")
-        angle_text = (
-            ""
-            if angle is None
-            else (f", {'medial' if view == 'axial' else 'sagittal'} {angle:.1f} deg")
-        )
-        ax.set_title(
-            f"{trajectory.name}: {view}\n{trajectory.screw.name}, grade {m.get('grade', '?')}, "
-            f"margin {m.get('margin_mm', float('nan')):.2f} mm{angle_text}"
-            + (f"\n{achieved_text}" if achieved_text else ""),
-            fontsize=9,
-        )
+        ax.set_title(_title(trajectory, view, achieved_text), fontsize=9)
         ax.set_xlabel(f"mm from the entry; {orientation}", fontsize=8)
         ax.set_aspect("equal")
         ax.grid(alpha=0.3)
@@ -144,6 +124,32 @@ def write_section_figures(
         plt.close(fig)
         written.append(path)
     return written
+
+
+def _draw_placed(ax, uv, achieved: tuple[np.ndarray, np.ndarray], L: float, r: float) -> None:
+    """The placed screw's outline (``achieved``: entry and axis in ct; ``uv`` projects ct
+    points into the section's mm), length ``L`` and radius ``r`` (mm), drawn over the plan."""
+    a_entry, a_axis = (np.asarray(x, float) for x in achieved)
+    ends = uv(np.array([a_entry, a_entry + L * a_axis]))
+    d2 = (ends[1] - ends[0]) / max(np.linalg.norm(ends[1] - ends[0]), 1e-9)
+    n2 = np.array([-d2[1], d2[0]]) * r
+    outline = np.array([ends[0] + n2, ends[1] + n2, ends[1] - n2, ends[0] - n2, ends[0] + n2])
+    ax.plot(outline[:, 0], outline[:, 1], color="tab:green", lw=1.4, label="placed")
+
+
+def _title(trajectory: Trajectory, view: str, achieved_text: str) -> str:
+    """A section's title: the screw, its grade and margin, the view's angle (deg)."""
+    info = trajectory.info
+    m = info.get("margins", {})
+    angle = info.get("medial_angle_deg" if view == "axial" else "sagittal_angle_deg")
+    angle_text = (
+        "" if angle is None else f", {'medial' if view == 'axial' else 'sagittal'} {angle:.1f} deg"
+    )
+    return (
+        f"{trajectory.name}: {view}\n{trajectory.screw.name}, grade {m.get('grade', '?')}, "
+        f"margin {m.get('margin_mm', float('nan')):.2f} mm{angle_text}"
+        + (f"\n{achieved_text}" if achieved_text else "")
+    )
 
 
 def write_spine_overview(

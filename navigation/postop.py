@@ -228,35 +228,10 @@ def _refine(
         return np.concatenate(out)
 
     starts = [(x[:3], (x[3:] - x[:3]) / np.linalg.norm(x[3:] - x[:3])) for x in x0]
-    frames = [perpendicular_basis(w) for _, w in starts]
-
-    def rigid(p: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-        ends = []
-        for k, ((_, w0), (e1, e2), L) in enumerate(zip(starts, frames, lengths, strict=True)):
-            head, a, b = p[5 * k : 5 * k + 3], p[5 * k + 3], p[5 * k + 4]
-            w = w0 + a * e1 + b * e2
-            ends.append((head, head + L * w / np.linalg.norm(w)))
-        return ends
-
-    # Each screw's contrast (1/mm) is fitted too: titanium less the bone it displaced, and
-    # less what the beam's hardening takes (a real shot's metal is not the DRR's).
-    c0 = np.full(n, MU_TITANIUM_PER_MM - MU_CANCELLOUS_PER_MM)
+    rigid = _catalogue_ends(starts, lengths)
     observed = np.concatenate([d[2] for d in data])
     scale = max(float(np.sqrt(np.mean(observed**2))), 1e-9)
-    # Screws over each other in a shot share one start (their union's extent); which of them
-    # is deeper is then a near tie the fit can settle either way. Each is also started
-    # DEPTH_START_MM deeper and shallower than the others (a pair: both ways), the best kept.
-    best = None
-    for depth in _depth_starts(n):
-        p0 = np.concatenate(
-            [*(np.r_[h + dz * w, 0.0, 0.0] for (h, w), dz in zip(starts, depth, strict=True)), c0]
-        )
-        fit = least_squares(
-            lambda p: residuals(rigid(p), p[5 * n :]), p0, diff_step=1e-4, **FIT_TOLERANCES
-        )
-        if best is None or fit.cost < best.cost:
-            best = fit
-    fit = best
+    fit = _best_rigid_fit(residuals, rigid, starts)
     misfit = float(np.sqrt(np.mean(fit.fun**2))) / scale
     x = np.concatenate([*(np.r_[h, t] for h, t in rigid(fit.x)), fit.x[5 * n :]])
     if misfit > TOL.postop_max_misfit:
@@ -271,6 +246,44 @@ def _refine(
         misfit = float(np.sqrt(np.mean(fit.fun**2))) / scale
         x = fit.x
     return [x[6 * k : 6 * k + 6] for k in range(n)], misfit
+
+
+def _catalogue_ends(starts: list[tuple[np.ndarray, np.ndarray]], lengths: list[float]):
+    """The heads and tips of screws of catalogue ``lengths`` (mm) from 5 parameters each (the
+    head, ct mm; the axis tilted from its start ``w0`` by ``a e1 + b e2``)."""
+    frames = [perpendicular_basis(w) for _, w in starts]
+
+    def rigid(p: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        ends = []
+        for k, ((_, w0), (e1, e2), L) in enumerate(zip(starts, frames, lengths, strict=True)):
+            head, a, b = p[5 * k : 5 * k + 3], p[5 * k + 3], p[5 * k + 4]
+            w = w0 + a * e1 + b * e2
+            ends.append((head, head + L * w / np.linalg.norm(w)))
+        return ends
+
+    return rigid
+
+
+def _best_rigid_fit(residuals, rigid, starts: list[tuple[np.ndarray, np.ndarray]]):
+    """The least-squares fit of the catalogue screws (and each one's contrast, 1/mm:
+    titanium less the bone it displaced, less what the beam's hardening takes; a real shot's
+    metal is not the DRR's) from the best of several depth starts: screws over each other in
+    a shot share one start (their union's extent), and which is deeper is then a near tie the
+    fit can settle either way, so each is also started ``DEPTH_START_MM`` deeper and
+    shallower than the others (a pair: both ways)."""
+    n = len(starts)
+    c0 = np.full(n, MU_TITANIUM_PER_MM - MU_CANCELLOUS_PER_MM)
+    best = None
+    for depth in _depth_starts(n):
+        p0 = np.concatenate(
+            [*(np.r_[h + dz * w, 0.0, 0.0] for (h, w), dz in zip(starts, depth, strict=True)), c0]
+        )
+        fit = least_squares(
+            lambda p: residuals(rigid(p), p[5 * n :]), p0, diff_step=1e-4, **FIT_TOLERANCES
+        )
+        if best is None or fit.cost < best.cost:
+            best = fit
+    return best
 
 
 def _depth_starts(n: int) -> list[np.ndarray]:
