@@ -19,8 +19,7 @@ never seen is MISSING. The session's state, most severe first:
   registration saw it (in the reference array's frame): the array moved on the bone;
 - ``NO_REFERENCE``: the reference array never seen, or not updated for ``live_stale_s``;
 - ``STALE``: a tool seen on this connection not updated for ``live_stale_s``, or a tool the
-  scene navigates with (the pointer, the robot marker, when calibrated) never seen
-  ``live_stale_s`` after the connection opened;
+  scene navigates with (the pointer, the robot marker, when calibrated) not seen on it yet;
 - ``OFF_PLAN``: the guide tube's axis misses the planned entry by more than ``off_plan_mm`` or
   is more than ``off_plan_deg`` from the trajectory (left below ``off_plan_exit`` times them);
 - ``OK``.
@@ -426,17 +425,12 @@ def _needed(scene: LiveScene) -> tuple[str, ...]:
     return tuple(tool for tool in TOOLS if tool == "Reference" or used.get(tool) is not None)
 
 
-def _not_updated(watch: Watch, t: float, tools: dict, needed: tuple[str, ...]) -> str:
+def _not_updated(watch: Watch, tools: dict, needed: tuple[str, ...]) -> str:
     """Why tools other than the reference are not current, or "": seen and not updated for
-    ``live_stale_s``, or needed and never seen ``live_stale_s`` after the connection opened
-    (a tool the tracker never shows is as unknown as a hidden one)."""
+    ``live_stale_s``, or needed and not seen since the connection opened (a tool the tracker
+    never shows is unknown: never OK with the tube's or the pointer's place unknown)."""
     stale = [tool for tool, s in tools.items() if s["state"] == "STALE"]
-    since = None if watch.connected_s is None else t - watch.connected_s
-    never = [
-        tool
-        for tool in needed
-        if tools[tool]["state"] == "MISSING" and since is not None and since > TOL.live_stale_s
-    ]
+    never = [tool for tool in needed if tools[tool]["state"] == "MISSING"]
     parts = []
     if stale:
         parts.append(f"not updated for {TOL.live_stale_s:g} s: {_named(watch, stale)}")
@@ -467,7 +461,7 @@ def _state(
             f"the reference array not updated for {TOL.live_stale_s:g} s: "
             f"{_named(watch, ['Reference'])}"
         )
-    stale = _not_updated(watch, t, tools, needed)
+    stale = _not_updated(watch, tools, needed)
     if stale:
         return "STALE", stale
     if _off_plan(watch.state == "OFF_PLAN", numbers):
@@ -497,12 +491,45 @@ def _not_corrected_here(watch: Watch, t: float) -> bool:
     return bool(np.linalg.norm(np.mean(recent, axis=0) - watch.corrected_tip) > TOL.settle_mm)
 
 
+def robot_followed(watch: Watch, scene: LiveScene, t: float) -> bool:
+    """Whether the robot followed the last correction: the tube's tip (mean over the last half
+    settle time, ct) came nearer the goal (the standoff before the entry) than half its
+    distance when the correction was computed. A tube that stayed put, or moved some other
+    way (the patient, a push), did not follow: the next correction starts from the legs
+    before the last command, never from legs the robot did not reach (which would compound:
+    each retry a larger move from where the robot is not)."""
+    recent = [p for s, p in watch.tube if s >= t - TOL.settle_s / 2]
+    if watch.corrected_tip is None or not recent:
+        return False
+    traj = scene.trajectory
+    goal = traj.entry_ct - scene.standoff_mm * traj.direction
+    before = float(np.linalg.norm(watch.corrected_tip - goal))
+    now = float(np.linalg.norm(np.mean(recent, axis=0) - goal))
+    return now < 0.5 * before
+
+
 def corrected(watch: Watch, t: float) -> Watch:
     """The state after a correction was computed at ``t`` (for where the tube is now: the
     mean tip over the last half settle time)."""
     recent = [p for s, p in watch.tube if s >= t - TOL.settle_s / 2]
     tip = np.mean(recent, axis=0) if recent else None
     return replace(watch, corrected_s=t, corrected_tip=tip)
+
+
+def is_new_registration(
+    scene: LiveScene, T_ref_ct: np.ndarray, check_points_ref: Mapping[str, np.ndarray]
+) -> bool:
+    """Whether a registration read during a session is a new one (it clears the
+    REFERENCE_MOVED latch): its transform or its check points differ from the scene's. A
+    file re-saved, touched or copied unchanged is not (the moved array is still moved)."""
+    if not np.array_equal(np.asarray(T_ref_ct, float), scene.T_ref_ct):
+        return True
+    if set(check_points_ref) != set(scene.check_points_ref):
+        return True
+    return any(
+        not np.array_equal(np.asarray(p, float), scene.check_points_ref[name])
+        for name, p in check_points_ref.items()
+    )
 
 
 def slicer_transforms(scene: LiveScene) -> dict[str, np.ndarray]:

@@ -588,13 +588,78 @@ def test_a_correction_beyond_the_limits_is_refused_never_commanded(world, tmp_pa
     out = tmp_path / "command.json"
     session = Session(scene, robot, np.zeros(6), io.StringIO(), events, command_out=out)
     for k in range(60):
-        session.handle(Frame(k / 60, {"Reference": truth["Reference"], "RobotMarker": marker}))
+        readings = {"Reference": truth["Reference"], "Stylus": truth["Stylus"]}
+        session.handle(Frame(k / 60, {**readings, "RobotMarker": marker}))
     logged = [json.loads(line) for line in events.getvalue().splitlines()]
     corrections = [e for e in logged if e["event"] == "correction"]
     assert corrections and all(e["result"].startswith("refused") for e in corrections)
     assert "beyond" in corrections[0]["result"] or "limit" in corrections[0]["result"]
     assert session.corrections == 0 and not out.exists()
     assert (session.q_mm == 0).all()  # the legs assumed unchanged
+
+
+def _off_plan_session(world, tmp_path):
+    import io
+
+    from navigation.guidance import goal_guide_ct
+    from phantoms.tracker_stream import TrackerStream, World
+    from workflow.commands_live import load_scene
+    from workflow.navigate import Session
+
+    files = ("plan", "registration", "tool", "pointer", "calibrated_robot")
+    scene, robot = load_scene(*(world / f"{name}.json" for name in files))
+    w = World.from_folder(world)
+    truth = TrackerStream(w, 0).truth(0.0)
+
+    def marker(offset_mm: float) -> np.ndarray:
+        T_ct_guide = goal_guide_ct(scene.trajectory, scene.standoff_mm) @ pose_to_matrix(
+            np.array([offset_mm, 0.0, 0.0, 0.0, 0.0, 0.0])
+        )
+        return w.T_tracker_ct @ T_ct_guide @ np.linalg.inv(w.T_robot_marker_guide)
+
+    events = io.StringIO()
+    session = Session(scene, robot, np.zeros(6), io.StringIO(), events)
+    readings = {"Reference": truth["Reference"], "Stylus": truth["Stylus"]}
+    return session, events, marker, readings
+
+
+def test_a_robot_that_does_not_follow_is_commanded_the_same_legs_again(world, tmp_path):
+    """The tube stays 3 mm off the plan after each command (the robot did not move): every
+    retry (2 s apart) commands the very legs of the first, never a larger move from legs the
+    robot did not reach; the log says the robot did not follow."""
+    from navigation.live import Frame
+
+    session, events, marker, readings = _off_plan_session(world, tmp_path)
+    still = marker(3.0)
+    for k in range(int(7.5 * 30)):
+        session.handle(Frame(k / 30, {**readings, "RobotMarker": still}))
+    logged = [json.loads(line) for line in events.getvalue().splitlines()]
+    commanded = [e for e in logged if e["event"] == "correction" and e["result"] == "commanded"]
+    assert len(commanded) >= 3
+    first = np.array(commanded[0]["legs_mm"])
+    for e in commanded[1:]:
+        np.testing.assert_allclose(e["legs_mm"], first, atol=1e-6)  # mm
+        assert e["robot"].startswith("did not follow")
+    assert np.abs(first).max() > 0.5  # a real move: 3 mm is corrected
+
+
+def test_a_robot_that_follows_is_corrected_from_where_it_went(world, tmp_path):
+    """After the first command the tube comes to 1.2 mm off (it followed, imperfectly): the
+    next correction starts from the commanded legs, and is smaller than the first."""
+    from navigation.live import Frame
+
+    session, events, marker, readings = _off_plan_session(world, tmp_path)
+    pose = marker(3.0)
+    for k in range(int(5.0 * 30)):
+        if session.corrections == 1 and session.q_commanded is not None:
+            pose = marker(1.2)  # the robot moved most of the way
+        session.handle(Frame(k / 30, {**readings, "RobotMarker": pose}))
+    logged = [json.loads(line) for line in events.getvalue().splitlines()]
+    commanded = [e for e in logged if e["event"] == "correction" and e["result"] == "commanded"]
+    assert len(commanded) >= 2 and "robot" not in commanded[1]
+    first, second = (np.array(e["legs_mm"]) for e in commanded[:2])
+    assert np.abs(second - first).max() > 1e-3  # from the new legs: another command
+    assert np.abs(second - first).max() < np.abs(first).max()  # and a smaller step
 
 
 def test_messages_group_into_tracker_frames():
@@ -638,3 +703,33 @@ def test_tracker_sim_stopped_by_ctrl_c_says_what_it_sent(world):
         rest = proc.stdout.read()
     assert proc.returncode == 0
     assert re.fullmatch(r"tracker-sim: interrupted: \d+ frames sent in \d+\.\d s\n", rest), rest
+
+
+def test_only_a_new_registration_clears_the_latch_not_a_file_touched_or_resaved(world, tmp_path):
+    """The session watches --registration: a file touched, re-saved with other formatting or
+    copied unchanged is not a re-registration (a REFERENCE_MOVED latch would clear with the
+    array still moved); a changed transform is, once."""
+    import argparse
+    import os
+    import shutil
+
+    from workflow.commands_live import _registration_watch, load_scene
+
+    files = ("plan", "registration", "tool", "pointer")
+    scene, _ = load_scene(*(world / f"{name}.json" for name in files))
+    path = tmp_path / "registration.json"
+    shutil.copy(world / "registration.json", path)
+    watch = _registration_watch(argparse.Namespace(registration=str(path)), scene)
+    st = path.stat()
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # touched
+    assert watch(1.0) is None
+    data = json.loads(path.read_text())
+    path.write_text(json.dumps(data, indent=1))  # re-saved: other bytes, the same registration
+    assert watch(2.0) is None
+    data["T_moving_fixed"][0][3] += 1.0  # a new registration: 1 mm
+    path.write_text(json.dumps(data))
+    change = watch(3.0)
+    assert change is not None
+    assert change["scene"].T_ref_ct[0, 3] == pytest.approx(scene.T_ref_ct[0, 3] + 1.0)
+    path.write_text(json.dumps(data, indent=2))  # the new one re-saved: nothing new
+    assert watch(4.0) is None

@@ -372,18 +372,19 @@ def _without(t: float, *tools: str) -> Frame:
 
 
 @pytest.mark.parametrize("tool", ["RobotMarker", "Stylus"])
-def test_a_tool_the_scene_needs_never_seen_is_stale_half_a_second_after_connecting(tool):
-    """A robot marker (or pointer) the tracker never sends is as unknown as a hidden one: the
-    tube 2 mm off the plan, seen through a marker of another name, must not read OK. OK for
-    the first 0.5 s of the connection (the tools of a first frame may come apart), STALE
-    after, naming the tool; a scene that does not navigate with the tool needs none."""
+def test_a_tool_the_scene_needs_never_seen_is_stale_from_the_first_frame(tool):
+    """A robot marker (or pointer) the tracker never sends is unknown: the tube 2 mm off the
+    plan, seen through a marker of another name, must never read OK (not even for the 0.5 s
+    a hidden tool's last pose stays current: there is no pose). STALE from the connection's
+    first frame, naming the tool; a scene that does not navigate with the tool needs none."""
     events = [Connection(0.0, True), *[_without(k / 60, tool) for k in range(1, 40)]]
     steps = run(events)
-    at = {round(s.status["time_s"], 4): s.status for s in steps}
-    assert at[round(29 / 60, 4)]["state"] == "OK"  # 0.483 s after connecting
-    late = at[round(31 / 60, 4)]  # 0.517 s
-    assert late["state"] == "STALE" and late["tools"][tool] == {"age_s": None, "state": "MISSING"}
-    assert late["reason"] == f"not seen since the tracker connected: {tool}"
+    assert steps[0].status["state"] == "NO_TRACKER"
+    for s in steps[1:]:
+        status = s.status
+        assert status["state"] == "STALE"
+        assert status["tools"][tool] == {"age_s": None, "state": "MISSING"}
+        assert status["reason"] == f"not seen since the tracker connected: {tool}"
     unused = {"RobotMarker": {"T_robot_marker_guide": None}, "Stylus": {"tip_stylus": None}}
     scene = replace(SCENE, **unused[tool])
     assert run(events, scene=scene)[-1].status["state"] == "OK"
@@ -392,7 +393,7 @@ def test_a_tool_the_scene_needs_never_seen_is_stale_half_a_second_after_connecti
         Frame(k / 60, {"Reference": reference(), "Stylus": stylus_at(TRAJ.entry_ct)})
         for k in range(1, 60)
     ]
-    assert {s.status["state"] for s in run(off)[31:]} == {"STALE"}
+    assert {s.status["state"] for s in run(off)[1:]} == {"STALE"}
 
 
 def test_a_hidden_and_a_never_seen_tool_are_both_named():

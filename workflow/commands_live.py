@@ -95,9 +95,10 @@ def _registration_watch(args: argparse.Namespace, scene):
     """A function of session time: a new, checked registration when the file changed."""
     from navigation.formats.registration import read_registration_file
     from navigation.interlocks import check_recorded
+    from navigation.live import is_new_registration
 
     path = Path(args.registration)
-    state = {"stamp": _stamp(path), "next": 0.0}
+    state = {"stamp": _stamp(path), "next": 0.0, "scene": scene}
 
     def watch(now: float):
         if now < state["next"]:
@@ -113,7 +114,10 @@ def _registration_watch(args: argparse.Namespace, scene):
         except SpineNavError as exc:
             print(f"re-registration not used: {' '.join(str(exc).split())}", file=sys.stderr)
             return None
-        new = dataclasses.replace(scene, T_ref_ct=T_ref_ct, check_points_ref=points)
+        if not is_new_registration(state["scene"], T_ref_ct, points):  # re-saved, copied
+            return None
+        new = dataclasses.replace(state["scene"], T_ref_ct=T_ref_ct, check_points_ref=points)
+        state["scene"] = new
         record = {
             "time_s": now,
             "T_ref_ct": T_ref_ct.tolist(),

@@ -51,6 +51,7 @@ from navigation.live import (
     Watch,
     corrected,
     plan_points_ras,
+    robot_followed,
     slicer_transforms,
     step,
     tool_reading,
@@ -105,7 +106,7 @@ class Session:
 
     scene: LiveScene
     robot: object | None = None
-    q_mm: np.ndarray | None = None
+    q_mm: np.ndarray | None = None  # the legs the robot is known to be at
     status_file: object | None = None
     events_file: object | None = None
     server: object | None = None
@@ -131,6 +132,7 @@ class Session:
     _slicer: tuple | None = None  # (scene, its static transforms packed once)
     _device_of: tuple | None = None  # (tool_of, its inverse)
     _last_frame: Frame | None = None  # the last frame processed or superseded
+    q_commanded: np.ndarray | None = None  # the last command, until the tube shows it reached
 
     def handle(self, event) -> Step:
         result = step(self.watch, self.scene, event)
@@ -238,6 +240,12 @@ class Session:
         w = self.watch
         tracked = TrackedScene(w.poses["Reference"], w.poses["RobotMarker"])
         entry = {"event": "correction", "time_s": t, "frame": w.frames}
+        if self.q_commanded is not None:  # the last command: reached, or not followed
+            if robot_followed(w, self.scene, t):
+                self.q_mm = self.q_commanded
+            else:
+                entry["robot"] = "did not follow the last command: from the legs before it"
+            self.q_commanded = None
         try:
             cmd = command_for(
                 self.robot,
@@ -251,7 +259,7 @@ class Session:
         except SpineNavError as exc:  # a limit, the tube's design check, FK: no command
             self._log({**entry, "result": f"refused: {' '.join(str(exc).split())}"})
         else:
-            self.q_mm = cmd.q_mm
+            self.q_commanded = cmd.q_mm  # the robot's legs once it is seen to follow
             self.corrections += 1
             self._log({**entry, "result": "commanded", "legs_mm": [round(v, 4) for v in cmd.q_mm]})
             if self.command_out is not None:
