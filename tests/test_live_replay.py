@@ -292,3 +292,29 @@ def test_a_frame_count_or_a_frame_given_twice_is_refused(tmp_path):
     )
     message = _refusal(tmp_path, bad_stamp)
     assert "a finite number" in message and "Seq_Frame0001_Timestamp" in message
+
+
+@pytest.mark.parametrize(
+    ("sent", "word"),
+    [("OUT OF VIEW", "OUT_OF_VIEW"), ("missing", "MISSING"), ("X\nGARBAGE", "INVALID"),
+     ("out-of-view", "OUT_OF_VIEW"), (" ", "OK")],
+)  # fmt: skip
+def test_a_trackers_status_is_one_word_live_recorded_and_replayed(tmp_path, sent, word):
+    """Whatever text a tracker sends as ``TransformStatus`` (spaces, a newline, another
+    alphabet), the session names one word, records it in a file that reads back, and the
+    replay names the same word."""
+    from navigation.formats.igtl import status_word, transform_message
+    from navigation.live import Frame
+
+    (message,) = Deframer().feed(transform_message("StylusToTracker", np.eye(4), 1.0, sent))
+    assert message.status == word
+    assert status_word("Vue perdue é") == "INVALID"  # another alphabet (pyigtl sends ASCII)
+    seen = word == "OK"
+    recorder = SequenceRecorder(tmp_path / "s.igs.mha")
+    session = Session(SCENE, recorder=recorder)
+    reading = None if not seen else np.eye(4)
+    said = {} if seen else {"Stylus": message.status}
+    session.record(Frame(0.1, {"Reference": reference(), "Stylus": reading}, said=said))
+    recorder.close()
+    _, (frame,) = read_recording(tmp_path / "s.igs.mha")
+    assert frame.transforms["StylusToTracker"][1] == word

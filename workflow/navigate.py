@@ -36,6 +36,7 @@ from navigation.formats.igtl import (
     Message,
     point_message,
     restamp,
+    status_word,
     string_message,
     transform_message,
 )
@@ -301,7 +302,7 @@ class Session:
             if status == IDENTITY_UNSTATED:  # recorded as sent: the identity, no status
                 status = "OK"
                 unstated.add(device_of[tool])
-            elif not (status.isupper() and " " not in status):
+            elif status_word(status) != status:  # a word a sequence file can hold
                 status = "INVALID"
             transforms[device_of[tool]] = (T if T is not None else np.eye(4), status)
         stamp = frame.tracker_s if frame.tracker_s is not None else frame.time_s

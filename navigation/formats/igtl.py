@@ -208,11 +208,29 @@ def decode(header: Header, body: bytes) -> Message:
 
 
 def _status(metadata: dict) -> str | None:
-    """A TRANSFORM's status from v3 metadata (PLUS: ``TransformStatus``); None without."""
+    """A TRANSFORM's status from v3 metadata (PLUS: ``TransformStatus``); None without. The
+    tracker's word as one status word (:func:`status_word`)."""
     for key, value in metadata.items():
         if key.lower() in ("transformstatus", "status"):
-            return str(value).strip().upper() or VALID_STATUS
+            return status_word(str(value))
     return None
+
+
+STATUS_WORD = re.compile(r"[^A-Z0-9]+")
+MAX_STATUS_WORD = 32
+
+
+def status_word(text: str) -> str:
+    """A tracker's status as one word of capitals, digits and underscores, as PLUS writes
+    them (``OUT OF VIEW`` -> ``OUT_OF_VIEW``; empty: ``OK``): what the session names, records
+    (a sequence file's field value) and replays alike; text that is no word (control
+    characters, another alphabet) becomes ``INVALID``."""
+    word = STATUS_WORD.sub("_", text.strip().upper()).strip("_")
+    if not text.strip():
+        return VALID_STATUS
+    if not word or not text.isascii() or not text.isprintable():
+        return "INVALID"
+    return word[:MAX_STATUS_WORD]
 
 
 EYE3 = np.eye(3)

@@ -28,7 +28,7 @@ import numpy as np
 
 from common.errors import InputError
 from common.files import regular_file
-from navigation.formats.igtl import rigid
+from navigation.formats.igtl import rigid, status_word
 
 FIELD = re.compile(r"^Seq_Frame(\d+)_(.+)$")
 TRANSFORM = re.compile(r"^(.+)Transform$")
@@ -226,7 +226,7 @@ def _frame(fields: dict, index: int, source: str) -> TrackedFrame:
             continue
         tool = match.group(1)
         stated = fields.get(f"{tool}TransformStatus")
-        status = (stated[0].strip().upper() if stated else "") or "OK"
+        status = status_word(stated[0]) if stated else "OK"
         if stated is None:
             unstated.add(tool)
         T = _numbers(value, where, f"{prefix}{key}", 16).reshape(4, 4)
