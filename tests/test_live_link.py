@@ -733,3 +733,55 @@ def test_only_a_new_registration_clears_the_latch_not_a_file_touched_or_resaved(
     assert change["scene"].T_ref_ct[0, 3] == pytest.approx(scene.T_ref_ct[0, 3] + 1.0)
     path.write_text(json.dumps(data, indent=2))  # the new one re-saved: nothing new
     assert watch(4.0) is None
+
+
+def test_a_file_that_appears_at_record_during_the_session_is_never_replaced(tmp_path):
+    """The recording is put in place after the log, checked again: a PLUS file copied to
+    the --record path mid-session stays byte for byte, the recording is discarded (no
+    temporary left) with one line naming --record; a folder removed mid-session likewise."""
+    import argparse
+    import shutil
+
+    from test_live_state import SCENE
+
+    from common.errors import InputError
+    from navigation.formats.plus import SequenceRecorder, TrackedFrame
+    from workflow.commands_live import _close_recording
+    from workflow.navigate import Session
+
+    path = tmp_path / "rec.igs.mha"
+    session = Session(SCENE)
+    session.recorder = SequenceRecorder(path)
+    session.recorder.add(TrackedFrame(1.0, {"ReferenceToTracker": (np.eye(4), "OK")}))
+    shutil.copy(PLUS_FILE, path)  # someone's file appears there
+    args = argparse.Namespace(record=str(path), overwrite=True, out=str(tmp_path / "log"))
+    with pytest.raises(InputError) as caught:
+        _close_recording(args, session)
+    assert "--record" in str(caught.value) and "log" in str(caught.value)
+    assert path.read_bytes() == PLUS_FILE.read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rec.igs.mha"]
+    folder = tmp_path / "sub"
+    folder.mkdir()
+    session.recorder = SequenceRecorder(folder / "rec.igs.mha")
+    shutil.rmtree(folder)
+    args = argparse.Namespace(record=str(folder / "rec.igs.mha"), overwrite=False, out=None)
+    with pytest.raises(InputError):
+        _close_recording(args, session)
+
+
+def test_record_at_another_outputs_place_is_refused_at_start(world, tmp_path):
+    log = tmp_path / "log"
+    cases = [
+        ("--record", str(tmp_path / "x.out"), "--command-out", str(tmp_path / "x.out")),
+        ("--out", str(log), "--record", str(log / "rec.igs.mha")),
+        ("--out", str(log), "--record", str(log)),
+    ]
+    for extra in cases:
+        robot = ("--robot", str(world / "calibrated_robot.json"))
+        args = navigate_args(world, *robot, "--tracker", "127.0.0.1:1", "--seconds", "0.2", *extra)
+        p = run_navigate(args)
+        lines = p.stderr.strip().splitlines()
+        assert (p.returncode == 2 and len(lines) == 1 and "--record" in lines[0]) or (
+            p.returncode == 2 and "--command-out" in lines[0]
+        ), (extra, p.stderr)
+        assert not log.exists() and not (tmp_path / "x.out").exists()

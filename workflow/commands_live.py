@@ -185,7 +185,12 @@ def _check_outputs(args: argparse.Namespace) -> dict:
     """The outputs checked before the session starts (none replaces what it did not write);
     returns the inputs, which no output may be."""
     from workflow.formats import ROBOT_COMMAND
-    from workflow.outputs import PLUS_SEQUENCE, check_file_output, check_output_folder
+    from workflow.outputs import (
+        PLUS_SEQUENCE,
+        check_file_output,
+        check_output_folder,
+        check_outside,
+    )
 
     inputs = {
         "--plan": args.plan,
@@ -197,11 +202,19 @@ def _check_outputs(args: argparse.Namespace) -> dict:
     }
     if args.out is not None:
         check_output_folder(args.out, "navigate", inputs, args.overwrite)
+    outputs = {"--out": args.out, "--record": args.record, "--command-out": args.command_out}
+    for option, path in outputs.items():
+        if option != "--out" and path is not None and args.out is not None:
+            check_outside(path, option, args.out, "--out")
+    others = {k: v for k, v in outputs.items() if k != "--record"}
     if args.record is not None:
         # a recording cannot be made again: an earlier one of ours only with --overwrite
-        check_file_output(args.record, "--record", PLUS_SEQUENCE, inputs, replace=args.overwrite)
+        check_file_output(
+            args.record, "--record", PLUS_SEQUENCE, inputs, others, replace=args.overwrite
+        )
     if args.command_out is not None:
-        check_file_output(args.command_out, "--command-out", ROBOT_COMMAND, inputs)
+        others = {k: v for k, v in outputs.items() if k != "--command-out"}
+        check_file_output(args.command_out, "--command-out", ROBOT_COMMAND, inputs, others)
     return inputs
 
 
@@ -221,21 +234,36 @@ def _links(args: argparse.Namespace):
 
 
 def _session(args, scene, robot, q_mm, tool_of, inputs, links, recording):
-    """The session, live or replayed, with its log, view and summary; returns it."""
-    from workflow.navigate import Session, summary, write_summary
+    """The session, live or replayed, with its log, view and summary, then its recording put
+    in place (after the log: a recording that cannot be still leaves the log); returns it."""
+    from workflow.navigate import Session
+
+    session = Session(scene, robot, q_mm if robot is not None else None)
+    session.server = links.server if links is not None else None
+    session.tool_of = tool_of
+    session.command_out = Path(args.command_out) if args.command_out else None
+    try:
+        _run_logged(args, session, scene, inputs, links, recording)
+    except BaseException:
+        if session.recorder is not None:
+            session.recorder.discard()
+        raise
+    _close_recording(args, session)
+    return session
+
+
+def _run_logged(args, session, scene, inputs, links, recording) -> None:
+    """The session run with its ``--out`` log (status, events, summary) and ``--view``."""
+    from workflow.navigate import summary, write_summary
     from workflow.navigate_replay import run_replay
     from workflow.outputs import output_folder
 
-    server = links.server if links is not None else None
     with contextlib.ExitStack() as stack:
         work = None
         if args.out is not None:
             work = stack.enter_context(output_folder(args.out, "navigate", inputs, args.overwrite))
-        session = Session(scene, robot, q_mm if robot is not None else None, server=server)
-        session.tool_of = tool_of
         view = _view(args, scene, stack) if args.view else None
         session.observer = view.submit if view is not None else None
-        session.command_out = Path(args.command_out) if args.command_out else None
         if work is not None:
             session.status_file = stack.enter_context((work / "status.jsonl").open("w"))
             session.events_file = stack.enter_context((work / "events.jsonl").open("w"))
@@ -248,7 +276,6 @@ def _session(args, scene, robot, q_mm, tool_of, inputs, links, recording):
             if view is not None:
                 data["view"] = view.close()  # statuses drawn, and dropped as superseded
             write_summary(work / "summary.json", data)
-    return session
 
 
 def _view(args, scene, stack):
@@ -295,8 +322,28 @@ def _live(args, session, links, scene) -> float:
         links.server.close()
     if recorder is not None:
         recorder.custom = recording_fields(session, links, end)
-        recorder.close()
     return end
+
+
+def _close_recording(args, session) -> None:
+    """Put the session's recording in place, after its log: checked again (a file that
+    appeared at ``--record`` during the session is never replaced); when it cannot be, the
+    recording is discarded and said in one line (exit 2), the log kept."""
+    from workflow.outputs import PLUS_SEQUENCE, check_file_output
+
+    recorder, session.recorder = session.recorder, None
+    if recorder is None:
+        return
+    try:
+        check_file_output(args.record, "--record", PLUS_SEQUENCE, replace=args.overwrite)
+        recorder.close()
+    except (SpineNavError, OSError) as exc:
+        recorder.discard()
+        kept = f" (the session's log is in {args.out})" if args.out else ""
+        why = " ".join(str(exc).split())
+        raise InputError(
+            str(args.record), "--record", "the recording put in place", f"{why}{kept}"
+        ) from None
 
 
 def _memory() -> dict:

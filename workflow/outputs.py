@@ -122,6 +122,17 @@ def check_file_output(
     return path
 
 
+def check_outside(path: str | Path, option: str, folder: str | Path, folder_option: str) -> None:
+    """Refuse an output file at or inside another output's folder (``--record`` inside
+    ``--out``: the folder is replaced whole, and would hold a file its command did not
+    write)."""
+    path, folder = Path(path), Path(folder)
+    if _same_path(path, folder) or _inside(path, folder):
+        raise InputError(
+            str(path), option, f"a file outside the {folder_option} folder", "inside it"
+        )
+
+
 def _inside(path: Path, folder: Path) -> bool:
     return path.resolve().parent.is_relative_to(folder.resolve())
 
