@@ -5,6 +5,7 @@ sockets: the live loop's own reading and ticking functions fed a scripted tracke
 from __future__ import annotations
 
 import io
+import re
 
 import numpy as np
 import pytest
@@ -318,3 +319,63 @@ def test_a_trackers_status_is_one_word_live_recorded_and_replayed(tmp_path, sent
     recorder.close()
     _, (frame,) = read_recording(tmp_path / "s.igs.mha")
     assert frame.transforms["StylusToTracker"][1] == word
+
+
+def _session_recording(tmp_path):
+    script = [(round(0.05 + k / 50, 6), [1000.0 + k / 50]) for k in range(20)]
+    rec = tmp_path / "live.igs.mha"
+    _live(script, 0.6, rec)
+    return rec.read_text()
+
+
+def test_a_recordings_session_fields_are_checked_where_it_is_read(tmp_path):
+    """A recording's own fields, edited, are refused in one line naming the file and field
+    (never a traceback, never a tick list for 1e9 s): by ``check`` and ``--replay`` alike."""
+    import json
+    import re
+
+    from common.errors import InputError
+
+    text = _session_recording(tmp_path)
+    assert "SpineNav_SessionEnd_s" in text and "SpineNav_Connections = 0.0:1" in text
+    T = np.diag([3.0, 3.0, 3.0, 1.0]).tolist()
+    rereg = json.dumps({"time_s": 0.3, "T_ref_ct": T, "check_points_ref": {}})
+    cp = {"CP": [0, float("nan"), 0]}
+    nan_point = json.dumps({"time_s": 0.3, "T_ref_ct": np.eye(4).tolist(), "check_points_ref": cp})
+    values = {
+        "SpineNav_SessionEnd_s": ("inf", "1e9", "abc"),
+        "SpineNav_Connections": ("abc:1", "0.0:2"),
+        "SpineNav_Reregistration_000": (rereg, "{not json", nan_point),
+        "SpineNav_Note_0000": ('{"note": "x"}',),
+    }
+    cases = {key: [f"{key} = {v}" for v in vs] for key, vs in values.items()}
+    for field, lines in cases.items():
+        for line in lines:
+            key = line.partition(" = ")[0]
+            edited = re.sub(rf"^{key} = .*$", line, text, flags=re.M)
+            if edited == text:  # not in the recording: add it
+                edited = text.replace("ElementDataFile", f"{line}\nElementDataFile")
+            path = tmp_path / "edited.igs.mha"
+            path.write_text(edited)
+            with pytest.raises(InputError) as caught:
+                read_recording(path)
+            message = str(caught.value)
+            assert str(path) in message and "\n" not in message, line
+            assert field in message or "session" in message, (line, message)
+
+
+def test_a_recording_of_a_session_that_never_connected_replays_no_connection(tmp_path):
+    text = _session_recording(tmp_path)
+    never = re.sub(r"^SpineNav_Connections = .*$", "SpineNav_Connections = ", text, flags=re.M)
+    kept = [line for line in never.splitlines() if not line.startswith("Seq_Frame")]
+    frames_removed = "\n".join(kept)
+    path = tmp_path / "never.igs.mha"
+    path.write_text(
+        frames_removed.replace(
+            re.search(r"DimSize = .*", frames_removed).group(0), "DimSize = 0 0 0"
+        )
+    )
+    out = io.StringIO()
+    events = io.StringIO()
+    run_replay(Session(SCENE, status_file=out, events_file=events), *read_recording(path))
+    assert '"connection"' not in events.getvalue()

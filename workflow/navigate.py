@@ -40,7 +40,13 @@ from navigation.formats.igtl import (
     string_message,
     transform_message,
 )
-from navigation.formats.plus import CLOCK_RESET_S, SequenceRecorder, TrackedFrame
+from navigation.formats.plus import (
+    ARRIVAL_FIELD,
+    CLOCK_RESET_S,
+    PROCESSED_FIELD,
+    SequenceRecorder,
+    TrackedFrame,
+)
 from navigation.formats.status import status_line
 from navigation.guidance import TrackedScene, command_for
 from navigation.live import (
@@ -69,9 +75,6 @@ ROLES = {"reference": "Reference", "stylus": "Stylus", "robot-marker": "RobotMar
 LATENCY_FINE_S, LATENCY_FINE_BINS = 1e-5, 10_000
 LATENCY_COARSE_S, LATENCY_MAX_S = 1e-3, 10.0
 LATENCY_BINS = LATENCY_FINE_BINS + int((LATENCY_MAX_S - 0.1) / LATENCY_COARSE_S) + 1
-# Per-frame fields of a recording of ours: when the frame arrived and when it was processed
-# (session clock, s; no processed time: superseded), for a replay at the same times.
-ARRIVAL_FIELD, PROCESSED_FIELD = "SpineNavArrival_s", "SpineNavProcessed_s"
 
 
 @dataclass

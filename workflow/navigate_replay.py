@@ -19,7 +19,16 @@ from dataclasses import replace
 
 import numpy as np
 
-from navigation.formats.plus import TrackedFrame
+from navigation.formats.plus import (
+    CONNECTIONS_FIELD,
+    END_FIELD,
+    LIVENESS_FIELD,
+    NOTE_PREFIX,
+    REREGISTRATION_PREFIX,
+    START_FIELD,
+    TrackedFrame,
+    session_time,
+)
 from navigation.live import Connection, Frame, Reregistration, Tick, tool_reading
 from workflow.navigate import (
     ARRIVAL_FIELD,
@@ -33,22 +42,6 @@ from workflow.navigate import (
 # Order of events at one time: ticks, a connection made, a transport note, frames, a
 # connection lost, a re-registration.
 ORDER = {"tick": 0, "up": 1, "note": 2, "frame": 3, "superseded": 3, "down": 4, "registration": 5}
-# Header fields of a recording of ours (the session's, not the frames').
-START_FIELD, END_FIELD = "SpineNav_SessionStart_s", "SpineNav_SessionEnd_s"
-CONNECTIONS_FIELD, REREGISTRATION_PREFIX = "SpineNav_Connections", "SpineNav_Reregistration_"
-NOTE_PREFIX = "SpineNav_Note_"  # a transport note (JSON: time_s, note), numbered
-# The live ticks that carried the tracker's liveness beyond its last frame (a message of
-# another type, an IMAGE, came after it): ``tick:data`` pairs, session clock (s).
-LIVENESS_FIELD = "SpineNav_Liveness"
-
-
-def _time(text: str | None) -> float | None:
-    """A recorded time (s), or None when absent or not a finite number."""
-    try:
-        value = float(text) if text is not None else None
-    except ValueError:
-        return None
-    return value if value is not None and math.isfinite(value) else None
 
 
 def _replayed_frame(f: TrackedFrame, tool_of: dict[str, str]) -> tuple[str, Frame]:
@@ -60,8 +53,8 @@ def _replayed_frame(f: TrackedFrame, tool_of: dict[str, str]) -> tuple[str, Fram
             readings[tool_of[name]] = pose
             if word is not None:
                 said[tool_of[name]] = word
-    arrival = _time(f.extra.get(ARRIVAL_FIELD))
-    processed = _time(f.extra.get(PROCESSED_FIELD))
+    arrival = session_time(f.extra.get(ARRIVAL_FIELD))
+    processed = session_time(f.extra.get(PROCESSED_FIELD))
     stamp = f.unfiltered_s if f.unfiltered_s is not None else f.timestamp_s
     if arrival is not None and processed is None:  # superseded live: never processed
         return "superseded", Frame(arrival, readings, arrival, said, stamp)
@@ -73,7 +66,7 @@ def _session_events(header: dict[str, str], first: float, last: float) -> list[t
     """A recording's connection changes, re-registrations and watchdog ticks."""
     events = []
     connections = header.get(CONNECTIONS_FIELD)
-    if connections:
+    if connections is not None:  # ours (empty: the session never connected)
         for item in connections.split():
             t, _, up = item.partition(":")
             kind = "up" if up == "1" else "down"
@@ -90,7 +83,7 @@ def _session_events(header: dict[str, str], first: float, last: float) -> list[t
     liveness = {}
     for item in header.get(LIVENESS_FIELD, "").split():
         tick, _, data = item.partition(":")
-        if _time(tick) is not None and _time(data) is not None:
+        if session_time(tick) is not None and session_time(data) is not None:
             liveness[round(float(tick), 6)] = float(data)
     start = float(header.get(START_FIELD, first))
     end = float(header.get(END_FIELD, last))
