@@ -785,3 +785,39 @@ def test_record_at_another_outputs_place_is_refused_at_start(world, tmp_path):
             p.returncode == 2 and "--command-out" in lines[0]
         ), (extra, p.stderr)
         assert not log.exists() and not (tmp_path / "x.out").exists()
+
+
+@pytest.mark.parametrize(
+    ("item", "refused"),
+    [("stylus=PointerToTracker", False), ("stylus=Pointer", False), ("reference=DRB", False),
+     ("stylus=StylusToReference", True), ("robot-marker=RobotToProbe", True),
+     ("stylus=Pointér", True), ("stylus=" + "P" * 21, True), ("stylus=", True)],
+)  # fmt: skip
+def test_tool_names_must_be_ascii_poses_in_the_trackers_frame(item, refused):
+    """PLUS names a pose by its frames: ``StylusToReference`` is the pointer in the
+    reference's frame, not the tracker's (taken as one, the pointer is 1 m off)."""
+    from common.errors import InputError
+    from workflow.commands_live import tool_names
+
+    if refused:
+        with pytest.raises(InputError):
+            tool_names([item])
+    else:
+        device = item.partition("=")[2]
+        assert device in tool_names([item])
+
+
+def test_a_new_tracker_connection_is_not_alive_by_the_last_ones_messages():
+    """The tracker's liveness restarts with each connection: a silent new one is
+    "connected: no message yet", not alive by what the old one sent."""
+    from workflow.igtl_link import TrackerClient
+
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen(1)
+    client = TrackerClient("127.0.0.1", listener.getsockname()[1])
+    client.last_message_s = 5.0  # the previous connection's last message
+    assert client.try_connect(10.0)
+    assert client.last_message_s is None
+    client.close()
+    listener.close()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import re
 import sys
 from pathlib import Path
 
@@ -31,10 +32,16 @@ def tool_names(items: list[str] | None) -> dict[str, str]:
             raise InputError(
                 "--tool-name", "ROLE=DEVICE", f"a role of {sorted(ROLES)} = a device", repr(item)
             )
-        if not device or len(device.encode("ascii", "replace")) > 20 or not device.isprintable():
+        if not device or len(device) > 20 or not (device.isascii() and device.isprintable()):
             raise InputError(
                 "--tool-name", role, "an OpenIGTLink device name (1-20 ASCII)", repr(device)
             )
+        other = pose_frame(device)
+        if other is not None and other != "Tracker":  # PLUS's <Tool>To<Frame>: not our frame
+            raise InputError(
+                "--tool-name", role, "a pose in the tracker's frame (<Tool>ToTracker)",
+                f"{device} (in {other}'s frame)",
+            )  # fmt: skip
         if ROLES[role] in named:
             raise InputError(
                 "--tool-name", role, "one device per role", f"{named[ROLES[role]]}, {device}"
@@ -44,6 +51,13 @@ def tool_names(items: list[str] | None) -> dict[str, str]:
     if len(tool_of) < len(device_of):
         raise InputError("--tool-name", "devices", "one device per role", str(device_of))
     return tool_of
+
+
+def pose_frame(device: str) -> str | None:
+    """The frame a PLUS device name says its pose is in (``StylusToReference``:
+    ``Reference``), or None for a name that says none."""
+    match = re.fullmatch(r"[A-Za-z0-9_]+?To([A-Z][A-Za-z0-9_]*)", device)
+    return None if match is None else match.group(1)
 
 
 class StartRefusedError(SpineNavError):

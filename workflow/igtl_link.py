@@ -110,8 +110,10 @@ class TrackerClient:
         if self._unreachable:
             self.note(f"tracker at {self.host}:{self.port} reached")
         self._unreachable = False
-        # A new stream: nothing of the old one's bytes carries over (its counts do).
+        # A new stream: nothing of the old one's bytes carries over (its counts do), nor its
+        # liveness (a silent new connection is not alive by the old one's last message).
         self._new_deframer()
+        self.last_message_s = None
         self.counts["connections"] += 1
         with contextlib.suppress(OSError):  # a few bytes on a fresh socket: never blocks
             sock.send(hello_message(time.time()))
