@@ -194,6 +194,7 @@ def test_fcsv_without_its_comment_lines_is_slicers_old_default(tmp_path):
         (lambda t: t.replace(",0,1,1,1,0,F1,,vtkMRMLScalarVolumeNode1", ""), "row"),
         (lambda t: "\n".join(x for x in t.splitlines() if x.startswith("#")), "points"),
         (lambda t: t.replace("_0,10.5", "_0,nan"), "x"),
+        (lambda t: t.replace('"F2, the spinous tip"', '"F2\nthe spinous tip"'), "row"),
     ],
 )
 def test_bad_fcsv_files_are_refused_in_one_line(tmp_path, edit, field):

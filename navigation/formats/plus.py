@@ -253,6 +253,8 @@ def _not_rigid(T: np.ndarray) -> str:
     determinant or orthonormality)."""
     if not np.array_equal(T[3], [0.0, 0.0, 0.0, 1.0]):
         return f"last row {' '.join(f'{v:g}' for v in T[3])} (not 0 0 0 1)"
+    if float(np.abs(T[:3, 3]).max()) >= 1e7:
+        return f"a translation of {float(np.abs(T[:3, 3]).max()):.3g} mm (10 km or more)"
     R = T[:3, :3]
     error = float(np.abs(R @ R.T - np.eye(3)).max())
     return f"a 3x3 of determinant {np.linalg.det(R):.4g}, R R^T off the identity by {error:.2g}"

@@ -284,8 +284,12 @@ def load_fcsv_points(path: str | Path) -> dict[str, np.ndarray]:
         raise InputError(str(path), "columns", "x, y, z and label", f"no {', '.join(missing)}")
     flip = LPS_TO_RAS if system == "RAS" else np.ones(3)
     out: dict[str, np.ndarray] = {}
-    for (number, _), row in zip(rows, csv.reader(line for _, line in rows), strict=True):
+    for number, line in rows:
         where = f"{path}:{number}"
+        try:  # one point a line: a label's quotes open and close on it
+            row = next(csv.reader([line], strict=True))
+        except csv.Error as exc:
+            raise InputError(where, "row", "one point a line, quotes closed", str(exc)) from None
         if len(row) < len(columns):
             raise InputError(where, "row", f"{len(columns)} values", str(len(row)))
         cell = dict(zip(columns, row, strict=False))
