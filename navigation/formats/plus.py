@@ -138,6 +138,8 @@ def _read_fields(path: Path) -> tuple[dict[str, str], dict[int, dict]]:
         for key, value, where in items:
             match = FIELD.match(key)
             if match is None:
+                if key in header:  # a header field given twice: which one holds?
+                    raise InputError(where, key, "once in the header", "again")
                 header[key] = value
                 continue
             fields = frames.setdefault(int(match.group(1)), {})
