@@ -283,6 +283,8 @@ def test_a_frame_count_or_a_frame_given_twice_is_refused(tmp_path):
     three = [good, good, good]
     message = _refusal(tmp_path, _plus_text(three, dim=5))
     assert "DimSize" in message and "3 frames" in message
+    twice = _plus_text(three).replace("DimSize = 0 0 3", "DimSize = 0 0 3\nDimSize = 0 0 5")
+    assert "DimSize: expected once in the header" in _refusal(tmp_path, twice)
     text = _plus_text(three)
     block = "\n".join(line for line in text.splitlines() if line.startswith("Seq_Frame0001_"))
     doubled = text.replace("ElementDataFile", block + "\nElementDataFile")
