@@ -346,21 +346,29 @@ def ray_directions(shot: Shot, n: int) -> np.ndarray:
 
 
 def drr_of_slabs(
-    slabs: tuple, M: np.ndarray, m0: np.ndarray, shot: Shot, n: int, threads: int = 2
+    slabs: tuple,
+    M: np.ndarray,
+    m0: np.ndarray,
+    shot: Shot,
+    n: int,
+    threads: int = 2,
+    spans: np.ndarray | None = None,
 ) -> np.ndarray:
     """Line integrals (n, n) through a volume laid out by
     :func:`navigation.drr_kernel.slab_volumes` (``ijk = M x + m0`` from ct), along the rays
-    of ``shot`` (no screws)."""
+    of ``shot`` (no screws); ``spans`` (n, 2): only each row's span of columns
+    (:func:`navigation.drr_kernel.row_spans`; zero elsewhere), None: every pixel."""
     import numba
 
-    from navigation.drr_kernel import AXES, joseph_project
+    from navigation.drr_kernel import AXES, joseph_project, row_spans
 
     numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
     source = M @ shot.source_ct + m0 + 1.0  # the slabs' zero border shifts the indices by one
     RM, pix = M @ shot.T_ct_carm[:3, :3], shot.carm.detector_mm / n
     cu, cv = shot.carm.principal_at(n)
     sid = float(shot.carm.sid_mm)
-    return joseph_project(slabs, AXES, source, RM, sid, pix, int(n), cu, cv)
+    spans = row_spans(None, int(n)) if spans is None else spans
+    return joseph_project(slabs, AXES, source, RM, sid, pix, int(n), cu, cv, spans)
 
 
 def render_drr(

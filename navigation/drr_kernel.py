@@ -62,8 +62,9 @@ def _ray(vol, s, d):
 
 
 @numba.njit(cache=True, parallel=True)
-def joseph_project(vols, axes, source_ijk, RM, sid_mm, pix_mm, n, cu, cv):
-    """Line integrals (n, n) of a volume along the rays of a flat detector.
+def joseph_project(vols, axes, source_ijk, RM, sid_mm, pix_mm, n, cu, cv, spans):
+    """Line integrals (n, n) of a volume along the rays of a flat detector, on the pixels of
+    each row's span (zero elsewhere).
 
     Parameters
     ----------
@@ -82,11 +83,14 @@ def joseph_project(vols, axes, source_ijk, RM, sid_mm, pix_mm, n, cu, cv):
     cu, cv : float
         The principal point (pixels at ``n`` a side: column, row), where the C-arm's z axis
         meets the detector.
+    spans : (n, 2) int64 ndarray
+        Row r's pixels rendered: columns ``spans[r, 0]`` to ``spans[r, 1] - 1`` (a
+        registration compares only where its region projects: :func:`row_spans`).
     """
     out = np.zeros((n, n))
     for r in numba.prange(n):
         d, dd, ss = np.empty(3), np.empty(3), np.empty(3)
-        for col in range(n):
+        for col in range(spans[r, 0], spans[r, 1]):
             u, v = (col - cu) * pix_mm, (r - cv) * pix_mm
             norm = np.sqrt(u * u + v * v + sid_mm * sid_mm)
             a = 0
@@ -114,3 +118,17 @@ def slab_volumes(mu: np.ndarray) -> tuple:
     the main axis stay neighbours in memory for all but the fastest axis)."""
     padded = np.pad(np.asarray(mu, np.float32), 1)
     return tuple(padded.transpose(AXES[a]) for a in range(3))
+
+
+def row_spans(support: np.ndarray | None, n: int) -> np.ndarray:
+    """Each row's columns to render (n, 2) int64, ``[first, last + 1)``: the whole row
+    (``support`` None), else from the first to the last pixel of ``support`` (n, n) bool in
+    that row (an empty row: none)."""
+    spans = np.zeros((n, 2), np.int64)
+    if support is None:
+        spans[:, 1] = n
+        return spans
+    rows = np.flatnonzero(support.any(axis=1))
+    spans[rows, 0] = np.argmax(support[rows], axis=1)
+    spans[rows, 1] = n - np.argmax(support[rows, ::-1], axis=1)
+    return spans

@@ -61,6 +61,11 @@ GUARD_MM = {32: 25.0, 64: 25.0, 128: 0.0}
 # the merged volume renders the same image (the detector averages it anyway) in a fraction of
 # the samples.
 MERGE_BY_PX = {32: 4, 64: 2, 128: 1}
+# The threads a level's DRR is rendered on: one. A registration's DRR is small (32-128 px, a
+# few thousand rays within the region compared) and renders in 1-3 ms on one thread; split
+# over two, the threads' hand-over cost 16 ms of CPU (32 ms wall) a render on this 2-core
+# machine under load (/tmp micro-benchmark, docs/incoming/s4-35.md), the whole of it.
+RENDER_THREADS = 1
 # Evaluations of one shot allowed to register it alone from the joint optimum (three
 # parameters; from a pose within its tracking error Powell settles in 40-80).
 VIEW_FIT = 120
@@ -136,6 +141,49 @@ def gradient_correlation(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> floa
     return out / 2.0
 
 
+@dataclass(frozen=True)
+class _Compared:
+    """A shot at one level as every evaluation compares a DRR with it: the gradient correlation
+    (:func:`gradient_correlation`, the same sums in the same order) within ``mask``, the
+    shot's side computed once, the DRR's only over the mask's box and rendered only on the
+    rows' ``spans`` the mask's 3 x 3 neighbourhood needs (Sobel's support): the rays outside
+    it change nothing compared."""
+
+    box: tuple[slice, slice]
+    inside: np.ndarray  # the mask within the box
+    observed: tuple  # per axis: the shot's centred gradients in the mask, their squared norm
+    spans: np.ndarray  # (n, 2): the columns rendered on each row (drr_kernel.row_spans)
+
+    @classmethod
+    def of(cls, observed: np.ndarray, mask: np.ndarray) -> _Compared:
+        from navigation.drr_kernel import row_spans
+
+        near = ndimage.binary_dilation(mask, structure=np.ones((3, 3), bool))
+        rows, cols = np.flatnonzero(near.any(axis=1)), np.flatnonzero(near.any(axis=0))
+        if rows.size == 0:
+            box = (slice(0, 0), slice(0, 0))
+        else:
+            box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+        inside, sides = mask[box], []
+        for axis in (0, 1):
+            gb = ndimage.sobel(observed[box], axis=axis)[inside]
+            gb = gb - gb.mean() if gb.size else gb
+            sides.append((gb, gb @ gb))
+        return cls(box, inside, tuple(sides), row_spans(near, mask.shape[0]))
+
+    def __call__(self, drr: np.ndarray) -> float:
+        """The gradient correlation of ``drr`` (n, n) with the shot within the mask."""
+        if not self.inside.any():
+            return 0.0
+        sub, out = drr[self.box], 0.0
+        for axis, (gb, bb) in enumerate(self.observed):
+            ga = ndimage.sobel(sub, axis=axis)[self.inside]
+            ga = ga - ga.mean()
+            den = np.sqrt((ga @ ga) * bb)
+            out += float(ga @ gb / den) if den > 0 else 0.0
+        return out / 2.0
+
+
 def _downsampled(image: np.ndarray, n: int) -> np.ndarray:
     """The shot at ``n`` pixels a side (mean of blocks: what a coarser detector would see)."""
     import cv2
@@ -199,56 +247,64 @@ def register_fluoro(
         the start is searched for, no shot names its view, or two distinct optima score alike
         (a neighbouring level: :func:`navigation.fluoro_start.check_unique_optimum`).
     """
-    sizes = {n for n, _, _ in LEVELS}
-    rois = {
-        n: _laid_out(*_merged(*_crop(hu, affine, targets_ct, ROI_PAD_MM[n]), MERGE_BY_PX[n]))
-        for n in sizes
-    }
-    crops = {
-        n: _laid_out(
-            *_merged(*_crop(hu, affine, targets_ct, ROI_PAD_MM[n] + GUARD_MM[n]), MERGE_BY_PX[n])
-        )
-        if GUARD_MM[n] > 0
-        else rois[n]
-        for n in sizes
-    }
-    centre = np.asarray(targets_ct, float).mean(axis=0)
-    T_ref_carm = [s.T_ref_carm() for s in shots]
-    # Parameters: a pose about the targets' centre (mm, deg), applied in ct before T_start.
-    C, C_inv = make_transform(np.eye(3), centre), make_transform(np.eye(3), -centre)
+    problem = _Problem(hu, affine, shots, targets_ct, T_ref_ct_start)
+    if T_ref_ct_start is None:
+        problem.start = _nominal_start(shots, views, targets_ct)
+        x = _searched_x(problem.per_shot_at, problem.centre, problem.start, targets_ct)
+        problem.start = problem.pose(x)
+    # From the start itself: with the cut's edge kept out of the comparison (GUARD_MM), the
+    # coarse levels captured starts 16-20 mm off along each axis tried, beyond the far-optimum
+    # bound below.
+    return _attempt(problem, np.zeros(6), targets_ct)
 
-    start = [T_ref_ct_start]  # searched for below when not given
 
-    def pose(x: np.ndarray) -> np.ndarray:
+class _Problem:
+    """One registration's state: the CT cut and merged for each level (its region compared,
+    and the wider volume rendered), the shots at each level's size (made once: the start's
+    search asks for a level's score thousands of times), the start and the pose's parameters
+    about the targets' centre, the evaluations counted."""
+
+    def __init__(self, hu, affine, shots, targets_ct, start) -> None:
+        sizes = {n for n, _, _ in LEVELS}
+        self.rois = {n: _level_volume(hu, affine, targets_ct, ROI_PAD_MM[n], n) for n in sizes}
+        self.crops = {
+            n: _level_volume(hu, affine, targets_ct, ROI_PAD_MM[n] + GUARD_MM[n], n)
+            if GUARD_MM[n] > 0
+            else self.rois[n]
+            for n in sizes
+        }
+        self.observed = {n: [_downsampled(s.line_integrals, n) for s in shots] for n in sizes}
+        self.shots, self.T_ref_carm = shots, [s.T_ref_carm() for s in shots]
+        self.centre = np.asarray(targets_ct, float).mean(axis=0)
+        self.start, self.evaluations = start, 0
+
+    def pose(self, x: np.ndarray) -> np.ndarray:
+        """``T_ref_ct`` at the parameters ``x`` (mm, deg): a pose about the targets' centre,
+        applied in ct before the start."""
+        C = make_transform(np.eye(3), self.centre)
         delta = pose_to_matrix(np.concatenate([x[:3], np.radians(x[3:])]))
-        return start[0] @ C @ delta @ C_inv
+        return self.start @ C @ delta @ invert_transform(C)
 
-    evaluations = 0
-    # The shots at each level's size, once (the start's search asks for a level's score
-    # thousands of times).
-    observed_at = {n: [_downsampled(s.line_integrals, n) for s in shots] for n in sizes}
-
-    def per_shot_at(n: int, x_mask: np.ndarray):
+    def per_shot_at(self, n: int, x_mask: np.ndarray):
         """Each shot's gradient correlation at ``n`` pixels, within where the region of
-        interest projects at the pose ``x_mask``."""
-        observed = observed_at[n]
-        volume = crops[n]
-        masks = []
-        for s, T_rc in zip(shots, T_ref_carm, strict=True):
-            drr = _render(rois[n], s.carm, pose(x_mask), T_rc, n)
-            masks.append(mask_of(drr, n))
+        interest projects at the pose ``x_mask``: ``per_shot(x, which=None, T=None)``, the
+        similarity at the parameters ``x`` (or the pose ``T``); ``which``: that shot's alone
+        (shape (1,))."""
+        T_mask = self.pose(x_mask)
+        compared = [
+            _Compared.of(observed, mask_of(_render(self.rois[n], s.carm, T_mask, T_rc, n), n))
+            for observed, s, T_rc in zip(self.observed[n], self.shots, self.T_ref_carm, strict=True)
+        ]
+        volume = self.crops[n]
 
         def per_shot(x: np.ndarray, which: int | None = None, T: np.ndarray | None = None):
-            """Each shot's similarity at the parameters ``x`` (or the pose ``T``); ``which``:
-            that shot's alone (shape (1,))."""
-            nonlocal evaluations
-            evaluations += 1
-            T = pose(x) if T is None else T
-            ks = range(len(shots)) if which is None else [which]
+            self.evaluations += 1
+            T = self.pose(x) if T is None else T
+            ks = range(len(self.shots)) if which is None else [which]
             return np.array(
                 [
-                    gradient_correlation(
-                        _render(volume, shots[k].carm, T, T_ref_carm[k], n), observed[k], masks[k]
+                    compared[k](
+                        _render(volume, self.shots[k].carm, T, self.T_ref_carm[k], n, compared[k])
                     )
                     for k in ks
                 ]
@@ -256,43 +312,52 @@ def register_fluoro(
 
         return per_shot
 
-    def multiresolution(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        for n, xtol, ftol in LEVELS:
-            per_shot = per_shot_at(n, x)
-            x = minimize(
-                lambda x, f=per_shot: -float(f(x).mean()),
-                x,
-                method="Powell",
-                options={"xtol": xtol, "ftol": ftol, "maxfev": 600},
-            ).x
-        return x, per_shot(x)
 
-    if start[0] is None:
-        start[0] = _nominal_start(shots, views, targets_ct)
-        start[0] = pose(_searched_x(per_shot_at, centre, start[0], targets_ct))
-    T_ref_ct_start = start[0]
-    # From the start itself: with the cut's edge kept out of the comparison (GUARD_MM), the
-    # coarse levels captured starts 16-20 mm off along each axis tried, beyond the far-optimum
-    # bound below (a translation grid about the start, tried before, found nothing Powell did
-    # not).
-    x, shot_similarity = multiresolution(np.zeros(6))
-    T = pose(x)
-    similarity = float(shot_similarity.mean())
+def _level_volume(hu, affine, targets_ct, pad_mm: float, n: int) -> tuple:
+    """The CT cut to the targets' box padded by ``pad_mm``, merged for the level of ``n``
+    pixels, laid out for the projector."""
+    return _laid_out(*_merged(*_crop(hu, affine, targets_ct, pad_mm), MERGE_BY_PX[n]))
+
+
+def _multiresolution(problem: _Problem, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Powell's method level after level (:data:`LEVELS`) from the parameters ``x``: the
+    optimum's parameters and each shot's similarity there."""
+    for n, xtol, ftol in LEVELS:
+        per_shot = problem.per_shot_at(n, x)
+        x = minimize(
+            lambda x, f=per_shot: -float(f(x).mean()),
+            x,
+            method="Powell",
+            options={"xtol": xtol, "ftol": ftol, "maxfev": 600},
+        ).x
+    return x, per_shot(x)
+
+
+def _attempt(problem: _Problem, x0: np.ndarray, targets_ct: np.ndarray) -> FluoroResult:
+    """The registration from the parameters ``x0``, accepted (:func:`check_fluoro_result`) or
+    refused; each shot registered alone only when the joint optimum passes the first checks."""
+    x, shot_similarity = _multiresolution(problem, x0)
+    T = problem.pose(x)
     found = FluoroResult(
-        T, similarity, evaluations, tuple(float(v) for v in shot_similarity), T_ref_ct_start
+        T,
+        float(shot_similarity.mean()),
+        problem.evaluations,
+        tuple(float(v) for v in shot_similarity),
+        problem.start,
     )
     moved = float(
         np.max(
             np.linalg.norm(
-                transform_points(T, targets_ct) - transform_points(T_ref_ct_start, targets_ct),
+                transform_points(T, targets_ct) - transform_points(problem.start, targets_ct),
                 axis=1,
             )
         )
     )
-    if moved <= TOL.max_fluoro_change_mm and similarity >= TOL.min_fluoro_similarity:
-        sims, apart = _view_agreement(per_shot_at(LEVELS[-1][0], x), T, T_ref_carm, targets_ct)
+    if moved <= TOL.max_fluoro_change_mm and found.similarity >= TOL.min_fluoro_similarity:
+        per_shot = problem.per_shot_at(LEVELS[-1][0], x)
+        sims, apart = _view_agreement(per_shot, T, problem.T_ref_carm, targets_ct)
         found = replace(
-            found, evaluations=evaluations, view_similarity=sims, view_disagreement_mm=apart
+            found, evaluations=problem.evaluations, view_similarity=sims, view_disagreement_mm=apart
         )
     check_fluoro_result(found, moved)
     return found
@@ -435,7 +500,10 @@ def _laid_out(mu: np.ndarray, affine: np.ndarray) -> tuple:
     return slab_volumes(mu), A_inv[:3, :3] @ np.diag([-1.0, -1.0, 1.0]), A_inv[:3, 3]
 
 
-def _render(volume: tuple, carm: CArm, T_ref_ct: np.ndarray, T_ref_carm: np.ndarray, n: int):
+def _render(volume: tuple, carm: CArm, T_ref_ct, T_ref_carm, n: int, compared=None):
+    """The level's DRR (n, n) at ``T_ref_ct`` of the shot at ``T_ref_carm``; only the pixels
+    ``compared`` (:class:`_Compared`) looks at, when given."""
     T_ct_carm = invert_transform(T_ref_ct) @ T_ref_carm
     shot = Shot(carm, projection(carm, T_ct_carm), T_ct_carm, "")
-    return drr_of_slabs(*volume, shot, n)
+    spans = None if compared is None else compared.spans
+    return drr_of_slabs(*volume, shot, n, threads=RENDER_THREADS, spans=spans)
