@@ -84,7 +84,8 @@ def _trial(scene, shots, start):
 
 def _record(res, start, targets_ct) -> dict:
     """What the acceptance saw: each shot's similarity, each view's own optimum's similarity
-    and disagreement (mm), the targets' move from the start (mm)."""
+    and disagreement (mm), the targets' move from the start (mm); and the grid start it
+    registered from, when the given one was refused (its distance from it, mm; 0: none)."""
     from robot.transforms import transform_points
 
     if res is None:
@@ -99,6 +100,7 @@ def _record(res, start, targets_ct) -> dict:
         if res.view_disagreement_mm is None
         else list(res.view_disagreement_mm),
         "moved_mm": float(moved.max()),
+        "restart_mm": res.restart_mm,
     }
 
 
@@ -173,6 +175,9 @@ def summarise(rows: list[dict]) -> dict:
             "false_accepts": int(np.sum(acc & (tre > 1.0))),
             "refused": int(np.sum(~acc)),
             "refused_but_within_1mm": int(np.sum(~acc & (tre <= 1.0))),
+            "accepted_from_a_grid_start": int(
+                np.sum(acc & np.array([r.get("restart_mm", 0.0) > 0 for r in rs]))
+            ),
             "seconds_median": float(np.median([r["seconds"] for r in rs])),
             "cpu_seconds_median": float(np.median([r.get("cpu_seconds", np.nan) for r in rs])),
             "success_by_start_mm": bins,
@@ -214,6 +219,12 @@ def report(summary: dict, trials: int, group: int) -> None:
             f"{ind['false_accepts']}; {ind['refused']}",
             f"product DRR: {own['false_accepts']}; {own['refused']}",
             "0 false accepts",
+        ),
+        (
+            "accepted from a grid start (the given one refused)",
+            f"{ind['accepted_from_a_grid_start']}",
+            f"product DRR: {own['accepted_from_a_grid_start']}",
+            "",
         ),
         (
             "time per registration, median (s): wall; CPU",

@@ -61,6 +61,16 @@ GUARD_MM = {32: 25.0, 64: 25.0, 128: 0.0}
 # the merged volume renders the same image (the detector averages it anyway) in a fraction of
 # the samples.
 MERGE_BY_PX = {32: 4, 64: 2, 128: 1}
+# A given start the levels do not capture from (12-14 mm off on the tuning trials of
+# benchmarks/bench_fluoro_independent, group 0: lost to 5-39 mm, refused) is retried, once it
+# is refused, from the ``RESTARTS`` best distinct translations of a grid about it (+/-
+# ``RESTART_MM``, ``RESTART_STEP_MM`` apart) scored at the coarsest level: on group 0 the
+# grid's best lay 2.0-3.2 mm from the truth (starts 2-19 mm off), scoring 0.80-0.83 against
+# 0.64-0.74 for the next. Every attempt passes the same acceptance; the far-optimum bound is
+# still measured from the given start.
+RESTART_MM = 12.0
+RESTART_STEP_MM = 4.0
+RESTARTS = 2
 # The threads a level's DRR is rendered on: one. A registration's DRR is small (32-128 px, a
 # few thousand rays within the region compared) and renders in 1-3 ms on one thread; split
 # over two, the threads' hand-over cost 16 ms of CPU (32 ms wall) a render on this 2-core
@@ -127,6 +137,9 @@ class FluoroResult:
     # its own optimum lies from the joint one. None: not measured (refused before it).
     view_similarity: tuple[float, ...] | None = None
     view_disagreement_mm: tuple[float, ...] | None = None
+    # The start it registered from, when the given one was refused: a grid start this far
+    # (mm, translation) from it (:func:`_restarts`); 0: the given (or searched) start.
+    restart_mm: float = 0.0
 
 
 def gradient_correlation(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
@@ -227,9 +240,10 @@ def register_fluoro(
     targets_ct: np.ndarray,
     views: list[str] | None = None,
 ) -> FluoroResult:
-    """``T_ref_ct`` that makes the CT's DRRs match the shots, from a start within ~10 mm and
-    ~5 deg, or (``T_ref_ct_start`` None) from one searched for about the pose the shots'
-    ``views`` imply (:mod:`navigation.fluoro_start`).
+    """``T_ref_ct`` that makes the CT's DRRs match the shots, from a start within ~15 mm and
+    ~10 deg (the given start first; refused, from the best starts of a coarse grid about it:
+    :func:`_restarts`), or (``T_ref_ct_start`` None) from one searched for about the pose the
+    shots' ``views`` imply (:mod:`navigation.fluoro_start`).
 
     Parameters
     ----------
@@ -243,7 +257,8 @@ def register_fluoro(
     Raises
     ------
     FluoroRegistrationError
-        The acceptance (:func:`check_fluoro_result`) refuses the optimum; or, when
+        The acceptance (:func:`check_fluoro_result`) refuses the optimum from every start
+        tried (the given start's refusal, carrying its result); or, when
         the start is searched for, no shot names its view, or two distinct optima score alike
         (a neighbouring level: :func:`navigation.fluoro_start.check_unique_optimum`).
     """
@@ -252,10 +267,37 @@ def register_fluoro(
         problem.start = _nominal_start(shots, views, targets_ct)
         x = _searched_x(problem.per_shot_at, problem.centre, problem.start, targets_ct)
         problem.start = problem.pose(x)
-    # From the start itself: with the cut's edge kept out of the comparison (GUARD_MM), the
-    # coarse levels captured starts 16-20 mm off along each axis tried, beyond the far-optimum
-    # bound below.
-    return _attempt(problem, np.zeros(6), targets_ct)
+        return _attempt(problem, np.zeros(6), targets_ct)
+    # From the start itself, then (refused) from the grid's best starts about it.
+    try:
+        return _attempt(problem, np.zeros(6), targets_ct)
+    except FluoroRegistrationError as e:
+        refused = e
+    seeds = _restarts(problem)
+    for t in seeds:
+        try:
+            found = _attempt(problem, np.r_[t, 0.0, 0.0, 0.0], targets_ct)
+        except FluoroRegistrationError:
+            continue
+        return replace(found, restart_mm=float(np.linalg.norm(t)))
+    raise FluoroRegistrationError(
+        f"{refused} (and from {len(seeds)} other starts on a +/-{RESTART_MM:g} mm grid about it)",
+        refused.result,
+    )
+
+
+def _restarts(problem: _Problem) -> list[np.ndarray]:
+    """The starts (translations from the given one, mm) tried when the given one is refused:
+    the coarsest level's best distinct translations on a grid about it, the given start and its
+    nearest grid points left out (:func:`navigation.fluoro_start.grid_seeds`)."""
+    from navigation.fluoro_start import grid_seeds
+
+    n = LEVELS[0][0]
+
+    def score(x: np.ndarray) -> float:  # the region compared moves with the pose
+        return float(problem.per_shot_at(n, x)(x).mean())
+
+    return grid_seeds(score, RESTART_MM, RESTART_STEP_MM, RESTARTS, away_mm=RESTART_STEP_MM)
 
 
 class _Problem:

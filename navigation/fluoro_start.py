@@ -73,15 +73,7 @@ def global_search(score, centre: np.ndarray, T_nominal: np.ndarray, targets_ct: 
     ``score(x)`` is the coarsest level's mean gradient correlation at the pose ``T_nominal @ C
     @ delta(x) @ C^-1`` (``x``: mm, deg about ``centre``, ct); the grid's best translations,
     ``DISTINCT_MM`` apart, are refined by Powell's method within ``SEARCH_DEG``."""
-    axis = np.arange(-SEARCH_MM, SEARCH_MM + 1e-9, SEARCH_STEP_MM)
-    grid = np.array(np.meshgrid(axis, axis, axis, indexing="ij")).reshape(3, -1).T
-    scores = np.array([score(np.r_[t, 0.0, 0.0, 0.0]) for t in grid])
-    seeds: list[np.ndarray] = []
-    for k in np.argsort(-scores):
-        if all(np.linalg.norm(grid[k] - s) > DISTINCT_MM for s in seeds):
-            seeds.append(grid[k])
-        if len(seeds) == CANDIDATES:
-            break
+    seeds = grid_seeds(score, SEARCH_MM, SEARCH_STEP_MM, CANDIDATES)
     optima: list[tuple[float, np.ndarray]] = []
     for t in seeds:
         x = minimize(
@@ -105,6 +97,26 @@ def global_search(score, centre: np.ndarray, T_nominal: np.ndarray, targets_ct: 
         if all(np.linalg.norm(p - targets_at(y), axis=1).max() > DISTINCT_MM for _, y in distinct):
             distinct.append((s, x))
     return distinct
+
+
+def grid_seeds(
+    score, half_mm: float, step_mm: float, count: int, away_mm: float = -1.0
+) -> list[np.ndarray]:
+    """The ``count`` best translations (mm, each (3,)) of a grid ``step_mm`` apart within
+    ``half_mm`` either way along each axis, scored by ``score(x)`` (``x`` (6,): the translation,
+    no rotation), best first, each further than ``DISTINCT_MM`` from the better ones and than
+    ``away_mm`` from the grid's centre (a start already tried)."""
+    axis = np.arange(-half_mm, half_mm + 1e-9, step_mm)
+    grid = np.array(np.meshgrid(axis, axis, axis, indexing="ij")).reshape(3, -1).T
+    grid = grid[np.linalg.norm(grid, axis=1) > away_mm]
+    scores = np.array([score(np.r_[t, 0.0, 0.0, 0.0]) for t in grid])
+    seeds: list[np.ndarray] = []
+    for k in np.argsort(-scores):
+        if all(np.linalg.norm(grid[k] - s) > DISTINCT_MM for s in seeds):
+            seeds.append(grid[k])
+        if len(seeds) == count:
+            break
+    return seeds
 
 
 def check_unique_optimum(optima: list[tuple[float, np.ndarray]]) -> None:
