@@ -122,13 +122,13 @@ def slab_volumes(mu: np.ndarray) -> tuple:
 
 def row_spans(support: np.ndarray | None, n: int) -> np.ndarray:
     """Each row's columns to render (n, 2) int64, ``[first, last + 1)``: the whole row
-    (``support`` None), else from the first to the last pixel of ``support`` (n, n) bool in
+    (``support`` None), else from the first to the last pixel of ``support`` (n, w) bool in
     that row (an empty row: none)."""
     spans = np.zeros((n, 2), np.int64)
     if support is None:
         spans[:, 1] = n
         return spans
-    rows = np.flatnonzero(support.any(axis=1))
+    rows, width = np.flatnonzero(support.any(axis=1)), support.shape[1]
     spans[rows, 0] = np.argmax(support[rows], axis=1)
-    spans[rows, 1] = n - np.argmax(support[rows, ::-1], axis=1)
+    spans[rows, 1] = width - np.argmax(support[rows, ::-1], axis=1)
     return spans

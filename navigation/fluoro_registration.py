@@ -9,9 +9,12 @@ window and to structures of constant intensity), within where the CT's region of
 projects. Multi-resolution (32, 64, then 128 pixels a side, the CT's voxels merged 4, 2 and 1
 a side to match; the coarse levels render a volume cut wider than the region compared),
 Powell's local optimiser (scipy) over the six pose parameters from a coarse start (within
-~10 mm and ~5 deg). Refused, never returned (:func:`check_fluoro_result`): a result that
-moves the targets further from the start than ``TOL.max_fluoro_change_mm`` (the optimum at a
-neighbouring vertebra, which looks alike); whose similarity at the joint optimum is under the
+~15 mm and ~10 deg: a given start that is refused is tried again from the best starts of a
+coarse grid about it, :func:`_restarts`). Each level's DRR is rendered only on the pixels
+compared (:class:`navigation.fluoro_similarity.ComparedShot`). Refused, never returned
+(:func:`check_fluoro_result`): a result that moves the targets further from the given start
+than ``TOL.max_fluoro_change_mm`` (the optimum at a neighbouring vertebra, which looks alike);
+whose similarity at the joint optimum is under the
 floor ``TOL.min_fluoro_similarity``, over the shots or in any one; and, each shot registered
 alone from it (:func:`_view_agreement`: the tracked C-arm's pose error absorbed), one whose
 shots' own optima explain them under ``TOL.min_fluoro_view_similarity`` or lie further than
@@ -23,19 +26,19 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy import ndimage
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 from common.errors import SpineNavError
-from navigation.carm import (
-    CArm,
-    Shot,
-    attenuation,
-    carm_of_projection,
-    drr_of_slabs,
-    projection,
+from navigation.carm import CArm, carm_of_projection
+from navigation.fluoro_similarity import (
+    ComparedShot,
+    crop_attenuation,
+    laid_out,
+    merged_volume,
+    render_level,
 )
+from navigation.fluoro_similarity import gradient_correlation as gradient_correlation
 from navigation.fluoro_start import mask_of
 from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform, pose_to_matrix, transform_points
@@ -71,11 +74,6 @@ MERGE_BY_PX = {32: 4, 64: 2, 128: 1}
 RESTART_MM = 12.0
 RESTART_STEP_MM = 4.0
 RESTARTS = 2
-# The threads a level's DRR is rendered on: one. A registration's DRR is small (32-128 px, a
-# few thousand rays within the region compared) and renders in 1-3 ms on one thread; split
-# over two, the threads' hand-over cost 16 ms of CPU (32 ms wall) a render on this 2-core
-# machine under load (/tmp micro-benchmark, docs/incoming/s4-35.md), the whole of it.
-RENDER_THREADS = 1
 # Evaluations of one shot allowed to register it alone from the joint optimum (three
 # parameters; from a pose within its tracking error Powell settles in 40-80).
 VIEW_FIT = 120
@@ -142,94 +140,11 @@ class FluoroResult:
     restart_mm: float = 0.0
 
 
-def gradient_correlation(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
-    """Gradient correlation of two images within ``mask`` (Penney 1998)."""
-    out = 0.0
-    for axis in (0, 1):
-        ga = ndimage.sobel(a, axis=axis)[mask]
-        gb = ndimage.sobel(b, axis=axis)[mask]
-        ga, gb = ga - ga.mean(), gb - gb.mean()
-        den = np.sqrt((ga @ ga) * (gb @ gb))
-        out += float(ga @ gb / den) if den > 0 else 0.0
-    return out / 2.0
-
-
-@dataclass(frozen=True)
-class _Compared:
-    """A shot at one level as every evaluation compares a DRR with it: the gradient correlation
-    (:func:`gradient_correlation`, the same sums in the same order) within ``mask``, the
-    shot's side computed once, the DRR's only over the mask's box and rendered only on the
-    rows' ``spans`` the mask's 3 x 3 neighbourhood needs (Sobel's support): the rays outside
-    it change nothing compared."""
-
-    box: tuple[slice, slice]
-    inside: np.ndarray  # the mask within the box
-    observed: tuple  # per axis: the shot's centred gradients in the mask, their squared norm
-    spans: np.ndarray  # (n, 2): the columns rendered on each row (drr_kernel.row_spans)
-
-    @classmethod
-    def of(cls, observed: np.ndarray, mask: np.ndarray) -> _Compared:
-        from navigation.drr_kernel import row_spans
-
-        near = ndimage.binary_dilation(mask, structure=np.ones((3, 3), bool))
-        rows, cols = np.flatnonzero(near.any(axis=1)), np.flatnonzero(near.any(axis=0))
-        if rows.size == 0:
-            box = (slice(0, 0), slice(0, 0))
-        else:
-            box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
-        inside, sides = mask[box], []
-        for axis in (0, 1):
-            gb = ndimage.sobel(observed[box], axis=axis)[inside]
-            gb = gb - gb.mean() if gb.size else gb
-            sides.append((gb, gb @ gb))
-        return cls(box, inside, tuple(sides), row_spans(near, mask.shape[0]))
-
-    def __call__(self, drr: np.ndarray) -> float:
-        """The gradient correlation of ``drr`` (n, n) with the shot within the mask."""
-        if not self.inside.any():
-            return 0.0
-        sub, out = drr[self.box], 0.0
-        for axis, (gb, bb) in enumerate(self.observed):
-            ga = ndimage.sobel(sub, axis=axis)[self.inside]
-            ga = ga - ga.mean()
-            den = np.sqrt((ga @ ga) * bb)
-            out += float(ga @ gb / den) if den > 0 else 0.0
-        return out / 2.0
-
-
 def _downsampled(image: np.ndarray, n: int) -> np.ndarray:
     """The shot at ``n`` pixels a side (mean of blocks: what a coarser detector would see)."""
     import cv2
 
     return cv2.resize(image.astype(np.float32), (n, n), interpolation=cv2.INTER_AREA)
-
-
-def _crop(hu: np.ndarray, affine: np.ndarray, targets_ct: np.ndarray, pad_mm: float) -> tuple:
-    """The CT cut to the targets' box padded by ``pad_mm`` (attenuation) and its affine."""
-    A_inv = np.linalg.inv(affine)
-    ras = np.asarray(targets_ct, float) * np.array([-1.0, -1.0, 1.0])
-    ijk = ras @ A_inv[:3, :3].T + A_inv[:3, 3]
-    voxel = float(np.mean(np.linalg.norm(affine[:3, :3], axis=0)))
-    pad = pad_mm / voxel
-    lo = np.clip(np.floor(ijk.min(axis=0) - pad), 0, None).astype(int)
-    hi = np.minimum(np.ceil(ijk.max(axis=0) + pad).astype(int) + 1, hu.shape)
-    sub = hu[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
-    shifted = affine.copy()
-    shifted[:3, 3] = affine[:3, :3] @ lo + affine[:3, 3]
-    return attenuation(sub), shifted
-
-
-def _merged(mu: np.ndarray, affine: np.ndarray, f: int) -> tuple[np.ndarray, np.ndarray]:
-    """The volume with its voxels merged in blocks of ``f`` a side (their mean) and its affine
-    (voxel -> RAS: a merged voxel's centre is its block's)."""
-    if f == 1:
-        return mu, affine
-    n = [s - s % f for s in mu.shape]
-    blocks = mu[: n[0], : n[1], : n[2]].reshape(n[0] // f, f, n[1] // f, f, n[2] // f, f)
-    out = affine.copy()
-    out[:3, :3] = affine[:3, :3] * f
-    out[:3, 3] = affine[:3, :3] @ np.full(3, (f - 1) / 2.0) + affine[:3, 3]
-    return blocks.mean(axis=(1, 3, 5), dtype=np.float32), out
 
 
 def register_fluoro(
@@ -273,7 +188,9 @@ def register_fluoro(
         return _attempt(problem, np.zeros(6), targets_ct)
     except FluoroRegistrationError as e:
         refused = e
-    seeds = _restarts(problem)
+    seeds = _restarts(problem) if RESTARTS > 0 else []
+    if not seeds:
+        raise refused
     for t in seeds:
         try:
             found = _attempt(problem, np.r_[t, 0.0, 0.0, 0.0], targets_ct)
@@ -334,7 +251,9 @@ class _Problem:
         (shape (1,))."""
         T_mask = self.pose(x_mask)
         compared = [
-            _Compared.of(observed, mask_of(_render(self.rois[n], s.carm, T_mask, T_rc, n), n))
+            ComparedShot.of(
+                observed, mask_of(render_level(self.rois[n], s.carm, T_mask, T_rc, n), n)
+            )
             for observed, s, T_rc in zip(self.observed[n], self.shots, self.T_ref_carm, strict=True)
         ]
         volume = self.crops[n]
@@ -346,7 +265,9 @@ class _Problem:
             return np.array(
                 [
                     compared[k](
-                        _render(volume, self.shots[k].carm, T, self.T_ref_carm[k], n, compared[k])
+                        render_level(
+                            volume, self.shots[k].carm, T, self.T_ref_carm[k], n, compared[k]
+                        )
                     )
                     for k in ks
                 ]
@@ -358,7 +279,9 @@ class _Problem:
 def _level_volume(hu, affine, targets_ct, pad_mm: float, n: int) -> tuple:
     """The CT cut to the targets' box padded by ``pad_mm``, merged for the level of ``n``
     pixels, laid out for the projector."""
-    return _laid_out(*_merged(*_crop(hu, affine, targets_ct, pad_mm), MERGE_BY_PX[n]))
+    return laid_out(
+        *merged_volume(*crop_attenuation(hu, affine, targets_ct, pad_mm), MERGE_BY_PX[n])
+    )
 
 
 def _multiresolution(problem: _Problem, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -532,20 +455,3 @@ def _check_views(found: FluoroResult) -> None:
             "error): the shots' poses disagree (the reference moved between them?)",
             found,
         )
-
-
-def _laid_out(mu: np.ndarray, affine: np.ndarray) -> tuple:
-    """A level's volume as the projector reads it: its slabs and ct -> voxel index map."""
-    from navigation.drr_kernel import slab_volumes
-
-    A_inv = np.linalg.inv(affine)
-    return slab_volumes(mu), A_inv[:3, :3] @ np.diag([-1.0, -1.0, 1.0]), A_inv[:3, 3]
-
-
-def _render(volume: tuple, carm: CArm, T_ref_ct, T_ref_carm, n: int, compared=None):
-    """The level's DRR (n, n) at ``T_ref_ct`` of the shot at ``T_ref_carm``; only the pixels
-    ``compared`` (:class:`_Compared`) looks at, when given."""
-    T_ct_carm = invert_transform(T_ref_ct) @ T_ref_carm
-    shot = Shot(carm, projection(carm, T_ct_carm), T_ct_carm, "")
-    spans = None if compared is None else compared.spans
-    return drr_of_slabs(*volume, shot, n, threads=RENDER_THREADS, spans=spans)

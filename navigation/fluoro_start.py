@@ -112,10 +112,10 @@ def grid_seeds(
     scores = np.array([score(np.r_[t, 0.0, 0.0, 0.0]) for t in grid])
     seeds: list[np.ndarray] = []
     for k in np.argsort(-scores):
+        if len(seeds) >= count:
+            break
         if all(np.linalg.norm(grid[k] - s) > DISTINCT_MM for s in seeds):
             seeds.append(grid[k])
-        if len(seeds) == count:
-            break
     return seeds
 
 

@@ -75,7 +75,7 @@ def test_the_acceptance_refuses_a_poor_mean_a_poor_shot_and_a_far_optimum():
 def test_a_merged_volume_keeps_its_place_and_its_attenuation():
     """The coarse levels' volume (voxels merged f^3): each merged voxel sits at its block's
     centre and holds its mean (a linear field: its value there), the integral kept."""
-    from navigation.fluoro_registration import _merged
+    from navigation.fluoro_similarity import merged_volume as _merged
 
     affine = np.array([[-0.8, 0, 0, 40.0], [0, -0.7, 0, 12.0], [0, 0, 0.9, -30.0], [0, 0, 0, 1]])
     ijk = np.indices((9, 8, 10)).astype(float)  # 9 and 10 are not multiples of 2
@@ -179,6 +179,7 @@ def test_a_start_off_across_the_patient_is_found_with_the_cut_edge_kept_out(pati
     )
     assert tre.mean() < 1.0, tre
     monkeypatch.setattr(fr, "GUARD_MM", dict.fromkeys(fr.GUARD_MM, 0.0))
+    monkeypatch.setattr(fr, "RESTARTS", 0)  # the levels from the given start alone
     with pytest.raises(fr.FluoroRegistrationError, match="acceptance bound"):
         fr.register_fluoro(hu, img.affine, fluoro, start, targets)
 

@@ -18,15 +18,39 @@ FLUORO_ONLY = ("--fixed", "--moving", "--surface", "--mesh", "--check-point", "-
 
 
 def cmd_register_fluoro(args: argparse.Namespace) -> int:
-    from navigation.carm import CArm, check_ct_hu, check_exposure, check_in_view, check_views
-    from navigation.fluoro_registration import FluoroShot, register_fluoro
-    from navigation.formats.carm import read_shot
-    from navigation.formats.ct import ct_patient, read_ct
+    from navigation.carm import check_ct_hu, check_in_view, check_views
+    from navigation.fluoro_registration import register_fluoro
+    from navigation.formats.ct import read_ct
     from navigation.formats.plan import load_plan
     from navigation.formats.registration import read_registration_file
-    from navigation.patient import check_same_patient
     from robot.transforms import transform_points
 
+    _check_options(args)
+    inputs = {"--ct": args.ct, "--targets": args.targets} | (
+        {"--init": args.init} if args.init else {}
+    )
+    inputs |= {f"--fluoro {k + 1}": f for k, f in enumerate(args.fluoro)}
+    check_file_output(args.out, "--out", REGISTRATION, inputs)
+    hu, affine = read_ct(args.ct)
+    check_ct_hu(hu, str(args.ct))
+    T_start = read_registration_file(args.init)[0] if args.init else None  # None: searched
+    plan = load_plan(args.targets)
+    targets = np.array([p for t in plan for p in (t.entry_ct, t.tip_ct)])
+    shots, views = _read_shots(args, T_start, targets)
+    check_views([s.T_ref_carm()[:3, 2] for s in shots], "--fluoro")
+    result = register_fluoro(hu, affine, shots, T_start, targets, views)
+    if T_start is None:  # the searched start's optimum must show the screws in every shot
+        for path, s in zip(args.fluoro, shots, strict=True):
+            ends = transform_points(result.T_ref_ct, targets)
+            check_in_view(s.P_ref, ends, s.carm.pixels, str(path))
+    write_json(args.out, _registration_file(args, result))
+    _print_result(args, result, targets)
+    return 0
+
+
+def _check_options(args: argparse.Namespace) -> None:
+    """Refuse options of paired-point registration, a missing ``--ct`` or ``--fluoro``, no plan
+    as ``--targets``, a single shot (before anything is read)."""
     given = {
         "--fixed": args.fixed,
         "--moving": args.moving,
@@ -47,16 +71,19 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
         )
     if len(args.fluoro) < 2:  # before reading the CT
         raise InputError("--fluoro", "shots", "two or more shots of different views", "one")
-    inputs = {"--ct": args.ct, "--targets": args.targets} | (
-        {"--init": args.init} if args.init else {}
-    )
-    inputs |= {f"--fluoro {k + 1}": f for k, f in enumerate(args.fluoro)}
-    check_file_output(args.out, "--out", REGISTRATION, inputs)
-    hu, affine = read_ct(args.ct)
-    check_ct_hu(hu, str(args.ct))
-    T_start = read_registration_file(args.init)[0] if args.init else None  # None: searched
-    plan = load_plan(args.targets)
-    targets = np.array([p for t in plan for p in (t.entry_ct, t.tip_ct)])
+
+
+def _read_shots(args: argparse.Namespace, T_start, targets: np.ndarray) -> tuple[list, list]:
+    """The ``--fluoro`` shots as registration takes them and their views' names; refused: a
+    shot of another patient, in the CT's frame, empty or burnt out, not square, or (given a
+    start) whose field does not hold the screws where the start puts them."""
+    from navigation.carm import CArm, check_exposure, check_in_view
+    from navigation.fluoro_registration import FluoroShot
+    from navigation.formats.carm import read_shot
+    from navigation.formats.ct import ct_patient
+    from navigation.patient import check_same_patient
+    from robot.transforms import transform_points
+
     shots, views, patient = [], [], ct_patient(args.ct)
     for path in args.fluoro:
         L, g = read_shot(path)
@@ -74,39 +101,40 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
             check_in_view(g["P"], transform_points(T_start, targets), int(w), str(path))
         shots.append(FluoroShot(L, g["P"], carm, str(path)))
         views.append(str(g.get("view", "")))
-    check_views([s.T_ref_carm()[:3, 2] for s in shots], "--fluoro")
-    result = register_fluoro(hu, affine, shots, T_start, targets, views)
-    if T_start is None:  # the searched start's optimum must show the screws in every shot
-        for path, s in zip(args.fluoro, shots, strict=True):
-            ends = transform_points(result.T_ref_ct, targets)
-            check_in_view(s.P_ref, ends, s.carm.pixels, str(path))
-    write_json(
-        args.out,
-        {
-            "format": REGISTRATION,
-            "T_moving_fixed": result.T_ref_ct.tolist(),
-            "method": "2d3d",
-            "similarity": result.similarity,
-            "similarity_bound": _bound(),
-            "shot_similarity": list(result.shot_similarity),
-            # The decisive figures: each shot registered alone from the optimum.
-            "view_similarity": list(result.view_similarity),
-            "view_similarity_bound": TOL.min_fluoro_view_similarity,
-            "view_disagreement_mm": list(result.view_disagreement_mm),
-            "view_disagreement_bound_mm": TOL.max_fluoro_view_disagreement_mm,
-            "evaluations": result.evaluations,
-            "shots": [str(f) for f in args.fluoro],
-            "start": {
-                "from": str(args.init) if args.init else "searched",
-                "T_moving_fixed": result.T_ref_ct_start.tolist(),
-            },
-            "check_points": [],
-            "checks": [{"name": "2D/3D similarity", "passed": True}],
+    return shots, views
+
+
+def _registration_file(args: argparse.Namespace, result) -> dict:
+    """The ``registration/1`` written for a 2D/3D result."""
+    return {
+        "format": REGISTRATION,
+        "T_moving_fixed": result.T_ref_ct.tolist(),
+        "method": "2d3d",
+        "similarity": result.similarity,
+        "similarity_bound": _bound(),
+        "shot_similarity": list(result.shot_similarity),
+        # The decisive figures: each shot registered alone from the optimum.
+        "view_similarity": list(result.view_similarity),
+        "view_similarity_bound": TOL.min_fluoro_view_similarity,
+        "view_disagreement_mm": list(result.view_disagreement_mm),
+        "view_disagreement_bound_mm": TOL.max_fluoro_view_disagreement_mm,
+        "evaluations": result.evaluations,
+        "shots": [str(f) for f in args.fluoro],
+        "start": {
+            "from": str(args.init) if args.init else "searched",
+            "T_moving_fixed": result.T_ref_ct_start.tolist(),
+            "restart_mm": result.restart_mm,
         },
-    )
+        "check_points": [],
+        "checks": [{"name": "2D/3D similarity", "passed": True}],
+    }
+
+
+def _print_result(args: argparse.Namespace, result, targets: np.ndarray) -> None:
     print(
-        f"2D/3D registration on {len(shots)} shots: gradient correlation {result.similarity:.3f} "
-        f"(bound {_bound():.2f}) after {result.evaluations} DRR comparisons"
+        f"2D/3D registration on {len(result.shot_similarity)} shots: gradient correlation "
+        f"{result.similarity:.3f} (bound {_bound():.2f}) after {result.evaluations} DRR "
+        "comparisons"
     )
     own = ", ".join(f"{s:.3f}" for s in result.view_similarity)
     apart = ", ".join(f"{d:.2f}" for d in result.view_disagreement_mm)
@@ -117,7 +145,6 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
     )
     print(_start_line(args.init, result, targets))  # the start it used, the change from it
     print(f"wrote {args.out}")
-    return 0
 
 
 def _bound() -> float:
@@ -139,4 +166,6 @@ def _start_line(init, result, targets) -> str:
         if init
         else f"searched (no --init): the views' pose, +/-{SEARCH_MM:g} mm, +/-{SEARCH_DEG:g} deg"
     )
+    if result.restart_mm > 0:  # the given start refused: registered from a grid start
+        where += f" (refused there; registered from a grid start {result.restart_mm:.1f} mm off it)"
     return f"start: {where}; change from it: {moved.max():.1f} mm at the screws, {deg:.1f} deg"
