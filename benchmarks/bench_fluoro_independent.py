@@ -22,6 +22,8 @@ trials (run once). Each trial's row goes to stderr as it ends; a run cut short i
 from them: ``python -m benchmarks.bench_fluoro_independent rows STDERR GROUP [OUT [PNG]]``;
 ``decide`` instead of ``rows`` re-decides each row's acceptance by the committed check (rows
 recorded before the acceptance changed: it is a pure function of what they record).
+``python -m benchmarks.bench_fluoro_independent profile TRIAL GROUP [KIND]`` profiles one
+registration (cProfile; its CPU seconds and where they go).
 """
 
 from __future__ import annotations
@@ -326,8 +328,39 @@ def from_rows(
     return summary
 
 
+def profile(trial: int, group: int, kind: str = "independent", top: int = 20) -> dict:
+    """One registration of a trial (seeds ``[35, group, trial]``, its ``kind`` of shot) under
+    cProfile: its CPU seconds (``time.process_time``, all threads), evaluations, TRE and the
+    functions taking the most time (printed)."""
+    import cProfile
+    import pstats
+
+    from benchmarks.independent_scene import build_scene, start_offset
+    from robot.transforms import make_transform
+
+    scene = build_scene()
+    centre = scene.targets_ct.mean(axis=0)
+    C, C_inv = make_transform(np.eye(3), centre), make_transform(np.eye(3), -centre)
+    rng = np.random.default_rng([35, group, trial])
+    shots = _shots(scene, rng, [np.random.default_rng([35, group, trial, k]) for k in (1, 2)])
+    offset, mm, deg = start_offset(rng, MAX_START_MM, MAX_START_DEG)
+    start = scene.T_ref_ct @ C @ offset @ C_inv
+    profiler = cProfile.Profile()
+    profiler.enable()
+    tre, accepted, sim, (_, cpu), seen = _trial(scene, shots[kind], start)
+    profiler.disable()
+    pstats.Stats(profiler).sort_stats("cumulative").print_stats(top)
+    row = {"trial": trial, "group": group, "kind": kind, "start_mm": mm, "start_deg": deg}
+    row |= {"tre_mm": tre, "accepted": accepted, "similarity": sim, "cpu_seconds": cpu, **seen}
+    print(json.dumps(row))
+    return row
+
+
 if __name__ == "__main__":
     a = sys.argv[1:]
+    if a and a[0] == "profile":  # profile TRIAL GROUP [KIND]
+        profile(int(a[1]), int(a[2]), a[3] if len(a) > 3 else "independent")
+        sys.exit(0)
     if a and a[0] in ("rows", "decide"):  # rows|decide STDERR GROUP [OUT.json [PLOT.png]]
         out, png = (a[3] if len(a) > 3 else None), (a[4] if len(a) > 4 else None)
         from_rows(a[1], int(a[2]), out, png, decide=a[0] == "decide")

@@ -136,5 +136,5 @@ def test_a_refused_start_is_tried_again_from_the_grid_and_every_refusal_carries_
         np.testing.assert_array_equal(x, np.r_[t, 0.0, 0.0, 0.0])
     monkeypatch.setattr(fr, "RESTARTS", 0)
     attempts.tried, attempts.accept_at = [], None
-    with pytest.raises(fr.FluoroRegistrationError, match="refused attempt 1$"):
+    with pytest.raises(fr.FluoroRegistrationError, match=r"refused attempt 1$"):
         fr.register_fluoro(*args)
