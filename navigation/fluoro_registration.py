@@ -43,6 +43,8 @@ from navigation.fluoro_start import mask_of
 from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform, pose_to_matrix, transform_points
 
+_merged = merged_volume  # its name here before navigation/fluoro_similarity.py (callers kept)
+
 # The schedule: (pixels a side, Powell's xtol (mm, deg), ftol (relative)) by level; the last
 # level restarts Powell's directions at the finest. The coarse levels need only bring the pose
 # within the next level's reach (~1 mm): at ftol 1e-6 they ran to the 600-evaluation cap on
