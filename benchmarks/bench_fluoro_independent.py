@@ -23,7 +23,8 @@ from them: ``python -m benchmarks.bench_fluoro_independent rows STDERR GROUP [OU
 ``decide`` instead of ``rows`` re-decides each row's acceptance by the committed check (rows
 recorded before the acceptance changed: it is a pure function of what they record).
 ``python -m benchmarks.bench_fluoro_independent profile TRIAL GROUP [KIND]`` profiles one
-registration (cProfile; its CPU seconds and where they go).
+registration (cProfile; its CPU seconds and where they go); ``neighbours TRIAL GROUP``
+registers a trial's shots from starts at the neighbouring vertebrae (each must be refused).
 """
 
 from __future__ import annotations
@@ -106,7 +107,15 @@ def _record(res, start, targets_ct) -> dict:
     }
 
 
-def run(trials: int = 12, group: int = 1, out: str | None = None, plot: str | None = None):
+def run(
+    trials: int = 12,
+    group: int = 1,
+    out: str | None = None,
+    plot: str | None = None,
+    first: int = 0,
+):
+    """``trials`` trials of ``group`` from trial ``first`` on (a run continued: its rows
+    joined to an earlier run's by ``rows``)."""
     from benchmarks.independent_scene import build_scene, start_offset
     from robot.transforms import make_transform, transform_points
 
@@ -114,7 +123,7 @@ def run(trials: int = 12, group: int = 1, out: str | None = None, plot: str | No
     centre = scene.targets_ct.mean(axis=0)
     C, C_inv = make_transform(np.eye(3), centre), make_transform(np.eye(3), -centre)
     rows = []
-    for trial in range(trials):
+    for trial in range(first, first + trials):
         rng = np.random.default_rng([35, group, trial])
         kind_rngs = [np.random.default_rng([35, group, trial, k]) for k in (1, 2)]
         shots = _shots(scene, rng, kind_rngs)
@@ -356,8 +365,33 @@ def profile(trial: int, group: int, kind: str = "independent", top: int = 20) ->
     return row
 
 
+def neighbours(trial: int, group: int) -> list[dict]:
+    """The trial's shots (seeds ``[35, group, trial]``, both kinds) registered from a start
+    that puts the CT's L3 on the patient's L4 and on its L2 (the level that looks alike): each
+    row (printed) must be refused, whatever start it tried."""
+    from benchmarks.independent_scene import build_scene
+    from robot.transforms import make_transform
+
+    scene = build_scene()
+    level = {r.name: np.asarray(r.truth["T_ct_level"])[:3, 3] for r in scene.phantom.levels}
+    rng = np.random.default_rng([35, group, trial])
+    shots = _shots(scene, rng, [np.random.default_rng([35, group, trial, k]) for k in (1, 2)])
+    rows = []
+    for name in ("L4", "L2"):
+        start = scene.T_ref_ct @ make_transform(np.eye(3), level[name] - level["L3"])
+        for kind, kind_shots in shots.items():
+            tre, accepted, sim, (_, cpu), seen = _trial(scene, kind_shots, start)
+            rows.append({"trial": trial, "start_at": name, "kind": kind, "tre_mm": tre})
+            rows[-1] |= {"accepted": accepted, "similarity": sim, "cpu_seconds": cpu, **seen}
+            print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
 if __name__ == "__main__":
     a = sys.argv[1:]
+    if a and a[0] == "neighbours":  # neighbours TRIAL GROUP
+        neighbours(int(a[1]), int(a[2]))
+        sys.exit(0)
     if a and a[0] == "profile":  # profile TRIAL GROUP [KIND]
         profile(int(a[1]), int(a[2]), a[3] if len(a) > 3 else "independent")
         sys.exit(0)
