@@ -22,6 +22,9 @@ trials (run once). Each trial's row goes to stderr as it ends; a run cut short i
 from them: ``python -m benchmarks.bench_fluoro_independent rows STDERR GROUP [OUT [PNG]]``;
 ``decide`` instead of ``rows`` re-decides each row's acceptance by the committed check (rows
 recorded before the acceptance changed: it is a pure function of what they record).
+``python -m benchmarks.bench_fluoro_independent profile TRIAL GROUP [KIND]`` profiles one
+registration (cProfile; its CPU seconds and where they go); ``neighbours TRIAL GROUP``
+registers a trial's shots from starts at the neighbouring vertebrae (each must be refused).
 """
 
 from __future__ import annotations
@@ -84,7 +87,8 @@ def _trial(scene, shots, start):
 
 def _record(res, start, targets_ct) -> dict:
     """What the acceptance saw: each shot's similarity, each view's own optimum's similarity
-    and disagreement (mm), the targets' move from the start (mm)."""
+    and disagreement (mm), the targets' move from the start (mm); and the grid start it
+    registered from, when the given one was refused (its distance from it, mm; 0: none)."""
     from robot.transforms import transform_points
 
     if res is None:
@@ -99,10 +103,19 @@ def _record(res, start, targets_ct) -> dict:
         if res.view_disagreement_mm is None
         else list(res.view_disagreement_mm),
         "moved_mm": float(moved.max()),
+        "restart_mm": res.restart_mm,
     }
 
 
-def run(trials: int = 12, group: int = 1, out: str | None = None, plot: str | None = None):
+def run(
+    trials: int = 12,
+    group: int = 1,
+    out: str | None = None,
+    plot: str | None = None,
+    first: int = 0,
+):
+    """``trials`` trials of ``group`` from trial ``first`` on (a run continued: its rows
+    joined to an earlier run's by ``rows``)."""
     from benchmarks.independent_scene import build_scene, start_offset
     from robot.transforms import make_transform, transform_points
 
@@ -110,7 +123,7 @@ def run(trials: int = 12, group: int = 1, out: str | None = None, plot: str | No
     centre = scene.targets_ct.mean(axis=0)
     C, C_inv = make_transform(np.eye(3), centre), make_transform(np.eye(3), -centre)
     rows = []
-    for trial in range(trials):
+    for trial in range(first, first + trials):
         rng = np.random.default_rng([35, group, trial])
         kind_rngs = [np.random.default_rng([35, group, trial, k]) for k in (1, 2)]
         shots = _shots(scene, rng, kind_rngs)
@@ -173,6 +186,9 @@ def summarise(rows: list[dict]) -> dict:
             "false_accepts": int(np.sum(acc & (tre > 1.0))),
             "refused": int(np.sum(~acc)),
             "refused_but_within_1mm": int(np.sum(~acc & (tre <= 1.0))),
+            "accepted_from_a_grid_start": int(
+                np.sum(acc & np.array([r.get("restart_mm", 0.0) > 0 for r in rs]))
+            ),
             "seconds_median": float(np.median([r["seconds"] for r in rs])),
             "cpu_seconds_median": float(np.median([r.get("cpu_seconds", np.nan) for r in rs])),
             "success_by_start_mm": bins,
@@ -214,6 +230,12 @@ def report(summary: dict, trials: int, group: int) -> None:
             f"{ind['false_accepts']}; {ind['refused']}",
             f"product DRR: {own['false_accepts']}; {own['refused']}",
             "0 false accepts",
+        ),
+        (
+            "accepted from a grid start (the given one refused)",
+            f"{ind['accepted_from_a_grid_start']}",
+            f"product DRR: {own['accepted_from_a_grid_start']}",
+            "",
         ),
         (
             "time per registration, median (s): wall; CPU",
@@ -315,8 +337,64 @@ def from_rows(
     return summary
 
 
+def profile(trial: int, group: int, kind: str = "independent", top: int = 20) -> dict:
+    """One registration of a trial (seeds ``[35, group, trial]``, its ``kind`` of shot) under
+    cProfile: its CPU seconds (``time.process_time``, all threads), evaluations, TRE and the
+    functions taking the most time (printed)."""
+    import cProfile
+    import pstats
+
+    from benchmarks.independent_scene import build_scene, start_offset
+    from robot.transforms import make_transform
+
+    scene = build_scene()
+    centre = scene.targets_ct.mean(axis=0)
+    C, C_inv = make_transform(np.eye(3), centre), make_transform(np.eye(3), -centre)
+    rng = np.random.default_rng([35, group, trial])
+    shots = _shots(scene, rng, [np.random.default_rng([35, group, trial, k]) for k in (1, 2)])
+    offset, mm, deg = start_offset(rng, MAX_START_MM, MAX_START_DEG)
+    start = scene.T_ref_ct @ C @ offset @ C_inv
+    profiler = cProfile.Profile()
+    profiler.enable()
+    tre, accepted, sim, (_, cpu), seen = _trial(scene, shots[kind], start)
+    profiler.disable()
+    pstats.Stats(profiler).sort_stats("cumulative").print_stats(top)
+    row = {"trial": trial, "group": group, "kind": kind, "start_mm": mm, "start_deg": deg}
+    row |= {"tre_mm": tre, "accepted": accepted, "similarity": sim, "cpu_seconds": cpu, **seen}
+    print(json.dumps(row))
+    return row
+
+
+def neighbours(trial: int, group: int) -> list[dict]:
+    """The trial's shots (seeds ``[35, group, trial]``, both kinds) registered from a start
+    that puts the CT's L3 on the patient's L4 and on its L2 (the level that looks alike): each
+    row (printed) must be refused, whatever start it tried."""
+    from benchmarks.independent_scene import build_scene
+    from robot.transforms import make_transform
+
+    scene = build_scene()
+    level = {r.name: np.asarray(r.truth["T_ct_level"])[:3, 3] for r in scene.phantom.levels}
+    rng = np.random.default_rng([35, group, trial])
+    shots = _shots(scene, rng, [np.random.default_rng([35, group, trial, k]) for k in (1, 2)])
+    rows = []
+    for name in ("L4", "L2"):
+        start = scene.T_ref_ct @ make_transform(np.eye(3), level[name] - level["L3"])
+        for kind, kind_shots in shots.items():
+            tre, accepted, sim, (_, cpu), seen = _trial(scene, kind_shots, start)
+            rows.append({"trial": trial, "start_at": name, "kind": kind, "tre_mm": tre})
+            rows[-1] |= {"accepted": accepted, "similarity": sim, "cpu_seconds": cpu, **seen}
+            print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
 if __name__ == "__main__":
     a = sys.argv[1:]
+    if a and a[0] == "neighbours":  # neighbours TRIAL GROUP
+        neighbours(int(a[1]), int(a[2]))
+        sys.exit(0)
+    if a and a[0] == "profile":  # profile TRIAL GROUP [KIND]
+        profile(int(a[1]), int(a[2]), a[3] if len(a) > 3 else "independent")
+        sys.exit(0)
     if a and a[0] in ("rows", "decide"):  # rows|decide STDERR GROUP [OUT.json [PLOT.png]]
         out, png = (a[3] if len(a) > 3 else None), (a[4] if len(a) > 4 else None)
         from_rows(a[1], int(a[2]), out, png, decide=a[0] == "decide")

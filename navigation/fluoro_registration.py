@@ -9,9 +9,12 @@ window and to structures of constant intensity), within where the CT's region of
 projects. Multi-resolution (32, 64, then 128 pixels a side, the CT's voxels merged 4, 2 and 1
 a side to match; the coarse levels render a volume cut wider than the region compared),
 Powell's local optimiser (scipy) over the six pose parameters from a coarse start (within
-~10 mm and ~5 deg). Refused, never returned (:func:`check_fluoro_result`): a result that
-moves the targets further from the start than ``TOL.max_fluoro_change_mm`` (the optimum at a
-neighbouring vertebra, which looks alike); whose similarity at the joint optimum is under the
+~15 mm and ~10 deg: a given start that is refused is tried again from the best starts of a
+coarse grid about it, :func:`_restarts`). Each level's DRR is rendered only on the pixels
+compared (:class:`navigation.fluoro_similarity.ComparedShot`). Refused, never returned
+(:func:`check_fluoro_result`): a result that moves the targets further from the given start
+than ``TOL.max_fluoro_change_mm`` (the optimum at a neighbouring vertebra, which looks alike);
+whose similarity at the joint optimum is under the
 floor ``TOL.min_fluoro_similarity``, over the shots or in any one; and, each shot registered
 alone from it (:func:`_view_agreement`: the tracked C-arm's pose error absorbed), one whose
 shots' own optima explain them under ``TOL.min_fluoro_view_similarity`` or lie further than
@@ -23,28 +26,31 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy import ndimage
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 from common.errors import SpineNavError
-from navigation.carm import (
-    CArm,
-    Shot,
-    attenuation,
-    carm_of_projection,
-    drr_of_slabs,
-    projection,
+from navigation.carm import CArm, carm_of_projection
+from navigation.fluoro_similarity import (
+    ComparedShot,
+    crop_attenuation,
+    laid_out,
+    merged_volume,
+    render_level,
 )
+from navigation.fluoro_similarity import gradient_correlation as gradient_correlation
 from navigation.fluoro_start import mask_of
 from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform, pose_to_matrix, transform_points
 
+_merged = merged_volume  # its name here before navigation/fluoro_similarity.py (callers kept)
+
 # The schedule: (pixels a side, Powell's xtol (mm, deg), ftol (relative)) by level; the last
 # level restarts Powell's directions at the finest. The coarse levels need only bring the pose
 # within the next level's reach (~1 mm): at ftol 1e-6 they ran to the 600-evaluation cap on
-# their flat optimum, half the time of a registration (~50 s); with these (and GUARD_MM) the
-# benchmark's 50 trials take a median 23.7 s, TRE 0.10 mm (README).
+# their flat optimum, half the time of a registration (~50 s); with these (and GUARD_MM), and
+# each DRR rendered on the pixels compared, a registration on bench_fluoro_independent's shots
+# takes a median 3.5 s of CPU (docs/incoming/s4-35.md; 21.6 s before, the same optima).
 LEVELS = ((32, 0.05, 1e-3), (64, 0.05, 1e-3), (128, 0.03, 1e-4), (128, 0.01, 1e-5))
 # The region compared about the targets, by level: the coarse levels see the whole vertebra
 # and its neighbours' edges (the outline, which a 5.6 mm pixel still shows), the finest the
@@ -61,6 +67,16 @@ GUARD_MM = {32: 25.0, 64: 25.0, 128: 0.0}
 # the merged volume renders the same image (the detector averages it anyway) in a fraction of
 # the samples.
 MERGE_BY_PX = {32: 4, 64: 2, 128: 1}
+# A given start the levels do not capture from (12-14 mm off on the tuning trials of
+# benchmarks/bench_fluoro_independent, group 0: lost to 5-39 mm, refused) is retried, once it
+# is refused, from the ``RESTARTS`` best distinct translations of a grid about it (+/-
+# ``RESTART_MM``, ``RESTART_STEP_MM`` apart) scored at the coarsest level: on group 0 the
+# grid's best lay 2.0-3.2 mm from the truth (starts 2-19 mm off), scoring 0.80-0.83 against
+# 0.64-0.74 for the next. Every attempt passes the same acceptance; the far-optimum bound is
+# still measured from the given start.
+RESTART_MM = 12.0
+RESTART_STEP_MM = 4.0
+RESTARTS = 2
 # Evaluations of one shot allowed to register it alone from the joint optimum (three
 # parameters; from a pose within its tracking error Powell settles in 40-80).
 VIEW_FIT = 120
@@ -122,18 +138,9 @@ class FluoroResult:
     # its own optimum lies from the joint one. None: not measured (refused before it).
     view_similarity: tuple[float, ...] | None = None
     view_disagreement_mm: tuple[float, ...] | None = None
-
-
-def gradient_correlation(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
-    """Gradient correlation of two images within ``mask`` (Penney 1998)."""
-    out = 0.0
-    for axis in (0, 1):
-        ga = ndimage.sobel(a, axis=axis)[mask]
-        gb = ndimage.sobel(b, axis=axis)[mask]
-        ga, gb = ga - ga.mean(), gb - gb.mean()
-        den = np.sqrt((ga @ ga) * (gb @ gb))
-        out += float(ga @ gb / den) if den > 0 else 0.0
-    return out / 2.0
+    # The start it registered from, when the given one was refused: a grid start this far
+    # (mm, translation) from it (:func:`_restarts`); 0: the given (or searched) start.
+    restart_mm: float = 0.0
 
 
 def _downsampled(image: np.ndarray, n: int) -> np.ndarray:
@@ -141,34 +148,6 @@ def _downsampled(image: np.ndarray, n: int) -> np.ndarray:
     import cv2
 
     return cv2.resize(image.astype(np.float32), (n, n), interpolation=cv2.INTER_AREA)
-
-
-def _crop(hu: np.ndarray, affine: np.ndarray, targets_ct: np.ndarray, pad_mm: float) -> tuple:
-    """The CT cut to the targets' box padded by ``pad_mm`` (attenuation) and its affine."""
-    A_inv = np.linalg.inv(affine)
-    ras = np.asarray(targets_ct, float) * np.array([-1.0, -1.0, 1.0])
-    ijk = ras @ A_inv[:3, :3].T + A_inv[:3, 3]
-    voxel = float(np.mean(np.linalg.norm(affine[:3, :3], axis=0)))
-    pad = pad_mm / voxel
-    lo = np.clip(np.floor(ijk.min(axis=0) - pad), 0, None).astype(int)
-    hi = np.minimum(np.ceil(ijk.max(axis=0) + pad).astype(int) + 1, hu.shape)
-    sub = hu[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
-    shifted = affine.copy()
-    shifted[:3, 3] = affine[:3, :3] @ lo + affine[:3, 3]
-    return attenuation(sub), shifted
-
-
-def _merged(mu: np.ndarray, affine: np.ndarray, f: int) -> tuple[np.ndarray, np.ndarray]:
-    """The volume with its voxels merged in blocks of ``f`` a side (their mean) and its affine
-    (voxel -> RAS: a merged voxel's centre is its block's)."""
-    if f == 1:
-        return mu, affine
-    n = [s - s % f for s in mu.shape]
-    blocks = mu[: n[0], : n[1], : n[2]].reshape(n[0] // f, f, n[1] // f, f, n[2] // f, f)
-    out = affine.copy()
-    out[:3, :3] = affine[:3, :3] * f
-    out[:3, 3] = affine[:3, :3] @ np.full(3, (f - 1) / 2.0) + affine[:3, 3]
-    return blocks.mean(axis=(1, 3, 5), dtype=np.float32), out
 
 
 def register_fluoro(
@@ -179,9 +158,10 @@ def register_fluoro(
     targets_ct: np.ndarray,
     views: list[str] | None = None,
 ) -> FluoroResult:
-    """``T_ref_ct`` that makes the CT's DRRs match the shots, from a start within ~10 mm and
-    ~5 deg, or (``T_ref_ct_start`` None) from one searched for about the pose the shots'
-    ``views`` imply (:mod:`navigation.fluoro_start`).
+    """``T_ref_ct`` that makes the CT's DRRs match the shots, from a start within ~15 mm and
+    ~10 deg (the given start first; refused, from the best starts of a coarse grid about it:
+    :func:`_restarts`), or (``T_ref_ct_start`` None) from one searched for about the pose the
+    shots' ``views`` imply (:mod:`navigation.fluoro_start`).
 
     Parameters
     ----------
@@ -195,60 +175,102 @@ def register_fluoro(
     Raises
     ------
     FluoroRegistrationError
-        The acceptance (:func:`check_fluoro_result`) refuses the optimum; or, when
+        The acceptance (:func:`check_fluoro_result`) refuses the optimum from every start
+        tried (the given start's refusal, carrying its result); or, when
         the start is searched for, no shot names its view, or two distinct optima score alike
         (a neighbouring level: :func:`navigation.fluoro_start.check_unique_optimum`).
     """
-    sizes = {n for n, _, _ in LEVELS}
-    rois = {
-        n: _laid_out(*_merged(*_crop(hu, affine, targets_ct, ROI_PAD_MM[n]), MERGE_BY_PX[n]))
-        for n in sizes
-    }
-    crops = {
-        n: _laid_out(
-            *_merged(*_crop(hu, affine, targets_ct, ROI_PAD_MM[n] + GUARD_MM[n]), MERGE_BY_PX[n])
-        )
-        if GUARD_MM[n] > 0
-        else rois[n]
-        for n in sizes
-    }
-    centre = np.asarray(targets_ct, float).mean(axis=0)
-    T_ref_carm = [s.T_ref_carm() for s in shots]
-    # Parameters: a pose about the targets' centre (mm, deg), applied in ct before T_start.
-    C, C_inv = make_transform(np.eye(3), centre), make_transform(np.eye(3), -centre)
+    problem = _Problem(hu, affine, shots, targets_ct, T_ref_ct_start)
+    if T_ref_ct_start is None:
+        problem.start = _nominal_start(shots, views, targets_ct)
+        x = _searched_x(problem.per_shot_at, problem.centre, problem.start, targets_ct)
+        problem.start = problem.pose(x)
+        return _attempt(problem, np.zeros(6), targets_ct)
+    # From the start itself, then (refused) from the grid's best starts about it.
+    try:
+        return _attempt(problem, np.zeros(6), targets_ct)
+    except FluoroRegistrationError as e:
+        refused = e
+    seeds = _restarts(problem) if RESTARTS > 0 else []
+    if not seeds:
+        raise refused
+    for t in seeds:
+        try:
+            found = _attempt(problem, np.r_[t, 0.0, 0.0, 0.0], targets_ct)
+        except FluoroRegistrationError:
+            continue
+        return replace(found, restart_mm=float(np.linalg.norm(t)))
+    raise FluoroRegistrationError(
+        f"{refused} (and from {len(seeds)} other starts on a +/-{RESTART_MM:g} mm grid about it)",
+        refused.result,
+    )
 
-    start = [T_ref_ct_start]  # searched for below when not given
 
-    def pose(x: np.ndarray) -> np.ndarray:
+def _restarts(problem: _Problem) -> list[np.ndarray]:
+    """The starts (translations from the given one, mm) tried when the given one is refused:
+    the coarsest level's best distinct translations on a grid about it, the given start and its
+    nearest grid points left out (:func:`navigation.fluoro_start.grid_seeds`)."""
+    from navigation.fluoro_start import grid_seeds
+
+    n = LEVELS[0][0]
+
+    def score(x: np.ndarray) -> float:  # the region compared moves with the pose
+        return float(problem.per_shot_at(n, x)(x).mean())
+
+    return grid_seeds(score, RESTART_MM, RESTART_STEP_MM, RESTARTS, away_mm=RESTART_STEP_MM)
+
+
+class _Problem:
+    """One registration's state: the CT cut and merged for each level (its region compared,
+    and the wider volume rendered), the shots at each level's size (made once: the start's
+    search asks for a level's score thousands of times), the start and the pose's parameters
+    about the targets' centre, the evaluations counted."""
+
+    def __init__(self, hu, affine, shots, targets_ct, start) -> None:
+        sizes = {n for n, _, _ in LEVELS}
+        self.rois = {n: _level_volume(hu, affine, targets_ct, ROI_PAD_MM[n], n) for n in sizes}
+        self.crops = {
+            n: _level_volume(hu, affine, targets_ct, ROI_PAD_MM[n] + GUARD_MM[n], n)
+            if GUARD_MM[n] > 0
+            else self.rois[n]
+            for n in sizes
+        }
+        self.observed = {n: [_downsampled(s.line_integrals, n) for s in shots] for n in sizes}
+        self.shots, self.T_ref_carm = shots, [s.T_ref_carm() for s in shots]
+        self.centre = np.asarray(targets_ct, float).mean(axis=0)
+        self.start, self.evaluations = start, 0
+
+    def pose(self, x: np.ndarray) -> np.ndarray:
+        """``T_ref_ct`` at the parameters ``x`` (mm, deg): a pose about the targets' centre,
+        applied in ct before the start."""
+        C = make_transform(np.eye(3), self.centre)
         delta = pose_to_matrix(np.concatenate([x[:3], np.radians(x[3:])]))
-        return start[0] @ C @ delta @ C_inv
+        return self.start @ C @ delta @ invert_transform(C)
 
-    evaluations = 0
-    # The shots at each level's size, once (the start's search asks for a level's score
-    # thousands of times).
-    observed_at = {n: [_downsampled(s.line_integrals, n) for s in shots] for n in sizes}
-
-    def per_shot_at(n: int, x_mask: np.ndarray):
+    def per_shot_at(self, n: int, x_mask: np.ndarray):
         """Each shot's gradient correlation at ``n`` pixels, within where the region of
-        interest projects at the pose ``x_mask``."""
-        observed = observed_at[n]
-        volume = crops[n]
-        masks = []
-        for s, T_rc in zip(shots, T_ref_carm, strict=True):
-            drr = _render(rois[n], s.carm, pose(x_mask), T_rc, n)
-            masks.append(mask_of(drr, n))
+        interest projects at the pose ``x_mask``: ``per_shot(x, which=None, T=None)``, the
+        similarity at the parameters ``x`` (or the pose ``T``); ``which``: that shot's alone
+        (shape (1,))."""
+        T_mask = self.pose(x_mask)
+        compared = [
+            ComparedShot.of(
+                observed, mask_of(render_level(self.rois[n], s.carm, T_mask, T_rc, n), n)
+            )
+            for observed, s, T_rc in zip(self.observed[n], self.shots, self.T_ref_carm, strict=True)
+        ]
+        volume = self.crops[n]
 
         def per_shot(x: np.ndarray, which: int | None = None, T: np.ndarray | None = None):
-            """Each shot's similarity at the parameters ``x`` (or the pose ``T``); ``which``:
-            that shot's alone (shape (1,))."""
-            nonlocal evaluations
-            evaluations += 1
-            T = pose(x) if T is None else T
-            ks = range(len(shots)) if which is None else [which]
+            self.evaluations += 1
+            T = self.pose(x) if T is None else T
+            ks = range(len(self.shots)) if which is None else [which]
             return np.array(
                 [
-                    gradient_correlation(
-                        _render(volume, shots[k].carm, T, T_ref_carm[k], n), observed[k], masks[k]
+                    compared[k](
+                        render_level(
+                            volume, self.shots[k].carm, T, self.T_ref_carm[k], n, compared[k]
+                        )
                     )
                     for k in ks
                 ]
@@ -256,43 +278,54 @@ def register_fluoro(
 
         return per_shot
 
-    def multiresolution(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        for n, xtol, ftol in LEVELS:
-            per_shot = per_shot_at(n, x)
-            x = minimize(
-                lambda x, f=per_shot: -float(f(x).mean()),
-                x,
-                method="Powell",
-                options={"xtol": xtol, "ftol": ftol, "maxfev": 600},
-            ).x
-        return x, per_shot(x)
 
-    if start[0] is None:
-        start[0] = _nominal_start(shots, views, targets_ct)
-        start[0] = pose(_searched_x(per_shot_at, centre, start[0], targets_ct))
-    T_ref_ct_start = start[0]
-    # From the start itself: with the cut's edge kept out of the comparison (GUARD_MM), the
-    # coarse levels captured starts 16-20 mm off along each axis tried, beyond the far-optimum
-    # bound below (a translation grid about the start, tried before, found nothing Powell did
-    # not).
-    x, shot_similarity = multiresolution(np.zeros(6))
-    T = pose(x)
-    similarity = float(shot_similarity.mean())
+def _level_volume(hu, affine, targets_ct, pad_mm: float, n: int) -> tuple:
+    """The CT cut to the targets' box padded by ``pad_mm``, merged for the level of ``n``
+    pixels, laid out for the projector."""
+    return laid_out(
+        *merged_volume(*crop_attenuation(hu, affine, targets_ct, pad_mm), MERGE_BY_PX[n])
+    )
+
+
+def _multiresolution(problem: _Problem, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Powell's method level after level (:data:`LEVELS`) from the parameters ``x``: the
+    optimum's parameters and each shot's similarity there."""
+    for n, xtol, ftol in LEVELS:
+        per_shot = problem.per_shot_at(n, x)
+        x = minimize(
+            lambda x, f=per_shot: -float(f(x).mean()),
+            x,
+            method="Powell",
+            options={"xtol": xtol, "ftol": ftol, "maxfev": 600},
+        ).x
+    return x, per_shot(x)
+
+
+def _attempt(problem: _Problem, x0: np.ndarray, targets_ct: np.ndarray) -> FluoroResult:
+    """The registration from the parameters ``x0``, accepted (:func:`check_fluoro_result`) or
+    refused; each shot registered alone only when the joint optimum passes the first checks."""
+    x, shot_similarity = _multiresolution(problem, x0)
+    T = problem.pose(x)
     found = FluoroResult(
-        T, similarity, evaluations, tuple(float(v) for v in shot_similarity), T_ref_ct_start
+        T,
+        float(shot_similarity.mean()),
+        problem.evaluations,
+        tuple(float(v) for v in shot_similarity),
+        problem.start,
     )
     moved = float(
         np.max(
             np.linalg.norm(
-                transform_points(T, targets_ct) - transform_points(T_ref_ct_start, targets_ct),
+                transform_points(T, targets_ct) - transform_points(problem.start, targets_ct),
                 axis=1,
             )
         )
     )
-    if moved <= TOL.max_fluoro_change_mm and similarity >= TOL.min_fluoro_similarity:
-        sims, apart = _view_agreement(per_shot_at(LEVELS[-1][0], x), T, T_ref_carm, targets_ct)
+    if moved <= TOL.max_fluoro_change_mm and found.similarity >= TOL.min_fluoro_similarity:
+        per_shot = problem.per_shot_at(LEVELS[-1][0], x)
+        sims, apart = _view_agreement(per_shot, T, problem.T_ref_carm, targets_ct)
         found = replace(
-            found, evaluations=evaluations, view_similarity=sims, view_disagreement_mm=apart
+            found, evaluations=problem.evaluations, view_similarity=sims, view_disagreement_mm=apart
         )
     check_fluoro_result(found, moved)
     return found
@@ -425,17 +458,3 @@ def _check_views(found: FluoroResult) -> None:
             "error): the shots' poses disagree (the reference moved between them?)",
             found,
         )
-
-
-def _laid_out(mu: np.ndarray, affine: np.ndarray) -> tuple:
-    """A level's volume as the projector reads it: its slabs and ct -> voxel index map."""
-    from navigation.drr_kernel import slab_volumes
-
-    A_inv = np.linalg.inv(affine)
-    return slab_volumes(mu), A_inv[:3, :3] @ np.diag([-1.0, -1.0, 1.0]), A_inv[:3, 3]
-
-
-def _render(volume: tuple, carm: CArm, T_ref_ct: np.ndarray, T_ref_carm: np.ndarray, n: int):
-    T_ct_carm = invert_transform(T_ref_ct) @ T_ref_carm
-    shot = Shot(carm, projection(carm, T_ct_carm), T_ct_carm, "")
-    return drr_of_slabs(*volume, shot, n)
