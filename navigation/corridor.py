@@ -65,11 +65,36 @@ class SdfGrid:
         exact = scene.compute_distance(o3d.core.Tensor(points)).numpy()
         approx[band] = np.where(inside[band], -exact, exact)
         self.values = approx.astype(np.float32)
+        self._exact = band.astype(np.float32)
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         idx = ((points.reshape(-1, 3) - self.lo) / GRID_MM).T
         out = ndimage.map_coordinates(self.values, idx, order=1, mode="nearest")
         return out.reshape(points.shape[:-1])
+
+    def estimate(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The grid's signed distance at points (M, 3) and a bound on its error (M,), mm
+        (:class:`navigation.raycast.DistanceEstimate`): ``EXACT_ERROR_MM`` where all eight
+        voxel centres it interpolates hold exact distances (the band), ``FAR_ERROR_MM`` where
+        some hold the distance transform's, infinite outside the grid's box."""
+        idx = ((points.reshape(-1, 3) - self.lo) / GRID_MM).T
+        exact = ndimage.map_coordinates(self._exact, idx, order=1, mode="constant", cval=0.0)
+        top = np.array(self.values.shape, float)[:, None] - 1.0
+        boxed = np.all((idx >= 0.0) & (idx <= top), axis=0)
+        error = np.where(exact >= 1.0 - 1e-6, EXACT_ERROR_MM, FAR_ERROR_MM)
+        return self(points).reshape(-1), np.where(boxed, error, np.inf)
+
+
+# The trilinear value at a point whose eight voxel centres hold exact signed distances is within
+# this of the point's own (a 1-Lipschitz function: the weights' sum of the corners' distances
+# to the point is at most sqrt(sum of the weights' squared distances) = GRID_MM * sqrt(3) / 2
+# = 0.87 mm), with room for float32 rounding.
+EXACT_ERROR_MM = 0.9 * GRID_MM
+# Where some are the distance transform's (more than BAND_MM deep, or OUTSIDE_BAND_MM out):
+# the distance to the other class's nearest voxel centre, less half a voxel, is within a voxel
+# diagonal of the truth on a surface with no feature finer than a voxel; with the
+# interpolation's 0.87 mm, rounded up.
+FAR_ERROR_MM = 3.0 * GRID_MM
 
 
 def direction_from_angles(side_sign: float, medial: np.ndarray, sagittal: np.ndarray) -> np.ndarray:

@@ -29,7 +29,7 @@ import numpy as np
 import open3d as o3d
 
 from common.geometry import perpendicular_basis
-from navigation.raycast import signed_distance
+from navigation.raycast import DistanceEstimate, signed_distance, signed_distance_deciding
 
 AXIAL_STEP_MM = 0.25  # 0.5 mm placed the full entry late: 0.12 mm more margin than the judge
 AROUND = 32
@@ -195,6 +195,30 @@ def _locate(
     return ("superior" if o[2] > 0 else "inferior"), segment
 
 
+def _judged_and_walls(
+    sd: np.ndarray,
+    t: np.ndarray,
+    along: np.ndarray,
+    length_mm: float,
+    pts: np.ndarray,
+    context: BreachContext | None,
+) -> tuple[float | None, np.ndarray, np.ndarray]:
+    """The full-entry station (None: the screw never gets fully inside), the judged samples
+    (past it; past 1 mm without it) and the walls' samples (judged, from ``ENTRY_SETTLE_MM``
+    past it, in front of the arch where any are), as masks (M,) over the samples ``pts``
+    (M, 3) whose signed distances ``sd`` (M,) need be right only in sign: the side's (S, A)
+    rings first, then the tip disc."""
+    S = len(t)
+    t_full = full_entry_station(sd[: S * AROUND].reshape(S, AROUND), t)
+    start = 1.0 if t_full is None else t_full
+    judged = along >= start - 1e-9
+    walls = judged & (along >= min(start + ENTRY_SETTLE_MM, length_mm))
+    if context is not None:
+        in_front = (pts - context.origin_ct) @ context.axes_ct[1] <= context.arch_front_y_mm
+        walls &= in_front if (walls & in_front).any() else True
+    return t_full, judged, walls
+
+
 def screw_margins(
     outer: o3d.t.geometry.RaycastingScene,
     entry: np.ndarray,
@@ -203,10 +227,15 @@ def screw_margins(
     diameter_mm: float,
     inner: o3d.t.geometry.RaycastingScene | None = None,
     context: BreachContext | None = None,
+    estimate: DistanceEstimate | None = None,
 ) -> ScrewMargins:
     """Margins, breach and grade of a screw from ``entry`` along ``direction`` (ct, mm).
 
     A screw whose circumference never gets fully inside is judged on all of it past 1 mm.
+    ``estimate`` (an approximation of the signed distance to ``outer`` within its bound, in
+    the same frame) spares the closest-point queries that cannot decide the result
+    (:func:`navigation.raycast.signed_distance_deciding`): the same result, several times
+    faster.
     """
     entry = np.asarray(entry, float)
     d = np.asarray(direction, float)
@@ -215,21 +244,23 @@ def screw_margins(
     side, t, tip = cylinder_stations(entry, d, length_mm, radius)
     S, A = side.shape[:2]
     pts = np.concatenate([side.reshape(-1, 3), tip])
-    sd = signed_distance(outer, pts)
-    t_full = full_entry_station(sd[: S * A].reshape(S, A), t)
-    start = 1.0 if t_full is None else t_full
     along = np.concatenate([np.repeat(t, A), np.full(len(tip), length_mm)])
-    judged = along >= start - 1e-9
+    if estimate is None:
+        sd = signed_distance(outer, pts)
+    else:
+        sd = signed_distance_deciding(
+            outer,
+            pts,
+            estimate,
+            lambda sign: _judged_and_walls(sign, t, along, length_mm, pts, context)[1:],
+            S * A,
+        )
+    t_full, judged, walls = _judged_and_walls(sd, t, along, length_mm, pts, context)
     pts_j, sd_j = pts[judged], sd[judged]
     k = int(np.argmax(sd_j))
     worst = float(sd_j[k])
     if worst <= 0.0:  # no breach: the margin is the walls', past the entry cortex
-        walls = along[judged] >= min(start + ENTRY_SETTLE_MM, length_mm)
-        if context is not None:
-            y = (pts_j - context.origin_ct) @ context.axes_ct[1]
-            in_front = y <= context.arch_front_y_mm
-            walls &= in_front if (walls & in_front).any() else True
-        kw = int(np.argmax(np.where(walls, sd_j, -np.inf)))
+        kw = int(np.argmax(np.where(walls[judged], sd_j, -np.inf)))
         k, worst = kw, float(sd_j[kw])
     cancellous = None
     if inner is not None:

@@ -5,6 +5,9 @@ The mesh files (STL, PLY, OBJ in mm) are read and checked in :mod:`navigation.fo
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Protocol
+
 import numpy as np
 import open3d as o3d
 import trimesh
@@ -29,6 +32,60 @@ def signed_distance(scene: o3d.t.geometry.RaycastingScene, points: np.ndarray) -
     """Signed distance (mm, negative inside) of points (N, 3) to the scene's surface."""
     pts = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
     return scene.compute_signed_distance(pts, nsamples=SIGN_RAYS).numpy().astype(float)
+
+
+class DistanceEstimate(Protocol):
+    """An approximation of a scene's signed distance (mm, negative inside) with a bound:
+    ``estimate(points)`` returns the values (M,) and their error bounds (M,), mm (inf where
+    it has none)."""
+
+    def estimate(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+def signed_distance_deciding(
+    scene: o3d.t.geometry.RaycastingScene,
+    points: np.ndarray,
+    estimate: DistanceEstimate,
+    pools: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    always: int,
+) -> np.ndarray:
+    """Signed distances (M,) of ``points`` (M, 3), right in sign everywhere and in value
+    where they can decide the largest of a pool: what :func:`signed_distance` gives there, at
+    a fraction of its queries (the closest-point query is the costly part: ~25 us a point deep
+    in the bone against ~3 us near the surface; the sign's rays ~3 us).
+
+    The sign: the estimate's where it lies farther from 0 than its bound (the signed distance
+    cannot change sign within it), else the majority of ``SIGN_RAYS`` rays, as
+    :func:`signed_distance` decides it. ``pools(sign)`` gives, from the signs (+-1), two
+    masks: ``judged`` and ``walls``. The pool is the judged points outside the surface if any
+    (a breach: its depth is their largest distance), else ``walls`` (the margin: their largest
+    signed distance). A pool point whose estimate plus its bound lies below the pool's largest
+    estimate less its bound cannot hold the largest value: its closest-point query is left
+    out, its value set to -inf inside and to 1e-30 outside (its sign kept). Every other pool
+    point and point ``always`` is measured exactly. Where a measured value lies outside its
+    estimate's bound (the estimate is wrong there: its sign disagrees with the rays, or its
+    bound does not hold) or is 0, every point is measured (:func:`signed_distance`).
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float32)
+    values, error = estimate.estimate(points)
+    inside = values < 0.0
+    rays = np.abs(values) <= error  # elsewhere the estimate's bound decides the sign
+    query = o3d.core.Tensor(pts[rays])
+    inside[rays] = scene.compute_occupancy(query, nsamples=SIGN_RAYS).numpy() > 0.5
+    sign = np.where(inside, -1.0, 1.0)
+    judged, walls = pools(sign)
+    breach = judged & ~inside
+    pool = breach if breach.any() else walls
+    floor = float(np.max(np.where(pool, values - error, -np.inf), initial=-np.inf))
+    need = pool & (values + error >= floor)
+    need[always] = True
+    dist = scene.compute_distance(o3d.core.Tensor(pts[need])).numpy().astype(float)
+    exact = sign[need] * dist
+    if np.any(dist <= 0.0) or np.any(np.abs(exact - values[need]) > error[need]):
+        return signed_distance(scene, points)
+    out = np.where(inside, -np.inf, 1e-30)
+    out[need] = exact
+    return out
 
 
 # Scan-line rays start this far (mm) off the grid's lines, along no axis of the grid: a mesh

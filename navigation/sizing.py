@@ -309,7 +309,7 @@ def sized_on_line(
     screw = Screw(diameter_mm, length_mm)
     if not ok[0]:
         return (screw, line.pivot, d, 0.0, None), ["no path through the pedicle on this line"]
-    m = screw_margins(scene_v, entry[0], d, length_mm, diameter_mm, None, context_v)
+    m = screw_margins(scene_v, entry[0], d, length_mm, diameter_mm, None, context_v, sdf)
     broken = rule_failures(
         m, entry[0], float(path[0]), length_mm, window, context_v.arch_front_y_mm, margin_mm
     )
@@ -372,7 +372,7 @@ def largest_screw(
         if not ok[0] or not window.allows(length, float(path[0])):
             return None  # the line's own chord: a moved line may be shorter than the corridor's
         checks += 1
-        m = screw_margins(scene_v, entry[0], d, length, diameter, None, context_v)
+        m = screw_margins(scene_v, entry[0], d, length, diameter, None, context_v, sdf)
         broken = rule_failures(m, entry[0], float(path[0]), length, window, arch_y, margin_mm)
         if broken:
             if len(broken) == 1 and m.grade == "A" and m.margin_mm < margin_mm:
