@@ -40,6 +40,7 @@ import trimesh
 from navigation.corridor import (
     PROBE_RADIUS_MM,
     TIP_CLEARANCE_MM,
+    LineRooms,
     PlanningError,
     SdfGrid,
     angles_of,
@@ -61,6 +62,7 @@ from navigation.screws import Catalogue, Screw, Trajectory
 from navigation.sizing import (
     MEDIAL_LIMIT_DEG,
     SAGITTAL_LIMIT_DEG,
+    LengthWindow,
     Line,
     entry_ok,
     largest_screw,
@@ -147,8 +149,30 @@ class _Choice:
     sizing: dict = field(default_factory=dict)
 
 
-def _screw_for(
-    scene_v: o3d.t.geometry.RaycastingScene,
+@dataclass(frozen=True)
+class _Fan:
+    """One pedicle's corridor fan (vertebra frame): the isthmus, the pedicle's axis, the lines
+    (pivots times medial and sagittal angles, rad), their paths and rooms for the level's
+    shortest screw (``room``: -inf where a line is not usable)."""
+
+    isthmus: tuple[np.ndarray, float, float]
+    axis: np.ndarray
+    pivots: np.ndarray
+    medial: np.ndarray
+    sagittal: np.ndarray
+    p: np.ndarray
+    d: np.ndarray
+    path: np.ndarray
+    rooms: LineRooms
+    usable: np.ndarray
+    room: np.ndarray
+    porcine: bool
+
+    def line(self, k: int, sign: float) -> Line:
+        return Line(self.p[k], *(float(x) for x in angles_of(sign, self.d[k])))
+
+
+def _fan(
     sdf: SdfGrid,
     sign: float,
     frame: VertebraFrame,
@@ -156,10 +180,8 @@ def _screw_for(
     region: str | None,
     settings: PlanSettings,
     context_v: BreachContext,
-) -> _Choice:
-    """The screw and its line for one pedicle (vertebra frame): the corridor, the length
-    window from its chord, and the largest screw that keeps the margin
-    (:func:`navigation.sizing.largest_screw`)."""
+) -> _Fan:
+    """The pedicle, its isthmus and the corridor fan measured on the grid (:class:`_Fan`)."""
     catalogue = settings.screws()
     centre, axis = pedicle_path(sdf, frame, sign, side, context_v.body_back_y_mm)
     centre, width, height = centre_isthmus(sdf, centre, axis)
@@ -191,48 +213,40 @@ def _screw_for(
         & (path >= shortest + TIP_CLEARANCE_MM)
     )
     room = np.where(usable, rooms.margin(length) + PROBE_RADIUS_MM, -np.inf)
-    isthmus = (centre, width, height)
     if not np.isfinite(room).any():
         raise PlanningError(
             f"no room for the level's shortest screw ({catalogue.diameters_mm[0]:.1f} x "
             f"{shortest:.0f} mm, its minimum length): isthmus {width:.1f} x {height:.1f} mm"
         )
-    corridor = choose_corridor(room.reshape(P, *M.shape), pivots, medial, sagittal)
+    isthmus = (centre, width, height)
+    return _Fan(
+        isthmus, axis, pivots, medial, sagittal, p_all, d_all, path, rooms, usable, room, porcine
+    )
+
+
+def _window(
+    sdf: SdfGrid, sign: float, fan: _Fan, region: str | None, settings: PlanSettings
+) -> tuple[Line, LengthWindow, dict]:
+    """The corridor (its centre line), the length window from the pedicle axis's depth or the
+    corridor's chord, and the sizing record so far; PlanningError where no length fits."""
+    P, M, S = len(fan.pivots), len(fan.medial), len(fan.sagittal)
+    corridor = choose_corridor(fan.room.reshape(P, M, S), fan.pivots, fan.medial, fan.sagittal)
     c_pivot, c_medial, c_sagittal = corridor.as_line()
     c_dir = direction_from_angles(sign, c_medial, c_sagittal)
     c_ok, _, c_path = line_paths(sdf, c_pivot[None], c_dir[None])
-    k_room = int(np.argmax(room))
-    chord = float(c_path[0]) if c_ok[0] else float(path[k_room])
+    k_room = int(np.argmax(fan.room))
+    chord = float(c_path[0]) if c_ok[0] else float(fan.path[k_room])
     # The depth that bounds the length from below: the pedicle axis's, or the corridor's
     # chord where that is longer (both convergent; the longer asks the longer screw).
-    depth = max(axis_depth(sdf, sign, centre, axis) or 0.0, chord)
-    window, why = length_window(depth, region, catalogue, settings.length_fraction, porcine)
+    depth = max(axis_depth(sdf, sign, fan.isthmus[0], fan.axis) or 0.0, chord)
+    catalogue = settings.screws()
+    window, why = length_window(depth, region, catalogue, settings.length_fraction, fan.porcine)
     if window is None:
-        best_d = 2.0 * (float(room[k_room]) - settings.margin_mm)
+        best_d = 2.0 * (float(fan.room[k_room]) - settings.margin_mm)
         raise PlanningError(
             f"{why}; the best line found has room for a {max(best_d, 0.0):.1f} mm screw on a "
-            f"path of {float(path[k_room]):.1f} mm"
+            f"path of {float(fan.path[k_room]):.1f} mm"
         )
-    # Seeds for the size search: the fan's lines with the most room for the shortest and
-    # for the longest acceptable screw.
-    seeds = []
-    for n in dict.fromkeys((window.lengths_mm[-1], window.lengths_mm[0])):
-        seed_room = np.where(usable, rooms.margin(n) + PROBE_RADIUS_MM, -np.inf)
-        k = int(np.argmax(seed_room))
-        k = k if np.isfinite(seed_room[k]) else k_room
-        line = Line(p_all[k], *(float(x) for x in angles_of(sign, d_all[k])))
-        seeds.append((line, n, float(seed_room[k]) - settings.margin_mm))
-    sized = largest_screw(
-        sdf,
-        scene_v,
-        context_v,
-        sign,
-        seeds,
-        Line(c_pivot, c_medial, c_sagittal),
-        window,
-        catalogue,
-        settings.margin_mm,
-    )
     sizing = {
         "pedicle_chord_mm": chord,
         "pedicle_axis_depth_mm": depth,
@@ -241,17 +255,61 @@ def _screw_for(
         "length_floor_mm": window.level_min_mm,
         "length_rule": window.describe(),
         "region": region,
-        "porcine": porcine,
+        "porcine": fan.porcine,
     }
+    return Line(c_pivot, c_medial, c_sagittal), window, sizing
+
+
+def _screw_for(
+    scene_v: o3d.t.geometry.RaycastingScene,
+    sdf: SdfGrid,
+    sign: float,
+    frame: VertebraFrame,
+    side: str,
+    region: str | None,
+    settings: PlanSettings,
+    context_v: BreachContext,
+) -> _Choice:
+    """The screw and its line for one pedicle (vertebra frame): the corridor, the length
+    window from its chord, and the largest screw that keeps the margin
+    (:func:`navigation.sizing.largest_screw`)."""
+    fan = _fan(sdf, sign, frame, side, region, settings, context_v)
+    corridor, window, sizing = _window(sdf, sign, fan, region, settings)
+    # Seeds for the size search: the fan's lines with the most room for the shortest and
+    # for the longest acceptable screw.
+    k_room = int(np.argmax(fan.room))
+    seeds = []
+    for n in dict.fromkeys((window.lengths_mm[-1], window.lengths_mm[0])):
+        seed_room = np.where(fan.usable, fan.rooms.margin(n) + PROBE_RADIUS_MM, -np.inf)
+        k = int(np.argmax(seed_room))
+        k = k if np.isfinite(seed_room[k]) else k_room
+        seeds.append((fan.line(k, sign), n, float(seed_room[k]) - settings.margin_mm))
+    catalogue, margin = settings.screws(), settings.margin_mm
+    sized = largest_screw(sdf, scene_v, context_v, sign, seeds, corridor, window, catalogue, margin)
     if sized is not None:
         sizing.update(grid_diameter_mm=sized.grid_diameter_mm, exact_checks=sized.exact_checks)
         return _Choice(
-            sized.screw, sized.entry, sized.direction, sized.path_mm, isthmus, [], sizing
+            sized.screw, sized.entry, sized.direction, sized.path_mm, fan.isthmus, [], sizing
         )
-    # The search found no screw: the line with the most room, sized on its own (the largest
-    # diameter, then the longest length, that meets the rule there); else its smallest screw,
-    # refused with what it breaks of the rule.
-    k_line = Line(p_all[k_room], *(float(x) for x in angles_of(sign, d_all[k_room])))
+    line = fan.line(k_room, sign)
+    return _fallback(sdf, scene_v, context_v, sign, line, window, settings, fan.isthmus, sizing)
+
+
+def _fallback(
+    sdf: SdfGrid,
+    scene_v: o3d.t.geometry.RaycastingScene,
+    context_v: BreachContext,
+    sign: float,
+    k_line: Line,
+    window: LengthWindow,
+    settings: PlanSettings,
+    isthmus: tuple[np.ndarray, float, float],
+    sizing: dict,
+) -> _Choice:
+    """The search found no screw: the line with the most room, sized on its own (the largest
+    diameter, then the longest length, that meets the rule there); else its smallest screw,
+    refused with what it breaks of the rule."""
+    catalogue, margin = settings.screws(), settings.margin_mm
     best = None
     for diameter in catalogue.diameters_mm:
         fits = [
@@ -259,7 +317,7 @@ def _screw_for(
             for n in window.lengths_mm
             if (
                 found := sized_on_line(
-                    sdf, scene_v, context_v, sign, k_line, n, diameter, window, settings.margin_mm
+                    sdf, scene_v, context_v, sign, k_line, n, diameter, window, margin
                 )
             )[1]
             == []
@@ -273,7 +331,7 @@ def _screw_for(
         return _Choice(screw, entry, direction, path_mm, isthmus, [], sizing)
     n, diameter = window.lengths_mm[-1], catalogue.diameters_mm[0]
     (screw, entry, direction, path_mm, m), broken = sized_on_line(
-        sdf, scene_v, context_v, sign, k_line, n, diameter, window, settings.margin_mm
+        sdf, scene_v, context_v, sign, k_line, n, diameter, window, margin
     )
     note = (
         f"no screw meets the planner's rule; the best, with the most room, is {screw.name}: "
@@ -308,19 +366,8 @@ def plan_vertebra_full(
     mesh_notes = check_one_body(mesh)
     scene = raycasting_scene(mesh)
     frame = frame or find_frame(mesh, scene)
-    mesh_v = mesh.copy()
-    mesh_v.apply_transform(frame.T_vertebra_ct)
-    scene_v = raycasting_scene(mesh_v)
+    scene_v, sdf, context_v = _vertebra_space(mesh, frame)
     inner_scene = raycasting_scene(inner) if inner is not None else None
-    w = frame.canal_half_width_mm + 27.0
-    c = frame.canal_center_vertebra
-    lo = np.array([-w, frame.body_front_y_mm - 2.0, -frame.body_half_height_mm - 9.0])
-    hi = np.array([w, c[1] + frame.canal_half_depth_mm + 22.0, frame.body_half_height_mm + 9.0])
-    sdf = SdfGrid(scene_v, lo, hi)
-    context_ct = breach_context(frame)
-    context_v = BreachContext(  # the same, in the vertebra frame
-        np.eye(3), np.zeros(3), context_ct.body_back_y_mm, context_ct.arch_front_y_mm
-    )
     plan = VertebraPlan(frame)
     region = region_of(name)
     heights = []
@@ -332,53 +379,90 @@ def plan_vertebra_full(
                 raise PlanningError(f"{name} {side}: {exc}") from None
             plan.unplannable[f"{name} {side}"] = str(exc)
             continue
-        screw, notes = choice.screw, choice.notes
-        centre, width, height = choice.isthmus
-        heights.append(centre[2] / max(frame.body_half_height_mm, 1.0))
-        entry_ct = frame.to_ct(choice.entry[None])[0]
-        d_ct = frame.axes_ct().T @ choice.direction
-        anterior_ct = entry_ct + choice.path_mm * d_ct
-        medial, sagittal = angles_of(sign, choice.direction)
-        margins = screw_margins(
-            scene, entry_ct, d_ct, screw.length_mm, screw.diameter_mm, inner_scene, context_ct
+        heights.append(choice.isthmus[0][2] / max(frame.body_half_height_mm, 1.0))
+        trajectory, pedicle = _placed(
+            choice, (scene, inner_scene), frame, (name, side, sign), settings, mesh_notes
         )
-        info = {
-            "planned_by": "auto",
-            "side": side,
-            "isthmus_center_mm": frame.to_ct(centre[None])[0].tolist(),
-            "isthmus_width_mm": width,
-            "isthmus_height_mm": height,
-            "path_to_anterior_cortex_mm": choice.path_mm,
-            "medial_angle_deg": float(np.degrees(medial)),
-            "sagittal_angle_deg": float(np.degrees(sagittal)),
-            "margins": margins.to_dict(),
-            "margin_required_mm": settings.margin_mm,
-            "vertebra_frame": frame.to_dict(),
-            "sizing": choice.sizing,
-            "warnings": notes,
-            "notes": mesh_notes + published_notes(name, float(np.degrees(medial)), choice.sizing),
-        }
-        target = entry_ct + screw.length_mm * d_ct
-        plan.trajectories.append(Trajectory(f"{name} {side}", entry_ct, target, screw, info))
-        plan.pedicles.append(
-            PedicleEstimate(
-                side,
-                frame.to_ct(centre[None])[0],
-                d_ct,
-                width,
-                height,
-                entry_ct,
-                anterior_ct,
-                medial,
-                sagittal,
-            )
-        )
+        plan.trajectories.append(trajectory)
+        plan.pedicles.append(pedicle)
     if heights and np.mean(heights) < CRANIAL_PEDICLE_MIN:
         raise OrientationError(
             "orientation: the pedicles sit in the caudal half of the body, so +z points "
             "inferior (a mirrored or upside-down mesh?)"
         )
     return plan
+
+
+def _vertebra_space(
+    mesh: trimesh.Trimesh, frame: VertebraFrame
+) -> tuple[o3d.t.geometry.RaycastingScene, SdfGrid, BreachContext]:
+    """The mesh in the vertebra frame as the search queries it: its scene, the signed-distance
+    grid over the box of both pedicles, and where a breach is (:func:`breach_context`, in the
+    vertebra frame)."""
+    mesh_v = mesh.copy()
+    mesh_v.apply_transform(frame.T_vertebra_ct)
+    scene_v = raycasting_scene(mesh_v)
+    w = frame.canal_half_width_mm + 27.0
+    c = frame.canal_center_vertebra
+    lo = np.array([-w, frame.body_front_y_mm - 2.0, -frame.body_half_height_mm - 9.0])
+    hi = np.array([w, c[1] + frame.canal_half_depth_mm + 22.0, frame.body_half_height_mm + 9.0])
+    context_ct = breach_context(frame)
+    context_v = BreachContext(  # the same, in the vertebra frame
+        np.eye(3), np.zeros(3), context_ct.body_back_y_mm, context_ct.arch_front_y_mm
+    )
+    return scene_v, SdfGrid(scene_v, lo, hi), context_v
+
+
+def _placed(
+    choice: _Choice,
+    scenes: tuple,
+    frame: VertebraFrame,
+    pedicle: tuple[str, str, float],
+    settings: PlanSettings,
+    mesh_notes: list[str],
+) -> tuple[Trajectory, PedicleEstimate]:
+    """The chosen screw in ct: its trajectory, with its margins measured on the mesh itself
+    (``scenes``: the outer surface's and the inner's or None) and the record a surgeon reads,
+    and the pedicle's estimate (``pedicle``: the vertebra's name, the side and its sign)."""
+    scene, inner_scene = scenes
+    name, side, sign = pedicle
+    screw, notes = choice.screw, choice.notes
+    centre, width, height = choice.isthmus
+    entry_ct = frame.to_ct(choice.entry[None])[0]
+    d_ct = frame.axes_ct().T @ choice.direction
+    anterior_ct = entry_ct + choice.path_mm * d_ct
+    medial, sagittal = angles_of(sign, choice.direction)
+    margins = screw_margins(
+        scene,
+        entry_ct,
+        d_ct,
+        screw.length_mm,
+        screw.diameter_mm,
+        inner_scene,
+        breach_context(frame),
+    )
+    info = {
+        "planned_by": "auto",
+        "side": side,
+        "isthmus_center_mm": frame.to_ct(centre[None])[0].tolist(),
+        "isthmus_width_mm": width,
+        "isthmus_height_mm": height,
+        "path_to_anterior_cortex_mm": choice.path_mm,
+        "medial_angle_deg": float(np.degrees(medial)),
+        "sagittal_angle_deg": float(np.degrees(sagittal)),
+        "margins": margins.to_dict(),
+        "margin_required_mm": settings.margin_mm,
+        "vertebra_frame": frame.to_dict(),
+        "sizing": choice.sizing,
+        "warnings": notes,
+        "notes": mesh_notes + published_notes(name, float(np.degrees(medial)), choice.sizing),
+    }
+    target = entry_ct + screw.length_mm * d_ct
+    centre_ct = frame.to_ct(centre[None])[0]
+    estimate = PedicleEstimate(
+        side, centre_ct, d_ct, width, height, entry_ct, anterior_ct, medial, sagittal
+    )
+    return Trajectory(f"{name} {side}", entry_ct, target, screw, info), estimate
 
 
 def plan_safe_screws(

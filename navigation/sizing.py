@@ -336,6 +336,30 @@ def largest_screw(
     previous one found (the grid's margins are exact for the radius they are measured with).
     """
     arch_y = context_v.arch_front_y_mm
+    finest = _climb_seeds(sdf, sign, seeds, window, catalogue, margin_mm, arch_y)
+    # Each length's grid fit on every finest fan, once (the exact checks and the search read it).
+    fit_at = {
+        n: [_fit(rooms, probe, n, margin_mm, arch_y, window) for _, rooms, probe, _ in finest]
+        for n in window.lengths_mm
+    }
+    exact = _Exact(sdf, scene_v, context_v, sign, window, margin_mm, fit_at)
+    found = _climbed(exact, [fan for fan, *_ in finest], catalogue, window, sign)
+    if found is None:
+        return None
+    return _centred(exact, found, sdf, corridor, catalogue) or found
+
+
+def _climb_seeds(
+    sdf: SdfGrid,
+    sign: float,
+    seeds: list[tuple[Line, float, float]],
+    window: LengthWindow,
+    catalogue: Catalogue,
+    margin_mm: float,
+    arch_y: float,
+) -> list[tuple[list[Line], LineRooms, float, Line]]:
+    """The hill climb on the grid about each distinct seed (:func:`largest_screw`): its finest
+    fan, that fan's rooms, the probe radius they were measured with, and the best line."""
     longest = window.lengths_mm[0]
     r_lo, r_hi = catalogue.diameters_mm[0] / 2.0, catalogue.diameters_mm[-1] / 2.0 + 0.5
     finest: list[tuple[list[Line], LineRooms, float, Line]] = []
@@ -354,78 +378,102 @@ def largest_screw(
                 if k == 0:
                     break
         finest.append((fan, rooms, probe, line))
+    return finest
 
-    # Each length's grid fit on every finest fan, once (the exact checks and the search read it).
-    fit_at = {
-        n: [_fit(rooms, probe, n, margin_mm, arch_y, window) for _, rooms, probe, _ in finest]
-        for n in window.lengths_mm
-    }
-    top_grid = max(float(f.max()) for fits in fit_at.values() for f in fits)
-    checks = 0
-    shortfall = 0.0  # how far the last exact check fell short of the margin (0: other rules)
 
-    def exact(line: Line, length: float, diameter: float) -> Sized | None:
-        nonlocal checks, shortfall
-        shortfall = 0.0
-        d = direction_from_angles(sign, line.medial, line.sagittal)
-        ok, entry, path = line_paths(sdf, line.pivot[None], d[None])
-        if not ok[0] or not window.allows(length, float(path[0])):
+@dataclass
+class _Exact:
+    """The exact check of a screw on a line (vertebra frame; :func:`sized_on_line`'s, with the
+    grid's estimate), counting the checks; ``shortfall``: how far the last check fell short of
+    the margin (0: it passed, or another rule failed). ``fit_at``: each length's grid fit on
+    the finest fans, for the grid's largest diameter a :class:`Sized` reports."""
+
+    sdf: SdfGrid
+    scene_v: o3d.t.geometry.RaycastingScene
+    context_v: BreachContext
+    sign: float
+    window: LengthWindow
+    margin_mm: float
+    fit_at: dict[float, list[np.ndarray]]
+    checks: int = 0
+    shortfall: float = 0.0
+
+    @property
+    def top_grid(self) -> float:
+        """The grid's largest fit at any length, mm."""
+        return max(float(f.max()) for fits in self.fit_at.values() for f in fits)
+
+    def __call__(self, line: Line, length: float, diameter: float) -> Sized | None:
+        self.shortfall = 0.0
+        d = direction_from_angles(self.sign, line.medial, line.sagittal)
+        ok, entry, path = line_paths(self.sdf, line.pivot[None], d[None])
+        if not ok[0] or not self.window.allows(length, float(path[0])):
             return None  # the line's own chord: a moved line may be shorter than the corridor's
-        checks += 1
-        m = screw_margins(scene_v, entry[0], d, length, diameter, None, context_v, sdf)
-        broken = rule_failures(m, entry[0], float(path[0]), length, window, arch_y, margin_mm)
+        self.checks += 1
+        m = screw_margins(
+            self.scene_v, entry[0], d, length, diameter, None, self.context_v, self.sdf
+        )
+        arch_y = self.context_v.arch_front_y_mm
+        broken = rule_failures(
+            m, entry[0], float(path[0]), length, self.window, arch_y, self.margin_mm
+        )
         if broken:
-            if len(broken) == 1 and m.grade == "A" and m.margin_mm < margin_mm:
-                shortfall = margin_mm - m.margin_mm  # else another rule: a neighbour may keep it
+            if len(broken) == 1 and m.grade == "A" and m.margin_mm < self.margin_mm:
+                self.shortfall = self.margin_mm - m.margin_mm  # else another rule
             return None
         # The grid's largest at this length (a line the exact climb reached may be the only
         # one that keeps the length rule there: then the grid's largest at any length).
-        grid = max(float(f.max()) for f in fit_at[length])
-        grid = grid if np.isfinite(grid) else (top_grid if np.isfinite(top_grid) else 0.0)
-        return Sized(Screw(diameter, length), entry[0], d, float(path[0]), grid, checks)
+        grid = max(float(f.max()) for f in self.fit_at[length])
+        top = self.top_grid
+        grid = grid if np.isfinite(grid) else (top if np.isfinite(top) else 0.0)
+        return Sized(Screw(diameter, length), entry[0], d, float(path[0]), grid, self.checks)
 
-    refined = [0]  # sizes refined by the exact climb
 
-    def climbed() -> Sized | None:
-        """From the largest diameter the grid allows down, the first climbed line (longest
-        length first) that passes the exact check; when a size's lines all missed the margin
-        by no more than ``REFINE_MISS_MM``, the nearest miss moved by the exact climb."""
-        for diameter in [x for x in catalogue.diameters_mm if x <= top_grid + 2 * SIZE_SLACK_MM][
-            ::-1
-        ]:
-            near: list[tuple[float, Line, float]] = []  # (shortfall, line, length)
-            for length in window.lengths_mm:
-                for (fan, *_), fit in zip(finest, fit_at[length], strict=True):
-                    order = np.argsort(-fit, kind="stable")[:EXACT_TRIES]
-                    for rank, k in enumerate(order[fit[order] >= diameter - 2 * SIZE_SLACK_MM]):
-                        if rank > 0 and shortfall > NEAR_MISS_MM:
-                            break  # the line before missed by far: its neighbours will too
-                        sized = exact(fan[int(k)], length, diameter)
-                        if sized is not None:
-                            return sized
-                        if 0.0 < shortfall <= REFINE_MISS_MM:
-                            near.append((shortfall, fan[int(k)], length))
-            if near and refined[0] < REFINED_SIZES:
-                refined[0] += 1
-                _, line, length = min(near, key=lambda x: x[0])
-                sized = _exact_climb(exact, lambda: shortfall, sign, line, length, diameter)
-                if sized is not None:
-                    return sized
-        return None
+def _climbed(
+    exact: _Exact, fans: list[list[Line]], catalogue: Catalogue, window: LengthWindow, sign: float
+) -> Sized | None:
+    """From the largest diameter the grid allows down, the first line of the finest ``fans``
+    (longest length first) that passes the exact check; when a size's lines all missed the
+    margin by no more than ``REFINE_MISS_MM``, the nearest miss moved by the exact climb (for
+    at most ``REFINED_SIZES`` sizes)."""
+    top_grid = exact.top_grid
+    refined = 0
+    for diameter in [x for x in catalogue.diameters_mm if x <= top_grid + 2 * SIZE_SLACK_MM][::-1]:
+        near: list[tuple[float, Line, float]] = []  # (shortfall, line, length)
+        for length in window.lengths_mm:
+            for fan, fit in zip(fans, exact.fit_at[length], strict=True):
+                order = np.argsort(-fit, kind="stable")[:EXACT_TRIES]
+                for rank, k in enumerate(order[fit[order] >= diameter - 2 * SIZE_SLACK_MM]):
+                    if rank > 0 and exact.shortfall > NEAR_MISS_MM:
+                        break  # the line before missed by far: its neighbours will too
+                    sized = exact(fan[int(k)], length, diameter)
+                    if sized is not None:
+                        return sized
+                    if 0.0 < exact.shortfall <= REFINE_MISS_MM:
+                        near.append((exact.shortfall, fan[int(k)], length))
+        if near and refined < REFINED_SIZES:
+            refined += 1
+            _, line, length = min(near, key=lambda x: x[0])
+            sized = _exact_climb(exact, lambda: exact.shortfall, sign, line, length, diameter)
+            if sized is not None:
+                return sized
+    return None
 
-    found = climbed()
-    if found is None:
-        return None
-    # The line: the centre of the lines about the corridor's centre that take the size at the
-    # longest length any of them takes it (the screw centred in the pedicle, not wherever the
-    # climb stopped: a moved copy gets the same line), checked exactly with its nearest lines.
-    # A size that fits only off the corridor (a sliver the climb found) gives way to the next
-    # smaller one, centred: the size at most one step below the largest found. Only if
-    # neither centres, the climbed line.
-    cf = Fan.about(sign, corridor)
+
+def _centred(
+    exact: _Exact, found: Sized, sdf: SdfGrid, corridor: Line, catalogue: Catalogue
+) -> Sized | None:
+    """The line for the size found: the centre of the lines about the corridor's centre that
+    take it at the longest length any of them takes it (the screw centred in the pedicle, not
+    wherever the climb stopped: a moved copy gets the same line), checked exactly with its
+    nearest lines. A size that fits only off the corridor (a sliver the climb found) gives way
+    to the next smaller one, centred: the size at most one step below the largest found. None
+    if neither centres (then the climbed line)."""
+    window, margin_mm, arch_y = exact.window, exact.margin_mm, exact.context_v.arch_front_y_mm
+    cf = Fan.about(exact.sign, corridor)
     smaller = [x for x in catalogue.diameters_mm if x < found.screw.diameter_mm][-1:]
     for diameter in [found.screw.diameter_mm, *smaller]:
-        rooms = screw_rooms(sdf, cf.p, cf.d, diameter / 2.0, longest, arch_y)
+        rooms = screw_rooms(sdf, cf.p, cf.d, diameter / 2.0, window.lengths_mm[0], arch_y)
         for length in window.lengths_mm:  # each length's margin from the same stations
             excess = _fit(rooms, diameter / 2.0, length, margin_mm, arch_y, window) - (
                 diameter - 2 * SIZE_SLACK_MM
@@ -437,7 +485,7 @@ def largest_screw(
                 centred = exact(line, length, diameter)
                 if centred is not None:
                     return centred
-    return found
+    return None
 
 
 def _exact_climb(exact, shortfall, sign: float, line: Line, length: float, diameter: float):
