@@ -232,10 +232,8 @@ def screw_margins(
     """Margins, breach and grade of a screw from ``entry`` along ``direction`` (ct, mm).
 
     A screw whose circumference never gets fully inside is judged on all of it past 1 mm.
-    ``estimate`` (an approximation of the signed distance to ``outer`` within its bound, in
-    the same frame) spares the closest-point queries that cannot decide the result
-    (:func:`navigation.raycast.signed_distance_deciding`): the same result, several times
-    faster.
+    ``estimate`` (the signed distance to ``outer`` within a bound, same frame) spares the
+    queries that cannot decide the result (:func:`navigation.raycast.signed_distance_deciding`).
     """
     entry = np.asarray(entry, float)
     d = np.asarray(direction, float)
@@ -245,16 +243,14 @@ def screw_margins(
     S, A = side.shape[:2]
     pts = np.concatenate([side.reshape(-1, 3), tip])
     along = np.concatenate([np.repeat(t, A), np.full(len(tip), length_mm)])
+
+    def pools(sign: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return _judged_and_walls(sign, t, along, length_mm, pts, context)[1:]
+
     if estimate is None:
         sd = signed_distance(outer, pts)
-    else:
-        sd = signed_distance_deciding(
-            outer,
-            pts,
-            estimate,
-            lambda sign: _judged_and_walls(sign, t, along, length_mm, pts, context)[1:],
-            S * A,
-        )
+    else:  # the tip disc's centre (S * A) is measured too: it says whether the tip is through
+        sd = signed_distance_deciding(outer, pts, estimate, pools, S * A)
     t_full, judged, walls = _judged_and_walls(sd, t, along, length_mm, pts, context)
     pts_j, sd_j = pts[judged], sd[judged]
     k = int(np.argmax(sd_j))

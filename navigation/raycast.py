@@ -34,6 +34,9 @@ def signed_distance(scene: o3d.t.geometry.RaycastingScene, points: np.ndarray) -
     return scene.compute_signed_distance(pts, nsamples=SIGN_RAYS).numpy().astype(float)
 
 
+FIRST_MM = 0.25  # the largest estimates measured first: within this of the largest
+
+
 class DistanceEstimate(Protocol):
     """An approximation of a scene's signed distance (mm, negative inside) with a bound:
     ``estimate(points)`` returns the values (M,) and their error bounds (M,), mm (inf where
@@ -59,10 +62,12 @@ def signed_distance_deciding(
     :func:`signed_distance` decides it. ``pools(sign)`` gives, from the signs (+-1), two
     masks: ``judged`` and ``walls``. The pool is the judged points outside the surface if any
     (a breach: its depth is their largest distance), else ``walls`` (the margin: their largest
-    signed distance). A pool point whose estimate plus its bound lies below the pool's largest
-    estimate less its bound cannot hold the largest value: its closest-point query is left
-    out, its value set to -inf inside and to 1e-30 outside (its sign kept). Every other pool
-    point and point ``always`` is measured exactly. Where a measured value lies outside its
+    signed distance). Measured first: the pool's points whose estimates lie within
+    ``FIRST_MM`` of its largest, and point ``always``. A pool point whose estimate plus its
+    bound lies below the floor (the largest of the pool's estimates less their bounds and of
+    the values measured) cannot hold the largest value: its closest-point query is left out,
+    its value set to -inf inside and to 1e-30 outside (its sign kept); the pool's other points
+    are measured. Where a measured value lies outside its
     estimate's bound (the estimate is wrong there: its sign disagrees with the rays, or its
     bound does not hold) or is 0, every point is measured (:func:`signed_distance`).
     """
@@ -76,16 +81,33 @@ def signed_distance_deciding(
     judged, walls = pools(sign)
     breach = judged & ~inside
     pool = breach if breach.any() else walls
+    # First the pool's largest estimates: the largest exact value among them raises the floor
+    # (the pool's largest is at least that), which leaves out more of the rest.
     floor = float(np.max(np.where(pool, values - error, -np.inf), initial=-np.inf))
-    need = pool & (values + error >= floor)
-    need[always] = True
-    dist = scene.compute_distance(o3d.core.Tensor(pts[need])).numpy().astype(float)
-    exact = sign[need] * dist
-    if np.any(dist <= 0.0) or np.any(np.abs(exact - values[need]) > error[need]):
+    top = float(np.max(np.where(pool, values, -np.inf), initial=-np.inf))
+    first = pool & (values >= top - FIRST_MM)
+    first[always] = True
+    exact = np.full(len(pts), np.nan)
+    if not _measure(scene, pts, first, sign, values, error, exact):
         return signed_distance(scene, points)
+    floor = max(floor, float(np.max(np.where(pool & first, exact, -np.inf), initial=-np.inf)))
+    rest = pool & ~first & (values + error >= floor)
+    if not _measure(scene, pts, rest, sign, values, error, exact):
+        return signed_distance(scene, points)
+    need = first | rest
     out = np.where(inside, -np.inf, 1e-30)
-    out[need] = exact
+    out[need] = exact[need]
     return out
+
+
+def _measure(scene, pts, where, sign, values, error, exact) -> bool:
+    """The signed distances of the points ``where`` (M,) bool into ``exact`` (M,); False if
+    one is 0 or lies outside its estimate's bound (then the estimate cannot be trusted)."""
+    if not where.any():
+        return True
+    dist = scene.compute_distance(o3d.core.Tensor(pts[where])).numpy().astype(float)
+    exact[where] = sign[where] * dist
+    return not (np.any(dist <= 0.0) or np.any(np.abs(exact[where] - values[where]) > error[where]))
 
 
 # Scan-line rays start this far (mm) off the grid's lines, along no axis of the grid: a mesh
