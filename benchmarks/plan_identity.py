@@ -74,7 +74,7 @@ def record(out: Path) -> None:
 
 def compare(old_path: Path, new_path: Path) -> int:
     old, new = json.loads(old_path.read_text()), json.loads(new_path.read_text())
-    differ, de_max, da_max = [], 0.0, 0.0
+    differ, de_max, da_max, dm_max = [], 0.0, 0.0, 0.0
     for key in sorted(set(old) | set(new)):
         a, b = old.get(key), new.get(key)
         if a is None or b is None or ("unplannable" in a) != ("unplannable" in b):
@@ -88,6 +88,7 @@ def compare(old_path: Path, new_path: Path) -> int:
         cos = float(np.clip(np.dot(a["axis"], b["axis"]), -1.0, 1.0))
         da = float(np.degrees(np.arccos(cos)))
         de_max, da_max = max(de_max, de), max(da_max, da)
+        dm_max = max(dm_max, abs(a["margin_mm"] - b["margin_mm"]))
         if (
             a["screw"] != b["screw"]
             or a["refused"] != b["refused"]
@@ -101,7 +102,8 @@ def compare(old_path: Path, new_path: Path) -> int:
             )
     print(
         f"{len(old)} / {len(new)} trajectories; largest entry change {de_max:.4f} mm, axis "
-        f"{da_max:.4f} deg; {len(differ)} beyond same screw, {ENTRY_MM} mm, {AXIS_DEG} deg"
+        f"{da_max:.4f} deg, margin {dm_max:.4f} mm; {len(differ)} beyond same screw, "
+        f"{ENTRY_MM} mm, {AXIS_DEG} deg"
     )
     for line in differ:
         print("  " + line)
