@@ -63,6 +63,7 @@ def record(out: Path) -> None:
                     "axis": t.direction.tolist(),
                     "refused": bool(t.info["warnings"]),
                     "margin_mm": t.info["margins"]["margin_mm"],
+                    "margins": t.info["margins"],
                     "exact_checks": t.info["sizing"].get("exact_checks"),
                     "seconds": seconds,
                 }
@@ -105,6 +106,11 @@ def compare(old_path: Path, new_path: Path) -> int:
         f"{da_max:.4f} deg, margin {dm_max:.4f} mm; {len(differ)} beyond same screw, "
         f"{ENTRY_MM} mm, {AXIS_DEG} deg"
     )
+    both = [k for k in set(old) & set(new) if "margins" in old[k] and "margins" in new[k]]
+    margins = [k for k in both if old[k]["margins"] != new[k]["margins"]]
+    print(f"margins records (every field) compared on {len(both)}, differ on {len(margins)}")
+    for key in sorted(margins):
+        print(f"  {key}: {old[key]['margins']} -> {new[key]['margins']}")
     for line in differ:
         print("  " + line)
     checks = [sum(x.get("exact_checks") or 0 for x in d.values()) for d in (old, new)]

@@ -381,7 +381,7 @@ def plan_vertebra_full(
             continue
         heights.append(choice.isthmus[0][2] / max(frame.body_half_height_mm, 1.0))
         trajectory, pedicle = _placed(
-            choice, (scene, inner_scene), frame, (name, side, sign), settings, mesh_notes
+            choice, (scene, inner_scene, sdf), frame, (name, side, sign), settings, mesh_notes
         )
         plan.trajectories.append(trajectory)
         plan.pedicles.append(pedicle)
@@ -413,6 +413,23 @@ def _vertebra_space(
     return scene_v, SdfGrid(scene_v, lo, hi), context_v
 
 
+@dataclass(frozen=True)
+class GridInCt:
+    """The vertebra-frame grid's estimate of the distance to the mesh at points in ct
+    (:class:`navigation.raycast.DistanceEstimate`): the mesh in the vertebra frame is the ct
+    mesh moved by ``T_vertebra_ct``, its vertices rounded to float32 again, so the bound
+    widens by ``ROUNDING_MM``."""
+
+    sdf: SdfGrid
+    T_vertebra_ct: np.ndarray
+    ROUNDING_MM = 1e-3
+
+    def estimate(self, points_ct: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        T = self.T_vertebra_ct
+        values, error = self.sdf.estimate(points_ct @ T[:3, :3].T + T[:3, 3])
+        return values, error + self.ROUNDING_MM
+
+
 def _placed(
     choice: _Choice,
     scenes: tuple,
@@ -422,9 +439,10 @@ def _placed(
     mesh_notes: list[str],
 ) -> tuple[Trajectory, PedicleEstimate]:
     """The chosen screw in ct: its trajectory, with its margins measured on the mesh itself
-    (``scenes``: the outer surface's and the inner's or None) and the record a surgeon reads,
+    (``scenes``: the outer surface's, the inner's or None, and the vertebra-frame grid that
+    estimates the outer's distances, :class:`GridInCt`) and the record a surgeon reads,
     and the pedicle's estimate (``pedicle``: the vertebra's name, the side and its sign)."""
-    scene, inner_scene = scenes
+    scene, inner_scene, sdf = scenes
     name, side, sign = pedicle
     screw, notes = choice.screw, choice.notes
     centre, width, height = choice.isthmus
@@ -440,6 +458,7 @@ def _placed(
         screw.diameter_mm,
         inner_scene,
         breach_context(frame),
+        GridInCt(sdf, frame.T_vertebra_ct),
     )
     info = {
         "planned_by": "auto",
