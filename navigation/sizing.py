@@ -43,18 +43,22 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
-from scipy import ndimage
 
 from navigation.corridor import (
     TIP_CLEARANCE_MM,
     LineRooms,
     SdfGrid,
-    axial_basis,
     direction_from_angles,
     line_paths,
     screw_rooms,
 )
 from navigation.margins import BreachContext, screw_margins
+from navigation.screw_lines import (
+    Fan,
+    Line,
+    local_fan,
+    moves,
+)
 from navigation.screws import Catalogue, Screw
 
 MAX_ENTRY_ZONE_MM = 10.0  # a screw must be fully inside the bone within this depth
@@ -69,20 +73,11 @@ DEPTH_FRACTION = 0.7
 # Spine J 2010; Dath et al., Clin Biomech 2007), 70 % of which is 21 mm.
 DEFAULT_LEVEL_MIN_MM = {"lumbar": 35.0, "sacral": 35.0, "thoracic": 25.0, "porcine": 20.0}
 UNNAMED_MIN_MM = 25.0  # cervical or a vertebra without a level name
-MEDIAL_LIMIT_DEG = (0.0, 50.0)  # the medial angles a screw may take: convergent, always
-SAGITTAL_LIMIT_DEG = (-20.0, 20.0)  # and the sagittal angles, from the superior endplate
 LOCAL_STEPS = ((1.5, 3.0), (0.75, 1.5), (0.35, 0.7), (0.2, 0.4))  # (pivot mm, angle deg)
 CLIMBS = 3  # local fans at one step while the best line is not the centre
-CENTRING_FAN = (
-    1.0,
-    12.0,
-    8.0,
-    2.0,
-)  # about the corridor: pivot mm, +/- medial, +/- sagittal, step (deg)
 CENTRE_ALTERNATIVES = 3  # lines nearest the centre tried when the centre itself fails
 EXACT_TRIES = 3  # a fan's best lines checked exactly for a size before the next size down
 NEAR_MISS_MM = 0.1  # ... when the best fell short of the margin by no more than this
-CENTRE_BAND_MM = 1.0  # the lines whose diameter room is within this of the best are the centre
 # A size whose best line missed the margin by no more than REFINE_MISS_MM: the line moved one
 # step at a time (pivot across the line, each angle), checked exactly, while the margin grows
 # (the grid's room can miss a wall the exact check sees near the entry cortex, on a terraced
@@ -183,15 +178,6 @@ def length_window(
 
 
 @dataclass(frozen=True)
-class Line:
-    """A line through a pedicle: a pivot (vertebra frame, mm) and its angles (rad)."""
-
-    pivot: np.ndarray
-    medial: float
-    sagittal: float
-
-
-@dataclass(frozen=True)
 class Sized:
     """The chosen screw on its line (vertebra frame), with what the search measured."""
 
@@ -201,25 +187,6 @@ class Sized:
     path_mm: float
     grid_diameter_mm: float  # the largest diameter the grid allowed at the chosen length
     exact_checks: int
-
-
-def _clamp(medial: np.ndarray, sagittal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    m = np.clip(medial, *np.deg2rad(MEDIAL_LIMIT_DEG))
-    return m, np.clip(sagittal, *np.deg2rad(SAGITTAL_LIMIT_DEG))
-
-
-def local_fan(sign: float, line: Line, pivot_mm: float, angle_deg: float) -> list[Line]:
-    """Lines about ``line``: the pivot moved across the line and the angles turned by one step
-    of ``pivot_mm`` and ``angle_deg`` each way (3^4 lines, the first is ``line`` itself;
-    angles kept within the limits)."""
-    d = direction_from_angles(sign, line.medial, line.sagittal)
-    u, v = axial_basis(d)
-    k = np.array([0, -1, 1])
-    a, b, m, g = (x.ravel() for x in np.meshgrid(k, k, k, k, indexing="ij"))
-    pivots = line.pivot + pivot_mm * (a[:, None] * u + b[:, None] * v)
-    step = np.deg2rad(angle_deg)
-    medial, sagittal = _clamp(line.medial + step * m, line.sagittal + step * g)
-    return [Line(p, float(x), float(y)) for p, x, y in zip(pivots, medial, sagittal, strict=True)]
 
 
 def _measure(
@@ -497,7 +464,7 @@ def _exact_climb(exact, shortfall, sign: float, line: Line, length: float, diame
     for pivot_mm, angle_deg in EXACT_STEPS:
         for _ in range(EXACT_CLIMBS):
             scored = []
-            for move in _moves(sign, line, pivot_mm, angle_deg):
+            for move in moves(sign, line, pivot_mm, angle_deg):
                 sized = exact(move, length, diameter)
                 if sized is not None:
                     return sized
@@ -507,95 +474,3 @@ def _exact_climb(exact, shortfall, sign: float, line: Line, length: float, diame
                 break
             best, line = min(scored, key=lambda x: x[0])
     return None
-
-
-def _moves(sign: float, line: Line, pivot_mm: float, angle_deg: float) -> list[Line]:
-    """The eight one-step moves of a line: its pivot across it (both axes, each way), its
-    medial and its sagittal angle each way (within the limits)."""
-    u, v = axial_basis(direction_from_angles(sign, line.medial, line.sagittal))
-    out = [
-        Line(line.pivot + s * pivot_mm * w, line.medial, line.sagittal)
-        for w in (u, v)
-        for s in (1, -1)
-    ]
-    a = np.deg2rad(angle_deg)
-    for s in (1.0, -1.0):
-        medial, sagittal = _clamp(np.array(line.medial + s * a), np.array(line.sagittal + s * a))
-        if abs(float(medial) - line.medial) > 1e-9:
-            out.append(Line(line.pivot, float(medial), line.sagittal))
-        if abs(float(sagittal) - line.sagittal) > 1e-9:
-            out.append(Line(line.pivot, line.medial, float(sagittal)))
-    return out
-
-
-@dataclass(frozen=True)
-class Fan:
-    """A fan of lines (vertebra frame): pivots (P, 3) times medial (M,) and sagittal (S,)
-    angles (rad), as lines ``p``, ``d`` (P * M * S, 3) in that order."""
-
-    pivots: np.ndarray
-    medial: np.ndarray
-    sagittal: np.ndarray
-    p: np.ndarray
-    d: np.ndarray
-
-    @classmethod
-    def about(cls, sign: float, line: Line) -> Fan:
-        """The centring fan about a line: its pivot moved across it on a 3 x 3 grid of
-        ``CENTRING_FAN[0]`` mm, the medial angle ``CENTRING_FAN[1]`` deg and the sagittal
-        ``CENTRING_FAN[2]`` deg each way in ``CENTRING_FAN[3]`` deg steps (within the limits):
-        wider medially, where a wide pedicle's screws spread (L5), than along the endplate."""
-        pivot_mm, medial_deg, sagittal_deg, step_deg = CENTRING_FAN
-        u, v = axial_basis(direction_from_angles(sign, line.medial, line.sagittal))
-        k = np.arange(-1, 2)
-        a, b = (x.ravel() for x in np.meshgrid(k, k, indexing="ij"))
-        pivots = line.pivot + pivot_mm * (a[:, None] * u + b[:, None] * v)
-
-        def turns(half_deg: float) -> np.ndarray:
-            return np.deg2rad(np.arange(-half_deg, half_deg + 1e-9, step_deg))
-
-        medial = np.unique(np.clip(line.medial + turns(medial_deg), *np.deg2rad(MEDIAL_LIMIT_DEG)))
-        sagittal = np.unique(
-            np.clip(line.sagittal + turns(sagittal_deg), *np.deg2rad(SAGITTAL_LIMIT_DEG))
-        )
-        M, G = np.meshgrid(medial, sagittal, indexing="ij")
-        d = direction_from_angles(sign, M.ravel(), G.ravel())
-        p = np.repeat(pivots, len(d), axis=0)
-        return cls(pivots, medial, sagittal, p, np.tile(d, (len(pivots), 1)))
-
-    def centre(self, excess: np.ndarray) -> Line | None:
-        """The weighted centre of the lines with ``excess`` >= 0 (mm), weighted as the
-        corridor is (:func:`navigation.corridor.choose_corridor`): from 0 at
-        ``CENTRE_BAND_MM`` below the largest excess to 1 at it, in the connected set of
-        angles that holds the largest; None if none. Relative to the largest, the weights are
-        continuous in the bone (a line near the size's threshold does not flip the centre)."""
-        e = excess.reshape(len(self.pivots), len(self.medial), len(self.sagittal))
-        if not (e >= 0).any():
-            return None
-        top = float(e.max())
-        w = np.where(e >= 0, np.clip((e - (top - CENTRE_BAND_MM)) / CENTRE_BAND_MM, 0.0, 1.0), 0.0)
-        _, i, j = np.unravel_index(int(np.argmax(e)), e.shape)
-        labels, _ = ndimage.label((e >= 0).any(axis=0))
-        w = w * (labels == labels[i, j])[None]
-        total = float(w.sum())
-        return Line(  # the weighted mean of the pivots and of the angles
-            w.sum(axis=(1, 2)) @ self.pivots / total,
-            float(w.sum(axis=(0, 2)) @ self.medial / total),
-            float(w.sum(axis=(0, 1)) @ self.sagittal / total),
-        )
-
-    def nearest(self, excess: np.ndarray, centre: Line, count: int) -> list[Line]:
-        """The ``count`` lines with ``excess`` >= 0 nearest to ``centre`` (1 mm of pivot
-        counting as 1 deg)."""
-        P, M, S = len(self.pivots), len(self.medial), len(self.sagittal)
-        q, i, j = np.unravel_index(np.flatnonzero(excess >= 0), (P, M, S))
-        far = (
-            np.linalg.norm(self.pivots[q] - centre.pivot, axis=1)
-            + np.degrees(np.abs(self.medial[i] - centre.medial))
-            + np.degrees(np.abs(self.sagittal[j] - centre.sagittal))
-        )
-        order = np.argsort(far, kind="stable")[:count]
-        return [
-            Line(self.pivots[q[k]], float(self.medial[i[k]]), float(self.sagittal[j[k]]))
-            for k in order
-        ]
