@@ -61,15 +61,18 @@ def _steps(a, b) -> int:
 
 
 def run() -> dict[str, float]:
-    rows, res, times, loads = [], {}, [], []
+    rows, res, times, loads, cpus = [], {}, [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         vertebrae = _vertebrae(Path(tmp))
         plans = {}
         for name, path in vertebrae:
             mesh = load_mesh(path)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             plans[name] = (mesh, plan_vertebra(mesh, name.split()[-1]))
             times.append(time.perf_counter() - t0)
+            cpus.append(
+                time.process_time() - c0
+            )  # all its threads: the figure a busy machine keeps
             loads.append(median_seconds(lambda path=path: load_mesh(path), 1))
         grades, margins, human_medial, refused = [], [], {}, []
         for name, (_, trajectories) in plans.items():
@@ -114,6 +117,7 @@ def run() -> dict[str, float]:
     res.update(
         plan_s=float(np.median(times)),
         plan_max_s=float(np.max(times)),
+        plan_cpu_s=float(np.median(cpus)),
         load_s=float(np.median(loads)),
         grade_a=float(np.mean([g == "A" for g in grades])),
         margin_min=float(np.min(margins)),
@@ -158,7 +162,8 @@ def run() -> dict[str, float]:
         (
             "plan one vertebra, both pedicles, frame included (s)",
             f"median {res['plan_s']:.2f}, max {res['plan_max_s']:.2f}",
-            f"loading the mesh {res['load_s']:.2f} (x{res['plan_s'] / res['load_s']:.0f})",
+            f"CPU median {res['plan_cpu_s']:.2f}; loading the mesh {res['load_s']:.2f} "
+            f"(x{res['plan_s'] / res['load_s']:.0f})",
             "<= 2 s",
         ),
     ]
@@ -260,11 +265,12 @@ def run_spine() -> dict[str, float]:
         exe = str(Path(sys.executable).parent / "spine-nav")
         cmd = [exe, "plan", "--seg", str(seg), "--levels"]
         cmd += ["T10-L5", "--label-scheme", "totalsegmentator", "--auto"]
-        walls = []
+        walls, cpus = [], []
         for k in range(2):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), _children_cpu()
             r = subprocess.run([*cmd, "--out", f"{tmp}/p{k}.json"], capture_output=True, text=True)
             walls.append(time.perf_counter() - t0)
+            cpus.append(_children_cpu() - c0)
             assert r.returncode == 0, r.stderr
         planned = r.stdout.strip().splitlines()[-2]
 
@@ -277,20 +283,29 @@ def run_spine() -> dict[str, float]:
         t0 = time.perf_counter()
         serial()
         peer = time.perf_counter() - t0
-    wall = float(np.median(walls))
+    wall, cpu = float(np.median(walls)), float(np.median(cpus))
     print_table(
         "A whole spine from one label map (issue 21)",
         [
             (
                 "plan --seg --levels T10-L5 (8 levels), the command's wall time (s)",
                 f"{wall:.1f}",
-                f"one process, level by level, no start-up: {peer:.1f} (x{peer / wall:.2f})",
+                f"CPU {cpu:.1f} (the command and its workers); one process, level by level, "
+                f"no start-up: {peer:.1f} (x{peer / wall:.2f})",
                 "<= 12 s",
             ),
             ("  what it printed", planned, "", ""),
         ],
     )
-    return {"spine_s": wall, "spine_serial_s": peer}
+    return {"spine_s": wall, "spine_cpu_s": cpu, "spine_serial_s": peer}
+
+
+def _children_cpu() -> float:
+    """CPU seconds (user + system) of the finished child processes and theirs."""
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 if __name__ == "__main__":
