@@ -100,9 +100,18 @@ def signed_distance_deciding(
     return out
 
 
-def _measure(scene, pts, where, sign, values, error, exact) -> bool:
-    """The signed distances of the points ``where`` (M,) bool into ``exact`` (M,); False if
-    one is 0 or lies outside its estimate's bound (then the estimate cannot be trusted)."""
+def _measure(
+    scene: o3d.t.geometry.RaycastingScene,
+    pts: np.ndarray,
+    where: np.ndarray,
+    sign: np.ndarray,
+    values: np.ndarray,
+    error: np.ndarray,
+    exact: np.ndarray,
+) -> bool:
+    """The signed distances (mm) of the points ``pts[where]`` (``where`` (M,) bool; signs
+    ``sign`` (M,)) into ``exact`` (M,); False if one is 0 or lies outside its estimate's
+    bound (``values``, ``error`` (M,)): then the estimate cannot be trusted."""
     if not where.any():
         return True
     dist = scene.compute_distance(o3d.core.Tensor(pts[where])).numpy().astype(float)
