@@ -67,9 +67,10 @@ def signed_distance_deciding(
     bound lies below the floor (the largest of the pool's estimates less their bounds and of
     the values measured) cannot hold the largest value: its closest-point query is left out,
     its value set to -inf inside and to 1e-30 outside (its sign kept); the pool's other points
-    are measured. Where a measured value lies outside its
-    estimate's bound (the estimate is wrong there: its sign disagrees with the rays, or its
-    bound does not hold) or is 0, every point is measured (:func:`signed_distance`).
+    are measured, and so is every point whose sign the rays decide. Where a measured value
+    lies outside its estimate's bound (the estimate is wrong there: its sign disagrees with
+    the rays, or its bound does not hold) or is 0 (a sample on the surface, neither inside nor
+    outside), every point is measured (:func:`signed_distance`).
     """
     pts = np.ascontiguousarray(points, dtype=np.float32)
     values, error = estimate.estimate(points)
@@ -78,6 +79,10 @@ def signed_distance_deciding(
     query = o3d.core.Tensor(pts[rays])
     inside[rays] = scene.compute_occupancy(query, nsamples=SIGN_RAYS).numpy() > 0.5
     sign = np.where(inside, -1.0, 1.0)
+    exact = np.full(len(pts), np.nan)
+    # Near the surface the distance too: a sample on it (0) is neither inside nor outside.
+    if not _measure(scene, pts, rays, sign, values, error, exact):
+        return signed_distance(scene, points)
     judged, walls = pools(sign)
     breach = judged & ~inside
     pool = breach if breach.any() else walls
@@ -87,16 +92,16 @@ def signed_distance_deciding(
     top = float(np.max(np.where(pool, values, -np.inf), initial=-np.inf))
     first = pool & (values >= top - FIRST_MM)
     first[always] = True
-    exact = np.full(len(pts), np.nan)
-    if not _measure(scene, pts, first, sign, values, error, exact):
+    if not _measure(scene, pts, first & ~rays, sign, values, error, exact):
         return signed_distance(scene, points)
-    floor = max(floor, float(np.max(np.where(pool & first, exact, -np.inf), initial=-np.inf)))
-    rest = pool & ~first & (values + error >= floor)
+    known = first | rays
+    floor = max(floor, float(np.max(np.where(pool & known, exact, -np.inf), initial=-np.inf)))
+    rest = pool & ~known & (values + error >= floor)
     if not _measure(scene, pts, rest, sign, values, error, exact):
         return signed_distance(scene, points)
-    need = first | rest
+    measured = known | rest
     out = np.where(inside, -np.inf, 1e-30)
-    out[need] = exact[need]
+    out[measured] = exact[measured]
     return out
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import trimesh
 
 from anatomy_helpers import human, write_label_map
 from navigation.corridor import EXACT_ERROR_MM, SdfGrid
@@ -132,3 +133,18 @@ def test_any_estimate_within_its_bound_gives_the_same_result(bone):
         full = screw_margins(scene, entry, d, length, diameter)
         fast = screw_margins(scene, entry, d, length, diameter, estimate=_Noisy(scene, k))
         assert fast.to_dict() == full.to_dict()
+
+
+def test_samples_on_the_surface_are_neither_inside_nor_outside():
+    """A box whose top face the screw's first ring lies in (signed distance exactly 0): that
+    ring is not inside, so the full entry is the next station (0.25 mm), as the full check
+    says; down the axis, off it to the side and breaching, grazing a wall by 0.01 mm."""
+    box = trimesh.creation.box((20.0, 20.0, 60.0))
+    scene = raycasting_scene(box)
+    grid = SdfGrid(scene, box.bounds[0] - 3.0, box.bounds[1] + 3.0)
+    down = np.array([0.0, 0.0, -1.0])
+    for entry in ([0.0, 0.0, 30.0], [0.0, 0.0, 29.5], [9.0, 0.0, 30.0], [0.0, 6.99, 30.0]):
+        full = screw_margins(scene, np.array(entry), down, 40.0, 6.0)
+        fast = screw_margins(scene, np.array(entry), down, 40.0, 6.0, estimate=grid)
+        assert fast.to_dict() == full.to_dict()
+    assert full.margin_mm == pytest.approx(0.01, abs=1e-4)
