@@ -39,54 +39,27 @@ import trimesh
 
 from navigation.corridor import (
     PROBE_RADIUS_MM,
-    TIP_CLEARANCE_MM,
     PlanningError,
     SdfGrid,
     angles_of,
-    axial_basis,
-    centre_isthmus,
-    choose_corridor,
-    direction_from_angles,
-    fan_angles,
-    line_paths,
-    pedicle_path,
-    screw_rooms,
 )
 from navigation.formats.catalogue import load_catalogue
 from navigation.levels import region_of
 from navigation.margins import BreachContext, screw_margins
-from navigation.plan_checks import check_one_body, porcine_body, published_notes
+from navigation.pedicle_fan import corridor_window, pedicle_fan
+from navigation.plan_checks import check_one_body, published_notes
 from navigation.raycast import raycasting_scene
+from navigation.screw_lines import Line
 from navigation.screws import Catalogue, Screw, Trajectory
 from navigation.sizing import (
-    MEDIAL_LIMIT_DEG,
-    SAGITTAL_LIMIT_DEG,
-    Line,
-    entry_ok,
+    LengthWindow,
     largest_screw,
-    length_window,
-    level_minimum_mm,
     sized_on_line,
 )
 from navigation.tolerances import TOL
 from navigation.vertebra_frame import OrientationError, VertebraFrame, find_frame
 
-MEDIAL_FAN_DEG = (0.0, 50.0, 2.0)  # medial angles tried: from, to, step (convergent)
-SAGITTAL_FAN_DEG = (-14.0, 14.0, 2.0)  # sagittal angles tried (from the superior endplate)
-PIVOT_MM = 1.5  # pivots around the isthmus centre, across and up-down
 CRANIAL_PEDICLE_MIN = -0.15  # isthmus height / body half-height below which z is caudal
-
-
-def axis_depth(sdf: SdfGrid, sign: float, centre: np.ndarray, axis: np.ndarray) -> float | None:
-    """The pedicle axis's depth (mm): from its entry to the anterior cortex along the line
-    through the isthmus centre along the pedicle, its angles turned into the screw limits
-    (convergent); None if that line finds no path (vertebra frame)."""
-    medial, sagittal = angles_of(sign, axis)
-    medial = float(np.clip(medial, *np.deg2rad(MEDIAL_LIMIT_DEG)))
-    sagittal = float(np.clip(sagittal, *np.deg2rad(SAGITTAL_LIMIT_DEG)))
-    d = direction_from_angles(sign, medial, sagittal)
-    ok, _, path = line_paths(sdf, centre[None], d[None])
-    return float(path[0]) if ok[0] else None
 
 
 @dataclass(frozen=True)
@@ -160,98 +133,43 @@ def _screw_for(
     """The screw and its line for one pedicle (vertebra frame): the corridor, the length
     window from its chord, and the largest screw that keeps the margin
     (:func:`navigation.sizing.largest_screw`)."""
-    catalogue = settings.screws()
-    centre, axis = pedicle_path(sdf, frame, sign, side, context_v.body_back_y_mm)
-    centre, width, height = centre_isthmus(sdf, centre, axis)
-    medial, sagittal = fan_angles(MEDIAL_FAN_DEG), fan_angles(SAGITTAL_FAN_DEG)
-    M, G = np.meshgrid(medial, sagittal, indexing="ij")
-    d = direction_from_angles(sign, M.ravel(), G.ravel())
-    # Pivots: the isthmus centre and four points around it in its section.
-    u, v = axial_basis(axis)
-    offsets = [(0.0, 0.0), (-PIVOT_MM, 0.0), (PIVOT_MM, 0.0), (0.0, -PIVOT_MM), (0.0, PIVOT_MM)]
-    pivots = np.array([centre + a * u + b * v for a, b in offsets])
-    P, D = len(pivots), len(d)
-    p_all, d_all = np.repeat(pivots, D, axis=0), np.tile(d, (P, 1))
-    paths = line_paths(sdf, p_all, d_all)
-    path = paths[2]
-    # The fan's lines are measured with the shortest catalogue screw the level accepts (never
-    # the catalogue's 20 mm in a lumbar vertebra): a line too short for it is no corridor.
-    porcine = porcine_body(frame)
-    level_min = level_minimum_mm(region, catalogue, porcine)
-    shortest = next((n for n in catalogue.lengths_mm if n >= level_min - 1e-9), level_min)
-    length = np.maximum(
-        settings.length_fraction * path, np.minimum(shortest, path - TIP_CLEARANCE_MM)
-    )
-    rooms = screw_rooms(
-        sdf, p_all, d_all, PROBE_RADIUS_MM, float(length.max()), context_v.arch_front_y_mm, paths
-    )
-    usable = (
-        rooms.ok
-        & entry_ok(rooms.full_entry_mm, rooms.entry, context_v.arch_front_y_mm)
-        & (path >= shortest + TIP_CLEARANCE_MM)
-    )
-    room = np.where(usable, rooms.margin(length) + PROBE_RADIUS_MM, -np.inf)
-    isthmus = (centre, width, height)
-    if not np.isfinite(room).any():
-        raise PlanningError(
-            f"no room for the level's shortest screw ({catalogue.diameters_mm[0]:.1f} x "
-            f"{shortest:.0f} mm, its minimum length): isthmus {width:.1f} x {height:.1f} mm"
-        )
-    corridor = choose_corridor(room.reshape(P, *M.shape), pivots, medial, sagittal)
-    c_pivot, c_medial, c_sagittal = corridor.as_line()
-    c_dir = direction_from_angles(sign, c_medial, c_sagittal)
-    c_ok, _, c_path = line_paths(sdf, c_pivot[None], c_dir[None])
-    k_room = int(np.argmax(room))
-    chord = float(c_path[0]) if c_ok[0] else float(path[k_room])
-    # The depth that bounds the length from below: the pedicle axis's, or the corridor's
-    # chord where that is longer (both convergent; the longer asks the longer screw).
-    depth = max(axis_depth(sdf, sign, centre, axis) or 0.0, chord)
-    window, why = length_window(depth, region, catalogue, settings.length_fraction, porcine)
-    if window is None:
-        best_d = 2.0 * (float(room[k_room]) - settings.margin_mm)
-        raise PlanningError(
-            f"{why}; the best line found has room for a {max(best_d, 0.0):.1f} mm screw on a "
-            f"path of {float(path[k_room]):.1f} mm"
-        )
+    fan = pedicle_fan(sdf, sign, frame, side, region, settings, context_v)
+    corridor, window, sizing = corridor_window(sdf, sign, fan, region, settings)
     # Seeds for the size search: the fan's lines with the most room for the shortest and
     # for the longest acceptable screw.
+    k_room = int(np.argmax(fan.room))
     seeds = []
     for n in dict.fromkeys((window.lengths_mm[-1], window.lengths_mm[0])):
-        seed_room = np.where(usable, rooms.margin(n) + PROBE_RADIUS_MM, -np.inf)
+        seed_room = np.where(fan.usable, fan.rooms.margin(n) + PROBE_RADIUS_MM, -np.inf)
         k = int(np.argmax(seed_room))
         k = k if np.isfinite(seed_room[k]) else k_room
-        line = Line(p_all[k], *(float(x) for x in angles_of(sign, d_all[k])))
-        seeds.append((line, n, float(seed_room[k]) - settings.margin_mm))
-    sized = largest_screw(
-        sdf,
-        scene_v,
-        context_v,
-        sign,
-        seeds,
-        Line(c_pivot, c_medial, c_sagittal),
-        window,
-        catalogue,
-        settings.margin_mm,
-    )
-    sizing = {
-        "pedicle_chord_mm": chord,
-        "pedicle_axis_depth_mm": depth,
-        "length_min_mm": window.minimum_mm,
-        "lengths_considered_mm": list(window.lengths_mm),
-        "length_floor_mm": window.level_min_mm,
-        "length_rule": window.describe(),
-        "region": region,
-        "porcine": porcine,
-    }
+        seeds.append((fan.line(k, sign), n, float(seed_room[k]) - settings.margin_mm))
+    catalogue, margin = settings.screws(), settings.margin_mm
+    sized = largest_screw(sdf, scene_v, context_v, sign, seeds, corridor, window, catalogue, margin)
     if sized is not None:
         sizing.update(grid_diameter_mm=sized.grid_diameter_mm, exact_checks=sized.exact_checks)
         return _Choice(
-            sized.screw, sized.entry, sized.direction, sized.path_mm, isthmus, [], sizing
+            sized.screw, sized.entry, sized.direction, sized.path_mm, fan.isthmus, [], sizing
         )
-    # The search found no screw: the line with the most room, sized on its own (the largest
-    # diameter, then the longest length, that meets the rule there); else its smallest screw,
-    # refused with what it breaks of the rule.
-    k_line = Line(p_all[k_room], *(float(x) for x in angles_of(sign, d_all[k_room])))
+    line = fan.line(k_room, sign)
+    return _fallback(sdf, scene_v, context_v, sign, line, window, settings, fan.isthmus, sizing)
+
+
+def _fallback(
+    sdf: SdfGrid,
+    scene_v: o3d.t.geometry.RaycastingScene,
+    context_v: BreachContext,
+    sign: float,
+    k_line: Line,
+    window: LengthWindow,
+    settings: PlanSettings,
+    isthmus: tuple[np.ndarray, float, float],
+    sizing: dict,
+) -> _Choice:
+    """The search found no screw: the line with the most room, sized on its own (the largest
+    diameter, then the longest length, that meets the rule there); else its smallest screw,
+    refused with what it breaks of the rule."""
+    catalogue, margin = settings.screws(), settings.margin_mm
     best = None
     for diameter in catalogue.diameters_mm:
         fits = [
@@ -259,7 +177,7 @@ def _screw_for(
             for n in window.lengths_mm
             if (
                 found := sized_on_line(
-                    sdf, scene_v, context_v, sign, k_line, n, diameter, window, settings.margin_mm
+                    sdf, scene_v, context_v, sign, k_line, n, diameter, window, margin
                 )
             )[1]
             == []
@@ -273,7 +191,7 @@ def _screw_for(
         return _Choice(screw, entry, direction, path_mm, isthmus, [], sizing)
     n, diameter = window.lengths_mm[-1], catalogue.diameters_mm[0]
     (screw, entry, direction, path_mm, m), broken = sized_on_line(
-        sdf, scene_v, context_v, sign, k_line, n, diameter, window, settings.margin_mm
+        sdf, scene_v, context_v, sign, k_line, n, diameter, window, margin
     )
     note = (
         f"no screw meets the planner's rule; the best, with the most room, is {screw.name}: "
@@ -308,19 +226,8 @@ def plan_vertebra_full(
     mesh_notes = check_one_body(mesh)
     scene = raycasting_scene(mesh)
     frame = frame or find_frame(mesh, scene)
-    mesh_v = mesh.copy()
-    mesh_v.apply_transform(frame.T_vertebra_ct)
-    scene_v = raycasting_scene(mesh_v)
+    scene_v, sdf, context_v = _vertebra_space(mesh, frame)
     inner_scene = raycasting_scene(inner) if inner is not None else None
-    w = frame.canal_half_width_mm + 27.0
-    c = frame.canal_center_vertebra
-    lo = np.array([-w, frame.body_front_y_mm - 2.0, -frame.body_half_height_mm - 9.0])
-    hi = np.array([w, c[1] + frame.canal_half_depth_mm + 22.0, frame.body_half_height_mm + 9.0])
-    sdf = SdfGrid(scene_v, lo, hi)
-    context_ct = breach_context(frame)
-    context_v = BreachContext(  # the same, in the vertebra frame
-        np.eye(3), np.zeros(3), context_ct.body_back_y_mm, context_ct.arch_front_y_mm
-    )
     plan = VertebraPlan(frame)
     region = region_of(name)
     heights = []
@@ -332,53 +239,109 @@ def plan_vertebra_full(
                 raise PlanningError(f"{name} {side}: {exc}") from None
             plan.unplannable[f"{name} {side}"] = str(exc)
             continue
-        screw, notes = choice.screw, choice.notes
-        centre, width, height = choice.isthmus
-        heights.append(centre[2] / max(frame.body_half_height_mm, 1.0))
-        entry_ct = frame.to_ct(choice.entry[None])[0]
-        d_ct = frame.axes_ct().T @ choice.direction
-        anterior_ct = entry_ct + choice.path_mm * d_ct
-        medial, sagittal = angles_of(sign, choice.direction)
-        margins = screw_margins(
-            scene, entry_ct, d_ct, screw.length_mm, screw.diameter_mm, inner_scene, context_ct
+        heights.append(choice.isthmus[0][2] / max(frame.body_half_height_mm, 1.0))
+        trajectory, pedicle = _placed(
+            choice, (scene, inner_scene, sdf), frame, (name, side, sign), settings, mesh_notes
         )
-        info = {
-            "planned_by": "auto",
-            "side": side,
-            "isthmus_center_mm": frame.to_ct(centre[None])[0].tolist(),
-            "isthmus_width_mm": width,
-            "isthmus_height_mm": height,
-            "path_to_anterior_cortex_mm": choice.path_mm,
-            "medial_angle_deg": float(np.degrees(medial)),
-            "sagittal_angle_deg": float(np.degrees(sagittal)),
-            "margins": margins.to_dict(),
-            "margin_required_mm": settings.margin_mm,
-            "vertebra_frame": frame.to_dict(),
-            "sizing": choice.sizing,
-            "warnings": notes,
-            "notes": mesh_notes + published_notes(name, float(np.degrees(medial)), choice.sizing),
-        }
-        target = entry_ct + screw.length_mm * d_ct
-        plan.trajectories.append(Trajectory(f"{name} {side}", entry_ct, target, screw, info))
-        plan.pedicles.append(
-            PedicleEstimate(
-                side,
-                frame.to_ct(centre[None])[0],
-                d_ct,
-                width,
-                height,
-                entry_ct,
-                anterior_ct,
-                medial,
-                sagittal,
-            )
-        )
+        plan.trajectories.append(trajectory)
+        plan.pedicles.append(pedicle)
     if heights and np.mean(heights) < CRANIAL_PEDICLE_MIN:
         raise OrientationError(
             "orientation: the pedicles sit in the caudal half of the body, so +z points "
             "inferior (a mirrored or upside-down mesh?)"
         )
     return plan
+
+
+def _vertebra_space(
+    mesh: trimesh.Trimesh, frame: VertebraFrame
+) -> tuple[o3d.t.geometry.RaycastingScene, SdfGrid, BreachContext]:
+    """The mesh in the vertebra frame as the search queries it: its scene, the signed-distance
+    grid over the box of both pedicles, and where a breach is (:func:`breach_context`, in the
+    vertebra frame)."""
+    mesh_v = mesh.copy()
+    mesh_v.apply_transform(frame.T_vertebra_ct)
+    scene_v = raycasting_scene(mesh_v)
+    w = frame.canal_half_width_mm + 27.0
+    c = frame.canal_center_vertebra
+    lo = np.array([-w, frame.body_front_y_mm - 2.0, -frame.body_half_height_mm - 9.0])
+    hi = np.array([w, c[1] + frame.canal_half_depth_mm + 22.0, frame.body_half_height_mm + 9.0])
+    context_ct = breach_context(frame)
+    context_v = BreachContext(  # the same, in the vertebra frame
+        np.eye(3), np.zeros(3), context_ct.body_back_y_mm, context_ct.arch_front_y_mm
+    )
+    return scene_v, SdfGrid(scene_v, lo, hi), context_v
+
+
+@dataclass(frozen=True)
+class GridInCt:
+    """The vertebra-frame grid's estimate of the distance to the mesh at points in ct
+    (:class:`navigation.raycast.DistanceEstimate`): the mesh in the vertebra frame is the ct
+    mesh moved by ``T_vertebra_ct``, its vertices rounded to float32 again, so the bound
+    widens by ``ROUNDING_MM``."""
+
+    sdf: SdfGrid
+    T_vertebra_ct: np.ndarray
+    ROUNDING_MM = 1e-3
+
+    def estimate(self, points_ct: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        T = self.T_vertebra_ct
+        values, error = self.sdf.estimate(points_ct @ T[:3, :3].T + T[:3, 3])
+        return values, error + self.ROUNDING_MM
+
+
+def _placed(
+    choice: _Choice,
+    scenes: tuple,
+    frame: VertebraFrame,
+    pedicle: tuple[str, str, float],
+    settings: PlanSettings,
+    mesh_notes: list[str],
+) -> tuple[Trajectory, PedicleEstimate]:
+    """The chosen screw in ct: its trajectory, with its margins measured on the mesh itself
+    (``scenes``: the outer surface's, the inner's or None, and the vertebra-frame grid that
+    estimates the outer's distances, :class:`GridInCt`) and the record a surgeon reads,
+    and the pedicle's estimate (``pedicle``: the vertebra's name, the side and its sign)."""
+    scene, inner_scene, sdf = scenes
+    name, side, sign = pedicle
+    screw, notes = choice.screw, choice.notes
+    centre, width, height = choice.isthmus
+    entry_ct = frame.to_ct(choice.entry[None])[0]
+    d_ct = frame.axes_ct().T @ choice.direction
+    anterior_ct = entry_ct + choice.path_mm * d_ct
+    medial, sagittal = angles_of(sign, choice.direction)
+    margins = screw_margins(
+        scene,
+        entry_ct,
+        d_ct,
+        screw.length_mm,
+        screw.diameter_mm,
+        inner_scene,
+        breach_context(frame),
+        GridInCt(sdf, frame.T_vertebra_ct),
+    )
+    info = {
+        "planned_by": "auto",
+        "side": side,
+        "isthmus_center_mm": frame.to_ct(centre[None])[0].tolist(),
+        "isthmus_width_mm": width,
+        "isthmus_height_mm": height,
+        "path_to_anterior_cortex_mm": choice.path_mm,
+        "medial_angle_deg": float(np.degrees(medial)),
+        "sagittal_angle_deg": float(np.degrees(sagittal)),
+        "margins": margins.to_dict(),
+        "margin_required_mm": settings.margin_mm,
+        "vertebra_frame": frame.to_dict(),
+        "sizing": choice.sizing,
+        "warnings": notes,
+        "notes": mesh_notes + published_notes(name, float(np.degrees(medial)), choice.sizing),
+    }
+    target = entry_ct + screw.length_mm * d_ct
+    centre_ct = frame.to_ct(centre[None])[0]
+    estimate = PedicleEstimate(
+        side, centre_ct, d_ct, width, height, entry_ct, anterior_ct, medial, sagittal
+    )
+    return Trajectory(f"{name} {side}", entry_ct, target, screw, info), estimate
 
 
 def plan_safe_screws(

@@ -5,6 +5,9 @@ The mesh files (STL, PLY, OBJ in mm) are read and checked in :mod:`navigation.fo
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Protocol
+
 import numpy as np
 import open3d as o3d
 import trimesh
@@ -29,6 +32,96 @@ def signed_distance(scene: o3d.t.geometry.RaycastingScene, points: np.ndarray) -
     """Signed distance (mm, negative inside) of points (N, 3) to the scene's surface."""
     pts = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
     return scene.compute_signed_distance(pts, nsamples=SIGN_RAYS).numpy().astype(float)
+
+
+FIRST_MM = 0.25  # the largest estimates measured first: within this of the largest
+
+
+class DistanceEstimate(Protocol):
+    """An approximation of a scene's signed distance (mm, negative inside) with a bound:
+    ``estimate(points)`` returns the values (M,) and their error bounds (M,), mm (inf where
+    it has none)."""
+
+    def estimate(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+def signed_distance_deciding(
+    scene: o3d.t.geometry.RaycastingScene,
+    points: np.ndarray,
+    estimate: DistanceEstimate,
+    pools: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    always: int,
+) -> np.ndarray:
+    """Signed distances (M,) of ``points`` (M, 3), right in sign everywhere and in value
+    where they can decide the largest of a pool: what :func:`signed_distance` gives there, at
+    a fraction of its queries (the closest-point query is the costly part: ~25 us a point deep
+    in the bone against ~3 us near the surface; the sign's rays ~3 us).
+
+    The sign: the estimate's where it lies farther from 0 than its bound (the signed distance
+    cannot change sign within it), else the majority of ``SIGN_RAYS`` rays, as
+    :func:`signed_distance` decides it. ``pools(sign)`` gives, from the signs (+-1), two
+    masks: ``judged`` and ``walls``. The pool is the judged points outside the surface if any
+    (a breach: its depth is their largest distance), else ``walls`` (the margin: their largest
+    signed distance). Measured first: the pool's points whose estimates lie within
+    ``FIRST_MM`` of its largest, and point ``always``. A pool point whose estimate plus its
+    bound lies below the floor (the largest of the pool's estimates less their bounds and of
+    the values measured) cannot hold the largest value: its closest-point query is left out,
+    its value set to -inf inside and to 1e-30 outside (its sign kept); the pool's other points
+    are measured, and so is every point whose sign the rays decide. Where a measured value
+    lies outside its estimate's bound (the estimate is wrong there: its sign disagrees with
+    the rays, or its bound does not hold) or is 0 (a sample on the surface, neither inside nor
+    outside), every point is measured (:func:`signed_distance`).
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float32)
+    values, error = estimate.estimate(points)
+    inside = values < 0.0
+    rays = np.abs(values) <= error  # elsewhere the estimate's bound decides the sign
+    query = o3d.core.Tensor(pts[rays])
+    inside[rays] = scene.compute_occupancy(query, nsamples=SIGN_RAYS).numpy() > 0.5
+    sign = np.where(inside, -1.0, 1.0)
+    exact = np.full(len(pts), np.nan)
+    # Near the surface the distance too: a sample on it (0) is neither inside nor outside.
+    if not _measure(scene, pts, rays, sign, values, error, exact):
+        return signed_distance(scene, points)
+    judged, walls = pools(sign)
+    breach = judged & ~inside
+    pool = breach if breach.any() else walls
+    # First the pool's largest estimates: the largest exact value among them raises the floor
+    # (the pool's largest is at least that), which leaves out more of the rest.
+    floor = float(np.max(np.where(pool, values - error, -np.inf), initial=-np.inf))
+    top = float(np.max(np.where(pool, values, -np.inf), initial=-np.inf))
+    first = pool & (values >= top - FIRST_MM)
+    first[always] = True
+    if not _measure(scene, pts, first & ~rays, sign, values, error, exact):
+        return signed_distance(scene, points)
+    known = first | rays
+    floor = max(floor, float(np.max(np.where(pool & known, exact, -np.inf), initial=-np.inf)))
+    rest = pool & ~known & (values + error >= floor)
+    if not _measure(scene, pts, rest, sign, values, error, exact):
+        return signed_distance(scene, points)
+    measured = known | rest
+    out = np.where(inside, -np.inf, 1e-30)
+    out[measured] = exact[measured]
+    return out
+
+
+def _measure(
+    scene: o3d.t.geometry.RaycastingScene,
+    pts: np.ndarray,
+    where: np.ndarray,
+    sign: np.ndarray,
+    values: np.ndarray,
+    error: np.ndarray,
+    exact: np.ndarray,
+) -> bool:
+    """The signed distances (mm) of the points ``pts[where]`` (``where`` (M,) bool; signs
+    ``sign`` (M,)) into ``exact`` (M,); False if one is 0 or lies outside its estimate's
+    bound (``values``, ``error`` (M,)): then the estimate cannot be trusted."""
+    if not where.any():
+        return True
+    dist = scene.compute_distance(o3d.core.Tensor(pts[where])).numpy().astype(float)
+    exact[where] = sign[where] * dist
+    return not (np.any(dist <= 0.0) or np.any(np.abs(exact[where] - values[where]) > error[where]))
 
 
 # Scan-line rays start this far (mm) off the grid's lines, along no axis of the grid: a mesh

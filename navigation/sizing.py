@@ -43,18 +43,22 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
-from scipy import ndimage
 
 from navigation.corridor import (
     TIP_CLEARANCE_MM,
     LineRooms,
     SdfGrid,
-    axial_basis,
     direction_from_angles,
     line_paths,
     screw_rooms,
 )
 from navigation.margins import BreachContext, screw_margins
+from navigation.screw_lines import (
+    Fan,
+    Line,
+    local_fan,
+    moves,
+)
 from navigation.screws import Catalogue, Screw
 
 MAX_ENTRY_ZONE_MM = 10.0  # a screw must be fully inside the bone within this depth
@@ -69,20 +73,11 @@ DEPTH_FRACTION = 0.7
 # Spine J 2010; Dath et al., Clin Biomech 2007), 70 % of which is 21 mm.
 DEFAULT_LEVEL_MIN_MM = {"lumbar": 35.0, "sacral": 35.0, "thoracic": 25.0, "porcine": 20.0}
 UNNAMED_MIN_MM = 25.0  # cervical or a vertebra without a level name
-MEDIAL_LIMIT_DEG = (0.0, 50.0)  # the medial angles a screw may take: convergent, always
-SAGITTAL_LIMIT_DEG = (-20.0, 20.0)  # and the sagittal angles, from the superior endplate
 LOCAL_STEPS = ((1.5, 3.0), (0.75, 1.5), (0.35, 0.7), (0.2, 0.4))  # (pivot mm, angle deg)
 CLIMBS = 3  # local fans at one step while the best line is not the centre
-CENTRING_FAN = (
-    1.0,
-    12.0,
-    8.0,
-    2.0,
-)  # about the corridor: pivot mm, +/- medial, +/- sagittal, step (deg)
 CENTRE_ALTERNATIVES = 3  # lines nearest the centre tried when the centre itself fails
 EXACT_TRIES = 3  # a fan's best lines checked exactly for a size before the next size down
 NEAR_MISS_MM = 0.1  # ... when the best fell short of the margin by no more than this
-CENTRE_BAND_MM = 1.0  # the lines whose diameter room is within this of the best are the centre
 # A size whose best line missed the margin by no more than REFINE_MISS_MM: the line moved one
 # step at a time (pivot across the line, each angle), checked exactly, while the margin grows
 # (the grid's room can miss a wall the exact check sees near the entry cortex, on a terraced
@@ -183,15 +178,6 @@ def length_window(
 
 
 @dataclass(frozen=True)
-class Line:
-    """A line through a pedicle: a pivot (vertebra frame, mm) and its angles (rad)."""
-
-    pivot: np.ndarray
-    medial: float
-    sagittal: float
-
-
-@dataclass(frozen=True)
 class Sized:
     """The chosen screw on its line (vertebra frame), with what the search measured."""
 
@@ -201,25 +187,6 @@ class Sized:
     path_mm: float
     grid_diameter_mm: float  # the largest diameter the grid allowed at the chosen length
     exact_checks: int
-
-
-def _clamp(medial: np.ndarray, sagittal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    m = np.clip(medial, *np.deg2rad(MEDIAL_LIMIT_DEG))
-    return m, np.clip(sagittal, *np.deg2rad(SAGITTAL_LIMIT_DEG))
-
-
-def local_fan(sign: float, line: Line, pivot_mm: float, angle_deg: float) -> list[Line]:
-    """Lines about ``line``: the pivot moved across the line and the angles turned by one step
-    of ``pivot_mm`` and ``angle_deg`` each way (3^4 lines, the first is ``line`` itself;
-    angles kept within the limits)."""
-    d = direction_from_angles(sign, line.medial, line.sagittal)
-    u, v = axial_basis(d)
-    k = np.array([0, -1, 1])
-    a, b, m, g = (x.ravel() for x in np.meshgrid(k, k, k, k, indexing="ij"))
-    pivots = line.pivot + pivot_mm * (a[:, None] * u + b[:, None] * v)
-    step = np.deg2rad(angle_deg)
-    medial, sagittal = _clamp(line.medial + step * m, line.sagittal + step * g)
-    return [Line(p, float(x), float(y)) for p, x, y in zip(pivots, medial, sagittal, strict=True)]
 
 
 def _measure(
@@ -309,7 +276,7 @@ def sized_on_line(
     screw = Screw(diameter_mm, length_mm)
     if not ok[0]:
         return (screw, line.pivot, d, 0.0, None), ["no path through the pedicle on this line"]
-    m = screw_margins(scene_v, entry[0], d, length_mm, diameter_mm, None, context_v)
+    m = screw_margins(scene_v, entry[0], d, length_mm, diameter_mm, None, context_v, sdf)
     broken = rule_failures(
         m, entry[0], float(path[0]), length_mm, window, context_v.arch_front_y_mm, margin_mm
     )
@@ -336,6 +303,30 @@ def largest_screw(
     previous one found (the grid's margins are exact for the radius they are measured with).
     """
     arch_y = context_v.arch_front_y_mm
+    finest = _climb_seeds(sdf, sign, seeds, window, catalogue, margin_mm, arch_y)
+    # Each length's grid fit on every finest fan, once (the exact checks and the search read it).
+    fit_at = {
+        n: [_fit(rooms, probe, n, margin_mm, arch_y, window) for _, rooms, probe, _ in finest]
+        for n in window.lengths_mm
+    }
+    exact = _Exact(sdf, scene_v, context_v, sign, window, margin_mm, fit_at)
+    found = _climbed(exact, [fan for fan, *_ in finest], catalogue, window, sign)
+    if found is None:
+        return None
+    return _centred(exact, found, sdf, corridor, catalogue) or found
+
+
+def _climb_seeds(
+    sdf: SdfGrid,
+    sign: float,
+    seeds: list[tuple[Line, float, float]],
+    window: LengthWindow,
+    catalogue: Catalogue,
+    margin_mm: float,
+    arch_y: float,
+) -> list[tuple[list[Line], LineRooms, float, Line]]:
+    """The hill climb on the grid about each distinct seed (:func:`largest_screw`): its finest
+    fan, that fan's rooms, the probe radius they were measured with, and the best line."""
     longest = window.lengths_mm[0]
     r_lo, r_hi = catalogue.diameters_mm[0] / 2.0, catalogue.diameters_mm[-1] / 2.0 + 0.5
     finest: list[tuple[list[Line], LineRooms, float, Line]] = []
@@ -354,78 +345,102 @@ def largest_screw(
                 if k == 0:
                     break
         finest.append((fan, rooms, probe, line))
+    return finest
 
-    # Each length's grid fit on every finest fan, once (the exact checks and the search read it).
-    fit_at = {
-        n: [_fit(rooms, probe, n, margin_mm, arch_y, window) for _, rooms, probe, _ in finest]
-        for n in window.lengths_mm
-    }
-    top_grid = max(float(f.max()) for fits in fit_at.values() for f in fits)
-    checks = 0
-    shortfall = 0.0  # how far the last exact check fell short of the margin (0: other rules)
 
-    def exact(line: Line, length: float, diameter: float) -> Sized | None:
-        nonlocal checks, shortfall
-        shortfall = 0.0
-        d = direction_from_angles(sign, line.medial, line.sagittal)
-        ok, entry, path = line_paths(sdf, line.pivot[None], d[None])
-        if not ok[0] or not window.allows(length, float(path[0])):
+@dataclass
+class _Exact:
+    """The exact check of a screw on a line (vertebra frame; :func:`sized_on_line`'s, with the
+    grid's estimate), counting the checks; ``shortfall``: how far the last check fell short of
+    the margin (0: it passed, or another rule failed). ``fit_at``: each length's grid fit on
+    the finest fans, for the grid's largest diameter a :class:`Sized` reports."""
+
+    sdf: SdfGrid
+    scene_v: o3d.t.geometry.RaycastingScene
+    context_v: BreachContext
+    sign: float
+    window: LengthWindow
+    margin_mm: float
+    fit_at: dict[float, list[np.ndarray]]
+    checks: int = 0
+    shortfall: float = 0.0
+
+    @property
+    def top_grid(self) -> float:
+        """The grid's largest fit at any length, mm."""
+        return max(float(f.max()) for fits in self.fit_at.values() for f in fits)
+
+    def __call__(self, line: Line, length: float, diameter: float) -> Sized | None:
+        self.shortfall = 0.0
+        d = direction_from_angles(self.sign, line.medial, line.sagittal)
+        ok, entry, path = line_paths(self.sdf, line.pivot[None], d[None])
+        if not ok[0] or not self.window.allows(length, float(path[0])):
             return None  # the line's own chord: a moved line may be shorter than the corridor's
-        checks += 1
-        m = screw_margins(scene_v, entry[0], d, length, diameter, None, context_v)
-        broken = rule_failures(m, entry[0], float(path[0]), length, window, arch_y, margin_mm)
+        self.checks += 1
+        m = screw_margins(
+            self.scene_v, entry[0], d, length, diameter, None, self.context_v, self.sdf
+        )
+        arch_y = self.context_v.arch_front_y_mm
+        broken = rule_failures(
+            m, entry[0], float(path[0]), length, self.window, arch_y, self.margin_mm
+        )
         if broken:
-            if len(broken) == 1 and m.grade == "A" and m.margin_mm < margin_mm:
-                shortfall = margin_mm - m.margin_mm  # else another rule: a neighbour may keep it
+            if len(broken) == 1 and m.grade == "A" and m.margin_mm < self.margin_mm:
+                self.shortfall = self.margin_mm - m.margin_mm  # else another rule
             return None
         # The grid's largest at this length (a line the exact climb reached may be the only
         # one that keeps the length rule there: then the grid's largest at any length).
-        grid = max(float(f.max()) for f in fit_at[length])
-        grid = grid if np.isfinite(grid) else (top_grid if np.isfinite(top_grid) else 0.0)
-        return Sized(Screw(diameter, length), entry[0], d, float(path[0]), grid, checks)
+        grid = max(float(f.max()) for f in self.fit_at[length])
+        top = self.top_grid
+        grid = grid if np.isfinite(grid) else (top if np.isfinite(top) else 0.0)
+        return Sized(Screw(diameter, length), entry[0], d, float(path[0]), grid, self.checks)
 
-    refined = [0]  # sizes refined by the exact climb
 
-    def climbed() -> Sized | None:
-        """From the largest diameter the grid allows down, the first climbed line (longest
-        length first) that passes the exact check; when a size's lines all missed the margin
-        by no more than ``REFINE_MISS_MM``, the nearest miss moved by the exact climb."""
-        for diameter in [x for x in catalogue.diameters_mm if x <= top_grid + 2 * SIZE_SLACK_MM][
-            ::-1
-        ]:
-            near: list[tuple[float, Line, float]] = []  # (shortfall, line, length)
-            for length in window.lengths_mm:
-                for (fan, *_), fit in zip(finest, fit_at[length], strict=True):
-                    order = np.argsort(-fit, kind="stable")[:EXACT_TRIES]
-                    for rank, k in enumerate(order[fit[order] >= diameter - 2 * SIZE_SLACK_MM]):
-                        if rank > 0 and shortfall > NEAR_MISS_MM:
-                            break  # the line before missed by far: its neighbours will too
-                        sized = exact(fan[int(k)], length, diameter)
-                        if sized is not None:
-                            return sized
-                        if 0.0 < shortfall <= REFINE_MISS_MM:
-                            near.append((shortfall, fan[int(k)], length))
-            if near and refined[0] < REFINED_SIZES:
-                refined[0] += 1
-                _, line, length = min(near, key=lambda x: x[0])
-                sized = _exact_climb(exact, lambda: shortfall, sign, line, length, diameter)
-                if sized is not None:
-                    return sized
-        return None
+def _climbed(
+    exact: _Exact, fans: list[list[Line]], catalogue: Catalogue, window: LengthWindow, sign: float
+) -> Sized | None:
+    """From the largest diameter the grid allows down, the first line of the finest ``fans``
+    (longest length first) that passes the exact check; when a size's lines all missed the
+    margin by no more than ``REFINE_MISS_MM``, the nearest miss moved by the exact climb (for
+    at most ``REFINED_SIZES`` sizes)."""
+    top_grid = exact.top_grid
+    refined = 0
+    for diameter in [x for x in catalogue.diameters_mm if x <= top_grid + 2 * SIZE_SLACK_MM][::-1]:
+        near: list[tuple[float, Line, float]] = []  # (shortfall, line, length)
+        for length in window.lengths_mm:
+            for fan, fit in zip(fans, exact.fit_at[length], strict=True):
+                order = np.argsort(-fit, kind="stable")[:EXACT_TRIES]
+                for rank, k in enumerate(order[fit[order] >= diameter - 2 * SIZE_SLACK_MM]):
+                    if rank > 0 and exact.shortfall > NEAR_MISS_MM:
+                        break  # the line before missed by far: its neighbours will too
+                    sized = exact(fan[int(k)], length, diameter)
+                    if sized is not None:
+                        return sized
+                    if 0.0 < exact.shortfall <= REFINE_MISS_MM:
+                        near.append((exact.shortfall, fan[int(k)], length))
+        if near and refined < REFINED_SIZES:
+            refined += 1
+            _, line, length = min(near, key=lambda x: x[0])
+            sized = _exact_climb(exact, lambda: exact.shortfall, sign, line, length, diameter)
+            if sized is not None:
+                return sized
+    return None
 
-    found = climbed()
-    if found is None:
-        return None
-    # The line: the centre of the lines about the corridor's centre that take the size at the
-    # longest length any of them takes it (the screw centred in the pedicle, not wherever the
-    # climb stopped: a moved copy gets the same line), checked exactly with its nearest lines.
-    # A size that fits only off the corridor (a sliver the climb found) gives way to the next
-    # smaller one, centred: the size at most one step below the largest found. Only if
-    # neither centres, the climbed line.
-    cf = Fan.about(sign, corridor)
+
+def _centred(
+    exact: _Exact, found: Sized, sdf: SdfGrid, corridor: Line, catalogue: Catalogue
+) -> Sized | None:
+    """The line for the size found: the centre of the lines about the corridor's centre that
+    take it at the longest length any of them takes it (the screw centred in the pedicle, not
+    wherever the climb stopped: a moved copy gets the same line), checked exactly with its
+    nearest lines. A size that fits only off the corridor (a sliver the climb found) gives way
+    to the next smaller one, centred: the size at most one step below the largest found. None
+    if neither centres (then the climbed line)."""
+    window, margin_mm, arch_y = exact.window, exact.margin_mm, exact.context_v.arch_front_y_mm
+    cf = Fan.about(exact.sign, corridor)
     smaller = [x for x in catalogue.diameters_mm if x < found.screw.diameter_mm][-1:]
     for diameter in [found.screw.diameter_mm, *smaller]:
-        rooms = screw_rooms(sdf, cf.p, cf.d, diameter / 2.0, longest, arch_y)
+        rooms = screw_rooms(sdf, cf.p, cf.d, diameter / 2.0, window.lengths_mm[0], arch_y)
         for length in window.lengths_mm:  # each length's margin from the same stations
             excess = _fit(rooms, diameter / 2.0, length, margin_mm, arch_y, window) - (
                 diameter - 2 * SIZE_SLACK_MM
@@ -437,7 +452,7 @@ def largest_screw(
                 centred = exact(line, length, diameter)
                 if centred is not None:
                     return centred
-    return found
+    return None
 
 
 def _exact_climb(exact, shortfall, sign: float, line: Line, length: float, diameter: float):
@@ -449,7 +464,7 @@ def _exact_climb(exact, shortfall, sign: float, line: Line, length: float, diame
     for pivot_mm, angle_deg in EXACT_STEPS:
         for _ in range(EXACT_CLIMBS):
             scored = []
-            for move in _moves(sign, line, pivot_mm, angle_deg):
+            for move in moves(sign, line, pivot_mm, angle_deg):
                 sized = exact(move, length, diameter)
                 if sized is not None:
                     return sized
@@ -459,95 +474,3 @@ def _exact_climb(exact, shortfall, sign: float, line: Line, length: float, diame
                 break
             best, line = min(scored, key=lambda x: x[0])
     return None
-
-
-def _moves(sign: float, line: Line, pivot_mm: float, angle_deg: float) -> list[Line]:
-    """The eight one-step moves of a line: its pivot across it (both axes, each way), its
-    medial and its sagittal angle each way (within the limits)."""
-    u, v = axial_basis(direction_from_angles(sign, line.medial, line.sagittal))
-    out = [
-        Line(line.pivot + s * pivot_mm * w, line.medial, line.sagittal)
-        for w in (u, v)
-        for s in (1, -1)
-    ]
-    a = np.deg2rad(angle_deg)
-    for s in (1.0, -1.0):
-        medial, sagittal = _clamp(np.array(line.medial + s * a), np.array(line.sagittal + s * a))
-        if abs(float(medial) - line.medial) > 1e-9:
-            out.append(Line(line.pivot, float(medial), line.sagittal))
-        if abs(float(sagittal) - line.sagittal) > 1e-9:
-            out.append(Line(line.pivot, line.medial, float(sagittal)))
-    return out
-
-
-@dataclass(frozen=True)
-class Fan:
-    """A fan of lines (vertebra frame): pivots (P, 3) times medial (M,) and sagittal (S,)
-    angles (rad), as lines ``p``, ``d`` (P * M * S, 3) in that order."""
-
-    pivots: np.ndarray
-    medial: np.ndarray
-    sagittal: np.ndarray
-    p: np.ndarray
-    d: np.ndarray
-
-    @classmethod
-    def about(cls, sign: float, line: Line) -> Fan:
-        """The centring fan about a line: its pivot moved across it on a 3 x 3 grid of
-        ``CENTRING_FAN[0]`` mm, the medial angle ``CENTRING_FAN[1]`` deg and the sagittal
-        ``CENTRING_FAN[2]`` deg each way in ``CENTRING_FAN[3]`` deg steps (within the limits):
-        wider medially, where a wide pedicle's screws spread (L5), than along the endplate."""
-        pivot_mm, medial_deg, sagittal_deg, step_deg = CENTRING_FAN
-        u, v = axial_basis(direction_from_angles(sign, line.medial, line.sagittal))
-        k = np.arange(-1, 2)
-        a, b = (x.ravel() for x in np.meshgrid(k, k, indexing="ij"))
-        pivots = line.pivot + pivot_mm * (a[:, None] * u + b[:, None] * v)
-
-        def turns(half_deg: float) -> np.ndarray:
-            return np.deg2rad(np.arange(-half_deg, half_deg + 1e-9, step_deg))
-
-        medial = np.unique(np.clip(line.medial + turns(medial_deg), *np.deg2rad(MEDIAL_LIMIT_DEG)))
-        sagittal = np.unique(
-            np.clip(line.sagittal + turns(sagittal_deg), *np.deg2rad(SAGITTAL_LIMIT_DEG))
-        )
-        M, G = np.meshgrid(medial, sagittal, indexing="ij")
-        d = direction_from_angles(sign, M.ravel(), G.ravel())
-        p = np.repeat(pivots, len(d), axis=0)
-        return cls(pivots, medial, sagittal, p, np.tile(d, (len(pivots), 1)))
-
-    def centre(self, excess: np.ndarray) -> Line | None:
-        """The weighted centre of the lines with ``excess`` >= 0 (mm), weighted as the
-        corridor is (:func:`navigation.corridor.choose_corridor`): from 0 at
-        ``CENTRE_BAND_MM`` below the largest excess to 1 at it, in the connected set of
-        angles that holds the largest; None if none. Relative to the largest, the weights are
-        continuous in the bone (a line near the size's threshold does not flip the centre)."""
-        e = excess.reshape(len(self.pivots), len(self.medial), len(self.sagittal))
-        if not (e >= 0).any():
-            return None
-        top = float(e.max())
-        w = np.where(e >= 0, np.clip((e - (top - CENTRE_BAND_MM)) / CENTRE_BAND_MM, 0.0, 1.0), 0.0)
-        _, i, j = np.unravel_index(int(np.argmax(e)), e.shape)
-        labels, _ = ndimage.label((e >= 0).any(axis=0))
-        w = w * (labels == labels[i, j])[None]
-        total = float(w.sum())
-        return Line(  # the weighted mean of the pivots and of the angles
-            w.sum(axis=(1, 2)) @ self.pivots / total,
-            float(w.sum(axis=(0, 2)) @ self.medial / total),
-            float(w.sum(axis=(0, 1)) @ self.sagittal / total),
-        )
-
-    def nearest(self, excess: np.ndarray, centre: Line, count: int) -> list[Line]:
-        """The ``count`` lines with ``excess`` >= 0 nearest to ``centre`` (1 mm of pivot
-        counting as 1 deg)."""
-        P, M, S = len(self.pivots), len(self.medial), len(self.sagittal)
-        q, i, j = np.unravel_index(np.flatnonzero(excess >= 0), (P, M, S))
-        far = (
-            np.linalg.norm(self.pivots[q] - centre.pivot, axis=1)
-            + np.degrees(np.abs(self.medial[i] - centre.medial))
-            + np.degrees(np.abs(self.sagittal[j] - centre.sagittal))
-        )
-        order = np.argsort(far, kind="stable")[:count]
-        return [
-            Line(self.pivots[q[k]], float(self.medial[i[k]]), float(self.sagittal[j[k]]))
-            for k in order
-        ]
