@@ -175,6 +175,18 @@ def review_levels(
     expected = HUMAN_LEVELS if expected is None else expected
     axis = spine_axis(levels)
     height = np.array([x.centroid_lps @ axis for x in levels])
+    _check_order(levels, height, source)
+    spacing = _level_spacing(levels, height, expected)
+    _check_doubled(levels, spacing, source, tol)
+    _check_sacral_count(levels, axis, spacing, source, tol)
+    refused = _implausible_sizes(levels, axis, tol)
+    notes = _gaps(levels, height, spacing, expected, refused, tol)
+    notes += [f"{name} refused: {why}" for name, why in refused.items()]
+    return LevelReview([x.name for x in levels if x.name not in refused], refused, notes)
+
+
+def _check_order(levels: list[LevelLabel], height: np.ndarray, source: str) -> None:
+    """Levels must run cranial to caudal along the spine (``height``: mm along its axis)."""
     for a, b, ha, hb in zip(levels, levels[1:], height, height[1:], strict=False):
         if hb >= ha:
             raise InputError(
@@ -183,9 +195,12 @@ def review_levels(
                 "levels in anatomical order along the spine (cranial to caudal)",
                 f"{b.name} lies above {a.name}",
             )
+
+
+def _level_spacing(levels: list[LevelLabel], height: np.ndarray, expected: set[str]) -> float:
+    """The spine's level spacing (mm): the median between neighbours one level apart (all
+    neighbours when none are; inf for one level)."""
     spacing = float(np.median(-np.diff(height))) if len(levels) > 1 else np.inf
-    # Judge the level spacing between neighbours one level apart only.
-    index = [level_index(x.name) for x in levels]
     order = [n for n in all_levels() if n in expected or n in {x.name for x in levels}]
     rank = [order.index(x.name) for x in levels]
     unit = [
@@ -193,8 +208,14 @@ def review_levels(
         for h0, h1, r0, r1 in zip(height, height[1:], rank, rank[1:], strict=False)
         if r1 - r0 == 1
     ]
-    if unit:
-        spacing = float(np.median(unit))
+    return float(np.median(unit)) if unit else spacing
+
+
+def _check_doubled(
+    levels: list[LevelLabel], spacing: float, source: str, tol: SpineLabelTolerances
+) -> None:
+    """A level's label on two vertebrae (a second piece of its size, a level's spacing
+    away) is refused."""
     for x in levels:
         if len(x.pieces) > 1 and x.pieces[1][0] > tol.doubled_piece * x.voxels:
             apart = float(np.linalg.norm(x.pieces[0][1] - x.pieces[1][1]))
@@ -205,12 +226,16 @@ def review_levels(
                     "one vertebra per level label",
                     f"{x.name} (label {x.label}) is on two vertebrae {apart:.0f} mm apart",
                 )
-    _check_sacral_count(levels, axis, spacing, source, tol)
+
+
+def _implausible_sizes(
+    levels: list[LevelLabel], axis: np.ndarray, tol: SpineLabelTolerances
+) -> dict[str, str]:
+    """Levels refused for their size against up to two neighbours either side (their median
+    is not thrown by one implausible level): much smaller (cut, partial), or two in one."""
     refused: dict[str, str] = {}
-    notes: list[str] = []
     extents = [_extent(x, axis) for x in levels]
     for k, x in enumerate(levels):
-        # Up to two levels either side: their median is not thrown by one implausible level.
         near = [j for j in (k - 2, k - 1, k + 1, k + 2) if 0 <= j < len(levels)]
         if not near:
             continue
@@ -227,6 +252,21 @@ def review_levels(
                 f"{x.name} looks like two vertebrae in one label (volume x{ratio:.1f}, height "
                 f"x{extents[k] / tall:.1f} of its neighbours)"
             )
+    return refused
+
+
+def _gaps(
+    levels: list[LevelLabel],
+    height: np.ndarray,
+    spacing: float,
+    expected: set[str],
+    refused: dict[str, str],
+    tol: SpineLabelTolerances,
+) -> list[str]:
+    """Expected levels missing between two present ones: adjacent vertebrae (the numbering
+    skips: both refused, in ``refused``) or a real gap (a note)."""
+    notes: list[str] = []
+    index = [level_index(x.name) for x in levels]
     for (a, ia, ha), (b, ib, hb) in zip(
         zip(levels, index, height, strict=True),
         zip(levels[1:], index[1:], height[1:], strict=True),
@@ -248,8 +288,7 @@ def review_levels(
                 f"{', '.join(missing)} not in the label map (between {a.name} and {b.name}, "
                 f"{gap:.1f} level spacings apart): not planned"
             )
-    notes += [f"{name} refused: {why}" for name, why in refused.items()]
-    return LevelReview([x.name for x in levels if x.name not in refused], refused, notes)
+    return notes
 
 
 def _check_sacral_count(

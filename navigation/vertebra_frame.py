@@ -518,17 +518,7 @@ def find_frame(
         ap = -ap
     # Right-handed: x = y x z. The symmetry normal's sign follows from posterior and superior.
     x_axis = np.cross(ap, d)
-    posterior_offset = float(np.degrees(np.arccos(np.clip(ap[1], -1.0, 1.0))))
-    if posterior_offset > TOL.max_posterior_offset_deg:
-        hint = (
-            "; is it a RAS mesh? (read it with --frame ras)"
-            if ap[1] < 0
-            else "; the mesh is turned far from the stated frame"
-        )
-        raise OrientationError(
-            f"orientation: the spinous process points {posterior_offset:.0f} deg away from +y "
-            f"(posterior in LPS){hint}"
-        )
+    posterior_offset = _check_posterior(ap)
     # The endplates, fitted in the frame they define (:func:`_endplate_frame`), and the
     # canal's front wall that bounds the body, seen in that frame (:func:`_canal_front`), in
     # turn until the wall stops moving: continuous landmarks only, so that a moved copy of the
@@ -569,6 +559,23 @@ def find_frame(
         endplate_tilt_deg=tilt,
         posterior_offset_deg=posterior_offset,
     )
+
+
+def _check_posterior(ap: np.ndarray) -> float:
+    """The posterior axis's angle from the file's +y (deg); an OrientationError beyond
+    ``TOL.max_posterior_offset_deg`` (a RAS mesh read as LPS, or one turned far)."""
+    posterior_offset = float(np.degrees(np.arccos(np.clip(ap[1], -1.0, 1.0))))
+    if posterior_offset > TOL.max_posterior_offset_deg:
+        hint = (
+            "; is it a RAS mesh? (read it with --frame ras)"
+            if ap[1] < 0
+            else "; the mesh is turned far from the stated frame"
+        )
+        raise OrientationError(
+            f"orientation: the spinous process points {posterior_offset:.0f} deg away from +y "
+            f"(posterior in LPS){hint}"
+        )
+    return posterior_offset
 
 
 def _canal_outline(
