@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections import Counter
 from pathlib import Path
 
 from common.errors import InputError, SpineNavError
@@ -27,29 +28,8 @@ def cmd_check(args: argparse.Namespace) -> int:
         print("spine-nav check: give files or folders to check, or --list", file=sys.stderr)
         return 2
     paths = _paths(args.files)
-    failed = skipped = 0
-    for path, in_folder in paths:
-        try:
-            fmt = identify(path)
-        except InputError as exc:
-            if in_folder and exc.field == "file":  # not one of ours: a picture, a report
-                skipped += 1
-                continue
-            failed += 1
-            print(" ".join(str(exc).split()), file=sys.stderr)
-            continue
-        try:
-            read = fmt.resolve("reader")
-            if read is None:  # written by the product only: its header must hold its columns
-                read_csv(path, fmt.columns)
-                print(f"{path}: {fmt.label}: ok (its columns: the product writes it, not reads it)")
-                continue
-            read(path)
-        except SpineNavError as exc:
-            failed += 1
-            print(" ".join(str(exc).split()), file=sys.stderr)
-            continue
-        print(f"{path}: {fmt.label}: ok")
+    results = Counter(_check_one(path, in_folder) for path, in_folder in paths)
+    failed, skipped = results["failed"], results["skipped"]
     if skipped:
         print(f"({skipped} files in the folders are of no format the product reads: skipped)")
     if len(paths) == skipped:  # nothing was checked: not a pass
@@ -64,6 +44,30 @@ def cmd_check(args: argparse.Namespace) -> int:
             print(f"spine-nav check: {failed} of {checked} files refused", file=sys.stderr)
         return 2
     return 0
+
+
+def _check_one(path: Path, in_folder: bool) -> str:
+    """Check one file, printing its line: ``"ok"``, ``"failed"``, or ``"skipped"`` (a file
+    found in a folder that is of no format the product reads)."""
+    try:
+        fmt = identify(path)
+    except InputError as exc:
+        if in_folder and exc.field == "file":  # not one of ours: a picture, a report
+            return "skipped"
+        print(" ".join(str(exc).split()), file=sys.stderr)
+        return "failed"
+    try:
+        read = fmt.resolve("reader")
+        if read is None:  # written by the product only: its header must hold its columns
+            read_csv(path, fmt.columns)
+            print(f"{path}: {fmt.label}: ok (its columns: the product writes it, not reads it)")
+            return "ok"
+        read(path)
+    except SpineNavError as exc:
+        print(" ".join(str(exc).split()), file=sys.stderr)
+        return "failed"
+    print(f"{path}: {fmt.label}: ok")
+    return "ok"
 
 
 def _paths(arguments: list[str]) -> list[tuple[Path, bool]]:
