@@ -194,7 +194,10 @@ def step(watch: Watch, scene: LiveScene, event: Frame | Tick | Connection | Rere
             events.append({"event": "tool", "tool": tool, "from": was, "to": s["state"]})
     if state != watch.state:
         events.append({"event": "state", "from": watch.state, "to": state, "reason": reason})
-    watch = replace(watch, state=state, tools={k: v["state"] for k, v in tools.items()})
+    reached = watch.reached or state == "OK"  # the tube on the plan since the correction
+    watch = replace(
+        watch, state=state, tools={k: v["state"] for k, v in tools.items()}, reached=reached
+    )
     for e in events:
         e.setdefault("time_s", _round(t))
         e.setdefault("frame", watch.frames)
@@ -239,7 +242,7 @@ def _reconnected(watch: Watch, t: float) -> Watch:
     """The state when a tracker connection opens: nothing of an earlier connection's is
     current (its poses, ages, words, touch, tube are dropped: every tool MISSING until this
     connection shows it); the REFERENCE_MOVED latch, the counts and the last states stay."""
-    kept = ("frames", "moved", "state", "tools", "corrected_s", "corrected_tip")
+    kept = ("frames", "moved", "state", "tools", "corrected_s", "corrected_tip", "reached")
     return replace(Watch(), connected_s=t, **{name: getattr(watch, name) for name in kept})
 
 
@@ -383,29 +386,12 @@ def _not_corrected_here(watch: Watch, t: float) -> bool:
     return bool(np.linalg.norm(np.mean(recent, axis=0) - watch.corrected_tip) > TOL.settle_mm)
 
 
-def robot_followed(watch: Watch, scene: LiveScene, t: float) -> bool:
-    """Whether the robot followed the last correction: the tube's tip (mean over the last half
-    settle time, ct) came nearer the goal (the standoff before the entry) than half its
-    distance when the correction was computed. A tube that stayed put, or moved some other
-    way (the patient, a push), did not follow: the next correction starts from the legs
-    before the last command, never from legs the robot did not reach (which would compound:
-    each retry a larger move from where the robot is not)."""
-    recent = [p for s, p in watch.tube if s >= t - TOL.settle_s / 2]
-    if watch.corrected_tip is None or not recent:
-        return False
-    traj = scene.trajectory
-    goal = traj.entry_ct - scene.standoff_mm * traj.direction
-    before = float(np.linalg.norm(watch.corrected_tip - goal))
-    now = float(np.linalg.norm(np.mean(recent, axis=0) - goal))
-    return now < 0.5 * before
-
-
 def corrected(watch: Watch, t: float) -> Watch:
     """The state after a correction was computed at ``t`` (for where the tube is now: the
     mean tip over the last half settle time)."""
     recent = [p for s, p in watch.tube if s >= t - TOL.settle_s / 2]
     tip = np.mean(recent, axis=0) if recent else None
-    return replace(watch, corrected_s=t, corrected_tip=tip)
+    return replace(watch, corrected_s=t, corrected_tip=tip, reached=False)
 
 
 def is_new_registration(

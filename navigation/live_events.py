@@ -124,6 +124,8 @@ class Watch:
     tube: tuple[tuple[float, np.ndarray], ...] = ()
     corrected_s: float | None = None
     corrected_tip: np.ndarray | None = None
+    # The tube seen on the plan (state OK) since the last correction: the robot reached it.
+    reached: bool = False
 
 
 @dataclass(frozen=True)

@@ -623,43 +623,53 @@ def _off_plan_session(world, tmp_path):
     return session, events, marker, readings
 
 
-def test_a_robot_that_does_not_follow_is_commanded_the_same_legs_again(world, tmp_path):
-    """The tube stays 3 mm off the plan after each command (the robot did not move): every
-    retry (2 s apart) commands the very legs of the first, never a larger move from legs the
-    robot did not reach; the log says the robot did not follow."""
+@pytest.mark.parametrize("reached", [0.0, 0.3, 0.6])
+def test_a_robot_that_does_not_reach_is_commanded_the_same_legs_again(world, tmp_path, reached):
+    """The tube stays 3 mm off the plan after each command, or comes 30 % / 60 % of the way
+    (the robot did not move, or stopped short): every retry (2 s apart) commands the very legs
+    of the first, never one computed from legs the robot may not be at (larger each time, or
+    overshooting); the log says why."""
     from navigation.live import Frame
 
     session, events, marker, readings = _off_plan_session(world, tmp_path)
-    still = marker(3.0)
+    pose = marker(3.0)
     for k in range(int(7.5 * 30)):
-        session.handle(Frame(k / 30, {**readings, "RobotMarker": still}))
+        if session.corrections >= 1:
+            pose = marker(3.0 * (1.0 - reached))
+        session.handle(Frame(k / 30, {**readings, "RobotMarker": pose}))
     logged = [json.loads(line) for line in events.getvalue().splitlines()]
     commanded = [e for e in logged if e["event"] == "correction" and e["result"] == "commanded"]
     assert len(commanded) >= 3
     first = np.array(commanded[0]["legs_mm"])
     for e in commanded[1:]:
-        np.testing.assert_allclose(e["legs_mm"], first, atol=1e-6)  # mm
-        assert e["robot"].startswith("did not follow")
+        np.testing.assert_allclose(e["legs_mm"], first, atol=1e-9)  # mm
+        assert e["robot"].startswith("the tube not on the plan since the last command")
     assert np.abs(first).max() > 0.5  # a real move: 3 mm is corrected
 
 
-def test_a_robot_that_follows_is_corrected_from_where_it_went(world, tmp_path):
-    """After the first command the tube comes to 1.2 mm off (it followed, imperfectly): the
-    next correction starts from the commanded legs, and is smaller than the first."""
+def test_a_robot_that_reached_is_corrected_from_there_when_the_tube_drifts(world, tmp_path):
+    """The robot reaches the first command (the tube on the plan: OK), then the tube drifts
+    3 mm off again: the next correction starts from the first command's legs (a new one)."""
     from navigation.live import Frame
 
     session, events, marker, readings = _off_plan_session(world, tmp_path)
-    pose = marker(3.0)
-    for k in range(int(5.0 * 30)):
-        if session.corrections == 1 and session.q_commanded is not None:
-            pose = marker(1.2)  # the robot moved most of the way
-        session.handle(Frame(k / 30, {**readings, "RobotMarker": pose}))
+    pose, reached_at = marker(3.0), None
+    for k in range(int(6.0 * 30)):
+        t = k / 30
+        if session.corrections == 1 and reached_at is None:
+            pose, reached_at = marker(0.0), t  # the robot went there
+        if reached_at is not None and t > reached_at + 1.0:
+            pose = marker(-3.0)  # then the tube drifts the other way
+        session.handle(Frame(t, {**readings, "RobotMarker": pose}))
     logged = [json.loads(line) for line in events.getvalue().splitlines()]
     commanded = [e for e in logged if e["event"] == "correction" and e["result"] == "commanded"]
     assert len(commanded) >= 2 and "robot" not in commanded[1]
     first, second = (np.array(e["legs_mm"]) for e in commanded[:2])
-    assert np.abs(second - first).max() > 1e-3  # from the new legs: another command
-    assert np.abs(second - first).max() < np.abs(first).max()  # and a smaller step
+    # From the first command's legs the tube must move back by what the first moved it (the
+    # drift mirrors the first error): the legs go back to where they started (0), never the
+    # first's again (computed from legs 0 instead, it would be the first's opposite).
+    assert np.abs(second - first).max() > 0.5
+    np.testing.assert_allclose(second, np.zeros(6), atol=0.05)  # mm
 
 
 def test_messages_group_into_tracker_frames():
@@ -737,8 +747,9 @@ def test_only_a_new_registration_clears_the_latch_not_a_file_touched_or_resaved(
 
 def test_a_file_that_appears_at_record_during_the_session_is_never_replaced(tmp_path):
     """The recording is put in place after the log, checked again: a PLUS file copied to
-    the --record path mid-session stays byte for byte, the recording is discarded (no
-    temporary left) with one line naming --record; a folder removed mid-session likewise."""
+    the --record path mid-session stays byte for byte, the recording is kept beside it (no
+    temporary left), one line naming --record and both; a folder removed mid-session: one
+    line."""
     import argparse
     import shutil
 
@@ -757,9 +768,11 @@ def test_a_file_that_appears_at_record_during_the_session_is_never_replaced(tmp_
     args = argparse.Namespace(record=str(path), overwrite=True, out=str(tmp_path / "log"))
     with pytest.raises(InputError) as caught:
         _close_recording(args, session)
-    assert "--record" in str(caught.value) and "log" in str(caught.value)
+    message = str(caught.value)
+    assert "--record" in message and "log" in message and "rec-1.igs.mha" in message
     assert path.read_bytes() == PLUS_FILE.read_bytes()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["rec.igs.mha"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rec-1.igs.mha", "rec.igs.mha"]
+    assert len(read_sequence(tmp_path / "rec-1.igs.mha")) == 1  # the session's, kept
     folder = tmp_path / "sub"
     folder.mkdir()
     session.recorder = SequenceRecorder(folder / "rec.igs.mha")

@@ -348,9 +348,15 @@ def test_a_recordings_session_fields_are_checked_where_it_is_read(tmp_path):
         "SpineNav_SessionEnd_s": ("inf", "1e9", "abc"),
         "SpineNav_Connections": ("abc:1", "0.0:2"),
         "SpineNav_Reregistration_000": (rereg, "{not json", nan_point),
-        "SpineNav_Note_0000": ('{"note": "x"}',),
+        "SpineNav_Note_0000": ('{"note": "x"}', '{"time_s": "1", "note": "x"}'),
+        "SpineNav_Liveness": ("abc", "inf:nan"),
+        "session": (
+            "SpineNav_Liveness = 1e9:1e9",
+            'SpineNav_Note_0000 = {"time_s": 1e9, "note": "x"}',
+        ),
     }
-    cases = {key: [f"{key} = {v}" for v in vs] for key, vs in values.items()}
+    cases = {key: [v if " = " in v else f"{key} = {v}" for v in vs] for key, vs in values.items()}
+    cases["SpineNavProcessed_s"] = ["Seq_Frame0003_SpineNavProcessed_s = abc"]
     for field, lines in cases.items():
         for line in lines:
             key = line.partition(" = ")[0]

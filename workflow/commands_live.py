@@ -341,8 +341,9 @@ def _live(args, session, links, scene) -> float:
 
 def _close_recording(args, session) -> None:
     """Put the session's recording in place, after its log: checked again (a file that
-    appeared at ``--record`` during the session is never replaced); when it cannot be, the
-    recording is discarded and said in one line (exit 2), the log kept."""
+    appeared at ``--record`` during the session is never replaced). When it cannot be, the
+    recording is kept beside it (``rec-1.igs.mha``), or, its folder gone, discarded; said in
+    one line (exit 2), the log kept."""
     from workflow.outputs import PLUS_SEQUENCE, check_file_output
 
     recorder, session.recorder = session.recorder, None
@@ -351,13 +352,28 @@ def _close_recording(args, session) -> None:
     try:
         check_file_output(args.record, "--record", PLUS_SEQUENCE, replace=args.overwrite)
         recorder.close()
-    except (SpineNavError, OSError) as exc:
+        return
+    except SpineNavError as exc:  # something else is there now: the recording beside it
+        why, recorder.path = exc.got or str(exc), _free_sibling(Path(args.record))
+    except OSError as exc:  # its folder is gone: nowhere to keep it
+        why = exc.strerror or type(exc).__name__
+    log = f"; the log is in {args.out}" if args.out else ""
+    try:
+        kept = f"; the recording kept as {recorder.close()}"
+    except OSError:
         recorder.discard()
-        kept = f" (the session's log is in {args.out})" if args.out else ""
-        why = " ".join(str(exc).split())
-        raise InputError(
-            str(args.record), "--record", "the recording put in place", f"{why}{kept}"
-        ) from None
+        kept = "; the recording could not be kept"
+    raise InputError(str(args.record), "--record", "a place for the recording", why + kept + log)
+
+
+def _free_sibling(path: Path) -> Path:
+    """A name beside ``path`` that nothing holds (``rec.igs.mha`` -> ``rec-1.igs.mha``)."""
+    stem, dot, suffix = path.name.partition(".")
+    for k in range(1, 1000):
+        candidate = path.with_name(f"{stem}-{k}{dot}{suffix}")
+        if not (candidate.exists() or candidate.is_symlink()):
+            return candidate
+    raise InputError(str(path), "--record", "a free name beside it", "none of 999")
 
 
 def _memory() -> dict:

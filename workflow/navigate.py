@@ -58,7 +58,6 @@ from navigation.live import (
     Watch,
     corrected,
     plan_points_ras,
-    robot_followed,
     slicer_transforms,
     step,
     tool_reading,
@@ -136,7 +135,7 @@ class Session:
     _slicer: tuple | None = None  # (scene, its static transforms packed once)
     _device_of: tuple | None = None  # (tool_of, its inverse)
     _last_frame: Frame | None = None  # the last frame processed or superseded
-    q_commanded: np.ndarray | None = None  # the last command, until the tube shows it reached
+    last_command: object | None = None  # the last command, until the tube is seen on the plan
 
     def handle(self, event) -> Step:
         result = step(self.watch, self.scene, event)
@@ -244,12 +243,11 @@ class Session:
         w = self.watch
         tracked = TrackedScene(w.poses["Reference"], w.poses["RobotMarker"])
         entry = {"event": "correction", "time_s": t, "frame": w.frames}
-        if self.q_commanded is not None:  # the last command: reached, or not followed
-            if robot_followed(w, self.scene, t):
-                self.q_mm = self.q_commanded
-            else:
-                entry["robot"] = "did not follow the last command: from the legs before it"
-            self.q_commanded = None
+        if self.last_command is not None:  # the last command: reached, or not
+            if not w.reached:  # never on the plan since: where the robot is, is unknown
+                self._command_again(entry, t, status)
+                return
+            self.q_mm, self.last_command = self.last_command.q_mm, None
         try:
             cmd = command_for(
                 self.robot,
@@ -263,11 +261,24 @@ class Session:
         except SpineNavError as exc:  # a limit, the tube's design check, FK: no command
             self._log({**entry, "result": f"refused: {' '.join(str(exc).split())}"})
         else:
-            self.q_commanded = cmd.q_mm  # the robot's legs once it is seen to follow
+            self.last_command = cmd  # its legs the robot's once the tube is seen on the plan
             self.corrections += 1
             self._log({**entry, "result": "commanded", "legs_mm": [round(v, 4) for v in cmd.q_mm]})
             if self.command_out is not None:
                 self._write_command(cmd, t, status)
+        self.watch = corrected(self.watch, t)
+
+    def _command_again(self, entry: dict, t: float, status: dict) -> None:
+        """The last command again, unchanged: the tube was not seen on the plan since it was
+        sent (the robot did not move, stopped short or went astray), so no leg position is
+        known to compute a new one from (one from assumed legs compounds or misleads)."""
+        cmd = self.last_command
+        self.corrections += 1
+        why = "the tube not on the plan since the last command: the same command again"
+        legs = [round(v, 4) for v in cmd.q_mm]
+        self._log({**entry, "robot": why, "result": "commanded", "legs_mm": legs})
+        if self.command_out is not None:
+            self._write_command(cmd, t, status)
         self.watch = corrected(self.watch, t)
 
     def _write_command(self, cmd, t: float, status: dict) -> None:
@@ -309,7 +320,8 @@ class Session:
                 status = "INVALID"
             transforms[device_of[tool]] = (T if T is not None else np.eye(4), status)
         stamp = frame.tracker_s if frame.tracker_s is not None else frame.time_s
-        fields = {ARRIVAL_FIELD: repr(frame.arrival_s)}
+        arrival = frame.time_s if frame.arrival_s is None else frame.arrival_s
+        fields = {ARRIVAL_FIELD: repr(arrival)}
         if processed:
             fields[PROCESSED_FIELD] = repr(frame.time_s)
         recorded = TrackedFrame(stamp, transforms, unstated=frozenset(unstated))

@@ -464,38 +464,57 @@ def check_session_fields(header: dict[str, str], frames: list[TrackedFrame], sou
         The first field that is not so.
     """
     # The session's clock: its start and end, each frame's processing (or arrival) time; a
-    # file without them (PLUS's): the frames' Timestamps. Replayed, a tick every 0.1 s.
-    times = []
-    for f in frames:
-        own = [session_time(f.extra.get(k)) for k in (PROCESSED_FIELD, ARRIVAL_FIELD)]
-        times.append(next((t for t in own if t is not None), f.timestamp_s))
+    # file without them (PLUS's): the frames' Timestamps. Every time of it within a day.
+    times = [_frame_time(f, k, source) for k, f in enumerate(frames)]
     for name in (START_FIELD, END_FIELD):
         if name in header:
             times.append(_field_time(header[name], source, name))
-    if times and max(times) - min(times) > MAX_SPAN_S:
-        raise InputError(
-            source, "session", f"a span within {MAX_SPAN_S:g} s", f"{max(times) - min(times):.3g} s"
-        )
     for item in header.get(CONNECTIONS_FIELD, "").split():
         t, _, up = item.partition(":")
-        _field_time(t, source, CONNECTIONS_FIELD)
+        times.append(_field_time(t, source, CONNECTIONS_FIELD))
         if up not in ("0", "1"):
             raise InputError(source, CONNECTIONS_FIELD, "t:1 or t:0 items", repr(item[:40]))
+    for item in header.get(LIVENESS_FIELD, "").split():
+        tick, sep, data = item.partition(":")
+        if not sep:
+            raise InputError(source, LIVENESS_FIELD, "tick:data items", repr(item[:40]))
+        times += [_field_time(v, source, LIVENESS_FIELD) for v in (tick, data)]
     for key, value in header.items():
         if key.startswith(REREGISTRATION_PREFIX):
-            _reregistration(value, source, key)
+            times.append(_reregistration(value, source, key))
         elif key.startswith(NOTE_PREFIX):
             data = _json_object(value, source, key)
-            _field_time(data.get("time_s"), source, f"{key}.time_s")
+            times.append(_json_time(data.get("time_s"), source, f"{key}.time_s"))
             if not isinstance(data.get("note"), str):
                 raise InputError(source, f"{key}.note", "a text", repr(data.get("note"))[:40])
+    span = max(times) - min(times) if times else 0.0
+    if span > MAX_SPAN_S:
+        raise InputError(source, "session", f"a span within {MAX_SPAN_S:g} s", f"{span:.3g} s")
 
 
-def _field_time(value, source: str, name: str) -> float:
-    t = session_time(value) if isinstance(value, str) else value
-    if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
-        raise InputError(source, name, "a finite time (s)", repr(value)[:40])
-    return float(t)
+def _frame_time(frame: TrackedFrame, index: int, source: str) -> float:
+    """A frame's time on the session's clock: when it was processed (or, superseded, when it
+    arrived), each finite when given; a frame of PLUS's: its Timestamp."""
+    own = None
+    for key in (ARRIVAL_FIELD, PROCESSED_FIELD):
+        if key in frame.extra:
+            own = _field_time(frame.extra[key], source, f"Seq_Frame{index:04d}_{key}")
+    return frame.timestamp_s if own is None else own
+
+
+def _field_time(text: str, source: str, name: str) -> float:
+    """A header field's time (text, s), finite."""
+    t = session_time(text)
+    if t is None:
+        raise InputError(source, name, "a finite time (s)", repr(text)[:40])
+    return t
+
+
+def _json_time(value, source: str, name: str) -> float:
+    """A JSON field's time: a finite number (s), not text."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise InputError(source, name, "a finite time (s, a number)", repr(value)[:40])
+    return float(value)
 
 
 def _json_object(value: str, source: str, name: str) -> dict:
@@ -508,12 +527,10 @@ def _json_object(value: str, source: str, name: str) -> dict:
     return data
 
 
-def _reregistration(value: str, source: str, name: str) -> None:
-    """A recorded re-registration: its time, a rigid ``T_ref_ct``, finite check points."""
-    from navigation.formats.igtl import rigid
-
+def _reregistration(value: str, source: str, name: str) -> float:
+    """A recorded re-registration (a rigid ``T_ref_ct``, finite check points): its time."""
     data = _json_object(value, source, name)
-    _field_time(data.get("time_s"), source, f"{name}.time_s")
+    t = _json_time(data.get("time_s"), source, f"{name}.time_s")
     try:
         T = np.array(data.get("T_ref_ct"), float)
         points = {k: np.array(v, float) for k, v in dict(data.get("check_points_ref")).items()}
@@ -524,3 +541,4 @@ def _reregistration(value: str, source: str, name: str) -> None:
     for point, p in points.items():
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise InputError(source, f"{name}.check_points_ref.{point}", "3 finite mm", "not")
+    return t
