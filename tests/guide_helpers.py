@@ -14,14 +14,24 @@ from workflow.cli import main
 T_TRACKER_REF = pose_to_matrix(np.array([20, 40, 1500, 0.1, 0.2, 2.9]))
 
 
+# plan.json's bytes by (mesh, its mtime): ``plan --auto`` is deterministic, and the guide tests
+# (a dozen, each in its own folder) test guidance, not planning; planning it once per process
+# saves about 6 s of CPU each. The tests of ``plan`` itself run it every time.
+_PLAN_BYTES: dict[tuple[str, int], bytes] = {}
+
+
 def planned_scene(phantom_out, robot, folder, T_ref_ct):
-    """``spine-nav plan`` on the phantom's L4 into ``folder/plan.json``; the as-built robot
-    (seed 9) placed a few mm and degrees off the first trajectory. Returns the scene."""
+    """``spine-nav plan`` on the phantom's L4 into ``folder/plan.json`` (run once per process
+    and mesh, the same file copied afterwards); the as-built robot (seed 9) placed a few mm and
+    degrees off the first trajectory. Returns the scene."""
     plan = folder / "plan.json"
-    assert (
-        main(["plan", "--mesh", str(phantom_out / "L4_outer.stl"), "--auto", "--out", str(plan)])
-        == 0
-    )
+    mesh = phantom_out / "L4_outer.stl"
+    key = (str(mesh.resolve()), mesh.stat().st_mtime_ns)
+    if key in _PLAN_BYTES:
+        plan.write_bytes(_PLAN_BYTES[key])
+    else:
+        assert main(["plan", "--mesh", str(mesh), "--auto", "--out", str(plan)]) == 0
+        _PLAN_BYTES[key] = plan.read_bytes()
     traj = load_plan(plan)[0]
     start = goal_guide_ct(traj, 20.0) @ pose_to_matrix(np.array([4, -3, -6, 0.04, 0.05, 0.2]))
     return place_robot_over(robot, make_as_built(robot, 9), start, T_TRACKER_REF, T_ref_ct)
