@@ -52,15 +52,17 @@ format: venv
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
+# Both cores (pytest-xdist): a file's tests stay in one worker, in order (module fixtures are
+# built once, test_hostile's report runs after its probes); the longest files are handed out
+# first (tests/conftest.py LONGEST_FIRST). The live tests wait on events, not on the clock.
+XDIST := -n 2 --dist loadfile --no-loadscope-reorder
 test: venv test-deps slicer-deps lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(XDIST)
 
 # The edit-test loop: the tests without the end-to-end ones (demo, studies, the browser, the
-# Dask cluster, live sessions on real sockets, killed processes), on both cores (pytest-xdist;
-# a file's tests stay in one worker, in order: test_hostile's report runs after its probes).
-# `make test` runs everything in one process, as CI does (the live tests keep their timing).
+# Dask cluster, live sessions on real sockets, killed processes), on both cores as `make test`.
 test-fast: venv lint
-	$(BIN)/python -m pytest -q -m "not slow" -n 2 --dist loadfile
+	$(BIN)/python -m pytest -q -m "not slow" $(XDIST)
 
 # --overwrite: a previous demo's out/ is replaced (never a folder of anything else).
 demo: venv

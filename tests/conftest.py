@@ -62,3 +62,30 @@ def scanned_phantom(tmp_path_factory):
     out = tmp_path_factory.mktemp("ct") / "phantom"
     assert main(["phantom", "--out", str(out), "--levels", "L3-L4", "--ct", "--seed", "2"]) == 0
     return out
+
+
+# The files that take longest (``pytest --durations``; docs/incoming/s4-37.md), longest first.
+# On two cores (``-n 2 --dist loadfile --no-loadscope-reorder``) a file runs whole in one
+# worker; handing the longest out first keeps one long file from starting last while the other
+# worker idles. A file's own tests keep their order; one process (no xdist) is not reordered.
+LONGEST_FIRST = (
+    "test_fluoro_registration.py",
+    "test_workflow.py",
+    "test_porcine_phantom.py",
+    "test_navigation_anatomy.py",
+    "test_study.py",
+    "test_postop.py",
+    "test_live_link.py",
+    "test_phantom.py",
+    "test_examples.py",
+    "test_outputs.py",
+    "test_calibration_model.py",
+    "test_phantom_ct.py",
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if not hasattr(config, "workerinput"):  # not an xdist worker
+        return
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order kept
