@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -43,14 +46,36 @@ def perturbed_robot(robot: StewartRobot) -> StewartRobot:
     return perturb(robot, seed=7)
 
 
+def built_once(factory: pytest.TempPathFactory, name: str, build: Callable[[Path], None]) -> Path:
+    """A folder ``build`` fills, built once per test run. In one process: a folder of its own.
+    Under xdist: the first worker to ask builds it (in its own folder, then renamed into the
+    run's folder), the others wait on a lock and read the same files, as tests in one process
+    share a session fixture. The tests read these folders and never write into them."""
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        folder = factory.mktemp(name)
+        build(folder)
+        return folder
+    shared = factory.getbasetemp().parent  # the run's folder, above each worker's own
+    done = shared / f"shared-{name}"
+    with open(shared / f"shared-{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, also on a failure
+        if not done.exists():
+            folder = factory.mktemp(name)
+            build(folder)
+            folder.rename(done)
+    return done
+
+
 @pytest.fixture(scope="session")
 def phantom_dir(tmp_path_factory):
     """A six-level phantom written by ``spine-nav phantom`` (seed 7), with its ground truth."""
     from phantoms.formats import read_truth
     from workflow.cli import main
 
-    out = tmp_path_factory.mktemp("phantom")
-    assert main(["phantom", "--out", str(out), "--seed", "7"]) == 0
+    def build(out: Path) -> None:
+        assert main(["phantom", "--out", str(out), "--seed", "7"]) == 0
+
+    out = built_once(tmp_path_factory, "phantom", build)
     return out, read_truth(out / "truth.json")
 
 
@@ -59,9 +84,11 @@ def scanned_phantom(tmp_path_factory):
     """A two-level phantom (L3-L4, seed 2) with its CT and label map (``phantom --ct``)."""
     from workflow.cli import main
 
-    out = tmp_path_factory.mktemp("ct") / "phantom"
-    assert main(["phantom", "--out", str(out), "--levels", "L3-L4", "--ct", "--seed", "2"]) == 0
-    return out
+    def build(folder: Path) -> None:
+        out = str(folder / "phantom")
+        assert main(["phantom", "--out", out, "--levels", "L3-L4", "--ct", "--seed", "2"]) == 0
+
+    return built_once(tmp_path_factory, "ct", build) / "phantom"
 
 
 # The files that take longest (``pytest --durations``; docs/incoming/s4-37.md), longest first.
