@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv system-deps test-deps slicer-deps apt-packages test test-fast lint format demo bench mutate clean
+.PHONY: venv system-deps test-deps slicer-deps apt-packages test test-all-fast test-fast lint format demo bench mutate clean
 
 venv: $(STAMP)
 
@@ -54,9 +54,13 @@ format: venv
 
 # Both cores (pytest-xdist): a file's tests stay in one worker, in order (module fixtures are
 # built once, test_hostile's report runs after its probes); the longest files are handed out
-# first (tests/conftest.py LONGEST_FIRST). The live tests wait on events, not on the clock.
+# first (tests/conftest.py LONGEST_FIRST). `make test` runs everything in one process, as CI
+# does, until the two-core run of the whole suite has been green repeatedly (`make test-all-fast`).
 XDIST := -n 2 --dist loadfile --no-loadscope-reorder
 test: venv test-deps slicer-deps lint
+	$(BIN)/python -m pytest -q
+
+test-all-fast: venv test-deps slicer-deps lint
 	$(BIN)/python -m pytest -q $(XDIST)
 
 # The edit-test loop: the tests without the end-to-end ones (demo, studies, the browser, the
