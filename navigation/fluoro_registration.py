@@ -50,7 +50,7 @@ _merged = merged_volume  # its name here before navigation/fluoro_similarity.py 
 # within the next level's reach (~1 mm): at ftol 1e-6 they ran to the 600-evaluation cap on
 # their flat optimum, half the time of a registration (~50 s); with these (and GUARD_MM), and
 # each DRR rendered on the pixels compared, a registration on bench_fluoro_independent's shots
-# takes a median 3.5 s of CPU (docs/incoming/s4-35.md; 21.6 s before, the same optima).
+# takes a median 3.5 s of CPU (docs/results.md; 21.6 s before, the same optima).
 LEVELS = ((32, 0.05, 1e-3), (64, 0.05, 1e-3), (128, 0.03, 1e-4), (128, 0.01, 1e-5))
 # The region compared about the targets, by level: the coarse levels see the whole vertebra
 # and its neighbours' edges (the outline, which a 5.6 mm pixel still shows), the finest the

@@ -15,7 +15,7 @@ from robot.transforms import invert_transform
 # The threads a level's DRR is rendered on: one. A registration's DRR is small (32-128 px, a
 # few thousand rays within the region compared) and renders in 1-3 ms on one thread; split
 # over two, the threads' hand-over cost 16 ms of CPU (32 ms wall) a render on this 2-core
-# machine under load (docs/incoming/s4-35.md), the whole of it.
+# machine under load (docs/results.md), the whole of it.
 RENDER_THREADS = 1
 
 

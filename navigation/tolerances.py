@@ -83,7 +83,7 @@ class NavigationTolerances:
         identical gradients). A sanity check, not the decision: the tracked C-arm's pose
         error (0.2 mm / 0.05 deg at its marker) leaves no pose matching both shots, and right
         poses score 0.86-0.98 there on independent shots, wrong ones up to 0.92 (a start at
-        the neighbouring vertebra: docs/incoming/s3-35b.md); front to back, one shot 0.73.
+        the neighbouring vertebra: docs/results.md); front to back, one shot 0.73.
     min_fluoro_view_similarity : the decision: each shot registered alone from the joint
         optimum (translation across its beam, rotation about it: what one view constrains and
         what the tracker's error moves) must explain its image to this, the shots' mean. On

@@ -91,7 +91,7 @@ def scanned_phantom(tmp_path_factory):
     return built_once(tmp_path_factory, "ct", build) / "phantom"
 
 
-# The files that take longest (``pytest --durations``; docs/incoming/s4-37.md), longest first.
+# The files that take longest (``pytest --durations``; docs/results.md), longest first.
 # On two cores (``-n 2 --dist loadfile --no-loadscope-reorder``) a file runs whole in one
 # worker; handing the longest out first keeps one long file from starting last while the other
 # worker idles. A file's own tests keep their order; one process (no xdist) is not reordered.

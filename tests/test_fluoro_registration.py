@@ -350,7 +350,7 @@ def test_a_start_at_the_neighbouring_vertebra_is_refused(patient, tmp_path, caps
     (the full schedule, as a user runs it): refused, one line, exit 2, nothing written — whether
     the optimum stays at L4 (under the acceptance bound: on independent shots a start at the
     neighbour scored 0.874 with both views' own optima agreeing with it to 0.2 mm,
-    docs/incoming/s3-35b.md) or comes back to L3 (a move no start can be off)."""
+    docs/results.md) or comes back to L3 (a move no start can be off)."""
     ph, plan, T_ref_ct, _, shots = patient
     truth = json.loads((ph / "truth.json").read_text())
     centre = {lvl["level"]: np.array(lvl["T_ct_level"])[:3, 3] for lvl in truth["levels"]}
