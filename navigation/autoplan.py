@@ -43,14 +43,14 @@ from navigation.corridor import (
     SdfGrid,
     angles_of,
 )
-from navigation.formats.catalogue import load_catalogue
 from navigation.levels import region_of
 from navigation.margins import BreachContext, screw_margins
 from navigation.pedicle_fan import corridor_window, pedicle_fan
 from navigation.plan_checks import check_one_body, published_notes
+from navigation.plan_settings import PlanSettings
 from navigation.raycast import raycasting_scene
 from navigation.screw_lines import Line
-from navigation.screws import Catalogue, Screw, Trajectory
+from navigation.screws import Screw, Trajectory
 from navigation.sizing import (
     LengthWindow,
     largest_screw,
@@ -60,28 +60,6 @@ from navigation.tolerances import TOL
 from navigation.vertebra_frame import OrientationError, VertebraFrame, find_frame
 
 CRANIAL_PEDICLE_MIN = -0.15  # isthmus height / body half-height below which z is caudal
-
-
-@dataclass(frozen=True)
-class PlanSettings:
-    """What the planner aims for.
-
-    Attributes
-    ----------
-    margin_mm : float
-        Required distance from the screw surface to the cortex past the full-entry station.
-    length_fraction : float
-        Screw length as a fraction of the path from the entry to the anterior cortex.
-    catalogue : Catalogue or None
-        Screws to choose from (None: the shipped catalogue).
-    """
-
-    margin_mm: float = TOL.margin_mm
-    length_fraction: float = 0.8
-    catalogue: Catalogue | None = None
-
-    def screws(self) -> Catalogue:
-        return self.catalogue or load_catalogue()
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,6 @@ the corridor chosen from it, and the catalogue lengths the pedicle axis's depth 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,12 +27,10 @@ from navigation.corridor import (
 )
 from navigation.margins import BreachContext
 from navigation.plan_checks import porcine_body
+from navigation.plan_settings import PlanSettings
 from navigation.screw_lines import MEDIAL_LIMIT_DEG, SAGITTAL_LIMIT_DEG, Line
 from navigation.sizing import LengthWindow, entry_ok, length_window, level_minimum_mm
 from navigation.vertebra_frame import VertebraFrame
-
-if TYPE_CHECKING:
-    from navigation.autoplan import PlanSettings
 
 MEDIAL_FAN_DEG = (0.0, 50.0, 2.0)  # medial angles tried: from, to, step (convergent)
 SAGITTAL_FAN_DEG = (-14.0, 14.0, 2.0)  # sagittal angles tried (from the superior endplate)
