@@ -324,14 +324,10 @@ def _live(args, session, links, scene) -> float:
         )
 
     end = 0.0
-    try:
+    try:  # a session that fails: _session discards its recording
         end = run_live(session, links, args.seconds, _registration_watch(args, scene), started)
     except KeyboardInterrupt:  # Ctrl-C, SIGTERM, SIGHUP: the session ends cleanly
         end = session.watch.last_data_s or end
-    except BaseException:
-        if recorder is not None:
-            recorder.discard()
-        raise
     finally:  # the viewers' descriptors back before anything is written (a full table: EMFILE)
         links.server.close()
     if recorder is not None:
