@@ -197,33 +197,6 @@ def project(P: np.ndarray, points: np.ndarray) -> np.ndarray:
     return h[:, :2] / h[:, 2:3]
 
 
-def check_ct_finite(hu: np.ndarray, source: str) -> None:
-    """Refuse a volume with a voxel that is not a number (NaN, infinite): no comparison with a
-    threshold refuses it, and every ray through it renders NaN."""
-    bad = int(np.count_nonzero(~np.isfinite(hu))) if hu.dtype.kind == "f" else 0
-    if bad:
-        raise InputError(
-            source, "values", "a CT in HU (finite numbers)", f"{bad} of {hu.size} NaN or inf"
-        )
-
-
-def check_ct_hu(hu: np.ndarray, source: str) -> None:
-    """Refuse a volume that is not a CT in HU (a label map, a CT stored without its slope, a
-    constant volume): it must hold air below ``TOL.ct_air_hu`` and bone above
-    ``TOL.ct_bone_hu``, and only finite values (:func:`check_ct_finite`)."""
-    check_ct_finite(hu, source)
-    lo, hi = float(hu.min()), float(hu.max())
-    if hi < TOL.ct_bone_hu or lo > TOL.ct_air_hu:
-        raise InputError(
-            source,
-            "values",
-            f"a CT in HU (air below {TOL.ct_air_hu:g}, bone above {TOL.ct_bone_hu:g})",
-            f"every voxel {lo:g} (a constant volume)"
-            if lo == hi
-            else f"values {lo:g}..{hi:g} (a label map?)",
-        )
-
-
 def check_views(beams: list[np.ndarray], source: str) -> None:
     """Refuse shots that cannot locate anything in 3D: fewer than two, or no two beams (each
     shot's central ray, (3,) unit) at least ``TOL.min_fluoro_view_deg`` apart."""

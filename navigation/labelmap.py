@@ -198,7 +198,7 @@ def wall_hu(
     InputError
         Unreadable CT, a voxel not a number, points outside its volume, or no bone along the screw.
     """
-    from navigation.carm import check_ct_finite  # here: the label maps' readers need no DRR
+    from navigation.formats.ct import check_ct_finite
 
     data, affine = read_ct(ct_path)
     check_ct_finite(data, str(ct_path))

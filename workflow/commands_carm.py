@@ -43,7 +43,6 @@ def _ct_shot(args: argparse.Namespace) -> int:
     from navigation.carm import (
         CArm,
         attenuation,
-        check_ct_hu,
         display_window,
         fluoroscope,
         render_drr,
@@ -51,7 +50,7 @@ def _ct_shot(args: argparse.Namespace) -> int:
         view_rotation,
     )
     from navigation.formats.carm import sidecar, write_shot
-    from navigation.formats.ct import ct_patient, read_ct
+    from navigation.formats.ct import check_ct_hu, ct_patient, read_ct
 
     view_rotation(args.view)  # a bad view is refused before any work
     inputs = {"--ct": args.ct, "--screws": args.screws, "--registration": args.registration}

@@ -18,9 +18,9 @@ FLUORO_ONLY = ("--fixed", "--moving", "--surface", "--mesh", "--check-point", "-
 
 
 def cmd_register_fluoro(args: argparse.Namespace) -> int:
-    from navigation.carm import check_ct_hu, check_in_view, check_views
+    from navigation.carm import check_in_view, check_views
     from navigation.fluoro_registration import register_fluoro
-    from navigation.formats.ct import read_ct
+    from navigation.formats.ct import check_ct_hu, read_ct
     from navigation.formats.plan import load_plan
     from navigation.formats.registration import read_registration_file
     from robot.transforms import transform_points

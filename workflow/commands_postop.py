@@ -30,8 +30,9 @@ def postop_check(
     screws, the plan's rows they answer and the aligned shots.
     ``T_ref_ct`` brings shots of a tracked C-arm (frame ``ref``) into the CT; ``ct_patient``
     (the CT's declared patient, or None) must be every shot's that declares one."""
-    from navigation.carm import CArm, attenuation, check_ct_hu, check_exposure, check_views
+    from navigation.carm import CArm, attenuation, check_exposure, check_views
     from navigation.formats.carm import read_shot
+    from navigation.formats.ct import check_ct_hu
     from navigation.patient import check_same_patient
     from navigation.postop import check_screws, element_px
     from navigation.postop_shots import aligned, postop_shot
