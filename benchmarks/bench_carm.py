@@ -11,7 +11,7 @@ from benchmarks.common import median_seconds, print_table
 
 
 def run() -> dict[str, float]:
-    from navigation.carm import CArm, attenuation, render_drr, shot_at
+    from navigation.imaging.carm import CArm, attenuation, render_drr, shot_at
     from phantoms.ct import phantom_ct
     from phantoms.spine import build_phantom
 

@@ -23,7 +23,7 @@ def opencv_calibration(found: list[np.ndarray], X: np.ndarray, K0: np.ndarray, n
     """OpenCV's calibrateCamera on the bead centres ``found`` (per shot (B, 2) px) of the beads
     ``X`` (B, 3) mm in the marker, from the design's ``K0``, an ``n`` x ``n`` detector, no
     distortion: ``(rms px, K, rvecs, tvecs)``. The check that shares no code with
-    ``navigation.carm_calibration`` (the tests use it too)."""
+    ``navigation.imaging.carm_calibration`` (the tests use it too)."""
     import cv2
 
     flags = (
@@ -70,7 +70,7 @@ def _at_patient(P_list, P_true_list, points, carm) -> tuple[np.ndarray, np.ndarr
     triangulation error (mm) of the points from the two recorded P against the truth."""
     import cv2
 
-    from navigation.carm import project
+    from navigation.imaging.carm import project
 
     scale = carm.pixel_mm * 600.0 / carm.sid_mm
     reproj = np.concatenate(
@@ -86,8 +86,13 @@ def _at_patient(P_list, P_true_list, points, carm) -> tuple[np.ndarray, np.ndarr
 
 
 def run() -> dict[str, float]:
-    from navigation.carm import CArm, shot_at
-    from navigation.carm_calibration import CalibrationShot, _find, calibrate_carm, decompose
+    from navigation.imaging.carm import CArm, shot_at
+    from navigation.imaging.carm_calibration import (
+        CalibrationShot,
+        _find,
+        calibrate_carm,
+        decompose,
+    )
     from phantoms.carm_phantom import (
         TrackedCArm,
         as_built_carm,

@@ -53,8 +53,8 @@ def ours(folder: Path) -> dict:
     import numpy as np
 
     from benchmarks.rtk_peer import rtk_project, rtk_volume
-    from navigation.carm import CArm, attenuation, drr_of_slabs, render_drr, shot_at
-    from navigation.drr_kernel import slab_volumes
+    from navigation.imaging.carm import CArm, attenuation, drr_of_slabs, render_drr, shot_at
+    from navigation.imaging.drr_kernel import slab_volumes
     from phantoms.ct import phantom_ct
     from phantoms.spine import build_phantom
 

@@ -14,9 +14,9 @@ import numpy as np
 def run(trials: int = 50, out: str | None = None, first: int = 0) -> dict[str, float]:
     from benchmarks.common import print_table
     from common.errors import SpineNavError
-    from navigation.autoplan import plan_vertebra_full
-    from navigation.fluoro_registration import FluoroRegistrationError, register_fluoro
-    from navigation.registration import register
+    from navigation.imaging.fluoro_registration import FluoroRegistrationError, register_fluoro
+    from navigation.planning.autoplan import plan_vertebra_full
+    from navigation.registration.paired_points import register
     from navigation.tolerances import TOL
     from phantoms.ct import phantom_ct
     from phantoms.fluoroscopy import coarse_start, registration_shots

@@ -1,5 +1,6 @@
 """2D/3D registration on shots it did not make (issue 35): the product's
-``navigation.fluoro_registration.register_fluoro`` (its settings as committed: nothing here is
+``navigation.imaging.fluoro_registration.register_fluoro`` (its settings as committed: nothing here
+is
 tuned) registers the pre-operative CT to a tracked C-arm's AP and lateral, from starts drawn
 uniformly within 0-20 mm and 0-10 deg about L3.
 
@@ -8,8 +9,9 @@ Two kinds of shot, the same trials (pose, tracking error, start) for both:
 - **independent**: :mod:`phantoms.xray_sim` (exact chords through the meshes, not the CT:
   polychromatic 90 kVp, 30 % scatter, detector blur, quantum noise), the torso beyond the CT's
   field and L1, L5 beyond its ends in view;
-- **product DRR**: ``navigation.carm.render_drr`` of the very CT the registration renders, with
-  ``navigation.carm.fluoroscope``'s noise (as ``bench_fluoro``).
+- **product DRR**: ``navigation.imaging.carm.render_drr`` of the very CT the registration renders,
+with
+  ``navigation.imaging.carm.fluoroscope``'s noise (as ``bench_fluoro``).
 
 Both record the C-arm's pose as its tracked marker reports it (``TRACKER_SIGMA_*``). The gap
 between the two rows is the figure that matters. Success: accepted and the larger of L3's two
@@ -43,8 +45,8 @@ MAX_START_MM, MAX_START_DEG = 20.0, 10.0
 def _shots(scene, rng, kind_rngs):
     """One trial's shots: {kind: [FluoroShot, FluoroShot]} over the same poses."""
     from benchmarks.independent_scene import PIXELS, tracked_carm
-    from navigation.carm import Shot, attenuation, fluoroscope, projection, render_drr
-    from navigation.fluoro_registration import FluoroShot
+    from navigation.imaging.carm import Shot, attenuation, fluoroscope, projection, render_drr
+    from navigation.imaging.fluoro_registration import FluoroShot
     from phantoms.fluoroscopy import PHOTONS
     from phantoms.xray_sim import Detector, simulate_shot
 
@@ -65,7 +67,7 @@ def _shots(scene, rng, kind_rngs):
 def _trial(scene, shots, start):
     """Register from ``start``: TRE at the pedicles (mm, the larger), accepted, similarity,
     seconds."""
-    from navigation.fluoro_registration import FluoroRegistrationError, register_fluoro
+    from navigation.imaging.fluoro_registration import FluoroRegistrationError, register_fluoro
     from robot.transforms import transform_points
 
     t0, c0 = time.perf_counter(), time.process_time()
@@ -292,9 +294,10 @@ def plot_capture(rows: list[dict], path: str, note: str) -> None:
 
 
 def decided(row: dict) -> bool:
-    """The committed acceptance (:func:`navigation.fluoro_registration.check_fluoro_result`, a
+    """The committed acceptance
+    (:func:`navigation.imaging.fluoro_registration.check_fluoro_result`, a
     pure function of what a row records) applied to a row recorded before it changed."""
-    from navigation.fluoro_registration import (
+    from navigation.imaging.fluoro_registration import (
         FluoroRegistrationError,
         FluoroResult,
         check_fluoro_result,

@@ -112,7 +112,7 @@ def fast_sender(rate: float, seconds: float, ready: threading.Event, result: dic
     import struct
 
     from navigation.formats.igtl import HEADER, HEADER_BYTES, transform_message
-    from workflow.igtl_link import BroadcastServer
+    from workflow.live.igtl_link import BroadcastServer
 
     server = BroadcastServer("127.0.0.1", 0, "sender")
     result["port"] = server.port
@@ -742,11 +742,11 @@ def check_drift(w: Path, seeds: int = 20, seconds: float = 24.0, only=None) -> d
     labels' first words, e.g. ``("everything", "with the check point's")``), default all."""
     import dataclasses
 
-    from navigation.live import Frame, Watch, step
+    from navigation.live.watchdog import Frame, Watch, step
     from phantoms.tool_sim import POINTER_TIP_MM
     from phantoms.tracker_stream import TrackerStream, World
     from robot.transforms import invert_transform, transform_points
-    from workflow.commands_live import load_scene
+    from workflow.cli.live import load_scene
 
     scene, _ = load_scene(*(w / f"{n}.json" for n in ("plan", "registration", "tool", "pointer")))
     world = World.from_folder(w)

@@ -1,9 +1,9 @@
 """``navigate --view`` (issue 34): how often the browser's scene is updated, and what the view
 costs the session's loop.
 
-A session (:class:`workflow.navigate.Session`, the one ``navigate`` runs) is fed the tracker
+A session (:class:`workflow.live.session.Session`, the one ``navigate`` runs) is fed the tracker
 frames of the bench world at 60 Hz (``tracker-sim``'s stream, in this process) for
-``SECONDS``; the live view (:class:`workflow.live_view.LiveView`, its own thread and its own
+``SECONDS``; the live view (:class:`workflow.live.view.LiveView`, its own thread and its own
 meshcat server process) is watched by a meshcat client of our own (:class:`SceneClient`: the
 page's protocol, msgpack commands over the server's websocket), which counts the tube's
 ``set_transform`` commands it receives. The peer: the same session without the view, side by
@@ -83,7 +83,7 @@ def feed(session, world: Path, count: int, rate_hz: float = RATE_HZ, seed: int =
     """``count`` tracker frames of the world's scripted session at ``rate_hz`` (the simulated
     tracker's pace) through ``session`` (connected already); each status's ``handle`` time
     (s)."""
-    from navigation.live import Frame
+    from navigation.live.watchdog import Frame
     from phantoms.tracker_stream import TrackerStream, World
 
     stream = TrackerStream(World.from_folder(world), seed)
@@ -101,10 +101,10 @@ def feed(session, world: Path, count: int, rate_hz: float = RATE_HZ, seed: int =
 def view_session(world: Path, seconds: float = SECONDS, view: bool = True) -> dict:
     """One session of ``seconds`` at 60 Hz, with the view watched by a :class:`SceneClient`
     (or without the view)."""
-    from navigation.live import Connection
-    from workflow.commands_live import load_scene
-    from workflow.live_view import LiveView
-    from workflow.navigate import Session
+    from navigation.live.watchdog import Connection
+    from workflow.cli.live import load_scene
+    from workflow.live.session import Session
+    from workflow.live.view import LiveView
 
     files = [world / n for n in ("plan.json", "registration.json", "tool.json", "pointer.json")]
     scene, _ = load_scene(*files)

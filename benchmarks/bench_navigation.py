@@ -11,14 +11,14 @@ import numpy as np
 import trimesh
 
 from benchmarks.common import median_seconds, print_table
-from navigation.autoplan import plan_vertebra
 from navigation.formats.mesh import load_mesh
-from navigation.margins import cylinder_surface, screw_margins
-from navigation.raycast import raycasting_scene
-from navigation.registration import predicted_tre
-from navigation.rigid import rigid_fit
-from navigation.stereo import default_rig
-from navigation.tracking import detect_blobs, match_stereo, track_frame, triangulate
+from navigation.planning.autoplan import plan_vertebra
+from navigation.planning.margins import cylinder_surface, screw_margins
+from navigation.planning.raycast import raycasting_scene
+from navigation.registration.paired_points import predicted_tre
+from navigation.registration.rigid import rigid_fit
+from navigation.registration.stereo import default_rig
+from navigation.registration.tracking import detect_blobs, match_stereo, track_frame, triangulate
 from phantoms.formats import read_truth
 from phantoms.markers import (
     PLATE_FIDUCIALS_MM,

@@ -21,10 +21,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from benchmarks.common import ANATOMY, median_seconds, print_table
-from navigation.autoplan import plan_vertebra
 from navigation.formats.catalogue import load_catalogue
 from navigation.formats.mesh import load_mesh
-from navigation.levels import PUBLISHED_HUMAN, PUBLISHED_SOURCE
+from navigation.planning.autoplan import plan_vertebra
+from navigation.planning.levels import PUBLISHED_HUMAN, PUBLISHED_SOURCE
 from phantoms.porcine_morphometry import PORCINE_LEVELS, morphometry
 from phantoms.spine import build_phantom, write_phantom
 
@@ -178,7 +178,8 @@ def run() -> dict[str, float]:
 def _published(plans: dict) -> list[tuple[str, str, str, str]]:
     """The surgeon's table (issue 36), per level and side: the chosen screw, its medial and
     sagittal angles, beside the published range for the level (human: Zindrick 1987 and
-    Ebraheim 1997, :data:`navigation.levels.PUBLISHED_HUMAN`; pig: Busscher 2010 / Dath 2007
+    Ebraheim 1997, :data:`navigation.planning.levels.PUBLISHED_HUMAN`; pig: Busscher 2010 / Dath
+    2007
     as the phantom reads them), flagged where outside; the plan's own notes say why."""
     rows = []
     for name, (_, trajectories) in plans.items():
@@ -231,7 +232,7 @@ def _spine_map(folder: Path) -> Path:
     """An eight-level label map (TotalSegmentator numbering) for timing: the four shared human
     vertebrae as L2-L5 where they lie in the mean spine, and the same four moved one spine
     section up as T10-L1 (lumbar shapes under thoracic names: a timing case, not anatomy)."""
-    from navigation.labelmap import LABEL_SCHEMES
+    from navigation.planning.labelmap import LABEL_SCHEMES
     from phantoms.volumes import write_label_map
 
     ts = LABEL_SCHEMES["totalsegmentator"]
@@ -257,8 +258,8 @@ def run_spine() -> dict[str, float]:
     import subprocess
     import sys
 
-    from navigation.autoplan import plan_vertebra_full
-    from navigation.labelmap import LABEL_SCHEMES, read_label_map, surface_of
+    from navigation.planning.autoplan import plan_vertebra_full
+    from navigation.planning.labelmap import LABEL_SCHEMES, read_label_map, surface_of
 
     with tempfile.TemporaryDirectory() as tmp:
         seg = _spine_map(Path(tmp))

@@ -14,7 +14,7 @@ import numpy as np
 
 
 def _setup():
-    from navigation.autoplan import plan_vertebra_full
+    from navigation.planning.autoplan import plan_vertebra_full
     from phantoms.ct import phantom_ct
     from phantoms.spine import build_phantom
 
@@ -46,9 +46,9 @@ def placed(plans, rng, entry_mm: float = 1.0, angle_deg: float = 2.0) -> dict:
 def load_shots(paths, ct, P_error=None):
     """The check's shots from files (``P_error``: a rigid error (4, 4) in the second shot's
     recorded pose)."""
-    from navigation.carm import CArm, attenuation
     from navigation.formats.carm import read_shot
-    from navigation.postop_shots import postop_shot
+    from navigation.imaging.carm import CArm, attenuation
+    from navigation.imaging.postop_shots import postop_shot
 
     mu = attenuation(ct.hu)
     out = []
@@ -62,8 +62,8 @@ def load_shots(paths, ct, P_error=None):
 def run(trials: int = 20, out: str | None = None) -> dict:
     from benchmarks.common import print_table
     from common.errors import InputError
-    from navigation.postop import check_screws, element_px
-    from navigation.postop_shots import aligned
+    from navigation.imaging.postop import check_screws, element_px
+    from navigation.imaging.postop_shots import aligned
     from phantoms.fluoroscopy import take_shots
     from robot.transforms import make_transform
 

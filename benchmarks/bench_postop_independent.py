@@ -1,5 +1,5 @@
 """The post-operative check on shots it did not make (issue 35): the product's
-``navigation.postop.check_screws`` (as committed) measures L2-L4's six screws from a tracked
+``navigation.imaging.postop.check_screws`` (as committed) measures L2-L4's six screws from a tracked
 C-arm's AP and lateral (512 px) rendered by :mod:`phantoms.xray_sim`: threaded screws with
 polyaxial heads (:func:`phantoms.patient_world.threaded_screw`) through the patient's meshes,
 polychromatic (beam hardening in the metal), scatter, blur, noise, the C-arm's tracking error in
@@ -62,8 +62,8 @@ def _independent_shots(scene, truth, rng, folder: Path, stem: str) -> list[Path]
     """The tracked C-arm's AP and lateral of the world with the threaded screws, written as
     ``carm-shot/1`` (P in ct, from the pose the tracker recorded)."""
     from benchmarks.independent_scene import tracked_carm
-    from navigation.carm import display_window, projection
     from navigation.formats.carm import write_shot
+    from navigation.imaging.carm import display_window, projection
     from phantoms.patient_world import threaded_screw
     from phantoms.xray_sim import Detector, simulate_shot
 
@@ -90,8 +90,8 @@ def _independent_shots(scene, truth, rng, folder: Path, stem: str) -> list[Path]
 
 def _check(paths, ct, rows):
     from benchmarks.bench_postop import load_shots
-    from navigation.postop import check_screws, element_px
-    from navigation.postop_shots import aligned
+    from navigation.imaging.postop import check_screws, element_px
+    from navigation.imaging.postop_shots import aligned
 
     shots = load_shots(paths, ct)
     size = element_px(shots, rows)
@@ -137,7 +137,7 @@ def _truly_misplaced(plans, truth) -> set:
 def run(trials: int = 4, group: int = 1, out: str | None = None) -> dict:
     from benchmarks.independent_scene import build_scene
     from common.errors import InputError
-    from navigation.autoplan import plan_vertebra_full
+    from navigation.planning.autoplan import plan_vertebra_full
     from phantoms.fluoroscopy import take_shots
 
     scene = build_scene(ct_z_mm=CT_Z_MM)

@@ -14,11 +14,11 @@ import numpy as np
 
 from benchmarks.common import print_table
 from common.errors import SafetyCheckError
-from navigation.fle import PLAUSIBLE
 from navigation.interlocks import check_reference
-from navigation.registration import RegistrationError, register
+from navigation.registration.fle import PLAUSIBLE
+from navigation.registration.paired_points import RegistrationError, register
+from navigation.registration.tool_calibration import tube_check_error
 from navigation.tolerances import TOL
-from navigation.tool_calibration import tube_check_error
 from phantoms.error_sources import TrackerErrorModel
 from phantoms.markers import PLATE_FIDUCIALS_MM, ROBOT_MARKERS_MM
 from phantoms.tool_sim import POINTER_MARKERS_MM, POINTER_TIP_MM, simulate_pivot, simulate_tube
@@ -233,7 +233,7 @@ def tube_roll(rng, trials: int = ROLL_TRIALS) -> dict[str, tuple[float, float]]:
     only the roll differs."""
     import dataclasses
 
-    from navigation.guidance import command_for, goal_guide_ct
+    from navigation.live.guidance import command_for, goal_guide_ct
     from navigation.screws import Screw, Trajectory
     from phantoms.as_built import make_as_built
     from phantoms.surgical_scene import place_robot_over

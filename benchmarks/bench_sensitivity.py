@@ -16,7 +16,7 @@ from benchmarks.common import print_table
 from common.processes import parallel_map
 from navigation.tolerances import TOL
 from phantoms.error_sources import SOURCE_GROUPS
-from workflow.sensitivity import (
+from workflow.study.sensitivity import (
     GRADE_A_TARGET,
     SCALES,
     budget,

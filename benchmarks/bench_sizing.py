@@ -24,9 +24,9 @@ import numpy as np
 from benchmarks.common import ANATOMY, print_table
 from benchmarks.judge import Judge, canal_front
 from benchmarks.reference_search import measure_lines, reference_screw
-from navigation.autoplan import plan_vertebra_full
 from navigation.formats.catalogue import load_catalogue
 from navigation.formats.mesh import load_mesh
+from navigation.planning.autoplan import plan_vertebra_full
 from navigation.tolerances import TOL
 from phantoms.spine import build_phantom, write_phantom
 

@@ -14,8 +14,8 @@ import time
 from pathlib import Path
 
 from benchmarks.common import print_table
-from workflow.commands_study import run_study
-from workflow.study import dask_processes
+from workflow.cli.study import run_study
+from workflow.study.engine import dask_processes
 
 TRIALS = 24
 SEED = 1

@@ -22,7 +22,7 @@ import numpy as np
 from benchmarks.common import print_table
 from calibration.uncertainty import INADEQUACY
 from common.processes import parallel_map
-from workflow.uncertainty_trial import uncertainty_trial
+from workflow.study.uncertainty_trial import uncertainty_trial
 
 REGIMES = ("none", "typical", "paper-like")
 DESIGNS = ("optimal, k-fold", "paper, k-fold", "paper, validation")

@@ -33,7 +33,7 @@ class Scene:
 def build_scene(seed: int = 1, ct_seed: int = 0, ct_z_mm: tuple | None = None) -> Scene:
     """The phantom (``seed``), its world and CT (noise ``ct_seed``), L3's plan. The CT spans
     L2-L4 (8 mm beyond) cranio-caudally, or ``ct_z_mm`` (lo, hi) when given."""
-    from navigation.autoplan import plan_vertebra_full
+    from navigation.planning.autoplan import plan_vertebra_full
     from phantoms.patient_world import Torso, patient_ct, patient_world
     from phantoms.spine import build_phantom
     from robot.transforms import invert_transform, transform_points
@@ -60,7 +60,7 @@ def build_scene(seed: int = 1, ct_seed: int = 0, ct_z_mm: tuple | None = None) -
 def tracked_carm(view: str, centre_ct: np.ndarray, rng: np.random.Generator, pixels: int):
     """A tracked C-arm's shot about ``centre_ct``: its true pose ``T_ct_carm`` and the pose its
     tracked marker records (the tracking error drawn from ``rng``), and the product's C-arm."""
-    from navigation.carm import CArm, shot_at
+    from navigation.imaging.carm import CArm, shot_at
     from phantoms.xray_sim import tracked_pose_error
 
     carm = CArm(pixels=pixels)

@@ -1,7 +1,9 @@
 """An independent judge of a planned screw (issue 36): breach and margin from the raw mesh.
 
-It shares no code with the planner's own check (:mod:`navigation.margins`, :mod:`navigation.sizing`,
-:mod:`navigation.corridor`, :mod:`navigation.raycast`): no signed-distance grid, no ray-parity
+It shares no code with the planner's own check (:mod:`navigation.planning.margins`,
+:mod:`navigation.planning.sizing`,
+:mod:`navigation.planning.corridor`, :mod:`navigation.planning.raycast`): no signed-distance grid,
+no ray-parity
 inside test, no vertebra frame. The screw's cylinder surface is sampled every
 ``STEP_MM`` (0.25 mm) along its axis and around its circumference, and its tip disc in rings
 0.25 mm apart; each sample is
@@ -55,7 +57,7 @@ class Verdict:
 
 def canal_front(frame) -> tuple[np.ndarray, np.ndarray]:
     """The plane of a vertebra's canal posterior wall in its mesh's frame: a point on it and
-    the posterior unit axis (from a :class:`navigation.vertebra_frame.VertebraFrame`)."""
+    the posterior unit axis (from a :class:`navigation.planning.vertebra_frame.VertebraFrame`)."""
     c = frame.canal_center_vertebra
     point = frame.to_ct(np.array([[0.0, c[1] + frame.canal_half_depth_mm, 0.0]]))[0]
     return point, frame.axes_ct()[1]

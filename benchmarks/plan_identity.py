@@ -22,8 +22,8 @@ import numpy as np
 
 from benchmarks.bench_planning import SEEDS, _spine_map
 from benchmarks.common import ANATOMY
-from navigation.autoplan import plan_vertebra_full
 from navigation.formats.mesh import load_mesh
+from navigation.planning.autoplan import plan_vertebra_full
 from phantoms.porcine_morphometry import PORCINE_LEVELS
 from phantoms.spine import build_phantom, write_phantom
 
@@ -34,7 +34,7 @@ MAP_LEVELS = ("T10", "T11", "T12", "L1", "L2", "L3", "L4", "L5")
 
 def _subjects(tmp: Path):
     """(name, level, mesh) of every vertebra of the development set."""
-    from navigation.labelmap import LABEL_SCHEMES, read_label_map, surface_of
+    from navigation.planning.labelmap import LABEL_SCHEMES, read_label_map, surface_of
 
     for lvl in ("L2", "L3", "L4", "L5"):
         yield f"human {lvl}", lvl, load_mesh(ANATOMY / f"human_mean_{lvl}.stl")

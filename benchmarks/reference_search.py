@@ -1,7 +1,8 @@
 """A brute-force reference for the planner's screw, graded by the independent judge (issue 36).
 
 Slow on purpose, and sharing no code with the planner's search, its length rule or its safety
-check (:mod:`navigation.sizing`, :mod:`navigation.corridor`, :mod:`navigation.margins`): every
+check (:mod:`navigation.planning.sizing`, :mod:`navigation.planning.corridor`,
+:mod:`navigation.planning.margins`): every
 screw it accepts is graded by :class:`benchmarks.judge.Judge` (winding number and closest-point
 distance on the raw mesh, sampled every 0.25 mm), every line's entry and path to the anterior
 cortex are found on the judge's inside test, and the pedicle axis that bounds the length is

@@ -1,5 +1,5 @@
 """RTK's Joseph forward projector (``itk-rtk``), called as a user of the field's library calls
-it: the benchmarks' peer projector, sharing no code with ``navigation.carm`` (it imports
+it: the benchmarks' peer projector, sharing no code with ``navigation.imaging.carm`` (it imports
 numpy and itk only).
 
 A C-arm shot is given to RTK as its general geometry (``ThreeDCircularProjectionGeometry``

@@ -61,7 +61,8 @@ FIRST_PARTY = ("common", "robot", "calibration", "navigation", "phantoms", "work
 
 
 def _module_file(name: str) -> Path | None:
-    """The source file of a first-party module (``navigation.sizing``), without importing it."""
+    """The source file of a first-party module (``navigation.planning.sizing``), without importing
+    it."""
     root = Path(__file__).resolve().parents[1]
     base = root.joinpath(*name.split("."))
     for path in (base.with_suffix(".py"), base / "__init__.py"):

@@ -69,7 +69,7 @@ def main() -> int:
     from navigation.formats.points import write_points
     from navigation.formats.slicer import save_point_markups
     from navigation.formats.tracked import write_tracked
-    from navigation.guidance import goal_guide_ct
+    from navigation.live.guidance import goal_guide_ct
     from phantoms.as_built import ManufacturingErrors, UnmodeledErrors, make_as_built
     from phantoms.error_sources import ErrorSources, TrackerErrorModel
     from phantoms.formats import read_truth

@@ -187,7 +187,7 @@ def check_reference(
 
 def check_tube(error_mm: float, limit_mm: float = TOL.max_tool_error_mm) -> dict:
     """The tube calibration against a quick re-check (the pointer slid down the tube now):
-    ``error_mm`` from :func:`navigation.tool_calibration.tube_check_error`.
+    ``error_mm`` from :func:`navigation.registration.tool_calibration.tube_check_error`.
 
     Raises
     ------

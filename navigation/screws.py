@@ -21,7 +21,7 @@ from common.errors import InputError
 from common.files import numbers
 
 DIAMETER_RANGE_MM = (2.0, 12.0)
-# The regions a catalogue's ``min_length_mm`` may name (navigation.levels's regions and the
+# The regions a catalogue's ``min_length_mm`` may name (navigation.planning.levels's regions and the
 # porcine entry): a misspelt one would be ignored, the planner's default used unsaid.
 MIN_LENGTH_REGIONS = ("cervical", "thoracic", "lumbar", "sacral", "porcine")
 LENGTH_RANGE_MM = (10.0, 120.0)
@@ -53,7 +53,7 @@ class Catalogue:
     lengths_mm: tuple[float, ...]
     name: str = ""
     # The shortest screw per region (``lumbar``, ``thoracic``, ``sacral``, ``porcine``), mm;
-    # None: the planner's defaults (:data:`navigation.sizing.DEFAULT_LEVEL_MIN_MM`).
+    # None: the planner's defaults (:data:`navigation.planning.sizing.DEFAULT_LEVEL_MIN_MM`).
     min_length_mm: dict | None = None
 
     def __post_init__(self) -> None:

@@ -4,7 +4,7 @@ phantom it is calibrated with and that phantom's shots, and a tracked shot of a 
 ``P`` comes from a calibration and the tracker's poses of the C-arm's marker and the reference
 (their errors included), while the image is taken by the C-arm as built.
 
-Frames: ``carm`` is :mod:`navigation.carm`'s (origin at the source, z toward the detector);
+Frames: ``carm`` is :mod:`navigation.imaging.carm`'s (origin at the source, z toward the detector);
 ``marker`` the C-arm's marker array, mounted on the detector housing.
 """
 
@@ -16,7 +16,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
-from navigation.carm import (
+from navigation.imaging.carm import (
     CArm,
     Shot,
     attenuation,
@@ -25,7 +25,7 @@ from navigation.carm import (
     render_drr,
     shot_at,
 )
-from navigation.carm_calibration import BeadPhantom, CArmCalibration, tracked_projection
+from navigation.imaging.carm_calibration import BeadPhantom, CArmCalibration, tracked_projection
 from phantoms.error_sources import TrackerErrorModel
 from phantoms.markers import REF_MARKERS_MM
 from robot.transforms import invert_transform, make_transform, transform_points
@@ -71,7 +71,8 @@ class AsBuiltCArm:
 
 
 def nominal_carm() -> AsBuiltCArm:
-    """The C-arm as designed (:class:`navigation.carm.CArm`'s SID, the detector's centre)."""
+    """The C-arm as designed (:class:`navigation.imaging.carm.CArm`'s SID, the detector's
+    centre)."""
     c = CArm()
     centre = (c.pixels - 1) / 2.0
     return AsBuiltCArm(c.sid_mm / c.pixel_mm, np.array([centre, centre]), NOMINAL_T_CARM_MARKER)

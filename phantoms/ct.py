@@ -6,7 +6,8 @@ it (partial volume: a linear ramp of the signed distance over one voxel, exact d
 each surface from open3d), weighted by the material's HU; then the scanner's blur (a Gaussian
 point-spread function) and its noise (white, seeded), rounded to int16 and clipped to the
 scanner's range. The label map marks each vertebra's voxels (centre inside its outer surface)
-with its VerSe number (``navigation.labelmap.LABEL_SCHEMES``: L1-L6 20-25, T13 28); where two
+with its VerSe number (``navigation.planning.labelmap.LABEL_SCHEMES``: L1-L6 20-25, T13 28); where
+two
 levels' surfaces overlap (the phantom's articular processes touch), the caudal level's label
 wins, as a segmentation gives each voxel one label.
 
@@ -25,8 +26,8 @@ import open3d as o3d
 import trimesh
 from scipy import ndimage
 
-from navigation.labelmap import LABEL_SCHEMES
-from navigation.raycast import raycasting_scene
+from navigation.planning.labelmap import LABEL_SCHEMES
+from navigation.planning.raycast import raycasting_scene
 from phantoms.volumes import voxel_affine
 
 HU_RANGE = (-1024, 3071)  # a 12-bit scanner's stored range

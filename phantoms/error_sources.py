@@ -15,8 +15,8 @@ from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
-from navigation.registration import DEFAULT_FLE_MM
-from navigation.rigid import rigid_fit
+from navigation.registration.paired_points import DEFAULT_FLE_MM
+from navigation.registration.rigid import rigid_fit
 from phantoms.as_built import UnmodeledErrors, scaled_unmodeled
 from robot.transforms import transform_points
 

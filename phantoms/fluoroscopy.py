@@ -10,9 +10,16 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from navigation.carm import CArm, attenuation, display_window, fluoroscope, render_drr, shot_at
-from navigation.fluoro_registration import FluoroShot
 from navigation.formats.carm import write_shot
+from navigation.imaging.carm import (
+    CArm,
+    attenuation,
+    display_window,
+    fluoroscope,
+    render_drr,
+    shot_at,
+)
+from navigation.imaging.fluoro_registration import FluoroShot
 from phantoms.ct import PhantomCT
 from robot.transforms import invert_transform, make_transform, transform_points
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from navigation.stereo import Camera, StereoRig
+from navigation.registration.stereo import Camera, StereoRig
 
 
 @dataclass(frozen=True)

@@ -189,7 +189,7 @@ def patient_ct(
     distances), their HU at a CT's effective energy, the scanner's blur and noise. The screws
     are left out (a pre-operative CT). Labels: each vertebra's VerSe number where its outer
     surface holds the voxel's centre."""
-    from navigation.labelmap import LABEL_SCHEMES
+    from navigation.planning.labelmap import LABEL_SCHEMES
 
     scanner = scanner or Scanner()
     v = scanner.voxel_mm

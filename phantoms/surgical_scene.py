@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from navigation.guidance import TrackedScene
+from navigation.live.guidance import TrackedScene
 from phantoms.as_built import AsBuiltRobot
 from robot.default import MARKER_EULER_ZYX_DEG, MARKER_OFFSET_MM
 from robot.kinematics import home_pose

@@ -11,7 +11,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from common.geometry import perpendicular_basis
-from navigation.tool_calibration import (
+from navigation.registration.tool_calibration import (
     PivotCalibration,
     TubeCalibration,
     pivot_calibration,

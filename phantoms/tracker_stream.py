@@ -32,7 +32,7 @@ from common.files import write_json
 from navigation.formats import REGISTRATION
 from navigation.formats.plan import load_plan
 from navigation.formats.registration import read_registration_file
-from navigation.guidance import goal_guide_ct
+from navigation.live.guidance import goal_guide_ct
 from phantoms.error_sources import ErrorSources, TrackerErrorModel
 from phantoms.formats import read_truth
 from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM
@@ -231,10 +231,10 @@ def write_world(phantom: str | Path, folder: str | Path, level: str = "L4") -> P
     default robot. For tests and benchmarks that need a live session without the whole demo."""
     import shutil
 
-    from navigation.autoplan import plan_vertebra_full
     from navigation.formats.mesh import load_mesh
     from navigation.formats.plan import save_plan
     from navigation.formats.tool import write_pointer, write_tool
+    from navigation.planning.autoplan import plan_vertebra_full
     from robot.default import default_robot
     from robot.formats import save_robot
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from navigation.raycast import raycasting_scene
+from navigation.planning.raycast import raycasting_scene
 
 
 def voxel_affine(lo_lps: np.ndarray, hi_lps: np.ndarray, voxel: float, style: str) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""A second X-ray projector, for validation: it shares no code with :mod:`navigation.carm` and
+"""A second X-ray projector, for validation: it shares no code with :mod:`navigation.imaging.carm`
+and
 works by another method, exact line integrals through the patient's meshes
 (:mod:`phantoms.patient_world`) rather than samples through a voxel volume.
 

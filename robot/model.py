@@ -284,7 +284,7 @@ class MarkerArray:
     The tool interface carries the calibration fixture while the robot is calibrated, then the
     guide tube and this array; the optical tracker sees the array, never the tube. The tube's
     roll about its axis cannot be measured by sliding a pointer down it, so guidance takes it
-    from here (:func:`navigation.guidance.tube_in_marker`).
+    from here (:func:`navigation.live.guidance.tube_in_marker`).
 
     Attributes
     ----------

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from navigation.formats.plan import load_plan
-from navigation.guidance import goal_guide_ct
+from navigation.live.guidance import goal_guide_ct
 from phantoms.as_built import make_as_built
 from phantoms.surgical_scene import place_robot_over
 from robot.transforms import pose_to_matrix

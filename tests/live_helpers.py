@@ -71,7 +71,7 @@ class SimulatedTracker:
         session's start-up time, seconds on a busy machine, does not eat into it)."""
         self.wait_for_client = wait_for_client
         from phantoms.tracker_stream import Fault, TrackerStream, World
-        from workflow.igtl_link import BroadcastServer
+        from workflow.live.igtl_link import BroadcastServer
 
         self.faults = tuple(Fault.parse(f) for f in faults)
         self.stream = TrackerStream(World.from_folder(world), seed, self.faults)
@@ -82,7 +82,7 @@ class SimulatedTracker:
         self.thread = threading.Thread(target=self._run, args=(seconds, rate), daemon=True)
 
     def _run(self, seconds: float, rate: float) -> None:
-        from workflow.tracker_sim import serve_stream
+        from workflow.live.tracker_sim import serve_stream
 
         deadline = time.monotonic() + DEADLINE_S
         while not self.server.peers and time.monotonic() < deadline:

@@ -329,7 +329,7 @@ def test_reported_uncertainty_matches_the_true_error_with_unmodeled_errors():
     tool-point uncertainty is the RMS of the true error at the report's workspace poses within
     30 % (the propagated noise alone is under a fifth of it); benchmarks.bench_uncertainty
     runs all three regimes and both pose designs."""
-    from workflow.uncertainty_trial import uncertainty_trial
+    from workflow.study.uncertainty_trial import uncertainty_trial
 
     rows = [uncertainty_trial(("typical", "optimal", 700 + k)) for k in range(6)]
     true = np.sqrt(np.mean([r["true"] for r in rows]))

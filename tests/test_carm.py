@@ -9,7 +9,9 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-from navigation.carm import (
+from navigation.formats.carm import read_shot
+from navigation.formats.plan import save_plan
+from navigation.imaging.carm import (
     MU_TITANIUM_PER_MM,
     CArm,
     attenuation,
@@ -19,8 +21,6 @@ from navigation.carm import (
     render_drr,
     shot_at,
 )
-from navigation.formats.carm import read_shot
-from navigation.formats.plan import save_plan
 from navigation.screws import Screw, Trajectory
 from phantoms.volumes import voxel_affine
 from workflow.cli import main

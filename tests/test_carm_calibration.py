@@ -15,16 +15,16 @@ from scipy.spatial.transform import Rotation
 
 from benchmarks.bench_carm_calibration import opencv_calibration
 from common.errors import InputError
-from navigation.carm import CArm, project
-from navigation.carm_calibration import (
+from navigation.formats.carm import read_calibration, read_phantom, read_shot
+from navigation.imaging.carm import CArm, project
+from navigation.imaging.carm_calibration import (
     CalibrationShot,
     calibrate_carm,
     decompose,
     dlt,
     tracked_projection,
 )
-from navigation.carm_calibration import _find as find_beads
-from navigation.formats.carm import read_calibration, read_phantom, read_shot
+from navigation.imaging.carm_calibration import _find as find_beads
 from navigation.tolerances import TOL
 from phantoms.carm_phantom import (
     as_built_carm,
@@ -333,7 +333,7 @@ def test_the_acceptance_refuses_a_far_sid_and_a_principal_point_off_the_detector
     the detector, its RMS over the bound; the calibration itself passes."""
     from dataclasses import replace
 
-    from navigation.carm_calibration import check_calibration
+    from navigation.imaging.carm_calibration import check_calibration
 
     _, _, shots, cal = calibrated
     check_calibration(cal, shots[0].P_nominal, "s")  # accepted: returns

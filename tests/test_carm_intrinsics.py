@@ -12,7 +12,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from common.errors import InputError
-from navigation.carm import (
+from navigation.formats.carm import read_shot, write_shot
+from navigation.imaging.carm import (
     CArm,
     Shot,
     carm_of_projection,
@@ -22,7 +23,6 @@ from navigation.carm import (
     render_drr,
     shot_at,
 )
-from navigation.formats.carm import read_shot, write_shot
 from robot.transforms import make_transform
 
 
@@ -104,7 +104,7 @@ def test_the_drr_of_a_shifted_principal_point_is_the_centred_drr_shifted(offset_
 def _unit_and_calibration(pixels: int):
     """A C-arm built 20 mm longer than its design, its principal point 15 px off the centre
     (12 px across), and a calibration that found it exactly (0.1 px RMS)."""
-    from navigation.carm_calibration import CArmCalibration
+    from navigation.imaging.carm_calibration import CArmCalibration
     from phantoms.carm_phantom import NOMINAL_T_CARM_MARKER, AsBuiltCArm
 
     pixel_mm = 300.0 / pixels
@@ -126,7 +126,7 @@ def test_a_calibrated_carm_off_centre_registers_from_its_projection(
     SID 20 mm longer than its design, its files' ``sid_mm`` the design's, then ``register
     --fluoro`` from 8 mm / 4 deg off: within 1 mm at the screws of the truth. Rendering from
     the file's ``sid_mm`` and a centred principal point (the old reader) failed this."""
-    import navigation.fluoro_registration as fr
+    import navigation.imaging.fluoro_registration as fr
     import phantoms.carm_phantom as cp
     from common.files import write_json
     from navigation.formats import REGISTRATION

@@ -102,7 +102,7 @@ def test_console_entry_point_runs():
 @pytest.mark.parametrize(
     ("argv", "absent"),
     [
-        (["--help"], ("numpy", "workflow.commands_navigation", "open3d")),
+        (["--help"], ("numpy", "workflow.cli.guidance", "open3d")),
         (["robot", "ik", "--pose", "1,0,0,0,0,0"], ("open3d", "matplotlib", "trimesh", "sklearn")),
         (["robot", "fk", "--legs", "1,0,0,0,0,0"], ("open3d", "matplotlib", "trimesh", "sklearn")),
     ],

@@ -1,4 +1,5 @@
-"""The corridor choice (navigation.corridor.choose_corridor): continuous in the bone, centred
+"""The corridor choice (navigation.planning.corridor.choose_corridor): continuous in the bone,
+centred
 on the plateau of best lines, held to the superior endplate's angle, blind to separate runs."""
 
 from __future__ import annotations
@@ -7,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from navigation.corridor import CORRIDOR_BAND_MM, choose_corridor
+from navigation.planning.corridor import CORRIDOR_BAND_MM, choose_corridor
 
 MEDIAL = np.deg2rad(np.arange(-10.0, 50.1, 2.0))
 SAGITTAL = np.deg2rad(np.arange(-14.0, 14.1, 2.0))

@@ -10,11 +10,11 @@ import numpy as np
 import pydicom
 import pytest
 
-from navigation.carm import CArm, attenuation, fluoroscope, render_drr, shot_at
 from navigation.formats.carm import read_shot, write_shot
 from navigation.formats.ct import read_ct
 from navigation.formats.plan import load_plan
 from navigation.formats.registration import read_registration_file
+from navigation.imaging.carm import CArm, attenuation, fluoroscope, render_drr, shot_at
 from robot.transforms import invert_transform, make_transform, transform_points
 from workflow.cli import main
 

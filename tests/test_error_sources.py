@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from navigation.raycast import raycasting_scene
+from navigation.planning.raycast import raycasting_scene
 from phantoms.as_built import make_as_built
 from phantoms.error_sources import SOURCE_GROUPS, ErrorSources, TrackerErrorModel, skived
 from phantoms.surgical_scene import place_robot_over
@@ -101,7 +101,7 @@ def test_a_scaled_source_scales_its_group_alone():
 
 
 def test_the_error_budget_is_where_grade_a_crosses_the_target():
-    from workflow.sensitivity import SensitivityPoint, budget
+    from workflow.study.sensitivity import SensitivityPoint, budget
 
     def curve(*rates):
         return [
@@ -117,8 +117,8 @@ def test_a_point_whose_screws_were_all_refused_is_not_borrowed_from_another_sour
     """The 1x point is every source's; any other point is its own: a source whose screws a
     check refused (fiducials too poor to register) shows 0 placed and 100 % refused, and the
     budget counts the refusals."""
-    from workflow.evaluation import ScrewResult
-    from workflow.sensitivity import budget, points
+    from workflow.study.evaluation import ScrewResult
+    from workflow.study.sensitivity import budget, points
 
     def rows(status, grade="A", tip=0.3):
         return [

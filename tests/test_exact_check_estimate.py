@@ -1,5 +1,7 @@
-"""The exact margin check with the grid's estimate (navigation.raycast.signed_distance_deciding,
-navigation.margins.screw_margins(..., estimate)): the same margins, breach, grade, worst point
+"""The exact margin check with the grid's estimate
+(navigation.planning.raycast.signed_distance_deciding,
+navigation.planning.margins.screw_margins(..., estimate)): the same margins, breach, grade, worst
+point
 and full entry as the check that measures every sample, on a real vertebra and on the surface of
 a label map of it, for screws that keep a margin, graze or breach; a wrong estimate is caught and
 every sample measured; and the grid's bound holds against open3d's exact signed distance."""
@@ -11,10 +13,10 @@ import pytest
 import trimesh
 
 from anatomy_helpers import human, write_label_map
-from navigation.corridor import EXACT_ERROR_MM, SdfGrid
-from navigation.labelmap import read_label_map, surface_of
-from navigation.margins import BreachContext, screw_margins
-from navigation.raycast import raycasting_scene, signed_distance
+from navigation.planning.corridor import EXACT_ERROR_MM, SdfGrid
+from navigation.planning.labelmap import read_label_map, surface_of
+from navigation.planning.margins import BreachContext, screw_margins
+from navigation.planning.raycast import raycasting_scene, signed_distance
 
 
 @pytest.fixture(scope="module", params=["stl", "label map"])

@@ -11,12 +11,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from common.files import write_json
-from navigation.carm import CArm, attenuation, fluoroscope, render_drr, shot_at
-from navigation.fluoro_registration import FluoroShot
 from navigation.formats import REGISTRATION
 from navigation.formats.carm import read_shot, write_shot
 from navigation.formats.plan import load_plan
 from navigation.formats.registration import read_registration_file
+from navigation.imaging.carm import CArm, attenuation, fluoroscope, render_drr, shot_at
+from navigation.imaging.fluoro_registration import FluoroShot
 from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform, transform_points
 from workflow.cli import main
@@ -38,7 +38,7 @@ def test_the_acceptance_refuses_a_poor_mean_a_poor_shot_and_a_far_optimum():
     a shot whose own optimum lies far from the joint one, nothing measured alone; each refusal
     carries what it refused. A right pose whose joint optimum carries the tracker's error (0.89
     jointly, 0.975 alone: refused by the former absolute bound 0.93) is accepted."""
-    from navigation.fluoro_registration import (
+    from navigation.imaging.fluoro_registration import (
         FluoroRegistrationError,
         FluoroResult,
         check_fluoro_result,
@@ -75,7 +75,7 @@ def test_the_acceptance_refuses_a_poor_mean_a_poor_shot_and_a_far_optimum():
 def test_a_merged_volume_keeps_its_place_and_its_attenuation():
     """The coarse levels' volume (voxels merged f^3): each merged voxel sits at its block's
     centre and holds its mean (a linear field: its value there), the integral kept."""
-    from navigation.fluoro_similarity import merged_volume as _merged
+    from navigation.imaging.fluoro_similarity import merged_volume as _merged
 
     affine = np.array([[-0.8, 0, 0, 40.0], [0, -0.7, 0, 12.0], [0, 0, 0.9, -30.0], [0, 0, 0, 1]])
     ijk = np.indices((9, 8, 10)).astype(float)  # 9 and 10 are not multiples of 2
@@ -132,7 +132,7 @@ def _start(folder, T_ref_ct, mm, deg, seed):
 
 @pytest.mark.slow
 def test_register_fluoro_from_10_mm_and_5_deg_off(patient, tmp_path, capsys, monkeypatch):
-    import navigation.fluoro_registration as fr
+    import navigation.imaging.fluoro_registration as fr
 
     # The levels without the final restart (the benchmark runs the full schedule).
     monkeypatch.setattr(fr, "LEVELS", fr.LEVELS[:3])
@@ -161,7 +161,7 @@ def test_a_start_off_across_the_patient_is_found_with_the_cut_edge_kept_out(pati
     rendered volume is cut wider than the region compared and accepted; with the cut's edge
     inside the region (no guard) the optimum is not accepted: refused (under the acceptance
     bound), wherever it ended (off the truth, or near it with the cut's edge in its images)."""
-    import navigation.fluoro_registration as fr
+    import navigation.imaging.fluoro_registration as fr
 
     monkeypatch.setattr(fr, "LEVELS", fr.LEVELS[:2])  # the benchmark runs the full schedule
     ph, _, T_ref_ct, targets, shots = patient
@@ -187,7 +187,7 @@ def test_a_start_off_across_the_patient_is_found_with_the_cut_edge_kept_out(pati
 def test_a_registration_that_fails_is_refused_and_writes_nothing(
     patient, tmp_path, capsys, monkeypatch
 ):
-    import navigation.fluoro_registration as fr
+    import navigation.imaging.fluoro_registration as fr
 
     monkeypatch.setattr(fr, "LEVELS", fr.LEVELS[:1])  # the coarse level alone: a refusal is quick
     ph, plan, T_ref_ct, _, shots = patient
@@ -219,7 +219,7 @@ def test_shots_that_disagree_and_cts_turned_are_refused(patient, tmp_path, capsy
     """Refused, nothing written: a lateral whose pose disagrees with the AP by 8 mm along the
     spine (the reference moved between the shots: one shot matches, the other not), the CT
     front to back and upside down (its voxels flipped under the same affine)."""
-    import navigation.fluoro_registration as fr
+    import navigation.imaging.fluoro_registration as fr
 
     monkeypatch.setattr(fr, "LEVELS", fr.LEVELS[:2])  # refusals need no finest level
     ph, plan, T_ref_ct, _, shots = patient
@@ -283,7 +283,7 @@ def test_the_views_imply_the_start_and_optima_alike_are_refused():
     targets' centre where the central rays meet) is the truth for a C-arm aimed at the
     targets; a search whose two best distinct optima score within the margin is refused, one
     with a clear best is not."""
-    from navigation.fluoro_start import check_unique_optimum, view_implied_start
+    from navigation.imaging.fluoro_start import check_unique_optimum, view_implied_start
 
     T_ref_ct = make_transform(Rotation.from_rotvec([0.1, -0.05, 0.2]).as_matrix(), [4, -7, 30])
     targets = np.array([[10.0, 20.0, 5.0], [-12.0, 25.0, 8.0], [3.0, -10.0, -4.0]])
@@ -327,7 +327,7 @@ def test_register_fluoro_without_init_starts_itself(patient, tmp_path, capsys):
 def test_the_shots_are_downsampled_once_per_level(patient, monkeypatch):
     """Every evaluation compares the DRR with the same downsampled shots: they are made once a
     level, not once an evaluation (the start's search evaluates thousands of poses)."""
-    import navigation.fluoro_registration as fr
+    import navigation.imaging.fluoro_registration as fr
 
     ph, _, T_ref_ct, targets, shots = patient
     img = nib.load(str(ph / "ct.nii.gz"))
@@ -376,7 +376,7 @@ def test_a_neighbouring_vertebra_on_independent_shots_is_refused_by_the_shots_al
     ``TOL.min_fluoro_view_similarity`` (0.928: a neighbour's shape is no pose error)."""
     from benchmarks.bench_fluoro_independent import _shots
     from benchmarks.independent_scene import build_scene
-    from navigation.fluoro_registration import FluoroRegistrationError, register_fluoro
+    from navigation.imaging.fluoro_registration import FluoroRegistrationError, register_fluoro
 
     scene = build_scene()
     level = {r.name: np.asarray(r.truth["T_ct_level"])[:3, 3] for r in scene.phantom.levels}

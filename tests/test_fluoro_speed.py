@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from navigation.carm import CArm, drr_of_slabs, shot_at
-from navigation.drr_kernel import row_spans, slab_volumes
-from navigation.fluoro_similarity import ComparedShot, gradient_correlation
-from navigation.fluoro_start import DISTINCT_MM, grid_seeds, mask_of
+from navigation.imaging.carm import CArm, drr_of_slabs, shot_at
+from navigation.imaging.drr_kernel import row_spans, slab_volumes
+from navigation.imaging.fluoro_similarity import ComparedShot, gradient_correlation
+from navigation.imaging.fluoro_start import DISTINCT_MM, grid_seeds, mask_of
 
 
 def test_row_spans_cover_each_rows_support_and_nothing_else():
@@ -95,7 +95,7 @@ class _Refusing:
         self.tried, self.accept_at = [], accept_at
 
     def __call__(self, problem, x0, targets_ct):
-        from navigation.fluoro_registration import FluoroRegistrationError, FluoroResult
+        from navigation.imaging.fluoro_registration import FluoroRegistrationError, FluoroResult
 
         self.tried.append(np.asarray(x0, float).copy())
         found = FluoroResult(np.eye(4), 0.5, len(self.tried), (0.5, 0.5), np.eye(4))
@@ -112,7 +112,7 @@ def test_a_refused_start_is_tried_again_from_the_grid_and_every_refusal_carries_
     returned with how far its start lay (``restart_mm``); all refused: the given start's
     refusal (its message and result), saying how many starts were tried. Searched starts (no
     ``--init``) are not retried."""
-    import navigation.fluoro_registration as fr
+    import navigation.imaging.fluoro_registration as fr
 
     seeds = [np.array([4.0, 8.0, 0.0]), np.array([-8.0, 0.0, 4.0])]
     attempts = _Refusing(accept_at)

@@ -98,8 +98,8 @@ def test_every_csv_reader_refuses_another_header_and_an_empty_file(tmp_path, fmt
 def test_the_screw_rows_fields_are_the_csv_contracts_columns():
     from dataclasses import fields
 
-    from workflow.evaluation import ScrewResult
     from workflow.formats import CSV_COLUMNS
+    from workflow.study.evaluation import ScrewResult
 
     assert tuple(f.name for f in fields(ScrewResult)) == CSV_COLUMNS
 
@@ -241,9 +241,9 @@ def _json_samples(folder: Path, phantom: Path) -> dict[str, Path]:
     from navigation.formats.stereo import save_rig
     from navigation.formats.tool import write_pointer, write_tool
     from navigation.formats.tracked import write_tracked
-    from navigation.registration import register
+    from navigation.registration.paired_points import register
+    from navigation.registration.stereo import default_rig
     from navigation.screws import Screw, Trajectory
-    from navigation.stereo import default_rig
     from robot.default import default_robot
     from robot.formats import save_robot
     from workflow.formats import write_output_marker, write_review_data, write_unplannable
@@ -320,7 +320,7 @@ def _postop(folder: Path) -> Path:
     import numpy as np
 
     from navigation.formats.postop import postop_to_dict, save_postop
-    from navigation.postop import MeasuredScrew, Shadow
+    from navigation.imaging.postop import MeasuredScrew, Shadow
 
     head, tip = np.array([20.0, 39.0, 10.0]), np.array([11.0, -5.0, 7.0])
     shadow = Shadow(np.zeros(2), np.array([1.0, 0.0]), (-5.0, 5.0), 3.0, 200, ("L3 right",))
@@ -343,8 +343,8 @@ def _beads(folder: Path) -> Path:
 def _carm_calibration(folder: Path) -> Path:
     import numpy as np
 
-    from navigation.carm_calibration import CArmCalibration
     from navigation.formats.carm import write_calibration
+    from navigation.imaging.carm_calibration import CArmCalibration
     from phantoms.carm_phantom import NOMINAL_T_CARM_MARKER
 
     cal = CArmCalibration(
@@ -356,8 +356,8 @@ def _carm_calibration(folder: Path) -> Path:
 def _shot(folder: Path) -> Path:
     import numpy as np
 
-    from navigation.carm import CArm, shot_at
     from navigation.formats.carm import write_shot
+    from navigation.imaging.carm import CArm, shot_at
 
     shot = shot_at(CArm(pixels=64), "ap", np.zeros(3))
     L = np.linspace(0.0, 2.0, 64 * 64).reshape(64, 64)

@@ -218,7 +218,7 @@ def test_broken_plus_files_are_refused(tmp_path):
 def test_viewers_come_and_go_and_one_that_stops_reading_is_dropped():
     import pyigtl
 
-    from workflow.igtl_link import BroadcastServer
+    from workflow.live.igtl_link import BroadcastServer
 
     server = BroadcastServer("127.0.0.1", 0, max_unsent=256 * 1024)
     try:
@@ -257,7 +257,7 @@ def test_viewers_come_and_go_and_one_that_stops_reading_is_dropped():
 
 
 def test_the_tracker_client_backs_off_and_reconnects():
-    from workflow.igtl_link import BACKOFF_S, TrackerClient
+    from workflow.live.igtl_link import BACKOFF_S, TrackerClient
 
     port = free_port()
     client = TrackerClient("127.0.0.1", port)
@@ -570,11 +570,11 @@ def test_a_correction_beyond_the_limits_is_refused_never_commanded(world, tmp_pa
     +/-20 deg. The solver refuses, the session logs it, nothing is commanded or written."""
     import io
 
-    from navigation.guidance import goal_guide_ct
-    from navigation.live import Frame
+    from navigation.live.guidance import goal_guide_ct
+    from navigation.live.watchdog import Frame
     from phantoms.tracker_stream import TrackerStream, World
-    from workflow.commands_live import load_scene
-    from workflow.navigate import Session
+    from workflow.cli.live import load_scene
+    from workflow.live.session import Session
 
     files = ("plan", "registration", "tool", "pointer", "calibrated_robot")
     scene, robot = load_scene(*(world / f"{name}.json" for name in files))
@@ -601,10 +601,10 @@ def test_a_correction_beyond_the_limits_is_refused_never_commanded(world, tmp_pa
 def _off_plan_session(world, tmp_path):
     import io
 
-    from navigation.guidance import goal_guide_ct
+    from navigation.live.guidance import goal_guide_ct
     from phantoms.tracker_stream import TrackerStream, World
-    from workflow.commands_live import load_scene
-    from workflow.navigate import Session
+    from workflow.cli.live import load_scene
+    from workflow.live.session import Session
 
     files = ("plan", "registration", "tool", "pointer", "calibrated_robot")
     scene, robot = load_scene(*(world / f"{name}.json" for name in files))
@@ -629,7 +629,7 @@ def test_a_robot_that_does_not_reach_is_commanded_the_same_legs_again(world, tmp
     (the robot did not move, or stopped short): every retry (2 s apart) commands the very legs
     of the first, never one computed from legs the robot may not be at (larger each time, or
     overshooting); the log says why."""
-    from navigation.live import Frame
+    from navigation.live.watchdog import Frame
 
     session, events, marker, readings = _off_plan_session(world, tmp_path)
     pose = marker(3.0)
@@ -650,7 +650,7 @@ def test_a_robot_that_does_not_reach_is_commanded_the_same_legs_again(world, tmp
 def test_a_robot_that_reached_is_corrected_from_there_when_the_tube_drifts(world, tmp_path):
     """The robot reaches the first command (the tube on the plan: OK), then the tube drifts
     3 mm off again: the next correction starts from the first command's legs (a new one)."""
-    from navigation.live import Frame
+    from navigation.live.watchdog import Frame
 
     session, events, marker, readings = _off_plan_session(world, tmp_path)
     pose, reached_at = marker(3.0), None
@@ -676,7 +676,7 @@ def test_messages_group_into_tracker_frames():
     from collections import Counter
 
     from navigation.formats.igtl import Message
-    from workflow.navigate import group_frames
+    from workflow.live.session import group_frames
 
     def m(device, stamp, status="OK", kind="TRANSFORM"):
         return Message(kind, device, stamp, matrix=T, status=status)
@@ -723,7 +723,7 @@ def test_only_a_new_registration_clears_the_latch_not_a_file_touched_or_resaved(
     import os
     import shutil
 
-    from workflow.commands_live import _registration_watch, load_scene
+    from workflow.cli.live import _registration_watch, load_scene
 
     files = ("plan", "registration", "tool", "pointer")
     scene, _ = load_scene(*(world / f"{name}.json" for name in files))
@@ -757,8 +757,8 @@ def test_a_file_that_appears_at_record_during_the_session_is_never_replaced(tmp_
 
     from common.errors import InputError
     from navigation.formats.plus import SequenceRecorder, TrackedFrame
-    from workflow.commands_live import _close_recording
-    from workflow.navigate import Session
+    from workflow.cli.live import _close_recording
+    from workflow.live.session import Session
 
     path = tmp_path / "rec.igs.mha"
     session = Session(SCENE)
@@ -810,7 +810,7 @@ def test_tool_names_must_be_ascii_poses_in_the_trackers_frame(item, refused):
     """PLUS names a pose by its frames: ``StylusToReference`` is the pointer in the
     reference's frame, not the tracker's (taken as one, the pointer is 1 m off)."""
     from common.errors import InputError
-    from workflow.commands_live import tool_names
+    from workflow.cli.live import tool_names
 
     if refused:
         with pytest.raises(InputError):
@@ -823,7 +823,7 @@ def test_tool_names_must_be_ascii_poses_in_the_trackers_frame(item, refused):
 def test_a_new_tracker_connection_is_not_alive_by_the_last_ones_messages():
     """The tracker's liveness restarts with each connection: a silent new one is
     "connected: no message yet", not alive by what the old one sent."""
-    from workflow.igtl_link import TrackerClient
+    from workflow.live.igtl_link import TrackerClient
 
     listener = socket.socket()
     listener.bind(("127.0.0.1", 0))

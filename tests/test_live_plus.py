@@ -21,7 +21,7 @@ from live_helpers import ROOT, navigate_args, run_navigate, world_folder
 from benchmarks.bench_live import PlusLikeServer, Viewer
 from navigation.formats.igtl import Deframer, hello_message, is_identity
 from navigation.formats.plus import RECORDER_MARK, TrackedFrame, read_sequence, write_sequence
-from workflow.navigate import group_frames
+from workflow.live.session import group_frames
 
 pytestmark = pytest.mark.slow  # real sockets and processes, seconds of wall clock
 

@@ -13,10 +13,10 @@ from test_live_state import SCENE, reference, robot_marker, stylus_at
 
 from navigation.formats.igtl import HEADER, Deframer, Message, restamp, transform_message
 from navigation.formats.plus import SequenceRecorder, TrackedFrame, read_recording
-from navigation.live import Connection
-from workflow.navigate import Session
-from workflow.navigate_live import LiveLinks, _read_tracker, _Ticks, recording_fields
-from workflow.navigate_replay import run_replay
+from navigation.live.watchdog import Connection
+from workflow.live.loop import LiveLinks, _read_tracker, _Ticks, recording_fields
+from workflow.live.replay import run_replay
+from workflow.live.session import Session
 
 
 class ScriptedTracker:
@@ -307,7 +307,7 @@ def test_a_trackers_status_is_one_word_live_recorded_and_replayed(tmp_path, sent
     alphabet), the session names one word, records it in a file that reads back, and the
     replay names the same word."""
     from navigation.formats.igtl import status_word, transform_message
-    from navigation.live import Frame
+    from navigation.live.watchdog import Frame
 
     (message,) = Deframer().feed(transform_message("StylusToTracker", np.eye(4), 1.0, sent))
     assert message.status == word

@@ -1,4 +1,5 @@
-"""Issue 20: the live state machine (navigation.live.step) as a pure function of its inputs."""
+"""Issue 20: the live state machine (navigation.live.watchdog.step) as a pure function of its
+inputs."""
 
 from __future__ import annotations
 
@@ -11,8 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from navigation.guidance import goal_guide_ct
-from navigation.live import (
+from navigation.live.guidance import goal_guide_ct
+from navigation.live.watchdog import (
     STATES,
     Connection,
     Frame,
@@ -447,7 +448,7 @@ def test_a_new_connection_uses_nothing_of_the_last_ones():
     ("status", "seen"), [(None, False), ("OK", True), ("MISSING", False), ("OUT_OF_VIEW", False)]
 )
 def test_the_identity_is_not_seen_only_without_a_status(status, seen):
-    from navigation.live import tool_reading
+    from navigation.live.watchdog import tool_reading
 
     pose, word = tool_reading(np.eye(4), status)
     assert (pose is not None) == seen

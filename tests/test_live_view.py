@@ -124,7 +124,7 @@ def _page(url: str, profile: str) -> tuple[subprocess.Popen, str]:
 
 def _feed(session, stop: threading.Event) -> None:
     """A tracker at 60 Hz: the reference still, the pointer and the robot's marker moving."""
-    from navigation.live import Connection, Frame
+    from navigation.live.watchdog import Connection, Frame
     from robot.transforms import pose_to_matrix
 
     session.handle(Connection(0.0, True))
@@ -149,9 +149,9 @@ def _feed(session, stop: threading.Event) -> None:
 def test_the_live_view_shows_the_session_moving_in_chromium(world):
     """The session's statuses (its Session, fed tracker frames) drawn by the view's thread,
     as the page in Chromium holds them."""
-    from workflow.commands_live import load_scene
-    from workflow.live_view import STATE_COLORS, LiveView, plan_meshes
-    from workflow.navigate import Session
+    from workflow.cli.live import load_scene
+    from workflow.live.session import Session
+    from workflow.live.view import STATE_COLORS, LiveView, plan_meshes
 
     assert CHROMIUM is not None, "CI must have chromium (Makefile test-deps)"
     files = [world / n for n in ("plan.json", "registration.json", "tool.json", "pointer.json")]
@@ -231,10 +231,10 @@ def test_a_meshcat_client_receives_every_drawn_update_and_the_rest_are_counted(w
     many are drawn per second is the machine's (bench_live_view measures it: >= 10 Hz is the
     target), printed here, not asserted."""
     from benchmarks.bench_live_view import RATE_HZ, SceneClient, feed
-    from navigation.live import Connection
-    from workflow.commands_live import load_scene
-    from workflow.live_view import DRAW_HZ, LiveView
-    from workflow.navigate import Session
+    from navigation.live.watchdog import Connection
+    from workflow.cli.live import load_scene
+    from workflow.live.session import Session
+    from workflow.live.view import DRAW_HZ, LiveView
 
     files = [world / n for n in ("plan.json", "registration.json", "tool.json", "pointer.json")]
     scene, _ = load_scene(*files)
@@ -323,10 +323,10 @@ def test_the_browser_receives_every_drawn_update(world):
     meshcat websocket, one tube update per status the view drew of a known number fed at
     60 Hz (counted from the browser's own network events, waited on, not sampled)."""
     from benchmarks.bench_live_view import RATE_HZ, feed
-    from navigation.live import Connection
-    from workflow.commands_live import load_scene
-    from workflow.live_view import LiveView
-    from workflow.navigate import Session
+    from navigation.live.watchdog import Connection
+    from workflow.cli.live import load_scene
+    from workflow.live.session import Session
+    from workflow.live.view import LiveView
 
     assert CHROMIUM is not None, "CI must have chromium (Makefile test-deps)"
     files = [world / n for n in ("plan.json", "registration.json", "tool.json", "pointer.json")]

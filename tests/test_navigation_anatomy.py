@@ -13,14 +13,14 @@ from scipy.spatial.transform import Rotation
 from anatomy_helpers import HUMAN_LEVELS, human, human_path, write_label_map
 from benchmarks.bench_planning import moved_copy
 from common.errors import InputError
-from navigation.autoplan import PlanSettings, plan_vertebra, plan_vertebra_full
 from navigation.formats.catalogue import load_catalogue
 from navigation.formats.mesh import load_mesh
-from navigation.labelmap import LABEL_SCHEMES, label_surface, resolve_label
-from navigation.margins import BreachContext, screw_margins
-from navigation.raycast import raycasting_scene
+from navigation.planning.autoplan import PlanSettings, plan_vertebra, plan_vertebra_full
+from navigation.planning.labelmap import LABEL_SCHEMES, label_surface, resolve_label
+from navigation.planning.margins import BreachContext, screw_margins
+from navigation.planning.raycast import raycasting_scene
+from navigation.planning.vertebra_frame import OrientationError
 from navigation.screws import Catalogue
-from navigation.vertebra_frame import OrientationError
 from workflow.cli import main
 
 
@@ -381,7 +381,7 @@ def test_section_pictures_are_in_radiological_orientation():
     image's left, superior up; both in the section's plane, for a vertebra turned in the CT."""
     from scipy.spatial.transform import Rotation
 
-    from navigation.plan_figures import _display_axes, section_planes
+    from navigation.planning.plan_figures import _display_axes, section_planes
     from navigation.screws import Screw, Trajectory
 
     axes_ct = Rotation.from_euler("xyz", [12.0, -8.0, 25.0], degrees=True).as_matrix().T

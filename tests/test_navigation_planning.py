@@ -11,12 +11,12 @@ import trimesh
 
 from calib_helpers import slicer_schema_path
 from common.errors import InputError
-from navigation.autoplan import evaluate_trajectory, plan_vertebra
 from navigation.formats.mesh import load_mesh
 from navigation.formats.plan import load_plan, save_plan
 from navigation.formats.slicer import load_markups, save_markups
-from navigation.margins import grade, screw_margins
-from navigation.raycast import raycasting_scene, signed_distance
+from navigation.planning.autoplan import evaluate_trajectory, plan_vertebra
+from navigation.planning.margins import grade, screw_margins
+from navigation.planning.raycast import raycasting_scene, signed_distance
 from navigation.screws import Screw, Trajectory
 from workflow.cli import main
 

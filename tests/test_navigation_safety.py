@@ -13,8 +13,13 @@ from navigation.formats.ndi import read_ndi_poses, write_ndi_poses
 from navigation.formats.points import write_points
 from navigation.formats.registration import registration_to_dict
 from navigation.formats.tool import read_tool_file, write_pointer, write_tool
-from navigation.registration import RegistrationError, fre_bound, predicted_tre, register
-from navigation.tool_calibration import pivot_calibration, tube_calibration
+from navigation.registration.paired_points import (
+    RegistrationError,
+    fre_bound,
+    predicted_tre,
+    register,
+)
+from navigation.registration.tool_calibration import pivot_calibration, tube_calibration
 from phantoms.error_sources import ErrorSources, TrackerErrorModel
 from phantoms.markers import PLATE_FIDUCIALS_MM, ROBOT_MARKERS_MM
 from phantoms.tool_sim import POINTER_MARKERS_MM, POINTER_TIP_MM, simulate_pivot
@@ -95,8 +100,8 @@ def test_residuals_beyond_any_pointers_fle_are_refused():
 def test_the_fle_estimate_is_unbiased_and_its_range_covers_the_truth():
     """2000 fits of 8 fiducials with FLE 0.4 mm: the mean of FLE_hat^2 is FLE^2 (to 2 %), the
     99 % range holds the truth 99 % of the time (to 1 point); pooled fits add freedoms."""
-    from navigation.fle import PLAUSIBLE, estimate_fle, pool
-    from navigation.rigid import rigid_fit
+    from navigation.registration.fle import PLAUSIBLE, estimate_fle, pool
+    from navigation.registration.rigid import rigid_fit
 
     rng = np.random.default_rng(11)
     est = []
@@ -159,7 +164,7 @@ def test_good_sets_are_not_refused():
 
 def test_fre_bound_is_the_chi_square_quantile():
     rng = np.random.default_rng(5)
-    from navigation.rigid import rigid_fit
+    from navigation.registration.rigid import rigid_fit
 
     fres = []
     for _ in range(4000):

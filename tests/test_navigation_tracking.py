@@ -8,12 +8,23 @@ import pytest
 from calibration.pipeline import tool_fixed
 from common.errors import InputError
 from navigation.formats.stereo import load_rig, save_rig
-from navigation.guidance import command_for, goal_guide_ct, measure_alignment
-from navigation.registration import RegistrationError, predicted_tre, refine_with_surface, register
-from navigation.rigid import rigid_fit
+from navigation.live.guidance import command_for, goal_guide_ct, measure_alignment
+from navigation.registration.paired_points import (
+    RegistrationError,
+    predicted_tre,
+    refine_with_surface,
+    register,
+)
+from navigation.registration.rigid import rigid_fit
+from navigation.registration.stereo import default_rig
+from navigation.registration.tracking import (
+    check_geometries,
+    detect_blobs,
+    identify,
+    track_frame,
+    triangulate,
+)
 from navigation.screws import Screw, Trajectory
-from navigation.stereo import default_rig
-from navigation.tracking import check_geometries, detect_blobs, identify, track_frame, triangulate
 from phantoms.as_built import make_as_built
 from phantoms.markers import (
     PLATE_FIDUCIALS_MM,
@@ -114,7 +125,7 @@ def test_triangulation_error_grows_with_distance():
         pts = np.column_stack([gx, gy, np.full(40, z)])
         pts[:, :2] += rng.normal(0, 3.0, (40, 2))
         left, right = render_stereo(RIG, pts, SPHERE_DIAMETER_MM / 2, rng)
-        from navigation.tracking import match_stereo
+        from navigation.registration.tracking import match_stereo
 
         bl, br = detect_blobs(left), detect_blobs(right)
         ul, ur = RIG.left.undistort(bl), RIG.right.undistort(br)
@@ -294,7 +305,7 @@ def test_roundness_filter_keeps_discs_and_drops_streaks():
     a reflection off an instrument) is dropped, not given a biased centre."""
     import cv2
 
-    from navigation.tracking import MIN_ROUNDNESS, detect_blobs
+    from navigation.registration.tracking import MIN_ROUNDNESS, detect_blobs
 
     img = np.full((200, 300), 10, np.uint8)
     cv2.circle(img, (60, 100), 12, 230, -1)

@@ -223,7 +223,7 @@ def test_a_corrupt_cache_entry_is_rebuilt_with_a_note(tmp_path, capsys):
 
 def test_corrupt_calibration_poses_and_phantom_entries_are_rebuilt(robot, capsys):
     from robot.learned_seed import cache_dir, robot_key
-    from workflow.world import calibration_poses, phantom_case
+    from workflow.study.world import calibration_poses, phantom_case
 
     good = calibration_poses(robot, 20)
     path = cache_dir() / f"optimal-poses-{robot_key(robot)}-20.npy"
@@ -288,7 +288,7 @@ time.sleep(120)
 PARENT_OF_CLUSTER = """
 import os, time
 import psutil
-from workflow.study import _client
+from workflow.study.engine import _client
 with _client(None, 2) as client:
     workers = client.run(os.getpid).values()
     nannies = [psutil.Process(p).ppid() for p in workers]
@@ -360,10 +360,14 @@ def test_plan_caches_are_keyed_by_the_planners_code(tmp_path, monkeypatch):
     (reached transitively: sizing, margins, the tolerances) and the catalogue, so an edit to
     any of them rebuilds the cache; an edit elsewhere (calibration) does not."""
     import common.cache as cache
-    from workflow.world import planned_phantom_code
+    from workflow.study.world import planned_phantom_code
 
-    reached = cache.code_modules(("phantoms.spine", "navigation.autoplan"))
-    assert {"navigation.sizing", "navigation.margins", "navigation.tolerances"} <= set(reached)
+    reached = cache.code_modules(("phantoms.spine", "navigation.planning.autoplan"))
+    assert {
+        "navigation.planning.sizing",
+        "navigation.planning.margins",
+        "navigation.tolerances",
+    } <= set(reached)
     assert {"phantoms.vertebra", "navigation.formats.catalogue"} <= set(reached)
     assert not any(m.startswith(("calibration.", "workflow.")) for m in reached)
     before = planned_phantom_code()

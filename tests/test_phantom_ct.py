@@ -11,8 +11,8 @@ import pytest
 
 from navigation.formats.mesh import load_mesh
 from navigation.formats.plan import load_plan
-from navigation.margins import screw_margins
-from navigation.raycast import raycasting_scene, signed_distance
+from navigation.planning.margins import screw_margins
+from navigation.planning.raycast import raycasting_scene, signed_distance
 from workflow.cli import main
 
 

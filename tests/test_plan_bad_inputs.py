@@ -14,10 +14,10 @@ from anatomy_helpers import human, write_label_map
 from common.errors import InputError
 from navigation.formats.catalogue import load_catalogue
 from navigation.formats.mesh import load_mesh
-from navigation.labelmap import LABEL_SCHEMES
-from navigation.plan_checks import porcine_body
-from navigation.spine_labels import LevelLabel, review_levels
-from navigation.vertebra_frame import find_frame
+from navigation.planning.labelmap import LABEL_SCHEMES
+from navigation.planning.plan_checks import porcine_body
+from navigation.planning.spine_labels import LevelLabel, review_levels
+from navigation.planning.vertebra_frame import find_frame
 from workflow.cli import main
 
 TS = LABEL_SCHEMES["totalsegmentator"]

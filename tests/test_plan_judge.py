@@ -9,9 +9,9 @@ import trimesh
 
 from anatomy_helpers import human
 from benchmarks.judge import Judge, canal_front
-from navigation.autoplan import PlanningError, plan_vertebra_full
-from navigation.plan_checks import check_one_body
-from navigation.vertebra_frame import find_frame
+from navigation.planning.autoplan import PlanningError, plan_vertebra_full
+from navigation.planning.plan_checks import check_one_body
+from navigation.planning.vertebra_frame import find_frame
 
 
 def test_judge_reads_a_known_geometry():

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from common.errors import InputError
-from navigation.labelmap import LABEL_SCHEMES
+from navigation.planning.labelmap import LABEL_SCHEMES
 from phantoms.facets import joint_gaps
 from phantoms.porcine_morphometry import FIELDS, LUMBAR, PORCINE_LEVELS, THORACIC, morphometry
 from phantoms.spine import level_poses, parse_levels, posed_levels
@@ -132,8 +132,8 @@ def test_without_the_spines_facet_shift_the_posed_joints_would_be_wrong():
 def test_a_thoracolumbar_phantom_scans_and_plans_from_its_label_map(tmp_path):
     from navigation.formats.mesh import load_mesh
     from navigation.formats.plan import load_plan
-    from navigation.margins import screw_margins
-    from navigation.raycast import raycasting_scene
+    from navigation.planning.margins import screw_margins
+    from navigation.planning.raycast import raycasting_scene
     from phantoms.formats import read_truth
     from workflow.cli import main
 

@@ -13,10 +13,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from common.files import write_json
-from navigation.carm import CArm, shot_at
 from navigation.formats import REGISTRATION
 from navigation.formats.carm import write_shot
 from navigation.formats.plan import load_plan
+from navigation.imaging.carm import CArm, shot_at
 from phantoms.ct import PhantomCT
 from phantoms.fluoroscopy import take_shots
 from robot.transforms import invert_transform, make_transform
@@ -157,7 +157,7 @@ def _assert_figures(folder: Path, names: list[str], truth: dict) -> None:
     measured axis (green); the one never placed shows the plan alone and says so."""
     import cv2
 
-    from navigation.postop_figures import MEASURED_BGR, PLAN_BGR, file_stem
+    from navigation.imaging.postop_figures import MEASURED_BGR, PLAN_BGR, file_stem
 
     assert {p.name for p in folder.iterdir()} >= {"ap_check.png", "lateral_check.png"}
 

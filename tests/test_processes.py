@@ -10,7 +10,7 @@ from common.processes import child_pool, parallel_map
 
 
 def _render(seed: int) -> float:
-    from navigation.carm import CArm, attenuation, render_drr, shot_at
+    from navigation.imaging.carm import CArm, attenuation, render_drr, shot_at
 
     rng = np.random.default_rng(seed)
     hu = rng.uniform(-1000, 1500, (24, 24, 24)).astype(np.float32)

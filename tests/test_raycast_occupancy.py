@@ -1,4 +1,4 @@
-"""Occupancy by ray parity along a grid's lines (navigation.raycast.occupancy): against the
+"""Occupancy by ray parity along a grid's lines (navigation.planning.raycast.occupancy): against the
 analytic inside of shapes, against open3d's own random-ray test on real vertebrae, on a grid
 whose lines run in a mesh's faces, and on a mesh with a hole (crossings that do not pair up)."""
 
@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from anatomy_helpers import human
-from navigation.raycast import SIGN_RAYS, occupancy, occupancy_grid, raycasting_scene
+from navigation.planning.raycast import SIGN_RAYS, occupancy, occupancy_grid, raycasting_scene
 
 
 def _grid(lo: np.ndarray, shape: tuple[int, ...], step: float) -> np.ndarray:

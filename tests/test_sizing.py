@@ -1,5 +1,5 @@
-"""The largest safe screw and the length rule (navigation.sizing), and level names
-(navigation.levels)."""
+"""The largest safe screw and the length rule (navigation.planning.sizing), and level names
+(navigation.planning.levels)."""
 
 from __future__ import annotations
 
@@ -8,14 +8,14 @@ import pytest
 
 from anatomy_helpers import human
 from common.errors import InputError
-from navigation.autoplan import breach_context, plan_vertebra_full
 from navigation.formats.catalogue import load_catalogue
 from navigation.formats.mesh import load_mesh
-from navigation.levels import level_index, parse_range, region_of
-from navigation.margins import screw_margins
-from navigation.raycast import raycasting_scene
+from navigation.planning.autoplan import breach_context, plan_vertebra_full
+from navigation.planning.levels import level_index, parse_range, region_of
+from navigation.planning.margins import screw_margins
+from navigation.planning.raycast import raycasting_scene
+from navigation.planning.sizing import MAX_ENTRY_ZONE_MM, length_window
 from navigation.screws import Catalogue
-from navigation.sizing import MAX_ENTRY_ZONE_MM, length_window
 
 
 def test_length_rule_is_bounded_below_by_the_pedicle_axis_depth_and_the_level():

@@ -1,4 +1,4 @@
-"""A whole spine from one label map: the levels' review (navigation.spine_labels) and
+"""A whole spine from one label map: the levels' review (navigation.planning.spine_labels) and
 ``plan --seg MAP --levels ...`` (workflow.plan_spine)."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import pytest
 
 from anatomy_helpers import human, write_label_map
 from common.errors import InputError
-from navigation.labelmap import LABEL_SCHEMES
-from navigation.spine_labels import LevelLabel, review_levels
+from navigation.planning.labelmap import LABEL_SCHEMES
+from navigation.planning.spine_labels import LevelLabel, review_levels
 from workflow.cli import main
 
 TS = LABEL_SCHEMES["totalsegmentator"]

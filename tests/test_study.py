@@ -14,13 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from navigation.registration import RegistrationError
-from workflow import evaluation
+from navigation.registration.paired_points import RegistrationError
 from workflow.cli import main
-from workflow.commands_study import run_study
-from workflow.evaluation import ARMS, STATUSES
-from workflow.study import dask_processes, run_one_trial, world_for
-from workflow.study_stats import placements_needed, wilson_half_width, wilson_interval
+from workflow.cli.study import run_study
+from workflow.study import evaluation
+from workflow.study.engine import dask_processes, run_one_trial, world_for
+from workflow.study.evaluation import ARMS, STATUSES
+from workflow.study.stats import placements_needed, wilson_half_width, wilson_interval
 
 
 def _rows(path: Path) -> list[dict]:
@@ -91,8 +91,8 @@ def test_unplannable_and_refused_screws_are_rows_not_the_end(monkeypatch):
 
 @pytest.mark.slow
 def test_placement_beyond_the_limits_is_refused_by_limits(tmp_path):
-    from workflow.study import trial_seed
-    from workflow.world import robot_case
+    from workflow.study.engine import trial_seed
+    from workflow.study.world import robot_case
 
     w = world_for(1, 1)
     robot = robot_case(w["nominal"], trial_seed(1, 0), w["poses"], tmp_path)

@@ -12,7 +12,7 @@ import pytest
 
 from common.errors import InputError
 from workflow.cli import main
-from workflow.commands_study import run_study
+from workflow.cli.study import run_study
 
 
 def _rows(folder):
@@ -44,8 +44,8 @@ def test_a_failed_2d3d_registration_refuses_its_trial(tmp_path, monkeypatch):
     # The registration's own refusals (poor similarity, a far optimum) are tested in
     # test_fluoro_registration; here: the study turns one into its trial's refusal, with the
     # reason, and places nothing on it.
-    import workflow.fluoro_trial as fluoro_trial
-    from navigation.fluoro_registration import FluoroRegistrationError
+    import workflow.study.fluoro_trial as fluoro_trial
+    from navigation.imaging.fluoro_registration import FluoroRegistrationError
 
     calls = []
 

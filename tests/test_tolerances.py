@@ -27,7 +27,7 @@ def test_refusal_thresholds_are_read_from_the_tolerances():
     import numpy as np
 
     from common.errors import SpineNavError
-    from navigation import tool_calibration
+    from navigation.registration import tool_calibration
     from navigation.tolerances import TOL
     from robot.transforms import pose_to_matrix
 

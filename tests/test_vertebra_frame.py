@@ -1,4 +1,4 @@
-"""The vertebra frame belongs to the bone (navigation.vertebra_frame): the endplate's fixed
+"""The vertebra frame belongs to the bone (navigation.planning.vertebra_frame): the endplate's fixed
 point does not depend on where its search starts, the canal's front wall and the weighted
 plane fit are continuous, a turned copy of a real vertebra gets the same frame, and the
 planner's distance grid samples the same bone points whatever box its landmarks give."""
@@ -11,12 +11,12 @@ from scipy.spatial.transform import Rotation
 
 from anatomy_helpers import human
 from benchmarks.bench_planning import moved_copy
-from navigation.corridor import GRID_MM, SdfGrid
-from navigation.raycast import occupancy_grid, raycasting_scene
-from navigation.vertebra_frame import (
+from navigation.planning.corridor import GRID_MM, SdfGrid
+from navigation.planning.raycast import occupancy_grid, raycasting_scene
+from navigation.planning.vertebra_frame import (
     GRID_MM as FRAME_GRID_MM,
 )
-from navigation.vertebra_frame import (
+from navigation.planning.vertebra_frame import (
     _about_x,
     _canal_front,
     _endplate_frame,

@@ -267,7 +267,7 @@ def seen(png: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 )
 def test_review_shows_bone_and_screws_in_chromium(demo, tmp_path):
     from workflow.formats import load_review_data
-    from workflow.review import write_html
+    from workflow.review.scene import write_html
 
     assert CHROMIUM is not None, "CI must have chromium (Makefile system-deps)"
     data = load_review_data(demo / "review_data.json")
@@ -402,7 +402,7 @@ def test_review_views_need_the_right_options(demo, tmp_path, capsys):
 def test_a_grade_a_screw_under_the_required_margin_says_why():
     """Grade A counts breaches; a screw that keeps less than the required margin is still A,
     and the report says so and why (the placement's error), not a bare A."""
-    from workflow.demo_report import _grade
+    from workflow.demo.report import _grade
 
     row = {"grade": "A", "margin_mm": 0.62, "required_margin_mm": 1.0, "planned_margin_mm": 1.21}
     text = _grade(row)

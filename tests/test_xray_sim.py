@@ -173,7 +173,7 @@ def test_quantum_noise_falls_with_the_dose():
 
 
 def test_a_beads_shadow_lies_where_the_products_projection_puts_it():
-    from navigation.carm import CArm, project, projection
+    from navigation.imaging.carm import CArm, project, projection
 
     carm = CArm(pixels=128)
     det = Detector(pixels=128, sid_mm=carm.sid_mm, detector_mm=carm.detector_mm, rays_per_side=1)
@@ -254,6 +254,6 @@ def test_the_patients_ct_holds_its_materials():
 
 
 def test_the_projector_shares_no_code_with_the_products():
-    code = "import sys, phantoms.xray_sim; print('navigation.carm' in sys.modules)"
+    code = "import sys, phantoms.xray_sim; print('navigation.imaging.carm' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

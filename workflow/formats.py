@@ -125,7 +125,7 @@ def robot_command_dict(
     alignment: dict | None = None,
     correction_q_mm: np.ndarray | None = None,
 ) -> dict:
-    """The ``robot-command/1`` object of a guidance command (``navigation.guidance``'s
+    """The ``robot-command/1`` object of a guidance command (``navigation.live.guidance``'s
     ``GuidanceCommand``: legs, the guide solution, ``T_tool_now_goal``), degrees at the file."""
     pose = command.solution.pose
     out = {

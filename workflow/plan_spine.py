@@ -1,7 +1,7 @@
 """``plan --seg labels.nii.gz --levels T10-L5``: every labelled vertebra in one call, one plan.
 
 The map is read once; its levels are measured and checked against each other
-(:mod:`navigation.spine_labels`: order, doubled, merged, small, missing) before anything is
+(:mod:`navigation.planning.spine_labels`: order, doubled, merged, small, missing) before anything is
 planned; each plausible level's box is cut out of the map and planned in its own process (two
 on this machine: :func:`common.processes.parallel_map`), its surface and both screws. A pedicle
 without a safe screw is refused with the best screw found; the plan names every refusal and
@@ -18,11 +18,11 @@ import trimesh
 
 from common.errors import InputError, SpineNavError
 from common.processes import parallel_map
-from navigation.autoplan import PlanSettings, VertebraPlan, plan_safe_screws
-from navigation.labelmap import LABEL_SCHEMES, read_label_map, surface_of
-from navigation.levels import level_index, parse_range
+from navigation.planning.autoplan import PlanSettings, VertebraPlan, plan_safe_screws
+from navigation.planning.labelmap import LABEL_SCHEMES, read_label_map, surface_of
+from navigation.planning.levels import level_index, parse_range
+from navigation.planning.spine_labels import LevelLabel, measure_levels, review_levels
 from navigation.screws import Trajectory
-from navigation.spine_labels import LevelLabel, measure_levels, review_levels
 
 CROP_PAD_VOXELS = 4
 
@@ -41,7 +41,7 @@ class SpinePlan:
 
 def _crop(data: np.ndarray, affine: np.ndarray, level: LevelLabel) -> tuple[np.ndarray, np.ndarray]:
     """The box of one label (padded) and its affine, so a worker gets only its vertebra (the
-    box from :func:`navigation.spine_labels.measure_levels`: the map is scanned once)."""
+    box from :func:`navigation.planning.spine_labels.measure_levels`: the map is scanned once)."""
     lo = np.maximum([s.start - CROP_PAD_VOXELS for s in level.box], 0)
     hi = np.minimum([s.stop + CROP_PAD_VOXELS for s in level.box], data.shape)
     box = data[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]

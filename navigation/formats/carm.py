@@ -21,9 +21,9 @@ import numpy as np
 
 from common.errors import InputError
 from common.files import atomic_write, numbers, read_json, required, write_json
-from navigation.carm import check_intrinsics, decompose
 from navigation.formats import CARM_CALIBRATION, CARM_PHANTOM, CARM_SHOT
 from navigation.formats.fields import rigid_matrix
+from navigation.imaging.carm import camera_centre, check_intrinsics, decompose
 
 FRAMES = ("ct", "ref", "marker")
 PATIENT_FRAMES = ("ct", "ref")  # what a shot of a patient is in
@@ -33,13 +33,6 @@ SOURCE_TOLERANCE_MM = 1.0  # P's centre and source_mm: one C-arm pose, not two
 def sidecar(png: str | Path) -> Path:
     """The JSON beside a shot's PNG (``shot.png`` -> ``shot.json``)."""
     return Path(png).with_suffix(".json")
-
-
-def camera_centre(P: np.ndarray) -> np.ndarray:
-    """The projection's centre (3,): the null vector of ``P``."""
-    _, _, Vt = np.linalg.svd(P)
-    c = Vt[-1]
-    return c[:3] / c[3] if abs(c[3]) > 1e-12 else np.full(3, np.inf)
 
 
 def write_shot(
@@ -176,7 +169,7 @@ def read_shot_file(path: str | Path) -> dict:
 
 
 def write_phantom(path: str | Path, phantom) -> Path:
-    """Write a bead phantom (:class:`navigation.carm_calibration.BeadPhantom`) as
+    """Write a bead phantom (:class:`navigation.imaging.carm_calibration.BeadPhantom`) as
     ``carm-phantom/1``: ``{"frame": "marker", "beads": [{"name", "center_mm", "diameter_mm"}]}``."""
     beads = [
         {"name": n, "center_mm": c.tolist(), "diameter_mm": float(d)}
@@ -186,7 +179,7 @@ def write_phantom(path: str | Path, phantom) -> Path:
 
 
 def read_phantom(path: str | Path):
-    """A ``carm-phantom/1`` file's :class:`~navigation.carm_calibration.BeadPhantom`.
+    """A ``carm-phantom/1`` file's :class:`~navigation.imaging.carm_calibration.BeadPhantom`.
 
     Raises
     ------
@@ -194,7 +187,7 @@ def read_phantom(path: str | Path):
         Fewer than 12 beads, beads in one plane (the DLT needs depth), a bead without a
         name, a repeated name, a diameter that is not positive, a frame other than ``marker``.
     """
-    from navigation.carm_calibration import BeadPhantom
+    from navigation.imaging.carm_calibration import BeadPhantom
 
     src = str(path)
     data = read_json(path, (CARM_PHANTOM,))
@@ -236,7 +229,7 @@ def read_phantom(path: str | Path):
 
 
 def write_calibration(path: str | Path, cal, sources: dict) -> Path:
-    """Write a C-arm calibration (:class:`navigation.carm_calibration.CArmCalibration`) as
+    """Write a C-arm calibration (:class:`navigation.imaging.carm_calibration.CArmCalibration`) as
     ``carm-calibration/1``, with ``sources`` (the shots and the phantom it came from)."""
     from navigation.tolerances import TOL
 
@@ -263,7 +256,8 @@ def write_calibration(path: str | Path, cal, sources: dict) -> Path:
 
 
 def read_calibration(path: str | Path):
-    """A ``carm-calibration/1`` file's :class:`~navigation.carm_calibration.CArmCalibration`.
+    """A ``carm-calibration/1`` file's
+    :class:`~navigation.imaging.carm_calibration.CArmCalibration`.
 
     Raises
     ------
@@ -272,7 +266,7 @@ def read_calibration(path: str | Path):
         off the detector, a ``sid_mm`` that is not the focal length times the pixel, or a
         reprojection RMS over ``TOL.max_carm_rms_px`` (a fit the product would have refused).
     """
-    from navigation.carm_calibration import CArmCalibration
+    from navigation.imaging.carm_calibration import CArmCalibration
     from navigation.tolerances import TOL
 
     src = str(path)

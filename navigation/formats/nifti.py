@@ -1,6 +1,6 @@
 """NIfTI volumes (``.nii``, ``.nii.gz``, nibabel): CT images and label maps, with the affine
 from voxel indices to world coordinates in RAS (NIfTI's convention, whatever the voxel axes'
-order); :mod:`navigation.labelmap` takes them to the product's LPS."""
+order); :mod:`navigation.planning.labelmap` takes them to the product's LPS."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """``postop-check/1``: the post-operative check of placed screws against their plan, measured
-from C-arm shots (:mod:`navigation.postop`): ``shots`` (their files), ``ct``, ``plan``,
+from C-arm shots (:mod:`navigation.imaging.postop`): ``shots`` (their files), ``ct``, ``plan``,
 ``tolerances`` (``entry_mm``, ``angle_deg``: on plan within these), and ``screws``, one per
 planned screw in the plan's order: ``name``, ``status`` (``"measured"``, ``"absent"``: no metal
 where it was planned, or ``"outside"``: not in every shot's field), and when measured
@@ -16,7 +16,7 @@ import numpy as np
 from common.errors import InputError
 from common.files import numbers, read_json, required, write_json
 from navigation.formats import POSTOP_CHECK
-from navigation.postop import MeasuredScrew
+from navigation.imaging.postop import MeasuredScrew
 from navigation.tolerances import TOL
 
 STATUSES = ("measured", "absent", "outside")
@@ -26,7 +26,7 @@ def postop_to_dict(
     measured: list[MeasuredScrew], planned: list[tuple], sources: dict[str, str]
 ) -> dict:
     """The ``postop-check/1`` object of a check (``planned``: the rows it measured, as
-    :func:`navigation.postop.check_screws` takes them; ``sources``: ``shots``, ``ct``,
+    :func:`navigation.imaging.postop.check_screws` takes them; ``sources``: ``shots``, ``ct``,
     ``plan``)."""
     rows = []
     for m, (name, entry, tip, _, _) in zip(measured, planned, strict=True):

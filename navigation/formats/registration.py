@@ -11,11 +11,11 @@ import numpy as np
 
 from common.errors import InputError
 from common.files import numbers, read_json, write_json
-from navigation.fle import FleEstimate, estimate_from_sums
 from navigation.formats import REGISTRATION
 from navigation.formats.fields import recorded_checks, rigid_matrix
 from navigation.interlocks import RecordedCheck
-from navigation.registration import Registration
+from navigation.registration.fle import FleEstimate, estimate_from_sums
+from navigation.registration.paired_points import Registration
 
 
 def registration_to_dict(reg: Registration) -> dict:

@@ -1,6 +1,7 @@
 """``navigation-status/1``: a live session's log, one JSON object a line (``status.jsonl``: one
 status per tracker frame and watchdog tick; ``events.jsonl``: state changes, tool changes,
-reference checks, corrections, transport counts), as :func:`navigation.live.step` makes them.
+reference checks, corrections, transport counts), as :func:`navigation.live.watchdog.step` makes
+them.
 
 Status fields (docs/design.md section 5b): ``format``, ``time_s``, ``frame``, ``state``,
 ``trajectory``, ``entry_offset_mm``, ``angle_deg``, ``depth_mm``, ``pointer_to_entry_mm``,
@@ -16,7 +17,7 @@ from pathlib import Path
 from common.errors import InputError
 from common.files import parse_json, read_text
 from navigation.formats import NAVIGATION_STATUS
-from navigation.live import STATES, TOOLS
+from navigation.live.watchdog import STATES, TOOLS
 
 STATUS_KEYS = (
     "time_s",

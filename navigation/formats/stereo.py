@@ -12,7 +12,7 @@ from common.errors import InputError
 from common.files import numbers, read_json, required, write_json
 from navigation.formats import STEREO_CAMERA
 from navigation.formats.fields import rigid_matrix
-from navigation.stereo import Camera, StereoRig
+from navigation.registration.stereo import Camera, StereoRig
 
 
 def rig_to_dict(rig: StereoRig) -> dict:

@@ -11,38 +11,38 @@ import argparse
 
 # Module: its commands and their help, in the order ``--help`` lists them.
 _BY_MODULE: dict[str, dict[str, str]] = {
-    "workflow.commands_robot": {"robot": "robot kinematics: ik, fk, default"},
-    "workflow.commands_demo": {"demo": "the whole workflow on the built-in phantom"},
-    "workflow.commands_calibration": {
+    "workflow.cli.robot": {"robot": "robot kinematics: ik, fk, default"},
+    "workflow.demo.command": {"demo": "the whole workflow on the built-in phantom"},
+    "workflow.cli.calibration": {
         "simulate-calibration": "poses and laser-tracker shots of a simulated as-built robot",
         "calibrate": "identify a calibrated robot from measurements",
     },
-    "workflow.commands_phantom": {"phantom": "write the synthetic pig-spine phantom"},
-    "workflow.commands_plan": {
+    "workflow.cli.phantom": {"phantom": "write the synthetic pig-spine phantom"},
+    "workflow.cli.plan": {
         "plan": "plan pedicle screws on a vertebra mesh, a label map's vertebra or a whole spine",
     },
-    "workflow.commands_navigation": {
+    "workflow.cli.guidance": {
         "register": "paired-point registration with predicted TRE",
         "guide": "the robot command for a planned trajectory",
     },
-    "workflow.commands_study": {"evaluate": "the phantom accuracy study (three arms)"},
-    "workflow.commands_tools": {
+    "workflow.cli.study": {"evaluate": "the phantom accuracy study (three arms)"},
+    "workflow.cli.tools": {
         "calibrate-tool": "pivot-calibrate a pointer, or calibrate the tube",
     },
-    "workflow.commands_files": {"check": "check files against their formats, one line each"},
-    "workflow.commands_live": {
+    "workflow.cli.files": {"check": "check files against their formats, one line each"},
+    "workflow.cli.live": {
         "navigate": "a live navigation session over OpenIGTLink (or a recorded one replayed)",
         "tracker-sim": "stream the simulated world as an OpenIGTLink tracker server",
     },
-    "workflow.commands_carm": {
+    "workflow.cli.carm": {
         "carm": "a C-arm shot (DRR) of a CT, the plan's screws as metal",
         "carm-phantom": "write the C-arm calibration phantom's beads (carm-phantom/1)",
         "carm-calibrate": "calibrate a tracked C-arm from shots of its bead phantom",
     },
-    "workflow.commands_postop": {
+    "workflow.cli.postop": {
         "postop": "placed screws measured on post-operative C-arm shots, against the plan",
     },
-    "workflow.commands_review": {
+    "workflow.cli.review": {
         "review": "meshcat 3D review (static HTML or live viewer)",
     },
 }

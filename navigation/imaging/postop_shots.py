@@ -1,0 +1,281 @@
+"""A post-operative C-arm shot as the post-operative check reads it
+(:mod:`navigation.imaging.postop`):
+its line integrals beside the pre-operative CT's DRR at its pose (the anatomy without the
+screws), the metal that is left when the anatomy is taken away, and the shot's pose made to
+agree with its anatomy.
+
+A tracked C-arm's shot comes into the CT through the registration, whose error (a few tenths
+of a mm, more at the edge of a long field) puts the shot's anatomy a little beside where the
+DRR does; the screws would be measured that far off the bone. The check therefore aligns each
+shot to its CT first: the shift of the shot's anatomy against the DRR that maximises their
+gradient correlation (a grid at a quarter resolution over every shift the check accepts, then
+Powell at full resolution; the pixels where the plan's screws may lie left out, then those the
+aligned residual shows as metal; the mask stays with the shot while the DRR moves, so the
+masked metal cannot pull the shift to zero), applied to ``P`` as a shift of the detector in
+its plane (``P' = S P``: the same rays, the pixels relabelled, so the DRR
+shifted is exactly the DRR at ``P'``). Refused: a shift beyond ``TOL.postop_max_shift_mm`` (at
+the isocentre: another pose, or the registration is not this patient's) and an aligned shot
+whose gradient correlation with its anatomy (Penney 1998, metal left out) stays under
+``TOL.postop_min_similarity`` (a CT in another orientation, another CT).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy import ndimage
+
+from common.errors import InputError
+from navigation.imaging.carm import (
+    CArm,
+    Shot,
+    camera_centre,
+    carm_of_projection,
+    project,
+    render_drr,
+)
+from navigation.imaging.fluoro_registration import gradient_correlation
+from navigation.tolerances import TOL
+
+ANY_METAL = 0.1  # line integral: ~0.8 mm of titanium, far above the shots' noise (~0.02)
+
+
+@dataclass(frozen=True)
+class PostopShot:
+    """A shot as the check uses it: its line integrals (h, w), the pre-operative CT's DRR at the
+    same pose (h, w), ``P`` (3, 4) from ct to pixels scaled so that its third row gives depth
+    (mm), the focal length (pixels), the shot's name, the pixels at the top of its window
+    (h, w, bool: their metal unknown), and the shift applied to align it (pixels, (2,))."""
+
+    line_integrals: np.ndarray
+    anatomy: np.ndarray
+    P: np.ndarray
+    focal_px: float
+    name: str
+    saturated: np.ndarray
+    shift_px: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    # The metal image once computed (:func:`with_metal`), with the arrays it was computed from:
+    # a shot replaced with other images does not reuse it.
+    metal_memo: tuple | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def source(self) -> np.ndarray:
+        """The X-ray source (3,), ct."""
+        return camera_centre(self.P)
+
+    @property
+    def beam(self) -> np.ndarray:
+        """The central ray's direction (3,), ct (unit)."""
+        return self.P[2, :3]
+
+    def rays(self, pixels: np.ndarray) -> np.ndarray:
+        """Unit directions (N, 3, ct) of the rays from the source through pixel centres (N, 2)."""
+        h = np.column_stack([pixels, np.ones(len(pixels))])
+        d = np.linalg.solve(self.P[:, :3], h.T).T
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    def px_per_mm(self, point_ct: np.ndarray) -> float:
+        """Magnification (pixels per mm at the patient) at a point (3,) ct."""
+        depth = float(self.P[2, :3] @ point_ct + self.P[2, 3])
+        return self.focal_px / depth
+
+
+def postop_shot(
+    line_integrals: np.ndarray,
+    mu: np.ndarray,
+    affine: np.ndarray,
+    P_ct: np.ndarray,
+    carm: CArm,
+    name: str,
+    saturated: np.ndarray | None = None,
+) -> PostopShot:
+    """A shot (line integrals, ``P_ct`` (3, 4) from ct, its C-arm's detector) with the
+    pre-operative CT's DRR at its pose (``mu``: :func:`navigation.imaging.carm.attenuation`,
+    ``affine``: voxel -> RAS). The intrinsics are ``P``'s
+    (:func:`navigation.imaging.carm.carm_of_projection`); ``carm`` gives only the detector (pixels
+    a side, pixel size)."""
+    P = np.asarray(P_ct, float)
+    P = P / np.linalg.norm(P[2, :3])
+    if np.linalg.det(P[:, :3]) < 0:
+        P = -P
+    carm, T_ct_carm = carm_of_projection(P, carm.pixels, carm.pixel_mm, name)
+    anatomy = render_drr(mu, affine, Shot(carm, P, T_ct_carm, name))
+    line = np.asarray(line_integrals, float)
+    sat = np.zeros(line.shape, bool) if saturated is None else np.asarray(saturated, bool)
+    return PostopShot(line, anatomy, P, carm.sid_mm / carm.pixel_mm, name, sat)
+
+
+def _fitted_anatomy(shot: PostopShot) -> np.ndarray:
+    """The CT's DRR mapped through a line fitted on what is not metal (a real fluoroscope's
+    line integrals are the DRR's only to a scale and an offset): the shot's anatomy (h, w)."""
+    line, drr = shot.line_integrals, shot.anatomy
+    inside = (drr > 0.05) & ~shot.saturated
+    keep = inside.copy()
+    for _ in range(3):  # least squares on the pixels that fit: metal stands out and is dropped
+        A = np.column_stack([drr[keep], np.ones(int(keep.sum()))])
+        (a, b), *_ = np.linalg.lstsq(A, line[keep], rcond=None)
+        resid = line - (a * drr + b)
+        keep = inside & (np.abs(resid) < 3.0 * 1.4826 * np.median(np.abs(resid[keep])) + 1e-3)
+    return a * drr + b
+
+
+def metal_image(shot: PostopShot, element_px: int) -> np.ndarray:
+    """The shot's metal (h, w): the shot less its anatomy, then the white top-hat over an
+    ``element_px`` square (what the subtraction leaves of the anatomy's broad shapes)."""
+    memo = shot.metal_memo
+    if (
+        memo is not None
+        and memo[0] == element_px
+        and all(a is b for a, b in zip(memo[1:4], _metal_inputs(shot), strict=True))
+    ):
+        return memo[4]
+    resid = shot.line_integrals - _fitted_anatomy(shot)
+    return ndimage.white_tophat(resid, size=(element_px, element_px))
+
+
+def _metal_inputs(shot: PostopShot) -> tuple:
+    return shot.line_integrals, shot.anatomy, shot.saturated
+
+
+def with_metal(shot: PostopShot, element_px: int) -> PostopShot:
+    """The shot carrying its metal image (computed once: the similarity check and the fits
+    both read it)."""
+    metal = metal_image(shot, element_px)
+    return replace(shot, metal_memo=(element_px, *_metal_inputs(shot), metal))
+
+
+def _metal_mask(shot: PostopShot, element_px: int) -> np.ndarray:
+    metal = metal_image(shot, element_px) > ANY_METAL
+    return ndimage.binary_dilation(metal, iterations=3) | shot.saturated
+
+
+def segment_distance(pixels: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance (N,) of pixel centres (N, 2) from the segment a-b (pixels)."""
+    ab = b - a
+    t = np.clip(((pixels - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(pixels - (a + t[:, None] * ab), axis=1)
+
+
+def near_segment(shape: tuple[int, int], a: np.ndarray, b: np.ndarray, reach: float) -> np.ndarray:
+    """The pixels (h, w, bool) whose centres lie within ``reach`` (pixels) of the segment a-b
+    (pixel coordinates (u, v)): a projected screw's surroundings, computed in its box only."""
+    h, w = shape
+    out = np.zeros((h, w), bool)
+    lo = np.floor(np.minimum(a, b) - reach).astype(int).clip(0, [w - 1, h - 1])
+    hi = np.ceil(np.maximum(a, b) + reach).astype(int).clip(0, [w - 1, h - 1])
+    if np.any(hi <= lo):
+        return out
+    vv, uu = np.mgrid[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1]
+    pix = np.column_stack([uu.ravel(), vv.ravel()]).astype(float)
+    out[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1] = (segment_distance(pix, a, b) <= reach).reshape(
+        uu.shape
+    )
+    return out
+
+
+def footprint(shot: PostopShot, screws: list[tuple]) -> np.ndarray:
+    """The pixels (h, w, bool) where the planned screws' metal may lie: within their radius and
+    ``TOL.postop_search_mm`` (at the patient) of where each projects (``screws``: (name,
+    entry (3,), tip (3,), diameter_mm, length_mm), ct)."""
+    near = np.zeros(shot.line_integrals.shape, bool)
+    for _, a3, b3, diameter, _ in screws:
+        a, b = project(shot.P, np.array([a3, b3]))
+        reach = (diameter / 2 + TOL.postop_search_mm) * shot.px_per_mm(0.5 * (a3 + b3))
+        near |= near_segment(near.shape, a, b, reach)
+    return near
+
+
+def anatomy_similarity(shot: PostopShot, element_px: int) -> float:
+    """The gradient correlation of the shot with its CT's DRR in matter, the metal (dilated)
+    and saturated pixels replaced by the anatomy's own values, both at a quarter of the
+    detector's resolution (mean of 4 x 4 blocks, as 2D/3D registration compares them: a
+    shot's quantum noise, 0.03 in line integral through thick bone, would dominate the full
+    resolution's gradients)."""
+    fitted = _fitted_anatomy(shot)
+    seen = np.where(_metal_mask(shot, element_px), fitted, shot.line_integrals)
+    inside = _quarter((shot.anatomy > 0.05).astype(np.float64)) > 0.99
+    return gradient_correlation(_quarter(seen), _quarter(fitted), inside)
+
+
+def _quarter(image: np.ndarray) -> np.ndarray:
+    """The image at a quarter of its resolution (mean of 4 x 4 blocks)."""
+    import cv2
+
+    h, w = image.shape
+    size = (max(w // 4, 8), max(h // 4, 8))
+    return cv2.resize(image.astype(np.float32), size, interpolation=cv2.INTER_AREA)
+
+
+def _shifted(image: np.ndarray, shift: np.ndarray, order: int = 1) -> np.ndarray:
+    """The image moved by ``shift`` = (du, dv) pixels."""
+    return ndimage.shift(image, (shift[1], shift[0]), order=order, mode="nearest")
+
+
+def _similarity_shifted(seen, anatomy, mask, shift) -> float:
+    """Gradient correlation of ``seen`` with ``anatomy`` moved by ``shift``, within ``mask``
+    (fixed in the shot: the metal it leaves out stays where the shot has it)."""
+    return gradient_correlation(seen, _shifted(anatomy, np.asarray(shift, float)), mask)
+
+
+def aligned(shot: PostopShot, element_px: int, screws: list[tuple], source: str) -> PostopShot:
+    """The shot with its pose made to agree with its anatomy (see the module), checked; the
+    shift is judged in mm where the planned ``screws`` are (rows as :func:`footprint` takes).
+
+    Raises
+    ------
+    InputError
+        A shift beyond ``TOL.postop_max_shift_mm`` at the isocentre, or a similarity under
+        ``TOL.postop_min_similarity`` once aligned.
+    """
+    from scipy.optimize import minimize
+
+    centre = np.mean([p for row in screws for p in row[1:3]], axis=0)
+    reach = (TOL.postop_max_shift_mm + 1.0) * shot.px_per_mm(centre)
+    inside = shot.anatomy > 0.05
+    # First without wherever the plan's screws may be (the metal is not yet known: a misaligned
+    # anatomy would itself look like metal in the residual): a grid at a quarter resolution
+    # over every shift a check accepts, then Powell at full resolution.
+    keep = inside & ~footprint(shot, screws) & ~shot.saturated
+    q = [_quarter(x) for x in (shot.line_integrals, shot.anatomy)]
+    q_keep = _quarter(keep.astype(np.float64)) > 0.99
+    steps = np.arange(-np.ceil(reach / 4), np.ceil(reach / 4) + 1)
+    grid = [(du, dv) for du in steps for dv in steps if np.hypot(du, dv) <= reach / 4 + 1]
+    best = max(grid, key=lambda d: _similarity_shifted(q[0], q[1], q_keep, d))
+    shift = 4.0 * np.array(best, float)
+    # Then without the metal the shot shows at that shift.
+    for mask in (keep, None):
+        if mask is None:
+            trial = replace(shot, anatomy=_shifted(shot.anatomy, shift))
+            mask = inside & ~_metal_mask(trial, element_px)
+        res = minimize(
+            lambda d, m=mask: -_similarity_shifted(shot.line_integrals, shot.anatomy, m, d),
+            shift,
+            method="Powell",
+            options={"xtol": 0.02, "ftol": 1e-6},
+        )
+        shift = np.asarray(res.x, float)
+    S = np.array([[1.0, 0.0, shift[0]], [0.0, 1.0, shift[1]], [0.0, 0.0, 1.0]])
+    out = replace(
+        shot, P=S @ shot.P, anatomy=_shifted(shot.anatomy, shift, order=3), shift_px=shift
+    )
+    total = shift
+    mm = float(np.linalg.norm(total)) / shot.px_per_mm(centre)
+    if not mm <= TOL.postop_max_shift_mm:
+        raise InputError(
+            source,
+            "P",
+            f"a shot within {TOL.postop_max_shift_mm:g} mm of where its pose and the "
+            "registration put it",
+            f"its anatomy {mm:.1f} mm away (another pose or patient, a CT in another orientation)",
+        )
+    out = with_metal(out, element_px)
+    similarity = anatomy_similarity(out, element_px)
+    if not similarity >= TOL.postop_min_similarity:
+        raise InputError(
+            source,
+            "image",
+            f"a shot of its CT (similarity >= {TOL.postop_min_similarity:g} once aligned)",
+            f"{similarity:.2f}: a CT in another orientation, or another patient's",
+        )
+    return out

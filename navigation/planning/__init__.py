@@ -1,0 +1,2 @@
+"""Planning: a vertebra's frame, the pedicle corridor, screw sizing and breach margins, the
+automatic plan, label maps and levels (docs/layout.md)."""

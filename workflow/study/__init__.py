@@ -1,0 +1,2 @@
+"""The phantom accuracy study: its world, trials, Dask engine, statistics and report
+(docs/layout.md)."""
