@@ -51,7 +51,6 @@ def choose_poses(robot, spec: str, count: int, seed: int) -> np.ndarray:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from phantoms.as_built import ManufacturingErrors, make_as_built
     from phantoms.calibration_bench import run_bench
     from phantoms.laser_tracker import random_placement
 
@@ -60,13 +59,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     check_output_folder(args.out, "simulate-calibration", inputs, args.overwrite)
     poses = choose_poses(robot, args.poses, args.count, args.seed)
     rank, o1, cond = pose_set_quality(robot, poses)
-    errors = ManufacturingErrors(
-        joint_mm=args.joint_error_mm,
-        leg_offset_mm=args.joint_error_mm,
-        fixture_offset_mm=args.joint_error_mm,
-        fixture_deg=args.fixture_error_deg,
-    )
-    as_built = make_as_built(robot, args.seed, errors, unmodeled_errors(args.unmodeled))
+    as_built = _as_built(robot, args)
     rng = np.random.default_rng(args.seed + 1)
     tracker = random_placement(rng)
     bench = run_bench(robot, as_built, tracker, poses, rng, shots=args.shots)
@@ -96,6 +89,21 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         f"{out}/truth.json"
     )
     return 0
+
+
+def _as_built(robot, args: argparse.Namespace):
+    """The simulated robot as built: the nominal ``robot`` with the options' manufacturing
+    errors (joints, leg offsets and fixture offsets ``--joint-error-mm``; fixture angles
+    ``--fixture-error-deg``) and ``--unmodeled`` errors, drawn with ``--seed``."""
+    from phantoms.as_built import ManufacturingErrors, make_as_built
+
+    errors = ManufacturingErrors(
+        joint_mm=args.joint_error_mm,
+        leg_offset_mm=args.joint_error_mm,
+        fixture_offset_mm=args.joint_error_mm,
+        fixture_deg=args.fixture_error_deg,
+    )
+    return make_as_built(robot, args.seed, errors, unmodeled_errors(args.unmodeled))
 
 
 def _poses_file(spec: str) -> str | None:

@@ -53,23 +53,12 @@ def _ct_shot(args: argparse.Namespace) -> int:
     )
 
     view_rotation(args.view)  # a bad view is refused before any work
-    inputs = {"--ct": args.ct, "--screws": args.screws, "--registration": args.registration}
-    inputs |= {"--calibration": args.calibration}
+    inputs = {f"--{k}": getattr(args, k) for k in ("ct", "screws", "registration", "calibration")}
     check_file_output(args.out, "--out", C_ARM_IMAGE, inputs)
     check_file_output(sidecar(args.out), "--out (its JSON)", CARM_SHOT, inputs)
     hu, affine = read_ct(args.ct)
     check_ct_hu(hu, str(args.ct))
-    lps_of = _voxels_to_lps(affine)
-    lo_hi = np.array([lps_of(np.zeros(3)), lps_of(np.array(hu.shape, float) - 1)])
-    lo, hi = lo_hi.min(axis=0), lo_hi.max(axis=0)
-    screws = _screws_inside(args.screws, lo, hi) if args.screws else []
-    if args.isocentre:
-        iso = parse_numbers(args.isocentre, 3, "--isocentre")
-        if np.any(iso < lo) or np.any(iso > hi):
-            raise InputError("--isocentre", "value", "a point inside the CT (ct, mm)", str(iso))
-    else:  # the centre of the bone
-        idx = np.argwhere(hu > TOL.ct_bone_hu)[:: max(1, int(np.sum(hu > TOL.ct_bone_hu)) // 20000)]
-        iso = lps_of(idx.astype(float)).mean(axis=0)
+    screws, iso = _screws_and_isocentre(args, hu, affine)
     carm = CArm(pixels=args.pixels or CArm().pixels)
     rng = np.random.default_rng(args.seed)
     frame = args.frame or "ct"
@@ -81,17 +70,9 @@ def _ct_shot(args: argparse.Namespace) -> int:
         P, source = shot.P, shot.source_ct
     window = display_window(line)
     png, meta = write_shot(
-        args.out,
-        line,
-        P,
-        source,
-        args.view,
-        carm.sid_mm,
-        carm.pixel_mm,
-        window,
-        frame,
+        args.out, line, P, source, args.view, carm.sid_mm, carm.pixel_mm, window, frame,
         patient=ct_patient(args.ct),
-    )
+    )  # fmt: skip
     print(
         f"{args.view} shot of {args.ct}: {carm.pixels} x {carm.pixels} px, source "
         f"{carm.sod_mm:g} mm from the isocentre {np.round(iso, 1).tolist()} (ct), "
@@ -99,6 +80,29 @@ def _ct_shot(args: argparse.Namespace) -> int:
     )
     print(f"wrote {png} and {meta}")
     return 0
+
+
+def _screws_and_isocentre(args: argparse.Namespace, hu: np.ndarray, affine: np.ndarray):
+    """The plan's screws inside the CT's box (``--screws``; entry, tip, diameter, ct mm) and
+    the point the C-arm turns about (3,; ct, mm)."""
+    lps_of = _voxels_to_lps(affine)
+    lo_hi = np.array([lps_of(np.zeros(3)), lps_of(np.array(hu.shape, float) - 1)])
+    lo, hi = lo_hi.min(axis=0), lo_hi.max(axis=0)
+    screws = _screws_inside(args.screws, lo, hi) if args.screws else []
+    return screws, _isocentre(args.isocentre, hu, lps_of, lo, hi)
+
+
+def _isocentre(given: str | None, hu: np.ndarray, lps_of, lo: np.ndarray, hi: np.ndarray):
+    """The point the C-arm turns about (3,; ct, mm): ``--isocentre`` (inside the CT's box
+    ``lo``-``hi``, else refused), or the centre of the bone (voxels above ``TOL.ct_bone_hu``)."""
+    if given:
+        iso = parse_numbers(given, 3, "--isocentre")
+        if np.any(iso < lo) or np.any(iso > hi):
+            raise InputError("--isocentre", "value", "a point inside the CT (ct, mm)", str(iso))
+        return iso
+    bone = hu > TOL.ct_bone_hu
+    idx = np.argwhere(bone)[:: max(1, int(np.sum(bone)) // 20000)]
+    return lps_of(idx.astype(float)).mean(axis=0)
 
 
 def _screws_inside(path, lo: np.ndarray, hi: np.ndarray) -> list[tuple]:
@@ -235,6 +239,23 @@ def _voxels_to_lps(affine: np.ndarray):
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``carm``, ``carm-phantom`` and ``carm-calibrate``."""
     p = add_command(sub, "carm")
+    _carm_options(p)
+    p.set_defaults(handler=cmd_carm)
+    p = add_command(sub, "carm-phantom")
+    p.add_argument("--out", required=True, help="the bead file (carm-phantom/1)")
+    p.set_defaults(handler=cmd_carm_phantom)
+    p = add_command(sub, "carm-calibrate")
+    p.add_argument(
+        "--shots", nargs="+", required=True, help="shots of the phantom (carm --phantom)"
+    )
+    p.add_argument("--phantom", required=True, help="the phantom's beads (carm-phantom/1)")
+    p.add_argument("--out", required=True, help="the calibration (carm-calibration/1)")
+    p.set_defaults(handler=cmd_carm_calibrate)
+
+
+def _carm_options(p: argparse.ArgumentParser) -> None:
+    """``carm``'s options: what is shot (the CT, the screws, the view, or the bead phantom),
+    from which frame and C-arm, the detector and its noise, the output."""
     p.add_argument("--ct", help="the CT (NIfTI file or DICOM series folder, HU)")
     p.add_argument("--screws", help="screws to show as metal: a plan (screw-plan/1)")
     p.add_argument("--view", help="ap, lateral or oblique:DEG (the AP view turned DEG)")
@@ -269,14 +290,3 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     seed_option(p, 0, "the detector noise's seed")
     p.add_argument("--out", required=True, help="the shot's PNG (its carm-shot/1 JSON beside it)")
-    p.set_defaults(handler=cmd_carm)
-    p = add_command(sub, "carm-phantom")
-    p.add_argument("--out", required=True, help="the bead file (carm-phantom/1)")
-    p.set_defaults(handler=cmd_carm_phantom)
-    p = add_command(sub, "carm-calibrate")
-    p.add_argument(
-        "--shots", nargs="+", required=True, help="shots of the phantom (carm --phantom)"
-    )
-    p.add_argument("--phantom", required=True, help="the phantom's beads (carm-phantom/1)")
-    p.add_argument("--out", required=True, help="the calibration (carm-calibration/1)")
-    p.set_defaults(handler=cmd_carm_calibrate)

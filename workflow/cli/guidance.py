@@ -58,13 +58,7 @@ def cmd_register(args: argparse.Namespace) -> int:
     _check_register_options(args)
     fixed, moving = read_points(args.fixed), read_points(args.moving)
     targets = _targets(args.targets)
-    checks = {}
-    for name in args.check_point or []:
-        if name not in fixed or name not in moving:
-            raise InputError(
-                "--check-point", "name", "a point in both the fixed and moving files", repr(name)
-            )
-        checks[name] = (fixed.pop(name), moving.pop(name))
+    checks = _check_points(args.check_point or [], fixed, moving)
     session = [read_fle_estimate(path, args.fle_mm) for path in args.session or []]
     reg = register_points(
         fixed,
@@ -94,6 +88,19 @@ def cmd_register(args: argparse.Namespace) -> int:
     _print_registration(reg, data, refinement is not None and refinement["applied"])
     print(f"wrote {args.out}")
     return 0
+
+
+def _check_points(names: list[str], fixed: dict, moving: dict) -> dict:
+    """The named bone-fixed check points taken out of both point sets (not fitted): name ->
+    (fixed point, moving point); a name not in both is refused."""
+    checks = {}
+    for name in names:
+        if name not in fixed or name not in moving:
+            raise InputError(
+                "--check-point", "name", "a point in both the fixed and moving files", repr(name)
+            )
+        checks[name] = (fixed.pop(name), moving.pop(name))
+    return checks
 
 
 def _check_register_options(args: argparse.Namespace) -> None:
@@ -378,6 +385,16 @@ def _register_parser(reg: argparse.ArgumentParser) -> None:
         "--init",
         help="2D/3D: a registration/1 to start from (within ~10 mm, 5 deg); without it, searched",
     )
+    _register_accuracy(reg)
+    reg.add_argument("--surface", help="tracked surface points (ref frame), for ICP refinement")
+    reg.add_argument("--mesh", help="the vertebra mesh (ct) the surface points lie on")
+    reg.add_argument("--out", required=True, help="registration JSON (registration/1)")
+    reg.set_defaults(handler=cmd_register)
+
+
+def _register_accuracy(reg: argparse.ArgumentParser) -> None:
+    """``register``'s accuracy options: the targets, the FLE, the TRE limit, the check points,
+    the session's earlier registrations."""
     reg.add_argument("--targets", help="targets CSV or a plan JSON (entries and targets)")
     reg.add_argument(
         "--fle-mm",
@@ -402,15 +419,11 @@ def _register_parser(reg: argparse.ArgumentParser) -> None:
         help="earlier registrations of this session (same pointer and images): their residuals "
         "pooled with these for the verdict on the stated FLE",
     )
-    reg.add_argument("--surface", help="tracked surface points (ref frame), for ICP refinement")
-    reg.add_argument("--mesh", help="the vertebra mesh (ct) the surface points lie on")
-    reg.add_argument("--out", required=True, help="registration JSON (registration/1)")
-    reg.set_defaults(handler=cmd_register)
 
 
 def _guide_parser(guide: argparse.ArgumentParser) -> None:
     """``guide``'s options: the robot, the plan, the registration, the tracked poses, the
-    checks and their limits."""
+    output; then its checks (:func:`_guide_checks`)."""
     guide.add_argument("--robot", required=True, help="calibrated stewart-robot/1 JSON")
     guide.add_argument(
         "--allow-uncalibrated",
@@ -423,6 +436,14 @@ def _guide_parser(guide: argparse.ArgumentParser) -> None:
     guide.add_argument("--tracking", required=True, help="tracked-poses/1 JSON, now")
     guide.add_argument("--tool", required=True, help="tool-calibration/1 JSON")
     guide.add_argument("--legs", required=True, help="current q1..q6, mm")
+    _guide_checks(guide)
+    guide.add_argument("--out", required=True, help="command JSON")
+    guide.set_defaults(handler=cmd_guide)
+
+
+def _guide_checks(guide: argparse.ArgumentParser) -> None:
+    """``guide``'s checks and their limits: the standoff, the margin, the alignment after the
+    move, the reference's check points, the tube check."""
     guide.add_argument(
         "--standoff-mm",
         "--standoff",
@@ -455,5 +476,3 @@ def _guide_parser(guide: argparse.ArgumentParser) -> None:
         help="with check points: refuse (exit 3) if one moved more than this since "
         f"registration (default {TOL.max_reference_shift_mm:g})",
     )
-    guide.add_argument("--out", required=True, help="command JSON")
-    guide.set_defaults(handler=cmd_guide)

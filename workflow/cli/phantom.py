@@ -19,15 +19,7 @@ def cmd_phantom(args: argparse.Namespace) -> int:
     only_with(args.ct_voxel_mm, "--ct-voxel-mm", "--ct", args.ct)
     only_with(args.dicom, "--dicom", "--ct", args.ct)
     check_output_folder(args.out, "phantom", overwrite=args.overwrite)  # before the work
-    from tqdm import tqdm
-
-    bar = tqdm(total=len(levels), desc="phantom", file=sys.stderr, disable=None, leave=False)
-    try:
-        phantom = build_phantom(
-            levels, args.seed, args.resolution_mm, progress=lambda _m: bar.update(1)
-        )
-    finally:
-        bar.close()
+    phantom = _built(levels, args.seed, args.resolution_mm)
     voxel = args.ct_voxel_mm or Scanner().voxel_mm
     ct = _scanned(phantom, args.seed, voxel) if args.ct else None
     with output_folder(args.out, "phantom", overwrite=args.overwrite) as work:
@@ -58,6 +50,17 @@ def cmd_phantom(args: argparse.Namespace) -> int:
         "(robot_marker_geometry.json); ground truth in truth.json" + scanned
     )
     return 0
+
+
+def _built(levels, seed: int, resolution_mm: float):
+    """The phantom's levels built, with a bar per level on a terminal (tqdm; quiet in pipes)."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(levels), desc="phantom", file=sys.stderr, disable=None, leave=False)
+    try:
+        return build_phantom(levels, seed, resolution_mm, progress=lambda _m: bar.update(1))
+    finally:
+        bar.close()
 
 
 def _scanned(phantom, seed: int, voxel_mm: float):

@@ -254,6 +254,13 @@ def _plan_levels(args: argparse.Namespace, paths: dict) -> int:
         if args.slicer:
             save_markups(spine.trajectories, args.slicer, args.coordinate_system or "LPS")
         save_plan(spine.trajectories, args.out, source, spine.notes, spine.refused)
+    _print_spine(spine, args, figures)
+    return 0
+
+
+def _print_spine(spine, args: argparse.Namespace, figures: Path | None) -> None:
+    """What ``plan --seg --levels`` planned: each screw, the notes, the count by level, the
+    files written."""
     _print_trajectories(spine.trajectories)
     for note in spine.notes:
         print(f"note: {note}")
@@ -267,12 +274,33 @@ def _plan_levels(args: argparse.Namespace, paths: dict) -> int:
         f"({', '.join(levels)})"
     )
     print("wrote " + ", ".join(written))
-    return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``plan``."""
     plan = add_command(sub, "plan")
+    _bone_options(plan)
+    plan.add_argument("--auto", action="store_true", help="one trajectory per pedicle")
+    plan.add_argument(
+        "--margin-mm",
+        type=number(*TOL.margin_range_mm, lo_open=True, unit="mm"),
+        default=PlanSettings.margin_mm,
+        help=f"required screw-to-cortex margin (default {PlanSettings.margin_mm:g} mm)",
+    )
+    plan.add_argument(
+        "--catalogue", help="with --auto: screw-catalogue/1 JSON replacing the shipped one"
+    )
+    plan.add_argument("--figures", help="folder for per-screw axial and sagittal section PNGs")
+    plan.add_argument(
+        "--overwrite", action="store_true", help="replace a previous --figures folder of plan"
+    )
+    _manual_options(plan)
+    plan.set_defaults(handler=cmd_plan)
+
+
+def _bone_options(plan: argparse.ArgumentParser) -> None:
+    """``plan``'s bone: a mesh, or a label map's vertebra or levels, its CT, its frame, the
+    cancellous surface."""
     plan.add_argument("--mesh", help="vertebra surface (STL/PLY/OBJ, mm, ct in LPS)")
     plan.add_argument("--seg", help="CT label map (NIfTI) holding the vertebra")
     plan.add_argument("--label", help="the vertebra's label: a number or a name such as L3")
@@ -297,22 +325,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="the mesh's frame (default lps; ras meshes are planned and written in LPS)",
     )
     plan.add_argument("--inner", help="cancellous surface, for the cancellous margin")
-    plan.add_argument("--auto", action="store_true", help="one trajectory per pedicle")
-    plan.add_argument(
-        "--margin-mm",
-        type=number(*TOL.margin_range_mm, lo_open=True, unit="mm"),
-        default=PlanSettings.margin_mm,
-        help=f"required screw-to-cortex margin (default {PlanSettings.margin_mm:g} mm)",
-    )
-    plan.add_argument(
-        "--catalogue", help="with --auto: screw-catalogue/1 JSON replacing the shipped one"
-    )
-    plan.add_argument("--figures", help="folder for per-screw axial and sagittal section PNGs")
-    plan.add_argument(
-        "--overwrite", action="store_true", help="replace a previous --figures folder of plan"
-    )
-    _manual_options(plan)
-    plan.set_defaults(handler=cmd_plan)
 
 
 def _manual_options(plan: argparse.ArgumentParser) -> None:

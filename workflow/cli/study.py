@@ -22,6 +22,18 @@ from workflow.study.evaluation import ARMS, REGISTRATIONS, STATUSES, summarise
 from workflow.study.report import write_report
 
 
+def _check_study_options(trials: int, phantoms: int, workers: int | None, registration: str):
+    """The study's counts at least 1 (workers: or None, the default) and a known registration."""
+    if trials < 1:
+        raise InputError("--trials", "trials", "at least 1", str(trials))
+    if phantoms < 1:
+        raise InputError("--phantoms", "phantoms", "at least 1", str(phantoms))
+    if registration not in REGISTRATIONS:
+        raise InputError("--registration", "registration", f"one of {REGISTRATIONS}", registration)
+    if workers is not None and workers < 1:
+        raise InputError("--workers", "workers", "at least 1", str(workers))
+
+
 def run_study(
     out: Path,
     trials: int,
@@ -40,14 +52,7 @@ def run_study(
     half-way leaves the previous one or nothing; ``overwrite`` replaces only a previous
     study's folder holding nothing else). The phantoms are planned with ``margin_mm`` and the
     guide interlock requires it."""
-    if trials < 1:
-        raise InputError("--trials", "trials", "at least 1", str(trials))
-    if phantoms < 1:
-        raise InputError("--phantoms", "phantoms", "at least 1", str(phantoms))
-    if registration not in REGISTRATIONS:
-        raise InputError("--registration", "registration", f"one of {REGISTRATIONS}", registration)
-    if workers is not None and workers < 1:
-        raise InputError("--workers", "workers", "at least 1", str(workers))
+    _check_study_options(trials, phantoms, workers, registration)
     check_output_folder(out, "evaluate", overwrite=overwrite)
     if not out.parent.is_dir():
         raise InputError(str(out), "--out", "a folder whose parent exists", str(out.parent))
