@@ -127,7 +127,7 @@ def recording_fields(session: Session, links: LiveLinks, end_s: float) -> dict[s
     """The header fields a live session's recording carries for its replay
     (:mod:`workflow.live.replay`): the session's span, the connection changes, the
     re-registrations, the ticks' liveness, the transport notes."""
-    from navigation.formats.plus import (
+    from navigation.formats.plus_session import (
         CONNECTIONS_FIELD,
         END_FIELD,
         LIVENESS_FIELD,

@@ -19,14 +19,14 @@ from dataclasses import replace
 
 import numpy as np
 
-from navigation.formats.plus import (
+from navigation.formats.plus import TrackedFrame
+from navigation.formats.plus_session import (
     CONNECTIONS_FIELD,
     END_FIELD,
     LIVENESS_FIELD,
     NOTE_PREFIX,
     REREGISTRATION_PREFIX,
     START_FIELD,
-    TrackedFrame,
     session_time,
 )
 from navigation.live.watchdog import Connection, Frame, Reregistration, Tick, tool_reading

@@ -40,13 +40,8 @@ from navigation.formats.igtl import (
     string_message,
     transform_message,
 )
-from navigation.formats.plus import (
-    ARRIVAL_FIELD,
-    CLOCK_RESET_S,
-    PROCESSED_FIELD,
-    SequenceRecorder,
-    TrackedFrame,
-)
+from navigation.formats.plus import CLOCK_RESET_S, SequenceRecorder, TrackedFrame
+from navigation.formats.plus_session import ARRIVAL_FIELD, PROCESSED_FIELD
 from navigation.formats.status import status_line
 from navigation.live.guidance import TrackedScene, command_for
 from navigation.live.watchdog import (
