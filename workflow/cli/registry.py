@@ -32,6 +32,8 @@ _BY_MODULE: dict[str, dict[str, str]] = {
     "workflow.cli.files": {"check": "check files against their formats, one line each"},
     "workflow.cli.live": {
         "navigate": "a live navigation session over OpenIGTLink (or a recorded one replayed)",
+    },
+    "workflow.cli.tracker": {
         "tracker-sim": "stream the simulated world as an OpenIGTLink tracker server",
     },
     "workflow.cli.carm": {
