@@ -117,7 +117,7 @@ def test_a_point_whose_screws_were_all_refused_is_not_borrowed_from_another_sour
     """The 1x point is every source's; any other point is its own: a source whose screws a
     check refused (fiducials too poor to register) shows 0 placed and 100 % refused, and the
     budget counts the refusals."""
-    from workflow.study.evaluation import ScrewResult
+    from workflow.study.results import ScrewResult
     from workflow.study.sensitivity import budget, points
 
     def rows(status, grade="A", tip=0.3):

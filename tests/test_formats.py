@@ -99,7 +99,7 @@ def test_the_screw_rows_fields_are_the_csv_contracts_columns():
     from dataclasses import fields
 
     from workflow.formats import CSV_COLUMNS
-    from workflow.study.evaluation import ScrewResult
+    from workflow.study.results import ScrewResult
 
     assert tuple(f.name for f in fields(ScrewResult)) == CSV_COLUMNS
 

@@ -19,7 +19,7 @@ from workflow.cli import main
 from workflow.cli.study import run_study
 from workflow.study import evaluation
 from workflow.study.engine import dask_processes, run_one_trial, world_for
-from workflow.study.evaluation import ARMS, STATUSES
+from workflow.study.results import ARMS, STATUSES
 from workflow.study.stats import placements_needed, wilson_half_width, wilson_interval
 
 
@@ -244,9 +244,10 @@ def test_a_refusal_reason_is_kept_whole_on_one_line():
     """A long reason (a limit's numbers at its end) reaches screws.csv whole: cut at a fixed
     width it lost the figures ("reasons cut mid-number")."""
     from robot.errors import LimitError
+    from workflow.study.results import refused_row
 
     reason = "tube orientation " + "beyond the limit, " * 12 + "\n  beta 23.417 deg > 20.000 deg"
-    row = evaluation.refused_row("calibrated", 0, "L3 left", LimitError(reason, []))
+    row = refused_row("calibrated", 0, "L3 left", LimitError(reason, []))
     assert row.status == "refused-by-limits" and "\n" not in row.reason
     assert row.reason.endswith("beta 23.417 deg > 20.000 deg") and len(row.reason) > 200
 

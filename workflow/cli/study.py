@@ -18,8 +18,8 @@ from workflow.cli.registry import add_command
 from workflow.formats import write_screws_csv
 from workflow.outputs import check_output_folder, output_folder
 from workflow.study.engine import study_engine, world_for
-from workflow.study.evaluation import ARMS, REGISTRATIONS, STATUSES, summarise
 from workflow.study.report import write_report
+from workflow.study.results import ARMS, REGISTRATIONS, STATUSES, summarise
 
 
 def _check_study_options(trials: int, phantoms: int, workers: int | None, registration: str):

@@ -26,7 +26,8 @@ from pathlib import Path
 from common.errors import InputError, SpineNavError
 from navigation.tolerances import TOL
 from phantoms.error_sources import ErrorSources
-from workflow.study.evaluation import ScrewResult, refused_trial, run_trial
+from workflow.study.evaluation import run_trial
+from workflow.study.results import ScrewResult, refused_trial
 
 CONNECT_TIMEOUT_S = 5.0  # an unreachable scheduler is reported within this (and a margin)
 HTTP_ANY_PORT = "127.0.0.1:0"  # our own cluster's Dask HTTP (health) server: loopback, any port

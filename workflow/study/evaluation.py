@@ -40,67 +40,10 @@ from phantoms.markers import REF_MARKERS_MM, ROBOT_MARKERS_MM
 from phantoms.streams import ErrorStreams
 from phantoms.surgical_scene import SurgicalScene, place_robot_over, tracker_over_patient
 from phantoms.tool_sim import calibrate_tools, simulate_pivot, simulate_tube, touched_points
-from robot.errors import LimitError
 from robot.model import StewartRobot
 from robot.transforms import invert_transform, pose_to_matrix, rotation_angle, transform_points
-from workflow.study.stats import breach_figures
+from workflow.study.results import REGISTRATIONS, ScrewResult, one_line, refused_row, refused_trial
 from workflow.study.world import PhantomCase, RobotCase
-
-ARMS = ("nominal", "calibrated", "corrected")
-# Every screw of every trial gives a row with one of these (``reason`` says why if not placed).
-STATUSES = ("placed", "unplannable", "refused-by-limits", "refused-by-check")
-# How a trial registers its patient: paired fiducials, or its CT to tracked C-arm shots
-# (:mod:`workflow.study.fluoro_trial`).
-REGISTRATIONS = ("fiducial", "2d3d")
-
-
-@dataclass(frozen=True)
-class ScrewResult:
-    """One placed (or refused) screw."""
-
-    arm: str
-    trial: int
-    level: str
-    side: str
-    entry_error_mm: float
-    tip_error_mm: float
-    angle_error_deg: float
-    breach_mm: float
-    grade: str
-    margin_mm: float
-    tilt_deg: float
-    predicted_tre_mm: float
-    status: str
-    reason: str = ""
-
-    @classmethod
-    def not_placed(
-        cls, arm: str, trial: int, name: str, status: str, reason: str, tre: float = np.nan
-    ) -> ScrewResult:
-        """A screw that was not placed (``status`` one of :data:`STATUSES`), with the reason."""
-        level, side = name.split()
-        nan = float("nan")
-        return cls(arm, trial, level, side, nan, nan, nan, nan, "", nan, nan, tre, status, reason)
-
-
-def _one_line(exc: Exception) -> str:
-    return " ".join(str(exc).split())  # one line, whole: a reason cut mid-number is data lost
-
-
-def refused_trial(trial: int, case: PhantomCase, reason: str) -> list[ScrewResult]:
-    """Every screw of a trial refused by a check upstream of guidance (calibration,
-    registration), or unplannable."""
-    return [
-        ScrewResult.not_placed(
-            arm,
-            trial,
-            name,
-            "unplannable" if name in case.unplannable else "refused-by-check",
-            case.unplannable.get(name, reason),
-        )
-        for name in case.screw_names
-        for arm in ARMS
-    ]
 
 
 def tracked(
@@ -269,14 +212,6 @@ def placed_row(
         tre_mm,
         "placed",
     )
-
-
-def refused_row(
-    arm: str, trial: int, name: str, exc: Exception, tre_mm: float = np.nan
-) -> ScrewResult:
-    """The row of a screw a limit (``refused-by-limits``) or a check refused."""
-    status = "refused-by-limits" if isinstance(exc, LimitError) else "refused-by-check"
-    return ScrewResult.not_placed(arm, trial, name, status, _one_line(exc), tre_mm)
 
 
 def grade_screw(
@@ -477,7 +412,7 @@ def run_trial(
         else:
             reg = register_trial(case, T_ref_ct, sources, streams.registration, touch=touch)
     except SpineNavError as exc:
-        return refused_trial(trial, case, f"registration: {_one_line(exc)}")
+        return refused_trial(trial, case, f"registration: {one_line(exc)}")
     models = {"nominal": nominal, "calibrated": robot.calibrated, "corrected": robot.calibrated}
     placed = place_screws(
         case,
@@ -496,33 +431,3 @@ def run_trial(
         margin_mm=margin_mm,
     )
     return [p.row for p in placed]
-
-
-def summarise(results: list[ScrewResult]) -> dict[str, dict]:
-    """Per arm: mean, SD, 95th percentile and max of each error; grade rates; refusals."""
-    out = {}
-    for arm in ARMS:
-        rows = [r for r in results if r.arm == arm and r.status == "placed"]
-        refused = sum(1 for r in results if r.arm == arm and r.status != "placed")
-        counts = {k: sum(1 for r in results if r.arm == arm and r.status == k) for k in STATUSES}
-        stats = {"screws": len(rows), "refused": refused, "status": counts}
-        for key in ("entry_error_mm", "tip_error_mm", "angle_error_deg", "breach_mm"):
-            v = np.array([getattr(r, key) for r in rows])
-            stats[key] = (
-                {
-                    "mean": float(v.mean()),
-                    "sd": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
-                    "p95": float(np.percentile(v, 95)),
-                    "max": float(v.max()),
-                }
-                if len(v)
-                else {}
-            )
-        grades = [r.grade for r in rows]
-        stats["grade_a"] = float(np.mean([g == "A" for g in grades])) if grades else float("nan")
-        stats["grade_ab"] = (
-            float(np.mean([g in ("A", "B") for g in grades])) if grades else float("nan")
-        )
-        stats["breach"] = breach_figures(sum(r.grade != "A" for r in rows), len(rows))
-        out[arm] = stats
-    return out

@@ -10,7 +10,7 @@ import numpy as np
 
 from common.files import atomic_write, write_text
 from phantoms.error_sources import ErrorSources
-from workflow.study.evaluation import ARMS, STATUSES, ScrewResult
+from workflow.study.results import ARMS, STATUSES, ScrewResult
 
 CLINICAL = (
     "Clinical reference (docs/design.md section 8): robot-assisted placement 94-98 % grade A+B "

@@ -18,7 +18,7 @@ import numpy as np
 
 from navigation.tolerances import TOL
 from phantoms.error_sources import SOURCE_GROUPS, ErrorSources
-from workflow.study.evaluation import ScrewResult
+from workflow.study.results import ScrewResult
 
 SCALES = (0.5, 1.0, 2.0, 3.0, 4.0)
 GRADE_A_TARGET = 0.95
