@@ -106,6 +106,9 @@ def _record(res, start, targets_ct) -> dict:
         else list(res.view_disagreement_mm),
         "moved_mm": float(moved.max()),
         "restart_mm": res.restart_mm,
+        # The tracker budget's prediction, made only once the images accepted the optimum.
+        "predicted_tre_mm": res.predicted_tre_mm,
+        "image_accepted": res.predicted_tre_mm is not None,
     }
 
 
@@ -179,6 +182,7 @@ def summarise(rows: list[dict]) -> dict:
             sel = (dist >= a) & (dist < b)
             bins[f"{a:g}-{b:g}"] = [int(ok[sel].sum()), int(sel.sum())]
         t = tre[acc]
+        seen = np.array([bool(r.get("image_accepted", r["accepted"])) for r in rs])
         out[kind] = {
             "trials": len(rs),
             "success_rate": float(ok.mean()),
@@ -188,6 +192,11 @@ def summarise(rows: list[dict]) -> dict:
             "false_accepts": int(np.sum(acc & (tre > 1.0))),
             "refused": int(np.sum(~acc)),
             "refused_but_within_1mm": int(np.sum(~acc & (tre <= 1.0))),
+            # The images' acceptance alone (before the tracker budget's predicted TRE).
+            "image_success_rate": float((seen & (tre <= 1.0)).mean()),
+            "image_false_accepts": int(np.sum(seen & (tre > 1.0))),
+            "refused_by_predicted_tre": int(np.sum(seen & ~acc)),
+            "refused_by_predicted_tre_within_1mm": int(np.sum(seen & ~acc & (tre <= 1.0))),
             "accepted_from_a_grid_start": int(
                 np.sum(acc & np.array([r.get("restart_mm", 0.0) > 0 for r in rs]))
             ),
@@ -232,6 +241,14 @@ def report(summary: dict, trials: int, group: int) -> None:
             f"{ind['false_accepts']}; {ind['refused']}",
             f"product DRR: {own['false_accepts']}; {own['refused']}",
             "0 false accepts",
+        ),
+        (
+            "the images alone: success; false accepts; refused by the predicted TRE (<= 1 mm)",
+            f"{100 * ind['image_success_rate']:.0f} %; {ind['image_false_accepts']}; "
+            f"{ind['refused_by_predicted_tre']} ({ind['refused_by_predicted_tre_within_1mm']})",
+            f"product DRR: {100 * own['image_success_rate']:.0f} %; {own['image_false_accepts']}; "
+            f"{own['refused_by_predicted_tre']} ({own['refused_by_predicted_tre_within_1mm']})",
+            "",
         ),
         (
             "accepted from a grid start (the given one refused)",

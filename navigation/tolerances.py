@@ -96,6 +96,16 @@ class NavigationTolerances:
         errors differ by 0.57 mm per axis at the isocentre (0.2 mm and 0.05 deg at 400 mm,
         each shot), whose 2-D difference exceeds 2.0 mm with probability 0.002; 0.1-0.9 mm
         measured. Beyond, the shots' poses disagree (the reference moved between them).
+    max_fluoro_predicted_tre_mm, fluoro_predicted_tre_quantile : a 2D/3D registration is
+        refused when the tracked C-arm's stated error budget, propagated through its shots'
+        geometry (:mod:`navigation.imaging.fluoro_uncertainty`), predicts a larger error than
+        this (mm; the screw's 1 mm acceptance) at the targets at this quantile: what the
+        images cannot see (the shots' shared pose error) bounded before it is trusted.
+    carm_tracking_sigma_mm, carm_tracking_sigma_deg : the C-arm marker's tracking error a
+        user states when none is given (``register --fluoro --carm-tracking-error``): per
+        axis RMS, at the marker, each shot; an optical tracker's marker array (NDI Polaris
+        Vega: 0.12 mm RMS for one marker over its volume; an array's pose a few tenths of a
+        mm and hundredths of a degree).
     min_fluoro_view_deg : 2D/3D registration needs shots whose beams lie at least this far
         apart (two shots along one beam constrain nothing along it).
     min_shot_attenuation, max_shot_saturated : a C-arm shot shows the patient only when some
@@ -195,6 +205,10 @@ class NavigationTolerances:
     min_fluoro_view_similarity: float = 0.945
     max_fluoro_view_disagreement_mm: float = 2.0
     max_fluoro_change_mm: float = 18.0
+    max_fluoro_predicted_tre_mm: float = 1.0
+    fluoro_predicted_tre_quantile: float = 0.95
+    carm_tracking_sigma_mm: float = 0.2
+    carm_tracking_sigma_deg: float = 0.05
     max_carm_rms_px: float = 0.5
     max_carm_sid_change: float = 0.05
     max_carm_bead_px: float = 1.0

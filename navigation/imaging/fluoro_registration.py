@@ -40,6 +40,7 @@ from navigation.imaging.fluoro_similarity import (
 )
 from navigation.imaging.fluoro_similarity import gradient_correlation as gradient_correlation
 from navigation.imaging.fluoro_start import mask_of
+from navigation.imaging.fluoro_uncertainty import TrackerBudget
 from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform, pose_to_matrix, transform_points
 
@@ -142,6 +143,9 @@ class FluoroResult:
     # The start it registered from, when the given one was refused: a grid start this far
     # (mm, translation) from it (:func:`_restarts`); 0: the given (or searched) start.
     restart_mm: float = 0.0
+    # The tracker's error budget propagated to the targets: its ``TOL`` quantile (mm) of the
+    # largest target error (:mod:`navigation.imaging.fluoro_uncertainty`); None: not predicted.
+    predicted_tre_mm: float | None = None
 
 
 def _downsampled(image: np.ndarray, n: int) -> np.ndarray:
@@ -158,6 +162,7 @@ def register_fluoro(
     T_ref_ct_start: np.ndarray | None,
     targets_ct: np.ndarray,
     views: list[str] | None = None,
+    budget: TrackerBudget | None = None,
 ) -> FluoroResult:
     """``T_ref_ct`` that makes the CT's DRRs match the shots, from a start within ~15 mm and
     ~10 deg (the given start first; refused, from the best starts of a coarse grid about it:
@@ -172,6 +177,8 @@ def register_fluoro(
         or None: searched for.
     targets_ct : (N, 3) where registration matters (the planned entries and tips, ct mm).
     views : each shot's view name (``ap``, ``lateral``, ``oblique:DEG``), for the search.
+    budget : the tracked C-arm marker's stated error (None: ``TOL``'s default), propagated to
+        the targets (:func:`_with_predicted_tre`).
 
     Raises
     ------
@@ -179,10 +186,19 @@ def register_fluoro(
         The acceptance (:func:`check_fluoro_result`) refuses the optimum from every start
         tried (the given start's refusal, carrying its result); or, when
         the start is searched for, no shot names its view, or two distinct optima score alike
-        (a neighbouring level: :func:`navigation.imaging.fluoro_start.check_unique_optimum`).
+        (a neighbouring level: :func:`navigation.imaging.fluoro_start.check_unique_optimum`);
+        or the accepted optimum's predicted TRE from ``budget`` exceeds its bound.
     """
     problem = _Problem(hu, affine, shots, targets_ct, T_ref_ct_start)
-    if T_ref_ct_start is None:
+    found = _registered(problem, views, targets_ct)
+    return _with_predicted_tre(found, hu, affine, shots, targets_ct, budget or TrackerBudget())
+
+
+def _registered(problem: _Problem, views, targets_ct: np.ndarray) -> FluoroResult:
+    """The image-side registration: from the searched start, or the given one and then the
+    grid's (:func:`_restarts`); the first accepted, or the given start's refusal."""
+    shots = problem.shots
+    if problem.start is None:
         problem.start = _nominal_start(shots, views, targets_ct)
         x = _searched_x(problem.per_shot_at, problem.centre, problem.start, targets_ct)
         problem.start = problem.pose(x)
@@ -205,6 +221,33 @@ def register_fluoro(
         f"{refused} (and from {len(seeds)} other starts on a +/-{RESTART_MM:g} mm grid about it)",
         refused.result,
     )
+
+
+def _with_predicted_tre(found, hu, affine, shots, targets_ct, budget) -> FluoroResult:
+    """``found`` with its predicted TRE at the targets (mm, the ``TOL`` quantile) from the
+    tracked C-arm's error ``budget`` through the shots' geometry
+    (:mod:`navigation.imaging.fluoro_uncertainty`); refused over ``TOL``'s bound."""
+    from navigation.imaging.fluoro_uncertainty import (
+        bone_points_ct,
+        predicted_tre_mm,
+        predicted_tre_refusal,
+        target_sensitivity,
+    )
+
+    T = found.T_ref_ct
+    points = transform_points(T, bone_points_ct(hu, affine, targets_ct, ROI_PAD_MM[128]))
+    A = target_sensitivity(
+        [s.carm.intrinsics() for s in shots],
+        [s.T_ref_carm() for s in shots],
+        [np.array([0.0, 0.0, s.carm.sid_mm]) for s in shots],  # the marker on the detector
+        points,
+        transform_points(T, targets_ct),
+    )
+    found = replace(found, predicted_tre_mm=predicted_tre_mm(A, budget))
+    reason = predicted_tre_refusal(found.predicted_tre_mm, budget)
+    if reason:
+        raise FluoroRegistrationError(reason, found)
+    return found
 
 
 def _restarts(problem: _Problem) -> list[np.ndarray]:

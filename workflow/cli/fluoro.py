@@ -38,7 +38,7 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
     targets = np.array([p for t in plan for p in (t.entry_ct, t.tip_ct)])
     shots, views = _read_shots(args, T_start, targets)
     check_views([s.T_ref_carm()[:3, 2] for s in shots], "--fluoro")
-    result = register_fluoro(hu, affine, shots, T_start, targets, views)
+    result = register_fluoro(hu, affine, shots, T_start, targets, views, _budget(args))
     if T_start is None:  # the searched start's optimum must show the screws in every shot
         for path, s in zip(args.fluoro, shots, strict=True):
             ends = transform_points(result.T_ref_ct, targets)
@@ -71,6 +71,18 @@ def _check_options(args: argparse.Namespace) -> None:
         )
     if len(args.fluoro) < 2:  # before reading the CT
         raise InputError("--fluoro", "shots", "two or more shots of different views", "one")
+    _budget(args)  # a bad budget refused before anything is read
+
+
+def _budget(args: argparse.Namespace):
+    """``--carm-tracking-error MM,DEG`` (or ``TOL``'s default) as a tracker budget."""
+    from navigation.imaging.fluoro_uncertainty import TrackerBudget, tracker_budget
+    from workflow.cli.options import parse_numbers
+
+    text = getattr(args, "carm_tracking_error", None)
+    if text is None:
+        return TrackerBudget()
+    return tracker_budget(*parse_numbers(text, 2, "--carm-tracking-error"), "--carm-tracking-error")
 
 
 def _read_shots(args: argparse.Namespace, T_start, targets: np.ndarray) -> tuple[list, list]:
@@ -119,6 +131,14 @@ def _registration_file(args: argparse.Namespace, result) -> dict:
         "view_disagreement_mm": list(result.view_disagreement_mm),
         "view_disagreement_bound_mm": TOL.max_fluoro_view_disagreement_mm,
         "evaluations": result.evaluations,
+        # The tracker's stated error propagated to the targets (issue 35).
+        "predicted_tre_mm": result.predicted_tre_mm,
+        "predicted_tre_quantile": TOL.fluoro_predicted_tre_quantile,
+        "predicted_tre_bound_mm": TOL.max_fluoro_predicted_tre_mm,
+        "carm_tracking_error": {
+            "sigma_mm": _budget(args).sigma_mm,
+            "sigma_deg": _budget(args).sigma_deg,
+        },
         "shots": [str(f) for f in args.fluoro],
         "start": {
             "from": str(args.init) if args.init else "searched",
@@ -126,7 +146,10 @@ def _registration_file(args: argparse.Namespace, result) -> dict:
             "restart_mm": result.restart_mm,
         },
         "check_points": [],
-        "checks": [{"name": "2D/3D similarity", "passed": True}],
+        "checks": [
+            {"name": "2D/3D similarity", "passed": True},
+            {"name": "predicted TRE from the C-arm's tracking error", "passed": True},
+        ],
     }
 
 
@@ -142,6 +165,12 @@ def _print_result(args: argparse.Namespace, result, targets: np.ndarray) -> None
         f"each shot registered alone: gradient correlation {own} (mean bound "
         f"{TOL.min_fluoro_view_similarity:g}), {apart} mm from the joint optimum (bound "
         f"{TOL.max_fluoro_view_disagreement_mm:g} mm)"
+    )
+    print(
+        f"predicted TRE at the targets from the C-arm's tracking error "
+        f"({_budget(args).describe()}): {result.predicted_tre_mm:.2f} mm "
+        f"({100 * TOL.fluoro_predicted_tre_quantile:g} % value; bound "
+        f"{TOL.max_fluoro_predicted_tre_mm:g} mm)"
     )
     print(_start_line(args.init, result, targets))  # the start it used, the change from it
     print(f"wrote {args.out}")

@@ -380,6 +380,12 @@ def _register_parser(reg: argparse.ArgumentParser) -> None:
     )
     reg.add_argument("--targets", help="targets CSV or a plan JSON (entries and targets)")
     reg.add_argument(
+        "--carm-tracking-error",
+        help="2D/3D: MM,DEG the C-arm marker's tracking error, per axis RMS (default "
+        f"{TOL.carm_tracking_sigma_mm:g},{TOL.carm_tracking_sigma_deg:g}): refused when it "
+        f"predicts over {TOL.max_fluoro_predicted_tre_mm:g} mm at the targets",
+    )
+    reg.add_argument(
         "--fle-mm",
         type=number(*TOL.fle_range_mm, lo_open=True, unit="mm"),
         default=DEFAULT_FLE_MM,

@@ -1,0 +1,197 @@
+"""The 2D/3D registration's predicted error at the targets from the tracked C-arm's error
+budget (issue 35): what the tracker's error alone can do to a registration, whatever the
+images show.
+
+Each shot's ``P`` comes from the tracked C-arm marker's pose at the moment of the shot, so the
+marker's tracking error moves the C-arm the registration believes in: the pose it finds moves
+the anatomy with it. The images cannot see the part of that error the shots share
+(:func:`navigation.imaging.fluoro_registration._view_agreement` sees only what they disagree
+on), so a registration that passes every image check can still be over 1 mm off at the
+pedicles (docs/results.md, trial 25). The budget is the user's statement of the tracker's
+error, never a measurement of it.
+
+The model (first-order propagation of covariance through an implicit least-squares
+optimum, Hartley and Zisserman 2004, section 5.2; the registration's image match taken as a
+reprojection match of the bone it compares):
+
+- shot ``k``'s recorded pose is ``T_ref_carm_k E(e_k)``, ``E`` a rigid error of the marker:
+  ``e_k = (tau, phi)``, a translation ``tau`` (mm) and a rotation ``phi`` (rad, a rotation
+  vector) about the marker at ``marker_carm`` (the C-arm frame), each axis drawn from
+  ``N(0, sigma^2)`` (the budget), independently for each shot;
+- the registration finds the pose ``D(x) T_ref_ct`` (``x``: a translation and a rotation
+  about the targets' centre, ref) that reprojects the bone points ``X_i`` through the recorded
+  poses where the true poses put them: ``min_x sum_k,i |pi_k(x, e_k; X_i) - pi_k(0, 0; X_i)|^2``
+  (pixels);
+- at ``e = 0`` the optimum is ``x = 0``; to first order (the implicit function theorem)
+  ``dx = -(J_x^T J_x)^-1 J_x^T J_e e``, and the targets move by ``dX_t = dt + dw x (X_t - c)``;
+- the predicted TRE is a quantile of the largest target move over a seeded Monte Carlo of
+  ``e`` through that linear map (:func:`predicted_tre_mm`).
+
+Pure functions on arrays; the Jacobians by central differences (a dozen parameters, a few
+hundred points: cheaper to write and check than the closed form).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from common.errors import InputError
+from navigation.tolerances import TOL
+from robot.transforms import transform_points
+
+# The bone the registration compares at its finest level (ROI_PAD_MM[128]) stands for its
+# image match; at most this many of its voxels, evenly strided (the map converges long
+# before: 500 and 4000 points agree to 1 % on bench_fluoro_independent's scene).
+MAX_POINTS = 1500
+DRAWS = 4000  # Monte Carlo draws of the budget through the linear map (seeded)
+STEP = 1e-4  # central differences (mm, rad)
+MAX_SIGMA = 5.0  # the largest tracking error stated (mm, deg per axis)
+
+
+@dataclass(frozen=True)
+class TrackerBudget:
+    """The tracked C-arm marker's pose error a user states: per axis RMS, ``sigma_mm`` (mm)
+    and ``sigma_deg`` (deg, about the marker), independent for each shot."""
+
+    sigma_mm: float = TOL.carm_tracking_sigma_mm
+    sigma_deg: float = TOL.carm_tracking_sigma_deg
+
+    def describe(self) -> str:
+        return f"{self.sigma_mm:g} mm / {self.sigma_deg:g} deg per axis at the C-arm marker"
+
+
+def tracker_budget(sigma_mm: float, sigma_deg: float, source: str) -> TrackerBudget:
+    """A budget a user states, or an InputError naming ``source``: each figure finite, not
+    negative and at most ``MAX_SIGMA`` (mm, deg: beyond, no tracker to navigate with)."""
+    for value, unit in ((sigma_mm, "mm"), (sigma_deg, "deg")):
+        if not 0.0 <= value <= MAX_SIGMA:
+            raise InputError(
+                source, "value", f"a tracking error of 0-{MAX_SIGMA:g} {unit} per axis", str(value)
+            )
+    return TrackerBudget(float(sigma_mm), float(sigma_deg))
+
+
+def bone_points_ct(
+    hu: np.ndarray, affine: np.ndarray, targets_ct: np.ndarray, pad_mm: float
+) -> np.ndarray:
+    """The CT's bone voxels (HU over ``TOL.ct_bone_hu``) within the targets' box padded by
+    ``pad_mm``: (M, 3) ct (LPS) mm, at most :data:`MAX_POINTS`, evenly strided; the targets
+    themselves when the box holds no bone."""
+    A_inv = np.linalg.inv(affine)
+    flip = np.array([-1.0, -1.0, 1.0])  # ct (LPS) <-> the affine's RAS
+    ijk = (np.asarray(targets_ct, float) * flip) @ A_inv[:3, :3].T + A_inv[:3, 3]
+    pad = pad_mm / float(np.mean(np.linalg.norm(affine[:3, :3], axis=0)))
+    lo = np.clip(np.floor(ijk.min(axis=0) - pad), 0, None).astype(int)
+    hi = np.minimum(np.ceil(ijk.max(axis=0) + pad).astype(int) + 1, hu.shape)
+    sub = hu[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+    idx = np.argwhere(sub > TOL.ct_bone_hu)
+    if len(idx) == 0:
+        return np.asarray(targets_ct, float).copy()
+    idx = idx[:: max(1, int(np.ceil(len(idx) / MAX_POINTS)))] + lo
+    return (idx @ affine[:3, :3].T + affine[:3, 3]) * flip
+
+
+def _rigid(w: np.ndarray, t: np.ndarray, about: np.ndarray) -> np.ndarray:
+    """(4, 4): turn by the rotation vector ``w`` (rad) about the point ``about``, then move
+    by ``t`` (mm)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(w).as_matrix()
+    T[:3, 3] = about - T[:3, :3] @ about + t
+    return T
+
+
+def _pixels(K: np.ndarray, T_carm_ref: np.ndarray, points_ref: np.ndarray) -> np.ndarray:
+    """(M, 2) the points' pixels through ``K [R | t]``."""
+    h = (points_ref @ T_carm_ref[:3, :3].T + T_carm_ref[:3, 3]) @ K.T
+    return h[:, :2] / h[:, 2:3]
+
+
+def target_sensitivity(
+    K: list[np.ndarray],
+    T_ref_carm: list[np.ndarray],
+    marker_carm: list[np.ndarray],
+    points_ref: np.ndarray,
+    targets_ref: np.ndarray,
+) -> np.ndarray:
+    """The first-order map from the shots' marker errors to the targets' registration error.
+
+    Parameters
+    ----------
+    K : each shot's intrinsics (3, 3).
+    T_ref_carm : each shot's C-arm pose (4, 4), ref <- C-arm, as recorded.
+    marker_carm : each shot's marker position (3,), C-arm frame (mm): the rotations' pivot.
+    points_ref : (M, 3) the bone the registration compares, ref mm (M >= 3, not collinear).
+    targets_ref : (N, 3) where the error matters, ref mm.
+
+    Returns
+    -------
+    (3N, 6S) ndarray: the targets' moves (ref mm, target after target) per the shots' errors
+    (shot after shot: translation mm (3) then rotation vector rad (3), C-arm frame).
+    """
+    c = targets_ref.mean(axis=0)
+    shots = list(zip(K, T_ref_carm, marker_carm, strict=True))
+
+    def residual(x: np.ndarray, e: np.ndarray) -> np.ndarray:
+        moved = transform_points(_rigid(x[3:], x[:3], c), points_ref)
+        out = []
+        for k, (Kk, T, m) in enumerate(shots):
+            E = _rigid(e[6 * k + 3 : 6 * k + 6], e[6 * k : 6 * k + 3], np.asarray(m, float))
+            recorded = np.linalg.inv(T @ E)
+            out.append(_pixels(Kk, recorded, moved) - _pixels(Kk, np.linalg.inv(T), points_ref))
+        return np.concatenate(out).ravel()
+
+    x0, e0 = np.zeros(6), np.zeros(6 * len(shots))
+    Jx = _jacobian(lambda x: residual(x, e0), x0)
+    Je = _jacobian(lambda e: residual(x0, e), e0)
+    dx = -np.linalg.lstsq(Jx, Je, rcond=None)[0]  # (6, 6S): the optimum's move per error
+    arm = targets_ref - c  # dX = dt + dw x (X - c)
+    rows = [dx[:3] + np.cross(dx[3:].T, a).T for a in arm]
+    return np.vstack(rows)
+
+
+def _jacobian(f, x0: np.ndarray) -> np.ndarray:
+    """Central differences of ``f`` at ``x0`` (its rows by ``x0``'s entries)."""
+    cols = []
+    for j in range(len(x0)):
+        d = np.zeros_like(x0)
+        d[j] = STEP
+        cols.append((f(x0 + d) - f(x0 - d)) / (2.0 * STEP))
+    return np.stack(cols, axis=1)
+
+
+def predicted_tre_mm(
+    sensitivity: np.ndarray,
+    budget: TrackerBudget,
+    quantile: float = TOL.fluoro_predicted_tre_quantile,
+    seed: int = 0,
+) -> float:
+    """The ``quantile`` of the largest target error (mm) over :data:`DRAWS` seeded draws of
+    the shots' marker errors (``budget``, per axis, independent) through ``sensitivity``
+    (:func:`target_sensitivity`, (3N, 6S))."""
+    n_targets, n_params = sensitivity.shape[0] // 3, sensitivity.shape[1]
+    sigma = np.tile(
+        np.r_[np.full(3, budget.sigma_mm), np.full(3, np.radians(budget.sigma_deg))],
+        n_params // 6,
+    )
+    e = np.random.default_rng(seed).normal(size=(DRAWS, n_params)) * sigma
+    moves = (e @ sensitivity.T).reshape(DRAWS, n_targets, 3)
+    return float(np.quantile(np.linalg.norm(moves, axis=2).max(axis=1), quantile))
+
+
+def predicted_tre_refusal(value_mm: float, budget: TrackerBudget) -> str | None:
+    """The one-line reason a registration whose predicted TRE ``value_mm`` (the
+    ``TOL.fluoro_predicted_tre_quantile`` value) exceeds ``TOL.max_fluoro_predicted_tre_mm``
+    is refused; None when within it."""
+    bound = TOL.max_fluoro_predicted_tre_mm
+    if value_mm <= bound:
+        return None
+    q = 100.0 * TOL.fluoro_predicted_tre_quantile
+    return (
+        f"2D/3D registration: the tracked C-arm's error budget ({budget.describe()}) predicts "
+        f"{value_mm:.2f} mm at the targets ({q:g} % value) for these shots, over the acceptance "
+        f"bound {bound:g} mm: the images cannot see that error (shots farther apart, a C-arm "
+        "marker nearer the patient, or a better tracker)"
+    )
