@@ -392,3 +392,63 @@ def test_a_neighbouring_vertebra_on_independent_shots_is_refused_by_the_shots_al
         scene.T_ref_ct, scene.pedicles_ct
     )
     assert np.linalg.norm(off, axis=1).min() > 20.0  # at the neighbour, not L3
+
+
+def _registered_at(T_ref_ct):
+    """``_registered`` replaced: the images' optimum at ``T_ref_ct`` (the budget's check is
+    what these tests exercise, not the image search)."""
+    from navigation.imaging.fluoro_registration import FluoroResult
+
+    def registered(problem, given, views, targets_ct):
+        return FluoroResult(T_ref_ct, 0.97, 100, (0.97, 0.97), given, (0.98, 0.98), (0.3, 0.3))
+
+    return registered
+
+
+def _fluoro_args(ph, plan, shots, init, out):
+    args = ["register", "--ct", str(ph / "ct.nii.gz"), "--fluoro", str(shots["ap"])]
+    return [
+        *args,
+        str(shots["lateral"]),
+        "--init",
+        str(init),
+        "--targets",
+        str(plan),
+        "--out",
+        str(out),
+    ]
+
+
+def test_a_registration_whose_tracking_error_predicts_over_1_mm_is_refused(
+    patient, tmp_path, capsys, monkeypatch
+):
+    """An AP and a lateral under the default budget (0.2 mm / 0.05 deg at the C-arm's marker)
+    predict ~1.04 mm at the targets (95 % value): exit 2, one line naming the figure and the
+    budget, nothing written; a better tracker stated (--carm-tracking-error) is accepted and
+    its prediction written and printed."""
+    import navigation.imaging.fluoro_registration as fr
+
+    ph, plan, T_ref_ct, _, shots = patient
+    monkeypatch.setattr(fr, "_registered", _registered_at(T_ref_ct))
+    init, out = _start(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
+    assert main(_fluoro_args(ph, plan, shots, init, out)) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "predicts 1.0" in err and "0.2 mm / 0.05 deg" in err, err
+    assert "over the acceptance bound 1 mm" in err
+    assert not out.exists()
+    args = _fluoro_args(ph, plan, shots, init, out) + ["--carm-tracking-error", "0.1,0.025"]
+    assert main(args) == 0, capsys.readouterr().err
+    data = json.loads(out.read_text())
+    assert 0.4 < data["predicted_tre_mm"] < 0.6 and data["predicted_tre_bound_mm"] == 1.0
+    assert data["carm_tracking_error"] == {"sigma_mm": 0.1, "sigma_deg": 0.025}
+    assert "predicted TRE at the targets" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("text", ["-0.1,0.05", "0.2", "a,b", "0.2,9"])
+def test_a_bad_tracking_error_is_refused_before_the_ct_is_read(patient, tmp_path, capsys, text):
+    ph, plan, T_ref_ct, _, shots = patient
+    init, out = _start(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
+    args = _fluoro_args(ph, plan, shots, init, out) + [f"--carm-tracking-error={text}"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--carm-tracking-error" in err and "\n" not in err and not out.exists()

@@ -119,6 +119,8 @@ def test_a_refused_start_is_tried_again_from_the_grid_and_every_refusal_carries_
     monkeypatch.setattr(fr, "_Problem", lambda *a: object())
     monkeypatch.setattr(fr, "_attempt", attempts)
     monkeypatch.setattr(fr, "_restarts", lambda problem: seeds)
+    monkeypatch.setattr(fr, "_turned", lambda problem, result, targets: [])
+    monkeypatch.setattr(fr, "_with_predicted_tre", lambda found, *a: found)
     args = (None, None, [], np.eye(4), np.zeros((2, 3)))
     if accept_at is None:
         with pytest.raises(fr.FluoroRegistrationError, match="refused attempt 1 ") as refused:

@@ -16,7 +16,7 @@ compared (:class:`navigation.imaging.fluoro_similarity.ComparedShot`). Refused, 
 than ``TOL.max_fluoro_change_mm`` (the optimum at a neighbouring vertebra, which looks alike);
 whose similarity at the joint optimum is under the
 floor ``TOL.min_fluoro_similarity``, over the shots or in any one; and, each shot registered
-alone from it (:func:`_view_agreement`: the tracked C-arm's pose error absorbed), one whose
+alone from it (:func:`view_agreement`: the tracked C-arm's pose error absorbed), one whose
 shots' own optima explain them under ``TOL.min_fluoro_view_similarity`` or lie further than
 ``TOL.max_fluoro_view_disagreement_mm`` from it.
 """
@@ -27,7 +27,6 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import minimize
-from scipy.spatial.transform import Rotation
 
 from common.errors import SpineNavError
 from navigation.imaging.carm import CArm, carm_of_projection
@@ -37,6 +36,7 @@ from navigation.imaging.fluoro_similarity import (
     laid_out,
     merged_volume,
     render_level,
+    view_agreement,
 )
 from navigation.imaging.fluoro_similarity import gradient_correlation as gradient_correlation
 from navigation.imaging.fluoro_start import mask_of
@@ -78,9 +78,11 @@ MERGE_BY_PX = {32: 4, 64: 2, 128: 1}
 RESTART_MM = 12.0
 RESTART_STEP_MM = 4.0
 RESTARTS = 2
-# Evaluations of one shot allowed to register it alone from the joint optimum (three
-# parameters; from a pose within its tracking error Powell settles in 40-80).
-VIEW_FIT = 120
+# The grid refused too (its starts are translations), the given start's optimum is tried again
+# turned about the pedicles' axis by each of these (deg): an optimum at the right place turned
+# about the axis its AP view hardly sees (docs/results.md, s4-35's trial 8).
+TURN_DEG = (5.0, -5.0)
+PEDICLE_AXIS_CT = np.array([1.0, 0.0, 0.0])  # the patient's left-right (ct, LPS)
 
 
 class FluoroRegistrationError(SpineNavError):
@@ -135,7 +137,7 @@ class FluoroResult:
     evaluations: int
     shot_similarity: tuple[float, ...]
     T_ref_ct_start: np.ndarray | None = None  # the start it used (searched, when not given)
-    # Each shot registered alone from the joint optimum (:func:`_view_agreement`): its own
+    # Each shot registered alone from the joint optimum (:func:`view_agreement`): its own
     # similarity there, and how far (mm, the targets' largest move, in its detector's plane)
     # its own optimum lies from the joint one. None: not measured (refused before it).
     view_similarity: tuple[float, ...] | None = None
@@ -143,6 +145,7 @@ class FluoroResult:
     # The start it registered from, when the given one was refused: a grid start this far
     # (mm, translation) from it (:func:`_restarts`); 0: the given (or searched) start.
     restart_mm: float = 0.0
+    restart_deg: float = 0.0  # and turned this much about the pedicles' axis (:func:`_turned`)
     # The tracker's error budget propagated to the targets: its ``TOL`` quantile (mm) of the
     # largest target error (:mod:`navigation.imaging.fluoro_uncertainty`); None: not predicted.
     predicted_tre_mm: float | None = None
@@ -190,61 +193,78 @@ def register_fluoro(
         or the accepted optimum's predicted TRE from ``budget`` exceeds its bound.
     """
     problem = _Problem(hu, affine, shots, targets_ct, T_ref_ct_start)
-    found = _registered(problem, views, targets_ct)
+    found = _registered(problem, T_ref_ct_start, views, targets_ct)
     return _with_predicted_tre(found, hu, affine, shots, targets_ct, budget or TrackerBudget())
 
 
-def _registered(problem: _Problem, views, targets_ct: np.ndarray) -> FluoroResult:
-    """The image-side registration: from the searched start, or the given one and then the
-    grid's (:func:`_restarts`); the first accepted, or the given start's refusal."""
-    shots = problem.shots
-    if problem.start is None:
-        problem.start = _nominal_start(shots, views, targets_ct)
+def _registered(problem: _Problem, given, views, targets_ct: np.ndarray) -> FluoroResult:
+    """The image-side registration: from the searched start (``given`` None), or from the
+    given one, then the grid's (:func:`_restarts`), then its refused optimum turned
+    (:func:`_turned`); the first accepted, or the given start's refusal."""
+    if given is None:
+        problem.start = _nominal_start(problem.shots, views, targets_ct)
         x = _searched_x(problem.per_shot_at, problem.centre, problem.start, targets_ct)
         problem.start = problem.pose(x)
         return _attempt(problem, np.zeros(6), targets_ct)
-    # From the start itself, then (refused) from the grid's best starts about it.
     try:
         return _attempt(problem, np.zeros(6), targets_ct)
     except FluoroRegistrationError as e:
         refused = e
-    seeds = _restarts(problem) if RESTARTS > 0 else []
-    if not seeds:
-        raise refused
-    for t in seeds:
+    grid = [np.r_[t, 0.0, 0.0, 0.0] for t in (_restarts(problem) if RESTARTS > 0 else [])]
+    tries = [(x0, 0.0) for x0 in grid]
+    tried = 0
+    for k in range(len(grid) + len(TURN_DEG)):
+        if k == len(grid):  # the grid refused too: the given start's optimum turned
+            tries += _turned(problem, refused.result, targets_ct)
+        if k >= len(tries):
+            break
+        x0, deg = tries[k]
+        tried += 1
         try:
-            found = _attempt(problem, np.r_[t, 0.0, 0.0, 0.0], targets_ct)
+            found = _attempt(problem, x0, targets_ct)
         except FluoroRegistrationError:
             continue
-        return replace(found, restart_mm=float(np.linalg.norm(t)))
+        return replace(found, restart_mm=float(np.linalg.norm(x0[:3])), restart_deg=deg)
+    if not tried:
+        raise refused
+    turned = f", {tried - len(grid)} its optimum turned about the pedicles' axis"
     raise FluoroRegistrationError(
-        f"{refused} (and from {len(seeds)} other starts on a +/-{RESTART_MM:g} mm grid about it)",
+        f"{refused} (and from {tried} other starts: {len(grid)} on a +/-{RESTART_MM:g} mm grid "
+        f"about it{turned if tried > len(grid) else ''})",
         refused.result,
     )
 
 
-def _with_predicted_tre(found, hu, affine, shots, targets_ct, budget) -> FluoroResult:
-    """``found`` with its predicted TRE at the targets (mm, the ``TOL`` quantile) from the
-    tracked C-arm's error ``budget`` through the shots' geometry
-    (:mod:`navigation.imaging.fluoro_uncertainty`); refused over ``TOL``'s bound."""
-    from navigation.imaging.fluoro_uncertainty import (
-        bone_points_ct,
-        predicted_tre_mm,
-        predicted_tre_refusal,
-        target_sensitivity,
-    )
+def _turned(problem: _Problem, refused: FluoroResult | None, targets_ct) -> list[tuple]:
+    """The given start's refused optimum turned by each of ``TURN_DEG`` about the pedicles'
+    axis (the CT's left-right, through the targets' centre): [(parameters (6,), deg), ...];
+    none when it lies further than a start can be off (another level: not this one turned)."""
+    from navigation.imaging.fluoro_start import turned_about
 
-    T = found.T_ref_ct
-    points = transform_points(T, bone_points_ct(hu, affine, targets_ct, ROI_PAD_MM[128]))
-    A = target_sensitivity(
-        [s.carm.intrinsics() for s in shots],
-        [s.T_ref_carm() for s in shots],
-        [np.array([0.0, 0.0, s.carm.sid_mm]) for s in shots],  # the marker on the detector
-        points,
-        transform_points(T, targets_ct),
+    if refused is None or not TURN_DEG:
+        return []
+    T0, T = problem.start, refused.T_ref_ct
+    moved = np.linalg.norm(
+        transform_points(T, targets_ct) - transform_points(T0, targets_ct), axis=1
     )
-    found = replace(found, predicted_tre_mm=predicted_tre_mm(A, budget))
-    reason = predicted_tre_refusal(found.predicted_tre_mm, budget)
+    if not moved.max() <= TOL.max_fluoro_change_mm:
+        return []
+    C = make_transform(np.eye(3), problem.centre)
+    delta = invert_transform(C) @ invert_transform(T0) @ T @ C
+    return [(turned_about(delta, PEDICLE_AXIS_CT, a), a) for a in TURN_DEG]
+
+
+def _with_predicted_tre(found, hu, affine, shots, targets_ct, budget) -> FluoroResult:
+    """``found`` with its predicted TRE at the targets from the tracked C-arm's error
+    ``budget`` (:func:`navigation.imaging.fluoro_uncertainty.shots_predicted_tre_mm`, over the
+    bone the finest level compares); refused over ``TOL``'s bound."""
+    from navigation.imaging.fluoro_uncertainty import predicted_tre_refusal, shots_predicted_tre_mm
+
+    value = shots_predicted_tre_mm(
+        found.T_ref_ct, hu, affine, shots, targets_ct, ROI_PAD_MM[128], budget
+    )
+    found = replace(found, predicted_tre_mm=value)
+    reason = predicted_tre_refusal(value, budget)
     if reason:
         raise FluoroRegistrationError(reason, found)
     return found
@@ -367,43 +387,12 @@ def _attempt(problem: _Problem, x0: np.ndarray, targets_ct: np.ndarray) -> Fluor
     )
     if moved <= TOL.max_fluoro_change_mm and found.similarity >= TOL.min_fluoro_similarity:
         per_shot = problem.per_shot_at(LEVELS[-1][0], x)
-        sims, apart = _view_agreement(per_shot, T, problem.T_ref_carm, targets_ct)
+        sims, apart = view_agreement(per_shot, T, problem.T_ref_carm, targets_ct)
         found = replace(
             found, evaluations=problem.evaluations, view_similarity=sims, view_disagreement_mm=apart
         )
     check_fluoro_result(found, moved)
     return found
-
-
-def _view_agreement(per_shot, T: np.ndarray, T_ref_carm: list, targets_ct: np.ndarray):
-    """Each shot registered alone from the joint optimum ``T`` (ref <- ct), over the three
-    directions its view constrains: translation across its beam and rotation about it (about
-    the targets). Returns each shot's similarity at its own optimum and the targets' largest
-    move (mm) from ``T`` to it.
-
-    The tracked C-arm's pose error leaves no pose matching both shots exactly: the joint optimum
-    is a compromise, each view's own optimum lies its tracking error away in its detector's
-    plane and scores higher. Powell's method (scipy), ``VIEW_FIT`` evaluations at most."""
-    targets_ref = transform_points(T, targets_ct)
-    c = targets_ref.mean(axis=0)
-    sims, apart = [], []
-    for k, T_rc in enumerate(T_ref_carm):
-        u, v, d = T_rc[:3, 0], T_rc[:3, 1], T_rc[:3, 2]
-
-        def moved(y, u=u, v=v, d=d):
-            R = Rotation.from_rotvec(np.radians(y[2]) * d).as_matrix()
-            return make_transform(R, c + y[0] * u + y[1] * v - R @ c)
-
-        best = minimize(
-            lambda y, k=k, m=moved: -float(per_shot(None, k, m(y) @ T)[0]),
-            np.zeros(3),
-            method="Powell",
-            options={"xtol": 0.02, "ftol": 1e-5, "maxfev": VIEW_FIT},
-        )
-        sims.append(float(-best.fun))
-        shift = transform_points(moved(best.x), targets_ref) - targets_ref
-        apart.append(float(np.linalg.norm(shift, axis=1).max()))
-    return tuple(sims), tuple(apart)
 
 
 def _nominal_start(shots, views, targets_ct) -> np.ndarray:
@@ -478,7 +467,7 @@ def _check_joint(found: FluoroResult) -> None:
 
 
 def _check_views(found: FluoroResult) -> None:
-    """Each shot registered alone from the joint optimum (:func:`_view_agreement`): its own
+    """Each shot registered alone from the joint optimum (:func:`view_agreement`): its own
     optimum must explain its image (the tracker's error absorbed) and lie near the joint one."""
     if found.view_similarity is None or found.view_disagreement_mm is None:
         raise FluoroRegistrationError(

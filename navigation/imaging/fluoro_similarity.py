@@ -8,9 +8,15 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
+from scipy.optimize import minimize
+from scipy.spatial.transform import Rotation
 
 from navigation.imaging.carm import CArm, Shot, attenuation, drr_of_slabs, projection
-from robot.transforms import invert_transform
+from robot.transforms import invert_transform, make_transform, transform_points
+
+# Evaluations of one shot allowed to register it alone from the joint optimum (three
+# parameters; from a pose within its tracking error Powell settles in 40-80).
+VIEW_FIT = 120
 
 # The threads a level's DRR is rendered on: one. A registration's DRR is small (32-128 px, a
 # few thousand rays within the region compared) and renders in 1-3 ms on one thread; split
@@ -119,3 +125,34 @@ def render_level(volume: tuple, carm: CArm, T_ref_ct, T_ref_carm, n: int, compar
     shot = Shot(carm, projection(carm, T_ct_carm), T_ct_carm, "")
     spans = None if compared is None else compared.spans
     return drr_of_slabs(*volume, shot, n, threads=RENDER_THREADS, spans=spans)
+
+
+def view_agreement(per_shot, T: np.ndarray, T_ref_carm: list, targets_ct: np.ndarray):
+    """Each shot registered alone from the joint optimum ``T`` (ref <- ct), over the three
+    directions its view constrains: translation across its beam and rotation about it (about
+    the targets). Returns each shot's similarity at its own optimum and the targets' largest
+    move (mm) from ``T`` to it.
+
+    The tracked C-arm's pose error leaves no pose matching both shots exactly: the joint optimum
+    is a compromise, each view's own optimum lies its tracking error away in its detector's
+    plane and scores higher. Powell's method (scipy), ``VIEW_FIT`` evaluations at most."""
+    targets_ref = transform_points(T, targets_ct)
+    c = targets_ref.mean(axis=0)
+    sims, apart = [], []
+    for k, T_rc in enumerate(T_ref_carm):
+        u, v, d = T_rc[:3, 0], T_rc[:3, 1], T_rc[:3, 2]
+
+        def moved(y, u=u, v=v, d=d):
+            R = Rotation.from_rotvec(np.radians(y[2]) * d).as_matrix()
+            return make_transform(R, c + y[0] * u + y[1] * v - R @ c)
+
+        best = minimize(
+            lambda y, k=k, m=moved: -float(per_shot(None, k, m(y) @ T)[0]),
+            np.zeros(3),
+            method="Powell",
+            options={"xtol": 0.02, "ftol": 1e-5, "maxfev": VIEW_FIT},
+        )
+        sims.append(float(-best.fun))
+        shift = transform_points(moved(best.x), targets_ref) - targets_ref
+        apart.append(float(np.linalg.norm(shift, axis=1).max()))
+    return tuple(sims), tuple(apart)

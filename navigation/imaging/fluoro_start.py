@@ -20,7 +20,13 @@ from scipy.optimize import minimize
 
 from navigation.imaging.carm import view_rotation
 from navigation.tolerances import TOL
-from robot.transforms import make_transform, pose_to_matrix, transform_points
+from robot.transforms import (
+    make_transform,
+    matrix_to_pose,
+    pose_to_matrix,
+    rotvec_to_matrix,
+    transform_points,
+)
 
 SEARCH_MM = 40.0
 SEARCH_STEP_MM = 10.0  # the coarsest level's Powell captures ~10 mm: one step of the grid
@@ -117,6 +123,15 @@ def grid_seeds(
         if all(np.linalg.norm(grid[k] - s) > DISTINCT_MM for s in seeds):
             seeds.append(grid[k])
     return seeds
+
+
+def turned_about(delta: np.ndarray, axis: np.ndarray, deg: float) -> np.ndarray:
+    """The registration's parameters (6,: mm, deg; :func:`navigation.imaging.fluoro_registration`'s
+    pose about the targets' centre) of the pose ``delta`` (4, 4, about that centre) turned
+    ``deg`` about the unit ``axis`` (3,) through the centre, in the CT's frame."""
+    R = make_transform(rotvec_to_matrix(np.radians(deg) * np.asarray(axis, float))[0], np.zeros(3))
+    p = matrix_to_pose(delta @ R)
+    return np.r_[p[:3], np.degrees(p[3:])]
 
 
 def check_unique_optimum(optima: list[tuple[float, np.ndarray]]) -> None:

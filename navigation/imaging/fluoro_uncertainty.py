@@ -5,7 +5,7 @@ images show.
 Each shot's ``P`` comes from the tracked C-arm marker's pose at the moment of the shot, so the
 marker's tracking error moves the C-arm the registration believes in: the pose it finds moves
 the anatomy with it. The images cannot see the part of that error the shots share
-(:func:`navigation.imaging.fluoro_registration._view_agreement` sees only what they disagree
+(:func:`navigation.imaging.fluoro_similarity.view_agreement` sees only what they disagree
 on), so a registration that passes every image check can still be over 1 mm off at the
 pedicles (docs/results.md, trial 25). The budget is the user's statement of the tracker's
 error, never a measurement of it.
@@ -181,6 +181,31 @@ def predicted_tre_mm(
     return float(np.quantile(np.linalg.norm(moves, axis=2).max(axis=1), quantile))
 
 
+def shots_predicted_tre_mm(
+    T_ref_ct: np.ndarray,
+    hu: np.ndarray,
+    affine: np.ndarray,
+    shots: list,
+    targets_ct: np.ndarray,
+    pad_mm: float,
+    budget: TrackerBudget,
+) -> float:
+    """The predicted TRE (mm, :func:`predicted_tre_mm`) of a registration ``T_ref_ct`` (4, 4)
+    on ``shots`` (``FluoroShot``: each ``P``'s intrinsics and C-arm pose; the marker taken on
+    the detector, on the principal ray at the SID: the design's place, its lever arm to the
+    patient), the bone of the CT (``hu``, ``affine``) within ``pad_mm`` of the targets
+    compared, the error measured at ``targets_ct`` (N, 3)."""
+    points = transform_points(T_ref_ct, bone_points_ct(hu, affine, targets_ct, pad_mm))
+    A = target_sensitivity(
+        [s.carm.intrinsics() for s in shots],
+        [s.T_ref_carm() for s in shots],
+        [np.array([0.0, 0.0, s.carm.sid_mm]) for s in shots],
+        points,
+        transform_points(T_ref_ct, targets_ct),
+    )
+    return predicted_tre_mm(A, budget)
+
+
 def predicted_tre_refusal(value_mm: float, budget: TrackerBudget) -> str | None:
     """The one-line reason a registration whose predicted TRE ``value_mm`` (the
     ``TOL.fluoro_predicted_tre_quantile`` value) exceeds ``TOL.max_fluoro_predicted_tre_mm``
@@ -192,6 +217,6 @@ def predicted_tre_refusal(value_mm: float, budget: TrackerBudget) -> str | None:
     return (
         f"2D/3D registration: the tracked C-arm's error budget ({budget.describe()}) predicts "
         f"{value_mm:.2f} mm at the targets ({q:g} % value) for these shots, over the acceptance "
-        f"bound {bound:g} mm: the images cannot see that error (shots farther apart, a C-arm "
-        "marker nearer the patient, or a better tracker)"
+        f"bound {bound:g} mm, an error the images cannot see: add a shot from a third angle (the "
+        "shots' errors average) or state a better tracker's error"
     )
