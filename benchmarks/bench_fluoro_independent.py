@@ -26,7 +26,12 @@ from them: ``python -m benchmarks.bench_fluoro_independent rows STDERR GROUP [OU
 recorded before the acceptance changed: it is a pure function of what they record).
 ``python -m benchmarks.bench_fluoro_independent profile TRIAL GROUP [KIND]`` profiles one
 registration (cProfile; its CPU seconds and where they go); ``neighbours TRIAL GROUP``
-registers a trial's shots from starts at the neighbouring vertebrae (each must be refused).
+registers a trial's shots from starts at the neighbouring vertebrae (each must be refused);
+``turned FIRST COUNT GROUP DEG`` registers trials' independent shots from starts turned DEG
+about the pedicles' axis (the turned restarts' tuning). Each row records the tracked C-arm's
+predicted TRE (``predicted_tre_mm``, the default budget: ``TOL.carm_tracking_sigma_*``, not
+``independent_scene``'s simulated error) and whether the images alone accepted
+(``image_accepted``); the summary counts both.
 """
 
 from __future__ import annotations
@@ -320,6 +325,7 @@ def decided(row: dict) -> bool:
         FluoroResult,
         check_fluoro_result,
     )
+    from navigation.tolerances import TOL
 
     if "shot_similarity" not in row:
         return False  # nothing found (refused before an optimum)
@@ -331,7 +337,8 @@ def decided(row: dict) -> bool:
         check_fluoro_result(found, row["moved_mm"])
     except FluoroRegistrationError:
         return False
-    return True
+    predicted = row.get("predicted_tre_mm")  # None: recorded before the prediction existed
+    return predicted is None or predicted <= TOL.max_fluoro_predicted_tre_mm
 
 
 def from_rows(
@@ -418,7 +425,9 @@ def turned(first: int, count: int, group: int, deg: float) -> list[dict]:
     scene = build_scene()
     centre = scene.targets_ct.mean(axis=0)
     C, C_inv = make_transform(np.eye(3), centre), make_transform(np.eye(3), -centre)
-    R = make_transform(rotvec_to_matrix(np.radians(deg) * np.array([1.0, 0.0, 0.0]))[0], 0 * centre)
+    R = make_transform(
+        rotvec_to_matrix(np.radians(deg) * np.array([1.0, 0.0, 0.0]))[0], np.zeros(3)
+    )
     rows = []
     for trial in range(first, first + count):
         rng = np.random.default_rng([35, group, trial])

@@ -104,39 +104,69 @@ class _Refusing:
         return found
 
 
-@pytest.mark.parametrize("accept_at", [None, 0, 1, 2])
+@pytest.mark.parametrize("accept_at", [None, 0, 1, 2, 3])
 def test_a_refused_start_is_tried_again_from_the_grid_and_every_refusal_carries_the_first(
     monkeypatch, accept_at
 ):
-    """The given start first; refused, the grid's seeds in their order, the first accepted
-    returned with how far its start lay (``restart_mm``); all refused: the given start's
-    refusal (its message and result), saying how many starts were tried. Searched starts (no
-    ``--init``) are not retried."""
+    """The given start first; refused, the grid's seeds in their order, then (the grid refused
+    too) the given start's optimum turned; the first accepted returned with how far its start
+    lay (``restart_mm``) and how far it was turned (``restart_deg``); all refused: the given
+    start's refusal (its message and result), saying how many starts were tried. Searched
+    starts (no ``--init``) are not retried."""
     import navigation.imaging.fluoro_registration as fr
 
     seeds = [np.array([4.0, 8.0, 0.0]), np.array([-8.0, 0.0, 4.0])]
+    turned = [(np.array([1.0, 2.0, 2.0, 5.0, 0.0, 0.0]), 5.0)]
+    asked = []
     attempts = _Refusing(accept_at)
     monkeypatch.setattr(fr, "_Problem", lambda *a: object())
     monkeypatch.setattr(fr, "_attempt", attempts)
     monkeypatch.setattr(fr, "_restarts", lambda problem: seeds)
-    monkeypatch.setattr(fr, "_turned", lambda problem, result, targets: [])
+    monkeypatch.setattr(fr, "_turned", lambda problem, result, t: asked.append(result) or turned)
     monkeypatch.setattr(fr, "_with_predicted_tre", lambda found, *a: found)
     args = (None, None, [], np.eye(4), np.zeros((2, 3)))
     if accept_at is None:
         with pytest.raises(fr.FluoroRegistrationError, match="refused attempt 1 ") as refused:
             fr.register_fluoro(*args)
-        assert "and from 2 other starts" in str(refused.value)
+        assert "and from 3 other starts: 2 on a +/-12 mm grid" in str(refused.value)
+        assert "1 its optimum turned" in str(refused.value)
         assert refused.value.result.evaluations == 1  # the given start's result
-        assert len(attempts.tried) == 3
+        assert len(attempts.tried) == 4
     else:
         res = fr.register_fluoro(*args)
         assert len(attempts.tried) == accept_at + 1
-        expected = 0.0 if accept_at == 0 else float(np.linalg.norm(seeds[accept_at - 1]))
-        assert res.restart_mm == pytest.approx(expected)
+        starts = [np.zeros(3), *seeds, turned[0][0][:3]]
+        assert res.restart_mm == pytest.approx(float(np.linalg.norm(starts[accept_at])))
+        assert res.restart_deg == (5.0 if accept_at == 3 else 0.0)
+    # The turned starts are asked for only once the grid is refused, from the given start's.
+    assert len(asked) == (1 if accept_at is None or accept_at == 3 else 0)
+    if asked:
+        assert asked[0].evaluations == 1
     np.testing.assert_array_equal(attempts.tried[0], np.zeros(6))
-    for x, t in zip(attempts.tried[1:], seeds, strict=False):
+    for x, t in zip(attempts.tried[1:3], seeds, strict=False):
         np.testing.assert_array_equal(x, np.r_[t, 0.0, 0.0, 0.0])
+    if len(attempts.tried) == 4:
+        np.testing.assert_array_equal(attempts.tried[3], turned[0][0])
     monkeypatch.setattr(fr, "RESTARTS", 0)
+    monkeypatch.setattr(fr, "_turned", lambda *a: [])
     attempts.tried, attempts.accept_at = [], None
     with pytest.raises(fr.FluoroRegistrationError, match=r"refused attempt 1$"):
         fr.register_fluoro(*args)
+
+
+def test_a_turned_start_is_the_pose_turned_about_the_axis_through_the_centre():
+    """``turned_about``: the parameters of ``delta @ R(axis, deg)``; a turn and its opposite
+    cancel; the centre (the parameters' origin) stays where ``delta`` puts it."""
+    from navigation.imaging.fluoro_start import turned_about
+    from robot.transforms import pose_to_matrix
+
+    x = np.array([3.0, -2.0, 1.0, 4.0, -3.0, 2.0])
+    delta = pose_to_matrix(np.r_[x[:3], np.radians(x[3:])])
+    y = turned_about(delta, np.array([1.0, 0.0, 0.0]), 5.0)
+    T = pose_to_matrix(np.r_[y[:3], np.radians(y[3:])])
+    np.testing.assert_allclose(T[:3, 3], delta[:3, 3], atol=1e-12)  # the centre stays
+    turn = np.linalg.inv(delta) @ T
+    assert np.degrees(np.arccos((np.trace(turn[:3, :3]) - 1) / 2)) == pytest.approx(5.0)
+    np.testing.assert_allclose(turn[:3, :3] @ [1.0, 0.0, 0.0], [1.0, 0.0, 0.0], atol=1e-12)
+    back = turned_about(T, np.array([1.0, 0.0, 0.0]), -5.0)
+    np.testing.assert_allclose(back, x, atol=1e-9)

@@ -10,7 +10,8 @@ projects. Multi-resolution (32, 64, then 128 pixels a side, the CT's voxels merg
 a side to match; the coarse levels render a volume cut wider than the region compared),
 Powell's local optimiser (scipy) over the six pose parameters from a coarse start (within
 ~15 mm and ~10 deg: a given start that is refused is tried again from the best starts of a
-coarse grid about it, :func:`_restarts`). Each level's DRR is rendered only on the pixels
+coarse grid about it, :func:`_restarts`, then from its optimum turned about the pedicles' axis,
+:func:`_turned`). Each level's DRR is rendered only on the pixels
 compared (:class:`navigation.imaging.fluoro_similarity.ComparedShot`). Refused, never returned
 (:func:`check_fluoro_result`): a result that moves the targets further from the given start
 than ``TOL.max_fluoro_change_mm`` (the optimum at a neighbouring vertebra, which looks alike);
@@ -18,7 +19,11 @@ whose similarity at the joint optimum is under the
 floor ``TOL.min_fluoro_similarity``, over the shots or in any one; and, each shot registered
 alone from it (:func:`view_agreement`: the tracked C-arm's pose error absorbed), one whose
 shots' own optima explain them under ``TOL.min_fluoro_view_similarity`` or lie further than
-``TOL.max_fluoro_view_disagreement_mm`` from it.
+``TOL.max_fluoro_view_disagreement_mm`` from it. An optimum the images accept is then refused
+when the tracked C-arm's stated error budget, propagated through the shots' geometry to the
+targets (:mod:`navigation.imaging.fluoro_uncertainty`), predicts more than
+``TOL.max_fluoro_predicted_tre_mm`` there at ``TOL.fluoro_predicted_tre_quantile``: the error
+the shots share, which no image shows.
 """
 
 from __future__ import annotations

@@ -144,6 +144,7 @@ def _registration_file(args: argparse.Namespace, result) -> dict:
             "from": str(args.init) if args.init else "searched",
             "T_moving_fixed": result.T_ref_ct_start.tolist(),
             "restart_mm": result.restart_mm,
+            "restart_deg": result.restart_deg,
         },
         "check_points": [],
         "checks": [
@@ -195,6 +196,11 @@ def _start_line(init, result, targets) -> str:
         if init
         else f"searched (no --init): the views' pose, +/-{SEARCH_MM:g} mm, +/-{SEARCH_DEG:g} deg"
     )
-    if result.restart_mm > 0:  # the given start refused: registered from a grid start
+    if result.restart_deg:  # refused, and from the grid: its optimum turned
+        where += (
+            f" (refused there; registered from its optimum {result.restart_mm:.1f} mm off it, "
+            f"turned {result.restart_deg:g} deg about the pedicles' axis)"
+        )
+    elif result.restart_mm > 0:  # the given start refused: registered from a grid start
         where += f" (refused there; registered from a grid start {result.restart_mm:.1f} mm off it)"
     return f"start: {where}; change from it: {moved.max():.1f} mm at the screws, {deg:.1f} deg"
