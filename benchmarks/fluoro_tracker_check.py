@@ -1,0 +1,101 @@
+"""The 2D/3D registration's predicted TRE against what the benchmark's tracked C-arm did (issue
+35): for each trial of ``bench_fluoro_independent``'s rows, the first-order map
+(:func:`navigation.imaging.fluoro_uncertainty.target_sensitivity`) applied to the simulator's
+*realised* marker error of that trial's two shots (the truth, known here only: the product
+never sees it) against the TRE each registration reached; and the default budget's 95 % value
+(what the product decides on) for the same shots.
+
+    python -m benchmarks.fluoro_tracker_check ROWS.jsonl GROUP
+
+A check of the model, not of the decision: if the first-order map is right, the realised
+error through it explains the registrations' TRE (their image-side error added).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+
+
+def _trial_geometry(scene, group: int, trial: int):
+    """The trial's two shots as ``bench_fluoro_independent._shots`` draws them (``rng``'s draws
+    in the same order; nothing rendered): K, recorded ``T_ref_carm``, the marker, and each
+    shot's realised marker error (translation mm, rotation vector rad, C-arm frame)."""
+    from scipy.spatial.transform import Rotation
+
+    from benchmarks.independent_scene import PIXELS, tracked_carm
+    from navigation.imaging.carm import projection
+    from navigation.imaging.fluoro_registration import FluoroShot
+    from robot.transforms import invert_transform
+
+    rng = np.random.default_rng([35, group, trial])
+    centre = scene.targets_ct.mean(axis=0)
+    K, T, m, e = [], [], [], []
+    for view in ("ap", "lateral"):
+        carm, true, recorded = tracked_carm(view, centre + rng.normal(0.0, 5.0, 3), rng, PIXELS)
+        shot = FluoroShot(
+            np.zeros((PIXELS, PIXELS)), projection(carm, scene.T_ref_ct @ recorded), carm
+        )
+        marker = np.array([0.0, 0.0, carm.sid_mm])
+        E = invert_transform(true) @ recorded
+        R = E[:3, :3]
+        e.append(np.r_[E[:3, 3] - (marker - R @ marker), Rotation.from_matrix(R).as_rotvec()])
+        K.append(shot.carm.intrinsics())
+        T.append(shot.T_ref_carm())
+        m.append(marker)
+    return K, T, m, np.concatenate(e)
+
+
+def check(rows_path: str, group: int) -> dict:
+    """Per trial: the realised error's TRE at L3's pedicles through the map, each kind's TRE,
+    the budget's 95 % value at the targets; then their correlation and differences (accepted
+    by the images)."""
+    from benchmarks.independent_scene import build_scene
+    from navigation.imaging.fluoro_uncertainty import (
+        TrackerBudget,
+        bone_points_ct,
+        predicted_tre_mm,
+        target_sensitivity,
+    )
+    from robot.transforms import transform_points
+
+    scene = build_scene()
+    T0 = scene.T_ref_ct
+    bone = transform_points(
+        T0, bone_points_ct(scene.ct.hu, scene.ct.affine, scene.targets_ct, 25.0)
+    )
+    with open(rows_path) as f:
+        rows = [json.loads(line) for line in f if line.startswith("{")]
+    seen = {(r["trial"], r["kind"]): r for r in rows}
+    pairs, budget_values = [], []
+    for trial in sorted({r["trial"] for r in rows}):
+        K, T, m, e = _trial_geometry(scene, group, trial)
+        at_pedicles = target_sensitivity(K, T, m, bone, transform_points(T0, scene.pedicles_ct))
+        realised = float(np.linalg.norm((at_pedicles @ e).reshape(-1, 3), axis=1).max())
+        at_targets = target_sensitivity(K, T, m, bone, transform_points(T0, scene.targets_ct))
+        budget_values.append(predicted_tre_mm(at_targets, TrackerBudget()))
+        line = [f"trial {trial}: realised error through the map {realised:.3f} mm"]
+        for kind in ("independent", "product DRR"):
+            r = seen.get((trial, kind))
+            if r is None:
+                continue
+            line.append(f"{kind} TRE {r['tre_mm']:.3f}")
+            if r.get("image_accepted", r["accepted"]):
+                pairs.append((realised, r["tre_mm"]))
+        print("; ".join(line) + f"; budget's 95 % value {budget_values[-1]:.3f}")
+    p, t = np.array(pairs).T
+    out = {
+        "registrations": len(pairs),
+        "correlation": float(np.corrcoef(p, t)[0, 1]),
+        "mean_difference_mm": float(np.mean(t - p)),
+        "rms_difference_mm": float(np.sqrt(np.mean((t - p) ** 2))),
+        "budget_p95_mm_range": [float(min(budget_values)), float(max(budget_values))],
+    }
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    check(sys.argv[1], int(sys.argv[2]))
