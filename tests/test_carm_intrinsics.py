@@ -175,6 +175,7 @@ def test_a_calibrated_carm_off_centre_registers_from_its_projection(
     write_json(init, {"format": REGISTRATION, "T_moving_fixed": start.tolist()})
     reg = tmp_path / "reg.json"
     args = ["register", "--ct", str(ph / "ct.nii.gz"), "--fluoro", *shots, "--init", str(init)]
+    args += ["--carm-tracking-error", "0.1,0.025"]  # the budget's refusal is not tested here
     assert main([*args, "--targets", str(plan), "--out", str(reg)]) == 0, capsys.readouterr().err
     T, _, _ = read_registration_file(reg)
     tre = np.linalg.norm(transform_points(T, targets) - transform_points(T_ref_ct, targets), axis=1)

@@ -17,9 +17,15 @@ from navigation.formats.plan import load_plan
 from navigation.formats.registration import read_registration_file
 from navigation.imaging.carm import CArm, attenuation, fluoroscope, render_drr, shot_at
 from navigation.imaging.fluoro_registration import FluoroShot
+from navigation.imaging.fluoro_uncertainty import TrackerBudget
 from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform, transform_points
 from workflow.cli import main
+
+# The ``patient`` fixture's shots have an exact ``P`` (no tracked C-arm's error): a user of such
+# shots states a small budget (0.1 mm / 0.025 deg predicts ~0.5 mm for an AP and a lateral).
+EXACT_P_BUDGET = "0.1,0.025"
+_EXACT = TrackerBudget(0.1, 0.025)
 
 
 def test_the_carm_pose_is_recovered_from_its_projection():
@@ -141,6 +147,7 @@ def test_register_fluoro_from_10_mm_and_5_deg_off(patient, tmp_path, capsys, mon
     out = tmp_path / "reg.json"
     args = ["register", "--ct", str(ph / "ct.nii.gz"), "--fluoro", str(shots["ap"])]
     args += [str(shots["lateral"]), "--init", str(init), "--targets", str(plan), "--out", str(out)]
+    args += ["--carm-tracking-error", EXACT_P_BUDGET]  # these shots' P is exact
     assert main(args) == 0, capsys.readouterr().err
     T, _, checks = read_registration_file(out)
     tre = np.linalg.norm(transform_points(T, targets) - transform_points(T_ref_ct, targets), axis=1)
@@ -172,7 +179,7 @@ def test_a_start_off_across_the_patient_is_found_with_the_cut_edge_kept_out(pati
         L, g = read_shot(shots[view])
         fluoro.append(FluoroShot(L, g["P"], CArm(pixels=256)))
     start = T_ref_ct @ make_transform(np.eye(3), [13.0, 0.0, 0.0])
-    res = fr.register_fluoro(hu, img.affine, fluoro, start, targets)
+    res = fr.register_fluoro(hu, img.affine, fluoro, start, targets, budget=_EXACT)
     assert res.similarity >= TOL.min_fluoro_similarity
     tre = np.linalg.norm(
         transform_points(res.T_ref_ct, targets) - transform_points(T_ref_ct, targets), axis=1
@@ -181,7 +188,7 @@ def test_a_start_off_across_the_patient_is_found_with_the_cut_edge_kept_out(pati
     monkeypatch.setattr(fr, "GUARD_MM", dict.fromkeys(fr.GUARD_MM, 0.0))
     monkeypatch.setattr(fr, "RESTARTS", 0)  # the levels from the given start alone
     with pytest.raises(fr.FluoroRegistrationError, match="acceptance bound"):
-        fr.register_fluoro(hu, img.affine, fluoro, start, targets)
+        fr.register_fluoro(hu, img.affine, fluoro, start, targets, budget=_EXACT)
 
 
 def test_a_registration_that_fails_is_refused_and_writes_nothing(
@@ -314,6 +321,7 @@ def test_register_fluoro_without_init_starts_itself(patient, tmp_path, capsys):
     out = tmp_path / "reg.json"
     args = ["register", "--ct", str(ph / "ct.nii.gz"), "--fluoro", str(shots["ap"])]
     args += [str(shots["lateral"]), "--targets", str(plan), "--out", str(out)]
+    args += ["--carm-tracking-error", EXACT_P_BUDGET]  # these shots' P is exact
     assert main(args) == 0, capsys.readouterr().err
     printed = capsys.readouterr().out
     assert "start: searched (no --init)" in printed and "change from it" in printed
@@ -339,7 +347,8 @@ def test_the_shots_are_downsampled_once_per_level(patient, monkeypatch):
     original = fr._downsampled
     monkeypatch.setattr(fr, "_downsampled", lambda im, n: calls.append(n) or original(im, n))
     monkeypatch.setattr(fr, "LEVELS", ((32, 0.5, 1e-2),))
-    res = fr.register_fluoro(np.asarray(img.dataobj), img.affine, fluoro, T_ref_ct, targets)
+    hu = np.asarray(img.dataobj)
+    res = fr.register_fluoro(hu, img.affine, fluoro, T_ref_ct, targets, budget=_EXACT)
     assert res.evaluations > 20
     assert calls == [32, 32]  # two shots, one level
 
