@@ -6,6 +6,7 @@ never sees it) against the TRE each registration reached; and the default budget
 (what the product decides on) for the same shots.
 
     python -m benchmarks.fluoro_tracker_check ROWS.jsonl GROUP
+    python -m benchmarks.fluoro_tracker_check views
 
 A check of the model, not of the decision: if the first-order map is right, the realised
 error through it explains the registrations' TRE (their image-side error added).
@@ -97,5 +98,58 @@ def check(rows_path: str, group: int) -> dict:
     return out
 
 
+VIEW_SETS = (
+    ("ap", "lateral"),
+    ("ap", "lateral", "oblique:45"),
+    ("ap", "lateral", "oblique:45", "oblique:-45"),
+    ("oblique:-30", "oblique:30"),
+)
+BUDGET_SCALES = (1.0, 0.9, 0.5)
+
+
+def views() -> dict:
+    """The default budget's 95 % value (and at 0.9 and 0.5 of it) on the benchmark's scene for
+    sets of exactly aimed shots: what a third shot, or a better tracker, buys."""
+    from benchmarks.independent_scene import PIXELS, build_scene
+    from navigation.imaging.carm import CArm, projection, shot_at
+    from navigation.imaging.fluoro_registration import FluoroShot
+    from navigation.imaging.fluoro_uncertainty import TrackerBudget, shots_predicted_tre_mm
+
+    scene = build_scene()
+    centre = scene.targets_ct.mean(axis=0)
+    out = {}
+    for names in VIEW_SETS:
+        shots = []
+        for view in names:
+            carm = CArm(pixels=PIXELS)
+            P = projection(carm, scene.T_ref_ct @ shot_at(carm, view, centre).T_ct_carm)
+            shots.append(FluoroShot(np.zeros((PIXELS, PIXELS)), P, carm))
+        d = TrackerBudget()
+        values = [
+            shots_predicted_tre_mm(
+                scene.T_ref_ct,
+                scene.ct.hu,
+                scene.ct.affine,
+                shots,
+                scene.targets_ct,
+                25.0,
+                TrackerBudget(f * d.sigma_mm, f * d.sigma_deg),
+            )
+            for f in BUDGET_SCALES
+        ]
+        out[" + ".join(names)] = values
+        print(
+            f"{' + '.join(names)}: "
+            + ", ".join(
+                f"{v:.3f} mm at {f:g} x the default budget"
+                for v, f in zip(values, BUDGET_SCALES, strict=True)
+            )
+        )
+    return out
+
+
 if __name__ == "__main__":
-    check(sys.argv[1], int(sys.argv[2]))
+    if sys.argv[1:2] == ["views"]:
+        views()
+    else:
+        check(sys.argv[1], int(sys.argv[2]))
