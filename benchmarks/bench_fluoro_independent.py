@@ -27,8 +27,8 @@ recorded before the acceptance changed: it is a pure function of what they recor
 ``python -m benchmarks.bench_fluoro_independent profile TRIAL GROUP [KIND]`` profiles one
 registration (cProfile; its CPU seconds and where they go); ``neighbours TRIAL GROUP``
 registers a trial's shots from starts at the neighbouring vertebrae (each must be refused);
-``turned FIRST COUNT GROUP DEG`` registers trials' independent shots from starts turned DEG
-about the pedicles' axis (the turned restarts' tuning). Each row records the tracked C-arm's
+``python -m benchmarks.fluoro_turned FIRST COUNT GROUP DEG`` registers trials' independent
+shots from starts turned DEG about the pedicles' axis (the turned restarts' tuning). Each row records the tracked C-arm's
 predicted TRE (``predicted_tre_mm``, the default budget: ``TOL.carm_tracking_sigma_*``, not
 ``independent_scene``'s simulated error) and whether the images alone accepted
 (``image_accepted``); the summary counts both.
@@ -203,6 +203,24 @@ def summarise(rows: list[dict]) -> dict:
             "image_false_accepts": int(np.sum(seen & (tre > 1.0))),
             "refused_by_predicted_tre": int(np.sum(seen & ~acc)),
             "refused_by_predicted_tre_within_1mm": int(np.sum(seen & ~acc & (tre <= 1.0))),
+            "success_to_15mm": [int(np.sum(ok & (dist < 15.0))), int(np.sum(dist < 15.0))],
+            "image_success_to_15mm": [
+                int(np.sum(seen & (tre <= 1.0) & (dist < 15.0))),
+                int(np.sum(dist < 15.0)),
+            ],
+            "image_false_accepts_to_15mm": int(np.sum(seen & (tre > 1.0) & (dist < 15.0))),
+            "image_tre_mean_p95_max_mm": [
+                float(v) for v in (tre[seen].mean(), np.percentile(tre[seen], 95), tre[seen].max())
+            ]
+            if seen.any()
+            else None,
+            "image_accepted_from_a_grid_start": int(
+                np.sum(seen & np.array([r.get("restart_mm", 0.0) > 0 for r in rs]))
+            ),
+            "image_accepted_turned": int(
+                np.sum(seen & np.array([bool(r.get("restart_deg", 0.0)) for r in rs]))
+            ),
+            "cpu_seconds_p90": float(np.percentile([r.get("cpu_seconds", np.nan) for r in rs], 90)),
             "accepted_from_a_grid_start": int(
                 np.sum(acc & np.array([r.get("restart_mm", 0.0) > 0 for r in rs]))
             ),
@@ -257,15 +275,29 @@ def report(summary: dict, trials: int, group: int) -> None:
             "",
         ),
         (
+            "success to 15 mm: final; the images alone (false accepts)",
+            _to_15(ind),
+            "product DRR: " + _to_15(own),
+            ">= 95 %",
+        ),
+        (
+            "the images alone: TRE mean; p95; max (mm); from a grid start; turned",
+            _image_tre(ind),
+            "product DRR: " + _image_tre(own),
+            "",
+        ),
+        (
             "accepted from a grid start (the given one refused)",
             f"{ind['accepted_from_a_grid_start']}",
             f"product DRR: {own['accepted_from_a_grid_start']}",
             "",
         ),
         (
-            "time per registration, median (s): wall; CPU",
-            f"{ind['seconds_median']:.1f}; {ind['cpu_seconds_median']:.1f}",
-            f"product DRR: {own['seconds_median']:.1f}; {own['cpu_seconds_median']:.1f}",
+            "time per registration, median (s): wall; CPU (CPU p90)",
+            f"{ind['seconds_median']:.1f}; {ind['cpu_seconds_median']:.1f} (p90 "
+            f"{ind['cpu_seconds_p90']:.1f})",
+            f"product DRR: {own['seconds_median']:.1f}; {own['cpu_seconds_median']:.1f} (p90 "
+            f"{own['cpu_seconds_p90']:.1f})",
             "<= 5 s",
         ),
     ]
@@ -281,6 +313,17 @@ def report(summary: dict, trials: int, group: int) -> None:
     )
 
 
+def _to_15(s: dict) -> str:
+    (k, n), (ki, _) = s["success_to_15mm"], s["image_success_to_15mm"]
+    return f"{k} of {n}; {ki} of {n} ({s['image_false_accepts_to_15mm']})"
+
+
+def _image_tre(s: dict) -> str:
+    t = s["image_tre_mean_p95_max_mm"]
+    tre = "-" if t is None else "; ".join(f"{v:.2f}" for v in t)
+    return f"{tre}; {s['image_accepted_from_a_grid_start']}; {s['image_accepted_turned']}"
+
+
 def plot_capture(rows: list[dict], path: str, note: str) -> None:
     """Success rate against start distance, both kinds (PNG)."""
     import matplotlib
@@ -291,16 +334,22 @@ def plot_capture(rows: list[dict], path: str, note: str) -> None:
     fig, ax = plt.subplots(figsize=(6.0, 4.0), dpi=120)
     edges = np.array(DISTANCE_BINS_MM)
     mids = 0.5 * (edges[1:] + edges[:-1])
-    for kind, marker in (("independent", "o-"), ("product DRR", "s--")):
+    curves = [(k, m, "accepted") for k, m in (("independent", "o-"), ("product DRR", "s--"))]
+    if any("image_accepted" in r for r in rows):  # the images' acceptance alone, beside
+        curves += [
+            (k, m, "image_accepted") for k, m in (("independent", "o:"), ("product DRR", "s:"))
+        ]
+    for kind, marker, key in curves:
         rs = [r for r in rows if r["kind"] == kind]
         dist = np.array([r["start_mm"] for r in rs])
-        ok = np.array([r["accepted"] and r["tre_mm"] <= 1.0 for r in rs])
+        ok = np.array([bool(r.get(key, r["accepted"])) and r["tre_mm"] <= 1.0 for r in rs])
         rate, counts = [], []
         for a, b in itertools.pairwise(edges):
             sel = (dist >= a) & (dist < b)
             rate.append(100.0 * ok[sel].mean() if sel.any() else np.nan)
             counts.append(int(sel.sum()))
-        ax.plot(mids, rate, marker, label=kind)
+        label = kind if key == "accepted" else f"{kind}, the images alone (no predicted-TRE bound)"
+        ax.plot(mids, rate, marker, label=label, alpha=1.0 if key == "accepted" else 0.6)
         for x, y, n in zip(mids, rate, counts, strict=True):
             if np.isfinite(y):
                 ax.annotate(f"n={n}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
@@ -309,7 +358,7 @@ def plot_capture(rows: list[dict], path: str, note: str) -> None:
     ax.set_ylim(-5, 105)
     ax.set_xticks(edges)
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=7)
     ax.set_title(f"2D/3D registration capture range ({note})", fontsize=9)
     fig.tight_layout()
     fig.savefig(path)
@@ -415,40 +464,8 @@ def neighbours(trial: int, group: int) -> list[dict]:
     return rows
 
 
-def turned(first: int, count: int, group: int, deg: float) -> list[dict]:
-    """Trials ``first``.. of ``group`` (independent shots), each from a start turned ``deg``
-    about the pedicles' axis (the CT's left-right through the targets' centre) and moved by
-    the trial's own translation draw: the starts the turned restarts are for (printed rows)."""
-    from benchmarks.independent_scene import build_scene, start_offset
-    from robot.transforms import make_transform, rotvec_to_matrix
-
-    scene = build_scene()
-    centre = scene.targets_ct.mean(axis=0)
-    C, C_inv = make_transform(np.eye(3), centre), make_transform(np.eye(3), -centre)
-    R = make_transform(
-        rotvec_to_matrix(np.radians(deg) * np.array([1.0, 0.0, 0.0]))[0], np.zeros(3)
-    )
-    rows = []
-    for trial in range(first, first + count):
-        rng = np.random.default_rng([35, group, trial])
-        kinds = [np.random.default_rng([35, group, trial, k]) for k in (1, 2)]
-        shots = _shots(scene, rng, kinds)["independent"]
-        offset, mm, _ = start_offset(rng, MAX_START_MM, MAX_START_DEG)
-        offset[:3, :3] = np.eye(3)  # the trial's translation, turned about the pedicles' axis
-        start = scene.T_ref_ct @ C @ offset @ R @ C_inv
-        tre, accepted, sim, (_, cpu), seen = _trial(scene, shots, start)
-        rows.append({"trial": trial, "group": group, "start_mm": mm, "turned_deg": deg})
-        rows[-1] |= {"tre_mm": tre, "accepted": accepted, "similarity": sim, "cpu_seconds": cpu}
-        rows[-1] |= seen
-        print(json.dumps(rows[-1]), flush=True)
-    return rows
-
-
 if __name__ == "__main__":
     a = sys.argv[1:]
-    if a and a[0] == "turned":  # turned FIRST COUNT GROUP DEG
-        turned(int(a[1]), int(a[2]), int(a[3]), float(a[4]))
-        sys.exit(0)
     if a and a[0] == "neighbours":  # neighbours TRIAL GROUP
         neighbours(int(a[1]), int(a[2]))
         sys.exit(0)
