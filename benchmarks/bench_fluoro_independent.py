@@ -28,10 +28,10 @@ recorded before the acceptance changed: it is a pure function of what they recor
 registration (cProfile; its CPU seconds and where they go); ``neighbours TRIAL GROUP``
 registers a trial's shots from starts at the neighbouring vertebrae (each must be refused);
 ``python -m benchmarks.fluoro_turned FIRST COUNT GROUP DEG`` registers trials' independent
-shots from starts turned DEG about the pedicles' axis (the turned restarts' tuning). Each row records the tracked C-arm's
-predicted TRE (``predicted_tre_mm``, the default budget: ``TOL.carm_tracking_sigma_*``, not
-``independent_scene``'s simulated error) and whether the images alone accepted
-(``image_accepted``); the summary counts both.
+shots from starts turned DEG about the pedicles' axis (the turned restarts' tuning). Each row
+records the tracked C-arm's predicted TRE (``predicted_tre_mm``, from the product's default
+budget ``TOL.carm_tracking_sigma_*``, not ``independent_scene``'s simulated error) and whether
+the images alone accepted (``image_accepted``); the summary counts both.
 """
 
 from __future__ import annotations
