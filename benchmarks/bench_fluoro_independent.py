@@ -26,7 +26,12 @@ from them: ``python -m benchmarks.bench_fluoro_independent rows STDERR GROUP [OU
 recorded before the acceptance changed: it is a pure function of what they record).
 ``python -m benchmarks.bench_fluoro_independent profile TRIAL GROUP [KIND]`` profiles one
 registration (cProfile; its CPU seconds and where they go); ``neighbours TRIAL GROUP``
-registers a trial's shots from starts at the neighbouring vertebrae (each must be refused).
+registers a trial's shots from starts at the neighbouring vertebrae (each must be refused);
+``python -m benchmarks.fluoro_turned FIRST COUNT GROUP DEG`` registers trials' independent
+shots from starts turned DEG about the pedicles' axis (the turned restarts' tuning). Each row
+records the tracked C-arm's predicted TRE (``predicted_tre_mm``, from the product's default
+budget ``TOL.carm_tracking_sigma_*``, not ``independent_scene``'s simulated error) and whether
+the images alone accepted (``image_accepted``); the summary counts both.
 """
 
 from __future__ import annotations
@@ -106,6 +111,10 @@ def _record(res, start, targets_ct) -> dict:
         else list(res.view_disagreement_mm),
         "moved_mm": float(moved.max()),
         "restart_mm": res.restart_mm,
+        "restart_deg": res.restart_deg,
+        # The tracker budget's prediction, made only once the images accepted the optimum.
+        "predicted_tre_mm": res.predicted_tre_mm,
+        "image_accepted": res.predicted_tre_mm is not None,
     }
 
 
@@ -179,6 +188,7 @@ def summarise(rows: list[dict]) -> dict:
             sel = (dist >= a) & (dist < b)
             bins[f"{a:g}-{b:g}"] = [int(ok[sel].sum()), int(sel.sum())]
         t = tre[acc]
+        seen = np.array([bool(r.get("image_accepted", r["accepted"])) for r in rs])
         out[kind] = {
             "trials": len(rs),
             "success_rate": float(ok.mean()),
@@ -188,6 +198,29 @@ def summarise(rows: list[dict]) -> dict:
             "false_accepts": int(np.sum(acc & (tre > 1.0))),
             "refused": int(np.sum(~acc)),
             "refused_but_within_1mm": int(np.sum(~acc & (tre <= 1.0))),
+            # The images' acceptance alone (before the tracker budget's predicted TRE).
+            "image_success_rate": float((seen & (tre <= 1.0)).mean()),
+            "image_false_accepts": int(np.sum(seen & (tre > 1.0))),
+            "refused_by_predicted_tre": int(np.sum(seen & ~acc)),
+            "refused_by_predicted_tre_within_1mm": int(np.sum(seen & ~acc & (tre <= 1.0))),
+            "success_to_15mm": [int(np.sum(ok & (dist < 15.0))), int(np.sum(dist < 15.0))],
+            "image_success_to_15mm": [
+                int(np.sum(seen & (tre <= 1.0) & (dist < 15.0))),
+                int(np.sum(dist < 15.0)),
+            ],
+            "image_false_accepts_to_15mm": int(np.sum(seen & (tre > 1.0) & (dist < 15.0))),
+            "image_tre_mean_p95_max_mm": [
+                float(v) for v in (tre[seen].mean(), np.percentile(tre[seen], 95), tre[seen].max())
+            ]
+            if seen.any()
+            else None,
+            "image_accepted_from_a_grid_start": int(
+                np.sum(seen & np.array([r.get("restart_mm", 0.0) > 0 for r in rs]))
+            ),
+            "image_accepted_turned": int(
+                np.sum(seen & np.array([bool(r.get("restart_deg", 0.0)) for r in rs]))
+            ),
+            "cpu_seconds_p90": float(np.percentile([r.get("cpu_seconds", np.nan) for r in rs], 90)),
             "accepted_from_a_grid_start": int(
                 np.sum(acc & np.array([r.get("restart_mm", 0.0) > 0 for r in rs]))
             ),
@@ -234,15 +267,37 @@ def report(summary: dict, trials: int, group: int) -> None:
             "0 false accepts",
         ),
         (
+            "the images alone: success; false accepts; refused by the predicted TRE (<= 1 mm)",
+            f"{100 * ind['image_success_rate']:.0f} %; {ind['image_false_accepts']}; "
+            f"{ind['refused_by_predicted_tre']} ({ind['refused_by_predicted_tre_within_1mm']})",
+            f"product DRR: {100 * own['image_success_rate']:.0f} %; {own['image_false_accepts']}; "
+            f"{own['refused_by_predicted_tre']} ({own['refused_by_predicted_tre_within_1mm']})",
+            "",
+        ),
+        (
+            "success to 15 mm: final; the images alone (false accepts)",
+            _to_15(ind),
+            "product DRR: " + _to_15(own),
+            ">= 95 %",
+        ),
+        (
+            "the images alone: TRE mean; p95; max (mm); from a grid start; turned",
+            _image_tre(ind),
+            "product DRR: " + _image_tre(own),
+            "",
+        ),
+        (
             "accepted from a grid start (the given one refused)",
             f"{ind['accepted_from_a_grid_start']}",
             f"product DRR: {own['accepted_from_a_grid_start']}",
             "",
         ),
         (
-            "time per registration, median (s): wall; CPU",
-            f"{ind['seconds_median']:.1f}; {ind['cpu_seconds_median']:.1f}",
-            f"product DRR: {own['seconds_median']:.1f}; {own['cpu_seconds_median']:.1f}",
+            "time per registration, median (s): wall; CPU (CPU p90)",
+            f"{ind['seconds_median']:.1f}; {ind['cpu_seconds_median']:.1f} (p90 "
+            f"{ind['cpu_seconds_p90']:.1f})",
+            f"product DRR: {own['seconds_median']:.1f}; {own['cpu_seconds_median']:.1f} (p90 "
+            f"{own['cpu_seconds_p90']:.1f})",
             "<= 5 s",
         ),
     ]
@@ -258,6 +313,17 @@ def report(summary: dict, trials: int, group: int) -> None:
     )
 
 
+def _to_15(s: dict) -> str:
+    (k, n), (ki, _) = s["success_to_15mm"], s["image_success_to_15mm"]
+    return f"{k} of {n}; {ki} of {n} ({s['image_false_accepts_to_15mm']})"
+
+
+def _image_tre(s: dict) -> str:
+    t = s["image_tre_mean_p95_max_mm"]
+    tre = "-" if t is None else "; ".join(f"{v:.2f}" for v in t)
+    return f"{tre}; {s['image_accepted_from_a_grid_start']}; {s['image_accepted_turned']}"
+
+
 def plot_capture(rows: list[dict], path: str, note: str) -> None:
     """Success rate against start distance, both kinds (PNG)."""
     import matplotlib
@@ -268,16 +334,22 @@ def plot_capture(rows: list[dict], path: str, note: str) -> None:
     fig, ax = plt.subplots(figsize=(6.0, 4.0), dpi=120)
     edges = np.array(DISTANCE_BINS_MM)
     mids = 0.5 * (edges[1:] + edges[:-1])
-    for kind, marker in (("independent", "o-"), ("product DRR", "s--")):
+    curves = [(k, m, "accepted") for k, m in (("independent", "o-"), ("product DRR", "s--"))]
+    if any("image_accepted" in r for r in rows):  # the images' acceptance alone, beside
+        curves += [
+            (k, m, "image_accepted") for k, m in (("independent", "o:"), ("product DRR", "s:"))
+        ]
+    for kind, marker, key in curves:
         rs = [r for r in rows if r["kind"] == kind]
         dist = np.array([r["start_mm"] for r in rs])
-        ok = np.array([r["accepted"] and r["tre_mm"] <= 1.0 for r in rs])
+        ok = np.array([bool(r.get(key, r["accepted"])) and r["tre_mm"] <= 1.0 for r in rs])
         rate, counts = [], []
         for a, b in itertools.pairwise(edges):
             sel = (dist >= a) & (dist < b)
             rate.append(100.0 * ok[sel].mean() if sel.any() else np.nan)
             counts.append(int(sel.sum()))
-        ax.plot(mids, rate, marker, label=kind)
+        label = kind if key == "accepted" else f"{kind}, the images alone (no predicted-TRE bound)"
+        ax.plot(mids, rate, marker, label=label, alpha=1.0 if key == "accepted" else 0.6)
         for x, y, n in zip(mids, rate, counts, strict=True):
             if np.isfinite(y):
                 ax.annotate(f"n={n}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
@@ -286,7 +358,7 @@ def plot_capture(rows: list[dict], path: str, note: str) -> None:
     ax.set_ylim(-5, 105)
     ax.set_xticks(edges)
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=7)
     ax.set_title(f"2D/3D registration capture range ({note})", fontsize=9)
     fig.tight_layout()
     fig.savefig(path)
@@ -302,6 +374,7 @@ def decided(row: dict) -> bool:
         FluoroResult,
         check_fluoro_result,
     )
+    from navigation.tolerances import TOL
 
     if "shot_similarity" not in row:
         return False  # nothing found (refused before an optimum)
@@ -313,7 +386,8 @@ def decided(row: dict) -> bool:
         check_fluoro_result(found, row["moved_mm"])
     except FluoroRegistrationError:
         return False
-    return True
+    predicted = row.get("predicted_tre_mm")  # None: recorded before the prediction existed
+    return predicted is None or predicted <= TOL.max_fluoro_predicted_tre_mm
 
 
 def from_rows(

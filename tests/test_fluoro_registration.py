@@ -17,9 +17,15 @@ from navigation.formats.plan import load_plan
 from navigation.formats.registration import read_registration_file
 from navigation.imaging.carm import CArm, attenuation, fluoroscope, render_drr, shot_at
 from navigation.imaging.fluoro_registration import FluoroShot
+from navigation.imaging.fluoro_uncertainty import TrackerBudget
 from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform, transform_points
 from workflow.cli import main
+
+# The ``patient`` fixture's shots have an exact ``P`` (no tracked C-arm's error): a user of such
+# shots states a small budget (0.1 mm / 0.025 deg predicts ~0.5 mm for an AP and a lateral).
+EXACT_P_BUDGET = "0.1,0.025"
+_EXACT = TrackerBudget(0.1, 0.025)
 
 
 def test_the_carm_pose_is_recovered_from_its_projection():
@@ -141,6 +147,7 @@ def test_register_fluoro_from_10_mm_and_5_deg_off(patient, tmp_path, capsys, mon
     out = tmp_path / "reg.json"
     args = ["register", "--ct", str(ph / "ct.nii.gz"), "--fluoro", str(shots["ap"])]
     args += [str(shots["lateral"]), "--init", str(init), "--targets", str(plan), "--out", str(out)]
+    args += ["--carm-tracking-error", EXACT_P_BUDGET]  # these shots' P is exact
     assert main(args) == 0, capsys.readouterr().err
     T, _, checks = read_registration_file(out)
     tre = np.linalg.norm(transform_points(T, targets) - transform_points(T_ref_ct, targets), axis=1)
@@ -172,7 +179,7 @@ def test_a_start_off_across_the_patient_is_found_with_the_cut_edge_kept_out(pati
         L, g = read_shot(shots[view])
         fluoro.append(FluoroShot(L, g["P"], CArm(pixels=256)))
     start = T_ref_ct @ make_transform(np.eye(3), [13.0, 0.0, 0.0])
-    res = fr.register_fluoro(hu, img.affine, fluoro, start, targets)
+    res = fr.register_fluoro(hu, img.affine, fluoro, start, targets, budget=_EXACT)
     assert res.similarity >= TOL.min_fluoro_similarity
     tre = np.linalg.norm(
         transform_points(res.T_ref_ct, targets) - transform_points(T_ref_ct, targets), axis=1
@@ -181,7 +188,7 @@ def test_a_start_off_across_the_patient_is_found_with_the_cut_edge_kept_out(pati
     monkeypatch.setattr(fr, "GUARD_MM", dict.fromkeys(fr.GUARD_MM, 0.0))
     monkeypatch.setattr(fr, "RESTARTS", 0)  # the levels from the given start alone
     with pytest.raises(fr.FluoroRegistrationError, match="acceptance bound"):
-        fr.register_fluoro(hu, img.affine, fluoro, start, targets)
+        fr.register_fluoro(hu, img.affine, fluoro, start, targets, budget=_EXACT)
 
 
 def test_a_registration_that_fails_is_refused_and_writes_nothing(
@@ -314,6 +321,7 @@ def test_register_fluoro_without_init_starts_itself(patient, tmp_path, capsys):
     out = tmp_path / "reg.json"
     args = ["register", "--ct", str(ph / "ct.nii.gz"), "--fluoro", str(shots["ap"])]
     args += [str(shots["lateral"]), "--targets", str(plan), "--out", str(out)]
+    args += ["--carm-tracking-error", EXACT_P_BUDGET]  # these shots' P is exact
     assert main(args) == 0, capsys.readouterr().err
     printed = capsys.readouterr().out
     assert "start: searched (no --init)" in printed and "change from it" in printed
@@ -339,7 +347,8 @@ def test_the_shots_are_downsampled_once_per_level(patient, monkeypatch):
     original = fr._downsampled
     monkeypatch.setattr(fr, "_downsampled", lambda im, n: calls.append(n) or original(im, n))
     monkeypatch.setattr(fr, "LEVELS", ((32, 0.5, 1e-2),))
-    res = fr.register_fluoro(np.asarray(img.dataobj), img.affine, fluoro, T_ref_ct, targets)
+    hu = np.asarray(img.dataobj)
+    res = fr.register_fluoro(hu, img.affine, fluoro, T_ref_ct, targets, budget=_EXACT)
     assert res.evaluations > 20
     assert calls == [32, 32]  # two shots, one level
 
@@ -392,3 +401,63 @@ def test_a_neighbouring_vertebra_on_independent_shots_is_refused_by_the_shots_al
         scene.T_ref_ct, scene.pedicles_ct
     )
     assert np.linalg.norm(off, axis=1).min() > 20.0  # at the neighbour, not L3
+
+
+def _registered_at(T_ref_ct):
+    """``_registered`` replaced: the images' optimum at ``T_ref_ct`` (the budget's check is
+    what these tests exercise, not the image search)."""
+    from navigation.imaging.fluoro_registration import FluoroResult
+
+    def registered(problem, given, views, targets_ct):
+        return FluoroResult(T_ref_ct, 0.97, 100, (0.97, 0.97), given, (0.98, 0.98), (0.3, 0.3))
+
+    return registered
+
+
+def _fluoro_args(ph, plan, shots, init, out):
+    args = ["register", "--ct", str(ph / "ct.nii.gz"), "--fluoro", str(shots["ap"])]
+    return [
+        *args,
+        str(shots["lateral"]),
+        "--init",
+        str(init),
+        "--targets",
+        str(plan),
+        "--out",
+        str(out),
+    ]
+
+
+def test_a_registration_whose_tracking_error_predicts_over_1_mm_is_refused(
+    patient, tmp_path, capsys, monkeypatch
+):
+    """An AP and a lateral under the default budget (0.2 mm / 0.05 deg at the C-arm's marker)
+    predict ~1.04 mm at the targets (95 % value): exit 2, one line naming the figure and the
+    budget, nothing written; a better tracker stated (--carm-tracking-error) is accepted and
+    its prediction written and printed."""
+    import navigation.imaging.fluoro_registration as fr
+
+    ph, plan, T_ref_ct, _, shots = patient
+    monkeypatch.setattr(fr, "_registered", _registered_at(T_ref_ct))
+    init, out = _start(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
+    assert main(_fluoro_args(ph, plan, shots, init, out)) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "predicts 1.0" in err and "0.2 mm / 0.05 deg" in err, err
+    assert "over the acceptance bound 1 mm" in err
+    assert not out.exists()
+    args = _fluoro_args(ph, plan, shots, init, out) + ["--carm-tracking-error", "0.1,0.025"]
+    assert main(args) == 0, capsys.readouterr().err
+    data = json.loads(out.read_text())
+    assert 0.4 < data["predicted_tre_mm"] < 0.6 and data["predicted_tre_bound_mm"] == 1.0
+    assert data["carm_tracking_error"] == {"sigma_mm": 0.1, "sigma_deg": 0.025}
+    assert "predicted TRE at the targets" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("text", ["-0.1,0.05", "0.2", "a,b", "0.2,9"])
+def test_a_bad_tracking_error_is_refused_before_the_ct_is_read(patient, tmp_path, capsys, text):
+    ph, plan, T_ref_ct, _, shots = patient
+    init, out = _start(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
+    args = _fluoro_args(ph, plan, shots, init, out) + [f"--carm-tracking-error={text}"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--carm-tracking-error" in err and "\n" not in err and not out.exists()
