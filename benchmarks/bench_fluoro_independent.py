@@ -387,7 +387,7 @@ def decided(row: dict) -> bool:
     except FluoroRegistrationError:
         return False
     predicted = row.get("predicted_tre_mm")  # None: recorded before the prediction existed
-    return predicted is None or predicted <= TOL.max_fluoro_predicted_tre_mm
+    return predicted is None or predicted <= TOL.max_tre_mm
 
 
 def from_rows(

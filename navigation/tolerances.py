@@ -16,7 +16,8 @@ class NavigationTolerances:
     fle_mm : the fiducial localisation error a tracked pointer is stated with, RMS (NDI Polaris
         class, docs/design.md section 8); also the simulated pointer's.
     margin_mm : the planner's required screw-to-cortex margin past the full-entry station.
-    max_tre_mm : registration refuses a predicted TRE beyond this at any target.
+    max_tre_mm : registration refuses a predicted TRE beyond this at any target (paired points:
+        Fitzpatrick's RMS; 2D/3D: the ``fluoro_predicted_tre_quantile`` value).
     max_reference_shift_mm : guidance refuses (exit 3) when a bone-fixed check point moved more
         than this since registration.
     max_tool_error_mm : guidance refuses (exit 3) when the tube check disagrees with the tube's
@@ -96,11 +97,12 @@ class NavigationTolerances:
         errors differ by 0.57 mm per axis at the isocentre (0.2 mm and 0.05 deg at 400 mm,
         each shot), whose 2-D difference exceeds 2.0 mm with probability 0.002; 0.1-0.9 mm
         measured. Beyond, the shots' poses disagree (the reference moved between them).
-    max_fluoro_predicted_tre_mm, fluoro_predicted_tre_quantile : a 2D/3D registration is
-        refused when the tracked C-arm's stated error budget, propagated through its shots'
-        geometry (:mod:`navigation.imaging.fluoro_uncertainty`), predicts a larger error than
-        this (mm; the screw's 1 mm acceptance) at the targets at this quantile: what the
-        images cannot see (the shots' shared pose error) bounded before it is trusted.
+    fluoro_predicted_tre_quantile : a 2D/3D registration is refused when the tracked C-arm's
+        stated error budget, propagated through its shots' geometry
+        (:mod:`navigation.imaging.fluoro_uncertainty`), predicts a larger error than
+        ``max_tre_mm`` (the one limit on a registration's predicted TRE, paired points or
+        2D/3D; ``register --max-tre-mm``) at the targets at this quantile: what the images
+        cannot see (the shots' shared pose error) bounded before it is trusted.
     carm_tracking_sigma_mm, carm_tracking_sigma_deg : the C-arm marker's tracking error a
         user states when none is given (``register --fluoro --carm-tracking-error``): per
         axis RMS, at the marker, each shot; an optical tracker's marker array (NDI Polaris
@@ -205,7 +207,6 @@ class NavigationTolerances:
     min_fluoro_view_similarity: float = 0.945
     max_fluoro_view_disagreement_mm: float = 2.0
     max_fluoro_change_mm: float = 18.0
-    max_fluoro_predicted_tre_mm: float = 1.0
     fluoro_predicted_tre_quantile: float = 0.95
     carm_tracking_sigma_mm: float = 0.2
     carm_tracking_sigma_deg: float = 0.05

@@ -428,24 +428,31 @@ def _fluoro_args(ph, plan, shots, init, out):
     ]
 
 
-def test_a_registration_whose_tracking_error_predicts_over_1_mm_is_refused(
+def test_a_registration_whose_tracking_error_predicts_over_its_limit_is_refused(
     patient, tmp_path, capsys, monkeypatch
 ):
     """An AP and a lateral under the default budget (0.2 mm / 0.05 deg at the C-arm's marker)
-    predict ~1.04 mm at the targets (95 % value): exit 2, one line naming the figure and the
-    budget, nothing written; a better tracker stated (--carm-tracking-error) is accepted and
-    its prediction written and printed."""
+    predict ~1.04 mm at the targets (95 % value): within the default limit (``TOL.max_tre_mm``,
+    2 mm, as paired points) it is accepted and the prediction written and printed; under
+    ``--max-tre-mm 1``: exit 2, one line naming the figure, the budget and the limit, nothing
+    written; a better tracker stated (--carm-tracking-error) is accepted under that limit."""
     import navigation.imaging.fluoro_registration as fr
 
     ph, plan, T_ref_ct, _, shots = patient
     monkeypatch.setattr(fr, "_registered", _registered_at(T_ref_ct))
     init, out = _start(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
-    assert main(_fluoro_args(ph, plan, shots, init, out)) == 2
+    assert main(_fluoro_args(ph, plan, shots, init, out)) == 0, capsys.readouterr().err
+    data = json.loads(out.read_text())
+    assert 1.0 < data["predicted_tre_mm"] < 1.1 and data["predicted_tre_bound_mm"] == 2.0
+    assert "limit 2 mm" in capsys.readouterr().out
+    out = tmp_path / "reg1.json"
+    assert main(_fluoro_args(ph, plan, shots, init, out) + ["--max-tre-mm", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "predicts 1.0" in err and "0.2 mm / 0.05 deg" in err, err
-    assert "over the acceptance bound 1 mm" in err
+    assert "over the limit 1 mm (--max-tre-mm)" in err
     assert not out.exists()
-    args = _fluoro_args(ph, plan, shots, init, out) + ["--carm-tracking-error", "0.1,0.025"]
+    args = _fluoro_args(ph, plan, shots, init, out)
+    args += ["--max-tre-mm", "1", "--carm-tracking-error", "0.1,0.025"]
     assert main(args) == 0, capsys.readouterr().err
     data = json.loads(out.read_text())
     assert 0.4 < data["predicted_tre_mm"] < 0.6 and data["predicted_tre_bound_mm"] == 1.0

@@ -99,13 +99,15 @@ def test_the_quantile_of_an_isotropic_error_is_the_chi_distributions():
 
 
 def test_a_predicted_tre_over_the_bound_is_refused_naming_the_figure_and_the_budget():
-    bound, budget = TOL.max_fluoro_predicted_tre_mm, TrackerBudget(0.2, 0.05)
+    bound, budget = TOL.max_tre_mm, TrackerBudget(0.2, 0.05)
     assert predicted_tre_refusal(bound, budget) is None
     assert predicted_tre_refusal(0.5 * bound, budget) is None
     reason = predicted_tre_refusal(bound + 0.04, budget)
     assert reason is not None and "\n" not in reason
     assert f"{bound + 0.04:.2f} mm" in reason and "0.2 mm / 0.05 deg" in reason
     assert predicted_tre_refusal(float("nan"), budget) is not None  # nothing predicted: refused
+    assert predicted_tre_refusal(1.04, budget, 1.0) is not None  # --max-tre-mm 1
+    assert predicted_tre_refusal(1.04, budget) is None  # the default: TOL.max_tre_mm, 2 mm
 
 
 @pytest.mark.parametrize("mm, deg", [(-0.1, 0.05), (0.2, -1.0), (6.0, 0.05), (0.2, float("nan"))])

@@ -22,7 +22,7 @@ shots' own optima explain them under ``TOL.min_fluoro_view_similarity`` or lie f
 ``TOL.max_fluoro_view_disagreement_mm`` from it. An optimum the images accept is then refused
 when the tracked C-arm's stated error budget, propagated through the shots' geometry to the
 targets (:mod:`navigation.imaging.fluoro_uncertainty`), predicts more than
-``TOL.max_fluoro_predicted_tre_mm`` there at ``TOL.fluoro_predicted_tre_quantile``: the error
+``TOL.max_tre_mm`` (``--max-tre-mm``) there at ``TOL.fluoro_predicted_tre_quantile``: the error
 the shots share, which no image shows.
 """
 
@@ -171,6 +171,7 @@ def register_fluoro(
     targets_ct: np.ndarray,
     views: list[str] | None = None,
     budget: TrackerBudget | None = None,
+    max_tre_mm: float = TOL.max_tre_mm,
 ) -> FluoroResult:
     """``T_ref_ct`` that makes the CT's DRRs match the shots, from a start within ~15 mm and
     ~10 deg (the given start first; refused, from the best starts of a coarse grid about it:
@@ -199,7 +200,8 @@ def register_fluoro(
     """
     problem = _Problem(hu, affine, shots, targets_ct, T_ref_ct_start)
     found = _registered(problem, T_ref_ct_start, views, targets_ct)
-    return _with_predicted_tre(found, hu, affine, shots, targets_ct, budget or TrackerBudget())
+    budget = budget or TrackerBudget()
+    return _with_predicted_tre(found, hu, affine, shots, targets_ct, budget, max_tre_mm)
 
 
 def _registered(problem: _Problem, given, views, targets_ct: np.ndarray) -> FluoroResult:
@@ -259,17 +261,17 @@ def _turned(problem: _Problem, refused: FluoroResult | None, targets_ct) -> list
     return [(turned_about(delta, PEDICLE_AXIS_CT, a), a) for a in TURN_DEG]
 
 
-def _with_predicted_tre(found, hu, affine, shots, targets_ct, budget) -> FluoroResult:
+def _with_predicted_tre(found, hu, affine, shots, targets_ct, budget, bound) -> FluoroResult:
     """``found`` with its predicted TRE at the targets from the tracked C-arm's error
     ``budget`` (:func:`navigation.imaging.fluoro_uncertainty.shots_predicted_tre_mm`, over the
-    bone the finest level compares); refused over ``TOL``'s bound."""
+    bone the finest level compares); refused over ``bound`` (mm)."""
     from navigation.imaging.fluoro_uncertainty import predicted_tre_refusal, shots_predicted_tre_mm
 
     value = shots_predicted_tre_mm(
         found.T_ref_ct, hu, affine, shots, targets_ct, ROI_PAD_MM[128], budget
     )
     found = replace(found, predicted_tre_mm=value)
-    reason = predicted_tre_refusal(value, budget)
+    reason = predicted_tre_refusal(value, budget, bound)
     if reason:
         raise FluoroRegistrationError(reason, found)
     return found

@@ -206,17 +206,18 @@ def shots_predicted_tre_mm(
     return predicted_tre_mm(A, budget)
 
 
-def predicted_tre_refusal(value_mm: float, budget: TrackerBudget) -> str | None:
-    """The one-line reason a registration whose predicted TRE ``value_mm`` (the
-    ``TOL.fluoro_predicted_tre_quantile`` value) exceeds ``TOL.max_fluoro_predicted_tre_mm``
-    is refused; None when within it."""
-    bound = TOL.max_fluoro_predicted_tre_mm
+def predicted_tre_refusal(
+    value_mm: float, budget: TrackerBudget, bound: float = TOL.max_tre_mm
+) -> str | None:
+    """The one-line reason a registration whose predicted TRE ``value_mm`` (mm, the
+    ``TOL.fluoro_predicted_tre_quantile`` value) exceeds ``bound`` (mm; default
+    ``TOL.max_tre_mm``, as paired points) is refused; None when within it."""
     if value_mm <= bound:
         return None
     q = 100.0 * TOL.fluoro_predicted_tre_quantile
     return (
         f"2D/3D registration: the tracked C-arm's error budget ({budget.describe()}) predicts "
-        f"{value_mm:.2f} mm at the targets ({q:g} % value) for these shots, over the acceptance "
-        f"bound {bound:g} mm, an error the images cannot see: add a shot from a third angle (the "
-        "shots' errors average) or state a better tracker's error"
+        f"{value_mm:.2f} mm at the targets ({q:g} % value) for these shots, over the limit "
+        f"{bound:g} mm (--max-tre-mm), an error the images cannot see: add a shot from a third "
+        "angle (the shots' errors average) or state a better tracker's error"
     )

@@ -12,9 +12,10 @@ from common.errors import InputError
 from common.files import write_json
 from navigation.formats import REGISTRATION
 from navigation.tolerances import TOL
+from workflow.cli.options import or_default
 from workflow.outputs import check_file_output
 
-FLUORO_ONLY = ("--fixed", "--moving", "--surface", "--mesh", "--check-point", "--max-tre-mm")
+FLUORO_ONLY = ("--fixed", "--moving", "--surface", "--mesh", "--check-point")
 
 
 def cmd_register_fluoro(args: argparse.Namespace) -> int:
@@ -38,7 +39,9 @@ def cmd_register_fluoro(args: argparse.Namespace) -> int:
     targets = np.array([p for t in plan for p in (t.entry_ct, t.tip_ct)])
     shots, views = _read_shots(args, T_start, targets)
     check_views([s.T_ref_carm()[:3, 2] for s in shots], "--fluoro")
-    result = register_fluoro(hu, affine, shots, T_start, targets, views, _budget(args))
+    result = register_fluoro(
+        hu, affine, shots, T_start, targets, views, _budget(args), _max_tre(args)
+    )
     if T_start is None:  # the searched start's optimum must show the screws in every shot
         for path, s in zip(args.fluoro, shots, strict=True):
             ends = transform_points(result.T_ref_ct, targets)
@@ -57,7 +60,6 @@ def _check_options(args: argparse.Namespace) -> None:
         "--surface": args.surface,
         "--mesh": args.mesh,
         "--check-point": args.check_point,
-        "--max-tre-mm": args.max_tre_mm,
     }
     for option in FLUORO_ONLY:
         if given[option]:
@@ -134,7 +136,7 @@ def _registration_file(args: argparse.Namespace, result) -> dict:
         # The tracker's stated error propagated to the targets (issue 35).
         "predicted_tre_mm": result.predicted_tre_mm,
         "predicted_tre_quantile": TOL.fluoro_predicted_tre_quantile,
-        "predicted_tre_bound_mm": TOL.max_fluoro_predicted_tre_mm,
+        "predicted_tre_bound_mm": _max_tre(args),
         "carm_tracking_error": {
             "sigma_mm": _budget(args).sigma_mm,
             "sigma_deg": _budget(args).sigma_deg,
@@ -170,11 +172,15 @@ def _print_result(args: argparse.Namespace, result, targets: np.ndarray) -> None
     print(
         f"predicted TRE at the targets from the C-arm's tracking error "
         f"({_budget(args).describe()}): {result.predicted_tre_mm:.2f} mm "
-        f"({100 * TOL.fluoro_predicted_tre_quantile:g} % value; bound "
-        f"{TOL.max_fluoro_predicted_tre_mm:g} mm)"
+        f"({100 * TOL.fluoro_predicted_tre_quantile:g} % value; limit {_max_tre(args):g} mm)"
     )
     print(_start_line(args.init, result, targets))  # the start it used, the change from it
     print(f"wrote {args.out}")
+
+
+def _max_tre(args: argparse.Namespace) -> float:
+    """The limit on the predicted TRE (mm): ``--max-tre-mm``, else ``TOL.max_tre_mm``."""
+    return or_default(args.max_tre_mm, TOL.max_tre_mm)
 
 
 def _bound() -> float:

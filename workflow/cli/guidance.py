@@ -400,7 +400,7 @@ def _register_accuracy(reg: argparse.ArgumentParser) -> None:
         "--carm-tracking-error",
         help="2D/3D: MM,DEG the C-arm marker's tracking error, per axis RMS (default "
         f"{TOL.carm_tracking_sigma_mm:g},{TOL.carm_tracking_sigma_deg:g}): refused when it "
-        f"predicts over {TOL.max_fluoro_predicted_tre_mm:g} mm at the targets",
+        "predicts more than --max-tre-mm at the targets",
     )
     reg.add_argument(
         "--fle-mm",
