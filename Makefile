@@ -84,4 +84,4 @@ mutate: venv
 	$(BIN)/mutmut results
 
 clean:
-	rm -rf $(VENV) out .pytest_cache mutants
+	rm -rf $(VENV) out .pytest_cache mutants build *.egg-info

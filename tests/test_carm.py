@@ -211,3 +211,27 @@ def test_a_shot_whose_pose_is_two_poses_is_refused(tmp_path):
 
     with pytest.raises(InputError, match="one C-arm pose"):
         read_shot(out)
+
+
+def test_a_png_is_read_only_with_its_own_json(tmp_path, capsys):
+    """The PNG a user names is the image read: a JSON beside it that describes another PNG (a
+    copied or renamed pair) is refused, naming both, where it measured the other image; the
+    pair as written reads, by its PNG or by its JSON."""
+    import shutil
+
+    from common.errors import InputError
+
+    hu, affine = _volume(700.0)
+    ct = _write_ct(tmp_path, hu, affine)
+    out = tmp_path / "ap.png"
+    assert main(["carm", "--ct", str(ct), "--view", "ap", "--pixels", "64", "--out", str(out)]) == 0
+    line, _ = read_shot(out)
+    assert np.array_equal(read_shot(tmp_path / "ap.json")[0], line)
+    shutil.copy(tmp_path / "ap.json", tmp_path / "bogus.json")  # says "image": "ap.png"
+    (tmp_path / "bogus.png").write_bytes(np.random.default_rng(0).bytes(500))
+    with pytest.raises(InputError, match=r"bogus\.json: image: expected the PNG given \(bogus"):
+        read_shot(tmp_path / "bogus.png")
+    shutil.copy(out, tmp_path / "shot2.png")
+    shutil.copy(tmp_path / "ap.json", tmp_path / "shot2.json")
+    with pytest.raises(InputError, match="'ap.png': another image's"):
+        read_shot(tmp_path / "shot2.png")

@@ -122,7 +122,7 @@ def read_shot(
     frame = required(data, "frame", src)
     if frame not in frames:
         raise InputError(src, "frame", f"one of {frames}", repr(frame))
-    image = _shot_image(data, meta_path, size, src)
+    image = _shot_image(data, meta_path, size, src, path.name if meta_path != path else None)
     patient = data.get("patient")
     if patient is not None and (not isinstance(patient, str) or not patient.strip()):
         raise InputError(src, "patient", "the patient's ID (a text)", repr(patient))
@@ -142,14 +142,19 @@ def read_shot(
     return L, geometry
 
 
-def _shot_image(data: dict, meta_path: Path, size: np.ndarray, src: str) -> np.ndarray:
+def _shot_image(
+    data: dict, meta_path: Path, size: np.ndarray, src: str, given: str | None
+) -> np.ndarray:
     """The shot's grey PNG (h, w), named by the JSON's ``image`` and beside it, of the size
-    the JSON states."""
+    the JSON states; ``given``: the PNG the user named, which the JSON must describe (a JSON
+    beside one PNG that names another is refused: its geometry is another image's)."""
     import cv2
 
     name = data.get("image", meta_path.with_suffix(".png").name)
     if not isinstance(name, str) or not name or Path(name).name != name:
         raise InputError(src, "image", "the PNG's file name, beside the JSON", repr(name))
+    if given is not None and name != given:
+        raise InputError(src, "image", f"the PNG given ({given})", f"{name!r}: another image's")
     png = meta_path.parent / name
     if not png.is_file():
         raise InputError(src, "image", f"the shot's PNG beside its JSON ({name})", "no such file")
