@@ -233,5 +233,5 @@ def test_a_png_is_read_only_with_its_own_json(tmp_path, capsys):
         read_shot(tmp_path / "bogus.png")
     shutil.copy(out, tmp_path / "shot2.png")
     shutil.copy(tmp_path / "ap.json", tmp_path / "shot2.json")
-    with pytest.raises(InputError, match="'ap.png': another image's"):
+    with pytest.raises(InputError, match=r"'ap\.png': another image's"):
         read_shot(tmp_path / "shot2.png")

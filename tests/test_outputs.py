@@ -71,12 +71,28 @@ def test_a_file_output_never_replaces_what_the_command_did_not_write(tmp_path):
         ["phantom", "--out", "/proc/x"],  # an output folder where nothing can be written
         ["robot", "default", "--out", "/proc/x.json"],  # an output file there
         ["demo", "--out", "/proc/x/y"],  # a folder whose parent cannot be made
+        # Refused before the work (no phantom built, no plan made: nothing else on stderr).
+        ["evaluate", "--trials", "1", "--workers", "1", "--out", "/proc/x"],
+        ["plan", "--mesh", "no-such-mesh.stl", "--auto", "--out", "/proc/x.json"],
     ],
 )
 def test_an_unwritable_out_is_refused_in_one_line(argv, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "/proc/x" in err[0] and "internal error" not in err[0], err
+    assert "can be written" in err[0] or "writable" in err[0], err
+
+
+def test_the_writable_check_leaves_nothing_and_looks_up_to_an_existing_folder(tmp_path):
+    """The probe is a file of our own, removed at once; a folder not made yet is judged by its
+    nearest existing parent."""
+    from common.errors import InputError
+    from workflow.outputs import check_writable
+
+    check_writable(tmp_path / "not" / "made" / "yet", "x", "--out")
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(InputError, match="can be written"):
+        check_writable(Path("/proc/x/y"), "/proc/x/y/z", "--out")
 
 
 def test_special_files_are_never_outputs(tmp_path):

@@ -98,6 +98,7 @@ def check_file_output(
                 str(path), option, f"a file outside the {input_option} folder", "inside it"
             )
     if not (path.exists() or path.is_symlink()):
+        check_writable(path.parent, str(path), option)
         return path
     mode = path.stat().st_mode if path.exists() else 0
     if not stat.S_ISREG(mode):
@@ -119,7 +120,24 @@ def check_file_output(
         raise InputError(
             str(path), option, "a new file (or --overwrite to replace it)", "an earlier one"
         )
+    check_writable(path.parent, str(path), option)
     return path
+
+
+def check_writable(folder: Path, shown: str, option: str) -> None:
+    """Refuse an output whose folder (or, not made yet, its nearest existing parent) cannot be
+    written, before any work (``/proc/x``, a read-only mount): a file of our own is made there
+    and removed at once (``tempfile``), the one test that a mount, a permission and an ACL all
+    answer."""
+    existing = Path(folder).absolute()
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".spine-nav-probe-", dir=existing)
+    except OSError as exc:
+        raise InputError(shown, option, "a place that can be written", exc.strerror) from None
+    os.close(fd)
+    os.unlink(probe)
 
 
 def check_outside(path: str | Path, option: str, folder: str | Path, folder_option: str) -> None:
@@ -226,6 +244,7 @@ def check_output_folder(
         raise InputError(str(out), option, "a folder", "an existing file")
     if folder.is_dir() and any(folder.iterdir()):
         _check_replaceable(folder, str(out), command, overwrite, option)
+    check_writable(folder.parent, str(out), option)
     return folder
 
 
