@@ -456,3 +456,75 @@ def test_the_identity_is_not_seen_only_without_a_status(status, seen):
     near = np.eye(4)
     near[0, 3] = 2e-6  # a tool 2 um from the tracker's origin is a pose
     assert tool_reading(near, None)[0] is not None
+
+
+# ---- the watchdog's and the correction's edges, with literal values (the mutation run's ------
+# ---- survivors: docs/incoming/s5-mut.md) -------------------------------------------------------
+
+
+def test_a_tool_exactly_half_a_second_old_is_still_current():
+    """STALE is *older* than 0.5 s: at 0.5 s the last poses are current, 1/64 s later not."""
+    at = run([full(0.0), Tick(0.5)])[-1].status
+    assert at["state"] == "OK" and at["tools"]["Reference"] == {"age_s": 0.5, "state": "OK"}
+    past = run([full(0.0), Tick(0.5 + 1 / 64)])[-1].status
+    assert past["state"] == "NO_REFERENCE" and past["tools"]["Stylus"]["state"] == "STALE"
+
+
+def test_the_trackers_word_is_named_and_forgotten_once_the_tool_is_seen_again():
+    """A reading of None without a word is "not seen"; a tool seen again loses the word it had:
+    hidden later, it is named without it."""
+    hidden = {**full(0.1).readings, "Stylus": None}
+    later = frame(0.8, Reference=reference(), RobotMarker=robot_marker())
+    quiet = run([full(0.0), Frame(0.1, hidden), later])[-1].status
+    assert quiet["reason"] == "not updated for 0.5 s: Stylus (tracker: not seen)"
+    said = Frame(0.1, hidden, said={"Stylus": "MISSING"})
+    back = run([full(0.0), said, full(0.2), later])[-1].status
+    assert back["state"] == "STALE" and back["reason"] == "not updated for 0.5 s: Stylus"
+
+
+def _tube(*samples: tuple[float, float]) -> tuple[tuple[float, np.ndarray], ...]:
+    """A tube tip's history: (time s, x mm) pairs, the tip on the ct x axis. Dyadic times:
+    the window's edges are hit exactly."""
+    return tuple((float(s), np.array([x, 0.0, 0.0])) for s, x in samples)
+
+
+def test_the_tube_is_settled_over_the_last_half_second_by_the_means_of_its_halves():
+    """Settled: seen for 0.5 s at least (edge included), and the later quarter second's mean
+    tip within 0.2 mm (edge included) of the earlier's; the sample at the window's start and
+    the one at its middle count (to the earlier and to the later half)."""
+    from navigation.live.watchdog import _settled
+
+    still = _tube((0.0, 0.0), (0.25, 0.0), (0.5, 0.0))
+    assert _settled(still, 0.5)  # spans exactly 0.5 s, the first sample in the window
+    late_start = _tube((10.0, 0.0), (10.125, 0.0), (10.25, 0.0), (10.375, 0.0))
+    assert not _settled(late_start, 10.375)  # seen for 0.375 s only
+    assert _settled((*late_start, *_tube((10.5, 0.0))), 10.5)
+    # The means: 0.3 mm in the last sample moves the later half's mean 0.15 mm (settled); the
+    # sample at the middle is the later half's (with it the earlier half would read 0.15 mm).
+    assert _settled(_tube((0.0, 0.0), (0.25, 0.0), (0.5, 0.3)), 0.5)
+    assert not _settled(_tube((0.0, 0.0), (0.25, 0.3), (0.5, 0.3)), 0.5)
+    assert _settled(_tube((0.0, 0.0), (0.5, 0.2)), 0.5)  # 0.2 mm: within
+    assert not _settled(_tube((0.0, 0.0), (0.5, 0.25)), 0.5)
+    assert not _settled(_tube((0.0, 0.0), (0.75, 0.0)), 0.75)  # nothing in the earlier half
+    assert not _settled((), 1.0)
+
+
+def test_a_correction_is_redone_when_the_tube_moved_or_after_two_seconds():
+    """Where the tube is now: the mean tip over the last 0.25 s (edge included); moved when
+    more than 0.2 mm from the corrected tip; retried when the correction is more than 2 s old
+    even if the tube did not move. ``corrected`` records that mean and clears ``reached``."""
+    from navigation.live.watchdog import _not_corrected_here
+
+    zero = np.zeros(3)
+    tube = _tube((0.0, 0.0), (0.125, 0.0), (0.25, 0.9), (0.375, 0.0), (0.5, 0.0))
+    assert _not_corrected_here(Watch(tube=tube, corrected_s=0.0, corrected_tip=zero), 0.5)
+    at_edge = Watch(tube=_tube((0.5, 0.2)), corrected_s=0.0, corrected_tip=zero)
+    assert not _not_corrected_here(at_edge, 0.5)  # 0.2 mm: not moved
+    put = Watch(tube=_tube((2.0, 0.0), (2.0 + 1 / 64, 0.0)), corrected_s=0.0, corrected_tip=zero)
+    assert not _not_corrected_here(put, 2.0)  # 2 s old: not yet
+    assert _not_corrected_here(put, 2.0 + 1 / 64)  # older: again
+    assert _not_corrected_here(Watch(), 0.0)
+    after = corrected(replace(Watch(tube=tube), reached=True), 0.5)
+    assert after.corrected_s == 0.5 and after.reached is False
+    np.testing.assert_allclose(after.corrected_tip, [0.3, 0.0, 0.0], atol=1e-12)  # mm
+    assert corrected(Watch(), 1.0).corrected_tip is None
