@@ -528,3 +528,21 @@ def test_a_correction_is_redone_when_the_tube_moved_or_after_two_seconds():
     assert after.corrected_s == 0.5 and after.reached is False
     np.testing.assert_allclose(after.corrected_tip, [0.3, 0.0, 0.0], atol=1e-12)  # mm
     assert corrected(Watch(), 1.0).corrected_tip is None
+
+
+def test_a_registration_read_again_is_new_only_when_its_transform_or_points_differ():
+    """A registration file re-saved or copied (the same numbers, as lists from JSON) does not
+    clear the REFERENCE_MOVED latch; a moved transform, a check point moved 0.1 mm, added or
+    dropped does."""
+    from navigation.live.watchdog import is_new_registration
+
+    T, points = SCENE.T_ref_ct, dict(SCENE.check_points_ref)
+    assert not is_new_registration(SCENE, T.copy(), {k: v.copy() for k, v in points.items()})
+    assert not is_new_registration(SCENE, T.tolist(), {k: v.tolist() for k, v in points.items()})
+    moved = T.copy()
+    moved[0, 3] += 0.1  # mm
+    assert is_new_registration(SCENE, moved, points)
+    shifted = {k: v + np.array([0.0, 0.1, 0.0]) for k, v in points.items()}
+    assert is_new_registration(SCENE, T, shifted)
+    assert is_new_registration(SCENE, T, {**points, "CP2": np.array([1.0, 2.0, 3.0])})
+    assert is_new_registration(SCENE, T, {})

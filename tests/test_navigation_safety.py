@@ -174,6 +174,21 @@ def test_fre_bound_is_the_chi_square_quantile():
     assert np.percentile(fres, 99) == pytest.approx(fre_bound(0.25, 8, p=0.01), rel=0.03)
 
 
+def test_icp_acceptance_at_its_limits():
+    """A surface refinement replaces the paired points only with an ICP RMSE under 3 FLE +
+    0.5 mm (FLE 0.25 mm: 1.25 mm; 0.4 mm: 1.7 mm) and a move of the vertebra under 2 mm
+    (literal values: a test reading TOL passes a limit that drifted)."""
+    from navigation.registration.paired_points import icp_acceptance
+
+    assert icp_acceptance(1.24, 1.99, 0.25)
+    assert not icp_acceptance(1.25, 0.5, 0.25)  # at the RMSE limit: not under it
+    assert icp_acceptance(1.69, 0.5, 0.4) and not icp_acceptance(1.71, 0.5, 0.4)
+    assert not icp_acceptance(0.3, 2.0, 0.25)  # a 2 mm move: ICP slid to another surface
+    assert not icp_acceptance(1.3, 2.5, 0.25)  # both beyond
+    assert icp_acceptance(0.3, 2.9, 0.25, max_change_mm=3.0)
+    assert not icp_acceptance(0.3, 3.0, 0.25, max_change_mm=3.0)
+
+
 def _pivot_file(tmp_path, poses, name="pivot.csv"):
     return write_ndi_poses(tmp_path / name, poses)
 
