@@ -546,3 +546,122 @@ def test_a_registration_read_again_is_new_only_when_its_transform_or_points_diff
     assert is_new_registration(SCENE, T, shifted)
     assert is_new_registration(SCENE, T, {**points, "CP2": np.array([1.0, 2.0, 3.0])})
     assert is_new_registration(SCENE, T, {})
+
+
+def test_the_log_records_each_change_once_with_its_time_and_frame():
+    """The session log (the events): the connection, each tool's and the state's change once,
+    with its time (s) and frame number; the status names its format, frame and trajectory."""
+    steps = run(
+        [
+            Connection(0.0, True),
+            full(0.1),
+            Frame(0.2, full(0.2).readings, tracker_s=1234.56789012),
+            frame(0.75, Reference=reference(), RobotMarker=robot_marker()),
+        ]
+    )
+    ok = [{"event": "tool", "tool": t, "from": "MISSING", "to": "OK"} for t in TOOLS_ORDER]
+    expected = [
+        {"event": "connection", "connected": True, "time_s": 0.0, "frame": 0},
+        *[{**e, "time_s": 0.1, "frame": 1} for e in ok],
+        {
+            "event": "state",
+            "from": "NO_TRACKER",
+            "to": "OK",
+            "reason": "",
+            "time_s": 0.1,
+            "frame": 1,
+        },
+        {
+            "event": "tool",
+            "tool": "Stylus",
+            "from": "OK",
+            "to": "STALE",
+            "time_s": 0.75,
+            "frame": 3,
+        },
+        {
+            "event": "state",
+            "from": "OK",
+            "to": "STALE",
+            "reason": "not updated for 0.5 s: Stylus",
+            "time_s": 0.75,
+            "frame": 3,
+        },
+    ]
+    assert [e for s in steps for e in s.events] == expected
+    status = steps[2].status
+    assert (status["format"], status["frame"], status["trajectory"]) == (
+        "navigation-status/1",
+        2,
+        "L3 left",
+    )
+    assert status["tracker_time_s"] == 1234.56789  # s, to the microsecond
+    first = [e for e in run([full(0.0)])[0].events if e["event"] == "tool"]
+    assert [(e["tool"], e["from"], e["to"]) for e in first] == [
+        (t, "MISSING", "OK") for t in TOOLS_ORDER
+    ]  # a first event a frame: from the unknown
+
+
+TOOLS_ORDER = ("Reference", "Stylus", "RobotMarker")
+
+
+def test_reached_is_set_once_the_tube_is_on_the_plan_after_a_correction():
+    """``reached``: the tube seen OK since the last correction (the session's word on where
+    the robot is); cleared by ``corrected``, set by an OK frame, kept when off again."""
+    steps = run([full(k / 60, offset=1.5) for k in range(40)])
+    after = corrected(steps[-1].watch, steps[-1].status["time_s"])
+    off = run([full(1.0, offset=1.5)], watch=after)[-1].watch
+    assert after.reached is False and off.reached is False
+    on, again = run([full(1.1, offset=0.3), full(1.2, offset=1.5)], watch=off)
+    assert on.status["state"] == "OK" and on.watch.reached is True
+    assert again.status["state"] == "OFF_PLAN" and again.watch.reached is True
+
+
+def test_a_message_of_another_type_keeps_the_tracker_alive():
+    """A tick carrying the time of a STATUS or IMAGE message (``data_s``): no NO_TRACKER until
+    2 s after it; an older data time never moves the last message back."""
+    alive = run([full(0.0), Tick(1.5, data_s=1.5), Tick(3.0)])[-1].status
+    assert alive["state"] == "NO_REFERENCE"  # 1.5 s since the last message
+    gone = run([full(0.0), Tick(1.5, data_s=1.5), Tick(3.6)])[-1].status
+    assert gone["state"] == "NO_TRACKER" and gone["reason"] == "no message for 2.1 s"
+    older = run([full(1.0), Tick(1.5, data_s=0.5), Tick(2.9)])[-1].status
+    assert older["state"] == "NO_REFERENCE"  # 1.9 s since the frame at 1.0 s
+
+
+def test_a_reregistration_remeasures_a_pointer_still_on_the_check_point():
+    """Re-registration clears the latch and the touch: the pointer held on the check point
+    through it is measured afresh (the array still bumped 2 mm: latched again)."""
+    shift = np.array([2.0, 0.0, 0.0])
+    held = run([full(0.0), *_touch(0.1, shift)])
+    assert held[-1].status["state"] == "REFERENCE_MOVED"
+    again = run([Reregistration(0.7), *_touch(0.71, shift)], watch=held[-1].watch)
+    frames = held[-1].watch.frames
+    cleared = {"event": "latch cleared", "reason": "re-registration", "time_s": 0.7}
+    assert again[0].events[0] == {**cleared, "frame": frames}  # then the state change
+    checks = [e for s in again for e in s.events if e["event"] == "reference check"]
+    assert len(checks) == 1 and checks[0]["shift_mm"] == pytest.approx(2.0, abs=1e-6)
+    assert again[-1].status["state"] == "REFERENCE_MOVED"
+
+
+def test_the_touch_is_measured_at_the_nearest_check_point_with_its_jitter():
+    """Two check points: the touch is the nearest one's (not the first named). A tip
+    jittering +-0.2 mm about the point (each sample within the 0.5 mm stillness) is still."""
+    T_ref_ct = invert_transform(T_CT_REF)
+    far = (T_ref_ct @ np.append(CP_CT + np.array([0.0, 0.0, 30.0]), 1.0))[:3]
+    scene = replace(SCENE, check_points_ref={"A": far, **SCENE.check_points_ref})
+    steps = run([full(0.0), *_touch(0.1, np.array([0.3, 0.0, 0.0]))], scene=scene)
+    checks = [e for s in steps for e in s.events if e["event"] == "reference check"]
+    assert [(c["point"], c["shift_mm"]) for c in checks] == [("CP", pytest.approx(0.3, abs=1e-6))]
+    jitter = [
+        frame(
+            0.1 + k / 60,
+            Reference=reference(),
+            Stylus=stylus_at(CP_CT + np.array([0.2 * (-1) ** k, 0.0, 0.0])),
+            RobotMarker=robot_marker(),
+        )
+        for k in range(30)
+    ]
+    checks = [
+        e for s in run([full(0.0), *jitter]) for e in s.events if e["event"] == "reference check"
+    ]
+    assert len(checks) == 1 and checks[0]["shift_mm"] < 0.05  # mm: the mean of the jitter
