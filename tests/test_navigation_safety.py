@@ -174,6 +174,36 @@ def test_fre_bound_is_the_chi_square_quantile():
     assert np.percentile(fres, 99) == pytest.approx(fre_bound(0.25, 8, p=0.01), rel=0.03)
 
 
+def test_paired_point_edges_fle_names_and_counts():
+    """The refusals' edges: an FLE that is not a positive number; two adjacent names swapped;
+    three fiducials (enough points, always coplanar); a set 0.5 mm from the fixed one is not
+    the same file twice; four fiducials get the FLE verdict (too large, too small)."""
+    fixed, moving = sets(np.random.default_rng(30))
+    plain = register(fixed, moving, 0.25)
+    assert plain.fle_estimate.verdict == "plausible" and plain.warnings == []
+    for fle in (0.0, -0.25, float("nan"), float("inf")):
+        with pytest.raises(InputError, match="a positive localisation error"):
+            register(fixed, moving, fle)
+    adjacent = dict(moving)
+    adjacent["F3"], adjacent["F4"] = moving["F4"], moving["F3"]
+    with pytest.raises(RegistrationError, match="F3 and F4 look swapped"):
+        register(fixed, adjacent, 0.25)
+    three = ("F0", "F3", "F6")
+    with pytest.raises(RegistrationError, match="nearly coplanar"):
+        register({k: fixed[k] for k in three}, {k: moving[k] for k in three}, 0.25)
+    near = {k: v + np.array([0.5, 0.0, 0.0]) for k, v in fixed.items()}
+    T = register(fixed, near, 0.25).T_moving_fixed
+    np.testing.assert_allclose(T[:3, 3], [0.5, 0.0, 0.0], atol=1e-9)  # mm
+    four = ("F0", "F3", "F6", "F7")
+    f, m = sets(np.random.default_rng(40), fle=0.05)
+    large = register({k: f[k] for k in four}, {k: m[k] for k in four}, 0.5)
+    assert large.fle_estimate.verdict == "too large" and "safe side" in large.warnings[0]
+    f, m = sets(np.random.default_rng(50), fle=0.6)
+    small = register({k: f[k] for k in four}, {k: m[k] for k in four}, 0.1)
+    assert small.fle_estimate.verdict == "too small"
+    assert small.fle_used_mm == pytest.approx(small.fle_estimate.fle_mm) and small.fle_used_mm > 0.3
+
+
 def test_icp_acceptance_at_its_limits():
     """A surface refinement replaces the paired points only with an ICP RMSE under 3 FLE +
     0.5 mm (FLE 0.25 mm: 1.25 mm; 0.4 mm: 1.7 mm) and a move of the vertebra under 2 mm
