@@ -596,6 +596,9 @@ def test_the_log_records_each_change_once_with_its_time_and_frame():
         "L3 left",
     )
     assert status["tracker_time_s"] == 1234.56789  # s, to the microsecond
+    assert status["depth_mm"] == pytest.approx(-TOL.standoff_mm, abs=1e-6)  # the tube stands off
+    unseen = run([frame(0.1, Stylus=stylus_at(TRAJ.entry_ct))])[0]  # no reference: nothing shown
+    assert unseen.outputs == {"StylusTipToReference": None, "GuideToReference": None}
     first = [e for e in run([full(0.0)])[0].events if e["event"] == "tool"]
     assert [(e["tool"], e["from"], e["to"]) for e in first] == [
         (t, "MISSING", "OK") for t in TOOLS_ORDER
@@ -634,6 +637,7 @@ def test_a_reregistration_remeasures_a_pointer_still_on_the_check_point():
     shift = np.array([2.0, 0.0, 0.0])
     held = run([full(0.0), *_touch(0.1, shift)])
     assert held[-1].status["state"] == "REFERENCE_MOVED"
+    assert held[-1].status["reference_moved"]["time_s"] == pytest.approx(0.4, abs=0.02)  # s
     again = run([Reregistration(0.7), *_touch(0.71, shift)], watch=held[-1].watch)
     frames = held[-1].watch.frames
     cleared = {"event": "latch cleared", "reason": "re-registration", "time_s": 0.7}
