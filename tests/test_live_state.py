@@ -669,3 +669,12 @@ def test_the_touch_is_measured_at_the_nearest_check_point_with_its_jitter():
         e for s in run([full(0.0), *jitter]) for e in s.events if e["event"] == "reference check"
     ]
     assert len(checks) == 1 and checks[0]["shift_mm"] < 0.05  # mm: the mean of the jitter
+
+
+def test_off_plan_past_1_mm_or_1_5_deg_and_back_below_0_8_of_them():
+    """The documented limits with literal values: OK at 0.9 mm / 1.4 deg, OFF_PLAN at 1.1 mm /
+    1.6 deg; once off, back only below 0.8 times both (1.2 deg: off at 1.25, OK at 1.15)."""
+    for offset, angle, state in ((0.9, 0.0, "OK"), (0.0, 1.4, "OK"), (1.1, 0.0, "OFF_PLAN")):
+        assert run([full(0.0, offset=offset, angle=angle)])[-1].status["state"] == state
+    back = run([full(0.0, offset=0.0, angle=a) for a in (1.6, 1.25, 1.15)])
+    assert [s.status["state"] for s in back] == ["OFF_PLAN", "OFF_PLAN", "OK"]
