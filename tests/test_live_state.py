@@ -597,6 +597,8 @@ def test_the_log_records_each_change_once_with_its_time_and_frame():
     )
     assert status["tracker_time_s"] == 1234.56789  # s, to the microsecond
     assert status["depth_mm"] == pytest.approx(-TOL.standoff_mm, abs=1e-6)  # the tube stands off
+    R_ref_tip = steps[2].outputs["StylusTipToReference"][:3, :3]  # the pointer's own rotation
+    np.testing.assert_allclose(R_ref_tip @ R_ref_tip.T, np.eye(3), atol=1e-12)
     unseen = run([frame(0.1, Stylus=stylus_at(TRAJ.entry_ct))])[0]  # no reference: nothing shown
     assert unseen.outputs == {"StylusTipToReference": None, "GuideToReference": None}
     first = [e for e in run([full(0.0)])[0].events if e["event"] == "tool"]
