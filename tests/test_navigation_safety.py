@@ -204,6 +204,40 @@ def test_paired_point_edges_fle_names_and_counts():
     assert small.fle_used_mm == pytest.approx(small.fle_estimate.fle_mm) and small.fle_used_mm > 0.3
 
 
+def test_outlier_f_test_at_its_quantile():
+    """The outlier's F test as documented (``_stands_out``): ``F = loo^2 dof / (3 g SSR)``,
+    ``g = 1 + TRE_rest(point)^2 / FLE^2``, against F(3, dof) at p = 0.001. A leave-one-out
+    error 1 % under the quantile's does not stand out, 1 % over it does."""
+    from scipy.stats import f as f_dist
+
+    from navigation.registration.fle import estimate_fle
+    from navigation.registration.paired_points import _stands_out
+    from navigation.registration.rigid import rigid_fit
+
+    rng = np.random.default_rng(31)
+    rest, point = FID[1:], FID[0] + np.array([40.0, 0.0, 0.0])  # outside the others: g > 1
+    noisy = rest + rng.normal(0, 0.25 / np.sqrt(3), rest.shape)
+    rest_fle = estimate_fle(rigid_fit(rest, noisy).residuals_mm, 0.25)
+    g = 1.0 + float(predicted_tre(rest, point[None], 1.0)[0]) ** 2
+    assert g > 1.3 and rest_fle.dof == 3 * 7 - 6
+    q = f_dist.ppf(1.0 - 0.001, 3, rest_fle.dof)
+    loo_mm = np.sqrt(q * 3.0 * g * rest_fle.ssr_mm2 / rest_fle.dof)
+    assert abs(loo_mm - 1.0) > 0.1  # mm: a scale where loo^2 and loo^3 differ
+    assert _stands_out(rest, point, 1.01 * loo_mm, rest_fle)
+    assert not _stands_out(rest, point, 0.99 * loo_mm, rest_fle)
+
+
+def test_coplanar_measure_is_the_rms_distance_from_the_plane_anywhere():
+    """``planarity_mm``: the RMS distance (mm) from the best-fit plane, wherever the set is."""
+    from navigation.registration.paired_points import planarity_mm
+
+    square = np.array([[0.0, 0.0, 0.0], [40.0, 0.0, 0.0], [0.0, 40.0, 0.0], [40.0, 40.0, 0.0]])
+    for shift in ([0.0, 0.0, 0.0], [300.0, -200.0, 900.0]):
+        assert planarity_mm(square + shift) == pytest.approx(0.0, abs=1e-9)
+        raised = square + shift + np.array([[0.0, 0.0, 1.0], [0, 0, -1], [0, 0, -1], [0, 0, 1]])
+        assert planarity_mm(raised) == pytest.approx(1.0, abs=1e-9)  # each 1 mm off the plane
+
+
 def test_icp_acceptance_at_its_limits():
     """A surface refinement replaces the paired points only with an ICP RMSE under 3 FLE +
     0.5 mm (FLE 0.25 mm: 1.25 mm; 0.4 mm: 1.7 mm) and a move of the vertebra under 2 mm
