@@ -238,6 +238,21 @@ def test_coplanar_measure_is_the_rms_distance_from_the_plane_anywhere():
         assert planarity_mm(raised) == pytest.approx(1.0, abs=1e-9)  # each 1 mm off the plane
 
 
+def test_an_outlier_among_four_is_refused_and_among_five_excluded():
+    """Excluding an outlier must leave 4 fiducials: among four, one 3 mm off (the others
+    exact) is refused naming it; among five it is excluded and the four register."""
+    names = ("F0", "F1", "F3", "F6", "F7")
+    fixed = {k: FID[int(k[1])] for k in names}
+    moving = {k: transform_points(T_REF_CT, v[None])[0] for k, v in fixed.items()}
+    moving["F3"] = moving["F3"] + np.array([3.0, 0.0, 0.0])
+    four = [k for k in names if k != "F1"]
+    with pytest.raises(RegistrationError, match=r"fiducial F3 is an outlier .* leaves 3 < 4"):
+        register({k: fixed[k] for k in four}, {k: moving[k] for k in four}, 0.25)
+    reg = register(fixed, moving, 0.25)
+    assert reg.outliers == ["F3"]
+    np.testing.assert_allclose(reg.T_moving_fixed, T_REF_CT, atol=1e-9)
+
+
 def test_icp_acceptance_at_its_limits():
     """A surface refinement replaces the paired points only with an ICP RMSE under 3 FLE +
     0.5 mm (FLE 0.25 mm: 1.25 mm; 0.4 mm: 1.7 mm) and a move of the vertebra under 2 mm
