@@ -456,3 +456,227 @@ def test_the_identity_is_not_seen_only_without_a_status(status, seen):
     near = np.eye(4)
     near[0, 3] = 2e-6  # a tool 2 um from the tracker's origin is a pose
     assert tool_reading(near, None)[0] is not None
+
+
+# ---- the watchdog's and the correction's edges, with literal values (the mutation run's ------
+# ---- survivors: docs/incoming/s5-mut.md) -------------------------------------------------------
+
+
+def test_a_tool_exactly_half_a_second_old_is_still_current():
+    """STALE is *older* than 0.5 s: at 0.5 s the last poses are current, 1/64 s later not."""
+    at = run([full(0.0), Tick(0.5)])[-1].status
+    assert at["state"] == "OK" and at["tools"]["Reference"] == {"age_s": 0.5, "state": "OK"}
+    past = run([full(0.0), Tick(0.5 + 1 / 64)])[-1].status
+    assert past["state"] == "NO_REFERENCE" and past["tools"]["Stylus"]["state"] == "STALE"
+
+
+def test_the_trackers_word_is_named_and_forgotten_once_the_tool_is_seen_again():
+    """A reading of None without a word is "not seen"; a tool seen again loses the word it had:
+    hidden later, it is named without it."""
+    hidden = {**full(0.1).readings, "Stylus": None}
+    later = frame(0.8, Reference=reference(), RobotMarker=robot_marker())
+    quiet = run([full(0.0), Frame(0.1, hidden), later])[-1].status
+    assert quiet["reason"] == "not updated for 0.5 s: Stylus (tracker: not seen)"
+    said = Frame(0.1, hidden, said={"Stylus": "MISSING"})
+    back = run([full(0.0), said, full(0.2), later])[-1].status
+    assert back["state"] == "STALE" and back["reason"] == "not updated for 0.5 s: Stylus"
+
+
+def _tube(*samples: tuple[float, float]) -> tuple[tuple[float, np.ndarray], ...]:
+    """A tube tip's history: (time s, x mm) pairs, the tip on the ct x axis. Dyadic times:
+    the window's edges are hit exactly."""
+    return tuple((float(s), np.array([x, 0.0, 0.0])) for s, x in samples)
+
+
+def test_the_tube_is_settled_over_the_last_half_second_by_the_means_of_its_halves():
+    """Settled: seen for 0.5 s at least (edge included), and the later quarter second's mean
+    tip within 0.2 mm (edge included) of the earlier's; the sample at the window's start and
+    the one at its middle count (to the earlier and to the later half)."""
+    from navigation.live.watchdog import _settled
+
+    still = _tube((0.0, 0.0), (0.25, 0.0), (0.5, 0.0))
+    assert _settled(still, 0.5)  # spans exactly 0.5 s, the first sample in the window
+    late_start = _tube((10.0, 0.0), (10.125, 0.0), (10.25, 0.0), (10.375, 0.0))
+    assert not _settled(late_start, 10.375)  # seen for 0.375 s only
+    assert _settled((*late_start, *_tube((10.5, 0.0))), 10.5)
+    # The means: 0.3 mm in the last sample moves the later half's mean 0.15 mm (settled); the
+    # sample at the middle is the later half's (with it the earlier half would read 0.15 mm).
+    assert _settled(_tube((0.0, 0.0), (0.25, 0.0), (0.5, 0.3)), 0.5)
+    assert not _settled(_tube((0.0, 0.0), (0.25, 0.3), (0.5, 0.3)), 0.5)
+    assert _settled(_tube((0.0, 0.0), (0.5, 0.2)), 0.5)  # 0.2 mm: within
+    assert not _settled(_tube((0.0, 0.0), (0.5, 0.25)), 0.5)
+    assert not _settled(_tube((0.0, 0.0), (0.75, 0.0)), 0.75)  # nothing in the earlier half
+    assert not _settled((), 1.0)
+
+
+def test_a_correction_is_redone_when_the_tube_moved_or_after_two_seconds():
+    """Where the tube is now: the mean tip over the last 0.25 s (edge included); moved when
+    more than 0.2 mm from the corrected tip; retried when the correction is more than 2 s old
+    even if the tube did not move. ``corrected`` records that mean and clears ``reached``."""
+    from navigation.live.watchdog import _not_corrected_here
+
+    zero = np.zeros(3)
+    tube = _tube((0.0, 0.0), (0.125, 0.0), (0.25, 0.9), (0.375, 0.0), (0.5, 0.0))
+    assert _not_corrected_here(Watch(tube=tube, corrected_s=0.0, corrected_tip=zero), 0.5)
+    at_edge = Watch(tube=_tube((0.5, 0.2)), corrected_s=0.0, corrected_tip=zero)
+    assert not _not_corrected_here(at_edge, 0.5)  # 0.2 mm: not moved
+    put = Watch(tube=_tube((2.0, 0.0), (2.0 + 1 / 64, 0.0)), corrected_s=0.0, corrected_tip=zero)
+    assert not _not_corrected_here(put, 2.0)  # 2 s old: not yet
+    assert _not_corrected_here(put, 2.0 + 1 / 64)  # older: again
+    assert _not_corrected_here(Watch(), 0.0)
+    after = corrected(replace(Watch(tube=tube), reached=True), 0.5)
+    assert after.corrected_s == 0.5 and after.reached is False
+    np.testing.assert_allclose(after.corrected_tip, [0.3, 0.0, 0.0], atol=1e-12)  # mm
+    assert corrected(Watch(), 1.0).corrected_tip is None
+
+
+def test_a_registration_read_again_is_new_only_when_its_transform_or_points_differ():
+    """A registration file re-saved or copied (the same numbers, as lists from JSON) does not
+    clear the REFERENCE_MOVED latch; a moved transform, a check point moved 0.1 mm, added or
+    dropped does."""
+    from navigation.live.watchdog import is_new_registration
+
+    T, points = SCENE.T_ref_ct, dict(SCENE.check_points_ref)
+    assert not is_new_registration(SCENE, T.copy(), {k: v.copy() for k, v in points.items()})
+    assert not is_new_registration(SCENE, T.tolist(), {k: v.tolist() for k, v in points.items()})
+    moved = T.copy()
+    moved[0, 3] += 0.1  # mm
+    assert is_new_registration(SCENE, moved, points)
+    shifted = {k: v + np.array([0.0, 0.1, 0.0]) for k, v in points.items()}
+    assert is_new_registration(SCENE, T, shifted)
+    assert is_new_registration(SCENE, T, {**points, "CP2": np.array([1.0, 2.0, 3.0])})
+    assert is_new_registration(SCENE, T, {})
+
+
+def test_the_log_records_each_change_once_with_its_time_and_frame():
+    """The session log (the events): the connection, each tool's and the state's change once,
+    with its time (s) and frame number; the status names its format, frame and trajectory."""
+    steps = run(
+        [
+            Connection(0.0, True),
+            full(0.1),
+            Frame(0.2, full(0.2).readings, tracker_s=1234.56789012),
+            frame(0.75, Reference=reference(), RobotMarker=robot_marker()),
+        ]
+    )
+    ok = [{"event": "tool", "tool": t, "from": "MISSING", "to": "OK"} for t in TOOLS_ORDER]
+    expected = [
+        {"event": "connection", "connected": True, "time_s": 0.0, "frame": 0},
+        *[{**e, "time_s": 0.1, "frame": 1} for e in ok],
+        {
+            "event": "state",
+            "from": "NO_TRACKER",
+            "to": "OK",
+            "reason": "",
+            "time_s": 0.1,
+            "frame": 1,
+        },
+        {
+            "event": "tool",
+            "tool": "Stylus",
+            "from": "OK",
+            "to": "STALE",
+            "time_s": 0.75,
+            "frame": 3,
+        },
+        {
+            "event": "state",
+            "from": "OK",
+            "to": "STALE",
+            "reason": "not updated for 0.5 s: Stylus",
+            "time_s": 0.75,
+            "frame": 3,
+        },
+    ]
+    assert [e for s in steps for e in s.events] == expected
+    status = steps[2].status
+    assert (status["format"], status["frame"], status["trajectory"]) == (
+        "navigation-status/1",
+        2,
+        "L3 left",
+    )
+    assert status["tracker_time_s"] == 1234.56789  # s, to the microsecond
+    assert status["depth_mm"] == pytest.approx(-TOL.standoff_mm, abs=1e-6)  # the tube stands off
+    R_ref_tip = steps[2].outputs["StylusTipToReference"][:3, :3]  # the pointer's own rotation
+    np.testing.assert_allclose(R_ref_tip @ R_ref_tip.T, np.eye(3), atol=1e-12)
+    unseen = run([frame(0.1, Stylus=stylus_at(TRAJ.entry_ct))])[0]  # no reference: nothing shown
+    assert unseen.outputs == {"StylusTipToReference": None, "GuideToReference": None}
+    first = [e for e in run([full(0.0)])[0].events if e["event"] == "tool"]
+    assert [(e["tool"], e["from"], e["to"]) for e in first] == [
+        (t, "MISSING", "OK") for t in TOOLS_ORDER
+    ]  # a first event a frame: from the unknown
+
+
+TOOLS_ORDER = ("Reference", "Stylus", "RobotMarker")
+
+
+def test_reached_is_set_once_the_tube_is_on_the_plan_after_a_correction():
+    """``reached``: the tube seen OK since the last correction (the session's word on where
+    the robot is); cleared by ``corrected``, set by an OK frame, kept when off again."""
+    steps = run([full(k / 60, offset=1.5) for k in range(40)])
+    after = corrected(steps[-1].watch, steps[-1].status["time_s"])
+    off = run([full(1.0, offset=1.5)], watch=after)[-1].watch
+    assert after.reached is False and off.reached is False
+    on, again = run([full(1.1, offset=0.3), full(1.2, offset=1.5)], watch=off)
+    assert on.status["state"] == "OK" and on.watch.reached is True
+    assert again.status["state"] == "OFF_PLAN" and again.watch.reached is True
+
+
+def test_a_message_of_another_type_keeps_the_tracker_alive():
+    """A tick carrying the time of a STATUS or IMAGE message (``data_s``): no NO_TRACKER until
+    2 s after it; an older data time never moves the last message back."""
+    alive = run([full(0.0), Tick(1.5, data_s=1.5), Tick(3.0)])[-1].status
+    assert alive["state"] == "NO_REFERENCE"  # 1.5 s since the last message
+    gone = run([full(0.0), Tick(1.5, data_s=1.5), Tick(3.6)])[-1].status
+    assert gone["state"] == "NO_TRACKER" and gone["reason"] == "no message for 2.1 s"
+    older = run([full(1.0), Tick(1.5, data_s=0.5), Tick(2.9)])[-1].status
+    assert older["state"] == "NO_REFERENCE"  # 1.9 s since the frame at 1.0 s
+
+
+def test_a_reregistration_remeasures_a_pointer_still_on_the_check_point():
+    """Re-registration clears the latch and the touch: the pointer held on the check point
+    through it is measured afresh (the array still bumped 2 mm: latched again)."""
+    shift = np.array([2.0, 0.0, 0.0])
+    held = run([full(0.0), *_touch(0.1, shift)])
+    assert held[-1].status["state"] == "REFERENCE_MOVED"
+    assert held[-1].status["reference_moved"]["time_s"] == pytest.approx(0.4, abs=0.02)  # s
+    again = run([Reregistration(0.7), *_touch(0.71, shift)], watch=held[-1].watch)
+    frames = held[-1].watch.frames
+    cleared = {"event": "latch cleared", "reason": "re-registration", "time_s": 0.7}
+    assert again[0].events[0] == {**cleared, "frame": frames}  # then the state change
+    checks = [e for s in again for e in s.events if e["event"] == "reference check"]
+    assert len(checks) == 1 and checks[0]["shift_mm"] == pytest.approx(2.0, abs=1e-6)
+    assert again[-1].status["state"] == "REFERENCE_MOVED"
+
+
+def test_the_touch_is_measured_at_the_nearest_check_point_with_its_jitter():
+    """Two check points: the touch is the nearest one's (not the first named). A tip
+    jittering +-0.2 mm about the point (each sample within the 0.5 mm stillness) is still."""
+    T_ref_ct = invert_transform(T_CT_REF)
+    far = (T_ref_ct @ np.append(CP_CT + np.array([0.0, 0.0, 30.0]), 1.0))[:3]
+    scene = replace(SCENE, check_points_ref={"A": far, **SCENE.check_points_ref})
+    steps = run([full(0.0), *_touch(0.1, np.array([0.3, 0.0, 0.0]))], scene=scene)
+    checks = [e for s in steps for e in s.events if e["event"] == "reference check"]
+    assert [(c["point"], c["shift_mm"]) for c in checks] == [("CP", pytest.approx(0.3, abs=1e-6))]
+    jitter = [
+        frame(
+            0.1 + k / 60,
+            Reference=reference(),
+            Stylus=stylus_at(CP_CT + np.array([0.2 * (-1) ** k, 0.0, 0.0])),
+            RobotMarker=robot_marker(),
+        )
+        for k in range(30)
+    ]
+    checks = [
+        e for s in run([full(0.0), *jitter]) for e in s.events if e["event"] == "reference check"
+    ]
+    assert len(checks) == 1 and checks[0]["shift_mm"] < 0.05  # mm: the mean of the jitter
+
+
+def test_off_plan_past_1_mm_or_1_5_deg_and_back_below_0_8_of_them():
+    """The documented limits with literal values: OK at 0.9 mm / 1.4 deg, OFF_PLAN at 1.1 mm /
+    1.6 deg; once off, back only below 0.8 times both (1.2 deg: off at 1.25, OK at 1.15)."""
+    for offset, angle, state in ((0.9, 0.0, "OK"), (0.0, 1.4, "OK"), (1.1, 0.0, "OFF_PLAN")):
+        assert run([full(0.0, offset=offset, angle=angle)])[-1].status["state"] == state
+    back = run([full(0.0, offset=0.0, angle=a) for a in (1.6, 1.25, 1.15)])
+    assert [s.status["state"] for s in back] == ["OFF_PLAN", "OFF_PLAN", "OK"]

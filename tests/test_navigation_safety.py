@@ -174,6 +174,100 @@ def test_fre_bound_is_the_chi_square_quantile():
     assert np.percentile(fres, 99) == pytest.approx(fre_bound(0.25, 8, p=0.01), rel=0.03)
 
 
+def test_paired_point_edges_fle_names_and_counts():
+    """The refusals' edges: an FLE that is not a positive number; two adjacent names swapped;
+    three fiducials (enough points, always coplanar); a set 0.5 mm from the fixed one is not
+    the same file twice; four fiducials get the FLE verdict (too large, too small)."""
+    fixed, moving = sets(np.random.default_rng(30))
+    plain = register(fixed, moving, 0.25)
+    assert plain.fle_estimate.verdict == "plausible" and plain.warnings == []
+    for fle in (0.0, -0.25, float("nan"), float("inf")):
+        with pytest.raises(InputError, match="a positive localisation error"):
+            register(fixed, moving, fle)
+    adjacent = dict(moving)
+    adjacent["F3"], adjacent["F4"] = moving["F4"], moving["F3"]
+    with pytest.raises(RegistrationError, match="F3 and F4 look swapped"):
+        register(fixed, adjacent, 0.25)
+    three = ("F0", "F3", "F6")
+    with pytest.raises(RegistrationError, match="nearly coplanar"):
+        register({k: fixed[k] for k in three}, {k: moving[k] for k in three}, 0.25)
+    near = {k: v + np.array([0.5, 0.0, 0.0]) for k, v in fixed.items()}
+    T = register(fixed, near, 0.25).T_moving_fixed
+    np.testing.assert_allclose(T[:3, 3], [0.5, 0.0, 0.0], atol=1e-9)  # mm
+    four = ("F0", "F3", "F6", "F7")
+    f, m = sets(np.random.default_rng(40), fle=0.05)
+    large = register({k: f[k] for k in four}, {k: m[k] for k in four}, 0.5)
+    assert large.fle_estimate.verdict == "too large" and "safe side" in large.warnings[0]
+    f, m = sets(np.random.default_rng(50), fle=0.6)
+    small = register({k: f[k] for k in four}, {k: m[k] for k in four}, 0.1)
+    assert small.fle_estimate.verdict == "too small"
+    assert small.fle_used_mm == pytest.approx(small.fle_estimate.fle_mm) and small.fle_used_mm > 0.3
+
+
+def test_outlier_f_test_at_its_quantile():
+    """The outlier's F test as documented (``_stands_out``): ``F = loo^2 dof / (3 g SSR)``,
+    ``g = 1 + TRE_rest(point)^2 / FLE^2``, against F(3, dof) at p = 0.001. A leave-one-out
+    error 1 % under the quantile's does not stand out, 1 % over it does."""
+    from scipy.stats import f as f_dist
+
+    from navigation.registration.fle import estimate_fle
+    from navigation.registration.paired_points import _stands_out
+    from navigation.registration.rigid import rigid_fit
+
+    rng = np.random.default_rng(31)
+    rest, point = FID[1:], FID[0] + np.array([40.0, 0.0, 0.0])  # outside the others: g > 1
+    noisy = rest + rng.normal(0, 0.25 / np.sqrt(3), rest.shape)
+    rest_fle = estimate_fle(rigid_fit(rest, noisy).residuals_mm, 0.25)
+    g = 1.0 + float(predicted_tre(rest, point[None], 1.0)[0]) ** 2
+    assert g > 1.3 and rest_fle.dof == 3 * 7 - 6
+    q = f_dist.ppf(1.0 - 0.001, 3, rest_fle.dof)
+    loo_mm = np.sqrt(q * 3.0 * g * rest_fle.ssr_mm2 / rest_fle.dof)
+    assert abs(loo_mm - 1.0) > 0.1  # mm: a scale where loo^2 and loo^3 differ
+    assert _stands_out(rest, point, 1.01 * loo_mm, rest_fle)
+    assert not _stands_out(rest, point, 0.99 * loo_mm, rest_fle)
+
+
+def test_coplanar_measure_is_the_rms_distance_from_the_plane_anywhere():
+    """``planarity_mm``: the RMS distance (mm) from the best-fit plane, wherever the set is."""
+    from navigation.registration.paired_points import planarity_mm
+
+    square = np.array([[0.0, 0.0, 0.0], [40.0, 0.0, 0.0], [0.0, 40.0, 0.0], [40.0, 40.0, 0.0]])
+    for shift in ([0.0, 0.0, 0.0], [300.0, -200.0, 900.0]):
+        assert planarity_mm(square + shift) == pytest.approx(0.0, abs=1e-9)
+        raised = square + shift + np.array([[0.0, 0.0, 1.0], [0, 0, -1], [0, 0, -1], [0, 0, 1]])
+        assert planarity_mm(raised) == pytest.approx(1.0, abs=1e-9)  # each 1 mm off the plane
+
+
+def test_an_outlier_among_four_is_refused_and_among_five_excluded():
+    """Excluding an outlier must leave 4 fiducials: among four, one 3 mm off (the others
+    exact) is refused naming it; among five it is excluded and the four register."""
+    names = ("F0", "F1", "F3", "F6", "F7")
+    fixed = {k: FID[int(k[1])] for k in names}
+    moving = {k: transform_points(T_REF_CT, v[None])[0] for k, v in fixed.items()}
+    moving["F3"] = moving["F3"] + np.array([3.0, 0.0, 0.0])
+    four = [k for k in names if k != "F1"]
+    with pytest.raises(RegistrationError, match=r"fiducial F3 is an outlier .* leaves 3 < 4"):
+        register({k: fixed[k] for k in four}, {k: moving[k] for k in four}, 0.25)
+    reg = register(fixed, moving, 0.25)
+    assert reg.outliers == ["F3"]
+    np.testing.assert_allclose(reg.T_moving_fixed, T_REF_CT, atol=1e-9)
+
+
+def test_icp_acceptance_at_its_limits():
+    """A surface refinement replaces the paired points only with an ICP RMSE under 3 FLE +
+    0.5 mm (FLE 0.25 mm: 1.25 mm; 0.4 mm: 1.7 mm) and a move of the vertebra under 2 mm
+    (literal values: a test reading TOL passes a limit that drifted)."""
+    from navigation.registration.paired_points import icp_acceptance
+
+    assert icp_acceptance(1.24, 1.99, 0.25)
+    assert not icp_acceptance(1.25, 0.5, 0.25)  # at the RMSE limit: not under it
+    assert icp_acceptance(1.69, 0.5, 0.4) and not icp_acceptance(1.71, 0.5, 0.4)
+    assert not icp_acceptance(0.3, 2.0, 0.25)  # a 2 mm move: ICP slid to another surface
+    assert not icp_acceptance(1.3, 2.5, 0.25)  # both beyond
+    assert icp_acceptance(0.3, 2.9, 0.25, max_change_mm=3.0)
+    assert not icp_acceptance(0.3, 3.0, 0.25, max_change_mm=3.0)
+
+
 def _pivot_file(tmp_path, poses, name="pivot.csv"):
     return write_ndi_poses(tmp_path / name, poses)
 
