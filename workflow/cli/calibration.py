@@ -80,7 +80,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         write_poses(work / "validation_poses.csv", val.pose_id, val.pose)
         write_measurements(work / "validation_measurements.csv", val.rows)
         write_json(work / "truth.json", truth)
-    out = args.out
+    out = str(args.out).rstrip("/") or "/"  # sim/ and sim name one folder
     print(
         f"wrote {len(bench.pose_id)} poses ({args.poses}; rank {rank}, O1 {o1:.4g}, "
         f"condition {cond:.4g}) and {len(bench.rows)} shots to {out}/poses.csv, "

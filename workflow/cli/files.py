@@ -31,7 +31,9 @@ def cmd_check(args: argparse.Namespace) -> int:
     results = Counter(_check_one(path, in_folder) for path, in_folder in paths)
     failed, skipped = results["failed"], results["skipped"]
     if skipped:
-        print(f"({skipped} files in the folders are of no format the product reads: skipped)")
+        files = "1 file" if skipped == 1 else f"{skipped} files"
+        files += " in the folders " + ("is" if skipped == 1 else "are")
+        print(f"({files} of no format the product reads: skipped)")
     if len(paths) == skipped:  # nothing was checked: not a pass
         print(
             f"spine-nav check: {', '.join(args.files)}: no file of a format the product reads",

@@ -385,10 +385,9 @@ def _report(session, links, args) -> None:
     if links is not None:
         lat = session.latency
         dropped = dict(links.tracker.deframer.dropped)
-        print(
-            f"latency arrival -> status sent: p50 {lat.percentile_ms(50)} ms, p99 "
-            f"{lat.percentile_ms(99)} ms; dropped {dropped or 'nothing'}"
-        )
+        p50, p99 = lat.percentile_ms(50), lat.percentile_ms(99)
+        timing = "no status sent" if p50 is None else f"p50 {p50} ms, p99 {p99} ms"
+        print(f"latency arrival -> status sent: {timing}; dropped {dropped or 'nothing'}")
     if session.corrections:
         print(f"{session.corrections} robot corrections computed")
     written = [p for p in (args.out, args.record, args.command_out) if p]

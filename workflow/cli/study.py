@@ -144,7 +144,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         registration=args.registration,
     )
     print_summary(study)
-    print(f"wrote {args.out}/report.md, report.html, screws.csv and the plots")
+    print(f"wrote {Path(args.out) / 'report.md'}, report.html, screws.csv and the plots")
     return 0
 
 
