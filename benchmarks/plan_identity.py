@@ -107,6 +107,9 @@ def compare(old_path: Path, new_path: Path) -> int:
         f"{ENTRY_MM} mm, {AXIS_DEG} deg"
     )
     both = [k for k in set(old) & set(new) if "margins" in old[k] and "margins" in new[k]]
+    fields = ("screw", "entry_mm", "axis", "refused")
+    same = [k for k in both if all(old[k][f] == new[k][f] for f in fields)]
+    print(f"screw, entry and axis bitwise equal (the JSON floats) on {len(same)} of {len(both)}")
     margins = [k for k in both if old[k]["margins"] != new[k]["margins"]]
     print(f"margins records (every field) compared on {len(both)}, differ on {len(margins)}")
     for key in sorted(margins):

@@ -14,6 +14,7 @@ from skimage.graph import MCP_Geometric
 from common.errors import SpineNavError
 from navigation.planning.margins import ENTRY_SETTLE_MM
 from navigation.planning.raycast import occupancy
+from navigation.planning.trilinear import trilinear
 from navigation.planning.vertebra_frame import VertebraFrame
 
 GRID_MM = 1.0
@@ -68,9 +69,10 @@ class SdfGrid:
         self._exact = band.astype(np.float32)
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
-        idx = ((points.reshape(-1, 3) - self.lo) / GRID_MM).T
-        out = ndimage.map_coordinates(self.values, idx, order=1, mode="nearest")
-        return out.reshape(points.shape[:-1])
+        """The grid's signed distance (mm, float32) at points (..., 3) (vertebra frame, mm),
+        trilinear, the nearest face's value beyond the box: scipy's ``map_coordinates``
+        (order 1, ``nearest``), bit for bit (:func:`navigation.planning.trilinear.trilinear`)."""
+        return trilinear(self.values, points, self.lo, GRID_MM, "nearest")
 
     def estimate(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The grid's signed distance at points (M, 3) and a bound on its error (M,), mm
@@ -78,7 +80,7 @@ class SdfGrid:
         voxel centres it interpolates hold exact distances (the band), ``FAR_ERROR_MM`` where
         some hold the distance transform's, infinite outside the grid's box."""
         idx = ((points.reshape(-1, 3) - self.lo) / GRID_MM).T
-        exact = ndimage.map_coordinates(self._exact, idx, order=1, mode="constant", cval=0.0)
+        exact = trilinear(self._exact, points.reshape(-1, 3), self.lo, GRID_MM, "constant")
         top = np.array(self.values.shape, float)[:, None] - 1.0
         boxed = np.all((idx >= 0.0) & (idx <= top), axis=0)
         error = np.where(exact >= 1.0 - 1e-6, EXACT_ERROR_MM, FAR_ERROR_MM)
