@@ -1,4 +1,4 @@
-"""The left-right symmetry plane (navigation.planning.vertebra_frame.symmetry_plane, mirror ICP):
+"""The left-right symmetry plane (navigation.planning.frame_symmetry.symmetry_plane, mirror ICP):
 found on a shape with one known plane of symmetry, turned and moved, and on a real vertebra
 the same plane as the robust cost's own minimum."""
 
@@ -12,8 +12,9 @@ from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 from anatomy_helpers import human
+from navigation.planning.frame_symmetry import SYMMETRY_CAP_MM, symmetry_plane
+from navigation.planning.frame_symmetry import mirror as _mirror
 from navigation.planning.raycast import occupancy_grid, raycasting_scene
-from navigation.planning.vertebra_frame import SYMMETRY_CAP_MM, _mirror, symmetry_plane
 
 
 def _mirror_symmetric_shape() -> trimesh.Trimesh:

@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 from anatomy_helpers import human
 from benchmarks.bench_planning import moved_copy
 from navigation.planning.corridor import GRID_MM, SdfGrid
+from navigation.planning.frame_symmetry import symmetry_plane
 from navigation.planning.raycast import occupancy_grid, raycasting_scene
 from navigation.planning.vertebra_frame import (
     GRID_MM as FRAME_GRID_MM,
@@ -23,7 +24,6 @@ from navigation.planning.vertebra_frame import (
     _fit_plane,
     canal_axis,
     find_frame,
-    symmetry_plane,
 )
 
 

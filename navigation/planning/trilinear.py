@@ -24,7 +24,9 @@ from scipy import ndimage
 
 
 @numba.njit(cache=True, inline="always")
-def _axis(c: float, size: int, nearest: bool) -> tuple[bool, int, int, float, float]:  # pragma: no cover - compiled
+def _axis(
+    c: float, size: int, nearest: bool
+) -> tuple[bool, int, int, float, float]:  # pragma: no cover - compiled
     """One axis of a lookup at index ``c`` on ``size`` voxels, as scipy takes it: inside,
     the lower and upper voxels and their weights."""
     top = size - 1.0

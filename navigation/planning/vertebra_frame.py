@@ -4,14 +4,15 @@ A plan must belong to the vertebra, not to the CT's axes: patients lie tilted, t
 spine is lordotic (L5's endplates are tilted 20-30 deg from the scanner's axial plane) and
 scoliotic vertebrae rotate. The frame is built from the anatomy:
 
-1. **Left-right symmetry plane**: the plane whose mirror image of the surface lies closest to
-   the surface itself (robust mean of the mirrored points' distances, open3d unsigned
-   distance), started from the principal axes of the bone and the file's x axis, refined by
-   point-to-plane ICP of the mirrored surface (open3d closest points, scipy least squares).
-   Its normal is the left-right axis.
+1. **Left-right symmetry plane** (:mod:`navigation.planning.frame_symmetry`): the plane
+   whose mirror image of the surface lies closest to the surface itself (robust mean of the
+   mirrored points' distances, open3d unsigned distance), started from the principal axes of
+   the bone and the file's x axis, refined by point-to-plane ICP of the mirrored surface
+   (open3d closest points, scipy least squares). Its normal is the left-right axis.
 2. **Canal axis**: the spinal canal is the one through-hole of a vertebra. Looking along a
    direction in the symmetry plane, the bone's silhouette (every triangle filled, OpenCV)
-   shows the canal as an enclosed hole on the midline; the direction with the largest hole is
+   shows the canal as an enclosed hole on the midline
+   (:mod:`navigation.planning.frame_silhouette`); the direction with the largest hole is
    the canal's axis.
 3. **Anterior**: the vertebral body is the thickest part of the bone; the direction from the
    canal to the deepest inside point (Euclidean distance transform, scipy) is anterior.
@@ -36,28 +37,28 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import open3d as o3d
 import trimesh
 from scipy import ndimage
-from scipy.optimize import least_squares, root_scalar
+from scipy.optimize import root_scalar
 
 from common.errors import SpineNavError
 from common.geometry import perpendicular_basis
+from navigation.planning.frame_silhouette import (
+    SILHOUETTE_MM,
+    canal_hole,
+    outline_mesh,
+    silhouette,
+    voxel_silhouette,
+)
+from navigation.planning.frame_symmetry import symmetry_plane, unit
 from navigation.planning.raycast import occupancy_grid, raycasting_scene
 from navigation.tolerances import TOL
 from robot.transforms import make_transform, transform_points
 
-SILHOUETTE_MM = 0.5  # pixel size of the canal silhouettes
 GRID_MM = 1.0  # voxel size of the inside grid (body depth, body points)
 OUTLINE_VOXEL_MM = 0.75
-SYMMETRY_SAMPLES = 1000
-SAME_START_DEG = 10.0  # symmetry starts closer than this are one start
-SYMMETRY_CAP_MM = 4.0  # robust cap on a mirrored point's distance (real bone is asymmetric)
-SYMMETRY_ROUNDS = 30  # mirror ICP rounds at most
-SYMMETRY_XTOL_RAD = 1e-5  # a round that turns the plane less than this
-SYMMETRY_XTOL_MM = 1e-3  # and moves it less than this ends the fit
 ENDPLATE_CONE_DEG = (30.0, 40.0)  # a face's normal this near the axis counts fully, to none
 RAMP_MM = 2.0  # the endplate selection's edges fade over this width (mm)
 ENDPLATE_ROUNDS = 12  # secant steps of the endplate's fixed point, at most
@@ -139,152 +140,6 @@ class VertebraFrame:
         }
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
-
-
-def _sphere_direction(
-    base: np.ndarray, x: np.ndarray, basis: tuple[np.ndarray, np.ndarray] | None = None
-) -> np.ndarray:
-    """The unit direction ``base`` turned by ``x[0]``, ``x[1]`` (rad, small) across it
-    (``basis``: :func:`common.geometry.perpendicular_basis` of ``base``, when known)."""
-    u, v = basis if basis is not None else perpendicular_basis(base)
-    return _unit(base + x[0] * u + x[1] * v)
-
-
-def symmetry_plane(
-    mesh: trimesh.Trimesh, scene: o3d.t.geometry.RaycastingScene, inside: np.ndarray
-) -> tuple[np.ndarray, float, float]:
-    """The left-right symmetry plane: unit normal n and offset c (plane n.x = c), robust RMS.
-
-    Started from the principal axes of the inside points and the file's x axis; the start
-    with the smallest mirrored distance after refinement wins.
-    """
-    pts, _ = trimesh.sample.sample_surface(mesh, SYMMETRY_SAMPLES, seed=0)
-    pts = np.asarray(pts)
-    centre = inside.mean(axis=0)
-    _, _, Vt = np.linalg.svd(inside - centre, full_matrices=False)
-    starts = [np.array([1.0, 0.0, 0.0]), *Vt]
-
-    def cost(n: np.ndarray, c: float) -> float:
-        q = o3d.core.Tensor(_mirror(pts, n, c).astype(np.float32))
-        d = scene.compute_distance(q).numpy().astype(float)
-        return float(np.mean(np.minimum(d, SYMMETRY_CAP_MM) ** 2))
-
-    # Refine the two most promising starts only, and the second only when it is another
-    # plane: within SAME_START_DEG of the first it converges to the same optimum (on real
-    # vertebrae the file's x axis and the principal axis are 0.5-1.2 deg apart).
-    starts = [_unit(s) for s in starts]
-    first = [cost(n0, float(centre @ n0)) for n0 in starts]
-    order = list(np.argsort(first)[:2])
-    if abs(starts[order[0]] @ starts[order[1]]) > np.cos(np.radians(SAME_START_DEG)):
-        order = order[:1]
-    face_normals = np.asarray(mesh.face_normals)
-    best = None
-    for k in order:
-        n, c = _mirror_icp(scene, face_normals, pts, starts[k], float(centre @ starts[k]))
-        value = cost(n, c)
-        if best is None or value < best[0]:
-            best = (value, n, c)
-    _, n, c = best
-    if n[0] < 0:  # the file's +x side, as a start: the sign is fixed later by handedness
-        n, c = -n, -c
-    return n, float(c), float(np.sqrt(best[0]))
-
-
-def _mirror(points: np.ndarray, n: np.ndarray, c: float) -> np.ndarray:
-    """Points (N, 3) mirrored in the plane n.x = c."""
-    return points - 2.0 * ((points @ n) - c)[:, None] * n
-
-
-def _mirror_icp(
-    scene: o3d.t.geometry.RaycastingScene,
-    face_normals: np.ndarray,
-    pts: np.ndarray,
-    n0: np.ndarray,
-    c0: float,
-) -> tuple[np.ndarray, float]:
-    """The plane (n, c) near ``(n0, c0)`` whose mirror image of ``pts`` lies on the surface:
-    point-to-plane ICP (each round: the mirrored points' closest surface points, open3d; then
-    the plane that puts the mirrored points on those points' tangent planes, scipy's
-    Levenberg-Marquardt on the three plane parameters). Points farther than
-    ``SYMMETRY_CAP_MM`` from the surface (real bone is asymmetric) do not pull, as in the
-    robust cost. Some ten closest-point queries, where a simplex search on the cost takes a
-    hundred distance queries; scipy and open3d offer no symmetry-plane fit, so the rounds are
-    written here.
-    """
-    x = np.zeros(3)
-    basis = perpendicular_basis(n0)
-    for _ in range(SYMMETRY_ROUNDS):
-        mirrored = _mirror(pts, _sphere_direction(n0, x[:2], basis), c0 + x[2])
-        found = scene.compute_closest_points(o3d.core.Tensor(mirrored.astype(np.float32)))
-        q = found["points"].numpy().astype(float)
-        normals = face_normals[found["primitive_ids"].numpy()]
-        keep = np.linalg.norm(mirrored - q, axis=1) < SYMMETRY_CAP_MM
-        if keep.sum() < 10:
-            break
-        p_k, q_k, nq_k = pts[keep], q[keep], normals[keep]
-
-        def residual(y: np.ndarray, p_k=p_k, q_k=q_k, nq_k=nq_k) -> np.ndarray:
-            moved = _mirror(p_k, _sphere_direction(n0, y[:2], basis), c0 + y[2])
-            return np.einsum("ij,ij->i", moved - q_k, nq_k)
-
-        y = least_squares(residual, x, method="lm").x
-        done = (
-            np.abs(y[:2] - x[:2]).max() < SYMMETRY_XTOL_RAD and abs(y[2] - x[2]) < SYMMETRY_XTOL_MM
-        )
-        x = y
-        if done:
-            break
-    return _sphere_direction(n0, x[:2], basis), float(c0 + x[2])
-
-
-def _silhouette(
-    vertices: np.ndarray, faces: np.ndarray, u: np.ndarray, v: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Filled projection of the mesh on the (u, v) plane (every triangle filled, OpenCV);
-    image indexed [u, v] and its origin (mm)."""
-    uv = np.column_stack([vertices @ u, vertices @ v])
-    lo = uv.min(axis=0) - 3.0
-    px = np.round((uv - lo) / SILHOUETTE_MM * 4.0).astype(np.int32)  # 2 bits of sub-pixel
-    shape = tuple((np.ceil((uv.max(axis=0) - lo + 3.0) / SILHOUETTE_MM)).astype(int))
-    img = np.zeros((shape[1], shape[0]), np.uint8)
-    cv2.fillPoly(img, list(px[faces]), 1, lineType=cv2.LINE_8, shift=2)
-    return img.T.astype(bool), lo
-
-
-def _voxel_silhouette(
-    inside: np.ndarray, u: np.ndarray, v: np.ndarray, pixel: float = GRID_MM
-) -> tuple[np.ndarray, np.ndarray]:
-    """Projection of the inside voxels on the (u, v) plane at ``pixel`` (the voxels' spacing),
-    the gaps of the grid's aliasing closed: a fast silhouette for searching directions."""
-    uv = np.column_stack([inside @ u, inside @ v])
-    lo = uv.min(axis=0) - 3.0 * pixel
-    ij = np.floor((uv - lo) / pixel).astype(int)
-    img = np.zeros(ij.max(axis=0) + 4, bool)
-    img[ij[:, 0], ij[:, 1]] = True
-    return ndimage.binary_closing(img, iterations=1), lo
-
-
-def _canal_hole(
-    sil: np.ndarray, lo: np.ndarray, u_mid: float, pixel: float = SILHOUETTE_MM
-) -> np.ndarray | None:
-    """Pixels (K, 2) of the enclosed hole nearest the midline u = u_mid, or None."""
-    holes = ndimage.binary_fill_holes(sil) & ~sil
-    labels, n = ndimage.label(holes)
-    if n == 0:
-        return None
-    best, best_area = None, 0
-    for lab, sl in enumerate(ndimage.find_objects(labels), start=1):
-        ij = np.argwhere(labels[sl] == lab) + [sl[0].start, sl[1].start]
-        u = lo[0] + pixel * ij[:, 0]
-        if u.min() > u_mid or u.max() < u_mid:  # the canal straddles the midline
-            continue
-        if len(ij) > best_area:
-            best, best_area = ij, len(ij)
-    return best
-
-
 def canal_axis(inside: np.ndarray, n: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray, float]:
     """Direction in the symmetry plane along which the canal is seen as the largest hole.
 
@@ -301,8 +156,8 @@ def canal_axis(inside: np.ndarray, n: np.ndarray, c: float) -> tuple[np.ndarray,
     def hole(psi: float, points: np.ndarray = inside, pixel: float = GRID_MM) -> tuple:
         d = np.cos(psi) * a + np.sin(psi) * b
         w = np.cross(n, d)
-        sil, lo = _voxel_silhouette(points, n, w, pixel)
-        ij = _canal_hole(sil, lo, c, pixel)
+        sil, lo = voxel_silhouette(points, n, w, pixel)
+        ij = canal_hole(sil, lo, c, pixel)
         if ij is None:
             return 0.0, None
         uv = lo + pixel * (ij.mean(axis=0) + 0.5)
@@ -322,19 +177,6 @@ def canal_axis(inside: np.ndarray, n: np.ndarray, c: float) -> tuple[np.ndarray,
     if d[2] < 0:
         d = -d
     return d, centre, area
-
-
-def _outline_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A copy of a mesh (vertices (N, 3), faces (F, 3)) simplified by vertex clustering on a
-    grid of 0.75 mm (open3d; the grid starts at the vertices' lower bounds, so it moves with
-    the frame the vertices are given in) for silhouettes: the outline moves by less than a
-    pixel and filling is faster."""
-    legacy = o3d.geometry.TriangleMesh(
-        o3d.utility.Vector3dVector(np.asarray(vertices, float)),
-        o3d.utility.Vector3iVector(np.asarray(faces, np.int32)),
-    )
-    small = legacy.simplify_vertex_clustering(OUTLINE_VOXEL_MM)
-    return np.asarray(small.vertices), np.asarray(small.triangles)
 
 
 def _ramp(x: np.ndarray, width: float) -> np.ndarray:
@@ -408,7 +250,7 @@ def _endplates(verts: np.ndarray, normals: np.ndarray, body_back_y: float) -> _E
 
 def _about_x(normal: np.ndarray) -> np.ndarray:
     """The rotation (3, 3) about x that turns z to ``normal`` kept in the y-z plane."""
-    z = _unit(np.array([0.0, normal[1], normal[2]]))
+    z = unit(np.array([0.0, normal[1], normal[2]]))
     return np.column_stack([[1.0, 0.0, 0.0], np.cross(z, [1.0, 0.0, 0.0]), z])
 
 
@@ -543,7 +385,7 @@ def find_frame(
     # The canal's outline seen along z, from the mesh simplified in the frame (a moved copy of
     # the bone in the same frame gives the same outline).
     vertices_v = (vertices - origin) @ R
-    simple = _outline_mesh(vertices_v, faces)
+    simple = outline_mesh(vertices_v, faces)
     cx, cy, half_w, half_d = _canal_outline(simple, np.eye(3)[0], np.eye(3)[1], np.zeros(3))
     canal_v = np.array([cx, cy, 0.0])
     tilt = float(np.degrees(np.arccos(np.clip(R[:, 2] @ d, -1.0, 1.0))))
@@ -583,8 +425,8 @@ def _canal_outline(
 ) -> tuple[float, float, float, float]:
     """The canal's narrowest outline seen along x cross y: its centre (x, y relative to
     ``origin``), half width and half depth, mm."""
-    sil, lo = _silhouette(*outline, x, y)
-    ij = _canal_hole(sil, lo, float(origin @ x))
+    sil, lo = silhouette(*outline, x, y)
+    ij = canal_hole(sil, lo, float(origin @ x))
     if ij is None:
         raise AnatomyError("no spinal canal along the canal axis")
     uv = lo + SILHOUETTE_MM * (ij + 0.5)
