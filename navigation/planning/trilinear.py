@@ -6,8 +6,8 @@ at some 10^7 points a vertebra, in batches of a few thousand to a few hundred th
 filter's offsets, a switch on the data type and the boundary mode per corner, ~150 ns a point):
 a quarter of the planner's time. Written here as one loop compiled with numba: the same
 arithmetic in the same order as scipy's ``NI_GeometricTransform`` with order 1 (the index
-``(p - lo) / step``, clamped to the grid for ``nearest``, no value outside it for
-``constant``; the weights ``w0 = 1 - f``, ``w1 = 1 - w0`` of the fraction ``f``; the eight
+``(p - lo) / step``; beyond a face, for ``nearest``, the corners the face's voxels, for
+``constant`` no value; the weights ``w0 = 1 - f``, ``w1 = 1 - w0`` of the fraction ``f``; the eight
 corners summed in C order from 0.0, each the corner's value times the x, y, z weights in
 turn, in double precision; the sum rounded to the grid's float32), so the planner's choices
 and plans do not change by a bit (tests/test_trilinear.py compares the two on points inside,
@@ -28,18 +28,18 @@ def _axis(
     c: float, size: int, nearest: bool
 ) -> tuple[bool, int, int, float, float]:  # pragma: no cover - compiled
     """One axis of a lookup at index ``c`` on ``size`` voxels, as scipy takes it: inside,
-    the lower and upper voxels and their weights."""
-    top = size - 1.0
-    if c < 0.0 or c > top:
-        if not nearest:
-            return False, 0, 0, 0.0, 0.0
-        c = 0.0 if c < 0.0 else top
+    the lower and upper voxels and their weights. Beyond the grid (``nearest``) the weights
+    stay those of ``c``'s own fraction and both voxels are the face's, as scipy does it (a
+    clamped index would round differently)."""
+    if not nearest and (c < 0.0 or c > size - 1.0):
+        return False, 0, 0, 0.0, 0.0
     floor = np.floor(c)
     start = int(floor)
     w0 = 1.0 - (c - floor)
-    # scipy mirrors the corner past the last voxel (its weight is 0 there).
-    upper = start + 1 if start + 1 < size else max(size - 2, 0)
-    return True, start, upper, w0, 1.0 - w0
+    # Corners past a face are the face's voxel (at c == size - 1 the upper one weighs 0).
+    lower = min(max(start, 0), size - 1)
+    upper = min(max(start + 1, 0), size - 1)
+    return True, lower, upper, w0, 1.0 - w0
 
 
 @numba.njit(cache=True)
