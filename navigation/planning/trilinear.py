@@ -1,17 +1,18 @@
 """Trilinear lookups on a voxel grid, compiled (numba), equal bit for bit to scipy's.
 
-The planner's searches read its signed-distance grid (:class:`navigation.planning.corridor.SdfGrid`)
-at some 10^7 points a vertebra, in batches of a few thousand to a few hundred thousand.
-``scipy.ndimage.map_coordinates(order=1)`` runs its generic spline code there (a table of the
-filter's offsets, a switch on the data type and the boundary mode per corner, ~150 ns a point):
-a quarter of the planner's time. Written here as one loop compiled with numba: the same
-arithmetic in the same order as scipy's ``NI_GeometricTransform`` with order 1 (the index
+The planner's searches read its signed-distance grid
+(:class:`navigation.planning.corridor.SdfGrid`) at several million points a vertebra, in
+batches of a few thousand to a few hundred thousand. ``scipy.ndimage.map_coordinates(order=1)``
+runs its generic spline code there (a table of the filter's offsets, a switch on the data type
+and the boundary mode per corner: ~85 ns a point on points along lines), a fifth to a quarter
+of the planner's time. Here one loop compiled with numba (~18 ns a point) does the same
+arithmetic in the same order as scipy's ``NI_GeometricTransform`` with order 1: the index
 ``(p - lo) / step``; beyond a face, for ``nearest``, the corners the face's voxels, for
-``constant`` no value; the weights ``w0 = 1 - f``, ``w1 = 1 - w0`` of the fraction ``f``; the eight
-corners summed in C order from 0.0, each the corner's value times the x, y, z weights in
-turn, in double precision; the sum rounded to the grid's float32), so the planner's choices
-and plans do not change by a bit (tests/test_trilinear.py compares the two on points inside,
-on and beyond the grid's faces and exactly on voxel centres). No IEEE shortcut is allowed
+``constant`` no value; the weights ``w0 = 1 - f``, ``w1 = 1 - w0`` of the fraction ``f``; the
+eight corners summed in C order from 0.0, each the corner's value times the x, y, z weights in
+turn, in double precision; the sum rounded to the grid's float32. So the planner's choices and
+plans do not change by a bit (tests/test_trilinear.py compares the two on points inside, on
+and beyond the grid's faces and exactly on voxel centres). No IEEE shortcut is allowed
 (numba's default: no fastmath, no fused multiply-add). A point with a non-finite coordinate
 is left to scipy.
 """
