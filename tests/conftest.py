@@ -16,7 +16,17 @@ from robot.model import KinematicParameters, StewartRobot
 
 @pytest.fixture(scope="session", autouse=True)
 def _hermetic_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
-    os.environ["SPINE_NAV_CACHE"] = str(tmp_path_factory.mktemp("spine-nav-cache"))
+    """One empty cache for the run (learned FK seeds, calibration poses, planned phantoms).
+    Under xdist the workers share it, as the tests of one process do (and as the study's own
+    worker processes share the user's cache: every entry is written atomically, and a race
+    to build one is won by either, with the same content); otherwise each worker would train
+    and plan again what the other has already built."""
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        cache = tmp_path_factory.mktemp("spine-nav-cache")
+    else:
+        cache = tmp_path_factory.getbasetemp().parent / "spine-nav-cache"
+        cache.mkdir(exist_ok=True)
+    os.environ["SPINE_NAV_CACHE"] = str(cache)
     # A bug inside a command is shown as a traceback in the tests (users see one line).
     os.environ["SPINE_NAV_DEBUG"] = "1"
 

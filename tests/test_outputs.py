@@ -221,10 +221,15 @@ def test_a_corrupt_cache_entry_is_rebuilt_with_a_note(tmp_path, capsys):
     assert np.array_equal(np.load(path), np.arange(6.0))  # rebuilt in place
 
 
-def test_corrupt_calibration_poses_and_phantom_entries_are_rebuilt(robot, capsys):
+def test_corrupt_calibration_poses_and_phantom_entries_are_rebuilt(
+    robot, capsys, tmp_path, monkeypatch
+):
     from robot.learned_seed import cache_dir, robot_key
     from workflow.study.world import calibration_poses, phantom_case
 
+    # A cache of its own: the run's cache is shared by the xdist workers, whose tests must
+    # not read the garbage written here.
+    monkeypatch.setenv("SPINE_NAV_CACHE", str(tmp_path / "cache"))
     good = calibration_poses(robot, 20)
     path = cache_dir() / f"optimal-poses-{robot_key(robot)}-20.npy"
     path.write_bytes(b"\x93NUMPY garbage")

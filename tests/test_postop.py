@@ -232,7 +232,8 @@ def test_postop_bad_inputs(operated, tmp_path, capsys):
     cases = [
         ([ap], plan, ph, [], "two or more shots"),
         ([ap, ap], plan, ph, [], "30 deg apart"),
-        ([ap, moved], plan, ph, [], "another pose"),
+        # The moved shot first: refused on its own alignment (the AP's is not needed for it).
+        ([moved, ap], plan, ph, [], "another pose"),
         ([ap, empty], plan, ph, [], "empty or over-exposed"),
         ([ap, burnt], plan, ph, [], "saturated"),
         ([ap, lat], elsewhere, ph, [], "another level"),
