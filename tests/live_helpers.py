@@ -189,6 +189,16 @@ class Viewer:
         import pyigtl
 
         self.client = pyigtl.OpenIGTLinkClient("127.0.0.1", port)
+        # pyigtl's client reads with a 10 ms socket timeout and drops the part of a header it
+        # has when the timeout falls inside it (lassoan/pyigtl#16; OpenIGTLinkIO#65): the rest
+        # of the stream is then read out of step and no message completes again. A session's
+        # non-blocking sends split a message anywhere when the viewer falls behind (a loaded
+        # machine), its rest following a loop period later: with a second's timeout pyigtl
+        # keeps its framing. The client is pyigtl's own still; only its socket waits longer.
+        wait_until(self.client.is_connected, "pyigtl's client connected")
+        sock = self.client.socket
+        if sock is not None:  # None: its thread is reconnecting (then it keeps 10 ms)
+            sock.settimeout(1.0)
 
     def status_when(self, condition: Callable[[dict], bool], what: str) -> dict:
         """The first ``NavigationStatus`` received from now on for which ``condition`` holds."""

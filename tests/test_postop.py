@@ -42,10 +42,15 @@ def _placed(plan, rng):
     return out
 
 
+def _ct(ph: Path) -> PhantomCT:
+    img = nib.load(str(ph / "ct.nii.gz"))
+    return PhantomCT(np.asarray(img.dataobj), np.zeros(img.shape, np.int16), img.affine)
+
+
 @pytest.fixture(scope="module")
 def operated(tmp_path_factory, scanned_phantom):
     """The phantom's CT and plan (L3-L4), the screws as placed, and AP and lateral shots of
-    them: in ct (an untracked C-arm registered to the CT) and in ref (a tracked one)."""
+    them in ct (an untracked C-arm registered to the CT)."""
     folder = tmp_path_factory.mktemp("postop")
     ph = scanned_phantom
     plan = folder / "plan.json"
@@ -53,20 +58,30 @@ def operated(tmp_path_factory, scanned_phantom):
     assert main([*args, "--out", str(plan)]) == 0
     trajectories = load_plan(plan)
     truth = _placed(trajectories, np.random.default_rng(11))
-    img = nib.load(str(ph / "ct.nii.gz"))
-    ct = PhantomCT(np.asarray(img.dataobj), np.zeros(img.shape, np.int16), img.affine)
+    ap, lateral = take_shots(_ct(ph), list(truth.values()), np.random.default_rng(12), folder)
+    return ph, plan, trajectories, truth, {"ap": ap, "lateral": lateral}
+
+
+@pytest.fixture(scope="module")
+def tracked(operated, tmp_path_factory):
+    """The same placement's AP and lateral in ref (a tracked C-arm), and the registration
+    (T_ref_ct) that brings them into the CT. A fixture of its own: only its test needs these
+    two DRRs (the fast tests of this file do not)."""
+    ph, _, _, truth, _ = operated
+    folder = tmp_path_factory.mktemp("postop-tracked")
     T_ct_ref = np.array(json.loads((ph / "truth.json").read_text())["ref"]["T_ct_ref"])
     T_ref_ct = invert_transform(T_ct_ref)
-    screws = list(truth.values())
-    ap, lateral = take_shots(ct, screws, np.random.default_rng(12), folder)
-    tracked = take_shots(
-        ct, screws, np.random.default_rng(12), folder, T_ref_ct=T_ref_ct, stem="t_"
+    shots = take_shots(
+        _ct(ph),
+        list(truth.values()),
+        np.random.default_rng(12),
+        folder,
+        T_ref_ct=T_ref_ct,
+        stem="t_",
     )
-    shots = {"ap": ap, "lateral": lateral}
-    tracked = dict(zip(("ap", "lateral"), tracked, strict=True))
     reg = folder / "reg.json"
     write_json(reg, {"format": REGISTRATION, "T_moving_fixed": T_ref_ct.tolist()})
-    return ph, plan, trajectories, truth, shots, tracked, reg
+    return dict(zip(("ap", "lateral"), shots, strict=True)), reg
 
 
 def _run(ph, plan, shots, out, *extra):
@@ -88,7 +103,7 @@ def _run(ph, plan, shots, out, *extra):
 
 @pytest.mark.slow  # end to end: two shots' DRRs, the alignment and the fits
 def test_postop_measures_each_placed_screw_against_the_truth(operated, tmp_path, capsys):
-    ph, plan, trajectories, truth, shots, _, _ = operated
+    ph, plan, trajectories, truth, shots = operated
     out, figures = tmp_path / "postop.json", tmp_path / "figures"
     assert _run(ph, plan, [shots["ap"], shots["lateral"]], out, "--figures", str(figures)) == 0
     text = capsys.readouterr().out
@@ -125,8 +140,11 @@ def test_postop_measures_each_placed_screw_against_the_truth(operated, tmp_path,
 
 
 @pytest.mark.slow  # end to end: two shots' DRRs, the alignment and the fits
-def test_shots_of_a_tracked_carm_are_brought_in_by_the_registration(operated, tmp_path, capsys):
-    ph, plan, _, truth, _, tracked, reg = operated
+def test_shots_of_a_tracked_carm_are_brought_in_by_the_registration(
+    operated, tracked, tmp_path, capsys
+):
+    ph, plan, _, truth, _ = operated
+    tracked, reg = tracked
     out = tmp_path / "postop.json"
     shots = [tracked["ap"], tracked["lateral"]]
     # The plan has a level beyond the shots' field too: not measured, and said so.
@@ -187,7 +205,7 @@ def _moved(shot: Path, to: Path, offset_mm: list[float]) -> Path:
 def test_a_shot_a_little_off_its_recorded_pose_is_aligned_to_its_ct(operated, tmp_path, capsys):
     # The registration's error, or a C-arm's tracking error, puts the lateral's anatomy 2 mm
     # beside where its recorded pose does: aligned to the CT, the screws are measured as well.
-    ph, plan, _, truth, shots, _, _ = operated
+    ph, plan, _, truth, shots = operated
     moved = _moved(shots["lateral"], tmp_path / "lateral.png", [0.0, 1.2, 1.6])
     out = tmp_path / "postop.json"
     assert _run(ph, plan, [shots["ap"], moved], out) == 0
@@ -209,7 +227,7 @@ def _bad_shot(folder, name, L, source_shot, frame="ct"):
 
 
 def test_postop_bad_inputs(operated, tmp_path, capsys):
-    ph, plan, _, _, shots, _, _ = operated
+    ph, plan, _, _, shots = operated
     ap, lat = shots["ap"], shots["lateral"]
     # A lateral whose recorded pose is 8 mm (across its beam) from where it was taken.
     moved = _moved(lat, tmp_path / "moved.png", [0.0, 4.8, 6.4])
