@@ -226,46 +226,59 @@ def _bad_shot(folder, name, L, source_shot, frame="ct"):
     return png
 
 
+def _refused(ph, plan, shots, out, message, capsys, ct=None):
+    """``postop`` refuses (exit 2) with ``message`` on one line."""
+    if ct is None:
+        code = _run(ph, plan, shots, out)
+    else:
+        args = ["postop", "--ct", str(ct), "--plan", str(plan), "--shots", *map(str, shots)]
+        code = main([*args, "--out", str(out)])
+    assert code == 2, message
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err
+
+
 def test_postop_bad_inputs(operated, tmp_path, capsys):
+    """The refusals made before any shot is aligned to its CT (no image registration: fast)."""
     ph, plan, _, _, shots = operated
     ap, lat = shots["ap"], shots["lateral"]
-    # A lateral whose recorded pose is 8 mm (across its beam) from where it was taken.
-    moved = _moved(lat, tmp_path / "moved.png", [0.0, 4.8, 6.4])
-    # The CT upside down (its slices reversed under the same affine).
-    img = nib.load(str(ph / "ct.nii.gz"))
-    upside = tmp_path / "upside.nii.gz"
-    nib.save(nib.Nifti1Image(np.asarray(img.dataobj)[:, :, ::-1].copy(), img.affine), upside)
-    # Empty and burnt-out shots; a plan of screws that are not in the shots (another level).
+    # Empty and burnt-out shots.
     s_lat = shot_at(CArm(), "lateral", np.zeros(3))
     empty = _bad_shot(tmp_path, "empty", np.zeros((512, 512)), s_lat)
     burnt = _bad_shot(tmp_path, "burnt", np.full((512, 512), 5.0), s_lat)
+    (tmp_path / "notes.json").write_text("a user's file")
+    out = tmp_path / "out.json"
+    _refused(ph, plan, [ap], out, "two or more shots", capsys)
+    _refused(ph, plan, [ap, ap], out, "30 deg apart", capsys)
+    _refused(ph, plan, [ap, empty], out, "empty or over-exposed", capsys)
+    _refused(ph, plan, [ap, burnt], out, "saturated", capsys)
+    _refused(ph, plan, [ap, lat], out, "a label map?", capsys, ct=ph / "labels.nii.gz")
+    assert not out.exists()
+    assert _run(ph, plan, [ap, lat], tmp_path / "notes.json") == 2
+    assert "something else" in capsys.readouterr().err
+    assert (tmp_path / "notes.json").read_text() == "a user's file"
+
+
+@pytest.mark.slow  # each refusal is made on a shot aligned to its CT's DRR (seconds of CPU)
+def test_postop_refuses_shots_its_ct_and_plan_do_not_explain(operated, tmp_path, capsys):
+    ph, plan, _, _, shots = operated
+    ap, lat = shots["ap"], shots["lateral"]
+    out = tmp_path / "out.json"
+    # A lateral whose recorded pose is 8 mm (across its beam) from where it was taken. Listed
+    # first: refused on its own alignment (the AP's is not needed for that).
+    moved = _moved(lat, tmp_path / "moved.png", [0.0, 4.8, 6.4])
+    _refused(ph, plan, [moved, ap], out, "another pose", capsys)
+    # A plan of screws that are not in the shots (another level).
     elsewhere = tmp_path / "elsewhere.json"
     plan_data = json.loads(plan.read_text())
     for t in plan_data["trajectories"]:
         for key in ("entry_mm", "target_mm"):
             t[key][2] += 12.0  # the plan's screws 12 mm cranial: bone, no metal
     elsewhere.write_text(json.dumps(plan_data))
-    (tmp_path / "notes.json").write_text("a user's file")
-    out = tmp_path / "out.json"
-    cases = [
-        ([ap], plan, ph, [], "two or more shots"),
-        ([ap, ap], plan, ph, [], "30 deg apart"),
-        # The moved shot first: refused on its own alignment (the AP's is not needed for it).
-        ([moved, ap], plan, ph, [], "another pose"),
-        ([ap, empty], plan, ph, [], "empty or over-exposed"),
-        ([ap, burnt], plan, ph, [], "saturated"),
-        ([ap, lat], elsewhere, ph, [], "another level"),
-    ]
-    for shot_list, plan_file, _, extra, message in cases:
-        assert _run(ph, plan_file, shot_list, out, *extra) == 2, message
-        err = capsys.readouterr().err
-        assert message in err and err.count("\n") == 1, err
-    for ct, message in ((upside, "another orientation"), (ph / "labels.nii.gz", "a label map?")):
-        args = ["postop", "--ct", str(ct), "--plan", str(plan), "--shots", str(ap), str(lat)]
-        assert main([*args, "--out", str(out)]) == 2
-        err = capsys.readouterr().err
-        assert message in err and err.count("\n") == 1, err
+    _refused(ph, elsewhere, [ap, lat], out, "another level", capsys)
+    # The CT upside down (its slices reversed under the same affine).
+    img = nib.load(str(ph / "ct.nii.gz"))
+    upside = tmp_path / "upside.nii.gz"
+    nib.save(nib.Nifti1Image(np.asarray(img.dataobj)[:, :, ::-1].copy(), img.affine), upside)
+    _refused(ph, plan, [ap, lat], out, "another orientation", capsys, ct=upside)
     assert not out.exists()
-    assert _run(ph, plan, [ap, lat], tmp_path / "notes.json") == 2
-    assert "something else" in capsys.readouterr().err
-    assert (tmp_path / "notes.json").read_text() == "a user's file"
