@@ -42,10 +42,15 @@ def _placed(plan, rng):
     return out
 
 
+def _ct(ph: Path) -> PhantomCT:
+    img = nib.load(str(ph / "ct.nii.gz"))
+    return PhantomCT(np.asarray(img.dataobj), np.zeros(img.shape, np.int16), img.affine)
+
+
 @pytest.fixture(scope="module")
 def operated(tmp_path_factory, scanned_phantom):
     """The phantom's CT and plan (L3-L4), the screws as placed, and AP and lateral shots of
-    them: in ct (an untracked C-arm registered to the CT) and in ref (a tracked one)."""
+    them in ct (an untracked C-arm registered to the CT)."""
     folder = tmp_path_factory.mktemp("postop")
     ph = scanned_phantom
     plan = folder / "plan.json"
@@ -53,20 +58,30 @@ def operated(tmp_path_factory, scanned_phantom):
     assert main([*args, "--out", str(plan)]) == 0
     trajectories = load_plan(plan)
     truth = _placed(trajectories, np.random.default_rng(11))
-    img = nib.load(str(ph / "ct.nii.gz"))
-    ct = PhantomCT(np.asarray(img.dataobj), np.zeros(img.shape, np.int16), img.affine)
+    ap, lateral = take_shots(_ct(ph), list(truth.values()), np.random.default_rng(12), folder)
+    return ph, plan, trajectories, truth, {"ap": ap, "lateral": lateral}
+
+
+@pytest.fixture(scope="module")
+def tracked(operated, tmp_path_factory):
+    """The same placement's AP and lateral in ref (a tracked C-arm), and the registration
+    (T_ref_ct) that brings them into the CT. A fixture of its own: only its test needs these
+    two DRRs (the fast tests of this file do not)."""
+    ph, _, _, truth, _ = operated
+    folder = tmp_path_factory.mktemp("postop-tracked")
     T_ct_ref = np.array(json.loads((ph / "truth.json").read_text())["ref"]["T_ct_ref"])
     T_ref_ct = invert_transform(T_ct_ref)
-    screws = list(truth.values())
-    ap, lateral = take_shots(ct, screws, np.random.default_rng(12), folder)
-    tracked = take_shots(
-        ct, screws, np.random.default_rng(12), folder, T_ref_ct=T_ref_ct, stem="t_"
+    shots = take_shots(
+        _ct(ph),
+        list(truth.values()),
+        np.random.default_rng(12),
+        folder,
+        T_ref_ct=T_ref_ct,
+        stem="t_",
     )
-    shots = {"ap": ap, "lateral": lateral}
-    tracked = dict(zip(("ap", "lateral"), tracked, strict=True))
     reg = folder / "reg.json"
     write_json(reg, {"format": REGISTRATION, "T_moving_fixed": T_ref_ct.tolist()})
-    return ph, plan, trajectories, truth, shots, tracked, reg
+    return dict(zip(("ap", "lateral"), shots, strict=True)), reg
 
 
 def _run(ph, plan, shots, out, *extra):
@@ -88,7 +103,7 @@ def _run(ph, plan, shots, out, *extra):
 
 @pytest.mark.slow  # end to end: two shots' DRRs, the alignment and the fits
 def test_postop_measures_each_placed_screw_against_the_truth(operated, tmp_path, capsys):
-    ph, plan, trajectories, truth, shots, _, _ = operated
+    ph, plan, trajectories, truth, shots = operated
     out, figures = tmp_path / "postop.json", tmp_path / "figures"
     assert _run(ph, plan, [shots["ap"], shots["lateral"]], out, "--figures", str(figures)) == 0
     text = capsys.readouterr().out
@@ -125,8 +140,11 @@ def test_postop_measures_each_placed_screw_against_the_truth(operated, tmp_path,
 
 
 @pytest.mark.slow  # end to end: two shots' DRRs, the alignment and the fits
-def test_shots_of_a_tracked_carm_are_brought_in_by_the_registration(operated, tmp_path, capsys):
-    ph, plan, _, truth, _, tracked, reg = operated
+def test_shots_of_a_tracked_carm_are_brought_in_by_the_registration(
+    operated, tracked, tmp_path, capsys
+):
+    ph, plan, _, truth, _ = operated
+    tracked, reg = tracked
     out = tmp_path / "postop.json"
     shots = [tracked["ap"], tracked["lateral"]]
     # The plan has a level beyond the shots' field too: not measured, and said so.
@@ -187,7 +205,7 @@ def _moved(shot: Path, to: Path, offset_mm: list[float]) -> Path:
 def test_a_shot_a_little_off_its_recorded_pose_is_aligned_to_its_ct(operated, tmp_path, capsys):
     # The registration's error, or a C-arm's tracking error, puts the lateral's anatomy 2 mm
     # beside where its recorded pose does: aligned to the CT, the screws are measured as well.
-    ph, plan, _, truth, shots, _, _ = operated
+    ph, plan, _, truth, shots = operated
     moved = _moved(shots["lateral"], tmp_path / "lateral.png", [0.0, 1.2, 1.6])
     out = tmp_path / "postop.json"
     assert _run(ph, plan, [shots["ap"], moved], out) == 0
@@ -208,45 +226,59 @@ def _bad_shot(folder, name, L, source_shot, frame="ct"):
     return png
 
 
+def _refused(ph, plan, shots, out, message, capsys, ct=None):
+    """``postop`` refuses (exit 2) with ``message`` on one line."""
+    if ct is None:
+        code = _run(ph, plan, shots, out)
+    else:
+        args = ["postop", "--ct", str(ct), "--plan", str(plan), "--shots", *map(str, shots)]
+        code = main([*args, "--out", str(out)])
+    assert code == 2, message
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err
+
+
 def test_postop_bad_inputs(operated, tmp_path, capsys):
-    ph, plan, _, _, shots, _, _ = operated
+    """The refusals made before any shot is aligned to its CT (no image registration: fast)."""
+    ph, plan, _, _, shots = operated
     ap, lat = shots["ap"], shots["lateral"]
-    # A lateral whose recorded pose is 8 mm (across its beam) from where it was taken.
-    moved = _moved(lat, tmp_path / "moved.png", [0.0, 4.8, 6.4])
-    # The CT upside down (its slices reversed under the same affine).
-    img = nib.load(str(ph / "ct.nii.gz"))
-    upside = tmp_path / "upside.nii.gz"
-    nib.save(nib.Nifti1Image(np.asarray(img.dataobj)[:, :, ::-1].copy(), img.affine), upside)
-    # Empty and burnt-out shots; a plan of screws that are not in the shots (another level).
+    # Empty and burnt-out shots.
     s_lat = shot_at(CArm(), "lateral", np.zeros(3))
     empty = _bad_shot(tmp_path, "empty", np.zeros((512, 512)), s_lat)
     burnt = _bad_shot(tmp_path, "burnt", np.full((512, 512), 5.0), s_lat)
+    (tmp_path / "notes.json").write_text("a user's file")
+    out = tmp_path / "out.json"
+    _refused(ph, plan, [ap], out, "two or more shots", capsys)
+    _refused(ph, plan, [ap, ap], out, "30 deg apart", capsys)
+    _refused(ph, plan, [ap, empty], out, "empty or over-exposed", capsys)
+    _refused(ph, plan, [ap, burnt], out, "saturated", capsys)
+    _refused(ph, plan, [ap, lat], out, "a label map?", capsys, ct=ph / "labels.nii.gz")
+    assert not out.exists()
+    assert _run(ph, plan, [ap, lat], tmp_path / "notes.json") == 2
+    assert "something else" in capsys.readouterr().err
+    assert (tmp_path / "notes.json").read_text() == "a user's file"
+
+
+@pytest.mark.slow  # each refusal is made on a shot aligned to its CT's DRR (seconds of CPU)
+def test_postop_refuses_shots_its_ct_and_plan_do_not_explain(operated, tmp_path, capsys):
+    ph, plan, _, _, shots = operated
+    ap, lat = shots["ap"], shots["lateral"]
+    out = tmp_path / "out.json"
+    # A lateral whose recorded pose is 8 mm (across its beam) from where it was taken. Listed
+    # first: refused on its own alignment (the AP's is not needed for that).
+    moved = _moved(lat, tmp_path / "moved.png", [0.0, 4.8, 6.4])
+    _refused(ph, plan, [moved, ap], out, "another pose", capsys)
+    # A plan of screws that are not in the shots (another level).
     elsewhere = tmp_path / "elsewhere.json"
     plan_data = json.loads(plan.read_text())
     for t in plan_data["trajectories"]:
         for key in ("entry_mm", "target_mm"):
             t[key][2] += 12.0  # the plan's screws 12 mm cranial: bone, no metal
     elsewhere.write_text(json.dumps(plan_data))
-    (tmp_path / "notes.json").write_text("a user's file")
-    out = tmp_path / "out.json"
-    cases = [
-        ([ap], plan, ph, [], "two or more shots"),
-        ([ap, ap], plan, ph, [], "30 deg apart"),
-        ([ap, moved], plan, ph, [], "another pose"),
-        ([ap, empty], plan, ph, [], "empty or over-exposed"),
-        ([ap, burnt], plan, ph, [], "saturated"),
-        ([ap, lat], elsewhere, ph, [], "another level"),
-    ]
-    for shot_list, plan_file, _, extra, message in cases:
-        assert _run(ph, plan_file, shot_list, out, *extra) == 2, message
-        err = capsys.readouterr().err
-        assert message in err and err.count("\n") == 1, err
-    for ct, message in ((upside, "another orientation"), (ph / "labels.nii.gz", "a label map?")):
-        args = ["postop", "--ct", str(ct), "--plan", str(plan), "--shots", str(ap), str(lat)]
-        assert main([*args, "--out", str(out)]) == 2
-        err = capsys.readouterr().err
-        assert message in err and err.count("\n") == 1, err
+    _refused(ph, elsewhere, [ap, lat], out, "another level", capsys)
+    # The CT upside down (its slices reversed under the same affine).
+    img = nib.load(str(ph / "ct.nii.gz"))
+    upside = tmp_path / "upside.nii.gz"
+    nib.save(nib.Nifti1Image(np.asarray(img.dataobj)[:, :, ::-1].copy(), img.affine), upside)
+    _refused(ph, plan, [ap, lat], out, "another orientation", capsys, ct=upside)
     assert not out.exists()
-    assert _run(ph, plan, [ap, lat], tmp_path / "notes.json") == 2
-    assert "something else" in capsys.readouterr().err
-    assert (tmp_path / "notes.json").read_text() == "a user's file"
