@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 from pathlib import Path
 
 from common.errors import InputError
@@ -18,6 +19,9 @@ def cmd_tracker_sim(args: argparse.Namespace) -> int:
     from workflow.live.tracker_sim import serve_stream
     from workflow.outputs import JSON_LINES, check_file_output
 
+    # Ctrl-C stops the stream even when started with SIGINT ignored (a background job, nohup):
+    # the default handler, as Python installs it in a foreground process.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     if not is_loopback(args.host) and not args.allow_remote:
         raise InputError("--host", "address", "a loopback address (or --allow-remote)", args.host)
     if args.events_out:

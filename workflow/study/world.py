@@ -147,7 +147,9 @@ def phantom_case(
     try:
         write_phantom(build_phantom(list(levels), seed), tmp)
         _plan_phantom(tmp, levels, seed, segmentation, margin_mm)
-        if folder.exists():  # an older, incomplete entry
+        # An older, incomplete entry goes; a complete one (another process won the race, its
+        # unplannable.json written last) is kept and this copy discarded below.
+        if folder.exists() and not (folder / "unplannable.json").exists():
             shutil.rmtree(folder, ignore_errors=True)
         with contextlib.suppress(OSError):  # another process may have won the race
             tmp.rename(folder)
