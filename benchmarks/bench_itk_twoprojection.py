@@ -35,7 +35,12 @@ targets. Per trial: TRE at L3's pedicles (the larger of the two isthmus centres'
 ``bench_fluoro_independent._trial``), wall and CPU seconds, Powell's stop, beside the product's
 row of the same trial (``docs/measured/fluoro_independent_rows_s4-35.jsonl``; not re-run).
 
-    nice python -m benchmarks.bench_itk_twoprojection TRIALS [GROUP [OUT.jsonl [ROWS]]]
+    nice python -m benchmarks.bench_itk_twoprojection TRIALS [GROUP [OUT.jsonl [FIRST [PAD_MM]]]]
+    python -m benchmarks.bench_itk_twoprojection rows OUT.jsonl [GROUP]
+    python -m benchmarks.bench_itk_twoprojection check TRIAL [GROUP]
+
+``PAD_MM``: ITK's metric on the region of each shot about the start's targets (``whole``, the
+default: the whole images, as the module's example).
 """
 
 from __future__ import annotations
@@ -51,6 +56,21 @@ PRODUCT_ROWS = "docs/measured/fluoro_independent_rows_s4-35.jsonl"
 PIXELS = 128  # the shots binned to the product's finest level
 # The module's example's optimiser (TwoProjection2D3DRegistration.cxx), as it is.
 POWELL = {"iterations": 10, "line_iterations": 4, "step": 4.0, "step_tol": 0.02, "value_tol": 1e-3}
+
+
+def load_itk():
+    """``itk`` with every module loaded (~35 s of CPU once). Its SWIG modules warn, as they load,
+    that their builtin types have no ``__module__`` (a DeprecationWarning); raised as an error
+    (pytest's ``filterwarnings = error``) inside a module's initialisation it crashes the
+    interpreter, so they load here with that warning ignored."""
+    import warnings
+
+    import itk
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        itk.force_load()
+    return itk
 
 
 @dataclass(frozen=True)
@@ -406,22 +426,93 @@ def run_trial(scene, volume, T_ct_W, group: int, trial: int, product: dict, pad_
     return row
 
 
-def run(trials: int = 5, group: int = 1, out: str | None = None, rows: str = PRODUCT_ROWS):
-    """ITK on trials ``0 .. trials - 1`` of ``group``; each row to stderr as it ends (and to
-    ``out``, JSON lines); the table at the end."""
+_FORKED: dict = {}  # what run()'s forked workers share (the scene, the volume)
+
+
+def _forked_trial(job: tuple) -> dict:
+    trial, pad_mm = job
+    f = _FORKED
+    return run_trial(f["scene"], f["volume"], f["T_ct_W"], f["group"], trial, f["product"], pad_mm)
+
+
+def run(
+    trials: int = 5,
+    group: int = 1,
+    out: str | None = None,
+    first: int = 0,
+    pads: tuple = (None,),
+    workers: int = 1,
+    rows: str = PRODUCT_ROWS,
+):
+    """ITK on trials ``first .. first + trials - 1`` of ``group``, for each of ``pads`` (None:
+    the whole images; mm: the region about the targets), ``workers`` forked processes sharing
+    one scene; each row to stderr as it ends (and appended to ``out``, JSON lines); the
+    tables at the end."""
+    import multiprocessing
+
     from benchmarks.independent_scene import build_scene
     from navigation.imaging.carm import attenuation
 
+    load_itk()
     scene = build_scene()
     volume, T_ct_W = itk_volume(attenuation(scene.ct.hu), scene.ct.affine)
-    product = product_rows(rows)
+    _FORKED.update(scene=scene, volume=volume, T_ct_W=T_ct_W, group=group)
+    _FORKED["product"] = product_rows(rows)
+    jobs = [(t, p) for p in pads for t in range(first, first + trials)]
     done = []
-    for trial in range(trials):
-        done.append(run_trial(scene, volume, T_ct_W, group, trial, product))
-        print(json.dumps(done[-1]), file=sys.stderr, flush=True)
-        if out:
-            with open(out, "a") as f:
-                f.write(json.dumps(done[-1]) + "\n")
+    with multiprocessing.get_context("fork").Pool(workers) as pool:
+        for row in pool.imap_unordered(_forked_trial, jobs):
+            done.append(row)
+            print(json.dumps(row), file=sys.stderr, flush=True)
+            if out:
+                with open(out, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+    for p in pads:
+        report(
+            sorted((r for r in done if r["region_pad_mm"] == p), key=lambda r: r["trial"]), group
+        )
+    return done
+
+
+def check(trial: int = 0, group: int = 1) -> dict:
+    """The mapping checked on a trial's scene: ITK's DRR at the true pose against the
+    product's DRR of the same CT and recorded C-arm (correlation, median ratio), and each
+    against the trial's independent shot; ITK's metric at the truth and at the start."""
+    from benchmarks.independent_scene import build_scene
+    from navigation.imaging.carm import Shot, attenuation, projection, render_drr
+    from robot.transforms import invert_transform
+
+    itk = load_itk()
+    scene = build_scene()
+    mu = attenuation(scene.ct.hu)
+    volume, T_ct_W = itk_volume(mu, scene.ct.affine)
+    shots, start, _, _ = trial_inputs(scene, group, trial)
+    geo = itk_geometry(shots, start, scene.targets_ct)
+    fixed = [fixed_image(s.line_integrals, geo, v) for v, s in enumerate(shots)]
+    out = {"trial": trial, "D_mm": geo.D, "theta_deg": np.degrees(geo.theta).tolist()}
+    for v, shot in enumerate(shots):
+        T_ct_carm = invert_transform(scene.T_ref_ct) @ shot.T_ref_carm()
+        drr = Shot(shot.carm, projection(shot.carm, T_ct_carm), T_ct_carm, "check")
+        ours = render_drr(mu, scene.ct.affine, drr, pixels=geo.pixels) / ray_lengths(geo, v)
+        theirs = itk_drr(volume, T_ct_W, geo, v, scene.T_ref_ct)
+        seen = itk.array_from_image(fixed[v])[0]
+        inside = ours > 1e-4
+        out[f"view{v}"] = {
+            "corr_itk_product_drr": float(np.corrcoef(ours.ravel(), theirs.ravel())[0, 1]),
+            "median_ratio_itk_product": float(np.median(theirs[inside] / ours[inside])),
+            "corr_itk_drr_shot": float(np.corrcoef(theirs.ravel(), seen.ravel())[0, 1]),
+            "corr_product_drr_shot": float(np.corrcoef(ours.ravel(), seen.ravel())[0, 1]),
+        }
+    out["metric_truth"] = metric_at(volume, T_ct_W, fixed, geo, scene.T_ref_ct)
+    out["metric_start"] = metric_at(volume, T_ct_W, fixed, geo, start)
+    print(json.dumps(out, indent=1))
+    return out
+
+
+def from_rows(path: str, group: int = 1) -> list[dict]:
+    """The table of rows a run wrote (JSON lines: its ``out`` or its stderr)."""
+    with open(path) as f:
+        done = [json.loads(line) for line in f if line.startswith("{")]
     report(done, group)
     return done
 
@@ -445,30 +536,54 @@ def report(rows: list[dict], group: int) -> None:
     tre = np.array([r["itk_tre_mm"] for r in rows])
     mine = [r for r in rows if "product_tre_mm" in r]
     ptre = np.array([r["product_tre_mm"] for r in mine])
+    ok = [r["product_accepted"] and r["product_tre_mm"] <= 1.0 for r in mine]
     table.append(
         (
-            "within 1 mm; median TRE (mm); median wall s",
-            f"{int(np.sum(ptre <= 1.0))} of {ptre.size}; {np.median(ptre):.2f}; "
-            f"{np.median([r['product_seconds'] for r in mine]):.0f}"
+            "success (product: accepted and TRE <= 1 mm; ITK, which refuses nothing: TRE <= 1 mm)",
+            f"{sum(ok)} of {len(mine)}" if mine else "-",
+            f"ITK {int(np.sum(tre <= 1.0))} of {len(rows)}",
+            "",
+        )
+    )
+    table.append(
+        (
+            "TRE at L3's pedicles, median (mm); time, median (s): wall; CPU",
+            f"{np.median(ptre):.2f}; {np.median([r['product_seconds'] for r in mine]):.0f}; "
+            f"{np.median([r['product_cpu_seconds'] for r in mine]):.0f}"
             if mine
             else "-",
-            f"ITK {int(np.sum(tre <= 1.0))} of {len(rows)}; {np.median(tre):.2f}; "
-            f"{np.median([r['seconds'] for r in rows]):.0f}",
+            f"ITK {np.median(tre):.2f}; {np.median([r['seconds'] for r in rows]):.0f}; "
+            f"{np.median([r['cpu_seconds'] for r in rows]):.0f}",
             "",
         )
     )
     print_table(
         f"ITK's two-projection registration beside the product's (issue 35): seeds "
-        f"[35, {group}, k], the independent shots",
+        f"[35, {group}, k], the independent shots, "
+        + (
+            "the whole images"
+            if rows[0].get("region_pad_mm") is None
+            else "the region about the targets"
+        ),
         table,
     )
 
 
 if __name__ == "__main__":
     a = sys.argv[1:]
-    run(
+    if a and a[0] == "check":  # check TRIAL [GROUP]
+        check(int(a[1]) if len(a) > 1 else 0, int(a[2]) if len(a) > 2 else 1)
+        sys.exit(0)
+    if a and a[0] == "rows":  # rows ROWS.jsonl [GROUP]
+        from_rows(a[1], int(a[2]) if len(a) > 2 else 1)
+        sys.exit(0)
+    run(  # TRIALS [GROUP [OUT [FIRST [PADS [WORKERS]]]]]; PADS: whole,25 (comma-separated)
         int(a[0]) if a else 5,
         int(a[1]) if len(a) > 1 else 1,
         a[2] if len(a) > 2 else None,
-        a[3] if len(a) > 3 else PRODUCT_ROWS,
+        int(a[3]) if len(a) > 3 else 0,
+        tuple(None if p == "whole" else float(p) for p in a[4].split(","))
+        if len(a) > 4
+        else (None,),
+        int(a[5]) if len(a) > 5 else 1,
     )

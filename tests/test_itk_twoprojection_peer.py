@@ -15,6 +15,7 @@ from benchmarks.bench_itk_twoprojection import (
     itk_drr,
     itk_geometry,
     itk_volume,
+    load_itk,
     metric_at,
     ray_lengths,
     volume_frame,
@@ -69,9 +70,8 @@ def test_volume_frame_maps_voxel_centres():
 @pytest.mark.slow
 def test_itk_drr_and_metric_at_the_truth():
     try:
-        import itk
-
-        itk.SiddonJacobsRayCastInterpolateImageFunction  # noqa: B018 (loads the module)
+        itk = load_itk()
+        itk.SiddonJacobsRayCastInterpolateImageFunction  # noqa: B018
     except (ImportError, AttributeError):
         pytest.skip("itk-twoprojectionregistration is not importable (pip install .[dev])")
     mu = _ct()
@@ -82,9 +82,10 @@ def test_itk_drr_and_metric_at_the_truth():
     for v, shot in enumerate(shots):
         ours = shot.line_integrals / ray_lengths(geo, v)
         theirs = itk_drr(volume, T_ct_W, geo, v, T_REF_CT)
-        inside = ours > 1e-4
         assert np.corrcoef(ours.ravel(), theirs.ravel())[0, 1] > 0.999
-        assert abs(np.median(theirs[inside] / ours[inside]) - 1.0) < 0.02  # Siddon vs Joseph
+        # The same attenuation on the detector (Siddon's exact voxel chords against Joseph's
+        # interpolation, which blurs the volume's edge by half a voxel): within 2 %.
+        assert abs(theirs.sum() / ours.sum() - 1.0) < 0.02
     fixed = [fixed_image(s.line_integrals, geo, v) for v, s in enumerate(shots)]
     at_truth = metric_at(volume, T_ct_W, fixed, geo, T_REF_CT)
     for d in np.eye(3) * 5.0:  # 5 mm off along each axis of ct
