@@ -517,22 +517,24 @@ def from_rows(path: str, group: int = 1) -> list[dict]:
     return done
 
 
+def _trial_line(r: dict) -> tuple[str, str, str, str]:
+    """A trial's line of the table: its start, the product's row, ITK's."""
+    ours = "-"
+    if "product_tre_mm" in r:
+        verdict = "accepted" if r["product_accepted"] else "refused"
+        ours = f"{r['product_tre_mm']:.2f} mm {verdict}, {r['product_seconds']:.0f} s / "
+        ours += f"{r['product_cpu_seconds']:.0f} s CPU"
+    peer = f"ITK {r['itk_tre_mm']:.2f} mm, {r['seconds']:.0f} s / {r['cpu_seconds']:.0f} s CPU, "
+    peer += f"{r['iterations']} it" + ("" if r["itk_converged"] else " (the iteration cap)")
+    start = f"trial {r['trial']}: start {r['start_mm']:.1f} mm / {r['start_deg']:.1f} deg"
+    return (f"{start} ({r['start_pedicle_mm']:.1f} mm at the pedicles)", ours, peer, "")
+
+
 def report(rows: list[dict], group: int) -> None:
+    """The table: each trial's line, then success, median TRE and time, product beside ITK."""
     from benchmarks.common import print_table
 
-    table = []
-    for r in rows:
-        ours = "-"
-        if "product_tre_mm" in r:
-            verdict = "accepted" if r["product_accepted"] else "refused"
-            ours = f"{r['product_tre_mm']:.2f} mm {verdict}, {r['product_seconds']:.0f} s / "
-            ours += f"{r['product_cpu_seconds']:.0f} s CPU"
-        peer = (
-            f"ITK {r['itk_tre_mm']:.2f} mm, {r['seconds']:.0f} s / {r['cpu_seconds']:.0f} s CPU, "
-        )
-        peer += f"{r['iterations']} it" + ("" if r["itk_converged"] else " (the iteration cap)")
-        start = f"trial {r['trial']}: start {r['start_mm']:.1f} mm / {r['start_deg']:.1f} deg"
-        table.append((f"{start} ({r['start_pedicle_mm']:.1f} mm at the pedicles)", ours, peer, ""))
+    table = [_trial_line(r) for r in rows]
     tre = np.array([r["itk_tre_mm"] for r in rows])
     mine = [r for r in rows if "product_tre_mm" in r]
     ptre = np.array([r["product_tre_mm"] for r in mine])
