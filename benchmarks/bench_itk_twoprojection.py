@@ -29,18 +29,19 @@ ITK's model and what the product's geometry becomes in it (checked by
   to the pixel (its parameter runs 0 to 1 there), so each shot's line integrals are divided by
   that length; the shots are binned 2 x 2 to 128 pixels (the product's finest level).
 
-What cannot be expressed: nothing of the geometry (the product's ``P`` is taken whole); ITK's
-metric compares the whole image (the example's region), the product a region about the
-targets. Per trial: TRE at L3's pedicles (the larger of the two isthmus centres' errors, as
-``bench_fluoro_independent._trial``), wall and CPU seconds, Powell's stop, beside the product's
-row of the same trial (``docs/measured/fluoro_independent_rows_s4-35.jsonl``; not re-run).
+What cannot be expressed: nothing of the geometry (each shot's ``P`` is taken whole); ITK has
+no 3D region of interest (the product renders the CT about the targets) and no acceptance.
+Per trial: TRE at L3's pedicles (the larger isthmus centre's error, as
+``bench_fluoro_independent._trial``), wall and CPU s, Powell's stop, beside the product's row of
+the same trial (``docs/measured/fluoro_independent_rows_s4-35.jsonl``; not re-run).
 
-    nice python -m benchmarks.bench_itk_twoprojection TRIALS [GROUP [OUT.jsonl [FIRST [PAD_MM]]]]
+    nice python -m benchmarks.bench_itk_twoprojection TRIALS [GROUP [OUT [FIRST [PADS [WORKERS]]]]]
     python -m benchmarks.bench_itk_twoprojection rows OUT.jsonl [GROUP]
     python -m benchmarks.bench_itk_twoprojection check TRIAL [GROUP]
+    python -m benchmarks.bench_itk_twoprojection truths TRIALS [GROUP [FIRST]]
 
-``PAD_MM``: ITK's metric on the region of each shot about the start's targets (``whole``, the
-default: the whole images, as the module's example).
+``PADS``: ``whole`` (the whole images, the example's) and/or mm (ITK's metric on each shot's
+region about the start's targets), comma-separated; ``WORKERS`` forked processes share a scene.
 """
 
 from __future__ import annotations
@@ -285,9 +286,10 @@ def target_region(shot, geo: ItkGeometry, targets_ref: np.ndarray, pad_mm: float
     return region
 
 
-def metric_at(volume, T_ct_W, fixed, geo: ItkGeometry, T_ref_ct: np.ndarray) -> float:
+def metric_at(volume, T_ct_W, fixed, geo: ItkGeometry, T_ref_ct: np.ndarray, regions=None):
     """ITK's metric (-NCC with the mean subtracted, the two shots' mean; lower is better) of
-    the ``fixed`` images (two :func:`fixed_image` s) at ``T_ref_ct`` (ref <- ct, 4 x 4)."""
+    the ``fixed`` images (two :func:`fixed_image` s, or ``regions`` of them) at ``T_ref_ct``
+    (ref <- ct, 4 x 4)."""
     import itk
 
     ImageType = type(volume)
@@ -301,8 +303,9 @@ def metric_at(volume, T_ct_W, fixed, geo: ItkGeometry, T_ref_ct: np.ndarray) -> 
     metric.SetFixedImage1(fixed[0])
     metric.SetFixedImage2(fixed[1])
     metric.SetMovingImage(volume)
-    metric.SetFixedImageRegion1(fixed[0].GetBufferedRegion())
-    metric.SetFixedImageRegion2(fixed[1].GetBufferedRegion())
+    regions = regions or [f.GetBufferedRegion() for f in fixed]
+    metric.SetFixedImageRegion1(regions[0])
+    metric.SetFixedImageRegion2(regions[1])
     metric.Initialize()
     return float(metric.GetValue(transform.GetParameters()))
 
@@ -419,7 +422,7 @@ def run_trial(scene, volume, T_ct_W, group: int, trial: int, product: dict, pad_
         "itk_tre_mm": pedicle_tre(scene, res["T_ref_ct"]),
     }
     row |= {k: res[k] for k in ("metric", "iterations", "stop", "seconds", "cpu_seconds")}
-    row["itk_converged"] = res["iterations"] < POWELL["iterations"]
+    row["itk_converged"] = converged(row)
     if mine is not None:
         row |= {"product_tre_mm": mine["tre_mm"], "product_accepted": mine["accepted"]}
         row |= {"product_seconds": mine["seconds"], "product_cpu_seconds": mine["cpu_seconds"]}
@@ -509,12 +512,46 @@ def check(trial: int = 0, group: int = 1) -> dict:
     return out
 
 
+def truths(trials: int, group: int = 1, first: int = 0, pads: tuple = (None, 25.0)) -> list:
+    """ITK's metric at each trial's truth and start (printed, JSON lines), for each of
+    ``pads``: beside a run's row (its metric at the pose ITK found), whether the truth scores
+    better than what ITK found."""
+    from benchmarks.independent_scene import build_scene
+    from navigation.imaging.carm import attenuation
+    from robot.transforms import transform_points
+
+    load_itk()
+    scene = build_scene()
+    volume, T_ct_W = itk_volume(attenuation(scene.ct.hu), scene.ct.affine)
+    out = []
+    for trial in range(first, first + trials):
+        shots, start, _, _ = trial_inputs(scene, group, trial)
+        geo = itk_geometry(shots, start, scene.targets_ct)
+        fixed = [fixed_image(s.line_integrals, geo, v) for v, s in enumerate(shots)]
+        for pad in pads:
+            regions = None
+            if pad is not None:
+                targets_ref = transform_points(start, scene.targets_ct)
+                regions = [target_region(s, geo, targets_ref, pad) for s in shots]
+            row = {"trial": trial, "region_pad_mm": pad}
+            row["metric_truth"] = metric_at(volume, T_ct_W, fixed, geo, scene.T_ref_ct, regions)
+            row["metric_start"] = metric_at(volume, T_ct_W, fixed, geo, start, regions)
+            out.append(row)
+            print(json.dumps(row), flush=True)
+    return out
+
+
 def from_rows(path: str, group: int = 1) -> list[dict]:
     """The table of rows a run wrote (JSON lines: its ``out`` or its stderr)."""
     with open(path) as f:
         done = [json.loads(line) for line in f if line.startswith("{")]
     report(done, group)
     return done
+
+
+def converged(row: dict) -> bool:
+    """Powell stopped by its tolerances, not by the example's iteration cap."""
+    return "Maximum number of iterations" not in row["stop"]
 
 
 def _trial_line(r: dict) -> tuple[str, str, str, str]:
@@ -525,7 +562,7 @@ def _trial_line(r: dict) -> tuple[str, str, str, str]:
         ours = f"{r['product_tre_mm']:.2f} mm {verdict}, {r['product_seconds']:.0f} s / "
         ours += f"{r['product_cpu_seconds']:.0f} s CPU"
     peer = f"ITK {r['itk_tre_mm']:.2f} mm, {r['seconds']:.0f} s / {r['cpu_seconds']:.0f} s CPU, "
-    peer += f"{r['iterations']} it" + ("" if r["itk_converged"] else " (the iteration cap)")
+    peer += f"{r['iterations']} it" + ("" if converged(r) else " (the iteration cap)")
     start = f"trial {r['trial']}: start {r['start_mm']:.1f} mm / {r['start_deg']:.1f} deg"
     return (f"{start} ({r['start_pedicle_mm']:.1f} mm at the pedicles)", ours, peer, "")
 
@@ -575,6 +612,9 @@ if __name__ == "__main__":
     a = sys.argv[1:]
     if a and a[0] == "check":  # check TRIAL [GROUP]
         check(int(a[1]) if len(a) > 1 else 0, int(a[2]) if len(a) > 2 else 1)
+        sys.exit(0)
+    if a and a[0] == "truths":  # truths TRIALS [GROUP [FIRST]]
+        truths(int(a[1]), int(a[2]) if len(a) > 2 else 1, int(a[3]) if len(a) > 3 else 0)
         sys.exit(0)
     if a and a[0] == "rows":  # rows ROWS.jsonl [GROUP]
         from_rows(a[1], int(a[2]) if len(a) > 2 else 1)

@@ -18,6 +18,7 @@ from benchmarks.bench_itk_twoprojection import (
     load_itk,
     metric_at,
     ray_lengths,
+    register_itk,
     volume_frame,
 )
 from navigation.imaging.carm import CArm, Shot, projection, render_drr, shot_at
@@ -32,7 +33,7 @@ T_REF_CT = make_transform(Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix(), [5
 
 
 def _ct() -> np.ndarray:
-    """Attenuation (1/mm) of soft tissue with three bone-like ellipsoids and a rod."""
+    """Attenuation (1/mm) of soft tissue with two bone-like ellipsoids and a rod, in air."""
     ijk = np.stack(np.meshgrid(*[np.arange(n) for n in SHAPE], indexing="ij"), -1)
     ras = ijk @ AFFINE[:3, :3].T + AFFINE[:3, 3]
     x = ras * np.array([-1.0, -1.0, 1.0])  # ct (LPS)
@@ -40,6 +41,12 @@ def _ct() -> np.ndarray:
     for c, r, m in (((-8, -5, -3), (9, 6, 7), 0.05), ((7, 4, 2), (5, 8, 4), 0.04)):
         mu[np.sum(((x - c) / r) ** 2, -1) < 1] = m
     mu[np.sum(((x - (0, 10, 8)) / (3, 3, 12)) ** 2, -1) < 1] = 0.08
+    # Air about the body: at the volume's faces Joseph's interpolation (the product's, as
+    # RTK's) reaches half a voxel past the box, Siddon-Jacobs's voxels do not (3 % more
+    # attenuation when the soft tissue fills the box to its faces).
+    inner = mu.copy()
+    mu[:] = 0.0
+    mu[3:-3, 3:-3, 3:-3] = inner[3:-3, 3:-3, 3:-3]
     return mu
 
 
@@ -83,12 +90,33 @@ def test_itk_drr_and_metric_at_the_truth():
         ours = shot.line_integrals / ray_lengths(geo, v)
         theirs = itk_drr(volume, T_ct_W, geo, v, T_REF_CT)
         assert np.corrcoef(ours.ravel(), theirs.ravel())[0, 1] > 0.999
-        # The same attenuation on the detector (Siddon's exact voxel chords against Joseph's
-        # interpolation, which blurs the volume's edge by half a voxel): within 2 %.
-        assert abs(theirs.sum() / ours.sum() - 1.0) < 0.02
+        assert abs(theirs.sum() / ours.sum() - 1.0) < 0.01  # the same attenuation seen
     fixed = [fixed_image(s.line_integrals, geo, v) for v, s in enumerate(shots)]
     at_truth = metric_at(volume, T_ct_W, fixed, geo, T_REF_CT)
     for d in np.eye(3) * 5.0:  # 5 mm off along each axis of ct
         off = T_REF_CT @ make_transform(np.eye(3), d)
         assert at_truth < metric_at(volume, T_ct_W, fixed, geo, off) - 0.01
     assert at_truth < -0.99  # -NCC: the DRR is the shot
+
+
+@pytest.mark.slow
+def test_itk_registration_comes_back_to_the_truth():
+    """The registration's plumbing (the start into ITK's Euler transform, its result back to
+    ``T_ref_ct``): on the clean shots, from 3 mm and 2 deg off, ITK lands within 1 mm."""
+    try:
+        load_itk().SiddonJacobsRayCastInterpolateImageFunction  # noqa: B018
+    except (ImportError, AttributeError):
+        pytest.skip("itk-twoprojectionregistration is not importable (pip install .[dev])")
+    mu = _ct()
+    shots = _shots(mu)
+    R = Rotation.from_rotvec(np.radians(2.0) * np.array([0.6, 0.0, 0.8])).as_matrix()
+    start = T_REF_CT @ make_transform(R, [2.0, -2.0, 1.0])
+    points_ct = np.array([[-8.0, -5.0, -3.0], [7.0, 4.0, 2.0], [0.0, 10.0, 8.0]])
+    geo = itk_geometry(shots, start, points_ct)
+    volume, T_ct_W = itk_volume(mu, AFFINE)
+    fixed = [fixed_image(s.line_integrals, geo, v) for v, s in enumerate(shots)]
+    found = register_itk(volume, T_ct_W, fixed, geo, start)["T_ref_ct"]
+    err = transform_points(found, points_ct) - transform_points(T_REF_CT, points_ct)
+    start_err = transform_points(start, points_ct) - transform_points(T_REF_CT, points_ct)
+    assert np.linalg.norm(start_err, axis=1).max() > 3.0
+    assert np.linalg.norm(err, axis=1).max() < 1.0
