@@ -89,8 +89,9 @@ def test_the_writable_check_leaves_nothing_and_looks_up_to_an_existing_folder(tm
     from common.errors import InputError
     from workflow.outputs import check_writable
 
+    mtime = tmp_path.stat().st_mtime_ns
     check_writable(tmp_path / "not" / "made" / "yet", "x", "--out")
-    assert list(tmp_path.iterdir()) == []
+    assert list(tmp_path.iterdir()) == [] and tmp_path.stat().st_mtime_ns == mtime
     with pytest.raises(InputError, match="can be written"):
         check_writable(Path("/proc/x/y"), "/proc/x/y/z", "--out")
 

@@ -128,16 +128,20 @@ def check_writable(folder: Path, shown: str, option: str) -> None:
     """Refuse an output whose folder (or, not made yet, its nearest existing parent) cannot be
     written, before any work (``/proc/x``, a read-only mount): a file of our own is made there
     and removed at once (``tempfile``), the one test that a mount, a permission and an ACL all
-    answer."""
+    answer (``os.access`` says yes to root everywhere); the folder's times are put back, so a
+    refusal leaves it exactly as it was."""
     existing = Path(folder).absolute()
     while not existing.exists() and existing != existing.parent:
         existing = existing.parent
+    before = existing.stat()
     try:
         fd, probe = tempfile.mkstemp(prefix=".spine-nav-probe-", dir=existing)
     except OSError as exc:
         raise InputError(shown, option, "a place that can be written", exc.strerror) from None
     os.close(fd)
     os.unlink(probe)
+    with contextlib.suppress(OSError):  # a folder whose times we may not set keeps the new ones
+        os.utime(existing, ns=(before.st_atime_ns, before.st_mtime_ns))
 
 
 def check_outside(path: str | Path, option: str, folder: str | Path, folder_option: str) -> None:
