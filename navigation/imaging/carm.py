@@ -299,19 +299,22 @@ def cylinder_chords(
 
 
 def _crop_to_matter(mu: np.ndarray, affine: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The CT cut to the box of what attenuates more than air (and its affine): the rays'
-    samples in air add nothing."""
-    box = ndimage.find_objects((mu > 0.1 * MU_WATER_PER_MM).astype(np.int8))
-    if not box or box[0] is None:
+    """The CT cut to the box of what attenuates more than air (a view, and its affine): the
+    rays' samples in air add nothing. The box from the mask's projections on each axis (the
+    box ``ndimage.find_objects`` gives, at a tenth of its cost on a CT)."""
+    matter = mu > 0.1 * MU_WATER_PER_MM
+    in_plane = matter.any(axis=2)  # (I, J)
+    extents = (in_plane.any(axis=1), in_plane.any(axis=0), matter.any(axis=(0, 1)))
+    if not extents[0].any():
         return mu, affine
     # One voxel of air kept around it: the projector's sum stops at the volume's last slice.
-    sl = tuple(
-        slice(max(0, x.start - 1), min(n, x.stop + 1))
-        for x, n in zip(box[0], mu.shape, strict=True)
-    )
+    sl = []
+    for e in extents:
+        hit = np.flatnonzero(e)
+        sl.append(slice(max(0, hit[0] - 1), min(e.size, hit[-1] + 2)))
     shifted = affine.copy()
     shifted[:3, 3] = affine[:3, :3] @ np.array([x.start for x in sl]) + affine[:3, 3]
-    return np.ascontiguousarray(mu[sl]), shifted
+    return mu[tuple(sl)], shifted
 
 
 def ray_directions(shot: Shot, n: int) -> np.ndarray:

@@ -88,9 +88,17 @@ def joseph_project(vols, axes, source_ijk, RM, sid_mm, pix_mm, n, cu, cv, spans)
         registration compares only where its region projects: :func:`row_spans`).
     """
     out = np.zeros((n, n))
-    for r in numba.prange(n):
+    # The order of the rays: consecutive rays a pixel apart along the image axis that moves
+    # their crossings along the volume's contiguous (last) axis, so that they read the same
+    # cache lines (at 128 px a pixel is ~1.7 voxels at the patient: along the other axis each
+    # ray's 2 x 2 samples would lie in lines of their own). Each ray's sum is unchanged.
+    rows_inner = abs(RM[2, 1]) >= abs(RM[2, 0])
+    for p in numba.prange(n):
         d, dd, ss = np.empty(3), np.empty(3), np.empty(3)
-        for col in range(spans[r, 0], spans[r, 1]):
+        for q in range(n):
+            r, col = (q, np.int64(p)) if rows_inner else (np.int64(p), q)
+            if col < spans[r, 0] or col >= spans[r, 1]:
+                continue
             u, v = (col - cu) * pix_mm, (r - cv) * pix_mm
             norm = np.sqrt(u * u + v * v + sid_mm * sid_mm)
             a = 0
