@@ -20,7 +20,7 @@ from pathlib import Path
 
 from benchmarks.common import median_seconds
 
-SIZES = ((512, 3), (128, 5))  # pixels a side, repeats (the median is taken)
+SIZES = ((512, 5), (128, 15))  # pixels a side, repeats (the median is taken)
 
 
 def _paired_seconds(fns: dict, repeats: int) -> dict:

@@ -174,3 +174,21 @@ def test_the_drr_matches_rtks_joseph_projector():
         assert theirs.max() > 1.0
         assert np.abs(ours - theirs).max() < 0.005 * theirs.max()
         assert abs(float(np.mean(ours - theirs))) < 0.0005 * theirs.max()
+
+
+@pytest.mark.parametrize(("given", "expected"), [(None, "PASSIVE"), ("ACTIVE", "ACTIVE")])
+def test_openmp_threads_wait_asleep_unless_the_user_chose(given, expected):
+    """The kernel's module asks OpenMP's threads to wait asleep between renders (spinning cost
+    more CPU than a 128 px DRR on a busy 2-core machine); a user's own setting stands."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    if given is not None:
+        env["OMP_WAIT_POLICY"] = given
+    code = "import os, navigation.imaging.drr_kernel; print(os.environ['OMP_WAIT_POLICY'])"
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
+    assert out.stdout.strip() == expected

@@ -7,7 +7,9 @@ four voxel centres around the ray's crossing (zero outside the volume) and weigh
 ray's length per slice. Written as explicit loops compiled with numba (a dependency already:
 ``robot/newton_kernel.py``) because RTK itself, which computes the same, costs ~18 s of CPU
 to import (its Python wrapping loads all of ITK) where a shot renders in a fraction of a
-second; ``benchmarks/bench_diffdrr.py`` times the two side by side and compares their images.
+second, and because this kernel renders only the pixels a registration compares (row spans);
+``benchmarks/bench_diffdrr.py`` times the two side by side and compares their images (this
+kernel took 0.6-0.9x RTK's CPU at 128 and 512 px there, docs/incoming/s6-drr.md).
 """
 
 from __future__ import annotations
@@ -21,6 +23,12 @@ import numpy as np
 # OpenMP first, then numba's own work queue, unless the user chose a layer.
 if "NUMBA_THREADING_LAYER" not in os.environ:
     numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+# OpenMP's threads wait for the next parallel region asleep, not spinning (OpenMP's own
+# setting, read when numba first loads its OpenMP runtime, this module's renders being the
+# product's only parallel numba code), unless the user chose. Spinning, on a 2-core machine
+# with other work, cost ~16 ms of CPU and ~60 ms of wall a render whatever its size (a
+# 2 x 2 DRR included): more than the 128 px DRR itself (docs/incoming/s6-drr.md).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 @numba.njit(cache=True, fastmath=True)
