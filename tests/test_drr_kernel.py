@@ -192,3 +192,30 @@ def test_openmp_threads_wait_asleep_unless_the_user_chose(given, expected):
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
     )
     assert out.stdout.strip() == expected
+
+
+def test_the_ct_is_cut_to_the_box_find_objects_gives():
+    """``render_drr``'s cut to matter (the mask's projections on each axis) is the box scipy's
+    ``find_objects`` gives, one voxel of air about it, on random sparse volumes; an empty one is
+    left whole."""
+    from navigation.imaging.carm import MU_WATER_PER_MM, _crop_to_matter
+
+    rng = np.random.default_rng(11)
+    affine = np.diag([-0.8, 0.7, 1.1, 1.0])
+    affine[:3, 3] = [4.0, -3.0, 2.0]
+    for _ in range(60):
+        mu = np.zeros(rng.integers(1, 10, 3), np.float32)
+        mu[rng.random(mu.shape) < 0.08] = 0.02
+        mu[rng.random(mu.shape) < 0.05] = 0.5 * MU_WATER_PER_MM  # under the threshold: air
+        cut, shifted = _crop_to_matter(mu, affine)
+        box = ndimage.find_objects((mu > 0.1 * MU_WATER_PER_MM).astype(np.int8))
+        if not box:
+            assert cut is mu and shifted is affine
+            continue
+        sl = tuple(
+            slice(max(0, b.start - 1), min(n, b.stop + 1))
+            for b, n in zip(box[0], mu.shape, strict=True)
+        )
+        assert np.array_equal(cut, mu[sl])
+        lo = np.array([s.start for s in sl], float)
+        np.testing.assert_allclose(shifted[:3, 3], affine[:3, :3] @ lo + affine[:3, 3])
