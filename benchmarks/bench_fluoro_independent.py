@@ -47,8 +47,11 @@ DISTANCE_BINS_MM = (0.0, 5.0, 10.0, 15.0, 20.0)
 MAX_START_MM, MAX_START_DEG = 20.0, 10.0
 
 
-def _shots(scene, rng, kind_rngs):
-    """One trial's shots: {kind: [FluoroShot, FluoroShot]} over the same poses."""
+def _shots(scene, rng, kind_rngs, extra=()):
+    """One trial's shots: {kind: [FluoroShot, ...]} over the same poses: the AP and the lateral
+    (their poses and tracking errors drawn from ``rng``), then each ``extra`` (view, rng) pair's
+    view (its pose and error from its own rng, its image noise after the two's: the AP, the
+    lateral and the start a trial draws stay those of the two-shot trial)."""
     from benchmarks.independent_scene import PIXELS, tracked_carm
     from navigation.imaging.carm import Shot, attenuation, fluoroscope, projection, render_drr
     from navigation.imaging.fluoro_registration import FluoroShot
@@ -59,8 +62,9 @@ def _shots(scene, rng, kind_rngs):
     centre = scene.targets_ct.mean(axis=0)
     out = {"independent": [], "product DRR": []}
     T_ref_ct = scene.T_ref_ct
-    for view in ("ap", "lateral"):
-        carm, true, recorded = tracked_carm(view, centre + rng.normal(0.0, 5.0, 3), rng, PIXELS)
+    for view, pose_rng in (("ap", rng), ("lateral", rng), *extra):
+        aim = centre + pose_rng.normal(0.0, 5.0, 3)
+        carm, true, recorded = tracked_carm(view, aim, pose_rng, PIXELS)
         P_ref = projection(carm, T_ref_ct @ recorded)
         sim = simulate_shot(scene.world, true, kind_rngs[0], Detector(pixels=PIXELS))
         out["independent"].append(FluoroShot(sim.line_integrals, P_ref, carm))
@@ -69,16 +73,21 @@ def _shots(scene, rng, kind_rngs):
     return out
 
 
-def _trial(scene, shots, start):
-    """Register from ``start``: TRE at the pedicles (mm, the larger), accepted, similarity,
+def _trial(scene, shots, start, max_tre_mm: float | None = None):
+    """Register from ``start`` (the predicted TRE's limit ``max_tre_mm``, None: the product's
+    default ``TOL.max_tre_mm``): TRE at the pedicles (mm, the larger), accepted, similarity,
     seconds."""
     from navigation.imaging.fluoro_registration import FluoroRegistrationError, register_fluoro
+    from navigation.tolerances import TOL
     from robot.transforms import transform_points
 
+    limit = TOL.max_tre_mm if max_tre_mm is None else max_tre_mm
     t0, c0 = time.perf_counter(), time.process_time()
     accepted = True
     try:
-        res = register_fluoro(scene.ct.hu, scene.ct.affine, shots, start, scene.targets_ct)
+        res = register_fluoro(
+            scene.ct.hu, scene.ct.affine, shots, start, scene.targets_ct, max_tre_mm=limit
+        )
     except FluoroRegistrationError as e:
         res, accepted = e.result, False
     seconds = (time.perf_counter() - t0, time.process_time() - c0)  # wall, CPU (both threads)

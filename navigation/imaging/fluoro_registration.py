@@ -45,7 +45,7 @@ from navigation.imaging.fluoro_similarity import (
 )
 from navigation.imaging.fluoro_similarity import gradient_correlation as gradient_correlation
 from navigation.imaging.fluoro_start import mask_of
-from navigation.imaging.fluoro_uncertainty import TrackerBudget
+from navigation.imaging.fluoro_uncertainty import TrackerBudget, check_independent_shots
 from navigation.tolerances import TOL
 from robot.transforms import invert_transform, make_transform, pose_to_matrix, transform_points
 
@@ -197,7 +197,10 @@ def register_fluoro(
         the start is searched for, no shot names its view, or two distinct optima score alike
         (a neighbouring level: :func:`navigation.imaging.fluoro_start.check_unique_optimum`);
         or the accepted optimum's predicted TRE from ``budget`` exceeds its bound.
+    InputError
+        A shot given twice (its ``P`` another's: one tracking error, not two).
     """
+    check_independent_shots([s.P_ref for s in shots], [s.name for s in shots])
     problem = _Problem(hu, affine, shots, targets_ct, T_ref_ct_start)
     found = _registered(problem, T_ref_ct_start, views, targets_ct)
     budget = budget or TrackerBudget()

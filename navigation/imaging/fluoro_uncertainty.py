@@ -221,3 +221,21 @@ def predicted_tre_refusal(
         f"{bound:g} mm (--max-tre-mm), an error the images cannot see: add a shot from a third "
         "angle (the shots' errors average) or state a better tracker's error"
     )
+
+
+def check_independent_shots(P_ref: list[np.ndarray], names: list[str]) -> None:
+    """Refuse a shot given twice (its ``P`` (3, 4) equal to another's up to scale, to 1e-9):
+    the same exposure, or a copy of it. Its C-arm's tracking error is one draw, which the
+    prediction (:func:`predicted_tre_mm`: independent errors per shot) would count as two and
+    average away; two real exposures never share ``P`` (the tracker's own noise differs)."""
+    unit = [np.asarray(P, float) / np.linalg.norm(P) for P in P_ref]
+    unit = [u * np.sign(u[2, 3] if u[2, 3] else 1.0) for u in unit]
+    for i, a in enumerate(unit):
+        for j in range(i):
+            if np.allclose(a, unit[j], rtol=0.0, atol=1e-9):
+                raise InputError(
+                    names[i],
+                    "P",
+                    "a shot of its own exposure (each tracked once)",
+                    f"the same P as {names[j]} (a shot given twice?)",
+                )
