@@ -20,10 +20,12 @@ import sys
 import numpy as np
 
 
-def _trial_geometry(scene, group: int, trial: int):
-    """The trial's two shots as ``bench_fluoro_independent._shots`` draws them (``rng``'s draws
-    in the same order; nothing rendered): K, recorded ``T_ref_carm``, the marker, and each
-    shot's realised marker error (translation mm, rotation vector rad, C-arm frame)."""
+def _trial_geometry(scene, group: int, trial: int, shots=("ap", "lateral")):
+    """The trial's shots as ``bench_fluoro_independent._shots`` draws them (``rng``'s draws
+    in the same order, a third view's from its own seed ``[35, group, trial, 3]`` as
+    ``bench_fluoro_three_shots``; nothing rendered): K, recorded ``T_ref_carm``, the marker,
+    and each shot's realised marker error (translation mm, rotation vector rad, C-arm
+    frame)."""
     from scipy.spatial.transform import Rotation
 
     from benchmarks.independent_scene import PIXELS, tracked_carm
@@ -34,8 +36,9 @@ def _trial_geometry(scene, group: int, trial: int):
     rng = np.random.default_rng([35, group, trial])
     centre = scene.targets_ct.mean(axis=0)
     K, T, m, e = [], [], [], []
-    for view in ("ap", "lateral"):
-        carm, true, recorded = tracked_carm(view, centre + rng.normal(0.0, 5.0, 3), rng, PIXELS)
+    rngs = [rng, rng] + [np.random.default_rng([35, group, trial, 3])] * (len(shots) - 2)
+    for view, r in zip(shots, rngs, strict=True):
+        carm, true, recorded = tracked_carm(view, centre + r.normal(0.0, 5.0, 3), r, PIXELS)
         shot = FluoroShot(
             np.zeros((PIXELS, PIXELS)), projection(carm, scene.T_ref_ct @ recorded), carm
         )
@@ -72,7 +75,8 @@ def check(rows_path: str, group: int) -> dict:
     seen = {(r["trial"], r["kind"]): r for r in rows}
     pairs, budget_values = [], []
     for trial in sorted({r["trial"] for r in rows}):
-        K, T, m, e = _trial_geometry(scene, group, trial)
+        views = tuple(next(r for r in rows if r["trial"] == trial).get("shots", ("ap", "lateral")))
+        K, T, m, e = _trial_geometry(scene, group, trial, views)
         at_pedicles = target_sensitivity(K, T, m, bone, transform_points(T0, scene.pedicles_ct))
         realised = float(np.linalg.norm((at_pedicles @ e).reshape(-1, 3), axis=1).max())
         at_targets = target_sensitivity(K, T, m, bone, transform_points(T0, scene.targets_ct))
@@ -148,8 +152,61 @@ def views() -> dict:
     return out
 
 
+def tails(limit_mm: float = 1.0) -> dict:
+    """For each set of exactly aimed shots (``VIEW_SETS``) under the default budget: the share
+    of registrations the model puts over ``limit_mm`` at the worst target (the same seeded
+    draws as the product's prediction), its 95 %, 99 % and 99.9 % values, and the budget's
+    scale at which the 99 % value is ``limit_mm`` (the values scale with the budget: the map
+    is linear)."""
+    from benchmarks.independent_scene import PIXELS, build_scene
+    from navigation.imaging.carm import CArm, projection, shot_at
+    from navigation.imaging.fluoro_registration import FluoroShot
+    from navigation.imaging.fluoro_uncertainty import (
+        DRAWS,
+        TrackerBudget,
+        bone_points_ct,
+        target_sensitivity,
+    )
+    from robot.transforms import transform_points
+
+    scene = build_scene()
+    centre, T0, b = scene.targets_ct.mean(axis=0), scene.T_ref_ct, TrackerBudget()
+    bone = transform_points(
+        T0, bone_points_ct(scene.ct.hu, scene.ct.affine, scene.targets_ct, 25.0)
+    )
+    out = {}
+    for names in VIEW_SETS:
+        shots = []
+        for view in names:
+            c = CArm(pixels=PIXELS)
+            P = projection(c, T0 @ shot_at(c, view, centre).T_ct_carm)
+            shots.append(FluoroShot(np.zeros((PIXELS, PIXELS)), P, c))
+        A = target_sensitivity(
+            [s.carm.intrinsics() for s in shots],
+            [s.T_ref_carm() for s in shots],
+            [np.array([0.0, 0.0, s.carm.sid_mm]) for s in shots],
+            bone,
+            transform_points(T0, scene.targets_ct),
+        )
+        sigma = np.tile(
+            np.r_[np.full(3, b.sigma_mm), np.full(3, np.radians(b.sigma_deg))], len(names)
+        )
+        e = np.random.default_rng(0).normal(size=(DRAWS * 25, 6 * len(names))) * sigma
+        worst = np.linalg.norm((e @ A.T).reshape(len(e), -1, 3), axis=2).max(axis=1)
+        q = {f"{100 * p:g}": float(np.quantile(worst, p)) for p in (0.95, 0.99, 0.999)}
+        out[" + ".join(names)] = {
+            "over_limit": float(np.mean(worst > limit_mm)),
+            "quantiles_mm": q,
+            "budget_scale_for_99_at_limit": limit_mm / q["99"],
+        }
+        print(f"{' + '.join(names)}: {json.dumps(out[' + '.join(names)])}")
+    return out
+
+
 if __name__ == "__main__":
-    if sys.argv[1:2] == ["views"]:
+    if sys.argv[1:2] == ["tails"]:
+        tails(float(sys.argv[2]) if len(sys.argv) > 2 else 1.0)
+    elif sys.argv[1:2] == ["views"]:
         views()
     else:
         check(sys.argv[1], int(sys.argv[2]))
