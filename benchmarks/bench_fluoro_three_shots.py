@@ -167,7 +167,7 @@ def compare(three: str, two: str, group: int, limit_mm: float, out=None, plot=No
         with open(out, "w") as f:
             json.dump({"group": group, "limit_mm": limit_mm, "summary": summary}, f, indent=1)
     if plot:
-        note = f"{len(trials)} trials, seeds [35, {group}, k], --max-tre-mm {limit_mm:g}"
+        note = f"{len(trials)} trials, seeds [35, {group}, k]"
         plot_capture({"three shots": rows3, "two shots": rows2}, limit_mm, plot, note)
     return summary
 
@@ -229,9 +229,12 @@ def _cells(s: dict) -> list[tuple]:
 
 
 def plot_capture(rows_by_setup: dict, limit_mm: float, path: str, note: str) -> None:
-    """Success rate (accepted at ``limit_mm``, TRE <= 1 mm) against start distance: each set-up
-    and kind of shot (PNG)."""
+    """Success rate (accepted, TRE <= 1 mm) against start distance (PNG): each set-up and kind
+    of shot accepted at ``limit_mm``; beside them, the two shots at the product's default limit
+    ``TOL.max_tre_mm`` (what a user who does not ask for 1 mm gets)."""
     import matplotlib
+
+    from navigation.tolerances import TOL
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -239,24 +242,28 @@ def plot_capture(rows_by_setup: dict, limit_mm: float, path: str, note: str) -> 
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
     edges = np.array(DISTANCE_BINS_MM)
     mids = 0.5 * (edges[1:] + edges[:-1])
-    styles = {
-        ("three shots", "independent"): "o-",
-        ("three shots", "product DRR"): "s--",
-        ("two shots", "independent"): "o:",
-        ("two shots", "product DRR"): "s:",
-    }
-    for (setup, kind), style in styles.items():
+    curves = [
+        ("three shots", "independent", limit_mm, "o-"),
+        ("three shots", "product DRR", limit_mm, "s--"),
+        ("two shots", "independent", limit_mm, "v:"),
+        ("two shots", "product DRR", limit_mm, "^:"),
+        ("two shots", "independent", TOL.max_tre_mm, "o-."),
+        ("two shots", "product DRR", TOL.max_tre_mm, "s-."),
+    ]
+    for k, (setup, kind, limit, style) in enumerate(curves):
         rs = [r for r in rows_by_setup[setup] if r["kind"] == kind]
         dist = np.array([r["start_mm"] for r in rs])
-        ok = np.array([accepted_at(r, limit_mm) and r["tre_mm"] <= 1.0 for r in rs])
+        ok = np.array([accepted_at(r, limit) and r["tre_mm"] <= 1.0 for r in rs])
         rate, counts = [], []
         for a, b in itertools.pairwise(edges):
             sel = (dist >= a) & (dist < b)
             rate.append(100.0 * ok[sel].mean() if sel.any() else np.nan)
             counts.append(int(sel.sum()))
-        ax.plot(mids, rate, style, label=f"{setup}, {kind}", alpha=1.0 if setup[0] == "t" else 0.6)
+        label = f"{setup}, {kind}, --max-tre-mm {limit:g}"
+        x_k = mids + 0.2 * (k - 2.5)  # side by side: the curves often coincide
+        ax.plot(x_k, rate, style, label=label, alpha=1.0 if setup[0] == "t" else 0.55)
         if setup == "three shots" and kind == "independent":
-            for x, y, n in zip(mids, rate, counts, strict=True):
+            for x, y, n in zip(x_k, rate, counts, strict=True):
                 ax.annotate(f"n={n}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
     ax.axhline(95.0, color="grey", lw=0.8, ls="-.")
     ax.set_xlabel("start's translation off the truth (mm; rotation uniform 0-10 deg)")
@@ -264,7 +271,7 @@ def plot_capture(rows_by_setup: dict, limit_mm: float, path: str, note: str) -> 
     ax.set_ylim(-5, 105)
     ax.set_xticks(edges)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=6, loc="lower left")
     ax.set_title(f"2D/3D capture: AP + lateral + oblique:45 vs AP + lateral ({note})", fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
