@@ -100,7 +100,7 @@ def test_the_leave_one_out_bound_is_the_chi_square_quantile_of_the_expected_erro
     expected squared error, a third per axis, times the 3-freedom chi-square quantile at
     p = 0.001); at FLE 0.25 mm on the plate 0.65-0.71 mm."""
     moving = transform_points(T_REF_CT, FID)
-    fit, loo, bound = _leave_one_out(FID, moving, 0.25)
+    _, loo, bound = _leave_one_out(FID, moving, 0.25)
     np.testing.assert_allclose(loo, 0.0, atol=1e-9)  # mm: exact pairs
     for k in range(len(FID)):
         others = np.delete(FID, k, axis=0)
