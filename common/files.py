@@ -129,6 +129,8 @@ def parse_json(text: str, path: str | Path) -> Any:
             raise InputError(str(path), "JSON", "numbers a float holds", text[:20])
         return value
 
+    if not text.strip():  # an empty file (a failed save, a `touch`): say so, not "line 1"
+        raise InputError(str(path), "file", "a JSON file", "an empty file")
     if _nesting_depth(text) > MAX_JSON_DEPTH:
         raise InputError(str(path), "JSON", f"at most {MAX_JSON_DEPTH} levels of nesting", "deeper")
     try:
@@ -187,7 +189,10 @@ def read_json(path: str | Path, formats: tuple[str, ...]) -> dict[str, Any]:
         Missing or unreadable file, malformed JSON, not an object, unknown format.
     """
     path = Path(path)
-    data = parse_json(read_text(path), path)
+    text = read_text(path)
+    if not text.strip():
+        raise InputError(str(path), "file", f"a {' or '.join(formats)} JSON file", "an empty file")
+    data = parse_json(text, path)
     if not isinstance(data, dict):
         raise InputError(str(path), "top level", "a JSON object", type(data).__name__)
     fmt = data.get("format")

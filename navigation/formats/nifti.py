@@ -30,11 +30,16 @@ def read_nifti(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(
             str(path), "file", "a readable NIfTI file (.nii or .nii.gz)", "no such file"
         )
+    if path.stat().st_size == 0:
+        raise InputError(str(path), "file", "a NIfTI file (.nii or .nii.gz)", "an empty file")
     try:
         img = nib.load(str(path))
     except Exception as exc:  # nibabel raises many types on corrupt or foreign files
         raise InputError(
-            str(path), "file", "a readable NIfTI file (.nii or .nii.gz)", type(exc).__name__
+            str(path),
+            "file",
+            "a readable NIfTI file (.nii or .nii.gz)",
+            f"no NIfTI header ({type(exc).__name__}: cut short, or another format)",
         ) from None
     img = _checked_size(path, img)  # before nibabel allocates what the header declares
     try:
@@ -75,7 +80,7 @@ def _checked_size(path: Path, img):
     offset = max(int(header.get_data_offset()), int(getattr(img.dataobj, "offset", 0)))
     need = offset + declared
     image = Path(img.file_map["image"].filename)
-    raw = None
+    raw, cut = None, False
     if image.suffix == ".gz":
         chunks, have = [], 0
         try:
@@ -84,7 +89,7 @@ def _checked_size(path: Path, img):
                     chunks.append(chunk)
                     have += len(chunk)
         except (OSError, EOFError, zlib.error):
-            pass  # a truncated stream: what was read is what it holds
+            cut = True  # a truncated stream: what was read is what it holds
         raw = b"".join(chunks) if have >= need else None
     else:
         have = image.stat().st_size
@@ -93,6 +98,8 @@ def _checked_size(path: Path, img):
             str(path),
             "dim",
             f"a file holding the voxels its header declares ({need:,} bytes)",
-            f"{have:,} bytes (truncated, or a corrupt header)",
+            "a gzip stream cut short (a truncated file)"
+            if cut
+            else f"{have:,} bytes (truncated, or a corrupt header)",
         )
     return img if raw is None else type(img).from_bytes(raw)

@@ -107,7 +107,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         dest="start",
         choices=SEEDS,
         default="learned",
-        help="Newton's starting pose: the learned guess (default) or home",
+        help="Newton's starting guess of the pose (--seed is its old name, not a random seed): "
+        "learned, a small network trained on this robot's IK (default; trained once, cached), "
+        "or home",
     )
     fk.set_defaults(handler=cmd_fk)
     default = rsub.add_parser(
