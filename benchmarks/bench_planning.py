@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -256,7 +258,6 @@ def run_spine() -> dict[str, float]:
     """``plan --seg MAP --levels T10-L5``: the whole command's wall time (two processes)
     against the same levels planned one after another in one process."""
     import subprocess
-    import sys
 
     from navigation.planning.autoplan import plan_vertebra_full
     from navigation.planning.labelmap import LABEL_SCHEMES, read_label_map, surface_of
@@ -309,5 +310,68 @@ def _children_cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
+def spine_side_by_side(other: Path, rounds: int = 3) -> dict[str, float]:
+    """``plan --seg MAP --levels T10-L5``, this code against the code in the folder ``other``
+    (e.g. ``git worktree add --detach ../base main``), run alternately ``rounds`` times each
+    under the same load, one fresh command each (its imports, its children): medians of the
+    wall and CPU time (user + system of the command and its children: what a loaded machine
+    keeps), and whether the two plan files are byte for byte the same."""
+    import subprocess
+
+    code = "import sys; from workflow.cli import main; sys.exit(main())"
+    here = Path(__file__).resolve().parents[1]
+    copies = {"this": here, "other": Path(other).resolve()}
+    times: dict[str, list[tuple[float, float]]] = {k: [] for k in copies}
+    with tempfile.TemporaryDirectory() as tmp:
+        seg = _spine_map(Path(tmp))
+        args = ["plan", "--seg", str(seg), "--levels", "T10-L5", "--label-scheme"]
+        args += ["totalsegmentator", "--auto", "--out"]
+        for k in range(rounds):
+            for name, folder in copies.items():
+                env = {**os.environ, "PYTHONPATH": str(folder)}
+                t0, c0 = time.perf_counter(), _children_cpu()
+                r = subprocess.run(
+                    [sys.executable, "-c", code, *args, f"{tmp}/{name}{k}.json"],
+                    cwd=folder,
+                    env=env,
+                    capture_output=True,
+                    text=True,
+                )
+                times[name].append((time.perf_counter() - t0, _children_cpu() - c0))
+                assert r.returncode == 0, r.stderr
+                print(
+                    f"round {k} {name}: wall {times[name][-1][0]:.1f} s, CPU "
+                    f"{times[name][-1][1]:.1f} s",
+                    flush=True,
+                )
+        same = all(
+            Path(f"{tmp}/this{k}.json").read_bytes() == Path(f"{tmp}/other{k}.json").read_bytes()
+            for k in range(rounds)
+        )
+    med = {n: np.median(np.array(v), axis=0) for n, v in times.items()}
+    print_table(
+        f"plan --seg --levels T10-L5: this code against {other} ({rounds} alternating runs)",
+        [
+            (
+                "wall (s), median",
+                f"{med['this'][0]:.1f}",
+                f"{med['other'][0]:.1f} (x{med['other'][0] / med['this'][0]:.2f})",
+                "<= 12 s",
+            ),
+            (
+                "CPU (s, the command and its children), median",
+                f"{med['this'][1]:.1f}",
+                f"{med['other'][1]:.1f} (x{med['other'][1] / med['this'][1]:.2f})",
+                "-",
+            ),
+            ("plan files byte for byte the same", "yes" if same else "NO", "", "yes"),
+        ],
+    )
+    return {"this_s": med["this"][0], "other_s": med["other"][0], "same": float(same)}
+
+
 if __name__ == "__main__":
-    run()
+    if len(sys.argv) > 2 and sys.argv[1] == "--against":  # side by side with another copy
+        spine_side_by_side(Path(sys.argv[2]), int(sys.argv[3]) if len(sys.argv) > 3 else 3)
+    else:
+        run()

@@ -75,18 +75,110 @@ def child_pool(workers: int):
     )
 
 
-def parallel_map(fn: Callable[[Any], Any], jobs: list, workers: int = 2) -> list:
-    """``[fn(job) for job in jobs]`` in up to ``workers`` processes (no more than the cores or
-    the jobs), each ending with this one; in this process where one would not pay or cannot
-    be had (one job, one core, or inside a daemon process such as a Dask worker, which may not
-    start children). ``fn`` and the jobs must pickle; the results come back in order."""
-    import multiprocessing as mp
+def _child_start(parent_pid: int, modules: tuple[str, ...]) -> None:
+    """A lane's child: end with the parent, then import ``modules`` (its start-up, paid while
+    the parent still prepares the jobs)."""
+    import importlib
 
-    n = min(os.cpu_count() or 1, len(jobs), workers)
-    if n <= 1 or mp.current_process().daemon:
-        return [fn(job) for job in jobs]
-    with child_pool(n) as pool:
-        return list(pool.map(fn, jobs))
+    die_with_parent(parent_pid)
+    for name in modules:
+        importlib.import_module(name)
+
+
+def _ready() -> None:
+    """A no-op job: submitting it starts a pool's child (a spawned pool starts them on demand)."""
+
+
+class Lanes:
+    """This process and up to ``workers - 1`` child processes (:func:`die_with_parent`,
+    spawned) that share one list of jobs: each lane takes the next job when it is done with
+    its last, so no lane waits while another has work queued. This process is a lane itself:
+    it has imported what the jobs need, so it plans from the first moment, while the children
+    start; one child fewer than lanes saves a start-up (a spawned child imports everything
+    again).
+
+    The children are started when the object is made, and import ``modules`` then (the
+    modules of the function they will run), so their start-up overlaps whatever this process
+    does before :meth:`map`. No child where one would not pay or cannot be had (one lane, one
+    core, or inside a daemon process such as a Dask worker, which may not start children).
+    Use it as a context manager: leaving it ends the children (after their current job).
+    """
+
+    def __init__(self, workers: int = 2, modules: tuple[str, ...] = ()) -> None:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        self.children = max(min(os.cpu_count() or 1, workers) - 1, 0)
+        if mp.current_process().daemon:
+            self.children = 0
+        self._pool = None
+        if self.children > 0:
+            self._pool = cf.ProcessPoolExecutor(
+                self.children,
+                mp_context=mp.get_context("spawn"),
+                initializer=_child_start,
+                initargs=(os.getpid(), tuple(modules)),
+            )
+            for _ in range(self.children):  # each submit starts one child (none is idle yet)
+                self._pool.submit(_ready)
+
+    def __enter__(self) -> Lanes:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def map(self, fn: Callable[[Any], Any], jobs: list) -> list:
+        """``[fn(job) for job in jobs]``, the jobs taken in their order by this process and
+        the children; the results in the jobs' order. ``fn`` and the jobs must pickle. A job
+        that raises stops the taking of new ones; once the running ones are done, the error
+        of the first job (in the list) that failed is raised: the one a serial run raises,
+        since every job before it was taken and has run."""
+        results: list = [None] * len(jobs)
+        failed: dict[int, Exception] = {}
+        lock, taken, stop = threading.Lock(), iter(range(len(jobs))), threading.Event()
+
+        def take() -> int | None:
+            with lock:
+                return None if failed or stop.is_set() else next(taken, None)
+
+        def lane(run: Callable[[Any], Any]) -> None:
+            while (k := take()) is not None:
+                try:
+                    results[k] = run(jobs[k])
+                except Exception as exc:  # raised below, once the running jobs are done
+                    with lock:
+                        failed[k] = exc
+
+        pool = self._pool
+        feeders = [
+            threading.Thread(
+                target=lane, args=(lambda job: pool.submit(fn, job).result(),), daemon=True
+            )
+            for _ in range(self.children if len(jobs) > 1 else 0)
+        ]
+        for t in feeders:
+            t.start()
+        try:
+            lane(fn)  # this process's own lane
+        except BaseException:  # an interrupt (Terminated): the children take nothing more
+            stop.set()
+            raise
+        for t in feeders:
+            t.join()
+        if failed:
+            raise failed[min(failed)]
+        return results
+
+
+def parallel_map(fn: Callable[[Any], Any], jobs: list, workers: int = 2) -> list:
+    """``[fn(job) for job in jobs]`` in up to ``workers`` lanes (:class:`Lanes`: this process
+    and ``workers - 1`` children, no more than the cores or the jobs), each child ending with
+    this one; in this process alone where a child would not pay or cannot be had. ``fn`` and
+    the jobs must pickle; the results come back in order."""
+    with Lanes(min(workers, len(jobs))) as lanes:
+        return lanes.map(fn, jobs)
 
 
 @contextlib.contextmanager

@@ -25,3 +25,46 @@ def test_a_pool_after_a_parallel_kernel_runs_its_own_kernels():
         there = pool.submit(_render, 3).result(timeout=300)
     assert there == here
     assert parallel_map(_render, [1, 2], workers=2) == [_render(1), _render(2)]
+
+
+def _square_or_fail(job: tuple[int, int | None]) -> int:
+    """``k * k``, or a ValueError naming ``k`` when ``k`` is the job that must fail."""
+    k, bad = job
+    if k == bad:
+        raise ValueError(f"job {k}")
+    return k * k
+
+
+def _pid(_job: int) -> int:
+    import os
+    import time
+
+    time.sleep(0.05)  # long enough that both lanes take some of the jobs
+    return os.getpid()
+
+
+def test_lanes_share_the_jobs_and_keep_their_order():
+    import os
+
+    from common.processes import Lanes
+
+    with Lanes(2, modules=("numpy",)) as lanes:
+        assert lanes.children == min(os.cpu_count() or 1, 2) - 1
+        assert lanes.map(_square_or_fail, [(k, None) for k in range(9)]) == [
+            k * k for k in range(9)
+        ]
+        pids = lanes.map(_pid, list(range(40)))
+    if (os.cpu_count() or 1) > 1:
+        assert os.getpid() in pids and len(set(pids)) == 2  # this process and one child
+
+
+def test_lanes_raise_the_first_failing_job_as_a_serial_run_does():
+    import pytest
+
+    from common.processes import Lanes
+
+    for bad in (0, 3, 8):
+        with Lanes(2) as lanes, pytest.raises(ValueError, match=f"job {bad}$"):
+            lanes.map(_square_or_fail, [(k, bad) for k in range(9)])
+    assert parallel_map(_square_or_fail, [(5, None)]) == [25]  # one job: no child
+    assert parallel_map(_square_or_fail, []) == []

@@ -17,7 +17,7 @@ import numpy as np
 import trimesh
 
 from common.errors import InputError, SpineNavError
-from common.processes import parallel_map
+from common.processes import Lanes
 from navigation.planning.autoplan import PlanSettings, VertebraPlan, plan_safe_screws
 from navigation.planning.labelmap import LABEL_SCHEMES, read_label_map, surface_of
 from navigation.planning.levels import level_index, parse_range
@@ -76,6 +76,32 @@ def plan_spine(
     """
     table = LABEL_SCHEMES[scheme]
     _check_scheme_names(levels_text, table, scheme)
+    # The planning child starts now: its start-up (it imports the planner) overlaps the
+    # reading of the map here; this process plans beside it (common.processes.Lanes).
+    with Lanes(workers, modules=(__name__,)) as lanes:
+        out, jobs, reviewed = _review(seg, levels_text, table, settings)
+        # The largest boxes first (the costliest levels: lumbar before thoracic), so that no
+        # lane starts a long level when the other has nothing left; results in the map's order.
+        order = sorted(range(len(jobs)), key=lambda k: -jobs[k][0].size)
+        done = dict(zip(order, lanes.map(_plan_level, [jobs[k] for k in order]), strict=True))
+    for name, mesh, plan, safe, refused in (done[k] for k in range(len(jobs))):
+        if mesh is not None:
+            out.meshes[name] = mesh
+        if plan is not None:
+            out.plans[name] = plan
+        out.trajectories += safe
+        out.refused.update(refused)
+    out.notes += [f"{n} refused: {why}" for n, why in out.refused.items() if n not in reviewed]
+    out.trajectories.sort(key=lambda t: (level_index(t.name.split()[0]), t.name))
+    return out
+
+
+def _review(
+    seg: str, levels_text: str, table: dict[str, int], settings: PlanSettings
+) -> tuple[SpinePlan, list, set[str]]:
+    """The map read and its levels reviewed: the plan with the review's notes and refusals,
+    one planning job (the level's box, cut out) per level to plan, and the levels the review
+    refused."""
     data, affine = read_label_map(seg)
     present = measure_levels(data, affine, table)
     names = parse_range(levels_text, [x.name for x in present])
@@ -88,24 +114,7 @@ def plan_spine(
         for n in names
         if n in review.planned
     ]
-    # The largest boxes first (the costliest levels: lumbar before thoracic), so that no
-    # worker starts a long level when the other has nothing left; results in the map's order.
-    order = sorted(range(len(jobs)), key=lambda k: -jobs[k][0].size)
-    done = dict(
-        zip(order, parallel_map(_plan_level, [jobs[k] for k in order], workers), strict=True)
-    )
-    for name, mesh, plan, safe, refused in (done[k] for k in range(len(jobs))):
-        if mesh is not None:
-            out.meshes[name] = mesh
-        if plan is not None:
-            out.plans[name] = plan
-        out.trajectories += safe
-        out.refused.update(refused)
-    out.notes += [
-        f"{n} refused: {why}" for n, why in out.refused.items() if n not in review.refused
-    ]
-    out.trajectories.sort(key=lambda t: (level_index(t.name.split()[0]), t.name))
-    return out
+    return out, jobs, set(review.refused)
 
 
 def _check_scheme_names(text: str, table: dict[str, int], scheme: str) -> None:
