@@ -101,7 +101,8 @@ class Lanes:
     modules of the function they will run), so their start-up overlaps whatever this process
     does before :meth:`map`. No child where one would not pay or cannot be had (one lane, one
     core, or inside a daemon process such as a Dask worker, which may not start children).
-    Use it as a context manager: leaving it ends the children (after their current job).
+    Use it as a context manager: leaving it ends the children, after their current job, or at
+    once when an exception leaves it.
     """
 
     def __init__(self, workers: int = 2, modules: tuple[str, ...] = ()) -> None:
@@ -111,7 +112,7 @@ class Lanes:
         self.children = max(min(os.cpu_count() or 1, workers) - 1, 0)
         if mp.current_process().daemon:
             self.children = 0
-        self._pool = None
+        self._pool, self._started = None, []
         if self.children > 0:
             self._pool = cf.ProcessPoolExecutor(
                 self.children,
@@ -119,15 +120,21 @@ class Lanes:
                 initializer=_child_start,
                 initargs=(os.getpid(), tuple(modules)),
             )
+            before = set(mp.active_children())
             for _ in range(self.children):  # each submit starts one child (none is idle yet)
                 self._pool.submit(_ready)
+            self._started = [p for p in mp.active_children() if p not in before]
 
     def __enter__(self) -> Lanes:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+    def __exit__(self, exc_type: type | None, *_: object) -> None:
+        if self._pool is None:
+            return
+        if exc_type is not None:  # bad input or an interrupt: what the children do is moot,
+            for child in self._started:  # and an error is not kept waiting for their imports
+                child.terminate()
+        self._pool.shutdown(wait=True, cancel_futures=True)
 
     def map(self, fn: Callable[[Any], Any], jobs: list) -> list:
         """``[fn(job) for job in jobs]``, the jobs taken in their order by this process and

@@ -68,3 +68,15 @@ def test_lanes_raise_the_first_failing_job_as_a_serial_run_does():
             lanes.map(_square_or_fail, [(k, bad) for k in range(9)])
     assert parallel_map(_square_or_fail, [(5, None)]) == [25]  # one job: no child
     assert parallel_map(_square_or_fail, []) == []
+
+
+def test_an_error_in_the_block_ends_the_children_at_once():
+    """Bad input found after the children were started (an unreadable map): they are ended,
+    not waited for, and nothing of them is left running."""
+    import pytest
+
+    from common.processes import Lanes
+
+    with pytest.raises(ValueError, match="bad map"), Lanes(2, modules=("numpy",)) as lanes:
+        raise ValueError("bad map")
+    assert not any(child.is_alive() for child in lanes._started)

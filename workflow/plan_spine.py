@@ -2,8 +2,9 @@
 
 The map is read once; its levels are measured and checked against each other
 (:mod:`navigation.planning.spine_labels`: order, doubled, merged, small, missing) before anything is
-planned; each plausible level's box is cut out of the map and planned in its own process (two
-on this machine: :func:`common.processes.parallel_map`), its surface and both screws. A pedicle
+planned; each plausible level's box is cut out of the map and planned, its surface and both
+screws, by this process and one child beside it (two lanes on this machine, the child started
+before the map is read: :class:`common.processes.Lanes`). A pedicle
 without a safe screw is refused with the best screw found; the plan names every refusal and
 note.
 """
