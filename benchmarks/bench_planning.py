@@ -313,7 +313,8 @@ def _children_cpu() -> float:
 def spine_side_by_side(other: Path, rounds: int = 3) -> dict[str, float]:
     """``plan --seg MAP --levels T10-L5``, this code against the code in the folder ``other``
     (e.g. ``git worktree add --detach ../base main``), run alternately ``rounds`` times each
-    under the same load, one fresh command each (its imports, its children): medians of the
+    under the same load (this, other; other, this; ...: a load that falls or rises over the
+    run favours neither), one fresh command each (its imports, its children): medians of the
     wall and CPU time (user + system of the command and its children: what a loaded machine
     keeps), and whether the two plan files are byte for byte the same."""
     import subprocess
@@ -327,7 +328,7 @@ def spine_side_by_side(other: Path, rounds: int = 3) -> dict[str, float]:
         args = ["plan", "--seg", str(seg), "--levels", "T10-L5", "--label-scheme"]
         args += ["totalsegmentator", "--auto", "--out"]
         for k in range(rounds):
-            for name, folder in copies.items():
+            for name, folder in list(copies.items())[:: 1 if k % 2 == 0 else -1]:  # ABBA
                 env = {**os.environ, "PYTHONPATH": str(folder)}
                 t0, c0 = time.perf_counter(), _children_cpu()
                 r = subprocess.run(
