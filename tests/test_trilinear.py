@@ -13,7 +13,7 @@ from scipy import ndimage
 from anatomy_helpers import human
 from navigation.planning.corridor import SdfGrid
 from navigation.planning.raycast import raycasting_scene
-from navigation.planning.trilinear import ring_extremes, trilinear
+from navigation.planning.trilinear import trilinear
 
 
 def _scipy(values: np.ndarray, points: np.ndarray, lo: np.ndarray, step: float, mode: str):
@@ -81,60 +81,3 @@ def test_the_planner_grid_reads_as_scipy_on_a_real_vertebra():
     flags = trilinear(grid._exact, points, grid.lo, 1.0, "constant")
     assert np.array_equal(flags, _scipy(grid._exact, points, grid.lo, 1.0, "constant"))
     assert 0.0 < float((flags >= 1.0 - 1e-6).mean()) < 1.0  # the band and beyond both seen
-
-
-def _rings_by_numpy(values, entry, d, t, ring, lo):
-    """What the planner's ``screw_rooms`` computed before the rings were compiled."""
-    pts = entry[:, None, None, :] + t[None, :, None, None] * d[:, None, None, :]
-    side = _scipy(values, pts + ring[:, None, :, :], lo, 1.0, "nearest")
-    return side.max(axis=2), np.all(side < 0.0, axis=2)
-
-
-@pytest.mark.parametrize("shape", [(23, 31, 17), (1, 6, 5), (2, 2, 2)])
-def test_ring_extremes_equal_the_points_read_one_by_one(shape):
-    """Each ring's largest value and whether it is all inside, compiled, against the (N, S, R)
-    points built in numpy and read by scipy: lines through and beyond the box, bit for bit."""
-    rng = np.random.default_rng(7 + sum(shape))
-    values = (rng.normal(size=shape) * 3.0).astype(np.float32)
-    values[rng.random(shape) < 0.2] = 0.0  # ties at 0 (a ring on the surface)
-    lo = rng.normal(size=3) * 40.0
-    for n, s, r in ((9, 13, 8), (1, 4, 12), (60, 40, 8)):
-        entry = lo + rng.uniform(-3.0, np.array(shape) + 3.0, size=(n, 3))
-        d = rng.normal(size=(n, 3))
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        t = np.union1d(np.arange(0.0, 3.0, 0.5), np.arange(s) * 1.0)
-        ring = rng.normal(0.0, 2.0, size=(n, r, 3))
-        worst, inside = ring_extremes(values, entry, d, t, ring, lo, 1.0)
-        want_worst, want_inside = _rings_by_numpy(values, entry, d, t, ring, lo)
-        assert worst.dtype == np.float32 and worst.shape == (n, len(t))
-        assert np.array_equal(worst.view(np.int32), want_worst.view(np.int32))
-        assert np.array_equal(inside, want_inside)
-    ring[0, 0, 1] = np.nan  # a non-finite point: the numpy path, the same answer
-    worst, inside = ring_extremes(values, entry, d, t, ring, lo, 1.0)
-    want_worst, want_inside = _rings_by_numpy(values, entry, d, t, ring, lo)
-    assert np.array_equal(worst, want_worst, equal_nan=True)
-    assert np.array_equal(inside, want_inside)
-
-
-def test_ring_extremes_on_the_planner_grid_of_a_real_vertebra():
-    """Screw rings (8 and 12 points, 1-4 mm radius) along lines through the real L3's grid."""
-    mesh = human("L3")
-    grid = SdfGrid(raycasting_scene(mesh), mesh.bounds[0] - 4.0, mesh.bounds[1] + 4.0)
-    rng = np.random.default_rng(11)
-    entry = rng.uniform(mesh.bounds[0] - 6.0, mesh.bounds[1] + 6.0, size=(200, 3))
-    d = rng.normal(size=(200, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    u = np.cross(d, [0.0, 0.0, 1.0])
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    v = np.cross(d, u)
-    t = np.arange(0.0, 50.0, 1.0)
-    for count, radius in ((8, 1.0), (12, 3.75)):
-        a = np.linspace(0.0, 2 * np.pi, count, endpoint=False)
-        ring = radius * (
-            np.cos(a)[None, :, None] * u[:, None] + np.sin(a)[None, :, None] * v[:, None]
-        )
-        worst, inside = ring_extremes(grid.values, entry, d, t, ring, grid.lo, 1.0)
-        want_worst, want_inside = _rings_by_numpy(grid.values, entry, d, t, ring, grid.lo)
-        assert np.array_equal(worst.view(np.int32), want_worst.view(np.int32))
-        assert np.array_equal(inside, want_inside)
-        assert 0.0 < inside.mean() < 1.0  # rings inside the bone and out of it

@@ -14,7 +14,7 @@ from skimage.graph import MCP_Geometric
 from common.errors import SpineNavError
 from navigation.planning.margins import ENTRY_SETTLE_MM
 from navigation.planning.raycast import occupancy
-from navigation.planning.trilinear import ring_extremes, trilinear
+from navigation.planning.trilinear import trilinear
 from navigation.planning.vertebra_frame import VertebraFrame
 
 GRID_MM = 1.0
@@ -240,9 +240,12 @@ def screw_rooms(
     u, v = axial_basis(d)
     a = np.linspace(0.0, 2 * np.pi, FINE_RING if fine else RING, endpoint=False)
     ring = radius * (np.cos(a)[None, :, None] * u[:, None] + np.sin(a)[None, :, None] * v[:, None])
-    # The grid at entry + t * d + ring: each ring's largest value, and whether all of it is
-    # inside (N, S), without the (N, S, RING, 3) points (the same values: ring_extremes).
-    worst, all_in = ring_extremes(sdf.values, entry, d, t, ring, sdf.lo, GRID_MM)
+    pts = (
+        entry[:, None, None, :] + t[None, :, None, None] * d[:, None, None, :] + ring[:, None, :, :]
+    )
+    side = sdf(pts)  # (N, S, RING)
+    worst = side.max(axis=2)
+    all_in = np.all(side < 0.0, axis=2)
     entered = all_in.any(axis=1)
     k = np.argmax(all_in, axis=1)
     t_full = np.where(entered, t[k], np.inf)

@@ -43,36 +43,6 @@ def _axis(
     return True, lower, upper, w0, 1.0 - w0
 
 
-@numba.njit(cache=True, inline="always")
-def _value(
-    values: np.ndarray, x: float, y: float, z: float, lo: np.ndarray, step: float, nearest: bool
-) -> tuple[bool, float]:  # pragma: no cover - compiled
-    """The trilinear value (float32) of ``values`` (I, J, K) at the point (x, y, z) (the
-    grid's frame, mm); False when a coordinate is not finite."""
-    ni, nj, nk = values.shape
-    ci = (x - lo[0]) / step
-    cj = (y - lo[1]) / step
-    ck = (z - lo[2]) / step
-    if not (np.isfinite(ci) and np.isfinite(cj) and np.isfinite(ck)):
-        return False, np.float32(0.0)
-    in_i, i0, i1, wi0, wi1 = _axis(ci, ni, nearest)
-    in_j, j0, j1, wj0, wj1 = _axis(cj, nj, nearest)
-    in_k, k0, k1, wk0, wk1 = _axis(ck, nk, nearest)
-    if not (in_i and in_j and in_k):
-        return True, np.float32(0.0)
-    # The eight corners in C order, each value * wx * wy * wz, summed from 0.0.
-    t = 0.0
-    t += np.float64(values[i0, j0, k0]) * wi0 * wj0 * wk0
-    t += np.float64(values[i0, j0, k1]) * wi0 * wj0 * wk1
-    t += np.float64(values[i0, j1, k0]) * wi0 * wj1 * wk0
-    t += np.float64(values[i0, j1, k1]) * wi0 * wj1 * wk1
-    t += np.float64(values[i1, j0, k0]) * wi1 * wj0 * wk0
-    t += np.float64(values[i1, j0, k1]) * wi1 * wj0 * wk1
-    t += np.float64(values[i1, j1, k0]) * wi1 * wj1 * wk0
-    t += np.float64(values[i1, j1, k1]) * wi1 * wj1 * wk1
-    return True, np.float32(t)
-
-
 @numba.njit(cache=True)
 def _lookup(
     values: np.ndarray, points: np.ndarray, lo: np.ndarray, step: float, nearest: bool
@@ -82,56 +52,31 @@ def _lookup(
     when a coordinate is not finite (the caller asks scipy)."""
     n = points.shape[0]
     out = np.empty(n, np.float32)
+    ni, nj, nk = values.shape
     for m in range(n):
-        finite, out[m] = _value(values, points[m, 0], points[m, 1], points[m, 2], lo, step, nearest)
-        if not finite:
+        ci = (points[m, 0] - lo[0]) / step
+        cj = (points[m, 1] - lo[1]) / step
+        ck = (points[m, 2] - lo[2]) / step
+        if not (np.isfinite(ci) and np.isfinite(cj) and np.isfinite(ck)):
             return out, False
+        in_i, i0, i1, wi0, wi1 = _axis(ci, ni, nearest)
+        in_j, j0, j1, wj0, wj1 = _axis(cj, nj, nearest)
+        in_k, k0, k1, wk0, wk1 = _axis(ck, nk, nearest)
+        if not (in_i and in_j and in_k):
+            out[m] = 0.0
+            continue
+        # The eight corners in C order, each value * wx * wy * wz, summed from 0.0.
+        t = 0.0
+        t += np.float64(values[i0, j0, k0]) * wi0 * wj0 * wk0
+        t += np.float64(values[i0, j0, k1]) * wi0 * wj0 * wk1
+        t += np.float64(values[i0, j1, k0]) * wi0 * wj1 * wk0
+        t += np.float64(values[i0, j1, k1]) * wi0 * wj1 * wk1
+        t += np.float64(values[i1, j0, k0]) * wi1 * wj0 * wk0
+        t += np.float64(values[i1, j0, k1]) * wi1 * wj0 * wk1
+        t += np.float64(values[i1, j1, k0]) * wi1 * wj1 * wk0
+        t += np.float64(values[i1, j1, k1]) * wi1 * wj1 * wk1
+        out[m] = np.float32(t)
     return out, True
-
-
-@numba.njit(cache=True)
-def _rings(
-    values: np.ndarray,
-    entry: np.ndarray,
-    d: np.ndarray,
-    t: np.ndarray,
-    ring: np.ndarray,
-    lo: np.ndarray,
-    step: float,
-) -> tuple[np.ndarray, np.ndarray, bool]:  # pragma: no cover - compiled
-    """For each line n (entry (N, 3), direction d (N, 3)) and station t[s] (S,), over the
-    ring's points (N, R, 3) around it, the points ``(entry + t * d) + ring`` (each sum in
-    that order, as numpy broadcasts them) read as :func:`_lookup` reads them (``nearest``):
-    their largest value (N, S) float32 and whether all are below 0 (N, S). False when a
-    coordinate is not finite."""
-    n, ns, nr = entry.shape[0], t.shape[0], ring.shape[1]
-    worst = np.empty((n, ns), np.float32)
-    inside = np.empty((n, ns), np.bool_)
-    for a in range(n):
-        for s in range(ns):
-            cx = entry[a, 0] + t[s] * d[a, 0]
-            cy = entry[a, 1] + t[s] * d[a, 1]
-            cz = entry[a, 2] + t[s] * d[a, 2]
-            top = np.float32(0.0)
-            all_in = True
-            for r in range(nr):
-                finite, v = _value(
-                    values,
-                    cx + ring[a, r, 0],
-                    cy + ring[a, r, 1],
-                    cz + ring[a, r, 2],
-                    lo,
-                    step,
-                    True,
-                )
-                if not finite:
-                    return worst, inside, False
-                if r == 0 or v > top:
-                    top = v
-                all_in = all_in and v < 0.0
-            worst[a, s] = top
-            inside[a, s] = all_in
-    return worst, inside, True
 
 
 def trilinear(
@@ -149,29 +94,3 @@ def trilinear(
         idx = ((flat - lo) / step).T
         out = ndimage.map_coordinates(values, idx, order=1, mode=mode, cval=0.0)
     return out.reshape(points.shape[:-1])
-
-
-def ring_extremes(
-    values: np.ndarray,
-    entry: np.ndarray,
-    d: np.ndarray,
-    t: np.ndarray,
-    ring: np.ndarray,
-    lo: np.ndarray,
-    step: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The largest value (N, S) float32 on rings around lines, and whether the whole ring is
-    below 0 (N, S): ``side = trilinear(values, entry[:, None, None] + t[None, :, None, None]
-    * d[:, None, None] + ring[:, None], lo, step, "nearest")`` reduced by ``side.max(axis=2)``
-    and ``np.all(side < 0.0, axis=2)``, bit for bit, without the (N, S, R, 3) points; entry
-    and d (N, 3), t (S,), ring (N, R, 3), mm, the grid's frame. (The lookups never return
-    -0.0: each sum starts from +0.0; so the largest value is the same whichever of equal
-    values is taken.)"""
-    entry, d = np.ascontiguousarray(entry, float), np.ascontiguousarray(d, float)
-    t, ring = np.ascontiguousarray(t, float), np.ascontiguousarray(ring, float)
-    worst, inside, finite = _rings(values, entry, d, t, ring, np.asarray(lo, float), float(step))
-    if not finite:
-        pts = entry[:, None, None, :] + t[None, :, None, None] * d[:, None, None, :]
-        side = trilinear(values, pts + ring[:, None, :, :], lo, step, "nearest")
-        worst, inside = side.max(axis=2), np.all(side < 0.0, axis=2)
-    return worst, inside
