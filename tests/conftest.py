@@ -103,9 +103,10 @@ def scanned_phantom(tmp_path_factory):
 
 
 # The files that take longest (``pytest --durations``; docs/results.md), longest first.
-# On two cores (``-n 2 --dist loadfile --no-loadscope-reorder``) a file runs whole in one
-# worker; handing the longest out first keeps one long file from starting last while the other
-# worker idles. A file's own tests keep their order; one process (no xdist) is not reordered.
+# On two cores (Makefile XDIST: ``-n 2 --dist loadfile --no-loadscope-reorder``) a file runs
+# whole in one worker (but for SPREAD's tests); handing the longest out first keeps one long
+# file from starting last while the other worker idles. A file's own tests keep their order;
+# one process (no xdist) is not reordered.
 LONGEST_FIRST = (
     "test_fluoro_registration.py",
     "test_workflow.py",
@@ -120,6 +121,47 @@ LONGEST_FIRST = (
     "test_calibration_model.py",
     "test_phantom_ct.py",
 )
+
+# ``--dist loadfile``: a file's tests run in one worker, in order (module fixtures built once,
+# test_hostile's report after its probes), except the tests named here, each a unit of its
+# own that either worker takes, so that one long file does not bound the run. They need
+# nothing of the file's other tests (a module fixture they use is built again in the worker
+# that runs them, as it is for a test run alone).
+SPREAD = {
+    "test_fluoro_registration.py": (
+        "test_a_neighbouring_vertebra_on_independent_shots_is_refused_by_the_shots_alone",
+        "test_a_start_at_the_neighbouring_vertebra_is_refused",
+        "test_register_fluoro_without_init_starts_itself",
+        "test_shots_that_disagree_and_cts_turned_are_refused",
+        "test_a_start_off_across_the_patient_is_found_with_the_cut_edge_kept_out",
+    ),
+    "test_workflow.py": ("test_evaluate_three_arms",),
+    "test_study.py": (
+        "test_studies_of_other_seeds_complete",
+        "test_unplannable_and_refused_screws_are_rows_not_the_end",
+        "test_placement_beyond_the_limits_is_refused_by_limits",
+    ),
+}
+
+
+def spread_unit(nodeid: str) -> str | None:
+    """The node id itself when its test is one of ``SPREAD``'s (a unit of its own), else
+    ``None`` (its file's unit)."""
+    path, _, name = nodeid.partition("::")
+    return nodeid if name.split("[")[0] in SPREAD.get(Path(path).name, ()) else None
+
+
+@pytest.hookimpl(optionalhook=True)  # the controller's, before xdist's own (trylast)
+def pytest_xdist_make_scheduler(config: pytest.Config, log):
+    if config.getvalue("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class SpreadFileScheduling(LoadFileScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            return spread_unit(nodeid) or super()._split_scope(nodeid)
+
+    return SpreadFileScheduling(config, log)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
