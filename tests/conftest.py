@@ -102,6 +102,16 @@ def scanned_phantom(tmp_path_factory):
     return built_once(tmp_path_factory, "ct", build) / "phantom"
 
 
+@pytest.fixture(scope="session")
+def live_world(phantom_dir, tmp_path_factory):
+    """The live tests' world on the six-level phantom (``write_world``: L4's plan, the exact
+    registration, the tube, the pointer, the default robot), built once per run (planning L4
+    is seconds of CPU): the live, view, PLUS, sequence-file and Slicer tests only read it."""
+    from phantoms.tracker_stream import write_world
+
+    return built_once(tmp_path_factory, "live-world", lambda f: write_world(phantom_dir[0], f))
+
+
 # The files that take longest (``pytest --durations``; docs/results.md), longest first.
 # On two cores (Makefile XDIST: ``-n 2 --dist loadfile --no-loadscope-reorder``) a file runs
 # whole in one worker (but for SPREAD's tests); handing the longest out first keeps one long

@@ -24,7 +24,6 @@ from live_helpers import (
     Viewer,
     navigate_args,
     run_navigate,
-    world_folder,
 )
 
 from navigation.formats.igtl import (
@@ -45,8 +44,8 @@ T = pose_to_matrix(np.array([10.0, -20.0, 1400.0, 0.3, -0.2, 0.1]))
 
 
 @pytest.fixture(scope="module")
-def world(phantom_dir, tmp_path_factory):
-    return world_folder(phantom_dir[0], tmp_path_factory.mktemp("live-world"))
+def world(live_world):
+    return live_world
 
 
 def free_port() -> int:

@@ -16,7 +16,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
-from live_helpers import ROOT, navigate_args, run_navigate, world_folder
+from live_helpers import ROOT, navigate_args, run_navigate
 
 from benchmarks.bench_live import PlusLikeServer, Viewer
 from navigation.formats.igtl import Deframer, hello_message, is_identity
@@ -27,8 +27,8 @@ pytestmark = pytest.mark.slow  # real sockets and processes, seconds of wall clo
 
 
 @pytest.fixture(scope="module")
-def world(phantom_dir, tmp_path_factory):
-    return world_folder(phantom_dir[0], tmp_path_factory.mktemp("plus-world"))
+def world(live_world):
+    return live_world
 
 
 class Serving:

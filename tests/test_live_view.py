@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from live_helpers import ROOT, SimulatedTracker, navigate_args, wait_until, world_folder
+from live_helpers import ROOT, SimulatedTracker, navigate_args, wait_until
 
 CHROMIUM = shutil.which("chromium")
 
@@ -59,8 +59,8 @@ SAMPLE_JS = f"""new Promise(resolve => {{ {FIND_JS}
 
 
 @pytest.fixture(scope="module")
-def world(phantom_dir, tmp_path_factory):
-    return world_folder(phantom_dir[0], tmp_path_factory.mktemp("view-world"))
+def world(live_world):
+    return live_world
 
 
 def _evaluate(ws_url: str, expressions: list[str], timeout_s: float = 180.0) -> dict:

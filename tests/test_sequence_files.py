@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from live_helpers import navigate_args, run_navigate, world_folder
+from live_helpers import navigate_args, run_navigate
 
 from common.errors import InputError
 from navigation.formats.plus import read_header, read_sequence
@@ -22,8 +22,8 @@ NWIRE = DATA / "NwirePhantomFreehand.igs.nrrd"  # PLUS: NRRD, 3 tools, 97 gzippe
 
 
 @pytest.fixture(scope="module")
-def world(phantom_dir, tmp_path_factory):
-    return world_folder(phantom_dir[0], tmp_path_factory.mktemp("seq-world"))
+def world(live_world):
+    return live_world
 
 
 def test_plus_metaio_files_read_as_plus_wrote_them():

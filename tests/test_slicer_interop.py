@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import slicer_env
-from live_helpers import navigate_args, run_navigate, world_folder
+from live_helpers import navigate_args, run_navigate
 
 from navigation.formats.plus import read_sequence
 from navigation.formats.points import read_points, write_points
@@ -34,8 +34,8 @@ def slicer():
 
 
 @pytest.fixture(scope="module")
-def world(phantom_dir, tmp_path_factory):
-    return world_folder(phantom_dir[0], tmp_path_factory.mktemp("slicer-world"))
+def world(live_world):
+    return live_world
 
 
 class BurstTracker:
