@@ -4,15 +4,18 @@ A cache entry (a learned FK seed, a set of calibration poses, a planned phantom)
 product's own, rebuilt from its inputs at any time. It is written atomically (a temporary file
 or folder, then a rename), so a killed writer leaves the previous entry or none; if an entry
 is corrupt anyway (a full disk, a copied cache, an older version's layout), reading it fails,
-a one-line note says so, and it is rebuilt: a broken cache never stops a command.
+a one-line note says so, and it is rebuilt: a broken cache never stops a command. Processes
+that need the same missing entry at once (a study's workers, two test workers) build it once:
+the first holds a lock on it while it builds, the others wait and read what it wrote.
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import shutil
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TypeVar
 
@@ -34,6 +37,33 @@ def discard(path: Path) -> None:
             path.unlink()
 
 
+@contextlib.contextmanager
+def building(path: Path) -> Iterator[None]:
+    """Held while the entry ``path`` is built: an exclusive lock on ``.<name>.lock`` beside it
+    (released when this process ends, also when killed). Where no lock file can be made (an
+    unwritable cache), nothing is held: the entry is built, as without a cache."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        lock = open(path.parent / f".{path.name}.lock", "a")  # noqa: SIM115 (held until exit)
+    except OSError:
+        yield
+        return
+    with lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
+
+
+def _loaded(path: Path, load: Callable[[Path], T]) -> tuple[bool, T | None]:
+    """(True, the entry) when ``path`` reads; a corrupt entry is noted and discarded."""
+    if path.exists():
+        try:
+            return True, load(path)
+        except Exception as exc:
+            note_corrupt(path, exc)
+            discard(path)
+    return False, None
+
+
 def load_or_build(
     path: Path,
     load: Callable[[Path], T],
@@ -43,17 +73,19 @@ def load_or_build(
     """The cached value at ``path``: loaded, or (missing or corrupt) built and saved.
 
     ``save`` must write atomically; an unwritable cache only costs rebuilding next time.
+    Another process building the same entry is waited for, and its entry read.
     """
-    if path.exists():
-        try:
-            return load(path)
-        except Exception as exc:
-            note_corrupt(path, exc)
-            discard(path)
-    value = build()
-    with contextlib.suppress(OSError):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        save(path, value)
+    found, value = _loaded(path, load)
+    if found:
+        return value
+    with building(path):
+        found, value = _loaded(path, load)  # built by another process meanwhile
+        if found:
+            return value
+        value = build()
+        with contextlib.suppress(OSError):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            save(path, value)
     return value
 
 

@@ -22,7 +22,7 @@ from calibration.identify import identify_lm
 from calibration.iso9283 import ISO_CYCLES, accuracy_repeatability, cube_points
 from calibration.pipeline import build_data, tool_fixed
 from calibration.poses import optimal_poses
-from common.cache import discard, load_or_build, note_corrupt
+from common.cache import building, discard, load_or_build, note_corrupt
 from common.files import atomic_write, write_json
 from common.processes import parallel_map
 from navigation.formats.mesh import load_mesh
@@ -134,12 +134,28 @@ def phantom_case(
         f"phantom-{seed}-{levels[0]}-{levels[-1]}-seg{segmentation:g}{margin}-"
         f"{planned_phantom_code()}"
     )
+    case = _cached_case(folder, levels)
+    if case is not None:
+        return case
+    with building(folder):  # another process building it: waited for, then read
+        return _cached_case(folder, levels) or _build_case(
+            folder, levels, seed, progress, segmentation, margin_mm
+        )
+
+
+def _cached_case(folder: Path, levels: tuple[str, ...]) -> PhantomCase | None:
+    """The complete cache entry ``folder`` read back, or ``None`` (a corrupt one discarded)."""
     if (folder / "unplannable.json").exists():
         try:
             return _load_case(folder, levels)
         except Exception as exc:
             note_corrupt(folder, exc)
             discard(folder)
+    return None
+
+
+def _build_case(folder, levels, seed, progress, segmentation, margin_mm) -> PhantomCase:
+    """The phantom built and planned in a temporary folder, renamed into ``folder``."""
     if progress:
         progress(f"building phantom (seed {seed}, {len(levels)} levels)")
     folder.parent.mkdir(parents=True, exist_ok=True)
