@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+# First, before numpy loads: importing `workflow` sets OpenBLAS's idle threads to sleep at once
+# (OPENBLAS_THREAD_TIMEOUT, as the `spine-nav` command has it), here for the tests' own numpy.
+import workflow  # noqa: F401
+
+# isort: split
 import fcntl
 import os
 import sys

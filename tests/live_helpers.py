@@ -195,10 +195,14 @@ class Viewer:
         # non-blocking sends split a message anywhere when the viewer falls behind (a loaded
         # machine), its rest following a loop period later: with a second's timeout pyigtl
         # keeps its framing. The client is pyigtl's own still; only its socket waits longer.
-        wait_until(self.client.is_connected, "pyigtl's client connected")
-        sock = self.client.socket
-        if sock is not None:  # None: its thread is reconnecting (then it keeps 10 ms)
-            sock.settimeout(1.0)
+        # 10 s, not 1: on a machine at load average 20 a message's rest can follow its start by
+        # more than a second. A socket that times out at the end of a stream costs nothing (a
+        # session closing its end wakes the read at once).
+        wait_until(
+            lambda: self.client.is_connected() and self.client.socket is not None,
+            "pyigtl's client connected",
+        )
+        self.client.socket.settimeout(10.0)
 
     def status_when(self, condition: Callable[[dict], bool], what: str) -> dict:
         """The first ``NavigationStatus`` received from now on for which ``condition`` holds."""
@@ -218,4 +222,10 @@ class Viewer:
         return self
 
     def __exit__(self, *exc) -> None:
-        self.client.stop()
+        # pyigtl's stop() waits, without a deadline, for its thread, which keeps reading while
+        # a session still streams (a test that failed before stopping its session): stopped
+        # within the deadline, else left to die with the process, so a failure is reported,
+        # never a hang.
+        stopper = threading.Thread(target=self.client.stop, daemon=True)
+        stopper.start()
+        stopper.join(DEADLINE_S)
