@@ -17,7 +17,7 @@ def _conftest(pytestconfig):
 def test_every_spread_test_is_a_test_of_its_file(pytestconfig):
     spread = _conftest(pytestconfig).SPREAD
     for file, names in spread.items():
-        source = (HERE / file).read_text()
+        source = (HERE / file).read_text(encoding="utf-8")
         for name in names:
             assert re.search(rf"^def {name}\(", source, re.M), (file, name)
 
