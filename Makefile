@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv system-deps test-deps slicer-deps apt-packages test test-all-fast test-fast lint format demo bench mutate clean
+.PHONY: venv system-deps test-deps slicer-deps apt-packages test test-serial test-fast lint format demo bench mutate clean
 
 venv: $(STAMP)
 
@@ -54,14 +54,14 @@ format: venv
 
 # Both cores (pytest-xdist): a file's tests stay in one worker, in order (module fixtures are
 # built once, test_hostile's report runs after its probes); the longest files are handed out
-# first (tests/conftest.py LONGEST_FIRST). `make test` runs everything in one process, as CI
-# does, until the two-core run of the whole suite has been green repeatedly (`make test-all-fast`).
+# first (tests/conftest.py LONGEST_FIRST) and the long tests named in tests/conftest.py SPREAD
+# go to either worker. `make test-serial` runs everything in one process.
 XDIST := -n 2 --dist loadfile --no-loadscope-reorder
 test: venv test-deps slicer-deps lint
-	$(BIN)/python -m pytest -q
-
-test-all-fast: venv test-deps slicer-deps lint
 	$(BIN)/python -m pytest -q $(XDIST)
+
+test-serial: venv test-deps slicer-deps lint
+	$(BIN)/python -m pytest -q
 
 # The edit-test loop: the tests without the end-to-end ones (demo, studies, the browser, the
 # Dask cluster, live sessions on real sockets, killed processes), on both cores as `make test`.
