@@ -59,19 +59,20 @@ def die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
-def child_pool(workers: int):
+def child_pool(workers: int, modules: tuple[str, ...] = ()):
     """A process pool whose workers end with this process (:func:`die_with_parent`), started
     by ``spawn``, not ``fork``: a forked child inherits the parent's threads' state (numba's
     parallel threading layer once a DRR has run, open3d's pools), and a fork of a process that
-    ran a numba parallel kernel interrupts the child's own kernels."""
+    ran a numba parallel kernel interrupts the child's own kernels. Each worker imports
+    ``modules`` when it starts (its start-up paid before its first job)."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
     return cf.ProcessPoolExecutor(
         workers,
         mp_context=mp.get_context("spawn"),
-        initializer=die_with_parent,
-        initargs=(os.getpid(),),
+        initializer=_child_start,
+        initargs=(os.getpid(), tuple(modules)),
     )
 
 
@@ -106,7 +107,6 @@ class Lanes:
     """
 
     def __init__(self, workers: int = 2, modules: tuple[str, ...] = ()) -> None:
-        import concurrent.futures as cf
         import multiprocessing as mp
 
         self.children = max(min(os.cpu_count() or 1, workers) - 1, 0)
@@ -114,12 +114,7 @@ class Lanes:
             self.children = 0
         self._pool, self._started = None, []
         if self.children > 0:
-            self._pool = cf.ProcessPoolExecutor(
-                self.children,
-                mp_context=mp.get_context("spawn"),
-                initializer=_child_start,
-                initargs=(os.getpid(), tuple(modules)),
-            )
+            self._pool = child_pool(self.children, modules)
             before = set(mp.active_children())
             for _ in range(self.children):  # each submit starts one child (none is idle yet)
                 self._pool.submit(_ready)
