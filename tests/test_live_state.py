@@ -459,7 +459,7 @@ def test_the_identity_is_not_seen_only_without_a_status(status, seen):
 
 
 # ---- the watchdog's and the correction's edges, with literal values (the mutation run's ------
-# ---- survivors: docs/incoming/s5-mut.md) -------------------------------------------------------
+# ---- survivors: docs/results.md, "make mutate: the live watchdog" ----------------------
 
 
 def test_a_tool_exactly_half_a_second_old_is_still_current():

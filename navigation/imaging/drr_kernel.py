@@ -9,7 +9,8 @@ ray's length per slice. Written as explicit loops compiled with numba (a depende
 to import (its Python wrapping loads all of ITK) where a shot renders in a fraction of a
 second, and because this kernel renders only the pixels a registration compares (row spans);
 ``benchmarks/bench_diffdrr.py`` times the two side by side and compares their images (this
-kernel took 0.3-0.9x RTK's CPU at 128 and 512 px there, docs/incoming/s6-drr.md).
+kernel took 0.3-0.9x RTK's CPU at 128 and 512 px there: docs/results.md, "The product's DRR
+beside RTK").
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ if "NUMBA_THREADING_LAYER" not in os.environ:
 # setting, read when numba first loads its OpenMP runtime, this module's renders being the
 # product's only parallel numba code), unless the user chose. Spinning, on a 2-core machine
 # with other work, cost ~16 ms of CPU and ~40-60 ms of wall a render whatever its size (a
-# 2 x 2 DRR included): more than the 128 px DRR itself (docs/incoming/s6-drr.md).
+# 2 x 2 DRR included): more than the 128 px DRR itself (docs/results.md, "The product's DRR
+# beside RTK").
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
