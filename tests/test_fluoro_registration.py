@@ -11,11 +11,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from common.files import write_json
+from fluoro_helpers import start_file, tracked_patient
 from navigation.formats import REGISTRATION
 from navigation.formats.carm import read_shot, write_shot
-from navigation.formats.plan import load_plan
 from navigation.formats.registration import read_registration_file
-from navigation.imaging.carm import CArm, attenuation, fluoroscope, render_drr, shot_at
+from navigation.imaging.carm import CArm, shot_at
 from navigation.imaging.fluoro_registration import FluoroShot
 from navigation.imaging.fluoro_uncertainty import TrackerBudget
 from navigation.tolerances import TOL
@@ -102,38 +102,7 @@ def test_a_merged_volume_keeps_its_place_and_its_attenuation():
 @pytest.fixture(scope="module")
 def patient(tmp_path_factory, scanned_phantom):
     """The phantom's CT and plan, and tracked AP and lateral shots of it in ref."""
-    folder = tmp_path_factory.mktemp("fluoro")
-    ph = scanned_phantom
-    plan = folder / "plan.json"
-    args = ["plan", "--seg", str(ph / "labels.nii.gz"), "--levels", "L3", "--auto"]
-    assert main([*args, "--out", str(plan)]) == 0
-    truth = json.loads((ph / "truth.json").read_text())
-    T_ct_ref = np.array(truth["ref"]["T_ct_ref"])
-    img = nib.load(str(ph / "ct.nii.gz"))
-    mu = attenuation(np.asarray(img.dataobj))
-    targets = np.array([p for t in load_plan(plan) for p in (t.entry_ct, t.tip_ct)])
-    rng = np.random.default_rng(5)
-    shots = {}
-    for view in ("ap", "lateral"):
-        s = shot_at(CArm(pixels=256), view, targets.mean(axis=0))
-        L = fluoroscope(render_drr(mu, img.affine, s, pixels=256), 20000, rng)
-        png = folder / f"{view}.png"
-        P_ref = s.P @ T_ct_ref
-        source_ref = transform_points(invert_transform(T_ct_ref), s.source_ct[None])[0]
-        window = (float(L.min()), float(L.max()))
-        write_shot(png, L, P_ref, source_ref, view, 1000.0, 300.0 / 256, window, frame="ref")
-        shots[view] = png
-    return ph, plan, invert_transform(T_ct_ref), targets, shots
-
-
-def _start(folder, T_ref_ct, mm, deg, seed):
-    rng = np.random.default_rng(seed)
-    d, r = rng.normal(size=3), rng.normal(size=3)
-    R = Rotation.from_rotvec(np.radians(deg) * r / np.linalg.norm(r)).as_matrix()
-    T = T_ref_ct @ make_transform(R, mm * d / np.linalg.norm(d))
-    path = folder / f"init_{mm}.json"
-    write_json(path, {"format": REGISTRATION, "T_moving_fixed": T.tolist()})
-    return path
+    return tracked_patient(tmp_path_factory.mktemp("fluoro"), scanned_phantom, ("ap", "lateral"), 5)
 
 
 @pytest.mark.slow
@@ -143,7 +112,7 @@ def test_register_fluoro_from_10_mm_and_5_deg_off(patient, tmp_path, capsys, mon
     # The levels without the final restart (the benchmark runs the full schedule).
     monkeypatch.setattr(fr, "LEVELS", fr.LEVELS[:3])
     ph, plan, T_ref_ct, targets, shots = patient
-    init = _start(tmp_path, T_ref_ct, 10.0, 5.0, 1)
+    init = start_file(tmp_path, T_ref_ct, 10.0, 5.0, 1)
     out = tmp_path / "reg.json"
     args = ["register", "--ct", str(ph / "ct.nii.gz"), "--fluoro", str(shots["ap"])]
     args += [str(shots["lateral"]), "--init", str(init), "--targets", str(plan), "--out", str(out)]
@@ -198,7 +167,7 @@ def test_a_registration_that_fails_is_refused_and_writes_nothing(
 
     monkeypatch.setattr(fr, "LEVELS", fr.LEVELS[:1])  # the coarse level alone: a refusal is quick
     ph, plan, T_ref_ct, _, shots = patient
-    init = _start(tmp_path, T_ref_ct, 35.0, 12.0, 2)  # far outside the capture range
+    init = start_file(tmp_path, T_ref_ct, 35.0, 12.0, 2)  # far outside the capture range
     out = tmp_path / "reg.json"
     args = ["register", "--ct", str(ph / "ct.nii.gz"), "--fluoro", str(shots["ap"])]
     args += [str(shots["lateral"]), "--init", str(init), "--targets", str(plan), "--out", str(out)]
@@ -230,7 +199,7 @@ def test_shots_that_disagree_and_cts_turned_are_refused(patient, tmp_path, capsy
 
     monkeypatch.setattr(fr, "LEVELS", fr.LEVELS[:2])  # refusals need no finest level
     ph, plan, T_ref_ct, _, shots = patient
-    init = _start(tmp_path, T_ref_ct, 5.0, 2.0, 3)
+    init = start_file(tmp_path, T_ref_ct, 5.0, 2.0, 3)
     img = nib.load(str(ph / "ct.nii.gz"))
     hu = np.asarray(img.dataobj)
     turned = {}
@@ -254,7 +223,7 @@ def test_shots_that_disagree_and_cts_turned_are_refused(patient, tmp_path, capsy
 
 def test_register_fluoro_bad_inputs(patient, tmp_path, capsys):
     ph, plan, T_ref_ct, _, shots = patient
-    init = _start(tmp_path, T_ref_ct, 5.0, 2.0, 3)
+    init = start_file(tmp_path, T_ref_ct, 5.0, 2.0, 3)
     ct, out = str(ph / "ct.nii.gz"), str(tmp_path / "reg.json")
     ap, lat = str(shots["ap"]), str(shots["lateral"])
     ct_frame = tmp_path / "ctframe.png"
@@ -440,7 +409,7 @@ def test_a_registration_whose_tracking_error_predicts_over_its_limit_is_refused(
 
     ph, plan, T_ref_ct, _, shots = patient
     monkeypatch.setattr(fr, "_registered", _registered_at(T_ref_ct))
-    init, out = _start(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
+    init, out = start_file(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
     assert main(_fluoro_args(ph, plan, shots, init, out)) == 0, capsys.readouterr().err
     data = json.loads(out.read_text())
     assert 1.0 < data["predicted_tre_mm"] < 1.1 and data["predicted_tre_bound_mm"] == 2.0
@@ -463,7 +432,7 @@ def test_a_registration_whose_tracking_error_predicts_over_its_limit_is_refused(
 @pytest.mark.parametrize("text", ["-0.1,0.05", "0.2", "a,b", "0.2,9"])
 def test_a_bad_tracking_error_is_refused_before_the_ct_is_read(patient, tmp_path, capsys, text):
     ph, plan, T_ref_ct, _, shots = patient
-    init, out = _start(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
+    init, out = start_file(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
     args = _fluoro_args(ph, plan, shots, init, out) + [f"--carm-tracking-error={text}"]
     assert main(args) == 2
     err = capsys.readouterr().err.strip()

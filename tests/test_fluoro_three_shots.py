@@ -8,21 +8,18 @@ from __future__ import annotations
 
 import json
 
-import nibabel as nib
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from common.errors import InputError
-from common.files import write_json
+from fluoro_helpers import start_file, tracked_patient
 from navigation.formats import REGISTRATION
 from navigation.formats.carm import read_shot, write_shot
-from navigation.formats.plan import load_plan
 from navigation.formats.registration import read_registration_file
-from navigation.imaging.carm import CArm, attenuation, fluoroscope, render_drr, shot_at
+from navigation.imaging.carm import CArm, shot_at
 from navigation.imaging.fluoro_registration import FluoroShot
 from navigation.imaging.fluoro_uncertainty import check_independent_shots
-from robot.transforms import invert_transform, make_transform, transform_points
+from robot.transforms import make_transform, transform_points
 from workflow.cli import main
 
 VIEWS = ("ap", "lateral", "oblique:45")
@@ -32,37 +29,10 @@ VIEWS = ("ap", "lateral", "oblique:45")
 def three(tmp_path_factory, scanned_phantom):
     """The phantom's CT and plan, and tracked AP, lateral and oblique:45 shots of it in ref
     (exact ``P``)."""
-    folder = tmp_path_factory.mktemp("fluoro3")
-    ph = scanned_phantom
-    plan = folder / "plan.json"
-    args = ["plan", "--seg", str(ph / "labels.nii.gz"), "--levels", "L3", "--auto"]
-    assert main([*args, "--out", str(plan)]) == 0
-    truth = json.loads((ph / "truth.json").read_text())
-    T_ct_ref = np.array(truth["ref"]["T_ct_ref"])
-    img = nib.load(str(ph / "ct.nii.gz"))
-    mu = attenuation(np.asarray(img.dataobj))
-    targets = np.array([p for t in load_plan(plan) for p in (t.entry_ct, t.tip_ct)])
-    rng = np.random.default_rng(35)
-    shots = {}
-    for view in VIEWS:
-        s = shot_at(CArm(pixels=256), view, targets.mean(axis=0))
-        L = fluoroscope(render_drr(mu, img.affine, s, pixels=256), 20000, rng)
-        png = folder / f"{view.replace(':', '')}.png"
-        source_ref = transform_points(invert_transform(T_ct_ref), s.source_ct[None])[0]
-        window = (float(L.min()), float(L.max()))
-        write_shot(png, L, s.P @ T_ct_ref, source_ref, view, 1000.0, 300.0 / 256, window, "ref")
-        shots[view] = str(png)
-    return ph, plan, invert_transform(T_ct_ref), targets, shots
-
-
-def _init(folder, T_ref_ct, mm: float, deg: float, seed: int):
-    rng = np.random.default_rng(seed)
-    d, r = rng.normal(size=3), rng.normal(size=3)
-    R = Rotation.from_rotvec(np.radians(deg) * r / np.linalg.norm(r)).as_matrix()
-    path = folder / f"init_{mm:g}.json"
-    T = T_ref_ct @ make_transform(R, mm * d / np.linalg.norm(d))
-    write_json(path, {"format": REGISTRATION, "T_moving_fixed": T.tolist()})
-    return path
+    ph, plan, T_ref_ct, targets, shots = tracked_patient(
+        tmp_path_factory.mktemp("fluoro3"), scanned_phantom, VIEWS, 35
+    )
+    return ph, plan, T_ref_ct, targets, {view: str(png) for view, png in shots.items()}
 
 
 def _args(ph, plan, fluoro, init, out, *extra):
@@ -102,7 +72,7 @@ def test_a_third_shot_brings_the_predicted_tre_within_1_mm(three, tmp_path, caps
 
     ph, plan, T_ref_ct, _, shots = three
     monkeypatch.setattr(fr, "_registered", _registered_at(T_ref_ct))
-    init, out = _init(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
+    init, out = start_file(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
     two = [shots["ap"], shots["lateral"]]
     assert main(_args(ph, plan, two, init, out, "--max-tre-mm", "1")) == 2
     err = capsys.readouterr().err.strip()
@@ -121,7 +91,7 @@ def test_three_tracked_shots_register_within_1_mm_end_to_end(three, tmp_path, ca
     default budget at ``--max-tre-mm 1``, within 1 mm of the truth at the planned screws, each
     shot's own figures written."""
     ph, plan, T_ref_ct, targets, shots = three
-    init, out = _init(tmp_path, T_ref_ct, 10.0, 5.0, 1), tmp_path / "reg.json"
+    init, out = start_file(tmp_path, T_ref_ct, 10.0, 5.0, 1), tmp_path / "reg.json"
     fluoro = [shots[v] for v in VIEWS]
     assert main(_args(ph, plan, fluoro, init, out, "--max-tre-mm", "1")) == 0, (
         capsys.readouterr().err
@@ -155,7 +125,7 @@ def test_a_third_shot_whose_pose_disagrees_is_refused(three, tmp_path, capsys, m
 
     monkeypatch.setattr(fr, "LEVELS", fr.LEVELS[:2])  # a refusal needs no finest level
     ph, plan, T_ref_ct, _, shots = three
-    init, out = _init(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
+    init, out = start_file(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
     fluoro = [shots["ap"], shots["lateral"], _moved(shots["oblique:45"], tmp_path, 8.0)]
     assert main(_args(ph, plan, fluoro, init, out, "--max-tre-mm", "1")) == 2
     err = capsys.readouterr().err
@@ -168,7 +138,7 @@ def test_a_shot_given_twice_is_refused(three, tmp_path, capsys):
     would average as two), or a copy of it under another name: one line naming the file and
     P, exit 2, nothing written."""
     ph, plan, T_ref_ct, _, shots = three
-    init, out = _init(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
+    init, out = start_file(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
     L, g = read_shot(shots["ap"])
     copy = tmp_path / "copy.png"
     write_shot(copy, L, 2.0 * g["P"], g["source_mm"], "ap", 1000.0, 300.0 / 256, g["window"], "ref")
