@@ -127,6 +127,32 @@ def _record(res, start, targets_ct) -> dict:
     }
 
 
+def trial_inputs(scene, group: int, trial: int, extra_views: tuple[str, ...] = ()):
+    """Trial ``trial`` of ``group``: (its shots of both kinds, the start T_ref_ct, the start's
+    mm and deg about the targets' centre, the start's largest error at the pedicles, mm). The
+    AP, the lateral and the start from the seeds ``[35, group, trial(, 1 | 2)]``; each extra
+    view from its own seed ``[35, group, trial, 3 + i]``, so the two-shot draws are unchanged."""
+    from benchmarks.independent_scene import start_offset
+    from robot.transforms import make_transform, transform_points
+
+    centre = scene.targets_ct.mean(axis=0)
+    C, C_inv = make_transform(np.eye(3), centre), make_transform(np.eye(3), -centre)
+    rng = np.random.default_rng([35, group, trial])
+    kind_rngs = [np.random.default_rng([35, group, trial, k]) for k in (1, 2)]
+    extra = [
+        (v, np.random.default_rng([35, group, trial, 3 + i])) for i, v in enumerate(extra_views)
+    ]
+    shots = _shots(scene, rng, kind_rngs, extra)
+    offset, mm, deg = start_offset(rng, MAX_START_MM, MAX_START_DEG)
+    start = scene.T_ref_ct @ C @ offset @ C_inv
+    start_err = np.linalg.norm(
+        transform_points(start, scene.pedicles_ct)
+        - transform_points(scene.T_ref_ct, scene.pedicles_ct),
+        axis=1,
+    ).max()
+    return shots, start, mm, deg, start_err
+
+
 def run(
     trials: int = 12,
     group: int = 1,
@@ -136,24 +162,12 @@ def run(
 ):
     """``trials`` trials of ``group`` from trial ``first`` on (a run continued: its rows
     joined to an earlier run's by ``rows``)."""
-    from benchmarks.independent_scene import build_scene, start_offset
-    from robot.transforms import make_transform, transform_points
+    from benchmarks.independent_scene import build_scene
 
     scene = build_scene()
-    centre = scene.targets_ct.mean(axis=0)
-    C, C_inv = make_transform(np.eye(3), centre), make_transform(np.eye(3), -centre)
     rows = []
     for trial in range(first, first + trials):
-        rng = np.random.default_rng([35, group, trial])
-        kind_rngs = [np.random.default_rng([35, group, trial, k]) for k in (1, 2)]
-        shots = _shots(scene, rng, kind_rngs)
-        offset, mm, deg = start_offset(rng, MAX_START_MM, MAX_START_DEG)
-        start = scene.T_ref_ct @ C @ offset @ C_inv
-        start_err = np.linalg.norm(
-            transform_points(start, scene.pedicles_ct)
-            - transform_points(scene.T_ref_ct, scene.pedicles_ct),
-            axis=1,
-        ).max()
+        shots, start, mm, deg, start_err = trial_inputs(scene, group, trial)
         for kind, kind_shots in shots.items():
             tre, accepted, sim, (seconds, cpu), seen = _trial(scene, kind_shots, start)
             rows.append(

@@ -33,10 +33,8 @@ import numpy as np
 
 from benchmarks.bench_fluoro_independent import (
     DISTANCE_BINS_MM,
-    MAX_START_DEG,
-    MAX_START_MM,
-    _shots,
     _trial,
+    trial_inputs,
 )
 
 THIRD_VIEW = "oblique:45"
@@ -45,27 +43,14 @@ SHOTS = ("ap", "lateral", THIRD_VIEW)
 
 def run(trials: int, group: int, first: int = 0, max_tre_mm: float = 1.0) -> list[dict]:
     """Trials ``first``.. of ``group``, three shots each, both kinds; rows printed (stderr)."""
-    from benchmarks.independent_scene import build_scene, start_offset
-    from robot.transforms import make_transform, transform_points
+    from benchmarks.independent_scene import build_scene
 
     scene = build_scene()
-    centre = scene.targets_ct.mean(axis=0)
-    C, C_inv = make_transform(np.eye(3), centre), make_transform(np.eye(3), -centre)
     rows = []
     for trial in range(first, first + trials):
-        rng = np.random.default_rng([35, group, trial])
-        kind_rngs = [np.random.default_rng([35, group, trial, k]) for k in (1, 2)]
-        extra = [(THIRD_VIEW, np.random.default_rng([35, group, trial, 3]))]
         t0 = time.perf_counter()
-        shots = _shots(scene, rng, kind_rngs, extra)
+        shots, start, mm, deg, start_err = trial_inputs(scene, group, trial, (THIRD_VIEW,))
         render_s = time.perf_counter() - t0
-        offset, mm, deg = start_offset(rng, MAX_START_MM, MAX_START_DEG)
-        start = scene.T_ref_ct @ C @ offset @ C_inv
-        start_err = np.linalg.norm(
-            transform_points(start, scene.pedicles_ct)
-            - transform_points(scene.T_ref_ct, scene.pedicles_ct),
-            axis=1,
-        ).max()
         for kind, kind_shots in shots.items():
             tre, accepted, sim, (seconds, cpu), seen = _trial(scene, kind_shots, start, max_tre_mm)
             row = {"trial": trial, "group": group, "kind": kind, "shots": list(SHOTS)}

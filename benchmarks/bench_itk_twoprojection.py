@@ -378,18 +378,12 @@ def pedicle_tre(scene, T_ref_ct: np.ndarray) -> float:
 
 def trial_inputs(scene, group: int, trial: int):
     """A trial's independent shots and start, drawn as ``bench_fluoro_independent.run`` draws
-    them (the same seeds, in the same order), and the start's distances (mm, deg)."""
-    from benchmarks.bench_fluoro_independent import MAX_START_DEG, MAX_START_MM, _shots
-    from benchmarks.independent_scene import start_offset
-    from robot.transforms import make_transform
+    them (:func:`benchmarks.bench_fluoro_independent.trial_inputs`), and the start's
+    distances (mm, deg)."""
+    from benchmarks.bench_fluoro_independent import trial_inputs as drawn
 
-    centre = scene.targets_ct.mean(axis=0)
-    C, C_inv = make_transform(np.eye(3), centre), make_transform(np.eye(3), -centre)
-    rng = np.random.default_rng([35, group, trial])
-    kind_rngs = [np.random.default_rng([35, group, trial, k]) for k in (1, 2)]
-    shots = _shots(scene, rng, kind_rngs)["independent"]
-    offset, mm, deg = start_offset(rng, MAX_START_MM, MAX_START_DEG)
-    return shots, scene.T_ref_ct @ C @ offset @ C_inv, mm, deg
+    shots, start, mm, deg, _ = drawn(scene, group, trial)
+    return shots["independent"], start, mm, deg
 
 
 def product_rows(path: str = PRODUCT_ROWS) -> dict:
