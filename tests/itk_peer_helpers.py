@@ -1,5 +1,6 @@
-"""The ITK peer's computations (tests/test_itk_twoprojection_peer.py), run in a child process
-of their own: ITK's native modules never load into the pytest process, beside VTK, open3d
+"""The ITK peer's computations (tests/test_itk_twoprojection_peer.py: ITK's two-projection
+registration, and RTK's Joseph projector beside the product's DRR), run in a child process of
+their own: ITK's native modules never load into the pytest process, beside VTK, open3d
 and numba's OpenMP threads (the whole suite in one process once ended in a segmentation
 fault at the interpreter's teardown). Each function returns the figures its test asserts
 on, or ``None`` when ITK's two-projection module is not importable (the test skips)."""
@@ -123,3 +124,26 @@ def registration() -> dict | None:
         return np.linalg.norm(transform_points(T, POINTS_CT) - truth, axis=1).tolist()
 
     return {"error_mm": error_mm(found), "start_error_mm": error_mm(start)}
+
+
+def rtk_drrs(mu: np.ndarray, affine: np.ndarray, shots_: list[Shot]) -> list | None:
+    """RTK's Joseph line integrals (n, n) of ``mu`` (NIfTI ``affine``) for each shot, through
+    ``benchmarks.rtk_peer`` (numpy and itk only); ``None`` when ITK is not importable."""
+    from benchmarks.rtk_peer import rtk_project, rtk_volume
+
+    if _itk_or_none() is None:
+        return None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        volume = rtk_volume(mu, affine)
+        return [
+            rtk_project(
+                volume,
+                s.source_ct,
+                s.T_ct_carm[:3, :3],
+                s.carm.sid_mm,
+                s.carm.detector_mm,
+                s.carm.pixels,
+            )
+            for s in shots_
+        ]

@@ -1,8 +1,8 @@
 """Issue 35 item 5: the compiled projector (``navigation.imaging.drr_kernel``) keeps its values
 whatever order it takes the rays in. Each DRR is checked against a slow Joseph ray-sum written
 apart here (numpy and scipy's ``map_coordinates``, sharing no code with the kernel or with
-``navigation.imaging.carm``'s ray geometry), and, when ``itk-rtk`` is installed, against RTK's
-``JosephForwardProjectionImageFilter`` itself (``benchmarks.rtk_peer``)."""
+``navigation.imaging.carm``'s ray geometry), and against RTK's ``JosephForwardProjectionImageFilter`` itself in
+tests/test_itk_twoprojection_peer.py (ITK's child process, loaded once for both peers)."""
 
 from __future__ import annotations
 
@@ -147,33 +147,6 @@ def test_one_or_two_threads_give_the_same_drr():
     shot = _turned_shot(CARM, 6)
     one = render_drr(mu, affine, shot, threads=1)
     assert np.array_equal(one, render_drr(mu, affine, shot, threads=2))
-
-
-@pytest.mark.slow
-def test_the_drr_matches_rtks_joseph_projector():
-    """RTK (``itk-rtk``) on the same volume and shot: Joseph's method as the field's library
-    computes it (in float32, its border handled its own way): within 0.5 % of the largest line
-    integral, no bias."""
-    pytest.importorskip("itk")
-    import warnings
-
-    from benchmarks.bench_itk_twoprojection import load_itk
-    from benchmarks.rtk_peer import rtk_project, rtk_volume
-
-    load_itk()
-    mu, affine = _volume(7, shape=(60, 52, 70), order=(0, 1, 2))
-    carm = CArm(sid_mm=1000.0, sod_mm=600.0, detector_mm=200.0, pixels=64)
-    for view in ("ap", "oblique:30"):
-        shot = shot_at(carm, view, np.zeros(3))
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)
-            theirs = rtk_project(
-                rtk_volume(mu, affine), shot.source_ct, shot.T_ct_carm[:3, :3], 1000.0, 200.0, 64
-            )
-        ours = render_drr(mu, affine, shot)
-        assert theirs.max() > 1.0
-        assert np.abs(ours - theirs).max() < 0.005 * theirs.max()
-        assert abs(float(np.mean(ours - theirs))) < 0.0005 * theirs.max()
 
 
 @pytest.mark.parametrize(("given", "expected"), [(None, "PASSIVE"), ("ACTIVE", "ACTIVE")])

@@ -5,7 +5,9 @@ code with it), and ITK's metric is better at the truth than 5 mm off. A small CT
 a calibrated principal point off centre, two C-arms not sharing an isocentre, ref != ct.
 
 ITK runs in one child process for the module (tests/itk_peer_helpers.py; spawned, so ITK's
-native modules never load into the pytest process); the tests assert on its figures here."""
+native modules never load into the pytest process); the tests assert on its figures here. In
+the same child, RTK's Joseph forward projector (``itk-rtk``, ``benchmarks.rtk_peer``) renders
+the product's shots: the product's DRR kernel against the field's library."""
 
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ import pytest
 
 import itk_peer_helpers as peer
 from benchmarks.bench_itk_twoprojection import volume_frame
+from navigation.imaging.carm import CArm, render_drr, shot_at
 from robot.transforms import transform_points
 
 NOT_IMPORTABLE = "itk-twoprojectionregistration is not importable (pip install .[dev])"
@@ -65,3 +68,21 @@ def test_itk_registration_comes_back_to_the_truth(itk_child):
         pytest.skip(NOT_IMPORTABLE)
     assert max(found["start_error_mm"]) > 3.0
     assert max(found["error_mm"]) < 1.0
+
+
+@pytest.mark.slow
+def test_the_drr_matches_rtks_joseph_projector(itk_child):
+    """RTK on the same volume and shots (AP and a 30 deg oblique): Joseph's method as the
+    field's library computes it (in float32, its border handled its own way) gives the
+    product's line integrals within 0.5 % of the largest, with no bias."""
+    mu = peer.ct()
+    carm = CArm(sid_mm=1000.0, sod_mm=600.0, detector_mm=200.0, pixels=64)
+    shots = [shot_at(carm, view, np.zeros(3)) for view in ("ap", "oblique:30")]
+    found = itk_child.submit(peer.rtk_drrs, mu, peer.AFFINE, shots).result()
+    if found is None:
+        pytest.skip(NOT_IMPORTABLE)
+    for shot, theirs in zip(shots, found, strict=True):
+        ours = render_drr(mu, peer.AFFINE, shot)
+        assert theirs.max() > 1.0
+        assert np.abs(ours - theirs).max() < 0.005 * theirs.max()
+        assert abs(float(np.mean(ours - theirs))) < 0.0005 * theirs.max()
