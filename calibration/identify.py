@@ -18,14 +18,12 @@ so a residual of 1 is one standard deviation of measurement noise.
 
 from __future__ import annotations
 
-import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
-from threadpoolctl import threadpool_limits
 
 from calibration.error_model import (
     MotionModel,
@@ -40,6 +38,7 @@ from calibration.identifiability import analyse, expected_rank, parameter_scales
 from calibration.pso import particle_swarm
 from calibration.tolerances import TOL
 from common.errors import InputError
+from common.threads import single_threaded_blas
 from robot.model import StewartRobot
 
 LM_TOLERANCE = TOL.lm  # relative step and cost change: far below the noise
@@ -107,18 +106,6 @@ def _require_rank(rank: int, expected: int, k: int) -> None:
             f"(at least {needed}, recommended >= {3 * needed})",
             f"{k} poses giving rank {rank}",
         )
-
-
-def single_threaded_blas(fn: Callable) -> Callable:
-    """Run ``fn`` with one BLAS thread: the matrices here are small (hundreds x tens), and
-    OpenBLAS's thread start-up costs more than it saves (measured: LM 5x faster on 2 cores)."""
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        with threadpool_limits(limits=1, user_api="blas"):
-            return fn(*args, **kwargs)
-
-    return wrapper
 
 
 @single_threaded_blas

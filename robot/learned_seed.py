@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.threads import single_threaded_blas
 from robot.model import StewartRobot
 from robot.transforms import pose_to_matrix
 from robot.workspace import workspace_samples
@@ -67,10 +68,12 @@ class FKSeedNetwork:
         return pose_to_matrix(self.predict_pose(q))
 
 
+@single_threaded_blas
 def train_seed_network(
     robot: StewartRobot, samples: int = TRAINING_SAMPLES, seed: int = TRAINING_SEED
 ) -> FKSeedNetwork:
-    """Train the learned FK seed for a robot (scikit-learn MLP, L-BFGS), deterministic."""
+    """Train the learned FK seed for a robot (scikit-learn MLP, L-BFGS), deterministic; on
+    one BLAS thread (its matrices are 4000 x 32: two threads cost ~20x the CPU)."""
     from sklearn.neural_network import MLPRegressor
 
     rng = np.random.default_rng(seed)
