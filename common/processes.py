@@ -59,29 +59,61 @@ def die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
-def child_pool(workers: int, modules: tuple[str, ...] = ()):
+def child_pool(workers: int, modules: tuple[str, ...] = (), fork: bool = False):
     """A process pool whose workers end with this process (:func:`die_with_parent`), started
     by ``spawn``, not ``fork``: a forked child inherits the parent's threads' state (numba's
     parallel threading layer once a DRR has run, open3d's pools), and a fork of a process that
     ran a numba parallel kernel interrupts the child's own kernels. Each worker imports
-    ``modules`` when it starts (its start-up paid before its first job)."""
+    ``modules`` when it starts (its start-up paid before its first job).
+
+    With ``fork``, the workers are forked instead where that is safe (:func:`fork_is_safe`:
+    no thread in this process but the BLAS libraries' idle pools): a forked worker has
+    everything this process imported, so it starts in milliseconds instead of importing it
+    all again (~2.5-3 s of CPU for the planner)."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
+    method = "fork" if fork and fork_is_safe() else "spawn"
+    if method == "fork":  # what this process has buffered must not be written twice
+        sys.stdout.flush()
+        sys.stderr.flush()
     return cf.ProcessPoolExecutor(
         workers,
-        mp_context=mp.get_context("spawn"),
+        mp_context=mp.get_context(method),
         initializer=_child_start,
         initargs=(os.getpid(), tuple(modules)),
     )
 
 
+def fork_is_safe() -> bool:
+    """Whether this process may be forked: on Linux, when its only threads besides the main
+    one are the idle worker pools of the OpenBLAS libraries loaded (numpy's, scipy's,
+    opencv's: OpenBLAS stops and restarts them around a fork itself, ``pthread_atfork``),
+    counted by threadpoolctl. Any other thread (numba's parallel layer after a DRR, open3d's
+    TBB workers after a large query, a Python thread) may hold a lock or a queue that the
+    child would inherit half-way, so the answer is then no."""
+    if not sys.platform.startswith("linux") or threading.active_count() > 1:
+        return False
+    from threadpoolctl import threadpool_info
+
+    pools = threadpool_info()
+    if any(p["internal_api"] != "openblas" for p in pools):
+        return False  # an OpenMP runtime (or MKL) is loaded: its pool is not fork-safe
+    explained = sum(max(int(p["num_threads"]) - 1, 0) for p in pools)
+    return len(os.listdir("/proc/self/task")) <= 1 + explained
+
+
 def _child_start(parent_pid: int, modules: tuple[str, ...]) -> None:
     """A lane's child: end with the parent, then import ``modules`` (its start-up, paid while
-    the parent still prepares the jobs)."""
+    the parent still prepares the jobs). SIGTERM and SIGHUP end it (a forked child inherits
+    the parent's :func:`terminate_as_interrupt` handlers, which would turn them into an
+    exception its pool catches)."""
     import importlib
 
     die_with_parent(parent_pid)
+    for signum in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if signum is not None:
+            signal.signal(signum, signal.SIG_DFL)
     for name in modules:
         importlib.import_module(name)
 
@@ -100,13 +132,16 @@ class Lanes:
 
     The children are started when the object is made, and import ``modules`` then (the
     modules of the function they will run), so their start-up overlaps whatever this process
-    does before :meth:`map`. No child where one would not pay or cannot be had (one lane, one
+    does before :meth:`map`; with ``fork`` they are forked where that is safe
+    (:func:`child_pool`) and have no start-up to speak of. No child where one would not pay or cannot be had (one lane, one
     core, or inside a daemon process such as a Dask worker, which may not start children).
     Use it as a context manager: leaving it ends the children, after their current job, or at
     once when an exception leaves it.
     """
 
-    def __init__(self, workers: int = 2, modules: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self, workers: int = 2, modules: tuple[str, ...] = (), fork: bool = False
+    ) -> None:
         import multiprocessing as mp
 
         self.children = max(min(os.cpu_count() or 1, workers) - 1, 0)
@@ -114,7 +149,7 @@ class Lanes:
             self.children = 0
         self._pool, self._started = None, []
         if self.children > 0:
-            self._pool = child_pool(self.children, modules)
+            self._pool = child_pool(self.children, modules, fork)
             before = set(mp.active_children())
             for _ in range(self.children):  # each submit starts one child (none is idle yet)
                 self._pool.submit(_ready)

@@ -23,6 +23,7 @@ from navigation.planning.autoplan import PlanSettings, VertebraPlan, plan_safe_s
 from navigation.planning.labelmap import LABEL_SCHEMES, read_label_map, surface_of
 from navigation.planning.levels import level_index, parse_range
 from navigation.planning.spine_labels import LevelLabel, measure_levels, review_levels
+from navigation.planning.trilinear import load_kernel
 from navigation.screws import Trajectory
 
 CROP_PAD_VOXELS = 4
@@ -77,9 +78,12 @@ def plan_spine(
     """
     table = LABEL_SCHEMES[scheme]
     _check_scheme_names(levels_text, table, scheme)
-    # The planning child starts now: its start-up (it imports the planner) overlaps the
-    # reading of the map here; this process plans beside it (common.processes.Lanes).
-    with Lanes(workers, modules=(__name__,)) as lanes:
+    # The planning child starts now, forked before anything is computed here (it has the
+    # planner imported and its compiled kernel loaded at once), or spawned where a fork is not
+    # safe (then its start-up, the planner's imports, overlaps the reading of the map); this
+    # process plans beside it (common.processes.Lanes).
+    load_kernel()
+    with Lanes(workers, modules=(__name__,), fork=True) as lanes:
         out, jobs, reviewed = _review(seg, levels_text, table, settings)
         # The largest boxes first (the costliest levels: lumbar before thoracic), so that no
         # lane starts a long level when the other has nothing left; results in the map's order.

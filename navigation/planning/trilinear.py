@@ -94,3 +94,11 @@ def trilinear(
         idx = ((flat - lo) / step).T
         out = ndimage.map_coordinates(values, idx, order=1, mode=mode, cval=0.0)
     return out.reshape(points.shape[:-1])
+
+
+def load_kernel() -> None:
+    """Load the compiled lookup now (numba's on-disk cache, and numba's own start on its first
+    dispatch in a process: ~0.25-0.35 s of CPU) with the one signature the planner calls it
+    with (float32 grid, float64 points, C order), so that a process forked after this has it
+    loaded too (:func:`workflow.plan_spine.plan_spine`). It starts no thread."""
+    trilinear(np.zeros((2, 2, 2), np.float32), np.zeros((1, 3)), np.zeros(3), 1.0, "nearest")
