@@ -29,6 +29,11 @@ from typing import Any
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 POLL_S = 0.25
+# The signals a command turns into an interrupt (terminate_as_interrupt); a forked child
+# must not inherit that, so they are held (blocked) while it is forked.
+HELD = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
+if not hasattr(signal, "pthread_sigmask"):
+    HELD = ()
 
 
 class Terminated(KeyboardInterrupt):
@@ -59,27 +64,26 @@ def die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
-def child_pool(workers: int, modules: tuple[str, ...] = (), fork: bool = False):
+def child_pool(workers: int, modules: tuple[str, ...] = (), start: str = "spawn"):
     """A process pool whose workers end with this process (:func:`die_with_parent`), started
     by ``spawn``, not ``fork``: a forked child inherits the parent's threads' state (numba's
     parallel threading layer once a DRR has run, open3d's pools), and a fork of a process that
     ran a numba parallel kernel interrupts the child's own kernels. Each worker imports
     ``modules`` when it starts (its start-up paid before its first job).
 
-    With ``fork``, the workers are forked instead where that is safe (:func:`fork_is_safe`:
-    no thread in this process but the BLAS libraries' idle pools): a forked worker has
-    everything this process imported, so it starts in milliseconds instead of importing it
-    all again (~2.5-3 s of CPU for the planner)."""
+    ``start="fork"`` forks them instead, for a caller that checked :func:`fork_is_safe` (no
+    thread in this process but the BLAS libraries' idle pools): a forked worker has everything
+    this process imported, so it starts in milliseconds instead of importing it all again
+    (~2.5-3 s of CPU for the planner)."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    method = "fork" if fork and fork_is_safe() else "spawn"
-    if method == "fork":  # what this process has buffered must not be written twice
+    if start == "fork":  # what this process has buffered must not be written twice
         sys.stdout.flush()
         sys.stderr.flush()
     return cf.ProcessPoolExecutor(
         workers,
-        mp_context=mp.get_context(method),
+        mp_context=mp.get_context(start),
         initializer=_child_start,
         initargs=(os.getpid(), tuple(modules)),
     )
@@ -111,9 +115,10 @@ def _child_start(parent_pid: int, modules: tuple[str, ...]) -> None:
     import importlib
 
     die_with_parent(parent_pid)
-    for signum in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
-        if signum is not None:
-            signal.signal(signum, signal.SIG_DFL)
+    for signum in HELD:
+        signal.signal(signum, signal.SIG_DFL)
+    if HELD:  # held by the parent across a fork (Lanes): a SIGTERM sent meanwhile ends it now
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD)
     for name in modules:
         importlib.import_module(name)
 
@@ -148,11 +153,19 @@ class Lanes:
         if mp.current_process().daemon:
             self.children = 0
         self._pool, self._started = None, []
+        self.start_method = "fork" if fork and self.children > 0 and fork_is_safe() else "spawn"
         if self.children > 0:
-            self._pool = child_pool(self.children, modules, fork)
+            self._pool = child_pool(self.children, modules, self.start_method)
             before = set(mp.active_children())
-            for _ in range(self.children):  # each submit starts one child (none is idle yet)
-                self._pool.submit(_ready)
+            held = self.start_method == "fork" and bool(HELD)
+            if held:  # SIGTERM, SIGHUP wait until the child has its own handlers
+                signal.pthread_sigmask(signal.SIG_BLOCK, HELD)
+            try:
+                for _ in range(self.children):  # each submit starts a child (none idle yet;
+                    self._pool.submit(_ready)  # a fork pool forks them all at the first)
+            finally:
+                if held:
+                    signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD)
             self._started = [p for p in mp.active_children() if p not in before]
 
     def __enter__(self) -> Lanes:

@@ -80,3 +80,62 @@ def test_an_error_in_the_block_ends_the_children_at_once():
     with pytest.raises(ValueError, match="bad map"), Lanes(2, modules=("numpy",)) as lanes:
         raise ValueError("bad map")
     assert not any(child.is_alive() for child in lanes._started)
+
+
+_FORKED = """
+import os, signal, sys, threading
+from common.processes import Lanes, fork_is_safe, terminate_as_interrupt
+from tests.test_processes import _pid, _square_or_fail
+
+import numpy, scipy.ndimage, cv2  # three OpenBLAS pools
+assert fork_is_safe(), "a fresh process holds only the BLAS pools"
+with Lanes(2, modules=("numpy",), fork=True) as lanes:
+    assert lanes.start_method == "fork"
+    assert lanes.map(_square_or_fail, [(k, None) for k in range(9)]) == [k * k for k in range(9)]
+    pids = lanes.map(_pid, list(range(40)))
+assert os.getpid() in pids and len(set(pids)) == 2, pids
+try:
+    with terminate_as_interrupt(), Lanes(2, fork=True) as lanes:
+        assert lanes.start_method == "fork"
+        raise ValueError("bad map")
+except ValueError:
+    pass
+for child in lanes._started:  # SIGTERM ends a forked child (not the parent's handler)
+    child.join(timeout=60)
+    assert child.exitcode == -signal.SIGTERM, child.exitcode
+stop = threading.Event()
+other = threading.Thread(target=stop.wait, daemon=True)
+other.start()
+assert not fork_is_safe(), "a thread of this process's own"
+with Lanes(2, fork=True) as lanes:
+    assert lanes.start_method == "spawn"
+    assert lanes.map(_square_or_fail, [(k, None) for k in range(3)]) == [0, 1, 4]
+stop.set()
+other.join()
+print("ok")
+"""
+
+
+def test_lanes_fork_where_safe_and_spawn_otherwise():
+    """``fork=True``: a fresh process (only the BLAS libraries' idle pools) forks its child,
+    which keeps the order and ends on SIGTERM although the parent turned SIGTERM into an
+    exception; with a thread of the process's own it spawns instead (run in a fresh Python:
+    the test process has threads of its own)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if not sys.platform.startswith("linux") or (os.cpu_count() or 1) < 2:
+        return
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    r = subprocess.run(
+        [sys.executable, "-c", _FORKED],
+        cwd=root,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
