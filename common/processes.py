@@ -137,16 +137,15 @@ class Lanes:
 
     The children are started when the object is made, and import ``modules`` then (the
     modules of the function they will run), so their start-up overlaps whatever this process
-    does before :meth:`map`; with ``fork`` they are forked where that is safe
-    (:func:`child_pool`) and have no start-up to speak of. No child where one would not pay or cannot be had (one lane, one
-    core, or inside a daemon process such as a Dask worker, which may not start children).
+    does before :meth:`map`; with ``fork`` they are forked where :func:`fork_is_safe` (then
+    they have no start-up to speak of; ``start_method`` says which). No child where one would
+    not pay or cannot be had (one lane, one core, or inside a daemon process such as a Dask
+    worker, which may not start children).
     Use it as a context manager: leaving it ends the children, after their current job, or at
     once when an exception leaves it.
     """
 
-    def __init__(
-        self, workers: int = 2, modules: tuple[str, ...] = (), fork: bool = False
-    ) -> None:
+    def __init__(self, workers: int = 2, modules: tuple[str, ...] = (), fork: bool = False) -> None:
         import multiprocessing as mp
 
         self.children = max(min(os.cpu_count() or 1, workers) - 1, 0)
