@@ -3,8 +3,9 @@
 The map is read once; its levels are measured and checked against each other
 (:mod:`navigation.planning.spine_labels`: order, doubled, merged, small, missing) before anything is
 planned; each plausible level's box is cut out of the map and planned, its surface and both
-screws, by this process and one child beside it (two lanes on this machine, the child started
-before the map is read: :class:`common.processes.Lanes`). A pedicle
+screws, by this process and one child beside it (two lanes on this machine, the child forked
+before the map is read, so it starts with the planner imported; spawned where a fork is not
+safe: :class:`common.processes.Lanes`). A pedicle
 without a safe screw is refused with the best screw found; the plan names every refusal and
 note.
 """
