@@ -29,6 +29,11 @@ from typing import Any
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 POLL_S = 0.25
+# The signals a command turns into an interrupt (terminate_as_interrupt); a forked child
+# must not inherit that, so they are held (blocked) while it is forked.
+HELD = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
+if not hasattr(signal, "pthread_sigmask"):
+    HELD = ()
 
 
 class Terminated(KeyboardInterrupt):
@@ -59,29 +64,61 @@ def die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
-def child_pool(workers: int, modules: tuple[str, ...] = ()):
+def child_pool(workers: int, modules: tuple[str, ...] = (), start: str = "spawn"):
     """A process pool whose workers end with this process (:func:`die_with_parent`), started
     by ``spawn``, not ``fork``: a forked child inherits the parent's threads' state (numba's
     parallel threading layer once a DRR has run, open3d's pools), and a fork of a process that
     ran a numba parallel kernel interrupts the child's own kernels. Each worker imports
-    ``modules`` when it starts (its start-up paid before its first job)."""
+    ``modules`` when it starts (its start-up paid before its first job).
+
+    ``start="fork"`` forks them instead, for a caller that checked :func:`fork_is_safe` (no
+    thread in this process but the BLAS libraries' idle pools): a forked worker has everything
+    this process imported, so it starts in milliseconds instead of importing it all again
+    (~2.5-3 s of CPU for the planner)."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
+    if start == "fork":  # what this process has buffered must not be written twice
+        sys.stdout.flush()
+        sys.stderr.flush()
     return cf.ProcessPoolExecutor(
         workers,
-        mp_context=mp.get_context("spawn"),
+        mp_context=mp.get_context(start),
         initializer=_child_start,
         initargs=(os.getpid(), tuple(modules)),
     )
 
 
+def fork_is_safe() -> bool:
+    """Whether this process may be forked: on Linux, when its only threads besides the main
+    one are the idle worker pools of the OpenBLAS libraries loaded (numpy's, scipy's,
+    opencv's: OpenBLAS stops and restarts them around a fork itself, ``pthread_atfork``),
+    counted by threadpoolctl. Any other thread (numba's parallel layer after a DRR, open3d's
+    TBB workers after a large query, a Python thread) may hold a lock or a queue that the
+    child would inherit half-way, so the answer is then no."""
+    if not sys.platform.startswith("linux") or threading.active_count() > 1:
+        return False
+    from threadpoolctl import threadpool_info
+
+    pools = threadpool_info()
+    if any(p["internal_api"] != "openblas" for p in pools):
+        return False  # an OpenMP runtime (or MKL) is loaded: its pool is not fork-safe
+    explained = sum(max(int(p["num_threads"]) - 1, 0) for p in pools)
+    return len(os.listdir("/proc/self/task")) <= 1 + explained
+
+
 def _child_start(parent_pid: int, modules: tuple[str, ...]) -> None:
     """A lane's child: end with the parent, then import ``modules`` (its start-up, paid while
-    the parent still prepares the jobs)."""
+    the parent still prepares the jobs). SIGTERM and SIGHUP end it (a forked child inherits
+    the parent's :func:`terminate_as_interrupt` handlers, which would turn them into an
+    exception its pool catches)."""
     import importlib
 
     die_with_parent(parent_pid)
+    for signum in HELD:
+        signal.signal(signum, signal.SIG_DFL)
+    if HELD:  # held by the parent across a fork (Lanes): a SIGTERM sent meanwhile ends it now
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD)
     for name in modules:
         importlib.import_module(name)
 
@@ -100,24 +137,34 @@ class Lanes:
 
     The children are started when the object is made, and import ``modules`` then (the
     modules of the function they will run), so their start-up overlaps whatever this process
-    does before :meth:`map`. No child where one would not pay or cannot be had (one lane, one
-    core, or inside a daemon process such as a Dask worker, which may not start children).
+    does before :meth:`map`; with ``fork`` they are forked where :func:`fork_is_safe` (then
+    they have no start-up to speak of; ``start_method`` says which). No child where one would
+    not pay or cannot be had (one lane, one core, or inside a daemon process such as a Dask
+    worker, which may not start children).
     Use it as a context manager: leaving it ends the children, after their current job, or at
     once when an exception leaves it.
     """
 
-    def __init__(self, workers: int = 2, modules: tuple[str, ...] = ()) -> None:
+    def __init__(self, workers: int = 2, modules: tuple[str, ...] = (), fork: bool = False) -> None:
         import multiprocessing as mp
 
         self.children = max(min(os.cpu_count() or 1, workers) - 1, 0)
         if mp.current_process().daemon:
             self.children = 0
         self._pool, self._started = None, []
+        self.start_method = "fork" if fork and self.children > 0 and fork_is_safe() else "spawn"
         if self.children > 0:
-            self._pool = child_pool(self.children, modules)
+            self._pool = child_pool(self.children, modules, self.start_method)
             before = set(mp.active_children())
-            for _ in range(self.children):  # each submit starts one child (none is idle yet)
-                self._pool.submit(_ready)
+            held = self.start_method == "fork" and bool(HELD)
+            if held:  # SIGTERM, SIGHUP wait until the child has its own handlers
+                signal.pthread_sigmask(signal.SIG_BLOCK, HELD)
+            try:
+                for _ in range(self.children):  # each submit starts a child (none idle yet;
+                    self._pool.submit(_ready)  # a fork pool forks them all at the first)
+            finally:
+                if held:
+                    signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD)
             self._started = [p for p in mp.active_children() if p not in before]
 
     def __enter__(self) -> Lanes:
