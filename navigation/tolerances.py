@@ -92,6 +92,29 @@ class NavigationTolerances:
         poses 0.958-0.981 (the tracker's error absorbed: a joint 0.89 became 0.975), a start
         at the neighbouring vertebra 0.880 and 0.928 (its shape is no pose error); set between,
         nearer the right poses (a false accept is the worse error).
+    min_fluoro_oblique_view_similarity : an oblique shot's part in that mean
+        (:meth:`fluoro_shot_bounds`: the shots' mean own similarity must reach the mean of
+        their kinds' bounds, so an AP and a lateral are judged exactly as before). A beam
+        further than ``fluoro_oblique_deg`` from both the CT's AP and lateral axes sees the
+        pedicles, the body and the facets overlap, and its DRR explains its image less well at
+        the right pose (alone 0.90-0.92 where an AP or a lateral reaches 0.94-0.99: s6-35's
+        rows). Set on ``bench_fluoro_shot_sets``' tuning group 21 (seeds ``[35, 21, k]``, 6
+        trials, independent shots, three and four shots: 18 obliques at right poses alone
+        0.909-0.914) as the AP and lateral bound was on group 0: the margin that bound keeps
+        below the lowest right pose (0.013 under 0.958), here under 0.909. The neighbouring
+        vertebra's obliques (the wrong pose that looks alike, trial 0 from L4 and L2) lay at
+        0.836-0.876 alone, their sets' means 0.872-0.903 against bounds of 0.921-0.929.
+    fluoro_oblique_deg : a shot is an oblique when its beam (at the optimum, in the CT) lies
+        further than this from both the CT's AP (y) and lateral (x) axes: an AP or a lateral
+        aimed by eye lies within a few degrees of its axis, a planned oblique or a cranial tilt
+        30-45 deg off it.
+    fluoro_joint_floor_shots : up to this many shots the floor ``min_fluoro_similarity`` holds
+        in each shot at the joint optimum; with more it holds in each shot registered alone.
+        Two shots' joint pose has as many parameters as their views constrain (each three in
+        its plane), so it absorbs each shot's tracking error and a shot under the floor there
+        is a shot that disagrees; three or more over-determine it, and each keeps its own
+        tracking error (0.2 mm / 0.05 deg) in its joint figure: an oblique at a right joint
+        pose 0.74-0.78 in s6-35's group 1, alone 0.91-0.92.
     max_fluoro_view_disagreement_mm : and each shot's own optimum must lie within this of the
         joint one (the targets' largest move, in its detector's plane): two shots' tracking
         errors differ by 0.57 mm per axis at the isocentre (0.2 mm and 0.05 deg at 400 mm,
@@ -205,6 +228,9 @@ class NavigationTolerances:
     max_posterior_offset_deg: float = 75.0
     min_fluoro_similarity: float = 0.80
     min_fluoro_view_similarity: float = 0.945
+    min_fluoro_oblique_view_similarity: float = 0.896
+    fluoro_oblique_deg: float = 15.0
+    fluoro_joint_floor_shots: int = 2
     max_fluoro_view_disagreement_mm: float = 2.0
     max_fluoro_change_mm: float = 18.0
     fluoro_predicted_tre_quantile: float = 0.95
@@ -232,6 +258,20 @@ class NavigationTolerances:
     postop_angle_deg: float = 5.0
     icp_rmse_fle_factor: float = 3.0
     icp_rmse_floor_mm: float = 0.5
+
+    def fluoro_shot_bounds(self, oblique) -> tuple[bool, float, float]:
+        """A 2D/3D registration's image bounds for its shot set, ``oblique`` a bool per shot
+        (:func:`navigation.imaging.fluoro_similarity.oblique_views`): whether each shot's
+        floor ``min_fluoro_similarity`` holds at the joint optimum (True) or in each shot
+        registered alone (``fluoro_joint_floor_shots``), the floor, and the bound on the mean
+        of the shots' own similarity (the mean of each shot's kind's bound: an AP and a
+        lateral give ``min_fluoro_view_similarity`` itself)."""
+        own = [
+            self.min_fluoro_oblique_view_similarity if o else self.min_fluoro_view_similarity
+            for o in oblique
+        ]
+        joint = len(own) <= self.fluoro_joint_floor_shots
+        return joint, self.min_fluoro_similarity, sum(own) / len(own)
 
 
 TOL = NavigationTolerances()

@@ -33,10 +33,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.optimize import minimize
 
-from common.errors import SpineNavError
 from navigation.imaging.carm import CArm, carm_of_projection
+from navigation.imaging.fluoro_acceptance import FluoroRegistrationError as FluoroRegistrationError
+from navigation.imaging.fluoro_acceptance import check_fluoro_result as check_fluoro_result
 from navigation.imaging.fluoro_similarity import (
     ComparedShot,
+    beams_in_ct,
     crop_attenuation,
     laid_out,
     merged_volume,
@@ -88,16 +90,6 @@ RESTARTS = 2
 # about the axis its AP view hardly sees (docs/results.md, s4-35's trial 8).
 TURN_DEG = (5.0, -5.0)
 PEDICLE_AXIS_CT = np.array([1.0, 0.0, 0.0])  # the patient's left-right (ct, LPS)
-
-
-class FluoroRegistrationError(SpineNavError):
-    """The registration failed its acceptance check (poor similarity, a far optimum).
-
-    ``result`` is what was found and refused (for a benchmark's record; never to be used)."""
-
-    def __init__(self, message: str, result: FluoroResult | None = None) -> None:
-        super().__init__(message)
-        self.result = result
 
 
 @dataclass(frozen=True)
@@ -154,6 +146,9 @@ class FluoroResult:
     # The tracker's error budget propagated to the targets: its ``TOL`` quantile (mm) of the
     # largest target error (:mod:`navigation.imaging.fluoro_uncertainty`); None: not predicted.
     predicted_tre_mm: float | None = None
+    # Each shot's beam (unit) in the CT at the optimum: its view kind, and so its bounds
+    # (``TOL.fluoro_shot_bounds``). None: not known, every shot judged as an AP or a lateral.
+    beams_ct: tuple[tuple[float, ...], ...] | None = None
 
 
 def _downsampled(image: np.ndarray, n: int) -> np.ndarray:
@@ -274,7 +269,7 @@ def _with_predicted_tre(found, hu, affine, shots, targets_ct, budget, bound) -> 
         found.T_ref_ct, hu, affine, shots, targets_ct, ROI_PAD_MM[128], budget
     )
     found = replace(found, predicted_tre_mm=value)
-    reason = predicted_tre_refusal(value, budget, bound)
+    reason = predicted_tre_refusal(value, budget, bound, len(shots))
     if reason:
         raise FluoroRegistrationError(reason, found)
     return found
@@ -386,6 +381,7 @@ def _attempt(problem: _Problem, x0: np.ndarray, targets_ct: np.ndarray) -> Fluor
         problem.evaluations,
         tuple(float(v) for v in shot_similarity),
         problem.start,
+        beams_ct=beams_in_ct(T, problem.T_ref_carm),
     )
     moved = float(
         np.max(
@@ -431,73 +427,3 @@ def _searched_x(per_shot_at, centre, nominal, targets_ct) -> np.ndarray:
     except ValueError as e:
         raise FluoroRegistrationError(f"2D/3D registration without --init: {e}") from None
     return optima[0][1]
-
-
-def check_fluoro_result(found: FluoroResult, moved_mm: float) -> None:
-    """Refuse a registration (:class:`FluoroRegistrationError`, carrying ``found``) whose
-    optimum moved the targets ``moved_mm`` (their largest move from the start) more than a
-    start can be off (``TOL.max_fluoro_change_mm``); whose similarity at the joint optimum is
-    under the floor ``TOL.min_fluoro_similarity`` over the shots or in any one shot; whose
-    shots, each registered alone from it, explain their images less well than
-    ``TOL.min_fluoro_view_similarity`` (their mean); or whose shots' own optima lie further
-    from it than ``TOL.max_fluoro_view_disagreement_mm`` in their detectors' planes."""
-    if moved_mm > TOL.max_fluoro_change_mm:
-        raise FluoroRegistrationError(
-            f"2D/3D registration: the optimum moves the targets {moved_mm:.1f} mm from the start, "
-            f"more than a start can be off ({TOL.max_fluoro_change_mm:g} mm): another level "
-            "(neighbouring vertebrae look alike), or a start that is not this patient's",
-            found,
-        )
-    _check_joint(found)
-    _check_views(found)
-
-
-def _check_joint(found: FluoroResult) -> None:
-    """The floor on the joint optimum's similarity, over the shots and in each one."""
-    bound = TOL.min_fluoro_similarity
-    similarity, shot_similarity = found.similarity, np.asarray(found.shot_similarity)
-    if not similarity >= bound:
-        raise FluoroRegistrationError(
-            f"2D/3D registration: similarity {similarity:.2f} at the optimum, under the "
-            f"acceptance bound {bound:.2f} (another level, a failed start, or a moved patient)",
-            found,
-        )
-    # Each shot on its own: a pose that explains one shot and not the other is two poses (the
-    # reference moved between the shots, a shot's pose from another session), or a CT that is
-    # the patient in one view only (front to back: 0.73 in the lateral).
-    worst = int(np.argmin(shot_similarity))
-    if not shot_similarity[worst] >= bound:
-        raise FluoroRegistrationError(
-            f"2D/3D registration: shot {worst + 1} of {len(shot_similarity)} matches at "
-            f"{shot_similarity[worst]:.2f}, under the acceptance bound {bound:.2f}, where the "
-            "others match: the shots' poses disagree (the reference moved between them?) or "
-            "the CT is not this patient's in that view",
-            found,
-        )
-
-
-def _check_views(found: FluoroResult) -> None:
-    """Each shot registered alone from the joint optimum (:func:`view_agreement`): its own
-    optimum must explain its image (the tracker's error absorbed) and lie near the joint one."""
-    if found.view_similarity is None or found.view_disagreement_mm is None:
-        raise FluoroRegistrationError(
-            "2D/3D registration: the shots were not each registered alone (nothing to accept)",
-            found,
-        )
-    own, bound = float(np.mean(found.view_similarity)), TOL.min_fluoro_view_similarity
-    if not own >= bound:
-        raise FluoroRegistrationError(
-            f"2D/3D registration: the shots, each registered alone, match at {own:.3f}, under "
-            f"the acceptance bound {bound:.3f}: the CT does not explain them there (a "
-            "neighbouring level, a failed start, another patient)",
-            found,
-        )
-    apart = np.asarray(found.view_disagreement_mm)
-    worst, limit = int(np.argmax(apart)), TOL.max_fluoro_view_disagreement_mm
-    if not apart[worst] <= limit:
-        raise FluoroRegistrationError(
-            f"2D/3D registration: shot {worst + 1} registered alone lies {apart[worst]:.1f} mm "
-            f"from the joint optimum, over the acceptance bound {limit:g} mm (the tracker's "
-            "error): the shots' poses disagree (the reference moved between them?)",
-            found,
-        )

@@ -156,3 +156,22 @@ def view_agreement(per_shot, T: np.ndarray, T_ref_carm: list, targets_ct: np.nda
         shift = transform_points(moved(best.x), targets_ref) - targets_ref
         apart.append(float(np.linalg.norm(shift, axis=1).max()))
     return tuple(sims), tuple(apart)
+
+
+def beams_in_ct(T_ref_ct: np.ndarray, T_ref_carm: list) -> tuple[tuple[float, ...], ...]:
+    """Each shot's beam direction (unit, the C-arm frame's z axis) in the CT (LPS) at the pose
+    ``T_ref_ct``: what kind of view the shot is of this patient (:func:`oblique_views`)."""
+    T_ct_ref = invert_transform(T_ref_ct)
+    return tuple(tuple(float(c) for c in (T_ct_ref @ T)[:3, 2]) for T in T_ref_carm)
+
+
+def oblique_views(beams_ct, oblique_deg: float) -> tuple[bool, ...]:
+    """For each beam (unit, CT LPS: x the patient's left, y posterior), whether it lies further
+    than ``oblique_deg`` from both the lateral (x) and the AP (y) axis: an oblique or a tilted
+    view, whose bounds are its kind's (``TOL.fluoro_shot_bounds``)."""
+    cos = np.cos(np.radians(oblique_deg))
+    out = []
+    for b in beams_ct:
+        b = np.asarray(b, float) / np.linalg.norm(b)
+        out.append(bool(max(abs(b[0]), abs(b[1])) < cos))
+    return tuple(out)

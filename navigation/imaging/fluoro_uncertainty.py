@@ -207,19 +207,24 @@ def shots_predicted_tre_mm(
 
 
 def predicted_tre_refusal(
-    value_mm: float, budget: TrackerBudget, bound: float = TOL.max_tre_mm
+    value_mm: float, budget: TrackerBudget, bound: float = TOL.max_tre_mm, shots: int = 2
 ) -> str | None:
     """The one-line reason a registration whose predicted TRE ``value_mm`` (mm, the
     ``TOL.fluoro_predicted_tre_quantile`` value) exceeds ``bound`` (mm; default
-    ``TOL.max_tre_mm``, as paired points) is refused; None when within it."""
+    ``TOL.max_tre_mm``, as paired points) is refused; None when within it. The remedy names the
+    next shot to add to the ``shots`` given (a third: an oblique between the AP and the
+    lateral, 0.90 mm at 95 % under the default budget; a fourth: its mirror, 0.74 mm:
+    ``python -m benchmarks.fluoro_tracker_check tails 1``)."""
     if value_mm <= bound:
         return None
     q = 100.0 * TOL.fluoro_predicted_tre_quantile
+    nth = {2: "second", 3: "third", 4: "fourth"}.get(shots + 1, f"{shots + 1}th")
+    view = {3: " (oblique:45)", 4: " (oblique:-45)"}.get(shots + 1, "")
     return (
         f"2D/3D registration: the tracked C-arm's error budget ({budget.describe()}) predicts "
-        f"{value_mm:.2f} mm at the targets ({q:g} % value) for these shots, over the limit "
-        f"{bound:g} mm (--max-tre-mm), an error the images cannot see: add a shot from a third "
-        "angle (the shots' errors average) or state a better tracker's error"
+        f"{value_mm:.2f} mm at the targets ({q:g} % value) for these {shots} shots, over the "
+        f"limit {bound:g} mm (--max-tre-mm), an error the images cannot see: add a {nth} shot "
+        f"from another angle{view} (the shots' errors average) or state a better tracker's error"
     )
 
 

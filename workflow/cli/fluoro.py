@@ -120,6 +120,8 @@ def _read_shots(args: argparse.Namespace, T_start, targets: np.ndarray) -> tuple
 
 def _registration_file(args: argparse.Namespace, result) -> dict:
     """The ``registration/1`` written for a 2D/3D result."""
+    from navigation.imaging.fluoro_acceptance import shot_set_bounds
+
     return {
         "format": REGISTRATION,
         "T_moving_fixed": result.T_ref_ct.tolist(),
@@ -129,7 +131,8 @@ def _registration_file(args: argparse.Namespace, result) -> dict:
         "shot_similarity": list(result.shot_similarity),
         # The decisive figures: each shot registered alone from the optimum.
         "view_similarity": list(result.view_similarity),
-        "view_similarity_bound": TOL.min_fluoro_view_similarity,
+        "view_similarity_bound": shot_set_bounds(result)[2],
+        "shot_floor_at": "joint optimum" if shot_set_bounds(result)[0] else "each alone",
         "view_disagreement_mm": list(result.view_disagreement_mm),
         "view_disagreement_bound_mm": TOL.max_fluoro_view_disagreement_mm,
         "evaluations": result.evaluations,
@@ -157,6 +160,8 @@ def _registration_file(args: argparse.Namespace, result) -> dict:
 
 
 def _print_result(args: argparse.Namespace, result, targets: np.ndarray) -> None:
+    from navigation.imaging.fluoro_acceptance import shot_set_bounds
+
     print(
         f"2D/3D registration on {len(result.shot_similarity)} shots: gradient correlation "
         f"{result.similarity:.3f} (bound {_bound():.2f}) after {result.evaluations} DRR "
@@ -166,7 +171,7 @@ def _print_result(args: argparse.Namespace, result, targets: np.ndarray) -> None
     apart = ", ".join(f"{d:.2f}" for d in result.view_disagreement_mm)
     print(
         f"each shot registered alone: gradient correlation {own} (mean bound "
-        f"{TOL.min_fluoro_view_similarity:g}), {apart} mm from the joint optimum (bound "
+        f"{shot_set_bounds(result)[2]:.3g}), {apart} mm from the joint optimum (bound "
         f"{TOL.max_fluoro_view_disagreement_mm:g} mm)"
     )
     print(
