@@ -166,7 +166,9 @@ def decided(row: dict, limit_mm: float) -> bool:
         check_fluoro_result(found, row["moved_mm"])
     except FluoroRegistrationError:
         return False
-    return not predicted_tre_refusal(row["predicted_tre_mm"], TrackerBudget(), limit_mm)
+    predicted = row.get("predicted_tre_mm")
+    predicted = float("nan") if predicted is None else predicted  # none: refused
+    return not predicted_tre_refusal(predicted, TrackerBudget(), limit_mm)
 
 
 def summary_of(rows: list[dict], limit_mm: float) -> dict:
@@ -231,19 +233,21 @@ def plot(summary: dict, path: str, note: str) -> None:
 
     fig, ax = plt.subplots(figsize=(7, 4.2))
     mids = [(a + b) / 2 for a, b in itertools.pairwise(DISTANCE_BINS_MM)]
-    for name, s in summary.items():
+    for i, (name, s) in enumerate(summary.items()):
         k = [v[0] for v in s["success_by_start_mm"].values()]
         n = [v[1] for v in s["success_by_start_mm"].values()]
         rate = [100.0 * a / b if b else np.nan for a, b in zip(k, n, strict=True)]
         style = "-" if "independent" in name else "--"
-        ax.plot(mids, rate, style, marker="o", label=f"{name} (FA {s['false_accepts']})")
+        x = np.asarray(mids) + 0.25 * (i - 1.5)  # side by side: the lines often coincide
+        label = f"{name}: to 15 mm {s['success_to_15mm'][0]}/{s['success_to_15mm'][1]}"
+        ax.plot(x, rate, style, marker="o", label=f"{label}, false accepts {s['false_accepts']}")
     first = next(iter(summary.values()))["success_by_start_mm"].values()
     for m, v in zip(mids, first, strict=True):
-        ax.annotate(f"n={v[1]}", (m, 2), ha="center", fontsize=8)
+        ax.annotate(f"n={v[1]}", (m, 3), ha="center", fontsize=8)
     ax.axhline(95, color="grey", lw=0.8, ls=":")
     ax.set(xlabel="start distance (mm, 0-20; 0-10 deg)", ylabel="accepted within 1 mm (%)")
     ax.set(ylim=(0, 105), title=note)
-    ax.legend(fontsize=8, loc="lower left")
+    ax.legend(fontsize=7, loc="center left")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
