@@ -23,6 +23,11 @@ optimum the capture checks passed, the product would go on to its restarts; the 
 refused (``decided`` is a lower bound on the product's success; how many rows this concerns is
 reported).
 
+    python -m benchmarks.bench_fluoro_shot_sets product GROUP TRIAL KIND:N [KIND:N ...]
+
+registers a trial's shots (``independent:3``, ``"product DRR:4"``, ...) by the product itself,
+unpatched: what became of a row :func:`decided` refused after the capture checks passed.
+
     python -m benchmarks.bench_fluoro_shot_sets neighbours TRIAL GROUP
 
 registers a trial's independent shots from starts at the neighbouring vertebrae (L4, L2: each
@@ -135,6 +140,26 @@ def neighbours(trial: int, group: int, kinds=("independent",)) -> list[dict]:
         row |= {"start_mm": float(np.linalg.norm(level[name] - level["L3"])), "start_deg": 0.0}
         rows.append(row | register_recorded(scene, shots[kind][:n], start))
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    return rows
+
+
+def product(group: int, trial: int, sets: list[tuple[str, int]]) -> list[dict]:
+    """The trial's registrations of ``sets`` ((kind, number of shots), ...) by the product
+    itself (its whole acceptance and its restarts, ``--max-tre-mm 1``): what a row that
+    :func:`decided` refuses after the capture checks passed would have become (stderr)."""
+    from benchmarks.bench_fluoro_independent import _trial
+    from benchmarks.independent_scene import build_scene
+
+    scene = build_scene()
+    shots, start, mm, deg, _ = trial_inputs(scene, group, trial, EXTRA_VIEWS)
+    rows = []
+    for kind, n in sets:
+        tre, accepted, sim, (wall, cpu), seen = _trial(scene, shots[kind][:n], start, 1.0)
+        row = {"trial": trial, "group": group, "kind": kind, "n_shots": n, "product_run": True}
+        row |= {"start_mm": mm, "start_deg": deg, "tre_mm": tre, "accepted": accepted}
+        row |= {"similarity": sim, "seconds": wall, "cpu_seconds": cpu, **seen}
+        rows.append(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
     return rows
 
 
@@ -282,6 +307,8 @@ if __name__ == "__main__":
     if a and a[0] == "run":  # run TRIALS GROUP [FIRST [KIND]]
         first, kinds = (int(a[3]) if len(a) > 3 else 0), (a[4:5] or None)
         run(int(a[1]), int(a[2]), first, kinds)
+    elif a and a[0] == "product":  # product GROUP TRIAL KIND:N [KIND:N ...]
+        product(int(a[1]), int(a[2]), [(k, int(n)) for k, n in (x.split(":") for x in a[3:])])
     elif a and a[0] == "neighbours":  # neighbours TRIAL GROUP
         neighbours(int(a[1]), int(a[2]))
     elif a and a[0] == "summary":  # summary ROWS LIMIT [OUT [PNG]]
