@@ -28,6 +28,10 @@ reported).
 registers a trial's shots (``independent:3``, ``"product DRR:4"``, ...) by the product itself,
 unpatched: what became of a row :func:`decided` refused after the capture checks passed.
 
+    python -m benchmarks.bench_fluoro_shot_sets redecide THREE_SHOT_ROWS LIMIT_MM
+
+decides ``bench_fluoro_three_shots``' rows (s6-35's group 1) by this acceptance.
+
     python -m benchmarks.bench_fluoro_shot_sets neighbours TRIAL GROUP
 
 registers a trial's independent shots from starts at the neighbouring vertebrae (L4, L2: each
@@ -196,6 +200,33 @@ def decided(row: dict, limit_mm: float) -> bool:
     return not predicted_tre_refusal(predicted, TrackerBudget(), limit_mm)
 
 
+# A view's nominal beam in the CT (LPS), for rows that recorded none (bench_fluoro_three_shots).
+NOMINAL_BEAMS = {"ap": (0.0, 1.0, 0.0), "lateral": (1.0, 0.0, 0.0)}
+NOMINAL_BEAMS["oblique:45"] = (np.sqrt(0.5), np.sqrt(0.5), 0.0)
+THREE_SHOT_PREDICTED_MM = 0.914  # the largest three-shot prediction on those rows (0.887-0.914)
+
+
+def redecided_three_shots(path: str, limit_mm: float) -> dict:
+    """``bench_fluoro_three_shots``' rows (s6-35) decided by this acceptance: each view's beam
+    its nominal one; a row the images refused there has no prediction, taken as the largest
+    three-shot one. Those rows ran the former acceptance's restarts, so this is what the rule
+    makes of the same optima, not a run. Success to 15 mm and false accepts, per kind."""
+    out = {}
+    with open(path) as f:
+        rows = [json.loads(line) for line in f if line.startswith("{")]
+    for r in rows:
+        row = dict(r, captured=r.get("view_similarity") is not None)
+        row["beams_ct"] = [NOMINAL_BEAMS[v] for v in r["shots"]]
+        row["predicted_tre_mm"] = r.get("predicted_tre_mm") or THREE_SHOT_PREDICTED_MM
+        acc, o = decided(row, limit_mm), out.setdefault(r["kind"], [0, 0, []])
+        o[0] += int(acc and r["tre_mm"] <= 1.0 and r["start_mm"] < 15.0)
+        o[1] += int(r["start_mm"] < 15.0)
+        o[2] += [(r["trial"], round(r["tre_mm"], 3))] if acc and r["tre_mm"] > 1.0 else []
+    for kind, (ok, n, fa) in out.items():
+        print(f"{kind}: within 1 mm to 15 mm {ok} of {n}; false accepts {fa}")
+    return out
+
+
 def summary_of(rows: list[dict], limit_mm: float) -> dict:
     """Per shot set and kind, at ``--max-tre-mm limit_mm``: success to 15 mm and by start
     distance, false accepts, TRE of the accepted (mean, p95, max), refusals, time."""
@@ -309,6 +340,8 @@ if __name__ == "__main__":
         run(int(a[1]), int(a[2]), first, kinds)
     elif a and a[0] == "product":  # product GROUP TRIAL KIND:N [KIND:N ...]
         product(int(a[1]), int(a[2]), [(k, int(n)) for k, n in (x.split(":") for x in a[3:])])
+    elif a and a[0] == "redecide":  # redecide THREE_SHOT_ROWS LIMIT
+        redecided_three_shots(a[1], float(a[2]))
     elif a and a[0] == "neighbours":  # neighbours TRIAL GROUP
         neighbours(int(a[1]), int(a[2]))
     elif a and a[0] == "summary":  # summary ROWS LIMIT [OUT [PNG]]
