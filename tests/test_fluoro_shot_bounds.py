@@ -163,7 +163,7 @@ def test_the_predicted_tre_refusal_names_the_next_shot_for_the_limit():
 
     two = predicted_tre_refusal(1.04, TrackerBudget(), 1.0, shots=2)
     three = predicted_tre_refusal(1.02, TrackerBudget(), 1.0, shots=3)
-    assert "these 2 shots" in two and "add a third shot from another angle (oblique:45)" in two
+    assert "these 2 shots" in two and "add a third shot from another angle, oblique:45" in two
     assert "these 3 shots" in three and "add a fourth shot" in three and "oblique:-45" in three
     assert "\n" not in two + three
     assert predicted_tre_refusal(0.74, TrackerBudget(), 1.0, shots=4) is None

@@ -219,12 +219,13 @@ def predicted_tre_refusal(
         return None
     q = 100.0 * TOL.fluoro_predicted_tre_quantile
     nth = {2: "second", 3: "third", 4: "fourth"}.get(shots + 1, f"{shots + 1}th")
-    view = {3: " (oblique:45)", 4: " (oblique:-45)"}.get(shots + 1, "")
+    view = {3: ", oblique:45", 4: ", oblique:-45"}.get(shots + 1, "")
     return (
         f"2D/3D registration: the tracked C-arm's error budget ({budget.describe()}) predicts "
         f"{value_mm:.2f} mm at the targets ({q:g} % value) for these {shots} shots, over the "
         f"limit {bound:g} mm (--max-tre-mm), an error the images cannot see: add a {nth} shot "
-        f"from another angle{view} (the shots' errors average) or state a better tracker's error"
+        f"from another angle{view} (the shots' errors average), or state a better tracker's "
+        "error"
     )
 
 
