@@ -81,7 +81,8 @@ class NavigationTolerances:
         a pointer on bone can be).
     min_fluoro_similarity : a 2D/3D registration's floor: its gradient correlation with the
         shots at the joint optimum must reach this, over the shots and in each one (1:
-        identical gradients). A sanity check, not the decision: the tracked C-arm's pose
+        identical gradients; with more than ``fluoro_joint_floor_shots`` shots, each one
+        registered alone instead). A sanity check, not the decision: the tracked C-arm's pose
         error (0.2 mm / 0.05 deg at its marker) leaves no pose matching both shots, and right
         poses score 0.86-0.98 there on independent shots, wrong ones up to 0.92 (a start at
         the neighbouring vertebra: docs/results.md); front to back, one shot 0.73.
