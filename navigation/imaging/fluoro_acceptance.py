@@ -1,10 +1,11 @@
-"""A 2D/3D registration's acceptance (:mod:`navigation.imaging.fluoro_registration`): pure
-checks on what an optimum's figures say, with the bounds of its shot set
+"""A 2D/3D registration's result (:class:`FluoroResult`, what
+:mod:`navigation.imaging.fluoro_registration` finds) and its acceptance: pure checks on what an
+optimum's figures say, with the bounds of its shot set
 (``TOL.fluoro_shot_bounds``: each shot's view kind, from its beam in the CT)."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -12,8 +13,32 @@ from common.errors import SpineNavError
 from navigation.imaging.fluoro_similarity import oblique_views
 from navigation.tolerances import TOL
 
-if TYPE_CHECKING:
-    from navigation.imaging.fluoro_registration import FluoroResult
+
+@dataclass(frozen=True)
+class FluoroResult:
+    """``T_ref_ct``, the similarity at the optimum (1 = identical gradients; the shots' mean),
+    evaluations, and each shot's similarity there."""
+
+    T_ref_ct: np.ndarray
+    similarity: float
+    evaluations: int
+    shot_similarity: tuple[float, ...]
+    T_ref_ct_start: np.ndarray | None = None  # the start it used (searched, when not given)
+    # Each shot registered alone from the joint optimum (:func:`view_agreement`): its own
+    # similarity there, and how far (mm, the targets' largest move, in its detector's plane)
+    # its own optimum lies from the joint one. None: not measured (refused before it).
+    view_similarity: tuple[float, ...] | None = None
+    view_disagreement_mm: tuple[float, ...] | None = None
+    # The start it registered from, when the given one was refused: a grid start this far
+    # (mm, translation) from it (:func:`_restarts`); 0: the given (or searched) start.
+    restart_mm: float = 0.0
+    restart_deg: float = 0.0  # and turned this much about the pedicles' axis (:func:`_turned`)
+    # The tracker's error budget propagated to the targets: its ``TOL`` quantile (mm) of the
+    # largest target error (:mod:`navigation.imaging.fluoro_uncertainty`); None: not predicted.
+    predicted_tre_mm: float | None = None
+    # Each shot's beam (unit) in the CT at the optimum: its view kind, and so its bounds
+    # (``TOL.fluoro_shot_bounds``). None: not known, every shot judged as an AP or a lateral.
+    beams_ct: tuple[tuple[float, ...], ...] | None = None
 
 
 class FluoroRegistrationError(SpineNavError):

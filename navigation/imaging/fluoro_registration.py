@@ -35,6 +35,7 @@ from scipy.optimize import minimize
 
 from navigation.imaging.carm import CArm, carm_of_projection
 from navigation.imaging.fluoro_acceptance import FluoroRegistrationError as FluoroRegistrationError
+from navigation.imaging.fluoro_acceptance import FluoroResult as FluoroResult
 from navigation.imaging.fluoro_acceptance import check_fluoro_result as check_fluoro_result
 from navigation.imaging.fluoro_similarity import (
     ComparedShot,
@@ -122,33 +123,6 @@ class FluoroShot:
     def T_ref_carm(self) -> np.ndarray:
         """The C-arm's pose in ref from ``P = K [R | t]``."""
         return self._T_ref_carm.copy()
-
-
-@dataclass(frozen=True)
-class FluoroResult:
-    """``T_ref_ct``, the similarity at the optimum (1 = identical gradients; the shots' mean),
-    evaluations, and each shot's similarity there."""
-
-    T_ref_ct: np.ndarray
-    similarity: float
-    evaluations: int
-    shot_similarity: tuple[float, ...]
-    T_ref_ct_start: np.ndarray | None = None  # the start it used (searched, when not given)
-    # Each shot registered alone from the joint optimum (:func:`view_agreement`): its own
-    # similarity there, and how far (mm, the targets' largest move, in its detector's plane)
-    # its own optimum lies from the joint one. None: not measured (refused before it).
-    view_similarity: tuple[float, ...] | None = None
-    view_disagreement_mm: tuple[float, ...] | None = None
-    # The start it registered from, when the given one was refused: a grid start this far
-    # (mm, translation) from it (:func:`_restarts`); 0: the given (or searched) start.
-    restart_mm: float = 0.0
-    restart_deg: float = 0.0  # and turned this much about the pedicles' axis (:func:`_turned`)
-    # The tracker's error budget propagated to the targets: its ``TOL`` quantile (mm) of the
-    # largest target error (:mod:`navigation.imaging.fluoro_uncertainty`); None: not predicted.
-    predicted_tre_mm: float | None = None
-    # Each shot's beam (unit) in the CT at the optimum: its view kind, and so its bounds
-    # (``TOL.fluoro_shot_bounds``). None: not known, every shot judged as an AP or a lateral.
-    beams_ct: tuple[tuple[float, ...], ...] | None = None
 
 
 def _downsampled(image: np.ndarray, n: int) -> np.ndarray:
