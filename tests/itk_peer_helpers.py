@@ -12,16 +12,8 @@ import warnings
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from benchmarks.bench_itk_twoprojection import (
-    fixed_image,
-    itk_drr,
-    itk_geometry,
-    itk_volume,
-    load_itk,
-    metric_at,
-    ray_lengths,
-    register_itk,
-)
+from benchmarks.itk_geometry import fixed_image, itk_geometry, itk_volume, load_itk, ray_lengths
+from benchmarks.itk_registration import itk_drr, metric_at, register_itk
 from navigation.imaging.carm import CArm, Shot, projection, render_drr, shot_at
 from navigation.imaging.fluoro_registration import FluoroShot
 from robot.transforms import make_transform, transform_points

@@ -1,8 +1,9 @@
 """Issue 35 item 5: the compiled projector (``navigation.imaging.drr_kernel``) keeps its values
 whatever order it takes the rays in. Each DRR is checked against a slow Joseph ray-sum written
 apart here (numpy and scipy's ``map_coordinates``, sharing no code with the kernel or with
-``navigation.imaging.carm``'s ray geometry), and against RTK's ``JosephForwardProjectionImageFilter`` itself in
-tests/test_itk_twoprojection_peer.py (ITK's child process, loaded once for both peers)."""
+``navigation.imaging.carm``'s ray geometry), and against RTK's
+``JosephForwardProjectionImageFilter`` itself in tests/test_itk_twoprojection_peer.py (ITK's
+child process, loaded once for both peers)."""
 
 from __future__ import annotations
 

@@ -1,8 +1,9 @@
 """The product's C-arm geometry expressed in ITK's two-projection model
-(benchmarks/bench_itk_twoprojection.py) is the geometry the product renders: ITK's own
-Siddon-Jacobs DRR at the true pose matches the product's Joseph DRR (a projector sharing no
-code with it), and ITK's metric is better at the truth than 5 mm off. A small CT of its own,
-a calibrated principal point off centre, two C-arms not sharing an isocentre, ref != ct.
+(benchmarks/itk_geometry.py, benchmarks/itk_registration.py) is the geometry the product
+renders: ITK's own Siddon-Jacobs DRR at the true pose matches the product's Joseph DRR (a
+projector sharing no code with it), and ITK's metric is better at the truth than 5 mm off. A
+small CT of its own, a calibrated principal point off centre, two C-arms not sharing an
+isocentre, ref != ct.
 
 ITK runs in one child process for the module (tests/itk_peer_helpers.py; spawned, so ITK's
 native modules never load into the pytest process); the tests assert on its figures here. In
@@ -18,7 +19,7 @@ import numpy as np
 import pytest
 
 import itk_peer_helpers as peer
-from benchmarks.bench_itk_twoprojection import volume_frame
+from benchmarks.itk_geometry import volume_frame
 from navigation.imaging.carm import CArm, render_drr, shot_at
 from robot.transforms import transform_points
 
