@@ -146,7 +146,7 @@ def _ms(times: list[float], q: float) -> str:
 
 
 def run(world: Path | None = None) -> dict:
-    from benchmarks.bench_live import world as bench_world
+    from benchmarks.live_sessions import world as bench_world
 
     with tempfile.TemporaryDirectory(prefix="spine-nav-view-") as tmp:
         w = world or bench_world(Path(tmp))

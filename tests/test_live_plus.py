@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 from live_helpers import ROOT, navigate_args, run_navigate
 
-from benchmarks.bench_live import PlusLikeServer, Viewer
+from benchmarks.live_sessions import Viewer
+from benchmarks.plus_like_server import PlusLikeServer
 from navigation.formats.igtl import Deframer, hello_message, is_identity
 from navigation.formats.plus import RECORDER_MARK, TrackedFrame, read_sequence, write_sequence
 from workflow.live.session import group_frames
