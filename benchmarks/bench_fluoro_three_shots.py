@@ -31,11 +31,8 @@ import time
 
 import numpy as np
 
-from benchmarks.bench_fluoro_independent import (
-    DISTANCE_BINS_MM,
-    _trial,
-    trial_inputs,
-)
+from benchmarks.bench_fluoro_independent import _trial, trial_inputs
+from benchmarks.fluoro_independent_report import DISTANCE_BINS_MM
 
 THIRD_VIEW = "oblique:45"
 SHOTS = ("ap", "lateral", THIRD_VIEW)
