@@ -42,6 +42,7 @@ import time
 
 import numpy as np
 
+from benchmarks.common import usage_if_asked
 from benchmarks.fluoro_independent_report import plot_capture, report, summarise
 
 MAX_START_MM, MAX_START_DEG = 20.0, 10.0
@@ -297,6 +298,7 @@ def neighbours(trial: int, group: int) -> list[dict]:
 
 if __name__ == "__main__":
     a = sys.argv[1:]
+    usage_if_asked(a, __doc__)
     if a and a[0] == "neighbours":  # neighbours TRIAL GROUP
         neighbours(int(a[1]), int(a[2]))
         sys.exit(0)

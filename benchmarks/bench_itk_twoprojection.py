@@ -33,6 +33,7 @@ import sys
 
 import numpy as np
 
+from benchmarks.common import usage_if_asked
 from benchmarks.itk_geometry import (
     fixed_image,
     itk_geometry,
@@ -285,6 +286,7 @@ def report(rows: list[dict], group: int) -> None:
 
 if __name__ == "__main__":
     a = sys.argv[1:]
+    usage_if_asked(a, __doc__)
     if a and a[0] == "check":  # check TRIAL [GROUP]
         check(int(a[1]) if len(a) > 1 else 0, int(a[2]) if len(a) > 2 else 1)
         sys.exit(0)

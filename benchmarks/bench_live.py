@@ -12,6 +12,10 @@ fast sender of recorded frames) and ``spine-nav navigate`` as separate processes
 - **Watchdog**: each fault ``tracker-sim`` injects, and the time from it (wall clock, both
   processes' logs) to the state ``navigate`` reports.
 
+    python -m benchmarks.bench_live [--seconds S]     # everything (make bench)
+    python -m benchmarks.bench_live --plus [WORLD]    # issue 34's tables only
+    python -m benchmarks.bench_live plus-server --world W [--video] ...   # the server alone
+
 Issue 34's figures against a PLUS-like server (``--plus [WORLD]``): :mod:`benchmarks.live_plus`;
 the server: :mod:`benchmarks.plus_like_server` (``plus-server ...`` runs it); the sessions:
 :mod:`benchmarks.live_sessions`.
@@ -29,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import print_table
+from benchmarks.common import print_table, usage_if_asked
 from benchmarks.live_plus import run_plus
 from benchmarks.live_sessions import navigate, port_of, spine_nav, world
 from benchmarks.plus_like_server import plus_server_main
@@ -256,6 +260,7 @@ def run(seconds: float | None = None) -> dict:
 
 if __name__ == "__main__":
     arg = sys.argv[1:]
+    usage_if_asked(arg, __doc__)
     if arg[:1] == ["plus-server"]:
         plus_server_main(arg[1:])
     elif arg[:1] == ["--plus"]:  # only issue 34's figures (on a given world folder: faster)

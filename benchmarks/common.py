@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -21,6 +22,15 @@ def median_seconds(fn: Callable[[], object], repeats: int = 5) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return float(np.median(times))
+
+
+def usage_if_asked(argv: list[str], doc: str | None) -> None:
+    """A benchmark run by hand-parsed positional arguments (no argparse to answer ``--help``):
+    ``-h`` or ``--help`` as its first argument prints its module docstring (its command lines)
+    and exits 0, rather than being read as a trial count (a traceback) or starting a run."""
+    if argv[:1] in (["-h"], ["--help"]):
+        print(doc or "")
+        sys.exit(0)
 
 
 def print_table(title: str, rows: list[tuple[str, str, str, str]]) -> None:
