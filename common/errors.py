@@ -41,6 +41,11 @@ class InputError(SpineNavError, ValueError):
             message += f", got {got}"
         super().__init__(message)
 
+    def __reduce__(self):
+        """Pickled by its fields (raised in a child process, re-raised in the parent:
+        :class:`common.processes.Lanes`)."""
+        return type(self), (self.source, self.field, self.expected, self.got)
+
 
 class SafetyCheckError(SpineNavError):
     """A safety check refuses the motion (exit 3): the reference array moved since

@@ -282,3 +282,72 @@ def test_postop_refuses_shots_its_ct_and_plan_do_not_explain(operated, tmp_path,
     nib.save(nib.Nifti1Image(np.asarray(img.dataobj)[:, :, ::-1].copy(), img.affine), upside)
     _refused(ph, plan, [ap, lat], out, "another orientation", capsys, ct=upside)
     assert not out.exists()
+
+
+@pytest.mark.slow  # two shots' DRRs, the alignment and the fits, twice
+def test_the_fits_in_two_lanes_are_the_fits_one_after_another(operated):
+    """The check runs the shots' alignments and the groups' fits in two lanes (this process
+    and a child): the same floats as one after another here, and its memo of each screw's
+    chords changes none of them (the fit without it, :func:`cylinder_chords` every time)."""
+    from dataclasses import asdict
+
+    import navigation.imaging.postop as postop
+    from navigation.imaging.carm import cylinder_chords
+    from navigation.imaging.postop import check_screws
+    from workflow.cli.postop import postop_check
+
+    ph, _, trajectories, _, shots = operated
+    img = nib.load(str(ph / "ct.nii.gz"))
+    hu = np.asarray(img.dataobj)
+    paths = [shots["ap"], shots["lateral"]]
+    measured, rows, aligned = postop_check(hu, img.affine, "ct", trajectories, paths, None)
+    serial = check_screws(aligned, rows)
+    assert [m.status for m in measured] == [m.status for m in serial]
+    assert sum(m.status == "measured" for m in measured) == len(PLACED)
+    for a, b in zip(measured, serial, strict=True):
+        for key, value in asdict(a).items():
+            if isinstance(value, np.ndarray):
+                assert np.array_equal(value, asdict(b)[key]), (a.name, key)
+            elif key != "shadows":
+                assert value == asdict(b)[key] or (value != value and b.status != "measured")
+
+    def unmemoised(data, diameters):
+        return lambda j, k, head, tip: cylinder_chords(
+            data[j][0], data[j][1], head, tip, diameters[k] / 2
+        )
+
+    memo = postop._chords_memo
+    try:
+        postop._chords_memo = unmemoised
+        plain = check_screws(aligned, rows)
+    finally:
+        postop._chords_memo = memo
+    for a, b in zip(serial, plain, strict=True):
+        if a.status == "measured":
+            assert np.array_equal(a.head_ct, b.head_ct) and np.array_equal(a.tip_ct, b.tip_ct)
+            assert a.misfit == b.misfit
+
+
+def test_the_chords_memo_answers_only_for_the_ends_it_was_computed_at():
+    """Each screw's chords are kept for the head and tip they were computed at: moved ends
+    (either of them), another screw or another shot are computed afresh."""
+    from navigation.imaging.carm import cylinder_chords
+    from navigation.imaging.postop import _chords_memo
+
+    rng = np.random.default_rng(5)
+    source = np.array([0.0, 0.0, -600.0])
+    rays = [rng.normal([0, 0, 1.0], 0.02, (50, 3)) for _ in range(2)]
+    rays = [r / np.linalg.norm(r, axis=1, keepdims=True) for r in rays]
+    data = [(source, r, np.zeros(len(r))) for r in rays]
+    chords = _chords_memo(data, [6.0, 5.0])
+    head, tip = np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.0, 40.0])
+    for j, k, h, t in [
+        (0, 0, head, tip),
+        (0, 0, head + [0.3, 0, 0], tip),
+        (0, 0, head, tip + [0, 0.4, 0]),
+        (0, 1, head, tip),
+        (1, 0, head, tip),
+        (0, 0, head, tip),
+    ]:
+        expected = cylinder_chords(source, rays[j], h, t, [6.0, 5.0][k] / 2)
+        assert np.array_equal(chords(j, k, h.copy(), t.copy()), expected), (j, k)

@@ -80,3 +80,40 @@ def test_an_error_in_the_block_ends_the_children_at_once():
     with pytest.raises(ValueError, match="bad map"), Lanes(2, modules=("numpy",)) as lanes:
         raise ValueError("bad map")
     assert not any(child.is_alive() for child in lanes._started)
+
+
+def _input_error(k: int) -> int:
+    from common.errors import InputError
+
+    if k == 1:
+        raise InputError("shot.png", "image", "a shot of its CT", "0.12")
+    return k
+
+
+def test_lanes_report_each_job_done_and_carry_an_input_error_back_whole():
+    """``on_done`` counts the jobs as they end, whichever lane ran them; an InputError raised
+    in a child comes back with its fields (it pickles), as a serial run raises it."""
+    import pickle
+
+    import pytest
+
+    from common.errors import InputError
+    from common.processes import Lanes
+
+    error = pickle.loads(pickle.dumps(InputError("a.json", "P", "a (3, 4) matrix", "[]")))
+    assert (error.source, error.field, error.expected, error.got) == (
+        "a.json",
+        "P",
+        "a (3, 4) matrix",
+        "[]",
+    )
+    assert str(error) == "a.json: P: expected a (3, 4) matrix, got []"
+    counts: list[int] = []
+    with Lanes(2) as lanes:
+        assert lanes.map(_pid, list(range(12)), on_done=counts.append) is not None
+        assert counts == list(range(1, 13))
+        with pytest.raises(InputError, match=r"^shot\.png: image: expected a shot of its CT"):
+            lanes.map(_input_error, [0, 1, 2, 3])
+    with child_pool(1) as pool, pytest.raises(InputError) as raised:
+        pool.submit(_input_error, 1).result(timeout=300)
+    assert raised.value.field == "image" and raised.value.got == "0.12"

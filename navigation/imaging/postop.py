@@ -195,35 +195,68 @@ def _roi(shot: PostopShot, heads_tips: list[np.ndarray], diameter: float) -> np.
     return np.column_stack([u, v]).astype(float)
 
 
-def _refine(
+def _refine_job(
     shots: list[PostopShot],
     metals: list[np.ndarray],
     x0: list[np.ndarray],
     diameters: list[float],
     lengths: list[float],
-) -> tuple[list[np.ndarray], float]:
+) -> tuple:
+    """What :func:`_refine` fits a group of screws to: per shot, its source (3,), the rays
+    (N, 3) through the pixels of the group's region (:func:`_roi`) and their metal (N,); with
+    the starts, diameters and lengths. Small (the region's pixels only): it pickles cheaply
+    for a lane of its own (:class:`common.processes.Lanes`)."""
+    rois = [_roi(s, x0, max(diameters)) for s in shots]
+    data = [
+        (s.source, s.rays(roi), m[roi[:, 1].astype(int), roi[:, 0].astype(int)])
+        for s, m, roi in zip(shots, metals, rois, strict=True)
+    ]
+    return data, x0, diameters, lengths
+
+
+def _chords_memo(data: list, diameters: list[float]):
+    """``chords(j, k, head, tip)``: screw ``k``'s chords through shot ``j``'s rays
+    (:func:`navigation.imaging.carm.cylinder_chords`), each kept for the head and tip it was
+    computed at: a finite-difference Jacobian moves one screw's parameters at a time (or only
+    the contrasts), and the others' chords are then the ones already computed, the same
+    floats."""
+    memo: dict[tuple[int, int], list] = {}
+
+    def chords(j: int, k: int, head: np.ndarray, tip: np.ndarray) -> np.ndarray:
+        key = (head.tobytes(), tip.tobytes())
+        kept = memo.setdefault((j, k), [])
+        for held, value in kept:
+            if held == key:
+                return value
+        source, dirs, _ = data[j]
+        value = cylinder_chords(source, dirs, head, tip, diameters[k] / 2)
+        kept.insert(0, (key, value))
+        del kept[4:]  # the base point and the latest steps
+        return value
+
+    return chords
+
+
+def _refine(job: tuple) -> tuple[list[np.ndarray], float]:
     """Heads and tips of a group of screws (their shadows overlap in some shot) fitted jointly
-    to the shots' metal: each pixel's metal against the titanium its ray crosses in the group's
+    to the shots' metal (``job``: :func:`_refine_job`): each pixel's metal against the
+    titanium its ray crosses in the group's
     cylinders (:func:`navigation.imaging.carm.cylinder_chords`; Uneri et al. 2015, known-component
     registration, by least squares), each at its catalogue length (head and direction: 5
     parameters; two screws over each other in a shot cannot then trade length for depth), and
     their contrast. When that leaves the metal unexplained (misfit beyond
     ``TOL.postop_max_misfit``), heads and tips free (the length measured). Returns the fits and
     the misfit (the residuals' RMS over the metal's RMS within the region)."""
-    rois = [_roi(s, x0, max(diameters)) for s in shots]
-    data = [
-        (s.source, s.rays(roi), m[roi[:, 1].astype(int), roi[:, 0].astype(int)])
-        for s, m, roi in zip(shots, metals, rois, strict=True)
-    ]
-
+    data, x0, diameters, lengths = job
     n = len(diameters)
+    chords = _chords_memo(data, diameters)
 
     def residuals(ends: list[tuple[np.ndarray, np.ndarray]], contrast: np.ndarray) -> np.ndarray:
         out = []
-        for source, dirs, observed in data:
+        for j, (_, dirs, observed) in enumerate(data):
             predicted = np.zeros(len(dirs))
-            for (head, tip), d, c in zip(ends, diameters, contrast, strict=True):
-                predicted += c * cylinder_chords(source, dirs, head, tip, d / 2)
+            for k, ((head, tip), c) in enumerate(zip(ends, contrast, strict=True)):
+                predicted += c * chords(j, k, head, tip)
             out.append(predicted - observed)
         return np.concatenate(out)
 
@@ -331,6 +364,7 @@ def check_screws(
     screws: list[tuple],
     refine: bool = True,
     on_progress: Callable[[int, int], None] | None = None,
+    lanes=None,
 ) -> list[MeasuredScrew]:
     """Measure every planned screw from the shots.
 
@@ -345,6 +379,9 @@ def check_screws(
         peer; no misfit check).
     on_progress : callable (done, total), optional
         Called as the fits go (screws fitted so far, screws to fit): a progress bar's.
+    lanes : common.processes.Lanes, optional
+        Fit the groups of overlapping screws (independent of each other) in these lanes;
+        None: one after another here. The same fits either way.
 
     Returns
     -------
@@ -390,22 +427,12 @@ def check_screws(
     first = {n: _first_guess(n, shots, found[n], *by_name[n][1:]) for n in present}
     for name in set(found) - set(present):
         found[name] = {}
-    fitted: dict[str, tuple] = {}
-    for group in _groups(present, found) if refine else []:
-        if on_progress is not None:
-            on_progress(len(fitted), len(present))
-        xs, misfit = _refine(
-            shots,
-            metals,
-            [first[n] for n in group],
-            [by_name[n][3] for n in group],
-            [by_name[n][4] for n in group],
-        )
-        fitted |= {n: (x, misfit) for n, x in zip(group, xs, strict=True)}
+    if refine:
+        fitted = _fitted(shots, metals, _groups(present, found), first, by_name, lanes, on_progress)
+    else:
+        fitted = {n: (first[n], 0.0) for n in present}
     if on_progress is not None:
         on_progress(len(present), len(present))
-    if not refine:
-        fitted = {n: (first[n], 0.0) for n in present}
     out = []
     for name, entry, tip, _, length in screws:
         if name not in fitted:
@@ -413,6 +440,38 @@ def check_screws(
             continue
         x, misfit = fitted[name]
         out.append(_checked(name, x, misfit, entry, tip, length, found[name]))
+    return out
+
+
+def _fitted(shots, metals, groups, first, by_name, lanes, on_progress) -> dict[str, tuple]:
+    """Each group's screws fitted to the metal (:func:`_refine`), in ``lanes`` when given (the
+    groups are independent: one job each); ``{name: (head and tip (6,), misfit)}``."""
+    jobs = [
+        _refine_job(
+            shots,
+            metals,
+            [first[n] for n in group],
+            [by_name[n][3] for n in group],
+            [by_name[n][4] for n in group],
+        )
+        for group in groups
+    ]
+    sizes = np.cumsum([0] + [len(g) for g in groups])
+    total = int(sizes[-1])
+    if on_progress is not None:
+        on_progress(0, total)
+    if lanes is None:
+        fits = []
+        for k, job in enumerate(jobs):
+            fits.append(_refine(job))
+            if on_progress is not None:
+                on_progress(int(sizes[k + 1]), total)
+    else:
+        done = None if on_progress is None else (lambda k: on_progress(int(sizes[k]), total))
+        fits = lanes.map(_refine, jobs, on_done=done)
+    out: dict[str, tuple] = {}
+    for group, (xs, misfit) in zip(groups, fits, strict=True):
+        out |= {n: (x, misfit) for n, x in zip(group, xs, strict=True)}
     return out
 
 

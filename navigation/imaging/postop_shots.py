@@ -36,6 +36,7 @@ from navigation.imaging.carm import (
     render_drr,
 )
 from navigation.imaging.fluoro_registration import gradient_correlation
+from navigation.imaging.fluoro_similarity import ComparedShot
 from navigation.tolerances import TOL
 
 ANY_METAL = 0.1  # line integral: ~0.8 mm of titanium, far above the shots' noise (~0.02)
@@ -212,12 +213,6 @@ def _shifted(image: np.ndarray, shift: np.ndarray, order: int = 1) -> np.ndarray
     return ndimage.shift(image, (shift[1], shift[0]), order=order, mode="nearest")
 
 
-def _similarity_shifted(seen, anatomy, mask, shift) -> float:
-    """Gradient correlation of ``seen`` with ``anatomy`` moved by ``shift``, within ``mask``
-    (fixed in the shot: the metal it leaves out stays where the shot has it)."""
-    return gradient_correlation(seen, _shifted(anatomy, np.asarray(shift, float)), mask)
-
-
 def aligned(shot: PostopShot, element_px: int, screws: list[tuple], source: str) -> PostopShot:
     """The shot with its pose made to agree with its anatomy (see the module), checked; the
     shift is judged in mm where the planned ``screws`` are (rows as :func:`footprint` takes).
@@ -241,15 +236,19 @@ def aligned(shot: PostopShot, element_px: int, screws: list[tuple], source: str)
     q_keep = _quarter(keep.astype(np.float64)) > 0.99
     steps = np.arange(-np.ceil(reach / 4), np.ceil(reach / 4) + 1)
     grid = [(du, dv) for du in steps for dv in steps if np.hypot(du, dv) <= reach / 4 + 1]
-    best = max(grid, key=lambda d: _similarity_shifted(q[0], q[1], q_keep, d))
+    # The shot's side of each comparison computed once per mask (ComparedShot: the same sums
+    # in the same order as gradient_correlation, the moved anatomy's only over the mask's box).
+    q_seen = ComparedShot.of(q[0], q_keep)
+    best = max(grid, key=lambda d: q_seen(_shifted(q[1], np.asarray(d, float))))
     shift = 4.0 * np.array(best, float)
     # Then without the metal the shot shows at that shift.
     for mask in (keep, None):
         if mask is None:
             trial = replace(shot, anatomy=_shifted(shot.anatomy, shift))
             mask = inside & ~_metal_mask(trial, element_px)
+        seen = ComparedShot.of(shot.line_integrals, mask)
         res = minimize(
-            lambda d, m=mask: -_similarity_shifted(shot.line_integrals, shot.anatomy, m, d),
+            lambda d, c=seen: -c(_shifted(shot.anatomy, np.asarray(d, float))),
             shift,
             method="Powell",
             options={"xtol": 0.02, "ftol": 1e-6},

@@ -29,12 +29,47 @@ def postop_check(
     taken out; refused beyond it), then measure the plan's screws on them; returns the measured
     screws, the plan's rows they answer and the aligned shots.
     ``T_ref_ct`` brings shots of a tracked C-arm (frame ``ref``) into the CT; ``ct_patient``
-    (the CT's declared patient, or None) must be every shot's that declares one."""
+    (the CT's declared patient, or None) must be every shot's that declares one.
+
+    The shots' alignments and the groups of screws' fits are independent jobs, run in two
+    lanes (:class:`common.processes.Lanes`: this process and one child, started first so that
+    its imports overlap the reading): the same results as one after another."""
+    from common.processes import Lanes
+    from navigation.imaging.postop import check_screws, element_px
+
+    with Lanes(2, modules=(__name__, "navigation.imaging.postop")) as lanes:
+        shots, read = _read_shots(hu, affine, ct_source, shot_paths, T_ref_ct, ct_patient)
+        rows = [
+            (t.name, t.entry_ct, t.tip_ct, t.screw.diameter_mm, t.screw.length_mm) for t in plan
+        ]
+        size = element_px(shots, rows)
+        jobs = [
+            (shot, size, rows, str(path)) for (path, _, _), shot in zip(read, shots, strict=True)
+        ]
+        shots = lanes.map(_aligned, jobs)
+        update, close = progress_bar(len(rows), "screws fitted")
+        try:
+            return check_screws(shots, rows, on_progress=update, lanes=lanes), rows, shots
+        finally:
+            close()
+
+
+def _aligned(job: tuple):
+    """:func:`navigation.imaging.postop_shots.aligned` of ``(shot, element_px, rows, source)``:
+    a lane's job."""
+    from navigation.imaging.postop_shots import aligned
+
+    return aligned(*job)
+
+
+def _read_shots(hu, affine, ct_source: str, shot_paths, T_ref_ct, ct_patient) -> tuple:
+    """The shots read and checked (exposure, square detector, patient, views), each with the
+    CT's DRR at its pose (:func:`navigation.imaging.postop_shots.postop_shot`): the shots and
+    what was read (path, line integrals, geometry)."""
     from navigation.formats.carm import read_shot
     from navigation.formats.ct import check_ct_hu
     from navigation.imaging.carm import CArm, attenuation, check_exposure, check_views
-    from navigation.imaging.postop import check_screws, element_px
-    from navigation.imaging.postop_shots import aligned, postop_shot
+    from navigation.imaging.postop_shots import postop_shot
     from navigation.patient import check_same_patient
 
     read = [(Path(path), *read_shot(path)) for path in shot_paths]
@@ -57,16 +92,7 @@ def postop_check(
         carm = CArm(detector_mm=g["pixel_mm"] * w, pixels=w)  # the detector: the rest is P's
         shots.append(postop_shot(L, mu, affine, P_ct, carm, g["view"] or path.stem, g["saturated"]))
     check_views([s.beam for s in shots], "--shots")
-    rows = [(t.name, t.entry_ct, t.tip_ct, t.screw.diameter_mm, t.screw.length_mm) for t in plan]
-    size = element_px(shots, rows)
-    shots = [
-        aligned(shot, size, rows, str(path)) for (path, _, _), shot in zip(read, shots, strict=True)
-    ]
-    update, close = progress_bar(len(rows), "screws fitted")
-    try:
-        return check_screws(shots, rows, on_progress=update), rows, shots
-    finally:
-        close()
+    return shots, read
 
 
 def cmd_postop(args: argparse.Namespace) -> int:

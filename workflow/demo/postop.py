@@ -6,6 +6,7 @@ error."""
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -37,17 +38,24 @@ def postop_section(
     folder = out / "postop"
     folder.mkdir()
     levels = sorted({t.name.split()[0] for t in case.plans})
-    meshes = [
-        (
-            lvl,
-            load_mesh(case.folder / f"{lvl}_outer.stl"),
-            load_mesh(case.folder / f"{lvl}_inner.stl"),
-        )
-        for lvl in levels
-    ]
+    # The outer surfaces as the case read them (the same files); the inner ones read here.
+    meshes = [(lvl, case.outer[lvl], load_mesh(case.folder / f"{lvl}_inner.stl")) for lvl in levels]
     fiducials = {f["name"]: np.array(f["center_mm"]) for f in case.truth["fiducials"]}
     ct = phantom_ct(meshes, fiducials, case.truth["base_plate"]["top_y_mm"], rng)
-    write_ct(ct, folder)
+    # Written (gzip, ~2 CPU-s) in a thread beside the shots and the check, which use the
+    # arrays, not the files.
+    writing = ThreadPoolExecutor(1)
+    written = writing.submit(write_ct, ct, folder)
+    writing.shutdown(wait=False)
+    try:
+        rows, previews = _checked(folder, case, placed, ct, reg, rng, T_ref_ct)
+    finally:
+        written.result()  # its error, if any, is the demo's
+    return {"rows": rows, "previews": previews}
+
+
+def _checked(folder: Path, case, placed, ct, reg, rng, T_ref_ct) -> tuple[list[dict], list]:
+    """The shots taken, checked (``postop.json``) and drawn: the report's rows and previews."""
     truth = {
         p["name"]: (
             np.array(p["entry_mm"]),
@@ -83,4 +91,4 @@ def postop_section(
                 "axis_error_deg": float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))),
             }
         rows.append(row)
-    return {"rows": rows, "previews": previews}
+    return rows, previews
