@@ -131,29 +131,15 @@ class Lanes:
                 child.terminate()
         self._pool.shutdown(wait=True, cancel_futures=True)
 
-    def map(
-        self,
-        fn: Callable[[Any], Any],
-        jobs: list,
-        on_done: Callable[[int], None] | None = None,
-    ) -> list:
+    def map(self, fn: Callable[[Any], Any], jobs: list) -> list:
         """``[fn(job) for job in jobs]``, the jobs taken in their order by this process and
         the children; the results in the jobs' order. ``fn`` and the jobs must pickle. A job
         that raises stops the taking of new ones; once the running ones are done, the error
         of the first job (in the list) that failed is raised: the one a serial run raises,
-        since every job before it was taken and has run. ``on_done``, if given, is called in
-        this process with the number of jobs done so far each time one ends (a progress
-        bar's; one call at a time)."""
+        since every job before it was taken and has run."""
         results: list = [None] * len(jobs)
         failed: dict[int, Exception] = {}
         lock, taken, stop = threading.Lock(), iter(range(len(jobs))), threading.Event()
-        done = [0]
-
-        def finished() -> None:
-            with lock:
-                done[0] += 1
-                if on_done is not None:
-                    on_done(done[0])
 
         def take() -> int | None:
             with lock:
@@ -166,8 +152,6 @@ class Lanes:
                 except Exception as exc:  # raised below, once the running jobs are done
                     with lock:
                         failed[k] = exc
-                    continue
-                finished()
 
         pool = self._pool
         feeders = [

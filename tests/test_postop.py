@@ -285,12 +285,9 @@ def test_postop_refuses_shots_its_ct_and_plan_do_not_explain(operated, tmp_path,
 
 
 @pytest.mark.slow  # two shots' DRRs, the alignment and the fits, twice
-def test_the_fits_in_two_lanes_are_the_fits_one_after_another(operated):
-    """The check runs the shots' alignments and the groups' fits in two lanes (this process
-    and a child): the same floats as one after another here, and its memo of each screw's
-    chords changes none of them (the fit without it, :func:`cylinder_chords` every time)."""
-    from dataclasses import asdict
-
+def test_the_chords_memo_changes_no_fit(operated):
+    """The fits keep each screw's chords for the ends they were computed at (a Jacobian's
+    columns move one screw at a time): the same floats as computing them every time."""
     import navigation.imaging.postop as postop
     from navigation.imaging.carm import cylinder_chords
     from navigation.imaging.postop import check_screws
@@ -301,15 +298,7 @@ def test_the_fits_in_two_lanes_are_the_fits_one_after_another(operated):
     hu = np.asarray(img.dataobj)
     paths = [shots["ap"], shots["lateral"]]
     measured, rows, aligned = postop_check(hu, img.affine, "ct", trajectories, paths, None)
-    serial = check_screws(aligned, rows)
-    assert [m.status for m in measured] == [m.status for m in serial]
     assert sum(m.status == "measured" for m in measured) == len(PLACED)
-    for a, b in zip(measured, serial, strict=True):
-        for key, value in asdict(a).items():
-            if isinstance(value, np.ndarray):
-                assert np.array_equal(value, asdict(b)[key]), (a.name, key)
-            elif key != "shadows":
-                assert value == asdict(b)[key] or (value != value and b.status != "measured")
 
     def unmemoised(data, diameters):
         return lambda j, k, head, tip: cylinder_chords(
@@ -322,10 +311,11 @@ def test_the_fits_in_two_lanes_are_the_fits_one_after_another(operated):
         plain = check_screws(aligned, rows)
     finally:
         postop._chords_memo = memo
-    for a, b in zip(serial, plain, strict=True):
+    assert [m.status for m in measured] == [m.status for m in plain]
+    for a, b in zip(measured, plain, strict=True):
         if a.status == "measured":
             assert np.array_equal(a.head_ct, b.head_ct) and np.array_equal(a.tip_ct, b.tip_ct)
-            assert a.misfit == b.misfit
+            assert a.misfit == b.misfit, a.name
 
 
 def test_the_chords_memo_answers_only_for_the_ends_it_was_computed_at():

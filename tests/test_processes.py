@@ -90,9 +90,9 @@ def _input_error(k: int) -> int:
     return k
 
 
-def test_lanes_report_each_job_done_and_carry_an_input_error_back_whole():
-    """``on_done`` counts the jobs as they end, whichever lane ran them; an InputError raised
-    in a child comes back with its fields (it pickles), as a serial run raises it."""
+def test_an_input_error_raised_in_a_child_comes_back_whole():
+    """An InputError raised in a child comes back with its fields (it pickles), as a serial
+    run raises it."""
     import pickle
 
     import pytest
@@ -108,12 +108,9 @@ def test_lanes_report_each_job_done_and_carry_an_input_error_back_whole():
         "[]",
     )
     assert str(error) == "a.json: P: expected a (3, 4) matrix, got []"
-    counts: list[int] = []
-    with Lanes(2) as lanes:
-        assert lanes.map(_pid, list(range(12)), on_done=counts.append) is not None
-        assert counts == list(range(1, 13))
-        with pytest.raises(InputError, match=r"^shot\.png: image: expected a shot of its CT"):
-            lanes.map(_input_error, [0, 1, 2, 3])
+    expected = r"^shot\.png: image: expected a shot of its CT"
+    with Lanes(2) as lanes, pytest.raises(InputError, match=expected):
+        lanes.map(_input_error, [0, 1, 2, 3])
     with child_pool(1) as pool, pytest.raises(InputError) as raised:
         pool.submit(_input_error, 1).result(timeout=300)
     assert raised.value.field == "image" and raised.value.got == "0.12"

@@ -204,8 +204,7 @@ def _refine_job(
 ) -> tuple:
     """What :func:`_refine` fits a group of screws to: per shot, its source (3,), the rays
     (N, 3) through the pixels of the group's region (:func:`_roi`) and their metal (N,); with
-    the starts, diameters and lengths. Small (the region's pixels only): it pickles cheaply
-    for a lane of its own (:class:`common.processes.Lanes`)."""
+    the starts, diameters and lengths."""
     rois = [_roi(s, x0, max(diameters)) for s in shots]
     data = [
         (s.source, s.rays(roi), m[roi[:, 1].astype(int), roi[:, 0].astype(int)])
@@ -364,7 +363,6 @@ def check_screws(
     screws: list[tuple],
     refine: bool = True,
     on_progress: Callable[[int, int], None] | None = None,
-    lanes=None,
 ) -> list[MeasuredScrew]:
     """Measure every planned screw from the shots.
 
@@ -379,9 +377,6 @@ def check_screws(
         peer; no misfit check).
     on_progress : callable (done, total), optional
         Called as the fits go (screws fitted so far, screws to fit): a progress bar's.
-    lanes : common.processes.Lanes, optional
-        Fit the groups of overlapping screws (independent of each other) in these lanes;
-        None: one after another here. The same fits either way.
 
     Returns
     -------
@@ -428,7 +423,7 @@ def check_screws(
     for name in set(found) - set(present):
         found[name] = {}
     if refine:
-        fitted = _fitted(shots, metals, _groups(present, found), first, by_name, lanes, on_progress)
+        fitted = _fitted(shots, metals, _groups(present, found), first, by_name, on_progress)
     else:
         fitted = {n: (first[n], 0.0) for n in present}
     if on_progress is not None:
@@ -443,34 +438,22 @@ def check_screws(
     return out
 
 
-def _fitted(shots, metals, groups, first, by_name, lanes, on_progress) -> dict[str, tuple]:
-    """Each group's screws fitted to the metal (:func:`_refine`), in ``lanes`` when given (the
-    groups are independent: one job each); ``{name: (head and tip (6,), misfit)}``."""
-    jobs = [
-        _refine_job(
+def _fitted(shots, metals, groups, first, by_name, on_progress) -> dict[str, tuple]:
+    """Each group's screws fitted to the metal (:func:`_refine`), one group after another;
+    ``{name: (head and tip (6,), misfit)}``."""
+    out: dict[str, tuple] = {}
+    total = sum(len(g) for g in groups)
+    for group in groups:
+        if on_progress is not None:
+            on_progress(len(out), total)
+        job = _refine_job(
             shots,
             metals,
             [first[n] for n in group],
             [by_name[n][3] for n in group],
             [by_name[n][4] for n in group],
         )
-        for group in groups
-    ]
-    sizes = np.cumsum([0] + [len(g) for g in groups])
-    total = int(sizes[-1])
-    if on_progress is not None:
-        on_progress(0, total)
-    if lanes is None:
-        fits = []
-        for k, job in enumerate(jobs):
-            fits.append(_refine(job))
-            if on_progress is not None:
-                on_progress(int(sizes[k + 1]), total)
-    else:
-        done = None if on_progress is None else (lambda k: on_progress(int(sizes[k]), total))
-        fits = lanes.map(_refine, jobs, on_done=done)
-    out: dict[str, tuple] = {}
-    for group, (xs, misfit) in zip(groups, fits, strict=True):
+        xs, misfit = _refine(job)
         out |= {n: (x, misfit) for n, x in zip(group, xs, strict=True)}
     return out
 

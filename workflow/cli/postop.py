@@ -29,37 +29,21 @@ def postop_check(
     taken out; refused beyond it), then measure the plan's screws on them; returns the measured
     screws, the plan's rows they answer and the aligned shots.
     ``T_ref_ct`` brings shots of a tracked C-arm (frame ``ref``) into the CT; ``ct_patient``
-    (the CT's declared patient, or None) must be every shot's that declares one.
-
-    The shots' alignments and the groups of screws' fits are independent jobs, run in two
-    lanes (:class:`common.processes.Lanes`: this process and one child, started first so that
-    its imports overlap the reading): the same results as one after another."""
-    from common.processes import Lanes
+    (the CT's declared patient, or None) must be every shot's that declares one."""
     from navigation.imaging.postop import check_screws, element_px
-
-    with Lanes(2, modules=(__name__, "navigation.imaging.postop")) as lanes:
-        shots, read = _read_shots(hu, affine, ct_source, shot_paths, T_ref_ct, ct_patient)
-        rows = [
-            (t.name, t.entry_ct, t.tip_ct, t.screw.diameter_mm, t.screw.length_mm) for t in plan
-        ]
-        size = element_px(shots, rows)
-        jobs = [
-            (shot, size, rows, str(path)) for (path, _, _), shot in zip(read, shots, strict=True)
-        ]
-        shots = lanes.map(_aligned, jobs)
-        update, close = progress_bar(len(rows), "screws fitted")
-        try:
-            return check_screws(shots, rows, on_progress=update, lanes=lanes), rows, shots
-        finally:
-            close()
-
-
-def _aligned(job: tuple):
-    """:func:`navigation.imaging.postop_shots.aligned` of ``(shot, element_px, rows, source)``:
-    a lane's job."""
     from navigation.imaging.postop_shots import aligned
 
-    return aligned(*job)
+    shots, read = _read_shots(hu, affine, ct_source, shot_paths, T_ref_ct, ct_patient)
+    rows = [(t.name, t.entry_ct, t.tip_ct, t.screw.diameter_mm, t.screw.length_mm) for t in plan]
+    size = element_px(shots, rows)
+    shots = [
+        aligned(shot, size, rows, str(path)) for (path, _, _), shot in zip(read, shots, strict=True)
+    ]
+    update, close = progress_bar(len(rows), "screws fitted")
+    try:
+        return check_screws(shots, rows, on_progress=update), rows, shots
+    finally:
+        close()
 
 
 def _read_shots(hu, affine, ct_source: str, shot_paths, T_ref_ct, ct_patient) -> tuple:

@@ -6,7 +6,6 @@ error."""
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -42,15 +41,8 @@ def postop_section(
     meshes = [(lvl, case.outer[lvl], load_mesh(case.folder / f"{lvl}_inner.stl")) for lvl in levels]
     fiducials = {f["name"]: np.array(f["center_mm"]) for f in case.truth["fiducials"]}
     ct = phantom_ct(meshes, fiducials, case.truth["base_plate"]["top_y_mm"], rng)
-    # Written (gzip, ~2 CPU-s) in a thread beside the shots and the check, which use the
-    # arrays, not the files.
-    writing = ThreadPoolExecutor(1)
-    written = writing.submit(write_ct, ct, folder)
-    writing.shutdown(wait=False)
-    try:
-        rows, previews = _checked(folder, case, placed, ct, reg, rng, T_ref_ct)
-    finally:
-        written.result()  # its error, if any, is the demo's
+    write_ct(ct, folder)
+    rows, previews = _checked(folder, case, placed, ct, reg, rng, T_ref_ct)
     return {"rows": rows, "previews": previews}
 
 
