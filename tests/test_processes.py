@@ -139,3 +139,37 @@ def test_lanes_fork_where_safe_and_spawn_otherwise():
         timeout=600,
     )
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
+
+
+def _input_error(k: int) -> int:
+    from common.errors import InputError
+
+    if k == 1:
+        raise InputError("shot.png", "image", "a shot of its CT", "0.12")
+    return k
+
+
+def test_an_input_error_raised_in_a_child_comes_back_whole():
+    """An InputError raised in a child comes back with its fields (it pickles), as a serial
+    run raises it."""
+    import pickle
+
+    import pytest
+
+    from common.errors import InputError
+    from common.processes import Lanes
+
+    error = pickle.loads(pickle.dumps(InputError("a.json", "P", "a (3, 4) matrix", "[]")))
+    assert (error.source, error.field, error.expected, error.got) == (
+        "a.json",
+        "P",
+        "a (3, 4) matrix",
+        "[]",
+    )
+    assert str(error) == "a.json: P: expected a (3, 4) matrix, got []"
+    expected = r"^shot\.png: image: expected a shot of its CT"
+    with Lanes(2) as lanes, pytest.raises(InputError, match=expected):
+        lanes.map(_input_error, [0, 1, 2, 3])
+    with child_pool(1) as pool, pytest.raises(InputError) as raised:
+        pool.submit(_input_error, 1).result(timeout=300)
+    assert raised.value.field == "image" and raised.value.got == "0.12"
