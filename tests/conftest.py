@@ -9,7 +9,6 @@ import workflow  # noqa: F401
 # isort: split
 import fcntl
 import os
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -184,24 +183,3 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         return
     rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order kept
-
-
-# The whole suite in one process once ended in a segmentation fault at the interpreter's
-# teardown, after "827 passed" (exit 2 from make): native libraries (ITK, VTK, open3d,
-# numba's OpenMP threads) loaded side by side, unloaded in some order at exit; not
-# reproduced in parts. The run's result is decided by then, so the main process leaves with
-# it at once (os._exit, outputs flushed) instead of tearing those libraries down. xdist's
-# workers end as usual (their results reach the controller first).
-_EXIT_STATUS: list[int] = []
-
-
-def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
-    _EXIT_STATUS.append(int(exitstatus))
-
-
-@pytest.hookimpl(trylast=True)
-def pytest_unconfigure(config: pytest.Config) -> None:
-    if _EXIT_STATUS and not hasattr(config, "workerinput"):
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(_EXIT_STATUS[-1])
