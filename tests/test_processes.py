@@ -5,6 +5,7 @@ the demo's C-arm stage was 'interrupted' whenever a DRR had been rendered before
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from common.processes import child_pool, parallel_map
 
@@ -82,18 +83,26 @@ def test_an_error_in_the_block_ends_the_children_at_once():
     assert not any(child.is_alive() for child in lanes._started)
 
 
-_FORKED = """
+# Three fresh Pythons (the test process has threads of its own, and a process that has run
+# lanes may still hold one of their threads for a moment: then it spawns, which is safe, but
+# not what each part checks).
+_FORK_START = """
 import os, signal, sys, threading
 from common.processes import Lanes, fork_is_safe, terminate_as_interrupt
 from tests.test_processes import _pid, _square_or_fail
 
 import numpy, scipy.ndimage, cv2  # three OpenBLAS pools
 assert fork_is_safe(), "a fresh process holds only the BLAS pools"
+"""
+_FORKED = {
+    "order": """
 with Lanes(2, modules=("numpy",), fork=True) as lanes:
     assert lanes.start_method == "fork"
     assert lanes.map(_square_or_fail, [(k, None) for k in range(9)]) == [k * k for k in range(9)]
     pids = lanes.map(_pid, list(range(40)))
 assert os.getpid() in pids and len(set(pids)) == 2, pids
+""",
+    "sigterm": """
 try:
     with terminate_as_interrupt(), Lanes(2, fork=True) as lanes:
         assert lanes.start_method == "fork"
@@ -103,6 +112,8 @@ except ValueError:
 for child in lanes._started:  # SIGTERM ends a forked child (not the parent's handler)
     child.join(timeout=60)
     assert child.exitcode == -signal.SIGTERM, child.exitcode
+""",
+    "thread": """
 stop = threading.Event()
 other = threading.Thread(target=stop.wait, daemon=True)
 other.start()
@@ -112,15 +123,16 @@ with Lanes(2, fork=True) as lanes:
     assert lanes.map(_square_or_fail, [(k, None) for k in range(3)]) == [0, 1, 4]
 stop.set()
 other.join()
-print("ok")
-"""
+""",
+}
 
 
-def test_lanes_fork_where_safe_and_spawn_otherwise():
+@pytest.mark.parametrize("part", sorted(_FORKED))
+def test_lanes_fork_where_safe_and_spawn_otherwise(part):
     """``fork=True``: a fresh process (only the BLAS libraries' idle pools) forks its child,
-    which keeps the order and ends on SIGTERM although the parent turned SIGTERM into an
-    exception; with a thread of the process's own it spawns instead (run in a fresh Python:
-    the test process has threads of its own)."""
+    which keeps the order (``order``) and ends on SIGTERM although the parent turned SIGTERM
+    into an exception (``sigterm``); with a thread of the process's own it spawns instead
+    (``thread``). Each part in a fresh Python."""
     import os
     import subprocess
     import sys
@@ -131,7 +143,7 @@ def test_lanes_fork_where_safe_and_spawn_otherwise():
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": str(root)}
     r = subprocess.run(
-        [sys.executable, "-c", _FORKED],
+        [sys.executable, "-c", _FORK_START + _FORKED[part] + 'print("ok")\n'],
         cwd=root,
         env=env,
         capture_output=True,
