@@ -195,22 +195,17 @@ def _roi(shot: PostopShot, heads_tips: list[np.ndarray], diameter: float) -> np.
     return np.column_stack([u, v]).astype(float)
 
 
-def _refine_job(
-    shots: list[PostopShot],
-    metals: list[np.ndarray],
-    x0: list[np.ndarray],
-    diameters: list[float],
-    lengths: list[float],
-) -> tuple:
+def _refine_data(
+    shots: list[PostopShot], metals: list[np.ndarray], x0: list[np.ndarray], diameter: float
+) -> list[tuple]:
     """What :func:`_refine` fits a group of screws to: per shot, its source (3,), the rays
-    (N, 3) through the pixels of the group's region (:func:`_roi`) and their metal (N,); with
-    the starts, diameters and lengths."""
-    rois = [_roi(s, x0, max(diameters)) for s in shots]
-    data = [
+    (N, 3) through the pixels of the group's region (:func:`_roi`, about the starts ``x0``
+    for screws up to ``diameter`` mm) and their metal (N,)."""
+    rois = [_roi(s, x0, diameter) for s in shots]
+    return [
         (s.source, s.rays(roi), m[roi[:, 1].astype(int), roi[:, 0].astype(int)])
         for s, m, roi in zip(shots, metals, rois, strict=True)
     ]
-    return data, x0, diameters, lengths
 
 
 def _chords_memo(data: list, diameters: list[float]):
@@ -236,17 +231,18 @@ def _chords_memo(data: list, diameters: list[float]):
     return chords
 
 
-def _refine(job: tuple) -> tuple[list[np.ndarray], float]:
+def _refine(
+    data: list, x0: list[np.ndarray], diameters: list[float], lengths: list[float]
+) -> tuple[list[np.ndarray], float]:
     """Heads and tips of a group of screws (their shadows overlap in some shot) fitted jointly
-    to the shots' metal (``job``: :func:`_refine_job`): each pixel's metal against the
-    titanium its ray crosses in the group's
-    cylinders (:func:`navigation.imaging.carm.cylinder_chords`; Uneri et al. 2015, known-component
+    to the shots' metal (``data``, the group's rays and metal per shot: :func:`_refine_data`):
+    each pixel's metal against the titanium its ray crosses in the group's cylinders
+    (:func:`navigation.imaging.carm.cylinder_chords`; Uneri et al. 2015, known-component
     registration, by least squares), each at its catalogue length (head and direction: 5
     parameters; two screws over each other in a shot cannot then trade length for depth), and
     their contrast. When that leaves the metal unexplained (misfit beyond
     ``TOL.postop_max_misfit``), heads and tips free (the length measured). Returns the fits and
     the misfit (the residuals' RMS over the metal's RMS within the region)."""
-    data, x0, diameters, lengths = job
     n = len(diameters)
     chords = _chords_memo(data, diameters)
 
@@ -446,14 +442,10 @@ def _fitted(shots, metals, groups, first, by_name, on_progress) -> dict[str, tup
     for group in groups:
         if on_progress is not None:
             on_progress(len(out), total)
-        job = _refine_job(
-            shots,
-            metals,
-            [first[n] for n in group],
-            [by_name[n][3] for n in group],
-            [by_name[n][4] for n in group],
-        )
-        xs, misfit = _refine(job)
+        x0 = [first[n] for n in group]
+        diameters = [by_name[n][3] for n in group]
+        data = _refine_data(shots, metals, x0, max(diameters))
+        xs, misfit = _refine(data, x0, diameters, [by_name[n][4] for n in group])
         out |= {n: (x, misfit) for n, x in zip(group, xs, strict=True)}
     return out
 

@@ -122,6 +122,7 @@ def _registration_file(args: argparse.Namespace, result) -> dict:
     """The ``registration/1`` written for a 2D/3D result."""
     from navigation.imaging.fluoro_acceptance import shot_set_bounds
 
+    joint, _, own_bound = shot_set_bounds(result)
     return {
         "format": REGISTRATION,
         "T_moving_fixed": result.T_ref_ct.tolist(),
@@ -131,8 +132,8 @@ def _registration_file(args: argparse.Namespace, result) -> dict:
         "shot_similarity": list(result.shot_similarity),
         # The decisive figures: each shot registered alone from the optimum.
         "view_similarity": list(result.view_similarity),
-        "view_similarity_bound": shot_set_bounds(result)[2],
-        "shot_floor_at": "joint optimum" if shot_set_bounds(result)[0] else "each alone",
+        "view_similarity_bound": own_bound,
+        "shot_floor_at": "joint optimum" if joint else "each alone",
         "view_disagreement_mm": list(result.view_disagreement_mm),
         "view_disagreement_bound_mm": TOL.max_fluoro_view_disagreement_mm,
         "evaluations": result.evaluations,
