@@ -54,75 +54,53 @@ def true_tip_error(nominal, truth, model_robot, pose) -> np.ndarray:
     )
 
 
-def run() -> dict[str, float]:
-    nominal = default_robot()
-    tip = tool_tip_fixture(nominal)
-    paper = paper_poses(nominal)
-    optimal = optimal_poses(nominal, len(paper) - 1, seed=0)
-    res: dict[str, list[float]] = {}
+def _fit_set(nominal, tip, as_built, val, val_pose, data, seed, regime, set_name, add) -> None:
+    """LM (48 and, with unmodeled errors, 54 parameters) and, on the clean paper set, PSO: each
+    fit's held-out error, measured and true, and its time."""
+    for extended in (False, True) if regime == "paper-like" else (False,):
+        if regime == "paper-like" and set_name == "paper":
+            continue
+        fit = identify_lm(nominal, data, extended=extended)
+        tag = f"{regime}_{set_name}_lm{'54' if extended else ''}"
+        add(f"{tag}_mm", _rms(model_errors(fit.robot, val, tip)[0]))
+        add(f"{tag}_true_mm", _rms(true_tip_error(nominal, as_built.truth, fit.robot, val_pose)))
+        add(f"{tag}_deg", _rms(model_errors(fit.robot, val, tip)[1]))
+        add(f"{tag}_s", fit.seconds)
+    if regime == "clean" and set_name == "paper":
+        pso = identify_pso(
+            nominal, data, np.random.default_rng(seed), particles=150, iterations=3000
+        )
+        add("clean_paper_pso_mm", _rms(model_errors(pso.robot, val, tip)[0]))
+        add(
+            "clean_paper_pso_true_mm",
+            _rms(true_tip_error(nominal, as_built.truth, pso.robot, val_pose)),
+        )
+        add("clean_paper_pso_s", pso.seconds)
 
-    def add(key: str, value: float) -> None:
-        res.setdefault(key, []).append(value)
 
-    with tempfile.TemporaryDirectory() as tmp:
-        folder = Path(tmp)
-        for seed in SEEDS:
-            for regime, unmodeled in (
-                ("clean", UnmodeledErrors()),
-                ("paper-like", UnmodeledErrors.paper_like()),
-            ):
-                as_built = make_as_built(nominal, seed, unmodeled=unmodeled)
-                rng = np.random.default_rng(seed)
-                tracker = random_placement(rng)
-                val_pose, _ = workspace_samples(nominal, 100, np.random.default_rng(seed + 50))
-                val, _, floor_mm, _ = measured_data(
-                    nominal,
-                    as_built,
-                    tracker,
-                    np.vstack([np.zeros(6), val_pose]),
-                    rng,
-                    folder,
-                    "val",
-                )
-                add(f"{regime}_floor_mm", floor_mm)
-                add(f"{regime}_nominal_mm", _rms(model_errors(nominal, val, tip)[0]))
-                add(
-                    f"{regime}_nominal_true_mm",
-                    _rms(true_tip_error(nominal, as_built.truth, nominal, val_pose)),
-                )
-                for set_name, poses in (("paper", paper), ("optimal", optimal)):
-                    data, _, _, _ = measured_data(
-                        nominal, as_built, tracker, poses, rng, folder, set_name
-                    )
-                    for extended in (False, True) if regime == "paper-like" else (False,):
-                        if regime == "paper-like" and set_name == "paper":
-                            continue
-                        fit = identify_lm(nominal, data, extended=extended)
-                        tag = f"{regime}_{set_name}_lm{'54' if extended else ''}"
-                        add(f"{tag}_mm", _rms(model_errors(fit.robot, val, tip)[0]))
-                        add(
-                            f"{tag}_true_mm",
-                            _rms(true_tip_error(nominal, as_built.truth, fit.robot, val_pose)),
-                        )
-                        add(f"{tag}_deg", _rms(model_errors(fit.robot, val, tip)[1]))
-                        add(f"{tag}_s", fit.seconds)
-                    if regime == "clean" and set_name == "paper":
-                        pso = identify_pso(
-                            nominal,
-                            data,
-                            np.random.default_rng(seed),
-                            particles=150,
-                            iterations=3000,
-                        )
-                        add("clean_paper_pso_mm", _rms(model_errors(pso.robot, val, tip)[0]))
-                        add(
-                            "clean_paper_pso_true_mm",
-                            _rms(true_tip_error(nominal, as_built.truth, pso.robot, val_pose)),
-                        )
-                        add("clean_paper_pso_s", pso.seconds)
-                add(f"{regime}_nominal_deg", _rms(model_errors(nominal, val, tip)[1]))
+def _robot(nominal, tip, pose_sets, seed, regime, unmodeled, folder: Path, add) -> None:
+    """One as-built robot (``seed``, ``regime``): measured on 100 held-out poses and on each
+    pose set, identified from each set, every figure passed to ``add``."""
+    as_built = make_as_built(nominal, seed, unmodeled=unmodeled)
+    rng = np.random.default_rng(seed)
+    tracker = random_placement(rng)
+    val_pose, _ = workspace_samples(nominal, 100, np.random.default_rng(seed + 50))
+    val, _, floor_mm, _ = measured_data(
+        nominal, as_built, tracker, np.vstack([np.zeros(6), val_pose]), rng, folder, "val"
+    )
+    add(f"{regime}_floor_mm", floor_mm)
+    add(f"{regime}_nominal_mm", _rms(model_errors(nominal, val, tip)[0]))
+    add(
+        f"{regime}_nominal_true_mm",
+        _rms(true_tip_error(nominal, as_built.truth, nominal, val_pose)),
+    )
+    for set_name, poses in pose_sets:
+        data, _, _, _ = measured_data(nominal, as_built, tracker, poses, rng, folder, set_name)
+        _fit_set(nominal, tip, as_built, val, val_pose, data, seed, regime, set_name, add)
+    add(f"{regime}_nominal_deg", _rms(model_errors(nominal, val, tip)[1]))
 
-    m = {k: float(np.median(v)) for k, v in res.items()}
+
+def _table(m: dict[str, float]) -> None:
     red = lambda a, b: f"{100 * (1 - m[a] / m[b]):.1f} %"  # noqa: E731
     print_table(
         "Calibration (issue 3): held-out tool-tip error, 100 unseen poses, median of 3 robots",
@@ -180,6 +158,28 @@ def run() -> dict[str, float]:
             ("LM on 60 poses (s)", f"{m['clean_optimal_lm_s']:.3f}", "", "<= 2 s"),
         ],
     )
+
+
+def run() -> dict[str, float]:
+    nominal = default_robot()
+    tip = tool_tip_fixture(nominal)
+    paper = paper_poses(nominal)
+    pose_sets = (("paper", paper), ("optimal", optimal_poses(nominal, len(paper) - 1, seed=0)))
+    res: dict[str, list[float]] = {}
+
+    def add(key: str, value: float) -> None:
+        res.setdefault(key, []).append(value)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in SEEDS:
+            for regime, unmodeled in (
+                ("clean", UnmodeledErrors()),
+                ("paper-like", UnmodeledErrors.paper_like()),
+            ):
+                _robot(nominal, tip, pose_sets, seed, regime, unmodeled, Path(tmp), add)
+
+    m = {k: float(np.median(v)) for k, v in res.items()}
+    _table(m)
     return m
 
 

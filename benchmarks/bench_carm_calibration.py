@@ -85,26 +85,67 @@ def _at_patient(P_list, P_true_list, points, carm) -> tuple[np.ndarray, np.ndarr
     return reproj, np.linalg.norm(X - points, axis=1)
 
 
-def run() -> dict[str, float]:
+def _calibrate_unit(rng, phantom, design, K0, rec: dict):
+    """One as-built C-arm unit calibrated from ``SHOTS`` shots of an as-machined bead phantom,
+    beside OpenCV's calibration of the same bead centres; the figures appended to ``rec``."""
+    from navigation.imaging.carm_calibration import CalibrationShot, _find, calibrate_carm
+    from phantoms.carm_phantom import as_built_carm, as_machined, phantom_shot
+    from robot.transforms import invert_transform
+
+    unit, made = as_built_carm(rng), as_machined(phantom, rng)
+    shots = [
+        CalibrationShot(phantom_shot(unit, made, rng), design.P_marker(), unit.pixel_mm, "s")
+        for _ in range(SHOTS)
+    ]
+    t0 = time.perf_counter()
+    cal = calibrate_carm(shots, phantom)
+    rec["t"].append(time.perf_counter() - t0)
+    found = [_find(s, phantom)[0] for s in shots]
+    cv_rms, K, cv_source, cv_s = _opencv(found, phantom.centres_marker, K0, unit.pixels)
+    true_source = invert_transform(unit.T_carm_marker)[:3, 3]
+    rec["rms"].append(cal.rms_px)
+    rec["cv_rms"].append(cv_rms)
+    rec["cv_t"].append(cv_s)
+    rec["sid"].append(abs(cal.sid_mm - unit.sid_mm))
+    rec["pp"].append(float(np.linalg.norm(cal.principal_px - unit.principal_px)))
+    rec["src"].append(float(np.linalg.norm(cal.source_marker() - true_source)))
+    rec["cv_f"].append(abs(K[0, 0] / cal.focal_px - 1.0))
+    rec["cv_pp"].append(float(np.linalg.norm(K[:2, 2] - cal.principal_px)))
+    rec["cv_src"].append(float(np.linalg.norm(cv_source - cal.source_marker())))
+    return unit, cal
+
+
+def _unit_at_patient(unit_seed, rng, unit, cal, design, points, errors: dict) -> None:
+    """An AP and a lateral of the unit, recorded from the design, from its calibration with the
+    exact marker pose and with the tracked one: each one's error at the pedicles, appended."""
     from navigation.imaging.carm import CArm, shot_at
-    from navigation.imaging.carm_calibration import (
-        CalibrationShot,
-        _find,
-        calibrate_carm,
-        decompose,
-    )
-    from phantoms.carm_phantom import (
-        TrackedCArm,
-        as_built_carm,
-        as_machined,
-        bead_phantom,
-        nominal_carm,
-        phantom_shot,
-        tracked_projections,
-    )
+    from phantoms.carm_phantom import TrackedCArm, tracked_projections
     from phantoms.error_sources import ErrorSources, TrackerErrorModel
     from phantoms.surgical_scene import tracker_over_patient
     from robot.transforms import invert_transform
+
+    tracker = TrackerErrorModel.sample(np.random.default_rng(unit_seed + 1), ErrorSources())
+    room = TrackedCArm(unit, cal, tracker, tracker_over_patient())  # ref = ct here
+    true_carm = CArm(sid_mm=unit.sid_mm)
+    recorded: dict[str, list] = {k: [] for k in errors}
+    truth = []
+    for view in ("ap", "lateral"):
+        T_ref_carm = shot_at(true_carm, view, np.zeros(3)).T_ct_carm
+        T_marker_ref = invert_transform(unit.T_carm_marker) @ invert_transform(T_ref_carm)
+        P_tracked, P_true = tracked_projections(room, T_ref_carm, rng)
+        truth.append(P_true)
+        recorded["design"].append(design.P_marker() @ T_marker_ref)
+        recorded["exact"].append(cal.P_marker() @ T_marker_ref)
+        recorded["tracked"].append(P_tracked)
+    for name, Ps in recorded.items():
+        reproj, tri = _at_patient(Ps, truth, points, true_carm)
+        errors[name][0].append(reproj)
+        errors[name][1].append(tri)
+
+
+def run() -> dict[str, float]:
+    from navigation.imaging.carm_calibration import decompose
+    from phantoms.carm_phantom import bead_phantom, nominal_carm
 
     phantom, design = bead_phantom(), nominal_carm()
     K0, _ = decompose(design.P_marker())
@@ -114,43 +155,8 @@ def run() -> dict[str, float]:
     errors: dict[str, tuple[list, list]] = {k: ([], []) for k in ("design", "exact", "tracked")}
     for unit_seed in range(3500, 3500 + UNITS):
         rng = np.random.default_rng(unit_seed)
-        unit, made = as_built_carm(rng), as_machined(phantom, rng)
-        shots = [
-            CalibrationShot(phantom_shot(unit, made, rng), design.P_marker(), unit.pixel_mm, "s")
-            for _ in range(SHOTS)
-        ]
-        t0 = time.perf_counter()
-        cal = calibrate_carm(shots, phantom)
-        rec["t"].append(time.perf_counter() - t0)
-        found = [_find(s, phantom)[0] for s in shots]
-        cv_rms, K, cv_source, cv_s = _opencv(found, phantom.centres_marker, K0, unit.pixels)
-        true_source = invert_transform(unit.T_carm_marker)[:3, 3]
-        rec["rms"].append(cal.rms_px)
-        rec["cv_rms"].append(cv_rms)
-        rec["cv_t"].append(cv_s)
-        rec["sid"].append(abs(cal.sid_mm - unit.sid_mm))
-        rec["pp"].append(float(np.linalg.norm(cal.principal_px - unit.principal_px)))
-        rec["src"].append(float(np.linalg.norm(cal.source_marker() - true_source)))
-        rec["cv_f"].append(abs(K[0, 0] / cal.focal_px - 1.0))
-        rec["cv_pp"].append(float(np.linalg.norm(K[:2, 2] - cal.principal_px)))
-        rec["cv_src"].append(float(np.linalg.norm(cv_source - cal.source_marker())))
-        tracker = TrackerErrorModel.sample(np.random.default_rng(unit_seed + 1), ErrorSources())
-        room = TrackedCArm(unit, cal, tracker, tracker_over_patient())  # ref = ct here
-        true_carm = CArm(sid_mm=unit.sid_mm)
-        recorded: dict[str, list] = {k: [] for k in errors}
-        truth = []
-        for view in ("ap", "lateral"):
-            T_ref_carm = shot_at(true_carm, view, np.zeros(3)).T_ct_carm
-            T_marker_ref = invert_transform(unit.T_carm_marker) @ invert_transform(T_ref_carm)
-            P_tracked, P_true = tracked_projections(room, T_ref_carm, rng)
-            truth.append(P_true)
-            recorded["design"].append(design.P_marker() @ T_marker_ref)
-            recorded["exact"].append(cal.P_marker() @ T_marker_ref)
-            recorded["tracked"].append(P_tracked)
-        for name, Ps in recorded.items():
-            reproj, tri = _at_patient(Ps, truth, points, true_carm)
-            errors[name][0].append(reproj)
-            errors[name][1].append(tri)
+        unit, cal = _calibrate_unit(rng, phantom, design, K0, rec)
+        _unit_at_patient(unit_seed, rng, unit, cal, design, points, errors)
     return _report(rec, errors)
 
 

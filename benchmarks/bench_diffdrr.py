@@ -43,18 +43,11 @@ def _paired_seconds(fns: dict, repeats: int) -> dict:
     return {k: (float(np.median(wall[k])), float(np.median(cpu[k]))) for k in fns}
 
 
-def ours(folder: Path) -> dict:
-    """The product's DRR beside RTK's Joseph forward projector (``benchmarks.rtk_peer``) in
-    the same run, alternating, at 512 and 128 px: medians of wall and CPU time, the images'
-    difference, and RTK's import (it loads all of ITK)."""
-    import time
-
+def _phantom_ct(folder: Path):
+    """The phantom L1-L6's CT (seed 1, noise seed 0), written as ``folder/ct.nii.gz``."""
     import nibabel as nib
     import numpy as np
 
-    from benchmarks.rtk_peer import rtk_project, rtk_volume
-    from navigation.imaging.carm import CArm, attenuation, drr_of_slabs, render_drr, shot_at
-    from navigation.imaging.drr_kernel import slab_volumes
     from phantoms.ct import phantom_ct
     from phantoms.spine import build_phantom
 
@@ -67,45 +60,35 @@ def ours(folder: Path) -> dict:
     )
     folder.mkdir(parents=True)  # a folder of its own: nothing of anyone's is replaced
     nib.save(nib.Nifti1Image(ct.hu.astype(np.int16), ct.affine), folder / "ct.nii.gz")
-    mu = attenuation(ct.hu)
-    centre = (ct.affine @ np.r_[(np.array(ct.hu.shape) - 1) / 2.0, 1.0])[:3] * [-1, -1, 1]
-    out = {"shape": list(ct.hu.shape)}
-    t0, c0 = time.perf_counter(), time.process_time()
-    volume = rtk_volume(mu, ct.affine)  # the first itk call loads ITK and RTK
-    out["rtk_import_s"] = (time.perf_counter() - t0, time.process_time() - c0)
-    # The product's volume laid out once, as RTK's is and as registration renders it (the
-    # whole CT, uncropped, like RTK's).
-    A_inv = np.linalg.inv(ct.affine)
-    laid_out = (slab_volumes(mu), A_inv[:3, :3] @ np.diag([-1.0, -1.0, 1.0]), A_inv[:3, 3])
-    for view in ("ap", "oblique:30"):
-        for n, repeats in SIZES:
-            shot = shot_at(CArm(), view, centre)
-            R, src = shot.T_ct_carm[:3, :3], shot.source_ct
+    return ct
 
-            def product(s=shot, n=n):
-                return render_drr(mu, ct.affine, s, pixels=n)
 
-            def prepared(s=shot, n=n):
-                return drr_of_slabs(*laid_out, s, n)
+def _shot_figures(mu, affine, laid_out, volume, shot, n: int, repeats: int) -> dict:
+    """One shot at ``n`` px: the three renderers' paired times and the images' difference."""
+    import numpy as np
 
-            def rtk(n=n, R=R, src=src):
-                return rtk_project(volume, src, R, 1000.0, 300.0, n)
+    from benchmarks.rtk_peer import rtk_project
+    from navigation.imaging.carm import drr_of_slabs, render_drr
 
-            fns = {"ours": product, "prepared": prepared, "rtk": rtk}
-            times = _paired_seconds(fns, repeats)
-            a, b = product(), rtk()
-            key = f"{view}_{n}"
-            out[key] = {
-                "ours_s": times["ours"],
-                "rtk_s": times["rtk"],
-                "prepared_s": times["prepared"],
-                "max_abs_diff": float(np.abs(a - b).max()),
-                "mean_abs_diff": float(np.abs(a - b).mean()),
-                "max_line_integral": float(b.max()),
-            }
-            if view == "ap":
-                out[f"ours_{n}_s"] = times["ours"][0]  # the DiffDRR table's column
-    (folder / "ours.json").write_text(json.dumps(out))
+    R, src = shot.T_ct_carm[:3, :3], shot.source_ct
+    fns = {
+        "ours": lambda: render_drr(mu, affine, shot, pixels=n),
+        "prepared": lambda: drr_of_slabs(*laid_out, shot, n),
+        "rtk": lambda: rtk_project(volume, src, R, 1000.0, 300.0, n),
+    }
+    times = _paired_seconds(fns, repeats)
+    a, b = fns["ours"](), fns["rtk"]()
+    return {
+        "ours_s": times["ours"],
+        "rtk_s": times["rtk"],
+        "prepared_s": times["prepared"],
+        "max_abs_diff": float(np.abs(a - b).max()),
+        "mean_abs_diff": float(np.abs(a - b).mean()),
+        "max_line_integral": float(b.max()),
+    }
+
+
+def _ours_rows(out: dict) -> list[tuple]:
     rows = []
     for key, r in out.items():
         if not isinstance(r, dict):
@@ -139,9 +122,43 @@ def ours(folder: Path) -> dict:
         )
     w, c = out["rtk_import_s"]
     rows.append(("RTK's import (all of ITK): wall; CPU (s)", "", f"{w:.1f}; {c:.1f}", ""))
-    from benchmarks.common import print_table
+    return rows
 
-    print_table("The product's DRR beside RTK's Joseph forward projector (issue 35)", rows)
+
+def ours(folder: Path) -> dict:
+    """The product's DRR beside RTK's Joseph forward projector (``benchmarks.rtk_peer``) in
+    the same run, alternating, at 512 and 128 px: medians of wall and CPU time, the images'
+    difference, and RTK's import (it loads all of ITK)."""
+    import time
+
+    import numpy as np
+
+    from benchmarks.common import print_table
+    from benchmarks.rtk_peer import rtk_volume
+    from navigation.imaging.carm import CArm, attenuation, shot_at
+    from navigation.imaging.drr_kernel import slab_volumes
+
+    ct = _phantom_ct(folder)
+    mu = attenuation(ct.hu)
+    centre = (ct.affine @ np.r_[(np.array(ct.hu.shape) - 1) / 2.0, 1.0])[:3] * [-1, -1, 1]
+    out = {"shape": list(ct.hu.shape)}
+    t0, c0 = time.perf_counter(), time.process_time()
+    volume = rtk_volume(mu, ct.affine)  # the first itk call loads ITK and RTK
+    out["rtk_import_s"] = (time.perf_counter() - t0, time.process_time() - c0)
+    # The product's volume laid out once, as RTK's is and as registration renders it (the
+    # whole CT, uncropped, like RTK's).
+    A_inv = np.linalg.inv(ct.affine)
+    laid_out = (slab_volumes(mu), A_inv[:3, :3] @ np.diag([-1.0, -1.0, 1.0]), A_inv[:3, 3])
+    for view in ("ap", "oblique:30"):
+        for n, repeats in SIZES:
+            shot = shot_at(CArm(), view, centre)
+            out[f"{view}_{n}"] = _shot_figures(mu, ct.affine, laid_out, volume, shot, n, repeats)
+            if view == "ap":
+                out[f"ours_{n}_s"] = out[f"{view}_{n}"]["ours_s"][0]  # the DiffDRR table's column
+    (folder / "ours.json").write_text(json.dumps(out))
+    print_table(
+        "The product's DRR beside RTK's Joseph forward projector (issue 35)", _ours_rows(out)
+    )
     return out
 
 

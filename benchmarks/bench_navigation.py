@@ -102,61 +102,60 @@ def tracking_frame_time(rig) -> tuple[float, float]:
     return ours, peer
 
 
-def run() -> dict[str, float]:
-    rig = default_rig()
-    res: dict[str, float] = {"tre_worst_rel": tre_vs_monte_carlo()}
-    tri = triangulation_vs_distance(rig)
-    res["frame_s"], res["blob_peer_s"] = tracking_frame_time(rig)
-    with tempfile.TemporaryDirectory() as tmp:
-        write_phantom(build_phantom(["L1", "L2", "L3", "L4", "L5", "L6"], seed=11), tmp)
-        offsets, angles, grades, margins = [], [], [], []
+def _phantom_plans(folder: Path) -> dict[str, float]:
+    """The six-level phantom (seed 11) planned level by level from its STL files: the plans'
+    offset and angle from the true axes, their grades and margins, the median plan time."""
+    write_phantom(build_phantom(["L1", "L2", "L3", "L4", "L5", "L6"], seed=11), folder)
+    offsets, angles, grades, margins = [], [], [], []
+    truth = read_truth(folder / "truth.json")
+    plan_times = []
+    for lvl in truth["levels"]:
+        mesh = load_mesh(folder / f"{lvl['level']}_outer.stl")
+        t0 = time.perf_counter()
+        plans = plan_vertebra(mesh, lvl["level"])
+        plan_times.append(time.perf_counter() - t0)
+        for p in plans:
+            gt = next(g for g in lvl["pedicles"] if g["side"] == p.info["side"])
+            offsets.append(
+                np.linalg.norm(
+                    np.cross(np.array(gt["isthmus_center_mm"]) - p.entry_ct, p.direction)
+                )
+            )
+            angles.append(np.rad2deg(np.arccos(np.clip(p.direction @ np.array(gt["axis"]), -1, 1))))
+            grades.append(p.info["margins"]["grade"])
+            margins.append(p.info["margins"]["margin_mm"])
+    return {
+        "plan_s": float(np.median(plan_times)),
+        "offset_max": float(np.max(offsets)),
+        "angle_max": float(np.max(angles)),
+        "grade_a": float(np.mean([g == "A" for g in grades])),
+        "margin_min": float(np.min(margins)),
+        "margin_median": float(np.median(margins)),
+    }
 
-        truth = read_truth(Path(tmp) / "truth.json")
-        plan_times = []
-        for lvl in truth["levels"]:
-            mesh = load_mesh(Path(tmp) / f"{lvl['level']}_outer.stl")
-            t0 = time.perf_counter()
-            plans = plan_vertebra(mesh, lvl["level"])
-            plan_times.append(time.perf_counter() - t0)
-            for p in plans:
-                gt = next(g for g in lvl["pedicles"] if g["side"] == p.info["side"])
-                offsets.append(
-                    np.linalg.norm(
-                        np.cross(np.array(gt["isthmus_center_mm"]) - p.entry_ct, p.direction)
-                    )
-                )
-                angles.append(
-                    np.rad2deg(np.arccos(np.clip(p.direction @ np.array(gt["axis"]), -1, 1)))
-                )
-                grades.append(p.info["margins"]["grade"])
-                margins.append(p.info["margins"]["margin_mm"])
-        mesh = load_mesh(Path(tmp) / "L3_outer.stl")
-        scene = raycasting_scene(mesh)
-        p0 = plan_vertebra(mesh, "L3")
-        margin_time = median_seconds(
-            lambda: [
-                screw_margins(
-                    scene, p.entry_ct, p.direction, p.screw.length_mm, p.screw.diameter_mm
-                )
-                for p in p0
-            ],
-            10,
-        )
-        pts = cylinder_surface(
-            p0[0].entry_ct, p0[0].direction, p0[0].screw.length_mm, p0[0].screw.diameter_mm / 2
-        )[:500]
-        o3d_t = median_seconds(lambda: scene.compute_signed_distance(pts.astype(np.float32)), 5)
-        tm_t = median_seconds(lambda: trimesh.proximity.signed_distance(mesh, pts), 1)
-    res.update(
-        plan_s=float(np.median(plan_times)),
-        margins_s=margin_time,
-        offset_max=float(np.max(offsets)),
-        angle_max=float(np.max(angles)),
-        grade_a=float(np.mean([g == "A" for g in grades])),
-        margin_min=float(np.min(margins)),
-        margin_median=float(np.median(margins)),
-        sd_ratio=tm_t / o3d_t,
+
+def _margin_times(folder: Path) -> dict[str, float]:
+    """The margins of L3's planned pair (s, median), and open3d's signed distance against
+    trimesh's on 500 of its screw's surface points (the ratio)."""
+    mesh = load_mesh(folder / "L3_outer.stl")
+    scene = raycasting_scene(mesh)
+    p0 = plan_vertebra(mesh, "L3")
+    margin_time = median_seconds(
+        lambda: [
+            screw_margins(scene, p.entry_ct, p.direction, p.screw.length_mm, p.screw.diameter_mm)
+            for p in p0
+        ],
+        10,
     )
+    pts = cylinder_surface(
+        p0[0].entry_ct, p0[0].direction, p0[0].screw.length_mm, p0[0].screw.diameter_mm / 2
+    )[:500]
+    o3d_t = median_seconds(lambda: scene.compute_signed_distance(pts.astype(np.float32)), 5)
+    tm_t = median_seconds(lambda: trimesh.proximity.signed_distance(mesh, pts), 1)
+    return {"margins_s": margin_time, "sd_ratio": tm_t / o3d_t}
+
+
+def _table(res: dict[str, float], tri: dict) -> None:
     print_table(
         "Navigation (issue 5)",
         [
@@ -201,6 +200,27 @@ def run() -> dict[str, float]:
             ),
         ],
     )
+
+
+def run() -> dict[str, float]:
+    rig = default_rig()
+    res: dict[str, float] = {"tre_worst_rel": tre_vs_monte_carlo()}
+    tri = triangulation_vs_distance(rig)
+    res["frame_s"], res["blob_peer_s"] = tracking_frame_time(rig)
+    with tempfile.TemporaryDirectory() as tmp:
+        plans = _phantom_plans(Path(tmp))
+        times = _margin_times(Path(tmp))
+    res.update(
+        plan_s=plans["plan_s"],
+        margins_s=times["margins_s"],
+        offset_max=plans["offset_max"],
+        angle_max=plans["angle_max"],
+        grade_a=plans["grade_a"],
+        margin_min=plans["margin_min"],
+        margin_median=plans["margin_median"],
+        sd_ratio=times["sd_ratio"],
+    )
+    _table(res, tri)
     for z, v in tri.items():
         res[f"tri_{int(z)}"] = v
     return res

@@ -37,14 +37,9 @@ def scipy_root_fk(robot, q: np.ndarray) -> tuple[np.ndarray, int]:
     return sol.x, int(sol.nfev)
 
 
-def run() -> dict[str, float]:
-    robot = default_robot()
-    seed_network(robot)  # train or load once, outside the timings
-    rng = np.random.default_rng(2026)
-    pose, q = workspace_samples(robot, 20000, rng)
-    T = pose_to_matrix(pose)
+def _throughputs(robot, pose, q, T) -> dict[str, float]:
+    """IK and FK poses per second, batched and one by one, beside scipy's root finder."""
     results: dict[str, float] = {}
-
     ik_batch = median_seconds(lambda: inverse_kinematics(robot, T))
     loop_n = 2000
     ik_loop = median_seconds(lambda: [inverse_kinematics(robot, T[k]) for k in range(loop_n)], 3)
@@ -58,15 +53,22 @@ def run() -> dict[str, float]:
     results["fk_peer_poses_per_s"] = peer_n / peer
     x, _ = scipy_root_fk(robot, q[0])
     assert np.allclose(x, pose[0], atol=1e-6), "the peer must solve the same problem"
+    return results
 
-    iters = {}
+
+def _iterations(robot, pose, q) -> dict[str, float]:
+    """FK's median Newton iterations from each seed."""
     nearby = pose_to_matrix(pose - np.array([0.5, -0.5, 0.5, 0.005, -0.005, 0.005]))
-    for name, seed in (("home", "home"), ("previous", nearby), ("learned", "learned")):
-        iters[name] = float(
+    return {
+        f"fk_median_iterations_{name}": float(
             np.median(forward_kinematics(robot, q, seed=seed, fallback=False).iterations)
         )
-        results[f"fk_median_iterations_{name}"] = iters[name]
+        for name, seed in (("home", "home"), ("previous", nearby), ("learned", "learned"))
+    }
 
+
+def _latencies(robot, q, rng) -> dict[str, float]:
+    """One FK pose's latency (us) and one guide-tube solve's (ms), medians."""
     single = []
     for k in range(300):  # warm-up
         forward_kinematics(robot, q[k], seed="learned")
@@ -74,7 +76,6 @@ def run() -> dict[str, float]:
         t0 = time.perf_counter()
         forward_kinematics(robot, q[k], seed="learned")
         single.append(time.perf_counter() - t0)
-    results["fk_single_us"] = float(np.median(single) * 1e6)
 
     tip = home_pose(robot.params)[:3, 3] + robot.guide.tip_platform
     solve_times = []
@@ -85,8 +86,14 @@ def run() -> dict[str, float]:
         with contextlib.suppress(UnreachableError):  # unreachable draws are timed too
             solve_guide_pose(robot, entry, d, 15.0)
         solve_times.append(time.perf_counter() - t0)
-    results["guide_solve_ms"] = float(np.median(solve_times) * 1e3)
+    return {
+        "fk_single_us": float(np.median(single) * 1e6),
+        "guide_solve_ms": float(np.median(solve_times) * 1e3),
+    }
 
+
+def _table(results: dict[str, float]) -> None:
+    it = [results[f"fk_median_iterations_{n}"] for n in ("home", "previous", "learned")]
     print_table(
         "Robot kinematics (issue 2)",
         [
@@ -106,7 +113,7 @@ def run() -> dict[str, float]:
             ),
             (
                 "FK median iterations: home / previous / learned",
-                f"{iters['home']:.0f} / {iters['previous']:.0f} / {iters['learned']:.0f}",
+                f"{it[0]:.0f} / {it[1]:.0f} / {it[2]:.0f}",
                 "",
                 "learned <= 4",
             ),
@@ -119,6 +126,18 @@ def run() -> dict[str, float]:
             ),
         ],
     )
+
+
+def run() -> dict[str, float]:
+    robot = default_robot()
+    seed_network(robot)  # train or load once, outside the timings
+    rng = np.random.default_rng(2026)
+    pose, q = workspace_samples(robot, 20000, rng)
+    T = pose_to_matrix(pose)
+    results = _throughputs(robot, pose, q, T)
+    results.update(_iterations(robot, pose, q))
+    results.update(_latencies(robot, q, rng))
+    _table(results)
     return results
 
 

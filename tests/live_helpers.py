@@ -5,6 +5,7 @@ takes seconds to start a process)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import signal
@@ -14,6 +15,8 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 # A liveness guard for a wait on a loaded machine (minutes of CPU starvation are seen there),
@@ -160,11 +163,27 @@ class Navigate:
         """Ctrl-C, then its end (stdout and stderr whole)."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
-        code = self.proc.wait(DEADLINE_S)
+        try:
+            code = self.proc.wait(DEADLINE_S)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"navigate did not end on Ctrl-C: {self._stacks()}")
         self._close()
         return subprocess.CompletedProcess(
             self.proc.args, code, "".join(self.out), "".join(self.err)
         )
+
+    def _stacks(self) -> str:
+        """Its threads' stacks (SIGUSR1: faulthandler, with SPINE_NAV_DEBUG, written at once
+        from the signal handler), then it killed and its stderr and stdout read to their end:
+        their last lines."""
+        before = len(self.err)
+        self.proc.send_signal(signal.SIGUSR1)
+        with contextlib.suppress(AssertionError):
+            wait_until(lambda: len(self.err) > before, "navigate's stacks", 10.0)
+        self.proc.kill()
+        self.proc.wait()
+        self._close()
+        return "".join(self.err[-60:]) + " | stdout: " + "".join(self.out[-5:])
 
     def _close(self) -> None:
         for r in self.readers:

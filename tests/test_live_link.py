@@ -464,6 +464,18 @@ def test_a_tracker_that_dies_gives_no_tracker_and_is_reconnected(world, tmp_path
 
 
 @pytest.mark.slow  # end to end: real sockets or processes, seconds of wall clock
+def test_a_navigate_that_does_not_end_shows_where_it_is(world):
+    """What a stop that times out reports (``Navigate.stop``): the session's threads' stacks
+    (SIGUSR1, faulthandler under SPINE_NAV_DEBUG), so a session that ignores Ctrl-C on a
+    loaded machine says where it was."""
+    args = navigate_args(world, "--tracker", f"127.0.0.1:{free_port()}", "--serve", "127.0.0.1:0")
+    with Navigate(args) as nav:
+        nav.wait_started()
+        stacks = nav._stacks()
+    assert "most recent call first" in stacks and "run_live" in stacks, stacks
+
+
+@pytest.mark.slow  # end to end: real sockets or processes, seconds of wall clock
 def test_record_and_replay_give_the_same_log_and_plus_files_replay(world, tmp_path):
     out, rec = tmp_path / "live", tmp_path / "session.igs.mha"
     # The script's clock starts when navigate has connected (however long it took to start):

@@ -188,8 +188,12 @@ def test_demo_registers_pre_operative_tracked_shots(demo, capsys):
 
 
 def test_evaluate_three_arms(tmp_path, capsys):
+    """The command's outputs, in this process (``--workers 1``): a local cluster's rows are
+    the same (test_study's local and real clusters); run alone, this test took 88.6 CPU-s with
+    one (the default for two trials on two cores) and 40.8 without."""
     out = tmp_path / "ev"
-    assert main(["evaluate", "--trials", "2", "--phantoms", "1", "--out", str(out)]) == 0
+    args = ["evaluate", "--trials", "2", "--phantoms", "1", "--workers", "1", "--out", str(out)]
+    assert main(args) == 0
     text = capsys.readouterr().out
     assert "nominal" in text and "corrected" in text
     rows = list(csv.DictReader((out / "screws.csv").read_text().splitlines()))

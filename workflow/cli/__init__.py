@@ -7,8 +7,11 @@ cannot do what is asked (exit 3); none leaves a half-written output file behind.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import faulthandler
 import importlib
 import os
+import signal
 import sys
 from collections.abc import Callable, Sequence
 
@@ -82,6 +85,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # --help (0) or an option refused by the parser (2, one line)
         return int(exc.code or 0)
     handler: Callable[[argparse.Namespace], int] = args.handler
+    if os.environ.get("SPINE_NAV_DEBUG") and hasattr(signal, "SIGUSR1"):
+        # Debugging a command that does not end: SIGUSR1 prints every thread's stack to stderr.
+        with contextlib.suppress(AttributeError, OSError):  # no stderr with a file descriptor
+            faulthandler.register(signal.SIGUSR1, file=sys.__stderr__, all_threads=True)
     name = " ".join(filter(None, (args.command, getattr(args, "robot_command", None))))
     try:
         with terminate_as_interrupt():
