@@ -45,7 +45,13 @@ from scipy.optimize import least_squares
 from common.errors import InputError
 from common.geometry import perpendicular_basis
 from navigation.imaging.carm import MU_TITANIUM_PER_MM, camera_centre, cylinder_chords, project
-from navigation.imaging.postop_shots import PostopShot, metal_image, near_segment, segment_distance
+from navigation.imaging.postop_shots import (
+    PostopShot,
+    metal_image,
+    near_segment,
+    noise_variance,
+    segment_distance,
+)
 from navigation.tolerances import TOL
 
 FIT_TOLERANCES = {"ftol": 1e-5, "xtol": 1e-5, "gtol": 1e-5}  # 1e-5 of ~100 mm: 1 um
@@ -200,12 +206,29 @@ def _refine_data(
 ) -> list[tuple]:
     """What :func:`_refine` fits a group of screws to: per shot, its source (3,), the rays
     (N, 3) through the pixels of the group's region (:func:`_roi`, about the starts ``x0``
-    for screws up to ``diameter`` mm) and their metal (N,)."""
+    for screws up to ``diameter`` mm), their metal (N,) and its quantum-noise variance (N,)
+    (:func:`navigation.imaging.postop_shots.noise_variance`)."""
     rois = [_roi(s, x0, diameter) for s in shots]
     return [
-        (s.source, s.rays(roi), m[roi[:, 1].astype(int), roi[:, 0].astype(int)])
+        (
+            s.source,
+            s.rays(roi),
+            m[roi[:, 1].astype(int), roi[:, 0].astype(int)],
+            noise_variance(s, roi),
+        )
         for s, m, roi in zip(shots, metals, rois, strict=True)
     ]
+
+
+def _misfit(residuals: np.ndarray, data: list, scale: float) -> float:
+    """The residuals' RMS beyond the shots' quantum noise (what the noise alone leaves, taken
+    out in quadrature) over the metal's RMS ``scale``: 0 for a fit the noise explains. A
+    screw behind a torso is seen through 0.05-0.15 of noise in line integral (more behind
+    its own metal), a third of its metal's RMS: s8's rows, where the check measured such
+    screws within 0.4 mm and refused them on the noise alone."""
+    noise = float(np.mean(np.concatenate([d[3] for d in data]))) if len(data[0]) > 3 else 0.0
+    excess = max(float(np.mean(residuals**2)) - noise, 0.0)
+    return float(np.sqrt(excess)) / scale
 
 
 def _chords_memo(data: list, diameters: list[float]):
@@ -222,7 +245,7 @@ def _chords_memo(data: list, diameters: list[float]):
         for held, value in kept:
             if held == key:
                 return value
-        source, dirs, _ = data[j]
+        source, dirs = data[j][:2]
         value = cylinder_chords(source, dirs, head, tip, diameters[k] / 2)
         kept.insert(0, (key, value))
         del kept[4:]  # the base point and the latest steps
@@ -242,13 +265,14 @@ def _refine(
     parameters; two screws over each other in a shot cannot then trade length for depth), and
     their contrast. When that leaves the metal unexplained (misfit beyond
     ``TOL.postop_max_misfit``), heads and tips free (the length measured). Returns the fits and
-    the misfit (the residuals' RMS over the metal's RMS within the region)."""
+    the misfit (:func:`_misfit`: the residuals' RMS beyond the noise over the metal's RMS
+    within the region)."""
     n = len(diameters)
     chords = _chords_memo(data, diameters)
 
     def residuals(ends: list[tuple[np.ndarray, np.ndarray]], contrast: np.ndarray) -> np.ndarray:
         out = []
-        for j, (_, dirs, observed) in enumerate(data):
+        for j, (_, dirs, observed, *_) in enumerate(data):
             predicted = np.zeros(len(dirs))
             for k, ((head, tip), c) in enumerate(zip(ends, contrast, strict=True)):
                 predicted += c * chords(j, k, head, tip)
@@ -260,7 +284,7 @@ def _refine(
     observed = np.concatenate([d[2] for d in data])
     scale = max(float(np.sqrt(np.mean(observed**2))), 1e-9)
     fit = _best_rigid_fit(residuals, rigid, starts)
-    misfit = float(np.sqrt(np.mean(fit.fun**2))) / scale
+    misfit = _misfit(fit.fun, data, scale)
     x = np.concatenate([*(np.r_[h, t] for h, t in rigid(fit.x)), fit.x[5 * n :]])
     if misfit > TOL.postop_max_misfit:
         # The catalogue's screws do not explain the metal: heads and tips free (a screw of
@@ -271,7 +295,7 @@ def _refine(
         fit = least_squares(
             lambda x: residuals(free(x), x[6 * n :]), x, diff_step=1e-4, **FIT_TOLERANCES
         )
-        misfit = float(np.sqrt(np.mean(fit.fun**2))) / scale
+        misfit = _misfit(fit.fun, data, scale)
         x = fit.x
     return [x[6 * k : 6 * k + 6] for k in range(n)], misfit
 

@@ -56,6 +56,9 @@ class PostopShot:
     name: str
     saturated: np.ndarray
     shift_px: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    # The quanta a pixel's unattenuated ray carries, as the shot's own noise says
+    # (:func:`photons_of`): a pixel's noise SD is ``sqrt(exp(L) / photons)``. inf: no noise.
+    photons: float = np.inf
     # The metal image once computed (:func:`with_metal`), with the arrays it was computed from:
     # a shot replaced with other images does not reuse it.
     metal_memo: tuple | None = field(default=None, repr=False, compare=False)
@@ -104,7 +107,34 @@ def postop_shot(
     anatomy = render_drr(mu, affine, Shot(carm, P, T_ct_carm, name))
     line = np.asarray(line_integrals, float)
     sat = np.zeros(line.shape, bool) if saturated is None else np.asarray(saturated, bool)
-    return PostopShot(line, anatomy, P, carm.sid_mm / carm.pixel_mm, name, sat)
+    n = photons_of(line, (anatomy > 0.05) & ~sat)
+    return PostopShot(line, anatomy, P, carm.sid_mm / carm.pixel_mm, name, sat, photons=n)
+
+
+# Immerkaer (1996)'s noise operator: on white noise of SD s its output has SD 6 s, and it
+# cancels the image's planes and ramps (no maintained library: scikit-image's estimate_sigma
+# needs PyWavelets, not a dependency, and assumes one SD over the image).
+IMMERKAER = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]])
+CHI2_1_MEDIAN = 0.4549  # the median of a chi-square variable of one degree of freedom
+
+
+def photons_of(line_integrals: np.ndarray, mask: np.ndarray) -> float:
+    """The shot's quanta per unattenuated pixel (Poisson: a pixel's variance in line integral
+    ``exp(L) / photons``), from its noise within ``mask`` (h, w, bool): the median over the
+    pixels of the noise operator's square over ``36 exp(L)``, which edges and metal (a
+    minority) do not move; inf when the shot shows no noise."""
+    c = ndimage.convolve(np.asarray(line_integrals, float), IMMERKAER, mode="nearest")
+    inner = ndimage.binary_erosion(mask, iterations=1)
+    if not inner.any():
+        return float(np.inf)
+    ratio = float(np.median(c[inner] ** 2 / (36.0 * np.exp(line_integrals[inner]))))
+    return float(CHI2_1_MEDIAN / ratio) if ratio > 0 else float(np.inf)
+
+
+def noise_variance(shot: PostopShot, pixels: np.ndarray) -> np.ndarray:
+    """Each pixel's quantum-noise variance (N,) in line integral at pixel centres (N, 2)."""
+    L = shot.line_integrals[pixels[:, 1].astype(int), pixels[:, 0].astype(int)]
+    return np.exp(L) / shot.photons
 
 
 def _fitted_anatomy(shot: PostopShot) -> np.ndarray:
@@ -132,7 +162,13 @@ def metal_image(shot: PostopShot, element_px: int) -> np.ndarray:
     ):
         return memo[4]
     resid = shot.line_integrals - _fitted_anatomy(shot)
-    return ndimage.white_tophat(resid, size=(element_px, element_px))
+    metal = ndimage.white_tophat(resid, size=(element_px, element_px))
+    # Less its floor: the top-hat takes away the opening, which over noise is the noise's lower
+    # envelope, so noise alone leaves ~2.5 SD everywhere (0.12 in line integral through a
+    # torso), an offset no screw's chords explain (s8's rows: a third of the fits' misfit).
+    # The median over the anatomy: metal is a small part of it.
+    inside = (shot.anatomy > 0.05) & ~shot.saturated
+    return metal - float(np.median(metal[inside])) if inside.any() else metal
 
 
 def _metal_inputs(shot: PostopShot) -> tuple:
@@ -147,7 +183,15 @@ def with_metal(shot: PostopShot, element_px: int) -> PostopShot:
 
 
 def _metal_mask(shot: PostopShot, element_px: int) -> np.ndarray:
-    metal = metal_image(shot, element_px) > ANY_METAL
+    # A 5 x 5 median first, over six times the noise where the anatomy is: a shot's quantum
+    # noise through a torso (SD 0.05-0.1 in line integral) puts pixels over ANY_METAL all over
+    # the field, and a mask with holes wherever the shot is brighter than its DRR pulled the
+    # alignment 3.5 px (1.2 mm) in s8's rows (bench_postop_independent's own shots, seeds
+    # [35, 10, 0]); a screw's shadow (over 10 pixels wide) keeps its core, the dilation its edge.
+    inside = (shot.anatomy > 0.05) & ~shot.saturated
+    typical = float(np.median(shot.line_integrals[inside])) if inside.any() else 0.0
+    floor = max(ANY_METAL, 6.0 * float(np.sqrt(np.exp(typical) / shot.photons)))
+    metal = ndimage.median_filter(metal_image(shot, element_px), size=5) > floor
     return ndimage.binary_dilation(metal, iterations=3) | shot.saturated
 
 
