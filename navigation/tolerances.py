@@ -163,8 +163,11 @@ class NavigationTolerances:
     postop_metal_fraction : a pixel is metal when its top-hat exceeds this fraction of the
         titanium a ray across the screw's axis meets (``mu d``).
     postop_max_misfit : the fitted screws must explain their shots' metal to this RMS fraction
-        (residual over metal, in the screws' region); beyond, the shots are of other C-arm poses
-        or other times, or the CT is not the plan's.
+        (residual beyond the shots' own quantum noise over metal, in the screws' region;
+        issue 35, s8: the noise taken out); beyond, the shots are of other C-arm poses or other
+        times, or the CT is not the plan's. Two views see a screw's inconsistency only along
+        what both see: its lateral shot 4 mm further along the axis scores 0.30, 8 mm 0.40
+        (tests/test_postop_noise.py's geometry).
     postop_min_similarity : a post-operative shot, once aligned to its CT, must match the CT's
         DRR to this gradient correlation (metal replaced by anatomy, a quarter resolution; 0.998
         in the benchmark's shots, 0.82-0.89 for its CT upside down or front to back).

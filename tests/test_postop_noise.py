@@ -21,13 +21,15 @@ def _noisy(L: np.ndarray, rng: np.random.Generator, photons: float = PHOTONS) ->
     return -np.log(np.maximum(counts, 1) / photons)
 
 
-def _torso_shot(rng: np.random.Generator) -> tuple[PostopShot, np.ndarray]:
-    """A 200 px shot of smooth anatomy (L 3-4.5, a torso's) with one screw's bar of metal (1.2
-    in line integral, 14 px wide), the DRR without it; and the bar's pixels."""
+def _torso_shot(
+    rng: np.random.Generator, photons: float = PHOTONS, metal: float = 1.2
+) -> tuple[PostopShot, np.ndarray]:
+    """A 200 px shot of smooth anatomy (L 3-4.5, a torso's) with one screw's bar of ``metal``
+    (line integral, 14 px wide), the DRR without it; and the bar's pixels."""
     v, u = np.mgrid[0:200, 0:200].astype(float)
     anatomy = 3.0 + 1.5 * np.exp(-(((u - 100) / 60) ** 2 + ((v - 90) / 80) ** 2))
     bar = (np.abs(u - 100) < 7) & (np.abs(v - 100) < 40)
-    L = _noisy(anatomy + 1.2 * bar, rng)
+    L = _noisy(anatomy + metal * bar, rng, photons)
     sat = np.zeros(L.shape, bool)
     photons = photons_of(L, anatomy > 0.05)
     return PostopShot(L, anatomy, np.eye(3, 4), 1000.0, "ap", sat, photons=photons), bar
@@ -44,11 +46,14 @@ def test_the_shots_noise_is_estimated_from_the_shot():
 def test_noise_is_not_taken_for_metal():
     # Before s8 the mask took every pixel whose top-hat passed 0.1: through a torso, most of
     # the field (the alignment then compared noise holes, 3.5 px off).
-    shot, bar = _torso_shot(np.random.default_rng(36))
-    mask = _metal_mask(shot, 31)
+    # At a tenth of the dose (SD 0.17 at L = 4) a 5 x 5 median alone leaves noise over 0.1:
+    # the mask's floor follows the shot's own noise.
     far = ~np.pad(np.ones((96, 30), bool), ((52, 52), (85, 85)))  # 8+ px from the bar
-    assert mask[bar].mean() > 0.99
-    assert mask[far].mean() < 0.01
+    for photons, metal in ((PHOTONS, 1.2), (PHOTONS / 10, 2.5)):
+        shot, bar = _torso_shot(np.random.default_rng(36), photons, metal)
+        mask = _metal_mask(shot, 31)
+        assert mask[bar].mean() > 0.99, photons
+        assert mask[far].mean() < 0.01, photons
 
 
 def _two_views(head, tip, radius, c, rng, noise_sd, moved=None):

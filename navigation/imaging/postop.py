@@ -24,9 +24,10 @@ plan: the check they made by eye, made by number.
    overlapping screws are told apart by their sum: the other shots, and the overlap's double
    metal where they cross.
 
-Plausibility: the fitted screws must explain their metal (misfit, the residuals' RMS over the
-metal's, within ``TOL.postop_max_misfit``); the measured length must be the screw's within
-``TOL.postop_length_mm`` (a screw partly hidden, two screws taken as one). A screw seen in one
+Plausibility: the fitted screws must explain their metal (misfit, the residuals' RMS beyond
+the shots' own quantum noise over the metal's, within ``TOL.postop_max_misfit``); the measured
+length must be the screw's within ``TOL.postop_length_mm`` (a screw partly hidden, two screws
+taken as one). A screw seen in one
 shot only, or a plan none of whose screws is in the shots, is refused; one outside a shot's
 field is reported so, not measured.
 

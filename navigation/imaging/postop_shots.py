@@ -2,7 +2,9 @@
 (:mod:`navigation.imaging.postop`):
 its line integrals beside the pre-operative CT's DRR at its pose (the anatomy without the
 screws), the metal that is left when the anatomy is taken away, and the shot's pose made to
-agree with its anatomy.
+agree with its anatomy. A shot's quantum noise is estimated from the shot itself
+(:func:`photons_of`): the metal image is taken off its noise floor, the metal mask lies over
+six times the noise, and the fits' misfit counts only what the noise does not explain.
 
 A tracked C-arm's shot comes into the CT through the registration, whose error (a few tenths
 of a mm, more at the edge of a long field) puts the shot's anatomy a little beside where the
