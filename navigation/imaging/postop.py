@@ -27,9 +27,8 @@ plan: the check they made by eye, made by number.
 Plausibility: the fitted screws must explain their metal (misfit, the residuals' RMS beyond
 the shots' own quantum noise over the metal's, within ``TOL.postop_max_misfit``); the measured
 length must be the screw's within ``TOL.postop_length_mm`` (a screw partly hidden, two screws
-taken as one). A screw seen in one
-shot only, or a plan none of whose screws is in the shots, is refused; one outside a shot's
-field is reported so, not measured.
+taken as one). A screw seen in one shot only, or a plan none of whose screws is in the shots,
+is refused; one outside a shot's field is reported so, not measured.
 
 Written by hand: no maintained library fits a cylinder to its projections (OpenCV triangulates
 points, not cylinders with extents and overlaps).
