@@ -102,6 +102,9 @@ def register_recorded(scene, shots, start) -> dict:
     beams = [(invert_transform(T) @ s.T_ref_carm())[:3, 2].tolist() for s in shots]
     row = {"tre_mm": float(err.max()), "captured": captured, "seconds": wall, "cpu_seconds": cpu}
     row |= {"similarity": None if res is None else res.similarity, "beams_ct": beams}
+    # The optimum and the shots' recorded P: the predicted TRE re-computed by later code
+    # (:func:`repredicted`) and the error split (:mod:`benchmarks.fluoro_error_split`).
+    row |= {"T_ref_ct": T.tolist(), "P_ref": [s.P_ref.tolist() for s in shots]}
     return row | _record(res, start, scene.targets_ct)
 
 
