@@ -52,7 +52,8 @@ import time
 
 import numpy as np
 
-from benchmarks.bench_fluoro_independent import DISTANCE_BINS_MM, trial_inputs
+from benchmarks.bench_fluoro_independent import trial_inputs
+from benchmarks.fluoro_independent_report import DISTANCE_BINS_MM
 
 EXTRA_VIEWS = ("oblique:45", "oblique:-45")
 SHOT_SETS = {3: ("ap", "lateral", "oblique:45"), 4: ("ap", "lateral", *EXTRA_VIEWS)}
