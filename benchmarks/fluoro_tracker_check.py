@@ -20,27 +20,35 @@ import sys
 import numpy as np
 
 
+def trial_poses(scene, group: int, trial: int, shots=("ap", "lateral")) -> list[tuple]:
+    """The trial's C-arms as ``bench_fluoro_independent.trial_inputs`` draws them (``rng``'s
+    draws in the same order for the AP and the lateral; each further view ``i`` from its own
+    seed ``[35, group, trial, 3 + i]``, as there; nothing rendered): per shot (the product's
+    C-arm, its true ``T_ct_carm`` (4, 4), the ``T_ct_carm`` its tracked marker records)."""
+    from benchmarks.independent_scene import PIXELS, tracked_carm
+
+    rng = np.random.default_rng([35, group, trial])
+    centre = scene.targets_ct.mean(axis=0)
+    extra = [np.random.default_rng([35, group, trial, 3 + i]) for i in range(len(shots) - 2)]
+    return [
+        tracked_carm(view, centre + r.normal(0.0, 5.0, 3), r, PIXELS)
+        for view, r in zip(shots, [rng, rng, *extra], strict=True)
+    ]
+
+
 def _trial_geometry(scene, group: int, trial: int, shots=("ap", "lateral")):
-    """The trial's shots as ``bench_fluoro_independent._shots`` draws them (``rng``'s draws
-    in the same order, a third view's from its own seed ``[35, group, trial, 3]`` as
-    ``bench_fluoro_three_shots``; nothing rendered): K, recorded ``T_ref_carm``, the marker,
-    and each shot's realised marker error (translation mm, rotation vector rad, C-arm
-    frame)."""
+    """The trial's shots (:func:`trial_poses`): K, recorded ``T_ref_carm``, the marker, and each
+    shot's realised marker error (translation mm, rotation vector rad, C-arm frame)."""
     from scipy.spatial.transform import Rotation
 
-    from benchmarks.independent_scene import PIXELS, tracked_carm
     from navigation.imaging.carm import projection
     from navigation.imaging.fluoro_registration import FluoroShot
     from robot.transforms import invert_transform
 
-    rng = np.random.default_rng([35, group, trial])
-    centre = scene.targets_ct.mean(axis=0)
     K, T, m, e = [], [], [], []
-    rngs = [rng, rng] + [np.random.default_rng([35, group, trial, 3])] * (len(shots) - 2)
-    for view, r in zip(shots, rngs, strict=True):
-        carm, true, recorded = tracked_carm(view, centre + r.normal(0.0, 5.0, 3), r, PIXELS)
+    for carm, true, recorded in trial_poses(scene, group, trial, shots):
         shot = FluoroShot(
-            np.zeros((PIXELS, PIXELS)), projection(carm, scene.T_ref_ct @ recorded), carm
+            np.zeros((carm.pixels, carm.pixels)), projection(carm, scene.T_ref_ct @ recorded), carm
         )
         marker = np.array([0.0, 0.0, carm.sid_mm])
         E = invert_transform(true) @ recorded

@@ -132,6 +132,26 @@ class NavigationTolerances:
         axis RMS, at the marker, each shot; an optical tracker's marker array (NDI Polaris
         Vega: 0.12 mm RMS for one marker over its volume; an array's pose a few tenths of a
         mm and hundredths of a degree).
+    fluoro_image_sigma_mm : the 2D/3D registration's own error in the predicted TRE
+        (:func:`navigation.imaging.fluoro_uncertainty.image_sensitivity`): each shot's image
+        match off by this much per axis (mm, RMS, at the targets' centre, independent between
+        shots) through the same least-squares map as the tracker's error: what the DRR's
+        difference from the real projector (scatter, beam hardening, blur, the CT's noise)
+        and the optimiser's stop leave. The moment estimate of the TRE's excess over the
+        realised tracker error through the map, on tuning rows (groups 0, 1 and 21 of the
+        independent-shot benchmarks, and 3 rows of group 23; 2-4 shots, both kinds of shot;
+        ``python -m benchmarks.fluoro_error_split fit ...``): 0.140 mm (2 shots, 76 rows) and
+        0.145 mm (3 shots, 73 rows) at ``fluoro_oblique_weight``.
+    fluoro_oblique_weight : in the predicted TRE's map, an oblique shot's weight in the match
+        beside an AP's or a lateral's 1 (:func:`navigation.imaging.fluoro_uncertainty.
+        shot_weights`): the product's gradient correlation of an oblique has a flatter optimum
+        (it matches at 0.91, the AP and the lateral at 0.92-0.99), so it pulls the joint
+        optimum less than its bone's reprojection would, and the tracker's error of the AP and
+        the lateral is averaged less than equal weights predict (group 22's trial 38: 1.0 mm
+        from the tracker against 0.71 mm predicted with equal weights). The weight that best
+        explains the tuning rows' TRE from their realised tracker error
+        (``fluoro_error_split fit``; the same rows: the RMS of TRE - mapped, three and four
+        shots pooled, falls from 0.114 mm at 1 to 0.079 mm at 0.3, the least of 1-0.3).
     min_fluoro_view_deg : 2D/3D registration needs shots whose beams lie at least this far
         apart (two shots along one beam constrain nothing along it).
     min_shot_attenuation, max_shot_saturated : a C-arm shot shows the patient only when some
@@ -237,6 +257,8 @@ class NavigationTolerances:
     fluoro_predicted_tre_quantile: float = 0.95
     carm_tracking_sigma_mm: float = 0.2
     carm_tracking_sigma_deg: float = 0.05
+    fluoro_image_sigma_mm: float = 0.14
+    fluoro_oblique_weight: float = 0.3
     max_carm_rms_px: float = 0.5
     max_carm_sid_change: float = 0.05
     max_carm_bead_px: float = 1.0

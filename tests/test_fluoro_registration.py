@@ -401,10 +401,11 @@ def test_a_registration_whose_tracking_error_predicts_over_its_limit_is_refused(
     patient, tmp_path, capsys, monkeypatch
 ):
     """An AP and a lateral under the default budget (0.2 mm / 0.05 deg at the C-arm's marker)
-    predict ~1.04 mm at the targets (95 % value): within the default limit (``TOL.max_tre_mm``,
-    2 mm, as paired points) it is accepted and the prediction written and printed; under
-    ``--max-tre-mm 1``: exit 2, one line naming the figure, the budget and the limit, nothing
-    written; a better tracker stated (--carm-tracking-error) is accepted under that limit."""
+    and the images' own error predict ~1.1 mm at the targets (95 % value): within the default
+    limit (``TOL.max_tre_mm``, 2 mm, as paired points) it is accepted and the prediction
+    written and printed; under ``--max-tre-mm 1``: exit 2, one line naming the figure, the
+    budget and the limit, nothing written; a better tracker stated (--carm-tracking-error) is
+    accepted under that limit."""
     import navigation.imaging.fluoro_registration as fr
 
     ph, plan, T_ref_ct, _, shots = patient
@@ -412,12 +413,14 @@ def test_a_registration_whose_tracking_error_predicts_over_its_limit_is_refused(
     init, out = start_file(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
     assert main(_fluoro_args(ph, plan, shots, init, out)) == 0, capsys.readouterr().err
     data = json.loads(out.read_text())
-    assert 1.0 < data["predicted_tre_mm"] < 1.1 and data["predicted_tre_bound_mm"] == 2.0
+    # 1.05 mm from the tracker alone, 1.11 with the images' own error (the benchmark's scene)
+    assert 1.0 < data["predicted_tre_mm"] < 1.25 and data["predicted_tre_bound_mm"] == 2.0
     assert "limit 2 mm" in capsys.readouterr().out
     out = tmp_path / "reg1.json"
     assert main(_fluoro_args(ph, plan, shots, init, out) + ["--max-tre-mm", "1"]) == 2
     err = capsys.readouterr().err.strip()
-    assert "\n" not in err and "predicts 1.0" in err and "0.2 mm / 0.05 deg" in err, err
+    assert "\n" not in err and "predicts 1." in err and "0.2 mm / 0.05 deg" in err, err
+    assert f"images' own match error ({TOL.fluoro_image_sigma_mm:g} mm a shot)" in err, err
     assert "over the limit 1 mm (--max-tre-mm)" in err
     assert not out.exists()
     args = _fluoro_args(ph, plan, shots, init, out)

@@ -64,36 +64,39 @@ def _registered_at(T_ref_ct):
     return registered
 
 
-def test_a_third_shot_brings_the_predicted_tre_within_1_mm(three, tmp_path, capsys, monkeypatch):
-    """Under the default budget (0.2 mm / 0.05 deg) and ``--max-tre-mm 1``: the AP and the
-    lateral alone predict over 1 mm (exit 2, nothing written); with the oblique:45 the
-    prediction is under 1 mm (0.8-0.97), the file lists the three shots and states it."""
+def test_a_third_shot_brings_the_predicted_tre_down(three, tmp_path, capsys, monkeypatch):
+    """Under the default budget (0.2 mm / 0.05 deg) and the images' own error: the AP and the
+    lateral alone predict over 1.05 mm (``--max-tre-mm 1.05``: exit 2, nothing written); with
+    the oblique:45 the prediction falls to ~1.0 mm (0.9-1.05: the oblique weighs 0.3 in the
+    match), accepted under 1.05 mm, the file lists the three shots and states it. (Under 1 mm
+    a fourth shot is needed: ``python -m benchmarks.fluoro_error_split predict 0.3:0.14``.)"""
     import navigation.imaging.fluoro_registration as fr
 
     ph, plan, T_ref_ct, _, shots = three
     monkeypatch.setattr(fr, "_registered", _registered_at(T_ref_ct))
     init, out = start_file(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
     two = [shots["ap"], shots["lateral"]]
-    assert main(_args(ph, plan, two, init, out, "--max-tre-mm", "1")) == 2
+    assert main(_args(ph, plan, two, init, out, "--max-tre-mm", "1.05")) == 2
     err = capsys.readouterr().err.strip()
-    assert "over the limit 1 mm" in err and "\n" not in err and not out.exists(), err
-    assert main(_args(ph, plan, [*two, shots["oblique:45"]], init, out, "--max-tre-mm", "1")) == 0
+    assert "over the limit 1.05 mm" in err and "\n" not in err and not out.exists(), err
+    three_shots = [*two, shots["oblique:45"]]
+    assert main(_args(ph, plan, three_shots, init, out, "--max-tre-mm", "1.05")) == 0
     printed = capsys.readouterr().out
     data = json.loads(out.read_text())
-    assert 0.8 < data["predicted_tre_mm"] < 0.97 and data["predicted_tre_bound_mm"] == 1.0
-    assert data["shots"] == [*two, shots["oblique:45"]] and len(data["shot_similarity"]) == 3
-    assert "on 3 shots" in printed and "limit 1 mm" in printed
+    assert 0.9 < data["predicted_tre_mm"] < 1.05 and data["predicted_tre_bound_mm"] == 1.05
+    assert data["shots"] == three_shots and len(data["shot_similarity"]) == 3
+    assert "on 3 shots" in printed and "limit 1.05 mm" in printed
 
 
 @pytest.mark.slow
 def test_three_tracked_shots_register_within_1_mm_end_to_end(three, tmp_path, capsys):
     """The image search itself on three shots from 10 mm / 5 deg off: accepted under the
-    default budget at ``--max-tre-mm 1``, within 1 mm of the truth at the planned screws, each
-    shot's own figures written."""
+    default budget at ``--max-tre-mm 1.05`` (three shots predict ~1.0 mm), within 1 mm of the
+    truth at the planned screws, each shot's own figures written."""
     ph, plan, T_ref_ct, targets, shots = three
     init, out = start_file(tmp_path, T_ref_ct, 10.0, 5.0, 1), tmp_path / "reg.json"
     fluoro = [shots[v] for v in VIEWS]
-    assert main(_args(ph, plan, fluoro, init, out, "--max-tre-mm", "1")) == 0, (
+    assert main(_args(ph, plan, fluoro, init, out, "--max-tre-mm", "1.05")) == 0, (
         capsys.readouterr().err
     )
     T, _, checks = read_registration_file(out)
@@ -101,7 +104,7 @@ def test_three_tracked_shots_register_within_1_mm_end_to_end(three, tmp_path, ca
     assert tre.max() < 1.0, tre
     data = json.loads(out.read_text())
     assert len(data["view_similarity"]) == 3 and len(data["view_disagreement_mm"]) == 3
-    assert data["predicted_tre_mm"] < 1.0 and all(c.passed for c in checks)
+    assert data["predicted_tre_mm"] < 1.05 and all(c.passed for c in checks)
 
 
 def _moved(path: str, folder, mm: float) -> str:

@@ -24,8 +24,15 @@ reprojection match of the bone it compares):
   (pixels);
 - at ``e = 0`` the optimum is ``x = 0``; to first order (the implicit function theorem)
   ``dx = -(J_x^T J_x)^-1 J_x^T J_e e``, and the targets move by ``dX_t = dt + dw x (X_t - c)``;
+- the registration's own error (issue 35, item 4: group 22's false accepts): each shot's
+  image match off by ``TOL.fluoro_image_sigma_mm`` per axis in its image plane
+  (:func:`image_sensitivity`), through the same map; and each shot's weight in the match
+  (:func:`shot_weights`): an oblique's ``TOL.fluoro_oblique_weight`` beside an AP's or a
+  lateral's 1 (the product's similarity pulls less towards an oblique than its bone's
+  reprojection would: with equal weights the map put 0.71 mm where the tracker's error made
+  1.0 mm, the images and the optimiser 0.075 mm; ``benchmarks.fluoro_error_split``);
 - the predicted TRE is a quantile of the largest target move over a seeded Monte Carlo of
-  ``e`` through that linear map (:func:`predicted_tre_mm`).
+  ``e`` (and the image errors) through that linear map (:func:`predicted_tre_mm`).
 
 Pure functions on arrays; the Jacobians by central differences (a dozen parameters, a few
 hundred points: cheaper to write and check than the closed form).
@@ -115,6 +122,7 @@ def target_sensitivity(
     marker_carm: list[np.ndarray],
     points_ref: np.ndarray,
     targets_ref: np.ndarray,
+    weights: list[float] | None = None,
 ) -> np.ndarray:
     """The first-order map from the shots' marker errors to the targets' registration error.
 
@@ -125,6 +133,7 @@ def target_sensitivity(
     marker_carm : each shot's marker position (3,), C-arm frame (mm): the rotations' pivot.
     points_ref : (M, 3) the bone the registration compares, ref mm (M >= 3, not collinear).
     targets_ref : (N, 3) where the error matters, ref mm.
+    weights : each shot's weight in the match (None: 1 each; :func:`shot_weights`).
 
     Returns
     -------
@@ -132,24 +141,102 @@ def target_sensitivity(
     (shot after shot: translation mm (3) then rotation vector rad (3), C-arm frame).
     """
     c = targets_ref.mean(axis=0)
-    shots = list(zip(K, T_ref_carm, marker_carm, strict=True))
+    shots = list(zip(K, T_ref_carm, marker_carm, _roots(weights, len(K)), strict=True))
 
     def residual(x: np.ndarray, e: np.ndarray) -> np.ndarray:
         moved = transform_points(_rigid(x[3:], x[:3], c), points_ref)
         out = []
-        for k, (Kk, T, m) in enumerate(shots):
+        for k, (Kk, T, m, r) in enumerate(shots):
             E = _rigid(e[6 * k + 3 : 6 * k + 6], e[6 * k : 6 * k + 3], np.asarray(m, float))
             recorded = np.linalg.inv(T @ E)
-            out.append(_pixels(Kk, recorded, moved) - _pixels(Kk, np.linalg.inv(T), points_ref))
+            seen = _pixels(Kk, recorded, moved) - _pixels(Kk, np.linalg.inv(T), points_ref)
+            out.append(r * seen)
         return np.concatenate(out).ravel()
 
     x0, e0 = np.zeros(6), np.zeros(6 * len(shots))
     Jx = _jacobian(lambda x: residual(x, e0), x0)
     Je = _jacobian(lambda e: residual(x0, e), e0)
-    dx = -np.linalg.lstsq(Jx, Je, rcond=None)[0]  # (6, 6S): the optimum's move per error
-    arm = targets_ref - c  # dX = dt + dw x (X - c)
-    rows = [dx[:3] + np.cross(dx[3:].T, a).T for a in arm]
+    return _at_targets(-np.linalg.lstsq(Jx, Je, rcond=None)[0], targets_ref, c)
+
+
+def _roots(weights: list[float] | None, n: int) -> np.ndarray:
+    """(n,) the square roots of the shots' weights (the residuals' scale): 1 when None."""
+    w = np.ones(n) if weights is None else np.asarray(weights, float)
+    if w.shape != (n,) or not np.all(w > 0.0):
+        raise ValueError(f"one positive weight per shot expected, got {weights!r}")
+    return np.sqrt(w)
+
+
+def shot_weights(T_ref_ct: np.ndarray, T_ref_carm: list[np.ndarray]) -> list[float]:
+    """Each shot's weight in the registration's match, by its kind at the pose ``T_ref_ct``
+    (:func:`navigation.imaging.fluoro_similarity.oblique_views`): 1 for an AP or a lateral,
+    ``TOL.fluoro_oblique_weight`` for an oblique (its similarity's optimum is flatter: it
+    pulls the joint optimum less than its bone's reprojection would)."""
+    from navigation.imaging.fluoro_similarity import beams_in_ct, oblique_views
+
+    oblique = oblique_views(beams_in_ct(T_ref_ct, T_ref_carm), TOL.fluoro_oblique_deg)
+    return [TOL.fluoro_oblique_weight if o else 1.0 for o in oblique]
+
+
+def _at_targets(dx: np.ndarray, targets_ref: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(3N, P): the targets' moves per error from the optimum's move per error ``dx`` (6, P:
+    translation mm, rotation vector rad about ``c``): ``dX = dt + dw x (X - c)``."""
+    rows = [dx[:3] + np.cross(dx[3:].T, a).T for a in targets_ref - c]
     return np.vstack(rows)
+
+
+def image_sensitivity(
+    K: list[np.ndarray],
+    T_ref_carm: list[np.ndarray],
+    points_ref: np.ndarray,
+    targets_ref: np.ndarray,
+    weights: list[float] | None = None,
+) -> np.ndarray:
+    """The first-order map from each shot's image-match error to the targets' registration
+    error: the registration's own error, the tracker's apart.
+
+    Each shot's match of its image is taken as off by a shift ``s_k`` (2,) of its image, the
+    bone's place as that shot's similarity sees it, stated in mm at the targets' centre (its
+    pixels there: ``s_k f / z``, ``f`` the focal length in pixels, ``z`` the centre's depth
+    from the source) along the detector's u and v, independently for each shot: what the
+    DRR's difference from the real projector (scatter, beam hardening, blur, the CT's own
+    noise) and the optimiser's stop leave in each view. The registration's least-squares
+    reprojection match (:func:`target_sensitivity`) then moves by
+    ``dx = (J_x^T J_x)^-1 J_x^T J_s s``.
+
+    Parameters
+    ----------
+    K, T_ref_carm : each shot's intrinsics (3, 3) and C-arm pose (4, 4), ref <- C-arm.
+    points_ref : (M, 3) the bone the registration compares, ref mm.
+    targets_ref : (N, 3) where the error matters, ref mm.
+    weights : each shot's weight in the match (None: 1 each; :func:`shot_weights`).
+
+    Returns
+    -------
+    (3N, 2S) ndarray: the targets' moves (ref mm) per mm of each shot's image shift at the
+    targets' centre (shot after shot: u then v).
+    """
+    c = targets_ref.mean(axis=0)
+    roots = _roots(weights, len(K))
+    views = [(Kk, np.linalg.inv(T)) for Kk, T in zip(K, T_ref_carm, strict=True)]
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        moved = transform_points(_rigid(x[3:], x[:3], c), points_ref)
+        return np.concatenate(
+            [
+                r * (_pixels(Kk, T, moved) - _pixels(Kk, T, points_ref))
+                for (Kk, T), r in zip(views, roots, strict=True)
+            ]
+        ).ravel()
+
+    Jx = _jacobian(residual, np.zeros(6))
+    m, S = len(points_ref), len(views)
+    Js = np.zeros((2 * m * S, 2 * S))
+    for k, (Kk, T) in enumerate(views):
+        per_mm = Kk[0, 0] / float(T[2, :3] @ c + T[2, 3])  # pixels per mm at the centre
+        for axis in range(2):  # the shot's pixels (u, v) of its points, interleaved
+            Js[2 * m * k + axis : 2 * m * (k + 1) : 2, 2 * k + axis] = roots[k] * per_mm
+    return _at_targets(np.linalg.lstsq(Jx, Js, rcond=None)[0], targets_ref, c)
 
 
 def _jacobian(f, x0: np.ndarray) -> np.ndarray:
@@ -167,17 +254,25 @@ def predicted_tre_mm(
     budget: TrackerBudget,
     quantile: float = TOL.fluoro_predicted_tre_quantile,
     seed: int = 0,
+    image: np.ndarray | None = None,
+    image_sigma_mm: float = TOL.fluoro_image_sigma_mm,
 ) -> float:
     """The ``quantile`` of the largest target error (mm) over :data:`DRAWS` seeded draws of
     the shots' marker errors (``budget``, per axis, independent) through ``sensitivity``
-    (:func:`target_sensitivity`, (3N, 6S))."""
+    (:func:`target_sensitivity`, (3N, 6S)), plus, with ``image`` (:func:`image_sensitivity`,
+    (3N, 2S)), each shot's image-match error (``image_sigma_mm`` per axis at the targets'
+    centre, independent; drawn after the marker errors, so ``image_sigma_mm`` 0 gives the
+    tracker's figure alone)."""
     n_targets, n_params = sensitivity.shape[0] // 3, sensitivity.shape[1]
     sigma = np.tile(
         np.r_[np.full(3, budget.sigma_mm), np.full(3, np.radians(budget.sigma_deg))],
         n_params // 6,
     )
-    e = np.random.default_rng(seed).normal(size=(DRAWS, n_params)) * sigma
-    moves = (e @ sensitivity.T).reshape(DRAWS, n_targets, 3)
+    rng = np.random.default_rng(seed)
+    moves = (rng.normal(size=(DRAWS, n_params)) * sigma) @ sensitivity.T
+    if image is not None:
+        moves = moves + (rng.normal(size=(DRAWS, image.shape[1])) * image_sigma_mm) @ image.T
+    moves = moves.reshape(DRAWS, n_targets, 3)
     return float(np.quantile(np.linalg.norm(moves, axis=2).max(axis=1), quantile))
 
 
@@ -196,14 +291,12 @@ def shots_predicted_tre_mm(
     patient), the bone of the CT (``hu``, ``affine``) within ``pad_mm`` of the targets
     compared, the error measured at ``targets_ct`` (N, 3)."""
     points = transform_points(T_ref_ct, bone_points_ct(hu, affine, targets_ct, pad_mm))
-    A = target_sensitivity(
-        [s.carm.intrinsics() for s in shots],
-        [s.T_ref_carm() for s in shots],
-        [np.array([0.0, 0.0, s.carm.sid_mm]) for s in shots],
-        points,
-        transform_points(T_ref_ct, targets_ct),
-    )
-    return predicted_tre_mm(A, budget)
+    K, T = [s.carm.intrinsics() for s in shots], [s.T_ref_carm() for s in shots]
+    targets_ref = transform_points(T_ref_ct, targets_ct)
+    markers = [np.array([0.0, 0.0, s.carm.sid_mm]) for s in shots]
+    w = shot_weights(T_ref_ct, T)
+    A = target_sensitivity(K, T, markers, points, targets_ref, w)
+    return predicted_tre_mm(A, budget, image=image_sensitivity(K, T, points, targets_ref, w))
 
 
 def predicted_tre_refusal(
@@ -213,15 +306,16 @@ def predicted_tre_refusal(
     ``TOL.fluoro_predicted_tre_quantile`` value) exceeds ``bound`` (mm; default
     ``TOL.max_tre_mm``, as paired points) is refused; None when within it. The remedy names the
     next shot to add to the ``shots`` given (a third: an oblique between the AP and the
-    lateral, 0.90 mm at 95 % under the default budget; a fourth: its mirror, 0.74 mm:
-    ``python -m benchmarks.fluoro_tracker_check tails 1``)."""
+    lateral, 1.01 mm at 95 % under the default budget and the images' error; a fourth: its
+    mirror, 0.89 mm: ``python -m benchmarks.fluoro_error_split predict 0.3:0.14``)."""
     if value_mm <= bound:
         return None
     q = 100.0 * TOL.fluoro_predicted_tre_quantile
     nth = {2: "second", 3: "third", 4: "fourth"}.get(shots + 1, f"{shots + 1}th")
     view = {3: ", oblique:45", 4: ", oblique:-45"}.get(shots + 1, "")
     return (
-        f"2D/3D registration: the tracked C-arm's error budget ({budget.describe()}) predicts "
+        f"2D/3D registration: the tracked C-arm's error budget ({budget.describe()}), with "
+        f"the images' own match error ({TOL.fluoro_image_sigma_mm:g} mm a shot), predicts "
         f"{value_mm:.2f} mm at the targets ({q:g} % value) for these {shots} shots, over the "
         f"limit {bound:g} mm (--max-tre-mm), an error the images cannot see: add a {nth} shot "
         f"from another angle{view} (the shots' errors average), or state a better tracker's "

@@ -145,6 +145,8 @@ def _registration_file(args: argparse.Namespace, result) -> dict:
             "sigma_mm": _budget(args).sigma_mm,
             "sigma_deg": _budget(args).sigma_deg,
         },
+        # The registration's own error the prediction counts (per shot, mm per axis).
+        "image_match_sigma_mm": TOL.fluoro_image_sigma_mm,
         "shots": [str(f) for f in args.fluoro],
         "start": {
             "from": str(args.init) if args.init else "searched",
@@ -177,7 +179,8 @@ def _print_result(args: argparse.Namespace, result, targets: np.ndarray) -> None
     )
     print(
         f"predicted TRE at the targets from the C-arm's tracking error "
-        f"({_budget(args).describe()}): {result.predicted_tre_mm:.2f} mm "
+        f"({_budget(args).describe()}) and the images' match ({TOL.fluoro_image_sigma_mm:g} mm "
+        f"a shot): {result.predicted_tre_mm:.2f} mm "
         f"({100 * TOL.fluoro_predicted_tre_quantile:g} % value; limit {_max_tre(args):g} mm)"
     )
     print(_start_line(args.init, result, targets))  # the start it used, the change from it
