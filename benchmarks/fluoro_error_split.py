@@ -199,6 +199,61 @@ def fit(sources: list[tuple[str, int]]) -> dict:
     return out
 
 
+def calibrate(sources: list[tuple[str, int]]) -> dict:
+    """The predicted TRE's calibration on rows that recorded no optimum (``_fit_rows``): each
+    row's shots re-made from its seeds (:func:`benchmarks.fluoro_tracker_check.trial_poses`),
+    the prediction at the true pose (it moves by hundredths of a mm over an accepted
+    optimum's error), by the equal-weight tracker map alone (before) and by the product's
+    ``shots_predicted_tre_mm`` now; per shot count, how many TREs (at the pedicles) exceed
+    each row's 95 % value, and the values' range."""
+    from benchmarks.fluoro_tracker_check import trial_poses
+    from benchmarks.independent_scene import build_scene
+    from navigation.imaging.carm import projection
+    from navigation.imaging.fluoro_registration import ROI_PAD_MM, FluoroShot
+    from navigation.imaging.fluoro_uncertainty import (
+        TrackerBudget,
+        bone_points_ct,
+        predicted_tre_mm,
+        shots_predicted_tre_mm,
+        target_sensitivity,
+    )
+    from robot.transforms import transform_points
+
+    scene = build_scene()
+    T0, hu, affine = scene.T_ref_ct, scene.ct.hu, scene.ct.affine
+    bone = transform_points(T0, bone_points_ct(hu, affine, scene.targets_ct, 25.0))
+    targets = transform_points(T0, scene.targets_ct)
+    cache, per = {}, {}
+    for r in _fit_rows(sources):
+        key = (r["group"], r["trial"], tuple(r["shots"]))
+        if key not in cache:
+            shots = [
+                FluoroShot(np.zeros((c.pixels, c.pixels)), projection(c, T0 @ rec), c)
+                for c, _, rec in trial_poses(scene, *key)
+            ]
+            K, T = [s.carm.intrinsics() for s in shots], [s.T_ref_carm() for s in shots]
+            m = [np.array([0.0, 0.0, s.carm.sid_mm]) for s in shots]
+            before = predicted_tre_mm(target_sensitivity(K, T, m, bone, targets), TrackerBudget())
+            now = shots_predicted_tre_mm(
+                T0, hu, affine, shots, scene.targets_ct, ROI_PAD_MM[128], TrackerBudget()
+            )
+            cache[key] = (before, now)
+        per.setdefault(len(r["shots"]), []).append((r["tre_mm"], *cache[key]))
+    out = {}
+    for n, v in sorted(per.items()):
+        t, before, now = np.array(v).T
+        out[n] = {
+            "rows": len(v),
+            "over_p95_before": int(np.sum(t > before)),
+            "over_p95_now": int(np.sum(t > now)),
+            "p95_before_mm": [float(before.min()), float(before.max())],
+            "p95_now_mm": [float(now.min()), float(now.max())],
+            "over_1mm": int(np.sum(t > 1.0)),
+        }
+        print(f"{n} shots: {json.dumps(out[n])}", flush=True)
+    return out
+
+
 def predictions(pairs: list[tuple[float, float]], limit_mm: float = 1.0) -> dict:
     """For each (oblique weight, image sigma mm) of ``pairs`` and each set of exactly aimed
     shots (``fluoro_tracker_check.VIEW_SETS``' first three) on the benchmark's scene under the
@@ -354,6 +409,25 @@ def calibration(rows_path: str, limit_mm: float, out_path: str | None = None) ->
     return out
 
 
+def two_shots(group: int, first: int, count: int) -> list[dict]:
+    """Trials ``first``.. of ``group``: the AP and the lateral alone (independent shots, the
+    same images as the shot sets' first two), by :mod:`benchmarks.bench_fluoro_shot_sets`'
+    capture run: rows (stderr) with each registration's CPU seconds, beside the shot sets'."""
+    from benchmarks.bench_fluoro_independent import trial_inputs
+    from benchmarks.bench_fluoro_shot_sets import register_recorded
+    from benchmarks.independent_scene import build_scene
+
+    scene = build_scene()
+    rows = []
+    for trial in range(first, first + count):
+        shots, start, mm, deg, _ = trial_inputs(scene, group, trial)
+        row = {"trial": trial, "group": group, "kind": "independent", "n_shots": 2}
+        row |= {"shots": ["ap", "lateral"], "start_mm": mm, "start_deg": deg}
+        rows.append(row | register_recorded(scene, shots["independent"], start))
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    return rows
+
+
 if __name__ == "__main__":
     a = sys.argv[1:]
     if a[:1] == ["tracker"]:
@@ -362,8 +436,12 @@ if __name__ == "__main__":
         calibration(a[1], float(a[2]), *(a[3:4]))
     elif a[:1] == ["fit"]:  # fit ROWS GROUP [ROWS GROUP ...]
         fit([(a[i], int(a[i + 1])) for i in range(1, len(a) - 1, 2)])
+    elif a[:1] == ["calibrate"]:  # calibrate ROWS GROUP [ROWS GROUP ...]
+        calibrate([(a[i], int(a[i + 1])) for i in range(1, len(a) - 1, 2)])
     elif a[:1] == ["predict"]:  # predict W:SIGMA [W:SIGMA ...]
         predictions([tuple(float(x) for x in p.split(":")) for p in a[1:]])
+    elif a[:1] == ["two"]:  # two GROUP FIRST COUNT
+        two_shots(int(a[1]), int(a[2]), int(a[3]))
     elif a[:1] == ["rerun"]:
         rerun(int(a[1]), int(a[2]), [int(n) for n in a[3:]])
     else:
