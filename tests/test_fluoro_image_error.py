@@ -129,6 +129,45 @@ def _bone_ct():
     return hu, affine
 
 
+def _stub_shots(K: list, T: list, sid_mm: float = 1e6) -> list:
+    """What ``shots_predicted_tre_mm`` reads of a shot: its intrinsics, SID and C-arm pose."""
+    return [
+        SimpleNamespace(
+            carm=SimpleNamespace(intrinsics=lambda k=k: k, sid_mm=sid_mm), T_ref_carm=lambda t=t: t
+        )
+        for k, t in zip(K, T, strict=True)
+    ]
+
+
+def test_the_products_prediction_weighs_an_oblique_by_the_tolerance():
+    """AP, lateral and an oblique: ``shots_predicted_tre_mm`` classes the oblique by its beam
+    in the CT and weighs it ``TOL.fluoro_oblique_weight`` in both maps (the same figure as the
+    maps weighted by hand, to the bit); equal weights would predict less."""
+    from navigation.imaging.fluoro_uncertainty import (
+        bone_points_ct,
+        shot_weights,
+        target_sensitivity,
+    )
+    from robot.transforms import transform_points
+
+    assert 0.0 < TOL.fluoro_oblique_weight < 1.0
+    K, T = _three_views()
+    hu, affine = _bone_ct()
+    T_ref_ct, targets_ct = np.diag([-1.0, -1.0, 1.0, 1.0]), TARGETS * np.array([-1.0, -1.0, 1.0])
+    assert shot_weights(T_ref_ct, T) == [1.0, 1.0, TOL.fluoro_oblique_weight]
+    budget = TrackerBudget()
+    value = shots_predicted_tre_mm(T_ref_ct, hu, affine, _stub_shots(K, T), targets_ct, 5.0, budget)
+    points = transform_points(T_ref_ct, bone_points_ct(hu, affine, targets_ct, 5.0))
+    m = [np.array([0.0, 0.0, 1e6])] * 3
+
+    def by_hand(w):
+        A = target_sensitivity(K, T, m, points, TARGETS, w)
+        return predicted_tre_mm(A, budget, image=image_sensitivity(K, T, points, TARGETS, w))
+
+    assert value == by_hand([1.0, 1.0, TOL.fluoro_oblique_weight])
+    assert value > 1.01 * by_hand([1.0, 1.0, 1.0])
+
+
 def test_the_products_prediction_counts_the_image_match_error():
     """``shots_predicted_tre_mm`` with no tracker error (budget 0) predicts what each shot's
     image-match error alone does: for an AP and a lateral of parallel beams every target moves
@@ -136,12 +175,7 @@ def test_the_products_prediction_counts_the_image_match_error():
     |N(0, diag(1, 1, 1/2) sigma^2)|, computed here by quadrature. Dropping the term predicts 0."""
     assert TOL.fluoro_image_sigma_mm > 0.0
     K, T = _views(1e6, 6e5)
-    shots = [
-        SimpleNamespace(
-            carm=SimpleNamespace(intrinsics=lambda k=k: k, sid_mm=1e6), T_ref_carm=lambda t=t: t
-        )
-        for k, t in zip(K, T, strict=True)
-    ]
+    shots = _stub_shots(K, T)
     hu, affine = _bone_ct()
     targets_ct = TARGETS * np.array([-1.0, -1.0, 1.0])  # the same points in ct (LPS) as ref
     T_ref_ct = np.diag([-1.0, -1.0, 1.0, 1.0])  # ref = RAS-like: x, y flipped from ct
