@@ -23,7 +23,8 @@ from robot.transforms import invert_transform, make_transform, transform_points
 from workflow.cli import main
 
 # The ``patient`` fixture's shots have an exact ``P`` (no tracked C-arm's error): a user of such
-# shots states a small budget (0.1 mm / 0.025 deg predicts ~0.5 mm for an AP and a lateral).
+# shots states a small budget (0.1 mm / 0.025 deg predicts ~0.64 mm for an AP and a lateral, the
+# images' own error included).
 EXACT_P_BUDGET = "0.1,0.025"
 _EXACT = TrackerBudget(0.1, 0.025)
 
@@ -427,7 +428,8 @@ def test_a_registration_whose_tracking_error_predicts_over_its_limit_is_refused(
     args += ["--max-tre-mm", "1", "--carm-tracking-error", "0.1,0.025"]
     assert main(args) == 0, capsys.readouterr().err
     data = json.loads(out.read_text())
-    assert 0.4 < data["predicted_tre_mm"] < 0.6 and data["predicted_tre_bound_mm"] == 1.0
+    # Half the tracker's error: 0.52 mm from it, 0.64 with the images' own 0.14 mm a shot.
+    assert 0.4 < data["predicted_tre_mm"] < 0.75 and data["predicted_tre_bound_mm"] == 1.0
     assert data["carm_tracking_error"] == {"sigma_mm": 0.1, "sigma_deg": 0.025}
     assert "predicted TRE at the targets" in capsys.readouterr().out
 
