@@ -52,7 +52,8 @@ import time
 
 import numpy as np
 
-from benchmarks.bench_fluoro_independent import DISTANCE_BINS_MM, trial_inputs
+from benchmarks.bench_fluoro_independent import trial_inputs
+from benchmarks.fluoro_independent_report import DISTANCE_BINS_MM
 
 EXTRA_VIEWS = ("oblique:45", "oblique:-45")
 SHOT_SETS = {3: ("ap", "lateral", "oblique:45"), 4: ("ap", "lateral", *EXTRA_VIEWS)}
@@ -102,6 +103,9 @@ def register_recorded(scene, shots, start) -> dict:
     beams = [(invert_transform(T) @ s.T_ref_carm())[:3, 2].tolist() for s in shots]
     row = {"tre_mm": float(err.max()), "captured": captured, "seconds": wall, "cpu_seconds": cpu}
     row |= {"similarity": None if res is None else res.similarity, "beams_ct": beams}
+    # The optimum and the shots' recorded P: the predicted TRE re-computed by later code
+    # (:func:`repredicted`) and the error split (:mod:`benchmarks.fluoro_error_split`).
+    row |= {"T_ref_ct": T.tolist(), "P_ref": [s.P_ref.tolist() for s in shots]}
     return row | _record(res, start, scene.targets_ct)
 
 

@@ -23,7 +23,8 @@ from robot.transforms import invert_transform, make_transform, transform_points
 from workflow.cli import main
 
 # The ``patient`` fixture's shots have an exact ``P`` (no tracked C-arm's error): a user of such
-# shots states a small budget (0.1 mm / 0.025 deg predicts ~0.5 mm for an AP and a lateral).
+# shots states a small budget (0.1 mm / 0.025 deg predicts ~0.64 mm for an AP and a lateral, the
+# images' own error included).
 EXACT_P_BUDGET = "0.1,0.025"
 _EXACT = TrackerBudget(0.1, 0.025)
 
@@ -401,10 +402,11 @@ def test_a_registration_whose_tracking_error_predicts_over_its_limit_is_refused(
     patient, tmp_path, capsys, monkeypatch
 ):
     """An AP and a lateral under the default budget (0.2 mm / 0.05 deg at the C-arm's marker)
-    predict ~1.04 mm at the targets (95 % value): within the default limit (``TOL.max_tre_mm``,
-    2 mm, as paired points) it is accepted and the prediction written and printed; under
-    ``--max-tre-mm 1``: exit 2, one line naming the figure, the budget and the limit, nothing
-    written; a better tracker stated (--carm-tracking-error) is accepted under that limit."""
+    and the images' own error predict ~1.1 mm at the targets (95 % value): within the default
+    limit (``TOL.max_tre_mm``, 2 mm, as paired points) it is accepted and the prediction
+    written and printed; under ``--max-tre-mm 1``: exit 2, one line naming the figure, the
+    budget and the limit, nothing written; a better tracker stated (--carm-tracking-error) is
+    accepted under that limit."""
     import navigation.imaging.fluoro_registration as fr
 
     ph, plan, T_ref_ct, _, shots = patient
@@ -412,19 +414,22 @@ def test_a_registration_whose_tracking_error_predicts_over_its_limit_is_refused(
     init, out = start_file(tmp_path, T_ref_ct, 5.0, 2.0, 3), tmp_path / "reg.json"
     assert main(_fluoro_args(ph, plan, shots, init, out)) == 0, capsys.readouterr().err
     data = json.loads(out.read_text())
-    assert 1.0 < data["predicted_tre_mm"] < 1.1 and data["predicted_tre_bound_mm"] == 2.0
+    # 1.05 mm from the tracker alone, 1.11 with the images' own error (the benchmark's scene)
+    assert 1.0 < data["predicted_tre_mm"] < 1.25 and data["predicted_tre_bound_mm"] == 2.0
     assert "limit 2 mm" in capsys.readouterr().out
     out = tmp_path / "reg1.json"
     assert main(_fluoro_args(ph, plan, shots, init, out) + ["--max-tre-mm", "1"]) == 2
     err = capsys.readouterr().err.strip()
-    assert "\n" not in err and "predicts 1.0" in err and "0.2 mm / 0.05 deg" in err, err
+    assert "\n" not in err and "predicts 1." in err and "0.2 mm / 0.05 deg" in err, err
+    assert f"images' own match error ({TOL.fluoro_image_sigma_mm:g} mm a shot)" in err, err
     assert "over the limit 1 mm (--max-tre-mm)" in err
     assert not out.exists()
     args = _fluoro_args(ph, plan, shots, init, out)
     args += ["--max-tre-mm", "1", "--carm-tracking-error", "0.1,0.025"]
     assert main(args) == 0, capsys.readouterr().err
     data = json.loads(out.read_text())
-    assert 0.4 < data["predicted_tre_mm"] < 0.6 and data["predicted_tre_bound_mm"] == 1.0
+    # Half the tracker's error: 0.52 mm from it, 0.64 with the images' own 0.14 mm a shot.
+    assert 0.4 < data["predicted_tre_mm"] < 0.75 and data["predicted_tre_bound_mm"] == 1.0
     assert data["carm_tracking_error"] == {"sigma_mm": 0.1, "sigma_deg": 0.025}
     assert "predicted TRE at the targets" in capsys.readouterr().out
 
