@@ -6,7 +6,9 @@ T10-T15 and L1-L6 for one seed): the planned screw is graded by :class:`benchmar
 (winding number and closest-point distance on the raw mesh, 0.25 mm samples; no code shared with
 the planner's check), its length set against the minimum rule and its medial angle against 0;
 :mod:`benchmarks.reference_search` looks for the widest, then longest, catalogue screw the judge
-passes from entries over the whole posterior surface and every acceptable length. The deficit is
+passes from entries over the whole posterior surface and every acceptable length, its length
+rule from the pedicle axis measured by sections and a ray cast (:mod:`benchmarks.pedicle_slices`),
+against which every placed screw's length is read. The deficit is
 the reference's diameter less the planner's (negative: the planner found a wider one than the
 search, which is not exhaustive in the continuum); a refused pedicle counts as 0 mm planned.
 Disagreements between the judge's margin and the planner's own over 0.1 mm are listed.
@@ -132,7 +134,7 @@ def run() -> dict[str, float]:
     d = np.array(deficits)
     ok = [x for x, _ in placed]
     # By the judge's own geometry (not the planner's numbers): under the reference's minimum
-    # (70 % of its own pedicle axis), longer than 80 % of the line's own path (and not 3 mm
+    # (70 % of the pedicle axis by sections, rounded up to the catalogue), longer than 80 % of the line's own path (and not 3 mm
     # short of the cortex), the direction diverging in the vertebra frame.
     short = [r["name"] for _, r in placed if not r["length"] >= r["ref_min"] - 1e-9]
     long_ = [

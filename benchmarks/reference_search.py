@@ -25,14 +25,15 @@ its own (below).
 **Its own rules** (a surgeon's, restated here): medial 0-50 deg (convergent), sagittal -20 to
 20 deg from the superior endplate, the entry through the posterior elements (behind the canal's
 posterior wall), the whole circumference in bone within 10 mm of the entry, grade A and the
-margin by the judge. **Its own length rule**: the pedicle axis is the line, among all it
-screens, that keeps the most bone about it through the pedicle (the largest smallest depth
-from 2 mm past its entry to 10 mm short of the anterior cortex, on a line that reaches the
-body); the depth D is the median path to the anterior cortex of the lines within 0.25 mm of
-that room. The shortest acceptable screw is the catalogue length nearest 70 % of D (a tie: the
-longer), never below the level minimum; the longest the longest within 80 % of D; every screw
-also within 80 % of its own line's path; where the minimum is above 80 % of D, the minimum only,
-stopping 3 mm short of the cortex (Krag et al. 1988; the planner's rule, written again).
+margin by the judge. **Its own length rule**: the depth D is the pedicle axis's, measured by
+sections and a ray cast (:mod:`benchmarks.pedicle_slices`: the line through the centroids of
+the pedicle's coronal sections about its isthmus, from the posterior cortex to the anterior
+cortex; Zindrick et al. 1987), not by the judge's inside test on the line of most room (that
+line is not the pedicle's: see :func:`_pedicle_rule`). The shortest acceptable screw is the
+shortest catalogue length that reaches 70 % of D (rounded up), never below the level minimum;
+the longest the longest within 80 % of D; every screw also within 80 % of its own line's path;
+where the minimum is above 80 % of D, the minimum only, stopping 3 mm short of the cortex
+(Krag et al. 1988; the planner's rule, written again).
 
 1. **Entries over the whole posterior surface** of the side: the mesh's surface sampled every
    ``ENTRY_MM`` behind the canal's posterior wall on this side of the midline, times every
@@ -61,6 +62,7 @@ import trimesh
 from scipy import ndimage
 
 from benchmarks.judge import Judge
+from benchmarks.pedicle_slices import slice_axis
 
 GRID_MM = 0.5
 STEP_MM = 0.5
@@ -73,10 +75,7 @@ SHORTEST_FRACTION = 0.7
 LONGEST_FRACTION = 0.8
 TIP_CLEARANCE_MM = 3.0
 BACK_MM = 15.0  # a line's entry is searched from this far behind its sampled surface point
-SETTLE_MM = 2.0  # the pedicle axis's room is read from this past its entry ...
-BODY_TIP_MM = 10.0  # ... to this short of the anterior cortex
-BODY_REACH_MM = 20.0  # a pedicle line ends this far in front of the canal's posterior wall
-AXIS_BAND_MM = 0.25  # lines within this of the most room are the pedicle axis
+SETTLE_MM = 2.0  # a screw's margin is screened from this past its full entry
 SNAP_STEP_MM = 0.1  # the exact entry and path: the judge's inside test every 0.1 mm
 SLACK_MM = 0.35  # a fitting line's depth on the grid may read this much under the true one
 JUDGED_LINES = 24  # screened lines graded per size and length
@@ -115,14 +114,12 @@ class LengthRule:
 
 def length_rule(depth_mm: float, lengths: tuple[float, ...], level_min_mm: float):
     """The reference's :class:`LengthRule` for a depth, or None (no length fits)."""
-    floor = [n for n in lengths if n >= level_min_mm - 1e-9]
-    if not floor:
+    # The shortest catalogue length at or above 70 % of the depth and the level minimum: a
+    # floor, rounded up (the nearest length may lie 2.5 mm under 70 %).
+    reaching = [n for n in lengths if n >= max(SHORTEST_FRACTION * depth_mm, level_min_mm) - 1e-9]
+    if not reaching:
         return None
-    aim = SHORTEST_FRACTION * depth_mm
-    low = max(min(lengths[::-1], key=lambda n: abs(n - aim)), floor[0])
-    within = [n for n in lengths if n <= LONGEST_FRACTION * depth_mm + 1e-9]
-    if within and within[-1] < low and within[-1] >= floor[0]:
-        low = within[-1]  # the nearest is above 80 %: the longest within it
+    low = min(reaching)
     allowed = tuple(n for n in lengths if low <= n <= LONGEST_FRACTION * depth_mm + 1e-9)
     if allowed:
         return LengthRule(depth_mm, allowed, level_min_mm, False)
@@ -223,25 +220,11 @@ def _line_depths(field: _Field, e: np.ndarray, dirs: np.ndarray, reach: float, a
     return g, ahead, path, y <= arch_y, ok
 
 
-def _axis_room(g, along, path, front, ok, dirs, arch_y, e) -> np.ndarray:
-    """Each line's room through the pedicle (its smallest depth from ``SETTLE_MM`` past the
-    entry to ``BODY_TIP_MM`` short of the anterior cortex); -inf for a line that does not
-    reach the body."""
-    span = (along[None, :] >= SETTLE_MM) & (along[None, :] <= path[:, None] - BODY_TIP_MM)
-    room = np.where(span, g, np.inf).min(axis=1)
-    end_y = e[1] + path * dirs[:, 1]
-    reaches = ok & front.any(axis=1) & (end_y <= arch_y - BODY_REACH_MM) & span.any(axis=1)
-    return np.where(reaches, room, -np.inf)
-
-
 def _screen(field, entries, dirs, lengths, radii, margin, arch_y):
-    """Per line (E * D): the pedicle axis's room and path, and a function that gives, for a
-    length rule, per line and length the largest radius index that passes (-1)."""
+    """Per line (E * D): its path, and a function that gives, for a length rule, per line and
+    length the largest radius index that passes (-1)."""
     reach = max(lengths) / LONGEST_FRACTION + 8.0
     per_entry = [_line_depths(field, e, dirs, reach, arch_y) for e in entries]
-    room = np.concatenate(
-        [_axis_room(*x, dirs, arch_y, e) for x, e in zip(per_entry, entries, strict=True)]
-    )
     paths = np.concatenate([x[2] for x in per_entry])
 
     def fits(rule: LengthRule) -> np.ndarray:
@@ -253,7 +236,7 @@ def _screen(field, entries, dirs, lengths, radii, margin, arch_y):
             best[rows] = _radius_fits(g, along, front, ok, length_ok, n_arr, radii, margin)
         return best
 
-    return room, paths, fits
+    return paths, fits
 
 
 def _radius_fits(g, along, front, ok, length_ok, n_arr, radii, margin) -> np.ndarray:
@@ -363,13 +346,22 @@ class _Search:
         return out
 
 
-def _pedicle_rule(room, paths, lengths, level_min_mm) -> LengthRule | None:
-    """The reference's length rule from its own pedicle axis: the lines within
-    ``AXIS_BAND_MM`` of the most room, their median path."""
-    if not np.isfinite(room).any():
+def _pedicle_rule(mesh_ct, T_vertebra_ct, side, lengths, level_min_mm) -> LengthRule | None:
+    """The reference's length rule from the pedicle axis by sections
+    (:func:`benchmarks.pedicle_slices.slice_axis`); None where the sections show no pedicle.
+
+    Not the line of most room among the screened lines (this module's rule until issue 36's
+    last figure): on the shared human L2 the most room (2.2-2.5 mm) is flat within 0.25 mm
+    over lines from two entries 10 mm apart, the pedicle's posterior surface (y 35-37 mm) and
+    the top of the superior articular process behind it (y 46 mm, the line running 14-20 deg
+    caudal), so the median path of that band read 52 mm on the left and 62 mm on the right of
+    a mesh symmetric to 0.7 mm: the extra 10 mm were the articular process, not the pedicle.
+    The pedicle axis by its sections reads 54.7 and 54.6 mm there."""
+    try:
+        depth = slice_axis(mesh_ct, T_vertebra_ct, side).depth_mm
+    except ValueError:
         return None
-    axis = room >= room.max() - AXIS_BAND_MM
-    return length_rule(float(np.median(paths[axis])), lengths, level_min_mm)
+    return length_rule(depth, lengths, level_min_mm) if np.isfinite(depth) else None
 
 
 def reference_screw(
@@ -403,8 +395,8 @@ def reference_screw(
     M, G = (x.ravel() for x in np.meshgrid(medial, sagittal, indexing="ij"))
     dirs = _direction(sign, M, G)
     radii = np.array(diameters) / 2.0
-    room, paths, fits = _screen(field, entries, dirs, lengths, radii, margin_mm, arch_front_y_mm)
-    rule = _pedicle_rule(room, paths, lengths, level_min_mm)
+    paths, fits = _screen(field, entries, dirs, lengths, radii, margin_mm, arch_front_y_mm)
+    rule = _pedicle_rule(mesh_ct, T_vertebra_ct, side, lengths, level_min_mm)
     none = ReferenceScrew(0.0, 0.0, np.full(3, np.nan), np.full(3, np.nan), 0.0, len(paths), rule)
     if rule is None:
         return none

@@ -61,6 +61,33 @@ def test_every_planned_screw_passes_the_judge_with_the_margin(plans):
             assert t.info["medial_angle_deg"] >= 0.0
 
 
+def test_placed_screws_reach_70_percent_of_the_pedicle_axis_measured_by_sections(plans):
+    """The length rule checked by geometry the planner does not share: the pedicle axis by
+    coronal sections and a ray cast (benchmarks.pedicle_slices). On the shared human L2 (a mean
+    shape, mirror-symmetric to 0.7 mm) both sides read the same depth, 53-57 mm (the judge's
+    former axis, the line of most room, read 52 and 62 mm: the superior articular process
+    behind the pedicle), the reference's minimum is the same both sides, and every planned
+    screw reaches 70 % of it (rounded up: the planner never takes the nearest length below)."""
+    from benchmarks.pedicle_slices import slice_axis
+    from benchmarks.reference_search import length_rule
+
+    mesh, plan = plans["L2"]
+    lengths = (20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0, 55.0, 60.0)
+    depth = {}
+    for t in plan.trajectories:
+        axis = slice_axis(mesh, plan.frame.T_vertebra_ct, t.info["side"])
+        depth[t.info["side"]] = axis.depth_mm
+        assert 0.0 <= axis.medial_deg <= 30.0 and axis.spread_mm[1] - axis.spread_mm[0] < 5.0
+        assert not t.info["warnings"], t.info["warnings"]
+        assert t.screw.length_mm >= 0.7 * axis.depth_mm, (t.name, axis.depth_mm)
+        assert t.screw.length_mm >= length_rule(axis.depth_mm, lengths, 35.0).minimum_mm
+    assert set(depth) == {"left", "right"}
+    assert 53.0 <= min(depth.values()) and max(depth.values()) <= 57.0, depth
+    assert abs(depth["left"] - depth["right"]) <= 1.5, depth
+    rules = [length_rule(d, lengths, 35.0) for d in depth.values()]
+    assert rules[0].minimum_mm == rules[1].minimum_mm == 40.0
+
+
 def test_a_second_body_is_refused_and_a_cavity_named(tmp_path):
     """Two vertebrae in one mesh: refused naming the second body (one line, exit 2 from the
     command, nothing written); a void inside the body: named in every screw's notes."""

@@ -19,22 +19,26 @@ from navigation.screws import Catalogue
 
 
 def test_length_rule_is_bounded_below_by_the_pedicle_axis_depth_and_the_level():
-    """The shortest acceptable screw is the catalogue length nearest 70 % of the axis's
-    depth, never under the level's minimum; the longest is within 80 %."""
+    """The shortest acceptable screw is the shortest catalogue length that reaches 70 % of the
+    axis's depth (rounded up, never to the nearest below it), never under the level's minimum;
+    the longest is within 80 %; where no length lies between, the minimum alone if it stops
+    3 mm short of the anterior cortex, else refused."""
     c = load_catalogue()  # 20-60 mm in 5 mm steps; lumbar 35, thoracic 25, porcine 20
-    w, _ = length_window(60.0, "lumbar", c, 0.8)  # 42 -> 40; 48 -> 45
-    assert w.lengths_mm == (45.0, 40.0) and w.minimum_mm == 40.0
-    w, _ = length_window(66.0, "lumbar", c, 0.8)  # 46.2 -> 45; 52.8 -> 50
-    assert w.lengths_mm == (50.0, 45.0)
-    w, _ = length_window(75.0, "thoracic", c, 0.8)  # 52.5 -> 55 (a tie: the longer); 60
-    assert w.lengths_mm == (60.0, 55.0)
-    w, _ = length_window(68.0, "lumbar", c, 0.8)  # 47.6 -> 50; 54.4 -> 50
+    w, _ = length_window(60.0, "lumbar", c, 0.8)  # 42 -> 45; 48 -> 45
+    assert w.lengths_mm == (45.0,) and w.minimum_mm == 45.0
+    w, _ = length_window(66.0, "lumbar", c, 0.8)  # 46.2 -> 50; 52.8 -> 50
     assert w.lengths_mm == (50.0,)
-    # The nearest above 80 %: the longest within 80 %.
-    w, _ = length_window(51.0, "lumbar", c, 0.8)  # 35.7 -> 35; 40.8 -> 40
-    assert w.lengths_mm == (40.0, 35.0)
+    w, _ = length_window(75.0, "thoracic", c, 0.8)  # 52.5 -> 55; 60
+    assert w.lengths_mm == (60.0, 55.0)
+    w, _ = length_window(64.0, "lumbar", c, 0.8)  # 44.8 -> 45; 51.2 -> 50
+    assert w.lengths_mm == (50.0, 45.0)
+    w, _ = length_window(51.0, "lumbar", c, 0.8)  # 35.7 -> 40; 40.8 -> 40
+    assert w.lengths_mm == (40.0,)
     w, _ = length_window(48.0, "lumbar", c, 0.8)  # 33.6 -> 35; 38.4 -> 35
     assert w.lengths_mm == (35.0,)
+    # No length between 70 and 80 %: the minimum alone (never the 40 mm under 70 % of 58).
+    w, _ = length_window(58.0, "lumbar", c, 0.8)  # 40.6 -> 45; 46.4 -> 45
+    assert w.lengths_mm == (45.0,) and not w.allows(40.0, 80.0)
     # The level minimum above 80 % of the depth: the minimum if it stops 3 mm short.
     w, _ = length_window(40.0, "lumbar", c, 0.8)
     assert w.lengths_mm == (35.0,) and w.level_min_mm == 35.0
@@ -43,13 +47,31 @@ def test_length_rule_is_bounded_below_by_the_pedicle_axis_depth_and_the_level():
     w, why = length_window(37.0, "lumbar", c, 0.8)
     assert w is None and "37.0 mm deep" in why and "35 mm" in why
     # A porcine vertebra (body taller than deep): the porcine minimum, the fraction rule.
-    w, _ = length_window(30.0, "lumbar", c, 0.8, porcine=True)
+    w, _ = length_window(28.0, "lumbar", c, 0.8, porcine=True)  # 19.6 -> 20; 22.4
     assert w.lengths_mm == (20.0,)
+    # 31 mm deep (bench_sizing's pig L2 by sections): 21.7 -> 25, above 80 % (24.8) and
+    # 3 mm short of the cortex: 25 alone; the nearest, 20 mm, is 65 % of it.
+    w, _ = length_window(31.0, "lumbar", c, 0.8, porcine=True)
+    assert w.lengths_mm == (25.0,) and w.allows(25.0, 28.0) and not w.allows(20.0, 40.0)
+    w, why = length_window(27.0, "lumbar", c, 0.8, porcine=True)  # 18.9 -> 20; 21.6
+    assert w.lengths_mm == (20.0,)
+    w, why = length_window(36.5, "lumbar", c, 0.8, porcine=True)  # 25.55 -> 30; 29.2
+    assert w.lengths_mm == (30.0,)  # 30 alone: 3 mm short of the cortex (33.5)
+    w, why = length_window(22.0, "lumbar", c, 0.8, porcine=True)  # the 20 mm minimum > 19
+    assert w is None and "22.0 mm deep" in why and "20 mm" in why
     w, _ = length_window(30.0, "lumbar", c, 0.8)  # the same depth, human: refused
     assert w is None
+    # The longest catalogue screw short of 70 %: refused, naming it.
+    w, why = length_window(90.0, "lumbar", c, 0.8)
+    assert w is None and "60 mm" in why and "70 %" in why
     # A catalogue's own minima replace the defaults.
     own = Catalogue(c.diameters_mm, c.lengths_mm, "", {"lumbar": 40})
     assert length_window(48.0, "lumbar", own, 0.8)[0].lengths_mm == (40.0,)
+    # Every window's shortest reaches 70 % of its depth (the rule's floor), 20-90 mm.
+    for depth in np.arange(20.0, 90.0, 0.25):
+        for region, porcine in (("lumbar", False), ("thoracic", False), ("lumbar", True)):
+            w, _ = length_window(float(depth), region, c, 0.8, porcine)
+            assert w is None or min(w.lengths_mm) >= 0.7 * depth - 1e-9, (depth, region)
 
 
 def test_a_line_too_short_for_the_minimum_is_no_candidate():
@@ -58,8 +80,8 @@ def test_a_line_too_short_for_the_minimum_is_no_candidate():
     c = load_catalogue()
     w, _ = length_window(60.0, "lumbar", c, 0.8)
     assert not w.allows(40.0, 28.0) and not w.allows(20.0, 28.0)
-    assert w.allows(45.0, 56.25) and not w.allows(45.0, 56.0) and w.allows(40.0, 50.0)
-    assert not w.allows(35.0, 70.0) and w.lengths_mm == (45.0, 40.0)
+    assert w.allows(45.0, 56.25) and not w.allows(45.0, 56.0) and not w.allows(40.0, 50.0)
+    assert not w.allows(35.0, 70.0) and w.lengths_mm == (45.0,)
     w, _ = length_window(40.0, "lumbar", c, 0.8)  # the minimum, 3 mm short of the cortex
     assert w.allows(35.0, 38.0) and not w.allows(35.0, 37.9)
 

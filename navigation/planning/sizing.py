@@ -6,13 +6,13 @@ from below, not the line: the depth D is the path from the entry to the anterior
 vertebra's own pedicle axis (the line through the isthmus centre along the pedicle, turned to
 converge: medial >= 0), or the corridor's chord where that is longer, measured before any screw
 line is chosen. The shortest acceptable screw
-is the catalogue length nearest ``DEPTH_FRACTION`` (70 %) of D (within half a catalogue step of
-it; rounding up would leave a window of one length), never below the
-catalogue's level minimum (lumbar and sacral 35 mm, thoracic 25 mm, a porcine vertebra 20 mm);
-the longest is the longest within ``length_fraction`` (80 %) of D. Where no catalogue length lies
-between 70 and 80 % of D, the longest within 80 %; where the level minimum is above 80 % of D,
-the minimum itself if it stops ``TIP_CLEARANCE_MM`` short of the cortex, else the side is
-refused with the depth and the minimum. Every screw keeps the rule on its own line too: a line
+is the shortest catalogue length that reaches ``DEPTH_FRACTION`` (70 %) of D (rounded up: the
+length nearest 70 % could be 2.5 mm short of it, a 20 mm screw in a 31 mm porcine axis, 65 %),
+never below the catalogue's level minimum (lumbar and sacral 35 mm, thoracic 25 mm, a porcine
+vertebra 20 mm); the longest is the longest within ``length_fraction`` (80 %) of D. Where that
+minimum is above 80 % of D (no catalogue length between 70 and 80 %, or the level minimum
+longer), the minimum itself if it stops ``TIP_CLEARANCE_MM`` short of the cortex, else the side
+is refused with the depth and the minimum. Every screw keeps the rule on its own line too: a line
 whose path is too short for the minimum (a diverging line whose chord is 28 mm) is no candidate,
 so no screw is ever planned short. Between the lengths, **diameter comes first** (pull-out
 strength grows with the diameter); then the longest length that keeps the margin.
@@ -149,24 +149,25 @@ def length_window(
     """The catalogue lengths a pedicle whose axis is ``depth_mm`` deep may take (longest
     first), or None and why not.
 
-    The shortest acceptable is the catalogue length nearest ``DEPTH_FRACTION`` of the depth
-    (where that is above ``fraction`` of it, the longest within ``fraction``), never below the
-    level's minimum; the longest is the longest within
-    ``fraction``, or the minimum itself when it is longer and stops ``TIP_CLEARANCE_MM`` short
-    of the anterior cortex."""
+    The shortest acceptable is the shortest catalogue length at or above ``DEPTH_FRACTION``
+    of the depth and the level's minimum; the longest is the longest within ``fraction``, or
+    the minimum itself when it is longer and stops ``TIP_CLEARANCE_MM`` short of the anterior
+    cortex."""
     lengths = catalogue.lengths_mm
     level_min = level_minimum_mm(region, catalogue, porcine)
-    top = catalogue.longest_length(fraction * depth_mm)
-    # The catalogue length nearest 70 % of the depth (a tie: the longer): 5 mm steps put the
-    # shortest within 2.5 mm of it, where rounding up would leave a one-length window.
-    aim = DEPTH_FRACTION * depth_mm
-    low = min(lengths[::-1], key=lambda n: abs(n - aim))
-    if top is not None:
-        low = min(low, top)
-    floor = [n for n in lengths if n >= level_min - 1e-9]
-    if not floor:
+    if not any(n >= level_min - 1e-9 for n in lengths):
         return None, f"the catalogue has no screw of the level's {level_min:.0f} mm minimum"
-    low = max(low, floor[0])
+    # Rounded up, never to the nearest: the minimum is a floor (a screw under 70 % of the
+    # axis's depth is not acceptable), and with 5 mm steps the nearest may lie 2.5 mm under it.
+    aim = DEPTH_FRACTION * depth_mm
+    reaching = [n for n in lengths if n >= max(aim, level_min) - 1e-9]
+    if not reaching:
+        return None, (
+            f"the pedicle axis is {depth_mm:.1f} mm deep to the anterior cortex: the catalogue's "
+            f"longest screw ({max(lengths):.0f} mm) is short of {100 * DEPTH_FRACTION:.0f} % of it"
+        )
+    low = min(reaching)
+    top = catalogue.longest_length(fraction * depth_mm)
     if top is None or top < low:
         if low > depth_mm - TIP_CLEARANCE_MM:
             return None, (
