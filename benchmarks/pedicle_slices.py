@@ -12,9 +12,14 @@ isthmus centre, its length from the posterior cortex to the anterior cortex of t
    left and a right piece the canal separates them, and each piece is that side's pedicle (with
    the root of its arch). The **isthmus** is the smallest piece; the **pedicle** the run of
    pieces about it no larger than ``PEDICLE_AREA_RATIO`` times the isthmus.
-2. The **axis** is the straight line fitted (least squares) to the pieces' centroids over that
-   run; where it diverges (lateral toward the front) it is turned to 0 deg medial, as the
-   planner's and the reference's convergent axes are.
+2. The **axis** lies in the plane of the superior endplate through the isthmus (the axial CT
+   cut on which Zindrick and Ebraheim measure the pedicle's transverse angle and chord: the
+   vertebra frame's sagittal angle 0); its medial angle is that of the straight line fitted
+   (least squares) to the pieces' centroids over the run, in that plane; where it diverges
+   (lateral toward the front) it is turned to 0 deg medial, as the planner's and the
+   reference's convergent axes are. The centroids' rise and fall is not used: the superior
+   articular process and the transverse process's root enter the posterior sections and tilt
+   it (20-26 deg on the shared human L3 and L4, a line out through the endplate).
 3. The **depth** is the chord of that line through the bone, by a ray cast on the raw triangles
    (trimesh's ray-triangle test, every crossing): from the last surface crossing behind the
    isthmus (the posterior cortex, the entry) to the first in front of it (the anterior cortex).
@@ -147,10 +152,9 @@ def slice_axis(mesh_ct: trimesh.Trimesh, T_vertebra_ct: np.ndarray, side: str) -
     # The least-squares line: x and z as functions of y (the sections are planes of y).
     ys = pts[:, 1]
     slope_x = np.polyfit(ys, pts[:, 0], 1)[0] if len(ys) >= 2 else 0.0
-    slope_z = np.polyfit(ys, pts[:, 2], 1)[0] if len(ys) >= 2 else 0.0
     # Going anterior (y decreasing) x changes by -slope_x per mm; medial is toward -sign * x.
     medial = max(float(np.arctan(sign * slope_x)), 0.0)
-    sagittal = float(np.arctan(-slope_z * np.cos(medial)))
+    sagittal = 0.0
     d = _direction(sign, medial, sagittal)
     back, front = _chord(mesh_v, isthmus, d)
     spread = []
