@@ -134,9 +134,13 @@ def run() -> dict[str, float]:
     d = np.array(deficits)
     ok = [x for x, _ in placed]
     # By the judge's own geometry (not the planner's numbers): under the reference's minimum
-    # (70 % of the pedicle axis by sections, rounded up to the catalogue), longer than 80 % of the line's own path (and not 3 mm
-    # short of the cortex), the direction diverging in the vertebra frame.
-    short = [r["name"] for _, r in placed if not r["length"] >= r["ref_min"] - 1e-9]
+    # (70 % of the pedicle axis by sections, rounded up to the catalogue), longer than 80 % of
+    # the line's own path (and not 3 mm short of the cortex), the direction diverging in the
+    # vertebra frame.
+    # A side whose sections give no length rule (no pedicle in them, or too short an axis for
+    # any catalogue length) is listed as unmeasured, never counted as meeting the rule.
+    unmeasured = [r["name"] for _, r in placed if not np.isfinite(r["ref_min"])]
+    short = [r["name"] for _, r in placed if r["length"] < r["ref_min"] - 1e-9]
     long_ = [
         r["name"]
         for _, r in placed
@@ -149,6 +153,7 @@ def run() -> dict[str, float]:
         "sides": len(d),
         "judge_grade_a": float(np.mean(ok)),
         "short": len(short),
+        "unmeasured": len(unmeasured),
         "long": len(long_),
         "diverging": len(diverging),
         "disagreements": len(disagree),
@@ -163,7 +168,8 @@ def run() -> dict[str, float]:
         (
             f"placed screws graded A with the {TOL.margin_mm:.1f} mm margin by the judge",
             f"{100 * res['judge_grade_a']:.0f} % of {len(ok)}",
-            f"under the judge's minimum length: {', '.join(short) or 'none'}; past 80 % of the "
+            f"under the judge's minimum length: {', '.join(short) or 'none'} (no rule by the "
+            f"sections: {', '.join(unmeasured) or 'none'}); past 80 % of the "
             f"line's path: {', '.join(long_) or 'none'}; medial < 0: "
             f"{', '.join(diverging) or 'none'}",
             "100 %; none; none; none",

@@ -26,9 +26,9 @@ its own (below).
 20 deg from the superior endplate, the entry through the posterior elements (behind the canal's
 posterior wall), the whole circumference in bone within 10 mm of the entry, grade A and the
 margin by the judge. **Its own length rule**: the depth D is the pedicle axis's, measured by
-sections and a ray cast (:mod:`benchmarks.pedicle_slices`: the line through the centroids of
-the pedicle's coronal sections about its isthmus, from the posterior cortex to the anterior
-cortex; Zindrick et al. 1987), not by the judge's inside test on the line of most room (that
+sections and a ray cast (:mod:`benchmarks.pedicle_slices`: the line through the isthmus in the
+superior endplate's plane, turned as the centroids of the pedicle's coronal sections about it,
+from the posterior cortex to the anterior cortex; Zindrick et al. 1987), not by the judge's inside test on the line of most room (that
 line is not the pedicle's: see :func:`_pedicle_rule`). The shortest acceptable screw is the
 shortest catalogue length that reaches 70 % of D (rounded up), never below the level minimum;
 the longest the longest within 80 % of D; every screw also within 80 % of its own line's path;
@@ -356,7 +356,7 @@ def _pedicle_rule(mesh_ct, T_vertebra_ct, side, lengths, level_min_mm) -> Length
     the top of the superior articular process behind it (y 46 mm, the line running 14-20 deg
     caudal), so the median path of that band read 52 mm on the left and 62 mm on the right of
     a mesh symmetric to 0.7 mm: the extra 10 mm were the articular process, not the pedicle.
-    The pedicle axis by its sections reads 54.7 and 54.6 mm there."""
+    The pedicle axis by its sections reads 55.5 and 55.2 mm there."""
     try:
         depth = slice_axis(mesh_ct, T_vertebra_ct, side).depth_mm
     except ValueError:
