@@ -45,6 +45,20 @@ def test_every_level_is_planned_in_bone_and_on_the_true_axis(phantom_dir):
             assert p.screw.diameter_mm <= p.info["isthmus_width_mm"] - 2 * 1.0 + 1e-9
             # Short of the anterior cortex: the tip stays inside the bone.
             assert p.screw.length_mm < p.info["path_to_anterior_cortex_mm"]
+            # Issue 36's length rule on the phantom's drawn pedicle axis (its ground truth, a
+            # ray cast on the raw triangles: no code of the planner's): at least 70 % of its
+            # chord from the posterior to the anterior cortex.
+            assert p.screw.length_mm >= 0.7 * _chord(mesh, gt["isthmus_center_mm"], axis)
+
+
+def _chord(mesh, through, d) -> float:
+    """The line through ``through`` along ``d`` (ct, mm): its chord through the bone, from the
+    last surface crossing behind the point to the first ahead of it (trimesh's ray test)."""
+    d = np.asarray(d, float) / np.linalg.norm(d)
+    origin = np.asarray(through, float) - 200.0 * d
+    hits, _, _ = mesh.ray.intersects_location(origin[None], d[None], multiple_hits=True)
+    s = (hits - through) @ d
+    return float(s[s > 0].min() - s[s < 0].max())
 
 
 def test_grades():

@@ -82,7 +82,7 @@ def test_placed_screws_reach_70_percent_of_the_pedicle_axis_measured_by_sections
         assert t.screw.length_mm >= 0.7 * axis.depth_mm, (t.name, axis.depth_mm)
         assert t.screw.length_mm >= length_rule(axis.depth_mm, lengths, 35.0).minimum_mm
     assert set(depth) == {"left", "right"}
-    assert 53.0 <= min(depth.values()) and max(depth.values()) <= 57.0, depth
+    assert min(depth.values()) >= 53.0 and max(depth.values()) <= 57.0, depth
     assert abs(depth["left"] - depth["right"]) <= 1.5, depth
     rules = [length_rule(d, lengths, 35.0) for d in depth.values()]
     assert rules[0].minimum_mm == rules[1].minimum_mm == 40.0
