@@ -21,6 +21,7 @@ BENCHES: dict[str, tuple[str, ...]] = {
     "navigation": ("run",),
     "planning": ("run",),
     "sizing": ("run",),
+    "length_rule": ("run",),
     "safety": ("run",),
     "study": ("run", "registration_comparison"),
     "sensitivity": ("run",),
