@@ -28,8 +28,9 @@ posterior wall), the whole circumference in bone within 10 mm of the entry, grad
 margin by the judge. **Its own length rule**: the depth D is the pedicle axis's, measured by
 sections and a ray cast (:mod:`benchmarks.pedicle_slices`: the line through the isthmus in the
 superior endplate's plane, turned as the centroids of the pedicle's coronal sections about it,
-from the posterior cortex to the anterior cortex; Zindrick et al. 1987), not by the judge's inside test on the line of most room (that
-line is not the pedicle's: see :func:`_pedicle_rule`). The shortest acceptable screw is the
+from the posterior cortex to the anterior cortex; Zindrick et al. 1987), not by the judge's
+inside test on the line of most room (that line is not the pedicle's: see
+:func:`_pedicle_rule`). The shortest acceptable screw is the
 shortest catalogue length that reaches 70 % of D (rounded up), never below the level minimum;
 the longest the longest within 80 % of D; every screw also within 80 % of its own line's path;
 where the minimum is above 80 % of D, the minimum only, stopping 3 mm short of the cortex
