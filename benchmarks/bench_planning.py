@@ -62,76 +62,70 @@ def _steps(a, b) -> int:
     ) + abs(c.lengths_mm.index(a.screw.length_mm) - c.lengths_mm.index(b.screw.length_mm))
 
 
-def run() -> dict[str, float]:
-    rows, res, times, loads, cpus = [], {}, [], [], []
-    with tempfile.TemporaryDirectory() as tmp:
-        vertebrae = _vertebrae(Path(tmp))
-        plans = {}
-        for name, path in vertebrae:
-            mesh = load_mesh(path)
-            t0, c0 = time.perf_counter(), time.process_time()
-            plans[name] = (mesh, plan_vertebra(mesh, name.split()[-1]))
-            times.append(time.perf_counter() - t0)
-            cpus.append(
-                time.process_time() - c0
-            )  # all its threads: the figure a busy machine keeps
-            loads.append(median_seconds(lambda path=path: load_mesh(path), 1))
-        grades, margins, human_medial, refused = [], [], {}, []
-        for name, (_, trajectories) in plans.items():
-            for t in trajectories:
-                i, m = t.info, t.info["margins"]
-                if i["warnings"]:  # no screw meets the rule: refused, nothing placed
-                    refused.append(t.name)
-                    rows.append((f"{name} {i['side']}", "refused", i["warnings"][0], ""))
-                    continue
-                grades.append(m["grade"])
-                margins.append(m["margin_mm"])
-                if name.startswith("human"):
-                    human_medial.setdefault(name.split()[-1], []).append(i["medial_angle_deg"])
-                if name.startswith("human") or name.startswith("pig s1") or m["grade"] != "A":
-                    rows.append(
-                        (
-                            f"{name} {i['side']}",
-                            f"{t.screw.name}, medial {i['medial_angle_deg']:.0f}, sagittal "
-                            f"{i['sagittal_angle_deg']:.0f} deg",
-                            f"grade {m['grade']}, margin {m['margin_mm']:.2f} mm",
-                            f"published human {PUBLISHED_MEDIAL_DEG[name.split()[-1]]}"
-                            if name.startswith("human")
-                            else _porcine_angle(name.split()[-1]),
-                        )
+def _plan_all(vertebrae) -> tuple[dict, list, list, list]:
+    """Each vertebra planned (name -> (mesh, trajectories)), with its wall and CPU time (all its
+    threads: the figure a busy machine keeps) and its mesh's load time."""
+    plans, times, cpus, loads = {}, [], [], []
+    for name, path in vertebrae:
+        mesh = load_mesh(path)
+        t0, c0 = time.perf_counter(), time.process_time()
+        plans[name] = (mesh, plan_vertebra(mesh, name.split()[-1]))
+        times.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+        loads.append(median_seconds(lambda path=path: load_mesh(path), 1))
+    return plans, times, cpus, loads
+
+
+def _screw_rows(plans: dict):
+    """The table's rows per side (human, pig s1 and any screw not graded A; refusals), the
+    placed screws' grades and margins, the human medial angles by level, the refused sides."""
+    rows, grades, margins, human_medial, refused = [], [], [], {}, []
+    for name, (_, trajectories) in plans.items():
+        for t in trajectories:
+            i, m = t.info, t.info["margins"]
+            if i["warnings"]:  # no screw meets the rule: refused, nothing placed
+                refused.append(t.name)
+                rows.append((f"{name} {i['side']}", "refused", i["warnings"][0], ""))
+                continue
+            grades.append(m["grade"])
+            margins.append(m["margin_mm"])
+            if name.startswith("human"):
+                human_medial.setdefault(name.split()[-1], []).append(i["medial_angle_deg"])
+            if name.startswith("human") or name.startswith("pig s1") or m["grade"] != "A":
+                rows.append(
+                    (
+                        f"{name} {i['side']}",
+                        f"{t.screw.name}, medial {i['medial_angle_deg']:.0f}, sagittal "
+                        f"{i['sagittal_angle_deg']:.0f} deg",
+                        f"grade {m['grade']}, margin {m['margin_mm']:.2f} mm",
+                        f"published human {PUBLISHED_MEDIAL_DEG[name.split()[-1]]}"
+                        if name.startswith("human")
+                        else _porcine_angle(name.split()[-1]),
                     )
-        # Invariance on the human vertebrae and one pig level.
-        checks = []
-        subjects = [n for n in plans if n.startswith("human")] + ["pig s1 L3"]
-        for name in subjects:
-            mesh, base = plans[name]
-            for axis in "xyz":
-                for deg in (10.0, 20.0, 30.0):
-                    moved, T = moved_copy(mesh, axis, deg)
-                    for a, b in zip(base, plan_vertebra(moved, name.split()[-1]), strict=True):
-                        de = np.linalg.norm(T[:3, :3] @ a.entry_ct + T[:3, 3] - b.entry_ct)
-                        cos = np.clip((T[:3, :3] @ a.direction) @ b.direction, -1.0, 1.0)
-                        checks.append(
-                            (de, np.degrees(np.arccos(cos)), a.screw == b.screw, _steps(a, b))
-                        )
-    checks = np.array(checks, dtype=float)
-    ok = (checks[:, 0] < 2.0) & (checks[:, 1] < 3.0) & (checks[:, 2] > 0)
-    res.update(
-        plan_s=float(np.median(times)),
-        plan_max_s=float(np.max(times)),
-        plan_cpu_s=float(np.median(cpus)),
-        load_s=float(np.median(loads)),
-        grade_a=float(np.mean([g == "A" for g in grades])),
-        margin_min=float(np.min(margins)),
-        invariant=float(np.mean(ok)),
-        entry_median=float(np.median(checks[:, 0])),
-        entry_p90=float(np.percentile(checks[:, 0], 90)),
-        angle_median=float(np.median(checks[:, 1])),
-        angle_p90=float(np.percentile(checks[:, 1], 90)),
-        same_screw=float(np.mean(checks[:, 2])),
-        pose_invariant=float(np.mean((checks[:, 0] < 2.0) & (checks[:, 1] < 3.0))),
-        one_step=float(np.mean(checks[:, 3] <= 1)),
-    )
+                )
+    return rows, grades, margins, human_medial, refused
+
+
+def _invariance(plans: dict) -> np.ndarray:
+    """The human vertebrae and one pig level planned again as copies turned 10-30 deg about
+    each axis: per screw, the entry's and the axis's change (mm, deg), the same screw, and the
+    catalogue steps apart."""
+    checks = []
+    for name in [n for n in plans if n.startswith("human")] + ["pig s1 L3"]:
+        mesh, base = plans[name]
+        for axis in "xyz":
+            for deg in (10.0, 20.0, 30.0):
+                moved, T = moved_copy(mesh, axis, deg)
+                for a, b in zip(base, plan_vertebra(moved, name.split()[-1]), strict=True):
+                    de = np.linalg.norm(T[:3, :3] @ a.entry_ct + T[:3, 3] - b.entry_ct)
+                    cos = np.clip((T[:3, :3] @ a.direction) @ b.direction, -1.0, 1.0)
+                    checks.append(
+                        (de, np.degrees(np.arccos(cos)), a.screw == b.screw, _steps(a, b))
+                    )
+    return np.array(checks, dtype=float)
+
+
+def _summary(res: dict, grades, refused, human_medial, checks, plans) -> list[tuple]:
     medial = {k: float(np.mean(v)) for k, v in human_medial.items()}
     summary = [
         (
@@ -169,6 +163,32 @@ def run() -> dict[str, float]:
             "<= 2 s",
         ),
     ]
+    return summary
+
+
+def run() -> dict[str, float]:
+    with tempfile.TemporaryDirectory() as tmp:
+        plans, times, cpus, loads = _plan_all(_vertebrae(Path(tmp)))
+        rows, grades, margins, human_medial, refused = _screw_rows(plans)
+        checks = _invariance(plans)
+    ok = (checks[:, 0] < 2.0) & (checks[:, 1] < 3.0) & (checks[:, 2] > 0)
+    res = {
+        "plan_s": float(np.median(times)),
+        "plan_max_s": float(np.max(times)),
+        "plan_cpu_s": float(np.median(cpus)),
+        "load_s": float(np.median(loads)),
+        "grade_a": float(np.mean([g == "A" for g in grades])),
+        "margin_min": float(np.min(margins)),
+        "invariant": float(np.mean(ok)),
+        "entry_median": float(np.median(checks[:, 0])),
+        "entry_p90": float(np.percentile(checks[:, 0], 90)),
+        "angle_median": float(np.median(checks[:, 1])),
+        "angle_p90": float(np.percentile(checks[:, 1], 90)),
+        "same_screw": float(np.mean(checks[:, 2])),
+        "pose_invariant": float(np.mean((checks[:, 0] < 2.0) & (checks[:, 1] < 3.0))),
+        "one_step": float(np.mean(checks[:, 3] <= 1)),
+    }
+    summary = _summary(res, grades, refused, human_medial, checks, plans)
     print_table("Planning on real and phantom vertebrae (issue 9)", rows + summary)
     print_table(
         "The surgeon's table: plans beside the published range (issue 36)", _published(plans)

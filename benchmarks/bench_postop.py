@@ -59,82 +59,73 @@ def load_shots(paths, ct, P_error=None):
     return out
 
 
-def run(trials: int = 20, out: str | None = None) -> dict:
-    from benchmarks.common import print_table
+def _measure(shots, rows, truth, missing, errors: dict, absent: list, seconds: list) -> None:
+    """Each screw measured with the refinement and with its lines alone: its head, tip and
+    axis errors against ``truth`` appended to ``errors``; the screw not placed counted in
+    ``absent`` ([found, of]); the refined check's time appended to ``seconds``."""
+    from navigation.imaging.postop import check_screws
+
+    for refine, key in ((True, "refined"), (False, "lines")):
+        t0 = time.perf_counter()
+        measured = check_screws(shots, rows, refine=refine)
+        if refine:
+            seconds.append(time.perf_counter() - t0)
+        for m in measured:
+            if m.name == missing:
+                absent[1] += refine
+                absent[0] += refine and m.status == "absent"
+                continue
+            head, tip, _ = truth[m.name]
+            w_true = (tip - head) / np.linalg.norm(tip - head)
+            w = (m.tip_ct - m.head_ct) / np.linalg.norm(m.tip_ct - m.head_ct)
+            errors[key].append(
+                (
+                    np.linalg.norm(m.head_ct - head),
+                    np.linalg.norm(m.tip_ct - tip),
+                    np.degrees(np.arccos(np.clip(w @ w_true, -1, 1))),
+                )
+            )
+
+
+def _wrong_inputs(ct, paths, rows, truth, rng, refusals: dict, moved_errors: list) -> None:
+    """A lateral whose recorded pose is 2 mm from where it was taken (across its beam, a
+    direction drawn per trial; the registration's or the tracking's error): aligned and
+    measured, its worst end error appended to ``moved_errors``. What must be refused (counted
+    in ``refusals``): 8 mm off (another pose); this CT turned upside down or flipped front to
+    back (another orientation)."""
     from common.errors import InputError
     from navigation.imaging.postop import check_screws, element_px
     from navigation.imaging.postop_shots import aligned
-    from phantoms.fluoroscopy import take_shots
     from robot.transforms import make_transform
 
-    ct, plans = _setup()
-    rows = [(t.name, t.entry_ct, t.tip_ct, t.screw.diameter_mm, t.screw.length_mm) for t in plans]
-    errors = {"refined": [], "lines": []}
-    absent_ok, absent_n, seconds = 0, 0, []
-    refusals = {"moved 2 mm": 0, "moved 8 mm": 0, "upside down": 0, "front to back": 0}
-    moved_errors = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for trial in range(trials):
-            rng = np.random.default_rng([23, trial])
-            truth = placed(plans, rng)
-            missing = plans[trial % len(plans)].name if trial % 4 == 3 else None
-            screws = [v for k, v in truth.items() if k != missing]
-            paths = take_shots(ct, screws, rng, Path(tmp), jitter_mm=5.0, stem=f"t{trial}_")
-            shots = load_shots(paths, ct)
-            size = element_px(shots, rows)
-            shots = [aligned(s, size, rows, str(paths[k])) for k, s in enumerate(shots)]
-            for refine, key in ((True, "refined"), (False, "lines")):
-                t0 = time.perf_counter()
-                measured = check_screws(shots, rows, refine=refine)
-                if refine:
-                    seconds.append(time.perf_counter() - t0)
-                for m in measured:
-                    if m.name == missing:
-                        absent_n += refine
-                        absent_ok += refine and m.status == "absent"
-                        continue
+    d = rng.normal(size=2)
+    d /= np.linalg.norm(d)
+    cranial = type(ct)(ct.hu[:, :, ::-1].copy(), ct.labels, ct.affine)
+    anterior = type(ct)(ct.hu[:, ::-1].copy(), ct.labels, ct.affine)
+    for key, candidate, P_error in (
+        ("moved 2 mm", ct, make_transform(np.eye(3), np.r_[0.0, 2.0 * d])),
+        ("moved 8 mm", ct, make_transform(np.eye(3), np.r_[0.0, 8.0 * d])),
+        ("upside down", cranial, None),
+        ("front to back", anterior, None),
+    ):
+        try:
+            bad = load_shots(paths, candidate, P_error)
+            size = element_px(bad, rows)
+            bad = [aligned(s, size, rows, str(paths[k])) for k, s in enumerate(bad)]
+            measured = check_screws(bad, rows)
+        except InputError:
+            refusals[key] += 1
+            continue
+        if key == "moved 2 mm":
+            for m in measured:
+                if m.status == "measured":
                     head, tip, _ = truth[m.name]
-                    w_true = (tip - head) / np.linalg.norm(tip - head)
-                    w = (m.tip_ct - m.head_ct) / np.linalg.norm(m.tip_ct - m.head_ct)
-                    errors[key].append(
-                        (
-                            np.linalg.norm(m.head_ct - head),
-                            np.linalg.norm(m.tip_ct - tip),
-                            np.degrees(np.arccos(np.clip(w @ w_true, -1, 1))),
-                        )
+                    moved_errors.append(
+                        max(np.linalg.norm(m.head_ct - head), np.linalg.norm(m.tip_ct - tip))
                     )
-            # A lateral whose recorded pose is 2 mm from where it was taken (across its beam,
-            # a direction drawn per trial; the registration's or the tracking's error): aligned
-            # and measured. What must be refused: 8 mm off (another pose); this CT turned
-            # upside down or flipped front to back (another orientation).
-            d = rng.normal(size=2)
-            d /= np.linalg.norm(d)
-            cranial = type(ct)(ct.hu[:, :, ::-1].copy(), ct.labels, ct.affine)
-            anterior = type(ct)(ct.hu[:, ::-1].copy(), ct.labels, ct.affine)
-            for key, candidate, P_error in (
-                ("moved 2 mm", ct, make_transform(np.eye(3), np.r_[0.0, 2.0 * d])),
-                ("moved 8 mm", ct, make_transform(np.eye(3), np.r_[0.0, 8.0 * d])),
-                ("upside down", cranial, None),
-                ("front to back", anterior, None),
-            ):
-                try:
-                    bad = load_shots(paths, candidate, P_error)
-                    size = element_px(bad, rows)
-                    bad = [aligned(s, size, rows, str(paths[k])) for k, s in enumerate(bad)]
-                    measured = check_screws(bad, rows)
-                except InputError:
-                    refusals[key] += 1
-                    continue
-                if key == "moved 2 mm":
-                    for m in measured:
-                        if m.status == "measured":
-                            head, tip, _ = truth[m.name]
-                            moved_errors.append(
-                                max(
-                                    np.linalg.norm(m.head_ct - head), np.linalg.norm(m.tip_ct - tip)
-                                )
-                            )
-            print(json.dumps({"trial": trial, "refusals": refusals}), file=sys.stderr, flush=True)
+
+
+def _stats(errors: dict) -> dict:
     stats = {}
     for key, e in errors.items():
         e = np.array(e)
@@ -147,14 +138,11 @@ def run(trials: int = 20, out: str | None = None) -> dict:
             "angle_p95_deg": float(np.percentile(e[:, 2], 95)),
             "screws": len(e),
         }
-    m = {
-        **stats,
-        "absent_found": f"{absent_ok} of {absent_n}",
-        "refused": {k: f"{v} of {trials}" for k, v in refusals.items()},
-        "moved_2mm_worst_end_median_mm": float(np.median(moved_errors)) if moved_errors else None,
-        "moved_2mm_worst_end_max_mm": float(np.max(moved_errors)) if moved_errors else None,
-        "seconds_median": float(np.median(seconds)),
-    }
+    return stats
+
+
+def _table(m: dict, stats: dict, trials: int) -> None:
+    from benchmarks.common import print_table
 
     def cell(key: str, what: str) -> str:
         unit = "deg" if what == "angle" else "mm"
@@ -205,6 +193,42 @@ def run(trials: int = 20, out: str | None = None) -> dict:
             ),
         ],
     )
+
+
+def run(trials: int = 20, out: str | None = None) -> dict:
+    from navigation.imaging.postop import element_px
+    from navigation.imaging.postop_shots import aligned
+    from phantoms.fluoroscopy import take_shots
+
+    ct, plans = _setup()
+    rows = [(t.name, t.entry_ct, t.tip_ct, t.screw.diameter_mm, t.screw.length_mm) for t in plans]
+    errors = {"refined": [], "lines": []}
+    absent, seconds = [0, 0], []
+    refusals = {"moved 2 mm": 0, "moved 8 mm": 0, "upside down": 0, "front to back": 0}
+    moved_errors = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for trial in range(trials):
+            rng = np.random.default_rng([23, trial])
+            truth = placed(plans, rng)
+            missing = plans[trial % len(plans)].name if trial % 4 == 3 else None
+            screws = [v for k, v in truth.items() if k != missing]
+            paths = take_shots(ct, screws, rng, Path(tmp), jitter_mm=5.0, stem=f"t{trial}_")
+            shots = load_shots(paths, ct)
+            size = element_px(shots, rows)
+            shots = [aligned(s, size, rows, str(paths[k])) for k, s in enumerate(shots)]
+            _measure(shots, rows, truth, missing, errors, absent, seconds)
+            _wrong_inputs(ct, paths, rows, truth, rng, refusals, moved_errors)
+            print(json.dumps({"trial": trial, "refusals": refusals}), file=sys.stderr, flush=True)
+    stats = _stats(errors)
+    m = {
+        **stats,
+        "absent_found": f"{absent[0]} of {absent[1]}",
+        "refused": {k: f"{v} of {trials}" for k, v in refusals.items()},
+        "moved_2mm_worst_end_median_mm": float(np.median(moved_errors)) if moved_errors else None,
+        "moved_2mm_worst_end_max_mm": float(np.max(moved_errors)) if moved_errors else None,
+        "seconds_median": float(np.median(seconds)),
+    }
+    _table(m, stats, trials)
     if out:
         Path(out).write_text(json.dumps(m, indent=1))
     return m

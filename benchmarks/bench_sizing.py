@@ -103,9 +103,10 @@ def jobs(folder: Path) -> list[tuple[str, str, str]]:
     return out + [(f"pig s1 {lvl}", str(folder / f"{lvl}_outer.stl"), lvl) for lvl in PIG_LEVELS]
 
 
-def run() -> dict[str, float]:
-    with tempfile.TemporaryDirectory() as tmp, ProcessPoolExecutor(2) as pool:
-        results = [r for rs in pool.map(_one, jobs(Path(tmp) / "pig")) for r in rs]
+def _side_rows(results: list[dict]):
+    """A row per side (the planner's screw beside the judge's grade and the reference), the
+    diameter deficits, the placed sides (graded A with the margin by the judge, its result),
+    and the sides where the judge's and the planner's margins disagree."""
     rows, deficits, placed, disagree = [], [], [], []
     for r in results:
         if r.get("reference") is None:
@@ -131,31 +132,40 @@ def run() -> dict[str, float]:
                 f"deficit {ref_d - planned:+.1f} mm",
             )
         )
+    return rows, deficits, placed, disagree
+
+
+def _by_geometry(placed: list) -> dict[str, list[str]]:
+    """By the judge's own geometry (not the planner's numbers): under the reference's minimum
+    (70 % of the pedicle axis by sections, rounded up to the catalogue), longer than 80 % of
+    the line's own path (and not 3 mm short of the cortex), the direction diverging in the
+    vertebra frame. A side whose sections give no length rule (no pedicle in them, or too short
+    an axis for any catalogue length) is listed as unmeasured, never counted as meeting it."""
+    return {
+        "unmeasured": [r["name"] for _, r in placed if not np.isfinite(r["ref_min"])],
+        "short": [r["name"] for _, r in placed if r["length"] < r["ref_min"] - 1e-9],
+        "long": [
+            r["name"]
+            for _, r in placed
+            if r["length"] > 0.8 * r["path"] + 1e-9 and r["length"] > r["path"] - 3.0 + 1e-9
+        ],
+        "diverging": [r["name"] for _, r in placed if r["medial_judge"] < -1e-6],
+    }
+
+
+def run() -> dict[str, float]:
+    with tempfile.TemporaryDirectory() as tmp, ProcessPoolExecutor(2) as pool:
+        results = [r for rs in pool.map(_one, jobs(Path(tmp) / "pig")) for r in rs]
+    rows, deficits, placed, disagree = _side_rows(results)
     d = np.array(deficits)
     ok = [x for x, _ in placed]
-    # By the judge's own geometry (not the planner's numbers): under the reference's minimum
-    # (70 % of the pedicle axis by sections, rounded up to the catalogue), longer than 80 % of
-    # the line's own path (and not 3 mm short of the cortex), the direction diverging in the
-    # vertebra frame.
-    # A side whose sections give no length rule (no pedicle in them, or too short an axis for
-    # any catalogue length) is listed as unmeasured, never counted as meeting the rule.
-    unmeasured = [r["name"] for _, r in placed if not np.isfinite(r["ref_min"])]
-    short = [r["name"] for _, r in placed if r["length"] < r["ref_min"] - 1e-9]
-    long_ = [
-        r["name"]
-        for _, r in placed
-        if r["length"] > 0.8 * r["path"] + 1e-9 and r["length"] > r["path"] - 3.0 + 1e-9
-    ]
-    diverging = [r["name"] for _, r in placed if r["medial_judge"] < -1e-6]
+    g = _by_geometry(placed)
     res = {
         "deficit_mean": float(d.mean()),
         "deficit_max": float(d.max()),
         "sides": len(d),
         "judge_grade_a": float(np.mean(ok)),
-        "short": len(short),
-        "unmeasured": len(unmeasured),
-        "long": len(long_),
-        "diverging": len(diverging),
+        **{k: len(g[k]) for k in ("short", "unmeasured", "long", "diverging")},
         "disagreements": len(disagree),
     }
     rows += [
@@ -168,10 +178,10 @@ def run() -> dict[str, float]:
         (
             f"placed screws graded A with the {TOL.margin_mm:.1f} mm margin by the judge",
             f"{100 * res['judge_grade_a']:.0f} % of {len(ok)}",
-            f"under the judge's minimum length: {', '.join(short) or 'none'} (no rule by the "
-            f"sections: {', '.join(unmeasured) or 'none'}); past 80 % of the "
-            f"line's path: {', '.join(long_) or 'none'}; medial < 0: "
-            f"{', '.join(diverging) or 'none'}",
+            f"under the judge's minimum length: {', '.join(g['short']) or 'none'} (no rule by "
+            f"the sections: {', '.join(g['unmeasured']) or 'none'}); past 80 % of the "
+            f"line's path: {', '.join(g['long']) or 'none'}; medial < 0: "
+            f"{', '.join(g['diverging']) or 'none'}",
             "100 %; none; none; none",
         ),
         (
