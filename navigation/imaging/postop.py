@@ -226,7 +226,7 @@ def _misfit(residuals: np.ndarray, data: list, scale: float) -> float:
     screw behind a torso is seen through 0.05-0.15 of noise in line integral (more behind
     its own metal), a third of its metal's RMS: s8's rows, where the check measured such
     screws within 0.4 mm and refused them on the noise alone."""
-    noise = float(np.mean(np.concatenate([d[3] for d in data]))) if len(data[0]) > 3 else 0.0
+    noise = float(np.mean(np.concatenate([d[3] for d in data])))
     excess = max(float(np.mean(residuals**2)) - noise, 0.0)
     return float(np.sqrt(excess)) / scale
 
@@ -272,7 +272,7 @@ def _refine(
 
     def residuals(ends: list[tuple[np.ndarray, np.ndarray]], contrast: np.ndarray) -> np.ndarray:
         out = []
-        for j, (_, dirs, observed, *_) in enumerate(data):
+        for j, (_, dirs, observed, _) in enumerate(data):
             predicted = np.zeros(len(dirs))
             for k, ((head, tip), c) in enumerate(zip(ends, contrast, strict=True)):
                 predicted += c * chords(j, k, head, tip)

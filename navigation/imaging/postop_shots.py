@@ -42,6 +42,7 @@ from navigation.imaging.fluoro_similarity import ComparedShot
 from navigation.tolerances import TOL
 
 ANY_METAL = 0.1  # line integral: ~0.8 mm of titanium, far above the shots' noise (~0.02)
+IN_MATTER = 0.05  # line integral of the CT's DRR: a ray through matter, not air beside it
 
 
 @dataclass(frozen=True)
@@ -109,7 +110,7 @@ def postop_shot(
     anatomy = render_drr(mu, affine, Shot(carm, P, T_ct_carm, name))
     line = np.asarray(line_integrals, float)
     sat = np.zeros(line.shape, bool) if saturated is None else np.asarray(saturated, bool)
-    n = photons_of(line, (anatomy > 0.05) & ~sat)
+    n = photons_of(line, (anatomy > IN_MATTER) & ~sat)
     return PostopShot(line, anatomy, P, carm.sid_mm / carm.pixel_mm, name, sat, photons=n)
 
 
@@ -143,7 +144,7 @@ def _fitted_anatomy(shot: PostopShot) -> np.ndarray:
     """The CT's DRR mapped through a line fitted on what is not metal (a real fluoroscope's
     line integrals are the DRR's only to a scale and an offset): the shot's anatomy (h, w)."""
     line, drr = shot.line_integrals, shot.anatomy
-    inside = (drr > 0.05) & ~shot.saturated
+    inside = _unsaturated_matter(shot)
     keep = inside.copy()
     for _ in range(3):  # least squares on the pixels that fit: metal stands out and is dropped
         A = np.column_stack([drr[keep], np.ones(int(keep.sum()))])
@@ -169,8 +170,13 @@ def metal_image(shot: PostopShot, element_px: int) -> np.ndarray:
     # envelope, so noise alone leaves ~2.5 SD everywhere (0.12 in line integral through a
     # torso), an offset no screw's chords explain (s8's rows: a third of the fits' misfit).
     # The median over the anatomy: metal is a small part of it.
-    inside = (shot.anatomy > 0.05) & ~shot.saturated
+    inside = _unsaturated_matter(shot)
     return metal - float(np.median(metal[inside])) if inside.any() else metal
+
+
+def _unsaturated_matter(shot: PostopShot) -> np.ndarray:
+    """(h, w) bool: the pixels whose ray crosses matter in the CT and that are not burnt out."""
+    return (shot.anatomy > IN_MATTER) & ~shot.saturated
 
 
 def _metal_inputs(shot: PostopShot) -> tuple:
@@ -190,7 +196,7 @@ def _metal_mask(shot: PostopShot, element_px: int) -> np.ndarray:
     # the field, and a mask with holes wherever the shot is brighter than its DRR pulled the
     # alignment 3.5 px (1.2 mm) in s8's rows (bench_postop_independent's own shots, seeds
     # [35, 10, 0]); a screw's shadow (over 10 pixels wide) keeps its core, the dilation its edge.
-    inside = (shot.anatomy > 0.05) & ~shot.saturated
+    inside = _unsaturated_matter(shot)
     typical = float(np.median(shot.line_integrals[inside])) if inside.any() else 0.0
     floor = max(ANY_METAL, 6.0 * float(np.sqrt(np.exp(typical) / shot.photons)))
     metal = ndimage.median_filter(metal_image(shot, element_px), size=5) > floor
@@ -241,7 +247,7 @@ def anatomy_similarity(shot: PostopShot, element_px: int) -> float:
     resolution's gradients)."""
     fitted = _fitted_anatomy(shot)
     seen = np.where(_metal_mask(shot, element_px), fitted, shot.line_integrals)
-    inside = _quarter((shot.anatomy > 0.05).astype(np.float64)) > 0.99
+    inside = _quarter((shot.anatomy > IN_MATTER).astype(np.float64)) > 0.99
     return gradient_correlation(_quarter(seen), _quarter(fitted), inside)
 
 
@@ -273,7 +279,7 @@ def aligned(shot: PostopShot, element_px: int, screws: list[tuple], source: str)
 
     centre = np.mean([p for row in screws for p in row[1:3]], axis=0)
     reach = (TOL.postop_max_shift_mm + 1.0) * shot.px_per_mm(centre)
-    inside = shot.anatomy > 0.05
+    inside = shot.anatomy > IN_MATTER
     # First without wherever the plan's screws may be (the metal is not yet known: a misaligned
     # anatomy would itself look like metal in the residual): a grid at a quarter resolution
     # over every shift a check accepts, then Powell at full resolution.
