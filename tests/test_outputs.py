@@ -187,13 +187,15 @@ def test_a_killed_phantom_leaves_the_previous_one_and_its_temporary_is_cleaned(t
     out = tmp_path / "ph"
     assert main(["phantom", "--out", str(out), "--levels", "L3", "--seed", "2"]) == 0
     before = {p.name: p.read_bytes() for p in out.iterdir()}
+    # One level and its CT: the files take ~1 s to write, the window the kill lands in.
     cmd = [sys.executable, "-m", "workflow.cli", "phantom", "--out", str(out), "--overwrite"]
+    cmd += ["--levels", "L2", "--ct"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 120
     while not list(tmp_path.glob(".ph.spine-nav-*")) and time.monotonic() < deadline:
         time.sleep(0.05)  # until it is writing its temporary folder
     proc.kill()
-    proc.wait()
+    assert proc.wait() == -signal.SIGKILL  # killed while writing, not ended before
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # the previous phantom
     # The next run removes the killed run's temporary folder (its marker: incomplete, dead pid).
     assert main(["phantom", "--out", str(out), "--levels", "L4", "--overwrite"]) == 0

@@ -173,16 +173,36 @@ def test_phantom_builds_inside_a_daemon_process():
 
 def test_stl_files_stay_closed_when_vertices_round_to_the_same_float32():
     """Seed 901's L1 had two vertices a hair apart that an STL (float32) merges: read back,
-    the file was not watertight and a study aborted. Written meshes are float32-exact now."""
+    the file was not watertight and a study aborted. Written meshes are float32-exact now.
+    A closed sphere with one such pair (1e-9 mm apart, away from the origin) is open once it
+    passes through an STL as it is, and closed (its volume kept to 0.1 %) through
+    ``_float32_exact``; a mesh without a pair comes back as it was. Then seed 901's L1 itself
+    (its dimensions and pose drawn as the six-level phantom draws them, meshed as
+    ``build_phantom`` meshes each level)."""
     import io
 
     import trimesh
 
-    from phantoms.spine import build_phantom
+    from phantoms.spine import _build_level, _float32_exact, posed_levels
 
-    level = build_phantom(["L1", "L2", "L3", "L4", "L5", "L6"], 901).levels[0]
+    def through_stl(mesh):
+        return trimesh.load(io.BytesIO(mesh.export(file_type="stl")), file_type="stl")
+
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=10.0)
+    sphere.apply_translation([20.0, 30.0, 40.0])
+    a, b = sphere.edges_unique[0]
+    v = sphere.vertices.copy()
+    v[b] = v[a] + 1e-9 * np.array([1.0, 0.5, 0.25])
+    paired = trimesh.Trimesh(v, sphere.faces, process=False)
+    assert paired.is_watertight and not through_stl(paired).is_watertight
+    back = through_stl(_float32_exact(paired))
+    assert back.is_watertight and back.volume == pytest.approx(sphere.volume, rel=1e-3)
+    assert _float32_exact(sphere) is sphere
+
+    dims, poses, _ = posed_levels(list(DEFAULT_LEVELS), np.random.default_rng(901))
+    level = _build_level(("L1", dims[0], poses[0], 0.5))
     for mesh in (level.outer, level.inner):
-        back = trimesh.load(io.BytesIO(mesh.export(file_type="stl")), file_type="stl")
+        back = through_stl(mesh)
         assert back.is_watertight and back.volume > 0
 
 

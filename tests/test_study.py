@@ -198,13 +198,9 @@ def cluster(users_dask):
 
 @pytest.mark.slow
 def test_a_real_cluster_gives_the_same_rows_even_when_a_worker_dies(reference, cluster, tmp_path):
+    """A real scheduler and two workers, one killed as soon as the first trial is in: its
+    trial is re-run on the other, and the rows are the in-process study's."""
     address, workers = cluster
-    out = tmp_path / "cluster"
-    study = run_study(out, 3, 1, phantoms=1, scheduler=address, progress=lambda m: None)
-    assert study["meta"]["engine"] == "dask scheduler" and study["meta"]["workers"] == 2
-    assert (out / "screws.csv").read_text() == reference
-
-    # Again, killing one worker as soon as the first trial is in: its trial is re-run.
     killed = []
 
     def kill_one(done: int, total: int) -> None:
@@ -213,14 +209,19 @@ def test_a_real_cluster_gives_the_same_rows_even_when_a_worker_dies(reference, c
             killed.append(done)
 
     out = tmp_path / "cluster-killed"
-    run_study(out, 3, 1, phantoms=1, scheduler=address, progress=lambda m: None, on_trial=kill_one)
+    study = run_study(
+        out, 3, 1, phantoms=1, scheduler=address, progress=lambda m: None, on_trial=kill_one
+    )
+    assert study["meta"]["engine"] == "dask scheduler"  # its workers counted at the end: one
     assert killed and workers[0].wait(timeout=10) != 0
     assert (out / "screws.csv").read_text() == reference
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [4, 9])
+@pytest.mark.parametrize("seed", [9])
 def test_studies_of_other_seeds_complete(seed, tmp_path):
+    """A study on a phantom no other test builds (seed 9's, 900) completes. One seed: each
+    costs ~30 CPU-s (its phantom built and planned); the phantom's own tests vary the seed."""
     out = tmp_path / "ev"
     study = run_study(out, 1, seed, phantoms=1, workers=1, progress=lambda m: None)
     rows = _rows(out / "screws.csv")

@@ -24,7 +24,7 @@ def test_every_spread_test_is_a_test_of_its_file(pytestconfig):
 
 def test_a_named_test_is_a_unit_of_its_own_and_the_rest_stay_with_their_file(pytestconfig):
     spread_unit = _conftest(pytestconfig).spread_unit
-    own = "tests/test_study.py::test_studies_of_other_seeds_complete[4]"
+    own = "tests/test_study.py::test_studies_of_other_seeds_complete[9]"
     assert spread_unit(own) == own
     assert spread_unit("tests/test_study.py::test_wilson_interval_reference_values") is None
-    assert spread_unit("tests/test_other.py::test_studies_of_other_seeds_complete[4]") is None
+    assert spread_unit("tests/test_other.py::test_studies_of_other_seeds_complete[9]") is None
