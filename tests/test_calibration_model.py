@@ -235,6 +235,7 @@ def test_balls_in_any_frame_give_the_same_accuracy(robot, paper, tmp_path, frame
     assert np.sqrt(np.mean(dt**2)) < 0.06 and np.degrees(dr).max() < 0.1
 
 
+@pytest.mark.slow  # a statistical study of many calibrations (8-15 CPU-s)
 def test_uncertainty_matches_a_monte_carlo_of_the_simulator(robot, paper, tmp_path):
     """Parameter SDs and tool-point SDs from one session's noise propagation against the
     spread of 40 calibrations of the same robot with fresh tracker noise: within 20 %; the
@@ -324,6 +325,7 @@ def test_model_inadequacy_is_the_residuals_excess_over_noise_and_parameters():
         tool_point_uncertainty(u, r, 0.03, "guess")
 
 
+@pytest.mark.slow  # a statistical study of many calibrations (8-15 CPU-s)
 def test_reported_uncertainty_matches_the_true_error_with_unmodeled_errors():
     """The typical unmodeled errors, 6 robots calibrated on 40 optimal poses: the reported
     tool-point uncertainty is the RMS of the true error at the report's workspace poses within
