@@ -14,7 +14,7 @@ from skimage.graph import MCP_Geometric
 from common.errors import SpineNavError
 from navigation.planning.margins import ENTRY_SETTLE_MM
 from navigation.planning.raycast import occupancy
-from navigation.planning.trilinear import trilinear
+from navigation.planning.trilinear import along_lines, ring_max, trilinear
 from navigation.planning.vertebra_frame import VertebraFrame
 
 GRID_MM = 1.0
@@ -73,6 +73,21 @@ class SdfGrid:
         trilinear, the nearest face's value beyond the box: scipy's ``map_coordinates``
         (order 1, ``nearest``), bit for bit (:func:`navigation.planning.trilinear.trilinear`)."""
         return trilinear(self.values, points, self.lo, GRID_MM, "nearest")
+
+    def along(self, p: np.ndarray, s: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """The grid's values (N, K) on lines through ``p`` (N, 3) along ``d`` (N, 3) at the
+        stations ``s`` (K,): ``self(p[:, None, :] + s[None, :, None] * d[:, None, :])``, bit
+        for bit, without the points' array (:func:`navigation.planning.trilinear.along_lines`)."""
+        return along_lines(self.values, p, s, d, self.lo, GRID_MM)
+
+    def ring_max(
+        self, entry: np.ndarray, t: np.ndarray, d: np.ndarray, ring: np.ndarray
+    ) -> np.ndarray:
+        """The largest of the grid's values (N, S) on rings ``ring`` (N, R, 3) about lines from
+        ``entry`` (N, 3) along ``d`` (N, 3) at the stations ``t`` (S,): ``self(entry[:, None,
+        None, :] + t[None, :, None, None] * d[:, None, None, :] + ring[:, None, :, :])
+        .max(axis=2)``, bit for bit (:func:`navigation.planning.trilinear.ring_max`)."""
+        return ring_max(self.values, entry, t, d, ring, self.lo, GRID_MM)
 
     def estimate(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The grid's signed distance at points (M, 3) and a bound on its error (M,), mm
@@ -199,7 +214,7 @@ def line_paths(sdf: SdfGrid, p: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, 
     rows = np.arange(len(d))
     s = np.arange(-45.0, 75.0, STATION_MM)
     i0 = int(np.searchsorted(s, 0.0))
-    vals = sdf(p[:, None, :] + s[None, :, None] * d[:, None, :])  # (N, K)
+    vals = sdf.along(p, s, d)  # (N, K)
     out = vals >= 0.0
     before, after = out[:, :i0], out[:, i0:]
     ok = ~out[:, i0] & before.any(axis=1) & after.any(axis=1)
@@ -240,12 +255,8 @@ def screw_rooms(
     u, v = axial_basis(d)
     a = np.linspace(0.0, 2 * np.pi, FINE_RING if fine else RING, endpoint=False)
     ring = radius * (np.cos(a)[None, :, None] * u[:, None] + np.sin(a)[None, :, None] * v[:, None])
-    pts = (
-        entry[:, None, None, :] + t[None, :, None, None] * d[:, None, None, :] + ring[:, None, :, :]
-    )
-    side = sdf(pts)  # (N, S, RING)
-    worst = side.max(axis=2)
-    all_in = np.all(side < 0.0, axis=2)
+    worst = sdf.ring_max(entry, t, d, ring)  # (N, S): each station's worst ring point
+    all_in = worst < 0.0  # the whole ring inside
     entered = all_in.any(axis=1)
     k = np.argmax(all_in, axis=1)
     t_full = np.where(entered, t[k], np.inf)

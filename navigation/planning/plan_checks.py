@@ -49,6 +49,11 @@ def check_one_body(mesh: trimesh.Trimesh) -> list[str]:
     PlanningError
         A second body, named by its volume and where it lies (the mesh's frame, mm).
     """
+    # One connected piece (the common case) is told by the face adjacency the mesh's checks
+    # already computed, without the copy of the mesh that trimesh's split makes of each piece.
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, len(mesh.faces))
+    if labels.max(initial=0) == 0:
+        return []
     pieces = mesh.split(only_watertight=False)
     if len(pieces) < 2:
         return []

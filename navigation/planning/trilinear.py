@@ -43,6 +43,36 @@ def _axis(
     return True, lower, upper, w0, 1.0 - w0
 
 
+@numba.njit(cache=True, inline="always")
+def _at(
+    values: np.ndarray, x: float, y: float, z: float, lo: np.ndarray, step: float, nearest: bool
+) -> tuple[bool, float]:  # pragma: no cover - compiled
+    """One trilinear value of ``values`` at the point (x, y, z) (:func:`_lookup`'s arithmetic);
+    False when a coordinate is not finite."""
+    ci = (x - lo[0]) / step
+    cj = (y - lo[1]) / step
+    ck = (z - lo[2]) / step
+    if not (np.isfinite(ci) and np.isfinite(cj) and np.isfinite(ck)):
+        return False, 0.0
+    ni, nj, nk = values.shape
+    in_i, i0, i1, wi0, wi1 = _axis(ci, ni, nearest)
+    in_j, j0, j1, wj0, wj1 = _axis(cj, nj, nearest)
+    in_k, k0, k1, wk0, wk1 = _axis(ck, nk, nearest)
+    if not (in_i and in_j and in_k):
+        return True, 0.0
+    # The eight corners in C order, each value * wx * wy * wz, summed from 0.0.
+    t = 0.0
+    t += np.float64(values[i0, j0, k0]) * wi0 * wj0 * wk0
+    t += np.float64(values[i0, j0, k1]) * wi0 * wj0 * wk1
+    t += np.float64(values[i0, j1, k0]) * wi0 * wj1 * wk0
+    t += np.float64(values[i0, j1, k1]) * wi0 * wj1 * wk1
+    t += np.float64(values[i1, j0, k0]) * wi1 * wj0 * wk0
+    t += np.float64(values[i1, j0, k1]) * wi1 * wj0 * wk1
+    t += np.float64(values[i1, j1, k0]) * wi1 * wj1 * wk0
+    t += np.float64(values[i1, j1, k1]) * wi1 * wj1 * wk1
+    return True, t
+
+
 @numba.njit(cache=True)
 def _lookup(
     values: np.ndarray, points: np.ndarray, lo: np.ndarray, step: float, nearest: bool
@@ -52,30 +82,63 @@ def _lookup(
     when a coordinate is not finite (the caller asks scipy)."""
     n = points.shape[0]
     out = np.empty(n, np.float32)
-    ni, nj, nk = values.shape
     for m in range(n):
-        ci = (points[m, 0] - lo[0]) / step
-        cj = (points[m, 1] - lo[1]) / step
-        ck = (points[m, 2] - lo[2]) / step
-        if not (np.isfinite(ci) and np.isfinite(cj) and np.isfinite(ck)):
+        ok, t = _at(values, points[m, 0], points[m, 1], points[m, 2], lo, step, nearest)
+        if not ok:
             return out, False
-        in_i, i0, i1, wi0, wi1 = _axis(ci, ni, nearest)
-        in_j, j0, j1, wj0, wj1 = _axis(cj, nj, nearest)
-        in_k, k0, k1, wk0, wk1 = _axis(ck, nk, nearest)
-        if not (in_i and in_j and in_k):
-            out[m] = 0.0
-            continue
-        # The eight corners in C order, each value * wx * wy * wz, summed from 0.0.
-        t = 0.0
-        t += np.float64(values[i0, j0, k0]) * wi0 * wj0 * wk0
-        t += np.float64(values[i0, j0, k1]) * wi0 * wj0 * wk1
-        t += np.float64(values[i0, j1, k0]) * wi0 * wj1 * wk0
-        t += np.float64(values[i0, j1, k1]) * wi0 * wj1 * wk1
-        t += np.float64(values[i1, j0, k0]) * wi1 * wj0 * wk0
-        t += np.float64(values[i1, j0, k1]) * wi1 * wj0 * wk1
-        t += np.float64(values[i1, j1, k0]) * wi1 * wj1 * wk0
-        t += np.float64(values[i1, j1, k1]) * wi1 * wj1 * wk1
         out[m] = np.float32(t)
+    return out, True
+
+
+@numba.njit(cache=True)
+def _along(
+    values: np.ndarray, p: np.ndarray, s: np.ndarray, d: np.ndarray, lo: np.ndarray, step: float
+) -> tuple[np.ndarray, bool]:  # pragma: no cover - compiled
+    """Values (N, K) at the points ``p[n] + s[k] * d[n]`` (``nearest``), each coordinate
+    computed as numpy computes ``p[:, None, :] + s[None, :, None] * d[:, None, :]``."""
+    out = np.empty((p.shape[0], s.shape[0]), np.float32)
+    for n in range(p.shape[0]):
+        for k in range(s.shape[0]):
+            x = p[n, 0] + s[k] * d[n, 0]
+            y = p[n, 1] + s[k] * d[n, 1]
+            z = p[n, 2] + s[k] * d[n, 2]
+            ok, t = _at(values, x, y, z, lo, step, True)
+            if not ok:
+                return out, False
+            out[n, k] = np.float32(t)
+    return out, True
+
+
+@numba.njit(cache=True)
+def _ring_max(
+    values: np.ndarray,
+    entry: np.ndarray,
+    t: np.ndarray,
+    d: np.ndarray,
+    ring: np.ndarray,
+    lo: np.ndarray,
+    step: float,
+) -> tuple[np.ndarray, bool]:  # pragma: no cover - compiled
+    """The largest value (N, S) over the ring points ``entry[n] + t[s] * d[n] + ring[n, r]``
+    (``nearest``), each coordinate computed as numpy computes ``entry[:, None, None, :] +
+    t[None, :, None, None] * d[:, None, None, :] + ring[:, None, :, :]``, the largest as
+    numpy's ``max`` takes it (a NaN wins)."""
+    out = np.empty((entry.shape[0], t.shape[0]), np.float32)
+    for n in range(entry.shape[0]):
+        for k in range(t.shape[0]):
+            ax = entry[n, 0] + t[k] * d[n, 0]
+            ay = entry[n, 1] + t[k] * d[n, 1]
+            az = entry[n, 2] + t[k] * d[n, 2]
+            best = np.float32(0.0)
+            for r in range(ring.shape[1]):
+                x, y, z = ax + ring[n, r, 0], ay + ring[n, r, 1], az + ring[n, r, 2]
+                ok, v = _at(values, x, y, z, lo, step, True)
+                if not ok:
+                    return out, False
+                value = np.float32(v)
+                if r == 0 or value > best or value != value:  # once NaN, it stays
+                    best = value
+            out[n, k] = best
     return out, True
 
 
@@ -96,9 +159,51 @@ def trilinear(
     return out.reshape(points.shape[:-1])
 
 
+def along_lines(
+    values: np.ndarray, p: np.ndarray, s: np.ndarray, d: np.ndarray, lo: np.ndarray, step: float
+) -> np.ndarray:
+    """``trilinear(values, p[:, None, :] + s[None, :, None] * d[:, None, :], lo, step,
+    "nearest")`` (N, K), bit for bit, without the points' array: lines through ``p`` (N, 3)
+    along ``d`` (N, 3) at the stations ``s`` (K,), mm."""
+    p, d = (np.ascontiguousarray(x, dtype=float) for x in (p, d))
+    s = np.ascontiguousarray(s, dtype=float)
+    out, finite = _along(values, p, s, d, np.asarray(lo, float), float(step))
+    if not finite:
+        return trilinear(
+            values, p[:, None, :] + s[None, :, None] * d[:, None, :], lo, step, "nearest"
+        )
+    return out
+
+
+def ring_max(
+    values: np.ndarray,
+    entry: np.ndarray,
+    t: np.ndarray,
+    d: np.ndarray,
+    ring: np.ndarray,
+    lo: np.ndarray,
+    step: float,
+) -> np.ndarray:
+    """``trilinear(values, entry[:, None, None, :] + t[None, :, None, None] * d[:, None, None,
+    :] + ring[:, None, :, :], lo, step, "nearest").max(axis=2)`` (N, S), bit for bit, without
+    the points' array: rings ``ring`` (N, R, 3) about lines from ``entry`` (N, 3) along ``d``
+    (N, 3) at the stations ``t`` (S,), mm."""
+    entry, d, ring = (np.ascontiguousarray(x, dtype=float) for x in (entry, d, ring))
+    t = np.ascontiguousarray(t, dtype=float)
+    out, finite = _ring_max(values, entry, t, d, ring, np.asarray(lo, float), float(step))
+    if not finite:
+        pts = entry[:, None, None, :] + t[None, :, None, None] * d[:, None, None, :]
+        return trilinear(values, pts + ring[:, None, :, :], lo, step, "nearest").max(axis=2)
+    return out
+
+
 def load_kernel() -> None:
     """Load the compiled lookup now (numba's on-disk cache, and numba's own start on its first
     dispatch in a process: ~0.25-0.35 s of CPU) with the one signature the planner calls it
     with (float32 grid, float64 points, C order), so that a process forked after this has it
-    loaded too (:func:`workflow.plan_spine.plan_spine`). It starts no thread."""
-    trilinear(np.zeros((2, 2, 2), np.float32), np.zeros((1, 3)), np.zeros(3), 1.0, "nearest")
+    loaded too (:func:`workflow.plan_spine.plan_spine`); the line and ring lookups likewise. It
+    starts no thread."""
+    grid, line = np.zeros((2, 2, 2), np.float32), np.zeros((1, 3))
+    trilinear(grid, line, np.zeros(3), 1.0, "nearest")
+    along_lines(grid, line, np.zeros(1), line, np.zeros(3), 1.0)
+    ring_max(grid, line, np.zeros(1), line, np.zeros((1, 1, 3)), np.zeros(3), 1.0)
