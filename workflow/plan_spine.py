@@ -61,7 +61,11 @@ def _plan_level(job: tuple) -> tuple:
     except SpineNavError as exc:
         return name, None, None, [], {name: str(exc)}
     plan, safe, refused = plan_safe_screws(surface.mesh, name, settings)
-    return name, surface.mesh, plan, safe, refused
+    # The surface goes back to the plan without what trimesh cached while it was planned
+    # (edges, adjacency, normals: ~24 MB a lumbar level to pickle from a child, where the
+    # vertices and faces are 2 MB); the figures and the CT check read the vertices and faces.
+    mesh = trimesh.Trimesh(surface.mesh.vertices, surface.mesh.faces, process=False)
+    return name, mesh, plan, safe, refused
 
 
 def plan_spine(

@@ -68,7 +68,7 @@ def check_mesh(mesh: trimesh.Trimesh, source: str) -> trimesh.Trimesh:
         raise InputError(
             source, "surface", "a closed (watertight) surface", f"{open_edges} open edges"
         )
-    if mesh.volume < 0:
+    if signed_volume(mesh) < 0:
         raise InputError(
             source,
             "faces",
@@ -76,6 +76,14 @@ def check_mesh(mesh: trimesh.Trimesh, source: str) -> trimesh.Trimesh:
             "inside out: a mirrored export (one axis negated)? fix the normals or re-export",
         )
     return _one_body(mesh, source)
+
+
+def signed_volume(mesh: trimesh.Trimesh) -> float:
+    """The mesh's signed volume (mm^3; negative: faces wound inward), the divergence theorem's
+    sum over the faces as trimesh's ``volume``, without the rest of trimesh's mass properties
+    (its inertia tensor too: some ten times the arithmetic) that nothing here reads."""
+    a, b, c = (np.asarray(mesh.vertices)[mesh.faces[:, k]] for k in range(3))
+    return float(np.einsum("ij,ij->", a, np.cross(b, c))) / 6.0
 
 
 def _one_body(mesh: trimesh.Trimesh, source: str) -> trimesh.Trimesh:

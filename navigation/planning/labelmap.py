@@ -22,7 +22,7 @@ from scipy import ndimage
 
 from common.errors import InputError
 from navigation.formats.ct import read_ct
-from navigation.formats.mesh import check_mesh
+from navigation.formats.mesh import check_mesh, signed_volume
 from navigation.formats.nifti import read_nifti
 from navigation.tolerances import TOL
 
@@ -176,19 +176,11 @@ def surface_of(
     world_ras = ijk @ affine[:3, :3].T + affine[:3, 3]
     points_lps = world_ras * np.array([-1.0, -1.0, 1.0])
     mesh = trimesh.Trimesh(points_lps, faces, process=True)
-    if _signed_volume(mesh) < 0:  # an affine with a negative determinant turns it inside out
+    if signed_volume(mesh) < 0:  # an affine with a negative determinant turns it inside out
         mesh.invert()
     check_mesh(mesh, f"{source} label {value}")
     voxel_mm = np.linalg.norm(affine[:3, :3], axis=0)
     return LabelSurface(mesh, value, name, voxel_mm, voxels)
-
-
-def _signed_volume(mesh: trimesh.Trimesh) -> float:
-    """The mesh's signed volume (mm^3; negative: faces wound inward), its sign as trimesh's
-    ``volume`` has it, without trimesh's full mass properties (its inertia too), which
-    :func:`navigation.formats.mesh.check_mesh` computes again once the faces are turned."""
-    a, b, c = (np.asarray(mesh.vertices)[mesh.faces[:, k]] for k in range(3))
-    return float(np.einsum("ij,ij->", a, np.cross(b, c))) / 6.0
 
 
 def wall_hu(
