@@ -22,7 +22,7 @@ from scipy import ndimage
 
 from common.errors import InputError
 from navigation.formats.ct import read_ct
-from navigation.formats.mesh import check_mesh
+from navigation.formats.mesh import check_mesh, signed_volume
 from navigation.formats.nifti import read_nifti
 from navigation.tolerances import TOL
 
@@ -176,7 +176,7 @@ def surface_of(
     world_ras = ijk @ affine[:3, :3].T + affine[:3, 3]
     points_lps = world_ras * np.array([-1.0, -1.0, 1.0])
     mesh = trimesh.Trimesh(points_lps, faces, process=True)
-    if mesh.volume < 0:  # an affine with a negative determinant turns the faces inside out
+    if signed_volume(mesh) < 0:  # an affine with a negative determinant turns it inside out
         mesh.invert()
     check_mesh(mesh, f"{source} label {value}")
     voxel_mm = np.linalg.norm(affine[:3, :3], axis=0)
