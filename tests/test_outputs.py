@@ -240,6 +240,7 @@ def test_a_corrupt_cache_entry_is_rebuilt_with_a_note(tmp_path, capsys):
     assert np.array_equal(np.load(path), np.arange(6.0))  # rebuilt in place
 
 
+@pytest.mark.slow  # the calibration poses and a phantom case built again (~8 CPU-s)
 def test_corrupt_calibration_poses_and_phantom_entries_are_rebuilt(
     robot, capsys, tmp_path, monkeypatch
 ):

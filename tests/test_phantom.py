@@ -160,6 +160,7 @@ def _build_two_levels() -> None:
     build_phantom(["L2", "L3"], seed=3)
 
 
+@pytest.mark.slow  # a daemon process importing and building a phantom (~6 CPU-s)
 def test_phantom_builds_inside_a_daemon_process():
     """A Dask worker (a daemonic process) may not start processes: the phantom is then meshed
     in the worker itself, not refused."""

@@ -95,7 +95,7 @@ def _pair_overlap_points(cranial, T_cranial, caudal, T_caudal) -> int:
     return int(np.sum(in_cranial & in_caudal))
 
 
-@pytest.mark.parametrize("seed", [1, 5, 9])
+@pytest.mark.parametrize("seed", [1, 5, pytest.param(9, marks=pytest.mark.slow)])
 def test_facet_joints_meet_their_neighbour_across_a_gap(seed):
     levels = list(LEVELS)
     dims, poses, joints = posed_levels(levels, np.random.default_rng(seed))

@@ -93,6 +93,7 @@ def spine_map(tmp_path_factory):
     return seg, ct
 
 
+@pytest.mark.slow  # four levels planned end to end with --ct and --figures (~17 CPU-s)
 def test_plan_a_whole_spine_from_one_label_map(spine_map, tmp_path, capsys):
     seg, ct = spine_map
     out, figs = tmp_path / "plan.json", tmp_path / "figs"
