@@ -197,6 +197,15 @@ class NavigationTolerances:
     postop_length_mm : a measured screw's length must be its catalogue length within this.
     postop_entry_mm, postop_angle_deg : a measured screw is on plan when its head lies within
         this of the planned entry and its axis within this of the planned one.
+    postop_head_width_mm, postop_head_height_mm : the largest polyaxial head (tulip) the check
+        expects behind a screw's entry, across and along the axis (the usual tulips are
+        ~10-13 mm across, ~12-15 mm tall); its pixels are left out of the screw's fit and
+        misfit (:mod:`navigation.imaging.screw_heads`).
+    postop_head_margin_mm : what that region is grown by (all round, and past the entry): the
+        screw's start error, the tulip's angle on the shank, the detector's blur.
+    postop_band_mm : a post-operative shot is compared with its CT (the anatomy's line fit,
+        the alignment, the similarity) only within this of its planned screws' projections
+        (at the patient): tissue far from them, beyond the CT's field, does not decide.
     max_posterior_offset_deg : the anatomy's posterior axis may lie this far from the mesh
         file's +y (LPS); beyond, the file is in another frame and planning refuses it.
     tracker_range_mm : a tracked marker's possible distance from the optical tracker's origin
@@ -282,6 +291,10 @@ class NavigationTolerances:
     postop_length_mm: float = 3.0
     postop_entry_mm: float = 2.0
     postop_angle_deg: float = 5.0
+    postop_head_width_mm: float = 13.0
+    postop_head_height_mm: float = 15.0
+    postop_head_margin_mm: float = 2.0
+    postop_band_mm: float = 20.0
     icp_rmse_fle_factor: float = 3.0
     icp_rmse_floor_mm: float = 0.5
 

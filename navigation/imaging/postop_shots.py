@@ -43,6 +43,7 @@ from navigation.tolerances import TOL
 
 ANY_METAL = 0.1  # line integral: ~0.8 mm of titanium, far above the shots' noise (~0.02)
 IN_MATTER = 0.05  # line integral of the CT's DRR: a ray through matter, not air beside it
+WIDE_METAL = 0.5  # line integral: ~4 mm of titanium (MU_TITANIUM_PER_MM 0.13)
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,9 @@ class PostopShot:
     # The metal image once computed (:func:`with_metal`), with the arrays it was computed from:
     # a shot replaced with other images does not reuse it.
     metal_memo: tuple | None = field(default=None, repr=False, compare=False)
+    # Where the shot is compared with its CT (h, w, bool; None: the whole field): the planned
+    # screws' neighbourhood (:func:`screws_band`), set by :func:`aligned`.
+    region: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
     def source(self) -> np.ndarray:
@@ -141,17 +145,32 @@ def noise_variance(shot: PostopShot, pixels: np.ndarray) -> np.ndarray:
 
 
 def _fitted_anatomy(shot: PostopShot) -> np.ndarray:
-    """The CT's DRR mapped through a line fitted on what is not metal (a real fluoroscope's
-    line integrals are the DRR's only to a scale and an offset): the shot's anatomy (h, w)."""
+    """The shot's anatomy (h, w): the CT's DRR scaled, on the smooth background fitted with it
+    (:func:`_anatomy_fit`)."""
+    scaled, background = _anatomy_fit(shot)
+    return scaled + background
+
+
+def _anatomy_fit(shot: PostopShot) -> tuple[np.ndarray, np.ndarray]:
+    """The CT's DRR fitted to the shot on what is not metal, in the shot's region: its scale
+    (a real fluoroscope's line integrals are the DRR's only to a scale) and a smooth background
+    beside it, a quadratic in the pixel coordinates (an offset, and the tissue the CT does not
+    hold: the torso beyond its field, which a lateral's rays cross along a chord that grows
+    smoothly towards the belly). Returns the scaled DRR (h, w) and the background (h, w)."""
     line, drr = shot.line_integrals, shot.anatomy
     inside = _unsaturated_matter(shot)
+    h, w = line.shape
+    v, u = np.mgrid[0:h, 0:w]
+    x, y = (u - 0.5 * w) / (0.5 * w), (v - 0.5 * h) / (0.5 * h)
+    smooth = [np.ones((h, w)), x, y, x * x, x * y, y * y]
     keep = inside.copy()
     for _ in range(3):  # least squares on the pixels that fit: metal stands out and is dropped
-        A = np.column_stack([drr[keep], np.ones(int(keep.sum()))])
-        (a, b), *_ = np.linalg.lstsq(A, line[keep], rcond=None)
-        resid = line - (a * drr + b)
+        A = np.column_stack([drr[keep], *(b[keep] for b in smooth)])
+        coef, *_ = np.linalg.lstsq(A, line[keep], rcond=None)
+        background = sum(c * b for c, b in zip(coef[1:], smooth, strict=True))
+        resid = line - (coef[0] * drr + background)
         keep = inside & (np.abs(resid) < 3.0 * 1.4826 * np.median(np.abs(resid[keep])) + 1e-3)
-    return a * drr + b
+    return coef[0] * drr, background
 
 
 def metal_image(shot: PostopShot, element_px: int) -> np.ndarray:
@@ -161,9 +180,9 @@ def metal_image(shot: PostopShot, element_px: int) -> np.ndarray:
     if (
         memo is not None
         and memo[0] == element_px
-        and all(a is b for a, b in zip(memo[1:4], _metal_inputs(shot), strict=True))
+        and all(a is b for a, b in zip(memo[1:5], _metal_inputs(shot), strict=True))
     ):
-        return memo[4]
+        return memo[5]
     resid = shot.line_integrals - _fitted_anatomy(shot)
     metal = ndimage.white_tophat(resid, size=(element_px, element_px))
     # Less its floor: the top-hat takes away the opening, which over noise is the noise's lower
@@ -175,12 +194,19 @@ def metal_image(shot: PostopShot, element_px: int) -> np.ndarray:
 
 
 def _unsaturated_matter(shot: PostopShot) -> np.ndarray:
-    """(h, w) bool: the pixels whose ray crosses matter in the CT and that are not burnt out."""
-    return (shot.anatomy > IN_MATTER) & ~shot.saturated
+    """(h, w) bool: the pixels whose ray crosses matter in the CT and that are not burnt out,
+    within the shot's region (where it is compared with its CT)."""
+    return _matter(shot) & ~shot.saturated
+
+
+def _matter(shot: PostopShot) -> np.ndarray:
+    """(h, w) bool: the pixels whose ray crosses matter in the CT, within the shot's region."""
+    inside = shot.anatomy > IN_MATTER
+    return inside if shot.region is None else inside & shot.region
 
 
 def _metal_inputs(shot: PostopShot) -> tuple:
-    return shot.line_integrals, shot.anatomy, shot.saturated
+    return shot.line_integrals, shot.anatomy, shot.saturated, shot.region
 
 
 def with_metal(shot: PostopShot, element_px: int) -> PostopShot:
@@ -200,6 +226,11 @@ def _metal_mask(shot: PostopShot, element_px: int) -> np.ndarray:
     typical = float(np.median(shot.line_integrals[inside])) if inside.any() else 0.0
     floor = max(ANY_METAL, 6.0 * float(np.sqrt(np.exp(typical) / shot.photons)))
     metal = ndimage.median_filter(metal_image(shot, element_px), size=5) > floor
+    # And metal wider than the top-hat's square (a screw's head, which the top-hat hollows):
+    # where the shot exceeds its anatomy by more than ~4 mm of titanium, which no bone's
+    # mismatch reaches.
+    residual = shot.line_integrals - _fitted_anatomy(shot)
+    metal |= ndimage.median_filter(residual, size=5) > WIDE_METAL
     return ndimage.binary_dilation(metal, iterations=3) | shot.saturated
 
 
@@ -227,16 +258,31 @@ def near_segment(shape: tuple[int, int], a: np.ndarray, b: np.ndarray, reach: fl
     return out
 
 
-def footprint(shot: PostopShot, screws: list[tuple]) -> np.ndarray:
-    """The pixels (h, w, bool) where the planned screws' metal may lie: within their radius and
-    ``TOL.postop_search_mm`` (at the patient) of where each projects (``screws``: (name,
-    entry (3,), tip (3,), diameter_mm, length_mm), ct)."""
+def footprint(shot: PostopShot, screws: list[tuple], beyond_mm: float | None = None) -> np.ndarray:
+    """The pixels (h, w, bool) where the planned screws' metal may lie: within
+    ``TOL.postop_search_mm`` (at the patient, or ``beyond_mm``) of where each projects, its
+    shank (its radius) and its head (the head's region behind the entry:
+    :func:`navigation.imaging.screw_heads.head_cylinder`) (``screws``: (name, entry (3,),
+    tip (3,), diameter_mm, length_mm), ct)."""
+    from navigation.imaging.screw_heads import head_cylinder
+
+    beyond = TOL.postop_search_mm if beyond_mm is None else beyond_mm
     near = np.zeros(shot.line_integrals.shape, bool)
     for _, a3, b3, diameter, _ in screws:
-        a, b = project(shot.P, np.array([a3, b3]))
-        reach = (diameter / 2 + TOL.postop_search_mm) * shot.px_per_mm(0.5 * (a3 + b3))
-        near |= near_segment(near.shape, a, b, reach)
+        back, _, head_radius = head_cylinder(a3, b3)
+        for p, q, radius in ((a3, b3, diameter / 2), (back, a3, head_radius)):
+            a, b = project(shot.P, np.array([p, q]))
+            reach = (radius + beyond) * shot.px_per_mm(0.5 * (p + q))
+            near |= near_segment(near.shape, a, b, reach)
     return near
+
+
+def screws_band(shot: PostopShot, screws: list[tuple]) -> np.ndarray:
+    """The planned screws' neighbourhood (h, w, bool), where the shot is compared with its CT:
+    within ``TOL.postop_band_mm`` (at the patient) of where each screw and its head project
+    (rows as :func:`footprint` takes). Far from them the shot may see tissue beyond the CT's
+    field (the torso across, the next levels), which the CT's DRR cannot show."""
+    return footprint(shot, screws, TOL.postop_band_mm)
 
 
 def anatomy_similarity(shot: PostopShot, element_px: int) -> float:
@@ -245,10 +291,10 @@ def anatomy_similarity(shot: PostopShot, element_px: int) -> float:
     detector's resolution (mean of 4 x 4 blocks, as 2D/3D registration compares them: a
     shot's quantum noise, 0.03 in line integral through thick bone, would dominate the full
     resolution's gradients)."""
-    fitted = _fitted_anatomy(shot)
-    seen = np.where(_metal_mask(shot, element_px), fitted, shot.line_integrals)
-    inside = _quarter((shot.anatomy > IN_MATTER).astype(np.float64)) > 0.99
-    return gradient_correlation(_quarter(seen), _quarter(fitted), inside)
+    scaled, background = _anatomy_fit(shot)
+    seen = np.where(_metal_mask(shot, element_px), scaled, shot.line_integrals - background)
+    inside = _quarter(_matter(shot).astype(np.float64)) > 0.99
+    return gradient_correlation(_quarter(seen), _quarter(scaled), inside)
 
 
 def _quarter(image: np.ndarray) -> np.ndarray:
@@ -279,7 +325,8 @@ def aligned(shot: PostopShot, element_px: int, screws: list[tuple], source: str)
 
     centre = np.mean([p for row in screws for p in row[1:3]], axis=0)
     reach = (TOL.postop_max_shift_mm + 1.0) * shot.px_per_mm(centre)
-    inside = shot.anatomy > IN_MATTER
+    shot = replace(shot, region=screws_band(shot, screws))
+    inside = _matter(shot)
     # First without wherever the plan's screws may be (the metal is not yet known: a misaligned
     # anatomy would itself look like metal in the residual): a grid at a quarter resolution
     # over every shift a check accepts, then Powell at full resolution.
