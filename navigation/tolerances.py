@@ -199,8 +199,8 @@ class NavigationTolerances:
         this of the planned entry and its axis within this of the planned one.
     postop_head_width_mm, postop_head_height_mm : the largest polyaxial head (tulip) the check
         expects behind a screw's entry, across and along the axis (the usual tulips are
-        ~10-13 mm across, ~12-15 mm tall); its pixels are left out of the screw's fit and
-        misfit (:mod:`navigation.imaging.screw_heads`).
+        ~10-13 mm across, ~12-15 mm tall): the region the alignment of a shot to its CT
+        leaves out with the shanks (:mod:`navigation.imaging.screw_heads`).
     postop_head_margin_mm : what that region is grown by (all round, and past the entry): the
         screw's start error, the tulip's angle on the shank, the detector's blur.
     postop_band_mm : a post-operative shot is compared with its CT (the anatomy's line fit,

@@ -19,6 +19,15 @@ shifted is exactly the DRR at ``P'``). Refused: a shift beyond ``TOL.postop_max_
 the isocentre: another pose, or the registration is not this patient's) and an aligned shot
 whose gradient correlation with its anatomy (Penney 1998, metal left out) stays under
 ``TOL.postop_min_similarity`` (a CT in another orientation, another CT).
+
+The shot is compared with its CT only in the planned screws' neighbourhood (issue 35, s9:
+within ``TOL.postop_band_mm`` of where they and their heads project, :func:`screws_band`), and
+the DRR is fitted to it with a smooth background beside its scale (a quadratic in the pixel
+coordinates): far from the screws, and smoothly across the field, a patient's shot sees tissue
+beyond the CT's field (the torso across a lateral, the next levels), which on a shot the
+product did not render put the similarity at 0.44 (AP) and 0.88 (lateral) and refused it.
+Metal wider than the top-hat's square (a screw's head) is masked from the residual itself
+(``WIDE_METAL``).
 """
 
 from __future__ import annotations
