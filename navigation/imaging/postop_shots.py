@@ -197,8 +197,9 @@ def metal_image(shot: PostopShot, element_px: int) -> np.ndarray:
     # Less its floor: the top-hat takes away the opening, which over noise is the noise's lower
     # envelope, so noise alone leaves ~2.5 SD everywhere (0.12 in line integral through a
     # torso), an offset no screw's chords explain (s8's rows: a third of the fits' misfit).
-    # The median over the anatomy: metal is a small part of it.
-    inside = _unsaturated_matter(shot)
+    # The median over the anatomy, the whole field's: metal is a small part of it (not of the
+    # screws' band, where it moved the floor and a screw 1 mm, s9's group 2).
+    inside = (shot.anatomy > IN_MATTER) & ~shot.saturated
     return metal - float(np.median(metal[inside])) if inside.any() else metal
 
 
