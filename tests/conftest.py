@@ -134,6 +134,10 @@ LONGEST_FIRST = (
     "test_outputs.py",
     "test_calibration_model.py",
     "test_phantom_ct.py",
+    "test_study_fluoro.py",  # the longest of make test-fast's files with the next three
+    "test_exact_check_estimate.py",
+    "test_hostile_files.py",
+    "test_hostile.py",
 )
 
 # ``--dist loadfile``: a file's tests run in one worker, in order (module fixtures built once,

@@ -91,11 +91,16 @@ def test_a_moved_human_vertebra_gets_the_same_screws(human_plans, level, axis, d
         assert np.degrees(np.arccos(cos)) < 0.1
 
 
+@pytest.fixture(scope="module")
+def phantom_l4(phantom_dir):
+    """The phantom's L4 and its plan, planned once for the moves below."""
+    mesh = load_mesh(phantom_dir[0] / "L4_outer.stl")
+    return mesh, plan_vertebra(mesh, "L4")
+
+
 @pytest.mark.parametrize(("axis", "deg"), [("x", 30.0), ("y", 20.0), ("z", 30.0)])
-def test_a_moved_copy_gets_the_same_screws(phantom_dir, axis, deg):
-    out, _ = phantom_dir
-    mesh = load_mesh(out / "L4_outer.stl")
-    base = plan_vertebra(mesh, "L4")
+def test_a_moved_copy_gets_the_same_screws(phantom_l4, axis, deg):
+    mesh, base = phantom_l4
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler(axis, deg, degrees=True).as_matrix()
     T[:3, 3] = [500.0, 250.0, -400.0]

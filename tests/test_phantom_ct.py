@@ -26,8 +26,9 @@ def _volume(path):
     return np.asarray(img.dataobj), img.affine
 
 
-def _lps_of_voxels(affine, shape):
-    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
+def _lps_of_voxels(affine, shape, step=1):
+    axes = [np.arange(0, n, step) for n in shape]
+    ijk = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     return (ijk @ affine[:3, :3].T + affine[:3, 3]) * np.array([-1.0, -1.0, 1.0])
 
 
@@ -39,8 +40,9 @@ def test_the_ct_has_the_materials_hu_where_the_truth_puts_them(scanned):
     voxel = float(abs(affine[0, 0]))
     assert voxel == pytest.approx(0.8) and affine[0, 0] < 0 and affine[1, 1] < 0  # L, P, S axes
     assert set(np.unique(labels)) == {0, 22, 23}  # VerSe: L3 22, L4 23
-    lps = _lps_of_voxels(affine, hu.shape)
-    values = hu.reshape(-1).astype(float)
+    # Every other voxel along each axis (an eighth: ~80k signed distances near L3, not 640k).
+    lps = _lps_of_voxels(affine, hu.shape, step=2)
+    values = hu[::2, ::2, ::2].reshape(-1).astype(float)
     outer, inner = load_mesh(scanned / "L3_outer.stl"), load_mesh(scanned / "L3_inner.stl")
     near = np.all((lps > outer.bounds[0] - 3) & (lps < outer.bounds[1] + 3), axis=1)
     d_out = signed_distance(raycasting_scene(outer), lps[near])
@@ -52,15 +54,17 @@ def test_the_ct_has_the_materials_hu_where_the_truth_puts_them(scanned):
     assert np.median(cortical) > 900  # 1300 HU, thin shell blurred by the PSF
     # The label map: L3's voxels are those whose centre is inside its outer surface (where
     # the phantom's facets touch L4's, a few voxels are L4's).
-    lab = labels.reshape(-1)[near]
+    lab = labels[::2, ::2, ::2].reshape(-1)[near]
     assert np.all(d_out[lab == 22] < 0.5)
     deep = d_out < -0.5
     assert np.all(np.isin(lab[deep], (22, 23))) and np.mean(lab[deep] == 22) > 0.99
     truth = json.loads((scanned / "truth.json").read_text())
-    for f in truth["fiducials"]:  # ceramic beads, 2500 HU
-        k = np.argmin(np.linalg.norm(lps - np.array(f["center_mm"]), axis=1))
-        assert values[k] > 1500
-    assert np.median(values[: hu.shape[1] * hu.shape[2]]) < -900  # air at the volume's edge
+    ras_to_ijk = np.linalg.inv(affine)
+    for f in truth["fiducials"]:  # ceramic beads, 2500 HU: the voxel nearest each centre
+        ras = np.array(f["center_mm"]) * np.array([-1.0, -1.0, 1.0])
+        ijk = np.rint(ras_to_ijk[:3, :3] @ ras + ras_to_ijk[:3, 3]).astype(int)
+        assert hu[tuple(ijk)] > 1500
+    assert np.median(hu[0]) < -900  # air at the volume's edge
 
 
 def test_the_ct_noise_is_a_scanners(scanned):

@@ -40,6 +40,7 @@ def test_a_2d3d_study_places_screws_registered_from_the_shots(tmp_path):
     assert "2D/3D registration of its CT to tracked AP and lateral C-arm shots" in report
 
 
+@pytest.mark.slow  # a whole study run: its phantom, CT and shots built (~30 CPU-s cold)
 def test_a_failed_2d3d_registration_refuses_its_trial(tmp_path, monkeypatch):
     # The registration's own refusals (poor similarity, a far optimum) are tested in
     # test_fluoro_registration; here: the study turns one into its trial's refusal, with the
