@@ -86,8 +86,13 @@ def signed_volume(mesh: trimesh.Trimesh) -> float:
     return float(np.einsum("ij,ij->", a, np.cross(b, c))) / 6.0
 
 
+def face_pieces(mesh: trimesh.Trimesh) -> np.ndarray:
+    """Each face's connected piece (F,), 0 first, from the mesh's (cached) face adjacency."""
+    return trimesh.graph.connected_component_labels(mesh.face_adjacency, len(mesh.faces))
+
+
 def _one_body(mesh: trimesh.Trimesh, source: str) -> trimesh.Trimesh:
-    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, len(mesh.faces))
+    labels = face_pieces(mesh)
     if labels.max(initial=0) == 0:
         return mesh
     faces = [np.flatnonzero(labels == k) for k in range(labels.max() + 1)]

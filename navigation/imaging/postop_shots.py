@@ -72,8 +72,8 @@ class PostopShot:
     # The quanta a pixel's unattenuated ray carries, as the shot's own noise says
     # (:func:`photons_of`): a pixel's noise SD is ``sqrt(exp(L) / photons)``. inf: no noise.
     photons: float = np.inf
-    # The metal image once computed (:func:`with_metal`), with the arrays it was computed from:
-    # a shot replaced with other images does not reuse it.
+    # The metal image and its residual once computed (:func:`with_metal`), with the arrays they
+    # came from: a shot replaced with other images does not reuse them.
     metal_memo: tuple | None = field(default=None, repr=False, compare=False)
     # Where the shot is compared with its CT (h, w, bool; None: the whole field): the planned
     # screws' neighbourhood (:func:`screws_band`), set by :func:`aligned`.
@@ -185,13 +185,19 @@ def _anatomy_fit(shot: PostopShot) -> tuple[np.ndarray, np.ndarray]:
 def metal_image(shot: PostopShot, element_px: int) -> np.ndarray:
     """The shot's metal (h, w): the shot less its anatomy, then the white top-hat over an
     ``element_px`` square (what the subtraction leaves of the anatomy's broad shapes)."""
+    return _metal_and_residual(shot, element_px)[0]
+
+
+def _metal_and_residual(shot: PostopShot, element_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """The shot's metal image (:func:`metal_image`) and the residual it is taken from (the
+    shot less its fitted anatomy, h, w): one anatomy fit for both, or the memo's."""
     memo = shot.metal_memo
     if (
         memo is not None
         and memo[0] == element_px
         and all(a is b for a, b in zip(memo[1:5], _metal_inputs(shot), strict=True))
     ):
-        return memo[5]
+        return memo[5], memo[6]
     resid = shot.line_integrals - _fitted_anatomy(shot)
     metal = ndimage.white_tophat(resid, size=(element_px, element_px))
     # Less its floor: the top-hat takes away the opening, which over noise is the noise's lower
@@ -199,20 +205,21 @@ def metal_image(shot: PostopShot, element_px: int) -> np.ndarray:
     # torso), an offset no screw's chords explain (s8's rows: a third of the fits' misfit).
     # The median over the anatomy, the whole field's: metal is a small part of it (not of the
     # screws' band, where it moved the floor and a screw 1 mm, s9's group 2).
-    inside = (shot.anatomy > IN_MATTER) & ~shot.saturated
-    return metal - float(np.median(metal[inside])) if inside.any() else metal
+    inside = _unsaturated_matter(shot, whole_field=True)
+    return (metal - float(np.median(metal[inside])) if inside.any() else metal), resid
 
 
-def _unsaturated_matter(shot: PostopShot) -> np.ndarray:
+def _unsaturated_matter(shot: PostopShot, whole_field: bool = False) -> np.ndarray:
     """(h, w) bool: the pixels whose ray crosses matter in the CT and that are not burnt out,
-    within the shot's region (where it is compared with its CT)."""
-    return _matter(shot) & ~shot.saturated
+    within the shot's region (where it is compared with its CT) or over the whole field."""
+    return _matter(shot, whole_field) & ~shot.saturated
 
 
-def _matter(shot: PostopShot) -> np.ndarray:
-    """(h, w) bool: the pixels whose ray crosses matter in the CT, within the shot's region."""
+def _matter(shot: PostopShot, whole_field: bool = False) -> np.ndarray:
+    """(h, w) bool: the pixels whose ray crosses matter in the CT, within the shot's region
+    (or over the whole field)."""
     inside = shot.anatomy > IN_MATTER
-    return inside if shot.region is None else inside & shot.region
+    return inside if whole_field or shot.region is None else inside & shot.region
 
 
 def _metal_inputs(shot: PostopShot) -> tuple:
@@ -222,8 +229,8 @@ def _metal_inputs(shot: PostopShot) -> tuple:
 def with_metal(shot: PostopShot, element_px: int) -> PostopShot:
     """The shot carrying its metal image (computed once: the similarity check and the fits
     both read it)."""
-    metal = metal_image(shot, element_px)
-    return replace(shot, metal_memo=(element_px, *_metal_inputs(shot), metal))
+    metal, resid = _metal_and_residual(shot, element_px)
+    return replace(shot, metal_memo=(element_px, *_metal_inputs(shot), metal, resid))
 
 
 def _metal_mask(shot: PostopShot, element_px: int) -> np.ndarray:
@@ -235,11 +242,11 @@ def _metal_mask(shot: PostopShot, element_px: int) -> np.ndarray:
     inside = _unsaturated_matter(shot)
     typical = float(np.median(shot.line_integrals[inside])) if inside.any() else 0.0
     floor = max(ANY_METAL, 6.0 * float(np.sqrt(np.exp(typical) / shot.photons)))
-    metal = ndimage.median_filter(metal_image(shot, element_px), size=5) > floor
+    metal_px, residual = _metal_and_residual(shot, element_px)
+    metal = ndimage.median_filter(metal_px, size=5) > floor
     # And metal wider than the top-hat's square (a screw's head, which the top-hat hollows):
     # where the shot exceeds its anatomy by more than ~4 mm of titanium, which no bone's
     # mismatch reaches.
-    residual = shot.line_integrals - _fitted_anatomy(shot)
     metal |= ndimage.median_filter(residual, size=5) > WIDE_METAL
     return ndimage.binary_dilation(metal, iterations=3) | shot.saturated
 

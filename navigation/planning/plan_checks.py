@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
+from navigation.formats.mesh import face_pieces
 from navigation.planning.corridor import PlanningError
 from navigation.planning.levels import published_medial_deg
 from navigation.planning.raycast import raycasting_scene, signed_distance
@@ -51,8 +52,7 @@ def check_one_body(mesh: trimesh.Trimesh) -> list[str]:
     """
     # One connected piece (the common case) is told by the face adjacency the mesh's checks
     # already computed, without the copy of the mesh that trimesh's split makes of each piece.
-    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, len(mesh.faces))
-    if labels.max(initial=0) == 0:
+    if face_pieces(mesh).max(initial=0) == 0:
         return []
     pieces = mesh.split(only_watertight=False)
     if len(pieces) < 2:

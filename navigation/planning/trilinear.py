@@ -91,25 +91,6 @@ def _lookup(
 
 
 @numba.njit(cache=True)
-def _along(
-    values: np.ndarray, p: np.ndarray, s: np.ndarray, d: np.ndarray, lo: np.ndarray, step: float
-) -> tuple[np.ndarray, bool]:  # pragma: no cover - compiled
-    """Values (N, K) at the points ``p[n] + s[k] * d[n]`` (``nearest``), each coordinate
-    computed as numpy computes ``p[:, None, :] + s[None, :, None] * d[:, None, :]``."""
-    out = np.empty((p.shape[0], s.shape[0]), np.float32)
-    for n in range(p.shape[0]):
-        for k in range(s.shape[0]):
-            x = p[n, 0] + s[k] * d[n, 0]
-            y = p[n, 1] + s[k] * d[n, 1]
-            z = p[n, 2] + s[k] * d[n, 2]
-            ok, t = _at(values, x, y, z, lo, step, True)
-            if not ok:
-                return out, False
-            out[n, k] = np.float32(t)
-    return out, True
-
-
-@numba.njit(cache=True)
 def _ring_max(
     values: np.ndarray,
     entry: np.ndarray,
@@ -164,15 +145,10 @@ def along_lines(
 ) -> np.ndarray:
     """``trilinear(values, p[:, None, :] + s[None, :, None] * d[:, None, :], lo, step,
     "nearest")`` (N, K), bit for bit, without the points' array: lines through ``p`` (N, 3)
-    along ``d`` (N, 3) at the stations ``s`` (K,), mm."""
-    p, d = (np.ascontiguousarray(x, dtype=float) for x in (p, d))
-    s = np.ascontiguousarray(s, dtype=float)
-    out, finite = _along(values, p, s, d, np.asarray(lo, float), float(step))
-    if not finite:
-        return trilinear(
-            values, p[:, None, :] + s[None, :, None] * d[:, None, :], lo, step, "nearest"
-        )
-    return out
+    along ``d`` (N, 3) at the stations ``s`` (K,), mm. :func:`ring_max` over a ring of one
+    point at the line itself (adding 0.0 leaves every coordinate as it is)."""
+    p = np.asarray(p, dtype=float)
+    return ring_max(values, p, s, d, np.zeros((len(p), 1, 3)), lo, step)
 
 
 def ring_max(
